@@ -86,8 +86,8 @@ def evaluate_decoder(decoder: FeatureDecoder, frames: FrameSet, batch_size: int 
     return {"l1": l1 / max(count, 1), "ssim": s / max(count, 1), "frames": count}
 
 
-def train_decoder(run: Path, steps: int = 1500, batch_size: int = 32, lr: float = 1e-3, width: int = 64, bf16: bool = True, seed: int = 0, force: bool = False) -> dict:
-    """Fit D on the run's demo frames and save ``checkpoints/decoder.safetensors``."""
+def train_decoder(run: Path, steps: int = 1500, batch_size: int = 32, lr: float = 1e-3, width: int = 64, bf16: bool | None = None, seed: int = 0, force: bool = False) -> dict:
+    """Fit D on the run's demo frames and save ``checkpoints/decoder.safetensors`` (bf16 None: the run's ``train.bf16``)."""
     from eva_lab.model.checkpoint import is_valid_checkpoint, read_sidecar, save_checkpoint
 
     rundir = RunDir(run)
@@ -95,6 +95,7 @@ def train_decoder(run: Path, steps: int = 1500, batch_size: int = 32, lr: float 
     if not force and is_valid_checkpoint(path) and read_sidecar(path).get("metadata", {}).get("steps") == steps:
         return read_sidecar(path)["metadata"]
     config = rundir.config()
+    bf16 = config.train.bf16 if bf16 is None else bf16
     torch.manual_seed(seed)
     train_set, held_out = load_frames(rundir, config, seed=seed)
     if len(train_set) == 0:
@@ -124,6 +125,7 @@ def train_decoder(run: Path, steps: int = 1500, batch_size: int = 32, lr: float 
         "steps": steps,
         "width": width,
         "batch_size": batch_size,
+        "bf16": bf16,
         "train_frames": len(train_set),
         "held_out_frames": len(held_out),
         "held_out": metrics,

@@ -43,8 +43,9 @@ FULL = DemoScale(
     episodes_per_task=25,
     eval_episodes_per_task=20,
     execute=8,
-    stage_steps=(1000, 1500, 600),
+    stage_steps=(1000, 1500, 1200),
     eval_max_steps=200,
+    decoder_steps=400,
 )
 """30-minute scale on a 2-core CPU: four Meta-World tasks at 128 px, the ``small`` model."""
 
