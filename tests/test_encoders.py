@@ -203,6 +203,19 @@ def test_minilm_tokens_and_mask(minilm):
     assert not any(p.requires_grad for p in minilm.parameters())
 
 
+def test_local_encoders_load_without_a_progress_bar_and_restore_its_setting(capfd):
+    from transformers.utils import logging
+
+    from eva_lab.encoders.text import build_minilm
+
+    logging.enable_progress_bar()
+    capfd.readouterr()
+    build_minilm()
+    captured = capfd.readouterr()
+    assert "Loading weights" not in captured.err + captured.out
+    assert logging.is_progress_bar_enabled()
+
+
 def test_minilm_caps_length_at_max_tokens(minilm):
     tokens, mask = minilm.encode(["pick up the red block and place it in the blue bowl next to the plate"], max_tokens=8)
     assert tokens.shape == (1, 8, 384) and mask.all()

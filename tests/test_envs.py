@@ -10,7 +10,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from eva_lab.envs import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET, VIEWS, demo_seed, eval_seed, make_env  # noqa: E402
+from eva_lab.envs import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET, VALIDATION_SEED_OFFSET, VIEWS, demo_seed, eval_seed, make_env  # noqa: E402
 from eva_lab.envs import libero_env  # noqa: E402
 from eva_lab.envs.instructions import INSTRUCTIONS, instruction  # noqa: E402
 from eva_lab.envs.metaworld_env import SUITES, TASKS, MetaWorldEnv, canonical_task, expert, suite_tasks  # noqa: E402
@@ -172,6 +172,16 @@ def test_demo_and_eval_seeds_are_disjoint():
         demo_seed(EVAL_SEED_OFFSET - DEMO_SEED_OFFSET)
     with pytest.raises(ValueError):
         eval_seed(-1)
+
+
+def test_validation_seeds_are_disjoint_from_test_and_demonstration_seeds():
+    last_test = VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET - 1
+    assert eval_seed(last_test) == VALIDATION_SEED_OFFSET - 1 < eval_seed(0, "validation") == VALIDATION_SEED_OFFSET
+    assert eval_seed(7, "validation") == VALIDATION_SEED_OFFSET + 7
+    with pytest.raises(ValueError, match="below 1000000 \\(where validation starts\\)"):
+        eval_seed(last_test + 1)
+    with pytest.raises(ValueError, match="split must be one of \\('test', 'validation'\\), got 'train'"):
+        eval_seed(0, "train")
 
 
 def test_libero_task_names_are_parsed():

@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from eva_lab.envs import EVAL_SEED_OFFSET, Observation, Step, demo_seed  # noqa: E402
+from eva_lab.envs import EVAL_SEED_OFFSET, VALIDATION_SEED_OFFSET, Observation, Step, demo_seed  # noqa: E402
 from eva_lab.eval.rollout import RolloutSettings, decision_noise, episode_plan, run_episode, run_episodes, single_thread  # noqa: E402
 
 # Spawned worker processes import this module to unpickle the fakes below, so the heavy
@@ -102,6 +102,8 @@ def test_settings_are_validated():
         RolloutSettings(mode="imagined")
     with pytest.raises(ValueError, match="execute must be a positive integer"):
         RolloutSettings(execute=0)
+    with pytest.raises(ValueError, match="split must be one of"):
+        RolloutSettings(split="train")
 
 
 # -- pairing and held-out seeds ---------------------------------------------------------------
@@ -135,6 +137,15 @@ def test_evaluation_seeds_are_disjoint_from_demonstration_seeds():
     assert max(demo_seed(i) for i in (0, 1, EVAL_SEED_OFFSET - 1)) < min(seeds)
     with pytest.raises(ValueError):
         demo_seed(EVAL_SEED_OFFSET)  # the demonstration range ends where evaluation starts
+
+
+def test_validation_split_uses_its_own_starts_and_noise():
+    agent = FakeAgent()
+    results = {split: run_episode(agent, FakeEnv("a", goal=1e9, max_steps=8), 2, RolloutSettings(split=split)) for split in ("test", "validation")}
+    assert (results["test"].seed, results["validation"].seed) == (EVAL_SEED_OFFSET + 2, VALIDATION_SEED_OFFSET + 2)
+    (_, noise_test, _), (_, noise_val, _) = agent.calls
+    assert torch.equal(noise_val, decision_noise("a", VALIDATION_SEED_OFFSET + 2, 0, HORIZON, ACTION_DIM))
+    assert not torch.equal(noise_test, noise_val)
 
 
 def test_two_workers_give_the_same_episodes_as_one():
@@ -195,6 +206,7 @@ def test_checkpoint_names_and_result_names():
         checkpoint_name("final:no-future")
     assert result_name("stage3", "refined", 5, 8) == "stage3_refined_s5_k8.json"
     assert result_name("stage3-no-future", "proposal", 1, 4, rounds=2, max_steps=80) == "stage3-no-future_proposal_s1_k4_r2_t80.json"
+    assert result_name("stage3", "refined", 5, 8, max_steps=80, split="validation") == "stage3_refined_s5_k8_t80_validation.json"
 
 
 def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monkeypatch):
@@ -223,6 +235,11 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
     assert (result["a"]["mode"], result["b"]["mode"]) == ("proposal", "refined")
     counts = result["overall"]
     assert counts["both"] + counts["only_a"] + counts["only_b"] + counts["neither"] == 2
+
+    assert evaluate(tiny_run.root, mode="refined", split="validation", **common) == 0
+    validation = json.loads((tiny_run.eval / "stage3_refined_s3_k8_t16_validation.json").read_text())
+    assert validation["settings"]["split"] == "validation" and refined["settings"]["split"] == "test"
+    assert [e["seed"] for e in validation["episodes"]] == [VALIDATION_SEED_OFFSET, VALIDATION_SEED_OFFSET + 1]
 
     before = refined_path.stat().st_mtime_ns
     monkeypatch.setattr(cli, "run_episodes", lambda *a, **k: pytest.fail("an up-to-date evaluation must not roll out again"))

@@ -31,6 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from eva_lab.encoders.local import from_local_folder
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -143,7 +145,7 @@ def build_dinov3(path: str | os.PathLike | None = None, dtype: torch.dtype = tor
         )
     from transformers import DINOv3ViTModel
 
-    model = DINOv3ViTModel.from_pretrained(folder, local_files_only=True, dtype=dtype)
+    model = from_local_folder(DINOv3ViTModel, folder, dtype=dtype)
     return DINOv3Encoder("dinov3", model)
 
 

@@ -7,6 +7,8 @@ Meta-World suites and scripted experts, :mod:`eva_lab.envs.libero_env` the LIBER
 from eva_lab.envs.base import (
     DEMO_SEED_OFFSET,
     EVAL_SEED_OFFSET,
+    SPLITS,
+    VALIDATION_SEED_OFFSET,
     VIEWS,
     Env,
     Observation,
@@ -21,6 +23,8 @@ __all__ = [
     "DEMO_SEED_OFFSET",
     "EVAL_SEED_OFFSET",
     "INSTRUCTIONS",
+    "SPLITS",
+    "VALIDATION_SEED_OFFSET",
     "VIEWS",
     "Env",
     "Observation",

@@ -7,9 +7,11 @@ Every observation also carries the flattened MuJoCo state, so any frame can be r
 ``set_state`` and re-rendered later at another resolution or from another view.
 
 Seeds. Demonstrations and evaluations draw their starts from disjoint seed ranges so that no
-evaluation start is ever seen in training: demonstration seeds are ``DEMO_SEED_OFFSET + k`` and
-evaluation seeds are ``EVAL_SEED_OFFSET + k`` for ``k = 0, 1, ...``; :func:`demo_seed` and
-:func:`eval_seed` build them and refuse an index that would cross into the other range.
+evaluation start is ever seen in training: demonstration seeds are ``DEMO_SEED_OFFSET + k``,
+test starts (the reported evaluation) ``EVAL_SEED_OFFSET + k`` and validation starts (for
+choosing training lengths and settings without looking at the test starts)
+``VALIDATION_SEED_OFFSET + k``, for ``k = 0, 1, ...``; :func:`demo_seed` and :func:`eval_seed`
+build them and refuse an index that would cross into another range.
 
 ``make_env("reach-v3")`` builds a Meta-World task; ``make_env("libero:libero_object/0")`` a LIBERO
 task (optional extra ``pip install -e .[libero]``).
@@ -35,7 +37,13 @@ DEMO_SEED_OFFSET = 0
 """First seed of demonstration starts; demonstration seeds are ``[0, EVAL_SEED_OFFSET)``."""
 
 EVAL_SEED_OFFSET = 1_000_000
-"""First seed of evaluation starts; no demonstration ever uses a seed at or above it."""
+"""First seed of evaluation (test) starts; no demonstration ever uses a seed at or above it."""
+
+VALIDATION_SEED_OFFSET = 2_000_000
+"""First seed of validation starts; test starts are ``[EVAL_SEED_OFFSET, VALIDATION_SEED_OFFSET)``."""
+
+SPLITS: tuple[str, ...] = ("test", "validation")
+"""The evaluation splits: ``test`` reports results, ``validation`` is for choosing settings."""
 
 
 def demo_seed(index: int) -> int:
@@ -47,10 +55,20 @@ def demo_seed(index: int) -> int:
     return DEMO_SEED_OFFSET + int(index)
 
 
-def eval_seed(index: int) -> int:
-    """Seed of the ``index``-th evaluation start (``EVAL_SEED_OFFSET + index``)."""
-    if not isinstance(index, (int, np.integer)) or index < 0:
+def eval_seed(index: int, split: str = "test") -> int:
+    """Seed of the ``index``-th evaluation start of ``split``.
+
+    ``"test"``: ``EVAL_SEED_OFFSET + index`` (index below ``VALIDATION_SEED_OFFSET -
+    EVAL_SEED_OFFSET``); ``"validation"``: ``VALIDATION_SEED_OFFSET + index``.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or index < 0:
         raise ValueError(f"evaluation seed index must be a non-negative integer, got {index!r}")
+    if split == "validation":
+        return VALIDATION_SEED_OFFSET + int(index)
+    if index >= VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET:
+        raise ValueError(f"test seed index must be below {VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET} (where validation starts), got {index!r}")
     return EVAL_SEED_OFFSET + int(index)
 
 

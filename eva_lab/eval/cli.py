@@ -29,7 +29,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from eva_lab.envs import EVAL_SEED_OFFSET, make_env
+from eva_lab.envs import EVAL_SEED_OFFSET, eval_seed, make_env
 from eva_lab.eval.rollout import EpisodeResult, RolloutSettings, episode_plan, run_episodes
 from eva_lab.eval.stats import SuccessRate, paired_comparison
 from eva_lab.provenance import git_commit, hardware
@@ -54,8 +54,13 @@ def checkpoint_name(spec: str) -> str:
     return parse_variant(int(match.group(1)), variant).checkpoint_name
 
 
-def result_name(checkpoint: str, mode: str, steps: int, execute: int, rounds: int = 1, max_steps: int | None = None, imagine_with: str = "") -> str:
-    """The deterministic file name of an evaluation (every outcome-changing setting, nothing else)."""
+def result_name(
+    checkpoint: str, mode: str, steps: int, execute: int, rounds: int = 1, max_steps: int | None = None, imagine_with: str = "", split: str = "test"
+) -> str:
+    """The deterministic file name of an evaluation (every outcome-changing setting, nothing else).
+
+    Test-split results keep the plain name; validation results end in ``_validation``.
+    """
     name = f"{checkpoint}_{mode}_s{steps}_k{execute}"
     if imagine_with:
         name += f"_wm-{imagine_with}"
@@ -63,6 +68,8 @@ def result_name(checkpoint: str, mode: str, steps: int, execute: int, rounds: in
         name += f"_r{rounds}"
     if max_steps is not None:
         name += f"_t{max_steps}"
+    if split != "test":
+        name += f"_{split}"
     return name + ".json"
 
 
@@ -187,13 +194,15 @@ def evaluate(
     max_steps: int | None = None,
     device: str = "cpu",
     imagine_with: str = "",
+    split: Literal["test", "validation"] = "test",
 ) -> int:
     """Closed-loop success of a checkpoint on held-out seeded starts, written to RUN/eval/.
 
     Receding-horizon execution (paper Sec. 3.6): each decision's chunk is executed for its
     first EXECUTE actions, then the agent re-plans. Episode i of every task starts from seed
-    EVAL_SEED_OFFSET + i and decision j draws the same flow noise in every mode, so a
-    ``proposal`` and a ``refined`` evaluation are paired start by start.
+    EVAL_SEED_OFFSET + i (VALIDATION_SEED_OFFSET + i with --split validation) and decision j
+    draws the same flow noise in every mode, so a ``proposal`` and a ``refined`` evaluation are
+    paired start by start.
 
     Args:
         run: The run directory (runs/NAME).
@@ -210,6 +219,8 @@ def evaluate(
         device: Torch device of the model and encoders (cpu, cuda, ...).
         imagine_with: Another checkpoint (e.g. stage1) whose world model imagines the proposal
             under this checkpoint's refiner (the world-model-source diagnostic, paper App. A).
+        split: test (the reported starts) or validation (other held-out starts, for choosing
+            training lengths and settings without looking at the test starts).
     """
     from eva_lab.agent import EvaAgent
     from eva_lab.config import EvaConfig
@@ -222,11 +233,13 @@ def evaluate(
     if mode == "refined" and stage < 3:
         raise ValueError(f"mode='refined' needs a Stage 3 checkpoint with a refiner, but {name!r} is Stage {stage}; use --mode proposal")
     steps = config.policy.euler_steps if steps is None else steps
-    settings = RolloutSettings(mode=mode, execute=execute, steps=steps, rounds=rounds, max_steps=max_steps)
+    settings = RolloutSettings(mode=mode, execute=execute, steps=steps, rounds=rounds, max_steps=max_steps, split=split)
     if execute > config.action.horizon:
         raise ValueError(f"execute K={execute} exceeds the chunk horizon H={config.action.horizon}; expected 1 <= K <= H")
     demo_tasks, resolution, demo_seeds = _demo_summary(rundir)
     task_list = _select_tasks(rundir, suite, tasks, demo_tasks)
+    if split == "validation" and any(task.startswith("libero:") for task in task_list):
+        raise ValueError("LIBERO tasks have only their 50 fixed benchmark starts (reset uses seed % 50), so there is no validation split distinct from the test starts; use --split test")
     if any(seed >= EVAL_SEED_OFFSET for seed in demo_seeds):
         raise ValueError(f"{rundir.demos} has demonstrations from seeds >= EVAL_SEED_OFFSET={EVAL_SEED_OFFSET}; evaluation starts would not be held out")
     identity = {
@@ -239,6 +252,7 @@ def evaluate(
         "rounds": rounds,
         "max_steps": max_steps,
         "imagine_with": imagine_with or None,
+        "split": split,
         "tasks": task_list,
         "episodes_per_task": episodes_per_task,
         "env_resolution": resolution or config.vision.resolution,
@@ -246,7 +260,7 @@ def evaluate(
     }
     if imagine_with:
         _checkpoint_sidecar(rundir, checkpoint_name(imagine_with))
-    out = rundir.eval / result_name(name, mode, steps, execute, rounds, max_steps, imagine_with)
+    out = rundir.eval / result_name(name, mode, steps, execute, rounds, max_steps, imagine_with, split)
     console = Console()
     if out.is_file():
         existing = json.loads(out.read_text())
@@ -289,7 +303,7 @@ def evaluate(
             "checkpoint_variant": sidecar.get("metadata", {}).get("variant"),
             "checkpoint_step": sidecar.get("metadata", {}).get("step"),
             "model_commit": sidecar.get("git_commit"),
-            "seeds": f"episode i starts from EVAL_SEED_OFFSET + i = {EVAL_SEED_OFFSET} + i",
+            "seeds": f"{split} split: episode i starts from seed {eval_seed(0, split)} + i",
             "device": device,
             "hardware": hardware()
             + (f", {torch.cuda.get_device_name(device)}" if device.startswith("cuda") else ""),

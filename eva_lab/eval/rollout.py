@@ -6,7 +6,8 @@ again, until the task succeeds or the episode reaches its time limit. K = 1 is s
 closed-loop control; K = H executes whole chunks.
 
 Pairing (DESIGN.md, "Measurement rules"). Episode i of task T starts from the held-out seed
-``eval_seed(i)`` (never used by a demonstration), and the flow noise of decision j is drawn
+``eval_seed(i, split)`` (never used by a demonstration; ``split`` is ``test`` for reported
+results and ``validation`` for choosing settings), and the flow noise of decision j is drawn
 from a generator seeded by :func:`noise_seed` (T, seed, j). A Stage 2 (``mode="proposal"``) and a
 Stage 3 (``mode="refined"``) evaluation therefore see the same starts and, decision for
 decision, the same initial noise; they differ only in what the model does with it.
@@ -33,7 +34,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from eva_lab.envs import Env, Observation, eval_seed
+from eva_lab.envs import SPLITS, Env, Observation, eval_seed
 
 MODES = ("proposal", "refined")
 
@@ -56,7 +57,8 @@ class RolloutSettings:
     """Everything that changes a rollout's outcome besides the agent and the start.
 
     ``execute`` is K, the executed prefix of each chunk; ``steps`` the Euler steps S (None: the
-    model's own); ``max_steps`` overrides the environment's time limit; ``trace`` keeps a
+    model's own); ``max_steps`` overrides the environment's time limit; ``split`` picks the
+    seeded starts (``test`` or ``validation``, :func:`eva_lab.envs.eval_seed`); ``trace`` keeps a
     per-decision record (time step, latency, executed actions) in each :class:`EpisodeResult`.
     """
 
@@ -65,11 +67,14 @@ class RolloutSettings:
     steps: int | None = None
     rounds: int = 1
     max_steps: int | None = None
+    split: str = "test"
     trace: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
         for name in ("execute", "rounds"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -176,7 +181,7 @@ def run_episode(agent: Agent, env: Env, index: int, settings: RolloutSettings, o
     """Episode ``index`` of ``env.task``: decide, execute the first K actions, re-plan, until done."""
     if settings.execute > agent.horizon:
         raise ValueError(f"execute K={settings.execute} exceeds the chunk horizon H={agent.horizon}; expected 1 <= K <= H")
-    seed = eval_seed(index)
+    seed = eval_seed(index, settings.split)
     limit = settings.max_steps if settings.max_steps is not None else env.max_steps
     low, high = env.action_bounds
     start = time.perf_counter()
