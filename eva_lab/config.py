@@ -320,7 +320,7 @@ def _small() -> EvaConfig:
     # The learning rate is raised from the paper's 1e-4 because each stage gets ~10^3 steps.
     # fp32, not bf16: at width 96 autocast's casts cost more than its matmuls save -- measured
     # on the 2-core CPU, fp32 trains 17% (Stage 1), 32% (Stage 2) and 38% (Stage 3) faster.
-    # Stage 3 gets 1200 steps: at 600 the refiner's held-out L1 was still falling steeply.
+    # Stage 3 gets 1000 steps: at 600 the refiner's held-out L1 was still falling steeply.
     block = dict(dim=96, depth=3, heads=4, mlp_ratio=2.0)
     return EvaConfig(
         name="small",
@@ -330,7 +330,7 @@ def _small() -> EvaConfig:
         world_model=WorldModelConfig(**block),
         policy=PolicyConfig(**block, euler_steps=5),
         refiner=RefinerConfig(**block),
-        train=TrainConfig(lr=3e-4, warmup_steps=100, batch_size=32, stage1_steps=1000, stage2_steps=1500, stage3_steps=1200, checkpoint_every=250, bf16=False),
+        train=TrainConfig(lr=3e-4, warmup_steps=100, batch_size=32, stage1_steps=1000, stage2_steps=1500, stage3_steps=1000, checkpoint_every=250, bf16=False),
     )
 
 

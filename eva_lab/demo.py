@@ -33,7 +33,8 @@ class DemoScale:
     stage_steps: tuple[int, int, int]
     eval_max_steps: int | None = None
     decoder_steps: int = 600
-    probe_names: tuple[str, ...] = ("invariance", "heatmap", "fidelity")
+    probes: tuple[tuple[str, ...], ...] = (("invariance",), ("heatmap",), ("fidelity",))
+    """Each probe as ``(name, *extra command-line arguments)``."""
 
 
 FULL = DemoScale(
@@ -43,9 +44,10 @@ FULL = DemoScale(
     episodes_per_task=25,
     eval_episodes_per_task=20,
     execute=8,
-    stage_steps=(1000, 1500, 1200),
+    stage_steps=(1000, 1500, 1000),
     eval_max_steps=200,
-    decoder_steps=400,
+    decoder_steps=300,
+    probes=(("invariance",), ("heatmap",), ("fidelity", "--max-frames", "256")),
 )
 """30-minute scale on a 2-core CPU: four Meta-World tasks at 128 px, the ``small`` model."""
 
@@ -59,7 +61,7 @@ QUICK = DemoScale(
     stage_steps=(40, 40, 20),
     eval_max_steps=80,
     decoder_steps=30,
-    probe_names=("invariance",),
+    probes=(("invariance",),),
 )
 """Smoke scale (under 5 minutes): the whole pipeline on a couple of short episodes."""
 
@@ -104,8 +106,8 @@ class Pipeline:
         self.step("eval stage 2 (proposal)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "proposal"])
         self.step("eval stage 3 (refined)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "refined"])
         self.step("decoder", "decoder", ["train", "--run", r, "--steps", str(s.decoder_steps)])
-        for probe in s.probe_names:
-            self.step(f"probe {probe}", "probe", [probe, "--run", r])
+        for probe, *extra in s.probes:
+            self.step(f"probe {probe}", "probe", [probe, "--run", r, *extra])
         self.step("report", "report", ["--run", r])
 
 

@@ -71,21 +71,6 @@ def upsample(scores: np.ndarray, size: int) -> np.ndarray:
 
 
 # -- segmentation ------------------------------------------------------------------------------
-def camera_layout(env: Env) -> tuple[dict[str, str], frozenset[str], tuple[int, ...]]:
-    """Camera per view, the views rendered upside down, and hidden geom groups, as the env renders them."""
-    from eva_lab.envs.metaworld_env import MetaWorldEnv
-
-    if isinstance(env, MetaWorldEnv):
-        from eva_lab.envs.metaworld_env import CAMERAS, UPSIDE_DOWN
-
-        return dict(CAMERAS), frozenset(UPSIDE_DOWN), ()
-    if type(env).__name__ == "LiberoEnv":
-        from eva_lab.envs.libero_env import CAMERAS, COLLISION_GROUP
-
-        return dict(CAMERAS), frozenset(), (COLLISION_GROUP,)
-    raise ValueError(f"no camera layout known for environment {type(env).__name__}; expected MetaWorldEnv or LiberoEnv")
-
-
 def body_classes(model: mujoco.MjModel) -> np.ndarray:
     """Robot / object / scene class of every body (see module docstring)."""
     roots = np.asarray(model.body_rootid)
@@ -101,40 +86,26 @@ def body_classes(model: mujoco.MjModel) -> np.ndarray:
 
 
 class Segmenter:
-    """Per-pixel robot / object / scene classes of an env's current state, per view."""
+    """Per-pixel robot / object / scene classes of an env's current state, per view (:meth:`Env.segment`)."""
 
     def __init__(self, env: Env, resolution: int):
         self.env = env
         self.resolution = resolution
-        self.cameras, self.flipped, hidden = camera_layout(env)
         model = env.model
-        size = model.vis.global_
-        size.offwidth, size.offheight = max(size.offwidth, resolution), max(size.offheight, resolution)
-        self.renderer = mujoco.Renderer(model, resolution, resolution)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        self.renderer.enable_segmentation_rendering()
-        self.option = mujoco.MjvOption()
-        for group in hidden:
-            self.option.geomgroup[group] = 0
         bodies = body_classes(model)
         self.geom_class = bodies[np.asarray(model.geom_bodyid)]
         self.site_class = np.where(bodies[np.asarray(model.site_bodyid)] == ROBOT, ROBOT, OBJECT).astype(np.int8)
 
     def classes(self, view: str) -> np.ndarray:
         """``(R, R)`` int8 class map of ``view`` for the env's current state, upright like its images."""
-        self.renderer.update_scene(self.env.data, camera=self.cameras[view], scene_option=self.option)
-        seg = self.renderer.render()
+        seg = self.env.segment([view], self.resolution)[view]
         ids, types = seg[..., 0], seg[..., 1]
         out = np.full(ids.shape, SCENE, dtype=np.int8)
         geoms = types == int(mujoco.mjtObj.mjOBJ_GEOM)
         sites = types == int(mujoco.mjtObj.mjOBJ_SITE)
         out[geoms] = self.geom_class[ids[geoms]]
         out[sites] = self.site_class[ids[sites]]
-        return np.ascontiguousarray(out[::-1, ::-1]) if view in self.flipped else out
-
-    def close(self) -> None:
-        self.renderer.close()
+        return out
 
 
 # -- shares ------------------------------------------------------------------------------------
@@ -288,8 +259,7 @@ def run_probe(run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: s
                             "area": view_shares["raw"]["interaction_area"],
                         })
     finally:
-        for env, segmenter in envs.values():
-            segmenter.close()
+        for env, _ in envs.values():
             env.close()
 
     labels = _labels(config)

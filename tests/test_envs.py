@@ -57,6 +57,32 @@ def test_images_are_upright_uint8_at_the_resolution(reach):
     assert cam_up[2] < 0
 
 
+def test_segmentation_maps_are_aligned_with_the_images(reach):
+    obs = reach.reset(2)
+    maps = reach.segment()
+    raw = mujoco.Renderer(reach.model, 64, 64)
+    raw.enable_segmentation_rendering()
+    raw.update_scene(reach.data, camera="corner")
+    corner = raw.render()
+    raw.update_scene(reach.data, camera="gripperPOV")
+    wrist = raw.render()
+    raw.close()
+    assert set(maps) == set(VIEWS) and all(m.shape == (64, 64, 2) for m in maps.values())
+    assert np.array_equal(maps["agentview"], corner[::-1, ::-1])  # rotated exactly like the image
+    assert np.array_equal(maps["eye_in_hand"], wrist)
+    # The end-effector pad geoms are red in the image wherever the map says they are.
+    model = reach.model
+    pad = [g for g in range(model.ngeom) if model.geom_rgba[g, 0] > 0.9 and model.geom_rgba[g, 1] < 0.1 and model.geom_rgba[g, 3] > 0]
+    seg = maps["agentview"]
+    on_red_geoms = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(seg[..., 0], pad)
+    assert on_red_geoms.sum() > 0
+    red = obs.images["agentview"][on_red_geoms].astype(int)
+    assert np.median(red[:, 0] - red[:, 2]) > 30
+    assert reach.render() and list(reach.segment(["eye_in_hand"], 32)) == ["eye_in_hand"]  # both kinds coexist
+    with pytest.raises(ValueError, match="unknown view"):
+        reach.segment(["topview"])
+
+
 def test_render_other_views_and_resolutions(reach):
     reach.reset(1)
     images = reach.render(views=["agentview"], resolution=40)

@@ -105,8 +105,9 @@ class Renderer:
     Shadows and reflections are off and multisampling is disabled (``offsamples=0``), which
     makes a 128 px frame several times cheaper on a CPU rasteriser. ``flip`` names views whose
     raw image is upside down and is rotated by 180 degrees; geoms in ``hidden_groups`` (e.g.
-    collision meshes) are not drawn. One MuJoCo renderer (one GL context) is kept per
-    resolution; :meth:`close` frees them all.
+    collision meshes) are not drawn. :meth:`segment` renders the same cameras as MuJoCo
+    segmentation maps. One MuJoCo renderer (one GL context) is kept per resolution and kind;
+    :meth:`close` frees them all.
     """
 
     def __init__(
@@ -122,37 +123,51 @@ class Renderer:
         self._model = model
         self._cameras = dict(cameras)
         self._flip = frozenset(flip)
-        self._renderers: dict[int, mujoco.Renderer] = {}
+        self._renderers: dict[tuple[int, bool], mujoco.Renderer] = {}
         self._option = mujoco.MjvOption()
         for group in hidden_groups:
             self._option.geomgroup[group] = 0
         model.vis.quality.offsamples = 0
 
-    def _renderer(self, resolution: int) -> mujoco.Renderer:
-        if resolution not in self._renderers:
+    def _renderer(self, resolution: int, segmentation: bool) -> mujoco.Renderer:
+        key = (resolution, segmentation)
+        if key not in self._renderers:
             size = self._model.vis.global_
             size.offwidth = max(size.offwidth, resolution)
             size.offheight = max(size.offheight, resolution)
             renderer = mujoco.Renderer(self._model, resolution, resolution)
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-            self._renderers[resolution] = renderer
-        return self._renderers[resolution]
+            if segmentation:
+                renderer.enable_segmentation_rendering()
+            self._renderers[key] = renderer
+        return self._renderers[key]
 
-    def render(self, data: mujoco.MjData, views: Sequence[str], resolution: int) -> dict[str, np.ndarray]:
-        """Upright uint8 ``(resolution, resolution, 3)`` images of ``views`` for ``data``."""
-        if not isinstance(resolution, (int, np.integer)) or resolution <= 0:
+    def _draw(self, data: mujoco.MjData, views: Sequence[str], resolution: int, segmentation: bool) -> dict[str, np.ndarray]:
+        if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution <= 0:
             raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
         unknown = [v for v in views if v not in self._cameras]
         if unknown:
             raise ValueError(f"unknown view(s) {unknown}; expected some of {list(self._cameras)}")
-        renderer = self._renderer(int(resolution))
-        images = {}
+        renderer = self._renderer(int(resolution), segmentation)
+        frames = {}
         for view in views:
             renderer.update_scene(data, camera=self._cameras[view], scene_option=self._option)
-            image = renderer.render()
-            images[view] = np.ascontiguousarray(image[::-1, ::-1]) if view in self._flip else image
-        return images
+            frame = renderer.render()
+            frames[view] = np.ascontiguousarray(frame[::-1, ::-1]) if view in self._flip else frame
+        return frames
+
+    def render(self, data: mujoco.MjData, views: Sequence[str], resolution: int) -> dict[str, np.ndarray]:
+        """Upright uint8 ``(resolution, resolution, 3)`` images of ``views`` for ``data``."""
+        return self._draw(data, views, resolution, segmentation=False)
+
+    def segment(self, data: mujoco.MjData, views: Sequence[str], resolution: int) -> dict[str, np.ndarray]:
+        """Upright int32 ``(resolution, resolution, 2)`` segmentation maps of ``views``, pixel for pixel like :meth:`render`.
+
+        Channel 0 is the object id and channel 1 its ``mujoco.mjtObj`` type (geoms and sites);
+        background pixels are ``(-1, -1)``.
+        """
+        return self._draw(data, views, resolution, segmentation=True)
 
     def close(self) -> None:
         for renderer in self._renderers.values():
@@ -256,6 +271,16 @@ class Env(abc.ABC):
         if self._renderer is None:
             self._renderer = self._make_renderer()
         return self._renderer.render(
+            self.data,
+            self._views if views is None else tuple(views),
+            self._resolution if resolution is None else resolution,
+        )
+
+    def segment(self, views: Sequence[str] | None = None, resolution: int | None = None) -> dict[str, np.ndarray]:
+        """Segmentation maps of the current state, aligned with :meth:`render` (see :meth:`Renderer.segment`)."""
+        if self._renderer is None:
+            self._renderer = self._make_renderer()
+        return self._renderer.segment(
             self.data,
             self._views if views is None else tuple(views),
             self._resolution if resolution is None else resolution,
