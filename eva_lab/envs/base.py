@@ -268,23 +268,17 @@ class Env(abc.ABC):
 
     def render(self, views: Sequence[str] | None = None, resolution: int | None = None) -> dict[str, np.ndarray]:
         """Upright uint8 images of the current state (default: this env's views and resolution)."""
-        if self._renderer is None:
-            self._renderer = self._make_renderer()
-        return self._renderer.render(
-            self.data,
-            self._views if views is None else tuple(views),
-            self._resolution if resolution is None else resolution,
-        )
+        return self._draw("render", views, resolution)
 
     def segment(self, views: Sequence[str] | None = None, resolution: int | None = None) -> dict[str, np.ndarray]:
         """Segmentation maps of the current state, aligned with :meth:`render` (see :meth:`Renderer.segment`)."""
+        return self._draw("segment", views, resolution)
+
+    def _draw(self, kind: str, views: Sequence[str] | None, resolution: int | None) -> dict[str, np.ndarray]:
         if self._renderer is None:
             self._renderer = self._make_renderer()
-        return self._renderer.segment(
-            self.data,
-            self._views if views is None else tuple(views),
-            self._resolution if resolution is None else resolution,
-        )
+        draw = getattr(self._renderer, kind)
+        return draw(self.data, self._views if views is None else tuple(views), self._resolution if resolution is None else resolution)
 
     def step(self, action: np.ndarray, observe: bool = True) -> Step:
         """Apply one action and return ``(observation, success, done)``.
