@@ -23,9 +23,9 @@ import sys
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import viser
@@ -38,7 +38,12 @@ from dashboards.session import COLORS, DecisionRecord, Session, Settings, ee_pat
 from eva_lab.envs.base import EVAL_SEED_OFFSET
 from eva_lab.run import RunDir
 
-LABELS = {"proposal": "Stage 2 proposal", "refined": "refined chunk", "expert": "expert chunk", "path": "end-effector path so far"}
+LABELS = {
+    "proposal": "Stage 2 proposal",
+    "refined": "refined chunk",
+    "expert": "expert chunk",
+    "path": "end-effector path so far",
+}
 LIVE = "live episode"
 OVERLAYS = ("none", "encoder features", "c_t")
 DISPLAY_SIZE = 256
@@ -73,7 +78,15 @@ def _rgb(name: str) -> str:
 class Dashboard:
     """GUI, scene and play loop over one :class:`Session` on one viser server."""
 
-    def __init__(self, server: viser.ViserServer, worker: ThreadPoolExecutor, session: Session, tasks: list[str], decoder=None, run: Path | None = None) -> None:
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        worker: ThreadPoolExecutor,
+        session: Session,
+        tasks: list[str],
+        decoder=None,
+        run: Path | None = None,
+    ) -> None:
         self.server, self.worker, self.session, self.decoder, self.run = server, worker, session, decoder, run
         self.config = session.agent.config
         self.euler_default = session.agent.model.config.policy.euler_steps
@@ -100,16 +113,33 @@ class Dashboard:
         self.title = gui.add_markdown("")
         with gui.add_folder("Episode"):
             self.task = gui.add_dropdown("Task", tasks, initial_value=session.live.task, hint="applies on Reset")
-            self.seed = gui.add_number("Start seed", session.live.seed, min=0, step=1, hint="applies on Reset; later episodes count up")
+            self.seed = gui.add_number(
+                "Start seed", session.live.seed, min=0, step=1, hint="applies on Reset; later episodes count up"
+            )
             self.reset_button = gui.add_button("Reset", icon=viser.Icon.REFRESH)
             self.play_button = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
             self.step_button = gui.add_button("Single step", icon=viser.Icon.PLAYER_TRACK_NEXT)
             self.speed = gui.add_slider("Speed (decisions/s)", 0.5, 30.0, 0.5, 10.0)
         with gui.add_folder("Decision"):
-            self.k = gui.add_slider("Execution prefix K", 1, config.action.horizon, 1, min(session.settings.k, config.action.horizon))
-            self.euler = gui.add_slider("Euler steps S", 0, max(10, 2 * self.euler_default), 1, self.euler_default if session.settings.steps is None else session.settings.steps)
-            self.execute = gui.add_dropdown("Execute", ("refined", "proposal"), initial_value=session.settings.execute if session.can_refine else "proposal", disabled=not session.can_refine)
-            self.rounds = gui.add_slider("Imagine->refine rounds", 1, 5, 1, session.settings.rounds, disabled=not session.can_refine)
+            self.k = gui.add_slider(
+                "Execution prefix K", 1, config.action.horizon, 1, min(session.settings.k, config.action.horizon)
+            )
+            self.euler = gui.add_slider(
+                "Euler steps S",
+                0,
+                max(10, 2 * self.euler_default),
+                1,
+                self.euler_default if session.settings.steps is None else session.settings.steps,
+            )
+            self.execute = gui.add_dropdown(
+                "Execute",
+                ("refined", "proposal"),
+                initial_value=session.settings.execute if session.can_refine else "proposal",
+                disabled=not session.can_refine,
+            )
+            self.rounds = gui.add_slider(
+                "Imagine->refine rounds", 1, 5, 1, session.settings.rounds, disabled=not session.can_refine
+            )
         with gui.add_folder("Replay"):
             self.source = gui.add_dropdown("Source", (LIVE, *session.replay_sources()), initial_value=LIVE)
             self.timeline = gui.add_slider("Timeline step", 0, 1, 1, 0, disabled=True)
@@ -129,11 +159,15 @@ class Dashboard:
         blank = np.zeros((config.vision.resolution, config.vision.resolution, 3), np.uint8)
         panel = gui.add_panel()
         with panel.add_tab("Cameras", viser.Icon.CAMERA):
-            self.overlay = gui.add_dropdown("Heatmap", OVERLAYS, initial_value="none", hint="||z_p||_2 per patch, each view normalised on its own")
+            self.overlay = gui.add_dropdown(
+                "Heatmap", OVERLAYS, initial_value="none", hint="||z_p||_2 per patch, each view normalised on its own"
+            )
             self.views = {view: gui.add_image(blank, label=view, format="png") for view in config.vision.views}
         with panel.add_tab("Imagination", viser.Icon.BULB):
             self.imagination_caption = gui.add_markdown("")
-            self.imagination = {view: gui.add_image(image_row([blank] * 3), label=view, format="png") for view in config.vision.views}
+            self.imagination = {
+                view: gui.add_image(image_row([blank] * 3), label=view, format="png") for view in config.vision.views
+            }
         with panel.add_tab("Actions", viser.Icon.CHART_LINE):
             horizon = np.arange(config.action.horizon, dtype=np.float64)
             zeros = np.zeros_like(horizon)
@@ -158,7 +192,11 @@ class Dashboard:
                 ),
                 title="per decision",
                 scales={"x": {"time": False}, "size": {"auto": True}, "err": {"auto": True}},
-                axes=({}, {"scale": "size", "label": "refinement size"}, {"scale": "err", "side": 1, "label": "feature MSE", "grid": {"show": False}}),
+                axes=(
+                    {},
+                    {"scale": "size", "label": "refinement size"},
+                    {"scale": "err", "side": 1, "label": "feature MSE", "grid": {"show": False}},
+                ),
                 aspect=1.4,
             )
             self.timings = gui.add_markdown("")
@@ -201,7 +239,9 @@ class Dashboard:
         self.play_button.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
 
     def _apply_settings(self) -> None:
-        self.session.update_settings(k=int(self.k.value), steps=int(self.euler.value), execute=self.execute.value, rounds=int(self.rounds.value))
+        self.session.update_settings(
+            k=int(self.k.value), steps=int(self.euler.value), execute=self.execute.value, rounds=int(self.rounds.value)
+        )
         self.render()
 
     def _choose_source(self) -> None:
@@ -268,7 +308,11 @@ class Dashboard:
         episode, frame = session.episode, session.frame
         record = episode.decision_at(frame.step)
         overlay = self._overlay_images(frame) if self.overlay.value != "none" else frame.images
-        imagined = decode(self.decoder, record.imagined, self.config.vision.views) if self.decoder is not None and record is not None else {}
+        imagined = (
+            decode(self.decoder, record.imagined, self.config.vision.views)
+            if self.decoder is not None and record is not None
+            else {}
+        )
         with self.server.atomic():
             self._draw_scene(session.view_env, episode, frame, record)
             for view, handle in self.views.items():
@@ -297,8 +341,12 @@ class Dashboard:
                 scene.remove_by_name(f"/paths/{name}_points")
                 continue
             points = ee_path(record.ee_start, chunk, episode.action_scale)
-            scene.add_line_segments(f"/paths/{name}", np.stack([points[:-1], points[1:]], axis=1), COLORS[name], thickness=0.004)
-            scene.add_point_cloud(f"/paths/{name}_points", points[1:], COLORS[name], point_size=0.01, point_shape="circle")
+            scene.add_line_segments(
+                f"/paths/{name}", np.stack([points[:-1], points[1:]], axis=1), COLORS[name], thickness=0.004
+            )
+            scene.add_point_cloud(
+                f"/paths/{name}_points", points[1:], COLORS[name], point_size=0.01, point_shape="circle"
+            )
 
     def _overlay_images(self, frame) -> dict[str, np.ndarray]:
         kind = "c_t" if self.overlay.value == "c_t" else "features"
@@ -361,11 +409,15 @@ class Dashboard:
         mode = f"replay of {episode.name}" if session.replay is not None else episode.name
         lines = [
             f"**{mode}**",
-            f"step {frame.step} · decisions {session.decisions_made}" + (" · **success**" if frame.success else "") + (" · ended" if session.replay is None and session.ended else ""),
+            f"step {frame.step} · decisions {session.decisions_made}"
+            + (" · **success**" if frame.success else "")
+            + (" · ended" if session.replay is None and session.ended else ""),
         ]
         if record is not None:
             fmt = lambda x: "–" if x is None else f"{x:.4f}"
-            lines.append(f"‖Δa‖ {fmt(record.refinement_size)} · consequence error {fmt(record.consequence_error)} (no-change {fmt(record.persistence_error)})")
+            lines.append(
+                f"‖Δa‖ {fmt(record.refinement_size)} · consequence error {fmt(record.consequence_error)} (no-change {fmt(record.persistence_error)})"
+            )
         self.status.content = "\n\n".join(lines)
         if session.replay is None:
             options = (LIVE, *session.replay_sources())

@@ -40,7 +40,9 @@ CHROMIUM_ARGS = [
 def launch_chromium(playwright):
     """Debian chromium driven by Playwright (never a downloaded browser)."""
     if not Path(CHROMIUM).is_file():
-        raise FileNotFoundError(f"no chromium at {CHROMIUM}; install Debian's package with `apt-get install -y chromium`")
+        raise FileNotFoundError(
+            f"no chromium at {CHROMIUM}; install Debian's package with `apt-get install -y chromium`"
+        )
     return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
 
 
@@ -74,11 +76,21 @@ def random_run(root: Path, preset: str = "small", seed: int = 0) -> Path:
     config = run.ensure_config(config=load_preset(preset))
     ActionNormalizer(mean=np.zeros(config.action.dim), std=np.full(config.action.dim, 0.5)).save(run.normalization)
     torch.manual_seed(seed)
-    save_checkpoint(run.checkpoint("stage3"), Eva(config), config, metadata={"stage": 3, "variant": "", "step": 0, "steps": 0})
+    save_checkpoint(
+        run.checkpoint("stage3"), Eva(config), config, metadata={"stage": 3, "variant": "", "step": 0, "steps": 0}
+    )
     return run.root
 
 
-def bench(run: Path | None = None, preset: str = "small", task: str = "reach-v3", decisions: int = 40, warmup: int = 5, k: int = 8, browser: bool = True) -> dict:
+def bench(
+    run: Path | None = None,
+    preset: str = "small",
+    task: str = "reach-v3",
+    decisions: int = 40,
+    warmup: int = 5,
+    k: int = 8,
+    browser: bool = True,
+) -> dict:
     """Time ``decisions`` dashboard steps at execution prefix ``k`` (see the module docstring)."""
     import torch
 
@@ -128,13 +140,24 @@ def bench(run: Path | None = None, preset: str = "small", task: str = "reach-v3"
         "browser_clients": clients,
         "process_cpu_s_per_decision": cpu / decisions,
         "load_average_1min": [load_before, os.getloadavg()[0]],
-        "median_ms": {"dashboard_step": statistics.median(steps_ms), **{name: statistics.median(v) for name, v in phases.items()}},
+        "median_ms": {
+            "dashboard_step": statistics.median(steps_ms),
+            **{name: statistics.median(v) for name, v in phases.items()},
+        },
         "machine": {"cpu": cpu_name(), "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count()},
     }
     return result
 
 
-def main(run: Path | None = None, preset: str = "small", task: str = "reach-v3", decisions: int = 40, warmup: int = 5, k: int = 8, browser: bool = True) -> int:
+def main(
+    run: Path | None = None,
+    preset: str = "small",
+    task: str = "reach-v3",
+    decisions: int = 40,
+    warmup: int = 5,
+    k: int = 8,
+    browser: bool = True,
+) -> int:
     """Measure the dashboard's decisions per second and print them as JSON."""
     print(json.dumps(bench(run, preset, task, decisions, warmup, k, browser), indent=2))
     return 0

@@ -54,7 +54,17 @@ def dashboard(
     from dashboards.app import start
     from dashboards.session import Settings
 
-    app = start(run, task=task, seed=seed, host=host, port=port, record=record, checkpoint=checkpoint, settings=Settings(k=k), max_steps=max_steps)
+    app = start(
+        run,
+        task=task,
+        seed=seed,
+        host=host,
+        port=port,
+        record=record,
+        checkpoint=checkpoint,
+        settings=Settings(k=k),
+        max_steps=max_steps,
+    )
     try:
         print(f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)", flush=True)
         threading.Event().wait()
@@ -104,7 +114,9 @@ def record(
     config = RunDir(Path(run)).config()
     recorder = Recorder(out, config.vision.views, decoder=load_run_decoder(run))
     settings = Settings(k=k, steps=steps, execute=execute, rounds=rounds)
-    session = open_session(run, task, seed, settings=settings, checkpoint=checkpoint, max_steps=max_steps, observers=[recorder])
+    session = open_session(
+        run, task, seed, settings=settings, checkpoint=checkpoint, max_steps=max_steps, observers=[recorder]
+    )
     successes = 0
     try:
         for episode in range(episodes):

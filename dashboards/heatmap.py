@@ -16,7 +16,9 @@ def patch_norms(tokens: np.ndarray, views: int, grid: int) -> np.ndarray:
     """``(N, d)`` tokens -> ``(views, grid, grid)`` L2 norms, each view min-max normalised to [0, 1]."""
     tokens = np.asarray(tokens, dtype=np.float32)
     if tokens.ndim != 2 or tokens.shape[0] != views * grid * grid:
-        raise ValueError(f"tokens must have shape ({views * grid * grid}, d) for {views} views of {grid}x{grid} patches, got {tokens.shape}")
+        raise ValueError(
+            f"tokens must have shape ({views * grid * grid}, d) for {views} views of {grid}x{grid} patches, got {tokens.shape}"
+        )
     norms = np.linalg.norm(tokens, axis=-1).reshape(views, grid, grid)
     low = norms.min(axis=(1, 2), keepdims=True)
     span = norms.max(axis=(1, 2), keepdims=True) - low
@@ -32,7 +34,9 @@ def overlay(image: np.ndarray, heat: np.ndarray, alpha: float = 0.5, cmap: str =
     return np.clip((1 - alpha) * image.astype(np.float32) + alpha * colours, 0, 255).astype(np.uint8)
 
 
-def heatmap_images(images: dict[str, np.ndarray], tokens: np.ndarray, views: tuple[str, ...], grid: int, alpha: float = 0.5) -> dict[str, np.ndarray]:
+def heatmap_images(
+    images: dict[str, np.ndarray], tokens: np.ndarray, views: tuple[str, ...], grid: int, alpha: float = 0.5
+) -> dict[str, np.ndarray]:
     """``{view: image with its patch-norm map overlaid}`` for the views in token order."""
     maps = patch_norms(tokens, len(views), grid)
     return {view: overlay(images[view], maps[i], alpha) for i, view in enumerate(views)}

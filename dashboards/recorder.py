@@ -69,7 +69,10 @@ class Recorder:
         path = np.array([f.ee_pos for f in episode.frames[: record.step + 1]])
         self.stream.log("world/ee_path", rr.LineStrips3D([path], colors=[COLORS["path"]]))
         for name, chunk in record.chunks.items():
-            self.stream.log(f"world/chunks/{name}", rr.LineStrips3D([ee_path(record.ee_start, chunk, episode.action_scale)], colors=[COLORS[name]]))
+            self.stream.log(
+                f"world/chunks/{name}",
+                rr.LineStrips3D([ee_path(record.ee_start, chunk, episode.action_scale)], colors=[COLORS[name]]),
+            )
             self.stream.log(f"actions/{name}", rr.Tensor(chunk, dim_names=("horizon", "action")))
         for name in ("refinement_size", "consequence_error", "persistence_error"):
             value = getattr(record, name)

@@ -57,7 +57,11 @@ def texture_mean_rgb(model: mujoco.MjModel, texture: int) -> np.ndarray:
     channels = int(model.tex_nchannel[texture])
     size = int(model.tex_height[texture]) * int(model.tex_width[texture]) * channels
     pixels = model.tex_data[start : start + size].reshape(-1, channels)
-    return pixels[:, :3].mean(axis=0).astype(np.float32) / 255.0 if channels >= 3 else np.repeat(pixels.mean() / 255.0, 3).astype(np.float32)
+    return (
+        pixels[:, :3].mean(axis=0).astype(np.float32) / 255.0
+        if channels >= 3
+        else np.repeat(pixels.mean() / 255.0, 3).astype(np.float32)
+    )
 
 
 def drawable_geoms(model: mujoco.MjModel) -> list[int]:
@@ -65,7 +69,9 @@ def drawable_geoms(model: mujoco.MjModel) -> list[int]:
     return [
         geom
         for geom in range(model.ngeom)
-        if model.geom_type[geom] in _SUPPORTED and model.geom_group[geom] < VISIBLE_GROUPS and geom_rgba(model, geom)[3] > 0
+        if model.geom_type[geom] in _SUPPORTED
+        and model.geom_group[geom] < VISIBLE_GROUPS
+        and geom_rgba(model, geom)[3] > 0
     ]
 
 
@@ -77,7 +83,9 @@ def _capsule_mesh(radius: float, half_length: float) -> tuple[np.ndarray, np.nda
 def _mesh_arrays(model: mujoco.MjModel, mesh: int) -> tuple[np.ndarray, np.ndarray]:
     vert, nvert = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
     face, nface = int(model.mesh_faceadr[mesh]), int(model.mesh_facenum[mesh])
-    return model.mesh_vert[vert : vert + nvert].astype(np.float32), model.mesh_face[face : face + nface].astype(np.uint32)
+    return model.mesh_vert[vert : vert + nvert].astype(np.float32), model.mesh_face[face : face + nface].astype(
+        np.uint32
+    )
 
 
 def add_geom(scene: viser.SceneApi, name: str, model: mujoco.MjModel, geom: int) -> viser.SceneNodeHandle:
@@ -86,7 +94,9 @@ def add_geom(scene: viser.SceneApi, name: str, model: mujoco.MjModel, geom: int)
     size = model.geom_size[geom].astype(np.float64)
     rgba = geom_rgba(model, geom)
     color = tuple(int(round(255 * c)) for c in rgba[:3])
-    style = dict(opacity=None if rgba[3] >= 1 else float(rgba[3]), wxyz=model.geom_quat[geom], position=model.geom_pos[geom])
+    style = dict(
+        opacity=None if rgba[3] >= 1 else float(rgba[3]), wxyz=model.geom_quat[geom], position=model.geom_pos[geom]
+    )
     if kind == mujoco.mjtGeom.mjGEOM_BOX:
         return scene.add_box(name, color=color, dimensions=2 * size, **style)
     if kind == mujoco.mjtGeom.mjGEOM_PLANE:
@@ -97,14 +107,18 @@ def add_geom(scene: viser.SceneApi, name: str, model: mujoco.MjModel, geom: int)
     if kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
         return scene.add_icosphere(name, radius=1.0, color=color, subdivisions=2, scale=tuple(size), **style)
     if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
-        return scene.add_cylinder(name, radius=float(size[0]), height=2 * float(size[1]), color=color, radial_segments=24, **style)
+        return scene.add_cylinder(
+            name, radius=float(size[0]), height=2 * float(size[1]), color=color, radial_segments=24, **style
+        )
     if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
         vertices, faces = _capsule_mesh(float(size[0]), float(size[1]))
         return scene.add_mesh_simple(name, vertices, faces, color=color, **style)
     if kind == mujoco.mjtGeom.mjGEOM_MESH:
         vertices, faces = _mesh_arrays(model, int(model.geom_dataid[geom]))
         return scene.add_mesh_simple(name, vertices, faces, color=color, **style)
-    raise ValueError(f"geom {geom} has type {kind.name}, which the dashboard does not draw; expected one of {sorted(t.name for t in _SUPPORTED)}")
+    raise ValueError(
+        f"geom {geom} has type {kind.name}, which the dashboard does not draw; expected one of {sorted(t.name for t in _SUPPORTED)}"
+    )
 
 
 @dataclass
@@ -118,14 +132,18 @@ class MujocoScene:
     _sent: dict[int, np.ndarray]
 
     @classmethod
-    def build(cls, scene: viser.SceneApi, model: mujoco.MjModel, data: mujoco.MjData, root: str = "/mujoco") -> "MujocoScene":
+    def build(
+        cls, scene: viser.SceneApi, model: mujoco.MjModel, data: mujoco.MjData, root: str = "/mujoco"
+    ) -> MujocoScene:
         """Create the nodes for every drawable geom of ``model`` at the poses in ``data``."""
         frames: dict[int, viser.FrameHandle] = {}
         geoms: dict[int, viser.SceneNodeHandle] = {}
         for geom in drawable_geoms(model):
             body = int(model.geom_bodyid[geom])
             if body not in frames:
-                frames[body] = scene.add_frame(f"{root}/body{body}", show_axes=False, wxyz=data.xquat[body], position=data.xpos[body])
+                frames[body] = scene.add_frame(
+                    f"{root}/body{body}", show_axes=False, wxyz=data.xquat[body], position=data.xpos[body]
+                )
             geoms[geom] = add_geom(scene, f"{root}/body{body}/geom{geom}", model, geom)
         sent = {body: np.concatenate([data.xpos[body], data.xquat[body]]) for body in frames}
         return cls(scene=scene, root=root, frames=frames, geoms=geoms, _sent=sent)

@@ -33,9 +33,10 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Literal, Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 import torch
@@ -259,7 +260,9 @@ class Session:
             self.episodes = (self.episodes + [self.live])[-MAX_EPISODES:]
         self._episodes_started += 1
         name = f"episode {self._episodes_started}: {self.env.task} seed {seed}"
-        self.live = Episode(name=name, task=self.env.task, instruction=self.env.instruction, seed=seed, action_scale=self.action_scale)
+        self.live = Episode(
+            name=name, task=self.env.task, instruction=self.env.instruction, seed=seed, action_scale=self.action_scale
+        )
         self.replay, self.cursor, self.ended = None, 0, False
         self._features = None
         self._notify("on_episode", self.live)
@@ -284,7 +287,9 @@ class Session:
     def _encode(self, frame: Frame) -> tuple[torch.Tensor, float]:
         """Encoder features I ``(N, d_v)`` of a frame, and the milliseconds it took."""
         start = time.perf_counter()
-        features = self.agent.encode([Observation(images=frame.images, ee_pos=frame.ee_pos, state=frame.state)])[0].cpu()
+        features = self.agent.encode([Observation(images=frame.images, ee_pos=frame.ee_pos, state=frame.state)])[
+            0
+        ].cpu()
         return features, (time.perf_counter() - start) * 1e3
 
     def _decide(self, features: torch.Tensor, instruction: str, settings: Settings, noise: torch.Tensor):
@@ -301,7 +306,15 @@ class Session:
         mode = "refined" if self.can_refine else "proposal"
         rounds = settings.rounds if self.can_refine else 1
         with torch.no_grad():
-            decision = agent.model.act(features[None].to(agent.device), tokens, mask, steps=settings.steps, rounds=rounds, mode=mode, noise=noise.to(agent.device))
+            decision = agent.model.act(
+                features[None].to(agent.device),
+                tokens,
+                mask,
+                steps=settings.steps,
+                rounds=rounds,
+                mode=mode,
+                noise=noise.to(agent.device),
+            )
         raw = lambda chunk: agent.normalizer.unnormalize(chunk[0].float().cpu().numpy()).astype(np.float32)
         chunks = {"proposal": raw(decision.proposal)}
         if decision.refined is not None:
@@ -320,13 +333,27 @@ class Session:
         """World-model features imagined for each chunk truncated to ``keep`` actions."""
         model, config = self.agent.model, self.agent.config
         names = list(chunks)
-        prefixes = torch.stack([prefix_chunk(self.agent.normalizer, config.action.kind, chunks[name], keep) for name in names]).to(self.agent.device)
+        prefixes = torch.stack(
+            [prefix_chunk(self.agent.normalizer, config.action.kind, chunks[name], keep) for name in names]
+        ).to(self.agent.device)
         with torch.no_grad():
             state = model.imaginer.encode_current(features[None].to(self.agent.device)).repeat_interleave(len(names))
             futures = model.imaginer.imagine(state, prefixes).cpu()
         return dict(zip(names, futures))
 
-    def _record(self, decision, features, chunks, executed: str, executed_steps: int, step: int, ee_start, observed, settings, encode_ms: float) -> DecisionRecord:
+    def _record(
+        self,
+        decision,
+        features,
+        chunks,
+        executed: str,
+        executed_steps: int,
+        step: int,
+        ee_start,
+        observed,
+        settings,
+        encode_ms: float,
+    ) -> DecisionRecord:
         imagined = self._measure(features, chunks, executed_steps) if executed_steps > 0 else {}
         refinement = None
         if decision.refined is not None:
@@ -366,7 +393,9 @@ class Session:
         if self._features is None:
             self._features = self._encode(start)
         features, encode_ms = self._features
-        decision, chunks = self._decide(features, self.live.instruction, settings, self._noise(self.live, len(self.live.decisions)))
+        decision, chunks = self._decide(
+            features, self.live.instruction, settings, self._noise(self.live, len(self.live.decisions))
+        )
         executed = settings.execute if settings.execute in chunks else "proposal"
         low, high = self.env.action_bounds
         taken = 0
@@ -381,7 +410,9 @@ class Session:
             if observation is None and (success or done):
                 observation = self.env.observe()
             if observation is None:
-                frame = Frame(start.step + taken, None, np.array(self.env.ee_pos, dtype=np.float64), self.env.get_state(), success)
+                frame = Frame(
+                    start.step + taken, None, np.array(self.env.ee_pos, dtype=np.float64), self.env.get_state(), success
+                )
             else:
                 frame = Frame(start.step + taken, observation.images, observation.ee_pos, observation.state, success)
             self._append(frame)
@@ -389,7 +420,18 @@ class Session:
                 self.ended = True
                 break
         self._features = self._encode(self.live.frames[-1])
-        record = self._record(decision, features, chunks, executed, taken, start.step, start.ee_pos, self._features[0], settings, encode_ms)
+        record = self._record(
+            decision,
+            features,
+            chunks,
+            executed,
+            taken,
+            start.step,
+            start.ee_pos,
+            self._features[0],
+            settings,
+            encode_ms,
+        )
         self.live.decisions.append(record)
         self._notify("on_decision", self.live, record)
         return record
@@ -423,10 +465,17 @@ class Session:
         with DemoFile(self.demos) as demos:
             demo = demos.read(key)
         if demo.states is None or demo.ee_pos is None:
-            raise ValueError(f"demo {key!r} in {self.demos} stores no MuJoCo states or end-effector positions, so it cannot be replayed")
+            raise ValueError(
+                f"demo {key!r} in {self.demos} stores no MuJoCo states or end-effector positions, so it cannot be replayed"
+            )
         views = list(demo.images)
         frames = [
-            Frame(t, {view: demo.images[view][t] for view in views}, np.asarray(demo.ee_pos[t]), np.asarray(demo.states[t]))
+            Frame(
+                t,
+                {view: demo.images[view][t] for view in views},
+                np.asarray(demo.ee_pos[t]),
+                np.asarray(demo.states[t]),
+            )
             for t in range(len(demo.actions))
         ]
         return Episode(
@@ -465,10 +514,14 @@ class Session:
         expert = episode.expert[step : step + horizon]
         taken = min(settings.k, len(expert))
         stationary = expert[-1:] if self.agent.config.action.kind == "absolute" else np.zeros_like(expert[-1:])
-        chunks["expert"] = np.concatenate([expert, np.repeat(stationary, horizon - len(expert), axis=0)])  # past the episode's end
+        chunks["expert"] = np.concatenate(
+            [expert, np.repeat(stationary, horizon - len(expert), axis=0)]
+        )  # past the episode's end
         later = step + taken
         observed = self._encode(episode.frames[later])[0] if later < len(episode.frames) else None
-        return self._record(decision, features, chunks, "expert", taken, step, frame.ee_pos, observed, settings, encode_ms)
+        return self._record(
+            decision, features, chunks, "expert", taken, step, frame.ee_pos, observed, settings, encode_ms
+        )
 
     def frame_tokens(self, frame: Frame, kind: str) -> np.ndarray:
         """Encoder features I ``(N, d_v)`` (``kind="features"``) or c_t ``(N, d)`` (``"c_t"``) of a frame."""
@@ -478,7 +531,9 @@ class Session:
         if kind == "features":
             return features.numpy()
         with torch.no_grad():
-            return self.agent.model.world_model.encode_current(features[None].to(self.agent.device)).c_t[0].cpu().numpy()
+            return (
+                self.agent.model.world_model.encode_current(features[None].to(self.agent.device)).c_t[0].cpu().numpy()
+            )
 
     def update_settings(self, **changes) -> Settings:
         """New settings for the next decision; a replayed demo's decisions are recomputed with them."""
@@ -499,7 +554,9 @@ def checkpoint_name(run: Path, checkpoint: str = "") -> str:
     for name in ("stage3", "stage2"):
         if rundir.checkpoint(name).exists():
             return name
-    raise ValueError(f"run {run} has no stage3 or stage2 checkpoint in {rundir.checkpoints}; train one with `eva-lab train --run {run} --stage 2` (and 3)")
+    raise ValueError(
+        f"run {run} has no stage3 or stage2 checkpoint in {rundir.checkpoints}; train one with `eva-lab train --run {run} --stage 2` (and 3)"
+    )
 
 
 def default_task(run: Path) -> str:
@@ -527,4 +584,12 @@ def open_session(
 
     agent = EvaAgent.from_run(run, checkpoint=checkpoint_name(run, checkpoint))
     factory = make_env if max_steps is None else functools.partial(make_env, max_steps=max_steps)
-    return Session(agent, task or default_task(run), seed=seed, settings=settings, demos=Path(run) / "demos.h5", env_factory=factory, observers=observers)
+    return Session(
+        agent,
+        task or default_task(run),
+        seed=seed,
+        settings=settings,
+        demos=Path(run) / "demos.h5",
+        env_factory=factory,
+        observers=observers,
+    )

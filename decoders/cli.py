@@ -8,7 +8,15 @@ from pathlib import Path
 from decoders.train import train_decoder
 
 
-def train(run: Path, steps: int = 1500, batch_size: int = 32, lr: float = 1e-3, width: int = 64, bf16: bool | None = None, force: bool = False) -> int:
+def train(
+    run: Path,
+    steps: int = 1500,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    width: int = 64,
+    bf16: bool | None = None,
+    force: bool = False,
+) -> int:
     """Train the diagnostic decoder D (features -> images) on the run's demonstration frames.
 
     Skips when ``checkpoints/decoder.safetensors`` already exists for the same number of steps.
@@ -16,7 +24,11 @@ def train(run: Path, steps: int = 1500, batch_size: int = 32, lr: float = 1e-3, 
     (autocast) defaults to the run's ``train.bf16``.
     """
     metadata = train_decoder(run, steps=steps, batch_size=batch_size, lr=lr, width=width, bf16=bf16, force=force)
-    print(json.dumps({"decoder": str(Path(run) / "checkpoints" / "decoder.safetensors"), "held_out": metadata["held_out"]}))
+    print(
+        json.dumps(
+            {"decoder": str(Path(run) / "checkpoints" / "decoder.safetensors"), "held_out": metadata["held_out"]}
+        )
+    )
     return 0
 
 

@@ -38,14 +38,20 @@ class FeatureDecoder(nn.Module):
         vision = config.vision
         grid = vision.grid_size
         if grid == 0:
-            raise ValueError(f"the decoder needs square patch grids; vision.patches_per_view={vision.patches_per_view} is not a square")
+            raise ValueError(
+                f"the decoder needs square patch grids; vision.patches_per_view={vision.patches_per_view} is not a square"
+            )
         ratio = vision.resolution / grid
         if ratio < 1 or not float(ratio).is_integer() or not math.log2(ratio).is_integer():
-            raise ValueError(f"vision.resolution / grid = {vision.resolution}/{grid} must be a power of two for the decoder")
+            raise ValueError(
+                f"vision.resolution / grid = {vision.resolution}/{grid} must be a power of two for the decoder"
+            )
         self.views, self.grid, self.resolution = len(vision.views), grid, vision.resolution
         self.num_tokens, self.feature_dim = vision.num_tokens, vision.feature_dim
         self.view_embedding = nn.Parameter(torch.zeros(self.views, width, 1, 1))
-        self.stem = nn.Sequential(nn.Conv2d(vision.feature_dim, width, 1), nn.GELU(), nn.Conv2d(width, width, 3, padding=1), nn.GELU())
+        self.stem = nn.Sequential(
+            nn.Conv2d(vision.feature_dim, width, 1), nn.GELU(), nn.Conv2d(width, width, 3, padding=1), nn.GELU()
+        )
         ups, channels = [], width
         for _ in range(int(math.log2(ratio))):
             ups.append(UpBlock(channels, max(channels // 2, 8)))
@@ -88,7 +94,7 @@ def images_to_tensor(images: dict[str, torch.Tensor] | list, views: tuple[str, .
     return torch.stack(stacked, dim=1)
 
 
-def tensor_to_images(images: torch.Tensor, views: tuple[str, ...]) -> dict[str, "torch.Tensor"]:
+def tensor_to_images(images: torch.Tensor, views: tuple[str, ...]) -> dict[str, torch.Tensor]:
     """(B, views, 3, R, R) in [0, 1] -> uint8 ``{view: (B, R, R, 3)}`` numpy arrays."""
     out = (images.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 1, 3, 4, 2).cpu().numpy()
     return {view: out[:, i] for i, view in enumerate(views)}

@@ -39,7 +39,9 @@ class FrameSet:
         return self.features[index].float(), self.images[index].float() / 255.0
 
 
-def load_frames(run: RunDir, config: EvaConfig, holdout_every: int = HOLDOUT_EVERY, max_frames: int = 20000, seed: int = 0) -> tuple[FrameSet, FrameSet]:
+def load_frames(
+    run: RunDir, config: EvaConfig, holdout_every: int = HOLDOUT_EVERY, max_frames: int = 20000, seed: int = 0
+) -> tuple[FrameSet, FrameSet]:
     """Training and held-out frames of the run (features from the cache, images from demos.h5)."""
     from eva_lab.data.demos import DemoFile
     from eva_lab.encoders.cache import FeatureCache
@@ -86,7 +88,16 @@ def evaluate_decoder(decoder: FeatureDecoder, frames: FrameSet, batch_size: int 
     return {"l1": l1 / max(count, 1), "ssim": s / max(count, 1), "frames": count}
 
 
-def train_decoder(run: Path, steps: int = 1500, batch_size: int = 32, lr: float = 1e-3, width: int = 64, bf16: bool | None = None, seed: int = 0, force: bool = False) -> dict:
+def train_decoder(
+    run: Path,
+    steps: int = 1500,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    width: int = 64,
+    bf16: bool | None = None,
+    seed: int = 0,
+    force: bool = False,
+) -> dict:
     """Fit D on the run's demo frames and save ``checkpoints/decoder.safetensors`` (bf16 None: the run's ``train.bf16``)."""
     from eva_lab.model.checkpoint import is_valid_checkpoint, read_sidecar, save_checkpoint
 
@@ -99,7 +110,9 @@ def train_decoder(run: Path, steps: int = 1500, batch_size: int = 32, lr: float 
     torch.manual_seed(seed)
     train_set, held_out = load_frames(rundir, config, seed=seed)
     if len(train_set) == 0:
-        raise ValueError(f"no demonstration frames found in {rundir.demos}; run `eva-lab collect` and `eva-lab encode` first")
+        raise ValueError(
+            f"no demonstration frames found in {rundir.demos}; run `eva-lab collect` and `eva-lab encode` first"
+        )
     decoder = FeatureDecoder(config, width=width)
     optimizer = torch.optim.AdamW(decoder.parameters(), lr=lr, weight_decay=1e-4)
     warmup = max(1, steps // 20)

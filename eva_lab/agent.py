@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -55,7 +55,9 @@ class AgentDecision:
         return {"encode": self.encode_ms, **self.decision.timings_ms}
 
 
-def frozen_encoders(vision_name: str, text_name: str, device: str | torch.device = "cpu") -> tuple[VisionEncoder, TextEncoder]:
+def frozen_encoders(
+    vision_name: str, text_name: str, device: str | torch.device = "cpu"
+) -> tuple[VisionEncoder, TextEncoder]:
     """The registry's frozen vision and text encoders on ``device``, built once per process.
 
     Sharing is safe because frozen encoders never change: eval mode, no gradients.
@@ -63,7 +65,7 @@ def frozen_encoders(vision_name: str, text_name: str, device: str | torch.device
     return _frozen_encoders(vision_name, text_name, str(torch.device(device)))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _frozen_encoders(vision_name: str, text_name: str, device: str) -> tuple[VisionEncoder, TextEncoder]:
     return vision_encoder(vision_name).to(device), text_encoder(text_name).to(device)
 
@@ -81,11 +83,17 @@ class EvaAgent:
         device: str | torch.device = "cpu",
     ) -> None:
         if normalizer.dim != config.action.dim:
-            raise ValueError(f"action normaliser has d_a={normalizer.dim}; config {config.name!r} expects d_a={config.action.dim}")
+            raise ValueError(
+                f"action normaliser has d_a={normalizer.dim}; config {config.name!r} expects d_a={config.action.dim}"
+            )
         if vision.feature_dim != config.vision.feature_dim:
-            raise ValueError(f"vision encoder {vision.name!r} emits d_v={vision.feature_dim}; config {config.name!r} expects {config.vision.feature_dim}")
+            raise ValueError(
+                f"vision encoder {vision.name!r} emits d_v={vision.feature_dim}; config {config.name!r} expects {config.vision.feature_dim}"
+            )
         if text.dim != config.text.dim:
-            raise ValueError(f"text encoder {text.name!r} emits d_t={text.dim}; config {config.name!r} expects {config.text.dim}")
+            raise ValueError(
+                f"text encoder {text.name!r} emits d_t={text.dim}; config {config.name!r} expects {config.text.dim}"
+            )
         self.config = config
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
@@ -95,7 +103,9 @@ class EvaAgent:
         self._text_cache: dict[str, torch.Tensor] = {}
 
     @classmethod
-    def from_run(cls, run_dir: str | Path, checkpoint: str = "stage3", device: str | torch.device = "cpu", imagine_with: str = "") -> "EvaAgent":
+    def from_run(
+        cls, run_dir: str | Path, checkpoint: str = "stage3", device: str | torch.device = "cpu", imagine_with: str = ""
+    ) -> EvaAgent:
         """The agent of ``run_dir``: ``checkpoints/<checkpoint>``, the encoders its config names, ``normalization.json``.
 
         The config is the checkpoint's effective one (variant switches applied, e.g. a
@@ -171,7 +181,9 @@ class EvaAgent:
             raise ValueError("decide needs at least one observation, got an empty batch")
         texts = [instruction] * len(observations) if isinstance(instruction, str) else list(instruction)
         if len(texts) != len(observations):
-            raise ValueError(f"got {len(texts)} instructions for {len(observations)} observations; expected one, or one per observation")
+            raise ValueError(
+                f"got {len(texts)} instructions for {len(observations)} observations; expected one, or one per observation"
+            )
         if noise is not None:
             noise = noise.to(self.device)
         start = time.perf_counter()
@@ -179,7 +191,9 @@ class EvaAgent:
         encode_ms = (time.perf_counter() - start) * 1000.0
         tokens, mask = self._text_batch(texts)
         with torch.no_grad():
-            decision = self.model.act(features, tokens, mask, steps=steps, rounds=rounds, mode=mode, noise=noise, generator=generator)
+            decision = self.model.act(
+                features, tokens, mask, steps=steps, rounds=rounds, mode=mode, noise=noise, generator=generator
+            )
         actions = self.normalizer.unnormalize(decision.executed.detach().float().cpu().numpy()).astype(np.float32)
         features = features.detach().cpu()
         if single:

@@ -14,8 +14,8 @@ that message on stderr and exit status 2, like a bad flag, instead of a tracebac
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable, Sequence
 from importlib.metadata import EntryPoint, entry_points
-from typing import Callable, Sequence
 
 GROUP = "eva_lab.commands"
 

@@ -214,12 +214,17 @@ class TrainConfig:
         _require(self.min_lr <= self.lr, f"train.min_lr={self.min_lr} must be <= train.lr={self.lr}")
         _number("train", "weight_decay", self.weight_decay, positive=False)
         _require(
-            isinstance(self.betas, tuple) and len(self.betas) == 2 and all(_is_number(b) and 0 <= b < 1 for b in self.betas),
+            isinstance(self.betas, tuple)
+            and len(self.betas) == 2
+            and all(_is_number(b) and 0 <= b < 1 for b in self.betas),
             f"train.betas must be two values in [0, 1), got {self.betas!r}",
         )
         for name in ("warmup_steps", "seed"):
             value = getattr(self, name)
-            _require(isinstance(value, int) and not isinstance(value, bool) and value >= 0, f"train.{name} must be an integer >= 0, got {value!r}")
+            _require(
+                isinstance(value, int) and not isinstance(value, bool) and value >= 0,
+                f"train.{name} must be an integer >= 0, got {value!r}",
+            )
         for name in ("batch_size", "stage1_steps", "stage2_steps", "stage3_steps", "checkpoint_every", "log_every"):
             _positive_int("train", name, getattr(self, name))
         _number("train", "lambda_wm", self.lambda_wm, positive=False)
@@ -255,12 +260,14 @@ class EvaConfig:
             "refiner": RefinerConfig,
             "train": TrainConfig,
         }
-        _require(isinstance(self.name, str) and bool(self.name), f"config.name must be a non-empty string, got {self.name!r}")
+        _require(
+            isinstance(self.name, str) and bool(self.name), f"config.name must be a non-empty string, got {self.name!r}"
+        )
         for name, cls in expected.items():
             value = getattr(self, name)
             _require(isinstance(value, cls), f"config.{name} must be a {cls.__name__}, got {type(value).__name__}")
 
-    def replace(self, **changes: Any) -> "EvaConfig":
+    def replace(self, **changes: Any) -> EvaConfig:
         """A copy with top-level fields replaced (``cfg.replace(refiner=...)``)."""
         return dataclasses.replace(self, **changes)
 
@@ -271,11 +278,11 @@ class EvaConfig:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "EvaConfig":
+    def from_dict(cls, data: dict[str, Any]) -> EvaConfig:
         return _from_dict(cls, data, "config")
 
     @classmethod
-    def from_json(cls, text: str) -> "EvaConfig":
+    def from_json(cls, text: str) -> EvaConfig:
         return cls.from_dict(json.loads(text))
 
 
@@ -304,13 +311,28 @@ def _tiny() -> EvaConfig:
     block = dict(dim=32, depth=2, heads=2, mlp_ratio=2.0)
     return EvaConfig(
         name="tiny",
-        vision=VisionConfig(encoder="efficientnet-lite0", views=("agentview", "eye_in_hand"), resolution=64, patches_per_view=16, feature_dim=112),
+        vision=VisionConfig(
+            encoder="efficientnet-lite0",
+            views=("agentview", "eye_in_hand"),
+            resolution=64,
+            patches_per_view=16,
+            feature_dim=112,
+        ),
         text=TextConfig(encoder="minilm", dim=384, max_tokens=16),
         action=ActionConfig(dim=4, horizon=8, kind="delta"),
         world_model=WorldModelConfig(**block),
         policy=PolicyConfig(**block, euler_steps=3),
         refiner=RefinerConfig(**block),
-        train=TrainConfig(warmup_steps=5, batch_size=16, stage1_steps=60, stage2_steps=60, stage3_steps=60, checkpoint_every=30, log_every=10, bf16=False),
+        train=TrainConfig(
+            warmup_steps=5,
+            batch_size=16,
+            stage1_steps=60,
+            stage2_steps=60,
+            stage3_steps=60,
+            checkpoint_every=30,
+            log_every=10,
+            bf16=False,
+        ),
     )
 
 
@@ -324,13 +346,28 @@ def _small() -> EvaConfig:
     block = dict(dim=96, depth=3, heads=4, mlp_ratio=2.0)
     return EvaConfig(
         name="small",
-        vision=VisionConfig(encoder="efficientnet-lite0", views=("agentview", "eye_in_hand"), resolution=128, patches_per_view=64, feature_dim=112),
+        vision=VisionConfig(
+            encoder="efficientnet-lite0",
+            views=("agentview", "eye_in_hand"),
+            resolution=128,
+            patches_per_view=64,
+            feature_dim=112,
+        ),
         text=TextConfig(encoder="minilm", dim=384, max_tokens=32),
         action=ActionConfig(dim=4, horizon=16, kind="delta"),
         world_model=WorldModelConfig(**block),
         policy=PolicyConfig(**block, euler_steps=5),
         refiner=RefinerConfig(**block),
-        train=TrainConfig(lr=3e-4, warmup_steps=100, batch_size=32, stage1_steps=1000, stage2_steps=1500, stage3_steps=1000, checkpoint_every=250, bf16=False),
+        train=TrainConfig(
+            lr=3e-4,
+            warmup_steps=100,
+            batch_size=32,
+            stage1_steps=1000,
+            stage2_steps=1500,
+            stage3_steps=1000,
+            checkpoint_every=250,
+            bf16=False,
+        ),
     )
 
 
@@ -338,13 +375,17 @@ def _paper() -> EvaConfig:
     block = dict(dim=1024, depth=12, heads=8, mlp_ratio=4.0)
     return EvaConfig(
         name="paper",
-        vision=VisionConfig(encoder="dinov3", views=("agentview", "eye_in_hand"), resolution=256, patches_per_view=256, feature_dim=384),
+        vision=VisionConfig(
+            encoder="dinov3", views=("agentview", "eye_in_hand"), resolution=256, patches_per_view=256, feature_dim=384
+        ),
         text=TextConfig(encoder="t5", dim=768, max_tokens=64),
         action=ActionConfig(dim=7, horizon=16, kind="delta"),
         world_model=WorldModelConfig(**block),
         policy=PolicyConfig(**block, euler_steps=5),
         refiner=RefinerConfig(**block),
-        train=TrainConfig(batch_size=256, stage1_steps=100_000, stage2_steps=100_000, stage3_steps=50_000, checkpoint_every=5000),
+        train=TrainConfig(
+            batch_size=256, stage1_steps=100_000, stage2_steps=100_000, stage3_steps=50_000, checkpoint_every=5000
+        ),
     )
 
 

@@ -16,7 +16,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from eva_lab.cli import CommandUnavailable, run as run_command
+from eva_lab.cli import CommandUnavailable
+from eva_lab.cli import run as run_command
 from eva_lab.run import RunDir, atomic_write_json
 
 
@@ -96,11 +97,38 @@ class Pipeline:
     def steps(self) -> None:
         s, r = self.scale, str(self.run.root)
         task_args = ["--tasks", *s.tasks] if s.tasks else []
-        self.step("collect", "collect", ["--run", r, "--suite", s.suite, "--episodes-per-task", str(s.episodes_per_task), "--workers", str(self.workers), *task_args])
+        self.step(
+            "collect",
+            "collect",
+            [
+                "--run",
+                r,
+                "--suite",
+                s.suite,
+                "--episodes-per-task",
+                str(s.episodes_per_task),
+                "--workers",
+                str(self.workers),
+                *task_args,
+            ],
+        )
         self.step("encode", "encode", ["--run", r])
         for stage, steps in zip((1, 2, 3), s.stage_steps):
-            self.step(f"train stage {stage}", "train", ["--run", r, "--stage", str(stage), "--preset", s.preset, "--steps", str(steps)])
-        eval_args = ["--run", r, "--episodes-per-task", str(s.eval_episodes_per_task), "--execute", str(s.execute), "--workers", str(self.workers)]
+            self.step(
+                f"train stage {stage}",
+                "train",
+                ["--run", r, "--stage", str(stage), "--preset", s.preset, "--steps", str(steps)],
+            )
+        eval_args = [
+            "--run",
+            r,
+            "--episodes-per-task",
+            str(s.eval_episodes_per_task),
+            "--execute",
+            str(s.execute),
+            "--workers",
+            str(self.workers),
+        ]
         if s.eval_max_steps:
             eval_args += ["--max-steps", str(s.eval_max_steps)]
         self.step("eval stage 2 (proposal)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "proposal"])
@@ -116,9 +144,13 @@ def _summary(pipeline: Pipeline, console: Console) -> None:
     for col in ("step", "status", "wall time"):
         table.add_column(col)
     for res in pipeline.results:
-        table.add_row(res.name, res.status if not res.detail else f"{res.status} ({res.detail})", f"{res.seconds:7.1f} s")
+        table.add_row(
+            res.name, res.status if not res.detail else f"{res.status} ({res.detail})", f"{res.seconds:7.1f} s"
+        )
     console.print(table)
-    console.print(f"Everything is in {pipeline.run.root}/: config.json, demos.h5, features/, checkpoints/, eval/, probes/, report/")
+    console.print(
+        f"Everything is in {pipeline.run.root}/: config.json, demos.h5, features/, checkpoints/, eval/, probes/, report/"
+    )
 
 
 def demo(run: Path = Path("runs/demo"), quick: bool = False, workers: int = 2) -> int:
@@ -141,7 +173,11 @@ def demo(run: Path = Path("runs/demo"), quick: bool = False, workers: int = 2) -
         _summary(pipeline, console)
         atomic_write_json(
             rundir.root / "demo.json",
-            {"scale": scale.__dict__, "total_seconds": time.perf_counter() - start, "steps": [r.__dict__ for r in pipeline.results]},
+            {
+                "scale": scale.__dict__,
+                "total_seconds": time.perf_counter() - start,
+                "steps": [r.__dict__ for r in pipeline.results],
+            },
         )
     _success_table(rundir, console)
     return 0

@@ -104,7 +104,9 @@ class RunDir:
     def config(self) -> EvaConfig:
         """The run's configuration; a clear error if no step has written it yet."""
         if not self.config_path.exists():
-            raise FileNotFoundError(f"{self.config_path} does not exist; create the run with a preset first (e.g. `eva-lab train --run {self.root} --preset small ...`)")
+            raise FileNotFoundError(
+                f"{self.config_path} does not exist; create the run with a preset first (e.g. `eva-lab train --run {self.root} --preset small ...`)"
+            )
         return EvaConfig.from_json(self.config_path.read_text())
 
     def ensure_config(self, preset_name: str | None = None, config: EvaConfig | None = None) -> EvaConfig:
@@ -117,9 +119,13 @@ class RunDir:
             existing = self.config()
             wanted = config.name if config is not None else preset_name
             if wanted is not None and wanted != existing.name:
-                raise ValueError(f"run {self.root} was created with preset {existing.name!r}, not {wanted!r}; use another --run or delete {self.config_path}")
+                raise ValueError(
+                    f"run {self.root} was created with preset {existing.name!r}, not {wanted!r}; use another --run or delete {self.config_path}"
+                )
             if config is not None and config != existing:
-                raise ValueError(f"run {self.root} already has a different configuration in {self.config_path}; use another --run")
+                raise ValueError(
+                    f"run {self.root} already has a different configuration in {self.config_path}; use another --run"
+                )
             return existing
         chosen = config if config is not None else preset(preset_name or "small")
         atomic_write_text(self.config_path, chosen.to_json() + "\n")

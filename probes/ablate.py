@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import json
 import statistics
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -79,10 +80,25 @@ def table_specs(config: EvaConfig) -> dict[str, TableSpec]:
             title="Stage 3 input-branch ablation",
             columns=("Current", "Future", "Proposal"),
             cells=(
-                Cell("Stage 2 (no refiner)", "stage2", "proposal", columns={"Current": TICK, "Future": DASH, "Proposal": DASH}),
+                Cell(
+                    "Stage 2 (no refiner)",
+                    "stage2",
+                    "proposal",
+                    columns={"Current": TICK, "Future": DASH, "Proposal": DASH},
+                ),
                 Cell("Stage 3", "stage3", "refined", columns={"Current": TICK, "Future": TICK, "Proposal": TICK}),
-                Cell("w/o imagined future", "stage3-no-future", "refined", columns={"Current": TICK, "Future": DASH, "Proposal": TICK}),
-                Cell("w/o action proposal", "stage3-no-proposal", "refined", columns={"Current": TICK, "Future": TICK, "Proposal": DASH}),
+                Cell(
+                    "w/o imagined future",
+                    "stage3-no-future",
+                    "refined",
+                    columns={"Current": TICK, "Future": DASH, "Proposal": TICK},
+                ),
+                Cell(
+                    "w/o action proposal",
+                    "stage3-no-proposal",
+                    "refined",
+                    columns={"Current": TICK, "Future": TICK, "Proposal": DASH},
+                ),
             ),
             reference="Stage 3",
             note="w/o action proposal still imagines the future of the frozen Stage 2 proposal, but withholds the proposal from the refiner",
@@ -90,7 +106,9 @@ def table_specs(config: EvaConfig) -> dict[str, TableSpec]:
         "steps": TableSpec(
             title="Proposal denoising steps (Stage 3 trained and evaluated with S steps, Stage 1 WM imagination)",
             columns=("Steps",),
-            cells=tuple(Cell(f"S = {n}", f"stage3-steps-{n}+wm-stage1", "refined", n, {"Steps": str(n)}) for n in step_counts),
+            cells=tuple(
+                Cell(f"S = {n}", f"stage3-steps-{n}+wm-stage1", "refined", n, {"Steps": str(n)}) for n in step_counts
+            ),
             reference=f"S = {s}" if s in step_counts else f"S = {step_counts[-1]}",
             timing=True,
             note="S = 0 executes a refinement of the initial noise (the random-proposal control)",
@@ -99,10 +117,36 @@ def table_specs(config: EvaConfig) -> dict[str, TableSpec]:
             title=f"World-model source and proposal-budget mismatch (refiner trained with S = {s})",
             columns=("Imagination WM", "Inference steps"),
             cells=(
-                Cell(f"Original {s}-step proposal", "stage3", "refined", s, {"Imagination WM": "Stage 2 co-trained", "Inference steps": str(s)}),
-                Cell("One-step proposal mismatch", "stage3", "refined", 1, {"Imagination WM": "Stage 2 co-trained", "Inference steps": "1"}),
-                Cell(f"{s}-step proposal with Stage 1 WM", "stage3", "refined", s, {"Imagination WM": "Stage 1", "Inference steps": str(s)}, "stage1"),
-                Cell("One-step proposal with Stage 1 WM", "stage3", "refined", 1, {"Imagination WM": "Stage 1", "Inference steps": "1"}, "stage1"),
+                Cell(
+                    f"Original {s}-step proposal",
+                    "stage3",
+                    "refined",
+                    s,
+                    {"Imagination WM": "Stage 2 co-trained", "Inference steps": str(s)},
+                ),
+                Cell(
+                    "One-step proposal mismatch",
+                    "stage3",
+                    "refined",
+                    1,
+                    {"Imagination WM": "Stage 2 co-trained", "Inference steps": "1"},
+                ),
+                Cell(
+                    f"{s}-step proposal with Stage 1 WM",
+                    "stage3",
+                    "refined",
+                    s,
+                    {"Imagination WM": "Stage 1", "Inference steps": str(s)},
+                    "stage1",
+                ),
+                Cell(
+                    "One-step proposal with Stage 1 WM",
+                    "stage3",
+                    "refined",
+                    1,
+                    {"Imagination WM": "Stage 1", "Inference steps": "1"},
+                    "stage1",
+                ),
             ),
             reference=f"Original {s}-step proposal",
             note="the same Stage 3 refiner throughout; the Stage 1 WM rows swap the imagination world model at inference, as the paper does",
@@ -111,9 +155,21 @@ def table_specs(config: EvaConfig) -> dict[str, TableSpec]:
             title="Stage 2 policy with current-representation variants",
             columns=("Current representation",),
             cells=(
-                Cell("Raw frozen encoder features", "stage2-raw-features", "proposal", columns={"Current representation": f"{config.vision.encoder} features"}),
-                Cell("Stage 1 c_t (frozen)", "stage2-wm-frozen", "proposal", columns={"Current representation": "Stage 1 c_t, WM frozen"}),
-                Cell("Stage 2 co-trained c_t", "stage2", "proposal", columns={"Current representation": "co-trained c_t"}),
+                Cell(
+                    "Raw frozen encoder features",
+                    "stage2-raw-features",
+                    "proposal",
+                    columns={"Current representation": f"{config.vision.encoder} features"},
+                ),
+                Cell(
+                    "Stage 1 c_t (frozen)",
+                    "stage2-wm-frozen",
+                    "proposal",
+                    columns={"Current representation": "Stage 1 c_t, WM frozen"},
+                ),
+                Cell(
+                    "Stage 2 co-trained c_t", "stage2", "proposal", columns={"Current representation": "co-trained c_t"}
+                ),
             ),
             reference="Stage 2 co-trained c_t",
         ),
@@ -139,7 +195,9 @@ def _sidecar(run: RunDir, name: str) -> dict[str, Any]:
 
     path = run.checkpoint(name)
     if not is_valid_checkpoint(path):
-        raise ValueError(f"the ablations start from checkpoint {name!r}, but {path} is missing; train it first (`eva-lab train --run {run.root} --stage {name[len('stage')]}`)")
+        raise ValueError(
+            f"the ablations start from checkpoint {name!r}, but {path} is missing; train it first (`eva-lab train --run {run.root} --stage {name[len('stage')]}`)"
+        )
     return read_sidecar(path)
 
 
@@ -154,14 +212,28 @@ def ensure_trained(run: RunDir, cell: Cell, steps: int | None) -> dict[str, Any]
     return _sidecar(run, cell.checkpoint)
 
 
-def evaluate_cell(run: RunDir, cell: Cell, sidecar: dict[str, Any], settings: EvalSettings) -> tuple[Path, dict[str, Any]]:
+def evaluate_cell(
+    run: RunDir, cell: Cell, sidecar: dict[str, Any], settings: EvalSettings
+) -> tuple[Path, dict[str, Any]]:
     """Evaluate a cell (reusing an up-to-date result) and return its eval JSON path and content."""
     from eva_lab.eval.cli import evaluate, result_name
 
     steps = cell.steps if cell.steps is not None else EvaConfig.from_dict(sidecar["config"]).policy.euler_steps
-    evaluate(run.root, checkpoint=cell.checkpoint, mode=cell.mode, episodes_per_task=settings.episodes_per_task, execute=settings.execute,
-             steps=steps, max_steps=settings.max_steps, workers=settings.workers, device=settings.device, imagine_with=cell.imagine_with)
-    path = run.eval / result_name(cell.checkpoint, cell.mode, steps, settings.execute, 1, settings.max_steps, cell.imagine_with)
+    evaluate(
+        run.root,
+        checkpoint=cell.checkpoint,
+        mode=cell.mode,
+        episodes_per_task=settings.episodes_per_task,
+        execute=settings.execute,
+        steps=steps,
+        max_steps=settings.max_steps,
+        workers=settings.workers,
+        device=settings.device,
+        imagine_with=cell.imagine_with,
+    )
+    path = run.eval / result_name(
+        cell.checkpoint, cell.mode, steps, settings.execute, 1, settings.max_steps, cell.imagine_with
+    )
     return path, json.loads(path.read_text())
 
 
@@ -202,7 +274,9 @@ def _success(result: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def run_table(run: RunDir, spec: TableSpec, settings: EvalSettings, steps: int | None, timing_repeats: int) -> dict[str, Any]:
+def run_table(
+    run: RunDir, spec: TableSpec, settings: EvalSettings, steps: int | None, timing_repeats: int
+) -> dict[str, Any]:
     """Train what is missing, evaluate every cell, compare each with the reference row."""
     from eva_lab.eval.cli import compare
 
@@ -235,7 +309,11 @@ def run_table(run: RunDir, spec: TableSpec, settings: EvalSettings, steps: int |
         "reference": spec.reference,
         "note": spec.note,
         "rows": rows,
-        "settings": {**asdict(settings), "training_steps": steps, "seeds": "episode i of every task starts from EVAL_SEED_OFFSET + i; same flow noise per decision in every cell"},
+        "settings": {
+            **asdict(settings),
+            "training_steps": steps,
+            "seeds": "episode i of every task starts from EVAL_SEED_OFFSET + i; same flow noise per decision in every cell",
+        },
     }
 
 
@@ -246,7 +324,13 @@ class AblationResult:
     provenance: dict[str, Any]
 
 
-def run_probe(run_dir: Path, tables: Sequence[str] = TABLES, settings: EvalSettings = EvalSettings(), steps: int | None = None, timing_repeats: int = 30) -> tuple[AblationResult, Path]:
+def run_probe(
+    run_dir: Path,
+    tables: Sequence[str] = TABLES,
+    settings: EvalSettings = EvalSettings(),
+    steps: int | None = None,
+    timing_repeats: int = 30,
+) -> tuple[AblationResult, Path]:
     """Build the requested tables of ``run_dir`` into ``probes/ablate.json`` (other tables already there are kept)."""
     unknown = [t for t in tables if t not in TABLES]
     if unknown or not tables:
@@ -257,7 +341,11 @@ def run_probe(run_dir: Path, tables: Sequence[str] = TABLES, settings: EvalSetti
     done = json.loads(existing.read_text()).get("tables", {}) if existing.is_file() else {}
     from eva_lab.model.checkpoint import is_valid_checkpoint, read_sidecar
 
-    sidecars = {name: read_sidecar(run.checkpoint(name)) for name in ("stage1", "stage2", "stage3") if is_valid_checkpoint(run.checkpoint(name))}
+    sidecars = {
+        name: read_sidecar(run.checkpoint(name))
+        for name in ("stage1", "stage2", "stage3")
+        if is_valid_checkpoint(run.checkpoint(name))
+    }
     result = AblationResult(tables=dict(done), settings={}, provenance={})
     path = existing
     for name in tables:

@@ -42,11 +42,20 @@ def invariance(
         table.add_column(column, justify="left" if column in ("checkpoint", "comparison") else "right")
     for checkpoint in result.checkpoints:
         for c in checkpoint.comparisons:
-            table.add_row(checkpoint.checkpoint, f"expert vs {c.comparison}", f"{c.mean_abs_diff:.3g}", f"{c.max_abs_diff:.3g}",
-                          f"{c.cosine_mean:.6f} / {c.cosine_min:.6f}", str(c.differing_frames))
+            table.add_row(
+                checkpoint.checkpoint,
+                f"expert vs {c.comparison}",
+                f"{c.mean_abs_diff:.3g}",
+                f"{c.max_abs_diff:.3g}",
+                f"{c.cosine_mean:.6f} / {c.cosine_min:.6f}",
+                str(c.differing_frames),
+            )
     console = Console()
     console.print(table)
-    console.print(f"probe invariance: wrote {path}" + (f" (missing checkpoints: {', '.join(result.missing_checkpoints)})" if result.missing_checkpoints else ""))
+    console.print(
+        f"probe invariance: wrote {path}"
+        + (f" (missing checkpoints: {', '.join(result.missing_checkpoints)})" if result.missing_checkpoints else "")
+    )
     offender = result.first_offender
     if assert_ and offender is not None:
         name, frame = offender
@@ -75,19 +84,34 @@ def heatmap(run: Path, frames: int = 24, figure_frames: int = 2, stage1: str = "
 
     result, path = run_probe(run, frames=frames, figure_frames=figure_frames, stage1=stage1, stage2=stage2)
     table = Table(title=f"activation mass on robot + objects ({result.settings['images']} images)")
-    for column in ("representation", "mass", "area (chance)", "robot mass / area", "objects mass / area", "top-10% precision"):
+    for column in (
+        "representation",
+        "mass",
+        "area (chance)",
+        "robot mass / area",
+        "objects mass / area",
+        "top-10% precision",
+    ):
         table.add_column(column, justify="left" if column == "representation" else "right")
     for rep in result.representations:
         o = rep.overall
-        table.add_row(rep.label, f"{o['interaction_mass']:.1%}", f"{o['interaction_area']:.1%}", f"{o['robot_mass']:.1%} / {o['robot_area']:.1%}",
-                      f"{o['objects_mass']:.1%} / {o['objects_area']:.1%}", f"{o['interaction_top10_precision']:.1%}")
+        table.add_row(
+            rep.label,
+            f"{o['interaction_mass']:.1%}",
+            f"{o['interaction_area']:.1%}",
+            f"{o['robot_mass']:.1%} / {o['robot_area']:.1%}",
+            f"{o['objects_mass']:.1%} / {o['objects_area']:.1%}",
+            f"{o['interaction_top10_precision']:.1%}",
+        )
     console = Console()
     console.print(table)
     console.print(f"probe heatmap: wrote {path} and {path.with_name(result.figure)}")
     return 0
 
 
-def fidelity(run: Path, checkpoint: str = "stage3", max_frames: int | None = 512, examples: int = 2, seed: int = 0) -> int:
+def fidelity(
+    run: Path, checkpoint: str = "stage3", max_frames: int | None = 512, examples: int = 2, seed: int = 0
+) -> int:
     """Latent future fidelity: decoder ceiling, GT-action, Stage 2 and Stage 3 imaginations vs o_t+H.
 
     Writes probes/fidelity.json and probes/fidelity.png (the paper's Figure 4 layout). Needs the
@@ -108,12 +132,20 @@ def fidelity(run: Path, checkpoint: str = "stage3", max_frames: int | None = 512
     for column in ("condition", "SSIM", fd, "KID", "latent cosine", "latent L1"):
         table.add_column(column, justify="left" if column == "condition" else "right")
     for c in result.conditions:
-        table.add_row(c.label, f"{c.ssim:.4f}", f"{c.fd:.2f}", f"{c.kid:.3g}", "-" if c.latent_cosine is None else f"{c.latent_cosine:.4f}",
-                      "-" if c.latent_l1 is None else f"{c.latent_l1:.4f}")
+        table.add_row(
+            c.label,
+            f"{c.ssim:.4f}",
+            f"{c.fd:.2f}",
+            f"{c.kid:.3g}",
+            "-" if c.latent_cosine is None else f"{c.latent_cosine:.4f}",
+            "-" if c.latent_l1 is None else f"{c.latent_l1:.4f}",
+        )
     console = Console()
     console.print(table)
     change = result.stage2_to_stage3["ssim"]
-    console.print(f"Stage 2 -> Stage 3 SSIM change {change['mean']:+.4f} (95% CI {change['low']:+.4f} .. {change['high']:+.4f}, n={change['n']})")
+    console.print(
+        f"Stage 2 -> Stage 3 SSIM change {change['mean']:+.4f} (95% CI {change['low']:+.4f} .. {change['high']:+.4f}, n={change['n']})"
+    )
     console.print(f"probe fidelity: wrote {path} and {path.with_name(result.figure)}")
     return 0
 
@@ -146,7 +178,9 @@ def ablate(
     """
     from probes.ablate import EvalSettings, run_probe
 
-    settings = EvalSettings(episodes_per_task=episodes_per_task, execute=execute, max_steps=max_steps, workers=workers, device=device)
+    settings = EvalSettings(
+        episodes_per_task=episodes_per_task, execute=execute, max_steps=max_steps, workers=workers, device=device
+    )
     result, path = run_probe(run, tables=tables, settings=settings, steps=steps, timing_repeats=timing_repeats)
     console = Console()
     for name in tables:
@@ -158,8 +192,16 @@ def ablate(
             rate = row["success"]["overall"]
             paired = row.get("vs_reference", {}).get("overall")
             versus = "reference" if paired is None else f"{paired['difference']:+.1%} (p={paired['mcnemar_p']:.2f})"
-            table.add_row(row["label"], row["checkpoint"], row["mode"], str(row["steps"]), f"{rate['rate']:.1%}", str(rate["n"]),
-                          f"{rate['low']:.1%} - {rate['high']:.1%}", versus)
+            table.add_row(
+                row["label"],
+                row["checkpoint"],
+                row["mode"],
+                str(row["steps"]),
+                f"{rate['rate']:.1%}",
+                str(rate["n"]),
+                f"{rate['low']:.1%} - {rate['high']:.1%}",
+                versus,
+            )
         console.print(table)
     console.print(f"probe ablate: wrote {path}")
     return 0

@@ -18,13 +18,13 @@ from __future__ import annotations
 import dataclasses
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
-import torch
 
 from decoders.train import HOLDOUT_EVERY
 from eva_lab.config import EvaConfig
@@ -32,7 +32,6 @@ from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
 from eva_lab.run import RunDir, atomic_write_json
-
 
 FORMAT = "eva-lab/probe/v1"
 
@@ -62,8 +61,14 @@ def evaluation_keys(keys: Sequence[str]) -> tuple[list[str], str]:
     """The held-out demonstration keys (see module docstring) and how they were chosen."""
     held_out = [key for i, key in enumerate(keys) if i % HOLDOUT_EVERY == HOLDOUT_EVERY - 1]
     if held_out:
-        return held_out, f"held-out demonstrations (every {HOLDOUT_EVERY}th, the diagnostic decoder's split; the policy trained on all demos)"
-    return list(keys), f"all demonstrations (the run has fewer than {HOLDOUT_EVERY}, so none is held out; the models trained on these frames)"
+        return (
+            held_out,
+            f"held-out demonstrations (every {HOLDOUT_EVERY}th, the diagnostic decoder's split; the policy trained on all demos)",
+        )
+    return (
+        list(keys),
+        f"all demonstrations (the run has fewer than {HOLDOUT_EVERY}, so none is held out; the models trained on these frames)",
+    )
 
 
 def evaluation_episodes(run: RunDir, config: EvaConfig) -> tuple[list[Episode], str]:
@@ -71,7 +76,9 @@ def evaluation_episodes(run: RunDir, config: EvaConfig) -> tuple[list[Episode], 
     from eva_lab.data.demos import DemoFile
 
     if not run.demos.is_file():
-        raise ValueError(f"{run.demos} does not exist; collect and encode demonstrations first (`eva-lab collect --run {run.root}`)")
+        raise ValueError(
+            f"{run.demos} does not exist; collect and encode demonstrations first (`eva-lab collect --run {run.root}`)"
+        )
     with DemoFile(run.demos) as demos:
         keys = demos.keys()
     if not keys:
@@ -83,7 +90,9 @@ def evaluation_episodes(run: RunDir, config: EvaConfig) -> tuple[list[Episode], 
         raise ValueError(str(err)) from None
 
 
-def provenance(run: RunDir, config: EvaConfig, checkpoints: dict[str, dict[str, Any]], seed: int | None) -> dict[str, Any]:
+def provenance(
+    run: RunDir, config: EvaConfig, checkpoints: dict[str, dict[str, Any]], seed: int | None
+) -> dict[str, Any]:
     """Run, preset, encoders, seed, commit and the checkpoints (name -> step, steps, commit) of a result."""
     return {
         "run": run.name,
@@ -108,7 +117,9 @@ def provenance(run: RunDir, config: EvaConfig, checkpoints: dict[str, dict[str, 
     }
 
 
-def load_world_models(run: RunDir, names: Sequence[str]) -> tuple[dict[str, WorldModel], dict[str, dict[str, Any]], list[str]]:
+def load_world_models(
+    run: RunDir, names: Sequence[str]
+) -> tuple[dict[str, WorldModel], dict[str, dict[str, Any]], list[str]]:
     """The world models of the named checkpoints that exist, their sidecars, and the missing names."""
     from eva_lab.model.checkpoint import is_valid_checkpoint
     from eva_lab.train.load import load_eva
@@ -121,7 +132,9 @@ def load_world_models(run: RunDir, names: Sequence[str]) -> tuple[dict[str, Worl
             continue
         eva, sidecar = load_eva(run.root, name)
         if isinstance(eva.world_model, RawFeatureEncoder):
-            raise ValueError(f"checkpoint {name!r} has no world model (its c_t is the raw-features interface); choose checkpoints like stage1, stage2")
+            raise ValueError(
+                f"checkpoint {name!r} has no world model (its c_t is the raw-features interface); choose checkpoints like stage1, stage2"
+            )
         models[name], sidecars[name] = eva.world_model, sidecar
     return models, sidecars, missing
 
@@ -162,7 +175,13 @@ def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
     return path
 
 
-def paired_mean_difference(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray, n_boot: int = 10_000, seed: int = 0, confidence: float = 0.95) -> dict[str, float]:
+def paired_mean_difference(
+    a: Sequence[float] | np.ndarray,
+    b: Sequence[float] | np.ndarray,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    confidence: float = 0.95,
+) -> dict[str, float]:
     """``mean(b - a)`` of paired per-sample values and its percentile bootstrap interval.
 
     The continuous counterpart of :func:`eva_lab.eval.stats.paired_bootstrap` (which takes 0/1
@@ -170,11 +189,20 @@ def paired_mean_difference(a: Sequence[float] | np.ndarray, b: Sequence[float] |
     """
     x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if x.ndim != 1 or x.shape != y.shape or x.size == 0:
-        raise ValueError(f"paired values must be two non-empty 1-D arrays of one length, got shapes {x.shape} and {y.shape}")
+        raise ValueError(
+            f"paired values must be two non-empty 1-D arrays of one length, got shapes {x.shape} and {y.shape}"
+        )
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
     diff = y - x
     means = diff[np.random.default_rng(seed).integers(0, diff.size, size=(n_boot, diff.size))].mean(axis=1)
     alpha = (1.0 - confidence) / 2.0
     low, high = np.quantile(means, [alpha, 1.0 - alpha])
-    return {"mean": float(diff.mean()), "low": float(low), "high": float(high), "n": int(diff.size), "n_boot": n_boot, "confidence": confidence}
+    return {
+        "mean": float(diff.mean()),
+        "low": float(low),
+        "high": float(high),
+        "n": int(diff.size),
+        "n_boot": n_boot,
+        "confidence": confidence,
+    }

@@ -37,7 +37,16 @@ from eva_lab.config import EvaConfig
 from eva_lab.data.demos import DemoFile
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.data.samplers import future_pairs
-from probes.common import FrameSource, evaluation_episodes, open_run, paired_mean_difference, provenance, save_figure, short_commit, write_result
+from probes.common import (
+    FrameSource,
+    evaluation_episodes,
+    open_run,
+    paired_mean_difference,
+    provenance,
+    save_figure,
+    short_commit,
+    write_result,
+)
 
 CONDITIONS: tuple[str, ...] = ("ceiling", "gt_action", "stage2_proposal", "stage3_refined")
 LABELS = {
@@ -91,7 +100,9 @@ def kernel_distance(real: torch.Tensor, fake: torch.Tensor, seed: int) -> tuple[
 
     subset = min(KID_MAX_SUBSET, real.shape[0], fake.shape[0])
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*will save all extracted features in buffer")  # a few hundred rows here
+        warnings.filterwarnings(
+            "ignore", message=".*will save all extracted features in buffer"
+        )  # a few hundred rows here
         metric = KernelInceptionDistance(feature=_Precomputed(real.shape[1]), subsets=KID_SUBSETS, subset_size=subset)
     metric.update(real.double(), real=True)
     metric.update(fake.double(), real=False)
@@ -154,7 +165,9 @@ def _ssim(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """SSIM (data_range=1.0) of every image: ``(B, views)``."""
     from torchmetrics.functional.image import structural_similarity_index_measure
 
-    values = structural_similarity_index_measure(pred.flatten(0, 1), target.flatten(0, 1), data_range=1.0, reduction="none")
+    values = structural_similarity_index_measure(
+        pred.flatten(0, 1), target.flatten(0, 1), data_range=1.0, reduction="none"
+    )
     return values.reshape(pred.shape[0], pred.shape[1])
 
 
@@ -166,8 +179,14 @@ def draw_figure(examples: list[dict[str, Any]], views: tuple[str, ...], horizon:
     """The paper's Figure 4 layout per example and view: current, raw future, decoded future, three imaginations."""
     from matplotlib.figure import Figure
 
-    columns = [("current", "current o_t"), ("raw", f"raw future o_t+{horizon}"), ("ceiling", "decoded future"),
-               ("gt_action", "GT-action imagination"), ("stage2_proposal", "Stage 2 proposal"), ("stage3_refined", "Stage 3 refinement")]
+    columns = [
+        ("current", "current o_t"),
+        ("raw", f"raw future o_t+{horizon}"),
+        ("ceiling", "decoded future"),
+        ("gt_action", "GT-action imagination"),
+        ("stage2_proposal", "Stage 2 proposal"),
+        ("stage3_refined", "Stage 3 refinement"),
+    ]
     rows = [(example, v, view) for example in examples for v, view in enumerate(views)]
     figure = Figure(figsize=(2.0 * len(columns), 2.2 * len(rows) + 0.4))
     axes = figure.subplots(len(rows), len(columns), squeeze=False)
@@ -186,7 +205,15 @@ def draw_figure(examples: list[dict[str, Any]], views: tuple[str, ...], horizon:
 
 
 @torch.no_grad()
-def run_probe(run_dir: Path, checkpoint: str = "stage3", max_frames: int | None = 512, examples: int = 2, seed: int = 0, batch_size: int = 64, n_boot: int = 10_000) -> tuple[FidelityResult, Path]:
+def run_probe(
+    run_dir: Path,
+    checkpoint: str = "stage3",
+    max_frames: int | None = 512,
+    examples: int = 2,
+    seed: int = 0,
+    batch_size: int = 64,
+    n_boot: int = 10_000,
+) -> tuple[FidelityResult, Path]:
     """Decode the four conditions for the run's evaluation pairs (o_t, o_t+H); writes ``probes/fidelity.json`` + ``fidelity.png``."""
     from decoders import load_decoder
     from eva_lab.encoders import vision_encoder
@@ -197,10 +224,14 @@ def run_probe(run_dir: Path, checkpoint: str = "stage3", max_frames: int | None 
     run, config = open_run(run_dir)
     decoder = load_decoder(run.root)
     if decoder is None:
-        raise ValueError(f"{run.root} has no diagnostic decoder; train it with `eva-lab decoder train --run {run.root}`")
+        raise ValueError(
+            f"{run.root} has no diagnostic decoder; train it with `eva-lab decoder train --run {run.root}`"
+        )
     eva, sidecar = load_eva(run.root, checkpoint)
     if eva.refiner is None:
-        raise ValueError(f"checkpoint {checkpoint!r} has no refiner; the fidelity probe needs a Stage 3 checkpoint (e.g. stage3)")
+        raise ValueError(
+            f"checkpoint {checkpoint!r} has no refiner; the fidelity probe needs a Stage 3 checkpoint (e.g. stage3)"
+        )
     horizon = config.action.horizon
     episodes, source = evaluation_episodes(run, config)
     normalizer = ActionNormalizer.load(run.normalization)
@@ -258,11 +289,14 @@ def run_probe(run_dir: Path, checkpoint: str = "stage3", max_frames: int | None 
             for i, r in enumerate(rows):
                 if r in example_rows:
                     current = _images(demos, [keys[i]], [ts[i]], config)[0]
-                    figure_examples.append({
-                        "demo_key": keys[i], "t": ts[i],
-                        "images": {"current": current, "raw": real[i], **{c: decoded[c][i] for c in CONDITIONS}},
-                        "ssim": {c: ssim[c][i].tolist() for c in CONDITIONS},
-                    })
+                    figure_examples.append(
+                        {
+                            "demo_key": keys[i],
+                            "t": ts[i],
+                            "images": {"current": current, "raw": real[i], **{c: decoded[c][i] for c in CONDITIONS}},
+                            "ssim": {c: ssim[c][i].tolist() for c in CONDITIONS},
+                        }
+                    )
 
     real_features = torch.cat(pooled["real"])
     conditions = []
@@ -271,22 +305,26 @@ def run_probe(run_dir: Path, checkpoint: str = "stage3", max_frames: int | None 
         fake = torch.cat(pooled[c])
         kid, kid_std, subset = kernel_distance(real_features, fake, seed)
         ssim = values[c]["ssim"]
-        conditions.append(ConditionMetrics(
-            condition=c,
-            label=LABELS[c],
-            frames=int(ssim.size),
-            images=int(fake.shape[0]),
-            ssim=float(ssim.mean()),
-            ssim_std=float(ssim.std()),
-            fd=frechet_distance(real_features, fake),
-            kid=kid,
-            kid_std=kid_std,
-            inception_fid=float(inception[c].compute()) if inception else None,
-            latent_cosine=None if values[c]["cosine"] is None else float(values[c]["cosine"].mean()),
-            latent_l1=None if values[c]["l1"] is None else float(values[c]["l1"].mean()),
-        ))
+        conditions.append(
+            ConditionMetrics(
+                condition=c,
+                label=LABELS[c],
+                frames=int(ssim.size),
+                images=int(fake.shape[0]),
+                ssim=float(ssim.mean()),
+                ssim_std=float(ssim.std()),
+                fd=frechet_distance(real_features, fake),
+                kid=kid,
+                kid_std=kid_std,
+                inception_fid=float(inception[c].compute()) if inception else None,
+                latent_cosine=None if values[c]["cosine"] is None else float(values[c]["cosine"].mean()),
+                latent_l1=None if values[c]["l1"] is None else float(values[c]["l1"].mean()),
+            )
+        )
     change = {
-        metric: paired_mean_difference(values["stage2_proposal"][metric], values["stage3_refined"][metric], n_boot=n_boot, seed=seed)
+        metric: paired_mean_difference(
+            values["stage2_proposal"][metric], values["stage3_refined"][metric], n_boot=n_boot, seed=seed
+        )
         for metric in ("ssim", "l1", "cosine")
     }
     made_by = provenance(run, config, {checkpoint: sidecar}, seed)
@@ -294,8 +332,12 @@ def run_probe(run_dir: Path, checkpoint: str = "stage3", max_frames: int | None 
     title = f"run {run.name} | preset {config.name} | {checkpoint} | {config.vision.encoder} | seed {seed} | commit {short_commit(made_by['commit'])}"
     save_figure(draw_figure(figure_examples, config.vision.views, horizon, title), figure_path)
     result = FidelityResult(
-        frames=FrameSource(source + f"; pairs (o_t, o_t+{horizon}), tails shorter than {horizon} discarded, {len(keep)} of {total} pairs evenly spaced",
-                           tuple(e.key for e in episodes), len(keep)).to_dict(),
+        frames=FrameSource(
+            source
+            + f"; pairs (o_t, o_t+{horizon}), tails shorter than {horizon} discarded, {len(keep)} of {total} pairs evenly spaced",
+            tuple(e.key for e in episodes),
+            len(keep),
+        ).to_dict(),
         horizon=horizon,
         conditions=conditions,
         stage2_to_stage3={"ssim": change["ssim"], "latent_l1": change["l1"], "latent_cosine": change["cosine"]},
@@ -309,9 +351,16 @@ def run_probe(run_dir: Path, checkpoint: str = "stage3", max_frames: int | None 
             "change": "Stage 3 minus Stage 2, per frame, paired bootstrap 95% interval (frames within an episode are correlated)",
         },
         figure=figure_path.name,
-        settings={"checkpoint": checkpoint, "imagination_world_model": "stage1" if eva.imagine_world_model is not None else "checkpoint's own (stage 2 co-trained)",
-                  "proposal_steps": eva.config.policy.euler_steps,
-                  "seed": seed, "max_frames": max_frames, "decoder": "checkpoints/decoder.safetensors"},
+        settings={
+            "checkpoint": checkpoint,
+            "imagination_world_model": "stage1"
+            if eva.imagine_world_model is not None
+            else "checkpoint's own (stage 2 co-trained)",
+            "proposal_steps": eva.config.policy.euler_steps,
+            "seed": seed,
+            "max_frames": max_frames,
+            "decoder": "checkpoints/decoder.safetensors",
+        },
         provenance=made_by,
     )
     return result, write_result(run, "fidelity", result)

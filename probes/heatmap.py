@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -41,7 +42,16 @@ import torch.nn.functional as F  # noqa: E402
 from eva_lab.config import EvaConfig  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
 from eva_lab.envs import Env, make_env  # noqa: E402
-from probes.common import FrameSource, evaluation_episodes, load_world_models, open_run, provenance, save_figure, short_commit, write_result  # noqa: E402
+from probes.common import (
+    FrameSource,
+    evaluation_episodes,
+    load_world_models,
+    open_run,
+    provenance,
+    save_figure,
+    short_commit,
+    write_result,
+)  # noqa: E402
 
 SCENE, ROBOT, OBJECT = 0, 1, 2
 CLASSES = {"robot": ROBOT, "objects": OBJECT}
@@ -54,7 +64,9 @@ TOP_FRACTION = 0.1
 def patch_activation(tokens: torch.Tensor, views: int, grid: int) -> np.ndarray:
     """``(N, d)`` tokens -> ``(views, grid, grid)`` float64 L2 norms s_p (view-major, row-major)."""
     if tokens.ndim != 2 or tokens.shape[0] != views * grid * grid:
-        raise ValueError(f"tokens must have shape ({views * grid * grid}, d) for {views} views of {grid}x{grid} patches, got {tuple(tokens.shape)}")
+        raise ValueError(
+            f"tokens must have shape ({views * grid * grid}, d) for {views} views of {grid}x{grid} patches, got {tuple(tokens.shape)}"
+        )
     return tokens.double().norm(dim=-1).reshape(views, grid, grid).numpy()
 
 
@@ -74,7 +86,11 @@ def upsample(scores: np.ndarray, size: int) -> np.ndarray:
 def body_classes(model: mujoco.MjModel) -> np.ndarray:
     """Robot / object / scene class of every body (see module docstring)."""
     roots = np.asarray(model.body_rootid)
-    joints = np.bincount(roots[np.asarray(model.jnt_bodyid)], minlength=model.nbody) if model.njnt else np.zeros(model.nbody, int)
+    joints = (
+        np.bincount(roots[np.asarray(model.jnt_bodyid)], minlength=model.nbody)
+        if model.njnt
+        else np.zeros(model.nbody, int)
+    )
     joints[0] = 0
     robot_root = int(np.argmax(joints))
     if joints[robot_root] == 0:
@@ -118,7 +134,9 @@ def shares(scores: np.ndarray, classes: np.ndarray) -> dict[str, float]:
     masks = {name: classes == value for name, value in CLASSES.items()}
     masks["interaction"] = masks["robot"] | masks["objects"]
     for name, mask in masks.items():
-        coverage = F.adaptive_avg_pool2d(torch.from_numpy(mask.astype(np.float64))[None, None], (grid, grid))[0, 0].numpy()
+        coverage = F.adaptive_avg_pool2d(torch.from_numpy(mask.astype(np.float64))[None, None], (grid, grid))[
+            0, 0
+        ].numpy()
         out[f"{name}_mass"] = float((weights * coverage).sum())
         out[f"{name}_area"] = float(mask.mean())
         out[f"{name}_top10_precision"] = float(coverage.ravel()[top].mean())
@@ -206,12 +224,16 @@ def draw_figure(panels: list[dict[str, Any]], names: Sequence[str], labels: dict
 
 
 @torch.no_grad()
-def run_probe(run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: str = "stage1", stage2: str = "stage2") -> tuple[HeatmapResult, Path]:
+def run_probe(
+    run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: str = "stage1", stage2: str = "stage2"
+) -> tuple[HeatmapResult, Path]:
     """Heatmaps and activation-mass shares of the run's evaluation frames; writes ``probes/heatmap.json`` + ``heatmap.png``."""
     run, config = open_run(run_dir)
     vision = config.vision
     if vision.grid_size == 0:
-        raise ValueError(f"vision.patches_per_view={vision.patches_per_view} is not a square grid; heatmaps need square patch grids")
+        raise ValueError(
+            f"vision.patches_per_view={vision.patches_per_view} is not a square grid; heatmaps need square patch grids"
+        )
     if figure_frames < 1:
         raise ValueError(f"figure_frames must be at least 1 (rows of the figure), got {figure_frames!r}")
     models, sidecars, missing = load_world_models(run, [stage1, stage2])
@@ -219,7 +241,9 @@ def run_probe(run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: s
     encoders = {"stage1": models.get(stage1), "stage2": models.get(stage2)}
     episodes, source = evaluation_episodes(run, config)
     chosen = pick_frames([e.length for e in episodes], frames)
-    figure_rows = set(chosen[i] for i in np.linspace(0, len(chosen) - 1, min(figure_frames, len(chosen))).round().astype(int).tolist())
+    figure_rows = set(
+        chosen[i] for i in np.linspace(0, len(chosen) - 1, min(figure_frames, len(chosen))).round().astype(int).tolist()
+    )
 
     samples: dict[tuple[str, str], list[dict[str, float]]] = {(n, v): [] for n in names for v in vision.views}
     render_diffs: list[float] = []
@@ -232,7 +256,9 @@ def run_probe(run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: s
                 episode = episodes[e]
                 demo = demos.read(episode.key, images=False)
                 if demo.states is None:
-                    raise ValueError(f"demo {episode.key!r} stores no MuJoCo states, so its frames cannot be re-rendered with segmentation")
+                    raise ValueError(
+                        f"demo {episode.key!r} stores no MuJoCo states, so its frames cannot be re-rendered with segmentation"
+                    )
                 images = {view: demos.read_images(episode.key, view, t) for view in vision.views}
                 resolution = images[vision.views[0]].shape[0]
                 if demo.task not in envs:
@@ -252,12 +278,18 @@ def run_probe(run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: s
                     for key in names:
                         samples[(key, view)].append(view_shares[key])
                     if (e, t) in figure_rows:
-                        panels.append({
-                            "demo_key": episode.key, "t": t, "view": view, "image": images[view], "classes": classes,
-                            "scores": {key: scores[key][v] for key in names},
-                            "mass": {key: view_shares[key]["interaction_mass"] for key in names},
-                            "area": view_shares["raw"]["interaction_area"],
-                        })
+                        panels.append(
+                            {
+                                "demo_key": episode.key,
+                                "t": t,
+                                "view": view,
+                                "image": images[view],
+                                "classes": classes,
+                                "scores": {key: scores[key][v] for key in names},
+                                "mass": {key: view_shares[key]["interaction_mass"] for key in names},
+                                "area": view_shares["raw"]["interaction_area"],
+                            }
+                        )
     finally:
         for env, _ in envs.values():
             env.close()
@@ -277,11 +309,16 @@ def run_probe(run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: s
     title = f"run {run.name} | preset {config.name} | {vision.encoder} | {len(measured)} frames | commit {short_commit(made_by['commit'])}"
     save_figure(draw_figure(panels, names, labels, title), figure_path)
     result = HeatmapResult(
-        frames=FrameSource(source + f"; {len(measured)} frames evenly spaced", tuple(e.key for e in episodes), len(measured)).to_dict(),
+        frames=FrameSource(
+            source + f"; {len(measured)} frames evenly spaced", tuple(e.key for e in episodes), len(measured)
+        ).to_dict(),
         measured=measured,
         representations=representations,
         missing_checkpoints=missing,
-        render_check={"mean_abs_pixel_diff_max": max(render_diffs), "mean_abs_pixel_diff_mean": float(np.mean(render_diffs))},
+        render_check={
+            "mean_abs_pixel_diff_max": max(render_diffs),
+            "mean_abs_pixel_diff_mean": float(np.mean(render_diffs)),
+        },
         figure=figure_path.name,
         settings={
             "activation": "s_p = ||z_p||_2 per patch token; shares use raw s_p, the figure min-max normalises each map",

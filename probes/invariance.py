@@ -19,9 +19,10 @@ number of frames whose c_t differs at all, and the first such frame (demo key, t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -91,7 +92,9 @@ class _Accumulator:
         self.differing = 0
         self.offender: OffendingFrame | None = None
 
-    def add(self, reference: torch.Tensor, other: torch.Tensor, keys: Sequence[str], ts: Sequence[int], start: int) -> None:
+    def add(
+        self, reference: torch.Tensor, other: torch.Tensor, keys: Sequence[str], ts: Sequence[int], start: int
+    ) -> None:
         diff = (reference.double() - other.double()).abs().flatten(1)
         a, b = reference.double().flatten(1), other.double().flatten(1)
         cosine = torch.nn.functional.cosine_similarity(a, b, dim=1, eps=1e-30).clamp(-1.0, 1.0)
@@ -131,11 +134,15 @@ def derangement(n: int, generator: torch.Generator) -> torch.Tensor:
     return perm
 
 
-def expert_chunks(episodes: Sequence[Episode], config: EvaConfig, normalizer: ActionNormalizer, batch_size: int) -> torch.Tensor:
+def expert_chunks(
+    episodes: Sequence[Episode], config: EvaConfig, normalizer: ActionNormalizer, batch_size: int
+) -> torch.Tensor:
     """Every frame's normalised expert chunk (frames with t + H <= T - 1), in episode-then-time order."""
     batches = [b["actions"] for b in future_pairs(episodes, config.action.horizon, config, normalizer, batch_size)]
     if not batches:
-        raise ValueError(f"no frame has H={config.action.horizon} expert actions ahead in {len(episodes)} episode(s); use longer demonstrations")
+        raise ValueError(
+            f"no frame has H={config.action.horizon} expert actions ahead in {len(episodes)} episode(s); use longer demonstrations"
+        )
     return torch.cat(batches)
 
 
@@ -190,22 +197,36 @@ class InvarianceResult:
         return next(((c.checkpoint, c.first_offender) for c in self.checkpoints if c.first_offender is not None), None)
 
 
-def run_probe(run_dir: Path, checkpoints: Sequence[str] = ("stage1", "stage2"), seed: int = 0, batch_size: int = 64) -> tuple[InvarianceResult, Path]:
+def run_probe(
+    run_dir: Path, checkpoints: Sequence[str] = ("stage1", "stage2"), seed: int = 0, batch_size: int = 64
+) -> tuple[InvarianceResult, Path]:
     """Measure the invariance of every named checkpoint of ``run_dir`` and write ``probes/invariance.json``."""
     run, config = open_run(run_dir)
     models, sidecars, missing = load_world_models(run, checkpoints)
     if not models:
-        raise ValueError(f"none of the checkpoints {list(checkpoints)} exists in {run.checkpoints}; train stage 1 first")
+        raise ValueError(
+            f"none of the checkpoints {list(checkpoints)} exists in {run.checkpoints}; train stage 1 first"
+        )
     episodes, source = evaluation_episodes(run, config)
     normalizer = ActionNormalizer.load(run.normalization)
     measured = measure(models, episodes, config, normalizer, seed=seed, batch_size=batch_size)
     frames = measured[0].comparisons[0].frames
     result = InvarianceResult(
-        frames=FrameSource(source + f"; frames with H={config.action.horizon} expert actions ahead", tuple(e.key for e in episodes), frames).to_dict(),
+        frames=FrameSource(
+            source + f"; frames with H={config.action.horizon} expert actions ahead",
+            tuple(e.key for e in episodes),
+            frames,
+        ).to_dict(),
         checkpoints=measured,
         missing_checkpoints=missing,
-        settings={"seed": seed, "pass": "joint forward pass world_model(I_c, a) under the mask M", "comparisons": list(COMPARISONS),
-                  "random": "N(0, I) in normalised action space", "dummy": "zero chunk (normalised)", "shuffled": "expert chunks permuted across frames, no fixed point"},
+        settings={
+            "seed": seed,
+            "pass": "joint forward pass world_model(I_c, a) under the mask M",
+            "comparisons": list(COMPARISONS),
+            "random": "N(0, I) in normalised action space",
+            "dummy": "zero chunk (normalised)",
+            "shuffled": "expert chunks permuted across frames, no fixed point",
+        },
         provenance=provenance(run, config, sidecars, seed),
     )
     return result, write_result(run, "invariance", result)

@@ -98,8 +98,10 @@ def number(x: float | None, digits: int = 4) -> str:
 def made_by(p: dict[str, Any], samples: str, seeds: str | None = None) -> str:
     """The provenance line under every table and figure."""
     seed = seeds if seeds is not None else ("none (deterministic)" if p.get("seed") is None else str(p["seed"]))
-    return (f"run {p.get('run', '?')} | preset {p.get('config', '?')} | encoder {p.get('vision_encoder', '?')} | seeds {seed} | "
-            f"{samples} | commit {short_commit(p.get('commit'))}")
+    return (
+        f"run {p.get('run', '?')} | preset {p.get('config', '?')} | encoder {p.get('vision_encoder', '?')} | seeds {seed} | "
+        f"{samples} | commit {short_commit(p.get('commit'))}"
+    )
 
 
 # -- inputs ----------------------------------------------------------------------------------
@@ -133,7 +135,9 @@ def success_pair(run: RunDir) -> tuple[Path, Path] | None:
         for prop_path, prop in results:
             p = prop["settings"]
             if p["mode"] == "proposal" and p["checkpoint"] in ("stage3", "stage2") and all(p[k] == s[k] for k in same):
-                pairs.append((s["episodes_per_task"] * len(s["tasks"]), p["checkpoint"] == "stage3", prop_path, ref_path))
+                pairs.append(
+                    (s["episodes_per_task"] * len(s["tasks"]), p["checkpoint"] == "stage3", prop_path, ref_path)
+                )
     if not pairs:
         return None
     _, _, proposal, refined = max(pairs, key=lambda x: (x[0], x[1]))
@@ -143,7 +147,11 @@ def success_pair(run: RunDir) -> tuple[Path, Path] | None:
 # -- sections ----------------------------------------------------------------------------------
 def figure(report: Report, path: Path, caption: str) -> None:
     """A figure block, or a missing entry when its PNG is not on disk."""
-    report.add(FigureBlock(path, caption) if path.is_file() else Missing(f"figure {path.name}", "rerun the probe that writes it"))
+    report.add(
+        FigureBlock(path, caption)
+        if path.is_file()
+        else Missing(f"figure {path.name}", "rerun the probe that writes it")
+    )
 
 
 def success_section(report: Report) -> None:
@@ -152,7 +160,12 @@ def success_section(report: Report) -> None:
     report.add(Heading("Closed-loop success: Stage 2 proposal vs Stage 3 refinement"))
     pair = success_pair(report.run)
     if pair is None:
-        report.add(Missing("success (Stage 2 vs Stage 3)", f"eva-lab eval --run {report.run.root} --checkpoint stage3 --mode proposal; eva-lab eval --run {report.run.root} --checkpoint stage3 --mode refined"))
+        report.add(
+            Missing(
+                "success (Stage 2 vs Stage 3)",
+                f"eva-lab eval --run {report.run.root} --checkpoint stage3 --mode proposal; eva-lab eval --run {report.run.root} --checkpoint stage3 --mode refined",
+            )
+        )
         return
     proposal_path, refined_path = pair
     refined = json.loads(refined_path.read_text())
@@ -163,17 +176,50 @@ def success_section(report: Report) -> None:
         a = proposal["overall"] if task == "overall" else proposal["per_task"][task]
         b = refined["overall"] if task == "overall" else refined["per_task"][task]
         c = paired["overall"] if task == "overall" else paired["per_task"][task]
-        rows.append([task, rate_cell(a["success"]), rate_cell(b["success"]), paired_cell(c), f"{c['both']}/{c['only_a']}/{c['only_b']}/{c['neither']}"])
+        rows.append(
+            [
+                task,
+                rate_cell(a["success"]),
+                rate_cell(b["success"]),
+                paired_cell(c),
+                f"{c['both']}/{c['only_a']}/{c['only_b']}/{c['neither']}",
+            ]
+        )
     s, prov = refined["settings"], refined["provenance"]
-    caption = (f"Success in percent (successes/n) [95% Wilson interval]; change = Stage 3 - Stage 2 in points [paired bootstrap 95%], exact McNemar p; "
-               f"pairs solved by both / only Stage 2 / only Stage 3 / neither. S={s['steps']} Euler steps, K={s['execute']} executed actions"
-               + (f", time limit {s['max_steps']}" if s["max_steps"] else "") + f". Files: eval/{proposal_path.name}, eval/{refined_path.name}. "
-               + made_by({"run": refined["run"], "config": prov["config"], "vision_encoder": prov["vision_encoder"], "commit": prov.get("model_commit")},
-                         f"n = {paired['overall']['n']} paired episodes", prov["seeds"]))
-    report.add(TableBlock(["task", "Stage 2 proposal", "Stage 3 refined", "change (points)", "both/only 2/only 3/neither"], rows, caption))
-    stale = [f"eval/{path.name}" for path, data in ((proposal_path, proposal), (refined_path, refined)) if data["settings"].get("checkpoint_id") != _checkpoint_id(report.run, data["settings"]["checkpoint"])]
+    caption = (
+        f"Success in percent (successes/n) [95% Wilson interval]; change = Stage 3 - Stage 2 in points [paired bootstrap 95%], exact McNemar p; "
+        f"pairs solved by both / only Stage 2 / only Stage 3 / neither. S={s['steps']} Euler steps, K={s['execute']} executed actions"
+        + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
+        + f". Files: eval/{proposal_path.name}, eval/{refined_path.name}. "
+        + made_by(
+            {
+                "run": refined["run"],
+                "config": prov["config"],
+                "vision_encoder": prov["vision_encoder"],
+                "commit": prov.get("model_commit"),
+            },
+            f"n = {paired['overall']['n']} paired episodes",
+            prov["seeds"],
+        )
+    )
+    report.add(
+        TableBlock(
+            ["task", "Stage 2 proposal", "Stage 3 refined", "change (points)", "both/only 2/only 3/neither"],
+            rows,
+            caption,
+        )
+    )
+    stale = [
+        f"eval/{path.name}"
+        for path, data in ((proposal_path, proposal), (refined_path, refined))
+        if data["settings"].get("checkpoint_id") != _checkpoint_id(report.run, data["settings"]["checkpoint"])
+    ]
     if stale:
-        report.add(Paragraph(f"Stale: {', '.join(stale)} evaluated an earlier save of the checkpoint (it was retrained since); rerun `eva-lab eval` to refresh."))
+        report.add(
+            Paragraph(
+                f"Stale: {', '.join(stale)} evaluated an earlier save of the checkpoint (it was retrained since); rerun `eva-lab eval` to refresh."
+            )
+        )
 
 
 def _checkpoint_id(run: RunDir, name: str) -> str | None:
@@ -190,14 +236,38 @@ def invariance_section(report: Report) -> None:
         report.add(Missing("invariance probe", f"eva-lab probe invariance --run {report.run.root}"))
         return
     rows = [
-        [ck["checkpoint"], f"expert vs {c['comparison']}", f"{c['mean_abs_diff']:.3g}", f"{c['max_abs_diff']:.3g}", f"{c['cosine_mean']:.6f}",
-         f"{c['cosine_min']:.6f}", f"{c['differing_frames']}/{c['frames']}"]
-        for ck in data["checkpoints"] for c in ck["comparisons"]
+        [
+            ck["checkpoint"],
+            f"expert vs {c['comparison']}",
+            f"{c['mean_abs_diff']:.3g}",
+            f"{c['max_abs_diff']:.3g}",
+            f"{c['cosine_mean']:.6f}",
+            f"{c['cosine_min']:.6f}",
+            f"{c['differing_frames']}/{c['frames']}",
+        ]
+        for ck in data["checkpoints"]
+        for c in ck["comparisons"]
     ]
     frames = data["frames"]
-    caption = (f"Element-wise differences of c_t from identical images under different action inputs (joint forward pass). Frames: {frames['source']}. "
-               + made_by(data["provenance"], f"n = {frames['frames']} frames"))
-    report.add(TableBlock(["checkpoint", "action comparison", "mean abs diff", "max abs diff", "cosine (mean)", "cosine (min)", "frames differing"], rows, caption))
+    caption = (
+        f"Element-wise differences of c_t from identical images under different action inputs (joint forward pass). Frames: {frames['source']}. "
+        + made_by(data["provenance"], f"n = {frames['frames']} frames")
+    )
+    report.add(
+        TableBlock(
+            [
+                "checkpoint",
+                "action comparison",
+                "mean abs diff",
+                "max abs diff",
+                "cosine (mean)",
+                "cosine (min)",
+                "frames differing",
+            ],
+            rows,
+            caption,
+        )
+    )
     if data["missing_checkpoints"]:
         report.add(Paragraph(f"Not measured (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
 
@@ -206,30 +276,64 @@ def fidelity_section(report: Report) -> None:
     report.add(Heading("Action-conditioned latent future fidelity"))
     data = load_probe(report.run, "fidelity")
     if data is None:
-        report.add(Missing("fidelity probe (and the decoded-future grid)", f"eva-lab decoder train --run {report.run.root}; eva-lab probe fidelity --run {report.run.root}"))
+        report.add(
+            Missing(
+                "fidelity probe (and the decoded-future grid)",
+                f"eva-lab decoder train --run {report.run.root}; eva-lab probe fidelity --run {report.run.root}",
+            )
+        )
         return
     fd = data["metrics"]["fd_label"]
     has_inception = any(c["inception_fid"] is not None for c in data["conditions"])
-    headers = ["condition", "SSIM vs raw GT", f"{fd} vs raw GT", "KID", *(["Inception FID"] if has_inception else []), "latent cosine", "latent L1"]
+    headers = [
+        "condition",
+        "SSIM vs raw GT",
+        f"{fd} vs raw GT",
+        "KID",
+        *(["Inception FID"] if has_inception else []),
+        "latent cosine",
+        "latent L1",
+    ]
     rows = [
-        [c["label"], number(c["ssim"]), f"{c['fd']:.2f}", f"{c['kid']:.4g}", *([number(c["inception_fid"], 2)] if has_inception else []),
-         number(c["latent_cosine"]), number(c["latent_l1"])]
+        [
+            c["label"],
+            number(c["ssim"]),
+            f"{c['fd']:.2f}",
+            f"{c['kid']:.4g}",
+            *([number(c["inception_fid"], 2)] if has_inception else []),
+            number(c["latent_cosine"]),
+            number(c["latent_l1"]),
+        ]
         for c in data["conditions"]
     ]
     frames = data["frames"]
-    caption = (f"Decoded predictions of o_t+{data['horizon']} against the raw future image. {data['metrics']['fd']}; KID: {data['metrics']['kid']}; "
-               f"Inception FID: {data['metrics']['inception_fid']}. Frames: {frames['source']}. Checkpoint {data['settings']['checkpoint']}, "
-               f"{data['settings']['proposal_steps']} proposal steps. " + made_by(data["provenance"], f"n = {frames['frames']} frames"))
+    caption = (
+        f"Decoded predictions of o_t+{data['horizon']} against the raw future image. {data['metrics']['fd']}; KID: {data['metrics']['kid']}; "
+        f"Inception FID: {data['metrics']['inception_fid']}. Frames: {frames['source']}. Checkpoint {data['settings']['checkpoint']}, "
+        f"{data['settings']['proposal_steps']} proposal steps. "
+        + made_by(data["provenance"], f"n = {frames['frames']} frames")
+    )
     report.add(TableBlock(headers, rows, caption))
     change = data["stage2_to_stage3"]
-    report.add(TableBlock(
-        ["per-frame metric", "Stage 3 - Stage 2", "95% interval", "n"],
-        [[name, f"{c['mean']:+.5f}", f"[{c['low']:+.5f}, {c['high']:+.5f}]", str(c["n"])] for name, c in change.items()],
-        "Paired bootstrap of the per-frame change from the Stage 2 proposal's imagined future to the Stage 3 refined action's "
-        f"(SSIM: higher is closer; latent L1: lower is closer; {data['metrics']['change']}). " + made_by(data["provenance"], f"n = {frames['frames']} frames"),
-    ))
-    figure(report, report.run.probes / data["figure"], "Decoded futures (paper Figure 4): current, raw future, decoded future, GT-action imagination, "
-                           "Stage 2 proposal, Stage 3 refinement; all through the same diagnostic decoder. " + made_by(data["provenance"], f"{frames['frames']} frames measured"))
+    report.add(
+        TableBlock(
+            ["per-frame metric", "Stage 3 - Stage 2", "95% interval", "n"],
+            [
+                [name, f"{c['mean']:+.5f}", f"[{c['low']:+.5f}, {c['high']:+.5f}]", str(c["n"])]
+                for name, c in change.items()
+            ],
+            "Paired bootstrap of the per-frame change from the Stage 2 proposal's imagined future to the Stage 3 refined action's "
+            f"(SSIM: higher is closer; latent L1: lower is closer; {data['metrics']['change']}). "
+            + made_by(data["provenance"], f"n = {frames['frames']} frames"),
+        )
+    )
+    figure(
+        report,
+        report.run.probes / data["figure"],
+        "Decoded futures (paper Figure 4): current, raw future, decoded future, GT-action imagination, "
+        "Stage 2 proposal, Stage 3 refinement; all through the same diagnostic decoder. "
+        + made_by(data["provenance"], f"{frames['frames']} frames measured"),
+    )
 
 
 def heatmap_section(report: Report) -> None:
@@ -242,18 +346,47 @@ def heatmap_section(report: Report) -> None:
     for rep in data["representations"]:
         o = rep["overall"]
         lift = o["interaction_mass"] / o["interaction_area"] if o["interaction_area"] > 0 else float("nan")
-        rows.append([rep["label"], pct(o["interaction_mass"]), pct(o["interaction_area"]), f"{lift:.2f}", f"{pct(o['robot_mass'])} / {pct(o['robot_area'])}",
-                     f"{pct(o['objects_mass'])} / {pct(o['objects_area'])}", pct(o["interaction_top10_precision"])])
+        rows.append(
+            [
+                rep["label"],
+                pct(o["interaction_mass"]),
+                pct(o["interaction_area"]),
+                f"{lift:.2f}",
+                f"{pct(o['robot_mass'])} / {pct(o['robot_area'])}",
+                f"{pct(o['objects_mass'])} / {pct(o['objects_area'])}",
+                pct(o["interaction_top10_precision"]),
+            ]
+        )
     frames = data["frames"]
-    caption = (f"Share of activation mass s_p = ||z_p|| on the robot and task objects (MuJoCo segmentation of the same frame) in percent, against the share of "
-               f"image area they cover (a uniform map's score); lift = mass / area. Top-10%: mean robot+object coverage of the 10% most active patches. "
-               f"Re-render check: mean |pixel difference| to the stored frames <= {data['render_check']['mean_abs_pixel_diff_max']:.2f}/255. Frames: {frames['source']}. "
-               + made_by(data["provenance"], f"n = {data['settings']['images']} images ({frames['frames']} frames)"))
-    report.add(TableBlock(["representation", "robot+objects mass", "area (chance)", "lift", "robot mass / area", "objects mass / area", "top-10% precision"], rows, caption))
+    caption = (
+        f"Share of activation mass s_p = ||z_p|| on the robot and task objects (MuJoCo segmentation of the same frame) in percent, against the share of "
+        f"image area they cover (a uniform map's score); lift = mass / area. Top-10%: mean robot+object coverage of the 10% most active patches. "
+        f"Re-render check: mean |pixel difference| to the stored frames <= {data['render_check']['mean_abs_pixel_diff_max']:.2f}/255. Frames: {frames['source']}. "
+        + made_by(data["provenance"], f"n = {data['settings']['images']} images ({frames['frames']} frames)")
+    )
+    report.add(
+        TableBlock(
+            [
+                "representation",
+                "robot+objects mass",
+                "area (chance)",
+                "lift",
+                "robot mass / area",
+                "objects mass / area",
+                "top-10% precision",
+            ],
+            rows,
+            caption,
+        )
+    )
     if data["missing_checkpoints"]:
         report.add(Paragraph(f"Not shown (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
-    figure(report, report.run.probes / data["figure"], "Patch-norm heatmaps (paper Figure 3), each map normalised on its own; the second column marks robot (red) "
-                           "and task objects (blue). " + made_by(data["provenance"], f"{frames['frames']} frames measured"))
+    figure(
+        report,
+        report.run.probes / data["figure"],
+        "Patch-norm heatmaps (paper Figure 3), each map normalised on its own; the second column marks robot (red) "
+        "and task objects (blue). " + made_by(data["provenance"], f"{frames['frames']} frames measured"),
+    )
 
 
 ABLATION_HEADINGS = {
@@ -270,25 +403,51 @@ def ablation_sections(report: Report) -> None:
         report.add(Heading(ABLATION_HEADINGS[name]))
         table = (data or {}).get("tables", {}).get(name)
         if table is None:
-            report.add(Missing(f"ablation table {name!r}", f"eva-lab probe ablate --run {report.run.root} --tables {name}"))
+            report.add(
+                Missing(f"ablation table {name!r}", f"eva-lab probe ablate --run {report.run.root} --tables {name}")
+            )
             continue
         timing = any("timing" in row for row in table["rows"])
-        headers = ["variant", *table["columns"], "checkpoint", "S", *(["decision (ms)", "proposal (ms)"] if timing else []), "success (%)", "vs reference (points)"]
+        headers = [
+            "variant",
+            *table["columns"],
+            "checkpoint",
+            "S",
+            *(["decision (ms)", "proposal (ms)"] if timing else []),
+            "success (%)",
+            "vs reference (points)",
+        ]
         rows = []
         for row in table["rows"]:
             versus = "reference" if "vs_reference" not in row else paired_cell(row["vs_reference"]["overall"])
             time_ms = [f"{row['timing']['median_ms'][phase]:.1f}" for phase in ("total", "proposal")] if timing else []
-            rows.append([row["label"], *(row["columns"].get(c, "") for c in table["columns"]), row["checkpoint"], str(row["steps"]), *time_ms,
-                         rate_cell(row["success"]["overall"]), versus])
+            rows.append(
+                [
+                    row["label"],
+                    *(row["columns"].get(c, "") for c in table["columns"]),
+                    row["checkpoint"],
+                    str(row["steps"]),
+                    *time_ms,
+                    rate_cell(row["success"]["overall"]),
+                    versus,
+                ]
+            )
         s = table["settings"]
         n = table["rows"][0]["success"]["overall"]["n"]
         trained = ", ".join(sorted({f"{r['checkpoint']}: {r['training_steps']}" for r in table["rows"]}))
-        caption = (f"{table['title']}. Success in percent (successes/n) [95% Wilson interval]; vs reference = paired difference to '{table['reference']}' "
-                   f"[bootstrap 95%], exact McNemar p. Episodes per task: {s['episodes_per_task']}, K={s['execute']}"
-                   + (f", time limit {s['max_steps']}" if s["max_steps"] else "") + f". Training steps: {trained}. "
-                   + (f"{table['note']}. " if table["note"] else "")
-                   + (f"Time: median of {table['rows'][0]['timing']['repeats']} decisions, {table['rows'][0]['timing']['what']}, on {table['rows'][0]['timing']['hardware']}. " if timing else "")
-                   + made_by(data["provenance"], f"n = {n} episodes per cell", s["seeds"]))
+        caption = (
+            f"{table['title']}. Success in percent (successes/n) [95% Wilson interval]; vs reference = paired difference to '{table['reference']}' "
+            f"[bootstrap 95%], exact McNemar p. Episodes per task: {s['episodes_per_task']}, K={s['execute']}"
+            + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
+            + f". Training steps: {trained}. "
+            + (f"{table['note']}. " if table["note"] else "")
+            + (
+                f"Time: median of {table['rows'][0]['timing']['repeats']} decisions, {table['rows'][0]['timing']['what']}, on {table['rows'][0]['timing']['hardware']}. "
+                if timing
+                else ""
+            )
+            + made_by(data["provenance"], f"n = {n} episodes per cell", s["seeds"])
+        )
         report.add(TableBlock(headers, rows, caption))
 
 
@@ -297,11 +456,13 @@ def build(run_dir: Path) -> Report:
     run, config = open_run(run_dir)
     report = Report(run)
     report.add(Heading(f"eva-lab report: {run.name}", level=1))
-    report.add(Paragraph(
-        f"Run {run.root} | preset {config.name} | vision encoder {config.vision.encoder} ({config.vision.resolution} px, views {', '.join(config.vision.views)}) | "
-        f"text encoder {config.text.encoder} | H={config.action.horizon}, S={config.policy.euler_steps} | training seed {config.train.seed} | "
-        f"report built {datetime.now(timezone.utc).isoformat(timespec='seconds')} at commit {short_commit(git_commit())}."
-    ))
+    report.add(
+        Paragraph(
+            f"Run {run.root} | preset {config.name} | vision encoder {config.vision.encoder} ({config.vision.resolution} px, views {', '.join(config.vision.views)}) | "
+            f"text encoder {config.text.encoder} | H={config.action.horizon}, S={config.policy.euler_steps} | training seed {config.train.seed} | "
+            f"report built {datetime.now(timezone.utc).isoformat(timespec='seconds')} at commit {short_commit(git_commit())}."
+        )
+    )
     success_section(report)
     invariance_section(report)
     fidelity_section(report)
@@ -320,7 +481,11 @@ def to_markdown(report: Report) -> str:
     for block in report.blocks[:2]:
         out += _md_block(block, report)
     out.append("## Missing results\n")
-    out.append("\n".join(f"- {m.what}: run `{m.command}`" for m in report.missing) + "\n" if report.missing else "None: every section below has its results.\n")
+    out.append(
+        "\n".join(f"- {m.what}: run `{m.command}`" for m in report.missing) + "\n"
+        if report.missing
+        else "None: every section below has its results.\n"
+    )
     for block in report.blocks[2:]:
         out += _md_block(block, report)
     return "\n".join(out)
@@ -347,12 +512,20 @@ th:first-child,td:first-child{text-align:left}th{background:#f3f3f3}.caption{fon
 
 
 def to_html(report: Report) -> str:
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(report.run.name)} report</title><style>{STYLE}</style></head><body>"]
+    parts = [
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(report.run.name)} report</title><style>{STYLE}</style></head><body>"
+    ]
     for i, block in enumerate(report.blocks):
         if i == 2:
             parts.append("<h2>Missing results</h2>")
-            items = "".join(f"<li>{html.escape(m.what)}: run <code>{html.escape(m.command)}</code></li>" for m in report.missing)
-            parts.append(f"<ul class='missing'>{items}</ul>" if report.missing else "<p>None: every section below has its results.</p>")
+            items = "".join(
+                f"<li>{html.escape(m.what)}: run <code>{html.escape(m.command)}</code></li>" for m in report.missing
+            )
+            parts.append(
+                f"<ul class='missing'>{items}</ul>"
+                if report.missing
+                else "<p>None: every section below has its results.</p>"
+            )
         parts.append(_html_block(block))
     parts.append("</body></html>")
     return "\n".join(parts)

@@ -50,7 +50,6 @@ def build_tiny_run(root: Path) -> Path:
     return root
 
 
-
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Path of the shared tiny trained run (tiny preset, reach-v3, stages 1-3 and the decoder)."""

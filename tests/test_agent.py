@@ -56,7 +56,9 @@ def test_decide_returns_raw_chunk_features_and_decision(agent, encoders):
     obs = random_observation(0)
     out = agent.decide(obs, "reach the goal", mode="refined", noise=noise(1))
     assert out.actions.shape == (CONFIG.action.horizon, CONFIG.action.dim) and out.actions.dtype == np.float32
-    np.testing.assert_allclose(out.actions, NORMALIZER.unnormalize(out.decision.executed[0].numpy()), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        out.actions, NORMALIZER.unnormalize(out.decision.executed[0].numpy()), rtol=1e-5, atol=1e-6
+    )
     expected = encode_views(encoders[0], {v: obs.images[v][None] for v in CONFIG.vision.views}, CONFIG.vision.views)
     assert out.features.shape == (CONFIG.vision.num_tokens, CONFIG.vision.feature_dim)
     torch.testing.assert_close(out.features, expected[0])
@@ -69,7 +71,9 @@ def test_modes_execute_proposal_or_refinement_from_the_same_noise(agent):
     proposal = agent.decide(obs, "reach the goal", mode="proposal", noise=noise(1, 5))
     refined = agent.decide(obs, "reach the goal", mode="refined", noise=noise(1, 5))
     torch.testing.assert_close(proposal.decision.proposal, refined.decision.proposal)
-    np.testing.assert_allclose(proposal.actions, NORMALIZER.unnormalize(refined.decision.proposal[0].numpy()), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        proposal.actions, NORMALIZER.unnormalize(refined.decision.proposal[0].numpy()), rtol=1e-5, atol=1e-6
+    )
     assert not np.allclose(proposal.actions, refined.actions)
     again = agent.decide(obs, "reach the goal", mode="refined", noise=noise(1, 5))
     np.testing.assert_array_equal(again.actions, refined.actions)
@@ -78,7 +82,9 @@ def test_modes_execute_proposal_or_refinement_from_the_same_noise(agent):
 def test_text_tokens_are_encoded_once_per_instruction(agent, monkeypatch):
     calls = []
     original = agent.text.encode
-    monkeypatch.setattr(agent.text, "encode", lambda texts, max_tokens: calls.append(list(texts)) or original(texts, max_tokens))
+    monkeypatch.setattr(
+        agent.text, "encode", lambda texts, max_tokens: calls.append(list(texts)) or original(texts, max_tokens)
+    )
     for seed in range(3):
         agent.decide(random_observation(seed), "open the drawer", mode="proposal", noise=noise(1, seed))
     agent.decide(random_observation(0), "press the button", mode="proposal", noise=noise(1))
@@ -105,7 +111,9 @@ def test_from_run_loads_the_checkpoint_normaliser_and_encoders(tmp_path, model, 
     run = RunDir(tmp_path / "run")
     run.ensure_config(config=CONFIG)
     NORMALIZER.save(run.normalization)
-    save_checkpoint(run.checkpoint("stage3"), model, CONFIG, {"stage": 3, "variant": "", "step": 1, "steps": 1, "proposal_steps": 3})
+    save_checkpoint(
+        run.checkpoint("stage3"), model, CONFIG, {"stage": 3, "variant": "", "step": 1, "steps": 1, "proposal_steps": 3}
+    )
     loaded = EvaAgent.from_run(run.root, "stage3")
     assert (loaded.vision.name, loaded.text.name) == (CONFIG.vision.encoder, CONFIG.text.encoder)
     assert loaded.vision is agent.vision and loaded.text is agent.text  # built once per process

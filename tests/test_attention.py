@@ -5,7 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from eva_lab.model.attention import WORLD_MODEL_BRANCHES, WORLD_MODEL_VISIBILITY, MultiBranchBlock, branch_visibility_mask
+from eva_lab.model.attention import (
+    WORLD_MODEL_BRANCHES,
+    WORLD_MODEL_VISIBILITY,
+    MultiBranchBlock,
+    branch_visibility_mask,
+)
 from eva_lab.model.hooks import capture
 
 M = WORLD_MODEL_VISIBILITY

@@ -32,7 +32,15 @@ def test_bench_table_output(capsys):
         assert phase in out
 
 
-@pytest.mark.parametrize("kwargs,match", [(dict(steps=-1), "steps"), (dict(repeats=0), "repeats"), (dict(threads=0), "threads"), (dict(preset="huge"), "preset")])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(steps=-1), "steps"),
+        (dict(repeats=0), "repeats"),
+        (dict(threads=0), "threads"),
+        (dict(preset="huge"), "preset"),
+    ],
+)
 def test_bench_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         bench(**({"preset": "tiny"} | kwargs))

@@ -176,7 +176,9 @@ def test_mismatched_config_names_the_first_mismatched_tensor_and_loads_nothing(t
     save_checkpoint(path, _wm(), CONFIG)
     wider = _wm(CONFIG.replace(world_model=WorldModelConfig(dim=48, depth=2, heads=2, mlp_ratio=2.0)))
     before = {k: v.clone() for k, v in wider.state_dict().items()}
-    with pytest.raises(ValueError, match=r"tensor 'future_queries' has shape \(32, 32\) in the checkpoint but \(32, 48\) in the module") as err:
+    with pytest.raises(
+        ValueError, match=r"tensor 'future_queries' has shape \(32, 32\) in the checkpoint but \(32, 48\) in the module"
+    ) as err:
         load_checkpoint(path, wider)
     assert "more mismatch" in str(err.value)
     assert all(torch.equal(v, before[k]) for k, v in wider.state_dict().items())
@@ -266,7 +268,10 @@ def _train_steps(model: nn.Module, optimizer: torch.optim.Optimizer, seeds) -> N
 
 def _adamw(model: nn.Module) -> torch.optim.AdamW:
     return torch.optim.AdamW(
-        [{"params": [model[0].weight, model[0].bias], "lr": 3e-3}, {"params": model[2].parameters(), "lr": 1e-3, "weight_decay": 0.0}],
+        [
+            {"params": [model[0].weight, model[0].bias], "lr": 3e-3},
+            {"params": model[2].parameters(), "lr": 1e-3, "weight_decay": 0.0},
+        ],
         betas=(0.9, 0.95),
         weight_decay=0.05,
     )
@@ -281,14 +286,18 @@ def test_restored_adamw_continues_bitwise_like_the_original(tmp_path):
     tensors, meta = flatten_optimizer_state(optimizer)
     assert {"optimizer.state.0.exp_avg", "optimizer.state.0.exp_avg_sq", "optimizer.state.0.step"} <= set(tensors)
     path = tmp_path / "train_state.safetensors"
-    save_state_dict(path, {**{f"model.{k}": v for k, v in model.state_dict().items()}, **tensors}, {"optimizer": meta, "step": 3})
+    save_state_dict(
+        path, {**{f"model.{k}": v for k, v in model.state_dict().items()}, **tensors}, {"optimizer": meta, "step": 3}
+    )
 
     loaded, saved = load_state_dict(path)
     torch.manual_seed(123)
     resumed = nn.Sequential(nn.Linear(5, 7), nn.Tanh(), nn.Linear(7, 3))
     resumed.load_state_dict({k[len("model.") :]: v for k, v in loaded.items() if k.startswith("model.")})
     resumed_optimizer = _adamw(resumed)
-    restore_optimizer_state(resumed_optimizer, {k: v for k, v in loaded.items() if k.startswith("optimizer.")}, saved["optimizer"])
+    restore_optimizer_state(
+        resumed_optimizer, {k: v for k, v in loaded.items() if k.startswith("optimizer.")}, saved["optimizer"]
+    )
     assert resumed_optimizer.param_groups[0]["betas"] == (0.9, 0.95)
 
     _train_steps(model, optimizer, [4, 5, 6])
@@ -305,4 +314,6 @@ def test_restore_rejects_foreign_or_incomplete_state():
     with pytest.raises(ValueError, match="saved from 'AdamW'; expected state of a SGD"):
         restore_optimizer_state(torch.optim.SGD(model.parameters(), lr=0.1), tensors, meta)
     with pytest.raises(ValueError, match="refers to tensor 'optimizer.state.0.exp_avg'"):
-        restore_optimizer_state(_adamw(model), {k: v for k, v in tensors.items() if k != "optimizer.state.0.exp_avg"}, meta)
+        restore_optimizer_state(
+            _adamw(model), {k: v for k, v in tensors.items() if k != "optimizer.state.0.exp_avg"}, meta
+        )

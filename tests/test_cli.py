@@ -27,7 +27,9 @@ def test_console_script_help_lists_the_commands():
 
 
 def test_module_help_and_no_arguments_print_the_usage(capsys):
-    result = subprocess.run([sys.executable, "-m", "eva_lab.cli", "--help"], capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-m", "eva_lab.cli", "--help"], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0 and "usage: eva-lab COMMAND" in result.stdout
     assert main([]) == 0
     assert "eva_lab.model.summary:info" in capsys.readouterr().out
@@ -59,7 +61,11 @@ def test_info_json_adds_up(capsys):
 def test_per_part_and_per_block_counts_add_up():
     config = preset("tiny")
     modules = parameter_report(config)["modules"]
-    for name, depth in (("world_model", config.world_model.depth), ("policy", config.policy.depth), ("refiner", config.refiner.depth)):
+    for name, depth in (
+        ("world_model", config.world_model.depth),
+        ("policy", config.policy.depth),
+        ("refiner", config.refiner.depth),
+    ):
         report = modules[name]
         assert sum(report["parts"].values()) == report["total"]
         assert len(report["blocks"]) == depth

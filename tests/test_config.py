@@ -74,7 +74,10 @@ def test_missing_json_fields_take_their_defaults():
         (lambda: TrainConfig(bf16="yes"), r"train\.bf16 must be true or false, got 'yes'"),
         (lambda: TrainConfig(warmup_steps=-5), r"train\.warmup_steps must be an integer >= 0, got -5"),
         (lambda: TrainConfig(batch_size=0), r"train\.batch_size must be a positive integer, got 0"),
-        (lambda: EvaConfig(world_model=PolicyConfig()), r"config\.world_model must be a WorldModelConfig, got PolicyConfig"),
+        (
+            lambda: EvaConfig(world_model=PolicyConfig()),
+            r"config\.world_model must be a WorldModelConfig, got PolicyConfig",
+        ),
         (lambda: preset("huge"), r"unknown preset 'huge'; expected one of \['paper', 'small', 'tiny'\]"),
     ],
 )

@@ -71,7 +71,13 @@ def agent(tmp_path_factory):
 
 
 def session_for(agent, task="reach-v3", max_steps=20, **settings) -> Session:
-    return Session(agent, task, seed=3, settings=Settings(**settings), env_factory=lambda task, resolution: make_env(task, resolution=resolution, max_steps=max_steps))
+    return Session(
+        agent,
+        task,
+        seed=3,
+        settings=Settings(**settings),
+        env_factory=lambda task, resolution: make_env(task, resolution=resolution, max_steps=max_steps),
+    )
 
 
 # -- scene --------------------------------------------------------------------------------
@@ -125,7 +131,9 @@ def test_prefix_chunk_keeps_k_actions_then_the_stationary_action():
     chunk = np.arange(24, dtype=np.float32).reshape(6, 4) / 24
     padded = prefix_chunk(normalizer, "delta", chunk, keep=2).numpy()
     np.testing.assert_allclose(padded[:2], normalizer.normalize(chunk[:2]), rtol=1e-6)
-    np.testing.assert_allclose(padded[2:], np.broadcast_to(normalizer.normalize(np.zeros(4, np.float32)), (4, 4)), rtol=1e-6)
+    np.testing.assert_allclose(
+        padded[2:], np.broadcast_to(normalizer.normalize(np.zeros(4, np.float32)), (4, 4)), rtol=1e-6
+    )
 
 
 def test_patch_norm_maps_are_normalised_per_view():
@@ -198,8 +206,15 @@ def test_live_decisions_draw_the_evaluations_flow_noise(agent):
         horizon, dim = agent.config.action.horizon, agent.config.action.dim
         tokens = agent.instruction_tokens(session.live.instruction)[None]
         with torch.no_grad():
-            decision = agent.model.act(second.features[None], tokens, torch.ones(tokens.shape[:2], dtype=torch.bool), noise=decision_noise("reach-v3", 3, 1, horizon, dim))
-        np.testing.assert_allclose(second.chunks["proposal"], agent.normalizer.unnormalize(decision.proposal[0].numpy()), rtol=1e-5, atol=1e-6)
+            decision = agent.model.act(
+                second.features[None],
+                tokens,
+                torch.ones(tokens.shape[:2], dtype=torch.bool),
+                noise=decision_noise("reach-v3", 3, 1, horizon, dim),
+            )
+        np.testing.assert_allclose(
+            second.chunks["proposal"], agent.normalizer.unnormalize(decision.proposal[0].numpy()), rtol=1e-5, atol=1e-6
+        )
     finally:
         session.close()
 
@@ -277,7 +292,9 @@ def test_demo_replay_draws_the_expert_chunk_next_to_the_agents(agent, tmp_path):
         record = episode.decision_at(6)
         horizon = agent.config.action.horizon
         assert record.step == 4 and record.executed == "expert" and record.executed_steps == 4
-        np.testing.assert_allclose(record.chunks["expert"][: min(horizon, steps - 4)], np.array(actions)[4 : 4 + horizon])
+        np.testing.assert_allclose(
+            record.chunks["expert"][: min(horizon, steps - 4)], np.array(actions)[4 : 4 + horizon]
+        )
         assert {"proposal", "refined", "expert"} <= set(record.imagined) and record.consequence_error is not None
     finally:
         session.close()

@@ -18,7 +18,9 @@ import pytest
 
 from dashboards.bench import CHROMIUM, launch_chromium, random_run
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).is_file(), reason=f"Debian chromium is not installed at {CHROMIUM} (apt-get install -y chromium)")
+pytestmark = pytest.mark.skipif(
+    not Path(CHROMIUM).is_file(), reason=f"Debian chromium is not installed at {CHROMIUM} (apt-get install -y chromium)"
+)
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 TIMEOUT_MS = 180_000
@@ -54,13 +56,20 @@ def test_single_step_twice_in_chromium(tmp_path):
                 step = page.get_by_role("button", name="Single step")
                 for clicks in (1, 2):
                     step.click()
-                    wait_for(lambda: app.session.decisions_made == start_count + clicks and app.rendered >= start_renders + clicks)
+                    wait_for(
+                        lambda: (
+                            app.session.decisions_made == start_count + clicks
+                            and app.rendered >= start_renders + clicks
+                        )
+                    )
                 assert app.session.decisions_made == start_count + 2
                 assert len(app.session.live.frames) == 1 + 2 * app.session.settings.k
                 sync_api.expect(page.get_by_text(f"decisions {start_count + 2}")).to_be_visible(timeout=TIMEOUT_MS)
                 page.wait_for_timeout(2000)  # let the browser draw the last update
                 after = [cameras.nth(i).screenshot() for i in range(cameras.count())]
-                assert len(after) == len(before) and after != before, "the camera panel did not change after two decisions"
+                assert len(after) == len(before) and after != before, (
+                    "the camera panel did not change after two decisions"
+                )
                 for notice in page.get_by_role("alert").get_by_role("button").all():  # the software-WebGL notice
                     notice.click()
                 ARTIFACTS.mkdir(exist_ok=True)

@@ -35,7 +35,12 @@ def make_demo(seed: int, task: str = "reach-v3", length: int = 4, size: int = 8)
 
 def assert_same(read: Demo, written: Demo) -> None:
     assert read.length == written.length
-    assert (read.task, read.instruction, read.seed, read.success) == (written.task, written.instruction, written.seed, written.success)
+    assert (read.task, read.instruction, read.seed, read.success) == (
+        written.task,
+        written.instruction,
+        written.seed,
+        written.success,
+    )
     np.testing.assert_array_equal(read.actions, written.actions)
     np.testing.assert_array_equal(read.ee_pos, written.ee_pos)
     np.testing.assert_array_equal(read.states, written.states)
@@ -64,7 +69,9 @@ def test_round_trip_and_numeric_key_order(tmp_path):
         assert list(f.read(key, views=["eye_in_hand"]).images) == ["eye_in_hand"]
         np.testing.assert_array_equal(f.read_images(key, "agentview", 2), demos[seed].images["agentview"][2])
         np.testing.assert_array_equal(f.read_images(key, "agentview", -1), demos[seed].images["agentview"][-1])
-        np.testing.assert_array_equal(f.read_images(key, "eye_in_hand", slice(1, 3)), demos[seed].images["eye_in_hand"][1:3])
+        np.testing.assert_array_equal(
+            f.read_images(key, "eye_in_hand", slice(1, 3)), demos[seed].images["eye_in_hand"][1:3]
+        )
         with pytest.raises(ValueError, match="no demo"):
             f.read("demo_99")
         with pytest.raises(ValueError, match="no view"):
@@ -179,11 +186,18 @@ def write_libero_file(path: Path, upright: dict[str, np.ndarray], length: int) -
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
         data.attrs["env_name"] = "Libero_Kitchen_Tabletop_Manipulation"
-        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Kitchen_Tabletop_Manipulation", "env_kwargs": {}})
-        data.attrs["bddl_file_name"] = "chiliocosm/bddl_files/libero_10/KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it.bddl"
+        data.attrs["env_args"] = json.dumps(
+            {"type": 1, "env_name": "Libero_Kitchen_Tabletop_Manipulation", "env_kwargs": {}}
+        )
+        data.attrs["bddl_file_name"] = (
+            "chiliocosm/bddl_files/libero_10/KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it.bddl"
+        )
         data.attrs["problem_info"] = json.dumps(
-            {"problem_name": "libero_kitchen_tabletop_manipulation", "domain_name": "robosuite",
-             "language_instruction": "turn on the stove and put the moka pot on it"}
+            {
+                "problem_name": "libero_kitchen_tabletop_manipulation",
+                "domain_name": "robosuite",
+                "language_instruction": "turn on the stove and put the moka pot on it",
+            }
         )
         data.attrs["macros_image_convention"] = "opengl"
         data.attrs["tag"] = "libero-v1"
@@ -200,7 +214,13 @@ def write_libero_file(path: Path, upright: dict[str, np.ndarray], length: int) -
             obs = demo.create_group("obs")
             for view, frames in upright.items():
                 obs.create_dataset(f"{view}_rgb", data=frames[:, ::-1])  # stored bottom-up
-            for name, width in (("ee_pos", 3), ("ee_ori", 3), ("ee_states", 6), ("gripper_states", 2), ("joint_states", 7)):
+            for name, width in (
+                ("ee_pos", 3),
+                ("ee_ori", 3),
+                ("ee_states", 6),
+                ("gripper_states", 2),
+                ("joint_states", 7),
+            ):
                 obs.create_dataset(name, data=rng.normal(size=(length, width)))
             demo.attrs["init_state"] = states[0]
             demo.attrs["model_file"] = "<mujoco model='base'/>"

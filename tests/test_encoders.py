@@ -41,7 +41,9 @@ def tiny_dinov3_dir(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("dinov3")
     torch.manual_seed(0)
-    config = DINOv3ViTConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, num_register_tokens=4)
+    config = DINOv3ViTConfig(
+        hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, num_register_tokens=4
+    )
     DINOv3ViTModel(config).save_pretrained(folder)
     return folder
 
@@ -106,7 +108,6 @@ def test_efficientnet_loads_the_packaged_imagenet_checkpoint(effnet):
 def test_efficientnet_tokens_are_real_imagenet_features(effnet):
     """The encoder's stride-16 tokens, finished by the checkpoint's remaining layers, classify a photo."""
     import matplotlib.cbook
-
     from efficientnet_lite_pytorch import EfficientNet
 
     network = EfficientNet.from_name("efficientnet-lite0", image_size=None)
@@ -163,7 +164,11 @@ def test_dinov3_missing_folder_says_what_to_download_and_where(tmp_path, monkeyp
     with pytest.raises(FileNotFoundError) as err:
         vision_encoder("dinov3", path=missing)
     message = str(err.value)
-    assert str(missing) in message and "facebook/dinov3-vits16-pretrain-lvd1689m" in message and "EVA_DINOV3_PATH" in message
+    assert (
+        str(missing) in message
+        and "facebook/dinov3-vits16-pretrain-lvd1689m" in message
+        and "EVA_DINOV3_PATH" in message
+    )
 
 
 def test_dinov3_rejects_resolutions_off_the_patch_grid(tiny_dinov3_dir):
@@ -217,7 +222,9 @@ def test_local_encoders_load_without_a_progress_bar_and_restore_its_setting(capf
 
 
 def test_minilm_caps_length_at_max_tokens(minilm):
-    tokens, mask = minilm.encode(["pick up the red block and place it in the blue bowl next to the plate"], max_tokens=8)
+    tokens, mask = minilm.encode(
+        ["pick up the red block and place it in the blue bowl next to the plate"], max_tokens=8
+    )
     assert tokens.shape == (1, 8, 384) and mask.all()
     with pytest.raises(ValueError, match="max_tokens must be a positive integer"):
         minilm.encode(["reach"], max_tokens=0)
@@ -272,4 +279,8 @@ def test_encode_views_resizes_and_checks_its_inputs(effnet):
     with pytest.raises(ValueError, match=r"views \['wrist'\] not among the given images"):
         encode_views(effnet, images, ["agentview", "wrist"])
     with pytest.raises(ValueError, match="same number of frames"):
-        encode_views(effnet, {"agentview": random_images(2, 64), "eye_in_hand": random_images(3, 64)}, ["agentview", "eye_in_hand"])
+        encode_views(
+            effnet,
+            {"agentview": random_images(2, 64), "eye_in_hand": random_images(3, 64)},
+            ["agentview", "eye_in_hand"],
+        )

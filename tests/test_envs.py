@@ -10,8 +10,16 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from eva_lab.envs import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET, VALIDATION_SEED_OFFSET, VIEWS, demo_seed, eval_seed, make_env  # noqa: E402
-from eva_lab.envs import libero_env  # noqa: E402
+from eva_lab.envs import (
+    DEMO_SEED_OFFSET,
+    EVAL_SEED_OFFSET,
+    VALIDATION_SEED_OFFSET,
+    VIEWS,
+    demo_seed,
+    eval_seed,
+    libero_env,  # noqa: E402
+    make_env,
+)  # noqa: E402
 from eva_lab.envs.instructions import INSTRUCTIONS, instruction  # noqa: E402
 from eva_lab.envs.metaworld_env import SUITES, TASKS, MetaWorldEnv, canonical_task, expert, suite_tasks  # noqa: E402
 
@@ -72,7 +80,11 @@ def test_segmentation_maps_are_aligned_with_the_images(reach):
     assert np.array_equal(maps["eye_in_hand"], wrist)
     # The end-effector pad geoms are red in the image wherever the map says they are.
     model = reach.model
-    pad = [g for g in range(model.ngeom) if model.geom_rgba[g, 0] > 0.9 and model.geom_rgba[g, 1] < 0.1 and model.geom_rgba[g, 3] > 0]
+    pad = [
+        g
+        for g in range(model.ngeom)
+        if model.geom_rgba[g, 0] > 0.9 and model.geom_rgba[g, 1] < 0.1 and model.geom_rgba[g, 3] > 0
+    ]
     seg = maps["agentview"]
     on_red_geoms = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(seg[..., 0], pad)
     assert on_red_geoms.sum() > 0

@@ -164,7 +164,13 @@ def test_refiner_ablations_run_inside_eva():
 
 def test_hook_names_carry_the_module_prefix(eva):
     names = set(hook_point_names(eva))
-    assert {"world_model.blocks.0.out.current", "policy.blocks.0.out", "policy.blocks.1.text_attn.attn_weights", "refiner.blocks.0.out.future", "refiner.blocks.1.out.proposal"} <= names
+    assert {
+        "world_model.blocks.0.out.current",
+        "policy.blocks.0.out",
+        "policy.blocks.1.text_attn.attn_weights",
+        "refiner.blocks.0.out.future",
+        "refiner.blocks.1.out.proposal",
+    } <= names
 
 
 def test_from_modules_rejects_mismatched_modules():
@@ -186,7 +192,10 @@ def test_bad_inputs_raise(eva):
     cases = [
         ("features has shape", dict(features=features[..., :-1])),
         ("features contains 1 NaN", dict(features=nan_features)),
-        ("features has an empty batch", dict(features=features[:0], text=text[:0], text_mask=mask[:0], noise=noise[:0])),
+        (
+            "features has an empty batch",
+            dict(features=features[:0], text=text[:0], text_mask=mask[:0], noise=noise[:0]),
+        ),
         ("text has shape", dict(text=text[..., :-1])),
         ("text_mask has shape", dict(text_mask=mask[:, :-1])),
         ("noise has shape", dict(noise=noise[..., :-1])),

@@ -116,7 +116,13 @@ def test_both_modes_see_the_same_held_out_starts_and_the_same_noise():
             envs[task] = FakeEnv(task, goal=1e9, max_steps=16)
             return envs[task]
 
-        results = run_episodes(episode_plan(["a", "b"], 3), RolloutSettings(mode=mode, execute=8), lambda agent=agent: agent, env_factory, progress=False)
+        results = run_episodes(
+            episode_plan(["a", "b"], 3),
+            RolloutSettings(mode=mode, execute=8),
+            lambda agent=agent: agent,
+            env_factory,
+            progress=False,
+        )
         runs[mode] = (agent.calls, {t: e.seeds for t, e in envs.items()}, results)
         assert all(env.closed for env in envs.values())
     (calls_p, seeds_p, res_p), (calls_r, seeds_r, res_r) = runs["proposal"], runs["refined"]
@@ -141,7 +147,10 @@ def test_evaluation_seeds_are_disjoint_from_demonstration_seeds():
 
 def test_validation_split_uses_its_own_starts_and_noise():
     agent = FakeAgent()
-    results = {split: run_episode(agent, FakeEnv("a", goal=1e9, max_steps=8), 2, RolloutSettings(split=split)) for split in ("test", "validation")}
+    results = {
+        split: run_episode(agent, FakeEnv("a", goal=1e9, max_steps=8), 2, RolloutSettings(split=split))
+        for split in ("test", "validation")
+    }
     assert (results["test"].seed, results["validation"].seed) == (EVAL_SEED_OFFSET + 2, VALIDATION_SEED_OFFSET + 2)
     (_, noise_test, _), (_, noise_val, _) = agent.calls
     assert torch.equal(noise_val, decision_noise("a", VALIDATION_SEED_OFFSET + 2, 0, HORIZON, ACTION_DIM))
@@ -179,12 +188,26 @@ def make_run(root, demo_seeds=(0, 1), stage=3):
     ActionNormalizer(mean=np.zeros(ACTION_DIM), std=np.full(ACTION_DIM, 0.5)).save(run.normalization)
     torch.manual_seed(0)
     eva = Eva(config) if stage == 3 else Eva.from_modules(config, WorldModel(config), FlowPolicy(config))
-    save_checkpoint(run.checkpoint(f"stage{stage}"), eva, config, {"stage": stage, "variant": "", "step": 1, "steps": 1})
+    save_checkpoint(
+        run.checkpoint(f"stage{stage}"), eva, config, {"stage": stage, "variant": "", "step": 1, "steps": 1}
+    )
     with DemoWriter(run.demos, attrs={"env": "metaworld", "resolution": 64}) as writer:
         for seed in demo_seeds:
             images = {v: np.zeros((2, 64, 64, 3), np.uint8) for v in VIEWS}
-            writer.add(Demo(key="", actions=np.zeros((2, 4), np.float32), images=images, ee_pos=None, states=None,
-                            dones=np.array([False, True]), task="reach-v3", instruction="reach", seed=demo_seed(seed), success=True))
+            writer.add(
+                Demo(
+                    key="",
+                    actions=np.zeros((2, 4), np.float32),
+                    images=images,
+                    ee_pos=None,
+                    states=None,
+                    dones=np.array([False, True]),
+                    task="reach-v3",
+                    instruction="reach",
+                    seed=demo_seed(seed),
+                    success=True,
+                )
+            )
     return run
 
 
@@ -205,8 +228,14 @@ def test_checkpoint_names_and_result_names():
     with pytest.raises(ValueError, match="stage<1|2|3>"):
         checkpoint_name("final:no-future")
     assert result_name("stage3", "refined", 5, 8) == "stage3_refined_s5_k8.json"
-    assert result_name("stage3-no-future", "proposal", 1, 4, rounds=2, max_steps=80) == "stage3-no-future_proposal_s1_k4_r2_t80.json"
-    assert result_name("stage3", "refined", 5, 8, max_steps=80, split="validation") == "stage3_refined_s5_k8_t80_validation.json"
+    assert (
+        result_name("stage3-no-future", "proposal", 1, 4, rounds=2, max_steps=80)
+        == "stage3-no-future_proposal_s1_k4_r2_t80.json"
+    )
+    assert (
+        result_name("stage3", "refined", 5, 8, max_steps=80, split="validation")
+        == "stage3_refined_s5_k8_t80_validation.json"
+    )
 
 
 def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monkeypatch):
@@ -222,12 +251,16 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
     assert refined["settings"]["env_resolution"] == 64
     row = refined["per_task"]["reach-v3"]
     assert set(row["success"]) == {"n", "successes", "rate", "low", "high"} and row["success"]["n"] == 2
-    assert (row["success"]["low"], row["success"]["high"]) == pytest.approx(wilson_interval(row["success"]["successes"], 2))
+    assert (row["success"]["low"], row["success"]["high"]) == pytest.approx(
+        wilson_interval(row["success"]["successes"], 2)
+    )
     assert refined["overall"]["success"]["n"] == 2 and row["median_latency_ms"] > 0
     assert set(row["median_phase_ms"]) == {"encode", "current", "proposal", "imagination", "refinement", "total"}
     assert [e["seed"] for e in refined["episodes"]] == [EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + 1]
     for e in refined["episodes"]:
-        assert e["steps"] <= 16 and e["decisions"] == math.ceil(e["steps"] / 8) and len(e["latency_ms"]) == e["decisions"]
+        assert (
+            e["steps"] <= 16 and e["decisions"] == math.ceil(e["steps"] / 8) and len(e["latency_ms"]) == e["decisions"]
+        )
 
     assert evaluate(tiny_run.root, mode="proposal", **common) == 0
     result = compare(tiny_run.eval / "stage3_proposal_s3_k8_t16.json", refined_path)
@@ -242,7 +275,9 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
     assert [e["seed"] for e in validation["episodes"]] == [VALIDATION_SEED_OFFSET, VALIDATION_SEED_OFFSET + 1]
 
     before = refined_path.stat().st_mtime_ns
-    monkeypatch.setattr(cli, "run_episodes", lambda *a, **k: pytest.fail("an up-to-date evaluation must not roll out again"))
+    monkeypatch.setattr(
+        cli, "run_episodes", lambda *a, **k: pytest.fail("an up-to-date evaluation must not roll out again")
+    )
     assert evaluate(tiny_run.root, mode="refined", **common) == 0
     assert refined_path.stat().st_mtime_ns == before
 
@@ -279,9 +314,14 @@ def test_real_rollout_pairs_proposals_and_replans_every_k_steps(tiny_run):
     for mode in ("proposal", "refined"):
         events = []
         with single_thread():
-            run_episodes([("reach-v3", 0)], RolloutSettings(mode=mode, execute=4, max_steps=12),
-                         lambda: EvaAgent.from_run(tiny_run.root), functools.partial(make_env, resolution=64, max_steps=12),
-                         observer=events.append, progress=False)
+            run_episodes(
+                [("reach-v3", 0)],
+                RolloutSettings(mode=mode, execute=4, max_steps=12),
+                lambda: EvaAgent.from_run(tiny_run.root),
+                functools.partial(make_env, resolution=64, max_steps=12),
+                observer=events.append,
+                progress=False,
+            )
         proposals[mode] = events[0].decision.decision.proposal
         times[mode] = [(e.t, len(e.executed), len(e.observations)) for e in events]
         assert events[0].observation.images["agentview"].shape == (64, 64, 3)
@@ -303,8 +343,20 @@ def test_evaluate_refuses_bad_requests(tiny_run, tmp_path):
     leaky = make_run(tmp_path / "leaky", demo_seeds=())
     with DemoWriter(leaky.demos) as writer:
         images = {v: np.zeros((1, 64, 64, 3), np.uint8) for v in VIEWS}
-        writer.add(Demo(key="", actions=np.zeros((1, 4), np.float32), images=images, ee_pos=None, states=None,
-                        dones=np.array([True]), task="reach-v3", instruction="reach", seed=EVAL_SEED_OFFSET, success=True))
+        writer.add(
+            Demo(
+                key="",
+                actions=np.zeros((1, 4), np.float32),
+                images=images,
+                ee_pos=None,
+                states=None,
+                dones=np.array([True]),
+                task="reach-v3",
+                instruction="reach",
+                seed=EVAL_SEED_OFFSET,
+                success=True,
+            )
+        )
     with pytest.raises(ValueError, match="would not be held out"):
         evaluate(leaky.root, episodes_per_task=1)
 
@@ -321,9 +373,13 @@ def write_eval(path, outcomes):
 def test_compare_pairs_episodes_by_task_and_seed(tmp_path):
     from eva_lab.eval.cli import compare
 
-    a = write_eval(tmp_path / "proposal.json", [("x", 1, 1), ("x", 2, 0), ("x", 3, 0), ("y", 1, 1), ("y", 2, 1), ("y", 9, 1)])
+    a = write_eval(
+        tmp_path / "proposal.json", [("x", 1, 1), ("x", 2, 0), ("x", 3, 0), ("y", 1, 1), ("y", 2, 1), ("y", 9, 1)]
+    )
     # same starts in another order, plus one start A never ran
-    b = write_eval(tmp_path / "refined.json", [("y", 2, 0), ("y", 1, 1), ("x", 3, 1), ("x", 2, 1), ("x", 1, 1), ("z", 1, 0)])
+    b = write_eval(
+        tmp_path / "refined.json", [("y", 2, 0), ("y", 1, 1), ("x", 3, 1), ("x", 2, 1), ("x", 1, 1), ("z", 1, 0)]
+    )
     result = compare(a, b, n_boot=500)
     x, y = result["per_task"]["x"], result["per_task"]["y"]
     assert (x["n"], x["both"], x["only_a"], x["only_b"], x["neither"]) == (3, 1, 0, 2, 0)

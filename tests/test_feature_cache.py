@@ -6,8 +6,18 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
+
 from eva_lab.config import VisionConfig, preset
-from eva_lab.encoders import FeatureCache, encode, encode_run, encode_views, registry, text_encoder, vision, vision_encoder
+from eva_lab.encoders import (
+    FeatureCache,
+    encode,
+    encode_run,
+    encode_views,
+    registry,
+    text_encoder,
+    vision,
+    vision_encoder,
+)
 from eva_lab.encoders.cache import text_cache_path, vision_cache_path
 
 VIEWS = ("agentview", "eye_in_hand")
@@ -75,18 +85,29 @@ def test_round_trip_float16_on_disk(run, effnet):
     cache = encode_run(run_dir, batch_size=4, progress=False)
     assert cache.demo_keys() == list(LENGTHS)
     assert cache.meta == {
-        "encoder": "efficientnet-lite0", "resolution": SIZE, "views": VIEWS, "patches_per_view": 4, "feature_dim": 112,
-        "num_tokens": 8, "text_encoder": "minilm", "text_dim": 384, "max_tokens": 32,
+        "encoder": "efficientnet-lite0",
+        "resolution": SIZE,
+        "views": VIEWS,
+        "patches_per_view": 4,
+        "feature_dim": 112,
+        "num_tokens": 8,
+        "text_encoder": "minilm",
+        "text_dim": 384,
+        "max_tokens": 32,
     }
     for key, length in LENGTHS.items():
         features = cache.vision(key)
         assert features.shape == (length, 8, 112) and features.dtype == np.float16
-        np.testing.assert_allclose(features.astype(np.float32), expected_features(effnet, images, key).astype(np.float32), rtol=2e-3, atol=2e-3)
+        np.testing.assert_allclose(
+            features.astype(np.float32), expected_features(effnet, images, key).astype(np.float32), rtol=2e-3, atol=2e-3
+        )
     with h5py.File(vision_cache_path(run_dir, "efficientnet-lite0", SIZE), "r") as f:
         assert {f["data"][k].dtype for k in LENGTHS} == {np.dtype(np.float16)}
         assert list(f.attrs["views"]) == list(VIEWS) and all(f["data"][k].attrs["complete"] for k in LENGTHS)
     with h5py.File(text_cache_path(run_dir, "minilm"), "r") as f:
-        assert len(f["instructions"]) == 2 and {g["tokens"].dtype for g in f["instructions"].values()} == {np.dtype(np.float16)}
+        assert len(f["instructions"]) == 2 and {g["tokens"].dtype for g in f["instructions"].values()} == {
+            np.dtype(np.float16)
+        }
 
     minilm = text_encoder("minilm")
     for instruction in set(INSTRUCTIONS.values()):
@@ -139,7 +160,12 @@ def test_interrupted_encode_serves_nothing_and_resumes_without_redoing_finished_
     assert resumed.frames == LENGTHS["demo_1"] + LENGTHS["demo_2"]
     assert not partial.exists() and cache.demo_keys() == list(LENGTHS)
     for key in LENGTHS:
-        np.testing.assert_allclose(cache.vision(key).astype(np.float32), expected_features(effnet, images, key).astype(np.float32), rtol=2e-3, atol=2e-3)
+        np.testing.assert_allclose(
+            cache.vision(key).astype(np.float32),
+            expected_features(effnet, images, key).astype(np.float32),
+            rtol=2e-3,
+            atol=2e-3,
+        )
 
 
 def test_new_demos_are_added_and_changed_settings_rebuild(run, monkeypatch):
@@ -186,13 +212,26 @@ def test_encode_command_follows_the_run_config(run):
     assert cache.meta["resolution"] == 64 and cache.meta["max_tokens"] == 16
     assert cache.vision("demo_1").shape == (7, config.vision.num_tokens, config.vision.feature_dim)
 
-    (run_dir / "config.json").write_text(config.replace(vision=VisionConfig(resolution=64, patches_per_view=64)).to_json())
-    with pytest.raises(ValueError, match="expects patches_per_view=64 but the efficientnet-lite0/minilm features have patches_per_view=16"):
+    (run_dir / "config.json").write_text(
+        config.replace(vision=VisionConfig(resolution=64, patches_per_view=64)).to_json()
+    )
+    with pytest.raises(
+        ValueError,
+        match="expects patches_per_view=64 but the efficientnet-lite0/minilm features have patches_per_view=16",
+    ):
         encode(run_dir)
 
 
 def test_encoder_kwargs_reach_the_builder(run):
     run_dir, _ = run
-    cache = encode_run(run_dir, vision_encoder="dinov3-random", num_hidden_layers=1, hidden_size=32, intermediate_size=64, num_attention_heads=2, progress=False)
+    cache = encode_run(
+        run_dir,
+        vision_encoder="dinov3-random",
+        num_hidden_layers=1,
+        hidden_size=32,
+        intermediate_size=64,
+        num_attention_heads=2,
+        progress=False,
+    )
     assert cache.meta["feature_dim"] == 32
     assert cache.vision("demo_2").shape == (3, 8, 32) and cache.vision("demo_2").dtype == np.float16

@@ -42,10 +42,14 @@ def test_block_outputs_follow_the_documented_scheme(eva):
     expected = set()
     for layer in range(L_WM):
         branches = ("current", "future") if layer == L_WM - 1 else ("current", "action", "future")
-        expected |= {f"world_model.blocks.{layer}.out.{b}" for b in branches} | {f"world_model.blocks.{layer}.attn_weights"}
+        expected |= {f"world_model.blocks.{layer}.out.{b}" for b in branches} | {
+            f"world_model.blocks.{layer}.attn_weights"
+        }
     expected |= {"world_model.current_out", "world_model.future_out"}
     for layer in range(L_PI):
-        expected |= {f"policy.blocks.{layer}.out"} | {f"policy.blocks.{layer}.{a}.attn_weights" for a in ("self_attn", "vision_attn", "text_attn")}
+        expected |= {f"policy.blocks.{layer}.out"} | {
+            f"policy.blocks.{layer}.{a}.attn_weights" for a in ("self_attn", "vision_attn", "text_attn")
+        }
     for layer in range(L_R):
         branches = ("proposal",) if layer == L_R - 1 else ("current", "future", "proposal")
         expected |= {f"refiner.blocks.{layer}.out.{b}" for b in branches} | {f"refiner.blocks.{layer}.attn_weights"}
@@ -68,7 +72,8 @@ def test_capture_by_glob(eva):
     with capture(eva, ["world_model.blocks.*.out.future", "refiner.blocks.*.out.proposal"]) as cache:
         _act(eva)
     assert sorted(cache) == sorted(
-        [f"world_model.blocks.{l}.out.future" for l in range(L_WM)] + [f"refiner.blocks.{l}.out.proposal" for l in range(L_R)]
+        [f"world_model.blocks.{l}.out.future" for l in range(L_WM)]
+        + [f"refiner.blocks.{l}.out.proposal" for l in range(L_R)]
     )
 
 
@@ -119,14 +124,21 @@ def test_unknown_name_lists_the_available_names(eva):
         with capture(eva, ["world_model.blocks.0.out.proposal"]):
             pass
     message = str(err.value)
-    for pattern in ("world_model.blocks.*.out.current", "policy.blocks.*.out", "refiner.blocks.*.attn_weights", "world_model.current_out"):
+    for pattern in (
+        "world_model.blocks.*.out.current",
+        "policy.blocks.*.out",
+        "refiner.blocks.*.attn_weights",
+        "world_model.current_out",
+    ):
         assert pattern in message
     assert _no_hooks_left(eva)
 
 
 def test_last_current_block_output_is_c_t(eva):
     last = f"world_model.blocks.{L_WM - 1}.out.current"
-    decision, cache = run_with_cache(eva, lambda: _act(eva), [last, "world_model.current_out", "world_model.future_out"])
+    decision, cache = run_with_cache(
+        eva, lambda: _act(eva), [last, "world_model.current_out", "world_model.future_out"]
+    )
     assert torch.equal(cache[last][0], decision.c_t)
     assert torch.equal(cache["world_model.current_out"][0], decision.c_t)
     assert torch.equal(cache["world_model.future_out"][0], decision.proposal_future)

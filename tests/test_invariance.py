@@ -50,7 +50,11 @@ def test_c_t_is_bitwise_action_independent_on_the_trained_tiny_run(tiny_run, tmp
 def test_assert_names_the_first_offending_frame_of_a_leaky_world_model(tiny_run, tmp_path, monkeypatch, capsys):
     run = private_copy(tiny_run, tmp_path / "run")
     # Remove the visibility mask: every token, the current ones included, sees the actions.
-    monkeypatch.setattr(world_model_module, "branch_visibility_mask", lambda sizes, visibility: torch.ones(sum(sizes), sum(sizes), dtype=torch.bool))
+    monkeypatch.setattr(
+        world_model_module,
+        "branch_visibility_mask",
+        lambda sizes, visibility: torch.ones(sum(sizes), sum(sizes), dtype=torch.bool),
+    )
     assert main(["probe", "invariance", "--run", str(run), "--checkpoints", "stage2", "--assert"]) == 1
     message = capsys.readouterr().err
     assert "invariance violated: c_t of stage2" in message

@@ -16,8 +16,8 @@ pq = pytest.importorskip("pyarrow.parquet")
 Image = pytest.importorskip("PIL.Image")
 
 from eva_lab.config import ActionConfig, EvaConfig, TextConfig, VisionConfig  # noqa: E402
-from eva_lab.data.episodes import episode_from  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
+from eva_lab.data.episodes import episode_from  # noqa: E402
 from eva_lab.data.lerobot import DATA_PATH, LeRobotDemos, import_to_run  # noqa: E402
 from eva_lab.data.normalize import ActionNormalizer  # noqa: E402
 from eva_lab.data.samplers import make_sampler  # noqa: E402
@@ -47,8 +47,16 @@ def write_dataset(root: Path, version: str = "v2.1", video_camera: bool = False,
     features = {
         "action": {"dtype": "float32", "shape": [3], "names": None},
         "observation.state": {"dtype": "float32", "shape": [2], "names": None},
-        "observation.images.top": {"dtype": "image", "shape": list(IMAGE_SHAPE), "names": ["height", "width", "channel"]},
-        "observation.images.wrist": {"dtype": "image", "shape": list(IMAGE_SHAPE), "names": ["height", "width", "channel"]},
+        "observation.images.top": {
+            "dtype": "image",
+            "shape": list(IMAGE_SHAPE),
+            "names": ["height", "width", "channel"],
+        },
+        "observation.images.wrist": {
+            "dtype": "image",
+            "shape": list(IMAGE_SHAPE),
+            "names": ["height", "width", "channel"],
+        },
         "timestamp": {"dtype": "float32", "shape": [1]},
         "frame_index": {"dtype": "int64", "shape": [1]},
         "episode_index": {"dtype": "int64", "shape": [1]},
@@ -58,13 +66,29 @@ def write_dataset(root: Path, version: str = "v2.1", video_camera: bool = False,
     if done_column:
         features["next.done"] = {"dtype": "bool", "shape": [1]}
     if video_camera:
-        features["observation.images.side"] = {"dtype": "video", "shape": list(IMAGE_SHAPE), "names": ["height", "width", "channel"]}
-    info = {"codebase_version": version, "fps": 10, "chunks_size": 1000, "data_path": DATA_PATH, "total_episodes": len(EPISODES), "features": features}
+        features["observation.images.side"] = {
+            "dtype": "video",
+            "shape": list(IMAGE_SHAPE),
+            "names": ["height", "width", "channel"],
+        }
+    info = {
+        "codebase_version": version,
+        "fps": 10,
+        "chunks_size": 1000,
+        "data_path": DATA_PATH,
+        "total_episodes": len(EPISODES),
+        "features": features,
+    }
     (root / "meta").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps(info))
-    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(TASKS)))
+    (root / "meta" / "tasks.jsonl").write_text(
+        "".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(TASKS))
+    )
     (root / "meta" / "episodes.jsonl").write_text(
-        "".join(json.dumps({"episode_index": e, "tasks": [TASKS[task]], "length": T}) + "\n" for e, (task, T) in enumerate(EPISODES))
+        "".join(
+            json.dumps({"episode_index": e, "tasks": [TASKS[task]], "length": T}) + "\n"
+            for e, (task, T) in enumerate(EPISODES)
+        )
     )
     offset = 0
     for e, (task, T) in enumerate(EPISODES):
@@ -72,7 +96,10 @@ def write_dataset(root: Path, version: str = "v2.1", video_camera: bool = False,
         columns = {
             "action": pa.array([action(e, t) for t in order], type=pa.list_(pa.float32())),
             "observation.state": pa.array([[float(t), 0.0] for t in order], type=pa.list_(pa.float32())),
-            "observation.images.top": pa.array([{"bytes": png(image(e, t, 0)), "path": None} for t in order], type=pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
+            "observation.images.top": pa.array(
+                [{"bytes": png(image(e, t, 0)), "path": None} for t in order],
+                type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]),
+            ),
             "observation.images.wrist": pa.array([png(image(e, t, 1)) for t in order], type=pa.binary()),
             "timestamp": pa.array([t / 10 for t in order], type=pa.float32()),
             "frame_index": pa.array(order, type=pa.int64()),
@@ -131,7 +158,9 @@ def test_selected_views_renamed_views_and_image_slices(tmp_path):
 
 def test_video_cameras_are_a_clear_error_only_when_their_images_are_needed(tmp_path):
     demos = LeRobotDemos(write_dataset(tmp_path / "ds", video_camera=True))
-    with pytest.raises(ValueError, match="'observation.images.side' .* is stored as video; decoding LeRobot videos is not supported"):
+    with pytest.raises(
+        ValueError, match="'observation.images.side' .* is stored as video; decoding LeRobot videos is not supported"
+    ):
         demos.read("episode_000000")
     assert list(demos.read("episode_000000", views=["top"]).images) == ["top"]
     assert demos.read("episode_000000", images=False).length == 5
@@ -177,7 +206,9 @@ def test_import_to_run_writes_demos_h5_that_demofile_reads_back(tmp_path):
     root = write_dataset(tmp_path / "ds")
     path = import_to_run(root, tmp_path / "run", view_names={"top": "agentview", "wrist": "eye_in_hand"})
     assert path == tmp_path / "run" / "demos.h5"
-    assert import_to_run(root, tmp_path / "run", view_names={"top": "agentview", "wrist": "eye_in_hand"}) == path  # resumes: nothing new
+    assert (
+        import_to_run(root, tmp_path / "run", view_names={"top": "agentview", "wrist": "eye_in_hand"}) == path
+    )  # resumes: nothing new
     with DemoFile(path) as demos:
         assert demos.keys() == ["demo_0", "demo_1"]
         demo = demos.read("demo_0")

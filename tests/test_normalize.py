@@ -16,7 +16,10 @@ def actions() -> list[np.ndarray]:
     rng = np.random.default_rng(0)
     scale = np.array([0.5, 3.0, 0.01, 1.0])
     # Last dimension is a constant gripper command: zero spread.
-    return [np.concatenate([rng.normal(1.0, scale[:3], size=(T, 3)), np.full((T, 1), -1.0)], axis=1).astype(np.float32) for T in (30, 45, 7)]
+    return [
+        np.concatenate([rng.normal(1.0, scale[:3], size=(T, 3)), np.full((T, 1), -1.0)], axis=1).astype(np.float32)
+        for T in (30, 45, 7)
+    ]
 
 
 def test_fit_gives_mean_and_std_and_centres_constant_dimensions(actions):

@@ -57,7 +57,9 @@ def test_schedule_shift_from_config():
     assert schedule_shift(small) == pytest.approx(math.sqrt(16 * 4 / 32))
 
 
-@pytest.mark.parametrize("steps,shift,match", [(-1, 1.0, "steps"), (2.5, 1.0, "steps"), (3, 0.0, "shift"), (3, float("nan"), "shift")])
+@pytest.mark.parametrize(
+    "steps,shift,match", [(-1, 1.0, "steps"), (2.5, 1.0, "steps"), (3, 0.0, "shift"), (3, float("nan"), "shift")]
+)
 def test_schedule_rejects_bad_arguments(steps, shift, match):
     with pytest.raises(ValueError, match=match):
         flow_schedule(steps, shift)

@@ -71,7 +71,20 @@ def test_heatmap_probe_measures_mass_on_robot_and_objects_of_re_rendered_frames(
 
 
 def test_ablate_builds_one_table_with_n_and_interval_per_cell_and_resumes(tiny_run):
-    args = ["probe", "ablate", "--run", str(tiny_run), "--tables", "representation", "--episodes-per-task", "1", "--steps", "2", "--max-steps", "8"]
+    args = [
+        "probe",
+        "ablate",
+        "--run",
+        str(tiny_run),
+        "--tables",
+        "representation",
+        "--episodes-per-task",
+        "1",
+        "--steps",
+        "2",
+        "--max-steps",
+        "8",
+    ]
     assert main(args) == 0
     result = json.loads((tiny_run / "probes" / "ablate.json").read_text())
     table = result["tables"]["representation"]
@@ -84,12 +97,23 @@ def test_ablate_builds_one_table_with_n_and_interval_per_cell_and_resumes(tiny_r
     assert [r["training_steps"] for r in table["rows"][:2]] == [2, 2]
     assert [("vs_reference" in r) for r in table["rows"]] == [True, True, False]
     assert table["rows"][0]["vs_reference"]["overall"]["n"] == 1
-    stamps = {p: p.stat().st_mtime_ns for p in [*(tiny_run / "eval").glob("stage2*.json"), *(tiny_run / "checkpoints").glob("stage2-*.safetensors")]}
+    stamps = {
+        p: p.stat().st_mtime_ns
+        for p in [*(tiny_run / "eval").glob("stage2*.json"), *(tiny_run / "checkpoints").glob("stage2-*.safetensors")]
+    }
     assert main(args) == 0  # resumed: nothing retrained, nothing re-evaluated
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert main(["report", "--run", str(tiny_run)]) == 0
-    section = (tiny_run / "report" / "report.md").read_text().split("## Current-representation variants", 1)[1].split("\n## ", 1)[0]
-    assert "| Raw frozen encoder features | efficientnet-lite0 features | stage2-raw-features | 3 |" in section and "Missing" not in section
+    section = (
+        (tiny_run / "report" / "report.md")
+        .read_text()
+        .split("## Current-representation variants", 1)[1]
+        .split("\n## ", 1)[0]
+    )
+    assert (
+        "| Raw frozen encoder features | efficientnet-lite0 features | stage2-raw-features | 3 |" in section
+        and "Missing" not in section
+    )
 
 
 def test_every_ablation_cell_names_a_trainable_checkpoint_and_its_reference_row():
@@ -104,7 +128,12 @@ def test_every_ablation_cell_names_a_trainable_checkpoint_and_its_reference_row(
             assert set(cell.columns) == set(spec.columns)
     assert [c.steps for c in specs["steps"].cells] == [0, 1, 3, 5]
     assert [c.checkpoint for c in specs["steps"].cells] == [f"stage3-steps-{n}+wm-stage1" for n in (0, 1, 3, 5)]
-    assert [(c.checkpoint, c.steps, c.imagine_with) for c in specs["wm_source"].cells] == [("stage3", 3, ""), ("stage3", 1, ""), ("stage3", 3, "stage1"), ("stage3", 1, "stage1")]
+    assert [(c.checkpoint, c.steps, c.imagine_with) for c in specs["wm_source"].cells] == [
+        ("stage3", 3, ""),
+        ("stage3", 1, ""),
+        ("stage3", 3, "stage1"),
+        ("stage3", 1, "stage1"),
+    ]
 
 
 def test_decision_timing_reports_median_milliseconds_per_phase(tiny_run):

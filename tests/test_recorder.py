@@ -33,7 +33,13 @@ def test_record_writes_every_stream_per_frame_and_per_decision(tmp_path, capsys)
         assert rows[f"camera/{view}"] == frames
     assert rows["world/ee"] == frames
     assert rows["episode"] == 2
-    for entity in ("world/ee_path", "world/chunks/proposal", "world/chunks/refined", "actions/proposal", "actions/refined"):
+    for entity in (
+        "world/ee_path",
+        "world/chunks/proposal",
+        "world/chunks/refined",
+        "actions/proposal",
+        "actions/refined",
+    ):
         assert rows[entity] == decisions, entity
     for scalar in ("refinement_size", "consequence_error", "persistence_error"):
         assert rows[f"scalars/{scalar}"] == decisions, scalar
@@ -43,7 +49,6 @@ def test_record_writes_every_stream_per_frame_and_per_decision(tmp_path, capsys)
 
 def test_record_decodes_imagined_futures_when_the_run_has_a_decoder(tmp_path):
     from decoders import FeatureDecoder
-
     from eva_lab.model.checkpoint import save_checkpoint
     from eva_lab.run import RunDir
 

@@ -20,7 +20,9 @@ SWITCHES = [(True, True), (False, True), (True, False), (False, False)]
 
 def make(use_future: bool = True, use_proposal: bool = True) -> Refiner:
     torch.manual_seed(0)
-    return Refiner(CFG.replace(refiner=dataclasses.replace(CFG.refiner, use_future=use_future, use_proposal=use_proposal)))
+    return Refiner(
+        CFG.replace(refiner=dataclasses.replace(CFG.refiner, use_future=use_future, use_proposal=use_proposal))
+    )
 
 
 def inputs(seed: int = 1):
@@ -54,14 +56,19 @@ def test_switches_change_the_parameter_set_and_branches():
     assert "blocks.0.out.future" not in hook_point_names(no_future)
     assert {f"blocks.0.out.{b}" for b in ("current", "proposal")} <= set(hook_point_names(no_proposal))
     last = CFG.refiner.depth - 1
-    assert [n for n in hook_point_names(full) if n.startswith(f"blocks.{last}.")] == [f"blocks.{last}.out.proposal", f"blocks.{last}.attn_weights"]
+    assert [n for n in hook_point_names(full) if n.startswith(f"blocks.{last}.")] == [
+        f"blocks.{last}.out.proposal",
+        f"blocks.{last}.attn_weights",
+    ]
 
 
 def test_last_block_equals_a_full_tri_branch_block():
     """The last block skips only the outputs nothing reads: same proposal tokens as a full block."""
     refiner = make()
     readout = refiner.blocks[-1]
-    full = MultiBranchBlock(("current", "future", "proposal"), CFG.refiner.dim, CFG.refiner.heads, CFG.refiner.mlp_ratio)
+    full = MultiBranchBlock(
+        ("current", "future", "proposal"), CFG.refiner.dim, CFG.refiner.heads, CFG.refiner.mlp_ratio
+    )
     d = CFG.refiner.dim
     with torch.no_grad():
         full.branches["proposal"].load_state_dict(readout.branches["proposal"].state_dict())
@@ -70,7 +77,11 @@ def test_last_block_equals_a_full_tri_branch_block():
             full.branches[name].qkv.weight[d:] = readout.branches[name].kv.weight
             full.branches[name].qkv.bias[d:] = readout.branches[name].kv.bias
         g = torch.Generator().manual_seed(4)
-        xs = {"current": torch.randn(B, N, d, generator=g), "future": torch.randn(B, N, d, generator=g), "proposal": torch.randn(B, H, d, generator=g)}
+        xs = {
+            "current": torch.randn(B, N, d, generator=g),
+            "future": torch.randn(B, N, d, generator=g),
+            "proposal": torch.randn(B, H, d, generator=g),
+        }
         expected = full(xs)["proposal"]
         assert (readout(xs)["proposal"] - expected).abs().max().item() <= 1e-6
 

@@ -15,7 +15,8 @@ def _invariance_rows(run) -> list[str]:
     return [
         f"| {ck['checkpoint']} | expert vs {c['comparison']} | {c['mean_abs_diff']:.3g} | {c['max_abs_diff']:.3g} | {c['cosine_mean']:.6f} | "
         f"{c['cosine_min']:.6f} | {c['differing_frames']}/{c['frames']} |"
-        for ck in data["checkpoints"] for c in ck["comparisons"]
+        for ck in data["checkpoints"]
+        for c in ck["comparisons"]
     ]
 
 
@@ -27,8 +28,15 @@ def test_report_lists_every_result_that_is_not_on_disk_as_missing(tiny_run, tmp_
     assert main(["report", "--run", str(run)]) == 0
     md = (run / "report" / "report.md").read_text()
     missing = md.split("## Missing results", 1)[1].split("\n## ", 1)[0]
-    for what in ("success (Stage 2 vs Stage 3)", "fidelity probe", "heatmap probe", "ablation table 'branches'", "ablation table 'steps'",
-                 "ablation table 'wm_source'", "ablation table 'representation'"):
+    for what in (
+        "success (Stage 2 vs Stage 3)",
+        "fidelity probe",
+        "heatmap probe",
+        "ablation table 'branches'",
+        "ablation table 'steps'",
+        "ablation table 'wm_source'",
+        "ablation table 'representation'",
+    ):
         assert what in missing
     assert "invariance" not in missing
     assert all(row in md for row in _invariance_rows(run))
@@ -43,7 +51,24 @@ def test_report_on_the_tiny_run_shows_the_probe_tables_with_provenance_and_embed
     assert main(["probe", "invariance", "--run", str(run)]) == 0
     assert main(["probe", "heatmap", "--run", str(run), "--frames", "2", "--figure-frames", "1"]) == 0
     for mode in ("proposal", "refined"):
-        assert main(["eval", "--run", str(run), "--checkpoint", "stage3", "--mode", mode, "--episodes-per-task", "1", "--max-steps", "8"]) == 0
+        assert (
+            main(
+                [
+                    "eval",
+                    "--run",
+                    str(run),
+                    "--checkpoint",
+                    "stage3",
+                    "--mode",
+                    mode,
+                    "--episodes-per-task",
+                    "1",
+                    "--max-steps",
+                    "8",
+                ]
+            )
+            == 0
+        )
     assert main(["report", "--run", str(run)]) == 0
     md = (run / "report" / "report.md").read_text()
     success = md.split("## Closed-loop success", 1)[1].split("\n## ", 1)[0]
@@ -52,7 +77,10 @@ def test_report_on_the_tiny_run_shows_the_probe_tables_with_provenance_and_embed
     assert all(row in md for row in _invariance_rows(run))
     assert "![heatmap](../probes/heatmap.png)" in md
     captions = re.findall(r"^\*(.*)\*$", md, flags=re.M)
-    assert captions and all(f"run {run.name} | preset tiny | encoder efficientnet-lite0 | seeds " in c and "| commit " in c for c in captions)
+    assert captions and all(
+        f"run {run.name} | preset tiny | encoder efficientnet-lite0 | seeds " in c and "| commit " in c
+        for c in captions
+    )
     page = (run / "report" / "report.html").read_text()
     assert page.count("data:image/png;base64,") == 1 and "src='http" not in page and "../probes" not in page
     assert "Stale" not in md

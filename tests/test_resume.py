@@ -11,11 +11,11 @@ from __future__ import annotations
 import pytest
 import torch
 from safetensors.torch import load_file
+from test_train import dynamics_episodes, make_run, read_log, tiny_config
 
 import eva_lab.train.cli as train_cli
 from eva_lab.train.distributed import DistContext
 from eva_lab.train.stages import parse_variant
-from test_train import dynamics_episodes, make_run, read_log, tiny_config
 
 CRASH_AFTER = 7  # batches drawn before the crash; the last checkpoint is at step 4
 
@@ -39,7 +39,6 @@ class CrashingSampler:
         return self.sampler.sample(batch_size)
 
 
-
 def _train(run, stage, episodes, variant="", resume=False):
     recipe = run.config().train
     return train_cli.train_stage(run, parse_variant(stage, variant), recipe, episodes, DistContext(), resume=resume)
@@ -47,7 +46,16 @@ def _train(run, stage, episodes, variant="", resume=False):
 
 @pytest.mark.parametrize(("stage", "variant"), [(1, ""), (2, ""), (3, "")])
 def test_resumed_run_matches_uninterrupted_run_exactly(tmp_path, monkeypatch, stage, variant):
-    config = tiny_config(bf16=False, batch_size=8, warmup_steps=3, stage1_steps=12, stage2_steps=12, stage3_steps=12, checkpoint_every=4, log_every=2)
+    config = tiny_config(
+        bf16=False,
+        batch_size=8,
+        warmup_steps=3,
+        stage1_steps=12,
+        stage2_steps=12,
+        stage3_steps=12,
+        checkpoint_every=4,
+        log_every=2,
+    )
     episodes = dynamics_episodes(config, count=3, length=12)
     straight, interrupted = make_run(tmp_path / "straight", config), make_run(tmp_path / "interrupted", config)
     for earlier in range(1, stage):  # identical predecessors in both runs
@@ -73,7 +81,9 @@ def test_resumed_run_matches_uninterrupted_run_exactly(tmp_path, monkeypatch, st
         assert torch.equal(expected[key], got[key]), key
     # Steps logged after the checkpoint and before the crash are replaced, not duplicated.
     assert [r["step"] for r in read_log(interrupted, name)] == [2, 4, 6, 8, 10, 12]
-    assert [r["loss"] for r in read_log(interrupted, name)] == pytest.approx([r["loss"] for r in read_log(straight, name)], rel=0, abs=0)
+    assert [r["loss"] for r in read_log(interrupted, name)] == pytest.approx(
+        [r["loss"] for r in read_log(straight, name)], rel=0, abs=0
+    )
 
 
 def test_resume_without_saved_state_starts_afresh_and_a_fresh_start_discards_old_state(tmp_path, monkeypatch):
@@ -90,7 +100,9 @@ def test_resume_without_saved_state_starts_afresh_and_a_fresh_start_discards_old
         _train(run, 1, episodes)
     assert [r["step"] for r in read_log(run, "stage1")] == [2, 4, 6]
     monkeypatch.setattr(train_cli, "make_sampler", real)
-    other = tiny_config(bf16=False, batch_size=4, warmup_steps=3, stage1_steps=12, checkpoint_every=4, log_every=2).train
+    other = tiny_config(
+        bf16=False, batch_size=4, warmup_steps=3, stage1_steps=12, checkpoint_every=4, log_every=2
+    ).train
     with pytest.raises(ValueError, match="batch_size=8 but this run has batch_size=4"):
         train_cli.train_stage(run, parse_variant(1, ""), other, episodes, DistContext(), resume=True)
     assert _train(run, 1, episodes, resume=True).step == 12

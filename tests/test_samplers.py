@@ -39,7 +39,9 @@ def episode(index: int, actions: list[float], text_length: int = 2, stored_lengt
     stored = stored_length or text_length
     tokens = torch.full((stored, 3), float(index + 1))
     mask = torch.arange(stored) < text_length
-    return Episode(f"demo_{index}", "toy", f"instruction {index}", features, torch.tensor(actions)[:, None], tokens, mask)
+    return Episode(
+        f"demo_{index}", "toy", f"instruction {index}", features, torch.tensor(actions)[:, None], tokens, mask
+    )
 
 
 E0 = [1.0, 2.0, 3.0, 4.0, 5.0]  # T = 5 <= H + 1: the episode end binds everywhere
@@ -47,21 +49,44 @@ E1 = [11.0, 12.0, 13.0, 14.0, 15.0, 16.0, 17.0]  # T = 7: H binds at t = 0..2
 
 # Stage 1, delta: (episode, t, n) -> raw chunk; the target is o_{t+n}.
 STAGE1_DELTA = {
-    (0, 0, 1): [1, 0, 0, 0], (0, 0, 2): [1, 2, 0, 0], (0, 0, 3): [1, 2, 3, 0], (0, 0, 4): [1, 2, 3, 4],
-    (0, 1, 1): [2, 0, 0, 0], (0, 1, 2): [2, 3, 0, 0], (0, 1, 3): [2, 3, 4, 0],
-    (0, 2, 1): [3, 0, 0, 0], (0, 2, 2): [3, 4, 0, 0],
+    (0, 0, 1): [1, 0, 0, 0],
+    (0, 0, 2): [1, 2, 0, 0],
+    (0, 0, 3): [1, 2, 3, 0],
+    (0, 0, 4): [1, 2, 3, 4],
+    (0, 1, 1): [2, 0, 0, 0],
+    (0, 1, 2): [2, 3, 0, 0],
+    (0, 1, 3): [2, 3, 4, 0],
+    (0, 2, 1): [3, 0, 0, 0],
+    (0, 2, 2): [3, 4, 0, 0],
     (0, 3, 1): [4, 0, 0, 0],
-    (1, 0, 1): [11, 0, 0, 0], (1, 0, 2): [11, 12, 0, 0], (1, 0, 3): [11, 12, 13, 0], (1, 0, 4): [11, 12, 13, 14],
-    (1, 1, 1): [12, 0, 0, 0], (1, 1, 2): [12, 13, 0, 0], (1, 1, 3): [12, 13, 14, 0], (1, 1, 4): [12, 13, 14, 15],
-    (1, 2, 1): [13, 0, 0, 0], (1, 2, 2): [13, 14, 0, 0], (1, 2, 3): [13, 14, 15, 0], (1, 2, 4): [13, 14, 15, 16],
-    (1, 3, 1): [14, 0, 0, 0], (1, 3, 2): [14, 15, 0, 0], (1, 3, 3): [14, 15, 16, 0],
-    (1, 4, 1): [15, 0, 0, 0], (1, 4, 2): [15, 16, 0, 0],
+    (1, 0, 1): [11, 0, 0, 0],
+    (1, 0, 2): [11, 12, 0, 0],
+    (1, 0, 3): [11, 12, 13, 0],
+    (1, 0, 4): [11, 12, 13, 14],
+    (1, 1, 1): [12, 0, 0, 0],
+    (1, 1, 2): [12, 13, 0, 0],
+    (1, 1, 3): [12, 13, 14, 0],
+    (1, 1, 4): [12, 13, 14, 15],
+    (1, 2, 1): [13, 0, 0, 0],
+    (1, 2, 2): [13, 14, 0, 0],
+    (1, 2, 3): [13, 14, 15, 0],
+    (1, 2, 4): [13, 14, 15, 16],
+    (1, 3, 1): [14, 0, 0, 0],
+    (1, 3, 2): [14, 15, 0, 0],
+    (1, 3, 3): [14, 15, 16, 0],
+    (1, 4, 1): [15, 0, 0, 0],
+    (1, 4, 2): [15, 16, 0, 0],
     (1, 5, 1): [16, 0, 0, 0],
 }
 # Stage 1, absolute, a few entries: the last kept action is held.
 STAGE1_ABSOLUTE = {
-    (0, 3, 1): [4, 4, 4, 4], (0, 2, 1): [3, 3, 3, 3], (0, 2, 2): [3, 4, 4, 4], (0, 0, 3): [1, 2, 3, 3],
-    (1, 0, 4): [11, 12, 13, 14], (1, 3, 2): [14, 15, 15, 15], (1, 5, 1): [16, 16, 16, 16],
+    (0, 3, 1): [4, 4, 4, 4],
+    (0, 2, 1): [3, 3, 3, 3],
+    (0, 2, 2): [3, 4, 4, 4],
+    (0, 0, 3): [1, 2, 3, 3],
+    (1, 0, 4): [11, 12, 13, 14],
+    (1, 3, 2): [14, 15, 15, 15],
+    (1, 5, 1): [16, 16, 16, 16],
 }
 # Stages 2/3, delta: (episode, t) -> (full chunk, valid, wm chunk, wm n); the wm target is o_{t+n}.
 FULL_DELTA = {
@@ -165,7 +190,10 @@ def test_future_pairs_truncate_to_k_and_target_o_t_plus_k():
     assert [len(p["t"]) for p in pairs] == [2, 1]  # t = 0, 1, 2 of episode 0; episode 1 (T=2) has none
     batch = {k: torch.cat([p[k] for p in pairs]) for k in ("episode", "t", "actions", "valid", "future", "horizon")}
     assert batch["episode"].tolist() == [0, 0, 0] and batch["t"].tolist() == [0, 1, 2]
-    assert torch.allclose(batch["actions"][:, :, 0], torch.stack([normalized(c)[:, 0] for c in ([1, 2, 0, 0], [2, 3, 0, 0], [3, 4, 0, 0])]))
+    assert torch.allclose(
+        batch["actions"][:, :, 0],
+        torch.stack([normalized(c)[:, 0] for c in ([1, 2, 0, 0], [2, 3, 0, 0], [3, 4, 0, 0])]),
+    )
     assert batch["future"][:, 0, 0].tolist() == [2, 3, 4]
     assert batch["horizon"].tolist() == [2, 2, 2]
     assert batch["valid"].tolist() == [[True, True, False, False]] * 3
@@ -175,7 +203,11 @@ def test_future_pairs_truncate_to_k_and_target_o_t_plus_k():
 
 def test_text_is_padded_to_the_longest_instruction_in_the_batch():
     # Episode 1 stores 6 token slots of which 3 are real: its effective length is 3.
-    episodes = [episode(0, E0, text_length=2), episode(1, E1, text_length=3, stored_length=6), episode(2, E0, text_length=5)]
+    episodes = [
+        episode(0, E0, text_length=2),
+        episode(1, E1, text_length=3, stored_length=6),
+        episode(2, E0, text_length=5),
+    ]
     batch = next(future_pairs(episodes, 1, config(), NORM, batch_size=100))
     assert batch["text"].shape == (len(batch["t"]), 5, 3) and batch["text"].dtype == torch.float32
     lengths = {0: 2, 1: 3, 2: 5}
@@ -204,13 +236,21 @@ def test_sampler_rejects_bad_inputs():
     with pytest.raises(ValueError, match="fewer than 2 frames"):
         make_sampler(1, [episode(0, [1.0])], config(), NORM, seed=0)
     with pytest.raises(ValueError, match="action dimension d_a is 1; config 'toy' expects 2"):
-        make_sampler(1, [episode(0, E0)], EvaConfig(name="toy", vision=config().vision, text=config().text, action=ActionConfig(dim=2, horizon=H)), NORM, seed=0)
+        make_sampler(
+            1,
+            [episode(0, E0)],
+            EvaConfig(name="toy", vision=config().vision, text=config().text, action=ActionConfig(dim=2, horizon=H)),
+            NORM,
+            seed=0,
+        )
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got 0"):
         make_sampler(1, [episode(0, E0)], config(), NORM, seed=0).sample(0)
 
 
 def test_episode_from_joins_demo_and_features_and_checks_lengths():
-    demo = SimpleNamespace(key="demo_0", task="reach-v3", instruction="reach", actions=np.ones((5, 1), dtype=np.float64))
+    demo = SimpleNamespace(
+        key="demo_0", task="reach-v3", instruction="reach", actions=np.ones((5, 1), dtype=np.float64)
+    )
     features = np.zeros((5, 1, 2), dtype=np.float16)
     tokens, mask = np.zeros((2, 3), dtype=np.float16), np.array([True, False])
     ep = episode_from(demo, features, tokens, mask, config())
@@ -236,7 +276,9 @@ class FakeCache:
         return np.full((self.frames[key], 1, 2), int(key[5:]), dtype=np.float16)
 
     def text(self, instruction: str) -> tuple[np.ndarray, np.ndarray]:
-        return np.full((len(instruction.split()), 3), 0.5, dtype=np.float16), np.ones(len(instruction.split()), dtype=bool)
+        return np.full((len(instruction.split()), 3), 0.5, dtype=np.float16), np.ones(
+            len(instruction.split()), dtype=bool
+        )
 
 
 @pytest.fixture
@@ -255,7 +297,11 @@ def test_load_episodes_joins_demos_h5_with_the_feature_cache(run_dir, monkeypatc
     from eva_lab.encoders import cache
 
     opened = []
-    monkeypatch.setattr(cache.FeatureCache, "open", classmethod(lambda cls, *args: opened.append(args) or FakeCache({"demo_0": 5, "demo_1": 3})))
+    monkeypatch.setattr(
+        cache.FeatureCache,
+        "open",
+        classmethod(lambda cls, *args: opened.append(args) or FakeCache({"demo_0": 5, "demo_1": 3})),
+    )
     episodes = load_episodes(run_dir, config())
     assert opened == [(run_dir, "efficientnet-lite0", 128, "minilm")]
     assert [e.key for e in episodes] == ["demo_0", "demo_1"] and [e.length for e in episodes] == [5, 3]
@@ -270,7 +316,9 @@ def test_load_episodes_reports_frame_mismatch_and_missing_features(run_dir, monk
     from eva_lab.data.episodes import load_episodes
     from eva_lab.encoders import cache
 
-    monkeypatch.setattr(cache.FeatureCache, "open", classmethod(lambda cls, *args: FakeCache({"demo_0": 4, "demo_1": 3})))
+    monkeypatch.setattr(
+        cache.FeatureCache, "open", classmethod(lambda cls, *args: FakeCache({"demo_0": 4, "demo_1": 3}))
+    )
     with pytest.raises(ValueError, match="episode 'demo_0': 4 feature frames but 5 actions"):
         load_episodes(run_dir, config())
     monkeypatch.setattr(cache.FeatureCache, "open", classmethod(lambda cls, *args: FakeCache({"demo_0": 5})))

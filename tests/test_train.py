@@ -37,7 +37,6 @@ SUBSPACE = 6
 SINGLE = DistContext()
 
 
-
 # -- synthetic runs ------------------------------------------------------------------------
 def tiny_config(**train_changes) -> EvaConfig:
     config = preset("tiny")
@@ -55,7 +54,9 @@ def instruction_tokens(dim: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.linspace(-1, 1, 3 * dim).reshape(3, dim), torch.ones(3, dtype=torch.bool)
 
 
-def dynamics_episodes(config: EvaConfig, count: int = 8, length: int = 24, seed: int = 0, episode_seed: int = 0) -> list[Episode]:
+def dynamics_episodes(
+    config: EvaConfig, count: int = 8, length: int = 24, seed: int = 0, episode_seed: int = 0
+) -> list[Episode]:
     """o_{t+1} = o_t + a_t M for every token; o_0 = P (per token, shared) + s (per episode).
 
     ``seed`` fixes the world (P, M); ``episode_seed`` draws the episodes (s and the actions).
@@ -108,7 +109,9 @@ def assert_equal_tensors(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor])
         assert torch.equal(a[key], b[key]), key
 
 
-def run_stage(run: RunDir, stage: int, episodes: list[Episode], variant: str = "", steps: int | None = None, bf16: bool = False):
+def run_stage(
+    run: RunDir, stage: int, episodes: list[Episode], variant: str = "", steps: int | None = None, bf16: bool = False
+):
     """``train_stage`` in this process with the run's recipe (fp32 unless ``bf16``)."""
     recipe = recipe_for(run.config(), stage, steps, None, bf16, None)
     return train_stage(run, parse_variant(stage, variant), recipe, episodes, SINGLE)
@@ -164,7 +167,9 @@ def test_weight_decay_applies_to_linear_weights_only():
     model = RawFeatureEncoder(preset("tiny"))
     decay, no_decay = parameter_groups(model, 0.1)
     assert decay["params"] == [model.proj_vision.weight] and decay["weight_decay"] == 0.1
-    assert {id(p) for p in no_decay["params"]} == {id(model.proj_vision.bias), id(model.pos_current)} and no_decay["weight_decay"] == 0.0
+    assert {id(p) for p in no_decay["params"]} == {id(model.proj_vision.bias), id(model.pos_current)} and no_decay[
+        "weight_decay"
+    ] == 0.0
 
 
 # -- Stage 1 -------------------------------------------------------------------------------
@@ -175,7 +180,9 @@ def _wm_error(world_model, batch) -> tuple[float, float]:
 
 
 def test_stage1_learns_action_conditioned_dynamics(tmp_path):
-    config = tiny_config(lr=4e-3, min_lr=1e-4, warmup_steps=10, batch_size=32, stage1_steps=250, log_every=25, checkpoint_every=250)
+    config = tiny_config(
+        lr=4e-3, min_lr=1e-4, warmup_steps=10, batch_size=32, stage1_steps=250, log_every=25, checkpoint_every=250
+    )
     run = make_run(tmp_path / "run", config)
     episodes = dynamics_episodes(config, count=32)
     summary = run_stage(run, 1, episodes)
@@ -191,7 +198,9 @@ def test_stage1_learns_action_conditioned_dynamics(tmp_path):
     eva, sidecar = load_eva(run.root, "stage1")
     normalizer = ActionNormalizer.load(run.normalization)
     seen = make_sampler(1, episodes, config, normalizer, seed=3).sample(256)
-    unseen = make_sampler(1, dynamics_episodes(config, count=32, episode_seed=7), config, normalizer, seed=3).sample(256)
+    unseen = make_sampler(1, dynamics_episodes(config, count=32, episode_seed=7), config, normalizer, seed=3).sample(
+        256
+    )
     model_error, copy_error = _wm_error(eva.world_model, seen)
     assert model_error < 0.6 * copy_error
     model_error, copy_error = _wm_error(eva.world_model, unseen)
@@ -199,7 +208,9 @@ def test_stage1_learns_action_conditioned_dynamics(tmp_path):
     meta = sidecar["metadata"]
     assert meta["stage"] == 1 and meta["variant"] == "" and meta["step"] == meta["steps"] == 250
     assert meta["modules"] == ["world_model"] and meta["final_loss"] == pytest.approx(log[-1]["loss"])
-    assert meta["wall_time_s"] > 0 and EvaConfig.from_dict(sidecar["config"]) == config.replace(train=dataclasses.replace(config.train, bf16=False))
+    assert meta["wall_time_s"] > 0 and EvaConfig.from_dict(sidecar["config"]) == config.replace(
+        train=dataclasses.replace(config.train, bf16=False)
+    )
 
 
 # -- Stages 2 and 3 ------------------------------------------------------------------------
@@ -209,7 +220,17 @@ def two_mode_run(tmp_path_factory):
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        config = tiny_config(lr=2e-3, min_lr=1e-4, warmup_steps=10, batch_size=32, stage1_steps=30, stage2_steps=200, stage3_steps=100, log_every=10, checkpoint_every=1000)
+        config = tiny_config(
+            lr=2e-3,
+            min_lr=1e-4,
+            warmup_steps=10,
+            batch_size=32,
+            stage1_steps=30,
+            stage2_steps=200,
+            stage3_steps=100,
+            log_every=10,
+            checkpoint_every=1000,
+        )
         run = make_run(tmp_path_factory.mktemp("two-mode"), config)
         episodes = two_mode_episodes(config)
         for stage in (1, 2, 3):
@@ -261,8 +282,13 @@ def test_stage2_wm_frozen_trains_only_the_policy(two_mode_run):
     run, episodes = two_mode_run
     run_stage(run, 2, episodes, "wm-frozen", steps=10)
     assert_equal_tensors(weights(run, "stage1", "world_model."), weights(run, "stage2-wm-frozen", "world_model."))
-    assert not torch.equal(weights(run, "stage2", "policy.")["head.weight"], weights(run, "stage2-wm-frozen", "policy.")["head.weight"])
-    assert set(read_log(run, "stage2-wm-frozen")[0]) >= {"loss_fm"} and "loss_wm" not in read_log(run, "stage2-wm-frozen")[0]
+    assert not torch.equal(
+        weights(run, "stage2", "policy.")["head.weight"], weights(run, "stage2-wm-frozen", "policy.")["head.weight"]
+    )
+    assert (
+        set(read_log(run, "stage2-wm-frozen")[0]) >= {"loss_fm"}
+        and "loss_wm" not in read_log(run, "stage2-wm-frozen")[0]
+    )
 
 
 def test_stage2_raw_features_policy_reads_projected_encoder_features(two_mode_run):
@@ -271,12 +297,16 @@ def test_stage2_raw_features_policy_reads_projected_encoder_features(two_mode_ru
     eva, sidecar = load_eva(run.root, "stage2-raw-features")
     assert isinstance(eva.world_model, RawFeatureEncoder)
     assert sidecar["metadata"]["modules"] == ["imagine_world_model", "policy", "world_model"]
-    assert_equal_tensors(weights(run, "stage1", "world_model."), weights(run, "stage2-raw-features", "imagine_world_model."))
+    assert_equal_tensors(
+        weights(run, "stage1", "world_model."), weights(run, "stage2-raw-features", "imagine_world_model.")
+    )
     features = episodes[0].features[:4].float()
     text, mask = episodes[0].text_tokens.float()[None].expand(4, -1, -1), episodes[0].text_mask[None].expand(4, -1)
     decision = eva.act(features, text, mask, mode="proposal", generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
-        expected = eva.world_model.proj_vision(eva.world_model.feature_norm.normalize(features)) + eva.world_model.pos_current
+        expected = (
+            eva.world_model.proj_vision(eva.world_model.feature_norm.normalize(features)) + eva.world_model.pos_current
+        )
     assert torch.equal(decision.c_t, expected)
     assert decision.proposal_future.shape == features.shape
     stage1 = load_eva(run.root, "stage1")[0].world_model
@@ -288,9 +318,21 @@ def test_stage3_variants_keep_their_switches_budget_and_imagination_model(two_mo
     run_stage(run, 3, episodes, "wm-stage1+steps-1", steps=6)
     eva, sidecar = load_eva(run.root, "stage3-steps-1+wm-stage1")
     assert sidecar["metadata"]["proposal_steps"] == 1 and sidecar["config"]["policy"]["euler_steps"] == 1
-    assert_equal_tensors(weights(run, "stage1", "world_model."), weights(run, "stage3-steps-1+wm-stage1", "imagine_world_model."))
-    assert_equal_tensors(weights(run, "stage2", "world_model."), weights(run, "stage3-steps-1+wm-stage1", "world_model."))
-    assert eva.imagine_world_model is not None and eva.act(episodes[0].features[:2].float(), episodes[0].text_tokens.float()[None].expand(2, -1, -1), episodes[0].text_mask[None].expand(2, -1)).steps == 1
+    assert_equal_tensors(
+        weights(run, "stage1", "world_model."), weights(run, "stage3-steps-1+wm-stage1", "imagine_world_model.")
+    )
+    assert_equal_tensors(
+        weights(run, "stage2", "world_model."), weights(run, "stage3-steps-1+wm-stage1", "world_model.")
+    )
+    assert (
+        eva.imagine_world_model is not None
+        and eva.act(
+            episodes[0].features[:2].float(),
+            episodes[0].text_tokens.float()[None].expand(2, -1, -1),
+            episodes[0].text_mask[None].expand(2, -1),
+        ).steps
+        == 1
+    )
 
     run_stage(run, 3, episodes, "no-future", steps=6)
     eva, sidecar = load_eva(run.root, "stage3-no-future")
@@ -351,7 +393,9 @@ def encode_two_mode_run(run: RunDir, config: EvaConfig, monkeypatch, count: int 
     from eva_lab.encoders import registry, vision
     from eva_lab.encoders.cache import encode_run
 
-    pattern = torch.randn(config.vision.num_tokens, config.vision.feature_dim, generator=torch.Generator().manual_seed(5))
+    pattern = torch.randn(
+        config.vision.num_tokens, config.vision.feature_dim, generator=torch.Generator().manual_seed(5)
+    )
 
     def encode_views(encoder, images, views, batch_size, resolution):
         sign = torch.from_numpy(images[views[0]][:, 0, 0, 0].astype(np.float32)) / 127.5 - 1
@@ -365,10 +409,32 @@ def encode_two_mode_run(run: RunDir, config: EvaConfig, monkeypatch, count: int 
             sign = 1 if seed % 2 == 0 else -1
             actions = np.zeros((length, config.action.dim), np.float32)
             actions[:, 0] = sign
-            images = {view: np.full((length, 4, 4, 3), 255 if sign > 0 else 0, np.uint8) for view in config.vision.views}
-            writer.add(Demo(f"demo_{seed}", actions, images, None, None, np.arange(length) == length - 1, "two-mode", "act", seed, True))
-    encode_run(run.root, config.vision.encoder, config.text.encoder, resolution=config.vision.resolution, views=config.vision.views,
-               max_tokens=config.text.max_tokens, progress=False)
+            images = {
+                view: np.full((length, 4, 4, 3), 255 if sign > 0 else 0, np.uint8) for view in config.vision.views
+            }
+            writer.add(
+                Demo(
+                    f"demo_{seed}",
+                    actions,
+                    images,
+                    None,
+                    None,
+                    np.arange(length) == length - 1,
+                    "two-mode",
+                    "act",
+                    seed,
+                    True,
+                )
+            )
+    encode_run(
+        run.root,
+        config.vision.encoder,
+        config.text.encoder,
+        resolution=config.vision.resolution,
+        views=config.vision.views,
+        max_tokens=config.text.max_tokens,
+        progress=False,
+    )
 
 
 def _checkpoint_id(run: RunDir, name: str) -> str:

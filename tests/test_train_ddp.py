@@ -22,14 +22,17 @@ STAGES = (1, 2)
 
 
 def _worker(out: Path) -> None:
+    from test_train import dynamics_episodes, tiny_config
+
     import eva_lab.train.cli as train_cli
     from eva_lab.run import RunDir
     from eva_lab.train.distributed import distributed
     from eva_lab.train.stages import parse_variant
-    from test_train import dynamics_episodes, tiny_config
 
     torch.set_num_threads(1)
-    config = tiny_config(bf16=False, batch_size=4, warmup_steps=2, stage1_steps=6, stage2_steps=6, checkpoint_every=3, log_every=2)
+    config = tiny_config(
+        bf16=False, batch_size=4, warmup_steps=2, stage1_steps=6, stage2_steps=6, checkpoint_every=3, log_every=2
+    )
     episodes = dynamics_episodes(config, count=4, length=12)
     real_fit = train_cli.fit
     with distributed() as ctx:
@@ -39,12 +42,18 @@ def _worker(out: Path) -> None:
             run.ensure_config(config=config)
         ctx.barrier()
         for stage in STAGES:
+
             def recording_fit(objective, sampler, *args, **kwargs):
                 initial = {k: v.clone() for k, v in objective.state_dict().items()}
                 sampler_state = sampler.generator.get_state().clone()
                 summary = real_fit(objective, sampler, *args, **kwargs)
-                tensors = {**{f"initial.{k}": v for k, v in initial.items()}, **{f"final.{k}": v for k, v in objective.state_dict().items()}}
-                save_file({**tensors, "sampler_state": sampler_state}, str(out / f"stage{stage}-rank{ctx.rank}.safetensors"))
+                tensors = {
+                    **{f"initial.{k}": v for k, v in initial.items()},
+                    **{f"final.{k}": v for k, v in objective.state_dict().items()},
+                }
+                save_file(
+                    {**tensors, "sampler_state": sampler_state}, str(out / f"stage{stage}-rank{ctx.rank}.safetensors")
+                )
                 return summary
 
             train_cli.fit = recording_fit
@@ -55,12 +64,22 @@ def test_two_gloo_ranks_end_with_identical_trained_weights(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(name, None)
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", __file__, str(tmp_path)]
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        __file__,
+        str(tmp_path),
+    ]
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-5000:]
 
-    from eva_lab.run import RunDir
     from test_train import read_log
+
+    from eva_lab.run import RunDir
 
     run = RunDir(tmp_path / "run")
     for stage in STAGES:
@@ -68,7 +87,7 @@ def test_two_gloo_ranks_end_with_identical_trained_weights(tmp_path):
         assert not torch.equal(rank0["sampler_state"], rank1["sampler_state"])  # different shards
         finals = [k for k in rank0 if k.startswith("final.")]
         assert finals and all(torch.equal(rank0[k], rank1[k]) for k in finals)
-        changed = [k for k in finals if not torch.equal(rank0[k], rank0["initial." + k[len("final."):]])]
+        changed = [k for k in finals if not torch.equal(rank0[k], rank0["initial." + k[len("final.") :]])]
         assert changed, f"stage {stage}: no weight moved"
         checkpoint = load_file(str(run.checkpoint(f"stage{stage}")))
         name = "world_model.head.weight" if stage == 1 else "policy.head.weight"

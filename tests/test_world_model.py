@@ -98,7 +98,11 @@ def test_every_parameter_gets_a_gradient():
     future, c_t = wm(_features(), _actions())
     target = torch.randn_like(future)
     ((future - target).abs().mean() + c_t.pow(2).mean()).backward()
-    dead = [name for name, p in wm.named_parameters() if p.requires_grad and (p.grad is None or not bool(p.grad.abs().sum() > 0))]
+    dead = [
+        name
+        for name, p in wm.named_parameters()
+        if p.requires_grad and (p.grad is None or not bool(p.grad.abs().sum() > 0))
+    ]
     assert dead == []
 
 
@@ -108,8 +112,12 @@ def test_dummy_actions_are_a_zero_chunk():
     assert dummy.shape == (3, H, D_A) and bool((dummy == 0).all())
 
 
-NAN_FEATURES = _features(batch=2).index_put_((torch.tensor(0), torch.tensor(1), torch.tensor(2)), torch.tensor(float("nan")))
-INF_ACTIONS = _actions(batch=2).index_put_((torch.tensor(1), torch.tensor(0), torch.tensor(0)), torch.tensor(float("inf")))
+NAN_FEATURES = _features(batch=2).index_put_(
+    (torch.tensor(0), torch.tensor(1), torch.tensor(2)), torch.tensor(float("nan"))
+)
+INF_ACTIONS = _actions(batch=2).index_put_(
+    (torch.tensor(1), torch.tensor(0), torch.tensor(0)), torch.tensor(float("inf"))
+)
 
 
 @pytest.mark.parametrize(
@@ -127,7 +135,19 @@ INF_ACTIONS = _actions(batch=2).index_put_((torch.tensor(1), torch.tensor(0), to
         (torch.zeros(0, N, D_V), torch.zeros(0, H, D_A), "features has an empty batch"),
         (_features(batch=2), _actions(batch=3), "batch sizes differ"),
     ],
-    ids=["features-rank", "features-tokens", "features-width", "actions-rank", "actions-horizon", "actions-dim", "actions-int", "features-nan", "actions-inf", "empty-batch", "batch-mismatch"],
+    ids=[
+        "features-rank",
+        "features-tokens",
+        "features-width",
+        "actions-rank",
+        "actions-horizon",
+        "actions-dim",
+        "actions-int",
+        "features-nan",
+        "actions-inf",
+        "empty-batch",
+        "batch-mismatch",
+    ],
 )
 def test_bad_inputs_raise_naming_the_tensor(features, actions, match):
     wm = _model()

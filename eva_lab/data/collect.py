@@ -18,11 +18,12 @@ import os
 import time
 import zlib
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -133,9 +134,16 @@ def _write_json(path: Path, payload: dict[str, Any]) -> None:
     os.replace(temp, path)
 
 
-def _check_args(episodes_per_task: int, resolution: int, action_noise: float, settle_steps: int, workers: int, seed: int) -> None:
-    for name, value, low in (("episodes_per_task", episodes_per_task, 1), ("resolution", resolution, 1), ("workers", workers, 1),
-                             ("settle_steps", settle_steps, 0), ("seed", seed, 0)):
+def _check_args(
+    episodes_per_task: int, resolution: int, action_noise: float, settle_steps: int, workers: int, seed: int
+) -> None:
+    for name, value, low in (
+        ("episodes_per_task", episodes_per_task, 1),
+        ("resolution", resolution, 1),
+        ("workers", workers, 1),
+        ("settle_steps", settle_steps, 0),
+        ("seed", seed, 0),
+    ):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     if not isinstance(action_noise, (int, float)) or not 0 <= action_noise < 1:
@@ -182,8 +190,13 @@ def collect(
         raise ValueError(f"seed={seed} leaves no room below the evaluation seeds (EVAL_SEED_OFFSET={EVAL_SEED_OFFSET})")
     run = Path(run)
     run.mkdir(parents=True, exist_ok=True)
-    settings = {"env": "metaworld", "resolution": resolution, "action_noise": float(action_noise),
-                "settle_steps": settle_steps, "seed": seed}
+    settings = {
+        "env": "metaworld",
+        "resolution": resolution,
+        "action_noise": float(action_noise),
+        "settle_steps": settle_steps,
+        "seed": seed,
+    }
     writer = DemoWriter(run / "demos.h5", attrs=settings)
 
     tried = {task: {s for t, s in writer.done | writer.failed if t == task} for task in names}
@@ -212,7 +225,8 @@ def collect(
     started = time.perf_counter()
     pool: Executor = (
         ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_init_worker)
-        if workers > 1 else _Inline()
+        if workers > 1
+        else _Inline()
     )
     try:
         with pool, tqdm(total=len(queue), desc="collect", unit="demo") as bar:
@@ -220,7 +234,10 @@ def collect(
             while queue or in_flight:
                 while queue and len(in_flight) < 2 * workers - (workers == 1):
                     task, chosen = queue.popleft()
-                    in_flight[pool.submit(_attempt, task, chosen, resolution, float(action_noise), settle_steps)] = (task, chosen)
+                    in_flight[pool.submit(_attempt, task, chosen, resolution, float(action_noise), settle_steps)] = (
+                        task,
+                        chosen,
+                    )
                 finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                 for future in finished:
                     task, chosen = in_flight.pop(future)

@@ -35,10 +35,11 @@ import os
 import re
 import shutil
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Iterator
+from typing import Any
 
 import h5py
 import numpy as np
@@ -133,13 +134,17 @@ class DemoFile:
 
     def _group(self, key: str) -> h5py.Group:
         if key not in self._keys:
-            raise ValueError(f"no demo {key!r} in {self.path}; expected one of {self._keys[:5]}{' ...' if len(self._keys) > 5 else ''}")
+            raise ValueError(
+                f"no demo {key!r} in {self.path}; expected one of {self._keys[:5]}{' ...' if len(self._keys) > 5 else ''}"
+            )
         return self._data[key]
 
     def views(self, key: str) -> list[str]:
         """The image views stored for demo ``key``."""
         obs = self._group(key).get("obs")
-        return sorted(k[: -len(IMAGE_SUFFIX)] for k in obs.keys() if k.endswith(IMAGE_SUFFIX)) if obs is not None else []
+        return (
+            sorted(k[: -len(IMAGE_SUFFIX)] for k in obs.keys() if k.endswith(IMAGE_SUFFIX)) if obs is not None else []
+        )
 
     def _upright(self, frames: np.ndarray) -> np.ndarray:
         return frames if self.upright else np.ascontiguousarray(frames[..., ::-1, :, :])
@@ -196,10 +201,12 @@ class DemoFile:
     def close(self) -> None:
         self._file.close()
 
-    def __enter__(self) -> "DemoFile":
+    def __enter__(self) -> DemoFile:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
 
@@ -277,7 +284,9 @@ class DemoWriter:
         if self.path.exists():
             with DemoFile(self.path) as existing:
                 if not existing.upright:
-                    raise ValueError(f"{self.path} was not written by DemoWriter (no images_upright mark); choose a new path")
+                    raise ValueError(
+                        f"{self.path} was not written by DemoWriter (no images_upright mark); choose a new path"
+                    )
                 for key, value in self._attrs.items():
                     if key in existing.attrs and existing.attrs[key] != value:
                         raise ValueError(
@@ -400,8 +409,10 @@ class DemoWriter:
         _fsync(temp)
         os.replace(temp, self.path)
 
-    def __enter__(self) -> "DemoWriter":
+    def __enter__(self) -> DemoWriter:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()

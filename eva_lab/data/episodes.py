@@ -12,9 +12,10 @@ are RAW (un-normalised) float32 -- normalisation is the sampler's job, with the 
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -47,9 +48,13 @@ class Episode:
         mask = torch.as_tensor(self.text_mask)
         where = f"episode {self.key!r}"
         if features.ndim != 3 or not features.is_floating_point():
-            raise ValueError(f"{where}: features must be a float (T, N, d_v) array, got shape {tuple(features.shape)} dtype {features.dtype}")
+            raise ValueError(
+                f"{where}: features must be a float (T, N, d_v) array, got shape {tuple(features.shape)} dtype {features.dtype}"
+            )
         if actions.ndim != 2 or not actions.is_floating_point():
-            raise ValueError(f"{where}: actions must be a float (T, d_a) array, got shape {tuple(actions.shape)} dtype {actions.dtype}")
+            raise ValueError(
+                f"{where}: actions must be a float (T, d_a) array, got shape {tuple(actions.shape)} dtype {actions.dtype}"
+            )
         if features.shape[0] != actions.shape[0]:
             raise ValueError(
                 f"{where}: {features.shape[0]} feature frames but {actions.shape[0]} actions; expected one observation per action "
@@ -58,9 +63,13 @@ class Episode:
         if features.shape[0] == 0:
             raise ValueError(f"{where}: has no frames; expected T >= 1")
         if tokens.ndim != 2 or mask.shape != tokens.shape[:1]:
-            raise ValueError(f"{where}: text tokens {tuple(tokens.shape)} and mask {tuple(mask.shape)}; expected (L, d_t) and (L,)")
+            raise ValueError(
+                f"{where}: text tokens {tuple(tokens.shape)} and mask {tuple(mask.shape)}; expected (L, d_t) and (L,)"
+            )
         if mask.dtype != torch.bool or not bool(mask.any()):
-            raise ValueError(f"{where}: text mask must be bool with at least one True token, got dtype {mask.dtype} with {int(mask.sum())} True")
+            raise ValueError(
+                f"{where}: text mask must be bool with at least one True token, got dtype {mask.dtype} with {int(mask.sum())} True"
+            )
         object.__setattr__(self, "features", features.to(torch.float16))
         object.__setattr__(self, "actions", actions.to(torch.float32))
         object.__setattr__(self, "text_tokens", tokens.to(torch.float16))
@@ -91,7 +100,9 @@ class _DemoLike(Protocol):
     actions: np.ndarray
 
 
-def episode_from(demo: _DemoLike, features: np.ndarray, text_tokens: np.ndarray, text_mask: np.ndarray, config: EvaConfig) -> Episode:
+def episode_from(
+    demo: _DemoLike, features: np.ndarray, text_tokens: np.ndarray, text_mask: np.ndarray, config: EvaConfig
+) -> Episode:
     """Join one demonstration's raw actions with its cached features and instruction tokens."""
     episode = Episode(
         key=demo.key,

@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -46,7 +47,9 @@ def _parquet() -> Any:
     try:
         import pyarrow.parquet as pq
     except ModuleNotFoundError:
-        raise ImportError("reading LeRobot datasets needs pyarrow; install it with `pip install -e .[lerobot]`") from None
+        raise ImportError(
+            "reading LeRobot datasets needs pyarrow; install it with `pip install -e .[lerobot]`"
+        ) from None
     return pq
 
 
@@ -61,7 +64,9 @@ def _decode(data: bytes) -> np.ndarray:
 
 def _jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
-        raise ValueError(f"{path} is missing; expected a LeRobot v2.x dataset with meta/info.json, meta/tasks.jsonl and meta/episodes.jsonl")
+        raise ValueError(
+            f"{path} is missing; expected a LeRobot v2.x dataset with meta/info.json, meta/tasks.jsonl and meta/episodes.jsonl"
+        )
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
@@ -87,7 +92,9 @@ class LeRobotDemos:
         self.info: dict[str, Any] = json.loads(info_path.read_text())
         version = self.info.get("codebase_version")
         if version not in SUPPORTED_VERSIONS:
-            raise ValueError(f"{info_path} has codebase_version {version!r}; expected one of {SUPPORTED_VERSIONS} (the v2.x per-episode parquet layout)")
+            raise ValueError(
+                f"{info_path} has codebase_version {version!r}; expected one of {SUPPORTED_VERSIONS} (the v2.x per-episode parquet layout)"
+            )
         features: dict[str, dict[str, Any]] = self.info.get("features", {})
         if "action" not in features:
             raise ValueError(f"{info_path} declares no 'action' feature; expected one among {sorted(features)}")
@@ -96,18 +103,24 @@ class LeRobotDemos:
         cameras = {name: spec for name, spec in features.items() if spec.get("dtype") in ("image", "video")}
         unknown = sorted(set(renames) - {_view_name(c) for c in cameras})
         if unknown:
-            raise ValueError(f"view_names renames camera(s) {unknown} that {self.root} does not have; its cameras are {sorted(_view_name(c) for c in cameras)}")
+            raise ValueError(
+                f"view_names renames camera(s) {unknown} that {self.root} does not have; its cameras are {sorted(_view_name(c) for c in cameras)}"
+            )
         # view name -> (column, dtype)
         self.cameras: dict[str, tuple[str, str]] = {}
         for column, spec in cameras.items():
             view = renames.get(_view_name(column), _view_name(column))
             if view in self.cameras:
-                raise ValueError(f"cameras {self.cameras[view][0]!r} and {column!r} both map to view {view!r}; give them distinct view_names")
+                raise ValueError(
+                    f"cameras {self.cameras[view][0]!r} and {column!r} both map to view {view!r}; give them distinct view_names"
+                )
             self.cameras[view] = (column, spec["dtype"])
         self.tasks = {int(row["task_index"]): str(row["task"]) for row in _jsonl(self.root / "meta" / "tasks.jsonl")}
-        self.lengths = {int(row["episode_index"]): int(row["length"]) for row in _jsonl(self.root / "meta" / "episodes.jsonl")}
+        self.lengths = {
+            int(row["episode_index"]): int(row["length"]) for row in _jsonl(self.root / "meta" / "episodes.jsonl")
+        }
 
-    def __enter__(self) -> "LeRobotDemos":
+    def __enter__(self) -> LeRobotDemos:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -133,20 +146,26 @@ class LeRobotDemos:
         digits = key.removeprefix("episode_")
         index = int(digits) if key.startswith("episode_") and digits.isdigit() else None
         if index not in self.lengths:
-            raise ValueError(f"{key!r} is not an episode of {self.root}; expected one of {self.keys()[:5]}{' ...' if len(self.lengths) > 5 else ''}")
+            raise ValueError(
+                f"{key!r} is not an episode of {self.root}; expected one of {self.keys()[:5]}{' ...' if len(self.lengths) > 5 else ''}"
+            )
         return index
 
     def _table(self, index: int, columns: Sequence[str]) -> dict[str, Any]:
         """Columns of one episode's parquet file, rows in frame order."""
         template = self.info.get("data_path", DATA_PATH)
-        path = self.root / template.format(episode_chunk=index // int(self.info.get("chunks_size", 1000)), episode_index=index)
+        path = self.root / template.format(
+            episode_chunk=index // int(self.info.get("chunks_size", 1000)), episode_index=index
+        )
         if not path.is_file():
             raise ValueError(f"episode {index} has no data file: {path} is missing")
         table = _parquet().read_table(path, columns=list(dict.fromkeys(["frame_index", "episode_index", *columns])))
         frames = table.column("frame_index").to_numpy()
         order = np.argsort(frames, kind="stable")
         if not np.array_equal(frames[order], np.arange(len(frames))) or len(frames) != self.lengths[index]:
-            raise ValueError(f"{path}: frame_index should be 0..{self.lengths[index] - 1} (episodes.jsonl length {self.lengths[index]}), got {len(frames)} rows")
+            raise ValueError(
+                f"{path}: frame_index should be 0..{self.lengths[index] - 1} (episodes.jsonl length {self.lengths[index]}), got {len(frames)} rows"
+            )
         if not (table.column("episode_index").to_numpy() == index).all():
             raise ValueError(f"{path}: rows with episode_index other than {index}")
         return {name: table.column(name).take(order) for name in columns}
@@ -167,7 +186,9 @@ class LeRobotDemos:
         for cell in column.to_pylist():
             data = cell.get("bytes") if isinstance(cell, dict) else cell
             if not isinstance(data, bytes):
-                raise ValueError(f"{where}: an image cell holds no encoded bytes (got {type(data).__name__}); expected PNG/JPEG bytes")
+                raise ValueError(
+                    f"{where}: an image cell holds no encoded bytes (got {type(data).__name__}); expected PNG/JPEG bytes"
+                )
             frames.append(_decode(data))
         shapes = {f.shape for f in frames}
         if len(shapes) > 1:
@@ -198,12 +219,18 @@ class LeRobotDemos:
         T = self.lengths[index]
         actions = table["action"].combine_chunks().flatten().to_numpy(zero_copy_only=False).astype(np.float32)
         if actions.size != T * self.action_dim:
-            raise ValueError(f"{key}: 'action' holds {actions.size} values for {T} frames; expected {self.action_dim} per frame")
+            raise ValueError(
+                f"{key}: 'action' holds {actions.size} values for {T} frames; expected {self.action_dim} per frame"
+            )
         task_indices = set(table["task_index"].to_pylist())
         if len(task_indices) != 1 or not task_indices <= set(self.tasks):
-            raise ValueError(f"{key}: task_index values {sorted(task_indices)}; expected one task per episode from meta/tasks.jsonl ({sorted(self.tasks)})")
+            raise ValueError(
+                f"{key}: task_index values {sorted(task_indices)}; expected one task per episode from meta/tasks.jsonl ({sorted(self.tasks)})"
+            )
         task = self.tasks[task_indices.pop()]
-        dones = np.asarray(table["next.done"].to_pylist(), dtype=bool) if "next.done" in table else np.arange(T) == T - 1
+        dones = (
+            np.asarray(table["next.done"].to_pylist(), dtype=bool) if "next.done" in table else np.arange(T) == T - 1
+        )
         success = bool(np.any(table["next.success"].to_pylist())) if "next.success" in table else True
         return Demo(
             key=key,
@@ -220,7 +247,10 @@ class LeRobotDemos:
 
 
 def import_to_run(
-    root: str | Path, run_dir: str | Path, view_names: Mapping[str, str] | None = None, views: Sequence[str] | None = None
+    root: str | Path,
+    run_dir: str | Path,
+    view_names: Mapping[str, str] | None = None,
+    views: Sequence[str] | None = None,
 ) -> Path:
     """Write every episode of the LeRobot dataset ``root`` into ``run_dir/demos.h5``.
 

@@ -23,9 +23,10 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence, TypeVar
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -61,7 +62,9 @@ class ActionNormalizer:
         if std.shape != mean.shape:
             raise ValueError(f"ActionNormalizer.std has shape {std.shape}; expected {mean.shape} to match mean")
         if not (np.isfinite(mean).all() and np.isfinite(std).all()) or (std < 0).any():
-            raise ValueError(f"ActionNormalizer needs finite mean and std >= 0, got mean={mean.tolist()} std={std.tolist()}")
+            raise ValueError(
+                f"ActionNormalizer needs finite mean and std >= 0, got mean={mean.tolist()} std={std.tolist()}"
+            )
         if not self.min_std > 0:
             raise ValueError(f"ActionNormalizer.min_std must be > 0, got {self.min_std!r}")
         object.__setattr__(self, "mean", mean)
@@ -78,19 +81,25 @@ class ActionNormalizer:
         return np.where(self.std < self.min_std, 1.0, self.std)
 
     @classmethod
-    def fit(cls, actions_list: Sequence[np.ndarray | torch.Tensor], min_std: float = 1e-4) -> "ActionNormalizer":
+    def fit(cls, actions_list: Sequence[np.ndarray | torch.Tensor], min_std: float = 1e-4) -> ActionNormalizer:
         """Statistics over all rows of all raw action arrays, each of shape (T_i, d_a)."""
-        arrays = [np.asarray(a.detach().cpu() if isinstance(a, torch.Tensor) else a, dtype=np.float64) for a in actions_list]
+        arrays = [
+            np.asarray(a.detach().cpu() if isinstance(a, torch.Tensor) else a, dtype=np.float64) for a in actions_list
+        ]
         if not arrays:
             raise ValueError("ActionNormalizer.fit needs at least one action array, got an empty list")
         dims = {a.shape[1] if a.ndim == 2 else None for a in arrays}
         if len(dims) != 1 or None in dims:
-            raise ValueError(f"ActionNormalizer.fit expects arrays of shape (T, d_a) with one d_a, got shapes {sorted({a.shape for a in arrays})}")
+            raise ValueError(
+                f"ActionNormalizer.fit expects arrays of shape (T, d_a) with one d_a, got shapes {sorted({a.shape for a in arrays})}"
+            )
         rows = np.concatenate(arrays, axis=0)
         if rows.shape[0] == 0:
             raise ValueError("ActionNormalizer.fit got only empty action arrays; expected at least one action row")
         if not np.isfinite(rows).all():
-            raise ValueError(f"ActionNormalizer.fit got {int((~np.isfinite(rows)).sum())} NaN/inf action value(s); expected finite actions")
+            raise ValueError(
+                f"ActionNormalizer.fit got {int((~np.isfinite(rows)).sum())} NaN/inf action value(s); expected finite actions"
+            )
         return cls(mean=rows.mean(axis=0), std=rows.std(axis=0), min_std=min_std, frames=int(rows.shape[0]))
 
     def _check(self, x: np.ndarray | torch.Tensor) -> None:
@@ -100,7 +109,10 @@ class ActionNormalizer:
     def _params(self, x: ArrayT) -> tuple[ArrayT, ArrayT]:
         if isinstance(x, torch.Tensor):
             dtype = x.dtype if x.is_floating_point() else torch.float32
-            return (torch.as_tensor(self.mean, dtype=dtype, device=x.device), torch.as_tensor(self.scale, dtype=dtype, device=x.device))
+            return (
+                torch.as_tensor(self.mean, dtype=dtype, device=x.device),
+                torch.as_tensor(self.scale, dtype=dtype, device=x.device),
+            )
         dtype = x.dtype if np.issubdtype(x.dtype, np.floating) else np.float32
         return self.mean.astype(dtype), self.scale.astype(dtype)
 
@@ -131,13 +143,24 @@ class ActionNormalizer:
         raise ValueError(f"action kind must be 'delta' or 'absolute', got {kind!r}")
 
     def to_dict(self) -> dict:
-        return {"format": FORMAT, "mean": self.mean.tolist(), "std": self.std.tolist(), "min_std": self.min_std, "frames": self.frames}
+        return {
+            "format": FORMAT,
+            "mean": self.mean.tolist(),
+            "std": self.std.tolist(),
+            "min_std": self.min_std,
+            "frames": self.frames,
+        }
 
     @classmethod
-    def from_dict(cls, data: dict) -> "ActionNormalizer":
+    def from_dict(cls, data: dict) -> ActionNormalizer:
         if data.get("format") != FORMAT:
             raise ValueError(f"normalisation statistics have format {data.get('format')!r}; expected {FORMAT!r}")
-        return cls(mean=np.asarray(data["mean"]), std=np.asarray(data["std"]), min_std=float(data["min_std"]), frames=int(data["frames"]))
+        return cls(
+            mean=np.asarray(data["mean"]),
+            std=np.asarray(data["std"]),
+            min_std=float(data["min_std"]),
+            frames=int(data["frames"]),
+        )
 
     def save(self, path: str | Path) -> Path:
         """Write the statistics as JSON atomically (temp file in the same folder + os.replace)."""
@@ -155,10 +178,12 @@ class ActionNormalizer:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "ActionNormalizer":
+    def load(cls, path: str | Path) -> ActionNormalizer:
         path = Path(path)
         if not path.is_file():
-            raise ValueError(f"no action normalisation statistics at {path}; expected a file written by ActionNormalizer.save")
+            raise ValueError(
+                f"no action normalisation statistics at {path}; expected a file written by ActionNormalizer.save"
+            )
         return cls.from_dict(json.loads(path.read_text()))
 
 
@@ -173,7 +198,9 @@ def load_or_fit(run_dir: str | Path, actions_list: Sequence[np.ndarray | torch.T
         normalizer = ActionNormalizer.load(path)
         dims = {int(a.shape[-1]) for a in actions_list}
         if dims and dims != {normalizer.dim}:
-            raise ValueError(f"{path} holds statistics for d_a={normalizer.dim}, but the actions have d_a={sorted(dims)}; delete it to refit")
+            raise ValueError(
+                f"{path} holds statistics for d_a={normalizer.dim}, but the actions have d_a={sorted(dims)}; delete it to refit"
+            )
         return normalizer
     normalizer = ActionNormalizer.fit(actions_list)
     normalizer.save(path)

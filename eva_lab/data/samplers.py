@@ -30,7 +30,7 @@ loop over the batch.
 
 from __future__ import annotations
 
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 
@@ -54,7 +54,9 @@ class _FlatEpisodes:
         for episode in episodes:
             episode.check(config)
         if normalizer.dim != config.action.dim:
-            raise ValueError(f"normaliser has d_a={normalizer.dim}; config {config.name!r} expects action.dim={config.action.dim}")
+            raise ValueError(
+                f"normaliser has d_a={normalizer.dim}; config {config.name!r} expects action.dim={config.action.dim}"
+            )
         self.horizon = config.action.horizon
         self.kind: ActionKind = config.action.kind
         self.normalizer = normalizer
@@ -95,25 +97,34 @@ class _FlatEpisodes:
         h = torch.arange(self.horizon)
         valid = h[None, :] < keep[:, None]
         raw = self.actions[position[:, None] + torch.minimum(h[None, :], keep[:, None] - 1)]
-        chunk = torch.where(valid[..., None], self.normalizer.normalize(raw), self.normalizer.stationary(self.kind, raw))
+        chunk = torch.where(
+            valid[..., None], self.normalizer.normalize(raw), self.normalizer.stationary(self.kind, raw)
+        )
         return chunk, valid
 
     def text_batch(self, episode: torch.Tensor) -> Batch:
         width = int(self.text_length[episode].max())
-        return {"text": self.text[:, :width].index_select(0, episode).float(), "text_mask": self.text_mask[:, :width].index_select(0, episode)}
+        return {
+            "text": self.text[:, :width].index_select(0, episode).float(),
+            "text_mask": self.text_mask[:, :width].index_select(0, episode),
+        }
 
 
 class Sampler:
     """Seeded batch sampler for one training stage (see module docstring for the batch keys)."""
 
-    def __init__(self, stage: int, episodes: Sequence[Episode], config: EvaConfig, normalizer: ActionNormalizer, seed: int) -> None:
+    def __init__(
+        self, stage: int, episodes: Sequence[Episode], config: EvaConfig, normalizer: ActionNormalizer, seed: int
+    ) -> None:
         if stage not in (1, 2, 3):
             raise ValueError(f"stage must be 1, 2 or 3, got {stage!r}")
         self.stage = stage
         self.data = _FlatEpisodes(episodes, config, normalizer)
         self.episode, self.t = self.data.pairs(1)  # the index set: t in 0..T-2
         if len(self.episode) == 0:
-            raise ValueError(f"no training sample: all {len(episodes)} episode(s) have fewer than 2 frames; expected T >= 2 somewhere")
+            raise ValueError(
+                f"no training sample: all {len(episodes)} episode(s) have fewer than 2 frames; expected T >= 2 somewhere"
+            )
         self.remaining = self.data.length[self.episode] - 1 - self.t
         self.generator = torch.Generator().manual_seed(seed)
 
@@ -148,7 +159,9 @@ class Sampler:
         return batch
 
 
-def make_sampler(stage: int, episodes: Sequence[Episode], config: EvaConfig, normalizer: ActionNormalizer, seed: int) -> Sampler:
+def make_sampler(
+    stage: int, episodes: Sequence[Episode], config: EvaConfig, normalizer: ActionNormalizer, seed: int
+) -> Sampler:
     """The sampler for training ``stage`` (1, 2 or 3), seeded for reproducible batches."""
     return Sampler(stage, episodes, config, normalizer, seed)
 

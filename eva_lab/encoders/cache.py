@@ -28,8 +28,9 @@ import hashlib
 import json
 import logging
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import h5py
 import numpy as np
@@ -121,7 +122,9 @@ class FeatureCache:
         }
 
     @classmethod
-    def open(cls, run_dir: str | os.PathLike, vision_encoder: str, resolution: int, text_encoder: str) -> "FeatureCache":
+    def open(
+        cls, run_dir: str | os.PathLike, vision_encoder: str, resolution: int, text_encoder: str
+    ) -> FeatureCache:
         """The cache of ``run_dir`` for these encoders; ``FileNotFoundError`` if not encoded yet."""
         vision_path = vision_cache_path(run_dir, vision_encoder, resolution)
         text_path = text_cache_path(run_dir, text_encoder)
@@ -129,7 +132,9 @@ class FeatureCache:
         if not vision_path.is_file():
             partial = vision_path.with_name(vision_path.name + ".partial")
             state = "was interrupted" if partial.exists() else "has not been run"
-            raise FileNotFoundError(f"no {vision_encoder} features at {resolution} px: {vision_path} is missing (encoding {state}); run {command}")
+            raise FileNotFoundError(
+                f"no {vision_encoder} features at {resolution} px: {vision_path} is missing (encoding {state}); run {command}"
+            )
         if not text_path.is_file():
             raise FileNotFoundError(f"no {text_encoder} instruction features: {text_path} is missing; run {command}")
         return cls(vision_path, text_path)
@@ -143,7 +148,9 @@ class FeatureCache:
         with h5py.File(self.vision_path, "r") as f:
             dataset = f["data"].get(demo_key)
             if dataset is None or not dataset.attrs.get("complete", False):
-                raise KeyError(f"demo {demo_key!r} has no cached features in {self.vision_path}; encoded demos: {self._demo_keys[:5]}{'...' if len(self._demo_keys) > 5 else ''}")
+                raise KeyError(
+                    f"demo {demo_key!r} has no cached features in {self.vision_path}; encoded demos: {self._demo_keys[:5]}{'...' if len(self._demo_keys) > 5 else ''}"
+                )
             return dataset[()]
 
     def text(self, instruction: str) -> tuple[np.ndarray, np.ndarray]:
@@ -151,7 +158,9 @@ class FeatureCache:
         try:
             return self._text[instruction]
         except KeyError:
-            raise KeyError(f"instruction {instruction!r} is not in {self.text_path}; re-run `eva-lab encode` for this run") from None
+            raise KeyError(
+                f"instruction {instruction!r} is not in {self.text_path}; re-run `eva-lab encode` for this run"
+            ) from None
 
 
 def _prepare_partial(final: Path, wanted: Mapping[str, Any]) -> Path:
@@ -184,7 +193,10 @@ def _vision_is_valid(final: Path, wanted: Mapping[str, Any], lengths: Mapping[st
         if not _matches(_attrs(f), wanted) or _demo_keys(f) != list(lengths):
             return False
         data = f["data"]
-        return all(key in data and data[key].attrs.get("complete", False) and data[key].shape[0] == t for key, t in lengths.items())
+        return all(
+            key in data and data[key].attrs.get("complete", False) and data[key].shape[0] == t
+            for key, t in lengths.items()
+        )
 
 
 def encode_vision(
@@ -203,7 +215,12 @@ def encode_vision(
     from eva_lab.encoders.registry import vision_encoder
     from eva_lab.encoders.vision import encode_views
 
-    wanted = {"encoder": encoder_name, "resolution": resolution, "views": tuple(views), "encoder_kwargs": _kwargs_json(encoder_kwargs)}
+    wanted = {
+        "encoder": encoder_name,
+        "resolution": resolution,
+        "views": tuple(views),
+        "encoder_kwargs": _kwargs_json(encoder_kwargs),
+    }
     if _vision_is_valid(final, wanted, lengths):
         return
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -220,18 +237,36 @@ def encode_vision(
         todo = {}
         for key, length in lengths.items():
             existing = data.get(key)
-            if existing is not None and existing.attrs.get("complete", False) and existing.shape == (length, num_tokens, dim):
+            if (
+                existing is not None
+                and existing.attrs.get("complete", False)
+                and existing.shape == (length, num_tokens, dim)
+            ):
                 continue
             if existing is not None:
                 del data[key]
             todo[key] = length
-        bar = tqdm(total=sum(todo.values()), desc=f"vision features ({encoder_name}, {resolution}px)", unit="frame", disable=not progress)
+        bar = tqdm(
+            total=sum(todo.values()),
+            desc=f"vision features ({encoder_name}, {resolution}px)",
+            unit="frame",
+            disable=not progress,
+        )
         for key, length in todo.items():
-            dataset = data.create_dataset(key, shape=(length, num_tokens, dim), dtype=np.float16, chunks=(min(length, FRAME_CHUNK), num_tokens, dim))
+            dataset = data.create_dataset(
+                key,
+                shape=(length, num_tokens, dim),
+                dtype=np.float16,
+                chunks=(min(length, FRAME_CHUNK), num_tokens, dim),
+            )
             for start in range(0, length, batch_size):
                 frames = slice(start, min(start + batch_size, length))
                 images = {view: demos.read_images(key, view, frames) for view in views}
-                dataset[frames] = encode_views(encoder, images, views, batch_size=batch_size, resolution=resolution).numpy().astype(np.float16)
+                dataset[frames] = (
+                    encode_views(encoder, images, views, batch_size=batch_size, resolution=resolution)
+                    .numpy()
+                    .astype(np.float16)
+                )
                 bar.update(frames.stop - frames.start)
             dataset.attrs["complete"] = True
             f.flush()
@@ -260,12 +295,16 @@ def encode_text(
     if path.is_file():
         with h5py.File(path, "r") as f:
             if _matches(_attrs(f), wanted):
-                entries = {str(g.attrs["instruction"]): (g["tokens"][()], g["mask"][()]) for g in f["instructions"].values()}
+                entries = {
+                    str(g.attrs["instruction"]): (g["tokens"][()], g["mask"][()]) for g in f["instructions"].values()
+                }
     missing = [text for text in dict.fromkeys(instructions) if text not in entries]
     if not missing and path.is_file():
         return
     encoder = text_encoder(encoder_name, **encoder_kwargs).to(device)
-    for start in tqdm(range(0, len(missing), batch_size), desc=f"text features ({encoder_name})", unit="batch", disable=not progress):
+    for start in tqdm(
+        range(0, len(missing), batch_size), desc=f"text features ({encoder_name})", unit="batch", disable=not progress
+    ):
         batch = missing[start : start + batch_size]
         tokens, mask = encoder.encode(batch, max_tokens)
         for text, row_tokens, row_mask in zip(batch, tokens.cpu().numpy(), mask.cpu().numpy()):
@@ -313,7 +352,9 @@ def encode_run(
     run_dir = Path(run_dir)
     demos_path = run_dir / "demos.h5"
     if not demos_path.is_file():
-        raise FileNotFoundError(f"{demos_path} does not exist; collect demonstrations first (`eva-lab collect --run {run_dir}`)")
+        raise FileNotFoundError(
+            f"{demos_path} does not exist; collect demonstrations first (`eva-lab collect --run {run_dir}`)"
+        )
     if not views:
         raise ValueError("views must name at least one camera view")
     if resolution is not None and (not isinstance(resolution, int) or resolution <= 0):
@@ -328,9 +369,29 @@ def encode_run(
         if resolution is None:
             resolution = int(demos.read_images(keys[0], views[0], slice(0, 1)).shape[1])
         lengths = {key: int(info.length) for key, info in infos.items()}
-        encode_vision(demos, lengths, vision_cache_path(run_dir, vision_encoder, resolution), vision_encoder, resolution, views, batch_size, device, encoder_kwargs, progress)
+        encode_vision(
+            demos,
+            lengths,
+            vision_cache_path(run_dir, vision_encoder, resolution),
+            vision_encoder,
+            resolution,
+            views,
+            batch_size,
+            device,
+            encoder_kwargs,
+            progress,
+        )
     instructions = [infos[key].instruction for key in keys]
-    encode_text(instructions, text_cache_path(run_dir, text_encoder), text_encoder, max_tokens, batch_size, device, text_kwargs or {}, progress)
+    encode_text(
+        instructions,
+        text_cache_path(run_dir, text_encoder),
+        text_encoder,
+        max_tokens,
+        batch_size,
+        device,
+        text_kwargs or {},
+        progress,
+    )
     return FeatureCache.open(run_dir, vision_encoder, resolution, text_encoder)
 
 
@@ -361,10 +422,16 @@ def encode(
     config = EvaConfig.from_json(config_path.read_text()) if config_path.is_file() else None
     settings: dict[str, Any] = {}
     if config is not None:
-        settings = {"resolution": config.vision.resolution, "views": config.vision.views, "max_tokens": config.text.max_tokens}
+        settings = {
+            "resolution": config.vision.resolution,
+            "views": config.vision.views,
+            "max_tokens": config.text.max_tokens,
+        }
     vision_name = encoder or (config.vision.encoder if config is not None else "efficientnet-lite0")
     text_name = text_encoder or (config.text.encoder if config is not None else "minilm")
-    cache = encode_run(run, vision_encoder=vision_name, text_encoder=text_name, batch_size=batch_size, device=device, **settings)
+    cache = encode_run(
+        run, vision_encoder=vision_name, text_encoder=text_name, batch_size=batch_size, device=device, **settings
+    )
     if config is not None:
         expected = {
             "patches_per_view": (vision_name == config.vision.encoder, config.vision.patches_per_view),
@@ -373,6 +440,10 @@ def encode(
         }
         for name, (applies, want) in expected.items():
             if applies and cache.meta[name] != want:
-                raise ValueError(f"{config_path} expects {name}={want} but the {cache.meta['encoder']}/{cache.meta['text_encoder']} features have {name}={cache.meta[name]}; fix the config")
-    tqdm.write(f"features: {cache.vision_path} ({len(cache.demo_keys())} demos, {cache.meta['num_tokens']} x {cache.meta['feature_dim']} tokens per frame)")
+                raise ValueError(
+                    f"{config_path} expects {name}={want} but the {cache.meta['encoder']}/{cache.meta['text_encoder']} features have {name}={cache.meta[name]}; fix the config"
+                )
+    tqdm.write(
+        f"features: {cache.vision_path} ({len(cache.demo_keys())} demos, {cache.meta['num_tokens']} x {cache.meta['feature_dim']} tokens per frame)"
+    )
     return 0

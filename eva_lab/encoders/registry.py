@@ -7,7 +7,8 @@ turns a name into a frozen module. Keyword arguments go to the builder (a checkp
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from eva_lab.encoders import text, vision
 

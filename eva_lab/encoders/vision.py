@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,13 +58,13 @@ class VisionEncoder(nn.Module):
         self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
 
-    def freeze(self) -> "VisionEncoder":
+    def freeze(self) -> VisionEncoder:
         """Eval mode and no gradients for every parameter (called by each builder)."""
         for p in self.parameters():
             p.requires_grad_(False)
         return self.train(False)
 
-    def train(self, mode: bool = True) -> "VisionEncoder":
+    def train(self, mode: bool = True) -> VisionEncoder:
         """Frozen encoders stay in eval mode (batch-norm statistics and dropout never change)."""
         return super().train(False)
 
@@ -98,7 +99,9 @@ def to_unit_nchw(images: np.ndarray | torch.Tensor) -> torch.Tensor:
         return tensor.permute(0, 3, 1, 2).float().div_(255.0)
     if tensor.is_floating_point():
         if tensor.ndim != 4 or tensor.shape[1] != 3:
-            raise ValueError(f"float images must have shape (B, 3, H, W) with values in [0, 1], got {tuple(tensor.shape)}")
+            raise ValueError(
+                f"float images must have shape (B, 3, H, W) with values in [0, 1], got {tuple(tensor.shape)}"
+            )
         return tensor.float()
     raise ValueError(f"images must be uint8 (B, H, W, 3) or float (B, 3, H, W), got dtype {tensor.dtype}")
 
@@ -116,13 +119,17 @@ class DINOv3Encoder(VisionEncoder):
 
     def patches_per_view(self, resolution: int) -> int:
         if resolution <= 0 or resolution % self.patch_size:
-            raise ValueError(f"{self.name}: resolution must be a positive multiple of the patch size {self.patch_size}, got {resolution}")
+            raise ValueError(
+                f"{self.name}: resolution must be a positive multiple of the patch size {self.patch_size}, got {resolution}"
+            )
         return (resolution // self.patch_size) ** 2
 
     def patch_tokens(self, pixels: torch.Tensor) -> torch.Tensor:
         height, width = pixels.shape[-2:]
         if height % self.patch_size or width % self.patch_size:
-            raise ValueError(f"{self.name}: image size {height}x{width} must be a multiple of the patch size {self.patch_size}")
+            raise ValueError(
+                f"{self.name}: image size {height}x{width} must be a multiple of the patch size {self.patch_size}"
+            )
         hidden = self.model(pixel_values=pixels).last_hidden_state
         return hidden[:, self.num_prefix_tokens :]
 
@@ -215,7 +222,9 @@ def resize_square(images: np.ndarray | torch.Tensor, resolution: int) -> torch.T
     pixels = to_unit_nchw(images)
     if pixels.shape[-2:] == (resolution, resolution):
         return pixels
-    return F.interpolate(pixels, size=(resolution, resolution), mode="bilinear", antialias=True, align_corners=False).clamp_(0.0, 1.0)
+    return F.interpolate(
+        pixels, size=(resolution, resolution), mode="bilinear", antialias=True, align_corners=False
+    ).clamp_(0.0, 1.0)
 
 
 def encode_views(

@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import abc
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -68,7 +69,9 @@ def eval_seed(index: int, split: str = "test") -> int:
     if split == "validation":
         return VALIDATION_SEED_OFFSET + int(index)
     if index >= VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET:
-        raise ValueError(f"test seed index must be below {VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET} (where validation starts), got {index!r}")
+        raise ValueError(
+            f"test seed index must be below {VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET} (where validation starts), got {index!r}"
+        )
     return EVAL_SEED_OFFSET + int(index)
 
 
@@ -119,7 +122,9 @@ class Renderer:
     ) -> None:
         missing = [cam for cam in cameras.values() if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam) < 0]
         if missing:
-            raise ValueError(f"cameras {missing} are not in the model; it has {[model.camera(i).name for i in range(model.ncam)]}")
+            raise ValueError(
+                f"cameras {missing} are not in the model; it has {[model.camera(i).name for i in range(model.ncam)]}"
+            )
         self._model = model
         self._cameras = dict(cameras)
         self._flip = frozenset(flip)
@@ -143,7 +148,9 @@ class Renderer:
             self._renderers[key] = renderer
         return self._renderers[key]
 
-    def _draw(self, data: mujoco.MjData, views: Sequence[str], resolution: int, segmentation: bool) -> dict[str, np.ndarray]:
+    def _draw(
+        self, data: mujoco.MjData, views: Sequence[str], resolution: int, segmentation: bool
+    ) -> dict[str, np.ndarray]:
         if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution <= 0:
             raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
         unknown = [v for v in views if v not in self._cameras]
@@ -278,7 +285,11 @@ class Env(abc.ABC):
         if self._renderer is None:
             self._renderer = self._make_renderer()
         draw = getattr(self._renderer, kind)
-        return draw(self.data, self._views if views is None else tuple(views), self._resolution if resolution is None else resolution)
+        return draw(
+            self.data,
+            self._views if views is None else tuple(views),
+            self._resolution if resolution is None else resolution,
+        )
 
     def step(self, action: np.ndarray, observe: bool = True) -> Step:
         """Apply one action and return ``(observation, success, done)``.
@@ -297,7 +308,9 @@ class Env(abc.ABC):
     def _check_action(self, action: Any) -> np.ndarray:
         array = np.asarray(action, dtype=np.float64)
         if array.shape != (self.action_dim,) or not np.all(np.isfinite(array)):
-            raise ValueError(f"action must be a finite vector of shape ({self.action_dim},), got {np.shape(action)} {array!r}")
+            raise ValueError(
+                f"action must be a finite vector of shape ({self.action_dim},), got {np.shape(action)} {array!r}"
+            )
         return array
 
     def close(self) -> None:
@@ -307,10 +320,12 @@ class Env(abc.ABC):
             self._renderer = None
         self._close_simulator()
 
-    def __enter__(self) -> "Env":
+    def __enter__(self) -> Env:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
 

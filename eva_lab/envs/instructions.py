@@ -65,5 +65,7 @@ def instruction(task: str) -> str:
     """The instruction for a Meta-World task (``"reach-v3"`` or ``"reach"``)."""
     name = task if task.endswith("-v3") else f"{task}-v3"
     if name not in INSTRUCTIONS:
-        raise ValueError(f"no instruction for task {task!r}; expected one of the 50 Meta-World v3 tasks, e.g. 'reach-v3'")
+        raise ValueError(
+            f"no instruction for task {task!r}; expected one of the 50 Meta-World v3 tasks, e.g. 'reach-v3'"
+        )
     return INSTRUCTIONS[name]

@@ -21,7 +21,8 @@ import contextlib
 import importlib.util
 import io
 import os
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -200,7 +201,9 @@ class LiberoEnv(Env):
         state = np.asarray(state, dtype=np.float64)
         expected = 1 + self.model.nq + self.model.nv
         if state.shape != (expected,):
-            raise ValueError(f"state must have shape ({expected},) = [time, qpos, qvel] for {self._task}, got {state.shape}")
+            raise ValueError(
+                f"state must have shape ({expected},) = [time, qpos, qvel] for {self._task}, got {state.shape}"
+            )
         self._obs = self._env.regenerate_obs_from_state(state)
         return self.observe()
 

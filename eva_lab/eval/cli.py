@@ -22,8 +22,9 @@ import json
 import re
 import statistics
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 import torch
 from rich.console import Console
@@ -32,7 +33,7 @@ from rich.table import Table
 from eva_lab.envs import EVAL_SEED_OFFSET, eval_seed, make_env
 from eva_lab.eval.rollout import EpisodeResult, RolloutSettings, episode_plan, run_episodes
 from eva_lab.eval.stats import SuccessRate, paired_comparison
-from eva_lab.provenance import git_commit, hardware
+from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json
 
 FORMAT = "eva-lab/eval/v1"
@@ -55,7 +56,14 @@ def checkpoint_name(spec: str) -> str:
 
 
 def result_name(
-    checkpoint: str, mode: str, steps: int, execute: int, rounds: int = 1, max_steps: int | None = None, imagine_with: str = "", split: str = "test"
+    checkpoint: str,
+    mode: str,
+    steps: int,
+    execute: int,
+    rounds: int = 1,
+    max_steps: int | None = None,
+    imagine_with: str = "",
+    split: str = "test",
 ) -> str:
     """The deterministic file name of an evaluation (every outcome-changing setting, nothing else).
 
@@ -119,7 +127,9 @@ def _checkpoint_sidecar(run: RunDir, name: str) -> dict[str, Any]:
 
     path = run.checkpoint(name)
     if not is_valid_checkpoint(path):
-        raise ValueError(f"no valid checkpoint {name!r} at {path}; train it first (`eva-lab train --run {run.root} --stage ...`)")
+        raise ValueError(
+            f"no valid checkpoint {name!r} at {path}; train it first (`eva-lab train --run {run.root} --stage ...`)"
+        )
     return read_sidecar(path)
 
 
@@ -161,7 +171,9 @@ def _resume(partial: Path, identity: dict[str, Any]) -> dict[tuple[str, int], Ep
 
 def _table(result: dict[str, Any]) -> Table:
     settings = result["settings"]
-    title = f"{result['run']}: {settings['checkpoint']} {settings['mode']} S={settings['steps']} K={settings['execute']}"
+    title = (
+        f"{result['run']}: {settings['checkpoint']} {settings['mode']} S={settings['steps']} K={settings['execute']}"
+    )
     table = Table(title=title)
     for column in ("task", "success", "n", "95% CI", "mean steps", "median decision"):
         table.add_column(column, justify="left" if column == "task" else "right")
@@ -231,17 +243,25 @@ def evaluate(
     config = EvaConfig.from_dict(sidecar["config"])
     stage = int(sidecar.get("metadata", {}).get("stage", 0))
     if mode == "refined" and stage < 3:
-        raise ValueError(f"mode='refined' needs a Stage 3 checkpoint with a refiner, but {name!r} is Stage {stage}; use --mode proposal")
+        raise ValueError(
+            f"mode='refined' needs a Stage 3 checkpoint with a refiner, but {name!r} is Stage {stage}; use --mode proposal"
+        )
     steps = config.policy.euler_steps if steps is None else steps
     settings = RolloutSettings(mode=mode, execute=execute, steps=steps, rounds=rounds, max_steps=max_steps, split=split)
     if execute > config.action.horizon:
-        raise ValueError(f"execute K={execute} exceeds the chunk horizon H={config.action.horizon}; expected 1 <= K <= H")
+        raise ValueError(
+            f"execute K={execute} exceeds the chunk horizon H={config.action.horizon}; expected 1 <= K <= H"
+        )
     demo_tasks, resolution, demo_seeds = _demo_summary(rundir)
     task_list = _select_tasks(rundir, suite, tasks, demo_tasks)
     if split == "validation" and any(task.startswith("libero:") for task in task_list):
-        raise ValueError("LIBERO tasks have only their 50 fixed benchmark starts (reset uses seed % 50), so there is no validation split distinct from the test starts; use --split test")
+        raise ValueError(
+            "LIBERO tasks have only their 50 fixed benchmark starts (reset uses seed % 50), so there is no validation split distinct from the test starts; use --split test"
+        )
     if any(seed >= EVAL_SEED_OFFSET for seed in demo_seeds):
-        raise ValueError(f"{rundir.demos} has demonstrations from seeds >= EVAL_SEED_OFFSET={EVAL_SEED_OFFSET}; evaluation starts would not be held out")
+        raise ValueError(
+            f"{rundir.demos} has demonstrations from seeds >= EVAL_SEED_OFFSET={EVAL_SEED_OFFSET}; evaluation starts would not be held out"
+        )
     identity = {
         "format": FORMAT,
         "checkpoint": name,
@@ -273,7 +293,9 @@ def evaluate(
     plan = episode_plan(task_list, episodes_per_task)
     finished = _resume(partial, identity)
     if finished:
-        console.print(f"eval: resuming {out.name} with {sum(key in finished for key in plan)} of {len(plan)} episodes already done")
+        console.print(
+            f"eval: resuming {out.name} with {sum(key in finished for key in plan)} of {len(plan)} episodes already done"
+        )
 
     def save_partial(result: EpisodeResult) -> None:
         finished[(result.task, result.episode)] = result
@@ -305,8 +327,7 @@ def evaluate(
             "model_commit": sidecar.get("git_commit"),
             "seeds": f"{split} split: episode i starts from seed {eval_seed(0, split)} + i",
             "device": device,
-            "hardware": hardware()
-            + (f", {torch.cuda.get_device_name(device)}" if device.startswith("cuda") else ""),
+            "hardware": hardware() + (f", {torch.cuda.get_device_name(device)}" if device.startswith("cuda") else ""),
             "workers": workers,
             "torch_threads_per_worker": 1,
             "wall_s": time.perf_counter() - started,
@@ -339,15 +360,25 @@ def compare(a_json: str | Path, b_json: str | Path, n_boot: int = 10_000, seed: 
     outcomes_b = {(e["task"], e["seed"]): int(e["success"]) for e in b["episodes"]}
     shared = [key for key in outcomes_a if key in outcomes_b]
     if not shared:
-        raise ValueError(f"{a_json} and {b_json} share no (task, seed) episode; evaluate both on the same tasks and seeds")
+        raise ValueError(
+            f"{a_json} and {b_json} share no (task, seed) episode; evaluate both on the same tasks and seeds"
+        )
     tasks = list(dict.fromkeys(task for task, _ in shared))
 
     def paired(keys: list[tuple[str, int]]) -> dict[str, Any]:
-        return paired_comparison([outcomes_a[k] for k in keys], [outcomes_b[k] for k in keys], n_boot=n_boot, seed=seed).to_dict()
+        return paired_comparison(
+            [outcomes_a[k] for k in keys], [outcomes_b[k] for k in keys], n_boot=n_boot, seed=seed
+        ).to_dict()
 
     return {
-        "a": {"file": str(a_json), **{k: a["settings"][k] for k in ("checkpoint", "mode", "steps", "execute", "rounds")}},
-        "b": {"file": str(b_json), **{k: b["settings"][k] for k in ("checkpoint", "mode", "steps", "execute", "rounds")}},
+        "a": {
+            "file": str(a_json),
+            **{k: a["settings"][k] for k in ("checkpoint", "mode", "steps", "execute", "rounds")},
+        },
+        "b": {
+            "file": str(b_json),
+            **{k: b["settings"][k] for k in ("checkpoint", "mode", "steps", "execute", "rounds")},
+        },
         "unpaired": len(outcomes_a) + len(outcomes_b) - 2 * len(shared),
         "per_task": {task: paired([k for k in shared if k[0] == task]) for task in tasks},
         "overall": paired(shared),

@@ -25,10 +25,11 @@ import math
 import multiprocessing
 import statistics
 import time
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Iterator, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -48,7 +49,15 @@ class Agent(Protocol):
     @property
     def action_dim(self) -> int: ...
 
-    def decide(self, observation: Observation, instruction: str, mode: str, steps: int | None, rounds: int, noise: torch.Tensor | None) -> Any:
+    def decide(
+        self,
+        observation: Observation,
+        instruction: str,
+        mode: str,
+        steps: int | None,
+        rounds: int,
+        noise: torch.Tensor | None,
+    ) -> Any:
         """A decision whose ``.actions`` is the raw ``(H, d_a)`` chunk and ``.timings_ms`` its phases."""
 
 
@@ -79,10 +88,16 @@ class RolloutSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if self.steps is not None and (isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0):
+        if self.steps is not None and (
+            isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0
+        ):
             raise ValueError(f"steps must be None (the model's own) or an integer >= 0, got {self.steps!r}")
-        if self.max_steps is not None and (isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1):
-            raise ValueError(f"max_steps must be None (the environment's limit) or a positive integer, got {self.max_steps!r}")
+        if self.max_steps is not None and (
+            isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1
+        ):
+            raise ValueError(
+                f"max_steps must be None (the environment's limit) or a positive integer, got {self.max_steps!r}"
+            )
         if self.rounds > 1 and self.mode != "refined":
             raise ValueError(f"rounds={self.rounds} imagine-refine rounds need mode='refined', got mode={self.mode!r}")
 
@@ -121,7 +136,7 @@ class EpisodeResult:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict) -> "EpisodeResult":
+    def from_dict(cls, data: dict) -> EpisodeResult:
         """The inverse of :meth:`to_dict` (derived fields dropped)."""
         return cls(**{k: v for k, v in data.items() if k != "median_latency_ms"})
 
@@ -177,10 +192,14 @@ def single_thread() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def run_episode(agent: Agent, env: Env, index: int, settings: RolloutSettings, observer: Observer | None = None) -> EpisodeResult:
+def run_episode(
+    agent: Agent, env: Env, index: int, settings: RolloutSettings, observer: Observer | None = None
+) -> EpisodeResult:
     """Episode ``index`` of ``env.task``: decide, execute the first K actions, re-plan, until done."""
     if settings.execute > agent.horizon:
-        raise ValueError(f"execute K={settings.execute} exceeds the chunk horizon H={agent.horizon}; expected 1 <= K <= H")
+        raise ValueError(
+            f"execute K={settings.execute} exceeds the chunk horizon H={agent.horizon}; expected 1 <= K <= H"
+        )
     seed = eval_seed(index, settings.split)
     limit = settings.max_steps if settings.max_steps is not None else env.max_steps
     low, high = env.action_bounds
@@ -193,7 +212,9 @@ def run_episode(agent: Agent, env: Env, index: int, settings: RolloutSettings, o
     while not (success or done) and t < limit:
         noise = decision_noise(env.task, seed, len(latencies), agent.horizon, agent.action_dim)
         tic = time.perf_counter()
-        decision = agent.decide(observation, env.instruction, mode=settings.mode, steps=settings.steps, rounds=settings.rounds, noise=noise)
+        decision = agent.decide(
+            observation, env.instruction, mode=settings.mode, steps=settings.steps, rounds=settings.rounds, noise=noise
+        )
         latencies.append((time.perf_counter() - tic) * 1000.0)
         for phase, ms in decision.timings_ms.items():
             phases.setdefault(phase, []).append(float(ms))
@@ -212,9 +233,29 @@ def run_episode(agent: Agent, env: Env, index: int, settings: RolloutSettings, o
                 break
         executed = chunk[: t - decided_at]
         if trace is not None:
-            trace.append({"t": decided_at, "latency_ms": round(latencies[-1], 3), "executed": executed.tolist(), "success": bool(success)})
+            trace.append(
+                {
+                    "t": decided_at,
+                    "latency_ms": round(latencies[-1], 3),
+                    "executed": executed.tolist(),
+                    "success": bool(success),
+                }
+            )
         if observer is not None:
-            observer(DecisionEvent(env.task, seed, len(latencies) - 1, decided_at, decided_from, decision, noise, executed, observed, bool(success)))
+            observer(
+                DecisionEvent(
+                    env.task,
+                    seed,
+                    len(latencies) - 1,
+                    decided_at,
+                    decided_from,
+                    decision,
+                    noise,
+                    executed,
+                    observed,
+                    bool(success),
+                )
+            )
     return EpisodeResult(
         task=env.task,
         episode=index,
@@ -229,7 +270,14 @@ def run_episode(agent: Agent, env: Env, index: int, settings: RolloutSettings, o
     )
 
 
-def task_episodes(agent: Agent, env_factory: Callable[[str], Env], task: str, indices: Sequence[int], settings: RolloutSettings, observer: Observer | None = None) -> Iterator[EpisodeResult]:
+def task_episodes(
+    agent: Agent,
+    env_factory: Callable[[str], Env],
+    task: str,
+    indices: Sequence[int],
+    settings: RolloutSettings,
+    observer: Observer | None = None,
+) -> Iterator[EpisodeResult]:
     """Episodes ``indices`` of ``task``, yielded one by one from one environment closed afterwards."""
     env = env_factory(task)
     try:
@@ -242,7 +290,9 @@ def task_episodes(agent: Agent, env_factory: Callable[[str], Env], task: str, in
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(agent_factory: Callable[[], Agent], env_factory: Callable[[str], Env], settings: RolloutSettings) -> None:
+def _init_worker(
+    agent_factory: Callable[[], Agent], env_factory: Callable[[str], Env], settings: RolloutSettings
+) -> None:
     torch.set_num_threads(1)
     _WORKER.update(agent=agent_factory(), env_factory=env_factory, settings=settings)
 
@@ -313,8 +363,12 @@ def run_episodes(
                         record(position, [result])
         else:
             context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(agent_factory, env_factory, settings)) as pool:
-                futures = {pool.submit(_worker_job, task, indices): position for position, (task, indices) in enumerate(chunks)}
+            with ProcessPoolExecutor(
+                workers, mp_context=context, initializer=_init_worker, initargs=(agent_factory, env_factory, settings)
+            ) as pool:
+                futures = {
+                    pool.submit(_worker_job, task, indices): position for position, (task, indices) in enumerate(chunks)
+                }
                 for future in as_completed(futures):
                     record(futures[future], future.result())
     return [result for position in range(len(chunks)) for result in finished.get(position, [])]

@@ -13,10 +13,10 @@ undefined, not 0 and not the interval (0, 1).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from fractions import Fraction
 from statistics import NormalDist
-from typing import Sequence
 
 import numpy as np
 
@@ -43,7 +43,9 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
     """
     _check_confidence(confidence)
     if not isinstance(n, (int, np.integer)) or n <= 0:
-        raise ValueError(f"n must be a positive number of trials, got {n!r}; a success rate of no episodes is undefined")
+        raise ValueError(
+            f"n must be a positive number of trials, got {n!r}; a success rate of no episodes is undefined"
+        )
     if not isinstance(successes, (int, np.integer)) or not 0 <= successes <= n:
         raise ValueError(f"successes must be an integer in [0, n={n}], got {successes!r}")
     z = NormalDist().inv_cdf(0.5 + confidence / 2.0)
@@ -110,13 +112,13 @@ class SuccessRate:
     high: float
 
     @classmethod
-    def of(cls, outcomes: Sequence[int] | np.ndarray, confidence: float = 0.95) -> "SuccessRate":
+    def of(cls, outcomes: Sequence[int] | np.ndarray, confidence: float = 0.95) -> SuccessRate:
         """The rate of a sequence of 0/1 (or bool) episode outcomes."""
         values = _binary("outcomes", outcomes)
         return cls.from_counts(int(values.sum()), int(values.size), confidence)
 
     @classmethod
-    def from_counts(cls, successes: int, n: int, confidence: float = 0.95) -> "SuccessRate":
+    def from_counts(cls, successes: int, n: int, confidence: float = 0.95) -> SuccessRate:
         low, high = wilson_interval(successes, n, confidence)
         return cls(n=n, successes=successes, rate=successes / n, low=low, high=high)
 

@@ -15,7 +15,7 @@ same reason as the ``context_pre_only`` last block of SD3's MM-DiT).
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -45,7 +45,9 @@ def branch_visibility_mask(sizes: Sequence[int], visibility: Sequence[Sequence[b
     if n == 0 or any((not isinstance(s, int)) or s < 0 for s in sizes):
         raise ValueError(f"sizes must be a non-empty sequence of non-negative ints, got {list(sizes)!r}")
     if len(visibility) != n or any(len(row) != n for row in visibility):
-        raise ValueError(f"visibility must be a {n}x{n} matrix for {n} branches, got {[len(r) for r in visibility]} rows")
+        raise ValueError(
+            f"visibility must be a {n}x{n} matrix for {n} branches, got {[len(r) for r in visibility]} rows"
+        )
     rows = []
     for i, size_i in enumerate(sizes):
         cols = [torch.full((size_i, size_j), bool(visibility[i][j])) for j, size_j in enumerate(sizes)]
@@ -53,7 +55,9 @@ def branch_visibility_mask(sizes: Sequence[int], visibility: Sequence[Sequence[b
     return torch.cat(rows, dim=0)
 
 
-def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, weights_hook: HookPoint | None = None) -> torch.Tensor:
+def attend(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, weights_hook: HookPoint | None = None
+) -> torch.Tensor:
     """Scaled dot-product attention over ``(B, heads, T, head_dim)`` tensors.
 
     ``mask`` is boolean, broadcastable to ``(B, heads, T_q, T_k)``, ``True`` = may attend. When
@@ -113,14 +117,18 @@ class MultiBranchBlock(nn.Module):
     token mask serves every block); the rows of context-only groups are dropped here.
     """
 
-    def __init__(self, branches: Sequence[str], dim: int, heads: int, mlp_ratio: float, context_only: Sequence[str] = ()):
+    def __init__(
+        self, branches: Sequence[str], dim: int, heads: int, mlp_ratio: float, context_only: Sequence[str] = ()
+    ):
         super().__init__()
         if dim % heads:
             raise ValueError(f"dim={dim} must be divisible by heads={heads}")
         self.branch_names = tuple(branches)
         self.context_only = tuple(context_only)
         if set(self.context_only) - set(self.branch_names) or set(self.context_only) >= set(self.branch_names):
-            raise ValueError(f"context_only={self.context_only} must name some, not all, of the branches {self.branch_names}")
+            raise ValueError(
+                f"context_only={self.context_only} must name some, not all, of the branches {self.branch_names}"
+            )
         self.heads = heads
         self.branches = nn.ModuleDict(
             {name: ContextBranch(dim) if name in self.context_only else Branch(dim, mlp_ratio) for name in branches}
@@ -145,10 +153,14 @@ class MultiBranchBlock(nn.Module):
     ) -> dict[str, torch.Tensor] | tuple[dict[str, torch.Tensor], KeyValue]:
         names = [n for n in self.branch_names if n in xs]
         if len(names) != len(xs):
-            raise ValueError(f"unknown branch(es) {sorted(set(xs) - set(self.branch_names))}; block has {self.branch_names}")
+            raise ValueError(
+                f"unknown branch(es) {sorted(set(xs) - set(self.branch_names))}; block has {self.branch_names}"
+            )
         queried = [n for n in names if n not in self.context_only]
         if not queried:
-            raise ValueError(f"branches {names} are all context-only in this block; pass at least one of {sorted(set(self.branch_names) - set(self.context_only))}")
+            raise ValueError(
+                f"branches {names} are all context-only in this block; pass at least one of {sorted(set(self.branch_names) - set(self.context_only))}"
+            )
         qs, ks, vs, sizes, keep_rows, start = [], [], [], [], [], 0
         for name in names:
             x = xs[name]

@@ -15,7 +15,8 @@ from typing import Literal
 
 import torch
 
-from eva_lab.config import EvaConfig, preset as load_preset
+from eva_lab.config import EvaConfig
+from eva_lab.config import preset as load_preset
 from eva_lab.model.eva import PHASES, Decision, Eva
 
 ACTION_TOLERANCE = 1e-5
@@ -57,7 +58,9 @@ def _device_name(device: torch.device) -> str:
     return f"cpu: {names[0] if names else platform.processor() or platform.machine()}"
 
 
-def _inputs(config: EvaConfig, batch: int, device: torch.device, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+def _inputs(
+    config: EvaConfig, batch: int, device: torch.device, generator: torch.Generator
+) -> tuple[torch.Tensor, ...]:
     """Random features, text with some padding, and one fixed initial noise for both paths."""
     vision, text, action = config.vision, config.text, config.action
     features = torch.randn(batch, vision.num_tokens, vision.feature_dim, generator=generator)
@@ -75,7 +78,9 @@ def _print_table(result: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"eva-lab bench: one decision, preset {result['preset']} (median ms over {result['repeats']} runs)")
+    table = Table(
+        title=f"eva-lab bench: one decision, preset {result['preset']} (median ms over {result['repeats']} runs)"
+    )
     table.add_column("phase")
     table.add_column("naive ms", justify="right")
     table.add_column("fast ms", justify="right")
@@ -91,7 +96,9 @@ def _print_table(result: dict) -> None:
         f"{result['threads']} thread(s) on {result['device']}; total speed-up {result['speedup']:.2f}x"
     )
     verdict = "same actions" if result["same_actions"] else "DIFFERENT ACTIONS"
-    console.print(f"fast vs naive, same noise: max |diff| = {result['max_abs_diff']:.2e} ({verdict}, tolerance {ACTION_TOLERANCE:g})")
+    console.print(
+        f"fast vs naive, same noise: max |diff| = {result['max_abs_diff']:.2e} ({verdict}, tolerance {ACTION_TOLERANCE:g})"
+    )
 
 
 def bench(
@@ -122,14 +129,22 @@ def bench(
         json: print one JSON object instead of a table.
         device: torch device to run on (cpu, cuda, cuda:1, ...).
     """
-    for name, value, low in (("steps", steps, 0), ("batch", batch, 1), ("repeats", repeats, 1), ("warmup", warmup, 0), ("threads", threads, 1)):
+    for name, value, low in (
+        ("steps", steps, 0),
+        ("batch", batch, 1),
+        ("repeats", repeats, 1),
+        ("warmup", warmup, 0),
+        ("threads", threads, 1),
+    ):
         if value < low:
             raise ValueError(f"--{name} must be >= {low}, got {value}")
     config = load_preset(preset)
     target = torch.device(device)
     need, free = int(_parameter_bytes(config) * MEMORY_HEADROOM), _available_bytes(target)
     if free is not None and need > free:
-        message = f"preset {preset!r} needs about {need / 2**30:.1f} GiB on {target} but only {free / 2**30:.1f} GiB is free"
+        message = (
+            f"preset {preset!r} needs about {need / 2**30:.1f} GiB on {target} but only {free / 2**30:.1f} GiB is free"
+        )
         print(jsonlib.dumps({"preset": preset, "error": message}) if json else f"eva-lab bench: {message}")
         return 2
 

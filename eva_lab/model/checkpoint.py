@@ -20,10 +20,11 @@ from __future__ import annotations
 import json
 import os
 import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 from safetensors import SafetensorError, safe_open
@@ -54,7 +55,9 @@ def sidecar_path(path: Path) -> Path:
 def _check_path(path: Path) -> Path:
     path = Path(path)
     if path.suffix != ".safetensors":
-        raise ValueError(f"checkpoint path {str(path)!r} must end in '.safetensors' (its sidecar is the same name with '.json')")
+        raise ValueError(
+            f"checkpoint path {str(path)!r} must end in '.safetensors' (its sidecar is the same name with '.json')"
+        )
     return path
 
 
@@ -118,8 +121,14 @@ def read_sidecar(path: Path) -> dict[str, Any]:
         raise ValueError(f"checkpoint {path} has no sidecar {side}; the save did not complete") from None
     except json.JSONDecodeError as err:
         raise ValueError(f"sidecar {side} is not valid JSON: {err}") from None
-    if not isinstance(data, dict) or data.get("format") not in (CHECKPOINT_FORMAT, TENSORS_FORMAT) or _ID_KEY not in data:
-        raise ValueError(f"sidecar {side} is not an eva-lab sidecar; expected a JSON object with 'format' in {[CHECKPOINT_FORMAT, TENSORS_FORMAT]} and {_ID_KEY!r}")
+    if (
+        not isinstance(data, dict)
+        or data.get("format") not in (CHECKPOINT_FORMAT, TENSORS_FORMAT)
+        or _ID_KEY not in data
+    ):
+        raise ValueError(
+            f"sidecar {side} is not an eva-lab sidecar; expected a JSON object with 'format' in {[CHECKPOINT_FORMAT, TENSORS_FORMAT]} and {_ID_KEY!r}"
+        )
     return data
 
 
@@ -193,16 +202,23 @@ def read_config(path: Path) -> EvaConfig:
     return EvaConfig.from_dict(data["config"])
 
 
-def _first_mismatch(expected: dict[str, torch.Tensor], found: dict[str, tuple[int, ...]], strict: bool) -> tuple[str, int] | None:
+def _first_mismatch(
+    expected: dict[str, torch.Tensor], found: dict[str, tuple[int, ...]], strict: bool
+) -> tuple[str, int] | None:
     problems: list[str] = []
     for name, tensor in expected.items():
         if name not in found:
             if strict:
                 problems.append(f"missing tensor {name!r} (the module expects shape {tuple(tensor.shape)})")
         elif tuple(tensor.shape) != found[name]:
-            problems.append(f"tensor {name!r} has shape {found[name]} in the checkpoint but {tuple(tensor.shape)} in the module")
+            problems.append(
+                f"tensor {name!r} has shape {found[name]} in the checkpoint but {tuple(tensor.shape)} in the module"
+            )
     if strict:
-        problems += [f"unexpected tensor {name!r} of shape {found[name]} (the module has no such tensor)" for name in sorted(set(found) - set(expected))]
+        problems += [
+            f"unexpected tensor {name!r} of shape {found[name]} (the module has no such tensor)"
+            for name in sorted(set(found) - set(expected))
+        ]
     return (problems[0], len(problems) - 1) if problems else None
 
 
@@ -217,7 +233,9 @@ def load_checkpoint(path: Path, module: nn.Module, strict: bool = True) -> dict[
     path = _check_path(path)
     sidecar = _verified_sidecar(path)
     if sidecar["format"] != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is a {sidecar['format']!r} file, not a module checkpoint ({CHECKPOINT_FORMAT!r}); use load_state_dict")
+        raise ValueError(
+            f"{path} is a {sidecar['format']!r} file, not a module checkpoint ({CHECKPOINT_FORMAT!r}); use load_state_dict"
+        )
     expected = module.state_dict()
     with safe_open(str(path), framework="pt") as handle:
         found = {name: tuple(handle.get_slice(name).get_shape()) for name in handle.keys()}
@@ -225,7 +243,9 @@ def load_checkpoint(path: Path, module: nn.Module, strict: bool = True) -> dict[
     if mismatch is not None:
         first, more = mismatch
         tail = f" (and {more} more mismatch(es))" if more else ""
-        raise ValueError(f"checkpoint {path} does not fit {type(module).__name__}: {first}{tail}; was it saved with another config?")
+        raise ValueError(
+            f"checkpoint {path} does not fit {type(module).__name__}: {first}{tail}; was it saved with another config?"
+        )
     tensors = load_file(str(path))
     module.load_state_dict({k: v for k, v in tensors.items() if k in expected}, strict=strict)
     return sidecar
@@ -266,7 +286,9 @@ def _join_tensors(value: Any, tensors: dict[str, torch.Tensor]) -> Any:
     if isinstance(value, dict):
         if "tensor" in value:
             if value["tensor"] not in tensors:
-                raise ValueError(f"optimizer state refers to tensor {value['tensor']!r}, which is not among the {len(tensors)} tensors given")
+                raise ValueError(
+                    f"optimizer state refers to tensor {value['tensor']!r}, which is not among the {len(tensors)} tensors given"
+                )
             return tensors[value["tensor"]]
         if "tuple" in value:
             return tuple(_join_tensors(v, tensors) for v in value["tuple"])
@@ -287,12 +309,16 @@ def flatten_optimizer_state(optimizer: torch.optim.Optimizer) -> tuple[dict[str,
     return tensors, {"optimizer": type(optimizer).__name__, "state_dict": meta}
 
 
-def restore_optimizer_state(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+def restore_optimizer_state(
+    optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict[str, Any]
+) -> None:
     """Load the state :func:`flatten_optimizer_state` produced into ``optimizer``.
 
     ``optimizer`` must be built over the same parameters, in the same order and groups.
     """
     kind = meta.get("optimizer") if isinstance(meta, dict) else None
     if kind != type(optimizer).__name__ or "state_dict" not in meta:
-        raise ValueError(f"optimizer state was saved from {kind!r}; expected state of a {type(optimizer).__name__} from flatten_optimizer_state")
+        raise ValueError(
+            f"optimizer state was saved from {kind!r}; expected state of a {type(optimizer).__name__} from flatten_optimizer_state"
+        )
     optimizer.load_state_dict(_join_tensors(meta["state_dict"], tensors))

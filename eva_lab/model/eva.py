@@ -25,9 +25,10 @@ Stage 1 WM). c_t -- the policy's and the refiner's current-state input -- always
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterator, Literal
+from typing import Literal
 
 import torch
 from torch import nn
@@ -105,7 +106,7 @@ class Eva(nn.Module):
         policy: FlowPolicy,
         refiner: Refiner | None = None,
         imagine_world_model: WorldModel | None = None,
-    ) -> "Eva":
+    ) -> Eva:
         """Assemble trained modules; ``refiner=None`` is a Stage 2 policy (``mode="proposal"`` only).
 
         ``imagine_world_model`` imagines the proposal's future instead of ``world_model`` (e.g.
@@ -116,7 +117,14 @@ class Eva(nn.Module):
         eva._attach(config, world_model, policy, refiner, imagine_world_model)
         return eva
 
-    def _attach(self, config: EvaConfig, world_model: WorldModel, policy: FlowPolicy, refiner: Refiner | None, imagine_world_model: WorldModel | None) -> None:
+    def _attach(
+        self,
+        config: EvaConfig,
+        world_model: WorldModel,
+        policy: FlowPolicy,
+        refiner: Refiner | None,
+        imagine_world_model: WorldModel | None,
+    ) -> None:
         _check_module("world_model", world_model, WorldModel, config)
         _check_module("policy", policy, FlowPolicy, config)
         if refiner is not None:
@@ -125,7 +133,9 @@ class Eva(nn.Module):
             _check_module("imagine_world_model", imagine_world_model, WorldModel, config)
         for name, module in (("policy", policy), ("refiner", refiner)):
             if module is not None and module.context_dim != world_model.dim:
-                raise ValueError(f"{name} expects c_t of width {module.context_dim}, but world_model gives width {world_model.dim}")
+                raise ValueError(
+                    f"{name} expects c_t of width {module.context_dim}, but world_model gives width {world_model.dim}"
+                )
         self.config = config
         self.world_model = world_model
         self.policy = policy
@@ -168,7 +178,9 @@ class Eva(nn.Module):
             raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
         refining = mode == "refined" or refine
         if refining and self.refiner is None:
-            raise ValueError(f"mode={mode!r} with refine={refine} needs a refiner, but this Eva has none (a Stage 2 policy): use mode='proposal'")
+            raise ValueError(
+                f"mode={mode!r} with refine={refine} needs a refiner, but this Eva has none (a Stage 2 policy): use mode='proposal'"
+            )
         if rounds > 1 and not refining:
             raise ValueError(f"rounds={rounds} needs refinement; with mode='proposal' pass refine=True or rounds=1")
 

@@ -12,7 +12,7 @@ buffers: they travel with every checkpoint and are fitted once, on the Stage 1 t
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import torch
 from torch import nn
@@ -28,7 +28,7 @@ class FeatureNorm(nn.Module):
         self.register_buffer("std", torch.ones(dim))
 
     @torch.no_grad()
-    def fit(self, features: Iterable[torch.Tensor]) -> "FeatureNorm":
+    def fit(self, features: Iterable[torch.Tensor]) -> FeatureNorm:
         """Channel statistics over every frame and token of ``features`` (tensors ``(..., d_v)``)."""
         total = torch.zeros(self.mean.numel(), dtype=torch.float64)
         squares = torch.zeros_like(total)

@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import fnmatch
 import re
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Callable, Iterator, Sequence
 
 import torch
 from torch import nn
@@ -69,7 +69,9 @@ def _select(model: nn.Module, names: Sequence[str] | None, attention: bool) -> d
 
 
 @contextmanager
-def capture(model: nn.Module, names: Sequence[str] | None = None, attention: bool = False) -> Iterator[dict[str, list[torch.Tensor]]]:
+def capture(
+    model: nn.Module, names: Sequence[str] | None = None, attention: bool = False
+) -> Iterator[dict[str, list[torch.Tensor]]]:
     """Record activations by name while the ``with`` block runs; hooks are removed afterwards.
 
     ``names`` are exact names or glob patterns (``"world_model.blocks.*.out.current"``); ``None``
@@ -81,8 +83,10 @@ def capture(model: nn.Module, names: Sequence[str] | None = None, attention: boo
     cache: dict[str, list[torch.Tensor]] = {}
     handles = []
     for name, point in _select(model, names, attention).items():
+
         def record(_module, _inputs, output, name=name):
             cache.setdefault(name, []).append(output.detach())
+
         handles.append(point.register_forward_hook(record))
     try:
         yield cache
@@ -91,7 +95,9 @@ def capture(model: nn.Module, names: Sequence[str] | None = None, attention: boo
             handle.remove()
 
 
-def run_with_cache(model: nn.Module, fn: Callable[[], object], names: Sequence[str] | None = None, attention: bool = False) -> tuple[object, dict[str, list[torch.Tensor]]]:
+def run_with_cache(
+    model: nn.Module, fn: Callable[[], object], names: Sequence[str] | None = None, attention: bool = False
+) -> tuple[object, dict[str, list[torch.Tensor]]]:
     """Call ``fn()`` and return its result with the activations recorded by :func:`capture`."""
     with capture(model, names, attention) as cache:
         result = fn()

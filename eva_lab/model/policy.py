@@ -19,8 +19,8 @@ Text masks follow the encoders' convention: ``True`` marks a real token, ``False
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from torch import nn
@@ -175,7 +175,14 @@ class PolicyBlock(nn.Module):
             bias.zero_()
             bias[[1, 2, 4, 5]] = 1.0
 
-    def forward(self, x: torch.Tensor, modulation: torch.Tensor, vision_kv: KeyValue, text_kv: KeyValue, text_mask: torch.Tensor | None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        modulation: torch.Tensor,
+        vision_kv: KeyValue,
+        text_kv: KeyValue,
+        text_mask: torch.Tensor | None,
+    ) -> torch.Tensor:
         """``modulation`` is ``self.modulation(e_tau)`` as (B, 1, 6*dim), computed by the caller."""
         shift1, scale1, gate1, shift2, scale2, gate2 = modulation.chunk(6, dim=-1)
         x = torch.addcmul(x, gate1, self.self_attn(_modulate(self.norm1(x), shift1, scale1)))
@@ -192,11 +199,17 @@ class FlowPolicy(nn.Module):
         super().__init__()
         pc, action = config.policy, config.action
         self.horizon, self.action_dim, self.dim = action.horizon, action.dim, pc.dim
-        self.num_tokens, self.context_dim, self.text_dim = config.vision.num_tokens, config.world_model.dim, config.text.dim
+        self.num_tokens, self.context_dim, self.text_dim = (
+            config.vision.num_tokens,
+            config.world_model.dim,
+            config.text.dim,
+        )
         self.shift = schedule_shift(config)
         self.proj_context = nn.Sequential(nn.LayerNorm(self.context_dim), nn.Linear(self.context_dim, pc.dim))
         self.proj_text = nn.Linear(self.text_dim, pc.dim)  # P_l
-        self.proj_action = nn.Sequential(nn.Linear(action.dim, pc.dim), nn.GELU(approximate="tanh"), nn.Linear(pc.dim, pc.dim))  # P_a
+        self.proj_action = nn.Sequential(
+            nn.Linear(action.dim, pc.dim), nn.GELU(approximate="tanh"), nn.Linear(pc.dim, pc.dim)
+        )  # P_a
         self.pos_action = nn.Parameter(torch.zeros(action.horizon, pc.dim))  # E_a
         self.time_mlp = nn.Sequential(nn.Linear(TIME_FREQUENCIES, pc.dim), nn.SiLU(), nn.Linear(pc.dim, pc.dim))
         self.blocks = nn.ModuleList(PolicyBlock(pc.dim, pc.heads, pc.mlp_ratio) for _ in range(pc.depth))
@@ -215,7 +228,9 @@ class FlowPolicy(nn.Module):
         check_same_batch(c_t=c_t, text=text)
         empty = (~text_mask.any(dim=1)).nonzero().flatten().tolist()
         if empty:
-            raise ValueError(f"text_mask has no real token in batch row(s) {empty}; every instruction needs at least one True entry in text_mask (B, L)")
+            raise ValueError(
+                f"text_mask has no real token in batch row(s) {empty}; every instruction needs at least one True entry in text_mask (B, L)"
+            )
 
     def _check_actions(self, name: str, x: torch.Tensor, batch: int | None = None) -> None:
         check_tensor(name, x, ("B" if batch is None else batch, self.horizon, self.action_dim))
@@ -269,12 +284,21 @@ class FlowPolicy(nn.Module):
         self._check_actions("x", x, context.batch_size)
         return self._velocity(x, self._flow_times(tau, x.shape[0], x), context)
 
-    def velocity_naive(self, x: torch.Tensor, tau: torch.Tensor | float, c_t: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+    def velocity_naive(
+        self, x: torch.Tensor, tau: torch.Tensor | float, c_t: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor
+    ) -> torch.Tensor:
         """Reference velocity: recomputes the projections and cross-attention K/V on every call."""
         return self.velocity(x, tau, self.condition(c_t, text, text_mask))
 
     # -- training objective -------------------------------------------------------------
-    def loss(self, actions: torch.Tensor, c_t: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def loss(
+        self,
+        actions: torch.Tensor,
+        c_t: torch.Tensor,
+        text: torch.Tensor,
+        text_mask: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """L_fm = ||v_phi(x_tau) - (eps - a)||^2, mean over all elements (Sec. 3.4).
 
         tau = sigmoid(xi), xi ~ N(0, 1); x_tau = (1 - tau) a + tau eps. Every chunk position is
@@ -298,13 +322,21 @@ class FlowPolicy(nn.Module):
         return _randn((batch, self.horizon, self.action_dim), generator, self.head.weight)
 
     @staticmethod
-    def _euler(x: torch.Tensor, taus: list[float], velocity: Callable[[torch.Tensor, int], torch.Tensor]) -> torch.Tensor:
+    def _euler(
+        x: torch.Tensor, taus: list[float], velocity: Callable[[torch.Tensor, int], torch.Tensor]
+    ) -> torch.Tensor:
         """x_{tau_{s-1}} = x_{tau_s} + (tau_{s-1} - tau_s) v_s along ``taus``; ``velocity(x, i)`` at taus[i]."""
         for i, (tau, tau_next) in enumerate(zip(taus[:-1], taus[1:])):
             x = torch.add(x, velocity(x, i), alpha=tau_next - tau)
         return x
 
-    def sample(self, context: PolicyContext, steps: int, noise: torch.Tensor | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        context: PolicyContext,
+        steps: int,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """The proposal a^0 = x_{tau_0} ``(B,H,d_a)``: ``steps`` Euler steps from tau = 1 to 0 (Sec. 3.4, Alg. 2).
 
         ``noise`` (B,H,d_a) is x_{tau_S}; drawn from N(0, I) (with ``generator``) when omitted.
@@ -316,14 +348,32 @@ class FlowPolicy(nn.Module):
         x = self._initial_noise(context.batch_size, noise, generator)
         batch = x.shape[0]
         modulations = self._modulations(taus[:-1].to(x.device).repeat_interleave(batch), x.dtype)
-        return self._euler(x, taus.tolist(), lambda x, i: self._run(x, [m[i * batch : (i + 1) * batch] for m in modulations], context))
+        return self._euler(
+            x, taus.tolist(), lambda x, i: self._run(x, [m[i * batch : (i + 1) * batch] for m in modulations], context)
+        )
 
-    def sample_naive(self, c_t: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, steps: int, noise: torch.Tensor | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample_naive(
+        self,
+        c_t: torch.Tensor,
+        text: torch.Tensor,
+        text_mask: torch.Tensor,
+        steps: int,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """Reference sampler: the same Euler steps with the projections and K/V recomputed at every step."""
         taus = flow_schedule(steps, self.shift).tolist()
         self._check_conditioning(c_t, text, text_mask)
         x = self._initial_noise(c_t.shape[0], noise, generator)
-        return self._euler(x, taus, lambda x, i: self._velocity(x, torch.full((x.shape[0],), taus[i], device=x.device, dtype=x.dtype), self._condition(c_t, text, text_mask)))
+        return self._euler(
+            x,
+            taus,
+            lambda x, i: self._velocity(
+                x,
+                torch.full((x.shape[0],), taus[i], device=x.device, dtype=x.dtype),
+                self._condition(c_t, text, text_mask),
+            ),
+        )
 
 
 def _randn(shape: tuple[int, ...] | torch.Size, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:

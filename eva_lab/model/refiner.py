@@ -43,7 +43,11 @@ class Refiner(nn.Module):
         super().__init__()
         rc, action = config.refiner, config.action
         self.use_future, self.use_proposal = rc.use_future, rc.use_proposal
-        self.num_tokens, self.context_dim, self.feature_dim = config.vision.num_tokens, config.world_model.dim, config.vision.feature_dim
+        self.num_tokens, self.context_dim, self.feature_dim = (
+            config.vision.num_tokens,
+            config.world_model.dim,
+            config.vision.feature_dim,
+        )
         self.horizon, self.action_dim = action.horizon, action.dim
         self.branch_names = ("current",) + (("future",) if rc.use_future else ()) + ("proposal",)
         self.proj_current = nn.Sequential(nn.LayerNorm(self.context_dim), nn.Linear(self.context_dim, rc.dim))
@@ -58,7 +62,9 @@ class Refiner(nn.Module):
             self.action_queries = nn.Parameter(torch.zeros(action.horizon, rc.dim))
         self.pos_action = nn.Parameter(torch.zeros(action.horizon, rc.dim))  # E_a
         self.blocks = nn.ModuleList(
-            MultiBranchBlock(self.branch_names, rc.dim, rc.heads, rc.mlp_ratio, context_only=self.branch_names[:-1] if last else ())
+            MultiBranchBlock(
+                self.branch_names, rc.dim, rc.heads, rc.mlp_ratio, context_only=self.branch_names[:-1] if last else ()
+            )
             for last in [False] * (rc.depth - 1) + [True]
         )
         self.norm = nn.LayerNorm(rc.dim)
@@ -68,7 +74,9 @@ class Refiner(nn.Module):
             if name.startswith(("pos_", "action_queries")):
                 nn.init.trunc_normal_(p, std=0.02)
 
-    def _tokens(self, c_t: torch.Tensor, future: torch.Tensor | None, proposal: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    def _tokens(
+        self, c_t: torch.Tensor, future: torch.Tensor | None, proposal: torch.Tensor | None
+    ) -> dict[str, torch.Tensor]:
         batch = c_t.shape[0]
         xs = {"current": self.proj_current(c_t) + self.pos_current}
         if self.use_future:
@@ -92,7 +100,9 @@ class Refiner(nn.Module):
             ("proposal", proposal, self.use_proposal, (batch, self.horizon, self.action_dim)),
         ):
             if x is None and used:
-                raise ValueError(f"{name} is None but the refiner's {name} branch is on; expected a tensor of shape {expected}")
+                raise ValueError(
+                    f"{name} is None but the refiner's {name} branch is on; expected a tensor of shape {expected}"
+                )
             if x is not None:
                 check_tensor(name, x, expected)
         xs = self._tokens(c_t, future, proposal)
@@ -112,7 +122,9 @@ class Refiner(nn.Module):
         check_tensor("valid", valid, (refined.shape[0], self.horizon), dtype_kind="bool")
         count = valid.sum()
         if int(count) == 0:
-            raise ValueError(f"valid has no True entry (shape {tuple(valid.shape)}); the masked L1 needs at least one valid action step")
+            raise ValueError(
+                f"valid has no True entry (shape {tuple(valid.shape)}); the masked L1 needs at least one valid action step"
+            )
         per_step = (refined - target).abs().sum(dim=-1)
         return (per_step * valid).sum() / (self.action_dim * count)
 

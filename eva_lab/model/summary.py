@@ -45,9 +45,13 @@ def _vision_encoder(config: EvaConfig) -> nn.Module:
 
         encoder = vision.EfficientNetLiteEncoder(name, EfficientNet.from_name("efficientnet-lite0", image_size=None))
     else:
-        raise ValueError(f"vision.encoder={name!r} has no parameter count here; expected one of ['dinov3', 'dinov3-random', 'efficientnet-lite0']")
+        raise ValueError(
+            f"vision.encoder={name!r} has no parameter count here; expected one of ['dinov3', 'dinov3-random', 'efficientnet-lite0']"
+        )
     if encoder.feature_dim != config.vision.feature_dim:
-        raise ValueError(f"vision.feature_dim={config.vision.feature_dim} but the {name} encoder emits {encoder.feature_dim}-dimensional tokens")
+        raise ValueError(
+            f"vision.feature_dim={config.vision.feature_dim} but the {name} encoder emits {encoder.feature_dim}-dimensional tokens"
+        )
     return encoder
 
 
@@ -79,7 +83,11 @@ def _parts(module: nn.Module) -> dict[str, int]:
 
 
 def _module_report(module: nn.Module) -> dict[str, Any]:
-    report: dict[str, Any] = {"total": _count(module), "trainable": _count(module, trainable_only=True), "parts": _parts(module)}
+    report: dict[str, Any] = {
+        "total": _count(module),
+        "trainable": _count(module, trainable_only=True),
+        "parts": _parts(module),
+    }
     blocks = getattr(module, "blocks", None)
     if isinstance(blocks, nn.ModuleList):
         report["blocks"] = [{"total": _count(block), "parts": _parts(block)} for block in blocks]

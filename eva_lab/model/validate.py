@@ -7,7 +7,7 @@ as an opaque matmul error deep inside a block.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
@@ -19,7 +19,9 @@ def _describe(expected: Sequence[Dim]) -> str:
     return "(" + ", ".join("*" if d is None else str(d) for d in expected) + ")"
 
 
-def check_tensor(name: str, x: object, expected: Sequence[Dim], *, finite: bool = True, dtype_kind: str = "float") -> torch.Tensor:
+def check_tensor(
+    name: str, x: object, expected: Sequence[Dim], *, finite: bool = True, dtype_kind: str = "float"
+) -> torch.Tensor:
     """Check that ``x`` is a tensor of the ``expected`` shape (and finite, non-empty batch).
 
     Symbolic dimensions (strings) are documentation only; integers must match exactly.
@@ -29,18 +31,26 @@ def check_tensor(name: str, x: object, expected: Sequence[Dim], *, finite: bool 
         raise ValueError(f"{name} must be a torch.Tensor of shape {_describe(expected)}, got {type(x).__name__}")
     shape = tuple(x.shape)
     if len(shape) != len(expected):
-        raise ValueError(f"{name} has shape {shape} (rank {len(shape)}); expected rank {len(expected)} shape {_describe(expected)}")
+        raise ValueError(
+            f"{name} has shape {shape} (rank {len(shape)}); expected rank {len(expected)} shape {_describe(expected)}"
+        )
     for axis, (got, want) in enumerate(zip(shape, expected)):
         if isinstance(want, int) and got != want:
-            raise ValueError(f"{name} has shape {shape}; expected {_describe(expected)} (dimension {axis} should be {want}, got {got})")
+            raise ValueError(
+                f"{name} has shape {shape}; expected {_describe(expected)} (dimension {axis} should be {want}, got {got})"
+            )
     if shape and shape[0] == 0:
-        raise ValueError(f"{name} has an empty batch: shape {shape}; expected at least one sample in {_describe(expected)}")
+        raise ValueError(
+            f"{name} has an empty batch: shape {shape}; expected at least one sample in {_describe(expected)}"
+        )
     if dtype_kind == "float":
         if not x.is_floating_point():
             raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
         if finite and x.device.type != "meta" and not bool(torch.isfinite(x).all()):
             bad = int((~torch.isfinite(x)).sum())
-            raise ValueError(f"{name} contains {bad} NaN/inf value(s); expected finite values of shape {_describe(expected)}")
+            raise ValueError(
+                f"{name} contains {bad} NaN/inf value(s); expected finite values of shape {_describe(expected)}"
+            )
     elif dtype_kind == "bool" and x.dtype != torch.bool:
         raise ValueError(f"{name} must be a bool tensor of shape {_describe(expected)}, got dtype {x.dtype}")
     return x

@@ -26,7 +26,13 @@ import torch
 from torch import nn
 
 from eva_lab.config import EvaConfig
-from eva_lab.model.attention import WORLD_MODEL_BRANCHES, WORLD_MODEL_VISIBILITY, KeyValue, MultiBranchBlock, branch_visibility_mask
+from eva_lab.model.attention import (
+    WORLD_MODEL_BRANCHES,
+    WORLD_MODEL_VISIBILITY,
+    KeyValue,
+    MultiBranchBlock,
+    branch_visibility_mask,
+)
 from eva_lab.model.features import FeatureNorm
 from eva_lab.model.hooks import HookPoint
 from eva_lab.model.validate import check_same_batch, check_tensor
@@ -48,7 +54,7 @@ class CurrentState:
     def batch_size(self) -> int:
         return self.c_t.shape[0]
 
-    def repeat_interleave(self, repeats: int) -> "CurrentState":
+    def repeat_interleave(self, repeats: int) -> CurrentState:
         """The same states, each repeated ``repeats`` times along the batch (several candidates per state)."""
         return CurrentState(
             features=self.features.repeat_interleave(repeats, 0),
@@ -84,7 +90,13 @@ class WorldModel(nn.Module):
         self.pos_future = nn.Parameter(torch.zeros(self.num_tokens, wm.dim))
         # A^L feeds nothing, so the last block's action branch only offers keys/values to Q.
         self.blocks = nn.ModuleList(
-            MultiBranchBlock(WORLD_MODEL_BRANCHES, wm.dim, wm.heads, wm.mlp_ratio, context_only=("action",) if layer == wm.depth - 1 else ())
+            MultiBranchBlock(
+                WORLD_MODEL_BRANCHES,
+                wm.dim,
+                wm.heads,
+                wm.mlp_ratio,
+                context_only=("action",) if layer == wm.depth - 1 else (),
+            )
             for layer in range(wm.depth)
         )
         self.norm_future = nn.LayerNorm(wm.dim)
@@ -123,7 +135,11 @@ class WorldModel(nn.Module):
         self._check_features(features)
         self._check_actions(actions)
         batch = check_same_batch(features=features, actions=actions)
-        xs = {"current": self._current_tokens(features), "action": self._action_tokens(actions), "future": self._future_tokens(batch)}
+        xs = {
+            "current": self._current_tokens(features),
+            "action": self._action_tokens(actions),
+            "future": self._future_tokens(batch),
+        }
         for block in self.blocks:
             xs = block(xs, mask=self.mask)
         return self._predict(xs["future"]), self.current_out(xs["current"])
@@ -150,6 +166,14 @@ class WorldModel(nn.Module):
             xs = block(xs, mask=rows, prefix_kv=kv)
         return self._predict(xs["future"])
 
-    def dummy_actions(self, batch: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> torch.Tensor:
+    def dummy_actions(
+        self, batch: int, device: torch.device | None = None, dtype: torch.dtype | None = None
+    ) -> torch.Tensor:
         """The zero-action chunk of paper Sec. 3.6 (any chunk gives the same c_t)."""
-        return torch.zeros(batch, self.horizon, self.action_dim, device=device or self.head.weight.device, dtype=dtype or self.head.weight.dtype)
+        return torch.zeros(
+            batch,
+            self.horizon,
+            self.action_dim,
+            device=device or self.head.weight.device,
+            dtype=dtype or self.head.weight.dtype,
+        )

@@ -9,8 +9,9 @@ training recipe and are recorded in the checkpoint sidecar. The same command run
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Sequence
+from typing import Annotated
 
 import torch
 import tyro
@@ -28,10 +29,20 @@ from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext, derive_seed, distributed
 from eva_lab.train.load import complete_checkpoint, load_eva
 from eva_lab.train.loop import Summary, fit
-from eva_lab.train.stages import Objective, PolicyObjective, RawFeatureEncoder, RefinerObjective, Variant, WorldModelObjective, parse_variant
+from eva_lab.train.stages import (
+    Objective,
+    PolicyObjective,
+    RawFeatureEncoder,
+    RefinerObjective,
+    Variant,
+    WorldModelObjective,
+    parse_variant,
+)
 
 
-def recipe_for(config: EvaConfig, stage: int, steps: int | None, batch_size: int | None, bf16: bool | None, seed: int | None) -> TrainConfig:
+def recipe_for(
+    config: EvaConfig, stage: int, steps: int | None, batch_size: int | None, bf16: bool | None, seed: int | None
+) -> TrainConfig:
     """The run's TrainConfig with this invocation's overrides (validated by TrainConfig)."""
     changes: dict[str, object] = {}
     if steps is not None:
@@ -50,7 +61,9 @@ def _require_finished(run_dir: RunDir, name: str, needed_by: str) -> None:
         )
 
 
-def build_objective(run_dir: RunDir, config: EvaConfig, variant: Variant, recipe: TrainConfig, episodes: Sequence[Episode]) -> Objective:
+def build_objective(
+    run_dir: RunDir, config: EvaConfig, variant: Variant, recipe: TrainConfig, episodes: Sequence[Episode]
+) -> Objective:
     """The objective of ``variant``'s stage, its frozen parts loaded from earlier checkpoints.
 
     New modules are initialised after seeding the global RNG with ``recipe.seed``, so every
@@ -84,7 +97,9 @@ def build_objective(run_dir: RunDir, config: EvaConfig, variant: Variant, recipe
     refiner = Refiner(effective)
     if effective.refiner.use_future:
         refiner.feature_norm.load_state_dict(stage2.world_model.feature_norm.state_dict())
-    return RefinerObjective(effective, stage2.world_model, stage2.policy, refiner, variant.proposal_budget(config), imagine)
+    return RefinerObjective(
+        effective, stage2.world_model, stage2.policy, refiner, variant.proposal_budget(config), imagine
+    )
 
 
 def _message(ctx: DistContext, text: str) -> None:
@@ -92,7 +107,14 @@ def _message(ctx: DistContext, text: str) -> None:
         tqdm.write(text)
 
 
-def train_stage(run_dir: RunDir, variant: Variant, recipe: TrainConfig, episodes: Sequence[Episode], ctx: DistContext, resume: bool = False) -> Summary:
+def train_stage(
+    run_dir: RunDir,
+    variant: Variant,
+    recipe: TrainConfig,
+    episodes: Sequence[Episode],
+    ctx: DistContext,
+    resume: bool = False,
+) -> Summary:
     """Train ``variant``'s stage of ``run_dir`` on ``episodes`` and write its checkpoint (rank 0).
 
     The action normaliser is the run's ``normalization.json``, fitted on ``episodes`` by the
@@ -207,5 +229,8 @@ def train(
             return 0
 
         summary = train_stage(run_dir, chosen, recipe, load_episodes(run_dir.root, config), ctx, resume=resume)
-        _message(ctx, f"train: {path} at step {summary.step}, loss {summary.loss:.4f}, {summary.samples_per_s:.0f} samples/s, {summary.elapsed_s:.0f} s")
+        _message(
+            ctx,
+            f"train: {path} at step {summary.step}, loss {summary.loss:.4f}, {summary.samples_per_s:.0f} samples/s, {summary.elapsed_s:.0f} s",
+        )
     return 0

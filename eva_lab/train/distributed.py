@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator
 
 import torch
 import torch.distributed as dist
@@ -73,7 +73,9 @@ def _env_int(name: str) -> int:
     try:
         number = int(value)
     except ValueError:
-        raise ValueError(f"environment variable {name}={value!r} must be a non-negative integer (set by torchrun)") from None
+        raise ValueError(
+            f"environment variable {name}={value!r} must be a non-negative integer (set by torchrun)"
+        ) from None
     if number < 0:
         raise ValueError(f"environment variable {name}={value!r} must be a non-negative integer (set by torchrun)")
     return number
@@ -86,7 +88,9 @@ def context_from_env() -> DistContext:
         return DistContext(device=torch.device("cuda:0" if torch.cuda.is_available() else "cpu"))
     missing = [name for name in ENV_VARS if name not in os.environ]
     if missing:
-        raise ValueError(f"distributed launch needs all of {list(ENV_VARS)}; found {present} but not {missing} (launch with torchrun)")
+        raise ValueError(
+            f"distributed launch needs all of {list(ENV_VARS)}; found {present} but not {missing} (launch with torchrun)"
+        )
     rank, world_size, local_rank = (_env_int(name) for name in ENV_VARS)
     if world_size == 0 or rank >= world_size:
         raise ValueError(f"RANK={rank} must be < WORLD_SIZE={world_size} (and WORLD_SIZE >= 1)")

@@ -40,7 +40,9 @@ from eva_lab.train.stages import RawFeatureEncoder, parse_variant
 def _training_metadata(path: Path) -> dict[str, Any]:
     meta = read_sidecar(path).get("metadata", {})
     if not {"stage", "variant", "step", "steps"} <= set(meta):
-        raise ValueError(f"{path} is not a training checkpoint: its sidecar metadata lacks stage/variant/step/steps (has {sorted(meta)})")
+        raise ValueError(
+            f"{path} is not a training checkpoint: its sidecar metadata lacks stage/variant/step/steps (has {sorted(meta)})"
+        )
     return meta
 
 
@@ -68,10 +70,14 @@ def _modules(config: EvaConfig, stage: int, variant_name: str) -> Eva:
         return Eva.from_modules(config, WorldModel(config), FlowPolicy(config))
     if stage == 2:
         if variant.raw_features:
-            return Eva.from_modules(config, RawFeatureEncoder(config), FlowPolicy(config), imagine_world_model=WorldModel(config))
+            return Eva.from_modules(
+                config, RawFeatureEncoder(config), FlowPolicy(config), imagine_world_model=WorldModel(config)
+            )
         return Eva.from_modules(config, WorldModel(config), FlowPolicy(config))
     imagine = WorldModel(config) if variant.wm_stage1 else None
-    return Eva.from_modules(config, WorldModel(config), FlowPolicy(config), Refiner(config), imagine_world_model=imagine)
+    return Eva.from_modules(
+        config, WorldModel(config), FlowPolicy(config), Refiner(config), imagine_world_model=imagine
+    )
 
 
 def load_eva(run_dir: str | Path, name: str = "stage3", imagine_with: str = "") -> tuple[Eva, dict[str, Any]]:
@@ -87,7 +93,9 @@ def load_eva(run_dir: str | Path, name: str = "stage3", imagine_with: str = "") 
     """
     path = RunDir(run_dir).checkpoint(name)
     if not path.exists():
-        raise ValueError(f"no checkpoint {name!r} in {RunDir(run_dir).checkpoints}; train it with `eva-lab train --run {run_dir} --stage ...`")
+        raise ValueError(
+            f"no checkpoint {name!r} in {RunDir(run_dir).checkpoints}; train it with `eva-lab train --run {run_dir} --stage ...`"
+        )
     sidecar = read_sidecar(path)
     meta = _training_metadata(path)
     config = EvaConfig.from_dict(sidecar["config"])
@@ -96,5 +104,7 @@ def load_eva(run_dir: str | Path, name: str = "stage3", imagine_with: str = "") 
     load_checkpoint(path, saved, strict=True)
     if imagine_with:
         source, _ = load_eva(run_dir, imagine_with)
-        eva = Eva.from_modules(eva.config, eva.world_model, eva.policy, eva.refiner, imagine_world_model=source.world_model)
+        eva = Eva.from_modules(
+            eva.config, eva.world_model, eva.policy, eva.refiner, imagine_world_model=source.world_model
+        )
     return eva.eval(), sidecar

@@ -31,10 +31,11 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import torch
 from torch import nn
@@ -42,7 +43,14 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
 from eva_lab.config import TrainConfig
-from eva_lab.model.checkpoint import flatten_optimizer_state, is_valid_checkpoint, load_state_dict, restore_optimizer_state, save_state_dict, sidecar_path
+from eva_lab.model.checkpoint import (
+    flatten_optimizer_state,
+    is_valid_checkpoint,
+    load_state_dict,
+    restore_optimizer_state,
+    save_state_dict,
+    sidecar_path,
+)
 from eva_lab.run import atomic_write_text
 from eva_lab.train.distributed import DistContext, derive_seed
 from eva_lab.train.stages import Objective
@@ -80,7 +88,9 @@ def parameter_groups(module: nn.Module, weight_decay: float) -> list[dict]:
         if p.requires_grad:
             (decay if id(p) in decayed else no_decay).append(p)
     if not decay and not no_decay:
-        raise ValueError(f"{type(module).__name__} has no trainable parameter; expected at least one with requires_grad=True")
+        raise ValueError(
+            f"{type(module).__name__} has no trainable parameter; expected at least one with requires_grad=True"
+        )
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
@@ -150,11 +160,29 @@ def _read_log(path: Path, upto: int) -> str:
 class _Trainer:
     """State of one :func:`fit` call; see the module docstring."""
 
-    def __init__(self, objective: Objective, sampler: BatchSampler, recipe: TrainConfig, steps: int, ctx: DistContext, state_path: Path, seed: int):
-        self.objective, self.sampler, self.recipe, self.steps, self.ctx, self.state_path = objective, sampler, recipe, steps, ctx, state_path
+    def __init__(
+        self,
+        objective: Objective,
+        sampler: BatchSampler,
+        recipe: TrainConfig,
+        steps: int,
+        ctx: DistContext,
+        state_path: Path,
+        seed: int,
+    ):
+        self.objective, self.sampler, self.recipe, self.steps, self.ctx, self.state_path = (
+            objective,
+            sampler,
+            recipe,
+            steps,
+            ctx,
+            state_path,
+        )
         objective.to(ctx.device).train()
         self.trainable = {name: p for name, p in objective.named_parameters() if p.requires_grad}
-        self.optimizer = torch.optim.AdamW(parameter_groups(objective, recipe.weight_decay), lr=recipe.lr, betas=recipe.betas)
+        self.optimizer = torch.optim.AdamW(
+            parameter_groups(objective, recipe.weight_decay), lr=recipe.lr, betas=recipe.betas
+        )
         self.noise = torch.Generator(device=ctx.device).manual_seed(derive_seed(seed, "noise", ctx.rank))
         self.model: nn.Module = objective
         if ctx.enabled:
@@ -185,21 +213,30 @@ class _Trainer:
 
     def load_state(self) -> None:
         tensors, meta = load_state_dict(self.state_path)
-        expected = {"format": STATE_FORMAT, "steps": self.steps, "batch_size": self.recipe.batch_size, "world_size": self.ctx.world_size}
+        expected = {
+            "format": STATE_FORMAT,
+            "steps": self.steps,
+            "batch_size": self.recipe.batch_size,
+            "world_size": self.ctx.world_size,
+        }
         for key, want in expected.items():
             if meta.get(key) != want:
                 raise ValueError(
                     f"training state {self.state_path} has {key}={meta.get(key)!r} but this run has {key}={want!r}; "
                     f"resume with the same settings, or start afresh without --resume"
                 )
-        names = {k[len("param."):] for k in tensors if k.startswith("param.")}
+        names = {k[len("param.") :] for k in tensors if k.startswith("param.")}
         if names != set(self.trainable):
             missing, extra = sorted(set(self.trainable) - names), sorted(names - set(self.trainable))
-            raise ValueError(f"training state {self.state_path} does not fit this objective: missing {missing[:3]}, unexpected {extra[:3]}")
+            raise ValueError(
+                f"training state {self.state_path} does not fit this objective: missing {missing[:3]}, unexpected {extra[:3]}"
+            )
         with torch.no_grad():
             for name, p in self.trainable.items():
                 p.copy_(tensors[f"param.{name}"])
-        restore_optimizer_state(self.optimizer, {k: v for k, v in tensors.items() if k.startswith("optimizer.")}, meta["optimizer"])
+        restore_optimizer_state(
+            self.optimizer, {k: v for k, v in tensors.items() if k.startswith("optimizer.")}, meta["optimizer"]
+        )
         self.sampler.generator.set_state(tensors[f"rng.sampler.{self.ctx.rank}"])
         self.noise.set_state(tensors[f"rng.noise.{self.ctx.rank}"])
         self.step = int(meta["step"])
@@ -249,7 +286,11 @@ def fit(
         trainer.load_state()
     if ctx.is_main:
         if resume:
-            found = f"resuming from step {trainer.step}" if trainer.step else "no saved training state; starting from step 0"
+            found = (
+                f"resuming from step {trainer.step}"
+                if trainer.step
+                else "no saved training state; starting from step 0"
+            )
             tqdm.write(f"{desc}: {found} ({trainer.state_path})")
         if trainer.step == 0:
             _remove_state(trainer.state_path)
@@ -258,7 +299,7 @@ def fit(
     started = time.perf_counter()
     metrics = _Metrics(ctx.device)
     bar = tqdm(total=steps, initial=trainer.step, desc=desc, unit="step", disable=not ctx.is_main, dynamic_ncols=True)
-    with bar, (log_path.open("a") if ctx.is_main else nullcontext()) as log:
+    with bar, log_path.open("a") if ctx.is_main else nullcontext() as log:
         while trainer.step < steps:
             trainer.update(metrics)
             bar.update(1)
@@ -285,9 +326,11 @@ def _log(summary: Summary, metrics: _Metrics, trainer: _Trainer, log, bar: tqdm)
     summary.samples_per_s = metrics.count * trainer.recipe.batch_size * trainer.ctx.world_size / max(seconds, 1e-9)
     summary.loss = means.pop("loss")
     grad_norm = means.pop("grad_norm")
-    summary.components = {k[len("loss_"):]: v for k, v in means.items()}
+    summary.components = {k[len("loss_") :]: v for k, v in means.items()}
     if not math.isfinite(summary.loss):
-        raise FloatingPointError(f"training loss is {summary.loss} at step {summary.step}; lower train.lr or run with --no-bf16")
+        raise FloatingPointError(
+            f"training loss is {summary.loss} at step {summary.step}; lower train.lr or run with --no-bf16"
+        )
     metrics.reset()
     if log is not None:
         record = {

@@ -26,15 +26,15 @@ from __future__ import annotations
 import abc
 import dataclasses
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import torch
 from torch import nn
 
 from eva_lab.config import EvaConfig
-from eva_lab.model.features import FeatureNorm
 from eva_lab.model.eva import Eva
+from eva_lab.model.features import FeatureNorm
 from eva_lab.model.hooks import HookPoint
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
@@ -78,7 +78,9 @@ class Variant:
             "steps-N": self.proposal_steps is not None,
             "wm-stage1": self.wm_stage1,
         }
-        return tuple(f"steps-{self.proposal_steps}" if t == "steps-N" else t for t in VARIANT_TOKENS[self.stage] if flags[t])
+        return tuple(
+            f"steps-{self.proposal_steps}" if t == "steps-N" else t for t in VARIANT_TOKENS[self.stage] if flags[t]
+        )
 
     @property
     def name(self) -> str:
@@ -106,7 +108,11 @@ class Variant:
         if self.stage != 3:
             return config
         refiner = dataclasses.replace(config.refiner, use_future=not self.no_future, use_proposal=not self.no_proposal)
-        policy = config.policy if self.proposal_steps is None else dataclasses.replace(config.policy, euler_steps=self.proposal_steps)
+        policy = (
+            config.policy
+            if self.proposal_steps is None
+            else dataclasses.replace(config.policy, euler_steps=self.proposal_steps)
+        )
         return config.replace(refiner=refiner, policy=policy)
 
 
@@ -125,15 +131,21 @@ def parse_variant(stage: int, text: str) -> Variant:
             key, value = token.replace("-", "_"), True
         else:
             allowed = ", ".join(known) if known else "none (Stage 1 has no variants)"
-            raise ValueError(f"unknown Stage {stage} variant token {token!r} in {text!r}; expected '+'-joined tokens from: {allowed}")
+            raise ValueError(
+                f"unknown Stage {stage} variant token {token!r} in {text!r}; expected '+'-joined tokens from: {allowed}"
+            )
         if key in fields:
             raise ValueError(f"variant {text!r} names {key.replace('_', '-')} twice; expected each token at most once")
         fields[key] = value
     variant = Variant(stage=stage, **fields)  # type: ignore[arg-type]
     if variant.wm_frozen and variant.raw_features:
-        raise ValueError(f"variant {text!r}: raw-features bypasses the world model, so wm-frozen has no meaning with it; use one of them")
+        raise ValueError(
+            f"variant {text!r}: raw-features bypasses the world model, so wm-frozen has no meaning with it; use one of them"
+        )
     if variant.no_future and variant.wm_stage1:
-        raise ValueError(f"variant {text!r}: wm-stage1 changes only the imagination, which no-future removes; use one of them")
+        raise ValueError(
+            f"variant {text!r}: wm-stage1 changes only the imagination, which no-future removes; use one of them"
+        )
     return variant
 
 
@@ -169,18 +181,30 @@ class RawFeatureEncoder(WorldModel):
     def encode_current(self, features: torch.Tensor) -> CurrentState:
         """c_t = P(I_c) + E ``(B, N, d_wm)`` from features ``(B, N, d_v)``."""
         check_tensor("features", features, ("B", self.num_tokens, self.feature_dim))
-        return CurrentState(features=features, c_t=self.current_out(self.proj_vision(self.feature_norm.normalize(features)) + self.pos_current), kv=[])
+        return CurrentState(
+            features=features,
+            c_t=self.current_out(self.proj_vision(self.feature_norm.normalize(features)) + self.pos_current),
+            kv=[],
+        )
 
     def forward(self, features: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        raise ValueError("RawFeatureEncoder has no joint world-model pass (raw-features variant); use encode_current, and Eva(fast=True)")
+        raise ValueError(
+            "RawFeatureEncoder has no joint world-model pass (raw-features variant); use encode_current, and Eva(fast=True)"
+        )
 
     def imagine(self, current: CurrentState, actions: torch.Tensor) -> torch.Tensor:
-        raise ValueError("RawFeatureEncoder cannot imagine (raw-features variant); imagination needs Eva.imagine_world_model")
+        raise ValueError(
+            "RawFeatureEncoder cannot imagine (raw-features variant); imagination needs Eva.imagine_world_model"
+        )
 
-    def dummy_actions(self, batch: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> torch.Tensor:
+    def dummy_actions(
+        self, batch: int, device: torch.device | None = None, dtype: torch.dtype | None = None
+    ) -> torch.Tensor:
         """Zero chunk (as the WM's), so a naive ``Eva.act(fast=False)`` reaches :meth:`forward`'s clear error."""
         weight = self.proj_vision.weight
-        return torch.zeros(batch, self.horizon, self.action_dim, device=device or weight.device, dtype=dtype or weight.dtype)
+        return torch.zeros(
+            batch, self.horizon, self.action_dim, device=device or weight.device, dtype=dtype or weight.dtype
+        )
 
 
 # -- objectives ----------------------------------------------------------------------------
@@ -202,7 +226,7 @@ class Objective(nn.Module, abc.ABC):
             module.eval()
             self._frozen.append(module)
 
-    def train(self, mode: bool = True) -> "Objective":
+    def train(self, mode: bool = True) -> Objective:
         super().train(mode)
         for module in self._frozen:
             module.eval()
@@ -257,7 +281,9 @@ class PolicyObjective(Objective):
         self.lambda_wm = lambda_wm
         self.raw = isinstance(current, RawFeatureEncoder)
         if self.raw and imagine_world_model is None:
-            raise ValueError("a raw-features policy needs imagine_world_model (the Stage 1 WM) so its Eva can imagine proposals")
+            raise ValueError(
+                "a raw-features policy needs imagine_world_model (the Stage 1 WM) so its Eva can imagine proposals"
+            )
         self.co_train = not self.raw and not freeze_world_model
         self.imagine_world_model = imagine_world_model
         if freeze_world_model:
@@ -328,4 +354,6 @@ class RefinerObjective(Objective):
         return loss, {"refine": loss.detach()}
 
     def export(self) -> nn.Module:
-        return Eva.from_modules(self.config, self.world_model, self.policy, self.refiner, imagine_world_model=self.imagine_world_model)
+        return Eva.from_modules(
+            self.config, self.world_model, self.policy, self.refiner, imagine_world_model=self.imagine_world_model
+        )
