@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from eva_lab.config import EvaConfig
-from eva_lab.model.validate import check_tensor
+from eva_lab.validate import check_tensor
 
 
 class UpBlock(nn.Sequential):

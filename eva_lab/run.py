@@ -1,17 +1,25 @@
-"""The run directory: the unit of work every pipeline step reads and writes (DESIGN.md).
+"""The run directory: the unit of work every pipeline step reads and writes (docs/architecture.md).
 
 ``runs/<name>/`` holds ``config.json`` (everything needed to rebuild the models),
 ``demos.h5``, ``normalization.json``, ``features/``, ``checkpoints/``, ``eval/``, ``probes/``
-and ``report/``. :class:`RunDir` names those paths in one place and owns ``config.json``: the
-first step that needs a configuration writes it from a preset, and every later step reads it,
-so a run cannot silently mix presets.
+and ``report/``. :class:`RunDir` names every path in it, so no other module joins a path
+string under a run, and it owns ``config.json``: the first step that needs a configuration
+writes it from a preset, and every later step reads it, so a run cannot silently mix presets.
+
+This module also holds the one atomic write of the project (:func:`atomic_path` and the text,
+bytes and JSON writers built on it): the data goes to a uniquely named temporary file in the
+destination's folder, is flushed to disk with ``fsync`` and renamed over the destination, so a
+reader sees the old file or the new one, never half of one, and a crash leaves no partial file
+under the final name.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,31 +27,61 @@ from typing import Any
 from eva_lab.config import EvaConfig, preset
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """Yield a temporary path next to ``path`` for a writer to create; on success fsync it and rename it onto ``path``.
+
+    The temporary name is unique (``.<name>.<uuid>.tmp`` in the same folder, so the rename
+    never crosses file systems and two writers never share it). On any failure the temporary
+    file is removed and ``path`` is left as it was. The writer creates the file itself, so it
+    gets the usual permissions (umask applied).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
+    try:
+        yield tmp
+        with open(tmp, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "w") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``text`` to ``path`` atomically (see :func:`atomic_path`)."""
+    atomic_write_bytes(path, text.encode())
+
+
+def json_text(data: Any) -> str:
+    """The project's JSON layout: indented, sorted keys, non-JSON values as ``str``, final newline."""
+    return json.dumps(data, indent=2, sort_keys=True, default=str) + "\n"
 
 
 def atomic_write_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+    """Write ``data`` as JSON (:func:`json_text`) to ``path`` atomically."""
+    atomic_write_text(path, json_text(data))
+
+
+def read_json(path: Path, what: str = "file") -> Any:
+    """Parse a JSON file; a ``ValueError`` naming the file (and ``what`` it should be) if it is not JSON."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(
+            f"{path} is not valid JSON ({err}); expected a {what} -- delete it and rerun the step that writes it"
+        ) from None
+    except UnicodeDecodeError:
+        raise ValueError(
+            f"{path} is not a text file; expected a {what} -- delete it and rerun the step that writes it"
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -59,6 +97,7 @@ class RunDir:
     def name(self) -> str:
         return self.root.name
 
+    # -- files at the top ------------------------------------------------------------------
     @property
     def config_path(self) -> Path:
         return self.root / "config.json"
@@ -68,36 +107,91 @@ class RunDir:
         return self.root / "demos.h5"
 
     @property
+    def collect_summary(self) -> Path:
+        """``collect.json``: what ``eva-lab collect`` gathered (tasks, episodes, expert successes)."""
+        return self.root / "collect.json"
+
+    @property
+    def demo_summary(self) -> Path:
+        """``demo.json``: the steps of the last ``eva-lab demo`` and their wall times."""
+        return self.root / "demo.json"
+
+    @property
     def normalization(self) -> Path:
         return self.root / "normalization.json"
 
+    def train_log(self, stage_name: str) -> Path:
+        return self.root / f"train_{stage_name}.jsonl"
+
+    # -- features --------------------------------------------------------------------------
     @property
     def features(self) -> Path:
         return self.root / "features"
 
+    def vision_features(self, encoder: str, resolution: int) -> Path:
+        """``features/<encoder>-<resolution>px/vision.h5``: the frozen vision encoder's cache."""
+        return self.features / f"{encoder}-{resolution}px" / "vision.h5"
+
+    def text_features(self, encoder: str) -> Path:
+        """``features/text-<encoder>.h5``: the frozen text encoder's cache."""
+        return self.features / f"text-{encoder}.h5"
+
+    # -- checkpoints -----------------------------------------------------------------------
     @property
     def checkpoints(self) -> Path:
         return self.root / "checkpoints"
-
-    @property
-    def eval(self) -> Path:
-        return self.root / "eval"
-
-    @property
-    def probes(self) -> Path:
-        return self.root / "probes"
-
-    @property
-    def report(self) -> Path:
-        return self.root / "report"
 
     def checkpoint(self, name: str) -> Path:
         """``checkpoints/<name>.safetensors`` for names like ``stage2`` or ``stage3-no-future``."""
         return self.checkpoints / f"{name}.safetensors"
 
-    def train_log(self, stage_name: str) -> Path:
-        return self.root / f"train_{stage_name}.jsonl"
+    def resume_state(self, name: str) -> Path:
+        """``checkpoints/<name>.resume.safetensors``: optimizer and sampler state of an unfinished training."""
+        return self.checkpoints / f"{name}.resume.safetensors"
 
+    @property
+    def decoder(self) -> Path:
+        """``checkpoints/decoder.safetensors``: the diagnostic decoder (analysis only, never in the policy)."""
+        return self.checkpoint("decoder")
+
+    # -- results ---------------------------------------------------------------------------
+    @property
+    def eval(self) -> Path:
+        return self.root / "eval"
+
+    def eval_result(self, file_name: str) -> Path:
+        """``eval/<file_name>``: one evaluation's result."""
+        return self.eval / file_name
+
+    def eval_partial(self, file_name: str) -> Path:
+        """``eval/.<file_name>.partial``: the finished episodes of an interrupted evaluation."""
+        return self.eval / f".{file_name}.partial"
+
+    @property
+    def probes(self) -> Path:
+        return self.root / "probes"
+
+    def probe_result(self, probe: str) -> Path:
+        """``probes/<probe>.json``."""
+        return self.probes / f"{probe}.json"
+
+    def probe_figure(self, name: str) -> Path:
+        """``probes/<name>.png``."""
+        return self.probes / f"{name}.png"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report"
+
+    @property
+    def report_markdown(self) -> Path:
+        return self.report / "report.md"
+
+    @property
+    def report_html(self) -> Path:
+        return self.report / "report.html"
+
+    # -- configuration ---------------------------------------------------------------------
     def has_config(self) -> bool:
         return self.config_path.exists()
 
@@ -105,7 +199,8 @@ class RunDir:
         """The run's configuration; a clear error if no step has written it yet."""
         if not self.config_path.exists():
             raise FileNotFoundError(
-                f"{self.config_path} does not exist; create the run with a preset first (e.g. `eva-lab train --run {self.root} --preset small ...`)"
+                f"{self.config_path} does not exist; create the run with a preset first "
+                f"(e.g. `eva-lab train --run {self.root} --preset small ...`)"
             )
         return EvaConfig.from_json(self.config_path.read_text())
 
@@ -120,7 +215,8 @@ class RunDir:
             wanted = config.name if config is not None else preset_name
             if wanted is not None and wanted != existing.name:
                 raise ValueError(
-                    f"run {self.root} was created with preset {existing.name!r}, not {wanted!r}; use another --run or delete {self.config_path}"
+                    f"run {self.root} was created with preset {existing.name!r}, not {wanted!r}; "
+                    f"use another --run or delete {self.config_path}"
                 )
             if config is not None and config != existing:
                 raise ValueError(

@@ -18,10 +18,7 @@ turns an optimizer's ``state_dict`` into named tensors plus JSON metadata that
 from __future__ import annotations
 
 import json
-import os
 import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -33,6 +30,7 @@ from torch import nn
 
 from eva_lab.config import EvaConfig
 from eva_lab.provenance import git_commit
+from eva_lab.run import atomic_path, atomic_write_text
 
 CHECKPOINT_FORMAT = "eva-lab.checkpoint"
 """Sidecar ``format`` of a module checkpoint written by :func:`save_checkpoint`."""
@@ -59,24 +57,6 @@ def _check_path(path: Path) -> Path:
             f"checkpoint path {str(path)!r} must end in '.safetensors' (its sidecar is the same name with '.json')"
         )
     return path
-
-
-@contextmanager
-def _atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success fsync it and move it onto ``path``.
-
-    On any failure the temporary file is removed and ``path`` is left as it was. The writer
-    creates the file, so it gets the usual permissions (``mkstemp`` would make it owner-only).
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
-    try:
-        yield tmp
-        with open(tmp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _json_text(data: dict[str, Any], what: str) -> str:
@@ -106,10 +86,9 @@ def _write_pair(path: Path, tensors: dict[str, torch.Tensor], sidecar: dict[str,
     checkpoint_id = uuid.uuid4().hex
     text = _json_text({**sidecar, _ID_KEY: checkpoint_id}, f"metadata for {path}")
     storable = _storable(tensors)
-    with _atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         save_file(storable, str(tmp), metadata={_ID_KEY: checkpoint_id, "format": sidecar["format"]})
-    with _atomic_path(sidecar_path(path)) as tmp:
-        tmp.write_text(text)
+    atomic_write_text(sidecar_path(path), text)
 
 
 def read_sidecar(path: Path) -> dict[str, Any]:
@@ -157,11 +136,32 @@ def _verified_sidecar(path: Path) -> dict[str, Any]:
 
 def is_valid_checkpoint(path: Path) -> bool:
     """True when ``path`` and its sidecar exist, parse and belong to the same save."""
+    return valid_sidecar(path) is not None
+
+
+def valid_sidecar(path: Path) -> dict[str, Any] | None:
+    """The sidecar of a complete, consistent checkpoint at ``path``; ``None`` for anything else."""
     try:
-        _verified_sidecar(path)
+        return _verified_sidecar(path)
     except (ValueError, OSError):
-        return False
-    return True
+        return None
+
+
+def require_checkpoint(path: Path, hint: str) -> dict[str, Any]:
+    """The verified sidecar of the checkpoint at ``path``, or a ``ValueError`` saying why not and ``hint``.
+
+    The one lookup every consumer of a checkpoint uses: it tells a missing checkpoint ("train
+    it first") apart from a broken one (the reason is in the message).
+    """
+    path = _check_path(path)
+    if not path.exists() and not sidecar_path(path).exists():
+        raise ValueError(f"no checkpoint at {path}; {hint}")
+    try:
+        return _verified_sidecar(path)
+    except OSError as err:
+        raise ValueError(f"checkpoint {path} cannot be read ({err}); {hint}") from None
+    except ValueError as err:
+        raise ValueError(f"{err}; {hint}") from None
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

@@ -28,7 +28,7 @@ from torch import nn
 from eva_lab.config import EvaConfig
 from eva_lab.model.attention import FeedForward, KeyValue, attend
 from eva_lab.model.hooks import HookPoint
-from eva_lab.model.validate import check_same_batch, check_tensor
+from eva_lab.validate import check_same_batch, check_tensor
 
 TIME_FREQUENCIES = 256
 """Number of sinusoidal features of the flow time tau (half sines, half cosines)."""

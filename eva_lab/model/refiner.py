@@ -33,7 +33,7 @@ from torch import nn
 from eva_lab.config import EvaConfig
 from eva_lab.model.attention import MultiBranchBlock
 from eva_lab.model.features import FeatureNorm
-from eva_lab.model.validate import check_tensor
+from eva_lab.validate import check_tensor
 
 
 class Refiner(nn.Module):

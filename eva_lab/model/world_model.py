@@ -35,7 +35,7 @@ from eva_lab.model.attention import (
 )
 from eva_lab.model.features import FeatureNorm
 from eva_lab.model.hooks import HookPoint
-from eva_lab.model.validate import check_same_batch, check_tensor
+from eva_lab.validate import check_same_batch, check_tensor
 
 
 @dataclass

@@ -1,0 +1,147 @@
+"""Validation in one place: value checks for configs, settings and arguments, and tensor checks for the model.
+
+Every check raises ``ValueError`` naming the field (``name``, e.g. ``"policy.euler_steps"`` or
+``"--episodes-per-task"``), the value received and what was expected, and returns the value so
+callers can write ``k = positive_int("execute", k)``. ``bool`` is never accepted as an integer
+(``True`` is an ``int`` in Python, never a count here); NumPy integers are. Configs call these
+checks from ``__post_init__`` (the LeRobot configuration style); commands and library entry
+points call them before any work. Tensor checks catch a wrong feature width or action dimension
+at the model's boundary instead of surfacing as an opaque matmul error deep inside a block.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Collection, Sequence
+from typing import Any, TypeVar
+
+import numpy as np
+import torch
+
+T = TypeVar("T")
+
+
+def is_int(value: Any) -> bool:
+    """An integer (Python or NumPy), not a ``bool``."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def is_number(value: Any) -> bool:
+    """A finite real number (int or float, Python or NumPy), not a ``bool``."""
+    return (is_int(value) or isinstance(value, (float, np.floating))) and math.isfinite(value)
+
+
+def int_at_least(name: str, value: Any, low: int, expected: str = "") -> int:
+    """``value`` as an ``int`` if it is an integer >= ``low``; ``expected`` replaces the default wording."""
+    if not (is_int(value) and value >= low):
+        raise ValueError(f"{name} must be {expected or f'an integer >= {low}'}, got {value!r}")
+    return int(value)
+
+
+def positive_int(name: str, value: Any) -> int:
+    """An integer >= 1 (counts, sizes, steps)."""
+    return int_at_least(name, value, 1, "a positive integer")
+
+
+def non_negative_int(name: str, value: Any) -> int:
+    """An integer >= 0 (seeds, indices, optional step counts)."""
+    return int_at_least(name, value, 0, "an integer >= 0")
+
+
+def optional_positive_int(name: str, value: Any, none_means: str) -> int | None:
+    """``None`` (meaning ``none_means``) or a positive integer."""
+    if value is None:
+        return None
+    return int_at_least(name, value, 1, f"None ({none_means}) or a positive integer")
+
+
+def finite_number(name: str, value: Any, *, low: float | None = None, strict: bool = False) -> float:
+    """A finite number, optionally bounded below by ``low`` (``strict``: ``> low``, else ``>= low``)."""
+    ok = is_number(value) and (low is None or (value > low if strict else value >= low))
+    if not ok:
+        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
+        raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
+    return float(value)
+
+
+def probability(name: str, value: Any) -> float:
+    """A number in [0, 1]."""
+    if not (is_number(value) and 0.0 <= value <= 1.0):
+        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
+    return float(value)
+
+
+def flag(name: str, value: Any) -> bool:
+    """``True`` or ``False`` (not 0/1, not a string)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+    return bool(value)
+
+
+def choice(name: str, value: T, options: Collection[T]) -> T:
+    """One of ``options``."""
+    if value not in options:
+        raise ValueError(f"{name} must be one of {tuple(options)}, got {value!r}")
+    return value
+
+
+def non_empty_str(name: str, value: Any, what: str = "a non-empty string") -> str:
+    """A non-empty ``str``; ``what`` describes it in the message (e.g. ``"a registry name"``)."""
+    if not (isinstance(value, str) and value):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    return value
+
+
+# -- tensors -------------------------------------------------------------------------------------
+Dim = int | str | None
+"""An expected dimension: an exact size, or a symbolic name / ``None`` for "any size"."""
+
+
+def _describe(expected: Sequence[Dim]) -> str:
+    return "(" + ", ".join("*" if d is None else str(d) for d in expected) + ")"
+
+
+def check_tensor(
+    name: str, x: object, expected: Sequence[Dim], *, finite: bool = True, dtype_kind: str = "float"
+) -> torch.Tensor:
+    """Check that ``x`` is a tensor of the ``expected`` shape (and finite, non-empty batch).
+
+    Symbolic dimensions (strings) are documentation only; integers must match exactly.
+    Returns ``x`` so callers can write ``x = check_tensor(...)``.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of shape {_describe(expected)}, got {type(x).__name__}")
+    shape = tuple(x.shape)
+    if len(shape) != len(expected):
+        raise ValueError(
+            f"{name} has shape {shape} (rank {len(shape)}); expected rank {len(expected)} shape {_describe(expected)}"
+        )
+    for axis, (got, want) in enumerate(zip(shape, expected)):
+        if isinstance(want, int) and got != want:
+            raise ValueError(
+                f"{name} has shape {shape}; expected {_describe(expected)} "
+                f"(dimension {axis} should be {want}, got {got})"
+            )
+    if shape and shape[0] == 0:
+        raise ValueError(
+            f"{name} has an empty batch: shape {shape}; expected at least one sample in {_describe(expected)}"
+        )
+    if dtype_kind == "float":
+        if not x.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+        if finite and x.device.type != "meta" and not bool(torch.isfinite(x).all()):
+            bad = int((~torch.isfinite(x)).sum())
+            raise ValueError(
+                f"{name} contains {bad} NaN/inf value(s); expected finite values of shape {_describe(expected)}"
+            )
+    elif dtype_kind == "bool" and x.dtype != torch.bool:
+        raise ValueError(f"{name} must be a bool tensor of shape {_describe(expected)}, got dtype {x.dtype}")
+    return x
+
+
+def check_same_batch(**tensors: torch.Tensor) -> int:
+    """All tensors share the leading (batch) dimension; returns it."""
+    sizes = {name: t.shape[0] for name, t in tensors.items()}
+    if len(set(sizes.values())) > 1:
+        raise ValueError(f"batch sizes differ: {sizes}; expected one batch size for all inputs")
+    return next(iter(sizes.values()))
