@@ -5,6 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+from tests.fixtures_tiny_run import tiny_run  # noqa: F401  (the session-wide tiny trained run)
+
 
 @pytest.fixture(autouse=True)
 def one_thread():

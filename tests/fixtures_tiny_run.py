@@ -3,14 +3,10 @@
 Two real Meta-World ``reach-v3`` expert episodes at 64 px (the real ``collect``), encoded with
 EfficientNet-Lite0 and MiniLM at the tiny preset's resolution (the real ``encode``), stages 1-3
 trained for a few steps with the tiny preset (the real ``train``) and the diagnostic decoder
-fitted for a few steps. Import the fixtures into a test module::
-
-    from tests.fixtures_tiny_run import tiny_run  # noqa: F401
-
-(``tests.`` resolves through ``pythonpath = ["."]`` in pyproject's pytest settings.)
-Each module that imports the fixture gets its own pytest fixture definition, so the run is
-built once per session under the session's base temporary folder and marked complete on disk;
-later definitions reuse it. Tests that change a run (or need one without some results) work on
+fitted for a few steps. ``tests/conftest.py`` registers the ``tiny_run`` fixture for every
+test module (``tests.`` resolves through ``pythonpath = ["."]`` in pyproject's pytest settings).
+The run is built once per session under the session's base temporary folder and marked
+complete on disk. Tests that change a run (or need one without some results) work on
 :func:`private_copy`.
 """
 

@@ -10,7 +10,6 @@ import torch
 
 from probes.common import paired_mean_difference
 from probes.fidelity import CONDITIONS, frechet_distance, inception_status, kernel_distance, run_probe, selected_rows
-from tests.fixtures_tiny_run import tiny_run  # noqa: F401
 
 
 def test_frechet_distance_is_zero_for_one_set_and_the_squared_shift_for_a_moved_one():

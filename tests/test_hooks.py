@@ -72,8 +72,8 @@ def test_capture_by_glob(eva):
     with capture(eva, ["world_model.blocks.*.out.future", "refiner.blocks.*.out.proposal"]) as cache:
         _act(eva)
     assert sorted(cache) == sorted(
-        [f"world_model.blocks.{l}.out.future" for l in range(L_WM)]
-        + [f"refiner.blocks.{l}.out.proposal" for l in range(L_R)]
+        [f"world_model.blocks.{layer}.out.future" for layer in range(L_WM)]
+        + [f"refiner.blocks.{layer}.out.proposal" for layer in range(L_R)]
     )
 
 
@@ -103,7 +103,7 @@ def test_attention_weights_only_when_requested(eva):
 
     with capture(eva, ["world_model.blocks.*"], attention=True) as cache:
         _act(eva)
-    assert {f"world_model.blocks.{l}.attn_weights" for l in range(L_WM)} <= set(cache)
+    assert {f"world_model.blocks.{layer}.attn_weights" for layer in range(L_WM)} <= set(cache)
     weights = cache["world_model.blocks.0.attn_weights"][0]
     assert torch.allclose(weights.sum(-1), torch.ones(weights.shape[:-1]), atol=1e-5)
 

@@ -10,7 +10,7 @@ import torch
 import eva_lab.model.world_model as world_model_module
 from eva_lab.cli import main
 from probes.invariance import COMPARISONS, derangement
-from tests.fixtures_tiny_run import private_copy, tiny_run  # noqa: F401
+from tests.fixtures_tiny_run import private_copy
 
 HORIZON = 8  # the tiny preset's H
 

@@ -174,10 +174,10 @@ def test_every_parameter_gets_gradient(policy):
 # -- named activations ------------------------------------------------------------------
 def test_hook_points_and_attention_weights(policy):
     names = hook_point_names(policy)
-    for l in range(CFG.policy.depth):
-        assert f"blocks.{l}.out" in names
+    for layer in range(CFG.policy.depth):
+        assert f"blocks.{layer}.out" in names
         for attn in ("self_attn", "vision_attn", "text_attn"):
-            assert f"blocks.{l}.{attn}.attn_weights" in names
+            assert f"blocks.{layer}.{attn}.attn_weights" in names
     c_t, text, mask, noise = inputs()
     with torch.no_grad():
         context = policy.condition(c_t, text, mask)

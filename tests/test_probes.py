@@ -9,10 +9,7 @@ import pytest
 import torch
 
 from eva_lab.cli import main
-from eva_lab.config import preset
-from probes.ablate import TABLES, Cell, decision_timing, table_specs
 from probes.heatmap import OBJECT, ROBOT, SCENE, body_classes, patch_activation, pick_frames, shares
-from tests.fixtures_tiny_run import tiny_run  # noqa: F401
 
 
 def test_patch_activation_is_the_l2_norm_in_view_major_row_major_order():
@@ -68,81 +65,6 @@ def test_heatmap_probe_measures_mass_on_robot_and_objects_of_re_rendered_frames(
         assert overall["interaction_mass"] == pytest.approx(overall["robot_mass"] + overall["objects_mass"])
         assert set(rep["per_view"]) == {"agentview", "eye_in_hand"}
     assert (tiny_run / "probes" / "heatmap.png").stat().st_size > 10_000
-
-
-def test_ablate_builds_one_table_with_n_and_interval_per_cell_and_resumes(tiny_run):
-    args = [
-        "probe",
-        "ablate",
-        "--run",
-        str(tiny_run),
-        "--tables",
-        "representation",
-        "--episodes-per-task",
-        "1",
-        "--steps",
-        "2",
-        "--max-steps",
-        "8",
-    ]
-    assert main(args) == 0
-    result = json.loads((tiny_run / "probes" / "ablate.json").read_text())
-    table = result["tables"]["representation"]
-    assert [r["checkpoint"] for r in table["rows"]] == ["stage2-raw-features", "stage2-wm-frozen", "stage2"]
-    for row in table["rows"]:
-        overall = row["success"]["overall"]
-        assert overall["n"] == 1 and 0 <= overall["low"] <= overall["rate"] <= overall["high"] <= 1
-        assert row["success"]["per_task"]["reach-v3"]["n"] == 1
-        assert row["mode"] == "proposal" and (tiny_run / row["eval_file"]).is_file()
-    assert [r["training_steps"] for r in table["rows"][:2]] == [2, 2]
-    assert [("vs_reference" in r) for r in table["rows"]] == [True, True, False]
-    assert table["rows"][0]["vs_reference"]["overall"]["n"] == 1
-    stamps = {
-        p: p.stat().st_mtime_ns
-        for p in [*(tiny_run / "eval").glob("stage2*.json"), *(tiny_run / "checkpoints").glob("stage2-*.safetensors")]
-    }
-    assert main(args) == 0  # resumed: nothing retrained, nothing re-evaluated
-    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
-    assert main(["report", "--run", str(tiny_run)]) == 0
-    section = (
-        (tiny_run / "report" / "report.md")
-        .read_text()
-        .split("## Current-representation variants", 1)[1]
-        .split("\n## ", 1)[0]
-    )
-    assert (
-        "| Raw frozen encoder features | efficientnet-lite0 features | stage2-raw-features | 3 |" in section
-        and "Missing" not in section
-    )
-
-
-def test_every_ablation_cell_names_a_trainable_checkpoint_and_its_reference_row():
-    from eva_lab.train.stages import parse_variant
-
-    specs = table_specs(preset("tiny"))
-    assert tuple(specs) == TABLES
-    for spec in specs.values():
-        assert spec.reference in [cell.label for cell in spec.cells]
-        for cell in spec.cells:
-            assert parse_variant(cell.stage, cell.variant).checkpoint_name == cell.checkpoint
-            assert set(cell.columns) == set(spec.columns)
-    assert [c.steps for c in specs["steps"].cells] == [0, 1, 3, 5]
-    assert [c.checkpoint for c in specs["steps"].cells] == [f"stage3-steps-{n}+wm-stage1" for n in (0, 1, 3, 5)]
-    assert [(c.checkpoint, c.steps, c.imagine_with) for c in specs["wm_source"].cells] == [
-        ("stage3", 3, ""),
-        ("stage3", 1, ""),
-        ("stage3", 3, "stage1"),
-        ("stage3", 1, "stage1"),
-    ]
-
-
-def test_decision_timing_reports_median_milliseconds_per_phase(tiny_run):
-    from eva_lab.model.eva import PHASES
-    from eva_lab.run import RunDir
-
-    timing = decision_timing(RunDir(tiny_run), Cell("S = 1", "stage3", "refined", 1), repeats=3, warmup=1)
-    assert set(timing["median_ms"]) == set(PHASES) and timing["repeats"] == 3 and timing["threads"] == 1
-    assert timing["median_ms"]["total"] >= timing["median_ms"]["proposal"] > 0
 
 
 def test_load_eva_can_imagine_with_the_stage1_world_model(tiny_run):

@@ -7,7 +7,7 @@ import re
 import shutil
 
 from eva_lab.cli import main
-from tests.fixtures_tiny_run import private_copy, tiny_run  # noqa: F401
+from tests.fixtures_tiny_run import private_copy
 
 
 def _invariance_rows(run) -> list[str]:

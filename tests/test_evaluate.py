@@ -1,0 +1,242 @@
+"""The eval command and its library: result files, skip and resume, bad requests, paired comparison."""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from eva_lab.envs import EVAL_SEED_OFFSET, VALIDATION_SEED_OFFSET, demo_seed  # noqa: E402
+from eva_lab.eval.rollout import RolloutSettings, run_episodes, single_thread  # noqa: E402
+
+ACTION_DIM = 4
+VIEWS = ("agentview", "eye_in_hand")
+
+
+# -- the eval command -------------------------------------------------------------------------
+def make_run(root, demo_seeds=(0, 1), stage=3):
+    """A run of the tiny preset: random-init checkpoint, normaliser, two 64 px reach demos."""
+    from eva_lab.config import preset
+    from eva_lab.data.demos import Demo, DemoWriter
+    from eva_lab.data.normalize import ActionNormalizer
+    from eva_lab.model.checkpoint import save_checkpoint
+    from eva_lab.model.eva import Eva
+    from eva_lab.model.policy import FlowPolicy
+    from eva_lab.model.world_model import WorldModel
+    from eva_lab.run import RunDir
+
+    config = preset("tiny")
+    run = RunDir(root)
+    run.ensure_config(config=config)
+    ActionNormalizer(mean=np.zeros(ACTION_DIM), std=np.full(ACTION_DIM, 0.5)).save(run.normalization)
+    torch.manual_seed(0)
+    eva = Eva(config) if stage == 3 else Eva.from_modules(config, WorldModel(config), FlowPolicy(config))
+    save_checkpoint(
+        run.checkpoint(f"stage{stage}"), eva, config, {"stage": stage, "variant": "", "step": 1, "steps": 1}
+    )
+    with DemoWriter(run.demos, attrs={"env": "metaworld", "resolution": 64}) as writer:
+        for seed in demo_seeds:
+            images = {v: np.zeros((2, 64, 64, 3), np.uint8) for v in VIEWS}
+            writer.add(
+                Demo(
+                    key="",
+                    actions=np.zeros((2, 4), np.float32),
+                    images=images,
+                    ee_pos=None,
+                    states=None,
+                    dones=np.array([False, True]),
+                    task="reach-v3",
+                    instruction="reach",
+                    seed=demo_seed(seed),
+                    success=True,
+                )
+            )
+    return run
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    with single_thread():
+        yield make_run(tmp_path_factory.mktemp("eval") / "run")
+
+
+def test_checkpoint_names_and_result_names():
+    from eva_lab.eval.cli import checkpoint_name, result_name
+
+    assert checkpoint_name("stage3") == "stage3"
+    assert checkpoint_name("stage3:no-future") == "stage3-no-future"
+    assert checkpoint_name("stage3:wm-stage1+steps-1") == "stage3-steps-1+wm-stage1"  # canonical order
+    with pytest.raises(ValueError, match="unknown Stage 3 variant token 'bogus'"):
+        checkpoint_name("stage3:bogus")
+    with pytest.raises(ValueError, match="stage<1|2|3>"):
+        checkpoint_name("final:no-future")
+    assert result_name("stage3", "refined", 5, 8) == "stage3_refined_s5_k8.json"
+    assert (
+        result_name("stage3-no-future", "proposal", 1, 4, rounds=2, max_steps=80)
+        == "stage3-no-future_proposal_s1_k4_r2_t80.json"
+    )
+    assert (
+        result_name("stage3", "refined", 5, 8, max_steps=80, split="validation")
+        == "stage3_refined_s5_k8_t80_validation.json"
+    )
+
+
+def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monkeypatch):
+    from eva_lab.eval import cli
+    from eva_lab.eval.cli import compare, evaluate
+    from eva_lab.eval.stats import wilson_interval
+
+    common = dict(episodes_per_task=2, execute=8, max_steps=16)
+    assert evaluate(tiny_run.root, mode="refined", **common) == 0
+    refined_path = tiny_run.eval / "stage3_refined_s3_k8_t16.json"  # S defaults to the checkpoint's 3
+    refined = json.loads(refined_path.read_text())
+    assert refined["settings"]["tasks"] == ["reach-v3"]  # default: the tasks of the run's demos
+    assert refined["settings"]["env_resolution"] == 64
+    row = refined["per_task"]["reach-v3"]
+    assert set(row["success"]) == {"n", "successes", "rate", "low", "high"} and row["success"]["n"] == 2
+    assert (row["success"]["low"], row["success"]["high"]) == pytest.approx(
+        wilson_interval(row["success"]["successes"], 2)
+    )
+    assert refined["overall"]["success"]["n"] == 2 and row["median_latency_ms"] > 0
+    assert set(row["median_phase_ms"]) == {"encode", "current", "proposal", "imagination", "refinement", "total"}
+    assert [e["seed"] for e in refined["episodes"]] == [EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + 1]
+    for e in refined["episodes"]:
+        assert (
+            e["steps"] <= 16 and e["decisions"] == math.ceil(e["steps"] / 8) and len(e["latency_ms"]) == e["decisions"]
+        )
+
+    assert evaluate(tiny_run.root, mode="proposal", **common) == 0
+    result = compare(tiny_run.eval / "stage3_proposal_s3_k8_t16.json", refined_path)
+    assert result["overall"]["n"] == 2 and result["unpaired"] == 0 and list(result["per_task"]) == ["reach-v3"]
+    assert (result["a"]["mode"], result["b"]["mode"]) == ("proposal", "refined")
+    counts = result["overall"]
+    assert counts["both"] + counts["only_a"] + counts["only_b"] + counts["neither"] == 2
+
+    assert evaluate(tiny_run.root, mode="refined", split="validation", **common) == 0
+    validation = json.loads((tiny_run.eval / "stage3_refined_s3_k8_t16_validation.json").read_text())
+    assert validation["settings"]["split"] == "validation" and refined["settings"]["split"] == "test"
+    assert [e["seed"] for e in validation["episodes"]] == [VALIDATION_SEED_OFFSET, VALIDATION_SEED_OFFSET + 1]
+
+    before = refined_path.stat().st_mtime_ns
+    monkeypatch.setattr(
+        cli, "run_episodes", lambda *a, **k: pytest.fail("an up-to-date evaluation must not roll out again")
+    )
+    assert evaluate(tiny_run.root, mode="refined", **common) == 0
+    assert refined_path.stat().st_mtime_ns == before
+
+
+def test_interrupted_evaluate_resumes_without_redoing_finished_episodes(tiny_run, monkeypatch):
+    from eva_lab.eval import cli
+    from eva_lab.eval.cli import evaluate
+
+    real, plans = cli.run_episodes, []
+
+    def interrupted(plan, *args, on_result, **kwargs):
+        real(plan[:1], *args, on_result=on_result, **kwargs)
+        raise KeyboardInterrupt
+
+    common = dict(mode="refined", episodes_per_task=2, execute=8, max_steps=8)
+    monkeypatch.setattr(cli, "run_episodes", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(tiny_run.root, **common)
+    out = tiny_run.eval / "stage3_refined_s3_k8_t8.json"
+    partial = out.with_name(f".{out.name}.partial")
+    assert not out.exists() and [e["episode"] for e in json.loads(partial.read_text())["episodes"]] == [0]
+    monkeypatch.setattr(cli, "run_episodes", lambda plan, *a, **k: plans.append(list(plan)) or real(plan, *a, **k))
+    assert evaluate(tiny_run.root, **common) == 0
+    assert plans == [[("reach-v3", 1)]]  # only the episode the interruption lost
+    assert [e["episode"] for e in json.loads(out.read_text())["episodes"]] == [0, 1] and not partial.exists()
+
+
+def test_real_rollout_pairs_proposals_and_replans_every_k_steps(tiny_run):
+    """Reach-v3 with the tiny random-init model: same start + same noise -> same first proposal."""
+    from eva_lab.agent import EvaAgent
+    from eva_lab.envs import make_env
+
+    proposals, times = {}, {}
+    for mode in ("proposal", "refined"):
+        events = []
+        with single_thread():
+            run_episodes(
+                [("reach-v3", 0)],
+                RolloutSettings(mode=mode, execute=4, max_steps=12),
+                lambda: EvaAgent.from_run(tiny_run.root),
+                functools.partial(make_env, resolution=64, max_steps=12),
+                observer=events.append,
+                progress=False,
+            )
+        proposals[mode] = events[0].decision.decision.proposal
+        times[mode] = [(e.t, len(e.executed), len(e.observations)) for e in events]
+        assert events[0].observation.images["agentview"].shape == (64, 64, 3)
+    torch.testing.assert_close(proposals["proposal"], proposals["refined"], rtol=0, atol=0)
+    assert times["proposal"] == times["refined"] == [(0, 4, 4), (4, 4, 4), (8, 4, 4)]
+
+
+def test_evaluate_refuses_bad_requests(tiny_run, tmp_path):
+    from eva_lab.data.demos import Demo, DemoWriter
+    from eva_lab.eval.cli import evaluate
+
+    with pytest.raises(ValueError, match="stage3-no-future"):
+        evaluate(tiny_run.root, checkpoint="stage3:no-future", episodes_per_task=1)
+    with pytest.raises(ValueError, match="not both"):
+        evaluate(tiny_run.root, suite="mt-easy", tasks=("reach-v3",), episodes_per_task=1)
+    stage2 = make_run(tmp_path / "stage2", stage=2)
+    with pytest.raises(ValueError, match="needs a Stage 3 checkpoint"):
+        evaluate(stage2.root, checkpoint="stage2", mode="refined", episodes_per_task=1)
+    leaky = make_run(tmp_path / "leaky", demo_seeds=())
+    with DemoWriter(leaky.demos) as writer:
+        images = {v: np.zeros((1, 64, 64, 3), np.uint8) for v in VIEWS}
+        writer.add(
+            Demo(
+                key="",
+                actions=np.zeros((1, 4), np.float32),
+                images=images,
+                ee_pos=None,
+                states=None,
+                dones=np.array([True]),
+                task="reach-v3",
+                instruction="reach",
+                seed=EVAL_SEED_OFFSET,
+                success=True,
+            )
+        )
+    with pytest.raises(ValueError, match="would not be held out"):
+        evaluate(leaky.root, episodes_per_task=1)
+
+
+def write_eval(path, outcomes):
+    from eva_lab.eval.cli import FORMAT
+
+    episodes = [{"task": task, "seed": seed, "success": bool(ok)} for task, seed, ok in outcomes]
+    settings = {"format": FORMAT, "checkpoint": "stage3", "mode": path.stem, "steps": 5, "execute": 8, "rounds": 1}
+    path.write_text(json.dumps({"settings": settings, "episodes": episodes}))
+    return path
+
+
+def test_compare_pairs_episodes_by_task_and_seed(tmp_path):
+    from eva_lab.eval.cli import compare
+
+    a = write_eval(
+        tmp_path / "proposal.json", [("x", 1, 1), ("x", 2, 0), ("x", 3, 0), ("y", 1, 1), ("y", 2, 1), ("y", 9, 1)]
+    )
+    # same starts in another order, plus one start A never ran
+    b = write_eval(
+        tmp_path / "refined.json", [("y", 2, 0), ("y", 1, 1), ("x", 3, 1), ("x", 2, 1), ("x", 1, 1), ("z", 1, 0)]
+    )
+    result = compare(a, b, n_boot=500)
+    x, y = result["per_task"]["x"], result["per_task"]["y"]
+    assert (x["n"], x["both"], x["only_a"], x["only_b"], x["neither"]) == (3, 1, 0, 2, 0)
+    assert (y["n"], y["both"], y["only_a"], y["only_b"]) == (2, 1, 1, 0)
+    overall = result["overall"]
+    assert (overall["n"], overall["only_a"], overall["only_b"]) == (5, 1, 2)
+    assert overall["mcnemar_p"] == pytest.approx(1.0) and overall["difference"] == pytest.approx(0.2)
+    assert result["unpaired"] == 2
+    with pytest.raises(ValueError, match="share no"):
+        compare(a, write_eval(tmp_path / "other.json", [("q", 1, 1)]))
