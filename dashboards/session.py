@@ -15,7 +15,7 @@ imagined consequence with the observed outcome"):
 * ``consequence_error`` -- the mean squared difference between the world model's imagination
   of the *executed prefix* (the chunk's first K actions, the rest padded with the stationary
   action exactly as in Stage 1) and the encoder features actually observed K steps later. A
-  t+H imagination is never compared with a t+K observation (DESIGN.md, "Horizon of an
+  t+H imagination is never compared with a t+K observation (docs/architecture.md, "Horizon of an
   imagination"); ``persistence_error`` is the same distance for "nothing moves" (I_t itself),
   the baseline an imagination has to beat.
 

@@ -1,4 +1,4 @@
-"""``eva-lab demo``: the main job end to end on the embedded default (DESIGN.md, "The house").
+"""``eva-lab demo``: the main job end to end on the embedded default (docs/architecture.md, "The house").
 
 The demo is a pipeline of ordinary ``eva-lab`` commands run by name -- collect, encode,
 train stages 1-3, evaluate Stage 2 proposals against Stage 3 refinements, train the

@@ -1,4 +1,4 @@
-"""Where a result came from: the source commit and the hardware (DESIGN.md, "Measurement rules")."""
+"""Where a result came from: the source commit and the hardware (docs/architecture.md, "Measurement rules")."""
 
 from __future__ import annotations
 

@@ -5,10 +5,10 @@ world model or the policy. The probes use the demonstrations the diagnostic deco
 (every tenth, ``i % 10 == 9``, the split of ``decoders.train.load_frames``) so that decoded
 images are of frames D never saw; a run with fewer than ten demonstrations has none held out, and
 the probes then use all of them. Every result records which (``frames.source``, the demo keys
-and the frame count), as DESIGN.md's "Measurement rules" ask.
+and the frame count), as docs/architecture.md's "Measurement rules" ask.
 
 Provenance. Every result says which run, config preset, encoders, seed and git commit made it
-(DESIGN.md: "Every figure and table in a report says which run, config, encoder, seed and commit
+(docs/architecture.md: "Every figure and table in a report says which run, config, encoder, seed and commit
 made it"). Results are JSON under ``runs/NAME/probes/`` (written atomically); figures are PNGs
 drawn with matplotlib's object API (no pyplot, no display), also written atomically.
 """

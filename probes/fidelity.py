@@ -1,7 +1,7 @@
 """Action-conditioned latent future fidelity (paper Sec. 4.3, Table "latent fidelity", Figure 4).
 
 Every evaluation frame o_t is paired with o_{t+H}, the observation after one complete chunk
-(frames whose episode ends sooner are discarded). The full chunk imagines o_{t+H} (DESIGN.md,
+(frames whose episode ends sooner are discarded). The full chunk imagines o_{t+H} (docs/architecture.md,
 "Horizon of an imagination"), so each imagination below is compared with that observation.
 Four conditions, all rendered by the same diagnostic decoder D:
 

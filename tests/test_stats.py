@@ -1,4 +1,4 @@
-"""Success-rate statistics against hand-computed values (DESIGN.md, "Measurement rules")."""
+"""Success-rate statistics against hand-computed values (docs/architecture.md, "Measurement rules")."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """LeRobot-format datasets (v2.x layout) read through the demonstration interface of ``DemoFile``.
 
-DESIGN.md ("Encoders and data"): LeRobot-format datasets load through the same sample interface
+docs/architecture.md ("Encoders and data"): LeRobot-format datasets load through the same sample interface
 as the run's ``demos.h5``, so encoding and the samplers work unchanged. ``LeRobotDemos`` offers
 ``keys()``, ``read(key, images=True, views=None) -> Demo`` and ``read_images(key, view, frames)``
 like ``eva_lab.data.demos.DemoFile``. Layout read (LeRobot ``codebase_version`` v2.0 / v2.1)::

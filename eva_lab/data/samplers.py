@@ -22,7 +22,7 @@ action repeated for ``absolute`` actions) and then normalised with the run's
 
 ``future_pairs`` serves evaluation: for a fixed K it yields every (o_t, chunk truncated to K,
 o_{t+K}), so an imagination is always compared with the observation after executing the same
-number of actions (DESIGN.md, "Horizon of an imagination").
+number of actions (docs/architecture.md, "Horizon of an imagination").
 
 All tensors are gathered from flat, precomputed arrays with torch indexing; there is no Python
 loop over the batch.

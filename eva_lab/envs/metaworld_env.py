@@ -52,7 +52,7 @@ SUITES: dict[str, list[str]] = {
     "mt-easy": ["reach-v3", "button-press-topdown-v3", "drawer-close-v3", "door-open-v3"],
     "mt50": list(TASKS),
 }
-"""Named task lists: Meta-World's MT10, the four-task CPU benchmark of DESIGN.md, and all 50."""
+"""Named task lists: Meta-World's MT10, the four-task CPU benchmark of docs/architecture.md, and all 50."""
 
 CAMERAS = {"agentview": "corner", "eye_in_hand": "gripperPOV"}
 UPSIDE_DOWN = ("agentview",)

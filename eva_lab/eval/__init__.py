@@ -1,3 +1,3 @@
 """Closed-loop evaluation: receding-horizon rollouts on paired held-out seeds (``rollout``),
 success rates with Wilson intervals and paired comparisons (``stats``), and ``eva-lab eval``
-(``cli``). DESIGN.md, "Measurement rules"; paper Sec. 3.6."""
+(``cli``). docs/architecture.md, "Measurement rules"; paper Sec. 3.6."""

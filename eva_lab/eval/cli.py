@@ -6,7 +6,7 @@ every setting that changes an episode's outcome (checkpoint, mode, Euler steps S
 prefix K, imagine-refine rounds R when not 1, time limit T when overridden). The file has
 per-task and overall success with n and a 95% Wilson interval, episode lengths, median
 decision latency, and one record per episode, so two evaluations can be compared start by
-start with :func:`compare` (DESIGN.md, "Measurement rules"). A second call with the same
+start with :func:`compare` (docs/architecture.md, "Measurement rules"). A second call with the same
 settings and the same checkpoint save returns the stored result without rolling out; an
 interrupted call resumes from ``.<name>.partial``, which holds every finished episode.
 

@@ -5,7 +5,7 @@ action bounds) are executed, the next observation o_{t+K} is taken and the agent
 again, until the task succeeds or the episode reaches its time limit. K = 1 is step-wise
 closed-loop control; K = H executes whole chunks.
 
-Pairing (DESIGN.md, "Measurement rules"). Episode i of task T starts from the held-out seed
+Pairing (docs/architecture.md, "Measurement rules"). Episode i of task T starts from the held-out seed
 ``eval_seed(i, split)`` (never used by a demonstration; ``split`` is ``test`` for reported
 results and ``validation`` for choosing settings), and the flow noise of decision j is drawn
 from a generator seeded by :func:`noise_seed` (T, seed, j). A Stage 2 (``mode="proposal"``) and a
@@ -147,7 +147,7 @@ class DecisionEvent:
 
     ``observation`` is o_t the decision was made from; ``executed`` the k <= K clipped raw
     actions actually applied and ``observations`` o_{t+1}, ..., o_{t+k}. Compare an imagination
-    with ``observations[-1]`` only for the chunk truncated to k (DESIGN.md, "Horizon of an
+    with ``observations[-1]`` only for the chunk truncated to k (docs/architecture.md, "Horizon of an
     imagination").
     """
 

@@ -1,4 +1,4 @@
-"""Success rates with confidence intervals and paired comparisons (DESIGN.md, "Measurement rules").
+"""Success rates with confidence intervals and paired comparisons (docs/architecture.md, "Measurement rules").
 
 A success rate is never a single unqualified number: :class:`SuccessRate` carries n, the count,
 the rate and a 95% Wilson score interval. The Stage 2 -> Stage 3 change is measured on the same

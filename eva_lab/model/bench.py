@@ -2,7 +2,7 @@
 
 The paper's Table "Proposal denoising steps" reports per-decision inference time; this command
 measures the same quantity for a random-initialised model of a preset, per phase, as medians
-over repeated decisions after warm-up (DESIGN.md, "Measurement rules"). Random weights time
+over repeated decisions after warm-up (docs/architecture.md, "Measurement rules"). Random weights time
 the same arithmetic as trained ones.
 """
 
@@ -47,7 +47,7 @@ def _available_bytes(device: torch.device) -> int | None:
 
 
 def _device_name(device: torch.device) -> str:
-    """Named hardware for the report (DESIGN.md, "Measurement rules")."""
+    """Named hardware for the report (docs/architecture.md, "Measurement rules")."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     try:

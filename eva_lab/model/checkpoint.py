@@ -1,6 +1,6 @@
 """Checkpoints on disk: safetensors weights plus a JSON sidecar, never pickle.
 
-A checkpoint is two files (DESIGN.md, "The run directory is the unit of work"):
+A checkpoint is two files (docs/architecture.md, "The run directory"):
 ``checkpoints/stage2.safetensors`` holds the tensors and ``checkpoints/stage2.json`` the
 configuration and metadata needed to rebuild and describe the module (stage, variant, step,
 git commit, parameter count). Each file is written to a temporary file in the same folder and

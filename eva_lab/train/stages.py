@@ -38,8 +38,8 @@ from eva_lab.model.features import FeatureNorm
 from eva_lab.model.hooks import HookPoint
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
-from eva_lab.validate import check_tensor
 from eva_lab.model.world_model import CurrentState, WorldModel, _init_weights
+from eva_lab.validate import check_tensor
 
 Batch = Mapping[str, torch.Tensor]
 Losses = tuple[torch.Tensor, dict[str, torch.Tensor]]
