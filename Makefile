@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup system-deps test test-slow demo demo-quick clean-venv
+.PHONY: setup system-deps lint format test test-slow demo demo-quick clean-venv
 
 # Offscreen MuJoCo rendering needs EGL/Mesa; install it when missing and we may (root + apt).
 system-deps:
@@ -22,7 +22,16 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-test: $(STAMP) system-deps
+# ruff lint and format check (configuration in pyproject.toml); `make format` rewrites in place.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+test: $(STAMP) system-deps lint
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q
 
 test-slow: $(STAMP) system-deps
