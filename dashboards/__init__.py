@@ -4,7 +4,8 @@
     eva-lab record --run runs/demo --episodes 3 --out rollouts.rrd
     python -m dashboards.bench --preset small --k 8    # decisions/s with a browser watching
 
-Modules: ``session`` (the rollout every tab watches), ``scene`` (MuJoCo geoms as viser
-nodes), ``app`` (panels and controls), ``recorder`` (the same streams into a ``.rrd``),
-``heatmap`` (patch-norm overlays), ``futures`` (decoded imaginations), ``cli``, ``bench``.
+Modules: ``session`` (the rollout every tab watches, driving ``eva_lab.loop.DecisionLoop``),
+``scene`` (MuJoCo geoms as viser nodes), ``app`` (panels and controls), ``recorder`` (the same
+streams into a ``.rrd``), ``futures`` (decoded imaginations), ``cli``, ``bench``. Patch-norm
+overlays come from ``probes.patch_norm``.
 """

@@ -8,8 +8,8 @@ made them, and one thread also keeps the clicks of several tabs in order); after
 
 * the 3D scene (the environment's own MuJoCo model), the end-effector path so far, and the
   current decision's chunks as end-effector paths (proposal, refined, expert on a demo);
-* the camera views, optionally overlaid with the patch-norm heatmap of the encoder features or
-  of c_t for the frame on screen;
+* the camera views, optionally overlaid with the patch-norm heatmap (``probes.patch_norm``, the
+  heatmap probe's map) of the encoder features or of c_t for the frame on screen;
 * the imagined futures of the executed prefix decoded next to the frame actually observed;
 * per-dimension action plots over the horizon, and per-decision refinement size and
   consequence error.
@@ -31,11 +31,11 @@ import numpy as np
 import viser
 
 from dashboards.futures import NOT_TRAINED, decode, load_run_decoder
-from dashboards.heatmap import heatmap_images
 from dashboards.recorder import Recorder
 from dashboards.scene import MujocoScene
-from dashboards.session import COLORS, DecisionRecord, Session, Settings, ee_path, open_session
+from dashboards.session import COLORS, DecisionRecord, Session, ee_path, open_session
 from eva_lab.envs.base import EVAL_SEED_OFFSET
+from eva_lab.loop import DecisionSettings
 from eva_lab.run import RunDir
 
 LABELS = {
@@ -49,12 +49,25 @@ OVERLAYS = ("none", "encoder features", "c_t")
 DISPLAY_SIZE = 256
 
 
+LEGEND_ROW = (
+    '<div style="display:flex;align-items:center;gap:6px;font-size:0.8em">'
+    '<span style="display:inline-block;width:18px;height:4px;background:rgb{color}"></span>{label}</div>'
+)
+
+
 def legend_html() -> str:
-    rows = "".join(
-        f'<div style="display:flex;align-items:center;gap:6px;font-size:0.8em"><span style="display:inline-block;width:18px;height:4px;background:rgb{COLORS[name]}"></span>{LABELS[name]}</div>'
-        for name in COLORS
-    )
+    rows = "".join(LEGEND_ROW.format(color=COLORS[name], label=LABELS[name]) for name in COLORS)
     return f"<div>{rows}</div>"
+
+
+def or_zero(value: float | None) -> float:
+    """A per-decision measurement for a plot (0 where it was not measured)."""
+    return 0.0 if value is None else float(value)
+
+
+def or_dash(value: float | None) -> str:
+    """A per-decision measurement for the status line (a dash where it was not measured)."""
+    return "–" if value is None else f"{value:.4f}"
 
 
 def image_row(images: list[np.ndarray], gap: int = 2) -> np.ndarray:
@@ -96,7 +109,6 @@ class Dashboard:
         self._stop = threading.Event()
         self._scene: MujocoScene | None = None
         self._scene_model = None
-        self._heat: tuple[object, str, np.ndarray] | None = None  # (frame, token kind, tokens) last overlaid
         server.gui.configure_theme(control_width="medium", show_share_button=False)
         server.scene.set_up_direction("+z")
         server.initial_camera.position = (0.95, 0.0, 0.75)
@@ -122,7 +134,7 @@ class Dashboard:
             self.speed = gui.add_slider("Speed (decisions/s)", 0.5, 30.0, 0.5, 10.0)
         with gui.add_folder("Decision"):
             self.k = gui.add_slider(
-                "Execution prefix K", 1, config.action.horizon, 1, min(session.settings.k, config.action.horizon)
+                "Execution prefix K", 1, config.action.horizon, 1, min(session.settings.execute, config.action.horizon)
             )
             self.euler = gui.add_slider(
                 "Euler steps S",
@@ -134,7 +146,7 @@ class Dashboard:
             self.execute = gui.add_dropdown(
                 "Execute",
                 ("refined", "proposal"),
-                initial_value=session.settings.execute if session.can_refine else "proposal",
+                initial_value=session.settings.mode,
                 disabled=not session.can_refine,
             )
             self.rounds = gui.add_slider(
@@ -240,7 +252,10 @@ class Dashboard:
 
     def _apply_settings(self) -> None:
         self.session.update_settings(
-            k=int(self.k.value), steps=int(self.euler.value), execute=self.execute.value, rounds=int(self.rounds.value)
+            execute=int(self.k.value),
+            steps=int(self.euler.value),
+            mode=self.execute.value,
+            rounds=int(self.rounds.value),
         )
         self.render()
 
@@ -266,7 +281,7 @@ class Dashboard:
         """A decision on the live episode (a new episode once the last one ended), or K steps forward in a replay."""
         session, record = self.session, None
         if session.replay is not None:
-            session.seek(session.cursor + session.settings.k)
+            session.seek(session.cursor + session.settings.execute)
         elif session.ended:
             session.reset(seed=session.live.seed + 1)
         else:
@@ -299,7 +314,8 @@ class Dashboard:
         self.worker.shutdown()
         for observer in self.session.observers:
             observer.close()
-        self.server.stop()
+        with contextlib.redirect_stdout(io.StringIO()):  # viser announces the stop; the library prints nothing
+            self.server.stop()
 
     # -- drawing ------------------------------------------------------------------------
     def render(self) -> None:
@@ -349,10 +365,7 @@ class Dashboard:
             )
 
     def _overlay_images(self, frame) -> dict[str, np.ndarray]:
-        kind = "c_t" if self.overlay.value == "c_t" else "features"
-        if self._heat is None or self._heat[0] is not frame or self._heat[1] != kind:
-            self._heat = (frame, kind, self.session.frame_tokens(frame, kind))
-        return heatmap_images(frame.images, self._heat[2], self.config.vision.views, self.config.vision.grid_size)
+        return self.session.heatmap(frame, "c_t" if self.overlay.value == "c_t" else "features")
 
     def _draw_imagination(self, episode, record: DecisionRecord | None, decoded: dict) -> None:
         if record is None:
@@ -364,7 +377,8 @@ class Dashboard:
         columns = [f"imagined · {name}" for name in decoded] + (["observed"] if observed is not None else [])
         lines = [
             f"**{' | '.join(columns)}**",
-            f"The world model's o(t+{k}) for the first {k} actions of each chunk (the rest stationary), next to the frame observed after executing the {record.executed} prefix.",
+            f"The world model's o(t+{k}) for the first {k} actions of each chunk (the rest stationary), "
+            f"next to the frame observed after executing the {record.executed} prefix.",
         ]
         if self.decoder is None:
             lines.append(f"*{NOT_TRAINED.format(run=self.run)}*")
@@ -392,16 +406,18 @@ class Dashboard:
         shown = [d for d in episode.decisions if record is not None and d.step <= record.step]
         if not shown:
             return
-        value = lambda x: 0.0 if x is None else float(x)
         self.decision_plot.data = (
             np.arange(len(shown), dtype=np.float64),
-            np.array([value(d.refinement_size) for d in shown]),
-            np.array([value(d.consequence_error) for d in shown]),
-            np.array([value(d.persistence_error) for d in shown]),
+            np.array([or_zero(d.refinement_size) for d in shown]),
+            np.array([or_zero(d.consequence_error) for d in shown]),
+            np.array([or_zero(d.persistence_error) for d in shown]),
         )
         timings = " · ".join(f"{name} {ms:.1f}" for name, ms in record.timings_ms.items())
         steps = self.euler_default if record.settings.steps is None else record.settings.steps
-        self.timings.content = f"Decision {record.index} (K={record.executed_steps}, S={steps}, rounds {record.settings.rounds}) timings (ms): {timings}"
+        self.timings.content = (
+            f"Decision {record.index} (K={record.executed_steps}, S={steps}, rounds {record.settings.rounds}) "
+            f"timings (ms): {timings}"
+        )
 
     def _draw_text(self, episode, frame, record: DecisionRecord | None) -> None:
         session = self.session
@@ -414,9 +430,9 @@ class Dashboard:
             + (" · ended" if session.replay is None and session.ended else ""),
         ]
         if record is not None:
-            fmt = lambda x: "–" if x is None else f"{x:.4f}"
             lines.append(
-                f"‖Δa‖ {fmt(record.refinement_size)} · consequence error {fmt(record.consequence_error)} (no-change {fmt(record.persistence_error)})"
+                f"‖Δa‖ {or_dash(record.refinement_size)} · consequence error {or_dash(record.consequence_error)} "
+                f"(no-change {or_dash(record.persistence_error)})"
             )
         self.status.content = "\n\n".join(lines)
         if session.replay is None:
@@ -438,10 +454,13 @@ def start(
     port: int = 8080,
     record: Path | None = None,
     checkpoint: str = "",
-    settings: Settings = Settings(),
+    settings: DecisionSettings | None = None,
     max_steps: int | None = None,
 ) -> Dashboard:
-    """Load ``run``'s agent, open a session and serve the dashboard (port 0 picks a free port)."""
+    """Load ``run``'s agent, open a session and serve the dashboard (port 0 picks a free port).
+
+    ``settings`` are the first decisions' (default :class:`~eva_lab.loop.DecisionSettings`).
+    """
     from eva_lab.envs.metaworld_env import TASKS
 
     config = RunDir(Path(run)).config()

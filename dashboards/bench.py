@@ -21,9 +21,14 @@ import platform
 import statistics
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from eva_lab.validate import positive_int
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -82,6 +87,72 @@ def random_run(root: Path, preset: str = "small", seed: int = 0) -> Path:
     return run.root
 
 
+@dataclass(frozen=True)
+class DashboardBench:
+    """What :func:`bench` measured (see the module docstring); :meth:`to_dict` is the printed JSON."""
+
+    decisions_per_s: float
+    k: int
+    model: str
+    browser_clients: int
+    process_cpu_s_per_decision: float
+    load_average_1min: list[float]
+    median_ms: dict[str, float]
+    machine: dict[str, object]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@contextmanager
+def watching(app, browser: bool) -> Iterator[None]:
+    """Inside the block a headless chromium tab shows ``app`` (nothing when ``browser`` is False)."""
+    if not browser:
+        yield
+        return
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = launch_chromium(playwright)
+        try:
+            page = chromium.new_page(viewport={"width": 1400, "height": 900})
+            page.goto(app.url)
+            page.wait_for_selector("canvas", timeout=120_000)
+            deadline = time.time() + 30
+            while not app.server.get_clients() and time.time() < deadline:
+                time.sleep(0.1)
+            yield
+        finally:
+            chromium.close()
+
+
+@dataclass
+class _Timing:
+    steps_ms: list[float] = field(default_factory=list)
+    phases: dict[str, list[float]] = field(default_factory=dict)
+    elapsed_s: float = 0.0
+    cpu_s: float = 0.0
+    load_before: float = 0.0
+
+
+def time_steps(app, decisions: int, warmup: int) -> _Timing:
+    """Time ``decisions`` single steps of ``app`` after ``warmup`` untimed ones."""
+    timing = _Timing()
+    for i in range(warmup + decisions):
+        if i == warmup:
+            start, start_cpu, timing.load_before = time.perf_counter(), time.process_time(), os.getloadavg()[0]
+        tick = time.perf_counter()
+        record = app.advance()
+        if record is None:  # the episode had ended and this tick started the next one
+            record = app.advance()
+        if i >= warmup:
+            timing.steps_ms.append((time.perf_counter() - tick) * 1e3)
+            for name, ms in record.timings_ms.items():
+                timing.phases.setdefault(name, []).append(ms)
+    timing.elapsed_s, timing.cpu_s = time.perf_counter() - start, time.process_time() - start_cpu
+    return timing
+
+
 def bench(
     run: Path | None = None,
     preset: str = "small",
@@ -90,63 +161,37 @@ def bench(
     warmup: int = 5,
     k: int = 8,
     browser: bool = True,
-) -> dict:
+) -> DashboardBench:
     """Time ``decisions`` dashboard steps at execution prefix ``k`` (see the module docstring)."""
     import torch
 
     from dashboards.app import start
-    from dashboards.session import Settings
+    from eva_lab.loop import DecisionSettings
 
+    positive_int("decisions", decisions)
     model = str(run) if run is not None else f"random-init {preset}"
     with tempfile.TemporaryDirectory(prefix="eva-dashboard-bench-") as scratch:
         run = Path(run) if run is not None else random_run(Path(scratch) / preset, preset)
-        app = start(run, task=task, port=0, settings=Settings(k=k))
+        app = start(run, task=task, port=0, settings=DecisionSettings(execute=k))
         try:
-            playwright = browser_ = None
-            if browser:
-                from playwright.sync_api import sync_playwright
-
-                playwright = sync_playwright().start()
-                browser_ = launch_chromium(playwright)
-                page = browser_.new_page(viewport={"width": 1400, "height": 900})
-                page.goto(app.url)
-                page.wait_for_selector("canvas", timeout=120_000)
-                deadline = time.time() + 30
-                while not app.server.get_clients() and time.time() < deadline:
-                    time.sleep(0.1)
-            steps_ms, phases = [], {}
-            for i in range(warmup + decisions):
-                if i == warmup:
-                    start_time, start_cpu, load_before = time.perf_counter(), time.process_time(), os.getloadavg()[0]
-                tick = time.perf_counter()
-                record = app.advance()
-                if record is None:  # the episode had ended and this tick started the next one
-                    record = app.advance()
-                if i >= warmup:
-                    steps_ms.append((time.perf_counter() - tick) * 1e3)
-                    for name, ms in record.timings_ms.items():
-                        phases.setdefault(name, []).append(ms)
-            elapsed, cpu = time.perf_counter() - start_time, time.process_time() - start_cpu
-            clients = len(app.server.get_clients())
+            with watching(app, browser):
+                timing = time_steps(app, decisions, warmup)
+                clients = len(app.server.get_clients())
         finally:
-            if browser_ is not None:
-                browser_.close()
-                playwright.stop()
             app.close()
-    result = {
-        "decisions_per_s": decisions / elapsed,
-        "k": k,
-        "model": model,
-        "browser_clients": clients,
-        "process_cpu_s_per_decision": cpu / decisions,
-        "load_average_1min": [load_before, os.getloadavg()[0]],
-        "median_ms": {
-            "dashboard_step": statistics.median(steps_ms),
-            **{name: statistics.median(v) for name, v in phases.items()},
+    return DashboardBench(
+        decisions_per_s=decisions / timing.elapsed_s,
+        k=k,
+        model=model,
+        browser_clients=clients,
+        process_cpu_s_per_decision=timing.cpu_s / decisions,
+        load_average_1min=[timing.load_before, os.getloadavg()[0]],
+        median_ms={
+            "dashboard_step": statistics.median(timing.steps_ms),
+            **{name: statistics.median(v) for name, v in timing.phases.items()},
         },
-        "machine": {"cpu": cpu_name(), "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count()},
-    }
-    return result
+        machine={"cpu": cpu_name(), "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count()},
+    )
 
 
 def main(
@@ -159,7 +204,7 @@ def main(
     browser: bool = True,
 ) -> int:
     """Measure the dashboard's decisions per second and print them as JSON."""
-    print(json.dumps(bench(run, preset, task, decisions, warmup, k, browser), indent=2))
+    print(json.dumps(bench(run, preset, task, decisions, warmup, k, browser).to_dict(), indent=2))
     return 0
 
 

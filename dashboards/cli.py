@@ -1,4 +1,9 @@
-"""``eva-lab dashboard`` and ``eva-lab record`` (contributed through the eva_lab.commands entry points)."""
+"""``eva-lab dashboard`` and ``eva-lab record`` (contributed through the eva_lab.commands entry points).
+
+Thin wrappers: :func:`dashboards.app.start` serves the dashboard and
+:func:`dashboards.recorder.record_rollouts` writes a recording; these functions parse, print and
+wait (docs/architecture.md, "Commands and entry points").
+"""
 
 from __future__ import annotations
 
@@ -38,7 +43,8 @@ def dashboard(
     Args:
         run: Run directory with a config, normalization.json and a stage2/stage3 checkpoint.
         task: Task to start on (default: the task of the run's first demonstration, else reach-v3).
-        seed: Start seed of the first episode (default: the first evaluation start, eval_seed(0); demonstrations use seeds below it).
+        seed: Start seed of the first episode (default: the first evaluation start, eval_seed(0);
+            demonstrations use seeds below it).
         host: Address to bind; loopback by default, anything else needs --allow-remote.
         port: Port to bind (0 picks a free one).
         allow_remote: Allow binding a non-loopback --host (anyone who can reach it can drive the robot).
@@ -52,19 +58,10 @@ def dashboard(
         print(f"eva-lab dashboard: {error}", file=sys.stderr)
         return 2
     from dashboards.app import start
-    from dashboards.session import Settings
+    from eva_lab.loop import DecisionSettings
 
-    app = start(
-        run,
-        task=task,
-        seed=seed,
-        host=host,
-        port=port,
-        record=record,
-        checkpoint=checkpoint,
-        settings=Settings(k=k),
-        max_steps=max_steps,
-    )
+    settings = DecisionSettings(execute=k)
+    app = start(run, task, seed, host, port, record, checkpoint, settings=settings, max_steps=max_steps)
     try:
         print(f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)", flush=True)
         threading.Event().wait()
@@ -103,30 +100,12 @@ def record(
         rounds: Imagine -> refine rounds per decision.
         max_steps: Cut episodes after this many steps (default: the task's own limit).
     """
-    if episodes < 1:
-        print(f"eva-lab record: --episodes must be >= 1, got {episodes}", file=sys.stderr)
-        return 2
-    from dashboards.futures import load_run_decoder
-    from dashboards.recorder import Recorder
-    from dashboards.session import Settings, open_session
-    from eva_lab.run import RunDir
+    from dashboards.recorder import record_rollouts
+    from eva_lab.loop import DecisionSettings
 
-    config = RunDir(Path(run)).config()
-    recorder = Recorder(out, config.vision.views, decoder=load_run_decoder(run))
-    settings = Settings(k=k, steps=steps, execute=execute, rounds=rounds)
-    session = open_session(
-        run, task, seed, settings=settings, checkpoint=checkpoint, max_steps=max_steps, observers=[recorder]
+    settings = DecisionSettings(mode=execute, execute=k, steps=steps, rounds=rounds, refine=True)
+    done = record_rollouts(run, out, episodes, task, seed, checkpoint, settings, max_steps)
+    print(
+        f"eva-lab record: {done.episodes} episode(s), {done.decisions} decisions, {done.successes} successful -> {out}"
     )
-    successes = 0
-    try:
-        for episode in range(episodes):
-            if episode:
-                session.reset(seed=seed + episode)
-            while not session.ended:
-                session.step()
-            successes += any(frame.success for frame in session.live.frames)
-    finally:
-        session.close()
-        recorder.close()
-    print(f"eva-lab record: {episodes} episode(s), {session.decisions_made} decisions, {successes} successful -> {out}")
     return 0

@@ -17,18 +17,25 @@ persistence_error>``, ``timings/<phase>``
 ``episode``                                    a text line per episode (TextLog)
 =============================================  ===============================================
 
-Decision entities are logged at the frame on which the decision was made.
+Decision entities are logged at the frame on which the decision was made. The file is written
+atomically (``eva_lab.run.atomic_path``): it appears under its name when the recorder closes.
+:func:`record_rollouts` is the library behind ``eva-lab record``.
 """
 
 from __future__ import annotations
 
+from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
-from dashboards.futures import decode
-from dashboards.session import COLORS, DecisionRecord, Episode, Frame, ee_path
+from dashboards.futures import decode, load_run_decoder
+from dashboards.session import COLORS, DecisionRecord, Episode, Frame, ee_path, open_session
+from eva_lab.loop import DecisionSettings
+from eva_lab.run import RunDir, atomic_path
+from eva_lab.validate import positive_int
 
 
 class Recorder:
@@ -36,10 +43,11 @@ class Recorder:
 
     def __init__(self, path: Path, views: tuple[str, ...], decoder=None, application_id: str = "eva-lab") -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.views, self.decoder = tuple(views), decoder
+        self._file = ExitStack()
+        self._tmp = self._file.enter_context(atomic_path(self.path))
         self.stream = rr.RecordingStream(application_id)
-        self.stream.save(str(self.path))
+        self.stream.save(str(self._tmp))
         self.frames = 0
         self.episodes = 0
         self._frame_of_step: dict[int, int] = {}
@@ -87,7 +95,68 @@ class Recorder:
         self.stream.reset_time()
 
     def close(self) -> Path:
-        """Flush and close the file; returns its path."""
+        """Flush and close the file and move it to its name; returns its path."""
         self.stream.flush()
         self.stream.disconnect()
+        self._file.close()
         return self.path
+
+    def discard(self) -> None:
+        """Close the stream and delete what was recorded (``path`` is left as it was)."""
+        self.stream.disconnect()
+        self._file.pop_all()
+        self._tmp.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class Recording:
+    """What :func:`record_rollouts` wrote: ``episodes`` episodes with ``decisions`` decisions to ``path``."""
+
+    path: Path
+    episodes: int
+    decisions: int
+    successes: int
+
+
+def record_rollouts(
+    run: Path,
+    out: Path,
+    episodes: int = 1,
+    task: str = "",
+    seed: int = 1_000_000,
+    checkpoint: str = "",
+    settings: DecisionSettings | None = None,
+    max_steps: int | None = None,
+) -> Recording:
+    """Roll out ``episodes`` live episodes of ``run`` (seeds ``seed``, ``seed + 1``, ...) into a rerun file ``out``.
+
+    The session is the dashboard's (:func:`dashboards.session.open_session`), so the recording
+    holds exactly the streams the dashboard shows.
+    """
+    positive_int("episodes", episodes)
+    config = RunDir(Path(run)).config()
+    recorder = Recorder(out, config.vision.views, decoder=load_run_decoder(run))
+    session = open_session(
+        run, task, seed, settings=settings, checkpoint=checkpoint, max_steps=max_steps, observers=[recorder]
+    )
+    try:
+        successes = _roll_out(session, episodes, seed)
+    except BaseException:
+        session.close()
+        recorder.discard()
+        raise
+    session.close()
+    recorder.close()
+    return Recording(path=Path(out), episodes=episodes, decisions=session.decisions_made, successes=successes)
+
+
+def _roll_out(session, episodes: int, seed: int) -> int:
+    """Run ``episodes`` live episodes to their end; returns how many succeeded."""
+    successes = 0
+    for episode in range(episodes):
+        if episode:
+            session.reset(seed=seed + episode)
+        while not session.ended:
+            session.step()
+        successes += any(frame.success for frame in session.live.frames)
+    return successes

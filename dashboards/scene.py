@@ -117,7 +117,8 @@ def add_geom(scene: viser.SceneApi, name: str, model: mujoco.MjModel, geom: int)
         vertices, faces = _mesh_arrays(model, int(model.geom_dataid[geom]))
         return scene.add_mesh_simple(name, vertices, faces, color=color, **style)
     raise ValueError(
-        f"geom {geom} has type {kind.name}, which the dashboard does not draw; expected one of {sorted(t.name for t in _SUPPORTED)}"
+        f"geom {geom} has type {kind.name}, which the dashboard does not draw; "
+        f"expected one of {sorted(t.name for t in _SUPPORTED)}"
     )
 
 

@@ -1,29 +1,35 @@
 """The rollout every browser tab watches: one environment, one agent, the decisions and the history.
 
-A :class:`Session` steps a MuJoCo task by whole decisions (paper Sec. 3.6, receding-horizon
-execution): the agent proposes, imagines and refines a chunk of H actions at o_t, the first K
-actions of the chosen chunk (proposal or refined) are executed, and o_{t+K} is observed; the
-episode ends at success or at the time limit. As in ``eva_lab.eval.rollout``, decision j of the
-episode started from seed s draws its flow noise from (task, s, j), so the episode started
-from ``eval_seed(i)`` replays evaluation episode i (up to floating-point differences between
-torch thread counts). After
-each decision the session measures what the dashboard plots (paper Sec. 5, "compare its
-imagined consequence with the observed outcome"):
+A :class:`Session` steps a MuJoCo task by whole decisions through the decision loop
+(:class:`eva_lab.loop.DecisionLoop`, docs/architecture.md "The decision loop"; paper Sec. 3.6):
+the agent proposes, imagines and refines a chunk of H actions at o_t, the first K actions of the
+chosen chunk (proposal or refined) are executed, and o_{t+K} is observed; the episode ends at
+success or at the time limit. Evaluation drives the same loop, so the episode started from
+``eval_seed(i)`` replays evaluation episode i (up to floating-point differences between torch
+thread counts). A refiner, when the agent has one, always runs, so the refined chunk is shown
+while the proposal is executed. Each frame is encoded once: the features of o_{t+K} measure the
+decision's consequence and are the next decision's input. After each decision the session
+measures what the dashboard plots (paper Sec. 5, "compare its imagined consequence with the
+observed outcome"):
 
 * ``refinement_size`` -- ||a_refined - a_proposal||_2 over the whole chunk, in the normalised
   action space the model works in;
 * ``consequence_error`` -- the mean squared difference between the world model's imagination
-  of the *executed prefix* (the chunk's first K actions, the rest padded with the stationary
-  action exactly as in Stage 1) and the encoder features actually observed K steps later. A
-  t+H imagination is never compared with a t+K observation (docs/architecture.md, "Horizon of an
-  imagination"); ``persistence_error`` is the same distance for "nothing moves" (I_t itself),
-  the baseline an imagination has to beat.
+  of the *executed prefix* (``EvaAgent.imagine_prefix``: the chunk's first K actions, the rest
+  padded with the stationary action exactly as in Stage 1) and the encoder features actually
+  observed K steps later. A t+H imagination is never compared with a t+K observation
+  (docs/architecture.md, "Horizon of an imagination"); ``persistence_error`` is the same
+  distance for "nothing moves" (I_t itself), the baseline an imagination has to beat.
 
 Replay steps through a finished episode of this session or a demonstration of the run
 without re-simulating: the stored MuJoCo state is restored with ``env.set_state`` to pose the
 scene, and the stored images are shown. On a demonstration the agent's decision at each
-decision step is computed from the stored images and drawn next to the expert's chunk, and the
-consequence error is measured for the expert's prefix (the actions that were executed).
+decision step is computed from the stored images (``eva_lab.loop.decide``, with the session's
+settings) and drawn next to the expert's chunk, and the consequence error is measured for the
+expert's prefix (the actions that were executed).
+
+The camera overlay is the patch-norm heatmap of ``probes.patch_norm``, the one the heatmap
+probe draws.
 
 A session is not thread-safe, and its environments' offscreen GL contexts belong to the thread
 that created them: the dashboard makes every call on one worker thread.
@@ -32,11 +38,10 @@ that created them: the dashboard makes every call on one worker thread.
 from __future__ import annotations
 
 import functools
-import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -44,15 +49,18 @@ import torch
 from eva_lab.data.demos import DemoFile
 from eva_lab.envs import Observation
 from eva_lab.envs.base import Env, make_env
-from eva_lab.eval.rollout import decision_noise
-
-Execute = Literal["refined", "proposal"]
+from eva_lab.loop import DecisionEvent, DecisionLoop, DecisionSettings, decide, decision_noise
+from eva_lab.run import RunDir
+from probes.patch_norm import heatmap_images, patch_activation
 
 METAWORLD_ACTION_SCALE = 1.0 / 100.0
 """Meta-World moves the end-effector mocap by ``action[:3] * action_scale`` per step."""
 
 MAX_EPISODES = 5
 """Finished episodes kept for replay (images make an episode tens of megabytes)."""
+
+TOKEN_KINDS = ("features", "c_t")
+"""Tokens a heatmap can show: the encoder features I or the world model's c_t."""
 
 COLORS: dict[str, tuple[int, int, int]] = {
     "proposal": (59, 130, 246),
@@ -63,28 +71,14 @@ COLORS: dict[str, tuple[int, int, int]] = {
 """Colours of the chunks' end-effector paths and of the path so far (dashboard and recording)."""
 
 
-@dataclass(frozen=True)
-class Settings:
-    """How the next decision is made and executed (the dashboard's policy controls)."""
+def session_settings(settings: DecisionSettings, can_refine: bool, **changes) -> DecisionSettings:
+    """``settings`` with ``changes`` as the dashboard decides with them: the refiner always runs when there is one.
 
-    k: int = 8
-    """Execution prefix K: actions of each chunk executed before the next decision."""
-    steps: int | None = None
-    """Euler steps S of the proposal (None: the run's config)."""
-    execute: Execute = "refined"
-    """Which chunk the robot executes: the Stage 3 refinement or the Stage 2 proposal."""
-    rounds: int = 1
-    """Imagine -> refine rounds (paper Sec. 5, iterative imagination-refinement)."""
-
-    def __post_init__(self) -> None:
-        if self.k < 1:
-            raise ValueError(f"execution prefix K must be >= 1, got {self.k}")
-        if self.steps is not None and self.steps < 0:
-            raise ValueError(f"Euler steps S must be >= 0, got {self.steps}")
-        if self.execute not in ("refined", "proposal"):
-            raise ValueError(f"execute must be 'refined' or 'proposal', got {self.execute!r}")
-        if self.rounds < 1:
-            raise ValueError(f"rounds must be >= 1, got {self.rounds}")
+    Without a refiner the proposal is executed in one round, whatever the settings ask for.
+    """
+    values = {item.name: getattr(settings, item.name) for item in fields(DecisionSettings)} | changes
+    overrides = {"refine": True} if can_refine else {"mode": "proposal", "rounds": 1, "refine": False}
+    return DecisionSettings(**(values | overrides))
 
 
 @dataclass
@@ -97,6 +91,11 @@ class Frame:
     ee_pos: np.ndarray
     state: np.ndarray
     success: bool = False
+
+    @property
+    def observation(self) -> Observation:
+        """The frame as an observation (its images must be there)."""
+        return Observation(images=self.images, ee_pos=self.ee_pos, state=self.state)
 
 
 @dataclass
@@ -124,7 +123,7 @@ class DecisionRecord:
     consequence_error: float | None
     persistence_error: float | None
     timings_ms: dict[str, float]
-    settings: Settings
+    settings: DecisionSettings
 
 
 @dataclass
@@ -171,16 +170,24 @@ def ee_path(start: np.ndarray, actions: np.ndarray, scale: float = METAWORLD_ACT
     return np.concatenate([np.asarray(start, dtype=np.float64)[None], start + np.cumsum(deltas, axis=0)], axis=0)
 
 
-def prefix_chunk(normalizer, kind: str, chunk: np.ndarray, keep: int) -> torch.Tensor:
-    """A raw ``(H, d_a)`` chunk truncated to its first ``keep`` actions, padded and normalised as in Stage 1."""
-    raw = np.asarray(chunk, dtype=np.float32)
-    normalised = normalizer.normalize(raw).copy()
-    normalised[keep:] = normalizer.stationary(kind, raw[keep - 1])
-    return torch.from_numpy(normalised)
-
-
 def mse(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(((a.float() - b.float()) ** 2).mean())
+
+
+def decision_chunks(decision) -> dict[str, np.ndarray]:
+    """``{"proposal": ..., "refined": ...}`` raw ``(H, d_a)`` chunks of an agent decision (refined when it ran)."""
+    chunks = {"proposal": decision.proposal_actions}
+    if decision.refined_actions is not None:
+        chunks["refined"] = decision.refined_actions
+    return chunks
+
+
+def expert_chunk(actions: np.ndarray, step: int, horizon: int, kind: str) -> np.ndarray:
+    """The demonstration's ``(H, d_a)`` chunk from ``step``, padded past the episode's end with the raw
+    stationary action (the last action for ``absolute`` actions, zeros for ``delta``)."""
+    expert = actions[step : step + horizon]
+    stationary = expert[-1:] if kind == "absolute" else np.zeros_like(expert[-1:])
+    return np.concatenate([expert, np.repeat(stationary, horizon - len(expert), axis=0)])
 
 
 class Session:
@@ -191,13 +198,13 @@ class Session:
         agent,
         task: str,
         seed: int = 0,
-        settings: Settings = Settings(),
+        settings: DecisionSettings | None = None,
         demos: Path | None = None,
         env_factory: Callable[..., Env] = make_env,
         observers: list[Observer] | None = None,
     ) -> None:
         self.agent = agent
-        self.settings = settings
+        self.settings = session_settings(settings or DecisionSettings(), self.can_refine)
         self.demos = Path(demos) if demos is not None and Path(demos).is_file() else None
         self.demo_keys: list[str] = []
         if self.demos is not None:
@@ -208,13 +215,13 @@ class Session:
         self.decisions_made = 0
         self._env_factory = env_factory
         self.env: Env | None = None
+        self.loop: DecisionLoop | None = None
         self._replay_env: Env | None = None
-        self._features: tuple[torch.Tensor, float] | None = None
+        self._heat: tuple[Frame, str, torch.Tensor] | None = None
         self.episodes: list[Episode] = []
         self.live: Episode | None = None
         self.replay: Episode | None = None
         self.cursor = 0
-        self.ended = False
         self.reset(task, seed)
 
     # -- environment and episodes --------------------------------------------------------
@@ -225,6 +232,11 @@ class Session:
     @property
     def action_scale(self) -> float:
         return float(getattr(self.env, "action_scale", METAWORLD_ACTION_SCALE))
+
+    @property
+    def ended(self) -> bool:
+        """Whether the live episode is over (success, or its time limit)."""
+        return self.loop.finished
 
     @property
     def episode(self) -> Episode:
@@ -255,7 +267,8 @@ class Session:
         task = task or self.env.task
         seed = self.live.seed if seed is None else seed
         self._use_task(task)
-        observation = self.env.reset(seed)
+        self.loop = DecisionLoop(self.agent, self.env, self.settings, keep_states=True)
+        observation = self.loop.reset(seed)
         if self.live is not None and self.live.frames:
             self.episodes = (self.episodes + [self.live])[-MAX_EPISODES:]
         self._episodes_started += 1
@@ -263,8 +276,7 @@ class Session:
         self.live = Episode(
             name=name, task=self.env.task, instruction=self.env.instruction, seed=seed, action_scale=self.action_scale
         )
-        self.replay, self.cursor, self.ended = None, 0, False
-        self._features = None
+        self.replay, self.cursor = None, 0
         self._notify("on_episode", self.live)
         self._append(Frame(0, observation.images, observation.ee_pos, observation.state))
         return self.live
@@ -284,88 +296,74 @@ class Session:
         self.env = self._replay_env = None
 
     # -- one decision -------------------------------------------------------------------
-    def _encode(self, frame: Frame) -> tuple[torch.Tensor, float]:
-        """Encoder features I ``(N, d_v)`` of a frame, and the milliseconds it took."""
-        start = time.perf_counter()
-        features = self.agent.encode([Observation(images=frame.images, ee_pos=frame.ee_pos, state=frame.state)])[
-            0
-        ].cpu()
-        return features, (time.perf_counter() - start) * 1e3
+    def step(self) -> DecisionRecord | None:
+        """One decision on the live episode: decide at o_t, execute K actions, observe o_{t+K}.
 
-    def _decide(self, features: torch.Tensor, instruction: str, settings: Settings, noise: torch.Tensor):
-        """The model's decision on features I_t from flow noise ``noise``, and its chunks in raw action units.
-
-        The same computation as ``EvaAgent.decide`` on already-encoded features: the features
-        of o_{t+K} measure the previous decision's consequence and are this decision's input,
-        so each frame is encoded once. A refiner, when there is one, always runs, so the
-        refined chunk can be shown while the proposal is executed.
+        Returns None (and does nothing) once the episode has ended; leaves replay first. Every
+        frame is rendered while an observer records them; otherwise only the frames decisions
+        read (the others keep their state and are rendered when replayed).
         """
-        agent = self.agent
-        tokens = agent.instruction_tokens(instruction)[None]
-        mask = torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device)
-        mode = "refined" if self.can_refine else "proposal"
-        rounds = settings.rounds if self.can_refine else 1
-        with torch.no_grad():
-            decision = agent.model.act(
-                features[None].to(agent.device),
-                tokens,
-                mask,
-                steps=settings.steps,
-                rounds=rounds,
-                mode=mode,
-                noise=noise.to(agent.device),
-            )
-        raw = lambda chunk: agent.normalizer.unnormalize(chunk[0].float().cpu().numpy()).astype(np.float32)
-        chunks = {"proposal": raw(decision.proposal)}
-        if decision.refined is not None:
-            chunks["refined"] = raw(decision.executed)
-        return decision, chunks
+        self.replay = None
+        if self.ended:
+            return None
+        start = self.live.frames[-1]
+        self.loop.settings, self.loop.render_every_step = self.settings, bool(self.observers)
+        event = self.loop.step()
+        for frame in self._frames(event, start.step):
+            self._append(frame)
+        observed = self.loop.current_encoding().features  # also the next decision's input
+        chunks = decision_chunks(event.decision)
+        record = self._record(
+            event.decision, chunks, self.settings.mode, len(event.executed), start, observed, self.settings
+        )
+        self.live.decisions.append(record)
+        self._notify("on_decision", self.live, record)
+        return record
+
+    def _frames(self, event: DecisionEvent, first: int) -> list[Frame]:
+        """The frames after each executed action; the last one always with its images."""
+        frames = []
+        for i, step in enumerate(event.frames):
+            observation = self.loop.current_observation() if i == len(event.frames) - 1 else step.observation
+            if observation is None:
+                frames.append(Frame(first + i + 1, None, step.ee_pos, step.state, step.success))
+            else:
+                frames.append(
+                    Frame(first + i + 1, observation.images, observation.ee_pos, observation.state, step.success)
+                )
+        return frames
 
     def _noise(self, episode: Episode, decision: int) -> torch.Tensor:
-        """The evaluation's flow noise for this decision (``eva_lab.eval.rollout.decision_noise``).
-
-        A live episode from ``eval_seed(i)`` therefore starts like evaluation episode i.
-        """
+        """The evaluation's flow noise for this decision (``eva_lab.loop.decision_noise``)."""
         config = self.agent.config.action
         return decision_noise(episode.task, episode.seed or 0, decision, config.horizon, config.dim)
-
-    def _measure(self, features: torch.Tensor, chunks: dict[str, np.ndarray], keep: int) -> dict[str, torch.Tensor]:
-        """World-model features imagined for each chunk truncated to ``keep`` actions."""
-        model, config = self.agent.model, self.agent.config
-        names = list(chunks)
-        prefixes = torch.stack(
-            [prefix_chunk(self.agent.normalizer, config.action.kind, chunks[name], keep) for name in names]
-        ).to(self.agent.device)
-        with torch.no_grad():
-            state = model.imaginer.encode_current(features[None].to(self.agent.device)).repeat_interleave(len(names))
-            futures = model.imaginer.imagine(state, prefixes).cpu()
-        return dict(zip(names, futures))
 
     def _record(
         self,
         decision,
-        features,
-        chunks,
+        chunks: dict[str, np.ndarray],
         executed: str,
         executed_steps: int,
-        step: int,
-        ee_start,
-        observed,
-        settings,
-        encode_ms: float,
+        start: Frame,
+        observed: torch.Tensor | None,
+        settings: DecisionSettings,
     ) -> DecisionRecord:
-        imagined = self._measure(features, chunks, executed_steps) if executed_steps > 0 else {}
+        """A decision with its chunks and what was measured of its executed prefix."""
+        features = decision.features
+        names = list(chunks)
+        futures = self.agent.imagine_prefix(features, [chunks[name] for name in names], executed_steps)
+        imagined = dict(zip(names, futures))
+        model = decision.decision
         refinement = None
-        if decision.refined is not None:
-            refinement = float(torch.linalg.vector_norm((decision.refined - decision.proposal).float()))
+        if model.refined is not None:
+            refinement = float(torch.linalg.vector_norm((model.refined - model.proposal).float()))
         consequence = persistence = None
         if observed is not None and executed in imagined:
-            consequence = mse(imagined[executed], observed)
-            persistence = mse(features, observed)
+            consequence, persistence = mse(imagined[executed], observed), mse(features, observed)
         record = DecisionRecord(
             index=self.decisions_made,
-            step=step,
-            ee_start=np.asarray(ee_start, dtype=np.float64),
+            step=start.step,
+            ee_start=np.asarray(start.ee_pos, dtype=np.float64),
             chunks=chunks,
             executed=executed,
             executed_steps=executed_steps,
@@ -375,65 +373,10 @@ class Session:
             refinement_size=refinement,
             consequence_error=consequence,
             persistence_error=persistence,
-            timings_ms={**decision.timings_ms, "encode": encode_ms},
+            timings_ms={**model.timings_ms, "encode": decision.encode_ms},
             settings=settings,
         )
         self.decisions_made += 1
-        return record
-
-    def step(self) -> DecisionRecord | None:
-        """One decision on the live episode: decide at o_t, execute K actions, observe o_{t+K}.
-
-        Returns None (and does nothing) once the episode has ended; leaves replay first.
-        """
-        self.replay = None
-        if self.ended:
-            return None
-        settings, start = self.settings, self.live.frames[-1]
-        if self._features is None:
-            self._features = self._encode(start)
-        features, encode_ms = self._features
-        decision, chunks = self._decide(
-            features, self.live.instruction, settings, self._noise(self.live, len(self.live.decisions))
-        )
-        executed = settings.execute if settings.execute in chunks else "proposal"
-        low, high = self.env.action_bounds
-        taken = 0
-        chunk = chunks[executed][: settings.k]
-        for i, action in enumerate(chunk):
-            # Images are rendered where the next decision reads them (or for an observer that
-            # records every frame); the frames between keep their state and are re-rendered
-            # on demand when replayed.
-            render = bool(self.observers) or i == len(chunk) - 1
-            observation, success, done = self.env.step(np.clip(action, low, high), observe=render)
-            taken += 1
-            if observation is None and (success or done):
-                observation = self.env.observe()
-            if observation is None:
-                frame = Frame(
-                    start.step + taken, None, np.array(self.env.ee_pos, dtype=np.float64), self.env.get_state(), success
-                )
-            else:
-                frame = Frame(start.step + taken, observation.images, observation.ee_pos, observation.state, success)
-            self._append(frame)
-            if success or done:
-                self.ended = True
-                break
-        self._features = self._encode(self.live.frames[-1])
-        record = self._record(
-            decision,
-            features,
-            chunks,
-            executed,
-            taken,
-            start.step,
-            start.ee_pos,
-            self._features[0],
-            settings,
-            encode_ms,
-        )
-        self.live.decisions.append(record)
-        self._notify("on_decision", self.live, record)
         return record
 
     # -- replay -------------------------------------------------------------------------
@@ -466,7 +409,8 @@ class Session:
             demo = demos.read(key)
         if demo.states is None or demo.ee_pos is None:
             raise ValueError(
-                f"demo {key!r} in {self.demos} stores no MuJoCo states or end-effector positions, so it cannot be replayed"
+                f"demo {key!r} in {self.demos} stores no MuJoCo states or end-effector positions, "
+                "so it cannot be replayed"
             )
         views = list(demo.images)
         frames = [
@@ -498,46 +442,54 @@ class Session:
         if frame.images is None:
             frame.images = restored.images
         if episode.expert is not None:
-            anchor = self.cursor - self.cursor % self.settings.k
+            anchor = self.cursor - self.cursor % self.settings.execute
             if all(d.step != anchor for d in episode.decisions):
                 episode.decisions.append(self._demo_decision(episode, anchor))
                 episode.decisions.sort(key=lambda d: d.step)
         return frame
 
     def _demo_decision(self, episode: Episode, step: int) -> DecisionRecord:
-        """The agent's decision on a stored demonstration frame, next to the expert's chunk."""
-        settings = self.settings
-        frame = episode.frames[step]
-        features, encode_ms = self._encode(frame)
-        decision, chunks = self._decide(features, episode.instruction, settings, self._noise(episode, step))
-        horizon = self.agent.config.action.horizon
-        expert = episode.expert[step : step + horizon]
-        taken = min(settings.k, len(expert))
-        stationary = expert[-1:] if self.agent.config.action.kind == "absolute" else np.zeros_like(expert[-1:])
-        chunks["expert"] = np.concatenate(
-            [expert, np.repeat(stationary, horizon - len(expert), axis=0)]
-        )  # past the episode's end
+        """The agent's decision on a stored demonstration frame, next to the expert's chunk.
+
+        The decision's noise is the evaluation's for decision ``step`` of the demonstration's seed.
+        """
+        settings, frame = self.settings, episode.frames[step]
+        encoded = self.agent.encode_observation(frame.observation)
+        noise = self._noise(episode, step)
+        decision = decide(self.agent, frame.observation, episode.instruction, settings, noise, encoded)
+        action = self.agent.config.action
+        chunks = decision_chunks(decision)
+        chunks["expert"] = expert_chunk(episode.expert, step, action.horizon, action.kind)
+        taken = min(settings.execute, len(episode.expert[step : step + action.horizon]))
         later = step + taken
-        observed = self._encode(episode.frames[later])[0] if later < len(episode.frames) else None
-        return self._record(
-            decision, features, chunks, "expert", taken, step, frame.ee_pos, observed, settings, encode_ms
-        )
+        observed = None
+        if later < len(episode.frames):
+            observed = self.agent.encode_observation(episode.frames[later].observation).features
+        return self._record(decision, chunks, "expert", taken, frame, observed, settings)
 
-    def frame_tokens(self, frame: Frame, kind: str) -> np.ndarray:
+    # -- what the panels show -----------------------------------------------------------
+    def frame_tokens(self, frame: Frame, kind: str) -> torch.Tensor:
         """Encoder features I ``(N, d_v)`` (``kind="features"``) or c_t ``(N, d)`` (``"c_t"``) of a frame."""
-        if kind not in ("features", "c_t"):
-            raise ValueError(f"kind must be 'features' or 'c_t', got {kind!r}")
-        features = self._encode(frame)[0]
-        if kind == "features":
-            return features.numpy()
-        with torch.no_grad():
-            return (
-                self.agent.model.world_model.encode_current(features[None].to(self.agent.device)).c_t[0].cpu().numpy()
-            )
+        if kind not in TOKEN_KINDS:
+            raise ValueError(f"kind must be one of {TOKEN_KINDS}, got {kind!r}")
+        if self._heat is None or self._heat[0] is not frame or self._heat[1] != kind:
+            features = self.agent.encode_observation(frame.observation).features
+            self._heat = (frame, kind, features if kind == "features" else self.agent.current_tokens(features))
+        return self._heat[2]
 
-    def update_settings(self, **changes) -> Settings:
+    def patch_scores(self, frame: Frame, kind: str) -> np.ndarray:
+        """The patch norms s_p ``(views, g, g)`` of a frame's tokens (``probes.patch_norm.patch_activation``)."""
+        vision = self.agent.config.vision
+        return patch_activation(self.frame_tokens(frame, kind), len(vision.views), vision.grid_size)
+
+    def heatmap(self, frame: Frame, kind: str) -> dict[str, np.ndarray]:
+        """``{view: uint8 image}`` of a frame with the patch-norm map of its tokens overlaid (``probes.patch_norm``)."""
+        vision = self.agent.config.vision
+        return heatmap_images(frame.images, self.frame_tokens(frame, kind), vision.views, vision.grid_size)
+
+    def update_settings(self, **changes) -> DecisionSettings:
         """New settings for the next decision; a replayed demo's decisions are recomputed with them."""
-        self.settings = replace(self.settings, **changes)
+        self.settings = session_settings(self.settings, self.can_refine, **changes)
         if self.replay is not None and self.replay.expert is not None:
             self.replay.decisions.clear()
             self.seek(self.cursor)
@@ -546,8 +498,6 @@ class Session:
 
 def checkpoint_name(run: Path, checkpoint: str = "") -> str:
     """``checkpoint`` if given, else ``stage3`` when the run has one, else ``stage2``."""
-    from eva_lab.run import RunDir
-
     if checkpoint:
         return checkpoint
     rundir = RunDir(Path(run))
@@ -555,13 +505,14 @@ def checkpoint_name(run: Path, checkpoint: str = "") -> str:
         if rundir.checkpoint(name).exists():
             return name
     raise ValueError(
-        f"run {run} has no stage3 or stage2 checkpoint in {rundir.checkpoints}; train one with `eva-lab train --run {run} --stage 2` (and 3)"
+        f"run {run} has no stage3 or stage2 checkpoint in {rundir.checkpoints}; "
+        f"train one with `eva-lab train --run {run} --stage 2` (and 3)"
     )
 
 
 def default_task(run: Path) -> str:
     """The task of the run's first demonstration, else ``reach-v3``."""
-    demos = Path(run) / "demos.h5"
+    demos = RunDir(Path(run)).demos
     if demos.is_file():
         with DemoFile(demos) as file:
             keys = file.keys()
@@ -574,7 +525,7 @@ def open_session(
     run: Path,
     task: str = "",
     seed: int = 0,
-    settings: Settings = Settings(),
+    settings: DecisionSettings | None = None,
     checkpoint: str = "",
     max_steps: int | None = None,
     observers: list[Observer] | None = None,
@@ -589,7 +540,7 @@ def open_session(
         task or default_task(run),
         seed=seed,
         settings=settings,
-        demos=Path(run) / "demos.h5",
+        demos=RunDir(Path(run)).demos,
         env_factory=factory,
         observers=observers,
     )

@@ -23,12 +23,8 @@ def train(
     Prints the held-out L1 and SSIM (data_range=1.0) of the reconstruction. ``bf16``
     (autocast) defaults to the run's ``train.bf16``.
     """
-    metadata = train_decoder(run, steps=steps, batch_size=batch_size, lr=lr, width=width, bf16=bf16, force=force)
-    print(
-        json.dumps(
-            {"decoder": str(Path(run) / "checkpoints" / "decoder.safetensors"), "held_out": metadata["held_out"]}
-        )
-    )
+    result = train_decoder(run, steps=steps, batch_size=batch_size, lr=lr, width=width, bf16=bf16, force=force)
+    print(json.dumps({"decoder": str(result.path), "held_out": result.held_out}))
     return 0
 
 

@@ -39,7 +39,8 @@ class FeatureDecoder(nn.Module):
         grid = vision.grid_size
         if grid == 0:
             raise ValueError(
-                f"the decoder needs square patch grids; vision.patches_per_view={vision.patches_per_view} is not a square"
+                "the decoder needs square patch grids; "
+                f"vision.patches_per_view={vision.patches_per_view} is not a square"
             )
         ratio = vision.resolution / grid
         if ratio < 1 or not float(ratio).is_integer() or not math.log2(ratio).is_integer():
@@ -70,6 +71,16 @@ class FeatureDecoder(nn.Module):
         return images.reshape(b, self.views, 3, self.resolution, self.resolution)
 
 
+def _dx(images: torch.Tensor) -> torch.Tensor:
+    """Horizontal differences of neighbouring pixels (the last axis)."""
+    return images[..., :, 1:] - images[..., :, :-1]
+
+
+def _dy(images: torch.Tensor) -> torch.Tensor:
+    """Vertical differences of neighbouring pixels (the second-to-last axis)."""
+    return images[..., 1:, :] - images[..., :-1, :]
+
+
 def reconstruction_loss(pred: torch.Tensor, target: torch.Tensor, gradient_weight: float = 1.0) -> torch.Tensor:
     """L1 on pixels plus L1 on horizontal and vertical image gradients.
 
@@ -77,9 +88,7 @@ def reconstruction_loss(pred: torch.Tensor, target: torch.Tensor, gradient_weigh
     plain L1 tends to do; it is much cheaper on a CPU than an SSIM loss and correlates with it.
     """
     l1 = (pred - target).abs().mean()
-    dx = lambda t: t[..., :, 1:] - t[..., :, :-1]
-    dy = lambda t: t[..., 1:, :] - t[..., :-1, :]
-    grad = (dx(pred) - dx(target)).abs().mean() + (dy(pred) - dy(target)).abs().mean()
+    grad = (_dx(pred) - _dx(target)).abs().mean() + (_dy(pred) - _dy(target)).abs().mean()
     return l1 + gradient_weight * grad
 
 

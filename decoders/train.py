@@ -3,6 +3,10 @@
 Frames are split by demonstration (every tenth demo is held out) so the reported validation
 numbers measure how well D inverts the encoder on frames it never saw -- the same situation
 as decoding features of evaluation frames or imagined futures.
+
+:func:`train_decoder` is the library function (it returns a :class:`DecoderTraining` and
+prints nothing); ``eva-lab decoder train`` (:mod:`decoders.cli`) prints its result. The
+checkpoint is ``checkpoints/decoder.safetensors`` (:attr:`eva_lab.run.RunDir.decoder`).
 """
 
 from __future__ import annotations
@@ -10,7 +14,9 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -18,9 +24,10 @@ from tqdm import tqdm
 
 from decoders.model import FeatureDecoder, images_to_tensor, reconstruction_loss
 from eva_lab.config import EvaConfig
+from eva_lab.model.checkpoint import load_checkpoint, save_checkpoint, valid_sidecar
 from eva_lab.run import RunDir
+from eva_lab.validate import finite_number, positive_int
 
-CHECKPOINT_NAME = "decoder"
 HOLDOUT_EVERY = 10
 """Every HOLDOUT_EVERY-th demonstration (``i % 10 == 9``) is held out from the decoder's training."""
 
@@ -88,6 +95,50 @@ def evaluate_decoder(decoder: FeatureDecoder, frames: FrameSet, batch_size: int 
     return {"l1": l1 / max(count, 1), "ssim": s / max(count, 1), "frames": count}
 
 
+@dataclass(frozen=True)
+class DecoderTraining:
+    """The result of :func:`train_decoder`: the checkpoint and the metadata stored in its sidecar."""
+
+    path: Path
+    metadata: dict[str, Any]
+    trained: bool
+    """False when a checkpoint trained for the same number of steps was reused."""
+
+    @property
+    def held_out(self) -> dict[str, float]:
+        """Mean L1 and SSIM on the held-out frames (on the training frames if none is held out)."""
+        return self.metadata["held_out"]
+
+
+def _warmup_cosine(step: int, warmup: int, steps: int) -> float:
+    """Learning-rate factor: linear warm-up over ``warmup`` steps, then a cosine decay to 0 at ``steps``."""
+    return min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))
+
+
+def _fit(
+    decoder: FeatureDecoder, frames: FrameSet, steps: int, batch_size: int, lr: float, bf16: bool, seed: int
+) -> torch.Tensor:
+    """AdamW on :func:`reconstruction_loss` over random batches of ``frames``; the last batch's loss."""
+    optimizer = torch.optim.AdamW(decoder.parameters(), lr=lr, weight_decay=1e-4)
+    schedule = partial(_warmup_cosine, warmup=max(1, steps // 20), steps=steps)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+    generator = torch.Generator().manual_seed(seed)
+    progress = tqdm(range(steps), desc="decoder", unit="step")
+    for _ in progress:
+        decoder.train()
+        index = torch.randint(len(frames), (batch_size,), generator=generator)
+        feats, target = frames.batch(index)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            pred = decoder(feats)
+        loss = reconstruction_loss(pred.float(), target)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        scheduler.step()
+        progress.set_postfix(loss=f"{loss.item():.4f}")
+    return loss
+
+
 def train_decoder(
     run: Path,
     steps: int = 1500,
@@ -97,14 +148,19 @@ def train_decoder(
     bf16: bool | None = None,
     seed: int = 0,
     force: bool = False,
-) -> dict:
-    """Fit D on the run's demo frames and save ``checkpoints/decoder.safetensors`` (bf16 None: the run's ``train.bf16``)."""
-    from eva_lab.model.checkpoint import is_valid_checkpoint, read_sidecar, save_checkpoint
+) -> DecoderTraining:
+    """Fit D on the run's demo frames and save it to ``checkpoints/decoder.safetensors``; prints nothing.
 
+    A valid checkpoint trained for the same number of ``steps`` is reused unless ``force``.
+    ``bf16`` None means the run's ``train.bf16``.
+    """
+    for name, value in (("steps", steps), ("batch_size", batch_size), ("width", width)):
+        positive_int(name, value)
+    finite_number("lr", lr, low=0.0, strict=True)
     rundir = RunDir(run)
-    path = rundir.checkpoint(CHECKPOINT_NAME)
-    if not force and is_valid_checkpoint(path) and read_sidecar(path).get("metadata", {}).get("steps") == steps:
-        return read_sidecar(path)["metadata"]
+    existing = None if force else valid_sidecar(rundir.decoder)
+    if existing is not None and existing.get("metadata", {}).get("steps") == steps:
+        return DecoderTraining(rundir.decoder, existing["metadata"], trained=False)
     config = rundir.config()
     bf16 = config.train.bf16 if bf16 is None else bf16
     torch.manual_seed(seed)
@@ -114,25 +170,8 @@ def train_decoder(
             f"no demonstration frames found in {rundir.demos}; run `eva-lab collect` and `eva-lab encode` first"
         )
     decoder = FeatureDecoder(config, width=width)
-    optimizer = torch.optim.AdamW(decoder.parameters(), lr=lr, weight_decay=1e-4)
-    warmup = max(1, steps // 20)
-    schedule = lambda step: min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
-    generator = torch.Generator().manual_seed(seed)
     start = time.perf_counter()
-    progress = tqdm(range(steps), desc="decoder", unit="step")
-    for _ in progress:
-        decoder.train()
-        index = torch.randint(len(train_set), (batch_size,), generator=generator)
-        feats, target = train_set.batch(index)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            pred = decoder(feats)
-        loss = reconstruction_loss(pred.float(), target)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        scheduler.step()
-        progress.set_postfix(loss=f"{loss.item():.4f}")
+    loss = _fit(decoder, train_set, steps, batch_size, lr, bf16, seed)
     metrics = evaluate_decoder(decoder, held_out if len(held_out) else train_set)
     metadata = {
         "steps": steps,
@@ -146,19 +185,16 @@ def train_decoder(
         "seconds": time.perf_counter() - start,
         "loss": "L1 + L1 of image gradients",
     }
-    save_checkpoint(path, decoder, config, metadata)
-    return metadata
+    save_checkpoint(rundir.decoder, decoder, config, metadata)
+    return DecoderTraining(rundir.decoder, metadata, trained=True)
 
 
 def load_decoder(run: Path) -> FeatureDecoder | None:
-    """The run's trained decoder, or ``None`` when none has been trained."""
-    from eva_lab.model.checkpoint import is_valid_checkpoint, load_checkpoint, read_sidecar
-
+    """The run's trained decoder, or ``None`` when none has been trained (or its checkpoint is incomplete)."""
     rundir = RunDir(run)
-    path = rundir.checkpoint(CHECKPOINT_NAME)
-    if not is_valid_checkpoint(path):
+    sidecar = valid_sidecar(rundir.decoder)
+    if sidecar is None:
         return None
-    width = read_sidecar(path).get("metadata", {}).get("width", 64)
-    decoder = FeatureDecoder(rundir.config(), width=width)
-    load_checkpoint(path, decoder)
+    decoder = FeatureDecoder(rundir.config(), width=sidecar.get("metadata", {}).get("width", 64))
+    load_checkpoint(rundir.decoder, decoder)
     return decoder.eval()

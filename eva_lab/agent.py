@@ -4,8 +4,9 @@ An :class:`EvaAgent` owns everything a decision needs: the frozen vision and tex
 named by the run's config, the run's action normaliser and the trained :class:`Eva` model.
 One call to :meth:`EvaAgent.decide` is one Envision-Verify-Act interaction (Alg. 2): encode
 I_c = E_v(o_t) (and T_e = E_l(l)), let the model propose, imagine and refine, and return the
-chunk in the robot's raw action units. Which prefix of the chunk is executed is the deployment
-protocol's choice (``eva_lab.eval.rollout``), not the agent's.
+chunk in the robot's raw action units. Which prefix of the chunk is executed is the decision
+loop's choice (``eva_lab.loop``, docs/architecture.md "The decision loop"), not the agent's.
+:meth:`EvaAgent.imagine_prefix` imagines the consequence of an executed prefix.
 
 Text tokens are computed once per instruction and cached: the instruction does not change
 within an episode, so T_e is not part of a decision's latency. Tokens are trimmed to the
@@ -31,6 +32,20 @@ from eva_lab.encoders import TextEncoder, VisionEncoder, encode_views, text_enco
 from eva_lab.envs import Observation
 from eva_lab.model.eva import Decision, Eva
 from eva_lab.run import RunDir
+from eva_lab.validate import is_int
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """Encoder features I_c = E_v(o) on the CPU and the milliseconds the encoding took.
+
+    ``features`` is ``(N, d_v)`` for one observation and ``(B, N, d_v)`` for a batch, as
+    :meth:`EvaAgent.encode_observation` returns them; :meth:`EvaAgent.decide` accepts them
+    instead of encoding the observation again (docs/architecture.md, "The decision loop").
+    """
+
+    features: torch.Tensor
+    ms: float
 
 
 @dataclass
@@ -41,18 +56,42 @@ class AgentDecision:
     ``features`` are the encoded current features I_c (the dashboard compares them with
     imaginations). Both are ``(H, d_a)`` / ``(N, d_v)`` for a single observation and
     ``(B, H, d_a)`` / ``(B, N, d_v)`` for a batch; ``decision`` is always batched.
-    ``encode_ms`` is the vision encoding time of this decision.
+    ``encode_ms`` is the vision encoding time of this decision. :attr:`proposal_actions` and
+    :attr:`refined_actions` are the proposal and the (last) refined chunk in raw units, shaped
+    like ``actions``, whichever of them was executed.
     """
 
     decision: Decision
     actions: np.ndarray
     features: torch.Tensor
     encode_ms: float
+    normalizer: ActionNormalizer
+    single: bool
 
     @property
     def timings_ms(self) -> dict[str, float]:
         """Milliseconds per phase: ``encode`` (vision) and the model's own phases (``PHASES``)."""
         return {"encode": self.encode_ms, **self.decision.timings_ms}
+
+    @functools.cached_property
+    def proposal_actions(self) -> np.ndarray:
+        """The Stage 2 proposal in raw action units."""
+        return raw_actions(self.normalizer, self.decision.proposal, self.single)
+
+    @functools.cached_property
+    def refined_actions(self) -> np.ndarray | None:
+        """The last round's refined chunk in raw action units; None when no refinement ran."""
+        decision = self.decision
+        if decision.refined is None:
+            return None
+        last = decision.rounds[-1][1] if decision.rounds else decision.refined
+        return raw_actions(self.normalizer, last, self.single)
+
+
+def raw_actions(normalizer: ActionNormalizer, chunk: torch.Tensor, single: bool) -> np.ndarray:
+    """A batched normalised chunk ``(B, H, d_a)`` in raw action units, float32; ``(H, d_a)`` when ``single``."""
+    actions = normalizer.unnormalize(chunk.detach().float().cpu().numpy()).astype(np.float32)
+    return actions[0] if single else actions
 
 
 def frozen_encoders(
@@ -88,7 +127,8 @@ class EvaAgent:
             )
         if vision.feature_dim != config.vision.feature_dim:
             raise ValueError(
-                f"vision encoder {vision.name!r} emits d_v={vision.feature_dim}; config {config.name!r} expects {config.vision.feature_dim}"
+                f"vision encoder {vision.name!r} emits d_v={vision.feature_dim}; "
+                f"config {config.name!r} expects {config.vision.feature_dim}"
             )
         if text.dim != config.text.dim:
             raise ValueError(
@@ -106,7 +146,7 @@ class EvaAgent:
     def from_run(
         cls, run_dir: str | Path, checkpoint: str = "stage3", device: str | torch.device = "cpu", imagine_with: str = ""
     ) -> EvaAgent:
-        """The agent of ``run_dir``: ``checkpoints/<checkpoint>``, the encoders its config names, ``normalization.json``.
+        """The agent of ``run_dir``: ``checkpoints/<checkpoint>``, the encoders its config names and the normaliser.
 
         The config is the checkpoint's effective one (variant switches applied, e.g. a
         ``steps-N`` variant's Euler steps), which shares the run's encoders and shapes.
@@ -158,6 +198,23 @@ class EvaAgent:
         images = {view: np.stack([obs.images[view] for obs in observations]) for view in views}
         return encode_views(self.vision, images, views, resolution=self.config.vision.resolution).to(self.device)
 
+    def _timed_encode(self, observations: Sequence[Observation]) -> tuple[torch.Tensor, float]:
+        start = time.perf_counter()
+        features = self.encode(observations)
+        return features, (time.perf_counter() - start) * 1000.0
+
+    def encode_observation(self, observation: Observation | Sequence[Observation]) -> Encoded:
+        """I_c of one observation ``(N, d_v)`` or a batch ``(B, N, d_v)``, on the CPU, with its encoding time.
+
+        Pass the result to :meth:`decide` as ``encoded`` to decide without encoding again: the
+        dashboard encodes each frame once, as the previous decision's observed consequence and
+        as the next decision's input.
+        """
+        single, observations = _as_batch(observation)
+        features, ms = self._timed_encode(observations)
+        features = features.detach().cpu()
+        return Encoded(features=features[0] if single else features, ms=ms)
+
     def decide(
         self,
         observation: Observation | Sequence[Observation],
@@ -167,35 +224,103 @@ class EvaAgent:
         rounds: int = 1,
         noise: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        refine: bool = False,
+        encoded: Encoded | None = None,
     ) -> AgentDecision:
-        """One Envision-Verify-Act decision for one observation or a batch (one per env).
+        """One Envision-Verify-Act decision for one observation or a batch (one per env), paper Alg. 2.
 
-        ``instruction`` is one string for all, or one per observation. ``mode="proposal"``
-        executes the Stage 2 proposal, ``"refined"`` the Stage 3 refinement; ``steps`` is the
-        number of Euler steps S (None: the config's); ``noise`` ``(B, H, d_a)`` fixes the flow's
-        initial sample (paired evaluations pass the same noise to both modes).
+        ``instruction``: one for all, or one per observation. ``mode="proposal"`` executes the
+        Stage 2 proposal, ``"refined"`` the Stage 3 refinement; ``refine=True`` also refines in
+        proposal mode (the chunk is returned, not executed); ``steps``: Euler steps S (None: the
+        config's); ``noise`` ``(B, H, d_a)`` fixes the flow's initial sample (paired evaluations
+        pass the same noise to both modes); ``encoded``: the features from :meth:`encode_observation`.
         """
-        single = isinstance(observation, Observation)
-        observations = [observation] if single else list(observation)
-        if not observations:
-            raise ValueError("decide needs at least one observation, got an empty batch")
-        texts = [instruction] * len(observations) if isinstance(instruction, str) else list(instruction)
-        if len(texts) != len(observations):
-            raise ValueError(
-                f"got {len(texts)} instructions for {len(observations)} observations; expected one, or one per observation"
-            )
+        single, observations = _as_batch(observation)
+        texts = _instructions(instruction, len(observations))
         if noise is not None:
             noise = noise.to(self.device)
-        start = time.perf_counter()
-        features = self.encode(observations)
-        encode_ms = (time.perf_counter() - start) * 1000.0
+        if encoded is None:
+            features, encode_ms = self._timed_encode(observations)
+        else:
+            features, encode_ms = self._encoded_batch(encoded, single, len(observations)), encoded.ms
         tokens, mask = self._text_batch(texts)
         with torch.no_grad():
             decision = self.model.act(
-                features, tokens, mask, steps=steps, rounds=rounds, mode=mode, noise=noise, generator=generator
+                features,
+                tokens,
+                mask,
+                steps=steps,
+                rounds=rounds,
+                mode=mode,
+                noise=noise,
+                generator=generator,
+                refine=refine,
             )
-        actions = self.normalizer.unnormalize(decision.executed.detach().float().cpu().numpy()).astype(np.float32)
         features = features.detach().cpu()
-        if single:
-            return AgentDecision(decision=decision, actions=actions[0], features=features[0], encode_ms=encode_ms)
-        return AgentDecision(decision=decision, actions=actions, features=features, encode_ms=encode_ms)
+        return AgentDecision(
+            decision=decision,
+            actions=raw_actions(self.normalizer, decision.executed, single),
+            features=features[0] if single else features,
+            encode_ms=encode_ms,
+            normalizer=self.normalizer,
+            single=single,
+        )
+
+    def _encoded_batch(self, encoded: Encoded, single: bool, batch: int) -> torch.Tensor:
+        features = encoded.features[None] if single else encoded.features
+        if tuple(features.shape) != (batch, self.config.vision.num_tokens, self.config.vision.feature_dim):
+            raise ValueError(
+                f"encoded features have shape {tuple(encoded.features.shape)}; expected those of "
+                f"encode_observation for the {batch} observation(s) decided on"
+            )
+        return features.to(self.device)
+
+    def prefix_chunk(self, chunk: np.ndarray, keep: int) -> torch.Tensor:
+        """A raw ``(H, d_a)`` chunk as a normalised world-model input that executes only its first ``keep`` actions.
+
+        Positions ``h >= keep`` hold the stationary action (raw zero for ``delta`` actions, the
+        last kept action for ``absolute``), normalised -- Stage 1's padding (paper Sec. 3.3).
+        """
+        if not (is_int(keep) and 1 <= keep <= self.horizon):
+            raise ValueError(f"keep must be an integer in [1, H={self.horizon}], got {keep!r}")
+        raw = np.asarray(chunk, dtype=np.float32)
+        normalised = self.normalizer.normalize(raw).copy()
+        normalised[keep:] = self.normalizer.stationary(self.config.action.kind, raw[keep - 1])
+        return torch.from_numpy(normalised)
+
+    def imagine_prefix(self, features: torch.Tensor, chunks: Sequence[np.ndarray], keep: int) -> torch.Tensor:
+        """The world model's I_f_hat ``(C, N, d_v)`` (CPU) for each raw chunk truncated to ``keep`` actions.
+
+        ``features`` ``(N, d_v)`` are I_c of the frame the chunks were decided on. The result
+        is compared with the features observed ``keep`` steps later, never with an H-step
+        imagination (docs/architecture.md, "Horizon of an imagination").
+        """
+        prefixes = torch.stack([self.prefix_chunk(chunk, keep) for chunk in chunks]).to(self.device)
+        imaginer = self.model.imaginer
+        with torch.no_grad():
+            state = imaginer.encode_current(features[None].to(self.device)).repeat_interleave(len(chunks))
+            return imaginer.imagine(state, prefixes).cpu()
+
+    def current_tokens(self, features: torch.Tensor) -> torch.Tensor:
+        """The world model's current-state tokens c_t ``(N, d)`` (CPU) for features I_c ``(N, d_v)``."""
+        with torch.no_grad():
+            return self.model.world_model.encode_current(features[None].to(self.device)).c_t[0].cpu()
+
+
+def _instructions(instruction: str | Sequence[str], count: int) -> list[str]:
+    """One instruction per observation: ``instruction`` repeated, or the ``count`` given ones."""
+    texts = [instruction] * count if isinstance(instruction, str) else list(instruction)
+    if len(texts) != count:
+        raise ValueError(
+            f"got {len(texts)} instructions for {count} observations; expected one, or one per observation"
+        )
+    return texts
+
+
+def _as_batch(observation: Observation | Sequence[Observation]) -> tuple[bool, list[Observation]]:
+    """``(single, observations)``: one observation as a batch of one, or the batch itself (never empty)."""
+    single = isinstance(observation, Observation)
+    observations = [observation] if single else list(observation)
+    if not observations:
+        raise ValueError("decide needs at least one observation, got an empty batch")
+    return single, observations

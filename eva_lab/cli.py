@@ -1,4 +1,4 @@
-"""The ``eva-lab`` command.
+"""The ``eva-lab`` command: the dispatcher (docs/architecture.md, "Commands and entry points").
 
 Subcommands are contributed by packages through the ``eva_lab.commands`` entry-point group
 (``pyproject.toml``), so ``eva_lab`` never imports the diagnostic packages above it and a

@@ -18,42 +18,34 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any, ClassVar, Literal
+
+from eva_lab.validate import choice, finite_number, flag, is_number, non_empty_str, non_negative_int, positive_int
 
 ActionKind = Literal["delta", "absolute"]
 
 
-def _require(condition: bool, message: str) -> None:
-    if not condition:
-        raise ValueError(message)
+def _normalise(config: Any, owner: str, check: Callable[[str, Any], Any], *names: str) -> None:
+    """Run ``check`` on each named field of ``config`` (messages name ``owner.name``); store what it returns.
+
+    Used for integer and flag checks, whose return values equal the inputs (NumPy scalars
+    become Python ``int`` / ``bool``, so the config stays JSON-serialisable).
+    """
+    for name in names:
+        object.__setattr__(config, name, check(f"{owner}.{name}", getattr(config, name)))
 
 
-def _positive_int(owner: str, name: str, value: Any) -> None:
-    _require(
-        isinstance(value, int) and not isinstance(value, bool) and value > 0,
-        f"{owner}.{name} must be a positive integer, got {value!r}",
-    )
+def _numbers(config: Any, owner: str, *names: str, positive: bool = True) -> None:
+    """Each named field is a finite number > 0 (``positive``) or >= 0; the value is kept as given."""
+    for name in names:
+        finite_number(f"{owner}.{name}", getattr(config, name), low=0.0, strict=positive)
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _number(owner: str, name: str, value: Any, *, positive: bool) -> None:
-    bound = "> 0" if positive else ">= 0"
-    _require(
-        _is_number(value) and (value > 0 if positive else value >= 0),
-        f"{owner}.{name} must be a finite number {bound}, got {value!r}",
-    )
-
-
-def _flag(owner: str, name: str, value: Any) -> None:
-    _require(isinstance(value, bool), f"{owner}.{name} must be true or false, got {value!r}")
-
-
-def _registry_name(owner: str, name: str, value: Any) -> None:
-    _require(isinstance(value, str) and bool(value), f"{owner}.{name} must be a non-empty registry name, got {value!r}")
+def _instance(name: str, value: Any, cls: type) -> None:
+    if not isinstance(value, cls):
+        raise ValueError(f"{name} must be a {cls.__name__}, got {type(value).__name__}")
 
 
 @dataclass(frozen=True)
@@ -71,14 +63,12 @@ class VisionConfig:
     feature_dim: int = 112
 
     def __post_init__(self) -> None:
-        _registry_name("vision", "encoder", self.encoder)
-        _require(
-            len(self.views) > 0 and all(isinstance(v, str) and v for v in self.views),
-            f"vision.views must be a non-empty tuple of view names, got {self.views!r}",
-        )
-        _require(len(set(self.views)) == len(self.views), f"vision.views has duplicates: {self.views!r}")
-        for name in ("resolution", "patches_per_view", "feature_dim"):
-            _positive_int("vision", name, getattr(self, name))
+        non_empty_str("vision.encoder", self.encoder, "a non-empty registry name")
+        if not (len(self.views) > 0 and all(isinstance(v, str) and v for v in self.views)):
+            raise ValueError(f"vision.views must be a non-empty tuple of view names, got {self.views!r}")
+        if len(set(self.views)) != len(self.views):
+            raise ValueError(f"vision.views has duplicates: {self.views!r}; expected each view once")
+        _normalise(self, "vision", positive_int, "resolution", "patches_per_view", "feature_dim")
 
     @property
     def num_tokens(self) -> int:
@@ -101,9 +91,8 @@ class TextConfig:
     max_tokens: int = 32
 
     def __post_init__(self) -> None:
-        _registry_name("text", "encoder", self.encoder)
-        _positive_int("text", "dim", self.dim)
-        _positive_int("text", "max_tokens", self.max_tokens)
+        non_empty_str("text.encoder", self.encoder, "a non-empty registry name")
+        _normalise(self, "text", positive_int, "dim", "max_tokens")
 
 
 @dataclass(frozen=True)
@@ -119,9 +108,8 @@ class ActionConfig:
     kind: ActionKind = "delta"
 
     def __post_init__(self) -> None:
-        _positive_int("action", "dim", self.dim)
-        _positive_int("action", "horizon", self.horizon)
-        _require(self.kind in ("delta", "absolute"), f"action.kind must be 'delta' or 'absolute', got {self.kind!r}")
+        _normalise(self, "action", positive_int, "dim", "horizon")
+        choice("action.kind", self.kind, ("delta", "absolute"))
 
 
 @dataclass(frozen=True)
@@ -139,11 +127,10 @@ class TransformerConfig:
 
     def __post_init__(self) -> None:
         owner = self.section
-        _positive_int(owner, "dim", self.dim)
-        _positive_int(owner, "depth", self.depth)
-        _positive_int(owner, "heads", self.heads)
-        _require(self.dim % self.heads == 0, f"{owner}.dim={self.dim} must be divisible by {owner}.heads={self.heads}")
-        _number(owner, "mlp_ratio", self.mlp_ratio, positive=True)
+        _normalise(self, owner, positive_int, "dim", "depth", "heads")
+        if self.dim % self.heads != 0:
+            raise ValueError(f"{owner}.dim={self.dim} must be divisible by {owner}.heads={self.heads}")
+        _numbers(self, owner, "mlp_ratio")
 
 
 @dataclass(frozen=True)
@@ -167,11 +154,8 @@ class PolicyConfig(TransformerConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _require(
-            isinstance(self.euler_steps, int) and not isinstance(self.euler_steps, bool) and self.euler_steps >= 0,
-            f"policy.euler_steps must be an integer >= 0, got {self.euler_steps!r}",
-        )
-        _positive_int("policy", "schedule_reference_dims", self.schedule_reference_dims)
+        _normalise(self, "policy", non_negative_int, "euler_steps")
+        _normalise(self, "policy", positive_int, "schedule_reference_dims")
 
 
 @dataclass(frozen=True)
@@ -184,8 +168,7 @@ class RefinerConfig(TransformerConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _flag("refiner", "use_future", self.use_future)
-        _flag("refiner", "use_proposal", self.use_proposal)
+        _normalise(self, "refiner", flag, "use_future", "use_proposal")
 
 
 @dataclass(frozen=True)
@@ -209,31 +192,34 @@ class TrainConfig:
     log_every: int = 25
 
     def __post_init__(self) -> None:
-        _number("train", "lr", self.lr, positive=True)
-        _number("train", "min_lr", self.min_lr, positive=True)
-        _require(self.min_lr <= self.lr, f"train.min_lr={self.min_lr} must be <= train.lr={self.lr}")
-        _number("train", "weight_decay", self.weight_decay, positive=False)
-        _require(
+        _numbers(self, "train", "lr", "min_lr")
+        if self.min_lr > self.lr:
+            raise ValueError(f"train.min_lr={self.min_lr} must be <= train.lr={self.lr}")
+        _numbers(self, "train", "weight_decay", positive=False)
+        if not (
             isinstance(self.betas, tuple)
             and len(self.betas) == 2
-            and all(_is_number(b) and 0 <= b < 1 for b in self.betas),
-            f"train.betas must be two values in [0, 1), got {self.betas!r}",
+            and all(is_number(b) and 0 <= b < 1 for b in self.betas)
+        ):
+            raise ValueError(f"train.betas must be two values in [0, 1), got {self.betas!r}")
+        _normalise(self, "train", non_negative_int, "warmup_steps", "seed")
+        _normalise(
+            self,
+            "train",
+            positive_int,
+            "batch_size",
+            "stage1_steps",
+            "stage2_steps",
+            "stage3_steps",
+            "checkpoint_every",
+            "log_every",
         )
-        for name in ("warmup_steps", "seed"):
-            value = getattr(self, name)
-            _require(
-                isinstance(value, int) and not isinstance(value, bool) and value >= 0,
-                f"train.{name} must be an integer >= 0, got {value!r}",
-            )
-        for name in ("batch_size", "stage1_steps", "stage2_steps", "stage3_steps", "checkpoint_every", "log_every"):
-            _positive_int("train", name, getattr(self, name))
-        _number("train", "lambda_wm", self.lambda_wm, positive=False)
-        _number("train", "grad_clip", self.grad_clip, positive=True)
-        _flag("train", "bf16", self.bf16)
+        _numbers(self, "train", "lambda_wm", positive=False)
+        _numbers(self, "train", "grad_clip")
+        _normalise(self, "train", flag, "bf16")
 
     def steps_for(self, stage: int) -> int:
-        if stage not in (1, 2, 3):
-            raise ValueError(f"stage must be 1, 2 or 3, got {stage!r}")
+        choice("stage", stage, (1, 2, 3))
         return getattr(self, f"stage{stage}_steps")
 
 
@@ -260,12 +246,9 @@ class EvaConfig:
             "refiner": RefinerConfig,
             "train": TrainConfig,
         }
-        _require(
-            isinstance(self.name, str) and bool(self.name), f"config.name must be a non-empty string, got {self.name!r}"
-        )
+        non_empty_str("config.name", self.name)
         for name, cls in expected.items():
-            value = getattr(self, name)
-            _require(isinstance(value, cls), f"config.{name} must be a {cls.__name__}, got {type(value).__name__}")
+            _instance(f"config.{name}", getattr(self, name), cls)
 
     def replace(self, **changes: Any) -> EvaConfig:
         """A copy with top-level fields replaced (``cfg.replace(refiner=...)``)."""

@@ -5,10 +5,13 @@ train stages 1-3, evaluate Stage 2 proposals against Stage 3 refinements, train 
 diagnostic decoder, run the probes, build the report -- each of which skips itself when its
 output in the run directory is already valid, so an interrupted demo resumes where it stopped.
 A step whose package is not installed (or not built yet) is reported as skipped, not failed.
+The demo writes ``demo.json`` (``RunDir.demo_summary``: each step's status and wall time) and
+prints the paired Stage 2 vs Stage 3 success table (``eva_lab.eval.compare``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +21,7 @@ from rich.table import Table
 
 from eva_lab.cli import CommandUnavailable
 from eva_lab.cli import run as run_command
+from eva_lab.eval.stats import SuccessRate
 from eva_lab.run import RunDir, atomic_write_json
 
 
@@ -149,7 +153,8 @@ def _summary(pipeline: Pipeline, console: Console) -> None:
         )
     console.print(table)
     console.print(
-        f"Everything is in {pipeline.run.root}/: config.json, demos.h5, features/, checkpoints/, eval/, probes/, report/"
+        f"Everything is in {pipeline.run.root}/: "
+        "config.json, demos.h5, features/, checkpoints/, eval/, probes/, report/"
     )
 
 
@@ -171,21 +176,30 @@ def demo(run: Path = Path("runs/demo"), quick: bool = False, workers: int = 2) -
         pipeline.steps()
     finally:
         _summary(pipeline, console)
-        atomic_write_json(
-            rundir.root / "demo.json",
-            {
-                "scale": scale.__dict__,
-                "total_seconds": time.perf_counter() - start,
-                "steps": [r.__dict__ for r in pipeline.results],
-            },
-        )
+        _write_summary(pipeline, time.perf_counter() - start)
     _success_table(rundir, console)
     return 0
 
 
+def _write_summary(pipeline: Pipeline, total_seconds: float) -> None:
+    """``demo.json``: the scale, each step's status and wall time, and the total."""
+    atomic_write_json(
+        pipeline.run.demo_summary,
+        {
+            "scale": dataclasses.asdict(pipeline.scale),
+            "total_seconds": total_seconds,
+            "steps": [dataclasses.asdict(result) for result in pipeline.results],
+        },
+    )
+
+
+def _rate_cell(rate: SuccessRate) -> str:
+    return f"{100 * rate.rate:.0f}% [{100 * rate.low:.0f}, {100 * rate.high:.0f}]"
+
+
 def _success_table(rundir: RunDir, console: Console) -> None:
     """Stage 2 (proposal) vs Stage 3 (refined) on the same seeded starts, with intervals."""
-    from eva_lab.eval.cli import compare
+    from eva_lab.eval.compare import compare
 
     results = sorted(rundir.eval.glob("stage3_*.json"))
     proposal = [p for p in results if "_proposal_" in p.name]
@@ -196,8 +210,7 @@ def _success_table(rundir: RunDir, console: Console) -> None:
     table = Table(title="closed-loop success: Stage 2 proposal vs Stage 3 refined (paired, 95% Wilson)")
     for col in ("task", "n", "Stage 2", "Stage 3", "B-A [95% CI]", "McNemar p"):
         table.add_column(col)
-    rate = lambda r: f"{100 * r['rate']:.0f}% [{100 * r['low']:.0f}, {100 * r['high']:.0f}]"
-    for task, row in [*comparison["per_task"].items(), ("overall", comparison["overall"])]:
-        diff = f"{100 * row['difference']:+.0f} [{100 * row['low']:+.0f}, {100 * row['high']:+.0f}]"
-        table.add_row(task, str(row["n"]), rate(row["a"]), rate(row["b"]), diff, f"{row['mcnemar_p']:.3f}")
+    for task, row in [*comparison.per_task.items(), ("overall", comparison.overall)]:
+        diff = f"{100 * row.difference:+.0f} [{100 * row.low:+.0f}, {100 * row.high:+.0f}]"
+        table.add_row(task, str(row.n), _rate_cell(row.a), _rate_cell(row.b), diff, f"{row.mcnemar_p:.3f}")
     console.print(table)

@@ -14,18 +14,20 @@ Four tables, each a list of cells (a checkpoint, an execution mode and a proposa
 * ``representation`` -- current-representation variants (Table "Stage 2 ... variants"): raw
   encoder features, the frozen Stage 1 c_t (``stage2-wm-frozen``), the co-trained c_t.
 
-Variant checkpoints are trained with ``eva-lab train`` (a finished checkpoint is reused) for
-``steps`` steps -- by default as many as the main checkpoint of the same stage had, so the
-comparison is like for like. Every cell is evaluated with ``eva-lab eval`` on the same seeded
-starts; its result file in ``runs/NAME/eval/`` is reused when present, so an interrupted run
-resumes. Each cell records n, its rate and Wilson interval, and the paired comparison (same
-starts, same flow noise) with the table's reference row. ``probes/ablate.json`` is rewritten
-after every table.
+The tables are data (:func:`table_specs`: rows of label, checkpoint, mode, steps, imagination
+world model and column values). Variant checkpoints are trained through the training library
+(``eva_lab.train.pipeline.train_checkpoint``, as ``eva-lab train`` does; a finished checkpoint
+is reused) for ``steps`` steps -- by default as many as the main checkpoint of the same stage
+had, so the comparison is like for like. Every cell is evaluated through the evaluation library
+(``eva_lab.eval.evaluate.run_evaluation``) on the same seeded starts of the chosen split; its
+result file in ``runs/NAME/eval/`` is reused when present, so an interrupted run resumes. Each
+cell records n, its rate and Wilson interval, and the paired comparison (same starts, same flow
+noise; ``eva_lab.eval.compare``) with the table's reference row. ``probes/ablate.json`` is
+rewritten after every table (docs/architecture.md, "Measurement rules").
 """
 
 from __future__ import annotations
 
-import json
 import statistics
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -35,8 +37,13 @@ from typing import Any
 import torch
 
 from eva_lab.config import EvaConfig
-from eva_lab.run import RunDir
-from probes.common import evaluation_episodes, hardware, open_run, provenance, result_path, write_result
+from eva_lab.envs import SPLITS
+from eva_lab.eval.compare import compare
+from eva_lab.eval.evaluate import EvalRequest, EvalResult, run_evaluation
+from eva_lab.model.checkpoint import require_checkpoint, valid_sidecar
+from eva_lab.run import RunDir, read_json
+from eva_lab.validate import choice, optional_positive_int, positive_int
+from probes.common import evaluation_episodes, hardware, open_run, provenance, write_result
 
 TICK, DASH = "yes", "-"
 
@@ -71,107 +78,88 @@ class TableSpec:
     note: str = ""
 
 
+Row = tuple[Any, ...]
+"""A table row as data: ``(label, checkpoint, mode, steps, imagine_with, *column values)``."""
+
+STEP_COUNTS = (0, 1, 3, 5)
+"""Proposal denoising steps of the ``steps`` table."""
+
+BRANCH_ROWS: tuple[Row, ...] = (
+    ("Stage 2 (no refiner)", "stage2", "proposal", None, "", TICK, DASH, DASH),
+    ("Stage 3", "stage3", "refined", None, "", TICK, TICK, TICK),
+    ("w/o imagined future", "stage3-no-future", "refined", None, "", TICK, DASH, TICK),
+    ("w/o action proposal", "stage3-no-proposal", "refined", None, "", TICK, TICK, DASH),
+)
+
+
+def _cells(columns: tuple[str, ...], rows: Sequence[Row]) -> tuple[Cell, ...]:
+    return tuple(
+        Cell(label, checkpoint, mode, steps, dict(zip(columns, values, strict=True)), imagine_with)
+        for label, checkpoint, mode, steps, imagine_with, *values in rows
+    )
+
+
+def _table(title: str, columns: tuple[str, ...], rows: Sequence[Row], reference: str, **options: Any) -> TableSpec:
+    return TableSpec(title, columns, _cells(columns, rows), reference, **options)
+
+
+def _wm_source_rows(s: int) -> list[Row]:
+    """The main refiner with its own budget ``s`` and with one step, imagining with each world model."""
+    co_trained, stage1 = "Stage 2 co-trained", "Stage 1"
+    return [
+        (f"Original {s}-step proposal", "stage3", "refined", s, "", co_trained, str(s)),
+        ("One-step proposal mismatch", "stage3", "refined", 1, "", co_trained, "1"),
+        (f"{s}-step proposal with Stage 1 WM", "stage3", "refined", s, "stage1", stage1, str(s)),
+        ("One-step proposal with Stage 1 WM", "stage3", "refined", 1, "stage1", stage1, "1"),
+    ]
+
+
 def table_specs(config: EvaConfig) -> dict[str, TableSpec]:
     """The four tables for a run whose main proposal budget is ``config.policy.euler_steps``."""
     s = config.policy.euler_steps
-    step_counts = (0, 1, 3, 5)
-    return {
-        "branches": TableSpec(
-            title="Stage 3 input-branch ablation",
-            columns=("Current", "Future", "Proposal"),
-            cells=(
-                Cell(
-                    "Stage 2 (no refiner)",
-                    "stage2",
-                    "proposal",
-                    columns={"Current": TICK, "Future": DASH, "Proposal": DASH},
-                ),
-                Cell("Stage 3", "stage3", "refined", columns={"Current": TICK, "Future": TICK, "Proposal": TICK}),
-                Cell(
-                    "w/o imagined future",
-                    "stage3-no-future",
-                    "refined",
-                    columns={"Current": TICK, "Future": DASH, "Proposal": TICK},
-                ),
-                Cell(
-                    "w/o action proposal",
-                    "stage3-no-proposal",
-                    "refined",
-                    columns={"Current": TICK, "Future": TICK, "Proposal": DASH},
-                ),
-            ),
-            reference="Stage 3",
-            note="w/o action proposal still imagines the future of the frozen Stage 2 proposal, but withholds the proposal from the refiner",
+    steps_rows = [(f"S = {n}", f"stage3-steps-{n}+wm-stage1", "refined", n, "", str(n)) for n in STEP_COUNTS]
+    representation_rows = [
+        (
+            "Raw frozen encoder features",
+            "stage2-raw-features",
+            "proposal",
+            None,
+            "",
+            f"{config.vision.encoder} features",
         ),
-        "steps": TableSpec(
-            title="Proposal denoising steps (Stage 3 trained and evaluated with S steps, Stage 1 WM imagination)",
-            columns=("Steps",),
-            cells=tuple(
-                Cell(f"S = {n}", f"stage3-steps-{n}+wm-stage1", "refined", n, {"Steps": str(n)}) for n in step_counts
-            ),
-            reference=f"S = {s}" if s in step_counts else f"S = {step_counts[-1]}",
+        ("Stage 1 c_t (frozen)", "stage2-wm-frozen", "proposal", None, "", "Stage 1 c_t, WM frozen"),
+        ("Stage 2 co-trained c_t", "stage2", "proposal", None, "", "co-trained c_t"),
+    ]
+    return {
+        "branches": _table(
+            "Stage 3 input-branch ablation",
+            ("Current", "Future", "Proposal"),
+            BRANCH_ROWS,
+            "Stage 3",
+            note="w/o action proposal still imagines the future of the frozen Stage 2 proposal, "
+            "but withholds the proposal from the refiner",
+        ),
+        "steps": _table(
+            "Proposal denoising steps (Stage 3 trained and evaluated with S steps, Stage 1 WM imagination)",
+            ("Steps",),
+            steps_rows,
+            f"S = {s}" if s in STEP_COUNTS else f"S = {STEP_COUNTS[-1]}",
             timing=True,
             note="S = 0 executes a refinement of the initial noise (the random-proposal control)",
         ),
-        "wm_source": TableSpec(
-            title=f"World-model source and proposal-budget mismatch (refiner trained with S = {s})",
-            columns=("Imagination WM", "Inference steps"),
-            cells=(
-                Cell(
-                    f"Original {s}-step proposal",
-                    "stage3",
-                    "refined",
-                    s,
-                    {"Imagination WM": "Stage 2 co-trained", "Inference steps": str(s)},
-                ),
-                Cell(
-                    "One-step proposal mismatch",
-                    "stage3",
-                    "refined",
-                    1,
-                    {"Imagination WM": "Stage 2 co-trained", "Inference steps": "1"},
-                ),
-                Cell(
-                    f"{s}-step proposal with Stage 1 WM",
-                    "stage3",
-                    "refined",
-                    s,
-                    {"Imagination WM": "Stage 1", "Inference steps": str(s)},
-                    "stage1",
-                ),
-                Cell(
-                    "One-step proposal with Stage 1 WM",
-                    "stage3",
-                    "refined",
-                    1,
-                    {"Imagination WM": "Stage 1", "Inference steps": "1"},
-                    "stage1",
-                ),
-            ),
-            reference=f"Original {s}-step proposal",
-            note="the same Stage 3 refiner throughout; the Stage 1 WM rows swap the imagination world model at inference, as the paper does",
+        "wm_source": _table(
+            f"World-model source and proposal-budget mismatch (refiner trained with S = {s})",
+            ("Imagination WM", "Inference steps"),
+            _wm_source_rows(s),
+            f"Original {s}-step proposal",
+            note="the same Stage 3 refiner throughout; the Stage 1 WM rows swap the imagination world model "
+            "at inference, as the paper does",
         ),
-        "representation": TableSpec(
-            title="Stage 2 policy with current-representation variants",
-            columns=("Current representation",),
-            cells=(
-                Cell(
-                    "Raw frozen encoder features",
-                    "stage2-raw-features",
-                    "proposal",
-                    columns={"Current representation": f"{config.vision.encoder} features"},
-                ),
-                Cell(
-                    "Stage 1 c_t (frozen)",
-                    "stage2-wm-frozen",
-                    "proposal",
-                    columns={"Current representation": "Stage 1 c_t, WM frozen"},
-                ),
-                Cell(
-                    "Stage 2 co-trained c_t", "stage2", "proposal", columns={"Current representation": "co-trained c_t"}
-                ),
-            ),
-            reference="Stage 2 co-trained c_t",
+        "representation": _table(
+            "Stage 2 policy with current-representation variants",
+            ("Current representation",),
+            representation_rows,
+            "Stage 2 co-trained c_t",
         ),
     }
 
@@ -181,60 +169,72 @@ TABLES: tuple[str, ...] = ("branches", "steps", "wm_source", "representation")
 
 @dataclass(frozen=True)
 class EvalSettings:
-    """What every cell's evaluation shares (the ``eva-lab eval`` flags)."""
+    """What every cell's evaluation shares (the ``eva-lab eval`` flags).
+
+    ``split`` picks the seeded starts (``test``, or ``validation`` for choosing settings without
+    looking at the test starts); a validation table's cells land in ``*_validation.json``.
+    """
 
     episodes_per_task: int = 20
     execute: int = 8
     max_steps: int | None = None
     workers: int = 1
     device: str = "cpu"
+    split: str = "test"
+
+    def __post_init__(self) -> None:
+        for name in ("episodes_per_task", "execute", "workers"):
+            positive_int(name, getattr(self, name))
+        optional_positive_int("max_steps", self.max_steps, "the environment's limit")
+        choice("split", self.split, SPLITS)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as recorded in ``ablate.json``; ``split`` only when it is not the default ``test``."""
+        data = asdict(self)
+        if self.split == "test":
+            del data["split"]
+        return data
+
+    def request(self, cell: Cell, steps: int) -> EvalRequest:
+        """The evaluation of ``cell`` with ``steps`` Euler steps under these settings."""
+        return EvalRequest(
+            checkpoint=cell.checkpoint,
+            mode=cell.mode,
+            episodes_per_task=self.episodes_per_task,
+            execute=self.execute,
+            steps=steps,
+            max_steps=self.max_steps,
+            workers=self.workers,
+            device=self.device,
+            imagine_with=cell.imagine_with,
+            split=self.split,
+        )
 
 
 def _sidecar(run: RunDir, name: str) -> dict[str, Any]:
-    from eva_lab.model.checkpoint import is_valid_checkpoint, read_sidecar
-
-    path = run.checkpoint(name)
-    if not is_valid_checkpoint(path):
-        raise ValueError(
-            f"the ablations start from checkpoint {name!r}, but {path} is missing; train it first (`eva-lab train --run {run.root} --stage {name[len('stage')]}`)"
-        )
-    return read_sidecar(path)
+    stage = name[len("stage")]
+    hint = (
+        f"the ablations start from checkpoint {name!r}; train it first "
+        f"(`eva-lab train --run {run.root} --stage {stage}`)"
+    )
+    return require_checkpoint(run.checkpoint(name), hint)
 
 
 def ensure_trained(run: RunDir, cell: Cell, steps: int | None) -> dict[str, Any]:
     """The sidecar of the cell's checkpoint, training the variant first when it is missing or unfinished."""
-    from eva_lab.train.cli import train
+    from eva_lab.train.pipeline import train_checkpoint
 
     if cell.variant:
         main = _sidecar(run, f"stage{cell.stage}")
         budget = steps if steps is not None else int(main["metadata"]["steps"])
-        train(run.root, stage=cell.stage, variant=cell.variant, steps=budget)
+        train_checkpoint(run.root, stage=cell.stage, variant=cell.variant, steps=budget)
     return _sidecar(run, cell.checkpoint)
 
 
-def evaluate_cell(
-    run: RunDir, cell: Cell, sidecar: dict[str, Any], settings: EvalSettings
-) -> tuple[Path, dict[str, Any]]:
-    """Evaluate a cell (reusing an up-to-date result) and return its eval JSON path and content."""
-    from eva_lab.eval.cli import evaluate, result_name
-
+def evaluate_cell(run: RunDir, cell: Cell, sidecar: dict[str, Any], settings: EvalSettings) -> EvalResult:
+    """Evaluate a cell through the evaluation library (an up-to-date result on disk is reused)."""
     steps = cell.steps if cell.steps is not None else EvaConfig.from_dict(sidecar["config"]).policy.euler_steps
-    evaluate(
-        run.root,
-        checkpoint=cell.checkpoint,
-        mode=cell.mode,
-        episodes_per_task=settings.episodes_per_task,
-        execute=settings.execute,
-        steps=steps,
-        max_steps=settings.max_steps,
-        workers=settings.workers,
-        device=settings.device,
-        imagine_with=cell.imagine_with,
-    )
-    path = run.eval / result_name(
-        cell.checkpoint, cell.mode, steps, settings.execute, 1, settings.max_steps, cell.imagine_with
-    )
-    return path, json.loads(path.read_text())
+    return run_evaluation(run, settings.request(cell, steps))
 
 
 @torch.no_grad()
@@ -274,34 +274,41 @@ def _success(result: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _row(run: RunDir, cell: Cell, sidecar: dict[str, Any], evaluation: EvalResult) -> dict[str, Any]:
+    return {
+        "label": cell.label,
+        "checkpoint": cell.checkpoint,
+        "mode": cell.mode,
+        "steps": evaluation.settings["steps"],
+        "columns": cell.columns,
+        "eval_file": str(evaluation.path.relative_to(run.root)),
+        "training_steps": sidecar["metadata"]["steps"],
+        "success": _success(evaluation.data),
+    }
+
+
+def _seeds(split: str) -> str:
+    offset = "EVAL_SEED_OFFSET" if split == "test" else "VALIDATION_SEED_OFFSET"
+    return f"episode i of every task starts from {offset} + i; same flow noise per decision in every cell"
+
+
 def run_table(
     run: RunDir, spec: TableSpec, settings: EvalSettings, steps: int | None, timing_repeats: int
 ) -> dict[str, Any]:
     """Train what is missing, evaluate every cell, compare each with the reference row."""
-    from eva_lab.eval.cli import compare
-
     rows, files = [], {}
     for cell in spec.cells:
         sidecar = ensure_trained(run, cell, steps)
-        path, result = evaluate_cell(run, cell, sidecar, settings)
-        files[cell.label] = path
-        row = {
-            "label": cell.label,
-            "checkpoint": cell.checkpoint,
-            "mode": cell.mode,
-            "steps": result["settings"]["steps"],
-            "columns": cell.columns,
-            "eval_file": str(path.relative_to(run.root)),
-            "training_steps": sidecar["metadata"]["steps"],
-            "success": _success(result),
-        }
+        evaluation = evaluate_cell(run, cell, sidecar, settings)
+        files[cell.label] = evaluation.path
+        row = _row(run, cell, sidecar, evaluation)
         if spec.timing:
             row["timing"] = decision_timing(run, cell, repeats=timing_repeats)
         rows.append(row)
     reference = files[spec.reference]
     for row in rows:
         if row["label"] != spec.reference:
-            paired = compare(reference, files[row["label"]])
+            paired = compare(reference, files[row["label"]]).to_dict()
             row["vs_reference"] = {"overall": paired["overall"], "per_task": paired["per_task"]}
     return {
         "title": spec.title,
@@ -309,11 +316,7 @@ def run_table(
         "reference": spec.reference,
         "note": spec.note,
         "rows": rows,
-        "settings": {
-            **asdict(settings),
-            "training_steps": steps,
-            "seeds": "episode i of every task starts from EVAL_SEED_OFFSET + i; same flow noise per decision in every cell",
-        },
+        "settings": {**settings.to_dict(), "training_steps": steps, "seeds": _seeds(settings.split)},
     }
 
 
@@ -337,20 +340,15 @@ def run_probe(
         raise ValueError(f"unknown or no ablation table(s) {unknown or list(tables)}; expected some of {list(TABLES)}")
     run, config = open_run(run_dir)
     specs = table_specs(config)
-    existing = result_path(run, "ablate")
-    done = json.loads(existing.read_text()).get("tables", {}) if existing.is_file() else {}
-    from eva_lab.model.checkpoint import is_valid_checkpoint, read_sidecar
-
-    sidecars = {
-        name: read_sidecar(run.checkpoint(name))
-        for name in ("stage1", "stage2", "stage3")
-        if is_valid_checkpoint(run.checkpoint(name))
-    }
+    path = run.probe_result("ablate")
+    done = read_json(path, "ablation result").get("tables", {}) if path.is_file() else {}
+    main_checkpoints = ("stage1", "stage2", "stage3")
+    sidecars = {name: valid_sidecar(run.checkpoint(name)) for name in main_checkpoints}
+    sidecars = {name: sidecar for name, sidecar in sidecars.items() if sidecar is not None}
     result = AblationResult(tables=dict(done), settings={}, provenance={})
-    path = existing
     for name in tables:
         result.tables[name] = run_table(run, specs[name], settings, steps, timing_repeats)
-        result.settings = {**asdict(settings), "training_steps": steps, "tables": sorted(result.tables)}
+        result.settings = {**settings.to_dict(), "training_steps": steps, "tables": sorted(result.tables)}
         result.provenance = provenance(run, config, sidecars, config.train.seed)
         path = write_result(run, "ablate", result)
     return result, path

@@ -1,21 +1,49 @@
 """``eva-lab probe NAME --run R``: the diagnostics of paper Sec. 4.3 and App. A as commands.
 
 ``COMMANDS`` is the entry point of the ``probe`` command group (``pyproject.toml``); each
-function's signature is its flags. Every probe writes ``runs/NAME/probes/<probe>.json`` (and
-its figure) and prints a summary; the probe modules are imported only when their command runs.
+function's signature is its flags. Each command is a thin wrapper (docs/architecture.md,
+"Commands and entry points"): the probe module's ``run_probe`` measures, writes
+``runs/NAME/probes/<probe>.json`` (and its figure) and returns its typed result without printing;
+the command prints that result as a table and returns the exit status. The probe modules are
+imported only when their command runs.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import tyro
 from rich.console import Console
 from rich.table import Table
 
+from eva_lab.run import RunDir
+
+if TYPE_CHECKING:
+    from probes.fidelity import FidelityResult
+    from probes.heatmap import HeatmapResult
+    from probes.invariance import InvarianceResult
+
 TableName = Literal["branches", "steps", "wm_source", "representation"]
+
+
+def invariance_table(result: InvarianceResult) -> Table:
+    """Expert vs each other action input, per checkpoint."""
+    table = Table(title=f"action invariance of c_t ({result.frames['frames']} frames)")
+    for column in ("checkpoint", "comparison", "mean |diff|", "max |diff|", "cosine (mean / min)", "frames differing"):
+        table.add_column(column, justify="left" if column in ("checkpoint", "comparison") else "right")
+    for checkpoint in result.checkpoints:
+        for c in checkpoint.comparisons:
+            table.add_row(
+                checkpoint.checkpoint,
+                f"expert vs {c.comparison}",
+                f"{c.mean_abs_diff:.3g}",
+                f"{c.max_abs_diff:.3g}",
+                f"{c.cosine_mean:.6f} / {c.cosine_min:.6f}",
+                str(c.differing_frames),
+            )
+    return table
 
 
 def invariance(
@@ -37,24 +65,11 @@ def invariance(
     from probes.invariance import run_probe
 
     result, path = run_probe(run, checkpoints=checkpoints, seed=seed)
-    table = Table(title=f"action invariance of c_t ({result.frames['frames']} frames)")
-    for column in ("checkpoint", "comparison", "mean |diff|", "max |diff|", "cosine (mean / min)", "frames differing"):
-        table.add_column(column, justify="left" if column in ("checkpoint", "comparison") else "right")
-    for checkpoint in result.checkpoints:
-        for c in checkpoint.comparisons:
-            table.add_row(
-                checkpoint.checkpoint,
-                f"expert vs {c.comparison}",
-                f"{c.mean_abs_diff:.3g}",
-                f"{c.max_abs_diff:.3g}",
-                f"{c.cosine_mean:.6f} / {c.cosine_min:.6f}",
-                str(c.differing_frames),
-            )
     console = Console()
-    console.print(table)
+    console.print(invariance_table(result))
+    missing = result.missing_checkpoints
     console.print(
-        f"probe invariance: wrote {path}"
-        + (f" (missing checkpoints: {', '.join(result.missing_checkpoints)})" if result.missing_checkpoints else "")
+        f"probe invariance: wrote {path}" + (f" (missing checkpoints: {', '.join(missing)})" if missing else "")
     )
     offender = result.first_offender
     if assert_ and offender is not None:
@@ -66,6 +81,32 @@ def invariance(
         )
         return 1
     return 0
+
+
+def heatmap_table(result: HeatmapResult) -> Table:
+    """Activation mass against area on robot and objects, per representation."""
+    table = Table(title=f"activation mass on robot + objects ({result.settings['images']} images)")
+    columns = (
+        "representation",
+        "mass",
+        "area (chance)",
+        "robot mass / area",
+        "objects mass / area",
+        "top-10% precision",
+    )
+    for column in columns:
+        table.add_column(column, justify="left" if column == "representation" else "right")
+    for rep in result.representations:
+        o = rep.overall
+        table.add_row(
+            rep.label,
+            f"{o['interaction_mass']:.1%}",
+            f"{o['interaction_area']:.1%}",
+            f"{o['robot_mass']:.1%} / {o['robot_area']:.1%}",
+            f"{o['objects_mass']:.1%} / {o['objects_area']:.1%}",
+            f"{o['interaction_top10_precision']:.1%}",
+        )
+    return table
 
 
 def heatmap(run: Path, frames: int = 24, figure_frames: int = 2, stage1: str = "stage1", stage2: str = "stage2") -> int:
@@ -83,30 +124,28 @@ def heatmap(run: Path, frames: int = 24, figure_frames: int = 2, stage1: str = "
     from probes.heatmap import run_probe
 
     result, path = run_probe(run, frames=frames, figure_frames=figure_frames, stage1=stage1, stage2=stage2)
-    table = Table(title=f"activation mass on robot + objects ({result.settings['images']} images)")
-    for column in (
-        "representation",
-        "mass",
-        "area (chance)",
-        "robot mass / area",
-        "objects mass / area",
-        "top-10% precision",
-    ):
-        table.add_column(column, justify="left" if column == "representation" else "right")
-    for rep in result.representations:
-        o = rep.overall
-        table.add_row(
-            rep.label,
-            f"{o['interaction_mass']:.1%}",
-            f"{o['interaction_area']:.1%}",
-            f"{o['robot_mass']:.1%} / {o['robot_area']:.1%}",
-            f"{o['objects_mass']:.1%} / {o['objects_area']:.1%}",
-            f"{o['interaction_top10_precision']:.1%}",
-        )
     console = Console()
-    console.print(table)
-    console.print(f"probe heatmap: wrote {path} and {path.with_name(result.figure)}")
+    console.print(heatmap_table(result))
+    console.print(f"probe heatmap: wrote {path} and {RunDir(run).probe_figure('heatmap')}")
     return 0
+
+
+def fidelity_table(result: FidelityResult) -> Table:
+    """SSIM, FD, KID and latent distances of every condition against the raw future."""
+    fd = result.metrics["fd_label"]
+    table = Table(title=f"latent future fidelity vs raw o_t+{result.horizon} ({result.frames['frames']} frames)")
+    for column in ("condition", "SSIM", fd, "KID", "latent cosine", "latent L1"):
+        table.add_column(column, justify="left" if column == "condition" else "right")
+    for c in result.conditions:
+        table.add_row(
+            c.label,
+            f"{c.ssim:.4f}",
+            f"{c.fd:.2f}",
+            f"{c.kid:.3g}",
+            "-" if c.latent_cosine is None else f"{c.latent_cosine:.4f}",
+            "-" if c.latent_l1 is None else f"{c.latent_l1:.4f}",
+        )
+    return table
 
 
 def fidelity(
@@ -127,26 +166,14 @@ def fidelity(
     from probes.fidelity import run_probe
 
     result, path = run_probe(run, checkpoint=checkpoint, max_frames=max_frames, examples=examples, seed=seed)
-    fd = result.metrics["fd_label"]
-    table = Table(title=f"latent future fidelity vs raw o_t+{result.horizon} ({result.frames['frames']} frames)")
-    for column in ("condition", "SSIM", fd, "KID", "latent cosine", "latent L1"):
-        table.add_column(column, justify="left" if column == "condition" else "right")
-    for c in result.conditions:
-        table.add_row(
-            c.label,
-            f"{c.ssim:.4f}",
-            f"{c.fd:.2f}",
-            f"{c.kid:.3g}",
-            "-" if c.latent_cosine is None else f"{c.latent_cosine:.4f}",
-            "-" if c.latent_l1 is None else f"{c.latent_l1:.4f}",
-        )
     console = Console()
-    console.print(table)
+    console.print(fidelity_table(result))
     change = result.stage2_to_stage3["ssim"]
     console.print(
-        f"Stage 2 -> Stage 3 SSIM change {change['mean']:+.4f} (95% CI {change['low']:+.4f} .. {change['high']:+.4f}, n={change['n']})"
+        f"Stage 2 -> Stage 3 SSIM change {change['mean']:+.4f} "
+        f"(95% CI {change['low']:+.4f} .. {change['high']:+.4f}, n={change['n']})"
     )
-    console.print(f"probe fidelity: wrote {path} and {path.with_name(result.figure)}")
+    console.print(f"probe fidelity: wrote {path} and {RunDir(run).probe_figure('fidelity')}")
     return 0
 
 

@@ -8,16 +8,16 @@ the probes then use all of them. Every result records which (``frames.source``, 
 and the frame count), as docs/architecture.md's "Measurement rules" ask.
 
 Provenance. Every result says which run, config preset, encoders, seed and git commit made it
-(docs/architecture.md: "Every figure and table in a report says which run, config, encoder, seed and commit
-made it"). Results are JSON under ``runs/NAME/probes/`` (written atomically); figures are PNGs
-drawn with matplotlib's object API (no pyplot, no display), also written atomically.
+(docs/architecture.md, "Measurement rules": every figure and table in a report says which run,
+config, encoder, seed and commit made it). Results are JSON at ``RunDir.probe_result(probe)``
+and figures PNGs at ``RunDir.probe_figure(name)`` (docs/architecture.md, "The run directory"),
+both written through ``eva_lab.run``'s atomic writers; figures are drawn with matplotlib's object
+API (no pyplot, no display).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -29,9 +29,11 @@ import numpy as np
 from decoders.train import HOLDOUT_EVERY
 from eva_lab.config import EvaConfig
 from eva_lab.data.episodes import Episode, load_episodes
+from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
-from eva_lab.run import RunDir, atomic_write_json
+from eva_lab.run import RunDir, atomic_path, atomic_write_json
+from eva_lab.validate import is_number, non_negative_int, positive_int
 
 FORMAT = "eva-lab/probe/v1"
 
@@ -63,11 +65,13 @@ def evaluation_keys(keys: Sequence[str]) -> tuple[list[str], str]:
     if held_out:
         return (
             held_out,
-            f"held-out demonstrations (every {HOLDOUT_EVERY}th, the diagnostic decoder's split; the policy trained on all demos)",
+            f"held-out demonstrations (every {HOLDOUT_EVERY}th, the diagnostic decoder's split; "
+            "the policy trained on all demos)",
         )
     return (
         list(keys),
-        f"all demonstrations (the run has fewer than {HOLDOUT_EVERY}, so none is held out; the models trained on these frames)",
+        f"all demonstrations (the run has fewer than {HOLDOUT_EVERY}, so none is held out; "
+        "the models trained on these frames)",
     )
 
 
@@ -120,20 +124,24 @@ def provenance(
 def load_world_models(
     run: RunDir, names: Sequence[str]
 ) -> tuple[dict[str, WorldModel], dict[str, dict[str, Any]], list[str]]:
-    """The world models of the named checkpoints that exist, their sidecars, and the missing names."""
-    from eva_lab.model.checkpoint import is_valid_checkpoint
+    """The world models of the named checkpoints that exist, their sidecars, and the missing names.
+
+    A checkpoint counts as missing unless it is complete and consistent on disk
+    (:func:`eva_lab.model.checkpoint.valid_sidecar`).
+    """
     from eva_lab.train.load import load_eva
     from eva_lab.train.stages import RawFeatureEncoder
 
     models, sidecars, missing = {}, {}, []
     for name in names:
-        if not is_valid_checkpoint(run.checkpoint(name)):
+        if valid_sidecar(run.checkpoint(name)) is None:
             missing.append(name)
             continue
         eva, sidecar = load_eva(run.root, name)
         if isinstance(eva.world_model, RawFeatureEncoder):
             raise ValueError(
-                f"checkpoint {name!r} has no world model (its c_t is the raw-features interface); choose checkpoints like stage1, stage2"
+                f"checkpoint {name!r} has no world model (its c_t is the raw-features interface); "
+                "choose checkpoints like stage1, stage2"
             )
         models[name], sidecars[name] = eva.world_model, sidecar
     return models, sidecars, missing
@@ -148,31 +156,23 @@ def short_commit(commit: str | None) -> str:
 
 
 def result_path(run: RunDir, probe: str) -> Path:
-    """``runs/NAME/probes/<probe>.json``."""
-    return run.probes / f"{probe}.json"
+    """``runs/NAME/probes/<probe>.json`` (:meth:`RunDir.probe_result`; kept for ``probes.ablate``)."""
+    return run.probe_result(probe)
 
 
 def write_result(run: RunDir, probe: str, result: Any) -> Path:
     """Write a probe's result (a dataclass or a dict) atomically as ``probes/<probe>.json``."""
     data = dataclasses.asdict(result) if dataclasses.is_dataclass(result) else dict(result)
-    path = result_path(run, probe)
+    path = run.probe_result(probe)
     atomic_write_json(path, {"format": FORMAT, "probe": probe, **data})
     return path
 
 
 def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
-    """Save a matplotlib ``Figure`` as PNG through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
-    try:
+    """Save a matplotlib ``Figure`` as PNG at ``path`` atomically (:func:`eva_lab.run.atomic_path`)."""
+    with atomic_path(path) as tmp:
         figure.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def paired_mean_difference(
@@ -192,8 +192,10 @@ def paired_mean_difference(
         raise ValueError(
             f"paired values must be two non-empty 1-D arrays of one length, got shapes {x.shape} and {y.shape}"
         )
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    positive_int("n_boot", n_boot)
+    non_negative_int("seed", seed)
+    if not (is_number(confidence) and 0.0 < confidence < 1.0):
+        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
     diff = y - x
     means = diff[np.random.default_rng(seed).integers(0, diff.size, size=(n_boot, diff.size))].mean(axis=1)
     alpha = (1.0 - confidence) / 2.0

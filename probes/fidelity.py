@@ -19,6 +19,10 @@ are on disk -- nothing is downloaded); KID on the same features with subsets no 
 sample; and, in latent space, the per-token cosine similarity and the L1 distance to the true
 future features E(o_{t+H}). The Stage 2 -> Stage 3 change of the per-frame SSIM and latent
 distances gets a paired bootstrap interval.
+
+The probe runs in three steps: plan (:func:`plan_probe`: arguments, models, which pairs),
+compute (:func:`collect`, one batch of pairs at a time, then :func:`condition_metrics` and
+:func:`stage_change`) and write (:func:`write_probe`: the figure and the JSON).
 """
 
 from __future__ import annotations
@@ -35,8 +39,12 @@ from torch import nn
 
 from eva_lab.config import EvaConfig
 from eva_lab.data.demos import DemoFile
+from eva_lab.data.episodes import Episode
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.data.samplers import future_pairs
+from eva_lab.model.eva import Eva
+from eva_lab.run import RunDir
+from eva_lab.validate import int_at_least, non_empty_str, non_negative_int, optional_positive_int, positive_int
 from probes.common import (
     FrameSource,
     evaluation_episodes,
@@ -100,9 +108,8 @@ def kernel_distance(real: torch.Tensor, fake: torch.Tensor, seed: int) -> tuple[
 
     subset = min(KID_MAX_SUBSET, real.shape[0], fake.shape[0])
     with warnings.catch_warnings():
-        warnings.filterwarnings(
-            "ignore", message=".*will save all extracted features in buffer"
-        )  # a few hundred rows here
+        # a few hundred rows here, so the buffer of extracted features stays small
+        warnings.filterwarnings("ignore", message=".*will save all extracted features in buffer")
         metric = KernelInceptionDistance(feature=_Precomputed(real.shape[1]), subsets=KID_SUBSETS, subset_size=subset)
     metric.update(real.double(), real=True)
     metric.update(fake.double(), real=False)
@@ -142,10 +149,9 @@ class FidelityResult:
 
 def selected_rows(total: int, max_frames: int | None) -> np.ndarray:
     """Indices of at most ``max_frames`` pairs, evenly spaced over ``total``."""
+    optional_positive_int("max_frames", max_frames, "all pairs")
     if max_frames is None or max_frames >= total:
         return np.arange(total)
-    if max_frames <= 0:
-        raise ValueError(f"max_frames must be a positive count or None, got {max_frames!r}")
     return np.unique(np.linspace(0, total - 1, max_frames).round().astype(int))
 
 
@@ -204,23 +210,44 @@ def draw_figure(examples: list[dict[str, Any]], views: tuple[str, ...], horizon:
     return figure
 
 
-@torch.no_grad()
-def run_probe(
-    run_dir: Path,
-    checkpoint: str = "stage3",
-    max_frames: int | None = 512,
-    examples: int = 2,
-    seed: int = 0,
-    batch_size: int = 64,
-    n_boot: int = 10_000,
-) -> tuple[FidelityResult, Path]:
-    """Decode the four conditions for the run's evaluation pairs (o_t, o_t+H); writes ``probes/fidelity.json`` + ``fidelity.png``."""
+# -- plan: the models and the pairs (o_t, o_t+H) --------------------------------------------------
+@dataclass
+class FidelityPlan:
+    """What the probe measures: the Stage 3 Eva, the decoder, and which pairs (rows of ``future_pairs``)."""
+
+    run: RunDir
+    config: EvaConfig
+    checkpoint: str
+    eva: Eva
+    sidecar: dict[str, Any]
+    decoder: nn.Module
+    episodes: list[Episode]
+    source: str
+    normalizer: ActionNormalizer
+    total: int
+    keep: set[int]
+    example_rows: set[int]
+    seed: int
+    max_frames: int | None
+
+    @property
+    def horizon(self) -> int:
+        return self.config.action.horizon
+
+
+def _check_arguments(checkpoint: str, max_frames: int | None, examples: int, seed: int) -> None:
+    non_empty_str("checkpoint", checkpoint, "a checkpoint name")
+    optional_positive_int("max_frames", max_frames, "all pairs")
+    int_at_least("examples", examples, 1, "a positive integer (rows of the decoded-future figure)")
+    non_negative_int("seed", seed)
+
+
+def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples: int, seed: int) -> FidelityPlan:
+    """Check the arguments, load the decoder and the Stage 3 Eva, and choose the pairs and figure examples."""
     from decoders import load_decoder
-    from eva_lab.encoders import vision_encoder
     from eva_lab.train.load import load_eva
 
-    if examples < 1:
-        raise ValueError(f"examples must be at least 1 (rows of the decoded-future figure), got {examples!r}")
+    _check_arguments(checkpoint, max_frames, examples, seed)
     run, config = open_run(run_dir)
     decoder = load_decoder(run.root)
     if decoder is None:
@@ -241,69 +268,146 @@ def run_probe(
     keep = set(selected_rows(total, max_frames).tolist())
     ordered = sorted(keep)
     example_rows = {ordered[int((k + 0.5) * len(ordered) / examples)] for k in range(examples)}
-    encoder = vision_encoder(config.vision.encoder)
-    inception_ok, inception_note = inception_status()
-    inception = {}
-    if inception_ok:
-        from torchmetrics.image.fid import FrechetInceptionDistance
+    return FidelityPlan(
+        run=run,
+        config=config,
+        checkpoint=checkpoint,
+        eva=eva,
+        sidecar=sidecar,
+        decoder=decoder,
+        episodes=episodes,
+        source=source,
+        normalizer=normalizer,
+        total=total,
+        keep=keep,
+        example_rows=example_rows,
+        seed=seed,
+        max_frames=max_frames,
+    )
 
-        inception = {c: FrechetInceptionDistance(feature=2048, normalize=True) for c in CONDITIONS}
-    generator = torch.Generator().manual_seed(seed)
-    per_frame: dict[str, dict[str, list[torch.Tensor]]] = {c: {"ssim": [], "cosine": [], "l1": []} for c in CONDITIONS}
-    pooled: dict[str, list[torch.Tensor]] = {c: [] for c in ("real", *CONDITIONS)}
-    figure_examples: list[dict[str, Any]] = []
+
+# -- compute: decode every condition, batch by batch ----------------------------------------------
+@dataclass
+class Collected:
+    """Per-frame SSIM / latent values, pooled encoder features per condition and the figure's examples."""
+
+    per_frame: dict[str, dict[str, list[torch.Tensor]]]
+    pooled: dict[str, list[torch.Tensor]]
+    examples: list[dict[str, Any]]
+    inception: dict[str, Any]
+    inception_note: str
+
+
+def _inception_meters() -> tuple[dict[str, Any], str]:
+    """Real Inception FID metrics per condition (empty when unavailable offline) and the JSON note."""
+    inception_ok, inception_note = inception_status()
+    if not inception_ok:
+        return {}, f"not computed: {inception_note}"
+    from torchmetrics.image.fid import FrechetInceptionDistance
+
+    return {c: FrechetInceptionDistance(feature=2048, normalize=True) for c in CONDITIONS}, inception_note
+
+
+def _picked(batch: dict[str, torch.Tensor], pick: torch.Tensor) -> dict[str, torch.Tensor]:
+    names = ("current", "future", "actions", "text", "text_mask", "episode", "t")
+    return {name: batch[name][pick] for name in names}
+
+
+def measure_batch(
+    plan: FidelityPlan,
+    demos: DemoFile,
+    batch: dict[str, torch.Tensor],
+    rows: list[int],
+    encoder: nn.Module,
+    generator: torch.Generator,
+    out: Collected,
+) -> None:
+    """Imagine, decode and score one batch of chosen pairs (``rows``: their positions) into ``out``."""
+    eva, config, horizon = plan.eva, plan.config, plan.horizon
+    features, future = batch["current"], batch["future"]
+    keys = [plan.episodes[int(e)].key for e in batch["episode"]]
+    ts = batch["t"].tolist()
+    noise = torch.randn(len(rows), horizon, config.action.dim, generator=generator)
+    decision = eva.act(features, batch["text"], batch["text_mask"], noise=noise, mode="refined")
+    state = eva.imaginer.encode_current(features)
+    latents = {
+        "gt_action": eva.imaginer.imagine(state, batch["actions"]),
+        "stage2_proposal": decision.proposal_future,
+        "stage3_refined": eva.imaginer.imagine(state, decision.refined),
+    }
+    decoded = {"ceiling": plan.decoder(future), **{c: plan.decoder(z) for c, z in latents.items()}}
+    real = _images(demos, keys, [t + horizon for t in ts], config)
+    out.pooled["real"].append(_pooled(encoder, real))
+    ssim = {condition: _ssim(images, real) for condition, images in decoded.items()}
+    for condition, images in decoded.items():
+        out.per_frame[condition]["ssim"].append(ssim[condition].mean(dim=1))
+        out.pooled[condition].append(_pooled(encoder, images))
+        if out.inception:
+            out.inception[condition].update(real.flatten(0, 1), real=True)
+            out.inception[condition].update(images.flatten(0, 1).clamp(0, 1), real=False)
+    for condition, latent in latents.items():
+        out.per_frame[condition]["cosine"].append(F.cosine_similarity(latent, future, dim=-1).mean(dim=1))
+        out.per_frame[condition]["l1"].append((latent - future).abs().mean(dim=(1, 2)))
+    for i, r in enumerate(rows):
+        if r in plan.example_rows:
+            out.examples.append(
+                {
+                    "demo_key": keys[i],
+                    "t": ts[i],
+                    "images": {
+                        "current": _images(demos, [keys[i]], [ts[i]], config)[0],
+                        "raw": real[i],
+                        **{c: decoded[c][i] for c in CONDITIONS},
+                    },
+                    "ssim": {c: ssim[c][i].tolist() for c in CONDITIONS},
+                }
+            )
+
+
+def collect(plan: FidelityPlan, batch_size: int) -> Collected:
+    """Every chosen pair through :func:`measure_batch`, in ``future_pairs`` order (one noise draw per batch)."""
+    from eva_lab.encoders import vision_encoder
+
+    encoder = vision_encoder(plan.config.vision.encoder)
+    inception, inception_note = _inception_meters()
+    generator = torch.Generator().manual_seed(plan.seed)
+    out = Collected(
+        per_frame={c: {"ssim": [], "cosine": [], "l1": []} for c in CONDITIONS},
+        pooled={c: [] for c in ("real", *CONDITIONS)},
+        examples=[],
+        inception=inception,
+        inception_note=inception_note,
+    )
     row = 0
-    with DemoFile(run.demos) as demos:
-        for batch in future_pairs(episodes, horizon, config, normalizer, batch_size):
+    with DemoFile(plan.run.demos) as demos:
+        for batch in future_pairs(plan.episodes, plan.horizon, plan.config, plan.normalizer, batch_size):
             size = batch["current"].shape[0]
-            pick = torch.tensor([i for i in range(size) if row + i in keep], dtype=torch.long)
+            pick = torch.tensor([i for i in range(size) if row + i in plan.keep], dtype=torch.long)
             rows = [row + i for i in pick.tolist()]
             row += size
             if len(pick) == 0:
                 continue
-            features, future, actions = batch["current"][pick], batch["future"][pick], batch["actions"][pick]
-            text, text_mask = batch["text"][pick], batch["text_mask"][pick]
-            keys = [episodes[int(e)].key for e in batch["episode"][pick]]
-            ts = batch["t"][pick].tolist()
-            noise = torch.randn(len(pick), horizon, config.action.dim, generator=generator)
-            decision = eva.act(features, text, text_mask, noise=noise, mode="refined")
-            state = eva.imaginer.encode_current(features)
-            latents = {
-                "gt_action": eva.imaginer.imagine(state, actions),
-                "stage2_proposal": decision.proposal_future,
-                "stage3_refined": eva.imaginer.imagine(state, decision.refined),
-            }
-            decoded = {"ceiling": decoder(future), **{c: decoder(z) for c, z in latents.items()}}
-            real = _images(demos, keys, [t + horizon for t in ts], config)
-            pooled["real"].append(_pooled(encoder, real))
-            ssim = {condition: _ssim(images, real) for condition, images in decoded.items()}
-            for condition, images in decoded.items():
-                per_frame[condition]["ssim"].append(ssim[condition].mean(dim=1))
-                pooled[condition].append(_pooled(encoder, images))
-                if inception:
-                    inception[condition].update(real.flatten(0, 1), real=True)
-                    inception[condition].update(images.flatten(0, 1).clamp(0, 1), real=False)
-            for condition, latent in latents.items():
-                per_frame[condition]["cosine"].append(F.cosine_similarity(latent, future, dim=-1).mean(dim=1))
-                per_frame[condition]["l1"].append((latent - future).abs().mean(dim=(1, 2)))
-            for i, r in enumerate(rows):
-                if r in example_rows:
-                    current = _images(demos, [keys[i]], [ts[i]], config)[0]
-                    figure_examples.append(
-                        {
-                            "demo_key": keys[i],
-                            "t": ts[i],
-                            "images": {"current": current, "raw": real[i], **{c: decoded[c][i] for c in CONDITIONS}},
-                            "ssim": {c: ssim[c][i].tolist() for c in CONDITIONS},
-                        }
-                    )
+            measure_batch(plan, demos, _picked(batch, pick), rows, encoder, generator, out)
+    return out
 
-    real_features = torch.cat(pooled["real"])
+
+def per_frame_values(collected: Collected) -> dict[str, dict[str, np.ndarray | None]]:
+    """``{condition: {"ssim" | "cosine" | "l1": float64 per-frame values, or None}}``."""
+    return {
+        c: {k: torch.cat(v).double().numpy() if v else None for k, v in collected.per_frame[c].items()}
+        for c in CONDITIONS
+    }
+
+
+def condition_metrics(
+    collected: Collected, values: dict[str, dict[str, np.ndarray | None]], seed: int
+) -> list[ConditionMetrics]:
+    """SSIM, FD, KID (seeded), Inception FID and latent distances of every condition, in ``CONDITIONS`` order."""
+    real_features = torch.cat(collected.pooled["real"])
     conditions = []
-    values = {c: {k: torch.cat(v).double().numpy() if v else None for k, v in per_frame[c].items()} for c in CONDITIONS}
     for c in CONDITIONS:
-        fake = torch.cat(pooled[c])
-        kid, kid_std, subset = kernel_distance(real_features, fake, seed)
+        fake = torch.cat(collected.pooled[c])
+        kid, kid_std, _ = kernel_distance(real_features, fake, seed)
         ssim = values[c]["ssim"]
         conditions.append(
             ConditionMetrics(
@@ -316,51 +420,105 @@ def run_probe(
                 fd=frechet_distance(real_features, fake),
                 kid=kid,
                 kid_std=kid_std,
-                inception_fid=float(inception[c].compute()) if inception else None,
+                inception_fid=float(collected.inception[c].compute()) if collected.inception else None,
                 latent_cosine=None if values[c]["cosine"] is None else float(values[c]["cosine"].mean()),
                 latent_l1=None if values[c]["l1"] is None else float(values[c]["l1"].mean()),
             )
         )
+    return conditions
+
+
+def stage_change(
+    values: dict[str, dict[str, np.ndarray | None]], n_boot: int, seed: int
+) -> dict[str, dict[str, float]]:
+    """Stage 3 minus Stage 2 per-frame SSIM, latent L1 and cosine, each with a paired bootstrap interval."""
     change = {
         metric: paired_mean_difference(
             values["stage2_proposal"][metric], values["stage3_refined"][metric], n_boot=n_boot, seed=seed
         )
         for metric in ("ssim", "l1", "cosine")
     }
-    made_by = provenance(run, config, {checkpoint: sidecar}, seed)
-    figure_path = run.probes / "fidelity.png"
-    title = f"run {run.name} | preset {config.name} | {checkpoint} | {config.vision.encoder} | seed {seed} | commit {short_commit(made_by['commit'])}"
-    save_figure(draw_figure(figure_examples, config.vision.views, horizon, title), figure_path)
+    return {"ssim": change["ssim"], "latent_l1": change["l1"], "latent_cosine": change["cosine"]}
+
+
+# -- write: the figure and the result -------------------------------------------------------------
+def metric_notes(config: EvaConfig, real_images: int, inception_note: str) -> dict[str, str]:
+    """The ``metrics`` block of the result: how each number was computed."""
+    encoder = config.vision.encoder
+    return {
+        "ssim": "torchmetrics SSIM, data_range=1.0, per image; mean over views per frame",
+        "fd_label": f"FD ({encoder} pooled)",
+        "fd": f"Frechet distance on mean-pooled {encoder} patch features, one sample per view image",
+        "kid": f"torchmetrics KID on the same features, {KID_SUBSETS} subsets of {min(KID_MAX_SUBSET, real_images)}",
+        "inception_fid": inception_note,
+        "latent": "per-token cosine similarity (mean over tokens) and mean |z - E(o_t+H)| to the true future features",
+        "change": "Stage 3 minus Stage 2, per frame, paired bootstrap 95% interval "
+        "(frames within an episode are correlated)",
+    }
+
+
+def write_probe(
+    plan: FidelityPlan,
+    collected: Collected,
+    conditions: list[ConditionMetrics],
+    change: dict[str, dict[str, float]],
+) -> tuple[FidelityResult, Path]:
+    """Draw ``probes/fidelity.png`` and write ``probes/fidelity.json``; returns the result and the JSON path."""
+    run, config, horizon, seed = plan.run, plan.config, plan.horizon, plan.seed
+    made_by = provenance(run, config, {plan.checkpoint: plan.sidecar}, seed)
+    figure_path = run.probe_figure("fidelity")
+    title = (
+        f"run {run.name} | preset {config.name} | {plan.checkpoint} | {config.vision.encoder} | seed {seed} "
+        f"| commit {short_commit(made_by['commit'])}"
+    )
+    save_figure(draw_figure(collected.examples, config.vision.views, horizon, title), figure_path)
+    real_images = sum(features.shape[0] for features in collected.pooled["real"])
     result = FidelityResult(
         frames=FrameSource(
-            source
-            + f"; pairs (o_t, o_t+{horizon}), tails shorter than {horizon} discarded, {len(keep)} of {total} pairs evenly spaced",
-            tuple(e.key for e in episodes),
-            len(keep),
+            plan.source + f"; pairs (o_t, o_t+{horizon}), tails shorter than {horizon} discarded, "
+            f"{len(plan.keep)} of {plan.total} pairs evenly spaced",
+            tuple(e.key for e in plan.episodes),
+            len(plan.keep),
         ).to_dict(),
         horizon=horizon,
         conditions=conditions,
-        stage2_to_stage3={"ssim": change["ssim"], "latent_l1": change["l1"], "latent_cosine": change["cosine"]},
-        metrics={
-            "ssim": "torchmetrics SSIM, data_range=1.0, per image; mean over views per frame",
-            "fd_label": f"FD ({config.vision.encoder} pooled)",
-            "fd": f"Frechet distance on mean-pooled {config.vision.encoder} patch features, one sample per view image",
-            "kid": f"torchmetrics KID on the same features, {KID_SUBSETS} subsets of {min(KID_MAX_SUBSET, real_features.shape[0])}",
-            "inception_fid": inception_note if inception_ok else f"not computed: {inception_note}",
-            "latent": "per-token cosine similarity (mean over tokens) and mean |z - E(o_t+H)| to the true future features",
-            "change": "Stage 3 minus Stage 2, per frame, paired bootstrap 95% interval (frames within an episode are correlated)",
-        },
+        stage2_to_stage3=change,
+        metrics=metric_notes(config, real_images, collected.inception_note),
         figure=figure_path.name,
         settings={
-            "checkpoint": checkpoint,
+            "checkpoint": plan.checkpoint,
             "imagination_world_model": "stage1"
-            if eva.imagine_world_model is not None
+            if plan.eva.imagine_world_model is not None
             else "checkpoint's own (stage 2 co-trained)",
-            "proposal_steps": eva.config.policy.euler_steps,
+            "proposal_steps": plan.eva.config.policy.euler_steps,
             "seed": seed,
-            "max_frames": max_frames,
+            "max_frames": plan.max_frames,
             "decoder": "checkpoints/decoder.safetensors",
         },
         provenance=made_by,
     )
     return result, write_result(run, "fidelity", result)
+
+
+@torch.no_grad()
+def run_probe(
+    run_dir: Path,
+    checkpoint: str = "stage3",
+    max_frames: int | None = 512,
+    examples: int = 2,
+    seed: int = 0,
+    batch_size: int = 64,
+    n_boot: int = 10_000,
+) -> tuple[FidelityResult, Path]:
+    """Decode the four conditions for the run's evaluation pairs (o_t, o_t+H); writes ``fidelity.json`` + ``.png``.
+
+    Plan (:func:`plan_probe`), compute (:func:`collect`, :func:`condition_metrics`,
+    :func:`stage_change`), write (:func:`write_probe`); prints nothing.
+    """
+    positive_int("batch_size", batch_size)
+    positive_int("n_boot", n_boot)
+    plan = plan_probe(run_dir, checkpoint, max_frames, examples, seed)
+    collected = collect(plan, batch_size)
+    values = per_frame_values(collected)
+    conditions = condition_metrics(collected, values, seed)
+    return write_probe(plan, collected, conditions, stage_change(values, n_boot, seed))

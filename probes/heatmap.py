@@ -21,6 +21,11 @@ the robot and on the objects (c_p: the fraction of patch p's pixels in the class
 the image area they cover (what a uniform map would score -- "more than chance" means mass >
 area), and the top-10% patch precision (mean coverage of the 10% most active patches). Raw s_p
 are used for the shares, so the min-max normalisation of the figure does not change them.
+The maps (s_p, normalisation, upsampling, overlay) come from :mod:`probes.patch_norm`, the
+implementation the dashboard draws too.
+
+The probe runs in three steps: plan (:func:`plan_probe`: arguments, world models, frames),
+compute (:func:`measure`: one re-rendered frame at a time) and write (:func:`write_probe`).
 """
 
 from __future__ import annotations
@@ -41,8 +46,12 @@ import torch.nn.functional as F  # noqa: E402
 
 from eva_lab.config import EvaConfig  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
+from eva_lab.data.episodes import Episode  # noqa: E402
 from eva_lab.envs import Env, make_env  # noqa: E402
-from probes.common import (
+from eva_lab.model.world_model import WorldModel  # noqa: E402
+from eva_lab.run import RunDir  # noqa: E402
+from eva_lab.validate import non_empty_str, positive_int  # noqa: E402
+from probes.common import (  # noqa: E402
     FrameSource,
     evaluation_episodes,
     load_world_models,
@@ -51,35 +60,14 @@ from probes.common import (
     save_figure,
     short_commit,
     write_result,
-)  # noqa: E402
+)
+from probes.patch_norm import overlay, patch_activation  # noqa: E402
 
 SCENE, ROBOT, OBJECT = 0, 1, 2
 CLASSES = {"robot": ROBOT, "objects": OBJECT}
 REPRESENTATIONS: tuple[str, ...] = ("raw", "stage1", "stage2")
 """Keys of the three representations: encoder features, Stage 1 c_t, Stage 2 co-trained c_t."""
 TOP_FRACTION = 0.1
-
-
-# -- activations -------------------------------------------------------------------------------
-def patch_activation(tokens: torch.Tensor, views: int, grid: int) -> np.ndarray:
-    """``(N, d)`` tokens -> ``(views, grid, grid)`` float64 L2 norms s_p (view-major, row-major)."""
-    if tokens.ndim != 2 or tokens.shape[0] != views * grid * grid:
-        raise ValueError(
-            f"tokens must have shape ({views * grid * grid}, d) for {views} views of {grid}x{grid} patches, got {tuple(tokens.shape)}"
-        )
-    return tokens.double().norm(dim=-1).reshape(views, grid, grid).numpy()
-
-
-def normalised(scores: np.ndarray) -> np.ndarray:
-    """Min-max normalise one map to [0, 1] (a constant map becomes zeros)."""
-    low, span = scores.min(), scores.max() - scores.min()
-    return (scores - low) / span if span > 0 else np.zeros_like(scores)
-
-
-def upsample(scores: np.ndarray, size: int) -> np.ndarray:
-    """A ``(g, g)`` map bilinearly upsampled to ``(size, size)``."""
-    x = torch.from_numpy(np.ascontiguousarray(scores, dtype=np.float32))[None, None]
-    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)[0, 0].numpy()
 
 
 # -- segmentation ------------------------------------------------------------------------------
@@ -134,16 +122,15 @@ def shares(scores: np.ndarray, classes: np.ndarray) -> dict[str, float]:
     masks = {name: classes == value for name, value in CLASSES.items()}
     masks["interaction"] = masks["robot"] | masks["objects"]
     for name, mask in masks.items():
-        coverage = F.adaptive_avg_pool2d(torch.from_numpy(mask.astype(np.float64))[None, None], (grid, grid))[
-            0, 0
-        ].numpy()
+        pixels = torch.from_numpy(mask.astype(np.float64))[None, None]
+        coverage = F.adaptive_avg_pool2d(pixels, (grid, grid))[0, 0].numpy()
         out[f"{name}_mass"] = float((weights * coverage).sum())
         out[f"{name}_area"] = float(mask.mean())
         out[f"{name}_top10_precision"] = float(coverage.ravel()[top].mean())
     return out
 
 
-# -- the probe ---------------------------------------------------------------------------------
+# -- the result --------------------------------------------------------------------------------
 @dataclass
 class FrameRef:
     demo_key: str
@@ -173,22 +160,186 @@ class HeatmapResult:
     provenance: dict[str, Any] = field(default_factory=dict)
 
 
+# -- plan: the run, its world models and the frames --------------------------------------------
+@dataclass
+class HeatmapPlan:
+    """What the probe measures: the run, the representations (``names``, raw first) and the frames."""
+
+    run: RunDir
+    config: EvaConfig
+    names: list[str]
+    world_models: dict[str, WorldModel]
+    sidecars: dict[str, dict[str, Any]]
+    missing: list[str]
+    episodes: list[Episode]
+    source: str
+    chosen: list[tuple[int, int]]
+    figure_rows: set[tuple[int, int]]
+
+
 def pick_frames(lengths: Sequence[int], count: int) -> list[tuple[int, int]]:
     """``count`` (episode, t) evenly spaced over all frames of episodes with these lengths."""
     flat = [(e, t) for e, length in enumerate(lengths) for t in range(length)]
-    if count <= 0:
-        raise ValueError(f"frames must be a positive count, got {count!r}")
+    positive_int("frames", count)
     positions = np.linspace(0, len(flat) - 1, min(count, len(flat))).round().astype(int)
     return [flat[p] for p in dict.fromkeys(positions.tolist())]
 
 
+def figure_rows(chosen: Sequence[tuple[int, int]], count: int) -> set[tuple[int, int]]:
+    """``count`` of the chosen frames, evenly spaced: the rows of the figure."""
+    positions = np.linspace(0, len(chosen) - 1, min(count, len(chosen))).round().astype(int)
+    return {chosen[i] for i in positions.tolist()}
+
+
+def plan_probe(run_dir: Path, frames: int, figure_frames: int, stage1: str, stage2: str) -> HeatmapPlan:
+    """Check the arguments, load the run's world models and choose the frames."""
+    positive_int("frames", frames)
+    positive_int("figure_frames", figure_frames)
+    non_empty_str("stage1", stage1, "a checkpoint name")
+    non_empty_str("stage2", stage2, "a checkpoint name")
+    run, config = open_run(run_dir)
+    if config.vision.grid_size == 0:
+        raise ValueError(
+            f"vision.patches_per_view={config.vision.patches_per_view} is not a square grid; "
+            "heatmaps need square patch grids"
+        )
+    models, sidecars, missing = load_world_models(run, [stage1, stage2])
+    world_models = {key: models[name] for key, name in (("stage1", stage1), ("stage2", stage2)) if name in models}
+    episodes, source = evaluation_episodes(run, config)
+    chosen = pick_frames([e.length for e in episodes], frames)
+    return HeatmapPlan(
+        run=run,
+        config=config,
+        names=["raw", *world_models],
+        world_models=world_models,
+        sidecars=sidecars,
+        missing=missing,
+        episodes=episodes,
+        source=source,
+        chosen=chosen,
+        figure_rows=figure_rows(chosen, figure_frames),
+    )
+
+
+# -- compute: scores, segmentation and shares per frame ----------------------------------------
+@dataclass
+class Panel:
+    """One row of the figure: a (frame, view), its class map and every representation's map."""
+
+    demo_key: str
+    t: int
+    view: str
+    image: np.ndarray
+    classes: np.ndarray
+    scores: dict[str, np.ndarray]
+    mass: dict[str, float]
+    area: float
+
+
+@dataclass
+class Measurements:
+    """Per (representation, view) shares of every image, the re-render check and the figure's panels."""
+
+    samples: dict[tuple[str, str], list[dict[str, float]]]
+    render_diffs: list[float] = field(default_factory=list)
+    panels: list[Panel] = field(default_factory=list)
+    measured: list[FrameRef] = field(default_factory=list)
+
+
+def frame_scores(plan: HeatmapPlan, features: torch.Tensor, t: int) -> dict[str, np.ndarray]:
+    """``{representation: (views, g, g) s_p}`` of frame ``t``: raw features and each world model's c_t."""
+    tokens = {"raw": features[t].float()}
+    for key, model in plan.world_models.items():
+        tokens[key] = model.encode_current(features[t : t + 1].float()).c_t[0]
+    vision = plan.config.vision
+    return {key: patch_activation(tokens[key], len(vision.views), vision.grid_size) for key in plan.names}
+
+
+def _scene(envs: dict[str, tuple[Env, Segmenter]], task: str, resolution: int) -> tuple[Env, Segmenter]:
+    """The env and segmenter of ``task``, made on first use."""
+    if task not in envs:
+        env = make_env(task, resolution=resolution)
+        envs[task] = (env, Segmenter(env, resolution))
+    return envs[task]
+
+
+def measure_frame(
+    plan: HeatmapPlan,
+    demos: DemoFile,
+    envs: dict[str, tuple[Env, Segmenter]],
+    frame: tuple[int, int],
+    out: Measurements,
+) -> None:
+    """Re-render one chosen (episode, t) with segmentation and add its shares (and panels) to ``out``."""
+    e, t = frame
+    episode, views = plan.episodes[e], plan.config.vision.views
+    demo = demos.read(episode.key, images=False)
+    if demo.states is None:
+        raise ValueError(
+            f"demo {episode.key!r} stores no MuJoCo states, so its frames cannot be re-rendered with segmentation"
+        )
+    images = {view: demos.read_images(episode.key, view, t) for view in views}
+    env, segmenter = _scene(envs, demo.task, images[views[0]].shape[0])
+    rendered = env.set_state(demo.states[t]).images
+    scores = frame_scores(plan, episode.features, t)
+    out.measured.append(FrameRef(episode.key, demo.task, t))
+    for v, view in enumerate(views):
+        out.render_diffs.append(float(np.abs(rendered[view].astype(np.float64) - images[view]).mean()))
+        classes = segmenter.classes(view)
+        view_shares = {key: shares(scores[key][v], classes) for key in plan.names}
+        for key in plan.names:
+            out.samples[(key, view)].append(view_shares[key])
+        if frame in plan.figure_rows:
+            out.panels.append(
+                Panel(
+                    demo_key=episode.key,
+                    t=t,
+                    view=view,
+                    image=images[view],
+                    classes=classes,
+                    scores={key: scores[key][v] for key in plan.names},
+                    mass={key: view_shares[key]["interaction_mass"] for key in plan.names},
+                    area=view_shares["raw"]["interaction_area"],
+                )
+            )
+
+
+def measure(plan: HeatmapPlan) -> Measurements:
+    """The shares of every chosen frame, in the plan's frame order (one env per task, closed at the end)."""
+    views = plan.config.vision.views
+    out = Measurements(samples={(n, v): [] for n in plan.names for v in views})
+    envs: dict[str, tuple[Env, Segmenter]] = {}
+    try:
+        with DemoFile(plan.run.demos) as demos:
+            for frame in plan.chosen:
+                measure_frame(plan, demos, envs, frame, out)
+    finally:
+        for env, _ in envs.values():
+            env.close()
+    return out
+
+
+def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+    return {key: float(np.mean([row[key] for row in rows])) for key in rows[0]} if rows else {}
+
+
+def summarise(plan: HeatmapPlan, measured: Measurements, labels: dict[str, str]) -> list[RepresentationShares]:
+    """Mean shares per representation, over all images and per view."""
+    views = plan.config.vision.views
+    return [
+        RepresentationShares(
+            key,
+            labels[key],
+            _mean([s for view in views for s in measured.samples[(key, view)]]),
+            {view: _mean(measured.samples[(key, view)]) for view in views},
+        )
+        for key in plan.names
+    ]
+
+
+# -- write: the figure and the result ----------------------------------------------------------
 def _labels(config: EvaConfig) -> dict[str, str]:
     return {"raw": f"{config.vision.encoder} features", "stage1": "Stage 1 c_t", "stage2": "Stage 2 co-trained c_t"}
-
-
-def _overlay(image: np.ndarray, scores: np.ndarray, cmap: Any, alpha: float = 0.5) -> np.ndarray:
-    heat = cmap(np.clip(upsample(normalised(scores), image.shape[0]), 0, 1))[..., :3]
-    return np.clip((1 - alpha) * image / 255.0 + alpha * heat, 0, 1)
 
 
 def _mask_overlay(image: np.ndarray, classes: np.ndarray) -> np.ndarray:
@@ -199,23 +350,21 @@ def _mask_overlay(image: np.ndarray, classes: np.ndarray) -> np.ndarray:
     return np.where(shown, 0.4 * image / 255.0 + 0.6 * colours, 0.35 * image / 255.0)
 
 
-def draw_figure(panels: list[dict[str, Any]], names: Sequence[str], labels: dict[str, str], title: str) -> Any:
+def draw_figure(panels: list[Panel], names: Sequence[str], labels: dict[str, str], title: str) -> Any:
     """Rows of (observation, robot/object mask, one overlay per representation), like the paper's Figure 3."""
-    from matplotlib import colormaps
     from matplotlib.figure import Figure
 
-    cmap = colormaps["inferno"]
     columns = 2 + len(names)
     figure = Figure(figsize=(2.1 * columns, 2.25 * len(panels) + 0.4))
     axes = figure.subplots(len(panels), columns, squeeze=False)
     for row, panel in zip(axes, panels):
-        row[0].imshow(panel["image"])
-        row[0].set_title(f"{panel['demo_key']} t={panel['t']}\n{panel['view']}", fontsize=7)
-        row[1].imshow(_mask_overlay(panel["image"], panel["classes"]))
-        row[1].set_title(f"robot (red) + objects (blue)\narea {panel['area']:.0%}", fontsize=7)
+        row[0].imshow(panel.image)
+        row[0].set_title(f"{panel.demo_key} t={panel.t}\n{panel.view}", fontsize=7)
+        row[1].imshow(_mask_overlay(panel.image, panel.classes))
+        row[1].set_title(f"robot (red) + objects (blue)\narea {panel.area:.0%}", fontsize=7)
         for ax, name in zip(row[2:], names):
-            ax.imshow(_overlay(panel["image"], panel["scores"][name], cmap))
-            ax.set_title(f"{labels[name]}\nmass {panel['mass'][name]:.0%}", fontsize=7)
+            ax.imshow(overlay(panel.image, panel.scores[name]))
+            ax.set_title(f"{labels[name]}\nmass {panel.mass[name]:.0%}", fontsize=7)
         for ax in row:
             ax.set_xticks([])
             ax.set_yticks([])
@@ -223,114 +372,55 @@ def draw_figure(panels: list[dict[str, Any]], names: Sequence[str], labels: dict
     return figure
 
 
-@torch.no_grad()
-def run_probe(
-    run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: str = "stage1", stage2: str = "stage2"
-) -> tuple[HeatmapResult, Path]:
-    """Heatmaps and activation-mass shares of the run's evaluation frames; writes ``probes/heatmap.json`` + ``heatmap.png``."""
-    run, config = open_run(run_dir)
-    vision = config.vision
-    if vision.grid_size == 0:
-        raise ValueError(
-            f"vision.patches_per_view={vision.patches_per_view} is not a square grid; heatmaps need square patch grids"
-        )
-    if figure_frames < 1:
-        raise ValueError(f"figure_frames must be at least 1 (rows of the figure), got {figure_frames!r}")
-    models, sidecars, missing = load_world_models(run, [stage1, stage2])
-    names = ["raw"] + [key for key, name in (("stage1", stage1), ("stage2", stage2)) if name in models]
-    encoders = {"stage1": models.get(stage1), "stage2": models.get(stage2)}
-    episodes, source = evaluation_episodes(run, config)
-    chosen = pick_frames([e.length for e in episodes], frames)
-    figure_rows = set(
-        chosen[i] for i in np.linspace(0, len(chosen) - 1, min(figure_frames, len(chosen))).round().astype(int).tolist()
-    )
+SETTINGS_TEXT = {
+    "activation": "s_p = ||z_p||_2 per patch token; shares use raw s_p, the figure min-max normalises each map",
+    "classes": "robot = jointed tree with most joints; objects = other jointed trees + off-robot sites; "
+    "scene = the rest",
+}
 
-    samples: dict[tuple[str, str], list[dict[str, float]]] = {(n, v): [] for n in names for v in vision.views}
-    render_diffs: list[float] = []
-    panels: list[dict[str, Any]] = []
-    measured: list[FrameRef] = []
-    envs: dict[str, tuple[Env, Segmenter]] = {}
-    try:
-        with DemoFile(run.demos) as demos:
-            for e, t in chosen:
-                episode = episodes[e]
-                demo = demos.read(episode.key, images=False)
-                if demo.states is None:
-                    raise ValueError(
-                        f"demo {episode.key!r} stores no MuJoCo states, so its frames cannot be re-rendered with segmentation"
-                    )
-                images = {view: demos.read_images(episode.key, view, t) for view in vision.views}
-                resolution = images[vision.views[0]].shape[0]
-                if demo.task not in envs:
-                    env = make_env(demo.task, resolution=resolution)
-                    envs[demo.task] = (env, Segmenter(env, resolution))
-                env, segmenter = envs[demo.task]
-                rendered = env.set_state(demo.states[t]).images
-                tokens = {"raw": episode.features[t].float()}
-                for key in names[1:]:
-                    tokens[key] = encoders[key].encode_current(episode.features[t : t + 1].float()).c_t[0]
-                scores = {key: patch_activation(tokens[key], len(vision.views), vision.grid_size) for key in names}
-                measured.append(FrameRef(episode.key, demo.task, t))
-                for v, view in enumerate(vision.views):
-                    render_diffs.append(float(np.abs(rendered[view].astype(np.float64) - images[view]).mean()))
-                    classes = segmenter.classes(view)
-                    view_shares = {key: shares(scores[key][v], classes) for key in names}
-                    for key in names:
-                        samples[(key, view)].append(view_shares[key])
-                    if (e, t) in figure_rows:
-                        panels.append(
-                            {
-                                "demo_key": episode.key,
-                                "t": t,
-                                "view": view,
-                                "image": images[view],
-                                "classes": classes,
-                                "scores": {key: scores[key][v] for key in names},
-                                "mass": {key: view_shares[key]["interaction_mass"] for key in names},
-                                "area": view_shares["raw"]["interaction_area"],
-                            }
-                        )
-    finally:
-        for env, _ in envs.values():
-            env.close()
 
+def write_probe(plan: HeatmapPlan, measured: Measurements) -> tuple[HeatmapResult, Path]:
+    """Draw ``probes/heatmap.png`` and write ``probes/heatmap.json``; returns the result and the JSON path."""
+    run, config, count = plan.run, plan.config, len(measured.measured)
     labels = _labels(config)
-    representations = [
-        RepresentationShares(
-            key,
-            labels[key],
-            _mean([s for view in vision.views for s in samples[(key, view)]]),
-            {view: _mean(samples[(key, view)]) for view in vision.views},
-        )
-        for key in names
-    ]
-    made_by = provenance(run, config, sidecars, None)
-    figure_path = run.probes / "heatmap.png"
-    title = f"run {run.name} | preset {config.name} | {vision.encoder} | {len(measured)} frames | commit {short_commit(made_by['commit'])}"
-    save_figure(draw_figure(panels, names, labels, title), figure_path)
+    representations = summarise(plan, measured, labels)
+    made_by = provenance(run, config, plan.sidecars, None)
+    figure_path = run.probe_figure("heatmap")
+    title = (
+        f"run {run.name} | preset {config.name} | {config.vision.encoder} | {count} frames "
+        f"| commit {short_commit(made_by['commit'])}"
+    )
+    save_figure(draw_figure(measured.panels, plan.names, labels, title), figure_path)
     result = HeatmapResult(
         frames=FrameSource(
-            source + f"; {len(measured)} frames evenly spaced", tuple(e.key for e in episodes), len(measured)
+            plan.source + f"; {count} frames evenly spaced", tuple(e.key for e in plan.episodes), count
         ).to_dict(),
-        measured=measured,
+        measured=measured.measured,
         representations=representations,
-        missing_checkpoints=missing,
+        missing_checkpoints=plan.missing,
         render_check={
-            "mean_abs_pixel_diff_max": max(render_diffs),
-            "mean_abs_pixel_diff_mean": float(np.mean(render_diffs)),
+            "mean_abs_pixel_diff_max": max(measured.render_diffs),
+            "mean_abs_pixel_diff_mean": float(np.mean(measured.render_diffs)),
         },
         figure=figure_path.name,
         settings={
-            "activation": "s_p = ||z_p||_2 per patch token; shares use raw s_p, the figure min-max normalises each map",
-            "classes": "robot = jointed tree with most joints; objects = other jointed trees + off-robot sites; scene = the rest",
+            **SETTINGS_TEXT,
             "top_fraction": TOP_FRACTION,
-            "images": len(measured) * len(vision.views),
-            "grid": vision.grid_size,
+            "images": count * len(config.vision.views),
+            "grid": config.vision.grid_size,
         },
         provenance=made_by,
     )
     return result, write_result(run, "heatmap", result)
 
 
-def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
-    return {key: float(np.mean([row[key] for row in rows])) for key in rows[0]} if rows else {}
+@torch.no_grad()
+def run_probe(
+    run_dir: Path, frames: int = 24, figure_frames: int = 2, stage1: str = "stage1", stage2: str = "stage2"
+) -> tuple[HeatmapResult, Path]:
+    """Heatmaps and activation-mass shares of the run's evaluation frames; writes ``heatmap.json`` + ``heatmap.png``.
+
+    Plan (:func:`plan_probe`), compute (:func:`measure`), write (:func:`write_probe`); prints nothing.
+    """
+    plan = plan_probe(run_dir, frames, figure_frames, stage1, stage2)
+    return write_probe(plan, measure(plan))

@@ -31,6 +31,7 @@ from eva_lab.data.episodes import Episode
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.data.samplers import future_pairs
 from eva_lab.model.world_model import WorldModel
+from eva_lab.validate import non_empty_str, non_negative_int, positive_int
 from probes.common import FrameSource, evaluation_episodes, load_world_models, open_run, provenance, write_result
 
 COMPARISONS: tuple[str, ...] = ("dummy", "random", "shuffled")
@@ -141,7 +142,8 @@ def expert_chunks(
     batches = [b["actions"] for b in future_pairs(episodes, config.action.horizon, config, normalizer, batch_size)]
     if not batches:
         raise ValueError(
-            f"no frame has H={config.action.horizon} expert actions ahead in {len(episodes)} episode(s); use longer demonstrations"
+            f"no frame has H={config.action.horizon} expert actions ahead in {len(episodes)} episode(s); "
+            "use longer demonstrations"
         )
     return torch.cat(batches)
 
@@ -200,7 +202,17 @@ class InvarianceResult:
 def run_probe(
     run_dir: Path, checkpoints: Sequence[str] = ("stage1", "stage2"), seed: int = 0, batch_size: int = 64
 ) -> tuple[InvarianceResult, Path]:
-    """Measure the invariance of every named checkpoint of ``run_dir`` and write ``probes/invariance.json``."""
+    """Measure the invariance of every named checkpoint of ``run_dir`` and write ``probes/invariance.json``.
+
+    Returns the result and the JSON's path; prints nothing (``eva-lab probe invariance`` prints the
+    table and turns :attr:`InvarianceResult.first_offender` into its exit status under ``--assert``).
+    """
+    if isinstance(checkpoints, str) or not checkpoints:
+        raise ValueError(f"checkpoints must be a non-empty sequence of checkpoint names, got {checkpoints!r}")
+    for name in checkpoints:
+        non_empty_str("checkpoints", name, "a checkpoint name")
+    non_negative_int("seed", seed)
+    positive_int("batch_size", batch_size)
     run, config = open_run(run_dir)
     models, sidecars, missing = load_world_models(run, checkpoints)
     if not models:

@@ -43,9 +43,9 @@ def upsample(scores: np.ndarray, height: int, width: int | None = None) -> np.nd
 
 
 def overlay(image: np.ndarray, scores: np.ndarray, alpha: float = 0.5, cmap: str = "inferno") -> np.ndarray:
-    """A uint8 ``(H, W, 3)`` image with the normalised, upsampled map of ``scores`` ``(g, g)`` blended over it.
+    """``image`` (uint8 ``(H, W, 3)``) with the normalised, upsampled map of ``scores`` ``(g, g)`` blended over it.
 
-    Returns float64 RGB in [0, 1] (matplotlib's ``imshow`` input).
+    Returns float64 RGB in [0, 1] (matplotlib's ``imshow`` input); ``alpha`` is the map's weight.
     """
     height, width = image.shape[:2]
     heat = colormaps[cmap](np.clip(upsample(normalised(scores), height, width), 0, 1))[..., :3]

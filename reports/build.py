@@ -10,21 +10,26 @@ on disk is listed as missing with the command that makes it -- never filled in.
 
 The document is a list of blocks (headings, paragraphs, tables, figures) rendered twice: as
 Markdown (figures linked relative to ``report/``) and as a self-contained HTML page (figures
-embedded as base64 PNG, no external resource).
+embedded as base64 PNG, no external resource). :func:`build` returns the blocks and
+:func:`write_report` writes both files (``RunDir.report_markdown`` / ``report_html``) and returns
+a :class:`ReportFiles`; neither prints (``reports.cli`` does).
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import json
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from eva_lab.run import RunDir, atomic_write_text
-from probes.common import git_commit, open_run, short_commit
+from eva_lab.eval.compare import compare
+from eva_lab.eval.evaluate import FORMAT as EVAL_FORMAT
+from eva_lab.model.checkpoint import valid_sidecar
+from eva_lab.provenance import git_commit
+from eva_lab.run import RunDir, atomic_write_text, read_json
+from probes.common import open_run, short_commit
 
 PROBE_SECTIONS = ("invariance", "fidelity", "heatmap")
 ABLATIONS = ("branches", "steps", "wm_source", "representation")
@@ -88,7 +93,9 @@ def rate_cell(rate: dict[str, Any]) -> str:
 
 
 def paired_cell(paired: dict[str, Any]) -> str:
-    return f"{100 * paired['difference']:+.1f} [{100 * paired['low']:+.1f}, {100 * paired['high']:+.1f}], p={paired['mcnemar_p']:.3g}"
+    """``+12.5 [-10.0, +35.0], p=0.625``: paired difference in points, its interval and the McNemar p."""
+    difference, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
+    return f"{difference:+.1f} [{low:+.1f}, {high:+.1f}], p={paired['mcnemar_p']:.3g}"
 
 
 def number(x: float | None, digits: int = 4) -> str:
@@ -99,22 +106,27 @@ def made_by(p: dict[str, Any], samples: str, seeds: str | None = None) -> str:
     """The provenance line under every table and figure."""
     seed = seeds if seeds is not None else ("none (deterministic)" if p.get("seed") is None else str(p["seed"]))
     return (
-        f"run {p.get('run', '?')} | preset {p.get('config', '?')} | encoder {p.get('vision_encoder', '?')} | seeds {seed} | "
-        f"{samples} | commit {short_commit(p.get('commit'))}"
+        f"run {p.get('run', '?')} | preset {p.get('config', '?')} | encoder {p.get('vision_encoder', '?')} | "
+        f"seeds {seed} | {samples} | commit {short_commit(p.get('commit'))}"
     )
 
 
 # -- inputs ----------------------------------------------------------------------------------
 def load_probe(run: RunDir, name: str) -> dict[str, Any] | None:
-    path = run.probes / f"{name}.json"
-    return json.loads(path.read_text()) if path.is_file() else None
+    path = run.probe_result(name)
+    return read_json(path, f"{name} probe result") if path.is_file() else None
+
+
+def probe_figure(run: RunDir, data: dict[str, Any]) -> Path:
+    """The figure a probe result names (``figure``: its PNG's file name in ``probes/``)."""
+    return run.probe_figure(Path(data["figure"]).stem)
 
 
 def _eval_results(run: RunDir) -> list[tuple[Path, dict[str, Any]]]:
     out = []
     for path in sorted(run.eval.glob("*.json")) if run.eval.is_dir() else []:
-        data = json.loads(path.read_text())
-        if data.get("settings", {}).get("format") == "eva-lab/eval/v1":
+        data = read_json(path, "evaluation result")
+        if data.get("settings", {}).get("format") == EVAL_FORMAT:
             out.append((path, data))
     return out
 
@@ -123,7 +135,8 @@ def success_pair(run: RunDir) -> tuple[Path, Path] | None:
     """(Stage 2 proposal, Stage 3 refined) evaluations with the same settings, the largest first.
 
     The proposal side is the ``stage3`` checkpoint in proposal mode (its policy is the frozen
-    Stage 2 policy) or the ``stage2`` checkpoint; both are paired start by start with Stage 3.
+    Stage 2 policy) or the ``stage2`` checkpoint; both are paired start by start with Stage 3,
+    so both sides must come from the same split of seeded starts.
     """
     results = _eval_results(run)
     same = ("steps", "execute", "rounds", "max_steps", "tasks", "episodes_per_task", "env_resolution")
@@ -134,7 +147,9 @@ def success_pair(run: RunDir) -> tuple[Path, Path] | None:
             continue
         for prop_path, prop in results:
             p = prop["settings"]
-            if p["mode"] == "proposal" and p["checkpoint"] in ("stage3", "stage2") and all(p[k] == s[k] for k in same):
+            if not (p["mode"] == "proposal" and p["checkpoint"] in ("stage3", "stage2")):
+                continue
+            if all(p[k] == s[k] for k in same) and p.get("split", "test") == s.get("split", "test"):
                 pairs.append(
                     (s["episodes_per_task"] * len(s["tasks"]), p["checkpoint"] == "stage3", prop_path, ref_path)
                 )
@@ -142,6 +157,11 @@ def success_pair(run: RunDir) -> tuple[Path, Path] | None:
         return None
     _, _, proposal, refined = max(pairs, key=lambda x: (x[0], x[1]))
     return proposal, refined
+
+
+def _checkpoint_id(run: RunDir, name: str) -> str | None:
+    sidecar = valid_sidecar(run.checkpoint(name))
+    return None if sidecar is None else sidecar.get("checkpoint_id")
 
 
 # -- sections ----------------------------------------------------------------------------------
@@ -154,79 +174,85 @@ def figure(report: Report, path: Path, caption: str) -> None:
     )
 
 
-def success_section(report: Report) -> None:
-    from eva_lab.eval.cli import compare
+SUCCESS_HEADERS = ["task", "Stage 2 proposal", "Stage 3 refined", "change (points)", "both/only 2/only 3/neither"]
 
-    report.add(Heading("Closed-loop success: Stage 2 proposal vs Stage 3 refinement"))
-    pair = success_pair(report.run)
-    if pair is None:
-        report.add(
-            Missing(
-                "success (Stage 2 vs Stage 3)",
-                f"eva-lab eval --run {report.run.root} --checkpoint stage3 --mode proposal; eva-lab eval --run {report.run.root} --checkpoint stage3 --mode refined",
-            )
-        )
-        return
-    proposal_path, refined_path = pair
-    refined = json.loads(refined_path.read_text())
-    proposal = json.loads(proposal_path.read_text())
-    paired = compare(proposal_path, refined_path)
+
+def _success_rows(proposal: dict[str, Any], refined: dict[str, Any], paired: dict[str, Any]) -> list[list[str]]:
     rows = []
     for task in [*refined["per_task"], "overall"]:
         a = proposal["overall"] if task == "overall" else proposal["per_task"][task]
         b = refined["overall"] if task == "overall" else refined["per_task"][task]
         c = paired["overall"] if task == "overall" else paired["per_task"][task]
-        rows.append(
-            [
-                task,
-                rate_cell(a["success"]),
-                rate_cell(b["success"]),
-                paired_cell(c),
-                f"{c['both']}/{c['only_a']}/{c['only_b']}/{c['neither']}",
-            ]
-        )
+        counts = f"{c['both']}/{c['only_a']}/{c['only_b']}/{c['neither']}"
+        rows.append([task, rate_cell(a["success"]), rate_cell(b["success"]), paired_cell(c), counts])
+    return rows
+
+
+def _success_caption(files: tuple[Path, Path], refined: dict[str, Any], paired: dict[str, Any]) -> str:
     s, prov = refined["settings"], refined["provenance"]
-    caption = (
-        f"Success in percent (successes/n) [95% Wilson interval]; change = Stage 3 - Stage 2 in points [paired bootstrap 95%], exact McNemar p; "
-        f"pairs solved by both / only Stage 2 / only Stage 3 / neither. S={s['steps']} Euler steps, K={s['execute']} executed actions"
+    provenance = {
+        "run": refined["run"],
+        "config": prov["config"],
+        "vision_encoder": prov["vision_encoder"],
+        "commit": prov.get("model_commit"),
+    }
+    return (
+        "Success in percent (successes/n) [95% Wilson interval]; change = Stage 3 - Stage 2 in points "
+        "[paired bootstrap 95%], exact McNemar p; pairs solved by both / only Stage 2 / only Stage 3 / neither. "
+        f"S={s['steps']} Euler steps, K={s['execute']} executed actions"
         + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
-        + f". Files: eval/{proposal_path.name}, eval/{refined_path.name}. "
-        + made_by(
-            {
-                "run": refined["run"],
-                "config": prov["config"],
-                "vision_encoder": prov["vision_encoder"],
-                "commit": prov.get("model_commit"),
-            },
-            f"n = {paired['overall']['n']} paired episodes",
-            prov["seeds"],
-        )
+        + f". Files: eval/{files[0].name}, eval/{files[1].name}. "
+        + made_by(provenance, f"n = {paired['overall']['n']} paired episodes", prov["seeds"])
     )
-    report.add(
-        TableBlock(
-            ["task", "Stage 2 proposal", "Stage 3 refined", "change (points)", "both/only 2/only 3/neither"],
-            rows,
-            caption,
-        )
-    )
+
+
+def _stale_note(report: Report, results: dict[Path, dict[str, Any]]) -> None:
+    """Say which evaluations were made with an earlier save of their checkpoint."""
     stale = [
         f"eval/{path.name}"
-        for path, data in ((proposal_path, proposal), (refined_path, refined))
+        for path, data in results.items()
         if data["settings"].get("checkpoint_id") != _checkpoint_id(report.run, data["settings"]["checkpoint"])
     ]
     if stale:
         report.add(
             Paragraph(
-                f"Stale: {', '.join(stale)} evaluated an earlier save of the checkpoint (it was retrained since); rerun `eva-lab eval` to refresh."
+                f"Stale: {', '.join(stale)} evaluated an earlier save of the checkpoint (it was retrained since); "
+                "rerun `eva-lab eval` to refresh."
             )
         )
 
 
-def _checkpoint_id(run: RunDir, name: str) -> str | None:
-    from eva_lab.model.checkpoint import is_valid_checkpoint, read_sidecar
+def success_section(report: Report) -> None:
+    report.add(Heading("Closed-loop success: Stage 2 proposal vs Stage 3 refinement"))
+    pair = success_pair(report.run)
+    if pair is None:
+        root = report.run.root
+        report.add(
+            Missing(
+                "success (Stage 2 vs Stage 3)",
+                f"eva-lab eval --run {root} --checkpoint stage3 --mode proposal; "
+                f"eva-lab eval --run {root} --checkpoint stage3 --mode refined",
+            )
+        )
+        return
+    proposal_path, refined_path = pair
+    refined = read_json(refined_path, "evaluation result")
+    proposal = read_json(proposal_path, "evaluation result")
+    paired = compare(proposal_path, refined_path).to_dict()
+    rows = _success_rows(proposal, refined, paired)
+    report.add(TableBlock(SUCCESS_HEADERS, rows, _success_caption(pair, refined, paired)))
+    _stale_note(report, {proposal_path: proposal, refined_path: refined})
 
-    path = run.checkpoint(name)
-    return read_sidecar(path).get("checkpoint_id") if is_valid_checkpoint(path) else None
+
+INVARIANCE_HEADERS = [
+    "checkpoint",
+    "action comparison",
+    "mean abs diff",
+    "max abs diff",
+    "cosine (mean)",
+    "cosine (min)",
+    "frames differing",
+]
 
 
 def invariance_section(report: Report) -> None:
@@ -250,50 +276,22 @@ def invariance_section(report: Report) -> None:
     ]
     frames = data["frames"]
     caption = (
-        f"Element-wise differences of c_t from identical images under different action inputs (joint forward pass). Frames: {frames['source']}. "
+        "Element-wise differences of c_t from identical images under different action inputs "
+        f"(joint forward pass). Frames: {frames['source']}. "
         + made_by(data["provenance"], f"n = {frames['frames']} frames")
     )
-    report.add(
-        TableBlock(
-            [
-                "checkpoint",
-                "action comparison",
-                "mean abs diff",
-                "max abs diff",
-                "cosine (mean)",
-                "cosine (min)",
-                "frames differing",
-            ],
-            rows,
-            caption,
-        )
-    )
+    report.add(TableBlock(INVARIANCE_HEADERS, rows, caption))
     if data["missing_checkpoints"]:
         report.add(Paragraph(f"Not measured (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
 
 
-def fidelity_section(report: Report) -> None:
-    report.add(Heading("Action-conditioned latent future fidelity"))
-    data = load_probe(report.run, "fidelity")
-    if data is None:
-        report.add(
-            Missing(
-                "fidelity probe (and the decoded-future grid)",
-                f"eva-lab decoder train --run {report.run.root}; eva-lab probe fidelity --run {report.run.root}",
-            )
-        )
-        return
-    fd = data["metrics"]["fd_label"]
+def _fidelity_table(data: dict[str, Any]) -> TableBlock:
+    """Each condition's decoded future against the raw future image."""
+    metrics, frames = data["metrics"], data["frames"]
     has_inception = any(c["inception_fid"] is not None for c in data["conditions"])
-    headers = [
-        "condition",
-        "SSIM vs raw GT",
-        f"{fd} vs raw GT",
-        "KID",
-        *(["Inception FID"] if has_inception else []),
-        "latent cosine",
-        "latent L1",
-    ]
+    inception = ["Inception FID"] if has_inception else []
+    headers = ["condition", "SSIM vs raw GT", f"{metrics['fd_label']} vs raw GT", "KID", *inception]
+    headers += ["latent cosine", "latent L1"]
     rows = [
         [
             c["label"],
@@ -306,33 +304,86 @@ def fidelity_section(report: Report) -> None:
         ]
         for c in data["conditions"]
     ]
-    frames = data["frames"]
     caption = (
-        f"Decoded predictions of o_t+{data['horizon']} against the raw future image. {data['metrics']['fd']}; KID: {data['metrics']['kid']}; "
-        f"Inception FID: {data['metrics']['inception_fid']}. Frames: {frames['source']}. Checkpoint {data['settings']['checkpoint']}, "
-        f"{data['settings']['proposal_steps']} proposal steps. "
+        f"Decoded predictions of o_t+{data['horizon']} against the raw future image. {metrics['fd']}; "
+        f"KID: {metrics['kid']}; Inception FID: {metrics['inception_fid']}. Frames: {frames['source']}. "
+        f"Checkpoint {data['settings']['checkpoint']}, {data['settings']['proposal_steps']} proposal steps. "
         + made_by(data["provenance"], f"n = {frames['frames']} frames")
     )
-    report.add(TableBlock(headers, rows, caption))
-    change = data["stage2_to_stage3"]
-    report.add(
-        TableBlock(
-            ["per-frame metric", "Stage 3 - Stage 2", "95% interval", "n"],
-            [
-                [name, f"{c['mean']:+.5f}", f"[{c['low']:+.5f}, {c['high']:+.5f}]", str(c["n"])]
-                for name, c in change.items()
-            ],
-            "Paired bootstrap of the per-frame change from the Stage 2 proposal's imagined future to the Stage 3 refined action's "
-            f"(SSIM: higher is closer; latent L1: lower is closer; {data['metrics']['change']}). "
-            + made_by(data["provenance"], f"n = {frames['frames']} frames"),
-        )
+    return TableBlock(headers, rows, caption)
+
+
+def _fidelity_change_table(data: dict[str, Any]) -> TableBlock:
+    """The paired per-frame change from the Stage 2 proposal's imagined future to the Stage 3 one's."""
+    rows = [
+        [name, f"{c['mean']:+.5f}", f"[{c['low']:+.5f}, {c['high']:+.5f}]", str(c["n"])]
+        for name, c in data["stage2_to_stage3"].items()
+    ]
+    caption = (
+        "Paired bootstrap of the per-frame change from the Stage 2 proposal's imagined future to the "
+        "Stage 3 refined action's "
+        f"(SSIM: higher is closer; latent L1: lower is closer; {data['metrics']['change']}). "
+        + made_by(data["provenance"], f"n = {data['frames']['frames']} frames")
     )
+    return TableBlock(["per-frame metric", "Stage 3 - Stage 2", "95% interval", "n"], rows, caption)
+
+
+def fidelity_section(report: Report) -> None:
+    report.add(Heading("Action-conditioned latent future fidelity"))
+    data = load_probe(report.run, "fidelity")
+    if data is None:
+        root = report.run.root
+        report.add(
+            Missing(
+                "fidelity probe (and the decoded-future grid)",
+                f"eva-lab decoder train --run {root}; eva-lab probe fidelity --run {root}",
+            )
+        )
+        return
+    report.add(_fidelity_table(data), _fidelity_change_table(data))
     figure(
         report,
-        report.run.probes / data["figure"],
+        probe_figure(report.run, data),
         "Decoded futures (paper Figure 4): current, raw future, decoded future, GT-action imagination, "
         "Stage 2 proposal, Stage 3 refinement; all through the same diagnostic decoder. "
-        + made_by(data["provenance"], f"{frames['frames']} frames measured"),
+        + made_by(data["provenance"], f"{data['frames']['frames']} frames measured"),
+    )
+
+
+HEATMAP_HEADERS = [
+    "representation",
+    "robot+objects mass",
+    "area (chance)",
+    "lift",
+    "robot mass / area",
+    "objects mass / area",
+    "top-10% precision",
+]
+
+
+def _heatmap_row(rep: dict[str, Any]) -> list[str]:
+    o = rep["overall"]
+    lift = o["interaction_mass"] / o["interaction_area"] if o["interaction_area"] > 0 else float("nan")
+    return [
+        rep["label"],
+        pct(o["interaction_mass"]),
+        pct(o["interaction_area"]),
+        f"{lift:.2f}",
+        f"{pct(o['robot_mass'])} / {pct(o['robot_area'])}",
+        f"{pct(o['objects_mass'])} / {pct(o['objects_area'])}",
+        pct(o["interaction_top10_precision"]),
+    ]
+
+
+def _heatmap_caption(data: dict[str, Any]) -> str:
+    frames, pixel_diff = data["frames"], data["render_check"]["mean_abs_pixel_diff_max"]
+    return (
+        "Share of activation mass s_p = ||z_p|| on the robot and task objects (MuJoCo segmentation of the "
+        "same frame) in percent, against the share of image area they cover (a uniform map's score); "
+        "lift = mass / area. Top-10%: mean robot+object coverage of the 10% most active patches. "
+        f"Re-render check: mean |pixel difference| to the stored frames <= {pixel_diff:.2f}/255. "
+        f"Frames: {frames['source']}. "
+        + made_by(data["provenance"], f"n = {data['settings']['images']} images ({frames['frames']} frames)")
     )
 
 
@@ -342,50 +393,15 @@ def heatmap_section(report: Report) -> None:
     if data is None:
         report.add(Missing("heatmap probe (and the heatmap grid)", f"eva-lab probe heatmap --run {report.run.root}"))
         return
-    rows = []
-    for rep in data["representations"]:
-        o = rep["overall"]
-        lift = o["interaction_mass"] / o["interaction_area"] if o["interaction_area"] > 0 else float("nan")
-        rows.append(
-            [
-                rep["label"],
-                pct(o["interaction_mass"]),
-                pct(o["interaction_area"]),
-                f"{lift:.2f}",
-                f"{pct(o['robot_mass'])} / {pct(o['robot_area'])}",
-                f"{pct(o['objects_mass'])} / {pct(o['objects_area'])}",
-                pct(o["interaction_top10_precision"]),
-            ]
-        )
-    frames = data["frames"]
-    caption = (
-        f"Share of activation mass s_p = ||z_p|| on the robot and task objects (MuJoCo segmentation of the same frame) in percent, against the share of "
-        f"image area they cover (a uniform map's score); lift = mass / area. Top-10%: mean robot+object coverage of the 10% most active patches. "
-        f"Re-render check: mean |pixel difference| to the stored frames <= {data['render_check']['mean_abs_pixel_diff_max']:.2f}/255. Frames: {frames['source']}. "
-        + made_by(data["provenance"], f"n = {data['settings']['images']} images ({frames['frames']} frames)")
-    )
-    report.add(
-        TableBlock(
-            [
-                "representation",
-                "robot+objects mass",
-                "area (chance)",
-                "lift",
-                "robot mass / area",
-                "objects mass / area",
-                "top-10% precision",
-            ],
-            rows,
-            caption,
-        )
-    )
+    rows = [_heatmap_row(rep) for rep in data["representations"]]
+    report.add(TableBlock(HEATMAP_HEADERS, rows, _heatmap_caption(data)))
     if data["missing_checkpoints"]:
         report.add(Paragraph(f"Not shown (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
     figure(
         report,
-        report.run.probes / data["figure"],
+        probe_figure(report.run, data),
         "Patch-norm heatmaps (paper Figure 3), each map normalised on its own; the second column marks robot (red) "
-        "and task objects (blue). " + made_by(data["provenance"], f"{frames['frames']} frames measured"),
+        "and task objects (blue). " + made_by(data["provenance"], f"{data['frames']['frames']} frames measured"),
     )
 
 
@@ -395,6 +411,54 @@ ABLATION_HEADINGS = {
     "wm_source": "World-model source and proposal-budget mismatch",
     "representation": "Current-representation variants (Stage 2)",
 }
+TIMED_PHASES = ("total", "proposal")
+"""The decision-time columns of a timed ablation table (``decision (ms)``, ``proposal (ms)``)."""
+
+
+def _ablation_rows(table: dict[str, Any], timing: bool) -> list[list[str]]:
+    rows = []
+    for row in table["rows"]:
+        versus = "reference" if "vs_reference" not in row else paired_cell(row["vs_reference"]["overall"])
+        time_ms = [f"{row['timing']['median_ms'][phase]:.1f}" for phase in TIMED_PHASES] if timing else []
+        rows.append(
+            [
+                row["label"],
+                *(row["columns"].get(c, "") for c in table["columns"]),
+                row["checkpoint"],
+                str(row["steps"]),
+                *time_ms,
+                rate_cell(row["success"]["overall"]),
+                versus,
+            ]
+        )
+    return rows
+
+
+def _ablation_caption(table: dict[str, Any], timing: bool, provenance: dict[str, Any]) -> str:
+    s, first = table["settings"], table["rows"][0]
+    trained = ", ".join(sorted({f"{r['checkpoint']}: {r['training_steps']}" for r in table["rows"]}))
+    time_note = ""
+    if timing:
+        t = first["timing"]
+        time_note = f"Time: median of {t['repeats']} decisions, {t['what']}, on {t['hardware']}. "
+    return (
+        f"{table['title']}. Success in percent (successes/n) [95% Wilson interval]; "
+        f"vs reference = paired difference to '{table['reference']}' "
+        f"[bootstrap 95%], exact McNemar p. Episodes per task: {s['episodes_per_task']}, K={s['execute']}"
+        + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
+        + f". Training steps: {trained}. "
+        + (f"{table['note']}. " if table["note"] else "")
+        + time_note
+        + made_by(provenance, f"n = {first['success']['overall']['n']} episodes per cell", s["seeds"])
+    )
+
+
+def ablation_table(table: dict[str, Any], provenance: dict[str, Any]) -> TableBlock:
+    """One ablation table of ``probes/ablate.json``: a row per cell, each against the reference row."""
+    timing = any("timing" in row for row in table["rows"])
+    times = ["decision (ms)", "proposal (ms)"] if timing else []
+    headers = ["variant", *table["columns"], "checkpoint", "S", *times, "success (%)", "vs reference (points)"]
+    return TableBlock(headers, _ablation_rows(table, timing), _ablation_caption(table, timing, provenance))
 
 
 def ablation_sections(report: Report) -> None:
@@ -403,52 +467,10 @@ def ablation_sections(report: Report) -> None:
         report.add(Heading(ABLATION_HEADINGS[name]))
         table = (data or {}).get("tables", {}).get(name)
         if table is None:
-            report.add(
-                Missing(f"ablation table {name!r}", f"eva-lab probe ablate --run {report.run.root} --tables {name}")
-            )
+            command = f"eva-lab probe ablate --run {report.run.root} --tables {name}"
+            report.add(Missing(f"ablation table {name!r}", command))
             continue
-        timing = any("timing" in row for row in table["rows"])
-        headers = [
-            "variant",
-            *table["columns"],
-            "checkpoint",
-            "S",
-            *(["decision (ms)", "proposal (ms)"] if timing else []),
-            "success (%)",
-            "vs reference (points)",
-        ]
-        rows = []
-        for row in table["rows"]:
-            versus = "reference" if "vs_reference" not in row else paired_cell(row["vs_reference"]["overall"])
-            time_ms = [f"{row['timing']['median_ms'][phase]:.1f}" for phase in ("total", "proposal")] if timing else []
-            rows.append(
-                [
-                    row["label"],
-                    *(row["columns"].get(c, "") for c in table["columns"]),
-                    row["checkpoint"],
-                    str(row["steps"]),
-                    *time_ms,
-                    rate_cell(row["success"]["overall"]),
-                    versus,
-                ]
-            )
-        s = table["settings"]
-        n = table["rows"][0]["success"]["overall"]["n"]
-        trained = ", ".join(sorted({f"{r['checkpoint']}: {r['training_steps']}" for r in table["rows"]}))
-        caption = (
-            f"{table['title']}. Success in percent (successes/n) [95% Wilson interval]; vs reference = paired difference to '{table['reference']}' "
-            f"[bootstrap 95%], exact McNemar p. Episodes per task: {s['episodes_per_task']}, K={s['execute']}"
-            + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
-            + f". Training steps: {trained}. "
-            + (f"{table['note']}. " if table["note"] else "")
-            + (
-                f"Time: median of {table['rows'][0]['timing']['repeats']} decisions, {table['rows'][0]['timing']['what']}, on {table['rows'][0]['timing']['hardware']}. "
-                if timing
-                else ""
-            )
-            + made_by(data["provenance"], f"n = {n} episodes per cell", s["seeds"])
-        )
-        report.add(TableBlock(headers, rows, caption))
+        report.add(ablation_table(table, data["provenance"]))
 
 
 def build(run_dir: Path) -> Report:
@@ -456,11 +478,13 @@ def build(run_dir: Path) -> Report:
     run, config = open_run(run_dir)
     report = Report(run)
     report.add(Heading(f"eva-lab report: {run.name}", level=1))
+    vision, built = config.vision, datetime.now(timezone.utc).isoformat(timespec="seconds")
     report.add(
         Paragraph(
-            f"Run {run.root} | preset {config.name} | vision encoder {config.vision.encoder} ({config.vision.resolution} px, views {', '.join(config.vision.views)}) | "
-            f"text encoder {config.text.encoder} | H={config.action.horizon}, S={config.policy.euler_steps} | training seed {config.train.seed} | "
-            f"report built {datetime.now(timezone.utc).isoformat(timespec='seconds')} at commit {short_commit(git_commit())}."
+            f"Run {run.root} | preset {config.name} | vision encoder {vision.encoder} "
+            f"({vision.resolution} px, views {', '.join(vision.views)}) | "
+            f"text encoder {config.text.encoder} | H={config.action.horizon}, S={config.policy.euler_steps} | "
+            f"training seed {config.train.seed} | report built {built} at commit {short_commit(git_commit())}."
         )
     )
     success_section(report)
@@ -502,18 +526,25 @@ def _md_block(block: Block, report: Report) -> list[str]:
         lines = ["| " + " | ".join(_md_cell(h) for h in block.headers) + " |", "|" + "---|" * len(block.headers)]
         lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in block.rows]
         return ["\n".join(lines), f"\n*{block.caption}*\n"]
-    return [f"![{block.path.stem}]({Path('..') / block.path.relative_to(report.run.root)})\n", f"*{block.caption}*\n"]
+    link = Path("..") / block.path.relative_to(report.run.root)
+    return [f"![{block.path.stem}]({link})\n", f"*{block.caption}*\n"]
 
 
-STYLE = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
-table{border-collapse:collapse;margin:.5em 0;font-size:.9em}th,td{border:1px solid #ccc;padding:.25em .5em;text-align:right}
-th:first-child,td:first-child{text-align:left}th{background:#f3f3f3}.caption{font-size:.85em;color:#555;margin-bottom:1.5em}
-.missing{color:#a00}img{max-width:100%}"""
+STYLE = (
+    "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}\n"
+    "table{border-collapse:collapse;margin:.5em 0;font-size:.9em}"
+    "th,td{border:1px solid #ccc;padding:.25em .5em;text-align:right}\n"
+    "th:first-child,td:first-child{text-align:left}th{background:#f3f3f3}"
+    ".caption{font-size:.85em;color:#555;margin-bottom:1.5em}\n"
+    ".missing{color:#a00}img{max-width:100%}"
+)
+"""The report page's style sheet (inlined: the page has no external resource)."""
 
 
 def to_html(report: Report) -> str:
+    title = f"{html.escape(report.run.name)} report"
     parts = [
-        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(report.run.name)} report</title><style>{STYLE}</style></head><body>"
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{title}</title><style>{STYLE}</style></head><body>"
     ]
     for i, block in enumerate(report.blocks):
         if i == 2:
@@ -537,19 +568,34 @@ def _html_block(block: Block) -> str:
     if isinstance(block, Paragraph):
         return f"<p>{html.escape(block.text)}</p>"
     if isinstance(block, Missing):
-        return f"<p class='missing'><b>Missing:</b> {html.escape(block.what)}. Run <code>{html.escape(block.command)}</code>.</p>"
+        command = f"<code>{html.escape(block.command)}</code>"
+        return f"<p class='missing'><b>Missing:</b> {html.escape(block.what)}. Run {command}.</p>"
     if isinstance(block, TableBlock):
         head = "".join(f"<th>{html.escape(h)}</th>" for h in block.headers)
         body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in block.rows)
         return f"<table><tr>{head}</tr>{body}</table><div class='caption'>{html.escape(block.caption)}</div>"
     data = base64.b64encode(block.path.read_bytes()).decode("ascii")
-    return f"<figure><img alt='{html.escape(block.path.stem)}' src='data:image/png;base64,{data}'><figcaption class='caption'>{html.escape(block.caption)}</figcaption></figure>"
+    image = f"<img alt='{html.escape(block.path.stem)}' src='data:image/png;base64,{data}'>"
+    return f"<figure>{image}<figcaption class='caption'>{html.escape(block.caption)}</figcaption></figure>"
 
 
-def write_report(run_dir: Path) -> tuple[Path, Path, Report]:
-    """Build the report of ``run_dir`` and write ``report/report.md`` and ``report/report.html``."""
+@dataclass(frozen=True)
+class ReportFiles:
+    """A written report: its Markdown and HTML files and the blocks they render."""
+
+    markdown: Path
+    html: Path
+    report: Report
+
+    @property
+    def missing(self) -> list[Missing]:
+        return self.report.missing
+
+
+def write_report(run_dir: Path) -> ReportFiles:
+    """Build the report of ``run_dir`` and write ``report/report.md`` and ``report/report.html`` atomically."""
     report = build(run_dir)
-    md, page = report.run.report / "report.md", report.run.report / "report.html"
-    atomic_write_text(md, to_markdown(report))
+    markdown, page = report.run.report_markdown, report.run.report_html
+    atomic_write_text(markdown, to_markdown(report))
     atomic_write_text(page, to_html(report))
-    return md, page, report
+    return ReportFiles(markdown, page, report)

@@ -1,4 +1,8 @@
-"""``eva-lab report --run R``: the batch report of one run (the ``report`` entry point)."""
+"""``eva-lab report --run R``: the batch report of one run (the ``report`` entry point).
+
+The command over :func:`reports.build.write_report`, which builds and writes the report and
+returns a :class:`reports.build.ReportFiles`; the command prints what was written and missing.
+"""
 
 from __future__ import annotations
 
@@ -17,8 +21,8 @@ def report(run: Path) -> int:
     """
     from reports.build import write_report
 
-    md, page, built = write_report(run)
-    print(f"report: wrote {md} and {page}")
-    if built.missing:
-        print(f"report: {len(built.missing)} result(s) missing: " + "; ".join(m.what for m in built.missing))
+    written = write_report(run)
+    print(f"report: wrote {written.markdown} and {written.html}")
+    if written.missing:
+        print(f"report: {len(written.missing)} result(s) missing: " + "; ".join(m.what for m in written.missing))
     return 0

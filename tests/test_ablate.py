@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from eva_lab.cli import main
 from eva_lab.config import preset
 from probes.ablate import TABLES, Cell, decision_timing, table_specs
@@ -82,3 +84,31 @@ def test_decision_timing_reports_median_milliseconds_per_phase(tiny_run):
     timing = decision_timing(RunDir(tiny_run), Cell("S = 1", "stage3", "refined", 1), repeats=3, warmup=1)
     assert set(timing["median_ms"]) == set(PHASES) and timing["repeats"] == 3 and timing["threads"] == 1
     assert timing["median_ms"]["total"] >= timing["median_ms"]["proposal"] > 0
+
+
+def test_ablation_cells_are_evaluated_through_the_library_on_the_chosen_split(tiny_run, tmp_path, capsys):
+    from eva_lab.eval.evaluate import EvalResult
+    from eva_lab.model.checkpoint import read_sidecar
+    from eva_lab.run import RunDir
+    from probes.ablate import EvalSettings, evaluate_cell
+    from tests.fixtures_tiny_run import private_copy
+
+    run = RunDir(private_copy(tiny_run, tmp_path / "run"))
+    cell = Cell("Stage 2 co-trained c_t", "stage2", "proposal")
+    sidecar = read_sidecar(run.checkpoint("stage2"))
+    settings = EvalSettings(episodes_per_task=1, max_steps=4, split="validation")
+    result = evaluate_cell(run, cell, sidecar, settings)
+    assert isinstance(result, EvalResult) and result.path == run.eval_result("stage2_proposal_s3_k8_t4_validation.json")
+    assert result.settings["split"] == "validation" and result.path.is_file()
+    assert capsys.readouterr().out == ""  # the library prints nothing
+    assert "split" not in EvalSettings().to_dict()  # test-split tables keep their recorded settings
+    assert settings.to_dict()["split"] == "validation"
+
+
+def test_eval_settings_check_their_values():
+    from probes.ablate import EvalSettings
+
+    with pytest.raises(ValueError, match="episodes_per_task must be a positive integer, got 0"):
+        EvalSettings(episodes_per_task=0)
+    with pytest.raises(ValueError, match="split must be one of"):
+        EvalSettings(split="train")

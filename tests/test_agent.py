@@ -127,3 +127,55 @@ def test_from_run_loads_the_checkpoint_normaliser_and_encoders(tmp_path, model, 
 def test_agent_refuses_a_normaliser_of_another_action_dimension(model, encoders):
     with pytest.raises(ValueError, match="d_a=3"):
         EvaAgent(CONFIG, model, encoders[0], encoders[1], ActionNormalizer(mean=np.zeros(3), std=np.ones(3)))
+
+
+def test_deciding_from_encoded_features_equals_deciding_from_the_observation(agent):
+    obs = [random_observation(5), random_observation(6)]
+    encoded = agent.encode_observation(obs[0])
+    assert encoded.features.shape == (CONFIG.vision.num_tokens, CONFIG.vision.feature_dim) and encoded.ms > 0
+    direct = agent.decide(obs[0], "reach the goal", noise=noise(1, 3))
+    reused = agent.decide(obs[0], "reach the goal", noise=noise(1, 3), encoded=encoded)
+    np.testing.assert_array_equal(reused.actions, direct.actions)
+    torch.testing.assert_close(reused.features, direct.features, rtol=0, atol=0)
+    assert reused.encode_ms == encoded.ms
+    batch = agent.decide(obs, "reach the goal", noise=noise(2, 4), encoded=agent.encode_observation(obs))
+    np.testing.assert_array_equal(batch.actions, agent.decide(obs, "reach the goal", noise=noise(2, 4)).actions)
+    with pytest.raises(ValueError, match="encoded features have shape"):
+        agent.decide(obs, "reach the goal", noise=noise(2), encoded=encoded)
+
+
+def test_a_refined_proposal_decision_executes_the_proposal_and_keeps_the_refined_chunk(agent):
+    obs = random_observation(7)
+    shown = agent.decide(obs, "reach the goal", mode="proposal", refine=True, rounds=2, noise=noise(1, 8))
+    refined = agent.decide(obs, "reach the goal", mode="refined", rounds=2, noise=noise(1, 8))
+    plain = agent.decide(obs, "reach the goal", mode="proposal", noise=noise(1, 8))
+    np.testing.assert_array_equal(shown.actions, plain.actions)
+    np.testing.assert_array_equal(shown.actions, shown.proposal_actions)
+    np.testing.assert_array_equal(shown.refined_actions, refined.actions)
+    assert plain.refined_actions is None and refined.refined_actions is not None
+
+
+def test_imagine_prefix_pads_the_executed_prefix_with_the_stationary_action(agent, model, encoders):
+    import dataclasses
+
+    chunk = np.linspace(-1, 1, CONFIG.action.horizon * CONFIG.action.dim, dtype=np.float32).reshape(
+        CONFIG.action.horizon, CONFIG.action.dim
+    )
+    padded = agent.prefix_chunk(chunk, keep=3).numpy()
+    np.testing.assert_array_equal(padded[:3], NORMALIZER.normalize(chunk[:3]))
+    np.testing.assert_array_equal(
+        padded[3:], np.broadcast_to(NORMALIZER.stationary("delta", chunk[2]), padded[3:].shape)
+    )
+    absolute = dataclasses.replace(CONFIG, action=dataclasses.replace(CONFIG.action, kind="absolute"))
+    holding = EvaAgent(absolute, model, encoders[0], encoders[1], NORMALIZER).prefix_chunk(chunk, keep=3).numpy()
+    np.testing.assert_array_equal(holding[3:], np.broadcast_to(NORMALIZER.normalize(chunk[2]), holding[3:].shape))
+    with pytest.raises(ValueError, match="keep must be an integer"):
+        agent.prefix_chunk(chunk, keep=0)
+
+    features = agent.encode_observation(random_observation(9)).features
+    futures = agent.imagine_prefix(features, [chunk, -chunk], keep=3)
+    assert futures.shape == (2, CONFIG.vision.num_tokens, CONFIG.vision.feature_dim)
+    with torch.no_grad():
+        state = model.imaginer.encode_current(features[None])
+        expected = model.imaginer.imagine(state, agent.prefix_chunk(-chunk, 3)[None])[0]
+    torch.testing.assert_close(futures[1], expected)

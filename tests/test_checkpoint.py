@@ -21,6 +21,7 @@ from eva_lab.model.checkpoint import (
     load_state_dict,
     read_config,
     read_sidecar,
+    remove_checkpoint,
     restore_optimizer_state,
     save_checkpoint,
     save_state_dict,
@@ -317,3 +318,18 @@ def test_restore_rejects_foreign_or_incomplete_state():
         restore_optimizer_state(
             _adamw(model), {k: v for k, v in tensors.items() if k != "optimizer.state.0.exp_avg"}, meta
         )
+
+
+def test_remove_checkpoint_deletes_both_files_and_accepts_missing_ones(tmp_path):
+    path = tmp_path / "stage1.resume.safetensors"
+    save_state_dict(path, {"x": torch.zeros(2)})
+    (tmp_path / "stage1.safetensors").write_bytes(b"other checkpoint")
+    remove_checkpoint(path)
+    assert [p.name for p in tmp_path.iterdir()] == ["stage1.safetensors"]
+    remove_checkpoint(path)  # nothing left to delete: no error
+    save_state_dict(path, {"x": torch.zeros(2)})
+    path.unlink()  # a crash left the sidecar alone
+    remove_checkpoint(path)
+    assert not ckpt.sidecar_path(path).exists()
+    with pytest.raises(ValueError, match=r"must end in '\.safetensors'"):
+        remove_checkpoint(tmp_path / "stage1.json")

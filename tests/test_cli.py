@@ -93,3 +93,18 @@ def test_info_table_and_bad_preset(capsys):
     assert "stage3_total" in out and f"{totals['stage3_total']:,}" in out
     assert main(["info", "--preset", "huge"]) == 2
     assert "unknown preset 'huge'" in capsys.readouterr().err
+
+
+def test_a_command_that_rejects_its_input_exits_2_with_one_line(tmp_path, capsys, monkeypatch):
+    import eva_lab.cli
+
+    assert main(["eval", "--run", str(tmp_path / "none"), "--episodes-per-task", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("eva-lab eval: no checkpoint at ") and err.count("\n") == 1
+
+    def missing_file(name, args):
+        raise FileNotFoundError(f"{tmp_path / 'demos.h5'} does not exist")
+
+    monkeypatch.setattr(eva_lab.cli, "run", missing_file)
+    assert main(["collect", "--run", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == f"eva-lab collect: {tmp_path / 'demos.h5'} does not exist\n"

@@ -11,11 +11,12 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from eva_lab.data import collect as collect_module  # noqa: E402
-from eva_lab.data.collect import collect, rollout  # noqa: E402
+from eva_lab.data.collect import CollectSummary, TaskSummary, collect, collect_demos, rollout  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
 from eva_lab.envs import EVAL_SEED_OFFSET  # noqa: E402
 from eva_lab.envs.instructions import INSTRUCTIONS  # noqa: E402
 from eva_lab.envs.metaworld_env import MetaWorldEnv, expert  # noqa: E402
+from eva_lab.run import RunDir  # noqa: E402
 
 
 def test_collect_two_reach_episodes_then_resume(tmp_path):
@@ -47,6 +48,25 @@ def test_collect_two_reach_episodes_then_resume(tmp_path):
     assert json.loads((run / "collect.json").read_text())["this_call"]["steps"] < summary["steps"]
     with pytest.raises(ValueError, match="resolution"):
         collect(run, tasks=("reach",), episodes_per_task=3, resolution=64)
+
+
+def test_library_returns_the_summary_and_the_command_writes_and_prints_it(tmp_path, capsys):
+    run = RunDir(tmp_path / "run")
+    summary = collect_demos(run.root, tasks=("reach",), episodes_per_task=1, resolution=16, settle_steps=0)
+    assert isinstance(summary, CollectSummary) and isinstance(summary.per_task["reach-v3"], TaskSummary)
+    assert summary.complete and summary.episodes == 1 and summary.steps == summary.this_call.steps > 0
+    assert summary.file_size_bytes == run.demos.stat().st_size
+    assert capsys.readouterr().out == "", "the library function prints nothing"
+    assert not run.collect_summary.exists(), "the library function writes only demos.h5"
+    assert sorted(p.name for p in run.root.iterdir()) == ["demos.h5"]  # no temporary left behind
+
+    # The command over it: nothing left to collect, so this call rolls out nothing.
+    assert collect(run.root, tasks=("reach",), episodes_per_task=1, resolution=16, settle_steps=0) == 0
+    assert capsys.readouterr().out == f"collect: 1 episodes, {summary.steps} steps in {run.demos} (complete)\n"
+    stored = json.loads(run.collect_summary.read_text())
+    assert stored["this_call"]["steps"] == 0
+    without_call = {k: v for k, v in summary.to_dict().items() if k != "this_call"}
+    assert {k: v for k, v in stored.items() if k != "this_call"} == without_call  # the same stored episodes
 
 
 def test_failed_attempts_are_dropped_and_replaced_by_the_next_seed(tmp_path, monkeypatch):
@@ -82,8 +102,10 @@ def test_rollout_is_reproducible_and_noise_is_seeded():
 
 
 def test_collect_rejects_bad_arguments(tmp_path):
-    with pytest.raises(ValueError, match="episodes_per_task"):
+    with pytest.raises(ValueError, match="episodes_per_task must be a positive integer, got 0"):
         collect(tmp_path, episodes_per_task=0)
+    with pytest.raises(ValueError, match="workers must be a positive integer, got True"):
+        collect(tmp_path, workers=True)
     with pytest.raises(ValueError, match="unknown suite"):
         collect(tmp_path, suite="mt11")
     with pytest.raises(ValueError, match="action_noise"):

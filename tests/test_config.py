@@ -58,7 +58,7 @@ def test_missing_json_fields_take_their_defaults():
         (lambda: WorldModelConfig(mlp_ratio="4"), r"world_model\.mlp_ratio must be a finite number > 0, got '4'"),
         (lambda: ActionConfig(horizon=-16), r"action\.horizon must be a positive integer, got -16"),
         (lambda: ActionConfig(dim=True), r"action\.dim must be a positive integer, got True"),
-        (lambda: ActionConfig(kind="joint"), r"action\.kind must be 'delta' or 'absolute', got 'joint'"),
+        (lambda: ActionConfig(kind="joint"), r"action\.kind must be one of .*delta.*absolute.*, got 'joint'"),
         (lambda: VisionConfig(views=()), r"vision\.views must be a non-empty tuple"),
         (lambda: VisionConfig(views=("a", "a")), r"vision\.views has duplicates"),
         (lambda: VisionConfig(encoder=""), r"vision\.encoder must be a non-empty registry name"),
@@ -105,7 +105,7 @@ def test_bad_json_raises_naming_the_field(data, match):
 def test_steps_for_names_the_stage():
     train = TrainConfig(stage1_steps=10, stage2_steps=20, stage3_steps=30)
     assert [train.steps_for(stage) for stage in (1, 2, 3)] == [10, 20, 30]
-    with pytest.raises(ValueError, match="stage must be 1, 2 or 3, got 4"):
+    with pytest.raises(ValueError, match=r"stage must be one of \(1, 2, 3\), got 4"):
         train.steps_for(4)
 
 
@@ -114,3 +114,12 @@ def test_replace_revalidates():
     assert config.replace(action=ActionConfig(dim=7)).action.dim == 7
     with pytest.raises(ValueError, match=r"config\.refiner must be a RefinerConfig"):
         config.replace(refiner={"depth": 2})
+
+
+def test_numpy_scalars_are_stored_as_python_values():
+    import numpy as np
+
+    action = ActionConfig(dim=np.int64(7), horizon=np.int32(8))
+    refiner = RefinerConfig(use_future=np.bool_(False))
+    assert type(action.dim) is int and type(action.horizon) is int and type(refiner.use_future) is bool
+    assert EvaConfig.from_json(EvaConfig(action=action, refiner=refiner).to_json()).action == ActionConfig(7, 8)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import inspect
+import json
 import os
 import time
 
@@ -16,12 +18,13 @@ import viser
 
 from dashboards.bench import random_run
 from dashboards.cli import dashboard, remote_binding_error
-from dashboards.heatmap import heatmap_images, patch_norms
 from dashboards.scene import MujocoScene, drawable_geoms
-from dashboards.session import Session, Settings, ee_path, prefix_chunk
+from dashboards.session import Session, ee_path
 from eva_lab.data.demos import Demo, DemoWriter
 from eva_lab.envs import Observation, make_env
 from eva_lab.envs.metaworld_env import expert
+from eva_lab.loop import DecisionSettings
+from probes import patch_norm
 
 ALL_TYPES_XML = """
 <mujoco>
@@ -75,8 +78,8 @@ def session_for(agent, task="reach-v3", max_steps=20, **settings) -> Session:
         agent,
         task,
         seed=3,
-        settings=Settings(**settings),
-        env_factory=lambda task, resolution: make_env(task, resolution=resolution, max_steps=max_steps),
+        settings=DecisionSettings(**settings),
+        env_factory=functools.partial(make_env, max_steps=max_steps),
     )
 
 
@@ -124,37 +127,32 @@ def test_ee_path_integrates_clipped_scaled_deltas():
     np.testing.assert_allclose(path, [[0.0, 0.6, 0.2], [0.01, 0.6, 0.2], [0.02, 0.59, 0.205]])
 
 
-def test_prefix_chunk_keeps_k_actions_then_the_stationary_action():
-    from eva_lab.data.normalize import ActionNormalizer
-
-    normalizer = ActionNormalizer(mean=np.full(4, 0.1), std=np.full(4, 0.5))
-    chunk = np.arange(24, dtype=np.float32).reshape(6, 4) / 24
-    padded = prefix_chunk(normalizer, "delta", chunk, keep=2).numpy()
-    np.testing.assert_allclose(padded[:2], normalizer.normalize(chunk[:2]), rtol=1e-6)
-    np.testing.assert_allclose(
-        padded[2:], np.broadcast_to(normalizer.normalize(np.zeros(4, np.float32)), (4, 4)), rtol=1e-6
-    )
-
-
-def test_patch_norm_maps_are_normalised_per_view():
-    tokens = np.ones((2 * 4, 3), np.float32)
-    tokens[2] *= 5.0  # view 0, patch (1, 0)
-    tokens[4:] *= np.arange(1, 5, dtype=np.float32)[:, None] * 100  # view 1: a larger scale
-    maps = patch_norms(tokens, views=2, grid=2)
-    assert maps.shape == (2, 2, 2)
-    assert maps[0, 1, 0] == 1.0 and maps[0].min() == 0.0
-    np.testing.assert_allclose(maps[1].ravel(), [0, 1 / 3, 2 / 3, 1], atol=1e-6)
-    images = {"a": np.zeros((8, 8, 3), np.uint8), "b": np.zeros((8, 8, 3), np.uint8)}
-    overlaid = heatmap_images(images, tokens, ("a", "b"), grid=2)
-    assert overlaid["a"].shape == (8, 8, 3) and overlaid["a"].dtype == np.uint8
-    assert overlaid["a"][4:, :4].sum() > overlaid["a"][:4, :4].sum()  # the hot patch is brighter
+def test_the_dashboard_overlay_is_the_patch_norm_probes_map(agent):
+    session = session_for(agent, execute=4)
+    try:
+        session.step()
+        frame = session.frame
+        vision = agent.config.vision
+        features = agent.encode([frame.observation])[0]
+        for kind, tokens in (("features", features), ("c_t", agent.current_tokens(features))):
+            scores = patch_norm.patch_activation(tokens, len(vision.views), vision.grid_size)
+            np.testing.assert_array_equal(session.patch_scores(frame, kind), scores)
+            overlaid = session.heatmap(frame, kind)
+            assert set(overlaid) == set(vision.views)
+            for i, view in enumerate(vision.views):
+                expected = np.round(patch_norm.overlay(frame.images[view], scores[i]) * 255.0).astype(np.uint8)
+                np.testing.assert_array_equal(overlaid[view], expected)
+        assert not np.array_equal(session.heatmap(frame, "features")[vision.views[0]], frame.images[vision.views[0]])
+    finally:
+        session.close()
 
 
 # -- session -------------------------------------------------------------------------------
 def test_session_executes_k_actions_per_decision(agent):
-    session = session_for(agent, max_steps=20, k=8)
+    session = session_for(agent, max_steps=20, execute=8)
     try:
         first = session.step()
+        assert session.settings.refine is True  # the refiner always runs, so its chunk can be shown
         assert (first.index, first.step, first.executed_steps) == (0, 0, 8)
         assert len(session.live.frames) == 9 and session.decisions_made == 1
         assert set(first.chunks) == {"proposal", "refined"} and first.executed == "refined"
@@ -163,12 +161,13 @@ def test_session_executes_k_actions_per_decision(agent):
         assert first.refinement_size > 0 and first.consequence_error >= 0 and first.persistence_error >= 0
         np.testing.assert_allclose(session.live.frames[0].ee_pos, first.ee_start)
 
-        session.update_settings(k=3, execute="proposal")
+        session.update_settings(execute=3, mode="proposal")
         second = session.step()
         assert (second.step, second.executed_steps, second.executed) == (8, 3, "proposal")
+        assert set(second.chunks) == {"proposal", "refined"}  # the refined chunk is shown, not executed
         assert len(session.live.frames) == 12
 
-        session.update_settings(k=8)
+        session.update_settings(execute=8)
         third = session.step()
         assert (third.step, third.executed_steps) == (11, 8)
         fourth = session.step()  # only one step left before max_steps=20
@@ -180,11 +179,14 @@ def test_session_executes_k_actions_per_decision(agent):
 
 
 def test_consequence_error_compares_the_executed_prefix_with_the_observed_frame(agent):
-    session = session_for(agent, k=3)
+    session = session_for(agent, execute=3)
     try:
         record = session.step()
         model = agent.model
-        prefix = prefix_chunk(agent.normalizer, agent.config.action.kind, record.chunks["refined"], 3)[None]
+        raw = np.asarray(record.chunks["refined"], np.float32)
+        padded = agent.normalizer.normalize(raw).copy()
+        padded[3:] = agent.normalizer.normalize(np.zeros_like(raw[0]))  # delta actions: a raw zero is stationary
+        prefix = torch.from_numpy(padded)[None]
         with torch.no_grad():
             imagined = model.imaginer.imagine(model.imaginer.encode_current(record.features[None]), prefix)[0]
             last = session.live.frames[-1]
@@ -199,7 +201,7 @@ def test_consequence_error_compares_the_executed_prefix_with_the_observed_frame(
 def test_live_decisions_draw_the_evaluations_flow_noise(agent):
     from eva_lab.eval.rollout import decision_noise
 
-    session = session_for(agent, k=4)
+    session = session_for(agent, execute=4)
     try:
         session.step()
         second = session.step()
@@ -220,7 +222,7 @@ def test_live_decisions_draw_the_evaluations_flow_noise(agent):
 
 
 def test_frames_between_decisions_are_rendered_only_when_replayed(agent):
-    session = session_for(agent, k=4)
+    session = session_for(agent, execute=4)
     try:
         session.step()
         frames = session.live.frames
@@ -236,7 +238,7 @@ def test_frames_between_decisions_are_rendered_only_when_replayed(agent):
 
 
 def test_replay_restores_stored_states_without_touching_the_live_episode(agent):
-    session = session_for(agent, k=4)
+    session = session_for(agent, execute=4)
     try:
         session.step()
         session.step()
@@ -281,7 +283,7 @@ def test_demo_replay_draws_the_expert_chunk_next_to_the_agents(agent, tmp_path):
                 success=False,
             )
         )
-    session = Session(agent, "reach-v3", settings=Settings(k=4), demos=demos)
+    session = Session(agent, "reach-v3", settings=DecisionSettings(execute=4), demos=demos)
     try:
         assert "demo:demo_0" in session.replay_sources()
         episode = session.start_replay("demo:demo_0")
@@ -318,12 +320,19 @@ def test_dashboard_controls_drive_the_shared_session(tmp_path):
     from dashboards.app import LIVE, start
 
     app = start(random_run(tmp_path / "tiny", "tiny"), task="reach-v3", seed=5, port=0, max_steps=24)
-    idle = lambda: app.worker.submit(lambda: None).result()
+
+    def idle():
+        app.worker.submit(lambda: None).result()
+
     try:
         session = app.session
         app.k.value = 4  # the slider's callback changes the next decision's K
         idle()
-        assert session.settings.k == 4 and app.advance().executed_steps == 4
+        assert session.settings.execute == 4 and app.advance().executed_steps == 4
+        app.overlay.value = "encoder features"  # the camera panel shows the patch-norm probe's overlay
+        idle()
+        assert app.error is None
+        app.overlay.value = "none"
 
         app._set_playing(True)
         deadline = time.monotonic() + 120
@@ -349,3 +358,15 @@ def test_dashboard_controls_drive_the_shared_session(tmp_path):
         assert session.replay is None and app.error is None
     finally:
         app.close()
+
+
+def test_bench_returns_its_measurements_and_main_prints_them(tmp_path, capsys, monkeypatch):
+    from dashboards import bench as bench_module
+
+    result = bench_module.bench(preset="tiny", decisions=2, warmup=1, k=4, browser=False)
+    assert isinstance(result, bench_module.DashboardBench) and capsys.readouterr().out == ""
+    assert result.k == 4 and result.decisions_per_s > 0 and result.browser_clients == 0
+    assert {"dashboard_step", "encode", "total"} <= set(result.median_ms)
+    monkeypatch.setattr(bench_module, "bench", lambda *args: result)
+    assert bench_module.main(preset="tiny") == 0
+    assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(result.to_dict()))

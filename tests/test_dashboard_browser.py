@@ -57,13 +57,13 @@ def test_single_step_twice_in_chromium(tmp_path):
                 for clicks in (1, 2):
                     step.click()
                     wait_for(
-                        lambda: (
+                        lambda clicks=clicks: (
                             app.session.decisions_made == start_count + clicks
                             and app.rendered >= start_renders + clicks
                         )
                     )
                 assert app.session.decisions_made == start_count + 2
-                assert len(app.session.live.frames) == 1 + 2 * app.session.settings.k
+                assert len(app.session.live.frames) == 1 + 2 * app.session.settings.execute
                 sync_api.expect(page.get_by_text(f"decisions {start_count + 2}")).to_be_visible(timeout=TIMEOUT_MS)
                 page.wait_for_timeout(2000)  # let the browser draw the last update
                 after = [cameras.nth(i).screenshot() for i in range(cameras.count())]

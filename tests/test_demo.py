@@ -14,7 +14,7 @@ from eva_lab.run import RunDir  # noqa: E402
 def test_quick_demo_runs_end_to_end_and_resumes_by_skipping(tmp_path):
     run = RunDir(tmp_path / "quick")
     assert demo(run=run.root, quick=True, workers=1) == 0
-    summary = json.loads((run.root / "demo.json").read_text())
+    summary = json.loads(run.demo_summary.read_text())
     statuses = {step["name"]: step["status"] for step in summary["steps"]}
     assert all(status == "ok" for status in statuses.values()), statuses
     assert {"collect", "encode", "train stage 1", "train stage 2", "train stage 3", "report"} <= set(statuses)

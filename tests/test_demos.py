@@ -170,7 +170,9 @@ def test_crash_while_merging_never_corrupts_or_duplicates(tmp_path, point):
     assert run_writer(tmp_path, path, point, 1, 2) == 3
     if point == "mid-merge":
         assert path.read_bytes() == before, "demos.h5 must stay the last complete version"
+        assert list(tmp_path.glob(".demos.h5.*.tmp")), "the crash should leave the merge's temporary file"
     writer = DemoWriter(path, attrs={"resolution": 8})
+    assert not list(tmp_path.glob(".demos.h5.*.tmp")), "reopening the writer removes the stale merge temporary"
     assert writer.done == {("reach-v3", 0), ("reach-v3", 1), ("reach-v3", 2)}
     writer.close()
     with DemoFile(path) as f:

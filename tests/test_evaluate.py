@@ -1,4 +1,4 @@
-"""The eval command and its library: result files, skip and resume, bad requests, paired comparison."""
+"""The evaluation library and the eval command: result files, skip and resume, bad requests, paired comparison."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import functools
 import json
 import math
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -68,7 +69,7 @@ def tiny_run(tmp_path_factory):
 
 
 def test_checkpoint_names_and_result_names():
-    from eva_lab.eval.cli import checkpoint_name, result_name
+    from eva_lab.eval.evaluate import checkpoint_name, result_name
 
     assert checkpoint_name("stage3") == "stage3"
     assert checkpoint_name("stage3:no-future") == "stage3-no-future"
@@ -89,8 +90,9 @@ def test_checkpoint_names_and_result_names():
 
 
 def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monkeypatch):
-    from eva_lab.eval import cli
-    from eva_lab.eval.cli import compare, evaluate
+    import eva_lab.eval.evaluate as library
+    from eva_lab.eval.cli import evaluate
+    from eva_lab.eval.compare import compare
     from eva_lab.eval.stats import wilson_interval
 
     common = dict(episodes_per_task=2, execute=8, max_steps=16)
@@ -114,10 +116,10 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
 
     assert evaluate(tiny_run.root, mode="proposal", **common) == 0
     result = compare(tiny_run.eval / "stage3_proposal_s3_k8_t16.json", refined_path)
-    assert result["overall"]["n"] == 2 and result["unpaired"] == 0 and list(result["per_task"]) == ["reach-v3"]
-    assert (result["a"]["mode"], result["b"]["mode"]) == ("proposal", "refined")
-    counts = result["overall"]
-    assert counts["both"] + counts["only_a"] + counts["only_b"] + counts["neither"] == 2
+    assert result.overall.n == 2 and result.unpaired == 0 and list(result.per_task) == ["reach-v3"]
+    assert (result.a["mode"], result.b["mode"]) == ("proposal", "refined")
+    counts = result.overall
+    assert counts.both + counts.only_a + counts.only_b + counts.neither == 2
 
     assert evaluate(tiny_run.root, mode="refined", split="validation", **common) == 0
     validation = json.loads((tiny_run.eval / "stage3_refined_s3_k8_t16_validation.json").read_text())
@@ -126,32 +128,34 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
 
     before = refined_path.stat().st_mtime_ns
     monkeypatch.setattr(
-        cli, "run_episodes", lambda *a, **k: pytest.fail("an up-to-date evaluation must not roll out again")
+        library, "run_episodes", lambda *a, **k: pytest.fail("an up-to-date evaluation must not roll out again")
     )
     assert evaluate(tiny_run.root, mode="refined", **common) == 0
     assert refined_path.stat().st_mtime_ns == before
 
 
-def test_interrupted_evaluate_resumes_without_redoing_finished_episodes(tiny_run, monkeypatch):
-    from eva_lab.eval import cli
+def test_interrupted_evaluate_resumes_without_redoing_finished_episodes(tiny_run, monkeypatch, capsys):
+    import eva_lab.eval.evaluate as library
     from eva_lab.eval.cli import evaluate
 
-    real, plans = cli.run_episodes, []
+    real, plans = library.run_episodes, []
 
     def interrupted(plan, *args, on_result, **kwargs):
         real(plan[:1], *args, on_result=on_result, **kwargs)
         raise KeyboardInterrupt
 
     common = dict(mode="refined", episodes_per_task=2, execute=8, max_steps=8)
-    monkeypatch.setattr(cli, "run_episodes", interrupted)
+    monkeypatch.setattr(library, "run_episodes", interrupted)
     with pytest.raises(KeyboardInterrupt):
         evaluate(tiny_run.root, **common)
     out = tiny_run.eval / "stage3_refined_s3_k8_t8.json"
     partial = out.with_name(f".{out.name}.partial")
     assert not out.exists() and [e["episode"] for e in json.loads(partial.read_text())["episodes"]] == [0]
-    monkeypatch.setattr(cli, "run_episodes", lambda plan, *a, **k: plans.append(list(plan)) or real(plan, *a, **k))
+    monkeypatch.setattr(library, "run_episodes", lambda plan, *a, **k: plans.append(list(plan)) or real(plan, *a, **k))
+    capsys.readouterr()
     assert evaluate(tiny_run.root, **common) == 0
     assert plans == [[("reach-v3", 1)]]  # only the episode the interruption lost
+    assert "resuming stage3_refined_s3_k8_t8.json with 1 of 2 episodes already done" in capsys.readouterr().out
     assert [e["episode"] for e in json.loads(out.read_text())["episodes"]] == [0, 1] and not partial.exists()
 
 
@@ -212,7 +216,7 @@ def test_evaluate_refuses_bad_requests(tiny_run, tmp_path):
 
 
 def write_eval(path, outcomes):
-    from eva_lab.eval.cli import FORMAT
+    from eva_lab.eval.evaluate import FORMAT
 
     episodes = [{"task": task, "seed": seed, "success": bool(ok)} for task, seed, ok in outcomes]
     settings = {"format": FORMAT, "checkpoint": "stage3", "mode": path.stem, "steps": 5, "execute": 8, "rounds": 1}
@@ -221,7 +225,7 @@ def write_eval(path, outcomes):
 
 
 def test_compare_pairs_episodes_by_task_and_seed(tmp_path):
-    from eva_lab.eval.cli import compare
+    from eva_lab.eval.compare import EvalComparison, compare
 
     a = write_eval(
         tmp_path / "proposal.json", [("x", 1, 1), ("x", 2, 0), ("x", 3, 0), ("y", 1, 1), ("y", 2, 1), ("y", 9, 1)]
@@ -231,12 +235,89 @@ def test_compare_pairs_episodes_by_task_and_seed(tmp_path):
         tmp_path / "refined.json", [("y", 2, 0), ("y", 1, 1), ("x", 3, 1), ("x", 2, 1), ("x", 1, 1), ("z", 1, 0)]
     )
     result = compare(a, b, n_boot=500)
-    x, y = result["per_task"]["x"], result["per_task"]["y"]
-    assert (x["n"], x["both"], x["only_a"], x["only_b"], x["neither"]) == (3, 1, 0, 2, 0)
-    assert (y["n"], y["both"], y["only_a"], y["only_b"]) == (2, 1, 1, 0)
-    overall = result["overall"]
-    assert (overall["n"], overall["only_a"], overall["only_b"]) == (5, 1, 2)
-    assert overall["mcnemar_p"] == pytest.approx(1.0) and overall["difference"] == pytest.approx(0.2)
-    assert result["unpaired"] == 2
+    assert isinstance(result, EvalComparison)
+    x, y = result.per_task["x"], result.per_task["y"]
+    assert (x.n, x.both, x.only_a, x.only_b, x.neither) == (3, 1, 0, 2, 0)
+    assert (y.n, y.both, y.only_a, y.only_b) == (2, 1, 1, 0)
+    overall = result.overall
+    assert (overall.n, overall.only_a, overall.only_b) == (5, 1, 2)
+    assert overall.mcnemar_p == pytest.approx(1.0) and overall.difference == pytest.approx(0.2)
+    assert result.unpaired == 2
+    layout = result.to_dict()  # the layout the report and the ablation tables store
+    assert set(layout) == {"a", "b", "unpaired", "per_task", "overall"}
+    assert layout["per_task"]["x"] == x.to_dict() and layout["overall"]["a"]["n"] == 5
+    assert layout["a"] == {
+        "file": str(a),
+        "checkpoint": "stage3",
+        "mode": "proposal",
+        "steps": 5,
+        "execute": 8,
+        "rounds": 1,
+    }
     with pytest.raises(ValueError, match="share no"):
         compare(a, write_eval(tmp_path / "other.json", [("q", 1, 1)]))
+    with pytest.raises(ValueError, match="is not an eva-lab evaluation"):
+        compare(a, _plain_json(tmp_path))
+
+
+def _plain_json(tmp_path):
+    path = tmp_path / "plain.json"
+    path.write_text(json.dumps({"settings": {"format": "something-else"}, "episodes": []}))
+    return path
+
+
+def test_paired_comparison_has_one_home_the_consumers_import():
+    import eva_lab.demo
+    import probes.ablate
+    import reports.build
+    from eva_lab.eval import cli
+    from eva_lab.eval.compare import compare
+
+    assert probes.ablate.compare is compare and reports.build.compare is compare
+    assert "eva_lab.eval.compare import compare" in Path(eva_lab.demo.__file__).read_text()
+    assert not hasattr(cli, "compare")  # the command module holds no library code
+
+
+# -- the library and the command on top of it ---------------------------------------------------
+def test_run_evaluation_returns_the_result_and_prints_nothing(tiny_run, capsys):
+    from eva_lab.eval.evaluate import EvalRequest, EvalResult, result_name, run_evaluation
+
+    request = EvalRequest(mode="proposal", episodes_per_task=1, execute=4, max_steps=8)
+    result = run_evaluation(tiny_run.root, request)
+    assert isinstance(result, EvalResult) and not result.reused and result.resumed_episodes == 0
+    assert result.path == tiny_run.eval_result(result_name("stage3", "proposal", 3, 4, max_steps=8))
+    assert result.data == json.loads(result.path.read_text())
+    assert result.settings["mode"] == "proposal" and result.overall["success"]["n"] == 1
+    assert list(result.per_task) == ["reach-v3"] and not tiny_run.eval_partial(result.path.name).exists()
+    again = run_evaluation(tiny_run, request)  # a RunDir works as well as its path
+    assert again.reused and again.path == result.path and again.data == result.data
+    assert capsys.readouterr().out == ""
+
+
+def test_eval_request_checks_its_values():
+    from eva_lab.eval.evaluate import EvalRequest
+
+    for field, value in (("episodes_per_task", 0), ("execute", True), ("workers", 0), ("rounds", 1.5)):
+        with pytest.raises(ValueError, match=f"{field} must be a positive integer, got {value!r}"):
+            EvalRequest(**{field: value})
+    with pytest.raises(ValueError, match="steps must be None .* or an integer >= 0, got -1"):
+        EvalRequest(steps=-1)
+    with pytest.raises(ValueError, match="max_steps must be None"):
+        EvalRequest(max_steps=0)
+    with pytest.raises(ValueError, match="mode must be one of"):
+        EvalRequest(mode="imagined")
+    with pytest.raises(ValueError, match="split must be one of"):
+        EvalRequest(split="train")
+
+
+def test_eval_command_prints_the_table_and_what_it_wrote(tiny_run, capsys):
+    from eva_lab.eval.cli import evaluate
+
+    common = dict(mode="proposal", episodes_per_task=1, execute=2, max_steps=4)
+    assert evaluate(tiny_run.root, **common) == 0
+    out = capsys.readouterr().out
+    assert "stage3 proposal S=3 K=2" in out and "median decision" in out and "overall" in out
+    assert f"eval: wrote {tiny_run.eval / 'stage3_proposal_s3_k2_t4.json'}" in out.replace("\n", "")
+    assert evaluate(tiny_run.root, **common) == 0
+    out = capsys.readouterr().out
+    assert "up to date" in out and "median decision" in out and "eval: wrote" not in out

@@ -11,6 +11,7 @@ from eva_lab.config import VisionConfig, preset
 from eva_lab.encoders import (
     FeatureCache,
     encode,
+    encode_features,
     encode_run,
     encode_views,
     registry,
@@ -199,6 +200,21 @@ def test_open_before_encoding_is_a_clear_error(run):
         FeatureCache.open(run_dir, "dinov3", 256, "t5")
     with pytest.raises(FileNotFoundError, match=r"demos.h5 does not exist; collect demonstrations first"):
         encode_run(run_dir / "missing", progress=False)
+
+
+def test_library_prints_nothing_and_the_command_prints_one_line(run, capsys):
+    run_dir, _ = run
+    cache = encode_features(run_dir, batch_size=8)
+    assert isinstance(cache, FeatureCache) and cache.meta["resolution"] == SIZE
+    assert capsys.readouterr().out == ""
+    written = sorted(p.relative_to(run_dir).as_posix() for p in (run_dir / "features").rglob("*"))
+    assert written == [  # no temporary or partial file is left behind
+        "features/efficientnet-lite0-32px",
+        "features/efficientnet-lite0-32px/vision.h5",
+        "features/text-minilm.h5",
+    ]
+    assert encode(run_dir) == 0
+    assert capsys.readouterr().out == f"features: {cache.vision_path} (3 demos, 8 x 112 tokens per frame)\n"
 
 
 def test_encode_command_follows_the_run_config(run):

@@ -9,7 +9,15 @@ import pytest
 import torch
 
 from probes.common import paired_mean_difference
-from probes.fidelity import CONDITIONS, frechet_distance, inception_status, kernel_distance, run_probe, selected_rows
+from probes.fidelity import (
+    CONDITIONS,
+    FidelityResult,
+    frechet_distance,
+    inception_status,
+    kernel_distance,
+    run_probe,
+    selected_rows,
+)
 
 
 def test_frechet_distance_is_zero_for_one_set_and_the_squared_shift_for_a_moved_one():
@@ -37,11 +45,47 @@ def test_paired_mean_difference_brackets_the_mean_change():
 def test_selected_rows_are_evenly_spaced_and_capped():
     assert selected_rows(5, None).tolist() == [0, 1, 2, 3, 4]
     assert selected_rows(9, 3).tolist() == [0, 4, 8]
+    with pytest.raises(ValueError, match="max_frames must be None .* got 0"):
+        selected_rows(9, 0)
 
 
-def test_fidelity_probe_decodes_four_conditions_against_the_future_frame(tiny_run):
+@pytest.mark.parametrize(
+    ("arguments", "field"),
+    [
+        ({"examples": 0}, "examples"),
+        ({"max_frames": -3}, "max_frames"),
+        ({"seed": -1}, "seed"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"n_boot": 2.5}, "n_boot"),
+        ({"checkpoint": ""}, "checkpoint"),
+    ],
+)
+def test_fidelity_probe_names_the_bad_argument_and_its_value(tiny_run, arguments, field):
+    value = next(iter(arguments.values()))
+    with pytest.raises(ValueError, match=rf"^{field} must be .*, got {value!r}$"):
+        run_probe(tiny_run, **arguments)
+
+
+def test_fidelity_command_prints_the_table_of_the_library_result(tiny_run, tmp_path, capsys):
+    from eva_lab.cli import main
+    from tests.fixtures_tiny_run import private_copy
+
+    run = private_copy(tiny_run, tmp_path / "run")
+    assert main(["probe", "fidelity", "--run", str(run), "--max-frames", "4", "--examples", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "latent future fidelity vs raw o_t+8 (4 frames)" in printed
+    assert "Stage 2 -> Stage 3 SSIM change" in printed and "probe fidelity: wrote" in printed
+    assert json.loads((run / "probes" / "fidelity.json").read_text())["frames"]["frames"] == 4
+
+
+def test_fidelity_probe_decodes_four_conditions_against_the_future_frame(tiny_run, capsys):
+    from eva_lab.run import RunDir
+
     result, path = run_probe(tiny_run, max_frames=12, examples=1, n_boot=200)
+    assert capsys.readouterr().out == ""  # the library prints nothing; the command prints the table
+    assert isinstance(result, FidelityResult) and path == RunDir(tiny_run).probe_result("fidelity")
     data = json.loads(path.read_text())
+    assert [c["ssim"] for c in data["conditions"]] == [c.ssim for c in result.conditions]
     assert [c["condition"] for c in data["conditions"]] == list(CONDITIONS)
     assert data["horizon"] == 8 and data["frames"]["frames"] == 12
     for c in data["conditions"]:

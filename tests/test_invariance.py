@@ -34,6 +34,9 @@ def test_derangement_moves_every_chunk():
 def test_c_t_is_bitwise_action_independent_on_the_trained_tiny_run(tiny_run, tmp_path, capsys):
     run = private_copy(tiny_run, tmp_path / "run")
     assert main(["probe", "invariance", "--run", str(run), "--assert"]) == 0
+    printed = capsys.readouterr()
+    assert "action invariance of c_t" in printed.out and "probe invariance: wrote" in printed.out
+    assert "invariance violated" not in printed.err
     result = json.loads((run / "probes" / "invariance.json").read_text())
     assert [c["checkpoint"] for c in result["checkpoints"]] == ["stage1", "stage2"]
     assert result["frames"]["frames"] == _frames_with_full_chunk(run)
@@ -64,3 +67,32 @@ def test_assert_names_the_first_offending_frame_of_a_leaky_world_model(tiny_run,
     assert all(c["differing_frames"] > 0 and c["max_abs_diff"] > 0 and c["cosine_min"] < 1.0 for c in stats)
     first = stats[0]["first_offender"]
     assert (first["demo_key"], first["t"], first["index"], first["comparison"]) == ("demo_0", 0, 0, "dummy")
+
+
+def test_the_library_returns_its_result_prints_nothing_and_skips_broken_checkpoints(tiny_run, tmp_path, capsys):
+    from eva_lab.run import RunDir
+    from probes.invariance import InvarianceResult, run_probe
+
+    run = private_copy(tiny_run, tmp_path / "run")
+    RunDir(run).checkpoint("stage1").write_bytes(b"not a safetensors file")  # an interrupted save
+    result, path = run_probe(run, checkpoints=("stage1", "stage2"))
+    assert capsys.readouterr() == ("", "")
+    assert isinstance(result, InvarianceResult) and path == RunDir(run).probe_result("invariance")
+    assert result.missing_checkpoints == ["stage1"] and [c.checkpoint for c in result.checkpoints] == ["stage2"]
+    assert result.first_offender is None
+    assert json.loads(path.read_text())["missing_checkpoints"] == ["stage1"]
+
+
+@pytest.mark.parametrize(
+    ("arguments", "field"),
+    [({"seed": -1}, "seed"), ({"batch_size": 0}, "batch_size"), ({"checkpoints": ("stage1", "")}, "checkpoints")],
+)
+def test_invariance_probe_names_the_bad_argument_and_its_value(tiny_run, arguments, field):
+    from probes.invariance import run_probe
+
+    value = next(iter(arguments.values()))
+    value = value[-1] if isinstance(value, tuple) else value
+    with pytest.raises(ValueError, match=rf"^{field} must be .*, got {value!r}$"):
+        run_probe(tiny_run, **arguments)
+    with pytest.raises(ValueError, match=r"checkpoints must be a non-empty sequence"):
+        run_probe(tiny_run, checkpoints=())

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from eva_lab.data.normalize import NORMALIZATION_FILE, ActionNormalizer, load_or_fit
+from eva_lab.data.normalize import ActionNormalizer, load_or_fit
+from eva_lab.run import RunDir
 
 
 @pytest.fixture
@@ -64,8 +65,11 @@ def test_stationary_is_the_normalised_raw_stationary_action():
 
 def test_save_load_round_trip_and_atomic_write(tmp_path, actions):
     norm = ActionNormalizer.fit(actions)
-    path = norm.save(tmp_path / "run" / NORMALIZATION_FILE)
-    assert sorted(p.name for p in path.parent.iterdir()) == [NORMALIZATION_FILE]  # no temp file left
+    path = norm.save(RunDir(tmp_path / "run").normalization)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["normalization.json"]  # no temp file left
+    # The established layout (indent 2, to_dict's key order, final newline), byte for byte.
+    assert path.read_text() == json.dumps(norm.to_dict(), indent=2) + "\n"
+    assert list(json.loads(path.read_text())) == ["format", "mean", "std", "min_std", "frames"]
     loaded = ActionNormalizer.load(path)
     np.testing.assert_array_equal(loaded.mean, norm.mean)
     np.testing.assert_array_equal(loaded.std, norm.std)
@@ -77,11 +81,14 @@ def test_save_load_round_trip_and_atomic_write(tmp_path, actions):
     path.write_text(json.dumps(data))
     with pytest.raises(ValueError, match="format 'something-else'"):
         ActionNormalizer.load(path)
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match=r"normalization.json is not valid JSON .*action normalisation statistics"):
+        ActionNormalizer.load(path)
 
 
 def test_load_or_fit_fits_once_then_reuses(tmp_path, actions):
     first = load_or_fit(tmp_path, actions)
-    assert (tmp_path / NORMALIZATION_FILE).is_file()
+    assert RunDir(tmp_path).normalization.is_file()
     second = load_or_fit(tmp_path, [a + 100 for a in actions])  # stored statistics win
     np.testing.assert_array_equal(second.mean, first.mean)
     with pytest.raises(ValueError, match="d_a=4, but the actions have d_a=\\[2\\]"):

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from eva_lab.cli import main
-from probes.heatmap import OBJECT, ROBOT, SCENE, body_classes, patch_activation, pick_frames, shares
+from probes.heatmap import OBJECT, ROBOT, SCENE, body_classes, pick_frames, shares
+from probes.patch_norm import patch_activation
+from tests.fixtures_tiny_run import private_copy
 
 
 def test_patch_activation_is_the_l2_norm_in_view_major_row_major_order():
@@ -50,8 +54,75 @@ def test_segmentation_classes_tell_robot_objects_and_scene_apart():
     assert classes["tablelink"] == classes["world"] == classes["RetainingWall"] == SCENE
 
 
-def test_heatmap_probe_measures_mass_on_robot_and_objects_of_re_rendered_frames(tiny_run):
+def test_heatmap_figure_draws_the_one_patch_norm_overlay():
+    import probes.heatmap as heatmap
+    from probes import patch_norm
+
+    for copy in ("normalised", "upsample", "_overlay"):
+        assert not hasattr(heatmap, copy), f"probes.heatmap keeps its own {copy}"
+    g = np.random.default_rng(0)
+    image = g.integers(0, 256, size=(16, 16, 3), dtype=np.uint8)
+    scores = g.random((4, 4))
+    classes = np.full((16, 16), SCENE, dtype=np.int8)
+    panel = heatmap.Panel("demo_0", 3, "agentview", image, classes, {"raw": scores}, {"raw": 0.5}, 0.25)
+    figure = heatmap.draw_figure([panel], ["raw"], {"raw": "raw features"}, "title")
+    drawn = np.asarray(figure.axes[2].images[0].get_array())
+    assert np.array_equal(drawn, patch_norm.overlay(image, scores))
+
+
+def test_save_figure_writes_atomically_and_leaves_nothing_behind_on_failure(tmp_path):
+    from matplotlib.figure import Figure
+
+    from probes.common import save_figure
+
+    figure = Figure(figsize=(1, 1))
+    figure.subplots().plot([0, 1], [1, 0])
+    path = save_figure(figure, tmp_path / "probes" / "x.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in path.parent.iterdir()] == ["x.png"]
+
+    class Broken:
+        def savefig(self, target, **kwargs):
+            Path(target).write_bytes(b"half a png")
+            raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        save_figure(Broken(), path)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # the old figure survives
+    assert [p.name for p in path.parent.iterdir()] == ["x.png"]
+
+
+@pytest.mark.parametrize(
+    ("arguments", "field"),
+    [({"frames": 0}, "frames"), ({"figure_frames": True}, "figure_frames"), ({"stage1": ""}, "stage1")],
+)
+def test_heatmap_probe_names_the_bad_argument_and_its_value(tiny_run, arguments, field):
+    from probes.heatmap import run_probe
+
+    value = next(iter(arguments.values()))
+    with pytest.raises(ValueError, match=rf"^{field} must be .*, got {value!r}$"):
+        run_probe(tiny_run, **arguments)
+
+
+def test_heatmap_library_returns_its_result_and_prints_nothing(tiny_run, tmp_path, capsys):
+    from eva_lab.run import RunDir
+    from probes.heatmap import HeatmapResult, run_probe
+
+    run = private_copy(tiny_run, tmp_path / "run")
+    shutil.rmtree(RunDir(run).probes, ignore_errors=True)
+    result, path = run_probe(run, frames=2, figure_frames=1, stage2="missing")
+    assert capsys.readouterr() == ("", "")
+    assert isinstance(result, HeatmapResult) and path == RunDir(run).probe_result("heatmap")
+    assert [r.representation for r in result.representations] == ["raw", "stage1"]
+    assert result.missing_checkpoints == ["missing"] and len(result.measured) == 2
+    assert json.loads(path.read_text())["measured"] == [vars(frame) for frame in result.measured]
+    assert sorted(p.name for p in path.parent.iterdir()) == ["heatmap.json", "heatmap.png"]
+
+
+def test_heatmap_probe_measures_mass_on_robot_and_objects_of_re_rendered_frames(tiny_run, capsys):
     assert main(["probe", "heatmap", "--run", str(tiny_run), "--frames", "4", "--figure-frames", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "activation mass on robot + objects (8 images)" in printed and "probe heatmap: wrote" in printed
     result = json.loads((tiny_run / "probes" / "heatmap.json").read_text())
     assert [r["representation"] for r in result["representations"]] == ["raw", "stage1", "stage2"]
     assert result["frames"]["frames"] == 4 and result["settings"]["images"] == 8

@@ -7,6 +7,7 @@ from collections import Counter
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import pytest
 from rerun.chunk import RrdReader
 
 from dashboards.bench import random_run
@@ -76,6 +77,32 @@ def test_dashboard_record_saves_what_was_watched(tmp_path):
         app.close()
 
     rows = rows_per_entity(out)
-    k = app.session.settings.k
+    k = app.session.settings.execute
     assert rows["camera/agentview"] == 1 + 2 * k
     assert rows["scalars/consequence_error"] == rows["world/chunks/refined"] == 2
+
+
+def test_record_rollouts_returns_what_it_wrote_and_writes_the_file_atomically(tmp_path, capsys, monkeypatch):
+    from dashboards import recorder as recorder_module
+    from dashboards.recorder import Recording, record_rollouts
+    from eva_lab.loop import DecisionSettings
+
+    run = random_run(tmp_path / "tiny", "tiny")
+    out = tmp_path / "library.rrd"
+    settings = DecisionSettings(mode="proposal", execute=4, rounds=2, refine=True)
+    done = record_rollouts(run, out, episodes=1, task="reach-v3", settings=settings, max_steps=6)
+    assert done == Recording(path=out, episodes=1, decisions=2, successes=0)
+    assert capsys.readouterr().out == ""
+    assert rows_per_entity(out)["world/chunks/refined"] == 2  # the refined chunk is recorded, the proposal executed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["library.rrd", "tiny"]  # no temporary file left
+
+    def fail(session, episodes, seed):
+        raise RuntimeError("interrupted")
+
+    monkeypatch.setattr(recorder_module, "_roll_out", fail)
+    broken = tmp_path / "broken.rrd"
+    with pytest.raises(RuntimeError, match="interrupted"):
+        record_rollouts(run, broken, episodes=1, task="reach-v3", max_steps=6)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["library.rrd", "tiny"]  # nothing half-written
+    with pytest.raises(ValueError, match="episodes must be a positive integer"):
+        record_rollouts(run, broken, episodes=0)

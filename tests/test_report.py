@@ -7,14 +7,15 @@ import re
 import shutil
 
 from eva_lab.cli import main
+from eva_lab.run import RunDir, atomic_write_json
 from tests.fixtures_tiny_run import private_copy
 
 
 def _invariance_rows(run) -> list[str]:
     data = json.loads((run / "probes" / "invariance.json").read_text())
     return [
-        f"| {ck['checkpoint']} | expert vs {c['comparison']} | {c['mean_abs_diff']:.3g} | {c['max_abs_diff']:.3g} | {c['cosine_mean']:.6f} | "
-        f"{c['cosine_min']:.6f} | {c['differing_frames']}/{c['frames']} |"
+        f"| {ck['checkpoint']} | expert vs {c['comparison']} | {c['mean_abs_diff']:.3g} | {c['max_abs_diff']:.3g} | "
+        f"{c['cosine_mean']:.6f} | {c['cosine_min']:.6f} | {c['differing_frames']}/{c['frames']} |"
         for ck in data["checkpoints"]
         for c in ck["comparisons"]
     ]
@@ -43,6 +44,34 @@ def test_report_lists_every_result_that_is_not_on_disk_as_missing(tiny_run, tmp_
     assert "SSIM" not in md and "![" not in md  # nothing invented for the missing probes
     page = (run / "report" / "report.html").read_text()
     assert "Missing results" in page and "data:image/png" not in page
+
+
+def test_write_report_returns_the_files_it_wrote_and_prints_nothing(tiny_run, tmp_path, capsys):
+    from reports.build import ReportFiles, write_report
+
+    run = RunDir(private_copy(tiny_run, tmp_path / "run"))
+    written = write_report(run.root)
+    assert isinstance(written, ReportFiles) and capsys.readouterr().out == ""
+    assert (written.markdown, written.html) == (run.report_markdown, run.report_html)
+    assert written.markdown.read_text().startswith(f"# eva-lab report: {run.name}\n")
+    assert [m.what for m in written.missing] == [m.what for m in written.report.missing] and written.missing
+
+
+def test_success_pair_pairs_only_evaluations_of_the_same_split(tmp_path):
+    from eva_lab.eval.evaluate import FORMAT
+    from reports.build import success_pair
+
+    run = RunDir(tmp_path / "run")
+    shared = dict(steps=3, execute=8, rounds=1, max_steps=8, tasks=["reach-v3"], episodes_per_task=1, env_resolution=64)
+
+    def write(name, **settings):
+        atomic_write_json(run.eval_result(name), {"settings": {"format": FORMAT, **shared, **settings}})
+
+    write("stage3_refined.json", checkpoint="stage3", mode="refined", split="test")
+    write("stage2_proposal_validation.json", checkpoint="stage2", mode="proposal", split="validation")
+    assert success_pair(run) is None  # a validation proposal never pairs with a test refinement
+    write("stage2_proposal.json", checkpoint="stage2", mode="proposal", split="test")
+    assert success_pair(run) == (run.eval_result("stage2_proposal.json"), run.eval_result("stage3_refined.json"))
 
 
 def test_report_on_the_tiny_run_shows_the_probe_tables_with_provenance_and_embedded_figures(tiny_run, tmp_path):

@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import load_file
 from test_train import dynamics_episodes, make_run, read_log, tiny_config
 
-import eva_lab.train.cli as train_cli
+import eva_lab.train.pipeline as pipeline
 from eva_lab.train.distributed import DistContext
 from eva_lab.train.stages import parse_variant
 
@@ -41,7 +41,7 @@ class CrashingSampler:
 
 def _train(run, stage, episodes, variant="", resume=False):
     recipe = run.config().train
-    return train_cli.train_stage(run, parse_variant(stage, variant), recipe, episodes, DistContext(), resume=resume)
+    return pipeline.train_stage(run, parse_variant(stage, variant), recipe, episodes, DistContext(), resume=resume)
 
 
 @pytest.mark.parametrize(("stage", "variant"), [(1, ""), (2, ""), (3, "")])
@@ -63,15 +63,15 @@ def test_resumed_run_matches_uninterrupted_run_exactly(tmp_path, monkeypatch, st
         _train(interrupted, earlier, episodes)
     _train(straight, stage, episodes, variant)
 
-    real = train_cli.make_sampler
-    monkeypatch.setattr(train_cli, "make_sampler", lambda *a, **k: CrashingSampler(real(*a, **k)))
+    real = pipeline.make_sampler
+    monkeypatch.setattr(pipeline, "make_sampler", lambda *a, **k: CrashingSampler(real(*a, **k)))
     with pytest.raises(Crash):
         _train(interrupted, stage, episodes, variant)
     name = parse_variant(stage, variant).checkpoint_name
     state = interrupted.checkpoints / f"{name}.resume.safetensors"
     assert state.exists() and load_file(str(state))  # the step-4 training state
     assert [r["step"] for r in read_log(interrupted, name)] == [2, 4, 6]
-    monkeypatch.setattr(train_cli, "make_sampler", real)
+    monkeypatch.setattr(pipeline, "make_sampler", real)
 
     summary = _train(interrupted, stage, episodes, variant, resume=True)
     assert summary.step == 12 and not state.exists()
@@ -90,8 +90,8 @@ def test_resume_without_saved_state_starts_afresh_and_a_fresh_start_discards_old
     config = tiny_config(bf16=False, batch_size=8, warmup_steps=3, stage1_steps=12, checkpoint_every=4, log_every=2)
     episodes = dynamics_episodes(config, count=3, length=12)
     run = make_run(tmp_path / "run", config)
-    real = train_cli.make_sampler
-    monkeypatch.setattr(train_cli, "make_sampler", lambda *a, **k: CrashingSampler(real(*a, **k)))
+    real = pipeline.make_sampler
+    monkeypatch.setattr(pipeline, "make_sampler", lambda *a, **k: CrashingSampler(real(*a, **k)))
     with pytest.raises(Crash):
         _train(run, 1, episodes)
     state = run.checkpoints / "stage1.resume.safetensors"
@@ -99,10 +99,10 @@ def test_resume_without_saved_state_starts_afresh_and_a_fresh_start_discards_old
     with pytest.raises(Crash):  # no --resume: starts at step 0 and removes the stale state first
         _train(run, 1, episodes)
     assert [r["step"] for r in read_log(run, "stage1")] == [2, 4, 6]
-    monkeypatch.setattr(train_cli, "make_sampler", real)
+    monkeypatch.setattr(pipeline, "make_sampler", real)
     other = tiny_config(
         bf16=False, batch_size=4, warmup_steps=3, stage1_steps=12, checkpoint_every=4, log_every=2
     ).train
     with pytest.raises(ValueError, match="batch_size=8 but this run has batch_size=4"):
-        train_cli.train_stage(run, parse_variant(1, ""), other, episodes, DistContext(), resume=True)
+        pipeline.train_stage(run, parse_variant(1, ""), other, episodes, DistContext(), resume=True)
     assert _train(run, 1, episodes, resume=True).step == 12

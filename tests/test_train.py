@@ -27,10 +27,11 @@ from eva_lab.data.episodes import Episode
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.data.samplers import make_sampler
 from eva_lab.run import RunDir
-from eva_lab.train.cli import recipe_for, train, train_stage
+from eva_lab.train.cli import describe, train
 from eva_lab.train.distributed import DistContext
 from eva_lab.train.load import complete_checkpoint, load_eva
 from eva_lab.train.loop import learning_rate, parameter_groups
+from eva_lab.train.pipeline import TrainResult, recipe_for, train_checkpoint, train_stage
 from eva_lab.train.stages import RawFeatureEncoder, parse_variant
 
 SUBSPACE = 6
@@ -144,7 +145,7 @@ def test_variants_parse_canonicalise_and_configure():
         (3, "steps-1+steps-3", "twice"),
         (2, "wm-frozen+raw-features", "raw-features bypasses"),
         (3, "no-future+wm-stage1", "no-future removes"),
-        (4, "", "stage must be 1, 2 or 3"),
+        (4, "", r"stage must be one of \(1, 2, 3\), got 4"),
     ],
 )
 def test_bad_variants_are_rejected(stage, text, message):
@@ -453,16 +454,22 @@ def test_train_command_trains_each_stage_from_the_cache_and_skips_finished_check
     stats = run.normalization.read_text()
     assert len(read_log(run, "stage1")) == 2
     first = _checkpoint_id(run, "stage1")
-    capsys.readouterr()
+    assert f"train: {run.checkpoint('stage1')} at step 4, loss " in capsys.readouterr().out
 
     assert train(run.root, stage=1) == 0  # finished: kept as it is
     assert "already trained to 4 steps; skipping" in capsys.readouterr().out
     assert _checkpoint_id(run, "stage1") == first
+    kept = train_checkpoint(run.root, stage=1)  # the library reports the same and prints nothing
+    assert kept == TrainResult(checkpoint=run.checkpoint("stage1"), steps=4, summary=None) and kept.skipped
+    assert capsys.readouterr().out == "" and describe(kept).endswith("already trained to 4 steps; skipping")
     assert train(run.root, stage=1, steps=6, bf16=False) == 0  # another step count: trained again
     assert _checkpoint_id(run, "stage1") != first and complete_checkpoint(run.root, "stage1", steps=6) is not None
     assert [r["step"] for r in read_log(run, "stage1")] == [2, 4, 6]
+    assert "at step 6, loss" in capsys.readouterr().out
 
-    assert train(run.root, stage=2, bf16=False) == 0
+    trained = train_checkpoint(run.root, stage=2, bf16=False)
+    assert not trained.skipped and trained.summary.complete and trained.summary.steps == 4
+    assert capsys.readouterr().out == "" and complete_checkpoint(run.root, "stage2", steps=4) is not None
     assert train(run.root, stage=3, variant="wm-stage1+steps-1", bf16=False, seed=3) == 0
     sidecar = complete_checkpoint(run.root, "stage3-steps-1+wm-stage1", steps=4)
     assert sidecar["metadata"]["proposal_steps"] == 1 and sidecar["config"]["train"]["seed"] == 3
@@ -471,3 +478,21 @@ def test_train_command_trains_each_stage_from_the_cache_and_skips_finished_check
         train(run.root, stage=1, preset="small")
     with pytest.raises(ValueError, match="unknown Stage 3 variant token"):
         train(run.root, stage=3, variant="no-world")
+
+
+def test_load_eva_and_complete_checkpoint_say_why_a_checkpoint_is_unusable(tmp_path):
+    from eva_lab.model.checkpoint import save_checkpoint
+    from eva_lab.model.world_model import WorldModel
+
+    config = tiny_config()
+    run = make_run(tmp_path / "run", config)
+    with pytest.raises(ValueError, match=r"no checkpoint at .*stage3\.safetensors; train it with `eva-lab train"):
+        load_eva(run.root, "stage3")
+    save_checkpoint(run.checkpoint("stage1"), WorldModel(config), config, {"note": "not from eva-lab train"})
+    with pytest.raises(ValueError, match="is not a training checkpoint"):
+        load_eva(run.root, "stage1")
+    assert complete_checkpoint(run.root, "stage1") is None
+    run.checkpoint("stage1").write_bytes(b"truncated")
+    with pytest.raises(ValueError, match="not a readable safetensors file.*; train it with"):
+        load_eva(run.root, "stage1")
+    assert complete_checkpoint(run.root, "stage1") is None

@@ -24,7 +24,7 @@ STAGES = (1, 2)
 def _worker(out: Path) -> None:
     from test_train import dynamics_episodes, tiny_config
 
-    import eva_lab.train.cli as train_cli
+    import eva_lab.train.pipeline as pipeline
     from eva_lab.run import RunDir
     from eva_lab.train.distributed import distributed
     from eva_lab.train.stages import parse_variant
@@ -34,7 +34,24 @@ def _worker(out: Path) -> None:
         bf16=False, batch_size=4, warmup_steps=2, stage1_steps=6, stage2_steps=6, checkpoint_every=3, log_every=2
     )
     episodes = dynamics_episodes(config, count=4, length=12)
-    real_fit = train_cli.fit
+    real_fit = pipeline.fit
+
+    def recording_fit(stage: int, rank: int):
+        """``fit`` that also saves the objective's initial and final weights and the sampler's first state."""
+
+        def record(objective, sampler, *args, **kwargs):
+            initial = {k: v.clone() for k, v in objective.state_dict().items()}
+            sampler_state = sampler.generator.get_state().clone()
+            summary = real_fit(objective, sampler, *args, **kwargs)
+            tensors = {
+                **{f"initial.{k}": v for k, v in initial.items()},
+                **{f"final.{k}": v for k, v in objective.state_dict().items()},
+            }
+            save_file({**tensors, "sampler_state": sampler_state}, str(out / f"stage{stage}-rank{rank}.safetensors"))
+            return summary
+
+        return record
+
     with distributed() as ctx:
         assert ctx.world_size == 2 and ctx.device.type == "cpu"
         run = RunDir(out / "run")
@@ -42,22 +59,8 @@ def _worker(out: Path) -> None:
             run.ensure_config(config=config)
         ctx.barrier()
         for stage in STAGES:
-
-            def recording_fit(objective, sampler, *args, **kwargs):
-                initial = {k: v.clone() for k, v in objective.state_dict().items()}
-                sampler_state = sampler.generator.get_state().clone()
-                summary = real_fit(objective, sampler, *args, **kwargs)
-                tensors = {
-                    **{f"initial.{k}": v for k, v in initial.items()},
-                    **{f"final.{k}": v for k, v in objective.state_dict().items()},
-                }
-                save_file(
-                    {**tensors, "sampler_state": sampler_state}, str(out / f"stage{stage}-rank{ctx.rank}.safetensors")
-                )
-                return summary
-
-            train_cli.fit = recording_fit
-            train_cli.train_stage(run, parse_variant(stage, ""), config.train, episodes, ctx)
+            pipeline.fit = recording_fit(stage, ctx.rank)
+            pipeline.train_stage(run, parse_variant(stage, ""), config.train, episodes, ctx)
 
 
 def test_two_gloo_ranks_end_with_identical_trained_weights(tmp_path):

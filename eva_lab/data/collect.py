@@ -9,18 +9,21 @@ Seeds: task ``t``'s attempts use demonstration seeds ``demo_seed(seed + k)`` for
 k = 0, 1, ... in order (always the smallest untried one), so the kept set is the same for any
 number of workers and never touches the evaluation range (``EVAL_SEED_OFFSET`` and above).
 At most ``MAX_ATTEMPTS_FACTOR * episodes_per_task`` attempts are made per task.
+
+:func:`collect_demos` is the library function (it returns a :class:`CollectSummary` and prints
+nothing); :func:`collect` is the ``eva-lab collect`` command over it, which writes the summary
+to ``collect.json`` and prints one line (docs/architecture.md, "Commands and entry points").
 """
 
 from __future__ import annotations
 
-import json
 import os
 import time
 import zlib
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -31,6 +34,8 @@ from tqdm import tqdm
 from eva_lab.data.demos import Demo, DemoFile, DemoWriter
 from eva_lab.envs.base import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET, demo_seed
 from eva_lab.envs.metaworld_env import Expert, MetaWorldEnv, canonical_task, expert, suite_tasks
+from eva_lab.run import RunDir, atomic_write_json
+from eva_lab.validate import is_number, non_negative_int, positive_int
 
 MAX_ATTEMPTS_FACTOR = 3
 """Attempts per task are capped at this multiple of ``episodes_per_task``."""
@@ -47,6 +52,54 @@ class Attempt:
     demo: Demo
     seconds: float
     cpu_seconds: float
+
+
+@dataclass(frozen=True)
+class TaskSummary:
+    """What ``demos.h5`` holds for one task (this call and earlier ones)."""
+
+    episodes: int
+    failures: int
+    attempts: int
+    expert_success_rate: float | None
+    steps: int
+    mean_length: float | None
+
+
+@dataclass(frozen=True)
+class CallStats:
+    """The work of one :func:`collect_demos` call: environment steps, seconds and speeds."""
+
+    steps: int
+    rollout_seconds: float
+    rollout_cpu_seconds: float
+    wall_seconds: float
+    steps_per_min_per_core: float | None
+    steps_per_min_per_worker_wall: float | None
+    steps_per_min_wall: float | None
+    cpu_count: int | None
+
+
+@dataclass(frozen=True)
+class CollectSummary:
+    """The result of :func:`collect_demos`; :meth:`to_dict` is the content of ``collect.json``."""
+
+    per_task: dict[str, TaskSummary]
+    episodes: int
+    steps: int
+    expert_success_rate: float | None
+    complete: bool
+    """Every task has ``episodes_per_task`` episodes."""
+    settings: dict[str, Any]
+    suite: str | None
+    episodes_per_task: int
+    workers: int
+    seeds: str
+    this_call: CallStats
+    file_size_bytes: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
 
 def rollout(env: MetaWorldEnv, policy: Expert, seed: int, action_noise: float = 0.0, settle_steps: int = 5) -> Demo:
@@ -128,26 +181,206 @@ class _Inline(Executor):
         return future
 
 
-def _write_json(path: Path, payload: dict[str, Any]) -> None:
-    temp = path.with_name(path.name + ".tmp")
-    temp.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
-    os.replace(temp, path)
-
-
 def _check_args(
     episodes_per_task: int, resolution: int, action_noise: float, settle_steps: int, workers: int, seed: int
 ) -> None:
-    for name, value, low in (
-        ("episodes_per_task", episodes_per_task, 1),
-        ("resolution", resolution, 1),
-        ("workers", workers, 1),
-        ("settle_steps", settle_steps, 0),
-        ("seed", seed, 0),
-    ):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    if not isinstance(action_noise, (int, float)) or not 0 <= action_noise < 1:
+    positive_int("episodes_per_task", episodes_per_task)
+    positive_int("resolution", resolution)
+    positive_int("workers", workers)
+    non_negative_int("settle_steps", settle_steps)
+    non_negative_int("seed", seed)
+    if not (is_number(action_noise) and 0 <= action_noise < 1):
         raise ValueError(f"action_noise must be a standard deviation in [0, 1), got {action_noise!r}")
+
+
+class _SeedPlan:
+    """The demonstration seeds each task tries, in order (see the module docstring)."""
+
+    def __init__(self, names: list[str], writer: DemoWriter, seed: int, budget: int) -> None:
+        self.seed, self.budget = seed, budget
+        self.tried = {task: {s for t, s in writer.done | writer.failed if t == task} for task in names}
+        self.next_index = {task: 0 for task in names}
+
+    def fresh(self, task: str) -> int | None:
+        """The smallest untried seed of ``task``, or None once its attempt budget is spent."""
+        if len(self.tried[task]) >= self.budget:
+            return None
+        while demo_seed(self.seed + self.next_index[task]) in self.tried[task]:
+            self.next_index[task] += 1
+        chosen = demo_seed(self.seed + self.next_index[task])
+        self.tried[task].add(chosen)
+        return chosen
+
+
+def _first_attempts(
+    plan: _SeedPlan, writer: DemoWriter, names: list[str], episodes_per_task: int
+) -> deque[tuple[str, int]]:
+    """(task, seed) of the attempts still missing, task by task."""
+    kept = {task: sum(1 for t, _ in writer.done if t == task) for task in names}
+    queue: deque[tuple[str, int]] = deque()
+    for task in names:
+        for _ in range(max(0, episodes_per_task - kept[task])):
+            chosen = plan.fresh(task)
+            if chosen is not None:
+                queue.append((task, chosen))
+    return queue
+
+
+@dataclass
+class _Tally:
+    """Environment steps and rollout seconds (wall, CPU) of this call's attempts."""
+
+    steps: int = 0
+    rollout_seconds: float = 0.0
+    cpu_seconds: float = 0.0
+
+    def add(self, attempt: Attempt) -> None:
+        self.steps += attempt.demo.length
+        self.rollout_seconds += attempt.seconds
+        self.cpu_seconds += attempt.cpu_seconds
+
+
+def _pool(workers: int) -> Executor:
+    if workers == 1:
+        return _Inline()
+    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_init_worker)
+
+
+def _run_attempts(
+    queue: deque[tuple[str, int]],
+    plan: _SeedPlan,
+    writer: DemoWriter,
+    workers: int,
+    options: tuple[int, float, int],
+) -> _Tally:
+    """Roll out every queued attempt (``options``: resolution, action noise, settle steps).
+
+    A successful episode is committed to ``writer`` at once; a failed one is recorded and
+    replaced by the task's next fresh seed, ahead of the rest of the queue.
+    """
+    tally = _Tally()
+    with _pool(workers) as pool, tqdm(total=len(queue), desc="collect", unit="demo") as bar:
+        in_flight: dict[Future, tuple[str, int]] = {}
+        while queue or in_flight:
+            while queue and len(in_flight) < 2 * workers - (workers == 1):
+                task, chosen = queue.popleft()
+                in_flight[pool.submit(_attempt, task, chosen, *options)] = (task, chosen)
+            finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+            for future in finished:
+                task, chosen = in_flight.pop(future)
+                attempt = future.result()
+                tally.add(attempt)
+                if attempt.demo.success:
+                    writer.add(attempt.demo)
+                    bar.update(1)
+                else:
+                    writer.record_failure(task, chosen, attempt.demo.length)
+                    retry = plan.fresh(task)
+                    if retry is None:
+                        bar.total -= 1
+                    else:
+                        queue.appendleft((task, retry))
+                bar.set_postfix(steps_per_cpu_min=f"{60 * tally.steps / max(tally.cpu_seconds, 1e-9):.0f}", task=task)
+    return tally
+
+
+def collect_demos(
+    run: Path,
+    suite: str = "mt10",
+    episodes_per_task: int = 10,
+    resolution: int = 128,
+    action_noise: float = 0.0,
+    settle_steps: int = 5,
+    workers: int = 1,
+    seed: int = 0,
+    tasks: tuple[str, ...] = (),
+) -> CollectSummary:
+    """Collect scripted-expert demonstrations into the run's ``demos.h5`` (resumable); prints nothing.
+
+    The arguments are those of :func:`collect`. Returns the summary over everything stored
+    (this call and earlier ones) plus this call's work (``this_call``).
+    """
+    _check_args(episodes_per_task, resolution, action_noise, settle_steps, workers, seed)
+    names = [canonical_task(t) for t in tasks] if tasks else suite_tasks(suite)
+    budget = MAX_ATTEMPTS_FACTOR * episodes_per_task
+    if seed + budget > EVAL_SEED_OFFSET - DEMO_SEED_OFFSET:
+        raise ValueError(f"seed={seed} leaves no room below the evaluation seeds (EVAL_SEED_OFFSET={EVAL_SEED_OFFSET})")
+    rundir = RunDir(run)
+    rundir.root.mkdir(parents=True, exist_ok=True)
+    settings = {"env": "metaworld", "resolution": resolution, "action_noise": float(action_noise)}
+    settings.update(settle_steps=settle_steps, seed=seed)
+    writer = DemoWriter(rundir.demos, attrs=settings)
+    plan = _SeedPlan(names, writer, seed, budget)
+    queue = _first_attempts(plan, writer, names, episodes_per_task)
+    started = time.perf_counter()
+    try:
+        tally = _run_attempts(queue, plan, writer, workers, (resolution, float(action_noise), settle_steps))
+    finally:
+        if workers == 1:
+            _release_env()
+        path = writer.close()
+    per_task = _per_task(path, names, writer.failed)
+    wall = time.perf_counter() - started
+    return CollectSummary(
+        per_task=per_task,
+        **_totals(per_task, episodes_per_task),
+        settings=settings,
+        suite=suite if not tasks else None,
+        episodes_per_task=episodes_per_task,
+        workers=workers,
+        seeds=f"demo_seed(seed + k) = {DEMO_SEED_OFFSET} + {seed} + k; evaluation seeds start at {EVAL_SEED_OFFSET}",
+        this_call=_call_stats(tally, wall),
+        file_size_bytes=path.stat().st_size,
+    )
+
+
+def _per_task(path: Path, names: list[str], failed: set[tuple[str, int]]) -> dict[str, TaskSummary]:
+    """Per-task counts over everything stored in ``path`` (this call and earlier ones)."""
+    with DemoFile(path) as demos:
+        lengths: dict[str, list[int]] = {task: [] for task in names}
+        for key in demos.keys():
+            demo = demos.read(key, images=False)
+            lengths.setdefault(demo.task, []).append(demo.length)
+    per_task: dict[str, TaskSummary] = {}
+    for task in names:
+        failures = sum(1 for t, _ in failed if t == task)
+        kept = len(lengths[task])
+        attempts = kept + failures
+        per_task[task] = TaskSummary(
+            episodes=kept,
+            failures=failures,
+            attempts=attempts,
+            expert_success_rate=round(kept / attempts, 4) if attempts else None,
+            steps=int(sum(lengths[task])),
+            mean_length=round(float(np.mean(lengths[task])), 1) if kept else None,
+        )
+    return per_task
+
+
+def _totals(per_task: dict[str, TaskSummary], episodes_per_task: int) -> dict[str, Any]:
+    """Episodes, steps, expert success rate and completeness over all tasks."""
+    attempts = sum(p.attempts for p in per_task.values())
+    episodes = sum(p.episodes for p in per_task.values())
+    return {
+        "episodes": episodes,
+        "steps": sum(p.steps for p in per_task.values()),
+        "expert_success_rate": round(episodes / attempts, 4) if attempts else None,
+        "complete": all(p.episodes >= episodes_per_task for p in per_task.values()),
+    }
+
+
+def _call_stats(tally: _Tally, wall: float) -> CallStats:
+    steps, rollout, cpu = tally.steps, tally.rollout_seconds, tally.cpu_seconds
+    return CallStats(
+        steps=steps,
+        rollout_seconds=round(rollout, 2),
+        rollout_cpu_seconds=round(cpu, 2),
+        wall_seconds=round(wall, 2),
+        steps_per_min_per_core=round(60 * steps / cpu, 1) if cpu else None,
+        steps_per_min_per_worker_wall=round(60 * steps / rollout, 1) if rollout else None,
+        steps_per_min_wall=round(60 * steps / wall, 1) if steps else None,
+        cpu_count=os.cpu_count(),
+    )
 
 
 def collect(
@@ -169,8 +402,9 @@ def collect(
     LIBERO/robomimic HDF5 layout with upright agentview and eye-in-hand images at RESOLUTION
     px, the MuJoCo state of every step and the task's instruction. An interrupted collection
     resumes where it stopped. Writes RUN/collect.json with per-task expert success rates,
-    episode and step counts, steps per minute and the file size. Returns 0 when every task
-    has EPISODES_PER_TASK episodes, 1 otherwise.
+    episode and step counts, steps per minute and the file size, and prints one line (episodes,
+    steps, complete or not). Returns 0 when every task has EPISODES_PER_TASK episodes, 1
+    otherwise.
 
     Args:
         run: Run directory; demonstrations go to RUN/demos.h5.
@@ -183,134 +417,9 @@ def collect(
         seed: First demonstration seed index; seeds stay below the evaluation range.
         tasks: Explicit task names (overrides SUITE), e.g. reach-v3 drawer-close-v3.
     """
-    _check_args(episodes_per_task, resolution, action_noise, settle_steps, workers, seed)
-    names = [canonical_task(t) for t in tasks] if tasks else suite_tasks(suite)
-    budget = MAX_ATTEMPTS_FACTOR * episodes_per_task
-    if seed + budget > EVAL_SEED_OFFSET - DEMO_SEED_OFFSET:
-        raise ValueError(f"seed={seed} leaves no room below the evaluation seeds (EVAL_SEED_OFFSET={EVAL_SEED_OFFSET})")
-    run = Path(run)
-    run.mkdir(parents=True, exist_ok=True)
-    settings = {
-        "env": "metaworld",
-        "resolution": resolution,
-        "action_noise": float(action_noise),
-        "settle_steps": settle_steps,
-        "seed": seed,
-    }
-    writer = DemoWriter(run / "demos.h5", attrs=settings)
-
-    tried = {task: {s for t, s in writer.done | writer.failed if t == task} for task in names}
-    kept = {task: sum(1 for t, _ in writer.done if t == task) for task in names}
-    next_index = {task: 0 for task in names}
-
-    def fresh_seed(task: str) -> int | None:
-        """The smallest untried seed of ``task``, or None once its attempt budget is spent."""
-        if len(tried[task]) >= budget:
-            return None
-        while demo_seed(seed + next_index[task]) in tried[task]:
-            next_index[task] += 1
-        chosen = demo_seed(seed + next_index[task])
-        tried[task].add(chosen)
-        return chosen
-
-    queue: deque[tuple[str, int]] = deque()
-    for task in names:
-        for _ in range(max(0, episodes_per_task - kept[task])):
-            chosen = fresh_seed(task)
-            if chosen is not None:
-                queue.append((task, chosen))
-
-    steps = 0
-    rollout_seconds = cpu_seconds = 0.0
-    started = time.perf_counter()
-    pool: Executor = (
-        ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_init_worker)
-        if workers > 1
-        else _Inline()
-    )
-    try:
-        with pool, tqdm(total=len(queue), desc="collect", unit="demo") as bar:
-            in_flight: dict[Future, tuple[str, int]] = {}
-            while queue or in_flight:
-                while queue and len(in_flight) < 2 * workers - (workers == 1):
-                    task, chosen = queue.popleft()
-                    in_flight[pool.submit(_attempt, task, chosen, resolution, float(action_noise), settle_steps)] = (
-                        task,
-                        chosen,
-                    )
-                finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    task, chosen = in_flight.pop(future)
-                    attempt = future.result()
-                    steps += attempt.demo.length
-                    rollout_seconds += attempt.seconds
-                    cpu_seconds += attempt.cpu_seconds
-                    if attempt.demo.success:
-                        writer.add(attempt.demo)
-                        kept[task] += 1
-                        bar.update(1)
-                    else:
-                        writer.record_failure(task, chosen, attempt.demo.length)
-                        retry = fresh_seed(task)
-                        if retry is None:
-                            bar.total -= 1
-                        else:
-                            queue.appendleft((task, retry))
-                    bar.set_postfix(steps_per_cpu_min=f"{60 * steps / max(cpu_seconds, 1e-9):.0f}", task=task)
-    finally:
-        if workers == 1:
-            _release_env()
-        path = writer.close()
-
-    summary = _summary(path, names, writer.failed, episodes_per_task)
-    wall = time.perf_counter() - started
-    summary.update(
-        settings=settings,
-        suite=suite if not tasks else None,
-        episodes_per_task=episodes_per_task,
-        workers=workers,
-        seeds=f"demo_seed(seed + k) = {DEMO_SEED_OFFSET} + {seed} + k; evaluation seeds start at {EVAL_SEED_OFFSET}",
-        this_call={
-            "steps": steps,
-            "rollout_seconds": round(rollout_seconds, 2),
-            "rollout_cpu_seconds": round(cpu_seconds, 2),
-            "wall_seconds": round(wall, 2),
-            "steps_per_min_per_core": round(60 * steps / cpu_seconds, 1) if cpu_seconds else None,
-            "steps_per_min_per_worker_wall": round(60 * steps / rollout_seconds, 1) if rollout_seconds else None,
-            "steps_per_min_wall": round(60 * steps / wall, 1) if steps else None,
-            "cpu_count": os.cpu_count(),
-        },
-        file_size_bytes=path.stat().st_size,
-    )
-    _write_json(run / "collect.json", summary)
-    return 0 if summary["complete"] else 1
-
-
-def _summary(path: Path, names: list[str], failed: set[tuple[str, int]], episodes_per_task: int) -> dict[str, Any]:
-    """Per-task counts over everything stored in ``path`` (this call and earlier ones)."""
-    per_task: dict[str, dict[str, Any]] = {}
-    with DemoFile(path) as demos:
-        lengths: dict[str, list[int]] = {task: [] for task in names}
-        for key in demos.keys():
-            demo = demos.read(key, images=False)
-            lengths.setdefault(demo.task, []).append(demo.length)
-    for task in names:
-        failures = sum(1 for t, _ in failed if t == task)
-        kept = len(lengths[task])
-        attempts = kept + failures
-        per_task[task] = {
-            "episodes": kept,
-            "failures": failures,
-            "attempts": attempts,
-            "expert_success_rate": round(kept / attempts, 4) if attempts else None,
-            "steps": int(sum(lengths[task])),
-            "mean_length": round(float(np.mean(lengths[task])), 1) if kept else None,
-        }
-    attempts = sum(p["attempts"] for p in per_task.values())
-    return {
-        "per_task": per_task,
-        "episodes": sum(p["episodes"] for p in per_task.values()),
-        "steps": sum(p["steps"] for p in per_task.values()),
-        "expert_success_rate": round(sum(p["episodes"] for p in per_task.values()) / attempts, 4) if attempts else None,
-        "complete": all(p["episodes"] >= episodes_per_task for p in per_task.values()),
-    }
+    summary = collect_demos(run, suite, episodes_per_task, resolution, action_noise, settle_steps, workers, seed, tasks)
+    rundir = RunDir(run)
+    atomic_write_json(rundir.collect_summary, summary.to_dict())
+    state = "complete" if summary.complete else f"incomplete: some task has fewer than {episodes_per_task} episodes"
+    print(f"collect: {summary.episodes} episodes, {summary.steps} steps in {rundir.demos} ({state})")
+    return 0 if summary.complete else 1

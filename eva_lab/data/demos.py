@@ -20,22 +20,25 @@ instruction from ``data.attrs["problem_info"]`` (JSON, ``"language_instruction"`
 from ``bddl_file_name`` (as ``"libero:<suite>/<task>"``).
 
 Crash safety of :class:`DemoWriter`: each finished episode is first committed on its own to
-``demos.h5.parts/`` (written to a temporary file, flushed to disk, then renamed, so a part
-either exists complete or not at all). :meth:`DemoWriter.close` merges the parts into a copy of
-``demos.h5`` and swaps it in with ``os.replace``, then deletes the merged parts. A crash at any
-moment therefore leaves the last complete ``demos.h5`` plus whole parts; reopening the writer
-resumes from both (parts already contained in ``demos.h5`` are recognised by (task, seed)).
+``demos.h5.parts/`` through the project's atomic write (:func:`eva_lab.run.atomic_path`: a
+uniquely named temporary file, flushed to disk, then renamed, so a part either exists complete
+or not at all). :meth:`DemoWriter.close` merges the parts into a copy of ``demos.h5`` written the
+same way, then deletes the merged parts. A crash at any moment therefore leaves the last complete
+``demos.h5`` plus whole parts; reopening the writer resumes from both (parts already contained in
+``demos.h5`` are recognised by (task, seed)) and deletes the temporaries a crash left behind.
+See docs/architecture.md, "The run directory".
 """
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
 import re
 import shutil
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -43,6 +46,9 @@ from typing import Any
 
 import h5py
 import numpy as np
+
+from eva_lab.run import atomic_path, atomic_write_text
+from eva_lab.validate import is_int, non_empty_str
 
 IMAGE_SUFFIX = "_rgb"
 COMPRESSION = {"compression": "gzip", "compression_opts": 4}
@@ -134,9 +140,8 @@ class DemoFile:
 
     def _group(self, key: str) -> h5py.Group:
         if key not in self._keys:
-            raise ValueError(
-                f"no demo {key!r} in {self.path}; expected one of {self._keys[:5]}{' ...' if len(self._keys) > 5 else ''}"
-            )
+            more = " ..." if len(self._keys) > 5 else ""
+            raise ValueError(f"no demo {key!r} in {self.path}; expected one of {self._keys[:5]}{more}")
         return self._data[key]
 
     def views(self, key: str) -> list[str]:
@@ -156,7 +161,7 @@ class DemoFile:
             raise ValueError(f"demo {key!r} has no view {view!r}; expected one of {available}")
         dataset = self._group(key)["obs"][view + IMAGE_SUFFIX]
         n = dataset.shape[0]
-        if isinstance(frames, (int, np.integer)) and not isinstance(frames, bool):
+        if is_int(frames):
             if not -n <= frames < n:
                 raise ValueError(f"frame index {frames} is out of range for {key!r} with {n} frames")
             index: int | slice = int(frames) % n
@@ -225,18 +230,19 @@ def _check_demo(demo: Demo) -> None:
             raise ValueError(f"{name} must have {length} rows like actions, got shape {np.shape(value)}")
     if demo.ee_pos is not None and np.shape(demo.ee_pos) != (length, 3):
         raise ValueError(f"ee_pos must have shape ({length}, 3), got {np.shape(demo.ee_pos)}")
-    if not isinstance(demo.task, str) or not demo.task:
-        raise ValueError(f"task must be a non-empty string, got {demo.task!r}")
-    if isinstance(demo.seed, bool) or not isinstance(demo.seed, (int, np.integer)):
+    non_empty_str("task", demo.task)
+    if not is_int(demo.seed):
         raise ValueError(f"seed must be an integer so the episode can be resumed, got {demo.seed!r}")
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _stale_temporaries(path: Path) -> Iterable[Path]:
+    """Temporary files an interrupted write of ``path`` left next to it.
+
+    :func:`eva_lab.run.atomic_path` names them ``.<name>.<uuid>.tmp``; the fixed ``<name>.tmp``
+    of earlier versions is matched as well.
+    """
+    name = glob.escape(path.name)
+    return [*path.parent.glob(f".{name}.*.tmp"), *path.parent.glob(f"{name}.tmp")]
 
 
 def _write_demo(group: h5py.Group, demo: Demo) -> None:
@@ -298,7 +304,8 @@ class DemoWriter:
                     self._done[(str(_python(attrs["task"])), int(attrs["seed"]))] = None
                 self._file_failed = json.loads(existing.attrs.get("failed_episodes", "[]"))
                 self._failed.update({(task, int(seed)): int(length) for task, seed, length in self._file_failed})
-        self.path.with_name(self.path.name + ".tmp").unlink(missing_ok=True)  # an interrupted merge
+        for stale in _stale_temporaries(self.path):
+            stale.unlink()  # an interrupted merge
         self._scan_parts()
 
     # --- what exists ---------------------------------------------------------------------------
@@ -320,14 +327,14 @@ class DemoWriter:
     def _scan_parts(self) -> None:
         if not self.parts.is_dir():
             return
-        for stale in self.parts.glob("*.tmp"):
-            stale.unlink()  # an episode that was being written when a previous run stopped
+        for stale in self.parts.glob("*.tmp"):  # only temporaries end in .tmp (see _stale_temporaries)
+            stale.unlink()  # an episode or failure being written when a previous run stopped
         for part in sorted(self.parts.glob("*.h5")):
             try:
                 with h5py.File(part, "r") as f:
                     task, seed = str(_python(f.attrs["task"])), int(f.attrs["seed"])
             except (OSError, KeyError) as err:
-                warnings.warn(f"ignoring unreadable demo part {part} ({err}); its episode will be redone")
+                warnings.warn(f"ignoring unreadable demo part {part} ({err}); its episode will be redone", stacklevel=2)
                 part.unlink()
                 continue
             if (task, seed) in self._done:
@@ -350,24 +357,18 @@ class DemoWriter:
         self._check_new(demo.task, seed)
         self.parts.mkdir(parents=True, exist_ok=True)
         final = self.parts / f"{self._part_name(demo.task, seed)}.h5"
-        temp = final.with_name(final.name + ".tmp")
-        with h5py.File(temp, "w") as f:
+        with atomic_path(final) as temp, h5py.File(temp, "w") as f:
             _write_demo(f, demo)
-        _fsync(temp)
-        os.replace(temp, final)
         self._done[(demo.task, seed)] = final
 
     def record_failure(self, task: str, seed: int, length: int) -> None:
         """Remember that the attempt (task, seed) failed after ``length`` steps and was dropped."""
-        if not isinstance(task, str) or not task or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        if not (isinstance(task, str) and task and is_int(seed)):
             raise ValueError(f"a failure needs a task name and an integer seed, got task={task!r} seed={seed!r}")
         self._check_new(task, int(seed))
         self.parts.mkdir(parents=True, exist_ok=True)
         final = self.parts / f"{self._part_name(task, int(seed))}.failed.json"
-        temp = final.with_name(final.name + ".tmp")
-        temp.write_text(json.dumps([task, int(seed), int(length)]))
-        _fsync(temp)
-        os.replace(temp, final)
+        atomic_write_text(final, json.dumps([task, int(seed), int(length)]))
         self._failed[(task, int(seed))] = int(length)
 
     def close(self) -> Path:
@@ -387,27 +388,30 @@ class DemoWriter:
 
     def _merge(self, parts: list[Path]) -> None:
         """``path`` plus ``parts`` (as new ``demo_<i>``) into a temporary copy, swapped in atomically."""
-        temp = self.path.with_name(self.path.name + ".tmp")
-        if self.path.exists():
-            shutil.copyfile(self.path, temp)
-        with h5py.File(temp, "a" if self.path.exists() else "w") as f:
-            data = f.require_group("data")
-            keys = _demo_keys(data)
-            next_index = int(keys[-1][5:]) + 1 if keys else 0
-            for part in parts:
-                with h5py.File(part, "r") as source:
-                    group = data.create_group(f"demo_{next_index}")
-                    for name in source:
-                        source.copy(source[name], group, name=name)
-                    group.attrs.update(dict(source.attrs))
-                next_index += 1
-            data.attrs.update(self._attrs)
-            data.attrs["images_upright"] = True
-            data.attrs["failed_episodes"] = json.dumps(sorted([t, s, n] for (t, s), n in self._failed.items()))
-            data.attrs["num_demos"] = next_index
-            data.attrs["total"] = int(sum(int(data[k].attrs["length"]) for k in _demo_keys(data)))
-        _fsync(temp)
-        os.replace(temp, self.path)
+        existing = self.path.exists()
+        with atomic_path(self.path) as temp:
+            if existing:
+                shutil.copyfile(self.path, temp)
+            with h5py.File(temp, "a" if existing else "w") as f:
+                self._append(f, parts)
+
+    def _append(self, f: h5py.File, parts: list[Path]) -> None:
+        """``parts`` as new ``demo_<i>`` groups of ``f`` and the file-level attributes."""
+        data = f.require_group("data")
+        keys = _demo_keys(data)
+        next_index = int(keys[-1][5:]) + 1 if keys else 0
+        for part in parts:
+            with h5py.File(part, "r") as source:
+                group = data.create_group(f"demo_{next_index}")
+                for name in source:
+                    source.copy(source[name], group, name=name)
+                group.attrs.update(dict(source.attrs))
+            next_index += 1
+        data.attrs.update(self._attrs)
+        data.attrs["images_upright"] = True
+        data.attrs["failed_episodes"] = json.dumps(sorted([t, s, n] for (t, s), n in self._failed.items()))
+        data.attrs["num_demos"] = next_index
+        data.attrs["total"] = int(sum(int(data[k].attrs["length"]) for k in _demo_keys(data)))
 
     def __enter__(self) -> DemoWriter:
         return self

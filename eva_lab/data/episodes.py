@@ -23,6 +23,7 @@ import torch
 from eva_lab.config import EvaConfig
 from eva_lab.data.demos import DemoFile
 from eva_lab.encoders.cache import FeatureCache
+from eva_lab.run import RunDir
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,15 +50,18 @@ class Episode:
         where = f"episode {self.key!r}"
         if features.ndim != 3 or not features.is_floating_point():
             raise ValueError(
-                f"{where}: features must be a float (T, N, d_v) array, got shape {tuple(features.shape)} dtype {features.dtype}"
+                f"{where}: features must be a float (T, N, d_v) array, "
+                f"got shape {tuple(features.shape)} dtype {features.dtype}"
             )
         if actions.ndim != 2 or not actions.is_floating_point():
             raise ValueError(
-                f"{where}: actions must be a float (T, d_a) array, got shape {tuple(actions.shape)} dtype {actions.dtype}"
+                f"{where}: actions must be a float (T, d_a) array, "
+                f"got shape {tuple(actions.shape)} dtype {actions.dtype}"
             )
         if features.shape[0] != actions.shape[0]:
             raise ValueError(
-                f"{where}: {features.shape[0]} feature frames but {actions.shape[0]} actions; expected one observation per action "
+                f"{where}: {features.shape[0]} feature frames but {actions.shape[0]} actions; "
+                "expected one observation per action "
                 "(re-encode the run if demos.h5 changed after the feature cache was written)"
             )
         if features.shape[0] == 0:
@@ -68,7 +72,8 @@ class Episode:
             )
         if mask.dtype != torch.bool or not bool(mask.any()):
             raise ValueError(
-                f"{where}: text mask must be bool with at least one True token, got dtype {mask.dtype} with {int(mask.sum())} True"
+                f"{where}: text mask must be bool with at least one True token, "
+                f"got dtype {mask.dtype} with {int(mask.sum())} True"
             )
         object.__setattr__(self, "features", features.to(torch.float16))
         object.__setattr__(self, "actions", actions.to(torch.float32))
@@ -118,25 +123,25 @@ def episode_from(
 
 
 def load_episodes(run_dir: str | Path, config: EvaConfig, keys: Iterable[str] | None = None) -> list[Episode]:
-    """Episodes of ``run_dir/demos.h5`` (all, or ``keys`` in that order) with the run's feature cache.
+    """Episodes of the run's ``demos.h5`` (all, or ``keys`` in that order) with the run's feature cache.
 
     The cache is the one for ``config``'s vision encoder, resolution and text encoder.
     """
-    run_dir = Path(run_dir)
-    cache = FeatureCache.open(run_dir, config.vision.encoder, config.vision.resolution, config.text.encoder)
+    run = RunDir(run_dir)
+    cache = FeatureCache.open(run.root, config.vision.encoder, config.vision.resolution, config.text.encoder)
     cached = set(cache.demo_keys())
     episodes = []
-    with DemoFile(run_dir / "demos.h5") as demos:
+    with DemoFile(run.demos) as demos:
         available = demos.keys()
         wanted = list(available if keys is None else keys)
         unknown = [k for k in wanted if k not in set(available)]
         if unknown:
-            raise ValueError(f"demo key(s) {unknown} not in {run_dir / 'demos.h5'}; expected some of {available}")
+            raise ValueError(f"demo key(s) {unknown} not in {run.demos}; expected some of {available}")
         uncached = [k for k in wanted if k not in cached]
         if uncached:
             raise ValueError(
                 f"demo key(s) {uncached} have no cached features for vision encoder {config.vision.encoder!r} at "
-                f"{config.vision.resolution} px; run `eva-lab encode` on {run_dir}"
+                f"{config.vision.resolution} px; run `eva-lab encode` on {run.root}"
             )
         for key in wanted:
             demo = demos.read(key, images=False)

@@ -37,6 +37,8 @@ from typing import Any
 import numpy as np
 
 from eva_lab.data.demos import Demo, DemoWriter
+from eva_lab.run import RunDir
+from eva_lab.validate import is_int
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1")
 IMAGE_PREFIXES = ("observation.images.", "observation.")
@@ -65,7 +67,8 @@ def _decode(data: bytes) -> np.ndarray:
 def _jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         raise ValueError(
-            f"{path} is missing; expected a LeRobot v2.x dataset with meta/info.json, meta/tasks.jsonl and meta/episodes.jsonl"
+            f"{path} is missing; expected a LeRobot v2.x dataset "
+            "with meta/info.json, meta/tasks.jsonl and meta/episodes.jsonl"
         )
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
@@ -93,7 +96,8 @@ class LeRobotDemos:
         version = self.info.get("codebase_version")
         if version not in SUPPORTED_VERSIONS:
             raise ValueError(
-                f"{info_path} has codebase_version {version!r}; expected one of {SUPPORTED_VERSIONS} (the v2.x per-episode parquet layout)"
+                f"{info_path} has codebase_version {version!r}; "
+                f"expected one of {SUPPORTED_VERSIONS} (the v2.x per-episode parquet layout)"
             )
         features: dict[str, dict[str, Any]] = self.info.get("features", {})
         if "action" not in features:
@@ -104,7 +108,8 @@ class LeRobotDemos:
         unknown = sorted(set(renames) - {_view_name(c) for c in cameras})
         if unknown:
             raise ValueError(
-                f"view_names renames camera(s) {unknown} that {self.root} does not have; its cameras are {sorted(_view_name(c) for c in cameras)}"
+                f"view_names renames camera(s) {unknown} that {self.root} does not have; its cameras are "
+                f"{sorted(_view_name(c) for c in cameras)}"
             )
         # view name -> (column, dtype)
         self.cameras: dict[str, tuple[str, str]] = {}
@@ -112,7 +117,8 @@ class LeRobotDemos:
             view = renames.get(_view_name(column), _view_name(column))
             if view in self.cameras:
                 raise ValueError(
-                    f"cameras {self.cameras[view][0]!r} and {column!r} both map to view {view!r}; give them distinct view_names"
+                    f"cameras {self.cameras[view][0]!r} and {column!r} both map to view {view!r}; "
+                    "give them distinct view_names"
                 )
             self.cameras[view] = (column, spec["dtype"])
         self.tasks = {int(row["task_index"]): str(row["task"]) for row in _jsonl(self.root / "meta" / "tasks.jsonl")}
@@ -147,7 +153,8 @@ class LeRobotDemos:
         index = int(digits) if key.startswith("episode_") and digits.isdigit() else None
         if index not in self.lengths:
             raise ValueError(
-                f"{key!r} is not an episode of {self.root}; expected one of {self.keys()[:5]}{' ...' if len(self.lengths) > 5 else ''}"
+                f"{key!r} is not an episode of {self.root}; expected one of "
+                f"{self.keys()[:5]}{' ...' if len(self.lengths) > 5 else ''}"
             )
         return index
 
@@ -164,7 +171,8 @@ class LeRobotDemos:
         order = np.argsort(frames, kind="stable")
         if not np.array_equal(frames[order], np.arange(len(frames))) or len(frames) != self.lengths[index]:
             raise ValueError(
-                f"{path}: frame_index should be 0..{self.lengths[index] - 1} (episodes.jsonl length {self.lengths[index]}), got {len(frames)} rows"
+                f"{path}: frame_index should be 0..{self.lengths[index] - 1} (episodes.jsonl length "
+                f"{self.lengths[index]}), got {len(frames)} rows"
             )
         if not (table.column("episode_index").to_numpy() == index).all():
             raise ValueError(f"{path}: rows with episode_index other than {index}")
@@ -187,7 +195,8 @@ class LeRobotDemos:
             data = cell.get("bytes") if isinstance(cell, dict) else cell
             if not isinstance(data, bytes):
                 raise ValueError(
-                    f"{where}: an image cell holds no encoded bytes (got {type(data).__name__}); expected PNG/JPEG bytes"
+                    f"{where}: an image cell holds no encoded bytes (got {type(data).__name__}); "
+                    "expected PNG/JPEG bytes"
                 )
             frames.append(_decode(data))
         shapes = {f.shape for f in frames}
@@ -201,7 +210,7 @@ class LeRobotDemos:
         index = self._index(key)
         cells = self._table(index, [column])[column]
         n = len(cells)
-        if isinstance(frames, (int, np.integer)) and not isinstance(frames, bool):
+        if is_int(frames):
             if not -n <= frames < n:
                 raise ValueError(f"frame index {frames} is out of range for {key!r} with {n} frames")
             return self._decode_column(cells.take([int(frames) % n]), f"{key}/{view}")[0]
@@ -225,7 +234,8 @@ class LeRobotDemos:
         task_indices = set(table["task_index"].to_pylist())
         if len(task_indices) != 1 or not task_indices <= set(self.tasks):
             raise ValueError(
-                f"{key}: task_index values {sorted(task_indices)}; expected one task per episode from meta/tasks.jsonl ({sorted(self.tasks)})"
+                f"{key}: task_index values {sorted(task_indices)}; expected one task per episode from "
+                f"meta/tasks.jsonl ({sorted(self.tasks)})"
             )
         task = self.tasks[task_indices.pop()]
         dones = (
@@ -252,7 +262,7 @@ def import_to_run(
     view_names: Mapping[str, str] | None = None,
     views: Sequence[str] | None = None,
 ) -> Path:
-    """Write every episode of the LeRobot dataset ``root`` into ``run_dir/demos.h5``.
+    """Write every episode of the LeRobot dataset ``root`` into the run's ``demos.h5`` (:attr:`RunDir.demos`).
 
     ``views`` (after ``view_names``) picks the cameras to copy; None copies all of them (a
     ``ValueError`` if one is stored as video). Uses ``DemoWriter``, so the import is crash-safe
@@ -260,7 +270,7 @@ def import_to_run(
     Returns the path of ``demos.h5``.
     """
     demos = LeRobotDemos(root, view_names)
-    with DemoWriter(Path(run_dir) / "demos.h5") as writer:
+    with DemoWriter(RunDir(run_dir).demos) as writer:
         for key in demos.keys():
             header = demos.read(key, images=False)
             if (header.task, header.seed) not in writer.done:

@@ -21,8 +21,6 @@ normalised zero. ``ActionNormalizer.stationary`` gives that normalised image.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,9 +30,7 @@ import numpy as np
 import torch
 
 from eva_lab.config import ActionKind
-
-NORMALIZATION_FILE = "normalization.json"
-"""File name of the statistics inside a run directory."""
+from eva_lab.run import RunDir, atomic_write_text, read_json
 
 FORMAT = "eva-lab/action-normalization/mean-std/v1"
 
@@ -91,14 +87,16 @@ class ActionNormalizer:
         dims = {a.shape[1] if a.ndim == 2 else None for a in arrays}
         if len(dims) != 1 or None in dims:
             raise ValueError(
-                f"ActionNormalizer.fit expects arrays of shape (T, d_a) with one d_a, got shapes {sorted({a.shape for a in arrays})}"
+                "ActionNormalizer.fit expects arrays of shape (T, d_a) with one d_a, "
+                f"got shapes {sorted({a.shape for a in arrays})}"
             )
         rows = np.concatenate(arrays, axis=0)
         if rows.shape[0] == 0:
             raise ValueError("ActionNormalizer.fit got only empty action arrays; expected at least one action row")
         if not np.isfinite(rows).all():
             raise ValueError(
-                f"ActionNormalizer.fit got {int((~np.isfinite(rows)).sum())} NaN/inf action value(s); expected finite actions"
+                f"ActionNormalizer.fit got {int((~np.isfinite(rows)).sum())} NaN/inf action value(s); "
+                "expected finite actions"
             )
         return cls(mean=rows.mean(axis=0), std=rows.std(axis=0), min_std=min_std, frames=int(rows.shape[0]))
 
@@ -163,18 +161,12 @@ class ActionNormalizer:
         )
 
     def save(self, path: str | Path) -> Path:
-        """Write the statistics as JSON atomically (temp file in the same folder + os.replace)."""
+        """Write the statistics as JSON atomically (:func:`eva_lab.run.atomic_write_text`); returns ``path``.
+
+        The layout (indent 2, keys in :meth:`to_dict` order) is the one every run has used.
+        """
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_dict(), f, indent=2)
-                f.write("\n")
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
         return path
 
     @classmethod
@@ -184,22 +176,23 @@ class ActionNormalizer:
             raise ValueError(
                 f"no action normalisation statistics at {path}; expected a file written by ActionNormalizer.save"
             )
-        return cls.from_dict(json.loads(path.read_text()))
+        return cls.from_dict(read_json(path, "action normalisation statistics file"))
 
 
 def load_or_fit(run_dir: str | Path, actions_list: Sequence[np.ndarray | torch.Tensor]) -> ActionNormalizer:
-    """The run's normaliser: ``run_dir/normalization.json`` if present, else fitted and saved there.
+    """The run's normaliser: :attr:`RunDir.normalization` if present, else fitted and saved there.
 
     Fitting happens once per run, so every stage and the evaluator share one transform. A stored
     file whose action dimension differs from the given actions is an error, not a silent refit.
     """
-    path = Path(run_dir) / NORMALIZATION_FILE
+    path = RunDir(run_dir).normalization
     if path.is_file():
         normalizer = ActionNormalizer.load(path)
         dims = {int(a.shape[-1]) for a in actions_list}
         if dims and dims != {normalizer.dim}:
             raise ValueError(
-                f"{path} holds statistics for d_a={normalizer.dim}, but the actions have d_a={sorted(dims)}; delete it to refit"
+                f"{path} holds statistics for d_a={normalizer.dim}, but the actions have d_a={sorted(dims)}; "
+                "delete it to refit"
             )
         return normalizer
     normalizer = ActionNormalizer.fit(actions_list)

@@ -37,6 +37,7 @@ import torch
 from eva_lab.config import ActionKind, EvaConfig
 from eva_lab.data.episodes import Episode
 from eva_lab.data.normalize import ActionNormalizer
+from eva_lab.validate import is_int, positive_int
 
 Batch = dict[str, torch.Tensor]
 
@@ -123,7 +124,8 @@ class Sampler:
         self.episode, self.t = self.data.pairs(1)  # the index set: t in 0..T-2
         if len(self.episode) == 0:
             raise ValueError(
-                f"no training sample: all {len(episodes)} episode(s) have fewer than 2 frames; expected T >= 2 somewhere"
+                f"no training sample: all {len(episodes)} episode(s) have fewer than 2 frames; "
+                "expected T >= 2 somewhere"
             )
         self.remaining = self.data.length[self.episode] - 1 - self.t
         self.generator = torch.Generator().manual_seed(seed)
@@ -134,8 +136,7 @@ class Sampler:
 
     def sample(self, batch_size: int) -> Batch:
         """A batch of ``batch_size`` samples drawn uniformly (with replacement) from the index set."""
-        if not isinstance(batch_size, int) or batch_size <= 0:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        batch_size = positive_int("batch_size", batch_size)
         pick = torch.randint(len(self), (batch_size,), generator=self.generator)
         episode, t, remaining = self.episode[pick], self.t[pick], self.remaining[pick]
         position = self.data.positions(episode, t)
@@ -177,10 +178,9 @@ def future_pairs(
     when called, not when the first batch is drawn.
     """
     horizon = config.action.horizon
-    if not isinstance(k, int) or not 1 <= k <= horizon:
+    if not (is_int(k) and 1 <= k <= horizon):
         raise ValueError(f"k must be an integer in 1..H={horizon}, got {k!r}")
-    if not isinstance(batch_size, int) or batch_size <= 0:
-        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    positive_int("batch_size", batch_size)
     return _pair_batches(_FlatEpisodes(episodes, config, normalizer), k, batch_size)
 
 

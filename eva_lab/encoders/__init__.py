@@ -10,7 +10,7 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from eva_lab.encoders.cache import FeatureCache, encode, encode_run  # noqa: E402
+from eva_lab.encoders.cache import FeatureCache, encode, encode_features, encode_run  # noqa: E402
 from eva_lab.encoders.registry import available_encoders, text_encoder, vision_encoder  # noqa: E402
 from eva_lab.encoders.text import TextEncoder  # noqa: E402
 from eva_lab.encoders.vision import VisionEncoder, encode_views  # noqa: E402
@@ -21,6 +21,7 @@ __all__ = [
     "VisionEncoder",
     "available_encoders",
     "encode",
+    "encode_features",
     "encode_run",
     "encode_views",
     "text_encoder",

@@ -14,12 +14,19 @@ so their outputs are computed once per run and read back by every stage:
     trimmed to the instruction's real tokens (at most ``max_tokens``); file attributes
     ``encoder``, ``dim``, ``max_tokens``, ``encoder_kwargs``.
 
-Encoding writes ``vision.h5.partial`` and renames it to ``vision.h5`` only when every demo is
-done, so a present ``vision.h5`` is always complete. Each demo's dataset gets a ``complete``
-attribute after its last frame is written: an interrupted encode resumes from the partial
-file, keeps finished demos and redoes only the unfinished one. A valid cache is reused (the
-step skips); one written with other settings is rebuilt. The text file is small and is
-rewritten whole through a temporary file.
+Both paths come from :class:`eva_lab.run.RunDir` (``vision_features``, ``text_features``).
+Encoding writes the work file ``vision.h5.partial`` (:func:`partial_path`) and renames it to
+``vision.h5`` only when every demo is done, so a present ``vision.h5`` is always complete. Each
+demo's dataset gets a ``complete`` attribute after its last frame is written: an interrupted
+encode resumes from the partial file, keeps finished demos and redoes only the unfinished one.
+A valid cache is reused (the step skips); one written with other settings is rebuilt. The text
+file is small and is rewritten whole through the project's atomic write
+(:func:`eva_lab.run.atomic_path`).
+
+:func:`encode_run` (explicit settings) and :func:`encode_features` (the run's configuration)
+are the library functions; they return the opened :class:`FeatureCache` and print nothing.
+:func:`encode` is the ``eva-lab encode`` command over :func:`encode_features`
+(docs/architecture.md, "Encoders and data" and "Commands and entry points").
 """
 
 from __future__ import annotations
@@ -30,11 +37,18 @@ import logging
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
 from tqdm.auto import tqdm
+
+from eva_lab.run import RunDir, atomic_path
+from eva_lab.validate import optional_positive_int, positive_int
+
+if TYPE_CHECKING:
+    from eva_lab.config import EvaConfig
+    from eva_lab.encoders.vision import VisionEncoder
 
 log = logging.getLogger(__name__)
 
@@ -43,13 +57,18 @@ FRAME_CHUNK = 16
 
 
 def vision_cache_path(run_dir: str | os.PathLike, vision_encoder: str, resolution: int) -> Path:
-    """``run_dir/features/{vision_encoder}-{resolution}px/vision.h5``."""
-    return Path(run_dir) / "features" / f"{vision_encoder}-{resolution}px" / "vision.h5"
+    """The run's vision cache (:meth:`RunDir.vision_features`)."""
+    return RunDir(run_dir).vision_features(vision_encoder, resolution)
 
 
 def text_cache_path(run_dir: str | os.PathLike, text_encoder: str) -> Path:
-    """``run_dir/features/text-{text_encoder}.h5``."""
-    return Path(run_dir) / "features" / f"text-{text_encoder}.h5"
+    """The run's text cache (:meth:`RunDir.text_features`)."""
+    return RunDir(run_dir).text_features(text_encoder)
+
+
+def partial_path(final: Path) -> Path:
+    """``vision.h5.partial``: the resumable work file that becomes the vision cache ``final`` when complete."""
+    return final.with_name(final.name + ".partial")
 
 
 def instruction_key(instruction: str) -> str:
@@ -122,18 +141,16 @@ class FeatureCache:
         }
 
     @classmethod
-    def open(
-        cls, run_dir: str | os.PathLike, vision_encoder: str, resolution: int, text_encoder: str
-    ) -> FeatureCache:
+    def open(cls, run_dir: str | os.PathLike, vision_encoder: str, resolution: int, text_encoder: str) -> FeatureCache:
         """The cache of ``run_dir`` for these encoders; ``FileNotFoundError`` if not encoded yet."""
         vision_path = vision_cache_path(run_dir, vision_encoder, resolution)
         text_path = text_cache_path(run_dir, text_encoder)
         command = f"`eva-lab encode --run {run_dir} --encoder {vision_encoder} --text-encoder {text_encoder}`"
         if not vision_path.is_file():
-            partial = vision_path.with_name(vision_path.name + ".partial")
-            state = "was interrupted" if partial.exists() else "has not been run"
+            state = "was interrupted" if partial_path(vision_path).exists() else "has not been run"
             raise FileNotFoundError(
-                f"no {vision_encoder} features at {resolution} px: {vision_path} is missing (encoding {state}); run {command}"
+                f"no {vision_encoder} features at {resolution} px: {vision_path} is missing (encoding {state}); "
+                f"run {command}"
             )
         if not text_path.is_file():
             raise FileNotFoundError(f"no {text_encoder} instruction features: {text_path} is missing; run {command}")
@@ -148,8 +165,10 @@ class FeatureCache:
         with h5py.File(self.vision_path, "r") as f:
             dataset = f["data"].get(demo_key)
             if dataset is None or not dataset.attrs.get("complete", False):
+                more = "..." if len(self._demo_keys) > 5 else ""
                 raise KeyError(
-                    f"demo {demo_key!r} has no cached features in {self.vision_path}; encoded demos: {self._demo_keys[:5]}{'...' if len(self._demo_keys) > 5 else ''}"
+                    f"demo {demo_key!r} has no cached features in {self.vision_path}; "
+                    f"encoded demos: {self._demo_keys[:5]}{more}"
                 )
             return dataset[()]
 
@@ -164,8 +183,8 @@ class FeatureCache:
 
 
 def _prepare_partial(final: Path, wanted: Mapping[str, Any]) -> Path:
-    """The ``.partial`` file to write into: resumed, or moved back from a stale final file, or new."""
-    partial = final.with_name(final.name + ".partial")
+    """The ``.partial`` file to write into: resumed, or moved back from a reusable final file, or new."""
+    partial = partial_path(final)
     if final.exists():
         with h5py.File(final, "r") as f:
             reusable = _matches(_attrs(f), wanted)
@@ -199,6 +218,53 @@ def _vision_is_valid(final: Path, wanted: Mapping[str, Any], lengths: Mapping[st
         )
 
 
+def _unfinished(data: h5py.Group, lengths: Mapping[str, int], frame_shape: tuple[int, int]) -> dict[str, int]:
+    """Drop datasets of demos no longer wanted or not completely encoded; the demos left to encode."""
+    for stale in [k for k in data if k not in lengths]:
+        del data[stale]
+    todo = {}
+    for key, length in lengths.items():
+        existing = data.get(key)
+        if existing is not None and existing.attrs.get("complete", False) and existing.shape == (length, *frame_shape):
+            continue
+        if existing is not None:
+            del data[key]
+        todo[key] = length
+    return todo
+
+
+def _encode_demos(
+    f: h5py.File,
+    todo: Mapping[str, int],
+    demos,
+    encoder: VisionEncoder,
+    views: Sequence[str],
+    resolution: int,
+    batch_size: int,
+    bar: tqdm,
+) -> None:
+    """Encode the demos in ``todo`` into ``f["data"]``, marking each dataset ``complete`` when done."""
+    from eva_lab.encoders.vision import encode_views
+
+    data = f["data"]
+    num_tokens, dim = len(views) * encoder.patches_per_view(resolution), encoder.feature_dim
+    for key, length in todo.items():
+        dataset = data.create_dataset(
+            key, shape=(length, num_tokens, dim), dtype=np.float16, chunks=(min(length, FRAME_CHUNK), num_tokens, dim)
+        )
+        for start in range(0, length, batch_size):
+            frames = slice(start, min(start + batch_size, length))
+            images = {view: demos.read_images(key, view, frames) for view in views}
+            dataset[frames] = (
+                encode_views(encoder, images, views, batch_size=batch_size, resolution=resolution)
+                .numpy()
+                .astype(np.float16)
+            )
+            bar.update(frames.stop - frames.start)
+        dataset.attrs["complete"] = True
+        f.flush()
+
+
 def encode_vision(
     demos,
     lengths: Mapping[str, int],
@@ -213,7 +279,6 @@ def encode_vision(
 ) -> None:
     """Write ``final`` (vision.h5) for the demos in ``lengths``, resuming any partial work."""
     from eva_lab.encoders.registry import vision_encoder
-    from eva_lab.encoders.vision import encode_views
 
     wanted = {
         "encoder": encoder_name,
@@ -227,54 +292,39 @@ def encode_vision(
     partial = _prepare_partial(final, wanted)
     encoder = vision_encoder(encoder_name, **encoder_kwargs).to(device)
     patches, dim = encoder.patches_per_view(resolution), encoder.feature_dim
-    num_tokens = len(views) * patches
     with h5py.File(partial, "a") as f:
         for name, value in {**wanted, "patches_per_view": patches, "feature_dim": dim}.items():
             f.attrs[name] = list(value) if isinstance(value, tuple) else value
-        data = f.require_group("data")
-        for stale in [k for k in data if k not in lengths]:
-            del data[stale]
-        todo = {}
-        for key, length in lengths.items():
-            existing = data.get(key)
-            if (
-                existing is not None
-                and existing.attrs.get("complete", False)
-                and existing.shape == (length, num_tokens, dim)
-            ):
-                continue
-            if existing is not None:
-                del data[key]
-            todo[key] = length
-        bar = tqdm(
-            total=sum(todo.values()),
-            desc=f"vision features ({encoder_name}, {resolution}px)",
-            unit="frame",
-            disable=not progress,
-        )
-        for key, length in todo.items():
-            dataset = data.create_dataset(
-                key,
-                shape=(length, num_tokens, dim),
-                dtype=np.float16,
-                chunks=(min(length, FRAME_CHUNK), num_tokens, dim),
-            )
-            for start in range(0, length, batch_size):
-                frames = slice(start, min(start + batch_size, length))
-                images = {view: demos.read_images(key, view, frames) for view in views}
-                dataset[frames] = (
-                    encode_views(encoder, images, views, batch_size=batch_size, resolution=resolution)
-                    .numpy()
-                    .astype(np.float16)
-                )
-                bar.update(frames.stop - frames.start)
-            dataset.attrs["complete"] = True
-            f.flush()
-        bar.close()
+        todo = _unfinished(f.require_group("data"), lengths, (len(views) * patches, dim))
+        desc = f"vision features ({encoder_name}, {resolution}px)"
+        with tqdm(total=sum(todo.values()), desc=desc, unit="frame", disable=not progress) as bar:
+            _encode_demos(f, todo, demos, encoder, views, resolution, batch_size, bar)
         if "demo_keys" in f:
             del f["demo_keys"]
         f.create_dataset("demo_keys", data=list(lengths), dtype=h5py.string_dtype())
+    # The work file is complete: renaming it publishes the cache (a resumable file, not a temporary).
     os.replace(partial, final)
+
+
+def _reusable_text(path: Path, wanted: Mapping[str, Any]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Tokens and masks already in the text cache ``path`` when it was written with ``wanted`` settings."""
+    if not path.is_file():
+        return {}
+    with h5py.File(path, "r") as f:
+        if not _matches(_attrs(f), wanted):
+            return {}
+        return {str(g.attrs["instruction"]): (g["tokens"][()], g["mask"][()]) for g in f["instructions"].values()}
+
+
+def _write_text(f: h5py.File, attrs: Mapping[str, Any], entries: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    for name, value in attrs.items():
+        f.attrs[name] = value
+    group = f.create_group("instructions")
+    for text, (tokens, mask) in entries.items():
+        entry = group.create_group(instruction_key(text))
+        entry.attrs["instruction"] = text
+        entry.create_dataset("tokens", data=tokens.astype(np.float16))
+        entry.create_dataset("mask", data=mask.astype(bool))
 
 
 def encode_text(
@@ -291,41 +341,29 @@ def encode_text(
     from eva_lab.encoders.registry import text_encoder
 
     wanted = {"encoder": encoder_name, "max_tokens": max_tokens, "encoder_kwargs": _kwargs_json(encoder_kwargs)}
-    entries: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    if path.is_file():
-        with h5py.File(path, "r") as f:
-            if _matches(_attrs(f), wanted):
-                entries = {
-                    str(g.attrs["instruction"]): (g["tokens"][()], g["mask"][()]) for g in f["instructions"].values()
-                }
+    entries = _reusable_text(path, wanted)
     missing = [text for text in dict.fromkeys(instructions) if text not in entries]
     if not missing and path.is_file():
         return
     encoder = text_encoder(encoder_name, **encoder_kwargs).to(device)
-    for start in tqdm(
-        range(0, len(missing), batch_size), desc=f"text features ({encoder_name})", unit="batch", disable=not progress
-    ):
+    desc = f"text features ({encoder_name})"
+    for start in tqdm(range(0, len(missing), batch_size), desc=desc, unit="batch", disable=not progress):
         batch = missing[start : start + batch_size]
         tokens, mask = encoder.encode(batch, max_tokens)
         for text, row_tokens, row_mask in zip(batch, tokens.cpu().numpy(), mask.cpu().numpy()):
             length = int(row_mask.sum())
             entries[text] = (row_tokens[:length].astype(np.float16), row_mask[:length])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with h5py.File(tmp, "w") as f:
-            for name, value in {**wanted, "dim": encoder.dim}.items():
-                f.attrs[name] = value
-            group = f.create_group("instructions")
-            for text, (tokens, mask) in entries.items():
-                entry = group.create_group(instruction_key(text))
-                entry.attrs["instruction"] = text
-                entry.create_dataset("tokens", data=tokens.astype(np.float16))
-                entry.create_dataset("mask", data=mask.astype(bool))
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        _write_text(f, {**wanted, "dim": encoder.dim}, entries)
+
+
+def _demo_index(demos) -> tuple[dict[str, int], list[str]]:
+    """Frame count and instruction of every demo, in file order."""
+    keys = list(demos.keys())
+    if not keys:
+        raise ValueError(f"{demos.path} holds no demonstrations")
+    infos = {key: demos.read(key, images=False) for key in keys}
+    return {key: int(info.length) for key, info in infos.items()}, [infos[key].instruction for key in keys]
 
 
 def encode_run(
@@ -341,7 +379,7 @@ def encode_run(
     progress: bool = True,
     **encoder_kwargs: Any,
 ) -> FeatureCache:
-    """Encode ``run_dir/demos.h5`` into the feature cache (skipping valid parts) and open it.
+    """Encode the run's ``demos.h5`` into the feature cache (skipping valid parts) and open it.
 
     ``resolution`` defaults to the stored images' height; views are resized to a square of
     that side before encoding. ``encoder_kwargs`` go to the vision encoder's builder (e.g.
@@ -349,50 +387,79 @@ def encode_run(
     """
     from eva_lab.data.demos import DemoFile
 
-    run_dir = Path(run_dir)
-    demos_path = run_dir / "demos.h5"
-    if not demos_path.is_file():
+    run = RunDir(run_dir)
+    if not run.demos.is_file():
         raise FileNotFoundError(
-            f"{demos_path} does not exist; collect demonstrations first (`eva-lab collect --run {run_dir}`)"
+            f"{run.demos} does not exist; collect demonstrations first (`eva-lab collect --run {run.root}`)"
         )
     if not views:
         raise ValueError("views must name at least one camera view")
-    if resolution is not None and (not isinstance(resolution, int) or resolution <= 0):
-        raise ValueError(f"resolution must be a positive integer or None (the stored images' size), got {resolution!r}")
-    if batch_size <= 0:
-        raise ValueError(f"batch_size must be positive, got {batch_size}")
-    with DemoFile(demos_path) as demos:
-        keys = list(demos.keys())
-        if not keys:
-            raise ValueError(f"{demos_path} holds no demonstrations")
-        infos = {key: demos.read(key, images=False) for key in keys}
+    optional_positive_int("resolution", resolution, "the stored images' size")
+    positive_int("batch_size", batch_size)
+    with DemoFile(run.demos) as demos:
+        lengths, instructions = _demo_index(demos)
         if resolution is None:
-            resolution = int(demos.read_images(keys[0], views[0], slice(0, 1)).shape[1])
-        lengths = {key: int(info.length) for key, info in infos.items()}
+            resolution = int(demos.read_images(next(iter(lengths)), views[0], slice(0, 1)).shape[1])
+        final = run.vision_features(vision_encoder, resolution)
         encode_vision(
-            demos,
-            lengths,
-            vision_cache_path(run_dir, vision_encoder, resolution),
-            vision_encoder,
-            resolution,
-            views,
-            batch_size,
-            device,
-            encoder_kwargs,
-            progress,
+            demos, lengths, final, vision_encoder, resolution, views, batch_size, device, encoder_kwargs, progress
         )
-    instructions = [infos[key].instruction for key in keys]
-    encode_text(
-        instructions,
-        text_cache_path(run_dir, text_encoder),
-        text_encoder,
-        max_tokens,
-        batch_size,
-        device,
-        text_kwargs or {},
-        progress,
+    text_path = run.text_features(text_encoder)
+    encode_text(instructions, text_path, text_encoder, max_tokens, batch_size, device, text_kwargs or {}, progress)
+    return FeatureCache.open(run.root, vision_encoder, resolution, text_encoder)
+
+
+def _check_against_config(
+    config: EvaConfig, cache: FeatureCache, vision_name: str, text_name: str, config_path: Path
+) -> None:
+    """``ValueError`` if the features' shapes disagree with the run's configuration (for its own encoders)."""
+    expected = {
+        "patches_per_view": (vision_name == config.vision.encoder, config.vision.patches_per_view),
+        "feature_dim": (vision_name == config.vision.encoder, config.vision.feature_dim),
+        "text_dim": (text_name == config.text.encoder, config.text.dim),
+    }
+    for name, (applies, want) in expected.items():
+        if applies and cache.meta[name] != want:
+            raise ValueError(
+                f"{config_path} expects {name}={want} but the {cache.meta['encoder']}/{cache.meta['text_encoder']} "
+                f"features have {name}={cache.meta[name]}; fix the config"
+            )
+
+
+def encode_features(
+    run: str | os.PathLike,
+    encoder: str | None = None,
+    text_encoder: str | None = None,
+    batch_size: int = 64,
+    device: str = "cpu",
+) -> FeatureCache:
+    """Encode a run's demonstrations with the settings of its ``config.json`` and open the cache; prints nothing.
+
+    Without a configuration: the stored image size, agentview + eye_in_hand, 32 tokens,
+    efficientnet-lite0 and minilm. The arguments are those of :func:`encode`.
+    """
+    rundir = RunDir(run)
+    config = rundir.config() if rundir.has_config() else None
+    settings: dict[str, Any] = {}
+    if config is not None:
+        settings = {
+            "resolution": config.vision.resolution,
+            "views": config.vision.views,
+            "max_tokens": config.text.max_tokens,
+        }
+    vision_name = encoder or (config.vision.encoder if config is not None else "efficientnet-lite0")
+    text_name = text_encoder or (config.text.encoder if config is not None else "minilm")
+    cache = encode_run(
+        rundir.root,
+        vision_encoder=vision_name,
+        text_encoder=text_name,
+        batch_size=batch_size,
+        device=device,
+        **settings,
     )
-    return FeatureCache.open(run_dir, vision_encoder, resolution, text_encoder)
+    if config is not None:
+        _check_against_config(config, cache, vision_name, text_name, rundir.config_path)
+    return cache
 
 
 def encode(
@@ -411,39 +478,12 @@ def encode(
 
     Args:
         run: The run directory holding demos.h5.
-        encoder: Vision encoder (efficientnet-lite0, dinov3, dinov3-random); default: the config's, else efficientnet-lite0.
+        encoder: Vision encoder (efficientnet-lite0, dinov3, dinov3-random); default: config's or efficientnet-lite0.
         text_encoder: Text encoder (minilm, t5); default: the config's, else minilm.
         batch_size: Frames (and instructions) per forward pass.
         device: Torch device to encode on (cpu, cuda, ...).
     """
-    from eva_lab.config import EvaConfig
-
-    config_path = Path(run) / "config.json"
-    config = EvaConfig.from_json(config_path.read_text()) if config_path.is_file() else None
-    settings: dict[str, Any] = {}
-    if config is not None:
-        settings = {
-            "resolution": config.vision.resolution,
-            "views": config.vision.views,
-            "max_tokens": config.text.max_tokens,
-        }
-    vision_name = encoder or (config.vision.encoder if config is not None else "efficientnet-lite0")
-    text_name = text_encoder or (config.text.encoder if config is not None else "minilm")
-    cache = encode_run(
-        run, vision_encoder=vision_name, text_encoder=text_name, batch_size=batch_size, device=device, **settings
-    )
-    if config is not None:
-        expected = {
-            "patches_per_view": (vision_name == config.vision.encoder, config.vision.patches_per_view),
-            "feature_dim": (vision_name == config.vision.encoder, config.vision.feature_dim),
-            "text_dim": (text_name == config.text.encoder, config.text.dim),
-        }
-        for name, (applies, want) in expected.items():
-            if applies and cache.meta[name] != want:
-                raise ValueError(
-                    f"{config_path} expects {name}={want} but the {cache.meta['encoder']}/{cache.meta['text_encoder']} features have {name}={cache.meta[name]}; fix the config"
-                )
-    tqdm.write(
-        f"features: {cache.vision_path} ({len(cache.demo_keys())} demos, {cache.meta['num_tokens']} x {cache.meta['feature_dim']} tokens per frame)"
-    )
+    cache = encode_features(run, encoder, text_encoder, batch_size, device)
+    tokens = f"{cache.meta['num_tokens']} x {cache.meta['feature_dim']} tokens per frame"
+    print(f"features: {cache.vision_path} ({len(cache.demo_keys())} demos, {tokens})")
     return 0

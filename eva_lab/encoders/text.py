@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from eva_lab.encoders.local import from_local_folder
+from eva_lab.validate import positive_int
 
 T5_REPO = "google-t5/t5-base"
 T5_ENV = "EVA_T5_PATH"
@@ -53,8 +54,7 @@ class TextEncoder(nn.Module):
             raise ValueError(f"texts must be a list of strings, got {texts!r}")
         if len(texts) == 0:
             raise ValueError("texts must hold at least one instruction")
-        if not isinstance(max_tokens, int) or max_tokens <= 0:
-            raise ValueError(f"max_tokens must be a positive integer, got {max_tokens!r}")
+        positive_int("max_tokens", max_tokens)
         batch = self.tokenizer(
             list(texts), padding="longest", truncation=True, max_length=max_tokens, return_tensors="pt"
         )

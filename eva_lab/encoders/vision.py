@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from eva_lab.encoders.local import from_local_folder
+from eva_lab.validate import positive_int
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -120,7 +121,8 @@ class DINOv3Encoder(VisionEncoder):
     def patches_per_view(self, resolution: int) -> int:
         if resolution <= 0 or resolution % self.patch_size:
             raise ValueError(
-                f"{self.name}: resolution must be a positive multiple of the patch size {self.patch_size}, got {resolution}"
+                f"{self.name}: resolution must be a positive multiple of the patch size {self.patch_size}, "
+                f"got {resolution}"
             )
         return (resolution // self.patch_size) ** 2
 
@@ -240,8 +242,7 @@ def encode_views(
     order is ``views`` order, view-major (paper Sec. 3.3: N = views x patches). With
     ``resolution`` each view is first resized to a square of that side.
     """
-    if batch_size <= 0:
-        raise ValueError(f"batch_size must be positive, got {batch_size}")
+    positive_int("batch_size", batch_size)
     if not views:
         raise ValueError("views must name at least one view")
     missing = [v for v in views if v not in images]

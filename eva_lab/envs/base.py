@@ -31,6 +31,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before mujoco is imported)
 import numpy as np  # noqa: E402
 
+from eva_lab.validate import is_int, non_empty_str, non_negative_int, positive_int  # noqa: E402
+
 VIEWS: tuple[str, ...] = ("agentview", "eye_in_hand")
 """The view names every environment renders, in the order the model concatenates them."""
 
@@ -49,7 +51,7 @@ SPLITS: tuple[str, ...] = ("test", "validation")
 
 def demo_seed(index: int) -> int:
     """Seed of the ``index``-th demonstration start (``DEMO_SEED_OFFSET + index``)."""
-    if not isinstance(index, (int, np.integer)) or not 0 <= index < EVAL_SEED_OFFSET - DEMO_SEED_OFFSET:
+    if not (is_int(index) and 0 <= index < EVAL_SEED_OFFSET - DEMO_SEED_OFFSET):
         raise ValueError(
             f"demonstration seed index must be an integer in [0, {EVAL_SEED_OFFSET - DEMO_SEED_OFFSET}), got {index!r}"
         )
@@ -64,13 +66,13 @@ def eval_seed(index: int, split: str = "test") -> int:
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or index < 0:
-        raise ValueError(f"evaluation seed index must be a non-negative integer, got {index!r}")
+    non_negative_int("evaluation seed index", index)
     if split == "validation":
         return VALIDATION_SEED_OFFSET + int(index)
     if index >= VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET:
         raise ValueError(
-            f"test seed index must be below {VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET} (where validation starts), got {index!r}"
+            f"test seed index must be below {VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET} "
+            f"(where validation starts), got {index!r}"
         )
     return EVAL_SEED_OFFSET + int(index)
 
@@ -151,8 +153,7 @@ class Renderer:
     def _draw(
         self, data: mujoco.MjData, views: Sequence[str], resolution: int, segmentation: bool
     ) -> dict[str, np.ndarray]:
-        if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution <= 0:
-            raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
+        positive_int("resolution", resolution)
         unknown = [v for v in views if v not in self._cameras]
         if unknown:
             raise ValueError(f"unknown view(s) {unknown}; expected some of {list(self._cameras)}")
@@ -169,7 +170,7 @@ class Renderer:
         return self._draw(data, views, resolution, segmentation=False)
 
     def segment(self, data: mujoco.MjData, views: Sequence[str], resolution: int) -> dict[str, np.ndarray]:
-        """Upright int32 ``(resolution, resolution, 2)`` segmentation maps of ``views``, pixel for pixel like :meth:`render`.
+        """Upright int32 ``(resolution, resolution, 2)`` segmentation maps of ``views``, aligned with :meth:`render`.
 
         Channel 0 is the object id and channel 1 its ``mujoco.mjtObj`` type (geoms and sites);
         background pixels are ``(-1, -1)``.
@@ -190,8 +191,7 @@ class Env(abc.ABC):
     """
 
     def __init__(self, resolution: int, views: Sequence[str]) -> None:
-        if not isinstance(resolution, (int, np.integer)) or isinstance(resolution, bool) or resolution <= 0:
-            raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
+        positive_int("resolution", resolution)
         views = tuple(views)
         if not views or len(set(views)) != len(views) or any(v not in VIEWS for v in views):
             raise ValueError(f"views must be distinct names from {VIEWS}, got {views!r}")
@@ -331,9 +331,7 @@ class Env(abc.ABC):
 
 def check_seed(seed: Any) -> int:
     """``seed`` as an int, or ValueError if it is not a non-negative integer."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    return int(seed)
+    return non_negative_int("seed", seed)
 
 
 def make_env(task: str, resolution: int = 128, **kw: Any) -> Env:
@@ -343,8 +341,7 @@ def make_env(task: str, resolution: int = 128, **kw: Any) -> Env:
     task; anything else names one of the 50 Meta-World v3 tasks (``"reach-v3"`` or ``"reach"``).
     Extra keywords go to the backend (``views``, ``max_steps``, ...).
     """
-    if not isinstance(task, str) or not task:
-        raise ValueError(f"task must be a non-empty task name, got {task!r}")
+    non_empty_str("task", task, "a non-empty task name")
     if task.startswith("libero:"):
         from eva_lab.envs.libero_env import LiberoEnv
 

@@ -30,6 +30,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from eva_lab.envs.base import VIEWS, Env, Observation, Renderer, check_seed  # noqa: E402
+from eva_lab.validate import non_negative_int, optional_positive_int  # noqa: E402
 
 CAMERAS = {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"}
 COLLISION_GROUP = 0
@@ -107,10 +108,8 @@ class LiberoEnv(Env):
             index = names.index(which)
         else:
             raise ValueError(f"unknown task {which!r} in LIBERO suite {suite_name}; expected an id or one of {names}")
-        if isinstance(wait_steps, bool) or not isinstance(wait_steps, int) or wait_steps < 0:
-            raise ValueError(f"wait_steps must be a non-negative integer, got {wait_steps!r}")
-        if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps <= 0):
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        wait_steps = non_negative_int("wait_steps", wait_steps)
+        max_steps = optional_positive_int("max_steps", max_steps, "the suite's time limit")
         prefix = max((s for s in MAX_STEPS if suite_name.startswith(s)), key=len, default=None)
         self._max_steps = max_steps or (MAX_STEPS[prefix] if prefix else DEFAULT_MAX_STEPS)
         self._wait_steps = wait_steps

@@ -32,6 +32,7 @@ from metaworld.policies.policy import Policy  # noqa: E402
 
 from eva_lab.envs.base import VIEWS, Env, Observation, Renderer, check_seed  # noqa: E402
 from eva_lab.envs.instructions import INSTRUCTIONS  # noqa: E402
+from eva_lab.validate import positive_int  # noqa: E402
 
 TASKS: tuple[str, ...] = tuple(ALL_V3_ENVIRONMENTS)
 """All 50 Meta-World v3 task names."""
@@ -94,9 +95,7 @@ class MetaWorldEnv(Env):
         env._freeze_rand_vec = False
         env.seeded_rand_vec = True
         if max_steps is not None:
-            if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps <= 0:
-                raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-            env.max_path_length = max_steps
+            env.max_path_length = positive_int("max_steps", max_steps)
         self._env: Any = env
         self._vector: np.ndarray | None = None
         self._steps = 0

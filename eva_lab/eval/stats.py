@@ -20,6 +20,8 @@ from statistics import NormalDist
 
 import numpy as np
 
+from eva_lab.validate import is_int, positive_int
+
 
 def _check_confidence(confidence: float) -> None:
     if not 0.0 < confidence < 1.0:
@@ -42,11 +44,11 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
     which small closed-loop evaluations hit often. 8/10 at 95% gives (0.490, 0.943).
     """
     _check_confidence(confidence)
-    if not isinstance(n, (int, np.integer)) or n <= 0:
+    if not (is_int(n) and n > 0):
         raise ValueError(
             f"n must be a positive number of trials, got {n!r}; a success rate of no episodes is undefined"
         )
-    if not isinstance(successes, (int, np.integer)) or not 0 <= successes <= n:
+    if not (is_int(successes) and 0 <= successes <= n):
         raise ValueError(f"successes must be an integer in [0, n={n}], got {successes!r}")
     z = NormalDist().inv_cdf(0.5 + confidence / 2.0)
     p = successes / n
@@ -64,7 +66,7 @@ def mcnemar_exact(b: int, c: int) -> float:
     No discordant pairs (b = c = 0) gives p = 1. b=1, c=6 gives 0.125.
     """
     for name, value in (("b", b), ("c", c)):
-        if not isinstance(value, (int, np.integer)) or value < 0:
+        if not (is_int(value) and value >= 0):
             raise ValueError(f"{name} must be a non-negative count of discordant pairs, got {value!r}")
     n = int(b) + int(c)
     if n == 0:
@@ -91,8 +93,7 @@ def paired_bootstrap(
         raise ValueError(f"paired outcomes must have the same length, got {x.size} and {y.size}")
     if x.size == 0:
         raise ValueError("paired_bootstrap needs at least one pair of outcomes, got none")
-    if not isinstance(n_boot, int) or n_boot <= 0:
-        raise ValueError(f"n_boot must be a positive integer, got {n_boot!r}")
+    positive_int("n_boot", n_boot)
     diff = (y - x).astype(np.float64)
     rng = np.random.default_rng(seed)
     means = diff[rng.integers(0, diff.size, size=(n_boot, diff.size))].mean(axis=1)

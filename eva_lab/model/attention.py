@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from eva_lab.model.hooks import HookPoint
+from eva_lab.validate import is_int
 
 WORLD_MODEL_BRANCHES: tuple[str, ...] = ("current", "action", "future")
 """Token-group order of the world model; rows and columns of :data:`WORLD_MODEL_VISIBILITY`."""
@@ -42,7 +43,7 @@ def branch_visibility_mask(sizes: Sequence[int], visibility: Sequence[Sequence[b
     convention of :func:`torch.nn.functional.scaled_dot_product_attention`. Pure: no state.
     """
     n = len(sizes)
-    if n == 0 or any((not isinstance(s, int)) or s < 0 for s in sizes):
+    if n == 0 or any(not is_int(s) or s < 0 for s in sizes):
         raise ValueError(f"sizes must be a non-empty sequence of non-negative ints, got {list(sizes)!r}")
     if len(visibility) != n or any(len(row) != n for row in visibility):
         raise ValueError(
@@ -158,9 +159,8 @@ class MultiBranchBlock(nn.Module):
             )
         queried = [n for n in names if n not in self.context_only]
         if not queried:
-            raise ValueError(
-                f"branches {names} are all context-only in this block; pass at least one of {sorted(set(self.branch_names) - set(self.context_only))}"
-            )
+            queryable = sorted(set(self.branch_names) - set(self.context_only))
+            raise ValueError(f"branches {names} are all context-only in this block; pass at least one of {queryable}")
         qs, ks, vs, sizes, keep_rows, start = [], [], [], [], [], 0
         for name in names:
             x = xs[name]

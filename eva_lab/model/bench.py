@@ -4,20 +4,26 @@ The paper's Table "Proposal denoising steps" reports per-decision inference time
 measures the same quantity for a random-initialised model of a preset, per phase, as medians
 over repeated decisions after warm-up (docs/architecture.md, "Measurement rules"). Random weights time
 the same arithmetic as trained ones.
+
+:func:`benchmark_decision` measures and returns a :class:`BenchResult` (printing nothing);
+:func:`bench`, the command, prints it as a table or one JSON object.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json as jsonlib
 import platform
 import statistics
-from typing import Literal
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import torch
 
 from eva_lab.config import EvaConfig
 from eva_lab.config import preset as load_preset
 from eva_lab.model.eva import PHASES, Decision, Eva
+from eva_lab.validate import non_negative_int, positive_int
 
 ACTION_TOLERANCE = 1e-5
 """Largest |fast - naive| difference of the executed actions still counted as the same actions."""
@@ -70,34 +76,137 @@ def _inputs(
     return tuple(t.to(device) for t in (features, tokens, mask.expand(batch, -1).contiguous(), noise))
 
 
+@dataclass(frozen=True)
+class BenchResult:
+    """One benchmark: the setting, per-phase medians of both paths and whether they agree."""
+
+    preset: str
+    parameters: int
+    batch: int
+    steps: int
+    repeats: int
+    warmup: int
+    threads: int
+    device: str
+    torch: str
+    naive_ms: dict[str, float]
+    fast_ms: dict[str, float]
+    speedup: float
+    max_abs_diff: float
+    same_actions: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result as the JSON object ``eva-lab bench --json`` prints (fields in this order)."""
+        return dataclasses.asdict(self)
+
+
+class NotEnoughMemory(RuntimeError):
+    """The preset's model would not fit in the memory free on the device."""
+
+
 def _medians(decisions: list[Decision]) -> dict[str, float]:
     return {phase: statistics.median(d.timings_ms[phase] for d in decisions) for phase in PHASES}
 
 
-def _print_table(result: dict) -> None:
+def _check_memory(preset: str, config: EvaConfig, device: torch.device) -> None:
+    need, free = int(_parameter_bytes(config) * MEMORY_HEADROOM), _available_bytes(device)
+    if free is not None and need > free:
+        raise NotEnoughMemory(
+            f"preset {preset!r} needs about {need / 2**30:.1f} GiB on {device} but only {free / 2**30:.1f} GiB is free"
+        )
+
+
+def _time_decisions(
+    config: EvaConfig, device: torch.device, steps: int, batch: int, repeats: int, warmup: int, threads: int
+) -> tuple[Eva, list[Decision], list[Decision]]:
+    """Warm up, then alternate naive and fast decisions on one fixed input; torch threads restored after."""
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        generator = torch.Generator().manual_seed(0)
+        torch.manual_seed(0)
+        model = Eva(config).to(device).eval()
+        features, text, mask, noise = _inputs(config, batch, device, generator)
+
+        def decide(fast: bool) -> Decision:
+            return model.act(features, text, mask, steps=steps, noise=noise, fast=fast)
+
+        for _ in range(warmup):
+            decide(False)
+            decide(True)
+        naive_runs, fast_runs = [], []
+        for _ in range(repeats):
+            naive_runs.append(decide(False))
+            fast_runs.append(decide(True))
+    finally:
+        torch.set_num_threads(previous_threads)
+    return model, naive_runs, fast_runs
+
+
+def benchmark_decision(
+    preset: str = "small",
+    steps: int = 5,
+    batch: int = 1,
+    repeats: int = 30,
+    warmup: int = 5,
+    threads: int = 1,
+    device: str = "cpu",
+) -> BenchResult:
+    """Time one decision of a random-initialised ``preset`` model, naive versus fast path; prints nothing.
+
+    ``NotEnoughMemory`` if the model would not fit on ``device``; ``ValueError`` for a bad argument.
+    """
+    non_negative_int("steps", steps)
+    positive_int("batch", batch)
+    positive_int("repeats", repeats)
+    non_negative_int("warmup", warmup)
+    positive_int("threads", threads)
+    config = load_preset(preset)
+    target = torch.device(device)
+    _check_memory(preset, config, target)
+    model, naive_runs, fast_runs = _time_decisions(config, target, steps, batch, repeats, warmup, threads)
+    naive_ms, fast_ms = _medians(naive_runs), _medians(fast_runs)
+    max_abs_diff = float((naive_runs[-1].executed - fast_runs[-1].executed).abs().max())
+    return BenchResult(
+        preset=preset,
+        parameters=sum(p.numel() for p in model.parameters()),
+        batch=batch,
+        steps=steps,
+        repeats=repeats,
+        warmup=warmup,
+        threads=threads,
+        device=_device_name(target),
+        torch=torch.__version__,
+        naive_ms=naive_ms,
+        fast_ms=fast_ms,
+        speedup=naive_ms["total"] / fast_ms["total"],
+        max_abs_diff=max_abs_diff,
+        same_actions=max_abs_diff <= ACTION_TOLERANCE,
+    )
+
+
+def _print_table(result: BenchResult) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(
-        title=f"eva-lab bench: one decision, preset {result['preset']} (median ms over {result['repeats']} runs)"
-    )
+    table = Table(title=f"eva-lab bench: one decision, preset {result.preset} (median ms over {result.repeats} runs)")
     table.add_column("phase")
     table.add_column("naive ms", justify="right")
     table.add_column("fast ms", justify="right")
     table.add_column("naive / fast", justify="right")
     for phase in PHASES:
-        naive, fast = result["naive_ms"][phase], result["fast_ms"][phase]
+        naive, fast = result.naive_ms[phase], result.fast_ms[phase]
         ratio = f"{naive / fast:.2f}x" if fast > 0 else "-"
         table.add_row(phase, f"{naive:.2f}", f"{fast:.2f}", ratio)
     console = Console()
     console.print(table)
     console.print(
-        f"{result['parameters'] / 1e6:.2f}M parameters, batch {result['batch']}, S={result['steps']} Euler steps, "
-        f"{result['threads']} thread(s) on {result['device']}; total speed-up {result['speedup']:.2f}x"
+        f"{result.parameters / 1e6:.2f}M parameters, batch {result.batch}, S={result.steps} Euler steps, "
+        f"{result.threads} thread(s) on {result.device}; total speed-up {result.speedup:.2f}x"
     )
-    verdict = "same actions" if result["same_actions"] else "DIFFERENT ACTIONS"
+    verdict = "same actions" if result.same_actions else "DIFFERENT ACTIONS"
     console.print(
-        f"fast vs naive, same noise: max |diff| = {result['max_abs_diff']:.2e} ({verdict}, tolerance {ACTION_TOLERANCE:g})"
+        f"fast vs naive, same noise: max |diff| = {result.max_abs_diff:.2e} ({verdict}, tolerance {ACTION_TOLERANCE:g})"
     )
 
 
@@ -129,66 +238,13 @@ def bench(
         json: print one JSON object instead of a table.
         device: torch device to run on (cpu, cuda, cuda:1, ...).
     """
-    for name, value, low in (
-        ("steps", steps, 0),
-        ("batch", batch, 1),
-        ("repeats", repeats, 1),
-        ("warmup", warmup, 0),
-        ("threads", threads, 1),
-    ):
-        if value < low:
-            raise ValueError(f"--{name} must be >= {low}, got {value}")
-    config = load_preset(preset)
-    target = torch.device(device)
-    need, free = int(_parameter_bytes(config) * MEMORY_HEADROOM), _available_bytes(target)
-    if free is not None and need > free:
-        message = (
-            f"preset {preset!r} needs about {need / 2**30:.1f} GiB on {target} but only {free / 2**30:.1f} GiB is free"
-        )
-        print(jsonlib.dumps({"preset": preset, "error": message}) if json else f"eva-lab bench: {message}")
-        return 2
-
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
     try:
-        generator = torch.Generator().manual_seed(0)
-        torch.manual_seed(0)
-        model = Eva(config).to(target).eval()
-        features, text, mask, noise = _inputs(config, batch, target, generator)
-
-        def decide(fast: bool) -> Decision:
-            return model.act(features, text, mask, steps=steps, noise=noise, fast=fast)
-
-        for _ in range(warmup):
-            decide(False)
-            decide(True)
-        naive_runs, fast_runs = [], []
-        for _ in range(repeats):
-            naive_runs.append(decide(False))
-            fast_runs.append(decide(True))
-    finally:
-        torch.set_num_threads(previous_threads)
-
-    naive_ms, fast_ms = _medians(naive_runs), _medians(fast_runs)
-    max_abs_diff = float((naive_runs[-1].executed - fast_runs[-1].executed).abs().max())
-    result = {
-        "preset": preset,
-        "parameters": sum(p.numel() for p in model.parameters()),
-        "batch": batch,
-        "steps": steps,
-        "repeats": repeats,
-        "warmup": warmup,
-        "threads": threads,
-        "device": _device_name(target),
-        "torch": torch.__version__,
-        "naive_ms": naive_ms,
-        "fast_ms": fast_ms,
-        "speedup": naive_ms["total"] / fast_ms["total"],
-        "max_abs_diff": max_abs_diff,
-        "same_actions": max_abs_diff <= ACTION_TOLERANCE,
-    }
+        result = benchmark_decision(preset, steps, batch, repeats, warmup, threads, device)
+    except NotEnoughMemory as err:
+        print(jsonlib.dumps({"preset": preset, "error": str(err)}) if json else f"eva-lab bench: {err}")
+        return 2
     if json:
-        print(jsonlib.dumps(result))
+        print(jsonlib.dumps(result.to_dict()))
     else:
         _print_table(result)
-    return 0 if result["same_actions"] else 1
+    return 0 if result.same_actions else 1

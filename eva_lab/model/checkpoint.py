@@ -3,11 +3,16 @@
 A checkpoint is two files (docs/architecture.md, "The run directory"):
 ``checkpoints/stage2.safetensors`` holds the tensors and ``checkpoints/stage2.json`` the
 configuration and metadata needed to rebuild and describe the module (stage, variant, step,
-git commit, parameter count). Each file is written to a temporary file in the same folder and
-moved into place with ``os.replace``, weights first and sidecar last, so a crash never leaves a
-half-written file under the final name. Both files carry the same random ``checkpoint_id``
-(in the safetensors header and in the sidecar): a pair is complete only when the two match,
-which also exposes a crash between the two renames (new weights next to an old sidecar).
+git commit, parameter count). Each file is written atomically (:func:`eva_lab.run.atomic_path`:
+a temporary file in the same folder, fsync, rename), weights first and sidecar last, so a crash
+never leaves a half-written file under the final name. Both files carry the same random
+``checkpoint_id`` (in the safetensors header and in the sidecar): a pair is complete only when
+the two match, which also exposes a crash between the two renames (new weights next to an old
+sidecar).
+
+This module is the one owner of that layout: consumers look a checkpoint up with
+:func:`require_checkpoint` (or :func:`valid_sidecar` where "absent" is a normal answer) and
+delete one with :func:`remove_checkpoint`.
 
 Training state for resuming uses the same two-file form: :func:`flatten_optimizer_state`
 turns an optimizer's ``state_dict`` into named tensors plus JSON metadata that
@@ -106,7 +111,8 @@ def read_sidecar(path: Path) -> dict[str, Any]:
         or _ID_KEY not in data
     ):
         raise ValueError(
-            f"sidecar {side} is not an eva-lab sidecar; expected a JSON object with 'format' in {[CHECKPOINT_FORMAT, TENSORS_FORMAT]} and {_ID_KEY!r}"
+            f"sidecar {side} is not an eva-lab sidecar; expected a JSON object with 'format' in "
+            f"{[CHECKPOINT_FORMAT, TENSORS_FORMAT]} and {_ID_KEY!r}"
         )
     return data
 
@@ -162,6 +168,13 @@ def require_checkpoint(path: Path, hint: str) -> dict[str, Any]:
         raise ValueError(f"checkpoint {path} cannot be read ({err}); {hint}") from None
     except ValueError as err:
         raise ValueError(f"{err}; {hint}") from None
+
+
+def remove_checkpoint(path: Path) -> None:
+    """Delete the weights file ``path`` and its sidecar, whichever exist."""
+    path = _check_path(path)
+    path.unlink(missing_ok=True)
+    sidecar_path(path).unlink(missing_ok=True)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
@@ -234,7 +247,8 @@ def load_checkpoint(path: Path, module: nn.Module, strict: bool = True) -> dict[
     sidecar = _verified_sidecar(path)
     if sidecar["format"] != CHECKPOINT_FORMAT:
         raise ValueError(
-            f"{path} is a {sidecar['format']!r} file, not a module checkpoint ({CHECKPOINT_FORMAT!r}); use load_state_dict"
+            f"{path} is a {sidecar['format']!r} file, not a module checkpoint ({CHECKPOINT_FORMAT!r}); "
+            "use load_state_dict"
         )
     expected = module.state_dict()
     with safe_open(str(path), framework="pt") as handle:
@@ -287,7 +301,8 @@ def _join_tensors(value: Any, tensors: dict[str, torch.Tensor]) -> Any:
         if "tensor" in value:
             if value["tensor"] not in tensors:
                 raise ValueError(
-                    f"optimizer state refers to tensor {value['tensor']!r}, which is not among the {len(tensors)} tensors given"
+                    f"optimizer state refers to tensor {value['tensor']!r}, "
+                    f"which is not among the {len(tensors)} tensors given"
                 )
             return tensors[value["tensor"]]
         if "tuple" in value:
@@ -319,6 +334,7 @@ def restore_optimizer_state(
     kind = meta.get("optimizer") if isinstance(meta, dict) else None
     if kind != type(optimizer).__name__ or "state_dict" not in meta:
         raise ValueError(
-            f"optimizer state was saved from {kind!r}; expected state of a {type(optimizer).__name__} from flatten_optimizer_state"
+            f"optimizer state was saved from {kind!r}; "
+            f"expected state of a {type(optimizer).__name__} from flatten_optimizer_state"
         )
     optimizer.load_state_dict(_join_tensors(meta["state_dict"], tensors))

@@ -37,6 +37,7 @@ from eva_lab.config import EvaConfig
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import CurrentState, WorldModel
+from eva_lab.validate import choice, int_at_least, positive_int
 
 Mode = Literal["refined", "proposal"]
 PHASES: tuple[str, ...] = ("current", "proposal", "imagination", "refinement", "total")
@@ -169,54 +170,21 @@ class Eva(nn.Module):
         the proposal and refines only when ``refine=True``. ``rounds`` >= 1 imagine->refine
         rounds. ``fast=False`` runs the naive reference path (same actions for the same noise).
         """
-        steps = self.config.policy.euler_steps if steps is None else steps
-        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
-            raise ValueError(f"steps must be an integer >= 0 (S Euler steps), got {steps!r}")
-        if mode not in ("refined", "proposal"):
-            raise ValueError(f"mode must be 'refined' or 'proposal', got {mode!r}")
-        if not isinstance(rounds, int) or isinstance(rounds, bool) or rounds < 1:
-            raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
-        refining = mode == "refined" or refine
-        if refining and self.refiner is None:
-            raise ValueError(
-                f"mode={mode!r} with refine={refine} needs a refiner, but this Eva has none (a Stage 2 policy): use mode='proposal'"
-            )
-        if rounds > 1 and not refining:
-            raise ValueError(f"rounds={rounds} needs refinement; with mode='proposal' pass refine=True or rounds=1")
-
+        steps = self._check_request(steps, rounds, mode, refine)
         clock = _Clock(self.policy.head.weight.device)
         with clock.phase("total"):
             with clock.phase("current"):
-                if fast:
-                    current = self.world_model.encode_current(features)
-                    c_t = current.c_t
-                else:
-                    c_t = self.world_model(features, self.world_model.dummy_actions(features.shape[0]))[1]
+                c_t, current = self._current(features, fast)
             with clock.phase("proposal"):
-                if fast:
-                    proposal = self.policy.sample(self.policy.condition(c_t, text, text_mask), steps, noise, generator)
-                else:
-                    proposal = self.policy.sample_naive(c_t, text, text_mask, steps, noise, generator)
+                proposal = self._propose(c_t, text, text_mask, steps, noise, generator, fast)
             with clock.phase("imagination"):
-                if not fast:
-                    imagined_state = None
-                elif self.imagine_world_model is None:
-                    imagined_state = current
-                else:
-                    imagined_state = self.imagine_world_model.encode_current(features)
+                imagined_state = self._imagination_state(features, current, fast)
                 proposal_future = self._imagine(features, imagined_state, proposal)
-
             refined, later_rounds = None, []
-            if refining:
-                with clock.phase("refinement"):
-                    refined = self.refiner(c_t, proposal_future, proposal)
-                previous = refined
-                for _ in range(rounds - 1):
-                    with clock.phase("imagination"):
-                        future = self._imagine(features, imagined_state, previous)
-                    with clock.phase("refinement"):
-                        previous = self.refiner(c_t, future, previous)
-                    later_rounds.append((future, previous))
+            if mode == "refined" or refine:
+                refined, later_rounds = self._refine_rounds(
+                    clock, features, imagined_state, c_t, proposal_future, proposal, rounds
+                )
             executed = proposal if mode == "proposal" else (later_rounds[-1][1] if later_rounds else refined)
         return Decision(
             c_t=c_t,
@@ -229,6 +197,77 @@ class Eva(nn.Module):
             steps=steps,
             timings_ms=clock.ms,
         )
+
+    # -- the phases of act -----------------------------------------------------------------
+    def _check_request(self, steps: int | None, rounds: int, mode: Mode, refine: bool) -> int:
+        """Validate :meth:`act`'s options; returns S (``steps`` or the config's Euler steps)."""
+        steps = self.config.policy.euler_steps if steps is None else steps
+        steps = int_at_least("steps", steps, 0, "an integer >= 0 (S Euler steps)")
+        choice("mode", mode, ("refined", "proposal"))
+        positive_int("rounds", rounds)
+        refining = mode == "refined" or refine
+        if refining and self.refiner is None:
+            raise ValueError(
+                f"mode={mode!r} with refine={refine} needs a refiner, but this Eva has none (a Stage 2 policy): "
+                "use mode='proposal'"
+            )
+        if rounds > 1 and not refining:
+            raise ValueError(f"rounds={rounds} needs refinement; with mode='proposal' pass refine=True or rounds=1")
+        return steps
+
+    def _current(self, features: torch.Tensor, fast: bool) -> tuple[torch.Tensor, CurrentState | None]:
+        """Phase 1: c_t, and the cached current state on the fast path (``None`` on the naive one)."""
+        if fast:
+            current = self.world_model.encode_current(features)
+            return current.c_t, current
+        return self.world_model(features, self.world_model.dummy_actions(features.shape[0]))[1], None
+
+    def _propose(
+        self,
+        c_t: torch.Tensor,
+        text: torch.Tensor,
+        text_mask: torch.Tensor,
+        steps: int,
+        noise: torch.Tensor | None,
+        generator: torch.Generator | None,
+        fast: bool,
+    ) -> torch.Tensor:
+        """Phase 2: the proposal a^0 from S Euler steps of the flow policy."""
+        if fast:
+            return self.policy.sample(self.policy.condition(c_t, text, text_mask), steps, noise, generator)
+        return self.policy.sample_naive(c_t, text, text_mask, steps, noise, generator)
+
+    def _imagination_state(
+        self, features: torch.Tensor, current: CurrentState | None, fast: bool
+    ) -> CurrentState | None:
+        """The imaginer's cached current state (fast path; ``None``: imagine with full joint passes)."""
+        if not fast:
+            return None
+        if self.imagine_world_model is None:
+            return current
+        return self.imagine_world_model.encode_current(features)
+
+    def _refine_rounds(
+        self,
+        clock: _Clock,
+        features: torch.Tensor,
+        imagined_state: CurrentState | None,
+        c_t: torch.Tensor,
+        proposal_future: torch.Tensor,
+        proposal: torch.Tensor,
+        rounds: int,
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """Phase 4 (and further rounds): the first refined chunk and ``(future, refined)`` of each later round."""
+        with clock.phase("refinement"):
+            refined = self.refiner(c_t, proposal_future, proposal)
+        previous, later_rounds = refined, []
+        for _ in range(rounds - 1):
+            with clock.phase("imagination"):
+                future = self._imagine(features, imagined_state, previous)
+            with clock.phase("refinement"):
+                previous = self.refiner(c_t, future, previous)
+            later_rounds.append((future, previous))
+        return refined, later_rounds
 
     def _imagine(self, features: torch.Tensor, state: CurrentState | None, actions: torch.Tensor) -> torch.Tensor:
         """I_f_hat for ``actions``: against a cached current state (fast) or a full joint pass (naive)."""

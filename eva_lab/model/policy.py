@@ -28,7 +28,7 @@ from torch import nn
 from eva_lab.config import EvaConfig
 from eva_lab.model.attention import FeedForward, KeyValue, attend
 from eva_lab.model.hooks import HookPoint
-from eva_lab.validate import check_same_batch, check_tensor
+from eva_lab.validate import check_same_batch, check_tensor, finite_number, is_int, non_negative_int
 
 TIME_FREQUENCIES = 256
 """Number of sinusoidal features of the flow time tau (half sines, half cosines)."""
@@ -49,10 +49,8 @@ def flow_schedule(steps: int, shift: float) -> torch.Tensor:
     grid toward tau = 1; s = 1 leaves it uniform. Returns float32 of shape ``(steps + 1,)``,
     strictly decreasing, with endpoints exactly 1 and 0 (``steps = 0``: just ``[1.0]``, the noise).
     """
-    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
-        raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
-    if not (isinstance(shift, (int, float)) and math.isfinite(shift) and shift > 0):
-        raise ValueError(f"shift must be a finite number > 0, got {shift!r}")
+    non_negative_int("steps", steps)
+    finite_number("shift", shift, low=0.0, strict=True)
     u = torch.linspace(1.0, 0.0, steps + 1, dtype=torch.float64)
     tau = shift * u / (1.0 + (shift - 1.0) * u)
     tau[-1] = 0.0
@@ -229,14 +227,15 @@ class FlowPolicy(nn.Module):
         empty = (~text_mask.any(dim=1)).nonzero().flatten().tolist()
         if empty:
             raise ValueError(
-                f"text_mask has no real token in batch row(s) {empty}; every instruction needs at least one True entry in text_mask (B, L)"
+                f"text_mask has no real token in batch row(s) {empty}; "
+                "every instruction needs at least one True entry in text_mask (B, L)"
             )
 
     def _check_actions(self, name: str, x: torch.Tensor, batch: int | None = None) -> None:
         check_tensor(name, x, ("B" if batch is None else batch, self.horizon, self.action_dim))
 
     def _flow_times(self, tau: torch.Tensor | float, batch: int, like: torch.Tensor) -> torch.Tensor:
-        if isinstance(tau, (int, float)) and not isinstance(tau, bool):
+        if is_int(tau) or isinstance(tau, float):
             tau = torch.full((batch,), float(tau), device=like.device, dtype=like.dtype)
         check_tensor("tau", tau, (batch,))
         if bool(((tau < 0) | (tau > 1)).any()):

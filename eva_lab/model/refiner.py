@@ -19,10 +19,10 @@ The branch keeps the name ``proposal`` in both cases, so hook names
 (``refiner.blocks.{l}.out.{current|future|proposal}``) do not depend on the ablation.
 
 Only U^{L_r} is read, so the last block updates the proposal branch alone
-(``MultiBranchBlock(..., context_only=...)``): the current and future tokens contribute their keys and values to the joint
-attention, exactly as in a full tri-branch block, but their output projections and FFNs --
-whose results nothing would read -- do not exist. Its hook points are therefore
-``blocks.{L_r-1}.out.proposal`` and ``blocks.{L_r-1}.attn_weights``.
+(``MultiBranchBlock(..., context_only=...)``): the current and future tokens contribute their
+keys and values to the joint attention, exactly as in a full tri-branch block, but their output
+projections and FFNs -- whose results nothing would read -- do not exist. Its hook points are
+therefore ``blocks.{L_r-1}.out.proposal`` and ``blocks.{L_r-1}.attn_weights``.
 """
 
 from __future__ import annotations
@@ -123,7 +123,8 @@ class Refiner(nn.Module):
         count = valid.sum()
         if int(count) == 0:
             raise ValueError(
-                f"valid has no True entry (shape {tuple(valid.shape)}); the masked L1 needs at least one valid action step"
+                f"valid has no True entry (shape {tuple(valid.shape)}); "
+                "the masked L1 needs at least one valid action step"
             )
         per_step = (refined - target).abs().sum(dim=-1)
         return (per_step * valid).sum() / (self.action_dim * count)

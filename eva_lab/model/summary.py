@@ -46,11 +46,13 @@ def _vision_encoder(config: EvaConfig) -> nn.Module:
         encoder = vision.EfficientNetLiteEncoder(name, EfficientNet.from_name("efficientnet-lite0", image_size=None))
     else:
         raise ValueError(
-            f"vision.encoder={name!r} has no parameter count here; expected one of ['dinov3', 'dinov3-random', 'efficientnet-lite0']"
+            f"vision.encoder={name!r} has no parameter count here; "
+            "expected one of ['dinov3', 'dinov3-random', 'efficientnet-lite0']"
         )
     if encoder.feature_dim != config.vision.feature_dim:
         raise ValueError(
-            f"vision.feature_dim={config.vision.feature_dim} but the {name} encoder emits {encoder.feature_dim}-dimensional tokens"
+            f"vision.feature_dim={config.vision.feature_dim} but the {name} encoder emits "
+            f"{encoder.feature_dim}-dimensional tokens"
         )
     return encoder
 

@@ -4,5 +4,6 @@
 * :mod:`eva_lab.train.loop` -- AdamW, warmup + cosine, bf16 autocast, clipping, DDP, resume.
 * :mod:`eva_lab.train.distributed` -- ``torchrun`` environment and rank-offset seeds.
 * :mod:`eva_lab.train.load` -- ``load_eva(run_dir, name)`` for evaluation, probes and dashboards.
-* :mod:`eva_lab.train.cli` -- the ``eva-lab train`` command.
+* :mod:`eva_lab.train.pipeline` -- ``train_checkpoint(run, stage, ...)``: one stage of a run, as a library call.
+* :mod:`eva_lab.train.cli` -- the ``eva-lab train`` command (prints what ``train_checkpoint`` returns).
 """

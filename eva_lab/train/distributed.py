@@ -89,7 +89,8 @@ def context_from_env() -> DistContext:
     missing = [name for name in ENV_VARS if name not in os.environ]
     if missing:
         raise ValueError(
-            f"distributed launch needs all of {list(ENV_VARS)}; found {present} but not {missing} (launch with torchrun)"
+            f"distributed launch needs all of {list(ENV_VARS)}; found {present} but not {missing} "
+            "(launch with torchrun)"
         )
     rank, world_size, local_rank = (_env_int(name) for name in ENV_VARS)
     if world_size == 0 or rank >= world_size:

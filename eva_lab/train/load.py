@@ -28,7 +28,7 @@ from typing import Any
 from torch import nn
 
 from eva_lab.config import EvaConfig
-from eva_lab.model.checkpoint import is_valid_checkpoint, load_checkpoint, read_sidecar
+from eva_lab.model.checkpoint import load_checkpoint, require_checkpoint, valid_sidecar
 from eva_lab.model.eva import Eva
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
@@ -36,12 +36,17 @@ from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
 from eva_lab.train.stages import RawFeatureEncoder, parse_variant
 
+_TRAINING_KEYS = frozenset({"stage", "variant", "step", "steps"})
+"""Metadata every training checkpoint's sidecar carries (written by ``eva-lab train``)."""
 
-def _training_metadata(path: Path) -> dict[str, Any]:
-    meta = read_sidecar(path).get("metadata", {})
-    if not {"stage", "variant", "step", "steps"} <= set(meta):
+
+def _training_metadata(path: Path, sidecar: dict[str, Any]) -> dict[str, Any]:
+    """The sidecar's training metadata; ``ValueError`` if ``path`` is not a training checkpoint."""
+    meta = sidecar.get("metadata", {})
+    if not _TRAINING_KEYS <= set(meta):
         raise ValueError(
-            f"{path} is not a training checkpoint: its sidecar metadata lacks stage/variant/step/steps (has {sorted(meta)})"
+            f"{path} is not a training checkpoint: its sidecar metadata lacks stage/variant/step/steps "
+            f"(has {sorted(meta)})"
         )
     return meta
 
@@ -52,15 +57,12 @@ def complete_checkpoint(run_dir: str | Path, name: str, steps: int | None = None
     Finished means trained to the end: ``step == steps`` of its own run, and, when ``steps`` is
     given, that number of steps.
     """
-    path = RunDir(run_dir).checkpoint(name)
-    if not is_valid_checkpoint(path):
+    sidecar = valid_sidecar(RunDir(run_dir).checkpoint(name))
+    if sidecar is None or not _TRAINING_KEYS <= set(sidecar.get("metadata", {})):
         return None
-    try:
-        meta = _training_metadata(path)
-    except ValueError:
-        return None
+    meta = sidecar["metadata"]
     done = meta["step"] == meta["steps"] and (steps is None or meta["steps"] == steps)
-    return read_sidecar(path) if done else None
+    return sidecar if done else None
 
 
 def _modules(config: EvaConfig, stage: int, variant_name: str) -> Eva:
@@ -92,12 +94,8 @@ def load_eva(run_dir: str | Path, name: str = "stage3", imagine_with: str = "") 
     ``ValueError`` if the checkpoint is missing, incomplete on disk, or does not fit.
     """
     path = RunDir(run_dir).checkpoint(name)
-    if not path.exists():
-        raise ValueError(
-            f"no checkpoint {name!r} in {RunDir(run_dir).checkpoints}; train it with `eva-lab train --run {run_dir} --stage ...`"
-        )
-    sidecar = read_sidecar(path)
-    meta = _training_metadata(path)
+    sidecar = require_checkpoint(path, f"train it with `eva-lab train --run {run_dir} --stage ...`")
+    meta = _training_metadata(path, sidecar)
     config = EvaConfig.from_dict(sidecar["config"])
     eva = _modules(config, int(meta["stage"]), str(meta["variant"]))
     saved = nn.ModuleDict({"world_model": eva.world_model}) if meta["stage"] == 1 else eva  # Stage 1 saves the WM alone

@@ -47,13 +47,14 @@ from eva_lab.model.checkpoint import (
     flatten_optimizer_state,
     is_valid_checkpoint,
     load_state_dict,
+    remove_checkpoint,
     restore_optimizer_state,
     save_state_dict,
-    sidecar_path,
 )
 from eva_lab.run import atomic_write_text
 from eva_lab.train.distributed import DistContext, derive_seed
 from eva_lab.train.stages import Objective
+from eva_lab.validate import positive_int
 
 STATE_FORMAT = "eva-lab/train-state/v1"
 
@@ -229,7 +230,8 @@ class _Trainer:
         if names != set(self.trainable):
             missing, extra = sorted(set(self.trainable) - names), sorted(names - set(self.trainable))
             raise ValueError(
-                f"training state {self.state_path} does not fit this objective: missing {missing[:3]}, unexpected {extra[:3]}"
+                f"training state {self.state_path} does not fit this objective: "
+                f"missing {missing[:3]}, unexpected {extra[:3]}"
             )
         with torch.no_grad():
             for name, p in self.trainable.items():
@@ -279,22 +281,9 @@ def fit(
     rank 0 calls it every ``checkpoint_every`` steps and at the end, right after the
     training state at ``state_path``. Every rank returns the final :class:`Summary`.
     """
-    if not isinstance(steps, int) or steps <= 0:
-        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    positive_int("steps", steps)
     trainer = _Trainer(objective, sampler, recipe, steps, ctx, Path(state_path), recipe.seed)
-    if resume and is_valid_checkpoint(trainer.state_path):
-        trainer.load_state()
-    if ctx.is_main:
-        if resume:
-            found = (
-                f"resuming from step {trainer.step}"
-                if trainer.step
-                else "no saved training state; starting from step 0"
-            )
-            tqdm.write(f"{desc}: {found} ({trainer.state_path})")
-        if trainer.step == 0:
-            _remove_state(trainer.state_path)
-        atomic_write_text(log_path, _read_log(log_path, trainer.step))
+    _start(trainer, resume, log_path, desc)
     summary = Summary(step=trainer.step, steps=steps, elapsed_s=trainer.elapsed_before)
     started = time.perf_counter()
     metrics = _Metrics(ctx.device)
@@ -308,16 +297,37 @@ def fit(
             if step % recipe.log_every == 0 or step == steps:
                 _log(summary, metrics, trainer, log, bar)
             if step % recipe.checkpoint_every == 0 or step == steps:
-                paused = time.perf_counter()
-                if step < steps:
-                    trainer.save_state(summary)
-                if ctx.is_main:
-                    save(summary)
-                metrics.started += time.perf_counter() - paused  # throughput counts training time only
+                _checkpoint(summary, metrics, trainer, save)
     if ctx.is_main:
-        _remove_state(trainer.state_path)
+        remove_checkpoint(trainer.state_path)
     ctx.barrier()
     return summary
+
+
+def _start(trainer: _Trainer, resume: bool, log_path: Path, desc: str) -> None:
+    """Continue a saved training state when ``resume``; rank 0 clears a stale one and trims the log to the step."""
+    if resume and is_valid_checkpoint(trainer.state_path):
+        trainer.load_state()
+    if not trainer.ctx.is_main:
+        return
+    if resume:
+        found = (
+            f"resuming from step {trainer.step}" if trainer.step else "no saved training state; starting from step 0"
+        )
+        tqdm.write(f"{desc}: {found} ({trainer.state_path})")
+    if trainer.step == 0:
+        remove_checkpoint(trainer.state_path)
+    atomic_write_text(log_path, _read_log(log_path, trainer.step))
+
+
+def _checkpoint(summary: Summary, metrics: _Metrics, trainer: _Trainer, save: Callable[[Summary], None]) -> None:
+    """The training state (unless this is the last step) and, on rank 0, the inference checkpoint."""
+    paused = time.perf_counter()
+    if trainer.step < trainer.steps:
+        trainer.save_state(summary)
+    if trainer.ctx.is_main:
+        save(summary)
+    metrics.started += time.perf_counter() - paused  # throughput counts training time only
 
 
 def _log(summary: Summary, metrics: _Metrics, trainer: _Trainer, log, bar: tqdm) -> None:
@@ -345,8 +355,3 @@ def _log(summary: Summary, metrics: _Metrics, trainer: _Trainer, log, bar: tqdm)
         log.write(json.dumps(record) + "\n")
         log.flush()
     bar.set_postfix(loss=f"{summary.loss:.4f}", samples_s=f"{summary.samples_per_s:.0f}")
-
-
-def _remove_state(path: Path) -> None:
-    path.unlink(missing_ok=True)
-    sidecar_path(path).unlink(missing_ok=True)

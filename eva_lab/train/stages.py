@@ -39,7 +39,7 @@ from eva_lab.model.hooks import HookPoint
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import CurrentState, WorldModel, _init_weights
-from eva_lab.validate import check_tensor
+from eva_lab.validate import check_tensor, choice
 
 Batch = Mapping[str, torch.Tensor]
 Losses = tuple[torch.Tensor, dict[str, torch.Tensor]]
@@ -118,8 +118,7 @@ class Variant:
 
 def parse_variant(stage: int, text: str) -> Variant:
     """Parse ``+``-joined variant tokens for ``stage`` (1, 2 or 3); ``ValueError`` names what is wrong."""
-    if stage not in VARIANT_TOKENS:
-        raise ValueError(f"stage must be 1, 2 or 3, got {stage!r}")
+    choice("stage", stage, tuple(VARIANT_TOKENS))
     known = VARIANT_TOKENS[stage]
     tokens = [t.strip() for t in text.split("+")] if text.strip() else []
     fields: dict[str, object] = {}
@@ -140,7 +139,8 @@ def parse_variant(stage: int, text: str) -> Variant:
     variant = Variant(stage=stage, **fields)  # type: ignore[arg-type]
     if variant.wm_frozen and variant.raw_features:
         raise ValueError(
-            f"variant {text!r}: raw-features bypasses the world model, so wm-frozen has no meaning with it; use one of them"
+            f"variant {text!r}: raw-features bypasses the world model, so wm-frozen has no meaning with it; "
+            "use one of them"
         )
     if variant.no_future and variant.wm_stage1:
         raise ValueError(
@@ -189,7 +189,8 @@ class RawFeatureEncoder(WorldModel):
 
     def forward(self, features: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raise ValueError(
-            "RawFeatureEncoder has no joint world-model pass (raw-features variant); use encode_current, and Eva(fast=True)"
+            "RawFeatureEncoder has no joint world-model pass (raw-features variant); "
+            "use encode_current, and Eva(fast=True)"
         )
 
     def imagine(self, current: CurrentState, actions: torch.Tensor) -> torch.Tensor:

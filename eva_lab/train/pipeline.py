@@ -1,0 +1,249 @@
+"""Train one stage of a run: the library behind ``eva-lab train`` (paper Alg. 1).
+
+:func:`train_checkpoint` trains checkpoint ``stage[-variant]`` of a run directory and returns a
+:class:`TrainResult`; it prints nothing but the progress bar. The ``eva-lab train`` command
+(:mod:`eva_lab.train.cli`), probes and study runners call it. :func:`train_stage` is the same for
+a caller that already holds episodes and a recipe (tests, multi-process harnesses).
+
+The run's ``config.json`` is authoritative (written from ``preset`` on first use); the overrides
+(``steps``, ``batch_size``, ``bf16``, ``seed``) change only this call's training recipe and are
+recorded in the checkpoint sidecar. Under ``torchrun`` every rank calls it (see
+:mod:`eva_lab.train.distributed`); only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from eva_lab.config import EvaConfig, TrainConfig
+from eva_lab.data.episodes import Episode, load_episodes
+from eva_lab.data.normalize import ActionNormalizer, load_or_fit
+from eva_lab.data.samplers import make_sampler
+from eva_lab.model.checkpoint import save_checkpoint
+from eva_lab.model.policy import FlowPolicy
+from eva_lab.model.refiner import Refiner
+from eva_lab.model.world_model import WorldModel
+from eva_lab.run import RunDir
+from eva_lab.train.distributed import DistContext, derive_seed, distributed
+from eva_lab.train.load import complete_checkpoint, load_eva
+from eva_lab.train.loop import Summary, fit
+from eva_lab.train.stages import (
+    Objective,
+    PolicyObjective,
+    RawFeatureEncoder,
+    RefinerObjective,
+    Variant,
+    WorldModelObjective,
+    parse_variant,
+)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train_checkpoint` did, as seen by one rank.
+
+    ``summary`` is ``None`` when the checkpoint was already trained to ``steps`` and nothing ran.
+    """
+
+    checkpoint: Path
+    steps: int
+    summary: Summary | None
+    rank: int = 0
+
+    @property
+    def skipped(self) -> bool:
+        return self.summary is None
+
+
+def recipe_for(
+    config: EvaConfig, stage: int, steps: int | None, batch_size: int | None, bf16: bool | None, seed: int | None
+) -> TrainConfig:
+    """The run's TrainConfig with this invocation's overrides (validated by TrainConfig)."""
+    changes: dict[str, object] = {}
+    if steps is not None:
+        changes[f"stage{stage}_steps"] = steps
+    for name, value in (("batch_size", batch_size), ("bf16", bf16), ("seed", seed)):
+        if value is not None:
+            changes[name] = value
+    return dataclasses.replace(config.train, **changes)
+
+
+def _require_finished(run_dir: RunDir, name: str, needed_by: str) -> None:
+    if complete_checkpoint(run_dir.root, name) is None:
+        raise ValueError(
+            f"{needed_by} starts from checkpoint {name!r}, but {run_dir.checkpoint(name)} is missing or unfinished; "
+            f"train it first (`eva-lab train --run {run_dir.root} --stage {name[len('stage')]}`, "
+            "add --resume to continue)"
+        )
+
+
+def build_objective(
+    run_dir: RunDir, config: EvaConfig, variant: Variant, recipe: TrainConfig, episodes: Sequence[Episode]
+) -> Objective:
+    """The objective of ``variant``'s stage, its frozen parts loaded from earlier checkpoints.
+
+    New modules are initialised after seeding the global RNG with ``recipe.seed``, so every
+    rank (and every resumed process) starts from the same weights. Stage 1 fits the world
+    model's feature statistics on the training episodes; later stages inherit them.
+    """
+    name = variant.checkpoint_name
+    if variant.stage == 1:
+        torch.manual_seed(recipe.seed)
+        world_model = WorldModel(config)
+        world_model.feature_norm.fit(e.features for e in episodes)
+        return WorldModelObjective(world_model)
+    if variant.stage == 2:
+        _require_finished(run_dir, "stage1", name)
+        world_model = load_eva(run_dir.root, "stage1")[0].world_model
+        torch.manual_seed(recipe.seed)
+        policy = FlowPolicy(config)
+        if variant.raw_features:
+            raw = RawFeatureEncoder(config)
+            raw.feature_norm.load_state_dict(world_model.feature_norm.state_dict())
+            return PolicyObjective(config, raw, policy, recipe.lambda_wm, imagine_world_model=world_model)
+        return PolicyObjective(config, world_model, policy, recipe.lambda_wm, freeze_world_model=variant.wm_frozen)
+    _require_finished(run_dir, "stage2", name)
+    stage2 = load_eva(run_dir.root, "stage2")[0]
+    imagine = None
+    if variant.wm_stage1:
+        _require_finished(run_dir, "stage1", name)
+        imagine = load_eva(run_dir.root, "stage1")[0].world_model
+    effective = variant.apply(config)
+    torch.manual_seed(recipe.seed)
+    refiner = Refiner(effective)
+    if effective.refiner.use_future:
+        refiner.feature_norm.load_state_dict(stage2.world_model.feature_norm.state_dict())
+    return RefinerObjective(
+        effective, stage2.world_model, stage2.policy, refiner, variant.proposal_budget(config), imagine
+    )
+
+
+def _shared_normalizer(run_dir: RunDir, episodes: Sequence[Episode], ctx: DistContext) -> ActionNormalizer:
+    """The run's action normaliser: rank 0 fits and writes it if absent, then every other rank reads it."""
+    if ctx.is_main:
+        normalizer = load_or_fit(run_dir.root, [e.actions for e in episodes])
+    ctx.barrier()
+    if not ctx.is_main:
+        normalizer = load_or_fit(run_dir.root, [e.actions for e in episodes])
+    return normalizer
+
+
+def _run_metadata(
+    variant: Variant, config: EvaConfig, recipe: TrainConfig, ctx: DistContext, episodes: Sequence[Episode]
+) -> dict[str, Any]:
+    """The sidecar metadata fixed for the whole training of ``variant`` (before any step)."""
+    stage = variant.stage
+    co_trained = stage == 2 and not (variant.wm_frozen or variant.raw_features)
+    return {
+        "stage": stage,
+        "variant": variant.name,
+        "name": variant.checkpoint_name,
+        "proposal_steps": variant.proposal_budget(config),
+        "batch_size": recipe.batch_size,
+        "world_size": ctx.world_size,
+        "bf16": recipe.bf16,
+        "seed": recipe.seed,
+        "lambda_wm": recipe.lambda_wm if co_trained else None,
+        "episodes": len(episodes),
+    }
+
+
+def _checkpoint_writer(
+    path: Path, objective: Objective, config: EvaConfig, metadata: dict[str, Any]
+) -> Callable[[Summary], None]:
+    """``save(summary)`` for :func:`fit`: the exported inference modules with the run's and the step's metadata."""
+
+    def save(summary: Summary) -> None:
+        module = objective.export()
+        save_checkpoint(
+            path,
+            module,
+            config,
+            {
+                **metadata,
+                "modules": sorted({key.split(".", 1)[0] for key in module.state_dict()}),
+                "step": summary.step,
+                "steps": summary.steps,
+                "final_loss": summary.loss,
+                "loss_components": summary.components,
+                "samples_per_s": summary.samples_per_s,
+                "wall_time_s": summary.elapsed_s,
+            },
+        )
+
+    return save
+
+
+def train_stage(
+    run_dir: RunDir,
+    variant: Variant,
+    recipe: TrainConfig,
+    episodes: Sequence[Episode],
+    ctx: DistContext,
+    resume: bool = False,
+) -> Summary:
+    """Train ``variant``'s stage of ``run_dir`` on ``episodes`` and write its checkpoint (rank 0).
+
+    The action normaliser is the run's ``normalization.json``, fitted on ``episodes`` by the
+    first stage that needs it. The checkpoint sidecar records the effective config (variant
+    switches applied, ``train`` = ``recipe``), stage, variant, proposal steps, step, final loss
+    and wall time.
+    """
+    config = run_dir.config()
+    normalizer = _shared_normalizer(run_dir, episodes, ctx)
+    stage, name = variant.stage, variant.checkpoint_name
+    sampler = make_sampler(stage, episodes, config, normalizer, seed=derive_seed(recipe.seed, "sampler", ctx.rank))
+    objective = build_objective(run_dir, config, variant, recipe, episodes)
+    effective = variant.apply(config).replace(train=recipe)  # what this checkpoint was trained with
+    metadata = _run_metadata(variant, config, recipe, ctx, episodes)
+    return fit(
+        objective,
+        sampler,
+        recipe,
+        recipe.steps_for(stage),
+        ctx=ctx,
+        state_path=run_dir.resume_state(name),
+        log_path=run_dir.train_log(name),
+        save=_checkpoint_writer(run_dir.checkpoint(name), objective, effective, metadata),
+        resume=resume,
+        desc=name,
+    )
+
+
+def train_checkpoint(
+    run: str | Path,
+    stage: int,
+    variant: str = "",
+    preset: str | None = None,
+    resume: bool = False,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    bf16: bool | None = None,
+    seed: int | None = None,
+) -> TrainResult:
+    """Train checkpoint ``stage[-variant]`` of run directory ``run`` on its episodes; see :func:`train_stage`.
+
+    A checkpoint already trained to the configured steps is kept and nothing runs
+    (``result.skipped``). Arguments as for ``eva-lab train`` (:func:`eva_lab.train.cli.train`).
+    """
+    chosen = parse_variant(stage, variant)
+    run_dir = RunDir(run)
+    with distributed() as ctx:
+        if ctx.is_main:
+            run_dir.ensure_config(preset)
+        ctx.barrier()
+        config = run_dir.ensure_config(preset)
+        recipe = recipe_for(config, stage, steps, batch_size, bf16, seed)
+        total = recipe.steps_for(stage)
+        name = chosen.checkpoint_name
+        path = run_dir.checkpoint(name)
+        if complete_checkpoint(run_dir.root, name, steps=total) is not None:
+            return TrainResult(checkpoint=path, steps=total, summary=None, rank=ctx.rank)
+        summary = train_stage(run_dir, chosen, recipe, load_episodes(run_dir.root, config), ctx, resume=resume)
+    return TrainResult(checkpoint=path, steps=total, summary=summary, rank=ctx.rank)

@@ -1,0 +1,67 @@
+"""The diagnostic decoder: the library result, reuse of a trained checkpoint, the command, loading."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from decoders import DecoderTraining, FeatureDecoder, load_decoder, reconstruction_loss, train_decoder
+from decoders import cli as decoder_cli
+from decoders.train import _warmup_cosine
+from eva_lab.model.checkpoint import read_sidecar, sidecar_path
+from eva_lab.run import RunDir
+from tests.fixtures_tiny_run import DECODER_STEPS, private_copy
+
+SETTINGS = {"batch_size": 8, "width": 16, "bf16": False}
+"""The tiny run's decoder settings (tests/fixtures_tiny_run.py)."""
+
+
+def test_train_decoder_returns_its_result_and_prints_nothing(tiny_run, tmp_path, capsys):
+    run = private_copy(tiny_run, tmp_path / "run")
+    decoder_path = RunDir(run).decoder
+    reused = train_decoder(run, steps=DECODER_STEPS, **SETTINGS)
+    assert isinstance(reused, DecoderTraining) and not reused.trained
+    assert reused.path == decoder_path and reused.metadata == read_sidecar(decoder_path)["metadata"]
+
+    retrained = train_decoder(run, steps=2, **SETTINGS)
+    assert retrained.trained and retrained.metadata["steps"] == 2
+    assert retrained.metadata == read_sidecar(decoder_path)["metadata"]
+    assert set(retrained.held_out) == {"l1", "ssim", "frames"} and retrained.held_out["frames"] > 0
+    assert capsys.readouterr().out == "", "the library function prints nothing"
+    assert sorted(p.name for p in decoder_path.parent.glob("decoder*")) == ["decoder.json", "decoder.safetensors"]
+    assert isinstance(load_decoder(run), FeatureDecoder)
+
+
+def test_decoder_command_prints_the_checkpoint_and_held_out_scores(tiny_run, tmp_path, capsys):
+    run = private_copy(tiny_run, tmp_path / "run")
+    assert decoder_cli.train(run, steps=DECODER_STEPS, **SETTINGS) == 0
+    decoder_path = RunDir(run).decoder
+    held_out = read_sidecar(decoder_path)["metadata"]["held_out"]
+    assert json.loads(capsys.readouterr().out) == {"decoder": str(decoder_path), "held_out": held_out}
+
+
+def test_load_decoder_is_none_without_a_complete_checkpoint(tiny_run, tmp_path):
+    run = private_copy(tiny_run, tmp_path / "run")
+    assert load_decoder(run).resolution == RunDir(run).config().vision.resolution
+    sidecar_path(RunDir(run).decoder).unlink()
+    assert load_decoder(run) is None
+
+
+def test_bad_arguments_name_the_field(tmp_path):
+    with pytest.raises(ValueError, match="steps must be a positive integer, got 0"):
+        train_decoder(tmp_path, steps=0)
+    with pytest.raises(ValueError, match="lr must be a finite number > 0, got 0.0"):
+        train_decoder(tmp_path, lr=0.0)
+
+
+def test_loss_is_pixel_l1_plus_gradient_l1_and_the_schedule_warms_up_then_decays():
+    pred, target = torch.rand(2, 1, 3, 4, 5, generator=torch.Generator().manual_seed(0)), torch.zeros(2, 1, 3, 4, 5)
+    dx = (pred[..., :, 1:] - pred[..., :, :-1]).abs().mean()
+    dy = (pred[..., 1:, :] - pred[..., :-1, :]).abs().mean()
+    torch.testing.assert_close(reconstruction_loss(pred, target), pred.abs().mean() + dx + dy)
+    torch.testing.assert_close(reconstruction_loss(pred, target, gradient_weight=0.0), pred.abs().mean())
+    assert [_warmup_cosine(s, warmup=5, steps=100) for s in (0, 4)] == [0.2, 0.5 * (1 + math.cos(math.pi * 0.04))]
+    assert _warmup_cosine(100, warmup=5, steps=100) == 0.0
