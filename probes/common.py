@@ -155,11 +155,6 @@ def short_commit(commit: str | None) -> str:
     return head[:12] + (f"+{mark}" if mark else "")
 
 
-def result_path(run: RunDir, probe: str) -> Path:
-    """``runs/NAME/probes/<probe>.json`` (:meth:`RunDir.probe_result`; kept for ``probes.ablate``)."""
-    return run.probe_result(probe)
-
-
 def write_result(run: RunDir, probe: str, result: Any) -> Path:
     """Write a probe's result (a dataclass or a dict) atomically as ``probes/<probe>.json``."""
     data = dataclasses.asdict(result) if dataclasses.is_dataclass(result) else dict(result)

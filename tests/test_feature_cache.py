@@ -19,7 +19,7 @@ from eva_lab.encoders import (
     vision,
     vision_encoder,
 )
-from eva_lab.encoders.cache import text_cache_path, vision_cache_path
+from eva_lab.run import RunDir
 
 VIEWS = ("agentview", "eye_in_hand")
 LENGTHS = {"demo_0": 5, "demo_1": 7, "demo_2": 3}
@@ -102,10 +102,10 @@ def test_round_trip_float16_on_disk(run, effnet):
         np.testing.assert_allclose(
             features.astype(np.float32), expected_features(effnet, images, key).astype(np.float32), rtol=2e-3, atol=2e-3
         )
-    with h5py.File(vision_cache_path(run_dir, "efficientnet-lite0", SIZE), "r") as f:
+    with h5py.File(RunDir(run_dir).vision_features("efficientnet-lite0", SIZE), "r") as f:
         assert {f["data"][k].dtype for k in LENGTHS} == {np.dtype(np.float16)}
         assert list(f.attrs["views"]) == list(VIEWS) and all(f["data"][k].attrs["complete"] for k in LENGTHS)
-    with h5py.File(text_cache_path(run_dir, "minilm"), "r") as f:
+    with h5py.File(RunDir(run_dir).text_features("minilm"), "r") as f:
         assert len(f["instructions"]) == 2 and {g["tokens"].dtype for g in f["instructions"].values()} == {
             np.dtype(np.float16)
         }
@@ -126,7 +126,7 @@ def test_round_trip_float16_on_disk(run, effnet):
 def test_valid_cache_is_reused_without_loading_an_encoder(run, monkeypatch):
     run_dir, _ = run
     encode_run(run_dir, progress=False)
-    files = [vision_cache_path(run_dir, "efficientnet-lite0", SIZE), text_cache_path(run_dir, "minilm")]
+    files = [RunDir(run_dir).vision_features("efficientnet-lite0", SIZE), RunDir(run_dir).text_features("minilm")]
     stamps = [p.stat().st_mtime_ns for p in files]
 
     def refuse(*args, **kwargs):
@@ -146,7 +146,7 @@ def test_interrupted_encode_serves_nothing_and_resumes_without_redoing_finished_
     monkeypatch.setattr(vision, "encode_views", interrupted)
     with pytest.raises(KeyboardInterrupt):
         encode_run(run_dir, batch_size=2, progress=False)
-    final = vision_cache_path(run_dir, "efficientnet-lite0", SIZE)
+    final = RunDir(run_dir).vision_features("efficientnet-lite0", SIZE)
     partial = final.with_name("vision.h5.partial")
     assert not final.exists() and partial.exists()
     with pytest.raises(FileNotFoundError, match=r"\(encoding was interrupted\); run `eva-lab encode --run"):

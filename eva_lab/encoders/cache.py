@@ -56,16 +56,6 @@ DEFAULT_VIEWS = ("agentview", "eye_in_hand")
 FRAME_CHUNK = 16
 
 
-def vision_cache_path(run_dir: str | os.PathLike, vision_encoder: str, resolution: int) -> Path:
-    """The run's vision cache (:meth:`RunDir.vision_features`)."""
-    return RunDir(run_dir).vision_features(vision_encoder, resolution)
-
-
-def text_cache_path(run_dir: str | os.PathLike, text_encoder: str) -> Path:
-    """The run's text cache (:meth:`RunDir.text_features`)."""
-    return RunDir(run_dir).text_features(text_encoder)
-
-
 def partial_path(final: Path) -> Path:
     """``vision.h5.partial``: the resumable work file that becomes the vision cache ``final`` when complete."""
     return final.with_name(final.name + ".partial")
@@ -143,8 +133,8 @@ class FeatureCache:
     @classmethod
     def open(cls, run_dir: str | os.PathLike, vision_encoder: str, resolution: int, text_encoder: str) -> FeatureCache:
         """The cache of ``run_dir`` for these encoders; ``FileNotFoundError`` if not encoded yet."""
-        vision_path = vision_cache_path(run_dir, vision_encoder, resolution)
-        text_path = text_cache_path(run_dir, text_encoder)
+        vision_path = RunDir(run_dir).vision_features(vision_encoder, resolution)
+        text_path = RunDir(run_dir).text_features(text_encoder)
         command = f"`eva-lab encode --run {run_dir} --encoder {vision_encoder} --text-encoder {text_encoder}`"
         if not vision_path.is_file():
             state = "was interrupted" if partial_path(vision_path).exists() else "has not been run"
