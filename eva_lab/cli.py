@@ -7,8 +7,12 @@ whose typed signature becomes the command's flags through tyro, or a ``dict`` of
 functions, which becomes a group of sub-subcommands (``eva-lab probe heatmap ...``).
 
 Only the chosen command's module is imported, so ``eva-lab --help`` stays instant. A command
-that rejects its input with ``ValueError`` (the project's convention for bad values) ends with
-that message on stderr and exit status 2, like a bad flag, instead of a traceback.
+that rejects its input with ``ValueError`` (the project's convention for bad values and bad
+files: the message names the value or file, what was expected and how to recover) or meets an
+``OSError`` (an unreadable or unwritable path) ends with that message on one line of stderr and
+exit status 2, like a bad flag, instead of a traceback; an interrupt ends with status 130 and
+the advice to rerun, since every step resumes. Any other exception is a bug and keeps its
+traceback.
 """
 
 from __future__ import annotations
@@ -59,6 +63,11 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _one_line(err: BaseException) -> str:
+    """The error's message on one line (an OS error keeps its file name and reason)."""
+    return " ".join(str(err).split())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -69,9 +78,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CommandUnavailable as err:
         print(f"eva-lab: {err}", file=sys.stderr)
         return 3
-    except (ValueError, FileNotFoundError) as err:
-        print(f"eva-lab {argv[0]}: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:
+        print(f"eva-lab {argv[0]}: {_one_line(err)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"eva-lab {argv[0]}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
     return result if isinstance(result, int) else 0
 
 

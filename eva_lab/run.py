@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from eva_lab.config import EvaConfig, preset
+from eva_lab.validate import path_component
 
 
 @contextmanager
@@ -86,12 +87,24 @@ def read_json(path: Path, what: str = "file") -> Any:
 
 @dataclass(frozen=True)
 class RunDir:
-    """Paths of one run directory; creating the object touches nothing on disk."""
+    """Paths of one run directory; creating the object creates nothing on disk.
+
+    Every name that becomes part of a path (a checkpoint, an encoder, a probe, a result file)
+    is checked with :func:`eva_lab.validate.path_component`, so no flag or file content can
+    make a path that leaves the run directory.
+    """
 
     root: Path
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "root", Path(self.root))
+        root = Path(self.root)
+        if root.exists() and not root.is_dir():
+            raise ValueError(f"run directory {root} is a file, not a directory; pass a folder such as runs/NAME")
+        object.__setattr__(self, "root", root)
+
+    def inside(self, path: Path) -> bool:
+        """Whether ``path`` resolves (links followed) to a place inside this run directory."""
+        return Path(path).resolve().is_relative_to(self.root.resolve())
 
     @property
     def name(self) -> str:
@@ -121,7 +134,7 @@ class RunDir:
         return self.root / "normalization.json"
 
     def train_log(self, stage_name: str) -> Path:
-        return self.root / f"train_{stage_name}.jsonl"
+        return self.root / f"train_{path_component('stage name', stage_name)}.jsonl"
 
     # -- features --------------------------------------------------------------------------
     @property
@@ -130,11 +143,11 @@ class RunDir:
 
     def vision_features(self, encoder: str, resolution: int) -> Path:
         """``features/<encoder>-<resolution>px/vision.h5``: the frozen vision encoder's cache."""
-        return self.features / f"{encoder}-{resolution}px" / "vision.h5"
+        return self.features / f"{path_component('vision encoder', encoder)}-{int(resolution)}px" / "vision.h5"
 
     def text_features(self, encoder: str) -> Path:
         """``features/text-<encoder>.h5``: the frozen text encoder's cache."""
-        return self.features / f"text-{encoder}.h5"
+        return self.features / f"text-{path_component('text encoder', encoder)}.h5"
 
     # -- checkpoints -----------------------------------------------------------------------
     @property
@@ -143,11 +156,11 @@ class RunDir:
 
     def checkpoint(self, name: str) -> Path:
         """``checkpoints/<name>.safetensors`` for names like ``stage2`` or ``stage3-no-future``."""
-        return self.checkpoints / f"{name}.safetensors"
+        return self.checkpoints / f"{path_component('checkpoint', name)}.safetensors"
 
     def resume_state(self, name: str) -> Path:
         """``checkpoints/<name>.resume.safetensors``: optimizer and sampler state of an unfinished training."""
-        return self.checkpoints / f"{name}.resume.safetensors"
+        return self.checkpoints / f"{path_component('checkpoint', name)}.resume.safetensors"
 
     @property
     def decoder(self) -> Path:
@@ -161,11 +174,11 @@ class RunDir:
 
     def eval_result(self, file_name: str) -> Path:
         """``eval/<file_name>``: one evaluation's result."""
-        return self.eval / file_name
+        return self.eval / path_component("evaluation file", file_name)
 
     def eval_partial(self, file_name: str) -> Path:
         """``eval/.<file_name>.partial``: the finished episodes of an interrupted evaluation."""
-        return self.eval / f".{file_name}.partial"
+        return self.eval / f".{path_component('evaluation file', file_name)}.partial"
 
     @property
     def probes(self) -> Path:
@@ -173,11 +186,11 @@ class RunDir:
 
     def probe_result(self, probe: str) -> Path:
         """``probes/<probe>.json``."""
-        return self.probes / f"{probe}.json"
+        return self.probes / f"{path_component('probe', probe)}.json"
 
     def probe_figure(self, name: str) -> Path:
         """``probes/<name>.png``."""
-        return self.probes / f"{name}.png"
+        return self.probes / f"{path_component('figure', name)}.png"
 
     @property
     def report(self) -> Path:

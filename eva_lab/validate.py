@@ -92,6 +92,33 @@ def non_empty_str(name: str, value: Any, what: str = "a non-empty string") -> st
     return value
 
 
+def path_component(name: str, value: Any, what: str = "a name") -> str:
+    """A name that becomes one file or folder name: non-empty, no path separator, not ``.``/``..``, no NUL.
+
+    Every name read from a flag or a file that ends up in a path (a checkpoint, an encoder, a
+    probe) passes here first, so it can never point outside the folder it is joined to.
+    """
+    if not (isinstance(value, str) and value and value not in (".", "..")) or any(c in value for c in "/\\\0"):
+        raise ValueError(
+            f"{name} must be {what} without path separators (letters, digits, '-', '_', '+', '.'), got {value!r}"
+        )
+    return value
+
+
+def device(name: str, value: Any) -> str:
+    """A torch device string this machine has (``cpu``, ``cuda``, ``cuda:1``, ``mps``)."""
+    try:
+        parsed = torch.device(value)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"{name} must be a torch device such as 'cpu' or 'cuda', got {value!r}") from None
+    available = {"cpu": True, "cuda": torch.cuda.is_available(), "mps": torch.backends.mps.is_available()}
+    if not available.get(parsed.type, False):
+        raise ValueError(f"{name}={value!r}: this machine has no {parsed.type} device; expected 'cpu'")
+    if parsed.type == "cuda" and parsed.index is not None and parsed.index >= torch.cuda.device_count():
+        raise ValueError(f"{name}={value!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return str(value)
+
+
 # -- tensors -------------------------------------------------------------------------------------
 Dim = int | str | None
 """An expected dimension: an exact size, or a symbolic name / ``None`` for "any size"."""

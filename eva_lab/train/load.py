@@ -65,6 +65,37 @@ def complete_checkpoint(run_dir: str | Path, name: str, steps: int | None = None
     return sidecar if done else None
 
 
+def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        out.update(_flat(value, f"{name}.") if isinstance(value, dict) else {name: value})
+    return out
+
+
+def check_against_run(path: Path, sidecar: dict[str, Any], run_config: EvaConfig) -> None:
+    """``ValueError`` naming every field where checkpoint ``path`` disagrees with the run's ``config.json``.
+
+    The checkpoint's configuration must be the run's with its variant's switches applied
+    (:meth:`Variant.apply`); the training recipe (``train.*``: steps, batch size, ...) may differ,
+    since a command-line flag can change it for one stage.
+    """
+    meta = _training_metadata(path, sidecar)
+    expected = parse_variant(int(meta["stage"]), str(meta["variant"])).apply(run_config).to_dict()
+    saved = EvaConfig.from_dict(sidecar["config"]).to_dict()
+    keys = sorted(k for k in {**_flat(expected), **_flat(saved)} if not k.startswith("train."))
+    flat_expected, flat_saved = _flat(expected), _flat(saved)
+    differing = [k for k in keys if flat_expected.get(k) != flat_saved.get(k)]
+    if differing:
+        shown = "; ".join(
+            f"{k}: checkpoint {flat_saved.get(k)!r}, config.json {flat_expected.get(k)!r}" for k in differing
+        )
+        raise ValueError(
+            f"checkpoint {path} does not match the run's config.json ({shown}); "
+            "restore config.json or retrain the checkpoint in another run"
+        )
+
+
 def _modules(config: EvaConfig, stage: int, variant_name: str) -> Eva:
     """Freshly initialised modules with the layout checkpoint ``stage``/``variant`` was saved with."""
     variant = parse_variant(stage, variant_name)
@@ -93,9 +124,12 @@ def load_eva(run_dir: str | Path, name: str = "stage3", imagine_with: str = "") 
     ``metadata`` (stage, variant, proposal_steps, step, steps, final_loss, wall_time_s, ...).
     ``ValueError`` if the checkpoint is missing, incomplete on disk, or does not fit.
     """
-    path = RunDir(run_dir).checkpoint(name)
+    run = RunDir(run_dir)
+    path = run.checkpoint(name)
     sidecar = require_checkpoint(path, f"train it with `eva-lab train --run {run_dir} --stage ...`")
     meta = _training_metadata(path, sidecar)
+    if run.has_config():
+        check_against_run(path, sidecar, run.config())
     config = EvaConfig.from_dict(sidecar["config"])
     eva = _modules(config, int(meta["stage"]), str(meta["variant"]))
     saved = nn.ModuleDict({"world_model": eva.world_model}) if meta["stage"] == 1 else eva  # Stage 1 saves the WM alone
