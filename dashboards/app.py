@@ -31,9 +31,10 @@ import numpy as np
 import viser
 
 from dashboards.futures import NOT_TRAINED, decode, load_run_decoder
-from dashboards.recorder import Recorder
+from dashboards.ports import check_port, check_served, ensure_bindable
+from dashboards.recorder import Recorder, check_recording_path
 from dashboards.scene import MujocoScene
-from dashboards.session import COLORS, DecisionRecord, Session, ee_path, open_session
+from dashboards.session import COLORS, DecisionRecord, Session, check_request, ee_path, open_session
 from eva_lab.envs.base import EVAL_SEED_OFFSET
 from eva_lab.loop import DecisionSettings
 from eva_lab.run import RunDir
@@ -314,8 +315,7 @@ class Dashboard:
         self.worker.shutdown()
         for observer in self.session.observers:
             observer.close()
-        with contextlib.redirect_stdout(io.StringIO()):  # viser announces the stop; the library prints nothing
-            self.server.stop()
+        _stop_quietly(self.server)
 
     # -- drawing ------------------------------------------------------------------------
     def render(self) -> None:
@@ -456,19 +456,64 @@ def start(
     checkpoint: str = "",
     settings: DecisionSettings | None = None,
     max_steps: int | None = None,
+    device: str = "cpu",
 ) -> Dashboard:
     """Load ``run``'s agent, open a session and serve the dashboard (port 0 picks a free port).
 
     ``settings`` are the first decisions' (default :class:`~eva_lab.loop.DecisionSettings`).
+    Every input is checked first (the port is range-checked and bound once as a test: one in
+    use is an error, never replaced by another), so a bad one fails before any thread, file
+    or server starts; whatever was started when a later step fails is stopped again.
     """
+    check_port(port)
+    checkpoint = check_request(run, task, seed, settings, checkpoint, max_steps, device)
+    if record is not None:
+        record = check_recording_path(record, "--record")
+    ensure_bindable(host, port)
+    started = contextlib.ExitStack()
+    try:
+        app = _start(started, run, task, seed, host, port, record, checkpoint, settings, max_steps, device)
+    except BaseException:
+        started.close()
+        raise
+    started.pop_all()
+    return app
+
+
+def _start(
+    started: contextlib.ExitStack,
+    run: Path,
+    task: str,
+    seed: int,
+    host: str,
+    port: int,
+    record: Path | None,
+    checkpoint: str,
+    settings: DecisionSettings | None,
+    max_steps: int | None,
+    device: str,
+) -> Dashboard:
+    """:func:`start` after its checks; everything started is registered in ``started`` to stop it on failure."""
     from eva_lab.envs.metaworld_env import TASKS
 
     config = RunDir(Path(run)).config()
     decoder = load_run_decoder(run)
-    observers = [Recorder(record, config.vision.views, decoder=decoder)] if record is not None else []
     worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="eva-dashboard")
-    session = worker.submit(open_session, run, task, seed, settings, checkpoint, max_steps, observers).result()
+    started.callback(worker.shutdown)
+    observers = []
+    if record is not None:
+        observers.append(Recorder(record, config.vision.views, decoder=decoder))
+        started.callback(observers[-1].discard)
+    session = worker.submit(open_session, run, task, seed, settings, checkpoint, max_steps, observers, device).result()
+    started.callback(lambda: worker.submit(session.close).result())
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner; the CLI prints one URL line
         server = viser.ViserServer(host=host, port=port, label="eva-lab", verbose=False)
+    started.callback(_stop_quietly, server)
+    check_served(port, server.get_port(), host)
     tasks = list(TASKS) if session.live.task in TASKS else [session.live.task]
     return Dashboard(server, worker, session, tasks, decoder=decoder, run=Path(run))
+
+
+def _stop_quietly(server: viser.ViserServer) -> None:
+    with contextlib.redirect_stdout(io.StringIO()):  # viser announces the stop; the library prints nothing
+        server.stop()

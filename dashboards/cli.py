@@ -37,6 +37,7 @@ def dashboard(
     checkpoint: str = "",
     k: int = 8,
     max_steps: int | None = None,
+    device: str = "cpu",
 ) -> int:
     """Serve the live ω-EVA dashboard of run RUN in the browser (viser) and print its URL.
 
@@ -52,6 +53,7 @@ def dashboard(
         checkpoint: Checkpoint name (default: stage3, else stage2).
         k: Initial execution prefix K.
         max_steps: Cut episodes after this many steps (default: the task's own limit).
+        device: Torch device the agent runs on (cpu, cuda, cuda:1, ...).
     """
     error = remote_binding_error(host, allow_remote)
     if error is not None:
@@ -61,7 +63,7 @@ def dashboard(
     from eva_lab.loop import DecisionSettings
 
     settings = DecisionSettings(execute=k)
-    app = start(run, task, seed, host, port, record, checkpoint, settings=settings, max_steps=max_steps)
+    app = start(run, task, seed, host, port, record, checkpoint, settings=settings, max_steps=max_steps, device=device)
     try:
         print(f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)", flush=True)
         threading.Event().wait()
@@ -84,6 +86,7 @@ def record(
     execute: Literal["refined", "proposal"] = "refined",
     rounds: int = 1,
     max_steps: int | None = None,
+    device: str = "cpu",
 ) -> int:
     """Roll out EPISODES episodes of run RUN and write the dashboard's streams to a rerun recording.
 
@@ -99,12 +102,13 @@ def record(
         execute: Execute the refined chunk or the Stage 2 proposal.
         rounds: Imagine -> refine rounds per decision.
         max_steps: Cut episodes after this many steps (default: the task's own limit).
+        device: Torch device the agent runs on (cpu, cuda, cuda:1, ...).
     """
     from dashboards.recorder import record_rollouts
     from eva_lab.loop import DecisionSettings
 
     settings = DecisionSettings(mode=execute, execute=k, steps=steps, rounds=rounds, refine=True)
-    done = record_rollouts(run, out, episodes, task, seed, checkpoint, settings, max_steps)
+    done = record_rollouts(run, out, episodes, task, seed, checkpoint, settings, max_steps, device)
     print(
         f"eva-lab record: {done.episodes} episode(s), {done.decisions} decisions, {done.successes} successful -> {out}"
     )

@@ -24,6 +24,7 @@ atomically (``eva_lab.run.atomic_path``): it appears under its name when the rec
 
 from __future__ import annotations
 
+import os
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +33,8 @@ import numpy as np
 import rerun as rr
 
 from dashboards.futures import decode, load_run_decoder
-from dashboards.session import COLORS, DecisionRecord, Episode, Frame, ee_path, open_session
+from dashboards.session import COLORS, DecisionRecord, Episode, Frame, check_request, ee_path, load_agent, session_on
+from eva_lab.envs.base import EVAL_SEED_OFFSET
 from eva_lab.loop import DecisionSettings
 from eva_lab.run import RunDir, atomic_path
 from eva_lab.validate import positive_int
@@ -47,7 +49,11 @@ class Recorder:
         self._file = ExitStack()
         self._tmp = self._file.enter_context(atomic_path(self.path))
         self.stream = rr.RecordingStream(application_id)
-        self.stream.save(str(self._tmp))
+        try:
+            self.stream.save(str(self._tmp))
+        except RuntimeError as err:  # rerun's own error for a file it cannot create
+            self.discard()
+            raise ValueError(f"cannot write the recording {self.path}: {err}") from None
         self.frames = 0
         self.episodes = 0
         self._frame_of_step: dict[int, int] = {}
@@ -118,36 +124,62 @@ class Recording:
     successes: int
 
 
+def check_recording_path(out: Path, flag: str = "--out") -> Path:
+    """``out`` if a recording can be written there: a ``.rrd`` file name in an existing, writable folder.
+
+    Checked before any work, so a rejected recording leaves nothing on disk (the folder is
+    never created: a missing one is more likely a typo than a request).
+    """
+    path = Path(out)
+    if path.is_dir():
+        raise ValueError(f"{flag} {str(path)!r} is a directory; expected a .rrd file to write, e.g. {path / 'x.rrd'}")
+    if path.suffix != ".rrd":
+        raise ValueError(f"{flag} {str(path)!r} must name a rerun recording ending in .rrd, got suffix {path.suffix!r}")
+    folder = path.parent
+    if not folder.is_dir():
+        raise ValueError(f"{flag} {str(path)!r}: the folder {str(folder)!r} does not exist; create it first")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {str(path)!r}: the folder {str(folder)!r} is not writable")
+    return path
+
+
 def record_rollouts(
     run: Path,
     out: Path,
     episodes: int = 1,
     task: str = "",
-    seed: int = 1_000_000,
+    seed: int = EVAL_SEED_OFFSET,
     checkpoint: str = "",
     settings: DecisionSettings | None = None,
     max_steps: int | None = None,
+    device: str = "cpu",
 ) -> Recording:
     """Roll out ``episodes`` live episodes of ``run`` (seeds ``seed``, ``seed + 1``, ...) into a rerun file ``out``.
 
-    The session is the dashboard's (:func:`dashboards.session.open_session`), so the recording
-    holds exactly the streams the dashboard shows.
+    The session is the dashboard's (:func:`dashboards.session.session_on`), so the recording
+    holds exactly the streams the dashboard shows. Every input is checked before the agent is
+    loaded, and the file is created only after it is, so a rejected or failed recording leaves
+    no ``.rrd`` behind.
     """
     positive_int("episodes", episodes)
+    out = check_recording_path(out)
+    checkpoint = check_request(run, task, seed, settings, checkpoint, max_steps, device)
     config = RunDir(Path(run)).config()
-    recorder = Recorder(out, config.vision.views, decoder=load_run_decoder(run))
-    session = open_session(
-        run, task, seed, settings=settings, checkpoint=checkpoint, max_steps=max_steps, observers=[recorder]
-    )
+    decoder = load_run_decoder(run)
+    agent = load_agent(run, checkpoint, device)
+    recorder = Recorder(out, config.vision.views, decoder=decoder)
+    session = None
     try:
+        session = session_on(agent, run, task, seed, settings, max_steps, observers=[recorder])
         successes = _roll_out(session, episodes, seed)
     except BaseException:
-        session.close()
+        if session is not None:
+            session.close()
         recorder.discard()
         raise
     session.close()
     recorder.close()
-    return Recording(path=Path(out), episodes=episodes, decisions=session.decisions_made, successes=successes)
+    return Recording(path=out, episodes=episodes, decisions=session.decisions_made, successes=successes)
 
 
 def _roll_out(session, episodes: int, seed: int) -> int:

@@ -51,6 +51,8 @@ from eva_lab.envs import Observation
 from eva_lab.envs.base import Env, make_env
 from eva_lab.loop import DecisionEvent, DecisionLoop, DecisionSettings, decide, decision_noise
 from eva_lab.run import RunDir
+from eva_lab.validate import device as check_device
+from eva_lab.validate import non_negative_int, optional_positive_int
 from probes.patch_norm import heatmap_images, patch_activation
 
 METAWORLD_ACTION_SCALE = 1.0 / 100.0
@@ -497,17 +499,67 @@ class Session:
 
 
 def checkpoint_name(run: Path, checkpoint: str = "") -> str:
-    """``checkpoint`` if given, else ``stage3`` when the run has one, else ``stage2``."""
-    if checkpoint:
-        return checkpoint
+    """``checkpoint`` if given, else ``stage3`` when the run has one, else ``stage2``: a Stage 2 or 3 checkpoint.
+
+    ``ValueError`` saying what to train when there is none, or when the one named is missing,
+    broken or not a policy (``eva_lab.agent.policy_sidecar``); only its sidecar is read.
+    """
+    from eva_lab.agent import policy_sidecar, train_policy_hint
+
     rundir = RunDir(Path(run))
-    for name in ("stage3", "stage2"):
-        if rundir.checkpoint(name).exists():
-            return name
-    raise ValueError(
-        f"run {run} has no stage3 or stage2 checkpoint in {rundir.checkpoints}; "
-        f"train one with `eva-lab train --run {run} --stage 2` (and 3)"
-    )
+    if not checkpoint:
+        present = [name for name in ("stage3", "stage2") if rundir.checkpoint(name).exists()]
+        if not present:
+            raise ValueError(
+                f"run {run} has no stage3 or stage2 checkpoint in {rundir.checkpoints}; {train_policy_hint(run)}"
+            )
+        checkpoint = present[0]
+    policy_sidecar(run, checkpoint)
+    return checkpoint
+
+
+def check_task(task: str) -> str:
+    """``task`` if it is empty (the run's default) or names a task (a LIBERO task is checked when it is built)."""
+    if task and not task.startswith("libero:"):
+        from eva_lab.envs.metaworld_env import canonical_task
+
+        canonical_task(task)
+    return task
+
+
+def check_request(
+    run: Path,
+    task: str = "",
+    seed: int = 0,
+    settings: DecisionSettings | None = None,
+    checkpoint: str = "",
+    max_steps: int | None = None,
+    device: str = "cpu",
+) -> str:
+    """Check what a session is asked for before anything is loaded, created or started; returns the checkpoint name.
+
+    The run's config (``--k`` K must not exceed its chunk horizon H), the checkpoint (see
+    :func:`checkpoint_name`), the task, the start seed, the time limit and the torch device.
+    """
+    config = RunDir(Path(run)).config()
+    non_negative_int("seed", seed)
+    check_device("device", device)
+    optional_positive_int("max_steps", max_steps, "the task's own limit")
+    check_task(task)
+    horizon, execute = config.action.horizon, (settings or DecisionSettings()).execute
+    if execute > horizon:
+        raise ValueError(
+            f"--k (execute) K={execute} exceeds the chunk horizon H={horizon} of run {run}; "
+            f"expected 1 <= K <= {horizon}"
+        )
+    return checkpoint_name(run, checkpoint)
+
+
+def load_agent(run: Path, checkpoint: str = "", device: str = "cpu"):
+    """``run``'s agent (an ``eva_lab.agent.EvaAgent``) from the checkpoint :func:`checkpoint_name` picks."""
+    from eva_lab.agent import EvaAgent
+
+    return EvaAgent.from_run(run, checkpoint=checkpoint_name(run, checkpoint), device=device)
 
 
 def default_task(run: Path) -> str:
@@ -529,11 +581,22 @@ def open_session(
     checkpoint: str = "",
     max_steps: int | None = None,
     observers: list[Observer] | None = None,
+    device: str = "cpu",
 ) -> Session:
-    """A session on ``run``'s agent (see :func:`checkpoint_name`) and task (see :func:`default_task`)."""
-    from eva_lab.agent import EvaAgent
+    """A session on ``run``'s agent (see :func:`load_agent`) and task (see :func:`default_task`)."""
+    return session_on(load_agent(run, checkpoint, device), run, task, seed, settings, max_steps, observers)
 
-    agent = EvaAgent.from_run(run, checkpoint=checkpoint_name(run, checkpoint))
+
+def session_on(
+    agent,
+    run: Path,
+    task: str = "",
+    seed: int = 0,
+    settings: DecisionSettings | None = None,
+    max_steps: int | None = None,
+    observers: list[Observer] | None = None,
+) -> Session:
+    """A session of ``agent`` on ``run``'s task (see :func:`default_task`) and demonstrations."""
     factory = make_env if max_steps is None else functools.partial(make_env, max_steps=max_steps)
     return Session(
         agent,

@@ -17,7 +17,30 @@ import torch.nn.functional as F
 from torch import nn
 
 from eva_lab.config import EvaConfig
-from eva_lab.validate import check_tensor
+from eva_lab.validate import check_tensor, positive_int
+
+MAX_WIDTH = 1024
+"""Widest stem the decoder accepts: one 3x3 convolution of that width already has 9.4 M parameters."""
+
+
+def channel_plan(width: int, upsamplings: int) -> list[int]:
+    """Channels after the stem and after each upsampling block (halved, at least 8); checked for GroupNorm.
+
+    Each block normalises with ``min(8, channels)`` groups, so every block's channel count must be a
+    multiple of 8; a width that breaks this is refused with the widths that work.
+    """
+    positive_int("decoder width", width)
+    if width > MAX_WIDTH:
+        raise ValueError(f"decoder width must be at most {MAX_WIDTH} (MAX_WIDTH), got {width}")
+    channels = [width]
+    for _ in range(upsamplings):
+        channels.append(max(channels[-1] // 2, 8))
+    if any(c % 8 for c in channels[1:]):
+        raise ValueError(
+            f"decoder width={width} halves to channels {channels[1:]} over {upsamplings} upsampling block(s); "
+            "each must be a multiple of 8 (GroupNorm with 8 groups): use a power of two >= 8 such as 16, 32 or 64"
+        )
+    return channels
 
 
 class UpBlock(nn.Sequential):
@@ -36,6 +59,21 @@ class FeatureDecoder(nn.Module):
     def __init__(self, config: EvaConfig, width: int = 128):
         super().__init__()
         vision = config.vision
+        plan = self.plan(config, width)  # before any parameter is allocated
+        grid = vision.grid_size
+        self.views, self.grid, self.resolution = len(vision.views), grid, vision.resolution
+        self.num_tokens, self.feature_dim = vision.num_tokens, vision.feature_dim
+        self.view_embedding = nn.Parameter(torch.zeros(self.views, width, 1, 1))
+        self.stem = nn.Sequential(
+            nn.Conv2d(vision.feature_dim, width, 1), nn.GELU(), nn.Conv2d(width, width, 3, padding=1), nn.GELU()
+        )
+        self.up = nn.Sequential(*(UpBlock(c_in, c_out) for c_in, c_out in zip(plan, plan[1:])))
+        self.to_rgb = nn.Conv2d(plan[-1], 3, 3, padding=1)
+
+    @staticmethod
+    def plan(config: EvaConfig, width: int) -> list[int]:
+        """The channel plan (:func:`channel_plan`) of a decoder of ``width`` for ``config``; ValueError if none fits."""
+        vision = config.vision
         grid = vision.grid_size
         if grid == 0:
             raise ValueError(
@@ -47,18 +85,7 @@ class FeatureDecoder(nn.Module):
             raise ValueError(
                 f"vision.resolution / grid = {vision.resolution}/{grid} must be a power of two for the decoder"
             )
-        self.views, self.grid, self.resolution = len(vision.views), grid, vision.resolution
-        self.num_tokens, self.feature_dim = vision.num_tokens, vision.feature_dim
-        self.view_embedding = nn.Parameter(torch.zeros(self.views, width, 1, 1))
-        self.stem = nn.Sequential(
-            nn.Conv2d(vision.feature_dim, width, 1), nn.GELU(), nn.Conv2d(width, width, 3, padding=1), nn.GELU()
-        )
-        ups, channels = [], width
-        for _ in range(int(math.log2(ratio))):
-            ups.append(UpBlock(channels, max(channels // 2, 8)))
-            channels = max(channels // 2, 8)
-        self.up = nn.Sequential(*ups)
-        self.to_rgb = nn.Conv2d(channels, 3, 3, padding=1)
+        return channel_plan(width, int(math.log2(ratio)))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         check_tensor("features", features, ("B", self.num_tokens, self.feature_dim))

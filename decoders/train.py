@@ -26,7 +26,7 @@ from decoders.model import FeatureDecoder, images_to_tensor, reconstruction_loss
 from eva_lab.config import EvaConfig
 from eva_lab.model.checkpoint import load_checkpoint, save_checkpoint, valid_sidecar
 from eva_lab.run import RunDir
-from eva_lab.validate import finite_number, positive_int
+from eva_lab.validate import finite_number, flag, non_negative_int, positive_int
 
 HOLDOUT_EVERY = 10
 """Every HOLDOUT_EVERY-th demonstration (``i % 10 == 9``) is held out from the decoder's training."""
@@ -139,6 +139,33 @@ def _fit(
     return loss
 
 
+def _check_arguments(
+    steps: int, batch_size: int, lr: float, width: int, bf16: bool | None, seed: int, force: bool
+) -> None:
+    """Every argument of :func:`train_decoder`, before any file is read."""
+    for name, value in (("steps", steps), ("batch_size", batch_size), ("width", width)):
+        positive_int(name, value)
+    finite_number("lr", lr, low=0.0, strict=True)
+    if bf16 is not None:
+        flag("bf16", bf16)
+    non_negative_int("seed", seed)
+    flag("force", force)
+
+
+def _frames_for(rundir: RunDir, config: EvaConfig, batch_size: int, seed: int) -> tuple[FrameSet, FrameSet]:
+    """Training and held-out frames; ``ValueError`` if there are none or fewer than one batch."""
+    train_set, held_out = load_frames(rundir, config, seed=seed)
+    if len(train_set) == 0:
+        raise ValueError(
+            f"no demonstration frames found in {rundir.demos}; run `eva-lab collect` and `eva-lab encode` first"
+        )
+    if batch_size > len(train_set):
+        raise ValueError(
+            f"batch_size must be at most the {len(train_set)} training frames of {rundir.demos}, got {batch_size}"
+        )
+    return train_set, held_out
+
+
 def train_decoder(
     run: Path,
     steps: int = 1500,
@@ -154,21 +181,16 @@ def train_decoder(
     A valid checkpoint trained for the same number of ``steps`` is reused unless ``force``.
     ``bf16`` None means the run's ``train.bf16``.
     """
-    for name, value in (("steps", steps), ("batch_size", batch_size), ("width", width)):
-        positive_int(name, value)
-    finite_number("lr", lr, low=0.0, strict=True)
+    _check_arguments(steps, batch_size, lr, width, bf16, seed, force)
     rundir = RunDir(run)
     existing = None if force else valid_sidecar(rundir.decoder)
     if existing is not None and existing.get("metadata", {}).get("steps") == steps:
         return DecoderTraining(rundir.decoder, existing["metadata"], trained=False)
     config = rundir.config()
+    FeatureDecoder.plan(config, width)
     bf16 = config.train.bf16 if bf16 is None else bf16
     torch.manual_seed(seed)
-    train_set, held_out = load_frames(rundir, config, seed=seed)
-    if len(train_set) == 0:
-        raise ValueError(
-            f"no demonstration frames found in {rundir.demos}; run `eva-lab collect` and `eva-lab encode` first"
-        )
+    train_set, held_out = _frames_for(rundir, config, batch_size, seed)
     decoder = FeatureDecoder(config, width=width)
     start = time.perf_counter()
     loss = _fit(decoder, train_set, steps, batch_size, lr, bf16, seed)

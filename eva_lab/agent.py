@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,9 +30,14 @@ from eva_lab.config import EvaConfig
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.encoders import TextEncoder, VisionEncoder, encode_views, text_encoder, vision_encoder
 from eva_lab.envs import Observation
+from eva_lab.model.checkpoint import require_checkpoint
 from eva_lab.model.eva import Decision, Eva
 from eva_lab.run import RunDir
-from eva_lab.validate import is_int
+from eva_lab.validate import device as check_device
+from eva_lab.validate import flag, is_int
+
+POLICY_STAGES = (2, 3)
+"""Training stages whose checkpoints hold a trained policy (Stage 1 trains the world model alone)."""
 
 
 @dataclass(frozen=True)
@@ -94,6 +99,31 @@ def raw_actions(normalizer: ActionNormalizer, chunk: torch.Tensor, single: bool)
     return actions[0] if single else actions
 
 
+def train_policy_hint(run_dir: str | Path) -> str:
+    """What to run for a checkpoint an agent can act with."""
+    return f"train one with `eva-lab train --run {run_dir} --stage 2` (and `--stage 3` for the refiner)"
+
+
+def check_policy_stage(run_dir: str | Path, checkpoint: str, sidecar: dict) -> None:
+    """``ValueError`` unless ``sidecar`` is that of a Stage 2 or 3 checkpoint (a trained policy)."""
+    stage = sidecar.get("metadata", {}).get("stage")
+    if stage not in POLICY_STAGES:
+        raise ValueError(
+            f"checkpoint {checkpoint!r} of run {run_dir} is not a Stage 2 or 3 policy (its stage is {stage!r}), "
+            f"so an agent cannot act with it; pick a stage2/stage3 checkpoint or {train_policy_hint(run_dir)}"
+        )
+
+
+def policy_sidecar(run_dir: str | Path, checkpoint: str) -> dict:
+    """The verified sidecar of ``checkpoint``, a Stage 2 or 3 checkpoint of ``run_dir``, read before any loading.
+
+    ``ValueError`` naming the checkpoint and what to train when it is missing, broken or of Stage 1.
+    """
+    sidecar = require_checkpoint(RunDir(Path(run_dir)).checkpoint(checkpoint), train_policy_hint(run_dir))
+    check_policy_stage(run_dir, checkpoint, sidecar)
+    return sidecar
+
+
 def frozen_encoders(
     vision_name: str, text_name: str, device: str | torch.device = "cpu"
 ) -> tuple[VisionEncoder, TextEncoder]:
@@ -135,7 +165,7 @@ class EvaAgent:
                 f"text encoder {text.name!r} emits d_t={text.dim}; config {config.name!r} expects {config.text.dim}"
             )
         self.config = config
-        self.device = torch.device(device)
+        self.device = torch.device(check_device("device", device))
         self.model = model.to(self.device).eval()
         self.vision = vision.to(self.device)
         self.text = text.to(self.device)
@@ -154,8 +184,10 @@ class EvaAgent:
         """
         from eva_lab.train.load import load_eva
 
+        check_device("device", device)
         run = RunDir(Path(run_dir))
-        model, _ = load_eva(run.root, name=checkpoint, imagine_with=imagine_with)
+        model, sidecar = load_eva(run.root, name=checkpoint, imagine_with=imagine_with)
+        check_policy_stage(run_dir, checkpoint, sidecar)
         config = model.config
         vision, text = frozen_encoders(config.vision.encoder, config.text.encoder, device)
         return cls(
@@ -195,6 +227,7 @@ class EvaAgent:
     def encode(self, observations: Sequence[Observation]) -> torch.Tensor:
         """I_c for a batch of observations: ``(B, N, d_v)`` on the agent's device, views in config order."""
         views = self.config.vision.views
+        check_observations(observations, views)
         images = {view: np.stack([obs.images[view] for obs in observations]) for view in views}
         return encode_views(self.vision, images, views, resolution=self.config.vision.resolution).to(self.device)
 
@@ -237,6 +270,8 @@ class EvaAgent:
         """
         single, observations = _as_batch(observation)
         texts = _instructions(instruction, len(observations))
+        flag("refine", refine)
+        self._check_sampling(noise, generator, encoded)
         if noise is not None:
             noise = noise.to(self.device)
         if encoded is None:
@@ -266,12 +301,26 @@ class EvaAgent:
             single=single,
         )
 
+    def _check_sampling(
+        self, noise: torch.Tensor | None, generator: torch.Generator | None, encoded: Encoded | None
+    ) -> None:
+        """The types :meth:`decide` needs (shapes and values are checked by the model itself)."""
+        expected = f"a float32 torch.Tensor of shape (B, H={self.horizon}, d_a={self.action_dim})"
+        if noise is not None and not (isinstance(noise, torch.Tensor) and noise.dtype == torch.float32):
+            got = f"dtype {noise.dtype}" if isinstance(noise, torch.Tensor) else type(noise).__name__
+            raise ValueError(f"noise must be {expected}, got {got}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        if encoded is not None and not isinstance(encoded, Encoded):
+            raise ValueError(f"encoded must be what encode_observation returns (Encoded), got {type(encoded).__name__}")
+
     def _encoded_batch(self, encoded: Encoded, single: bool, batch: int) -> torch.Tensor:
         features = encoded.features[None] if single else encoded.features
-        if tuple(features.shape) != (batch, self.config.vision.num_tokens, self.config.vision.feature_dim):
+        expected = (batch, self.config.vision.num_tokens, self.config.vision.feature_dim)
+        if tuple(features.shape) != expected or features.dtype != torch.float32:
             raise ValueError(
-                f"encoded features have shape {tuple(encoded.features.shape)}; expected those of "
-                f"encode_observation for the {batch} observation(s) decided on"
+                f"encoded features have shape {tuple(encoded.features.shape)} and dtype {encoded.features.dtype}; "
+                f"expected those of encode_observation (float32) for the {batch} observation(s) decided on"
             )
         return features.to(self.device)
 
@@ -284,6 +333,10 @@ class EvaAgent:
         if not (is_int(keep) and 1 <= keep <= self.horizon):
             raise ValueError(f"keep must be an integer in [1, H={self.horizon}], got {keep!r}")
         raw = np.asarray(chunk, dtype=np.float32)
+        if raw.shape != (self.horizon, self.action_dim):
+            raise ValueError(f"a chunk must have shape (H={self.horizon}, d_a={self.action_dim}), got {raw.shape}")
+        if not np.isfinite(raw).all():
+            raise ValueError(f"a chunk must hold finite actions, got {int((~np.isfinite(raw)).sum())} NaN/inf")
         normalised = self.normalizer.normalize(raw).copy()
         normalised[keep:] = self.normalizer.stationary(self.config.action.kind, raw[keep - 1])
         return torch.from_numpy(normalised)
@@ -295,6 +348,7 @@ class EvaAgent:
         is compared with the features observed ``keep`` steps later, never with an H-step
         imagination (docs/architecture.md, "Horizon of an imagination").
         """
+        check_features(features, self.config)
         prefixes = torch.stack([self.prefix_chunk(chunk, keep) for chunk in chunks]).to(self.device)
         imaginer = self.model.imaginer
         with torch.no_grad():
@@ -303,12 +357,56 @@ class EvaAgent:
 
     def current_tokens(self, features: torch.Tensor) -> torch.Tensor:
         """The world model's current-state tokens c_t ``(N, d)`` (CPU) for features I_c ``(N, d_v)``."""
+        check_features(features, self.config)
         with torch.no_grad():
             return self.model.world_model.encode_current(features[None].to(self.device)).c_t[0].cpu()
 
 
+def check_features(features: object, config: EvaConfig) -> None:
+    """``features`` are one observation's float32 I_c ``(N, d_v)``, as :meth:`EvaAgent.encode_observation` gives."""
+    expected = (config.vision.num_tokens, config.vision.feature_dim)
+    if not (isinstance(features, torch.Tensor) and tuple(features.shape) == expected):
+        got = f"shape {tuple(features.shape)}" if isinstance(features, torch.Tensor) else type(features).__name__
+        raise ValueError(f"features must be one observation's I_c, a tensor of shape (N, d_v)={expected}, got {got}")
+    if features.dtype != torch.float32:
+        raise ValueError(f"features must be float32 like encode_observation's, got dtype {features.dtype}")
+
+
+def _check_image(name: str, image: object) -> None:
+    """``image`` is a non-empty uint8 ``(H, W, 3)`` array (the environments' observation images)."""
+    ok = isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+    if not (ok and image.size):
+        got = type(image).__name__
+        if isinstance(image, np.ndarray):
+            got = f"an array of dtype {image.dtype} and shape {image.shape}"
+        raise ValueError(f"{name} must be a uint8 (H, W, 3) image, got {got}")
+
+
+def check_observations(observations: Sequence[Observation], views: Sequence[str]) -> None:
+    """Each observation holds, for every view the model was trained on, a uint8 ``(H, W, 3)`` image."""
+    for i, observation in enumerate(observations):
+        where = "observation" if len(observations) == 1 else f"observation {i}"
+        images = observation.images
+        if not isinstance(images, Mapping):
+            raise ValueError(f"{where}.images must map view names to images, got {type(images).__name__}")
+        missing = [view for view in views if view not in images]
+        if missing:
+            raise ValueError(
+                f"{where} lacks the view(s) {missing} the model was trained on: it has {sorted(images)}, "
+                f"expected {list(views)}"
+            )
+        for view in views:
+            _check_image(f"{where}.images[{view!r}]", images[view])
+    for view in views:
+        sizes = {observations[i].images[view].shape for i in range(len(observations))}
+        if len(sizes) > 1:
+            raise ValueError(f"the {view!r} images of one batch must share one size, got {sorted(sizes)}")
+
+
 def _instructions(instruction: str | Sequence[str], count: int) -> list[str]:
     """One instruction per observation: ``instruction`` repeated, or the ``count`` given ones."""
+    if not isinstance(instruction, (str, Sequence)) or not all(isinstance(t, str) for t in instruction):
+        raise ValueError(f"instruction must be a string or a sequence of strings, got {instruction!r}")
     texts = [instruction] * count if isinstance(instruction, str) else list(instruction)
     if len(texts) != count:
         raise ValueError(
@@ -320,7 +418,11 @@ def _instructions(instruction: str | Sequence[str], count: int) -> list[str]:
 def _as_batch(observation: Observation | Sequence[Observation]) -> tuple[bool, list[Observation]]:
     """``(single, observations)``: one observation as a batch of one, or the batch itself (never empty)."""
     single = isinstance(observation, Observation)
-    observations = [observation] if single else list(observation)
+    observations = [observation] if single else list(observation) if isinstance(observation, Sequence) else None
+    if observations is None or not all(isinstance(obs, Observation) for obs in observations):
+        raise ValueError(
+            f"expected an eva_lab.envs.Observation or a sequence of them, got {type(observation).__name__}"
+        )
     if not observations:
         raise ValueError("decide needs at least one observation, got an empty batch")
     return single, observations

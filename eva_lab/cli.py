@@ -11,8 +11,8 @@ that rejects its input with ``ValueError`` (the project's convention for bad val
 files: the message names the value or file, what was expected and how to recover) or meets an
 ``OSError`` (an unreadable or unwritable path) ends with that message on one line of stderr and
 exit status 2, like a bad flag, instead of a traceback; an interrupt ends with status 130 and
-the advice to rerun, since every step resumes. Any other exception is a bug and keeps its
-traceback.
+the advice to rerun, since every step resumes. An unknown command name is bad input too (status
+2, one line naming it and the known ones). Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -33,10 +33,14 @@ class CommandUnavailable(RuntimeError):
     """A registered command whose package (or one of its dependencies) is not importable."""
 
 
+class UnknownCommand(ValueError):
+    """A command name no package registers (exit status 2, like any bad input)."""
+
+
 def load(name: str) -> Callable | dict[str, Callable]:
     available = commands()
     if name not in available:
-        raise SystemExit(f"eva-lab: unknown command {name!r}; expected one of: {', '.join(sorted(available))}")
+        raise UnknownCommand(f"unknown command {name!r}; expected one of: {', '.join(sorted(available))}")
     try:
         return available[name].load()
     except (ImportError, AttributeError) as err:
@@ -78,6 +82,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CommandUnavailable as err:
         print(f"eva-lab: {err}", file=sys.stderr)
         return 3
+    except UnknownCommand as err:
+        print(f"eva-lab: {err} (see `eva-lab --help`)", file=sys.stderr)
+        return 2
     except (ValueError, OSError) as err:
         print(f"eva-lab {argv[0]}: {_one_line(err)}", file=sys.stderr)
         return 2

@@ -18,13 +18,26 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from eva_lab.validate import choice, finite_number, flag, is_number, non_empty_str, non_negative_int, positive_int
+from eva_lab.validate import (
+    choice,
+    finite_number,
+    flag,
+    int_in_range,
+    is_number,
+    non_empty_str,
+    non_negative_int,
+    positive_int,
+)
 
 ActionKind = Literal["delta", "absolute"]
+
+MAX_SEED = 2**63 - 1
+"""Largest seed: torch generators take 64-bit seeds, and seeds stay exact in JSON readers that use int64."""
 
 
 def _normalise(config: Any, owner: str, check: Callable[[str, Any], Any], *names: str) -> None:
@@ -202,7 +215,10 @@ class TrainConfig:
             and all(is_number(b) and 0 <= b < 1 for b in self.betas)
         ):
             raise ValueError(f"train.betas must be two values in [0, 1), got {self.betas!r}")
-        _normalise(self, "train", non_negative_int, "warmup_steps", "seed")
+        _normalise(self, "train", non_negative_int, "warmup_steps")
+        object.__setattr__(
+            self, "seed", int_in_range("train.seed", self.seed, 0, MAX_SEED, "a 63-bit torch generator seed")
+        )
         _normalise(
             self,
             "train",
@@ -267,6 +283,37 @@ class EvaConfig:
     @classmethod
     def from_json(cls, text: str) -> EvaConfig:
         return cls.from_dict(json.loads(text))
+
+    @classmethod
+    def from_file(cls, path: Path) -> EvaConfig:
+        """The configuration in JSON file ``path`` (a run's ``config.json``); every error names the file."""
+        from eva_lab.run import read_json  # eva_lab.run builds on this module
+
+        data = read_json(Path(path), "run configuration (config.json)")
+        try:
+            return cls.from_dict(data)
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"{path}: {err}") from None
+
+
+def differences(a: dict[str, Any], b: dict[str, Any], skip: Iterable[str] = ()) -> list[tuple[str, Any, Any]]:
+    """``(field, value in a, value in b)`` for every dotted field (``world_model.dim``) where two nested dicts differ.
+
+    Fields starting with one of the ``skip`` prefixes (e.g. ``"train."``) are ignored; a field
+    missing on one side has the value ``None`` there.
+    """
+    flat_a, flat_b = _flat(a), _flat(b)
+    prefixes = tuple(skip)
+    keys = sorted(k for k in {**flat_a, **flat_b} if not (prefixes and k.startswith(prefixes)))
+    return [(k, flat_a.get(k), flat_b.get(k)) for k in keys if flat_a.get(k) != flat_b.get(k)]
+
+
+def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        out.update(_flat(value, f"{name}.") if isinstance(value, dict) else {name: value})
+    return out
 
 
 def _from_dict(cls: type, data: Any, where: str) -> Any:

@@ -3,7 +3,9 @@
 The demo is a pipeline of ordinary ``eva-lab`` commands run by name -- collect, encode,
 train stages 1-3, evaluate Stage 2 proposals against Stage 3 refinements, train the
 diagnostic decoder, run the probes, build the report -- each of which skips itself when its
-output in the run directory is already valid, so an interrupted demo resumes where it stopped.
+output in the run directory is already valid and resumes an interrupted run of itself, so a
+demo killed at any point and rerun finishes with the same checkpoints and evaluation episodes
+as an uninterrupted one (training resumes bit for bit; ``tests/test_demo.py`` checks it).
 A step whose package is not installed (or not built yet) is reported as skipped, not failed.
 The demo writes ``demo.json`` (``RunDir.demo_summary``: each step's status and wall time) and
 prints the paired Stage 2 vs Stage 3 success table (``eva_lab.eval.compare``).
@@ -12,6 +14,7 @@ prints the paired Stage 2 vs Stage 3 success table (``eva_lab.eval.compare``).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +26,7 @@ from eva_lab.cli import CommandUnavailable
 from eva_lab.cli import run as run_command
 from eva_lab.eval.stats import SuccessRate
 from eva_lab.run import RunDir, atomic_write_json
+from eva_lab.validate import positive_int
 
 
 @dataclass(frozen=True)
@@ -158,17 +162,18 @@ def _summary(pipeline: Pipeline, console: Console) -> None:
     )
 
 
-def demo(run: Path = Path("runs/demo"), quick: bool = False, workers: int = 2) -> int:
+def demo(run: Path = Path("runs/demo"), quick: bool = False, workers: int | None = None) -> int:
     """Collect demos, encode, train stages 1-3, evaluate Stage 2 vs Stage 3, and report.
 
     Args:
         run: the run directory; every step reads and writes only this folder.
         quick: a smoke-sized pipeline (tiny model, two tasks, a few episodes; < 5 minutes).
-        workers: worker processes for collection and evaluation.
+        workers: worker processes for collection and evaluation (default: 2, or 1 on a one-core machine).
     """
     scale = QUICK if quick else FULL
+    workers = min(2, os.cpu_count() or 1) if workers is None else positive_int("workers", workers)
     rundir = RunDir(run)
-    rundir.ensure_config(scale.preset)
+    rundir.ensure_config(scale.preset)  # a damaged config.json is named before any step runs
     console = Console()
     pipeline = Pipeline(rundir, scale, workers)
     start = time.perf_counter()

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from eva_lab.envs import Env, Observation
-from eva_lab.validate import choice, flag, int_at_least, optional_positive_int, positive_int
+from eva_lab.validate import choice, flag, int_at_least, non_negative_int, optional_positive_int, positive_int
 
 if TYPE_CHECKING:
     from eva_lab.agent import Encoded
@@ -218,6 +218,8 @@ class DecisionLoop:
 
     @settings.setter
     def settings(self, settings: DecisionSettings) -> None:
+        if not isinstance(settings, DecisionSettings):
+            raise ValueError(f"settings must be a DecisionSettings, got {type(settings).__name__}")
         if settings.execute > self.agent.horizon:
             raise ValueError(
                 f"execute K={settings.execute} exceeds the chunk horizon H={self.agent.horizon}; expected 1 <= K <= H"
@@ -235,6 +237,7 @@ class DecisionLoop:
 
     def reset(self, seed: int) -> Observation:
         """Start the episode from the seeded start ``seed``; returns o_0."""
+        non_negative_int("seed", seed)
         self._observation = self.env.reset(seed)
         self.seed, self._encoding = seed, None
         self.t = self.decisions = 0

@@ -209,13 +209,13 @@ class RunDir:
         return self.config_path.exists()
 
     def config(self) -> EvaConfig:
-        """The run's configuration; a clear error if no step has written it yet."""
+        """The run's configuration; a clear error (naming the file) if it is missing or cannot be read."""
         if not self.config_path.exists():
             raise FileNotFoundError(
                 f"{self.config_path} does not exist; create the run with a preset first "
                 f"(e.g. `eva-lab train --run {self.root} --preset small ...`)"
             )
-        return EvaConfig.from_json(self.config_path.read_text())
+        return EvaConfig.from_file(self.config_path)
 
     def ensure_config(self, preset_name: str | None = None, config: EvaConfig | None = None) -> EvaConfig:
         """Read ``config.json``, or write it from ``config`` / the named preset if absent.

@@ -38,6 +38,14 @@ def int_at_least(name: str, value: Any, low: int, expected: str = "") -> int:
     return int(value)
 
 
+def int_in_range(name: str, value: Any, low: int, high: int, why: str = "") -> int:
+    """An integer in ``[low, high]``; ``why`` says where the upper limit comes from."""
+    if not (is_int(value) and low <= value <= high):
+        reason = f" ({why})" if why else ""
+        raise ValueError(f"{name} must be an integer from {low} to {high}{reason}, got {value!r}")
+    return int(value)
+
+
 def positive_int(name: str, value: Any) -> int:
     """An integer >= 1 (counts, sizes, steps)."""
     return int_at_least(name, value, 1, "a positive integer")
@@ -128,13 +136,56 @@ def _describe(expected: Sequence[Dim]) -> str:
     return "(" + ", ".join("*" if d is None else str(d) for d in expected) + ")"
 
 
+DTypes = torch.dtype | Sequence[torch.dtype] | None
+"""The accepted dtype(s) of a tensor; ``None`` for any floating-point dtype."""
+
+_FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def accepted_dtypes(weight: torch.Tensor, promoted_by: torch.Tensor | None = None) -> tuple[torch.dtype, ...]:
+    """The dtypes a layer with parameter ``weight`` accepts as input.
+
+    The weight's own dtype, and under autocast on the weight's device also the autocast dtype
+    (layers then compute in it). With ``promoted_by`` (a buffer the input is first combined
+    with, e.g. the feature standardisation's mean) every float dtype that this promotes to an
+    accepted one is accepted too (float16 features meet a float32 mean and become float32).
+    """
+    accepted = [weight.dtype]
+    kind = weight.device.type
+    if kind in ("cpu", "cuda") and torch.is_autocast_enabled(kind):
+        accepted.append(torch.get_autocast_dtype(kind))
+    if promoted_by is not None:
+        accepted += [d for d in _FLOATS if torch.promote_types(d, promoted_by.dtype) in accepted]
+    return tuple(dict.fromkeys(accepted))
+
+
+def _check_dtype(name: str, x: torch.Tensor, dtype: DTypes) -> None:
+    allowed = (dtype,) if isinstance(dtype, torch.dtype) else tuple(dtype or ())
+    if allowed and x.dtype not in allowed:
+        wanted = " or ".join(str(d) for d in allowed)
+        raise ValueError(
+            f"{name} has dtype {x.dtype}; expected {wanted} (the model computes in {allowed[0]}) "
+            f"-- convert it with .to({allowed[0]})"
+        )
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+
+
 def check_tensor(
-    name: str, x: object, expected: Sequence[Dim], *, finite: bool = True, dtype_kind: str = "float"
+    name: str,
+    x: object,
+    expected: Sequence[Dim],
+    *,
+    finite: bool = True,
+    dtype_kind: str = "float",
+    dtype: DTypes = None,
 ) -> torch.Tensor:
     """Check that ``x`` is a tensor of the ``expected`` shape (and finite, non-empty batch).
 
-    Symbolic dimensions (strings) are documentation only; integers must match exactly.
-    Returns ``x`` so callers can write ``x = check_tensor(...)``.
+    Symbolic dimensions (strings) are documentation only; integers must match exactly. For
+    ``dtype_kind="float"`` the tensor must be floating point, and of ``dtype`` when given (one
+    dtype or several, e.g. :func:`accepted_dtypes`), so a float64 or integer input is named
+    here instead of failing inside a matmul. Returns ``x`` so callers can write ``x = check_tensor(...)``.
     """
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor of shape {_describe(expected)}, got {type(x).__name__}")
@@ -154,8 +205,7 @@ def check_tensor(
             f"{name} has an empty batch: shape {shape}; expected at least one sample in {_describe(expected)}"
         )
     if dtype_kind == "float":
-        if not x.is_floating_point():
-            raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+        _check_dtype(name, x, dtype)
         if finite and x.device.type != "meta" and not bool(torch.isfinite(x).all()):
             bad = int((~torch.isfinite(x)).sum())
             raise ValueError(

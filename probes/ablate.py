@@ -39,11 +39,11 @@ import torch
 from eva_lab.config import EvaConfig
 from eva_lab.envs import SPLITS
 from eva_lab.eval.compare import compare
-from eva_lab.eval.evaluate import EvalRequest, EvalResult, run_evaluation
+from eva_lab.eval.evaluate import EvalRequest, EvalResult, check_request, run_evaluation
 from eva_lab.model.checkpoint import require_checkpoint, valid_sidecar
 from eva_lab.run import RunDir, read_json
-from eva_lab.validate import choice, optional_positive_int, positive_int
-from probes.common import evaluation_episodes, hardware, open_run, provenance, write_result
+from eva_lab.validate import choice, device, optional_positive_int, positive_int
+from probes.common import FORMAT, evaluation_episodes, hardware, open_run, provenance, write_result
 
 TICK, DASH = "yes", "-"
 
@@ -187,6 +187,7 @@ class EvalSettings:
             positive_int(name, getattr(self, name))
         optional_positive_int("max_steps", self.max_steps, "the environment's limit")
         choice("split", self.split, SPLITS)
+        device("device", self.device)
 
     def to_dict(self) -> dict[str, Any]:
         """The settings as recorded in ``ablate.json``; ``split`` only when it is not the default ``test``."""
@@ -327,6 +328,38 @@ class AblationResult:
     provenance: dict[str, Any]
 
 
+def stored_tables(run: RunDir) -> dict[str, Any]:
+    """The tables already in ``probes/ablate.json`` (none if it is absent); a ``ValueError`` naming it if it is broken.
+
+    The file is refused rather than replaced, so no finished table is lost unasked; deleting it
+    costs little, since every cell's evaluation in ``eval/`` and every trained variant is reused.
+    """
+    path = run.probe_result("ablate")
+    if not path.is_file():
+        return {}
+    data = read_json(path, "result of `eva-lab probe ablate`")
+    if not (isinstance(data, dict) and data.get("format") == FORMAT and isinstance(data.get("tables"), dict)):
+        raise ValueError(
+            f"{path} is not an ablation result (expected a JSON object with format {FORMAT!r} and a 'tables' "
+            f"object); delete it and rerun `eva-lab probe ablate --run {run.root}` (evaluations in eval/ are reused)"
+        )
+    return data["tables"]
+
+
+def check_arguments(
+    run: RunDir, tables: Sequence[str], settings: EvalSettings, steps: int | None, timing_repeats: int
+) -> None:
+    """Every argument and what the cells' evaluations ask of the run, before anything is trained."""
+    unknown = [t for t in tables if t not in TABLES]
+    if isinstance(tables, str) or unknown or not tables:
+        raise ValueError(f"unknown or no ablation table(s) {unknown or list(tables)}; expected some of {list(TABLES)}")
+    if not isinstance(settings, EvalSettings):
+        raise ValueError(f"settings must be an EvalSettings, got {type(settings).__name__}")
+    optional_positive_int("steps", steps, "as many as the main checkpoint of its stage")
+    positive_int("timing_repeats", timing_repeats)
+    check_request(run, settings.request(Cell("check", "stage3", "proposal"), steps=None))
+
+
 def run_probe(
     run_dir: Path,
     tables: Sequence[str] = TABLES,
@@ -335,13 +368,10 @@ def run_probe(
     timing_repeats: int = 30,
 ) -> tuple[AblationResult, Path]:
     """Build the requested tables of ``run_dir`` into ``probes/ablate.json`` (other tables already there are kept)."""
-    unknown = [t for t in tables if t not in TABLES]
-    if unknown or not tables:
-        raise ValueError(f"unknown or no ablation table(s) {unknown or list(tables)}; expected some of {list(TABLES)}")
     run, config = open_run(run_dir)
+    check_arguments(run, tables, settings, steps, timing_repeats)
     specs = table_specs(config)
-    path = run.probe_result("ablate")
-    done = read_json(path, "ablation result").get("tables", {}) if path.is_file() else {}
+    done = stored_tables(run)
     main_checkpoints = ("stage1", "stage2", "stage3")
     sidecars = {name: valid_sidecar(run.checkpoint(name)) for name in main_checkpoints}
     sidecars = {name: sidecar for name, sidecar in sidecars.items() if sidecar is not None}

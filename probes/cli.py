@@ -55,16 +55,20 @@ def invariance(
     """Action invariance of c_t: expert vs dummy, random and shuffled chunks (paper Table "Action-invariance").
 
     Runs the joint world-model pass on the run's evaluation frames and writes probes/invariance.json.
+    Exit status: 0 invariant (or measured, without --assert), 1 a difference found under --assert,
+    2 bad input -- including, under --assert, a named checkpoint that is missing (nothing is
+    measured then: an assertion about a checkpoint that is not there cannot pass).
 
     Args:
         run: The run directory (runs/NAME).
         checkpoints: Checkpoints whose world model is measured.
-        assert_: Exit with status 1, naming the first offending frame, if any difference is non-zero.
-        seed: Seed of the random chunks and the shuffle.
+        assert_: Exit with status 1, naming the first offending frame, if any difference is non-zero;
+            refuse (status 2) if any named checkpoint is missing.
+        seed: Seed of the random chunks and the shuffle (>= 0).
     """
     from probes.invariance import run_probe
 
-    result, path = run_probe(run, checkpoints=checkpoints, seed=seed)
+    result, path = run_probe(run, checkpoints=checkpoints, seed=seed, require_all=assert_)
     console = Console()
     console.print(invariance_table(result))
     missing = result.missing_checkpoints
@@ -116,8 +120,9 @@ def heatmap(run: Path, frames: int = 24, figure_frames: int = 2, stage1: str = "
 
     Args:
         run: The run directory (runs/NAME).
-        frames: Evaluation frames measured (evenly spaced), each re-rendered with segmentation.
-        figure_frames: Frames drawn in the figure (one row per view).
+        frames: Evaluation frames measured (evenly spaced), each re-rendered with segmentation
+            (1 .. the run's evaluation frames).
+        figure_frames: Frames drawn in the figure, one row per view (>= 1; with fewer FRAMES, all are drawn).
         stage1: Checkpoint of the Stage 1 world model.
         stage2: Checkpoint of the Stage 2 co-trained world model.
     """
@@ -159,9 +164,9 @@ def fidelity(
     Args:
         run: The run directory (runs/NAME).
         checkpoint: The Stage 3 checkpoint whose proposals, refinements and imagination WM are measured.
-        max_frames: At most this many (o_t, o_t+H) pairs, evenly spaced (None: all).
-        examples: Frames drawn in the decoded-future figure.
-        seed: Seed of the proposals' initial noise and of the bootstrap.
+        max_frames: At most this many (o_t, o_t+H) pairs, evenly spaced (>= 1; None: all).
+        examples: Frames drawn in the decoded-future figure (1 .. the pairs measured).
+        seed: Seed of the proposals' initial noise and of the bootstrap (>= 0).
     """
     from probes.fidelity import run_probe
 
@@ -195,13 +200,13 @@ def ablate(
     Args:
         run: The run directory (runs/NAME).
         tables: Which tables to build.
-        episodes_per_task: Seeded evaluation starts per task for every cell.
-        steps: Training steps per variant (default: as many as the main checkpoint of its stage).
-        execute: K, actions executed per decision.
-        max_steps: Episode time limit (default: the environment's).
-        workers: Parallel rollout processes per evaluation.
-        device: Torch device of the evaluations.
-        timing_repeats: Decisions timed per cell of the steps table (after 5 warm-up decisions).
+        episodes_per_task: Seeded evaluation starts per task for every cell (>= 1).
+        steps: Training steps per variant (>= 1; default: as many as the main checkpoint of its stage).
+        execute: K, actions executed per decision (1 <= K <= H, the run's horizon).
+        max_steps: Episode time limit (>= 1; default: the environment's).
+        workers: Parallel rollout processes per evaluation (1 .. the episodes of a cell).
+        device: Torch device of the evaluations (one this machine has).
+        timing_repeats: Decisions timed per cell of the steps table, after 5 warm-up decisions (>= 1).
     """
     from probes.ablate import EvalSettings, run_probe
 

@@ -29,11 +29,11 @@ import numpy as np
 from decoders.train import HOLDOUT_EVERY
 from eva_lab.config import EvaConfig
 from eva_lab.data.episodes import Episode, load_episodes
-from eva_lab.model.checkpoint import valid_sidecar
+from eva_lab.model.checkpoint import IncompleteCheckpoint
 from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
 from eva_lab.run import RunDir, atomic_path, atomic_write_json
-from eva_lab.validate import is_number, non_negative_int, positive_int
+from eva_lab.validate import is_number, non_negative_int, path_component, positive_int
 
 FORMAT = "eva-lab/probe/v1"
 
@@ -51,12 +51,41 @@ class FrameSource:
 
 
 def open_run(run_dir: str | Path) -> tuple[RunDir, EvaConfig]:
-    """The run directory and its configuration; ``ValueError`` (the CLI's bad-input error) if it has none."""
+    """The run directory and its configuration; ``ValueError`` (the CLI's bad-input error) if it has none.
+
+    A missing folder, a missing ``config.json`` and one that is not a configuration are each
+    named as such, with the file. The folders probes and the report read and write (``eval/``,
+    ``probes/``, ``report/``) must resolve inside the run, so no result is read from or written to
+    another place through a link (file names in them are checked by :class:`RunDir`, and the atomic
+    write replaces a link rather than writing through it).
+    """
     run = RunDir(run_dir)
+    if not run.root.is_dir():
+        raise ValueError(f"run directory {run.root} does not exist; pass the --run folder that collect and train wrote")
+    for folder in (run.eval, run.probes, run.report):
+        if not run.inside(folder):
+            raise ValueError(
+                f"{folder} resolves to {folder.resolve()}, outside the run; "
+                "a run's results stay inside it -- replace the link with a folder"
+            )
     try:
         return run, run.config()
     except FileNotFoundError as err:
         raise ValueError(str(err)) from None
+    except ValueError as err:
+        if str(run.config_path) in str(err):
+            raise
+        raise ValueError(
+            f"{run.config_path} is not a valid run configuration ({err}); restore it (every checkpoint's sidecar "
+            "holds the configuration it was trained with)"
+        ) from None
+
+
+def checkpoint_names(name: str, values: Sequence[str]) -> list[str]:
+    """Checkpoint names from a flag, each a plain file name (no path separators), checked before any work."""
+    if isinstance(values, str) or not values:
+        raise ValueError(f"{name} must be a non-empty sequence of checkpoint names, got {values!r}")
+    return [path_component(name, value, "a checkpoint name") for value in values]
 
 
 def evaluation_keys(keys: Sequence[str]) -> tuple[list[str], str]:
@@ -126,18 +155,21 @@ def load_world_models(
 ) -> tuple[dict[str, WorldModel], dict[str, dict[str, Any]], list[str]]:
     """The world models of the named checkpoints that exist, their sidecars, and the missing names.
 
-    A checkpoint counts as missing unless it is complete and consistent on disk
-    (:func:`eva_lab.model.checkpoint.valid_sidecar`).
+    A checkpoint is missing when it is not there or only the remains of an interrupted save are
+    (:class:`eva_lab.model.checkpoint.IncompleteCheckpoint`); one that is there but damaged
+    (unreadable, tensors that do not match their hash) or contradicts the run's ``config.json``
+    is an error naming the file, never quietly counted as missing.
     """
     from eva_lab.train.load import load_eva
     from eva_lab.train.stages import RawFeatureEncoder
 
     models, sidecars, missing = {}, {}, []
     for name in names:
-        if valid_sidecar(run.checkpoint(name)) is None:
+        try:
+            eva, sidecar = load_eva(run.root, name)
+        except IncompleteCheckpoint:
             missing.append(name)
             continue
-        eva, sidecar = load_eva(run.root, name)
         if isinstance(eva.world_model, RawFeatureEncoder):
             raise ValueError(
                 f"checkpoint {name!r} has no world model (its c_t is the raw-features interface); "

@@ -44,7 +44,7 @@ from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.data.samplers import future_pairs
 from eva_lab.model.eva import Eva
 from eva_lab.run import RunDir
-from eva_lab.validate import int_at_least, non_empty_str, non_negative_int, optional_positive_int, positive_int
+from eva_lab.validate import int_at_least, non_negative_int, optional_positive_int, path_component, positive_int
 from probes.common import (
     FrameSource,
     evaluation_episodes,
@@ -236,7 +236,7 @@ class FidelityPlan:
 
 
 def _check_arguments(checkpoint: str, max_frames: int | None, examples: int, seed: int) -> None:
-    non_empty_str("checkpoint", checkpoint, "a checkpoint name")
+    path_component("checkpoint", checkpoint, "a checkpoint name")
     optional_positive_int("max_frames", max_frames, "all pairs")
     int_at_least("examples", examples, 1, "a positive integer (rows of the decoded-future figure)")
     non_negative_int("seed", seed)
@@ -249,6 +249,14 @@ def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples:
 
     _check_arguments(checkpoint, max_frames, examples, seed)
     run, config = open_run(run_dir)
+    horizon = config.action.horizon
+    episodes, source = evaluation_episodes(run, config)
+    total = sum(max(0, e.length - horizon) for e in episodes)
+    if total == 0:
+        raise ValueError(f"no evaluation frame has an observation {horizon} steps later; the episodes are too short")
+    keep = set(selected_rows(total, max_frames).tolist())
+    if examples > len(keep):
+        raise ValueError(f"examples must be at most the {len(keep)} (o_t, o_t+H) pairs measured, got {examples}")
     decoder = load_decoder(run.root)
     if decoder is None:
         raise ValueError(
@@ -259,13 +267,7 @@ def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples:
         raise ValueError(
             f"checkpoint {checkpoint!r} has no refiner; the fidelity probe needs a Stage 3 checkpoint (e.g. stage3)"
         )
-    horizon = config.action.horizon
-    episodes, source = evaluation_episodes(run, config)
     normalizer = ActionNormalizer.load(run.normalization)
-    total = sum(max(0, e.length - horizon) for e in episodes)
-    if total == 0:
-        raise ValueError(f"no evaluation frame has an observation {horizon} steps later; the episodes are too short")
-    keep = set(selected_rows(total, max_frames).tolist())
     ordered = sorted(keep)
     example_rows = {ordered[int((k + 0.5) * len(ordered) / examples)] for k in range(examples)}
     return FidelityPlan(

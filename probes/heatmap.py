@@ -50,7 +50,7 @@ from eva_lab.data.episodes import Episode  # noqa: E402
 from eva_lab.envs import Env, make_env  # noqa: E402
 from eva_lab.model.world_model import WorldModel  # noqa: E402
 from eva_lab.run import RunDir  # noqa: E402
-from eva_lab.validate import non_empty_str, positive_int  # noqa: E402
+from eva_lab.validate import path_component, positive_int  # noqa: E402
 from probes.common import (  # noqa: E402
     FrameSource,
     evaluation_episodes,
@@ -195,17 +195,20 @@ def plan_probe(run_dir: Path, frames: int, figure_frames: int, stage1: str, stag
     """Check the arguments, load the run's world models and choose the frames."""
     positive_int("frames", frames)
     positive_int("figure_frames", figure_frames)
-    non_empty_str("stage1", stage1, "a checkpoint name")
-    non_empty_str("stage2", stage2, "a checkpoint name")
+    path_component("stage1", stage1, "a checkpoint name")
+    path_component("stage2", stage2, "a checkpoint name")
     run, config = open_run(run_dir)
     if config.vision.grid_size == 0:
         raise ValueError(
             f"vision.patches_per_view={config.vision.patches_per_view} is not a square grid; "
             "heatmaps need square patch grids"
         )
+    episodes, source = evaluation_episodes(run, config)
+    available = sum(e.length for e in episodes)
+    if frames > available:
+        raise ValueError(f"frames must be at most the {available} evaluation frames of {run.root}, got {frames}")
     models, sidecars, missing = load_world_models(run, [stage1, stage2])
     world_models = {key: models[name] for key, name in (("stage1", stage1), ("stage2", stage2)) if name in models}
-    episodes, source = evaluation_episodes(run, config)
     chosen = pick_frames([e.length for e in episodes], frames)
     return HeatmapPlan(
         run=run,

@@ -31,8 +31,17 @@ from eva_lab.data.episodes import Episode
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.data.samplers import future_pairs
 from eva_lab.model.world_model import WorldModel
-from eva_lab.validate import non_empty_str, non_negative_int, positive_int
-from probes.common import FrameSource, evaluation_episodes, load_world_models, open_run, provenance, write_result
+from eva_lab.run import RunDir
+from eva_lab.validate import flag, non_negative_int, positive_int
+from probes.common import (
+    FrameSource,
+    checkpoint_names,
+    evaluation_episodes,
+    load_world_models,
+    open_run,
+    provenance,
+    write_result,
+)
 
 COMPARISONS: tuple[str, ...] = ("dummy", "random", "shuffled")
 """The action inputs compared with the expert chunk, in the paper's row order."""
@@ -199,46 +208,66 @@ class InvarianceResult:
         return next(((c.checkpoint, c.first_offender) for c in self.checkpoints if c.first_offender is not None), None)
 
 
+def _checked_models(
+    run: RunDir, checkpoints: list[str], require_all: bool
+) -> tuple[dict[str, WorldModel], dict[str, dict[str, Any]], list[str]]:
+    """The world models to measure; a ``ValueError`` if none exists, or any is missing under ``require_all``."""
+    models, sidecars, missing = load_world_models(run, checkpoints)
+    if require_all and missing:
+        raise ValueError(
+            f"--assert checks every named checkpoint, but {', '.join(missing)} is missing from {run.checkpoints}; "
+            f"train it (`eva-lab train --run {run.root} --stage N`) or leave it out of --checkpoints"
+        )
+    if not models:
+        raise ValueError(
+            f"none of the checkpoints {list(checkpoints)} exists in {run.checkpoints}; train stage 1 first"
+        )
+    return models, sidecars, missing
+
+
+SETTINGS_TEXT = {
+    "pass": "joint forward pass world_model(I_c, a) under the mask M",
+    "comparisons": list(COMPARISONS),
+    "random": "N(0, I) in normalised action space",
+    "dummy": "zero chunk (normalised)",
+    "shuffled": "expert chunks permuted across frames, no fixed point",
+}
+"""How the probe measured, recorded in every result's ``settings``."""
+
+
 def run_probe(
-    run_dir: Path, checkpoints: Sequence[str] = ("stage1", "stage2"), seed: int = 0, batch_size: int = 64
+    run_dir: Path,
+    checkpoints: Sequence[str] = ("stage1", "stage2"),
+    seed: int = 0,
+    batch_size: int = 64,
+    require_all: bool = False,
 ) -> tuple[InvarianceResult, Path]:
     """Measure the invariance of every named checkpoint of ``run_dir`` and write ``probes/invariance.json``.
 
     Returns the result and the JSON's path; prints nothing (``eva-lab probe invariance`` prints the
     table and turns :attr:`InvarianceResult.first_offender` into its exit status under ``--assert``).
+    A missing checkpoint is listed in ``missing_checkpoints``; with ``require_all`` (what
+    ``--assert`` passes) it is a ``ValueError`` before anything is measured, since an assertion
+    about a checkpoint that is not there cannot pass.
     """
-    if isinstance(checkpoints, str) or not checkpoints:
-        raise ValueError(f"checkpoints must be a non-empty sequence of checkpoint names, got {checkpoints!r}")
-    for name in checkpoints:
-        non_empty_str("checkpoints", name, "a checkpoint name")
+    checkpoints = checkpoint_names("checkpoints", checkpoints)
     non_negative_int("seed", seed)
     positive_int("batch_size", batch_size)
+    flag("require_all", require_all)
     run, config = open_run(run_dir)
-    models, sidecars, missing = load_world_models(run, checkpoints)
-    if not models:
-        raise ValueError(
-            f"none of the checkpoints {list(checkpoints)} exists in {run.checkpoints}; train stage 1 first"
-        )
+    models, sidecars, missing = _checked_models(run, checkpoints, require_all)
     episodes, source = evaluation_episodes(run, config)
     normalizer = ActionNormalizer.load(run.normalization)
     measured = measure(models, episodes, config, normalizer, seed=seed, batch_size=batch_size)
-    frames = measured[0].comparisons[0].frames
     result = InvarianceResult(
         frames=FrameSource(
             source + f"; frames with H={config.action.horizon} expert actions ahead",
             tuple(e.key for e in episodes),
-            frames,
+            measured[0].comparisons[0].frames,
         ).to_dict(),
         checkpoints=measured,
         missing_checkpoints=missing,
-        settings={
-            "seed": seed,
-            "pass": "joint forward pass world_model(I_c, a) under the mask M",
-            "comparisons": list(COMPARISONS),
-            "random": "N(0, I) in normalised action space",
-            "dummy": "zero chunk (normalised)",
-            "shuffled": "expert chunks permuted across frames, no fixed point",
-        },
+        settings={"seed": seed, **SETTINGS_TEXT},
         provenance=provenance(run, config, sidecars, seed),
     )
     return result, write_result(run, "invariance", result)

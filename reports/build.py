@@ -8,6 +8,13 @@ representation, the heatmap grid and the decoded-future grid. Every table and fi
 run, config preset, encoder, seeds, sample counts and git commit made it. A result that is not
 on disk is listed as missing with the command that makes it -- never filled in.
 
+The report reads only the run's own files: every probe JSON, evaluation and figure must resolve
+(links followed) inside the run (figures inside its ``probes/``), and a probe's ``figure`` must
+be a plain PNG file name there. A file that is not what it should be -- not JSON, another kind
+of result, a field missing, a figure named outside ``probes/`` or not a PNG -- stops the report
+with one line naming the file and the command that remakes it, instead of a traceback or a
+silently wrong table.
+
 The document is a list of blocks (headings, paragraphs, tables, figures) rendered twice: as
 Markdown (figures linked relative to ``report/``) and as a self-contained HTML page (figures
 embedded as base64 PNG, no external resource). :func:`build` returns the blocks and
@@ -19,16 +26,20 @@ from __future__ import annotations
 
 import base64
 import html
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 from eva_lab.eval.compare import compare
-from eva_lab.eval.evaluate import FORMAT as EVAL_FORMAT
+from eva_lab.eval.evaluate import load_result
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import git_commit
 from eva_lab.run import RunDir, atomic_write_text, read_json
+from eva_lab.validate import path_component
+from probes.common import FORMAT as PROBE_FORMAT
 from probes.common import open_run, short_commit
 
 PROBE_SECTIONS = ("invariance", "fidelity", "heatmap")
@@ -112,23 +123,86 @@ def made_by(p: dict[str, Any], samples: str, seeds: str | None = None) -> str:
 
 
 # -- inputs ----------------------------------------------------------------------------------
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+class ReportInputError(ValueError):
+    """A file the report reads that is not what it should be; the message names it and how to remake it."""
+
+
+def _probe_command(run: RunDir, name: str) -> str:
+    return f"eva-lab probe {name} --run {run.root}"
+
+
+def _inside(run: RunDir, path: Path, folder: Path) -> Path:
+    """``path`` if it resolves (links followed) inside ``folder`` of the run; a ``ValueError`` otherwise."""
+    if not path.resolve().is_relative_to(folder.resolve()):
+        raise ReportInputError(
+            f"{path} resolves to {path.resolve()}, outside {folder}; the report reads only the run's own files "
+            "-- replace the link with the file itself"
+        )
+    return path
+
+
+@contextmanager
+def reading(paths: Sequence[Path], what: str, command: str) -> Iterator[None]:
+    """Turn a missing or malformed field of ``paths`` (a ``what``) into one ``ValueError`` naming the file(s).
+
+    Errors that already name a file (:class:`ReportInputError`, or one naming one of ``paths``) pass unchanged.
+    """
+    try:
+        yield
+    except (KeyError, TypeError, IndexError, AttributeError, ValueError) as err:
+        names = [str(p) for p in paths]
+        if isinstance(err, ReportInputError) or (isinstance(err, ValueError) and any(n in str(err) for n in names)):
+            raise
+        raise ValueError(
+            f"{' and '.join(names)} is not a complete {what} (missing or malformed field: {err!r}); rerun `{command}`"
+        ) from None
+
+
+FIGURE_PROBES = ("fidelity", "heatmap")
+"""The probes whose result names a figure (``figure``: its PNG's file name in ``probes/``)."""
+
+
 def load_probe(run: RunDir, name: str) -> dict[str, Any] | None:
+    """``probes/<name>.json``, checked to be that probe's result (and its figure name checked); ``None`` if absent."""
     path = run.probe_result(name)
-    return read_json(path, f"{name} probe result") if path.is_file() else None
+    if not path.is_file():
+        return None
+    data = read_json(_inside(run, path, run.probes), f"result of `eva-lab probe {name}`")
+    if not (isinstance(data, dict) and data.get("format") == PROBE_FORMAT and data.get("probe") == name):
+        raise ReportInputError(
+            f"{path} is not a result of the {name} probe (expected a JSON object with format {PROBE_FORMAT!r} "
+            f"and probe {name!r}); rerun `{_probe_command(run, name)}`"
+        )
+    if name in FIGURE_PROBES:
+        probe_figure(run, data, name)
+    return data
 
 
-def probe_figure(run: RunDir, data: dict[str, Any]) -> Path:
-    """The figure a probe result names (``figure``: its PNG's file name in ``probes/``)."""
-    return run.probe_figure(Path(data["figure"]).stem)
+def probe_figure(run: RunDir, data: dict[str, Any], probe: str) -> Path:
+    """The figure a probe result names: ``figure`` must be a PNG's plain file name in the run's ``probes/``.
+
+    Anything else (a path, ``..``, an absolute name, a link that leaves ``probes/``) is refused
+    with a ``ValueError`` naming the probe's JSON, so no file from elsewhere is ever embedded.
+    """
+    name, source = data.get("figure"), run.probe_result(probe)
+    stem = name[: -len(".png")] if isinstance(name, str) and name.endswith(".png") else ""
+    try:
+        path = run.probe_figure(path_component("figure", stem))
+    except ValueError:
+        raise ReportInputError(
+            f"{source} names figure {name!r}; expected the file name of a PNG in {run.probes} "
+            f"-- rerun `{_probe_command(run, probe)}`"
+        ) from None
+    return _inside(run, path, run.probes) if path.exists() else path
 
 
 def _eval_results(run: RunDir) -> list[tuple[Path, dict[str, Any]]]:
-    out = []
-    for path in sorted(run.eval.glob("*.json")) if run.eval.is_dir() else []:
-        data = read_json(path, "evaluation result")
-        if data.get("settings", {}).get("format") == EVAL_FORMAT:
-            out.append((path, data))
-    return out
+    """Every result in ``eval/``, each checked (:func:`eva_lab.eval.evaluate.load_result`)."""
+    paths = sorted(run.eval.glob("*.json")) if run.eval.is_dir() else []
+    return [(path, load_result(_inside(run, path, run.eval))) for path in paths]
 
 
 def success_pair(run: RunDir) -> tuple[Path, Path] | None:
@@ -165,13 +239,15 @@ def _checkpoint_id(run: RunDir, name: str) -> str | None:
 
 
 # -- sections ----------------------------------------------------------------------------------
-def figure(report: Report, path: Path, caption: str) -> None:
-    """A figure block, or a missing entry when its PNG is not on disk."""
-    report.add(
-        FigureBlock(path, caption)
-        if path.is_file()
-        else Missing(f"figure {path.name}", "rerun the probe that writes it")
-    )
+def figure(report: Report, path: Path, caption: str, command: str) -> None:
+    """A figure block, or a missing entry when its PNG is not on disk; a file that is not a PNG is refused."""
+    if not path.is_file():
+        report.add(Missing(f"figure {path.name}", command))
+        return
+    with open(path, "rb") as handle:
+        if handle.read(len(PNG_SIGNATURE)) != PNG_SIGNATURE:
+            raise ReportInputError(f"{path} is not a PNG image; rerun `{command}` to draw it again")
+    report.add(FigureBlock(path, caption))
 
 
 SUCCESS_HEADERS = ["task", "Stage 2 proposal", "Stage 3 refined", "change (points)", "both/only 2/only 3/neither"]
@@ -236,12 +312,12 @@ def success_section(report: Report) -> None:
         )
         return
     proposal_path, refined_path = pair
-    refined = read_json(refined_path, "evaluation result")
-    proposal = read_json(proposal_path, "evaluation result")
-    paired = compare(proposal_path, refined_path).to_dict()
-    rows = _success_rows(proposal, refined, paired)
-    report.add(TableBlock(SUCCESS_HEADERS, rows, _success_caption(pair, refined, paired)))
-    _stale_note(report, {proposal_path: proposal, refined_path: refined})
+    with reading(pair, "evaluation result", f"eva-lab eval --run {report.run.root} ..."):
+        refined, proposal = load_result(refined_path), load_result(proposal_path)
+        paired = compare(proposal_path, refined_path).to_dict()
+        rows = _success_rows(proposal, refined, paired)
+        report.add(TableBlock(SUCCESS_HEADERS, rows, _success_caption(pair, refined, paired)))
+        _stale_note(report, {proposal_path: proposal, refined_path: refined})
 
 
 INVARIANCE_HEADERS = [
@@ -257,10 +333,15 @@ INVARIANCE_HEADERS = [
 
 def invariance_section(report: Report) -> None:
     report.add(Heading("Action invariance of c_t"))
-    data = load_probe(report.run, "invariance")
+    data, command = load_probe(report.run, "invariance"), _probe_command(report.run, "invariance")
     if data is None:
-        report.add(Missing("invariance probe", f"eva-lab probe invariance --run {report.run.root}"))
+        report.add(Missing("invariance probe", command))
         return
+    with reading([report.run.probe_result("invariance")], "invariance probe result", command):
+        _invariance_blocks(report, data)
+
+
+def _invariance_blocks(report: Report, data: dict[str, Any]) -> None:
     rows = [
         [
             ck["checkpoint"],
@@ -340,14 +421,17 @@ def fidelity_section(report: Report) -> None:
             )
         )
         return
-    report.add(_fidelity_table(data), _fidelity_change_table(data))
-    figure(
-        report,
-        probe_figure(report.run, data),
-        "Decoded futures (paper Figure 4): current, raw future, decoded future, GT-action imagination, "
-        "Stage 2 proposal, Stage 3 refinement; all through the same diagnostic decoder. "
-        + made_by(data["provenance"], f"{data['frames']['frames']} frames measured"),
-    )
+    command = _probe_command(report.run, "fidelity")
+    with reading([report.run.probe_result("fidelity")], "fidelity probe result", command):
+        report.add(_fidelity_table(data), _fidelity_change_table(data))
+        figure(
+            report,
+            probe_figure(report.run, data, "fidelity"),
+            "Decoded futures (paper Figure 4): current, raw future, decoded future, GT-action imagination, "
+            "Stage 2 proposal, Stage 3 refinement; all through the same diagnostic decoder. "
+            + made_by(data["provenance"], f"{data['frames']['frames']} frames measured"),
+            command,
+        )
 
 
 HEATMAP_HEADERS = [
@@ -390,19 +474,23 @@ def _heatmap_caption(data: dict[str, Any]) -> str:
 def heatmap_section(report: Report) -> None:
     report.add(Heading("Spatial activation of the current representation"))
     data = load_probe(report.run, "heatmap")
+    command = _probe_command(report.run, "heatmap")
     if data is None:
-        report.add(Missing("heatmap probe (and the heatmap grid)", f"eva-lab probe heatmap --run {report.run.root}"))
+        report.add(Missing("heatmap probe (and the heatmap grid)", command))
         return
-    rows = [_heatmap_row(rep) for rep in data["representations"]]
-    report.add(TableBlock(HEATMAP_HEADERS, rows, _heatmap_caption(data)))
-    if data["missing_checkpoints"]:
-        report.add(Paragraph(f"Not shown (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
-    figure(
-        report,
-        probe_figure(report.run, data),
-        "Patch-norm heatmaps (paper Figure 3), each map normalised on its own; the second column marks robot (red) "
-        "and task objects (blue). " + made_by(data["provenance"], f"{data['frames']['frames']} frames measured"),
-    )
+    with reading([report.run.probe_result("heatmap")], "heatmap probe result", command):
+        rows = [_heatmap_row(rep) for rep in data["representations"]]
+        report.add(TableBlock(HEATMAP_HEADERS, rows, _heatmap_caption(data)))
+        if data["missing_checkpoints"]:
+            report.add(Paragraph(f"Not shown (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
+        figure(
+            report,
+            probe_figure(report.run, data, "heatmap"),
+            "Patch-norm heatmaps (paper Figure 3), each map normalised on its own; the second column marks robot "
+            "(red) and task objects (blue). "
+            + made_by(data["provenance"], f"{data['frames']['frames']} frames measured"),
+            command,
+        )
 
 
 ABLATION_HEADINGS = {
@@ -463,14 +551,16 @@ def ablation_table(table: dict[str, Any], provenance: dict[str, Any]) -> TableBl
 
 def ablation_sections(report: Report) -> None:
     data = load_probe(report.run, "ablate")
+    path = report.run.probe_result("ablate")
     for name in ABLATIONS:
         report.add(Heading(ABLATION_HEADINGS[name]))
-        table = (data or {}).get("tables", {}).get(name)
-        if table is None:
-            command = f"eva-lab probe ablate --run {report.run.root} --tables {name}"
-            report.add(Missing(f"ablation table {name!r}", command))
-            continue
-        report.add(ablation_table(table, data["provenance"]))
+        command = f"{_probe_command(report.run, 'ablate')} --tables {name}"
+        with reading([path], "ablation result", command):
+            table = (data or {}).get("tables", {}).get(name)
+            if table is None:
+                report.add(Missing(f"ablation table {name!r}", command))
+                continue
+            report.add(ablation_table(table, data["provenance"]))
 
 
 def build(run_dir: Path) -> Report:

@@ -112,3 +112,31 @@ def test_eval_settings_check_their_values():
         EvalSettings(episodes_per_task=0)
     with pytest.raises(ValueError, match="split must be one of"):
         EvalSettings(split="train")
+
+
+def test_ablate_checks_every_argument_and_its_stored_tables_before_training_anything(tiny_run, tmp_path, monkeypatch):
+    import eva_lab.train.pipeline as pipeline
+    from eva_lab.run import RunDir
+    from probes.ablate import EvalSettings, run_probe
+    from tests.fixtures_tiny_run import private_copy
+
+    run = RunDir(private_copy(tiny_run, tmp_path / "run"))
+    monkeypatch.setattr(pipeline, "train_checkpoint", lambda *a, **k: pytest.fail("trained before the checks"))
+    bad = [
+        (dict(timing_repeats=0), "timing_repeats must be a positive integer, got 0"),
+        (dict(steps=-2), "steps must be None .* or a positive integer, got -2"),
+        (dict(settings=EvalSettings(execute=9)), "execute K=9 exceeds the chunk horizon H=8"),
+        (dict(settings=EvalSettings(episodes_per_task=1, workers=2)), "workers must be at most the 1 episode"),
+        (dict(tables=("steps", "bogus")), r"unknown or no ablation table\(s\) \['bogus'\]"),
+    ]
+    for arguments, message in bad:
+        with pytest.raises(ValueError, match=message):
+            run_probe(run.root, **{"tables": ("steps",), **arguments})
+    run.probes.mkdir(exist_ok=True)
+    for content in ('{"format": "eva-lab/probe/v1", "tables": {"bra', '{"format": "eva-lab/probe/v1", "tables": 3}'):
+        run.probe_result("ablate").write_text(content)
+        with pytest.raises(ValueError, match=rf"{run.probe_result('ablate')} is not .*rerun"):
+            run_probe(run.root, tables=("steps",))
+        assert run.probe_result("ablate").read_text() == content  # refused, never overwritten
+    with pytest.raises(ValueError, match="device must be a torch device"):
+        EvalSettings(device="bogus")

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
 
-from eva_lab.agent import EvaAgent, frozen_encoders
+from eva_lab.agent import Encoded, EvaAgent, frozen_encoders, policy_sidecar
 from eva_lab.config import preset
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.encoders import encode_views
@@ -179,3 +181,72 @@ def test_imagine_prefix_pads_the_executed_prefix_with_the_stationary_action(agen
         state = model.imaginer.encode_current(features[None])
         expected = model.imaginer.imagine(state, agent.prefix_chunk(-chunk, 3)[None])[0]
     torch.testing.assert_close(futures[1], expected)
+
+
+def test_bad_observations_are_refused_naming_the_view_and_what_was_expected(agent):
+    good = random_observation(7)
+    other = {view: image for view, image in good.images.items() if view != "eye_in_hand"}
+    float_image = {**good.images, "agentview": good.images["agentview"] / 255.0}
+    gray = {**good.images, "agentview": good.images["agentview"][..., 0]}
+    refused = {
+        "lacks the view(s) ['eye_in_hand']": Observation(other, good.ee_pos, good.state),
+        "images['agentview'] must be a uint8 (H, W, 3) image, got an array of dtype float64": Observation(
+            float_image, good.ee_pos, good.state
+        ),
+        "shape (64, 64)": Observation(gray, good.ee_pos, good.state),
+        "images must map view names to images, got NoneType": Observation(None, good.ee_pos, good.state),
+        "expected an eva_lab.envs.Observation or a sequence of them, got dict": good.images,
+    }
+    for message, observation in refused.items():
+        with pytest.raises(ValueError, match=re.escape(message)):
+            agent.decide(observation, "reach the goal", noise=noise(1))
+        with pytest.raises(ValueError, match=re.escape(message)):
+            agent.encode_observation(observation)
+    small = random_observation(8, size=32)
+    with pytest.raises(ValueError, match="images of one batch must share one size"):
+        agent.decide([good, small], "reach the goal", noise=noise(2))
+
+
+def test_bad_decision_options_are_refused_before_the_model_runs(agent):
+    obs, horizon, dim = random_observation(9), CONFIG.action.horizon, CONFIG.action.dim
+    refused = {
+        f"noise has shape (1, 3, {dim})": {"noise": torch.zeros(1, 3, dim)},
+        "noise must be a float32 torch.Tensor of shape (B, H=8, d_a=4), got ndarray": {"noise": np.zeros((1, 8, 4))},
+        "got dtype torch.float64": {"noise": torch.zeros(1, horizon, dim, dtype=torch.float64)},
+        "generator must be a torch.Generator or None, got int": {"generator": 5},
+        "encoded must be what encode_observation returns": {"encoded": torch.zeros(3)},
+        "refine must be true or false, got 'yes'": {"mode": "proposal", "refine": "yes"},
+        "mode must be one of": {"mode": "bogus"},
+        "steps must be an integer >= 0": {"steps": -1},
+        "rounds must be a positive integer": {"rounds": 0},
+    }
+    for message, options in refused.items():
+        with pytest.raises(ValueError, match=re.escape(message)):
+            agent.decide(obs, "reach the goal", **options)
+    with pytest.raises(ValueError, match="instruction must be a string or a sequence of strings, got 5"):
+        agent.decide(obs, 5)
+    features = agent.encode_observation(obs).features
+    with pytest.raises(ValueError, match="encoded features have shape"):
+        agent.decide(obs, "reach the goal", encoded=Encoded(features.double(), 1.0))
+    with pytest.raises(ValueError, match=re.escape("a chunk must have shape (H=8, d_a=4), got (8, 5)")):
+        agent.prefix_chunk(np.zeros((horizon, 5)), 2)
+    with pytest.raises(ValueError, match="a chunk must hold finite actions"):
+        agent.prefix_chunk(np.full((horizon, dim), np.nan), 2)
+    with pytest.raises(ValueError, match="features must be float32"):
+        agent.imagine_prefix(features.double(), [np.zeros((horizon, dim))], 2)
+    with pytest.raises(ValueError, match=re.escape("tensor of shape (N, d_v)=(32, 112), got shape (5, 7)")):
+        agent.current_tokens(torch.zeros(5, 7))
+
+
+def test_from_run_refuses_a_bogus_device_and_a_checkpoint_without_a_policy(tmp_path, model):
+    run = RunDir(tmp_path / "run")
+    run.ensure_config(config=CONFIG)
+    NORMALIZER.save(run.normalization)
+    meta = {"stage": 1, "variant": "", "step": 1, "steps": 1}
+    save_checkpoint(run.checkpoint("stage1"), torch.nn.ModuleDict({"world_model": model.world_model}), CONFIG, meta)
+    with pytest.raises(ValueError, match="device must be a torch device such as 'cpu' or 'cuda', got 'bogus'"):
+        EvaAgent.from_run(run.root, "stage1", device="bogus")
+    with pytest.raises(ValueError, match=r"'stage1' .* not a Stage 2 or 3 policy .*eva-lab train --run .* --stage 2"):
+        EvaAgent.from_run(run.root, "stage1")
+    with pytest.raises(ValueError, match="not a Stage 2 or 3 policy"):
+        policy_sidecar(run.root, "stage1")

@@ -41,6 +41,9 @@ def test_bench_table_output(capsys):
         (dict(repeats=0), "repeats"),
         (dict(threads=0), "threads"),
         (dict(preset="huge"), "preset"),
+        (dict(batch=0), "batch must be a positive integer, got 0"),
+        (dict(device="bogus"), "device must be a torch device such as 'cpu' or 'cuda', got 'bogus'"),
+        (dict(device="cuda:64"), "'cuda:64'"),
     ],
 )
 def test_bench_rejects_bad_arguments(kwargs, match):

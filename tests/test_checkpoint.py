@@ -10,11 +10,13 @@ import struct
 
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from eva_lab.config import EvaConfig, WorldModelConfig, preset
 from eva_lab.model import checkpoint as ckpt
 from eva_lab.model.checkpoint import (
+    find_checkpoint,
     flatten_optimizer_state,
     is_valid_checkpoint,
     load_checkpoint,
@@ -22,6 +24,7 @@ from eva_lab.model.checkpoint import (
     read_config,
     read_sidecar,
     remove_checkpoint,
+    require_checkpoint,
     restore_optimizer_state,
     save_checkpoint,
     save_state_dict,
@@ -333,3 +336,120 @@ def test_remove_checkpoint_deletes_both_files_and_accepts_missing_ones(tmp_path)
     assert not ckpt.sidecar_path(path).exists()
     with pytest.raises(ValueError, match=r"must end in '\.safetensors'"):
         remove_checkpoint(tmp_path / "stage1.json")
+
+
+# -- integrity: the tensor hash in the sidecar --------------------------------------------
+def _header(path) -> dict:
+    raw = path.read_bytes()
+    (header_len,) = struct.unpack("<Q", raw[:8])
+    return json.loads(raw[8 : 8 + header_len])
+
+
+def _data_bytes(module: nn.Module) -> int:
+    return sum(t.numel() * t.element_size() for t in module.state_dict().values())
+
+
+def _randomise(path) -> None:
+    """Overwrite the tensors with finite random numbers of the same shapes, keeping the header's ids."""
+    tensors = {k: torch.randn_like(v) for k, v in load_file(str(path)).items()}
+    save_file(tensors, str(path), metadata=_header(path)["__metadata__"])
+
+
+def test_the_sidecar_holds_the_tensor_hash_and_the_weights_file_is_what_safetensors_writes(tmp_path):
+    path = tmp_path / "stage1.safetensors"
+    module = _wm()
+    save_checkpoint(path, module, CONFIG)
+    sidecar = read_sidecar(path)
+    assert sidecar["version"] == 2 and sidecar["tensors_sha256"] == ckpt.tensors_sha256(module.state_dict())
+    plain = tmp_path / "plain.safetensors"  # the same tensors and header written without eva-lab
+    save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(plain), _header(path)["__metadata__"])
+    assert _header(path) == _header(plain)  # metadata key order is safetensors' own (a hash map)
+    assert path.read_bytes()[-_data_bytes(module) :] == plain.read_bytes()[-_data_bytes(module) :]
+    assert ckpt.tensors_sha256({"a": torch.zeros(2)}) != ckpt.tensors_sha256({"a": torch.zeros(2, 1)})
+    assert ckpt.tensors_sha256({"a": torch.zeros(2)}) != ckpt.tensors_sha256({"b": torch.zeros(2)})
+
+
+def test_tensors_overwritten_with_finite_random_numbers_are_refused_naming_the_file(tmp_path):
+    path = tmp_path / "stage2.safetensors"
+    save_checkpoint(path, _wm(), CONFIG)
+    _randomise(path)
+    assert is_valid_checkpoint(path)  # the cheap check sees a consistent pair ...
+    message = r"checkpoint .*stage2\.safetensors: tensors do not match the hash in its sidecar"
+    target = _wm(seed=4)
+    before = {k: v.clone() for k, v in target.state_dict().items()}
+    with pytest.raises(ValueError, match=message):  # ... loading verifies the tensors
+        load_checkpoint(path, target)
+    assert all(torch.equal(v, before[k]) for k, v in target.state_dict().items())
+    with pytest.raises(ValueError, match=message + ".*; retrain it"):
+        require_checkpoint(path, "train it", "retrain it")
+    with pytest.raises(ValueError, match=message):
+        find_checkpoint(path, "retrain it")
+    state = save_state_dict(tmp_path / "state.safetensors", {"x": torch.ones(3)})
+    _randomise(state)
+    with pytest.raises(ValueError, match=r"state\.safetensors: tensors do not match the hash"):
+        load_state_dict(state)
+
+
+def test_an_older_sidecar_without_a_hash_loads_unverified_but_a_current_one_without_it_is_refused(tmp_path):
+    path = tmp_path / "stage1.safetensors"
+    source = _wm()
+    save_checkpoint(path, source, CONFIG)
+    side = path.with_suffix(".json")
+    legacy = {k: v for k, v in json.loads(side.read_text()).items() if k != "tensors_sha256"} | {"version": 1}
+    side.write_text(json.dumps(legacy))
+    target = _wm(seed=2)
+    load_checkpoint(path, target)
+    assert torch.equal(target.head.weight, source.head.weight)
+    assert require_checkpoint(path, "train it")["version"] == 1
+    side.write_text(json.dumps(legacy | {"version": 2}))
+    with pytest.raises(ValueError, match="the sidecar has no tensor hash"):
+        load_checkpoint(path, target)
+
+
+def test_damaged_files_are_named_and_never_reported_as_missing(tmp_path):
+    path = tmp_path / "stage3.safetensors"
+    with pytest.raises(ckpt.IncompleteCheckpoint, match=r"no checkpoint at .*; train it first"):
+        require_checkpoint(path, "train it first")
+    assert find_checkpoint(path, "retrain it") is None
+    save_checkpoint(path, _wm(), CONFIG)
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])  # truncated
+    with pytest.raises(
+        ValueError, match=r"stage3\.safetensors are not a readable safetensors file.*; retrain it"
+    ) as err:
+        require_checkpoint(path, "train it first", "retrain it")
+    assert not isinstance(err.value, ckpt.IncompleteCheckpoint) and "no checkpoint" not in str(err.value)
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        find_checkpoint(path, "retrain it")
+    path.write_bytes(os.urandom(len(raw)))  # random bytes
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        load_checkpoint(path, _wm())
+    path.write_bytes(raw)
+    path.with_suffix(".json").write_bytes(os.urandom(64) + b"\xff")  # garbage sidecar
+    with pytest.raises(ValueError, match=r"stage3\.json is not a text file; expected a checkpoint sidecar"):
+        require_checkpoint(path, "train it first")
+    path.with_suffix(".json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match=r"stage3\.json is not an eva-lab sidecar"):
+        find_checkpoint(path, "retrain it")
+
+
+def test_an_interrupted_save_is_incomplete_not_damaged(tmp_path, monkeypatch):
+    path = tmp_path / "stage2.safetensors"
+    save_checkpoint(path, _wm(seed=0), CONFIG)
+    real_replace, calls = os.replace, []
+
+    def replace_weights_only(src, dst):
+        calls.append(dst)
+        if len(calls) > 1:
+            raise OSError("killed")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace_weights_only)
+    with pytest.raises(OSError):
+        save_checkpoint(path, _wm(seed=1), CONFIG)
+    monkeypatch.setattr(os, "replace", real_replace)
+    with pytest.raises(ckpt.IncompleteCheckpoint, match="do not belong together"):
+        require_checkpoint(path, "train it")
+    assert find_checkpoint(path, "retrain it") is None
+    path.with_suffix(".json").unlink()
+    assert find_checkpoint(path, "retrain it") is None

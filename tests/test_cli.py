@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -36,9 +37,14 @@ def test_module_help_and_no_arguments_print_the_usage(capsys):
     assert "info" in commands()
 
 
-def test_unknown_command_exits_with_the_known_ones():
-    with pytest.raises(SystemExit, match=r"unknown command 'nope'; expected one of: .*info"):
-        main(["nope"])
+def test_unknown_command_exits_2_with_one_line_naming_the_known_ones(capsys):
+    import eva_lab.cli
+
+    assert main(["nope"]) == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(r"eva-lab: unknown command 'nope'; expected one of: .*info.*\n", err)
+    with pytest.raises(eva_lab.cli.UnknownCommand, match="'nope'"):  # the library call raises a ValueError
+        eva_lab.cli.run("nope", [])
 
 
 def _info_json(capsys, name: str) -> dict:
@@ -100,7 +106,10 @@ def test_a_command_that_rejects_its_input_exits_2_with_one_line(tmp_path, capsys
 
     assert main(["eval", "--run", str(tmp_path / "none"), "--episodes-per-task", "1"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("eva-lab eval: no checkpoint at ") and err.count("\n") == 1
+    assert err.startswith(f"eva-lab eval: run directory {tmp_path / 'none'} does not exist") and err.count("\n") == 1
+    assert main(["eval", "--run", str(tmp_path), "--episodes-per-task", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("eva-lab eval: no checkpoint at ") and "holds none" in err and err.count("\n") == 1
 
     def missing_file(name, args):
         raise FileNotFoundError(f"{tmp_path / 'demos.h5'} does not exist")

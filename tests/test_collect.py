@@ -112,3 +112,109 @@ def test_collect_rejects_bad_arguments(tmp_path):
         collect(tmp_path, action_noise=-0.1)
     with pytest.raises(ValueError, match="evaluation seeds"):
         collect(tmp_path, seed=EVAL_SEED_OFFSET - 5)
+
+
+def file_contents(path) -> tuple[dict, list[tuple]]:
+    """Everything a later step reads from a demos.h5: file attributes and every demo, in key order."""
+    with DemoFile(path) as f:
+        demos = [
+            (
+                demo.key,
+                demo.task,
+                demo.seed,
+                demo.instruction,
+                demo.success,
+                demo.actions.tobytes(),
+                demo.states.tobytes(),
+                demo.ee_pos.tobytes(),
+                demo.dones.tobytes(),
+                *(demo.images[view].tobytes() for view in sorted(demo.images)),
+            )
+            for demo in f
+        ]
+        return dict(f.attrs), demos
+
+
+TWO_TASKS = {"tasks": ("reach", "drawer-close"), "episodes_per_task": 2, "resolution": 16, "settle_steps": 0}
+
+
+def first_reach_seed_fails(real):
+    def rollout_(env, policy, seed, action_noise, settle_steps):
+        demo = real(env, policy, seed, action_noise, settle_steps)
+        demo.success = demo.success and (env.task, seed) != ("reach-v3", 0)
+        return demo
+
+    return rollout_
+
+
+def test_killed_collection_resumes_to_exactly_the_file_of_an_uninterrupted_one(tmp_path, monkeypatch):
+    real = collect_module.rollout
+    monkeypatch.setattr(collect_module, "rollout", first_reach_seed_fails(real))
+    whole = RunDir(tmp_path / "whole")
+    assert collect_demos(whole.root, **TWO_TASKS).complete
+
+    calls = []
+
+    def killed_on_the_fourth_rollout(env, policy, seed, action_noise, settle_steps):
+        calls.append(seed)
+        if len(calls) == 4:  # reach: seed 0 fails, seeds 1 and 2 kept; killed in drawer-close's first rollout
+            raise KeyboardInterrupt
+        return first_reach_seed_fails(real)(env, policy, seed, action_noise, settle_steps)
+
+    monkeypatch.setattr(collect_module, "rollout", killed_on_the_fourth_rollout)
+    resumed = RunDir(tmp_path / "resumed")
+    with pytest.raises(KeyboardInterrupt):
+        collect_demos(resumed.root, **TWO_TASKS)
+    assert not resumed.demos.exists(), "a killed collection publishes no demos.h5 for later steps to accept"
+    assert len(list((resumed.root / "demos.h5.parts").glob("*.h5"))) == 2
+
+    monkeypatch.setattr(collect_module, "rollout", first_reach_seed_fails(real))
+    with pytest.raises(
+        ValueError, match=r"demos.h5.parts holds unmerged episodes collected with resolution=16, not 32"
+    ):
+        collect_demos(resumed.root, **{**TWO_TASKS, "resolution": 32})
+    summary = collect_demos(resumed.root, **TWO_TASKS)
+    assert summary.complete and summary.this_call.steps < collect_demos(whole.root, **TWO_TASKS).steps
+    assert file_contents(resumed.demos) == file_contents(whole.demos)
+    assert sorted(p.name for p in resumed.root.iterdir()) == ["demos.h5"]
+
+
+def test_a_failed_collection_leaves_nothing_behind(tmp_path, monkeypatch):
+    def renderer_fails(*args, **kwargs):
+        raise ValueError("MuJoCo cannot render 16 px images offscreen on this machine")
+
+    monkeypatch.setattr(collect_module, "rollout", renderer_fails)
+    run = tmp_path / "run"
+    with pytest.raises(ValueError, match="cannot render"):
+        collect(run, tasks=("reach",), episodes_per_task=1, resolution=16)
+    assert not run.exists(), "no demos.h5 stamped with the failed settings, no collect.json, no empty folder"
+
+
+def test_bad_numbers_are_refused_before_anything_is_created(tmp_path):
+    run = tmp_path / "new"
+    cores = collect_module._cpu_cores()
+    for kwargs, message in [
+        ({"resolution": 0}, r"resolution must be an image side in pixels from 1 to 2048 .* got 0"),
+        ({"resolution": 100_000}, r"from 1 to 2048 \(MAX_RESOLUTION.* got 100000"),
+        ({"workers": 0}, "workers must be a positive integer, got 0"),
+        ({"workers": cores + 1}, rf"at most the {cores} CPU core\(s\) of this machine .* got {cores + 1}"),
+        ({"episodes_per_task": 400_000}, r"episodes_per_task=400000 needs demonstration seeds up to 1200000"),
+        ({"action_noise": float("nan")}, r"action_noise must be a standard deviation in \[0, 1\), got nan"),
+        ({"seed": -1}, "seed must be an integer >= 0, got -1"),
+        ({"tasks": ("fly",)}, "unknown Meta-World task 'fly'"),
+        ({"tasks": ("reach", "reach-v3")}, r"tasks names \['reach-v3'\] more than once"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            collect(run, **kwargs)
+    assert not run.exists()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "random bytes"])
+def test_a_damaged_demos_file_is_named_with_the_step_that_rebuilds_it(tmp_path, damage):
+    run = RunDir(tmp_path / "run")
+    collect_demos(run.root, tasks=("reach",), episodes_per_task=1, resolution=16, settle_steps=0)
+    data = run.demos.read_bytes()
+    run.demos.write_bytes(data[: len(data) // 2] if damage == "truncated" else os.urandom(len(data)))
+    expected = "truncated" if damage == "truncated" else "corrupt or not HDF5"
+    with pytest.raises(ValueError, match=rf"demos.h5 is not a readable HDF5 file \({expected}.*eva-lab collect --run"):
+        collect(run.root, tasks=("reach",), episodes_per_task=2, resolution=16, settle_steps=0)

@@ -16,6 +16,7 @@ from eva_lab.config import (
     TrainConfig,
     VisionConfig,
     WorldModelConfig,
+    differences,
     preset,
 )
 
@@ -74,6 +75,9 @@ def test_missing_json_fields_take_their_defaults():
         (lambda: TrainConfig(bf16="yes"), r"train\.bf16 must be true or false, got 'yes'"),
         (lambda: TrainConfig(warmup_steps=-5), r"train\.warmup_steps must be an integer >= 0, got -5"),
         (lambda: TrainConfig(batch_size=0), r"train\.batch_size must be a positive integer, got 0"),
+        (lambda: TrainConfig(checkpoint_every=0), r"train\.checkpoint_every must be a positive integer, got 0"),
+        (lambda: TrainConfig(seed=-1), r"train\.seed must be an integer from 0 to 9223372036854775807 .*, got -1"),
+        (lambda: TrainConfig(seed=2**63), r"train\.seed must be an integer from 0 to 9223372036854775807"),
         (
             lambda: EvaConfig(world_model=PolicyConfig()),
             r"config\.world_model must be a WorldModelConfig, got PolicyConfig",
@@ -123,3 +127,28 @@ def test_numpy_scalars_are_stored_as_python_values():
     refiner = RefinerConfig(use_future=np.bool_(False))
     assert type(action.dim) is int and type(action.horizon) is int and type(refiner.use_future) is bool
     assert EvaConfig.from_json(EvaConfig(action=action, refiner=refiner).to_json()).action == ActionConfig(7, 8)
+
+
+def test_from_file_names_the_file_for_garbage_and_for_bad_fields(tmp_path):
+    path = tmp_path / "config.json"
+    path.write_text(preset("tiny").to_json())
+    assert EvaConfig.from_file(path) == preset("tiny")
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match=r"config\.json is not valid JSON \(Expecting .*expected a run configuration"):
+        EvaConfig.from_file(path)
+    path.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ValueError, match=r"config\.json is not a text file; expected a run configuration"):
+        EvaConfig.from_file(path)
+    path.write_text(json.dumps({"world_model": {"dim": 0}}))
+    with pytest.raises(ValueError, match=r"config\.json: world_model\.dim must be a positive integer, got 0"):
+        EvaConfig.from_file(path)
+
+
+def test_differences_name_each_dotted_field():
+    tiny, wider = preset("tiny").to_dict(), preset("tiny").to_dict()
+    wider["world_model"]["dim"] = 64
+    wider["train"]["lr"] = 1.0
+    assert differences(tiny, tiny) == []
+    assert differences(tiny, wider) == [("train.lr", 1e-4, 1.0), ("world_model.dim", 32, 64)]
+    assert differences(tiny, wider, skip=("train.",)) == [("world_model.dim", 32, 64)]
+    assert differences({"a": {"b": 1}}, {}) == [("a.b", 1, None)]

@@ -6,6 +6,9 @@ import functools
 import inspect
 import json
 import os
+import re
+import socket
+import threading
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -18,8 +21,10 @@ import viser
 
 from dashboards.bench import random_run
 from dashboards.cli import dashboard, remote_binding_error
+from dashboards.ports import ensure_bindable
 from dashboards.scene import MujocoScene, drawable_geoms
 from dashboards.session import Session, ee_path
+from eva_lab.cli import main
 from eva_lab.data.demos import Demo, DemoWriter
 from eva_lab.envs import Observation, make_env
 from eva_lab.envs.metaworld_env import expert
@@ -313,6 +318,88 @@ def test_dashboard_binds_loopback_unless_remote_is_allowed(tmp_path, capsys):
         assert remote_binding_error(host, allow_remote=True) is None
     assert dashboard(tmp_path, host="0.0.0.0") == 2  # refused before anything is loaded
     assert "--allow-remote" in capsys.readouterr().err
+
+
+@pytest.fixture()
+def held_port():
+    """A port this test listens on (127.0.0.1 only), as another program serving on it would."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.listen()
+        yield sock.getsockname()[1]
+
+
+def no_new_threads(before: set[threading.Thread]) -> bool:
+    """Whether every thread started since ``before`` has ended (waits a moment for them to wind down)."""
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        if not [t for t in threading.enumerate() if t not in before and t.is_alive()]:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_ports_outside_the_tcp_range_are_refused_before_anything_starts():
+    for port in (-1, 65536, 70000, True, 80.0):
+        with pytest.raises(ValueError, match=r"--port must be an integer in 0\.\.65535"):
+            ensure_bindable("127.0.0.1", port)
+    assert ensure_bindable("127.0.0.1", 0) == 0
+
+
+def test_a_port_in_use_is_an_error_never_another_port(tmp_path, held_port, capsys):
+    with pytest.raises(ValueError, match=f"--port {held_port} is already in use on 127.0.0.1"):
+        ensure_bindable("127.0.0.1", held_port)
+    before = set(threading.enumerate())
+    run = random_run(tmp_path / "tiny", "tiny")
+    assert main(["dashboard", "--run", str(run), "--port", str(held_port)]) == 2  # returns: it never waits
+    assert f"--port {held_port} is already in use" in capsys.readouterr().err
+    assert no_new_threads(before)
+
+
+def test_a_port_taken_while_loading_stops_everything_that_was_started(tmp_path, held_port, monkeypatch):
+    from dashboards import app as app_module
+
+    monkeypatch.setattr(app_module, "ensure_bindable", lambda host, port: port)  # the port is taken after the test
+    before = set(threading.enumerate())
+    out = tmp_path / "watched.rrd"
+    with pytest.raises(ValueError, match=f"--port {held_port} is already in use.*would serve on"):
+        app_module.start(random_run(tmp_path / "tiny", "tiny"), task="reach-v3", port=held_port, record=out)
+    assert no_new_threads(before)  # viser's server, the worker and the play loop are all stopped
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny"]  # and the recording is discarded
+
+
+def test_bad_dashboard_inputs_are_refused_before_the_agent_loads(tmp_path, monkeypatch):
+    from dashboards import app as app_module
+    from dashboards import session as session_module
+
+    def work(*args, **kwargs):
+        raise AssertionError("the agent was loaded before the inputs were checked")
+
+    monkeypatch.setattr(session_module, "load_agent", work)
+    run = random_run(tmp_path / "tiny", "tiny")
+    refused = {
+        "K=9 exceeds the chunk horizon H=8": {"settings": DecisionSettings(execute=9)},
+        "device must be a torch device": {"device": "bogus"},
+        "unknown Meta-World task 'bogus'": {"task": "bogus"},
+        "seed must be an integer >= 0": {"seed": -3},
+        "is a directory": {"record": tmp_path},
+        "must name a rerun recording ending in .rrd": {"record": tmp_path / "x.mp4"},
+        "0..65535": {"port": 65536},
+        "stage1.safetensors": {"checkpoint": "stage1"},
+    }
+    for message, options in refused.items():
+        with pytest.raises(ValueError, match=re.escape(message)):
+            app_module.start(run, **{"port": 0, **options})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny"]
+
+
+def test_a_run_without_a_policy_checkpoint_says_what_to_train(tmp_path):
+    from dashboards.session import checkpoint_name
+
+    run = random_run(tmp_path / "tiny", "tiny")
+    (run / "checkpoints" / "stage3.safetensors").unlink()
+    with pytest.raises(ValueError, match=r"no stage3 or stage2 checkpoint .*eva-lab train --run .* --stage 2"):
+        checkpoint_name(run)
 
 
 # -- the app's controls, without a browser ---------------------------------------------------

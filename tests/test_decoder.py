@@ -51,10 +51,30 @@ def test_load_decoder_is_none_without_a_complete_checkpoint(tiny_run, tmp_path):
 
 
 def test_bad_arguments_name_the_field(tmp_path):
-    with pytest.raises(ValueError, match="steps must be a positive integer, got 0"):
-        train_decoder(tmp_path, steps=0)
-    with pytest.raises(ValueError, match="lr must be a finite number > 0, got 0.0"):
-        train_decoder(tmp_path, lr=0.0)
+    for kwargs, message in [
+        ({"steps": 0}, "steps must be a positive integer, got 0"),
+        ({"lr": 0.0}, "lr must be a finite number > 0, got 0.0"),
+        ({"lr": float("nan")}, "lr must be a finite number > 0, got nan"),
+        ({"batch_size": -1}, "batch_size must be a positive integer, got -1"),
+        ({"seed": -1}, "seed must be an integer >= 0, got -1"),
+        ({"bf16": "yes"}, "bf16 must be true or false, got 'yes'"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            train_decoder(tmp_path / "run", **kwargs)
+    assert not (tmp_path / "run").exists()
+
+
+def test_widths_the_decoder_cannot_build_and_batches_larger_than_the_data_are_refused(tiny_run, tmp_path):
+    run = private_copy(tiny_run, tmp_path / "run")
+    before = read_sidecar(RunDir(run).decoder)
+    config = RunDir(run).config()  # tiny: 64 px over a 4 x 4 grid, four upsampling blocks
+    with pytest.raises(ValueError, match=r"width=24 halves to channels \[12, 8, 8, 8\] .* a power of two >= 8"):
+        train_decoder(run, steps=2, **{**SETTINGS, "width": 24})
+    with pytest.raises(ValueError, match=r"decoder width must be at most 1024 \(MAX_WIDTH\), got 4096"):
+        FeatureDecoder(config, width=4096)
+    with pytest.raises(ValueError, match=r"batch_size must be at most the \d+ training frames of .*, got 100000"):
+        train_decoder(run, steps=2, **{**SETTINGS, "batch_size": 100_000})
+    assert read_sidecar(RunDir(run).decoder) == before, "a refused training leaves the checkpoint as it was"
 
 
 def test_loss_is_pixel_l1_plus_gradient_l1_and_the_schedule_warms_up_then_decays():

@@ -254,3 +254,77 @@ def test_reads_a_libero_file_upright(tmp_path):
             np.testing.assert_array_equal(demo.images[view], upright[view])
             np.testing.assert_array_equal(f.read_images("demo_1", view, slice(0, 2)), upright[view][:2])
             np.testing.assert_array_equal(f.read_images("demo_1", view, 3), upright[view][3])
+
+
+def write_some(path: Path, *seeds: int) -> None:
+    with DemoWriter(path, attrs={"resolution": 8}) as writer:
+        for seed in seeds:
+            writer.add(make_demo(seed))
+
+
+@pytest.mark.parametrize(
+    ("damage", "problem"),
+    [("truncated", "truncated"), ("random bytes", "corrupt or not HDF5"), ("empty", "corrupt or not HDF5")],
+)
+def test_a_damaged_file_names_itself_what_is_wrong_and_the_step_that_rebuilds_it(tmp_path, damage, problem):
+    path = tmp_path / "runs" / "x" / "demos.h5"
+    write_some(path, 0, 1)
+    data = path.read_bytes()
+    path.write_bytes(
+        {"truncated": data[: len(data) // 2], "random bytes": np.random.bytes(len(data)), "empty": b""}[damage]
+    )
+    rerun = f"delete it and rerun `eva-lab collect --run {path.parent}`"
+    expected = rf"{path} is not a readable HDF5 file \({problem}: .*\); .* -- {rerun}"
+    with pytest.raises(ValueError, match=expected):
+        DemoFile(path)
+    with pytest.raises(ValueError, match=expected):
+        DemoWriter(path, attrs={"resolution": 8})
+
+
+def test_a_damaged_demo_inside_a_readable_file_is_named(tmp_path):
+    path = tmp_path / "demos.h5"
+    write_some(path, 0)
+    with h5py.File(path, "a") as f:
+        del f["data/demo_0/actions"]
+    with DemoFile(path) as demos, pytest.raises(ValueError, match=rf"{path} is damaged: demo 'demo_0' cannot be read"):
+        demos.read("demo_0")
+
+
+def test_a_failed_write_merges_nothing_and_the_next_writer_resumes(tmp_path):
+    path = tmp_path / "demos.h5"
+    with pytest.raises(RuntimeError, match="stopped"), DemoWriter(path, attrs={"resolution": 8}) as writer:
+        writer.add(make_demo(0))
+        writer.record_failure("reach-v3", 1, 4)
+        raise RuntimeError("stopped")
+    assert not path.exists(), "a step that failed must not publish demos.h5"
+    with pytest.raises(ValueError, match="unmerged episodes collected with resolution=8, not 16"):
+        DemoWriter(path, attrs={"resolution": 16})
+    with DemoWriter(path, attrs={"resolution": 8}) as writer:
+        assert writer.done == {("reach-v3", 0)} and writer.failed == {("reach-v3", 1)}
+        writer.add(make_demo(2))
+    with DemoFile(path) as f:
+        assert [d.seed for d in f] == [0, 2] and json.loads(f.attrs["failed_episodes"]) == [["reach-v3", 1, 4]]
+    assert not path.with_name("demos.h5.parts").exists()
+
+
+def test_unreadable_parts_are_redone_or_named(tmp_path):
+    path = tmp_path / "demos.h5"
+    parts = path.with_name("demos.h5.parts")
+    with pytest.raises(KeyboardInterrupt), DemoWriter(path, attrs={"resolution": 8}) as writer:
+        writer.add(make_demo(0))
+        writer.record_failure("reach-v3", 1, 4)
+        raise KeyboardInterrupt
+    (marker,) = parts.glob("*.failed.json")
+    marker.write_text("{garbage")
+    with pytest.warns(UserWarning, match="unreadable failure record .* it will be redone"):
+        writer = DemoWriter(path, attrs={"resolution": 8})
+    assert writer.failed == set() and writer.done == {("reach-v3", 0)}
+
+    # A part whose header reads but whose data does not: named, with the step that collects it again.
+    with h5py.File(parts / "broken.h5", "w") as f:
+        f.attrs.update(task="reach-v3", seed=5)
+        f["actions"] = h5py.ExternalLink("missing.h5", "/actions")
+    writer = DemoWriter(path, attrs={"resolution": 8})
+    with pytest.raises(ValueError, match=rf"{parts / 'broken.h5'} is damaged: a collected episode not yet merged"):
+        writer.close()
+    assert not path.exists()

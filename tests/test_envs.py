@@ -181,6 +181,30 @@ def test_bad_input_is_rejected(reach):
         make_env("fly-v3")
     with pytest.raises(ValueError, match="resolution"):
         make_env("reach-v3", resolution=0)
+    with pytest.raises(ValueError, match=r"action must be a finite float vector of shape \(4,\), got str 'left'"):
+        reach.step("left")
+    with pytest.raises(ValueError, match=r"got shape \(2, 4\)"):
+        reach.step(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match=r"got non-finite values \[0.0, inf, 0.0, 0.0\]"):
+        reach.step([0, np.inf, 0, 0])
+
+
+@pytest.mark.parametrize("resolution", [0, 2049, 100_000])
+def test_resolutions_beyond_what_can_be_rendered_are_refused_before_rendering(reach, resolution):
+    message = rf"resolution must be an image side in pixels from 1 to 2048 \(MAX_RESOLUTION.*got {resolution}"
+    with pytest.raises(ValueError, match=message):
+        MetaWorldEnv("reach-v3", resolution=resolution)
+    with pytest.raises(ValueError, match=message):
+        reach.render(resolution=resolution)
+
+
+def test_a_framebuffer_the_gl_driver_refuses_is_a_clear_error(reach, monkeypatch):
+    def refuse(*args, **kwargs):
+        raise mujoco.FatalError("Offscreen framebuffer is not complete, error 0x8cd6")
+
+    monkeypatch.setattr(mujoco, "Renderer", refuse)
+    with pytest.raises(ValueError, match=r"MuJoCo cannot render 48 px images offscreen on this machine \(Offscreen"):
+        reach.render(resolution=48)  # a resolution without a renderer yet
 
 
 def test_task_names_and_suites():

@@ -14,6 +14,7 @@ import torch  # noqa: E402
 
 from eva_lab.envs import EVAL_SEED_OFFSET, VALIDATION_SEED_OFFSET, Observation, Step, demo_seed  # noqa: E402
 from eva_lab.eval.rollout import RolloutSettings, decision_noise, episode_plan, run_episode, run_episodes  # noqa: E402
+from eva_lab.loop import DecisionSettings  # noqa: E402
 
 # Spawned worker processes import this module to unpickle the fakes below, so the heavy
 # imports (model, encoders, transformers, Meta-World) happen inside the tests that need them.
@@ -102,6 +103,12 @@ def test_settings_are_validated():
         RolloutSettings(execute=0)
     with pytest.raises(ValueError, match="split must be one of"):
         RolloutSettings(split="train")
+    env, agent = FakeEnv("a"), FakeAgent()
+    with pytest.raises(ValueError, match="settings must be a RolloutSettings"):
+        run_episode(agent, env, 0, DecisionSettings(execute=4))  # a loop's settings have no split
+    with pytest.raises(ValueError, match="settings must be a RolloutSettings"):
+        run_episodes([("a", 0)], {"execute": 4}, FakeAgent, FakeEnv, progress=False)
+    assert env.seeds == [] and agent.calls == []
 
 
 # -- pairing and held-out seeds ---------------------------------------------------------------

@@ -321,3 +321,145 @@ def test_eval_command_prints_the_table_and_what_it_wrote(tiny_run, capsys):
     assert evaluate(tiny_run.root, **common) == 0
     out = capsys.readouterr().out
     assert "up to date" in out and "median decision" in out and "eval: wrote" not in out
+
+
+# -- reliability: kill and resume, unusable partial files, failures leave no result --------------
+OUTCOME = ("task", "episode", "seed", "success", "steps", "decisions")
+"""What makes two evaluations' episodes the same (timings differ from run to run)."""
+
+
+def _outcomes(path):
+    return [tuple(e[k] for k in OUTCOME) for e in json.loads(path.read_text())["episodes"]]
+
+
+def _fresh_copy(run, destination):
+    import shutil
+
+    from eva_lab.run import RunDir
+
+    copy = RunDir(shutil.copytree(run.root, destination))
+    shutil.rmtree(copy.eval, ignore_errors=True)
+    return copy
+
+
+def _interrupt_after(library, monkeypatch, finished: int):
+    """Make ``run_episodes`` raise KeyboardInterrupt (as Ctrl-C would) once ``finished`` episodes were saved."""
+    real = library.run_episodes
+
+    def killed(plan, *args, on_result, **kwargs):
+        saved = []
+
+        def save_then_maybe_die(result):
+            on_result(result)
+            saved.append(result)
+            if len(saved) >= finished:
+                raise KeyboardInterrupt
+
+        return real(plan, *args, on_result=save_then_maybe_die, **kwargs)
+
+    monkeypatch.setattr(library, "run_episodes", killed)
+    return real
+
+
+def test_killed_eval_rerun_with_the_same_command_equals_an_uninterrupted_one(tiny_run, tmp_path, monkeypatch, capsys):
+    import eva_lab.eval.evaluate as library
+    from eva_lab.cli import main
+
+    argv = ["--episodes-per-task", "3", "--execute", "4", "--max-steps", "12", "--mode", "refined"]
+    name = "stage3_refined_s3_k4_t12.json"
+    reference, killed = _fresh_copy(tiny_run, tmp_path / "reference"), _fresh_copy(tiny_run, tmp_path / "killed")
+    assert main(["eval", "--run", str(reference.root), *argv]) == 0
+
+    real = _interrupt_after(library, monkeypatch, finished=2)
+    assert main(["eval", "--run", str(killed.root), *argv]) == 130  # the dispatcher's answer to Ctrl-C
+    assert "run the same command again to resume" in capsys.readouterr().err
+    assert not killed.eval_result(name).exists()  # no result a later step could take for a finished one
+    assert len(json.loads(killed.eval_partial(name).read_text())["episodes"]) == 2
+
+    monkeypatch.setattr(library, "run_episodes", real)
+    assert main(["eval", "--run", str(killed.root), *argv]) == 0  # the same command: resumes by default
+    assert "resuming stage3_refined_s3_k4_t12.json with 2 of 3 episodes already done" in capsys.readouterr().out
+    assert _outcomes(killed.eval_result(name)) == _outcomes(reference.eval_result(name))
+    assert not killed.eval_partial(name).exists()
+    result = json.loads(killed.eval_result(name).read_text())
+    assert result["overall"]["success"] == json.loads(reference.eval_result(name).read_text())["overall"]["success"]
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [
+        ('{"settings": {"format": "eva-lab/eval/v1", "tas', "not valid JSON"),
+        ("[1, 2]", "not a JSON object"),
+        (None, "is not one of this evaluation's starts"),  # right settings, an episode from another start
+    ],
+)
+def test_an_unusable_partial_file_is_set_aside_and_the_evaluation_starts_over(
+    tiny_run, tmp_path, monkeypatch, capsys, content, reason
+):
+    from eva_lab.eval.cli import evaluate
+    from eva_lab.eval.evaluate import EvalRequest, plan_evaluation
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    common = dict(mode="proposal", episodes_per_task=2, execute=4, max_steps=8)
+    plan = plan_evaluation(run, EvalRequest(**common))
+    if content is None:
+        episode = {"task": "reach-v3", "episode": 0, "seed": 7, "success": True, "steps": 1, "decisions": 1}
+        episode |= {"latency_ms": [], "phase_ms": {}, "wall_s": 0.0}
+        content = json.dumps({"settings": plan.identity, "episodes": [episode]})
+    plan.partial.parent.mkdir(parents=True, exist_ok=True)
+    plan.partial.write_text(content)
+    assert evaluate(run.root, **common) == 0
+    out = capsys.readouterr().out.replace("\n", "")
+    assert f"cannot resume from {plan.partial}" in out and reason in out and "starting the evaluation over" in out
+    assert plan.set_aside.read_text() == content and not plan.partial.exists()
+    reference = _fresh_copy(tiny_run, tmp_path / "reference")
+    assert evaluate(reference.root, **common) == 0
+    assert _outcomes(plan.path) == _outcomes(reference.eval_result(plan.path.name))
+
+
+def test_eval_checks_the_runs_config_before_any_rollout(tiny_run, tmp_path, monkeypatch):
+    import eva_lab.eval.evaluate as library
+    from eva_lab.eval.evaluate import EvalRequest, run_evaluation
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    config = json.loads(run.config_path.read_text())
+    config["world_model"]["depth"] += 1
+    run.config_path.write_text(json.dumps(config))
+    monkeypatch.setattr(library, "run_episodes", lambda *a, **k: pytest.fail("rolled out before the checks"))
+    with pytest.raises(ValueError, match=r"does not match the run's config\.json \(world_model\.depth: checkpoint"):
+        run_evaluation(run, EvalRequest(episodes_per_task=1, max_steps=4))
+    assert not run.eval.exists()
+
+
+def test_a_failed_eval_leaves_no_result_file_and_keeps_its_finished_episodes(tiny_run, tmp_path, monkeypatch):
+    import eva_lab.eval.evaluate as library
+    from eva_lab.eval.evaluate import EvalRequest, run_evaluation
+    from reports.build import success_pair
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    real = library.run_episodes
+
+    def crashes(plan, *args, on_result, **kwargs):
+        real(plan[:1], *args, on_result=on_result, **kwargs)
+        raise RuntimeError("EGL context lost")
+
+    monkeypatch.setattr(library, "run_episodes", crashes)
+    with pytest.raises(RuntimeError, match="EGL"):
+        run_evaluation(run, EvalRequest(mode="proposal", episodes_per_task=2, execute=4, max_steps=8))
+    assert [p.name for p in run.eval.iterdir()] == [".stage3_proposal_s3_k4_t8.json.partial"]
+    assert success_pair(run) is None  # the report finds no result
+
+
+def test_eval_request_checks_device_names_and_limits_before_any_work():
+    from eva_lab.eval.evaluate import MAX_EPISODES_PER_TASK, EvalRequest, checkpoint_name
+
+    with pytest.raises(ValueError, match="device must be a torch device .*, got 'bogus'"):
+        EvalRequest(device="bogus")
+    with pytest.raises(ValueError, match=f"at most {MAX_EPISODES_PER_TASK}"):
+        EvalRequest(episodes_per_task=MAX_EPISODES_PER_TASK + 1)
+    for spec in ("../../x/stage3", "/etc/stage3", "stage3/..", ".."):
+        with pytest.raises(ValueError, match="without path separators|must look like"):
+            checkpoint_name(spec)
+    with pytest.raises(ValueError, match="imagine_with must be .*, got '../x'"):
+        EvalRequest(imagine_with="../x")
+    assert EvalRequest(checkpoint="stage3:no-future", imagine_with="stage1").checkpoint == "stage3:no-future"

@@ -3,6 +3,11 @@ rebuild on changed settings, and the `eva-lab encode` entry point."""
 
 from __future__ import annotations
 
+import dataclasses
+import logging
+import shutil
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
@@ -117,9 +122,9 @@ def test_round_trip_float16_on_disk(run, effnet):
         assert tokens.dtype == np.float16 and mask.dtype == bool and mask.all()
         assert tokens.shape == (int(ref_mask.sum()), 384)
         np.testing.assert_allclose(tokens.astype(np.float32), reference[0].numpy(), rtol=1e-2, atol=1e-2)
-    with pytest.raises(KeyError, match="'demo_9' has no cached features"):
+    with pytest.raises(ValueError, match="'demo_9' has no cached features"):
         cache.vision("demo_9")
-    with pytest.raises(KeyError, match="'fly' is not in"):
+    with pytest.raises(ValueError, match="'fly' is not in"):
         cache.text("fly")
 
 
@@ -139,8 +144,14 @@ def test_valid_cache_is_reused_without_loading_an_encoder(run, monkeypatch):
     assert [p.stat().st_mtime_ns for p in files] == stamps
 
 
-def test_interrupted_encode_serves_nothing_and_resumes_without_redoing_finished_demos(run, effnet, monkeypatch):
+def test_interrupted_encode_serves_nothing_and_resumes_without_redoing_finished_demos(
+    run, effnet, monkeypatch, tmp_path
+):
     run_dir, images = run
+    whole = tmp_path / "whole"
+    whole.mkdir()
+    shutil.copyfile(run_dir / "demos.h5", whole / "demos.h5")
+    uninterrupted = encode_run(whole, batch_size=2, progress=False)
     # batch_size=2: demo_0 takes calls 1-3; the 2nd batch of demo_1 (call 5) is interrupted.
     interrupted = CountingEncodeViews(interrupt_on_call=5)
     monkeypatch.setattr(vision, "encode_views", interrupted)
@@ -167,6 +178,17 @@ def test_interrupted_encode_serves_nothing_and_resumes_without_redoing_finished_
             rtol=2e-3,
             atol=2e-3,
         )
+    assert_same_cache(cache, uninterrupted)
+
+
+def assert_same_cache(cache: FeatureCache, other: FeatureCache) -> None:
+    """Bitwise the same features, instruction tokens and settings."""
+    assert cache.meta == other.meta and cache.demo_keys() == other.demo_keys()
+    for key in cache.demo_keys():
+        np.testing.assert_array_equal(cache.vision(key), other.vision(key))
+    for instruction in set(INSTRUCTIONS.values()):
+        for mine, theirs in zip(cache.text(instruction), other.text(instruction)):
+            np.testing.assert_array_equal(mine, theirs)
 
 
 def test_new_demos_are_added_and_changed_settings_rebuild(run, monkeypatch):
@@ -251,3 +273,53 @@ def test_encoder_kwargs_reach_the_builder(run):
     )
     assert cache.meta["feature_dim"] == 32
     assert cache.vision("demo_2").shape == (3, 8, 32) and cache.vision("demo_2").dtype == np.float16
+
+
+@pytest.mark.parametrize("damage", ["truncated", "random bytes"])
+def test_a_damaged_cache_is_named_by_its_readers_and_rebuilt_by_encode(run, tmp_path, caplog, damage):
+    run_dir, _ = run
+    encode_run(run_dir, progress=False)
+    reference = Path(shutil.copytree(run_dir / "features", tmp_path / "reference"))
+    before = FeatureCache(reference / "efficientnet-lite0-32px" / "vision.h5", reference / "text-minilm.h5")
+    rundir = RunDir(run_dir)
+    for path in (rundir.vision_features("efficientnet-lite0", SIZE), rundir.text_features("minilm")):
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2] if damage == "truncated" else np.random.bytes(len(data)))
+        problem = "truncated" if damage == "truncated" else "corrupt or not HDF5"
+        with pytest.raises(
+            ValueError,
+            match=rf"{path} is not a readable HDF5 file \({problem}: .* -- delete it and run `eva-lab encode --run",
+        ):
+            FeatureCache.open(run_dir, "efficientnet-lite0", SIZE, "minilm")
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            rebuilt = encode_run(run_dir, progress=False)
+        assert f"{path} is not a readable HDF5 file" in caplog.text and "rebuilding it" in caplog.text
+        assert_same_cache(rebuilt, before)
+
+
+def test_encoder_names_from_the_config_are_checked_before_anything_is_created(run, tmp_path):
+    run_dir, _ = run
+    config = preset("tiny")
+    for name in ("bogus", "../../../x"):
+        bad = config.replace(vision=dataclasses.replace(config.vision, encoder=name))
+        (run_dir / "config.json").write_text(bad.to_json())
+        message = rf"unknown vision encoder {name!r}; .* \(vision.encoder in .*config.json\)"
+        with pytest.raises(ValueError, match=message):
+            encode_features(run_dir)
+    assert sorted(p.name for p in run_dir.iterdir()) == ["config.json", "demos.h5"], "no folder inside the run"
+    assert not (tmp_path.parent / "x-64px").exists(), "nor outside it"
+
+
+def test_encode_settings_are_checked_before_any_file_is_written(run):
+    run_dir, _ = run
+    for kwargs, message in [
+        ({"views": ("agentview", "top")}, r"demos.h5 stores no \['top'\] images"),
+        ({"views": ()}, "views must name at least one camera view"),
+        ({"device": "bogus"}, "device must be a torch device"),
+        ({"batch_size": 0}, "batch_size must be a positive integer, got 0"),
+        ({"text_encoder": "bert"}, "unknown text encoder 'bert'"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            encode_run(run_dir, progress=False, **kwargs)
+    assert not (run_dir / "features").exists()

@@ -53,6 +53,8 @@ def test_selected_rows_are_evenly_spaced_and_capped():
     ("arguments", "field"),
     [
         ({"examples": 0}, "examples"),
+        ({"examples": 10_000}, "examples"),  # more rows than pairs measured
+        ({"checkpoint": "../stage3"}, "checkpoint"),
         ({"max_frames": -3}, "max_frames"),
         ({"seed": -1}, "seed"),
         ({"batch_size": 0}, "batch_size"),

@@ -69,18 +69,38 @@ def test_assert_names_the_first_offending_frame_of_a_leaky_world_model(tiny_run,
     assert (first["demo_key"], first["t"], first["index"], first["comparison"]) == ("demo_0", 0, 0, "dummy")
 
 
-def test_the_library_returns_its_result_prints_nothing_and_skips_broken_checkpoints(tiny_run, tmp_path, capsys):
+def test_the_library_lists_absent_checkpoints_and_refuses_damaged_ones(tiny_run, tmp_path, capsys):
+    from eva_lab.model.checkpoint import remove_checkpoint
     from eva_lab.run import RunDir
     from probes.invariance import InvarianceResult, run_probe
 
     run = private_copy(tiny_run, tmp_path / "run")
-    RunDir(run).checkpoint("stage1").write_bytes(b"not a safetensors file")  # an interrupted save
+    stage1 = RunDir(run).checkpoint("stage1")
+    remove_checkpoint(stage1)
     result, path = run_probe(run, checkpoints=("stage1", "stage2"))
     assert capsys.readouterr() == ("", "")
     assert isinstance(result, InvarianceResult) and path == RunDir(run).probe_result("invariance")
     assert result.missing_checkpoints == ["stage1"] and [c.checkpoint for c in result.checkpoints] == ["stage2"]
     assert result.first_offender is None
     assert json.loads(path.read_text())["missing_checkpoints"] == ["stage1"]
+    stage2 = RunDir(run).checkpoint("stage2")
+    stage2.write_bytes(b"not a safetensors file")  # damaged, not absent: never counted as missing
+    with pytest.raises(ValueError, match=rf"{stage2}.*not a readable safetensors file"):
+        run_probe(run, checkpoints=("stage2",))
+
+
+def test_assert_refuses_before_measuring_when_a_checkpoint_it_must_check_is_missing(tiny_run, tmp_path, capsys):
+    from eva_lab.model.checkpoint import remove_checkpoint
+    from eva_lab.run import RunDir
+
+    run = private_copy(tiny_run, tmp_path / "run")
+    remove_checkpoint(RunDir(run).checkpoint("stage1"))
+    assert main(["probe", "invariance", "--run", str(run), "--assert"]) == 2
+    err = capsys.readouterr().err
+    assert "--assert checks every named checkpoint, but stage1 is missing" in err and err.count("\n") == 1
+    assert not RunDir(run).probe_result("invariance").exists()  # nothing measured, nothing written
+    assert main(["probe", "invariance", "--run", str(run)]) == 0  # without --assert: measured, stage1 listed
+    assert "missing checkpoints: stage1" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

@@ -216,3 +216,23 @@ def test_import_to_run_writes_demos_h5_that_demofile_reads_back(tmp_path):
         np.testing.assert_array_equal(demo.actions, [action(0, t) for t in range(5)])
         np.testing.assert_array_equal(demo.images["eye_in_hand"], np.stack([image(0, t, 1) for t in range(5)]))
         assert demos.read("demo_1", images=False).length == 3
+
+
+def test_damaged_metadata_and_episode_files_are_named(tmp_path):
+    root = write_dataset(tmp_path / "ds")
+    (root / "meta" / "info.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"meta/info.json is not valid JSON"):
+        LeRobotDemos(root)
+
+    root = write_dataset(tmp_path / "ds2")
+    episodes = root / "meta" / "episodes.jsonl"
+    episodes.write_text(episodes.read_text() + "{broken\n")
+    with pytest.raises(ValueError, match=r"episodes.jsonl, line 3, is not JSON .*; expected one JSON object per line"):
+        LeRobotDemos(root)
+
+    root = write_dataset(tmp_path / "ds3")
+    part = root / DATA_PATH.format(episode_chunk=0, episode_index=1)
+    part.write_bytes(part.read_bytes()[:50])
+    demos = LeRobotDemos(root)
+    with pytest.raises(ValueError, match=rf"{part} cannot be read as episode 1 \(.*\); expected a parquet file"):
+        demos.read("episode_000001")

@@ -116,6 +116,11 @@ def test_loop_stops_at_success_and_refuses_bad_settings():
     assert DecisionSettings(mode="proposal", rounds=2, refine=True).refines
     with pytest.raises(ValueError, match="refine must be true or false"):
         DecisionSettings(refine=1)
+    with pytest.raises(ValueError, match="settings must be a DecisionSettings, got dict"):
+        DecisionLoop(FakeAgent(), env, {"execute": 4})
+    with pytest.raises(ValueError, match="seed must be an integer >= 0, got -1"):
+        loop.reset(-1)
+    assert env.seeds == [0]  # the environment never saw the bad seed
 
 
 def test_rollout_settings_are_the_loops_settings_plus_the_split():

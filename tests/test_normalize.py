@@ -107,3 +107,20 @@ def test_invalid_inputs_name_the_problem():
         norm.normalize(np.zeros((3, 4)))
     with pytest.raises(ValueError, match="no action normalisation statistics at"):
         ActionNormalizer.load("/nonexistent/normalization.json")
+
+
+@pytest.mark.parametrize(
+    ("content", "problem"),
+    [
+        ("{", "is not valid JSON"),
+        ("[1, 2]", r"holds no valid action normalisation statistics \("),
+        ('{"format": "eva-lab/action-normalization/mean-std/v1", "mean": [0.0]}', r"\(missing field 'std'\)"),
+        ('{"format": "other"}', "have format 'other'"),
+    ],
+)
+def test_a_damaged_statistics_file_is_named_with_how_to_refit_it(tmp_path, content, problem):
+    path = RunDir(tmp_path / "run").normalization
+    path.parent.mkdir()
+    path.write_text(content)
+    with pytest.raises(ValueError, match=rf"{path} .*{problem}.*(delete it|rerun)"):
+        ActionNormalizer.load(path)

@@ -206,6 +206,9 @@ def _bad_conditioning():
         ("c_t", (nan_c, text, mask)),
         ("c_t", (c_t[:0], text[:0], mask[:0])),
         ("text", (c_t, text[..., :-1], mask)),
+        ("c_t has dtype torch.float64; expected torch.float32", (c_t.double(), text, mask)),
+        ("text has dtype torch.float64; expected torch.float32", (c_t, text.double(), mask)),
+        ("text has dtype torch.int64", (c_t, text.long(), mask)),
         ("text_mask", (c_t, text, mask[:, :-1])),
         ("text_mask", (c_t, text, mask.float())),
         ("text_mask", (c_t, text, empty_row)),
@@ -232,6 +235,10 @@ def test_bad_actions_and_times_raise(policy):
         policy.velocity(noise, torch.zeros(2), context)
     with pytest.raises(ValueError, match="noise"):
         policy.sample(context, 2, noise[:, :-1])
+    with pytest.raises(ValueError, match="noise has dtype torch.float64; expected torch.float32"):
+        policy.sample(context, 2, noise.double())
+    with pytest.raises(ValueError, match="actions has dtype torch.float64"):
+        policy.loss(noise.double(), c_t, text, mask)
     with pytest.raises(ValueError, match="actions"):
         policy.loss(noise[..., :2], c_t, text, mask)
     inf_actions = noise.clone()

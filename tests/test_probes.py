@@ -94,7 +94,13 @@ def test_save_figure_writes_atomically_and_leaves_nothing_behind_on_failure(tmp_
 
 @pytest.mark.parametrize(
     ("arguments", "field"),
-    [({"frames": 0}, "frames"), ({"figure_frames": True}, "figure_frames"), ({"stage1": ""}, "stage1")],
+    [
+        ({"frames": 0}, "frames"),
+        ({"frames": 100_000}, "frames"),  # more than the run's evaluation frames: refused, not quietly capped
+        ({"figure_frames": True}, "figure_frames"),
+        ({"stage1": ""}, "stage1"),
+        ({"stage2": "../stage2"}, "stage2"),
+    ],
 )
 def test_heatmap_probe_names_the_bad_argument_and_its_value(tiny_run, arguments, field):
     from probes.heatmap import run_probe

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from collections import Counter
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -106,3 +107,79 @@ def test_record_rollouts_returns_what_it_wrote_and_writes_the_file_atomically(tm
     assert sorted(p.name for p in tmp_path.iterdir()) == ["library.rrd", "tiny"]  # nothing half-written
     with pytest.raises(ValueError, match="episodes must be a positive integer"):
         record_rollouts(run, broken, episodes=0)
+
+
+def test_a_rejected_record_is_refused_before_any_work_and_leaves_no_file(tmp_path, monkeypatch):
+    from dashboards import recorder as recorder_module
+    from dashboards.recorder import record_rollouts
+    from eva_lab.loop import DecisionSettings
+
+    def work(*args, **kwargs):
+        raise AssertionError("the agent was loaded before the inputs were checked")
+
+    monkeypatch.setattr(recorder_module, "load_agent", work)
+    run = random_run(tmp_path / "tiny", "tiny")
+    out = tmp_path / "x.rrd"
+    refused = [
+        ("is a directory", {"out": tmp_path}),
+        ("does not exist; create it first", {"out": tmp_path / "missing" / "x.rrd"}),
+        ("is a directory", {"out": tmp_path / "tiny.rrd"}),
+        ("ending in .rrd, got suffix '.txt'", {"out": tmp_path / "x.txt"}),
+        ("K=9 exceeds the chunk horizon H=8", {"settings": DecisionSettings(execute=9)}),
+        ("episodes must be a positive integer, got 0", {"episodes": 0}),
+        ("seed must be an integer >= 0, got -1", {"seed": -1}),
+        ("device must be a torch device", {"device": "bogus"}),
+        ("unknown Meta-World task 'bogus'", {"task": "bogus"}),
+        ("max_steps must be None", {"max_steps": 0}),
+        ("no checkpoint at", {"checkpoint": "stage2"}),
+    ]
+    (tmp_path / "tiny.rrd").mkdir()
+    for message, options in refused:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            record_rollouts(run, **{"out": out, **options})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny", "tiny.rrd"]  # no .rrd, no temporary, no folder
+
+
+def test_record_refuses_an_unwritable_folder(tmp_path, monkeypatch):
+    from dashboards import recorder as recorder_module
+
+    monkeypatch.setattr(recorder_module.os, "access", lambda path, mode: False)  # root may write anywhere
+    with pytest.raises(ValueError, match="is not writable"):
+        recorder_module.check_recording_path(tmp_path / "x.rrd")
+
+
+def test_a_record_that_fails_while_opening_the_session_leaves_no_file(tmp_path, monkeypatch):
+    from dashboards import recorder as recorder_module
+
+    def broken(*args, **kwargs):
+        raise ValueError("the environment cannot be built")
+
+    run = random_run(tmp_path / "tiny", "tiny")
+    monkeypatch.setattr(recorder_module, "session_on", broken)
+    with pytest.raises(ValueError, match="cannot be built"):
+        recorder_module.record_rollouts(run, tmp_path / "x.rrd", task="reach-v3")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny"]
+
+
+def test_the_record_command_reports_a_bad_output_on_one_line(tmp_path, capsys):
+    from eva_lab.cli import main
+
+    run = random_run(tmp_path / "tiny", "tiny")
+    assert main(["record", "--run", str(run), "--out", str(tmp_path), "--k", "99"]) == 2
+    err = capsys.readouterr().err
+    assert "is a directory" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert main(["record", "--run", str(run), "--out", str(tmp_path / "x.rrd"), "--k", "99"]) == 2
+    assert "K=99 exceeds the chunk horizon H=8" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny"]
+
+
+def test_a_recording_rerun_cannot_create_is_a_clear_error(tmp_path, monkeypatch):
+    from dashboards.recorder import Recorder
+
+    def cannot(stream, path):
+        raise RuntimeError("Failed to create file: No space left on device")
+
+    monkeypatch.setattr("rerun.RecordingStream.save", cannot)
+    with pytest.raises(ValueError, match="cannot write the recording .*x.rrd: Failed to create file"):
+        Recorder(tmp_path / "x.rrd", ("agentview",))
+    assert list(tmp_path.iterdir()) == []

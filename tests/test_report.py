@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
+
+import pytest
 
 from eva_lab.cli import main
 from eva_lab.run import RunDir, atomic_write_json
@@ -65,7 +68,7 @@ def test_success_pair_pairs_only_evaluations_of_the_same_split(tmp_path):
     shared = dict(steps=3, execute=8, rounds=1, max_steps=8, tasks=["reach-v3"], episodes_per_task=1, env_resolution=64)
 
     def write(name, **settings):
-        atomic_write_json(run.eval_result(name), {"settings": {"format": FORMAT, **shared, **settings}})
+        atomic_write_json(run.eval_result(name), {"settings": {"format": FORMAT, **shared, **settings}, "episodes": []})
 
     write("stage3_refined.json", checkpoint="stage3", mode="refined", split="test")
     write("stage2_proposal_validation.json", checkpoint="stage2", mode="proposal", split="validation")
@@ -119,3 +122,44 @@ def test_report_on_the_tiny_run_shows_the_probe_tables_with_provenance_and_embed
     refined.write_text(json.dumps(data))
     assert main(["report", "--run", str(run)]) == 0
     assert "Stale: eval/stage3_refined_s3_k8_t8.json" in (run / "report" / "report.md").read_text()
+
+
+def _probe_json(run: RunDir, probe: str, **fields) -> None:
+    from probes.common import FORMAT
+
+    atomic_write_json(run.probe_result(probe), {"format": FORMAT, "probe": probe, **fields})
+
+
+def test_report_embeds_only_png_files_of_the_runs_own_probes_folder(tiny_run, tmp_path, capsys):
+    from reports.build import write_report
+
+    run = RunDir(private_copy(tiny_run, tmp_path / "run"))
+    shutil.rmtree(run.probes, ignore_errors=True)
+    written = write_report(run.root)
+    before = written.html.read_bytes()
+    for figure in ("/etc/passwd", "../config.json", "../../../etc/passwd.png", "sub/heatmap.png", 7, None):
+        _probe_json(run, "heatmap", figure=figure)
+        assert main(["report", "--run", str(run.root)]) == 2
+        err = capsys.readouterr().err
+        assert f"{run.probe_result('heatmap')} names figure {figure!r}" in err and err.count("\n") == 1
+        assert written.html.read_bytes() == before  # a refused report leaves the last one as it was
+    _probe_json(run, "heatmap", figure="heatmap.png")
+    os.symlink("/etc/passwd", run.probe_figure("heatmap"))
+    with pytest.raises(ValueError, match="resolves to /etc/passwd, outside"):
+        write_report(run.root)
+    assert b"root:" not in written.html.read_bytes()
+
+
+def test_a_figure_that_is_not_on_disk_is_listed_as_missing_with_its_probe_command(tiny_run, tmp_path):
+    from reports.build import FigureBlock, Report, figure
+
+    run = RunDir(private_copy(tiny_run, tmp_path / "run"))
+    report = Report(run)
+    command = "eva-lab probe heatmap --run R"
+    figure(report, run.probe_figure("heatmap-gone"), "caption", command)
+    assert [(m.what, m.command) for m in report.missing] == [("figure heatmap-gone.png", command)]
+    run.probes.mkdir(exist_ok=True)
+    png = run.probe_figure("ok")
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 16)
+    figure(report, png, "caption", "cmd")
+    assert isinstance(report.blocks[-1], FigureBlock) and report.blocks[-1].path == png

@@ -22,6 +22,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+import eva_lab.train.loop as loop_module
+import eva_lab.train.pipeline as pipeline_module
 from eva_lab.config import EvaConfig, TrainConfig, preset
 from eva_lab.data.episodes import Episode
 from eva_lab.data.normalize import ActionNormalizer
@@ -486,13 +488,135 @@ def test_load_eva_and_complete_checkpoint_say_why_a_checkpoint_is_unusable(tmp_p
 
     config = tiny_config()
     run = make_run(tmp_path / "run", config)
-    with pytest.raises(ValueError, match=r"no checkpoint at .*stage3\.safetensors; train it with `eva-lab train"):
+    with pytest.raises(
+        ValueError, match=r"no checkpoint at .*stage3\.safetensors; train it with `eva-lab train --run .* --stage 3`"
+    ):
         load_eva(run.root, "stage3")
     save_checkpoint(run.checkpoint("stage1"), WorldModel(config), config, {"note": "not from eva-lab train"})
     with pytest.raises(ValueError, match="is not a training checkpoint"):
         load_eva(run.root, "stage1")
     assert complete_checkpoint(run.root, "stage1") is None
     run.checkpoint("stage1").write_bytes(b"truncated")
-    with pytest.raises(ValueError, match="not a readable safetensors file.*; train it with"):
+    damaged = r"not a readable safetensors file.*; retrain it with `eva-lab train --run .* --stage 1 --restart`"
+    with pytest.raises(ValueError, match=damaged):
         load_eva(run.root, "stage1")
-    assert complete_checkpoint(run.root, "stage1") is None
+    with pytest.raises(ValueError, match=damaged):  # damaged is never taken for "not trained yet"
+        complete_checkpoint(run.root, "stage1")
+    with pytest.raises(ValueError, match=damaged):
+        run_stage(run, 2, dynamics_episodes(config, count=2))
+
+
+def _tiny_trained_run(tmp_path, monkeypatch, stages=(1,)) -> tuple[RunDir, EvaConfig]:
+    config = tiny_config(batch_size=8, stage1_steps=4, stage2_steps=4, stage3_steps=4, checkpoint_every=2, log_every=2)
+    run = make_run(tmp_path / "run", config)
+    encode_two_mode_run(run, config, monkeypatch)
+    for stage in stages:
+        train_checkpoint(run.root, stage=stage)
+    return run, config
+
+
+def _randomise_tensors(path: Path) -> None:
+    """Overwrite every float tensor of safetensors file ``path`` with finite random numbers, header ids kept."""
+    from safetensors.torch import save_file
+
+    raw = path.read_bytes()
+    header = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
+    tensors = {k: torch.randn_like(v) if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
+    save_file(tensors, str(path), metadata=header["__metadata__"])
+
+
+def test_a_finished_checkpoint_with_changed_tensors_is_refused_and_restart_retrains_it(tmp_path, monkeypatch):
+    run, _ = _tiny_trained_run(tmp_path, monkeypatch)
+    _randomise_tensors(run.checkpoint("stage1"))
+    message = r"stage1\.safetensors: tensors do not match the hash in its sidecar.*--stage 1 --restart`"
+    with pytest.raises(ValueError, match=message):
+        load_eva(run.root, "stage1")
+    with pytest.raises(ValueError, match=message):
+        train_checkpoint(run.root, stage=1)  # not "already trained; skipping"
+    with pytest.raises(ValueError, match=message):
+        train_checkpoint(run.root, stage=2)  # nor a base to build on
+    retrained = train_checkpoint(run.root, stage=1, restart=True)
+    assert not retrained.skipped and load_eva(run.root, "stage1")[1]["metadata"]["step"] == 4
+    assert train_checkpoint(run.root, stage=1, restart=True).summary is not None  # restart: trained again
+
+
+def test_training_checks_its_checkpoints_against_an_edited_config_json(tmp_path, monkeypatch):
+    run, config = _tiny_trained_run(tmp_path, monkeypatch)
+    wider = config.replace(world_model=dataclasses.replace(config.world_model, dim=48))
+    run.config_path.write_text(wider.to_json())
+    field = r"world_model\.dim: checkpoint 32, config\.json 48"
+    with pytest.raises(ValueError, match=field):
+        train_checkpoint(run.root, stage=1)  # the finished stage 1 contradicts config.json
+    with pytest.raises(ValueError, match=field):
+        train_checkpoint(run.root, stage=2)  # building on it
+    with pytest.raises(ValueError, match=field):
+        load_eva(run.root, "stage1")
+
+
+def test_a_resumed_training_checks_config_json_too(tmp_path, monkeypatch):
+    config = tiny_config(batch_size=8, stage1_steps=6, checkpoint_every=2, log_every=2)
+    run = make_run(tmp_path / "run", config)
+    encode_two_mode_run(run, config, monkeypatch)
+    real = pipeline_module.train_stage
+
+    def killed(*args, **kwargs):
+        monkeypatch.setattr(loop_module._Trainer, "update", _interrupt_at_step_3)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline_module, "train_stage", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_checkpoint(run.root, stage=1)
+    monkeypatch.undo()
+    assert run.resume_state("stage1").exists()
+    run.config_path.write_text(config.replace(world_model=dataclasses.replace(config.world_model, depth=3)).to_json())
+    with pytest.raises(ValueError, match=r"saved under other settings \(config\.world_model\.depth: saved 2, now 3\)"):
+        train_checkpoint(run.root, stage=1)
+
+
+_REAL_UPDATE = loop_module._Trainer.update
+
+
+def _interrupt_at_step_3(trainer, metrics):
+    if trainer.step == 2:
+        raise KeyboardInterrupt
+    _REAL_UPDATE(trainer, metrics)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        (dict(stage=4), r"stage must be one of \(1, 2, 3\), got 4"),
+        (dict(steps=0), "steps must be a positive integer, got 0"),
+        (dict(steps=-1), "steps must be a positive integer, got -1"),
+        (dict(batch_size=0), "batch_size must be a positive integer, got 0"),
+        (dict(seed=-1), "seed must be an integer from 0 to 9223372036854775807"),
+        (dict(seed=2**64), "seed must be an integer from 0 to"),
+        (dict(bf16="yes"), "bf16 must be true or false"),
+        (dict(device="bogus"), "device must be a torch device such as 'cpu' or 'cuda', got 'bogus'"),
+        (dict(preset="huge"), "unknown preset 'huge'"),
+        (dict(variant="no-world", stage=3), "unknown Stage 3 variant token 'no-world'"),
+    ],
+)
+def test_bad_training_arguments_are_refused_before_anything_is_written(tmp_path, changes, message):
+    root = tmp_path / "new"
+    with pytest.raises(ValueError, match=message):
+        train_checkpoint(**({"run": root, "stage": 1} | changes))
+    assert not root.exists()
+
+
+def test_a_failed_train_on_a_new_run_writes_no_config_so_the_intended_preset_is_accepted(tmp_path, monkeypatch):
+    root = tmp_path / "new"
+    with pytest.raises((ValueError, OSError)):
+        train_checkpoint(root, stage=1)  # no --preset and nothing collected yet
+    assert not RunDir(root).config_path.exists()
+    config = tiny_config(batch_size=8, stage1_steps=2, checkpoint_every=2, log_every=2)
+    encode_two_mode_run(RunDir(root), config, monkeypatch)
+    assert train_checkpoint(root, stage=1, preset="tiny", steps=2).summary.complete
+    assert RunDir(root).config().name == "tiny"
+
+
+def test_a_batch_larger_than_the_episodes_is_refused_naming_the_limit(tmp_path, monkeypatch):
+    run, _ = _tiny_trained_run(tmp_path, monkeypatch, stages=())
+    with pytest.raises(ValueError, match=r"batch size 1000 is larger than the 48 frames .*--batch-size 48 or less"):
+        train_checkpoint(run.root, stage=1, batch_size=1000)
+    assert not run.checkpoint("stage1").exists()

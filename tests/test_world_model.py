@@ -129,7 +129,13 @@ INF_ACTIONS = _actions(batch=2).index_put_(
         (_features(batch=2), torch.zeros(2, H * D_A), "actions has shape .*rank 2"),
         (_features(batch=2), torch.zeros(2, H + 1, D_A), "actions has shape .*dimension 1 should be 8"),
         (_features(batch=2), torch.zeros(2, H, D_A + 3), "actions has shape .*dimension 2 should be 4"),
-        (_features(batch=2), torch.zeros(2, H, D_A, dtype=torch.long), "actions must be a floating-point tensor"),
+        (
+            _features(batch=2),
+            torch.zeros(2, H, D_A, dtype=torch.long),
+            r"actions has dtype torch.int64; expected torch.float32",
+        ),
+        (_features(batch=2).double(), _actions(batch=2), r"features has dtype torch.float64; expected torch.float32"),
+        (_features(batch=2), _actions(batch=2).double(), r"actions has dtype torch.float64; expected torch.float32"),
         (NAN_FEATURES, _actions(batch=2), r"features contains 1 NaN/inf"),
         (_features(batch=2), INF_ACTIONS, r"actions contains 1 NaN/inf"),
         (torch.zeros(0, N, D_V), torch.zeros(0, H, D_A), "features has an empty batch"),
@@ -143,6 +149,8 @@ INF_ACTIONS = _actions(batch=2).index_put_(
         "actions-horizon",
         "actions-dim",
         "actions-int",
+        "features-float64",
+        "actions-float64",
         "features-nan",
         "actions-inf",
         "empty-batch",
@@ -164,6 +172,18 @@ def test_fast_path_checks_its_inputs_too():
         wm.imagine(current, torch.zeros(2, H, D_A + 1))
     with pytest.raises(ValueError, match="batch sizes differ"):
         wm.imagine(current, _actions(batch=3))
+
+
+def test_half_precision_features_meet_the_float32_statistics_and_autocast_inputs_are_accepted():
+    wm = _model()
+    features, actions = _features(batch=2), _actions(batch=2)
+    with torch.no_grad():
+        reference = wm(features, actions)[0]
+        assert torch.allclose(wm(features.half(), actions)[0], reference, atol=1e-2)  # promoted, as before
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            wm.imagine(wm.encode_current(features), actions.bfloat16())
+    with pytest.raises(ValueError, match="actions has dtype torch.float16; expected torch.float32"):
+        wm(features, actions.half())  # outside autocast a half chunk would reach a float32 matmul
 
 
 def test_feature_statistics_standardise_the_input_and_map_the_prediction_back():

@@ -10,6 +10,12 @@ k = 0, 1, ... in order (always the smallest untried one), so the kept set is the
 number of workers and never touches the evaluation range (``EVAL_SEED_OFFSET`` and above).
 At most ``MAX_ATTEMPTS_FACTOR * episodes_per_task`` attempts are made per task.
 
+Resume: every finished attempt is committed at once to ``demos.h5.parts/``; only a collection
+that runs to its end merges them into ``demos.h5`` (in (task, seed) order), so a killed or failed
+collection publishes nothing a later step would accept, and rerunning it ends with the same
+``demos.h5``, byte for byte in every episode, as an uninterrupted run. Every number is checked
+before any file is created.
+
 :func:`collect_demos` is the library function (it returns a :class:`CollectSummary` and prints
 nothing); :func:`collect` is the ``eva-lab collect`` command over it, which writes the summary
 to ``collect.json`` and prints one line (docs/architecture.md, "Commands and entry points").
@@ -32,7 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from eva_lab.data.demos import Demo, DemoFile, DemoWriter
-from eva_lab.envs.base import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET, demo_seed
+from eva_lab.envs.base import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET, check_resolution, demo_seed
 from eva_lab.envs.metaworld_env import Expert, MetaWorldEnv, canonical_task, expert, suite_tasks
 from eva_lab.run import RunDir, atomic_write_json
 from eva_lab.validate import is_number, non_negative_int, positive_int
@@ -181,16 +187,34 @@ class _Inline(Executor):
         return future
 
 
+def _cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity set where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _check_args(
     episodes_per_task: int, resolution: int, action_noise: float, settle_steps: int, workers: int, seed: int
 ) -> None:
+    """Every number before any work: counts, the image size the renderer supports, workers per core, seeds."""
     positive_int("episodes_per_task", episodes_per_task)
-    positive_int("resolution", resolution)
+    check_resolution("resolution", resolution)
     positive_int("workers", workers)
+    if workers > _cpu_cores():
+        raise ValueError(
+            f"workers must be at most the {_cpu_cores()} CPU core(s) of this machine (rollouts are CPU bound, "
+            f"extra processes only slow each other down), got {workers}"
+        )
     non_negative_int("settle_steps", settle_steps)
     non_negative_int("seed", seed)
     if not (is_number(action_noise) and 0 <= action_noise < 1):
         raise ValueError(f"action_noise must be a standard deviation in [0, 1), got {action_noise!r}")
+    budget, room = MAX_ATTEMPTS_FACTOR * episodes_per_task, EVAL_SEED_OFFSET - DEMO_SEED_OFFSET
+    if seed + budget > room:
+        raise ValueError(
+            f"seed={seed} with episodes_per_task={episodes_per_task} needs demonstration seeds up to "
+            f"{seed + budget} ({MAX_ATTEMPTS_FACTOR} attempts per episode), but the evaluation seeds start at "
+            f"EVAL_SEED_OFFSET={EVAL_SEED_OFFSET}; use fewer episodes or a smaller seed"
+        )
 
 
 class _SeedPlan:
@@ -284,6 +308,17 @@ def _run_attempts(
     return tally
 
 
+def _task_names(suite: str, tasks: tuple[str, ...]) -> list[str]:
+    """The canonical names of ``tasks`` (each once), or the tasks of ``suite`` when none is given."""
+    if not tasks:
+        return suite_tasks(suite)
+    names = [canonical_task(t) for t in tasks]
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:
+        raise ValueError(f"tasks names {repeated} more than once (given: {list(tasks)}); expected each task once")
+    return names
+
+
 def collect_demos(
     run: Path,
     suite: str = "mt10",
@@ -301,16 +336,12 @@ def collect_demos(
     (this call and earlier ones) plus this call's work (``this_call``).
     """
     _check_args(episodes_per_task, resolution, action_noise, settle_steps, workers, seed)
-    names = [canonical_task(t) for t in tasks] if tasks else suite_tasks(suite)
-    budget = MAX_ATTEMPTS_FACTOR * episodes_per_task
-    if seed + budget > EVAL_SEED_OFFSET - DEMO_SEED_OFFSET:
-        raise ValueError(f"seed={seed} leaves no room below the evaluation seeds (EVAL_SEED_OFFSET={EVAL_SEED_OFFSET})")
+    names = _task_names(suite, tasks)
     rundir = RunDir(run)
-    rundir.root.mkdir(parents=True, exist_ok=True)
     settings = {"env": "metaworld", "resolution": resolution, "action_noise": float(action_noise)}
     settings.update(settle_steps=settle_steps, seed=seed)
     writer = DemoWriter(rundir.demos, attrs=settings)
-    plan = _SeedPlan(names, writer, seed, budget)
+    plan = _SeedPlan(names, writer, seed, MAX_ATTEMPTS_FACTOR * episodes_per_task)
     queue = _first_attempts(plan, writer, names, episodes_per_task)
     started = time.perf_counter()
     try:
@@ -318,7 +349,9 @@ def collect_demos(
     finally:
         if workers == 1:
             _release_env()
-        path = writer.close()
+    # Only a collection that ran to its end merges; an interrupted one leaves its episodes in demos.h5.parts/
+    # (resumed by the next call), so demos.h5 never holds the output of a failed step.
+    path = writer.close()
     per_task = _per_task(path, names, writer.failed)
     wall = time.perf_counter() - started
     return CollectSummary(
@@ -410,10 +443,10 @@ def collect(
         run: Run directory; demonstrations go to RUN/demos.h5.
         suite: Named task suite: mt10, mt-easy or mt50.
         episodes_per_task: Successful episodes to keep per task.
-        resolution: Image side in pixels for both views.
+        resolution: Image side in pixels for both views (1 to 2048, MAX_RESOLUTION).
         action_noise: Standard deviation of Gaussian noise added to expert actions (clipped to [-1, 1]).
         settle_steps: Steps recorded after the first success.
-        workers: Parallel rollout processes (1 = in this process).
+        workers: Parallel rollout processes (1 = in this process; at most the machine's CPU cores).
         seed: First demonstration seed index; seeds stay below the evaluation range.
         tasks: Explicit task names (overrides SUITE), e.g. reach-v3 drawer-close-v3.
     """

@@ -39,6 +39,7 @@ import re
 import shutil
 import warnings
 from collections.abc import Iterable, Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -47,12 +48,15 @@ from typing import Any
 import h5py
 import numpy as np
 
-from eva_lab.run import atomic_path, atomic_write_text
+from eva_lab.data.hdf5 import damaged, open_hdf5
+from eva_lab.run import atomic_path, atomic_write_text, read_json
 from eva_lab.validate import is_int, non_empty_str
 
 IMAGE_SUFFIX = "_rgb"
 COMPRESSION = {"compression": "gzip", "compression_opts": 4}
 """Images are gzip-compressed one frame per chunk, so a single frame reads cheaply."""
+PARTS_SETTINGS = "settings.json"
+"""In ``<path>.parts/``: the writer's file-level settings, so parts are never merged under other settings."""
 _DEMO_KEY = re.compile(r"^demo_(\d+)$")
 
 
@@ -95,6 +99,14 @@ def _demo_keys(group: h5py.Group) -> list[str]:
     return sorted((k for k in group.keys() if _DEMO_KEY.match(k)), key=lambda k: int(k[5:]))
 
 
+def recollect(path: Path) -> str:
+    """How to recover a damaged demonstration file: a run's ``demos.h5`` is rebuilt by ``eva-lab collect``."""
+    path = Path(path)
+    if path.name == "demos.h5":
+        return f"delete it and rerun `eva-lab collect --run {path.parent}`"
+    return "replace it with a demonstration file in the LIBERO/robomimic HDF5 layout"
+
+
 def _libero_task(bddl_file_name: str) -> str:
     """``.../libero_10/KITCHEN_SCENE3_x.bddl`` -> ``libero:libero_10/KITCHEN_SCENE3_x``."""
     path = Path(bddl_file_name)
@@ -112,10 +124,12 @@ class DemoFile:
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"no demonstration file at {self.path}")
-        self._file = h5py.File(self.path, "r")
+        self._file = open_hdf5(self.path, "a demonstration file (LIBERO/robomimic layout)", recollect(self.path))
         if "data" not in self._file or not isinstance(self._file["data"], h5py.Group):
             self._file.close()
-            raise ValueError(f"{self.path} is not a demonstration file: expected a top-level 'data' group")
+            raise ValueError(
+                f"{self.path} is not a demonstration file: expected a top-level 'data' group -- {recollect(self.path)}"
+            )
         self._data: h5py.Group = self._file["data"]
         self.attrs: dict[str, Any] = {k: _python(v) for k, v in self._data.attrs.items()}
         """File-level metadata (the attributes of ``data``)."""
@@ -159,8 +173,9 @@ class DemoFile:
         available = self.views(key)
         if view not in available:
             raise ValueError(f"demo {key!r} has no view {view!r}; expected one of {available}")
-        dataset = self._group(key)["obs"][view + IMAGE_SUFFIX]
-        n = dataset.shape[0]
+        with self._damaged(key):
+            dataset = self._group(key)["obs"][view + IMAGE_SUFFIX]
+            n = dataset.shape[0]
         if is_int(frames):
             if not -n <= frames < n:
                 raise ValueError(f"frame index {frames} is out of range for {key!r} with {n} frames")
@@ -172,10 +187,19 @@ class DemoFile:
             index = slice(start, max(start, stop), step)
         else:
             raise ValueError(f"frames must be an int or a slice, got {frames!r}")
-        return self._upright(dataset[index])
+        with self._damaged(key):
+            return self._upright(dataset[index])
+
+    def _damaged(self, key: str) -> AbstractContextManager[None]:
+        """A read of demo ``key`` that fails on a damaged file names the file and how to rebuild it."""
+        return damaged(self.path, f"demo {key!r}", recollect(self.path))
 
     def read(self, key: str, images: bool = True, views: list[str] | tuple[str, ...] | None = None) -> Demo:
         """Demo ``key``; ``images=False`` skips the images, ``views`` picks some of them."""
+        with self._damaged(key):
+            return self._read(key, images, views)
+
+    def _read(self, key: str, images: bool, views: list[str] | tuple[str, ...] | None) -> Demo:
         group = self._group(key)
         attrs = {k: _python(v) for k, v in group.attrs.items()}
         available = self.views(key)
@@ -272,9 +296,12 @@ class DemoWriter:
     ``DemoWriter(path, attrs)`` resumes whatever ``path`` and its committed parts already hold;
     ``done`` and ``failed`` say which (task, seed) episodes exist, so a collector skips them.
     ``add(demo)`` commits an episode durably at once; ``record_failure`` remembers a dropped
-    attempt; ``close()`` (or leaving the ``with`` block) merges everything into ``path``.
-    ``attrs`` are file-level settings (e.g. resolution): resuming a file written with other
-    values raises ValueError rather than mixing incompatible episodes. One writer per file.
+    attempt; ``close()`` (or leaving the ``with`` block normally) merges everything into ``path``.
+    Leaving the block with an exception merges nothing: the committed parts stay in
+    ``<path>.parts/`` for the next writer to resume, and ``path`` is never (re)written by a step
+    that failed. ``attrs`` are file-level settings (e.g. resolution), also kept with the parts
+    (``settings.json``): resuming a file or parts written with other values raises ValueError
+    rather than mixing incompatible episodes. One writer per file.
     """
 
     def __init__(self, path: str | os.PathLike[str], attrs: dict[str, Any] | None = None) -> None:
@@ -286,27 +313,54 @@ class DemoWriter:
                 raise ValueError(f"file attribute {key}={value!r} must be a str, int, float or bool")
         self._done: dict[tuple[str, int], Path | None] = {}
         self._failed: dict[tuple[str, int], int] = {}
-        self._file_failed: list[list[Any]] = []
+        self._settings_written = False
         if self.path.exists():
-            with DemoFile(self.path) as existing:
-                if not existing.upright:
-                    raise ValueError(
-                        f"{self.path} was not written by DemoWriter (no images_upright mark); choose a new path"
-                    )
-                for key, value in self._attrs.items():
-                    if key in existing.attrs and existing.attrs[key] != value:
-                        raise ValueError(
-                            f"{self.path} was written with {key}={existing.attrs[key]!r}, not {value!r}; "
-                            "use a new run directory or the same settings"
-                        )
-                for key in existing.keys():
-                    attrs = existing._group(key).attrs
-                    self._done[(str(_python(attrs["task"])), int(attrs["seed"]))] = None
-                self._file_failed = json.loads(existing.attrs.get("failed_episodes", "[]"))
-                self._failed.update({(task, int(seed)): int(length) for task, seed, length in self._file_failed})
+            self._resume_file()
+        self._check_parts_settings()
         for stale in _stale_temporaries(self.path):
             stale.unlink()  # an interrupted merge
         self._scan_parts()
+
+    def _resume_file(self) -> None:
+        """The episodes and failures ``path`` already holds, if it was written with the same settings."""
+        with DemoFile(self.path) as existing:
+            if not existing.upright:
+                raise ValueError(
+                    f"{self.path} was not written by DemoWriter (no images_upright mark); choose a new path"
+                )
+            for key, value in self._attrs.items():
+                if key in existing.attrs and existing.attrs[key] != value:
+                    raise ValueError(
+                        f"{self.path} was written with {key}={existing.attrs[key]!r}, not {value!r}; "
+                        "use a new run directory or the same settings"
+                    )
+            with damaged(self.path, "the episode index", recollect(self.path)):
+                for key in existing.keys():
+                    attrs = existing._group(key).attrs
+                    self._done[(str(_python(attrs["task"])), int(attrs["seed"]))] = None
+            failed = json.loads(existing.attrs.get("failed_episodes", "[]"))
+            self._failed.update({(task, int(seed)): int(length) for task, seed, length in failed})
+
+    def _check_parts_settings(self) -> None:
+        """Parts committed with other settings are refused, like a ``path`` written with them."""
+        settings = self.parts / PARTS_SETTINGS
+        pending = self.parts.is_dir() and any(p.name != PARTS_SETTINGS for p in self.parts.iterdir())
+        if not (pending and settings.is_file()):
+            return
+        stored = read_json(settings, "record of the settings the unmerged episodes were collected with")
+        for key, value in self._attrs.items():
+            if isinstance(stored, dict) and key in stored and stored[key] != value:
+                raise ValueError(
+                    f"{self.parts} holds unmerged episodes collected with {key}={stored[key]!r}, not {value!r}; "
+                    f"rerun with {key}={stored[key]!r} to finish that collection, or delete {self.parts}"
+                )
+
+    def _ensure_parts(self) -> None:
+        """Create ``<path>.parts/`` and record this writer's settings there (once per writer)."""
+        self.parts.mkdir(parents=True, exist_ok=True)
+        if not self._settings_written:
+            atomic_write_text(self.parts / PARTS_SETTINGS, json.dumps(self._attrs, sort_keys=True))
+            self._settings_written = True
 
     # --- what exists ---------------------------------------------------------------------------
     @property
@@ -342,8 +396,12 @@ class DemoWriter:
             else:
                 self._done[(task, seed)] = part
         for marker in sorted(self.parts.glob("*.failed.json")):
-            task, seed, length = json.loads(marker.read_text())
-            self._failed.setdefault((task, int(seed)), int(length))
+            try:
+                task, seed, length = json.loads(marker.read_text())
+                self._failed.setdefault((str(task), int(seed)), int(length))
+            except (ValueError, TypeError) as err:
+                warnings.warn(f"ignoring unreadable failure record {marker} ({err}); it will be redone", stacklevel=2)
+                marker.unlink()
 
     def _check_new(self, task: str, seed: int) -> None:
         if (task, seed) in self._done or (task, seed) in self._failed:
@@ -355,7 +413,7 @@ class DemoWriter:
         _check_demo(demo)
         seed = int(demo.seed)
         self._check_new(demo.task, seed)
-        self.parts.mkdir(parents=True, exist_ok=True)
+        self._ensure_parts()
         final = self.parts / f"{self._part_name(demo.task, seed)}.h5"
         with atomic_path(final) as temp, h5py.File(temp, "w") as f:
             _write_demo(f, demo)
@@ -366,7 +424,7 @@ class DemoWriter:
         if not (isinstance(task, str) and task and is_int(seed)):
             raise ValueError(f"a failure needs a task name and an integer seed, got task={task!r} seed={seed!r}")
         self._check_new(task, int(seed))
-        self.parts.mkdir(parents=True, exist_ok=True)
+        self._ensure_parts()
         final = self.parts / f"{self._part_name(task, int(seed))}.failed.json"
         atomic_write_text(final, json.dumps([task, int(seed), int(length)]))
         self._failed[(task, int(seed))] = int(length)
@@ -382,7 +440,8 @@ class DemoWriter:
                 self._done[key] = None
             for marker in markers:
                 marker.unlink()
-        if self.parts.is_dir() and not any(self.parts.iterdir()):
+        if self.parts.is_dir() and all(p.name == PARTS_SETTINGS for p in self.parts.iterdir()):
+            (self.parts / PARTS_SETTINGS).unlink(missing_ok=True)
             self.parts.rmdir()
         return self.path
 
@@ -401,11 +460,12 @@ class DemoWriter:
         keys = _demo_keys(data)
         next_index = int(keys[-1][5:]) + 1 if keys else 0
         for part in parts:
-            with h5py.File(part, "r") as source:
-                group = data.create_group(f"demo_{next_index}")
-                for name in source:
-                    source.copy(source[name], group, name=name)
-                group.attrs.update(dict(source.attrs))
+            with damaged(part, "a collected episode not yet merged", recollect(self.path)):
+                with h5py.File(part, "r") as source:
+                    group = data.create_group(f"demo_{next_index}")
+                    for name in source:
+                        source.copy(source[name], group, name=name)
+                    group.attrs.update(dict(source.attrs))
             next_index += 1
         data.attrs.update(self._attrs)
         data.attrs["images_upright"] = True
@@ -419,4 +479,5 @@ class DemoWriter:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        self.close()
+        if exc_type is None:
+            self.close()

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from eva_lab.data.demos import Demo, DemoWriter
-from eva_lab.run import RunDir
+from eva_lab.run import RunDir, read_json
 from eva_lab.validate import is_int
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1")
@@ -70,7 +70,18 @@ def _jsonl(path: Path) -> list[dict[str, Any]]:
             f"{path} is missing; expected a LeRobot v2.x dataset "
             "with meta/info.json, meta/tasks.jsonl and meta/episodes.jsonl"
         )
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}, line {number}, is not JSON ({err}); expected one JSON object per line") from None
+        if not isinstance(row, dict):
+            raise ValueError(f"{path}, line {number}, holds {type(row).__name__}; expected one JSON object per line")
+        rows.append(row)
+    return rows
 
 
 def _view_name(column: str) -> str:
@@ -92,7 +103,9 @@ class LeRobotDemos:
         info_path = self.root / "meta" / "info.json"
         if not info_path.is_file():
             raise ValueError(f"{info_path} is missing; expected a LeRobot v2.x dataset folder at {self.root}")
-        self.info: dict[str, Any] = json.loads(info_path.read_text())
+        self.info: dict[str, Any] = read_json(info_path, "LeRobot dataset description (meta/info.json)")
+        if not isinstance(self.info, dict):
+            raise ValueError(f"{info_path} holds {type(self.info).__name__}; expected a JSON object")
         version = self.info.get("codebase_version")
         if version not in SUPPORTED_VERSIONS:
             raise ValueError(
@@ -166,7 +179,14 @@ class LeRobotDemos:
         )
         if not path.is_file():
             raise ValueError(f"episode {index} has no data file: {path} is missing")
-        table = _parquet().read_table(path, columns=list(dict.fromkeys(["frame_index", "episode_index", *columns])))
+        wanted = list(dict.fromkeys(["frame_index", "episode_index", *columns]))
+        try:
+            table = _parquet().read_table(path, columns=wanted)
+        except (OSError, ValueError) as err:  # pyarrow's ArrowInvalid is a ValueError
+            raise ValueError(
+                f"{path} cannot be read as episode {index} ({' '.join(str(err).split())}); "
+                f"expected a parquet file with columns {wanted} of the LeRobot v2.x dataset {self.root}"
+            ) from None
         frames = table.column("frame_index").to_numpy()
         order = np.argsort(frames, kind="stable")
         if not np.array_equal(frames[order], np.arange(len(frames))) or len(frames) != self.lengths[index]:

@@ -171,12 +171,23 @@ class ActionNormalizer:
 
     @classmethod
     def load(cls, path: str | Path) -> ActionNormalizer:
+        """The statistics saved at ``path``; a ``ValueError`` naming the file if it is missing or damaged."""
         path = Path(path)
+        refit = (
+            f"delete it; the next `eva-lab train --run {path.parent}` that trains a stage refits the same "
+            "statistics from the run's demonstrations"
+        )
         if not path.is_file():
             raise ValueError(
-                f"no action normalisation statistics at {path}; expected a file written by ActionNormalizer.save"
+                f"no action normalisation statistics at {path}; expected a file written by ActionNormalizer.save "
+                "(Stage 1 training writes the run's)"
             )
-        return cls.from_dict(read_json(path, "action normalisation statistics file"))
+        data = read_json(path, "file of action normalisation statistics")
+        try:
+            return cls.from_dict(data)
+        except (ValueError, KeyError, TypeError, AttributeError) as err:
+            reason = f"missing field {err}" if isinstance(err, KeyError) else " ".join(str(err).split())
+            raise ValueError(f"{path} holds no valid action normalisation statistics ({reason}) -- {refit}") from None
 
 
 def load_or_fit(run_dir: str | Path, actions_list: Sequence[np.ndarray | torch.Tensor]) -> ActionNormalizer:

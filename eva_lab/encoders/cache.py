@@ -43,7 +43,9 @@ import h5py
 import numpy as np
 from tqdm.auto import tqdm
 
+from eva_lab.data.hdf5 import damaged, open_hdf5
 from eva_lab.run import RunDir, atomic_path
+from eva_lab.validate import device as check_device
 from eva_lab.validate import optional_positive_int, positive_int
 
 if TYPE_CHECKING:
@@ -106,19 +108,30 @@ class FeatureCache:
     the object holds no open HDF5 handle and is safe to pass to worker processes.
     """
 
-    def __init__(self, vision_path: Path, text_path: Path) -> None:
+    def __init__(self, vision_path: Path, text_path: Path, rerun: str = "delete it and rerun `eva-lab encode`") -> None:
         self.vision_path = Path(vision_path)
         self.text_path = Path(text_path)
-        with h5py.File(self.vision_path, "r") as f:
-            vision_meta = _attrs(f)
-            self._demo_keys = _demo_keys(f)
-        with h5py.File(self.text_path, "r") as f:
+        self._rerun = rerun
+        """How to rebuild a damaged cache file (named in every error about one)."""
+        with open_hdf5(self.vision_path, "a vision feature cache", rerun) as f:
+            with damaged(self.vision_path, "its settings", rerun):
+                vision_meta = _attrs(f)
+                self._demo_keys = _demo_keys(f)
+        with (
+            open_hdf5(self.text_path, "an instruction feature cache", rerun) as f,
+            damaged(self.text_path, "its instructions", rerun),
+        ):
             text_meta = _attrs(f)
             self._text = {
                 str(group.attrs["instruction"]): (group["tokens"][()], group["mask"][()].astype(bool))
                 for group in f["instructions"].values()
             }
-        self.meta: dict[str, Any] = {
+        with damaged(self.vision_path, "its settings", rerun):
+            self.meta = self._meta(vision_meta, text_meta)
+
+    @staticmethod
+    def _meta(vision_meta: Mapping[str, Any], text_meta: Mapping[str, Any]) -> dict[str, Any]:
+        return {
             "encoder": vision_meta["encoder"],
             "resolution": int(vision_meta["resolution"]),
             "views": tuple(vision_meta["views"]),
@@ -144,7 +157,7 @@ class FeatureCache:
             )
         if not text_path.is_file():
             raise FileNotFoundError(f"no {text_encoder} instruction features: {text_path} is missing; run {command}")
-        return cls(vision_path, text_path)
+        return cls(vision_path, text_path, rerun=f"delete it and run {command}")
 
     def demo_keys(self) -> list[str]:
         """Keys of the encoded demos, in ``demos.h5`` order."""
@@ -152,54 +165,64 @@ class FeatureCache:
 
     def vision(self, demo_key: str) -> np.ndarray:
         """Patch features of one demo: ``(T, N, d_v)`` float16, views concatenated in ``meta["views"]`` order."""
-        with h5py.File(self.vision_path, "r") as f:
-            dataset = f["data"].get(demo_key)
-            if dataset is None or not dataset.attrs.get("complete", False):
-                more = "..." if len(self._demo_keys) > 5 else ""
-                raise KeyError(
-                    f"demo {demo_key!r} has no cached features in {self.vision_path}; "
-                    f"encoded demos: {self._demo_keys[:5]}{more}"
-                )
-            return dataset[()]
+        with open_hdf5(self.vision_path, "a vision feature cache", self._rerun) as f:
+            with damaged(self.vision_path, f"the features of {demo_key!r}", self._rerun):
+                dataset = f["data"].get(demo_key)
+                if dataset is not None and dataset.attrs.get("complete", False):
+                    return dataset[()]
+        more = "..." if len(self._demo_keys) > 5 else ""
+        raise ValueError(
+            f"demo {demo_key!r} has no cached features in {self.vision_path} (encoded demos: "
+            f"{self._demo_keys[:5]}{more}); demos.h5 changed after encoding -- run `eva-lab encode` again"
+        )
 
     def text(self, instruction: str) -> tuple[np.ndarray, np.ndarray]:
         """Tokens ``(L, d_t)`` float16 and mask ``(L,)`` bool of one instruction."""
         try:
             return self._text[instruction]
         except KeyError:
-            raise KeyError(
+            raise ValueError(
                 f"instruction {instruction!r} is not in {self.text_path}; re-run `eva-lab encode` for this run"
             ) from None
+
+
+def _stored_attrs(path: Path) -> dict[str, Any] | None:
+    """The file attributes of the cache file ``path``, or None (with a warning) if it is damaged.
+
+    ``encode`` is the step that writes the caches, so it rebuilds a damaged one instead of refusing.
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            return _attrs(f)
+    except OSError as err:
+        log.warning("%s is not a readable HDF5 file (%s); rebuilding it", path, " ".join(str(err).split()))
+        return None
 
 
 def _prepare_partial(final: Path, wanted: Mapping[str, Any]) -> Path:
     """The ``.partial`` file to write into: resumed, or moved back from a reusable final file, or new."""
     partial = partial_path(final)
     if final.exists():
-        with h5py.File(final, "r") as f:
-            reusable = _matches(_attrs(f), wanted)
-        if reusable:
+        stored = _stored_attrs(final)
+        if stored is not None and _matches(stored, wanted):
             os.replace(final, partial)
         else:
-            log.warning("%s was written with other settings; rebuilding it", final)
+            if stored is not None:
+                log.warning("%s was written with other settings; rebuilding it", final)
             final.unlink()
             partial.unlink(missing_ok=True)
     if partial.exists():
-        try:
-            with h5py.File(partial, "r") as f:
-                resumable = _matches(_attrs(f), wanted)
-        except OSError:
-            resumable = False
-        if not resumable:
+        stored = _stored_attrs(partial)
+        if stored is None or not _matches(stored, wanted):
             partial.unlink()
     return partial
 
 
 def _vision_is_valid(final: Path, wanted: Mapping[str, Any], lengths: Mapping[str, int]) -> bool:
-    if not final.is_file():
+    if not final.is_file() or _stored_attrs(final) is None:
         return False
     with h5py.File(final, "r") as f:
-        if not _matches(_attrs(f), wanted) or _demo_keys(f) != list(lengths):
+        if not _matches(_attrs(f), wanted) or _demo_keys(f) != list(lengths) or "data" not in f:
             return False
         data = f["data"]
         return all(
@@ -278,10 +301,10 @@ def encode_vision(
     }
     if _vision_is_valid(final, wanted, lengths):
         return
-    final.parent.mkdir(parents=True, exist_ok=True)
-    partial = _prepare_partial(final, wanted)
     encoder = vision_encoder(encoder_name, **encoder_kwargs).to(device)
     patches, dim = encoder.patches_per_view(resolution), encoder.feature_dim
+    final.parent.mkdir(parents=True, exist_ok=True)  # only once the encoder exists and accepts the resolution
+    partial = _prepare_partial(final, wanted)
     with h5py.File(partial, "a") as f:
         for name, value in {**wanted, "patches_per_view": patches, "feature_dim": dim}.items():
             f.attrs[name] = list(value) if isinstance(value, tuple) else value
@@ -300,8 +323,11 @@ def _reusable_text(path: Path, wanted: Mapping[str, Any]) -> dict[str, tuple[np.
     """Tokens and masks already in the text cache ``path`` when it was written with ``wanted`` settings."""
     if not path.is_file():
         return {}
+    stored = _stored_attrs(path)
+    if stored is None or not _matches(stored, wanted):
+        return {}
     with h5py.File(path, "r") as f:
-        if not _matches(_attrs(f), wanted):
+        if "instructions" not in f:
             return {}
         return {str(g.attrs["instruction"]): (g["tokens"][()], g["mask"][()]) for g in f["instructions"].values()}
 
@@ -351,9 +377,32 @@ def _demo_index(demos) -> tuple[dict[str, int], list[str]]:
     """Frame count and instruction of every demo, in file order."""
     keys = list(demos.keys())
     if not keys:
-        raise ValueError(f"{demos.path} holds no demonstrations")
+        raise ValueError(f"{demos.path} holds no demonstrations; collect some first (`eva-lab collect`)")
     infos = {key: demos.read(key, images=False) for key in keys}
     return {key: int(info.length) for key, info in infos.items()}, [infos[key].instruction for key in keys]
+
+
+def _check_settings(
+    views: Sequence[str], resolution: int | None, batch_size: int, max_tokens: int, device: str
+) -> None:
+    """Every encode setting, before any file is read or written."""
+    if isinstance(views, str) or not views or len(set(views)) != len(views):
+        raise ValueError(f"views must name at least one camera view, each once, got {views!r}")
+    optional_positive_int("resolution", resolution, "the stored images' size")
+    positive_int("batch_size", batch_size)
+    positive_int("max_tokens", max_tokens)
+    check_device("device", device)
+
+
+def _check_views(demos, key: str, views: Sequence[str]) -> None:
+    """``ValueError`` unless the demonstrations store every view asked for."""
+    available = demos.views(key)
+    missing = [view for view in views if view not in available]
+    if missing:
+        raise ValueError(
+            f"{demos.path} stores no {missing} images (its demos have views {available}); "
+            "expected the views of the run's config"
+        )
 
 
 def encode_run(
@@ -376,18 +425,19 @@ def encode_run(
     ``path=`` for ``dinov3``), ``text_kwargs`` to the text encoder's.
     """
     from eva_lab.data.demos import DemoFile
+    from eva_lab.encoders.registry import check_name
 
+    check_name("vision", vision_encoder)  # before any path is built from the names
+    check_name("text", text_encoder)
+    _check_settings(views, resolution, batch_size, max_tokens, device)
     run = RunDir(run_dir)
     if not run.demos.is_file():
         raise FileNotFoundError(
             f"{run.demos} does not exist; collect demonstrations first (`eva-lab collect --run {run.root}`)"
         )
-    if not views:
-        raise ValueError("views must name at least one camera view")
-    optional_positive_int("resolution", resolution, "the stored images' size")
-    positive_int("batch_size", batch_size)
     with DemoFile(run.demos) as demos:
         lengths, instructions = _demo_index(demos)
+        _check_views(demos, next(iter(lengths)), views)
         if resolution is None:
             resolution = int(demos.read_images(next(iter(lengths)), views[0], slice(0, 1)).shape[1])
         final = run.vision_features(vision_encoder, resolution)
@@ -416,6 +466,25 @@ def _check_against_config(
             )
 
 
+def _encoder_names(
+    rundir: RunDir, config: EvaConfig | None, encoder: str | None, text_encoder: str | None
+) -> tuple[str, str]:
+    """The vision and text encoder names (flag, else ``config.json``, else the defaults), checked in the registry."""
+    from eva_lab.encoders.registry import check_name
+
+    names = {
+        "vision": encoder or (config.vision.encoder if config is not None else "efficientnet-lite0"),
+        "text": text_encoder or (config.text.encoder if config is not None else "minilm"),
+    }
+    for kind, flag_value in (("vision", encoder), ("text", text_encoder)):
+        try:
+            check_name(kind, names[kind])
+        except ValueError as err:
+            from_config = config is not None and flag_value is None
+            raise ValueError(f"{err} ({kind}.encoder in {rundir.config_path})" if from_config else str(err)) from None
+    return names["vision"], names["text"]
+
+
 def encode_features(
     run: str | os.PathLike,
     encoder: str | None = None,
@@ -437,8 +506,7 @@ def encode_features(
             "views": config.vision.views,
             "max_tokens": config.text.max_tokens,
         }
-    vision_name = encoder or (config.vision.encoder if config is not None else "efficientnet-lite0")
-    text_name = text_encoder or (config.text.encoder if config is not None else "minilm")
+    vision_name, text_name = _encoder_names(rundir, config, encoder, text_encoder)
     cache = encode_run(
         rundir.root,
         vision_encoder=vision_name,

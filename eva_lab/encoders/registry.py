@@ -31,6 +31,16 @@ def _lookup(table: dict[str, Callable], kind: str, name: str) -> Callable:
         raise ValueError(f"unknown {kind} encoder {name!r}; expected one of {sorted(table)}") from None
 
 
+def check_name(kind: str, name: Any) -> str:
+    """``name`` if a ``kind`` ("vision" or "text") encoder is registered under it; else a ``ValueError`` listing them.
+
+    Names come from flags and from ``config.json``; checking them here, before any path is built
+    from them or any folder created, keeps a bad name (``../../x``) from touching the disk.
+    """
+    _lookup(VISION_ENCODERS if kind == "vision" else TEXT_ENCODERS, kind, name)
+    return name
+
+
 def vision_encoder(name: str, **kwargs: Any) -> vision.VisionEncoder:
     """The frozen vision encoder registered as ``name``."""
     return _lookup(VISION_ENCODERS, "vision", name)(**kwargs)

@@ -31,7 +31,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before mujoco is imported)
 import numpy as np  # noqa: E402
 
-from eva_lab.validate import is_int, non_empty_str, non_negative_int, positive_int  # noqa: E402
+from eva_lab.validate import is_int, non_empty_str, non_negative_int  # noqa: E402
 
 VIEWS: tuple[str, ...] = ("agentview", "eye_in_hand")
 """The view names every environment renders, in the order the model concatenates them."""
@@ -47,6 +47,20 @@ VALIDATION_SEED_OFFSET = 2_000_000
 
 SPLITS: tuple[str, ...] = ("test", "validation")
 """The evaluation splits: ``test`` reports results, ``validation`` is for choosing settings."""
+
+MAX_RESOLUTION = 2048
+"""Largest image side rendered: an episode keeps every frame in memory (2 views x 2048 x 2048 x 3 bytes = 25 MB
+per step), and MuJoCo's offscreen framebuffer fails beyond the GL driver's limit (16384 px on Mesa's llvmpipe)."""
+
+
+def check_resolution(name: str, value: Any) -> int:
+    """An image side in pixels, 1 to :data:`MAX_RESOLUTION`."""
+    if not (is_int(value) and 1 <= value <= MAX_RESOLUTION):
+        raise ValueError(
+            f"{name} must be an image side in pixels from 1 to {MAX_RESOLUTION} (MAX_RESOLUTION: every frame of an "
+            f"episode is kept in memory, 25 MB per step at {MAX_RESOLUTION} px), got {value!r}"
+        )
+    return int(value)
 
 
 def demo_seed(index: int) -> int:
@@ -142,7 +156,13 @@ class Renderer:
             size = self._model.vis.global_
             size.offwidth = max(size.offwidth, resolution)
             size.offheight = max(size.offheight, resolution)
-            renderer = mujoco.Renderer(self._model, resolution, resolution)
+            try:
+                renderer = mujoco.Renderer(self._model, resolution, resolution)
+            except (mujoco.FatalError, ValueError) as err:
+                raise ValueError(
+                    f"MuJoCo cannot render {resolution} px images offscreen on this machine ({err}); "
+                    "use a smaller resolution"
+                ) from None
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
             if segmentation:
@@ -153,7 +173,7 @@ class Renderer:
     def _draw(
         self, data: mujoco.MjData, views: Sequence[str], resolution: int, segmentation: bool
     ) -> dict[str, np.ndarray]:
-        positive_int("resolution", resolution)
+        check_resolution("resolution", resolution)
         unknown = [v for v in views if v not in self._cameras]
         if unknown:
             raise ValueError(f"unknown view(s) {unknown}; expected some of {list(self._cameras)}")
@@ -191,7 +211,7 @@ class Env(abc.ABC):
     """
 
     def __init__(self, resolution: int, views: Sequence[str]) -> None:
-        positive_int("resolution", resolution)
+        check_resolution("resolution", resolution)
         views = tuple(views)
         if not views or len(set(views)) != len(views) or any(v not in VIEWS for v in views):
             raise ValueError(f"views must be distinct names from {VIEWS}, got {views!r}")
@@ -306,11 +326,15 @@ class Env(abc.ABC):
         return Observation(images=self.render(), ee_pos=np.array(self.ee_pos, dtype=np.float64), state=self.get_state())
 
     def _check_action(self, action: Any) -> np.ndarray:
-        array = np.asarray(action, dtype=np.float64)
-        if array.shape != (self.action_dim,) or not np.all(np.isfinite(array)):
-            raise ValueError(
-                f"action must be a finite vector of shape ({self.action_dim},), got {np.shape(action)} {array!r}"
-            )
+        expected = f"a finite float vector of shape ({self.action_dim},)"
+        try:
+            array = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be {expected}, got {type(action).__name__} {action!r:.200}") from None
+        if array.shape != (self.action_dim,):
+            raise ValueError(f"action must be {expected}, got shape {array.shape}")
+        if not np.all(np.isfinite(array)):
+            raise ValueError(f"action must be {expected}, got non-finite values {array.tolist()}")
         return array
 
     def close(self) -> None:

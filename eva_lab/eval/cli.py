@@ -44,6 +44,11 @@ def success_table(result: dict[str, Any]) -> Table:
 
 def _announce(plan: EvalPlan, console: Console) -> None:
     """Say before any rollout that the result is up to date, or how much of it an interrupted call left."""
+    if plan.unusable_partial is not None:
+        console.print(
+            f"eval: cannot resume from {plan.partial} ({plan.unusable_partial}); "
+            f"moving it to {plan.set_aside} and starting the evaluation over"
+        )
     if plan.existing is not None:
         console.print(f"[dim]eval: {plan.path} is up to date (same settings and checkpoint); skipped[/dim]")
     elif plan.finished:
@@ -81,15 +86,16 @@ def evaluate(
         run: The run directory (runs/NAME).
         checkpoint: Checkpoint name, e.g. stage3, stage2, or stage3:no-future (= stage3-no-future).
         mode: proposal (execute the Stage 2 proposal) or refined (the Stage 3 refinement).
-        episodes_per_task: Seeded starts per task.
-        execute: K, actions executed from each chunk before re-planning (1 <= K <= H).
-        steps: S, Euler steps of the proposal; default: the checkpoint's own.
+        episodes_per_task: Seeded starts per task (1 .. 1000000, the starts of a split).
+        execute: K, actions executed from each chunk before re-planning (1 <= K <= H, the checkpoint's horizon).
+        steps: S >= 0, Euler steps of the proposal; default: the checkpoint's own.
         rounds: Imagine-refine rounds per decision (refined mode).
         suite: Named Meta-World suite (mt10, mt-easy, mt50); default: the tasks of the run's demos.
         tasks: Explicit task names (instead of a suite).
-        workers: Parallel rollout processes, each with its own environment and model.
+        workers: Parallel rollout processes, each with its own environment and model (1 .. the number of
+            episodes).
         max_steps: Time limit per episode; default: the environment's.
-        device: Torch device of the model and encoders (cpu, cuda, ...).
+        device: Torch device of the model and encoders (cpu, cuda, ...; one this machine has).
         imagine_with: Another checkpoint (e.g. stage1) whose world model imagines the proposal
             under this checkpoint's refiner (the world-model-source diagnostic, paper App. A).
         split: test (the reported starts) or validation (other held-out starts, for choosing

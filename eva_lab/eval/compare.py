@@ -12,20 +12,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from eva_lab.eval.evaluate import FORMAT
+from eva_lab.eval.evaluate import RESULT_SETTINGS, load_result
 from eva_lab.eval.stats import PairedComparison, paired_comparison
-from eva_lab.run import read_json
 
-SIDE_SETTINGS = ("checkpoint", "mode", "steps", "execute", "rounds")
+SIDE_SETTINGS = RESULT_SETTINGS
 """The settings of each side that a comparison records next to its file."""
 
 
 def load_evaluation(path: str | Path) -> dict[str, Any]:
-    """An evaluation result file; ``ValueError`` if it is not one."""
-    data = read_json(Path(path), "evaluation result")
-    if not isinstance(data, dict) or data.get("settings", {}).get("format") != FORMAT:
-        raise ValueError(f"{path} is not an eva-lab evaluation (expected settings.format == {FORMAT!r})")
-    return data
+    """An evaluation result file; a ``ValueError`` naming the file if it is missing, not JSON or not a result."""
+    return load_result(Path(path))
 
 
 @dataclass(frozen=True)

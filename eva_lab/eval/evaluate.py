@@ -10,6 +10,14 @@ two evaluations can be compared start by start (``eva_lab.eval.compare``). A sec
 the same settings and the same checkpoint save returns the stored result without rolling out;
 an interrupted call resumes from ``.<name>.partial``, which holds every finished episode.
 
+Bad input and bad files (issue 11): the request is checked before anything is read (names that
+become file names, counts, the device), the plan before any rollout (the run and its
+``config.json``, the checkpoint against that configuration, K against its horizon, the workers
+against the episodes). A result file that is not an evaluation result is an error naming it
+(never overwritten unasked). A partial file is a cache a rerun rebuilds: one that cannot be read
+or holds episodes of other starts is moved aside to ``.<name>.partial.unusable`` and the
+evaluation starts over, which the command says.
+
 The work is split in two so a caller can report what is about to happen:
 :func:`plan_evaluation` checks the request and finds what is already on disk (an
 :class:`EvalPlan`), :func:`execute_plan` rolls out what is missing and writes the result.
@@ -22,6 +30,8 @@ processed like its training data.
 from __future__ import annotations
 
 import functools
+import json
+import os
 import re
 import statistics
 import time
@@ -33,32 +43,48 @@ from typing import Any
 import torch
 
 from eva_lab.config import EvaConfig
-from eva_lab.envs import EVAL_SEED_OFFSET, SPLITS, eval_seed, make_env
+from eva_lab.envs import EVAL_SEED_OFFSET, SPLITS, VALIDATION_SEED_OFFSET, eval_seed, make_env
 from eva_lab.eval.rollout import MODES, EpisodeResult, RolloutSettings, episode_plan, run_episodes
 from eva_lab.eval.stats import SuccessRate
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json, read_json
-from eva_lab.validate import choice, int_at_least, optional_positive_int, positive_int
+from eva_lab.validate import (
+    choice,
+    device,
+    int_at_least,
+    is_int,
+    optional_positive_int,
+    path_component,
+    positive_int,
+)
 
 FORMAT = "eva-lab/eval/v1"
 """``settings.format`` of every evaluation result."""
 
 _STAGE = re.compile(r"stage([123])")
 
+MAX_EPISODES_PER_TASK = VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET
+"""Seeded starts a task has per split: test starts end where the validation starts begin."""
 
-def checkpoint_name(spec: str) -> str:
-    """``"stage3"`` -> ``"stage3"``; ``"stage3:no-future"`` -> ``"stage3-no-future"`` (canonical variant spelling)."""
+
+def checkpoint_name(spec: str, field: str = "checkpoint") -> str:
+    """``"stage3"`` -> ``"stage3"``; ``"stage3:no-future"`` -> ``"stage3-no-future"`` (canonical variant spelling).
+
+    The name becomes a file name under ``checkpoints/``, so anything with a path separator
+    (``../../x/stage3``) is refused here, before a path is built. ``field`` names the flag.
+    """
     from eva_lab.train.stages import parse_variant
 
+    what = "a checkpoint name like 'stage3' or 'stage3:no-future'"
     if not isinstance(spec, str) or not spec:
-        raise ValueError(f"checkpoint must be a name like 'stage3' or 'stage3:no-future', got {spec!r}")
+        raise ValueError(f"{field} must be {what}, got {spec!r}")
     if ":" not in spec:
-        return spec
+        return path_component(field, spec, what)
     stage, variant = spec.split(":", 1)
     match = _STAGE.fullmatch(stage)
     if match is None or not variant:
-        raise ValueError(f"checkpoint {spec!r} must look like 'stage<1|2|3>:<variant>', e.g. 'stage3:no-future'")
-    return parse_variant(int(match.group(1)), variant).checkpoint_name
+        raise ValueError(f"{field} {spec!r} must look like 'stage<1|2|3>:<variant>', e.g. 'stage3:no-future'")
+    return path_component(field, parse_variant(int(match.group(1)), variant).checkpoint_name, what)
 
 
 def result_name(
@@ -114,9 +140,18 @@ class EvalRequest:
         choice("split", self.split, SPLITS)
         for name in ("episodes_per_task", "execute", "rounds", "workers"):
             positive_int(name, getattr(self, name))
+        if self.episodes_per_task > MAX_EPISODES_PER_TASK:
+            raise ValueError(
+                f"episodes_per_task must be at most {MAX_EPISODES_PER_TASK} (the seeded starts of a split), "
+                f"got {self.episodes_per_task}"
+            )
         if self.steps is not None:
             int_at_least("steps", self.steps, 0, "None (the checkpoint's own) or an integer >= 0")
         optional_positive_int("max_steps", self.max_steps, "the environment's limit")
+        checkpoint_name(self.checkpoint)
+        if self.imagine_with:
+            checkpoint_name(self.imagine_with, "imagine_with")
+        device("device", self.device)
         object.__setattr__(self, "tasks", tuple(self.tasks))
 
 
@@ -152,7 +187,9 @@ class EvalPlan:
 
     ``identity`` is the result's ``settings`` (a stored result with equal settings is up to date);
     ``existing`` is that up-to-date result, or ``None``; ``finished`` holds the episodes of an
-    interrupted evaluation with the same identity, by ``(task, index)``.
+    interrupted evaluation with the same identity, by ``(task, index)``. ``unusable_partial``
+    says why the partial file cannot be resumed (unreadable or inconsistent); :func:`execute_plan`
+    then sets it aside as :attr:`set_aside` and starts the evaluation over.
     """
 
     run: RunDir
@@ -167,6 +204,7 @@ class EvalPlan:
     partial: Path
     existing: dict[str, Any] | None = None
     finished: dict[tuple[str, int], EpisodeResult] = field(default_factory=dict)
+    unusable_partial: str | None = None
 
     @property
     def episodes(self) -> list[tuple[str, int]]:
@@ -176,6 +214,11 @@ class EvalPlan:
     @property
     def resumed_episodes(self) -> int:
         return sum(key in self.finished for key in self.episodes)
+
+    @property
+    def set_aside(self) -> Path:
+        """Where an unusable partial file is moved (kept for inspection, never read again)."""
+        return self.partial.with_name(self.partial.name + ".unusable")
 
 
 # -- plan ----------------------------------------------------------------------------------------
@@ -220,11 +263,40 @@ def _select_tasks(run: RunDir, suite: str, tasks: Sequence[str], demo_tasks: lis
     return demo_tasks
 
 
-def _checkpoint_sidecar(run: RunDir, name: str) -> dict[str, Any]:
-    from eva_lab.model.checkpoint import require_checkpoint
+def _open_run(run: Path | RunDir) -> RunDir:
+    """The run, which must exist; its ``eval/`` must resolve inside it (results never land elsewhere)."""
+    rundir = run if isinstance(run, RunDir) else RunDir(run)
+    if not rundir.root.is_dir():
+        raise ValueError(
+            f"run directory {rundir.root} does not exist; pass the --run folder that collect and train wrote"
+        )
+    if not rundir.inside(rundir.eval):
+        raise ValueError(
+            f"{rundir.eval} resolves to {rundir.eval.resolve()}, outside the run; "
+            "a run's results stay inside it -- replace the link with a folder"
+        )
+    return rundir
 
-    hint = f"train it first (`eva-lab train --run {run.root} --stage ...`)"
-    return require_checkpoint(run.checkpoint(name), hint)
+
+def _available(run: RunDir) -> str:
+    names = sorted(
+        p.name.removesuffix(".safetensors")
+        for p in run.checkpoints.glob("*.safetensors")
+        if not p.name.endswith(".resume.safetensors")
+    )
+    return f"checkpoints in {run.checkpoints}: {', '.join(names)}" if names else f"{run.checkpoints} holds none"
+
+
+def _checkpoint_sidecar(run: RunDir, name: str) -> dict[str, Any]:
+    """The checkpoint's verified sidecar, checked against the run's ``config.json`` (before any rollout)."""
+    from eva_lab.model.checkpoint import require_checkpoint
+    from eva_lab.train.load import check_against_run
+
+    hint = f"train it first (`eva-lab train --run {run.root} --stage ...`); {_available(run)}"
+    sidecar = require_checkpoint(run.checkpoint(name), hint)
+    if run.has_config():
+        check_against_run(run.checkpoint(name), sidecar, run.config())
+    return sidecar
 
 
 def _checkpoint_stage(sidecar: dict[str, Any]) -> int:
@@ -232,6 +304,11 @@ def _checkpoint_stage(sidecar: dict[str, Any]) -> int:
 
 
 def _check_checkpoint(name: str, stage: int, config: EvaConfig, request: EvalRequest) -> None:
+    if stage < 2:
+        raise ValueError(
+            f"{name!r} is a Stage {stage} checkpoint (a world model without a trained policy); "
+            "evaluate a Stage 2 or Stage 3 checkpoint"
+        )
     if request.mode == "refined" and stage < 3:
         raise ValueError(
             f"mode='refined' needs a Stage 3 checkpoint with a refiner, but {name!r} is Stage {stage}; "
@@ -257,6 +334,27 @@ def _check_starts(run: RunDir, split: str, tasks: Sequence[str], demo_seeds: set
         )
 
 
+def check_request(run: Path | RunDir, request: EvalRequest) -> list[str]:
+    """Check what ``request`` asks of the run without a checkpoint (for callers that train one first).
+
+    The run exists, K fits the horizon of its ``config.json``, the tasks and their held-out
+    starts, and the workers against the episodes; returns the tasks. ``ValueError`` otherwise.
+    """
+    rundir = _open_run(run)
+    horizon = rundir.config().action.horizon
+    if request.execute > horizon:
+        raise ValueError(f"execute K={request.execute} exceeds the chunk horizon H={horizon}; expected 1 <= K <= H")
+    demo_tasks, _, demo_seeds = _demo_summary(rundir)
+    return _planned_tasks(rundir, request, demo_tasks, demo_seeds)
+
+
+def _planned_tasks(run: RunDir, request: EvalRequest, demo_tasks: list[str], demo_seeds: set[int]) -> list[str]:
+    tasks = _select_tasks(run, request.suite, request.tasks, demo_tasks)
+    _check_starts(run, request.split, tasks, demo_seeds)
+    _check_workers(request, tasks)
+    return tasks
+
+
 def _identity(
     request: EvalRequest, name: str, sidecar: dict[str, Any], steps: int, tasks: list[str], resolution: int
 ) -> dict[str, Any]:
@@ -279,22 +377,102 @@ def _identity(
     }
 
 
+RESULT_SETTINGS = ("checkpoint", "mode", "steps", "execute", "rounds")
+"""The settings every evaluation result names (and a comparison reports for each side)."""
+
+
+def _result_problem(data: Any) -> str | None:
+    """What makes ``data`` not an evaluation result (the fields readers rely on), or ``None``."""
+    if not isinstance(data, dict) or not isinstance(data.get("settings"), dict):
+        return "not a JSON object with a 'settings' object"
+    if data["settings"].get("format") != FORMAT:
+        return f"settings.format is {data['settings'].get('format')!r}, expected {FORMAT!r}"
+    lacking = [key for key in RESULT_SETTINGS if key not in data["settings"]]
+    if lacking:
+        return f"settings lack {', '.join(lacking)}"
+    episodes = data.get("episodes")
+    if not isinstance(episodes, list):
+        return "no 'episodes' list"
+    for i, e in enumerate(episodes):
+        if not (isinstance(e, dict) and isinstance(e.get("task"), str) and is_int(e.get("seed"))):
+            return f"episode {i} lacks a task name and an integer seed"
+        if not isinstance(e.get("success"), bool):
+            return f"episode {i} has no true/false 'success'"
+    return None
+
+
+def load_result(path: Path) -> dict[str, Any]:
+    """An evaluation result file, checked; a ``ValueError`` naming the file and how to remake it otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path} does not exist; expected an evaluation result that `eva-lab eval` writes")
+    data = read_json(path, "result of `eva-lab eval`")
+    problem = _result_problem(data)
+    if problem is not None:
+        raise ValueError(
+            f"{path} is not an eva-lab evaluation result ({problem}); expected the JSON `eva-lab eval` writes "
+            "-- delete it and rerun the `eva-lab eval` command that makes it"
+        )
+    return data
+
+
 def _up_to_date(path: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
-    """The stored result at ``path`` if it was made with exactly these settings, else ``None``."""
+    """The stored result at ``path`` if it was made with exactly these settings, else ``None``.
+
+    A file there that is not an evaluation result is an error (it is never overwritten unasked).
+    """
     if not path.is_file():
         return None
-    existing = read_json(path, "evaluation result")
-    return existing if existing.get("settings") == identity else None
+    existing = load_result(path)
+    return existing if existing["settings"] == identity else None
 
 
-def _resume(partial: Path, identity: dict[str, Any]) -> dict[tuple[str, int], EpisodeResult]:
-    """Episodes an interrupted evaluation with the same settings already finished, by (task, index)."""
+def _episode(data: Any) -> EpisodeResult:
+    """One episode of a partial file, its types checked (``TypeError`` otherwise)."""
+    episode = EpisodeResult.from_dict(data)
+    counts = (episode.episode, episode.seed, episode.steps, episode.decisions)
+    if not (isinstance(episode.task, str) and isinstance(episode.success, bool) and all(map(is_int, counts))):
+        raise TypeError(f"episode {data!r} has fields of the wrong type")
+    if not (isinstance(episode.latency_ms, list) and isinstance(episode.phase_ms, dict)):
+        raise TypeError(f"episode {episode.task} #{episode.episode} has no latency_ms list or phase_ms object")
+    return episode
+
+
+def _resume(
+    partial: Path, identity: dict[str, Any], plan: Sequence[tuple[str, int]]
+) -> tuple[dict[tuple[str, int], EpisodeResult], str | None]:
+    """Episodes an interrupted evaluation with the same settings already finished, by (task, index).
+
+    The partial file is a cache a rerun can rebuild, so one that cannot be read, or whose
+    episodes are not this evaluation's (an index outside the plan, a seed that is not that
+    index's start), is not an error: the second value says why, and the evaluation starts over.
+    A partial file of other settings (e.g. an earlier save of the checkpoint) is simply replaced.
+    """
     if not partial.is_file():
-        return {}
-    data = read_json(partial, "partial evaluation")
-    if data.get("settings") != identity:
-        return {}
-    return {(e["task"], e["episode"]): EpisodeResult.from_dict(e) for e in data["episodes"]}
+        return {}, None
+    try:
+        data = json.loads(partial.read_text())
+        if not isinstance(data, dict) or data.get("settings") != identity:
+            return {}, None if isinstance(data, dict) else "not a JSON object"
+        episodes = [_episode(e) for e in data["episodes"]]
+    except (ValueError, UnicodeDecodeError) as err:
+        return {}, f"not valid JSON: {err}"
+    except (KeyError, TypeError, AttributeError) as err:
+        return {}, f"not a partial evaluation: {err}"
+    planned, split = set(plan), identity["split"]
+    for e in episodes:
+        if (e.task, e.episode) not in planned or e.seed != eval_seed(e.episode, split):
+            return {}, f"episode {e.task} #{e.episode} (seed {e.seed}) is not one of this evaluation's starts"
+    return {(e.task, e.episode): e for e in episodes}, None
+
+
+def _check_workers(request: EvalRequest, tasks: Sequence[str]) -> None:
+    episodes = len(tasks) * request.episodes_per_task
+    if request.workers > episodes:
+        raise ValueError(
+            f"workers must be at most the {episodes} episode(s) of this evaluation "
+            f"({len(tasks)} task(s) x {request.episodes_per_task}), got {request.workers}"
+        )
 
 
 def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
@@ -302,7 +480,7 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
 
     Raises ``ValueError`` for a request that cannot be evaluated. Rolls out nothing.
     """
-    rundir = run if isinstance(run, RunDir) else RunDir(run)
+    rundir = _open_run(run)
     name = checkpoint_name(request.checkpoint)
     sidecar = _checkpoint_sidecar(rundir, name)
     config = EvaConfig.from_dict(sidecar["config"])
@@ -317,11 +495,10 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
         split=request.split,
     )
     demo_tasks, resolution, demo_seeds = _demo_summary(rundir)
-    tasks = _select_tasks(rundir, request.suite, request.tasks, demo_tasks)
-    _check_starts(rundir, request.split, tasks, demo_seeds)
+    tasks = _planned_tasks(rundir, request, demo_tasks, demo_seeds)
     identity = _identity(request, name, sidecar, steps, tasks, resolution or config.vision.resolution)
     if request.imagine_with:
-        _checkpoint_sidecar(rundir, checkpoint_name(request.imagine_with))
+        _checkpoint_sidecar(rundir, checkpoint_name(request.imagine_with, "imagine_with"))
     file_name = result_name(
         name,
         request.mode,
@@ -336,7 +513,7 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
     plan = EvalPlan(rundir, request, name, sidecar, config, settings, tasks, identity, path, partial)
     plan.existing = _up_to_date(path, identity)
     if plan.existing is None:
-        plan.finished = _resume(partial, identity)
+        plan.finished, plan.unusable_partial = _resume(partial, identity, plan.episodes)
     return plan
 
 
@@ -419,10 +596,15 @@ def _provenance(plan: EvalPlan, wall_s: float) -> dict[str, Any]:
 def execute_plan(plan: EvalPlan) -> EvalResult:
     """Roll out what ``plan`` lacks, write the result atomically and remove the partial file.
 
-    An up-to-date result (``plan.existing``) is returned as it is, without rolling out.
+    An up-to-date result (``plan.existing``) is returned as it is, without rolling out. An
+    unusable partial file is first moved to ``plan.set_aside``. Nothing is written under the
+    result's name until every episode is done, so a failed or interrupted call leaves only the
+    partial file (hidden, never read as a result).
     """
     if plan.existing is not None:
         return EvalResult(plan.path, plan.existing, reused=True)
+    if plan.unusable_partial is not None and plan.partial.is_file():
+        os.replace(plan.partial, plan.set_aside)
     resumed = plan.resumed_episodes
     started = time.perf_counter()
     episodes = _roll_out(plan)

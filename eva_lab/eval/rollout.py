@@ -83,6 +83,13 @@ class RolloutSettings(DecisionSettings):
         flag("trace", self.trace)
 
 
+def check_settings(settings: object) -> RolloutSettings:
+    """``settings`` if it is a :class:`RolloutSettings` (a loop's bare ``DecisionSettings`` has no split)."""
+    if not isinstance(settings, RolloutSettings):
+        raise ValueError(f"settings must be a RolloutSettings (the loop's settings plus the split), got {settings!r}")
+    return settings
+
+
 @dataclass
 class EpisodeResult:
     """One evaluated episode.
@@ -167,6 +174,7 @@ def run_episode(
     Images are rendered only where the next decision reads them, or on every step for an
     ``observer`` (which sees every :class:`DecisionEvent`).
     """
+    check_settings(settings)
     loop = DecisionLoop(agent, env, settings, render_every_step=observer is not None)
     seed = eval_seed(index, settings.split)
     log = _EpisodeLog(trace=[] if settings.trace else None)
@@ -293,6 +301,7 @@ def run_episodes(
     ``workers`` spawned processes. ``on_result`` is called in this process as episodes finish
     (to save partial work); ``observer`` sees every decision and needs ``workers == 1``.
     """
+    check_settings(settings)
     positive_int("workers", workers)
     if observer is not None and workers > 1:
         raise ValueError(f"an observer sees decisions in this process only; use workers=1, not {workers}")

@@ -23,6 +23,7 @@ import torch
 from eva_lab.config import EvaConfig
 from eva_lab.config import preset as load_preset
 from eva_lab.model.eva import PHASES, Decision, Eva
+from eva_lab.validate import device as check_device
 from eva_lab.validate import non_negative_int, positive_int
 
 ACTION_TOLERANCE = 1e-5
@@ -161,8 +162,8 @@ def benchmark_decision(
     positive_int("repeats", repeats)
     non_negative_int("warmup", warmup)
     positive_int("threads", threads)
+    target = torch.device(check_device("device", device))
     config = load_preset(preset)
-    target = torch.device(device)
     _check_memory(preset, config, target)
     model, naive_runs, fast_runs = _time_decisions(config, target, steps, batch, repeats, warmup, threads)
     naive_ms, fast_ms = _medians(naive_runs), _medians(fast_runs)

@@ -10,9 +10,27 @@ never leaves a half-written file under the final name. Both files carry the same
 the two match, which also exposes a crash between the two renames (new weights next to an old
 sidecar).
 
+**Integrity.** The sidecar holds ``tensors_sha256``, the SHA-256 of the tensors as written
+(:func:`tensors_sha256`: each tensor's name, dtype, shape and raw bytes, in name order),
+computed from the very tensors handed to safetensors, so the weights file is byte for byte
+what it was without the hash. It is verified whenever tensors are read
+(:func:`load_checkpoint`, :func:`load_state_dict`) and by :func:`require_checkpoint` and
+:func:`find_checkpoint`, which read the file once to hash it; a mismatch (tensors overwritten
+or damaged in place) is a ``ValueError`` naming the file. :func:`valid_sidecar` and
+:func:`is_valid_checkpoint` only check that the pair is complete and consistent (no tensor is
+read). A sidecar of format version 1, written before hashes existed, has no hash: its
+tensors load unverified, as they always did; a version-2 sidecar without a hash is refused.
+
+**Incomplete versus damaged.** A save can be cut short only between its two renames or
+before the first, which leaves one file missing or the two from different saves: that is
+:class:`IncompleteCheckpoint` (a ``ValueError``), which training treats as "not saved yet"
+and simply redoes. Anything else -- a truncated or unreadable weights file, a sidecar that is
+not JSON or not an eva-lab sidecar, tensors that do not match the hash -- is damage, a plain
+``ValueError`` that names the file and is never mistaken for a missing checkpoint.
+
 This module is the one owner of that layout: consumers look a checkpoint up with
-:func:`require_checkpoint` (or :func:`valid_sidecar` where "absent" is a normal answer) and
-delete one with :func:`remove_checkpoint`.
+:func:`require_checkpoint` (or :func:`find_checkpoint` where "absent" is a normal answer, or
+:func:`valid_sidecar` where a cheap yes/no is enough) and delete one with :func:`remove_checkpoint`.
 
 Training state for resuming uses the same two-file form: :func:`flatten_optimizer_state`
 turns an optimizer's ``state_dict`` into named tensors plus JSON metadata that
@@ -22,8 +40,10 @@ turns an optimizer's ``state_dict`` into named tensors plus JSON metadata that
 
 from __future__ import annotations
 
+import hashlib
 import json
 import uuid
+from collections.abc import Iterable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -35,7 +55,7 @@ from torch import nn
 
 from eva_lab.config import EvaConfig
 from eva_lab.provenance import git_commit
-from eva_lab.run import atomic_path, atomic_write_text
+from eva_lab.run import atomic_path, atomic_write_text, read_json
 
 CHECKPOINT_FORMAT = "eva-lab.checkpoint"
 """Sidecar ``format`` of a module checkpoint written by :func:`save_checkpoint`."""
@@ -43,11 +63,18 @@ CHECKPOINT_FORMAT = "eva-lab.checkpoint"
 TENSORS_FORMAT = "eva-lab.tensors"
 """Sidecar ``format`` of a plain tensor file written by :func:`save_state_dict`."""
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""Sidecar version: 2 adds ``tensors_sha256``; version 1 sidecars (no hash) still load, unverified."""
+
+HASH_KEY = "tensors_sha256"
 OPTIMIZER_PREFIX = "optimizer."
 """Key prefix of the tensors :func:`flatten_optimizer_state` returns."""
 
 _ID_KEY = "checkpoint_id"
+
+
+class IncompleteCheckpoint(ValueError):
+    """No checkpoint, or the remains of a save that did not finish (a file missing, or the two from different saves)."""
 
 
 def sidecar_path(path: Path) -> Path:
@@ -87,24 +114,58 @@ def _storable(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return out
 
 
+def _digest(items: Iterable[tuple[str, torch.Tensor]]) -> str:
+    digest = hashlib.sha256()
+    for name, tensor in items:
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy())
+    return digest.hexdigest()
+
+
+def tensors_sha256(tensors: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 (hex) over ``tensors`` in name order: each name, dtype, shape and raw bytes."""
+    return _digest((name, tensors[name]) for name in sorted(tensors))
+
+
+def _file_sha256(path: Path) -> str:
+    """:func:`tensors_sha256` of the tensors in safetensors file ``path``, read one tensor at a time."""
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            return _digest((name, handle.get_tensor(name)) for name in sorted(handle.keys()))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"checkpoint weights {path} are not a readable safetensors file: {err}") from None
+
+
+def _check_sha256(path: Path, sidecar: dict[str, Any], digest: str) -> None:
+    """``ValueError`` unless ``digest`` (of the tensors read from ``path``) is the one the sidecar recorded."""
+    expected = sidecar.get(HASH_KEY)
+    if expected is None and sidecar.get("version", 1) == 1:
+        return  # written before hashes existed: nothing to verify against
+    if expected != digest:
+        what = "has no tensor hash" if expected is None else "holds another tensor hash"
+        raise ValueError(
+            f"checkpoint {path}: tensors do not match the hash in its sidecar {sidecar_path(path)} "
+            f"(the sidecar {what}); the file was changed or damaged"
+        )
+
+
 def _write_pair(path: Path, tensors: dict[str, torch.Tensor], sidecar: dict[str, Any]) -> None:
     checkpoint_id = uuid.uuid4().hex
-    text = _json_text({**sidecar, _ID_KEY: checkpoint_id}, f"metadata for {path}")
     storable = _storable(tensors)
+    text = _json_text({**sidecar, _ID_KEY: checkpoint_id, HASH_KEY: tensors_sha256(storable)}, f"metadata for {path}")
     with atomic_path(path) as tmp:
         save_file(storable, str(tmp), metadata={_ID_KEY: checkpoint_id, "format": sidecar["format"]})
     atomic_write_text(sidecar_path(path), text)
 
 
 def read_sidecar(path: Path) -> dict[str, Any]:
-    """The sidecar of the weights file ``path``; ``ValueError`` if it is missing or unreadable."""
+    """The sidecar of the weights file ``path``; ``IncompleteCheckpoint`` if missing, ``ValueError`` if unreadable."""
     side = sidecar_path(_check_path(path))
     try:
-        data = json.loads(side.read_text())
+        data = read_json(side, "checkpoint sidecar")
     except FileNotFoundError:
-        raise ValueError(f"checkpoint {path} has no sidecar {side}; the save did not complete") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"sidecar {side} is not valid JSON: {err}") from None
+        raise IncompleteCheckpoint(f"checkpoint {path} has no sidecar {side}; the save did not complete") from None
     if (
         not isinstance(data, dict)
         or data.get("format") not in (CHECKPOINT_FORMAT, TENSORS_FORMAT)
@@ -122,21 +183,23 @@ def _header_id(path: Path) -> str | None:
         return (handle.metadata() or {}).get(_ID_KEY)
 
 
-def _verified_sidecar(path: Path) -> dict[str, Any]:
-    """The sidecar, after checking that the weights file exists and belongs to it."""
+def _verified_sidecar(path: Path, tensors: bool = False) -> dict[str, Any]:
+    """The sidecar, after checking that the weights file exists and belongs to it (and, with ``tensors``, its hash)."""
     path = _check_path(path)
     data = read_sidecar(path)
     if not path.exists():
-        raise ValueError(f"checkpoint weights {path} are missing (sidecar {sidecar_path(path)} exists)")
+        raise IncompleteCheckpoint(f"checkpoint weights {path} are missing (sidecar {sidecar_path(path)} exists)")
     try:
         header_id = _header_id(path)
     except (SafetensorError, OSError) as err:
         raise ValueError(f"checkpoint weights {path} are not a readable safetensors file: {err}") from None
     if header_id != data[_ID_KEY]:
-        raise ValueError(
+        raise IncompleteCheckpoint(
             f"checkpoint {path} and its sidecar do not belong together (weights id {header_id!r}, "
             f"sidecar id {data[_ID_KEY]!r}); the save was interrupted -- save it again"
         )
+    if tensors:
+        _check_sha256(path, data, _file_sha256(path))
     return data
 
 
@@ -153,21 +216,37 @@ def valid_sidecar(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def require_checkpoint(path: Path, hint: str) -> dict[str, Any]:
-    """The verified sidecar of the checkpoint at ``path``, or a ``ValueError`` saying why not and ``hint``.
+def require_checkpoint(path: Path, hint: str, damaged_hint: str = "") -> dict[str, Any]:
+    """The verified sidecar of checkpoint ``path`` (tensors hashed), or a ``ValueError`` saying why not.
 
-    The one lookup every consumer of a checkpoint uses: it tells a missing checkpoint ("train
-    it first") apart from a broken one (the reason is in the message).
+    The one lookup every consumer of a checkpoint uses: it tells a missing checkpoint apart
+    from a broken one. A missing or half-saved checkpoint raises :class:`IncompleteCheckpoint`
+    ending in ``hint`` (e.g. "train it first"); a damaged one a plain ``ValueError`` with the
+    reason and ``damaged_hint`` (default ``hint``; e.g. "retrain it with ... --restart").
     """
     path = _check_path(path)
     if not path.exists() and not sidecar_path(path).exists():
-        raise ValueError(f"no checkpoint at {path}; {hint}")
+        raise IncompleteCheckpoint(f"no checkpoint at {path}; {hint}")
     try:
-        return _verified_sidecar(path)
+        return _verified_sidecar(path, tensors=True)
+    except IncompleteCheckpoint as err:
+        raise IncompleteCheckpoint(f"{err}; {hint}") from None
     except OSError as err:
-        raise ValueError(f"checkpoint {path} cannot be read ({err}); {hint}") from None
+        raise ValueError(f"checkpoint {path} cannot be read ({err}); {damaged_hint or hint}") from None
     except ValueError as err:
-        raise ValueError(f"{err}; {hint}") from None
+        raise ValueError(f"{err}; {damaged_hint or hint}") from None
+
+
+def find_checkpoint(path: Path, damaged_hint: str) -> dict[str, Any] | None:
+    """The verified sidecar of checkpoint ``path``, or ``None`` where there is none or only a half-finished save.
+
+    A damaged checkpoint is still a ``ValueError`` (ending in ``damaged_hint``): it is never
+    taken for an absent one.
+    """
+    try:
+        return require_checkpoint(path, damaged_hint, damaged_hint)
+    except IncompleteCheckpoint:
+        return None
 
 
 def remove_checkpoint(path: Path) -> None:
@@ -260,7 +339,7 @@ def load_checkpoint(path: Path, module: nn.Module, strict: bool = True) -> dict[
         raise ValueError(
             f"checkpoint {path} does not fit {type(module).__name__}: {first}{tail}; was it saved with another config?"
         )
-    tensors = load_file(str(path))
+    tensors = _read_tensors(path, sidecar)
     module.load_state_dict({k: v for k, v in tensors.items() if k in expected}, strict=strict)
     return sidecar
 
@@ -277,7 +356,20 @@ def load_state_dict(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
     """The tensors (on the CPU) and metadata written by :func:`save_state_dict`."""
     path = _check_path(path)
     sidecar = _verified_sidecar(path)
-    return load_file(str(path)), sidecar["metadata"]
+    return _read_tensors(path, sidecar), sidecar["metadata"]
+
+
+def _read_tensors(path: Path, sidecar: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """Every tensor of ``path`` (on the CPU), verified against the sidecar's hash."""
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"checkpoint weights {path} are not a readable safetensors file: {err}") from None
+    try:
+        _check_sha256(path, sidecar, tensors_sha256(tensors))
+    except ValueError as err:
+        raise ValueError(f"{err} -- rerun the step that wrote it") from None
+    return tensors
 
 
 def _split_tensors(value: Any, key: str, tensors: dict[str, torch.Tensor]) -> Any:

@@ -28,7 +28,14 @@ from torch import nn
 from eva_lab.config import EvaConfig
 from eva_lab.model.attention import FeedForward, KeyValue, attend
 from eva_lab.model.hooks import HookPoint
-from eva_lab.validate import check_same_batch, check_tensor, finite_number, is_int, non_negative_int
+from eva_lab.validate import (
+    accepted_dtypes,
+    check_same_batch,
+    check_tensor,
+    finite_number,
+    is_int,
+    non_negative_int,
+)
 
 TIME_FREQUENCIES = 256
 """Number of sinusoidal features of the flow time tau (half sines, half cosines)."""
@@ -220,8 +227,9 @@ class FlowPolicy(nn.Module):
 
     # -- input checks -------------------------------------------------------------------
     def _check_conditioning(self, c_t: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor) -> None:
-        check_tensor("c_t", c_t, ("B", self.num_tokens, self.context_dim))
-        check_tensor("text", text, ("B", "L", self.text_dim))
+        dtypes = accepted_dtypes(self.head.weight)
+        check_tensor("c_t", c_t, ("B", self.num_tokens, self.context_dim), dtype=dtypes)
+        check_tensor("text", text, ("B", "L", self.text_dim), dtype=dtypes)
         check_tensor("text_mask", text_mask, (text.shape[0], text.shape[1]), dtype_kind="bool")
         check_same_batch(c_t=c_t, text=text)
         empty = (~text_mask.any(dim=1)).nonzero().flatten().tolist()
@@ -232,7 +240,8 @@ class FlowPolicy(nn.Module):
             )
 
     def _check_actions(self, name: str, x: torch.Tensor, batch: int | None = None) -> None:
-        check_tensor(name, x, ("B" if batch is None else batch, self.horizon, self.action_dim))
+        expected = ("B" if batch is None else batch, self.horizon, self.action_dim)
+        check_tensor(name, x, expected, dtype=accepted_dtypes(self.head.weight))
 
     def _flow_times(self, tau: torch.Tensor | float, batch: int, like: torch.Tensor) -> torch.Tensor:
         if is_int(tau) or isinstance(tau, float):

@@ -33,7 +33,7 @@ from torch import nn
 from eva_lab.config import EvaConfig
 from eva_lab.model.attention import MultiBranchBlock
 from eva_lab.model.features import FeatureNorm
-from eva_lab.validate import check_tensor
+from eva_lab.validate import accepted_dtypes, check_tensor
 
 
 class Refiner(nn.Module):
@@ -93,18 +93,20 @@ class Refiner(nn.Module):
         ``future`` may be ``None`` when the future branch is off and ``proposal`` when the
         proposal branch is off; an input given to a switched-off branch is checked and ignored.
         """
-        check_tensor("c_t", c_t, ("B", self.num_tokens, self.context_dim))
+        dtypes = accepted_dtypes(self.head.weight)
+        check_tensor("c_t", c_t, ("B", self.num_tokens, self.context_dim), dtype=dtypes)
         batch = c_t.shape[0]
-        for name, x, used, expected in (
-            ("future", future, self.use_future, (batch, self.num_tokens, self.feature_dim)),
-            ("proposal", proposal, self.use_proposal, (batch, self.horizon, self.action_dim)),
+        future_dtypes = accepted_dtypes(self.head.weight, self.feature_norm.mean) if self.use_future else dtypes
+        for name, x, used, expected, accepted in (
+            ("future", future, self.use_future, (batch, self.num_tokens, self.feature_dim), future_dtypes),
+            ("proposal", proposal, self.use_proposal, (batch, self.horizon, self.action_dim), dtypes),
         ):
             if x is None and used:
                 raise ValueError(
                     f"{name} is None but the refiner's {name} branch is on; expected a tensor of shape {expected}"
                 )
             if x is not None:
-                check_tensor(name, x, expected)
+                check_tensor(name, x, expected, dtype=accepted)
         xs = self._tokens(c_t, future, proposal)
         for block in self.blocks:
             xs = block(xs)

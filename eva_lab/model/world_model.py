@@ -35,7 +35,7 @@ from eva_lab.model.attention import (
 )
 from eva_lab.model.features import FeatureNorm
 from eva_lab.model.hooks import HookPoint
-from eva_lab.validate import check_same_batch, check_tensor
+from eva_lab.validate import accepted_dtypes, check_same_batch, check_tensor
 
 
 @dataclass
@@ -111,10 +111,11 @@ class WorldModel(nn.Module):
 
     # -- input checks -------------------------------------------------------------------
     def _check_features(self, features: torch.Tensor, name: str = "features") -> None:
-        check_tensor(name, features, ("B", self.num_tokens, self.feature_dim))
+        dtypes = accepted_dtypes(self.head.weight, promoted_by=self.feature_norm.mean)
+        check_tensor(name, features, ("B", self.num_tokens, self.feature_dim), dtype=dtypes)
 
     def _check_actions(self, actions: torch.Tensor) -> None:
-        check_tensor("actions", actions, ("B", self.horizon, self.action_dim))
+        check_tensor("actions", actions, ("B", self.horizon, self.action_dim), dtype=accepted_dtypes(self.head.weight))
 
     # -- token groups ------------------------------------------------------------------
     def _current_tokens(self, features: torch.Tensor) -> torch.Tensor:

@@ -2,9 +2,11 @@
 
 A thin wrapper: :func:`eva_lab.train.pipeline.train_checkpoint` trains and returns a
 :class:`~eva_lab.train.pipeline.TrainResult`; this command prints it (rank 0 only). The run's
-``config.json`` is authoritative (written from ``--preset`` on first use); command-line overrides
-(``--steps``, ``--batch-size``, ``--no-bf16``, ``--seed``) change only this invocation's training
-recipe and are recorded in the checkpoint sidecar. The same command runs under
+``config.json`` is authoritative (written from ``--preset`` on first use, once every flag is
+checked); command-line overrides (``--steps``, ``--batch-size``, ``--no-bf16``, ``--seed``) change
+only this invocation's training recipe and are recorded in the checkpoint sidecar. Rerunning an
+interrupted command resumes it (same final weights as an uninterrupted run); ``--restart``
+starts the stage over. The same command runs under
 ``torchrun --nproc-per-node K -m eva_lab.cli -- train ...`` (see :mod:`eva_lab.train.distributed`).
 """
 
@@ -35,18 +37,20 @@ def train(
     stage: int,
     variant: str = "",
     preset: str | None = None,
-    resume: bool = False,
+    restart: bool = False,
     steps: int | None = None,
     batch_size: int | None = None,
     bf16: Annotated[bool | None, tyro.conf.DisallowNone] = None,
     seed: int | None = None,
+    device: str | None = None,
 ) -> int:
     """Train one ω-EVA stage on a run's feature cache and write checkpoints/<stage[-variant]>.safetensors.
 
     Stage 1: world model, variable-horizon L1 (L_wm). Stage 2: flow policy on c_t and text, the
     world model (from stage1) co-trained with lambda_wm * L_wm. Stage 3: refiner with masked L1
     on proposals imagined by the frozen stage2 world model and policy. A checkpoint already
-    trained to the configured steps is kept and the command returns at once.
+    trained to the configured steps is kept and the command returns at once; an interrupted
+    training (killed, Ctrl-C) continues from its last saved state when the same command is rerun.
 
     Variants ('+'-joined): stage 2 'wm-frozen' (only the policy trains) or 'raw-features' (the
     policy reads the frozen encoder features); stage 3 'no-future', 'no-proposal', 'steps-N'
@@ -60,13 +64,14 @@ def train(
         stage: Training stage: 1, 2 or 3.
         variant: Ablation variant tokens joined by '+' (empty: the main model).
         preset: Config preset for a new run (tiny, small, paper); default: the run's, or small for a new run.
-        resume: Continue from the last saved training state of this checkpoint, if any.
+        restart: Start this stage over: discard its saved training state and retrain a finished checkpoint.
         steps: Training steps for this stage (default: the config's stageN_steps).
         batch_size: Samples per step and process (default: the config's).
         bf16: bfloat16 autocast on or off (default: the config's).
         seed: Seed of initialisation, sampling and flow noise (default: the config's).
+        device: torch device to train on (cpu, cuda, cuda:1; default: cuda:0 if present, else cpu).
     """
-    result = train_checkpoint(run, stage, variant, preset, resume, steps, batch_size, bf16, seed)
+    result = train_checkpoint(run, stage, variant, preset, restart, steps, batch_size, bf16, seed, device)
     if result.rank == 0:
         tqdm.write(describe(result))
     return 0

@@ -3,7 +3,9 @@
 ``torchrun`` (or any launcher following its convention) sets ``RANK``, ``WORLD_SIZE`` and
 ``LOCAL_RANK``. When they are present, :func:`distributed` joins the process group -- NCCL
 when CUDA is available, gloo otherwise -- and picks ``cuda:LOCAL_RANK`` (or the CPU). Without
-them the same code runs as a single process of rank 0. Every rank trains the same model under
+them the same code runs as a single process of rank 0, on ``cuda:0`` if there is one. A
+``device`` argument (``eva-lab train --device``) overrides the choice: ``cpu`` always works,
+and under torchrun ``cuda`` means ``cuda:LOCAL_RANK``. Every rank trains the same model under
 ``DistributedDataParallel``; ranks differ only in their data shard and flow noise, drawn from
 rank-offset seeds (:func:`derive_seed`). Only rank 0 writes checkpoints and logs.
 
@@ -22,6 +24,8 @@ from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+
+from eva_lab.validate import device as check_device
 
 ENV_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
 
@@ -81,11 +85,26 @@ def _env_int(name: str) -> int:
     return number
 
 
-def context_from_env() -> DistContext:
-    """Read rank, world size and local rank from the environment; choose the device. Joins nothing."""
+def _rank_device(local_rank: int, device: str | None) -> torch.device:
+    """The device of rank ``local_rank`` under torchrun: the CPU if asked or without CUDA, else ``cuda:LOCAL_RANK``."""
+    wanted = torch.device(device) if device is not None else None
+    if (wanted is not None and wanted.type == "cpu") or not torch.cuda.is_available():
+        return torch.device("cpu")
+    if wanted is not None and (wanted.type != "cuda" or wanted.index not in (None, local_rank)):
+        raise ValueError(f"--device={device!r} under torchrun: each rank uses cuda:LOCAL_RANK; pass 'cuda' or 'cpu'")
+    if local_rank >= torch.cuda.device_count():
+        raise ValueError(f"LOCAL_RANK={local_rank} but only {torch.cuda.device_count()} CUDA device(s) are visible")
+    return torch.device(f"cuda:{local_rank}")
+
+
+def context_from_env(device: str | None = None) -> DistContext:
+    """Rank, world size and local rank from the environment, and the device (``device`` checked). Joins nothing."""
+    if device is not None:
+        check_device("device", device)
     present = [name for name in ENV_VARS if name in os.environ]
     if not present:
-        return DistContext(device=torch.device("cuda:0" if torch.cuda.is_available() else "cpu"))
+        chosen = device if device is not None else "cuda:0" if torch.cuda.is_available() else "cpu"
+        return DistContext(device=torch.device(chosen))
     missing = [name for name in ENV_VARS if name not in os.environ]
     if missing:
         raise ValueError(
@@ -95,22 +114,17 @@ def context_from_env() -> DistContext:
     rank, world_size, local_rank = (_env_int(name) for name in ENV_VARS)
     if world_size == 0 or rank >= world_size:
         raise ValueError(f"RANK={rank} must be < WORLD_SIZE={world_size} (and WORLD_SIZE >= 1)")
-    if torch.cuda.is_available():
-        if local_rank >= torch.cuda.device_count():
-            raise ValueError(f"LOCAL_RANK={local_rank} but only {torch.cuda.device_count()} CUDA device(s) are visible")
-        device = torch.device(f"cuda:{local_rank}")
-    else:
-        device = torch.device("cpu")
-    return DistContext(rank=rank, world_size=world_size, local_rank=local_rank, device=device)
+    return DistContext(rank=rank, world_size=world_size, local_rank=local_rank, device=_rank_device(local_rank, device))
 
 
 @contextmanager
-def distributed() -> Iterator[DistContext]:
+def distributed(device: str | None = None) -> Iterator[DistContext]:
     """This process's :class:`DistContext`; joins (and finally leaves) the process group if launched by torchrun.
 
-    A process group that is already initialised (an outer caller owns it) is reused and left open.
+    ``device`` as for :func:`context_from_env`. A process group that is already initialised (an
+    outer caller owns it) is reused and left open.
     """
-    ctx = context_from_env()
+    ctx = context_from_env(device)
     owns_group = ctx.enabled and not dist.is_initialized()
     if ctx.device.type == "cuda":
         torch.cuda.set_device(ctx.device)

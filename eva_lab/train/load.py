@@ -18,17 +18,24 @@ the variant implies and loads the weights strictly:
 
 The sidecar config of a ``steps-N`` variant has ``policy.euler_steps = N``, so the Eva samples
 proposals with the budget it was trained under unless ``act(steps=...)`` says otherwise.
+
+Every checkpoint is looked up with :func:`~eva_lab.model.checkpoint.require_checkpoint` (its
+tensors verified against the sidecar's hash; a missing one says how to train it, a damaged one
+how to retrain it with ``--restart``) and checked against the run's ``config.json``
+(:func:`check_against_run`, which names every differing field), by :func:`load_eva` for
+evaluation, probes and dashboards and by :func:`complete_checkpoint` for training.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
 from torch import nn
 
-from eva_lab.config import EvaConfig
-from eva_lab.model.checkpoint import load_checkpoint, require_checkpoint, valid_sidecar
+from eva_lab.config import EvaConfig, differences
+from eva_lab.model.checkpoint import find_checkpoint, load_checkpoint, require_checkpoint
 from eva_lab.model.eva import Eva
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
@@ -38,6 +45,23 @@ from eva_lab.train.stages import RawFeatureEncoder, parse_variant
 
 _TRAINING_KEYS = frozenset({"stage", "variant", "step", "steps"})
 """Metadata every training checkpoint's sidecar carries (written by ``eva-lab train``)."""
+
+
+def run_config(run: RunDir) -> EvaConfig | None:
+    """The run's ``config.json`` (any error names the file), or ``None`` while the run has none."""
+    return run.config() if run.has_config() else None
+
+
+def train_command(run_dir: str | Path, name: str, restart: bool = False) -> str:
+    """The ``eva-lab train`` command line that writes training checkpoint ``name`` (e.g. ``stage3-no-future``)."""
+    match = re.fullmatch(r"stage(\d)(?:-(.+))?", name)
+    stage = f"--stage {match[1]}" + (f" --variant {match[2]}" if match and match[2] else "") if match else "--stage N"
+    return f"`eva-lab train --run {run_dir} {stage}{' --restart' if restart else ''}`"
+
+
+def _hints(run_dir: str | Path, name: str) -> tuple[str, str]:
+    """What to run for a missing and for a damaged checkpoint ``name``."""
+    return f"train it with {train_command(run_dir, name)}", f"retrain it with {train_command(run_dir, name, True)}"
 
 
 def _training_metadata(path: Path, sidecar: dict[str, Any]) -> dict[str, Any]:
@@ -52,25 +76,34 @@ def _training_metadata(path: Path, sidecar: dict[str, Any]) -> dict[str, Any]:
 
 
 def complete_checkpoint(run_dir: str | Path, name: str, steps: int | None = None) -> dict[str, Any] | None:
-    """The sidecar of checkpoint ``name`` if it is valid and finished, else ``None``.
+    """The verified sidecar of training checkpoint ``name`` if it is finished, else ``None``.
 
     Finished means trained to the end: ``step == steps`` of its own run, and, when ``steps`` is
-    given, that number of steps.
+    given, that number of steps. ``None`` also for no checkpoint, the remains of an interrupted
+    save, or a checkpoint not written by training. A damaged checkpoint (unreadable, or tensors
+    that do not match their hash) and a finished one that contradicts the run's ``config.json``
+    are a ``ValueError`` naming the file and how to retrain it.
     """
-    sidecar = valid_sidecar(RunDir(run_dir).checkpoint(name))
+    run = RunDir(run_dir)
+    path = run.checkpoint(name)
+    sidecar = find_checkpoint(path, _hints(run_dir, name)[1])
     if sidecar is None or not _TRAINING_KEYS <= set(sidecar.get("metadata", {})):
         return None
     meta = sidecar["metadata"]
-    done = meta["step"] == meta["steps"] and (steps is None or meta["steps"] == steps)
-    return sidecar if done else None
+    if not (meta["step"] == meta["steps"] and (steps is None or meta["steps"] == steps)):
+        return None
+    config = run_config(run)
+    if config is not None:
+        check_against_run(path, sidecar, config)
+    return sidecar
 
 
-def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        name = f"{prefix}{key}"
-        out.update(_flat(value, f"{name}.") if isinstance(value, dict) else {name: value})
-    return out
+def saved_config(path: Path, sidecar: dict[str, Any]) -> EvaConfig:
+    """The configuration checkpoint ``path`` was saved with; a ``ValueError`` naming the file if it is not valid."""
+    try:
+        return EvaConfig.from_dict(sidecar["config"])
+    except (KeyError, ValueError, TypeError) as err:
+        raise ValueError(f"the sidecar of checkpoint {path} holds no valid configuration ({err})") from None
 
 
 def check_against_run(path: Path, sidecar: dict[str, Any], run_config: EvaConfig) -> None:
@@ -82,17 +115,13 @@ def check_against_run(path: Path, sidecar: dict[str, Any], run_config: EvaConfig
     """
     meta = _training_metadata(path, sidecar)
     expected = parse_variant(int(meta["stage"]), str(meta["variant"])).apply(run_config).to_dict()
-    saved = EvaConfig.from_dict(sidecar["config"]).to_dict()
-    keys = sorted(k for k in {**_flat(expected), **_flat(saved)} if not k.startswith("train."))
-    flat_expected, flat_saved = _flat(expected), _flat(saved)
-    differing = [k for k in keys if flat_expected.get(k) != flat_saved.get(k)]
+    saved = saved_config(path, sidecar).to_dict()
+    differing = differences(saved, expected, skip=("train.",))
     if differing:
-        shown = "; ".join(
-            f"{k}: checkpoint {flat_saved.get(k)!r}, config.json {flat_expected.get(k)!r}" for k in differing
-        )
+        shown = "; ".join(f"{k}: checkpoint {a!r}, config.json {b!r}" for k, a, b in differing)
         raise ValueError(
             f"checkpoint {path} does not match the run's config.json ({shown}); "
-            "restore config.json or retrain the checkpoint in another run"
+            "restore config.json, or retrain the checkpoint (--restart) under the new configuration"
         )
 
 
@@ -126,11 +155,12 @@ def load_eva(run_dir: str | Path, name: str = "stage3", imagine_with: str = "") 
     """
     run = RunDir(run_dir)
     path = run.checkpoint(name)
-    sidecar = require_checkpoint(path, f"train it with `eva-lab train --run {run_dir} --stage ...`")
+    sidecar = require_checkpoint(path, *_hints(run_dir, name))
     meta = _training_metadata(path, sidecar)
-    if run.has_config():
-        check_against_run(path, sidecar, run.config())
-    config = EvaConfig.from_dict(sidecar["config"])
+    config = run_config(run)
+    if config is not None:
+        check_against_run(path, sidecar, config)
+    config = saved_config(path, sidecar)
     eva = _modules(config, int(meta["stage"]), str(meta["variant"]))
     saved = nn.ModuleDict({"world_model": eva.world_model}) if meta["stage"] == 1 else eva  # Stage 1 saves the WM alone
     load_checkpoint(path, saved, strict=True)

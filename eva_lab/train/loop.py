@@ -15,12 +15,15 @@ Choices:
 * Determinism: the sampler's generator and the flow-noise generator (policy time/noise,
   Stage 3 proposals) are the only randomness; both are seeded and saved.
 
-Resuming: every ``checkpoint_every`` steps rank 0 writes the training state --
-trainable parameters, AdamW state, the step, and every rank's generator states -- with
-:func:`eva_lab.model.checkpoint.save_state_dict` (safetensors + JSON, no pickle), then the
-inference checkpoint through the caller's ``save``. ``resume=True`` continues from that state
-bit for bit: an interrupted and resumed run ends with the same weights as an uninterrupted
-one. The training state is deleted once the final checkpoint is written.
+Resuming (the default): every ``checkpoint_every`` steps rank 0 writes the training state --
+trainable parameters, AdamW state, the step, every rank's generator states and the caller's
+``identity`` (the effective configuration) -- with :func:`eva_lab.model.checkpoint.save_state_dict`
+(safetensors + JSON with a tensor hash, no pickle), then the inference checkpoint through the
+caller's ``save``. A later :func:`fit` of the same training continues from that state bit for
+bit: an interrupted and resumed run ends with the same weights as an uninterrupted one. No
+state, or the remains of a state save cut short, means step 0; a damaged state, or one saved
+under other settings, is refused with the reason (``restart=True`` discards it and starts
+over). The training state is deleted once the final checkpoint is written.
 
 Metrics go to a JSON-lines file, one record per ``log_every`` steps: step, loss, its
 components (``loss_<name>``), lr, grad norm, samples/s (all ranks) and elapsed seconds.
@@ -31,21 +34,21 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
-from eva_lab.config import TrainConfig
+from eva_lab.config import TrainConfig, differences
 from eva_lab.model.checkpoint import (
+    IncompleteCheckpoint,
     flatten_optimizer_state,
-    is_valid_checkpoint,
     load_state_dict,
     remove_checkpoint,
     restore_optimizer_state,
@@ -57,6 +60,7 @@ from eva_lab.train.stages import Objective
 from eva_lab.validate import positive_int
 
 STATE_FORMAT = "eva-lab/train-state/v1"
+RESTART_HINT = "start this stage over with --restart"
 
 
 class BatchSampler(Protocol):
@@ -169,7 +173,7 @@ class _Trainer:
         steps: int,
         ctx: DistContext,
         state_path: Path,
-        seed: int,
+        identity: Mapping[str, Any],
     ):
         self.objective, self.sampler, self.recipe, self.steps, self.ctx, self.state_path = (
             objective,
@@ -179,12 +183,13 @@ class _Trainer:
             ctx,
             state_path,
         )
+        self.identity = json.loads(json.dumps(dict(identity)))  # as it reads back from the state (tuples -> lists)
         objective.to(ctx.device).train()
         self.trainable = {name: p for name, p in objective.named_parameters() if p.requires_grad}
         self.optimizer = torch.optim.AdamW(
             parameter_groups(objective, recipe.weight_decay), lr=recipe.lr, betas=recipe.betas
         )
-        self.noise = torch.Generator(device=ctx.device).manual_seed(derive_seed(seed, "noise", ctx.rank))
+        self.noise = torch.Generator(device=ctx.device).manual_seed(derive_seed(recipe.seed, "noise", ctx.rank))
         self.model: nn.Module = objective
         if ctx.enabled:
             device_ids = [ctx.device.index] if ctx.device.type == "cuda" else None
@@ -209,11 +214,21 @@ class _Trainer:
             "world_size": self.ctx.world_size,
             "elapsed_s": summary.elapsed_s,
             "optimizer": optim_meta,
+            "identity": self.identity,
         }
         save_state_dict(self.state_path, tensors, meta)
 
-    def load_state(self) -> None:
-        tensors, meta = load_state_dict(self.state_path)
+    def _read_state(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]] | None:
+        """The saved state's tensors and metadata; ``None`` if there is none (or only a cut-short save)."""
+        try:
+            return load_state_dict(self.state_path)
+        except IncompleteCheckpoint:
+            return None
+        except ValueError as err:
+            raise ValueError(f"{err} (the saved state of an unfinished training); {RESTART_HINT}") from None
+
+    def _check_state(self, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+        """``ValueError`` unless the saved state belongs to this very training (settings, parameters, shapes)."""
         expected = {
             "format": STATE_FORMAT,
             "steps": self.steps,
@@ -224,15 +239,31 @@ class _Trainer:
             if meta.get(key) != want:
                 raise ValueError(
                     f"training state {self.state_path} has {key}={meta.get(key)!r} but this run has {key}={want!r}; "
-                    f"resume with the same settings, or start afresh without --resume"
+                    f"resume with the same settings, or {RESTART_HINT}"
                 )
-        names = {k[len("param.") :] for k in tensors if k.startswith("param.")}
-        if names != set(self.trainable):
-            missing, extra = sorted(set(self.trainable) - names), sorted(names - set(self.trainable))
+        changed = differences(meta["identity"], self.identity) if "identity" in meta else []  # none: an older state
+        if changed:
+            shown = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in changed)
+            raise ValueError(
+                f"training state {self.state_path} was saved under other settings ({shown}); "
+                f"restore them (config.json, flags), or {RESTART_HINT}"
+            )
+        names = {k[len("param.") :]: tuple(v.shape) for k, v in tensors.items() if k.startswith("param.")}
+        fits = {name: tuple(p.shape) for name, p in self.trainable.items()} == names
+        if not fits:
+            missing, extra = sorted(set(self.trainable) - set(names)), sorted(set(names) - set(self.trainable))
             raise ValueError(
                 f"training state {self.state_path} does not fit this objective: "
-                f"missing {missing[:3]}, unexpected {extra[:3]}"
+                f"missing {missing[:3]}, unexpected {extra[:3]} (or other shapes); {RESTART_HINT}"
             )
+
+    def load_state(self) -> bool:
+        """Continue from the saved training state; ``False`` (nothing changed) when there is none."""
+        saved = self._read_state()
+        if saved is None:
+            return False
+        tensors, meta = saved
+        self._check_state(tensors, meta)
         with torch.no_grad():
             for name, p in self.trainable.items():
                 p.copy_(tensors[f"param.{name}"])
@@ -243,6 +274,7 @@ class _Trainer:
         self.noise.set_state(tensors[f"rng.noise.{self.ctx.rank}"])
         self.step = int(meta["step"])
         self.elapsed_before = float(meta["elapsed_s"])
+        return True
 
     # -- one update ------------------------------------------------------------------------
     def update(self, metrics: _Metrics) -> None:
@@ -271,19 +303,22 @@ def fit(
     state_path: Path,
     log_path: Path,
     save: Callable[[Summary], None],
-    resume: bool = False,
+    restart: bool = False,
+    identity: Mapping[str, Any] | None = None,
     desc: str = "train",
 ) -> Summary:
-    """Train ``objective`` for ``steps`` updates (continuing a saved state when ``resume``).
+    """Train ``objective`` for ``steps`` updates, continuing the saved state at ``state_path`` unless ``restart``.
 
     ``recipe`` supplies lr, betas, weight decay, warmup, batch size, grad clip, bf16, seed,
     ``checkpoint_every`` and ``log_every``. ``save(summary)`` writes the inference checkpoint;
     rank 0 calls it every ``checkpoint_every`` steps and at the end, right after the
-    training state at ``state_path``. Every rank returns the final :class:`Summary`.
+    training state at ``state_path``. ``identity`` (JSON values, e.g. the effective config) is
+    stored with the state, and a state saved with other values is refused. Every rank
+    returns the final :class:`Summary`.
     """
     positive_int("steps", steps)
-    trainer = _Trainer(objective, sampler, recipe, steps, ctx, Path(state_path), recipe.seed)
-    _start(trainer, resume, log_path, desc)
+    trainer = _Trainer(objective, sampler, recipe, steps, ctx, Path(state_path), identity or {})
+    _start(trainer, restart, log_path, desc)
     summary = Summary(step=trainer.step, steps=steps, elapsed_s=trainer.elapsed_before)
     started = time.perf_counter()
     metrics = _Metrics(ctx.device)
@@ -304,17 +339,13 @@ def fit(
     return summary
 
 
-def _start(trainer: _Trainer, resume: bool, log_path: Path, desc: str) -> None:
-    """Continue a saved training state when ``resume``; rank 0 clears a stale one and trims the log to the step."""
-    if resume and is_valid_checkpoint(trainer.state_path):
-        trainer.load_state()
+def _start(trainer: _Trainer, restart: bool, log_path: Path, desc: str) -> None:
+    """Continue the saved training state unless ``restart``; rank 0 clears a stale one and trims the log to the step."""
+    resumed = not restart and trainer.load_state()
     if not trainer.ctx.is_main:
         return
-    if resume:
-        found = (
-            f"resuming from step {trainer.step}" if trainer.step else "no saved training state; starting from step 0"
-        )
-        tqdm.write(f"{desc}: {found} ({trainer.state_path})")
+    if resumed:
+        tqdm.write(f"{desc}: resuming from step {trainer.step} ({trainer.state_path})")
     if trainer.step == 0:
         remove_checkpoint(trainer.state_path)
     atomic_write_text(log_path, _read_log(log_path, trainer.step))

@@ -5,10 +5,17 @@
 (:mod:`eva_lab.train.cli`), probes and study runners call it. :func:`train_stage` is the same for
 a caller that already holds episodes and a recipe (tests, multi-process harnesses).
 
-The run's ``config.json`` is authoritative (written from ``preset`` on first use); the overrides
-(``steps``, ``batch_size``, ``bf16``, ``seed``) change only this call's training recipe and are
-recorded in the checkpoint sidecar. Under ``torchrun`` every rank calls it (see
-:mod:`eva_lab.train.distributed`); only rank 0 writes.
+The run's ``config.json`` is authoritative (written from ``preset`` on first use, but only
+once every argument is checked and the episodes are loaded, so a call that fails leaves no
+configuration behind); the overrides (``steps``, ``batch_size``, ``bf16``, ``seed``) change only
+this call's training recipe and are recorded in the checkpoint sidecar. Under ``torchrun``
+every rank calls it (see :mod:`eva_lab.train.distributed`); only rank 0 writes.
+
+Resume by default: a training that was interrupted continues from its last saved state
+(``checkpoints/<name>.resume.safetensors``) and ends with the same weights as an uninterrupted
+one; ``restart=True`` discards that state and also retrains a finished checkpoint. Every
+checkpoint training accepts -- a finished one it skips, a previous stage's it builds on -- is
+verified (tensor hash) and checked against ``config.json``; so is the saved state it resumes.
 """
 
 from __future__ import annotations
@@ -21,17 +28,18 @@ from typing import Any
 
 import torch
 
-from eva_lab.config import EvaConfig, TrainConfig
+from eva_lab.config import MAX_SEED, EvaConfig, TrainConfig
+from eva_lab.config import preset as load_preset
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer, load_or_fit
 from eva_lab.data.samplers import make_sampler
-from eva_lab.model.checkpoint import save_checkpoint
+from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext, derive_seed, distributed
-from eva_lab.train.load import complete_checkpoint, load_eva
+from eva_lab.train.load import complete_checkpoint, load_eva, run_config, train_command
 from eva_lab.train.loop import Summary, fit
 from eva_lab.train.stages import (
     Objective,
@@ -42,6 +50,8 @@ from eva_lab.train.stages import (
     WorldModelObjective,
     parse_variant,
 )
+from eva_lab.validate import device as check_device
+from eva_lab.validate import flag, int_in_range, positive_int
 
 
 @dataclass(frozen=True)
@@ -61,10 +71,23 @@ class TrainResult:
         return self.summary is None
 
 
+def check_overrides(steps: int | None, batch_size: int | None, bf16: bool | None, seed: int | None) -> None:
+    """``ValueError`` naming the first override that is out of range (``None`` = the config's value)."""
+    if steps is not None:
+        positive_int("steps", steps)
+    if batch_size is not None:
+        positive_int("batch_size", batch_size)
+    if bf16 is not None:
+        flag("bf16", bf16)
+    if seed is not None:
+        int_in_range("seed", seed, 0, MAX_SEED, "a 63-bit torch generator seed")
+
+
 def recipe_for(
     config: EvaConfig, stage: int, steps: int | None, batch_size: int | None, bf16: bool | None, seed: int | None
 ) -> TrainConfig:
-    """The run's TrainConfig with this invocation's overrides (validated by TrainConfig)."""
+    """The run's TrainConfig with this invocation's overrides (each checked under its own name first)."""
+    check_overrides(steps, batch_size, bf16, seed)
     changes: dict[str, object] = {}
     if steps is not None:
         changes[f"stage{stage}_steps"] = steps
@@ -75,11 +98,35 @@ def recipe_for(
 
 
 def _require_finished(run_dir: RunDir, name: str, needed_by: str) -> None:
+    """``ValueError`` unless checkpoint ``name`` is finished, intact and fits ``config.json`` (the error says which)."""
     if complete_checkpoint(run_dir.root, name) is None:
         raise ValueError(
             f"{needed_by} starts from checkpoint {name!r}, but {run_dir.checkpoint(name)} is missing or unfinished; "
-            f"train it first (`eva-lab train --run {run_dir.root} --stage {name[len('stage')]}`, "
-            "add --resume to continue)"
+            f"train it first with {train_command(run_dir.root, name)} (rerun it to continue an interrupted one)"
+        )
+
+
+def _planned_config(run_dir: RunDir, preset_name: str | None) -> EvaConfig:
+    """The run's ``config.json``, or for a new run the preset's configuration (written only once training starts)."""
+    chosen = load_preset(preset_name) if preset_name is not None else None  # checks the name first
+    existing = run_config(run_dir)
+    if existing is None:
+        return chosen if chosen is not None else load_preset("small")
+    if chosen is not None and chosen.name != existing.name:
+        raise ValueError(
+            f"run {run_dir.root} was created with preset {existing.name!r}, not {chosen.name!r}; "
+            f"use another --run or delete {run_dir.config_path}"
+        )
+    return existing
+
+
+def _check_batch(recipe: TrainConfig, episodes: Sequence[Episode]) -> None:
+    """The batch must not exceed the frames the episodes hold (every batch would repeat frames)."""
+    frames = sum(e.length for e in episodes)
+    if recipe.batch_size > frames:
+        raise ValueError(
+            f"batch size {recipe.batch_size} is larger than the {frames} frames of the run's {len(episodes)} "
+            f"episode(s); pass --batch-size {frames} or less, or collect more episodes"
         )
 
 
@@ -186,16 +233,19 @@ def train_stage(
     recipe: TrainConfig,
     episodes: Sequence[Episode],
     ctx: DistContext,
-    resume: bool = False,
+    restart: bool = False,
 ) -> Summary:
     """Train ``variant``'s stage of ``run_dir`` on ``episodes`` and write its checkpoint (rank 0).
 
-    The action normaliser is the run's ``normalization.json``, fitted on ``episodes`` by the
-    first stage that needs it. The checkpoint sidecar records the effective config (variant
-    switches applied, ``train`` = ``recipe``), stage, variant, proposal steps, step, final loss
-    and wall time.
+    Continues the stage's saved training state unless ``restart``. The action normaliser is
+    the run's ``normalization.json``, fitted on ``episodes`` by the first stage that needs it.
+    The checkpoint sidecar records the effective config (variant switches applied, ``train`` =
+    ``recipe``), stage, variant, proposal steps, step, final loss and wall time.
     """
-    config = run_dir.config()
+    config = run_config(run_dir)
+    if config is None:
+        raise ValueError(f"{run_dir.config_path} does not exist; create the run with a preset first")
+    _check_batch(recipe, episodes)
     normalizer = _shared_normalizer(run_dir, episodes, ctx)
     stage, name = variant.stage, variant.checkpoint_name
     sampler = make_sampler(stage, episodes, config, normalizer, seed=derive_seed(recipe.seed, "sampler", ctx.rank))
@@ -211,7 +261,8 @@ def train_stage(
         state_path=run_dir.resume_state(name),
         log_path=run_dir.train_log(name),
         save=_checkpoint_writer(run_dir.checkpoint(name), objective, effective, metadata),
-        resume=resume,
+        restart=restart,
+        identity={"config": effective.to_dict(), "run": metadata},
         desc=name,
     )
 
@@ -221,29 +272,39 @@ def train_checkpoint(
     stage: int,
     variant: str = "",
     preset: str | None = None,
-    resume: bool = False,
+    restart: bool = False,
     steps: int | None = None,
     batch_size: int | None = None,
     bf16: bool | None = None,
     seed: int | None = None,
+    device: str | None = None,
 ) -> TrainResult:
     """Train checkpoint ``stage[-variant]`` of run directory ``run`` on its episodes; see :func:`train_stage`.
 
     A checkpoint already trained to the configured steps is kept and nothing runs
-    (``result.skipped``). Arguments as for ``eva-lab train`` (:func:`eva_lab.train.cli.train`).
+    (``result.skipped``) unless ``restart``; an interrupted training continues from its saved
+    state. Every argument is checked before anything is written. Arguments as for ``eva-lab
+    train`` (:func:`eva_lab.train.cli.train`); ``device`` defaults to ``cuda:0`` if present, else the CPU.
     """
     chosen = parse_variant(stage, variant)
+    flag("restart", restart)
+    check_overrides(steps, batch_size, bf16, seed)
+    if device is not None:
+        check_device("device", device)
     run_dir = RunDir(run)
-    with distributed() as ctx:
-        if ctx.is_main:
-            run_dir.ensure_config(preset)
-        ctx.barrier()
-        config = run_dir.ensure_config(preset)
-        recipe = recipe_for(config, stage, steps, batch_size, bf16, seed)
-        total = recipe.steps_for(stage)
-        name = chosen.checkpoint_name
-        path = run_dir.checkpoint(name)
-        if complete_checkpoint(run_dir.root, name, steps=total) is not None:
+    config = _planned_config(run_dir, preset)
+    recipe = recipe_for(config, stage, steps, batch_size, bf16, seed)
+    total = recipe.steps_for(stage)
+    path = run_dir.checkpoint(chosen.checkpoint_name)
+    with distributed(device) as ctx:
+        if not restart and complete_checkpoint(run_dir.root, chosen.checkpoint_name, steps=total) is not None:
+            if ctx.is_main:  # a finished training needs no saved state (one left by a kill after the last save)
+                remove_checkpoint(run_dir.resume_state(chosen.checkpoint_name))
             return TrainResult(checkpoint=path, steps=total, summary=None, rank=ctx.rank)
-        summary = train_stage(run_dir, chosen, recipe, load_episodes(run_dir.root, config), ctx, resume=resume)
+        episodes = load_episodes(run_dir.root, config)
+        _check_batch(recipe, episodes)
+        if ctx.is_main:
+            run_dir.ensure_config(config=config)
+        ctx.barrier()
+        summary = train_stage(run_dir, chosen, recipe, episodes, ctx, restart=restart)
     return TrainResult(checkpoint=path, steps=total, summary=summary, rank=ctx.rank)

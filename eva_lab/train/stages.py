@@ -39,7 +39,7 @@ from eva_lab.model.hooks import HookPoint
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import CurrentState, WorldModel, _init_weights
-from eva_lab.validate import check_tensor, choice
+from eva_lab.validate import accepted_dtypes, check_tensor, choice
 
 Batch = Mapping[str, torch.Tensor]
 Losses = tuple[torch.Tensor, dict[str, torch.Tensor]]
@@ -180,7 +180,8 @@ class RawFeatureEncoder(WorldModel):
 
     def encode_current(self, features: torch.Tensor) -> CurrentState:
         """c_t = P(I_c) + E ``(B, N, d_wm)`` from features ``(B, N, d_v)``."""
-        check_tensor("features", features, ("B", self.num_tokens, self.feature_dim))
+        dtypes = accepted_dtypes(self.proj_vision.weight, promoted_by=self.feature_norm.mean)
+        check_tensor("features", features, ("B", self.num_tokens, self.feature_dim), dtype=dtypes)
         return CurrentState(
             features=features,
             c_t=self.current_out(self.proj_vision(self.feature_norm.normalize(features)) + self.pos_current),
