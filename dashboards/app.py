@@ -9,7 +9,10 @@ made them, and one thread also keeps the clicks of several tabs in order); after
 * the 3D scene (the environment's own MuJoCo model), the end-effector path so far, and the
   current decision's chunks as end-effector paths (proposal, refined, expert on a demo);
 * the camera views, optionally overlaid with the patch-norm heatmap (``probes.patch_norm``, the
-  heatmap probe's map) of the encoder features or of c_t for the frame on screen;
+  heatmap probe's map) of the encoder features or of c_t for the frame on screen; under a visual
+  perturbation, the clean view of the same state next to what the agent sees;
+* a perturbation control (category and level, or none), applied live
+  (:meth:`dashboards.session.Session.set_perturbation`);
 * the imagined futures of the executed prefix decoded next to the frame actually observed;
 * per-dimension action plots over the horizon, and per-decision refinement size and
   consequence error.
@@ -36,6 +39,7 @@ from dashboards.recorder import Recorder, check_recording_path
 from dashboards.scene import MujocoScene
 from dashboards.session import COLORS, DecisionRecord, Session, check_request, ee_path, open_session
 from eva_lab.envs.base import EVAL_SEED_OFFSET
+from eva_lab.envs.perturb import CATEGORIES, LEVELS, Perturbation
 from eva_lab.loop import DecisionSettings
 from eva_lab.run import RunDir
 
@@ -47,6 +51,7 @@ LABELS = {
 }
 LIVE = "live episode"
 OVERLAYS = ("none", "encoder features", "c_t")
+NO_PERTURBATION = "none"
 DISPLAY_SIZE = 256
 
 
@@ -153,6 +158,7 @@ class Dashboard:
             self.rounds = gui.add_slider(
                 "Imagine->refine rounds", 1, 5, 1, session.settings.rounds, disabled=not session.can_refine
             )
+        self._build_perturbation_controls()
         with gui.add_folder("Replay"):
             self.source = gui.add_dropdown("Source", (LIVE, *session.replay_sources()), initial_value=LIVE)
             self.timeline = gui.add_slider("Timeline step", 0, 1, 1, 0, disabled=True)
@@ -167,6 +173,22 @@ class Dashboard:
         self.source.on_update(lambda _: self._call(self._choose_source))
         self.timeline.on_update(lambda _: self._call(self._seek))
 
+    def _build_perturbation_controls(self) -> None:
+        gui, current = self.server.gui, self.session.perturbation
+        with gui.add_folder("Perturbation"):
+            self.perturb_category = gui.add_dropdown(
+                "Category",
+                (NO_PERTURBATION, *CATEGORIES),
+                initial_value=NO_PERTURBATION if current is None else current.category,
+                hint="applies now; robot and layout change the start, so they restart the episode from its seed",
+            )
+            self.perturb_level = gui.add_slider(
+                "Level", LEVELS[0], LEVELS[-1], 1, LEVELS[0] if current is None else current.level
+            )
+            self.perturb_note = gui.add_markdown("")
+        for handle in (self.perturb_category, self.perturb_level):
+            handle.on_update(lambda _: self._call(self._apply_perturbation))
+
     def _build_panels(self) -> None:
         gui, config = self.server.gui, self.config
         blank = np.zeros((config.vision.resolution, config.vision.resolution, 3), np.uint8)
@@ -175,6 +197,10 @@ class Dashboard:
             self.overlay = gui.add_dropdown(
                 "Heatmap", OVERLAYS, initial_value="none", hint="||z_p||_2 per patch, each view normalised on its own"
             )
+            self.show_clean = gui.add_checkbox(
+                "Clean view next to it", True, hint="under a visual perturbation: the same state without it"
+            )
+            self.camera_caption = gui.add_markdown("")
             self.views = {view: gui.add_image(blank, label=view, format="png") for view in config.vision.views}
         with panel.add_tab("Imagination", viser.Icon.BULB):
             self.imagination_caption = gui.add_markdown("")
@@ -216,7 +242,8 @@ class Dashboard:
         panel.dock_right()
         panel.set_width(420)
         gui.main_panel.dock_left()
-        self.overlay.on_update(lambda _: self._call(self.render))
+        for handle in (self.overlay, self.show_clean):
+            handle.on_update(lambda _: self._call(self.render))
 
     @staticmethod
     def _action_series(show_refined: bool, show_expert: bool) -> tuple[dict, ...]:
@@ -258,6 +285,14 @@ class Dashboard:
             mode=self.execute.value,
             rounds=int(self.rounds.value),
         )
+        self.render()
+
+    def _apply_perturbation(self) -> None:
+        category, current = self.perturb_category.value, self.session.perturbation
+        seed = 0 if current is None else current.seed  # the draw a --perturb CATEGORY:LEVEL@SEED asked for
+        chosen = None if category == NO_PERTURBATION else Perturbation(category, int(self.perturb_level.value), seed)
+        self.session.set_perturbation(chosen)
+        self.source.value = LIVE
         self.render()
 
     def _choose_source(self) -> None:
@@ -329,10 +364,13 @@ class Dashboard:
             if self.decoder is not None and record is not None
             else {}
         )
+        clean = session.clean_images() if self.show_clean.value else None
         with self.server.atomic():
             self._draw_scene(session.view_env, episode, frame, record)
             for view, handle in self.views.items():
-                handle.image = enlarge(overlay[view])
+                shown = [enlarge(overlay[view])] + ([enlarge(clean[view])] if clean is not None else [])
+                handle.image = image_row(shown) if len(shown) > 1 else shown[0]
+            self.camera_caption.content = "*what the agent sees | the same state, clean*" if clean is not None else ""
             self._draw_imagination(episode, record, imagined)
             self._draw_actions(record)
             self._draw_decisions(episode, record)
@@ -435,6 +473,7 @@ class Dashboard:
                 f"(no-change {or_dash(record.persistence_error)})"
             )
         self.status.content = "\n\n".join(lines)
+        self.perturb_note.content = perturbation_note(session.perturbation)
         if session.replay is None:
             options = (LIVE, *session.replay_sources())
             if tuple(self.source.options) != options:
@@ -444,6 +483,15 @@ class Dashboard:
             self.timeline.disabled = False
             if int(self.timeline.value) != session.cursor:
                 self.timeline.value = session.cursor
+
+
+def perturbation_note(perturbation: Perturbation | None) -> str:
+    """What the perturbation in force does, for the Perturbation folder."""
+    if perturbation is None:
+        return "*clean: no perturbation*"
+    from eva_lab.envs.perturb import describe
+
+    return f"**{describe(perturbation)}** ({perturbation.kind})"
 
 
 def start(
@@ -457,22 +505,26 @@ def start(
     settings: DecisionSettings | None = None,
     max_steps: int | None = None,
     device: str = "cpu",
+    perturbation: Perturbation | str | None = None,
 ) -> Dashboard:
     """Load ``run``'s agent, open a session and serve the dashboard (port 0 picks a free port).
 
-    ``settings`` are the first decisions' (default :class:`~eva_lab.loop.DecisionSettings`).
+    ``settings`` are the first decisions' (default :class:`~eva_lab.loop.DecisionSettings`);
+    ``perturbation`` (``CATEGORY[:LEVEL]``, as ``eva-lab eval --perturb``) the first episode's.
     Every input is checked first (the port is range-checked and bound once as a test: one in
     use is an error, never replaced by another), so a bad one fails before any thread, file
     or server starts; whatever was started when a later step fails is stopped again.
     """
     check_port(port)
-    checkpoint = check_request(run, task, seed, settings, checkpoint, max_steps, device)
+    checkpoint = check_request(run, task, seed, settings, checkpoint, max_steps, device, perturbation)
     if record is not None:
         record = check_recording_path(record, "--record")
     ensure_bindable(host, port)
     started = contextlib.ExitStack()
     try:
-        app = _start(started, run, task, seed, host, port, record, checkpoint, settings, max_steps, device)
+        app = _start(
+            started, run, task, seed, host, port, record, checkpoint, settings, max_steps, device, perturbation
+        )
     except BaseException:
         started.close()
         raise
@@ -492,6 +544,7 @@ def _start(
     settings: DecisionSettings | None,
     max_steps: int | None,
     device: str,
+    perturbation: Perturbation | str | None,
 ) -> Dashboard:
     """:func:`start` after its checks; everything started is registered in ``started`` to stop it on failure."""
     from eva_lab.envs.metaworld_env import TASKS
@@ -504,7 +557,9 @@ def _start(
     if record is not None:
         observers.append(Recorder(record, config.vision.views, decoder=decoder))
         started.callback(observers[-1].discard)
-    session = worker.submit(open_session, run, task, seed, settings, checkpoint, max_steps, observers, device).result()
+    session = worker.submit(
+        open_session, run, task, seed, settings, checkpoint, max_steps, observers, device, perturbation
+    ).result()
     started.callback(lambda: worker.submit(session.close).result())
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner; the CLI prints one URL line
         server = viser.ViserServer(host=host, port=port, label="eva-lab", verbose=False)

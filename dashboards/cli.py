@@ -38,6 +38,7 @@ def dashboard(
     k: int = 8,
     max_steps: int | None = None,
     device: str = "cpu",
+    perturb: str = "",
 ) -> int:
     """Serve the live ω-EVA dashboard of run RUN in the browser (viser) and print its URL.
 
@@ -54,6 +55,9 @@ def dashboard(
         k: Initial execution prefix K.
         max_steps: Cut episodes after this many steps (default: the task's own limit).
         device: Torch device the agent runs on (cpu, cuda, cuda:1, ...).
+        perturb: Start under the perturbation CATEGORY[:LEVEL] (camera, robot, language, light, background,
+            noise, layout; level 1-3, default 1), as `eva-lab eval --perturb` applies it; the dashboard's
+            Perturbation controls change it live.
     """
     error = remote_binding_error(host, allow_remote)
     if error is not None:
@@ -63,7 +67,9 @@ def dashboard(
     from eva_lab.loop import DecisionSettings
 
     settings = DecisionSettings(execute=k)
-    app = start(run, task, seed, host, port, record, checkpoint, settings=settings, max_steps=max_steps, device=device)
+    app = start(
+        run, task, seed, host, port, record, checkpoint, settings, max_steps, device, perturbation=perturb or None
+    )
     try:
         print(f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)", flush=True)
         threading.Event().wait()
@@ -87,6 +93,7 @@ def record(
     rounds: int = 1,
     max_steps: int | None = None,
     device: str = "cpu",
+    perturb: str = "",
 ) -> int:
     """Roll out EPISODES episodes of run RUN and write the dashboard's streams to a rerun recording.
 
@@ -103,13 +110,18 @@ def record(
         rounds: Imagine -> refine rounds per decision.
         max_steps: Cut episodes after this many steps (default: the task's own limit).
         device: Torch device the agent runs on (cpu, cuda, cuda:1, ...).
+        perturb: Roll out under the perturbation CATEGORY[:LEVEL] (camera, robot, language, light, background,
+            noise, layout; level 1-3, default 1) exactly as `eva-lab eval --perturb` does: episode i from
+            eval_seed(i) is that evaluation's episode i.
     """
     from dashboards.recorder import record_rollouts
     from eva_lab.loop import DecisionSettings
 
     settings = DecisionSettings(mode=execute, execute=k, steps=steps, rounds=rounds, refine=True)
-    done = record_rollouts(run, out, episodes, task, seed, checkpoint, settings, max_steps, device)
+    done = record_rollouts(run, out, episodes, task, seed, checkpoint, settings, max_steps, device, perturb or None)
+    under = f" under {done.perturbation}" if done.perturbation else ""
     print(
-        f"eva-lab record: {done.episodes} episode(s), {done.decisions} decisions, {done.successes} successful -> {out}"
+        f"eva-lab record: {done.episodes} episode(s){under}, {done.decisions} decisions, "
+        f"{done.successes} successful -> {out}"
     )
     return 0

@@ -35,6 +35,7 @@ import rerun as rr
 from dashboards.futures import decode, load_run_decoder
 from dashboards.session import COLORS, DecisionRecord, Episode, Frame, check_request, ee_path, load_agent, session_on
 from eva_lab.envs.base import EVAL_SEED_OFFSET
+from eva_lab.envs.perturb import Perturbation
 from eva_lab.loop import DecisionSettings
 from eva_lab.run import RunDir, atomic_path
 from eva_lab.validate import positive_int
@@ -116,12 +117,14 @@ class Recorder:
 
 @dataclass(frozen=True)
 class Recording:
-    """What :func:`record_rollouts` wrote: ``episodes`` episodes with ``decisions`` decisions to ``path``."""
+    """What :func:`record_rollouts` wrote: ``episodes`` episodes with ``decisions`` decisions to ``path``
+    (under ``perturbation``, ``CATEGORY:LEVEL``, when there was one)."""
 
     path: Path
     episodes: int
     decisions: int
     successes: int
+    perturbation: str | None = None
 
 
 def check_recording_path(out: Path, flag: str = "--out") -> Path:
@@ -153,24 +156,26 @@ def record_rollouts(
     settings: DecisionSettings | None = None,
     max_steps: int | None = None,
     device: str = "cpu",
+    perturbation: Perturbation | str | None = None,
 ) -> Recording:
     """Roll out ``episodes`` live episodes of ``run`` (seeds ``seed``, ``seed + 1``, ...) into a rerun file ``out``.
 
     The session is the dashboard's (:func:`dashboards.session.session_on`), so the recording
-    holds exactly the streams the dashboard shows. Every input is checked before the agent is
-    loaded, and the file is created only after it is, so a rejected or failed recording leaves
-    no ``.rrd`` behind.
+    holds exactly the streams the dashboard shows; under ``perturbation`` (``CATEGORY[:LEVEL]``)
+    the environments are those of ``eva-lab eval --perturb``, so episode i from ``eval_seed(i)``
+    is that evaluation's episode i. Every input is checked before the agent is loaded, and the
+    file is created only after it is, so a rejected or failed recording leaves no ``.rrd`` behind.
     """
     positive_int("episodes", episodes)
     out = check_recording_path(out)
-    checkpoint = check_request(run, task, seed, settings, checkpoint, max_steps, device)
+    checkpoint = check_request(run, task, seed, settings, checkpoint, max_steps, device, perturbation)
     config = RunDir(Path(run)).config()
     decoder = load_run_decoder(run)
     agent = load_agent(run, checkpoint, device)
     recorder = Recorder(out, config.vision.views, decoder=decoder)
     session = None
     try:
-        session = session_on(agent, run, task, seed, settings, max_steps, observers=[recorder])
+        session = session_on(agent, run, task, seed, settings, max_steps, [recorder], perturbation)
         successes = _roll_out(session, episodes, seed)
     except BaseException:
         if session is not None:
@@ -179,7 +184,8 @@ def record_rollouts(
         raise
     session.close()
     recorder.close()
-    return Recording(path=out, episodes=episodes, decisions=session.decisions_made, successes=successes)
+    under = None if session.perturbation is None else str(session.perturbation)
+    return Recording(out, episodes, session.decisions_made, successes, under)
 
 
 def _roll_out(session, episodes: int, seed: int) -> int:

@@ -31,6 +31,17 @@ expert's prefix (the actions that were executed).
 The camera overlay is the patch-norm heatmap of ``probes.patch_norm``, the one the heatmap
 probe draws.
 
+A perturbation (:class:`eva_lab.envs.perturb.Perturbation`, or none) builds the session's
+environments the way ``eva-lab eval --perturb`` builds its own (``make_env(task, ...,
+perturbation=...)`` through the same factory), so the live episode from ``eval_seed(i)`` under a
+perturbation replays that evaluation's episode i. :meth:`Session.set_perturbation` switches it
+live: between two perturbations that leave the start alone (visual, language or none) the episode
+goes on from its current state in an environment of the new one (reset with the episode's seed,
+which draws its perturbation parameters, then set to the current state), so the next decision sees
+the same state differently; a physical perturbation (robot, layout) changes the start only, so
+switching to or from one restarts the live episode from its seed. The clean view of the live
+state is ``env.inner.render()`` (:meth:`Session.clean_images`).
+
 A session is not thread-safe, and its environments' offscreen GL contexts belong to the thread
 that created them: the dashboard makes every call on one worker thread.
 """
@@ -49,6 +60,7 @@ import torch
 from eva_lab.data.demos import DemoFile
 from eva_lab.envs import Observation
 from eva_lab.envs.base import Env, make_env
+from eva_lab.envs.perturb import Perturbation, as_perturbation
 from eva_lab.loop import DecisionEvent, DecisionLoop, DecisionSettings, decide, decision_noise
 from eva_lab.run import RunDir
 from eva_lab.validate import device as check_device
@@ -132,7 +144,8 @@ class DecisionRecord:
 class Episode:
     """The frames of one episode and the decisions made along it (``expert``: a demo's actions).
 
-    ``action_scale`` converts the first three action components to end-effector metres.
+    ``action_scale`` converts the first three action components to end-effector metres;
+    ``perturbations`` maps the step from which each perturbation applied (None: none) to it.
     """
 
     name: str
@@ -143,11 +156,22 @@ class Episode:
     frames: list[Frame] = field(default_factory=list)
     decisions: list[DecisionRecord] = field(default_factory=list)
     expert: np.ndarray | None = None
+    perturbations: dict[int, Perturbation | None] = field(default_factory=dict)
 
     def decision_at(self, step: int) -> DecisionRecord | None:
         """The decision in force at ``step``: the last one made at or before it."""
         made = [d for d in self.decisions if d.step <= step]
         return made[-1] if made else None
+
+    def perturbation_at(self, step: int) -> Perturbation | None:
+        """The perturbation the frame at ``step`` was seen through."""
+        applied = [p for start, p in sorted(self.perturbations.items()) if start <= step]
+        return applied[-1] if applied else None
+
+
+def starts_alike(a: Perturbation | None, b: Perturbation | None) -> bool:
+    """Whether neither perturbation changes the start (so a scene can switch between them mid-episode)."""
+    return all(p is None or p.kind != "physical" for p in (a, b))
 
 
 class Observer(Protocol):
@@ -204,8 +228,10 @@ class Session:
         demos: Path | None = None,
         env_factory: Callable[..., Env] = make_env,
         observers: list[Observer] | None = None,
+        perturbation: Perturbation | str | None = None,
     ) -> None:
         self.agent = agent
+        self.perturbation = as_perturbation(perturbation)
         self.settings = session_settings(settings or DecisionSettings(), self.can_refine)
         self.demos = Path(demos) if demos is not None and Path(demos).is_file() else None
         self.demo_keys: list[str] = []
@@ -217,8 +243,10 @@ class Session:
         self.decisions_made = 0
         self._env_factory = env_factory
         self.env: Env | None = None
+        self._env_perturbation: Perturbation | None = None
         self.loop: DecisionLoop | None = None
         self._replay_env: Env | None = None
+        self._replay_key: tuple | None = None
         self._heat: tuple[Frame, str, torch.Tensor] | None = None
         self.episodes: list[Episode] = []
         self.live: Episode | None = None
@@ -255,14 +283,17 @@ class Session:
         """The environment whose MuJoCo model and data are on screen: the replay's, else the live one."""
         return self._replay_env if self.replay is not None else self.env
 
-    def _make_env(self, task: str) -> Env:
-        return self._env_factory(task, resolution=self.agent.config.vision.resolution)
+    def _make_env(self, task: str, perturbation: Perturbation | None = None) -> Env:
+        """An environment of ``task`` from the factory, as ``eva-lab eval`` builds it (perturbed, if asked)."""
+        options = {} if perturbation is None else {"perturbation": perturbation}
+        return self._env_factory(task, resolution=self.agent.config.vision.resolution, **options)
 
     def _use_task(self, task: str) -> None:
-        if self.env is None or task not in (self.env.task, self.env.task.removesuffix("-v3")):
+        same_task = self.env is not None and task in (self.env.task, self.env.task.removesuffix("-v3"))
+        if not same_task or self._env_perturbation != self.perturbation:
             if self.env is not None:
                 self.env.close()
-            self.env = self._make_env(task)
+            self.env, self._env_perturbation = self._make_env(task, self.perturbation), self.perturbation
 
     def reset(self, task: str | None = None, seed: int | None = None) -> Episode:
         """Start a live episode (same task and seed as the current one where not given)."""
@@ -275,8 +306,15 @@ class Session:
             self.episodes = (self.episodes + [self.live])[-MAX_EPISODES:]
         self._episodes_started += 1
         name = f"episode {self._episodes_started}: {self.env.task} seed {seed}"
+        if self.perturbation is not None:
+            name += f" under {self.perturbation}"
         self.live = Episode(
-            name=name, task=self.env.task, instruction=self.env.instruction, seed=seed, action_scale=self.action_scale
+            name=name,
+            task=self.env.task,
+            instruction=self.env.instruction,
+            seed=seed,
+            action_scale=self.action_scale,
+            perturbations={0: self.perturbation},
         )
         self.replay, self.cursor = None, 0
         self._notify("on_episode", self.live)
@@ -296,6 +334,42 @@ class Session:
             if env is not None:
                 env.close()
         self.env = self._replay_env = None
+
+    # -- perturbation -------------------------------------------------------------------
+    def set_perturbation(self, perturbation: Perturbation | str | None) -> Perturbation | None:
+        """See the scene through ``perturbation`` (None: clean) from now on; see the module docstring.
+
+        Goes on from the live state when neither the current nor the new perturbation changes the
+        start, and restarts the live episode from its seed otherwise. Leaves replay.
+        """
+        perturbation = as_perturbation(perturbation)
+        if perturbation == self.perturbation:
+            return perturbation
+        before, self.perturbation = self.perturbation, perturbation
+        self.replay = None
+        if not starts_alike(before, perturbation) or self.ended:
+            self.reset()
+            return perturbation
+        state, frame = self.env.get_state(), self.live.frames[-1]
+        env = self._make_env(self.live.task, perturbation)
+        env.reset(self.live.seed)  # draws this episode's perturbation parameters
+        observation = env.set_state(state)
+        self.env.close()
+        self.env, self._env_perturbation = env, perturbation
+        self.loop.use_env(env, observation)
+        self.live.perturbations[frame.step] = perturbation
+        self.live.instruction = env.instruction
+        self.live.frames[-1] = Frame(
+            frame.step, observation.images, observation.ee_pos, observation.state, frame.success
+        )
+        self._notify("on_frame", self.live, self.live.frames[-1])
+        return perturbation
+
+    def clean_images(self) -> dict[str, np.ndarray] | None:
+        """The live state drawn without the perturbation (``env.inner.render()``); None when clean or replaying."""
+        if self.replay is not None or self.perturbation is None or self.perturbation.kind != "visual":
+            return None
+        return self.env.inner.render()
 
     # -- one decision -------------------------------------------------------------------
     def step(self) -> DecisionRecord | None:
@@ -396,13 +470,21 @@ class Session:
             if not matches:
                 raise ValueError(f"no episode named {source!r}; expected one of {self.replay_sources()}")
             episode = matches[0]
-        if self._replay_env is None or self._replay_env.task != episode.task:
-            if self._replay_env is not None:
-                self._replay_env.close()
-            self._replay_env = self._make_env(episode.task)
         self.replay = episode
         self.seek(0)
         return episode
+
+    def _replay_scene(self, episode: Episode, step: int) -> Env:
+        """The replay's environment for ``step``: the episode's task seen through the perturbation then in force."""
+        perturbation = episode.perturbation_at(step)
+        key = (episode.task, perturbation, episode.seed if perturbation is not None else None)
+        if self._replay_env is None or self._replay_key != key:
+            if self._replay_env is not None:
+                self._replay_env.close()
+            self._replay_env, self._replay_key = self._make_env(episode.task, perturbation), key
+            if perturbation is not None:
+                self._replay_env.reset(episode.seed or 0)  # draws the episode's perturbation parameters
+        return self._replay_env
 
     def _load_demo(self, key: str) -> Episode:
         if self.demos is None:
@@ -440,7 +522,7 @@ class Session:
         episode = self.replay
         self.cursor = int(np.clip(step, 0, len(episode.frames) - 1))
         frame = episode.frames[self.cursor]
-        restored = self._replay_env.set_state(frame.state)
+        restored = self._replay_scene(episode, frame.step).set_state(frame.state)
         if frame.images is None:
             frame.images = restored.images
         if episode.expert is not None:
@@ -535,17 +617,24 @@ def check_request(
     checkpoint: str = "",
     max_steps: int | None = None,
     device: str = "cpu",
+    perturbation: Perturbation | str | None = None,
 ) -> str:
     """Check what a session is asked for before anything is loaded, created or started; returns the checkpoint name.
 
     The run's config (``--k`` K must not exceed its chunk horizon H), the checkpoint (see
-    :func:`checkpoint_name`), the task, the start seed, the time limit and the torch device.
+    :func:`checkpoint_name`), the task, the start seed, the time limit, the torch device and the
+    perturbation (:func:`eva_lab.envs.perturb.as_perturbation`).
     """
     config = RunDir(Path(run)).config()
     non_negative_int("seed", seed)
     check_device("device", device)
     optional_positive_int("max_steps", max_steps, "the task's own limit")
     check_task(task)
+    spec = as_perturbation(perturbation)
+    if spec is not None:
+        from probes.drift import check_supported_on
+
+        check_supported_on(task or default_task(run), spec)
     horizon, execute = config.action.horizon, (settings or DecisionSettings()).execute
     if execute > horizon:
         raise ValueError(
@@ -582,9 +671,11 @@ def open_session(
     max_steps: int | None = None,
     observers: list[Observer] | None = None,
     device: str = "cpu",
+    perturbation: Perturbation | str | None = None,
 ) -> Session:
     """A session on ``run``'s agent (see :func:`load_agent`) and task (see :func:`default_task`)."""
-    return session_on(load_agent(run, checkpoint, device), run, task, seed, settings, max_steps, observers)
+    agent = load_agent(run, checkpoint, device)
+    return session_on(agent, run, task, seed, settings, max_steps, observers, perturbation)
 
 
 def session_on(
@@ -595,8 +686,13 @@ def session_on(
     settings: DecisionSettings | None = None,
     max_steps: int | None = None,
     observers: list[Observer] | None = None,
+    perturbation: Perturbation | str | None = None,
 ) -> Session:
-    """A session of ``agent`` on ``run``'s task (see :func:`default_task`) and demonstrations."""
+    """A session of ``agent`` on ``run``'s task (see :func:`default_task`) and demonstrations.
+
+    Environments are ``make_env(task, resolution, max_steps=..., perturbation=...)``, as
+    ``eva-lab eval`` makes them.
+    """
     factory = make_env if max_steps is None else functools.partial(make_env, max_steps=max_steps)
     return Session(
         agent,
@@ -606,4 +702,5 @@ def session_on(
         demos=RunDir(Path(run)).demos,
         env_factory=factory,
         observers=observers,
+        perturbation=perturbation,
     )

@@ -134,6 +134,12 @@ def frozen_encoders(
     return _frozen_encoders(vision_name, text_name, str(torch.device(device)))
 
 
+def text_tokens(encoder: TextEncoder, instruction: str, max_tokens: int) -> torch.Tensor:
+    """T_e = E_l(l) of one instruction, ``(L, d_t)``: its real tokens only, as the feature cache stores them."""
+    tokens, mask = encoder.encode([instruction], max_tokens)
+    return tokens[0, mask[0]]
+
+
 @functools.cache
 def _frozen_encoders(vision_name: str, text_name: str, device: str) -> tuple[VisionEncoder, TextEncoder]:
     return vision_encoder(vision_name).to(device), text_encoder(text_name).to(device)
@@ -210,8 +216,8 @@ class EvaAgent:
     def instruction_tokens(self, instruction: str) -> torch.Tensor:
         """T_e for one instruction, ``(L, d_t)`` real tokens only; encoded once, then cached."""
         if instruction not in self._text_cache:
-            tokens, mask = self.text.encode([instruction], self.config.text.max_tokens)
-            self._text_cache[instruction] = tokens[0, mask[0]].to(self.device)
+            tokens = text_tokens(self.text, instruction, self.config.text.max_tokens)
+            self._text_cache[instruction] = tokens.to(self.device)
         return self._text_cache[instruction]
 
     def _text_batch(self, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -244,6 +244,18 @@ class DecisionLoop:
         self.success = self.done = False
         return self._observation
 
+    def use_env(self, env: Env, observation: Observation | None = None) -> None:
+        """Go on with the episode in ``env`` (e.g. the same scene seen through a perturbation).
+
+        ``env`` must already hold the state the episode is in; the time step, the decision count
+        and the seed (and so the flow noise of the next decisions) carry on. The cached
+        observation and encoding are dropped, so the next decision observes ``env`` (or decides
+        on ``observation``, when given: ``env``'s observation of that state).
+        """
+        if self.seed is None:
+            raise RuntimeError("the decision loop has no episode; call reset(seed) first")
+        self.env, self._observation, self._encoding = env, observation, None
+
     def current_observation(self) -> Observation:
         """The observation now (o_t before a decision, o_{t+k} after one), rendered on first request."""
         if self._observation is None:

@@ -18,12 +18,14 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from eva_lab.envs.perturb import CATEGORIES
 from eva_lab.run import RunDir
 
 if TYPE_CHECKING:
     from probes.fidelity import FidelityResult
     from probes.heatmap import HeatmapResult
     from probes.invariance import InvarianceResult
+    from probes.robustness import RobustnessResult
 
 TableName = Literal["branches", "steps", "wm_source", "representation"]
 
@@ -239,4 +241,121 @@ def ablate(
     return 0
 
 
-COMMANDS = {"invariance": invariance, "heatmap": heatmap, "fidelity": fidelity, "ablate": ablate}
+def _points(paired: dict) -> str:
+    """``+12.5 [-10.0, +35.0] p=0.63``: a paired difference in points, its bootstrap interval and McNemar p."""
+    o = paired["overall"]
+    return f"{100 * o['difference']:+.1f} [{100 * o['low']:+.1f}, {100 * o['high']:+.1f}] p={o['mcnemar_p']:.2g}"
+
+
+def _rate(success: dict) -> str:
+    o = success["overall"]
+    return f"{o['rate']:.0%} [{o['low']:.0%}, {o['high']:.0%}]"
+
+
+def robustness_table(result: RobustnessResult) -> Table:
+    """Per condition: both stages' success, each stage's change against clean, and Stage 3 - Stage 2 (paired)."""
+    s = result.settings
+    table = Table(
+        title=f"robustness at level {s['level']}: {s['episodes_per_task']} starts x {len(s['tasks'])} task(s), "
+        f"K={s['execute']}, T={s['max_steps']} (points, paired 95% CI)"
+    )
+    for column in ("condition", "n", "Stage 2", "Stage 3", "Stage 2 vs clean", "Stage 3 vs clean", "Stage 3 - Stage 2"):
+        table.add_column(column, justify="left" if column == "condition" else "right")
+    for row in [result.clean, *result.perturbed]:
+        change = [_points(row.change[stage]) if row.change else "-" for stage in ("stage2", "stage3")]
+        n = str(row.stage3["overall"]["n"])
+        table.add_row(row.label, n, _rate(row.stage2), _rate(row.stage3), *change, _points(row.difference))
+    return table
+
+
+def robustness(
+    run: Path,
+    level: int = 1,
+    categories: tuple[str, ...] = CATEGORIES,
+    episodes_per_task: int | None = None,
+    execute: int | None = None,
+    max_steps: int | None = None,
+    workers: int | None = None,
+    device: str = "cpu",
+) -> int:
+    """Stage 2 vs Stage 3 under each perturbation category, paired with the clean evaluation (robustness table).
+
+    Evaluates checkpoint stage3 in proposal (Stage 2) and refined (Stage 3) mode on the clean
+    environments and under CATEGORY:LEVEL for each category, all from the same seeded starts with
+    the same flow noise; each cell is an `eva-lab eval` result in RUN/eval/ (reused when up to date,
+    resumed when interrupted). Writes probes/robustness.json.
+
+    Args:
+        run: The run directory (runs/NAME).
+        level: Perturbation level of every category (1 mild, 2 moderate, 3 strong).
+        categories: Perturbation categories (camera, robot, language, light, background, noise, layout).
+        episodes_per_task: Seeded starts per task (>= 1); default: the run's clean evaluation's, else 20.
+        execute: K, actions executed per decision (1 <= K <= H); default: the clean evaluation's, else 8.
+        max_steps: Episode time limit (>= 1); default: the clean evaluation's, else 200 (the demo's).
+        workers: Parallel rollout processes per cell (1 .. a cell's episodes); default: up to 2, one per CPU.
+        device: Torch device of the evaluations (one this machine has).
+    """
+    from probes.robustness import RobustnessSettings, run_probe
+
+    settings = RobustnessSettings(
+        level=level,
+        categories=categories,
+        episodes_per_task=episodes_per_task,
+        execute=execute,
+        max_steps=max_steps,
+        workers=workers,
+        device=device,
+    )
+    result, path = run_probe(run, settings)
+    console = Console()
+    console.print(robustness_table(result))
+    cells = result.cells
+    console.print(
+        f"probe robustness: scale {result.settings['chosen']}; {cells['evaluated']} of {cells['total']} cells "
+        f"evaluated, {cells['reused']} reused; wrote {path}"
+    )
+    return 0
+
+
+def drift(
+    run: Path,
+    categories: tuple[str, ...] = CATEGORIES,
+    level: int = 1,
+    frames: int = 24,
+    stage1: str = "stage1",
+    stage2: str = "stage2",
+    seed: int = 0,
+) -> int:
+    """Representation drift: the same simulator state rendered clean and perturbed, per category.
+
+    The cosine and L1 change of the raw features, Stage 1 and Stage 2 c_t, the change in
+    imagination error and in the heatmap localisation. Writes probes/drift.json and probes/drift.png.
+
+    Args:
+        run: The run directory (runs/NAME).
+        categories: Perturbation categories (camera, robot, language, light, background, noise, layout).
+        level: Perturbation level of every category (1 mild, 2 moderate, 3 strong).
+        frames: Evaluation frames (or fresh starts, for robot and layout) measured per category (>= 1).
+        stage1: Checkpoint of the Stage 1 world model.
+        stage2: Checkpoint of the Stage 2 co-trained world model.
+        seed: Seed of the perturbations' draw and of the bootstrap (>= 0).
+    """
+    from probes.drift import drift_table, run_probe
+
+    result, path = run_probe(
+        run, categories=categories, level=level, frames=frames, stage1=stage1, stage2=stage2, seed=seed
+    )
+    console = Console()
+    console.print(drift_table(result))
+    console.print(f"probe drift: wrote {path} and {path.with_name(result.figure)}")
+    return 0
+
+
+COMMANDS = {
+    "invariance": invariance,
+    "heatmap": heatmap,
+    "fidelity": fidelity,
+    "ablate": ablate,
+    "robustness": robustness,
+    "drift": drift,
+}

@@ -4,7 +4,9 @@ The report only reads what the pipeline wrote (``runs/NAME/eval/*.json``, ``runs
 and their PNGs) and reproduces the paper's Sec. 4.3 / App. A tables and figures for this run:
 Stage 2 vs Stage 3 success (paired), action invariance, latent future fidelity, the Stage 3
 branch ablation, proposal denoising steps with decision time, world-model source, current
-representation, the heatmap grid and the decoded-future grid. Every table and figure says which
+representation, the heatmap grid, the decoded-future grid and the robustness table (Stage 2 vs
+Stage 3 under each perturbation, paired with the clean evaluation) and the representation drift
+under the same perturbations (``reports.drift``). Every table and figure says which
 run, config preset, encoder, seeds, sample counts and git commit made it. A result that is not
 on disk is listed as missing with the command that makes it -- never filled in.
 
@@ -161,7 +163,7 @@ def reading(paths: Sequence[Path], what: str, command: str) -> Iterator[None]:
         ) from None
 
 
-FIGURE_PROBES = ("fidelity", "heatmap")
+FIGURE_PROBES = ("fidelity", "heatmap", "drift")
 """The probes whose result names a figure (``figure``: its PNG's file name in ``probes/``)."""
 
 
@@ -210,18 +212,19 @@ def success_pair(run: RunDir) -> tuple[Path, Path] | None:
 
     The proposal side is the ``stage3`` checkpoint in proposal mode (its policy is the frozen
     Stage 2 policy) or the ``stage2`` checkpoint; both are paired start by start with Stage 3,
-    so both sides must come from the same split of seeded starts.
+    so both sides must come from the same split of seeded starts. Perturbed evaluations
+    (``eva-lab eval --perturb``) belong to the robustness section, never to this one.
     """
     results = _eval_results(run)
     same = ("steps", "execute", "rounds", "max_steps", "tasks", "episodes_per_task", "env_resolution")
     pairs = []
     for ref_path, ref in results:
         s = ref["settings"]
-        if s["checkpoint"] != "stage3" or s["mode"] != "refined" or s["rounds"] != 1:
+        if s["checkpoint"] != "stage3" or s["mode"] != "refined" or s["rounds"] != 1 or "perturbation" in s:
             continue
         for prop_path, prop in results:
             p = prop["settings"]
-            if not (p["mode"] == "proposal" and p["checkpoint"] in ("stage3", "stage2")):
+            if not (p["mode"] == "proposal" and p["checkpoint"] in ("stage3", "stage2")) or "perturbation" in p:
                 continue
             if all(p[k] == s[k] for k in same) and p.get("split", "test") == s.get("split", "test"):
                 pairs.append(
@@ -563,6 +566,121 @@ def ablation_sections(report: Report) -> None:
             report.add(ablation_table(table, data["provenance"]))
 
 
+ROBUSTNESS_HEADERS = [
+    "condition",
+    "Stage 2 (%)",
+    "Stage 3 (%)",
+    "Stage 2 vs clean (points)",
+    "Stage 3 vs clean (points)",
+    "Stage 3 - Stage 2 (points)",
+]
+STAGE_KEYS = ("stage2", "stage3")
+"""The two stages of a robustness row (``probes/robustness.json``)."""
+
+
+def _robustness_rows(data: dict[str, Any]) -> list[list[str]]:
+    """The clean row, then one per perturbation."""
+    rows = []
+    for row in [data["clean"], *data["perturbed"]]:
+        change = [paired_cell(row["change"][stage]["overall"]) if row["change"] else "-" for stage in STAGE_KEYS]
+        rows.append(
+            [
+                row["label"],
+                rate_cell(row["stage2"]["overall"]),
+                rate_cell(row["stage3"]["overall"]),
+                *change,
+                paired_cell(row["difference"]["overall"]),
+            ]
+        )
+    return rows
+
+
+def _points_text(paired: dict[str, Any]) -> str:
+    """``+12.5 points [-10.0, +35.0], p = 0.63`` of an ``overall`` paired comparison."""
+    d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
+    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}], p = {paired['mcnemar_p']:.2g}"
+
+
+def _stage3_minus_stage2(rows: list[dict[str, Any]]) -> list[str]:
+    """Each perturbation's Stage 3 - Stage 2 (up to two), else its range and where its interval excludes 0."""
+    if len(rows) <= 2:
+        return [f"under {r['label']} Stage 3 - Stage 2 = {_points_text(r['difference']['overall'])}" for r in rows]
+    ordered = sorted(rows, key=lambda r: r["difference"]["overall"]["difference"])
+    low, high = ordered[0], ordered[-1]
+    clear = [
+        r["label"] for r in rows if r["difference"]["overall"]["low"] > 0 or r["difference"]["overall"]["high"] < 0
+    ]
+    return [
+        f"under perturbation Stage 3 - Stage 2 ranges from {_points_text(low['difference']['overall'])} "
+        f"({low['label']}) to {_points_text(high['difference']['overall'])} ({high['label']})",
+        f"its interval excludes 0 under {', '.join(clear) or 'none'}",
+    ]
+
+
+def robustness_reading(data: dict[str, Any]) -> str:
+    """One line computed from the table: Stage 3 - Stage 2 clean and under perturbation, and the largest drop."""
+    rows = data["perturbed"]
+    drops = [(r["change"][stage]["overall"], r["category"], stage) for r in rows for stage in STAGE_KEYS]
+    drop, category, stage = min(drops, key=lambda d: d[0]["difference"])
+    largest = (
+        f"largest drop: {category} ({'Stage 2' if stage == 'stage2' else 'Stage 3'} {_points_text(drop)} against clean)"
+        if drop["difference"] < 0
+        else "no perturbation lowers either stage's success against clean"
+    )
+    clean = f"clean Stage 3 - Stage 2 = {_points_text(data['clean']['difference']['overall'])}"
+    return "Reading: " + "; ".join([clean, *_stage3_minus_stage2(rows), largest]) + "."
+
+
+def _robustness_caption(data: dict[str, Any]) -> str:
+    s, p = data["settings"], data["provenance"]
+    n = data["clean"]["stage3"]["overall"]["n"]
+    machines = ", ".join(p.get("eval_hardware") or [p.get("hardware", "?")])
+    return (
+        f"Checkpoint {s['checkpoint']}: Stage 2 = its proposal, Stage 3 = its refinement, every perturbation at "
+        f"level {s['level']}. Success in percent (successes/n) [95% Wilson interval]; vs clean = perturbed - clean "
+        "on the same starts, Stage 3 - Stage 2 under the same perturbation, both in points [paired bootstrap 95%], "
+        f"exact McNemar p. {s['episodes_per_task']} starts per task x {len(s['tasks'])} task(s) "
+        f"({', '.join(s['tasks'])}), K={s['execute']}, S={s['steps']}"
+        + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
+        + f"; scale: {s['chosen']}. Evaluated on {machines}. "
+        + made_by(p, f"n = {n} paired episodes per cell", p.get("seeds"))
+        + ". Perturbations: "
+        + "; ".join(row["description"] for row in data["perturbed"])
+        + "."
+    )
+
+
+def _robustness_tasks(data: dict[str, Any]) -> TableBlock:
+    """Per task and condition: Stage 2 -> Stage 3 success, and the paired difference."""
+    tasks = data["settings"]["tasks"]
+    rows = [
+        [row["label"]]
+        + [
+            f"{pct(row['stage2']['per_task'][task]['rate'])} -> {pct(row['stage3']['per_task'][task]['rate'])} "
+            f"({100 * row['difference']['per_task'][task]['difference']:+.1f})"
+            for task in tasks
+        ]
+        for row in [data["clean"], *data["perturbed"]]
+    ]
+    n = data["settings"]["episodes_per_task"]
+    caption = f"Per task: Stage 2 -> Stage 3 success in percent (Stage 3 - Stage 2 in points), n = {n} starts each."
+    return TableBlock(["condition", *tasks], rows, caption)
+
+
+def robustness_section(report: Report) -> None:
+    report.add(Heading("Robustness under perturbations: Stage 2 vs Stage 3"))
+    data, command = load_probe(report.run, "robustness"), _probe_command(report.run, "robustness")
+    if data is None:
+        report.add(Missing("robustness table", command))
+        return
+    with reading([report.run.probe_result("robustness")], "robustness probe result", command):
+        report.add(
+            TableBlock(ROBUSTNESS_HEADERS, _robustness_rows(data), _robustness_caption(data)),
+            Paragraph(robustness_reading(data)),
+            _robustness_tasks(data),
+        )
+
+
 def build(run_dir: Path) -> Report:
     """Every section of the report of ``run_dir``, with missing results recorded as such."""
     run, config = open_run(run_dir)
@@ -582,6 +700,10 @@ def build(run_dir: Path) -> Report:
     fidelity_section(report)
     ablation_sections(report)
     heatmap_section(report)
+    robustness_section(report)
+    from reports.drift import drift_section  # here: reports.drift builds on this module's blocks
+
+    drift_section(report)
     return report
 
 

@@ -307,6 +307,54 @@ def test_demo_replay_draws_the_expert_chunk_next_to_the_agents(agent, tmp_path):
         session.close()
 
 
+# -- perturbation ---------------------------------------------------------------------------
+def test_the_perturbation_control_changes_what_the_next_decision_sees_not_the_state(agent):
+    from eva_lab.envs.perturb import Perturbation
+
+    session = session_for(agent, execute=4)
+    try:
+        session.step()
+        state, clean = session.env.get_state(), session.loop.current_observation()
+        assert session.clean_images() is None  # nothing to compare with while clean
+        assert session.set_perturbation("light:2") == Perturbation("light", 2)
+        seen = session.loop.current_observation()
+        assert np.array_equal(seen.state, state) and np.array_equal(session.env.get_state(), state)
+        assert any(not np.array_equal(seen.images[v], clean.images[v]) for v in clean.images)
+        for view, image in session.clean_images().items():  # the clean view of the same state
+            np.testing.assert_array_equal(image, clean.images[view])
+        assert session.live.frames[-1].images is seen.images and session.live.perturbation_at(4) is not None
+        record = session.step()  # the next decision is made on the perturbed observation
+        torch.testing.assert_close(record.features, agent.encode([seen])[0].cpu())
+        assert (record.step, len(session.live.decisions)) == (4, 2)
+
+        first = session.live
+        session.set_perturbation("robot:1")  # it changes the start: the episode restarts from its seed
+        assert session.live is not first and len(session.live.frames) == 1 and session.live.seed == first.seed
+        assert "under robot:1" in session.live.name and first in session.episodes
+        session.set_perturbation(None)
+        assert session.perturbation is None and session.live.perturbation_at(0) is None
+    finally:
+        session.close()
+
+
+def test_a_replayed_perturbed_episode_renders_its_frames_through_the_perturbation(agent):
+    session = session_for(agent, execute=4, max_steps=8)
+    session.set_perturbation("light:1")
+    try:
+        session.step()
+        live = session.live
+        assert live.frames[2].images is None  # not rendered while live
+        session.start_replay(live.name)
+        frame = session.seek(2)
+        with make_env("reach-v3", resolution=agent.config.vision.resolution, perturbation="light:1") as env:
+            env.reset(3)
+            expected = env.set_state(frame.state).images
+        for view in expected:
+            np.testing.assert_array_equal(frame.images[view], expected[view])
+    finally:
+        session.close()
+
+
 # -- binding --------------------------------------------------------------------------------
 def test_dashboard_binds_loopback_unless_remote_is_allowed(tmp_path, capsys):
     assert inspect.signature(dashboard).parameters["host"].default == "127.0.0.1"
@@ -404,7 +452,7 @@ def test_a_run_without_a_policy_checkpoint_says_what_to_train(tmp_path):
 
 # -- the app's controls, without a browser ---------------------------------------------------
 def test_dashboard_controls_drive_the_shared_session(tmp_path):
-    from dashboards.app import LIVE, start
+    from dashboards.app import LIVE, enlarge, start
 
     app = start(random_run(tmp_path / "tiny", "tiny"), task="reach-v3", seed=5, port=0, max_steps=24)
 
@@ -443,8 +491,24 @@ def test_dashboard_controls_drive_the_shared_session(tmp_path):
         app.source.value = LIVE
         idle()
         assert session.replay is None and app.error is None
+
+        app.perturb_category.value = "noise"  # the perturbation control applies at once
+        idle()
+        assert str(session.perturbation) == "noise:1" and app.error is None
+        app.perturb_level.value = 3
+        idle()
+        assert str(session.perturbation) == "noise:3" and "noise:3" in app.perturb_note.content
+        shown, alone = app.views[agent_view(session)].image, enlarge(session.frame.images[agent_view(session)])
+        assert shown.shape[1] == 2 * alone.shape[1] + 2  # what the agent sees | the same state, clean
+        app.perturb_category.value = "none"
+        idle()
+        assert session.perturbation is None and app.error is None
     finally:
         app.close()
+
+
+def agent_view(session) -> str:
+    return session.agent.config.vision.views[0]
 
 
 def test_bench_returns_its_measurements_and_main_prints_them(tmp_path, capsys, monkeypatch):

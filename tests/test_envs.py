@@ -272,3 +272,43 @@ def test_libero_smoke():
         assert obs.state.shape == (1 + env.model.nq + env.model.nv,)
         restored = env.set_state(obs.state)
         assert all(np.array_equal(restored.images[v], obs.images[v]) for v in VIEWS)
+
+
+def test_start_keywords_change_that_reset_only(reach):
+    clean = reach.reset(4)
+    goal = reach.policy_observation[-3:].copy()
+    moved = reach.reset(4, hand_offset=[0.05, 0.0, 0.03])
+    assert np.allclose(moved.ee_pos - clean.ee_pos, [0.05, 0.0, 0.03], atol=0.01)
+    assert np.array_equal(reach.policy_observation[-3:], goal)  # the same draws of the env's generator
+    assert np.array_equal(reach.reset(4).state, clean.state)
+    reach.reset(4, spread=3.0)
+    wide_goal = reach.policy_observation[-3:].copy()
+    assert not np.array_equal(wide_goal[:2], goal[:2]) and wide_goal[2] == goal[2]  # x-y widened, height kept
+    assert np.array_equal(reach.reset(4).state, clean.state) and np.array_equal(reach.policy_observation[-3:], goal)
+
+
+def test_distractors_rest_on_the_table_and_leave_the_task_alone():
+    with MetaWorldEnv("reach-v3", resolution=32) as env:
+        env.reset(3)
+        goal = env.policy_observation[-3:].copy()
+        env.add_distractors(1)
+        assert env.distractors == 1
+        obs = env.reset(3)
+        assert np.array_equal(env.policy_observation[-3:], goal)
+        position = env.place_distractors(np.random.default_rng(0))
+        assert position.shape == (1, 3) and np.allclose(env.data.body("distractor0").xpos, position[0])
+        assert not all(np.array_equal(obs.images[v], env.render()[v]) for v in VIEWS)  # now in view
+        for _ in range(10):
+            env.step(np.zeros(4), observe=False)
+        assert abs(env.data.body("distractor0").xpos[2] - position[0, 2]) < 2e-3  # it stays on the table
+
+
+def test_make_env_builds_a_perturbed_env_on_request():
+    from eva_lab.envs.perturb import PerturbedEnv
+
+    with make_env("reach-v3", resolution=32, perturbation="light:2") as env:
+        assert isinstance(env, PerturbedEnv) and isinstance(env.inner, MetaWorldEnv)
+        assert str(env.perturbation) == "light:2"
+        assert env.cameras == {"agentview": "corner", "eye_in_hand": "gripperPOV"}
+    with make_env("reach-v3", resolution=32, perturbation=None) as env:
+        assert isinstance(env, MetaWorldEnv)

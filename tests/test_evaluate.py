@@ -463,3 +463,96 @@ def test_eval_request_checks_device_names_and_limits_before_any_work():
     with pytest.raises(ValueError, match="imagine_with must be .*, got '../x'"):
         EvalRequest(imagine_with="../x")
     assert EvalRequest(checkpoint="stage3:no-future", imagine_with="stage1").checkpoint == "stage3:no-future"
+
+
+# -- perturbed evaluations (issue 15): paired with the clean one, the clean result unchanged -----
+def test_result_names_and_requests_of_perturbed_evaluations():
+    from eva_lab.eval.evaluate import EvalRequest, result_name
+
+    assert result_name("stage3", "refined", 5, 8, max_steps=200) == "stage3_refined_s5_k8_t200.json"
+    assert result_name("stage3", "refined", 5, 8, max_steps=200, perturbation="camera:2") == (
+        "stage3_refined_s5_k8_t200_p-camera2.json"
+    )
+    assert result_name("stage3", "proposal", 5, 8, split="validation", perturbation="light") == (
+        "stage3_proposal_s5_k8_p-light1_validation.json"
+    )
+    assert result_name("stage3", "refined", 5, 8, perturbation="noise:3@7") == "stage3_refined_s5_k8_p-noise3-s7.json"
+    assert EvalRequest(perturbation="camera").perturbation == "camera:1"  # one spelling, one result
+    assert EvalRequest().perturbation == ""
+    for spec, named in (("bogus", "'bogus'"), ("camera:4", "got 4"), ("camera:x", "'camera:x'"), (3, "got 3")):
+        with pytest.raises(ValueError, match=named):
+            EvalRequest(perturbation=spec)
+
+
+def test_a_perturbed_eval_pairs_with_the_clean_one_and_leaves_it_as_it_was(tiny_run, tmp_path, monkeypatch):
+    import eva_lab.eval.evaluate as library
+    from eva_lab.eval.cli import evaluate
+    from eva_lab.eval.compare import compare
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    common = dict(mode="proposal", episodes_per_task=2, execute=4, max_steps=8)
+    assert evaluate(run.root, **common) == 0
+    clean_path = run.eval_result("stage3_proposal_s3_k4_t8.json")  # the clean name, as before
+    clean_bytes = clean_path.read_bytes()
+    clean = json.loads(clean_bytes)
+    assert "perturbation" not in clean["settings"] and "perturbation" not in clean["provenance"]
+
+    built = []
+    real_make_env = library.make_env
+    monkeypatch.setattr(library, "make_env", lambda *a, **k: built.append(k) or real_make_env(*a, **k))
+    assert evaluate(run.root, perturb="camera", **common) == 0
+    assert built and all(k["perturbation"] == "camera:1" for k in built)  # every env of the evaluation perturbed
+    perturbed = json.loads(run.eval_result("stage3_proposal_s3_k4_t8_p-camera1.json").read_text())
+    assert perturbed["settings"] == {**clean["settings"], "perturbation": "camera:1"}
+    assert [e["seed"] for e in perturbed["episodes"]] == [e["seed"] for e in clean["episodes"]]
+    assert perturbed["provenance"]["perturbation"]["spec"] == "camera:1"
+    assert clean_path.read_bytes() == clean_bytes
+    paired = compare(clean_path, run.eval_result("stage3_proposal_s3_k4_t8_p-camera1.json"))
+    assert paired.unpaired == 0 and paired.overall.n == 2
+    assert paired.b["perturbation"] == "camera:1" and "perturbation" not in paired.a
+
+    built.clear()
+    assert evaluate(run.root, **common) == 0  # the clean result is still up to date
+    assert built == [] and clean_path.read_bytes() == clean_bytes
+
+
+class _NoiseDrivenAgent:
+    """A fake agent whose actions depend on the flow noise only; it records what each decision saw."""
+
+    horizon, action_dim = 8, ACTION_DIM
+
+    def __init__(self):
+        self.seen = []
+
+    def decide(self, observation, instruction, mode, steps, rounds, noise, refine, encoded):
+        from types import SimpleNamespace
+
+        self.seen.append(
+            (noise.clone(), observation.state.copy(), {v: i.copy() for v, i in observation.images.items()})
+        )
+        return SimpleNamespace(actions=torch.tanh(noise[0]).numpy(), timings_ms={"total": 0.0})
+
+    def encode_observation(self, observation):
+        raise AssertionError("eval never asks for the encoding")
+
+
+@pytest.mark.parametrize("perturbation", ["camera:2", "noise:2"])
+def test_a_visual_perturbation_changes_the_images_and_nothing_else(tiny_run, tmp_path, monkeypatch, perturbation):
+    """Same starts, same noise per decision, same states and outcomes; only the images the agent sees differ."""
+    from eva_lab.agent import EvaAgent
+    from eva_lab.eval.evaluate import EvalRequest, run_evaluation
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    agents = {}
+    for spec in ("", perturbation):
+        agents[spec] = _NoiseDrivenAgent()
+        monkeypatch.setattr(EvaAgent, "from_run", staticmethod(lambda *a, agent=agents[spec], **k: agent))
+        result = run_evaluation(run, EvalRequest(episodes_per_task=2, execute=4, max_steps=12, perturbation=spec))
+        agents[spec].episodes = [{k: e[k] for k in OUTCOME} for e in result.data["episodes"]]
+    clean, perturbed = agents[""], agents[perturbation]
+    assert perturbed.episodes == clean.episodes and len(clean.seen) == 6  # 2 starts x 3 decisions
+    for (noise, state, images), (noise_p, state_p, images_p) in zip(clean.seen, perturbed.seen, strict=True):
+        torch.testing.assert_close(noise_p, noise, rtol=0, atol=0)
+        np.testing.assert_array_equal(state_p, state)
+        assert images_p.keys() == images.keys() and all(images_p[v].shape == images[v].shape for v in images)
+    assert any(not np.array_equal(p[2][v], c[2][v]) for c, p in zip(clean.seen, perturbed.seen) for v in c[2])

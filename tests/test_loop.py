@@ -60,11 +60,11 @@ def tiny_agent(tmp_path_factory):
 
 
 def recording_env_factory(log: list, max_steps: int):
-    """``make_env`` whose environments append every applied action to ``log``."""
+    """``make_env`` (its ``perturbation`` included) whose environments append every applied action to ``log``."""
     from eva_lab.envs import make_env
 
-    def factory(task, resolution=64):
-        env = make_env(task, resolution=resolution, max_steps=max_steps)
+    def factory(task, resolution=64, **options):
+        env = make_env(task, resolution=resolution, max_steps=max_steps, **options)
         step = env.step
 
         def logged_step(action, observe=True):
@@ -168,6 +168,26 @@ def test_kept_states_describe_the_unrendered_frames():
     assert [float(f.state[0]) for f in event.frames[:3]] == [1.0, 2.0, 3.0]
 
 
+def test_an_episode_goes_on_in_another_env_with_its_time_and_noise():
+    first, second = StatefulEnv("a", goal=1e9, max_steps=12), StatefulEnv("a", goal=1e9, max_steps=12)
+    agent = FakeAgent()
+    loop = DecisionLoop(agent, first, DecisionSettings(mode="proposal", execute=4))
+    with pytest.raises(RuntimeError, match="reset"):
+        loop.use_env(second)
+    loop.reset(5)
+    loop.step()
+    second.t, second.progress = first.t, first.progress  # the same state, seen through another env
+    given = Observation(images={}, ee_pos=np.zeros(3), state=np.array([4.0]))
+    loop.use_env(second, given)
+    assert loop.current_observation() is given and second.observed == 0
+    event = loop.step()
+    assert (event.t, event.index, event.observation is given, loop.t) == (4, 1, True, 8)
+    torch.testing.assert_close(event.noise, decision_noise("a", 5, 1, HORIZON, ACTION_DIM), rtol=0, atol=0)
+    assert len(first.actions) == 4 and len(second.actions) == 4  # the prefix ran in the new env
+    loop.step()
+    assert loop.finished and first.seeds == [5] and second.seeds == []
+
+
 # -- one cached encoding per frame -------------------------------------------------------------
 def test_the_current_encoding_is_computed_once_per_frame_and_reused_by_the_next_decision():
     env, agent = StatefulEnv("a", goal=1e9, max_steps=12), EncodingAgent()
@@ -235,6 +255,35 @@ def test_the_dashboards_live_episode_is_the_evaluation_episode(tiny_agent):
         session.close()
     assert len(eval_actions) == len(live_actions) == result.steps
     np.testing.assert_array_equal(np.array(eval_actions), np.array(live_actions))
+
+
+@pytest.mark.parametrize("perturbation", ["light:1", "robot:1"])
+def test_the_dashboards_live_episode_under_a_perturbation_is_the_perturbed_evaluation_episode(tiny_agent, perturbation):
+    from dashboards.session import Session
+    from eva_lab.envs.perturb import Perturbation
+
+    runs: dict[str, list] = {"eval": [], "clean": [], "live": []}
+    settings = RolloutSettings(mode="refined", execute=3, trace=True)
+    with recording_env_factory(runs["eval"], max_steps=10)("reach-v3", perturbation=perturbation) as env:
+        result = run_episode(tiny_agent, env, 1, settings)  # what `eva-lab eval --perturb` runs
+    with recording_env_factory(runs["clean"], max_steps=10)("reach-v3") as env:
+        run_episode(tiny_agent, env, 1, settings)
+    session = Session(
+        tiny_agent,
+        "reach-v3",
+        seed=eval_seed(1),
+        settings=DecisionSettings(mode="refined", execute=3),
+        env_factory=recording_env_factory(runs["live"], max_steps=10),
+        perturbation=Perturbation.parse(perturbation),
+    )
+    try:
+        while not session.ended:
+            session.step()
+        assert session.live.frames[-1].step == result.steps and len(session.live.decisions) == result.decisions
+    finally:
+        session.close()
+    np.testing.assert_array_equal(np.array(runs["eval"]), np.array(runs["live"]))
+    assert not np.array_equal(np.array(runs["eval"]), np.array(runs["clean"]))  # the perturbation mattered
 
 
 def test_a_proposal_decision_with_refine_executes_the_proposal_and_carries_the_refined_chunk(tiny_agent):

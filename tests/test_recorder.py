@@ -49,6 +49,19 @@ def test_record_writes_every_stream_per_frame_and_per_decision(tmp_path, capsys)
     assert not any(entity.startswith("imagination/") for entity in rows)  # no decoder trained
 
 
+def test_record_under_a_perturbation_records_what_the_perturbed_agent_saw(tmp_path, capsys):
+    from dashboards.recorder import record_rollouts
+    from eva_lab.loop import DecisionSettings
+
+    run = random_run(tmp_path / "tiny", "tiny")
+    assert record(run, episodes=1, out=tmp_path / "p.rrd", task="reach-v3", k=4, max_steps=6, perturb="noise:2") == 0
+    assert "1 episode(s) under noise:2, 2 decisions" in capsys.readouterr().out
+    assert rows_per_entity(tmp_path / "p.rrd")["camera/agentview"] == 7
+    settings = DecisionSettings(execute=4, refine=True)
+    done = record_rollouts(run, tmp_path / "q.rrd", 1, "reach-v3", settings=settings, max_steps=6, perturbation="light")
+    assert (done.perturbation, done.decisions) == ("light:1", 2)
+
+
 def test_record_decodes_imagined_futures_when_the_run_has_a_decoder(tmp_path):
     from decoders import FeatureDecoder
     from eva_lab.model.checkpoint import save_checkpoint

@@ -40,8 +40,10 @@ def test_report_lists_every_result_that_is_not_on_disk_as_missing(tiny_run, tmp_
         "ablation table 'steps'",
         "ablation table 'wm_source'",
         "ablation table 'representation'",
+        "robustness table",
     ):
         assert what in missing
+    assert f"robustness table: run `eva-lab probe robustness --run {run}`" in missing
     assert "invariance" not in missing
     assert all(row in md for row in _invariance_rows(run))
     assert "SSIM" not in md and "![" not in md  # nothing invented for the missing probes

@@ -1,7 +1,8 @@
 """Environments behind one protocol: Meta-World (default) and LIBERO (optional extra).
 
 ``make_env(task, resolution)`` builds either; :mod:`eva_lab.envs.metaworld_env` holds the
-Meta-World suites and scripted experts, :mod:`eva_lab.envs.libero_env` the LIBERO backend.
+Meta-World suites and scripted experts, :mod:`eva_lab.envs.libero_env` the LIBERO backend and
+:mod:`eva_lab.envs.perturb` the robustness perturbations (``make_env(task, perturbation="camera:2")``).
 """
 
 from eva_lab.envs.base import (
@@ -19,6 +20,7 @@ from eva_lab.envs.base import (
     make_env,
 )
 from eva_lab.envs.instructions import INSTRUCTIONS, instruction
+from eva_lab.envs.perturb import Perturbation, PerturbedEnv, describe, language_variants, perturbed
 
 __all__ = [
     "DEMO_SEED_OFFSET",
@@ -29,10 +31,15 @@ __all__ = [
     "VIEWS",
     "Env",
     "Observation",
+    "Perturbation",
+    "PerturbedEnv",
     "Step",
     "check_seed",
     "demo_seed",
+    "describe",
     "eval_seed",
     "instruction",
+    "language_variants",
     "make_env",
+    "perturbed",
 ]

@@ -14,7 +14,8 @@ choosing training lengths and settings without looking at the test starts)
 build them and refuse an index that would cross into another range.
 
 ``make_env("reach-v3")`` builds a Meta-World task; ``make_env("libero:libero_object/0")`` a LIBERO
-task (optional extra ``pip install -e .[libero]``).
+task (optional extra ``pip install -e .[libero]``); ``make_env("reach-v3", perturbation="camera:2")``
+the same task under a perturbation (:mod:`eva_lab.envs.perturb`).
 """
 
 from __future__ import annotations
@@ -210,6 +211,9 @@ class Env(abc.ABC):
     observation assembly live here so every backend behaves the same.
     """
 
+    START_PERTURBATIONS: tuple[str, ...] = ()
+    """Physical perturbation categories (:mod:`eva_lab.envs.perturb`) the backend's ``reset`` supports."""
+
     def __init__(self, resolution: int, views: Sequence[str]) -> None:
         check_resolution("resolution", resolution)
         views = tuple(views)
@@ -229,6 +233,11 @@ class Env(abc.ABC):
     @abc.abstractmethod
     def instruction(self) -> str:
         """One-line natural-language instruction for the task."""
+
+    @property
+    @abc.abstractmethod
+    def cameras(self) -> dict[str, str]:
+        """The MuJoCo camera that renders each view name."""
 
     @property
     @abc.abstractmethod
@@ -358,18 +367,24 @@ def check_seed(seed: Any) -> int:
     return non_negative_int("seed", seed)
 
 
-def make_env(task: str, resolution: int = 128, **kw: Any) -> Env:
+def make_env(task: str, resolution: int = 128, perturbation: Any = None, **kw: Any) -> Env:
     """The environment for ``task``.
 
     ``"libero:<suite>/<task id or name>"`` (e.g. ``"libero:libero_object/0"``) builds a LIBERO
     task; anything else names one of the 50 Meta-World v3 tasks (``"reach-v3"`` or ``"reach"``).
+    ``perturbation`` (a :class:`~eva_lab.envs.perturb.Perturbation`, ``"CATEGORY[:LEVEL]"``, or
+    ``None``/``""`` for none) wraps it in a :class:`~eva_lab.envs.perturb.PerturbedEnv`.
     Extra keywords go to the backend (``views``, ``max_steps``, ...).
     """
+    from eva_lab.envs.perturb import as_perturbation, check_supported, perturbed
+
     non_empty_str("task", task, "a non-empty task name")
+    spec = as_perturbation(perturbation)
     if task.startswith("libero:"):
-        from eva_lab.envs.libero_env import LiberoEnv
-
-        return LiberoEnv(task, resolution=resolution, **kw)
-    from eva_lab.envs.metaworld_env import MetaWorldEnv
-
-    return MetaWorldEnv(task, resolution=resolution, **kw)
+        from eva_lab.envs.libero_env import LiberoEnv as backend
+    else:
+        from eva_lab.envs.metaworld_env import MetaWorldEnv as backend
+    if spec is not None:
+        check_supported(backend, task, spec)
+    env = backend(task, resolution=resolution, **kw)
+    return perturbed(env, spec)

@@ -140,6 +140,10 @@ class LiberoEnv(Env):
         return str(self._env.language_instruction)
 
     @property
+    def cameras(self) -> dict[str, str]:
+        return dict(CAMERAS)
+
+    @property
     def action_dim(self) -> int:
         return 7
 

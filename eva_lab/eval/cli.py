@@ -24,6 +24,8 @@ def success_table(result: dict[str, Any]) -> Table:
     title = (
         f"{result['run']}: {settings['checkpoint']} {settings['mode']} S={settings['steps']} K={settings['execute']}"
     )
+    if settings.get("perturbation"):
+        title += f" under {settings['perturbation']}"
     table = Table(title=title)
     for column in ("task", "success", "n", "95% CI", "mean steps", "median decision"):
         table.add_column(column, justify="left" if column == "task" else "right")
@@ -73,6 +75,7 @@ def evaluate(
     device: str = "cpu",
     imagine_with: str = "",
     split: Literal["test", "validation"] = "test",
+    perturb: str = "",
 ) -> int:
     """Closed-loop success of a checkpoint on held-out seeded starts, written to RUN/eval/.
 
@@ -100,6 +103,10 @@ def evaluate(
             under this checkpoint's refiner (the world-model-source diagnostic, paper App. A).
         split: test (the reported starts) or validation (other held-out starts, for choosing
             training lengths and settings without looking at the test starts).
+        perturb: CATEGORY[:LEVEL][@SEED] (camera, robot, language, light, background, noise, layout;
+            level 1-3, default 1; SEED another draw, default 0): evaluate on perturbed environments
+            from the same starts with the same flow noise, paired with the clean evaluation; the
+            result's file name ends in _p-CATEGORYLEVEL.
     """
     request = EvalRequest(
         checkpoint=checkpoint,
@@ -115,6 +122,7 @@ def evaluate(
         device=device,
         imagine_with=imagine_with,
         split=split,
+        perturbation=perturb,
     )
     plan = plan_evaluation(run, request)
     console = Console()

@@ -49,7 +49,11 @@ class EvalComparison:
 
 
 def _side(path: str | Path, data: dict[str, Any]) -> dict[str, Any]:
-    return {"file": str(path), **{key: data["settings"][key] for key in SIDE_SETTINGS}}
+    """The file and its settings; ``perturbation`` too for a perturbed evaluation (a clean side is as before)."""
+    side = {"file": str(path), **{key: data["settings"][key] for key in SIDE_SETTINGS}}
+    if data["settings"].get("perturbation"):
+        side["perturbation"] = data["settings"]["perturbation"]
+    return side
 
 
 def compare(a_json: str | Path, b_json: str | Path, n_boot: int = 10_000, seed: int = 0) -> EvalComparison:

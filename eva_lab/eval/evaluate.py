@@ -44,6 +44,7 @@ import torch
 
 from eva_lab.config import EvaConfig
 from eva_lab.envs import EVAL_SEED_OFFSET, SPLITS, VALIDATION_SEED_OFFSET, eval_seed, make_env
+from eva_lab.envs.perturb import Perturbation
 from eva_lab.eval.rollout import MODES, EpisodeResult, RolloutSettings, episode_plan, run_episodes
 from eva_lab.eval.stats import SuccessRate
 from eva_lab.provenance import hardware
@@ -96,10 +97,13 @@ def result_name(
     max_steps: int | None = None,
     imagine_with: str = "",
     split: str = "test",
+    perturbation: str = "",
 ) -> str:
     """The deterministic file name of an evaluation (every outcome-changing setting, nothing else).
 
-    Test-split results keep the plain name; validation results end in ``_validation``.
+    Test-split results keep the plain name; validation results end in ``_validation``; a
+    perturbed evaluation (``perturbation``, e.g. ``"camera:2"``) adds ``_p-camera2`` (``"camera:2@7"``,
+    another draw, ``_p-camera2-s7``); a clean one keeps its name.
     """
     name = f"{checkpoint}_{mode}_s{steps}_k{execute}"
     if imagine_with:
@@ -108,6 +112,9 @@ def result_name(
         name += f"_r{rounds}"
     if max_steps is not None:
         name += f"_t{max_steps}"
+    if perturbation:
+        spec = Perturbation.parse(perturbation)
+        name += f"_p-{spec.category}{spec.level}" + (f"-s{spec.seed}" if spec.seed else "")
     if split != "test":
         name += f"_{split}"
     return name + ".json"
@@ -118,7 +125,10 @@ class EvalRequest:
     """What to evaluate and how (the ``eva-lab eval`` flags; see ``eva_lab.eval.cli.evaluate`` for each).
 
     ``steps=None`` means the checkpoint's own Euler steps, ``max_steps=None`` the environment's
-    time limit, empty ``suite`` and ``tasks`` the tasks of the run's demonstrations.
+    time limit, empty ``suite`` and ``tasks`` the tasks of the run's demonstrations. A
+    ``perturbation`` (``CATEGORY[:LEVEL][@SEED]``, :class:`eva_lab.envs.perturb.Perturbation`;
+    empty: none) evaluates on perturbed environments from the same starts with the same flow noise, so
+    the result pairs with the clean one; it is stored in its canonical spelling (``camera:1``).
     """
 
     checkpoint: str = "stage3"
@@ -134,6 +144,7 @@ class EvalRequest:
     device: str = "cpu"
     imagine_with: str = ""
     split: str = "test"
+    perturbation: str = ""
 
     def __post_init__(self) -> None:
         choice("mode", self.mode, MODES)
@@ -153,6 +164,14 @@ class EvalRequest:
             checkpoint_name(self.imagine_with, "imagine_with")
         device("device", self.device)
         object.__setattr__(self, "tasks", tuple(self.tasks))
+        object.__setattr__(self, "perturbation", perturbation_spec(self.perturbation))
+
+
+def perturbation_spec(text: str) -> str:
+    """The canonical spelling of a ``CATEGORY[:LEVEL][@SEED]`` spec (``"camera"`` -> ``"camera:1"``); ``""``: none."""
+    if not isinstance(text, str):
+        raise ValueError(f"perturbation must be a string like 'camera:2' (or '' for none), got {text!r}")
+    return str(Perturbation.parse(text)) if text else ""
 
 
 @dataclass(frozen=True)
@@ -352,14 +371,32 @@ def _planned_tasks(run: RunDir, request: EvalRequest, demo_tasks: list[str], dem
     tasks = _select_tasks(run, request.suite, request.tasks, demo_tasks)
     _check_starts(run, request.split, tasks, demo_seeds)
     _check_workers(request, tasks)
+    _check_perturbation(request.perturbation, tasks)
     return tasks
+
+
+def _check_perturbation(spec: str, tasks: Sequence[str]) -> None:
+    """Every task's environment supports the perturbation (as ``make_env`` checks it, but before any rollout)."""
+    if not spec:
+        return
+    from eva_lab.envs.perturb import check_supported
+
+    for task in tasks:
+        if task.startswith("libero:"):
+            from eva_lab.envs.libero_env import LiberoEnv as backend
+        else:
+            from eva_lab.envs.metaworld_env import MetaWorldEnv as backend
+        check_supported(backend, task, Perturbation.parse(spec))
 
 
 def _identity(
     request: EvalRequest, name: str, sidecar: dict[str, Any], steps: int, tasks: list[str], resolution: int
 ) -> dict[str, Any]:
-    """The result's ``settings``: everything that makes two evaluations the same one."""
-    return {
+    """The result's ``settings``: everything that makes two evaluations the same one.
+
+    ``perturbation`` is there only for a perturbed evaluation, so clean results stay as they were.
+    """
+    identity = {
         "format": FORMAT,
         "checkpoint": name,
         "checkpoint_id": sidecar.get("checkpoint_id"),
@@ -375,6 +412,9 @@ def _identity(
         "env_resolution": resolution,
         "device": torch.device(request.device).type,
     }
+    if request.perturbation:
+        identity["perturbation"] = request.perturbation
+    return identity
 
 
 RESULT_SETTINGS = ("checkpoint", "mode", "steps", "execute", "rounds")
@@ -508,6 +548,7 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
         request.max_steps,
         request.imagine_with,
         request.split,
+        request.perturbation,
     )
     path, partial = rundir.eval_result(file_name), rundir.eval_partial(file_name)
     plan = EvalPlan(rundir, request, name, sidecar, config, settings, tasks, identity, path, partial)
@@ -563,7 +604,10 @@ def _roll_out(plan: EvalPlan) -> list[EpisodeResult]:
             EvaAgent.from_run, plan.run.root, plan.name, request.device, request.imagine_with
         ),
         env_factory=functools.partial(
-            make_env, resolution=plan.identity["env_resolution"], max_steps=request.max_steps
+            make_env,
+            resolution=plan.identity["env_resolution"],
+            max_steps=request.max_steps,
+            perturbation=request.perturbation,
         ),
         workers=request.workers,
         on_result=save_partial,
@@ -572,10 +616,24 @@ def _roll_out(plan: EvalPlan) -> list[EpisodeResult]:
     return sorted(finished.values(), key=lambda e: (order.get(e.task, len(order)), e.episode))
 
 
+def _perturbation_provenance(spec: str) -> dict[str, Any]:
+    """What a perturbed evaluation's environments did (the spec, in words, and where its draws come from)."""
+    from eva_lab.envs.perturb import describe
+
+    perturbation = Perturbation.parse(spec)
+    return {
+        "spec": spec,
+        "kind": perturbation.kind,
+        "what": describe(perturbation),
+        "draws": f"per episode from ({perturbation.category}, level {perturbation.level}, seed {perturbation.seed}, "
+        "the episode's start seed)",
+    }
+
+
 def _provenance(plan: EvalPlan, wall_s: float) -> dict[str, Any]:
     config, sidecar, device = plan.config, plan.sidecar, plan.request.device
     metadata = sidecar.get("metadata", {})
-    return {
+    provenance = {
         "config": config.name,
         "vision_encoder": config.vision.encoder,
         "text_encoder": config.text.encoder,
@@ -590,6 +648,9 @@ def _provenance(plan: EvalPlan, wall_s: float) -> dict[str, Any]:
         "torch_threads_per_worker": 1,
         "wall_s": wall_s,
     }
+    if plan.request.perturbation:
+        provenance["perturbation"] = _perturbation_provenance(plan.request.perturbation)
+    return provenance
 
 
 # -- write ---------------------------------------------------------------------------------------

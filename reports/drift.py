@@ -1,0 +1,131 @@
+"""The report's representation-drift section: ``probes/drift.json`` and ``probes/drift.png`` as blocks.
+
+:func:`drift_section` appends to a :class:`reports.build.Report` the way the sections of
+:mod:`reports.build` do: a heading, a one-line reading computed from the numbers
+(:func:`probes.drift.reading_line`), one table per category (a row per representation: cosine,
+L1 and relative L1 of the clean -> perturbed change, the robot+objects activation mass clean and
+perturbed, the imagination error from clean and perturbed features with the copy-current
+baseline; for language a row per held-out phrasing), the figure, and the provenance under each.
+A result that is not on disk is listed as missing with the command that makes it; a malformed
+one stops the report with one line naming the file.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from probes.drift import LABELS, reading_line
+from reports.build import (
+    Heading,
+    Missing,
+    Paragraph,
+    Report,
+    TableBlock,
+    figure,
+    load_probe,
+    made_by,
+    probe_figure,
+    reading,
+)
+
+HEADERS = [
+    "representation",
+    "cosine [95%]",
+    "L1",
+    "relative L1",
+    "robot+objects mass: clean -> perturbed",
+    "mass change [95%]",
+    "imagination L1: clean -> perturbed",
+    "imagination change [95%]",
+    "copy-current L1: clean / perturbed",
+]
+LANGUAGE_HEADERS = ["task", "training instruction", "held-out phrasing", "text-token cosine"]
+
+
+def interval(stats: dict[str, float], digits: int = 4, sign: bool = False) -> str:
+    """``0.9812 [0.9790, 0.9833]``: a bootstrap mean and its interval."""
+    fmt = f"{{:{'+' if sign else ''}.{digits}f}}"
+    return f"{fmt.format(stats['mean'])} [{fmt.format(stats['low'])}, {fmt.format(stats['high'])}]"
+
+
+def _imagination_cells(row: dict[str, Any] | None, reason: str | None) -> list[str]:
+    if row is None:
+        return ["n/a" if reason else "-"] * 3
+    return [
+        f"{row['clean']['mean']:.4f} -> {row['perturbed']['mean']:.4f}",
+        interval(row["change"], sign=True),
+        f"{row['copy_current_clean']['mean']:.4f} / {row['copy_current_perturbed']['mean']:.4f}",
+    ]
+
+
+def _representation_row(category: dict[str, Any], key: str) -> list[str]:
+    drift, mass = category["representations"][key], category["localisation"][key]
+    reason = category["not_applicable"].get("imagination")
+    return [
+        LABELS[key],
+        interval(drift["cosine"]),
+        f"{drift['l1']['mean']:.4g}",
+        f"{drift['relative_l1']['mean']:.4f}",
+        f"{100 * mass['clean']['mean']:.1f} -> {100 * mass['perturbed']['mean']:.1f} "
+        f"(area {100 * mass['area_clean']:.1f} -> {100 * mass['area_perturbed']:.1f})",
+        interval({k: 100 * mass["change"][k] for k in ("mean", "low", "high")}, digits=2, sign=True),
+        *_imagination_cells(category["imagination"].get(key), reason),
+    ]
+
+
+def _caption(category: dict[str, Any], data: dict[str, Any]) -> str:
+    na = "; ".join(f"{what}: {why}" for what, why in category["not_applicable"].items())
+    return (
+        f"{category['description']} ({category['kind']}). "
+        f"Measured on {category['measured_on']}. "
+        + (f"Not applicable -- {na}. " if na else "")
+        + "Mass and area in percent, change in points; imagination: mean |W(I, a_t:t+H) - E(clean o_t+H)| "
+        "from the clean and the perturbed I; intervals: paired percentile bootstrap over samples. "
+        + made_by(data["provenance"], f"n = {category['samples']} samples")
+    )
+
+
+def category_table(category: dict[str, Any], data: dict[str, Any]) -> TableBlock:
+    """One category: a row per representation (image categories) or per held-out phrasing (language)."""
+    if category["text"] is not None:
+        text = category["text"]
+        rows = [
+            [v["task"], v["training"], v["variant"] + (" (this level)" if v["at_level"] else ""), f"{v['cosine']:.4f}"]
+            for v in text["variants"]
+        ]
+        rows.append(["mean", "", f"{text['cosine']['n']} phrasings of this level", interval(text["cosine"])])
+        rows.append(["mean", "", f"all {text['cosine_all']['n']} held-out phrasings", interval(text["cosine_all"])])
+        caption = f"Text encoder {text['encoder']}, tokens pooled by {text['pooling']}. " + _caption(category, data)
+        return TableBlock(LANGUAGE_HEADERS, rows, caption)
+    rows = [_representation_row(category, key) for key in category["representations"]]
+    return TableBlock(HEADERS, rows, _caption(category, data))
+
+
+def _drift_blocks(report: Report, data: dict[str, Any], command: str) -> None:
+    picture = probe_figure(report.run, data, "drift")
+    report.add(Paragraph(f"Reading: {reading_line(data['categories'])}"))
+    for category in data["categories"]:
+        report.add(category_table(category, data))
+    if data["missing_checkpoints"]:
+        report.add(Paragraph(f"Not measured (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
+    frames = data["frames"]
+    figure(
+        report,
+        picture,
+        f"Drift per category at level {data['level']}: 1 - cosine (top) and relative L1 (bottom) of the raw "
+        "features, Stage 1 and Stage 2 c_t (and the text tokens under language), with 95% bootstrap intervals. "
+        f"Frames: {frames['source']}. " + made_by(data["provenance"], f"{frames['frames']} frames"),
+        command,
+    )
+
+
+def drift_section(report: Report) -> None:
+    """Append the representation-drift section (or a missing entry) to ``report``."""
+    report.add(Heading("Representation drift under perturbations"))
+    command = f"eva-lab probe drift --run {report.run.root}"
+    data = load_probe(report.run, "drift")
+    if data is None:
+        report.add(Missing("drift probe (and its figure)", command))
+        return
+    with reading([report.run.probe_result("drift")], "drift probe result", command):
+        _drift_blocks(report, data, command)

@@ -1,0 +1,92 @@
+"""Bad inputs of the perturbation suite (issue 15, :mod:`eva_lab.envs.perturb`).
+
+Each is refused before any environment is built or stepped: the spec (category, level, seed, its
+text), what a perturbation applies to (the wrapped object, the task's language, LIBERO's starts),
+and the Meta-World start keywords that carry a physical perturbation.
+"""
+
+from __future__ import annotations
+
+from eva_lab.envs import make_env
+from eva_lab.envs.perturb import Perturbation, PerturbedEnv, describe, language_variants
+from tests.bad_inputs import Case, Paths
+
+
+def _reset(p: Paths, **start: object) -> None:
+    with make_env("reach-v3", resolution=16) as env:
+        env.reset(0, **start)
+
+
+def _wrap_twice(p: Paths) -> None:
+    with make_env("reach-v3", resolution=16, perturbation="camera:1") as env:
+        PerturbedEnv(env, Perturbation("light"))
+
+
+def _wrap_a_string(p: Paths) -> None:
+    with make_env("reach-v3", resolution=16) as env:
+        PerturbedEnv(env, "camera:2")
+
+
+CASES = [
+    Case(
+        "perturb-unknown-category",
+        names=("perturbation category", "'weather'", "camera"),
+        call=lambda p: Perturbation.parse("weather"),
+    ),
+    Case("perturb-level-0", names=("perturbation level", "got 0"), call=lambda p: Perturbation("camera", 0)),
+    Case(
+        "perturb-level-4",
+        names=("perturbation level", "got 4", "(1, 2, 3)"),
+        call=lambda p: Perturbation.parse("noise:4"),
+    ),
+    Case(
+        "perturb-level-not-a-number",
+        names=("CATEGORY[:LEVEL]", "'camera:x'"),
+        call=lambda p: Perturbation.parse("camera:x"),
+    ),
+    Case("perturb-level-is-bool", names=("perturbation level", "True"), call=lambda p: Perturbation("light", True)),
+    Case(
+        "perturb-negative-seed",
+        names=("perturbation seed", "got -1"),
+        call=lambda p: Perturbation("camera", 1, -1),
+    ),
+    Case("perturb-seed-not-a-number", names=("'camera:2@x'",), call=lambda p: Perturbation.parse("camera:2@x")),
+    Case(
+        "perturb-language-unknown-task",
+        names=("'fly-v3'", "50 Meta-World v3 tasks"),
+        call=lambda p: language_variants("fly-v3"),
+    ),
+    Case(
+        "perturb-language-for-libero",
+        names=("'libero:libero_object/0'", "50 Meta-World v3 tasks"),
+        call=lambda p: make_env("libero:libero_object/0", perturbation="language:2"),
+    ),
+    Case(
+        "perturb-robot-for-libero",
+        names=("'robot'", "LiberoEnv", "camera"),
+        call=lambda p: make_env("libero:libero_object/0", perturbation="robot"),
+    ),
+    Case(
+        "perturb-wraps-a-non-env",
+        names=("PerturbedEnv wraps one clean eva_lab Env", "object"),
+        call=lambda p: PerturbedEnv(object(), Perturbation("camera")),
+    ),
+    Case("perturb-wraps-twice", names=("got PerturbedEnv",), call=_wrap_twice),
+    Case("perturb-spec-is-a-string", names=("Perturbation.parse", "'camera:2'"), call=_wrap_a_string),
+    Case(
+        "perturb-make-env-spec-not-text",
+        names=("perturbation must be a Perturbation", "3"),
+        call=lambda p: make_env("reach-v3", perturbation=3),
+    ),
+    Case(
+        "perturb-describe-a-string",
+        names=("describe needs a Perturbation", "'camera'"),
+        call=lambda p: describe("camera"),
+    ),
+    Case("perturb-spread-below-one", names=("spread", ">= 1", "got 0.5"), call=lambda p: _reset(p, spread=0.5)),
+    Case(
+        "perturb-hand-offset-shape",
+        names=("hand_offset must be 3 finite numbers", "[0.1, 0.0]"),
+        call=lambda p: _reset(p, hand_offset=[0.1, 0.0]),
+    ),
+]
