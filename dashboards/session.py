@@ -632,9 +632,9 @@ def check_request(
     check_task(task)
     spec = as_perturbation(perturbation)
     if spec is not None:
-        from probes.drift import check_supported_on
+        from eva_lab.envs.base import check_perturbation
 
-        check_supported_on(task or default_task(run), spec)
+        check_perturbation(task or default_task(run), spec)
     horizon, execute = config.action.horizon, (settings or DecisionSettings()).execute
     if execute > horizon:
         raise ValueError(

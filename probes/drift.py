@@ -66,6 +66,7 @@ from eva_lab.data.episodes import Episode  # noqa: E402
 from eva_lab.data.normalize import ActionNormalizer  # noqa: E402
 from eva_lab.encoders import encode_views  # noqa: E402
 from eva_lab.envs import Env, eval_seed, make_env  # noqa: E402
+from eva_lab.envs.base import check_perturbation  # noqa: E402
 from eva_lab.envs.perturb import CATEGORIES, LEVELS, Perturbation  # noqa: E402
 from eva_lab.model.world_model import WorldModel  # noqa: E402
 from eva_lab.run import RunDir  # noqa: E402
@@ -205,18 +206,6 @@ def check_categories(categories: Sequence[str]) -> tuple[str, ...]:
     return tuple(categories)
 
 
-def check_supported_on(task: str, perturbation: Perturbation) -> None:
-    """``ValueError`` unless ``make_env(task, perturbation=...)`` can build ``task`` under ``perturbation``
-    (:func:`eva_lab.envs.perturb.check_supported` on the task's backend), checked before any env is built."""
-    from eva_lab.envs.perturb import check_supported
-
-    if task.startswith("libero:"):
-        from eva_lab.envs.libero_env import LiberoEnv as backend
-    else:
-        from eva_lab.envs.metaworld_env import MetaWorldEnv as backend
-    check_supported(backend, task, perturbation)
-
-
 def chunk_frames(plan_episodes: Sequence[Episode], horizon: int, frames: int, root: Path) -> list[tuple[int, int]]:
     """``frames`` (episode, t) evenly spaced over the frames with H expert actions ahead (t + H <= T - 1)."""
     lengths = [max(0, e.length - horizon) for e in plan_episodes]
@@ -254,7 +243,7 @@ def plan_probe(
     episodes, source = evaluation_episodes(run, config)
     for task in dict.fromkeys(e.task for e in episodes):
         for category in categories:
-            check_supported_on(task, Perturbation(category, level, seed))
+            check_perturbation(task, Perturbation(category, level, seed))
     chosen = chunk_frames(episodes, config.action.horizon, frames, run.root)
     models, sidecars, missing = load_world_models(run, list(dict.fromkeys(names.values())))
     return DriftPlan(

@@ -376,15 +376,31 @@ def make_env(task: str, resolution: int = 128, perturbation: Any = None, **kw: A
     ``None``/``""`` for none) wraps it in a :class:`~eva_lab.envs.perturb.PerturbedEnv`.
     Extra keywords go to the backend (``views``, ``max_steps``, ...).
     """
-    from eva_lab.envs.perturb import as_perturbation, check_supported, perturbed
+    from eva_lab.envs.perturb import as_perturbation, perturbed
 
     non_empty_str("task", task, "a non-empty task name")
     spec = as_perturbation(perturbation)
-    if task.startswith("libero:"):
-        from eva_lab.envs.libero_env import LiberoEnv as backend
-    else:
-        from eva_lab.envs.metaworld_env import MetaWorldEnv as backend
     if spec is not None:
-        check_supported(backend, task, spec)
-    env = backend(task, resolution=resolution, **kw)
+        check_perturbation(task, spec)
+    env = backend_for(task)(task, resolution=resolution, **kw)
     return perturbed(env, spec)
+
+
+def backend_for(task: str) -> type[Env]:
+    """The environment class that runs ``task``: LIBERO for ``libero:<suite>/<task>``, else Meta-World."""
+    if task.startswith("libero:"):
+        from eva_lab.envs.libero_env import LiberoEnv
+
+        return LiberoEnv
+    from eva_lab.envs.metaworld_env import MetaWorldEnv
+
+    return MetaWorldEnv
+
+
+def check_perturbation(task: str, perturbation: Any) -> None:
+    """``ValueError`` unless ``make_env(task, perturbation=...)`` can build ``task`` under it; builds nothing."""
+    from eva_lab.envs.perturb import as_perturbation, check_supported
+
+    spec = as_perturbation(perturbation)
+    if spec is not None:
+        check_supported(backend_for(task), task, spec)

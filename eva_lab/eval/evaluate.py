@@ -379,14 +379,10 @@ def _check_perturbation(spec: str, tasks: Sequence[str]) -> None:
     """Every task's environment supports the perturbation (as ``make_env`` checks it, but before any rollout)."""
     if not spec:
         return
-    from eva_lab.envs.perturb import check_supported
+    from eva_lab.envs.base import check_perturbation
 
     for task in tasks:
-        if task.startswith("libero:"):
-            from eva_lab.envs.libero_env import LiberoEnv as backend
-        else:
-            from eva_lab.envs.metaworld_env import MetaWorldEnv as backend
-        check_supported(backend, task, Perturbation.parse(spec))
+        check_perturbation(task, Perturbation.parse(spec))
 
 
 def _identity(
