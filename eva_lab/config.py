@@ -414,7 +414,12 @@ def _paper() -> EvaConfig:
         policy=PolicyConfig(**block, euler_steps=5),
         refiner=RefinerConfig(**block),
         train=TrainConfig(
-            batch_size=256, stage1_steps=100_000, stage2_steps=100_000, stage3_steps=50_000, checkpoint_every=5000
+            warmup_steps=500,
+            batch_size=256,
+            stage1_steps=100_000,
+            stage2_steps=100_000,
+            stage3_steps=50_000,
+            checkpoint_every=5000,
         ),
     )
 

@@ -120,6 +120,12 @@ class RunDir:
         return self.root / "demos.h5"
 
     @property
+    def heldout(self) -> RunDir:
+        """The held-out demonstration set: a run-shaped folder ``heldout/`` (its own ``demos.h5``,
+        ``collect.json`` and ``features/``) with seeds from ``HELDOUT_SEED_OFFSET``, that no model trains on."""
+        return RunDir(self.root / "heldout")
+
+    @property
     def collect_summary(self) -> Path:
         """``collect.json``: what ``eva-lab collect`` gathered (tasks, episodes, expert successes)."""
         return self.root / "collect.json"

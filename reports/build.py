@@ -62,9 +62,16 @@ class Paragraph:
 
 @dataclass
 class TableBlock:
+    """A table, its caption (what was measured, n, seeds, commit) and its one-line reading.
+
+    ``reading`` is computed from the table's own numbers (never hand-written prose) and rendered
+    right after the table as "Reading: ..."; every table of a report has one.
+    """
+
     headers: list[str]
     rows: list[list[str]]
     caption: str
+    reading: str = ""
 
 
 @dataclass
@@ -369,74 +376,6 @@ def _invariance_blocks(report: Report, data: dict[str, Any]) -> None:
         report.add(Paragraph(f"Not measured (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
 
 
-def _fidelity_table(data: dict[str, Any]) -> TableBlock:
-    """Each condition's decoded future against the raw future image."""
-    metrics, frames = data["metrics"], data["frames"]
-    has_inception = any(c["inception_fid"] is not None for c in data["conditions"])
-    inception = ["Inception FID"] if has_inception else []
-    headers = ["condition", "SSIM vs raw GT", f"{metrics['fd_label']} vs raw GT", "KID", *inception]
-    headers += ["latent cosine", "latent L1"]
-    rows = [
-        [
-            c["label"],
-            number(c["ssim"]),
-            f"{c['fd']:.2f}",
-            f"{c['kid']:.4g}",
-            *([number(c["inception_fid"], 2)] if has_inception else []),
-            number(c["latent_cosine"]),
-            number(c["latent_l1"]),
-        ]
-        for c in data["conditions"]
-    ]
-    caption = (
-        f"Decoded predictions of o_t+{data['horizon']} against the raw future image. {metrics['fd']}; "
-        f"KID: {metrics['kid']}; Inception FID: {metrics['inception_fid']}. Frames: {frames['source']}. "
-        f"Checkpoint {data['settings']['checkpoint']}, {data['settings']['proposal_steps']} proposal steps. "
-        + made_by(data["provenance"], f"n = {frames['frames']} frames")
-    )
-    return TableBlock(headers, rows, caption)
-
-
-def _fidelity_change_table(data: dict[str, Any]) -> TableBlock:
-    """The paired per-frame change from the Stage 2 proposal's imagined future to the Stage 3 one's."""
-    rows = [
-        [name, f"{c['mean']:+.5f}", f"[{c['low']:+.5f}, {c['high']:+.5f}]", str(c["n"])]
-        for name, c in data["stage2_to_stage3"].items()
-    ]
-    caption = (
-        "Paired bootstrap of the per-frame change from the Stage 2 proposal's imagined future to the "
-        "Stage 3 refined action's "
-        f"(SSIM: higher is closer; latent L1: lower is closer; {data['metrics']['change']}). "
-        + made_by(data["provenance"], f"n = {data['frames']['frames']} frames")
-    )
-    return TableBlock(["per-frame metric", "Stage 3 - Stage 2", "95% interval", "n"], rows, caption)
-
-
-def fidelity_section(report: Report) -> None:
-    report.add(Heading("Action-conditioned latent future fidelity"))
-    data = load_probe(report.run, "fidelity")
-    if data is None:
-        root = report.run.root
-        report.add(
-            Missing(
-                "fidelity probe (and the decoded-future grid)",
-                f"eva-lab decoder train --run {root}; eva-lab probe fidelity --run {root}",
-            )
-        )
-        return
-    command = _probe_command(report.run, "fidelity")
-    with reading([report.run.probe_result("fidelity")], "fidelity probe result", command):
-        report.add(_fidelity_table(data), _fidelity_change_table(data))
-        figure(
-            report,
-            probe_figure(report.run, data, "fidelity"),
-            "Decoded futures (paper Figure 4): current, raw future, decoded future, GT-action imagination, "
-            "Stage 2 proposal, Stage 3 refinement; all through the same diagnostic decoder. "
-            + made_by(data["provenance"], f"{data['frames']['frames']} frames measured"),
-            command,
-        )
-
-
 HEATMAP_HEADERS = [
     "representation",
     "robot+objects mass",
@@ -697,6 +636,8 @@ def build(run_dir: Path) -> Report:
     )
     success_section(report)
     invariance_section(report)
+    from reports.fidelity import fidelity_section  # here: reports.fidelity builds on this module's blocks
+
     fidelity_section(report)
     ablation_sections(report)
     heatmap_section(report)
@@ -737,7 +678,7 @@ def _md_block(block: Block, report: Report) -> list[str]:
     if isinstance(block, TableBlock):
         lines = ["| " + " | ".join(_md_cell(h) for h in block.headers) + " |", "|" + "---|" * len(block.headers)]
         lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in block.rows]
-        return ["\n".join(lines), f"\n*{block.caption}*\n"]
+        return ["\n".join(lines), f"\n*{block.caption}*\n", *([f"Reading: {block.reading}\n"] if block.reading else [])]
     link = Path("..") / block.path.relative_to(report.run.root)
     return [f"![{block.path.stem}]({link})\n", f"*{block.caption}*\n"]
 
@@ -785,7 +726,8 @@ def _html_block(block: Block) -> str:
     if isinstance(block, TableBlock):
         head = "".join(f"<th>{html.escape(h)}</th>" for h in block.headers)
         body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in block.rows)
-        return f"<table><tr>{head}</tr>{body}</table><div class='caption'>{html.escape(block.caption)}</div>"
+        reading = f"<p class='reading'>Reading: {html.escape(block.reading)}</p>" if block.reading else ""
+        return f"<table><tr>{head}</tr>{body}</table><div class='caption'>{html.escape(block.caption)}</div>{reading}"
     data = base64.b64encode(block.path.read_bytes()).decode("ascii")
     image = f"<img alt='{html.escape(block.path.stem)}' src='data:image/png;base64,{data}'>"
     return f"<figure>{image}<figcaption class='caption'>{html.escape(block.caption)}</figcaption></figure>"

@@ -41,6 +41,8 @@ def test_paper_preset_matches_the_paper():
     for module in (config.world_model, config.policy, config.refiner):
         assert (module.dim, module.heads, module.depth) == (1024, 8, 12)
     assert config.train.lambda_wm == 0.1 and config.train.betas == (0.9, 0.95)
+    assert (config.train.lr, config.train.min_lr, config.train.weight_decay) == (1e-4, 1e-6, 1e-6)
+    assert config.train.warmup_steps == 500 and config.train.bf16  # Sec. 4.1 "Implementation"
     assert config.text.encoder == "t5"
 
 

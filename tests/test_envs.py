@@ -13,10 +13,12 @@ import pytest  # noqa: E402
 from eva_lab.envs import (
     DEMO_SEED_OFFSET,
     EVAL_SEED_OFFSET,
+    HELDOUT_SEED_OFFSET,
     VALIDATION_SEED_OFFSET,
     VIEWS,
     demo_seed,
     eval_seed,
+    heldout_seed,
     libero_env,  # noqa: E402
     make_env,
 )  # noqa: E402
@@ -227,11 +229,18 @@ def test_every_task_has_a_unique_one_line_instruction():
         instruction("fly")
 
 
-def test_demo_and_eval_seeds_are_disjoint():
+def test_demo_heldout_and_eval_seeds_are_disjoint():
     assert demo_seed(0) == DEMO_SEED_OFFSET and eval_seed(0) == EVAL_SEED_OFFSET
-    assert demo_seed(EVAL_SEED_OFFSET - DEMO_SEED_OFFSET - 1) < eval_seed(0)
-    with pytest.raises(ValueError):
-        demo_seed(EVAL_SEED_OFFSET - DEMO_SEED_OFFSET)
+    last_demo = demo_seed(HELDOUT_SEED_OFFSET - DEMO_SEED_OFFSET - 1)
+    last_heldout = heldout_seed(EVAL_SEED_OFFSET - HELDOUT_SEED_OFFSET - 1)
+    assert last_demo < heldout_seed(0) == HELDOUT_SEED_OFFSET and last_heldout < eval_seed(0)
+    with pytest.raises(ValueError, match="held-out seeds start at HELDOUT_SEED_OFFSET=500000"):
+        demo_seed(HELDOUT_SEED_OFFSET - DEMO_SEED_OFFSET)
+    with pytest.raises(ValueError, match="evaluation seeds start at EVAL_SEED_OFFSET=1000000"):
+        heldout_seed(EVAL_SEED_OFFSET - HELDOUT_SEED_OFFSET)
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError):
+            heldout_seed(bad)
     with pytest.raises(ValueError):
         eval_seed(-1)
 

@@ -85,7 +85,9 @@ def test_mode_selects_the_executed_chunk(eva):
     features, text, mask, noise = inputs()
     proposal_only = eva.act(features, text, mask, mode="proposal", noise=noise)
     assert proposal_only.executed is proposal_only.proposal
-    assert proposal_only.refined is None and proposal_only.proposal_future.shape == (B, N, D_V)
+    assert proposal_only.refined is None and proposal_only.proposal_future is None  # no imagination
+    imagined = eva.act(features, text, mask, mode="proposal", noise=noise, imagine=True)
+    assert torch.equal(imagined.proposal, proposal_only.proposal) and imagined.proposal_future.shape == (B, N, D_V)
     both = eva.act(features, text, mask, mode="proposal", refine=True, noise=noise)
     assert both.executed is both.proposal and both.refined is not None
     refined = eva.act(features, text, mask, mode="refined", noise=noise)
@@ -107,7 +109,8 @@ def test_timings_cover_every_phase(eva):
     assert all(v > 0 for v in d.timings_ms.values())
     parts = sum(v for k, v in d.timings_ms.items() if k != "total")
     assert d.timings_ms["total"] >= parts
-    assert eva.act(features, text, mask, mode="proposal", noise=noise).timings_ms["refinement"] == 0.0
+    proposal_only = eva.act(features, text, mask, mode="proposal", noise=noise).timings_ms
+    assert proposal_only["refinement"] == 0.0 and proposal_only["imagination"] == 0.0
 
 
 def test_generator_makes_decisions_reproducible(eva):
@@ -125,6 +128,8 @@ def test_stage2_policy_without_refiner():
     features, text, mask, noise = inputs()
     d = stage2.act(features, text, mask, mode="proposal", noise=noise)
     assert d.executed is d.proposal and d.refined is None
+    assert d.proposal_future is None
+    d = stage2.act(features, text, mask, mode="proposal", noise=noise, imagine=True)
     assert max_diff(d.proposal_future, wm(features, d.proposal)[0].detach()) <= 1e-5
     with pytest.raises(ValueError, match="needs a refiner"):
         stage2.act(features, text, mask, noise=noise)
@@ -214,3 +219,17 @@ def test_bad_inputs_raise(eva):
             eva.act(**kwargs)
         with pytest.raises(ValueError, match=match):
             eva.act(**kwargs, fast=False)
+
+
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_a_refiner_without_future_branch_skips_the_imagination(rounds):
+    """The "w/o imagined future" variant does only its own work: no world-model imagination is run."""
+    torch.manual_seed(0)
+    config = CFG.replace(refiner=dataclasses.replace(CFG.refiner, use_future=False))
+    eva = Eva(config).eval()
+    features, text, mask, noise = inputs()
+    d = eva.act(features, text, mask, noise=noise, rounds=rounds)
+    assert d.proposal_future is None and d.timings_ms["imagination"] == 0.0
+    assert all(future is None for future, _ in d.rounds)
+    refined = eva.refiner(d.c_t, None, d.proposal)
+    assert max_diff(d.refined, refined) == 0.0

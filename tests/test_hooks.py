@@ -41,7 +41,7 @@ def test_block_outputs_follow_the_documented_scheme(eva):
     names = set(hook_point_names(eva))
     expected = set()
     for layer in range(L_WM):
-        branches = ("current", "future") if layer == L_WM - 1 else ("current", "action", "future")
+        branches = ("future",) if layer == L_WM - 1 else ("current", "action", "future")
         expected |= {f"world_model.blocks.{layer}.out.{b}" for b in branches} | {
             f"world_model.blocks.{layer}.attn_weights"
         }
@@ -55,7 +55,7 @@ def test_block_outputs_follow_the_documented_scheme(eva):
         expected |= {f"refiner.blocks.{layer}.out.{b}" for b in branches} | {f"refiner.blocks.{layer}.attn_weights"}
     assert names == expected
     # Last blocks update only the groups something reads: nothing reads A^L, C^{L_r} or F^{L_r}.
-    assert f"world_model.blocks.{L_WM - 1}.out.action" not in names
+    assert not {f"world_model.blocks.{L_WM - 1}.out.{b}" for b in ("current", "action")} & names
 
 
 def test_capture_by_exact_name(eva):
@@ -134,8 +134,9 @@ def test_unknown_name_lists_the_available_names(eva):
     assert _no_hooks_left(eva)
 
 
-def test_last_current_block_output_is_c_t(eva):
-    last = f"world_model.blocks.{L_WM - 1}.out.current"
+def test_current_output_of_the_second_last_block_is_c_t(eva):
+    """c_t = C^{L-1}: the current tokens the last block's future queries read (world_model.py)."""
+    last = f"world_model.blocks.{L_WM - 2}.out.current"
     decision, cache = run_with_cache(
         eva, lambda: _act(eva), [last, "world_model.current_out", "world_model.future_out"]
     )
@@ -144,6 +145,6 @@ def test_last_current_block_output_is_c_t(eva):
     assert torch.equal(cache["world_model.future_out"][0], decision.proposal_future)
 
     features, _, _ = _inputs()
-    with torch.no_grad(), capture(eva.world_model, [f"blocks.{L_WM - 1}.out.current"]) as bare:
+    with torch.no_grad(), capture(eva.world_model, [f"blocks.{L_WM - 2}.out.current"]) as bare:
         _, c_t = eva.world_model(features, eva.world_model.dummy_actions(B))
-    assert torch.equal(bare[f"blocks.{L_WM - 1}.out.current"][0], c_t)
+    assert torch.equal(bare[f"blocks.{L_WM - 2}.out.current"][0], c_t)

@@ -93,17 +93,34 @@ def test_imagined_future_depends_on_the_actions():
     assert (a - zero).abs().max() > 1e-4
 
 
-def test_every_parameter_gets_a_gradient():
-    wm = _model().train()
-    future, c_t = wm(_features(), _actions())
-    target = torch.randn_like(future)
-    ((future - target).abs().mean() + c_t.pow(2).mean()).backward()
-    dead = [
-        name
-        for name, p in wm.named_parameters()
-        if p.requires_grad and (p.grad is None or not bool(p.grad.abs().sum() > 0))
-    ]
-    assert dead == []
+def _trained(loss: torch.Tensor, wm: WorldModel) -> set[str]:
+    """Names of the parameters ``loss`` gives a non-zero gradient."""
+    wm.zero_grad()
+    loss.backward()
+    return {name for name, p in wm.named_parameters() if p.grad is not None and bool(p.grad.abs().sum() > 0)}
+
+
+DEPTHS = [CONFIG, CONFIG.replace(world_model=WorldModelConfig(dim=32, depth=1, heads=2, mlp_ratio=2.0))]
+
+
+@pytest.mark.parametrize("config", DEPTHS, ids=["tiny", "depth1"])
+def test_l_wm_alone_trains_every_parameter(config):
+    """No parameter of W is left at its initialisation by Stage 1 (L_wm only; paper Sec. 3.3)."""
+    wm = _model(config).train()
+    future, _ = wm(_features(config=config), _actions())
+    trained = _trained((future - torch.randn_like(future)).abs().mean(), wm)
+    assert trained == {name for name, _ in wm.named_parameters()}
+
+
+@pytest.mark.parametrize("config", DEPTHS, ids=["tiny", "depth1"])
+def test_every_parameter_c_t_reads_is_trained_by_l_wm(config):
+    """What a Stage 1 probe or the ``wm-frozen`` variant reads (c_t) depends only on L_wm-trained parameters."""
+    wm = _model(config).train()
+    features = _features(config=config)
+    future, _ = wm(features, _actions())
+    by_l_wm = _trained((future - torch.randn_like(future)).abs().mean(), wm)
+    read_by_c_t = _trained(wm.encode_current(features).c_t.pow(2).mean(), wm)
+    assert read_by_c_t and read_by_c_t <= by_l_wm
 
 
 def test_dummy_actions_are_a_zero_chunk():

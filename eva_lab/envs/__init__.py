@@ -8,6 +8,7 @@ Meta-World suites and scripted experts, :mod:`eva_lab.envs.libero_env` the LIBER
 from eva_lab.envs.base import (
     DEMO_SEED_OFFSET,
     EVAL_SEED_OFFSET,
+    HELDOUT_SEED_OFFSET,
     SPLITS,
     VALIDATION_SEED_OFFSET,
     VIEWS,
@@ -17,6 +18,7 @@ from eva_lab.envs.base import (
     check_seed,
     demo_seed,
     eval_seed,
+    heldout_seed,
     make_env,
 )
 from eva_lab.envs.instructions import INSTRUCTIONS, instruction
@@ -25,6 +27,7 @@ from eva_lab.envs.perturb import Perturbation, PerturbedEnv, describe, language_
 __all__ = [
     "DEMO_SEED_OFFSET",
     "EVAL_SEED_OFFSET",
+    "HELDOUT_SEED_OFFSET",
     "INSTRUCTIONS",
     "SPLITS",
     "VALIDATION_SEED_OFFSET",
@@ -38,6 +41,7 @@ __all__ = [
     "demo_seed",
     "describe",
     "eval_seed",
+    "heldout_seed",
     "instruction",
     "language_variants",
     "make_env",

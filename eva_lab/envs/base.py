@@ -7,11 +7,13 @@ Every observation also carries the flattened MuJoCo state, so any frame can be r
 ``set_state`` and re-rendered later at another resolution or from another view.
 
 Seeds. Demonstrations and evaluations draw their starts from disjoint seed ranges so that no
-evaluation start is ever seen in training: demonstration seeds are ``DEMO_SEED_OFFSET + k``,
-test starts (the reported evaluation) ``EVAL_SEED_OFFSET + k`` and validation starts (for
-choosing training lengths and settings without looking at the test starts)
-``VALIDATION_SEED_OFFSET + k``, for ``k = 0, 1, ...``; :func:`demo_seed` and :func:`eval_seed`
-build them and refuse an index that would cross into another range.
+evaluation start is ever seen in training: training demonstration seeds are
+``DEMO_SEED_OFFSET + k``, held-out demonstration seeds (the frames fidelity, invariance and
+heatmaps are measured on, which no model trains on) ``HELDOUT_SEED_OFFSET + k``, test starts
+(the reported evaluation) ``EVAL_SEED_OFFSET + k`` and validation starts (for choosing training
+lengths and settings without looking at the test starts) ``VALIDATION_SEED_OFFSET + k``, for
+``k = 0, 1, ...``; :func:`demo_seed`, :func:`heldout_seed` and :func:`eval_seed` build them and
+refuse an index that would cross into another range.
 
 ``make_env("reach-v3")`` builds a Meta-World task; ``make_env("libero:libero_object/0")`` a LIBERO
 task (optional extra ``pip install -e .[libero]``); ``make_env("reach-v3", perturbation="camera:2")``
@@ -38,7 +40,10 @@ VIEWS: tuple[str, ...] = ("agentview", "eye_in_hand")
 """The view names every environment renders, in the order the model concatenates them."""
 
 DEMO_SEED_OFFSET = 0
-"""First seed of demonstration starts; demonstration seeds are ``[0, EVAL_SEED_OFFSET)``."""
+"""First seed of training demonstration starts; they are ``[0, HELDOUT_SEED_OFFSET)``."""
+
+HELDOUT_SEED_OFFSET = 500_000
+"""First seed of held-out demonstration starts; they are ``[HELDOUT_SEED_OFFSET, EVAL_SEED_OFFSET)``."""
 
 EVAL_SEED_OFFSET = 1_000_000
 """First seed of evaluation (test) starts; no demonstration ever uses a seed at or above it."""
@@ -65,12 +70,25 @@ def check_resolution(name: str, value: Any) -> int:
 
 
 def demo_seed(index: int) -> int:
-    """Seed of the ``index``-th demonstration start (``DEMO_SEED_OFFSET + index``)."""
-    if not (is_int(index) and 0 <= index < EVAL_SEED_OFFSET - DEMO_SEED_OFFSET):
+    """Seed of the ``index``-th training demonstration start (``DEMO_SEED_OFFSET + index``)."""
+    room = HELDOUT_SEED_OFFSET - DEMO_SEED_OFFSET
+    if not (is_int(index) and 0 <= index < room):
         raise ValueError(
-            f"demonstration seed index must be an integer in [0, {EVAL_SEED_OFFSET - DEMO_SEED_OFFSET}), got {index!r}"
+            f"demonstration seed index must be an integer in [0, {room}) (held-out seeds start at "
+            f"HELDOUT_SEED_OFFSET={HELDOUT_SEED_OFFSET}), got {index!r}"
         )
     return DEMO_SEED_OFFSET + int(index)
+
+
+def heldout_seed(index: int) -> int:
+    """Seed of the ``index``-th held-out demonstration start (``HELDOUT_SEED_OFFSET + index``)."""
+    room = EVAL_SEED_OFFSET - HELDOUT_SEED_OFFSET
+    if not (is_int(index) and 0 <= index < room):
+        raise ValueError(
+            f"held-out seed index must be an integer in [0, {room}) (evaluation seeds start at "
+            f"EVAL_SEED_OFFSET={EVAL_SEED_OFFSET}), got {index!r}"
+        )
+    return HELDOUT_SEED_OFFSET + int(index)
 
 
 def eval_seed(index: int, split: str = "test") -> int:

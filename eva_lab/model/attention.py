@@ -158,9 +158,12 @@ class MultiBranchBlock(nn.Module):
                 f"unknown branch(es) {sorted(set(xs) - set(self.branch_names))}; block has {self.branch_names}"
             )
         queried = [n for n in names if n not in self.context_only]
-        if not queried:
+        if not queried and not return_kv:
             queryable = sorted(set(self.branch_names) - set(self.context_only))
-            raise ValueError(f"branches {names} are all context-only in this block; pass at least one of {queryable}")
+            raise ValueError(
+                f"branches {names} are all context-only in this block; pass at least one of {queryable} "
+                "or ask for their keys and values only (return_kv=True)"
+            )
         qs, ks, vs, sizes, keep_rows, start = [], [], [], [], [], 0
         for name in names:
             x = xs[name]
@@ -175,8 +178,11 @@ class MultiBranchBlock(nn.Module):
             ks.append(self._split_heads(k))
             vs.append(self._split_heads(v))
             start += x.shape[1]
-        q, k, v = torch.cat(qs, dim=2), torch.cat(ks, dim=2), torch.cat(vs, dim=2)
+        k, v = torch.cat(ks, dim=2), torch.cat(vs, dim=2)
         own_kv = (k, v)
+        if not queried:  # context-only groups alone: their keys and values are all they offer
+            return {}, own_kv
+        q = torch.cat(qs, dim=2)
         if prefix_kv is not None:
             k = torch.cat([prefix_kv[0], k], dim=2)
             v = torch.cat([prefix_kv[1], v], dim=2)

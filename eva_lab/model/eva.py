@@ -37,7 +37,7 @@ from eva_lab.config import EvaConfig
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import CurrentState, WorldModel
-from eva_lab.validate import choice, int_at_least, positive_int
+from eva_lab.validate import choice, flag, int_at_least, positive_int
 
 Mode = Literal["refined", "proposal"]
 PHASES: tuple[str, ...] = ("current", "proposal", "imagination", "refinement", "total")
@@ -48,8 +48,10 @@ PHASES: tuple[str, ...] = ("current", "proposal", "imagination", "refinement", "
 class Decision:
     """Everything one decision computed; the currency of probes, dashboards and reports.
 
-    ``proposal_future`` is I_f_hat imagined for the proposal (B,N,d_v), computed in both modes
-    (and also when the refiner's future branch is switched off: probes and dashboards show it).
+    ``proposal_future`` is I_f_hat imagined for the proposal (B,N,d_v), computed only when the
+    decision needs it -- a refinement whose refiner reads the future -- or when asked for
+    (``act(imagine=True)``: probes and dashboards show it); otherwise ``None``, so a proposal-mode
+    decision and a refiner without its future branch do, and time, only their own work.
     ``refined`` is the first round's refined chunk (``None`` when no refinement ran);
     ``rounds`` holds ``(future, refined)`` of every further round; ``executed`` is the chunk
     to act on: the proposal in ``"proposal"`` mode, the last refined chunk otherwise.
@@ -58,9 +60,9 @@ class Decision:
 
     c_t: torch.Tensor
     proposal: torch.Tensor
-    proposal_future: torch.Tensor
+    proposal_future: torch.Tensor | None
     refined: torch.Tensor | None
-    rounds: list[tuple[torch.Tensor, torch.Tensor]]
+    rounds: list[tuple[torch.Tensor | None, torch.Tensor]]
     executed: torch.Tensor
     mode: Mode
     steps: int
@@ -161,6 +163,7 @@ class Eva(nn.Module):
         generator: torch.Generator | None = None,
         fast: bool = True,
         refine: bool = False,
+        imagine: bool = False,
     ) -> Decision:
         """One Envision-Verify-Act decision for features I_c (B,N,d_v) and text (B,L,d_t) + mask (B,L).
 
@@ -169,19 +172,25 @@ class Eva(nn.Module):
         ``mode="refined"`` executes the (last) refined chunk; ``mode="proposal"`` executes
         the proposal and refines only when ``refine=True``. ``rounds`` >= 1 imagine->refine
         rounds. ``fast=False`` runs the naive reference path (same actions for the same noise).
+        ``imagine=True`` imagines the proposal's future even when the decision does not read it.
         """
         steps = self._check_request(steps, rounds, mode, refine)
+        refining = mode == "refined" or refine
+        flag("imagine", imagine)
+        imagining = imagine or (refining and self.refiner.use_future)
         clock = _Clock(self.policy.head.weight.device)
         with clock.phase("total"):
             with clock.phase("current"):
                 c_t, current = self._current(features, fast)
             with clock.phase("proposal"):
                 proposal = self._propose(c_t, text, text_mask, steps, noise, generator, fast)
-            with clock.phase("imagination"):
-                imagined_state = self._imagination_state(features, current, fast)
-                proposal_future = self._imagine(features, imagined_state, proposal)
+            imagined_state, proposal_future = None, None
+            if imagining:
+                with clock.phase("imagination"):
+                    imagined_state = self._imagination_state(features, current, fast)
+                    proposal_future = self._imagine(features, imagined_state, proposal)
             refined, later_rounds = None, []
-            if mode == "refined" or refine:
+            if refining:
                 refined, later_rounds = self._refine_rounds(
                     clock, features, imagined_state, c_t, proposal_future, proposal, rounds
                 )
@@ -253,17 +262,19 @@ class Eva(nn.Module):
         features: torch.Tensor,
         imagined_state: CurrentState | None,
         c_t: torch.Tensor,
-        proposal_future: torch.Tensor,
+        proposal_future: torch.Tensor | None,
         proposal: torch.Tensor,
         rounds: int,
-    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor | None, torch.Tensor]]]:
         """Phase 4 (and further rounds): the first refined chunk and ``(future, refined)`` of each later round."""
         with clock.phase("refinement"):
             refined = self.refiner(c_t, proposal_future, proposal)
         previous, later_rounds = refined, []
         for _ in range(rounds - 1):
-            with clock.phase("imagination"):
-                future = self._imagine(features, imagined_state, previous)
+            future = None
+            if self.refiner.use_future:
+                with clock.phase("imagination"):
+                    future = self._imagine(features, imagined_state, previous)
             with clock.phase("refinement"):
                 previous = self.refiner(c_t, future, previous)
             later_rounds.append((future, previous))

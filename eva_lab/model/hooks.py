@@ -5,9 +5,9 @@ inspecting; the hook point's qualified module name is the activation's name. Wit
 gathered under :class:`eva_lab.model.eva.Eva` the naming scheme is::
 
     world_model.blocks.{l}.out.{current|action|future}   branch outputs of block l (paper Sec. 3.3);
-                                                         the last block has no action output
+                                                         the last block has the future output only
     world_model.blocks.{l}.attn_weights                  (B, heads, T_q, T_k) attention probabilities
-    world_model.current_out / world_model.future_out     c_t = C^L and I_f_hat = P_f(Q^L)
+    world_model.current_out / world_model.future_out     c_t = C^{L-1} and I_f_hat = P_f(Q^L)
     policy.blocks.{l}.out                                action-query tokens after block l (Sec. 3.4)
     policy.blocks.{l}.{self_attn|vision_attn|text_attn}.attn_weights
     refiner.blocks.{l}.out.{current|future|proposal}     tri-branch outputs (Sec. 3.5); the last

@@ -4,7 +4,8 @@ Three token groups -- current-state tokens C (N), action tokens A (H) and learne
 queries Q (N) -- pass through L multi-branch blocks under the visibility mask M
 (:data:`~eva_lab.model.attention.WORLD_MODEL_VISIBILITY`). The outputs are the imagined
 future features I_f_hat = P_f(Q^L) in the frozen encoder's feature space and the
-dynamics-shaped current representation c_t = C^L.
+dynamics-shaped current representation c_t = C^{L-1}, the current tokens the last block's
+future queries read (see "Every parameter is trained" below).
 
 Because the current branch never attends to A or Q, c_t is a function of I_c alone. Inference
 exploits this (paper Sec. 3.6, "a dummy zero-action input"): :meth:`WorldModel.encode_current`
@@ -12,10 +13,15 @@ runs the current branch once and keeps its per-layer keys/values; :meth:`WorldMo
 runs only the action and future branches against them, once per candidate chunk. The joint
 :meth:`WorldModel.forward` is the reference those two must equal.
 
-Note on gradients: with L_wm alone, the last block's current-branch output projection and FFN
-only feed c_t, so Stage 1 leaves them untouched; Stage 2 trains them through the policy. The
-last block's action branch has no output at all (A^L would feed nothing): it is context-only,
-a norm and a key/value projection, so no parameter of W is dead.
+Every parameter is trained by L_wm (paper Sec. 3.3 defines c_t = C^L; this is a deliberate
+deviation, docs/architecture.md "The model and the paper"). In the paper's block stack, the last
+block's current-branch query, output projection and FFN only produce C^L, which nothing in the
+world model reads: L_wm never trains them, so a Stage 1 c_t = C^L -- the "Stage 1 c_t" heatmap
+and the frozen world model of the ``wm-frozen`` variant -- would pass through a randomly
+initialised sublayer. Here the last block's current and action branches are both
+*context-only* (a norm and a key/value projection that the future queries attend to), and
+c_t = C^{L-1}: the current tokens that block reads, every parameter of which L_wm trains
+(``tests/test_world_model.py`` checks that each parameter receives an L_wm gradient).
 """
 
 from __future__ import annotations
@@ -88,14 +94,15 @@ class WorldModel(nn.Module):
         self.pos_current = nn.Parameter(torch.zeros(self.num_tokens, wm.dim))
         self.pos_action = nn.Parameter(torch.zeros(self.horizon, wm.dim))
         self.pos_future = nn.Parameter(torch.zeros(self.num_tokens, wm.dim))
-        # A^L feeds nothing, so the last block's action branch only offers keys/values to Q.
+        # C^L and A^L would feed nothing, so the last block's current and action branches only
+        # offer keys/values to Q, and c_t = C^{L-1} (module docstring).
         self.blocks = nn.ModuleList(
             MultiBranchBlock(
                 WORLD_MODEL_BRANCHES,
                 wm.dim,
                 wm.heads,
                 wm.mlp_ratio,
-                context_only=("action",) if layer == wm.depth - 1 else (),
+                context_only=("current", "action") if layer == wm.depth - 1 else (),
             )
             for layer in range(wm.depth)
         )
@@ -142,7 +149,7 @@ class WorldModel(nn.Module):
             "future": self._future_tokens(batch),
         }
         for block in self.blocks:
-            xs = block(xs, mask=self.mask)
+            xs = {**xs, **block(xs, mask=self.mask)}  # a context-only group keeps its input
         return self._predict(xs["future"]), self.current_out(xs["current"])
 
     # -- fast inference path -----------------------------------------------------------
@@ -153,7 +160,7 @@ class WorldModel(nn.Module):
         kv: list[KeyValue] = []
         for block in self.blocks:
             out, block_kv = block({"current": current}, return_kv=True)
-            current = out["current"]
+            current = out.get("current", current)  # the last block only reads C^{L-1}
             kv.append(block_kv)
         return CurrentState(features=features, c_t=self.current_out(current), kv=kv)
 

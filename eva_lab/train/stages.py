@@ -154,7 +154,7 @@ class RawFeatureEncoder(WorldModel):
     """The raw-features ablation's c_t: frozen encoder features through a dimension-matched interface.
 
     Paper Sec. 4.3 ("Policy performance with current-representation variants"): the policy reads
-    the generic visual features instead of the world model's C^L. The interface is the one the
+    the generic visual features instead of the world model's c_t. The interface is the one the
     world model's current branch starts from -- a linear projection d_v -> d_wm plus a learned
     per-token position embedding -- so the policy gets the same token layout and width and the
     comparison isolates what Stage 1 training adds, not where a patch is.
