@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup system-deps lint format test test-slow demo demo-quick clean-venv
+.PHONY: setup system-deps lint format test test-slow demo demo-quick study clean-venv
 
 # Offscreen MuJoCo rendering needs EGL/Mesa; install it when missing and we may (root + apt).
 system-deps:
@@ -42,6 +42,10 @@ demo: $(STAMP) system-deps
 
 demo-quick: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab demo --run runs/demo-quick --quick
+
+# Every ablation table of the paper on the demo's run (after `make demo`; fits a 75-minute budget, resumable).
+study: $(STAMP) system-deps
+	MUJOCO_GL=egl $(BIN)/eva-lab study --run runs/demo
 
 clean-venv:
 	rm -rf $(VENV)

@@ -1,6 +1,7 @@
 """``eva-lab demo``: the main job end to end on the embedded default (docs/architecture.md, "The house").
 
-The demo is a pipeline of ordinary ``eva-lab`` commands run by name -- collect, encode,
+The demo is a pipeline of ordinary ``eva-lab`` commands run by name -- collect, collect the
+held-out set (``RUN/heldout/``, which no model trains on and the probes measure on), encode,
 train stages 1-3, evaluate Stage 2 proposals against Stage 3 refinements, train the
 diagnostic decoder, run the probes, build the report -- each of which skips itself when its
 output in the run directory is already valid and resumes an interrupted run of itself, so a
@@ -41,6 +42,8 @@ class DemoScale:
     execute: int
     stage_steps: tuple[int, int, int]
     eval_max_steps: int | None = None
+    heldout_episodes_per_task: int = 5
+    """Episodes per task of the held-out set (``RUN/heldout/``) the probes measure on; no model trains on it."""
     decoder_steps: int = 600
     probes: tuple[tuple[str, ...], ...] = (("invariance",), ("heatmap",), ("fidelity",))
     """Each probe as ``(name, *extra command-line arguments)``."""
@@ -55,6 +58,7 @@ FULL = DemoScale(
     execute=8,
     stage_steps=(1000, 1500, 1000),
     eval_max_steps=200,
+    heldout_episodes_per_task=5,
     decoder_steps=300,
     probes=(("invariance",), ("heatmap",), ("fidelity", "--max-frames", "256")),
 )
@@ -69,6 +73,7 @@ QUICK = DemoScale(
     execute=8,
     stage_steps=(40, 40, 20),
     eval_max_steps=80,
+    heldout_episodes_per_task=1,
     decoder_steps=30,
     probes=(("invariance",),),
 )
@@ -102,24 +107,27 @@ class Pipeline:
         if status not in ("ok", "skipped"):
             raise SystemExit(f"demo step {name!r} failed with {status}")
 
+    def collect_args(self, episodes_per_task: int) -> list[str]:
+        """``eva-lab collect`` flags for the scale's tasks with ``episodes_per_task`` episodes each."""
+        s = self.scale
+        task_args = ["--tasks", *s.tasks] if s.tasks else []
+        return [
+            "--run",
+            str(self.run.root),
+            "--suite",
+            s.suite,
+            "--episodes-per-task",
+            str(episodes_per_task),
+            "--workers",
+            str(self.workers),
+            *task_args,
+        ]
+
     def steps(self) -> None:
         s, r = self.scale, str(self.run.root)
-        task_args = ["--tasks", *s.tasks] if s.tasks else []
-        self.step(
-            "collect",
-            "collect",
-            [
-                "--run",
-                r,
-                "--suite",
-                s.suite,
-                "--episodes-per-task",
-                str(s.episodes_per_task),
-                "--workers",
-                str(self.workers),
-                *task_args,
-            ],
-        )
+        self.step("collect", "collect", self.collect_args(s.episodes_per_task))
+        # The held-out set (RUN/heldout/, its own seeds) is what the probes measure on; no training step reads it.
+        self.step("collect held-out", "collect", [*self.collect_args(s.heldout_episodes_per_task), "--held-out"])
         self.step("encode", "encode", ["--run", r])
         for stage, steps in zip((1, 2, 3), s.stage_steps):
             self.step(
@@ -158,12 +166,12 @@ def _summary(pipeline: Pipeline, console: Console) -> None:
     console.print(table)
     console.print(
         f"Everything is in {pipeline.run.root}/: "
-        "config.json, demos.h5, features/, checkpoints/, eval/, probes/, report/"
+        "config.json, demos.h5, heldout/, features/, checkpoints/, eval/, probes/, report/"
     )
 
 
 def demo(run: Path = Path("runs/demo"), quick: bool = False, workers: int | None = None) -> int:
-    """Collect demos, encode, train stages 1-3, evaluate Stage 2 vs Stage 3, and report.
+    """Collect demos and a held-out set, encode, train stages 1-3, evaluate Stage 2 vs Stage 3, and report.
 
     Args:
         run: the run directory; every step reads and writes only this folder.

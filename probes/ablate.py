@@ -24,6 +24,11 @@ result file in ``runs/NAME/eval/`` is reused when present, so an interrupted run
 cell records n, its rate and Wilson interval, and the paired comparison (same starts, same flow
 noise; ``eva_lab.eval.compare``) with the table's reference row. ``probes/ablate.json`` is
 rewritten after every table (docs/architecture.md, "Measurement rules").
+
+Each step has one implementation here -- :func:`ensure_trained` (with :func:`variant_steps`),
+:func:`evaluate_cell`, :func:`decision_timing`, :func:`build_table` and :func:`write_tables` --
+which :func:`run_table` (``eva-lab probe ablate``) chains cell by cell and ``probes.study``
+(``eva-lab study``) schedules as resumable units of work with a budget and an ETA.
 """
 
 from __future__ import annotations
@@ -212,7 +217,8 @@ class EvalSettings:
         )
 
 
-def _sidecar(run: RunDir, name: str) -> dict[str, Any]:
+def checkpoint_sidecar(run: RunDir, name: str) -> dict[str, Any]:
+    """The verified sidecar of checkpoint ``name``; a ``ValueError`` saying which ``eva-lab train`` makes it."""
     stage = name[len("stage")]
     hint = (
         f"the ablations start from checkpoint {name!r}; train it first "
@@ -221,15 +227,35 @@ def _sidecar(run: RunDir, name: str) -> dict[str, Any]:
     return require_checkpoint(run.checkpoint(name), hint)
 
 
+def scaled_steps(main_steps: int, fraction: float) -> int:
+    """``fraction`` of a main checkpoint's training steps, rounded, at least one."""
+    return max(1, round(fraction * main_steps))
+
+
+def variant_steps(run: RunDir, cell: Cell, steps: int | None = None, fraction: float = 1.0) -> int | None:
+    """Training steps of the cell's variant: ``steps``, else ``fraction`` x its stage's main checkpoint (>= 1).
+
+    ``None`` for a main checkpoint (``stage2``, ``stage3``), which the ablations use as trained and
+    never retrain. The same factor for every variant keeps a shortened study like for like.
+    """
+    if not cell.variant:
+        return None
+    if steps is not None:
+        return steps
+    return scaled_steps(int(checkpoint_sidecar(run, f"stage{cell.stage}")["metadata"]["steps"]), fraction)
+
+
 def ensure_trained(run: RunDir, cell: Cell, steps: int | None) -> dict[str, Any]:
-    """The sidecar of the cell's checkpoint, training the variant first when it is missing or unfinished."""
+    """The sidecar of the cell's checkpoint, training the variant first when it is missing or unfinished.
+
+    ``steps`` as for :func:`variant_steps` (``None``: as many as the main checkpoint of its stage).
+    """
     from eva_lab.train.pipeline import train_checkpoint
 
-    if cell.variant:
-        main = _sidecar(run, f"stage{cell.stage}")
-        budget = steps if steps is not None else int(main["metadata"]["steps"])
+    budget = variant_steps(run, cell, steps)
+    if budget is not None:
         train_checkpoint(run.root, stage=cell.stage, variant=cell.variant, steps=budget)
-    return _sidecar(run, cell.checkpoint)
+    return checkpoint_sidecar(run, cell.checkpoint)
 
 
 def evaluate_cell(run: RunDir, cell: Cell, sidecar: dict[str, Any], settings: EvalSettings) -> EvalResult:
@@ -240,12 +266,15 @@ def evaluate_cell(run: RunDir, cell: Cell, sidecar: dict[str, Any], settings: Ev
 
 @torch.no_grad()
 def decision_timing(run: RunDir, cell: Cell, repeats: int = 30, warmup: int = 5) -> dict[str, Any]:
-    """Median wall time per phase of ``Eva.act`` on one evaluation frame, batch 1, one torch thread."""
+    """Median wall time per phase of ``Eva.act`` on one evaluation frame, batch 1, one torch thread.
+
+    The result names the timed checkpoint's ``checkpoint_id``, so a stored timing is known to be of this save.
+    """
     from eva_lab.eval.rollout import single_thread
     from eva_lab.model.eva import PHASES
     from eva_lab.train.load import load_eva
 
-    eva, _ = load_eva(run.root, cell.checkpoint, imagine_with=cell.imagine_with)
+    eva, sidecar = load_eva(run.root, cell.checkpoint, imagine_with=cell.imagine_with)
     episode = evaluation_episodes(run, run.config())[0][0]
     features = episode.features[:1].float()
     text, mask = episode.text_tokens[None].float(), episode.text_mask[None]
@@ -263,6 +292,7 @@ def decision_timing(run: RunDir, cell: Cell, repeats: int = 30, warmup: int = 5)
         "batch": 1,
         "threads": 1,
         "hardware": hardware(),
+        "checkpoint_id": sidecar.get("checkpoint_id"),
         "what": "Eva.act (model only: current, proposal, imagination, refinement; no image encoding), eager float32",
     }
 
@@ -275,17 +305,31 @@ def _success(result: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _row(run: RunDir, cell: Cell, sidecar: dict[str, Any], evaluation: EvalResult) -> dict[str, Any]:
-    return {
+@dataclass(frozen=True)
+class CellResult:
+    """What one cell contributes to its table: its checkpoint's sidecar, its evaluation, its timing (or None)."""
+
+    cell: Cell
+    sidecar: dict[str, Any]
+    evaluation: EvalResult
+    timing: dict[str, Any] | None = None
+
+
+def _row(run: RunDir, result: CellResult) -> dict[str, Any]:
+    cell, evaluation = result.cell, result.evaluation
+    row = {
         "label": cell.label,
         "checkpoint": cell.checkpoint,
         "mode": cell.mode,
         "steps": evaluation.settings["steps"],
         "columns": cell.columns,
         "eval_file": str(evaluation.path.relative_to(run.root)),
-        "training_steps": sidecar["metadata"]["steps"],
+        "training_steps": result.sidecar["metadata"]["steps"],
         "success": _success(evaluation.data),
     }
+    if result.timing is not None:
+        row["timing"] = result.timing
+    return row
 
 
 def _seeds(split: str) -> str:
@@ -293,19 +337,15 @@ def _seeds(split: str) -> str:
     return f"episode i of every task starts from {offset} + i; same flow noise per decision in every cell"
 
 
-def run_table(
-    run: RunDir, spec: TableSpec, settings: EvalSettings, steps: int | None, timing_repeats: int
+def build_table(
+    run: RunDir, spec: TableSpec, settings: EvalSettings, results: Sequence[CellResult], training: dict[str, Any]
 ) -> dict[str, Any]:
-    """Train what is missing, evaluate every cell, compare each with the reference row."""
-    rows, files = [], {}
-    for cell in spec.cells:
-        sidecar = ensure_trained(run, cell, steps)
-        evaluation = evaluate_cell(run, cell, sidecar, settings)
-        files[cell.label] = evaluation.path
-        row = _row(run, cell, sidecar, evaluation)
-        if spec.timing:
-            row["timing"] = decision_timing(run, cell, repeats=timing_repeats)
-        rows.append(row)
+    """The table of ``spec`` from its cells' results, each row compared (paired) with the reference row.
+
+    ``training`` says how the variants were trained (recorded in the table's settings).
+    """
+    rows = [_row(run, result) for result in results]
+    files = {result.cell.label: result.evaluation.path for result in results}
     reference = files[spec.reference]
     for row in rows:
         if row["label"] != spec.reference:
@@ -317,8 +357,21 @@ def run_table(
         "reference": spec.reference,
         "note": spec.note,
         "rows": rows,
-        "settings": {**settings.to_dict(), "training_steps": steps, "seeds": _seeds(settings.split)},
+        "settings": {**settings.to_dict(), **training, "seeds": _seeds(settings.split)},
     }
+
+
+def run_table(
+    run: RunDir, spec: TableSpec, settings: EvalSettings, steps: int | None, timing_repeats: int
+) -> dict[str, Any]:
+    """Train what is missing, evaluate every cell (and time it, for a timed table), compare each with the reference."""
+    results = []
+    for cell in spec.cells:
+        sidecar = ensure_trained(run, cell, steps)
+        evaluation = evaluate_cell(run, cell, sidecar, settings)
+        timing = decision_timing(run, cell, repeats=timing_repeats) if spec.timing else None
+        results.append(CellResult(cell, sidecar, evaluation, timing))
+    return build_table(run, spec, settings, results, {"training_steps": steps})
 
 
 @dataclass
@@ -360,6 +413,24 @@ def check_arguments(
     check_request(run, settings.request(Cell("check", "stage3", "proposal"), steps=None))
 
 
+MAIN_CHECKPOINTS = ("stage1", "stage2", "stage3")
+
+
+def write_tables(
+    run: RunDir, config: EvaConfig, tables: dict[str, Any], settings: dict[str, Any]
+) -> tuple[AblationResult, Path]:
+    """Write ``tables`` into ``probes/ablate.json`` atomically, over the tables already there (kept otherwise).
+
+    ``settings`` are those the new tables share; the provenance names the main checkpoints.
+    """
+    result = AblationResult(tables={**stored_tables(run), **tables}, settings={}, provenance={})
+    sidecars = {name: valid_sidecar(run.checkpoint(name)) for name in MAIN_CHECKPOINTS}
+    sidecars = {name: sidecar for name, sidecar in sidecars.items() if sidecar is not None}
+    result.settings = {**settings, "tables": sorted(result.tables)}
+    result.provenance = provenance(run, config, sidecars, config.train.seed)
+    return result, write_result(run, "ablate", result)
+
+
 def run_probe(
     run_dir: Path,
     tables: Sequence[str] = TABLES,
@@ -367,18 +438,15 @@ def run_probe(
     steps: int | None = None,
     timing_repeats: int = 30,
 ) -> tuple[AblationResult, Path]:
-    """Build the requested tables of ``run_dir`` into ``probes/ablate.json`` (other tables already there are kept)."""
+    """Build the requested tables of ``run_dir`` into ``probes/ablate.json`` (other tables already there are kept).
+
+    ``probes/ablate.json`` is rewritten after every table, so an interruption loses at most the table in progress.
+    """
     run, config = open_run(run_dir)
     check_arguments(run, tables, settings, steps, timing_repeats)
     specs = table_specs(config)
-    done = stored_tables(run)
-    main_checkpoints = ("stage1", "stage2", "stage3")
-    sidecars = {name: valid_sidecar(run.checkpoint(name)) for name in main_checkpoints}
-    sidecars = {name: sidecar for name, sidecar in sidecars.items() if sidecar is not None}
-    result = AblationResult(tables=dict(done), settings={}, provenance={})
+    stored_tables(run)  # a broken result is refused before anything is trained
     for name in tables:
-        result.tables[name] = run_table(run, specs[name], settings, steps, timing_repeats)
-        result.settings = {**settings.to_dict(), "training_steps": steps, "tables": sorted(result.tables)}
-        result.provenance = provenance(run, config, sidecars, config.train.seed)
-        path = write_result(run, "ablate", result)
+        table = run_table(run, specs[name], settings, steps, timing_repeats)
+        result, path = write_tables(run, config, {name: table}, {**settings.to_dict(), "training_steps": steps})
     return result, path

@@ -155,10 +155,28 @@ def fidelity_table(result: FidelityResult) -> Table:
     return table
 
 
+def horizon_table(result: FidelityResult) -> Table:
+    """Latent L1 by prefix length n: GT-action imagination against copying the current frame."""
+    table = Table(title=f"latent L1 by horizon ({result.by_horizon.frames})")
+    for column in ("n", "GT-action", "copy-current", "mean future", "GT - copy [95%]"):
+        table.add_column(column, justify="right")
+    for row in result.by_horizon.rows:
+        d = row.gt_minus_copy["latent_l1"]
+        table.add_row(
+            str(row.n),
+            *(f"{row.latent_l1[c]:.4f}" for c in ("gt_action", "copy_current", "mean_future")),
+            f"{d['mean']:+.4f} [{d['low']:+.4f}, {d['high']:+.4f}]",
+        )
+    return table
+
+
 def fidelity(
     run: Path, checkpoint: str = "stage3", max_frames: int | None = 512, examples: int = 2, seed: int = 0
 ) -> int:
-    """Latent future fidelity: decoder ceiling, GT-action, Stage 2 and Stage 3 imaginations vs o_t+H.
+    """Latent future fidelity of imagined futures vs o_t+H, with copy-current and mean-future references.
+
+    Six rows (decoder ceiling, copy-current, the training set's mean future, GT-action, Stage 2
+    proposal and Stage 3 refined imaginations) and the latent error by horizon n against copying.
 
     Writes probes/fidelity.json and probes/fidelity.png (the paper's Figure 4 layout). Needs the
     diagnostic decoder (`eva-lab decoder train --run R`).
@@ -175,6 +193,7 @@ def fidelity(
     result, path = run_probe(run, checkpoint=checkpoint, max_frames=max_frames, examples=examples, seed=seed)
     console = Console()
     console.print(fidelity_table(result))
+    console.print(horizon_table(result))
     change = result.stage2_to_stage3["ssim"]
     console.print(
         f"Stage 2 -> Stage 3 SSIM change {change['mean']:+.4f} "

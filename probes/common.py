@@ -1,11 +1,19 @@
 """What every probe shares: its frames, its provenance, and how its results are stored.
 
-Evaluation frames. Training uses every demonstration of a run, so no frame is held out from the
-world model or the policy. The probes use the demonstrations the diagnostic decoder holds out
-(every tenth, ``i % 10 == 9``, the split of ``decoders.train.load_frames``) so that decoded
-images are of frames D never saw; a run with fewer than ten demonstrations has none held out, and
-the probes then use all of them. Every result records which (``frames.source``, the demo keys
-and the frame count), as docs/architecture.md's "Measurement rules" ask.
+Evaluation frames. Training uses every demonstration of ``RUN/demos.h5``, so the probes measure
+on the run's held-out set ``RUN/heldout/`` (:attr:`eva_lab.run.RunDir.heldout`, collected with
+``eva-lab collect --held-out`` from seeds ``HELDOUT_SEED_OFFSET + k`` and encoded by ``eva-lab
+encode`` into ``RUN/heldout/features/``): frames from starts that neither a training
+demonstration nor an evaluation uses, which no model (world model, policy, refiner, decoder)
+trained on (issue 12). :func:`evaluation_episodes` returns its episodes and
+:func:`evaluation_demos` the file their images and MuJoCo states are read from, so a probe that
+decodes, re-renders or segments a frame reads the very frame it measured. A run without a
+held-out set falls back to the training demonstrations the diagnostic decoder holds out (every
+tenth, ``i % 10 == 9``, the split of ``decoders.train.load_frames``; all of them when there are
+fewer than ten), and the source string says plainly that the world model, policy and refiner
+trained on those frames and how to collect a held-out set. Every result records which
+(``frames.source``, the demo keys and the frame count), as docs/architecture.md's "Measurement
+rules" ask.
 
 Provenance. Every result says which run, config preset, encoders, seed and git commit made it
 (docs/architecture.md, "Measurement rules": every figure and table in a report says which run,
@@ -29,6 +37,7 @@ import numpy as np
 from decoders.train import HOLDOUT_EVERY
 from eva_lab.config import EvaConfig
 from eva_lab.data.episodes import Episode, load_episodes
+from eva_lab.envs.base import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET
 from eva_lab.model.checkpoint import IncompleteCheckpoint
 from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
@@ -88,39 +97,81 @@ def checkpoint_names(name: str, values: Sequence[str]) -> list[str]:
     return [path_component(name, value, "a checkpoint name") for value in values]
 
 
-def evaluation_keys(keys: Sequence[str]) -> tuple[list[str], str]:
-    """The held-out demonstration keys (see module docstring) and how they were chosen."""
+def evaluation_keys(keys: Sequence[str], run_root: Path | str = "RUN") -> tuple[list[str], str]:
+    """The fallback evaluation keys of a run without a held-out set (module docstring) and how they were chosen."""
+    collect = (
+        f"collect a held-out set with `eva-lab collect --run {run_root} --held-out ...` "
+        f"then `eva-lab encode --run {run_root}`"
+    )
     held_out = [key for i, key in enumerate(keys) if i % HOLDOUT_EVERY == HOLDOUT_EVERY - 1]
     if held_out:
         return (
             held_out,
-            f"held-out demonstrations (every {HOLDOUT_EVERY}th, the diagnostic decoder's split; "
-            "the policy trained on all demos)",
+            f"training demonstrations (every {HOLDOUT_EVERY}th, held out from the diagnostic decoder only; "
+            f"the world model, policy and refiner trained on these frames; {collect})",
         )
     return (
         list(keys),
-        f"all demonstrations (the run has fewer than {HOLDOUT_EVERY}, so none is held out; "
-        "the models trained on these frames)",
+        f"all training demonstrations (fewer than {HOLDOUT_EVERY}, so none is held out; the world model, "
+        f"policy, refiner and decoder trained on these frames; {collect})",
     )
 
 
+def heldout_source() -> str:
+    """How a result names the held-out set (its seed range from ``HELDOUT_SEED_OFFSET``)."""
+    return f"held-out demonstrations (heldout/, seeds {HELDOUT_SEED_OFFSET}+; no model trained on them)"
+
+
+def evaluation_demos(run: RunDir | str | Path) -> Path:
+    """The ``demos.h5`` whose episodes :func:`evaluation_episodes` returns: ``heldout/demos.h5`` when the
+    run has a held-out set, else the training ``demos.h5`` (images, MuJoCo states and seeds come from it)."""
+    run = run if isinstance(run, RunDir) else RunDir(run)
+    return run.heldout.demos if run.heldout.demos.is_file() else run.demos
+
+
 def evaluation_episodes(run: RunDir, config: EvaConfig) -> tuple[list[Episode], str]:
-    """The run's evaluation episodes (features from the cache, raw actions) and their description."""
+    """The run's evaluation episodes (features from the cache, raw actions) and their description.
+
+    The held-out set's episodes, all of them, when the run has one (module docstring), each
+    checked to come from a held-out seed; else the fallback of :func:`evaluation_keys`.
+    """
     from eva_lab.data.demos import DemoFile
 
-    if not run.demos.is_file():
+    path = evaluation_demos(run)
+    if not path.is_file():
         raise ValueError(
-            f"{run.demos} does not exist; collect and encode demonstrations first (`eva-lab collect --run {run.root}`)"
+            f"{path} does not exist; collect and encode demonstrations first (`eva-lab collect --run {run.root}`)"
         )
-    with DemoFile(run.demos) as demos:
+    heldout = path == run.heldout.demos
+    with DemoFile(path) as demos:
         keys = demos.keys()
+        if heldout:
+            _check_heldout_seeds(run, demos, keys)
     if not keys:
-        raise ValueError(f"{run.demos} holds no demonstrations")
-    chosen, source = evaluation_keys(keys)
+        raise ValueError(f"{path} holds no demonstrations")
+    chosen, source = (keys, heldout_source()) if heldout else evaluation_keys(keys, run.root)
     try:
-        return load_episodes(run.root, config, chosen), source
+        return load_episodes(run.heldout.root if heldout else run.root, config, chosen), source
     except FileNotFoundError as err:
-        raise ValueError(str(err)) from None
+        if not heldout:
+            raise ValueError(str(err)) from None
+        vision, text = f"{config.vision.encoder} at {config.vision.resolution} px", config.text.encoder
+        raise ValueError(
+            f"the held-out demonstrations {path} have no features for the run's encoders ({vision}, {text}); "
+            f"run `eva-lab encode --run {run.root}`, which encodes them too"
+        ) from None
+
+
+def _check_heldout_seeds(run: RunDir, demos: Any, keys: Sequence[str]) -> None:
+    """``ValueError`` unless every held-out demonstration started from a held-out seed."""
+    for key in keys:
+        seed = demos.read(key, images=False).seed
+        if seed is None or not HELDOUT_SEED_OFFSET <= seed < EVAL_SEED_OFFSET:
+            raise ValueError(
+                f"demo {key!r} of {demos.path} started from seed {seed}, outside the held-out range "
+                f"[{HELDOUT_SEED_OFFSET}, {EVAL_SEED_OFFSET}); delete {run.heldout.root} and collect the held-out "
+                f"set with `eva-lab collect --run {run.root} --held-out ...`"
+            )
 
 
 def provenance(

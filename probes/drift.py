@@ -5,7 +5,9 @@ For the same simulator state rendered clean and perturbed, how far does each rep
 the move do to the imagination and to where the representation concentrates?
 
 Frames. The heatmap probe's frames (:mod:`probes.heatmap`): the run's evaluation demonstrations
-(:func:`probes.common.evaluation_episodes`), ``frames`` of them evenly spaced
+(:func:`probes.common.evaluation_episodes`: the held-out set ``heldout/`` that no model trained on,
+when collected; their states and images are read from :func:`probes.common.evaluation_demos`),
+``frames`` of them evenly spaced
 (:func:`probes.heatmap.pick_frames`), here among the frames with a full chunk of H expert actions
 ahead (t + H <= T - 1), so that every frame also has its expert chunk and its observed future.
 
@@ -73,6 +75,7 @@ from eva_lab.run import RunDir  # noqa: E402
 from eva_lab.validate import choice, int_at_least, non_negative_int, path_component, positive_int  # noqa: E402
 from probes.common import (  # noqa: E402
     FrameSource,
+    evaluation_demos,
     evaluation_episodes,
     load_world_models,
     open_run,
@@ -277,7 +280,7 @@ class StoredFrame:
 def stored_frames(plan: DriftPlan) -> tuple[list[StoredFrame], int]:
     """The chosen frames with their stored states, and the resolution their images were rendered at."""
     horizon, frames = plan.config.action.horizon, []
-    with DemoFile(plan.run.demos) as demos:
+    with DemoFile(evaluation_demos(plan.run)) as demos:
         first = plan.episodes[plan.chosen[0][0]]
         resolution = int(demos.read_images(first.key, plan.config.vision.views[0], 0).shape[0])
         for e in dict.fromkeys(e for e, _ in plan.chosen):
@@ -285,7 +288,7 @@ def stored_frames(plan: DriftPlan) -> tuple[list[StoredFrame], int]:
             demo = demos.read(episode.key, images=False)
             if demo.states is None:
                 raise ValueError(
-                    f"demo {episode.key!r} in {plan.run.demos} stores no MuJoCo states, so its frames cannot be "
+                    f"demo {episode.key!r} in {demos.path} stores no MuJoCo states, so its frames cannot be "
                     "re-rendered under a perturbation"
                 )
             for t in (t for i, t in plan.chosen if i == e):

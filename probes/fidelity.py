@@ -2,13 +2,19 @@
 
 Every evaluation frame o_t is paired with o_{t+H}, the observation after one complete chunk
 (frames whose episode ends sooner are discarded). The full chunk imagines o_{t+H} (docs/architecture.md,
-"Horizon of an imagination"), so each imagination below is compared with that observation.
-Four conditions, all rendered by the same diagnostic decoder D:
+"Horizon of an imagination"), so each prediction below is compared with that observation.
+Six conditions, all rendered by the same diagnostic decoder D:
 
 * ``ceiling`` -- D(E(o_{t+H})), the true future features decoded: what D can show at best;
+* ``copy_current`` -- I_f_hat = I_c, the current features as the prediction (nothing moves);
+* ``mean_future`` -- the training set's mean future: per token and channel, the mean of E(o_{t+H})
+  over every (o_t, o_{t+H}) pair of the run's TRAINING demonstrations, never the evaluation frames;
 * ``gt_action`` -- W(I_c, a_{t:t+H}), the world model imagining the expert chunk;
 * ``stage2_proposal`` -- W(I_c, a^0), the Stage 2 proposal's imagined future;
 * ``stage3_refined`` -- W(I_c, a_hat), the future of the Stage 3 refined chunk.
+
+The two references are the trivial predictors a world model must beat to have learned
+action-conditioned dynamics: copying the present, and predicting the average future.
 
 W is the imagination world model of the Stage 3 checkpoint (the co-trained Stage 2 WM, or the
 Stage 1 WM for ``wm-stage1`` variants); proposals start from seeded noise. Metrics against the
@@ -17,17 +23,29 @@ a Frechet distance on the offline encoder's mean-pooled patch features of the im
 with the extractor's name (real Inception FID only when torch-fidelity and its Inception weights
 are on disk -- nothing is downloaded); KID on the same features with subsets no larger than the
 sample; and, in latent space, the per-token cosine similarity and the L1 distance to the true
-future features E(o_{t+H}). The Stage 2 -> Stage 3 change of the per-frame SSIM and latent
-distances gets a paired bootstrap interval.
+future features E(o_{t+H}). The Stage 2 -> Stage 3 change and GT-action minus each reference, per
+frame, get paired bootstrap intervals. The raw images come from the evaluation episodes' own
+demonstration file (:func:`probes.common.evaluation_demos`: the held-out set's ``heldout/demos.h5``
+when the run has one), so every decoded prediction is scored against the very frame it predicts.
 
-The probe runs in three steps: plan (:func:`plan_probe`: arguments, models, which pairs),
-compute (:func:`collect`, one batch of pairs at a time, then :func:`condition_metrics` and
-:func:`stage_change`) and write (:func:`write_probe`: the figure and the JSON).
+Latent error by horizon (``by_horizon``). For n in :data:`HORIZONS` up to H (and H itself), the
+GT-action imagination of the n-action prefix (the rest padded with the stationary action, as
+Stage 1 trains it: paper Sec. 3.3, ``future_pairs``) against E(o_{t+n}), next to copy-current
+(I_c against E(o_{t+n})) and the training set's mean of E(o_{t+n}), with the paired per-frame
+difference GT-action minus copy-current. Every n uses the main table's frames (those with
+o_{t+H} observed), so the rows compare the same frames and the row n = H is the main table's
+GT-action row.
+
+The probe runs in three steps: plan (:func:`plan_probe`: arguments, models, which pairs, the
+training means), compute (:func:`collect`, one batch of pairs at a time, then
+:func:`condition_metrics`, :func:`stage_change`, :func:`reference_changes` and :func:`horizon_table`) and write
+(:func:`write_probe`: the figure and the JSON).
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +57,7 @@ from torch import nn
 
 from eva_lab.config import EvaConfig
 from eva_lab.data.demos import DemoFile
-from eva_lab.data.episodes import Episode
+from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.data.samplers import future_pairs
 from eva_lab.model.eva import Eva
@@ -47,6 +65,7 @@ from eva_lab.run import RunDir
 from eva_lab.validate import int_at_least, non_negative_int, optional_positive_int, path_component, positive_int
 from probes.common import (
     FrameSource,
+    evaluation_demos,
     evaluation_episodes,
     open_run,
     paired_mean_difference,
@@ -56,13 +75,27 @@ from probes.common import (
     write_result,
 )
 
-CONDITIONS: tuple[str, ...] = ("ceiling", "gt_action", "stage2_proposal", "stage3_refined")
+CONDITIONS: tuple[str, ...] = (
+    "ceiling",
+    "copy_current",
+    "mean_future",
+    "gt_action",
+    "stage2_proposal",
+    "stage3_refined",
+)
 LABELS = {
     "ceiling": "Decoder ceiling D(E(o_t+H))",
+    "copy_current": "Copy-current (I_f_hat = I_c)",
+    "mean_future": "Training-set mean future",
     "gt_action": "GT-action imagination",
     "stage2_proposal": "Stage 2 proposal imagination",
     "stage3_refined": "Stage 3 refined-action imagination",
 }
+REFERENCES: tuple[str, ...] = ("copy_current", "mean_future")
+"""The trivial predictors every imagination is compared with."""
+HORIZONS: tuple[int, ...] = (1, 4, 8, 16)
+"""Prefix lengths n of the latent-error-by-horizon table (those up to H, and H itself)."""
+HORIZON_CONDITIONS: tuple[str, ...] = ("gt_action", "copy_current", "mean_future")
 INCEPTION_WEIGHTS = "weights-inception-2015-12-05-6726825d.pth"
 """torch-fidelity's Inception file name under ``torch.hub.get_dir()/checkpoints``."""
 KID_SUBSETS = 100
@@ -136,11 +169,34 @@ class ConditionMetrics:
 
 
 @dataclass
+class HorizonRow:
+    """Latent error at one prefix length n: mean L1 and cosine per condition, and GT-action minus copy-current."""
+
+    n: int
+    frames: int
+    latent_l1: dict[str, float]
+    latent_cosine: dict[str, float]
+    gt_minus_copy: dict[str, dict[str, float]]
+
+
+@dataclass
+class HorizonTable:
+    """The latent-error-by-horizon table: which frames and which mean, then one row per n."""
+
+    frames: str
+    mean_future: str
+    rows: list[HorizonRow]
+
+
+@dataclass
 class FidelityResult:
     frames: dict[str, Any]
     horizon: int
     conditions: list[ConditionMetrics]
     stage2_to_stage3: dict[str, dict[str, float]]
+    gt_action_vs_references: dict[str, dict[str, dict[str, float]]]
+    by_horizon: HorizonTable
+    training: dict[str, Any]
     metrics: dict[str, Any]
     figure: str
     settings: dict[str, Any] = field(default_factory=dict)
@@ -210,10 +266,15 @@ def draw_figure(examples: list[dict[str, Any]], views: tuple[str, ...], horizon:
     return figure
 
 
-# -- plan: the models and the pairs (o_t, o_t+H) --------------------------------------------------
+# -- plan: the models, the pairs (o_t, o_t+H) and the training means -----------------------------
 @dataclass
 class FidelityPlan:
-    """What the probe measures: the Stage 3 Eva, the decoder, and which pairs (rows of ``future_pairs``)."""
+    """What the probe measures: the Stage 3 Eva, the decoder, which pairs (rows of ``future_pairs``), the means.
+
+    ``frames`` holds the chosen pairs as (episode, t); ``means`` the training set's mean future
+    features ``(N, d_v)`` for every prefix length n of the horizon table (H included);
+    ``demos`` is the demonstration file the evaluation episodes' images are read from.
+    """
 
     run: RunDir
     config: EvaConfig
@@ -223,16 +284,59 @@ class FidelityPlan:
     decoder: nn.Module
     episodes: list[Episode]
     source: str
+    demos: Path
     normalizer: ActionNormalizer
     total: int
     keep: set[int]
+    frames: set[tuple[int, int]]
     example_rows: set[int]
+    means: dict[int, torch.Tensor]
+    training: dict[str, Any]
     seed: int
     max_frames: int | None
 
     @property
     def horizon(self) -> int:
         return self.config.action.horizon
+
+
+def horizons(horizon: int) -> tuple[int, ...]:
+    """The prefix lengths of the horizon table: :data:`HORIZONS` up to ``horizon``, and ``horizon`` itself."""
+    positive_int("horizon", horizon)
+    return tuple(sorted({n for n in HORIZONS if n <= horizon} | {horizon}))
+
+
+def mean_future(episodes: Sequence[Episode], n: int) -> torch.Tensor:
+    """Per token and channel, the mean of E(o_{t+n}) over every pair (o_t, o_{t+n}) of ``episodes``: ``(N, d_v)``.
+
+    The futures of those pairs are frames n .. T-1 of each episode, every one weighted once.
+    """
+    positive_int("n", n)
+    futures = [e.features[n:] for e in episodes if e.length > n]
+    if not futures:
+        raise ValueError(f"no training demonstration is longer than {n} steps, so no future o_t+{n} has a mean")
+    total = sum(f.double().sum(dim=0) for f in futures)
+    return (total / sum(f.shape[0] for f in futures)).float()
+
+
+def training_means(
+    run: RunDir, config: EvaConfig, lengths: Sequence[int]
+) -> tuple[dict[int, torch.Tensor], dict[str, Any]]:
+    """The mean future of the run's training demonstrations at each n in ``lengths``, and which they are.
+
+    Only the demonstrations the models trained on (``load_episodes(run.root, config)``) enter the
+    mean, so the reference knows nothing about the evaluation frames.
+    """
+    try:
+        episodes = load_episodes(run.root, config)
+    except FileNotFoundError as err:
+        raise ValueError(str(err)) from None
+    described = {
+        "source": f"every training demonstration of the run ({run.demos.name})",
+        "demos": len(episodes),
+        "frames": sum(e.length for e in episodes),
+    }
+    return {n: mean_future(episodes, n) for n in lengths}, described
 
 
 def _check_arguments(checkpoint: str, max_frames: int | None, examples: int, seed: int) -> None:
@@ -242,21 +346,11 @@ def _check_arguments(checkpoint: str, max_frames: int | None, examples: int, see
     non_negative_int("seed", seed)
 
 
-def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples: int, seed: int) -> FidelityPlan:
-    """Check the arguments, load the decoder and the Stage 3 Eva, and choose the pairs and figure examples."""
+def _load_models(run: RunDir, checkpoint: str) -> tuple[nn.Module, Eva, dict[str, Any]]:
+    """The run's diagnostic decoder and the Stage 3 Eva of ``checkpoint`` with its sidecar."""
     from decoders import load_decoder
     from eva_lab.train.load import load_eva
 
-    _check_arguments(checkpoint, max_frames, examples, seed)
-    run, config = open_run(run_dir)
-    horizon = config.action.horizon
-    episodes, source = evaluation_episodes(run, config)
-    total = sum(max(0, e.length - horizon) for e in episodes)
-    if total == 0:
-        raise ValueError(f"no evaluation frame has an observation {horizon} steps later; the episodes are too short")
-    keep = set(selected_rows(total, max_frames).tolist())
-    if examples > len(keep):
-        raise ValueError(f"examples must be at most the {len(keep)} (o_t, o_t+H) pairs measured, got {examples}")
     decoder = load_decoder(run.root)
     if decoder is None:
         raise ValueError(
@@ -267,9 +361,29 @@ def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples:
         raise ValueError(
             f"checkpoint {checkpoint!r} has no refiner; the fidelity probe needs a Stage 3 checkpoint (e.g. stage3)"
         )
-    normalizer = ActionNormalizer.load(run.normalization)
+    return decoder, eva, sidecar
+
+
+def pair_frames(episodes: Sequence[Episode], k: int) -> list[tuple[int, int]]:
+    """(episode, t) of every pair (o_t, o_{t+k}), in ``future_pairs`` order (episode, then time)."""
+    return [(e, t) for e, episode in enumerate(episodes) for t in range(episode.length - k)]
+
+
+def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples: int, seed: int) -> FidelityPlan:
+    """Check the arguments, load the decoder and the Stage 3 Eva, choose the pairs and examples, take the means."""
+    _check_arguments(checkpoint, max_frames, examples, seed)
+    run, config = open_run(run_dir)
+    horizon = config.action.horizon
+    episodes, source = evaluation_episodes(run, config)
+    pairs = pair_frames(episodes, horizon)
+    if not pairs:
+        raise ValueError(f"no evaluation frame has an observation {horizon} steps later; the episodes are too short")
+    keep = set(selected_rows(len(pairs), max_frames).tolist())
+    if examples > len(keep):
+        raise ValueError(f"examples must be at most the {len(keep)} (o_t, o_t+H) pairs measured, got {examples}")
+    decoder, eva, sidecar = _load_models(run, checkpoint)
+    means, training = training_means(run, config, horizons(horizon))
     ordered = sorted(keep)
-    example_rows = {ordered[int((k + 0.5) * len(ordered) / examples)] for k in range(examples)}
     return FidelityPlan(
         run=run,
         config=config,
@@ -279,10 +393,14 @@ def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples:
         decoder=decoder,
         episodes=episodes,
         source=source,
-        normalizer=normalizer,
-        total=total,
+        demos=evaluation_demos(run),
+        normalizer=ActionNormalizer.load(run.normalization),
+        total=len(pairs),
         keep=keep,
-        example_rows=example_rows,
+        frames={pairs[r] for r in keep},
+        example_rows={ordered[int((k + 0.5) * len(ordered) / examples)] for k in range(examples)},
+        means=means,
+        training=training,
         seed=seed,
         max_frames=max_frames,
     )
@@ -291,13 +409,18 @@ def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples:
 # -- compute: decode every condition, batch by batch ----------------------------------------------
 @dataclass
 class Collected:
-    """Per-frame SSIM / latent values, pooled encoder features per condition and the figure's examples."""
+    """Per-frame SSIM / latent values, pooled encoder features per condition and the figure's examples.
+
+    ``constant`` holds the decoded image ``(views, 3, R, R)`` and its pooled features ``(views, d_v)``
+    of a prediction that is the same for every frame (the mean future): decoded and encoded once.
+    """
 
     per_frame: dict[str, dict[str, list[torch.Tensor]]]
     pooled: dict[str, list[torch.Tensor]]
     examples: list[dict[str, Any]]
     inception: dict[str, Any]
     inception_note: str
+    constant: dict[str, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
 
 
 def _inception_meters() -> tuple[dict[str, Any], str]:
@@ -315,6 +438,51 @@ def _picked(batch: dict[str, torch.Tensor], pick: torch.Tensor) -> dict[str, tor
     return {name: batch[name][pick] for name in names}
 
 
+def latent_scores(latent: torch.Tensor, future: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per frame ``(B,)``: the mean per-token cosine similarity and the mean |latent - future| (tokens, channels)."""
+    return {
+        "cosine": F.cosine_similarity(latent, future, dim=-1).mean(dim=1),
+        "l1": (latent - future).abs().mean(dim=(1, 2)),
+    }
+
+
+def predictions(plan: FidelityPlan, batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, Any]:
+    """Every latent prediction of E(o_t+H) for one batch: the two references and the three imaginations.
+
+    The decision is asked to imagine (``imagine=True``) because its ``proposal_future`` is read
+    here even when the refiner would not need it.
+    """
+    eva, features = plan.eva, batch["current"]
+    noise = torch.randn(features.shape[0], plan.horizon, plan.config.action.dim, generator=generator)
+    decision = eva.act(features, batch["text"], batch["text_mask"], noise=noise, mode="refined", imagine=True)
+    state = eva.imaginer.encode_current(features)
+    return {
+        "copy_current": features,
+        "mean_future": plan.means[plan.horizon].expand_as(batch["future"]),
+        "gt_action": eva.imaginer.imagine(state, batch["actions"]),
+        "stage2_proposal": decision.proposal_future,
+        "stage3_refined": eva.imaginer.imagine(state, decision.refined),
+    }
+
+
+def _score_images(
+    decoded: dict[str, torch.Tensor], real: torch.Tensor, encoder: nn.Module, out: Collected
+) -> dict[str, torch.Tensor]:
+    """Per-frame SSIM, pooled features and Inception updates of every decoded condition; the SSIM per image."""
+    out.pooled["real"].append(_pooled(encoder, real))
+    ssim = {condition: _ssim(images, real) for condition, images in decoded.items()}
+    for condition, images in decoded.items():
+        out.per_frame[condition]["ssim"].append(ssim[condition].mean(dim=1))
+        if condition in out.constant:
+            out.pooled[condition].append(out.constant[condition][1].repeat(images.shape[0], 1))
+        else:
+            out.pooled[condition].append(_pooled(encoder, images))
+        if out.inception:
+            out.inception[condition].update(real.flatten(0, 1), real=True)
+            out.inception[condition].update(images.flatten(0, 1).clamp(0, 1), real=False)
+    return ssim
+
+
 def measure_batch(
     plan: FidelityPlan,
     demos: DemoFile,
@@ -324,32 +492,19 @@ def measure_batch(
     generator: torch.Generator,
     out: Collected,
 ) -> None:
-    """Imagine, decode and score one batch of chosen pairs (``rows``: their positions) into ``out``."""
-    eva, config, horizon = plan.eva, plan.config, plan.horizon
-    features, future = batch["current"], batch["future"]
+    """Predict, decode and score one batch of chosen pairs (``rows``: their positions) into ``out``."""
+    config, future = plan.config, batch["future"]
     keys = [plan.episodes[int(e)].key for e in batch["episode"]]
     ts = batch["t"].tolist()
-    noise = torch.randn(len(rows), horizon, config.action.dim, generator=generator)
-    decision = eva.act(features, batch["text"], batch["text_mask"], noise=noise, mode="refined")
-    state = eva.imaginer.encode_current(features)
-    latents = {
-        "gt_action": eva.imaginer.imagine(state, batch["actions"]),
-        "stage2_proposal": decision.proposal_future,
-        "stage3_refined": eva.imaginer.imagine(state, decision.refined),
-    }
-    decoded = {"ceiling": plan.decoder(future), **{c: plan.decoder(z) for c, z in latents.items()}}
-    real = _images(demos, keys, [t + horizon for t in ts], config)
-    out.pooled["real"].append(_pooled(encoder, real))
-    ssim = {condition: _ssim(images, real) for condition, images in decoded.items()}
-    for condition, images in decoded.items():
-        out.per_frame[condition]["ssim"].append(ssim[condition].mean(dim=1))
-        out.pooled[condition].append(_pooled(encoder, images))
-        if out.inception:
-            out.inception[condition].update(real.flatten(0, 1), real=True)
-            out.inception[condition].update(images.flatten(0, 1).clamp(0, 1), real=False)
+    latents = predictions(plan, batch, generator)
+    decoded = {"ceiling": plan.decoder(future)}
+    for c, z in latents.items():
+        decoded[c] = out.constant[c][0].expand(len(ts), -1, -1, -1, -1) if c in out.constant else plan.decoder(z)
+    real = _images(demos, keys, [t + plan.horizon for t in ts], config)
+    ssim = _score_images(decoded, real, encoder, out)
     for condition, latent in latents.items():
-        out.per_frame[condition]["cosine"].append(F.cosine_similarity(latent, future, dim=-1).mean(dim=1))
-        out.per_frame[condition]["l1"].append((latent - future).abs().mean(dim=(1, 2)))
+        for metric, value in latent_scores(latent, future).items():
+            out.per_frame[condition][metric].append(value)
     for i, r in enumerate(rows):
         if r in plan.example_rows:
             out.examples.append(
@@ -380,8 +535,10 @@ def collect(plan: FidelityPlan, batch_size: int) -> Collected:
         inception=inception,
         inception_note=inception_note,
     )
+    mean_image = plan.decoder(plan.means[plan.horizon][None])
+    out.constant["mean_future"] = (mean_image[0], _pooled(encoder, mean_image))
     row = 0
-    with DemoFile(plan.run.demos) as demos:
+    with DemoFile(plan.demos) as demos:
         for batch in future_pairs(plan.episodes, plan.horizon, plan.config, plan.normalizer, batch_size):
             size = batch["current"].shape[0]
             pick = torch.tensor([i for i in range(size) if row + i in plan.keep], dtype=torch.long)
@@ -430,20 +587,98 @@ def condition_metrics(
     return conditions
 
 
+METRICS: tuple[tuple[str, str], ...] = (("ssim", "ssim"), ("latent_l1", "l1"), ("latent_cosine", "cosine"))
+"""(result name, per-frame key) of the paired metrics."""
+
+
+def _paired(
+    values: dict[str, dict[str, np.ndarray | None]], before: str, after: str, n_boot: int, seed: int
+) -> dict[str, dict[str, float]]:
+    """``after`` minus ``before`` per frame, for SSIM, latent L1 and latent cosine, with paired bootstrap intervals."""
+    return {
+        name: paired_mean_difference(values[before][key], values[after][key], n_boot=n_boot, seed=seed)
+        for name, key in METRICS
+    }
+
+
 def stage_change(
     values: dict[str, dict[str, np.ndarray | None]], n_boot: int, seed: int
 ) -> dict[str, dict[str, float]]:
     """Stage 3 minus Stage 2 per-frame SSIM, latent L1 and cosine, each with a paired bootstrap interval."""
-    change = {
-        metric: paired_mean_difference(
-            values["stage2_proposal"][metric], values["stage3_refined"][metric], n_boot=n_boot, seed=seed
-        )
-        for metric in ("ssim", "l1", "cosine")
-    }
-    return {"ssim": change["ssim"], "latent_l1": change["l1"], "latent_cosine": change["cosine"]}
+    return _paired(values, "stage2_proposal", "stage3_refined", n_boot, seed)
+
+
+def reference_changes(
+    values: dict[str, dict[str, np.ndarray | None]], n_boot: int, seed: int
+) -> dict[str, dict[str, dict[str, float]]]:
+    """GT-action minus each reference (copy-current, mean future), per frame, with paired bootstrap intervals."""
+    return {reference: _paired(values, reference, "gt_action", n_boot, seed) for reference in REFERENCES}
+
+
+# -- the latent error by horizon ------------------------------------------------------------------
+def horizon_values(plan: FidelityPlan, n: int, batch_size: int) -> dict[str, dict[str, np.ndarray]]:
+    """Per-frame latent L1 and cosine at prefix length n of :data:`HORIZON_CONDITIONS`, on the main table's frames.
+
+    The GT-action chunk keeps the first n expert actions, padded with the stationary action as
+    Stage 1 trains it (``future_pairs``, paper Sec. 3.3), so it imagines o_{t+n}; every
+    prediction is compared with E(o_{t+n}). Frames come in ``future_pairs`` order, as in the main table.
+    """
+    imaginer = plan.eva.imaginer
+    scores: dict[str, dict[str, list[torch.Tensor]]] = {c: {"l1": [], "cosine": []} for c in HORIZON_CONDITIONS}
+    for batch in future_pairs(plan.episodes, n, plan.config, plan.normalizer, batch_size):
+        pairs = zip(batch["episode"].tolist(), batch["t"].tolist())
+        pick = torch.tensor([i for i, pair in enumerate(pairs) if pair in plan.frames], dtype=torch.long)
+        if len(pick) == 0:
+            continue
+        current, future = batch["current"][pick], batch["future"][pick]
+        latents = {
+            "gt_action": imaginer.imagine(imaginer.encode_current(current), batch["actions"][pick]),
+            "copy_current": current,
+            "mean_future": plan.means[n].expand_as(future),
+        }
+        for condition, latent in latents.items():
+            for metric, value in latent_scores(latent, future).items():
+                scores[condition][metric].append(value)
+    return {c: {m: torch.cat(v).double().numpy() for m, v in s.items()} for c, s in scores.items()}
+
+
+def horizon_row(n: int, values: dict[str, dict[str, np.ndarray]], n_boot: int, seed: int) -> HorizonRow:
+    """Means per condition and the paired GT-action minus copy-current difference at prefix length n."""
+    return HorizonRow(
+        n=n,
+        frames=int(values["gt_action"]["l1"].size),
+        latent_l1={c: float(values[c]["l1"].mean()) for c in HORIZON_CONDITIONS},
+        latent_cosine={c: float(values[c]["cosine"].mean()) for c in HORIZON_CONDITIONS},
+        gt_minus_copy={
+            name: paired_mean_difference(values["copy_current"][key], values["gt_action"][key], n_boot, seed)
+            for name, key in METRICS[1:]
+        },
+    )
+
+
+def horizon_table(plan: FidelityPlan, batch_size: int, n_boot: int) -> HorizonTable:
+    """The latent-error-by-horizon table for every n of :func:`horizons` (see the module docstring)."""
+    horizon, training = plan.horizon, plan.training
+    return HorizonTable(
+        frames=f"the main table's {len(plan.keep)} frames (o_t with o_t+{horizon} observed) at every n, "
+        "so each row compares the same frames; each prediction is of o_t+n",
+        mean_future=f"per token and channel, the mean of E(o_t+n) over every pair of the {training['demos']} "
+        f"training demonstrations ({training['source']})",
+        rows=[horizon_row(n, horizon_values(plan, n, batch_size), n_boot, plan.seed) for n in horizons(horizon)],
+    )
 
 
 # -- write: the figure and the result -------------------------------------------------------------
+@dataclass
+class Measured:
+    """Everything computed from the collected values: the table rows and the paired comparisons."""
+
+    conditions: list[ConditionMetrics]
+    stage2_to_stage3: dict[str, dict[str, float]]
+    gt_action_vs_references: dict[str, dict[str, dict[str, float]]]
+    by_horizon: HorizonTable
+
+
 def metric_notes(config: EvaConfig, real_images: int, inception_note: str) -> dict[str, str]:
     """The ``metrics`` block of the result: how each number was computed."""
     encoder = config.vision.encoder
@@ -454,17 +689,29 @@ def metric_notes(config: EvaConfig, real_images: int, inception_note: str) -> di
         "kid": f"torchmetrics KID on the same features, {KID_SUBSETS} subsets of {min(KID_MAX_SUBSET, real_images)}",
         "inception_fid": inception_note,
         "latent": "per-token cosine similarity (mean over tokens) and mean |z - E(o_t+H)| to the true future features",
+        "references": "copy-current predicts I_c itself (decoded D(I_c)); mean future predicts, for every frame, the "
+        "training demonstrations' mean of E(o_t+H) per token and channel (one image, decoded once, for every frame)",
         "change": "Stage 3 minus Stage 2, per frame, paired bootstrap 95% interval "
         "(frames within an episode are correlated)",
+        "vs_references": "GT-action minus each reference, per frame, paired bootstrap 95% interval",
     }
 
 
-def write_probe(
-    plan: FidelityPlan,
-    collected: Collected,
-    conditions: list[ConditionMetrics],
-    change: dict[str, dict[str, float]],
-) -> tuple[FidelityResult, Path]:
+def _settings(plan: FidelityPlan) -> dict[str, Any]:
+    return {
+        "checkpoint": plan.checkpoint,
+        "imagination_world_model": "stage1"
+        if plan.eva.imagine_world_model is not None
+        else "checkpoint's own (stage 2 co-trained)",
+        "proposal_steps": plan.eva.config.policy.euler_steps,
+        "seed": plan.seed,
+        "max_frames": plan.max_frames,
+        "decoder": "checkpoints/decoder.safetensors",
+        "images": str(plan.demos),
+    }
+
+
+def write_probe(plan: FidelityPlan, collected: Collected, measured: Measured) -> tuple[FidelityResult, Path]:
     """Draw ``probes/fidelity.png`` and write ``probes/fidelity.json``; returns the result and the JSON path."""
     run, config, horizon, seed = plan.run, plan.config, plan.horizon, plan.seed
     made_by = provenance(run, config, {plan.checkpoint: plan.sidecar}, seed)
@@ -483,20 +730,14 @@ def write_probe(
             len(plan.keep),
         ).to_dict(),
         horizon=horizon,
-        conditions=conditions,
-        stage2_to_stage3=change,
+        conditions=measured.conditions,
+        stage2_to_stage3=measured.stage2_to_stage3,
+        gt_action_vs_references=measured.gt_action_vs_references,
+        by_horizon=measured.by_horizon,
+        training=plan.training,
         metrics=metric_notes(config, real_images, collected.inception_note),
         figure=figure_path.name,
-        settings={
-            "checkpoint": plan.checkpoint,
-            "imagination_world_model": "stage1"
-            if plan.eva.imagine_world_model is not None
-            else "checkpoint's own (stage 2 co-trained)",
-            "proposal_steps": plan.eva.config.policy.euler_steps,
-            "seed": seed,
-            "max_frames": plan.max_frames,
-            "decoder": "checkpoints/decoder.safetensors",
-        },
+        settings=_settings(plan),
         provenance=made_by,
     )
     return result, write_result(run, "fidelity", result)
@@ -512,15 +753,21 @@ def run_probe(
     batch_size: int = 64,
     n_boot: int = 10_000,
 ) -> tuple[FidelityResult, Path]:
-    """Decode the four conditions for the run's evaluation pairs (o_t, o_t+H); writes ``fidelity.json`` + ``.png``.
+    """Decode the six conditions for the run's evaluation pairs (o_t, o_t+H), and the latent error by horizon.
 
-    Plan (:func:`plan_probe`), compute (:func:`collect`, :func:`condition_metrics`,
-    :func:`stage_change`), write (:func:`write_probe`); prints nothing.
+    Writes ``fidelity.json`` + ``.png``. Plan (:func:`plan_probe`), compute (:func:`collect`,
+    :func:`condition_metrics`, :func:`stage_change`, :func:`reference_changes`,
+    :func:`horizon_table`), write (:func:`write_probe`); prints nothing.
     """
     positive_int("batch_size", batch_size)
     positive_int("n_boot", n_boot)
     plan = plan_probe(run_dir, checkpoint, max_frames, examples, seed)
     collected = collect(plan, batch_size)
     values = per_frame_values(collected)
-    conditions = condition_metrics(collected, values, seed)
-    return write_probe(plan, collected, conditions, stage_change(values, n_boot, seed))
+    measured = Measured(
+        conditions=condition_metrics(collected, values, seed),
+        stage2_to_stage3=stage_change(values, n_boot, seed),
+        gt_action_vs_references=reference_changes(values, n_boot, seed),
+        by_horizon=horizon_table(plan, batch_size, n_boot),
+    )
+    return write_probe(plan, collected, measured)

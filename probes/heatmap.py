@@ -7,9 +7,12 @@ own -- so the figure compares *where* each representation concentrates, not magn
 three representations: the raw encoder features I_c, the Stage 1 c_t and the Stage 2
 (co-trained) c_t.
 
-The paper only promised a number for this; the probe measures it. The frame is re-rendered
-from its stored MuJoCo state with segmentation at the same camera and resolution (rotated like
-the stored image), and every pixel is classed as robot, task object or scene:
+The paper only promised a number for this; the probe measures it. Frames come from the run's
+evaluation demonstrations (:func:`probes.common.evaluation_episodes`: the held-out set
+``heldout/`` that no model trained on, when collected), and each is read back from the same file
+(:func:`probes.common.evaluation_demos`) and re-rendered from its stored MuJoCo state with
+segmentation at the same camera and resolution (rotated like the stored image); every pixel is
+classed as robot, task object or scene:
 
 * robot -- geoms of the kinematic tree with the most joints (the arm and gripper);
 * task objects -- geoms of every other tree that has a joint (the puck, drawer, door, button
@@ -53,6 +56,7 @@ from eva_lab.run import RunDir  # noqa: E402
 from eva_lab.validate import path_component, positive_int  # noqa: E402
 from probes.common import (  # noqa: E402
     FrameSource,
+    evaluation_demos,
     evaluation_episodes,
     load_world_models,
     open_run,
@@ -313,7 +317,7 @@ def measure(plan: HeatmapPlan) -> Measurements:
     out = Measurements(samples={(n, v): [] for n in plan.names for v in views})
     envs: dict[str, tuple[Env, Segmenter]] = {}
     try:
-        with DemoFile(plan.run.demos) as demos:
+        with DemoFile(evaluation_demos(plan.run)) as demos:
             for frame in plan.chosen:
                 measure_frame(plan, demos, envs, frame, out)
     finally:

@@ -12,7 +12,9 @@ with four action inputs:
 * random -- Gaussian N(0, I) chunks in normalised action space, seeded;
 * shuffled -- the expert chunks permuted across all frames with no frame keeping its own.
 
-For expert vs each of the other three it reports the mean and max absolute element-wise
+The frames are the run's evaluation episodes (:func:`probes.common.evaluation_episodes`: the
+held-out set ``heldout/``, which no model trained on, when collected; ``frames.source`` of the
+result says which). For expert vs each of the other three it reports the mean and max absolute element-wise
 difference and the cosine similarity of the flattened c_t per frame (mean and minimum), the
 number of frames whose c_t differs at all, and the first such frame (demo key, t).
 """

@@ -7,8 +7,13 @@ branch ablation, proposal denoising steps with decision time, world-model source
 representation, the heatmap grid, the decoded-future grid and the robustness table (Stage 2 vs
 Stage 3 under each perturbation, paired with the clean evaluation) and the representation drift
 under the same perturbations (``reports.drift``). Every table and figure says which
-run, config preset, encoder, seeds, sample counts and git commit made it. A result that is not
-on disk is listed as missing with the command that makes it -- never filled in.
+run, config preset, encoder, seeds, sample counts and git commit made it, and every table ends
+with a one-line reading computed from its own numbers by a pure ``*_reading`` function next to
+the code that builds the table (a paired difference is called "not distinguishable at n = ..."
+exactly when its interval contains 0; a result stored without an interval is read as values,
+never as a verdict). The header names where the frame probes measured, as their results record
+it (``frames.source``). A result that is not on disk is listed as missing with the command that
+makes it -- never filled in.
 
 The report reads only the run's own files: every probe JSON, evaluation and figure must resolve
 (links followed) inside the run (figures inside its ``probes/``), and a probe's ``figure`` must
@@ -120,6 +125,36 @@ def paired_cell(paired: dict[str, Any]) -> str:
 
 def number(x: float | None, digits: int = 4) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
+
+
+# -- readings: one line per table, computed from its numbers -----------------------------------
+def excludes_zero(paired: dict[str, Any]) -> bool:
+    """Whether a paired difference's interval ``[low, high]`` leaves out 0 (an interval touching 0 does not)."""
+    return paired["low"] > 0 or paired["high"] < 0
+
+
+def n_text(counts: Sequence[int]) -> str:
+    """``n = 20``, ``n = 20 each`` or ``n = 19-20``: the sample size(s) a verdict was reached at."""
+    low, high = min(counts), max(counts)
+    return f"n = {low}-{high}" if low != high else f"n = {low}" + (" each" if len(counts) > 1 else "")
+
+
+def points_text(paired: dict[str, Any], p_label: str = "p") -> str:
+    """``+12.5 points [-10.0, +35.0], p = 0.63``: a paired difference in points, its interval and McNemar p."""
+    d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
+    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}], {p_label} = {paired['mcnemar_p']:.2g}"
+
+
+def versus_text(paired: dict[str, Any], against: str) -> str:
+    """``-5.0 points [-12.5, +2.5] against X, paired p = 0.34, not distinguishable at n = 80``.
+
+    The verdict follows the interval: "not distinguishable" exactly when it contains 0.
+    """
+    verdict = "interval excludes 0" if excludes_zero(paired) else f"not distinguishable at n = {paired['n']}"
+    d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
+    return (
+        f"{d:+.1f} points [{low:+.1f}, {high:+.1f}] against {against}, paired p = {paired['mcnemar_p']:.2g}, {verdict}"
+    )
 
 
 def made_by(p: dict[str, Any], samples: str, seeds: str | None = None) -> str:
@@ -292,6 +327,29 @@ def _success_caption(files: tuple[Path, Path], refined: dict[str, Any], paired: 
     )
 
 
+def success_reading(paired: dict[str, Any]) -> str:
+    """Stage 3 - Stage 2 overall (points, interval, McNemar p, discordant pairs) and the tasks it is clear in.
+
+    ``paired`` is ``compare(stage 2 proposal, stage 3 refined).to_dict()``; a task is named only
+    where its interval excludes 0, the others are counted as not distinguishable at their n.
+    """
+    overall = paired["overall"]
+    verdict = "interval excludes 0" if excludes_zero(overall) else f"not distinguishable at n = {overall['n']}"
+    line = (
+        f"Stage 3 - Stage 2 overall {points_text(overall, 'McNemar p')} "
+        f"({overall['only_a']} pairs solved only by Stage 2, {overall['only_b']} only by Stage 3), {verdict}"
+    )
+    tasks = paired["per_task"]
+    clear = [f"{task} {points_text(c)}" for task, c in tasks.items() if excludes_zero(c)]
+    rest = [c["n"] for c in tasks.values() if not excludes_zero(c)]
+    if clear:
+        line += "; per task, the interval excludes 0 for " + ", ".join(clear)
+    if rest:
+        others = "the other" if clear else "every one of the"
+        line += f"; {others} {len(rest)} task(s) not distinguishable at {n_text(rest)}"
+    return line + "."
+
+
 def _stale_note(report: Report, results: dict[Path, dict[str, Any]]) -> None:
     """Say which evaluations were made with an earlier save of their checkpoint."""
     stale = [
@@ -326,7 +384,8 @@ def success_section(report: Report) -> None:
         refined, proposal = load_result(refined_path), load_result(proposal_path)
         paired = compare(proposal_path, refined_path).to_dict()
         rows = _success_rows(proposal, refined, paired)
-        report.add(TableBlock(SUCCESS_HEADERS, rows, _success_caption(pair, refined, paired)))
+        caption = _success_caption(pair, refined, paired)
+        report.add(TableBlock(SUCCESS_HEADERS, rows, caption, success_reading(paired)))
         _stale_note(report, {proposal_path: proposal, refined_path: refined})
 
 
@@ -371,9 +430,33 @@ def _invariance_blocks(report: Report, data: dict[str, Any]) -> None:
         f"(joint forward pass). Frames: {frames['source']}. "
         + made_by(data["provenance"], f"n = {frames['frames']} frames")
     )
-    report.add(TableBlock(INVARIANCE_HEADERS, rows, caption))
+    report.add(TableBlock(INVARIANCE_HEADERS, rows, caption, invariance_reading(data)))
     if data["missing_checkpoints"]:
         report.add(Paragraph(f"Not measured (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
+
+
+def invariance_reading(data: dict[str, Any]) -> str:
+    """Which checkpoints' c_t is bitwise action-invariant, and for the others the largest max-abs-diff."""
+    invariant, varying = [], []
+    for ck in data["checkpoints"]:
+        worst = max(ck["comparisons"], key=lambda c: c["max_abs_diff"])
+        if all(c["differing_frames"] == 0 for c in ck["comparisons"]):
+            invariant.append(ck["checkpoint"])
+        else:
+            varying.append(
+                f"{ck['checkpoint']} (max abs diff {worst['max_abs_diff']:.3g} under {worst['comparison']} chunks, "
+                f"{worst['differing_frames']}/{worst['frames']} frames differ)"
+            )
+    compared = ", ".join(dict.fromkeys(c["comparison"] for ck in data["checkpoints"] for c in ck["comparisons"]))
+    parts = []
+    if invariant:
+        parts.append(
+            f"c_t is bitwise action-invariant in {', '.join(invariant)}: no frame of {data['frames']['frames']} "
+            f"changes under expert vs {compared} chunks"
+        )
+    if varying:
+        parts.append(f"c_t changes with the action input in {', '.join(varying)}")
+    return "; ".join(parts) + "." if parts else "no checkpoint was measured."
 
 
 HEATMAP_HEADERS = [
@@ -387,14 +470,19 @@ HEATMAP_HEADERS = [
 ]
 
 
+def _lift(overall: dict[str, float]) -> float:
+    """Robot+objects activation mass over the area they cover (1 = a uniform map, i.e. chance)."""
+    area = overall["interaction_area"]
+    return overall["interaction_mass"] / area if area > 0 else float("nan")
+
+
 def _heatmap_row(rep: dict[str, Any]) -> list[str]:
     o = rep["overall"]
-    lift = o["interaction_mass"] / o["interaction_area"] if o["interaction_area"] > 0 else float("nan")
     return [
         rep["label"],
         pct(o["interaction_mass"]),
         pct(o["interaction_area"]),
-        f"{lift:.2f}",
+        f"{_lift(o):.2f}",
         f"{pct(o['robot_mass'])} / {pct(o['robot_area'])}",
         f"{pct(o['objects_mass'])} / {pct(o['objects_area'])}",
         pct(o["interaction_top10_precision"]),
@@ -413,6 +501,21 @@ def _heatmap_caption(data: dict[str, Any]) -> str:
     )
 
 
+def heatmap_reading(data: dict[str, Any]) -> str:
+    """The representations ranked by robot+objects lift against chance (1.00), as values: the probe stores
+    means only (no interval), so the line states no verdict on their differences."""
+    ranked = sorted(data["representations"], key=lambda rep: -_lift(rep["overall"]))
+    first, o = ranked[0], ranked[0]["overall"]
+    others = ", ".join(f"{rep['label']} {_lift(rep['overall']):.2f}" for rep in ranked[1:])
+    return (
+        f"highest robot+objects lift: {first['label']} {_lift(o):.2f} ({pct(o['interaction_mass'])}% of the "
+        f"activation mass on {pct(o['interaction_area'])}% of the area)"
+        + (f", then {others}" if others else "")
+        + f"; chance (a uniform map) is 1.00; means over {data['settings']['images']} images with no interval "
+        "stored, so these are values, not a verdict on the differences."
+    )
+
+
 def heatmap_section(report: Report) -> None:
     report.add(Heading("Spatial activation of the current representation"))
     data = load_probe(report.run, "heatmap")
@@ -422,7 +525,7 @@ def heatmap_section(report: Report) -> None:
         return
     with reading([report.run.probe_result("heatmap")], "heatmap probe result", command):
         rows = [_heatmap_row(rep) for rep in data["representations"]]
-        report.add(TableBlock(HEATMAP_HEADERS, rows, _heatmap_caption(data)))
+        report.add(TableBlock(HEATMAP_HEADERS, rows, _heatmap_caption(data), heatmap_reading(data)))
         if data["missing_checkpoints"]:
             report.add(Paragraph(f"Not shown (checkpoint missing): {', '.join(data['missing_checkpoints'])}."))
         figure(
@@ -483,12 +586,65 @@ def _ablation_caption(table: dict[str, Any], timing: bool, provenance: dict[str,
     )
 
 
-def ablation_table(table: dict[str, Any], provenance: dict[str, Any]) -> TableBlock:
+def _stage_of(checkpoint: str) -> str:
+    """The main checkpoint of a row's stage: ``stage3-no-future`` -> ``stage3``."""
+    return checkpoint.split("-", 1)[0]
+
+
+def _shortened_clause(rows: list[dict[str, Any]], main_steps: dict[str, int]) -> str:
+    """Which variants trained for fewer steps than their stage's main checkpoint (empty if none did)."""
+    short: dict[tuple[str, int], list[str]] = {}
+    for row in rows:
+        stage = _stage_of(row["checkpoint"])
+        if row["checkpoint"] != stage and stage in main_steps and row["training_steps"] < main_steps[stage]:
+            short.setdefault((stage, row["training_steps"]), []).append(row["checkpoint"])
+    groups = [
+        f"{', '.join(dict.fromkeys(names))} trained {steps} steps against {main_steps[stage]} for the main {stage}"
+        for (stage, steps), names in short.items()
+    ]
+    unknown = sorted({_stage_of(r["checkpoint"]) for r in rows} - set(main_steps))
+    return (f"; shortened training: {'; '.join(groups)}" if groups else "") + (
+        f"; no {', '.join(unknown)} checkpoint to compare training steps with" if unknown else ""
+    )
+
+
+def ablation_reading(table: dict[str, Any], main_steps: dict[str, int]) -> str:
+    """Each row against the reference (points [interval], paired p, the verdict at its n), the decision time of
+    every row of a timed table, and whether variants trained for fewer steps than ``main_steps`` (per stage)."""
+    rows, reference = table["rows"], table["reference"]
+    timed = any("timing" in row for row in rows)
+
+    def decision(row: dict[str, Any]) -> str:
+        return f", decision {row['timing']['median_ms']['total']:.1f} ms" if timed else ""
+
+    ref = {row["label"]: row for row in rows}[reference]
+    success = ref["success"]["overall"]
+    head = f"{reference}: {pct(success['rate'])}% ({success['successes']}/{success['n']}){decision(ref)}"
+    others = [
+        f"{row['label']}: {versus_text(row['vs_reference']['overall'], reference)}{decision(row)}"
+        for row in rows
+        if row["label"] != reference
+    ]
+    return "; ".join([head, *others]) + _shortened_clause(rows, main_steps) + "."
+
+
+def main_training_steps(run: RunDir, table: dict[str, Any]) -> dict[str, int]:
+    """Training steps of each stage's main checkpoint: the table's own row for it, else its sidecar on disk."""
+    steps = {row["checkpoint"]: row["training_steps"] for row in table["rows"] if "-" not in row["checkpoint"]}
+    for stage in {_stage_of(row["checkpoint"]) for row in table["rows"]} - set(steps):
+        sidecar = valid_sidecar(run.checkpoint(stage))
+        if sidecar is not None:
+            steps[stage] = int(sidecar["metadata"]["steps"])
+    return steps
+
+
+def ablation_table(table: dict[str, Any], provenance: dict[str, Any], main_steps: dict[str, int]) -> TableBlock:
     """One ablation table of ``probes/ablate.json``: a row per cell, each against the reference row."""
     timing = any("timing" in row for row in table["rows"])
     times = ["decision (ms)", "proposal (ms)"] if timing else []
     headers = ["variant", *table["columns"], "checkpoint", "S", *times, "success (%)", "vs reference (points)"]
-    return TableBlock(headers, _ablation_rows(table, timing), _ablation_caption(table, timing, provenance))
+    caption = _ablation_caption(table, timing, provenance)
+    return TableBlock(headers, _ablation_rows(table, timing), caption, ablation_reading(table, main_steps))
 
 
 def ablation_sections(report: Report) -> None:
@@ -502,7 +658,7 @@ def ablation_sections(report: Report) -> None:
             if table is None:
                 report.add(Missing(f"ablation table {name!r}", command))
                 continue
-            report.add(ablation_table(table, data["provenance"]))
+            report.add(ablation_table(table, data["provenance"], main_training_steps(report.run, table)))
 
 
 ROBUSTNESS_HEADERS = [
@@ -534,24 +690,16 @@ def _robustness_rows(data: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
-def _points_text(paired: dict[str, Any]) -> str:
-    """``+12.5 points [-10.0, +35.0], p = 0.63`` of an ``overall`` paired comparison."""
-    d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}], p = {paired['mcnemar_p']:.2g}"
-
-
 def _stage3_minus_stage2(rows: list[dict[str, Any]]) -> list[str]:
     """Each perturbation's Stage 3 - Stage 2 (up to two), else its range and where its interval excludes 0."""
     if len(rows) <= 2:
-        return [f"under {r['label']} Stage 3 - Stage 2 = {_points_text(r['difference']['overall'])}" for r in rows]
+        return [f"under {r['label']} Stage 3 - Stage 2 = {points_text(r['difference']['overall'])}" for r in rows]
     ordered = sorted(rows, key=lambda r: r["difference"]["overall"]["difference"])
     low, high = ordered[0], ordered[-1]
-    clear = [
-        r["label"] for r in rows if r["difference"]["overall"]["low"] > 0 or r["difference"]["overall"]["high"] < 0
-    ]
+    clear = [r["label"] for r in rows if excludes_zero(r["difference"]["overall"])]
     return [
-        f"under perturbation Stage 3 - Stage 2 ranges from {_points_text(low['difference']['overall'])} "
-        f"({low['label']}) to {_points_text(high['difference']['overall'])} ({high['label']})",
+        f"under perturbation Stage 3 - Stage 2 ranges from {points_text(low['difference']['overall'])} "
+        f"({low['label']}) to {points_text(high['difference']['overall'])} ({high['label']})",
         f"its interval excludes 0 under {', '.join(clear) or 'none'}",
     ]
 
@@ -562,12 +710,12 @@ def robustness_reading(data: dict[str, Any]) -> str:
     drops = [(r["change"][stage]["overall"], r["category"], stage) for r in rows for stage in STAGE_KEYS]
     drop, category, stage = min(drops, key=lambda d: d[0]["difference"])
     largest = (
-        f"largest drop: {category} ({'Stage 2' if stage == 'stage2' else 'Stage 3'} {_points_text(drop)} against clean)"
+        f"largest drop: {category} ({'Stage 2' if stage == 'stage2' else 'Stage 3'} {points_text(drop)} against clean)"
         if drop["difference"] < 0
         else "no perturbation lowers either stage's success against clean"
     )
-    clean = f"clean Stage 3 - Stage 2 = {_points_text(data['clean']['difference']['overall'])}"
-    return "Reading: " + "; ".join([clean, *_stage3_minus_stage2(rows), largest]) + "."
+    clean = f"clean Stage 3 - Stage 2 = {points_text(data['clean']['difference']['overall'])}"
+    return "; ".join([clean, *_stage3_minus_stage2(rows), largest]) + "."
 
 
 def _robustness_caption(data: dict[str, Any]) -> str:
@@ -603,7 +751,26 @@ def _robustness_tasks(data: dict[str, Any]) -> TableBlock:
     ]
     n = data["settings"]["episodes_per_task"]
     caption = f"Per task: Stage 2 -> Stage 3 success in percent (Stage 3 - Stage 2 in points), n = {n} starts each."
-    return TableBlock(["condition", *tasks], rows, caption)
+    return TableBlock(["condition", *tasks], rows, caption, robustness_tasks_reading(data))
+
+
+def robustness_tasks_reading(data: dict[str, Any]) -> str:
+    """The task x condition cells whose Stage 3 - Stage 2 interval excludes 0, the count of the others at their n,
+    and the largest per-task change."""
+    cells = [
+        (f"{task} under {row['label']}", row["difference"]["per_task"][task])
+        for row in [data["clean"], *data["perturbed"]]
+        for task in data["settings"]["tasks"]
+    ]
+    clear = [f"{name} {points_text(c)}" for name, c in cells if excludes_zero(c)]
+    rest = [c["n"] for _, c in cells if not excludes_zero(c)]
+    parts = [f"per task, Stage 3 - Stage 2 excludes 0 in {', '.join(clear)}"] if clear else []
+    if rest:
+        others = "the other" if clear else "all"
+        parts.append(f"{others} {len(rest)} task x condition cells are not distinguishable at {n_text(rest)}")
+    name, largest = max(cells, key=lambda cell: abs(cell[1]["difference"]))
+    parts.append(f"largest per-task change: {name} {points_text(largest)}")
+    return "; ".join(parts) + "."
 
 
 def robustness_section(report: Report) -> None:
@@ -614,10 +781,27 @@ def robustness_section(report: Report) -> None:
         return
     with reading([report.run.probe_result("robustness")], "robustness probe result", command):
         report.add(
-            TableBlock(ROBUSTNESS_HEADERS, _robustness_rows(data), _robustness_caption(data)),
-            Paragraph(robustness_reading(data)),
+            TableBlock(ROBUSTNESS_HEADERS, _robustness_rows(data), _robustness_caption(data), robustness_reading(data)),
             _robustness_tasks(data),
         )
+
+
+def measured_on(run: RunDir) -> str:
+    """Where the frame probes (invariance, fidelity, heatmap) measured, as each result records it (``frames.source``).
+
+    Probes that share a source are named together (sources are separated by `` | ``, since a source
+    may itself contain ``;``); a probe that is not on disk is left out, and with none on disk the
+    text is empty, so the header never claims what no result says.
+    """
+    sources: dict[str, list[str]] = {}
+    for name in PROBE_SECTIONS:
+        data = load_probe(run, name)
+        if data is not None:
+            with reading([run.probe_result(name)], f"{name} probe result", _probe_command(run, name)):
+                sources.setdefault(str(data["frames"]["source"]), []).append(name)
+    if not sources:
+        return ""
+    return " Frames: " + " | ".join(f"{', '.join(names)} on {source}" for source, names in sources.items()) + "."
 
 
 def build(run_dir: Path) -> Report:
@@ -632,6 +816,7 @@ def build(run_dir: Path) -> Report:
             f"({vision.resolution} px, views {', '.join(vision.views)}) | "
             f"text encoder {config.text.encoder} | H={config.action.horizon}, S={config.policy.euler_steps} | "
             f"training seed {config.train.seed} | report built {built} at commit {short_commit(git_commit())}."
+            + measured_on(run)
         )
     )
     success_section(report)

@@ -5,7 +5,8 @@
 (:func:`probes.drift.reading_line`), one table per category (a row per representation: cosine,
 L1 and relative L1 of the clean -> perturbed change, the robot+objects activation mass clean and
 perturbed, the imagination error from clean and perturbed features with the copy-current
-baseline; for language a row per held-out phrasing), the figure, and the provenance under each.
+baseline; for language a row per held-out phrasing), each with its own reading
+(:func:`category_reading`), the figure, and the provenance under each.
 A result that is not on disk is listed as missing with the command that makes it; a malformed
 one stops the report with one line naming the file.
 """
@@ -21,6 +22,7 @@ from reports.build import (
     Paragraph,
     Report,
     TableBlock,
+    excludes_zero,
     figure,
     load_probe,
     made_by,
@@ -85,6 +87,62 @@ def _caption(category: dict[str, Any], data: dict[str, Any]) -> str:
     )
 
 
+def _cosine_clause(category: dict[str, Any]) -> str:
+    """Each representation's clean -> perturbed cosine, and each c_t against the raw features as far as the
+    intervals allow (disjoint: it moves less / more; overlapping: not distinguishable at the category's n)."""
+    reps = category["representations"]
+    line = "cosine clean vs perturbed: " + ", ".join(f"{LABELS[k]} {interval(v['cosine'])}" for k, v in reps.items())
+    raw = reps.get("raw", {}).get("cosine")
+    if raw is None:
+        return line
+    verdicts = []
+    for key, stats in reps.items():
+        if key != "raw":
+            cos = stats["cosine"]
+            verdict = (
+                "moves less"
+                if cos["low"] > raw["high"]
+                else "moves more"
+                if cos["high"] < raw["low"]
+                else f"not distinguishable at n = {cos['n']}"
+            )
+            verdicts.append(f"{LABELS[key]} {verdict}")
+    return line + (f" (against the raw features, by their intervals: {', '.join(verdicts)})" if verdicts else "")
+
+
+def _change_clause(what: str, rows: dict[str, dict[str, Any]], scale: float, digits: int) -> str:
+    """Which representations' ``change`` interval excludes 0 (with the values), and which do not."""
+    changes = {key: {k: scale * row["change"][k] for k in ("mean", "low", "high")} for key, row in rows.items()}
+    clear = [f"{LABELS[k]} {interval(c, digits, sign=True)}" for k, c in changes.items() if excludes_zero(c)]
+    rest = [LABELS[k] for k, c in changes.items() if not excludes_zero(c)]
+    if not clear:
+        return f"no {what} change excludes 0"
+    return f"{what} change excludes 0 for {', '.join(clear)}" + (f" (not for {', '.join(rest)})" if rest else "")
+
+
+def _language_reading(text: dict[str, Any]) -> str:
+    lowest = min(text["variants"], key=lambda v: v["cosine"])
+    level, every = text["cosine"], text["cosine_all"]
+    return (
+        f"text-token cosine to the training instruction {interval(level)} over the {level['n']} phrasings of this "
+        f"level ({interval(every)} over all {every['n']}); lowest: {lowest['variant']!r} for {lowest['task']}, "
+        f"{lowest['cosine']:.4f}."
+    )
+
+
+def category_reading(category: dict[str, Any]) -> str:
+    """One line from a category table's rows: the drift of each representation (and each c_t against the raw
+    features), where the robot+objects mass and the imagination error change; for language, the text drift."""
+    if category["text"] is not None:
+        return f"{category['perturbation']}: " + _language_reading(category["text"])
+    if not category["representations"]:
+        return f"{category['perturbation']}: no representation measured."
+    parts = [_cosine_clause(category), _change_clause("robot+objects mass (points)", category["localisation"], 100, 2)]
+    if category["imagination"]:
+        parts.append(_change_clause("imagination L1", category["imagination"], 1, 4))
+    return f"{category['perturbation']}: " + "; ".join(parts) + "."
+
+
 def category_table(category: dict[str, Any], data: dict[str, Any]) -> TableBlock:
     """One category: a row per representation (image categories) or per held-out phrasing (language)."""
     if category["text"] is not None:
@@ -96,9 +154,9 @@ def category_table(category: dict[str, Any], data: dict[str, Any]) -> TableBlock
         rows.append(["mean", "", f"{text['cosine']['n']} phrasings of this level", interval(text["cosine"])])
         rows.append(["mean", "", f"all {text['cosine_all']['n']} held-out phrasings", interval(text["cosine_all"])])
         caption = f"Text encoder {text['encoder']}, tokens pooled by {text['pooling']}. " + _caption(category, data)
-        return TableBlock(LANGUAGE_HEADERS, rows, caption)
+        return TableBlock(LANGUAGE_HEADERS, rows, caption, category_reading(category))
     rows = [_representation_row(category, key) for key in category["representations"]]
-    return TableBlock(HEADERS, rows, _caption(category, data))
+    return TableBlock(HEADERS, rows, _caption(category, data), category_reading(category))
 
 
 def _drift_blocks(report: Report, data: dict[str, Any], command: str) -> None:

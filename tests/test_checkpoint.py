@@ -189,7 +189,7 @@ def test_mismatched_config_names_the_first_mismatched_tensor_and_loads_nothing(t
 
     deeper = _wm(CONFIG.replace(world_model=WorldModelConfig(dim=32, depth=3, heads=2, mlp_ratio=2.0)))
     # Block 1 is the last (context-only action branch) in the checkpoint but not in the module.
-    with pytest.raises(ValueError, match=r"missing tensor 'blocks\.1\.branches\.action\.qkv\.weight'"):
+    with pytest.raises(ValueError, match=r"missing tensor 'blocks\.1\.branches\.current\.qkv\.weight'"):
         load_checkpoint(path, deeper)
 
 

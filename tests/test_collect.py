@@ -13,7 +13,7 @@ import pytest  # noqa: E402
 from eva_lab.data import collect as collect_module  # noqa: E402
 from eva_lab.data.collect import CollectSummary, TaskSummary, collect, collect_demos, rollout  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
-from eva_lab.envs import EVAL_SEED_OFFSET  # noqa: E402
+from eva_lab.envs import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET  # noqa: E402
 from eva_lab.envs.instructions import INSTRUCTIONS  # noqa: E402
 from eva_lab.envs.metaworld_env import MetaWorldEnv, expert  # noqa: E402
 from eva_lab.run import RunDir  # noqa: E402
@@ -110,8 +110,10 @@ def test_collect_rejects_bad_arguments(tmp_path):
         collect(tmp_path, suite="mt11")
     with pytest.raises(ValueError, match="action_noise"):
         collect(tmp_path, action_noise=-0.1)
-    with pytest.raises(ValueError, match="evaluation seeds"):
+    with pytest.raises(ValueError, match="held-out seeds start at HELDOUT_SEED_OFFSET=500000"):
         collect(tmp_path, seed=EVAL_SEED_OFFSET - 5)
+    with pytest.raises(ValueError, match="held_out must be true or false, got 1"):
+        collect_demos(tmp_path, held_out=1)
 
 
 def file_contents(path) -> tuple[dict, list[tuple]]:
@@ -199,6 +201,15 @@ def test_bad_numbers_are_refused_before_anything_is_created(tmp_path):
         ({"workers": 0}, "workers must be a positive integer, got 0"),
         ({"workers": cores + 1}, rf"at most the {cores} CPU core\(s\) of this machine .* got {cores + 1}"),
         ({"episodes_per_task": 400_000}, r"episodes_per_task=400000 needs demonstration seeds up to 1200000"),
+        # Training seeds stop where the held-out range starts, not at the evaluation range.
+        (
+            {"seed": HELDOUT_SEED_OFFSET - 2, "episodes_per_task": 1},
+            r"needs demonstration seeds up to 500001 .* HELDOUT_SEED_OFFSET=500000",
+        ),
+        (
+            {"held_out": True, "seed": EVAL_SEED_OFFSET - HELDOUT_SEED_OFFSET - 2, "episodes_per_task": 1},
+            r"needs held-out seeds up to 1000001 .* the evaluation seeds start at EVAL_SEED_OFFSET=1000000",
+        ),
         ({"action_noise": float("nan")}, r"action_noise must be a standard deviation in \[0, 1\), got nan"),
         ({"seed": -1}, "seed must be an integer >= 0, got -1"),
         ({"tasks": ("fly",)}, "unknown Meta-World task 'fly'"),
@@ -218,3 +229,42 @@ def test_a_damaged_demos_file_is_named_with_the_step_that_rebuilds_it(tmp_path, 
     expected = "truncated" if damage == "truncated" else "corrupt or not HDF5"
     with pytest.raises(ValueError, match=rf"demos.h5 is not a readable HDF5 file \({expected}.*eva-lab collect --run"):
         collect(run.root, tasks=("reach",), episodes_per_task=2, resolution=16, settle_steps=0)
+
+
+def test_the_held_out_set_has_its_own_seeds_and_folder_and_never_touches_the_training_demos(tmp_path, capsys):
+    run = RunDir(tmp_path / "run")
+    settings = {"tasks": ("reach",), "resolution": 16, "settle_steps": 0}
+    assert collect(run.root, episodes_per_task=2, **settings) == 0
+    training, training_bytes = file_contents(run.demos), run.demos.read_bytes()
+    training_summary = run.collect_summary.read_text()
+    capsys.readouterr()
+
+    assert collect(run.root, episodes_per_task=2, held_out=True, **settings) == 0
+    assert capsys.readouterr().out.endswith(f"in {run.heldout.demos} (complete)\n")
+    assert run.demos.read_bytes() == training_bytes and run.collect_summary.read_text() == training_summary
+    assert sorted(p.name for p in run.root.iterdir()) == ["collect.json", "demos.h5", "heldout"]
+    assert sorted(p.name for p in run.heldout.root.iterdir()) == ["collect.json", "demos.h5"]
+    with DemoFile(run.heldout.demos) as f:
+        heldout_seeds = sorted(d.seed for d in f)
+        assert f.attrs["split"] == "heldout" and f.attrs["resolution"] == 16
+    training_seeds = {seed for _, _, seed, *_ in training[1]}
+    assert all(HELDOUT_SEED_OFFSET <= seed < EVAL_SEED_OFFSET for seed in heldout_seeds) and len(heldout_seeds) == 2
+    assert training_seeds.isdisjoint(heldout_seeds) and max(training_seeds) < HELDOUT_SEED_OFFSET
+    summary = json.loads(run.heldout.collect_summary.read_text())
+    assert summary["complete"] and summary["episodes"] == 2 and summary["settings"]["split"] == "heldout"
+    assert f"[{HELDOUT_SEED_OFFSET}, {EVAL_SEED_OFFSET})" in summary["seeds"]
+    assert f"[0, {HELDOUT_SEED_OFFSET})" in json.loads(training_summary)["seeds"]
+
+    # Resumable like the training set: one more episode is one more held-out seed, the rest untouched.
+    again = collect_demos(run.root, episodes_per_task=3, held_out=True, **settings)
+    with DemoFile(run.heldout.demos) as f:
+        assert sorted(d.seed for d in f)[:2] == heldout_seeds and again.episodes == 3
+    assert run.demos.read_bytes() == training_bytes
+
+
+def test_the_held_out_set_is_collected_at_the_training_resolution(tmp_path):
+    run = RunDir(tmp_path / "run")
+    collect_demos(run.root, tasks=("reach",), episodes_per_task=1, resolution=16, settle_steps=0)
+    with pytest.raises(ValueError, match=r"resolution=32 but the training demonstrations in .*demos.h5 .* at 16 px"):
+        collect_demos(run.root, tasks=("reach",), episodes_per_task=1, resolution=32, held_out=True)
+    assert not run.heldout.root.exists(), "refused before anything is created"

@@ -19,6 +19,7 @@ from safetensors.torch import load_file  # noqa: E402
 
 import eva_lab.train.loop as loop  # noqa: E402
 from eva_lab.demo import QUICK, demo  # noqa: E402
+from eva_lab.envs import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET  # noqa: E402
 from eva_lab.run import RunDir  # noqa: E402
 
 CHECKPOINTS = ("stage1", "stage2", "stage3", "decoder")
@@ -43,18 +44,37 @@ def test_quick_demo_runs_end_to_end_and_resumes_by_skipping(quick_run):
     statuses = {step["name"]: step["status"] for step in summary["steps"]}
     assert all(status == "ok" for status in statuses.values()), statuses
     assert {"collect", "encode", "train stage 1", "train stage 2", "train stage 3", "report"} <= set(statuses)
+    names = list(statuses)
+    assert names.index("collect") + 1 == names.index("collect held-out") == names.index("encode") - 1
     for stage in CHECKPOINTS:
         assert run.checkpoint(stage).is_file(), stage
     evals = sorted(p.name for p in run.eval.glob("stage3_*.json"))
     assert any("_proposal_" in name for name in evals) and any("_refined_" in name for name in evals), evals
     result = json.loads(next(run.eval.glob("stage3_refined_*.json")).read_text())
     assert result["overall"]["success"]["n"] == QUICK.eval_episodes_per_task * len(QUICK.tasks)
-    assert (run.probes / "invariance.json").is_file()
+    invariance = json.loads((run.probes / "invariance.json").read_text())
+    assert invariance["frames"]["source"].startswith("held-out demonstrations (heldout/")
+    _assert_held_out_set(run)
     assert (run.report / "report.md").is_file() and (run.report / "report.html").is_file()
 
     stamps = {p: p.stat().st_mtime_ns for p in run.checkpoints.glob("*.safetensors")}
     assert demo(run=run.root, quick=True, workers=1) == 0
     assert {p: p.stat().st_mtime_ns for p in run.checkpoints.glob("*.safetensors")} == stamps
+
+
+def _assert_held_out_set(run: RunDir) -> None:
+    """The demo's held-out set: its size, its own seeds, encoded, and apart from the training demonstrations."""
+    from eva_lab.data.demos import DemoFile
+
+    with DemoFile(run.heldout.demos) as heldout, DemoFile(run.demos) as training:
+        seeds = [d.seed for d in heldout]
+        training_seeds = [d.seed for d in training]
+    assert len(seeds) == QUICK.heldout_episodes_per_task * len(QUICK.tasks)
+    assert len(training_seeds) == QUICK.episodes_per_task * len(QUICK.tasks)
+    assert all(HELDOUT_SEED_OFFSET <= seed < EVAL_SEED_OFFSET for seed in seeds)
+    assert set(training_seeds).isdisjoint(seeds)
+    config = run.config()
+    assert run.heldout.vision_features(config.vision.encoder, config.vision.resolution).is_file()
 
 
 def _kill_training(monkeypatch, checkpoint: str, step: int) -> None:

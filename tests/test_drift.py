@@ -15,7 +15,7 @@ from rich.console import Console  # noqa: E402
 from eva_lab.envs.perturb import CATEGORIES, PHYSICAL, VISUAL  # noqa: E402
 from probes import drift  # noqa: E402
 from reports.build import FigureBlock, Heading, Missing, Paragraph, Report, TableBlock  # noqa: E402
-from reports.drift import drift_section  # noqa: E402
+from reports.drift import category_reading, drift_section  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
 
 FRAMES = 4
@@ -58,6 +58,7 @@ def test_drift_writes_every_category_and_every_representation(measured):
     assert (data["format"], data["probe"], data["level"]) == ("eva-lab/probe/v1", "drift", 1)
     assert [c["category"] for c in data["categories"]] == list(CATEGORIES)
     assert data["frames"]["frames"] == FRAMES == len(data["measured"])
+    assert data["frames"]["source"].startswith("held-out demonstrations (heldout/")
     assert data["provenance"]["run"] == run.name and data["missing_checkpoints"] == []
     for c in data["categories"]:
         if c["category"] == "language":
@@ -127,6 +128,9 @@ def test_the_report_section_has_a_table_per_category_the_figure_and_the_reading(
         len(CATEGORIES) - 1
     )
     assert all(f"run {run.name}" in t.caption for t in tables)
+    categories = json.loads(run.joinpath("probes", "drift.json").read_text())["categories"]
+    assert [t.reading for t in tables] == [category_reading(c) for c in categories]  # one per table, from its rows
+    assert all(t.reading.startswith(f"{c['perturbation']}: ") for t, c in zip(tables, categories))
 
 
 def test_the_report_section_says_what_to_run_when_the_probe_is_missing(tiny_run, tmp_path):
@@ -138,3 +142,15 @@ def test_the_report_section_says_what_to_run_when_the_probe_is_missing(tiny_run,
     drift_section(report)
     assert [type(b) for b in report.blocks] == [Heading, Missing]
     assert report.missing[0].command == f"eva-lab probe drift --run {run}"
+
+
+def test_the_stored_frames_are_the_held_out_set_s_states(tiny_run):
+    from eva_lab.data.demos import DemoFile
+    from eva_lab.run import RunDir
+
+    plan = drift.plan_probe(tiny_run, ("light",), 1, 2, "stage1", "stage2", 0)
+    frames, _ = drift.stored_frames(plan)
+    with DemoFile(RunDir(tiny_run).heldout.demos) as demos:
+        for frame in frames:
+            demo = demos.read(frame.ref.demo_key, images=False)
+            assert frame.seed == demo.seed and np.array_equal(frame.state, demo.states[frame.ref.t])

@@ -24,6 +24,7 @@ from eva_lab.encoders import (
     vision,
     vision_encoder,
 )
+from eva_lab.encoders.cache import heldout_features
 from eva_lab.run import RunDir
 
 VIEWS = ("agentview", "eye_in_hand")
@@ -323,3 +324,67 @@ def test_encode_settings_are_checked_before_any_file_is_written(run):
         with pytest.raises(ValueError, match=message):
             encode_run(run_dir, progress=False, **kwargs)
     assert not (run_dir / "features").exists()
+
+
+HELDOUT_LENGTHS = {"demo_0": 4, "demo_1": 6}
+
+
+def test_encode_also_encodes_the_held_out_set_with_the_runs_settings(run, effnet, monkeypatch, capsys):
+    run_dir, _ = run
+    heldout = RunDir(run_dir).heldout
+    heldout.root.mkdir()
+    (run_dir / "config.json").write_text(preset("tiny").to_json())  # 64 px, 16 text tokens
+    heldout_images = write_demos(heldout.demos, lengths=HELDOUT_LENGTHS, seed=1)
+    with pytest.raises(FileNotFoundError, match=r"held-out demonstrations .* have no .*; run `eva-lab encode --run"):
+        heldout_features(run_dir, encode_run(run_dir, resolution=64, max_tokens=16, progress=False))
+
+    cache = encode_features(run_dir, batch_size=8)
+    held = heldout_features(run_dir, cache)
+    assert held.vision_path == heldout.vision_features("efficientnet-lite0", 64)
+    assert held.text_path == heldout.text_features("minilm")
+    assert held.meta == cache.meta and held.demo_keys() == list(HELDOUT_LENGTHS)
+    assert cache.demo_keys() == list(LENGTHS), "the training cache holds only the training demonstrations"
+    for key in HELDOUT_LENGTHS:
+        np.testing.assert_allclose(
+            held.vision(key).astype(np.float32),
+            expected_features(effnet, heldout_images, key, resolution=64).astype(np.float32),
+            rtol=2e-3,
+            atol=2e-3,
+        )
+
+    # A second encode skips both caches (no encoder is even built) and prints a line for each.
+    stamps = {p: p.stat().st_mtime_ns for p in (run_dir / "features").rglob("*.h5")}
+    stamps.update({p: p.stat().st_mtime_ns for p in heldout.features.rglob("*.h5")})
+    monkeypatch.setattr(registry, "vision_encoder", lambda *a, **k: pytest.fail("a valid cache loads no encoder"))
+    monkeypatch.setattr(registry, "text_encoder", lambda *a, **k: pytest.fail("a valid cache loads no encoder"))
+    capsys.readouterr()
+    assert encode(run_dir) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        f"features: {cache.vision_path} (3 demos, 32 x 112 tokens per frame)",
+        f"held-out features: {held.vision_path} (2 demos, 32 x 112 tokens per frame)",
+    ]
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+
+def test_an_interrupted_held_out_encode_resumes(run, monkeypatch):
+    run_dir, _ = run
+    heldout = RunDir(run_dir).heldout
+    heldout.root.mkdir()
+    write_demos(heldout.demos, lengths=HELDOUT_LENGTHS, seed=1)
+    encode_run(run_dir, progress=False)  # the training cache is done; the held-out one is interrupted
+    monkeypatch.setattr(vision, "encode_views", CountingEncodeViews(interrupt_on_call=2))
+    with pytest.raises(KeyboardInterrupt):
+        encode_features(run_dir, batch_size=4)
+    final = heldout.vision_features("efficientnet-lite0", SIZE)
+    assert not final.exists() and final.with_name("vision.h5.partial").exists()
+    resumed = CountingEncodeViews()
+    monkeypatch.setattr(vision, "encode_views", resumed)
+    cache = encode_features(run_dir, batch_size=4)
+    assert resumed.frames == HELDOUT_LENGTHS["demo_1"], "demo_0 was finished before the interruption"
+    assert heldout_features(run_dir, cache).demo_keys() == list(HELDOUT_LENGTHS)
+
+
+def test_a_run_without_a_held_out_set_has_no_held_out_features(run):
+    run_dir, _ = run
+    cache = encode_features(run_dir)
+    assert heldout_features(run_dir, cache) is None and not RunDir(run_dir).heldout.root.exists()

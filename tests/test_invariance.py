@@ -16,9 +16,10 @@ HORIZON = 8  # the tiny preset's H
 
 
 def _frames_with_full_chunk(run) -> int:
+    """Frames of the held-out set (the probe's frames) with H expert actions ahead."""
     from eva_lab.data.demos import DemoFile
 
-    with DemoFile(run / "demos.h5") as demos:
+    with DemoFile(run / "heldout" / "demos.h5") as demos:
         return sum(max(0, demos.read(k, images=False).length - HORIZON) for k in demos.keys())
 
 
@@ -40,6 +41,7 @@ def test_c_t_is_bitwise_action_independent_on_the_trained_tiny_run(tiny_run, tmp
     result = json.loads((run / "probes" / "invariance.json").read_text())
     assert [c["checkpoint"] for c in result["checkpoints"]] == ["stage1", "stage2"]
     assert result["frames"]["frames"] == _frames_with_full_chunk(run)
+    assert result["frames"]["source"].startswith("held-out demonstrations (heldout/, seeds 500000+;")
     for checkpoint in result["checkpoints"]:
         assert [c["comparison"] for c in checkpoint["comparisons"]] == list(COMPARISONS)
         for c in checkpoint["comparisons"]:

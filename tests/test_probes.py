@@ -130,6 +130,7 @@ def test_heatmap_probe_measures_mass_on_robot_and_objects_of_re_rendered_frames(
     printed = capsys.readouterr().out
     assert "activation mass on robot + objects (8 images)" in printed and "probe heatmap: wrote" in printed
     result = json.loads((tiny_run / "probes" / "heatmap.json").read_text())
+    assert result["frames"]["source"].startswith("held-out demonstrations (heldout/")
     assert [r["representation"] for r in result["representations"]] == ["raw", "stage1", "stage2"]
     assert result["frames"]["frames"] == 4 and result["settings"]["images"] == 8
     assert result["render_check"]["mean_abs_pixel_diff_max"] < 1.0  # masks come from the very frames shown
@@ -162,3 +163,84 @@ def test_load_eva_can_imagine_with_the_stage1_world_model(tiny_run):
     a, b = eva.act(features, text, mask, noise=noise), swapped.act(features, text, mask, noise=noise)
     assert torch.equal(a.proposal, b.proposal)
     assert not torch.allclose(a.proposal_future, b.proposal_future)
+
+
+# -- the frames every probe measures: the held-out set, or a plainly labelled fallback -------------
+def _training_and_heldout(run: Path):
+    from eva_lab.data.demos import DemoFile
+    from eva_lab.run import RunDir
+
+    rundir = RunDir(run)
+    with DemoFile(rundir.demos) as training, DemoFile(rundir.heldout.demos) as heldout:
+        return list(training), list(heldout)
+
+
+def test_the_probes_measure_the_held_out_set_that_no_model_trained_on(tiny_run):
+    from eva_lab.envs import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET
+    from eva_lab.run import RunDir
+    from probes.common import evaluation_demos, evaluation_episodes
+
+    run = RunDir(tiny_run)
+    training, heldout = _training_and_heldout(tiny_run)
+    assert evaluation_demos(run) == evaluation_demos(tiny_run) == run.heldout.demos
+    episodes, source = evaluation_episodes(run, run.config())
+    assert source == f"held-out demonstrations (heldout/, seeds {HELDOUT_SEED_OFFSET}+; no model trained on them)"
+    assert [e.key for e in episodes] == [d.key for d in heldout] and len(heldout) >= 1
+    for episode, demo in zip(episodes, heldout):
+        assert torch.equal(episode.actions, torch.from_numpy(demo.actions))
+        assert HELDOUT_SEED_OFFSET <= demo.seed < EVAL_SEED_OFFSET
+    assert {d.seed for d in heldout}.isdisjoint(d.seed for d in training)
+
+
+def test_without_a_held_out_set_the_probes_say_the_models_trained_on_their_frames(tiny_run, tmp_path):
+    from eva_lab.run import RunDir
+    from probes.common import evaluation_demos, evaluation_episodes
+
+    run = RunDir(private_copy(tiny_run, tmp_path / "run"))
+    shutil.rmtree(run.heldout.root)
+    assert evaluation_demos(run) == run.demos
+    episodes, source = evaluation_episodes(run, run.config())
+    training, _ = _training_and_heldout(tiny_run)
+    assert [e.key for e in episodes] == [d.key for d in training]  # fewer than ten: all of them
+    assert "the world model, policy, refiner and decoder trained on these frames" in source
+    assert f"`eva-lab collect --run {run.root} --held-out ...` then `eva-lab encode --run {run.root}`" in source
+
+
+def test_a_held_out_set_that_is_not_encoded_or_not_from_held_out_seeds_is_refused(tiny_run, tmp_path):
+    from eva_lab.run import RunDir
+    from probes.common import evaluation_episodes
+
+    run = RunDir(private_copy(tiny_run, tmp_path / "run"))
+    shutil.rmtree(run.heldout.features)
+    with pytest.raises(
+        ValueError, match=rf"held-out demonstrations .* no features .*; run `eva-lab encode --run {run.root}`"
+    ):
+        evaluation_episodes(run, run.config())
+    shutil.copyfile(run.demos, run.heldout.demos)  # training episodes posing as held-out ones
+    with pytest.raises(ValueError, match=r"started from seed 0, outside the held-out range \[500000, 1000000\)"):
+        evaluation_episodes(run, run.config())
+
+
+def test_the_heatmap_reads_its_images_and_states_from_the_held_out_file(tiny_run):
+    from eva_lab.data.demos import DemoFile
+    from eva_lab.run import RunDir
+    from probes import heatmap
+
+    plan = heatmap.plan_probe(tiny_run, frames=2, figure_frames=2, stage1="stage1", stage2="stage2")
+    with torch.no_grad():
+        measured = heatmap.measure(plan)
+    assert len(measured.panels) == 2 * len(plan.config.vision.views)
+    with DemoFile(RunDir(tiny_run).heldout.demos) as demos:
+        for panel in measured.panels:
+            assert np.array_equal(panel.image, demos.read_images(panel.demo_key, panel.view, panel.t))
+    assert max(measured.render_diffs) < 1.0  # each frame re-rendered from its own stored state
+
+
+def test_the_decoder_trains_on_the_training_demonstrations_only(tiny_run):
+    from decoders.train import load_frames
+    from eva_lab.run import RunDir
+
+    run = RunDir(tiny_run)
+    train, held = load_frames(run, run.config())
+    training, _ = _training_and_heldout(tiny_run)
+    assert len(train) + len(held) == sum(d.length for d in training)

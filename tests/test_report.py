@@ -165,3 +165,16 @@ def test_a_figure_that_is_not_on_disk_is_listed_as_missing_with_its_probe_comman
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 16)
     figure(report, png, "caption", "cmd")
     assert isinstance(report.blocks[-1], FigureBlock) and report.blocks[-1].path == png
+
+
+def test_markdown_and_html_render_each_tables_reading_right_after_its_caption(tmp_path):
+    from reports.build import Heading, Paragraph, Report, TableBlock, to_html, to_markdown
+
+    report = Report(RunDir(tmp_path / "run"))
+    read, unread = TableBlock(["a"], [["1"]], "first", "x < y | z"), TableBlock(["b"], [["2"]], "second")
+    report.add(Heading("report", 1), Paragraph("header"), read, unread)
+    md = to_markdown(report)
+    assert "| 1 |\n\n*first*\n\nReading: x < y | z\n\n| b |" in md and md.count("Reading:") == 1
+    page = to_html(report)
+    assert "<div class='caption'>first</div><p class='reading'>Reading: x &lt; y | z</p>\n<table>" in page
+    assert page.count("Reading:") == 1

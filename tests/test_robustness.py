@@ -151,7 +151,7 @@ def test_the_reading_line_is_computed_from_the_table():
 
     one = {"clean": _row("clean", 0, 0, 0.25), "perturbed": [_row("camera:1", 0, 0, 0.05, -0.1, -0.3)]}
     assert robustness_reading(one) == (
-        "Reading: clean Stage 3 - Stage 2 = +25.0 points [+15.0, +35.0], p = 0.5; "
+        "clean Stage 3 - Stage 2 = +25.0 points [+15.0, +35.0], p = 0.5; "
         "under camera:1 Stage 3 - Stage 2 = +5.0 points [-5.0, +15.0], p = 0.5; "
         "largest drop: camera (Stage 3 -30.0 points [-40.0, +30.0], p = 0.5 against clean)."
     )

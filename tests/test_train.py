@@ -305,7 +305,7 @@ def test_stage2_raw_features_policy_reads_projected_encoder_features(two_mode_ru
     )
     features = episodes[0].features[:4].float()
     text, mask = episodes[0].text_tokens.float()[None].expand(4, -1, -1), episodes[0].text_mask[None].expand(4, -1)
-    decision = eva.act(features, text, mask, mode="proposal", generator=torch.Generator().manual_seed(0))
+    decision = eva.act(features, text, mask, mode="proposal", generator=torch.Generator().manual_seed(0), imagine=True)
     with torch.no_grad():
         expected = (
             eva.world_model.proj_vision(eva.world_model.feature_norm.normalize(features)) + eva.world_model.pos_current

@@ -7,8 +7,17 @@ the task's time limit is dropped, recorded as a failure, and replaced by the nex
 
 Seeds: task ``t``'s attempts use demonstration seeds ``demo_seed(seed + k)`` for
 k = 0, 1, ... in order (always the smallest untried one), so the kept set is the same for any
-number of workers and never touches the evaluation range (``EVAL_SEED_OFFSET`` and above).
-At most ``MAX_ATTEMPTS_FACTOR * episodes_per_task`` attempts are made per task.
+number of workers and stays in the training range ``[0, HELDOUT_SEED_OFFSET)``, below the
+held-out and evaluation ranges. At most ``MAX_ATTEMPTS_FACTOR * episodes_per_task`` attempts
+are made per task.
+
+Held-out set (``held_out=True``, ``eva-lab collect --held-out``): the same collection with seeds
+``heldout_seed(seed + k)`` in ``[HELDOUT_SEED_OFFSET, EVAL_SEED_OFFSET)`` into the run-shaped
+folder ``RUN/heldout/`` (:attr:`eva_lab.run.RunDir.heldout`: its own ``demos.h5`` and
+``collect.json``). No training step reads that folder, so fidelity, invariance and heatmaps
+measure frames that no model (world model, policy, refiner, decoder) trained on, from starts
+that are no evaluation start either (issue 12; docs/architecture.md, "Data splits"). The two
+sets share one image resolution, since the probes encode both with the run's encoder.
 
 Resume: every finished attempt is committed at once to ``demos.h5.parts/``; only a collection
 that runs to its end merges them into ``demos.h5`` (in (task, seed) order), so a killed or failed
@@ -38,10 +47,17 @@ import numpy as np
 from tqdm import tqdm
 
 from eva_lab.data.demos import Demo, DemoFile, DemoWriter
-from eva_lab.envs.base import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET, check_resolution, demo_seed
+from eva_lab.envs.base import (
+    DEMO_SEED_OFFSET,
+    EVAL_SEED_OFFSET,
+    HELDOUT_SEED_OFFSET,
+    check_resolution,
+    demo_seed,
+    heldout_seed,
+)
 from eva_lab.envs.metaworld_env import Expert, MetaWorldEnv, canonical_task, expert, suite_tasks
 from eva_lab.run import RunDir, atomic_write_json
-from eva_lab.validate import is_number, non_negative_int, positive_int
+from eva_lab.validate import flag, is_number, non_negative_int, positive_int
 
 MAX_ATTEMPTS_FACTOR = 3
 """Attempts per task are capped at this multiple of ``episodes_per_task``."""
@@ -193,7 +209,13 @@ def _cpu_cores() -> int:
 
 
 def _check_args(
-    episodes_per_task: int, resolution: int, action_noise: float, settle_steps: int, workers: int, seed: int
+    episodes_per_task: int,
+    resolution: int,
+    action_noise: float,
+    settle_steps: int,
+    workers: int,
+    seed: int,
+    held_out: bool,
 ) -> None:
     """Every number before any work: counts, the image size the renderer supports, workers per core, seeds."""
     positive_int("episodes_per_task", episodes_per_task)
@@ -208,20 +230,36 @@ def _check_args(
     non_negative_int("seed", seed)
     if not (is_number(action_noise) and 0 <= action_noise < 1):
         raise ValueError(f"action_noise must be a standard deviation in [0, 1), got {action_noise!r}")
-    budget, room = MAX_ATTEMPTS_FACTOR * episodes_per_task, EVAL_SEED_OFFSET - DEMO_SEED_OFFSET
-    if seed + budget > room:
+    _check_seed_room(seed, episodes_per_task, held_out)
+
+
+def _check_seed_room(seed: int, episodes_per_task: int, held_out: bool) -> None:
+    """The attempt budget's seed indices must stay inside the set's own seed range."""
+    budget = MAX_ATTEMPTS_FACTOR * episodes_per_task
+    if held_out:
+        what, first, end = "held-out", HELDOUT_SEED_OFFSET, EVAL_SEED_OFFSET
+        limit = f"the evaluation seeds start at EVAL_SEED_OFFSET={EVAL_SEED_OFFSET}"
+    else:
+        what, first, end = "demonstration", DEMO_SEED_OFFSET, HELDOUT_SEED_OFFSET
+        limit = (
+            f"the held-out seeds start at HELDOUT_SEED_OFFSET={HELDOUT_SEED_OFFSET} "
+            f"(and the evaluation seeds at EVAL_SEED_OFFSET={EVAL_SEED_OFFSET})"
+        )
+    if first + seed + budget > end:
         raise ValueError(
-            f"seed={seed} with episodes_per_task={episodes_per_task} needs demonstration seeds up to "
-            f"{seed + budget} ({MAX_ATTEMPTS_FACTOR} attempts per episode), but the evaluation seeds start at "
-            f"EVAL_SEED_OFFSET={EVAL_SEED_OFFSET}; use fewer episodes or a smaller seed"
+            f"seed={seed} with episodes_per_task={episodes_per_task} needs {what} seeds up to "
+            f"{first + seed + budget} ({MAX_ATTEMPTS_FACTOR} attempts per episode), but {limit}; "
+            "use fewer episodes or a smaller seed"
         )
 
 
 class _SeedPlan:
-    """The demonstration seeds each task tries, in order (see the module docstring)."""
+    """The seeds each task tries, in order: ``seed_of(seed + k)`` for k = 0, 1, ... (see the module docstring)."""
 
-    def __init__(self, names: list[str], writer: DemoWriter, seed: int, budget: int) -> None:
-        self.seed, self.budget = seed, budget
+    def __init__(
+        self, names: list[str], writer: DemoWriter, seed: int, budget: int, seed_of: Callable[[int], int]
+    ) -> None:
+        self.seed, self.budget, self.seed_of = seed, budget, seed_of
         self.tried = {task: {s for t, s in writer.done | writer.failed if t == task} for task in names}
         self.next_index = {task: 0 for task in names}
 
@@ -229,9 +267,9 @@ class _SeedPlan:
         """The smallest untried seed of ``task``, or None once its attempt budget is spent."""
         if len(self.tried[task]) >= self.budget:
             return None
-        while demo_seed(self.seed + self.next_index[task]) in self.tried[task]:
+        while self.seed_of(self.seed + self.next_index[task]) in self.tried[task]:
             self.next_index[task] += 1
-        chosen = demo_seed(self.seed + self.next_index[task])
+        chosen = self.seed_of(self.seed + self.next_index[task])
         self.tried[task].add(chosen)
         return chosen
 
@@ -329,19 +367,26 @@ def collect_demos(
     workers: int = 1,
     seed: int = 0,
     tasks: tuple[str, ...] = (),
+    held_out: bool = False,
 ) -> CollectSummary:
     """Collect scripted-expert demonstrations into the run's ``demos.h5`` (resumable); prints nothing.
 
-    The arguments are those of :func:`collect`. Returns the summary over everything stored
-    (this call and earlier ones) plus this call's work (``this_call``).
+    With ``held_out`` the episodes go to the held-out set ``RUN/heldout/demos.h5`` from held-out
+    seeds (module docstring). The arguments are those of :func:`collect`. Returns the summary over
+    everything stored (this call and earlier ones) plus this call's work (``this_call``).
     """
-    _check_args(episodes_per_task, resolution, action_noise, settle_steps, workers, seed)
+    flag("held_out", held_out)
+    _check_args(episodes_per_task, resolution, action_noise, settle_steps, workers, seed, held_out)
     names = _task_names(suite, tasks)
     rundir = RunDir(run)
+    target = rundir.heldout if held_out else rundir
     settings = {"env": "metaworld", "resolution": resolution, "action_noise": float(action_noise)}
-    settings.update(settle_steps=settle_steps, seed=seed)
-    writer = DemoWriter(rundir.demos, attrs=settings)
-    plan = _SeedPlan(names, writer, seed, MAX_ATTEMPTS_FACTOR * episodes_per_task)
+    settings.update(settle_steps=settle_steps, seed=seed, split="heldout" if held_out else "train")
+    writer = DemoWriter(target.demos, attrs=settings)  # reads (and checks) what is there, creates nothing
+    _check_same_resolution(rundir, resolution, held_out)
+    plan = _SeedPlan(
+        names, writer, seed, MAX_ATTEMPTS_FACTOR * episodes_per_task, heldout_seed if held_out else demo_seed
+    )
     queue = _first_attempts(plan, writer, names, episodes_per_task)
     started = time.perf_counter()
     try:
@@ -361,10 +406,43 @@ def collect_demos(
         suite=suite if not tasks else None,
         episodes_per_task=episodes_per_task,
         workers=workers,
-        seeds=f"demo_seed(seed + k) = {DEMO_SEED_OFFSET} + {seed} + k; evaluation seeds start at {EVAL_SEED_OFFSET}",
+        seeds=_seeds_text(seed, held_out),
         this_call=_call_stats(tally, wall),
         file_size_bytes=path.stat().st_size,
     )
+
+
+def _seeds_text(seed: int, held_out: bool) -> str:
+    """The summary's ``seeds``: the formula of this set's seeds and the ranges it stays clear of."""
+    if held_out:
+        return (
+            f"held-out set: heldout_seed(seed + k) = {HELDOUT_SEED_OFFSET} + {seed} + k, in "
+            f"[{HELDOUT_SEED_OFFSET}, {EVAL_SEED_OFFSET}): disjoint from the training demonstrations "
+            f"[{DEMO_SEED_OFFSET}, {HELDOUT_SEED_OFFSET}) and the evaluation starts ({EVAL_SEED_OFFSET} and above)"
+        )
+    return (
+        f"demo_seed(seed + k) = {DEMO_SEED_OFFSET} + {seed} + k, in [{DEMO_SEED_OFFSET}, {HELDOUT_SEED_OFFSET}); "
+        f"held-out seeds start at {HELDOUT_SEED_OFFSET}, evaluation seeds at {EVAL_SEED_OFFSET}"
+    )
+
+
+def _check_same_resolution(rundir: RunDir, resolution: int, held_out: bool) -> None:
+    """``ValueError`` unless the run's other demonstration set (if collected) has images of ``resolution`` px.
+
+    The probes encode held-out frames with the encoder and resolution the models trained with, so the
+    held-out set and the training demonstrations are rendered alike.
+    """
+    other = rundir.demos if held_out else rundir.heldout.demos
+    if not other.is_file():
+        return
+    with DemoFile(other) as demos:
+        stored = demos.attrs.get("resolution")
+    if stored is not None and stored != resolution:
+        this, that = ("held-out set", "training demonstrations") if held_out else ("training set", "held-out set")
+        raise ValueError(
+            f"resolution={resolution} but the {that} in {other} were collected at {stored} px; "
+            f"collect the {this} at --resolution {stored}"
+        )
 
 
 def _per_task(path: Path, names: list[str], failed: set[tuple[str, int]]) -> dict[str, TaskSummary]:
@@ -426,6 +504,7 @@ def collect(
     workers: int = 1,
     seed: int = 0,
     tasks: tuple[str, ...] = (),
+    held_out: bool = False,
 ) -> int:
     """Collect scripted-expert demonstrations into RUN/demos.h5 (resumable).
 
@@ -437,22 +516,28 @@ def collect(
     resumes where it stopped. Writes RUN/collect.json with per-task expert success rates,
     episode and step counts, steps per minute and the file size, and prints one line (episodes,
     steps, complete or not). Returns 0 when every task has EPISODES_PER_TASK episodes, 1
-    otherwise.
+    otherwise. With --held-out the same goes to RUN/heldout/ (demos.h5 and collect.json) from
+    held-out seeds (500000 and above, below the evaluation seeds): the set the probes measure on,
+    which no training step reads; run `eva-lab encode` afterwards to encode it.
 
     Args:
-        run: Run directory; demonstrations go to RUN/demos.h5.
+        run: Run directory; demonstrations go to RUN/demos.h5 (RUN/heldout/demos.h5 with --held-out).
         suite: Named task suite: mt10, mt-easy or mt50.
         episodes_per_task: Successful episodes to keep per task.
-        resolution: Image side in pixels for both views (1 to 2048, MAX_RESOLUTION).
+        resolution: Image side in pixels for both views (1 to 2048, MAX_RESOLUTION); the training and
+            held-out sets of a run must share it.
         action_noise: Standard deviation of Gaussian noise added to expert actions (clipped to [-1, 1]).
         settle_steps: Steps recorded after the first success.
         workers: Parallel rollout processes (1 = in this process; at most the machine's CPU cores).
-        seed: First demonstration seed index; seeds stay below the evaluation range.
+        seed: First seed index; seeds stay inside their range (training or held-out).
         tasks: Explicit task names (overrides SUITE), e.g. reach-v3 drawer-close-v3.
+        held_out: Collect the held-out demonstration set (RUN/heldout/) instead of the training one.
     """
-    summary = collect_demos(run, suite, episodes_per_task, resolution, action_noise, settle_steps, workers, seed, tasks)
-    rundir = RunDir(run)
-    atomic_write_json(rundir.collect_summary, summary.to_dict())
+    summary = collect_demos(
+        run, suite, episodes_per_task, resolution, action_noise, settle_steps, workers, seed, tasks, held_out
+    )
+    target = RunDir(run).heldout if held_out else RunDir(run)
+    atomic_write_json(target.collect_summary, summary.to_dict())
     state = "complete" if summary.complete else f"incomplete: some task has fewer than {episodes_per_task} episodes"
-    print(f"collect: {summary.episodes} episodes, {summary.steps} steps in {rundir.demos} ({state})")
+    print(f"collect: {summary.episodes} episodes, {summary.steps} steps in {target.demos} ({state})")
     return 0 if summary.complete else 1

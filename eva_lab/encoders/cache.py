@@ -25,6 +25,8 @@ file is small and is rewritten whole through the project's atomic write
 
 :func:`encode_run` (explicit settings) and :func:`encode_features` (the run's configuration)
 are the library functions; they return the opened :class:`FeatureCache` and print nothing.
+:func:`encode_features` also encodes the run's held-out set (``RUN/heldout/demos.h5``, which
+no model trains on) into ``RUN/heldout/features/`` in the same layout, with ``encode_run``.
 :func:`encode` is the ``eva-lab encode`` command over :func:`encode_features`
 (docs/architecture.md, "Encoders and data" and "Commands and entry points").
 """
@@ -495,7 +497,10 @@ def encode_features(
     """Encode a run's demonstrations with the settings of its ``config.json`` and open the cache; prints nothing.
 
     Without a configuration: the stored image size, agentview + eye_in_hand, 32 tokens,
-    efficientnet-lite0 and minilm. The arguments are those of :func:`encode`.
+    efficientnet-lite0 and minilm. The arguments are those of :func:`encode`. The held-out set
+    ``RUN/heldout/demos.h5``, when collected, is encoded with the same settings into
+    ``RUN/heldout/features/`` (same format, skipped when valid, resumed when interrupted; opened by
+    :func:`heldout_features`). Returns the training demonstrations' cache.
     """
     rundir = RunDir(run)
     config = rundir.config() if rundir.has_config() else None
@@ -507,17 +512,34 @@ def encode_features(
             "max_tokens": config.text.max_tokens,
         }
     vision_name, text_name = _encoder_names(rundir, config, encoder, text_encoder)
-    cache = encode_run(
-        rundir.root,
-        vision_encoder=vision_name,
-        text_encoder=text_name,
-        batch_size=batch_size,
-        device=device,
-        **settings,
-    )
+    names = {"vision_encoder": vision_name, "text_encoder": text_name, "batch_size": batch_size, "device": device}
+    cache = encode_run(rundir.root, **names, **settings)
     if config is not None:
         _check_against_config(config, cache, vision_name, text_name, rundir.config_path)
+    if rundir.heldout.demos.is_file():
+        # The held-out set gets the very settings of the training cache (its resolution included, even
+        # without a config), so the probes read both through one encoder.
+        encode_run(rundir.heldout.root, **names, **{**settings, "resolution": cache.meta["resolution"]})
     return cache
+
+
+def heldout_features(run: str | os.PathLike, cache: FeatureCache) -> FeatureCache | None:
+    """The held-out set's cache (``RUN/heldout/features/``) with the encoders of the run's ``cache``, or None.
+
+    None when the run has no held-out demonstrations (``RUN/heldout/demos.h5``); ``FileNotFoundError``
+    when it has them but they are not encoded yet.
+    """
+    heldout = RunDir(run).heldout
+    if not heldout.demos.is_file():
+        return None
+    meta = cache.meta
+    try:
+        return FeatureCache.open(heldout.root, meta["encoder"], meta["resolution"], meta["text_encoder"])
+    except FileNotFoundError:
+        raise FileNotFoundError(
+            f"the held-out demonstrations {heldout.demos} have no {meta['encoder']} features at "
+            f"{meta['resolution']} px; run `eva-lab encode --run {run}`"
+        ) from None
 
 
 def encode(
@@ -532,7 +554,9 @@ def encode(
     Writes runs/NAME/features/{encoder}-{resolution}px/vision.h5 and
     runs/NAME/features/text-{text_encoder}.h5; skips what is already valid and resumes an
     interrupted encode. Resolution, views and max tokens come from the run's config.json when
-    it exists (else: the stored image size, agentview + eye_in_hand, 32 tokens).
+    it exists (else: the stored image size, agentview + eye_in_hand, 32 tokens). When the run
+    has a held-out set (runs/NAME/heldout/demos.h5, from `eva-lab collect --held-out`), it is
+    encoded the same way into runs/NAME/heldout/features/.
 
     Args:
         run: The run directory holding demos.h5.
@@ -544,4 +568,7 @@ def encode(
     cache = encode_features(run, encoder, text_encoder, batch_size, device)
     tokens = f"{cache.meta['num_tokens']} x {cache.meta['feature_dim']} tokens per frame"
     print(f"features: {cache.vision_path} ({len(cache.demo_keys())} demos, {tokens})")
+    heldout = heldout_features(run, cache)
+    if heldout is not None:
+        print(f"held-out features: {heldout.vision_path} ({len(heldout.demo_keys())} demos, {tokens})")
     return 0

@@ -339,7 +339,7 @@ CASES = [
     ),
     Case(
         "report-probe-json-field-missing",
-        names=lambda p: (_copied(p, "probes/invariance.json"), "'checkpoints'", "eva-lab probe invariance"),
+        names=lambda p: (_copied(p, "probes/invariance.json"), "'frames'", "eva-lab probe invariance"),
         argv=lambda p: _probe_json(p, "invariance"),
     ),
     Case(
