@@ -193,6 +193,7 @@ def provenance(
                 "steps": sidecar.get("metadata", {}).get("steps"),
                 "variant": sidecar.get("metadata", {}).get("variant"),
                 "commit": sidecar.get("git_commit"),
+                "checkpoint_id": sidecar.get("checkpoint_id"),
             }
             for name, sidecar in checkpoints.items()
         },

@@ -36,6 +36,13 @@ against the main checkpoint's and whether training was shortened. A resumed stud
 settings keeps the fraction recorded in ``study.json`` (its own evaluations would otherwise change
 the estimate).
 
+Robustness. After the tables the study runs the robustness probes of ``probes`` (``probes``
+setting; default both): :mod:`probes.robustness` (paper Sec. 4.2's perturbation table, Stage 2 vs
+Stage 3 per category, on the same scale as the tables; it reuses every evaluation it finds, so a
+rerun costs seconds) and :mod:`probes.drift` (skipped when ``probes/drift.json`` was made from the
+very checkpoint saves on disk). So ``make demo && make study`` leaves no section of the report
+missing. Each probe's wall time is recorded in ``study.json`` (``probes``).
+
 This module also holds the ``eva-lab study`` command (:func:`study`, a thin wrapper that prints a
 summary per table), and is the one place in ``probes`` that calls up into ``reports``.
 """
@@ -103,6 +110,9 @@ LOAD_S = 2.0
 FRACTION_STEP = 0.01
 """The grain of a training fraction chosen to fit the budget."""
 
+PROBES = ("robustness", "drift")
+"""The probes the study runs after the tables (module docstring, "Robustness")."""
+
 
 @dataclass(frozen=True)
 class StudySettings:
@@ -124,6 +134,7 @@ class StudySettings:
     training_fraction: float | None = None
     budget_minutes: float | None = None
     timing_repeats: int = 30
+    probes: tuple[str, ...] = PROBES
 
     def __post_init__(self) -> None:
         if isinstance(self.tables, str) or not self.tables:
@@ -145,6 +156,9 @@ class StudySettings:
         if self.budget_minutes is not None:
             finite_number("budget_minutes", self.budget_minutes, low=0.0, strict=True)
         positive_int("timing_repeats", self.timing_repeats)
+        if isinstance(self.probes, str) or any(p not in PROBES for p in self.probes):
+            raise ValueError(f"probes must be some of {list(PROBES)} (or none), got {self.probes!r}")
+        object.__setattr__(self, "probes", tuple(dict.fromkeys(self.probes)))
 
 
 # -- the scale of the evaluations ------------------------------------------------------------------
@@ -676,6 +690,7 @@ class StudyLog:
     def __init__(self, plan: StudyPlan, before: dict[str, Any]):
         self.plan, self.started = plan, time.perf_counter()
         self.tables: list[str] = []
+        self.probes: dict[str, dict[str, Any]] = {}
         self.report: Path | None = None
         self.units: dict[str, dict[str, Any]] = {}
         for unit in plan.units:
@@ -715,6 +730,7 @@ class StudyLog:
                 "skipped": [unit.id for unit in plan.units if unit.done],
                 "wall_s": self.wall_s(),
                 "tables_written": self.tables,
+                "probes": self.probes,
                 "complete": complete,
                 "report": str(self.report) if self.report else None,
                 "provenance": {
@@ -745,6 +761,7 @@ class StudyResult:
     plan: StudyPlan
     tables: dict[str, Any]
     units: dict[str, dict[str, Any]]
+    probes: dict[str, dict[str, Any]]
     wall_s: float
     ablate: Path
     study: Path
@@ -757,6 +774,40 @@ class StudyResult:
     @property
     def skipped(self) -> list[str]:
         return [uid for uid, record in self.units.items() if record["status"] == "skipped"]
+
+
+def _made_from_these_checkpoints(plan: StudyPlan, name: str) -> bool:
+    """Whether ``probes/<name>.json`` records exactly the checkpoint saves now on disk (by ``checkpoint_id``)."""
+    path = plan.run.probe_result(name)
+    try:
+        recorded = read_json(path, f"result of `eva-lab probe {name}`")["provenance"]["checkpoints"]
+    except (ValueError, OSError, KeyError, TypeError):
+        return False
+    return bool(recorded) and all(
+        isinstance(entry, dict)
+        and entry.get("checkpoint_id") is not None
+        and entry.get("checkpoint_id") == (valid_sidecar(plan.run.checkpoint(checkpoint)) or {}).get("checkpoint_id")
+        for checkpoint, entry in recorded.items()
+    )
+
+
+def run_robustness_probe(plan: StudyPlan, name: str) -> dict[str, Any]:
+    """Run probe ``name`` (robustness or drift) through its library on the study's scale; its record."""
+    if name == "drift" and _made_from_these_checkpoints(plan, name):
+        return {"status": "skipped", "wall_s": 0.0, "result": str(plan.run.probe_result(name))}
+    started = time.perf_counter()
+    if name == "robustness":
+        from probes.robustness import RobustnessSettings
+        from probes.robustness import run_probe as robustness
+
+        s = plan.scale.settings
+        scale = dict(episodes_per_task=s.episodes_per_task, execute=s.execute, max_steps=s.max_steps)
+        _, path = robustness(plan.run.root, RobustnessSettings(**scale, workers=s.workers, device=s.device))
+    else:
+        from probes.drift import run_probe as drift
+
+        _, path = drift(plan.run.root)
+    return {"status": "ran", "wall_s": time.perf_counter() - started, "result": str(path)}
 
 
 def _write_report(run: RunDir) -> Path:
@@ -791,9 +842,12 @@ def run_study(run_dir: str | Path, settings: StudySettings = StudySettings(), pr
             _, ablate_path = write_tables(run, plan.config, {table: tables[table]}, ablate_settings)
             log.tables.append(table)
             log.write()
+    for name in plan.settings.probes:
+        log.probes[name] = run_robustness_probe(plan, name)
+        log.write()
     log.report = _write_report(run)
     log.write(complete=True)
-    return StudyResult(plan, tables, log.units, log.wall_s()["total"], ablate_path, study_path, log.report)
+    return StudyResult(plan, tables, log.units, log.probes, log.wall_s()["total"], ablate_path, study_path, log.report)
 
 
 # -- the command ------------------------------------------------------------------------------------
@@ -829,6 +883,7 @@ def study(
     training_fraction: float | None = None,
     budget_minutes: float | None = None,
     timing_repeats: int = 30,
+    probes: tuple[str, ...] = PROBES,
 ) -> int:
     """Train and evaluate every variant of the paper's ablation tables, then rebuild the report.
 
@@ -849,6 +904,7 @@ def study(
         budget_minutes: A wall-time budget (> 0): without --training-fraction, every variant's training is
             shortened by the same factor until the study's estimate (from this run's logs) fits it.
         timing_repeats: Decisions timed per row of the steps table, after 5 warm-up decisions (>= 1).
+        probes: Robustness probes run after the tables (robustness, drift; none with --probes).
     """
     from rich.console import Console
 
@@ -862,6 +918,7 @@ def study(
         training_fraction=training_fraction,
         budget_minutes=budget_minutes,
         timing_repeats=timing_repeats,
+        probes=probes,
     )
     result = run_study(run, settings)
     console = Console()
@@ -872,6 +929,9 @@ def study(
         f"study: {len(result.ran)} units ran, {len(result.skipped)} skipped (done before) in {_clock(result.wall_s)}; "
         f"variants trained for {training.fraction:g} x the main checkpoints' steps, {training.chosen}"
         + ("" if training.fits_budget else " (the estimate exceeds the budget even so)")
+        + "".join(
+            f"; probe {name} {entry['status']} ({_clock(entry['wall_s'])})" for name, entry in result.probes.items()
+        )
         + f"; wrote {result.ablate} and {result.study}; report: {result.report}"
     )
     return 0

@@ -34,10 +34,14 @@ def _unevaluated_copy(tiny_run: Path, destination: Path) -> Path:
 @pytest.fixture(scope="module")
 def studied(tiny_run, tmp_path_factory):
     """A private copy of the tiny run after one whole study, and its result (one torch thread)."""
+    from probes import fidelity, heatmap, invariance
+
     run = _unevaluated_copy(tiny_run, tmp_path_factory.mktemp("study") / "run")
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
+        for probe in (invariance, heatmap, fidelity):  # what the demo measures besides the study
+            probe.run_probe(run, **({"max_frames": 8} if probe is fidelity else {}))
         result = run_study(run, StudySettings(**TINY, training_fraction=FRACTION), progress=False)
     finally:
         torch.set_num_threads(before)
@@ -79,12 +83,16 @@ def test_the_whole_study_fills_every_table_with_rows_paired_with_their_reference
                 assert row["timing"]["repeats"] == 2 and row["timing"]["median_ms"]["total"] > 0
     report = (run / "report" / "report.md").read_text()
     assert all(spec.title in report for spec in specs.values())
+    assert "**Missing:**" not in report  # demo + study: every section of the report has its results
     record = json.loads((run / "probes" / "study.json").read_text())
     assert record["complete"] and [unit["id"] for unit in record["plan"]] == list(result.units)
     assert result.ran == list(result.units) and not result.skipped
     assert all(unit["wall_s"] > 0 and unit["work_s"] == unit["wall_s"] for unit in result.units.values())
     assert {unit["kind"] for unit in record["plan"]} == {"train", "eval", "timing"}
     assert record["provenance"]["commit"] and record["provenance"]["machine"]
+    assert {name: entry["status"] for name, entry in record["probes"].items()} == {"robustness": "ran", "drift": "ran"}
+    robustness = json.loads((run / "probes" / "robustness.json").read_text())
+    assert robustness["settings"]["episodes_per_task"] == SCALE["episodes_per_task"]  # the study's scale
 
 
 def test_shortened_training_is_recorded_with_the_steps_of_every_variant(studied):
@@ -116,6 +124,7 @@ def test_a_second_study_skips_every_unit_and_prints_the_summary(studied, monkeyp
     assert json.loads((run / "probes" / "ablate.json").read_text())["tables"] == tables  # timings reused too
     record = json.loads((run / "probes" / "study.json").read_text())
     assert record["skipped"] == list(first.units) and record["wall_s"]["units"] == 0
+    assert record["probes"]["drift"]["status"] == "skipped"  # made from these very checkpoint saves
     assert all(unit["status"] == "skipped" and unit["wall_s"] == 0 for unit in record["units"].values())
     assert record["wall_s"]["work"] == pytest.approx(sum(unit["wall_s"] for unit in first.units.values()))
 
@@ -125,7 +134,7 @@ def test_a_killed_study_resumes_and_ends_with_the_uninterrupted_results(studied,
 
     reference_run, _ = studied
     run = _unevaluated_copy(tiny_run, tmp_path / "run")
-    settings = StudySettings(**TINY, tables=("steps", "representation"), training_fraction=FRACTION)
+    settings = StudySettings(**TINY, tables=("steps", "representation"), training_fraction=FRACTION, probes=())
     done, real = [], study.run_unit
 
     def killed_after_seven(plan, unit):

@@ -76,6 +76,7 @@ CASES = [
         argv=lambda p: _study(p, "--training-fraction", "1.5"),
     ),
     Case("study-budget-zero", names=("budget_minutes", "got 0.0"), argv=lambda p: _study(p, "--budget-minutes", "0")),
+    Case("study-unknown-probe", names=("probes must be", "'heatmap'"), argv=lambda p: _study(p, "--probes", "heatmap")),
     Case(
         "study-timing-repeats-zero",
         names=("timing_repeats", "got 0"),
