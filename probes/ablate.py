@@ -46,9 +46,9 @@ from eva_lab.envs import SPLITS
 from eva_lab.eval.compare import compare
 from eva_lab.eval.evaluate import EvalRequest, EvalResult, check_request, run_evaluation
 from eva_lab.model.checkpoint import require_checkpoint, valid_sidecar
-from eva_lab.run import RunDir, read_json
+from eva_lab.run import RunDir
 from eva_lab.validate import choice, device, optional_positive_int, positive_int
-from probes.common import FORMAT, evaluation_episodes, hardware, open_run, provenance, write_result
+from probes.common import evaluation_episodes, hardware, open_run, provenance, stored_record, write_result
 
 TICK, DASH = "yes", "-"
 
@@ -387,16 +387,8 @@ def stored_tables(run: RunDir) -> dict[str, Any]:
     The file is refused rather than replaced, so no finished table is lost unasked; deleting it
     costs little, since every cell's evaluation in ``eval/`` and every trained variant is reused.
     """
-    path = run.probe_result("ablate")
-    if not path.is_file():
-        return {}
-    data = read_json(path, "result of `eva-lab probe ablate`")
-    if not (isinstance(data, dict) and data.get("format") == FORMAT and isinstance(data.get("tables"), dict)):
-        raise ValueError(
-            f"{path} is not an ablation result (expected a JSON object with format {FORMAT!r} and a 'tables' "
-            f"object); delete it and rerun `eva-lab probe ablate --run {run.root}` (evaluations in eval/ are reused)"
-        )
-    return data["tables"]
+    rerun = f"`eva-lab probe ablate --run {run.root}` (evaluations in eval/ are reused)"
+    return stored_record(run, "ablate", "tables", "an ablation result", rerun).get("tables", {})
 
 
 def check_arguments(

@@ -41,7 +41,7 @@ from eva_lab.envs.base import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET
 from eva_lab.model.checkpoint import IncompleteCheckpoint
 from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
-from eva_lab.run import RunDir, atomic_path, atomic_write_json
+from eva_lab.run import RunDir, atomic_path, atomic_write_json, read_json
 from eva_lab.validate import is_number, non_negative_int, path_component, positive_int
 
 FORMAT = "eva-lab/probe/v1"
@@ -237,6 +237,25 @@ def short_commit(commit: str | None) -> str:
         return "unknown"
     head, _, mark = commit.partition("+")
     return head[:12] + (f"+{mark}" if mark else "")
+
+
+def stored_record(run: RunDir, probe: str, field: str, what: str, rerun: str) -> dict[str, Any]:
+    """``probes/<probe>.json`` of an earlier call (``{}`` if absent), checked to hold the object ``field``.
+
+    A file that is not such a record (``what``, e.g. "an ablation result") is refused with a
+    ``ValueError`` naming it and ``rerun``
+    (rather than replaced, so no finished work is lost unasked).
+    """
+    path = run.probe_result(probe)
+    if not path.is_file():
+        return {}
+    data = read_json(path, what)
+    if not (isinstance(data, dict) and data.get("format") == FORMAT and isinstance(data.get(field), dict)):
+        raise ValueError(
+            f"{path} is not {what} (expected a JSON object with format {FORMAT!r} and a {field!r} "
+            f"object); delete it and rerun {rerun}"
+        )
+    return data
 
 
 def write_result(run: RunDir, probe: str, result: Any) -> Path:

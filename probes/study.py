@@ -84,7 +84,7 @@ from probes.ablate import (
     table_specs,
     write_tables,
 )
-from probes.common import FORMAT, open_run, provenance, write_result
+from probes.common import open_run, provenance, stored_record, write_result
 
 STUDY = "study"
 """The study's record: ``probes/study.json``."""
@@ -561,16 +561,8 @@ def _mark_done(
 
 def stored_study(run: RunDir) -> dict[str, Any]:
     """``probes/study.json`` of an earlier call (empty if absent); a ``ValueError`` naming it if it is broken."""
-    path = run.probe_result(STUDY)
-    if not path.is_file():
-        return {}
-    data = read_json(path, "record of `eva-lab study`")
-    if not (isinstance(data, dict) and data.get("format") == FORMAT and isinstance(data.get("units"), dict)):
-        raise ValueError(
-            f"{path} is not a study record (expected a JSON object with format {FORMAT!r} and a 'units' object); "
-            f"delete it and rerun `eva-lab study --run {run.root}` (trained variants and evaluations are reused)"
-        )
-    return data
+    rerun = f"`eva-lab study --run {run.root}` (trained variants and evaluations are reused)"
+    return stored_record(run, STUDY, "units", "a study record", rerun)
 
 
 def _kept_fraction(settings: StudySettings, before: dict[str, Any]) -> float | None:
