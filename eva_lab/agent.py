@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +30,7 @@ from eva_lab.config import EvaConfig
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.encoders import TextEncoder, VisionEncoder, encode_views, text_encoder, vision_encoder
 from eva_lab.envs import Observation
+from eva_lab.futures import refinement_size
 from eva_lab.model.checkpoint import require_checkpoint
 from eva_lab.model.eva import Decision, Eva
 from eva_lab.run import RunDir
@@ -38,6 +39,15 @@ from eva_lab.validate import flag, is_int
 
 POLICY_STAGES = (2, 3)
 """Training stages whose checkpoints hold a trained policy (Stage 1 trains the world model alone)."""
+
+
+SubstituteFuture = Callable[[np.ndarray, torch.Tensor, torch.Tensor], torch.Tensor]
+"""``future(proposal, imagined, features) -> future``: the refiner's future input instead of the imagination.
+
+Called inside :meth:`EvaAgent.decide` with the proposal in raw action units ``(H, d_a)``, its
+imagined future and the current features ``(N, d_v)`` on the CPU (batched ``(B, ...)`` for a batch
+of observations); returns a future shaped like ``imagined`` (``eva_lab.futures``).
+"""
 
 
 @dataclass(frozen=True)
@@ -82,6 +92,20 @@ class AgentDecision:
     def proposal_actions(self) -> np.ndarray:
         """The Stage 2 proposal in raw action units."""
         return raw_actions(self.normalizer, self.decision.proposal, self.single)
+
+    @functools.cached_property
+    def refinement_size(self) -> float | None:
+        """||a_refined - a_proposal||_2 of the first refinement, normalised (one observation; None: no refinement)."""
+        refined = self.decision.refined
+        return None if refined is None else float(refinement_size(refined, self.decision.proposal)[0])
+
+    @functools.cached_property
+    def substitution_change(self) -> float | None:
+        """||a_refined - a_default||_2: how far a substituted future moved the refinement (None: not substituted)."""
+        decision = self.decision
+        if not decision.substituted:
+            return None
+        return float(refinement_size(decision.refined, decision.default_refined)[0])
 
     @functools.cached_property
     def refined_actions(self) -> np.ndarray | None:
@@ -265,6 +289,7 @@ class EvaAgent:
         generator: torch.Generator | None = None,
         refine: bool = False,
         encoded: Encoded | None = None,
+        future: SubstituteFuture | None = None,
     ) -> AgentDecision:
         """One Envision-Verify-Act decision for one observation or a batch (one per env), paper Alg. 2.
 
@@ -272,7 +297,8 @@ class EvaAgent:
         Stage 2 proposal, ``"refined"`` the Stage 3 refinement; ``refine=True`` also refines in
         proposal mode (the chunk is returned, not executed); ``steps``: Euler steps S (None: the
         config's); ``noise`` ``(B, H, d_a)`` fixes the flow's initial sample (paired evaluations
-        pass the same noise to both modes); ``encoded``: the features from :meth:`encode_observation`.
+        pass the same noise to both modes); ``encoded``: the features from :meth:`encode_observation`;
+        ``future`` substitutes the refiner's future input (:data:`SubstituteFuture`, ``eva_lab.futures``).
         """
         single, observations = _as_batch(observation)
         texts = _instructions(instruction, len(observations))
@@ -296,6 +322,7 @@ class EvaAgent:
                 noise=noise,
                 generator=generator,
                 refine=refine,
+                future_for=None if future is None else self._future_for(future, features, single),
             )
         features = features.detach().cpu()
         return AgentDecision(
@@ -306,6 +333,30 @@ class EvaAgent:
             normalizer=self.normalizer,
             single=single,
         )
+
+    def _future_for(self, future: SubstituteFuture, features: torch.Tensor, single: bool):
+        """The model-level ``future_for`` of :meth:`Eva.act` that calls ``future`` in raw units on the CPU."""
+        if not callable(future):
+            raise ValueError(f"future must be a callable (proposal, imagined, features) -> future, got {future!r}")
+
+        def future_for(proposal: torch.Tensor, imagined: torch.Tensor) -> torch.Tensor:
+            unbatch = (lambda x: x[0]) if single else (lambda x: x)
+            raw = raw_actions(self.normalizer, proposal, single)
+            out = future(raw, unbatch(imagined.cpu()), unbatch(features.cpu()))
+            return out[None] if single and isinstance(out, torch.Tensor) else out
+
+        return future_for
+
+    def imagine_proposals(
+        self, features: torch.Tensor, instructions: Sequence[str], noise: torch.Tensor
+    ) -> torch.Tensor:
+        """Imagined futures ``(B, N, d_v)`` (CPU) of the proposals at features I_c ``(B, N, d_v)`` from ``noise``."""
+        tokens, mask = self._text_batch(_instructions(list(instructions), features.shape[0]))
+        with torch.no_grad():
+            decision = self.model.act(
+                features.to(self.device), tokens, mask, mode="proposal", noise=noise.to(self.device), imagine=True
+            )
+        return decision.proposal_future.cpu()
 
     def _check_sampling(
         self, noise: torch.Tensor | None, generator: torch.Generator | None, encoded: Encoded | None

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from eva_lab.envs import Env, Observation
+from eva_lab.futures import FUTURES, NEEDS_REFERENCES, FutureReferences, true_consequence
 from eva_lab.validate import choice, flag, int_at_least, non_negative_int, optional_positive_int, positive_int
 
 if TYPE_CHECKING:
@@ -47,7 +48,9 @@ class DecisionSettings:
     ``mode`` picks the executed chunk; ``execute`` is K, the executed prefix of each chunk;
     ``steps`` the Euler steps S (None: the model's own); ``rounds`` the imagine -> refine rounds;
     ``max_steps`` overrides the environment's time limit; ``refine`` also runs the refiner in
-    ``proposal`` mode, so its chunk can be shown while the proposal is executed.
+    ``proposal`` mode, so its chunk can be shown while the proposal is executed; ``future`` is the
+    future the refiner reads (``eva_lab.futures.FUTURES``: ``imagined``, the paper's, or one of the
+    Verify step's interventions, which need one round of a refiner with a future branch).
     """
 
     mode: str = "refined"
@@ -56,6 +59,7 @@ class DecisionSettings:
     rounds: int = 1
     max_steps: int | None = None
     refine: bool = False
+    future: str = "imagined"
 
     def __post_init__(self) -> None:
         choice("mode", self.mode, MODES)
@@ -65,6 +69,12 @@ class DecisionSettings:
             int_at_least("steps", self.steps, 0, "None (the model's own) or an integer >= 0")
         optional_positive_int("max_steps", self.max_steps, "the environment's limit")
         flag("refine", self.refine)
+        choice("future", self.future, FUTURES)
+        if self.future != "imagined" and not (self.refines and self.rounds == 1):
+            raise ValueError(
+                f"future={self.future!r} replaces the refiner's future input: it needs one round (rounds=1, got "
+                f"{self.rounds}) of a refinement (mode='refined' or refine=True, got mode={self.mode!r})"
+            )
         if self.rounds > 1 and not self.refines:
             raise ValueError(
                 f"rounds={self.rounds} imagine-refine rounds need mode='refined' or refine=True, got mode={self.mode!r}"
@@ -95,8 +105,13 @@ class Agent(Protocol):
         noise: torch.Tensor | None,
         refine: bool,
         encoded: Encoded | None,
+        future: Any = None,
     ) -> Any:
-        """A decision whose ``.actions`` is the raw ``(H, d_a)`` chunk and ``.timings_ms`` its phases."""
+        """A decision whose ``.actions`` is the raw ``(H, d_a)`` chunk and ``.timings_ms`` its phases.
+
+        ``future`` (``eva_lab.agent.SubstituteFuture``) substitutes the refiner's future input; the
+        decision then also has ``.proposal_actions``, ``.refinement_size`` and ``.substitution_change``.
+        """
 
     def encode_observation(self, observation: Observation) -> Encoded:
         """Features of one observation (only :meth:`DecisionLoop.current_encoding` asks for them)."""
@@ -126,7 +141,10 @@ class DecisionEvent:
     actions actually applied, ``frames`` what followed each of them and :attr:`observations`
     the rendered o_{t+1}, ..., o_{t+k}. Compare an imagination with the observation after the
     last executed action only for the chunk truncated to k (docs/architecture.md, "Horizon of
-    an imagination"). ``latency_ms`` is the decision's wall time (encode + model).
+    an imagination"). ``latency_ms`` is the decision's wall time (encode + model, and the oracle's
+    simulation when the refiner read it). ``true_consequence`` and ``true_future`` are o_{t+H} after
+    the proposal's whole chunk in a branch of the simulator and its features ``(N, d_v)``: set when
+    the refiner read them (``future="oracle"``) or the loop was asked to query the oracle.
     """
 
     task: str
@@ -141,6 +159,8 @@ class DecisionEvent:
     success: bool
     done: bool
     latency_ms: float
+    true_consequence: Observation | None = None
+    true_future: torch.Tensor | None = None
 
     @property
     def observations(self) -> list[Observation]:
@@ -170,8 +190,13 @@ def decide(
     settings: DecisionSettings,
     noise: torch.Tensor,
     encoded: Encoded | None = None,
+    future: Any = None,
 ) -> Any:
-    """The agent's decision at ``observation`` under ``settings`` (the loop's, and a replayed demo's)."""
+    """The agent's decision at ``observation`` under ``settings`` (the loop's, and a replayed demo's).
+
+    ``future`` is the refiner's substitute future input (:meth:`DecisionLoop.step` builds it from
+    ``settings.future``); ``None`` lets the refiner read the imagination.
+    """
     return agent.decide(
         observation,
         instruction,
@@ -181,6 +206,7 @@ def decide(
         noise=noise,
         refine=settings.refine,
         encoded=encoded,
+        future=future,
     )
 
 
@@ -191,7 +217,10 @@ class DecisionLoop:
     prefix and returns the :class:`DecisionEvent`; ``loop.finished`` says when the episode is
     over (success, done, or ``t`` at the time limit). ``render_every_step`` renders every frame
     (for an observer that records them); ``keep_states`` records the state of unrendered frames.
-    :attr:`settings` may change between decisions.
+    :attr:`settings` may change between decisions. ``references`` are the futures the ``mean`` and
+    ``shuffled`` interventions read (``eva_lab.futures.reference_futures``); ``query_oracle`` computes
+    every decision's true consequence (:attr:`DecisionEvent.true_future`) even when the refiner does
+    not read it, in a branch of the simulator that leaves the episode as it was.
     """
 
     def __init__(
@@ -202,9 +231,14 @@ class DecisionLoop:
         *,
         render_every_step: bool = False,
         keep_states: bool = False,
+        references: FutureReferences | None = None,
+        query_oracle: bool = False,
     ) -> None:
         self.agent, self.env = agent, env
         self.render_every_step, self.keep_states = render_every_step, keep_states
+        if references is not None and not isinstance(references, FutureReferences):
+            raise ValueError(f"references must be eva_lab.futures.FutureReferences or None, got {references!r}")
+        self.references, self.query_oracle = references, flag("query_oracle", query_oracle)
         self.settings = settings
         self.seed: int | None = None
         self.t = self.decisions = 0
@@ -223,6 +257,11 @@ class DecisionLoop:
         if settings.execute > self.agent.horizon:
             raise ValueError(
                 f"execute K={settings.execute} exceeds the chunk horizon H={self.agent.horizon}; expected 1 <= K <= H"
+            )
+        if settings.future in NEEDS_REFERENCES and self.references is None:
+            raise ValueError(
+                f"future={settings.future!r} reads the run's reference futures; build the loop with "
+                "references=eva_lab.futures.reference_futures(run_dir, agent)"
             )
         self._settings = settings
 
@@ -276,9 +315,13 @@ class DecisionLoop:
             raise RuntimeError(f"the episode ended at t={self.t}; call reset(seed) to start another")
         observation, t, index = self.current_observation(), self.t, self.decisions
         noise = decision_noise(self.env.task, self.seed, index, self.agent.horizon, self.agent.action_dim)
+        oracle: dict[str, Any] = {}
         tic = time.perf_counter()
-        decision = decide(self.agent, observation, self.env.instruction, self.settings, noise, self._encoding)
+        future = self._substitute(index, oracle)
+        decision = decide(self.agent, observation, self.env.instruction, self.settings, noise, self._encoding, future)
         latency_ms = (time.perf_counter() - tic) * 1000.0
+        if self.query_oracle and not oracle:
+            self._oracle(decision.proposal_actions, oracle)
         low, high = self.env.action_bounds
         chunk = np.clip(np.asarray(decision.actions)[: self.settings.execute], low, high)
         frames = self._execute(chunk)
@@ -296,7 +339,29 @@ class DecisionLoop:
             success=self.success,
             done=self.done,
             latency_ms=latency_ms,
+            true_consequence=oracle.get("observation"),
+            true_future=oracle.get("features"),
         )
+
+    def _substitute(self, index: int, oracle: dict[str, Any]) -> Any:
+        """The substitute future of ``settings.future`` (None: the imagination); an oracle's lands in ``oracle``."""
+        future = self.settings.future
+        if future == "imagined":
+            return None
+        if future == "oracle":
+            return lambda proposal, imagined, features: self._oracle(proposal, oracle)
+        if future == "current":
+            return lambda proposal, imagined, features: features
+        if future == "mean":
+            return lambda proposal, imagined, features: self.references.mean
+        key = noise_seed(self.env.task, self.seed, index)
+        return lambda proposal, imagined, features: self.references.shuffled(key)
+
+    def _oracle(self, proposal: np.ndarray, into: dict[str, Any]) -> torch.Tensor:
+        """Features of the proposal's true consequence o_{t+H}, from a branch of the simulator (kept in ``into``)."""
+        observation = true_consequence(self.env, proposal)
+        into.update(observation=observation, features=self.agent.encode_observation(observation).features)
+        return into["features"]
 
     def _execute(self, chunk: np.ndarray) -> list[StepFrame]:
         """Apply the clipped actions until the prefix is done or the episode ends."""

@@ -60,6 +60,7 @@ from eva_lab.data.demos import DemoFile
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.data.samplers import future_pairs
+from eva_lab.futures import mean_future
 from eva_lab.model.eva import Eva
 from eva_lab.run import RunDir
 from eva_lab.validate import int_at_least, non_negative_int, optional_positive_int, path_component, positive_int
@@ -304,19 +305,6 @@ def horizons(horizon: int) -> tuple[int, ...]:
     """The prefix lengths of the horizon table: :data:`HORIZONS` up to ``horizon``, and ``horizon`` itself."""
     positive_int("horizon", horizon)
     return tuple(sorted({n for n in HORIZONS if n <= horizon} | {horizon}))
-
-
-def mean_future(episodes: Sequence[Episode], n: int) -> torch.Tensor:
-    """Per token and channel, the mean of E(o_{t+n}) over every pair (o_t, o_{t+n}) of ``episodes``: ``(N, d_v)``.
-
-    The futures of those pairs are frames n .. T-1 of each episode, every one weighted once.
-    """
-    positive_int("n", n)
-    futures = [e.features[n:] for e in episodes if e.length > n]
-    if not futures:
-        raise ValueError(f"no training demonstration is longer than {n} steps, so no future o_t+{n} has a mean")
-    total = sum(f.double().sum(dim=0) for f in futures)
-    return (total / sum(f.shape[0] for f in futures)).float()
 
 
 def training_means(

@@ -59,7 +59,7 @@ class FakeAgent:
     def __init__(self) -> None:
         self.calls: list[tuple[int, torch.Tensor, str]] = []
 
-    def decide(self, observation, instruction, mode, steps, rounds, noise, refine=False, encoded=None):
+    def decide(self, observation, instruction, mode, steps, rounds, noise, refine=False, encoded=None, future=None):
         self.calls.append((int(observation.state[0]), noise.clone(), mode))
         chunk = 3.0 * noise[0].numpy() * (0.5 if mode == "refined" else 1.0)
         return SimpleNamespace(actions=chunk, timings_ms={"total": 1.0})

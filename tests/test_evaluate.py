@@ -524,7 +524,7 @@ class _NoiseDrivenAgent:
     def __init__(self):
         self.seen = []
 
-    def decide(self, observation, instruction, mode, steps, rounds, noise, refine, encoded):
+    def decide(self, observation, instruction, mode, steps, rounds, noise, refine, encoded, future=None):
         from types import SimpleNamespace
 
         self.seen.append(

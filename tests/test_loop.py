@@ -46,7 +46,7 @@ class EncodingAgent(FakeAgent):
         self.encoded_frames.append(int(observation.state[0]))
         return SimpleNamespace(features=torch.full((2, 3), float(observation.state[0])), ms=0.5)
 
-    def decide(self, observation, instruction, mode, steps, rounds, noise, refine=False, encoded=None):
+    def decide(self, observation, instruction, mode, steps, rounds, noise, refine=False, encoded=None, future=None):
         self.given.append(encoded)
         return super().decide(observation, instruction, mode, steps, rounds, noise)
 

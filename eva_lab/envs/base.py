@@ -23,8 +23,9 @@ the same task under a perturbation (:mod:`eva_lab.envs.perturb`).
 from __future__ import annotations
 
 import abc
+import contextlib
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, NamedTuple
@@ -298,6 +299,21 @@ class Env(abc.ABC):
     def set_state(self, state: np.ndarray) -> Observation:
         """Restore a state from :meth:`get_state` (or a stored ``states`` row) and observe it."""
 
+    def _restore_state(self, state: np.ndarray) -> None:
+        """:meth:`set_state` without the observation (a backend overrides it to skip the rendering)."""
+        self.set_state(state)
+
+    def _branch_point(self) -> Any:
+        """Everything :meth:`branch` must put back besides :meth:`get_state` (step counts, bookkeeping)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} ({self.task}) cannot branch a copy of its simulator, which oracle futures "
+            "need; Meta-World environments can"
+        )
+
+    def _return_to(self, point: Any) -> None:
+        """Restore what :meth:`_branch_point` saved (the physics is restored by :meth:`set_state`)."""
+        raise NotImplementedError(type(self).__name__)
+
     @abc.abstractmethod
     def _make_renderer(self) -> Renderer:
         """A :class:`Renderer` for this model's cameras, one per view name."""
@@ -347,6 +363,23 @@ class Env(abc.ABC):
         """
         success, done = self._advance(self._check_action(action))
         return Step(self.observe() if observe else None, success, done)
+
+    @contextlib.contextmanager
+    def branch(self) -> Iterator[Env]:
+        """A copy of the simulator to step in: on exit the episode is back where it was, bit for bit.
+
+        Inside the block :meth:`step` continues from the current state with the time limit lifted
+        (an oracle may look past the episode's end); on exit the MuJoCo state, the step count and
+        the backend's own bookkeeping are restored, so the episode goes on exactly as if the block
+        had not run (docs/architecture.md, "The decision loop": copies of the simulator never
+        disturb the episode). ``NotImplementedError`` for a backend that cannot (LIBERO).
+        """
+        point, state = self._branch_point(), self.get_state()
+        try:
+            yield self
+        finally:
+            self._restore_state(state)
+            self._return_to(point)
 
     def observe(self) -> Observation:
         """The observation of the current state without stepping."""

@@ -349,6 +349,10 @@ class MetaWorldEnv(Env):
         Physics and the scene are restored exactly; Meta-World's task bookkeeping (goal,
         step count) is the last reset's, so stepping on is meaningful within that episode.
         """
+        self._restore_state(state)
+        return self.observe()
+
+    def _restore_state(self, state: np.ndarray) -> None:
         state = np.asarray(state, dtype=np.float64)
         model = self.model
         n_physics = mujoco.mj_stateSize(model, _STATE_SPEC)
@@ -361,7 +365,26 @@ class MetaWorldEnv(Env):
         self._forward()
         if self._vector is not None:
             self._vector = self._env._get_obs()
-        return self.observe()
+
+    def _branch_point(self) -> tuple:
+        env = self._env
+        point = (
+            self._steps,
+            None if self._vector is None else self._vector.copy(),
+            env.curr_path_length,
+            env.max_path_length,
+            np.copy(env._prev_obs),
+            None if env._last_stable_obs is None else np.copy(env._last_stable_obs),
+            env._did_see_sim_exception,
+        )
+        env.max_path_length = np.iinfo(np.int64).max  # the time limit is lifted inside a branch
+        return point
+
+    def _return_to(self, point: tuple) -> None:
+        env = self._env
+        self._steps, self._vector = point[0], point[1]
+        env.curr_path_length, env.max_path_length, env._prev_obs, env._last_stable_obs = point[2:6]
+        env._did_see_sim_exception = point[6]
 
     def _forward(self) -> None:
         """Recompute positions from the state, leaving the state itself bit for bit unchanged.

@@ -448,6 +448,15 @@ class PerturbedEnv(Env):
     def _advance(self, action: np.ndarray) -> tuple[bool, bool]:
         return self._inner._advance(action)
 
+    def _restore_state(self, state: np.ndarray) -> None:
+        self._inner._restore_state(state)
+
+    def _branch_point(self) -> Any:
+        return self._inner._branch_point()
+
+    def _return_to(self, point: Any) -> None:
+        self._inner._return_to(point)
+
     @property
     def instruction(self) -> str:
         return self._instruction

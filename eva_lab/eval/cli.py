@@ -26,6 +26,8 @@ def success_table(result: dict[str, Any]) -> Table:
     )
     if settings.get("perturbation"):
         title += f" under {settings['perturbation']}"
+    if settings.get("future"):
+        title += f", refiner reads the {settings['future']} future"
     table = Table(title=title)
     for column in ("task", "success", "n", "95% CI", "mean steps", "median decision"):
         table.add_column(column, justify="left" if column == "task" else "right")
@@ -76,6 +78,7 @@ def evaluate(
     imagine_with: str = "",
     split: Literal["test", "validation"] = "test",
     perturb: str = "",
+    future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
 ) -> int:
     """Closed-loop success of a checkpoint on held-out seeded starts, written to RUN/eval/.
 
@@ -107,6 +110,11 @@ def evaluate(
             level 1-3, default 1; SEED another draw, default 0): evaluate on perturbed environments
             from the same starts with the same flow noise, paired with the clean evaluation; the
             result's file name ends in _p-CATEGORYLEVEL.
+        future: The future the refiner reads (refined mode, one round): imagined (the world model's
+            imagination of the proposal, the paper), oracle (the proposal's true consequence from a
+            branch of the simulator), current (the current features), mean (the training set's mean
+            future) or shuffled (another decision's imagination). Same proposals and flow noise, so
+            the result pairs with the imagined one; its file name ends in _f-FUTURE.
     """
     request = EvalRequest(
         checkpoint=checkpoint,
@@ -123,6 +131,7 @@ def evaluate(
         imagine_with=imagine_with,
         split=split,
         perturbation=perturb,
+        future=future,
     )
     plan = plan_evaluation(run, request)
     console = Console()

@@ -47,6 +47,7 @@ from eva_lab.envs import EVAL_SEED_OFFSET, SPLITS, VALIDATION_SEED_OFFSET, eval_
 from eva_lab.envs.perturb import Perturbation
 from eva_lab.eval.rollout import MODES, EpisodeResult, RolloutSettings, episode_plan, run_episodes
 from eva_lab.eval.stats import SuccessRate
+from eva_lab.futures import FUTURES, NEEDS_REFERENCES
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json, read_json
 from eva_lab.validate import (
@@ -98,12 +99,14 @@ def result_name(
     imagine_with: str = "",
     split: str = "test",
     perturbation: str = "",
+    future: str = "imagined",
 ) -> str:
     """The deterministic file name of an evaluation (every outcome-changing setting, nothing else).
 
     Test-split results keep the plain name; validation results end in ``_validation``; a
     perturbed evaluation (``perturbation``, e.g. ``"camera:2"``) adds ``_p-camera2`` (``"camera:2@7"``,
-    another draw, ``_p-camera2-s7``); a clean one keeps its name.
+    another draw, ``_p-camera2-s7``); a clean one keeps its name. A substituted future
+    (``future``, ``eva_lab.futures``) adds ``_f-oracle``; the imagined one keeps the name.
     """
     name = f"{checkpoint}_{mode}_s{steps}_k{execute}"
     if imagine_with:
@@ -112,6 +115,8 @@ def result_name(
         name += f"_r{rounds}"
     if max_steps is not None:
         name += f"_t{max_steps}"
+    if future != "imagined":
+        name += f"_f-{future}"
     if perturbation:
         spec = Perturbation.parse(perturbation)
         name += f"_p-{spec.category}{spec.level}" + (f"-s{spec.seed}" if spec.seed else "")
@@ -129,6 +134,8 @@ class EvalRequest:
     ``perturbation`` (``CATEGORY[:LEVEL][@SEED]``, :class:`eva_lab.envs.perturb.Perturbation`;
     empty: none) evaluates on perturbed environments from the same starts with the same flow noise, so
     the result pairs with the clean one; it is stored in its canonical spelling (``camera:1``).
+    ``future`` is the refiner's future input (``eva_lab.futures.FUTURES``; ``imagined``: the paper's),
+    on the same starts and flow noise, so the result pairs with the default one decision for decision.
     """
 
     checkpoint: str = "stage3"
@@ -145,9 +152,16 @@ class EvalRequest:
     imagine_with: str = ""
     split: str = "test"
     perturbation: str = ""
+    future: str = "imagined"
 
     def __post_init__(self) -> None:
         choice("mode", self.mode, MODES)
+        choice("future", self.future, FUTURES)
+        if self.future != "imagined" and (self.mode != "refined" or self.rounds != 1):
+            raise ValueError(
+                f"future={self.future!r} replaces the refiner's future input; it needs mode='refined' and rounds=1, "
+                f"got mode={self.mode!r}, rounds={self.rounds}"
+            )
         choice("split", self.split, SPLITS)
         for name in ("episodes_per_task", "execute", "rounds", "workers"):
             positive_int(name, getattr(self, name))
@@ -410,6 +424,8 @@ def _identity(
     }
     if request.perturbation:
         identity["perturbation"] = request.perturbation
+    if request.future != "imagined":
+        identity["future"] = request.future
     return identity
 
 
@@ -529,12 +545,18 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
         rounds=request.rounds,
         max_steps=request.max_steps,
         split=request.split,
+        future=request.future,
     )
     demo_tasks, resolution, demo_seeds = _demo_summary(rundir)
     tasks = _planned_tasks(rundir, request, demo_tasks, demo_seeds)
     identity = _identity(request, name, sidecar, steps, tasks, resolution or config.vision.resolution)
     if request.imagine_with:
         _checkpoint_sidecar(rundir, checkpoint_name(request.imagine_with, "imagine_with"))
+    if request.future != "imagined" and not config.refiner.use_future:
+        raise ValueError(
+            f"future={request.future!r} replaces the refiner's future input, but {name!r} has no future branch "
+            "(a 'no-future' variant); evaluate a refiner that reads the future"
+        )
     file_name = result_name(
         name,
         request.mode,
@@ -545,6 +567,7 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
         request.imagine_with,
         request.split,
         request.perturbation,
+        request.future,
     )
     path, partial = rundir.eval_result(file_name), rundir.eval_partial(file_name)
     plan = EvalPlan(rundir, request, name, sidecar, config, settings, tasks, identity, path, partial)
@@ -563,6 +586,8 @@ def _task_summary(episodes: Sequence[EpisodeResult]) -> dict[str, Any]:
         for phase, values in e.phase_ms.items():
             phases.setdefault(phase, []).extend(values)
     steps, wall = sum(e.steps for e in episodes), sum(e.wall_s for e in episodes)
+    refinement = [v for e in episodes for v in e.refinement]
+    change = [v for e in episodes for v in e.change]
     return {
         "success": SuccessRate.of([e.success for e in episodes]).to_dict(),
         "mean_steps": statistics.fmean(e.steps for e in episodes),
@@ -571,6 +596,8 @@ def _task_summary(episodes: Sequence[EpisodeResult]) -> dict[str, Any]:
         "median_latency_ms": statistics.median(latencies) if latencies else None,
         "median_phase_ms": {phase: statistics.median(values) for phase, values in phases.items()},
         "env_steps_per_s": steps / wall if wall > 0 else None,
+        "mean_refinement": statistics.fmean(refinement) if refinement else None,
+        "mean_change": statistics.fmean(change) if change else None,
     }
 
 
@@ -584,6 +611,7 @@ def summarize(episodes: Sequence[EpisodeResult]) -> dict[str, Any]:
 def _roll_out(plan: EvalPlan) -> list[EpisodeResult]:
     """Run the episodes the plan still lacks (saving each to the partial file) and return all, in plan order."""
     from eva_lab.agent import EvaAgent
+    from eva_lab.futures import reference_futures
 
     request, finished = plan.request, plan.finished
 
@@ -593,12 +621,15 @@ def _roll_out(plan: EvalPlan) -> list[EpisodeResult]:
             plan.partial, {"settings": plan.identity, "episodes": [e.to_dict() for e in finished.values()]}
         )
 
+    agent_factory = functools.partial(EvaAgent.from_run, plan.run.root, plan.name, request.device, request.imagine_with)
+    missing = [key for key in plan.episodes if key not in finished]
+    references = None
+    if missing and request.future in NEEDS_REFERENCES:
+        references = reference_futures(plan.run.root, agent_factory())
     run_episodes(
-        [key for key in plan.episodes if key not in finished],
+        missing,
         plan.settings,
-        agent_factory=functools.partial(
-            EvaAgent.from_run, plan.run.root, plan.name, request.device, request.imagine_with
-        ),
+        agent_factory=agent_factory,
         env_factory=functools.partial(
             make_env,
             resolution=plan.identity["env_resolution"],
@@ -607,6 +638,7 @@ def _roll_out(plan: EvalPlan) -> list[EpisodeResult]:
         ),
         workers=request.workers,
         on_result=save_partial,
+        references=references,
     )
     order = {task: i for i, task in enumerate(plan.tasks)}
     return sorted(finished.values(), key=lambda e: (order.get(e.task, len(order)), e.episode))
@@ -646,7 +678,22 @@ def _provenance(plan: EvalPlan, wall_s: float) -> dict[str, Any]:
     }
     if plan.request.perturbation:
         provenance["perturbation"] = _perturbation_provenance(plan.request.perturbation)
+    if plan.request.future != "imagined":
+        provenance["future"] = _future_provenance(plan.request.future)
     return provenance
+
+
+def _future_provenance(future: str) -> str:
+    """What the refiner read instead of the imagination (``eva_lab.futures``)."""
+    from eva_lab.futures import BANK_SEED, BANK_SIZE
+
+    return {
+        "oracle": "the encoded o_t+H after the proposal's whole chunk, executed in a branch of the simulator",
+        "current": "the current features I_c (nothing changes)",
+        "mean": "the training demonstrations' mean E(o_t+H) per token and channel",
+        "shuffled": f"another decision's imagination: one of {BANK_SIZE} imagined futures at training frames "
+        f"(seed {BANK_SEED}), picked per decision by its noise seed",
+    }[future]
 
 
 # -- write ---------------------------------------------------------------------------------------

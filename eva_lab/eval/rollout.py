@@ -36,6 +36,7 @@ import torch
 from tqdm.auto import tqdm
 
 from eva_lab.envs import SPLITS, Env, eval_seed
+from eva_lab.futures import FutureReferences
 from eva_lab.loop import (
     MODES,
     Agent,
@@ -96,7 +97,10 @@ class EpisodeResult:
 
     ``latency_ms`` holds every decision's wall time (encode + model), ``phase_ms`` every
     decision's time per phase as the agent reports it (``encode``, ``current``, ``proposal``,
-    ...); ``wall_s`` runs from the reset to the last step.
+    ...); ``wall_s`` runs from the reset to the last step. ``refinement`` holds every decision's
+    ||a_refined - a_proposal||_2 and ``change`` (under a substituted future, ``settings.future``)
+    its ||a_refined - a_default||_2 against the refinement from the imagination, both in normalised
+    action units (``eva_lab.futures.refinement_size``); empty when no refiner ran.
     """
 
     task: str
@@ -109,6 +113,8 @@ class EpisodeResult:
     phase_ms: dict[str, list[float]]
     wall_s: float
     trace: list[dict] | None = None
+    refinement: list[float] = field(default_factory=list)
+    change: list[float] = field(default_factory=list)
 
     @property
     def median_latency_ms(self) -> float:
@@ -118,6 +124,8 @@ class EpisodeResult:
         data = asdict(self)
         data["latency_ms"] = [round(ms, 3) for ms in self.latency_ms]
         data["phase_ms"] = {phase: [round(ms, 3) for ms in values] for phase, values in self.phase_ms.items()}
+        data["refinement"] = [round(v, 5) for v in self.refinement]
+        data["change"] = [round(v, 5) for v in self.change]
         data["median_latency_ms"] = round(self.median_latency_ms, 3)
         if self.trace is None:
             del data["trace"]
@@ -150,9 +158,17 @@ class _EpisodeLog:
     trace: list[dict] | None
     latencies: list[float] = field(default_factory=list)
     phases: dict[str, list[float]] = field(default_factory=dict)
+    refinement: list[float] = field(default_factory=list)
+    change: list[float] = field(default_factory=list)
 
     def add(self, event: DecisionEvent) -> None:
         self.latencies.append(event.latency_ms)
+        size = getattr(event.decision, "refinement_size", None)
+        change = getattr(event.decision, "substitution_change", None)
+        if size is not None:
+            self.refinement.append(size)
+        if change is not None:
+            self.change.append(change)
         for phase, ms in event.decision.timings_ms.items():
             self.phases.setdefault(phase, []).append(float(ms))
         if self.trace is not None:
@@ -167,15 +183,30 @@ class _EpisodeLog:
 
 
 def run_episode(
-    agent: Agent, env: Env, index: int, settings: RolloutSettings, observer: Observer | None = None
+    agent: Agent,
+    env: Env,
+    index: int,
+    settings: RolloutSettings,
+    observer: Observer | None = None,
+    references: FutureReferences | None = None,
+    query_oracle: bool = False,
 ) -> EpisodeResult:
     """Episode ``index`` of ``env.task``: the decision loop from ``eval_seed(index, split)`` until it finishes.
 
     Images are rendered only where the next decision reads them, or on every step for an
-    ``observer`` (which sees every :class:`DecisionEvent`).
+    ``observer`` (which sees every :class:`DecisionEvent`). ``references`` and ``query_oracle`` go
+    to the :class:`~eva_lab.loop.DecisionLoop` (the ``mean``/``shuffled`` futures; every decision's
+    true consequence for the observer).
     """
     check_settings(settings)
-    loop = DecisionLoop(agent, env, settings, render_every_step=observer is not None)
+    loop = DecisionLoop(
+        agent,
+        env,
+        settings,
+        render_every_step=observer is not None,
+        references=references,
+        query_oracle=query_oracle,
+    )
     seed = eval_seed(index, settings.split)
     log = _EpisodeLog(trace=[] if settings.trace else None)
     start = time.perf_counter()
@@ -196,6 +227,8 @@ def run_episode(
         phase_ms=log.phases,
         wall_s=time.perf_counter() - start,
         trace=log.trace,
+        refinement=log.refinement,
+        change=log.change,
     )
 
 
@@ -206,12 +239,14 @@ def task_episodes(
     indices: Sequence[int],
     settings: RolloutSettings,
     observer: Observer | None = None,
+    references: FutureReferences | None = None,
+    query_oracle: bool = False,
 ) -> Iterator[EpisodeResult]:
     """Episodes ``indices`` of ``task``, yielded one by one from one environment closed afterwards."""
     env = env_factory(task)
     try:
         for index in indices:
-            yield run_episode(agent, env, index, settings, observer)
+            yield run_episode(agent, env, index, settings, observer, references, query_oracle)
     finally:
         env.close()
 
@@ -220,14 +255,22 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(
-    agent_factory: Callable[[], Agent], env_factory: Callable[[str], Env], settings: RolloutSettings
+    agent_factory: Callable[[], Agent],
+    env_factory: Callable[[str], Env],
+    settings: RolloutSettings,
+    references: FutureReferences | None,
 ) -> None:
     torch.set_num_threads(1)
-    _WORKER.update(agent=agent_factory(), env_factory=env_factory, settings=settings)
+    _WORKER.update(agent=agent_factory(), env_factory=env_factory, settings=settings, references=references)
 
 
 def _worker_job(task: str, indices: Sequence[int]) -> list[EpisodeResult]:
-    return list(task_episodes(_WORKER["agent"], _WORKER["env_factory"], task, indices, _WORKER["settings"]))
+    worker = _WORKER
+    return list(
+        task_episodes(
+            worker["agent"], worker["env_factory"], task, indices, worker["settings"], references=worker["references"]
+        )
+    )
 
 
 def episode_plan(tasks: Sequence[str], episodes_per_task: int) -> list[tuple[str, int]]:
@@ -259,11 +302,14 @@ def _run_in_process(
     env_factory: Callable[[str], Env],
     observer: Observer | None,
     record: Record,
+    references: FutureReferences | None,
+    query_oracle: bool,
 ) -> None:
     with single_thread():
         agent = agent_factory()
         for position, (task, indices) in enumerate(chunks):
-            for result in task_episodes(agent, env_factory, task, indices, settings, observer):
+            episodes = task_episodes(agent, env_factory, task, indices, settings, observer, references, query_oracle)
+            for result in episodes:
                 record(position, [result])
 
 
@@ -274,11 +320,11 @@ def _run_in_workers(
     env_factory: Callable[[str], Env],
     workers: int,
     record: Record,
+    references: FutureReferences | None,
 ) -> None:
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(
-        workers, mp_context=context, initializer=_init_worker, initargs=(agent_factory, env_factory, settings)
-    ) as pool:
+    initargs = (agent_factory, env_factory, settings, references)
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=initargs) as pool:
         futures = {pool.submit(_worker_job, task, indices): position for position, (task, indices) in enumerate(chunks)}
         for future in as_completed(futures):
             record(futures[future], future.result())
@@ -293,17 +339,21 @@ def run_episodes(
     observer: Observer | None = None,
     on_result: Callable[[EpisodeResult], None] | None = None,
     progress: bool = True,
+    references: FutureReferences | None = None,
+    query_oracle: bool = False,
 ) -> list[EpisodeResult]:
     """Run the ``(task, episode index)`` pairs of ``plan`` (see :func:`episode_plan`), in plan order.
 
     ``agent_factory()`` builds the agent and ``env_factory(task)`` an environment; with
     ``workers > 1`` both must be picklable (e.g. ``functools.partial``) and run in each of the
     ``workers`` spawned processes. ``on_result`` is called in this process as episodes finish
-    (to save partial work); ``observer`` sees every decision and needs ``workers == 1``.
+    (to save partial work); ``observer`` sees every decision and needs ``workers == 1``, as does
+    ``query_oracle`` (every decision's true consequence for the observer, :class:`~eva_lab.loop.DecisionLoop`);
+    ``references`` are the ``mean``/``shuffled`` futures (``eva_lab.futures.reference_futures``).
     """
     check_settings(settings)
     positive_int("workers", workers)
-    if observer is not None and workers > 1:
+    if (observer is not None or query_oracle) and workers > 1:
         raise ValueError(f"an observer sees decisions in this process only; use workers=1, not {workers}")
     if not plan:
         return []
@@ -320,7 +370,7 @@ def run_episodes(
                 bar.update(1)
 
         if workers == 1:
-            _run_in_process(chunks, settings, agent_factory, env_factory, observer, record)
+            _run_in_process(chunks, settings, agent_factory, env_factory, observer, record, references, query_oracle)
         else:
-            _run_in_workers(chunks, settings, agent_factory, env_factory, workers, record)
+            _run_in_workers(chunks, settings, agent_factory, env_factory, workers, record, references)
     return [result for position in range(len(chunks)) for result in finished.get(position, [])]

@@ -7,6 +7,12 @@
 3. imagination (envision): I_f_hat = W(I_c, a^0), the latent consequence of the proposal;
 4. refinement (verify): a_hat = R(c_t, I_f_hat, a^0).
 
+``future_for`` replaces the future the refiner reads (the Verify step's test-time interventions,
+``eva_lab.futures``): the proposal and its imagination are computed as always, the substitute is
+handed to the refiner in their place, and the refinement the imagination would have given is kept
+beside it (:attr:`Decision.default_refined`), so an intervention is compared with the default on the
+same decision.
+
 ``rounds > 1`` continues with iterative imagination-refinement (paper Sec. 5, "Future
 directions"): round r imagines the chunk refined in round r - 1 and refines it again.
 
@@ -25,7 +31,7 @@ Stage 1 WM). c_t -- the policy's and the refiner's current-state input -- always
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Literal
@@ -40,6 +46,8 @@ from eva_lab.model.world_model import CurrentState, WorldModel
 from eva_lab.validate import choice, flag, int_at_least, positive_int
 
 Mode = Literal["refined", "proposal"]
+FutureFor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""``future_for(proposal (B,H,d_a), imagined (B,N,d_v)) -> (B,N,d_v)``: the future the refiner reads instead."""
 PHASES: tuple[str, ...] = ("current", "proposal", "imagination", "refinement", "total")
 """Keys of :attr:`Decision.timings_ms`."""
 
@@ -55,7 +63,10 @@ class Decision:
     ``refined`` is the first round's refined chunk (``None`` when no refinement ran);
     ``rounds`` holds ``(future, refined)`` of every further round; ``executed`` is the chunk
     to act on: the proposal in ``"proposal"`` mode, the last refined chunk otherwise.
-    ``timings_ms`` are wall-clock milliseconds per phase (``PHASES``), summed over rounds.
+    ``timings_ms`` are wall-clock milliseconds per phase (``PHASES``), summed over rounds, plus
+    ``future`` (the time to produce a substituted future) when ``act(future_for=...)`` gave one.
+    ``future`` is what the first refinement read: ``proposal_future`` unless substituted; then
+    ``default_refined`` is the refinement of the same proposal from ``proposal_future``.
     """
 
     c_t: torch.Tensor
@@ -67,6 +78,13 @@ class Decision:
     mode: Mode
     steps: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+    future: torch.Tensor | None = None
+    default_refined: torch.Tensor | None = None
+
+    @property
+    def substituted(self) -> bool:
+        """Whether the refiner read a future other than the imagination (``act(future_for=...)``)."""
+        return self.default_refined is not None
 
 
 class _Clock:
@@ -86,7 +104,7 @@ class _Clock:
         start = time.perf_counter()
         yield
         self._sync()
-        self.ms[name] += (time.perf_counter() - start) * 1e3
+        self.ms[name] = self.ms.get(name, 0.0) + (time.perf_counter() - start) * 1e3
 
 
 class Eva(nn.Module):
@@ -164,6 +182,7 @@ class Eva(nn.Module):
         fast: bool = True,
         refine: bool = False,
         imagine: bool = False,
+        future_for: FutureFor | None = None,
     ) -> Decision:
         """One Envision-Verify-Act decision for features I_c (B,N,d_v) and text (B,L,d_t) + mask (B,L).
 
@@ -173,11 +192,13 @@ class Eva(nn.Module):
         the proposal and refines only when ``refine=True``. ``rounds`` >= 1 imagine->refine
         rounds. ``fast=False`` runs the naive reference path (same actions for the same noise).
         ``imagine=True`` imagines the proposal's future even when the decision does not read it.
+        ``future_for`` substitutes the refiner's future input (module docstring; one round only).
         """
         steps = self._check_request(steps, rounds, mode, refine)
         refining = mode == "refined" or refine
         flag("imagine", imagine)
-        imagining = imagine or (refining and self.refiner.use_future)
+        self._check_substitute(future_for, refining, rounds)
+        imagining = imagine or future_for is not None or (refining and self.refiner.use_future)
         clock = _Clock(self.policy.head.weight.device)
         with clock.phase("total"):
             with clock.phase("current"):
@@ -189,10 +210,15 @@ class Eva(nn.Module):
                 with clock.phase("imagination"):
                     imagined_state = self._imagination_state(features, current, fast)
                     proposal_future = self._imagine(features, imagined_state, proposal)
-            refined, later_rounds = None, []
+            refined, later_rounds, future, default_refined = None, [], proposal_future, None
+            if future_for is not None:
+                with clock.phase("future"):
+                    future = self._substitute(future_for, proposal, proposal_future)
+                with clock.phase("refinement"):
+                    default_refined = self.refiner(c_t, proposal_future, proposal)
             if refining:
                 refined, later_rounds = self._refine_rounds(
-                    clock, features, imagined_state, c_t, proposal_future, proposal, rounds
+                    clock, features, imagined_state, c_t, future, proposal, rounds
                 )
             executed = proposal if mode == "proposal" else (later_rounds[-1][1] if later_rounds else refined)
         return Decision(
@@ -205,6 +231,8 @@ class Eva(nn.Module):
             mode=mode,
             steps=steps,
             timings_ms=clock.ms,
+            future=future,
+            default_refined=default_refined,
         )
 
     # -- the phases of act -----------------------------------------------------------------
@@ -223,6 +251,27 @@ class Eva(nn.Module):
         if rounds > 1 and not refining:
             raise ValueError(f"rounds={rounds} needs refinement; with mode='proposal' pass refine=True or rounds=1")
         return steps
+
+    def _check_substitute(self, future_for: FutureFor | None, refining: bool, rounds: int) -> None:
+        """A substituted future needs one refinement by a refiner that reads the future."""
+        if future_for is None:
+            return
+        if not callable(future_for):
+            raise ValueError(f"future_for must be a callable (proposal, imagined) -> future, got {future_for!r}")
+        if not refining:
+            raise ValueError("future_for replaces the refiner's future input, but this decision does not refine")
+        if not self.refiner.use_future:
+            raise ValueError("future_for needs a refiner that reads the future; this one has no future branch")
+        if rounds != 1:
+            raise ValueError(f"future_for replaces the first round's future only; use rounds=1, not {rounds}")
+
+    def _substitute(self, future_for: FutureFor, proposal: torch.Tensor, imagined: torch.Tensor) -> torch.Tensor:
+        """``future_for``'s future, checked to have the imagination's shape, on its device and dtype."""
+        future = future_for(proposal, imagined)
+        if not isinstance(future, torch.Tensor) or future.shape != imagined.shape:
+            got = tuple(future.shape) if isinstance(future, torch.Tensor) else type(future).__name__
+            raise ValueError(f"future_for must return a future of shape {tuple(imagined.shape)}, got {got}")
+        return future.to(device=imagined.device, dtype=imagined.dtype)
 
     def _current(self, features: torch.Tensor, fast: bool) -> tuple[torch.Tensor, CurrentState | None]:
         """Phase 1: c_t, and the cached current state on the fast path (``None`` on the naive one)."""
