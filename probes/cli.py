@@ -19,7 +19,11 @@ from rich.console import Console
 from rich.table import Table
 
 from eva_lab.envs.perturb import CATEGORIES
+from eva_lab.futures import FUTURES
 from eva_lab.run import RunDir
+from probes.dream import command as dream
+from probes.linear import command as linear
+from probes.verify import PARTS as VERIFY_PARTS
 
 if TYPE_CHECKING:
     from probes.fidelity import FidelityResult
@@ -370,6 +374,77 @@ def drift(
     return 0
 
 
+def verify(
+    run: Path,
+    futures: tuple[str, ...] = FUTURES,
+    parts: tuple[str, ...] = VERIFY_PARTS,
+    episodes_per_task: int | None = None,
+    execute: int | None = None,
+    max_steps: int | None = None,
+    workers: int | None = None,
+    max_frames: int | None = 400,
+    points: int = 24,
+    candidates: int = 8,
+    attention_frames: int = 256,
+    seed: int = 0,
+    device: str = "cpu",
+) -> int:
+    """Does the refiner use what it imagines? Test-time interventions on the Verify step and what they show.
+
+    Closed loop: stage3 evaluated with each future the refiner can read (imagined, oracle = the
+    proposal's true consequence from a branch of the simulator, current, mean, shuffled) on the
+    paired test starts, against its own proposal. Offline, on the held-out demonstrations: the same
+    interventions with the masked L1 to the expert's chunk, the world model's consequence
+    sensitivity, and the attention attribution. From closed-loop decisions with oracle queries:
+    imagination against reality and the anatomy of the failed episodes. Writes probes/verify.json
+    and probes/verify_*.png; each part is stored as it finishes, so an interrupted call resumes.
+
+    Args:
+        run: The run directory (runs/NAME).
+        futures: Futures of the closed-loop table (imagined, oracle, current, mean, shuffled; imagined is required).
+        parts: Parts to run (closed_loop, interventions, consequence, distributions, attribution).
+        episodes_per_task: Seeded test starts per task (>= 1); default: the run's clean evaluation's.
+        execute: K, actions executed per decision (1 <= K <= H); default: the clean evaluation's.
+        max_steps: Episode time limit (>= 1); default: the clean evaluation's.
+        workers: Rollout processes per closed-loop cell; default: up to 2, one per CPU.
+        max_frames: Held-out frames of the offline interventions (>= 1), evenly spaced.
+        points: States of the consequence-sensitivity part (>= 1).
+        candidates: Candidate chunks per state (>= 4).
+        attention_frames: Held-out frames of the attention attribution (>= 1).
+        seed: Seed of the frame choices, the proposals' noise offline and the bootstrap (>= 0).
+        device: Torch device (one this machine has).
+    """
+    from probes.verify import VerifySettings, closed_loop_rows, run_probe
+
+    settings = VerifySettings(
+        futures=futures,
+        parts=parts,
+        episodes_per_task=episodes_per_task,
+        execute=execute,
+        max_steps=max_steps,
+        workers=workers,
+        max_frames=max_frames,
+        points=points,
+        candidates=candidates,
+        attention_frames=attention_frames,
+        seed=seed,
+        device=device,
+    )
+    result, path = run_probe(run, settings)
+    console = Console()
+    if "closed_loop" in result.parts:
+        headers, rows = closed_loop_rows(result.parts["closed_loop"])
+        table = Table(title="probe verify: closed loop (paired test starts)")
+        for header in headers:
+            table.add_column(header)
+        for row in rows:
+            table.add_row(*row)
+        console.print(table)
+    timings = ", ".join(f"{part} {seconds:.0f} s" for part, seconds in result.wall_s.items())
+    console.print(f"probe verify: {timings}; wrote {path} and {len(result.figures)} figure(s)")
+    return 0
+
+
 COMMANDS = {
     "invariance": invariance,
     "heatmap": heatmap,
@@ -377,4 +452,7 @@ COMMANDS = {
     "ablate": ablate,
     "robustness": robustness,
     "drift": drift,
+    "verify": verify,
+    "dream": dream,
+    "linear": linear,
 }

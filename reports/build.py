@@ -6,14 +6,15 @@ Stage 2 vs Stage 3 success (paired), action invariance, latent future fidelity, 
 branch ablation, proposal denoising steps with decision time, world-model source, current
 representation, the heatmap grid, the decoded-future grid and the robustness table (Stage 2 vs
 Stage 3 under each perturbation, paired with the clean evaluation) and the representation drift
-under the same perturbations (``reports.drift``). Every table and figure says which
-run, config preset, encoder, seeds, sample counts and git commit made it, and every table ends
-with a one-line reading computed from its own numbers by a pure ``*_reading`` function next to
-the code that builds the table (a paired difference is called "not distinguishable at n = ..."
-exactly when its interval contains 0; a result stored without an interval is read as values,
-never as a verdict). The header names where the frame probes measured, as their results record
-it (``frames.source``). A result that is not on disk is listed as missing with the command that
-makes it -- never filled in.
+under the same perturbations (``reports.drift``), chained imagination (``reports.dream``), the linear
+probes of c_t (``reports.linear``) and the Verify step's causal diagnostics (``reports.verify``).
+Every table and figure says which run, config preset, encoder, seeds, sample counts and git commit
+made it, and every table ends with a one-line reading computed from its own numbers by a pure
+``*_reading`` function next to the code that builds the table (a paired difference is called "not
+distinguishable at n = ..." exactly when its interval contains 0; a result stored without an
+interval is read as values, never as a verdict). The header names where the frame probes measured,
+as their results record it (``frames.source``). A result that is not on disk is listed as missing
+with the command that makes it -- never filled in.
 
 The report reads only the run's own files: every probe JSON, evaluation and figure must resolve
 (links followed) inside the run (figures inside its ``probes/``), and a probe's ``figure`` must
@@ -205,7 +206,7 @@ def reading(paths: Sequence[Path], what: str, command: str) -> Iterator[None]:
         ) from None
 
 
-FIGURE_PROBES = ("fidelity", "heatmap", "drift")
+FIGURE_PROBES = ("fidelity", "heatmap", "drift", "dream", "linear")
 """The probes whose result names a figure (``figure``: its PNG's file name in ``probes/``)."""
 
 
@@ -824,12 +825,21 @@ def build(run_dir: Path) -> Report:
     from reports.fidelity import fidelity_section  # here: reports.fidelity builds on this module's blocks
 
     fidelity_section(report)
+    from reports.dream import dream_section  # here, like reports.fidelity
+
+    dream_section(report)
+    from reports.linear import linear_section  # here, like reports.fidelity
+
+    linear_section(report)
     ablation_sections(report)
     heatmap_section(report)
     robustness_section(report)
     from reports.drift import drift_section  # here: reports.drift builds on this module's blocks
 
     drift_section(report)
+    from reports.verify import verify_section  # here, like reports.drift
+
+    verify_section(report)
     return report
 
 

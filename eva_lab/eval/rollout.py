@@ -190,11 +190,13 @@ def run_episode(
     observer: Observer | None = None,
     references: FutureReferences | None = None,
     query_oracle: bool = False,
+    render_frames: bool | None = None,
 ) -> EpisodeResult:
     """Episode ``index`` of ``env.task``: the decision loop from ``eval_seed(index, split)`` until it finishes.
 
     Images are rendered only where the next decision reads them, or on every step for an
-    ``observer`` (which sees every :class:`DecisionEvent`). ``references`` and ``query_oracle`` go
+    ``observer`` (which sees every :class:`DecisionEvent`) unless ``render_frames`` says otherwise
+    (an observer that reads only the decision frames). ``references`` and ``query_oracle`` go
     to the :class:`~eva_lab.loop.DecisionLoop` (the ``mean``/``shuffled`` futures; every decision's
     true consequence for the observer).
     """
@@ -203,7 +205,7 @@ def run_episode(
         agent,
         env,
         settings,
-        render_every_step=observer is not None,
+        render_every_step=observer is not None if render_frames is None else flag("render_frames", render_frames),
         references=references,
         query_oracle=query_oracle,
     )
@@ -241,12 +243,13 @@ def task_episodes(
     observer: Observer | None = None,
     references: FutureReferences | None = None,
     query_oracle: bool = False,
+    render_frames: bool | None = None,
 ) -> Iterator[EpisodeResult]:
     """Episodes ``indices`` of ``task``, yielded one by one from one environment closed afterwards."""
     env = env_factory(task)
     try:
         for index in indices:
-            yield run_episode(agent, env, index, settings, observer, references, query_oracle)
+            yield run_episode(agent, env, index, settings, observer, references, query_oracle, render_frames)
     finally:
         env.close()
 
@@ -303,12 +306,12 @@ def _run_in_process(
     observer: Observer | None,
     record: Record,
     references: FutureReferences | None,
-    query_oracle: bool,
+    watch: tuple[bool, bool | None],
 ) -> None:
     with single_thread():
         agent = agent_factory()
         for position, (task, indices) in enumerate(chunks):
-            episodes = task_episodes(agent, env_factory, task, indices, settings, observer, references, query_oracle)
+            episodes = task_episodes(agent, env_factory, task, indices, settings, observer, references, *watch)
             for result in episodes:
                 record(position, [result])
 
@@ -341,6 +344,7 @@ def run_episodes(
     progress: bool = True,
     references: FutureReferences | None = None,
     query_oracle: bool = False,
+    render_frames: bool | None = None,
 ) -> list[EpisodeResult]:
     """Run the ``(task, episode index)`` pairs of ``plan`` (see :func:`episode_plan`), in plan order.
 
@@ -349,7 +353,8 @@ def run_episodes(
     ``workers`` spawned processes. ``on_result`` is called in this process as episodes finish
     (to save partial work); ``observer`` sees every decision and needs ``workers == 1``, as does
     ``query_oracle`` (every decision's true consequence for the observer, :class:`~eva_lab.loop.DecisionLoop`);
-    ``references`` are the ``mean``/``shuffled`` futures (``eva_lab.futures.reference_futures``).
+    ``references`` are the ``mean``/``shuffled`` futures (``eva_lab.futures.reference_futures``);
+    ``render_frames=False`` spares an observer that reads only decision frames the rendering of every step.
     """
     check_settings(settings)
     positive_int("workers", workers)
@@ -370,7 +375,8 @@ def run_episodes(
                 bar.update(1)
 
         if workers == 1:
-            _run_in_process(chunks, settings, agent_factory, env_factory, observer, record, references, query_oracle)
+            watch = (query_oracle, render_frames)
+            _run_in_process(chunks, settings, agent_factory, env_factory, observer, record, references, watch)
         else:
             _run_in_workers(chunks, settings, agent_factory, env_factory, workers, record, references)
     return [result for position in range(len(chunks)) for result in finished.get(position, [])]
