@@ -13,9 +13,20 @@ made them, and one thread also keeps the clicks of several tabs in order); after
   perturbation, the clean view of the same state next to what the agent sees;
 * a perturbation control (category and level, or none), applied live
   (:meth:`dashboards.session.Session.set_perturbation`);
-* the imagined futures of the executed prefix decoded next to the frame actually observed;
-* per-dimension action plots over the horizon, and per-decision refinement size and
-  consequence error.
+* a future control: which future the refiner reads (``eva_lab.futures.FUTURES``; the Verify step's
+  test-time interventions), disabled with a note where the agent's refiner has no future branch;
+  a choice the session refuses is shown as a note and the control goes back to what is in force;
+* the imagined futures of the executed prefix decoded next to the frame actually observed, and
+  the refined chunk's decoded future minus the proposal's, amplified around grey by a gain
+  slider (:func:`dashboards.futures.amplified_difference`), with its largest absolute value;
+* per-dimension action plots over the horizon, and per decision the refinement size, the
+  consequence error of the executed prefix (with its no-change baseline) and the oracle error of
+  the proposal's t+H imagination against its true consequence (with its no-change baseline);
+* a dream control (R chunks and a Dream button) and the Dream tab: the world model run open-loop
+  for R chunks from the live frame under the policy's own proposals
+  (:meth:`dashboards.session.Session.dream`), each round's decoded dream next to the frame the
+  simulator reached with the same chunks (in a branch: the live episode stays where it was), the
+  latent error of the dream and of copy-current, and both against r.
 """
 
 from __future__ import annotations
@@ -33,15 +44,25 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from dashboards.futures import NOT_TRAINED, decode, load_run_decoder
+from dashboards.futures import NOT_TRAINED, amplified_difference, decode, load_run_decoder
 from dashboards.ports import check_port, check_served, ensure_bindable
 from dashboards.recorder import Recorder, check_recording_path
 from dashboards.scene import MujocoScene
-from dashboards.session import COLORS, DecisionRecord, Session, check_request, ee_path, open_session
+from dashboards.session import (
+    COLORS,
+    DREAM_CHUNKS,
+    DecisionRecord,
+    Session,
+    check_request,
+    ee_path,
+    open_session,
+)
 from eva_lab.envs.base import EVAL_SEED_OFFSET
 from eva_lab.envs.perturb import CATEGORIES, LEVELS, Perturbation
+from eva_lab.futures import FUTURES
 from eva_lab.loop import DecisionSettings
 from eva_lab.run import RunDir
+from probes.dream import DreamRollout
 
 LABELS = {
     "proposal": "Stage 2 proposal",
@@ -53,6 +74,18 @@ LIVE = "live episode"
 OVERLAYS = ("none", "encoder features", "c_t")
 NO_PERTURBATION = "none"
 DISPLAY_SIZE = 256
+MAX_DREAM_CHUNKS = 12
+"""The Dream slider's largest R."""
+DIFFERENCE_GAIN = 8.0
+"""Default gain of the Imagination tab's refined - proposal difference image."""
+FUTURE_NOTES = {
+    "imagined": "the world model's imagination of the proposal (the paper)",
+    "oracle": "the proposal's true consequence o(t+H), from a branch of the simulator",
+    "current": "the current features I_t: nothing changes",
+    "mean": "the training demonstrations' mean future",
+    "shuffled": "the imagination of a training frame's proposal",
+}
+"""What the refiner reads under each future, for the Decision folder."""
 
 
 LEGEND_ROW = (
@@ -82,6 +115,11 @@ def image_row(images: list[np.ndarray], gap: int = 2) -> np.ndarray:
     spacer = np.full((height, gap, 3), 255, np.uint8)
     parts = [part for image in images for part in (image, spacer)][:-1]
     return np.concatenate(parts, axis=1)
+
+
+def image_column(images: list[np.ndarray], gap: int = 2) -> np.ndarray:
+    """Images of one width stacked top to bottom with a white gap."""
+    return np.swapaxes(image_row([np.swapaxes(image, 0, 1) for image in images], gap), 0, 1)
 
 
 def enlarge(image: np.ndarray, size: int = DISPLAY_SIZE) -> np.ndarray:
@@ -158,6 +196,26 @@ class Dashboard:
             self.rounds = gui.add_slider(
                 "Imagine->refine rounds", 1, 5, 1, session.settings.rounds, disabled=not session.can_refine
             )
+            self.future = gui.add_dropdown(
+                "Refiner reads",
+                FUTURES,
+                initial_value=session.settings.future,
+                disabled=not session.can_substitute,
+                hint="the future the refiner reads; all but imagined need one round (the rounds slider is held at 1)",
+            )
+            self.future_note = gui.add_markdown("")
+        self._refusal: str | None = None
+        with gui.add_folder("Dream"):
+            self.dream_chunks = gui.add_slider(
+                "Dream chunks R", 1, MAX_DREAM_CHUNKS, 1, DREAM_CHUNKS, disabled=not session.can_dream
+            )
+            self.dream_button = gui.add_button(
+                "Dream",
+                icon=viser.Icon.MOON,
+                disabled=not session.can_dream,
+                hint="the world model dreams R chunks ahead of the live frame, next to a branch of the simulator",
+            )
+        self.dreamed: tuple[str, int, DreamRollout] | None = None
         self._build_perturbation_controls()
         with gui.add_folder("Replay"):
             self.source = gui.add_dropdown("Source", (LIVE, *session.replay_sources()), initial_value=LIVE)
@@ -168,7 +226,8 @@ class Dashboard:
         self.reset_button.on_click(lambda _: self._call(self._reset))
         self.play_button.on_click(lambda _: self._set_playing(not self.playing.is_set()))
         self.step_button.on_click(lambda _: self._call(self._advance))
-        for handle in (self.k, self.euler, self.execute, self.rounds):
+        self.dream_button.on_click(lambda _: self._call(self._dream))
+        for handle in (self.k, self.euler, self.execute, self.rounds, self.future):
             handle.on_update(lambda _: self._call(self._apply_settings))
         self.source.on_update(lambda _: self._call(self._choose_source))
         self.timeline.on_update(lambda _: self._call(self._seek))
@@ -207,6 +266,15 @@ class Dashboard:
             self.imagination = {
                 view: gui.add_image(image_row([blank] * 3), label=view, format="png") for view in config.vision.views
             }
+            self.gain = gui.add_slider(
+                "Difference gain", 0.0, 64.0, 1.0, DIFFERENCE_GAIN, hint="0.5 + gain * (refined - proposal), clipped"
+            )
+            self.difference_caption = gui.add_markdown("")
+            self.differences = {
+                view: gui.add_image(blank, label=f"{view}: refined - proposal", format="png")
+                for view in config.vision.views
+            }
+        self._build_dream_tab(panel, blank)
         with panel.add_tab("Actions", viser.Icon.CHART_LINE):
             horizon = np.arange(config.action.horizon, dtype=np.float64)
             zeros = np.zeros_like(horizon)
@@ -222,12 +290,14 @@ class Dashboard:
             ]
         with panel.add_tab("Per decision", viser.Icon.TIMELINE):
             self.decision_plot = gui.add_uplot(
-                (np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1)),
+                tuple(np.zeros(1) for _ in range(6)),
                 (
                     {"label": "decision"},
                     {"label": "||a_ref - a_prop||", "stroke": _rgb("refined"), "width": 2, "scale": "size"},
                     {"label": "consequence error", "stroke": _rgb("proposal"), "width": 2, "scale": "err"},
                     {"label": "no-change baseline", "stroke": _rgb("path"), "width": 1, "dash": [4, 4], "scale": "err"},
+                    {"label": "oracle error (t+H)", "stroke": _rgb("expert"), "width": 2, "scale": "err"},
+                    {"label": "oracle no-change", "stroke": _rgb("expert"), "width": 1, "dash": [4, 4], "scale": "err"},
                 ),
                 title="per decision",
                 scales={"x": {"time": False}, "size": {"auto": True}, "err": {"auto": True}},
@@ -242,8 +312,28 @@ class Dashboard:
         panel.dock_right()
         panel.set_width(420)
         gui.main_panel.dock_left()
-        for handle in (self.overlay, self.show_clean):
+        for handle in (self.overlay, self.show_clean, self.gain):
             handle.on_update(lambda _: self._call(self.render))
+
+    def _build_dream_tab(self, panel, blank: np.ndarray) -> None:
+        gui = self.server.gui
+        with panel.add_tab("Dream", viser.Icon.MOON):
+            self.dream_caption = gui.add_markdown("No dream yet: press **Dream** in the Dream folder.")
+            self.dream_images = {
+                view: gui.add_image(blank, label=view, format="png", visible=False) for view in self.config.vision.views
+            }
+            self.dream_errors = gui.add_markdown("")
+            self.dream_plot = gui.add_uplot(
+                (np.zeros(1), np.zeros(1), np.zeros(1)),
+                (
+                    {"label": "chunks r"},
+                    {"label": "dream", "stroke": _rgb("refined"), "width": 2},
+                    {"label": "copy-current", "stroke": _rgb("path"), "width": 2, "dash": [4, 4]},
+                ),
+                title="latent error (feature MSE) against r",
+                scales={"x": {"time": False}},
+                aspect=1.6,
+            )
 
     @staticmethod
     def _action_series(show_refined: bool, show_expert: bool) -> tuple[dict, ...]:
@@ -279,12 +369,23 @@ class Dashboard:
         self.play_button.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
 
     def _apply_settings(self) -> None:
-        self.session.update_settings(
-            execute=int(self.k.value),
-            steps=int(self.euler.value),
-            mode=self.execute.value,
-            rounds=int(self.rounds.value),
-        )
+        """The controls' settings for the next decision; a refused one is noted and its control put back."""
+        session, future = self.session, self.future.value
+        before = session.settings
+        try:
+            session.update_settings(
+                execute=int(self.k.value),
+                steps=int(self.euler.value),
+                mode=self.execute.value,
+                rounds=1 if future != "imagined" else int(self.rounds.value),
+                future=future,
+            )
+        except ValueError as err:
+            self._refusal = f"**refused** {err}"
+            self.future.value = session.settings.future  # its callback applies the settings in force again
+        else:
+            if session.settings.future != before.future:  # the note of a refusal stays until another future is chosen
+                self._refusal = None
         self.render()
 
     def _apply_perturbation(self) -> None:
@@ -324,6 +425,17 @@ class Dashboard:
             record = session.step()
         self.render()
         return record
+
+    def dream(self) -> DreamRollout:
+        """A dream of the slider's R chunks from the live frame, as the Dream button makes it; waits for it."""
+        return self._call(self._dream).result()
+
+    def _dream(self) -> DreamRollout:
+        session = self.session
+        rollout = session.dream(int(self.dream_chunks.value))
+        self.dreamed = (session.live.name, session.live.frames[-1].step, rollout)
+        self.draw_dream()
+        return rollout
 
     def _play_loop(self) -> None:
         while not self._stop.is_set():
@@ -372,10 +484,42 @@ class Dashboard:
                 handle.image = image_row(shown) if len(shown) > 1 else shown[0]
             self.camera_caption.content = "*what the agent sees | the same state, clean*" if clean is not None else ""
             self._draw_imagination(episode, record, imagined)
+            self._draw_difference(imagined)
             self._draw_actions(record)
             self._draw_decisions(episode, record)
             self._draw_text(episode, frame, record)
         self.rendered += 1
+
+    def draw_dream(self) -> None:
+        """The Dream tab: per round r, the decoded dream next to the simulator's frame, the errors and their plot."""
+        if self.dreamed is None:
+            return
+        name, step, rollout = self.dreamed
+        views, rounds = self.config.vision.views, rollout.rounds
+        decoded = {}
+        if self.decoder is not None:
+            decoded = decode(self.decoder, {f"r{d.r}": d.dreamed for d in rounds}, views)
+        columns = "decoded dream | simulator" if decoded else "simulator"
+        lines = [
+            f"**{columns}**, r = 1..{len(rounds)} top to bottom",
+            f"Dreamed from step {step} of {name}: the policy proposes from each dream, the world model "
+            f"imagines the chunk (H = {rollout.horizon}); the simulator executed the same chunks in a branch.",
+        ]
+        if self.decoder is None:
+            lines.append(f"*{NOT_TRAINED.format(run=self.run)}*")
+        table = ["| r | steps ahead | dream error | copy-current error |", "|---|---|---|---|"]
+        table += [f"| {d.r} | {d.r * rollout.horizon} | {d.latent_error:.4f} | {d.copy_error:.4f} |" for d in rounds]
+        with self.server.atomic():
+            self.dream_caption.content = "\n\n".join(lines)
+            for view, handle in self.dream_images.items():
+                handle.image = dream_grid(rollout, decoded, view)
+                handle.visible = True
+            self.dream_errors.content = "feature MSE against the simulator's o(t+rH)\n\n" + "\n".join(table)
+            self.dream_plot.data = (
+                np.array([d.r for d in rounds], dtype=np.float64),
+                np.array([d.latent_error for d in rounds]),
+                np.array([d.copy_error for d in rounds]),
+            )
 
     def _draw_scene(self, env, episode, frame, record: DecisionRecord | None) -> None:
         scene = self.server.scene
@@ -427,6 +571,23 @@ class Dashboard:
             if cells:
                 handle.image = image_row([enlarge(cell, DISPLAY_SIZE // 2) for cell in cells])
 
+    def _draw_difference(self, decoded: dict) -> None:
+        """The refined chunk's decoded future minus the proposal's, amplified by the gain slider, per view."""
+        shown = "proposal" in decoded and "refined" in decoded
+        for handle in self.differences.values():
+            handle.visible = shown
+        if not shown:
+            self.difference_caption.content = ""
+            return
+        gain, largest = float(self.gain.value), []
+        for view, handle in self.differences.items():
+            difference = amplified_difference(decoded["proposal"][view], decoded["refined"][view], gain)
+            handle.image = enlarge(difference.to_uint8(), DISPLAY_SIZE // 2)
+            largest.append(f"{view} {difference.max_abs:.4f}")
+        self.difference_caption.content = (
+            f"**refined − proposal** (decoded, ×{gain:g} around grey) · max |Δ| {' · '.join(largest)}"
+        )
+
     def _draw_actions(self, record: DecisionRecord | None) -> None:
         if record is None:
             return
@@ -449,12 +610,14 @@ class Dashboard:
             np.array([or_zero(d.refinement_size) for d in shown]),
             np.array([or_zero(d.consequence_error) for d in shown]),
             np.array([or_zero(d.persistence_error) for d in shown]),
+            np.array([or_zero(d.oracle_error) for d in shown]),
+            np.array([or_zero(d.oracle_persistence) for d in shown]),
         )
         timings = " · ".join(f"{name} {ms:.1f}" for name, ms in record.timings_ms.items())
         steps = self.euler_default if record.settings.steps is None else record.settings.steps
         self.timings.content = (
-            f"Decision {record.index} (K={record.executed_steps}, S={steps}, rounds {record.settings.rounds}) "
-            f"timings (ms): {timings}"
+            f"Decision {record.index} (K={record.executed_steps}, S={steps}, rounds {record.settings.rounds}, "
+            f"refiner read the {record.settings.future} future) timings (ms): {timings}"
         )
 
     def _draw_text(self, episode, frame, record: DecisionRecord | None) -> None:
@@ -470,10 +633,15 @@ class Dashboard:
         if record is not None:
             lines.append(
                 f"‖Δa‖ {or_dash(record.refinement_size)} · consequence error {or_dash(record.consequence_error)} "
-                f"(no-change {or_dash(record.persistence_error)})"
+                f"(no-change {or_dash(record.persistence_error)}) · oracle error {or_dash(record.oracle_error)} "
+                f"(no-change {or_dash(record.oracle_persistence)})"
             )
+            if record.substitution_change is not None:
+                lines.append(f"‖a_ref − a_default‖ {record.substitution_change:.4f} ({record.settings.future} future)")
         self.status.content = "\n\n".join(lines)
         self.perturb_note.content = perturbation_note(session.perturbation)
+        self.future_note.content = self._refusal or future_note(session)
+        self.rounds.disabled = not session.can_refine or session.settings.future != "imagined"
         if session.replay is None:
             options = (LIVE, *session.replay_sources())
             if tuple(self.source.options) != options:
@@ -483,6 +651,24 @@ class Dashboard:
             self.timeline.disabled = False
             if int(self.timeline.value) != session.cursor:
                 self.timeline.value = session.cursor
+
+
+def dream_grid(rollout: DreamRollout, decoded: dict, view: str, size: int = DISPLAY_SIZE // 2) -> np.ndarray:
+    """One row per round r of ``view``: the decoded dream (``decoded["r<r>"]``, when decoded) next to the
+    simulator's frame o(t+rH)."""
+    rows = []
+    for d in rollout.rounds:
+        cells = ([decoded[f"r{d.r}"][view]] if decoded else []) + [d.true_images[view]]
+        rows.append(image_row([enlarge(cell, size) for cell in cells]))
+    return image_column(rows)
+
+
+def future_note(session: Session) -> str:
+    """What the refiner reads now, or why the future control is off, for the Decision folder."""
+    if not session.can_substitute:
+        missing = "no refiner" if not session.can_refine else "a refiner without a future branch"
+        return f"*the agent has {missing}: only the imagination*"
+    return f"*the refiner reads {FUTURE_NOTES[session.settings.future]}*"
 
 
 def perturbation_note(perturbation: Perturbation | None) -> str:

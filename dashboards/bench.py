@@ -5,7 +5,8 @@
 serves the dashboard on a free loopback port, opens it in headless Debian chromium (Playwright),
 and times ``decisions`` single steps after ``warmup`` ones: each step is one full decision
 (encode both views, propose, imagine, refine), K environment steps with their renders, the
-consequence-error measurement and the redraw of every panel sent to the browser. Without
+consequence-error measurement, the oracle's true consequence (the proposal's H steps in a branch
+of the simulator, rendered and encoded) and the redraw of every panel sent to the browser. Without
 ``--run`` it times a random-initialised model of ``--preset`` (random weights time the same
 arithmetic as trained ones; the decoder is absent, as on a run without one). Prints one JSON
 object: decisions/s, the median milliseconds per phase, the CPU seconds this process spent

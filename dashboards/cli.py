@@ -39,6 +39,7 @@ def dashboard(
     max_steps: int | None = None,
     device: str = "cpu",
     perturb: str = "",
+    future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
 ) -> int:
     """Serve the live ω-EVA dashboard of run RUN in the browser (viser) and print its URL.
 
@@ -58,6 +59,8 @@ def dashboard(
         perturb: Start under the perturbation CATEGORY[:LEVEL] (camera, robot, language, light, background,
             noise, layout; level 1-3, default 1), as `eva-lab eval --perturb` applies it; the dashboard's
             Perturbation controls change it live.
+        future: The future the refiner reads at first (see `eva-lab record --future`); the dashboard's
+            "Refiner reads" control changes it live.
     """
     error = remote_binding_error(host, allow_remote)
     if error is not None:
@@ -66,7 +69,7 @@ def dashboard(
     from dashboards.app import start
     from eva_lab.loop import DecisionSettings
 
-    settings = DecisionSettings(execute=k)
+    settings = DecisionSettings(execute=k, future=future)
     app = start(
         run, task, seed, host, port, record, checkpoint, settings, max_steps, device, perturbation=perturb or None
     )
@@ -94,6 +97,7 @@ def record(
     max_steps: int | None = None,
     device: str = "cpu",
     perturb: str = "",
+    future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
 ) -> int:
     """Roll out EPISODES episodes of run RUN and write the dashboard's streams to a rerun recording.
 
@@ -113,15 +117,19 @@ def record(
         perturb: Roll out under the perturbation CATEGORY[:LEVEL] (camera, robot, language, light, background,
             noise, layout; level 1-3, default 1) exactly as `eva-lab eval --perturb` does: episode i from
             eval_seed(i) is that evaluation's episode i.
+        future: The future the refiner reads: the world model's imagination (the paper), the proposal's true
+            consequence from a branch of the simulator (oracle), the current features, the training
+            demonstrations' mean future, or another decision's imagination (shuffled); all but imagined need
+            one round of a refiner with a future branch.
     """
     from dashboards.recorder import record_rollouts
     from eva_lab.loop import DecisionSettings
 
-    settings = DecisionSettings(mode=execute, execute=k, steps=steps, rounds=rounds, refine=True)
+    settings = DecisionSettings(mode=execute, execute=k, steps=steps, rounds=rounds, refine=True, future=future)
     done = record_rollouts(run, out, episodes, task, seed, checkpoint, settings, max_steps, device, perturb or None)
     under = f" under {done.perturbation}" if done.perturbation else ""
     print(
         f"eva-lab record: {done.episodes} episode(s){under}, {done.decisions} decisions, "
-        f"{done.successes} successful -> {out}"
+        f"{done.successes} successful, refiner reading the {done.future} future -> {out}"
     )
     return 0

@@ -3,14 +3,21 @@
 The decoder (``decoders``, trained by ``eva-lab decoder train``) maps features ``(B, N, d_v)``
 to one image per view. It is optional: without the package or without a trained
 ``checkpoints/decoder.safetensors`` the dashboard and the recorder show no decoded futures.
+
+The decoded futures of the proposal and of the refined chunk look alike (a refinement moves the
+chunk a little, and the decoder is a coarse diagnostic), so :func:`amplified_difference` shows
+their difference around mid-grey, multiplied by a gain.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from eva_lab.validate import finite_number
 
 NOT_TRAINED = "decoder not trained: run `eva-lab decoder train --run {run}` to see imagined futures as images"
 
@@ -34,3 +41,26 @@ def decode(decoder, features: dict[str, torch.Tensor], views: tuple[str, ...]) -
     with torch.no_grad():
         images = tensor_to_images(decoder(torch.stack([features[name].float() for name in names])), views)
     return {name: {view: images[view][i] for view in views} for i, name in enumerate(names)}
+
+
+@dataclass(frozen=True)
+class AmplifiedDifference:
+    """``image`` = clip(0.5 + gain * (b - a), 0, 1) of two decoded images ``(R, R, 3)`` in [0, 1]; ``max_abs`` =
+    max |b - a| in the same units (what a gain of 1 / (2 max_abs) would stretch to the full range)."""
+
+    image: np.ndarray
+    max_abs: float
+
+    def to_uint8(self) -> np.ndarray:
+        """The image as uint8 for display (0.5 becomes 128)."""
+        return np.round(self.image * 255.0).astype(np.uint8)
+
+
+def amplified_difference(a: np.ndarray, b: np.ndarray, gain: float) -> AmplifiedDifference:
+    """The difference ``b - a`` of two uint8 images of one shape, amplified by ``gain`` >= 0 around grey 0.5."""
+    gain = finite_number("gain", gain, low=0.0)
+    if np.shape(a) != np.shape(b):
+        raise ValueError(f"images to compare must have one shape, got {np.shape(a)} and {np.shape(b)}")
+    delta = (np.asarray(b, np.float64) - np.asarray(a, np.float64)) / 255.0
+    image = np.clip(0.5 + gain * delta, 0.0, 1.0)
+    return AmplifiedDifference(image=image, max_abs=float(np.abs(delta).max(initial=0.0)))

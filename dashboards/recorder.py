@@ -12,10 +12,17 @@ counter). Entities:
 ``actions/<name>``                             each decision's raw chunk (H, d_a) (Tensor)
 ``imagination/<name>/<view>``                  decoded imagination of the executed prefix
                                                (only with a trained decoder)
-``scalars/<refinement_size|consequence_error|  per decision (Scalars)
-persistence_error>``, ``timings/<phase>``
+``scalars/<refinement_size|consequence_error|  per decision (Scalars; a measurement that was
+persistence_error|oracle_error|                not taken, e.g. the oracle's on a replay, is
+oracle_persistence|substitution_change>``,     not logged)
+``timings/<phase>``
+``future``                                     per decision, the future the refiner read
+                                               (``DecisionSettings.future``; TextLog)
 ``episode``                                    a text line per episode (TextLog)
 =============================================  ===============================================
+
+The oracle scalars compare the proposal's t+H imagination and I_t with the proposal's true
+consequence o_{t+H} from a branch of the simulator (``dashboards.session``, module docstring).
 
 Decision entities are logged at the frame on which the decision was made. The file is written
 atomically (``eva_lab.run.atomic_path``): it appears under its name when the recorder closes.
@@ -39,6 +46,16 @@ from eva_lab.envs.perturb import Perturbation
 from eva_lab.loop import DecisionSettings
 from eva_lab.run import RunDir, atomic_path
 from eva_lab.validate import positive_int
+
+SCALARS = (
+    "refinement_size",
+    "consequence_error",
+    "persistence_error",
+    "oracle_error",
+    "oracle_persistence",
+    "substitution_change",
+)
+"""Per-decision measurements of a :class:`~dashboards.session.DecisionRecord` logged under ``scalars/``."""
 
 
 class Recorder:
@@ -89,12 +106,13 @@ class Recorder:
                 rr.LineStrips3D([ee_path(record.ee_start, chunk, episode.action_scale)], colors=[COLORS[name]]),
             )
             self.stream.log(f"actions/{name}", rr.Tensor(chunk, dim_names=("horizon", "action")))
-        for name in ("refinement_size", "consequence_error", "persistence_error"):
+        for name in SCALARS:
             value = getattr(record, name)
             if value is not None:
                 self.stream.log(f"scalars/{name}", rr.Scalars(value))
         for phase, ms in record.timings_ms.items():
             self.stream.log(f"timings/{phase}", rr.Scalars(ms))
+        self.stream.log("future", rr.TextLog(record.settings.future))
         if self.decoder is not None:
             for name, images in decode(self.decoder, record.imagined, self.views).items():
                 for view, image in images.items():
@@ -118,13 +136,14 @@ class Recorder:
 @dataclass(frozen=True)
 class Recording:
     """What :func:`record_rollouts` wrote: ``episodes`` episodes with ``decisions`` decisions to ``path``
-    (under ``perturbation``, ``CATEGORY:LEVEL``, when there was one)."""
+    (under ``perturbation``, ``CATEGORY:LEVEL``, when there was one), the refiner reading ``future``."""
 
     path: Path
     episodes: int
     decisions: int
     successes: int
     perturbation: str | None = None
+    future: str = "imagined"
 
 
 def check_recording_path(out: Path, flag: str = "--out") -> Path:
@@ -163,7 +182,8 @@ def record_rollouts(
     The session is the dashboard's (:func:`dashboards.session.session_on`), so the recording
     holds exactly the streams the dashboard shows; under ``perturbation`` (``CATEGORY[:LEVEL]``)
     the environments are those of ``eva-lab eval --perturb``, so episode i from ``eval_seed(i)``
-    is that evaluation's episode i. Every input is checked before the agent is loaded, and the
+    is that evaluation's episode i. ``settings.future`` is the future the refiner reads (``mean`` and
+    ``shuffled`` build the run's reference futures first). Every input is checked before the agent is loaded, and the
     file is created only after it is, so a rejected or failed recording leaves no ``.rrd`` behind.
     """
     positive_int("episodes", episodes)
@@ -185,7 +205,7 @@ def record_rollouts(
     session.close()
     recorder.close()
     under = None if session.perturbation is None else str(session.perturbation)
-    return Recording(out, episodes, session.decisions_made, successes, under)
+    return Recording(out, episodes, session.decisions_made, successes, under, session.settings.future)
 
 
 def _roll_out(session, episodes: int, seed: int) -> int:

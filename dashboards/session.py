@@ -19,14 +19,35 @@ observed outcome"):
   padded with the stationary action exactly as in Stage 1) and the encoder features actually
   observed K steps later. A t+H imagination is never compared with a t+K observation
   (docs/architecture.md, "Horizon of an imagination"); ``persistence_error`` is the same
-  distance for "nothing moves" (I_t itself), the baseline an imagination has to beat.
+  distance for "nothing moves" (I_t itself), the baseline an imagination has to beat;
+* ``oracle_error`` -- the mean squared difference between the world model's t+H imagination of
+  the proposal (``Decision.proposal_future``, what the refiner reads by default) and the features
+  of the proposal's true consequence o_{t+H}: the proposal's whole chunk executed in a branch of
+  the simulator (``DecisionLoop(query_oracle=True)``, ``eva_lab.futures.true_consequence``), which
+  leaves the episode exactly as it was; ``oracle_persistence`` is the same distance for I_t;
+* ``substitution_change`` -- ||a_refined - a_default||_2 when the refiner read another future than
+  its imagination (``AgentDecision.substitution_change``).
+
+Which future the refiner reads is ``DecisionSettings.future`` (``eva_lab.futures.FUTURES``,
+paper Sec. 3.5 and 3.6: the Verify step's test-time interventions). A future other than
+``imagined`` needs one round of a refiner with a future branch (:func:`session_settings` refuses
+it otherwise); ``mean`` and ``shuffled`` read the run's reference futures
+(``eva_lab.futures.reference_futures``), built once per session on first use. The proposal, and
+so everything measured of it, is the same whichever future the refiner reads.
+
+A dream (:meth:`Session.dream`, issue 14) runs the world model open-loop from the live frame
+for R chunks under the policy's own proposals, each proposed from the last dream (paper Sec. 3.3,
+the imagination fed back as the current features; :func:`probes.dream.dream_rollout`), next to
+what a branch of the live simulator does with the same chunks; the episode is left as it was.
 
 Replay steps through a finished episode of this session or a demonstration of the run
 without re-simulating: the stored MuJoCo state is restored with ``env.set_state`` to pose the
 scene, and the stored images are shown. On a demonstration the agent's decision at each
 decision step is computed from the stored images (``eva_lab.loop.decide``, with the session's
 settings) and drawn next to the expert's chunk, and the consequence error is measured for the
-expert's prefix (the actions that were executed).
+expert's prefix (the actions that were executed). A replay has no live simulator to branch, so a
+demonstration's decisions read the imagination (their ``settings.future`` says ``imagined``) and
+their oracle errors are None.
 
 The camera overlay is the patch-norm heatmap of ``probes.patch_norm``, the one the heatmap
 probe draws.
@@ -50,7 +71,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -61,14 +82,19 @@ from eva_lab.data.demos import DemoFile
 from eva_lab.envs import Observation
 from eva_lab.envs.base import Env, make_env
 from eva_lab.envs.perturb import Perturbation, as_perturbation
+from eva_lab.futures import NEEDS_REFERENCES, FutureReferences, feature_mse, reference_futures
 from eva_lab.loop import DecisionEvent, DecisionLoop, DecisionSettings, decide, decision_noise
 from eva_lab.run import RunDir
 from eva_lab.validate import device as check_device
-from eva_lab.validate import non_negative_int, optional_positive_int
+from eva_lab.validate import flag, non_negative_int, optional_positive_int
+from probes.dream import DreamRollout, dream_rollout
 from probes.patch_norm import heatmap_images, patch_activation
 
 METAWORLD_ACTION_SCALE = 1.0 / 100.0
 """Meta-World moves the end-effector mocap by ``action[:3] * action_scale`` per step."""
+
+DREAM_CHUNKS = 4
+"""Chunks R a dream runs ahead by default (the dashboard's Dream slider starts here)."""
 
 MAX_EPISODES = 5
 """Finished episodes kept for replay (images make an episode tens of megabytes)."""
@@ -85,14 +111,34 @@ COLORS: dict[str, tuple[int, int, int]] = {
 """Colours of the chunks' end-effector paths and of the path so far (dashboard and recording)."""
 
 
-def session_settings(settings: DecisionSettings, can_refine: bool, **changes) -> DecisionSettings:
+def session_settings(
+    settings: DecisionSettings, can_refine: bool, *, reads_future: bool = True, **changes
+) -> DecisionSettings:
     """``settings`` with ``changes`` as the dashboard decides with them: the refiner always runs when there is one.
 
-    Without a refiner the proposal is executed in one round, whatever the settings ask for.
+    Without a refiner the proposal is executed in one round, whatever the settings ask for. A
+    future other than ``imagined`` is refused (``ValueError``) without a refiner, or where the
+    refiner has no future branch (``reads_future=False``): there is no future input to replace.
     """
     values = {item.name: getattr(settings, item.name) for item in fields(DecisionSettings)} | changes
+    if values["future"] != "imagined" and not (can_refine and reads_future):
+        missing = "no refiner" if not can_refine else "a refiner without a future branch"
+        raise ValueError(
+            f"future={values['future']!r} replaces the refiner's future input, but this agent has {missing}; "
+            "expected future='imagined'"
+        )
     overrides = {"refine": True} if can_refine else {"mode": "proposal", "rounds": 1, "refine": False}
     return DecisionSettings(**(values | overrides))
+
+
+def can_branch(env: Env) -> bool:
+    """Whether ``env`` can branch its simulator (``Env.branch``), which the oracle's true consequence needs."""
+    try:
+        with env.branch():
+            pass
+    except NotImplementedError:
+        return False
+    return True
 
 
 @dataclass
@@ -121,7 +167,8 @@ class DecisionRecord:
     ``executed_steps`` actions were executed. ``imagined`` holds the world model's features
     ``(N, d_v)`` for each chunk truncated to that prefix, ``features`` and ``observed`` the
     encoder features of the frame decided on and of the frame the prefix led to (None at the
-    end of a demonstration).
+    end of a demonstration). The oracle fields compare the proposal's t+H imagination with its
+    true consequence (module docstring); they are None where no simulator branch was taken.
     """
 
     index: int
@@ -138,6 +185,16 @@ class DecisionRecord:
     persistence_error: float | None
     timings_ms: dict[str, float]
     settings: DecisionSettings
+    proposal_future: torch.Tensor | None = None
+    """The world model's t+H imagination of the proposal's whole chunk ``(N, d_v)`` (with a true future)."""
+    true_future: torch.Tensor | None = None
+    """Features ``(N, d_v)`` of the proposal's true consequence o_{t+H} (None on a demonstration)."""
+    oracle_error: float | None = None
+    """``feature_mse(proposal_future, true_future)``: how far the imagination the refiner reads is from the truth."""
+    oracle_persistence: float | None = None
+    """``feature_mse(features, true_future)``: the same for "nothing moves"."""
+    substitution_change: float | None = None
+    """||a_refined - a_default||_2 when the refiner read another future (None: it read the imagination)."""
 
 
 @dataclass
@@ -229,10 +286,16 @@ class Session:
         env_factory: Callable[..., Env] = make_env,
         observers: list[Observer] | None = None,
         perturbation: Perturbation | str | None = None,
+        run: Path | None = None,
+        query_oracle: bool = True,
     ) -> None:
         self.agent = agent
         self.perturbation = as_perturbation(perturbation)
-        self.settings = session_settings(settings or DecisionSettings(), self.can_refine)
+        self.run = None if run is None else Path(run)
+        self.query_oracle = flag("query_oracle", query_oracle)
+        self.references: FutureReferences | None = None
+        self.loop: DecisionLoop | None = None
+        self.settings = self._checked(session_settings(settings or DecisionSettings(), **self._abilities))
         self.demos = Path(demos) if demos is not None and Path(demos).is_file() else None
         self.demo_keys: list[str] = []
         if self.demos is not None:
@@ -244,7 +307,6 @@ class Session:
         self._env_factory = env_factory
         self.env: Env | None = None
         self._env_perturbation: Perturbation | None = None
-        self.loop: DecisionLoop | None = None
         self._replay_env: Env | None = None
         self._replay_key: tuple | None = None
         self._heat: tuple[Frame, str, torch.Tensor] | None = None
@@ -258,6 +320,27 @@ class Session:
     @property
     def can_refine(self) -> bool:
         return self.agent.model.refiner is not None
+
+    @property
+    def can_substitute(self) -> bool:
+        """Whether the refiner reads a future that another one can replace (``DecisionSettings.future``)."""
+        return self.can_refine and bool(self.agent.model.refiner.use_future)
+
+    @property
+    def _abilities(self) -> dict[str, bool]:
+        return {"can_refine": self.can_refine, "reads_future": self.can_substitute}
+
+    def _checked(self, settings: DecisionSettings) -> DecisionSettings:
+        """``settings``, with the run's reference futures built first when their future reads them."""
+        if settings.future in NEEDS_REFERENCES and self.references is None:
+            if self.run is None:
+                raise ValueError(
+                    f"future={settings.future!r} reads the run's reference futures, but the session has no run"
+                )
+            self.references = reference_futures(self.run, self.agent)
+            if self.loop is not None:
+                self.loop.references = self.references
+        return settings
 
     @property
     def action_scale(self) -> float:
@@ -300,8 +383,9 @@ class Session:
         task = task or self.env.task
         seed = self.live.seed if seed is None else seed
         self._use_task(task)
-        self.loop = DecisionLoop(self.agent, self.env, self.settings, keep_states=True)
+        self.loop = DecisionLoop(self.agent, self.env, self.settings, keep_states=True, references=self.references)
         observation = self.loop.reset(seed)
+        self.loop.query_oracle = self.query_oracle and can_branch(self.env)
         if self.live is not None and self.live.frames:
             self.episodes = (self.episodes + [self.live])[-MAX_EPISODES:]
         self._episodes_started += 1
@@ -392,6 +476,8 @@ class Session:
         record = self._record(
             event.decision, chunks, self.settings.mode, len(event.executed), start, observed, self.settings
         )
+        if event.true_future is not None:
+            self._measure_oracle(record, event.decision, event.true_future)
         self.live.decisions.append(record)
         self._notify("on_decision", self.live, record)
         return record
@@ -451,9 +537,59 @@ class Session:
             persistence_error=persistence,
             timings_ms={**model.timings_ms, "encode": decision.encode_ms},
             settings=settings,
+            substitution_change=decision.substitution_change,
         )
         self.decisions_made += 1
         return record
+
+    def _measure_oracle(self, record: DecisionRecord, decision, true_future: torch.Tensor) -> None:
+        """Fill ``record``'s oracle fields: the proposal's t+H imagination and I_t against its true consequence.
+
+        The imagination is the decision's own (``Decision.proposal_future``); a decision that did
+        not imagine the proposal (a refiner without a future branch) has it imagined here for the
+        whole chunk, the same world-model call without padding.
+        """
+        imagined = decision.decision.proposal_future
+        if imagined is None:
+            horizon = self.agent.config.action.horizon
+            imagined = self.agent.imagine_prefix(record.features, [record.chunks["proposal"]], horizon)[0]
+        else:
+            imagined = imagined[0].detach().cpu()
+        true_future = true_future.detach().cpu()
+        record.proposal_future, record.true_future = imagined, true_future
+        record.oracle_error = float(feature_mse(imagined, true_future))
+        record.oracle_persistence = float(feature_mse(record.features, true_future))
+
+    # -- dream ---------------------------------------------------------------------------
+    @property
+    def can_dream(self) -> bool:
+        """Whether the live environment can branch its simulator, which a dream's simulator truth needs."""
+        return self.env is not None and can_branch(self.env)
+
+    def dream(self, chunks: int = DREAM_CHUNKS) -> DreamRollout:
+        """Dream ``chunks`` chunks ahead of the live episode's current frame (:func:`probes.dream.dream_rollout`).
+
+        The policy's proposals (with the session's Euler steps) are imagined one after the other by
+        the world model and executed in one branch of the live simulator, so the live episode, and
+        its next decision, are exactly as they were; the flow noise is :func:`probes.dream.dream_noise`
+        of the live episode's task and seed. Works while a replay is on screen (the live episode
+        dreams) and after the episode ended (a branch lifts the time limit).
+        """
+        if not self.can_dream:
+            raise ValueError(
+                f"the live environment of {self.live.task} cannot branch its simulator, so a dream has no "
+                "simulator truth to be compared with; expected a Meta-World task"
+            )
+        return dream_rollout(
+            self.agent,
+            self.env,
+            self.loop.current_observation(),
+            self.live.instruction,
+            chunks=chunks,
+            seed=self.live.seed or 0,
+            steps=self.settings.steps,
+            encoded=self.loop.current_encoding(),
+        )
 
     # -- replay -------------------------------------------------------------------------
     def replay_sources(self) -> list[str]:
@@ -535,9 +671,10 @@ class Session:
     def _demo_decision(self, episode: Episode, step: int) -> DecisionRecord:
         """The agent's decision on a stored demonstration frame, next to the expert's chunk.
 
-        The decision's noise is the evaluation's for decision ``step`` of the demonstration's seed.
+        The decision's noise is the evaluation's for decision ``step`` of the demonstration's seed;
+        the refiner reads the imagination (there is no live simulator to branch; module docstring).
         """
-        settings, frame = self.settings, episode.frames[step]
+        settings, frame = replace(self.settings, future="imagined"), episode.frames[step]
         encoded = self.agent.encode_observation(frame.observation)
         noise = self._noise(episode, step)
         decision = decide(self.agent, frame.observation, episode.instruction, settings, noise, encoded)
@@ -572,8 +709,12 @@ class Session:
         return heatmap_images(frame.images, self.frame_tokens(frame, kind), vision.views, vision.grid_size)
 
     def update_settings(self, **changes) -> DecisionSettings:
-        """New settings for the next decision; a replayed demo's decisions are recomputed with them."""
-        self.settings = session_settings(self.settings, self.can_refine, **changes)
+        """New settings for the next decision; a replayed demo's decisions are recomputed with them.
+
+        ``ValueError`` (and the settings stay as they were) for a future this agent cannot use or
+        whose reference futures the run cannot provide (:func:`session_settings`).
+        """
+        self.settings = self._checked(session_settings(self.settings, **self._abilities, **changes))
         if self.replay is not None and self.replay.expert is not None:
             self.replay.decisions.clear()
             self.seek(self.cursor)
@@ -621,7 +762,8 @@ def check_request(
 ) -> str:
     """Check what a session is asked for before anything is loaded, created or started; returns the checkpoint name.
 
-    The run's config (``--k`` K must not exceed its chunk horizon H), the checkpoint (see
+    The run's config (``--k`` K must not exceed its chunk horizon H; a ``--future`` other than
+    ``imagined`` needs a refiner with a future branch), the checkpoint (see
     :func:`checkpoint_name`), the task, the start seed, the time limit, the torch device and the
     perturbation (:func:`eva_lab.envs.perturb.as_perturbation`).
     """
@@ -641,7 +783,24 @@ def check_request(
             f"--k (execute) K={execute} exceeds the chunk horizon H={horizon} of run {run}; "
             f"expected 1 <= K <= {horizon}"
         )
-    return checkpoint_name(run, checkpoint)
+    name = checkpoint_name(run, checkpoint)
+    check_future(run, name, (settings or DecisionSettings()).future)
+    return name
+
+
+def check_future(run: Path, checkpoint: str, future: str) -> None:
+    """``ValueError`` unless ``future`` is ``imagined`` or ``checkpoint``'s refiner reads the future (its sidecar)."""
+    from eva_lab.agent import policy_sidecar
+    from eva_lab.config import EvaConfig
+
+    if future == "imagined":
+        return
+    refiner = EvaConfig.from_dict(policy_sidecar(run, checkpoint)["config"]).refiner
+    if not refiner.use_future:
+        raise ValueError(
+            f"--future {future} replaces the refiner's future input, but checkpoint {checkpoint!r} of run {run} has a "
+            "refiner without a future branch (a 'no-future' variant); expected --future imagined"
+        )
 
 
 def load_agent(run: Path, checkpoint: str = "", device: str = "cpu"):
@@ -687,11 +846,12 @@ def session_on(
     max_steps: int | None = None,
     observers: list[Observer] | None = None,
     perturbation: Perturbation | str | None = None,
+    query_oracle: bool = True,
 ) -> Session:
-    """A session of ``agent`` on ``run``'s task (see :func:`default_task`) and demonstrations.
+    """A session of ``agent`` on ``run``'s task (see :func:`default_task`), demonstrations and reference futures.
 
     Environments are ``make_env(task, resolution, max_steps=..., perturbation=...)``, as
-    ``eva-lab eval`` makes them.
+    ``eva-lab eval`` makes them; ``query_oracle=False`` skips each decision's true consequence.
     """
     factory = make_env if max_steps is None else functools.partial(make_env, max_steps=max_steps)
     return Session(
@@ -703,4 +863,6 @@ def session_on(
         env_factory=factory,
         observers=observers,
         perturbation=perturbation,
+        run=Path(run),
+        query_oracle=query_oracle,
     )

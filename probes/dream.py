@@ -50,10 +50,11 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from eva_lab.agent import EvaAgent, check_features  # noqa: E402
+from eva_lab.agent import Encoded, EvaAgent, check_features  # noqa: E402
 from eva_lab.config import EvaConfig  # noqa: E402
 from eva_lab.envs import eval_seed, make_env  # noqa: E402
-from eva_lab.loop import DecisionLoop, DecisionSettings  # noqa: E402
+from eva_lab.futures import feature_mse  # noqa: E402
+from eva_lab.loop import DecisionLoop, DecisionSettings, decision_noise  # noqa: E402
 from eva_lab.model.checkpoint import valid_sidecar  # noqa: E402
 from eva_lab.run import RunDir  # noqa: E402
 from eva_lab.validate import (  # noqa: E402
@@ -109,6 +110,131 @@ def dream_chain(agent: EvaAgent, features: torch.Tensor, chunks: Sequence[np.nda
     for chunk in normalised:
         current = imagine_next(agent.model.imaginer, current, chunk[None])
         out.append(current[0].cpu())
+    return out
+
+
+# -- the dashboard's dream mode: dreaming ahead of the simulator --------------------------------
+DREAM_NOISE_OFFSET = 10_000
+"""Round r of :func:`dream_rollout` draws the flow noise of decision ``DREAM_NOISE_OFFSET + r``
+(:func:`eva_lab.loop.decision_noise`), a decision index no episode reaches, so a dream never
+reuses a live decision's noise and is the same every time it is made from the same state."""
+
+
+def dream_noise(task: str, seed: int, chunks: int, horizon: int, action_dim: int) -> list[torch.Tensor]:
+    """The flow noise ``(1, H, d_a)`` of rounds r = 1..``chunks`` of a dream in an episode of ``task`` from ``seed``."""
+    positive_int("chunks", chunks)
+    return [decision_noise(task, seed, DREAM_NOISE_OFFSET + r, horizon, action_dim) for r in range(1, chunks + 1)]
+
+
+@dataclass
+class DreamRound:
+    """Round ``r`` of a dream: the raw chunk the policy proposed from the dreamed features I_hat_{t+(r-1)H},
+    the world model's I_hat_{t+rH} ``dreamed`` ``(N, d_v)``, and what the simulator did with the same chunks:
+    ``true_images`` ``{view: (h, w, 3)}`` uint8 of o_{t+rH} and their ``true_features`` ``(N, d_v)``;
+    ``latent_error`` = feature_mse(dreamed, true) and ``copy_error`` = feature_mse(I_t, true)."""
+
+    r: int
+    chunk: np.ndarray
+    dreamed: torch.Tensor
+    true_images: dict[str, np.ndarray]
+    true_features: torch.Tensor
+    latent_error: float
+    copy_error: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The round's chunk and errors (features and images are left out: they are large)."""
+        return {
+            "r": self.r,
+            "chunk": self.chunk.tolist(),
+            "latent_error": self.latent_error,
+            "copy_error": self.copy_error,
+        }
+
+
+@dataclass
+class DreamRollout:
+    """A dream of ``len(rounds)`` chunks from features ``start`` ``(N, d_v)`` of o_t, with its flow-noise ``seed``."""
+
+    task: str
+    seed: int
+    horizon: int
+    start: torch.Tensor
+    rounds: list[DreamRound]
+
+    @property
+    def chunks(self) -> list[np.ndarray]:
+        """The raw ``(H, d_a)`` chunks in the order they were proposed (and executed)."""
+        return [round_.chunk for round_ in self.rounds]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "seed": self.seed,
+            "horizon": self.horizon,
+            "noise_decisions": [DREAM_NOISE_OFFSET + round_.r for round_ in self.rounds],
+            "error": "feature_mse (mean squared difference of the (N, d_v) features)",
+            "rounds": [round_.to_dict() for round_ in self.rounds],
+        }
+
+
+def dream_rollout(
+    agent: EvaAgent,
+    env: Any,
+    observation: Any,
+    instruction: str,
+    chunks: int = CHAINS,
+    noise: Sequence[torch.Tensor] | None = None,
+    seed: int = 0,
+    steps: int | None = None,
+    encoded: Encoded | None = None,
+) -> DreamRollout:
+    """Dream ``chunks`` chunks ahead of o_t (``observation``, the state ``env`` is in) under the policy's own proposals.
+
+    Round r: the policy proposes a chunk (Stage 2, ``mode="proposal"``, ``steps`` Euler steps) from
+    the current features -- I_t for r = 1, the dream I_hat_{t+(r-1)H} after that -- and the world
+    model imagines it, I_hat_{t+rH} = W(I_hat_{t+(r-1)H}, a), so the dreamed features are
+    :func:`dream_chain` of the proposed chunks. The simulator executes the same chunks (clipped)
+    one after the other inside one ``env.branch()``, so ``env`` is left exactly where it was, and
+    o_{t+rH} after each is encoded to score the dream. ``noise``: one ``(1, H, d_a)`` flow sample
+    per round (None: :func:`dream_noise` of ``env.task`` and ``seed``); ``encoded``: I_t if
+    already encoded (None: encode ``observation``).
+    """
+    positive_int("chunks", chunks)
+    noise = dream_noise(env.task, seed, chunks, agent.horizon, agent.action_dim) if noise is None else list(noise)
+    if len(noise) != chunks:
+        raise ValueError(f"noise must hold one flow sample per round ({chunks}), got {len(noise)}")
+    start = (encoded or agent.encode_observation(observation)).features
+    features, proposed, dreamed = start, [], []
+    for sample in noise:
+        decision = agent.decide(
+            observation, instruction, mode="proposal", steps=steps, noise=sample, encoded=Encoded(features, 0.0)
+        )
+        proposed.append(decision.proposal_actions)
+        features = agent.imagine_prefix(features, [proposed[-1]], agent.horizon)[0]
+        dreamed.append(features)
+    truths = simulate_chunks(env, proposed)
+    rounds = []
+    for r, (chunk, dream, truth) in enumerate(zip(proposed, dreamed, truths), start=1):
+        true = agent.encode_observation(truth).features
+        rounds.append(
+            DreamRound(
+                r, chunk, dream, truth.images, true, float(feature_mse(dream, true)), float(feature_mse(start, true))
+            )
+        )
+    return DreamRollout(task=env.task, seed=seed, horizon=agent.horizon, start=start, rounds=rounds)
+
+
+def simulate_chunks(env: Any, chunks: Sequence[np.ndarray]) -> list[Any]:
+    """The observation after each raw ``(H, d_a)`` chunk (clipped), executed one after the other in one branch
+    of ``env``'s simulator (:meth:`eva_lab.envs.Env.branch`: the episode is left exactly as it was)."""
+    low, high = env.action_bounds
+    out = []
+    with env.branch():
+        for chunk in chunks:
+            actions = np.clip(np.asarray(chunk, dtype=np.float64), low, high)
+            for i, action in enumerate(actions):
+                step = env.step(action, observe=i == len(actions) - 1)
+            out.append(step.observation)
     return out
 
 

@@ -36,12 +36,14 @@ against the main checkpoint's and whether training was shortened. A resumed stud
 settings keeps the fraction recorded in ``study.json`` (its own evaluations would otherwise change
 the estimate).
 
-Robustness. After the tables the study runs the robustness probes of ``probes`` (``probes``
-setting; default both): :mod:`probes.robustness` (paper Sec. 4.2's perturbation table, Stage 2 vs
-Stage 3 per category, on the same scale as the tables; it reuses every evaluation it finds, so a
-rerun costs seconds) and :mod:`probes.drift` (skipped when ``probes/drift.json`` was made from the
-very checkpoint saves on disk). So ``make demo && make study`` leaves no section of the report
-missing. Each probe's wall time is recorded in ``study.json`` (``probes``).
+Robustness and diagnostics. After the tables the study runs the probes of ``probes`` (``probes``
+setting; default all of :data:`PROBES`): :mod:`probes.robustness` (paper Sec. 4.2's perturbation
+table, Stage 2 vs Stage 3 per category, on the same scale as the tables; it reuses every evaluation
+it finds, so a rerun costs seconds), :mod:`probes.verify` (the Verify step's interventions on the
+same scale; it resumes part by part), and :mod:`probes.drift`, :mod:`probes.dream` and
+:mod:`probes.linear` (each skipped when its result was made from the very checkpoint saves on
+disk). So ``make demo && make study`` leaves no section of the report missing. Each probe's wall
+time is recorded in ``study.json`` (``probes``).
 
 This module also holds the ``eva-lab study`` command (:func:`study`, a thin wrapper that prints a
 summary per table), and is the one place in ``probes`` that calls up into ``reports``.
@@ -110,8 +112,11 @@ LOAD_S = 2.0
 FRACTION_STEP = 0.01
 """The grain of a training fraction chosen to fit the budget."""
 
-PROBES = ("robustness", "drift")
+PROBES = ("robustness", "drift", "verify", "dream", "linear")
 """The probes the study runs after the tables (module docstring, "Robustness")."""
+
+SKIPPED_WHEN_CURRENT = ("drift", "dream", "linear")
+"""Probes skipped when their result was made from the very checkpoint saves on disk (the others resume)."""
 
 
 @dataclass(frozen=True)
@@ -784,21 +789,26 @@ def _made_from_these_checkpoints(plan: StudyPlan, name: str) -> bool:
 
 
 def run_robustness_probe(plan: StudyPlan, name: str) -> dict[str, Any]:
-    """Run probe ``name`` (robustness or drift) through its library on the study's scale; its record."""
-    if name == "drift" and _made_from_these_checkpoints(plan, name):
+    """Run probe ``name`` (one of :data:`PROBES`) through its library on the study's scale; its record."""
+    if name in SKIPPED_WHEN_CURRENT and _made_from_these_checkpoints(plan, name):
         return {"status": "skipped", "wall_s": 0.0, "result": str(plan.run.probe_result(name))}
     started = time.perf_counter()
+    s = plan.scale.settings
+    scale = dict(episodes_per_task=s.episodes_per_task, execute=s.execute, max_steps=s.max_steps)
     if name == "robustness":
         from probes.robustness import RobustnessSettings
         from probes.robustness import run_probe as robustness
 
-        s = plan.scale.settings
-        scale = dict(episodes_per_task=s.episodes_per_task, execute=s.execute, max_steps=s.max_steps)
         _, path = robustness(plan.run.root, RobustnessSettings(**scale, workers=s.workers, device=s.device))
-    else:
-        from probes.drift import run_probe as drift
+    elif name == "verify":
+        from probes.verify import VerifySettings
+        from probes.verify import run_probe as verify
 
-        _, path = drift(plan.run.root)
+        _, path = verify(plan.run.root, VerifySettings(**scale, workers=s.workers, device=s.device))
+    else:
+        from probes import dream, drift, linear
+
+        _, path = {"drift": drift, "dream": dream, "linear": linear}[name].run_probe(plan.run.root)
     return {"status": "ran", "wall_s": time.perf_counter() - started, "result": str(path)}
 
 
@@ -896,7 +906,7 @@ def study(
         budget_minutes: A wall-time budget (> 0): without --training-fraction, every variant's training is
             shortened by the same factor until the study's estimate (from this run's logs) fits it.
         timing_repeats: Decisions timed per row of the steps table, after 5 warm-up decisions (>= 1).
-        probes: Robustness probes run after the tables (robustness, drift; none with --probes).
+        probes: Probes run after the tables (robustness, drift, verify, dream, linear; none with --probes).
     """
     from rich.console import Console
 

@@ -521,3 +521,246 @@ def test_bench_returns_its_measurements_and_main_prints_them(tmp_path, capsys, m
     monkeypatch.setattr(bench_module, "bench", lambda *args: result)
     assert bench_module.main(preset="tiny") == 0
     assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(result.to_dict()))
+
+
+# -- the Verify step's future control (issue 13) ----------------------------------------------
+@pytest.fixture(scope="module")
+def trained_agent(tiny_run):
+    from eva_lab.agent import EvaAgent
+
+    return EvaAgent.from_run(tiny_run)
+
+
+def no_future_run(root) -> object:
+    """A random-initialised tiny run whose Stage 3 checkpoint is the refiner without a future branch ("no-future")."""
+    import dataclasses
+
+    from eva_lab.config import preset
+    from eva_lab.data.normalize import ActionNormalizer
+    from eva_lab.model.checkpoint import save_checkpoint
+    from eva_lab.model.eva import Eva
+    from eva_lab.run import RunDir
+
+    base = preset("tiny")
+    config = dataclasses.replace(base, refiner=dataclasses.replace(base.refiner, use_future=False))
+    run = RunDir(root)
+    run.ensure_config(config=base)
+    dim = config.action.dim
+    ActionNormalizer(mean=np.zeros(dim), std=np.full(dim, 0.5)).save(run.normalization)
+    metadata = {"stage": 3, "variant": "no-future", "step": 0, "steps": 0}
+    save_checkpoint(run.checkpoint("stage3"), Eva(config), config, metadata=metadata)
+    return run.root
+
+
+def run_session(agent, run, future, max_steps=12, **options):
+    """Every decision of one episode of a session that executes the proposal while the refiner reads ``future``."""
+    from dashboards.session import session_on
+
+    settings = DecisionSettings(mode="proposal", execute=4, refine=True, future=future)
+    session = session_on(agent, run, "reach-v3", 3, settings, max_steps, **options)
+    try:
+        while not session.ended:
+            session.step()
+        return session.live
+    finally:
+        session.close()
+
+
+def test_a_substituted_future_changes_the_refinement_not_the_proposal(trained_agent, tiny_run):
+    imagined = run_session(trained_agent, tiny_run, "imagined")
+    assert len(imagined.decisions) == 3
+    assert all(d.substitution_change is None and d.settings.future == "imagined" for d in imagined.decisions)
+    for future in ("oracle", "current", "mean"):
+        episode = run_session(trained_agent, tiny_run, future)
+        assert len(episode.decisions) == len(imagined.decisions), future
+        for ours, theirs in zip(episode.decisions, imagined.decisions):
+            np.testing.assert_array_equal(ours.chunks["proposal"], theirs.chunks["proposal"])
+            assert ours.settings.future == future and ours.substitution_change > 0, future
+            assert not np.array_equal(ours.chunks["refined"], theirs.chunks["refined"]), future
+            assert ours.oracle_error == pytest.approx(theirs.oracle_error, rel=1e-5), future
+
+
+def test_the_oracle_error_compares_the_proposals_imagination_with_its_true_consequence(trained_agent, tiny_run):
+    from eva_lab.futures import feature_mse
+
+    first = run_session(trained_agent, tiny_run, "imagined").decisions[0]
+    assert np.isfinite(first.oracle_error) and np.isfinite(first.oracle_persistence)
+    assert first.oracle_error == float(feature_mse(first.proposal_future, first.true_future))
+    assert first.oracle_persistence == float(feature_mse(first.features, first.true_future))
+    horizon = trained_agent.config.action.horizon
+    expected = trained_agent.imagine_prefix(first.features, [first.chunks["proposal"]], horizon)[0]
+    torch.testing.assert_close(first.proposal_future, expected, rtol=1e-4, atol=1e-5)
+    with make_env("reach-v3", resolution=trained_agent.config.vision.resolution) as env:
+        env.reset(3)  # the first decision is made at the start: execute its whole proposal here
+        low, high = env.action_bounds
+        for action in np.clip(first.chunks["proposal"], low, high):
+            env.step(action)
+        truth = trained_agent.encode_observation(env.observe()).features
+    torch.testing.assert_close(first.true_future, truth)
+
+
+def test_querying_the_oracle_leaves_the_live_episode_alone(agent, tmp_path):
+    run = random_run(tmp_path / "tiny", "tiny")
+    plain = run_session(agent, run, "imagined", max_steps=20, query_oracle=False)
+    queried = run_session(agent, run, "imagined", max_steps=20)
+    assert all(d.true_future is None and d.oracle_error is None for d in plain.decisions)
+    assert all(d.true_future is not None and d.oracle_error is not None for d in queried.decisions)
+    assert len(plain.frames) == len(queried.frames) == 21
+    for ours, theirs in zip(queried.frames, plain.frames):
+        np.testing.assert_array_equal(ours.state, theirs.state)
+    for ours, theirs in zip(queried.decisions, plain.decisions):
+        for name in ("proposal", "refined"):
+            np.testing.assert_array_equal(ours.chunks[name], theirs.chunks[name])
+
+
+def test_a_demonstrations_decisions_read_the_imagination_and_have_no_oracle(trained_agent, tiny_run):
+    from dashboards.session import session_on
+
+    settings = DecisionSettings(execute=4, future="current")
+    session = session_on(trained_agent, tiny_run, "reach-v3", 3, settings, max_steps=12)
+    try:
+        episode = session.start_replay(session.replay_sources()[-1])
+        record = episode.decision_at(0)
+        assert record.settings.future == "imagined" and session.settings.future == "current"
+        assert record.oracle_error is None and record.true_future is None and record.substitution_change is None
+    finally:
+        session.close()
+
+
+def test_the_difference_image_is_grey_where_the_decoded_futures_agree():
+    from dashboards.futures import amplified_difference
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)
+    same = amplified_difference(image, image.copy(), 8.0)
+    assert np.all(same.image == 0.5) and same.max_abs == 0.0 and np.all(same.to_uint8() == 128)
+    other = np.clip(image.astype(int) + rng.integers(-3, 4, image.shape), 0, 255).astype(np.uint8)
+    assert np.all(amplified_difference(image, other, 0.0).image == 0.5)
+    gained = amplified_difference(image, other, 8.0)
+    delta = (other.astype(float) - image) / 255.0
+    np.testing.assert_allclose(gained.image, np.clip(0.5 + 8.0 * delta, 0.0, 1.0))
+    assert gained.max_abs == pytest.approx(np.abs(delta).max()) and gained.max_abs > 0
+    with pytest.raises(ValueError, match="gain must be a finite number >= 0"):
+        amplified_difference(image, other, -1.0)
+
+
+def test_a_future_the_agent_cannot_use_is_refused_and_the_control_is_off(tmp_path):
+    from dashboards.app import start
+    from dashboards.recorder import record_rollouts
+    from eva_lab.agent import EvaAgent
+
+    run = no_future_run(tmp_path / "nofuture")
+    session = session_for(EvaAgent.from_run(run), execute=4)
+    try:
+        assert not session.can_substitute
+        with pytest.raises(ValueError, match="refiner without a future branch; expected future='imagined'"):
+            session.update_settings(future="oracle")
+        assert session.settings.future == "imagined"
+    finally:
+        session.close()
+    with pytest.raises(ValueError, match=r"without a future branch \(a 'no-future' variant\)"):
+        record_rollouts(run, tmp_path / "x.rrd", task="reach-v3", settings=DecisionSettings(future="oracle"))
+    assert not (tmp_path / "x.rrd").exists()
+
+    app = start(run, task="reach-v3", port=0, max_steps=12)
+    try:
+        assert app.future.disabled and "without a future branch" in app.future_note.content
+        app.future.value = "oracle"  # what a tab could still send
+        for _ in range(3):
+            app.worker.submit(lambda: None).result()
+        assert app.error is None and app.session.settings.future == "imagined" and app.future.value == "imagined"
+        assert "**refused**" in app.future_note.content
+        assert app.advance().oracle_error is not None  # the oracle's error is measured all the same
+    finally:
+        app.close()
+
+
+def test_the_future_control_and_the_difference_image_in_the_app(tiny_run):
+    from dashboards.app import start
+
+    app = start(tiny_run, task="reach-v3", port=0, max_steps=12)
+
+    def idle():
+        for _ in range(2):
+            app.worker.submit(lambda: None).result()
+
+    try:
+        session = app.session
+        app.rounds.value = 3
+        app.future.value = "current"
+        idle()
+        assert (session.settings.future, session.settings.rounds) == ("current", 1) and app.rounds.disabled
+        record = app.advance()
+        assert record.settings.future == "current" and record.substitution_change is not None
+        assert app.error is None and "max |Δ|" in app.difference_caption.content
+        view = agent_view(session)
+        assert app.differences[view].visible
+        app.gain.value = 0.0
+        idle()
+        assert np.all(app.differences[view].image == 128)  # no gain: every pixel is mid-grey
+        app.future.value = "imagined"
+        idle()
+        assert (session.settings.future, session.settings.rounds, app.rounds.disabled) == ("imagined", 3, False)
+        assert app.error is None
+    finally:
+        app.close()
+
+
+# -- the dream mode (issue 14) ------------------------------------------------------------------
+def test_a_dream_leaves_the_live_episode_and_its_next_decision_alone(trained_agent, tiny_run):
+    from dashboards.session import session_on
+
+    settings = DecisionSettings(execute=4)
+    dreaming, plain = (session_on(trained_agent, tiny_run, "reach-v3", 3, settings, max_steps=20) for _ in range(2))
+    try:
+        for session in (dreaming, plain):
+            session.step()
+        state, frames = dreaming.env.get_state().copy(), len(dreaming.live.frames)
+        rollout = dreaming.dream(3)
+        assert [d.r for d in rollout.rounds] == [1, 2, 3] and dreaming.can_dream
+        assert torch.equal(rollout.start, dreaming.loop.current_encoding().features)
+        np.testing.assert_array_equal(dreaming.env.get_state(), state)  # bit for bit
+        assert len(dreaming.live.frames) == frames and dreaming.decisions_made == 1
+        ours, theirs = dreaming.step(), plain.step()
+        for name in ("proposal", "refined"):
+            np.testing.assert_array_equal(ours.chunks[name], theirs.chunks[name])
+        np.testing.assert_array_equal(dreaming.live.frames[-1].state, plain.live.frames[-1].state)
+        assert ours.oracle_error == theirs.oracle_error
+    finally:
+        dreaming.close()
+        plain.close()
+
+
+def test_the_dream_button_fills_the_dream_tab(tiny_run):
+    from dashboards.app import DISPLAY_SIZE, start
+
+    app = start(tiny_run, task="reach-v3", port=0, max_steps=12)
+    try:
+        session = app.session
+        app.advance()
+        state = session.env.get_state().copy()
+        app.dream_chunks.value = 2
+        app.worker.submit(lambda: None).result()
+        rollout = app.dream()
+        assert len(rollout.rounds) == 2 and app.error is None
+        np.testing.assert_array_equal(session.env.get_state(), state)
+        cell = DISPLAY_SIZE // 2
+        view = agent_view(session)
+        image = app.dream_images[view].image
+        assert app.dream_images[view].visible and image.shape[:2] == (2 * cell + 2, 2 * cell + 2)  # r rows, 2 columns
+        last = rollout.rounds[-1].true_images[view]
+        np.testing.assert_array_equal(
+            image[-cell:, -cell:], last.repeat(cell // last.shape[0], 0).repeat(cell // last.shape[1], 1)
+        )
+        assert "decoded dream | simulator" in app.dream_caption.content
+        assert all(f"{d.latent_error:.4f} | {d.copy_error:.4f}" in app.dream_errors.content for d in rollout.rounds)
+        np.testing.assert_array_equal(app.dream_plot.data[0], [1.0, 2.0])
+        np.testing.assert_array_equal(app.dream_plot.data[2], [d.copy_error for d in rollout.rounds])
+        app.decoder = None  # without a decoder: the simulator's frames and the errors, and a note
+        app.worker.submit(app.draw_dream).result()
+        assert app.dream_images[view].image.shape[:2] == (2 * cell + 2, cell)
+        assert "decoder not trained" in app.dream_caption.content
+        k = session.settings.execute
+        assert app.advance().step == k and app.error is None  # the live episode goes on from where it was
+    finally:
+        app.close()

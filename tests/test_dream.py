@@ -156,3 +156,83 @@ def test_bad_arguments_are_refused_before_any_work(tiny_run):
         dream.measure_dream(tiny_run, execute=3, progress=False)
     with pytest.raises(ValueError, match="checkpoint"):
         dream.measure_dream(tiny_run, checkpoint="../stage3", progress=False)
+
+
+# -- the dashboard's dream mode: dream_rollout ----------------------------------------------------
+ROUNDS, SEED = 3, 3
+
+
+def moves(agent) -> np.ndarray:
+    """A few fixed actions that take the episode off its start before it dreams."""
+    return np.tile(np.linspace(-0.5, 0.5, agent.action_dim, dtype=np.float32), (5, 1))
+
+
+def replayed(agent, actions: np.ndarray):
+    """A fresh reach-v3 env from SEED with ``actions`` (clipped) executed, and its observation."""
+    from eva_lab.envs import make_env
+
+    env = make_env("reach-v3", resolution=agent.config.vision.resolution)
+    env.reset(SEED)
+    low, high = env.action_bounds
+    for action in np.clip(actions, low, high):
+        env.step(action, observe=False)
+    return env, env.observe()
+
+
+@pytest.fixture(scope="module")
+def dreamed(agent):
+    """A dream of ROUNDS chunks a few steps into an episode: (rollout, states before and after, o_t, instruction)."""
+    env, observation = replayed(agent, moves(agent))
+    with env:
+        before = env.get_state().copy()
+        rollout = dream.dream_rollout(agent, env, observation, env.instruction, chunks=ROUNDS, seed=SEED)
+        return rollout, before, env.get_state().copy(), observation, env.instruction
+
+
+def test_a_dream_chains_the_policys_own_proposals_as_dream_chain_does(agent, dreamed):
+    from eva_lab.agent import Encoded
+
+    rollout, _, _, observation, instruction = dreamed
+    assert [d.r for d in rollout.rounds] == list(range(1, ROUNDS + 1))
+    chained = dream.dream_chain(agent, rollout.start, rollout.chunks)
+    assert all(torch.equal(ours, theirs) for ours, theirs in zip((d.dreamed for d in rollout.rounds), chained))
+    torch.testing.assert_close(rollout.start, agent.encode_observation(observation).features)
+    # round r's chunk is the proposal from the last dream (round 1: from I_t) under round r's noise
+    noise = dream.dream_noise("reach-v3", SEED, ROUNDS, agent.horizon, agent.action_dim)
+    froms = [rollout.start] + [d.dreamed for d in rollout.rounds[:-1]]
+    for d, features, sample in zip(rollout.rounds, froms, noise):
+        decision = agent.decide(
+            observation, instruction, mode="proposal", noise=sample, encoded=Encoded(features=features, ms=0.0)
+        )
+        np.testing.assert_array_equal(d.chunk, decision.proposal_actions)
+    assert not np.array_equal(rollout.chunks[0], rollout.chunks[1])  # the second is proposed from a dream
+    again = dream.dream_rollout(agent, *replayed(agent, moves(agent)), instruction, chunks=ROUNDS, seed=SEED)
+    assert all(np.array_equal(a, b) for a, b in zip(again.chunks, rollout.chunks))  # deterministic noise
+
+
+def test_the_simulator_executes_the_same_chunks_one_after_the_other_and_is_left_as_it_was(agent, dreamed):
+    from eva_lab.futures import feature_mse
+
+    rollout, before, after, _, _ = dreamed
+    np.testing.assert_array_equal(after, before)  # bit for bit
+    executed = moves(agent)
+    for d in rollout.rounds:
+        executed = np.concatenate([executed, d.chunk])
+        env, observation = replayed(agent, executed)
+        env.close()
+        for view, image in observation.images.items():
+            np.testing.assert_array_equal(d.true_images[view], image)
+        torch.testing.assert_close(d.true_features, agent.encode_observation(observation).features)
+        assert d.latent_error == float(feature_mse(d.dreamed, d.true_features))
+        assert d.copy_error == float(feature_mse(rollout.start, d.true_features))
+    data = json.loads(json.dumps(rollout.to_dict()))
+    assert [r["r"] for r in data["rounds"]] == [1, 2, 3] and data["noise_decisions"][0] == dream.DREAM_NOISE_OFFSET + 1
+
+
+def test_dream_rollout_refuses_bad_input(agent):
+    env, observation = replayed(agent, moves(agent)[:1])
+    with env:
+        with pytest.raises(ValueError, match="chunks must be"):
+            dream.dream_rollout(agent, env, observation, "reach", chunks=0)
+        with pytest.raises(ValueError, match=r"one flow sample per round \(2\), got 1"):
+            dream.dream_rollout(agent, env, observation, "reach", chunks=2, noise=[torch.zeros(1, 8, 4)])

@@ -23,6 +23,26 @@ def rows_per_entity(path) -> Counter:
     return rows
 
 
+def texts(path, entity: str) -> list[str]:
+    """The TextLog lines of ``entity``, in the order they were logged."""
+    lines = []
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.entity_path.lstrip("/") == entity and not chunk.is_static:
+            lines += [row[0] for row in chunk.to_record_batch().column("TextLog:text").to_pylist()]
+    return lines
+
+
+def scalars(path, entity: str) -> list[float]:
+    """The Scalars values of ``entity``, in the order they were logged."""
+    values = []
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.entity_path.lstrip("/") == entity and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            column = next(name for name in batch.schema.names if name.startswith("Scalars:"))
+            values += [row[0] for row in batch.column(column).to_pylist()]
+    return values
+
+
 def test_record_writes_every_stream_per_frame_and_per_decision(tmp_path, capsys):
     run = random_run(tmp_path / "tiny", "tiny")
     out = tmp_path / "rollout.rrd"
@@ -43,9 +63,11 @@ def test_record_writes_every_stream_per_frame_and_per_decision(tmp_path, capsys)
         "actions/refined",
     ):
         assert rows[entity] == decisions, entity
-    for scalar in ("refinement_size", "consequence_error", "persistence_error"):
+    for scalar in ("refinement_size", "consequence_error", "persistence_error", "oracle_error", "oracle_persistence"):
         assert rows[f"scalars/{scalar}"] == decisions, scalar
+    assert rows["scalars/substitution_change"] == 0  # the refiner read its own imagination
     assert rows["timings/total"] == decisions
+    assert texts(out, "future") == ["imagined"] * decisions
     assert not any(entity.startswith("imagination/") for entity in rows)  # no decoder trained
 
 
@@ -196,3 +218,36 @@ def test_a_recording_rerun_cannot_create_is_a_clear_error(tmp_path, monkeypatch)
     with pytest.raises(ValueError, match="cannot write the recording .*x.rrd: Failed to create file"):
         Recorder(tmp_path / "x.rrd", ("agentview",))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_record_with_a_substituted_future_writes_it_and_the_oracle_errors(tmp_path, capsys):
+    from dashboards import recorder as recorder_module
+    from dashboards.recorder import record_rollouts
+    from eva_lab.loop import DecisionSettings
+
+    run = random_run(tmp_path / "tiny", "tiny")
+    out = tmp_path / "current.rrd"
+    assert record(run, episodes=1, out=out, task="reach-v3", k=4, max_steps=8, future="current") == 0
+    assert "2 decisions, 0 successful, refiner reading the current future" in capsys.readouterr().out
+    assert texts(out, "future") == ["current", "current"]
+    rows = rows_per_entity(out)
+    for scalar in ("oracle_error", "oracle_persistence", "substitution_change"):
+        assert rows[f"scalars/{scalar}"] == 2, scalar
+
+    seen = []
+    on_decision = recorder_module.Recorder.on_decision
+
+    def keep(recorder, episode, decision):
+        seen.append(decision)
+        on_decision(recorder, episode, decision)
+
+    settings = DecisionSettings(execute=4, future="oracle")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(recorder_module.Recorder, "on_decision", keep)
+        done = record_rollouts(run, tmp_path / "oracle.rrd", 1, "reach-v3", settings=settings, max_steps=8)
+    assert (done.future, done.decisions) == ("oracle", 2)
+    assert scalars(tmp_path / "oracle.rrd", "scalars/oracle_error") == pytest.approx([d.oracle_error for d in seen])
+    assert all(d.oracle_error > 0 and d.true_future is not None for d in seen)
+    with pytest.raises(ValueError, match="'mean' and 'shuffled' futures need the run's training features"):
+        record_rollouts(run, tmp_path / "mean.rrd", 1, "reach-v3", settings=DecisionSettings(future="mean"))
+    assert not (tmp_path / "mean.rrd").exists()

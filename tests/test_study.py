@@ -13,7 +13,7 @@ import torch
 from eva_lab.cli import main
 from eva_lab.run import RunDir, json_text
 from probes.ablate import TABLES, table_specs
-from probes.study import StudySettings, eta_s, plan_study, run_study
+from probes.study import PROBES, SKIPPED_WHEN_CURRENT, StudySettings, eta_s, plan_study, run_study
 from tests.fixtures_tiny_run import STAGE_STEPS, private_copy
 
 SCALE = dict(episodes_per_task=1, execute=8, max_steps=8, workers=1)
@@ -90,7 +90,7 @@ def test_the_whole_study_fills_every_table_with_rows_paired_with_their_reference
     assert all(unit["wall_s"] > 0 and unit["work_s"] == unit["wall_s"] for unit in result.units.values())
     assert {unit["kind"] for unit in record["plan"]} == {"train", "eval", "timing"}
     assert record["provenance"]["commit"] and record["provenance"]["machine"]
-    assert {name: entry["status"] for name, entry in record["probes"].items()} == {"robustness": "ran", "drift": "ran"}
+    assert {name: entry["status"] for name, entry in record["probes"].items()} == dict.fromkeys(PROBES, "ran")
     robustness = json.loads((run / "probes" / "robustness.json").read_text())
     assert robustness["settings"]["episodes_per_task"] == SCALE["episodes_per_task"]  # the study's scale
 
@@ -124,7 +124,8 @@ def test_a_second_study_skips_every_unit_and_prints_the_summary(studied, monkeyp
     assert json.loads((run / "probes" / "ablate.json").read_text())["tables"] == tables  # timings reused too
     record = json.loads((run / "probes" / "study.json").read_text())
     assert record["skipped"] == list(first.units) and record["wall_s"]["units"] == 0
-    assert record["probes"]["drift"]["status"] == "skipped"  # made from these very checkpoint saves
+    for name in SKIPPED_WHEN_CURRENT:  # made from these very checkpoint saves
+        assert record["probes"][name]["status"] == "skipped"
     assert all(unit["status"] == "skipped" and unit["wall_s"] == 0 for unit in record["units"].values())
     assert record["wall_s"]["work"] == pytest.approx(sum(unit["wall_s"] for unit in first.units.values()))
 
