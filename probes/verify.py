@@ -219,7 +219,7 @@ def closed_loop_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
                 str(rate["n"]),
                 "-" if paired is None else _points(paired),
                 "-" if paired is None else f"{paired['mcnemar_p']:.3g}",
-                _interval(row["refinement"]),
+                "-" if row["future"] == PROPOSAL else _interval(row["refinement"], missing="not recorded"),
                 _interval(row["change"]) if row["future"] not in (PROPOSAL, "imagined") else "-",
             ]
         )
@@ -251,9 +251,10 @@ def _points(paired: dict[str, Any]) -> str:
     return f"{d:+.1f} [{low:+.1f}, {high:+.1f}]"
 
 
-def _interval(value: dict[str, Any]) -> str:
+def _interval(value: dict[str, Any], missing: str = "-") -> str:
+    """``mean [low, high]``; ``missing`` when no decision recorded it (an evaluation made before eva-lab did)."""
     if value.get("mean") is None:
-        return "-"
+        return missing
     return f"{value['mean']:.3f} [{value['low']:.3f}, {value['high']:.3f}]"
 
 
