@@ -417,7 +417,9 @@ def frechet(a: torch.Tensor, b: torch.Tensor, keys: Sequence[Any], n_boot: int =
     """Frechet distance of Gaussians fitted to paired rows ``a`` and ``b`` ``(D, d)``, bootstrapped over episodes."""
     from probes.fidelity import frechet_distance
 
-    boot = [frechet_distance(a[i], b[i]) for i in _resamples(keys, n_boot)] if a.shape[0] > 1 else [float("nan")]
+    if a.shape[0] < 2:  # a Gaussian needs two decisions
+        return {"mean": None, "low": None, "high": None, "n": int(a.shape[0]), "episodes": len(set(keys))}
+    boot = [frechet_distance(a[i], b[i]) for i in _resamples(keys, n_boot)]
     return _interval(frechet_distance(a, b), boot, a.shape[0], keys, n_boot)
 
 
@@ -465,6 +467,8 @@ def distributions(traces: Traces) -> dict[str, Any]:
 
 
 def _fmt(stat: dict[str, Any], digits: int = 4) -> str:
+    if stat["mean"] is None:
+        return "-"
     return f"{stat['mean']:.{digits}g} [{stat['low']:.{digits}g}, {stat['high']:.{digits}g}]"
 
 
@@ -510,12 +514,14 @@ def distributions_reading(data: dict[str, Any]) -> str:
             continue
         diff = split["imagined_minus_copy"]
         verdict = _compare(diff, "worse than copy-current", "better than copy-current")
-        parts.append(f"{label} ({split['decisions']} decisions) the imagination is {verdict} ({diff['mean']:+.4g})")
-    channels, f = data["channels"], data["frechet"]["imagined_vs_true"]
+        parts.append(f"{label} ({split['decisions']} decisions) the imagination is {verdict} ({_fmt(diff)})")
+    channels, f = data["channels"], data["frechet"]
+    spread = f"Imagined futures have {channels['std_ratio']['mean']:.3g} times the true channel spread"
+    if f["imagined_vs_true"]["mean"] is None:
+        return f"On closed-loop decisions, {'; '.join(parts)}. {spread} (a Frechet distance needs two decisions)."
     return (
-        f"On closed-loop decisions, {'; '.join(parts)}. Imagined futures have {channels['std_ratio']['mean']:.3g} "
-        f"times the true channel spread and a Frechet distance of {f['mean']:.4g} to the true ones "
-        f"(copy-current: {data['frechet']['current_vs_true']['mean']:.4g})."
+        f"On closed-loop decisions, {'; '.join(parts)}. {spread} and a Frechet distance of "
+        f"{f['imagined_vs_true']['mean']:.4g} to the true ones (copy-current: {f['current_vs_true']['mean']:.4g})."
     )
 
 

@@ -113,7 +113,8 @@ def _clean_candidates(run: RunDir, sidecar: dict[str, Any], steps: int, device_t
             continue  # not a result: never a cell (a file at a cell's own name is refused when planned)
         plain = s.get("rounds") == 1 and not s.get("imagine_with") and s.get("split", "test") == "test"
         mine = s["checkpoint"] == CHECKPOINT and s.get("checkpoint_id") == sidecar.get("checkpoint_id")
-        if plain and mine and "perturbation" not in s and s["steps"] == steps and s.get("device") == device_type:
+        clean = "perturbation" not in s and "future" not in s
+        if plain and mine and clean and s["steps"] == steps and s.get("device") == device_type:
             key = (s["episodes_per_task"], s["execute"], s["max_steps"], tuple(s["tasks"]))
             groups.setdefault(key, {})[s["mode"]] = f"eval/{path.name}"
     return groups

@@ -193,6 +193,7 @@ def _is_demo_evaluation(data: dict[str, Any], sidecar: dict[str, Any], steps: in
         and not s.get("imagine_with")
         and s.get("split", "test") == "test"
         and "perturbation" not in s
+        and "future" not in s
         and s["steps"] == steps
         and s.get("tasks") == tasks
     )

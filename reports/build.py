@@ -256,14 +256,16 @@ def success_pair(run: RunDir) -> tuple[Path, Path] | None:
     The proposal side is the ``stage3`` checkpoint in proposal mode (its policy is the frozen
     Stage 2 policy) or the ``stage2`` checkpoint; both are paired start by start with Stage 3,
     so both sides must come from the same split of seeded starts. Perturbed evaluations
-    (``eva-lab eval --perturb``) belong to the robustness section, never to this one.
+    (``eva-lab eval --perturb``) belong to the robustness section and those with a substituted future
+    (``--future``) to the Verify-step section, never to this one.
     """
     results = _eval_results(run)
     same = ("steps", "execute", "rounds", "max_steps", "tasks", "episodes_per_task", "env_resolution")
     pairs = []
     for ref_path, ref in results:
         s = ref["settings"]
-        if s["checkpoint"] != "stage3" or s["mode"] != "refined" or s["rounds"] != 1 or "perturbation" in s:
+        intervened = "perturbation" in s or "future" in s
+        if s["checkpoint"] != "stage3" or s["mode"] != "refined" or s["rounds"] != 1 or intervened:
             continue
         for prop_path, prop in results:
             p = prop["settings"]

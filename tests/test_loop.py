@@ -243,6 +243,7 @@ def test_the_dashboards_live_episode_is_the_evaluation_episode(tiny_agent):
         seed=eval_seed(2),
         settings=DecisionSettings(mode="refined", execute=3),
         env_factory=recording_env_factory(live_actions, max_steps=10),
+        query_oracle=False,  # the oracle's branch steps would be recorded too (tests/test_dashboard.py covers them)
     )
     try:
         while not session.ended:
@@ -275,6 +276,7 @@ def test_the_dashboards_live_episode_under_a_perturbation_is_the_perturbed_evalu
         settings=DecisionSettings(mode="refined", execute=3),
         env_factory=recording_env_factory(runs["live"], max_steps=10),
         perturbation=Perturbation.parse(perturbation),
+        query_oracle=False,  # the oracle's branch steps would be recorded too
     )
     try:
         while not session.ended:
@@ -325,6 +327,7 @@ def test_the_dashboard_encodes_each_frame_once(tiny_agent, monkeypatch):
         seed=3,
         settings=DecisionSettings(execute=4),
         env_factory=functools.partial(make_env, max_steps=40),
+        query_oracle=False,  # an oracle query encodes its own frame
     )
     try:
         for _ in range(3):

@@ -49,10 +49,11 @@ class EvalComparison:
 
 
 def _side(path: str | Path, data: dict[str, Any]) -> dict[str, Any]:
-    """The file and its settings; ``perturbation`` too for a perturbed evaluation (a clean side is as before)."""
+    """The file and its settings; ``perturbation`` / ``future`` too for an intervened one (plain: as before)."""
     side = {"file": str(path), **{key: data["settings"][key] for key in SIDE_SETTINGS}}
-    if data["settings"].get("perturbation"):
-        side["perturbation"] = data["settings"]["perturbation"]
+    for option in ("perturbation", "future"):
+        if data["settings"].get(option):
+            side[option] = data["settings"][option]
     return side
 
 
