@@ -22,6 +22,7 @@ from eva_lab.envs.perturb import CATEGORIES
 from eva_lab.futures import FUTURES
 from eva_lab.run import RunDir
 from probes.dream import command as dream
+from probes.exposure import command as exposure
 from probes.linear import command as linear
 from probes.verify import PARTS as VERIFY_PARTS
 
@@ -455,4 +456,5 @@ COMMANDS = {
     "verify": verify,
     "dream": dream,
     "linear": linear,
+    "exposure": exposure,
 }

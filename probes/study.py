@@ -40,9 +40,9 @@ Robustness and diagnostics. After the tables the study runs the probes of ``prob
 setting; default all of :data:`PROBES`): :mod:`probes.robustness` (paper Sec. 4.2's perturbation
 table, Stage 2 vs Stage 3 per category, on the same scale as the tables; it reuses every evaluation
 it finds, so a rerun costs seconds), :mod:`probes.verify` (the Verify step's interventions on the
-same scale; it resumes part by part), and :mod:`probes.drift`, :mod:`probes.dream` and
-:mod:`probes.linear` (each skipped when its result was made from the very checkpoint saves on
-disk). So ``make demo && make study`` leaves no section of the report missing. Each probe's wall
+same scale; it resumes part by part), and :mod:`probes.drift`, :mod:`probes.dream`,
+:mod:`probes.linear` and :mod:`probes.exposure` (each skipped when its result was made from the very
+checkpoint saves on disk). So ``make demo && make study`` leaves no section of the report missing. Each probe's wall
 time is recorded in ``study.json`` (``probes``).
 
 This module also holds the ``eva-lab study`` command (:func:`study`, a thin wrapper that prints a
@@ -112,10 +112,10 @@ LOAD_S = 2.0
 FRACTION_STEP = 0.01
 """The grain of a training fraction chosen to fit the budget."""
 
-PROBES = ("robustness", "drift", "verify", "dream", "linear")
+PROBES = ("robustness", "drift", "verify", "dream", "linear", "exposure")
 """The probes the study runs after the tables (module docstring, "Robustness")."""
 
-SKIPPED_WHEN_CURRENT = ("drift", "dream", "linear")
+SKIPPED_WHEN_CURRENT = ("drift", "dream", "linear", "exposure")
 """Probes skipped when their result was made from the very checkpoint saves on disk (the others resume)."""
 
 
@@ -807,9 +807,10 @@ def run_robustness_probe(plan: StudyPlan, name: str) -> dict[str, Any]:
 
         _, path = verify(plan.run.root, VerifySettings(**scale, workers=s.workers, device=s.device))
     else:
-        from probes import dream, drift, linear
+        from probes import dream, drift, exposure, linear
 
-        _, path = {"drift": drift, "dream": dream, "linear": linear}[name].run_probe(plan.run.root)
+        modules = {"drift": drift, "dream": dream, "linear": linear, "exposure": exposure}
+        _, path = modules[name].run_probe(plan.run.root)
     return {"status": "ran", "wall_s": time.perf_counter() - started, "result": str(path)}
 
 
@@ -907,7 +908,8 @@ def study(
         budget_minutes: A wall-time budget (> 0): without --training-fraction, every variant's training is
             shortened by the same factor until the study's estimate (from this run's logs) fits it.
         timing_repeats: Decisions timed per row of the steps table, after 5 warm-up decisions (>= 1).
-        probes: Probes run after the tables (robustness, drift, verify, dream, linear; none with --probes).
+        probes: Probes run after the tables (robustness, drift, verify, dream, linear, exposure; none with
+            --probes).
     """
     from rich.console import Console
 

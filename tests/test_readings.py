@@ -330,7 +330,7 @@ def _ablation_file(run: RunDir) -> None:
 def full_run(tiny_run, tmp_path_factory):
     """A private tiny run with every result the report reads: evaluations and every probe."""
     from eva_lab.eval.evaluate import EvalRequest, run_evaluation
-    from probes import dream, drift, fidelity, heatmap, invariance, linear, verify
+    from probes import dream, drift, exposure, fidelity, heatmap, invariance, linear, verify
     from probes.robustness import RobustnessSettings
     from probes.robustness import run_probe as robustness
 
@@ -351,6 +351,7 @@ def full_run(tiny_run, tmp_path_factory):
         linear.run_probe(run.root, folds=2, components=8, progress=False)
         small = dict(max_frames=6, points=2, candidates=4, attention_frames=4)
         verify.run_probe(run.root, verify.VerifySettings(**small), progress=False)
+        exposure.run_probe(run.root, frames=4, visited=4, progress=False)
     finally:
         torch.set_num_threads(threads)
     _ablation_file(run)
@@ -364,8 +365,8 @@ def test_every_table_of_a_complete_report_ends_with_its_reading_in_both_renderin
     report = written.report
     assert report.missing == []
     tables = [block for block in report.blocks if isinstance(block, TableBlock)]
-    assert len(tables) >= 21  # success, invariance, fidelity, 4 ablations, heatmap, 2 robustness, 3 drift, dream,
-    # linear, 6 verify
+    assert len(tables) >= 22  # success, invariance, fidelity, 4 ablations, heatmap, 2 robustness, 3 drift, dream,
+    # linear, 6 verify, exposure
     empty = [table.caption[:60] for table in tables if not table.reading.strip()]
     assert empty == []
     markdown, page = written.markdown.read_text(), written.html.read_text()
