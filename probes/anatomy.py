@@ -414,13 +414,21 @@ def channel_statistics(decisions: Sequence[DecisionTrace]) -> dict[str, Any]:
 
 
 def frechet(a: torch.Tensor, b: torch.Tensor, keys: Sequence[Any], n_boot: int = N_BOOT_FRECHET) -> dict[str, Any]:
-    """Frechet distance of Gaussians fitted to paired rows ``a`` and ``b`` ``(D, d)``, bootstrapped over episodes."""
+    """Frechet distance of Gaussians fitted to paired rows ``a`` and ``b`` ``(D, d)``, bootstrapped over episodes.
+
+    Resampling repeats decisions, which shrinks the fitted covariances' effective sample and biases
+    the distance upward (a percentile interval can miss the point estimate), so the interval is
+    the basic (reflected) bootstrap interval [2 F - q_97.5, 2 F - q_2.5], floored at 0.
+    """
     from probes.fidelity import frechet_distance
 
     if a.shape[0] < 2:  # a Gaussian needs two decisions
         return {"mean": None, "low": None, "high": None, "n": int(a.shape[0]), "episodes": len(set(keys))}
+    point = frechet_distance(a, b)
     boot = [frechet_distance(a[i], b[i]) for i in _resamples(keys, n_boot)]
-    return _interval(frechet_distance(a, b), boot, a.shape[0], keys, n_boot)
+    stats = _interval(point, boot, a.shape[0], keys, n_boot)
+    low, high = max(0.0, 2 * point - stats["high"]), max(0.0, 2 * point - stats["low"])
+    return stats | {"low": low, "high": high, "interval": "basic bootstrap"}
 
 
 def _error_split(decisions: Sequence[DecisionTrace]) -> dict[str, Any]:
