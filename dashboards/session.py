@@ -253,10 +253,6 @@ def ee_path(start: np.ndarray, actions: np.ndarray, scale: float = METAWORLD_ACT
     return np.concatenate([np.asarray(start, dtype=np.float64)[None], start + np.cumsum(deltas, axis=0)], axis=0)
 
 
-def mse(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float(((a.float() - b.float()) ** 2).mean())
-
-
 def decision_chunks(decision) -> dict[str, np.ndarray]:
     """``{"proposal": ..., "refined": ...}`` raw ``(H, d_a)`` chunks of an agent decision (refined when it ran)."""
     chunks = {"proposal": decision.proposal_actions}
@@ -521,7 +517,8 @@ class Session:
             refinement = float(torch.linalg.vector_norm((model.refined - model.proposal).float()))
         consequence = persistence = None
         if observed is not None and executed in imagined:
-            consequence, persistence = mse(imagined[executed], observed), mse(features, observed)
+            consequence = float(feature_mse(imagined[executed], observed))
+            persistence = float(feature_mse(features, observed))
         record = DecisionRecord(
             index=self.decisions_made,
             step=start.step,

@@ -583,21 +583,17 @@ def _group_difference(failed: Sequence[DecisionTrace], succeeded: Sequence[Decis
     return stat | {"failed_decisions": len(a), "succeeded_decisions": len(b)}
 
 
-def _spearman(x: np.ndarray, y: np.ndarray) -> float:
-    from scipy.stats import spearmanr
-
-    return float(spearmanr(x, y).statistic) if len(x) > 2 and np.ptp(x) > 0 and np.ptp(y) > 0 else float("nan")
-
-
 def _rank_correlation(decisions: Sequence[DecisionTrace]) -> dict[str, Any] | None:
     """Spearman's rho between refinement size and oracle error, bootstrapped over episodes."""
     if len(decisions) < 3:
         return None
     x, y = np.array([d.refinement for d in decisions]), np.array([d.oracle_error for d in decisions])
     keys = _keys(decisions)
-    boot = [_spearman(x[i], y[i]) for i in _resamples(keys, N_BOOT_FRECHET)]
+    from probes.consequence import spearman
+
+    boot = [spearman(x[i], y[i]) for i in _resamples(keys, N_BOOT_FRECHET)]
     boot = [b for b in boot if np.isfinite(b)] or [float("nan")]
-    return _interval(_spearman(x, y), boot, len(x), keys, N_BOOT_FRECHET)
+    return _interval(spearman(x, y), boot, len(x), keys, N_BOOT_FRECHET)
 
 
 def worst_decisions(traces: Traces, worst: int) -> list[DecisionTrace]:
