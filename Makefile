@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup system-deps lint format test test-slow demo demo-quick study clean-venv
+.PHONY: setup system-deps lint format test test-slow demo demo-quick study onpolicy clean-venv
 
 # Offscreen MuJoCo rendering needs EGL/Mesa; install it when missing and we may (root + apt).
 system-deps:
@@ -46,6 +46,10 @@ demo-quick: $(STAMP) system-deps
 # Every ablation table of the paper on the demo's run (after `make demo`; fits a 75-minute budget, resumable).
 study: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab study --run runs/demo
+
+# On-policy correction data, grounded futures and the world model on visited states (issue 16; after `make demo`).
+onpolicy: $(STAMP) system-deps
+	MUJOCO_GL=egl $(BIN)/eva-lab probe onpolicy --run runs/demo
 
 clean-venv:
 	rm -rf $(VENV)

@@ -126,6 +126,12 @@ class RunDir:
         return RunDir(self.root / "heldout")
 
     @property
+    def onpolicy(self) -> RunDir:
+        """On-policy correction data: a run-shaped folder ``onpolicy/`` (its own ``demos.h5`` of expert-labelled
+        episodes of a checkpoint, ``collect.json`` and ``features/``), from seeds ``ONPOLICY_SEED_OFFSET`` on."""
+        return RunDir(self.root / "onpolicy")
+
+    @property
     def collect_summary(self) -> Path:
         """``collect.json``: what ``eva-lab collect`` gathered (tasks, episodes, expert successes)."""
         return self.root / "collect.json"

@@ -24,6 +24,7 @@ from eva_lab.run import RunDir
 from probes.dream import command as dream
 from probes.exposure import command as exposure
 from probes.linear import command as linear
+from probes.onpolicy import command as onpolicy
 from probes.verify import PARTS as VERIFY_PARTS
 
 if TYPE_CHECKING:
@@ -457,4 +458,5 @@ COMMANDS = {
     "dream": dream,
     "linear": linear,
     "exposure": exposure,
+    "onpolicy": onpolicy,
 }

@@ -130,14 +130,9 @@ def expert_chunk(env: Env, point: StatePoint, horizon: int, demos: DemoFile | No
         if len(actions) != horizon:
             raise ValueError(f"demo {point.key!r} has no {horizon} actions after t={point.t}; pick an earlier frame")
         return np.asarray(actions, dtype=np.float32)
-    from eva_lab.envs.metaworld_env import expert
+    from eva_lab.envs.metaworld_env import expert_chunk as scripted_chunk
 
-    policy, actions = expert(point.task), []
-    with env.branch():
-        for _ in range(horizon):
-            actions.append(policy(env))
-            env.step(actions[-1], observe=False)
-    return np.stack(actions).astype(np.float32)
+    return scripted_chunk(env, horizon)
 
 
 # -- candidates and futures ------------------------------------------------------------------------

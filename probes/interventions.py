@@ -24,10 +24,10 @@ Per frame and future:
 The oracle future of a frame is computed by setting a simulator to the frame's state
 (:class:`probes.simulate.Simulators` at the demonstrations' resolution), executing the raw proposal
 (clipped) in a branch (:func:`eva_lab.futures.true_consequence`) and encoding o_{t+H} with the
-agent's encoder; this is the slow part and is timed (``timing``). Every mean carries a percentile
-bootstrap interval over episodes (per-episode means resampled), and each future's masked L1 is
-compared with the imagined row's as a paired difference over episodes
-(:func:`probes.common.paired_mean_difference`).
+agent's encoder (:func:`true_outcomes`, which the exposure probe shares); this is the slow part and
+is timed (``timing``). Every mean carries a percentile bootstrap interval over episodes (per-episode
+means resampled), and each future's masked L1 is compared with the imagined row's as a paired
+difference over episodes (:func:`probes.common.paired_mean_difference`).
 """
 
 from __future__ import annotations
@@ -71,11 +71,13 @@ DEMO_SOURCE = "held-out demonstration"
 @dataclass(frozen=True)
 class FrameDecisions:
     """Normalised ``(F, H, d_a)`` chunks of F frames under one future: the proposal, the refinement
-    from that future, and the refinement from the imagination (the default) of the same proposal."""
+    from that future, and the refinement from the imagination (the default) of the same proposal;
+    and the world model's t+H imagination of the proposal ``(F, N, d_v)``, whichever future was read."""
 
     proposal: torch.Tensor
     refined: torch.Tensor
     default_refined: torch.Tensor
+    imagined: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -181,11 +183,13 @@ def decide_frames(
     noise: torch.Tensor,
     future: torch.Tensor | None,
     batch: int = BATCH,
+    steps: int | None = None,
 ) -> FrameDecisions:
     """Refined decisions of F frames from ``noise`` ``(F, H, d_a)``, the refiner reading ``future`` ``(F, N, d_v)``.
 
     ``future=None`` is the imagination (then ``default_refined`` is ``refined`` itself). Batches of
-    ``batch`` frames; the proposal depends only on the features, the instruction and the noise.
+    ``batch`` frames, ``steps`` Euler steps (None: the checkpoint's own); the proposal depends only on
+    the features, the instruction, the noise and S, so another world model imagining leaves it as it is.
     """
     parts: list[tuple[torch.Tensor, ...]] = []
     for start in range(0, features.shape[0], batch):
@@ -193,11 +197,11 @@ def decide_frames(
         tokens, mask = text_batch(agent, instructions[rows])
         substitute = None if future is None else _constant_future(future[rows].to(agent.device))
         decision = agent.model.act(
-            features[rows].to(agent.device), tokens, mask, noise=noise[rows].to(agent.device), imagine=True,
-            future_for=substitute,
+            features[rows].to(agent.device), tokens, mask, steps=steps, noise=noise[rows].to(agent.device),
+            imagine=True, future_for=substitute,
         )  # fmt: skip
         default = decision.refined if future is None else decision.default_refined
-        parts.append(tuple(x.cpu() for x in (decision.proposal, decision.refined, default)))
+        parts.append(tuple(x.cpu() for x in (decision.proposal, decision.refined, default, decision.proposal_future)))
     return FrameDecisions(*(torch.cat(column) for column in zip(*parts)))
 
 
@@ -205,17 +209,31 @@ def _constant_future(future: torch.Tensor) -> Callable[[torch.Tensor, torch.Tens
     return lambda proposal, imagined: future
 
 
-def oracle_futures(
+@dataclass(frozen=True)
+class TrueOutcomes:
+    """What the proposals really cause: E(o_{t+H}) ``(F, N, d_v)`` and the end effector's displacement ``(F,)`` (m)."""
+
+    features: torch.Tensor
+    displacement: np.ndarray
+
+
+def true_outcomes(
     agent: EvaAgent, points: Sequence[StatePoint], proposals: np.ndarray, resolution: int, progress: bool
-) -> torch.Tensor:
-    """E(o_{t+H}) after each raw proposal ``(F, H, d_a)`` from its point's state: ``(F, N, d_v)``, one sim per frame."""
-    observations = []
+) -> TrueOutcomes:
+    """Each raw proposal ``(F, H, d_a)`` executed (clipped) from its point's state in a branch of a simulator
+    (:func:`eva_lab.futures.true_consequence`; nothing else is disturbed): the encoded o_{t+H} -- the oracle
+    future -- and ||ee(o_{t+H}) - ee(o_t)||_2. The one implementation of the oracle future offline (issue 16)."""
+    observations, displacement = [], []
     with Simulators(resolution) as sims:
         for point, chunk in tqdm(list(zip(points, proposals)), desc="oracle", disable=not progress):
-            observations.append(true_consequence(sims.at(point), chunk))
-    return torch.cat(
+            env = sims.at(point)
+            start = np.array(env.ee_pos, dtype=np.float64)
+            observations.append(true_consequence(env, chunk))
+            displacement.append(float(np.linalg.norm(observations[-1].ee_pos - start)))
+    features = torch.cat(
         [agent.encode_observation(observations[i : i + BATCH]).features for i in range(0, len(observations), BATCH)]
     )
+    return TrueOutcomes(features, np.asarray(displacement, dtype=np.float64))
 
 
 def substitute_futures(
@@ -284,10 +302,14 @@ def check_request(checkpoint: str, max_frames: int | None, seed: int, progress: 
     flag("progress", progress)
 
 
-def load_refining_agent(run_dir: Path, checkpoint: str) -> tuple[EvaAgent, dict[str, Any]]:
-    """The agent of a Stage 3 checkpoint whose refiner reads the future, and its sidecar."""
+def load_refining_agent(run_dir: Path, checkpoint: str, imagine_with: str = "") -> tuple[EvaAgent, dict[str, Any]]:
+    """The agent of a Stage 3 checkpoint whose refiner reads the future, and its sidecar; loaded once.
+
+    ``imagine_with`` names another checkpoint whose world model imagines (``eva_lab.train.load.load_eva``;
+    empty: the checkpoint's own); c_t, the policy and the refiner stay the checkpoint's.
+    """
     sidecar = policy_sidecar(run_dir, checkpoint)
-    agent = EvaAgent.from_run(run_dir, checkpoint)
+    agent = EvaAgent.from_run(run_dir, checkpoint, imagine_with=imagine_with)
     refiner = agent.model.refiner
     if refiner is None or not refiner.use_future:
         raise ValueError(
@@ -319,7 +341,7 @@ def measure_interventions(
     imagined = decide_frames(agent, features, instructions, noise, None)
     oracle_start = time.perf_counter()
     raw = agent.normalizer.unnormalize(imagined.proposal.numpy())
-    oracle = oracle_futures(agent, points, raw, resolution, progress)
+    oracle = true_outcomes(agent, points, raw, resolution, progress).features
     oracle_s = time.perf_counter() - oracle_start
     futures, references = substitute_futures(agent, run.root, points, features, oracle)
     decisions = {"imagined": imagined}

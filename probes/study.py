@@ -287,7 +287,7 @@ class Costs:
     sources: dict[str, str]
 
 
-def _seconds_per_step(run: RunDir, stage: int, sidecar: dict[str, Any]) -> tuple[float, str]:
+def seconds_per_step(run: RunDir, stage: int, sidecar: dict[str, Any]) -> tuple[float, str]:
     """From the last record of ``train_stage<N>.jsonl`` (``elapsed_s / step``), else the sidecar's wall time."""
     log = run.train_log(f"stage{stage}")
     lines = log.read_text().splitlines() if log.is_file() else []
@@ -315,7 +315,7 @@ def measure_costs(run: RunDir, sidecars: dict[str, dict[str, Any]], scale: Scale
     """Per-unit cost rates from the main checkpoints' train logs and the demo's evaluation files."""
     step_s, episode_s, sources = {}, {}, {}
     for stage in (2, 3):
-        step_s[stage], sources[f"train stage {stage}"] = _seconds_per_step(run, stage, sidecars[f"stage{stage}"])
+        step_s[stage], sources[f"train stage {stage}"] = seconds_per_step(run, stage, sidecars[f"stage{stage}"])
     for mode in ("proposal", "refined"):
         reference = scale.reference.get(mode, scale.reference.get("refined"))
         episode_s[mode], sources[f"eval {mode}"] = _seconds_per_episode(reference)
@@ -515,7 +515,7 @@ def choose_training(
     )
 
 
-def _training_done(run: RunDir, unit: Unit) -> tuple[bool, str]:
+def training_done(run: RunDir, unit: Unit) -> tuple[bool, str]:
     """Whether the variant is trained to the planned steps; otherwise what training it will do."""
     meta = (valid_sidecar(run.checkpoint(unit.cell.checkpoint)) or {}).get("metadata", {})
     finished = meta.get("step") is not None and meta.get("step") == meta.get("steps")
@@ -549,7 +549,7 @@ def _mark_done(
     for unit in units:
         name = unit.cell.checkpoint
         if unit.kind == "train":
-            done, note = _training_done(run, unit)
+            done, note = training_done(run, unit)
             trained[name] = done
         elif not trained.get(name, not unit.cell.variant):
             done, note = False, f"after training {name}"
@@ -631,7 +631,7 @@ def eta_s(remaining: dict[str, float], estimated: dict[str, float], observed: di
     )
 
 
-def _clock(seconds: float) -> str:
+def clock(seconds: float) -> str:
     minutes, secs = divmod(int(round(seconds)), 60)
     return f"{minutes // 60}:{minutes % 60:02d}:{secs:02d}"
 
@@ -657,7 +657,7 @@ class Progress:
 
     def _show(self, doing: str) -> None:
         self.bar.set_description_str(
-            f"[{self.index}/{self.count}] {doing}; ETA {_clock(self.eta)} (training x{self.fraction:g})"
+            f"[{self.index}/{self.count}] {doing}; ETA {clock(self.eta)} (training x{self.fraction:g})"
         )
 
     def __enter__(self) -> Progress:
@@ -931,11 +931,11 @@ def study(
         console.print(_summary_table(name, table))
     training = result.plan.training
     console.print(
-        f"study: {len(result.ran)} units ran, {len(result.skipped)} skipped (done before) in {_clock(result.wall_s)}; "
+        f"study: {len(result.ran)} units ran, {len(result.skipped)} skipped (done before) in {clock(result.wall_s)}; "
         f"variants trained for {training.fraction:g} x the main checkpoints' steps, {training.chosen}"
         + ("" if training.fits_budget else " (the estimate exceeds the budget even so)")
         + "".join(
-            f"; probe {name} {entry['status']} ({_clock(entry['wall_s'])})" for name, entry in result.probes.items()
+            f"; probe {name} {entry['status']} ({clock(entry['wall_s'])})" for name, entry in result.probes.items()
         )
         + f"; wrote {result.ablate} and {result.study}; report: {result.report}"
     )

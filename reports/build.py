@@ -7,8 +7,9 @@ branch ablation, proposal denoising steps with decision time, world-model source
 representation, the heatmap grid, the decoded-future grid and the robustness table (Stage 2 vs
 Stage 3 under each perturbation, paired with the clean evaluation) and the representation drift
 under the same perturbations (``reports.drift``), chained imagination (``reports.dream``), the linear
-probes of c_t (``reports.linear``), the Verify step's causal diagnostics (``reports.verify``) and the
-exposure gap (``reports.exposure``).
+probes of c_t (``reports.linear``), the Verify step's causal diagnostics (``reports.verify``), the
+exposure gap (``reports.exposure``) and the on-policy study of the refiner's training distribution
+(``reports.onpolicy``).
 Every table and figure says which run, config preset, encoder, seeds, sample counts and git commit
 made it, and every table ends with a one-line reading computed from its own numbers by a pure
 ``*_reading`` function next to the code that builds the table (a paired difference is called "not
@@ -846,6 +847,9 @@ def build(run_dir: Path) -> Report:
     from reports.exposure import exposure_section  # here, like reports.drift
 
     exposure_section(report)
+    from reports.onpolicy import onpolicy_section  # here, like reports.drift
+
+    onpolicy_section(report)
     return report
 
 

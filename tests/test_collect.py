@@ -13,7 +13,7 @@ import pytest  # noqa: E402
 from eva_lab.data import collect as collect_module  # noqa: E402
 from eva_lab.data.collect import CollectSummary, TaskSummary, collect, collect_demos, rollout  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
-from eva_lab.envs import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET  # noqa: E402
+from eva_lab.envs import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET, ONPOLICY_SEED_OFFSET  # noqa: E402
 from eva_lab.envs.instructions import INSTRUCTIONS  # noqa: E402
 from eva_lab.envs.metaworld_env import MetaWorldEnv, expert  # noqa: E402
 from eva_lab.run import RunDir  # noqa: E402
@@ -194,17 +194,17 @@ def test_a_failed_collection_leaves_nothing_behind(tmp_path, monkeypatch):
 
 def test_bad_numbers_are_refused_before_anything_is_created(tmp_path):
     run = tmp_path / "new"
-    cores = collect_module._cpu_cores()
+    cores = collect_module.cpu_cores()
     for kwargs, message in [
         ({"resolution": 0}, r"resolution must be an image side in pixels from 1 to 2048 .* got 0"),
         ({"resolution": 100_000}, r"from 1 to 2048 \(MAX_RESOLUTION.* got 100000"),
         ({"workers": 0}, "workers must be a positive integer, got 0"),
         ({"workers": cores + 1}, rf"at most the {cores} CPU core\(s\) of this machine .* got {cores + 1}"),
         ({"episodes_per_task": 400_000}, r"episodes_per_task=400000 needs demonstration seeds up to 1200000"),
-        # Training seeds stop where the held-out range starts, not at the evaluation range.
+        # Training seeds stop where the on-policy range starts, not at the held-out or evaluation range.
         (
-            {"seed": HELDOUT_SEED_OFFSET - 2, "episodes_per_task": 1},
-            r"needs demonstration seeds up to 500001 .* HELDOUT_SEED_OFFSET=500000",
+            {"seed": ONPOLICY_SEED_OFFSET - 2, "episodes_per_task": 1},
+            r"needs demonstration seeds up to 400001 .* ONPOLICY_SEED_OFFSET=400000",
         ),
         (
             {"held_out": True, "seed": EVAL_SEED_OFFSET - HELDOUT_SEED_OFFSET - 2, "episodes_per_task": 1},
@@ -249,11 +249,11 @@ def test_the_held_out_set_has_its_own_seeds_and_folder_and_never_touches_the_tra
         assert f.attrs["split"] == "heldout" and f.attrs["resolution"] == 16
     training_seeds = {seed for _, _, seed, *_ in training[1]}
     assert all(HELDOUT_SEED_OFFSET <= seed < EVAL_SEED_OFFSET for seed in heldout_seeds) and len(heldout_seeds) == 2
-    assert training_seeds.isdisjoint(heldout_seeds) and max(training_seeds) < HELDOUT_SEED_OFFSET
+    assert training_seeds.isdisjoint(heldout_seeds) and max(training_seeds) < ONPOLICY_SEED_OFFSET
     summary = json.loads(run.heldout.collect_summary.read_text())
     assert summary["complete"] and summary["episodes"] == 2 and summary["settings"]["split"] == "heldout"
     assert f"[{HELDOUT_SEED_OFFSET}, {EVAL_SEED_OFFSET})" in summary["seeds"]
-    assert f"[0, {HELDOUT_SEED_OFFSET})" in json.loads(training_summary)["seeds"]
+    assert f"[0, {ONPOLICY_SEED_OFFSET})" in json.loads(training_summary)["seeds"]
 
     # Resumable like the training set: one more episode is one more held-out seed, the rest untouched.
     again = collect_demos(run.root, episodes_per_task=3, held_out=True, **settings)

@@ -14,6 +14,7 @@ from eva_lab.envs import (
     DEMO_SEED_OFFSET,
     EVAL_SEED_OFFSET,
     HELDOUT_SEED_OFFSET,
+    ONPOLICY_SEED_OFFSET,
     VALIDATION_SEED_OFFSET,
     VIEWS,
     demo_seed,
@@ -231,11 +232,11 @@ def test_every_task_has_a_unique_one_line_instruction():
 
 def test_demo_heldout_and_eval_seeds_are_disjoint():
     assert demo_seed(0) == DEMO_SEED_OFFSET and eval_seed(0) == EVAL_SEED_OFFSET
-    last_demo = demo_seed(HELDOUT_SEED_OFFSET - DEMO_SEED_OFFSET - 1)
+    last_demo = demo_seed(ONPOLICY_SEED_OFFSET - DEMO_SEED_OFFSET - 1)  # the on-policy range sits above it
     last_heldout = heldout_seed(EVAL_SEED_OFFSET - HELDOUT_SEED_OFFSET - 1)
-    assert last_demo < heldout_seed(0) == HELDOUT_SEED_OFFSET and last_heldout < eval_seed(0)
-    with pytest.raises(ValueError, match="held-out seeds start at HELDOUT_SEED_OFFSET=500000"):
-        demo_seed(HELDOUT_SEED_OFFSET - DEMO_SEED_OFFSET)
+    assert last_demo < ONPOLICY_SEED_OFFSET < heldout_seed(0) == HELDOUT_SEED_OFFSET and last_heldout < eval_seed(0)
+    with pytest.raises(ValueError, match="on-policy seeds start at ONPOLICY_SEED_OFFSET=400000"):
+        demo_seed(ONPOLICY_SEED_OFFSET - DEMO_SEED_OFFSET)
     with pytest.raises(ValueError, match="evaluation seeds start at EVAL_SEED_OFFSET=1000000"):
         heldout_seed(EVAL_SEED_OFFSET - HELDOUT_SEED_OFFSET)
     for bad in (-1, 1.5):

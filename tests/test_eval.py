@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from eva_lab.envs import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET, VALIDATION_SEED_OFFSET, Observation, Step, demo_seed  # noqa: E402
+from eva_lab.envs import EVAL_SEED_OFFSET, ONPOLICY_SEED_OFFSET, VALIDATION_SEED_OFFSET, Observation, Step, demo_seed  # noqa: E402
 from eva_lab.eval.rollout import RolloutSettings, decision_noise, episode_plan, run_episode, run_episodes  # noqa: E402
 from eva_lab.loop import DecisionSettings  # noqa: E402
 
@@ -145,7 +145,7 @@ def test_evaluation_seeds_are_disjoint_from_demonstration_seeds():
     env, agent = FakeEnv("a", goal=1e9, max_steps=8), FakeAgent()
     seeds = {run_episode(agent, env, i, RolloutSettings()).seed for i in range(50)}
     assert min(seeds) == EVAL_SEED_OFFSET
-    assert max(demo_seed(i) for i in (0, 1, HELDOUT_SEED_OFFSET - 1)) < min(seeds)
+    assert max(demo_seed(i) for i in (0, 1, ONPOLICY_SEED_OFFSET - 1)) < min(seeds)
     with pytest.raises(ValueError):
         demo_seed(EVAL_SEED_OFFSET)  # the demonstration range ends where evaluation starts
 

@@ -17,11 +17,12 @@ from probes.interventions import (
     frame_points,
     interventions_reading,
     interventions_rows,
+    load_refining_agent,
     masked_l1,
     measure_interventions,
-    oracle_futures,
     pick_frames,
     substitute_futures,
+    true_outcomes,
 )
 
 
@@ -44,7 +45,7 @@ def test_every_future_sees_the_same_proposal_and_imagined_changes_nothing(settin
     imagined = decide_frames(agent, features, instructions, noise, None, batch=4)
     raw = agent.normalizer.unnormalize(imagined.proposal.numpy())
     futures, _ = substitute_futures(
-        agent, tiny_run, points, features, oracle_futures(agent, points, raw, resolution, False)
+        agent, tiny_run, points, features, true_outcomes(agent, points, raw, resolution, False).features
     )
     assert list(futures) == list(FUTURES)
     changes = {}
@@ -53,6 +54,7 @@ def test_every_future_sees_the_same_proposal_and_imagined_changes_nothing(settin
         assert torch.equal(d.proposal, imagined.proposal), name
         changes[name] = (d.refined - d.default_refined).abs().max().item()
         assert torch.equal(d.default_refined, imagined.refined), name
+        assert torch.equal(d.imagined, imagined.imagined), name  # the imagination, whichever future was read
     assert changes["imagined"] == 0.0
     assert changes["shuffled"] > 0.0 and changes["current"] > 0.0
 
@@ -63,7 +65,7 @@ def test_oracle_future_is_the_encoded_replay_in_a_fresh_env(setting, tiny_run):
     raw = agent.normalizer.unnormalize(
         decide_frames(agent, features[:2], instructions[:2], noise[:2], None).proposal.numpy()
     )
-    oracle = oracle_futures(agent, points, raw, resolution, False)
+    oracle = true_outcomes(agent, points, raw, resolution, False).features
     for point, chunk, future in zip(points, raw, oracle):
         with make_env(point.task, resolution=resolution) as env:
             env.reset(point.seed)
@@ -72,6 +74,18 @@ def test_oracle_future_is_the_encoded_replay_in_a_fresh_env(setting, tiny_run):
             for action in np.clip(chunk, low, high):
                 observation = env.step(action).observation
             torch.testing.assert_close(future, agent.encode_observation(observation).features)
+
+
+def test_a_decisions_imagination_is_the_world_models_future_of_its_proposal(setting, tiny_run):
+    agent, _, _, features, instructions, noise = setting
+    decided = decide_frames(agent, features, instructions, noise, None, batch=len(features))
+    torch.testing.assert_close(decided.imagined, agent.imagine_proposals(features, instructions, noise))
+    swapped, _ = load_refining_agent(tiny_run, "stage3", imagine_with="stage1")
+    other = decide_frames(swapped, features, instructions, noise, None, batch=len(features))
+    assert torch.equal(other.proposal, decided.proposal)  # c_t and the policy are the checkpoint's own
+    assert not torch.allclose(other.imagined, decided.imagined)  # the Stage 1 world model imagines
+    with pytest.raises(ValueError, match="nope"):
+        load_refining_agent(tiny_run, "stage3", imagine_with="nope")
 
 
 def test_masked_l1_of_the_expert_chunk_is_zero_and_counts_only_valid_steps(setting):

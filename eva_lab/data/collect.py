@@ -7,9 +7,9 @@ the task's time limit is dropped, recorded as a failure, and replaced by the nex
 
 Seeds: task ``t``'s attempts use demonstration seeds ``demo_seed(seed + k)`` for
 k = 0, 1, ... in order (always the smallest untried one), so the kept set is the same for any
-number of workers and stays in the training range ``[0, HELDOUT_SEED_OFFSET)``, below the
-held-out and evaluation ranges. At most ``MAX_ATTEMPTS_FACTOR * episodes_per_task`` attempts
-are made per task.
+number of workers and stays in the demonstration range ``[0, ONPOLICY_SEED_OFFSET)``, below the
+on-policy, held-out and evaluation ranges. At most ``MAX_ATTEMPTS_FACTOR * episodes_per_task``
+attempts are made per task.
 
 Held-out set (``held_out=True``, ``eva-lab collect --held-out``): the same collection with seeds
 ``heldout_seed(seed + k)`` in ``[HELDOUT_SEED_OFFSET, EVAL_SEED_OFFSET)`` into the run-shaped
@@ -18,6 +18,10 @@ folder ``RUN/heldout/`` (:attr:`eva_lab.run.RunDir.heldout`: its own ``demos.h5`
 measure frames that no model (world model, policy, refiner, decoder) trained on, from starts
 that are no evaluation start either (issue 12; docs/architecture.md, "Data splits"). The two
 sets share one image resolution, since the probes encode both with the run's encoder.
+
+On-policy correction data (``eva-lab collect --on-policy CHECKPOINT``, issue 16): a checkpoint's own
+closed-loop episodes, mixed with the scripted expert and labelled by it at every decision, into
+``RUN/onpolicy/`` from on-policy seeds; :mod:`eva_lab.data.onpolicy` does the work.
 
 Resume: every finished attempt is committed at once to ``demos.h5.parts/``; only a collection
 that runs to its end merges them into ``demos.h5`` (in (task, seed) order), so a killed or failed
@@ -51,6 +55,7 @@ from eva_lab.envs.base import (
     DEMO_SEED_OFFSET,
     EVAL_SEED_OFFSET,
     HELDOUT_SEED_OFFSET,
+    ONPOLICY_SEED_OFFSET,
     check_resolution,
     demo_seed,
     heldout_seed,
@@ -170,8 +175,8 @@ _WORKER_ENV: list[tuple[MetaWorldEnv, Expert]] = []
 """The worker process's current environment and expert (one task at a time)."""
 
 
-def _init_worker() -> None:
-    # One rasteriser thread per worker process: the pool already keeps every core busy.
+def one_rasteriser_thread() -> None:
+    """A worker process's initializer: one rasteriser thread, since the pool already keeps every core busy."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
 
 
@@ -191,7 +196,7 @@ def _attempt(task: str, seed: int, resolution: int, action_noise: float, settle_
     return Attempt(demo, time.perf_counter() - start, time.process_time() - cpu_start)
 
 
-class _Inline(Executor):
+class InlineExecutor(Executor):
     """Runs each submitted call at once in this process (``workers=1``)."""
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
@@ -203,9 +208,20 @@ class _Inline(Executor):
         return future
 
 
-def _cpu_cores() -> int:
+def cpu_cores() -> int:
     """The CPU cores this process may run on (its affinity set where the OS has one)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def check_workers(workers: int) -> int:
+    """Rollout processes: a positive integer, at most the machine's CPU cores."""
+    positive_int("workers", workers)
+    if workers > cpu_cores():
+        raise ValueError(
+            f"workers must be at most the {cpu_cores()} CPU core(s) of this machine (rollouts are CPU bound, "
+            f"extra processes only slow each other down), got {workers}"
+        )
+    return workers
 
 
 def _check_args(
@@ -220,12 +236,7 @@ def _check_args(
     """Every number before any work: counts, the image size the renderer supports, workers per core, seeds."""
     positive_int("episodes_per_task", episodes_per_task)
     check_resolution("resolution", resolution)
-    positive_int("workers", workers)
-    if workers > _cpu_cores():
-        raise ValueError(
-            f"workers must be at most the {_cpu_cores()} CPU core(s) of this machine (rollouts are CPU bound, "
-            f"extra processes only slow each other down), got {workers}"
-        )
+    check_workers(workers)
     non_negative_int("settle_steps", settle_steps)
     non_negative_int("seed", seed)
     if not (is_number(action_noise) and 0 <= action_noise < 1):
@@ -240,10 +251,11 @@ def _check_seed_room(seed: int, episodes_per_task: int, held_out: bool) -> None:
         what, first, end = "held-out", HELDOUT_SEED_OFFSET, EVAL_SEED_OFFSET
         limit = f"the evaluation seeds start at EVAL_SEED_OFFSET={EVAL_SEED_OFFSET}"
     else:
-        what, first, end = "demonstration", DEMO_SEED_OFFSET, HELDOUT_SEED_OFFSET
+        what, first, end = "demonstration", DEMO_SEED_OFFSET, ONPOLICY_SEED_OFFSET
         limit = (
-            f"the held-out seeds start at HELDOUT_SEED_OFFSET={HELDOUT_SEED_OFFSET} "
-            f"(and the evaluation seeds at EVAL_SEED_OFFSET={EVAL_SEED_OFFSET})"
+            f"the on-policy seeds start at ONPOLICY_SEED_OFFSET={ONPOLICY_SEED_OFFSET} (the held-out seeds start "
+            f"at HELDOUT_SEED_OFFSET={HELDOUT_SEED_OFFSET} and the evaluation seeds at "
+            f"EVAL_SEED_OFFSET={EVAL_SEED_OFFSET})"
         )
     if first + seed + budget > end:
         raise ValueError(
@@ -304,8 +316,8 @@ class _Tally:
 
 def _pool(workers: int) -> Executor:
     if workers == 1:
-        return _Inline()
-    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_init_worker)
+        return InlineExecutor()
+    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=one_rasteriser_thread)
 
 
 def _run_attempts(
@@ -418,11 +430,13 @@ def _seeds_text(seed: int, held_out: bool) -> str:
         return (
             f"held-out set: heldout_seed(seed + k) = {HELDOUT_SEED_OFFSET} + {seed} + k, in "
             f"[{HELDOUT_SEED_OFFSET}, {EVAL_SEED_OFFSET}): disjoint from the training demonstrations "
-            f"[{DEMO_SEED_OFFSET}, {HELDOUT_SEED_OFFSET}) and the evaluation starts ({EVAL_SEED_OFFSET} and above)"
+            f"[{DEMO_SEED_OFFSET}, {ONPOLICY_SEED_OFFSET}), the on-policy episodes [{ONPOLICY_SEED_OFFSET}, "
+            f"{HELDOUT_SEED_OFFSET}) and the evaluation starts ({EVAL_SEED_OFFSET} and above)"
         )
     return (
-        f"demo_seed(seed + k) = {DEMO_SEED_OFFSET} + {seed} + k, in [{DEMO_SEED_OFFSET}, {HELDOUT_SEED_OFFSET}); "
-        f"held-out seeds start at {HELDOUT_SEED_OFFSET}, evaluation seeds at {EVAL_SEED_OFFSET}"
+        f"demo_seed(seed + k) = {DEMO_SEED_OFFSET} + {seed} + k, in [{DEMO_SEED_OFFSET}, {ONPOLICY_SEED_OFFSET}); "
+        f"on-policy seeds start at {ONPOLICY_SEED_OFFSET}, held-out seeds at {HELDOUT_SEED_OFFSET}, evaluation "
+        f"seeds at {EVAL_SEED_OFFSET}"
     )
 
 
@@ -494,10 +508,49 @@ def _call_stats(tally: _Tally, wall: float) -> CallStats:
     )
 
 
+DEMO_EPISODES_PER_TASK = 10
+"""``eva-lab collect``'s default number of demonstrations per task."""
+
+ONPOLICY_EPISODES_PER_TASK = 20
+"""``eva-lab collect --on-policy``'s default number of on-policy episodes per task."""
+
+_DEMO_DEFAULTS = {
+    "suite": "mt10",
+    "resolution": 128,
+    "action_noise": 0.0,
+    "settle_steps": 5,
+    "tasks": (),
+    "held_out": False,
+}
+"""The demonstration-only flags of ``collect`` and their defaults (an on-policy collection takes none of them)."""
+
+_ONPOLICY_DEFAULTS = {"beta": 0.5, "execute": 8, "max_steps": None}
+"""The on-policy-only flags of ``collect`` and their defaults."""
+
+
+def _check_flags(on_policy: str, given: dict[str, Any]) -> None:
+    """``ValueError`` naming the flags given for the other kind of collection (demonstrations vs on-policy)."""
+    foreign = _DEMO_DEFAULTS if on_policy else _ONPOLICY_DEFAULTS
+    changed = sorted(name for name, default in foreign.items() if given[name] != default)
+    if not changed:
+        return
+    flags = ", ".join("--" + name.replace("_", "-") for name in changed)
+    one = len(changed) == 1
+    if on_policy:
+        raise ValueError(
+            f"{flags} {'does' if one else 'do'} not apply to --on-policy {on_policy}: an on-policy collection rolls "
+            f"out the run's own tasks at the resolution of its demonstrations; drop {'it' if one else 'them'}"
+        )
+    raise ValueError(
+        f"{flags} {'applies' if one else 'apply'} to on-policy collection only; add --on-policy CHECKPOINT or drop "
+        f"{'it' if one else 'them'}"
+    )
+
+
 def collect(
     run: Path,
     suite: str = "mt10",
-    episodes_per_task: int = 10,
+    episodes_per_task: int | None = None,
     resolution: int = 128,
     action_noise: float = 0.0,
     settle_steps: int = 5,
@@ -505,8 +558,12 @@ def collect(
     seed: int = 0,
     tasks: tuple[str, ...] = (),
     held_out: bool = False,
+    on_policy: str = "",
+    beta: float = 0.5,
+    execute: int = 8,
+    max_steps: int | None = None,
 ) -> int:
-    """Collect scripted-expert demonstrations into RUN/demos.h5 (resumable).
+    """Collect scripted-expert demonstrations into RUN/demos.h5, or on-policy correction data (resumable).
 
     Rolls out Meta-World's own scripted expert for every task of SUITE (or of TASKS, when
     given) from seeded fresh starts, keeping each episode until SETTLE_STEPS steps after its
@@ -520,24 +577,68 @@ def collect(
     held-out seeds (500000 and above, below the evaluation seeds): the set the probes measure on,
     which no training step reads; run `eva-lab encode` afterwards to encode it.
 
+    With --on-policy CHECKPOINT (e.g. stage3; issue 16) the run's checkpoint acts instead, in
+    closed loop on the run's own tasks from on-policy seeds (400000 and above, below the held-out
+    seeds): at every decision the scripted expert labels the state with its chunk (computed on a
+    copy of the simulator) and, with probability BETA (DAgger's mixing rule), its chunk is
+    executed instead of the policy's. Every episode is kept, failures too, in RUN/onpolicy/
+    (demos.h5 with the labels, collect.json); run `eva-lab encode` afterwards to encode it.
+
     Args:
-        run: Run directory; demonstrations go to RUN/demos.h5 (RUN/heldout/demos.h5 with --held-out).
+        run: Run directory; demonstrations go to RUN/demos.h5 (RUN/heldout/demos.h5 with --held-out,
+            RUN/onpolicy/demos.h5 with --on-policy).
         suite: Named task suite: mt10, mt-easy or mt50.
-        episodes_per_task: Successful episodes to keep per task.
+        episodes_per_task: Successful episodes to keep per task (default 10); with --on-policy,
+            episodes to roll out per task (default 20).
         resolution: Image side in pixels for both views (1 to 2048, MAX_RESOLUTION); the training and
             held-out sets of a run must share it.
         action_noise: Standard deviation of Gaussian noise added to expert actions (clipped to [-1, 1]).
         settle_steps: Steps recorded after the first success.
         workers: Parallel rollout processes (1 = in this process; at most the machine's CPU cores).
-        seed: First seed index; seeds stay inside their range (training or held-out).
+        seed: First seed index; seeds stay inside their range (training, on-policy or held-out).
         tasks: Explicit task names (overrides SUITE), e.g. reach-v3 drawer-close-v3.
         held_out: Collect the held-out demonstration set (RUN/heldout/) instead of the training one.
+        on_policy: Checkpoint of the run to roll out (stage3 executes its refined chunk, stage2 its
+            proposal) for on-policy correction data in RUN/onpolicy/.
+        beta: With --on-policy: the probability that a decision executes the expert's chunk (0: the
+            pure policy; 1: the expert alone).
+        execute: With --on-policy: K, the actions executed of each chunk before the next decision.
+        max_steps: With --on-policy: the episodes' time limit (default: the task's own).
     """
+    given = {"suite": suite, "resolution": resolution, "action_noise": action_noise, "settle_steps": settle_steps}
+    given.update(tasks=tuple(tasks), held_out=held_out, beta=beta, execute=execute, max_steps=max_steps)
+    _check_flags(on_policy, given)
+    if on_policy:
+        return _collect_onpolicy(run, on_policy, episodes_per_task, beta, seed, max_steps, execute, workers)
+    episodes = DEMO_EPISODES_PER_TASK if episodes_per_task is None else episodes_per_task
     summary = collect_demos(
-        run, suite, episodes_per_task, resolution, action_noise, settle_steps, workers, seed, tasks, held_out
+        run, suite, episodes, resolution, action_noise, settle_steps, workers, seed, tasks, held_out
     )
     target = RunDir(run).heldout if held_out else RunDir(run)
     atomic_write_json(target.collect_summary, summary.to_dict())
-    state = "complete" if summary.complete else f"incomplete: some task has fewer than {episodes_per_task} episodes"
+    state = "complete" if summary.complete else f"incomplete: some task has fewer than {episodes} episodes"
     print(f"collect: {summary.episodes} episodes, {summary.steps} steps in {target.demos} ({state})")
     return 0 if summary.complete else 1
+
+
+def _collect_onpolicy(
+    run: Path,
+    checkpoint: str,
+    episodes_per_task: int | None,
+    beta: float,
+    seed: int,
+    max_steps: int | None,
+    execute: int,
+    workers: int,
+) -> int:
+    """``collect --on-policy``: :func:`eva_lab.data.onpolicy.collect_onpolicy` and its one line."""
+    from eva_lab.data.onpolicy import collect_onpolicy
+
+    episodes = ONPOLICY_EPISODES_PER_TASK if episodes_per_task is None else episodes_per_task
+    summary = collect_onpolicy(run, checkpoint, episodes, beta, seed, max_steps, execute, workers)
+    print(
+        f"collect --on-policy {summary.checkpoint}: {summary.episodes} episodes ({summary.successes} succeeded), "
+        f"{summary.decisions} decisions ({summary.expert_fraction:.0%} executed the expert, beta={summary.beta:g}), "
+        f"{summary.steps} steps in {RunDir(run).onpolicy.demos}"
+    )
+    return 0

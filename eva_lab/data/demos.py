@@ -11,6 +11,8 @@ Layout (one file, ``runs/<name>/demos.h5``)::
         obs/agentview_rgb      (T, H, W, 3) uint8
         obs/eye_in_hand_rgb    (T, H, W, 3) uint8
         obs/ee_pos             (T, 3)
+        labels/                on-policy episodes only: the expert's chunk at each decision state
+                               (:mod:`eva_lab.data.labels`)
 
 Frame ``t`` is the observation the action ``actions[t]`` was chosen from. Our files store
 images upright and say so (``images_upright=True`` on ``data``). Files from LIBERO itself carry
@@ -49,6 +51,7 @@ import h5py
 import numpy as np
 
 from eva_lab.data.hdf5 import damaged, open_hdf5
+from eva_lab.data.labels import DecisionLabels, read_labels, write_labels
 from eva_lab.run import atomic_path, atomic_write_text, read_json
 from eva_lab.validate import is_int, non_empty_str
 
@@ -78,6 +81,8 @@ class Demo:
     instruction: str
     seed: int | None
     success: bool
+    labels: DecisionLabels | None = None
+    """The expert's chunks at the decision states of an on-policy episode (:mod:`eva_lab.data.labels`)."""
 
     @property
     def length(self) -> int:
@@ -225,6 +230,7 @@ class DemoFile:
             instruction=str(attrs.get("instruction", self._file_instruction)),
             seed=None if seed is None else int(seed),
             success=bool(attrs["success"]) if "success" in attrs else bool(dones[-1]),
+            labels=read_labels(group),
         )
 
     def close(self) -> None:
@@ -254,6 +260,8 @@ def _check_demo(demo: Demo) -> None:
             raise ValueError(f"{name} must have {length} rows like actions, got shape {np.shape(value)}")
     if demo.ee_pos is not None and np.shape(demo.ee_pos) != (length, 3):
         raise ValueError(f"ee_pos must have shape ({length}, 3), got {np.shape(demo.ee_pos)}")
+    if demo.labels is not None:
+        demo.labels.check_length(length, actions.shape[1])
     non_empty_str("task", demo.task)
     if not is_int(demo.seed):
         raise ValueError(f"seed must be an integer so the episode can be resumed, got {demo.seed!r}")
@@ -280,6 +288,8 @@ def _write_demo(group: h5py.Group, demo: Demo) -> None:
         obs.create_dataset(view + IMAGE_SUFFIX, data=frames, chunks=(1, *frames.shape[1:]), **COMPRESSION)
     if demo.ee_pos is not None:
         obs.create_dataset("ee_pos", data=np.asarray(demo.ee_pos, dtype=np.float64))
+    if demo.labels is not None:
+        write_labels(group, demo.labels)
     group.attrs.update(
         task=demo.task,
         instruction=demo.instruction,

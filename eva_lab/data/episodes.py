@@ -22,6 +22,7 @@ import torch
 
 from eva_lab.config import EvaConfig
 from eva_lab.data.demos import DemoFile
+from eva_lab.data.labels import DecisionLabels
 from eva_lab.encoders.cache import FeatureCache
 from eva_lab.run import RunDir
 
@@ -41,6 +42,8 @@ class Episode:
     actions: torch.Tensor
     text_tokens: torch.Tensor
     text_mask: torch.Tensor
+    labels: DecisionLabels | None = None
+    """An on-policy episode's expert chunks at its decision states (``actions`` are then the executed ones)."""
 
     def __post_init__(self) -> None:
         features = torch.as_tensor(self.features)
@@ -66,6 +69,10 @@ class Episode:
             )
         if features.shape[0] == 0:
             raise ValueError(f"{where}: has no frames; expected T >= 1")
+        if self.labels is not None:
+            if not isinstance(self.labels, DecisionLabels):
+                raise ValueError(f"{where}: labels must be eva_lab.data.labels.DecisionLabels, got {self.labels!r}")
+            self.labels.check_length(features.shape[0], actions.shape[1])
         if tokens.ndim != 2 or mask.shape != tokens.shape[:1]:
             raise ValueError(
                 f"{where}: text tokens {tuple(tokens.shape)} and mask {tuple(mask.shape)}; expected (L, d_t) and (L,)"
@@ -93,6 +100,8 @@ class Episode:
             "action dimension d_a": (self.actions.shape[1], config.action.dim),
             "text width d_t": (self.text_tokens.shape[1], config.text.dim),
         }
+        if self.labels is not None:
+            expected["expert chunk horizon H"] = (self.labels.horizon, config.action.horizon)
         for name, (got, want) in expected.items():
             if got != want:
                 raise ValueError(f"episode {self.key!r}: {name} is {got}; config {config.name!r} expects {want}")
@@ -103,6 +112,7 @@ class _DemoLike(Protocol):
     task: str
     instruction: str
     actions: np.ndarray
+    labels: DecisionLabels | None
 
 
 def episode_from(
@@ -117,6 +127,7 @@ def episode_from(
         actions=torch.from_numpy(np.asarray(demo.actions, dtype=np.float32)),
         text_tokens=torch.from_numpy(np.ascontiguousarray(text_tokens)),
         text_mask=torch.from_numpy(np.asarray(text_mask, dtype=bool)),
+        labels=getattr(demo, "labels", None),
     )
     episode.check(config)
     return episode

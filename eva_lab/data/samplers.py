@@ -20,6 +20,18 @@ action repeated for ``absolute`` actions) and then normalised with the run's
 * Every batch carries ``current`` o_t, ``episode`` and ``t`` indices, and the instruction
   ``text`` (B, L, d_t) with ``text_mask`` (B, L), padded to the longest instruction in the batch.
 
+Stage 3 beyond the paper (issue 16), both through :func:`make_sampler`:
+
+* ``labelled`` (:class:`LabelledSampler`, DAgger's aggregated data set): the index set is the
+  demonstrations' Stage 3 samples plus every labelled decision d of the on-policy episodes, each
+  equally likely. A decision's sample is o_t at t = ``labels.steps[d]`` with ``actions`` the
+  expert's chunk from that state (normalised, every position valid); ``labelled`` (B,) says which
+  samples are decisions, and ``episode`` indexes demonstrations first, then on-policy episodes.
+* ``grounded`` (:class:`GroundedSampler`): the Stage 3 index set times the P cached proposals of
+  each frame (p uniform); the batch adds ``proposal`` (the cached normalised chunk), its index
+  ``proposal_index`` p and ``true_future`` (its simulated consequence o_{t+H}, float32), from a
+  :class:`GroundedSource` (:class:`eva_lab.train.grounded.GroundedFutures`).
+
 ``future_pairs`` serves evaluation: for a fixed K it yields every (o_t, chunk truncated to K,
 o_{t+K}), so an imagination is always compared with the observation after executing the same
 number of actions (docs/architecture.md, "Horizon of an imagination").
@@ -31,6 +43,7 @@ loop over the batch.
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from typing import Protocol
 
 import torch
 
@@ -40,6 +53,23 @@ from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.validate import is_int, positive_int
 
 Batch = dict[str, torch.Tensor]
+
+
+class GroundedSource(Protocol):
+    """Cached proposals and their true futures per training demonstration (issue 16)."""
+
+    @property
+    def samples(self) -> int:
+        """P, the proposals cached per frame."""
+        ...
+
+    @property
+    def identity(self) -> str:
+        """The cache's name (a hash of everything its content depends on)."""
+        ...
+
+    def for_episode(self, key: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Proposals (T, P, H, d_a) normalised and true futures (T, P, N, d_v) of every frame of demo ``key``."""
 
 
 class _FlatEpisodes:
@@ -137,7 +167,11 @@ class Sampler:
     def sample(self, batch_size: int) -> Batch:
         """A batch of ``batch_size`` samples drawn uniformly (with replacement) from the index set."""
         batch_size = positive_int("batch_size", batch_size)
-        pick = torch.randint(len(self), (batch_size,), generator=self.generator)
+        return self._batch(torch.randint(len(self), (batch_size,), generator=self.generator))
+
+    def _batch(self, pick: torch.Tensor) -> Batch:
+        """The batch of index-set entries ``pick`` (B,)."""
+        batch_size = len(pick)
         episode, t, remaining = self.episode[pick], self.t[pick], self.remaining[pick]
         position = self.data.positions(episode, t)
         horizon = self.data.horizon
@@ -160,10 +194,124 @@ class Sampler:
         return batch
 
 
+class LabelledSampler(Sampler):
+    """Stage 3 on demonstrations plus expert-labelled on-policy decisions, uniform over both (issue 16).
+
+    See the module docstring. The on-policy episodes' own actions (what was executed) are never
+    a target: only their labels are.
+    """
+
+    def __init__(
+        self,
+        episodes: Sequence[Episode],
+        labelled: Sequence[Episode],
+        config: EvaConfig,
+        normalizer: ActionNormalizer,
+        seed: int,
+    ) -> None:
+        unlabelled = [e.key for e in labelled if e.labels is None]
+        if not labelled or unlabelled:
+            raise ValueError(
+                f"labelled episodes must be a non-empty list of on-policy episodes with expert labels; "
+                f"got {len(labelled)}, without labels: {unlabelled[:5]}"
+            )
+        super().__init__(3, [*episodes, *labelled], config, normalizer, seed)
+        demos = self.episode < len(episodes)
+        self.demo_samples = int(demos.sum())
+        if self.demo_samples == 0:
+            raise ValueError("no demonstration sample: every demonstration has fewer than 2 frames")
+        steps = [torch.from_numpy(e.labels.steps) for e in labelled]
+        self.decisions = sum(len(e.labels) for e in labelled)
+        counts = torch.tensor([len(x) for x in steps])
+        owner = torch.repeat_interleave(torch.arange(len(labelled)) + len(episodes), counts)
+        self.episode = torch.cat([self.episode[demos], owner])
+        self.t = torch.cat([self.t[demos], torch.cat(steps)])
+        # keep = 1 for a decision: its demonstration-style chunk (replaced below) stays inside its episode
+        self.remaining = torch.cat([self.remaining[demos], torch.zeros(self.decisions, dtype=torch.long)])
+        raw = torch.cat([torch.from_numpy(e.labels.expert_actions) for e in labelled])
+        self.expert = normalizer.normalize(raw)
+
+    def _batch(self, pick: torch.Tensor) -> Batch:
+        batch = super()._batch(pick)
+        labelled = pick >= self.demo_samples
+        expert = self.expert[(pick - self.demo_samples).clamp(min=0)]
+        batch["actions"] = torch.where(labelled[:, None, None], expert, batch["actions"])
+        batch["valid"] = batch["valid"] | labelled[:, None]
+        batch["labelled"] = labelled
+        return batch
+
+
+class GroundedSampler(Sampler):
+    """Stage 3 with cached proposals and their true futures (issue 16; see the module docstring)."""
+
+    def __init__(
+        self,
+        episodes: Sequence[Episode],
+        grounded: GroundedSource,
+        config: EvaConfig,
+        normalizer: ActionNormalizer,
+        seed: int,
+    ) -> None:
+        super().__init__(3, episodes, config, normalizer, seed)
+        self.samples = positive_int("grounded.samples", grounded.samples)
+        proposals, futures = zip(*(self._cached(grounded, e, config) for e in episodes))
+        self.proposals = torch.cat(proposals)
+        self.futures = torch.cat(futures)
+
+    def _cached(
+        self, grounded: GroundedSource, episode: Episode, config: EvaConfig
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Episode ``episode``'s cached proposals and futures, checked against its length and ``config``."""
+        proposals, futures = grounded.for_episode(episode.key)
+        frames = (episode.length, self.samples)
+        shapes = {
+            "proposals": (tuple(proposals.shape), (*frames, config.action.horizon, config.action.dim)),
+            "futures": (tuple(futures.shape), (*frames, *episode.features.shape[1:])),
+        }
+        for name, (got, want) in shapes.items():
+            if got != want:
+                raise ValueError(
+                    f"grounded {name} of episode {episode.key!r} have shape {got}; expected {want} "
+                    "(T frames x P samples); recompute them for this run's demonstrations"
+                )
+        return proposals.float(), futures.to(torch.float16)
+
+    def sample(self, batch_size: int) -> Batch:
+        """``batch_size`` draws, uniform over (index-set entry, cached proposal p)."""
+        batch_size = positive_int("batch_size", batch_size)
+        pick = torch.randint(len(self) * self.samples, (batch_size,), generator=self.generator)
+        entry, p = pick // self.samples, pick % self.samples
+        batch = self._batch(entry)
+        position = self.data.positions(batch["episode"], batch["t"])
+        batch["proposal"], batch["proposal_index"] = self.proposals[position, p], p
+        batch["true_future"] = self.futures[position, p].float()
+        return batch
+
+
 def make_sampler(
-    stage: int, episodes: Sequence[Episode], config: EvaConfig, normalizer: ActionNormalizer, seed: int
+    stage: int,
+    episodes: Sequence[Episode],
+    config: EvaConfig,
+    normalizer: ActionNormalizer,
+    seed: int,
+    labelled: Sequence[Episode] = (),
+    grounded: GroundedSource | None = None,
 ) -> Sampler:
-    """The sampler for training ``stage`` (1, 2 or 3), seeded for reproducible batches."""
+    """The sampler for training ``stage`` (1, 2 or 3), seeded for reproducible batches.
+
+    Stage 3 only (issue 16): ``labelled`` on-policy episodes join the demonstrations
+    (:class:`LabelledSampler`), or ``grounded`` supplies cached proposals and true futures
+    (:class:`GroundedSampler`); without either, the paper's sampler.
+    """
+    extras = [name for name, given in (("labelled", bool(labelled)), ("grounded", grounded is not None)) if given]
+    if extras and stage != 3:
+        raise ValueError(f"{' and '.join(extras)} data are for the Stage 3 sampler only, got stage {stage!r}")
+    if len(extras) == 2:
+        raise ValueError("labelled and grounded data do not combine (grounded futures exist for demonstrations only)")
+    if labelled:
+        return LabelledSampler(episodes, labelled, config, normalizer, seed)
+    if grounded is not None:
+        return GroundedSampler(episodes, grounded, config, normalizer, seed)
     return Sampler(stage, episodes, config, normalizer, seed)
 
 

@@ -26,7 +26,9 @@ file is small and is rewritten whole through the project's atomic write
 :func:`encode_run` (explicit settings) and :func:`encode_features` (the run's configuration)
 are the library functions; they return the opened :class:`FeatureCache` and print nothing.
 :func:`encode_features` also encodes the run's held-out set (``RUN/heldout/demos.h5``, which
-no model trains on) into ``RUN/heldout/features/`` in the same layout, with ``encode_run``.
+no model trains on) into ``RUN/heldout/features/`` and its on-policy correction data
+(``RUN/onpolicy/demos.h5``, issue 16) into ``RUN/onpolicy/features/``, in the same layout, with
+``encode_run``; :func:`heldout_features` and :func:`onpolicy_features` open them.
 :func:`encode` is the ``eva-lab encode`` command over :func:`encode_features`
 (docs/architecture.md, "Encoders and data" and "Commands and entry points").
 """
@@ -498,9 +500,10 @@ def encode_features(
 
     Without a configuration: the stored image size, agentview + eye_in_hand, 32 tokens,
     efficientnet-lite0 and minilm. The arguments are those of :func:`encode`. The held-out set
-    ``RUN/heldout/demos.h5``, when collected, is encoded with the same settings into
-    ``RUN/heldout/features/`` (same format, skipped when valid, resumed when interrupted; opened by
-    :func:`heldout_features`). Returns the training demonstrations' cache.
+    ``RUN/heldout/demos.h5`` and the on-policy data ``RUN/onpolicy/demos.h5``, when collected, are
+    encoded with the same settings into ``RUN/heldout/features/`` and ``RUN/onpolicy/features/`` (same
+    format, skipped when valid, resumed when interrupted; opened by :func:`heldout_features` and
+    :func:`onpolicy_features`). Returns the training demonstrations' cache.
     """
     rundir = RunDir(run)
     config = rundir.config() if rundir.has_config() else None
@@ -516,11 +519,30 @@ def encode_features(
     cache = encode_run(rundir.root, **names, **settings)
     if config is not None:
         _check_against_config(config, cache, vision_name, text_name, rundir.config_path)
-    if rundir.heldout.demos.is_file():
-        # The held-out set gets the very settings of the training cache (its resolution included, even
-        # without a config), so the probes read both through one encoder.
-        encode_run(rundir.heldout.root, **names, **{**settings, "resolution": cache.meta["resolution"]})
+    for subset in (rundir.heldout, rundir.onpolicy):
+        if subset.demos.is_file():
+            # The held-out and on-policy sets get the very settings of the training cache (its resolution
+            # included, even without a config), so every reader sees them through one encoder.
+            encode_run(subset.root, **names, **{**settings, "resolution": cache.meta["resolution"]})
     return cache
+
+
+def _subset_features(run: str | os.PathLike, subset: RunDir, what: str, cache: FeatureCache) -> FeatureCache | None:
+    """The cache of the run-shaped ``subset`` folder with the encoders of the run's ``cache``, or None.
+
+    None when ``subset`` holds no ``demos.h5``; ``FileNotFoundError`` naming ``what`` when it has one
+    that is not encoded yet.
+    """
+    if not subset.demos.is_file():
+        return None
+    meta = cache.meta
+    try:
+        return FeatureCache.open(subset.root, meta["encoder"], meta["resolution"], meta["text_encoder"])
+    except FileNotFoundError:
+        raise FileNotFoundError(
+            f"the {what} {subset.demos} have no {meta['encoder']} features at "
+            f"{meta['resolution']} px; run `eva-lab encode --run {run}`"
+        ) from None
 
 
 def heldout_features(run: str | os.PathLike, cache: FeatureCache) -> FeatureCache | None:
@@ -529,17 +551,16 @@ def heldout_features(run: str | os.PathLike, cache: FeatureCache) -> FeatureCach
     None when the run has no held-out demonstrations (``RUN/heldout/demos.h5``); ``FileNotFoundError``
     when it has them but they are not encoded yet.
     """
-    heldout = RunDir(run).heldout
-    if not heldout.demos.is_file():
-        return None
-    meta = cache.meta
-    try:
-        return FeatureCache.open(heldout.root, meta["encoder"], meta["resolution"], meta["text_encoder"])
-    except FileNotFoundError:
-        raise FileNotFoundError(
-            f"the held-out demonstrations {heldout.demos} have no {meta['encoder']} features at "
-            f"{meta['resolution']} px; run `eva-lab encode --run {run}`"
-        ) from None
+    return _subset_features(run, RunDir(run).heldout, "held-out demonstrations", cache)
+
+
+def onpolicy_features(run: str | os.PathLike, cache: FeatureCache) -> FeatureCache | None:
+    """The on-policy data's cache (``RUN/onpolicy/features/``, issue 16) with the encoders of the run's ``cache``.
+
+    None when the run has no on-policy episodes (``RUN/onpolicy/demos.h5``); ``FileNotFoundError``
+    when it has them but they are not encoded yet.
+    """
+    return _subset_features(run, RunDir(run).onpolicy, "on-policy episodes", cache)
 
 
 def encode(
@@ -556,7 +577,8 @@ def encode(
     interrupted encode. Resolution, views and max tokens come from the run's config.json when
     it exists (else: the stored image size, agentview + eye_in_hand, 32 tokens). When the run
     has a held-out set (runs/NAME/heldout/demos.h5, from `eva-lab collect --held-out`), it is
-    encoded the same way into runs/NAME/heldout/features/.
+    encoded the same way into runs/NAME/heldout/features/; so is its on-policy correction data
+    (runs/NAME/onpolicy/demos.h5, from `eva-lab collect --on-policy`) into runs/NAME/onpolicy/features/.
 
     Args:
         run: The run directory holding demos.h5.
@@ -568,7 +590,7 @@ def encode(
     cache = encode_features(run, encoder, text_encoder, batch_size, device)
     tokens = f"{cache.meta['num_tokens']} x {cache.meta['feature_dim']} tokens per frame"
     print(f"features: {cache.vision_path} ({len(cache.demo_keys())} demos, {tokens})")
-    heldout = heldout_features(run, cache)
-    if heldout is not None:
-        print(f"held-out features: {heldout.vision_path} ({len(heldout.demo_keys())} demos, {tokens})")
+    for what, subset in (("held-out", heldout_features(run, cache)), ("on-policy", onpolicy_features(run, cache))):
+        if subset is not None:
+            print(f"{what} features: {subset.vision_path} ({len(subset.demo_keys())} demos, {tokens})")
     return 0

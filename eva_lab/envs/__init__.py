@@ -9,6 +9,7 @@ from eva_lab.envs.base import (
     DEMO_SEED_OFFSET,
     EVAL_SEED_OFFSET,
     HELDOUT_SEED_OFFSET,
+    ONPOLICY_SEED_OFFSET,
     SPLITS,
     VALIDATION_SEED_OFFSET,
     VIEWS,
@@ -20,6 +21,7 @@ from eva_lab.envs.base import (
     eval_seed,
     heldout_seed,
     make_env,
+    onpolicy_seed,
 )
 from eva_lab.envs.instructions import INSTRUCTIONS, instruction
 from eva_lab.envs.perturb import Perturbation, PerturbedEnv, describe, language_variants, perturbed
@@ -29,6 +31,7 @@ __all__ = [
     "EVAL_SEED_OFFSET",
     "HELDOUT_SEED_OFFSET",
     "INSTRUCTIONS",
+    "ONPOLICY_SEED_OFFSET",
     "SPLITS",
     "VALIDATION_SEED_OFFSET",
     "VIEWS",
@@ -45,5 +48,6 @@ __all__ = [
     "instruction",
     "language_variants",
     "make_env",
+    "onpolicy_seed",
     "perturbed",
 ]

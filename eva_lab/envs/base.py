@@ -8,12 +8,14 @@ Every observation also carries the flattened MuJoCo state, so any frame can be r
 
 Seeds. Demonstrations and evaluations draw their starts from disjoint seed ranges so that no
 evaluation start is ever seen in training: training demonstration seeds are
-``DEMO_SEED_OFFSET + k``, held-out demonstration seeds (the frames fidelity, invariance and
+``DEMO_SEED_OFFSET + k``, on-policy correction episodes (a checkpoint's own rollouts labelled by
+the scripted expert, issue 16; training data too, so they sit at the top of the training range)
+``ONPOLICY_SEED_OFFSET + k``, held-out demonstration seeds (the frames fidelity, invariance and
 heatmaps are measured on, which no model trains on) ``HELDOUT_SEED_OFFSET + k``, test starts
 (the reported evaluation) ``EVAL_SEED_OFFSET + k`` and validation starts (for choosing training
 lengths and settings without looking at the test starts) ``VALIDATION_SEED_OFFSET + k``, for
-``k = 0, 1, ...``; :func:`demo_seed`, :func:`heldout_seed` and :func:`eval_seed` build them and
-refuse an index that would cross into another range.
+``k = 0, 1, ...``; :func:`demo_seed`, :func:`onpolicy_seed`, :func:`heldout_seed` and
+:func:`eval_seed` build them and refuse an index that would cross into another range.
 
 ``make_env("reach-v3")`` builds a Meta-World task; ``make_env("libero:libero_object/0")`` a LIBERO
 task (optional extra ``pip install -e .[libero]``); ``make_env("reach-v3", perturbation="camera:2")``
@@ -41,7 +43,11 @@ VIEWS: tuple[str, ...] = ("agentview", "eye_in_hand")
 """The view names every environment renders, in the order the model concatenates them."""
 
 DEMO_SEED_OFFSET = 0
-"""First seed of training demonstration starts; they are ``[0, HELDOUT_SEED_OFFSET)``."""
+"""First seed of training demonstration starts; they are ``[0, ONPOLICY_SEED_OFFSET)``."""
+
+ONPOLICY_SEED_OFFSET = 400_000
+"""First seed of on-policy correction episodes (issue 16); they are ``[ONPOLICY_SEED_OFFSET, HELDOUT_SEED_OFFSET)``,
+inside the training range (below the held-out and evaluation seeds) and disjoint from the demonstrations."""
 
 HELDOUT_SEED_OFFSET = 500_000
 """First seed of held-out demonstration starts; they are ``[HELDOUT_SEED_OFFSET, EVAL_SEED_OFFSET)``."""
@@ -72,13 +78,25 @@ def check_resolution(name: str, value: Any) -> int:
 
 def demo_seed(index: int) -> int:
     """Seed of the ``index``-th training demonstration start (``DEMO_SEED_OFFSET + index``)."""
-    room = HELDOUT_SEED_OFFSET - DEMO_SEED_OFFSET
+    room = ONPOLICY_SEED_OFFSET - DEMO_SEED_OFFSET
     if not (is_int(index) and 0 <= index < room):
         raise ValueError(
-            f"demonstration seed index must be an integer in [0, {room}) (held-out seeds start at "
+            f"demonstration seed index must be an integer in [0, {room}) (on-policy seeds start at "
+            f"ONPOLICY_SEED_OFFSET={ONPOLICY_SEED_OFFSET}, held-out seeds at "
             f"HELDOUT_SEED_OFFSET={HELDOUT_SEED_OFFSET}), got {index!r}"
         )
     return DEMO_SEED_OFFSET + int(index)
+
+
+def onpolicy_seed(index: int) -> int:
+    """Seed of the ``index``-th on-policy correction episode (``ONPOLICY_SEED_OFFSET + index``, issue 16)."""
+    room = HELDOUT_SEED_OFFSET - ONPOLICY_SEED_OFFSET
+    if not (is_int(index) and 0 <= index < room):
+        raise ValueError(
+            f"on-policy seed index must be an integer in [0, {room}) (held-out seeds start at "
+            f"HELDOUT_SEED_OFFSET={HELDOUT_SEED_OFFSET}), got {index!r}"
+        )
+    return ONPOLICY_SEED_OFFSET + int(index)
 
 
 def heldout_seed(index: int) -> int:

@@ -7,7 +7,8 @@
 * Two cameras: the fixed ``corner`` camera (rendered upside down by MuJoCo, rotated by 180
   degrees here) is ``agentview``; the wrist ``gripperPOV`` camera is ``eye_in_hand``.
 * Success is Meta-World's ``info["success"]``; actions are 4-d (xyz delta, gripper) in [-1, 1].
-* :func:`expert` gives Meta-World's scripted policy for a task.
+* :func:`expert` gives Meta-World's scripted policy for a task; :func:`expert_chunk` the chunk it
+  would execute from the current state, stepped in a branch of the simulator.
 * Start perturbations (for :mod:`eva_lab.envs.perturb`): ``reset(seed, hand_offset=..., spread=...)``
   moves the hand's start and widens the randomised start ranges, :meth:`MetaWorldEnv.add_distractors`
   adds free blocks to the scene and :meth:`MetaWorldEnv.place_distractors` puts them on the table.
@@ -427,3 +428,22 @@ def expert(task: str) -> Expert:
     """Meta-World's scripted expert policy for ``task``."""
     name = canonical_task(task)
     return Expert(task=name, policy=ENV_POLICY_MAP[name]())
+
+
+def expert_chunk(env: MetaWorldEnv, horizon: int) -> np.ndarray:
+    """The scripted expert's raw ``(H, d_a)`` chunk from ``env``'s current state (issue 16; probes' visited states).
+
+    The expert of ``env.task`` acts ``horizon`` steps in :meth:`Env.branch`, a copy of the simulator:
+    on exit the MuJoCo state, the step count and Meta-World's own bookkeeping (the policy
+    observation, path length, previous observation) are restored bit for bit, and inside it the
+    time limit is lifted, so the chunk is always H actions and the episode goes on exactly as if
+    the expert had not been asked. The expert reads nothing but the state, so executing this chunk
+    from that state is the expert acting.
+    """
+    positive_int("horizon", horizon)
+    policy, actions = expert(env.task), []
+    with env.branch():
+        for _ in range(horizon):
+            actions.append(policy(env))
+            env.step(actions[-1], observe=False)
+    return np.stack(actions).astype(np.float32)

@@ -261,7 +261,7 @@ def _canonical(task: str) -> str:
     return task if task.startswith("libero:") else canonical_task(task)
 
 
-def _demo_summary(run: RunDir) -> tuple[list[str], int | None, set[int]]:
+def demo_summary(run: RunDir) -> tuple[list[str], int | None, set[int]]:
     """Tasks of the run's demos (first-seen order), their image resolution, and the seeds used."""
     from eva_lab.data.demos import DemoFile
 
@@ -377,7 +377,7 @@ def check_request(run: Path | RunDir, request: EvalRequest) -> list[str]:
     horizon = rundir.config().action.horizon
     if request.execute > horizon:
         raise ValueError(f"execute K={request.execute} exceeds the chunk horizon H={horizon}; expected 1 <= K <= H")
-    demo_tasks, _, demo_seeds = _demo_summary(rundir)
+    demo_tasks, _, demo_seeds = demo_summary(rundir)
     return _planned_tasks(rundir, request, demo_tasks, demo_seeds)
 
 
@@ -547,7 +547,7 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
         split=request.split,
         future=request.future,
     )
-    demo_tasks, resolution, demo_seeds = _demo_summary(rundir)
+    demo_tasks, resolution, demo_seeds = demo_summary(rundir)
     tasks = _planned_tasks(rundir, request, demo_tasks, demo_seeds)
     identity = _identity(request, name, sidecar, steps, tasks, resolution or config.vision.resolution)
     if request.imagine_with:

@@ -8,12 +8,15 @@ the variant implies and loads the weights strictly:
 
 ========================  ==============================================================
 ``stage1``                ``world_model`` only; the returned Eva's policy is untrained
+``stage1-onpolicy``       the same: the Stage 2 world model fine-tuned on visited states (issue 16)
 ``stage2``                ``world_model`` + ``policy``
 ``stage2-wm-frozen``      same modules (the Stage 1 WM, unchanged)
 ``stage2-raw-features``   ``world_model`` is a :class:`RawFeatureEncoder`; the Stage 1 WM
                           is ``imagine_world_model`` (imagines the proposal's future)
 ``stage3*``               + ``refiner`` (branch switches from the sidecar config); for
-                          ``wm-stage1`` the Stage 1 WM is ``imagine_world_model``
+                          ``wm-stage1`` the Stage 1 WM is ``imagine_world_model``, for
+                          ``wm-onpolicy`` stage1-onpolicy's; ``onpolicy`` and ``future-*``
+                          (issue 16) change only what the refiner was trained on
 ========================  ==============================================================
 
 The sidecar config of a ``steps-N`` variant has ``policy.euler_steps = N``, so the Eva samples
@@ -136,7 +139,7 @@ def _modules(config: EvaConfig, stage: int, variant_name: str) -> Eva:
                 config, RawFeatureEncoder(config), FlowPolicy(config), imagine_world_model=WorldModel(config)
             )
         return Eva.from_modules(config, WorldModel(config), FlowPolicy(config))
-    imagine = WorldModel(config) if variant.wm_stage1 else None
+    imagine = WorldModel(config) if variant.imagination_checkpoint is not None else None
     return Eva.from_modules(
         config, WorldModel(config), FlowPolicy(config), Refiner(config), imagine_world_model=imagine
     )
@@ -145,9 +148,9 @@ def _modules(config: EvaConfig, stage: int, variant_name: str) -> Eva:
 def load_eva(run_dir: str | Path, name: str = "stage3", imagine_with: str = "") -> tuple[Eva, dict[str, Any]]:
     """The Eva saved as checkpoint ``name`` of ``run_dir`` (CPU, eval mode) and its full sidecar.
 
-    ``imagine_with`` names another checkpoint (e.g. ``stage1``) whose world model imagines the
-    proposal's future at inference instead of the saved one, under the same refiner -- the
-    world-model-source diagnostic of paper App. A. ``c_t`` still comes from the saved model.
+    ``imagine_with`` names another checkpoint (e.g. ``stage1``, or ``stage1-onpolicy``) whose world
+    model imagines the proposal's future at inference instead of the saved one, under the same
+    refiner -- the world-model-source diagnostic of paper App. A. ``c_t`` still comes from the saved model.
 
     The sidecar holds ``config`` (the effective configuration, variant switches applied) and
     ``metadata`` (stage, variant, proposal_steps, step, steps, final_loss, wall_time_s, ...).

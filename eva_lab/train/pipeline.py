@@ -16,6 +16,13 @@ Resume by default: a training that was interrupted continues from its last saved
 one; ``restart=True`` discards that state and also retrains a finished checkpoint. Every
 checkpoint training accepts -- a finished one it skips, a previous stage's it builds on -- is
 verified (tensor hash) and checked against ``config.json``; so is the saved state it resumes.
+
+Variants beyond the paper (issue 16) train on more than the demonstrations (:class:`TrainingData`):
+``onpolicy`` on the expert-labelled episodes of ``RUN/onpolicy`` (:func:`onpolicy_episodes`; Stage 1
+on their real transitions, starting from the Stage 2 world model; Stage 3 on their labelled
+decisions), ``future-true`` / ``future-mix`` on the grounded futures of
+:func:`eva_lab.train.grounded.ensure_grounded`. The action normaliser stays the run's, fitted on
+the demonstrations only.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
@@ -32,7 +39,7 @@ from eva_lab.config import MAX_SEED, EvaConfig, TrainConfig
 from eva_lab.config import preset as load_preset
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer, load_or_fit
-from eva_lab.data.samplers import make_sampler
+from eva_lab.data.samplers import GroundedSource, Sampler, make_sampler
 from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
@@ -52,6 +59,8 @@ from eva_lab.train.stages import (
 )
 from eva_lab.validate import device as check_device
 from eva_lab.validate import flag, int_in_range, positive_int
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -120,6 +129,102 @@ def _planned_config(run_dir: RunDir, preset_name: str | None) -> EvaConfig:
     return existing
 
 
+@dataclass(frozen=True)
+class TrainingData:
+    """What a variant trains on besides the run's demonstrations (issue 16; empty for the paper's variants).
+
+    ``onpolicy``: the episodes of ``RUN/onpolicy`` -- Stage 1 ``onpolicy`` learns from their real
+    transitions (frames and executed actions), Stage 3 ``onpolicy`` from their labelled decisions.
+    ``grounded``: the cached proposals and true futures of Stage 3 ``future-true`` / ``future-mix``.
+    """
+
+    onpolicy: tuple[Episode, ...] = ()
+    grounded: GroundedSource | None = None
+
+    def check(self, variant: Variant) -> None:
+        """``ValueError`` unless this is exactly the data ``variant`` trains on."""
+        for what, given, needed in (
+            ("on-policy episodes", bool(self.onpolicy), variant.onpolicy),
+            ("grounded futures", self.grounded is not None, variant.grounded),
+        ):
+            if given != needed:
+                raise ValueError(
+                    f"checkpoint {variant.checkpoint_name!r} {'needs' if needed else 'trains on no'} {what}, "
+                    f"but they were {'given' if given else 'not given'}"
+                )
+
+    def metadata(self, variant: Variant) -> dict[str, Any]:
+        """What the checkpoint sidecar records about this data (nothing for the paper's variants)."""
+        meta: dict[str, Any] = {}
+        if self.onpolicy:
+            meta["onpolicy_episodes"] = len(self.onpolicy)
+            if variant.stage == 1:
+                meta["onpolicy_frames"] = sum(e.length for e in self.onpolicy)
+            else:
+                meta["onpolicy_decisions"] = sum(len(e.labels) for e in self.onpolicy if e.labels is not None)
+        if self.grounded is not None:
+            meta["future_source"] = variant.future_source
+            meta["grounded_samples"] = self.grounded.samples
+            meta["grounded_identity"] = self.grounded.identity
+        return meta
+
+
+def onpolicy_episodes(run_dir: RunDir, config: EvaConfig) -> list[Episode]:
+    """The expert-labelled episodes of ``RUN/onpolicy`` with their features; ``ValueError`` says how to make them."""
+    onpolicy = run_dir.onpolicy
+    collect = f"`eva-lab collect --run {run_dir.root} --on-policy stage3`"
+    encode = f"`eva-lab encode --run {run_dir.root}`"
+    if not onpolicy.demos.is_file():
+        raise ValueError(
+            f"the onpolicy variants train on the on-policy episodes {onpolicy.demos}, which do not exist; "
+            f"collect them with {collect}, then encode them with {encode}"
+        )
+    try:
+        episodes = load_episodes(onpolicy.root, config)
+    except FileNotFoundError:
+        raise ValueError(
+            f"the on-policy episodes {onpolicy.demos} have no {config.vision.encoder} features at "
+            f"{config.vision.resolution} px; encode them with {encode}"
+        ) from None
+    unlabelled = [e.key for e in episodes if e.labels is None]
+    if not episodes or unlabelled:
+        raise ValueError(
+            f"{onpolicy.demos} holds {len(episodes)} episode(s), {len(unlabelled)} without expert labels "
+            f"({unlabelled[:5]}); on-policy data must come from {collect}"
+        )
+    return episodes
+
+
+def _main_first(ctx: DistContext, make: Callable[[bool], T]) -> T:
+    """``make(is_main)`` on rank 0, then (after a barrier) on every other rank: rank 0 writes, the others read."""
+    if ctx.is_main:
+        made = make(True)
+    ctx.barrier()
+    if not ctx.is_main:
+        made = make(False)
+    return made
+
+
+def _grounded(run_dir: RunDir, needed_by: str, ctx: DistContext, samples: int) -> GroundedSource:
+    """The run's grounded futures with ``samples`` proposals per frame: rank 0 computes what is missing."""
+    _require_finished(run_dir, "stage2", needed_by)
+    from eva_lab.train.grounded import ensure_grounded  # simulator and encoder imports, only when needed
+
+    return _main_first(ctx, lambda main: ensure_grounded(run_dir.root, samples=samples, progress=main))
+
+
+def training_data(
+    run_dir: RunDir, variant: Variant, config: EvaConfig, ctx: DistContext, grounded_samples: int = 1
+) -> TrainingData:
+    """The :class:`TrainingData` of ``variant``: on-policy episodes and grounded futures as it needs them.
+
+    ``grounded_samples`` is P, the proposals per frame of the grounded futures (computed once and cached).
+    """
+    onpolicy = tuple(onpolicy_episodes(run_dir, config)) if variant.onpolicy else ()
+    grounded = _grounded(run_dir, variant.checkpoint_name, ctx, grounded_samples) if variant.grounded else None
+    return TrainingData(onpolicy=onpolicy, grounded=grounded)
+
+
 def _check_batch(recipe: TrainConfig, episodes: Sequence[Episode]) -> None:
     """The batch must not exceed the frames the episodes hold (every batch would repeat frames)."""
     frames = sum(e.length for e in episodes)
@@ -137,9 +242,13 @@ def build_objective(
 
     New modules are initialised after seeding the global RNG with ``recipe.seed``, so every
     rank (and every resumed process) starts from the same weights. Stage 1 fits the world
-    model's feature statistics on the training episodes; later stages inherit them.
+    model's feature statistics on the training episodes; later stages inherit them. Stage 1
+    ``onpolicy`` fine-tunes the Stage 2 checkpoint's world model, its feature statistics kept.
     """
     name = variant.checkpoint_name
+    if variant.stage == 1 and variant.onpolicy:
+        _require_finished(run_dir, "stage2", name)
+        return WorldModelObjective(load_eva(run_dir.root, "stage2")[0].world_model)
     if variant.stage == 1:
         torch.manual_seed(recipe.seed)
         world_model = WorldModel(config)
@@ -158,27 +267,39 @@ def build_objective(
     _require_finished(run_dir, "stage2", name)
     stage2 = load_eva(run_dir.root, "stage2")[0]
     imagine = None
-    if variant.wm_stage1:
-        _require_finished(run_dir, "stage1", name)
-        imagine = load_eva(run_dir.root, "stage1")[0].world_model
+    source = variant.imagination_checkpoint
+    if source is not None:
+        _require_finished(run_dir, source, name)
+        imagine = load_eva(run_dir.root, source)[0].world_model
     effective = variant.apply(config)
     torch.manual_seed(recipe.seed)
     refiner = Refiner(effective)
     if effective.refiner.use_future:
         refiner.feature_norm.load_state_dict(stage2.world_model.feature_norm.state_dict())
+    steps = variant.proposal_budget(config)
     return RefinerObjective(
-        effective, stage2.world_model, stage2.policy, refiner, variant.proposal_budget(config), imagine
+        effective, stage2.world_model, stage2.policy, refiner, steps, imagine, future_source=variant.future_source
     )
 
 
 def _shared_normalizer(run_dir: RunDir, episodes: Sequence[Episode], ctx: DistContext) -> ActionNormalizer:
     """The run's action normaliser: rank 0 fits and writes it if absent, then every other rank reads it."""
-    if ctx.is_main:
-        normalizer = load_or_fit(run_dir.root, [e.actions for e in episodes])
-    ctx.barrier()
-    if not ctx.is_main:
-        normalizer = load_or_fit(run_dir.root, [e.actions for e in episodes])
-    return normalizer
+    return _main_first(ctx, lambda main: load_or_fit(run_dir.root, [e.actions for e in episodes]))
+
+
+def _sampler(
+    variant: Variant,
+    episodes: Sequence[Episode],
+    data: TrainingData,
+    config: EvaConfig,
+    normalizer: ActionNormalizer,
+    seed: int,
+) -> Sampler:
+    """The stage sampler over the demonstrations and ``data``: Stage 1 takes the on-policy episodes'
+    frames as more transitions, Stage 3 their labelled decisions (or the grounded futures)."""
+    frames = [*episodes, *data.onpolicy] if variant.stage == 1 else list(episodes)
+    labelled = data.onpolicy if variant.stage == 3 else ()
+    return make_sampler(variant.stage, frames, config, normalizer, seed, labelled=labelled, grounded=data.grounded)
 
 
 def _run_metadata(
@@ -234,13 +355,16 @@ def train_stage(
     episodes: Sequence[Episode],
     ctx: DistContext,
     restart: bool = False,
+    data: TrainingData | None = None,
 ) -> Summary:
     """Train ``variant``'s stage of ``run_dir`` on ``episodes`` and write its checkpoint (rank 0).
 
     Continues the stage's saved training state unless ``restart``. The action normaliser is
     the run's ``normalization.json``, fitted on ``episodes`` by the first stage that needs it.
-    The checkpoint sidecar records the effective config (variant switches applied, ``train`` =
-    ``recipe``), stage, variant, proposal steps, step, final loss and wall time.
+    ``data`` is what the variant trains on besides ``episodes`` (default: :func:`training_data`
+    loads it from the run). The checkpoint sidecar records the effective config (variant switches
+    applied, ``train`` = ``recipe``), stage, variant, proposal steps, step, final loss, wall time
+    and :meth:`TrainingData.metadata`.
     """
     config = run_config(run_dir)
     if config is None:
@@ -248,10 +372,12 @@ def train_stage(
     _check_batch(recipe, episodes)
     normalizer = _shared_normalizer(run_dir, episodes, ctx)
     stage, name = variant.stage, variant.checkpoint_name
-    sampler = make_sampler(stage, episodes, config, normalizer, seed=derive_seed(recipe.seed, "sampler", ctx.rank))
+    data = training_data(run_dir, variant, config, ctx) if data is None else data
+    data.check(variant)
+    sampler = _sampler(variant, episodes, data, config, normalizer, seed=derive_seed(recipe.seed, "sampler", ctx.rank))
     objective = build_objective(run_dir, config, variant, recipe, episodes)
     effective = variant.apply(config).replace(train=recipe)  # what this checkpoint was trained with
-    metadata = _run_metadata(variant, config, recipe, ctx, episodes)
+    metadata = {**_run_metadata(variant, config, recipe, ctx, episodes), **data.metadata(variant)}
     return fit(
         objective,
         sampler,
@@ -278,6 +404,7 @@ def train_checkpoint(
     bf16: bool | None = None,
     seed: int | None = None,
     device: str | None = None,
+    grounded_samples: int = 1,
 ) -> TrainResult:
     """Train checkpoint ``stage[-variant]`` of run directory ``run`` on its episodes; see :func:`train_stage`.
 
@@ -285,10 +412,12 @@ def train_checkpoint(
     (``result.skipped``) unless ``restart``; an interrupted training continues from its saved
     state. Every argument is checked before anything is written. Arguments as for ``eva-lab
     train`` (:func:`eva_lab.train.cli.train`); ``device`` defaults to ``cuda:0`` if present, else the CPU.
+    ``grounded_samples``: P, the cached proposals per frame the ``future-*`` variants train on.
     """
     chosen = parse_variant(stage, variant)
     flag("restart", restart)
     check_overrides(steps, batch_size, bf16, seed)
+    positive_int("grounded_samples", grounded_samples)
     if device is not None:
         check_device("device", device)
     run_dir = RunDir(run)
@@ -303,8 +432,9 @@ def train_checkpoint(
             return TrainResult(checkpoint=path, steps=total, summary=None, rank=ctx.rank)
         episodes = load_episodes(run_dir.root, config)
         _check_batch(recipe, episodes)
+        data = training_data(run_dir, chosen, config, ctx, grounded_samples)
         if ctx.is_main:
             run_dir.ensure_config(config=config)
         ctx.barrier()
-        summary = train_stage(run_dir, chosen, recipe, episodes, ctx, restart=restart)
+        summary = train_stage(run_dir, chosen, recipe, episodes, ctx, restart=restart, data=data)
     return TrainResult(checkpoint=path, steps=total, summary=summary, rank=ctx.rank)

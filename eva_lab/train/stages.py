@@ -19,6 +19,18 @@ and stay in eval mode.
 
 Variants are ``+``-joined tokens (``steps-1+wm-stage1``); :func:`parse_variant` validates them
 and gives the canonical spelling used in checkpoint names (``stage3-steps-1+wm-stage1``).
+
+Beyond the paper (issue 16), on the training distribution of the refiner and the world model:
+
+* Stage 3 ``onpolicy``: the refiner also learns from the expert-labelled decisions of the
+  policy's own rollouts (``RUN/onpolicy``, DAgger's aggregated data set); only the data changes.
+* Stage 3 ``future-true`` / ``future-mix`` (Sec. 3.5 extended: grounded futures): the refiner
+  reads the true consequence o_{t+H} of a cached proposal, computed in the simulator
+  (:mod:`eva_lab.train.grounded`), instead of its imagination -- for every sample, or for each
+  sample with probability 1/2 (:data:`MIX_TRUE_FRACTION`).
+* Stage 1 ``onpolicy``: the world model fine-tuned, from the Stage 2 checkpoint's, on the
+  demonstrations plus the on-policy episodes' real transitions; Stage 3 ``wm-onpolicy``
+  imagines with it (as ``wm-stage1`` does with the Stage 1 world model).
 """
 
 from __future__ import annotations
@@ -45,11 +57,17 @@ Batch = Mapping[str, torch.Tensor]
 Losses = tuple[torch.Tensor, dict[str, torch.Tensor]]
 
 VARIANT_TOKENS: dict[int, tuple[str, ...]] = {
-    1: (),
+    1: ("onpolicy",),
     2: ("wm-frozen", "raw-features"),
-    3: ("no-future", "no-proposal", "steps-N", "wm-stage1"),
+    3: ("no-future", "no-proposal", "steps-N", "wm-stage1", "wm-onpolicy", "onpolicy", "future-true", "future-mix"),
 }
 """Known variant tokens per stage, in canonical order (``steps-N``: N >= 0 Euler steps)."""
+
+FUTURE_SOURCES = ("imagined", "true", "mix")
+"""What the Stage 3 refiner reads as the future in training (:attr:`Variant.future_source`)."""
+
+MIX_TRUE_FRACTION = 0.5
+"""``future-mix``: the probability that a sample's refiner reads the true future instead of the imagined one."""
 
 _STEPS = re.compile(r"steps-(\d+)")
 
@@ -66,6 +84,10 @@ class Variant:
     no_proposal: bool = False
     proposal_steps: int | None = None
     wm_stage1: bool = False
+    wm_onpolicy: bool = False
+    onpolicy: bool = False
+    future_true: bool = False
+    future_mix: bool = False
 
     @property
     def tokens(self) -> tuple[str, ...]:
@@ -77,6 +99,10 @@ class Variant:
             "no-proposal": self.no_proposal,
             "steps-N": self.proposal_steps is not None,
             "wm-stage1": self.wm_stage1,
+            "wm-onpolicy": self.wm_onpolicy,
+            "onpolicy": self.onpolicy,
+            "future-true": self.future_true,
+            "future-mix": self.future_mix,
         }
         return tuple(
             f"steps-{self.proposal_steps}" if t == "steps-N" else t for t in VARIANT_TOKENS[self.stage] if flags[t]
@@ -91,6 +117,25 @@ class Variant:
     def checkpoint_name(self) -> str:
         """``stage{N}`` or ``stage{N}-{variant}``, the name under ``checkpoints/``."""
         return f"stage{self.stage}" + (f"-{self.name}" if self.name else "")
+
+    @property
+    def imagination_checkpoint(self) -> str | None:
+        """The checkpoint whose world model imagines in Stage 3 (``None``: the Stage 2 world model itself)."""
+        if self.wm_stage1:
+            return "stage1"
+        return "stage1-onpolicy" if self.wm_onpolicy else None
+
+    @property
+    def future_source(self) -> str:
+        """Which future the Stage 3 refiner reads in training: ``imagined`` (the paper), ``true`` or ``mix``."""
+        if self.future_true:
+            return "true"
+        return "mix" if self.future_mix else "imagined"
+
+    @property
+    def grounded(self) -> bool:
+        """Whether training needs the simulator-grounded futures of :mod:`eva_lab.train.grounded`."""
+        return self.future_true or self.future_mix
 
     def proposal_budget(self, config: EvaConfig) -> int | None:
         """S, the Euler steps of Stage 3 proposals (``None`` outside Stage 3)."""
@@ -129,7 +174,9 @@ def parse_variant(stage: int, text: str) -> Variant:
         elif token in known and token != "steps-N":
             key, value = token.replace("-", "_"), True
         else:
-            allowed = ", ".join(known) if known else "none (Stage 1 has no variants)"
+            allowed = ", ".join(known)
+            if stage == 1:
+                allowed += " (Stage 1 has no variants in the paper; onpolicy, beyond it, fine-tunes on visited states)"
             raise ValueError(
                 f"unknown Stage {stage} variant token {token!r} in {text!r}; expected '+'-joined tokens from: {allowed}"
             )
@@ -137,16 +184,42 @@ def parse_variant(stage: int, text: str) -> Variant:
             raise ValueError(f"variant {text!r} names {key.replace('_', '-')} twice; expected each token at most once")
         fields[key] = value
     variant = Variant(stage=stage, **fields)  # type: ignore[arg-type]
-    if variant.wm_frozen and variant.raw_features:
-        raise ValueError(
-            f"variant {text!r}: raw-features bypasses the world model, so wm-frozen has no meaning with it; "
-            "use one of them"
-        )
-    if variant.no_future and variant.wm_stage1:
-        raise ValueError(
-            f"variant {text!r}: wm-stage1 changes only the imagination, which no-future removes; use one of them"
-        )
+    reason = _meaningless(variant)
+    if reason:
+        raise ValueError(f"variant {text!r}: {reason}")
     return variant
+
+
+def _meaningless(variant: Variant) -> str:
+    """Why ``variant``'s tokens do not combine into one experiment ('' when they do)."""
+    wm = "wm-stage1" if variant.wm_stage1 else "wm-onpolicy" if variant.wm_onpolicy else ""
+    future = "future-true" if variant.future_true else "future-mix" if variant.future_mix else ""
+    if variant.wm_frozen and variant.raw_features:
+        return "raw-features bypasses the world model, so wm-frozen has no meaning with it; use one of them"
+    if variant.wm_stage1 and variant.wm_onpolicy:
+        return "wm-stage1 and wm-onpolicy both choose the world model that imagines; use one of them"
+    if variant.no_future and wm:
+        return f"{wm} changes only the imagination, which no-future removes; use one of them"
+    if variant.future_true and variant.future_mix:
+        return "future-true feeds the refiner the true future always, future-mix half of the time; use one of them"
+    if variant.no_future and future:
+        return f"{future} chooses the future the refiner reads, and no-future removes its future branch; use one"
+    if future and variant.onpolicy:
+        return (
+            f"{future}'s true futures are cached for the training demonstrations' frames only, not for the "
+            "on-policy decisions that onpolicy adds; train them as separate variants"
+        )
+    if future and wm:
+        return (
+            f"{wm} chooses the world model that imagines, but {future} reads true futures (future-mix: mixed with "
+            "the Stage 2 world model's imagination of the same cached proposal); vary one thing at a time"
+        )
+    if future and variant.proposal_steps is not None:
+        return (
+            f"{future} trains on cached proposals sampled with the config's policy.euler_steps, so steps-N "
+            "would not set their budget; drop steps-N"
+        )
+    return ""
 
 
 # -- the raw-features current-state source -------------------------------------------------
@@ -320,6 +393,12 @@ class RefinerObjective(Objective):
     pass of Alg. 1), a proposal from ``proposal_steps`` Euler steps of the frozen policy, and its
     imagined future from ``imagine_world_model`` (fast path: ``encode_current`` + ``imagine``).
     The refiner without a future branch skips the imagination.
+
+    Grounded futures (issue 16; ``future_source`` ``true`` or ``mix``): the batch carries a cached
+    ``proposal`` (normalised) and its simulated consequence ``true_future``, so no proposal is
+    sampled. ``true`` feeds the refiner ``true_future``; ``mix`` draws, per sample from the
+    training ``generator``, the true future with probability :data:`MIX_TRUE_FRACTION` and else
+    the world model's imagination of the same cached proposal.
     """
 
     def __init__(
@@ -330,6 +409,7 @@ class RefinerObjective(Objective):
         refiner: Refiner,
         proposal_steps: int,
         imagine_world_model: WorldModel | None = None,
+        future_source: str = "imagined",
     ):
         super().__init__()
         self.config = config
@@ -338,22 +418,44 @@ class RefinerObjective(Objective):
         self.refiner = refiner
         self.proposal_steps = proposal_steps
         self.imagine_world_model = imagine_world_model if imagine_world_model is not world_model else None
+        self.future_source = choice("future_source", future_source, FUTURE_SOURCES)
+        if self.future_source != "imagined" and self.imagine_world_model is not None:
+            raise ValueError(
+                f"future_source {future_source!r} imagines (if at all) with the Stage 2 world model; "
+                "expected imagine_world_model=None"
+            )
         self.freeze(*(m for m in (world_model, policy, self.imagine_world_model) if m is not None))
 
     def forward(self, batch: Batch, generator: torch.Generator) -> Losses:
         current = batch["current"]
         with torch.no_grad():
             state = self.world_model.encode_current(current)
-            context = self.policy.condition(state.c_t, batch["text"], batch["text_mask"])
-            proposal = self.policy.sample(context, self.proposal_steps, generator=generator)
+            if self.future_source == "imagined":
+                context = self.policy.condition(state.c_t, batch["text"], batch["text_mask"])
+                proposal = self.policy.sample(context, self.proposal_steps, generator=generator)
+            else:
+                proposal = batch["proposal"]
             future = None
             if self.refiner.use_future:
-                imaginer = self.world_model if self.imagine_world_model is None else self.imagine_world_model
-                imagined_state = state if self.imagine_world_model is None else imaginer.encode_current(current)
-                future = imaginer.imagine(imagined_state, proposal)
+                future = self._future(batch, state, proposal, generator)
         refined = self.refiner(state.c_t, future, proposal)
         loss = self.refiner.loss(refined.float(), batch["actions"], batch["valid"])
         return loss, {"refine": loss.detach()}
+
+    def _future(
+        self, batch: Batch, state: CurrentState, proposal: torch.Tensor, generator: torch.Generator
+    ) -> torch.Tensor:
+        """The future the refiner reads: imagined (the paper), true, or per sample either (``mix``)."""
+        if self.future_source == "true":
+            return batch["true_future"]
+        imaginer = self.world_model if self.imagine_world_model is None else self.imagine_world_model
+        imagined_state = state if self.imagine_world_model is None else imaginer.encode_current(batch["current"])
+        imagined = imaginer.imagine(imagined_state, proposal)
+        if self.future_source == "imagined":
+            return imagined
+        true = batch["true_future"]
+        use_true = torch.rand(true.shape[0], generator=generator, device=generator.device) < MIX_TRUE_FRACTION
+        return torch.where(use_true.to(true.device)[:, None, None], true, imagined.to(true.dtype))
 
     def export(self) -> nn.Module:
         return Eva.from_modules(
