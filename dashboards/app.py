@@ -16,9 +16,11 @@ made them, and one thread also keeps the clicks of several tabs in order); after
 * a future control: which future the refiner reads (``eva_lab.futures.FUTURES``; the Verify step's
   test-time interventions), disabled with a note where the agent's refiner has no future branch;
   a choice the session refuses is shown as a note and the control goes back to what is in force;
-* the imagined futures of the executed prefix decoded next to the frame actually observed, and
-  the refined chunk's decoded future minus the proposal's, amplified around grey by a gain
-  slider (:func:`dashboards.futures.amplified_difference`), with its largest absolute value;
+* the imagined futures of the executed prefix decoded next to the frame actually observed, the
+  refined chunk's decoded future minus the proposal's, and the observed frame minus the executed
+  chunk's imagination (both decoded, so the decoder's own blur cancels: issue 17), each amplified
+  around grey by a gain slider (:func:`dashboards.futures.amplified_difference`), with its largest
+  absolute value;
 * per-dimension action plots over the horizon, and per decision the refinement size, the
   consequence error of the executed prefix (with its no-change baseline) and the oracle error of
   the proposal's t+H imagination against its true consequence (with its no-change baseline);
@@ -44,7 +46,14 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from dashboards.futures import NOT_TRAINED, amplified_difference, decode, load_run_decoder
+from dashboards.futures import (
+    NOT_TRAINED,
+    DecodedDecision,
+    amplified_difference,
+    decode,
+    decode_decision,
+    load_run_decoder,
+)
 from dashboards.ports import check_port, check_served, ensure_bindable
 from dashboards.recorder import Recorder, check_recording_path
 from dashboards.scene import MujocoScene
@@ -267,11 +276,16 @@ class Dashboard:
                 view: gui.add_image(image_row([blank] * 3), label=view, format="png") for view in config.vision.views
             }
             self.gain = gui.add_slider(
-                "Difference gain", 0.0, 64.0, 1.0, DIFFERENCE_GAIN, hint="0.5 + gain * (refined - proposal), clipped"
+                "Difference gain", 0.0, 64.0, 1.0, DIFFERENCE_GAIN, hint="0.5 + gain * (b - a), clipped"
             )
             self.difference_caption = gui.add_markdown("")
             self.differences = {
                 view: gui.add_image(blank, label=f"{view}: refined - proposal", format="png")
+                for view in config.vision.views
+            }
+            self.observed_caption = gui.add_markdown("")
+            self.observed_differences = {
+                view: gui.add_image(blank, label=f"{view}: observed - imagined", format="png")
                 for view in config.vision.views
             }
         self._build_dream_tab(panel, blank)
@@ -471,11 +485,12 @@ class Dashboard:
         episode, frame = session.episode, session.frame
         record = episode.decision_at(frame.step)
         overlay = self._overlay_images(frame) if self.overlay.value != "none" else frame.images
-        imagined = (
-            decode(self.decoder, record.imagined, self.config.vision.views)
+        decoded = (
+            decode_decision(self.decoder, record, self.config.vision.views)
             if self.decoder is not None and record is not None
-            else {}
+            else None
         )
+        imagined = decoded.imagined if decoded is not None else {}
         clean = session.clean_images() if self.show_clean.value else None
         with self.server.atomic():
             self._draw_scene(session.view_env, episode, frame, record)
@@ -485,6 +500,7 @@ class Dashboard:
             self.camera_caption.content = "*what the agent sees | the same state, clean*" if clean is not None else ""
             self._draw_imagination(episode, record, imagined)
             self._draw_difference(imagined)
+            self._draw_observed_difference(record, decoded)
             self._draw_actions(record)
             self._draw_decisions(episode, record)
             self._draw_text(episode, frame, record)
@@ -579,14 +595,35 @@ class Dashboard:
         if not shown:
             self.difference_caption.content = ""
             return
-        gain, largest = float(self.gain.value), []
-        for view, handle in self.differences.items():
-            difference = amplified_difference(decoded["proposal"][view], decoded["refined"][view], gain)
+        gain = float(self.gain.value)
+        largest = self._show_differences(self.differences, decoded["proposal"], decoded["refined"], gain)
+        self.difference_caption.content = f"**refined − proposal** (decoded, ×{gain:g} around grey) · max |Δ| {largest}"
+
+    def _draw_observed_difference(self, record: DecisionRecord | None, decoded: DecodedDecision | None) -> None:
+        """The observed frame minus the executed chunk's imagination, both decoded (the decoder's blur cancels)."""
+        shown = decoded is not None and decoded.observed is not None and record.executed in decoded.imagined
+        for handle in self.observed_differences.values():
+            handle.visible = shown
+        if not shown:
+            self.observed_caption.content = ""
+            return
+        gain = float(self.gain.value)
+        imagined = decoded.imagined[record.executed]
+        largest = self._show_differences(self.observed_differences, imagined, decoded.observed, gain)
+        self.observed_caption.content = (
+            f"**observed − imagined · {record.executed}** (o(t+{record.executed_steps}): both decoded, so the "
+            f"decoder's own blur cancels; ×{gain:g} around grey) · max |Δ| {largest}"
+        )
+
+    @staticmethod
+    def _show_differences(handles: dict, a: dict[str, np.ndarray], b: dict[str, np.ndarray], gain: float) -> str:
+        """Draw ``b - a`` amplified by ``gain`` into each view's handle; the largest |b - a| per view, as text."""
+        largest = []
+        for view, handle in handles.items():
+            difference = amplified_difference(a[view], b[view], gain)
             handle.image = enlarge(difference.to_uint8(), DISPLAY_SIZE // 2)
             largest.append(f"{view} {difference.max_abs:.4f}")
-        self.difference_caption.content = (
-            f"**refined − proposal** (decoded, ×{gain:g} around grey) · max |Δ| {' · '.join(largest)}"
-        )
+        return " · ".join(largest)
 
     def _draw_actions(self, record: DecisionRecord | None) -> None:
         if record is None:

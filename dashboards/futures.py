@@ -1,12 +1,14 @@
-"""Imagined futures as images, through the run's diagnostic decoder when one has been trained.
+"""Imagined futures as images, through the diagnostic decoder the run uses.
 
-The decoder (``decoders``, trained by ``eva-lab decoder train``) maps features ``(B, N, d_v)``
-to one image per view. It is optional: without the package or without a trained
-``checkpoints/decoder.safetensors`` the dashboard and the recorder show no decoded futures.
+The decoder (``decoders``: the run's own, else the one cached for its encoder, issue 17; trained
+by ``eva-lab decoder train``) maps features ``(B, N, d_v)`` to one image per view. It is optional:
+without the package or without any decoder the dashboard and the recorder show no decoded futures.
 
 The decoded futures of the proposal and of the refined chunk look alike (a refinement moves the
-chunk a little, and the decoder is a coarse diagnostic), so :func:`amplified_difference` shows
-their difference around mid-grey, multiplied by a gain.
+chunk a little), so :func:`amplified_difference` shows their difference around mid-grey,
+multiplied by a gain. The same is done for the executed chunk's imagination against what was
+observed: :func:`decode_decision` also decodes the features of the observed frame, so the two go
+through the same decoder and its own blur cancels -- what is left is what the world model got wrong.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ NOT_TRAINED = "decoder not trained: run `eva-lab decoder train --run {run}` to s
 
 
 def load_run_decoder(run: Path):
-    """The run's trained feature decoder, or None (package missing or no trained checkpoint)."""
+    """The decoder the run uses (its own, else the cached one of its encoder), or None (package missing, none)."""
     try:
         from decoders import load_decoder
     except ImportError:
@@ -41,6 +43,27 @@ def decode(decoder, features: dict[str, torch.Tensor], views: tuple[str, ...]) -
     with torch.no_grad():
         images = tensor_to_images(decoder(torch.stack([features[name].float() for name in names])), views)
     return {name: {view: images[view][i] for view in views} for i, name in enumerate(names)}
+
+
+@dataclass(frozen=True)
+class DecodedDecision:
+    """One decision's decoded images: ``imagined[name][view]`` per chunk and, when the prefix's outcome was observed,
+    ``observed[view]``, the observed frame's features through the same decoder (both uint8 ``(R, R, 3)``)."""
+
+    imagined: dict[str, dict[str, np.ndarray]]
+    observed: dict[str, np.ndarray] | None
+
+
+def decode_decision(decoder, record, views: tuple[str, ...]) -> DecodedDecision:
+    """The imagined futures of ``record`` (a :class:`dashboards.session.DecisionRecord`) and its observed frame,
+    decoded in one batch."""
+    features = dict(record.imagined)
+    observed_key = "\0observed"  # no chunk is named so
+    if record.observed is not None:
+        features[observed_key] = record.observed
+    decoded = decode(decoder, features, views)
+    observed = decoded.pop(observed_key, None)
+    return DecodedDecision(imagined=decoded, observed=observed)
 
 
 @dataclass(frozen=True)

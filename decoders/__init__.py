@@ -1,15 +1,37 @@
-"""The diagnostic decoder: frozen patch features -> images (analysis only, never in the policy)."""
+"""The diagnostic decoder: frozen patch features -> images (analysis only, never in the policy).
 
-from decoders.model import FeatureDecoder, images_to_tensor, reconstruction_loss, tensor_to_images
-from decoders.train import HOLDOUT_EVERY, DecoderTraining, load_decoder, train_decoder
+One decoder per vision encoder, resolution and views, cached and shared by every run (issue 17,
+:mod:`decoders.cache`); :func:`load_decoder` / :func:`open_decoder` give a run the decoder it uses.
+"""
+
+from decoders.cache import DecoderChoice, DecoderKey, find_decoder
+from decoders.model import FeatureDecoder, images_to_tensor, reconstruction_loss, ssim, tensor_to_images
+from decoders.train import (
+    HOLDOUT_EVERY,
+    CacheUnavailable,
+    DecoderTraining,
+    LoadedDecoder,
+    load_decoder,
+    open_decoder,
+    train_cached_decoder,
+    train_decoder,
+)
 
 __all__ = [
     "HOLDOUT_EVERY",
+    "CacheUnavailable",
+    "DecoderChoice",
+    "DecoderKey",
     "DecoderTraining",
     "FeatureDecoder",
+    "LoadedDecoder",
+    "find_decoder",
     "images_to_tensor",
     "load_decoder",
+    "open_decoder",
     "reconstruction_loss",
+    "ssim",
     "tensor_to_images",
+    "train_cached_decoder",
     "train_decoder",
 ]

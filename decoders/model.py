@@ -1,32 +1,60 @@
 """The diagnostic decoder D: frozen patch features -> images (analysis only, never in the policy).
 
-The paper renders imagined futures "by the same diagnostic decoder" (Sec. 4.3, Fig. 4); D is
-trained on the run's demonstration frames to invert the frozen encoder, and then applied to
-any features of the same shape -- true ones (the "ceiling" of the fidelity table) or ones the
-world model imagined. Each view's patch tokens are reshaped to their square grid and
-upsampled by a small convolutional stack shared across views (a learned view embedding tells
-the views apart), so the decoder never mixes information between views.
+The paper renders imagined futures "by the same diagnostic decoder" (Sec. 4.3, Fig. 4); D inverts
+the frozen encoder, and is then applied to any features of the same shape -- true ones (the
+"ceiling" of the fidelity table) or ones the world model imagined. It depends only on the encoder,
+its resolution and its views (issue 17), so one decoder serves every run with that encoder
+(:mod:`decoders.cache`).
+
+D reads the features only: no skip connection from any image. Each view's patch tokens are
+reshaped to their square grid and decoded by a convolutional stack shared across views (a learned
+view embedding tells the views apart), so the decoder never mixes information between views. The
+stack (issue 17, "sharp enough to read"): a 1x1 stem to ``width`` channels, ``depth`` residual
+blocks at the patch grid (where computing is cheap and each token's content is unfolded), then one
+upsampling block per doubling of the side (nearest x2, 3x3 convolution, GroupNorm, GELU; channels
+halved each time, at least 8), each but the last followed by a residual block, and a 3x3
+convolution to RGB. It runs in channels-last memory order, which oneDNN's CPU convolutions run
+about 1.5x faster.
+
+The loss (:func:`reconstruction_loss`) is pixel L1 plus L1 of image gradients plus ``1 - SSIM``:
+:func:`ssim` is torchmetrics' SSIM (Gaussian window 11, sigma 1.5, reflect padding, data_range 1)
+computed exactly but with the separable blur as two matrix products, several times cheaper on a
+CPU than torchmetrics' grouped convolution, and differentiable.
 """
 
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from eva_lab.config import EvaConfig
-from eva_lab.validate import check_tensor, positive_int
+from eva_lab.config import EvaConfig, VisionConfig
+from eva_lab.validate import check_tensor, non_negative_int, positive_int
 
 MAX_WIDTH = 1024
 """Widest stem the decoder accepts: one 3x3 convolution of that width already has 9.4 M parameters."""
+
+MAX_DEPTH = 16
+"""Most residual blocks at the patch grid."""
+
+DEFAULT_WIDTH = 128
+DEFAULT_DEPTH = 2
+ARCHITECTURE = "residual-v2"
+"""Recorded in every decoder sidecar; a checkpoint of another architecture is refused when loaded."""
+
+SSIM_WINDOW = 11
+SSIM_SIGMA = 1.5
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
 
 
 def channel_plan(width: int, upsamplings: int) -> list[int]:
     """Channels after the stem and after each upsampling block (halved, at least 8); checked for GroupNorm.
 
-    Each block normalises with ``min(8, channels)`` groups, so every block's channel count must be a
+    Each block normalises with ``min(8, channels)`` groups, so every channel count must be below 8 or a
     multiple of 8; a width that breaks this is refused with the widths that work.
     """
     positive_int("decoder width", width)
@@ -35,45 +63,93 @@ def channel_plan(width: int, upsamplings: int) -> list[int]:
     channels = [width]
     for _ in range(upsamplings):
         channels.append(max(channels[-1] // 2, 8))
-    if any(c % 8 for c in channels[1:]):
+    if any(c % min(8, c) for c in channels):
         raise ValueError(
-            f"decoder width={width} halves to channels {channels[1:]} over {upsamplings} upsampling block(s); "
-            "each must be a multiple of 8 (GroupNorm with 8 groups): use a power of two >= 8 such as 16, 32 or 64"
+            f"decoder width={width} gives channels {channels} (the stem's, then halved by each of {upsamplings} "
+            "upsampling block(s)); each must be below 8 or a multiple of 8 (GroupNorm with up to 8 groups): "
+            "use a power of two such as 16, 32, 64 or 128"
         )
     return channels
 
 
+def check_depth(depth: int) -> int:
+    """Residual blocks at the patch grid: an integer from 0 to :data:`MAX_DEPTH`."""
+    non_negative_int("decoder depth", depth)
+    if depth > MAX_DEPTH:
+        raise ValueError(f"decoder depth must be at most {MAX_DEPTH} (MAX_DEPTH), got {depth}")
+    return depth
+
+
+def _norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(8, channels), channels)
+
+
+class ResBlock(nn.Module):
+    """``x + conv(GELU(GN(conv(GELU(GN(x))))))`` at constant channels and resolution (pre-activation)."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.body = nn.Sequential(
+            _norm(channels),
+            nn.GELU(),
+            nn.Conv2d(channels, channels, 3, padding=1),
+            _norm(channels),
+            nn.GELU(),
+            nn.Conv2d(channels, channels, 3, padding=1),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
+
+
 class UpBlock(nn.Sequential):
-    def __init__(self, channels_in: int, channels_out: int):
+    """Nearest x2, 3x3 convolution to ``channels_out``, GroupNorm, GELU, and ``blocks`` residual blocks."""
+
+    def __init__(self, channels_in: int, channels_out: int, blocks: int):
         super().__init__(
             nn.Upsample(scale_factor=2, mode="nearest"),
             nn.Conv2d(channels_in, channels_out, 3, padding=1),
-            nn.GroupNorm(min(8, channels_out), channels_out),
+            _norm(channels_out),
             nn.GELU(),
+            *(ResBlock(channels_out) for _ in range(blocks)),
         )
+
+
+def vision_of(config: EvaConfig | VisionConfig) -> VisionConfig:
+    """The vision settings of a run configuration (or the settings themselves)."""
+    if isinstance(config, EvaConfig):
+        return config.vision
+    if isinstance(config, VisionConfig):
+        return config
+    raise ValueError(f"config must be an EvaConfig or a VisionConfig, got {type(config).__name__}")
 
 
 class FeatureDecoder(nn.Module):
     """``forward(features (B, N, d_v)) -> images (B, views, 3, R, R)`` in [0, 1]."""
 
-    def __init__(self, config: EvaConfig, width: int = 128):
+    def __init__(self, config: EvaConfig | VisionConfig, width: int = DEFAULT_WIDTH, depth: int = DEFAULT_DEPTH):
         super().__init__()
-        vision = config.vision
-        plan = self.plan(config, width)  # before any parameter is allocated
+        vision = vision_of(config)
+        plan = self.plan(vision, width)  # before any parameter is allocated
+        check_depth(depth)
         grid = vision.grid_size
         self.views, self.grid, self.resolution = len(vision.views), grid, vision.resolution
         self.num_tokens, self.feature_dim = vision.num_tokens, vision.feature_dim
+        self.width, self.depth = width, depth
         self.view_embedding = nn.Parameter(torch.zeros(self.views, width, 1, 1))
-        self.stem = nn.Sequential(
-            nn.Conv2d(vision.feature_dim, width, 1), nn.GELU(), nn.Conv2d(width, width, 3, padding=1), nn.GELU()
+        self.stem = nn.Conv2d(vision.feature_dim, width, 1)
+        self.body = nn.Sequential(*(ResBlock(width) for _ in range(depth)))
+        last = len(plan) - 2
+        self.up = nn.Sequential(
+            *(UpBlock(c_in, c_out, 0 if i == last else 1) for i, (c_in, c_out) in enumerate(zip(plan, plan[1:])))
         )
-        self.up = nn.Sequential(*(UpBlock(c_in, c_out) for c_in, c_out in zip(plan, plan[1:])))
         self.to_rgb = nn.Conv2d(plan[-1], 3, 3, padding=1)
+        self.to(memory_format=torch.channels_last)
 
     @staticmethod
-    def plan(config: EvaConfig, width: int) -> list[int]:
+    def plan(config: EvaConfig | VisionConfig, width: int) -> list[int]:
         """The channel plan (:func:`channel_plan`) of a decoder of ``width`` for ``config``; ValueError if none fits."""
-        vision = config.vision
+        vision = vision_of(config)
         grid = vision.grid_size
         if grid == 0:
             raise ValueError(
@@ -92,9 +168,10 @@ class FeatureDecoder(nn.Module):
         b = features.shape[0]
         x = features.reshape(b, self.views, self.grid, self.grid, self.feature_dim).permute(0, 1, 4, 2, 3)
         x = x.reshape(b * self.views, self.feature_dim, self.grid, self.grid)
+        x = x.contiguous(memory_format=torch.channels_last)
         h = self.stem(x).reshape(b, self.views, -1, self.grid, self.grid) + self.view_embedding
-        h = self.up(h.reshape(b * self.views, -1, self.grid, self.grid))
-        images = torch.sigmoid(self.to_rgb(h))
+        h = h.reshape(b * self.views, -1, self.grid, self.grid).contiguous(memory_format=torch.channels_last)
+        images = torch.sigmoid(self.to_rgb(self.up(self.body(h))))
         return images.reshape(b, self.views, 3, self.resolution, self.resolution)
 
 
@@ -108,15 +185,62 @@ def _dy(images: torch.Tensor) -> torch.Tensor:
     return images[..., 1:, :] - images[..., :-1, :]
 
 
-def reconstruction_loss(pred: torch.Tensor, target: torch.Tensor, gradient_weight: float = 1.0) -> torch.Tensor:
-    """L1 on pixels plus L1 on horizontal and vertical image gradients.
+@lru_cache(maxsize=8)
+def _blur_matrix(size: int) -> torch.Tensor:
+    """``(size, size)`` matrix M with ``x @ M`` = the Gaussian blur of rows of ``x`` under reflect padding.
 
-    The gradient term keeps edges (the gripper, object boundaries) from washing out, which
-    plain L1 tends to do; it is much cheaper on a CPU than an SSIM loss and correlates with it.
+    Column i holds the window centred on pixel i, each tap folded back onto the pixel that reflect
+    padding copies it from -- exactly torchmetrics' pad-then-convolve, as one matrix product.
     """
-    l1 = (pred - target).abs().mean()
-    grad = (_dx(pred) - _dx(target)).abs().mean() + (_dy(pred) - _dy(target)).abs().mean()
-    return l1 + gradient_weight * grad
+    if size <= SSIM_WINDOW // 2:
+        raise ValueError(f"SSIM needs images larger than {SSIM_WINDOW // 2} px on each side, got {size}")
+    taps = torch.arange(SSIM_WINDOW, dtype=torch.float64) - SSIM_WINDOW // 2
+    kernel = torch.exp(-((taps / SSIM_SIGMA) ** 2) / 2)
+    kernel /= kernel.sum()
+    matrix = torch.zeros(size, size, dtype=torch.float64)
+    for i in range(size):
+        for k, weight in zip(taps.long().tolist(), kernel.tolist()):
+            j = abs(i + k)
+            j = 2 * (size - 1) - j if j >= size else j
+            matrix[j, i] += weight
+    return matrix.float()
+
+
+def ssim(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """SSIM (data_range 1.0) of every image of ``(..., C, H, W)`` batches: shape ``(...)``; differentiable.
+
+    The same numbers as ``torchmetrics.functional.image.structural_similarity_index_measure(pred,
+    target, data_range=1.0, reduction="none")`` (Gaussian window 11, sigma 1.5, reflect padding, the
+    map averaged over channels and pixels), with the separable blur done as ``M_h^T x M_w``.
+    """
+    if pred.shape != target.shape or pred.dim() < 3:
+        raise ValueError(f"ssim needs two (..., C, H, W) batches of one shape, got {pred.shape} and {target.shape}")
+    rows = _blur_matrix(pred.shape[-2]).to(pred)
+    cols = _blur_matrix(pred.shape[-1]).to(pred)
+    stacked = torch.stack([pred, target, pred * pred, target * target, pred * target])
+    mu_p, mu_t, pp, tt, pt = rows.T @ stacked @ cols
+    mu_pp, mu_tt, mu_pt = mu_p * mu_p, mu_t * mu_t, mu_p * mu_t
+    var_p, var_t = (pp - mu_pp).clamp(min=0.0), (tt - mu_tt).clamp(min=0.0)
+    numerator = (2 * mu_pt + SSIM_C1) * (2 * (pt - mu_pt) + SSIM_C2)
+    index = numerator / ((mu_pp + mu_tt + SSIM_C1) * (var_p + var_t + SSIM_C2))
+    return index.flatten(-3).mean(-1)
+
+
+def reconstruction_loss(
+    pred: torch.Tensor, target: torch.Tensor, gradient_weight: float = 1.0, ssim_weight: float = 0.0
+) -> torch.Tensor:
+    """L1 on pixels, plus ``gradient_weight`` x L1 on image gradients, plus ``ssim_weight`` x (1 - mean SSIM).
+
+    The gradient term keeps edges (the gripper, object boundaries) from washing out, which plain L1
+    tends to do; the SSIM term optimises the very number the fidelity table reports (issue 17).
+    """
+    loss = (pred - target).abs().mean()
+    if gradient_weight:
+        grad = (_dx(pred) - _dx(target)).abs().mean() + (_dy(pred) - _dy(target)).abs().mean()
+        loss = loss + gradient_weight * grad
+    if ssim_weight:
+        loss = loss + ssim_weight * (1.0 - ssim(pred, target).mean())
+    return loss
 
 
 def images_to_tensor(images: dict[str, torch.Tensor] | list, views: tuple[str, ...], resolution: int) -> torch.Tensor:

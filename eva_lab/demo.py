@@ -45,6 +45,13 @@ class DemoScale:
     heldout_episodes_per_task: int = 5
     """Episodes per task of the held-out set (``RUN/heldout/``) the probes measure on; no model trains on it."""
     decoder_steps: int = 600
+    """Steps of the run's own decoder (``decoder_cached=False``)."""
+    decoder_cached: bool = True
+    """Use the decoder cached for the run's encoder (issue 17): reused when present, else trained into the cache
+    within ``decoder_minutes`` (or, without cache access, the run's own for that long). The full demo keeps its
+    own 300-step decoder until the cached decoder's first training is measured on this CPU (issue 17 is open)."""
+    decoder_minutes: float = 15.0
+    """The first training of the cached decoder (rendering its frames included); every later demo skips it."""
     probes: tuple[tuple[str, ...], ...] = (("invariance",), ("heatmap",), ("fidelity",))
     """Each probe as ``(name, *extra command-line arguments)``."""
 
@@ -60,6 +67,7 @@ FULL = DemoScale(
     eval_max_steps=200,
     heldout_episodes_per_task=5,
     decoder_steps=300,
+    decoder_cached=False,
     probes=(("invariance",), ("heatmap",), ("fidelity", "--max-frames", "256")),
 )
 """30-minute scale on a 2-core CPU: four Meta-World tasks at 128 px, the ``small`` model."""
@@ -75,9 +83,11 @@ QUICK = DemoScale(
     eval_max_steps=80,
     heldout_episodes_per_task=1,
     decoder_steps=30,
+    decoder_cached=False,
     probes=(("invariance",),),
 )
-"""Smoke scale (under 5 minutes): the whole pipeline on a couple of short episodes."""
+"""Smoke scale (under 5 minutes): the whole pipeline on a couple of short episodes; its tiny decoder is the run's
+own (a few steps on its demonstrations), so the smoke test never reads or writes the user's decoder cache."""
 
 
 @dataclass
@@ -123,6 +133,14 @@ class Pipeline:
             *task_args,
         ]
 
+    def decoder_args(self) -> list[str]:
+        """``eva-lab decoder train`` flags: the cached decoder of the run's encoder, trained only when missing
+        (issue 17: a later demo reuses it at no cost), or the run's own for ``decoder_steps``."""
+        s, r = self.scale, str(self.run.root)
+        if s.decoder_cached:
+            return ["train", "--run", r, "--minutes", str(s.decoder_minutes), "--if-missing"]
+        return ["train", "--run", r, "--own", "--steps", str(s.decoder_steps)]
+
     def steps(self) -> None:
         s, r = self.scale, str(self.run.root)
         self.step("collect", "collect", self.collect_args(s.episodes_per_task))
@@ -149,7 +167,7 @@ class Pipeline:
             eval_args += ["--max-steps", str(s.eval_max_steps)]
         self.step("eval stage 2 (proposal)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "proposal"])
         self.step("eval stage 3 (refined)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "refined"])
-        self.step("decoder", "decoder", ["train", "--run", r, "--steps", str(s.decoder_steps)])
+        self.step("decoder", "decoder", self.decoder_args())
         for probe, *extra in s.probes:
             self.step(f"probe {probe}", "probe", [probe, "--run", r, *extra])
         self.step("report", "report", ["--run", r])

@@ -179,6 +179,12 @@ class RunDir:
         """``checkpoints/decoder.safetensors``: the diagnostic decoder (analysis only, never in the policy)."""
         return self.checkpoint("decoder")
 
+    @property
+    def decoder_record(self) -> Path:
+        """``decoder.json``: which diagnostic decoder the run uses -- its own or the cached one of its encoder --
+        with that checkpoint's path, key and tensor hash (issue 17, ``decoders.cache``)."""
+        return self.root / "decoder.json"
+
     # -- results ---------------------------------------------------------------------------
     @property
     def eval(self) -> Path:

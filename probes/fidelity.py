@@ -48,7 +48,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -75,6 +75,9 @@ from probes.common import (
     short_commit,
     write_result,
 )
+
+if TYPE_CHECKING:
+    from decoders.train import LoadedDecoder
 
 CONDITIONS: tuple[str, ...] = (
     "ceiling",
@@ -283,6 +286,7 @@ class FidelityPlan:
     eva: Eva
     sidecar: dict[str, Any]
     decoder: nn.Module
+    decoder_used: dict[str, Any]
     episodes: list[Episode]
     source: str
     demos: Path
@@ -334,22 +338,24 @@ def _check_arguments(checkpoint: str, max_frames: int | None, examples: int, see
     non_negative_int("seed", seed)
 
 
-def _load_models(run: RunDir, checkpoint: str) -> tuple[nn.Module, Eva, dict[str, Any]]:
-    """The run's diagnostic decoder and the Stage 3 Eva of ``checkpoint`` with its sidecar."""
-    from decoders import load_decoder
+def _load_models(run: RunDir, checkpoint: str, decoder_cache: Path | None) -> tuple[LoadedDecoder, Eva, dict[str, Any]]:
+    """The decoder the run uses (its own, else the cached one of its encoder: issue 17) and the Stage 3 Eva of
+    ``checkpoint`` with its sidecar."""
+    from decoders import open_decoder
     from eva_lab.train.load import load_eva
 
-    decoder = load_decoder(run.root)
-    if decoder is None:
+    loaded = open_decoder(run.root, decoder_cache)
+    if loaded is None:
         raise ValueError(
-            f"{run.root} has no diagnostic decoder; train it with `eva-lab decoder train --run {run.root}`"
+            f"{run.root} has no diagnostic decoder (its own or a cached one for its encoder); "
+            f"train it with `eva-lab decoder train --run {run.root}`"
         )
     eva, sidecar = load_eva(run.root, checkpoint)
     if eva.refiner is None:
         raise ValueError(
             f"checkpoint {checkpoint!r} has no refiner; the fidelity probe needs a Stage 3 checkpoint (e.g. stage3)"
         )
-    return decoder, eva, sidecar
+    return loaded, eva, sidecar
 
 
 def pair_frames(episodes: Sequence[Episode], k: int) -> list[tuple[int, int]]:
@@ -357,7 +363,9 @@ def pair_frames(episodes: Sequence[Episode], k: int) -> list[tuple[int, int]]:
     return [(e, t) for e, episode in enumerate(episodes) for t in range(episode.length - k)]
 
 
-def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples: int, seed: int) -> FidelityPlan:
+def plan_probe(
+    run_dir: Path, checkpoint: str, max_frames: int | None, examples: int, seed: int, decoder_cache: Path | None = None
+) -> FidelityPlan:
     """Check the arguments, load the decoder and the Stage 3 Eva, choose the pairs and examples, take the means."""
     _check_arguments(checkpoint, max_frames, examples, seed)
     run, config = open_run(run_dir)
@@ -369,7 +377,7 @@ def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples:
     keep = set(selected_rows(len(pairs), max_frames).tolist())
     if examples > len(keep):
         raise ValueError(f"examples must be at most the {len(keep)} (o_t, o_t+H) pairs measured, got {examples}")
-    decoder, eva, sidecar = _load_models(run, checkpoint)
+    loaded, eva, sidecar = _load_models(run, checkpoint, decoder_cache)
     means, training = training_means(run, config, horizons(horizon))
     ordered = sorted(keep)
     return FidelityPlan(
@@ -378,7 +386,8 @@ def plan_probe(run_dir: Path, checkpoint: str, max_frames: int | None, examples:
         checkpoint=checkpoint,
         eva=eva,
         sidecar=sidecar,
-        decoder=decoder,
+        decoder=loaded.decoder,
+        decoder_used=loaded.choice.to_dict(),
         episodes=episodes,
         source=source,
         demos=evaluation_demos(run),
@@ -694,7 +703,7 @@ def _settings(plan: FidelityPlan) -> dict[str, Any]:
         "proposal_steps": plan.eva.config.policy.euler_steps,
         "seed": plan.seed,
         "max_frames": plan.max_frames,
-        "decoder": "checkpoints/decoder.safetensors",
+        "decoder": plan.decoder_used,
         "images": str(plan.demos),
     }
 
@@ -740,6 +749,7 @@ def run_probe(
     seed: int = 0,
     batch_size: int = 64,
     n_boot: int = 10_000,
+    decoder_cache: Path | None = None,
 ) -> tuple[FidelityResult, Path]:
     """Decode the six conditions for the run's evaluation pairs (o_t, o_t+H), and the latent error by horizon.
 
@@ -749,7 +759,7 @@ def run_probe(
     """
     positive_int("batch_size", batch_size)
     positive_int("n_boot", n_boot)
-    plan = plan_probe(run_dir, checkpoint, max_frames, examples, seed)
+    plan = plan_probe(run_dir, checkpoint, max_frames, examples, seed, decoder_cache)
     collected = collect(plan, batch_size)
     values = per_frame_values(collected)
     measured = Measured(

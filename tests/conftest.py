@@ -8,6 +8,14 @@ import torch
 from tests.fixtures_tiny_run import tiny_run  # noqa: F401  (the session-wide tiny trained run)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def isolated_decoder_cache(tmp_path_factory):
+    """No test reads or writes the user's decoder cache (``decoders.cache``, issue 17): every test sees its own."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("EVA_LAB_DECODER_CACHE", str(tmp_path_factory.mktemp("decoder-cache")))
+        yield
+
+
 @pytest.fixture(autouse=True)
 def one_thread():
     """Tiny models on a shared 2-core machine run fastest, and steadiest, on one torch thread

@@ -706,6 +706,34 @@ def test_the_future_control_and_the_difference_image_in_the_app(tiny_run):
         app.close()
 
 
+def test_the_imagination_tab_shows_both_amplified_differences_of_the_decoded_futures(tiny_run):
+    """Issue 17: refined minus proposal, and observed minus the executed chunk's imagination (both decoded)."""
+    from dashboards.app import DISPLAY_SIZE, enlarge, start
+    from dashboards.futures import amplified_difference, decode_decision
+
+    app = start(tiny_run, task="reach-v3", port=0, max_steps=12)
+    try:
+        app.gain.value = 8.0
+        for _ in range(2):
+            app.worker.submit(lambda: None).result()
+        record = app.advance()
+        view, gain = agent_view(app.session), 8.0
+        decoded = decode_decision(app.decoder, record, app.config.vision.views)
+        assert decoded.observed is not None and {"proposal", "refined"} <= set(decoded.imagined)
+        refined = amplified_difference(decoded.imagined["proposal"][view], decoded.imagined["refined"][view], gain)
+        observed = amplified_difference(decoded.imagined[record.executed][view], decoded.observed[view], gain)
+        assert app.error is None and app.differences[view].visible and app.observed_differences[view].visible
+        np.testing.assert_array_equal(app.differences[view].image, enlarge(refined.to_uint8(), DISPLAY_SIZE // 2))
+        np.testing.assert_array_equal(
+            app.observed_differences[view].image, enlarge(observed.to_uint8(), DISPLAY_SIZE // 2)
+        )
+        caption = app.observed_caption.content
+        assert f"observed − imagined · {record.executed}" in caption and f"{view} {observed.max_abs:.4f}" in caption
+        assert observed.max_abs > 0, "the world model's imagination differs from what was observed"
+    finally:
+        app.close()
+
+
 # -- the dream mode (issue 14) ------------------------------------------------------------------
 def test_a_dream_leaves_the_live_episode_and_its_next_decision_alone(trained_agent, tiny_run):
     from dashboards.session import session_on
