@@ -49,14 +49,11 @@ readings. The unit kinds' real work is :class:`Library`; a caller (a test) may p
 from __future__ import annotations
 
 import platform
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
-
-from tqdm.auto import tqdm
 
 from eva_lab.config import EvaConfig
 from eva_lab.eval.evaluate import EvalRequest, check_request, plan_evaluation, run_evaluation
@@ -77,10 +74,10 @@ from probes.ablate import MAIN_CHECKPOINTS, Cell, checkpoint_sidecar, scaled_ste
 from probes.common import open_run, provenance, stored_record, write_result
 from probes.study import (
     Costs,
+    Progress,
     Scale,
     StudySettings,
     clock,
-    eta_s,
     measure_costs,
     resolve_scale,
     seconds_per_step,
@@ -654,45 +651,6 @@ def _checkpoints() -> tuple[str, ...]:
     return (*MAIN_CHECKPOINTS, *VARIANTS)
 
 
-class Progress:
-    """A bar on stderr over the pending units, weighted by their estimated seconds, with an ETA (:func:`eta_s`)."""
-
-    def __init__(self, plan: OnPolicyPlan, enabled: bool):
-        pending = plan.pending
-        self.count, self.index = len(pending), 0
-        self.remaining = {kind: sum(u.estimate_s for u in pending if u.kind == kind) for kind in KINDS}
-        self.estimated: dict[str, float] = {}
-        self.observed: dict[str, float] = {}
-        self.bar = tqdm(
-            total=max(sum(self.remaining.values()), 1e-9),
-            bar_format="onpolicy {percentage:3.0f}%|{bar:20}| {desc}",
-            file=sys.stderr,
-            disable=not enabled,
-            dynamic_ncols=True,
-        )
-
-    def __enter__(self) -> Progress:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.bar.close()
-
-    def _show(self, doing: str) -> None:
-        eta = eta_s(self.remaining, self.estimated, self.observed)
-        self.bar.set_description_str(f"[{self.index}/{self.count}] {doing}; ETA {clock(eta)}")
-
-    def start(self, unit: Unit) -> None:
-        self.index += 1
-        self._show(unit.id)
-
-    def finish(self, unit: Unit, wall_s: float) -> None:
-        self.remaining[unit.kind] -= unit.estimate_s
-        self.estimated[unit.kind] = self.estimated.get(unit.kind, 0.0) + unit.estimate_s
-        self.observed[unit.kind] = self.observed.get(unit.kind, 0.0) + wall_s
-        self.bar.update(unit.estimate_s)
-        self._show(unit.id + " done")
-
-
 @dataclass(frozen=True)
 class OnPolicyStudyResult:
     """A finished study: its plan, each unit's record, the parts' totals and budgets, the tables, where it wrote."""
@@ -725,7 +683,7 @@ def run_onpolicy_study(
     log.tables = build_tables(plan.run, log.results())
     log.write()
     ran: list[str] = []
-    with Progress(plan, enabled=progress) as bar:
+    with Progress(plan.pending, KINDS, progress, name=PROBE) as bar:
         for part in plan.settings.parts:
             for unit in (u for u in plan.pending if u.part == part):
                 bar.start(unit)

@@ -637,18 +637,22 @@ def clock(seconds: float) -> str:
 
 
 class Progress:
-    """A bar on stderr over the pending units, weighted by their estimated seconds, with an ETA (:func:`eta_s`)."""
+    """A bar on stderr over a plan's pending units, weighted by their estimated seconds, with an ETA (:func:`eta_s`).
 
-    def __init__(self, plan: StudyPlan, enabled: bool):
-        pending = plan.pending
-        self.count, self.index = len(pending), 0
-        self.remaining = {kind: sum(u.estimate_s for u in pending if u.kind == kind) for kind in KINDS}
+    ``name`` starts the bar; ``note`` ends every description (the study: its training fraction). The
+    on-policy study (:mod:`probes.onpolicy`) uses it too.
+    """
+
+    def __init__(
+        self, pending: Sequence[Any], kinds: Sequence[str], enabled: bool, name: str = "study", note: str = ""
+    ):
+        self.count, self.index, self.note = len(pending), 0, note
+        self.remaining = {kind: sum(u.estimate_s for u in pending if u.kind == kind) for kind in kinds}
         self.estimated: dict[str, float] = {}
         self.observed: dict[str, float] = {}
-        self.fraction = plan.training.fraction
         self.bar = tqdm(
             total=max(sum(self.remaining.values()), 1e-9),
-            bar_format="study {percentage:3.0f}%|{bar:20}| {desc}",
+            bar_format=name + " {percentage:3.0f}%|{bar:20}| {desc}",
             file=sys.stderr,
             disable=not enabled,
             dynamic_ncols=True,
@@ -656,9 +660,7 @@ class Progress:
         self._show("starting")
 
     def _show(self, doing: str) -> None:
-        self.bar.set_description_str(
-            f"[{self.index}/{self.count}] {doing}; ETA {clock(self.eta)} (training x{self.fraction:g})"
-        )
+        self.bar.set_description_str(f"[{self.index}/{self.count}] {doing}; ETA {clock(self.eta)}{self.note}")
 
     def __enter__(self) -> Progress:
         return self
@@ -670,11 +672,11 @@ class Progress:
     def eta(self) -> float:
         return eta_s(self.remaining, self.estimated, self.observed)
 
-    def start(self, unit: Unit) -> None:
+    def start(self, unit: Any) -> None:
         self.index += 1
         self._show(unit.id)
 
-    def finish(self, unit: Unit, wall_s: float) -> None:
+    def finish(self, unit: Any, wall_s: float) -> None:
         self.remaining[unit.kind] -= unit.estimate_s
         self.estimated[unit.kind] = self.estimated.get(unit.kind, 0.0) + unit.estimate_s
         self.observed[unit.kind] = self.observed.get(unit.kind, 0.0) + wall_s
@@ -832,7 +834,8 @@ def run_study(run_dir: str | Path, settings: StudySettings = StudySettings(), pr
     study_path = log.write()
     tables: dict[str, Any] = {}
     ablate_settings = {**plan.scale.settings.to_dict(), **plan.training.table_settings()}
-    with Progress(plan, enabled=progress) as bar:
+    note = f" (training x{plan.training.fraction:g})"
+    with Progress(plan.pending, KINDS, progress, note=note) as bar:
         for table in plan.settings.tables:
             for unit in plan.of_table(table):
                 if unit.done:
