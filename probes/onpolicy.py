@@ -882,7 +882,7 @@ def command(
         run: The run directory (runs/NAME), after `eva-lab demo`.
         checkpoint: The checkpoint that collects the on-policy round.
         episodes_per_task: On-policy episodes per task (demonstration-range seeds, >= 1).
-        beta: DAgger mixing: probability that the expert's action is executed at a step, in [0, 1].
+        beta: DAgger mixing: probability that a decision executes the expert's chunk, in [0, 1].
         samples: Proposal samples per demonstration frame with a grounded (true) future (>= 1).
         training_fraction: Share of the main checkpoints' training steps every variant trains for, in (0, 1]
             (stage1-onpolicy, a fine-tune, for a quarter of that).
