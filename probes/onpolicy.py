@@ -445,7 +445,14 @@ class Library:
             from eva_lab.train.pipeline import train_checkpoint
 
             cell = unit.cell
-            train_checkpoint(run.root, stage=cell.stage, variant=cell.variant, steps=unit.steps, restart=restart)
+            train_checkpoint(
+                run.root,
+                stage=cell.stage,
+                variant=cell.variant,
+                steps=unit.steps,
+                restart=restart,
+                grounded_samples=s.samples,  # the future-* variants read the P proposals the grounded unit cached
+            )
             return self._trained(run, unit)
         if unit.kind == "eval":
             result = run_evaluation(run, plan.eval_request(unit))
