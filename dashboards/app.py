@@ -729,11 +729,13 @@ def start(
     max_steps: int | None = None,
     device: str = "cpu",
     perturbation: Perturbation | str | None = None,
+    decoder_cache: Path | None = None,
 ) -> Dashboard:
     """Load ``run``'s agent, open a session and serve the dashboard (port 0 picks a free port).
 
     ``settings`` are the first decisions' (default :class:`~eva_lab.loop.DecisionSettings`);
-    ``perturbation`` (``CATEGORY[:LEVEL]``, as ``eva-lab eval --perturb``) the first episode's.
+    ``perturbation`` (``CATEGORY[:LEVEL]``, as ``eva-lab eval --perturb``) the first episode's;
+    ``decoder_cache`` the root of the decoder cache (default: :func:`decoders.cache.cache_root`).
     Every input is checked first (the port is range-checked and bound once as a test: one in
     use is an error, never replaced by another), so a bad one fails before any thread, file
     or server starts; whatever was started when a later step fails is stopped again.
@@ -746,7 +748,19 @@ def start(
     started = contextlib.ExitStack()
     try:
         app = _start(
-            started, run, task, seed, host, port, record, checkpoint, settings, max_steps, device, perturbation
+            started,
+            run,
+            task,
+            seed,
+            host,
+            port,
+            record,
+            checkpoint,
+            settings,
+            max_steps,
+            device,
+            perturbation,
+            decoder_cache,
         )
     except BaseException:
         started.close()
@@ -768,12 +782,13 @@ def _start(
     max_steps: int | None,
     device: str,
     perturbation: Perturbation | str | None,
+    decoder_cache: Path | None,
 ) -> Dashboard:
     """:func:`start` after its checks; everything started is registered in ``started`` to stop it on failure."""
     from eva_lab.envs.metaworld_env import TASKS
 
     config = RunDir(Path(run)).config()
-    decoder = load_run_decoder(run)
+    decoder = load_run_decoder(run, decoder_cache)
     worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="eva-dashboard")
     started.callback(worker.shutdown)
     observers = []

@@ -40,6 +40,7 @@ def dashboard(
     device: str = "cpu",
     perturb: str = "",
     future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
+    decoder_cache: Path | None = None,
 ) -> int:
     """Serve the live ω-EVA dashboard of run RUN in the browser (viser) and print its URL.
 
@@ -61,6 +62,8 @@ def dashboard(
             Perturbation controls change it live.
         future: The future the refiner reads at first (see `eva-lab record --future`); the dashboard's
             "Refiner reads" control changes it live.
+        decoder_cache: Root of the decoder cache whose decoder draws the imagined futures (overrides
+            $EVA_LAB_DECODER_CACHE; default ~/.cache/eva-lab/decoders); a run's own decoder comes first.
     """
     error = remote_binding_error(host, allow_remote)
     if error is not None:
@@ -71,7 +74,18 @@ def dashboard(
 
     settings = DecisionSettings(execute=k, future=future)
     app = start(
-        run, task, seed, host, port, record, checkpoint, settings, max_steps, device, perturbation=perturb or None
+        run,
+        task,
+        seed,
+        host,
+        port,
+        record,
+        checkpoint,
+        settings,
+        max_steps,
+        device,
+        perturbation=perturb or None,
+        decoder_cache=decoder_cache,
     )
     try:
         print(f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)", flush=True)
@@ -98,6 +112,7 @@ def record(
     device: str = "cpu",
     perturb: str = "",
     future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
+    decoder_cache: Path | None = None,
 ) -> int:
     """Roll out EPISODES episodes of run RUN and write the dashboard's streams to a rerun recording.
 
@@ -121,12 +136,16 @@ def record(
             consequence from a branch of the simulator (oracle), the current features, the training
             demonstrations' mean future, or another decision's imagination (shuffled); all but imagined need
             one round of a refiner with a future branch.
+        decoder_cache: Root of the decoder cache whose decoder draws the imagined futures (overrides
+            $EVA_LAB_DECODER_CACHE; default ~/.cache/eva-lab/decoders); a run's own decoder comes first.
     """
     from dashboards.recorder import record_rollouts
     from eva_lab.loop import DecisionSettings
 
     settings = DecisionSettings(mode=execute, execute=k, steps=steps, rounds=rounds, refine=True, future=future)
-    done = record_rollouts(run, out, episodes, task, seed, checkpoint, settings, max_steps, device, perturb or None)
+    done = record_rollouts(
+        run, out, episodes, task, seed, checkpoint, settings, max_steps, device, perturb or None, decoder_cache
+    )
     under = f" under {done.perturbation}" if done.perturbation else ""
     print(
         f"eva-lab record: {done.episodes} episode(s){under}, {done.decisions} decisions, "

@@ -24,13 +24,14 @@ from eva_lab.validate import finite_number
 NOT_TRAINED = "decoder not trained: run `eva-lab decoder train --run {run}` to see imagined futures as images"
 
 
-def load_run_decoder(run: Path):
-    """The decoder the run uses (its own, else the cached one of its encoder), or None (package missing, none)."""
+def load_run_decoder(run: Path, decoder_cache: Path | None = None):
+    """The decoder the run uses (its own, else the cached one of its encoder in ``decoder_cache``, default the
+    user cache: :func:`decoders.cache.cache_root`), or None (package missing, none)."""
     try:
         from decoders import load_decoder
     except ImportError:
         return None
-    return load_decoder(Path(run))
+    return load_decoder(Path(run), decoder_cache)
 
 
 def decode(decoder, features: dict[str, torch.Tensor], views: tuple[str, ...]) -> dict[str, dict[str, np.ndarray]]:

@@ -176,13 +176,15 @@ def record_rollouts(
     max_steps: int | None = None,
     device: str = "cpu",
     perturbation: Perturbation | str | None = None,
+    decoder_cache: Path | None = None,
 ) -> Recording:
     """Roll out ``episodes`` live episodes of ``run`` (seeds ``seed``, ``seed + 1``, ...) into a rerun file ``out``.
 
     The session is the dashboard's (:func:`dashboards.session.session_on`), so the recording
     holds exactly the streams the dashboard shows; under ``perturbation`` (``CATEGORY[:LEVEL]``)
     the environments are those of ``eva-lab eval --perturb``, so episode i from ``eval_seed(i)``
-    is that evaluation's episode i. ``settings.future`` is the future the refiner reads (``mean`` and
+    is that evaluation's episode i; ``decoder_cache`` is the decoder cache's root (default: the user
+    cache). ``settings.future`` is the future the refiner reads (``mean`` and
     ``shuffled`` build the run's reference futures first). Every input is checked before the agent is loaded, and the
     file is created only after it is, so a rejected or failed recording leaves no ``.rrd`` behind.
     """
@@ -190,7 +192,7 @@ def record_rollouts(
     out = check_recording_path(out)
     checkpoint = check_request(run, task, seed, settings, checkpoint, max_steps, device, perturbation)
     config = RunDir(Path(run)).config()
-    decoder = load_run_decoder(run)
+    decoder = load_run_decoder(run, decoder_cache)
     agent = load_agent(run, checkpoint, device)
     recorder = Recorder(out, config.vision.views, decoder=decoder)
     session = None

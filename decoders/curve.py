@@ -5,9 +5,10 @@ then cosine decay) on the cached decoder's training frames, and measured on the 
 held-out frames (:mod:`decoders.frames`: held-out seeds, never training data): the held-out
 ceiling SSIM (torchmetrics, data_range 1.0) per view, with the wall time per step on this machine.
 Each finished point is written at once to ``points.json`` in the output folder and reused by a
-later call with the same settings, so an interrupted curve resumes. :func:`run_curve` writes
-``curve.json`` (every point, the key, the settings, the machine) and ``curve.png`` (SSIM against
-steps, one line per width, one panel per view) and prints nothing but tqdm bars.
+later call with the same settings, so an interrupted curve resumes and a later call with other widths or
+steps adds to it (a wide decoder's costly long points can be left out, or added later). :func:`run_curve`
+writes ``curve.json`` (every stored point of these settings, the key, the settings, the machine) and
+``curve.png`` (SSIM against steps, one line per width, one panel per view) and prints nothing but tqdm bars.
 """
 
 from __future__ import annotations
@@ -147,7 +148,7 @@ def run_curve(
                 continue
             points.append(_train_point(target.vision, frames, eval_frames, width, steps, point_settings))
             atomic_write_json(points_path, {"settings": point_settings, "points": points})
-    chosen = [p for p in points if p["width"] in request.widths and p["steps"] in request.steps]
+    chosen = sorted(points, key=lambda p: (p["width"], p["steps"]))
     commit = git_commit()
     record = {
         "key": target.key.to_dict(),

@@ -85,7 +85,7 @@ FRAME_SHARE = 0.4
 MIN_FRAMES = 500
 """Training frames rendered even when a short ``minutes`` budget has run out (fewer when fewer are asked for)."""
 
-EVAL_SHARE = 0.05
+EVAL_SHARE = 0.1
 """Part of a ``minutes`` budget kept for measuring the trained decoder (its held-out frames and the run's)."""
 
 SAVE_EVERY_S = 60.0

@@ -48,8 +48,7 @@ class DemoScale:
     """Steps of the run's own decoder (``decoder_cached=False``)."""
     decoder_cached: bool = True
     """Use the decoder cached for the run's encoder (issue 17): reused when present, else trained into the cache
-    within ``decoder_minutes`` (or, without cache access, the run's own for that long). The full demo keeps its
-    own 300-step decoder until the cached decoder's first training is measured on this CPU (issue 17 is open)."""
+    within ``decoder_minutes`` (or, without cache access, the run's own for that long)."""
     decoder_minutes: float = 15.0
     """The first training of the cached decoder (rendering its frames included); every later demo skips it."""
     probes: tuple[tuple[str, ...], ...] = (("invariance",), ("heatmap",), ("fidelity",))
@@ -66,8 +65,6 @@ FULL = DemoScale(
     stage_steps=(1000, 1500, 1000),
     eval_max_steps=200,
     heldout_episodes_per_task=5,
-    decoder_steps=300,
-    decoder_cached=False,
     probes=(("invariance",), ("heatmap",), ("fidelity", "--max-frames", "256")),
 )
 """30-minute scale on a 2-core CPU: four Meta-World tasks at 128 px, the ``small`` model."""
@@ -98,11 +95,17 @@ class StepResult:
     detail: str = ""
 
 
+DECODING_PROBES = ("fidelity", "dream", "verify")
+"""The probes that read the diagnostic decoder (they take ``--decoder-cache``)."""
+
+
 @dataclass
 class Pipeline:
     run: RunDir
     scale: DemoScale
     workers: int
+    decoder_cache: Path | None = None
+    """The decoder cache's root for the decoder step and the decoding probes (None: their default)."""
     results: list[StepResult] = field(default_factory=list)
 
     def step(self, name: str, command: str, args: list[str]) -> None:
@@ -138,8 +141,12 @@ class Pipeline:
         (issue 17: a later demo reuses it at no cost), or the run's own for ``decoder_steps``."""
         s, r = self.scale, str(self.run.root)
         if s.decoder_cached:
-            return ["train", "--run", r, "--minutes", str(s.decoder_minutes), "--if-missing"]
+            return ["train", "--run", r, "--minutes", str(s.decoder_minutes), "--if-missing", *self.cache_flag()]
         return ["train", "--run", r, "--own", "--steps", str(s.decoder_steps)]
+
+    def cache_flag(self) -> list[str]:
+        """``--decoder-cache DIR`` when the demo was given one."""
+        return [] if self.decoder_cache is None else ["--decoder-cache", str(self.decoder_cache)]
 
     def steps(self) -> None:
         s, r = self.scale, str(self.run.root)
@@ -169,7 +176,8 @@ class Pipeline:
         self.step("eval stage 3 (refined)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "refined"])
         self.step("decoder", "decoder", self.decoder_args())
         for probe, *extra in s.probes:
-            self.step(f"probe {probe}", "probe", [probe, "--run", r, *extra])
+            flag = self.cache_flag() if probe in DECODING_PROBES else []
+            self.step(f"probe {probe}", "probe", [probe, "--run", r, *extra, *flag])
         self.step("report", "report", ["--run", r])
 
 
@@ -188,20 +196,24 @@ def _summary(pipeline: Pipeline, console: Console) -> None:
     )
 
 
-def demo(run: Path = Path("runs/demo"), quick: bool = False, workers: int | None = None) -> int:
+def demo(
+    run: Path = Path("runs/demo"), quick: bool = False, workers: int | None = None, decoder_cache: Path | None = None
+) -> int:
     """Collect demos and a held-out set, encode, train stages 1-3, evaluate Stage 2 vs Stage 3, and report.
 
     Args:
-        run: the run directory; every step reads and writes only this folder.
+        run: the run directory; every step reads and writes only this folder (and the decoder cache).
         quick: a smoke-sized pipeline (tiny model, two tasks, a few episodes; < 5 minutes).
         workers: worker processes for collection and evaluation (default: 2, or 1 on a one-core machine).
+        decoder_cache: root of the decoder cache (overrides $EVA_LAB_DECODER_CACHE; default
+            ~/.cache/eva-lab/decoders): the full demo reuses the decoder cached there, or trains it there first.
     """
     scale = QUICK if quick else FULL
     workers = min(2, os.cpu_count() or 1) if workers is None else positive_int("workers", workers)
     rundir = RunDir(run)
     rundir.ensure_config(scale.preset)  # a damaged config.json is named before any step runs
     console = Console()
-    pipeline = Pipeline(rundir, scale, workers)
+    pipeline = Pipeline(rundir, scale, workers, decoder_cache)
     start = time.perf_counter()
     try:
         pipeline.steps()

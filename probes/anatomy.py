@@ -286,16 +286,19 @@ def trace_rollouts(
     max_steps: int | None = None,
     split: str = "test",
     progress: bool = True,
+    decoder_cache: Path | None = None,
 ) -> Traces:
     """Roll out the stored default evaluation's episodes again with the oracle queried and every decision traced.
 
     ``None`` takes the stored evaluation's episodes per task and time limit (the evaluation
     defaults when the run has none). Refined mode, the stored K and S; in-process, one torch thread.
+    ``Traces.decoder`` says whether the run has a diagnostic decoder: its own, or the cached one of its
+    encoder in ``decoder_cache`` (default: the user cache).
     """
+    from decoders.cache import find_decoder
     from eva_lab.agent import EvaAgent
     from eva_lab.eval.evaluate import plan_evaluation
     from eva_lab.eval.rollout import run_episodes
-    from eva_lab.model.checkpoint import valid_sidecar
 
     optional_positive_int("episodes_per_task", episodes_per_task, "the stored evaluation's")
     optional_positive_int("max_steps", max_steps, "the stored evaluation's")
@@ -332,7 +335,7 @@ def trace_rollouts(
         success_check=_success_check(stored, plan.identity, episodes),
         wall_s=wall,
         view=tracer.view,
-        decoder=valid_sidecar(run.decoder) is not None,
+        decoder=find_decoder(run.root, decoder_cache) is not None,
         provenance=provenance(run, config, {plan.name: plan.sidecar}, BOOT_SEED),
     )
 

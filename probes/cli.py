@@ -177,7 +177,12 @@ def horizon_table(result: FidelityResult) -> Table:
 
 
 def fidelity(
-    run: Path, checkpoint: str = "stage3", max_frames: int | None = 512, examples: int = 2, seed: int = 0
+    run: Path,
+    checkpoint: str = "stage3",
+    max_frames: int | None = 512,
+    examples: int = 2,
+    seed: int = 0,
+    decoder_cache: Path | None = None,
 ) -> int:
     """Latent future fidelity of imagined futures vs o_t+H, with copy-current and mean-future references.
 
@@ -193,10 +198,14 @@ def fidelity(
         max_frames: At most this many (o_t, o_t+H) pairs, evenly spaced (>= 1; None: all).
         examples: Frames drawn in the decoded-future figure (1 .. the pairs measured).
         seed: Seed of the proposals' initial noise and of the bootstrap (>= 0).
+        decoder_cache: Root of the decoder cache (overrides $EVA_LAB_DECODER_CACHE; default
+            ~/.cache/eva-lab/decoders); a run's own decoder comes first.
     """
     from probes.fidelity import run_probe
 
-    result, path = run_probe(run, checkpoint=checkpoint, max_frames=max_frames, examples=examples, seed=seed)
+    result, path = run_probe(
+        run, checkpoint=checkpoint, max_frames=max_frames, examples=examples, seed=seed, decoder_cache=decoder_cache
+    )
     console = Console()
     console.print(fidelity_table(result))
     console.print(horizon_table(result))
@@ -390,6 +399,7 @@ def verify(
     attention_frames: int = 256,
     seed: int = 0,
     device: str = "cpu",
+    decoder_cache: Path | None = None,
 ) -> int:
     """Does the refiner use what it imagines? Test-time interventions on the Verify step and what they show.
 
@@ -415,6 +425,8 @@ def verify(
         attention_frames: Held-out frames of the attention attribution (>= 1).
         seed: Seed of the frame choices, the proposals' noise offline and the bootstrap (>= 0).
         device: Torch device (one this machine has).
+        decoder_cache: Root of the decoder cache (overrides $EVA_LAB_DECODER_CACHE; default
+            ~/.cache/eva-lab/decoders); a run's own decoder comes first (draws the worst decisions).
     """
     from probes.verify import VerifySettings, closed_loop_rows, run_probe
 
@@ -431,6 +443,7 @@ def verify(
         attention_frames=attention_frames,
         seed=seed,
         device=device,
+        decoder_cache=decoder_cache,
     )
     result, path = run_probe(run, settings)
     console = Console()

@@ -506,8 +506,10 @@ def plan_probe(
     execute: int,
     max_steps: int | None,
     seed: int,
+    decoder_cache: Path | None = None,
 ) -> DreamPlan:
-    """Check the arguments, load the agent of ``checkpoint`` and the run's diagnostic decoder."""
+    """Check the arguments, load the agent of ``checkpoint`` and the run's diagnostic decoder (its own, else the
+    cached one of its encoder in ``decoder_cache``, default the user cache)."""
     from decoders.train import load_decoder
 
     path_component("checkpoint", checkpoint, "a checkpoint name")
@@ -523,7 +525,7 @@ def plan_probe(
             f"execute K={execute} must divide the horizon H={horizon}, so that every H-th frame of a rollout "
             "is a decision frame; pass --execute with a divisor of H"
         )
-    decoder = load_decoder(run.root)
+    decoder = load_decoder(run.root, decoder_cache)
     if decoder is None:
         raise ValueError(
             f"{run.root} has no diagnostic decoder; train it with `eva-lab decoder train --run {run.root}`"
@@ -641,15 +643,17 @@ def measure_dream(
     max_steps: int | None = MAX_STEPS,
     seed: int = 0,
     progress: bool = True,
+    decoder_cache: Path | None = None,
 ) -> DreamResult:
     """Chain the world model's imagination along held-out demos and rollouts for r = 1..``chains`` chunks.
 
     ``starts``: chains per trajectory (from t = 0, every H frames; None: every point with a chunk
     ahead); ``rollouts``: closed-loop episodes per task (0: none); ``execute``: K of the rollouts
     (it must divide H); ``max_steps``: their time limit (None: the environment's); ``seed``: the
-    bootstrap's. Prints nothing, writes nothing.
+    bootstrap's; ``decoder_cache``: the decoder cache's root. Prints nothing, writes nothing.
     """
-    return measure(plan_probe(run_dir, checkpoint, chains, starts, rollouts, execute, max_steps, seed), progress)[0]
+    plan = plan_probe(run_dir, checkpoint, chains, starts, rollouts, execute, max_steps, seed, decoder_cache)
+    return measure(plan, progress)[0]
 
 
 def run_probe(
@@ -662,9 +666,10 @@ def run_probe(
     max_steps: int | None = MAX_STEPS,
     seed: int = 0,
     progress: bool = True,
+    decoder_cache: Path | None = None,
 ) -> tuple[DreamResult, Path]:
     """:func:`measure_dream`, then write ``probes/dream.json``, ``dream.png`` and ``dream_filmstrip.png``."""
-    plan = plan_probe(run_dir, checkpoint, chains, starts, rollouts, execute, max_steps, seed)
+    plan = plan_probe(run_dir, checkpoint, chains, starts, rollouts, execute, max_steps, seed, decoder_cache)
     result, strips = measure(plan, progress)
     data = result.to_dict()
     save_figure(draw_dream(data), plan.run.probe_figure(FIGURE))
@@ -847,6 +852,7 @@ def command(
     execute: int = 8,
     max_steps: int | None = MAX_STEPS,
     seed: int = 0,
+    decoder_cache: Path | None = None,
 ) -> int:
     """Chained imagination: the world model's imagination fed back as the next current features, r = 1..R chunks.
 
@@ -864,11 +870,15 @@ def command(
         execute: K, the executed prefix of each rollout decision (must divide H).
         max_steps: Time limit of the rollouts (default 200, as the demo run's evaluations).
         seed: Seed of the bootstrap (>= 0).
+        decoder_cache: Root of the decoder cache (overrides $EVA_LAB_DECODER_CACHE; default
+            ~/.cache/eva-lab/decoders); a run's own decoder comes first.
     """
     from rich.console import Console
     from rich.table import Table
 
-    result, path = run_probe(run, checkpoint, chains, starts, rollouts, execute, max_steps, seed)
+    result, path = run_probe(
+        run, checkpoint, chains, starts, rollouts, execute, max_steps, seed, decoder_cache=decoder_cache
+    )
     data = result.to_dict()
     headers, rows = dream_rows(data)
     table = Table(title=f"chained imagination (H = {result.horizon})", caption=dream_reading(data))

@@ -61,7 +61,8 @@ class VerifySettings:
 
     ``max_frames`` bounds the held-out frames of the offline interventions, ``points`` and
     ``candidates`` the consequence-sensitivity states and chunks per state, ``attention_frames``
-    the frames of the attention attribution; ``parts`` selects what runs.
+    the frames of the attention attribution; ``parts`` selects what runs; ``decoder_cache`` is the root
+    of the decoder cache that draws the worst decisions (default: the user cache; never part of a result's identity).
     """
 
     futures: tuple[str, ...] = FUTURES
@@ -76,6 +77,7 @@ class VerifySettings:
     parts: tuple[str, ...] = PARTS
     seed: int = 0
     device: str = "cpu"
+    decoder_cache: Path | None = None
 
     def __post_init__(self) -> None:
         for name, options in (("futures", FUTURES), ("parts", PARTS)):
@@ -96,6 +98,12 @@ class VerifySettings:
             positive_int(name, getattr(self, name))
         non_negative_int("seed", self.seed)
         device("device", self.device)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The flags as JSON values (the decoder cache as a string, None when the default)."""
+        record = asdict(self)
+        record["decoder_cache"] = None if self.decoder_cache is None else str(self.decoder_cache)
+        return record
 
     def identity(self, part: str) -> dict[str, Any]:
         """The settings that make a stored part the same measurement (those the part reads)."""
@@ -316,7 +324,7 @@ def run_probe(
         )
     stored = _stored(run, sidecar.get("checkpoint_id"))
     result = VerifyResult(
-        settings={"checkpoint": CHECKPOINT, "checkpoint_id": sidecar.get("checkpoint_id"), **asdict(settings)},
+        settings={"checkpoint": CHECKPOINT, "checkpoint_id": sidecar.get("checkpoint_id"), **settings.to_dict()},
         provenance=provenance(run, config, {CHECKPOINT: sidecar}, settings.seed),
     )
     parts = _parts()

@@ -10,6 +10,7 @@ kept in this process only; the states the ``consequence`` part revisits are stor
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -65,19 +66,20 @@ def distributions(run: RunDir, settings: VerifySettings, done: dict[str, Any], p
         episodes_per_task=settings.episodes_per_task,
         max_steps=settings.max_steps,
         progress=progress,
+        decoder_cache=settings.decoder_cache,
     )
     anatomy = anatomy_module.anatomy(traces).to_dict()
-    anatomy["worst_figure"] = _draw_worst(run, traces)
+    anatomy["worst_figure"] = _draw_worst(run, traces, settings.decoder_cache)
     records = {"distributions": anatomy_module.distributions(traces), "anatomy": anatomy}
     records["distributions"]["visited_states"] = visited_states(traces.decisions, settings.points // 2, settings.seed)
     records["distributions"]["wall_s"] = traces.wall_s
     return records
 
 
-def _draw_worst(run: RunDir, traces: Any) -> str | None:
+def _draw_worst(run: RunDir, traces: Any, decoder_cache: Path | None) -> str | None:
     from decoders.train import load_decoder
 
-    decoder = load_decoder(run.root) if traces.decoder else None
+    decoder = load_decoder(run.root, decoder_cache) if traces.decoder else None
     figure = None if decoder is None else anatomy_module.draw_worst(traces, decoder)
     if figure is None:
         return None

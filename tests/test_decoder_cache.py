@@ -317,6 +317,14 @@ def test_the_curve_writes_ssim_per_view_against_width_and_steps_and_resumes(trai
     again = run_curve(None, key, request, settings=TINY_FRAMES, out=tmp_path / "curve")
     assert again.points == result.points
 
+    monkeypatch.undo()
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
+    more = run_curve(
+        None, key, dataclasses.replace(request, widths=(8,), steps=(3,)), settings=TINY_FRAMES, out=tmp_path / "curve"
+    )
+    assert [(p["width"], p["steps"]) for p in more.points] == [(8, 1), (8, 2), (8, 3), (16, 1), (16, 2)]
+    assert more.points[:2] == result.points[:2], "a later call adds its points to the stored ones"
+
 
 # -- the demo's decoder step -------------------------------------------------------------------------------
 def test_the_demo_reuses_the_cached_decoder_and_its_quick_mode_keeps_its_own(tiny_run, tmp_path, private_decoder_cache):
@@ -324,11 +332,11 @@ def test_the_demo_reuses_the_cached_decoder_and_its_quick_mode_keeps_its_own(tin
 
     run = private_copy(tiny_run, tmp_path / "run")
     RunDir(run).decoder.unlink()
-    assert Pipeline(RunDir(run), FULL, 1).decoder_args() == ["train", "--run", str(run), "--own", "--steps", "300"]
-    cached = dataclasses.replace(FULL, decoder_cached=True)
-    full, quick = Pipeline(RunDir(run), cached, 1), Pipeline(RunDir(run), QUICK, 1)
-    assert full.decoder_args() == ["train", "--run", str(run), "--minutes", str(cached.decoder_minutes), "--if-missing"]
+    full, quick = Pipeline(RunDir(run), FULL, 1), Pipeline(RunDir(run), QUICK, 1)
+    assert full.decoder_args() == ["train", "--run", str(run), "--minutes", str(FULL.decoder_minutes), "--if-missing"]
     assert quick.decoder_args() == ["train", "--run", str(run), "--own", "--steps", str(QUICK.decoder_steps)]
+    flagged = Pipeline(RunDir(run), FULL, 1, tmp_path / "flagged")
+    assert flagged.decoder_args()[-2:] == ["--decoder-cache", str(tmp_path / "flagged")]
 
     quick.step("decoder", "decoder", quick.decoder_args())
     assert quick.results[-1].status == "ok"
@@ -342,3 +350,38 @@ def test_the_demo_reuses_the_cached_decoder_and_its_quick_mode_keeps_its_own(tin
     assert full.results[-1].status == "ok" and full.results[-1].seconds < 30
     assert path.stat().st_mtime_ns == stamp and not RunDir(run).decoder.exists()
     assert json.loads(RunDir(run).decoder_record.read_text())["source"] == "cache"
+
+
+# -- every consumer reads the cache its flag names -------------------------------------------------------
+def test_every_consumer_reads_the_cache_named_by_its_decoder_cache_argument(tiny_run, tmp_path, monkeypatch):
+    from dashboards.futures import load_run_decoder
+    from eva_lab.eval.evaluate import EvalRequest, run_evaluation
+    from probes import anatomy, dream, fidelity
+
+    run = private_copy(tiny_run, tmp_path / "run")
+    RunDir(run).decoder.unlink()
+    monkeypatch.setenv(CACHE_ENV, "off")  # only the argument can find the decoder
+    flagged = tmp_path / "flagged-cache"
+    save_cached(flagged, tiny_key())
+
+    assert load_run_decoder(run) is None and load_run_decoder(run, flagged).width == 8
+    with pytest.raises(ValueError, match="no diagnostic decoder"):
+        dream.plan_probe(run, "stage3", 1, 1, 0, 8, 24, 0)
+    assert dream.plan_probe(run, "stage3", 1, 1, 0, 8, 24, 0, decoder_cache=flagged).decoder.width == 8
+    plan = fidelity.plan_probe(run, "stage3", max_frames=2, examples=1, seed=0, decoder_cache=flagged)
+    assert plan.decoder_used["source"] == "cache" and plan.decoder_used["path"].startswith(str(flagged))
+
+    run_evaluation(run, EvalRequest(episodes_per_task=1, max_steps=8, tasks=("reach-v3",)))
+    assert not anatomy.trace_rollouts(run, progress=False).decoder
+    assert anatomy.trace_rollouts(run, progress=False, decoder_cache=flagged).decoder
+
+
+@pytest.mark.parametrize(
+    "command", [("probe", "fidelity"), ("probe", "dream"), ("probe", "verify"), ("dashboard",), ("record",)]
+)
+def test_the_decoder_cache_flag_is_on_every_command_that_decodes(command, capsys):
+    from eva_lab.cli import run as run_command
+
+    with pytest.raises(SystemExit):
+        run_command(command[0], [*command[1:], "--help"])
+    assert "--decoder-cache" in capsys.readouterr().out
