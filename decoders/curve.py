@@ -8,7 +8,8 @@ Each finished point is written at once to ``points.json`` in the output folder a
 later call with the same settings, so an interrupted curve resumes and a later call with other widths or
 steps adds to it (a wide decoder's costly long points can be left out, or added later). :func:`run_curve`
 writes ``curve.json`` (every stored point of these settings, the key, the settings, the machine) and
-``curve.png`` (SSIM against steps, one line per width, one panel per view) and prints nothing but tqdm bars.
+``curve.png`` (SSIM against steps and against training seconds, one line per width, one panel per view)
+and prints nothing but tqdm bars.
 """
 
 from __future__ import annotations
@@ -101,23 +102,29 @@ def _train_point(vision, frames, eval_frames, width: int, steps: int, settings: 
     }
 
 
+CURVE_AXES = (("steps", "training steps"), ("seconds", "training wall seconds (this machine)"))
+"""The two rows of the figure: the ceiling against steps, and against the wall time those steps took."""
+
+
 def draw_curve(points: list[dict[str, Any]], views: tuple[str, ...], title: str) -> Any:
-    """SSIM against steps, one line per width, one panel per view."""
+    """SSIM against steps (top row) and against training seconds (bottom row), one line per width, one panel
+    per view: the bottom row is what a time budget buys, where a wider decoder's costlier steps count."""
     from matplotlib.figure import Figure
 
-    figure = Figure(figsize=(4.2 * len(views), 3.4))
-    axes = figure.subplots(1, len(views), squeeze=False)[0]
+    figure = Figure(figsize=(4.2 * len(views), 3.2 * len(CURVE_AXES)), layout="constrained")
+    grid = figure.subplots(len(CURVE_AXES), len(views), squeeze=False)
     widths = sorted({p["width"] for p in points})
-    for ax, view in zip(axes, views):
-        for width in widths:
-            line = sorted((p["steps"], p["ssim_per_view"][view]) for p in points if p["width"] == width)
-            ax.plot([s for s, _ in line], [v for _, v in line], marker="o", label=f"width {width}")
-        ax.set_xscale("log")
-        ax.set_xlabel("training steps")
-        ax.set_ylabel("held-out ceiling SSIM")
-        ax.set_title(view, fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+    for row, (field_name, label) in zip(grid, CURVE_AXES):
+        for ax, view in zip(row, views):
+            for width in widths:
+                line = sorted((p[field_name], p["ssim_per_view"][view]) for p in points if p["width"] == width)
+                ax.plot([x for x, _ in line], [v for _, v in line], marker="o", label=f"width {width}")
+            ax.set_xscale("log")
+            ax.set_xlabel(label, fontsize=8)
+            ax.set_ylabel("held-out ceiling SSIM", fontsize=8)
+            ax.set_title(view, fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
     figure.suptitle(title, fontsize=8)
     return figure
 
