@@ -72,20 +72,9 @@ def dashboard(
     from dashboards.app import start
     from eva_lab.loop import DecisionSettings
 
-    settings = DecisionSettings(execute=k, future=future)
+    settings, perturbation = DecisionSettings(execute=k, future=future), perturb or None
     app = start(
-        run,
-        task,
-        seed,
-        host,
-        port,
-        record,
-        checkpoint,
-        settings,
-        max_steps,
-        device,
-        perturbation=perturb or None,
-        decoder_cache=decoder_cache,
+        run, task, seed, host, port, record, checkpoint, settings, max_steps, device, perturbation, decoder_cache
     )
     try:
         print(f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)", flush=True)
