@@ -186,8 +186,8 @@ def cached_choice(entry: CacheEntry, run: Path | None = None) -> DecoderChoice |
 def find_decoder(run: Path, cache_dir: Path | None = None) -> DecoderChoice | None:
     """The decoder run ``run`` uses: its own when it trained one, else the cache's for its key; None if neither.
 
-    A damaged checkpoint (either one) or a cached decoder of another key is a ``ValueError``, never
-    taken for a missing one.
+    A damaged checkpoint (either one), a cached decoder of another key, or a ``cache_dir`` named
+    explicitly (``--decoder-cache``) that is not a folder is a ``ValueError``, never taken for a missing one.
     """
     rundir = RunDir(run)
     key = DecoderKey.of(rundir.config())
@@ -197,6 +197,8 @@ def find_decoder(run: Path, cache_dir: Path | None = None) -> DecoderChoice | No
     if own is not None:
         return DecoderChoice("run", rundir.decoder, key, own[HASH_KEY], own.get("metadata", {}))
     root = cache_root(cache_dir)
+    if cache_dir is not None and not root.is_dir():
+        raise ValueError(f"--decoder-cache {root} is not a folder; pass the folder `eva-lab decoder train` wrote")
     if root is None or not root.is_dir():
         return None
     return cached_choice(CacheEntry(root, key), run)

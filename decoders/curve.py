@@ -155,7 +155,7 @@ def run_curve(
                 continue
             points.append(_train_point(target.vision, frames, eval_frames, width, steps, point_settings))
             atomic_write_json(points_path, {"settings": point_settings, "points": points})
-    chosen = sorted(points, key=lambda p: (p["width"], p["steps"]))
+    every_point = sorted(points, key=lambda p: (p["width"], p["steps"]))
     commit = git_commit()
     record = {
         "key": target.key.to_dict(),
@@ -166,12 +166,12 @@ def run_curve(
         "hardware": hardware(),
         "torch_threads": torch.get_num_threads(),
         "commit": commit,
-        "points": chosen,
+        "points": every_point,
     }
     json_path, figure_path = folder / "curve.json", folder / "curve.png"
     atomic_write_json(json_path, record)
     title = f"decoder ceiling | {target.key} | {len(frames)} training frames | {hardware()} | commit {commit[:12]}"
-    figure = draw_curve(chosen, target.vision.views, title)
+    figure = draw_curve(every_point, target.vision.views, title)
     with atomic_path(figure_path) as tmp:
         figure.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    return CurveResult(json_path, figure_path, chosen)
+    return CurveResult(json_path, figure_path, every_point)

@@ -67,7 +67,8 @@ FULL = DemoScale(
     heldout_episodes_per_task=5,
     probes=(("invariance",), ("heatmap",), ("fidelity", "--max-frames", "256")),
 )
-"""30-minute scale on a 2-core CPU: four Meta-World tasks at 128 px, the ``small`` model."""
+"""About 26 min on a 2-core CPU once the decoder is cached (41 min the first time, which trains it): four
+Meta-World tasks at 128 px, the ``small`` model."""
 
 QUICK = DemoScale(
     preset="tiny",

@@ -365,6 +365,8 @@ def test_every_consumer_reads_the_cache_named_by_its_decoder_cache_argument(tiny
     save_cached(flagged, tiny_key())
 
     assert load_run_decoder(run) is None and load_run_decoder(run, flagged).width == 8
+    with pytest.raises(ValueError, match="--decoder-cache .*missing.* is not a folder"):
+        find_decoder(run, tmp_path / "missing")
     with pytest.raises(ValueError, match="no diagnostic decoder"):
         dream.plan_probe(run, "stage3", 1, 1, 0, 8, 24, 0)
     assert dream.plan_probe(run, "stage3", 1, 1, 0, 8, 24, 0, decoder_cache=flagged).decoder.width == 8
