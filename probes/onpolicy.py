@@ -6,40 +6,45 @@ units of work (:func:`plan_onpolicy`), every evaluation a cell on the demo's pai
 the demo's scale (:func:`probes.study.resolve_scale`), so every row pairs start by start and flow
 noise by flow noise with the Stage 2 proposal (``stage3`` in proposal mode) and the offline Stage 3:
 
+Every Stage 3 variant fine-tunes the paper's refiner for :data:`FINETUNE_FRACTION` of Stage 3's steps,
+and so does the control ``stage3-finetune`` on the paper's own data, against which each variant is
+also paired (:data:`CONTROL`).
+
 * ``onpolicy`` -- collect one on-policy round (``eva_lab.data.onpolicy.collect_onpolicy``: the
   checkpoint rolls out from demonstration-range seeds under the DAgger mixing rule ``beta``, every
-  decision state labelled with the scripted expert's chunk), encode it, train ``stage3-onpolicy``
-  (demonstrations + on-policy decisions), evaluate it on the test starts (and, with ``validation``,
-  it, Stage 3 and the proposal on the validation starts), and measure the exposure gap
-  (:mod:`probes.exposure`) of the offline and the on-policy refiner;
+  decision state labelled with the scripted expert's chunk), encode it, train the control and
+  ``stage3-onpolicy+finetune`` (demonstrations + on-policy decisions), evaluate them on the test
+  starts (and, with ``validation``, them, Stage 3 and the proposal on the validation starts), and
+  measure the exposure gap (:mod:`probes.exposure`) of the offline and the on-policy refiner;
 * ``grounded`` -- the true futures of the cached proposals (``eva_lab.train.grounded.ensure_grounded``,
-  its own unit so its cost is timed apart), train ``stage3-future-true`` and ``stage3-future-mix``,
-  and evaluate {Stage 3, future-true, future-mix} x the test-time future {imagined, oracle};
+  its own unit so its cost is timed apart), train ``stage3-future-true+finetune`` and
+  ``stage3-future-mix+finetune``, and evaluate {control, future-true, future-mix} x the test-time
+  future {imagined, oracle};
 * ``world_model`` -- train ``stage1-onpolicy`` (Stage 2's world model fine-tuned on demonstrations
-  plus the on-policy transitions, for :data:`WM_FINETUNE_FRACTION` of the main Stage 1 steps),
+  plus the on-policy transitions, for :data:`FINETUNE_FRACTION` of the main Stage 1 steps),
   measure the imagination error against copy-current on visited states, split moved / still, with
   Stage 2's world model and with it on exactly the same states (the exposure probe of ``stage3``,
   then its paired re-decision with ``imagine_with``, which reads the first one's cached states), and
   what that does to the refiner's gain; evaluate Stage 3 imagining with it (the swap's closed-loop
-  effect), and train and evaluate ``stage3-wm-onpolicy`` (the refiner retrained on its
+  effect), and train and evaluate ``stage3-wm-onpolicy+finetune`` (the refiner fine-tuned on its
   imaginations; its exposure on the states it visits itself).
 
 The plan always holds the whole study; ``parts`` selects what runs (a unit two parts share, e.g. the
 collection, belongs to the first selected part that reads it), and the units of the other parts are
-recorded as done or "not selected", so a later call with other parts keeps the earlier tables.
-Every variant trains for ``training_fraction`` x the steps of the main checkpoint of its stage
-(:func:`probes.ablate.scaled_steps`), the world model's fine-tune for :data:`WM_FINETUNE_FRACTION` of
-that (:func:`variant_steps`). :func:`run_onpolicy_study` executes the plan in order; a
-unit whose work is already on disk is skipped: a training finished with the planned steps, an
-up-to-date evaluation, and -- for collection, encoding, grounded futures and exposure, whose
-libraries cache their own outputs -- a unit recorded as done in ``probes/onpolicy.json`` with the
-same identity (the settings it reads and the main checkpoints' saves; an exposure also the saves it
-measured). A unit that reads a unit about to run is redone after it (a training then restarts, so
-no checkpoint outlives the data it was trained on). ``probes/onpolicy.json`` is rewritten
-atomically after every unit (settings, plan, per-unit wall seconds and skipped flags, per-part
-totals against the issue's budgets -- 20 min for ``onpolicy``, 30 min for ``grounded`` +
-``world_model`` -- the tables, provenance), so a kill loses at most the unit in progress. A tqdm bar
-shows the units with an ETA (:func:`probes.study.eta_s`, from the run's own cost rates).
+recorded as done or "not selected", so a later call with other parts keeps the earlier tables. Every
+variant trains for :data:`FINETUNE_FRACTION` x ``training_fraction`` x the steps of the main
+checkpoint of its stage (:func:`variant_steps`, :func:`probes.ablate.scaled_steps`).
+:func:`run_onpolicy_study` executes the plan in order; a unit whose work is already on disk is
+skipped: a training finished with the planned steps, an up-to-date evaluation, and -- for
+collection, encoding, grounded futures and exposure, whose libraries cache their own outputs -- a
+unit recorded as done in ``probes/onpolicy.json`` with the same identity (the settings it reads and
+the main checkpoints' saves; an exposure also the saves it measured). A unit that reads a unit about
+to run is redone after it (a training then restarts, so no checkpoint outlives the data it was
+trained on). ``probes/onpolicy.json`` is rewritten atomically after every unit (settings, plan,
+per-unit wall seconds and skipped flags, per-part totals against the issue's budgets -- 20 min for
+``onpolicy``, 30 min for ``grounded`` + ``world_model`` -- the tables, provenance), so a kill loses
+at most the unit in progress. A tqdm bar shows the units with an ETA (:func:`probes.study.eta_s`,
+from the run's own cost rates).
 
 The tables (:func:`build_tables`) hold numbers only; ``reports.onpolicy`` formats them with their
 readings. The unit kinds' real work is :class:`Library`; a caller (a test) may pass another
@@ -102,10 +107,14 @@ BUDGETS_S = {"onpolicy": 20 * 60.0, "grounded+world_model": 30 * 60.0}
 BUDGET_PARTS = {"onpolicy": ("onpolicy",), "grounded+world_model": ("grounded", "world_model")}
 """The parts each budget covers."""
 
-OFFLINE, ONPOLICY = "stage3", "stage3-onpolicy"
-FUTURE_TRUE, FUTURE_MIX = "stage3-future-true", "stage3-future-mix"
-WORLD_MODEL, WM_REFINER = "stage1-onpolicy", "stage3-wm-onpolicy"
-"""The checkpoints of the study: the paper's refiner and the variants each part trains."""
+OFFLINE, CONTROL, ONPOLICY = "stage3", "stage3-finetune", "stage3-onpolicy+finetune"
+FUTURE_TRUE, FUTURE_MIX = "stage3-future-true+finetune", "stage3-future-mix+finetune"
+WORLD_MODEL, WM_REFINER = "stage1-onpolicy", "stage3-wm-onpolicy+finetune"
+"""The checkpoints of the study: the paper's refiner, the control and the variants each part trains.
+
+Every Stage 3 variant fine-tunes the paper's refiner (``finetune``, :data:`FINETUNE_FRACTION`); the
+control ``stage3-finetune`` is the same fine-tune on the paper's own data and futures, so a variant's
+paired difference against it is what its data or future changed, not the extra steps."""
 
 GROUNDED_COST = ("frames", "samples", "futures", "seconds", "seconds_by_phase", "seconds_per_future", "machine")
 """What the study keeps of the grounded futures' ``meta.json`` (their cost, item 4 of the issue)."""
@@ -125,13 +134,15 @@ ORACLE_S = 0.1
 EXPERT_S = 0.02
 """Assumed seconds per expert label (H scripted steps in a branch, no render)."""
 
-WM_FINETUNE_FRACTION = 0.25
-"""Share of the main Stage 1 steps (times ``training_fraction``) that ``stage1-onpolicy`` trains for.
+FINETUNE_FRACTION = 0.25
+"""Share of its stage's main steps (times ``training_fraction``) that every variant trains for.
 
-It fine-tunes Stage 2's trained world model on the demonstrations plus the on-policy transitions
-rather than learning from scratch, so a quarter of Stage 1's budget suffices; the issue's 30 min
-cover the grounded-future and the world-model parts together (item 6). Recorded in the study's
-``settings`` (``wm_finetune_fraction``)."""
+Every variant is a fine-tune: ``stage1-onpolicy`` of Stage 2's trained world model, the Stage 3
+variants and the control of the trained ``stage3`` refiner (``finetune``). Fine-tuning what the
+paper trained, rather than learning from scratch, lets the whole study fit the issue's budgets
+(item 6: from scratch the grounded-future and world-model parts took 37.6 min of their 30 here)
+while the control keeps the comparison fair. Recorded in the study's ``settings``
+(``finetune_fraction``)."""
 
 
 @dataclass(frozen=True)
@@ -140,12 +151,12 @@ class OnPolicySettings:
 
     ``checkpoint`` collects the on-policy round (``episodes_per_task`` per task, DAgger mixing
     ``beta``: the probability that the expert's action is executed, from seed ``seed``);
-    ``samples`` proposal samples per frame get a grounded future; every variant trains for
-    ``training_fraction`` x its stage's main steps (``stage1-onpolicy`` for a
-    :data:`WM_FINETUNE_FRACTION` share of that); ``validation`` adds the validation starts to
-    the on-policy part. ``eval_episodes_per_task``, ``execute``, ``max_steps`` and ``workers``
-    default to the demo's evaluation (:func:`probes.study.resolve_scale`); ``frames`` and
-    ``visited`` are the exposure probe's states per source.
+    ``samples`` proposal samples per frame get a grounded future; every variant (a fine-tune)
+    trains for :data:`FINETUNE_FRACTION` x ``training_fraction`` x its stage's main steps;
+    ``validation`` adds the validation starts to the on-policy part. ``eval_episodes_per_task``,
+    ``execute``, ``max_steps`` and ``workers`` default to the demo's evaluation
+    (:func:`probes.study.resolve_scale`); ``frames`` and ``visited`` are the exposure probe's
+    states per source.
     """
 
     checkpoint: str = "stage3"
@@ -262,16 +273,17 @@ def _references(part: str) -> list[Unit]:
 
 def part_units(part: str, settings: OnPolicySettings, steps: dict[str, int]) -> list[Unit]:
     """The units of ``part`` in execution order (units shared with an earlier part included; deduplicated later)."""
+    control = _train(part, CONTROL, [], steps)
     if part == "onpolicy":
         splits = ("test", "validation") if settings.validation else ("test",)
-        evals = [_eval(part, c, m, s) for s in splits for c, m in ((OFFLINE, "proposal"), (OFFLINE, "refined"),
-                                                                     (ONPOLICY, "refined"))]  # fmt: skip
-        return [*_data(part), _train(part, ONPOLICY, [ENCODE], steps), *evals,
+        rows = ((OFFLINE, "proposal"), (OFFLINE, "refined"), (CONTROL, "refined"), (ONPOLICY, "refined"))
+        evals = [_eval(part, c, m, s) for s in splits for c, m in rows]
+        return [*_data(part), control, _train(part, ONPOLICY, [ENCODE], steps), *evals,
                 _exposure(part, OFFLINE), _exposure(part, ONPOLICY)]  # fmt: skip
     if part == "grounded":
         trained = [_train(part, c, [GROUND], steps) for c in (FUTURE_TRUE, FUTURE_MIX)]
-        grid = [_eval(part, c, future=f) for c in (OFFLINE, FUTURE_TRUE, FUTURE_MIX) for f in ("imagined", "oracle")]
-        return [Unit(GROUND, part, "grounded"), *trained, *_references(part), *grid]
+        grid = [_eval(part, c, future=f) for c in (CONTROL, FUTURE_TRUE, FUTURE_MIX) for f in ("imagined", "oracle")]
+        return [Unit(GROUND, part, "grounded"), control, *trained, *_references(part), *grid]
     return [
         *_data(part),
         _train(part, WORLD_MODEL, [ENCODE], steps),
@@ -279,6 +291,8 @@ def part_units(part: str, settings: OnPolicySettings, steps: dict[str, int]) -> 
         _exposure(part, OFFLINE),
         _exposure(part, OFFLINE, WORLD_MODEL),
         _eval(part, OFFLINE, imagine_with=WORLD_MODEL),
+        control,
+        _eval(part, CONTROL),
         _train(part, WM_REFINER, [f"train {WORLD_MODEL}"], steps),
         _eval(part, WM_REFINER),
         _exposure(part, WM_REFINER),
@@ -343,7 +357,7 @@ class OnPolicyPlan:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "settings": asdict(self.settings) | {"wm_finetune_fraction": WM_FINETUNE_FRACTION},
+            "settings": asdict(self.settings) | {"finetune_fraction": FINETUNE_FRACTION},
             "evaluation": {**self.scale.settings.to_dict(), "chosen": self.scale.source},
             "costs": asdict(self.costs),
             "training_steps": self.steps,
@@ -497,17 +511,15 @@ def _estimate(
     return rollouts + ORACLE_S * (settings.frames + settings.visited) + EXPERT_S * settings.visited
 
 
-VARIANTS = (ONPOLICY, FUTURE_TRUE, FUTURE_MIX, WORLD_MODEL, WM_REFINER)
+VARIANTS = (CONTROL, ONPOLICY, FUTURE_TRUE, FUTURE_MIX, WORLD_MODEL, WM_REFINER)
 """The checkpoints the study trains."""
 
 
 def variant_steps(main: dict[str, int], training_fraction: float) -> dict[str, int]:
-    """Training steps of every variant from the main checkpoints' (``stage1``, ``stage3``): ``training_fraction`` x
-    its stage's, and for the world model's fine-tune :data:`WM_FINETUNE_FRACTION` of that."""
-    share = {WORLD_MODEL: WM_FINETUNE_FRACTION}
-    return {
-        name: scaled_steps(main[name.split("-", 1)[0]], training_fraction * share.get(name, 1.0)) for name in VARIANTS
-    }
+    """Training steps of every variant from the main checkpoints' (``stage1``, ``stage3``): a
+    :data:`FINETUNE_FRACTION` x ``training_fraction`` share of its stage's."""
+    share = FINETUNE_FRACTION * training_fraction
+    return {name: scaled_steps(main[name.split("-", 1)[0]], share) for name in VARIANTS}
 
 
 def _demo_frames(run: RunDir) -> int:
@@ -709,14 +721,15 @@ def run_onpolicy_study(
 
 # -- tables (numbers; reports.onpolicy formats them and reads them) ----------------------------------
 SUCCESS_ROWS = (("Stage 2 proposal", OFFLINE, "proposal"), ("Stage 3 (offline refiner)", OFFLINE, "refined"),
-                ("Stage 3 + on-policy data", ONPOLICY, "refined"))  # fmt: skip
+                ("Stage 3 fine-tuned on its own data (control)", CONTROL, "refined"),
+                ("Stage 3 fine-tuned with on-policy data", ONPOLICY, "refined"))  # fmt: skip
 """Table (a): label, checkpoint, mode."""
 
-EXPOSURE_ROWS = (("Stage 3 (offline refiner)", OFFLINE), ("Stage 3 + on-policy data", ONPOLICY))
+EXPOSURE_ROWS = (("Stage 3 (offline refiner)", OFFLINE), ("Stage 3 fine-tuned with on-policy data", ONPOLICY))
 """Table (b): label, checkpoint."""
 
-GRID_ROWS = (("imagined (paper)", OFFLINE), ("true", FUTURE_TRUE), ("mix", FUTURE_MIX))
-"""Table (c): the training future and its checkpoint; the columns are the test-time futures."""
+GRID_ROWS = (("imagined (the control)", CONTROL), ("true", FUTURE_TRUE), ("mix", FUTURE_MIX))
+"""Table (c): the future the fine-tune trained on and its checkpoint; the columns are the test-time futures."""
 
 TEST_FUTURES = ("imagined", "oracle")
 """Table (c)'s columns: the future the refiner reads at test time."""
@@ -725,7 +738,7 @@ WM_ROWS = (
     ("before", "Stage 2 co-trained WM (Stage 3's own)", OFFLINE, ""),
     ("after", "stage1-onpolicy WM swapped in, same states", OFFLINE, WORLD_MODEL),
     ("difference", "paired difference (swapped - own)", OFFLINE, WORLD_MODEL),
-    ("retrained", "stage1-onpolicy WM, refiner retrained with it (its own visited states)", WM_REFINER, ""),
+    ("retrained", "stage1-onpolicy WM, refiner fine-tuned with it (its own visited states)", WM_REFINER, ""),
 )
 """Table (d): each row's kind, label, checkpoint and the world model it imagines with (empty: its own)."""
 
@@ -758,12 +771,13 @@ def _files(results: dict[str, dict[str, Any] | None], ids: Sequence[str]) -> lis
 
 
 def success_table(run: RunDir, results: dict[str, dict[str, Any] | None]) -> dict[str, Any] | None:
-    """Table (a): per row and split, success and refinement size, paired against Stage 3 and the proposal."""
+    """Table (a): per row and split, success and refinement size, paired against Stage 3, the proposal and the
+    control."""
     splits = {}
     for split in ("test", "validation"):
         files = _files(results, [eval_id(c, m, split) for _, c, m in SUCCESS_ROWS])
         if files is not None:
-            against = {"stage3": files[1], "proposal": files[0]}
+            against = {"stage3": files[1], "proposal": files[0], "control": files[2]}
             splits[split] = [eval_cell(run, f, against) for f in files]
     if "test" not in splits:
         return None
@@ -795,16 +809,17 @@ def exposure_table(results: dict[str, dict[str, Any] | None]) -> dict[str, Any] 
 def grid_table(
     run: RunDir, results: dict[str, dict[str, Any] | None], grounded: dict[str, Any] | None
 ) -> dict[str, Any] | None:
-    """Table (c): train future x test future, each cell paired with Stage 3 imagining (the paper) and the proposal,
-    an oracle cell also with the same refiner imagining (``imagined``); ``cost`` is the grounded futures' record."""
+    """Table (c): train future x test future, each cell paired with Stage 3 imagining (the paper), the control
+    imagining and the proposal, an oracle cell also with the same refiner imagining (``imagined``); ``cost`` is the
+    grounded futures' record."""
     ids = [eval_id(c, "refined", "test", future=f) for _, c in GRID_ROWS for f in TEST_FUTURES]
-    files = _files(results, [eval_id(OFFLINE, "proposal", "test"), *ids])
+    files = _files(results, [eval_id(OFFLINE, "proposal", "test"), eval_id(OFFLINE, "refined", "test"), *ids])
     if files is None:
         return None
-    against = {"stage3": files[1], "proposal": files[0]}
+    against = {"stage3": files[1], "proposal": files[0], "control": files[2]}
     rows = []
     for i, (label, checkpoint) in enumerate(GRID_ROWS):
-        imagined, oracle = files[1 + 2 * i : 3 + 2 * i]
+        imagined, oracle = files[2 + 2 * i : 4 + 2 * i]
         cells = {
             "imagined": eval_cell(run, imagined, against),
             "oracle": eval_cell(run, oracle, against | {"imagined": imagined}),
@@ -821,16 +836,17 @@ def world_model_table(run: RunDir, results: dict[str, dict[str, Any] | None]) ->
     :mod:`probes.exposure`): imagination error, copy-current and refinement gain, all / moved / still, on
     exactly the same states; ``retrained`` is ``stage3-wm-onpolicy``'s exposure on the states it visits.
     ``success``: the closed-loop evaluation of each configuration (the swap's is Stage 3 imagining with
-    the on-policy world model), paired with the proposal and Stage 3; the difference row's
+    the on-policy world model), paired with the proposal, Stage 3 and the control; the difference row's
     ``paired_success`` is the swap against Stage 3.
     """
     paired, retrained = results.get(exposure_id(OFFLINE, WORLD_MODEL)), results.get(exposure_id(WM_REFINER))
     ids = [eval_id(OFFLINE, "refined", "test", imagine_with=wm) for wm in ("", WORLD_MODEL)]
-    files = _files(results, [eval_id(OFFLINE, "proposal", "test"), *ids, eval_id(WM_REFINER, "refined", "test")])
+    ids += [eval_id(c, "refined", "test") for c in (CONTROL, WM_REFINER)]
+    files = _files(results, [eval_id(OFFLINE, "proposal", "test"), *ids])
     if files is None or retrained is None or (paired or {}).get("paired") is None:
         return None
-    against = {"stage3": files[1], "proposal": files[0]}
-    own, swapped, wm = (eval_cell(run, file, against) for file in files[1:])
+    against = {"stage3": files[1], "proposal": files[0], "control": files[3]}
+    own, swapped, wm = (eval_cell(run, file, against) for file in (files[1], files[2], files[4]))
     comparison = paired["paired"]["rows"][-1]["visited"]
     visited = {"before": _exposure_all(paired)["visited"], "after": comparison["after"],
                "difference": comparison["difference"], "retrained": _exposure_all(retrained)["visited"]}  # fmt: skip
@@ -880,9 +896,11 @@ def command(
 ) -> int:
     """The on-policy study: on-policy correction data, grounded futures and the world model on visited states.
 
-    Collects one on-policy round, trains stage3-onpolicy, stage3-future-true / -mix, stage1-onpolicy and
-    stage3-wm-onpolicy, evaluates them paired with the Stage 2 proposal and Stage 3 on the demo's test
-    starts and measures the exposure gap. Skips what exists and resumes after a kill. Writes
+    Collects one on-policy round, fine-tunes stage3 into stage3-onpolicy+finetune, stage3-future-true /
+    -mix+finetune and stage3-wm-onpolicy+finetune (with stage1-onpolicy, a fine-tune of stage2's world
+    model), and into the control stage3-finetune (its own data, the same steps), evaluates them paired
+    with the Stage 2 proposal, Stage 3 and the control on the demo's test starts and measures the
+    exposure gap. Skips what exists and resumes after a kill. Writes
     probes/onpolicy.json (the report's on-policy section reads it).
 
     Args:
@@ -891,8 +909,8 @@ def command(
         episodes_per_task: On-policy episodes per task (demonstration-range seeds, >= 1).
         beta: DAgger mixing: probability that a decision executes the expert's chunk, in [0, 1].
         samples: Proposal samples per demonstration frame with a grounded (true) future (>= 1).
-        training_fraction: Share of the main checkpoints' training steps every variant trains for, in (0, 1]
-            (stage1-onpolicy, a fine-tune, for a quarter of that).
+        training_fraction: Share of the study's training steps every variant trains for, in (0, 1] (1: every
+            variant, a fine-tune, trains a quarter of its stage's main steps).
         validation: Also evaluate the on-policy part on the validation starts.
         parts: Parts to run (onpolicy, grounded, world_model).
         eval_episodes_per_task: Seeded test starts per task and cell (>= 1); default: the demo evaluation's.

@@ -4,16 +4,21 @@
 :mod:`probes.onpolicy` stored (numbers only), each formatted here with a one-line reading computed
 from its numbers:
 
-(a) success and mean refinement size of the Stage 2 proposal, the offline Stage 3 and Stage 3 with
-    on-policy data, on the test starts (and the validation starts), each paired with Stage 3 and with
-    the proposal (McNemar p, bootstrap interval; ``eva_lab.eval.compare``);
+(a) success and mean refinement size of the Stage 2 proposal, the offline Stage 3, the control (Stage 3
+    fine-tuned on its own data) and Stage 3 fine-tuned with on-policy data, on the test starts (and the
+    validation starts), each paired with Stage 3, the proposal and the control (McNemar p, bootstrap
+    interval; ``eva_lab.eval.compare``);
 (b) the exposure gap (visited - demonstration, :mod:`probes.exposure`) of the offline and the
     on-policy refiner;
-(c) the refiner trained on imagined, true or mixed futures x the future it reads at test time;
+(c) the refiner fine-tuned on imagined (the control), true or mixed futures x the future it reads at
+    test time;
 (d) the world model on visited states: imagination error against copy-current, moved / still, and
     the refiner's gain, with Stage 2's world model and with the on-policy one on exactly the same
-    states, and their paired difference (issue 16, item 5); then the refiner retrained with the
+    states, and their paired difference (issue 16, item 5); then the refiner fine-tuned with the
     on-policy world model; each with its closed-loop success.
+
+Every variant is a fine-tune of the paper's checkpoints (``probes.onpolicy.FINETUNE_FRACTION``); the
+control isolates what the variant's data or future did from what the extra steps did.
 
 Without the study the section says "not run: eva-lab probe onpolicy --run RUN" (an optional study
 beyond the paper, so not among the report's missing results: ``make demo && make study`` still leaves
@@ -45,7 +50,7 @@ from reports.build import (
 TITLE = "The refiner's training distribution: on-policy data, grounded futures, the world model on visited states"
 
 TITLES = {
-    "success": "(a) Stage 3 with on-policy correction data: success and refinement size (paired starts)",
+    "success": "(a) Stage 3 fine-tuned with on-policy correction data: success and refinement size (paired starts)",
     "exposure": "(b) Exposure gap of the offline and the on-policy refiner",
     "grid": "(c) Training future x test-time future",
     "world_model": "(d) The world model on visited states, before and after learning from them",
@@ -84,32 +89,35 @@ def _rate(success: dict[str, Any]) -> str:
 
 # -- (a) success --------------------------------------------------------------------------------------
 def success_rows(table: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Per row: success, paired vs Stage 3 and vs the proposal, and refinement size, for each split."""
+    """Per row: success, paired vs Stage 3, the proposal and the control, and refinement size, for each split."""
     headers = ["row"]
     for split in table["splits"]:
-        headers += [f"{split}: success", f"{split}: vs Stage 3", f"{split}: vs proposal", f"{split}: refinement"]
+        headers += [f"{split}: success", f"{split}: vs Stage 3", f"{split}: vs proposal", f"{split}: vs control",
+                    f"{split}: refinement"]  # fmt: skip
     rows = []
     for row in table["rows"]:
         cells = [row["label"]]
         for split in table["splits"]:
             cell = row[split]
             cells += [rate_cell(cell["success"]), _versus(cell, "stage3"), _versus(cell, "proposal"),
-                      _size(cell["refinement"])]  # fmt: skip
+                      _versus(cell, "control"), _size(cell["refinement"])]  # fmt: skip
         rows.append(cells)
     return headers, rows
 
 
 def success_reading(table: dict[str, Any]) -> str:
     """What the on-policy data did to success and refinement size, per split, with intervals."""
-    offline, onpolicy = table["rows"][1], table["rows"][2]
+    offline, control, onpolicy = table["rows"][1:4]
     parts = []
     for split in table["splits"]:
         cell = onpolicy[split]
         parts.append(
-            f"On the {split} starts Stage 3 with on-policy data solves {_rate(cell['success'])}: "
+            f"On the {split} starts Stage 3 fine-tuned with on-policy data solves {_rate(cell['success'])}: "
+            f"{_points(cell['vs'].get('control'), 'the control fine-tuned on its own data')}, "
             f"{_points(cell['vs'].get('stage3'), 'the offline Stage 3')} and "
             f"{_points(cell['vs'].get('proposal'), 'the Stage 2 proposal')}; its mean refinement size is "
-            f"{_size(cell['refinement'])} against {_size(offline[split]['refinement'])} offline."
+            f"{_size(cell['refinement'])} against {_size(offline[split]['refinement'])} offline and "
+            f"{_size(control[split]['refinement'])} for the control."
         )
     return " ".join(parts)
 
@@ -154,14 +162,16 @@ def exposure_reading(table: dict[str, Any]) -> str:
 
 # -- (c) train future x test future --------------------------------------------------------------------
 def grid_rows(table: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Per training future: each test-time future's success, paired vs Stage 3 imagining, and oracle vs imagined."""
+    """Per training future: each test-time future's success, paired vs Stage 3 and the control imagining, and
+    oracle vs imagined."""
     headers = [
-        "refiner trained on",
+        "refiner fine-tuned on",
         "imagined: success",
         "imagined: vs Stage 3",
+        "imagined: vs control",
         "imagined: refinement",
         "oracle: success",
-        "oracle: vs Stage 3",
+        "oracle: vs control",
         "oracle: vs imagined (same refiner)",
         "oracle: refinement",
     ]
@@ -173,9 +183,10 @@ def grid_rows(table: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
                 f"{row['label']} futures",
                 rate_cell(imagined["success"]),
                 _versus(imagined, "stage3"),
+                _versus(imagined, "control"),
                 _size(imagined["refinement"]),
                 rate_cell(oracle["success"]),
-                _versus(oracle, "stage3"),
+                _versus(oracle, "control"),
                 _versus(oracle, "imagined"),
                 _size(oracle["refinement"]),
             ]
@@ -197,17 +208,19 @@ def cost_text(cost: dict[str, Any] | None) -> str:
 
 
 def grid_reading(table: dict[str, Any]) -> str:
-    """Each grounded refiner against the paper's (imagined at test time), and what the oracle future does to it."""
+    """Each grounded refiner against the control (both imagining at test time), and what the oracle future does."""
     parts = []
     for row in table["rows"][1:]:
         imagined, oracle = row["cells"]["imagined"], row["cells"]["oracle"]
         parts.append(
-            f"Trained on {row['label']} futures, imagining at test time: {_rate(imagined['success'])}, "
-            f"{_points(imagined['vs'].get('stage3'), 'Stage 3')}; with the oracle future: "
-            f"{_points(oracle['vs'].get('imagined'), 'imagining')}."
+            f"Fine-tuned on {row['label']} futures, imagining at test time: {_rate(imagined['success'])}, "
+            f"{_points(imagined['vs'].get('control'), 'the control')}; with the oracle future: "
+            f"{_rate(oracle['success'])}, {_points(oracle['vs'].get('imagined'), 'imagining')}."
         )
-    paper = table["rows"][0]["cells"]["oracle"]
-    parts.append(f"The paper's refiner with the oracle future: {_points(paper['vs'].get('stage3'), 'imagining')}.")
+    control = table["rows"][0]["cells"]["oracle"]
+    parts.append(
+        f"The control (imagined futures) with the oracle future: {_points(control['vs'].get('imagined'), 'imagining')}."
+    )
     return " ".join(parts) + " " + cost_text(table.get("cost"))
 
 
@@ -231,17 +244,20 @@ def world_model_rows(table: dict[str, Any]) -> tuple[list[str], list[list[str]]]
     paired difference against Stage 3)."""
     headers = ["world model", "visited moved / still"]
     headers += [f"{label} {m}" for m in MOTIONS for _, label in QUANTITY_LABELS]
-    headers += ["refinement gain (all visited)", "success", "vs proposal", "vs Stage 3"]
+    headers += ["refinement gain (all visited)", "success", "vs proposal", "vs Stage 3", "vs control"]
     rows = []
     for row in table["rows"]:
         visited, difference = row["visited"], row["kind"] == "difference"
         counts = " / ".join(str((visited["motion"][m] or {}).get("states", 0)) for m in MOTIONS)
         cells = [_half(visited, m, q, difference or q == "gain") for m in MOTIONS for q, _ in QUANTITY_LABELS]
         if difference:
-            closed_loop = ["-", "-", paired_cell(row["paired_success"])]
+            closed_loop = ["-", "-", paired_cell(row["paired_success"]), "-"]
         else:
             success = row["success"]
-            closed_loop = [rate_cell(success["success"]), _versus(success, "proposal"), _versus(success, "stage3")]
+            closed_loop = [
+                rate_cell(success["success"]),
+                *(_versus(success, n) for n in ("proposal", "stage3", "control")),
+            ]
         rows.append([row["label"], counts, *cells, interval_text(visited["gain"], 4, sign=True), *closed_loop])
     return headers, rows
 
@@ -266,8 +282,8 @@ def world_model_reading(table: dict[str, Any]) -> str:
     gain = _stated(change["gain"], "the refinement gain's paired change", 4, sign=True)
     closed = (
         f"In closed loop, imagining with it: {_points(difference['paired_success'], 'Stage 3')}; the refiner "
-        f"retrained with it: {_points(retrained['success']['vs'].get('proposal'), 'the proposal')} and "
-        f"{_points(retrained['success']['vs'].get('stage3'), 'Stage 3')}."
+        f"fine-tuned with it: {_points(retrained['success']['vs'].get('control'), 'the control')} and "
+        f"{_points(retrained['success']['vs'].get('proposal'), 'the proposal')}."
     )
     return "; ".join([first, *halves]) + f". {gain[0].upper()}{gain[1:]}. {closed}"
 

@@ -58,9 +58,10 @@ def train(
     'steps-1+wm-stage1'. Beyond the paper: stage 3 'onpolicy' (also learn from the expert-labelled
     decisions of runs/NAME/onpolicy, from `eva-lab collect --on-policy stage3` and `eva-lab
     encode`), 'future-true' / 'future-mix' (read the simulated true future of a cached proposal,
-    always / half of the time), 'wm-onpolicy' (imagine with stage1-onpolicy); stage 1 'onpolicy'
-    (fine-tune the stage2 world model on the demos plus the on-policy transitions; usable as
-    imagine_with). Metrics go to runs/NAME/train_<checkpoint>.jsonl. Multi-process:
+    always / half of the time), 'wm-onpolicy' (imagine with stage1-onpolicy), 'finetune' (start
+    the refiner from stage3's, e.g. 'onpolicy+finetune' with --steps 250; alone, the control);
+    stage 1 'onpolicy' (fine-tune the stage2 world model on the demos plus the on-policy
+    transitions; usable as imagine_with). Metrics go to runs/NAME/train_<checkpoint>.jsonl. Multi-process:
     torchrun --nproc-per-node K -m eva_lab.cli -- train --run ... (the '--' keeps torchrun from
     reading --run as its own --run-path; --batch-size is per process).
 

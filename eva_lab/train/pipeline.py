@@ -22,7 +22,7 @@ Variants beyond the paper (issue 16) train on more than the demonstrations (:cla
 on their real transitions, starting from the Stage 2 world model; Stage 3 on their labelled
 decisions), ``future-true`` / ``future-mix`` on the grounded futures of
 :func:`eva_lab.train.grounded.ensure_grounded`. The action normaliser stays the run's, fitted on
-the demonstrations only.
+the demonstrations only. Stage 3 ``finetune`` starts the refiner from the trained ``stage3``'s.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from eva_lab.config import preset as load_preset
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer, load_or_fit
 from eva_lab.data.samplers import GroundedSource, Sampler, make_sampler
-from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint
+from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint, valid_sidecar
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
@@ -244,6 +244,7 @@ def build_objective(
     rank (and every resumed process) starts from the same weights. Stage 1 fits the world
     model's feature statistics on the training episodes; later stages inherit them. Stage 1
     ``onpolicy`` fine-tunes the Stage 2 checkpoint's world model, its feature statistics kept.
+    Stage 3 ``finetune`` starts the refiner from :data:`~eva_lab.train.stages.FINETUNE_FROM`'s.
     """
     name = variant.checkpoint_name
     if variant.stage == 1 and variant.onpolicy:
@@ -276,6 +277,9 @@ def build_objective(
     refiner = Refiner(effective)
     if effective.refiner.use_future:
         refiner.feature_norm.load_state_dict(stage2.world_model.feature_norm.state_dict())
+    if variant.init_checkpoint is not None:
+        _require_finished(run_dir, variant.init_checkpoint, name)
+        refiner.load_state_dict(load_eva(run_dir.root, variant.init_checkpoint)[0].refiner.state_dict())
     steps = variant.proposal_budget(config)
     return RefinerObjective(
         effective, stage2.world_model, stage2.policy, refiner, steps, imagine, future_source=variant.future_source
@@ -322,6 +326,14 @@ def _run_metadata(
     }
 
 
+def _init_from(run_dir: RunDir, variant: Variant) -> dict[str, Any] | None:
+    """The checkpoint whose weights ``variant``'s trained module starts from, by name and save (``None``: fresh)."""
+    name = "stage2" if variant.stage == 1 and variant.onpolicy else variant.init_checkpoint
+    if name is None:
+        return None
+    return {"checkpoint": name, "checkpoint_id": (valid_sidecar(run_dir.checkpoint(name)) or {}).get("checkpoint_id")}
+
+
 def _checkpoint_writer(
     path: Path, objective: Objective, config: EvaConfig, metadata: dict[str, Any]
 ) -> Callable[[Summary], None]:
@@ -363,8 +375,8 @@ def train_stage(
     the run's ``normalization.json``, fitted on ``episodes`` by the first stage that needs it.
     ``data`` is what the variant trains on besides ``episodes`` (default: :func:`training_data`
     loads it from the run). The checkpoint sidecar records the effective config (variant switches
-    applied, ``train`` = ``recipe``), stage, variant, proposal steps, step, final loss, wall time
-    and :meth:`TrainingData.metadata`.
+    applied, ``train`` = ``recipe``), stage, variant, proposal steps, step, final loss, wall time,
+    :meth:`TrainingData.metadata` and ``init_from`` (the checkpoint and save a fine-tune started from).
     """
     config = run_config(run_dir)
     if config is None:
@@ -378,6 +390,9 @@ def train_stage(
     objective = build_objective(run_dir, config, variant, recipe, episodes)
     effective = variant.apply(config).replace(train=recipe)  # what this checkpoint was trained with
     metadata = {**_run_metadata(variant, config, recipe, ctx, episodes), **data.metadata(variant)}
+    init = _init_from(run_dir, variant)
+    if init is not None:  # in the identity too: a resume after that checkpoint changed is refused
+        metadata["init_from"] = init
     return fit(
         objective,
         sampler,

@@ -31,6 +31,9 @@ Beyond the paper (issue 16), on the training distribution of the refiner and the
 * Stage 1 ``onpolicy``: the world model fine-tuned, from the Stage 2 checkpoint's, on the
   demonstrations plus the on-policy episodes' real transitions; Stage 3 ``wm-onpolicy``
   imagines with it (as ``wm-stage1`` does with the Stage 1 world model).
+* Stage 3 ``finetune``: the refiner starts from the trained ``stage3`` refiner instead of fresh
+  weights (:data:`FINETUNE_FROM`), so a variant's new data or future can be learnt in a share of
+  Stage 3's steps; ``finetune`` alone is the control (the paper's data, trained on).
 """
 
 from __future__ import annotations
@@ -59,7 +62,17 @@ Losses = tuple[torch.Tensor, dict[str, torch.Tensor]]
 VARIANT_TOKENS: dict[int, tuple[str, ...]] = {
     1: ("onpolicy",),
     2: ("wm-frozen", "raw-features"),
-    3: ("no-future", "no-proposal", "steps-N", "wm-stage1", "wm-onpolicy", "onpolicy", "future-true", "future-mix"),
+    3: (
+        "no-future",
+        "no-proposal",
+        "steps-N",
+        "wm-stage1",
+        "wm-onpolicy",
+        "onpolicy",
+        "future-true",
+        "future-mix",
+        "finetune",
+    ),
 }
 """Known variant tokens per stage, in canonical order (``steps-N``: N >= 0 Euler steps)."""
 
@@ -68,6 +81,9 @@ FUTURE_SOURCES = ("imagined", "true", "mix")
 
 MIX_TRUE_FRACTION = 0.5
 """``future-mix``: the probability that a sample's refiner reads the true future instead of the imagined one."""
+
+FINETUNE_FROM = "stage3"
+"""``finetune``: the checkpoint whose refiner a fine-tuned Stage 3 variant starts from (the paper's refiner)."""
 
 _STEPS = re.compile(r"steps-(\d+)")
 
@@ -88,6 +104,7 @@ class Variant:
     onpolicy: bool = False
     future_true: bool = False
     future_mix: bool = False
+    finetune: bool = False
 
     @property
     def tokens(self) -> tuple[str, ...]:
@@ -103,6 +120,7 @@ class Variant:
             "onpolicy": self.onpolicy,
             "future-true": self.future_true,
             "future-mix": self.future_mix,
+            "finetune": self.finetune,
         }
         return tuple(
             f"steps-{self.proposal_steps}" if t == "steps-N" else t for t in VARIANT_TOKENS[self.stage] if flags[t]
@@ -124,6 +142,11 @@ class Variant:
         if self.wm_stage1:
             return "stage1"
         return "stage1-onpolicy" if self.wm_onpolicy else None
+
+    @property
+    def init_checkpoint(self) -> str | None:
+        """The checkpoint whose refiner this one starts from (``None``: fresh weights)."""
+        return FINETUNE_FROM if self.finetune else None
 
     @property
     def future_source(self) -> str:
@@ -204,6 +227,12 @@ def _meaningless(variant: Variant) -> str:
         return "future-true feeds the refiner the true future always, future-mix half of the time; use one of them"
     if variant.no_future and future:
         return f"{future} chooses the future the refiner reads, and no-future removes its future branch; use one"
+    if variant.finetune and (variant.no_future or variant.no_proposal):
+        branch = "no-future" if variant.no_future else "no-proposal"
+        return (
+            f"finetune starts from {FINETUNE_FROM}'s refiner, which reads the future and the proposal, but {branch} "
+            "removes one of its branches; train the ablation from fresh weights (drop finetune)"
+        )
     if future and variant.onpolicy:
         return (
             f"{future}'s true futures are cached for the training demonstrations' frames only, not for the "
