@@ -37,16 +37,19 @@ SETTINGS = O.OnPolicySettings(**SCALE, training_fraction=0.34)
 N = 20
 
 PLAN = [
-    "collect onpolicy", "encode onpolicy", "train stage3-onpolicy",
-    "eval stage3 proposal test", "eval stage3 refined test", "eval stage3-onpolicy refined test",
-    "eval stage3 proposal validation", "eval stage3 refined validation", "eval stage3-onpolicy refined validation",
-    "exposure stage3", "exposure stage3-onpolicy",
-    "grounded futures", "train stage3-future-true", "train stage3-future-mix",
-    "eval stage3 refined future-oracle test", "eval stage3-future-true refined test",
-    "eval stage3-future-true refined future-oracle test", "eval stage3-future-mix refined test",
-    "eval stage3-future-mix refined future-oracle test",
+    "collect onpolicy", "encode onpolicy", "train stage3-finetune", "train stage3-onpolicy+finetune",
+    "eval stage3 proposal test", "eval stage3 refined test", "eval stage3-finetune refined test",
+    "eval stage3-onpolicy+finetune refined test",
+    "eval stage3 proposal validation", "eval stage3 refined validation", "eval stage3-finetune refined validation",
+    "eval stage3-onpolicy+finetune refined validation",
+    "exposure stage3", "exposure stage3-onpolicy+finetune",
+    "grounded futures", "train stage3-future-true+finetune", "train stage3-future-mix+finetune",
+    "eval stage3-finetune refined future-oracle test", "eval stage3-future-true+finetune refined test",
+    "eval stage3-future-true+finetune refined future-oracle test", "eval stage3-future-mix+finetune refined test",
+    "eval stage3-future-mix+finetune refined future-oracle test",
     "train stage1-onpolicy", "exposure stage3 wm-stage1-onpolicy", "eval stage3 refined wm-stage1-onpolicy test",
-    "train stage3-wm-onpolicy", "eval stage3-wm-onpolicy refined test", "exposure stage3-wm-onpolicy",
+    "train stage3-wm-onpolicy+finetune", "eval stage3-wm-onpolicy+finetune refined test",
+    "exposure stage3-wm-onpolicy+finetune",
 ]  # fmt: skip
 """Every unit of the default study, in the order it runs."""
 
@@ -98,8 +101,8 @@ GROUNDED = {"frames": 3, "samples": 2, "futures": 6, "seconds": 1.5, "seconds_pe
             "seconds_by_phase": {"proposals": 0.5, "simulation": 0.5, "encoding": 0.5}}  # fmt: skip
 """A synthetic cost of the grounded futures (``eva_lab.train.grounded``'s ``meta.json`` fields the study keeps)."""
 
-SOLVED = {"eval stage3 proposal": 10, "eval stage3 refined": 12, "eval stage3-onpolicy refined": 19,
-          "eval stage3 refined wm-stage1-onpolicy": 14}  # fmt: skip
+SOLVED = {"eval stage3 proposal": 10, "eval stage3 refined": 12, "eval stage3-finetune refined": 13,
+          "eval stage3-onpolicy+finetune refined": 19, "eval stage3 refined wm-stage1-onpolicy": 14}  # fmt: skip
 """Successes of each evaluation (by id without its split); every other evaluation solves 12."""
 
 
@@ -146,10 +149,9 @@ def test_every_unit_runs_once_in_plan_order_and_the_record_is_rewritten_after_ea
     assert record["complete"] and record["probe"] == "onpolicy" and [u["id"] for u in record["plan"]] == PLAN
     assert sorted(record["units"]) == sorted(PLAN)
     assert all(r["status"] == "ran" and r["work_s"] == r["wall_s"] >= 0 for r in record["units"].values())
-    assert record["training_steps"] == dict.fromkeys(
-        ["stage3-onpolicy", "stage3-future-true", "stage3-future-mix", "stage1-onpolicy", "stage3-wm-onpolicy"], 1
-    )
-    assert record["settings"]["wm_finetune_fraction"] == O.WM_FINETUNE_FRACTION == 0.25
+    assert record["training_steps"] == dict.fromkeys(O.VARIANTS, 1)
+    assert set(O.VARIANTS) == {uid.split(" ", 1)[1] for uid in PLAN if uid.startswith("train ")}
+    assert record["settings"]["finetune_fraction"] == O.FINETUNE_FRACTION == 0.25
     assert record["evaluation"]["episodes_per_task"] == 1 and record["evaluation"]["max_steps"] == 24
 
 
@@ -162,7 +164,7 @@ def test_budgets_are_the_issues_and_sum_the_parts_work(studied):
     assert budgets["grounded+world_model"]["work_s"] == pytest.approx(
         parts["grounded"]["work_s"] + parts["world_model"]["work_s"]
     )
-    assert [parts[p]["units"] for p in O.PARTS] == [11, 8, 6]
+    assert [parts[p]["units"] for p in O.PARTS] == [14, 8, 6]
     assert all(b["complete"] and b["within"] for b in budgets.values())
 
 
@@ -176,19 +178,20 @@ def test_a_second_call_skips_every_unit_and_keeps_the_tables(studied):
 
 def test_what_reads_a_unit_that_runs_is_redone_and_a_training_then_restarts(studied):
     run, work, _ = studied
-    work.finished -= {"collect onpolicy", "train stage3-future-true"}
+    work.finished -= {"collect onpolicy", "train stage3-future-true+finetune"}
     plan = O.plan_onpolicy(run.root, SETTINGS, work)
     notes = {unit.id: unit.note for unit in plan.pending}
     assert notes["encode onpolicy"] == "after collect onpolicy"
-    assert notes["train stage3-onpolicy"] == notes["train stage1-onpolicy"] == "after encode onpolicy"
-    assert notes["eval stage3-wm-onpolicy refined test"] == "after train stage3-wm-onpolicy"
+    assert notes["train stage3-onpolicy+finetune"] == notes["train stage1-onpolicy"] == "after encode onpolicy"
+    assert notes["eval stage3-wm-onpolicy+finetune refined test"] == "after train stage3-wm-onpolicy+finetune"
     assert "eval stage3 refined test" not in notes and "grounded futures" not in notes
+    assert "train stage3-finetune" not in notes  # the control reads no on-policy data
     before = len(work.calls)
     O.run_onpolicy_study(run.root, SETTINGS, progress=False, work=work)
     restarts = dict(work.calls[before:])
     assert list(restarts) == [unit.id for unit in plan.pending]
-    assert all(restarts[f"train {name}"] for name in ("stage3-onpolicy", "stage1-onpolicy", "stage3-wm-onpolicy"))
-    assert restarts["train stage3-future-true"] is False  # its grounded futures did not change: it resumes
+    assert all(restarts[f"train {name}"] for name in (O.ONPOLICY, O.WORLD_MODEL, O.WM_REFINER))
+    assert restarts["train stage3-future-true+finetune"] is False  # its grounded futures did not change: it resumes
 
 
 def test_the_library_trusts_a_record_only_with_the_same_identity_and_its_outputs(studied):
@@ -209,13 +212,15 @@ def test_the_library_trusts_a_record_only_with_the_same_identity_and_its_outputs
     assert library.status(plan, exposure, record).done
     stale = {"provenance": {"checkpoints": {"stage3": {"checkpoint_id": "an earlier save"}}}}
     assert not library.status(plan, exposure, record | {"result": stale}).done
-    assert not library.status(plan, units["train stage3-onpolicy"], {}).done  # never trained
+    assert not library.status(plan, units["train stage3-onpolicy+finetune"], {}).done  # never trained
     assert not library.status(plan, units["eval stage3 proposal validation"], {}).done  # never evaluated
 
 
 def test_the_world_models_fine_tune_trains_a_share_and_its_paired_exposure_reads_the_plain_ones(studied):
     steps = O.variant_steps({"stage1": 1000, "stage3": 800}, 0.5)
-    assert steps == {O.ONPOLICY: 400, O.FUTURE_TRUE: 400, O.FUTURE_MIX: 400, O.WORLD_MODEL: 125, O.WM_REFINER: 400}
+    assert steps == {O.WORLD_MODEL: 125} | dict.fromkeys(
+        (O.CONTROL, O.ONPOLICY, O.FUTURE_TRUE, O.FUTURE_MIX, O.WM_REFINER), 100
+    )
     run, _, _ = studied
     work = FakeWork(run)
     work.finished = set(PLAN) - {"exposure stage3"}
@@ -225,7 +230,7 @@ def test_the_world_models_fine_tune_trains_a_share_and_its_paired_exposure_reads
     assert paired.after == ("train stage1-onpolicy", "exposure stage3") and paired.note == "after exposure stage3"
     assert paired.estimate_s == pytest.approx(plan.costs.decision_s * (SETTINGS.frames + SETTINGS.visited))
     assert paired.estimate_s < units["exposure stage3"].estimate_s  # no rollout, no label, no true future
-    assert units["exposure stage3-wm-onpolicy"].after == ("train stage3-wm-onpolicy",)
+    assert units["exposure stage3-wm-onpolicy+finetune"].after == ("train stage3-wm-onpolicy+finetune",)
 
 
 @pytest.mark.parametrize(
@@ -251,16 +256,19 @@ def test_the_tables_hold_the_paired_numbers_of_their_evaluations(studied):
     _, _, result = studied
     success = result.tables["success"]
     assert success["splits"] == ["test", "validation"]
-    proposal, offline, onpolicy = (row["test"] for row in success["rows"])
-    assert [c["success"]["successes"] for c in (proposal, offline, onpolicy)] == [10, 12, 19]
+    proposal, offline, control, onpolicy = (row["test"] for row in success["rows"])
+    assert [c["success"]["successes"] for c in (proposal, offline, control, onpolicy)] == [10, 12, 13, 19]
     assert onpolicy["vs"]["stage3"]["difference"] == pytest.approx(7 / N)
     assert onpolicy["vs"]["stage3"]["mcnemar_p"] == pytest.approx(2 * 0.5**7)
+    assert onpolicy["vs"]["control"]["difference"] == pytest.approx(6 / N) and "control" not in control["vs"]
     assert offline["vs"]["proposal"]["difference"] == pytest.approx(2 / N) and "stage3" not in offline["vs"]
     assert onpolicy["refinement"]["mean"] == pytest.approx(0.5) and proposal["refinement"]["mean"] is None
     grid = result.tables["grid"]
-    assert [row["checkpoint"] for row in grid["rows"]] == [O.OFFLINE, O.FUTURE_TRUE, O.FUTURE_MIX]
-    assert grid["rows"][0]["cells"]["imagined"]["file"] == offline["file"] and grid["cost"] == GROUNDED
+    assert [row["checkpoint"] for row in grid["rows"]] == [O.CONTROL, O.FUTURE_TRUE, O.FUTURE_MIX]
+    assert grid["rows"][0]["cells"]["imagined"]["file"] == control["file"] and grid["cost"] == GROUNDED
+    assert grid["rows"][1]["cells"]["imagined"]["vs"]["control"]["difference"] == pytest.approx(-1 / N)
     assert grid["rows"][1]["cells"]["oracle"]["vs"]["imagined"]["difference"] == 0.0
+    assert grid["rows"][0]["cells"]["imagined"]["vs"]["stage3"]["difference"] == pytest.approx(1 / N)
     wm = result.tables["world_model"]
     assert [(r["kind"], r["checkpoint"], r["imagine_with"]) for r in wm["rows"]] == [
         ("before", O.OFFLINE, ""), ("after", O.OFFLINE, O.WORLD_MODEL), ("difference", O.OFFLINE, O.WORLD_MODEL),
@@ -279,6 +287,7 @@ def test_the_tables_hold_the_paired_numbers_of_their_evaluations(studied):
     swap = wm["rows"][1]["success"]
     assert swap["success"]["successes"] == 14 and wm["rows"][2]["paired_success"] == swap["vs"]["stage3"]
     assert swap["vs"]["stage3"]["difference"] == pytest.approx(2 / N) and wm["rows"][2]["success"] is None
+    assert wm["rows"][3]["success"]["vs"]["control"]["difference"] == pytest.approx(-1 / N)
     assert wm["scale"]["imagine_with"] == O.WORLD_MODEL
     gaps = [row["gap"]["gain"]["mean"] for row in result.tables["exposure"]["rows"]]
     assert gaps == pytest.approx([0.05 - 0.3, 0.2 - 0.3])
@@ -288,12 +297,19 @@ def test_the_readings_follow_the_numbers(studied):
     run, _, result = studied
     table = copy.deepcopy(result.tables["success"])
     read = success_reading(table)
-    assert read.startswith("On the test starts Stage 3 with on-policy data solves 95.0% (n = 20): +35.0 points")
-    assert "interval excludes 0" in read.split("against the offline Stage 3")[1].split(" and ")[0]
-    against = {"stage3": table["rows"][1]["test"]["file"], "proposal": table["rows"][0]["test"]["file"]}
-    table["rows"][2]["test"] = O.eval_cell(run, write_eval(run, "worse", 11), against)
+    assert (
+        read.startswith("On the test starts Stage 3 fine-tuned with on-policy data solves 95.0% (n = 20): +30.0 points")
+        and "against the control fine-tuned on its own data" in read
+    )
+    assert (
+        "+35.0 points" in read
+        and "interval excludes 0" in read.split("against the offline Stage 3")[1].split(" and ")[0]
+    )
+    against = {name: table["rows"][i]["test"]["file"] for i, name in enumerate(("proposal", "stage3", "control"))}
+    table["rows"][3]["test"] = O.eval_cell(run, write_eval(run, "worse", 11), against)
     changed = success_reading(table)
-    assert changed != read and "-5.0 points" in changed and "not distinguishable at n = 20" in changed
+    assert changed != read and "-10.0 points" in changed and "-5.0 points" in changed
+    assert "not distinguishable at n = 20" in changed
     exposure = exposure_reading(result.tables["exposure"])
     assert exposure.startswith("The offline refiner's exposure gap") and "+0.2000" in exposure
     wm = world_model_reading(result.tables["world_model"])
@@ -301,9 +317,12 @@ def test_the_readings_follow_the_numbers(studied):
     assert "on still states the change is -0.7500" in wm and "on moved states the change is +3.0000" in wm
     assert "The refinement gain's paired change is not distinguishable at n = 4" in wm
     assert "In closed loop, imagining with it: +10.0 points" in wm
+    assert "the refiner fine-tuned with it: -5.0 points" in wm and "against the control" in wm
     cost = cost_text(GROUNDED)
     assert cost.startswith("Grounded futures: 6 (3 frames x 2 proposal sample(s)) in 2 s") and "250.0 ms" in cost
-    assert grid_reading(result.tables["grid"]).endswith(cost)
+    grid = grid_reading(result.tables["grid"])
+    assert grid.startswith("Fine-tuned on true futures, imagining at test time: 60.0% (n = 20), -5.0 points")
+    assert "The control (imagined futures) with the oracle future: -5.0 points" in grid and grid.endswith(cost)
 
 
 def test_the_report_section_renders_the_stored_study(studied):
@@ -315,14 +334,15 @@ def test_the_report_section_renders_the_stored_study(studied):
     assert report.blocks[1].text.startswith("Budgets (issue 16, item 6, this machine): onpolicy:")
     tables = report.blocks[2:]
     assert [t.caption.split(". ")[0] for t in tables] == list(TITLES.values())
-    assert tables[0].reading == success_reading(result.tables["success"]) and len(tables[0].rows) == 3
+    assert tables[0].reading == success_reading(result.tables["success"]) and len(tables[0].rows) == 4
     assert all(t.reading for t in tables) and not report.missing
     world_model = tables[3]
     assert [row[0] for row in world_model.rows] == [label for _, label, _, _ in O.WM_ROWS]
     assert [row[1] for row in world_model.rows] == ["2 / 2"] * 4  # moved / still: the same states in the paired rows
     difference = world_model.rows[2]
     assert difference[world_model.headers.index("imagination error still")] == "-0.7500 [-0.7500, -0.7500]"
-    assert difference[-3:-1] == ["-", "-"] and difference[-1].startswith("+10.0")
+    assert difference[-4:-2] == ["-", "-"] and difference[-2].startswith("+10.0") and difference[-1] == "-"
+    assert world_model.rows[3][-1].startswith("-5.0")  # the fine-tuned refiner against the control
     assert "moved: >= 1.0 cm" in world_model.caption and "paired" in world_model.caption
 
 
@@ -349,8 +369,8 @@ def test_a_selected_part_runs_the_units_it_reads_and_nothing_of_the_others(studi
     plan = O.plan_onpolicy(run.root, O.OnPolicySettings(**SCALE, parts=("world_model",)), FakeWork(run))
     part = {unit.id: unit.part for unit in plan.units}
     assert [uid for uid in PLAN if part[uid] == "world_model"] == [
-        "collect onpolicy", "encode onpolicy", "eval stage3 proposal test", "eval stage3 refined test",
-        "exposure stage3", *PLAN[-6:],
+        "collect onpolicy", "encode onpolicy", "train stage3-finetune", "eval stage3 proposal test",
+        "eval stage3 refined test", "eval stage3-finetune refined test", "exposure stage3", *PLAN[-6:],
     ]  # fmt: skip
     assert [unit.id for unit in plan.pending] == [uid for uid in PLAN if part[uid] == "world_model"]
     assert {u.note for u in plan.units if u.part == "grounded"} == {"part grounded not selected"}
@@ -365,8 +385,13 @@ def test_the_whole_study_runs_on_the_tiny_run_and_a_second_call_skips_it(tiny_ru
     result = O.run_onpolicy_study(run.root, settings, progress=False)
     assert result.ran == [unit.id for unit in result.plan.units] and set(result.tables) == set(TITLES)
     assert json.loads((run.onpolicy.root / "collect.json").read_text())["episodes"] == 1
-    for name in (O.ONPOLICY, O.FUTURE_TRUE, O.FUTURE_MIX, O.WORLD_MODEL, O.WM_REFINER):
-        assert json.loads(run.checkpoint(name).with_suffix(".json").read_text())["metadata"]["steps"] == 1
+    stage3 = json.loads(run.checkpoint("stage3").with_suffix(".json").read_text())["checkpoint_id"]
+    for name in O.VARIANTS:
+        meta = json.loads(run.checkpoint(name).with_suffix(".json").read_text())["metadata"]
+        assert meta["steps"] == 1 and meta["init_from"]["checkpoint"] == (
+            "stage2" if name == O.WORLD_MODEL else "stage3"
+        )
+        assert name == O.WORLD_MODEL or meta["init_from"]["checkpoint_id"] == stage3
     success = result.tables["success"]["rows"]
     assert all(row["test"]["success"]["n"] == 1 for row in success)
     assert result.tables["grid"]["cost"]["futures"] > 0

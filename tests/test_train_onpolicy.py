@@ -79,12 +79,17 @@ def test_new_variants_have_canonical_names_and_leave_the_config_unchanged():
         (3, "onpolicy+wm-onpolicy"): "stage3-wm-onpolicy+onpolicy",
         (3, "onpolicy+no-future"): "stage3-no-future+onpolicy",
         (3, "wm-onpolicy"): "stage3-wm-onpolicy",
+        (3, "finetune"): "stage3-finetune",
+        (3, "finetune+onpolicy"): "stage3-onpolicy+finetune",
+        (3, "finetune+wm-onpolicy"): "stage3-wm-onpolicy+finetune",
         (1, "onpolicy"): "stage1-onpolicy",
     }
     for (stage, text), name in names.items():
         assert parse_variant(stage, text).checkpoint_name == name
-    for text in ("onpolicy", "future-true", "future-mix", "wm-onpolicy"):
+    for text in ("onpolicy", "future-true", "future-mix", "wm-onpolicy", "finetune"):
         assert parse_variant(3, text).apply(config) == config
+    assert parse_variant(3, "future-true+finetune").init_checkpoint == "stage3"
+    assert parse_variant(3, "future-true").init_checkpoint is None
     assert parse_variant(1, "onpolicy").apply(config) == config
     assert parse_variant(3, "wm-onpolicy").imagination_checkpoint == "stage1-onpolicy"
     assert parse_variant(3, "wm-stage1").imagination_checkpoint == "stage1"
@@ -107,6 +112,8 @@ def test_new_variants_have_canonical_names_and_leave_the_config_unchanged():
         (3, "steps-1+future-true", "cached proposals sampled with the config's policy.euler_steps"),
         (3, "no-future+wm-onpolicy", "wm-onpolicy changes only the imagination, which no-future removes"),
         (3, "wm-stage1+wm-onpolicy", "both choose the world model that imagines"),
+        (3, "no-future+finetune", "finetune starts from stage3's refiner, .* but no-future removes one of its"),
+        (3, "finetune+no-proposal", r"but no-proposal removes one of its branches; .* \(drop finetune\)"),
         (1, "wm-frozen", "from: onpolicy .Stage 1 has no variants in the paper"),
         (1, "future-true", "unknown Stage 1 variant token 'future-true'"),
         (2, "onpolicy", "unknown Stage 2 variant token 'onpolicy'"),
@@ -451,6 +458,29 @@ def test_stage3_wm_onpolicy_imagines_with_stage1_onpolicy_and_needs_it_trained(o
     )
     with pytest.raises(ValueError, match=r"starts from checkpoint 'stage1-onpolicy'.*--stage 1 --variant onpolicy"):
         train_checkpoint(copy.root, stage=3, variant="wm-onpolicy", steps=2)
+
+
+def test_a_finetune_starts_from_stage3s_refiner_records_that_save_and_needs_stage3(onpolicy_run, tmp_path):
+    run, _ = onpolicy_run
+    copy = RunDir(shutil.copytree(run.root, tmp_path / "run"))
+    config = copy.config()
+    stage3 = weights(copy, "stage3", "refiner.")
+    tuned = pipeline.build_objective(copy, config, parse_variant(3, "onpolicy+finetune"), config.train, [])
+    fresh = pipeline.build_objective(copy, config, parse_variant(3, "onpolicy"), config.train, [])
+    start, scratch = tuned.refiner.state_dict(), fresh.refiner.state_dict()
+    assert start.keys() == stage3.keys() and all(torch.equal(start[k], stage3[k]) for k in stage3)
+    assert any(not torch.equal(scratch[k], stage3[k]) for k in stage3 if not k.startswith("feature_norm."))
+    train_checkpoint(copy.root, stage=3, variant="finetune+onpolicy", steps=2, bf16=False)
+    meta = load_eva(copy.root, "stage3-onpolicy+finetune")[1]["metadata"]
+    saved = load_eva(copy.root, "stage3")[1]["checkpoint_id"]
+    assert meta["init_from"] == {"checkpoint": "stage3", "checkpoint_id": saved} and meta["steps"] == 2
+    assert "init_from" not in load_eva(copy.root, "stage3-onpolicy")[1]["metadata"]
+    assert load_eva(copy.root, "stage1-onpolicy")[1]["metadata"]["init_from"]["checkpoint"] == "stage2"
+    for path in copy.checkpoints.glob("stage3.*"):
+        path.unlink()
+    with pytest.raises(ValueError, match=r"stage3-finetune starts from checkpoint 'stage3'.*--stage 3"):
+        train_checkpoint(copy.root, stage=3, variant="finetune", steps=2)
+    assert not copy.checkpoint("stage3-finetune").exists()
 
 
 def test_missing_or_unencoded_onpolicy_data_is_a_clear_error(onpolicy_run, tmp_path):
