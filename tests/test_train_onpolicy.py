@@ -32,9 +32,11 @@ from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext
-from eva_lab.train.load import load_eva
+from eva_lab.train.load import load_eva, stale_start
 from eva_lab.train.pipeline import TrainingData, train_checkpoint, train_stage
 from eva_lab.train.stages import RefinerObjective, parse_variant
+from probes.onpolicy import Unit
+from probes.study import training_done
 from tests.test_train import _FakeText, _FakeVision, make_run, tiny_config, weights
 
 H = 4
@@ -476,11 +478,31 @@ def test_a_finetune_starts_from_stage3s_refiner_records_that_save_and_needs_stag
     assert meta["init_from"] == {"checkpoint": "stage3", "checkpoint_id": saved} and meta["steps"] == 2
     assert "init_from" not in load_eva(copy.root, "stage3-onpolicy")[1]["metadata"]
     assert load_eva(copy.root, "stage1-onpolicy")[1]["metadata"]["init_from"]["checkpoint"] == "stage2"
+    again = train_checkpoint(copy.root, stage=3, variant="finetune+onpolicy", steps=2, bf16=False)
+    assert again.summary is None  # finished, from the current save of stage3: kept
     for path in copy.checkpoints.glob("stage3.*"):
         path.unlink()
     with pytest.raises(ValueError, match=r"stage3-finetune starts from checkpoint 'stage3'.*--stage 3"):
         train_checkpoint(copy.root, stage=3, variant="finetune", steps=2)
     assert not copy.checkpoint("stage3-finetune").exists()
+
+
+def test_a_finetune_of_an_earlier_save_is_retrained_by_training_and_by_the_study(onpolicy_run, tmp_path):
+    run, _ = onpolicy_run
+    copy = RunDir(shutil.copytree(run.root, tmp_path / "run"))
+    train_checkpoint(copy.root, stage=3, variant="finetune", steps=2, bf16=False)
+    unit = Unit("train stage3-finetune", "onpolicy", "train", "stage3-finetune", steps=2)
+    assert training_done(copy, unit) == (True, "trained")
+    old = load_eva(copy.root, "stage3-finetune")[1]
+    train_checkpoint(copy.root, stage=3, restart=True, steps=3, seed=5, bf16=False)  # a new save of stage3
+    new = load_eva(copy.root, "stage3")[1]["checkpoint_id"]
+    reason = stale_start(copy, parse_variant(3, "finetune"), old)
+    was = old["metadata"]["init_from"]["checkpoint_id"]
+    assert was != new and reason == f"it was fine-tuned from save {was} of stage3, which is now save {new}"
+    assert training_done(copy, unit) == (False, f"retrained: {reason}")
+    assert train_checkpoint(copy.root, stage=3, variant="finetune", steps=2, bf16=False).summary is not None
+    assert load_eva(copy.root, "stage3-finetune")[1]["metadata"]["init_from"]["checkpoint_id"] == new
+    assert training_done(copy, unit) == (True, "trained")
 
 
 def test_missing_or_unencoded_onpolicy_data_is_a_clear_error(onpolicy_run, tmp_path):

@@ -15,8 +15,8 @@ the variant implies and loads the weights strictly:
                           is ``imagine_world_model`` (imagines the proposal's future)
 ``stage3*``               + ``refiner`` (branch switches from the sidecar config); for
                           ``wm-stage1`` the Stage 1 WM is ``imagine_world_model``, for
-                          ``wm-onpolicy`` stage1-onpolicy's; ``onpolicy`` and ``future-*``
-                          (issue 16) change only what the refiner was trained on
+                          ``wm-onpolicy`` stage1-onpolicy's; ``onpolicy``, ``future-*`` and
+                          ``finetune`` (issue 16) change only how the refiner was trained
 ========================  ==============================================================
 
 The sidecar config of a ``steps-N`` variant has ``policy.euler_steps = N``, so the Eva samples
@@ -38,13 +38,13 @@ from typing import Any
 from torch import nn
 
 from eva_lab.config import EvaConfig, differences
-from eva_lab.model.checkpoint import find_checkpoint, load_checkpoint, require_checkpoint
+from eva_lab.model.checkpoint import find_checkpoint, load_checkpoint, require_checkpoint, valid_sidecar
 from eva_lab.model.eva import Eva
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
-from eva_lab.train.stages import RawFeatureEncoder, parse_variant
+from eva_lab.train.stages import RawFeatureEncoder, Variant, parse_variant
 
 _TRAINING_KEYS = frozenset({"stage", "variant", "step", "steps"})
 """Metadata every training checkpoint's sidecar carries (written by ``eva-lab train``)."""
@@ -60,6 +60,25 @@ def train_command(run_dir: str | Path, name: str, restart: bool = False) -> str:
     match = re.fullmatch(r"stage(\d)(?:-(.+))?", name)
     stage = f"--stage {match[1]}" + (f" --variant {match[2]}" if match and match[2] else "") if match else "--stage N"
     return f"`eva-lab train --run {run_dir} {stage}{' --restart' if restart else ''}`"
+
+
+def start_point(run_dir: RunDir, variant: Variant) -> dict[str, Any] | None:
+    """The checkpoint ``variant``'s training starts from, by name and save (``checkpoint_id``); ``None``: fresh."""
+    name = variant.init_checkpoint
+    if name is None:
+        return None
+    return {"checkpoint": name, "checkpoint_id": (valid_sidecar(run_dir.checkpoint(name)) or {}).get("checkpoint_id")}
+
+
+def stale_start(run_dir: RunDir, variant: Variant, sidecar: dict[str, Any]) -> str:
+    """Why finished checkpoint ``sidecar`` of ``variant`` no longer fits its start point ('' when it does): it was
+    fine-tuned from another save of that checkpoint, or records none (trained before fine-tunes recorded it)."""
+    current = start_point(run_dir, variant)
+    recorded = sidecar.get("metadata", {}).get("init_from")
+    if current is None or recorded == current:
+        return ""
+    was = "no recorded save" if recorded is None else f"save {recorded.get('checkpoint_id')}"
+    return f"it was fine-tuned from {was} of {current['checkpoint']}, which is now save {current['checkpoint_id']}"
 
 
 def _hints(run_dir: str | Path, name: str) -> tuple[str, str]:

@@ -40,13 +40,13 @@ from eva_lab.config import preset as load_preset
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer, load_or_fit
 from eva_lab.data.samplers import GroundedSource, Sampler, make_sampler
-from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint, valid_sidecar
+from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext, derive_seed, distributed
-from eva_lab.train.load import complete_checkpoint, load_eva, run_config, train_command
+from eva_lab.train.load import complete_checkpoint, load_eva, run_config, stale_start, start_point, train_command
 from eva_lab.train.loop import Summary, fit
 from eva_lab.train.stages import (
     Objective,
@@ -248,8 +248,8 @@ def build_objective(
     """
     name = variant.checkpoint_name
     if variant.stage == 1 and variant.onpolicy:
-        _require_finished(run_dir, "stage2", name)
-        return WorldModelObjective(load_eva(run_dir.root, "stage2")[0].world_model)
+        _require_finished(run_dir, variant.init_checkpoint, name)
+        return WorldModelObjective(load_eva(run_dir.root, variant.init_checkpoint)[0].world_model)
     if variant.stage == 1:
         torch.manual_seed(recipe.seed)
         world_model = WorldModel(config)
@@ -326,14 +326,6 @@ def _run_metadata(
     }
 
 
-def _init_from(run_dir: RunDir, variant: Variant) -> dict[str, Any] | None:
-    """The checkpoint whose weights ``variant``'s trained module starts from, by name and save (``None``: fresh)."""
-    name = "stage2" if variant.stage == 1 and variant.onpolicy else variant.init_checkpoint
-    if name is None:
-        return None
-    return {"checkpoint": name, "checkpoint_id": (valid_sidecar(run_dir.checkpoint(name)) or {}).get("checkpoint_id")}
-
-
 def _checkpoint_writer(
     path: Path, objective: Objective, config: EvaConfig, metadata: dict[str, Any]
 ) -> Callable[[Summary], None]:
@@ -390,7 +382,7 @@ def train_stage(
     objective = build_objective(run_dir, config, variant, recipe, episodes)
     effective = variant.apply(config).replace(train=recipe)  # what this checkpoint was trained with
     metadata = {**_run_metadata(variant, config, recipe, ctx, episodes), **data.metadata(variant)}
-    init = _init_from(run_dir, variant)
+    init = start_point(run_dir, variant)
     if init is not None:  # in the identity too: a resume after that checkpoint changed is refused
         metadata["init_from"] = init
     return fit(
@@ -424,9 +416,11 @@ def train_checkpoint(
     """Train checkpoint ``stage[-variant]`` of run directory ``run`` on its episodes; see :func:`train_stage`.
 
     A checkpoint already trained to the configured steps is kept and nothing runs
-    (``result.skipped``) unless ``restart``; an interrupted training continues from its saved
-    state. Every argument is checked before anything is written. Arguments as for ``eva-lab
-    train`` (:func:`eva_lab.train.cli.train`); ``device`` defaults to ``cuda:0`` if present, else the CPU.
+    (``result.skipped``) unless ``restart`` -- or, for a fine-tune, unless the checkpoint it
+    started from has another save now (:func:`~eva_lab.train.load.stale_start`; it is retrained);
+    an interrupted training continues from its saved state. Every argument is checked before
+    anything is written. Arguments as for ``eva-lab train`` (:func:`eva_lab.train.cli.train`);
+    ``device`` defaults to ``cuda:0`` if present, else the CPU.
     ``grounded_samples``: P, the cached proposals per frame the ``future-*`` variants train on.
     """
     chosen = parse_variant(stage, variant)
@@ -441,7 +435,9 @@ def train_checkpoint(
     total = recipe.steps_for(stage)
     path = run_dir.checkpoint(chosen.checkpoint_name)
     with distributed(device) as ctx:
-        if not restart and complete_checkpoint(run_dir.root, chosen.checkpoint_name, steps=total) is not None:
+        finished = None if restart else complete_checkpoint(run_dir.root, chosen.checkpoint_name, steps=total)
+        restart = restart or (finished is not None and bool(stale_start(run_dir, chosen, finished)))
+        if finished is not None and not restart:
             if ctx.is_main:  # a finished training needs no saved state (one left by a kill after the last save)
                 remove_checkpoint(run_dir.resume_state(chosen.checkpoint_name))
             return TrainResult(checkpoint=path, steps=total, summary=None, rank=ctx.rank)

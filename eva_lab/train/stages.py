@@ -145,7 +145,10 @@ class Variant:
 
     @property
     def init_checkpoint(self) -> str | None:
-        """The checkpoint whose refiner this one starts from (``None``: fresh weights)."""
+        """The checkpoint whose trained module this one starts from: Stage 1 ``onpolicy`` Stage 2's world model,
+        ``finetune`` :data:`FINETUNE_FROM`'s refiner (``None``: fresh weights)."""
+        if self.stage == 1 and self.onpolicy:
+            return "stage2"
         return FINETUNE_FROM if self.finetune else None
 
     @property
