@@ -47,7 +47,7 @@ demo-quick: $(STAMP) system-deps
 study: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab study --run runs/demo
 
-# On-policy correction data, grounded futures and the world model on visited states (issue 16; after `make demo`).
+# On-policy correction data, grounded futures and the world model on visited states (after `make demo`).
 onpolicy: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab probe onpolicy --run runs/demo
 

@@ -18,7 +18,7 @@ made them, and one thread also keeps the clicks of several tabs in order); after
   a choice the session refuses is shown as a note and the control goes back to what is in force;
 * the imagined futures of the executed prefix decoded next to the frame actually observed, the
   refined chunk's decoded future minus the proposal's, and the observed frame minus the executed
-  chunk's imagination (both decoded, so the decoder's own blur cancels: issue 17), each amplified
+  chunk's imagination (both decoded, so the decoder's own blur cancels), each amplified
   around grey by a gain slider (:func:`dashboards.futures.amplified_difference`), with its largest
   absolute value;
 * per-dimension action plots over the horizon, and per decision the refinement size, the

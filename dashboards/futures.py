@@ -1,6 +1,6 @@
 """Imagined futures as images, through the diagnostic decoder the run uses.
 
-The decoder (``decoders``: the run's own, else the one cached for its encoder, issue 17; trained
+The decoder (``decoders``: the run's own, else the one cached for its encoder; trained
 by ``eva-lab decoder train``) maps features ``(B, N, d_v)`` to one image per view. It is optional:
 without the package or without any decoder the dashboard and the recorder show no decoded futures.
 

@@ -35,7 +35,7 @@ it otherwise); ``mean`` and ``shuffled`` read the run's reference futures
 (``eva_lab.futures.reference_futures``), built once per session on first use. The proposal, and
 so everything measured of it, is the same whichever future the refiner reads.
 
-A dream (:meth:`Session.dream`, issue 14) runs the world model open-loop from the live frame
+A dream (:meth:`Session.dream`) runs the world model open-loop from the live frame
 for R chunks under the policy's own proposals, each proposed from the last dream (paper Sec. 3.3,
 the imagination fed back as the current features; :func:`probes.dream.dream_rollout`), next to
 what a branch of the live simulator does with the same chunks; the episode is left as it was.

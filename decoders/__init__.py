@@ -1,7 +1,7 @@
 """The diagnostic decoder: frozen patch features -> images (analysis only, never in the policy).
 
-One decoder per vision encoder, resolution and views, cached and shared by every run (issue 17,
-:mod:`decoders.cache`); :func:`load_decoder` / :func:`open_decoder` give a run the decoder it uses.
+One decoder per vision encoder, resolution and views, cached and shared by every run
+(:mod:`decoders.cache`); :func:`load_decoder` / :func:`open_decoder` give a run the decoder it uses.
 """
 
 from decoders.cache import DecoderChoice, DecoderKey, find_decoder

@@ -1,4 +1,4 @@
-"""One diagnostic decoder per encoder, trained once and reused by every run (issue 17).
+"""One diagnostic decoder per encoder, trained once and reused by every run.
 
 The decoder inverts the frozen vision encoder, so it depends on the encoder's name, its
 resolution and the views -- the :class:`DecoderKey` -- and on nothing else of a run. It is stored
@@ -8,7 +8,7 @@ once in a user cache and every run, probe, report and the dashboard with that ke
 ``cache_dir`` argument of the functions here), the environment variable ``EVA_LAB_DECODER_CACHE``,
 ``$XDG_CACHE_HOME/eva-lab/decoders``, ``~/.cache/eva-lab/decoders``. ``EVA_LAB_DECODER_CACHE=off``
 (or ``none``, ``0``, ``false``, ``no``, or empty) switches the cache off: a run then trains and
-uses its own decoder (``checkpoints/decoder.safetensors``), as before issue 17; so does a run whose
+uses its own decoder (``checkpoints/decoder.safetensors``); so does a run whose
 cache root cannot be written (training) or does not hold the key (loading).
 
 **Layout.** One folder per key, ``ROOT/<encoder>-<R>px-<view>+<view>-<sha256 of the key, 12 hex>``

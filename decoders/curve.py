@@ -1,4 +1,4 @@
-"""The decoder's ceiling against width and training steps (issue 17: measure what limits it, for the README).
+"""The decoder's ceiling against width and training steps (what limits it).
 
 For every (width, steps) pair a fresh decoder is trained for that many steps (one session, warm-up
 then cosine decay) on the cached decoder's training frames, and measured on the decoder's own

@@ -1,4 +1,4 @@
-"""The cached decoder's own frames: rendered from many Meta-World tasks and starts, encoded once (issue 17).
+"""The cached decoder's own frames: rendered from many Meta-World tasks and starts, encoded once.
 
 The decoder depends only on the frozen encoder, so it learns from any rendered frame, not only from
 one run's demonstrations. Frames come from Meta-World's scripted experts with Gaussian action noise

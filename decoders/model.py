@@ -3,13 +3,13 @@
 The paper renders imagined futures "by the same diagnostic decoder" (Sec. 4.3, Fig. 4); D inverts
 the frozen encoder, and is then applied to any features of the same shape -- true ones (the
 "ceiling" of the fidelity table) or ones the world model imagined. It depends only on the encoder,
-its resolution and its views (issue 17), so one decoder serves every run with that encoder
+its resolution and its views, so one decoder serves every run with that encoder
 (:mod:`decoders.cache`).
 
 D reads the features only: no skip connection from any image. Each view's patch tokens are
 reshaped to their square grid and decoded by a convolutional stack shared across views (a learned
 view embedding tells the views apart), so the decoder never mixes information between views. The
-stack (issue 17, "sharp enough to read"): a 1x1 stem to ``width`` channels, ``depth`` residual
+stack, sharp enough to read: a 1x1 stem to ``width`` channels, ``depth`` residual
 blocks at the patch grid (where computing is cheap and each token's content is unfolded), then one
 upsampling block per doubling of the side (nearest x2, 3x3 convolution, GroupNorm, GELU; channels
 halved each time, at least 8), each but the last followed by a residual block, and a 3x3
@@ -232,7 +232,7 @@ def reconstruction_loss(
     """L1 on pixels, plus ``gradient_weight`` x L1 on image gradients, plus ``ssim_weight`` x (1 - mean SSIM).
 
     The gradient term keeps edges (the gripper, object boundaries) from washing out, which plain L1
-    tends to do; the SSIM term optimises the very number the fidelity table reports (issue 17).
+    tends to do; the SSIM term optimises the very number the fidelity table reports.
     """
     loss = (pred - target).abs().mean()
     if gradient_weight:

@@ -1,4 +1,4 @@
-"""Training and loading the diagnostic decoder (issue 17).
+"""Training and loading the diagnostic decoder.
 
 Two decoders can serve a run (:func:`decoders.cache.find_decoder` picks one):
 
@@ -14,7 +14,7 @@ Two decoders can serve a run (:func:`decoders.cache.find_decoder` picks one):
   written every minute).
 * **the run's own** (:func:`train_decoder`, ``eva-lab decoder train --own``, or any run without
   cache access): fitted on the run's demonstration frames, every tenth demonstration held out, into
-  ``checkpoints/decoder.safetensors`` (:attr:`eva_lab.run.RunDir.decoder`), as before issue 17.
+  ``checkpoints/decoder.safetensors`` (:attr:`eva_lab.run.RunDir.decoder`).
 
 Both use :func:`fit` (AdamW on :func:`decoders.model.reconstruction_loss`, tqdm progress with an
 ETA) and :func:`evaluate_decoder` (L1 and torchmetrics SSIM, data_range 1.0, per view). Library

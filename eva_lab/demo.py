@@ -47,7 +47,7 @@ class DemoScale:
     decoder_steps: int = 600
     """Steps of the run's own decoder (``decoder_cached=False``)."""
     decoder_cached: bool = True
-    """Use the decoder cached for the run's encoder (issue 17): reused when present, else trained into the cache
+    """Use the decoder cached for the run's encoder: reused when present, else trained into the cache
     within ``decoder_minutes`` (or, without cache access, the run's own for that long)."""
     decoder_minutes: float = 15.0
     """The first training of the cached decoder (rendering its frames included); every later demo skips it."""
@@ -139,7 +139,7 @@ class Pipeline:
 
     def decoder_args(self) -> list[str]:
         """``eva-lab decoder train`` flags: the cached decoder of the run's encoder, trained only when missing
-        (issue 17: a later demo reuses it at no cost), or the run's own for ``decoder_steps``."""
+        (a later demo reuses it at no cost), or the run's own for ``decoder_steps``."""
         s, r = self.scale, str(self.run.root)
         if s.decoder_cached:
             return ["train", "--run", r, "--minutes", str(s.decoder_minutes), "--if-missing", *self.cache_flag()]

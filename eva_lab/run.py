@@ -182,7 +182,7 @@ class RunDir:
     @property
     def decoder_record(self) -> Path:
         """``decoder.json``: which diagnostic decoder the run uses -- its own or the cached one of its encoder --
-        with that checkpoint's path, key and tensor hash (issue 17, ``decoders.cache``)."""
+        with that checkpoint's path, key and tensor hash (``decoders.cache``)."""
         return self.root / "decoder.json"
 
     # -- results ---------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Imagination versus reality on closed-loop decisions, and the anatomy of failed episodes (issue 13, items 3 and 5).
+"""Imagination versus reality on closed-loop decisions, and the anatomy of failed episodes.
 
 The refiner R(c_t, I_f_hat, a^0) (paper Sec. 3.5) learns on the world model's imagination I_f_hat
 of the proposal a^0 and is asked, under the ``oracle`` intervention (``eva_lab.futures``), to read

@@ -1,4 +1,4 @@
-"""Attention attribution of the Verify step (issue 13, item 4): where do the refiner's proposal tokens look?
+"""Attention attribution of the Verify step: where do the refiner's proposal tokens look?
 
 A refiner that uses what it imagines must at least attend to the imagined future. This probe
 reads the attention probabilities of the existing named hooks (``eva_lab/model/hooks.py``;

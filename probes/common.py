@@ -5,7 +5,7 @@ on the run's held-out set ``RUN/heldout/`` (:attr:`eva_lab.run.RunDir.heldout`, 
 ``eva-lab collect --held-out`` from seeds ``HELDOUT_SEED_OFFSET + k`` and encoded by ``eva-lab
 encode`` into ``RUN/heldout/features/``): frames from starts that neither a training
 demonstration nor an evaluation uses, which no model (world model, policy, refiner, decoder)
-trained on (issue 12). :func:`evaluation_episodes` returns its episodes and
+trained on. :func:`evaluation_episodes` returns its episodes and
 :func:`evaluation_demos` the file their images and MuJoCo states are read from, so a probe that
 decodes, re-renders or segments a frame reads the very frame it measured. A run without a
 held-out set falls back to the training demonstrations the diagnostic decoder holds out (every

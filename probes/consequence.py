@@ -1,4 +1,4 @@
-"""Consequence sensitivity of the world model: does its imagination tell chunks apart? (issue 13, item 2)
+"""Consequence sensitivity of the world model: does its imagination tell chunks apart?
 
 The refiner can only use the imagination I_f_hat (paper Sec. 3.3, 3.5) if the world model imagines
 different futures for chunks with different consequences. At each simulator state M candidate raw

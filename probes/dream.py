@@ -1,4 +1,4 @@
-"""Chained imagination: the world model dreaming over many chunks (issue 14, item 2).
+"""Chained imagination: the world model dreaming over many chunks.
 
 The world model imagines one chunk ahead, I_f_hat = W(I_c, a_{t:t+H}) (paper Sec. 3.3, "world
 model"; Sec. 4.3 scores that one step). Here its imagination is fed back as the next current

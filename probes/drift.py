@@ -1,4 +1,4 @@
-"""Representation drift under perturbations (issue 15, the "why" behind the robustness table).
+"""Representation drift under perturbations (the "why" behind the robustness table).
 
 For the same simulator state rendered clean and perturbed, how far does each representation move
 -- the raw encoder features I_c, the Stage 1 c_t and the Stage 2 (co-trained) c_t -- and what does

@@ -1,4 +1,4 @@
-"""The exposure gap: proposal and refiner on demonstration frames vs the states the policy visits (issue 16, item 1).
+"""The exposure gap: proposal and refiner on demonstration frames vs the states the policy visits.
 
 Stage 3 learns the refiner R(c_t, I_f_hat, a^0) (paper Sec. 3.5) from Stage 2 proposals sampled on
 demonstration frames. In closed loop (paper Sec. 3.6, Algorithm 2) the policy reaches states no
@@ -24,14 +24,14 @@ together); the gap (visited - demonstration) resamples episodes within each sour
 The rollouts are plain evaluation episodes: labels and true futures are computed afterwards on
 separate simulators, so no episode is disturbed.
 
-Moved or still (issue 16, item 5): every state is also split by whether the robot moved over the
+Moved or still: every state is also split by whether the robot moved over the
 chunk -- the end effector's displacement ||ee(o_{t+H}) - ee(o_t)||_2 from the state to the true
 consequence of the proposal is at least ``moved_threshold`` metres (:data:`MOVED_THRESHOLD_M`) -- and
 each source's quantities are summarised for the moved and the still states apart (``motion``), so an
 imagination of motion that does not happen (the gripper stuck over the button) shows as a large
 error on still states.
 
-Which world model imagines, paired (issue 16, item 5): ``imagine_with`` names another checkpoint
+Which world model imagines, paired: ``imagine_with`` names another checkpoint
 whose world model imagines. The states are always the checkpoint's own (its rollouts, its stored
 features and flow noise), measured as above (``rows``); then every state is decided again
 (:func:`redecide`) by the same checkpoint with the other world model imagining
@@ -122,7 +122,7 @@ MOVED_THRESHOLD_M = 0.01
 
 Meta-World moves the hand's mocap target by at most 1 cm per step at full action (``action_scale``
 1/100), so a chunk of H >= 8 steps that ends within 1 cm of where it started is one in which the hand
-was blocked or barely commanded: the stuck-gripper states the issue describes."""
+was blocked or barely commanded: the stuck-gripper states."""
 
 MOTIONS = ("moved", "still")
 """The two halves of the motion split, in table order."""

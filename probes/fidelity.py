@@ -339,7 +339,7 @@ def _check_arguments(checkpoint: str, max_frames: int | None, examples: int, see
 
 
 def _load_models(run: RunDir, checkpoint: str, decoder_cache: Path | None) -> tuple[LoadedDecoder, Eva, dict[str, Any]]:
-    """The decoder the run uses (its own, else the cached one of its encoder: issue 17) and the Stage 3 Eva of
+    """The decoder the run uses (its own, else the cached one of its encoder) and the Stage 3 Eva of
     ``checkpoint`` with its sidecar."""
     from decoders import open_decoder
     from eva_lab.train.load import load_eva

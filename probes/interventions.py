@@ -1,4 +1,4 @@
-"""Does the refiner use what it imagines? Offline interventions on the Verify step (issue 13, item 1).
+"""Does the refiner use what it imagines? Offline interventions on the Verify step.
 
 The refiner R(c_t, I_f_hat, a^0) (paper Sec. 3.5) reads the world model's imagination I_f_hat of
 the proposal a^0. Here every held-out demonstration frame is decided once per future of
@@ -222,7 +222,7 @@ def true_outcomes(
 ) -> TrueOutcomes:
     """Each raw proposal ``(F, H, d_a)`` executed (clipped) from its point's state in a branch of a simulator
     (:func:`eva_lab.futures.true_consequence`; nothing else is disturbed): the encoded o_{t+H} -- the oracle
-    future -- and ||ee(o_{t+H}) - ee(o_t)||_2. The one implementation of the oracle future offline (issue 16)."""
+    future -- and ||ee(o_{t+H}) - ee(o_t)||_2. The one implementation of the oracle future offline."""
     observations, displacement = [], []
     with Simulators(resolution) as sims:
         for point, chunk in tqdm(list(zip(points, proposals)), desc="oracle", disable=not progress):

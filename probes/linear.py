@@ -1,4 +1,4 @@
-"""What does c_t know? Linear probes from each representation to simulator truth (issue 14, item 1).
+"""What does c_t know? Linear probes from each representation to simulator truth.
 
 The paper (omega-eva.tex, Sec. 3.2 "World model" and Sec. 4.3's heatmaps) argues that predicting
 the future makes the current state c_t "dynamics-aware". The simulator knows, for every stored

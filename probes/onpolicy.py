@@ -1,7 +1,7 @@
-"""``eva-lab probe onpolicy``: the refiner's training distribution, trained and measured end to end (issue 16, 3-6).
+"""``eva-lab probe onpolicy``: the refiner's training distribution, trained and measured end to end.
 
 Stage 3 (paper Sec. 3.5) learns the refiner from Stage 2 proposals on demonstration frames, with
-imagined futures only. This study runs the issue's three options on one run, each as a part made of
+imagined futures only. This study runs three training options on one run, each as a part made of
 units of work (:func:`plan_onpolicy`), every evaluation a cell on the demo's paired test starts at
 the demo's scale (:func:`probes.study.resolve_scale`), so every row pairs start by start and flow
 noise by flow noise with the Stage 2 proposal (``stage3`` in proposal mode) and the offline Stage 3:
@@ -41,7 +41,7 @@ unit recorded as done in ``probes/onpolicy.json`` with the same identity (the se
 the main checkpoints' saves; an exposure also the saves it measured). A unit that reads a unit about
 to run is redone after it (a training then restarts, so no checkpoint outlives the data it was
 trained on). ``probes/onpolicy.json`` is rewritten atomically after every unit (settings, plan,
-per-unit wall seconds and skipped flags, per-part totals against the issue's budgets -- 20 min for
+per-unit wall seconds and skipped flags, per-part totals against the study's budgets -- 20 min for
 ``onpolicy``, 30 min for ``grounded`` + ``world_model`` -- the tables, provenance), so a kill loses
 at most the unit in progress. A tqdm bar shows the units with an ETA (:func:`probes.study.eta_s`,
 from the run's own cost rates).
@@ -102,7 +102,7 @@ RECORDED_KINDS = ("collect", "encode", "grounded", "exposure")
 """Kinds whose done-ness is their record in ``probes/onpolicy.json`` (their libraries cache their own outputs)."""
 
 BUDGETS_S = {"onpolicy": 20 * 60.0, "grounded+world_model": 30 * 60.0}
-"""The issue's budgets (item 6) on this CPU for the demo's tasks, by group of parts."""
+"""The study's time budgets on this CPU for the demo's tasks, by group of parts."""
 
 BUDGET_PARTS = {"onpolicy": ("onpolicy",), "grounded+world_model": ("grounded", "world_model")}
 """The parts each budget covers."""
@@ -117,7 +117,7 @@ control ``stage3-finetune`` is the same fine-tune on the paper's own data and fu
 paired difference against it is what its data or future changed, not the extra steps."""
 
 GROUNDED_COST = ("frames", "samples", "futures", "seconds", "seconds_by_phase", "seconds_per_future", "machine")
-"""What the study keeps of the grounded futures' ``meta.json`` (their cost, item 4 of the issue)."""
+"""What the study keeps of the grounded futures' ``meta.json`` (their cost)."""
 
 TRAIN_START_S = 10.0
 """Assumed seconds to start a training (episodes and earlier checkpoints loaded)."""
@@ -139,8 +139,8 @@ FINETUNE_FRACTION = 0.25
 
 Every variant is a fine-tune: ``stage1-onpolicy`` of Stage 2's trained world model, the Stage 3
 variants and the control of the trained ``stage3`` refiner (``finetune``). Fine-tuning what the
-paper trained, rather than learning from scratch, lets the whole study fit the issue's budgets
-(item 6: from scratch the grounded-future and world-model parts took 37.6 min of their 30 here)
+paper trained, rather than learning from scratch, lets the whole study fit its budgets
+(:data:`BUDGETS_S`; from scratch the grounded-future and world-model parts took 37.6 min of their 30 here)
 while the control keeps the comparison fair. Recorded in the study's ``settings``
 (``finetune_fraction``)."""
 
@@ -634,7 +634,7 @@ class StudyLog:
         return totals
 
     def budgets(self) -> dict[str, dict[str, Any]]:
-        """Each of the issue's budgets against the work seconds of its parts (``complete``: every unit done)."""
+        """Each of the study's budgets against the work seconds of its parts (``complete``: every unit done)."""
         parts, out = self.parts(), {}
         for name, members in BUDGET_PARTS.items():
             work = sum(parts[p]["work_s"] for p in members)
@@ -829,7 +829,7 @@ def grid_table(
 
 
 def world_model_table(run: RunDir, results: dict[str, dict[str, Any] | None]) -> dict[str, Any] | None:
-    """Table (d): the world model on visited states (issue 16, item 5), rows of :data:`WM_ROWS`.
+    """Table (d): the world model on visited states, rows of :data:`WM_ROWS`.
 
     ``before``, ``after`` and ``difference`` come from the paired exposure unit (the offline Stage 3's
     visited states decided with its own world model, then again with ``stage1-onpolicy`` imagining;

@@ -1,4 +1,4 @@
-"""The robustness table (issue 15; paper Sec. 4.2, LIBERO-PLUS style): Stage 2 and Stage 3 under perturbations.
+"""The robustness table (paper Sec. 4.2, LIBERO-PLUS style): Stage 2 and Stage 3 under perturbations.
 
 One level of each chosen category of ``eva_lab.envs.perturb`` (camera, robot, language, light,
 background, noise, layout) against the clean environments. Every cell is one evaluation through

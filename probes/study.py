@@ -1,4 +1,4 @@
-"""``eva-lab study``: every ablation table of the paper, trained and evaluated end to end on one run (issue 12).
+"""``eva-lab study``: every ablation table of the paper, trained and evaluated end to end on one run.
 
 The four tables of :mod:`probes.ablate` (paper Sec. 4.3 and App. A: representation, input
 branches, proposal denoising steps with their decision time, world-model source and
@@ -22,7 +22,7 @@ units, training steps per variant against the main checkpoints, provenance), so 
 most the unit in progress; after every table ``probes/ablate.json`` (:func:`probes.ablate.write_tables`);
 at the end the report (``reports.build.write_report``).
 
-Budget. The issue allows 75 minutes on a 2-core CPU after ``make demo``. Each unit's cost is
+Budget. The study is meant to fit 75 minutes on a 2-core CPU after ``make demo``. Each unit's cost is
 estimated from the run itself (:class:`Costs`: seconds per training step from the main
 checkpoints' train logs, seconds per episode from the demo's evaluation files, seconds per
 decision from their latencies). By default every variant trains as long as the main checkpoint

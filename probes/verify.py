@@ -1,4 +1,4 @@
-"""``eva-lab probe verify``: does the refiner use what it imagines? (issue 13; paper Sec. 3.5, 3.6).
+"""``eva-lab probe verify``: does the refiner use what it imagines? (paper Sec. 3.5, 3.6).
 
 The paper's branch ablation retrains models; this probe intervenes at test time instead, on the
 same decisions and the same flow noise (``eva_lab.futures``), and asks the simulator what really

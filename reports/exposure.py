@@ -7,8 +7,8 @@ does: a heading, then
   visited - demonstration of the proposal's and the refined chunk's masked L1 to the expert, the
   refinement gain, the imagination error and copy-current's; :func:`probes.exposure.exposure_rows`)
   with its reading (:func:`probes.exposure.exposure_reading`);
-* the same quantities split by whether the hand moved over the chunk (issue 16, item 5;
-  :func:`probes.exposure.motion_rows`, :func:`probes.exposure.motion_reading`);
+* the same quantities split by whether the hand moved over the chunk
+  (:func:`probes.exposure.motion_rows`, :func:`probes.exposure.motion_reading`);
 * when the probe ran with ``--imagine-with``, the paired world-model comparison on the same states
   (:func:`probes.exposure.paired_rows`, :func:`probes.exposure.paired_reading`),
 

@@ -1,6 +1,6 @@
-"""The report's on-policy section: ``probes/onpolicy.json`` as four tables with their readings (issue 16, 3-6).
+"""The report's on-policy section: ``probes/onpolicy.json`` as four tables with their readings.
 
-:func:`onpolicy_section` appends a heading, the study's budgets against the issue's, and the tables
+:func:`onpolicy_section` appends a heading, the study's work time against its budgets, and the tables
 :mod:`probes.onpolicy` stored (numbers only), each formatted here with a one-line reading computed
 from its numbers:
 
@@ -14,7 +14,7 @@ from its numbers:
     test time;
 (d) the world model on visited states: imagination error against copy-current, moved / still, and
     the refiner's gain, with Stage 2's world model and with the on-policy one on exactly the same
-    states, and their paired difference (issue 16, item 5); then the refiner fine-tuned with the
+    states, and their paired difference; then the refiner fine-tuned with the
     on-policy world model; each with its closed-loop success.
 
 Every variant is a fine-tune of the paper's checkpoints (``probes.onpolicy.FINETUNE_FRACTION``); the
@@ -307,13 +307,13 @@ def _samples(name: str, table: dict[str, Any], evaluation: dict[str, Any]) -> st
 
 
 def budget_text(data: dict[str, Any]) -> str:
-    """The study's work seconds per budget of the issue (item 6), and whether each was met."""
+    """The study's work seconds per budget (:data:`probes.onpolicy.BUDGETS_S`), and whether each was met."""
 
     def clock(seconds: float) -> str:
         return f"{seconds / 60:.1f} min"
 
     parts = []
-    for name in (n for n in BUDGETS_S if n in data["budgets"]):  # the issue's order (the JSON's keys are sorted)
+    for name in (n for n in BUDGETS_S if n in data["budgets"]):  # the budgets' order (the JSON's keys are sorted)
         budget = data["budgets"][name]
         verdict = "within" if budget["within"] else "over"
         unknown = (
@@ -323,7 +323,7 @@ def budget_text(data: dict[str, Any]) -> str:
         parts.append(
             f"{name}: {clock(budget['work_s'])} of {clock(budget['budget_s'])} ({verdict}{unknown}{unfinished})"
         )
-    return "Budgets (issue 16, item 6, this machine): " + "; ".join(parts) + "."
+    return "Budgets (this machine): " + "; ".join(parts) + "."
 
 
 NOTES = {

@@ -1,4 +1,4 @@
-"""The report's Verify-step section: ``probes/verify.json`` and its figures as blocks (issue 13).
+"""The report's Verify-step section: ``probes/verify.json`` and its figures as blocks.
 
 :func:`verify_section` appends a heading and, for every part the probe stored, one table with its
 reading (computed from its numbers by the part's own ``*_reading``) and the part's figure. A part

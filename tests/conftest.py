@@ -10,7 +10,7 @@ from tests.fixtures_tiny_run import tiny_run  # noqa: F401  (the session-wide ti
 
 @pytest.fixture(autouse=True, scope="session")
 def isolated_decoder_cache(tmp_path_factory):
-    """No test reads or writes the user's decoder cache (``decoders.cache``, issue 17): every test sees its own."""
+    """No test reads or writes the user's decoder cache (``decoders.cache``): every test sees its own."""
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("EVA_LAB_DECODER_CACHE", str(tmp_path_factory.mktemp("decoder-cache")))
         yield

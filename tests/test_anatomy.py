@@ -1,4 +1,4 @@
-"""Traced closed-loop decisions, imagination vs reality, and the failure anatomy (probes/anatomy.py, issue 13)."""
+"""Traced closed-loop decisions, imagination vs reality, and the failure anatomy (probes/anatomy.py)."""
 
 from __future__ import annotations
 

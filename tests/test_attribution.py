@@ -1,4 +1,4 @@
-"""Attention attribution of the refiner and the world model (issue 13, item 4)."""
+"""Attention attribution of the refiner and the world model."""
 
 from __future__ import annotations
 

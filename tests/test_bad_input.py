@@ -1,4 +1,4 @@
-"""Every bad input gets a clear error: exit status 2, one line naming the value, no traceback (issue 11).
+"""Every bad input gets a clear error: exit status 2, one line naming the value, no traceback.
 
 The cases live in ``tests/bad_inputs/<area>.py``; this module runs them all.
 """

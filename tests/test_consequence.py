@@ -1,4 +1,4 @@
-"""Consequence sensitivity of the world model (probes/consequence.py, issue 13 item 2) on the tiny run."""
+"""Consequence sensitivity of the world model (probes/consequence.py) on the tiny run."""
 
 from __future__ import annotations
 

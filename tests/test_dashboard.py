@@ -523,7 +523,7 @@ def test_bench_returns_its_measurements_and_main_prints_them(tmp_path, capsys, m
     assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(result.to_dict()))
 
 
-# -- the Verify step's future control (issue 13) ----------------------------------------------
+# -- the Verify step's future control ----------------------------------------------------
 @pytest.fixture(scope="module")
 def trained_agent(tiny_run):
     from eva_lab.agent import EvaAgent
@@ -707,7 +707,7 @@ def test_the_future_control_and_the_difference_image_in_the_app(tiny_run):
 
 
 def test_the_imagination_tab_shows_both_amplified_differences_of_the_decoded_futures(tiny_run):
-    """Issue 17: refined minus proposal, and observed minus the executed chunk's imagination (both decoded)."""
+    """Refined minus proposal, and observed minus the executed chunk's imagination (both decoded)."""
     from dashboards.app import DISPLAY_SIZE, enlarge, start
     from dashboards.futures import amplified_difference, decode_decision
 
@@ -734,7 +734,7 @@ def test_the_imagination_tab_shows_both_amplified_differences_of_the_decoded_fut
         app.close()
 
 
-# -- the dream mode (issue 14) ------------------------------------------------------------------
+# -- the dream mode ------------------------------------------------------------------------
 def test_a_dream_leaves_the_live_episode_and_its_next_decision_alone(trained_agent, tiny_run):
     from dashboards.session import session_on
 

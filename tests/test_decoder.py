@@ -1,6 +1,6 @@
 """The diagnostic decoder: the library result, reuse of a trained checkpoint, the command, loading, the loss.
 
-The run's own decoder (``train_decoder``, ``eva-lab decoder train --own``); the cached decoder of issue 17 is in
+The run's own decoder (``train_decoder``, ``eva-lab decoder train --own``); the cached decoder is in
 tests/test_decoder_cache.py. Every test points the decoder cache at its own temporary folder.
 """
 

@@ -1,4 +1,4 @@
-"""The cached decoder of issue 17: its key and root, refusals, load order, what a run records, training it on
+"""The cached decoder: its key and root, refusals, load order, what a run records, training it on
 rendered frames (extend, reuse, resume), the curve, and the demo's decoder step.
 
 Every test points the decoder cache at its own temporary folder (``EVA_LAB_DECODER_CACHE``), never the user's.

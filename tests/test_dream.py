@@ -1,4 +1,4 @@
-"""Chained imagination (issue 14, item 2): the chain's algebra, the probe end to end on the tiny run, its report."""
+"""Chained imagination: the chain's algebra, the probe end to end on the tiny run, its report."""
 
 from __future__ import annotations
 

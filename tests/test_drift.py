@@ -1,4 +1,4 @@
-"""Representation drift (issue 15): every category and representation on the tiny run, zero drift for clean vs clean."""
+"""Representation drift: every category and representation on the tiny run, zero drift for clean vs clean."""
 
 from __future__ import annotations
 

@@ -465,7 +465,7 @@ def test_eval_request_checks_device_names_and_limits_before_any_work():
     assert EvalRequest(checkpoint="stage3:no-future", imagine_with="stage1").checkpoint == "stage3:no-future"
 
 
-# -- perturbed evaluations (issue 15): paired with the clean one, the clean result unchanged -----
+# -- perturbed evaluations: paired with the clean one, the clean result unchanged -----
 def test_result_names_and_requests_of_perturbed_evaluations():
     from eva_lab.eval.evaluate import EvalRequest, result_name
 

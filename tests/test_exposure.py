@@ -1,4 +1,4 @@
-"""The exposure gap probe: demonstration frames against expert-labelled visited states (issue 16)."""
+"""The exposure gap probe: demonstration frames against expert-labelled visited states."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The Verify step's test-time futures (issue 13, item 8): oracle, interventions, the copied simulator, eval.
+"""The Verify step's test-time futures: oracle, interventions, the copied simulator, eval.
 
 One tiny trained run (reach-v3, 64 px); the decision loops of every future run once per module
 on one seeded start for a few decisions and are shared between the tests.

@@ -1,4 +1,4 @@
-"""Futures grounded in the simulator for Stage 3 data (issue 16, item 4): ``eva_lab.train.grounded``.
+"""Futures grounded in the simulator for Stage 3 data: ``eva_lab.train.grounded``.
 
 One grounding of the tiny run (two reach-v3 demos, P = 2) is shared by the module; every expected
 value is recomputed here without the module's code: a fresh environment replays the demo, the

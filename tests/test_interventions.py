@@ -1,4 +1,4 @@
-"""Offline interventions on the Verify step (probes/interventions.py, issue 13 item 1) on the tiny run."""
+"""Offline interventions on the Verify step (probes/interventions.py) on the tiny run."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Expert labels of on-policy episodes (issue 16): validation, the HDF5 round trip, and Episode checks."""
+"""Expert labels of on-policy episodes: validation, the HDF5 round trip, and Episode checks."""
 
 from __future__ import annotations
 

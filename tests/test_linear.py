@@ -1,4 +1,4 @@
-"""Linear probes (issue 14): the ridge + CV on synthetic data, and the probe and its report section on the tiny run."""
+"""Linear probes: the ridge + CV on synthetic data, and the probe and its report section on the tiny run."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""On-policy correction data (issue 16, items 2 and 7): exact expert labels, an undisturbed episode,
+"""On-policy correction data: exact expert labels, an undisturbed episode,
 DAgger's mixture, seed ranges, resume, encoding and bad inputs, on the tiny trained run."""
 
 from __future__ import annotations

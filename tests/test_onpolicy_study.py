@@ -1,4 +1,4 @@
-"""The on-policy study (issue 16, items 3-6): plan, skip, resume, budgets, tables, readings and the report section.
+"""The on-policy study: plan, skip, resume, budgets, tables, readings and the report section.
 
 The plan and its execution run on a private copy of the tiny run with a fake :class:`probes.onpolicy.Work`
 (no collection, no training): each unit returns a synthetic result (an evaluation file, an exposure
@@ -155,7 +155,7 @@ def test_every_unit_runs_once_in_plan_order_and_the_record_is_rewritten_after_ea
     assert record["evaluation"]["episodes_per_task"] == 1 and record["evaluation"]["max_steps"] == 24
 
 
-def test_budgets_are_the_issues_and_sum_the_parts_work(studied):
+def test_budgets_are_the_studys_and_sum_the_parts_work(studied):
     run, _, result = studied
     record = json.loads(run.probe_result("onpolicy").read_text())
     budgets, parts = record["budgets"], record["parts"]
@@ -331,7 +331,7 @@ def test_the_report_section_renders_the_stored_study(studied):
     onpolicy_section(report)
     kinds = [type(block) for block in report.blocks]
     assert kinds == [Heading, Paragraph, TableBlock, TableBlock, TableBlock, TableBlock]
-    assert report.blocks[1].text.startswith("Budgets (issue 16, item 6, this machine): onpolicy:")
+    assert report.blocks[1].text.startswith("Budgets (this machine): onpolicy:")
     tables = report.blocks[2:]
     assert [t.caption.split(". ")[0] for t in tables] == list(TITLES.values())
     assert tables[0].reading == success_reading(result.tables["success"]) and len(tables[0].rows) == 4

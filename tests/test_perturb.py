@@ -1,4 +1,4 @@
-"""The perturbation suite (issue 15): every category does what it says, deterministically.
+"""The perturbation suite: every category does what it says, deterministically.
 
 Visual perturbations change pixels and nothing else (states, success, the clean render); the same
 perturbation and start seed give the same image bit for bit; physical ones change only the start

@@ -1,4 +1,4 @@
-"""Every report table ends with a one-line reading computed from its own numbers (issue 12, item 7).
+"""Every report table ends with a one-line reading computed from its own numbers.
 
 Reading functions are pure (data -> str), so most tests build the data by hand and check that the
 numbers in the line follow the data, that "not distinguishable" appears exactly when an interval

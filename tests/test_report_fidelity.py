@@ -1,4 +1,4 @@
-"""The fidelity section's readings: computed from the table's own numbers (issue 12, items 3 and 7).
+"""The fidelity section's readings: computed from the table's own numbers.
 
 The reading functions are pure (data -> str), so these tests build ``fidelity.json``'s data by
 hand and check that the numbers in each line follow the data and that a verdict follows its

@@ -1,4 +1,4 @@
-"""The robustness study (issue 15): every cell an evaluation, paired with clean, resumed cell by cell, reported."""
+"""The robustness study: every cell an evaluation, paired with clean, resumed cell by cell, reported."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Training on the states the policy visits and on grounded futures (issue 16, items 3-5).
+"""Training on the states the policy visits and on grounded futures.
 
 Toy sampler data as in ``test_samplers.py``: one token of width 2 whose value is [t, episode], 1-D
 actions, H = 4, a fixed normaliser (mean 2, std 4). End to end: a tiny run through DemoWriter and
@@ -128,7 +128,7 @@ def test_meaningless_variant_combinations_are_refused_saying_why(stage, text, me
 
 # -- samplers ------------------------------------------------------------------------------
 # (episode, t[, n]) of two batches of 6 per stage, seed 11, drawn by the samplers of commit b39baa8
-# before issue 16: the paper's samplers must keep drawing exactly these.
+# before the on-policy samplers existed: the paper's samplers must keep drawing exactly these.
 BEFORE = {
     1: [[(0, 1, 1), (1, 5, 1), (0, 0, 1), (1, 3, 1), (0, 3, 1), (1, 3, 3)],
         [(1, 4, 2), (0, 1, 3), (1, 4, 2), (0, 2, 1), (1, 4, 2), (1, 5, 1)]],

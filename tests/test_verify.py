@@ -1,4 +1,4 @@
-"""``eva-lab probe verify`` end to end on the tiny run (issue 13): every part, the report, resume."""
+"""``eva-lab probe verify`` end to end on the tiny run: every part, the report, resume."""
 
 from __future__ import annotations
 

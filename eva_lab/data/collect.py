@@ -16,10 +16,10 @@ Held-out set (``held_out=True``, ``eva-lab collect --held-out``): the same colle
 folder ``RUN/heldout/`` (:attr:`eva_lab.run.RunDir.heldout`: its own ``demos.h5`` and
 ``collect.json``). No training step reads that folder, so fidelity, invariance and heatmaps
 measure frames that no model (world model, policy, refiner, decoder) trained on, from starts
-that are no evaluation start either (issue 12; docs/architecture.md, "Data splits"). The two
+that are no evaluation start either (docs/architecture.md, "Data splits"). The two
 sets share one image resolution, since the probes encode both with the run's encoder.
 
-On-policy correction data (``eva-lab collect --on-policy CHECKPOINT``, issue 16): a checkpoint's own
+On-policy correction data (``eva-lab collect --on-policy CHECKPOINT``): a checkpoint's own
 closed-loop episodes, mixed with the scripted expert and labelled by it at every decision, into
 ``RUN/onpolicy/`` from on-policy seeds; :mod:`eva_lab.data.onpolicy` does the work.
 
@@ -577,7 +577,7 @@ def collect(
     held-out seeds (500000 and above, below the evaluation seeds): the set the probes measure on,
     which no training step reads; run `eva-lab encode` afterwards to encode it.
 
-    With --on-policy CHECKPOINT (e.g. stage3; issue 16) the run's checkpoint acts instead, in
+    With --on-policy CHECKPOINT (e.g. stage3) the run's checkpoint acts instead, in
     closed loop on the run's own tasks from on-policy seeds (400000 and above, below the held-out
     seeds): at every decision the scripted expert labels the state with its chunk (computed on a
     copy of the simulator) and, with probability BETA (DAgger's mixing rule), its chunk is

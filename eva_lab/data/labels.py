@@ -1,4 +1,4 @@
-"""Expert labels of the states a policy visited: the on-policy data of issue 16 (beyond the paper).
+"""Expert labels of the states a policy visited: the on-policy data (beyond the paper).
 
 An on-policy episode is stored like a demonstration (:mod:`eva_lab.data.demos`): every executed
 step's observation, the action actually executed (``actions``, the real transition the world model

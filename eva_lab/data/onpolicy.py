@@ -1,4 +1,4 @@
-"""On-policy correction data: a checkpoint's closed-loop episodes, labelled by the scripted expert (issue 16, item 2).
+"""On-policy correction data: a checkpoint's closed-loop episodes, labelled by the scripted expert.
 
 Beyond the paper: Stage 3 learns from Stage 2 proposals on demonstration frames, but in closed loop
 the robot reaches states no demonstration contains. Meta-World's scripted experts can label any

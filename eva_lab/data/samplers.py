@@ -20,7 +20,7 @@ action repeated for ``absolute`` actions) and then normalised with the run's
 * Every batch carries ``current`` o_t, ``episode`` and ``t`` indices, and the instruction
   ``text`` (B, L, d_t) with ``text_mask`` (B, L), padded to the longest instruction in the batch.
 
-Stage 3 beyond the paper (issue 16), both through :func:`make_sampler`:
+Stage 3 beyond the paper, both through :func:`make_sampler`:
 
 * ``labelled`` (:class:`LabelledSampler`, DAgger's aggregated data set): the index set is the
   demonstrations' Stage 3 samples plus every labelled decision d of the on-policy episodes, each
@@ -56,7 +56,7 @@ Batch = dict[str, torch.Tensor]
 
 
 class GroundedSource(Protocol):
-    """Cached proposals and their true futures per training demonstration (issue 16)."""
+    """Cached proposals and their true futures per training demonstration."""
 
     @property
     def samples(self) -> int:
@@ -195,7 +195,7 @@ class Sampler:
 
 
 class LabelledSampler(Sampler):
-    """Stage 3 on demonstrations plus expert-labelled on-policy decisions, uniform over both (issue 16).
+    """Stage 3 on demonstrations plus expert-labelled on-policy decisions, uniform over both.
 
     See the module docstring. The on-policy episodes' own actions (what was executed) are never
     a target: only their labels are.
@@ -242,7 +242,7 @@ class LabelledSampler(Sampler):
 
 
 class GroundedSampler(Sampler):
-    """Stage 3 with cached proposals and their true futures (issue 16; see the module docstring)."""
+    """Stage 3 with cached proposals and their true futures (see the module docstring)."""
 
     def __init__(
         self,
@@ -299,7 +299,7 @@ def make_sampler(
 ) -> Sampler:
     """The sampler for training ``stage`` (1, 2 or 3), seeded for reproducible batches.
 
-    Stage 3 only (issue 16): ``labelled`` on-policy episodes join the demonstrations
+    Stage 3 only: ``labelled`` on-policy episodes join the demonstrations
     (:class:`LabelledSampler`), or ``grounded`` supplies cached proposals and true futures
     (:class:`GroundedSampler`); without either, the paper's sampler.
     """

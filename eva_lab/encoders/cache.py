@@ -27,7 +27,7 @@ file is small and is rewritten whole through the project's atomic write
 are the library functions; they return the opened :class:`FeatureCache` and print nothing.
 :func:`encode_features` also encodes the run's held-out set (``RUN/heldout/demos.h5``, which
 no model trains on) into ``RUN/heldout/features/`` and its on-policy correction data
-(``RUN/onpolicy/demos.h5``, issue 16) into ``RUN/onpolicy/features/``, in the same layout, with
+(``RUN/onpolicy/demos.h5``) into ``RUN/onpolicy/features/``, in the same layout, with
 ``encode_run``; :func:`heldout_features` and :func:`onpolicy_features` open them.
 :func:`encode` is the ``eva-lab encode`` command over :func:`encode_features`
 (docs/architecture.md, "Encoders and data" and "Commands and entry points").
@@ -555,7 +555,7 @@ def heldout_features(run: str | os.PathLike, cache: FeatureCache) -> FeatureCach
 
 
 def onpolicy_features(run: str | os.PathLike, cache: FeatureCache) -> FeatureCache | None:
-    """The on-policy data's cache (``RUN/onpolicy/features/``, issue 16) with the encoders of the run's ``cache``.
+    """The on-policy data's cache (``RUN/onpolicy/features/``) with the encoders of the run's ``cache``.
 
     None when the run has no on-policy episodes (``RUN/onpolicy/demos.h5``); ``FileNotFoundError``
     when it has them but they are not encoded yet.

@@ -9,7 +9,7 @@ Every observation also carries the flattened MuJoCo state, so any frame can be r
 Seeds. Demonstrations and evaluations draw their starts from disjoint seed ranges so that no
 evaluation start is ever seen in training: training demonstration seeds are
 ``DEMO_SEED_OFFSET + k``, on-policy correction episodes (a checkpoint's own rollouts labelled by
-the scripted expert, issue 16; training data too, so they sit at the top of the training range)
+the scripted expert; training data too, so they sit at the top of the training range)
 ``ONPOLICY_SEED_OFFSET + k``, held-out demonstration seeds (the frames fidelity, invariance and
 heatmaps are measured on, which no model trains on) ``HELDOUT_SEED_OFFSET + k``, test starts
 (the reported evaluation) ``EVAL_SEED_OFFSET + k`` and validation starts (for choosing training
@@ -46,7 +46,7 @@ DEMO_SEED_OFFSET = 0
 """First seed of training demonstration starts; they are ``[0, ONPOLICY_SEED_OFFSET)``."""
 
 ONPOLICY_SEED_OFFSET = 400_000
-"""First seed of on-policy correction episodes (issue 16); they are ``[ONPOLICY_SEED_OFFSET, HELDOUT_SEED_OFFSET)``,
+"""First seed of on-policy correction episodes; they are ``[ONPOLICY_SEED_OFFSET, HELDOUT_SEED_OFFSET)``,
 inside the training range (below the held-out and evaluation seeds) and disjoint from the demonstrations."""
 
 HELDOUT_SEED_OFFSET = 500_000
@@ -89,7 +89,7 @@ def demo_seed(index: int) -> int:
 
 
 def onpolicy_seed(index: int) -> int:
-    """Seed of the ``index``-th on-policy correction episode (``ONPOLICY_SEED_OFFSET + index``, issue 16)."""
+    """Seed of the ``index``-th on-policy correction episode (``ONPOLICY_SEED_OFFSET + index``)."""
     room = HELDOUT_SEED_OFFSET - ONPOLICY_SEED_OFFSET
     if not (is_int(index) and 0 <= index < room):
         raise ValueError(

@@ -431,7 +431,7 @@ def expert(task: str) -> Expert:
 
 
 def expert_chunk(env: MetaWorldEnv, horizon: int) -> np.ndarray:
-    """The scripted expert's raw ``(H, d_a)`` chunk from ``env``'s current state (issue 16; probes' visited states).
+    """The scripted expert's raw ``(H, d_a)`` chunk from ``env``'s current state (probes' visited states).
 
     The expert of ``env.task`` acts ``horizon`` steps in :meth:`Env.branch`, a copy of the simulator:
     on exit the MuJoCo state, the step count and Meta-World's own bookkeeping (the policy

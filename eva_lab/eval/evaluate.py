@@ -10,7 +10,7 @@ two evaluations can be compared start by start (``eva_lab.eval.compare``). A sec
 the same settings and the same checkpoint save returns the stored result without rolling out;
 an interrupted call resumes from ``.<name>.partial``, which holds every finished episode.
 
-Bad input and bad files (issue 11): the request is checked before anything is read (names that
+Bad input and bad files: the request is checked before anything is read (names that
 become file names, counts, the device), the plan before any rollout (the run and its
 ``config.json``, the checkpoint against that configuration, K against its horizon, the workers
 against the episodes). A result file that is not an evaluation result is an error naming it

@@ -1,4 +1,4 @@
-"""Futures grounded in the simulator: Stage 3 data whose future is what a proposal really causes (issue 16, item 4).
+"""Futures grounded in the simulator: Stage 3 data whose future is what a proposal really causes.
 
 The paper's refiner R(c_t, I_f_hat, a^0) reads only the world model's imagination of the proposal
 (Sec. 3.5, "Refinement supervision": Stage 3 never sees a ground-truth future). Meta-World

@@ -8,7 +8,7 @@ the variant implies and loads the weights strictly:
 
 ========================  ==============================================================
 ``stage1``                ``world_model`` only; the returned Eva's policy is untrained
-``stage1-onpolicy``       the same: the Stage 2 world model fine-tuned on visited states (issue 16)
+``stage1-onpolicy``       the same: the Stage 2 world model fine-tuned on visited states
 ``stage2``                ``world_model`` + ``policy``
 ``stage2-wm-frozen``      same modules (the Stage 1 WM, unchanged)
 ``stage2-raw-features``   ``world_model`` is a :class:`RawFeatureEncoder`; the Stage 1 WM
@@ -16,7 +16,7 @@ the variant implies and loads the weights strictly:
 ``stage3*``               + ``refiner`` (branch switches from the sidecar config); for
                           ``wm-stage1`` the Stage 1 WM is ``imagine_world_model``, for
                           ``wm-onpolicy`` stage1-onpolicy's; ``onpolicy``, ``future-*`` and
-                          ``finetune`` (issue 16) change only how the refiner was trained
+                          ``finetune`` change only how the refiner was trained
 ========================  ==============================================================
 
 The sidecar config of a ``steps-N`` variant has ``policy.euler_steps = N``, so the Eva samples

@@ -17,7 +17,7 @@ one; ``restart=True`` discards that state and also retrains a finished checkpoin
 checkpoint training accepts -- a finished one it skips, a previous stage's it builds on -- is
 verified (tensor hash) and checked against ``config.json``; so is the saved state it resumes.
 
-Variants beyond the paper (issue 16) train on more than the demonstrations (:class:`TrainingData`):
+Variants beyond the paper train on more than the demonstrations (:class:`TrainingData`):
 ``onpolicy`` on the expert-labelled episodes of ``RUN/onpolicy`` (:func:`onpolicy_episodes`; Stage 1
 on their real transitions, starting from the Stage 2 world model; Stage 3 on their labelled
 decisions), ``future-true`` / ``future-mix`` on the grounded futures of
@@ -131,7 +131,7 @@ def _planned_config(run_dir: RunDir, preset_name: str | None) -> EvaConfig:
 
 @dataclass(frozen=True)
 class TrainingData:
-    """What a variant trains on besides the run's demonstrations (issue 16; empty for the paper's variants).
+    """What a variant trains on besides the run's demonstrations (empty for the paper's variants).
 
     ``onpolicy``: the episodes of ``RUN/onpolicy`` -- Stage 1 ``onpolicy`` learns from their real
     transitions (frames and executed actions), Stage 3 ``onpolicy`` from their labelled decisions.

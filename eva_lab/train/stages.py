@@ -20,7 +20,7 @@ and stay in eval mode.
 Variants are ``+``-joined tokens (``steps-1+wm-stage1``); :func:`parse_variant` validates them
 and gives the canonical spelling used in checkpoint names (``stage3-steps-1+wm-stage1``).
 
-Beyond the paper (issue 16), on the training distribution of the refiner and the world model:
+Beyond the paper, on the training distribution of the refiner and the world model:
 
 * Stage 3 ``onpolicy``: the refiner also learns from the expert-labelled decisions of the
   policy's own rollouts (``RUN/onpolicy``, DAgger's aggregated data set); only the data changes.
@@ -426,7 +426,7 @@ class RefinerObjective(Objective):
     imagined future from ``imagine_world_model`` (fast path: ``encode_current`` + ``imagine``).
     The refiner without a future branch skips the imagination.
 
-    Grounded futures (issue 16; ``future_source`` ``true`` or ``mix``): the batch carries a cached
+    Grounded futures (``future_source`` ``true`` or ``mix``): the batch carries a cached
     ``proposal`` (normalised) and its simulated consequence ``true_future``, so no proposal is
     sampled. ``true`` feeds the refiner ``true_future``; ``mix`` draws, per sample from the
     training ``generator``, the true future with probability :data:`MIX_TRUE_FRACTION` and else

@@ -1,4 +1,4 @@
-"""Bad inputs of the dashboard, the recorder, the decision loop and the agent (issue 11).
+"""Bad inputs of the dashboard, the recorder, the decision loop and the agent.
 
 Every dashboard case fails before a server, a thread or a file is started, so each one is fast;
 a case that would hang is cut by its timeout mark and fails.

@@ -1,5 +1,5 @@
 """Bad inputs of the representation-drift probe, its report section and the perturbation flags of the
-dashboard, the recorder and the session (issue 15).
+dashboard, the recorder and the session.
 
 Every probe case fails before anything is rendered or written (arguments, names, limits that
 follow from the run: H and its evaluation frames); a broken drift result stops the report with one

@@ -1,4 +1,4 @@
-"""Bad inputs of the Verify step's test-time futures and the attention attribution probe (issue 13).
+"""Bad inputs of the Verify step's test-time futures and the attention attribution probe.
 
 A future the refiner cannot read (a proposal-only decision, several rounds, a refiner without a
 future branch, references that were not built, a substitute of the wrong shape) is refused before

@@ -1,4 +1,4 @@
-"""Bad inputs of the perturbation suite (issue 15, :mod:`eva_lab.envs.perturb`).
+"""Bad inputs of the perturbation suite (:mod:`eva_lab.envs.perturb`).
 
 Each is refused before any environment is built or stepped: the spec (category, level, seed, its
 text), what a perturbation applies to (the wrapped object, the task's language, LIBERO's starts),

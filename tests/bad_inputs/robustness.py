@@ -1,4 +1,4 @@
-"""Bad inputs of the robustness commands (issue 15): ``eval --perturb`` and ``probe robustness``.
+"""Bad inputs of the robustness commands: ``eval --perturb`` and ``probe robustness``.
 
 Every case fails before any rollout: the perturbation spec, the categories and levels, the
 scale flags, and the limits that follow from the run (K against the horizon H = 8 of the tiny

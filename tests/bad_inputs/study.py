@@ -1,4 +1,4 @@
-"""Bad inputs of ``eva-lab study`` (issue 12): every case fails before anything is trained or evaluated.
+"""Bad inputs of ``eva-lab study``: every case fails before anything is trained or evaluated.
 
 The settings (tables, training fraction, budget, repeats, scale flags), the limits that follow from
 the run (K against the horizon H = 8 of the tiny run, workers against a cell's episodes), a run

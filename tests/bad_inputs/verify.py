@@ -1,4 +1,4 @@
-"""Bad inputs of ``eva-lab probe verify`` (issue 13): settings are refused before anything is read or run."""
+"""Bad inputs of ``eva-lab probe verify``: settings are refused before anything is read or run."""
 
 from __future__ import annotations
 

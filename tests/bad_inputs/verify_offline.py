@@ -1,4 +1,4 @@
-"""Bad inputs of the offline Verify-step probes (issue 13): interventions and consequence sensitivity.
+"""Bad inputs of the offline Verify-step probes: interventions and consequence sensitivity.
 
 Every case fails before the agent loads or a simulator starts.
 """
