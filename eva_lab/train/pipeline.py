@@ -40,7 +40,7 @@ from eva_lab.config import preset as load_preset
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer, load_or_fit
 from eva_lab.data.samplers import GroundedSource, Sampler, make_sampler
-from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint
+from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint, valid_sidecar
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
@@ -244,7 +244,8 @@ def build_objective(
     rank (and every resumed process) starts from the same weights. Stage 1 fits the world
     model's feature statistics on the training episodes; later stages inherit them. Stage 1
     ``onpolicy`` fine-tunes the Stage 2 checkpoint's world model, its feature statistics kept.
-    Stage 3 ``finetune`` starts the refiner from :data:`~eva_lab.train.stages.FINETUNE_FROM`'s.
+    Stage 3 ``finetune`` starts the refiner from :data:`~eva_lab.train.stages.FINETUNE_FROM`'s; Stage 3
+    trains on :attr:`~eva_lab.train.stages.Variant.upstream_checkpoint` (``stage2``, or a Stage 2 seed's).
     """
     name = variant.checkpoint_name
     if variant.stage == 1 and variant.onpolicy:
@@ -265,8 +266,8 @@ def build_objective(
             raw.feature_norm.load_state_dict(world_model.feature_norm.state_dict())
             return PolicyObjective(config, raw, policy, recipe.lambda_wm, imagine_world_model=world_model)
         return PolicyObjective(config, world_model, policy, recipe.lambda_wm, freeze_world_model=variant.wm_frozen)
-    _require_finished(run_dir, "stage2", name)
-    stage2 = load_eva(run_dir.root, "stage2")[0]
+    _require_finished(run_dir, variant.upstream_checkpoint, name)
+    stage2 = load_eva(run_dir.root, variant.upstream_checkpoint)[0]
     imagine = None
     source = variant.imagination_checkpoint
     if source is not None:
@@ -306,6 +307,11 @@ def _sampler(
     return make_sampler(variant.stage, frames, config, normalizer, seed, labelled=labelled, grounded=data.grounded)
 
 
+def _saved_as(run_dir: RunDir, name: str) -> dict[str, Any]:
+    """Checkpoint ``name`` by name and save (``checkpoint_id``), as a sidecar records what it was trained on."""
+    return {"checkpoint": name, "checkpoint_id": (valid_sidecar(run_dir.checkpoint(name)) or {}).get("checkpoint_id")}
+
+
 def _run_metadata(
     variant: Variant, config: EvaConfig, recipe: TrainConfig, ctx: DistContext, episodes: Sequence[Episode]
 ) -> dict[str, Any]:
@@ -321,6 +327,7 @@ def _run_metadata(
         "world_size": ctx.world_size,
         "bf16": recipe.bf16,
         "seed": recipe.seed,
+        "replicate": variant.seed or 0,
         "lambda_wm": recipe.lambda_wm if co_trained else None,
         "episodes": len(episodes),
     }
@@ -367,12 +374,15 @@ def train_stage(
     the run's ``normalization.json``, fitted on ``episodes`` by the first stage that needs it.
     ``data`` is what the variant trains on besides ``episodes`` (default: :func:`training_data`
     loads it from the run). The checkpoint sidecar records the effective config (variant switches
-    applied, ``train`` = ``recipe``), stage, variant, proposal steps, step, final loss, wall time,
-    :meth:`TrainingData.metadata` and ``init_from`` (the checkpoint and save a fine-tune started from).
+    applied, ``train`` = ``recipe`` with the variant's training seed), stage, variant, proposal steps, step,
+    final loss, wall time, the replicate (its ``seed-N``, 0 without), :meth:`TrainingData.metadata`,
+    ``init_from`` (the checkpoint and save a fine-tune started from) and ``upstream`` (the checkpoint and save
+    whose frozen modules Stages 2 and 3 train on).
     """
     config = run_config(run_dir)
     if config is None:
         raise ValueError(f"{run_dir.config_path} does not exist; create the run with a preset first")
+    recipe = dataclasses.replace(recipe, seed=variant.training_seed(recipe.seed))
     _check_batch(recipe, episodes)
     normalizer = _shared_normalizer(run_dir, episodes, ctx)
     stage, name = variant.stage, variant.checkpoint_name
@@ -385,6 +395,8 @@ def train_stage(
     init = start_point(run_dir, variant)
     if init is not None:  # in the identity too: a resume after that checkpoint changed is refused
         metadata["init_from"] = init
+    if variant.upstream_checkpoint is not None:  # the same for the checkpoint whose modules it trains on
+        metadata["upstream"] = _saved_as(run_dir, variant.upstream_checkpoint)
     return fit(
         objective,
         sampler,

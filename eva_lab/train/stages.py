@@ -34,6 +34,14 @@ Beyond the paper, on the training distribution of the refiner and the world mode
 * Stage 3 ``finetune``: the refiner starts from the trained ``stage3`` refiner instead of fresh
   weights (:data:`FINETUNE_FROM`), so a variant's new data or future can be learnt in a share of
   Stage 3's steps; ``finetune`` alone is the control (the paper's data, trained on).
+
+Training seeds as replicates (docs/architecture.md, "Training seeds as replicates"): ``seed-N``
+(N >= 1; Stages 2 and 3) trains the same variant with another training seed
+(:meth:`Variant.training_seed`: weights, batches and flow noise all change with it), so
+``stage3-seed-2`` is a second Stage 3 refiner on the run's Stage 2. Stage 3 ``stage2-seed-N``
+trains on checkpoint ``stage2-seed-N`` instead of ``stage2`` (:attr:`Variant.upstream_checkpoint`),
+so a replicate of the whole pipeline is ``stage2-seed-1`` with its own ``stage3-seed-1+stage2-seed-1``.
+Seed 0 is the checkpoint without the token.
 """
 
 from __future__ import annotations
@@ -61,7 +69,7 @@ Losses = tuple[torch.Tensor, dict[str, torch.Tensor]]
 
 VARIANT_TOKENS: dict[int, tuple[str, ...]] = {
     1: ("onpolicy",),
-    2: ("wm-frozen", "raw-features"),
+    2: ("wm-frozen", "raw-features", "seed-N"),
     3: (
         "no-future",
         "no-proposal",
@@ -72,9 +80,12 @@ VARIANT_TOKENS: dict[int, tuple[str, ...]] = {
         "future-true",
         "future-mix",
         "finetune",
+        "seed-N",
+        "stage2-seed-N",
     ),
 }
-"""Known variant tokens per stage, in canonical order (``steps-N``: N >= 0 Euler steps)."""
+"""Known variant tokens per stage, in canonical order (``steps-N``: N >= 0 Euler steps; ``seed-N`` and
+``stage2-seed-N``: N >= 1, a training seed and the Stage 2 seed it builds on)."""
 
 FUTURE_SOURCES = ("imagined", "true", "mix")
 """What the Stage 3 refiner reads as the future in training (:attr:`Variant.future_source`)."""
@@ -85,7 +96,10 @@ MIX_TRUE_FRACTION = 0.5
 FINETUNE_FROM = "stage3"
 """``finetune``: the checkpoint whose refiner a fine-tuned Stage 3 variant starts from (the paper's refiner)."""
 
-_STEPS = re.compile(r"steps-(\d+)")
+_NUMBERED = {"steps-N": "proposal_steps", "seed-N": "seed", "stage2-seed-N": "stage2_seed"}
+"""The tokens that carry a number, and the :class:`Variant` field it sets."""
+
+_NUMBER = re.compile(r"(steps|seed|stage2-seed)-(\d+)")
 
 
 # -- variants ------------------------------------------------------------------------------
@@ -105,6 +119,8 @@ class Variant:
     future_true: bool = False
     future_mix: bool = False
     finetune: bool = False
+    seed: int | None = None
+    stage2_seed: int | None = None
 
     @property
     def tokens(self) -> tuple[str, ...]:
@@ -122,8 +138,10 @@ class Variant:
             "future-mix": self.future_mix,
             "finetune": self.finetune,
         }
+        numbers = {token: getattr(self, key) for token, key in _NUMBERED.items()}
+        flags.update({token: number is not None for token, number in numbers.items()})
         return tuple(
-            f"steps-{self.proposal_steps}" if t == "steps-N" else t for t in VARIANT_TOKENS[self.stage] if flags[t]
+            t.replace("N", str(numbers[t])) if t in numbers else t for t in VARIANT_TOKENS[self.stage] if flags[t]
         )
 
     @property
@@ -137,6 +155,33 @@ class Variant:
         return f"stage{self.stage}" + (f"-{self.name}" if self.name else "")
 
     @property
+    def upstream_checkpoint(self) -> str | None:
+        """The checkpoint whose frozen modules this stage trains on: Stage 2 ``stage1``; Stage 3 ``stage2``, or
+        ``stage2-seed-N`` for ``stage2-seed-N`` (``None`` for Stage 1, which starts from nothing or its
+        :attr:`init_checkpoint`)."""
+        if self.stage == 1:
+            return None
+        if self.stage == 2:
+            return "stage1"
+        return "stage2" if self.stage2_seed is None else f"stage2-seed-{self.stage2_seed}"
+
+    @property
+    def replicate(self) -> Variant:
+        """The variant without its seed tokens: what every seed of this one replicates."""
+        return dataclasses.replace(self, seed=None, stage2_seed=None)
+
+    def training_seed(self, base: int) -> int:
+        """The RNG seed this variant trains with, given the recipe's ``base`` seed: ``base`` itself without a
+        ``seed-N`` token, else a 63-bit seed hashed from (``base``, N, the Stage 2 seed), so no two replicates
+        share a stream (``stage3-seed-1`` and ``stage3-seed-1+stage2-seed-1`` neither)."""
+        from eva_lab.train.distributed import derive_seed
+
+        if self.seed is None:
+            return base
+        stream = "replicate" if self.stage2_seed is None else f"replicate-on-stage2-seed-{self.stage2_seed}"
+        return derive_seed(base, stream, self.seed)
+
+    @property
     def imagination_checkpoint(self) -> str | None:
         """The checkpoint whose world model imagines in Stage 3 (``None``: the Stage 2 world model itself)."""
         if self.wm_stage1:
@@ -146,10 +191,13 @@ class Variant:
     @property
     def init_checkpoint(self) -> str | None:
         """The checkpoint whose trained module this one starts from: Stage 1 ``onpolicy`` Stage 2's world model,
-        ``finetune`` :data:`FINETUNE_FROM`'s refiner (``None``: fresh weights)."""
+        ``finetune`` :data:`FINETUNE_FROM`'s refiner of the same seeds (``stage3-seed-1`` for
+        ``finetune+seed-1``; ``None``: fresh weights)."""
         if self.stage == 1 and self.onpolicy:
             return "stage2"
-        return FINETUNE_FROM if self.finetune else None
+        if not self.finetune:
+            return None
+        return Variant(stage=3, seed=self.seed, stage2_seed=self.stage2_seed).checkpoint_name
 
     @property
     def future_source(self) -> str:
@@ -194,10 +242,10 @@ def parse_variant(stage: int, text: str) -> Variant:
     tokens = [t.strip() for t in text.split("+")] if text.strip() else []
     fields: dict[str, object] = {}
     for token in tokens:
-        steps = _STEPS.fullmatch(token)
-        if steps and "steps-N" in known:
-            key, value = "proposal_steps", int(steps.group(1))
-        elif token in known and token != "steps-N":
+        number = _NUMBER.fullmatch(token)
+        if number and f"{number.group(1)}-N" in known:
+            key, value = _NUMBERED[f"{number.group(1)}-N"], int(number.group(2))
+        elif token in known and token not in _NUMBERED:
             key, value = token.replace("-", "_"), True
         else:
             allowed = ", ".join(known)
@@ -218,6 +266,31 @@ def parse_variant(stage: int, text: str) -> Variant:
 
 def _meaningless(variant: Variant) -> str:
     """Why ``variant``'s tokens do not combine into one experiment ('' when they do)."""
+    return _seed_problem(variant) or _combination_problem(variant)
+
+
+def _seed_problem(variant: Variant) -> str:
+    """Why ``variant``'s seed tokens do not name a replicate ('' when they do)."""
+    for token, number in (("seed", variant.seed), ("stage2-seed", variant.stage2_seed)):
+        if number == 0:
+            return f"{token}-0 is the run's own training seed; drop the token (seeds 1, 2, ... are the replicates)"
+    if variant.stage2_seed is None:
+        return ""
+    if variant.wm_onpolicy:
+        return (
+            "wm-onpolicy imagines with stage1-onpolicy, fine-tuned from the run's stage2, not from "
+            f"stage2-seed-{variant.stage2_seed}; drop one of them"
+        )
+    if variant.grounded:
+        return (
+            "the grounded futures are cached for the run's stage2 proposals, not for "
+            f"stage2-seed-{variant.stage2_seed}'s; drop one of them"
+        )
+    return ""
+
+
+def _combination_problem(variant: Variant) -> str:
+    """Why ``variant``'s other tokens do not combine into one experiment ('' when they do)."""
     wm = "wm-stage1" if variant.wm_stage1 else "wm-onpolicy" if variant.wm_onpolicy else ""
     future = "future-true" if variant.future_true else "future-mix" if variant.future_mix else ""
     if variant.wm_frozen and variant.raw_features:

@@ -1,0 +1,169 @@
+"""Training seeds as replicates: which checkpoints replicate a stage, and training them (docs/architecture.md,
+"Training seeds as replicates").
+
+A closed-loop interval over test starts holds episode noise only; retraining the same stage with
+another seed moves a success rate too. A *replicate* is one training of the compared models:
+
+* seed 0 is the run's own checkpoints (``stage2``, ``stage3``, ``stage3-no-future``, ...);
+* a Stage 3 seed k >= 1 retrains every compared Stage 3 variant with ``seed-k`` on the run's
+  ``stage2`` (``stage3-seed-k``, ``stage3-no-future+seed-k``);
+* a Stage 2 seed j >= 1 retrains Stage 2 (``stage2-seed-j``) and, on it, every compared Stage 3
+  variant with seed j (``stage3-seed-j+stage2-seed-j``), so the whole pipeline above Stage 1 is new.
+
+:func:`replicates` names them, :func:`train_replicates` trains the missing ones (each through
+:func:`eva_lab.train.pipeline.train_checkpoint`: a finished one is skipped, an interrupted one
+resumes from its saved state) and returns a :class:`ReplicateTraining`; :func:`found_replicates`
+lists the replicates whose checkpoints are all finished, whatever call trained them.
+Every replicate trains as many steps as its stage's main checkpoint.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from eva_lab.run import RunDir
+from eva_lab.train.load import complete_checkpoint, train_command
+from eva_lab.train.stages import Variant, parse_variant
+from eva_lab.validate import choice, int_in_range
+
+MAX_SEEDS = 100
+"""The most replicates (seed 0 included) one call trains."""
+
+
+@dataclass(frozen=True)
+class Replicate:
+    """One training of the compared models: its Stage 2 and Stage 3 seeds (0: the run's own) and checkpoints.
+
+    ``stage2`` is the Stage 2 checkpoint whose proposal is the Stage 2 row; ``stage3`` maps each compared
+    Stage 3 variant (``''``: the main model) to its checkpoint in this replicate.
+    """
+
+    stage2_seed: int
+    stage3_seed: int
+    stage2: str
+    stage3: dict[str, str]
+
+    @property
+    def label(self) -> str:
+        """``stage2 seed 0 / stage3 seed 2``: which training this is."""
+        return f"stage2 seed {self.stage2_seed} / stage3 seed {self.stage3_seed}"
+
+    @property
+    def checkpoints(self) -> list[str]:
+        """Every checkpoint of the replicate, Stage 2 first (the order they train in)."""
+        return [self.stage2, *self.stage3.values()]
+
+
+def _stage3(variant: str, seed: int, stage2_seed: int) -> str:
+    """The checkpoint of Stage 3 ``variant`` with these seeds (the combination checked by :func:`parse_variant`)."""
+    base = parse_variant(3, variant)
+    if base.seed is not None or base.stage2_seed is not None:
+        raise ValueError(f"compared variant {variant!r} must not name a seed; the replicates add seed-N themselves")
+    seeds = [f"seed-{seed}"] * bool(seed) + [f"stage2-seed-{stage2_seed}"] * bool(stage2_seed)
+    return parse_variant(3, "+".join([*base.tokens, *seeds])).checkpoint_name
+
+
+def replicate(stage2_seed: int, stage3_seed: int, variants: Sequence[str] = ("",)) -> Replicate:
+    """The replicate with these seeds of the Stage 3 ``variants`` (``''``: the main model); ``ValueError`` for a
+    variant that names a seed itself or is unknown."""
+    stage2 = "stage2" if not stage2_seed else Variant(stage=2, seed=stage2_seed).checkpoint_name
+    return Replicate(
+        stage2_seed, stage3_seed, stage2, {v: _stage3(v, stage3_seed, stage2_seed) for v in dict.fromkeys(variants)}
+    )
+
+
+def replicates(stage: int, seeds: int, variants: Sequence[str] = ("",)) -> list[Replicate]:
+    """Seeds 0 .. ``seeds`` - 1 of ``stage`` (3: Stage 3 seeds on the run's Stage 2; 2: Stage 2 seeds, each with
+    its own Stage 3 of the same seed), for the Stage 3 ``variants``; seed 0 is the run's own checkpoints."""
+    choice("stage", stage, (2, 3))
+    int_in_range("seeds", seeds, 1, MAX_SEEDS, "replicates, the run's own checkpoints counted as seed 0")
+    if isinstance(variants, str) or not variants:
+        raise ValueError(f"variants must name at least one Stage 3 variant ('' = the main model), got {variants!r}")
+    return [replicate(k if stage == 2 else 0, k, variants) for k in range(seeds)]
+
+
+@dataclass(frozen=True)
+class TrainedCheckpoint:
+    """One checkpoint of a replicate: whether this call trained it (else it was finished) and its wall time."""
+
+    name: str
+    trained: bool
+    wall_s: float
+
+
+@dataclass(frozen=True)
+class ReplicateTraining:
+    """What :func:`train_replicates` did: the replicates asked for and every checkpoint, in training order."""
+
+    run: Path
+    replicates: tuple[Replicate, ...]
+    checkpoints: tuple[TrainedCheckpoint, ...]
+
+    @property
+    def trained(self) -> list[str]:
+        return [c.name for c in self.checkpoints if c.trained]
+
+
+def _main_steps(run: RunDir, stage: int) -> int:
+    """Training steps of the run's main checkpoint of ``stage``; ``ValueError`` saying how to train it."""
+    sidecar = complete_checkpoint(run.root, f"stage{stage}")
+    if sidecar is None:
+        raise ValueError(
+            f"the replicates repeat the training of checkpoint 'stage{stage}', but {run.checkpoint(f'stage{stage}')} "
+            f"is missing or unfinished; train it first with {train_command(run.root, f'stage{stage}')}"
+        )
+    return int(sidecar["metadata"]["steps"])
+
+
+def train_replicates(
+    run: str | Path,
+    stage: int = 3,
+    seeds: int = 5,
+    variants: Sequence[str] = ("",),
+    device: str | None = None,
+    progress: bool = True,
+) -> ReplicateTraining:
+    """Train every checkpoint of :func:`replicates` that is not finished, each for its stage's main steps.
+
+    Seed 0's own checkpoints are trained too when missing (a compared variant such as ``stage3-no-future``
+    that the run has not trained yet); ``stage2`` and ``stage3`` must exist. Resumable: a finished
+    checkpoint is skipped, an interrupted one continues from its saved state.
+    """
+    from eva_lab.train.pipeline import train_checkpoint
+
+    wanted = replicates(stage, seeds, variants)
+    run_dir = RunDir(run)
+    steps = {s: _main_steps(run_dir, s) for s in (2, 3)}
+    names = list(dict.fromkeys(name for r in wanted for name in r.checkpoints))
+    done = []
+    for name in tqdm(names, desc="replicates", unit="checkpoint", disable=not progress):
+        start = time.perf_counter()
+        stage_of = int(name[len("stage")])
+        variant = name.split("-", 1)[1] if "-" in name else ""
+        result = train_checkpoint(run_dir.root, stage=stage_of, variant=variant, steps=steps[stage_of], device=device)
+        done.append(TrainedCheckpoint(name, not result.skipped, time.perf_counter() - start))
+    return ReplicateTraining(run_dir.root, tuple(wanted), tuple(done))
+
+
+def found_replicates(run: str | Path, variants: Sequence[str] = ("",)) -> list[Replicate]:
+    """Every replicate of the Stage 3 ``variants`` whose checkpoints are all finished on disk, seed 0 first.
+
+    A Stage 3 seed k counts on the run's Stage 2 (``stage3-seed-k``), a Stage 2 seed j with its own Stage 3
+    of seed j (``stage3-seed-j+stage2-seed-j``); other combinations are not replicates of this design.
+    """
+    run_dir = RunDir(run)
+    seeds: set[tuple[int, int]] = {(0, 0)}
+    for sidecar in sorted(run_dir.checkpoints.glob("stage3-*.json")) if run_dir.checkpoints.is_dir() else []:
+        try:
+            chosen = parse_variant(3, sidecar.stem[len("stage3-") :])
+        except ValueError:
+            continue  # not a training checkpoint name
+        if chosen.seed is not None and chosen.stage2_seed in (None, chosen.seed):
+            seeds.add((chosen.stage2_seed or 0, chosen.seed))
+    found = [replicate(j, k, variants) for j, k in sorted(seeds)]
+    return [r for r in found if all(complete_checkpoint(run_dir.root, name) for name in r.checkpoints)]
