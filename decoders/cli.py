@@ -180,7 +180,7 @@ def curve(
     out: Path | None = None,
     decoder_cache: Path | None = None,
 ) -> int:
-    """Held-out ceiling SSIM per view of short decoders against width and steps (JSON + PNG, for the README).
+    """Held-out ceiling SSIM per view of short decoders against width and steps (JSON + PNG).
 
     Trains one fresh decoder per (width, steps) on the cached decoder's training frames (rendered
     first if missing) and measures it on the decoder's own held-out frames; finished points are kept

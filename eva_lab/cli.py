@@ -6,7 +6,8 @@ user's own package can add a command the same way. An entry point names either a
 whose typed signature becomes the command's flags through tyro, or a ``dict`` of such
 functions, which becomes a group of sub-subcommands (``eva-lab probe heatmap ...``).
 
-Only the chosen command's module is imported, so ``eva-lab --help`` stays instant. A command
+Only the chosen command's module is imported, so ``eva-lab --help`` stays instant: it lists each
+command's one line, grouped the way a user works (:mod:`eva_lab.usage`). A command
 that rejects its input with ``ValueError`` (the project's convention for bad values and bad
 files: the message names the value or file, what was expected and how to recover) or meets an
 ``OSError`` (an unreadable or unwritable path) ends with that message on one line of stderr and
@@ -20,6 +21,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Sequence
 from importlib.metadata import EntryPoint, entry_points
+
+from eva_lab.usage import usage
 
 GROUP = "eva_lab.commands"
 
@@ -58,15 +61,6 @@ def run(name: str, args: Sequence[str]) -> object:
     return tyro.cli(target, args=list(args), prog=prog)
 
 
-def _usage() -> str:
-    lines = ["usage: eva-lab COMMAND [ARGS...]", "", "commands:"]
-    for name, ep in sorted(commands().items()):
-        lines.append(f"  {name:<10} {ep.value}")
-    lines.append("")
-    lines.append("Run `eva-lab COMMAND --help` for a command's flags.")
-    return "\n".join(lines)
-
-
 def _one_line(err: BaseException) -> str:
     """The error's message on one line (an OS error keeps its file name and reason)."""
     return " ".join(str(err).split())
@@ -75,7 +69,7 @@ def _one_line(err: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
-        print(_usage())
+        print(usage(commands()))
         return 0
     try:
         result = run(argv[0], argv[1:])

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 import re
 import subprocess
 import sys
+from importlib.metadata import EntryPoint
 from pathlib import Path
 
 import pytest
@@ -33,8 +35,54 @@ def test_module_help_and_no_arguments_print_the_usage(capsys):
     )
     assert result.returncode == 0 and "usage: eva-lab COMMAND" in result.stdout
     assert main([]) == 0
-    assert "eva_lab.model.summary:info" in capsys.readouterr().out
+    assert capsys.readouterr().out == result.stdout
+    assert "eva_lab.model.summary:info" not in result.stdout  # what a command does, not where it lives
     assert "info" in commands()
+
+
+def _loaded_lines(name: str) -> dict[str, str]:
+    """The reference: each command's (or sub-command's) first docstring line, from the imported object."""
+    target = commands()[name].load()
+    members = target.items() if isinstance(target, dict) else [(None, target)]
+    return {" ".join(filter(None, (name, sub))): inspect.getdoc(f).splitlines()[0] for sub, f in members}
+
+
+def test_help_gives_each_command_its_docstrings_first_line_grouped_in_the_users_order():
+    from eva_lab.usage import GROUPS, OTHER, describe, usage
+
+    available = commands()
+    page = usage(available)
+    groups = [line[:-1] for line in page.splitlines() if line and not line.startswith((" ", "usage", "Run "))]
+    assert groups == [group for group, names in GROUPS if any(name in available for name in names)]
+    assert OTHER not in groups  # every command of the project has its step
+    for name in available:
+        lines = describe(available[name])
+        assert lines == _loaded_lines(name)  # read from the source without importing = the imported docstring
+        for command, line in lines.items():
+            assert line.endswith((".", "?")), f"{command}: the first docstring line is not a whole sentence"
+            assert f"  {command:<18} {line}" in page
+
+
+def test_help_imports_no_command_module():
+    code = (
+        "import sys; from eva_lab.cli import main; main(['--help']); "
+        "print(sorted(m for m in ('torch', 'probes.cli', 'mujoco', 'tyro') if m in sys.modules))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[-1] == "[]"
+
+
+def test_another_packages_command_is_listed_under_other_with_its_docstring(monkeypatch, capsys):
+    import eva_lab.cli
+    from eva_lab.cli import GROUP
+
+    mine = EntryPoint(name="mine", value="json:dumps", group=GROUP)
+    monkeypatch.setattr(eva_lab.cli, "commands", lambda: {"mine": mine, "info": commands()["info"]})
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.index("start:") < out.index("other:")
+    assert f"  {'mine':<18} {inspect.getdoc(json.dumps).splitlines()[0]}" in out.split("other:")[1]
 
 
 def test_unknown_command_exits_2_with_one_line_naming_the_known_ones(capsys):

@@ -221,8 +221,10 @@ def bench(
     json: bool = False,
     device: str = "cpu",
 ) -> int:
-    """Time one ω-EVA decision: naive path (two full world-model passes, K/V recomputed each
-    Euler step) versus fast path (current branch once, cached K/V), per phase.
+    """Time one ω-EVA decision per phase, naive path versus fast path (cached keys and values).
+
+    The naive path runs two full world-model passes and recomputes K/V at each Euler step; the
+    fast path runs the current branch once and caches its K/V.
 
     Builds a random-initialised model of the preset, runs warm-up decisions, then alternates
     naive and fast decisions and reports per-phase medians, the total speed-up and whether
