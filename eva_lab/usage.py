@@ -18,7 +18,7 @@ from pathlib import Path
 GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("start", ("demo", "info")),
     ("get data", ("collect", "import", "encode")),
-    ("train", ("train", "decoder")),
+    ("train", ("train", "replicate", "decoder")),
     ("evaluate", ("eval",)),
     ("look", ("dashboard", "record")),
     ("measure", ("probe", "study", "bench")),
