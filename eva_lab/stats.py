@@ -1,0 +1,551 @@
+"""Every statistic eva-lab reports, in one module (docs/architecture.md, "Statistics").
+
+Rates. A success rate carries n, the count and a 95% Wilson score interval (:class:`SuccessRate`);
+the Wilson bounds are vectorised NumPy (:func:`wilson_bounds`, equal to
+``scipy.stats.binomtest(k, n).proportion_ci(method="wilson")``, which is scalar only).
+
+Paired binary comparisons (two policies on the same seeded starts, :func:`paired_comparison`).
+The test is the exact McNemar test: the discordant pairs under the null are Binomial(b + c, 1/2),
+``scipy.stats.binomtest`` gives the two-sided p-value. The interval of the difference in rates is
+Newcombe's hybrid score interval for paired data (Newcombe 1998, method 10; :func:`newcombe_bounds`):
+it combines the two Wilson intervals with the phi correlation of the pairs, stays in [-1, 1], is
+informative at 0 or all discordant pairs one way, and its coverage is checked by simulation in
+``tests/test_stats.py`` (>= 0.93 in every cell, <= 0.98 on average, n = 80). The percentile
+bootstrap of 0/1 pairs was dropped: four discordant pairs all one way excluded 0 although the exact
+p is 0.125. No library ships the Newcombe interval (statsmodels is not a dependency), so it is
+written here from the paper's formulas. Newcombe's interval is a score interval, a little less
+conservative than the exact test, so the two can disagree when b + c is small: a verdict
+(:func:`distinguishable`) needs both, the exact (adjusted) p < 0.05 *and* the interval excluding 0,
+and :func:`verdict_text` says which one fails. The exact test rejecting while the interval covers 0
+does not occur for n <= 80 (tested over every table).
+
+Resampling (:func:`cluster_bootstrap`, :func:`paired_mean_difference`, :func:`two_sample_bootstrap`):
+the unit is the episode, never the frame or decision inside it; frames of one episode are
+correlated, so resampling frames gives intervals that are too narrow. A cluster bootstrap resamples
+whole episodes with replacement and pools their values (percentile interval). Training seeds are a
+level above (:func:`hierarchical_bootstrap`: seeds, then starts within each chosen seed), and
+:func:`variance_decomposition` splits the spread into seed and episode parts (one-way random
+effects, method of moments). ``scipy.stats.bootstrap`` resamples observations, not clusters, and
+has no nested form, so these are written here in NumPy.
+
+Multiplicity (:func:`holm`): every table of two or more comparisons against one reference is a
+family; its p-values are Holm-adjusted (step-down, strong family-wise error control). SciPy has only
+the Benjamini-Hochberg rate (``scipy.stats.false_discovery_control``), so Holm is written by hand.
+
+Power (:func:`paired_power`, :func:`paired_mde`, :func:`required_starts`): the power of the exact
+McNemar test, computed exactly under one model: the discordance rate stays at the measured one and
+the difference moves the split of the discordant pairs (the number of discordant pairs is
+Binomial(n, discordance), the split Binomial(m, (1 + difference / discordance) / 2)).
+
+Every function refuses an empty sample with a ``ValueError``: a rate of no episodes is undefined.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from statistics import NormalDist
+
+import numpy as np
+from scipy import stats as scipy_stats
+
+from eva_lab.validate import is_int, is_number, non_negative_int, positive_int
+
+ALPHA = 0.05
+"""The level every verdict uses (family-wise, after Holm adjustment)."""
+
+NEWCOMBE = "Newcombe hybrid score (method 10)"
+CLUSTER = "percentile bootstrap over episodes"
+HIERARCHICAL = "hierarchical percentile bootstrap (training seeds, then starts)"
+
+
+def _check_confidence(confidence: float) -> float:
+    if not (is_number(confidence) and 0.0 < confidence < 1.0):
+        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
+    return float(confidence)
+
+
+def _z(confidence: float) -> float:
+    return NormalDist().inv_cdf(0.5 + _check_confidence(confidence) / 2.0)
+
+
+def _binary(name: str, values: Sequence[int] | np.ndarray) -> np.ndarray:
+    array = np.asarray(values)
+    if array.ndim != 1:
+        raise ValueError(f"{name} must be a 1-D array of 0/1 outcomes, got shape {array.shape}")
+    if array.size and not np.isin(array, (0, 1)).all():
+        raise ValueError(f"{name} must hold only 0/1 (or bool) outcomes, got values {sorted(set(array.tolist()))}")
+    return array.astype(np.int64)
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A point estimate with its interval [low, high]: ``n`` values, ``clusters`` resampled units
+    (episodes or training seeds; None for a closed-form interval), the ``method`` and ``confidence``.
+
+    :meth:`to_dict` stores the point as ``mean`` (the key every result file reads).
+    """
+
+    point: float
+    low: float
+    high: float
+    n: int
+    method: str
+    clusters: int | None = None
+    confidence: float = 0.95
+
+    def excludes_zero(self) -> bool:
+        return self.low > 0.0 or self.high < 0.0
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        return {"mean": out.pop("point"), **out}
+
+
+# --- rates ---------------------------------------------------------------------------------------
+
+
+def wilson_bounds(successes: np.ndarray, n: np.ndarray, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised Wilson score bounds of ``successes`` out of ``n`` (arrays of one shape, n > 0)."""
+    z = _z(confidence)
+    k, m = np.asarray(successes, dtype=np.float64), np.asarray(n, dtype=np.float64)
+    p = k / m
+    denom = 1.0 + z * z / m
+    centre = (p + z * z / (2.0 * m)) / denom
+    half = z * np.sqrt(p * (1.0 - p) / m + z * z / (4.0 * m * m)) / denom
+    return np.maximum(0.0, centre - half), np.minimum(1.0, centre + half)
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The Wilson score interval for ``successes`` out of ``n`` Bernoulli trials.
+
+    Unlike the normal (Wald) interval it stays inside [0, 1] and is informative at 0/n and n/n,
+    which small closed-loop evaluations hit often. 8/10 at 95% gives (0.490, 0.943).
+    """
+    _check_confidence(confidence)
+    if not (is_int(n) and n > 0):
+        raise ValueError(
+            f"n must be a positive number of trials, got {n!r}; a success rate of no episodes is undefined"
+        )
+    if not (is_int(successes) and 0 <= successes <= n):
+        raise ValueError(f"successes must be an integer in [0, n={n}], got {successes!r}")
+    low, high = wilson_bounds(np.array(successes), np.array(n), confidence)
+    return float(low), float(high)
+
+
+@dataclass(frozen=True)
+class SuccessRate:
+    """n episodes, how many succeeded, the rate and its Wilson interval [low, high]."""
+
+    n: int
+    successes: int
+    rate: float
+    low: float
+    high: float
+
+    @classmethod
+    def of(cls, outcomes: Sequence[int] | np.ndarray, confidence: float = 0.95) -> SuccessRate:
+        """The rate of a sequence of 0/1 (or bool) episode outcomes."""
+        values = _binary("outcomes", outcomes)
+        return cls.from_counts(int(values.sum()), int(values.size), confidence)
+
+    @classmethod
+    def from_counts(cls, successes: int, n: int, confidence: float = 0.95) -> SuccessRate:
+        low, high = wilson_interval(successes, n, confidence)
+        return cls(n=n, successes=successes, rate=successes / n, low=low, high=high)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def __str__(self) -> str:
+        return f"{self.rate:.1%} ({self.successes}/{self.n}, 95% CI {self.low:.1%}-{self.high:.1%})"
+
+
+# --- paired binary comparisons -------------------------------------------------------------------
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value for ``b`` and ``c`` discordant pairs (``scipy.stats.binomtest``).
+
+    Under the null each discordant pair goes either way with probability 1/2; b = c = 0 gives 1.
+    b=1, c=6 gives 0.125.
+    """
+    for name, value in (("b", b), ("c", c)):
+        if not (is_int(value) and value >= 0):
+            raise ValueError(f"{name} must be a non-negative count of discordant pairs, got {value!r}")
+    if b + c == 0:
+        return 1.0
+    return float(scipy_stats.binomtest(int(b), int(b + c), 0.5).pvalue)
+
+
+def newcombe_bounds(
+    both: np.ndarray, only_a: np.ndarray, only_b: np.ndarray, neither: np.ndarray, confidence: float = 0.95
+) -> tuple[np.ndarray, np.ndarray]:
+    """Newcombe's hybrid score interval (1998, method 10) of rate B - rate A, vectorised over tables.
+
+    With Wilson bounds (l_a, u_a), (l_b, u_b) of the two rates and phi the correlation of the pairs
+    (0 when a margin is empty): low = d - sqrt((p_b - l_b)^2 - 2 phi (p_b - l_b)(u_a - p_a) + (u_a - p_a)^2),
+    high = d + sqrt((u_b - p_b)^2 - 2 phi (u_b - p_b)(p_a - l_a) + (p_a - l_a)^2).
+    """
+    both, only_a, only_b, neither = (np.asarray(x, dtype=np.float64) for x in (both, only_a, only_b, neither))
+    n = both + only_a + only_b + neither
+    rate_a, rate_b = (both + only_a) / n, (both + only_b) / n
+    low_a, high_a = wilson_bounds(both + only_a, n, confidence)
+    low_b, high_b = wilson_bounds(both + only_b, n, confidence)
+    margins = (both + only_a) * (only_b + neither) * (both + only_b) * (only_a + neither)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        phi = np.where(margins > 0, (both * neither - only_a * only_b) / np.sqrt(margins), 0.0)
+    d = rate_b - rate_a
+    below = (rate_b - low_b) ** 2 - 2.0 * phi * (rate_b - low_b) * (high_a - rate_a) + (high_a - rate_a) ** 2
+    above = (high_b - rate_b) ** 2 - 2.0 * phi * (high_b - rate_b) * (rate_a - low_a) + (rate_a - low_a) ** 2
+    return np.maximum(-1.0, d - np.sqrt(np.maximum(below, 0.0))), np.minimum(1.0, d + np.sqrt(np.maximum(above, 0.0)))
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """Policy A against policy B on the same n starts (A = Stage 2 proposal, B = Stage 3 refined).
+
+    ``only_a`` / ``only_b`` are the discordant pairs; ``difference`` = rate B - rate A with its
+    Newcombe interval [low, high] (``method``); ``mcnemar_p`` is the exact test of only_a against only_b.
+    """
+
+    n: int
+    both: int
+    only_a: int
+    only_b: int
+    neither: int
+    a: SuccessRate
+    b: SuccessRate
+    difference: float
+    low: float
+    high: float
+    mcnemar_p: float
+    method: str = NEWCOMBE
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def paired_comparison(
+    a_results: Sequence[int] | np.ndarray, b_results: Sequence[int] | np.ndarray, confidence: float = 0.95
+) -> PairedComparison:
+    """Both-solved / only-A / only-B / neither counts, the exact McNemar p and the Newcombe interval.
+
+    ``a_results[i]`` and ``b_results[i]`` must be outcomes of the same seeded start.
+    """
+    x, y = _binary("a_results", a_results), _binary("b_results", b_results)
+    if x.shape != y.shape:
+        raise ValueError(f"paired results must have the same length, got {x.size} and {y.size}")
+    if x.size == 0:
+        raise ValueError("paired_comparison needs at least one paired start, got none")
+    counts = [int(((x == i) & (y == j)).sum()) for i, j in ((1, 1), (1, 0), (0, 1), (0, 0))]
+    low, high = newcombe_bounds(*(np.array(c) for c in counts), confidence=confidence)
+    return PairedComparison(
+        n=int(x.size),
+        both=counts[0],
+        only_a=counts[1],
+        only_b=counts[2],
+        neither=counts[3],
+        a=SuccessRate.of(x, confidence),
+        b=SuccessRate.of(y, confidence),
+        difference=float(y.mean() - x.mean()),
+        low=float(low),
+        high=float(high),
+        mcnemar_p=mcnemar_exact(counts[1], counts[2]),
+    )
+
+
+def distinguishable(paired: dict, p_adjusted: float | None = None) -> bool:
+    """A paired comparison (``PairedComparison.to_dict()``) is a finding only when the exact test,
+    Holm-adjusted where it is one of a family (``p_adjusted``), gives p < 0.05 *and* its interval excludes 0."""
+    p = paired["mcnemar_p"] if p_adjusted is None else p_adjusted
+    return p < ALPHA and (paired["low"] > 0.0 or paired["high"] < 0.0)
+
+
+def verdict_text(paired: dict, p_adjusted: float | None = None, family: int = 1) -> str:
+    """``distinguishable (exact p = 0.003, Holm-adjusted over 5 comparisons)`` or why it is not."""
+    p = paired["mcnemar_p"] if p_adjusted is None else p_adjusted
+    which = f"Holm-adjusted over {family} comparisons" if family > 1 else "exact McNemar"
+    if distinguishable(paired, p_adjusted):
+        return f"distinguishable (p = {p_text(p)}, {which})"
+    if p < ALPHA:
+        return f"not distinguishable at n = {paired['n']} (p = {p_text(p)}, {which}, but the interval covers 0)"
+    return f"not distinguishable at n = {paired['n']} (p = {p_text(p)}, {which})"
+
+
+# --- multiplicity --------------------------------------------------------------------------------
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values, in the input order (strong family-wise error control).
+
+    Sorted ascending, the i-th smallest (i from 0) becomes max over j <= i of min(1, (m - j) p_(j)).
+    [0.01, 0.04, 0.03] gives [0.03, 0.06, 0.06].
+    """
+    p = np.asarray(pvalues, dtype=np.float64)
+    if p.ndim != 1 or p.size == 0:
+        raise ValueError(f"holm needs a non-empty 1-D list of p-values, got shape {p.shape}")
+    if not np.all((p >= 0.0) & (p <= 1.0)):
+        raise ValueError(f"p-values must lie in [0, 1], got {p.tolist()}")
+    order = np.argsort(p, kind="stable")
+    scaled = np.minimum(1.0, (p.size - np.arange(p.size)) * p[order])
+    adjusted = np.empty_like(p)
+    adjusted[order] = np.maximum.accumulate(scaled)
+    return adjusted.tolist()
+
+
+# --- power ---------------------------------------------------------------------------------------
+
+
+def _discordance(discordance: float) -> float:
+    if not (is_number(discordance) and 0.0 < discordance <= 1.0):
+        raise ValueError(f"discordance must be a rate in (0, 1] (discordant pairs / starts), got {discordance!r}")
+    return float(discordance)
+
+
+def _level(name: str, value: float) -> float:
+    if not (is_number(value) and 0.0 < value < 1.0):
+        raise ValueError(f"{name} must be a number in (0, 1), got {value!r}")
+    return float(value)
+
+
+def paired_power(n: int, discordance: float, difference: float, alpha: float = ALPHA) -> float:
+    """The power of the two-sided exact McNemar test at level ``alpha`` on ``n`` starts (model: module docstring).
+
+    Given m discordant pairs the test rejects when the smaller side has at most k_m pairs, k_m the
+    largest k with 2 P(Bin(m, 1/2) <= k) <= alpha.
+    """
+    positive_int("n", n)
+    rate = _discordance(discordance)
+    if not (is_number(difference) and abs(difference) <= rate):
+        raise ValueError(f"difference must be at most the discordance {rate} in size, got {difference!r}")
+    m = np.arange(n + 1)
+    k = np.arange(n + 1)
+    tails = 2.0 * scipy_stats.binom.cdf(k[None, :], m[:, None], 0.5)
+    critical = np.where(k[None, :] <= m[:, None], tails <= _level("alpha", alpha), False).sum(axis=1) - 1
+    theta = (1.0 + abs(difference) / rate) / 2.0
+    reject = scipy_stats.binom.cdf(critical, m, theta) + scipy_stats.binom.sf(m - critical - 1, m, theta)
+    reject = np.where(critical >= 0, reject, 0.0)
+    return float(np.sum(scipy_stats.binom.pmf(m, n, rate) * reject))
+
+
+def paired_mde(n: int, discordance: float, alpha: float = ALPHA, power: float = 0.8) -> float:
+    """The smallest difference in success rate the exact McNemar test detects with ``power`` at this
+    ``n`` and ``discordance`` (bisection on :func:`paired_power`); ``inf`` when even all discordant
+    pairs one way would not be detected."""
+    target, rate = _level("power", power), _discordance(discordance)
+    if paired_power(n, rate, rate, alpha) < target:
+        return float("inf")
+    low, high = 0.0, rate
+    for _ in range(40):
+        mid = (low + high) / 2.0
+        low, high = (low, mid) if paired_power(n, rate, mid, alpha) >= target else (mid, high)
+    return high
+
+
+def required_starts(mde: float, discordance: float, alpha: float = ALPHA, power: float = 0.8) -> int:
+    """The fewest paired starts at which the exact McNemar test detects ``mde`` with ``power``.
+
+    Starts from Connor's normal approximation (1987) and scans upward until :func:`paired_power`
+    reaches the target (the exact test's power is not monotone in n, so the first n that reaches it).
+    """
+    rate, target = _discordance(discordance), _level("power", power)
+    if not (is_number(mde) and 0.0 < mde <= rate):
+        raise ValueError(f"mde must be a difference in (0, discordance = {rate}], got {mde!r}")
+    z_a, z_b = NormalDist().inv_cdf(1.0 - _level("alpha", alpha) / 2.0), NormalDist().inv_cdf(target)
+    approx = (z_a * np.sqrt(rate) + z_b * np.sqrt(rate - mde * mde)) ** 2 / (mde * mde)
+    n = max(1, int(0.5 * approx))
+    while paired_power(n, rate, mde, alpha) < target:
+        n += 1
+    return n
+
+
+# --- resampling ----------------------------------------------------------------------------------
+
+
+def _percentile(point: float, boot: np.ndarray, confidence: float) -> tuple[float, float]:
+    alpha = (1.0 - _check_confidence(confidence)) / 2.0
+    low, high = np.quantile(boot, [alpha, 1.0 - alpha])
+    return float(min(low, point)), float(max(high, point))
+
+
+def _values(name: str, values: Sequence[float] | np.ndarray) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim != 1 or array.size == 0:
+        raise ValueError(f"{name} must be a non-empty 1-D array of numbers, got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} must be finite, got {int((~np.isfinite(array)).sum())} non-finite value(s)")
+    return array
+
+
+def cluster_resamples(clusters: Sequence | np.ndarray, n_boot: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(weights, ids)``: for each of ``n_boot`` resamples of the distinct clusters (with replacement),
+    how many times each value is drawn, ``(n_boot, n_values)``; ``ids`` index each value's cluster."""
+    positive_int("n_boot", n_boot)
+    non_negative_int("seed", seed)
+    _, ids = np.unique(np.asarray(clusters), return_inverse=True)
+    ids = ids.reshape(-1)
+    k = int(ids.max()) + 1
+    picks = np.random.default_rng(seed).integers(0, k, size=(n_boot, k))
+    counts = np.stack([np.bincount(row, minlength=k) for row in picks])
+    return counts[:, ids].astype(np.float64), ids
+
+
+def cluster_bootstrap(
+    values: Sequence[float] | np.ndarray,
+    clusters: Sequence | np.ndarray | None = None,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    confidence: float = 0.95,
+    statistic: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+) -> Interval:
+    """The mean of ``values`` with a percentile interval resampling whole clusters (episodes).
+
+    ``clusters[i]`` names the episode of ``values[i]`` (None: every value its own cluster). A resample
+    draws as many clusters as there are, with replacement, and pools their values; ``statistic``
+    (weights ``(n_boot, n)``, values ``(n,)``) -> ``(n_boot,)`` replaces the weighted mean.
+    """
+    x = _values("values", values)
+    keys = np.arange(x.size) if clusters is None else np.asarray(clusters)
+    if keys.shape[0] != x.size:
+        raise ValueError(f"clusters must name one episode per value, got {keys.shape[0]} for {x.size} values")
+    weights, ids = cluster_resamples(keys, n_boot, seed)
+    if statistic is None:
+        boot = weights @ x / weights.sum(axis=1)
+        point = float(x.mean())
+    else:
+        boot = statistic(weights, x)
+        point = float(statistic(np.ones((1, x.size)), x)[0])
+    low, high = _percentile(point, boot, confidence)
+    return Interval(point, low, high, int(x.size), CLUSTER, int(ids.max()) + 1, confidence)
+
+
+def episode_means_interval(
+    per_episode: Sequence[Sequence[float]], n_boot: int = 10_000, seed: int = 0, confidence: float = 0.95
+) -> Interval:
+    """Values grouped by episode (one list per episode; empty ones skipped): :func:`cluster_bootstrap`."""
+    groups = [np.asarray(v, dtype=np.float64).reshape(-1) for v in per_episode]
+    groups = [g for g in groups if g.size]
+    if not groups:
+        raise ValueError("episode_means_interval needs at least one episode with a value, got none")
+    keys = np.concatenate([np.full(g.size, i) for i, g in enumerate(groups)])
+    return cluster_bootstrap(np.concatenate(groups), keys, n_boot, seed, confidence)
+
+
+def paired_mean_difference(
+    a: Sequence[float] | np.ndarray,
+    b: Sequence[float] | np.ndarray,
+    clusters: Sequence | np.ndarray | None = None,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    confidence: float = 0.95,
+) -> Interval:
+    """``mean(b - a)`` of paired values, resampling the pairs by cluster (episode) together."""
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if x.ndim != 1 or x.shape != y.shape or x.size == 0:
+        raise ValueError(
+            f"paired values must be two non-empty 1-D arrays of one length, got shapes {x.shape} and {y.shape}"
+        )
+    return cluster_bootstrap(y - x, clusters, n_boot, seed, confidence)
+
+
+def two_sample_bootstrap(
+    a: Sequence[float] | np.ndarray,
+    a_clusters: Sequence | np.ndarray,
+    b: Sequence[float] | np.ndarray,
+    b_clusters: Sequence | np.ndarray,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    confidence: float = 0.95,
+) -> Interval:
+    """``mean(b) - mean(a)`` of two independent samples, each resampled by its own clusters."""
+    x, y = _values("a", a), _values("b", b)
+    wa, _ = cluster_resamples(a_clusters, n_boot, seed)
+    wb, _ = cluster_resamples(b_clusters, n_boot, seed + 1)
+    boot = wb @ y / wb.sum(axis=1) - wa @ x / wa.sum(axis=1)
+    point = float(y.mean() - x.mean())
+    low, high = _percentile(point, boot, confidence)
+    clusters = len(np.unique(np.asarray(a_clusters))) + len(np.unique(np.asarray(b_clusters)))
+    return Interval(point, low, high, int(x.size + y.size), CLUSTER, clusters, confidence)
+
+
+def hierarchical_bootstrap(
+    diffs_by_seed: Sequence[np.ndarray], n_boot: int = 10_000, seed: int = 0, confidence: float = 0.95
+) -> Interval:
+    """The mean of per-seed means, with a two-level percentile interval.
+
+    ``diffs_by_seed[i]`` holds one value per start for training seed i (e.g. paired success
+    differences in {-1, 0, 1}). A resample draws as many seeds as there are, with replacement, then
+    for each drawn seed as many of its starts, with replacement; its statistic is the mean of the
+    drawn seeds' means. So the interval holds training noise as well as episode noise.
+    """
+    groups = [_values(f"diffs_by_seed[{i}]", v) for i, v in enumerate(diffs_by_seed)]
+    if not groups:
+        raise ValueError("hierarchical_bootstrap needs at least one training seed, got none")
+    positive_int("n_boot", n_boot)
+    rng = np.random.default_rng(non_negative_int("seed", seed))
+    picks = rng.integers(0, len(groups), size=(n_boot, len(groups)))
+    means = np.empty(picks.shape)
+    for i, g in enumerate(groups):
+        chosen = picks == i
+        draws = g[rng.integers(0, g.size, size=(int(chosen.sum()), g.size))]
+        means[chosen] = draws.mean(axis=1)
+    point = float(np.mean([g.mean() for g in groups]))
+    low, high = _percentile(point, means.mean(axis=1), confidence)
+    return Interval(point, low, high, int(sum(g.size for g in groups)), HIERARCHICAL, len(groups), confidence)
+
+
+@dataclass(frozen=True)
+class VarianceShare:
+    """How much of the spread of per-start values is the training seed and how much the episodes.
+
+    ``seed_variance``: between-seed variance component; ``episode_variance``: within-seed;
+    ``seed_share`` = seed / (seed + episode), 0 when both are 0.
+    """
+
+    seed_variance: float
+    episode_variance: float
+    seed_share: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def variance_decomposition(values_by_seed: Sequence[np.ndarray]) -> VarianceShare:
+    """One-way random-effects variance components by the method of moments (unbalanced ANOVA).
+
+    MSB = sum n_i (m_i - m)^2 / (k - 1), MSW = sum (x - m_i)^2 / (N - k),
+    n0 = (N - sum n_i^2 / N) / (k - 1); seed variance = max(0, (MSB - MSW) / n0), episode variance = MSW.
+    """
+    groups = [_values(f"values_by_seed[{i}]", v) for i, v in enumerate(values_by_seed)]
+    k, total = len(groups), sum(g.size for g in groups)
+    if k < 2 or total <= k:
+        raise ValueError(
+            f"variance_decomposition needs >= 2 seeds and more values than seeds, got {k} seeds, {total} values"
+        )
+    sizes = np.array([g.size for g in groups], dtype=np.float64)
+    means = np.array([g.mean() for g in groups])
+    grand = float(np.concatenate(groups).mean())
+    msb = float(np.sum(sizes * (means - grand) ** 2) / (k - 1))
+    msw = float(sum(np.sum((g - g.mean()) ** 2) for g in groups) / (total - k))
+    n0 = (total - np.sum(sizes**2) / total) / (k - 1)
+    seed_var = max(0.0, (msb - msw) / n0)
+    whole = seed_var + msw
+    return VarianceShare(seed_var, msw, seed_var / whole if whole > 0 else 0.0)
+
+
+# --- formatting ----------------------------------------------------------------------------------
+
+
+def p_text(p: float) -> str:
+    """``0.0074``, ``0.049``, ``< 0.0001``: a p-value to two significant digits."""
+    return "< 0.0001" if p < 1e-4 else f"{p:.2g}"
+
+
+def interval_text(stats: dict | None, digits: int = 3, sign: bool = False) -> str:
+    """``0.123 [0.100, 0.150]`` from a dict with ``mean``, ``low``, ``high``; an em dash for None or no mean."""
+    if not stats or stats.get("mean") is None:
+        return "—"
+    spec = f"{'+' if sign else ''}.{digits}f"
+    return f"{stats['mean']:{spec}} [{stats['low']:{spec}}, {stats['high']:{spec}}]"
+
