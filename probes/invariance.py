@@ -73,10 +73,6 @@ class ComparisonStats:
     differing_frames: int
     first_offender: OffendingFrame | None = None
 
-    @property
-    def identical(self) -> bool:
-        return self.differing_frames == 0
-
 
 @dataclass
 class CheckpointInvariance:

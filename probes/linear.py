@@ -497,7 +497,13 @@ def linear_measurement(
     max_train_frames: int | None = None,
     progress: bool = True,
 ) -> tuple[LinearResult, dict[str, dict[str, dict[str, np.ndarray]]]]:
-    """:func:`measure_linear`'s result and the held-out predictions ``[quantity][rep] = {"true", "pred"}`` (cm)."""
+    """Linear probes from every representation to every simulator quantity (module docstring); prints nothing.
+
+    Returns the result and the held-out predictions ``[quantity][rep] = {"true", "pred"}`` (cm).
+    ``folds``: CV folds over training episodes (at most one per episode); ``alphas``: the ridge
+    penalties tried; ``components``: k of the PCA; ``seed``: folds, PCA, random floor and bootstrap;
+    ``max_train_frames``: fit on at most this many training frames, evenly spaced (all by default).
+    """
     settings = {
         "folds": int_at_least("folds", folds, 2, "at least 2 folds"),
         "alphas": check_alphas(alphas),
@@ -537,26 +543,6 @@ def linear_measurement(
         provenance=provenance(run, config, sidecars, seed),
     )
     return result, predictions
-
-
-def measure_linear(
-    run_dir: str | Path,
-    stage1: str = "stage1",
-    stage2: str = "stage2",
-    folds: int = 5,
-    alphas: Sequence[float] = DEFAULT_ALPHAS,
-    components: int = 256,
-    seed: int = 0,
-    max_train_frames: int | None = None,
-    progress: bool = True,
-) -> LinearResult:
-    """Linear probes from every representation to every simulator quantity (module docstring); prints nothing.
-
-    ``folds``: CV folds over training episodes (at most one per episode); ``alphas``: the ridge
-    penalties tried; ``components``: k of the PCA; ``seed``: folds, PCA, random floor and bootstrap;
-    ``max_train_frames``: fit on at most this many training frames, evenly spaced (all by default).
-    """
-    return linear_measurement(run_dir, stage1, stage2, folds, alphas, components, seed, max_train_frames, progress)[0]
 
 
 # -- table, reading, figure ----------------------------------------------------------------------
@@ -726,7 +712,7 @@ def run_probe(
     max_train_frames: int | None = None,
     progress: bool = True,
 ) -> tuple[LinearResult, Path]:
-    """:func:`measure_linear`, then ``probes/linear.png`` (:func:`draw_linear`) and ``probes/linear.json``."""
+    """:func:`linear_measurement`, then ``probes/linear.png`` (:func:`draw_linear`) and ``probes/linear.json``."""
     result, predictions = linear_measurement(
         run_dir, stage1, stage2, folds, alphas, components, seed, max_train_frames, progress
     )

@@ -80,11 +80,6 @@ def parse_task(task: str) -> tuple[str, str]:
     return suite, which
 
 
-def libero_tasks(suite: str) -> list[str]:
-    """Every task of a LIBERO suite as a ``make_env`` name."""
-    return [f"libero:{suite}/{name}" for name in _suite(suite).get_task_names()]
-
-
 class LiberoEnv(Env):
     """One LIBERO task (robosuite 1.4, Panda arm, OSC pose controller)."""
 
@@ -164,11 +159,6 @@ class LiberoEnv(Env):
         if self._obs is None:
             raise RuntimeError("call reset(seed) first")
         return np.array(self._obs["robot0_eef_pos"], dtype=np.float64)
-
-    @property
-    def num_init_states(self) -> int:
-        """How many benchmark starts the task has (``reset(seed)`` uses ``seed % num_init_states``)."""
-        return len(self._init_states)
 
     def check_success(self) -> bool:
         """The task's BDDL goal test on the current state."""
