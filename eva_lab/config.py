@@ -291,9 +291,37 @@ class EvaConfig:
 
         data = read_json(Path(path), "run configuration (config.json)")
         try:
-            return cls.from_dict(data)
+            return cls.from_dict(_completed_from_preset(data))
         except (ValueError, TypeError) as err:
             raise ValueError(f"{path}: {err}") from None
+
+
+def _completed_from_preset(data: Any) -> Any:
+    """A run configuration with every missing field taken from the preset it names (never a dataclass default).
+
+    A configuration that lacks fields and names no known preset (``name``) is refused, naming them.
+    """
+    if not isinstance(data, dict):
+        return data
+    base = PRESETS[data["name"]]().to_dict() if data.get("name") in PRESETS else None
+    if base is None:
+        missing = sorted(set(_flat(EvaConfig().to_dict())) - set(_flat(data)))
+        if missing:
+            raise ValueError(
+                f"the configuration lacks {', '.join(missing)} and its name {data.get('name')!r} is no preset to take "
+                f"them from (expected one of {sorted(PRESETS)}); add the fields"
+            )
+        return data
+    return _merged(base, data)
+
+
+def _merged(base: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with the fields it lacks taken from ``base``, recursively (its unknown fields kept, to be refused)."""
+    merged = dict(base)
+    for key, value in data.items():
+        both = isinstance(base.get(key), dict) and isinstance(value, dict)
+        merged[key] = _merged(base[key], value) if both else value
+    return merged
 
 
 def differences(a: dict[str, Any], b: dict[str, Any], skip: Iterable[str] = ()) -> list[tuple[str, Any, Any]]:

@@ -46,6 +46,27 @@ def int_in_range(name: str, value: Any, low: int, high: int, why: str = "") -> i
     return int(value)
 
 
+MAX_EULER_STEPS = 1000
+"""Euler steps of one proposal (``--steps``, ``steps-N`` variants, ``policy.euler_steps``): the paper uses 1-10."""
+
+MAX_ROUNDS = 100
+"""Imagine-refine rounds per decision (``--rounds``): each costs one world-model and one refiner pass."""
+
+MAX_EPISODE_STEPS = 100_000
+"""A time limit per episode (``--max-steps``, horizons): Meta-World's own is 500."""
+
+MAX_WORKERS = 1024
+"""Parallel processes of any command (``--workers``), before the per-command limit (e.g. the episodes)."""
+
+MAX_REPEATS = 10_000
+"""Repeats of a timing measurement."""
+
+
+def count(name: str, value: Any, high: int, why: str) -> int:
+    """An integer from 1 to ``high``; ``why`` names the bound (e.g. ``"MAX_ROUNDS"``)."""
+    return int_in_range(name, value, 1, high, why)
+
+
 def positive_int(name: str, value: Any) -> int:
     """An integer >= 1 (counts, sizes, steps)."""
     return int_at_least(name, value, 1, "a positive integer")

@@ -254,7 +254,7 @@ def ensure_trained(run: RunDir, cell: Cell, steps: int | None) -> dict[str, Any]
 
     budget = variant_steps(run, cell, steps)
     if budget is not None:
-        train_checkpoint(run.root, stage=cell.stage, variant=cell.variant, steps=budget)
+        train_checkpoint(run.root, stage=cell.stage, variant=cell.variant, steps=budget, replace=True)
     return checkpoint_sidecar(run, cell.checkpoint)
 
 

@@ -466,6 +466,7 @@ class Library:
                 steps=unit.steps,
                 restart=restart,
                 grounded_samples=s.samples,  # the future-* variants read the P proposals the grounded unit cached
+                replace=True,  # the plan announced a finished checkpoint of other steps as replaced
             )
             return self._trained(run, unit)
         if unit.kind == "eval":

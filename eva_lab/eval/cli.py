@@ -53,6 +53,8 @@ def _announce(plan: EvalPlan, console: Console) -> None:
             f"eval: cannot resume from {plan.partial} ({plan.unusable_partial}); "
             f"moving it to {plan.set_aside} and starting the evaluation over"
         )
+    if plan.replaces is not None:
+        console.print(f"eval: replacing {plan.path} ({plan.replaces}); the old file is kept as {plan.replaced_as}")
     if plan.existing is not None:
         console.print(f"[dim]eval: {plan.path} is up to date (same settings and checkpoint); skipped[/dim]")
     elif plan.finished:
@@ -79,6 +81,7 @@ def evaluate(
     split: Literal["test", "validation"] = "test",
     perturb: str = "",
     future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
+    overwrite: bool = False,
 ) -> int:
     """Closed-loop success of a checkpoint on held-out seeded starts, written to RUN/eval/.
 
@@ -92,15 +95,17 @@ def evaluate(
         run: The run directory (runs/NAME).
         checkpoint: Checkpoint name, e.g. stage3, stage2, or stage3:no-future (= stage3-no-future).
         mode: proposal (execute the Stage 2 proposal) or refined (the Stage 3 refinement).
-        episodes_per_task: Seeded starts per task (1 .. 1000000, the starts of a split).
+        episodes_per_task: Seeded starts per task (1 .. 1000000, the starts of a split); other than 20, the
+            result's file name ends in _eN.
         execute: K, actions executed from each chunk before re-planning (1 <= K <= H, the checkpoint's horizon).
-        steps: S >= 0, Euler steps of the proposal; default: the checkpoint's own.
-        rounds: Imagine-refine rounds per decision (refined mode).
+        steps: S, Euler steps of the proposal (0 .. 1000); default: the checkpoint's own.
+        rounds: Imagine-refine rounds per decision (refined mode; 1 .. 100).
         suite: Named Meta-World suite (mt10, mt-easy, mt50); default: the tasks of the run's demos.
-        tasks: Explicit task names (instead of a suite).
+        tasks: Explicit task names (instead of a suite); a task named twice is evaluated once. A set
+            other than the run's own tasks adds _tasks-KEY to the file name.
         workers: Parallel rollout processes, each with its own environment and model (1 .. the number of
             episodes).
-        max_steps: Time limit per episode; default: the environment's.
+        max_steps: Time limit per episode (1 .. 100000); default: the environment's.
         device: Torch device of the model and encoders (cpu, cuda, ...; one this machine has).
         imagine_with: Another checkpoint (e.g. stage1) whose world model imagines the proposal
             under this checkpoint's refiner (the world-model-source diagnostic, paper App. A).
@@ -115,6 +120,10 @@ def evaluate(
             branch of the simulator), current (the current features), mean (the training set's mean
             future) or shuffled (another decision's imagination). Same proposals and flow noise, so
             the result pairs with the imagined one; its file name ends in _f-FUTURE.
+        overwrite: Replace a stored result of other settings under the same file name (one written
+            before file names carried every setting); the old file is kept as NAME.replaced-TIME.
+            Without it such a file is refused; a result of an earlier save of the checkpoint is
+            always replaced (and kept the same way), an up-to-date one always reused.
     """
     request = EvalRequest(
         checkpoint=checkpoint,
@@ -132,6 +141,7 @@ def evaluate(
         split=split,
         perturbation=perturb,
         future=future,
+        overwrite=overwrite,
     )
     plan = plan_evaluation(run, request)
     console = Console()

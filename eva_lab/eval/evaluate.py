@@ -2,13 +2,24 @@
 
 :func:`run_evaluation` rolls out a checkpoint on held-out seeded starts
 (``eva_lab.eval.rollout``), writes ``runs/NAME/eval/<checkpoint>_<mode>_s<S>_k<K>[...].json``
-(:func:`result_name`: every setting that changes an episode's outcome, nothing else) and
+(:func:`result_name`: every setting of the request, nothing else) and
 returns an :class:`EvalResult`; it prints nothing (the ``eva-lab eval`` command,
 ``eva_lab.eval.cli``, prints the table). The file has per-task and overall success with n and a
 95% Wilson interval, episode lengths, median decision latency, and one record per episode, so
 two evaluations can be compared start by start (``eva_lab.eval.compare``). A second call with
 the same settings and the same checkpoint save returns the stored result without rolling out;
 an interrupted call resumes from ``.<name>.partial``, which holds every finished episode.
+
+A result's identity is everything that made it (its ``settings``: checkpoint and save, mode,
+S, K, rounds, T, the set of tasks, episodes per task, split -- which fixes the start seeds --,
+future, perturbation, device, image resolution), and its file name carries every part of the
+request, so a differing request writes a different file and evaluating a subset never touches the
+full result. Nothing is replaced silently: a stored result of an earlier save of the checkpoint
+is replaced with a notice, and one of other settings under the same name only with
+``overwrite``; either way the old file is kept as ``<name>.replaced-<UTC time>``. Old runs: a
+file written before names carried the tasks, episodes and device is reused where its recorded
+settings match the request exactly, refused (naming the differences) where they do not, and
+never renamed.
 
 Bad input and bad files: the request is checked before anything is read (names that
 become file names, counts, the device), the plan before any rollout (the run and its
@@ -30,6 +41,7 @@ processed like its training data.
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
 import re
@@ -51,11 +63,16 @@ from eva_lab.futures import FUTURES, NEEDS_REFERENCES
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json, read_json
 from eva_lab.validate import (
+    MAX_EPISODE_STEPS,
+    MAX_EULER_STEPS,
+    MAX_ROUNDS,
+    MAX_WORKERS,
     choice,
+    count,
     device,
-    int_at_least,
+    flag,
+    int_in_range,
     is_int,
-    optional_positive_int,
     path_component,
     positive_int,
 )
@@ -67,6 +84,9 @@ _STAGE = re.compile(r"stage([123])")
 
 MAX_EPISODES_PER_TASK = VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET
 """Seeded starts a task has per split: test starts end where the validation starts begin."""
+
+DEFAULT_EPISODES = 20
+"""Episodes per task of the default request: its result's file name does not mention them."""
 
 
 def checkpoint_name(spec: str, field: str = "checkpoint") -> str:
@@ -100,13 +120,18 @@ def result_name(
     split: str = "test",
     perturbation: str = "",
     future: str = "imagined",
+    episodes_per_task: int = DEFAULT_EPISODES,
+    tasks_key: str = "",
+    device_type: str = "cpu",
 ) -> str:
-    """The deterministic file name of an evaluation (every outcome-changing setting, nothing else).
+    """The deterministic file name of an evaluation (every setting of the request, nothing else).
 
-    Test-split results keep the plain name; validation results end in ``_validation``; a
-    perturbed evaluation (``perturbation``, e.g. ``"camera:2"``) adds ``_p-camera2`` (``"camera:2@7"``,
-    another draw, ``_p-camera2-s7``); a clean one keeps its name. A substituted future
-    (``future``, ``eva_lab.futures``) adds ``_f-oracle``; the imagined one keeps the name.
+    The default request keeps the plain name ``<checkpoint>_<mode>_s<S>_k<K>``: test split, the
+    run's own tasks, :data:`DEFAULT_EPISODES` per task, clean, the imagined future, on the CPU.
+    Every other setting adds its part: ``_e5`` (5 episodes per task), ``_tasks-<key>``
+    (:func:`tasks_key` of another set of tasks), ``_dev-cuda``, ``_validation``, a perturbation
+    (``"camera:2"``) ``_p-camera2`` (``"camera:2@7"``, another draw, ``_p-camera2-s7``), a substituted
+    future (``eva_lab.futures``) ``_f-oracle``.
     """
     name = f"{checkpoint}_{mode}_s{steps}_k{execute}"
     if imagine_with:
@@ -115,6 +140,12 @@ def result_name(
         name += f"_r{rounds}"
     if max_steps is not None:
         name += f"_t{max_steps}"
+    if episodes_per_task != DEFAULT_EPISODES:
+        name += f"_e{episodes_per_task}"
+    if tasks_key:
+        name += f"_tasks-{tasks_key}"
+    if device_type != "cpu":
+        name += f"_dev-{device_type}"
     if future != "imagined":
         name += f"_f-{future}"
     if perturbation:
@@ -123,6 +154,13 @@ def result_name(
     if split != "test":
         name += f"_{split}"
     return name + ".json"
+
+
+def tasks_key(tasks: Sequence[str], run_tasks: Sequence[str]) -> str:
+    """``""`` for the run's own set of tasks (in any order), else 8 hex digits naming the set ``tasks``."""
+    if set(tasks) == set(run_tasks):
+        return ""
+    return hashlib.sha256("\n".join(sorted(set(tasks))).encode()).hexdigest()[:8]
 
 
 @dataclass(frozen=True)
@@ -136,11 +174,14 @@ class EvalRequest:
     the result pairs with the clean one; it is stored in its canonical spelling (``camera:1``).
     ``future`` is the refiner's future input (``eva_lab.futures.FUTURES``; ``imagined``: the paper's),
     on the same starts and flow noise, so the result pairs with the default one decision for decision.
+    A task named twice is evaluated once (``tasks`` is a set; the order only orders the table).
+    ``overwrite`` replaces a stored result of other settings under the same file name (a result
+    written before names carried every setting); the old file is kept beside it.
     """
 
     checkpoint: str = "stage3"
     mode: str = "refined"
-    episodes_per_task: int = 20
+    episodes_per_task: int = DEFAULT_EPISODES
     execute: int = 8
     steps: int | None = None
     rounds: int = 1
@@ -153,6 +194,7 @@ class EvalRequest:
     split: str = "test"
     perturbation: str = ""
     future: str = "imagined"
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
         choice("mode", self.mode, MODES)
@@ -163,16 +205,15 @@ class EvalRequest:
                 f"got mode={self.mode!r}, rounds={self.rounds}"
             )
         choice("split", self.split, SPLITS)
-        for name in ("episodes_per_task", "execute", "rounds", "workers"):
-            positive_int(name, getattr(self, name))
-        if self.episodes_per_task > MAX_EPISODES_PER_TASK:
-            raise ValueError(
-                f"episodes_per_task must be at most {MAX_EPISODES_PER_TASK} (the seeded starts of a split), "
-                f"got {self.episodes_per_task}"
-            )
+        positive_int("execute", self.execute)
+        count("episodes_per_task", self.episodes_per_task, MAX_EPISODES_PER_TASK, "the seeded starts of a split")
+        count("rounds", self.rounds, MAX_ROUNDS, "MAX_ROUNDS")
+        count("workers", self.workers, MAX_WORKERS, "MAX_WORKERS")
         if self.steps is not None:
-            int_at_least("steps", self.steps, 0, "None (the checkpoint's own) or an integer >= 0")
-        optional_positive_int("max_steps", self.max_steps, "the environment's limit")
+            int_in_range("steps", self.steps, 0, MAX_EULER_STEPS, "MAX_EULER_STEPS; None: the checkpoint's own")
+        if self.max_steps is not None:
+            count("max_steps", self.max_steps, MAX_EPISODE_STEPS, "MAX_EPISODE_STEPS; None: the environment's")
+        flag("overwrite", self.overwrite)
         checkpoint_name(self.checkpoint)
         if self.imagine_with:
             checkpoint_name(self.imagine_with, "imagine_with")
@@ -222,7 +263,9 @@ class EvalPlan:
     ``existing`` is that up-to-date result, or ``None``; ``finished`` holds the episodes of an
     interrupted evaluation with the same identity, by ``(task, index)``. ``unusable_partial``
     says why the partial file cannot be resumed (unreadable or inconsistent); :func:`execute_plan`
-    then sets it aside as :attr:`set_aside` and starts the evaluation over.
+    then sets it aside as :attr:`set_aside` and starts the evaluation over. ``replaces`` says why
+    the result of other settings at ``path`` is replaced (an earlier save of the checkpoint, or
+    ``overwrite``); :func:`execute_plan` keeps it as :attr:`replaced_as`.
     """
 
     run: RunDir
@@ -238,6 +281,13 @@ class EvalPlan:
     existing: dict[str, Any] | None = None
     finished: dict[tuple[str, int], EpisodeResult] = field(default_factory=dict)
     unusable_partial: str | None = None
+    replaces: str | None = None
+    stamp: str = field(default_factory=lambda: time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
+
+    @property
+    def replaced_as(self) -> Path:
+        """Where a replaced result is kept (``<name>.replaced-<UTC time>``, never read as a result)."""
+        return self.path.with_name(f"{self.path.name}.replaced-{self.stamp}")
 
     @property
     def episodes(self) -> list[tuple[str, int]]:
@@ -468,15 +518,40 @@ def load_result(path: Path) -> dict[str, Any]:
     return data
 
 
-def _up_to_date(path: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
-    """The stored result at ``path`` if it was made with exactly these settings, else ``None``.
+def setting_differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
+    """The settings where a stored result's identity differs from a request's (``tasks`` as a set)."""
 
-    A file there that is not an evaluation result is an error (it is never overwritten unasked).
+    def canonical(settings: dict[str, Any]) -> dict[str, Any]:
+        tasks = settings.get("tasks")
+        return {**settings, "tasks": sorted(tasks) if isinstance(tasks, list) else tasks}
+
+    a, b = canonical(stored), canonical(wanted)
+    return [key for key in sorted({*a, *b}) if a.get(key) != b.get(key)]
+
+
+def _stored(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[dict[str, Any] | None, str | None]:
+    """The stored result at ``path`` if it has these settings, else why the file there is replaced.
+
+    A result of an earlier save of the checkpoint is stale and replaced. A result of other settings
+    under this name (written before names carried the tasks, episodes and device) is replaced
+    only with ``overwrite``, else refused naming the differences. A file that is not an evaluation
+    result is an error. Nothing is removed: :func:`execute_plan` keeps the old file beside the new.
     """
     if not path.is_file():
-        return None
+        return None, None
     existing = load_result(path)
-    return existing if existing["settings"] == identity else None
+    differing = setting_differences(existing["settings"], identity)
+    if not differing:
+        return existing, None
+    if differing == ["checkpoint_id"]:
+        return None, "it evaluated an earlier save of the checkpoint"
+    shown = "; ".join(f"{k}: stored {existing['settings'].get(k)!r}, asked {identity.get(k)!r}" for k in differing)
+    if overwrite:
+        return None, f"--overwrite, and it has other settings ({shown})"
+    raise ValueError(
+        f"{path} holds an evaluation with other settings ({shown}); pass --overwrite to replace it "
+        "(the old file is kept beside it as <name>.replaced-<time>), or move it away"
+    )
 
 
 def _episode(data: Any) -> EpisodeResult:
@@ -568,10 +643,13 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
         request.split,
         request.perturbation,
         request.future,
+        request.episodes_per_task,
+        tasks_key(tasks, demo_tasks),
+        identity["device"],
     )
     path, partial = rundir.eval_result(file_name), rundir.eval_partial(file_name)
     plan = EvalPlan(rundir, request, name, sidecar, config, settings, tasks, identity, path, partial)
-    plan.existing = _up_to_date(path, identity)
+    plan.existing, plan.replaces = _stored(path, identity, request.overwrite)
     if plan.existing is None:
         plan.finished, plan.unusable_partial = _resume(partial, identity, plan.episodes)
     return plan
@@ -701,7 +779,8 @@ def execute_plan(plan: EvalPlan) -> EvalResult:
     """Roll out what ``plan`` lacks, write the result atomically and remove the partial file.
 
     An up-to-date result (``plan.existing``) is returned as it is, without rolling out. An
-    unusable partial file is first moved to ``plan.set_aside``. Nothing is written under the
+    unusable partial file is first moved to ``plan.set_aside``; a replaced result
+    (``plan.replaces``) to ``plan.replaced_as`` once the new one is complete. Nothing is written under the
     result's name until every episode is done, so a failed or interrupted call leaves only the
     partial file (hidden, never read as a result).
     """
@@ -719,6 +798,8 @@ def execute_plan(plan: EvalPlan) -> EvalResult:
         "episodes": [e.to_dict() for e in episodes],
         "provenance": _provenance(plan, time.perf_counter() - started),
     }
+    if plan.replaces is not None and plan.path.is_file():
+        os.replace(plan.path, plan.replaced_as)
     atomic_write_json(plan.path, data)
     plan.partial.unlink(missing_ok=True)
     return EvalResult(plan.path, data, resumed_episodes=resumed)

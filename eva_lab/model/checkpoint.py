@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import uuid
 from collections.abc import Iterable, Mapping
 from datetime import datetime, timezone
@@ -254,6 +255,21 @@ def remove_checkpoint(path: Path) -> None:
     path = _check_path(path)
     path.unlink(missing_ok=True)
     sidecar_path(path).unlink(missing_ok=True)
+
+
+def set_aside(path: Path, stamp: str) -> Path:
+    """Move checkpoint ``path`` and its sidecar into the folder ``<name>.replaced-<stamp>/`` beside it; returns it.
+
+    A replaced checkpoint is kept, never deleted (nothing finished is lost), and the folder is not
+    a checkpoint name, so no command reads it as one.
+    """
+    path = _check_path(path)
+    folder = path.with_name(f"{path.stem}.replaced-{stamp}")
+    folder.mkdir(parents=True, exist_ok=True)
+    for part in (path, sidecar_path(path)):
+        if part.exists():
+            os.replace(part, folder / part.name)
+    return folder
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

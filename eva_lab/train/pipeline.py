@@ -28,6 +28,7 @@ the demonstrations only. Stage 3 ``finetune`` starts the refiner from the traine
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,12 +36,12 @@ from typing import Any, TypeVar
 
 import torch
 
-from eva_lab.config import MAX_SEED, EvaConfig, TrainConfig
+from eva_lab.config import MAX_SEED, EvaConfig, TrainConfig, differences
 from eva_lab.config import preset as load_preset
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer, load_or_fit
 from eva_lab.data.samplers import GroundedSource, Sampler, make_sampler
-from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint, valid_sidecar
+from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint, set_aside, valid_sidecar
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
@@ -104,6 +105,32 @@ def recipe_for(
         if value is not None:
             changes[name] = value
     return dataclasses.replace(config.train, **changes)
+
+
+_RECIPE_FIELDS_OF_NO_STAGE = ("checkpoint_every", "log_every")
+"""Recipe fields that change how a training is saved and logged, never its weights."""
+
+
+def recipe_differences(sidecar: dict[str, Any], recipe: TrainConfig, variant: Variant) -> list[tuple[str, Any, Any]]:
+    """``(field, finished, requested)`` where a finished checkpoint's recipe differs from ``recipe`` for ``variant``.
+
+    The seed compared is the variant's training seed (as :func:`train_stage` records it); the other
+    stages' step counts and the saving/logging cadence do not make this checkpoint.
+    """
+    others = tuple(f"stage{s}_steps" for s in (1, 2, 3) if s != variant.stage) + _RECIPE_FIELDS_OF_NO_STAGE
+    saved = dict(sidecar.get("config", {}).get("train", {}))
+    wanted = dataclasses.asdict(dataclasses.replace(recipe, seed=variant.training_seed(recipe.seed)))
+    saved["betas"], wanted["betas"] = list(saved.get("betas", ())), list(wanted["betas"])
+    return differences(saved, wanted, skip=others)
+
+
+def _refusal(run_dir: RunDir, name: str, differing: list[tuple[str, Any, Any]]) -> ValueError:
+    shown = "; ".join(f"train.{k}: finished {a!r}, asked {b!r}" for k, a, b in differing)
+    return ValueError(
+        f"checkpoint {run_dir.checkpoint(name)} is finished with another recipe ({shown}); it is kept. "
+        f"Train the new recipe under a new variant name (e.g. --variant seed-N), or pass --restart to move "
+        f"the finished one to checkpoints/{name}.replaced-<time>/ and train it again"
+    )
 
 
 def _require_finished(run_dir: RunDir, name: str, needed_by: str) -> None:
@@ -424,19 +451,24 @@ def train_checkpoint(
     seed: int | None = None,
     device: str | None = None,
     grounded_samples: int = 1,
+    replace: bool = False,
 ) -> TrainResult:
     """Train checkpoint ``stage[-variant]`` of run directory ``run`` on its episodes; see :func:`train_stage`.
 
-    A checkpoint already trained to the configured steps is kept and nothing runs
-    (``result.skipped``) unless ``restart`` -- or, for a fine-tune, unless the checkpoint it
-    started from has another save now (:func:`~eva_lab.train.load.stale_start`; it is retrained);
-    an interrupted training continues from its saved state. Every argument is checked before
-    anything is written. Arguments as for ``eva-lab train`` (:func:`eva_lab.train.cli.train`);
-    ``device`` defaults to ``cuda:0`` if present, else the CPU.
+    A checkpoint already trained with this recipe is kept and nothing runs (``result.skipped``).
+    A finished checkpoint is never overwritten by accident: one of another recipe (e.g. other
+    steps) is refused, naming the difference, unless ``restart`` (or ``replace``, for a study that
+    announced the retraining); a fine-tune whose start point has another save now
+    (:func:`~eva_lab.train.load.stale_start`) is retrained. Whenever a finished checkpoint is
+    retrained it is first moved to ``checkpoints/<name>.replaced-<UTC time>/``. An interrupted
+    training continues from its saved state. Every argument is checked before anything is
+    written. Arguments as for ``eva-lab train`` (:func:`eva_lab.train.cli.train`); ``device``
+    defaults to ``cuda:0`` if present, else the CPU.
     ``grounded_samples``: P, the cached proposals per frame the ``future-*`` variants train on.
     """
     chosen = parse_variant(stage, variant)
     flag("restart", restart)
+    flag("replace", replace)
     check_overrides(steps, batch_size, bf16, seed)
     positive_int("grounded_samples", grounded_samples)
     if device is not None:
@@ -447,17 +479,23 @@ def train_checkpoint(
     total = recipe.steps_for(stage)
     path = run_dir.checkpoint(chosen.checkpoint_name)
     with distributed(device) as ctx:
-        finished = None if restart else complete_checkpoint(run_dir.root, chosen.checkpoint_name, steps=total)
-        restart = restart or (finished is not None and bool(stale_start(run_dir, chosen, finished)))
-        if finished is not None and not restart:
-            if ctx.is_main:  # a finished training needs no saved state (one left by a kill after the last save)
-                remove_checkpoint(run_dir.resume_state(chosen.checkpoint_name))
-            return TrainResult(checkpoint=path, steps=total, summary=None, rank=ctx.rank)
+        finished = complete_checkpoint(run_dir.root, chosen.checkpoint_name)
+        if finished is not None and not (restart or stale_start(run_dir, chosen, finished)):
+            differing = recipe_differences(finished, recipe, chosen)
+            if not differing:
+                if ctx.is_main:  # a finished training needs no saved state (one left by a kill after the last save)
+                    remove_checkpoint(run_dir.resume_state(chosen.checkpoint_name))
+                return TrainResult(checkpoint=path, steps=total, summary=None, rank=ctx.rank)
+            if not replace:
+                raise _refusal(run_dir, chosen.checkpoint_name, differing)
+        restart = restart or finished is not None
         episodes = load_episodes(run_dir.root, config)
         _check_batch(recipe, episodes)
         data = training_data(run_dir, chosen, config, ctx, grounded_samples)
         if ctx.is_main:
             run_dir.ensure_config(config=config)
+            if finished is not None:
+                set_aside(path, time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
         ctx.barrier()
         summary = train_stage(run_dir, chosen, recipe, episodes, ctx, restart=restart, data=data)
     return TrainResult(checkpoint=path, steps=total, summary=summary, rank=ctx.rank)

@@ -62,7 +62,7 @@ from eva_lab.model.hooks import HookPoint
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import CurrentState, WorldModel, _init_weights
-from eva_lab.validate import accepted_dtypes, check_tensor, choice
+from eva_lab.validate import MAX_EULER_STEPS, accepted_dtypes, check_tensor, choice, int_in_range
 
 Batch = Mapping[str, torch.Tensor]
 Losses = tuple[torch.Tensor, dict[str, torch.Tensor]]
@@ -245,6 +245,8 @@ def parse_variant(stage: int, text: str) -> Variant:
         number = _NUMBER.fullmatch(token)
         if number and f"{number.group(1)}-N" in known:
             key, value = _NUMBERED[f"{number.group(1)}-N"], int(number.group(2))
+            if key == "proposal_steps":
+                int_in_range(f"variant token {token!r}: N", value, 0, MAX_EULER_STEPS, "MAX_EULER_STEPS")
         elif token in known and token not in _NUMBERED:
             key, value = token.replace("-", "_"), True
         else:
