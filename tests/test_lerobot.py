@@ -236,3 +236,16 @@ def test_damaged_metadata_and_episode_files_are_named(tmp_path):
     demos = LeRobotDemos(root)
     with pytest.raises(ValueError, match=rf"{part} cannot be read as episode 1 \(.*\); expected a parquet file"):
         demos.read("episode_000001")
+
+
+def test_the_import_command_writes_the_runs_demos_and_refuses_a_bad_rename(tmp_path, capsys):
+    from eva_lab.cli import main
+
+    root, run = write_dataset(tmp_path / "ds"), tmp_path / "run"
+    argv = ["import", "--lerobot", str(root), "--run", str(run), "--rename", "top=agentview", "wrist=eye_in_hand"]
+    assert main(argv) == 0
+    assert capsys.readouterr().out == f"import: 2 LeRobot episode(s) of {root} in {run / 'demos.h5'}\n"
+    with DemoFile(run / "demos.h5") as demos:
+        assert demos.keys() == ["demo_0", "demo_1"] and set(demos.read("demo_1").images) == {"agentview", "eye_in_hand"}
+    assert main([*argv[:5], "--rename", "top"]) == 2
+    assert capsys.readouterr().err == "eva-lab import: --rename 'top' must look like CAMERA=VIEW, e.g. top=agentview\n"

@@ -22,8 +22,9 @@ index (LeRobot records no environment seed; the index keeps (task, seed) unique,
 (``dtype == "video"``) cannot be decoded here: asking for their images is a ``ValueError``.
 ``pyarrow`` is an optional dependency (``pip install -e .[lerobot]``), imported on first use.
 
-``import_to_run`` copies a LeRobot dataset into a run's ``demos.h5``, after which every
-pipeline step (``eva-lab encode``, training) reads it like collected demonstrations.
+``import_to_run`` (``eva-lab import --lerobot DIR --run RUN``) copies a LeRobot dataset into a
+run's ``demos.h5``, after which every pipeline step (``eva-lab encode``, training) reads it like
+collected demonstrations.
 """
 
 from __future__ import annotations
@@ -296,3 +297,36 @@ def import_to_run(
             if (header.task, header.seed) not in writer.done:
                 writer.add(demos.read(key, views=views))
     return writer.path
+
+
+def _renames(pairs: Sequence[str]) -> dict[str, str]:
+    """``("top=agentview", ...)`` -> ``{"top": "agentview"}``; a pair without one ``=`` is a ``ValueError``."""
+    renames = {}
+    for pair in pairs:
+        camera, sep, view = pair.partition("=")
+        if not sep or not camera or not view or "=" in view:
+            raise ValueError(f"--rename {pair!r} must look like CAMERA=VIEW, e.g. top=agentview")
+        renames[camera] = view
+    return renames
+
+
+def import_command(
+    lerobot: Path,
+    run: Path,
+    rename: tuple[str, ...] = (),
+    views: tuple[str, ...] | None = None,
+) -> int:
+    """Import a LeRobot dataset (v2.x folder) into RUN/demos.h5, read like collected demonstrations.
+
+    Resumable: episodes already in demos.h5 are skipped. Then `eva-lab encode --run RUN` and
+    training read the episodes like the scripted expert's (``pip install -e .[lerobot]`` for pyarrow).
+
+    Args:
+        lerobot: The LeRobot dataset folder (meta/info.json, meta/*.jsonl, data/chunk-*/*.parquet).
+        run: The run directory (runs/NAME) whose demos.h5 receives the episodes.
+        rename: Camera renames CAMERA=VIEW, e.g. top=agentview wrist=eye_in_hand (the default views).
+        views: Views to copy, after renaming; default: every camera.
+    """
+    path = import_to_run(lerobot, run, _renames(rename) or None, views)
+    print(f"import: {len(LeRobotDemos(lerobot).keys())} LeRobot episode(s) of {lerobot} in {path}")
+    return 0
