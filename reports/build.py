@@ -850,6 +850,9 @@ def build(run_dir: Path) -> Report:
     from reports.onpolicy import onpolicy_section  # here, like reports.drift
 
     onpolicy_section(report)
+    from reports.replicate import replicate_section  # here, like reports.drift
+
+    replicate_section(report)
     return report
 
 

@@ -2,8 +2,8 @@
 
 Two evaluations of the same tasks on the same seeded starts (e.g. the Stage 2 proposal and the
 Stage 3 refinement) are matched episode by episode on ``(task, seed)``; :func:`compare` returns
-the paired counts, both Wilson rates, the paired bootstrap interval of the difference and the
-exact McNemar p-value per task and overall (``eva_lab.eval.stats.paired_comparison``).
+the paired counts, both Wilson rates, the interval of the paired difference and the
+exact McNemar p-value per task and overall (``eva_lab.stats.paired_comparison``).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from eva_lab.eval.evaluate import RESULT_SETTINGS, load_result
-from eva_lab.eval.stats import PairedComparison, paired_comparison
+from eva_lab.stats import PairedComparison, paired_comparison
 
 SIDE_SETTINGS = RESULT_SETTINGS
 """The settings of each side that a comparison records next to its file."""
@@ -57,25 +57,33 @@ def _side(path: str | Path, data: dict[str, Any]) -> dict[str, Any]:
     return side
 
 
-def compare(a_json: str | Path, b_json: str | Path, n_boot: int = 10_000, seed: int = 0) -> EvalComparison:
-    """Paired comparison of two evaluations (A = e.g. Stage 2 proposal, B = Stage 3 refined).
-
-    Episodes are matched by (task, seed); per task and overall the result holds both-solved,
-    only-A, only-B and neither counts, both Wilson rates, the paired difference B - A with a
-    bootstrap interval (``n_boot`` resamples drawn with ``seed``), and the exact McNemar p-value.
-    """
-    a, b = load_evaluation(a_json), load_evaluation(b_json)
+def paired_outcomes(
+    a: dict[str, Any], b: dict[str, Any], a_name: str | Path = "A", b_name: str | Path = "B"
+) -> tuple[dict[tuple[str, int], int], dict[tuple[str, int], int], list[tuple[str, int]]]:
+    """Both results' outcomes by (task, seed) and their shared starts in A's order; ``ValueError`` if none."""
     outcomes_a = {(e["task"], e["seed"]): int(e["success"]) for e in a["episodes"]}
     outcomes_b = {(e["task"], e["seed"]): int(e["success"]) for e in b["episodes"]}
     shared = [key for key in outcomes_a if key in outcomes_b]
     if not shared:
         raise ValueError(
-            f"{a_json} and {b_json} share no (task, seed) episode; evaluate both on the same tasks and seeds"
+            f"{a_name} and {b_name} share no (task, seed) episode; evaluate both on the same tasks and seeds"
         )
+    return outcomes_a, outcomes_b, shared
+
+
+def compare(a_json: str | Path, b_json: str | Path) -> EvalComparison:
+    """Paired comparison of two evaluations (A = e.g. Stage 2 proposal, B = Stage 3 refined).
+
+    Episodes are matched by (task, seed); per task and overall the result holds both-solved,
+    only-A, only-B and neither counts, both Wilson rates, the paired difference B - A with a
+    interval (:func:`eva_lab.stats.paired_difference_bounds`), and the exact McNemar p-value.
+    """
+    a, b = load_evaluation(a_json), load_evaluation(b_json)
+    outcomes_a, outcomes_b, shared = paired_outcomes(a, b, a_json, b_json)
     tasks = list(dict.fromkeys(task for task, _ in shared))
 
     def paired(keys: list[tuple[str, int]]) -> PairedComparison:
-        return paired_comparison([outcomes_a[k] for k in keys], [outcomes_b[k] for k in keys], n_boot=n_boot, seed=seed)
+        return paired_comparison([outcomes_a[k] for k in keys], [outcomes_b[k] for k in keys])
 
     return EvalComparison(
         a=_side(a_json, a),

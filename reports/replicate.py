@@ -1,0 +1,91 @@
+"""The report's section across training seeds: ``probes/replicate.json`` (:mod:`probes.replicate`) as blocks.
+
+:func:`replicate_section` appends, per comparison (Stage 3 vs Stage 2, each compared variant vs
+Stage 3), a table with one row per replicate (its Stage 2 and Stage 3 seeds, both success rates,
+the paired difference with its Newcombe interval, the exact McNemar p and the Holm-adjusted p
+over every per-seed comparison of the result) and a pooled row (the mean over seeds with its
+hierarchical bootstrap interval), and a reading (:func:`replicate_reading`) that says whether the
+difference holds across seeds and how much of the spread is the training seed and how much the
+episodes. A run without replicates gets a line naming the command (the section is optional:
+``make replicate`` after ``make demo``); a malformed result stops the report with one line naming
+the file.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from reports.build import Heading, Paragraph, Report, TableBlock, load_probe, made_by, paired_cell, pct, reading
+
+HEADERS = ["replicate", "A (%)", "B (%)", "B - A (points) [95% CI], exact p", "Holm p"]
+
+
+def _seed_row(row: dict[str, Any]) -> list[str]:
+    overall = row["overall"]
+    rates = [pct(overall[side]["rate"]) for side in ("a", "b")]
+    return [row["label"], *rates, paired_cell(overall), f"{row['p_holm']:.3g}"]
+
+
+def _pooled_row(comparison: dict[str, Any]) -> list[str]:
+    pooled = comparison["pooled"]
+    interval = f"{100 * pooled['mean']:+.1f} [{100 * pooled['low']:+.1f}, {100 * pooled['high']:+.1f}]"
+    return [
+        f"pooled over {len(comparison['seeds'])} seeds",
+        pct(comparison["rate_a"]["mean"]),
+        pct(comparison["rate_b"]["mean"]),
+        f"{interval} (hierarchical bootstrap)",
+        "-",
+    ]
+
+
+def variance_text(variance: dict[str, Any] | None) -> str:
+    """``31% of the spread is the training seed, 69% the episodes`` (or why it is not known)."""
+    if variance is None:
+        return "the seed's share of the spread needs two or more seeds"
+    share = variance["seed_share"]
+    return f"{share:.0%} of the spread of the per-start differences is the training seed, {1 - share:.0%} the episodes"
+
+
+def replicate_reading(name: str, comparison: dict[str, Any]) -> str:
+    """Whether ``comparison``'s pooled difference holds across seeds, how many seeds agree, and the variance split."""
+    pooled, seeds = comparison["pooled"], comparison["seeds"]
+    low, high = pooled["low"], pooled["high"]
+    k = len(seeds)
+    if low > 0 or high < 0:
+        verdict = (
+            f"{name}: {100 * pooled['mean']:+.1f} points, distinguishable across {k} training seeds "
+            "(the hierarchical interval excludes 0)"
+        )
+    else:
+        verdict = f"{name}: not distinguishable across {k} training seeds (the hierarchical interval covers 0)"
+    same_sign = sum(1 for s in seeds if (s["overall"]["difference"] > 0) == (pooled["mean"] > 0))
+    found = sum(1 for s in seeds if s["p_holm"] < 0.05 and (s["overall"]["low"] > 0 or s["overall"]["high"] < 0))
+    return (
+        f"{verdict}; {same_sign} of {k} seeds point the same way, {found} alone distinguishable "
+        f"(Holm-adjusted over {comparison['family']} per-seed comparisons); {variance_text(comparison['variance'])}."
+    )
+
+
+def _caption(comparison: dict[str, Any], data: dict[str, Any]) -> str:
+    scale = data["scale"]
+    return (
+        f"B = {comparison['b']}, A = {comparison['a']}, each replicate on the same {comparison['starts']} seeded test "
+        f"starts and flow noise (K = {scale['execute']}, time limit {scale['max_steps'] or 'the environment'}). "
+        "Per seed: Newcombe interval and exact McNemar p; pooled: mean over seeds, 95% percentile bootstrap over "
+        "seeds, then starts within each seed. Stage 3 seeds share the run's Stage 2. "
+        + made_by(data["provenance"], f"n = {comparison['starts']} starts x {len(comparison['seeds'])} seeds", "rows")
+    )
+
+
+def replicate_section(report: Report) -> None:
+    """Append the across-seeds section to ``report`` (a line naming the command when the run has no replicates)."""
+    report.add(Heading("Across training seeds"))
+    command = f"eva-lab replicate --run {report.run.root}"
+    data = load_probe(report.run, "replicate")
+    if data is None:
+        report.add(Paragraph(f"Not replicated across training seeds (optional): run `{command}`."))
+        return
+    with reading([report.run.probe_result("replicate")], "replicate result", command):
+        for name, comparison in data["comparisons"].items():
+            rows = [_seed_row(row) for row in comparison["seeds"]] + [_pooled_row(comparison)]
+            report.add(TableBlock(HEADERS, rows, _caption(comparison, data), replicate_reading(name, comparison)))
