@@ -5,19 +5,21 @@ the Wilson bounds are vectorised NumPy (:func:`wilson_bounds`, equal to
 ``scipy.stats.binomtest(k, n).proportion_ci(method="wilson")``, which is scalar only).
 
 Paired binary comparisons (two policies on the same seeded starts, :func:`paired_comparison`).
-The test is the exact McNemar test: the discordant pairs under the null are Binomial(b + c, 1/2),
-``scipy.stats.binomtest`` gives the two-sided p-value. The interval of the difference in rates is
-Newcombe's hybrid score interval for paired data (Newcombe 1998, method 10; :func:`newcombe_bounds`):
-it combines the two Wilson intervals with the phi correlation of the pairs, stays in [-1, 1], is
-informative at 0 or all discordant pairs one way, and its coverage is checked by simulation in
-``tests/test_stats.py`` (>= 0.93 in every cell, <= 0.98 on average, n = 80). The percentile
-bootstrap of 0/1 pairs was dropped: four discordant pairs all one way excluded 0 although the exact
-p is 0.125. No library ships the Newcombe interval (statsmodels is not a dependency), so it is
-written here from the paper's formulas. Newcombe's interval is a score interval, a little less
-conservative than the exact test, so the two can disagree when b + c is small: a verdict
-(:func:`distinguishable`) needs both, the exact (adjusted) p < 0.05 *and* the interval excluding 0,
-and :func:`verdict_text` says which one fails. The exact test rejecting while the interval covers 0
-does not occur for n <= 80 (tested over every table).
+The test is the exact McNemar test: under the null the discordant pairs are Binomial(b + c, 1/2)
+(:func:`mcnemar_pvalues`, equal to ``scipy.stats.binomtest``). The interval of the difference in
+rates (:func:`paired_difference_bounds`) is Bonett and Price's adjusted Wald interval for paired
+data (2012; one pseudo-pair added to each discordant cell), joined with 0 wherever the exact test
+does not reject. The join makes the interval and the test agree by construction in one direction
+(p >= 0.05 -> the interval covers 0); the other (p < 0.05 -> the interval leaves out 0) holds for
+every table with n <= 80 (tested), so a reading never shows an interval and a test that disagree.
+Its coverage is checked by simulation in ``tests/test_stats.py`` (n = 80, success rates 0.5 / 0.75 /
+0.9, discordance 0.05 / 0.15 / 0.3, equal rates and 2:1 splits: >= 0.93 in every cell, <= 0.98 on
+average). Newcombe's hybrid score interval (1998, method 10), the usual recommendation, was tried and
+dropped: it collapses to [0, 0] when no pair is discordant and covered 0.918 at rate 0.5, discordance
+0.05 and a 2:1 split. The percentile bootstrap of 0/1 pairs was dropped too: four discordant pairs
+all one way excluded 0 at n = 80 although the exact p is 0.125. No library ships either paired
+interval (statsmodels is not a dependency), so it is written here from the paper's formula.
+A verdict (:func:`distinguishable`, :func:`verdict_text`) follows the exact p, Holm-adjusted in a family.
 
 Resampling (:func:`cluster_bootstrap`, :func:`paired_mean_difference`, :func:`two_sample_bootstrap`):
 the unit is the episode, never the frame or decision inside it; frames of one episode are
@@ -54,7 +56,7 @@ from eva_lab.validate import is_int, is_number, non_negative_int, positive_int
 ALPHA = 0.05
 """The level every verdict uses (family-wise, after Holm adjustment)."""
 
-NEWCOMBE = "Newcombe hybrid score (method 10)"
+PAIRED = "Bonett-Price adjusted Wald, joined with 0 where the exact McNemar test does not reject"
 CLUSTER = "percentile bootstrap over episodes"
 HIERARCHICAL = "hierarchical percentile bootstrap (training seeds, then starts)"
 
@@ -164,41 +166,42 @@ class SuccessRate:
 # --- paired binary comparisons -------------------------------------------------------------------
 
 
-def mcnemar_exact(b: int, c: int) -> float:
-    """Two-sided exact McNemar p-value for ``b`` and ``c`` discordant pairs (``scipy.stats.binomtest``).
+def mcnemar_pvalues(b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Two-sided exact McNemar p-values of ``b`` against ``c`` discordant pairs, vectorised.
 
-    Under the null each discordant pair goes either way with probability 1/2; b = c = 0 gives 1.
-    b=1, c=6 gives 0.125.
+    Under the null each discordant pair goes either way with probability 1/2, so the p-value is
+    min(1, 2 P(Bin(b + c, 1/2) <= min(b, c))), equal to ``scipy.stats.binomtest(b, b + c).pvalue``;
+    b = c = 0 gives 1.
     """
+    b, c = np.asarray(b), np.asarray(c)
+    return np.minimum(1.0, 2.0 * scipy_stats.binom.cdf(np.minimum(b, c), b + c, 0.5))
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """The exact McNemar p-value of one table (:func:`mcnemar_pvalues`). b=1, c=6 gives 0.125."""
     for name, value in (("b", b), ("c", c)):
         if not (is_int(value) and value >= 0):
             raise ValueError(f"{name} must be a non-negative count of discordant pairs, got {value!r}")
-    if b + c == 0:
-        return 1.0
-    return float(scipy_stats.binomtest(int(b), int(b + c), 0.5).pvalue)
+    return float(mcnemar_pvalues(np.array(b), np.array(c)))
 
 
-def newcombe_bounds(
-    both: np.ndarray, only_a: np.ndarray, only_b: np.ndarray, neither: np.ndarray, confidence: float = 0.95
+def paired_difference_bounds(
+    only_a: np.ndarray, only_b: np.ndarray, n: np.ndarray, confidence: float = 0.95
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Newcombe's hybrid score interval (1998, method 10) of rate B - rate A, vectorised over tables.
+    """The interval of rate B - rate A on n paired starts, vectorised over tables (module docstring).
 
-    With Wilson bounds (l_a, u_a), (l_b, u_b) of the two rates and phi the correlation of the pairs
-    (0 when a margin is empty): low = d - sqrt((p_b - l_b)^2 - 2 phi (p_b - l_b)(u_a - p_a) + (u_a - p_a)^2),
-    high = d + sqrt((u_b - p_b)^2 - 2 phi (u_b - p_b)(p_a - l_a) + (p_a - l_a)^2).
+    Bonett and Price's adjusted Wald interval (2012): with p_a = (only_a + 1) / (n + 2) and
+    p_b = (only_b + 1) / (n + 2), d = p_b - p_a +- z sqrt((p_a + p_b - d^2) / (n + 2)); then joined
+    with 0 wherever the exact McNemar test at level 1 - confidence does not reject.
     """
-    both, only_a, only_b, neither = (np.asarray(x, dtype=np.float64) for x in (both, only_a, only_b, neither))
-    n = both + only_a + only_b + neither
-    rate_a, rate_b = (both + only_a) / n, (both + only_b) / n
-    low_a, high_a = wilson_bounds(both + only_a, n, confidence)
-    low_b, high_b = wilson_bounds(both + only_b, n, confidence)
-    margins = (both + only_a) * (only_b + neither) * (both + only_b) * (only_a + neither)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        phi = np.where(margins > 0, (both * neither - only_a * only_b) / np.sqrt(margins), 0.0)
-    d = rate_b - rate_a
-    below = (rate_b - low_b) ** 2 - 2.0 * phi * (rate_b - low_b) * (high_a - rate_a) + (high_a - rate_a) ** 2
-    above = (high_b - rate_b) ** 2 - 2.0 * phi * (high_b - rate_b) * (rate_a - low_a) + (rate_a - low_a) ** 2
-    return np.maximum(-1.0, d - np.sqrt(np.maximum(below, 0.0))), np.minimum(1.0, d + np.sqrt(np.maximum(above, 0.0)))
+    z = _z(confidence)
+    b, c, m = (np.asarray(x, dtype=np.float64) for x in (only_a, only_b, n))
+    p_a, p_b = (b + 1.0) / (m + 2.0), (c + 1.0) / (m + 2.0)
+    d = p_b - p_a
+    half = z * np.sqrt(np.maximum(p_a + p_b - d * d, 0.0) / (m + 2.0))
+    low, high = np.maximum(-1.0, d - half), np.minimum(1.0, d + half)
+    kept = mcnemar_pvalues(np.asarray(only_a), np.asarray(only_b)) >= 1.0 - confidence
+    return np.where(kept, np.minimum(low, 0.0), low), np.where(kept, np.maximum(high, 0.0), high)
 
 
 @dataclass(frozen=True)
@@ -206,7 +209,8 @@ class PairedComparison:
     """Policy A against policy B on the same n starts (A = Stage 2 proposal, B = Stage 3 refined).
 
     ``only_a`` / ``only_b`` are the discordant pairs; ``difference`` = rate B - rate A with its
-    Newcombe interval [low, high] (``method``); ``mcnemar_p`` is the exact test of only_a against only_b.
+    interval [low, high] (:func:`paired_difference_bounds`); ``mcnemar_p`` is the exact test of only_a
+    against only_b.
     """
 
     n: int
@@ -220,7 +224,7 @@ class PairedComparison:
     low: float
     high: float
     mcnemar_p: float
-    method: str = NEWCOMBE
+    method: str = PAIRED
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -229,7 +233,7 @@ class PairedComparison:
 def paired_comparison(
     a_results: Sequence[int] | np.ndarray, b_results: Sequence[int] | np.ndarray, confidence: float = 0.95
 ) -> PairedComparison:
-    """Both-solved / only-A / only-B / neither counts, the exact McNemar p and the Newcombe interval.
+    """Both-solved / only-A / only-B / neither counts, the exact McNemar p and the interval of B - A.
 
     ``a_results[i]`` and ``b_results[i]`` must be outcomes of the same seeded start.
     """
@@ -239,7 +243,7 @@ def paired_comparison(
     if x.size == 0:
         raise ValueError("paired_comparison needs at least one paired start, got none")
     counts = [int(((x == i) & (y == j)).sum()) for i, j in ((1, 1), (1, 0), (0, 1), (0, 0))]
-    low, high = newcombe_bounds(*(np.array(c) for c in counts), confidence=confidence)
+    low, high = paired_difference_bounds(np.array(counts[1]), np.array(counts[2]), np.array(x.size), confidence)
     return PairedComparison(
         n=int(x.size),
         both=counts[0],
@@ -548,4 +552,3 @@ def interval_text(stats: dict | None, digits: int = 3, sign: bool = False) -> st
         return "—"
     spec = f"{'+' if sign else ''}.{digits}f"
     return f"{stats['mean']:{spec}} [{stats['low']:{spec}}, {stats['high']:{spec}}]"
-

@@ -282,7 +282,7 @@ def paired_mean_difference(
 ) -> dict[str, float]:
     """``mean(b - a)`` of paired per-sample values and its percentile bootstrap interval.
 
-    The continuous counterpart of :func:`eva_lab.eval.stats.paired_bootstrap` (which takes 0/1
+    The continuous counterpart of :func:`eva_lab.stats.paired_bootstrap` (which takes 0/1
     outcomes): pairs are resampled together, so the interval reflects the pairing.
     """
     x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)

@@ -51,7 +51,7 @@ from eva_lab.agent import EvaAgent, policy_sidecar  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
 from eva_lab.data.episodes import Episode  # noqa: E402
 from eva_lab.envs import Env  # noqa: E402
-from eva_lab.eval.stats import wilson_interval  # noqa: E402
+from eva_lab.stats import wilson_interval  # noqa: E402
 from eva_lab.futures import feature_mse, true_consequence  # noqa: E402
 from eva_lab.validate import flag, int_at_least, non_negative_int, path_component, positive_int  # noqa: E402
 from probes.common import evaluation_demos, evaluation_episodes, open_run, paired_mean_difference, provenance  # noqa: E402

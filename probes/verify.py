@@ -189,7 +189,7 @@ def _closed_loop_row(cell: str, result: EvalResult, imagined: EvalResult | None,
         "median_latency_ms": result.overall["median_latency_ms"],
     }
     if imagined is not None and cell != "imagined":
-        row["vs_imagined"] = compare(imagined.path, result.path, seed=seed).to_dict()["overall"]
+        row["vs_imagined"] = compare(imagined.path, result.path).to_dict()["overall"]
     return row
 
 

@@ -93,7 +93,7 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
     import eva_lab.eval.evaluate as library
     from eva_lab.eval.cli import evaluate
     from eva_lab.eval.compare import compare
-    from eva_lab.eval.stats import wilson_interval
+    from eva_lab.stats import wilson_interval
 
     common = dict(episodes_per_task=2, execute=8, max_steps=16)
     assert evaluate(tiny_run.root, mode="refined", **common) == 0
@@ -234,7 +234,7 @@ def test_compare_pairs_episodes_by_task_and_seed(tmp_path):
     b = write_eval(
         tmp_path / "refined.json", [("y", 2, 0), ("y", 1, 1), ("x", 3, 1), ("x", 2, 1), ("x", 1, 1), ("z", 1, 0)]
     )
-    result = compare(a, b, n_boot=500)
+    result = compare(a, b)
     assert isinstance(result, EvalComparison)
     x, y = result.per_task["x"], result.per_task["y"]
     assert (x.n, x.both, x.only_a, x.only_b, x.neither) == (3, 1, 0, 2, 0)

@@ -19,7 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from eva_lab.eval.stats import SuccessRate  # noqa: E402
+from eva_lab.stats import SuccessRate  # noqa: E402
 from eva_lab.model.checkpoint import valid_sidecar  # noqa: E402
 from eva_lab.run import RunDir, read_json  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
