@@ -164,6 +164,10 @@ class RunDir:
         episodes of a checkpoint, ``collect.json`` and ``features/``), from seeds ``ONPOLICY_SEED_OFFSET`` on."""
         return RunDir(self.root / "onpolicy")
 
+    def grounded(self, identity: str) -> Path:
+        """``grounded/<identity>/``: the grounded futures of one identity (``eva_lab.train.grounded``)."""
+        return self.root / "grounded" / path_component("grounded identity", identity)
+
     @property
     def collect_summary(self) -> Path:
         """``collect.json``: what ``eva-lab collect`` gathered (tasks, episodes, expert successes)."""

@@ -164,11 +164,6 @@ def identity(fields: dict[str, Any]) -> str:
     return hashlib.sha256(json_text(fields).encode()).hexdigest()[:16]
 
 
-def grounded_root(run_dir: str | Path, name: str) -> Path:
-    """``RUN/grounded/<name>``: the cache folder of identity ``name``."""
-    return RunDir(Path(run_dir)).root / "grounded" / path_component("grounded identity", name)
-
-
 def demo_path(root: Path, key: str) -> Path:
     """The file of demo ``key`` in the cache folder ``root``."""
     return root / f"{path_component('demo key', key)}{SUFFIX}"
@@ -187,7 +182,7 @@ def ensure_grounded(run_dir: str | Path, samples: int = 1, progress: bool = True
     run = RunDir(Path(run_dir))
     fields = identity_fields(run.root, samples)
     name = identity(fields)
-    root = grounded_root(run.root, name)
+    root = run.grounded(name)
     demos = _training_demos(run)
     todo = {key: demo.length for key, demo in demos.items() if _done(root, key, name, demo) is None}
     if todo:
