@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import re
 from pathlib import Path
 
@@ -50,3 +51,22 @@ def test_a_report_on_a_run_without_results_names_no_work_item(tmp_path):
     assert report.missing  # every section is listed as missing, with the command that makes it
     assert _process_words(to_markdown(report)) == [] and _process_words(to_html(report)) == []
     assert "issue" not in to_markdown(report).lower()
+
+
+def _code_lines(function: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    """Lines of a function from its first statement after the docstring to its end."""
+    body = function.body[1:] if ast.get_docstring(function) is not None and len(function.body) > 1 else function.body
+    return function.end_lineno - body[0].lineno + 1
+
+
+def test_no_function_of_the_packages_has_more_than_80_lines_of_code():
+    """docs/architecture.md, "Code style": no function's code over 80 lines outside tests."""
+    long = [
+        f"{path.relative_to(ROOT)}:{node.name} ({_code_lines(node)} lines)"
+        for package in PACKAGES
+        if package not in ("tests", "docs")
+        for path in sorted((ROOT / package).rglob("*.py"))
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8")))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and _code_lines(node) > 80
+    ]
+    assert long == []
