@@ -97,7 +97,7 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
 
     common = dict(episodes_per_task=2, execute=8, max_steps=16)
     assert evaluate(tiny_run.root, mode="refined", **common) == 0
-    refined_path = tiny_run.eval / "stage3_refined_s3_k8_t16.json"  # S defaults to the checkpoint's 3
+    refined_path = tiny_run.eval / "stage3_refined_s3_k8_t16_e2.json"  # S defaults to the checkpoint's 3
     refined = json.loads(refined_path.read_text())
     assert refined["settings"]["tasks"] == ["reach-v3"]  # default: the tasks of the run's demos
     assert refined["settings"]["env_resolution"] == 64
@@ -115,14 +115,14 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
         )
 
     assert evaluate(tiny_run.root, mode="proposal", **common) == 0
-    result = compare(tiny_run.eval / "stage3_proposal_s3_k8_t16.json", refined_path)
+    result = compare(tiny_run.eval / "stage3_proposal_s3_k8_t16_e2.json", refined_path)
     assert result.overall.n == 2 and result.unpaired == 0 and list(result.per_task) == ["reach-v3"]
     assert (result.a["mode"], result.b["mode"]) == ("proposal", "refined")
     counts = result.overall
     assert counts.both + counts.only_a + counts.only_b + counts.neither == 2
 
     assert evaluate(tiny_run.root, mode="refined", split="validation", **common) == 0
-    validation = json.loads((tiny_run.eval / "stage3_refined_s3_k8_t16_validation.json").read_text())
+    validation = json.loads((tiny_run.eval / "stage3_refined_s3_k8_t16_e2_validation.json").read_text())
     assert validation["settings"]["split"] == "validation" and refined["settings"]["split"] == "test"
     assert [e["seed"] for e in validation["episodes"]] == [VALIDATION_SEED_OFFSET, VALIDATION_SEED_OFFSET + 1]
 
@@ -148,14 +148,14 @@ def test_interrupted_evaluate_resumes_without_redoing_finished_episodes(tiny_run
     monkeypatch.setattr(library, "run_episodes", interrupted)
     with pytest.raises(KeyboardInterrupt):
         evaluate(tiny_run.root, **common)
-    out = tiny_run.eval / "stage3_refined_s3_k8_t8.json"
+    out = tiny_run.eval / "stage3_refined_s3_k8_t8_e2.json"
     partial = out.with_name(f".{out.name}.partial")
     assert not out.exists() and [e["episode"] for e in json.loads(partial.read_text())["episodes"]] == [0]
     monkeypatch.setattr(library, "run_episodes", lambda plan, *a, **k: plans.append(list(plan)) or real(plan, *a, **k))
     capsys.readouterr()
     assert evaluate(tiny_run.root, **common) == 0
     assert plans == [[("reach-v3", 1)]]  # only the episode the interruption lost
-    assert "resuming stage3_refined_s3_k8_t8.json with 1 of 2 episodes already done" in capsys.readouterr().out
+    assert "resuming stage3_refined_s3_k8_t8_e2.json with 1 of 2 episodes already done" in capsys.readouterr().out
     assert [e["episode"] for e in json.loads(out.read_text())["episodes"]] == [0, 1] and not partial.exists()
 
 
@@ -285,7 +285,8 @@ def test_run_evaluation_returns_the_result_and_prints_nothing(tiny_run, capsys):
     request = EvalRequest(mode="proposal", episodes_per_task=1, execute=4, max_steps=8)
     result = run_evaluation(tiny_run.root, request)
     assert isinstance(result, EvalResult) and not result.reused and result.resumed_episodes == 0
-    assert result.path == tiny_run.eval_result(result_name("stage3", "proposal", 3, 4, max_steps=8))
+    name = result_name("stage3", "proposal", 3, 4, max_steps=8, episodes_per_task=1)
+    assert result.path == tiny_run.eval_result(name)
     assert result.data == json.loads(result.path.read_text())
     assert result.settings["mode"] == "proposal" and result.overall["success"]["n"] == 1
     assert list(result.per_task) == ["reach-v3"] and not tiny_run.eval_partial(result.path.name).exists()
@@ -297,13 +298,13 @@ def test_run_evaluation_returns_the_result_and_prints_nothing(tiny_run, capsys):
 def test_eval_request_checks_its_values():
     from eva_lab.eval.evaluate import EvalRequest
 
-    for field, value in (("episodes_per_task", 0), ("execute", True), ("workers", 0), ("rounds", 1.5)):
-        with pytest.raises(ValueError, match=f"{field} must be a positive integer, got {value!r}"):
+    with pytest.raises(ValueError, match="execute must be a positive integer, got True"):
+        EvalRequest(execute=True)
+    for field, value in (("episodes_per_task", 0), ("workers", 0), ("rounds", 1.5), ("max_steps", 0)):
+        with pytest.raises(ValueError, match=f"{field} must be an integer from 1 to .*, got {value!r}"):
             EvalRequest(**{field: value})
-    with pytest.raises(ValueError, match="steps must be None .* or an integer >= 0, got -1"):
+    with pytest.raises(ValueError, match="steps must be an integer from 0 to 1000 .*, got -1"):
         EvalRequest(steps=-1)
-    with pytest.raises(ValueError, match="max_steps must be None"):
-        EvalRequest(max_steps=0)
     with pytest.raises(ValueError, match="mode must be one of"):
         EvalRequest(mode="imagined")
     with pytest.raises(ValueError, match="split must be one of"):
@@ -317,7 +318,7 @@ def test_eval_command_prints_the_table_and_what_it_wrote(tiny_run, capsys):
     assert evaluate(tiny_run.root, **common) == 0
     out = capsys.readouterr().out
     assert "stage3 proposal S=3 K=2" in out and "median decision" in out and "overall" in out
-    assert f"eval: wrote {tiny_run.eval / 'stage3_proposal_s3_k2_t4.json'}" in out.replace("\n", "")
+    assert f"eval: wrote {tiny_run.eval / 'stage3_proposal_s3_k2_t4_e1.json'}" in out.replace("\n", "")
     assert evaluate(tiny_run.root, **common) == 0
     out = capsys.readouterr().out
     assert "up to date" in out and "median decision" in out and "eval: wrote" not in out
@@ -366,7 +367,7 @@ def test_killed_eval_rerun_with_the_same_command_equals_an_uninterrupted_one(tin
     from eva_lab.cli import main
 
     argv = ["--episodes-per-task", "3", "--execute", "4", "--max-steps", "12", "--mode", "refined"]
-    name = "stage3_refined_s3_k4_t12.json"
+    name = "stage3_refined_s3_k4_t12_e3.json"
     reference, killed = _fresh_copy(tiny_run, tmp_path / "reference"), _fresh_copy(tiny_run, tmp_path / "killed")
     assert main(["eval", "--run", str(reference.root), *argv]) == 0
 
@@ -378,7 +379,8 @@ def test_killed_eval_rerun_with_the_same_command_equals_an_uninterrupted_one(tin
 
     monkeypatch.setattr(library, "run_episodes", real)
     assert main(["eval", "--run", str(killed.root), *argv]) == 0  # the same command: resumes by default
-    assert "resuming stage3_refined_s3_k4_t12.json with 2 of 3 episodes already done" in capsys.readouterr().out
+    out = capsys.readouterr().out.replace("\n", "")
+    assert "resuming stage3_refined_s3_k4_t12_e3.json with 2 of 3 episodes already done" in out
     assert _outcomes(killed.eval_result(name)) == _outcomes(reference.eval_result(name))
     assert not killed.eval_partial(name).exists()
     result = json.loads(killed.eval_result(name).read_text())
@@ -446,7 +448,7 @@ def test_a_failed_eval_leaves_no_result_file_and_keeps_its_finished_episodes(tin
     monkeypatch.setattr(library, "run_episodes", crashes)
     with pytest.raises(RuntimeError, match="EGL"):
         run_evaluation(run, EvalRequest(mode="proposal", episodes_per_task=2, execute=4, max_steps=8))
-    assert [p.name for p in run.eval.iterdir()] == [".stage3_proposal_s3_k4_t8.json.partial"]
+    assert [p.name for p in run.eval.iterdir()] == [".stage3_proposal_s3_k4_t8_e2.json.partial"]
     assert success_pair(run) is None  # the report finds no result
 
 
@@ -455,7 +457,7 @@ def test_eval_request_checks_device_names_and_limits_before_any_work():
 
     with pytest.raises(ValueError, match="device must be a torch device .*, got 'bogus'"):
         EvalRequest(device="bogus")
-    with pytest.raises(ValueError, match=f"at most {MAX_EPISODES_PER_TASK}"):
+    with pytest.raises(ValueError, match=f"from 1 to {MAX_EPISODES_PER_TASK}"):
         EvalRequest(episodes_per_task=MAX_EPISODES_PER_TASK + 1)
     for spec in ("../../x/stage3", "/etc/stage3", "stage3/..", ".."):
         with pytest.raises(ValueError, match="without path separators|must look like"):
@@ -492,7 +494,7 @@ def test_a_perturbed_eval_pairs_with_the_clean_one_and_leaves_it_as_it_was(tiny_
     run = _fresh_copy(tiny_run, tmp_path / "run")
     common = dict(mode="proposal", episodes_per_task=2, execute=4, max_steps=8)
     assert evaluate(run.root, **common) == 0
-    clean_path = run.eval_result("stage3_proposal_s3_k4_t8.json")  # the clean name, as before
+    clean_path = run.eval_result("stage3_proposal_s3_k4_t8_e2.json")  # the clean name, as before
     clean_bytes = clean_path.read_bytes()
     clean = json.loads(clean_bytes)
     assert "perturbation" not in clean["settings"] and "perturbation" not in clean["provenance"]
@@ -502,12 +504,12 @@ def test_a_perturbed_eval_pairs_with_the_clean_one_and_leaves_it_as_it_was(tiny_
     monkeypatch.setattr(library, "make_env", lambda *a, **k: built.append(k) or real_make_env(*a, **k))
     assert evaluate(run.root, perturb="camera", **common) == 0
     assert built and all(k["perturbation"] == "camera:1" for k in built)  # every env of the evaluation perturbed
-    perturbed = json.loads(run.eval_result("stage3_proposal_s3_k4_t8_p-camera1.json").read_text())
+    perturbed = json.loads(run.eval_result("stage3_proposal_s3_k4_t8_e2_p-camera1.json").read_text())
     assert perturbed["settings"] == {**clean["settings"], "perturbation": "camera:1"}
     assert [e["seed"] for e in perturbed["episodes"]] == [e["seed"] for e in clean["episodes"]]
     assert perturbed["provenance"]["perturbation"]["spec"] == "camera:1"
     assert clean_path.read_bytes() == clean_bytes
-    paired = compare(clean_path, run.eval_result("stage3_proposal_s3_k4_t8_p-camera1.json"))
+    paired = compare(clean_path, run.eval_result("stage3_proposal_s3_k4_t8_e2_p-camera1.json"))
     assert paired.unpaired == 0 and paired.overall.n == 2
     assert paired.b["perturbation"] == "camera:1" and "perturbation" not in paired.a
 
@@ -556,3 +558,74 @@ def test_a_visual_perturbation_changes_the_images_and_nothing_else(tiny_run, tmp
         np.testing.assert_array_equal(state_p, state)
         assert images_p.keys() == images.keys() and all(images_p[v].shape == images[v].shape for v in images)
     assert any(not np.array_equal(p[2][v], c[2][v]) for c, p in zip(clean.seen, perturbed.seen) for v in c[2])
+
+
+def test_evaluating_a_subset_never_touches_the_full_result(tiny_run, tmp_path):
+    """Fewer episodes, or another set of tasks, is another result; a duplicated task is the same request."""
+    from eva_lab.eval.evaluate import EvalRequest, plan_evaluation, run_evaluation
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    common = dict(mode="proposal", execute=4, max_steps=4)
+    full = run_evaluation(run, EvalRequest(episodes_per_task=2, **common))
+    before = full.path.read_bytes()
+    subset = run_evaluation(run, EvalRequest(episodes_per_task=1, **common))
+    assert subset.path != full.path and full.path.read_bytes() == before
+    assert subset.path.name == "stage3_proposal_s3_k4_t4_e1.json" and len(subset.data["episodes"]) == 1
+    twice = run_evaluation(run, EvalRequest(episodes_per_task=2, tasks=("reach-v3", "reach-v3"), **common))
+    assert twice.reused and twice.path == full.path and full.path.read_bytes() == before
+    other = plan_evaluation(run, EvalRequest(episodes_per_task=2, tasks=("push-v3",), **common))
+    assert "_tasks-" in other.path.name and other.path != full.path and other.existing is None
+
+
+def test_a_stored_result_of_other_settings_is_refused_or_replaced_and_kept(tiny_run, tmp_path, capsys):
+    """An old-style file under the name of another request is never replaced unasked; --overwrite keeps it beside."""
+    from eva_lab.cli import main
+    from eva_lab.eval.evaluate import EvalRequest, plan_evaluation, run_evaluation
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    common = dict(mode="proposal", execute=4, max_steps=4)
+    subset = run_evaluation(run, EvalRequest(episodes_per_task=1, **common))
+    request = EvalRequest(episodes_per_task=2, **common)
+    target = run.eval_result("stage3_proposal_s3_k4_t4_e2.json")
+    old = subset.path.read_text()
+    target.write_text(old)  # as names without the episodes wrote it
+    with pytest.raises(ValueError, match="other settings .*episodes_per_task: stored 1, asked 2.*--overwrite"):
+        plan_evaluation(run, request)
+    argv = ["eval", "--run", str(run.root), "--episodes-per-task", "2", "--execute", "4", "--max-steps", "4"]
+    assert main([*argv, "--mode", "proposal"]) == 2 and target.read_text() == old
+    capsys.readouterr()
+    assert main([*argv, "--mode", "proposal", "--overwrite"]) == 0
+    kept = [p for p in run.eval.iterdir() if p.name.startswith(f"{target.name}.replaced-")]
+    assert len(kept) == 1 and kept[0].read_text() == old
+    assert len(json.loads(target.read_text())["episodes"]) == 2
+    assert "the old file is kept as" in capsys.readouterr().out.replace("\n", "")
+
+
+def test_a_result_of_an_earlier_checkpoint_save_is_replaced_with_the_old_kept(tiny_run, tmp_path):
+    from eva_lab.eval.evaluate import EvalRequest, plan_evaluation, run_evaluation
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    request = EvalRequest(mode="proposal", episodes_per_task=1, execute=4, max_steps=4)
+    result = run_evaluation(run, request)
+    stale = {**result.data, "settings": {**result.settings, "checkpoint_id": "an-earlier-save"}}
+    result.path.write_text(json.dumps(stale))
+    plan = plan_evaluation(run, request)
+    assert plan.existing is None and plan.replaces == "it evaluated an earlier save of the checkpoint"
+    again = run_evaluation(run, request)
+    assert again.settings == result.settings
+    kept = [p for p in run.eval.iterdir() if ".replaced-" in p.name]
+    assert [json.loads(p.read_text())["settings"]["checkpoint_id"] for p in kept] == ["an-earlier-save"]
+
+
+@pytest.mark.parametrize("damage", ["NaN", "Infinity", "-Infinity"])
+def test_a_result_with_a_non_finite_number_is_refused_as_damaged(tiny_run, tmp_path, damage):
+    from eva_lab.eval.evaluate import EvalRequest, load_result, run_evaluation
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    result = run_evaluation(run, EvalRequest(mode="proposal", episodes_per_task=1, execute=4, max_steps=4))
+    text = result.path.read_text()
+    result.path.write_text(text.replace('"mean_steps": ', f'"mean_steps": {damage}, "was": ', 1))
+    with pytest.raises(ValueError, match=f"non-finite number {damage}.*damaged"):
+        load_result(result.path)
+    with pytest.raises(ValueError, match="non-finite"):
+        run_evaluation(run, EvalRequest(mode="proposal", episodes_per_task=1, execute=4, max_steps=4))

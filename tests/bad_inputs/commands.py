@@ -48,7 +48,7 @@ def _copied(p: Paths, relative: str) -> str:
     return str(p.tmp / "run" / relative)
 
 
-QUICK_RESULT = "eval/" + result_name("stage3", "refined", 3, 8, max_steps=1)
+QUICK_RESULT = "eval/" + result_name("stage3", "refined", 3, 8, max_steps=1, episodes_per_task=1)
 
 
 def _contradicting_config(p: Paths) -> list[str]:
@@ -161,7 +161,7 @@ CASES = [
     ),
     Case(
         "eval-episodes-beyond-the-starts",
-        names=("at most 1000000", "2000000"),
+        names=("episodes_per_task must be an integer from 1 to 1000000", "2000000"),
         argv=lambda p: _eval(p, "--episodes-per-task", "2000000"),
     ),
     Case("eval-execute-zero", names=("execute", "got 0"), argv=lambda p: _eval(p, "--execute", "0")),
