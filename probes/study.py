@@ -223,6 +223,12 @@ def demo_evaluations(run: RunDir, sidecar: dict[str, Any], tasks: list[str]) -> 
     return references
 
 
+def _result_file(s: dict[str, Any]) -> str:
+    """The file name of the demo's clean evaluation with settings ``s`` (of the run's own tasks)."""
+    names = ("checkpoint", "mode", "steps", "execute", "max_steps", "episodes_per_task")
+    return result_name(**{k: s[k] for k in names}, device_type=s.get("device", "cpu"))
+
+
 def _demo_json_scale(run: RunDir) -> dict[str, Any] | None:
     """``episodes_per_task``, ``execute``, ``max_steps`` of ``demo.json``'s evaluation step, or None without one."""
     if not run.demo_summary.is_file():
@@ -242,7 +248,7 @@ def _found_scale(run: RunDir, references: dict[str, dict[str, Any]]) -> tuple[di
         data = references["refined"]
         s = data["settings"]
         found = {key: s[key] for key in SCALE_FIELDS[:3]} | {"workers": data["provenance"].get("workers", 1)}
-        return found, f"eval/{result_name('stage3', 'refined', s['steps'], s['execute'], max_steps=s['max_steps'])}"
+        return found, f"eval/{_result_file(s)}"
     demo = _demo_json_scale(run)
     if demo is None:
         return None, ""
@@ -308,7 +314,7 @@ def _seconds_per_episode(reference: dict[str, Any] | None) -> tuple[float, str]:
         return EPISODE_S, f"assumed {EPISODE_S} s (no demo evaluation)"
     episodes = len(reference["episodes"])
     wall, workers = reference["provenance"]["wall_s"], reference["provenance"].get("workers", 1)
-    name = result_name(**{k: reference["settings"][k] for k in ("checkpoint", "mode", "steps", "execute", "max_steps")})
+    name = _result_file(reference["settings"])
     return wall * workers / max(1, episodes), f"eval/{name} ({episodes} episodes in {wall:.0f} s)"
 
 
@@ -441,6 +447,7 @@ def _unit_id(kind: str, cell: Cell, steps: int, settings: EvalSettings) -> str:
             settings.max_steps,
             cell.imagine_with,
             settings.split,
+            episodes_per_task=settings.episodes_per_task,
         )
         return f"eval {name}"
     return f"timing {cell.checkpoint} {cell.mode} S={steps}" + (f" wm-{cell.imagine_with}" if cell.imagine_with else "")

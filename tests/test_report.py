@@ -107,7 +107,7 @@ def test_report_on_the_tiny_run_shows_the_probe_tables_with_provenance_and_embed
     md = (run / "report" / "report.md").read_text()
     success = md.split("## Closed-loop success", 1)[1].split("\n## ", 1)[0]
     assert "| reach-v3 |" in success and "| overall |" in success and "p=" in success
-    assert "eval/stage3_proposal_s3_k8_t8.json" in success and "n = 1 paired episodes" in success
+    assert "eval/stage3_proposal_s3_k8_t8_e1.json" in success and "n = 1 paired episodes" in success
     assert all(row in md for row in _invariance_rows(run))
     assert "![heatmap](../probes/heatmap.png)" in md
     captions = re.findall(r"^\*(.*)\*$", md, flags=re.M)
@@ -118,12 +118,12 @@ def test_report_on_the_tiny_run_shows_the_probe_tables_with_provenance_and_embed
     page = (run / "report" / "report.html").read_text()
     assert page.count("data:image/png;base64,") == 1 and "src='http" not in page and "../probes" not in page
     assert "Stale" not in md
-    refined = run / "eval" / "stage3_refined_s3_k8_t8.json"
+    refined = run / "eval" / "stage3_refined_s3_k8_t8_e1.json"
     data = json.loads(refined.read_text())
     data["settings"]["checkpoint_id"] = "an-earlier-save"
     refined.write_text(json.dumps(data))
     assert main(["report", "--run", str(run)]) == 0
-    assert "Stale: eval/stage3_refined_s3_k8_t8.json" in (run / "report" / "report.md").read_text()
+    assert "Stale: eval/stage3_refined_s3_k8_t8_e1.json" in (run / "report" / "report.md").read_text()
 
 
 def _probe_json(run: RunDir, probe: str, **fields) -> None:

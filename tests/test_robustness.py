@@ -71,8 +71,8 @@ def test_a_robustness_study_reuses_the_clean_cells_resumes_and_is_reported(tiny_
     assert (s["episodes_per_task"], s["execute"], s["max_steps"], s["tasks"]) == (1, 4, 8, ["reach-v3"])
     assert "clean evaluation" in s["chosen"] and s["stages"] == {"stage2": "proposal", "stage3": "refined"}
     assert data["clean"]["files"] == {
-        "stage2": "eval/stage3_proposal_s3_k4_t8.json",
-        "stage3": "eval/stage3_refined_s3_k4_t8.json",
+        "stage2": "eval/stage3_proposal_s3_k4_t8_e1.json",
+        "stage3": "eval/stage3_refined_s3_k4_t8_e1.json",
     }
     assert [row["label"] for row in data["perturbed"]] == ["camera:1", "noise:1"]
     for row in [data["clean"], *data["perturbed"]]:
@@ -84,7 +84,7 @@ def test_a_robustness_study_reuses_the_clean_cells_resumes_and_is_reported(tiny_
             assert row[stage]["per_task"]["reach-v3"] == rate
         assert row["difference"]["overall"]["n"] == 1 and row["difference"]["unpaired"] == 0
     camera = data["perturbed"][0]
-    assert camera["files"]["stage3"] == "eval/stage3_refined_s3_k4_t8_p-camera1.json" and camera["kind"] == "visual"
+    assert camera["files"]["stage3"] == "eval/stage3_refined_s3_k4_t8_e1_p-camera1.json" and camera["kind"] == "visual"
     for stage in ("stage2", "stage3"):
         change = camera["change"][stage]
         assert change["unpaired"] == 0 and change["overall"]["a"] == data["clean"][stage]["overall"]
@@ -108,7 +108,7 @@ def test_a_robustness_study_reuses_the_clean_cells_resumes_and_is_reported(tiny_
     assert "n = 1 paired episodes per cell" in section and "Evaluated on " in section
     assert "robustness table" not in md.split("## Missing results", 1)[1].split("\n## ", 1)[0]
     success = md.split("## Closed-loop success", 1)[1].split("\n## ", 1)[0]
-    assert "eval/stage3_refined_s3_k4_t8.json" in success and "_p-" not in success  # clean pairs only
+    assert "eval/stage3_refined_s3_k4_t8_e1.json" in success and "_p-" not in success  # clean pairs only
 
 
 def test_without_a_clean_evaluation_the_scale_is_the_demos(tiny_run, tmp_path):

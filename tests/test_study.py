@@ -194,7 +194,7 @@ def test_costs_come_from_the_main_checkpoints_train_logs_and_the_demo_evaluation
     for stage in (2, 3):
         last = json.loads((run / f"train_stage{stage}.jsonl").read_text().splitlines()[-1])
         assert plan.costs.step_s[stage] == pytest.approx(last["elapsed_s"] / last["step"])
-    demo = json.loads((run / "eval" / "stage3_refined_s3_k8_t8.json").read_text())
+    demo = json.loads((run / "eval" / "stage3_refined_s3_k8_t8_e1.json").read_text())
     assert plan.costs.episode_s["refined"] == pytest.approx(demo["provenance"]["wall_s"] / len(demo["episodes"]))
     train = next(unit for unit in plan.units if unit.kind == "train")
     assert train.estimate_s > plan.costs.step_s[train.cell.stage] * train.steps
@@ -204,7 +204,7 @@ def test_the_scale_defaults_to_the_demo_evaluation_then_demo_json(studied, tiny_
     run, first = studied
     plan = plan_study(run, StudySettings(training_fraction=FRACTION, timing_repeats=2))
     assert asdict(plan.scale.settings) == {**SCALE, "device": "cpu", "split": "test"}
-    assert "eval/stage3_refined_s3_k8_t8.json" in plan.scale.source
+    assert "eval/stage3_refined_s3_k8_t8_e1.json" in plan.scale.source
     assert [unit.id for unit in plan.units] == list(first.units) and not plan.pending  # the same, paired cells
     fresh = RunDir(_unevaluated_copy(tiny_run, tmp_path / "fresh"))
     fresh.demo_summary.write_text(

@@ -464,7 +464,13 @@ def test_train_command_trains_each_stage_from_the_cache_and_skips_finished_check
     kept = train_checkpoint(run.root, stage=1)  # the library reports the same and prints nothing
     assert kept == TrainResult(checkpoint=run.checkpoint("stage1"), steps=4, summary=None) and kept.skipped
     assert capsys.readouterr().out == "" and describe(kept).endswith("already trained to 4 steps; skipping")
-    assert train(run.root, stage=1, steps=6, bf16=False) == 0  # another step count: trained again
+    refusal = r"stage1\.safetensors is finished with another recipe \(train\.stage1_steps: finished 4, asked 6\)"
+    with pytest.raises(ValueError, match=refusal + r".*new variant name .*--restart to move"):
+        train(run.root, stage=1, steps=6, bf16=False)  # another step count: the finished checkpoint survives
+    assert _checkpoint_id(run, "stage1") == first and not run.resume_state("stage1").exists()
+    assert train(run.root, stage=1, steps=6, bf16=False, restart=True) == 0  # --restart: moved aside, trained again
+    (aside,) = run.checkpoints.glob("stage1.replaced-*")
+    assert json.loads((aside / "stage1.json").read_text())["checkpoint_id"] == first
     assert _checkpoint_id(run, "stage1") != first and complete_checkpoint(run.root, "stage1", steps=6) is not None
     assert [r["step"] for r in read_log(run, "stage1")] == [2, 4, 6]
     assert "at step 6, loss" in capsys.readouterr().out
@@ -620,3 +626,19 @@ def test_a_batch_larger_than_the_episodes_is_refused_naming_the_limit(tmp_path, 
     with pytest.raises(ValueError, match=r"batch size 1000 is larger than the 48 frames .*--batch-size 48 or less"):
         train_checkpoint(run.root, stage=1, batch_size=1000)
     assert not run.checkpoint("stage1").exists()
+
+
+def test_a_config_json_missing_a_field_takes_it_from_the_runs_preset_never_a_default(tmp_path, monkeypatch):
+    """A ``config.json`` without ``train.stage3_steps`` is the preset's 60 steps, not the dataclass's 2000."""
+    run = make_run(tmp_path / "run", tiny_config())
+    data = json.loads(run.config_path.read_text())
+    del data["train"]["stage3_steps"]
+    run.config_path.write_text(json.dumps(data))
+    assert run.config().train.stage3_steps == 60 != TrainConfig().stage3_steps
+    data["name"] = "custom"
+    run.config_path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=r"lacks train\.stage3_steps and its name 'custom' is no preset"):
+        run.config()
+    run.config_path.write_text(run.config_path.read_text().replace('"name": "custom"', '"name": "tiny", "name": "x"'))
+    with pytest.raises(ValueError, match="names the key 'name' twice"):
+        run.config()

@@ -133,6 +133,17 @@ def _refusal(run_dir: RunDir, name: str, differing: list[tuple[str, Any, Any]]) 
     )
 
 
+def _finished(run_dir: RunDir, name: str, restart: bool) -> dict[str, Any] | None:
+    """The finished checkpoint's sidecar (:func:`complete_checkpoint`); with ``restart`` a damaged or contradicting
+    one is no error (it is moved aside and trained again)."""
+    try:
+        return complete_checkpoint(run_dir.root, name)
+    except ValueError:
+        if not restart:
+            raise
+        return None
+
+
 def _require_finished(run_dir: RunDir, name: str, needed_by: str) -> None:
     """``ValueError`` unless checkpoint ``name`` is finished, intact and fits ``config.json`` (the error says which)."""
     if complete_checkpoint(run_dir.root, name) is None:
@@ -479,7 +490,7 @@ def train_checkpoint(
     total = recipe.steps_for(stage)
     path = run_dir.checkpoint(chosen.checkpoint_name)
     with distributed(device) as ctx:
-        finished = complete_checkpoint(run_dir.root, chosen.checkpoint_name)
+        finished = _finished(run_dir, chosen.checkpoint_name, restart)
         if finished is not None and not (restart or stale_start(run_dir, chosen, finished)):
             differing = recipe_differences(finished, recipe, chosen)
             if not differing:
@@ -494,7 +505,7 @@ def train_checkpoint(
         data = training_data(run_dir, chosen, config, ctx, grounded_samples)
         if ctx.is_main:
             run_dir.ensure_config(config=config)
-            if finished is not None:
+            if restart and path.exists():  # kept: a finished (or damaged) checkpoint is never overwritten
                 set_aside(path, time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
         ctx.barrier()
         summary = train_stage(run_dir, chosen, recipe, episodes, ctx, restart=restart, data=data)
