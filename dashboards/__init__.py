@@ -9,3 +9,5 @@ Modules: ``session`` (the rollout every tab watches, driving ``eva_lab.loop.Deci
 streams into a ``.rrd``), ``futures`` (decoded imaginations), ``cli``, ``bench``. Patch-norm
 overlays come from ``probes.patch_norm``.
 """
+
+import eva_lab  # noqa: F401  (first: sets MUJOCO_GL before a module here imports mujoco)

@@ -9,3 +9,5 @@ Each probe module's ``run_probe`` is the library entry point: it measures, write
 returns ``(typed result, JSON path)`` without printing; ``probes.cli`` holds the ``eva-lab probe``
 commands that print those results (docs/architecture.md, "Commands and entry points").
 """
+
+import eva_lab  # noqa: F401  (first: sets MUJOCO_GL before a module here imports mujoco)

@@ -34,29 +34,26 @@ out of that mean and its n says so.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import torch
+from tqdm.auto import tqdm
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
-
-from eva_lab.agent import EvaAgent, policy_sidecar  # noqa: E402
-from eva_lab.data.demos import DemoFile  # noqa: E402
-from eva_lab.data.episodes import Episode  # noqa: E402
-from eva_lab.envs import Env  # noqa: E402
-from eva_lab.stats import wilson_interval  # noqa: E402
-from eva_lab.futures import feature_mse, true_consequence  # noqa: E402
-from eva_lab.validate import flag, int_at_least, non_negative_int, path_component, positive_int  # noqa: E402
-from probes.common import evaluation_demos, evaluation_episodes, open_run, paired_mean_difference, provenance  # noqa: E402
-from probes.interventions import DEMO_SOURCE, N_BOOT, interval_text, text_batch  # noqa: E402
-from probes.simulate import Simulators, StatePoint  # noqa: E402
+from eva_lab.agent import EvaAgent, policy_sidecar
+from eva_lab.data.demos import DemoFile
+from eva_lab.data.episodes import Episode
+from eva_lab.envs import Env
+from eva_lab.futures import feature_mse, true_consequence
+from eva_lab.stats import wilson_interval
+from eva_lab.validate import flag, int_at_least, non_negative_int, path_component, positive_int
+from probes.common import evaluation_demos, evaluation_episodes, open_run, paired_mean_difference, provenance
+from probes.interventions import DEMO_SOURCE, N_BOOT, interval_text, text_batch
+from probes.simulate import Simulators, StatePoint
 
 KINDS = ("proposal", "expert", "noisy", "reversed")
 """Candidate kinds, in the order of each state's candidates after the M - 3 proposals."""

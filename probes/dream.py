@@ -37,33 +37,30 @@ writes ``probes/dream.json``, ``probes/dream.png`` (:func:`draw_dream`) and
 from __future__ import annotations
 
 import dataclasses
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from eva_lab.agent import Encoded, EvaAgent, check_features  # noqa: E402
-from eva_lab.config import EvaConfig  # noqa: E402
-from eva_lab.envs import eval_seed, make_env  # noqa: E402
-from eva_lab.futures import feature_mse  # noqa: E402
-from eva_lab.loop import DecisionLoop, DecisionSettings, decision_noise  # noqa: E402
-from eva_lab.model.checkpoint import valid_sidecar  # noqa: E402
-from eva_lab.run import RunDir  # noqa: E402
-from eva_lab.validate import (  # noqa: E402
+from eva_lab.agent import Encoded, EvaAgent, check_features
+from eva_lab.config import EvaConfig
+from eva_lab.envs import eval_seed, make_env
+from eva_lab.futures import feature_mse
+from eva_lab.loop import DecisionLoop, DecisionSettings, decision_noise
+from eva_lab.model.checkpoint import valid_sidecar
+from eva_lab.run import RunDir
+from eva_lab.validate import (
     non_negative_int,
     optional_positive_int,
     path_component,
     positive_int,
 )
-from probes.common import (  # noqa: E402
+from probes.common import (
     FrameSource,
     evaluation_demos,
     evaluation_episodes,

@@ -50,30 +50,27 @@ The probe runs in three steps: plan (:func:`plan_probe`), compute (:func:`measur
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import torch
+from rich.table import Table
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from rich.table import Table  # noqa: E402
-
-from eva_lab.config import EvaConfig  # noqa: E402
-from eva_lab.data.demos import DemoFile  # noqa: E402
-from eva_lab.data.episodes import Episode  # noqa: E402
-from eva_lab.data.normalize import ActionNormalizer  # noqa: E402
-from eva_lab.encoders import encode_views  # noqa: E402
-from eva_lab.envs import Env, eval_seed, make_env  # noqa: E402
-from eva_lab.envs.base import check_perturbation  # noqa: E402
-from eva_lab.envs.perturb import CATEGORIES, LEVELS, Perturbation  # noqa: E402
-from eva_lab.model.world_model import WorldModel  # noqa: E402
-from eva_lab.run import RunDir  # noqa: E402
-from eva_lab.validate import choice, int_at_least, non_negative_int, path_component, positive_int  # noqa: E402
-from probes.common import (  # noqa: E402
+from eva_lab.config import EvaConfig
+from eva_lab.data.demos import DemoFile
+from eva_lab.data.episodes import Episode
+from eva_lab.data.normalize import ActionNormalizer
+from eva_lab.encoders import encode_views
+from eva_lab.envs import Env, eval_seed, make_env
+from eva_lab.envs.base import check_perturbation
+from eva_lab.envs.perturb import CATEGORIES, LEVELS, Perturbation
+from eva_lab.model.world_model import WorldModel
+from eva_lab.run import RunDir
+from eva_lab.validate import choice, int_at_least, non_negative_int, path_component, positive_int
+from probes.common import (
     FrameSource,
     evaluation_demos,
     evaluation_episodes,
@@ -85,8 +82,8 @@ from probes.common import (  # noqa: E402
     short_commit,
     write_result,
 )
-from probes.heatmap import FrameRef, Segmenter, pick_frames, shares  # noqa: E402
-from probes.patch_norm import patch_activation  # noqa: E402
+from probes.heatmap import FrameRef, Segmenter, pick_frames, shares
+from probes.patch_norm import patch_activation
 
 REPRESENTATIONS: tuple[str, ...] = ("raw", "stage1", "stage2")
 """Keys of the three representations: encoder features, Stage 1 c_t, Stage 2 co-trained c_t."""

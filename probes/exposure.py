@@ -58,31 +58,28 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+from tqdm.auto import tqdm
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from safetensors import SafetensorError, safe_open  # noqa: E402
-from safetensors.torch import save_file  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
-
-from eva_lab.agent import EvaAgent, policy_sidecar, raw_actions  # noqa: E402
-from eva_lab.config import EvaConfig  # noqa: E402
-from eva_lab.envs import eval_seed, instruction, make_env  # noqa: E402
-from eva_lab.eval.rollout import single_thread  # noqa: E402
-from eva_lab.futures import feature_mse  # noqa: E402
-from eva_lab.loop import DecisionEvent  # noqa: E402
-from eva_lab.model.checkpoint import require_checkpoint  # noqa: E402
-from eva_lab.provenance import hardware  # noqa: E402
-from eva_lab.run import RunDir, atomic_path, json_text  # noqa: E402
-from eva_lab.validate import (  # noqa: E402
+from eva_lab.agent import EvaAgent, policy_sidecar, raw_actions
+from eva_lab.config import EvaConfig
+from eva_lab.envs import eval_seed, instruction, make_env
+from eva_lab.eval.rollout import single_thread
+from eva_lab.futures import feature_mse
+from eva_lab.loop import DecisionEvent
+from eva_lab.model.checkpoint import require_checkpoint
+from eva_lab.provenance import hardware
+from eva_lab.run import RunDir, atomic_path, json_text
+from eva_lab.validate import (
     finite_number,
     flag,
     non_negative_int,
@@ -90,9 +87,9 @@ from eva_lab.validate import (  # noqa: E402
     path_component,
     positive_int,
 )
-from probes.common import evaluation_episodes, open_run, provenance, write_result  # noqa: E402
-from probes.consequence import expert_chunk  # noqa: E402
-from probes.interventions import (  # noqa: E402
+from probes.common import evaluation_episodes, open_run, provenance, write_result
+from probes.consequence import expert_chunk
+from probes.interventions import (
     BATCH,
     decide_frames,
     expert_targets,
@@ -103,7 +100,7 @@ from probes.interventions import (  # noqa: E402
     pick_frames,
     true_outcomes,
 )
-from probes.simulate import Simulators, StatePoint  # noqa: E402
+from probes.simulate import Simulators, StatePoint
 
 SOURCES = ("demonstration", "visited")
 """The two kinds of state, in table order."""

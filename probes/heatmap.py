@@ -34,27 +34,24 @@ compute (:func:`measure`: one re-rendered frame at a time) and write (:func:`wri
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
+import torch
+import torch.nn.functional as F
 
-import mujoco  # noqa: E402  (MUJOCO_GL must be set before mujoco is imported)
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-
-from eva_lab.config import EvaConfig  # noqa: E402
-from eva_lab.data.demos import DemoFile  # noqa: E402
-from eva_lab.data.episodes import Episode  # noqa: E402
-from eva_lab.envs import Env, make_env  # noqa: E402
-from eva_lab.model.world_model import WorldModel  # noqa: E402
-from eva_lab.run import RunDir  # noqa: E402
-from eva_lab.validate import path_component, positive_int  # noqa: E402
-from probes.common import (  # noqa: E402
+from eva_lab.config import EvaConfig
+from eva_lab.data.demos import DemoFile
+from eva_lab.data.episodes import Episode
+from eva_lab.envs import Env, make_env
+from eva_lab.model.world_model import WorldModel
+from eva_lab.run import RunDir
+from eva_lab.validate import path_component, positive_int
+from probes.common import (
     FrameSource,
     evaluation_demos,
     evaluation_episodes,
@@ -65,7 +62,7 @@ from probes.common import (  # noqa: E402
     short_commit,
     write_result,
 )
-from probes.patch_norm import overlay, patch_activation  # noqa: E402
+from probes.patch_norm import overlay, patch_activation
 
 SCENE, ROBOT, OBJECT = 0, 1, 2
 CLASSES = {"robot": ROBOT, "objects": OBJECT}

@@ -32,28 +32,25 @@ difference over episodes (:func:`probes.common.paired_mean_difference`).
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import torch
+from tqdm.auto import tqdm
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
-
-from eva_lab.agent import EvaAgent, policy_sidecar  # noqa: E402
-from eva_lab.data.demos import DemoFile  # noqa: E402
-from eva_lab.data.episodes import Episode  # noqa: E402
-from eva_lab.data.samplers import _FlatEpisodes  # noqa: E402
-from eva_lab.futures import FUTURES, reference_futures, refinement_size, true_consequence  # noqa: E402
-from eva_lab.loop import noise_seed  # noqa: E402
-from eva_lab.validate import flag, non_negative_int, optional_positive_int, path_component  # noqa: E402
-from probes.common import evaluation_demos, evaluation_episodes, open_run, paired_mean_difference, provenance  # noqa: E402
-from probes.simulate import Simulators, StatePoint  # noqa: E402
+from eva_lab.agent import EvaAgent, policy_sidecar
+from eva_lab.data.demos import DemoFile
+from eva_lab.data.episodes import Episode
+from eva_lab.data.samplers import _FlatEpisodes
+from eva_lab.futures import FUTURES, reference_futures, refinement_size, true_consequence
+from eva_lab.loop import noise_seed
+from eva_lab.validate import flag, non_negative_int, optional_positive_int, path_component
+from probes.common import evaluation_demos, evaluation_episodes, open_run, paired_mean_difference, provenance
+from probes.simulate import Simulators, StatePoint
 
 BATCH = 64
 """Frames per batched model call."""

@@ -47,27 +47,24 @@ resamples for every representation, so the differences of R^2 between representa
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import torch
+from rich.table import Table
+from tqdm import tqdm
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from rich.table import Table  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from eva_lab.config import EvaConfig  # noqa: E402
-from eva_lab.data.demos import DemoFile  # noqa: E402
-from eva_lab.data.episodes import Episode, load_episodes  # noqa: E402
-from eva_lab.envs import make_env  # noqa: E402
-from eva_lab.model.world_model import WorldModel  # noqa: E402
-from eva_lab.run import RunDir  # noqa: E402
-from eva_lab.validate import int_at_least, non_negative_int, path_component, positive_int  # noqa: E402
-from probes.common import (  # noqa: E402
+from eva_lab.config import EvaConfig
+from eva_lab.data.demos import DemoFile
+from eva_lab.data.episodes import Episode, load_episodes
+from eva_lab.envs import make_env
+from eva_lab.model.world_model import WorldModel
+from eva_lab.run import RunDir
+from eva_lab.validate import int_at_least, non_negative_int, path_component, positive_int
+from probes.common import (
     evaluation_demos,
     evaluation_episodes,
     load_world_models,

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import ast
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 from eva_lab.run import RunDir
@@ -70,3 +73,26 @@ def test_no_function_of_the_packages_has_more_than_80_lines_of_code():
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and _code_lines(node) > 80
     ]
     assert long == []
+
+
+def test_mujoco_gl_is_set_in_one_place_before_any_module_imports_mujoco():
+    setters = [
+        str(path.relative_to(ROOT))
+        for package in PACKAGES
+        if package not in ("tests", "docs")
+        for path in (ROOT / package).rglob("*.py")
+        if '"MUJOCO_GL"' in path.read_text(encoding="utf-8")
+    ]
+    assert setters == ["eva_lab/__init__.py"]
+    code = "import os, sys; import {}; print(os.environ.get('MUJOCO_GL'), 'mujoco' in sys.modules)"
+    for module, chosen, expected in (
+        ("probes.heatmap", None, "egl True"),
+        ("dashboards.scene", None, "egl True"),
+        ("eva_lab", "glx", "glx False"),
+    ):
+        env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"} | ({"MUJOCO_GL": chosen} if chosen else {})
+        result = subprocess.run(
+            [sys.executable, "-c", code.format(module)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300
+        )
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.split() == expected.split()  # set before mujoco loads; a user's own choice is kept

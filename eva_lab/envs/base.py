@@ -26,18 +26,15 @@ from __future__ import annotations
 
 import abc
 import contextlib
-import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, NamedTuple
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402  (MUJOCO_GL must be set before mujoco is imported)
-import numpy as np  # noqa: E402
-
-from eva_lab.validate import is_int, non_empty_str, non_negative_int  # noqa: E402
+from eva_lab.validate import is_int, non_empty_str, non_negative_int
 
 VIEWS: tuple[str, ...] = ("agentview", "eye_in_hand")
 """The view names every environment renders, in the order the model concatenates them."""

@@ -24,13 +24,11 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from eva_lab.envs.base import VIEWS, Env, Observation, Renderer, check_seed  # noqa: E402
-from eva_lab.validate import non_negative_int, optional_positive_int  # noqa: E402
+from eva_lab.envs.base import VIEWS, Env, Observation, Renderer, check_seed
+from eva_lab.validate import non_negative_int, optional_positive_int
 
 CAMERAS = {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"}
 COLLISION_GROUP = 0

@@ -21,23 +21,20 @@ warm start, controls, applied forces, mocap pose, ...) followed by ``model.body_
 from __future__ import annotations
 
 import contextlib
-import os
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from metaworld.policies import ENV_POLICY_MAP
+from metaworld.policies.policy import Policy
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
-from metaworld.policies import ENV_POLICY_MAP  # noqa: E402
-from metaworld.policies.policy import Policy  # noqa: E402
-
-from eva_lab.envs.base import VIEWS, Env, Observation, Renderer, check_seed  # noqa: E402
-from eva_lab.envs.instructions import INSTRUCTIONS  # noqa: E402
-from eva_lab.validate import finite_number, non_negative_int, positive_int  # noqa: E402
+from eva_lab.envs.base import VIEWS, Env, Observation, Renderer, check_seed
+from eva_lab.envs.instructions import INSTRUCTIONS
+from eva_lab.validate import finite_number, non_negative_int, positive_int
 
 TASKS: tuple[str, ...] = tuple(ALL_V3_ENVIRONMENTS)
 """All 50 Meta-World v3 task names."""
