@@ -267,14 +267,16 @@ def distinguishable(paired: dict, p_adjusted: float | None = None) -> bool:
 
 
 def verdict_text(paired: dict, p_adjusted: float | None = None, family: int = 1) -> str:
-    """``distinguishable (exact p = 0.003, Holm-adjusted over 5 comparisons)`` or why it is not."""
+    """``distinguishable (exact McNemar p = 0.003)``, ``not distinguishable at n = 80 (Holm-adjusted p = 0.21
+    over 5 comparisons)``: the verdict of :func:`distinguishable` and the p it follows."""
     p = paired["mcnemar_p"] if p_adjusted is None else p_adjusted
-    which = f"Holm-adjusted over {family} comparisons" if family > 1 else "exact McNemar"
+    which = (
+        f"Holm-adjusted p = {p_text(p)} over {family} comparisons" if family > 1 else f"exact McNemar p = {p_text(p)}"
+    )
     if distinguishable(paired, p_adjusted):
-        return f"distinguishable (p = {p_text(p)}, {which})"
-    if p < ALPHA:
-        return f"not distinguishable at n = {paired['n']} (p = {p_text(p)}, {which}, but the interval covers 0)"
-    return f"not distinguishable at n = {paired['n']} (p = {p_text(p)}, {which})"
+        return f"distinguishable ({which})"
+    covers = ", but the interval covers 0" if p < ALPHA else ""
+    return f"not distinguishable at n = {paired['n']} ({which}{covers})"
 
 
 # --- multiplicity --------------------------------------------------------------------------------

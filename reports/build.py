@@ -48,6 +48,7 @@ from eva_lab.eval.evaluate import load_result
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import git_commit
 from eva_lab.run import RunDir, atomic_write_text, read_json
+from eva_lab.stats import ALPHA, PAIRED, holm, p_text, verdict_text
 from eva_lab.validate import path_component
 from probes.common import FORMAT as PROBE_FORMAT
 from probes.common import open_run, short_commit
@@ -120,10 +121,12 @@ def rate_cell(rate: dict[str, Any]) -> str:
     return f"{pct(rate['rate'])} ({rate['successes']}/{rate['n']}) [{pct(rate['low'])}, {pct(rate['high'])}]"
 
 
-def paired_cell(paired: dict[str, Any]) -> str:
-    """``+12.5 [-10.0, +35.0], p=0.625``: paired difference in points, its interval and the McNemar p."""
+def paired_cell(paired: dict[str, Any], p_holm: float | None = None) -> str:
+    """``+12.5 [-10.0, +35.0], p=0.625``: paired difference in points, its interval and the exact McNemar p;
+    with ``p_holm`` (one comparison of a family) the Holm-adjusted p beside it: ``p=0.012, Holm 0.048``."""
     difference, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    return f"{difference:+.1f} [{low:+.1f}, {high:+.1f}], p={paired['mcnemar_p']:.3g}"
+    holm_text = "" if p_holm is None else f", Holm {p_holm:.3g}"
+    return f"{difference:+.1f} [{low:+.1f}, {high:+.1f}], p={paired['mcnemar_p']:.3g}{holm_text}"
 
 
 def number(x: float | None, digits: int = 4) -> str:
@@ -132,8 +135,18 @@ def number(x: float | None, digits: int = 4) -> str:
 
 # -- readings: one line per table, computed from its numbers -----------------------------------
 def excludes_zero(paired: dict[str, Any]) -> bool:
-    """Whether a paired difference's interval ``[low, high]`` leaves out 0 (an interval touching 0 does not)."""
+    """Whether a bootstrap interval ``[low, high]`` of a continuous difference leaves out 0 (touching 0 does not)."""
     return paired["low"] > 0 or paired["high"] < 0
+
+
+def family_holm(pairs: Sequence[dict[str, Any]]) -> list[float | None]:
+    """Holm-adjusted exact p of each paired comparison of a family; None for a family of one (nothing to adjust)."""
+    return holm([p["mcnemar_p"] for p in pairs]) if len(pairs) > 1 else [None] * len(pairs)
+
+
+def found(paired: dict[str, Any], p_holm: float | None) -> bool:
+    """A paired success difference is a finding: its exact p, Holm-adjusted in a family, is below 0.05."""
+    return (paired["mcnemar_p"] if p_holm is None else p_holm) < ALPHA
 
 
 def n_text(counts: Sequence[int]) -> str:
@@ -142,22 +155,22 @@ def n_text(counts: Sequence[int]) -> str:
     return f"n = {low}-{high}" if low != high else f"n = {low}" + (" each" if len(counts) > 1 else "")
 
 
-def points_text(paired: dict[str, Any], p_label: str = "p") -> str:
-    """``+12.5 points [-10.0, +35.0], p = 0.63``: a paired difference in points, its interval and McNemar p."""
+def points_text(paired: dict[str, Any], p_label: str = "p", p_holm: float | None = None) -> str:
+    """``+12.5 points [-10.0, +35.0], p = 0.63``: a paired difference in points, its interval and McNemar p
+    (``, Holm p = 0.9`` beside it for one comparison of a family)."""
     d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}], {p_label} = {paired['mcnemar_p']:.2g}"
+    holm_text = "" if p_holm is None else f", Holm p = {p_text(p_holm)}"
+    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}], {p_label} = {p_text(paired['mcnemar_p'])}{holm_text}"
 
 
-def versus_text(paired: dict[str, Any], against: str) -> str:
-    """``-5.0 points [-12.5, +2.5] against X, paired p = 0.34, not distinguishable at n = 80``.
+def versus_text(paired: dict[str, Any], against: str, p_holm: float | None = None, family: int = 1) -> str:
+    """``-5.0 points [-12.5, +2.5] against X, not distinguishable at n = 80 (p = 0.34, exact McNemar)``.
 
-    The verdict follows the interval: "not distinguishable" exactly when it contains 0.
+    The verdict follows the exact test, Holm-adjusted over a ``family`` of comparisons
+    (:func:`eva_lab.stats.verdict_text`); the interval covers 0 exactly when the unadjusted test does not reject.
     """
-    verdict = "interval excludes 0" if excludes_zero(paired) else f"not distinguishable at n = {paired['n']}"
     d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    return (
-        f"{d:+.1f} points [{low:+.1f}, {high:+.1f}] against {against}, paired p = {paired['mcnemar_p']:.2g}, {verdict}"
-    )
+    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}] against {against}, {verdict_text(paired, p_holm, family)}"
 
 
 def made_by(p: dict[str, Any], samples: str, seeds: str | None = None) -> str:
@@ -324,7 +337,8 @@ def _success_caption(files: tuple[Path, Path], refined: dict[str, Any], paired: 
     }
     return (
         "Success in percent (successes/n) [95% Wilson interval]; change = Stage 3 - Stage 2 in points "
-        "[paired bootstrap 95%], exact McNemar p; pairs solved by both / only Stage 2 / only Stage 3 / neither. "
+        f"[paired 95% interval: {PAIRED}], exact McNemar p; pairs solved by both / only Stage 2 / only Stage 3 / "
+        "neither. "
         f"S={s['steps']} Euler steps, K={s['execute']} executed actions"
         + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
         + f". Files: eval/{files[0].name}, eval/{files[1].name}. "
@@ -335,23 +349,26 @@ def _success_caption(files: tuple[Path, Path], refined: dict[str, Any], paired: 
 def success_reading(paired: dict[str, Any]) -> str:
     """Stage 3 - Stage 2 overall (points, interval, McNemar p, discordant pairs) and the tasks it is clear in.
 
-    ``paired`` is ``compare(stage 2 proposal, stage 3 refined).to_dict()``; a task is named only
-    where its interval excludes 0, the others are counted as not distinguishable at their n.
+    ``paired`` is ``compare(stage 2 proposal, stage 3 refined).to_dict()``; the tasks are a family: a task is
+    named only where its exact p, Holm-adjusted over the tasks, is below 0.05; the others are counted as not
+    distinguishable at their n.
     """
     overall = paired["overall"]
-    verdict = "interval excludes 0" if excludes_zero(overall) else f"not distinguishable at n = {overall['n']}"
     line = (
         f"Stage 3 - Stage 2 overall {points_text(overall, 'McNemar p')} "
-        f"({overall['only_a']} pairs solved only by Stage 2, {overall['only_b']} only by Stage 3), {verdict}"
+        f"({overall['only_a']} pairs solved only by Stage 2, {overall['only_b']} only by Stage 3), "
+        + ("distinguishable" if found(overall, None) else f"not distinguishable at n = {overall['n']}")
     )
-    tasks = paired["per_task"]
-    clear = [f"{task} {points_text(c)}" for task, c in tasks.items() if excludes_zero(c)]
-    rest = [c["n"] for c in tasks.values() if not excludes_zero(c)]
+    tasks = list(paired["per_task"].items())
+    adjusted = family_holm([c for _, c in tasks])
+    clear = [f"{task} {points_text(c, p_holm=q)}" for (task, c), q in zip(tasks, adjusted) if found(c, q)]
+    rest = [c["n"] for (_, c), q in zip(tasks, adjusted) if not found(c, q)]
+    family = f" (exact p Holm-adjusted over {len(tasks)} tasks)" if len(tasks) > 1 else ""
     if clear:
-        line += "; per task, the interval excludes 0 for " + ", ".join(clear)
+        line += f"; per task{family}, distinguishable for " + ", ".join(clear)
     if rest:
         others = "the other" if clear else "every one of the"
-        line += f"; {others} {len(rest)} task(s) not distinguishable at {n_text(rest)}"
+        line += f"; {others} {len(rest)} task(s) not distinguishable at {n_text(rest)}" + ("" if clear else family)
     return line + "."
 
 
@@ -553,10 +570,20 @@ TIMED_PHASES = ("total", "proposal")
 """The decision-time columns of a timed ablation table (``decision (ms)``, ``proposal (ms)``)."""
 
 
+def _ablation_family(table: dict[str, Any]) -> dict[str, float | None]:
+    """Each non-reference row's Holm-adjusted p over the table's comparisons against its reference, by label."""
+    rows = [row for row in table["rows"] if "vs_reference" in row]
+    return dict(zip((r["label"] for r in rows), family_holm([r["vs_reference"]["overall"] for r in rows])))
+
+
 def _ablation_rows(table: dict[str, Any], timing: bool) -> list[list[str]]:
-    rows = []
+    rows, adjusted = [], _ablation_family(table)
     for row in table["rows"]:
-        versus = "reference" if "vs_reference" not in row else paired_cell(row["vs_reference"]["overall"])
+        versus = (
+            "reference"
+            if "vs_reference" not in row
+            else paired_cell(row["vs_reference"]["overall"], adjusted[row["label"]])
+        )
         time_ms = [f"{row['timing']['median_ms'][phase]:.1f}" for phase in TIMED_PHASES] if timing else []
         rows.append(
             [
@@ -582,7 +609,9 @@ def _ablation_caption(table: dict[str, Any], timing: bool, provenance: dict[str,
     return (
         f"{table['title']}. Success in percent (successes/n) [95% Wilson interval]; "
         f"vs reference = paired difference to '{table['reference']}' "
-        f"[bootstrap 95%], exact McNemar p. Episodes per task: {s['episodes_per_task']}, K={s['execute']}"
+        f"[95% interval: {PAIRED}], exact McNemar p"
+        + (", Holm-adjusted p over the table's comparisons beside it" if len(_ablation_family(table)) > 1 else "")
+        + f". Episodes per task: {s['episodes_per_task']}, K={s['execute']}"
         + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
         + f". Training steps: {trained}. "
         + (f"{table['note']}. " if table["note"] else "")
@@ -625,10 +654,13 @@ def ablation_reading(table: dict[str, Any], main_steps: dict[str, int]) -> str:
     ref = {row["label"]: row for row in rows}[reference]
     success = ref["success"]["overall"]
     head = f"{reference}: {pct(success['rate'])}% ({success['successes']}/{success['n']}){decision(ref)}"
+    adjusted = _ablation_family(table)
     others = [
-        f"{row['label']}: {versus_text(row['vs_reference']['overall'], reference)}{decision(row)}"
+        f"{row['label']}: "
+        f"{versus_text(row['vs_reference']['overall'], reference, adjusted[row['label']], len(adjusted))}"
+        f"{decision(row)}"
         for row in rows
-        if row["label"] != reference
+        if row["label"] in adjusted
     ]
     return "; ".join([head, *others]) + _shortened_clause(rows, main_steps) + "."
 
@@ -678,34 +710,50 @@ STAGE_KEYS = ("stage2", "stage3")
 """The two stages of a robustness row (``probes/robustness.json``)."""
 
 
+def _robustness_families(data: dict[str, Any]) -> dict[str, list[float | None]]:
+    """Holm-adjusted p of each family of the table: per stage, the perturbations against clean (``stage2``,
+    ``stage3``); and Stage 3 - Stage 2 over the clean and every perturbed condition (``difference``)."""
+    conditions = [data["clean"], *data["perturbed"]]
+    families = {stage: family_holm([r["change"][stage]["overall"] for r in data["perturbed"]]) for stage in STAGE_KEYS}
+    return families | {"difference": family_holm([r["difference"]["overall"] for r in conditions])}
+
+
 def _robustness_rows(data: dict[str, Any]) -> list[list[str]]:
-    """The clean row, then one per perturbation."""
-    rows = []
-    for row in [data["clean"], *data["perturbed"]]:
-        change = [paired_cell(row["change"][stage]["overall"]) if row["change"] else "-" for stage in STAGE_KEYS]
+    """The clean row, then one per perturbation (Holm-adjusted p beside each raw one)."""
+    rows, families = [], _robustness_families(data)
+    for i, row in enumerate([data["clean"], *data["perturbed"]]):
+        change = [
+            paired_cell(row["change"][stage]["overall"], families[stage][i - 1]) if row["change"] else "-"
+            for stage in STAGE_KEYS
+        ]
         rows.append(
             [
                 row["label"],
                 rate_cell(row["stage2"]["overall"]),
                 rate_cell(row["stage3"]["overall"]),
                 *change,
-                paired_cell(row["difference"]["overall"]),
+                paired_cell(row["difference"]["overall"], families["difference"][i]),
             ]
         )
     return rows
 
 
-def _stage3_minus_stage2(rows: list[dict[str, Any]]) -> list[str]:
-    """Each perturbation's Stage 3 - Stage 2 (up to two), else its range and where its interval excludes 0."""
+def _stage3_minus_stage2(rows: list[dict[str, Any]], adjusted: list[float | None]) -> list[str]:
+    """Each perturbation's Stage 3 - Stage 2 (up to two), else its range and where it is distinguishable
+    (``adjusted``: each row's Holm-adjusted p over the table's conditions)."""
+    family = f"Holm-adjusted over {len(adjusted) + 1} conditions"
     if len(rows) <= 2:
-        return [f"under {r['label']} Stage 3 - Stage 2 = {points_text(r['difference']['overall'])}" for r in rows]
+        return [
+            f"under {r['label']} Stage 3 - Stage 2 = {points_text(r['difference']['overall'], p_holm=q)}"
+            for r, q in zip(rows, adjusted)
+        ]
     ordered = sorted(rows, key=lambda r: r["difference"]["overall"]["difference"])
     low, high = ordered[0], ordered[-1]
-    clear = [r["label"] for r in rows if excludes_zero(r["difference"]["overall"])]
+    clear = [r["label"] for r, q in zip(rows, adjusted) if found(r["difference"]["overall"], q)]
     return [
         f"under perturbation Stage 3 - Stage 2 ranges from {points_text(low['difference']['overall'])} "
         f"({low['label']}) to {points_text(high['difference']['overall'])} ({high['label']})",
-        f"its interval excludes 0 under {', '.join(clear) or 'none'}",
+        f"it is distinguishable ({family}) under {', '.join(clear) or 'none'}",
     ]
 
 
@@ -719,8 +767,9 @@ def robustness_reading(data: dict[str, Any]) -> str:
         if drop["difference"] < 0
         else "no perturbation lowers either stage's success against clean"
     )
-    clean = f"clean Stage 3 - Stage 2 = {points_text(data['clean']['difference']['overall'])}"
-    return "; ".join([clean, *_stage3_minus_stage2(rows), largest]) + "."
+    adjusted = _robustness_families(data)["difference"]
+    clean = f"clean Stage 3 - Stage 2 = {points_text(data['clean']['difference']['overall'], p_holm=adjusted[0])}"
+    return "; ".join([clean, *_stage3_minus_stage2(rows, adjusted[1:]), largest]) + "."
 
 
 def _robustness_caption(data: dict[str, Any]) -> str:
@@ -730,8 +779,9 @@ def _robustness_caption(data: dict[str, Any]) -> str:
     return (
         f"Checkpoint {s['checkpoint']}: Stage 2 = its proposal, Stage 3 = its refinement, every perturbation at "
         f"level {s['level']}. Success in percent (successes/n) [95% Wilson interval]; vs clean = perturbed - clean "
-        "on the same starts, Stage 3 - Stage 2 under the same perturbation, both in points [paired bootstrap 95%], "
-        f"exact McNemar p. {s['episodes_per_task']} starts per task x {len(s['tasks'])} task(s) "
+        f"on the same starts, Stage 3 - Stage 2 under the same perturbation, both in points [paired 95% interval: "
+        f"{PAIRED}], exact McNemar p and Holm-adjusted p (families: each stage's perturbations against clean; "
+        f"Stage 3 - Stage 2 over the conditions). {s['episodes_per_task']} starts per task x {len(s['tasks'])} task(s) "
         f"({', '.join(s['tasks'])}), K={s['execute']}, S={s['steps']}"
         + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
         + f"; scale: {s['chosen']}. Evaluated on {machines}. "
@@ -760,19 +810,24 @@ def _robustness_tasks(data: dict[str, Any]) -> TableBlock:
 
 
 def robustness_tasks_reading(data: dict[str, Any]) -> str:
-    """The task x condition cells whose Stage 3 - Stage 2 interval excludes 0, the count of the others at their n,
-    and the largest per-task change."""
+    """The task x condition cells whose Stage 3 - Stage 2 is distinguishable (exact p Holm-adjusted over every
+    cell), the count of the others at their n, and the largest per-task change."""
     cells = [
         (f"{task} under {row['label']}", row["difference"]["per_task"][task])
         for row in [data["clean"], *data["perturbed"]]
         for task in data["settings"]["tasks"]
     ]
-    clear = [f"{name} {points_text(c)}" for name, c in cells if excludes_zero(c)]
-    rest = [c["n"] for _, c in cells if not excludes_zero(c)]
-    parts = [f"per task, Stage 3 - Stage 2 excludes 0 in {', '.join(clear)}"] if clear else []
+    adjusted = family_holm([c for _, c in cells])
+    family = f"Holm-adjusted over {len(cells)} cells"
+    clear = [f"{name} {points_text(c, p_holm=q)}" for (name, c), q in zip(cells, adjusted) if found(c, q)]
+    rest = [c["n"] for (_, c), q in zip(cells, adjusted) if not found(c, q)]
+    parts = [f"per task, Stage 3 - Stage 2 is distinguishable ({family}) in {', '.join(clear)}"] if clear else []
     if rest:
         others = "the other" if clear else "all"
-        parts.append(f"{others} {len(rest)} task x condition cells are not distinguishable at {n_text(rest)}")
+        parts.append(
+            f"{others} {len(rest)} task x condition cells are not distinguishable at {n_text(rest)}"
+            + ("" if clear else f" ({family})")
+        )
     name, largest = max(cells, key=lambda cell: abs(cell[1]["difference"]))
     parts.append(f"largest per-task change: {name} {points_text(largest)}")
     return "; ".join(parts) + "."

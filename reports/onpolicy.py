@@ -6,8 +6,9 @@ from its numbers:
 
 (a) success and mean refinement size of the Stage 2 proposal, the offline Stage 3, the control (Stage 3
     fine-tuned on its own data) and Stage 3 fine-tuned with on-policy data, on the test starts (and the
-    validation starts), each paired with Stage 3, the proposal and the control (McNemar p, bootstrap
-    interval; ``eva_lab.eval.compare``);
+    validation starts), each paired with Stage 3, the proposal and the control (exact McNemar p and its
+    Holm adjustment over the column, interval of :func:`eva_lab.stats.paired_difference_bounds`;
+    ``eva_lab.eval.compare``);
 (b) the exposure gap (visited - demonstration, :mod:`probes.exposure`) of the offline and the
     on-policy refiner;
 (c) the refiner fine-tuned on imagined (the control), true or mixed futures x the future it reads at
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from eva_lab.stats import PAIRED
 from probes.exposure import MOTIONS, _stated
 from probes.interventions import interval_text
 from probes.onpolicy import BUDGETS_S, PART_OF_TABLE
@@ -39,12 +41,13 @@ from reports.build import (
     Paragraph,
     Report,
     TableBlock,
-    excludes_zero,
+    family_holm,
     load_probe,
     made_by,
     paired_cell,
     rate_cell,
     reading,
+    versus_text,
 )
 
 TITLE = "The refiner's training distribution: on-policy data, grounded futures, the world model on visited states"
@@ -69,18 +72,31 @@ def _size(value: dict[str, Any] | None) -> str:
     return "-" if not value or value.get("mean") is None else interval_text(value)
 
 
-def _versus(cell: dict[str, Any], name: str) -> str:
+REFERENCES = ("stage3", "proposal", "control")
+"""The closed-loop references every row is paired with (``cell["vs"][name]``)."""
+
+
+def _families(cells: list[dict[str, Any]]) -> dict[str, dict[int, float | None]]:
+    """Per reference, the Holm-adjusted p of each cell compared with it (by position; a column is a family)."""
+    out: dict[str, dict[int, float | None]] = {}
+    for name in REFERENCES:
+        present = [i for i, cell in enumerate(cells) if cell["vs"].get(name) is not None]
+        out[name] = dict(zip(present, family_holm([cells[i]["vs"][name] for i in present])))
+    return out
+
+
+def _versus(cell: dict[str, Any], name: str, p_holm: float | None = None) -> str:
     paired = cell["vs"].get(name)
-    return "reference" if paired is None else paired_cell(paired)
+    return "reference" if paired is None else paired_cell(paired, p_holm)
 
 
-def _points(paired: dict[str, Any] | None, against: str) -> str:
-    """``+5.0 points [-2.5, +12.5] against X (p = 0.34, not distinguishable at n = 80)``."""
+def _points(cells: list[dict[str, Any]], i: int, name: str, against: str) -> str:
+    """``+5.0 points [-2.5, +12.5] against X, not distinguishable at n = 80 (p = 0.34, Holm-adjusted ...)``:
+    cell ``i`` against reference ``name``, its p adjusted over the column of ``cells``."""
+    paired, family = cells[i]["vs"].get(name), _families(cells)[name]
     if paired is None:
         return f"the same evaluation as {against}"
-    d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    verdict = "interval excludes 0" if excludes_zero(paired) else f"not distinguishable at n = {paired['n']}"
-    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}] against {against} (p = {paired['mcnemar_p']:.2g}, {verdict})"
+    return versus_text(paired, against, family.get(i), len(family))
 
 
 def _rate(success: dict[str, Any]) -> str:
@@ -94,14 +110,13 @@ def success_rows(table: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     for split in table["splits"]:
         headers += [f"{split}: success", f"{split}: vs Stage 3", f"{split}: vs proposal", f"{split}: vs control",
                     f"{split}: refinement"]  # fmt: skip
-    rows = []
-    for row in table["rows"]:
-        cells = [row["label"]]
-        for split in table["splits"]:
-            cell = row[split]
-            cells += [rate_cell(cell["success"]), _versus(cell, "stage3"), _versus(cell, "proposal"),
-                      _versus(cell, "control"), _size(cell["refinement"])]  # fmt: skip
-        rows.append(cells)
+    rows = [[row["label"]] for row in table["rows"]]
+    for split in table["splits"]:
+        cells = [row[split] for row in table["rows"]]
+        families = _families(cells)
+        for i, cell in enumerate(cells):
+            versus = [_versus(cell, name, families[name].get(i)) for name in REFERENCES]
+            rows[i] += [rate_cell(cell["success"]), *versus, _size(cell["refinement"])]
     return headers, rows
 
 
@@ -110,12 +125,12 @@ def success_reading(table: dict[str, Any]) -> str:
     offline, control, onpolicy = table["rows"][1:4]
     parts = []
     for split in table["splits"]:
-        cell = onpolicy[split]
+        cell, cells = onpolicy[split], [row[split] for row in table["rows"]]
         parts.append(
             f"On the {split} starts Stage 3 fine-tuned with on-policy data solves {_rate(cell['success'])}: "
-            f"{_points(cell['vs'].get('control'), 'the control fine-tuned on its own data')}, "
-            f"{_points(cell['vs'].get('stage3'), 'the offline Stage 3')} and "
-            f"{_points(cell['vs'].get('proposal'), 'the Stage 2 proposal')}; its mean refinement size is "
+            f"{_points(cells, 3, 'control', 'the control fine-tuned on its own data')}, "
+            f"{_points(cells, 3, 'stage3', 'the offline Stage 3')} and "
+            f"{_points(cells, 3, 'proposal', 'the Stage 2 proposal')}; its mean refinement size is "
             f"{_size(cell['refinement'])} against {_size(offline[split]['refinement'])} offline and "
             f"{_size(control[split]['refinement'])} for the control."
         )
@@ -245,7 +260,8 @@ def world_model_rows(table: dict[str, Any]) -> tuple[list[str], list[list[str]]]
     headers = ["world model", "visited moved / still"]
     headers += [f"{label} {m}" for m in MOTIONS for _, label in QUANTITY_LABELS]
     headers += ["refinement gain (all visited)", "success", "vs proposal", "vs Stage 3", "vs control"]
-    rows = []
+    rows, families = [], _families([row["success"] for row in table["rows"] if row["kind"] != "difference"])
+    evaluated = 0
     for row in table["rows"]:
         visited, difference = row["visited"], row["kind"] == "difference"
         counts = " / ".join(str((visited["motion"][m] or {}).get("states", 0)) for m in MOTIONS)
@@ -256,8 +272,9 @@ def world_model_rows(table: dict[str, Any]) -> tuple[list[str], list[list[str]]]
             success = row["success"]
             closed_loop = [
                 rate_cell(success["success"]),
-                *(_versus(success, n) for n in ("proposal", "stage3", "control")),
+                *(_versus(success, n, families[n].get(evaluated)) for n in ("proposal", "stage3", "control")),
             ]
+            evaluated += 1
         rows.append([row["label"], counts, *cells, interval_text(visited["gain"], 4, sign=True), *closed_loop])
     return headers, rows
 
@@ -327,7 +344,9 @@ def budget_text(data: dict[str, Any]) -> str:
 
 
 NOTES = {
-    "success": "Refinement size: ||a_refined - a_proposal||_2 per decision (normalised), 95% bootstrap over episodes.",
+    "success": "vs X: paired difference in points [95% interval: " + PAIRED + "], exact McNemar p, Holm-adjusted "
+    "p over the column's comparisons beside it (verdicts use the adjusted p). "
+    "Refinement size: ||a_refined - a_proposal||_2 per decision (normalised), 95% bootstrap over episodes.",
     "exposure": "Masked L1 to the scripted expert's chunk in normalised action units; gain = proposal - refined L1; "
     "95% bootstrap over episodes, the gap resampling each source independently.",
     "grid": "oracle = the proposal's true consequence from a branch of the simulator, read at test time.",

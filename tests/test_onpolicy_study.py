@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from eva_lab.eval.evaluate import FORMAT
-from eva_lab.stats import SuccessRate
 from eva_lab.run import RunDir, atomic_write_json
+from eva_lab.stats import SuccessRate
 from probes import exposure as X
 from probes import onpolicy as O
 from reports.build import Heading, Missing, Paragraph, Report, TableBlock

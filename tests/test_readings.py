@@ -19,9 +19,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from eva_lab.stats import SuccessRate  # noqa: E402
 from eva_lab.model.checkpoint import valid_sidecar  # noqa: E402
 from eva_lab.run import RunDir, read_json  # noqa: E402
+from eva_lab.stats import SuccessRate  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
 
 
@@ -97,25 +97,38 @@ def test_the_success_reading_follows_the_paired_numbers():
     line = success_reading(data)
     assert line.startswith("Stage 3 - Stage 2 overall -2.5 points [-10.0, +3.8], McNemar p = 0.73 (5 pairs solved")
     assert "only by Stage 2, 3 only by Stage 3), not distinguishable at n = 80;" in line
-    assert line.endswith("every one of the 2 task(s) not distinguishable at n = 20 each.")  # [-25, 0] contains 0
+    assert line.endswith(
+        "every one of the 2 task(s) not distinguishable at n = 20 each (exact p Holm-adjusted over 2 tasks)."
+    )
     data["overall"] = paired(0.125, 0.05, 0.2, p=0.004, only_a=1, only_b=11)
     data["per_task"]["door-open-v3"] = paired(-0.3, -0.5, -0.1, p=0.03, n=19)
     line = success_reading(data)
     assert "overall +12.5 points [+5.0, +20.0], McNemar p = 0.004 (1 pairs solved only by Stage 2, 11 only" in line
-    assert "interval excludes 0" in line and "not distinguishable at n = 80" not in line
-    assert "the interval excludes 0 for door-open-v3 -30.0 points [-50.0, -10.0], p = 0.03;" in line
+    assert "only by Stage 3), distinguishable;" in line and "not distinguishable at n = 80" not in line
+    # the tasks are a family: p = 0.03 among two tasks is 0.06 after Holm, not a finding
+    assert line.endswith(
+        "every one of the 2 task(s) not distinguishable at n = 19-20 (exact p Holm-adjusted over 2 tasks)."
+    )
+    data["per_task"]["door-open-v3"] = paired(-0.3, -0.5, -0.1, p=0.01, n=19)
+    line = success_reading(data)
+    assert "per task (exact p Holm-adjusted over 2 tasks), distinguishable for door-open-v3 -30.0 points " in line
+    assert "[-50.0, -10.0], p = 0.01, Holm p = 0.02;" in line
     assert line.endswith("the other 1 task(s) not distinguishable at n = 20.") and "reach-v3 -10.0" not in line
 
 
-def test_not_distinguishable_exactly_when_the_interval_contains_zero():
+def test_distinguishable_only_when_the_adjusted_exact_test_rejects():
     from reports.build import excludes_zero, versus_text
 
     for low, high, contains in ((-0.1, 0.1, True), (0.0, 0.2, True), (-0.2, 0.0, True), (0.0, 0.0, True)):
         assert excludes_zero({"low": low, "high": high}) is not contains
     for low, high in ((0.0125, 0.2), (-0.2, -0.0125)):
-        text = versus_text(paired(0.1, low, high, n=40), "ref")
-        assert "not distinguishable" not in text and text.endswith("interval excludes 0")
-    assert versus_text(paired(0.1, 0.0, 0.2, n=40), "ref").endswith(", not distinguishable at n = 40")
+        text = versus_text(paired(0.1, low, high, p=0.01, n=40), "ref")
+        assert text.endswith(", distinguishable (exact McNemar p = 0.01)")
+    assert versus_text(paired(0.1, 0.0, 0.2, n=40), "ref").endswith(
+        ", not distinguishable at n = 40 (exact McNemar p = 0.5)"
+    )
+    adjusted = versus_text(paired(0.1, 0.0125, 0.2, p=0.01, n=40), "ref", p_holm=0.06, family=6)
+    assert adjusted.endswith("not distinguishable at n = 40 (Holm-adjusted p = 0.06 over 6 comparisons)")
 
 
 # -- ablation tables ---------------------------------------------------------------------------
@@ -124,11 +137,15 @@ def test_each_ablation_row_is_read_against_the_reference():
 
     line = ablation_reading(branches(), {"stage3": 300})
     assert line.startswith("Stage 3: 50.0% (40/80); w/o imagined future: -5.0 points [-12.5, +2.5] against Stage 3")
-    assert "paired p = 0.34, not distinguishable at n = 80; w/o action proposal: +10.0 points [+2.5, +17.5]" in line
-    assert line.endswith("against Stage 3, paired p = 0.02, interval excludes 0.")
+    assert (
+        "not distinguishable at n = 80 (Holm-adjusted p = 0.34 over 2 comparisons); "
+        "w/o action proposal: +10.0 points [+2.5, +17.5]" in line
+    )
+    assert line.endswith("against Stage 3, distinguishable (Holm-adjusted p = 0.04 over 2 comparisons).")
     changed = ablation_reading(branches(paired(-0.15, -0.25, -0.05, p=0.01)), {"stage3": 300})
-    assert "w/o imagined future: -15.0 points [-25.0, -5.0] against Stage 3, paired p = 0.01, interval excludes 0;" in (
-        changed
+    assert (
+        "w/o imagined future: -15.0 points [-25.0, -5.0] against Stage 3, distinguishable "
+        "(Holm-adjusted p = 0.02 over 2 comparisons);" in changed
     )
     assert "not distinguishable" not in changed
 
@@ -158,8 +175,8 @@ def test_the_steps_reading_gives_every_rows_decision_time():
     line = ablation_reading(ablation_table("S = 5", rows), {"stage3": 100})
     assert line.startswith("S = 5: 50.0% (40/80), decision 14.0 ms; S = 0: -5.0 points [-10.0, +0.0] against S = 5")
     assert (
-        "not distinguishable at n = 80, decision 9.2 ms; shortened training: stage3-steps-0+wm-stage1 trained 90"
-        in (line)
+        "not distinguishable at n = 80 (exact McNemar p = 0.5), decision 9.2 ms; shortened training: "
+        "stage3-steps-0+wm-stage1 trained 90" in (line)
     )
 
 
@@ -238,13 +255,16 @@ def test_the_per_task_robustness_reading_names_only_cells_whose_interval_exclude
         "perturbed": [robustness_condition("noise:1", dict(quiet, b=paired(-0.35, -0.55, -0.15, p=0.01, n=20)))],
     }
     assert robustness_tasks_reading(data) == (
-        "per task, Stage 3 - Stage 2 excludes 0 in b under noise:1 -35.0 points [-55.0, -15.0], p = 0.01; "
+        "per task, Stage 3 - Stage 2 is distinguishable (Holm-adjusted over 4 cells) in b under noise:1 "
+        "-35.0 points [-55.0, -15.0], p = 0.01, Holm p = 0.04; "
         "the other 3 task x condition cells are not distinguishable at n = 20 each; "
         "largest per-task change: b under noise:1 -35.0 points [-55.0, -15.0], p = 0.01."
     )
     data["perturbed"][0]["difference"]["per_task"] = quiet
     line = robustness_tasks_reading(data)
-    assert line.startswith("all 4 task x condition cells are not distinguishable at n = 20 each;")
+    assert line.startswith(
+        "all 4 task x condition cells are not distinguishable at n = 20 each (Holm-adjusted over 4 cells);"
+    )
     assert line.endswith("largest per-task change: a under clean +10.0 points [-10.0, +30.0], p = 0.5.")
 
 

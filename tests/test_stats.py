@@ -134,12 +134,12 @@ def test_four_discordant_pairs_one_way_are_not_distinguishable():
     assert cmp["mcnemar_p"] == pytest.approx(0.125)
     assert cmp["low"] <= 0.0 < cmp["high"]
     assert not distinguishable(cmp)
-    assert verdict_text(cmp) == "not distinguishable at n = 80 (p = 0.12, exact McNemar)"
+    assert verdict_text(cmp) == "not distinguishable at n = 80 (exact McNemar p = 0.12)"
     a[:8] = 0  # 8 one way: p = 0.0078, and the interval leaves out 0
     cmp = paired_comparison(a, b).to_dict()
     assert distinguishable(cmp) and cmp["low"] > 0
     assert not distinguishable(cmp, holm([cmp["mcnemar_p"]] + [0.5] * 9)[0])  # 0.078 among ten
-    assert "Holm-adjusted over 10 comparisons" in verdict_text(cmp, 0.07, family=10)
+    assert verdict_text(cmp, 0.07, family=10).endswith("(Holm-adjusted p = 0.07 over 10 comparisons)")
 
 
 def _simulated_coverage(rate_a: float, discordance: float, share_b: float, rng: np.random.Generator) -> float:

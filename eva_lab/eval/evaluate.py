@@ -58,10 +58,10 @@ from eva_lab.config import EvaConfig
 from eva_lab.envs import EVAL_SEED_OFFSET, SPLITS, VALIDATION_SEED_OFFSET, eval_seed, make_env
 from eva_lab.envs.perturb import Perturbation
 from eva_lab.eval.rollout import MODES, EpisodeResult, RolloutSettings, episode_plan, run_episodes
-from eva_lab.stats import SuccessRate
 from eva_lab.futures import FUTURES, NEEDS_REFERENCES
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json, read_json
+from eva_lab.stats import SuccessRate
 from eva_lab.validate import (
     MAX_EPISODE_STEPS,
     MAX_EULER_STEPS,
