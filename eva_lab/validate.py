@@ -58,6 +58,9 @@ MAX_EPISODE_STEPS = 100_000
 MAX_WORKERS = 1024
 """Parallel processes of any command (``--workers``), before the per-command limit (e.g. the episodes)."""
 
+MAX_TRAIN_STEPS = 10_000_000
+"""Optimiser steps of one training stage (``--steps``, ``train.stageN_steps``): the paper's longest is 100 000."""
+
 MAX_REPEATS = 10_000
 """Repeats of a timing measurement."""
 

@@ -58,8 +58,8 @@ from eva_lab.train.stages import (
     WorldModelObjective,
     parse_variant,
 )
+from eva_lab.validate import MAX_TRAIN_STEPS, count, flag, int_in_range, positive_int
 from eva_lab.validate import device as check_device
-from eva_lab.validate import flag, int_in_range, positive_int
 
 T = TypeVar("T")
 
@@ -84,7 +84,7 @@ class TrainResult:
 def check_overrides(steps: int | None, batch_size: int | None, bf16: bool | None, seed: int | None) -> None:
     """``ValueError`` naming the first override that is out of range (``None`` = the config's value)."""
     if steps is not None:
-        positive_int("steps", steps)
+        count("steps", steps, MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS")
     if batch_size is not None:
         positive_int("batch_size", batch_size)
     if bf16 is not None:

@@ -51,6 +51,12 @@ def _copied(p: Paths, relative: str) -> str:
 QUICK_RESULT = "eval/" + result_name("stage3", "refined", 3, 8, max_steps=1, episodes_per_task=1)
 
 
+def _other_result() -> str:
+    """A result of 5 episodes per task under the name of the one-episode evaluation (as older names allowed)."""
+    settings = {"format": EVAL_FORMAT, "checkpoint": "stage3", "mode": "refined", "steps": 3, "execute": 8}
+    return json.dumps({"settings": {"episodes_per_task": 5, **settings, "rounds": 1}, "episodes": []})
+
+
 def _contradicting_config(p: Paths) -> list[str]:
     run = p.copy()
     config = json.loads((run / "config.json").read_text())
@@ -168,6 +174,26 @@ CASES = [
     Case("eval-execute-above-horizon", names=("K=99", "H=8"), argv=lambda p: _eval(p, "--execute", "99")),
     Case("eval-steps-negative", names=("steps", "got -1"), argv=lambda p: _eval(p, "--steps", "-1")),
     Case("eval-rounds-zero", names=("rounds", "got 0"), argv=lambda p: _eval(p, "--rounds", "0")),
+    Case(
+        "eval-rounds-huge",
+        names=("rounds must be an integer from 1 to 100 (MAX_ROUNDS)", "1000000000000"),
+        argv=lambda p: _eval(p, "--rounds", "1000000000000"),
+    ),
+    Case(
+        "eval-steps-huge",
+        names=("steps must be an integer from 0 to 1000 (MAX_EULER_STEPS", "99999999999"),
+        argv=lambda p: _eval(p, "--steps", "99999999999"),
+    ),
+    Case(
+        "eval-max-steps-huge",
+        names=("max_steps must be an integer from 1 to 100000 (MAX_EPISODE_STEPS", "10000000"),
+        argv=lambda p: ["eval", "--run", str(p.run), "--episodes-per-task", "1", "--max-steps", "10000000"],
+    ),
+    Case(
+        "eval-workers-huge",
+        names=("workers must be an integer from 1 to 1024 (MAX_WORKERS)", "100000"),
+        argv=lambda p: _eval(p, "--workers", "100000"),
+    ),
     Case("eval-workers-zero", names=("workers", "got 0"), argv=lambda p: _eval(p, "--workers", "0")),
     Case(
         "eval-workers-above-episodes",
@@ -197,6 +223,21 @@ CASES = [
         "eval-result-garbage",
         names=lambda p: (_copied(p, QUICK_RESULT), "not valid JSON", "rerun"),
         argv=lambda p: _eval(p, run=_copy_with(p, QUICK_RESULT, GARBAGE)),
+    ),
+    Case(
+        "eval-result-of-other-settings",
+        names=lambda p: (_copied(p, QUICK_RESULT), "other settings", "episodes_per_task: stored 5, asked 1"),
+        argv=lambda p: _eval(p, run=_copy_with(p, QUICK_RESULT, _other_result())),
+    ),
+    Case(
+        "eval-result-non-finite",
+        names=lambda p: (_copied(p, QUICK_RESULT), "non-finite number NaN", "damaged"),
+        argv=lambda p: _eval(p, run=_copy_with(p, QUICK_RESULT, _other_result().replace("5", "NaN", 1))),
+    ),
+    Case(
+        "eval-config-duplicate-key",
+        names=lambda p: (_copied(p, "config.json"), "names the key 'name' twice"),
+        argv=lambda p: _eval(p, run=_copy_with(p, "config.json", '{"name": "tiny", "name": "small"}')),
     ),
     Case(
         "eval-result-not-a-result",

@@ -48,6 +48,13 @@ def _copy_with(change) -> callable:
     return make
 
 
+def _unnamed_config(run: Path) -> None:
+    """``config.json`` without ``train.stage3_steps`` and under a name that is no preset."""
+    data = json.loads((run / "config.json").read_text())
+    del data["train"]["stage3_steps"]
+    (run / "config.json").write_text(json.dumps({**data, "name": "custom"}))
+
+
 def _truncate(name: str):
     def change(run: Path) -> None:
         path = run / "checkpoints" / f"{name}.safetensors"
@@ -180,8 +187,28 @@ CASES = [
         ("stage must be one of (1, 2, 3), got 4",),
         argv=lambda p: ["train", "--run", _new(p), "--stage", "4"],
     ),
-    Case("train-steps-zero", ("steps must be a positive integer, got 0",), argv=_train_new("--steps", "0")),
-    Case("train-steps-negative", ("steps must be a positive integer, got -1",), argv=_train_new("--steps=-1")),
+    Case("train-steps-zero", ("steps must be an integer from 1 to", "got 0"), argv=_train_new("--steps", "0")),
+    Case("train-steps-negative", ("steps must be an integer from 1 to", "got -1"), argv=_train_new("--steps=-1")),
+    Case(
+        "train-steps-huge",
+        ("steps must be an integer from 1 to 10000000 (MAX_TRAIN_STEPS)", "got 99999999999"),
+        argv=_train_new("--steps", "99999999999"),
+    ),
+    Case(
+        "train-variant-steps-huge",
+        ("'steps-99999999999'", "from 0 to 1000 (MAX_EULER_STEPS)"),
+        argv=lambda p: ["train", "--run", _new(p), "--stage", "3", "--variant", "steps-99999999999"],
+    ),
+    Case(
+        "train-finished-other-steps",
+        ("stage3.safetensors is finished with another recipe", "train.stage3_steps: finished 3, asked 7", "--restart"),
+        argv=lambda p: ["train", "--run", str(p.copy()), "--stage", "3", "--steps", "7", "--batch-size", "8"],
+    ),
+    Case(
+        "train-config-lacks-a-field-and-names-no-preset",
+        ("lacks train.stage3_steps", "'custom' is no preset"),
+        argv=lambda p: ["train", "--run", _copy_with(_unnamed_config)(p), "--stage", "3"],
+    ),
     Case(
         "train-batch-size-zero", ("batch_size must be a positive integer, got 0",), argv=_train_new("--batch-size", "0")
     ),
@@ -201,8 +228,8 @@ CASES = [
     ),
     Case(
         "train-batch-larger-than-data",
-        ("batch size 100000 is larger than the", "frames"),
-        argv=lambda p: ["train", "--run", _copy_with(_unchanged)(p), "--stage", "1", "--batch-size", "100000"],
+        ("batch size 9999 is larger than the", "frames"),
+        argv=lambda p: ["train", "--run", _copy_with(_unchanged)(p), "--stage", "1", "--restart", "--batch-size=9999"],
     ),
     # -- eva-lab train: damaged checkpoints and config.json ---------------------------------------
     Case(
@@ -318,5 +345,5 @@ CASES = [
     Case(
         "model-train-api-restart-not-a-flag", ("restart must be true or false", "'yes'"), call=_train_api(restart="yes")
     ),
-    Case("model-train-api-steps-bool", ("steps must be a positive integer", "True"), call=_train_api(steps=True)),
+    Case("model-train-api-steps-bool", ("steps must be an integer from 1", "True"), call=_train_api(steps=True)),
 ]
