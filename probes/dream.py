@@ -26,7 +26,7 @@ its n (episodes and chains), and each imagination-minus-copy difference is paire
 
 Intervals. Per source and r, every metric is averaged per episode first; the mean over episodes
 and its 95% percentile bootstrap interval resample episodes (chains of one episode are
-correlated), and the differences are paired by episode (:func:`probes.common.paired_mean_difference`).
+correlated), and the differences are paired by episode (:func:`eva_lab.stats.paired_mean_difference`).
 
 :func:`dream_chain` is the same chaining for one frame and a list of raw chunks (the dashboard's
 "dream" mode). :func:`measure_dream` returns the :class:`DreamResult`; :func:`run_probe` also
@@ -54,6 +54,7 @@ from eva_lab.futures import feature_mse
 from eva_lab.loop import DecisionLoop, DecisionSettings, decision_noise
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.run import RunDir
+from eva_lab.stats import cluster_bootstrap, interval_text, paired_mean_difference
 from eva_lab.validate import (
     non_negative_int,
     optional_positive_int,
@@ -65,7 +66,6 @@ from probes.common import (
     evaluation_demos,
     evaluation_episodes,
     open_run,
-    paired_mean_difference,
     provenance,
     save_figure,
     short_commit,
@@ -414,11 +414,6 @@ def measure_trajectory(
 
 
 # -- statistics ----------------------------------------------------------------------------------
-def mean_interval(values: np.ndarray, seed: int) -> dict[str, float]:
-    """The mean of per-episode values with its percentile bootstrap interval over episodes."""
-    return paired_mean_difference(np.zeros_like(values), values, n_boot=N_BOOT, seed=seed)
-
-
 def episode_means(samples: Samples, r: int, condition: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
     """(episode ids, the mean of ``metric`` over each episode's chains at ``r``), episodes in first-seen order."""
     rs, episodes = np.asarray(samples.r), np.asarray(samples.episode)
@@ -457,7 +452,12 @@ def source_rows(source: str, samples: Samples, chains: int, horizon: int, seed: 
             for m in METRICS
             if m == "ssim" or c in PREDICTIONS
         }
-        latent = {m: {c: mean_interval(means[c, m], seed) for c in PREDICTIONS} for m in METRICS if m != "ssim"}
+        boot = {"n_boot": N_BOOT, "seed": seed}
+        latent = {
+            m: {c: cluster_bootstrap(means[c, m], **boot).to_dict() for c in PREDICTIONS}
+            for m in METRICS
+            if m != "ssim"
+        }
         rows.append(
             DreamRow(
                 source=source,
@@ -466,9 +466,9 @@ def source_rows(source: str, samples: Samples, chains: int, horizon: int, seed: 
                 episodes=int(means["dream", "ssim"].size),
                 chains=samples.r.count(r),
                 **latent,
-                ssim={c: mean_interval(means[c, "ssim"], seed) for c in SSIM_CONDITIONS},
+                ssim={c: cluster_bootstrap(means[c, "ssim"], **boot).to_dict() for c in SSIM_CONDITIONS},
                 dream_minus_copy={
-                    m: paired_mean_difference(means["copy_current", m], means["dream", m], n_boot=N_BOOT, seed=seed)
+                    m: paired_mean_difference(means["copy_current", m], means["dream", m], **boot).to_dict()
                     for m in METRICS
                 },
             )
@@ -753,12 +753,6 @@ def draw_filmstrip(strips: Sequence[Strip], views: Sequence[str], title: str) ->
 
 
 # -- table and reading ---------------------------------------------------------------------------
-def interval_text(stats: dict[str, float], digits: int = 4, sign: bool = False) -> str:
-    """``0.1234 [0.1100, 0.1350]``: a mean and its 95% interval."""
-    fmt = f"{{:{'+' if sign else ''}.{digits}f}}"
-    return f"{fmt.format(stats['mean'])} [{fmt.format(stats['low'])}, {fmt.format(stats['high'])}]"
-
-
 HEADERS = [
     "trajectories",
     "r (steps ahead)",
@@ -781,9 +775,9 @@ def dream_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
             SOURCE_LABELS[row["source"]],
             f"{row['r']} ({row['steps_ahead']})",
             f"{row['episodes']} / {row['chains']}",
-            interval_text(row["latent_l1"]["dream"]),
-            interval_text(row["latent_l1"]["copy_current"]),
-            interval_text(row["dream_minus_copy"]["latent_l1"], sign=True),
+            interval_text(row["latent_l1"]["dream"], 4),
+            interval_text(row["latent_l1"]["copy_current"], 4),
+            interval_text(row["dream_minus_copy"]["latent_l1"], 4, sign=True),
             f"{row['latent_cosine']['dream']['mean']:.4f} / {row['latent_cosine']['copy_current']['mean']:.4f}",
             interval_text(row["ssim"]["dream"], 3),
             interval_text(row["ssim"]["copy_current"], 3),

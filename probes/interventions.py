@@ -27,7 +27,7 @@ The oracle future of a frame is computed by setting a simulator to the frame's s
 agent's encoder (:func:`true_outcomes`, which the exposure probe shares); this is the slow part and
 is timed (``timing``). Every mean carries a percentile bootstrap interval over episodes (per-episode
 means resampled), and each future's masked L1 is compared with the imagined row's as a paired
-difference over episodes (:func:`probes.common.paired_mean_difference`).
+difference over episodes (:func:`eva_lab.stats.paired_mean_difference`).
 """
 
 from __future__ import annotations
@@ -48,8 +48,9 @@ from eva_lab.data.episodes import Episode
 from eva_lab.data.samplers import _FlatEpisodes
 from eva_lab.futures import FUTURES, reference_futures, refinement_size, true_consequence
 from eva_lab.loop import noise_seed
+from eva_lab.stats import cluster_bootstrap, interval_text, paired_mean_difference
 from eva_lab.validate import flag, non_negative_int, optional_positive_int, path_component
-from probes.common import evaluation_demos, evaluation_episodes, open_run, paired_mean_difference, provenance
+from probes.common import evaluation_demos, evaluation_episodes, open_run, provenance
 from probes.simulate import Simulators, StatePoint
 
 BATCH = 64
@@ -257,11 +258,6 @@ def episode_means(values: torch.Tensor | np.ndarray, episode: np.ndarray) -> np.
     return np.array([values[episode == e].mean() for e in dict.fromkeys(episode.tolist())])
 
 
-def mean_interval(means: np.ndarray, seed: int) -> dict[str, float]:
-    """The mean of per-episode ``means`` with its percentile bootstrap interval (episodes resampled)."""
-    return paired_mean_difference(np.zeros_like(means), means, n_boot=N_BOOT, seed=seed)
-
-
 def intervention_rows(
     decisions: dict[str, FrameDecisions], target: torch.Tensor, valid: torch.Tensor, episode: np.ndarray, seed: int
 ) -> list[InterventionRow]:
@@ -278,14 +274,16 @@ def intervention_rows(
             episodes=episodes,
             refinement=refinement,
             change=change,
-            l1=mean_interval(l1, seed),
-            l1_minus_imagined=None if name == "imagined" else paired_mean_difference(imagined_l1, l1, N_BOOT, seed),
+            l1=cluster_bootstrap(l1, n_boot=N_BOOT, seed=seed).to_dict(),
+            l1_minus_imagined=None
+            if name == "imagined"
+            else paired_mean_difference(imagined_l1, l1, n_boot=N_BOOT, seed=seed).to_dict(),
         )
 
     rows = [row("proposal", proposal, None, None)]
     for name, d in decisions.items():
-        refinement = mean_interval(episode_means(refinement_size(d.refined, d.proposal), episode), seed)
-        change = mean_interval(episode_means(refinement_size(d.refined, d.default_refined), episode), seed)
+        sizes = [episode_means(refinement_size(d.refined, ref), episode) for ref in (d.proposal, d.default_refined)]
+        refinement, change = (cluster_bootstrap(s, n_boot=N_BOOT, seed=seed).to_dict() for s in sizes)
         rows.append(row(name, d.refined, refinement, change))
     return rows
 
@@ -360,14 +358,6 @@ def measure_interventions(
 
 
 # -- table and reading -----------------------------------------------------------------------------
-def interval_text(stats: dict[str, float] | None, digits: int = 3, sign: bool = False) -> str:
-    """``mean [low, high]`` of an interval dict; an em dash for ``None``."""
-    if stats is None:
-        return "—"
-    f = f"{{:{'+' if sign else ''}.{digits}f}}"
-    return f"{f.format(stats['mean'])} [{f.format(stats['low'])}, {f.format(stats['high'])}]"
-
-
 def interventions_rows(data: dict) -> tuple[list[str], list[list[str]]]:
     """Headers and formatted rows of the interventions table (one row per future, the proposal first)."""
     headers = [
