@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+from eva_lab.json_file import read_json
 from eva_lab.validate import (
     choice,
     finite_number,
@@ -287,8 +288,6 @@ class EvaConfig:
     @classmethod
     def from_file(cls, path: Path) -> EvaConfig:
         """The configuration in JSON file ``path`` (a run's ``config.json``); every error names the file."""
-        from eva_lab.run import read_json  # eva_lab.run builds on this module
-
         data = read_json(Path(path), "run configuration (config.json)")
         try:
             return cls.from_dict(_completed_from_preset(data))
@@ -299,17 +298,20 @@ class EvaConfig:
 def _completed_from_preset(data: Any) -> Any:
     """A run configuration with every missing field taken from the preset it names (never a dataclass default).
 
-    A configuration that lacks fields and names no known preset (``name``) is refused, naming them.
+    Without a ``name`` the preset is ``small`` (the one ``train`` creates a run with). A configuration
+    that lacks fields and names no known preset is refused, naming them.
     """
     if not isinstance(data, dict):
         return data
-    base = PRESETS[data["name"]]().to_dict() if data.get("name") in PRESETS else None
+    name = data.get("name", "small")
+    base = PRESETS[name]().to_dict() if isinstance(name, str) and name in PRESETS else None
     if base is None:
         missing = sorted(set(_flat(EvaConfig().to_dict())) - set(_flat(data)))
         if missing:
+            shown = ", ".join(missing[:4]) + (f" and {len(missing) - 4} more" if len(missing) > 4 else "")
             raise ValueError(
-                f"the configuration lacks {', '.join(missing)} and its name {data.get('name')!r} is no preset to take "
-                f"them from (expected one of {sorted(PRESETS)}); add the fields"
+                f"the configuration lacks {shown} and its name {name!r} is no preset to take them from "
+                f"(expected one of {sorted(PRESETS)}); add the fields"
             )
         return data
     return _merged(base, data)

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from eva_lab.config import EvaConfig, preset
+from eva_lab.json_file import read_json  # noqa: F401  (re-exported: the readers of a run's files import it here)
 from eva_lab.validate import path_component
 
 
@@ -68,54 +69,6 @@ def json_text(data: Any) -> str:
 def atomic_write_json(path: Path, data: Any) -> None:
     """Write ``data`` as JSON (:func:`json_text`) to ``path`` atomically."""
     atomic_write_text(path, json_text(data))
-
-
-class _NonFinite(ValueError):
-    """A ``NaN``, ``Infinity`` or ``-Infinity`` in a JSON file (Python's parser accepts them, JSON does not)."""
-
-
-def _refuse_constant(name: str) -> Any:
-    raise _NonFinite(name)
-
-
-class _DuplicateKey(ValueError):
-    """A key named twice in one JSON object (Python's parser keeps the last silently)."""
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    data = dict(pairs)
-    if len(data) != len(pairs):
-        raise _DuplicateKey(repr(next(k for i, (k, _) in enumerate(pairs) if k in dict(pairs[:i]))))
-    return data
-
-
-def read_json(path: Path, what: str = "file") -> Any:
-    """Parse a JSON file; a ``ValueError`` naming the file (and ``what`` it should be) if it is not JSON.
-
-    ``NaN`` and ``Infinity`` are refused as damage (no reader passes a non-finite number on to a report),
-    and so is a key named twice in one object (which would silently take the last value).
-    """
-    path = Path(path)
-    try:
-        return json.loads(path.read_text(), parse_constant=_refuse_constant, object_pairs_hook=_unique_keys)
-    except _NonFinite as err:
-        raise ValueError(
-            f"{path} holds the non-finite number {err}; expected a {what} of finite numbers -- it is damaged: "
-            "delete it and rerun the step that writes it"
-        ) from None
-    except _DuplicateKey as err:
-        raise ValueError(
-            f"{path} names the key {err} twice in one object; expected a {what} with each key once -- "
-            "remove the duplicate (JSON readers disagree on which one counts)"
-        ) from None
-    except json.JSONDecodeError as err:
-        raise ValueError(
-            f"{path} is not valid JSON ({err}); expected a {what} -- delete it and rerun the step that writes it"
-        ) from None
-    except UnicodeDecodeError:
-        raise ValueError(
-            f"{path} is not a text file; expected a {what} -- delete it and rerun the step that writes it"
-        ) from None
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ import pytest  # noqa: E402
 from eva_lab.data import collect as collect_module  # noqa: E402
 from eva_lab.data.collect import CollectSummary, TaskSummary, collect, collect_demos, rollout  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
+from eva_lab.data.workers import cpu_cores  # noqa: E402
 from eva_lab.envs import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET, ONPOLICY_SEED_OFFSET  # noqa: E402
 from eva_lab.envs.instructions import INSTRUCTIONS  # noqa: E402
 from eva_lab.envs.metaworld_env import MetaWorldEnv, expert  # noqa: E402
@@ -194,7 +195,7 @@ def test_a_failed_collection_leaves_nothing_behind(tmp_path, monkeypatch):
 
 def test_bad_numbers_are_refused_before_anything_is_created(tmp_path):
     run = tmp_path / "new"
-    cores = collect_module.cpu_cores()
+    cores = cpu_cores()
     for kwargs, message in [
         ({"resolution": 0}, r"resolution must be an image side in pixels from 1 to 2048 .* got 0"),
         ({"resolution": 100_000}, r"from 1 to 2048 \(MAX_RESOLUTION.* got 100000"),

@@ -51,6 +51,7 @@ import numpy as np
 from tqdm import tqdm
 
 from eva_lab.data.demos import Demo, DemoFile, DemoWriter
+from eva_lab.data.workers import InlineExecutor, check_workers, one_rasteriser_thread
 from eva_lab.envs.base import (
     DEMO_SEED_OFFSET,
     EVAL_SEED_OFFSET,
@@ -175,11 +176,6 @@ _WORKER_ENV: list[tuple[MetaWorldEnv, Expert]] = []
 """The worker process's current environment and expert (one task at a time)."""
 
 
-def one_rasteriser_thread() -> None:
-    """A worker process's initializer: one rasteriser thread, since the pool already keeps every core busy."""
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-
-
 def _release_env() -> None:
     while _WORKER_ENV:
         _WORKER_ENV.pop()[0].close()
@@ -194,34 +190,6 @@ def _attempt(task: str, seed: int, resolution: int, action_noise: float, settle_
     start, cpu_start = time.perf_counter(), time.process_time()
     demo = rollout(env, policy, seed, action_noise, settle_steps)
     return Attempt(demo, time.perf_counter() - start, time.process_time() - cpu_start)
-
-
-class InlineExecutor(Executor):
-    """Runs each submitted call at once in this process (``workers=1``)."""
-
-    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
-        future: Future = Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except BaseException as err:  # noqa: BLE001 - handed to the caller through the future
-            future.set_exception(err)
-        return future
-
-
-def cpu_cores() -> int:
-    """The CPU cores this process may run on (its affinity set where the OS has one)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def check_workers(workers: int) -> int:
-    """Rollout processes: a positive integer, at most the machine's CPU cores."""
-    positive_int("workers", workers)
-    if workers > cpu_cores():
-        raise ValueError(
-            f"workers must be at most the {cpu_cores()} CPU core(s) of this machine (rollouts are CPU bound, "
-            f"extra processes only slow each other down), got {workers}"
-        )
-    return workers
 
 
 def _check_args(
@@ -632,7 +600,7 @@ def _collect_onpolicy(
     workers: int,
 ) -> int:
     """``collect --on-policy``: :func:`eva_lab.data.onpolicy.collect_onpolicy` and its one line."""
-    from eva_lab.data.onpolicy import collect_onpolicy
+    from eva_lab.data.onpolicy import collect_onpolicy  # here: the expert's rollout workers never load a policy
 
     episodes = ONPOLICY_EPISODES_PER_TASK if episodes_per_task is None else episodes_per_task
     summary = collect_onpolicy(run, checkpoint, episodes, beta, seed, max_steps, execute, workers)

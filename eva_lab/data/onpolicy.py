@@ -65,9 +65,9 @@ import torch
 from tqdm.auto import tqdm
 
 from eva_lab.agent import EvaAgent, policy_sidecar
-from eva_lab.data.collect import InlineExecutor, check_workers, one_rasteriser_thread
 from eva_lab.data.demos import Demo, DemoFile, DemoWriter
 from eva_lab.data.labels import DecisionLabels
+from eva_lab.data.workers import InlineExecutor, check_workers, one_rasteriser_thread
 from eva_lab.envs.base import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET, ONPOLICY_SEED_OFFSET, Observation, onpolicy_seed
 from eva_lab.envs.metaworld_env import TASKS, MetaWorldEnv, expert_chunk
 from eva_lab.eval.evaluate import checkpoint_name, demo_summary
