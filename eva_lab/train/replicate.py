@@ -14,7 +14,7 @@ another seed moves a success rate too. A *replicate* is one training of the comp
 :func:`eva_lab.train.pipeline.train_checkpoint`: a finished one is skipped, an interrupted one
 resumes from its saved state) and returns a :class:`ReplicateTraining`; :func:`found_replicates`
 lists the replicates whose checkpoints are all finished, whatever call trained them.
-Every replicate trains as many steps as its stage's main checkpoint.
+Every replicate repeats the recipe of its stage's main checkpoint (steps, batch size, bf16, base seed).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from tqdm.auto import tqdm
 
@@ -109,15 +110,20 @@ class ReplicateTraining:
         return [c.name for c in self.checkpoints if c.trained]
 
 
-def _main_steps(run: RunDir, stage: int) -> int:
-    """Training steps of the run's main checkpoint of ``stage``; ``ValueError`` saying how to train it."""
-    sidecar = complete_checkpoint(run.root, f"stage{stage}")
-    if sidecar is None:
-        raise ValueError(
-            f"the replicates repeat the training of checkpoint 'stage{stage}', but {run.checkpoint(f'stage{stage}')} "
-            f"is missing or unfinished; train it first with {train_command(run.root, f'stage{stage}')}"
-        )
-    return int(sidecar["metadata"]["steps"])
+def replicate_recipe(run: RunDir, variant: Variant) -> dict[str, Any]:
+    """The recipe (steps, batch size, bf16, base seed) seed 0 of ``variant`` was trained with, which its every seed
+    repeats: seed 0's own checkpoint's when finished (e.g. ``stage3-no-future`` as the study trained it), else
+    the stage's main checkpoint's; ``ValueError`` saying how to train the main checkpoint when it is not finished."""
+    for name in (variant.replicate.checkpoint_name, f"stage{variant.stage}"):
+        sidecar = complete_checkpoint(run.root, name)
+        if sidecar is not None:
+            train = sidecar["config"]["train"]
+            steps = int(train[f"stage{variant.stage}_steps"])
+            return {"steps": steps, **{k: train[k] for k in ("batch_size", "bf16", "seed")}}
+    raise ValueError(
+        f"the replicates repeat the training of checkpoint {name!r}, but {run.checkpoint(name)} "
+        f"is missing or unfinished; train it first with {train_command(run.root, name)}"
+    )
 
 
 def train_replicates(
@@ -128,24 +134,27 @@ def train_replicates(
     device: str | None = None,
     progress: bool = True,
 ) -> ReplicateTraining:
-    """Train every checkpoint of :func:`replicates` that is not finished, each for its stage's main steps.
+    """Train every checkpoint of :func:`replicates` that is not finished.
 
-    Seed 0's own checkpoints are trained too when missing (a compared variant such as ``stage3-no-future``
-    that the run has not trained yet); ``stage2`` and ``stage3`` must exist. Resumable: a finished
-    checkpoint is skipped, an interrupted one continues from its saved state.
+    Every checkpoint repeats the recipe of its seed 0 (:func:`replicate_recipe`; the seed is the base that
+    ``seed-N`` hashes). Seed 0's own checkpoints are trained too when missing (a compared variant
+    such as ``stage3-no-future`` that the run has not trained yet); ``stage2`` and ``stage3`` must exist.
+    Resumable: a finished checkpoint is skipped, an interrupted one continues from its saved state.
     """
     from eva_lab.train.pipeline import train_checkpoint
 
     wanted = replicates(stage, seeds, variants)
     run_dir = RunDir(run)
-    steps = {s: _main_steps(run_dir, s) for s in (2, 3)}
-    names = list(dict.fromkeys(name for r in wanted for name in r.checkpoints))
+    for stage_of in (2, 3):
+        replicate_recipe(run_dir, Variant(stage=stage_of))  # both main checkpoints finished, before any training
+    names = [n for n in dict.fromkeys(n for r in wanted for n in r.checkpoints) if n not in ("stage2", "stage3")]
     done = []
     for name in tqdm(names, desc="replicates", unit="checkpoint", disable=not progress):
         start = time.perf_counter()
         stage_of = int(name[len("stage")])
-        variant = name.split("-", 1)[1] if "-" in name else ""
-        result = train_checkpoint(run_dir.root, stage=stage_of, variant=variant, steps=steps[stage_of], device=device)
+        variant = parse_variant(stage_of, name.split("-", 1)[1])
+        recipe = replicate_recipe(run_dir, variant)
+        result = train_checkpoint(run_dir.root, stage=stage_of, variant=variant.name, device=device, **recipe)
         done.append(TrainedCheckpoint(name, not result.skipped, time.perf_counter() - start))
     return ReplicateTraining(run_dir.root, tuple(wanted), tuple(done))
 

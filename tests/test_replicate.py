@@ -1,0 +1,288 @@
+"""Training seeds as replicates: the seed tokens, seeded training (different, reproducible, resumable), the
+pooled comparison across seeds, ``eva-lab replicate`` end to end on the tiny run, and ``eva-lab plan``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from test_resume import _assert_same_checkpoint, _config, _kill_at, _train
+from test_train import dynamics_episodes, make_run
+
+from eva_lab.eval.evaluate import FORMAT
+from eva_lab.eval.seeds import compare_seeds
+from eva_lab.run import RunDir
+from eva_lab.stats import hierarchical_bootstrap, required_starts, variance_decomposition
+from eva_lab.train.replicate import found_replicates, replicates
+from eva_lab.train.stages import parse_variant
+from probes.common import write_result
+from probes.plan import HEADLINE, plan_comparison
+from tests.fixtures_tiny_run import STAGE_STEPS, private_copy
+
+
+# -- names and refusals ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("stage", "text", "name", "upstream"),
+    [
+        (3, "seed-2", "stage3-seed-2", "stage2"),
+        (3, "stage2-seed-1+seed-1", "stage3-seed-1+stage2-seed-1", "stage2-seed-1"),
+        (3, "seed-1+no-future", "stage3-no-future+seed-1", "stage2"),
+        (2, "seed-3", "stage2-seed-3", "stage1"),
+        (2, "seed-1+wm-frozen", "stage2-wm-frozen+seed-1", "stage1"),
+    ],
+)
+def test_seed_tokens_give_canonical_checkpoint_names_and_upstreams(stage, text, name, upstream):
+    variant = parse_variant(stage, text)
+    assert variant.checkpoint_name == name
+    assert variant.upstream_checkpoint == upstream
+    assert parse_variant(stage, variant.name) == variant  # the canonical spelling parses back to itself
+    assert variant.replicate.seed is None and variant.replicate.stage2_seed is None
+
+
+@pytest.mark.parametrize(
+    ("stage", "text", "names"),
+    [
+        (3, "seed-0", "seed-0"),
+        (3, "stage2-seed-0", "stage2-seed-0"),
+        (1, "seed-1", "seed-1"),
+        (2, "stage2-seed-1", "stage2-seed-1"),
+        (3, "seed-1+seed-2", "seed"),
+        (3, "wm-onpolicy+stage2-seed-1", "wm-onpolicy"),
+        (3, "future-true+stage2-seed-2", "stage2-seed-2"),
+    ],
+)
+def test_seed_tokens_that_name_no_replicate_are_refused_with_the_token(stage, text, names):
+    with pytest.raises(ValueError, match=names):
+        parse_variant(stage, text)
+
+
+def test_training_seeds_differ_per_replicate_and_keep_the_recipe_seed_without_one():
+    seeds = {parse_variant(3, t).training_seed(7) for t in ("seed-1", "seed-2", "seed-1+stage2-seed-1")}
+    assert len(seeds) == 3 and 7 not in seeds
+    assert parse_variant(3, "stage2-seed-1").training_seed(7) == 7 == parse_variant(3, "").training_seed(7)
+    assert parse_variant(3, "seed-1").training_seed(7) == parse_variant(3, "seed-1").training_seed(7)
+
+
+def test_replicates_name_stage3_seeds_on_the_run_stage2_and_stage2_seeds_with_their_own_stage3():
+    stage3 = replicates(3, 3, ("", "no-future"))
+    assert [r.checkpoints for r in stage3] == [
+        ["stage2", "stage3", "stage3-no-future"],
+        ["stage2", "stage3-seed-1", "stage3-no-future+seed-1"],
+        ["stage2", "stage3-seed-2", "stage3-no-future+seed-2"],
+    ]
+    stage2 = replicates(2, 2)
+    assert [r.checkpoints for r in stage2] == [["stage2", "stage3"], ["stage2-seed-1", "stage3-seed-1+stage2-seed-1"]]
+    for bad, match in (((3, 0), "seeds"), ((1, 2), "stage"), ((3, 2, ("seed-1",)), "must not name a seed")):
+        with pytest.raises(ValueError, match=match):
+            replicates(*bad)
+
+
+# -- seeded training ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def seeded_runs(tmp_path_factory):
+    """Two synthetic runs with stages 1 and 2, and the episodes (12 steps a stage, a saved state every 4)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        config = _config()
+        episodes = dynamics_episodes(config)
+        runs = [make_run(tmp_path_factory.mktemp("seeded") / name, config) for name in ("a", "b")]
+        for run in runs:
+            for stage in (1, 2):
+                _train(run, stage, episodes)
+    finally:
+        torch.set_num_threads(before)
+    return runs, episodes
+
+
+def _sidecar(run: RunDir, name: str) -> dict:
+    return json.loads(run.checkpoint(name).with_suffix(".json").read_text())
+
+
+def _refiner(run: RunDir, name: str) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in load_file(str(run.checkpoint(name))).items() if k.startswith("refiner.")}
+
+
+def test_two_seeds_train_different_weights_and_one_seed_twice_the_same_bits(seeded_runs):
+    (a, b), episodes = seeded_runs
+    for name in ("seed-1", "seed-2"):
+        _train(a, 3, episodes, name)
+    _train(a, 3, episodes)
+    _train(b, 3, episodes, "seed-1")
+    _assert_same_checkpoint(a, b, "stage3-seed-1")  # the same seed in another run: bit for bit
+    one, two, zero = (_refiner(a, n) for n in ("stage3-seed-1", "stage3-seed-2", "stage3"))
+    assert one.keys() == two.keys() == zero.keys() and one
+    assert any(not torch.equal(one[k], two[k]) for k in one) and any(not torch.equal(one[k], zero[k]) for k in one)
+    meta, stage2_id = _sidecar(a, "stage3-seed-2")["metadata"], _sidecar(a, "stage2")["checkpoint_id"]
+    assert meta["replicate"] == 2 and meta["seed"] == parse_variant(3, "seed-2").training_seed(a.config().train.seed)
+    assert meta["upstream"] == {"checkpoint": "stage2", "checkpoint_id": stage2_id}
+
+
+def test_a_stage2_seed_trains_its_own_stage3_on_itself(seeded_runs):
+    (a, _), episodes = seeded_runs
+    _train(a, 2, episodes, "seed-1")
+    _train(a, 3, episodes, "seed-1+stage2-seed-1")
+    stage2 = load_file(str(a.checkpoint("stage2-seed-1")))
+    stage3 = load_file(str(a.checkpoint("stage3-seed-1+stage2-seed-1")))
+    assert all(torch.equal(stage2[k], stage3[k]) for k in stage2)  # W and pi frozen from stage2-seed-1
+    original = load_file(str(a.checkpoint("stage2")))
+    assert any(not torch.equal(stage2[k], original[k]) for k in stage2 if k.startswith("policy."))
+    upstream = {"checkpoint": "stage2-seed-1", "checkpoint_id": _sidecar(a, "stage2-seed-1")["checkpoint_id"]}
+    assert _sidecar(a, "stage3-seed-1+stage2-seed-1")["metadata"]["upstream"] == upstream
+
+
+def test_a_killed_seed_training_resumes_to_the_uninterrupted_weights(seeded_runs, monkeypatch):
+    (a, b), episodes = seeded_runs
+    _train(a, 3, episodes, "seed-3")
+    _kill_at(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        _train(b, 3, episodes, "seed-3")
+    assert b.resume_state("stage3-seed-3").is_file()
+    _train(b, 3, episodes, "seed-3")
+    _assert_same_checkpoint(a, b, "stage3-seed-3")
+
+
+# -- the pooled comparison --------------------------------------------------------------------------
+def _result(path: Path, outcomes: list[int], checkpoint: str) -> Path:
+    settings = {"format": FORMAT, "checkpoint": checkpoint, "mode": "refined", "steps": 1, "execute": 8, "rounds": 1}
+    episodes = [{"task": "reach-v3", "seed": 1_000_000 + i, "success": bool(o)} for i, o in enumerate(outcomes)]
+    path.write_text(json.dumps({"settings": settings, "episodes": episodes}))
+    return path
+
+
+def test_compare_seeds_pools_the_per_seed_differences_hierarchically(tmp_path):
+    rng = np.random.default_rng(0)
+    pairs, diffs = [], []
+    for seed, rate in enumerate((0.2, 0.5, 0.8)):
+        a, b = rng.random(40) < 0.3, rng.random(40) < rate
+        pairs.append((_result(tmp_path / f"a{seed}.json", a, "x"), _result(tmp_path / f"b{seed}.json", b, "y")))
+        diffs.append(b.astype(int) - a.astype(int))
+    result = compare_seeds(pairs, n_boot=2_000)
+    assert result.starts == 40 and len(result.seeds) == 3
+    assert result.pooled == hierarchical_bootstrap(diffs, n_boot=2_000)
+    assert result.variance == variance_decomposition(diffs)
+    for row, d in zip(result.seeds, diffs, strict=True):
+        assert row.overall.difference == pytest.approx(d.mean())
+    narrow = compare_seeds(pairs[:1], n_boot=2_000)  # one seed: no seed term, no decomposition
+    assert narrow.variance is None and narrow.pooled.clusters == 1
+
+
+def test_compare_seeds_refuses_seeds_on_other_starts(tmp_path):
+    pairs = [(_result(tmp_path / "a0.json", [1, 0, 1], "x"), _result(tmp_path / "b0.json", [1, 1, 1], "y"))]
+    pairs.append((_result(tmp_path / "a1.json", [1, 0], "x"), _result(tmp_path / "b1.json", [1, 1], "y")))
+    with pytest.raises(ValueError, match="same tasks and seeded starts"):
+        compare_seeds(pairs)
+
+
+# -- eva-lab replicate end to end on the tiny run -----------------------------------------------------
+SCALE = dict(episodes_per_task=2, execute=8, max_steps=8, workers=1)
+
+
+@pytest.fixture(scope="module")
+def replicated(tiny_run, tmp_path_factory):
+    """A private copy of the tiny run with one Stage 3 seed and one Stage 2 seed replicated (one torch thread);
+    its ``stage3-no-future`` was trained before, for fewer steps than ``stage3`` (as a shortened study would)."""
+    from eva_lab.train.pipeline import train_checkpoint
+    from probes.replicate import ReplicateSettings, run_replicates
+
+    run = private_copy(tiny_run, tmp_path_factory.mktemp("replicate") / "run")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        train_checkpoint(run, 3, "no-future", steps=STAGE_STEPS - 1, batch_size=8, bf16=False)
+        first = run_replicates(run, ReplicateSettings(stage=3, seeds=2, **SCALE), progress=False)
+        second = run_replicates(run, ReplicateSettings(stage=2, seeds=2, **SCALE), progress=False)
+    finally:
+        torch.set_num_threads(before)
+    return run, first, second
+
+
+def test_replicate_trains_the_seeds_and_pools_every_replicate_on_disk(replicated):
+    run, first, second = replicated
+    assert first.trained == ["stage3-seed-1", "stage3-no-future+seed-1"]
+    steps = {n: _sidecar(RunDir(run), n)["metadata"]["steps"] for n in second.trained + first.trained}
+    assert steps["stage3-no-future+seed-1"] == steps["stage3-no-future+seed-1+stage2-seed-1"] == STAGE_STEPS - 1
+    assert steps["stage3-seed-1"] == steps["stage2-seed-1"] == STAGE_STEPS  # each seed repeats its seed 0's recipe
+    assert second.trained == ["stage2-seed-1", "stage3-seed-1+stage2-seed-1", "stage3-no-future+seed-1+stage2-seed-1"]
+    assert [(r["stage2_seed"], r["stage3_seed"]) for r in second.replicates] == [(0, 0), (0, 1), (1, 1)]
+    data = json.loads((run / "probes" / "replicate.json").read_text())
+    headline, no_future = (
+        data["comparisons"]["Stage 3 vs Stage 2 (no refiner)"],
+        data["comparisons"]["w/o imagined future vs Stage 3"],
+    )
+    files = [r["files"] for r in data["replicates"]]
+    assert [row["a"]["file"] for row in headline["seeds"]] == [f["Stage 2 (no refiner)"] for f in files]
+    assert [row["b"]["file"] for row in no_future["seeds"]] == [f["w/o imagined future"] for f in files]
+    assert files[0]["Stage 2 (no refiner)"] == files[1]["Stage 2 (no refiner)"]  # Stage 3 seeds share Stage 2
+    assert headline["starts"] == SCALE["episodes_per_task"] and headline["family"] == 6
+    per_seed = [row["overall"]["difference"] for row in headline["seeds"]]
+    assert headline["pooled"]["mean"] == pytest.approx(np.mean(per_seed))
+    assert headline["variance"] is not None and headline["pooled"]["clusters"] == 3
+    for row in headline["seeds"]:  # every seed on the same starts
+        assert [e["seed"] for e in json.loads(Path(row["b"]["file"]).read_text())["episodes"]] == [1_000_000, 1_000_001]
+
+
+def test_a_second_replicate_call_trains_and_evaluates_nothing_and_the_report_has_the_section(replicated, monkeypatch):
+    import eva_lab.train.pipeline as pipeline
+    from probes.replicate import ReplicateSettings, run_replicates
+    from reports.build import write_report
+
+    run, _, second = replicated
+    stamps = {p: p.stat().st_mtime_ns for p in [*(run / "eval").glob("*.json"), *(run / "checkpoints").glob("*")]}
+    monkeypatch.setattr(pipeline, "train_stage", lambda *a, **k: pytest.fail("a finished replicate was retrained"))
+    again = run_replicates(run, ReplicateSettings(stage=2, seeds=2, **SCALE), progress=False)
+    assert again.trained == [] and again.comparisons == second.comparisons
+    assert stamps == {p: p.stat().st_mtime_ns for p in stamps}
+    report = write_report(run).markdown.read_text()
+    section = report[report.index("## Across training seeds") :]
+    assert (
+        "pooled over 3 seeds" in section
+        and "of the spread of the per-start differences is the training seed" in section
+    )
+    assert found_replicates(run, ("", "no-future"))[2].stage3["no-future"] == "stage3-no-future+seed-1+stage2-seed-1"
+
+
+# -- eva-lab plan ---------------------------------------------------------------------------------
+def _replicated_record(root: Path, discordant: list[int], n: int, seed_variance: float | None) -> Path:
+    run = RunDir(root)
+    run.ensure_config("tiny")
+    seeds = [
+        {
+            "label": f"seed {i}",
+            "overall": {"only_a": 0, "only_b": d, "n": n},
+            "per_task": {"reach-v3": {}, "push-v3": {}},
+        }
+        for i, d in enumerate(discordant)
+    ]
+    variance = (
+        None if seed_variance is None else {"seed_variance": seed_variance, "episode_variance": 0.1, "seed_share": 0.1}
+    )
+    write_result(run, "replicate", {"comparisons": {HEADLINE: {"seeds": seeds, "variance": variance}}})
+    return root
+
+
+def test_plan_with_seed_variance_needs_required_starts_of_what_the_seed_term_leaves(tmp_path):
+    run = _replicated_record(tmp_path / "run", [12, 8], 80, 0.0015)
+    result = plan_comparison(run, mde=0.1, max_seeds=4)
+    assert result.discordance == pytest.approx(20 / 160) and result.seed_variance == 0.0015
+    z2 = (1.959963984540054 + 0.8416212335729143) ** 2
+    assert [o.seeds for o in result.options] == [2, 3, 4]  # z^2 s^2 / 1 > mde^2: one seed never suffices
+    for option in result.options:
+        total = required_starts(math.sqrt(0.1**2 - z2 * 0.0015 / option.seeds), 20 / 160)
+        assert option.per_task == math.ceil(math.ceil(total / option.seeds) / 2)
+        assert option.starts_per_seed == 2 * option.per_task
+
+
+def test_plan_without_seed_variance_is_one_seed_of_required_starts_and_says_it_is_unknown(tmp_path):
+    run = _replicated_record(tmp_path / "run", [10], 100, None)
+    result = plan_comparison(run, mde=0.05)
+    assert [o.seeds for o in result.options] == [1]
+    assert result.options[0].per_task == math.ceil(required_starts(0.05, 0.1) / 2)
+    assert result.seed_variance is None and "eva-lab replicate" in result.seed_source
+    with pytest.raises(ValueError, match="mde 0.2"):
+        plan_comparison(run, mde=0.2)
