@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup system-deps lint format test test-slow demo demo-quick study onpolicy clean-venv
+.PHONY: setup system-deps lint format test test-slow demo demo-quick study onpolicy replicate clean-venv
 
 # Offscreen MuJoCo rendering needs EGL/Mesa; install it when missing and we may (root + apt).
 system-deps:
@@ -50,6 +50,13 @@ study: $(STAMP) system-deps
 # On-policy correction data, grounded futures and the world model on visited states (after `make demo`).
 onpolicy: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab probe onpolicy --run runs/demo
+
+# The headline across training seeds (after `make demo`; resumable): 4 more Stage 3 seeds on the demo's Stage 2,
+# 2 more Stage 2 seeds each with its own Stage 3 (Stage 3 and w/o imagined future), evaluated and pooled; the report.
+replicate: $(STAMP) system-deps
+	MUJOCO_GL=egl $(BIN)/eva-lab replicate --run runs/demo --stage 3 --seeds 5
+	MUJOCO_GL=egl $(BIN)/eva-lab replicate --run runs/demo --stage 2 --seeds 3
+	$(BIN)/eva-lab report --run runs/demo
 
 clean-venv:
 	rm -rf $(VENV)
