@@ -114,7 +114,7 @@ def _option(mde: float, discordance: float, seed_variance: float, seeds: int, ta
     return SeedOption(seeds, per_task * tasks, per_task)
 
 
-def plan_comparison(run_dir: str | Path, mde: float = 0.05, max_seeds: int = 10) -> PlanResult:
+def plan_comparison(run_dir: str | Path, mde: float = 0.05, max_seeds: int = 5) -> PlanResult:
     """The starts and seeds detecting a difference of ``mde`` with 80% power at level 0.05 (module docstring)."""
     finite_number("mde", mde, low=0.0, strict=True)
     int_in_range("max_seeds", max_seeds, 1, 1000, "seeds listed")
@@ -138,7 +138,7 @@ def plan_comparison(run_dir: str | Path, mde: float = 0.05, max_seeds: int = 10)
     return PlanResult(mde, discordance, source, seed_variance, seed_source, tasks, options)
 
 
-def plan(run: Path, mde: float = 0.05, max_seeds: int = 10) -> int:
+def plan(run: Path, mde: float = 0.05, max_seeds: int = 5) -> int:
     """How many test starts and training seeds detect a Stage 3 - Stage 2 difference of MDE (80% power, p < 0.05).
 
     Reads the discordance and the seed variance the run measured (probes/replicate.json, else the demo's
