@@ -80,7 +80,8 @@ import torch
 
 from eva_lab.data.demos import DemoFile
 from eva_lab.envs import Observation
-from eva_lab.envs.base import Env, make_env
+from eva_lab.envs.base import Env
+from eva_lab.envs.make import make_env
 from eva_lab.envs.perturb import Perturbation, as_perturbation
 from eva_lab.futures import NEEDS_REFERENCES, FutureReferences, feature_mse, reference_futures
 from eva_lab.loop import DecisionEvent, DecisionLoop, DecisionSettings, decide, decision_noise
@@ -771,7 +772,7 @@ def check_request(
     check_task(task)
     spec = as_perturbation(perturbation)
     if spec is not None:
-        from eva_lab.envs.base import check_perturbation
+        from eva_lab.envs.make import check_perturbation
 
         check_perturbation(task or default_task(run), spec)
     horizon, execute = config.action.horizon, (settings or DecisionSettings()).execute

@@ -42,8 +42,9 @@ T_e = E_l(l) of the training instruction and of each held-out phrasing
 the cosine of their mean-pooled tokens (``cosine``: the phrasings the level draws from;
 ``cosine_all``: every held-out phrasing).
 
-Every mean carries a percentile bootstrap interval over its samples (frames, starts or
-phrasings); every clean -> perturbed change is paired (:func:`probes.common.paired_mean_difference`).
+Every mean carries a percentile bootstrap interval that resamples episodes: the stored frames of one
+demonstration together, each fresh start or phrasing on its own (:func:`eva_lab.stats.cluster_bootstrap`);
+every clean -> perturbed change is paired (:func:`eva_lab.stats.paired_mean_difference`).
 The probe runs in three steps: plan (:func:`plan_probe`), compute (:func:`measure`) and write
 (:func:`write_probe`: ``probes/drift.json`` and ``probes/drift.png``).
 """
@@ -65,10 +66,11 @@ from eva_lab.data.episodes import Episode
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.encoders import encode_views
 from eva_lab.envs import Env, eval_seed, make_env
-from eva_lab.envs.base import check_perturbation
+from eva_lab.envs.make import check_perturbation
 from eva_lab.envs.perturb import CATEGORIES, LEVELS, Perturbation
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
+from eva_lab.stats import cluster_bootstrap, paired_mean_difference
 from eva_lab.validate import choice, int_at_least, non_negative_int, path_component, positive_int
 from probes.common import (
     FrameSource,
@@ -76,7 +78,6 @@ from probes.common import (
     evaluation_episodes,
     load_world_models,
     open_run,
-    paired_mean_difference,
     provenance,
     save_figure,
     short_commit,
@@ -145,10 +146,15 @@ class DriftResult:
 
 
 # -- statistics ----------------------------------------------------------------------------------
-def mean_interval(values: Sequence[float] | np.ndarray, seed: int) -> dict[str, float]:
-    """The mean of ``values`` with its percentile bootstrap interval (resampling the samples)."""
-    values = np.asarray(values, dtype=np.float64)
-    return paired_mean_difference(np.zeros_like(values), values, n_boot=N_BOOT, seed=seed)
+def mean_interval(values: Sequence[float] | np.ndarray, seed: int, episodes: Sequence[str] | None = None) -> dict:
+    """The mean of ``values`` with its percentile bootstrap interval over ``episodes`` (each sample's; None: each
+    sample is its own episode, as fresh starts and phrasings are)."""
+    return cluster_bootstrap(np.asarray(values, dtype=np.float64), episodes, N_BOOT, seed).to_dict()
+
+
+def paired_change(clean: np.ndarray, perturbed: np.ndarray, seed: int, episodes: Sequence[str] | None) -> dict:
+    """``perturbed - clean`` per sample, its mean and interval over ``episodes`` (:func:`mean_interval`)."""
+    return paired_mean_difference(clean, perturbed, episodes, N_BOOT, seed).to_dict()
 
 
 def token_drift(clean: torch.Tensor, perturbed: torch.Tensor) -> dict[str, np.ndarray]:
@@ -413,18 +419,21 @@ def encode(plan: DriftPlan, vision: Any, rendered: Rendered) -> Encoded:
     return Encoded(features, {"raw": features, **{key: state.c_t for key, state in states.items()}}, states)
 
 
-def representation_drift(plan: DriftPlan, clean: Encoded, perturbed: Encoded) -> dict[str, dict[str, dict]]:
+def representation_drift(
+    plan: DriftPlan, clean: Encoded, perturbed: Encoded, episodes: Sequence[str] | None
+) -> dict[str, dict[str, dict]]:
     out = {}
     for key in plan.names:
         drift = token_drift(clean.tokens[key], perturbed.tokens[key])
-        out[key] = {name: mean_interval(values, plan.seed) for name, values in drift.items()}
+        out[key] = {name: mean_interval(values, plan.seed, episodes) for name, values in drift.items()}
     return out
 
 
 def imagination_drift(
-    plan: DriftPlan, clean: Encoded, perturbed: Encoded, chunks: torch.Tensor, future: torch.Tensor
+    plan: DriftPlan, clean: Encoded, perturbed: Encoded, ref: Reference, episodes: Sequence[str]
 ) -> dict[str, dict[str, Any]]:
     """Per world model: the expert chunk imagined from clean and perturbed features against the clean o_{t+H}."""
+    chunks, future = ref.chunks, ref.future
     out, seed = {}, plan.seed
     copy_clean, copy_perturbed = l1_error(clean.features, future), l1_error(perturbed.features, future)
     for key, model in plan.world_models.items():
@@ -432,11 +441,11 @@ def imagination_drift(
         from_perturbed = l1_error(model.imagine(perturbed.states[key], chunks), future)
         out[key] = {
             "horizon": plan.config.action.horizon,
-            "clean": mean_interval(from_clean, seed),
-            "perturbed": mean_interval(from_perturbed, seed),
-            "change": paired_mean_difference(from_clean, from_perturbed, n_boot=N_BOOT, seed=seed),
-            "copy_current_clean": mean_interval(copy_clean, seed),
-            "copy_current_perturbed": mean_interval(copy_perturbed, seed),
+            "clean": mean_interval(from_clean, seed, episodes),
+            "perturbed": mean_interval(from_perturbed, seed, episodes),
+            "change": paired_change(from_clean, from_perturbed, seed, episodes),
+            "copy_current_clean": mean_interval(copy_clean, seed, episodes),
+            "copy_current_perturbed": mean_interval(copy_perturbed, seed, episodes),
         }
     return out
 
@@ -454,16 +463,21 @@ def interaction_mass(plan: DriftPlan, tokens: torch.Tensor, rendered: Rendered) 
 
 
 def localisation_drift(
-    plan: DriftPlan, clean: Encoded, perturbed: Encoded, clean_images: Rendered, perturbed_images: Rendered
+    plan: DriftPlan,
+    clean: Encoded,
+    perturbed: Encoded,
+    images: tuple[Rendered, Rendered],
+    episodes: Sequence[str] | None,
 ) -> dict[str, dict[str, Any]]:
+    clean_images, perturbed_images = images
     out = {}
     for key in plan.names:
         mass_clean, area_clean = interaction_mass(plan, clean.tokens[key], clean_images)
         mass_perturbed, area_perturbed = interaction_mass(plan, perturbed.tokens[key], perturbed_images)
         out[key] = {
-            "clean": mean_interval(mass_clean, plan.seed),
-            "perturbed": mean_interval(mass_perturbed, plan.seed),
-            "change": paired_mean_difference(mass_clean, mass_perturbed, n_boot=N_BOOT, seed=plan.seed),
+            "clean": mean_interval(mass_clean, plan.seed, episodes),
+            "perturbed": mean_interval(mass_perturbed, plan.seed, episodes),
+            "change": paired_change(mass_clean, mass_perturbed, plan.seed, episodes),
             "area_clean": float(area_clean.mean()),
             "area_perturbed": float(area_perturbed.mean()),
         }
@@ -510,9 +524,10 @@ def measure_visual(plan: DriftPlan, vision: Any, ref: Reference, perturbation: P
     clean = ref.encoded if same else encode(plan, vision, clean_images)
     perturbed = encode(plan, vision, perturbed_images)
     result = category_result(plan, perturbation, len(ref.frames))
-    result.representations = representation_drift(plan, clean, perturbed)
-    result.imagination = imagination_drift(plan, clean, perturbed, ref.chunks, ref.future)
-    result.localisation = localisation_drift(plan, clean, perturbed, clean_images, perturbed_images)
+    episodes = [frame.ref.demo_key for group in by_task(ref.frames).values() for frame in group]  # render order
+    result.representations = representation_drift(plan, clean, perturbed, episodes)
+    result.imagination = imagination_drift(plan, clean, perturbed, ref, episodes)
+    result.localisation = localisation_drift(plan, clean, perturbed, (clean_images, perturbed_images), episodes)
     result.checks = {"clean_render_equals_plain_env": same}
     return result
 
@@ -523,8 +538,8 @@ def measure_physical(plan: DriftPlan, vision: Any, perturbation: Perturbation, r
     clean_images, perturbed_images = render_starts(plan, perturbation, starts, resolution)
     clean, perturbed = encode(plan, vision, clean_images), encode(plan, vision, perturbed_images)
     result = category_result(plan, perturbation, len(starts))
-    result.representations = representation_drift(plan, clean, perturbed)
-    result.localisation = localisation_drift(plan, clean, perturbed, clean_images, perturbed_images)
+    result.representations = representation_drift(plan, clean, perturbed, None)  # one sample per start
+    result.localisation = localisation_drift(plan, clean, perturbed, (clean_images, perturbed_images), None)
     result.checks = {"starts": [{"task": task, "seed": seed} for task, seed in starts]}
     return result
 

@@ -20,10 +20,10 @@ from eva_lab.envs.base import (
     demo_seed,
     eval_seed,
     heldout_seed,
-    make_env,
     onpolicy_seed,
 )
 from eva_lab.envs.instructions import INSTRUCTIONS, instruction
+from eva_lab.envs.make import make_env
 from eva_lab.envs.perturb import Perturbation, PerturbedEnv, describe, language_variants, perturbed
 
 __all__ = [

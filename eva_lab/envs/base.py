@@ -17,9 +17,7 @@ lengths and settings without looking at the test starts) ``VALIDATION_SEED_OFFSE
 ``k = 0, 1, ...``; :func:`demo_seed`, :func:`onpolicy_seed`, :func:`heldout_seed` and
 :func:`eval_seed` build them and refuse an index that would cross into another range.
 
-``make_env("reach-v3")`` builds a Meta-World task; ``make_env("libero:libero_object/0")`` a LIBERO
-task (optional extra ``pip install -e .[libero]``); ``make_env("reach-v3", perturbation="camera:2")``
-the same task under a perturbation (:mod:`eva_lab.envs.perturb`).
+:func:`eva_lab.envs.make.make_env` builds an environment of this protocol by task name.
 """
 
 from __future__ import annotations
@@ -34,7 +32,7 @@ from typing import Any, NamedTuple
 import mujoco
 import numpy as np
 
-from eva_lab.validate import is_int, non_empty_str, non_negative_int
+from eva_lab.validate import is_int, non_negative_int
 
 VIEWS: tuple[str, ...] = ("agentview", "eye_in_hand")
 """The view names every environment renders, in the order the model concatenates them."""
@@ -431,42 +429,3 @@ class Env(abc.ABC):
 def check_seed(seed: Any) -> int:
     """``seed`` as an int, or ValueError if it is not a non-negative integer."""
     return non_negative_int("seed", seed)
-
-
-def make_env(task: str, resolution: int = 128, perturbation: Any = None, **kw: Any) -> Env:
-    """The environment for ``task``.
-
-    ``"libero:<suite>/<task id or name>"`` (e.g. ``"libero:libero_object/0"``) builds a LIBERO
-    task; anything else names one of the 50 Meta-World v3 tasks (``"reach-v3"`` or ``"reach"``).
-    ``perturbation`` (a :class:`~eva_lab.envs.perturb.Perturbation`, ``"CATEGORY[:LEVEL]"``, or
-    ``None``/``""`` for none) wraps it in a :class:`~eva_lab.envs.perturb.PerturbedEnv`.
-    Extra keywords go to the backend (``views``, ``max_steps``, ...).
-    """
-    from eva_lab.envs.perturb import as_perturbation, perturbed
-
-    non_empty_str("task", task, "a non-empty task name")
-    spec = as_perturbation(perturbation)
-    if spec is not None:
-        check_perturbation(task, spec)
-    env = backend_for(task)(task, resolution=resolution, **kw)
-    return perturbed(env, spec)
-
-
-def backend_for(task: str) -> type[Env]:
-    """The environment class that runs ``task``: LIBERO for ``libero:<suite>/<task>``, else Meta-World."""
-    if task.startswith("libero:"):
-        from eva_lab.envs.libero_env import LiberoEnv
-
-        return LiberoEnv
-    from eva_lab.envs.metaworld_env import MetaWorldEnv
-
-    return MetaWorldEnv
-
-
-def check_perturbation(task: str, perturbation: Any) -> None:
-    """``ValueError`` unless ``make_env(task, perturbation=...)`` can build ``task`` under it; builds nothing."""
-    from eva_lab.envs.perturb import as_perturbation, check_supported
-
-    spec = as_perturbation(perturbation)
-    if spec is not None:
-        check_supported(backend_for(task), task, spec)

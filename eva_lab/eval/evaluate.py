@@ -265,7 +265,8 @@ class EvalPlan:
     says why the partial file cannot be resumed (unreadable or inconsistent); :func:`execute_plan`
     then sets it aside as :attr:`set_aside` and starts the evaluation over. ``replaces`` says why
     the result of other settings at ``path`` is replaced (an earlier save of the checkpoint, or
-    ``overwrite``); :func:`execute_plan` keeps it as :attr:`replaced_as`.
+    ``overwrite``); :func:`execute_plan` keeps it as :attr:`replaced_as`. ``stale`` says which
+    input of the checkpoint changed since it trained (:func:`stale_checkpoint`; ``""``: none).
     """
 
     run: RunDir
@@ -282,6 +283,7 @@ class EvalPlan:
     finished: dict[tuple[str, int], EpisodeResult] = field(default_factory=dict)
     unusable_partial: str | None = None
     replaces: str | None = None
+    stale: str = ""
     stamp: str = field(default_factory=lambda: time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
 
     @property
@@ -382,6 +384,20 @@ def _checkpoint_sidecar(run: RunDir, name: str) -> dict[str, Any]:
     return sidecar
 
 
+def stale_checkpoint(run: RunDir, sidecar: dict[str, Any]) -> str:
+    """Which checkpoint or ``normalization.json`` a training checkpoint read has changed since it trained ('' none).
+
+    See :func:`eva_lab.train.load.stale_inputs`; a checkpoint not written by training has no recorded inputs.
+    """
+    from eva_lab.train.load import stale_inputs
+    from eva_lab.train.stages import parse_variant
+
+    meta = sidecar.get("metadata", {})
+    if "stage" not in meta or "variant" not in meta:
+        return ""
+    return stale_inputs(run, parse_variant(int(meta["stage"]), str(meta["variant"])), sidecar)
+
+
 def _checkpoint_stage(sidecar: dict[str, Any]) -> int:
     return int(sidecar.get("metadata", {}).get("stage", 0))
 
@@ -443,16 +459,25 @@ def _check_perturbation(spec: str, tasks: Sequence[str]) -> None:
     """Every task's environment supports the perturbation (as ``make_env`` checks it, but before any rollout)."""
     if not spec:
         return
-    from eva_lab.envs.base import check_perturbation
+    from eva_lab.envs.make import check_perturbation
 
     for task in tasks:
         check_perturbation(task, Perturbation.parse(spec))
 
 
 def _identity(
-    request: EvalRequest, name: str, sidecar: dict[str, Any], steps: int, tasks: list[str], resolution: int
+    request: EvalRequest,
+    name: str,
+    sidecar: dict[str, Any],
+    steps: int,
+    tasks: list[str],
+    resolution: int,
+    normalization_id: str | None,
 ) -> dict[str, Any]:
     """The result's ``settings``: everything that makes two evaluations the same one.
+
+    ``normalization_id`` is the content id of the ``normalization.json`` the actions were
+    de-normalised with (:func:`eva_lab.train.load.file_id`).
 
     ``perturbation`` is there only for a perturbed evaluation, so clean results stay as they were.
     """
@@ -460,6 +485,7 @@ def _identity(
         "format": FORMAT,
         "checkpoint": name,
         "checkpoint_id": sidecar.get("checkpoint_id"),
+        "normalization_id": normalization_id,
         "mode": request.mode,
         "steps": steps,
         "execute": request.execute,
@@ -518,15 +544,23 @@ def load_result(path: Path) -> dict[str, Any]:
     return data
 
 
+STALE_SETTINGS = frozenset({"checkpoint_id", "normalization_id"})
+"""Identity fields of the files a result was computed from: a result differing only there is stale."""
+
+
 def setting_differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
-    """The settings where a stored result's identity differs from a request's (``tasks`` as a set)."""
+    """The settings where a stored result's identity differs from a request's (``tasks`` as a set).
+
+    Old runs: a result written before results recorded ``normalization_id`` is not compared on it.
+    """
 
     def canonical(settings: dict[str, Any]) -> dict[str, Any]:
         tasks = settings.get("tasks")
         return {**settings, "tasks": sorted(tasks) if isinstance(tasks, list) else tasks}
 
     a, b = canonical(stored), canonical(wanted)
-    return [key for key in sorted({*a, *b}) if a.get(key) != b.get(key)]
+    keys = {*a, *b} - ({"normalization_id"} - a.keys())
+    return [key for key in sorted(keys) if a.get(key) != b.get(key)]
 
 
 def _stored(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[dict[str, Any] | None, str | None]:
@@ -543,8 +577,12 @@ def _stored(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[dict
     differing = setting_differences(existing["settings"], identity)
     if not differing:
         return existing, None
-    if differing == ["checkpoint_id"]:
-        return None, "it evaluated an earlier save of the checkpoint"
+    if set(differing) <= STALE_SETTINGS:
+        changed = " and ".join(
+            {"checkpoint_id": "an earlier save of the checkpoint", "normalization_id": "other normalization.json"}[key]
+            for key in differing
+        )
+        return None, f"it was computed with {changed}"
     shown = "; ".join(f"{k}: stored {existing['settings'].get(k)!r}, asked {identity.get(k)!r}" for k in differing)
     if overwrite:
         return None, f"--overwrite, and it has other settings ({shown})"
@@ -624,7 +662,11 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
     )
     demo_tasks, resolution, demo_seeds = demo_summary(rundir)
     tasks = _planned_tasks(rundir, request, demo_tasks, demo_seeds)
-    identity = _identity(request, name, sidecar, steps, tasks, resolution or config.vision.resolution)
+    from eva_lab.train.load import file_id
+
+    identity = _identity(
+        request, name, sidecar, steps, tasks, resolution or config.vision.resolution, file_id(rundir.normalization)
+    )
     if request.imagine_with:
         _checkpoint_sidecar(rundir, checkpoint_name(request.imagine_with, "imagine_with"))
     if request.future != "imagined" and not config.refiner.use_future:
@@ -650,6 +692,7 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
     path, partial = rundir.eval_result(file_name), rundir.eval_partial(file_name)
     plan = EvalPlan(rundir, request, name, sidecar, config, settings, tasks, identity, path, partial)
     plan.existing, plan.replaces = _stored(path, identity, request.overwrite)
+    plan.stale = stale_checkpoint(rundir, sidecar)
     if plan.existing is None:
         plan.finished, plan.unusable_partial = _resume(partial, identity, plan.episodes)
     return plan
@@ -747,6 +790,7 @@ def _provenance(plan: EvalPlan, wall_s: float) -> dict[str, Any]:
         "checkpoint_variant": metadata.get("variant"),
         "checkpoint_step": metadata.get("step"),
         "model_commit": sidecar.get("git_commit"),
+        "checkpoint_stale": plan.stale or None,
         "seeds": f"{plan.request.split} split: episode i starts from seed {eval_seed(0, plan.request.split)} + i",
         "device": device,
         "hardware": hardware() + (f", {torch.cuda.get_device_name(device)}" if device.startswith("cuda") else ""),
