@@ -44,7 +44,8 @@ Every function refuses an empty sample with a ``ValueError``: a rate of no episo
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from statistics import NormalDist
 
@@ -371,8 +372,15 @@ def required_starts(mde: float, discordance: float, alpha: float = ALPHA, power:
 
 def _percentile(point: float, boot: np.ndarray, confidence: float) -> tuple[float, float]:
     alpha = (1.0 - _check_confidence(confidence)) / 2.0
-    low, high = np.quantile(boot, [alpha, 1.0 - alpha])
-    return float(min(low, point)), float(max(high, point))
+    low, high = np.quantile(np.asarray(boot, dtype=np.float64), [alpha, 1.0 - alpha])
+    return float(low), float(high)
+
+
+def _cluster_ids(clusters: Sequence | np.ndarray) -> np.ndarray:
+    """Each value's cluster as 0..k-1 in order of first appearance (keys of any hashable kind, tuples included)."""
+    keys = clusters.tolist() if isinstance(clusters, np.ndarray) else list(clusters)
+    index: dict = {}
+    return np.array([index.setdefault(tuple(k) if isinstance(k, list) else k, len(index)) for k in keys], dtype=int)
 
 
 def _values(name: str, values: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -384,17 +392,20 @@ def _values(name: str, values: Sequence[float] | np.ndarray) -> np.ndarray:
     return array
 
 
-def cluster_resamples(clusters: Sequence | np.ndarray, n_boot: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(weights, ids)``: for each of ``n_boot`` resamples of the distinct clusters (with replacement),
-    how many times each value is drawn, ``(n_boot, n_values)``; ``ids`` index each value's cluster."""
+def _resampled_means(
+    values: np.ndarray, clusters: Sequence | np.ndarray | None, n_boot: int, seed: int
+) -> tuple[np.ndarray, int]:
+    """``(means, k)``: the pooled mean of each of ``n_boot`` resamples of the k clusters (with replacement)."""
     positive_int("n_boot", n_boot)
     non_negative_int("seed", seed)
-    _, ids = np.unique(np.asarray(clusters), return_inverse=True)
-    ids = ids.reshape(-1)
+    if clusters is not None and len(clusters) != values.size:
+        raise ValueError(f"clusters must name one episode per value, got {len(clusters)} for {values.size} values")
+    ids = np.arange(values.size) if clusters is None else _cluster_ids(clusters)
     k = int(ids.max()) + 1
+    sums, sizes = np.bincount(ids, weights=values, minlength=k), np.bincount(ids, minlength=k).astype(np.float64)
     picks = np.random.default_rng(seed).integers(0, k, size=(n_boot, k))
-    counts = np.stack([np.bincount(row, minlength=k) for row in picks])
-    return counts[:, ids].astype(np.float64), ids
+    counts = np.bincount((picks + k * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * k).reshape(n_boot, k)
+    return counts @ sums / (counts @ sizes), k
 
 
 def cluster_bootstrap(
@@ -403,37 +414,28 @@ def cluster_bootstrap(
     n_boot: int = 10_000,
     seed: int = 0,
     confidence: float = 0.95,
-    statistic: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> Interval:
     """The mean of ``values`` with a percentile interval resampling whole clusters (episodes).
 
     ``clusters[i]`` names the episode of ``values[i]`` (None: every value its own cluster). A resample
-    draws as many clusters as there are, with replacement, and pools their values; ``statistic``
-    (weights ``(n_boot, n)``, values ``(n,)``) -> ``(n_boot,)`` replaces the weighted mean.
+    draws as many clusters as there are, with replacement, and pools their values.
     """
     x = _values("values", values)
-    keys = np.arange(x.size) if clusters is None else np.asarray(clusters)
-    if keys.shape[0] != x.size:
-        raise ValueError(f"clusters must name one episode per value, got {keys.shape[0]} for {x.size} values")
-    weights, ids = cluster_resamples(keys, n_boot, seed)
-    if statistic is None:
-        boot = weights @ x / weights.sum(axis=1)
-        point = float(x.mean())
-    else:
-        boot = statistic(weights, x)
-        point = float(statistic(np.ones((1, x.size)), x)[0])
-    low, high = _percentile(point, boot, confidence)
-    return Interval(point, low, high, int(x.size), CLUSTER, int(ids.max()) + 1, confidence)
+    means, k = _resampled_means(x, clusters, n_boot, seed)
+    point = float(x.mean())
+    low, high = _percentile(point, means, confidence)
+    return Interval(point, low, high, int(x.size), CLUSTER, k, confidence)
 
 
 def episode_means_interval(
     per_episode: Sequence[Sequence[float]], n_boot: int = 10_000, seed: int = 0, confidence: float = 0.95
-) -> Interval:
-    """Values grouped by episode (one list per episode; empty ones skipped): :func:`cluster_bootstrap`."""
+) -> Interval | None:
+    """Values grouped by episode (one list per episode; empty ones skipped): :func:`cluster_bootstrap`
+    of the pooled values; None when no episode recorded a value."""
     groups = [np.asarray(v, dtype=np.float64).reshape(-1) for v in per_episode]
     groups = [g for g in groups if g.size]
     if not groups:
-        raise ValueError("episode_means_interval needs at least one episode with a value, got none")
+        return None
     keys = np.concatenate([np.full(g.size, i) for i, g in enumerate(groups)])
     return cluster_bootstrap(np.concatenate(groups), keys, n_boot, seed, confidence)
 
@@ -466,13 +468,35 @@ def two_sample_bootstrap(
 ) -> Interval:
     """``mean(b) - mean(a)`` of two independent samples, each resampled by its own clusters."""
     x, y = _values("a", a), _values("b", b)
-    wa, _ = cluster_resamples(a_clusters, n_boot, seed)
-    wb, _ = cluster_resamples(b_clusters, n_boot, seed + 1)
-    boot = wb @ y / wb.sum(axis=1) - wa @ x / wa.sum(axis=1)
+    means_a, k_a = _resampled_means(x, a_clusters, n_boot, seed)
+    means_b, k_b = _resampled_means(y, b_clusters, n_boot, seed + 1)
+    boot = means_b - means_a
     point = float(y.mean() - x.mean())
     low, high = _percentile(point, boot, confidence)
-    clusters = len(np.unique(np.asarray(a_clusters))) + len(np.unique(np.asarray(b_clusters)))
-    return Interval(point, low, high, int(x.size + y.size), CLUSTER, clusters, confidence)
+    return Interval(point, low, high, int(x.size + y.size), CLUSTER, k_a + k_b, confidence)
+
+
+def cluster_indices(clusters: Sequence | np.ndarray, n_boot: int, seed: int = 0) -> list[np.ndarray]:
+    """For statistics that are not means (a rank correlation, a Frechet distance): per resample, the
+    indices of the values of the clusters drawn with replacement (a drawn cluster's values in order)."""
+    positive_int("n_boot", n_boot)
+    ids = _cluster_ids(clusters)
+    members = [np.flatnonzero(ids == k) for k in range(int(ids.max()) + 1)]
+    picks = np.random.default_rng(non_negative_int("seed", seed)).integers(0, len(members), size=(n_boot, len(members)))
+    return [np.concatenate([members[j] for j in row]) for row in picks]
+
+
+def resampled_interval(
+    point: float, boot: Sequence[float], n: int, clusters: int, confidence: float = 0.95, basic: bool = False
+) -> Interval:
+    """The interval of ``point`` from its resampled values ``boot`` (:func:`cluster_indices`): the percentile
+    interval, or with ``basic`` the basic (reflected) one [2 point - q_high, 2 point - q_low], for a statistic
+    whose resamples are biased (a Frechet distance grows when decisions repeat)."""
+    low, high = _percentile(point, np.asarray(boot), confidence)
+    if basic:
+        low, high = 2.0 * point - high, 2.0 * point - low
+    method = "basic bootstrap over episodes" if basic else CLUSTER
+    return Interval(float(point), low, high, int(n), method, int(clusters), confidence)
 
 
 def hierarchical_bootstrap(
@@ -548,9 +572,18 @@ def p_text(p: float) -> str:
     return "< 0.0001" if p < 1e-4 else f"{p:.2g}"
 
 
-def interval_text(stats: dict | None, digits: int = 3, sign: bool = False) -> str:
-    """``0.123 [0.100, 0.150]`` from a dict with ``mean``, ``low``, ``high``; an em dash for None or no mean."""
+def significant_text(stats: dict) -> str:
+    """``-0.650 [-0.700, -0.600]``: a signed mean and its interval, to 3 significant digits of the largest."""
+    values = [stats[key] for key in ("mean", "low", "high")]
+    largest = max(abs(v) for v in values)
+    decimals = 2 if largest == 0 else max(0, 2 - math.floor(math.log10(largest)))
+    mean, low, high = (f"{v:+.{decimals}f}" for v in values)
+    return f"{mean} [{low}, {high}]"
+
+
+def interval_text(stats: dict | None, digits: int = 3, sign: bool = False, missing: str = "—") -> str:
+    """``0.123 [0.100, 0.150]`` from a dict with ``mean``, ``low``, ``high``; ``missing`` for None or no mean."""
     if not stats or stats.get("mean") is None:
-        return "—"
+        return missing
     spec = f"{'+' if sign else ''}.{digits}f"
     return f"{stats['mean']:{spec}} [{stats['low']:{spec}}, {stats['high']:{spec}}]"

@@ -39,6 +39,7 @@ from eva_lab.envs import eval_seed, make_env
 from eva_lab.futures import feature_mse
 from eva_lab.loop import DecisionEvent
 from eva_lab.run import RunDir
+from eva_lab.stats import cluster_bootstrap, cluster_indices, resampled_interval, two_sample_bootstrap
 from eva_lab.validate import choice, optional_positive_int, positive_int
 from probes.common import open_run, provenance
 
@@ -348,37 +349,10 @@ def _seeds(split: str) -> str:
 
 
 # -- statistics over episodes --------------------------------------------------------------------
-def _resamples(keys: Sequence[Any], n_boot: int, seed: int = BOOT_SEED) -> list[np.ndarray]:
-    """``n_boot`` decision index arrays, each the decisions of episodes drawn with replacement."""
-    groups: dict[Any, list[int]] = {}
-    for i, key in enumerate(keys):
-        groups.setdefault(key, []).append(i)
-    members = [np.asarray(v) for v in groups.values()]
-    picks = np.random.default_rng(seed).integers(0, len(members), size=(n_boot, len(members)))
-    return [np.concatenate([members[j] for j in row]) for row in picks]
-
-
 def episode_interval(values: Sequence[float], keys: Sequence[Any], n_boot: int = N_BOOT) -> dict[str, Any]:
-    """Mean of per-decision ``values`` and its 95% bootstrap interval over episodes (``keys``: each one's episode)."""
-    v = np.asarray(values, dtype=np.float64)
-    if v.ndim != 1 or v.size == 0 or len(keys) != v.size:
-        raise ValueError(
-            f"need one episode key per value and at least one value, got {v.size} values, {len(keys)} keys"
-        )
-    return _interval(float(v.mean()), [float(v[i].mean()) for i in _resamples(keys, n_boot)], v.size, keys, n_boot)
-
-
-def _interval(point: float, boot: Sequence[float], n: int, keys: Sequence[Any], n_boot: int) -> dict[str, Any]:
-    low, high = np.quantile(np.asarray(boot, dtype=np.float64), [0.025, 0.975])
-    return {
-        "mean": point,
-        "low": float(low),
-        "high": float(high),
-        "n": int(n),
-        "episodes": len(set(keys)),
-        "n_boot": n_boot,
-        "confidence": 0.95,
-    }
+    """Mean of per-decision ``values`` and its 95% bootstrap interval over episodes (``keys``: each one's episode;
+    :func:`eva_lab.stats.cluster_bootstrap`)."""
+    return cluster_bootstrap(values, keys, n_boot, BOOT_SEED).to_dict()
 
 
 def _keys(decisions: Sequence[DecisionTrace]) -> list[tuple[str, int]]:
@@ -407,10 +381,11 @@ def channel_statistics(decisions: Sequence[DecisionTrace]) -> dict[str, Any]:
         return _channel_summary(*(m[index].sum(axis=0) for m in moments), count * len(index))
 
     point = summary(np.arange(len(decisions)))
-    boot = [summary(i) for i in _resamples(keys, N_BOOT_FRECHET)]
+    boot = [summary(i) for i in cluster_indices(keys, N_BOOT_FRECHET, BOOT_SEED)]
+    episodes = len(set(keys))
     return {
-        "mean_abs_difference": _interval(point[0], [b[0] for b in boot], len(decisions), keys, N_BOOT_FRECHET),
-        "std_ratio": _interval(point[1], [b[1] for b in boot], len(decisions), keys, N_BOOT_FRECHET),
+        "mean_abs_difference": resampled_interval(point[0], [b[0] for b in boot], len(decisions), episodes).to_dict(),
+        "std_ratio": resampled_interval(point[1], [b[1] for b in boot], len(decisions), episodes).to_dict(),
         "channels": int(imagined.shape[-1]),
         "tokens_per_decision": int(count),
     }
@@ -426,12 +401,11 @@ def frechet(a: torch.Tensor, b: torch.Tensor, keys: Sequence[Any], n_boot: int =
     from probes.fidelity import frechet_distance
 
     if a.shape[0] < 2:  # a Gaussian needs two decisions
-        return {"mean": None, "low": None, "high": None, "n": int(a.shape[0]), "episodes": len(set(keys))}
+        return {"mean": None, "low": None, "high": None, "n": int(a.shape[0]), "clusters": len(set(keys))}
     point = frechet_distance(a, b)
-    boot = [frechet_distance(a[i], b[i]) for i in _resamples(keys, n_boot)]
-    stats = _interval(point, boot, a.shape[0], keys, n_boot)
-    low, high = max(0.0, 2 * point - stats["high"]), max(0.0, 2 * point - stats["low"])
-    return stats | {"low": low, "high": high, "interval": "basic bootstrap"}
+    boot = [frechet_distance(a[i], b[i]) for i in cluster_indices(keys, n_boot, BOOT_SEED)]
+    stats = resampled_interval(point, boot, a.shape[0], len(set(keys)), basic=True).to_dict()
+    return stats | {"low": max(0.0, stats["low"]), "high": max(0.0, stats["high"])}
 
 
 def _error_split(decisions: Sequence[DecisionTrace]) -> dict[str, Any]:
@@ -494,7 +468,7 @@ def distributions_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]
             rows.append([labels[name], "0", "-", "-", "-"])
             continue
         diff = split["imagined_minus_copy"]
-        n = f"{split['decisions']} ({diff['episodes']})"
+        n = f"{split['decisions']} ({diff['clusters']})"
         rows.append([labels[name], n, _fmt(split["imagined_error"]), _fmt(split["copy_current_error"]), _fmt(diff)])
     f = data["frechet"]
     rows.append(
@@ -511,7 +485,7 @@ def distributions_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]
 
 def _compare(stat: dict[str, Any], more: str, less: str) -> str:
     if stat["low"] <= 0.0 <= stat["high"]:
-        return f"not distinguishable at n = {stat['n']} ({stat['episodes']} episodes)"
+        return f"not distinguishable at n = {stat['n']} ({stat['clusters']} episodes)"
     return more if stat["mean"] > 0 else less
 
 
@@ -580,9 +554,7 @@ def _group_difference(failed: Sequence[DecisionTrace], succeeded: Sequence[Decis
     if not failed or not succeeded:
         return None
     a, b = np.array([d.oracle_error for d in failed]), np.array([d.oracle_error for d in succeeded])
-    boots = zip(_resamples(_keys(failed), N_BOOT, BOOT_SEED), _resamples(_keys(succeeded), N_BOOT, BOOT_SEED + 1))
-    diff = [a[i].mean() - b[j].mean() for i, j in boots]
-    stat = _interval(float(a.mean() - b.mean()), diff, len(a) + len(b), _keys(failed) + _keys(succeeded), N_BOOT)
+    stat = two_sample_bootstrap(b, _keys(succeeded), a, _keys(failed), N_BOOT, BOOT_SEED).to_dict()
     return stat | {"failed_decisions": len(a), "succeeded_decisions": len(b)}
 
 
@@ -594,9 +566,9 @@ def _rank_correlation(decisions: Sequence[DecisionTrace]) -> dict[str, Any] | No
     keys = _keys(decisions)
     from probes.consequence import spearman
 
-    boot = [spearman(x[i], y[i]) for i in _resamples(keys, N_BOOT_FRECHET)]
+    boot = [spearman(x[i], y[i]) for i in cluster_indices(keys, N_BOOT_FRECHET, BOOT_SEED)]
     boot = [b for b in boot if np.isfinite(b)] or [float("nan")]
-    return _interval(spearman(x, y), boot, len(x), keys, N_BOOT_FRECHET)
+    return resampled_interval(spearman(x, y), boot, len(x), len(set(keys))).to_dict()
 
 
 def worst_decisions(traces: Traces, worst: int) -> list[DecisionTrace]:

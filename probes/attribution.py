@@ -41,6 +41,7 @@ from eva_lab.model.attention import WORLD_MODEL_BRANCHES
 from eva_lab.model.eva import Eva
 from eva_lab.model.hooks import capture
 from eva_lab.model.world_model import WorldModel
+from eva_lab.stats import cluster_bootstrap
 from eva_lab.validate import non_negative_int, path_component, positive_int
 from probes.common import FrameSource, evaluation_episodes, open_run, provenance
 from probes.heatmap import pick_frames
@@ -97,30 +98,6 @@ def group_shares(weights: torch.Tensor, query_rows: int, sizes: Sequence[int]) -
         )
     per_key = weights[:, :, -query_rows:, :].double().mean(dim=(1, 2))
     return torch.stack([part.sum(dim=-1) for part in per_key.split(list(sizes), dim=-1)], dim=-1)
-
-
-def episode_bootstrap(values: np.ndarray, episodes: np.ndarray, seed: int, n_boot: int = N_BOOT) -> dict[str, float]:
-    """Mean of per-frame ``values`` with a 95% percentile interval from resampling whole episodes.
-
-    With a single episode there is nothing to resample, so the frames are resampled instead
-    (``unit`` says which; such an interval ignores that frames of one episode are correlated).
-    """
-    ids, index = np.unique(episodes, return_inverse=True)
-    unit = "episodes" if len(ids) > 1 else "frames"
-    if unit == "frames":
-        index = np.arange(values.size)
-    sums, counts = np.bincount(index, weights=values), np.bincount(index).astype(np.float64)
-    draws = np.random.default_rng(seed).integers(0, len(sums), size=(n_boot, len(sums)))
-    means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
-    low, high = np.quantile(means, [0.025, 0.975])
-    return {
-        "mean": float(values.mean()),
-        "low": float(low),
-        "high": float(high),
-        "n": int(values.size),
-        "episodes": len(ids),
-        "unit": unit,
-    }
 
 
 # -- the decision at a batch of frames ---------------------------------------------------------
@@ -224,7 +201,9 @@ def measure_attribution(
         layers = []
         for layer in shares[module]:
             worst = max(worst, float(np.abs(layer.sum(axis=1) - 1.0).max()))
-            layers.append({g: episode_bootstrap(layer[:, i], owners, seed) for i, g in enumerate(groups)})
+            layers.append(
+                {g: cluster_bootstrap(layer[:, i], owners, N_BOOT, seed).to_dict() for i, g in enumerate(groups)}
+            )
         modules[module] = ModuleAttribution(
             module, QUERIES[module], groups, tokens, {g: tokens[g] / total for g in groups}, layers
         )
@@ -254,7 +233,7 @@ def attribution_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
         for layer, shares in enumerate(part["layers"]):
             first = next(iter(shares.values()))
             cells = [_percent(shares[g]) if g in shares else "-" for g in GROUPS]
-            rows.append([LABELS[module], str(layer), *cells, f"{first['n']} / {first['episodes']}"])
+            rows.append([LABELS[module], str(layer), *cells, f"{first['n']} / {first['clusters']}"])
         uniform = [f"{100 * part['uniform'][g]:.1f}%" if g in part["uniform"] else "-" for g in GROUPS]
         rows.append([LABELS[module], "uniform", *uniform, "-"])
     return headers, rows

@@ -32,8 +32,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from decoders.train import HOLDOUT_EVERY
 from eva_lab.config import EvaConfig
 from eva_lab.data.episodes import Episode, load_episodes
@@ -42,7 +40,7 @@ from eva_lab.model.checkpoint import IncompleteCheckpoint
 from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
 from eva_lab.run import RunDir, atomic_path, atomic_write_json, read_json
-from eva_lab.validate import is_number, non_negative_int, path_component, positive_int
+from eva_lab.validate import path_component
 
 FORMAT = "eva-lab/probe/v1"
 
@@ -271,38 +269,3 @@ def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
     with atomic_path(path) as tmp:
         figure.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
     return Path(path)
-
-
-def paired_mean_difference(
-    a: Sequence[float] | np.ndarray,
-    b: Sequence[float] | np.ndarray,
-    n_boot: int = 10_000,
-    seed: int = 0,
-    confidence: float = 0.95,
-) -> dict[str, float]:
-    """``mean(b - a)`` of paired per-sample values and its percentile bootstrap interval.
-
-    The continuous counterpart of :func:`eva_lab.stats.paired_bootstrap` (which takes 0/1
-    outcomes): pairs are resampled together, so the interval reflects the pairing.
-    """
-    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if x.ndim != 1 or x.shape != y.shape or x.size == 0:
-        raise ValueError(
-            f"paired values must be two non-empty 1-D arrays of one length, got shapes {x.shape} and {y.shape}"
-        )
-    positive_int("n_boot", n_boot)
-    non_negative_int("seed", seed)
-    if not (is_number(confidence) and 0.0 < confidence < 1.0):
-        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
-    diff = y - x
-    means = diff[np.random.default_rng(seed).integers(0, diff.size, size=(n_boot, diff.size))].mean(axis=1)
-    alpha = (1.0 - confidence) / 2.0
-    low, high = np.quantile(means, [alpha, 1.0 - alpha])
-    return {
-        "mean": float(diff.mean()),
-        "low": float(low),
-        "high": float(high),
-        "n": int(diff.size),
-        "n_boot": n_boot,
-        "confidence": confidence,
-    }

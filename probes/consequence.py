@@ -25,10 +25,11 @@ Per state:
   see which chunks lead to different places;
 * ranking -- the non-expert candidates ordered by closeness to the expert's true future, once by
   their imagined and once by their true futures: Spearman per state, and whether both pick the same
-  closest candidate (top-1 agreement, a rate with a Wilson interval).
+  closest candidate (top-1 agreement, a rate).
 
-Means carry percentile bootstrap intervals over states, per source (``StatePoint.source``:
-held-out demonstrations, rollouts). States with an undefined Spearman (constant distances) are left
+Means and the top-1 rate carry percentile bootstrap intervals that resample whole episodes
+(``StatePoint.key``; states of one episode are correlated), per source (``StatePoint.source``:
+held-out demonstrations, rollouts; :func:`eva_lab.stats.cluster_bootstrap`). States with an undefined Spearman (constant distances) are left
 out of that mean and its n says so.
 """
 
@@ -49,10 +50,10 @@ from eva_lab.data.demos import DemoFile
 from eva_lab.data.episodes import Episode
 from eva_lab.envs import Env
 from eva_lab.futures import feature_mse, true_consequence
-from eva_lab.stats import wilson_interval
+from eva_lab.stats import cluster_bootstrap, interval_text, paired_mean_difference
 from eva_lab.validate import flag, int_at_least, non_negative_int, path_component, positive_int
-from probes.common import evaluation_demos, evaluation_episodes, open_run, paired_mean_difference, provenance
-from probes.interventions import DEMO_SOURCE, N_BOOT, interval_text, text_batch
+from probes.common import evaluation_demos, evaluation_episodes, open_run, provenance
+from probes.interventions import DEMO_SOURCE, N_BOOT, text_batch
 from probes.simulate import Simulators, StatePoint
 
 KINDS = ("proposal", "expert", "noisy", "reversed")
@@ -216,15 +217,18 @@ def state_measures(futures: StateFutures) -> dict[str, Any]:
 
 
 # -- summary over states ---------------------------------------------------------------------------
-def _interval(values: Sequence[float], seed: int) -> dict[str, float] | None:
-    """Mean and percentile bootstrap interval of the finite ``values`` (None when there is none)."""
-    x = np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64)
-    return paired_mean_difference(np.zeros_like(x), x, N_BOOT, seed) if x.size else None
+def _interval(values: Sequence[float], episodes: Sequence[str], seed: int) -> dict[str, float] | None:
+    """Mean and percentile bootstrap interval over ``episodes`` (each value's) of the finite ``values``
+    (None when there is none)."""
+    finite = [i for i, v in enumerate(values) if np.isfinite(v)]
+    if not finite:
+        return None
+    return cluster_bootstrap([values[i] for i in finite], [episodes[i] for i in finite], N_BOOT, seed).to_dict()
 
 
 def kind_errors(states: Sequence[dict[str, Any]], seed: int) -> dict[str, dict[str, Any]]:
     """Per candidate kind: imagination error, copy-current error and their paired difference over states."""
-    out = {}
+    out, episodes = {}, [state["key"] for state in states]
     for kind in KINDS:
         imagined, copy = [], []
         for state in states:
@@ -232,24 +236,25 @@ def kind_errors(states: Sequence[dict[str, Any]], seed: int) -> dict[str, dict[s
             imagined.append(float(np.mean([state["imagination_error"][i] for i in rows])))
             copy.append(float(np.mean([state["copy_error"][i] for i in rows])))
         out[kind] = {
-            "imagined": _interval(imagined, seed),
-            "copy_current": _interval(copy, seed),
-            "imagined_minus_copy": paired_mean_difference(copy, imagined, N_BOOT, seed),
+            "imagined": _interval(imagined, episodes, seed),
+            "copy_current": _interval(copy, episodes, seed),
+            "imagined_minus_copy": paired_mean_difference(copy, imagined, episodes, N_BOOT, seed).to_dict(),
         }
     return out
 
 
 def summarise_source(source: str, states: Sequence[dict[str, Any]], seed: int) -> dict[str, Any]:
-    """One source's states: errors per kind, mean Spearman (pairwise, ranking) and the top-1 agreement rate."""
-    agree = sum(state["top1"] for state in states)
-    low, high = wilson_interval(agree, len(states))
+    """One source's states: errors per kind, mean Spearman (pairwise, ranking) and the top-1 agreement rate,
+    every interval resampling episodes (states of one episode are correlated)."""
+    agree, episodes = sum(state["top1"] for state in states), [state["key"] for state in states]
+    top1 = cluster_bootstrap([float(s["top1"]) for s in states], episodes, N_BOOT, seed)
     return {
         "source": source,
         "states": len(states),
         "errors": kind_errors(states, seed),
-        "pairwise_spearman": _interval([s["pairwise_spearman"] for s in states], seed),
-        "ranking_spearman": _interval([s["ranking_spearman"] for s in states], seed),
-        "top1": {"agree": agree, "n": len(states), "rate": agree / len(states), "low": low, "high": high},
+        "pairwise_spearman": _interval([s["pairwise_spearman"] for s in states], episodes, seed),
+        "ranking_spearman": _interval([s["ranking_spearman"] for s in states], episodes, seed),
+        "top1": {"agree": agree, "n": len(states), "rate": agree / len(states), "low": top1.low, "high": top1.high},
     }
 
 

@@ -79,6 +79,7 @@ from eva_lab.loop import DecisionEvent
 from eva_lab.model.checkpoint import require_checkpoint
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_path, json_text
+from eva_lab.stats import cluster_bootstrap, interval_text, two_sample_bootstrap
 from eva_lab.validate import (
     finite_number,
     flag,
@@ -94,7 +95,6 @@ from probes.interventions import (
     decide_frames,
     expert_targets,
     frame_points,
-    interval_text,
     load_refining_agent,
     masked_l1,
     pick_frames,
@@ -500,29 +500,12 @@ def redecide(agent: EvaAgent, states: SourceStates, decided: Decided) -> SourceS
 
 
 # -- statistics ------------------------------------------------------------------------------------
-def _boot_means(values: np.ndarray, keys: Sequence[str], n_boot: int, rng: np.random.Generator) -> np.ndarray:
-    """``n_boot`` means of ``values`` over episodes drawn with replacement (an episode's states together)."""
-    groups: dict[str, list[int]] = {}
-    for i, key in enumerate(keys):
-        groups.setdefault(key, []).append(i)
-    sums = np.array([values[g].sum() for g in groups.values()])
-    counts = np.array([len(g) for g in groups.values()])
-    picks = rng.integers(0, len(groups), size=(n_boot, len(groups)))
-    return sums[picks].sum(axis=1) / counts[picks].sum(axis=1)
-
-
-def _interval(point: float, boot: np.ndarray, n: int, episodes: int) -> dict[str, Any]:
-    low, high = np.quantile(boot, [0.025, 0.975])
-    return {"mean": point, "low": float(low), "high": float(high), "n": n, "episodes": episodes, "n_boot": N_BOOT}
-
-
 def source_summary(values: dict[str, np.ndarray], keys: Sequence[str], seed: int) -> dict[str, Any]:
     """States, episodes and each quantity's mean with its 95% bootstrap interval over episodes."""
     episodes = len(set(keys))
     summary: dict[str, Any] = {"states": len(keys), "episodes": episodes}
     for name in QUANTITIES:
-        boot = _boot_means(values[name], keys, N_BOOT, np.random.default_rng(seed))
-        summary[name] = _interval(float(values[name].mean()), boot, len(keys), episodes)
+        summary[name] = cluster_bootstrap(values[name], keys, N_BOOT, seed).to_dict()
     return summary
 
 
@@ -533,8 +516,7 @@ def motion_summary(
     (``None`` for a half without states); moved = displacement >= ``threshold`` metres (module docstring)."""
     moved = displacement >= threshold
     summary: dict[str, Any] = {"threshold_m": threshold}
-    boot = _boot_means(displacement, keys, N_BOOT, np.random.default_rng(seed))
-    summary["displacement_m"] = _interval(float(displacement.mean()), boot, len(keys), len(set(keys)))
+    summary["displacement_m"] = cluster_bootstrap(displacement, keys, N_BOOT, seed).to_dict()
     for name, mask in zip(MOTIONS, (moved, ~moved)):
         chosen = [k for k, m in zip(keys, mask) if m]
         summary[name] = source_summary({q: v[mask] for q, v in values.items()}, chosen, seed) if chosen else None
@@ -550,14 +532,10 @@ def summarise(
 
 def gap_summary(visited: tuple[dict, Sequence[str]], demo: tuple[dict, Sequence[str]], seed: int) -> dict[str, Any]:
     """Visited - demonstration per quantity, episodes resampled within each source independently."""
-    gap = {}
-    for name in QUANTITIES:
-        rng = np.random.default_rng(seed)
-        boot = [_boot_means(values[name], keys, N_BOOT, rng) for values, keys in (visited, demo)]
-        point = float(visited[0][name].mean() - demo[0][name].mean())
-        stats = _interval(point, boot[0] - boot[1], len(visited[1]) + len(demo[1]), 0)
-        gap[name] = stats | {"episodes": len(set(visited[1])) + len(set(demo[1]))}
-    return gap
+    return {
+        name: two_sample_bootstrap(demo[0][name], demo[1], visited[0][name], visited[1], N_BOOT, seed).to_dict()
+        for name in QUANTITIES
+    }
 
 
 def _task_masks(demo: SourceStates, visited: SourceStates) -> list[tuple[str, dict[str, np.ndarray]]]:
@@ -754,7 +732,7 @@ def exposure_rows(data: dict) -> tuple[list[str], list[list[str]]]:
         for source in (*SOURCES, "gap"):
             part = row[source]
             first = part[QUANTITIES[0]]
-            count = f"{first['n']} ({first['episodes']})"
+            count = f"{first['n']} ({first['clusters']})"
             label = "gap (visited - demonstration)" if source == "gap" else source
             cells = [interval_text(part[q], 4, sign=source == "gap") for q in QUANTITIES]
             rows.append([row["task"], label, count, *cells])
@@ -812,7 +790,7 @@ def _stated(stats: dict[str, Any], what: str, digits: int = 3, sign: bool = Fals
     """``what`` is X [lo, hi]; "not distinguishable at n = ..." exactly when the interval contains 0."""
     text = interval_text(stats, digits, sign)
     if stats["low"] <= 0.0 <= stats["high"]:
-        return f"{what} is not distinguishable at n = {stats['n']} states ({stats['episodes']} episodes; {text})"
+        return f"{what} is not distinguishable at n = {stats['n']} states ({stats['clusters']} episodes; {text})"
     return f"{what} is {text}"
 
 

@@ -24,9 +24,10 @@ with the extractor's name (real Inception FID only when torch-fidelity and its I
 are on disk -- nothing is downloaded); KID on the same features with subsets no larger than the
 sample; and, in latent space, the per-token cosine similarity and the L1 distance to the true
 future features E(o_{t+H}). The Stage 2 -> Stage 3 change and GT-action minus each reference, per
-frame, get paired bootstrap intervals. The raw images come from the evaluation episodes' own
-demonstration file (:func:`probes.common.evaluation_demos`: the held-out set's ``heldout/demos.h5``
-when the run has one), so every decoded prediction is scored against the very frame it predicts.
+frame, get paired bootstrap intervals that resample whole episodes (:func:`frame_episodes`). The raw
+images come from the evaluation episodes' own demonstration file (:func:`probes.common.evaluation_demos`:
+the held-out set's ``heldout/demos.h5`` when the run has one), so every decoded prediction is scored
+against the very frame it predicts.
 
 Latent error by horizon (``by_horizon``). For n in :data:`HORIZONS` up to H (and H itself), the
 GT-action imagination of the n-action prefix (the rest padded with the stationary action, as
@@ -63,13 +64,13 @@ from eva_lab.data.samplers import future_pairs
 from eva_lab.futures import mean_future
 from eva_lab.model.eva import Eva
 from eva_lab.run import RunDir
+from eva_lab.stats import paired_mean_difference
 from eva_lab.validate import int_at_least, non_negative_int, optional_positive_int, path_component, positive_int
 from probes.common import (
     FrameSource,
     evaluation_demos,
     evaluation_episodes,
     open_run,
-    paired_mean_difference,
     provenance,
     save_figure,
     short_commit,
@@ -588,28 +589,36 @@ METRICS: tuple[tuple[str, str], ...] = (("ssim", "ssim"), ("latent_l1", "l1"), (
 """(result name, per-frame key) of the paired metrics."""
 
 
+def frame_episodes(plan: FidelityPlan) -> list[int]:
+    """The episode of each measured frame, in the order every per-frame value comes in (``future_pairs``:
+    episode, then time), so the intervals resample whole episodes."""
+    return [episode for episode, _ in sorted(plan.frames)]
+
+
 def _paired(
-    values: dict[str, dict[str, np.ndarray | None]], before: str, after: str, n_boot: int, seed: int
+    values: dict[str, dict[str, np.ndarray | None]], before: str, after: str, episodes: list[int], boot: dict
 ) -> dict[str, dict[str, float]]:
-    """``after`` minus ``before`` per frame, for SSIM, latent L1 and latent cosine, with paired bootstrap intervals."""
+    """``after`` minus ``before`` per frame, for SSIM, latent L1 and latent cosine, with paired bootstrap intervals
+    over ``episodes`` (``boot``: ``n_boot`` and ``seed``)."""
     return {
-        name: paired_mean_difference(values[before][key], values[after][key], n_boot=n_boot, seed=seed)
+        name: paired_mean_difference(values[before][key], values[after][key], episodes, **boot).to_dict()
         for name, key in METRICS
     }
 
 
 def stage_change(
-    values: dict[str, dict[str, np.ndarray | None]], n_boot: int, seed: int
+    values: dict[str, dict[str, np.ndarray | None]], episodes: list[int], n_boot: int, seed: int
 ) -> dict[str, dict[str, float]]:
-    """Stage 3 minus Stage 2 per-frame SSIM, latent L1 and cosine, each with a paired bootstrap interval."""
-    return _paired(values, "stage2_proposal", "stage3_refined", n_boot, seed)
+    """Stage 3 minus Stage 2 per-frame SSIM, latent L1 and cosine, each with a paired interval over episodes."""
+    return _paired(values, "stage2_proposal", "stage3_refined", episodes, {"n_boot": n_boot, "seed": seed})
 
 
 def reference_changes(
-    values: dict[str, dict[str, np.ndarray | None]], n_boot: int, seed: int
+    values: dict[str, dict[str, np.ndarray | None]], episodes: list[int], n_boot: int, seed: int
 ) -> dict[str, dict[str, dict[str, float]]]:
-    """GT-action minus each reference (copy-current, mean future), per frame, with paired bootstrap intervals."""
-    return {reference: _paired(values, reference, "gt_action", n_boot, seed) for reference in REFERENCES}
+    """GT-action minus each reference (copy-current, mean future), per frame, paired intervals over episodes."""
+    boot = {"n_boot": n_boot, "seed": seed}
+    return {reference: _paired(values, reference, "gt_action", episodes, boot) for reference in REFERENCES}
 
 
 # -- the latent error by horizon ------------------------------------------------------------------
@@ -639,15 +648,20 @@ def horizon_values(plan: FidelityPlan, n: int, batch_size: int) -> dict[str, dic
     return {c: {m: torch.cat(v).double().numpy() for m, v in s.items()} for c, s in scores.items()}
 
 
-def horizon_row(n: int, values: dict[str, dict[str, np.ndarray]], n_boot: int, seed: int) -> HorizonRow:
-    """Means per condition and the paired GT-action minus copy-current difference at prefix length n."""
+def horizon_row(
+    n: int, values: dict[str, dict[str, np.ndarray]], episodes: list[int], n_boot: int, seed: int
+) -> HorizonRow:
+    """Means per condition and the paired GT-action minus copy-current difference at prefix length n
+    (interval over ``episodes``, each frame's)."""
     return HorizonRow(
         n=n,
         frames=int(values["gt_action"]["l1"].size),
         latent_l1={c: float(values[c]["l1"].mean()) for c in HORIZON_CONDITIONS},
         latent_cosine={c: float(values[c]["cosine"].mean()) for c in HORIZON_CONDITIONS},
         gt_minus_copy={
-            name: paired_mean_difference(values["copy_current"][key], values["gt_action"][key], n_boot, seed)
+            name: paired_mean_difference(
+                values["copy_current"][key], values["gt_action"][key], episodes, n_boot, seed
+            ).to_dict()
             for name, key in METRICS[1:]
         },
     )
@@ -661,7 +675,10 @@ def horizon_table(plan: FidelityPlan, batch_size: int, n_boot: int) -> HorizonTa
         "so each row compares the same frames; each prediction is of o_t+n",
         mean_future=f"per token and channel, the mean of E(o_t+n) over every pair of the {training['demos']} "
         f"training demonstrations ({training['source']})",
-        rows=[horizon_row(n, horizon_values(plan, n, batch_size), n_boot, plan.seed) for n in horizons(horizon)],
+        rows=[
+            horizon_row(n, horizon_values(plan, n, batch_size), frame_episodes(plan), n_boot, plan.seed)
+            for n in horizons(horizon)
+        ],
     )
 
 
@@ -688,9 +705,9 @@ def metric_notes(config: EvaConfig, real_images: int, inception_note: str) -> di
         "latent": "per-token cosine similarity (mean over tokens) and mean |z - E(o_t+H)| to the true future features",
         "references": "copy-current predicts I_c itself (decoded D(I_c)); mean future predicts, for every frame, the "
         "training demonstrations' mean of E(o_t+H) per token and channel (one image, decoded once, for every frame)",
-        "change": "Stage 3 minus Stage 2, per frame, paired bootstrap 95% interval "
+        "change": "Stage 3 minus Stage 2, per frame, paired bootstrap 95% interval resampling whole episodes "
         "(frames within an episode are correlated)",
-        "vs_references": "GT-action minus each reference, per frame, paired bootstrap 95% interval",
+        "vs_references": "GT-action minus each reference, per frame, paired bootstrap 95% interval over episodes",
     }
 
 
@@ -764,8 +781,8 @@ def run_probe(
     values = per_frame_values(collected)
     measured = Measured(
         conditions=condition_metrics(collected, values, seed),
-        stage2_to_stage3=stage_change(values, n_boot, seed),
-        gt_action_vs_references=reference_changes(values, n_boot, seed),
+        stage2_to_stage3=stage_change(values, frame_episodes(plan), n_boot, seed),
+        gt_action_vs_references=reference_changes(values, frame_episodes(plan), n_boot, seed),
         by_horizon=horizon_table(plan, batch_size, n_boot),
     )
     return write_probe(plan, collected, measured)

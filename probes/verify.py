@@ -31,7 +31,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm.auto import tqdm
 
 from eva_lab.config import EvaConfig
@@ -40,6 +39,7 @@ from eva_lab.eval.evaluate import EvalPlan, EvalRequest, EvalResult, check_reque
 from eva_lab.futures import FUTURES
 from eva_lab.model.checkpoint import require_checkpoint
 from eva_lab.run import RunDir
+from eva_lab.stats import episode_means_interval, interval_text
 from eva_lab.validate import choice, device, non_negative_int, optional_positive_int, positive_int
 from probes.common import FORMAT, open_run, provenance, save_figure, write_result
 from probes.robustness import RobustnessSettings, Scale, choose_scale
@@ -158,23 +158,11 @@ def plan_closed_loop(run: RunDir, settings: VerifySettings) -> tuple[Scale, dict
     return scale, {cell: plan_evaluation(run, _request(scale, settings, cell, workers)) for cell in cells}
 
 
-def episode_bootstrap(per_episode: Sequence[Sequence[float]], n_boot: int = 10_000, seed: int = 0) -> dict[str, Any]:
-    """The pooled mean of per-decision values and its 95% interval from resampling whole episodes."""
-    groups = [np.asarray(values, dtype=np.float64) for values in per_episode if len(values)]
-    if not groups:
-        return {"mean": None, "low": None, "high": None, "decisions": 0, "episodes": 0}
-    sums, counts = np.array([g.sum() for g in groups]), np.array([g.size for g in groups])
-    pick = np.random.default_rng(seed).integers(0, len(groups), size=(n_boot, len(groups)))
-    means = sums[pick].sum(axis=1) / counts[pick].sum(axis=1)
-    low, high = np.quantile(means, [0.025, 0.975])
-    mean = float(sums.sum() / counts.sum())
-    return {
-        "mean": mean,
-        "low": float(low),
-        "high": float(high),
-        "decisions": int(counts.sum()),
-        "episodes": len(groups),
-    }
+def episode_bootstrap(per_episode: Sequence[Sequence[float]], seed: int = 0) -> dict[str, Any]:
+    """The pooled mean of per-decision values with its 95% interval over episodes
+    (:func:`eva_lab.stats.episode_means_interval`); ``mean`` None with no recorded decision."""
+    interval = episode_means_interval(per_episode, seed=seed)
+    return {"mean": None, "n": 0, "clusters": 0} if interval is None else interval.to_dict()
 
 
 def _closed_loop_row(cell: str, result: EvalResult, imagined: EvalResult | None, seed: int) -> dict[str, Any]:
@@ -227,8 +215,8 @@ def closed_loop_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
                 str(rate["n"]),
                 "-" if paired is None else _points(paired),
                 "-" if paired is None else f"{paired['mcnemar_p']:.3g}",
-                "-" if row["future"] == PROPOSAL else _interval(row["refinement"], missing="not recorded"),
-                _interval(row["change"]) if row["future"] not in (PROPOSAL, "imagined") else "-",
+                "-" if row["future"] == PROPOSAL else interval_text(row["refinement"], missing="not recorded"),
+                interval_text(row["change"], missing="-") if row["future"] not in (PROPOSAL, "imagined") else "-",
             ]
         )
     return headers, rows
@@ -257,13 +245,6 @@ def closed_loop_reading(data: dict[str, Any]) -> str:
 def _points(paired: dict[str, Any]) -> str:
     d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
     return f"{d:+.1f} [{low:+.1f}, {high:+.1f}]"
-
-
-def _interval(value: dict[str, Any], missing: str = "-") -> str:
-    """``mean [low, high]``; ``missing`` when no decision recorded it (an evaluation made before eva-lab did)."""
-    if value.get("mean") is None:
-        return missing
-    return f"{value['mean']:.3f} [{value['low']:.3f}, {value['high']:.3f}]"
 
 
 # -- the probe -----------------------------------------------------------------------------------

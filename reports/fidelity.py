@@ -13,9 +13,9 @@ the reference rows existed) stops the report with one line naming the file.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
+from eva_lab.stats import significant_text
 from probes.fidelity import CONDITIONS
 from reports.build import (
     Heading,
@@ -31,15 +31,6 @@ from reports.build import (
     probe_figure,
     reading,
 )
-
-
-def interval_text(paired: dict[str, Any]) -> str:
-    """``-0.65 [-0.70, -0.60]``: a paired mean difference and its bootstrap interval, to 3 significant digits."""
-    values = [paired[key] for key in ("mean", "low", "high")]
-    largest = max(abs(v) for v in values)
-    decimals = 2 if largest == 0 else max(0, 2 - math.floor(math.log10(largest)))
-    mean, low, high = (f"{v:+.{decimals}f}" for v in values)
-    return f"{mean} [{low}, {high}]"
 
 
 def verdict(paired: dict[str, Any], lower_is_closer: bool, closer: str, farther: str) -> str:
@@ -64,7 +55,7 @@ def fidelity_reading(data: dict[str, Any]) -> str:
     by = {c["condition"]: c for c in data["conditions"]}
     versus = data["gt_action_vs_references"]
     l1 = [
-        f"{name} {by[ref]['latent_l1']:.3g} ({interval_text(versus[ref]['latent_l1'])}, "
+        f"{name} {by[ref]['latent_l1']:.3g} ({significant_text(versus[ref]['latent_l1'])}, "
         f"{verdict(versus[ref]['latent_l1'], True, 'imagination closer', 'imagination farther')})"
         for ref, name in REFERENCE_NAMES.items()
     ]
@@ -73,7 +64,7 @@ def fidelity_reading(data: dict[str, Any]) -> str:
         f"GT-action imagination of o_t+{data['horizon']}: latent L1 {by['gt_action']['latent_l1']:.3g} against "
         + " and ".join(l1)
         + f"; decoded SSIM {by['gt_action']['ssim']:.3g} against copy-current {by['copy_current']['ssim']:.3g} "
-        f"({interval_text(copy_ssim)}, {verdict(copy_ssim, False, 'imagination closer', 'imagination farther')}), "
+        f"({significant_text(copy_ssim)}, {verdict(copy_ssim, False, 'imagination closer', 'imagination farther')}), "
         f"decoder ceiling {by['ceiling']['ssim']:.3g}."
     )
 
@@ -120,7 +111,7 @@ def change_reading(data: dict[str, Any]) -> str:
     """Stage 3 minus Stage 2 for each per-frame metric, with its interval and which imagination is closer."""
     change = data["stage2_to_stage3"]
     parts = [
-        f"{name} {interval_text(change[key])} "
+        f"{name} {significant_text(change[key])} "
         f"({verdict(change[key], lower, 'Stage 3 closer to o_t+H', 'Stage 2 closer to o_t+H')})"
         for key, name, lower in CHANGE_METRICS
     ]
@@ -165,7 +156,7 @@ def horizon_reading(data: dict[str, Any]) -> str:
     diffs = [(str(r["n"]), r["gt_minus_copy"]["latent_l1"]) for r in rows]
     each = "; ".join(
         f"n = {r['n']}: {r['latent_l1']['gt_action']:.3g} against {r['latent_l1']['copy_current']:.3g} "
-        f"({interval_text(r['gt_minus_copy']['latent_l1'])})"
+        f"({significant_text(r['gt_minus_copy']['latent_l1'])})"
         for r in rows
     )
     beats = [n for n, d in diffs if excludes_zero(d) and d["high"] < 0]
@@ -195,7 +186,7 @@ def _horizon_table(data: dict[str, Any]) -> TableBlock:
         [
             str(r["n"]),
             *(number(r["latent_l1"][c]) for c in ("gt_action", "copy_current", "mean_future")),
-            interval_text(r["gt_minus_copy"]["latent_l1"]),
+            significant_text(r["gt_minus_copy"]["latent_l1"]),
             *(number(r["latent_cosine"][c]) for c in ("gt_action", "copy_current", "mean_future")),
         ]
         for r in table["rows"]

@@ -31,9 +31,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import PAIRED
+from eva_lab.stats import PAIRED, interval_text
 from probes.exposure import MOTIONS, _stated
-from probes.interventions import interval_text
 from probes.onpolicy import BUDGETS_S, PART_OF_TABLE
 from reports.build import (
     Heading,

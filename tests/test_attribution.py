@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 import torch
 
@@ -13,7 +12,6 @@ from probes.attribution import (
     attribution_reading,
     attribution_rows,
     draw_attribution,
-    episode_bootstrap,
     group_shares,
     measure_attribution,
 )
@@ -70,16 +68,6 @@ def test_group_shares_read_the_last_query_rows_and_split_keys_in_order():
     assert torch.equal(shares, torch.tensor([[0.5, 0.0, 0.5]], dtype=torch.float64))
     with pytest.raises(ValueError, match=r"\[2, 3\]"):
         group_shares(weights, 2, [2, 3])
-
-
-def test_the_interval_resamples_episodes_and_falls_back_to_frames_for_one():
-    values = np.array([0.1, 0.1, 0.1, 0.9, 0.9, 0.9])
-    by_episode = episode_bootstrap(values, np.array([0, 0, 0, 1, 1, 1]), seed=0, n_boot=2000)
-    assert by_episode["unit"] == "episodes" and by_episode["episodes"] == 2
-    assert by_episode["mean"] == pytest.approx(0.5)
-    assert by_episode["low"] == pytest.approx(0.1) and by_episode["high"] == pytest.approx(0.9)
-    by_frame = episode_bootstrap(values, np.zeros(6, dtype=int), seed=0, n_boot=2000)
-    assert by_frame["unit"] == "frames" and 0.1 < by_frame["low"] < 0.5 < by_frame["high"] < 0.9
 
 
 def _with_future_share(data: dict, mean: float, low: float, high: float) -> dict:

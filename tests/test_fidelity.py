@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from eva_lab.data.episodes import Episode, load_episodes
-from probes.common import evaluation_episodes, open_run, paired_mean_difference
+from probes.common import evaluation_episodes, open_run
 from probes.fidelity import (
     CONDITIONS,
     FidelityResult,
@@ -69,14 +69,6 @@ def test_kid_subsets_never_exceed_the_sample_and_separate_shifted_sets():
     shifted, _, subset = kernel_distance(x, same + 3.0, seed=0)
     assert subset == 12
     assert shifted > 10 * abs(kernel_distance(x, same, seed=0)[0])
-
-
-def test_paired_mean_difference_brackets_the_mean_change():
-    a = np.linspace(0, 1, 50)
-    change = paired_mean_difference(a, a + 0.1 + 0.01 * np.sin(np.arange(50)), n_boot=500)
-    assert change["low"] <= change["mean"] <= change["high"] and change["mean"] == pytest.approx(0.1, abs=0.01)
-    with pytest.raises(ValueError, match="paired values"):
-        paired_mean_difference([1.0], [1.0, 2.0])
 
 
 def test_selected_rows_are_evenly_spaced_and_capped():

@@ -12,11 +12,12 @@ import copy
 
 import pytest
 
-from reports.fidelity import change_reading, fidelity_reading, horizon_reading, interval_text
+from eva_lab.stats import significant_text
+from reports.fidelity import change_reading, fidelity_reading, horizon_reading
 
 
 def paired(mean: float, low: float, high: float, n: int = 40) -> dict:
-    """A paired mean difference as ``probes.common.paired_mean_difference`` stores it."""
+    """A paired mean difference as ``eva_lab.stats.paired_mean_difference`` stores it."""
     return {"mean": mean, "low": low, "high": high, "n": n, "n_boot": 1000, "confidence": 0.95}
 
 
@@ -66,10 +67,10 @@ def data() -> dict:
     }
 
 
-def test_interval_text_keeps_three_significant_digits_of_the_largest_value():
-    assert interval_text(paired(-0.65, -0.7, -0.6)) == "-0.650 [-0.700, -0.600]"
-    assert interval_text(paired(3.48, 3.4, 3.58)) == "+3.48 [+3.40, +3.58]"
-    assert interval_text(paired(0.000156, 0.000117, 0.000195)) == "+0.000156 [+0.000117, +0.000195]"
+def test_significant_text_keeps_three_significant_digits_of_the_largest_value():
+    assert significant_text(paired(-0.65, -0.7, -0.6)) == "-0.650 [-0.700, -0.600]"
+    assert significant_text(paired(3.48, 3.4, 3.58)) == "+3.48 [+3.40, +3.58]"
+    assert significant_text(paired(0.000156, 0.000117, 0.000195)) == "+0.000156 [+0.000117, +0.000195]"
 
 
 def test_the_main_reading_compares_gt_action_with_both_references_by_their_intervals(data):

@@ -11,6 +11,7 @@ from scipy.stats import binom, binomtest
 from eva_lab.stats import (
     SuccessRate,
     cluster_bootstrap,
+    cluster_indices,
     distinguishable,
     episode_means_interval,
     hierarchical_bootstrap,
@@ -23,6 +24,7 @@ from eva_lab.stats import (
     paired_mean_difference,
     paired_power,
     required_starts,
+    resampled_interval,
     two_sample_bootstrap,
     variance_decomposition,
     verdict_text,
@@ -191,6 +193,7 @@ def test_cluster_bootstrap_of_correlated_episodes_is_wider_than_frames():
     assert cluster_bootstrap(values, np.arange(600), n_boot=2000) == by_frame
     grouped = episode_means_interval([values[episodes == e] for e in range(20)] + [[]], n_boot=2000)
     assert grouped == by_episode
+    assert episode_means_interval([[], []]) is None
     with pytest.raises(ValueError, match="one episode per value"):
         cluster_bootstrap(values, episodes[:-1])
 
@@ -256,3 +259,14 @@ def test_paired_power_equals_brute_force_and_inverts():
         paired_mde(80, 0.0)
     with pytest.raises(ValueError, match="mde must be"):
         required_starts(0.3, 0.2)
+
+
+def test_cluster_indices_draw_whole_episodes_of_any_key():
+    keys = [("a", 0), ("a", 0), ("b", 1), ("a", 2)]
+    for index in cluster_indices(keys, 50, seed=3):
+        assert len(index) == sum(2 if keys[i] == ("a", 0) else 1 for i in index if i != 1)
+        assert all(index[j + 1] == 1 for j in np.flatnonzero(index == 0))  # episode ("a", 0) comes whole
+    assert cluster_bootstrap([1.0, 1.0, 5.0, 3.0], keys, n_boot=200).clusters == 3
+    basic = resampled_interval(2.0, [2.5, 3.0, 3.5], n=4, clusters=3, basic=True)
+    assert (basic.low, basic.high) == pytest.approx((4.0 - 3.475, 4.0 - 2.525))
+    assert resampled_interval(2.0, [2.5, 3.0, 3.5], n=4, clusters=3).low == pytest.approx(2.525)

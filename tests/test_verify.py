@@ -43,7 +43,7 @@ def test_closed_loop_rows_pair_every_future_with_the_imagined_one(probed):
     assert rows["imagined"]["change"]["mean"] is None  # the default refinement is not compared with itself
     for future in FUTURES[1:]:
         assert rows[future]["vs_imagined"]["n"] == rows[future]["success"]["n"]
-        assert rows[future]["change"]["decisions"] == rows[future]["refinement"]["decisions"] > 0
+        assert rows[future]["change"]["n"] == rows[future]["refinement"]["n"] > 0
 
 
 def test_the_traced_rollout_ends_like_the_evaluation(probed):
@@ -84,8 +84,8 @@ def test_the_report_has_a_table_with_a_reading_for_every_part(probed):
 
 
 def test_episode_bootstrap_pools_decisions_and_resamples_episodes():
-    stats = episode_bootstrap([[1.0, 1.0, 1.0], [4.0]], n_boot=2000)
-    assert stats["mean"] == pytest.approx(7 / 4) and stats["decisions"] == 4 and stats["episodes"] == 2
+    stats = episode_bootstrap([[1.0, 1.0, 1.0], [4.0]])
+    assert stats["mean"] == pytest.approx(7 / 4) and stats["n"] == 4 and stats["clusters"] == 2
     assert stats["low"] == pytest.approx(1.0) and stats["high"] == pytest.approx(4.0)
     assert episode_bootstrap([[], []])["mean"] is None
 
