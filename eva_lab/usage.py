@@ -19,7 +19,7 @@ GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("start", ("demo", "info")),
     ("get data", ("collect", "import", "encode")),
     ("train", ("train", "replicate", "decoder")),
-    ("evaluate", ("eval",)),
+    ("evaluate", ("eval", "plan")),
     ("look", ("dashboard", "record")),
     ("measure", ("probe", "study", "bench")),
     ("report", ("report",)),
