@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup system-deps lint format test test-slow demo demo-quick study onpolicy replicate clean-venv
+.PHONY: setup system-deps lint format test test-slow test-all demo demo-quick study onpolicy replicate clean-venv
 
 # Offscreen MuJoCo rendering needs EGL/Mesa; install it when missing and we may (root + apt).
 system-deps:
@@ -31,11 +31,17 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
+# The fast tier: every feature on fakes and tiny stand-ins, in minutes (tests/conftest.py says what is
+# slow). PYTEST_ARGS passes options on, e.g. `make test-all PYTEST_ARGS=--durations=25`.
 test: $(STAMP) system-deps lint
-	MUJOCO_GL=egl $(BIN)/python -m pytest -q
+	MUJOCO_GL=egl $(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
+# The slow tier alone: trained runs, MuJoCo episodes, spawned processes, the browser.
 test-slow: $(STAMP) system-deps
-	MUJOCO_GL=egl $(BIN)/python -m pytest -q -m slow
+	MUJOCO_GL=egl $(BIN)/python -m pytest -q -m slow $(PYTEST_ARGS)
+
+# Every test: ruff, the fast tier, then the slow tier (nothing runs twice).
+test-all: test test-slow
 
 demo: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab demo --run runs/demo

@@ -162,6 +162,7 @@ def test_validation_split_uses_its_own_starts_and_noise():
     assert not torch.equal(noise_test, noise_val)
 
 
+@pytest.mark.slow  # spawns a pool of worker processes
 def test_two_workers_give_the_same_episodes_as_one():
     settings = RolloutSettings(mode="proposal", execute=4, trace=True)
     env_factory = functools.partial(FakeEnv, goal=1.5, max_steps=24)
