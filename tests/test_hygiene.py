@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from eva_lab.run import RunDir
@@ -96,3 +97,118 @@ def test_mujoco_gl_is_set_in_one_place_before_any_module_imports_mujoco():
         )
         assert result.returncode == 0, result.stderr
         assert result.stdout.split() == expected.split()  # set before mujoco loads; a user's own choice is kept
+
+
+# -- import cycles ---------------------------------------------------------------------------------
+SOURCE_PACKAGES = ("eva_lab", "decoders", "probes", "reports", "dashboards")
+REMAINING_CYCLES = {
+    "reports.build": "the report's sections import its blocks while build() imports the sections",
+    "probes.verify": "the Verify step's parts read its closed-loop table while it runs the parts",
+}
+"""The cycles still held together by function-level imports, each named by one of its modules."""
+
+
+def _module_files() -> dict[str, Path]:
+    files = {}
+    for package in SOURCE_PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            files[".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")] = path
+    return files
+
+
+def _runtime_imports(tree: ast.Module) -> Iterator[ast.Import | ast.ImportFrom]:
+    """Every import that runs (at module level or in a function); ``if TYPE_CHECKING:`` blocks are skipped."""
+    typing_only = {
+        id(inner)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.If) and getattr(node.test, "id", getattr(node.test, "attr", None)) == "TYPE_CHECKING"
+        for statement in node.body
+        for inner in ast.walk(statement)
+    }
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in typing_only:
+            yield node
+
+
+def _imported(module: str, path: Path, node: ast.Import | ast.ImportFrom, known: set[str]) -> set[str]:
+    """The project modules ``node`` imports (``from package import module`` names the module)."""
+    if isinstance(node, ast.Import):
+        return {alias.name for alias in node.names} & known
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1]) if node.level else ""
+    base = ".".join(filter(None, (base, node.module)))
+    return {f"{base}.{a.name}" if f"{base}.{a.name}" in known else base for a in node.names} & known
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Project module -> the project modules it imports when it runs."""
+    files = _module_files()
+    graph = {}
+    for module, path in files.items():
+        imports = _runtime_imports(ast.parse(path.read_text(encoding="utf-8")))
+        graph[module] = {target for node in imports for target in _imported(module, path, node, set(files))} - {module}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[set[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[set[str]] = []
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        while work:
+            node, targets = work[-1]
+            target = next(targets, None)
+            if target is not None:
+                if target not in index:
+                    index[target] = low[target] = len(index)
+                    stack.append(target)
+                    work.append((target, iter(sorted(graph[target]))))
+                elif target in stack:
+                    low[node] = min(low[node], index[target])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                component = set()
+                while True:
+                    member = stack.pop()
+                    component.add(member)
+                    if member == node:
+                        break
+                if len(component) > 1:
+                    found.append(component)
+    return found
+
+
+def test_cycles_finds_a_cycle_and_only_a_cycle():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+    assert cycles(graph) == [{"a", "b", "c"}]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_the_import_graph_sees_function_level_imports_but_not_typing_only_ones():
+    graph = import_graph()
+    assert "eva_lab.data.onpolicy" in graph["eva_lab.data.collect"]  # imported inside the --on-policy path
+    assert "eva_lab.envs.base" in graph["eva_lab.envs.make"]
+    code = "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import probes.fidelity\n"
+    code += "def f():\n    import probes.heatmap\n"
+    names = {alias.name for node in _runtime_imports(ast.parse(code)) for alias in node.names}
+    assert names == {"TYPE_CHECKING", "probes.heatmap"}
+
+
+def test_no_import_cycle_outside_the_remaining_ones():
+    """No module of the model, the decoders or the dashboards is in a cycle; a cycle among the
+    probes and reports is one of :data:`REMAINING_CYCLES`, and no two of them merge."""
+    remaining = cycles(import_graph())
+    library = [sorted(c) for c in remaining if any(m.split(".")[0] in ("eva_lab", "decoders", "dashboards") for m in c)]
+    assert library == []
+    unexplained = [sorted(c) for c in remaining if len(c & set(REMAINING_CYCLES)) != 1]
+    assert unexplained == []
