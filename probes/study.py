@@ -68,7 +68,7 @@ from eva_lab.eval.evaluate import EvalRequest, check_request, load_result, plan_
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, json_text, read_json
-from eva_lab.train.load import stale_start
+from eva_lab.train.load import stale_inputs
 from eva_lab.train.stages import parse_variant
 from eva_lab.validate import device, finite_number, is_number, optional_positive_int, positive_int
 from probes.ablate import (
@@ -528,7 +528,7 @@ def training_done(run: RunDir, unit: Unit) -> tuple[bool, str]:
     sidecar = valid_sidecar(run.checkpoint(unit.cell.checkpoint)) or {}
     meta = sidecar.get("metadata", {})
     finished = meta.get("step") is not None and meta.get("step") == meta.get("steps")
-    stale = stale_start(run, parse_variant(unit.cell.stage, unit.cell.variant), sidecar) if finished else ""
+    stale = stale_inputs(run, parse_variant(unit.cell.stage, unit.cell.variant), sidecar) if finished else ""
     if stale:
         return False, f"retrained: {stale}"
     if finished and meta["steps"] == unit.steps:

@@ -610,7 +610,7 @@ def test_a_result_of_an_earlier_checkpoint_save_is_replaced_with_the_old_kept(ti
     stale = {**result.data, "settings": {**result.settings, "checkpoint_id": "an-earlier-save"}}
     result.path.write_text(json.dumps(stale))
     plan = plan_evaluation(run, request)
-    assert plan.existing is None and plan.replaces == "it evaluated an earlier save of the checkpoint"
+    assert plan.existing is None and plan.replaces == "it was computed with an earlier save of the checkpoint"
     again = run_evaluation(run, request)
     assert again.settings == result.settings
     kept = [p for p in run.eval.iterdir() if ".replaced-" in p.name]
@@ -629,3 +629,32 @@ def test_a_result_with_a_non_finite_number_is_refused_as_damaged(tiny_run, tmp_p
         load_result(result.path)
     with pytest.raises(ValueError, match="non-finite"):
         run_evaluation(run, EvalRequest(mode="proposal", episodes_per_task=1, execute=4, max_steps=4))
+
+
+def test_results_are_keyed_by_the_normalisation_statistics_they_were_computed_with(tiny_run, tmp_path):
+    """Other ``normalization.json`` makes the stored result stale (replaced, kept) and its checkpoint stale too."""
+    from eva_lab.config import EvaConfig
+    from eva_lab.eval.evaluate import EvalRequest, plan_evaluation, run_evaluation
+    from eva_lab.model.checkpoint import load_checkpoint, save_checkpoint
+    from eva_lab.model.eva import Eva
+    from eva_lab.train.load import inputs
+    from eva_lab.train.stages import parse_variant
+
+    run = _fresh_copy(tiny_run, tmp_path / "run")
+    sidecar = json.loads(run.checkpoint("stage3").with_suffix(".json").read_text())
+    config = EvaConfig.from_dict(sidecar["config"])
+    eva = Eva(config)
+    load_checkpoint(run.checkpoint("stage3"), eva)
+    recorded = {**sidecar["metadata"], "inputs": inputs(run, parse_variant(3, ""))}  # as training records them
+    save_checkpoint(run.checkpoint("stage3"), eva, config, recorded)
+    request = EvalRequest(mode="proposal", episodes_per_task=1, execute=4, max_steps=4)
+    result = run_evaluation(run, request)
+    assert plan_evaluation(run, request).existing == result.data and not plan_evaluation(run, request).stale
+    statistics = json.loads(run.normalization.read_text())
+    run.normalization.write_text(json.dumps(statistics, indent=1))  # other bytes: another file
+    plan = plan_evaluation(run, request)
+    assert plan.existing is None and plan.replaces == "it was computed with other normalization.json"
+    assert plan.stale.startswith("normalization.json was ") and result.path.is_file()
+    legacy = {**result.data, "settings": {k: v for k, v in result.settings.items() if k != "normalization_id"}}
+    result.path.write_text(json.dumps(legacy))  # written before results recorded it: read as computed with this one
+    assert plan_evaluation(run, request).existing == legacy

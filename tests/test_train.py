@@ -592,8 +592,8 @@ def _interrupt_at_step_3(trainer, metrics):
     ("changes", "message"),
     [
         (dict(stage=4), r"stage must be one of \(1, 2, 3\), got 4"),
-        (dict(steps=0), "steps must be a positive integer, got 0"),
-        (dict(steps=-1), "steps must be a positive integer, got -1"),
+        (dict(steps=0), "steps must be an integer from 1 to 10000000 .MAX_TRAIN_STEPS., got 0"),
+        (dict(steps=-1), "steps must be an integer from 1 to 10000000 .MAX_TRAIN_STEPS., got -1"),
         (dict(batch_size=0), "batch_size must be a positive integer, got 0"),
         (dict(seed=-1), "seed must be an integer from 0 to 9223372036854775807"),
         (dict(seed=2**64), "seed must be an integer from 0 to"),
@@ -642,3 +642,25 @@ def test_a_config_json_missing_a_field_takes_it_from_the_runs_preset_never_a_def
     run.config_path.write_text(run.config_path.read_text().replace('"name": "custom"', '"name": "tiny", "name": "x"'))
     with pytest.raises(ValueError, match="names the key 'name' twice"):
         run.config()
+
+
+def test_a_checkpoint_built_on_a_retrained_one_is_stale_and_retrained_with_the_old_kept(tmp_path, monkeypatch):
+    """Stage 2 records the Stage 1 save and normalization.json it read; a change of either retrains it."""
+    from eva_lab.train.load import stale_inputs
+    from eva_lab.train.stages import parse_variant
+
+    run, _ = _tiny_trained_run(tmp_path, monkeypatch, stages=(1, 2))
+    variant = parse_variant(2, "")
+    sidecar = complete_checkpoint(run.root, "stage2")
+    assert set(sidecar["metadata"]["inputs"]) == {"stage1", "normalization.json"}
+    assert stale_inputs(run, variant, sidecar) == "" and train_checkpoint(run.root, stage=2).skipped
+    first = _checkpoint_id(run, "stage2")
+    train_checkpoint(run.root, stage=1, restart=True)
+    assert stale_inputs(run, variant, sidecar).startswith(f"stage1 was {sidecar['metadata']['inputs']['stage1']}")
+    assert not train_checkpoint(run.root, stage=2).skipped and _checkpoint_id(run, "stage2") != first
+    (aside,) = run.checkpoints.glob("stage2.replaced-*")
+    assert json.loads((aside / "stage2.json").read_text())["checkpoint_id"] == first
+    run.normalization.write_text(run.normalization.read_text() + "\n")  # other statistics file
+    assert "normalization.json was" in stale_inputs(run, variant, complete_checkpoint(run.root, "stage2"))
+    legacy = {**sidecar, "metadata": {k: v for k, v in sidecar["metadata"].items() if k != "inputs"}}
+    assert stale_inputs(run, variant, legacy) == ""  # trained before inputs were recorded: its start point only

@@ -53,6 +53,13 @@ def _announce(plan: EvalPlan, console: Console) -> None:
             f"eval: cannot resume from {plan.partial} ({plan.unusable_partial}); "
             f"moving it to {plan.set_aside} and starting the evaluation over"
         )
+    if plan.stale:
+        from eva_lab.train.load import train_command
+
+        console.print(
+            f"eval: warning: {plan.name} is stale ({plan.stale}); the result is of that checkpoint as it is -- "
+            f"{train_command(plan.run.root, plan.name)} retrains it on its current inputs"
+        )
     if plan.replaces is not None:
         console.print(f"eval: replacing {plan.path} ({plan.replaces}); the old file is kept as {plan.replaced_as}")
     if plan.existing is not None:

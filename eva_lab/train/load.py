@@ -31,6 +31,7 @@ evaluation, probes and dashboards and by :func:`complete_checkpoint` for trainin
 
 from __future__ import annotations
 
+import hashlib
 import re
 from pathlib import Path
 from typing import Any
@@ -79,6 +80,50 @@ def stale_start(run_dir: RunDir, variant: Variant, sidecar: dict[str, Any]) -> s
         return ""
     was = "no recorded save" if recorded is None else f"save {recorded.get('checkpoint_id')}"
     return f"it was fine-tuned from {was} of {current['checkpoint']}, which is now save {current['checkpoint_id']}"
+
+
+NORMALIZATION = "normalization.json"
+"""The key of the run's action statistics among a checkpoint's recorded inputs."""
+
+
+def file_id(path: Path) -> str | None:
+    """The content id of a file (16 hex digits of its SHA-256), ``None`` while it does not exist."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else None
+
+
+def read_checkpoints(variant: Variant) -> list[str]:
+    """Every checkpoint the training of ``variant`` reads: its start point, upstream and imagination checkpoints."""
+    names = (variant.init_checkpoint, variant.upstream_checkpoint, variant.imagination_checkpoint)
+    return list(dict.fromkeys(name for name in names if name))
+
+
+def inputs(run_dir: RunDir, variant: Variant) -> dict[str, str | None]:
+    """What the training of ``variant`` reads besides the demonstrations, by name and content id (paper Alg. 1:
+    each stage builds on the previous ones): every checkpoint of :func:`read_checkpoints` (its
+    ``checkpoint_id``) and the run's ``normalization.json`` (its :func:`file_id`)."""
+    ids = {
+        name: (valid_sidecar(run_dir.checkpoint(name)) or {}).get("checkpoint_id") for name in read_checkpoints(variant)
+    }
+    return ids | {NORMALIZATION: file_id(run_dir.normalization)}
+
+
+def stale_inputs(run_dir: RunDir, variant: Variant, sidecar: dict[str, Any]) -> str:
+    """Why finished checkpoint ``sidecar`` of ``variant`` no longer fits what it was trained on ('' when it does).
+
+    Every input :func:`inputs` names is compared with the one the sidecar recorded (``metadata.inputs``).
+    Old runs: a sidecar written before inputs were recorded is checked on its start point only
+    (:func:`stale_start`), so a run trained before is not retrained wholesale.
+    """
+    recorded = sidecar.get("metadata", {}).get("inputs")
+    if recorded is None:
+        return stale_start(run_dir, variant, sidecar)
+    current = inputs(run_dir, variant)
+    changed = [
+        f"{name} was {recorded.get(name)} when it trained, now {now}"
+        for name, now in current.items()
+        if recorded.get(name) != now
+    ]
+    return "; ".join(changed)
 
 
 def _hints(run_dir: str | Path, name: str) -> tuple[str, str]:

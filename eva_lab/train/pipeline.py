@@ -47,7 +47,15 @@ from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext, derive_seed, distributed
-from eva_lab.train.load import complete_checkpoint, load_eva, run_config, stale_start, start_point, train_command
+from eva_lab.train.load import (
+    complete_checkpoint,
+    inputs,
+    load_eva,
+    run_config,
+    stale_inputs,
+    start_point,
+    train_command,
+)
 from eva_lab.train.loop import Summary, fit
 from eva_lab.train.stages import (
     Objective,
@@ -435,6 +443,7 @@ def train_stage(
         metadata["init_from"] = init
     if variant.upstream_checkpoint is not None:  # the same for the checkpoint whose modules it trains on
         metadata["upstream"] = _saved_as(run_dir, variant.upstream_checkpoint)
+    metadata["inputs"] = inputs(run_dir, variant)  # every checkpoint it reads and normalization.json, by content
     return fit(
         objective,
         sampler,
@@ -469,8 +478,9 @@ def train_checkpoint(
     A checkpoint already trained with this recipe is kept and nothing runs (``result.skipped``).
     A finished checkpoint is never overwritten by accident: one of another recipe (e.g. other
     steps) is refused, naming the difference, unless ``restart`` (or ``replace``, for a study that
-    announced the retraining); a fine-tune whose start point has another save now
-    (:func:`~eva_lab.train.load.stale_start`) is retrained. Whenever a finished checkpoint is
+    announced the retraining); one whose inputs changed since it trained (a checkpoint it read has
+    another save now, or ``normalization.json`` other statistics:
+    :func:`~eva_lab.train.load.stale_inputs`) is retrained. Whenever a finished checkpoint is
     retrained it is first moved to ``checkpoints/<name>.replaced-<UTC time>/``. An interrupted
     training continues from its saved state. Every argument is checked before anything is
     written. Arguments as for ``eva-lab train`` (:func:`eva_lab.train.cli.train`); ``device``
@@ -491,7 +501,7 @@ def train_checkpoint(
     path = run_dir.checkpoint(chosen.checkpoint_name)
     with distributed(device) as ctx:
         finished = _finished(run_dir, chosen.checkpoint_name, restart)
-        if finished is not None and not (restart or stale_start(run_dir, chosen, finished)):
+        if finished is not None and not (restart or stale_inputs(run_dir, chosen, finished)):
             differing = recipe_differences(finished, recipe, chosen)
             if not differing:
                 if ctx.is_main:  # a finished training needs no saved state (one left by a kill after the last save)
