@@ -35,8 +35,11 @@ def _summary(result: DecoderTraining, note: str = "") -> str:
         "source": result.source,
         "trained": result.trained,
         "steps": result.metadata.get("steps"),
-        "held_out": result.held_out,
     }
+    if result.held_out is None:
+        record["training_frames"] = result.metadata["training_frames"]  # nothing held out: not a held-out figure
+    else:
+        record["held_out"] = result.held_out
     if result.run_held_out is not None:
         record["run_held_out"] = result.run_held_out
     if result.rendered:

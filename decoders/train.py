@@ -14,7 +14,10 @@ Two decoders can serve a run (:func:`decoders.cache.find_decoder` picks one):
   written every minute).
 * **the run's own** (:func:`train_decoder`, ``eva-lab decoder train --own``, or any run without
   cache access): fitted on the run's demonstration frames, every tenth demonstration held out, into
-  ``checkpoints/decoder.safetensors`` (:attr:`eva_lab.run.RunDir.decoder`).
+  ``checkpoints/decoder.safetensors`` (:attr:`eva_lab.run.RunDir.decoder`). With fewer than ten
+  demonstrations it is scored on the run's held-out set (``RUN/heldout/``) instead; without one its
+  scores are on its training frames and stored as ``training_frames``, never as ``held_out``
+  (:func:`scored_frames`).
 
 Both use :func:`fit` (AdamW on :func:`decoders.model.reconstruction_loss`, tqdm progress with an
 ETA) and :func:`evaluate_decoder` (L1 and torchmetrics SSIM, data_range 1.0, per view). Library
@@ -260,9 +263,10 @@ class DecoderTraining:
     """Frames of this call (cached decoder): per split, frames and shards held, shards rendered now."""
 
     @property
-    def held_out(self) -> dict[str, Any]:
-        """L1 and SSIM on the decoder's held-out frames (on the training frames if none is held out)."""
-        return self.metadata["held_out"]
+    def held_out(self) -> dict[str, Any] | None:
+        """L1 and SSIM on frames the decoder never trained on; None when the run had none to hold out
+        (then ``metadata["training_frames"]`` holds the same scores on its training frames, labelled so)."""
+        return self.metadata.get("held_out")
 
 
 def _check_common(batch_size: int, lr: float, ssim_weight: float, bf16: bool | None, seed: int) -> None:
@@ -283,6 +287,20 @@ def _frames_for(rundir: RunDir, config: EvaConfig, batch_size: int, seed: int) -
         )
     _check_batch(batch_size, len(train_set), str(rundir.demos))
     return train_set, held_out
+
+
+def scored_frames(rundir: RunDir, config: EvaConfig, held_out: FrameSet, train_set: FrameSet) -> tuple[str, FrameSet]:
+    """Where the run's own decoder is scored, and under which metadata key: its held-out demonstrations
+    (every HOLDOUT_EVERY-th), else the run's held-out set (``RUN/heldout/``, encoded; never decoder training
+    data), both ``held_out``; else its training frames, under ``training_frames`` (not a held-out figure)."""
+    if len(held_out):
+        return "held_out", held_out
+    heldout = rundir.heldout
+    if heldout.vision_features(config.vision.encoder, config.vision.resolution).is_file():
+        frames, _ = load_frames(heldout, config, holdout_every=0)
+        if len(frames):
+            return "held_out", frames
+    return "training_frames", train_set
 
 
 def _check_batch(batch_size: int, frames: int, where: str) -> None:
@@ -334,7 +352,7 @@ def train_decoder(
     decoder = FeatureDecoder(config, width=width, depth=depth)
     plan = FitPlan(steps, None if minutes is None else minutes * 60.0, batch_size, lr, ssim_weight, bf16, seed)
     state = fit(decoder, train_set, plan, progress=progress)
-    metrics = evaluate_decoder(decoder, held_out if len(held_out) else train_set, config.vision.views)
+    scored, frames = scored_frames(rundir, config, held_out, train_set)
     metadata = {
         **_architecture(width, depth),
         "key": DecoderKey.of(config).to_dict(),
@@ -343,7 +361,7 @@ def train_decoder(
         "bf16": bf16,
         "train_frames": len(train_set),
         "held_out_frames": len(held_out),
-        "held_out": metrics,
+        scored: evaluate_decoder(decoder, frames, config.vision.views),
         "final_loss": state.loss,
         "seconds": state.elapsed,
         "loss": LOSS,

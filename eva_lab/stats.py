@@ -301,6 +301,12 @@ def holm(pvalues: Sequence[float]) -> list[float]:
     return adjusted.tolist()
 
 
+def holm_family(pairs: Sequence[dict]) -> list[float | None]:
+    """Holm-adjusted exact p of each paired comparison (``PairedComparison.to_dict()``) of a family;
+    None for a family of one (nothing to adjust)."""
+    return holm([p["mcnemar_p"] for p in pairs]) if len(pairs) > 1 else [None] * len(pairs)
+
+
 # --- power ---------------------------------------------------------------------------------------
 
 
@@ -403,9 +409,18 @@ def _resampled_means(
     ids = np.arange(values.size) if clusters is None else _cluster_ids(clusters)
     k = int(ids.max()) + 1
     sums, sizes = np.bincount(ids, weights=values, minlength=k), np.bincount(ids, minlength=k).astype(np.float64)
-    picks = np.random.default_rng(seed).integers(0, k, size=(n_boot, k))
-    counts = np.bincount((picks + k * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * k).reshape(n_boot, k)
+    counts = cluster_counts(k, n_boot, seed)
     return counts @ sums / (counts @ sizes), k
+
+
+def cluster_counts(k: int, n_boot: int, seed: int) -> np.ndarray:
+    """``(n_boot, k)``: how many times each of k clusters is drawn in each resample (k draws with replacement);
+    the weights of a cluster bootstrap of any statistic that is a weighted sum over clusters."""
+    positive_int("k", k)
+    picks = np.random.default_rng(non_negative_int("seed", seed)).integers(
+        0, k, size=(positive_int("n_boot", n_boot), k)
+    )
+    return np.bincount((picks + k * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * k).reshape(n_boot, k)
 
 
 def cluster_bootstrap(

@@ -63,6 +63,7 @@ from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.envs import make_env
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
+from eva_lab.stats import cluster_counts, resampled_interval
 from eva_lab.validate import int_at_least, non_negative_int, path_component, positive_int
 from probes.common import (
     evaluation_demos,
@@ -192,10 +193,7 @@ def fit_probe(
 # -- scores ---------------------------------------------------------------------------------------
 def episode_weights(episodes: int, n_boot: int, seed: int) -> np.ndarray:
     """``(1 + n_boot, E)`` resampling counts of the held-out episodes: row 0 the sample itself, then resamples."""
-    draws = np.random.default_rng(seed).integers(0, episodes, size=(n_boot, episodes))
-    offsets = np.arange(n_boot)[:, None] * episodes
-    counts = np.bincount((draws + offsets).ravel(), minlength=n_boot * episodes).reshape(n_boot, episodes)
-    return np.vstack([np.ones((1, episodes)), counts]).astype(np.float64)
+    return np.vstack([np.ones((1, episodes)), cluster_counts(episodes, n_boot, seed)]).astype(np.float64)
 
 
 def _total_squares(weights: np.ndarray, count: np.ndarray, s1: np.ndarray, s2: np.ndarray) -> np.ndarray:
@@ -229,13 +227,13 @@ def episode_scores(
         }
 
 
-def interval(values: np.ndarray, confidence: float = 0.95) -> dict[str, float] | None:
-    """Row 0 as the estimate with the percentile interval of the other rows; None when row 0 is undefined."""
+def interval(values: np.ndarray, frames: int, episodes: int) -> dict[str, float] | None:
+    """Row 0 as the estimate with the percentile interval of the other rows (resamples of the ``episodes``
+    episodes of ``frames`` frames, :func:`eva_lab.stats.resampled_interval`); None when row 0 is undefined."""
     if not np.isfinite(values[0]):
         return None
     rest = values[1:][np.isfinite(values[1:])]
-    low, high = np.quantile(rest, [(1 - confidence) / 2, (1 + confidence) / 2]) if rest.size else (values[0],) * 2
-    return {"mean": float(values[0]), "low": float(low), "high": float(high)}
+    return resampled_interval(float(values[0]), rest if rest.size else values[:1], frames, episodes).to_dict()
 
 
 def score_quantity(
@@ -256,11 +254,11 @@ def score_quantity(
     weights = episode_weights(present.size, n_boot, seed)
     tasks = np.unique(task[present], return_inverse=True)[1]
     raw = {rep: episode_scores(y, p, index, weights, tasks) for rep, p in predictions.items()}
-    scores = {rep: {key: interval(values) for key, values in s.items()} for rep, s in raw.items()}
+    scores = {rep: {key: interval(values, len(y), present.size) for key, values in s.items()} for rep, s in raw.items()}
     differences = {}
     for a, b in COMPARISONS:
         if a in raw and b in raw:
-            diff = interval(raw[a]["r2"] - raw[b]["r2"])
+            diff = interval(raw[a]["r2"] - raw[b]["r2"], len(y), present.size)
             differences[f"{a} - {b}"] = None if diff is None else {**diff, "n": int(present.size)}
     return scores, differences
 

@@ -48,7 +48,7 @@ from eva_lab.eval.evaluate import load_result
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import git_commit
 from eva_lab.run import RunDir, atomic_write_text, read_json
-from eva_lab.stats import ALPHA, PAIRED, holm, p_text, verdict_text
+from eva_lab.stats import ALPHA, PAIRED, holm_family, p_text, verdict_text
 from eva_lab.validate import path_component
 from probes.common import FORMAT as PROBE_FORMAT
 from probes.common import open_run, short_commit
@@ -137,11 +137,6 @@ def number(x: float | None, digits: int = 4) -> str:
 def excludes_zero(paired: dict[str, Any]) -> bool:
     """Whether a bootstrap interval ``[low, high]`` of a continuous difference leaves out 0 (touching 0 does not)."""
     return paired["low"] > 0 or paired["high"] < 0
-
-
-def family_holm(pairs: Sequence[dict[str, Any]]) -> list[float | None]:
-    """Holm-adjusted exact p of each paired comparison of a family; None for a family of one (nothing to adjust)."""
-    return holm([p["mcnemar_p"] for p in pairs]) if len(pairs) > 1 else [None] * len(pairs)
 
 
 def found(paired: dict[str, Any], p_holm: float | None) -> bool:
@@ -360,7 +355,7 @@ def success_reading(paired: dict[str, Any]) -> str:
         + ("distinguishable" if found(overall, None) else f"not distinguishable at n = {overall['n']}")
     )
     tasks = list(paired["per_task"].items())
-    adjusted = family_holm([c for _, c in tasks])
+    adjusted = holm_family([c for _, c in tasks])
     clear = [f"{task} {points_text(c, p_holm=q)}" for (task, c), q in zip(tasks, adjusted) if found(c, q)]
     rest = [c["n"] for (_, c), q in zip(tasks, adjusted) if not found(c, q)]
     family = f" (exact p Holm-adjusted over {len(tasks)} tasks)" if len(tasks) > 1 else ""
@@ -573,7 +568,7 @@ TIMED_PHASES = ("total", "proposal")
 def _ablation_family(table: dict[str, Any]) -> dict[str, float | None]:
     """Each non-reference row's Holm-adjusted p over the table's comparisons against its reference, by label."""
     rows = [row for row in table["rows"] if "vs_reference" in row]
-    return dict(zip((r["label"] for r in rows), family_holm([r["vs_reference"]["overall"] for r in rows])))
+    return dict(zip((r["label"] for r in rows), holm_family([r["vs_reference"]["overall"] for r in rows])))
 
 
 def _ablation_rows(table: dict[str, Any], timing: bool) -> list[list[str]]:
@@ -714,8 +709,8 @@ def _robustness_families(data: dict[str, Any]) -> dict[str, list[float | None]]:
     """Holm-adjusted p of each family of the table: per stage, the perturbations against clean (``stage2``,
     ``stage3``); and Stage 3 - Stage 2 over the clean and every perturbed condition (``difference``)."""
     conditions = [data["clean"], *data["perturbed"]]
-    families = {stage: family_holm([r["change"][stage]["overall"] for r in data["perturbed"]]) for stage in STAGE_KEYS}
-    return families | {"difference": family_holm([r["difference"]["overall"] for r in conditions])}
+    families = {stage: holm_family([r["change"][stage]["overall"] for r in data["perturbed"]]) for stage in STAGE_KEYS}
+    return families | {"difference": holm_family([r["difference"]["overall"] for r in conditions])}
 
 
 def _robustness_rows(data: dict[str, Any]) -> list[list[str]]:
@@ -817,7 +812,7 @@ def robustness_tasks_reading(data: dict[str, Any]) -> str:
         for row in [data["clean"], *data["perturbed"]]
         for task in data["settings"]["tasks"]
     ]
-    adjusted = family_holm([c for _, c in cells])
+    adjusted = holm_family([c for _, c in cells])
     family = f"Holm-adjusted over {len(cells)} cells"
     clear = [f"{name} {points_text(c, p_holm=q)}" for (name, c), q in zip(cells, adjusted) if found(c, q)]
     rest = [c["n"] for (_, c), q in zip(cells, adjusted) if not found(c, q)]

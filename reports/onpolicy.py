@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import PAIRED, interval_text
+from eva_lab.stats import PAIRED, holm_family, interval_text
 from probes.exposure import MOTIONS, _stated
 from probes.onpolicy import BUDGETS_S, PART_OF_TABLE
 from reports.build import (
@@ -40,7 +40,6 @@ from reports.build import (
     Paragraph,
     Report,
     TableBlock,
-    family_holm,
     load_probe,
     made_by,
     paired_cell,
@@ -80,7 +79,7 @@ def _families(cells: list[dict[str, Any]]) -> dict[str, dict[int, float | None]]
     out: dict[str, dict[int, float | None]] = {}
     for name in REFERENCES:
         present = [i for i, cell in enumerate(cells) if cell["vs"].get(name) is not None]
-        out[name] = dict(zip(present, family_holm([cells[i]["vs"][name] for i in present])))
+        out[name] = dict(zip(present, holm_family([cells[i]["vs"][name] for i in present])))
     return out
 
 

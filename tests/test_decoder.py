@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import pytest
 import torch
@@ -15,7 +16,7 @@ import torch
 from decoders import DecoderTraining, FeatureDecoder, load_decoder, reconstruction_loss, ssim, train_decoder
 from decoders import cli as decoder_cli
 from decoders.cache import CACHE_ENV
-from decoders.train import lr_factor
+from decoders.train import load_frames, lr_factor
 from eva_lab.model.checkpoint import read_sidecar, sidecar_path
 from eva_lab.run import RunDir
 from tests.fixtures_tiny_run import DECODER_STEPS, private_copy
@@ -127,3 +128,18 @@ def test_ssim_is_torchmetrics_ssim_and_differentiable():
     assert pred.grad is not None and pred.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="SSIM needs images larger than 5 px"):
         ssim(torch.rand(1, 3, 5, 5), torch.rand(1, 3, 5, 5))
+
+
+def test_with_no_demo_held_out_the_score_is_on_the_held_out_set_or_labelled_training_frames(tiny_run, tmp_path):
+    run = private_copy(tiny_run, tmp_path / "run")
+    rundir = RunDir(run)
+    heldout_frames = len(load_frames(rundir.heldout, rundir.config(), holdout_every=0)[0])
+    scored = train_decoder(run, steps=1, force=True, **SETTINGS)
+    assert scored.metadata["held_out_frames"] == 0  # two demonstrations: neither is a tenth one
+    assert scored.held_out["frames"] == heldout_frames > 0 and "training_frames" not in scored.metadata
+    shutil.rmtree(rundir.heldout.root)
+    labelled = train_decoder(run, steps=1, force=True, **SETTINGS)
+    assert labelled.held_out is None and "held_out" not in labelled.metadata
+    assert labelled.metadata["training_frames"]["frames"] == labelled.metadata["train_frames"]
+    record = json.loads(decoder_cli._summary(labelled))
+    assert "held_out" not in record and record["training_frames"] == labelled.metadata["training_frames"]

@@ -141,7 +141,7 @@ def test_the_report_says_what_to_run_when_the_probe_is_missing(tiny_run, tmp_pat
 
 def test_not_distinguishable_exactly_when_the_gap_interval_contains_zero():
     def stats(low, high):
-        return {"mean": (low + high) / 2, "low": low, "high": high, "n": 7, "episodes": 3}
+        return {"mean": (low + high) / 2, "low": low, "high": high, "n": 7, "clusters": 3}
 
     def row(gain_gap):
         part = {q: stats(0.1, 0.2) for q in X.QUANTITIES}

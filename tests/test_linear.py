@@ -29,7 +29,7 @@ def held_out_r2(x, y, groups, split: int = 9):
     probe = linear.fit_probe(x[fit], y[fit], groups[fit], x[new], linear.DEFAULT_ALPHAS, folds=4, seed=0)
     weights = linear.episode_weights(int(np.unique(groups[new]).size), 200, seed=0)
     scores = linear.episode_scores(y[new], probe.predict_new, groups[new] - split, weights)
-    return probe, linear.interval(scores["r2"])
+    return probe, linear.interval(scores["r2"], int(new.sum()), int(np.unique(groups[new]).size))
 
 
 def test_an_exact_linear_function_of_the_features_reaches_r2_near_one():

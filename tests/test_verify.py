@@ -90,13 +90,16 @@ def test_episode_bootstrap_pools_decisions_and_resamples_episodes():
     assert episode_bootstrap([[], []])["mean"] is None
 
 
-def test_the_closed_loop_reading_follows_the_interval():
+def test_the_closed_loop_reading_follows_the_holm_adjusted_exact_test():
     rate = {"rate": 0.5, "n": 10, "low": 0.2, "high": 0.8}
-    paired = {"difference": 0.2, "low": 0.1, "high": 0.3, "n": 10, "mcnemar_p": 0.05}
+    paired = {"difference": 0.2, "low": 0.1, "high": 0.3, "n": 10, "mcnemar_p": 0.01}
     rows = [
         {"future": "imagined", "success": rate, "change": {"mean": None}},
         {"future": "oracle", "success": rate, "vs_imagined": paired, "change": {"mean": np.float64(0.5)}},
-        {"future": "current", "success": rate, "vs_imagined": {**paired, "low": -0.1}, "change": {"mean": 0.1}},
+        {"future": "current", "success": rate, "vs_imagined": {**paired, "mcnemar_p": 0.3}, "change": {"mean": 0.1}},
     ]
     reading = closed_loop_reading({"rows": rows})
+    assert "against it (exact p, Holm-adjusted over 2 comparisons)" in reading
     assert "oracle +20.0 [+10.0, +30.0] points" in reading and "current not distinguishable at n = 10" in reading
+    rows[1]["vs_imagined"] = {**paired, "mcnemar_p": 0.03}  # 0.06 after Holm over the two futures
+    assert "oracle not distinguishable at n = 10" in closed_loop_reading({"rows": rows})
