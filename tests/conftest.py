@@ -8,7 +8,9 @@ the slow tier). What a test uses decides, never a list of test names
 * a fixture in :data:`SLOW_FIXTURES`, requested directly or through another fixture: a trained run
   (the session-wide tiny run of real collect, encode and training, the studies' and the demo's runs);
 * a callable in :data:`SLOW_CALLS` named in the test's own code: real MuJoCo episodes, the real
-  collection and the recorder's rollouts, a spawned process or the browser;
+  collection and the recorder's rollouts, a spawned process or the browser (only the test's own
+  code is read: a fixture that stands a fake in for MuJoCo, and hands the test the function to
+  call, keeps it fast);
 * an explicit ``@pytest.mark.slow`` where a test does heavy work through a helper neither rule sees
   (worker pools, long runs).
 
