@@ -333,9 +333,8 @@ def paired_power(n: int, discordance: float, difference: float, alpha: float = A
     if not (is_number(difference) and abs(difference) <= rate):
         raise ValueError(f"difference must be at most the discordance {rate} in size, got {difference!r}")
     m = np.arange(n + 1)
-    k = np.arange(n + 1)
-    tails = 2.0 * scipy_stats.binom.cdf(k[None, :], m[:, None], 0.5)
-    critical = np.where(k[None, :] <= m[:, None], tails <= _level("alpha", alpha), False).sum(axis=1) - 1
+    first = scipy_stats.binom.ppf(_level("alpha", alpha) / 2.0, m, 0.5)  # smallest k with P(<= k) >= alpha / 2
+    critical = np.where(2.0 * scipy_stats.binom.cdf(first, m, 0.5) <= alpha, first, first - 1)
     theta = (1.0 + abs(difference) / rate) / 2.0
     reject = scipy_stats.binom.cdf(critical, m, theta) + scipy_stats.binom.sf(m - critical - 1, m, theta)
     reject = np.where(critical >= 0, reject, 0.0)
@@ -357,20 +356,24 @@ def paired_mde(n: int, discordance: float, alpha: float = ALPHA, power: float = 
 
 
 def required_starts(mde: float, discordance: float, alpha: float = ALPHA, power: float = 0.8) -> int:
-    """The fewest paired starts at which the exact McNemar test detects ``mde`` with ``power``.
+    """The paired starts at which the exact McNemar test detects ``mde`` with ``power``.
 
-    Starts from Connor's normal approximation (1987) and scans upward until :func:`paired_power`
-    reaches the target (the exact test's power is not monotone in n, so the first n that reaches it).
+    Bisection on n for :func:`paired_power` >= ``power``, bracketed by twice Connor's normal
+    approximation (1987): an n that reaches the target while n - 1 does not. The exact test's power
+    saw-tooths in n, so an n a little smaller can reach it too; the answer is within that tooth.
     """
     rate, target = _discordance(discordance), _level("power", power)
     if not (is_number(mde) and 0.0 < mde <= rate):
         raise ValueError(f"mde must be a difference in (0, discordance = {rate}], got {mde!r}")
     z_a, z_b = NormalDist().inv_cdf(1.0 - _level("alpha", alpha) / 2.0), NormalDist().inv_cdf(target)
     approx = (z_a * np.sqrt(rate) + z_b * np.sqrt(rate - mde * mde)) ** 2 / (mde * mde)
-    n = max(1, int(0.5 * approx))
-    while paired_power(n, rate, mde, alpha) < target:
-        n += 1
-    return n
+    low, high = 0, max(2, int(2 * approx) + 10)
+    while paired_power(high, rate, mde, alpha) < target:
+        low, high = high, 2 * high
+    while high - low > 1:  # power(low) < target <= power(high), low = 0 meaning no start
+        mid = (low + high) // 2
+        low, high = (low, mid) if paired_power(mid, rate, mde, alpha) >= target else (mid, high)
+    return high
 
 
 # --- resampling ----------------------------------------------------------------------------------
