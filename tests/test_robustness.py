@@ -133,7 +133,7 @@ def test_without_a_clean_evaluation_the_scale_is_the_demos(tiny_run, tmp_path):
     assert (given.episodes_per_task, given.execute, given.max_steps) == (FULL.eval_episodes_per_task, 2, 200)
 
 
-def _row(label, stage2, stage3, difference, drop2=0.0, drop3=0.0):
+def _row(label, stage2, stage3, difference, drop2=0.0, drop3=0.0, p=0.5):
     def paired(d, low, high, p=0.5):
         return {"overall": {"difference": d, "low": low, "high": high, "mcnemar_p": p}}
 
@@ -141,7 +141,7 @@ def _row(label, stage2, stage3, difference, drop2=0.0, drop3=0.0):
     return {
         "label": label,
         "category": category,
-        "difference": paired(difference, difference - 0.1, difference + 0.1),
+        "difference": paired(difference, difference - 0.1, difference + 0.1, p),
         "change": {} if category is None else {"stage2": paired(drop2, -0.5, 0.2), "stage3": paired(drop3, -0.4, 0.3)},
     }
 
@@ -151,21 +151,22 @@ def test_the_reading_line_is_computed_from_the_table():
 
     one = {"clean": _row("clean", 0, 0, 0.25), "perturbed": [_row("camera:1", 0, 0, 0.05, -0.1, -0.3)]}
     assert robustness_reading(one) == (
-        "clean Stage 3 - Stage 2 = +25.0 points [+15.0, +35.0], p = 0.5; "
-        "under camera:1 Stage 3 - Stage 2 = +5.0 points [-5.0, +15.0], p = 0.5; "
+        "clean Stage 3 - Stage 2 = +25.0 points [+15.0, +35.0], p = 0.5, Holm p = 1; "
+        "under camera:1 Stage 3 - Stage 2 = +5.0 points [-5.0, +15.0], p = 0.5, Holm p = 1; "
         "largest drop: camera (Stage 3 -30.0 points [-40.0, +30.0], p = 0.5 against clean)."
     )
     many = {
         "clean": _row("clean", 0, 0, 0.2),
         "perturbed": [
-            _row("camera:1", 0, 0, 0.3, -0.1, -0.05),
+            _row("camera:1", 0, 0, 0.3, -0.1, -0.05, p=0.004),
             _row("light:1", 0, 0, -0.05, -0.45, 0.0),
             _row("noise:1", 0, 0, 0.05),
         ],
     }
     reading = robustness_reading(many)
     assert "ranges from -5.0 points [-15.0, +5.0], p = 0.5 (light:1) to +30.0 points" in reading
-    assert "(camera:1); its interval excludes 0 under camera:1;" in reading
+    # camera:1 is the finding of the four conditions: 0.004 x 4 = 0.016 after Holm
+    assert "(camera:1); it is distinguishable (Holm-adjusted over 4 conditions) under camera:1;" in reading
     assert reading.endswith("largest drop: light (Stage 2 -45.0 points [-50.0, +20.0], p = 0.5 against clean).")
     steady = {"clean": _row("clean", 0, 0, 0.0), "perturbed": [_row("noise:1", 0, 0, 0.0)]}
     assert robustness_reading(steady).endswith("no perturbation lowers either stage's success against clean.")
