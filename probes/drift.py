@@ -146,14 +146,14 @@ class DriftResult:
 
 
 # -- statistics ----------------------------------------------------------------------------------
-def mean_interval(values: Sequence[float] | np.ndarray, seed: int, episodes: Sequence[str] | None = None) -> dict:
+def over_episodes(values: Sequence[float] | np.ndarray, seed: int, episodes: Sequence[str] | None = None) -> dict:
     """The mean of ``values`` with its percentile bootstrap interval over ``episodes`` (each sample's; None: each
     sample is its own episode, as fresh starts and phrasings are)."""
     return cluster_bootstrap(np.asarray(values, dtype=np.float64), episodes, N_BOOT, seed).to_dict()
 
 
 def paired_change(clean: np.ndarray, perturbed: np.ndarray, seed: int, episodes: Sequence[str] | None) -> dict:
-    """``perturbed - clean`` per sample, its mean and interval over ``episodes`` (:func:`mean_interval`)."""
+    """``perturbed - clean`` per sample, its mean and interval over ``episodes`` (:func:`over_episodes`)."""
     return paired_mean_difference(clean, perturbed, episodes, N_BOOT, seed).to_dict()
 
 
@@ -425,7 +425,7 @@ def representation_drift(
     out = {}
     for key in plan.names:
         drift = token_drift(clean.tokens[key], perturbed.tokens[key])
-        out[key] = {name: mean_interval(values, plan.seed, episodes) for name, values in drift.items()}
+        out[key] = {name: over_episodes(values, plan.seed, episodes) for name, values in drift.items()}
     return out
 
 
@@ -441,11 +441,11 @@ def imagination_drift(
         from_perturbed = l1_error(model.imagine(perturbed.states[key], chunks), future)
         out[key] = {
             "horizon": plan.config.action.horizon,
-            "clean": mean_interval(from_clean, seed, episodes),
-            "perturbed": mean_interval(from_perturbed, seed, episodes),
+            "clean": over_episodes(from_clean, seed, episodes),
+            "perturbed": over_episodes(from_perturbed, seed, episodes),
             "change": paired_change(from_clean, from_perturbed, seed, episodes),
-            "copy_current_clean": mean_interval(copy_clean, seed, episodes),
-            "copy_current_perturbed": mean_interval(copy_perturbed, seed, episodes),
+            "copy_current_clean": over_episodes(copy_clean, seed, episodes),
+            "copy_current_perturbed": over_episodes(copy_perturbed, seed, episodes),
         }
     return out
 
@@ -475,8 +475,8 @@ def localisation_drift(
         mass_clean, area_clean = interaction_mass(plan, clean.tokens[key], clean_images)
         mass_perturbed, area_perturbed = interaction_mass(plan, perturbed.tokens[key], perturbed_images)
         out[key] = {
-            "clean": mean_interval(mass_clean, plan.seed, episodes),
-            "perturbed": mean_interval(mass_perturbed, plan.seed, episodes),
+            "clean": over_episodes(mass_clean, plan.seed, episodes),
+            "perturbed": over_episodes(mass_perturbed, plan.seed, episodes),
             "change": paired_change(mass_clean, mass_perturbed, plan.seed, episodes),
             "area_clean": float(area_clean.mean()),
             "area_perturbed": float(area_perturbed.mean()),
@@ -567,8 +567,8 @@ def measure_language(plan: DriftPlan, text: Any, perturbation: Perturbation) -> 
     result.text = {
         "encoder": plan.config.text.encoder,
         "pooling": "mean over the real tokens of each instruction",
-        "cosine": mean_interval([row["cosine"] for row in rows if row["at_level"]], plan.seed),
-        "cosine_all": mean_interval([row["cosine"] for row in rows], plan.seed),
+        "cosine": over_episodes([row["cosine"] for row in rows if row["at_level"]], plan.seed),
+        "cosine_all": over_episodes([row["cosine"] for row in rows], plan.seed),
         "variants": rows,
     }
     return result
