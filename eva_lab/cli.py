@@ -40,7 +40,11 @@ class UnknownCommand(ValueError):
     """A command name no package registers (exit status 2, like any bad input)."""
 
 
-def load(name: str) -> Callable | dict[str, Callable]:
+Member = Callable | str
+"""A group's sub-command: the function, or ``"module:function"`` imported only when it runs."""
+
+
+def load(name: str) -> Callable | dict[str, Member]:
     available = commands()
     if name not in available:
         raise UnknownCommand(f"unknown command {name!r}; expected one of: {', '.join(sorted(available))}")
@@ -50,14 +54,31 @@ def load(name: str) -> Callable | dict[str, Callable]:
         raise CommandUnavailable(f"command {name!r} is registered but cannot be loaded: {err}") from err
 
 
+def member(name: str, sub: str, target: Member) -> Callable:
+    """A group's sub-command as a function, importing its module if the group names it by ``"module:function"``."""
+    if callable(target):
+        return target
+    try:
+        return EntryPoint(name=sub, value=target, group=GROUP).load()
+    except (ImportError, AttributeError) as err:
+        raise CommandUnavailable(f"command '{name} {sub}' is registered but cannot be loaded: {err}") from err
+
+
 def run(name: str, args: Sequence[str]) -> object:
-    """Run subcommand ``name`` with command-line ``args`` and return its result."""
+    """Run subcommand ``name`` with command-line ``args`` and return its result.
+
+    In a group, a named sub-command loads alone (``eva-lab probe heatmap`` imports no other probe);
+    the group's own help loads them all.
+    """
     import tyro
 
     target = load(name)
     prog = f"eva-lab {name}"
+    if isinstance(target, dict) and args and args[0] in target:
+        return tyro.cli(member(name, args[0], target[args[0]]), args=list(args[1:]), prog=f"{prog} {args[0]}")
     if isinstance(target, dict):
-        return tyro.extras.subcommand_cli_from_dict(target, args=list(args), prog=prog)
+        functions = {sub: member(name, sub, value) for sub, value in target.items()}
+        return tyro.extras.subcommand_cli_from_dict(functions, args=list(args), prog=prog)
     return tyro.cli(target, args=list(args), prog=prog)
 
 

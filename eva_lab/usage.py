@@ -76,19 +76,30 @@ def _line(module: str, name: str) -> str:
     return _first_line(node) if isinstance(node, (ast.FunctionDef, ast.ClassDef)) else ""
 
 
+def _member_line(module: str, value: ast.expr) -> str:
+    """A group member's line: a function of ``module`` by name, or one named ``"module:function"``."""
+    if isinstance(value, ast.Name):
+        return _line(module, value.id)
+    if isinstance(value, ast.Constant) and isinstance(value.value, str) and ":" in value.value:
+        return _line(*value.value.split(":", 1))
+    return ""
+
+
 def describe(entry: EntryPoint) -> dict[str, str]:
     """Command (or ``command sub-command``) -> its one line, from the source of ``entry``'s target.
 
-    A function's line is its docstring's first; a literal ``{"name": function}`` group gives one line
-    per sub-command; anything else is described by its module's docstring, else by the entry point.
+    A function's line is its docstring's first; a literal ``{"name": function or "module:function"}``
+    group gives one line per sub-command; anything else is described by its module's docstring, else
+    by the entry point.
     """
     node = _definition(entry.module, entry.attr)
     if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
         return {entry.name: _first_line(node) or entry.value}
     if isinstance(node, ast.Assign) and isinstance(node.value, ast.Dict):
         keys, values = node.value.keys, node.value.values
-        if all(isinstance(k, ast.Constant) for k in keys) and all(isinstance(v, ast.Name) for v in values):
-            return {f"{entry.name} {k.value}": _line(entry.module, v.id) or entry.value for k, v in zip(keys, values)}
+        members = {k.value: _member_line(entry.module, v) for k, v in zip(keys, values) if isinstance(k, ast.Constant)}
+        if len(members) == len(keys) and all(members.values()):
+            return {f"{entry.name} {sub}": line for sub, line in members.items()}
     tree = _tree(entry.module)
     return {entry.name: (_first_line(tree) if tree is not None else "") or entry.value}
 

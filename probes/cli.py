@@ -1,7 +1,8 @@
 """``eva-lab probe NAME --run R``: the diagnostics of paper Sec. 4.3 and App. A as commands.
 
 ``COMMANDS`` is the entry point of the ``probe`` command group (``pyproject.toml``); each
-function's signature is its flags. Each command is a thin wrapper (docs/architecture.md,
+function's signature is its flags. A probe whose command lives in its own module is named by
+``"module:function"``, which the dispatcher imports only when that command runs. Each command is a thin wrapper (docs/architecture.md,
 "Commands and entry points"): the probe module's ``run_probe`` measures, writes
 ``runs/NAME/probes/<probe>.json`` (and its figure) and returns its typed result without printing;
 the command prints that result as a table and returns the exit status. The probe modules are
@@ -21,10 +22,6 @@ from rich.table import Table
 from eva_lab.envs.perturb import CATEGORIES
 from eva_lab.futures import FUTURES
 from eva_lab.run import RunDir
-from probes.dream import command as dream
-from probes.exposure import command as exposure
-from probes.linear import command as linear
-from probes.onpolicy import command as onpolicy
 from probes.verify import PARTS as VERIFY_PARTS
 
 if TYPE_CHECKING:
@@ -468,8 +465,8 @@ COMMANDS = {
     "robustness": robustness,
     "drift": drift,
     "verify": verify,
-    "dream": dream,
-    "linear": linear,
-    "exposure": exposure,
-    "onpolicy": onpolicy,
+    "dream": "probes.dream:command",
+    "linear": "probes.linear:command",
+    "exposure": "probes.exposure:command",
+    "onpolicy": "probes.onpolicy:command",
 }

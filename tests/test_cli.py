@@ -42,9 +42,28 @@ def test_module_help_and_no_arguments_print_the_usage(capsys):
 
 def _loaded_lines(name: str) -> dict[str, str]:
     """The reference: each command's (or sub-command's) first docstring line, from the imported object."""
+    from eva_lab.cli import member
+
     target = commands()[name].load()
-    members = target.items() if isinstance(target, dict) else [(None, target)]
+    group = isinstance(target, dict)
+    members = [(sub, member(name, sub, f)) for sub, f in target.items()] if group else [(None, target)]
     return {" ".join(filter(None, (name, sub))): inspect.getdoc(f).splitlines()[0] for sub, f in members}
+
+
+def test_a_named_probe_loads_alone_and_the_groups_help_loads_every_probe():
+    script = (
+        "import sys\n"
+        "from eva_lab.cli import main\n"
+        "try:\n"
+        "    main(['probe', *sys.argv[1:], '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print([m in sys.modules for m in ('probes.dream', 'probes.onpolicy')])\n"
+    )
+    for args, loaded in ((["heatmap"], False), ([], True)):
+        result = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.splitlines()[-1] == str([loaded, loaded])
 
 
 def test_help_gives_each_command_its_docstrings_first_line_grouped_in_the_users_order():
