@@ -654,7 +654,7 @@ def test_results_are_keyed_by_the_normalisation_statistics_they_were_computed_wi
     run.normalization.write_text(json.dumps(statistics, indent=1))  # other bytes: another file
     plan = plan_evaluation(run, request)
     assert plan.existing is None and plan.replaces == "it was computed with other normalization.json"
-    assert plan.stale.startswith("normalization.json was ") and result.path.is_file()
+    assert plan.stale.startswith("it was trained with normalization.json ") and result.path.is_file()
     legacy = {**result.data, "settings": {k: v for k, v in result.settings.items() if k != "normalization_id"}}
     result.path.write_text(json.dumps(legacy))  # written before results recorded it: read as computed with this one
     assert plan_evaluation(run, request).existing == legacy

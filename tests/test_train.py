@@ -656,11 +656,13 @@ def test_a_checkpoint_built_on_a_retrained_one_is_stale_and_retrained_with_the_o
     assert stale_inputs(run, variant, sidecar) == "" and train_checkpoint(run.root, stage=2).skipped
     first = _checkpoint_id(run, "stage2")
     train_checkpoint(run.root, stage=1, restart=True)
-    assert stale_inputs(run, variant, sidecar).startswith(f"stage1 was {sidecar['metadata']['inputs']['stage1']}")
+    was = sidecar["metadata"]["inputs"]["stage1"]
+    assert stale_inputs(run, variant, sidecar).startswith(f"it read save {was} of stage1, which is now save")
     assert not train_checkpoint(run.root, stage=2).skipped and _checkpoint_id(run, "stage2") != first
     (aside,) = run.checkpoints.glob("stage2.replaced-*")
     assert json.loads((aside / "stage2.json").read_text())["checkpoint_id"] == first
     run.normalization.write_text(run.normalization.read_text() + "\n")  # other statistics file
-    assert "normalization.json was" in stale_inputs(run, variant, complete_checkpoint(run.root, "stage2"))
+    reason = stale_inputs(run, variant, complete_checkpoint(run.root, "stage2"))
+    assert reason.startswith("it was trained with normalization.json ")
     legacy = {**sidecar, "metadata": {k: v for k, v in sidecar["metadata"].items() if k != "inputs"}}
     assert stale_inputs(run, variant, legacy) == ""  # trained before inputs were recorded: its start point only

@@ -32,7 +32,7 @@ from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext
-from eva_lab.train.load import load_eva, stale_start
+from eva_lab.train.load import load_eva, stale_inputs, stale_start
 from eva_lab.train.pipeline import TrainingData, train_checkpoint, train_stage
 from eva_lab.train.stages import RefinerObjective, parse_variant
 from probes.onpolicy import Unit
@@ -496,9 +496,12 @@ def test_a_finetune_of_an_earlier_save_is_retrained_by_training_and_by_the_study
     old = load_eva(copy.root, "stage3-finetune")[1]
     train_checkpoint(copy.root, stage=3, restart=True, steps=3, seed=5, bf16=False)  # a new save of stage3
     new = load_eva(copy.root, "stage3")[1]["checkpoint_id"]
-    reason = stale_start(copy, parse_variant(3, "finetune"), old)
+    reason = stale_inputs(copy, parse_variant(3, "finetune"), old)
     was = old["metadata"]["init_from"]["checkpoint_id"]
-    assert was != new and reason == f"it was fine-tuned from save {was} of stage3, which is now save {new}"
+    assert was != new and reason == f"it read save {was} of stage3, which is now save {new}"
+    assert stale_start(copy, parse_variant(3, "finetune"), old) == (
+        f"it was fine-tuned from save {was} of stage3, which is now save {new}"
+    )
     assert training_done(copy, unit) == (False, f"retrained: {reason}")
     assert train_checkpoint(copy.root, stage=3, variant="finetune", steps=2, bf16=False).summary is not None
     assert load_eva(copy.root, "stage3-finetune")[1]["metadata"]["init_from"]["checkpoint_id"] == new

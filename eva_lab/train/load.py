@@ -119,7 +119,9 @@ def stale_inputs(run_dir: RunDir, variant: Variant, sidecar: dict[str, Any]) -> 
         return stale_start(run_dir, variant, sidecar)
     current = inputs(run_dir, variant)
     changed = [
-        f"{name} was {recorded.get(name)} when it trained, now {now}"
+        f"it was trained with {name} {recorded.get(name)}, which is now {now}"
+        if name == NORMALIZATION
+        else f"it read save {recorded.get(name)} of {name}, which is now save {now}"
         for name, now in current.items()
         if recorded.get(name) != now
     ]
