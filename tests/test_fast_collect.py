@@ -9,7 +9,8 @@ import pytest
 
 import eva_lab.data.collect as collect_module
 from eva_lab.data.demos import DemoFile
-from eva_lab.envs import Observation, Step, demo_seed
+from eva_lab.envs import demo_seed
+from tests.stand_ins import StandInEnv
 
 STEPS_TO_SUCCESS, MAX_STEPS, SETTLE = 3, 6, 1
 
@@ -19,37 +20,18 @@ def fails(seed: int) -> bool:
     return seed % 3 == 0
 
 
-class SeedEnv:
-    """Solved after ``STEPS_TO_SUCCESS`` steps unless :func:`fails` says so; then it runs to its limit."""
-
-    views = ("agentview", "eye_in_hand")
-    max_steps = MAX_STEPS
-
-    def __init__(self, task: str, resolution: int) -> None:
-        self.task, self.instruction, self.resolution, self.seed, self.t = task, "reach the goal", resolution, 0, 0
-        self.action_bounds = (-np.ones(4, np.float32), np.ones(4, np.float32))
-
-    def observation(self) -> Observation:
-        image = np.full((self.resolution, self.resolution, 3), self.t, np.uint8)
-        return Observation(images=dict.fromkeys(self.views, image), ee_pos=np.full(3, self.t), state=np.zeros(2))
-
-    def reset(self, seed: int) -> Observation:
-        self.seed, self.t = seed, 0
-        return self.observation()
-
-    def step(self, action: np.ndarray, observe: bool = True) -> Step:
-        self.t += 1
-        success = self.t >= STEPS_TO_SUCCESS and not fails(self.seed)
-        return Step(self.observation(), success, self.t >= MAX_STEPS)
-
-    def close(self) -> None:
-        pass
-
-
 @pytest.fixture
 def stand_in_collect(monkeypatch):
-    """``collect_demos`` with :class:`SeedEnv` and a constant expert in place of Meta-World's."""
-    monkeypatch.setattr(collect_module, "MetaWorldEnv", SeedEnv)
+    """``collect_demos`` with a :class:`StandInEnv` solved after ``STEPS_TO_SUCCESS`` steps unless the
+    start :func:`fails`, and a constant expert, in place of Meta-World's."""
+
+    def solved(seed: int, t: int, action) -> bool:
+        return t >= STEPS_TO_SUCCESS and not fails(seed)
+
+    def stand_in_env(task: str, resolution: int) -> StandInEnv:
+        return StandInEnv(task, solved, resolution, MAX_STEPS)
+
+    monkeypatch.setattr(collect_module, "MetaWorldEnv", stand_in_env)
     monkeypatch.setattr(collect_module, "expert", lambda task: lambda env: np.full(4, 0.5, np.float32))
     return collect_module.collect_demos
 

@@ -5,17 +5,14 @@ can be checked against a reference computed here (paper Sec. 3.6)."""
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
-import numpy as np
 import pytest
 import torch
 
-from eva_lab.envs import Observation, Step, eval_seed
+from eva_lab.envs import eval_seed
+from tests.stand_ins import SignAgent, StandInEnv
 from tests.test_evaluate import make_run
 
 EPISODES = 6
-ACTION_DIM = 4
 
 
 def solved(seed: int, refined: bool) -> bool:
@@ -23,35 +20,9 @@ def solved(seed: int, refined: bool) -> bool:
     return seed % 3 != 0 if refined else seed % 2 == 0
 
 
-class SeedEnv:
-    """Ends after the first step: a success exactly when :func:`solved` says so for the mode the action shows."""
-
-    def __init__(self, task: str, **_settings) -> None:
-        self.task, self.instruction, self.max_steps, self.seed = task, "reach", 8, 0
-        self.action_bounds = (-np.ones(ACTION_DIM, np.float32), np.ones(ACTION_DIM, np.float32))
-
-    def observation(self) -> Observation:
-        return Observation(images={}, ee_pos=np.zeros(3), state=np.zeros(1))
-
-    def reset(self, seed: int) -> Observation:
-        self.seed = seed
-        return self.observation()
-
-    def step(self, action: np.ndarray, observe: bool = True) -> Step:
-        return Step(self.observation() if observe else None, solved(self.seed, refined=action[0] > 0), True)
-
-    def close(self) -> None:
-        pass
-
-
-class ModeAgent:
-    """Acts +1 in refined mode and -1 in proposal mode (what :class:`SeedEnv` reads)."""
-
-    horizon, action_dim = 8, ACTION_DIM
-
-    def decide(self, observation, instruction, mode, steps, rounds, noise, refine=False, encoded=None, future=None):
-        sign = 1.0 if mode == "refined" else -1.0
-        return SimpleNamespace(actions=np.full((self.horizon, ACTION_DIM), sign, np.float32), timings_ms={"total": 1.0})
+def stand_in_env(task: str, **settings) -> StandInEnv:
+    """Solves a start at the first step exactly when :func:`solved` says so for the mode the action shows."""
+    return StandInEnv(task, lambda seed, t, action: solved(seed, refined=action[0] > 0))
 
 
 @pytest.fixture
@@ -61,8 +32,8 @@ def evaluated(tmp_path, monkeypatch):
     from eva_lab.agent import EvaAgent
     from eva_lab.eval.evaluate import EvalRequest, run_evaluation
 
-    monkeypatch.setattr(evaluate, "make_env", SeedEnv)
-    monkeypatch.setattr(EvaAgent, "from_run", lambda *args, **kwargs: ModeAgent())
+    monkeypatch.setattr(evaluate, "make_env", stand_in_env)
+    monkeypatch.setattr(EvaAgent, "from_run", lambda *args, **kwargs: SignAgent())
     torch.manual_seed(0)
     run = make_run(tmp_path / "run")
     results = {
