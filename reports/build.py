@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import base64
 import html
+import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -48,7 +49,7 @@ from eva_lab.eval.evaluate import load_result
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import git_commit
 from eva_lab.run import RunDir, atomic_write_text, read_json
-from eva_lab.stats import ALPHA, PAIRED, holm_family, p_text, verdict_text
+from eva_lab.stats import ALPHA, PAIRED, holm_family, p_text, paired_mde, verdict_text
 from eva_lab.validate import path_component
 from probes.common import FORMAT as PROBE_FORMAT
 from probes.common import open_run, short_commit
@@ -137,6 +138,20 @@ def number(x: float | None, digits: int = 4) -> str:
 def excludes_zero(paired: dict[str, Any]) -> bool:
     """Whether a bootstrap interval ``[low, high]`` of a continuous difference leaves out 0 (touching 0 does not)."""
     return paired["low"] > 0 or paired["high"] < 0
+
+
+def mde_text(pairs: Sequence[dict[str, Any]]) -> str:
+    """The smallest difference the table's exact McNemar tests detect with 80% power at their n and the
+    discordance they observed (pooled over ``pairs``; :func:`eva_lab.stats.paired_mde`)."""
+    n = min(p["n"] for p in pairs)
+    discordance = sum(p["only_a"] + p["only_b"] for p in pairs) / sum(p["n"] for p in pairs)
+    where = f"n = {n}, discordance {discordance:.2f}"
+    if discordance == 0:
+        return f"Power: no discordant pair ({where}), so no detectable difference can be estimated."
+    mde = paired_mde(n, discordance)
+    if math.isinf(mde):
+        return f"Power: at {where} not even every discordant pair one way is detected with 80% power."
+    return f"Smallest difference detectable with 80% power (exact McNemar, {where}): {100 * mde:.1f} points."
 
 
 def found(paired: dict[str, Any], p_holm: float | None) -> bool:
@@ -337,6 +352,8 @@ def _success_caption(files: tuple[Path, Path], refined: dict[str, Any], paired: 
         f"S={s['steps']} Euler steps, K={s['execute']} executed actions"
         + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
         + f". Files: eval/{files[0].name}, eval/{files[1].name}. "
+        + mde_text([paired["overall"]])
+        + " "
         + made_by(provenance, f"n = {paired['overall']['n']} paired episodes", prov["seeds"])
     )
 
@@ -609,6 +626,7 @@ def _ablation_caption(table: dict[str, Any], timing: bool, provenance: dict[str,
         + f". Episodes per task: {s['episodes_per_task']}, K={s['execute']}"
         + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
         + f". Training steps: {trained}. "
+        + (mde_text([r["vs_reference"]["overall"] for r in table["rows"] if "vs_reference" in r]) + " ")
         + (f"{table['note']}. " if table["note"] else "")
         + time_note
         + made_by(provenance, f"n = {first['success']['overall']['n']} episodes per cell", s["seeds"])
@@ -780,6 +798,8 @@ def _robustness_caption(data: dict[str, Any]) -> str:
         f"({', '.join(s['tasks'])}), K={s['execute']}, S={s['steps']}"
         + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
         + f"; scale: {s['chosen']}. Evaluated on {machines}. "
+        + mde_text([data["clean"]["difference"]["overall"]])
+        + " "
         + made_by(p, f"n = {n} paired episodes per cell", p.get("seeds"))
         + ". Perturbations: "
         + "; ".join(row["description"] for row in data["perturbed"])

@@ -116,6 +116,21 @@ def test_the_success_reading_follows_the_paired_numbers():
     assert line.endswith("the other 1 task(s) not distinguishable at n = 20.") and "reach-v3 -10.0" not in line
 
 
+def test_each_closed_loop_table_states_its_detectable_difference():
+    from eva_lab.stats import paired_mde, paired_power
+    from reports.build import mde_text
+
+    mde = paired_mde(80, 0.1)  # 3 + 5 discordant pairs of 80
+    assert mde_text([paired(0.0, -0.1, 0.1)]).endswith(
+        f"(exact McNemar, n = 80, discordance 0.10): {100 * mde:.1f} points."
+    )
+    assert paired_power(80, 0.1, mde) >= 0.8
+    pooled = mde_text([paired(0.0, -0.1, 0.1), paired(0.0, -0.1, 0.1, only_a=0, only_b=0)])
+    assert "n = 80, discordance 0.05" in pooled
+    assert "no discordant pair" in mde_text([paired(0.0, 0.0, 0.0, only_a=0, only_b=0)])
+    assert "not even every discordant pair one way" in mde_text([paired(0.0, -0.5, 0.5, n=10, only_a=0, only_b=1)])
+
+
 def test_distinguishable_only_when_the_adjusted_exact_test_rejects():
     from reports.build import excludes_zero, versus_text
 
