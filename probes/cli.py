@@ -273,7 +273,7 @@ def ablate(
 
 
 def _points(paired: dict) -> str:
-    """``+12.5 [-10.0, +35.0] p=0.63``: a paired difference in points, its bootstrap interval and McNemar p."""
+    """``+12.5 [-10.0, +35.0] p=0.63``: a paired difference in points, its paired interval and exact McNemar p."""
     o = paired["overall"]
     return f"{100 * o['difference']:+.1f} [{100 * o['low']:+.1f}, {100 * o['high']:+.1f}] p={o['mcnemar_p']:.2g}"
 
