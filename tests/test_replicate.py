@@ -286,3 +286,23 @@ def test_plan_without_seed_variance_is_one_seed_of_required_starts_and_says_it_i
     assert result.seed_variance is None and "eva-lab replicate" in result.seed_source
     with pytest.raises(ValueError, match="mde 0.2"):
         plan_comparison(run, mde=0.2)
+
+
+# -- the report's reading -------------------------------------------------------------------------
+def _comparison(differences: list[float], low: float, high: float, p_holm: float = 0.5) -> dict:
+    seeds = [{"overall": {"difference": d, "low": d - 0.1, "high": d + 0.1}, "p_holm": p_holm} for d in differences]
+    pooled = {"mean": float(np.mean(differences)), "low": low, "high": high}
+    return {"pooled": pooled, "seeds": seeds, "family": 2 * len(seeds), "variance": {"seed_share": 0.25}}
+
+
+def test_the_reading_calls_a_pooled_difference_only_when_its_hierarchical_interval_excludes_zero():
+    from reports.replicate import replicate_reading
+
+    held = replicate_reading("Stage 3 vs Stage 2", _comparison([0.2, 0.15, -0.05], 0.01, 0.3, p_holm=0.01))
+    assert held.startswith("Stage 3 vs Stage 2: +10.0 points, distinguishable across 3 training seeds")
+    assert "2 of 3 seeds point the same way, 2 alone distinguishable (Holm-adjusted over 6" in held
+    assert "25% of the spread of the per-start differences is the training seed, 75% the episodes" in held
+    covered = replicate_reading("x", _comparison([0.2, -0.2], -0.1, 0.1))
+    assert "not distinguishable across 2 training seeds" in covered and "0 alone distinguishable" in covered
+    one = replicate_reading("x", {**_comparison([0.1], -0.2, 0.4), "variance": None})
+    assert "needs two or more seeds" in one
