@@ -1,0 +1,62 @@
+"""The demo's pipeline in a second: ``demo()`` at the quick scale with a stand-in for the commands
+it runs, so the order of the steps, their run directory, the summary file and a failing step are
+checked without collecting or training anything (the real quick demo is in the slow tier)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import eva_lab.demo as demo_module
+from eva_lab.run import RunDir
+
+
+def run_demo(tmp_path, monkeypatch, failing: tuple[str, str] | None = None) -> tuple[RunDir, list]:
+    """Run the quick demo, recording each ``(command, args)``; the step ``failing`` (command, --stage) exits 1."""
+    calls = []
+
+    def stand_in(command: str, args: list[str]) -> int:
+        calls.append((command, list(args)))
+        return 1 if failing is not None and (command, stage(args)) == failing else 0
+
+    monkeypatch.setattr(demo_module, "run_command", stand_in)
+    run = RunDir(tmp_path / "run")
+    if failing is None:
+        assert demo_module.demo(run=run.root, quick=True, workers=1) == 0
+    else:
+        with pytest.raises(SystemExit, match="failed with exit 1"):
+            demo_module.demo(run=run.root, quick=True, workers=1)
+    return run, calls
+
+
+def stage(args: list[str]) -> str | None:
+    return args[args.index("--stage") + 1] if "--stage" in args else None
+
+
+def option(args: list[str], name: str) -> str | None:
+    return args[args.index(name) + 1] if name in args else None
+
+
+def test_the_quick_demo_runs_every_step_once_in_order_on_its_run(tmp_path, monkeypatch):
+    run, calls = run_demo(tmp_path, monkeypatch)
+    commands = [command for command, _ in calls]
+    assert commands[:3] == ["collect", "collect", "encode"] and commands[-1] == "report"
+    assert "--held-out" in calls[1][1] and "--held-out" not in calls[0][1]
+    assert [stage(args) for command, args in calls if command == "train"] == ["1", "2", "3"]
+    assert [option(args, "--mode") for command, args in calls if command == "eval"] == ["proposal", "refined"]
+    last_train = max(i for i, command in enumerate(commands) if command == "train")
+    assert all(i > last_train for i, command in enumerate(commands) if command in ("eval", "probe", "report"))
+    assert all(option(args, "--run") == str(run.root) for _, args in calls)
+    assert option(calls[0][1], "--episodes-per-task") == str(demo_module.QUICK.episodes_per_task)
+    summary = json.loads(run.demo_summary.read_text())
+    assert [step["status"] for step in summary["steps"]] == ["ok"] * len(calls)
+    assert run.config().name == demo_module.QUICK.preset
+
+
+def test_a_failed_step_stops_the_demo_and_the_summary_keeps_what_ran(tmp_path, monkeypatch):
+    run, calls = run_demo(tmp_path, monkeypatch, failing=("train", "2"))
+    assert calls[-1][0] == "train" and stage(calls[-1][1]) == "2"  # nothing after the failed step
+    steps = json.loads(run.demo_summary.read_text())["steps"]
+    assert [step["status"] for step in steps] == ["ok"] * (len(calls) - 1) + ["exit 1"]
+    assert steps[-1]["name"] == "train stage 2"
