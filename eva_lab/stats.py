@@ -11,7 +11,8 @@ rates (:func:`paired_difference_bounds`) is Bonett and Price's adjusted Wald int
 data (2012; one pseudo-pair added to each discordant cell), joined with 0 wherever the exact test
 does not reject. The join makes the interval and the test agree by construction in one direction
 (p >= 0.05 -> the interval covers 0); the other (p < 0.05 -> the interval leaves out 0) holds for
-every table with n <= 80 (tested), so a reading never shows an interval and a test that disagree.
+every table with n <= 320 (checked; the test covers n <= 80), so a reading never shows an interval
+and a test that disagree.
 Its coverage is checked by simulation in ``tests/test_stats.py`` (n = 80, success rates 0.5 / 0.75 /
 0.9, discordance 0.05 / 0.15 / 0.3, equal rates and 2:1 splits: >= 0.93 in every cell, <= 0.98 on
 average). Newcombe's hybrid score interval (1998, method 10), the usual recommendation, was tried and

@@ -49,7 +49,7 @@ from eva_lab.eval.evaluate import load_result
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import git_commit
 from eva_lab.run import RunDir, atomic_write_text, read_json
-from eva_lab.stats import ALPHA, PAIRED, holm_family, p_text, paired_mde, verdict_text
+from eva_lab.stats import PAIRED, distinguishable, holm_family, p_text, paired_mde, verdict_text
 from eva_lab.validate import path_component
 from probes.common import FORMAT as PROBE_FORMAT
 from probes.common import open_run, short_commit
@@ -155,8 +155,9 @@ def mde_text(pairs: Sequence[dict[str, Any]]) -> str:
 
 
 def found(paired: dict[str, Any], p_holm: float | None) -> bool:
-    """A paired success difference is a finding: its exact p, Holm-adjusted in a family, is below 0.05."""
-    return (paired["mcnemar_p"] if p_holm is None else p_holm) < ALPHA
+    """A paired success difference is a finding: its exact p, Holm-adjusted in a family, is below 0.05
+    (:func:`eva_lab.stats.distinguishable`)."""
+    return distinguishable(paired, p_holm)
 
 
 def n_text(counts: Sequence[int]) -> str:
