@@ -19,7 +19,7 @@ average). Newcombe's hybrid score interval (1998, method 10), the usual recommen
 dropped: it collapses to [0, 0] when no pair is discordant and covered 0.918 at rate 0.5, discordance
 0.05 and a 2:1 split. The percentile bootstrap of 0/1 pairs was dropped too: four discordant pairs
 all one way excluded 0 at n = 80 although the exact p is 0.125. No library ships either paired
-interval (statsmodels is not a dependency), so it is written here from the paper's formula.
+interval (statsmodels is not a dependency), so it is written here from the published formula.
 A verdict (:func:`distinguishable`, :func:`verdict_text`) follows the exact p, Holm-adjusted in a family.
 
 Resampling (:func:`cluster_bootstrap`, :func:`paired_mean_difference`, :func:`two_sample_bootstrap`):
@@ -40,7 +40,8 @@ McNemar test, computed exactly under one model: the discordance rate stays at th
 the difference moves the split of the discordant pairs (the number of discordant pairs is
 Binomial(n, discordance), the split Binomial(m, (1 + difference / discordance) / 2)).
 
-Every function refuses an empty sample with a ``ValueError``: a rate of no episodes is undefined.
+Every function refuses an empty sample with a ``ValueError`` (a rate of no episodes is undefined),
+except :func:`episode_means_interval`, which returns None when no episode recorded a value.
 """
 
 from __future__ import annotations
