@@ -1,15 +1,17 @@
 """Probes on synthetic data in seconds: the invariance probe's measurement (paper Sec. 4.3,
 Table "Action-invariance") on a random-weight world model of the tiny preset and synthetic
-episodes, with a model whose mask lets c_t see the actions as the control it must catch."""
+episodes, with a model whose mask lets c_t see the actions as the control it must catch; the
+failure anatomy on synthetic decision traces."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.model.world_model import WorldModel
-from probes import invariance
+from probes import anatomy, invariance
 from tests.test_train import dynamics_episodes, tiny_config
 
 
@@ -39,3 +41,45 @@ def test_the_probe_catches_current_tokens_that_see_the_actions():
     for comparison in result.comparisons:
         assert comparison.max_abs_diff > 0 and comparison.differing_frames == comparison.frames
     assert result.first_offender is not None
+
+
+def decision(episode: int, index: int, oracle_error: float) -> anatomy.DecisionTrace:
+    """A synthetic decision of episode ``episode`` (seed = episode) with the given oracle error."""
+    tokens = torch.zeros(3, 4)
+    return anatomy.DecisionTrace(
+        task="reach-v3",
+        episode=episode,
+        seed=episode,
+        index=index,
+        t=8 * index,
+        executed=8,
+        refinement=0.1 * index,
+        imagined=tokens,
+        true=tokens,
+        current_pooled=torch.zeros(4),
+        oracle_error=oracle_error,
+        copy_error=1.0,
+        imagined_norm=0.0,
+        true_norm=0.0,
+        current_norm=0.0,
+        displacement=0.0,
+        images={"agentview": np.zeros((2, 8, 8, 3), np.uint8)},
+    )
+
+
+def test_the_anatomy_traces_the_failed_episode_and_picks_its_worst_decisions():
+    errors = {0: [0.1, 0.2, 0.3], 1: [0.5, 0.9, 0.7, 0.4]}  # episode 1 fails
+    decisions = [decision(e, i, err) for e, values in errors.items() for i, err in enumerate(values)]
+    episodes = [
+        {"task": "reach-v3", "episode": e, "seed": e, "success": e == 0, "steps": 8 * len(v), "decisions": len(v)}
+        for e, v in errors.items()
+    ]
+    traces = anatomy.Traces(decisions, episodes, {}, {}, wall_s=0.0, view="agentview", decoder=False)
+    result = anatomy.anatomy(traces, worst=2)
+    assert (result.episodes, result.failed) == (2, 1)
+    [failed] = result.failed_episodes
+    assert (failed["episode"], failed["decisions"]) == (1, 4)
+    assert failed["max_oracle_error"] == 0.9 and failed["mean_oracle_error"] == pytest.approx(np.mean(errors[1]))
+    assert [(w["episode"], w["oracle_error"]) for w in result.worst] == [(1, 0.9), (1, 0.7)]
+    assert result.failed_minus_succeeded["failed_decisions"] == 4
+    assert result.figure.startswith("skipped")  # no decoder to draw the worst decisions with
