@@ -1,7 +1,7 @@
 """Probes on synthetic data in seconds: the invariance probe's measurement (paper Sec. 4.3,
 Table "Action-invariance") on a random-weight world model of the tiny preset and synthetic
 episodes, with a model whose mask lets c_t see the actions as the control it must catch; the
-failure anatomy on synthetic decision traces."""
+failure anatomy on synthetic decision traces; the interventions probe's loss and frames."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch
 
 from eva_lab.data.normalize import ActionNormalizer
 from eva_lab.model.world_model import WorldModel
-from probes import anatomy, invariance
+from probes import anatomy, interventions, invariance
 from tests.test_train import dynamics_episodes, tiny_config
 
 
@@ -83,3 +83,21 @@ def test_the_anatomy_traces_the_failed_episode_and_picks_its_worst_decisions():
     assert [(w["episode"], w["oracle_error"]) for w in result.worst] == [(1, 0.9), (1, 0.7)]
     assert result.failed_minus_succeeded["failed_decisions"] == 4
     assert result.figure.startswith("skipped")  # no decoder to draw the worst decisions with
+
+
+def test_the_interventions_masked_l1_counts_only_the_valid_steps_of_each_chunk():
+    chunk, target = torch.zeros(2, 3, 4), torch.ones(2, 3, 4)
+    target[0, 2] = 5.0
+    valid = torch.tensor([[True, True, False], [True, False, False]])
+    assert torch.equal(interventions.masked_l1(chunk, target, valid), torch.tensor([1.0, 1.0]))
+    valid[0, 2] = True
+    assert interventions.masked_l1(chunk, target, valid)[0].item() == pytest.approx((4 + 4 + 20) / 12)
+
+
+def test_the_interventions_frames_are_stage3s_index_set_evenly_subsampled():
+    config = tiny_config()
+    episodes = [dynamics_episodes(config, count=1, length=n, episode_seed=n)[0] for n in (5, 3)]
+    every = interventions.pick_frames(episodes, None)
+    assert every == [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1)]  # t <= T - 2 in each episode
+    assert interventions.pick_frames(episodes, 3) == [every[0], every[2], every[5]]
+    assert interventions.pick_frames(episodes, 10) == every
