@@ -76,6 +76,7 @@ def test_on_the_tiny_run_every_table_of_the_report_is_in_the_document(tiny_run, 
     from tests.fixtures_tiny_run import private_copy
 
     run = private_copy(tiny_run, tmp_path / "run")
+    assert main(["probe", "invariance", "--run", str(run)]) == 0
     report = build(run)
     text = results_markdown(report)
     tables = [b for b in report.blocks if isinstance(b, TableBlock)]
