@@ -125,7 +125,12 @@ def plan_comparison(run_dir: str | Path, mde: float = 0.05, max_seeds: int = 5) 
         seed_source = f"variance decomposition over {source}" if seed_variance is not None else ""
     else:
         (discordance, tasks, source), seed_variance, seed_source = _from_demo(run), None, ""
-    if discordance <= 0 or mde > discordance:
+    if discordance <= 0:
+        raise ValueError(
+            f"no start where Stage 2 and Stage 3 differ was measured ({source}), so the discordance the plan needs "
+            f"is unknown; evaluate more starts (`eva-lab replicate --run {run.root} --episodes-per-task N`)"
+        )
+    if mde > discordance:
         raise ValueError(
             f"mde {mde} is not a difference the measured discordance {discordance:.3f} ({source}) allows: a paired "
             "difference cannot exceed the share of discordant starts; expected 0 < mde <= the discordance"

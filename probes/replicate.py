@@ -26,7 +26,7 @@ from typing import Any
 
 from eva_lab.eval.seeds import compare_seeds
 from eva_lab.stats import holm
-from eva_lab.train.replicate import Replicate, found_replicates, train_replicates
+from eva_lab.train.replicate import Replicate, check_main_checkpoints, found_replicates, train_replicates
 from eva_lab.validate import choice, device, optional_positive_int, positive_int
 from probes.ablate import BRANCH_ROWS, Cell, checkpoint_sidecar, evaluate_cell
 from probes.common import open_run, provenance, write_result
@@ -134,6 +134,7 @@ def run_replicates(
 ) -> ReplicateResult:
     """Train the missing replicates, evaluate every finished one and write ``probes/replicate.json``."""
     run, config = open_run(run_dir)
+    check_main_checkpoints(run)
     scale = _scale(run, settings)  # checks the scale before any training
     start = time.perf_counter()
     training = train_replicates(run.root, settings.stage, settings.seeds, settings.compared, progress=progress)

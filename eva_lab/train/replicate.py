@@ -126,6 +126,13 @@ def replicate_recipe(run: RunDir, variant: Variant) -> dict[str, Any]:
     )
 
 
+def check_main_checkpoints(run: RunDir) -> None:
+    """``ValueError`` saying how to train ``stage2`` or ``stage3`` unless both are finished (seed 0 of every
+    replicate; checked before any training or evaluation)."""
+    for stage in (2, 3):
+        replicate_recipe(run, Variant(stage=stage))
+
+
 def train_replicates(
     run: str | Path,
     stage: int = 3,
@@ -145,8 +152,7 @@ def train_replicates(
 
     wanted = replicates(stage, seeds, variants)
     run_dir = RunDir(run)
-    for stage_of in (2, 3):
-        replicate_recipe(run_dir, Variant(stage=stage_of))  # both main checkpoints finished, before any training
+    check_main_checkpoints(run_dir)
     names = [n for n in dict.fromkeys(n for r in wanted for n in r.checkpoints) if n not in ("stage2", "stage3")]
     done = []
     for name in tqdm(names, desc="replicates", unit="checkpoint", disable=not progress):
