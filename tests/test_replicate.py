@@ -120,7 +120,7 @@ def test_two_seeds_train_different_weights_and_one_seed_twice_the_same_bits(seed
     assert any(not torch.equal(one[k], two[k]) for k in one) and any(not torch.equal(one[k], zero[k]) for k in one)
     meta, stage2_id = _sidecar(a, "stage3-seed-2")["metadata"], _sidecar(a, "stage2")["checkpoint_id"]
     assert meta["replicate"] == 2 and meta["seed"] == parse_variant(3, "seed-2").training_seed(a.config().train.seed)
-    assert meta["upstream"] == {"checkpoint": "stage2", "checkpoint_id": stage2_id}
+    assert meta["inputs"]["stage2"] == stage2_id  # the save of the Stage 2 it trained on
 
 
 def test_a_stage2_seed_trains_its_own_stage3_on_itself(seeded_runs):
@@ -132,8 +132,8 @@ def test_a_stage2_seed_trains_its_own_stage3_on_itself(seeded_runs):
     assert all(torch.equal(stage2[k], stage3[k]) for k in stage2)  # W and pi frozen from stage2-seed-1
     original = load_file(str(a.checkpoint("stage2")))
     assert any(not torch.equal(stage2[k], original[k]) for k in stage2 if k.startswith("policy."))
-    upstream = {"checkpoint": "stage2-seed-1", "checkpoint_id": _sidecar(a, "stage2-seed-1")["checkpoint_id"]}
-    assert _sidecar(a, "stage3-seed-1+stage2-seed-1")["metadata"]["upstream"] == upstream
+    inputs = _sidecar(a, "stage3-seed-1+stage2-seed-1")["metadata"]["inputs"]
+    assert "stage2" not in inputs and inputs["stage2-seed-1"] == _sidecar(a, "stage2-seed-1")["checkpoint_id"]
 
 
 def test_a_killed_seed_training_resumes_to_the_uninterrupted_weights(seeded_runs, monkeypatch):

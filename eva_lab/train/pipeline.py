@@ -41,7 +41,7 @@ from eva_lab.config import preset as load_preset
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer, load_or_fit
 from eva_lab.data.samplers import GroundedSource, Sampler, make_sampler
-from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint, set_aside, valid_sidecar
+from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint, set_aside
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
@@ -353,11 +353,6 @@ def _sampler(
     return make_sampler(variant.stage, frames, config, normalizer, seed, labelled=labelled, grounded=data.grounded)
 
 
-def _saved_as(run_dir: RunDir, name: str) -> dict[str, Any]:
-    """Checkpoint ``name`` by name and save (``checkpoint_id``), as a sidecar records what it was trained on."""
-    return {"checkpoint": name, "checkpoint_id": (valid_sidecar(run_dir.checkpoint(name)) or {}).get("checkpoint_id")}
-
-
 def _run_metadata(
     variant: Variant, config: EvaConfig, recipe: TrainConfig, ctx: DistContext, episodes: Sequence[Episode]
 ) -> dict[str, Any]:
@@ -422,8 +417,8 @@ def train_stage(
     loads it from the run). The checkpoint sidecar records the effective config (variant switches
     applied, ``train`` = ``recipe`` with the variant's training seed), stage, variant, proposal steps, step,
     final loss, wall time, the replicate (its ``seed-N``, 0 without), :meth:`TrainingData.metadata`,
-    ``init_from`` (the checkpoint and save a fine-tune started from) and ``upstream`` (the checkpoint and save
-    whose frozen modules Stages 2 and 3 train on).
+    ``init_from`` (the checkpoint and save a fine-tune started from) and ``inputs`` (every checkpoint it reads,
+    upstream and start point included, by save, and ``normalization.json``: :func:`~eva_lab.train.load.inputs`).
     """
     config = run_config(run_dir)
     if config is None:
@@ -441,8 +436,6 @@ def train_stage(
     init = start_point(run_dir, variant)
     if init is not None:  # in the identity too: a resume after that checkpoint changed is refused
         metadata["init_from"] = init
-    if variant.upstream_checkpoint is not None:  # the same for the checkpoint whose modules it trains on
-        metadata["upstream"] = _saved_as(run_dir, variant.upstream_checkpoint)
     metadata["inputs"] = inputs(run_dir, variant)  # every checkpoint it reads and normalization.json, by content
     return fit(
         objective,
