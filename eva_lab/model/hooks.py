@@ -19,13 +19,19 @@ Attention probabilities are only materialised while something listens to an
 So they are recorded only when asked for: by a name or pattern ending in ``attn_weights``, or
 with ``attention=True``.
 A module used on its own (a bare ``WorldModel``) has the same names without the prefix.
+
+Hook points can also write (:func:`patching`, :func:`run_with_patches`): an activation is
+replaced by a given tensor, by the tensors another run recorded (one per call, as
+:func:`capture` lists them), or by a function of the activation, so a probe can move
+information from one decision into another (activation patching) or along a direction
+(steering) without editing model code.
 """
 
 from __future__ import annotations
 
 import fnmatch
 import re
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 
 import torch
@@ -102,3 +108,58 @@ def run_with_cache(
     with capture(model, names, attention) as cache:
         result = fn()
     return result, cache
+
+
+Patch = torch.Tensor | Sequence[torch.Tensor] | Callable[[torch.Tensor], torch.Tensor]
+"""What replaces an activation: one tensor (every call), a list (the k-th call gets the k-th, as
+:func:`capture` records them) or a function of the activation."""
+
+
+def _replacement(name: str, patch: Patch, output: torch.Tensor, call: int) -> torch.Tensor:
+    if isinstance(patch, torch.Tensor):
+        value = patch
+    elif callable(patch):
+        value = patch(output)
+    else:
+        if call >= len(patch):
+            raise ValueError(f"patch for {name!r} holds {len(patch)} tensors; the hook point fired {call + 1} times")
+        value = patch[call]
+    if not isinstance(value, torch.Tensor) or value.shape != output.shape:
+        got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+        raise ValueError(f"patch for {name!r} must have the activation's shape {tuple(output.shape)}, got {got}")
+    return value.to(device=output.device, dtype=output.dtype)
+
+
+@contextmanager
+def patching(model: nn.Module, patches: Mapping[str, Patch]) -> Iterator[None]:
+    """Replace activations by exact name while the ``with`` block runs; hooks are removed afterwards.
+
+    Each value of ``patches`` is a :data:`Patch`; the replacement must have the activation's
+    shape. A name that is not a hook point raises ``ValueError`` listing what is available.
+    Patching an ``attn_weights`` point makes its module attend with the patched probabilities,
+    through the explicit softmax (as while recording it), not the fused kernel.
+    """
+    points = {name: m for name, m in model.named_modules() if isinstance(m, HookPoint)}
+    unknown = [name for name in patches if name not in points]
+    if unknown:
+        raise ValueError(f"no activation named {unknown[0]!r}; available: {_name_patterns(list(points))}")
+    handles = []
+    for name, patch in patches.items():
+        calls = [0]
+
+        def replace(_module, _inputs, output, name=name, patch=patch, calls=calls):
+            calls[0] += 1
+            return _replacement(name, patch, output, calls[0] - 1)
+
+        handles.append(points[name].register_forward_hook(replace))
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
+def run_with_patches(model: nn.Module, fn: Callable[[], object], patches: Mapping[str, Patch]) -> object:
+    """Call ``fn()`` with the activations named in ``patches`` replaced (:func:`patching`)."""
+    with patching(model, patches):
+        return fn()
