@@ -147,6 +147,15 @@ def test_a_killed_seed_training_resumes_to_the_uninterrupted_weights(seeded_runs
     _assert_same_checkpoint(a, b, "stage3-seed-3")
 
 
+def test_found_replicates_are_the_finished_current_ones_and_drop_one_trained_on_a_replaced_save(seeded_runs):
+    (a, _), episodes = seeded_runs
+    seeds = [(r.stage2_seed, r.stage3_seed) for r in found_replicates(a.root)]
+    assert seeds == [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1)]
+    assert [r.stage2_seed for r in found_replicates(a.root, ("", "no-future"))] == []  # no no-future trained
+    _train(a, 2, episodes, "seed-1", restart=True)  # a new save of stage2-seed-1: its Stage 3 is stale
+    assert [(r.stage2_seed, r.stage3_seed) for r in found_replicates(a.root)] == seeds[:-1]
+
+
 # -- the pooled comparison --------------------------------------------------------------------------
 def _result(path: Path, outcomes: list[int], checkpoint: str) -> Path:
     settings = {"format": FORMAT, "checkpoint": checkpoint, "mode": "refined", "steps": 1, "execute": 8, "rounds": 1}

@@ -28,7 +28,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from eva_lab.run import RunDir
-from eva_lab.train.load import complete_checkpoint, train_command
+from eva_lab.train.load import complete_checkpoint, stale_inputs, train_command
 from eva_lab.train.stages import Variant, parse_variant
 from eva_lab.validate import choice, int_in_range
 
@@ -166,7 +166,8 @@ def train_replicates(
 
 
 def found_replicates(run: str | Path, variants: Sequence[str] = ("",)) -> list[Replicate]:
-    """Every replicate of the Stage 3 ``variants`` whose checkpoints are all finished on disk, seed 0 first.
+    """Every replicate of the Stage 3 ``variants`` whose checkpoints are all finished on disk and current (none
+    trained on a save that has been replaced since, :func:`~eva_lab.train.load.stale_inputs`), seed 0 first.
 
     A Stage 3 seed k counts on the run's Stage 2 (``stage3-seed-k``), a Stage 2 seed j with its own Stage 3
     of seed j (``stage3-seed-j+stage2-seed-j``); other combinations are not replicates of this design.
@@ -181,4 +182,13 @@ def found_replicates(run: str | Path, variants: Sequence[str] = ("",)) -> list[R
         if chosen.seed is not None and chosen.stage2_seed in (None, chosen.seed):
             seeds.add((chosen.stage2_seed or 0, chosen.seed))
     found = [replicate(j, k, variants) for j, k in sorted(seeds)]
-    return [r for r in found if all(complete_checkpoint(run_dir.root, name) for name in r.checkpoints)]
+    return [r for r in found if all(_current(run_dir, name) for name in r.checkpoints)]
+
+
+def _current(run: RunDir, name: str) -> bool:
+    """Whether checkpoint ``name`` is finished and was trained on the saves now on disk."""
+    sidecar = complete_checkpoint(run.root, name)
+    if sidecar is None:
+        return False
+    stage, _, variant = name[len("stage") :].partition("-")
+    return not stale_inputs(run, parse_variant(int(stage), variant), sidecar)
