@@ -188,6 +188,18 @@ class RunDir:
         """``eval/.<file_name>.partial``: the finished episodes of an interrupted evaluation."""
         return self.eval / f".{path_component('evaluation file', file_name)}.partial"
 
+    def eval_videos(self, file_name: str) -> Path:
+        """``eval/videos/<result stem>/``: the episode videos of one evaluation and their ``videos.json``."""
+        return self.eval / "videos" / Path(path_component("evaluation file", file_name)).stem
+
+    def eval_video_index(self, file_name: str) -> Path:
+        """``eval/videos/<result stem>/videos.json``: which episodes were filmed, how, and their outcomes."""
+        return self.eval_videos(file_name) / "videos.json"
+
+    def eval_video(self, file_name: str, task: str, episode: int) -> Path:
+        """``eval/videos/<result stem>/<task>_<episode>.mp4``: one filmed episode."""
+        return self.eval_videos(file_name) / f"{path_component('task', task)}_{int(episode)}.mp4"
+
     @property
     def probes(self) -> Path:
         return self.root / "probes"

@@ -89,6 +89,8 @@ def evaluate(
     perturb: str = "",
     future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
     overwrite: bool = False,
+    videos: int = 0,
+    video_size: int | None = None,
 ) -> int:
     """Closed-loop success of a checkpoint on held-out seeded starts, written to RUN/eval/.
 
@@ -131,6 +133,11 @@ def evaluate(
             before file names carried every setting); the old file is kept as NAME.replaced-TIME.
             Without it such a file is refused; a result of an earlier save of the checkpoint is
             always replaced (and kept the same way), an up-to-date one always reused.
+        videos: Film the first VIDEOS episodes of every task as mp4 (0 .. episodes_per_task) into
+            RUN/eval/videos/<result name>/: camera views, the patch-norm map, the decoded imagined
+            future beside the real frame H steps later, and a text strip. Videos never change a result
+            or its file name; asked for an up-to-date result, its episodes are played again to film them.
+        video_size: Side in pixels of each video panel (16 .. 1024); default: the rendered resolution.
     """
     request = EvalRequest(
         checkpoint=checkpoint,
@@ -149,6 +156,8 @@ def evaluate(
         perturbation=perturb,
         future=future,
         overwrite=overwrite,
+        videos=videos,
+        video_size=video_size,
     )
     plan = plan_evaluation(run, request)
     console = Console()
@@ -157,4 +166,6 @@ def evaluate(
     console.print(success_table(result.data))
     if not result.reused:
         console.print(f"eval: wrote {result.path}")
+    if result.videos is not None:
+        console.print(f"eval: episode videos in {result.videos.parent} (listed in {result.videos.name})")
     return 0

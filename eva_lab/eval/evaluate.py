@@ -58,6 +58,7 @@ from eva_lab.config import EvaConfig
 from eva_lab.envs import EVAL_SEED_OFFSET, SPLITS, VALIDATION_SEED_OFFSET, eval_seed, make_env
 from eva_lab.envs.perturb import Perturbation
 from eva_lab.eval.rollout import MODES, EpisodeResult, RolloutSettings, episode_plan, run_episodes
+from eva_lab.eval.videos import film_episodes, unfilmed
 from eva_lab.futures import FUTURES, NEEDS_REFERENCES
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json, read_json
@@ -87,6 +88,9 @@ MAX_EPISODES_PER_TASK = VALIDATION_SEED_OFFSET - EVAL_SEED_OFFSET
 
 DEFAULT_EPISODES = 20
 """Episodes per task of the default request: its result's file name does not mention them."""
+
+MAX_VIDEO_SIZE = 1024
+"""The largest side, in pixels, of one panel of an episode video."""
 
 
 def checkpoint_name(spec: str, field: str = "checkpoint") -> str:
@@ -175,6 +179,8 @@ class EvalRequest:
     ``future`` is the refiner's future input (``eva_lab.futures.FUTURES``; ``imagined``: the paper's),
     on the same starts and flow noise, so the result pairs with the default one decision for decision.
     A task named twice is evaluated once (``tasks`` is a set; the order only orders the table).
+    ``videos`` films the first that many episodes of every task (``eva_lab.eval.videos``), each
+    panel ``video_size`` pixels square (None: the rendered resolution); neither is part of the result's identity.
     ``overwrite`` replaces a stored result of other settings under the same file name (a result
     written before names carried every setting); the old file is kept beside it.
     """
@@ -195,6 +201,8 @@ class EvalRequest:
     perturbation: str = ""
     future: str = "imagined"
     overwrite: bool = False
+    videos: int = 0
+    video_size: int | None = None
 
     def __post_init__(self) -> None:
         choice("mode", self.mode, MODES)
@@ -214,6 +222,9 @@ class EvalRequest:
         if self.max_steps is not None:
             count("max_steps", self.max_steps, MAX_EPISODE_STEPS, "MAX_EPISODE_STEPS; None: the environment's")
         flag("overwrite", self.overwrite)
+        int_in_range("videos", self.videos, 0, self.episodes_per_task, "episodes_per_task (episodes filmed per task)")
+        if self.video_size is not None:
+            int_in_range("video_size", self.video_size, 16, MAX_VIDEO_SIZE, "MAX_VIDEO_SIZE; None: the rendered size")
         checkpoint_name(self.checkpoint)
         if self.imagine_with:
             checkpoint_name(self.imagine_with, "imagine_with")
@@ -234,13 +245,15 @@ class EvalResult:
     """An evaluation on disk: ``data`` is the JSON content of ``path``.
 
     ``reused`` is true when ``path`` was already up to date (nothing rolled out);
-    ``resumed_episodes`` counts the episodes taken from an interrupted evaluation's partial file.
+    ``resumed_episodes`` counts the episodes taken from an interrupted evaluation's partial file;
+    ``videos`` is the ``videos.json`` of its episode videos (None: none asked for).
     """
 
     path: Path
     data: dict[str, Any]
     reused: bool = False
     resumed_episodes: int = 0
+    videos: Path | None = None
 
     @property
     def settings(self) -> dict[str, Any]:
@@ -729,11 +742,34 @@ def summarize(episodes: Sequence[EpisodeResult]) -> dict[str, Any]:
     return {"per_task": per_task, "overall": _task_summary(episodes)}
 
 
-def _roll_out(plan: EvalPlan) -> list[EpisodeResult]:
-    """Run the episodes the plan still lacks (saving each to the partial file) and return all, in plan order."""
+def _factories(plan: EvalPlan) -> tuple[functools.partial, functools.partial]:
+    """The plan's agent factory and environment factory (picklable, for worker processes)."""
     from eva_lab.agent import EvaAgent
+
+    request = plan.request
+    agent_factory = functools.partial(EvaAgent.from_run, plan.run.root, plan.name, request.device, request.imagine_with)
+    env_factory = functools.partial(
+        make_env,
+        resolution=plan.identity["env_resolution"],
+        max_steps=request.max_steps,
+        perturbation=request.perturbation,
+    )
+    return agent_factory, env_factory
+
+
+def _references(plan: EvalPlan, agent_factory: functools.partial) -> Any:
+    """The ``mean``/``shuffled`` futures when the plan's refiner reads one, else None."""
     from eva_lab.futures import reference_futures
 
+    return reference_futures(plan.run.root, agent_factory()) if plan.request.future in NEEDS_REFERENCES else None
+
+
+def _roll_out(plan: EvalPlan) -> tuple[list[EpisodeResult], Path | None]:
+    """Run the episodes the plan still lacks (saving each to the partial file) and return all, in plan order.
+
+    The episodes to film (``eva_lab.eval.videos``) are played first, in this process; the second
+    value is their ``videos.json`` (None: no videos asked for).
+    """
     request, finished = plan.request, plan.finished
 
     def save_partial(result: EpisodeResult) -> None:
@@ -742,27 +778,38 @@ def _roll_out(plan: EvalPlan) -> list[EpisodeResult]:
             plan.partial, {"settings": plan.identity, "episodes": [e.to_dict() for e in finished.values()]}
         )
 
-    agent_factory = functools.partial(EvaAgent.from_run, plan.run.root, plan.name, request.device, request.imagine_with)
-    missing = [key for key in plan.episodes if key not in finished]
-    references = None
-    if missing and request.future in NEEDS_REFERENCES:
-        references = reference_futures(plan.run.root, agent_factory())
+    factories = _factories(plan)
+    to_film = unfilmed(plan) if request.videos else []
+    missing = [key for key in plan.episodes if key not in finished and key not in to_film]
+    references = _references(plan, factories[0]) if missing or to_film else None
+    videos = film_episodes(plan, to_film, dict(finished), factories, references, save_partial) if to_film else None
     run_episodes(
         missing,
         plan.settings,
-        agent_factory=agent_factory,
-        env_factory=functools.partial(
-            make_env,
-            resolution=plan.identity["env_resolution"],
-            max_steps=request.max_steps,
-            perturbation=request.perturbation,
-        ),
+        *factories,
         workers=request.workers,
         on_result=save_partial,
         references=references,
     )
     order = {task: i for i, task in enumerate(plan.tasks)}
-    return sorted(finished.values(), key=lambda e: (order.get(e.task, len(order)), e.episode))
+    episodes = sorted(finished.values(), key=lambda e: (order.get(e.task, len(order)), e.episode))
+    return episodes, videos or _index(plan)
+
+
+def _index(plan: EvalPlan) -> Path | None:
+    """``videos.json`` of the plan's videos when they were asked for and are there."""
+    path = plan.run.eval_video_index(plan.path.name)
+    return path if plan.request.videos and path.is_file() else None
+
+
+def _film_stored(plan: EvalPlan) -> Path | None:
+    """Film the episodes of an up-to-date result that have no video yet (their outcomes checked against it)."""
+    to_film = unfilmed(plan) if plan.request.videos else []
+    if not to_film:
+        return _index(plan)
+    stored = {(e["task"], e["episode"]): e for e in plan.existing["episodes"]}
+    factories = _factories(plan)
+    return film_episodes(plan, to_film, stored, factories, _references(plan, factories[0]))
 
 
 def _perturbation_provenance(spec: str) -> dict[str, Any]:
@@ -829,12 +876,12 @@ def execute_plan(plan: EvalPlan) -> EvalResult:
     partial file (hidden, never read as a result).
     """
     if plan.existing is not None:
-        return EvalResult(plan.path, plan.existing, reused=True)
+        return EvalResult(plan.path, plan.existing, reused=True, videos=_film_stored(plan))
     if plan.unusable_partial is not None and plan.partial.is_file():
         os.replace(plan.partial, plan.set_aside)
     resumed = plan.resumed_episodes
     started = time.perf_counter()
-    episodes = _roll_out(plan)
+    episodes, videos = _roll_out(plan)
     data = {
         "run": plan.run.name,
         "settings": plan.identity,
@@ -846,7 +893,7 @@ def execute_plan(plan: EvalPlan) -> EvalResult:
         os.replace(plan.path, plan.replaced_as)
     atomic_write_json(plan.path, data)
     plan.partial.unlink(missing_ok=True)
-    return EvalResult(plan.path, data, resumed_episodes=resumed)
+    return EvalResult(plan.path, data, resumed_episodes=resumed, videos=videos)
 
 
 def run_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalResult:

@@ -1,0 +1,307 @@
+"""Episode videos: the one frame composer and mp4 writer of eval, the recorder and the dashboard.
+
+An episode is filmed as one frame per observed step t. Each view is a row of four panels: the
+camera image o_t; the patch-norm map (``probes.patch_norm``, paper Sec. 4.3) of the features of
+the frame the chunk in force was decided on, over that frame; the decoded imagination of that
+chunk's t+H consequence (``decoders``, the diagnostic decoder; paper Sec. 3.4); and the real frame
+H steps after the decision, once the episode reached it. A text strip under the rows names the
+task, t, the chunk index, the refinement size ||a_refined - a_proposal||_2 and the success so far.
+
+Whatever films an episode first describes it as a :class:`Tape` (eval from its decision events,
+:func:`tape_of_events`; the dashboard and the recorder from a session's episode,
+:func:`tape_of_episode`), and :func:`film` turns a tape into frames, so every video is drawn by
+one composer. :func:`write_video` writes them with OpenCV's ``VideoWriter``: H.264 (``avc1``)
+where the installed OpenCV can encode it, else MPEG-4 Part 2 (``mp4v``); the file says which.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg's own log would report each codec tried on stderr
+import cv2  # noqa: E402
+
+from dashboards.futures import decode  # noqa: E402
+from eva_lab.run import atomic_path  # noqa: E402
+from eva_lab.validate import positive_int  # noqa: E402
+from probes.patch_norm import heatmap_images  # noqa: E402
+
+CODECS = ("avc1", "mp4v")
+"""FourCC codes tried in order: H.264, then MPEG-4 Part 2 (which every opencv-python-headless build has)."""
+
+FPS = 20
+"""Frames per second of a written video (one frame per observed step)."""
+
+COLUMNS = ("o_t", "patch norm at decision", "imagined t+H", "real t+H")
+"""What the four panels of a view's row show."""
+
+_BLANK = (40, 40, 40)
+_TEXT = (235, 235, 235)
+
+
+@dataclass(frozen=True)
+class Shot:
+    """One decision of a tape: made at step ``t`` (chunk ``index``) from ``features`` ``(N, d_v)``.
+
+    ``imagined`` is the imagination of the chunk's t+H consequence ``(N, d_v)`` (None: not imagined,
+    e.g. a Stage 2 proposal), ``refinement`` its refinement size (None: no refiner ran).
+    """
+
+    t: int
+    index: int
+    features: torch.Tensor | None
+    imagined: torch.Tensor | None
+    refinement: float | None
+
+
+@dataclass
+class Tape:
+    """An episode to film: ``frames[t]`` the images ``{view: uint8 (R, R, 3)}`` of step t, ``success[t]`` after it."""
+
+    task: str
+    views: tuple[str, ...]
+    horizon: int
+    frames: list[dict[str, np.ndarray]] = field(default_factory=list)
+    success: list[bool] = field(default_factory=list)
+    shots: list[Shot] = field(default_factory=list)
+
+    def shot_at(self, t: int) -> Shot | None:
+        """The decision in force at step ``t`` (the last one made at or before it)."""
+        made = [shot for shot in self.shots if shot.t <= t]
+        return made[-1] if made else None
+
+
+@dataclass(frozen=True)
+class VideoFile:
+    """A written video: ``frames`` frames of ``width`` x ``height`` pixels at ``fps``, encoded with ``codec``."""
+
+    path: Path
+    frames: int
+    width: int
+    height: int
+    codec: str
+    fps: int = FPS
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "file": self.path.name,
+            "frames": self.frames,
+            "width": self.width,
+            "height": self.height,
+            "codec": self.codec,
+            "fps": self.fps,
+        }
+
+
+# -- tapes ---------------------------------------------------------------------------------------
+def _shot(index: int, t: int, decision: Any) -> Shot:
+    """A decision of the loop (``eva_lab.agent.AgentDecision``, or a stand-in without features) as a shot."""
+    model = getattr(decision, "decision", None)
+    future = getattr(model, "proposal_future", None)
+    return Shot(
+        t=t,
+        index=index,
+        features=getattr(decision, "features", None),
+        imagined=None if future is None else future[0].detach().cpu(),
+        refinement=getattr(decision, "refinement_size", None),
+    )
+
+
+def tape_of_events(task: str, views: tuple[str, ...], horizon: int, events: Sequence[Any]) -> Tape:
+    """The tape of one episode from its decision events (``eva_lab.loop.DecisionEvent``, every step rendered)."""
+    tape = Tape(task, tuple(views), horizon)
+    for event in events:
+        if not tape.frames:
+            tape.frames.append(event.observation.images)
+            tape.success.append(False)
+        tape.shots.append(_shot(event.index, event.t, event.decision))
+        for frame in event.frames:
+            if frame.observation is None:
+                raise ValueError("a filmed episode needs every step rendered (run it with render_frames=True)")
+            tape.frames.append(frame.observation.images)
+            tape.success.append(bool(frame.success))
+    return tape
+
+
+def tape_of_episode(episode: Any, views: tuple[str, ...], horizon: int) -> Tape:
+    """The tape of a dashboard session's episode (``dashboards.session.Episode``; its frames rendered)."""
+    tape = Tape(episode.task, tuple(views), horizon)
+    for frame in episode.frames:
+        if frame.images is None:
+            raise ValueError(f"step {frame.step} of {episode.name} has no images; seek to it to render it first")
+        tape.frames.append(frame.images)
+        tape.success.append(bool(frame.success))
+    for record in episode.decisions:
+        tape.shots.append(
+            Shot(record.step, record.index, record.features, record.proposal_future, record.refinement_size)
+        )
+    return tape
+
+
+# -- composing -----------------------------------------------------------------------------------
+def fit(image: np.ndarray, size: int) -> np.ndarray:
+    """``image`` resized to ``size`` x ``size`` (area averaging down, bilinear up)."""
+    if image.shape[0] == size and image.shape[1] == size:
+        return image
+    shrink = size < image.shape[0]
+    return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def blank(size: int, label: str) -> np.ndarray:
+    """A dark panel saying why it is empty."""
+    panel = np.full((size, size, 3), _BLANK, np.uint8)
+    cv2.putText(panel, label, (4, size // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.3, _TEXT, 1, cv2.LINE_AA)
+    return panel
+
+
+def text_strip(lines: Sequence[str], width: int, line_height: int = 14) -> np.ndarray:
+    """White lines of text on black, ``width`` pixels wide."""
+    strip = np.zeros((line_height * len(lines) + 4, width, 3), np.uint8)
+    for i, line in enumerate(lines):
+        y = line_height * (i + 1)
+        cv2.putText(strip, line, (4, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, _TEXT, 1, cv2.LINE_AA)
+    return strip
+
+
+def _grid(tokens: torch.Tensor, views: int) -> int:
+    """The patch grid g of ``(views * g * g, d)`` tokens."""
+    grid = int(round((tokens.shape[0] / views) ** 0.5))
+    if views * grid * grid != tokens.shape[0]:
+        raise ValueError(f"{tokens.shape[0]} tokens are not {views} square patch grids")
+    return grid
+
+
+@dataclass
+class _Decoded:
+    """Per shot: the patch-norm overlays and the decoded imagination (``{view: image}`` or None)."""
+
+    overlay: dict[int, dict[str, np.ndarray] | None]
+    imagined: dict[int, dict[str, np.ndarray] | None]
+
+
+def _decode_shots(tape: Tape, decoder) -> _Decoded:
+    views, overlay = tape.views, {}
+    for shot in tape.shots:
+        tokens = shot.features
+        if tokens is None or shot.t >= len(tape.frames):
+            overlay[shot.index] = None
+            continue
+        overlay[shot.index] = heatmap_images(tape.frames[shot.t], tokens, views, _grid(tokens, len(views)))
+    futures = {s.index: s.imagined for s in tape.shots if s.imagined is not None}
+    decoded = decode(decoder, futures, views) if decoder is not None else {}
+    return _Decoded(overlay, {shot.index: decoded.get(shot.index) for shot in tape.shots})
+
+
+def _caption(tape: Tape, t: int, shot: Shot | None) -> list[str]:
+    chunk = "-" if shot is None else str(shot.index)
+    size = "-" if shot is None or shot.refinement is None else f"{shot.refinement:.3f}"
+    solved = "yes" if any(tape.success[: t + 1]) else "no"
+    return [
+        f"{tape.task}   t={t}   chunk {chunk}   refinement {size}   success so far: {solved}",
+        " | ".join(COLUMNS) + f"  (H={tape.horizon})",
+    ]
+
+
+def compose(tape: Tape, t: int, decoded: _Decoded, size: int, decoder_missing: str) -> np.ndarray:
+    """The video frame of step ``t``: a row of :data:`COLUMNS` per view, then the text strip (uint8 RGB)."""
+    shot = tape.shot_at(t)
+    later_t = None if shot is None else shot.t + tape.horizon
+    rows = []
+    for view in tape.views:
+        overlay = None if shot is None else decoded.overlay.get(shot.index)
+        imagined = None if shot is None else decoded.imagined.get(shot.index)
+        cells = [
+            fit(tape.frames[t][view], size),
+            fit(overlay[view], size) if overlay else blank(size, "no features"),
+            fit(imagined[view], size) if imagined else blank(size, decoder_missing if shot else "no decision"),
+            fit(tape.frames[later_t][view], size)
+            if later_t is not None and later_t < len(tape.frames)
+            else blank(size, "not reached"),
+        ]
+        rows.append(np.concatenate(cells, axis=1))
+    body = np.concatenate(rows, axis=0)
+    return np.concatenate([body, text_strip(_caption(tape, t, shot), body.shape[1])], axis=0)
+
+
+def film(tape: Tape, decoder=None, size: int | None = None) -> list[np.ndarray]:
+    """Every frame of ``tape`` composed (:func:`compose`); ``size`` is a panel's side (None: the frames' own)."""
+    if not tape.frames:
+        raise ValueError(f"the episode of {tape.task} has no frames to film")
+    side = tape.frames[0][tape.views[0]].shape[0] if size is None else positive_int("size", size)
+    decoded = _decode_shots(tape, decoder)
+    missing = "no decoder" if decoder is None else "not imagined"
+    return [compose(tape, t, decoded, side, missing) for t in range(len(tape.frames))]
+
+
+# -- writing -------------------------------------------------------------------------------------
+def _open(path: Path, codec: str, width: int, height: int, fps: int) -> cv2.VideoWriter | None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), fps, (width, height))
+    return writer if writer.isOpened() else None
+
+
+def write_video(path: Path, frames: Sequence[np.ndarray], fps: int = FPS) -> VideoFile:
+    """Write RGB ``frames`` (uint8, one shape) to the mp4 ``path`` atomically, encoded with the first usable codec."""
+    path = Path(path)
+    if path.suffix != ".mp4":
+        raise ValueError(f"a video must be written to a .mp4 file, got {str(path)!r}")
+    if not frames:
+        raise ValueError(f"no frames to write to {path}")
+    height, width = frames[0].shape[:2]
+    with atomic_path(path) as tmp:
+        encoded = tmp.with_name(tmp.name + ".mp4")  # the container follows the file name's extension
+        try:
+            codec, writer = _writer(encoded, width, height, fps)
+            for frame in frames:
+                if frame.shape != frames[0].shape:
+                    raise ValueError(f"video frames must share one shape, got {frame.shape} and {frames[0].shape}")
+                writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            writer.release()
+            os.replace(encoded, tmp)
+        finally:
+            encoded.unlink(missing_ok=True)
+    return VideoFile(path, len(frames), width, height, codec, fps)
+
+
+def _writer(path: Path, width: int, height: int, fps: int) -> tuple[str, cv2.VideoWriter]:
+    for codec in _codecs():
+        writer = _open(path, codec, width, height, fps)
+        if writer is not None:
+            return codec, writer
+    raise ValueError(f"OpenCV {cv2.__version__} cannot open an mp4 writer with any of {CODECS} for {path}")
+
+
+@cache
+def _codecs() -> tuple[str, ...]:
+    """:data:`CODECS` that open a writer on this machine (tried once per process)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        usable = []
+        for codec in CODECS:
+            writer = _open(Path(folder) / f"probe-{codec}.mp4", codec, 16, 16, FPS)
+            if writer is not None:
+                writer.release()
+                usable.append(codec)
+    return tuple(usable)
+
+
+def read_video(path: Path) -> list[np.ndarray]:
+    """Every frame of a video as uint8 RGB (OpenCV's ``VideoCapture``)."""
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    try:
+        while True:
+            ok, frame = capture.read()
+            if not ok:
+                return frames
+            frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+    finally:
+        capture.release()
