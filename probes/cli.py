@@ -470,3 +470,5 @@ COMMANDS = {
     "exposure": "probes.exposure:command",
     "onpolicy": "probes.onpolicy:command",
 }
+    "gradients": "probes.gradients:command",
+    "sanity": "probes.sanity:command",
