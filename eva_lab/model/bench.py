@@ -211,6 +211,39 @@ def _print_table(result: BenchResult) -> None:
     )
 
 
+def _print_train_table(result) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    title = f"eva-lab bench --train: Stage {result.stage} update, preset {result.preset} (ms per update)"
+    table = Table(title=title)
+    table.add_column("phase")
+    table.add_column("ms", justify="right")
+    table.add_column("share", justify="right")
+    total = sum(v for k, v in result.phase_ms.items() if k != "python")
+    for phase, ms in result.phase_ms.items():
+        table.add_row(phase, f"{ms:.2f}", f"{ms / total:.0%}" if total > 0 else "-")
+    console = Console()
+    console.print(table)
+    console.print(
+        f"{result.samples_per_s:.1f} samples/s (median update {result.update_ms:.1f} ms, batch {result.batch}, "
+        f"bf16 {result.bf16}), {result.trainable / 1e6:.2f}M of {result.parameters / 1e6:.2f}M parameters "
+        f"trained, {result.threads} thread(s) on {result.device}; python is the part of the phases above "
+        "that no operator accounts for"
+    )
+
+
+def _bench_training(preset: str, stage: int, repeats: int, warmup: int, threads: int, batch: int, json: bool) -> int:
+    from eva_lab.train.profile import profile_training
+
+    result = profile_training(stage, preset, repeats, warmup, threads, batch if batch > 1 else None)
+    if json:
+        print(jsonlib.dumps(result.to_dict()))
+    else:
+        _print_train_table(result)
+    return 0
+
+
 def bench(
     preset: Literal["tiny", "small", "paper"] = "small",
     steps: int = 5,
@@ -220,8 +253,14 @@ def bench(
     threads: int = 1,
     json: bool = False,
     device: str = "cpu",
+    train: bool = False,
+    stage: Literal[1, 2, 3] = 1,
 ) -> int:
     """Time one ω-EVA decision per phase, naive path versus fast path (cached keys and values).
+
+    With ``--train``: profile ``repeats`` training updates of ``--stage`` instead (samples/s and
+    the time per phase: data, forward, backward, clip, optimizer and Python overhead), with
+    the preset's training batch unless ``--batch`` is above 1; CPU only.
 
     The naive path runs two full world-model passes and recomputes K/V at each Euler step; the
     fast path runs the current branch once and caches its K/V.
@@ -240,7 +279,11 @@ def bench(
         threads: torch intra-op threads (torch.set_num_threads).
         json: print one JSON object instead of a table.
         device: torch device to run on (cpu, cuda, cuda:1, ...).
+        train: profile training updates of ``stage`` instead of timing decisions.
+        stage: the training stage ``--train`` profiles (1 world model, 2 policy, 3 refiner).
     """
+    if train:
+        return _bench_training(preset, stage, repeats, warmup, threads, batch, json)
     try:
         result = benchmark_decision(preset, steps, batch, repeats, warmup, threads, device)
     except NotEnoughMemory as err:

@@ -8,6 +8,7 @@ to ``min_lr``), forward under optional bfloat16 autocast, backward, gradient cli
 
 Choices:
 
+* AdamW runs fused on CPU and CUDA (:data:`FUSED_ADAMW_DEVICES`).
 * Weight decay applies to the weights of linear layers only; biases, norms, positional
   embeddings and learned queries are not decayed (:func:`parameter_groups`).
 * ``batch_size`` is per process; under ``torchrun`` the global batch is ``batch_size x
@@ -43,6 +44,7 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
+from torch.profiler import record_function
 from tqdm.auto import tqdm
 
 from eva_lab.config import TrainConfig, differences
@@ -61,6 +63,12 @@ from eva_lab.validate import positive_int
 
 STATE_FORMAT = "eva-lab/train-state/v1"
 RESTART_HINT = "start this stage over with --restart"
+UPDATE_PHASES = ("data", "forward", "backward", "clip", "optimizer")
+"""The profiler ranges one update is split into, in order (``eva-lab bench --train``)."""
+FUSED_ADAMW_DEVICES = ("cpu", "cuda")
+"""Devices whose AdamW step runs as one fused kernel over all parameters: the same update up to
+float rounding (a few 1e-7 relative), and on a CPU over ten times faster than the per-parameter
+loop, whose Python overhead dominated the optimizer phase."""
 
 
 class BatchSampler(Protocol):
@@ -187,7 +195,10 @@ class _Trainer:
         objective.to(ctx.device).train()
         self.trainable = {name: p for name, p in objective.named_parameters() if p.requires_grad}
         self.optimizer = torch.optim.AdamW(
-            parameter_groups(objective, recipe.weight_decay), lr=recipe.lr, betas=recipe.betas
+            parameter_groups(objective, recipe.weight_decay),
+            lr=recipe.lr,
+            betas=recipe.betas,
+            fused=ctx.device.type in FUSED_ADAMW_DEVICES or None,
         )
         self.noise = torch.Generator(device=ctx.device).manual_seed(derive_seed(recipe.seed, "noise", ctx.rank))
         self.model: nn.Module = objective
@@ -281,14 +292,18 @@ class _Trainer:
         lr = learning_rate(self.step, self.steps, self.recipe)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        batch = _to_device(self.sampler.sample(self.recipe.batch_size), self.ctx.device)
+        with record_function("data"):
+            batch = _to_device(self.sampler.sample(self.recipe.batch_size), self.ctx.device)
         autocast = torch.autocast(self.ctx.device.type, dtype=torch.bfloat16) if self.recipe.bf16 else nullcontext()
-        with autocast:
+        with record_function("forward"), autocast:
             loss, parts = self.model(batch, self.noise)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(list(self.trainable.values()), self.recipe.grad_clip)
-        self.optimizer.step()
+        with record_function("backward"):
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        with record_function("clip"):
+            grad_norm = torch.nn.utils.clip_grad_norm_(list(self.trainable.values()), self.recipe.grad_clip)
+        with record_function("optimizer"):
+            self.optimizer.step()
         self.step += 1
         metrics.add(loss, parts, grad_norm)
 
