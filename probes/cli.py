@@ -469,6 +469,8 @@ COMMANDS = {
     "linear": "probes.linear:command",
     "exposure": "probes.exposure:command",
     "onpolicy": "probes.onpolicy:command",
+    "gradients": "probes.gradients:command",
+    "sanity": "probes.sanity:command",
 }
     "gradients": "probes.gradients:command",
     "sanity": "probes.sanity:command",
