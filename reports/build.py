@@ -147,7 +147,7 @@ def mde_text(pairs: Sequence[dict[str, Any]]) -> str:
     discordance = sum(p["only_a"] + p["only_b"] for p in pairs) / sum(p["n"] for p in pairs)
     where = f"n = {n}, discordance {discordance:.2f}"
     if discordance == 0:
-        return f"Power: no discordant pair ({where}), so no detectable difference can be estimated."
+        return f"Power: no discordant pair ({where}), so the difference detectable with 80% power is unknown."
     mde = paired_mde(n, discordance)
     if math.isinf(mde):
         return f"Power: at {where} not even every discordant pair one way is detected with 80% power."

@@ -42,6 +42,7 @@ from reports.build import (
     TableBlock,
     load_probe,
     made_by,
+    mde_text,
     paired_cell,
     rate_cell,
     reading,
@@ -88,13 +89,18 @@ def _versus(cell: dict[str, Any], name: str, p_holm: float | None = None) -> str
     return "reference" if paired is None else paired_cell(paired, p_holm)
 
 
-def _points(cells: list[dict[str, Any]], i: int, name: str, against: str) -> str:
-    """``+5.0 points [-2.5, +12.5] against X, not distinguishable at n = 80 (p = 0.34, Holm-adjusted ...)``:
-    cell ``i`` against reference ``name``, its p adjusted over the column of ``cells``."""
-    paired, family = cells[i]["vs"].get(name), _families(cells)[name]
+def _points(paired: dict[str, Any] | None, against: str, p_holm: float | None = None, family: int = 1) -> str:
+    """``+5.0 points [-2.5, +12.5] against X, not distinguishable at n = 80 (exact McNemar p = 0.34)``
+    (:func:`reports.build.versus_text`); the p Holm-adjusted over a ``family`` when given."""
     if paired is None:
         return f"the same evaluation as {against}"
-    return versus_text(paired, against, family.get(i), len(family))
+    return versus_text(paired, against, p_holm, family)
+
+
+def _column_points(cells: list[dict[str, Any]], i: int, name: str, against: str) -> str:
+    """:func:`_points` of cell ``i`` against reference ``name``, its p adjusted over that column of ``cells``."""
+    family = _families(cells)[name]
+    return _points(cells[i]["vs"].get(name), against, family.get(i), len(family))
 
 
 def _rate(success: dict[str, Any]) -> str:
@@ -126,9 +132,9 @@ def success_reading(table: dict[str, Any]) -> str:
         cell, cells = onpolicy[split], [row[split] for row in table["rows"]]
         parts.append(
             f"On the {split} starts Stage 3 fine-tuned with on-policy data solves {_rate(cell['success'])}: "
-            f"{_points(cells, 3, 'control', 'the control fine-tuned on its own data')}, "
-            f"{_points(cells, 3, 'stage3', 'the offline Stage 3')} and "
-            f"{_points(cells, 3, 'proposal', 'the Stage 2 proposal')}; its mean refinement size is "
+            f"{_column_points(cells, 3, 'control', 'the control fine-tuned on its own data')}, "
+            f"{_column_points(cells, 3, 'stage3', 'the offline Stage 3')} and "
+            f"{_column_points(cells, 3, 'proposal', 'the Stage 2 proposal')}; its mean refinement size is "
             f"{_size(cell['refinement'])} against {_size(offline[split]['refinement'])} offline and "
             f"{_size(control[split]['refinement'])} for the control."
         )
@@ -357,11 +363,20 @@ NOTES = {
 """What each table's caption says about its quantities."""
 
 
+def _power(name: str, table: dict[str, Any]) -> str:
+    """The success table's detectable difference (:func:`reports.build.mde_text`) over its paired comparisons."""
+    if name != "success":
+        return ""
+    cells = [row[split] for row in table["rows"] for split in table["splits"]]
+    pairs = [cell["vs"][ref] for cell in cells for ref in REFERENCES if cell["vs"].get(ref) is not None]
+    return mde_text(pairs) + " " if pairs else ""
+
+
 def _table(name: str, table: dict[str, Any], data: dict[str, Any]) -> TableBlock:
     rows_of, reading_of = FORMATTERS[name]
     headers, rows = rows_of(table)
     samples = _samples(name, table, data["evaluation"])
-    caption = f"{TITLES[name]}. {NOTES[name]} " + made_by(data["provenance"], samples, SEEDS)
+    caption = f"{TITLES[name]}. {NOTES[name]} " + _power(name, table) + made_by(data["provenance"], samples, SEEDS)
     return TableBlock(headers, rows, caption, reading_of(table))
 
 

@@ -303,7 +303,7 @@ def test_the_readings_follow_the_numbers(studied):
     )
     assert (
         "+35.0 points" in read
-        and "interval excludes 0" in read.split("against the offline Stage 3")[1].split(" and ")[0]
+        and ", distinguishable (Holm-adjusted p = " in read.split("against the offline Stage 3")[1].split(" and ")[0]
     )
     against = {name: table["rows"][i]["test"]["file"] for i, name in enumerate(("proposal", "stage3", "control"))}
     table["rows"][3]["test"] = O.eval_cell(run, write_eval(run, "worse", 11), against)
@@ -335,6 +335,7 @@ def test_the_report_section_renders_the_stored_study(studied):
     tables = report.blocks[2:]
     assert [t.caption.split(". ")[0] for t in tables] == list(TITLES.values())
     assert tables[0].reading == success_reading(result.tables["success"]) and len(tables[0].rows) == 4
+    assert "80% power" in tables[0].caption  # its power, from its n and discordance
     assert all(t.reading for t in tables) and not report.missing
     world_model = tables[3]
     assert [row[0] for row in world_model.rows] == [label for _, label, _, _ in O.WM_ROWS]
