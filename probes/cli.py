@@ -472,5 +472,3 @@ COMMANDS = {
     "gradients": "probes.gradients:command",
     "sanity": "probes.sanity:command",
 }
-    "gradients": "probes.gradients:command",
-    "sanity": "probes.sanity:command",
