@@ -924,6 +924,9 @@ def build(run_dir: Path) -> Report:
     from reports.replicate import replicate_section  # here, like reports.drift
 
     replicate_section(report)
+    from reports.causal import causal_sections  # here, like reports.drift
+
+    causal_sections(report)
     return report
 
 

@@ -1,0 +1,86 @@
+"""The report's sections on the maps themselves: gradient attributions and their sanity checks.
+
+:func:`causal_sections` appends two sections to a :class:`reports.build.Report`: the gradient
+attributions of the refined chunk (``probes/gradients.json``: integrated gradients and saliency
+shares per input group next to the refiner's attention shares, :func:`probes.gradients.gradient_rows`)
+and the cascading randomisation checks of every map (``probes/sanity.json``,
+:func:`probes.sanity.sanity_rows`), with a section of its own for the maps that do not change
+when the model's weights are re-drawn. Each table carries its reading; a result that is not on
+disk is listed as missing with the command that makes it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from probes.gradients import gradient_reading, gradient_rows
+from probes.sanity import MAPS, SURVIVES, sanity_reading, sanity_rows
+from reports.build import Heading, Missing, Paragraph, Report, TableBlock, load_probe, made_by, reading
+
+
+def _frames(data: dict[str, Any]) -> str:
+    return f"n = {data['frames']['frames']} decisions at {data['frames']['source']} ({data['episodes']} episodes)"
+
+
+def gradients_section(report: Report) -> None:
+    """Integrated gradients and saliency of the refined chunk per input group (or a missing entry)."""
+    report.add(Heading("Which input moves the refined chunk? Gradient attributions"))
+    command = f"eva-lab probe gradients --run {report.run.root}"
+    data = load_probe(report.run, "gradients")
+    if data is None:
+        report.add(Missing("gradient attributions", command))
+        return
+    with reading([report.run.probe_result("gradients")], "gradient attribution result", command):
+        headers, rows = gradient_rows(data)
+        caption = (
+            "Share of the absolute token attributions on each input group of the refiner, for F = the refined "
+            "chunk's displacement from the baseline's chunk along the direction it moved (baseline: c_t = 0, the "
+            f"world model's feature mean as future, the mean action as proposal; IG with {data['settings']['steps']} "
+            "Gauss-Legendre steps). The attention row: the proposal queries' share in the last refiner layer of the "
+            "same decisions. Intervals: 95% percentile bootstrap over episodes. "
+            + made_by(data["provenance"], _frames(data))
+        )
+        report.add(TableBlock(headers, rows, caption, gradient_reading(data)))
+
+
+def sanity_section(report: Report) -> None:
+    """The cascading randomisation check of every map, and the flagged maps in a section of their own."""
+    report.add(Heading("Are the maps about the model? Cascading parameter randomisation"))
+    command = f"eva-lab probe sanity --run {report.run.root}"
+    data = load_probe(report.run, "sanity")
+    if data is None:
+        report.add(Missing("map sanity checks", command))
+        return
+    with reading([report.run.probe_result("sanity")], "sanity check result", command):
+        headers, rows = sanity_rows(data)
+        caption = (
+            "Stage k re-draws the parameters of the top k modules a map reads (Gaussian with each tensor's mean and "
+            "std), from the output down to the input projections; each frame's map is compared with the trained "
+            "model's by Spearman rank correlation; the last row is the encoder-only control (the c_t map against the "
+            "encoder features' own patch norms). Intervals: 95% percentile bootstrap over episodes. "
+            + made_by(data["provenance"], _frames(data))
+        )
+        report.add(TableBlock(headers, rows, caption, sanity_reading(data)))
+        _flagged(report, data)
+
+
+def _flagged(report: Report, data: dict[str, Any]) -> None:
+    report.add(Heading("Maps that do not change with the model", level=3))
+    if not data["flagged"]:
+        report.add(Paragraph("No map stayed correlated with the trained map once every module it reads was re-drawn."))
+        return
+    for name in data["flagged"]:
+        last = data["checks"][name]["stages"][-1]["correlation"]
+        report.add(
+            Paragraph(
+                f"{MAPS[name]}: rank correlation {last['mean']:.2f} [{last['low']:.2f}, {last['high']:.2f}] with the "
+                f"trained map after re-drawing every module it reads (flag at >= {SURVIVES}); it describes the input "
+                "more than the model, and its readings elsewhere in this report should be taken as such."
+            )
+        )
+
+
+def causal_sections(report: Report) -> None:
+    """Append the gradient-attribution and sanity-check sections to ``report``."""
+    gradients_section(report)
+    sanity_section(report)
