@@ -58,22 +58,25 @@ def replicate_reading(name: str, comparison: dict[str, Any]) -> str:
         )
     else:
         verdict = f"{name}: not distinguishable across {k} training seeds (the hierarchical interval covers 0)"
-    same_sign = sum(1 for s in seeds if (s["overall"]["difference"] > 0) == (pooled["mean"] > 0))
+    signs = [s["overall"]["difference"] for s in seeds]
+    higher, lower = sum(d > 0 for d in signs), sum(d < 0 for d in signs)
     found = sum(1 for s in seeds if s["p_holm"] < 0.05 and (s["overall"]["low"] > 0 or s["overall"]["high"] < 0))
     return (
-        f"{verdict}; {same_sign} of {k} seeds point the same way, {found} alone distinguishable "
+        f"{verdict}; per seed B is higher in {higher}, lower in {lower}, equal in {k - higher - lower}; "
+        f"{found} alone distinguishable "
         f"(Holm-adjusted over {comparison['family']} per-seed comparisons); {variance_text(comparison['variance'])}."
     )
 
 
 def _caption(comparison: dict[str, Any], data: dict[str, Any]) -> str:
-    scale = data["scale"]
+    scale, starts, seeds = data["scale"], comparison["starts"], len(comparison["seeds"])
+    method = comparison["seeds"][0]["overall"]["method"]
     return (
-        f"B = {comparison['b']}, A = {comparison['a']}, each replicate on the same {comparison['starts']} seeded test "
-        f"starts and flow noise (K = {scale['execute']}, time limit {scale['max_steps'] or 'the environment'}). "
-        "Per seed: Newcombe interval and exact McNemar p; pooled: mean over seeds, 95% percentile bootstrap over "
-        "seeds, then starts within each seed. Stage 3 seeds share the run's Stage 2. "
-        + made_by(data["provenance"], f"n = {comparison['starts']} starts x {len(comparison['seeds'])} seeds", "rows")
+        f"B = {comparison['b']}, A = {comparison['a']}, each replicate on the same {starts} seeded test starts and "
+        f"flow noise (K = {scale['execute']}, time limit {scale['max_steps'] or 'the environment'}). Per seed: exact "
+        f"McNemar p and the interval ({method}); pooled: mean over seeds, 95% percentile bootstrap over seeds, then "
+        "starts within each seed. Stage 3 seeds share the run's Stage 2. "
+        + made_by(data["provenance"], f"n = {starts} starts", f"{seeds} training (a row each)")
     )
 
 

@@ -309,7 +309,7 @@ def test_the_reading_calls_a_pooled_difference_only_when_its_hierarchical_interv
 
     held = replicate_reading("Stage 3 vs Stage 2", _comparison([0.2, 0.15, -0.05], 0.01, 0.3, p_holm=0.01))
     assert held.startswith("Stage 3 vs Stage 2: +10.0 points, distinguishable across 3 training seeds")
-    assert "2 of 3 seeds point the same way, 2 alone distinguishable (Holm-adjusted over 6" in held
+    assert "per seed B is higher in 2, lower in 1, equal in 0; 2 alone distinguishable (Holm-adjusted over 6" in held
     assert "25% of the spread of the per-start differences is the training seed, 75% the episodes" in held
     covered = replicate_reading("x", _comparison([0.2, -0.2], -0.1, 0.1))
     assert "not distinguishable across 2 training seeds" in covered and "0 alone distinguishable" in covered
