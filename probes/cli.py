@@ -2,9 +2,9 @@
 
 ``COMMANDS`` is the entry point of the ``probe`` command group (``pyproject.toml``); each
 function's signature is its flags. A probe whose command lives in its own module is named by
-``"module:function"``, which the dispatcher imports only when that command runs. Each command is a thin wrapper (docs/architecture.md,
-"Commands and entry points"): the probe module's ``run_probe`` measures, writes
-``runs/NAME/probes/<probe>.json`` (and its figure) and returns its typed result without printing;
+``"module:function"``, which the dispatcher imports only when that command runs. Each command is a
+thin wrapper (docs/architecture.md, "Commands and entry points"): the probe module's ``run_probe``
+measures, writes ``runs/NAME/probes/<probe>.json`` (and its figure) and returns its typed result without printing;
 the command prints that result as a table and returns the exit status. The probe modules are
 imported only when their command runs.
 """
@@ -425,7 +425,8 @@ def verify(
         decoder_cache: Root of the decoder cache (overrides $EVA_LAB_DECODER_CACHE; default
             ~/.cache/eva-lab/decoders); a run's own decoder comes first (draws the worst decisions).
     """
-    from probes.verify import VerifySettings, closed_loop_rows, run_probe
+    from probes.verify import VerifySettings, run_probe
+    from probes.verify_table import closed_loop_rows
 
     settings = VerifySettings(
         futures=futures,

@@ -39,10 +39,11 @@ from eva_lab.eval.evaluate import EvalPlan, EvalRequest, EvalResult, check_reque
 from eva_lab.futures import FUTURES
 from eva_lab.model.checkpoint import require_checkpoint
 from eva_lab.run import RunDir
-from eva_lab.stats import distinguishable, episode_means_interval, holm_family, interval_text
+from eva_lab.stats import episode_means_interval
 from eva_lab.validate import choice, device, non_negative_int, optional_positive_int, positive_int
 from probes.common import FORMAT, open_run, provenance, save_figure, write_result
 from probes.robustness import RobustnessSettings, Scale, choose_scale
+from probes.verify_table import PROPOSAL
 
 CHECKPOINT = "stage3"
 """The refiner whose Verify step is probed (its proposal is the frozen Stage 2 policy's)."""
@@ -50,9 +51,6 @@ CHECKPOINT = "stage3"
 PARTS = ("closed_loop", "interventions", "distributions", "consequence", "attribution")
 """The probe's parts, in the order they run (``distributions`` also writes ``anatomy`` and the visited states
 that ``consequence`` revisits)."""
-
-PROPOSAL = "proposal"
-"""The closed-loop row of the executed proposal (Stage 2), the reference of every future."""
 
 
 @dataclass(frozen=True)
@@ -198,61 +196,6 @@ def closed_loop(run: RunDir, settings: VerifySettings, progress: bool = True) ->
         "seeds": imagined.data.get("provenance", {}).get("seeds"),
         "reused": sorted(cell for cell, result in results.items() if result.reused),
     }
-
-
-def closed_loop_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Table of the closed-loop part: success, paired change against imagined, refinement size and change."""
-    headers = ["refiner reads", "success (95% CI)", "n", "vs imagined (points, 95% CI)", "McNemar p (Holm)",
-               "refinement ||a_ref - a_prop||", "change vs default"]  # fmt: skip
-    rows, adjusted = [], _family(data)
-    for row in data["rows"]:
-        rate, paired = row["success"], row.get("vs_imagined")
-        holm_text = "" if adjusted.get(row["future"]) is None else f" ({adjusted[row['future']]:.3g})"
-        label = "proposal (Stage 2, executed)" if row["future"] == PROPOSAL else row["future"]
-        rows.append(
-            [
-                label,
-                f"{rate['rate']:.1%} [{rate['low']:.1%}, {rate['high']:.1%}]",
-                str(rate["n"]),
-                "-" if paired is None else _points(paired),
-                "-" if paired is None else f"{paired['mcnemar_p']:.3g}{holm_text}",
-                "-" if row["future"] == PROPOSAL else interval_text(row["refinement"], missing="not recorded"),
-                interval_text(row["change"], missing="-") if row["future"] not in (PROPOSAL, "imagined") else "-",
-            ]
-        )
-    return headers, rows
-
-
-def closed_loop_reading(data: dict[str, Any]) -> str:
-    """One sentence from the closed-loop rows: which future changes success and how far the refinement moves."""
-    rows, adjusted = {row["future"]: row for row in data["rows"]}, _family(data)
-    imagined = rows["imagined"]["success"]
-    parts = []
-    for future, row in rows.items():
-        paired = row.get("vs_imagined")
-        if future not in adjusted:
-            continue
-        verdict = (
-            f"{_points(paired)} points"
-            if distinguishable(paired, adjusted[future])
-            else f"not distinguishable at n = {paired['n']}"
-        )
-        change = row["change"]["mean"]
-        parts.append(f"{future} {verdict}" + ("" if change is None else f" (chunk moves {change:.2f})"))
-    family = f" (exact p, Holm-adjusted over {len(adjusted)} comparisons)" if len(adjusted) > 1 else ""
-    head = f"With the imagined future Stage 3 solves {imagined['rate']:.1%} (n = {imagined['n']}); against it{family}, "
-    return head + "; ".join(parts) + "." if parts else head.split("; against it")[0] + "."
-
-
-def _family(data: dict[str, Any]) -> dict[str, float | None]:
-    """Each future compared with the imagined one (a family): its Holm-adjusted exact p, by future."""
-    compared = [r for r in data["rows"] if r["future"] not in (PROPOSAL, "imagined") and r.get("vs_imagined")]
-    return dict(zip((r["future"] for r in compared), holm_family([r["vs_imagined"] for r in compared])))
-
-
-def _points(paired: dict[str, Any]) -> str:
-    d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    return f"{d:+.1f} [{low:+.1f}, {high:+.1f}]"
 
 
 # -- the probe -----------------------------------------------------------------------------------

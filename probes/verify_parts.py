@@ -22,6 +22,7 @@ from probes import consequence as consequence_module
 from probes import interventions as interventions_module
 from probes.common import save_figure
 from probes.simulate import StatePoint
+from probes.verify_table import closed_loop_reading, closed_loop_rows
 
 if TYPE_CHECKING:
     from probes.verify import VerifySettings
@@ -153,8 +154,6 @@ def seeds(part: str, data: dict[str, Any]) -> str:
 
 
 def _tables() -> dict[str, tuple[Callable, Callable, Callable]]:
-    from probes.verify import closed_loop_reading, closed_loop_rows
-
     return {
         "closed_loop": (closed_loop_rows, closed_loop_reading, _closed_loop_samples),
         "interventions": (

@@ -103,9 +103,8 @@ def test_mujoco_gl_is_set_in_one_place_before_any_module_imports_mujoco():
 SOURCE_PACKAGES = ("eva_lab", "decoders", "probes", "reports", "dashboards")
 REMAINING_CYCLES = {
     "reports.build": "the report's sections import its blocks while build() imports the sections",
-    "probes.verify": "the Verify step's parts read its closed-loop table while it runs the parts",
 }
-"""The cycles still held together by function-level imports, each named by one of its modules."""
+"""The cycle still held together by function-level imports, named by one of its modules."""
 
 
 def _module_files() -> dict[str, Path]:

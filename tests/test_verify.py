@@ -9,7 +9,8 @@ import pytest
 
 from eva_lab.futures import FUTURES
 from eva_lab.run import RunDir
-from probes.verify import PARTS, VerifySettings, closed_loop_reading, episode_bootstrap, run_probe
+from probes.verify import PARTS, VerifySettings, episode_bootstrap, run_probe
+from probes.verify_table import closed_loop_reading
 from tests.fixtures_tiny_run import private_copy
 
 SMALL = VerifySettings(episodes_per_task=1, max_steps=16, max_frames=12, points=2, candidates=4, attention_frames=6)
