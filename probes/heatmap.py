@@ -124,6 +124,7 @@ def shares(scores: np.ndarray, classes: np.ndarray) -> dict[str, float]:
     masks["interaction"] = masks["robot"] | masks["objects"]
     for name, mask in masks.items():
         pixels = torch.from_numpy(mask.astype(np.float64))[None, None]
+        # torch, not skimage.measure.block_reduce: adaptive pooling also covers grids that do not divide the image
         coverage = F.adaptive_avg_pool2d(pixels, (grid, grid))[0, 0].numpy()
         out[f"{name}_mass"] = float((weights * coverage).sum())
         out[f"{name}_area"] = float(mask.mean())

@@ -7,15 +7,18 @@ camera overlay all call these functions, so they draw the same map of the same q
 world model's c_t), view-major and row-major within a view, as the encoders emit them. Norms
 are computed in float64. For drawing, each view's map is min-max normalised on its own (so two
 views, or two kinds of tokens with different scales, stay readable side by side), bilinearly
-upsampled to the image and blended over it; measurements use the raw norms.
+upsampled to the image and coloured through OpenCV (``cv2.resize``, ``cv2.applyColorMap``) and
+blended over it; measurements use the raw norms.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
-from matplotlib import colormaps
+
+COLORMAPS = {"inferno": cv2.COLORMAP_INFERNO, "magma": cv2.COLORMAP_MAGMA, "viridis": cv2.COLORMAP_VIRIDIS}
+"""The colour maps a map can be drawn with (OpenCV's tables of matplotlib's maps, 256 levels)."""
 
 
 def patch_activation(tokens: torch.Tensor | np.ndarray, views: int, grid: int) -> np.ndarray:
@@ -36,10 +39,12 @@ def normalised(scores: np.ndarray) -> np.ndarray:
 
 
 def upsample(scores: np.ndarray, height: int, width: int | None = None) -> np.ndarray:
-    """A ``(g, g)`` map bilinearly upsampled to ``(height, width)`` (square when ``width`` is None)."""
-    x = torch.from_numpy(np.ascontiguousarray(scores, dtype=np.float32))[None, None]
-    size = (height, height if width is None else width)
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)[0, 0].numpy()
+    """A ``(g, g)`` map bilinearly upsampled to ``(height, width)`` (square when ``width`` is None).
+
+    OpenCV's ``INTER_LINEAR``: half-pixel centres and the edge repeated, torch's bilinear with ``align_corners=False``.
+    """
+    size = (height if width is None else width, height)
+    return cv2.resize(np.ascontiguousarray(scores, dtype=np.float32), size, interpolation=cv2.INTER_LINEAR)
 
 
 def overlay(image: np.ndarray, scores: np.ndarray, alpha: float = 0.5, cmap: str = "inferno") -> np.ndarray:
@@ -47,8 +52,11 @@ def overlay(image: np.ndarray, scores: np.ndarray, alpha: float = 0.5, cmap: str
 
     Returns float64 RGB in [0, 1] (matplotlib's ``imshow`` input); ``alpha`` is the map's weight.
     """
+    if cmap not in COLORMAPS:
+        raise ValueError(f"cmap must be one of {sorted(COLORMAPS)}, got {cmap!r}")
     height, width = image.shape[:2]
-    heat = colormaps[cmap](np.clip(upsample(normalised(scores), height, width), 0, 1))[..., :3]
+    levels = np.round(np.clip(upsample(normalised(scores), height, width), 0, 1) * 255).astype(np.uint8)
+    heat = cv2.applyColorMap(levels, COLORMAPS[cmap])[..., ::-1] / 255.0  # OpenCV's colours are BGR
     return np.clip((1 - alpha) * image / 255.0 + alpha * heat, 0, 1)
 
 
