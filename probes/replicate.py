@@ -112,8 +112,11 @@ def _evaluate(run: Any, replicate: Replicate, scale: Any) -> dict[str, str]:
     }
 
 
-def _comparisons(files: list[dict[str, str]], replicates: list[Replicate], variants: tuple[str, ...], n_boot: int):
-    """Stage 3 vs Stage 2 and every variant vs Stage 3, per seed and pooled; per-seed p-values Holm-adjusted."""
+def replicate_comparisons(
+    files: list[dict[str, str]], replicates: list[Replicate], variants: tuple[str, ...], n_boot: int
+) -> dict[str, Any]:
+    """Stage 3 vs Stage 2 and every variant vs Stage 3 (``files``: each replicate's row label -> result file), per
+    seed and pooled; every per-seed exact p is Holm-adjusted over all of them (one family)."""
     labels = [r.label for r in replicates]
     pairs = {f"Stage 3 vs {STAGE2_LABEL}": (STAGE2_LABEL, "Stage 3")}
     pairs |= {f"{variant_label(v)} vs Stage 3": ("Stage 3", variant_label(v)) for v in variants}
@@ -142,7 +145,7 @@ def run_replicates(
     replicates = found_replicates(run.root, settings.compared)
     files = [_evaluate(run, r, scale) for r in replicates]
     evaluated_s = time.perf_counter() - start - trained_s
-    comparisons = _comparisons(files, replicates, settings.variants, settings.n_boot)
+    comparisons = replicate_comparisons(files, replicates, settings.variants, settings.n_boot)
     rows = [
         {"label": r.label, "stage2_seed": r.stage2_seed, "stage3_seed": r.stage3_seed, "files": f}
         for r, f in zip(replicates, files, strict=True)

@@ -315,3 +315,27 @@ def test_the_reading_calls_a_pooled_difference_only_when_its_hierarchical_interv
     assert "not distinguishable across 2 training seeds" in covered and "0 alone distinguishable" in covered
     one = replicate_reading("x", {**_comparison([0.1], -0.2, 0.4), "variance": None})
     assert "needs two or more seeds" in one
+
+
+def test_the_comparisons_pair_each_replicate_rows_and_holm_adjust_over_every_per_seed_comparison(tmp_path):
+    from eva_lab.stats import holm
+    from probes.replicate import replicate_comparisons
+
+    rng = np.random.default_rng(1)
+    labels = ("Stage 2 (no refiner)", "Stage 3", "w/o imagined future")
+    files = [
+        {
+            label: str(_result(tmp_path / f"{seed}-{i}.json", rng.random(30) < 0.3 + 0.2 * i, label))
+            for i, label in enumerate(labels)
+        }
+        for seed in range(3)
+    ]
+    out = replicate_comparisons(files, replicates(3, 3, ("", "no-future")), ("no-future",), n_boot=500)
+    assert list(out) == ["Stage 3 vs Stage 2 (no refiner)", "w/o imagined future vs Stage 3"]
+    headline, no_future = out.values()
+    assert [row["a"]["file"] for row in headline["seeds"]] == [f["Stage 2 (no refiner)"] for f in files]
+    assert [row["b"]["file"] for row in no_future["seeds"]] == [f["w/o imagined future"] for f in files]
+    rows = headline["seeds"] + no_future["seeds"]
+    assert [row["p_holm"] for row in rows] == holm([row["overall"]["mcnemar_p"] for row in rows])
+    assert headline["family"] == no_future["family"] == 6
+    assert [row["label"] for row in headline["seeds"]] == [r.label for r in replicates(3, 3)]
