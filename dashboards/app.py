@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 import sys
 import threading
 import time
@@ -43,6 +44,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
+import cv2
 import numpy as np
 import viser
 
@@ -66,6 +68,7 @@ from dashboards.session import (
     ee_path,
     open_session,
 )
+from dashboards.video import write_episode
 from eva_lab.envs.base import EVAL_SEED_OFFSET
 from eva_lab.envs.perturb import CATEGORIES, LEVELS, Perturbation
 from eva_lab.futures import FUTURES
@@ -134,7 +137,9 @@ def image_column(images: list[np.ndarray], gap: int = 2) -> np.ndarray:
 def enlarge(image: np.ndarray, size: int = DISPLAY_SIZE) -> np.ndarray:
     """Nearest-neighbour upscaling by a whole factor so a small camera image shows at about ``size`` px."""
     factor = max(1, size // max(image.shape[:2]))
-    return np.repeat(np.repeat(image, factor, axis=0), factor, axis=1) if factor > 1 else image
+    if factor == 1:
+        return image
+    return cv2.resize(image, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
 
 
 def _rgb(name: str) -> str:
@@ -185,6 +190,12 @@ class Dashboard:
             self.play_button = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
             self.step_button = gui.add_button("Single step", icon=viser.Icon.PLAYER_TRACK_NEXT)
             self.speed = gui.add_slider("Speed (decisions/s)", 0.5, 30.0, 0.5, 10.0)
+            self.save_button = gui.add_button(
+                "Save episode as mp4",
+                icon=viser.Icon.MOVIE,
+                disabled=self.run is None,
+                hint="the episode on screen as RUN/videos/<episode>.mp4, drawn like `eva-lab eval --videos`",
+            )
         with gui.add_folder("Decision"):
             self.k = gui.add_slider(
                 "Execution prefix K", 1, config.action.horizon, 1, min(session.settings.execute, config.action.horizon)
@@ -236,6 +247,7 @@ class Dashboard:
         self.play_button.on_click(lambda _: self._set_playing(not self.playing.is_set()))
         self.step_button.on_click(lambda _: self._call(self._advance))
         self.dream_button.on_click(lambda _: self._call(self._dream))
+        self.save_button.on_click(lambda _: self._call(self._save_video))
         for handle in (self.k, self.euler, self.execute, self.rounds, self.future):
             handle.on_update(lambda _: self._call(self._apply_settings))
         self.source.on_update(lambda _: self._call(self._choose_source))
@@ -376,6 +388,21 @@ class Dashboard:
         self.session.reset(self.task.value, int(self.seed.value))
         self.source.value = LIVE
         self.render()
+
+    def save_video(self) -> Path:
+        """Write the episode on screen as ``RUN/videos/<episode>.mp4`` (``dashboards.video``); returns the path."""
+        return self._call(self._save_video).result()
+
+    def _save_video(self) -> Path:
+        if self.run is None:
+            raise ValueError("this dashboard has no run directory to save videos into")
+        episode = self.session.render_all(self.session.episode)
+        name = re.sub(r"[^A-Za-z0-9_.+-]+", "-", episode.name).strip("-.") or "episode"
+        path = RunDir(self.run).episode_video(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_episode(episode, path, self.config.vision.views, self.config.action.horizon, self.decoder)
+        self.status.content = f"saved {path}"
+        return path
 
     def _set_playing(self, playing: bool) -> None:
         (self.playing.set if playing else self.playing.clear)()

@@ -102,6 +102,7 @@ def record(
     perturb: str = "",
     future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
     decoder_cache: Path | None = None,
+    mp4: Path | None = None,
 ) -> int:
     """Roll out EPISODES episodes of run RUN and write the dashboard's streams to a rerun recording.
 
@@ -127,17 +128,21 @@ def record(
             one round of a refiner with a future branch.
         decoder_cache: Root of the decoder cache whose decoder draws the imagined futures (overrides
             $EVA_LAB_DECODER_CACHE; default ~/.cache/eva-lab/decoders); a run's own decoder comes first.
+        mp4: An existing folder that also receives every episode as TASK_SEED.mp4, drawn like `eva-lab eval
+            --videos` (camera views, patch-norm map, decoded imagination beside the real frame H steps later).
     """
     from dashboards.recorder import record_rollouts
     from eva_lab.loop import DecisionSettings
 
     settings = DecisionSettings(mode=execute, execute=k, steps=steps, rounds=rounds, refine=True, future=future)
     done = record_rollouts(
-        run, out, episodes, task, seed, checkpoint, settings, max_steps, device, perturb or None, decoder_cache
+        run, out, episodes, task, seed, checkpoint, settings, max_steps, device, perturb or None, decoder_cache, mp4
     )
     under = f" under {done.perturbation}" if done.perturbation else ""
     print(
         f"eva-lab record: {done.episodes} episode(s){under}, {done.decisions} decisions, "
         f"{done.successes} successful, refiner reading the {done.future} future -> {out}"
     )
+    for video in done.videos:
+        print(f"eva-lab record: wrote {video}")
     return 0

@@ -41,6 +41,7 @@ import rerun as rr
 
 from dashboards.futures import decode, load_run_decoder
 from dashboards.session import COLORS, DecisionRecord, Episode, Frame, check_request, ee_path, load_agent, session_on
+from dashboards.video import write_episode
 from eva_lab.envs.base import EVAL_SEED_OFFSET
 from eva_lab.envs.perturb import Perturbation
 from eva_lab.loop import DecisionSettings
@@ -144,6 +145,7 @@ class Recording:
     successes: int
     perturbation: str | None = None
     future: str = "imagined"
+    videos: tuple[Path, ...] = ()
 
 
 def check_recording_path(out: Path, flag: str = "--out") -> Path:
@@ -177,6 +179,7 @@ def record_rollouts(
     device: str = "cpu",
     perturbation: Perturbation | str | None = None,
     decoder_cache: Path | None = None,
+    mp4: Path | None = None,
 ) -> Recording:
     """Roll out ``episodes`` live episodes of ``run`` (seeds ``seed``, ``seed + 1``, ...) into a rerun file ``out``.
 
@@ -186,10 +189,14 @@ def record_rollouts(
     is that evaluation's episode i; ``decoder_cache`` is the decoder cache's root (default: the user
     cache). ``settings.future`` is the future the refiner reads (``mean`` and
     ``shuffled`` build the run's reference futures first). Every input is checked before the agent is loaded, and the
-    file is created only after it is, so a rejected or failed recording leaves no ``.rrd`` behind.
+    file is created only after it is, so a rejected or failed recording leaves no ``.rrd`` behind. ``mp4``, an
+    existing folder, also receives every episode as ``<task>_<seed>.mp4``, drawn like `eva-lab eval --videos`
+    (``dashboards.video``).
     """
     positive_int("episodes", episodes)
     out = check_recording_path(out)
+    if mp4 is not None and not Path(mp4).is_dir():
+        raise ValueError(f"--mp4 {str(mp4)!r} must be an existing folder to write the episode videos into")
     checkpoint = check_request(run, task, seed, settings, checkpoint, max_steps, device, perturbation)
     config = RunDir(Path(run)).config()
     decoder = load_run_decoder(run, decoder_cache)
@@ -198,7 +205,14 @@ def record_rollouts(
     session = None
     try:
         session = session_on(agent, run, task, seed, settings, max_steps, [recorder], perturbation)
-        successes = _roll_out(session, episodes, seed)
+        videos: list[Path] = []
+
+        def film(episode: Episode) -> None:
+            if mp4 is not None:
+                path = Path(mp4) / f"{episode.task}_{episode.seed}.mp4"
+                videos.append(write_episode(episode, path, config.vision.views, agent.horizon, decoder).path)
+
+        successes = _roll_out(session, episodes, seed, film)
     except BaseException:
         if session is not None:
             session.close()
@@ -207,16 +221,17 @@ def record_rollouts(
     session.close()
     recorder.close()
     under = None if session.perturbation is None else str(session.perturbation)
-    return Recording(out, episodes, session.decisions_made, successes, under, session.settings.future)
+    return Recording(out, episodes, session.decisions_made, successes, under, session.settings.future, tuple(videos))
 
 
-def _roll_out(session, episodes: int, seed: int) -> int:
-    """Run ``episodes`` live episodes to their end; returns how many succeeded."""
+def _roll_out(session, episodes: int, seed: int, ended) -> int:
+    """Run ``episodes`` live episodes to their end, each handed to ``ended``; returns how many succeeded."""
     successes = 0
     for episode in range(episodes):
         if episode:
             session.reset(seed=seed + episode)
         while not session.ended:
             session.step()
+        ended(session.live)
         successes += any(frame.success for frame in session.live.frames)
     return successes

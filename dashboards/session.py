@@ -686,6 +686,13 @@ class Session:
             observed = self.agent.encode_observation(episode.frames[later].observation).features
         return self._record(decision, chunks, "expert", taken, frame, observed, settings)
 
+    def render_all(self, episode: Episode) -> Episode:
+        """``episode`` with the images of every frame, those never shown rendered from their stored states."""
+        for frame in episode.frames:
+            if frame.images is None:
+                frame.images = self._replay_scene(episode, frame.step).set_state(frame.state).images
+        return episode
+
     # -- what the panels show -----------------------------------------------------------
     def frame_tokens(self, frame: Frame, kind: str) -> torch.Tensor:
         """Encoder features I ``(N, d_v)`` (``kind="features"``) or c_t ``(N, d)`` (``"c_t"``) of a frame."""

@@ -23,16 +23,14 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
-os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg's own log would report each codec tried on stderr
-import cv2  # noqa: E402
-
-from dashboards.futures import decode  # noqa: E402
-from eva_lab.run import atomic_path  # noqa: E402
-from eva_lab.validate import positive_int  # noqa: E402
-from probes.patch_norm import heatmap_images  # noqa: E402
+from dashboards.futures import decode
+from eva_lab.run import atomic_path
+from eva_lab.validate import positive_int
+from probes.patch_norm import heatmap_images
 
 CODECS = ("avc1", "mp4v")
 """FourCC codes tried in order: H.264, then MPEG-4 Part 2 (which every opencv-python-headless build has)."""
@@ -280,16 +278,22 @@ def _writer(path: Path, width: int, height: int, fps: int) -> tuple[str, cv2.Vid
 
 @cache
 def _codecs() -> tuple[str, ...]:
-    """:data:`CODECS` that open a writer on this machine (tried once per process)."""
+    """:data:`CODECS` that open a writer on this machine (tried once per process, the failures kept off stderr)."""
     import tempfile
 
-    with tempfile.TemporaryDirectory() as folder:
-        usable = []
-        for codec in CODECS:
-            writer = _open(Path(folder) / f"probe-{codec}.mp4", codec, 16, 16, FPS)
-            if writer is not None:
-                writer.release()
-                usable.append(codec)
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # read when FFmpeg first opens a writer
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        with tempfile.TemporaryDirectory() as folder:
+            usable = []
+            for codec in CODECS:
+                writer = _open(Path(folder) / f"probe-{codec}.mp4", codec, 16, 16, FPS)
+                if writer is not None:
+                    writer.release()
+                    usable.append(codec)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     return tuple(usable)
 
 
@@ -305,3 +309,8 @@ def read_video(path: Path) -> list[np.ndarray]:
             frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
     finally:
         capture.release()
+
+
+def write_episode(episode: Any, path: Path, views: tuple[str, ...], horizon: int, decoder=None, size=None) -> VideoFile:
+    """A dashboard session's episode (``dashboards.session.Episode``) filmed to the mp4 ``path``."""
+    return write_video(path, film(tape_of_episode(episode, views, horizon), decoder, size))

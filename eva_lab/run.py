@@ -192,6 +192,10 @@ class RunDir:
         """``eval/videos/<result stem>/``: the episode videos of one evaluation and their ``videos.json``."""
         return self.eval / "videos" / Path(path_component("evaluation file", file_name)).stem
 
+    def episode_video(self, name: str) -> Path:
+        """``videos/<name>.mp4``: an episode saved from the dashboard."""
+        return self.root / "videos" / f"{path_component('episode video', name)}.mp4"
+
     def eval_video_index(self, file_name: str) -> Path:
         """``eval/videos/<result stem>/videos.json``: which episodes were filmed, how, and their outcomes."""
         return self.eval_videos(file_name) / "videos.json"
