@@ -25,9 +25,8 @@ def test_record_mp4_refuses_a_missing_folder_before_any_work(tmp_path):
 
     from dashboards.recorder import record_rollouts
 
-    run = random_run(tmp_path / "tiny", "tiny")
-    with pytest.raises(ValueError, match="--mp4"):
-        record_rollouts(run, tmp_path / "r.rrd", mp4=tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="--mp4"):  # refused before the run is even read
+        record_rollouts(tmp_path / "no-run", tmp_path / "r.rrd", mp4=tmp_path / "nowhere")
     assert not (tmp_path / "r.rrd").exists()
 
 
