@@ -34,3 +34,15 @@ def hardware() -> str:
     """The machine in words: processor, CPU count, and the CUDA device when one is visible."""
     text = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
     return text + (f", {torch.cuda.get_device_name()}" if torch.cuda.is_available() else "")
+
+
+def device_name(device: torch.device) -> str:
+    """Named hardware of one device for a timing (docs/architecture.md, "Measurement rules")."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+    except OSError:
+        names = []
+    return f"cpu: {names[0] if names else platform.processor() or platform.machine()}"

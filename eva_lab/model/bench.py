@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json as jsonlib
-import platform
 import statistics
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -23,6 +22,7 @@ import torch
 from eva_lab.config import EvaConfig
 from eva_lab.config import preset as load_preset
 from eva_lab.model.eva import PHASES, Decision, Eva
+from eva_lab.provenance import device_name
 from eva_lab.validate import device as check_device
 from eva_lab.validate import non_negative_int, positive_int
 
@@ -51,18 +51,6 @@ def _available_bytes(device: torch.device) -> int | None:
     except OSError:
         return None
     return None
-
-
-def _device_name(device: torch.device) -> str:
-    """Named hardware for the report (docs/architecture.md, "Measurement rules")."""
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-    except OSError:
-        names = []
-    return f"cpu: {names[0] if names else platform.processor() or platform.machine()}"
 
 
 def _inputs(
@@ -176,7 +164,7 @@ def benchmark_decision(
         repeats=repeats,
         warmup=warmup,
         threads=threads,
-        device=_device_name(target),
+        device=device_name(target),
         torch=torch.__version__,
         naive_ms=naive_ms,
         fast_ms=fast_ms,

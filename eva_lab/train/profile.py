@@ -31,6 +31,7 @@ from eva_lab.data.samplers import Sampler
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
+from eva_lab.provenance import device_name
 from eva_lab.train.distributed import DistContext
 from eva_lab.train.loop import UPDATE_PHASES, _Metrics, _Trainer
 from eva_lab.train.stages import Objective, PolicyObjective, RefinerObjective, WorldModelObjective
@@ -151,8 +152,6 @@ def profile_training(
     config = load_preset(preset)
     if batch is not None:
         config = config.replace(train=config.train.replace(batch_size=positive_int("batch", batch)))
-    from eva_lab.model.bench import _device_name
-
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -183,7 +182,7 @@ def profile_training(
         threads=threads,
         parameters=sum(p.numel() for p in trainer.objective.parameters()),
         trainable=sum(p.numel() for p in trainer.trainable.values()),
-        device=_device_name(torch.device("cpu")),
+        device=device_name(torch.device("cpu")),
         torch=torch.__version__,
         samples_per_s=config.train.batch_size / update_s,
         update_ms=update_s * 1e3,
