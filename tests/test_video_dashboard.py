@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from dashboards.bench import random_run
 from dashboards.video import read_video
@@ -21,8 +22,6 @@ def test_record_mp4_writes_every_episode_with_one_frame_per_step(tmp_path, capsy
 
 
 def test_record_mp4_refuses_a_missing_folder_before_any_work(tmp_path):
-    import pytest
-
     from dashboards.recorder import record_rollouts
 
     with pytest.raises(ValueError, match="--mp4"):  # refused before the run is even read
@@ -30,6 +29,7 @@ def test_record_mp4_refuses_a_missing_folder_before_any_work(tmp_path):
     assert not (tmp_path / "r.rrd").exists()
 
 
+@pytest.mark.slow  # MuJoCo episodes through the dashboard's session
 def test_the_dashboard_saves_the_episode_on_screen_inside_the_run(tmp_path):
     from dashboards.app import start
     from eva_lab.run import RunDir
