@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from dashboards.futures import load_run_decoder
-from dashboards.video import film, tape_of_events, write_video
+from dashboards.video import film, tape_of_events, write_poster, write_video
 
 
 class EpisodeFilm:
@@ -31,13 +31,14 @@ class EpisodeFilm:
         self.events.append(event)
 
     def finish(self, task: str, episode: int, seed: int) -> dict[str, Any]:
-        """Write the kept episode; returns its video's description (file, frames, size, codec)."""
+        """Write the kept episode and its last frame as the poster PNG beside it; returns their description."""
         events = [e for e in self.events if (e.task, e.seed) == (task, seed)]
         if not events:
             raise ValueError(f"no decisions of {task} episode {episode} (seed {seed}) were observed")
         self.events = []
         frames = film(tape_of_events(task, self.views, self.horizon, events), self.decoder, self.size)
-        return write_video(self.path_of(task, episode), frames).to_dict()
+        video = write_video(self.path_of(task, episode), frames)
+        return {**video.to_dict(), "poster": write_poster(video.path.with_suffix(".png"), frames[-1]).name}
 
 
 def episode_film(run: Path, path_of, views: tuple[str, ...], horizon: int, size: int | None = None) -> EpisodeFilm:

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from dashboards.futures import decode
-from eva_lab.run import atomic_path
+from eva_lab.run import atomic_path, atomic_write_bytes
 from eva_lab.validate import positive_int
 from probes.patch_norm import heatmap_images
 
@@ -295,6 +295,15 @@ def _codecs() -> tuple[str, ...]:
     finally:
         cv2.utils.logging.setLogLevel(level)
     return tuple(usable)
+
+
+def write_poster(path: Path, frame: np.ndarray) -> Path:
+    """One RGB frame as the PNG ``path`` (a video's poster), written atomically."""
+    ok, data = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {frame.shape} frame as PNG for {path}")
+    atomic_write_bytes(Path(path), data.tobytes())
+    return Path(path)
 
 
 def read_video(path: Path) -> list[np.ndarray]:

@@ -91,12 +91,25 @@ class FigureBlock:
 
 
 @dataclass
+class VideoBlock:
+    """An mp4 in the run, shown by its poster PNG; both stay files beside the report (``reports.watch``)."""
+
+    path: Path
+    poster: Path
+    caption: str
+
+    @property
+    def files(self) -> tuple[Path, Path]:
+        return self.path, self.poster
+
+
+@dataclass
 class Missing:
     what: str
     command: str
 
 
-Block = Heading | Paragraph | TableBlock | FigureBlock | Missing
+Block = Heading | Paragraph | TableBlock | FigureBlock | VideoBlock | Missing
 
 
 @dataclass
@@ -927,6 +940,9 @@ def build(run_dir: Path) -> Report:
     from reports.causal import causal_sections  # here, like reports.drift
 
     causal_sections(report)
+    from reports.watch import watch_section  # here, like reports.drift
+
+    watch_section(report)
     return report
 
 
@@ -962,6 +978,9 @@ def _md_block(block: Block, report: Report) -> list[str]:
         lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in block.rows]
         return ["\n".join(lines), f"\n*{block.caption}*\n", *([f"Reading: {block.reading}\n"] if block.reading else [])]
     link = Path("..") / block.path.relative_to(report.run.root)
+    if isinstance(block, VideoBlock):
+        poster = Path("..") / block.poster.relative_to(report.run.root)
+        return [f"[![{block.path.stem}]({poster})]({link})\n", f"*{block.caption}*\n"]
     return [f"![{block.path.stem}]({link})\n", f"*{block.caption}*\n"]
 
 
@@ -971,7 +990,7 @@ STYLE = (
     "th,td{border:1px solid #ccc;padding:.25em .5em;text-align:right}\n"
     "th:first-child,td:first-child{text-align:left}th{background:#f3f3f3}"
     ".caption{font-size:.85em;color:#555;margin-bottom:1.5em}\n"
-    ".missing{color:#a00}img{max-width:100%}"
+    ".missing{color:#a00}img,video{max-width:100%}"
 )
 """The report page's style sheet (inlined: the page has no external resource)."""
 
@@ -992,12 +1011,16 @@ def to_html(report: Report) -> str:
                 if report.missing
                 else "<p>None: every section below has its results.</p>"
             )
-        parts.append(_html_block(block))
+        parts.append(_html_block(block, report))
     parts.append("</body></html>")
     return "\n".join(parts)
 
 
-def _html_block(block: Block) -> str:
+def _html_block(block: Block, report: Report) -> str:
+    if isinstance(block, VideoBlock):
+        src, poster = (html.escape(str(Path("..") / p.relative_to(report.run.root))) for p in block.files)
+        video = f"<video controls preload='none' poster='{poster}' src='{src}'></video>"
+        return f"<figure>{video}<figcaption class='caption'>{html.escape(block.caption)}</figcaption></figure>"
     if isinstance(block, Heading):
         return f"<h{block.level}>{html.escape(block.text)}</h{block.level}>"
     if isinstance(block, Paragraph):

@@ -222,3 +222,43 @@ def test_a_stand_in_decision_films_without_features_or_imagination():
     )
     frames = film(tape_of_events("reach-v3", VIEWS, 8, [event]), size=16)
     assert len(frames) == 2 and frames[1][:16, :16].max() == 1
+
+
+# -- the report's Watch section -------------------------------------------------------------------
+def test_the_report_watches_failures_first_with_links_that_resolve_inside_the_run(stand_in_eval):
+    import re
+
+    from reports.build import write_report
+
+    run, evaluate_with = stand_in_eval
+    filmed = evaluate_with(videos=3)
+    outcomes = [e["success"] for e in listed(filmed.videos)]
+    assert outcomes == [solved(1_000_000 + i, refined=True) for i in range(3)] and not all(outcomes)
+    written = write_report(run.root)
+    markdown, page = written.markdown.read_text(), written.html.read_text()
+    watch = markdown[markdown.index("## Watch") :]
+    links = re.findall(r"\[!\[[^\]]*\]\(([^)]+\.png)\)\]\(([^)]+\.mp4)\)", watch)
+    videos = re.findall(r"<video [^>]*poster='([^']+)' src='([^']+)'", page)
+    assert len(links) == len(videos) == 3
+    for poster, video in [*links, *videos]:
+        for link in (poster, video):
+            target = (run.report / link).resolve()
+            assert target.is_file() and target.is_relative_to(run.eval.resolve()), link
+    shown = [int(re.search(r"_(\d+)\.mp4$", video).group(1)) for _, video in links]
+    failed = [i for i, ok in enumerate(outcomes) if not ok]
+    assert shown == failed + [i for i, ok in enumerate(outcomes) if ok]  # failures first
+    assert [int(re.search(r"_(\d+)\.mp4$", v).group(1)) for _, v in videos] == shown
+
+
+def test_the_report_refuses_a_video_list_that_points_outside_the_run(stand_in_eval):
+    import json
+
+    from reports.build import write_report
+
+    run, evaluate_with = stand_in_eval
+    filmed = evaluate_with(videos=1)
+    data = json.loads(filmed.videos.read_text())
+    data["episodes"][0]["task"] = "../../elsewhere"
+    filmed.videos.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="videos.json"):
+        write_report(run.root)
