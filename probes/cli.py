@@ -472,4 +472,5 @@ COMMANDS = {
     "onpolicy": "probes.onpolicy:command",
     "gradients": "probes.gradients:command",
     "sanity": "probes.sanity:command",
+    "patching": "probes.patching:command",
 }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -91,3 +92,37 @@ def test_bad_patches_are_refused_with_the_name(eva):
     with pytest.raises(ValueError, match="fired 2 times"):
         run_with_patches(eva, a, {"policy.blocks.0.out": [torch.zeros(B, CONFIG.action.horizon, CONFIG.policy.dim)]})
     assert all(not m._forward_hooks for m in eva.modules())
+
+
+def test_restored_fraction_is_one_for_the_clean_output_and_zero_for_the_corrupted():
+    from probes.patching import restored_fraction
+
+    a, b = torch.randn(3, 4, 2), torch.randn(3, 4, 2)
+    np.testing.assert_allclose(restored_fraction(a, a, b), 1.0)
+    np.testing.assert_allclose(restored_fraction(b, a, b), 0.0, atol=1e-12)
+    np.testing.assert_allclose(restored_fraction((a + b) / 2, a, b), 0.5)
+    assert np.isnan(restored_fraction(a, a, a)).all()
+
+
+def test_a_sweep_restores_each_output_at_its_last_block_and_nothing_downstream(eva):
+    from probes.patching import block_outputs, sweep
+
+    last = f"refiner.blocks.{CONFIG.refiner.depth - 1}.out.proposal"
+    names = block_outputs(eva, ("world_model", "policy", "refiner"))
+    assert last in names and all(".attn_weights" not in n for n in names)
+
+    def run(seed: int):
+        decide = _act(eva, _features(seed))
+
+        def outputs():
+            decision = decide()
+            return {"refined": decision.refined, "imagined": decision.proposal_future}
+
+        return outputs
+
+    found = sweep(eva, run(0), run(5), names)
+    np.testing.assert_allclose(found[last]["refined"], 1.0)
+    np.testing.assert_allclose(found[last]["imagined"], 0.0, atol=1e-12)
+    imagination = f"world_model.blocks.{CONFIG.world_model.depth - 1}.out.future"
+    np.testing.assert_allclose(found[imagination]["imagined"], 1.0)
+    assert np.abs(found[imagination]["refined"] - 1.0).min() > 1e-3  # the refiner reads more than the future

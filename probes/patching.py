@@ -1,0 +1,239 @@
+"""Activation patching: which (module, layer, branch) carries what a decision's output depends on.
+
+For a pair of decisions -- clean A and corrupted B, from the same flow noise -- each hook point's
+activation (a whole token group of one block: ``{module}.blocks.{l}.out.{branch}``,
+``eva_lab/model/hooks.py``) is copied from A's run into B's (:func:`eva_lab.model.hooks.run_with_patches`)
+and the fraction of the A-vs-B difference of an output that this restores is measured:
+
+    restored = < y_patched - y_B, y_A - y_B > / ||y_A - y_B||^2
+
+1 when the patched output is A's, 0 when it stays B's (the projection on the line from B to A).
+Outputs: the refined chunk (paper Sec. 3.5) and, for pairs whose world-model input differs, the
+imagined future I_f_hat (Sec. 3.3). Pairs (:data:`PAIRS`), all on held-out frames
+(probes/decisions.py):
+
+* ``start``: A at a held-out frame, B at the frame of the same index of the next held-out episode
+  (another start: object and goal elsewhere; with one episode, the frame half an episode later).
+  Every module is swept: world model, flow policy and refiner.
+* ``future``: the same state and proposal; B's refiner reads the current features I_c as its
+  future instead of the imagination (eva_lab/futures.py's ``current`` future). Only the refiner
+  differs, so only its hook points are swept: how much of the refinement flows through each layer
+  of the future branch.
+
+Per pair kind, hook point and output the mean fraction carries a 95% interval that resamples the
+episodes of A (``eva_lab.stats.cluster_bootstrap``). Pairs whose outputs A and B coincide (a
+difference below :data:`TINY`) are left out of that output's mean.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from eva_lab.model.eva import Eva
+from eva_lab.model.hooks import hook_point_names, run_with_cache, run_with_patches
+from eva_lab.run import RunDir
+from eva_lab.stats import cluster_bootstrap, interval_text
+from probes.common import write_result
+
+PAIRS = ("start", "future")
+TINY = 1e-9
+N_BOOT = 10_000
+BLOCK_OUTPUT = re.compile(r"^(world_model|policy|refiner)\.blocks\.(\d+)\.out(?:\.(\w+))?$")
+
+
+def restored_fraction(patched: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
+    """Per decision, the share of ``a - b`` that ``patched - b`` restores (module docstring); NaN where a = b."""
+    gap = (a - b).flatten(1).double()
+    moved = (patched - b).flatten(1).double()
+    size = (gap * gap).sum(dim=1)
+    fraction = (moved * gap).sum(dim=1) / size.clamp_min(TINY)
+    return torch.where(size > TINY, fraction, torch.nan).numpy()
+
+
+def block_outputs(model: Eva, modules: tuple[str, ...]) -> list[str]:
+    """The block-output hook points of ``modules``, in module order (each a (module, layer, branch))."""
+    return [n for n in hook_point_names(model) if (m := BLOCK_OUTPUT.match(n)) and m.group(1) in modules]
+
+
+Run = Callable[[], dict[str, torch.Tensor]]
+"""A decision as a function: its outputs by name (``refined``, ``imagined``)."""
+
+
+def sweep(model: Eva, run_a: Run, run_b: Run, names: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """``{name: {output: (B,) restored fraction}}`` of patching each of ``names`` from A's run into B's."""
+    clean_a, cache_a = run_with_cache(model, run_a, names)
+    clean_b = run_b()
+    found = {}
+    for name in names:
+        patched = run_with_patches(model, run_b, {name: cache_a[name]})
+        found[name] = {k: restored_fraction(patched[k], clean_a[k], clean_b[k]) for k in clean_a}
+    return found
+
+
+def _start_runs(model: Eva, a, b) -> tuple[Run, Run]:
+    def run(batch) -> Run:
+        def decide() -> dict[str, torch.Tensor]:
+            d = model.act(batch.features, batch.text, batch.mask, noise=batch.noise, imagine=True)
+            return {"refined": d.refined, "imagined": d.proposal_future}
+
+        return decide
+
+    return run(a), run(b)
+
+
+def _future_runs(model: Eva, a) -> tuple[Run, Run]:
+    def run(future: torch.Tensor) -> Run:
+        return lambda: {"refined": model.refiner(a.c_t, future, a.proposal)}
+
+    return run(a.future), run(a.features)
+
+
+def partner(batches: list, index: int):
+    """The B of ``start`` pairs for batch ``index`` (module docstring): the next episode's batch, same frames."""
+    from probes.decisions import DecisionBatch
+
+    a = batches[index]
+    others = [b for b in batches if b.episodes[0] != a.episodes[0]]
+    if others:
+        b = others[index % len(others)]
+        rows = np.arange(len(a.episodes)) % len(b.episodes)
+    else:
+        b, rows = a, (np.arange(len(a.episodes)) + max(1, len(a.episodes) // 2)) % len(a.episodes)
+    fields = ("features", "text", "mask", "noise", "c_t", "future", "proposal")
+    picked = {f: getattr(b, f)[rows] if getattr(b, f) is not None else None for f in fields}
+    picked["text"], picked["mask"], picked["noise"] = a.text, a.mask, a.noise
+    return DecisionBatch(**picked, episodes=a.episodes)
+
+
+@dataclass
+class PatchingResult:
+    """``pairs[kind][name][output]`` = {mean, low, high, n, clusters} of the restored fraction."""
+
+    frames: dict[str, Any]
+    episodes: int
+    pairs: dict[str, dict[str, dict[str, dict[str, float]]]]
+    settings: dict[str, Any] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+
+def _summarise(parts: list[dict[str, dict[str, np.ndarray]]], owners: np.ndarray, seed: int) -> dict:
+    summary: dict[str, dict[str, dict[str, float]]] = {}
+    for name in parts[0]:
+        summary[name] = {}
+        for output in parts[0][name]:
+            values = np.concatenate([p[name][output] for p in parts])
+            kept = np.isfinite(values)
+            if kept.any():
+                summary[name][output] = cluster_bootstrap(values[kept], owners[kept], N_BOOT, seed).to_dict()
+    return summary
+
+
+def measure_patching(
+    run_dir: str | Path, checkpoint: str = "stage3", max_frames: int = 32, seed: int = 0
+) -> PatchingResult:
+    """The restored fractions of every block output for ``start`` and ``future`` pairs (module docstring)."""
+    from probes.decisions import held_out_decisions
+
+    held = held_out_decisions(run_dir, checkpoint, max_frames, seed)
+    model, batches = held.model, held.batches
+    pairs = {}
+    with torch.no_grad():
+        everything = block_outputs(model, ("world_model", "policy", "refiner"))
+        starts = [sweep(model, *_start_runs(model, a, partner(batches, i)), everything) for i, a in enumerate(batches)]
+        pairs["start"] = _summarise(starts, held.episodes, seed)
+        if model.refiner.use_future:
+            refiner = block_outputs(model, ("refiner",))
+            futures = [sweep(model, *_future_runs(model, a), refiner) for a in batches]
+            pairs["future"] = _summarise(futures, held.episodes, seed)
+    return PatchingResult(
+        frames=held.frames,
+        episodes=len(set(held.episodes.tolist())),
+        pairs=pairs,
+        settings={"checkpoint": checkpoint, "max_frames": max_frames, "seed": seed, "n_boot": N_BOOT},
+        provenance=held.provenance,
+    )
+
+
+def run_probe(run_dir: str | Path, **settings: Any) -> tuple[PatchingResult, Path]:
+    """:func:`measure_patching`, written to ``probes/patching.json``."""
+    result = measure_patching(run_dir, **settings)
+    return result, write_result(RunDir(run_dir), "patching", result)
+
+
+# -- table and reading --------------------------------------------------------------------------
+def patching_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Table: one row per pair kind and hook point, the restored fraction of each output."""
+    headers = ["pair", "module", "layer", "branch", "refined chunk restored", "imagined future restored", "n"]
+    rows = []
+    for kind, by_name in data["pairs"].items():
+        for name, outputs in by_name.items():
+            module, layer, branch = BLOCK_OUTPUT.match(name).groups()
+            cells = [interval_text(outputs.get(o), digits=2) for o in ("refined", "imagined")]
+            n = next(iter(outputs.values()), {}).get("n", 0)
+            rows.append([kind, module, layer, branch or "action queries", *cells, str(n)])
+    return headers, rows
+
+
+def _best(by_name: dict[str, Any], output: str, prefix: str = "") -> tuple[str, dict] | None:
+    scored = [(n, o[output]) for n, o in by_name.items() if output in o and n.startswith(prefix)]
+    return max(scored, key=lambda item: item[1]["mean"]) if scored else None
+
+
+def patching_reading(data: dict[str, Any]) -> str:
+    """The world-model output restoring most of the refined chunk for another start; the future branch's share."""
+    parts = []
+    start = data["pairs"].get("start", {})
+    best = _best(start, "refined", "world_model")
+    if best:
+        parts.append(
+            f"For another start, the world-model output that restores most of the refined chunk's difference is "
+            f"{best[0]} ({interval_text(best[1], digits=2)})"
+        )
+    future = data["pairs"].get("future", {})
+    branch = [(n, o["refined"]) for n, o in future.items() if n.endswith(".out.future") and "refined" in o]
+    if branch:
+        name, share = branch[0]
+        parts.append(
+            f"with the current features read as the future, patching the first refiner layer's future branch "
+            f"({name}) restores {interval_text(share, digits=2)} of the refined chunk's difference"
+        )
+    return ("; ".join(parts) or "No pair had outputs that differ") + "."
+
+
+def command(run: Path, checkpoint: str = "stage3", frames: int = 32, seed: int = 0) -> int:
+    """Activation patching: the share of an output's difference each (module, layer, branch) restores.
+
+    Pairs of held-out decisions (another start; the current features read as the refiner's future
+    instead of the imagination); each block output is copied from the clean decision into the
+    corrupted one and the restored fraction of the refined chunk's (and the imagined future's)
+    difference is measured, with 95% intervals over episodes. Writes probes/patching.json.
+
+    Args:
+        run: The run directory (runs/NAME).
+        checkpoint: A Stage 3 checkpoint (with a refiner).
+        frames: Held-out frames measured (>= 1).
+        seed: Seed of the flow noise and the bootstrap (>= 0).
+    """
+    from rich.console import Console
+    from rich.table import Table
+
+    result, path = run_probe(run, checkpoint=checkpoint, max_frames=frames, seed=seed)
+    data = asdict(result)
+    headers, rows = patching_rows(data)
+    table = Table(title=f"activation patching ({result.frames['frames']} held-out frames)")
+    for header in headers:
+        table.add_column(header)
+    for row in rows:
+        table.add_row(*row)
+    console = Console()
+    console.print(table)
+    console.print(patching_reading(data))
+    console.print(f"probe patching: wrote {path}")
+    return 0
