@@ -1,7 +1,8 @@
-"""The report's sections on the maps themselves: gradient attributions and their sanity checks.
+"""The report's causal sections: activation patching, gradient attributions and the maps' sanity checks.
 
-:func:`causal_sections` appends two sections to a :class:`reports.build.Report`: the gradient
-attributions of the refined chunk (``probes/gradients.json``: integrated gradients and saliency
+:func:`causal_sections` appends three sections to a :class:`reports.build.Report`: activation
+patching between pairs of decisions (``probes/patching.json``, :func:`probes.patching.patching_rows`),
+the gradient attributions of the refined chunk (``probes/gradients.json``: integrated gradients and saliency
 shares per input group next to the refiner's attention shares, :func:`probes.gradients.gradient_rows`)
 and the cascading randomisation checks of every map (``probes/sanity.json``,
 :func:`probes.sanity.sanity_rows`), with a section of its own for the maps that do not change
@@ -14,12 +15,34 @@ from __future__ import annotations
 from typing import Any
 
 from probes.gradients import gradient_reading, gradient_rows
+from probes.patching import patching_reading, patching_rows
 from probes.sanity import MAPS, SURVIVES, sanity_reading, sanity_rows
 from reports.build import Heading, Missing, Paragraph, Report, TableBlock, load_probe, made_by, reading
 
 
 def _frames(data: dict[str, Any]) -> str:
     return f"n = {data['frames']['frames']} decisions at {data['frames']['source']} ({data['episodes']} episodes)"
+
+
+def patching_section(report: Report) -> None:
+    """Activation patching of every block output between pairs of decisions (or a missing entry)."""
+    report.add(Heading("Which component carries the difference? Activation patching"))
+    command = f"eva-lab probe patching --run {report.run.root}"
+    data = load_probe(report.run, "patching")
+    if data is None:
+        report.add(Missing("activation patching", command))
+        return
+    with reading([report.run.probe_result("patching")], "activation patching result", command):
+        headers, rows = patching_rows(data)
+        caption = (
+            "Each block output (module, layer, branch; all tokens of the group) copied from the clean decision A "
+            "into the corrupted decision B of the same flow noise; restored = <y_patched - y_B, y_A - y_B> / "
+            "||y_A - y_B||^2 (1: A's output, 0: B's). Pairs: start = a held-out frame against the same frame of the "
+            "next held-out episode; future = the same state with the current features read as the refiner's future "
+            "instead of the imagination. Intervals: 95% percentile bootstrap over A's episodes. "
+            + made_by(data["provenance"], _frames(data))
+        )
+        report.add(TableBlock(headers, rows, caption, patching_reading(data)))
 
 
 def gradients_section(report: Report) -> None:
@@ -81,6 +104,7 @@ def _flagged(report: Report, data: dict[str, Any]) -> None:
 
 
 def causal_sections(report: Report) -> None:
-    """Append the gradient-attribution and sanity-check sections to ``report``."""
+    """Append the patching, gradient-attribution and sanity-check sections to ``report``."""
+    patching_section(report)
     gradients_section(report)
     sanity_section(report)
