@@ -241,16 +241,29 @@ def _rate_cell(rate: SuccessRate) -> str:
     return f"{100 * rate.rate:.0f}% [{100 * rate.low:.0f}, {100 * rate.high:.0f}]"
 
 
+def _largest_pair(rundir: RunDir) -> tuple[Path, Path] | None:
+    """(proposal, refined) results of ``stage3`` with the same settings but the mode, the most episodes first."""
+    from eva_lab.eval.evaluate import stored_results
+
+    results = stored_results(rundir)
+    pairs = [
+        (len(r["episodes"]), proposal_path, refined_path)
+        for refined_path, r in results
+        if r["settings"]["checkpoint"] == "stage3" and r["settings"]["mode"] == "refined"
+        for proposal_path, p in results
+        if p["settings"]["mode"] == "proposal" and {**p["settings"], "mode": "refined"} == r["settings"]
+    ]
+    return max(pairs)[1:] if pairs else None
+
+
 def _success_table(rundir: RunDir, console: Console) -> None:
     """Stage 2 (proposal) vs Stage 3 (refined) on the same seeded starts, with intervals."""
     from eva_lab.eval.compare import compare
 
-    results = sorted(rundir.eval.glob("stage3_*.json"))
-    proposal = [p for p in results if "_proposal_" in p.name]
-    refined = [p for p in results if "_refined_" in p.name]
-    if not (proposal and refined):
+    pair = _largest_pair(rundir)
+    if pair is None:
         return
-    comparison = compare(proposal[0], refined[0])
+    comparison = compare(*pair)
     table = Table(title="closed-loop success: Stage 2 proposal vs Stage 3 refined (paired, 95% Wilson)")
     for col in ("task", "n", "Stage 2", "Stage 3", "B-A [95% CI]", "McNemar p"):
         table.add_column(col)

@@ -207,14 +207,10 @@ def _stored_default(run: RunDir, name: str, steps: int, split: str, max_steps: i
     Among the clean, one-round, own-world-model results of ``split`` (and ``max_steps`` when given),
     the one with the most episodes (then by name).
     """
-    from eva_lab.eval.evaluate import load_result
+    from eva_lab.eval.evaluate import stored_results
 
     found = []
-    for path in sorted(run.eval.glob("*.json")) if run.eval.is_dir() else []:
-        try:
-            data = load_result(path)
-        except ValueError:
-            continue
+    for path, data in stored_results(run):
         s = data["settings"]
         plain = s.get("imagine_with") is None and "perturbation" not in s and "future" not in s
         same = (s.get("checkpoint"), s.get("mode"), s.get("steps"), s.get("rounds"), s.get("split")) == (

@@ -41,8 +41,8 @@ from eva_lab.eval.evaluate import (
     EvalResult,
     check_request,
     execute_plan,
-    load_result,
     plan_evaluation,
+    stored_results,
 )
 from eva_lab.model.checkpoint import require_checkpoint
 from eva_lab.run import RunDir
@@ -106,11 +106,8 @@ class Scale:
 def _clean_candidates(run: RunDir, sidecar: dict[str, Any], steps: int, device_type: str) -> dict[tuple, dict]:
     """Clean ``stage3`` evaluations of the current save reusable as cells: (episodes, K, T, tasks) -> {mode: file}."""
     groups: dict[tuple, dict[str, str]] = {}
-    for path in sorted(run.eval.glob("*.json")) if run.eval.is_dir() else []:
-        try:
-            s = load_result(path)["settings"]
-        except ValueError:
-            continue  # not a result: never a cell (a file at a cell's own name is refused when planned)
+    for path, data in stored_results(run):  # a damaged file is never a cell (at a cell's own name it is refused)
+        s = data["settings"]
         plain = s.get("rounds") == 1 and not s.get("imagine_with") and s.get("split", "test") == "test"
         mine = s["checkpoint"] == CHECKPOINT and s.get("checkpoint_id") == sidecar.get("checkpoint_id")
         clean = "perturbation" not in s and "future" not in s

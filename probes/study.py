@@ -64,7 +64,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from eva_lab.config import EvaConfig
-from eva_lab.eval.evaluate import EvalRequest, check_request, load_result, plan_evaluation, result_name
+from eva_lab.eval.evaluate import EvalRequest, check_request, plan_evaluation, result_name, stored_results
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, json_text, read_json
@@ -203,22 +203,19 @@ def _is_demo_evaluation(data: dict[str, Any], sidecar: dict[str, Any], steps: in
 def demo_evaluations(run: RunDir, sidecar: dict[str, Any], tasks: list[str]) -> dict[str, dict[str, Any]]:
     """The demo's evaluation of ``stage3`` by mode: the largest clean refined one, and its proposal twin if present."""
     steps = EvaConfig.from_dict(sidecar["config"]).policy.euler_steps
-    found = []
-    for path in sorted(run.eval.glob("stage3_refined_*.json")) if run.eval.is_dir() else []:
-        try:
-            data = load_result(path)
-        except ValueError:
-            continue  # not a result: never a reference
-        if _is_demo_evaluation(data, sidecar, steps, tasks):
-            found.append((data["settings"]["episodes_per_task"], path.name, data))
+    results = stored_results(run)  # a damaged file is never a reference
+    found = [
+        (data["settings"]["episodes_per_task"], path.name, data)
+        for path, data in results
+        if data["settings"]["checkpoint"] == "stage3" and _is_demo_evaluation(data, sidecar, steps, tasks)
+    ]
     if not found:
         return {}
     refined = max(found)[2]
-    twin = run.eval_result(max(found)[1].replace("stage3_refined_", "stage3_proposal_", 1))
     references = {"refined": refined}
-    if twin.is_file():
-        proposal = load_result(twin)
-        if {**proposal["settings"], "mode": "refined"} == refined["settings"]:
+    for _, proposal in results:
+        twin = {**proposal["settings"], "mode": "refined"} == refined["settings"]
+        if twin and proposal["settings"]["mode"] == "proposal":
             references["proposal"] = proposal
     return references
 

@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from eva_lab.eval.compare import compare
-from eva_lab.eval.evaluate import load_result
+from eva_lab.eval.evaluate import load_result, stored_results
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import git_commit
 from eva_lab.run import RunDir, atomic_write_text, read_json
@@ -284,9 +284,8 @@ def probe_figure(run: RunDir, data: dict[str, Any], probe: str) -> Path:
 
 
 def _eval_results(run: RunDir) -> list[tuple[Path, dict[str, Any]]]:
-    """Every result in ``eval/``, each checked (:func:`eva_lab.eval.evaluate.load_result`)."""
-    paths = sorted(run.eval.glob("*.json")) if run.eval.is_dir() else []
-    return [(path, load_result(_inside(run, path, run.eval))) for path in paths]
+    """Every result in ``eval/``, each checked (:func:`eva_lab.eval.evaluate.stored_results`, strict)."""
+    return stored_results(run, strict=True)
 
 
 def success_pair(run: RunDir) -> tuple[Path, Path] | None:

@@ -561,6 +561,29 @@ STALE_SETTINGS = frozenset({"checkpoint_id", "normalization_id"})
 """Identity fields of the files a result was computed from: a result differing only there is stale."""
 
 
+def stored_results(run: RunDir, strict: bool = False) -> list[tuple[Path, dict[str, Any]]]:
+    """Every evaluation result in the run's ``eval/`` by name: the one lookup of the report, probes and studies.
+
+    Each file must resolve inside ``eval/`` and be a result (:func:`load_result`: no non-finite
+    number, the fields readers rely on); readers then choose by ``settings``, never by file name. A
+    file that fails is left out (it is never a cell or a reference), or with ``strict`` a
+    ``ValueError`` naming it (the report refuses a damaged result instead of leaving a table out).
+    """
+    found = []
+    for path in sorted(run.eval.glob("*.json")) if run.eval.is_dir() else []:
+        try:
+            if not path.resolve().is_relative_to(run.eval.resolve()):
+                raise ValueError(
+                    f"{path} resolves to {path.resolve()}, outside {run.eval}; a run's results stay inside it "
+                    "-- replace the link with the file itself"
+                )
+            found.append((path, load_result(path)))
+        except ValueError:
+            if strict:
+                raise
+    return found
+
+
 def setting_differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
     """The settings where a stored result's identity differs from a request's (``tasks`` as a set).
 
