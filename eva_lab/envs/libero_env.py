@@ -158,6 +158,20 @@ class LiberoEnv(Env):
             raise RuntimeError("call reset(seed) first")
         return np.array(self._obs["robot0_eef_pos"], dtype=np.float64)
 
+    @property
+    def objects_of_interest(self) -> tuple[str, ...]:
+        """Root body names of the task's objects of interest (BDDL ``obj_of_interest``: the object, then its target)."""
+        objects = self._env.env.objects_dict
+        return tuple(objects[name].root_body for name in self._env.env.obj_of_interest)
+
+    @property
+    def gripper_opening(self) -> tuple[float, float]:
+        """Distance between the two fingers (metres) and its rate of change (m/s)."""
+        if self._obs is None:
+            raise RuntimeError("call reset(seed) first")
+        qpos, qvel = self._obs["robot0_gripper_qpos"], self._obs["robot0_gripper_qvel"]
+        return float(qpos[0] - qpos[1]), float(abs(qvel[0] - qvel[1]))
+
     def check_success(self) -> bool:
         """The task's BDDL goal test on the current state."""
         return bool(self._env.check_success())
