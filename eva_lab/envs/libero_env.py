@@ -110,6 +110,7 @@ class LiberoEnv(Env):
         _, get_libero_path, ControlEnv = _libero()
         info = suite.get_task(index)
         bddl = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)
+        self._bddl = bddl
         self._init_states = np.asarray(suite.get_task_init_states(index), dtype=np.float64)
         # Images come from our own renderer, so robosuite renders nothing; a soft reset keeps
         # one MjModel for the env's lifetime (a hard reset would rebuild it every episode).
@@ -157,6 +158,21 @@ class LiberoEnv(Env):
         if self._obs is None:
             raise RuntimeError("call reset(seed) first")
         return np.array(self._obs["robot0_eef_pos"], dtype=np.float64)
+
+    @property
+    def bddl_file(self) -> str:
+        """Path of the task's BDDL file (LIBERO's task definition)."""
+        return self._bddl
+
+    @property
+    def problem_name(self) -> str:
+        """The BDDL problem's name (e.g. ``libero_tabletop_manipulation``)."""
+        return str(self._env.problem_name)
+
+    @property
+    def robosuite_env(self) -> Any:
+        """The robosuite environment LIBERO builds for the task."""
+        return self._env.env
 
     @property
     def objects_of_interest(self) -> tuple[str, ...]:

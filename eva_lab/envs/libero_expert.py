@@ -44,7 +44,8 @@ def _visual_box(model: mujoco.MjModel, data: mujoco.MjData, body: int) -> tuple[
     geoms = [
         g
         for g in range(model.ngeom)
-        if model.geom_group[g] == VISUAL_GROUP and body in (model.geom_bodyid[g], model.body_parentid[model.geom_bodyid[g]])
+        if model.geom_group[g] == VISUAL_GROUP
+        and body in (model.geom_bodyid[g], model.body_parentid[model.geom_bodyid[g]])
     ]
     if not geoms:
         raise ValueError(f"body {model.body(body).name!r} has no visual geoms to locate it by")
