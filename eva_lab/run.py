@@ -96,6 +96,17 @@ class RunDir:
     def name(self) -> str:
         return self.root.name
 
+    def _folder(self, name: str) -> Path:
+        """``<root>/<name>``, the one place a folder of the run is resolved: one that resolves (links followed)
+        outside the run is refused, so no step reads or writes another run's files through it."""
+        path = self.root / name
+        if (path.is_symlink() or path.exists()) and not self.inside(path):
+            raise ValueError(
+                f"{path} resolves to {path.resolve()}, outside the run; a run's files stay inside it "
+                "-- replace the link with a folder"
+            )
+        return path
+
     # -- files at the top ------------------------------------------------------------------
     @property
     def config_path(self) -> Path:
@@ -109,17 +120,17 @@ class RunDir:
     def heldout(self) -> RunDir:
         """The held-out demonstration set: a run-shaped folder ``heldout/`` (its own ``demos.h5``,
         ``collect.json`` and ``features/``) with seeds from ``HELDOUT_SEED_OFFSET``, that no model trains on."""
-        return RunDir(self.root / "heldout")
+        return RunDir(self._folder("heldout"))
 
     @property
     def onpolicy(self) -> RunDir:
         """On-policy correction data: a run-shaped folder ``onpolicy/`` (its own ``demos.h5`` of expert-labelled
         episodes of a checkpoint, ``collect.json`` and ``features/``), from seeds ``ONPOLICY_SEED_OFFSET`` on."""
-        return RunDir(self.root / "onpolicy")
+        return RunDir(self._folder("onpolicy"))
 
     def grounded(self, identity: str) -> Path:
         """``grounded/<identity>/``: the grounded futures of one identity (``eva_lab.train.grounded``)."""
-        return self.root / "grounded" / path_component("grounded identity", identity)
+        return self._folder("grounded") / path_component("grounded identity", identity)
 
     @property
     def collect_summary(self) -> Path:
@@ -141,7 +152,7 @@ class RunDir:
     # -- features --------------------------------------------------------------------------
     @property
     def features(self) -> Path:
-        return self.root / "features"
+        return self._folder("features")
 
     def vision_features(self, encoder: str, resolution: int) -> Path:
         """``features/<encoder>-<resolution>px/vision.h5``: the frozen vision encoder's cache."""
@@ -154,7 +165,7 @@ class RunDir:
     # -- checkpoints -----------------------------------------------------------------------
     @property
     def checkpoints(self) -> Path:
-        return self.root / "checkpoints"
+        return self._folder("checkpoints")
 
     def checkpoint(self, name: str) -> Path:
         """``checkpoints/<name>.safetensors`` for names like ``stage2`` or ``stage3-no-future``."""

@@ -46,3 +46,28 @@ def test_bad_input_is_refused_clearly(case: Case, tiny_run, tmp_path, capsys):
             assert len(message.strip().splitlines()) == 1, f"expected one line, got {message!r}"
     for name in case.expected(paths):
         assert name in message, f"{name!r} not named in {message!r}"
+
+
+@pytest.mark.parametrize("folder", ["checkpoints", "features", "heldout", "onpolicy", "grounded"])
+def test_a_run_folder_linked_outside_the_run_is_refused_where_its_path_is_resolved(tmp_path, folder):
+    import os
+
+    from eva_lab.run import RunDir
+
+    run, elsewhere = RunDir(tmp_path / "run"), tmp_path / "elsewhere"
+    run.root.mkdir()
+    elsewhere.mkdir()
+    resolve = {
+        "checkpoints": lambda: run.checkpoint("stage3"),
+        "features": lambda: run.vision_features("efficientnet-lite0", 64),
+        "heldout": lambda: run.heldout.demos,
+        "onpolicy": lambda: run.onpolicy.features,
+        "grounded": lambda: run.grounded("abc"),
+    }[folder]
+    assert resolve().is_relative_to(run.root)  # absent: where it will be made
+    os.symlink(elsewhere, run.root / folder)
+    with pytest.raises(ValueError, match=f"{folder} resolves to {elsewhere}, outside the run"):
+        resolve()
+    (run.root / folder).unlink()
+    (run.root / folder).mkdir()
+    assert resolve().is_relative_to(run.root)

@@ -403,6 +403,19 @@ CASES = [
         names=lambda p: (_copied(p, "probes"), "outside the run"),
         argv=lambda p: ["report", "--run", str(_linked_folder(p, "probes"))],
     ),
+    *[
+        Case(
+            f"{folder}-folder-links-outside",
+            names=lambda p, folder=folder: (_copied(p, folder), "outside the run"),
+            argv=lambda p, folder=folder, argv=argv: [*argv[:2], str(_linked_folder(p, folder)), *argv[2:]],
+        )
+        for folder, argv in (
+            ("checkpoints", ["train", "--run", "--stage", "3"]),
+            ("features", ["encode", "--run"]),
+            ("heldout", ["collect", "--run", "--tasks", "reach-v3", "--episodes-per-task", "1", "--held-out"]),
+            ("onpolicy", ["collect", "--run", "--on-policy", "stage3", "--episodes-per-task", "1"]),
+        )
+    ],
     Case(
         "eval-folder-links-outside",
         names=lambda p: (_copied(p, "eval"), "outside the run"),
