@@ -473,4 +473,5 @@ COMMANDS = {
     "gradients": "probes.gradients:command",
     "sanity": "probes.sanity:command",
     "patching": "probes.patching:command",
+    "steering": "probes.steering:command",
 }

@@ -1,7 +1,8 @@
-"""The report's causal sections: activation patching, gradient attributions and the maps' sanity checks.
+"""The report's causal sections: activation patching, steering, gradient attributions, sanity checks.
 
-:func:`causal_sections` appends three sections to a :class:`reports.build.Report`: activation
+:func:`causal_sections` appends four sections to a :class:`reports.build.Report`: activation
 patching between pairs of decisions (``probes/patching.json``, :func:`probes.patching.patching_rows`),
+steering c_t along linear probe directions (``probes/steering.json``, :func:`probes.steering.steering_rows`),
 the gradient attributions of the refined chunk (``probes/gradients.json``: integrated gradients and saliency
 shares per input group next to the refiner's attention shares, :func:`probes.gradients.gradient_rows`)
 and the cascading randomisation checks of every map (``probes/sanity.json``,
@@ -17,6 +18,7 @@ from typing import Any
 from probes.gradients import gradient_reading, gradient_rows
 from probes.patching import patching_reading, patching_rows
 from probes.sanity import MAPS, SURVIVES, sanity_reading, sanity_rows
+from probes.steering import steering_reading, steering_rows
 from reports.build import Heading, Missing, Paragraph, Report, TableBlock, load_probe, made_by, reading
 
 
@@ -43,6 +45,28 @@ def patching_section(report: Report) -> None:
             + made_by(data["provenance"], _frames(data))
         )
         report.add(TableBlock(headers, rows, caption, patching_reading(data)))
+
+
+def steering_section(report: Report) -> None:
+    """Steering c_t along linear probe directions (or a missing entry)."""
+    report.add(Heading("Does the policy use what the probes find? Steering c_t"))
+    command = f"eva-lab probe steering --run {report.run.root}"
+    data = load_probe(report.run, "steering")
+    if data is None:
+        report.add(Missing("steering along probe directions", command))
+        return
+    with reading([report.run.probe_result("steering")], "steering result", command):
+        headers, rows = steering_rows(data)
+        doses = ", ".join(f"{d:+g}" for d in data["settings"]["doses_cm"])
+        caption = (
+            f"Ridge probes in c_t's own space fitted on {data['train_frames']} training frames; c_t of each held-out "
+            f"decision moved by the least-norm offset that shifts the probe's reading by {doses} cm along one axis "
+            "(at world_model.current_out: the policy and the refiner read it). Slope: least squares through the origin "
+            "of the first action's component along that axis (normalised action units) on the dose; random: a random "
+            "direction of the same norm. Intervals: 95% percentile bootstrap over episodes. "
+            + made_by(data["provenance"], _frames(data))
+        )
+        report.add(TableBlock(headers, rows, caption, steering_reading(data)))
 
 
 def gradients_section(report: Report) -> None:
@@ -104,7 +128,8 @@ def _flagged(report: Report, data: dict[str, Any]) -> None:
 
 
 def causal_sections(report: Report) -> None:
-    """Append the patching, gradient-attribution and sanity-check sections to ``report``."""
+    """Append the patching, steering, gradient-attribution and sanity-check sections to ``report``."""
     patching_section(report)
+    steering_section(report)
     gradients_section(report)
     sanity_section(report)
