@@ -99,9 +99,6 @@ class Interval:
     clusters: int | None = None
     confidence: float = 0.95
 
-    def excludes_zero(self) -> bool:
-        return self.low > 0.0 or self.high < 0.0
-
     def to_dict(self) -> dict:
         out = asdict(self)
         return {"mean": out.pop("point"), **out}
