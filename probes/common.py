@@ -120,6 +120,12 @@ def heldout_source() -> str:
     return f"held-out demonstrations (heldout/, seeds {HELDOUT_SEED_OFFSET}+; no model trained on them)"
 
 
+def frames_word(source: str) -> str:
+    """How a console title or caption names frames of ``source`` (a result's ``frames.source``): ``held-out`` only
+    for the held-out set, else ``training`` (the fallback of :func:`evaluation_keys`, named as such)."""
+    return "held-out" if source == heldout_source() else "training (no held-out set)"
+
+
 def evaluation_demos(run: RunDir | str | Path) -> Path:
     """The ``demos.h5`` whose episodes :func:`evaluation_episodes` returns: ``heldout/demos.h5`` when the
     run has a held-out set, else the training ``demos.h5`` (images, MuJoCo states and seeds come from it)."""

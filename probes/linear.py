@@ -68,6 +68,7 @@ from eva_lab.validate import int_at_least, non_negative_int, path_component, pos
 from probes.common import (
     evaluation_demos,
     evaluation_episodes,
+    frames_word,
     load_world_models,
     open_run,
     provenance,
@@ -639,8 +640,9 @@ def linear_table(result: LinearResult | dict[str, Any]) -> Table:
     """The rows of :func:`linear_rows` as a rich table with the reading as caption."""
     data = result.to_dict() if isinstance(result, LinearResult) else result
     headers, rows = linear_rows(data)
+    frames = data["frames"]["eval"]
     table = Table(
-        title=f"linear probes ({data['frames']['eval']['frames']} held-out frames)", caption=linear_reading(data)
+        title=f"linear probes ({frames['frames']} {frames_word(frames['source'])} frames)", caption=linear_reading(data)
     )
     for i, column in enumerate(headers):
         table.add_column(column, justify="left" if i < 2 else "right")
@@ -686,10 +688,10 @@ def draw_linear(
             ax.tick_params(labelsize=6)
             if i == 0 and j == 0 and pair["true"].shape[1] > 1:
                 ax.legend(fontsize=6, markerscale=3)
-    p = data["provenance"]
+    p, frames = data["provenance"], data["frames"]["eval"]
     figure.suptitle(
-        f"linear probes on held-out frames | run {p['run']} | preset {p['config']} | {p['vision_encoder']} | "
-        f"{data['frames']['eval']['frames']} frames | seed {p['seed']} | commit {short_commit(p['commit'])}",
+        f"linear probes on {frames_word(frames['source'])} frames | run {p['run']} | preset {p['config']} | "
+        f"{p['vision_encoder']} | {frames['frames']} frames | seed {p['seed']} | commit {short_commit(p['commit'])}",
         fontsize=8,
     )
     figure.tight_layout()

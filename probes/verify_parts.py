@@ -20,7 +20,7 @@ from probes import anatomy as anatomy_module
 from probes import attribution as attribution_module
 from probes import consequence as consequence_module
 from probes import interventions as interventions_module
-from probes.common import save_figure
+from probes.common import frames_word, save_figure
 from probes.simulate import StatePoint
 from probes.verify_table import closed_loop_reading, closed_loop_rows
 
@@ -153,13 +153,18 @@ def seeds(part: str, data: dict[str, Any]) -> str:
     return f"frame choice and proposal noise from seed {data.get('settings', {}).get('seed')}"
 
 
+def _frames(frames: dict[str, Any], episodes: int) -> str:
+    """``N held-out frames of E episodes`` -- or ``training`` frames, where the run had no held-out set."""
+    return f"{frames['frames']} {frames_word(frames.get('source', ''))} frames of {episodes} episodes"
+
+
 def _tables() -> dict[str, tuple[Callable, Callable, Callable]]:
     return {
         "closed_loop": (closed_loop_rows, closed_loop_reading, _closed_loop_samples),
         "interventions": (
             interventions_module.interventions_rows,
             interventions_module.interventions_reading,
-            lambda d: f"{d['frames']['frames']} held-out frames of {d['frames']['episodes']} episodes",
+            lambda d: _frames(d["frames"], d["frames"]["episodes"]),
         ),
         "consequence": (
             consequence_module.consequence_rows,
@@ -182,7 +187,7 @@ def _tables() -> dict[str, tuple[Callable, Callable, Callable]]:
         "attribution": (
             attribution_module.attribution_rows,
             attribution_module.attribution_reading,
-            lambda d: f"{d['frames']['frames']} held-out frames of {d['episodes']} episodes",
+            lambda d: _frames(d["frames"], d["episodes"]),
         ),
     }
 

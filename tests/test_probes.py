@@ -244,3 +244,11 @@ def test_the_decoder_trains_on_the_training_demonstrations_only(tiny_run):
     train, held = load_frames(run, run.config())
     training, _ = _training_and_heldout(tiny_run)
     assert len(train) + len(held) == sum(d.length for d in training)
+
+
+def test_a_fallback_to_training_frames_is_named_as_such_where_frames_are_shown():
+    from probes.common import evaluation_keys, frames_word, heldout_source
+
+    assert frames_word(heldout_source()) == "held-out"
+    for keys in (["a", "b"], [f"demo{i}" for i in range(12)]):
+        assert frames_word(evaluation_keys(keys)[1]) == "training (no held-out set)"
