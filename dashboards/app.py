@@ -86,6 +86,10 @@ LIVE = "live episode"
 OVERLAYS = ("none", "encoder features", "c_t")
 NO_PERTURBATION = "none"
 DISPLAY_SIZE = 256
+CAMERA_JPEG_QUALITY = 90
+"""Camera and imagination images go to the browser as JPEG at this quality: encoding one costs
+about a twentieth of a PNG's, which was the largest part of the redraw; the difference images,
+whose grey levels are read, stay PNG."""
 MAX_DREAM_CHUNKS = 12
 """The Dream slider's largest R."""
 DIFFERENCE_GAIN = 8.0
@@ -281,11 +285,15 @@ class Dashboard:
                 "Clean view next to it", True, hint="under a visual perturbation: the same state without it"
             )
             self.camera_caption = gui.add_markdown("")
-            self.views = {view: gui.add_image(blank, label=view, format="png") for view in config.vision.views}
+            self.views = {
+                view: gui.add_image(blank, label=view, format="jpeg", jpeg_quality=CAMERA_JPEG_QUALITY)
+                for view in config.vision.views
+            }
         with panel.add_tab("Imagination", viser.Icon.BULB):
             self.imagination_caption = gui.add_markdown("")
             self.imagination = {
-                view: gui.add_image(image_row([blank] * 3), label=view, format="png") for view in config.vision.views
+                view: gui.add_image(image_row([blank] * 3), label=view, format="jpeg", jpeg_quality=CAMERA_JPEG_QUALITY)
+                for view in config.vision.views
             }
             self.gain = gui.add_slider(
                 "Difference gain", 0.0, 64.0, 1.0, DIFFERENCE_GAIN, hint="0.5 + gain * (b - a), clipped"
@@ -315,6 +323,14 @@ class Dashboard:
                 for dim in range(config.action.dim)
             ]
         with panel.add_tab("Per decision", viser.Icon.TIMELINE):
+            self.oracle = gui.add_checkbox(
+                "Oracle consequence",
+                initial_value=False,
+                hint="each decision also runs its proposal in a branch of the simulator (H steps, rendered and "
+                "encoded) for the oracle error; off, only a refiner reading the oracle future pays for it",
+            )
+            self.session.query_oracle = self.oracle.value
+            self.oracle.on_update(lambda _: setattr(self.session, "query_oracle", bool(self.oracle.value)))
             self.decision_plot = gui.add_uplot(
                 tuple(np.zeros(1) for _ in range(6)),
                 (

@@ -5,8 +5,11 @@
 serves the dashboard on a free loopback port, opens it in headless Debian chromium (Playwright),
 and times ``decisions`` single steps after ``warmup`` ones: each step is one full decision
 (encode both views, propose, imagine, refine), K environment steps with their renders, the
-consequence-error measurement, the oracle's true consequence (the proposal's H steps in a branch
-of the simulator, rendered and encoded) and the redraw of every panel sent to the browser. Without
+consequence-error measurement, with ``--oracle`` (its plot switched on) the oracle's true consequence
+(the proposal's H steps in a branch of the simulator, rendered and encoded), and the redraw sent to
+the browser. The phases are the model's (``current`` .. ``total``), ``encode``, ``execute`` (the K
+steps, their renders and, when on, the oracle's branch), ``measure`` (the consequence errors),
+``step`` (the whole session step) and ``redraw`` (the rest of the dashboard step). Without
 ``--run`` it times a random-initialised model of ``--preset`` (random weights time the same
 arithmetic as trained ones; the decoder is absent, as on a run without one). Prints one JSON
 object: decisions/s, the median milliseconds per phase, the CPU seconds this process spent
@@ -94,6 +97,7 @@ class DashboardBench:
 
     decisions_per_s: float
     k: int
+    oracle: bool
     model: str
     browser_clients: int
     process_cpu_s_per_decision: float
@@ -147,9 +151,10 @@ def time_steps(app, decisions: int, warmup: int) -> _Timing:
         if record is None:  # the episode had ended and this tick started the next one
             record = app.advance()
         if i >= warmup:
-            timing.steps_ms.append((time.perf_counter() - tick) * 1e3)
-            for name, ms in record.timings_ms.items():
-                timing.phases.setdefault(name, []).append(ms)
+            ms = (time.perf_counter() - tick) * 1e3
+            timing.steps_ms.append(ms)
+            for name, phase_ms in {**record.timings_ms, "redraw": ms - record.timings_ms["step"]}.items():
+                timing.phases.setdefault(name, []).append(phase_ms)
     timing.elapsed_s, timing.cpu_s = time.perf_counter() - start, time.process_time() - start_cpu
     return timing
 
@@ -162,6 +167,7 @@ def bench(
     warmup: int = 5,
     k: int = 8,
     browser: bool = True,
+    oracle: bool = False,
 ) -> DashboardBench:
     """Time ``decisions`` dashboard steps at execution prefix ``k`` (see the module docstring)."""
     import torch
@@ -174,6 +180,7 @@ def bench(
     with tempfile.TemporaryDirectory(prefix="eva-dashboard-bench-") as scratch:
         run = Path(run) if run is not None else random_run(Path(scratch) / preset, preset)
         app = start(run, task=task, port=0, settings=DecisionSettings(execute=k))
+        app.oracle.value = app.session.query_oracle = oracle
         try:
             with watching(app, browser):
                 timing = time_steps(app, decisions, warmup)
@@ -183,6 +190,7 @@ def bench(
     return DashboardBench(
         decisions_per_s=decisions / timing.elapsed_s,
         k=k,
+        oracle=oracle,
         model=model,
         browser_clients=clients,
         process_cpu_s_per_decision=timing.cpu_s / decisions,
@@ -203,9 +211,10 @@ def main(
     warmup: int = 5,
     k: int = 8,
     browser: bool = True,
+    oracle: bool = False,
 ) -> int:
-    """Measure the dashboard's decisions per second and print them as JSON."""
-    print(json.dumps(bench(run, preset, task, decisions, warmup, k, browser).to_dict(), indent=2))
+    """Measure the dashboard's decisions per second and print them as JSON (``--oracle``: its plot switched on)."""
+    print(json.dumps(bench(run, preset, task, decisions, warmup, k, browser, oracle).to_dict(), indent=2))
     return 0
 
 

@@ -24,7 +24,10 @@ observed outcome"):
   the proposal (``Decision.proposal_future``, what the refiner reads by default) and the features
   of the proposal's true consequence o_{t+H}: the proposal's whole chunk executed in a branch of
   the simulator (``DecisionLoop(query_oracle=True)``, ``eva_lab.futures.true_consequence``), which
-  leaves the episode exactly as it was; ``oracle_persistence`` is the same distance for I_t;
+  leaves the episode exactly as it was; ``oracle_persistence`` is the same distance for I_t.
+  It costs H simulator steps, their renders and an encoding per decision, so it is computed
+  only while ``Session.query_oracle`` is set (the dashboard sets it while its oracle plot is
+  switched on) or when the refiner reads the oracle future; otherwise both fields are None;
 * ``substitution_change`` -- ||a_refined - a_default||_2 when the refiner read another future than
   its imagination (``AgentDecision.substitution_change``).
 
@@ -70,6 +73,7 @@ that created them: the dashboard makes every call on one worker thread.
 from __future__ import annotations
 
 import functools
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -463,18 +467,24 @@ class Session:
         self.replay = None
         if self.ended:
             return None
-        start = self.live.frames[-1]
+        start, tick = self.live.frames[-1], time.perf_counter()
         self.loop.settings, self.loop.render_every_step = self.settings, bool(self.observers)
+        self.loop.query_oracle = self.query_oracle and can_branch(self.env)
         event = self.loop.step()
         for frame in self._frames(event, start.step):
             self._append(frame)
         observed = self.loop.current_encoding().features  # also the next decision's input
+        stepped = time.perf_counter()
         chunks = decision_chunks(event.decision)
         record = self._record(
             event.decision, chunks, self.settings.mode, len(event.executed), start, observed, self.settings
         )
         if event.true_future is not None:
             self._measure_oracle(record, event.decision, event.true_future)
+        done = time.perf_counter()
+        record.timings_ms.update(
+            execute=(stepped - tick) * 1e3 - event.latency_ms, measure=(done - stepped) * 1e3, step=(done - tick) * 1e3
+        )
         self.live.decisions.append(record)
         self._notify("on_decision", self.live, record)
         return record

@@ -454,7 +454,7 @@ def test_a_run_without_a_policy_checkpoint_says_what_to_train(tmp_path):
 def test_dashboard_controls_drive_the_shared_session(tmp_path):
     from dashboards.app import LIVE, enlarge, start
 
-    app = start(random_run(tmp_path / "tiny", "tiny"), task="reach-v3", seed=5, port=0, max_steps=24)
+    app = start(random_run(tmp_path / "tiny", "tiny"), task="reach-v3", seed=5, port=0, max_steps=60)
 
     def idle():
         app.worker.submit(lambda: None).result()
@@ -464,6 +464,17 @@ def test_dashboard_controls_drive_the_shared_session(tmp_path):
         app.k.value = 4  # the slider's callback changes the next decision's K
         idle()
         assert session.settings.execute == 4 and app.advance().executed_steps == 4
+        assert app.oracle.value is False and session.decisions_made == 1
+        record = session.live.decisions[-1]  # no branch of the simulator while the oracle plot is off
+        assert record.true_future is None and record.oracle_error is None
+        app.oracle.value = True
+        idle()
+        record = app.advance()
+        assert record.true_future is not None and np.isfinite(record.oracle_error)
+        assert record.timings_ms["step"] >= record.timings_ms["execute"] + record.timings_ms["measure"]
+        app.oracle.value = False
+        idle()
+        assert app.advance().oracle_error is None
         app.overlay.value = "encoder features"  # the camera panel shows the patch-norm probe's overlay
         idle()
         assert app.error is None
@@ -517,7 +528,8 @@ def test_bench_returns_its_measurements_and_main_prints_them(tmp_path, capsys, m
     result = bench_module.bench(preset="tiny", decisions=2, warmup=1, k=4, browser=False)
     assert isinstance(result, bench_module.DashboardBench) and capsys.readouterr().out == ""
     assert result.k == 4 and result.decisions_per_s > 0 and result.browser_clients == 0
-    assert {"dashboard_step", "encode", "total"} <= set(result.median_ms)
+    assert {"dashboard_step", "encode", "total", "execute", "measure", "step", "redraw"} <= set(result.median_ms)
+    assert result.oracle is False and result.median_ms["step"] < result.median_ms["dashboard_step"]
     monkeypatch.setattr(bench_module, "bench", lambda *args: result)
     assert bench_module.main(preset="tiny") == 0
     assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(result.to_dict()))
@@ -670,7 +682,9 @@ def test_a_future_the_agent_cannot_use_is_refused_and_the_control_is_off(tmp_pat
             app.worker.submit(lambda: None).result()
         assert app.error is None and app.session.settings.future == "imagined" and app.future.value == "imagined"
         assert "**refused**" in app.future_note.content
-        assert app.advance().oracle_error is not None  # the oracle's error is measured all the same
+        app.oracle.value = True  # the oracle plot switched on: the oracle's error is measured all the same
+        app.worker.submit(lambda: None).result()
+        assert app.advance().oracle_error is not None
     finally:
         app.close()
 
