@@ -31,6 +31,7 @@ from eva_lab.model.eva import Eva
 from eva_lab.model.hooks import run_with_patches
 from eva_lab.run import RunDir
 from eva_lab.stats import cluster_indices, interval_text, resampled_interval
+from eva_lab.validate import int_at_least
 from probes.common import write_result
 from probes.linear import DEFAULT_ALPHAS, episode_folds
 
@@ -129,6 +130,7 @@ def measure_steering(
     from probes.decisions import held_out_decisions
     from probes.linear import frame_set, representation_rows, simulator_targets, split_episodes
 
+    int_at_least("max_train_frames", max_train_frames, 2, "an integer >= 2 (training frames of the probes)")
     held = held_out_decisions(run_dir, checkpoint, max_frames, seed)
     run, config = open_run(run_dir)
     train, _, _ = split_episodes(run, config)
