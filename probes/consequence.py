@@ -259,11 +259,18 @@ def summarise_source(source: str, states: Sequence[dict[str, Any]], seed: int) -
 
 
 # -- the measurement -------------------------------------------------------------------------------
+def check_candidates(candidates: Any) -> int:
+    """M, the chunks per state: at least one proposal besides the expert and its two perturbations (the one rule
+    of ``probe consequence`` and ``probe verify``)."""
+    expected = "an integer >= 4 (at least one proposal, the expert and two perturbed)"
+    return int_at_least("candidates", candidates, 4, expected)
+
+
 def check_request(checkpoint: str, states: Any, points: int, candidates: int, seed: int, progress: bool) -> None:
     """``ValueError`` naming the first bad argument of :func:`measure_consequence`, before any work."""
     path_component("checkpoint", checkpoint, "a checkpoint name")
     positive_int("points", points)
-    int_at_least("candidates", candidates, 4, "an integer >= 4 (at least one proposal, the expert and two perturbed)")
+    check_candidates(candidates)
     non_negative_int("seed", seed)
     flag("progress", progress)
     if states is not None and (

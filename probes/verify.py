@@ -42,6 +42,7 @@ from eva_lab.run import RunDir
 from eva_lab.stats import episode_means_interval
 from eva_lab.validate import choice, device, non_negative_int, optional_positive_int, positive_int
 from probes.common import FORMAT, open_run, provenance, save_figure, write_result
+from probes.consequence import check_candidates
 from probes.robustness import RobustnessSettings, Scale, choose_scale
 from probes.verify_table import PROPOSAL
 
@@ -92,8 +93,9 @@ class VerifySettings:
         for name in ("episodes_per_task", "execute", "max_steps", "workers"):
             optional_positive_int(name, getattr(self, name), "the run's clean evaluation's")
         optional_positive_int("max_frames", self.max_frames, "every held-out frame")
-        for name in ("points", "candidates", "attention_frames"):
+        for name in ("points", "attention_frames"):
             positive_int(name, getattr(self, name))
+        check_candidates(self.candidates)  # the consequence part's rule, before the closed-loop part runs
         non_negative_int("seed", self.seed)
         device("device", self.device)
 

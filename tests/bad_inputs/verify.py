@@ -25,6 +25,16 @@ CASES = [
     Case("verify-frames-zero", names=("max_frames", "0"), call=lambda p: _settings(max_frames=0)),
     Case("verify-points-zero", names=("points", "0"), call=lambda p: _settings(points=0)),
     Case("verify-seed-negative", names=("seed", "-1"), call=lambda p: _settings(seed=-1)),
+    Case(
+        "verify-candidates-three",
+        names=("candidates must be an integer >= 4", "got 3"),
+        call=lambda p: _settings(candidates=3),
+    ),
+    Case(
+        "verify-cli-candidates-three",
+        names=("candidates must be an integer >= 4", "got 3"),
+        argv=lambda p: ["probe", "verify", "--run", str(p.run), "--candidates", "3"],
+    ),
     Case("verify-not-a-run", names=("does not exist",), call=lambda p: _probe(Paths(p.tmp, p.tmp / "nowhere"))),
     Case(
         "verify-cli-unknown-part",
