@@ -13,6 +13,8 @@ import threading
 from pathlib import Path
 from typing import Literal
 
+from eva_lab.futures import Future
+
 
 def remote_binding_error(host: str, allow_remote: bool) -> str | None:
     """Why ``host`` may not be bound, or None: loopback always, anything else only with ``allow_remote``."""
@@ -29,17 +31,17 @@ def remote_binding_error(host: str, allow_remote: bool) -> str | None:
 def dashboard(
     run: Path,
     task: str = "",
-    seed: int = 1_000_000,
+    start_seed: int = 1_000_000,
     host: str = "127.0.0.1",
     port: int = 8080,
     allow_remote: bool = False,
     record: Path | None = None,
     checkpoint: str = "",
-    k: int = 8,
+    execute: int = 8,
     max_steps: int | None = None,
     device: str = "cpu",
     perturb: str = "",
-    future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
+    future: Future = "imagined",
     decoder_cache: Path | None = None,
 ) -> int:
     """Serve the live ω-EVA dashboard of run RUN in the browser (viser) and print its URL.
@@ -47,14 +49,14 @@ def dashboard(
     Args:
         run: Run directory with a config, normalization.json and a stage2/stage3 checkpoint.
         task: Task to start on (default: the task of the run's first demonstration, else reach-v3).
-        seed: Start seed of the first episode (default: the first evaluation start, eval_seed(0);
+        start_seed: Start seed of the first episode (default: the first evaluation start, eval_seed(0);
             demonstrations use seeds below it).
         host: Address to bind; loopback by default, anything else needs --allow-remote.
         port: Port to bind (0 picks a free one).
         allow_remote: Allow binding a non-loopback --host (anyone who can reach it can drive the robot).
         record: Also save what is watched (live decisions) to this rerun .rrd file.
         checkpoint: Checkpoint name (default: stage3, else stage2).
-        k: Initial execution prefix K.
+        execute: K, actions executed of each chunk before the next decision (at first; the dashboard changes it live).
         max_steps: Cut episodes after this many steps (default: the task's own limit).
         device: Torch device the agent runs on (cpu, cuda, cuda:1, ...).
         perturb: Start under the perturbation CATEGORY[:LEVEL] (camera, robot, language, light, background,
@@ -72,9 +74,9 @@ def dashboard(
     from dashboards.app import start
     from eva_lab.loop import DecisionSettings
 
-    settings, perturbation = DecisionSettings(execute=k, future=future), perturb or None
+    settings, perturbation = DecisionSettings(execute=execute, future=future), perturb or None
     app = start(
-        run, task, seed, host, port, record, checkpoint, settings, max_steps, device, perturbation, decoder_cache
+        run, task, start_seed, host, port, record, checkpoint, settings, max_steps, device, perturbation, decoder_cache
     )
     try:
         print(f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)", flush=True)
@@ -91,16 +93,16 @@ def record(
     episodes: int = 1,
     out: Path = Path("recording.rrd"),
     task: str = "",
-    seed: int = 1_000_000,
+    start_seed: int = 1_000_000,
     checkpoint: str = "",
-    k: int = 8,
-    steps: int | None = None,
-    execute: Literal["refined", "proposal"] = "refined",
+    execute: int = 8,
+    euler_steps: int | None = None,
+    chunk: Literal["refined", "proposal"] = "refined",
     rounds: int = 1,
     max_steps: int | None = None,
     device: str = "cpu",
     perturb: str = "",
-    future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
+    future: Future = "imagined",
     decoder_cache: Path | None = None,
     mp4: Path | None = None,
 ) -> int:
@@ -108,14 +110,14 @@ def record(
 
     Args:
         run: Run directory with a config, normalization.json and a stage2/stage3 checkpoint.
-        episodes: Number of episodes, with seeds seed, seed + 1, ...
+        episodes: Number of episodes, from start seeds START_SEED, START_SEED + 1, ...
         out: The .rrd file to write.
         task: Task (default: the task of the run's first demonstration, else reach-v3).
-        seed: Start seed of the first episode (default: eval_seed(0), as `eva-lab eval` starts).
+        start_seed: Start seed of the first episode (default: eval_seed(0), as `eva-lab eval` starts).
         checkpoint: Checkpoint name (default: stage3, else stage2).
-        k: Execution prefix K.
-        steps: Euler steps S (default: the run's config).
-        execute: Execute the refined chunk or the Stage 2 proposal.
+        execute: K, actions executed of each chunk before the next decision.
+        euler_steps: S, Euler steps of the proposal (default: the run's config).
+        chunk: Execute the refined chunk or the Stage 2 proposal.
         rounds: Imagine -> refine rounds per decision.
         max_steps: Cut episodes after this many steps (default: the task's own limit).
         device: Torch device the agent runs on (cpu, cuda, cuda:1, ...).
@@ -134,9 +136,22 @@ def record(
     from dashboards.recorder import record_rollouts
     from eva_lab.loop import DecisionSettings
 
-    settings = DecisionSettings(mode=execute, execute=k, steps=steps, rounds=rounds, refine=True, future=future)
+    settings = DecisionSettings(
+        mode=chunk, execute=execute, steps=euler_steps, rounds=rounds, refine=True, future=future
+    )
     done = record_rollouts(
-        run, out, episodes, task, seed, checkpoint, settings, max_steps, device, perturb or None, decoder_cache, mp4
+        run,
+        out,
+        episodes,
+        task,
+        start_seed,
+        checkpoint,
+        settings,
+        max_steps,
+        device,
+        perturb or None,
+        decoder_cache,
+        mp4,
     )
     under = f" under {done.perturbation}" if done.perturbation else ""
     print(

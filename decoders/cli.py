@@ -54,7 +54,7 @@ def train(
     encoder: str | None = None,
     resolution: int = 128,
     views: tuple[str, ...] = VIEWS,
-    steps: int | None = None,
+    train_steps: int | None = None,
     minutes: float | None = None,
     frames: int = DEFAULT_FRAMES,
     batch_size: int = 16,
@@ -75,7 +75,7 @@ def train(
     The decoder is cached per vision encoder, resolution and views (--decoder-cache DIR, else
     $EVA_LAB_DECODER_CACHE, else ~/.cache/eva-lab/decoders; EVA_LAB_DECODER_CACHE=off switches it
     off) and trained on frames rendered from many Meta-World tasks (seeds 300000-399999, apart from
-    every run's held-out and evaluation seeds). A later call extends it: --steps is the total it
+    every run's held-out and evaluation seeds). A later call extends it: --train-steps is the total it
     should have (reused when it has them), --minutes alone trains that much longer (rendering, at
     most 40% of it, included). Prints the held-out L1 and SSIM (data_range=1.0, per view), and with
     --run also on the run's held-out set, which is never decoder training data. Without cache
@@ -87,7 +87,8 @@ def train(
         encoder: Or name the key directly: vision encoder (with --resolution and --views).
         resolution: Image side of the key when --encoder is given.
         views: Views of the key when --encoder is given.
-        steps: Total steps (default: 4000 for the cached decoder, 1500 for a run's own, unless --minutes).
+        train_steps: Total training steps (default: 4000 for the cached decoder, 1500 for a run's own, unless
+            --minutes).
         minutes: Wall-clock budget of this call.
         frames: Training frames to render (more are added when a later call asks for more).
         batch_size: Frames per step.
@@ -107,14 +108,15 @@ def train(
     if own:
         if run is None:
             raise ValueError("--own trains a run's own decoder; give --run RUN")
-        print(_summary(_own(run, steps, minutes, batch_size, lr, width, depth, ssim_weight, bf16, force, if_missing)))
+        result = _own(run, train_steps, minutes, batch_size, lr, width, depth, ssim_weight, bf16, force, if_missing)
+        print(_summary(result))
         return 0
     try:
         result = train_cached_decoder(
             run,
             key,
             decoder_cache,
-            steps,
+            train_steps,
             frames,
             minutes,
             batch_size,
@@ -130,7 +132,7 @@ def train(
     except CacheUnavailable as err:
         if run is None:
             raise
-        result = _own(run, steps, minutes, batch_size, lr, width, depth, ssim_weight, bf16, force, if_missing)
+        result = _own(run, train_steps, minutes, batch_size, lr, width, depth, ssim_weight, bf16, force, if_missing)
         print(_summary(result, note=f"{err}: trained the run's own decoder"))
         return 0
     print(_summary(result))
@@ -174,7 +176,7 @@ def curve(
     resolution: int = 128,
     views: tuple[str, ...] = VIEWS,
     widths: tuple[int, ...] = (64, 128, 256),
-    steps: tuple[int, ...] = (100, 200, 400),
+    train_steps: tuple[int, ...] = (100, 200, 400),
     frames: int = DEFAULT_FRAMES,
     batch_size: int = 16,
     depth: int | None = None,
@@ -196,7 +198,7 @@ def curve(
         resolution: Image side of the key when --encoder is given.
         views: Views of the key when --encoder is given.
         widths: Decoder widths to train.
-        steps: Training steps to train each width for (one decoder per value).
+        train_steps: Training steps to train each width for (one decoder per value).
         frames: Training frames to render and train on.
         batch_size: Frames per step.
         depth: Residual blocks at the patch grid (default 2).
@@ -209,7 +211,7 @@ def curve(
 
     request = CurveRequest(
         widths=tuple(widths),
-        steps=tuple(steps),
+        steps=tuple(train_steps),
         frames=frames,
         batch_size=batch_size,
         depth=depth,

@@ -12,7 +12,8 @@ that rejects its input with ``ValueError`` (the project's convention for bad val
 files: the message names the value or file, what was expected and how to recover) or meets an
 ``OSError`` (an unreadable or unwritable path) ends with that message on one line of stderr and
 exit status 2, like a bad flag, instead of a traceback; an interrupt ends with status 130 and
-the advice to rerun, since every step resumes. An unknown command name is bad input too (status
+the advice to rerun, since every step resumes. A flag's old name (:mod:`eva_lab.vocabulary`) is
+renamed before parsing, with the new name said on stderr. An unknown command name is bad input too (status
 2, one line naming it and the known ones). Any other exception is a bug and keeps its traceback.
 """
 
@@ -23,6 +24,7 @@ from collections.abc import Callable, Sequence
 from importlib.metadata import EntryPoint, entry_points
 
 from eva_lab.usage import usage
+from eva_lab.vocabulary import translate
 
 GROUP = "eva_lab.commands"
 
@@ -75,11 +77,12 @@ def run(name: str, args: Sequence[str]) -> object:
     target = load(name)
     prog = f"eva-lab {name}"
     if isinstance(target, dict) and args and args[0] in target:
-        return tyro.cli(member(name, args[0], target[args[0]]), args=list(args[1:]), prog=f"{prog} {args[0]}")
+        flags = translate(f"{name} {args[0]}", args[1:])
+        return tyro.cli(member(name, args[0], target[args[0]]), args=flags, prog=f"{prog} {args[0]}")
     if isinstance(target, dict):
         functions = {sub: member(name, sub, value) for sub, value in target.items()}
         return tyro.extras.subcommand_cli_from_dict(functions, args=list(args), prog=prog)
-    return tyro.cli(target, args=list(args), prog=prog)
+    return tyro.cli(target, args=translate(name, args), prog=prog)
 
 
 def _one_line(err: BaseException) -> str:

@@ -143,7 +143,7 @@ class Pipeline:
         s, r = self.scale, str(self.run.root)
         if s.decoder_cached:
             return ["train", "--run", r, "--minutes", str(s.decoder_minutes), "--if-missing", *self.cache_flag()]
-        return ["train", "--run", r, "--own", "--steps", str(s.decoder_steps)]
+        return ["train", "--run", r, "--own", "--train-steps", str(s.decoder_steps)]
 
     def cache_flag(self) -> list[str]:
         """``--decoder-cache DIR`` when the demo was given one."""
@@ -159,7 +159,7 @@ class Pipeline:
             self.step(
                 f"train stage {stage}",
                 "train",
-                ["--run", r, "--stage", str(stage), "--preset", s.preset, "--steps", str(steps)],
+                ["--run", r, "--stage", str(stage), "--preset", s.preset, "--train-steps", str(steps)],
             )
         eval_args = [
             "--run",

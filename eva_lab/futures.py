@@ -26,7 +26,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -38,8 +38,11 @@ if TYPE_CHECKING:
     from eva_lab.agent import EvaAgent
     from eva_lab.data.episodes import Episode
 
-FUTURES = ("imagined", "oracle", "current", "mean", "shuffled")
+Future = Literal["imagined", "oracle", "current", "mean", "shuffled"]
 """The refiner's future input at test time (module docstring); ``imagined`` is the paper's."""
+
+FUTURES: tuple[str, ...] = get_args(Future)
+"""The values of :data:`Future`, in order."""
 
 NEEDS_REFERENCES = ("mean", "shuffled")
 """Futures that read :class:`FutureReferences` (built from the run's training demonstrations)."""

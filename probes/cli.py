@@ -219,7 +219,7 @@ def ablate(
     run: Path,
     tables: tuple[TableName, ...] = ("branches", "steps", "wm_source", "representation"),
     episodes_per_task: int = 20,
-    steps: int | None = None,
+    train_steps: int | None = None,
     execute: int = 8,
     max_steps: int | None = None,
     workers: int = 1,
@@ -234,7 +234,7 @@ def ablate(
         run: The run directory (runs/NAME).
         tables: Which tables to build.
         episodes_per_task: Seeded evaluation starts per task for every cell (>= 1).
-        steps: Training steps per variant (>= 1; default: as many as the main checkpoint of its stage).
+        train_steps: Training steps per variant (>= 1; default: as many as the main checkpoint of its stage).
         execute: K, actions executed per decision (1 <= K <= H, the run's horizon).
         max_steps: Episode time limit (>= 1; default: the environment's).
         workers: Parallel rollout processes per evaluation (1 .. the episodes of a cell).
@@ -246,7 +246,7 @@ def ablate(
     settings = EvalSettings(
         episodes_per_task=episodes_per_task, execute=execute, max_steps=max_steps, workers=workers, device=device
     )
-    result, path = run_probe(run, tables=tables, settings=settings, steps=steps, timing_repeats=timing_repeats)
+    result, path = run_probe(run, tables=tables, settings=settings, steps=train_steps, timing_repeats=timing_repeats)
     console = Console()
     for name in tables:
         spec = result.tables[name]

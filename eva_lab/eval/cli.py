@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from eva_lab.eval.evaluate import EvalPlan, EvalRequest, execute_plan, plan_evaluation
+from eva_lab.futures import Future
 
 
 def success_table(result: dict[str, Any]) -> Table:
@@ -77,7 +78,7 @@ def evaluate(
     mode: Literal["proposal", "refined"] = "refined",
     episodes_per_task: int = 20,
     execute: int = 8,
-    steps: int | None = None,
+    euler_steps: int | None = None,
     rounds: int = 1,
     suite: str = "",
     tasks: tuple[str, ...] = (),
@@ -87,7 +88,7 @@ def evaluate(
     imagine_with: str = "",
     split: Literal["test", "validation"] = "test",
     perturb: str = "",
-    future: Literal["imagined", "oracle", "current", "mean", "shuffled"] = "imagined",
+    future: Future = "imagined",
     overwrite: bool = False,
     videos: int = 0,
     video_size: int | None = None,
@@ -107,7 +108,7 @@ def evaluate(
         episodes_per_task: Seeded starts per task (1 .. 1000000, the starts of a split); other than 20, the
             result's file name ends in _eN.
         execute: K, actions executed from each chunk before re-planning (1 <= K <= H, the checkpoint's horizon).
-        steps: S, Euler steps of the proposal (0 .. 1000); default: the checkpoint's own.
+        euler_steps: S, Euler steps of the proposal (0 .. 1000); default: the checkpoint's own.
         rounds: Imagine-refine rounds per decision (refined mode; 1 .. 100).
         suite: Named Meta-World suite (mt10, mt-easy, mt50); default: the tasks of the run's demos.
         tasks: Explicit task names (instead of a suite); a task named twice is evaluated once. A set
@@ -144,7 +145,7 @@ def evaluate(
         mode=mode,
         episodes_per_task=episodes_per_task,
         execute=execute,
-        steps=steps,
+        steps=euler_steps,
         rounds=rounds,
         suite=suite,
         tasks=tasks,

@@ -234,7 +234,7 @@ def _bench_training(preset: str, stage: int, repeats: int, warmup: int, threads:
 
 def bench(
     preset: Literal["tiny", "small", "paper"] = "small",
-    steps: int = 5,
+    euler_steps: int = 5,
     batch: int = 1,
     repeats: int = 30,
     warmup: int = 5,
@@ -260,7 +260,7 @@ def bench(
 
     Args:
         preset: model size (tiny, small or paper; paper is ~1.2B parameters and slow on a CPU).
-        steps: S, Euler steps of the flow policy.
+        euler_steps: S, Euler steps of the flow policy.
         batch: decisions computed together.
         repeats: timed decisions per path.
         warmup: untimed decisions per path first.
@@ -273,7 +273,7 @@ def bench(
     if train:
         return _bench_training(preset, stage, repeats, warmup, threads, batch, json)
     try:
-        result = benchmark_decision(preset, steps, batch, repeats, warmup, threads, device)
+        result = benchmark_decision(preset, euler_steps, batch, repeats, warmup, threads, device)
     except NotEnoughMemory as err:
         print(jsonlib.dumps({"preset": preset, "error": str(err)}) if json else f"eva-lab bench: {err}")
         return 2

@@ -3,7 +3,7 @@
 A thin wrapper: :func:`eva_lab.train.pipeline.train_checkpoint` trains and returns a
 :class:`~eva_lab.train.pipeline.TrainResult`; this command prints it (rank 0 only). The run's
 ``config.json`` is authoritative (written from ``--preset`` on first use, once every flag is
-checked); command-line overrides (``--steps``, ``--batch-size``, ``--no-bf16``, ``--seed``) change
+checked); command-line overrides (``--train-steps``, ``--batch-size``, ``--no-bf16``, ``--seed``) change
 only this invocation's training recipe and are recorded in the checkpoint sidecar. Rerunning an
 interrupted command resumes it (same final weights as an uninterrupted run); ``--restart``
 starts the stage over. The same command runs under
@@ -38,11 +38,11 @@ def train(
     variant: str = "",
     preset: str | None = None,
     restart: bool = False,
-    steps: int | None = None,
+    train_steps: int | None = None,
     batch_size: int | None = None,
     bf16: Annotated[bool | None, tyro.conf.DisallowNone] = None,
     seed: int | None = None,
-    device: str | None = None,
+    device: str = "cpu",
 ) -> int:
     """Train one ω-EVA stage on a run's feature cache and write checkpoints/<stage[-variant]>.safetensors.
 
@@ -59,7 +59,7 @@ def train(
     decisions of runs/NAME/onpolicy, from `eva-lab collect --on-policy stage3` and `eva-lab
     encode`), 'future-true' / 'future-mix' (read the simulated true future of a cached proposal,
     always / half of the time), 'wm-onpolicy' (imagine with stage1-onpolicy), 'finetune' (start
-    the refiner from stage3's, e.g. 'onpolicy+finetune' with --steps 250; alone, the control);
+    the refiner from stage3's, e.g. 'onpolicy+finetune' with --train-steps 250; alone, the control);
     stage 1 'onpolicy' (fine-tune the stage2 world model on the demos plus the on-policy
     transitions; usable as imagine_with). Metrics go to runs/NAME/train_<checkpoint>.jsonl. Multi-process:
     torchrun --nproc-per-node K -m eva_lab.cli -- train --run ... (the '--' keeps torchrun from
@@ -71,13 +71,13 @@ def train(
         variant: Ablation variant tokens joined by '+' (empty: the main model).
         preset: Config preset for a new run (tiny, small, paper); default: the run's, or small for a new run.
         restart: Start this stage over: discard its saved training state and retrain a finished checkpoint.
-        steps: Training steps for this stage (default: the config's stageN_steps).
+        train_steps: Training steps for this stage (default: the config's stageN_steps).
         batch_size: Samples per step and process (default: the config's).
         bf16: bfloat16 autocast on or off (default: the config's).
         seed: Seed of initialisation, sampling and flow noise (default: the config's).
-        device: torch device to train on (cpu, cuda, cuda:1; default: cuda:0 if present, else cpu).
+        device: torch device to train on (cpu, cuda, cuda:1); under torchrun, cuda trains rank r on cuda:r.
     """
-    result = train_checkpoint(run, stage, variant, preset, restart, steps, batch_size, bf16, seed, device)
+    result = train_checkpoint(run, stage, variant, preset, restart, train_steps, batch_size, bf16, seed, device)
     if result.rank == 0:
         tqdm.write(describe(result))
     return 0
