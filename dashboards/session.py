@@ -777,7 +777,7 @@ def check_request(
 ) -> str:
     """Check what a session is asked for before anything is loaded, created or started; returns the checkpoint name.
 
-    The run's config (``--k`` K must not exceed its chunk horizon H; a ``--future`` other than
+    The run's config (``--execute`` K must not exceed its chunk horizon H; a ``--future`` other than
     ``imagined`` needs a refiner with a future branch), the checkpoint (see
     :func:`checkpoint_name`), the task, the start seed, the time limit, the torch device and the
     perturbation (:func:`eva_lab.envs.perturb.as_perturbation`).
@@ -795,7 +795,7 @@ def check_request(
     horizon, execute = config.action.horizon, (settings or DecisionSettings()).execute
     if execute > horizon:
         raise ValueError(
-            f"--k (execute) K={execute} exceeds the chunk horizon H={horizon} of run {run}; "
+            f"--execute K={execute} exceeds the chunk horizon H={horizon} of run {run}; "
             f"expected 1 <= K <= {horizon}"
         )
     name = checkpoint_name(run, checkpoint)

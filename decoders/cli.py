@@ -17,7 +17,7 @@ from decoders.train import (
 from eva_lab.envs.base import VIEWS
 
 OWN_STEPS = 1500
-"""Steps of a run's own decoder when neither --steps nor --minutes is given."""
+"""Steps of a run's own decoder when neither --train-steps nor --minutes is given."""
 
 
 def _key(run: Path | None, encoder: str | None, resolution: int, views: tuple[str, ...]) -> DecoderKey | None:

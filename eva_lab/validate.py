@@ -47,7 +47,7 @@ def int_in_range(name: str, value: Any, low: int, high: int, why: str = "") -> i
 
 
 MAX_EULER_STEPS = 1000
-"""Euler steps of one proposal (``--steps``, ``steps-N`` variants, ``policy.euler_steps``): the paper uses 1-10."""
+"""Euler steps of one proposal (``--euler-steps``, ``steps-N`` variants, ``policy.euler_steps``): the paper uses 1-10."""
 
 MAX_ROUNDS = 100
 """Imagine-refine rounds per decision (``--rounds``): each costs one world-model and one refiner pass."""
@@ -59,7 +59,7 @@ MAX_WORKERS = 1024
 """Parallel processes of any command (``--workers``), before the per-command limit (e.g. the episodes)."""
 
 MAX_TRAIN_STEPS = 10_000_000
-"""Optimiser steps of one training stage (``--steps``, ``train.stageN_steps``): the paper's longest is 100 000."""
+"""Optimiser steps of one training stage (``--train-steps``, ``train.stageN_steps``): the paper's longest is 100 000."""
 
 MAX_REPEATS = 10_000
 """Repeats of a timing measurement."""

@@ -21,7 +21,7 @@ def test_ablate_builds_one_table_with_n_and_interval_per_cell_and_resumes(tiny_r
         "representation",
         "--episodes-per-task",
         "1",
-        "--steps",
+        "--train-steps",
         "2",
         "--max-steps",
         "8",

@@ -15,7 +15,7 @@ from eva_lab.model.eva import PHASES
 
 def test_bench_tiny_json_reports_both_paths_with_equal_actions(capsys):
     threads = torch.get_num_threads()
-    assert bench(preset="tiny", steps=2, repeats=2, warmup=1, json=True) == 0
+    assert bench(preset="tiny", euler_steps=2, repeats=2, warmup=1, json=True) == 0
     assert torch.get_num_threads() == threads  # restored afterwards
     result = json.loads(capsys.readouterr().out)
     assert result["preset"] == "tiny" and result["steps"] == 2 and result["threads"] == 1
@@ -27,7 +27,7 @@ def test_bench_tiny_json_reports_both_paths_with_equal_actions(capsys):
 
 
 def test_bench_table_output(capsys):
-    assert bench(preset="tiny", steps=1, repeats=1, warmup=0) == 0
+    assert bench(preset="tiny", euler_steps=1, repeats=1, warmup=0) == 0
     out = capsys.readouterr().out
     assert "naive ms" in out and "fast ms" in out and "same actions" in out
     for phase in PHASES:
@@ -37,7 +37,7 @@ def test_bench_table_output(capsys):
 @pytest.mark.parametrize(
     "kwargs,match",
     [
-        (dict(steps=-1), "steps"),
+        (dict(euler_steps=-1), "steps"),
         (dict(repeats=0), "repeats"),
         (dict(threads=0), "threads"),
         (dict(preset="huge"), "preset"),

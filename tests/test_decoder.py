@@ -50,7 +50,7 @@ def test_train_decoder_returns_its_result_and_prints_nothing(tiny_run, tmp_path,
 
 def test_decoder_command_prints_the_checkpoint_and_held_out_scores(tiny_run, tmp_path, capsys):
     run = private_copy(tiny_run, tmp_path / "run")
-    assert decoder_cli.train(run, steps=DECODER_STEPS, own=True, **SETTINGS) == 0
+    assert decoder_cli.train(run, train_steps=DECODER_STEPS, own=True, **SETTINGS) == 0
     decoder_path = RunDir(run).decoder
     held_out = read_sidecar(decoder_path)["metadata"]["held_out"]
     printed = json.loads(capsys.readouterr().out)

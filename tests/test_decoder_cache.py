@@ -288,7 +288,7 @@ def test_an_interrupted_cached_training_resumes_where_it_was_saved(trained_cache
 def test_without_cache_access_the_command_trains_the_runs_own(tiny_run, tmp_path, monkeypatch, capsys):
     run = private_copy(tiny_run, tmp_path / "run")
     monkeypatch.setenv(CACHE_ENV, "off")
-    assert decoder_cli.train(run, steps=2, batch_size=4, width=16) == 0
+    assert decoder_cli.train(run, train_steps=2, batch_size=4, width=16) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["source"] == "run" and printed["trained"] and "switched off" in printed["note"]
     assert read_sidecar(RunDir(run).decoder)["metadata"]["steps"] == 2
@@ -334,7 +334,7 @@ def test_the_demo_reuses_the_cached_decoder_and_its_quick_mode_keeps_its_own(tin
     RunDir(run).decoder.unlink()
     full, quick = Pipeline(RunDir(run), FULL, 1), Pipeline(RunDir(run), QUICK, 1)
     assert full.decoder_args() == ["train", "--run", str(run), "--minutes", str(FULL.decoder_minutes), "--if-missing"]
-    assert quick.decoder_args() == ["train", "--run", str(run), "--own", "--steps", str(QUICK.decoder_steps)]
+    assert quick.decoder_args() == ["train", "--run", str(run), "--own", "--train-steps", str(QUICK.decoder_steps)]
     flagged = Pipeline(RunDir(run), FULL, 1, tmp_path / "flagged")
     assert flagged.decoder_args()[-2:] == ["--decoder-cache", str(tmp_path / "flagged")]
 

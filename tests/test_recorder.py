@@ -200,10 +200,10 @@ def test_the_record_command_reports_a_bad_output_on_one_line(tmp_path, capsys):
     from eva_lab.cli import main
 
     run = random_run(tmp_path / "tiny", "tiny")
-    assert main(["record", "--run", str(run), "--out", str(tmp_path), "--k", "99"]) == 2
+    assert main(["record", "--run", str(run), "--out", str(tmp_path), "--execute", "99"]) == 2
     err = capsys.readouterr().err
     assert "is a directory" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
-    assert main(["record", "--run", str(run), "--out", str(tmp_path / "x.rrd"), "--k", "99"]) == 2
+    assert main(["record", "--run", str(run), "--out", str(tmp_path / "x.rrd"), "--execute", "99"]) == 2
     assert "K=99 exceeds the chunk horizon H=8" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny"]
 

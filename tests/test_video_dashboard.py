@@ -14,7 +14,7 @@ def test_record_mp4_writes_every_episode_with_one_frame_per_step(tmp_path, capsy
 
     run, videos = random_run(tmp_path / "tiny", "tiny"), tmp_path / "videos"
     videos.mkdir()
-    assert record(run, episodes=2, out=tmp_path / "r.rrd", task="reach-v3", k=4, max_steps=10, mp4=videos) == 0
+    assert record(run, episodes=2, out=tmp_path / "r.rrd", task="reach-v3", execute=4, max_steps=10, mp4=videos) == 0
     written = sorted(videos.glob("*.mp4"))
     assert [p.name for p in written] == ["reach-v3_1000000.mp4", "reach-v3_1000001.mp4"]
     assert all(len(read_video(p)) == 1 + 10 for p in written)

@@ -172,7 +172,7 @@ CASES = [
     ),
     Case("eval-execute-zero", names=("execute", "got 0"), argv=lambda p: _eval(p, "--execute", "0")),
     Case("eval-execute-above-horizon", names=("K=99", "H=8"), argv=lambda p: _eval(p, "--execute", "99")),
-    Case("eval-steps-negative", names=("steps", "got -1"), argv=lambda p: _eval(p, "--steps", "-1")),
+    Case("eval-steps-negative", names=("steps", "got -1"), argv=lambda p: _eval(p, "--euler-steps", "-1")),
     Case("eval-rounds-zero", names=("rounds", "got 0"), argv=lambda p: _eval(p, "--rounds", "0")),
     Case(
         "eval-rounds-huge",
@@ -182,7 +182,7 @@ CASES = [
     Case(
         "eval-steps-huge",
         names=("steps must be an integer from 0 to 1000 (MAX_EULER_STEPS", "99999999999"),
-        argv=lambda p: _eval(p, "--steps", "99999999999"),
+        argv=lambda p: _eval(p, "--euler-steps", "99999999999"),
     ),
     Case(
         "eval-max-steps-huge",
@@ -330,7 +330,7 @@ CASES = [
     Case(
         "probe-ablate-training-steps-zero",
         names=("steps", "got 0"),
-        argv=lambda p: ["probe", "ablate", "--run", str(p.run), "--steps", "0"],
+        argv=lambda p: ["probe", "ablate", "--run", str(p.run), "--train-steps", "0"],
     ),
     Case(
         "probe-ablate-execute-above-horizon",

@@ -213,17 +213,17 @@ CASES = [
     Case("env-step-non-finite", names=("non-finite", "nan"), call=lambda p: _step([0.0, float("nan"), 0.0, 0.0])),
     Case("env-step-not-numbers", names=("(4,)", "'left'"), call=lambda p: _step("left")),
     # -- decoder train
-    Case("decoder-steps-zero", names=("steps", "got 0"), argv=lambda p: _decoder(p.copy(), "--steps", "0")),
+    Case("decoder-steps-zero", names=("steps", "got 0"), argv=lambda p: _decoder(p.copy(), "--train-steps", "0")),
     Case("decoder-lr-negative", names=("lr", "got -1.0"), argv=lambda p: _decoder(p.copy(), "--lr=-1")),
     Case(
         "decoder-width-unbuildable",
         names=("width=24", "multiple of 8"),
-        argv=lambda p: _decoder(p.copy(), "--steps", "2", "--width", "24"),
+        argv=lambda p: _decoder(p.copy(), "--train-steps", "2", "--width", "24"),
     ),
     Case(
         "decoder-batch-beyond-the-frames",
         names=("training frames", "got 100000"),
-        argv=lambda p: _decoder(p.copy(), "--steps", "2", "--batch-size", "100000"),
+        argv=lambda p: _decoder(p.copy(), "--train-steps", "2", "--batch-size", "100000"),
     ),
     Case(
         "decoder-run-without-config",

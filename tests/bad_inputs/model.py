@@ -107,7 +107,7 @@ _WIDER = _copy_with(_wider_config)
 
 
 def _train_copy(change, stage: int, *flags: str):
-    return lambda p: ["train", "--run", _copy_with(change)(p), "--stage", str(stage), "--steps", "3", *flags]
+    return lambda p: ["train", "--run", _copy_with(change)(p), "--stage", str(stage), "--train-steps", "3", *flags]
 
 
 # -- the model API -------------------------------------------------------------------------
@@ -187,12 +187,12 @@ CASES = [
         ("stage must be one of (1, 2, 3), got 4",),
         argv=lambda p: ["train", "--run", _new(p), "--stage", "4"],
     ),
-    Case("train-steps-zero", ("steps must be an integer from 1 to", "got 0"), argv=_train_new("--steps", "0")),
+    Case("train-steps-zero", ("steps must be an integer from 1 to", "got 0"), argv=_train_new("--train-steps", "0")),
     Case("train-steps-negative", ("steps must be an integer from 1 to", "got -1"), argv=_train_new("--steps=-1")),
     Case(
         "train-steps-huge",
         ("steps must be an integer from 1 to 10000000 (MAX_TRAIN_STEPS)", "got 99999999999"),
-        argv=_train_new("--steps", "99999999999"),
+        argv=_train_new("--train-steps", "99999999999"),
     ),
     Case(
         "train-variant-steps-huge",
@@ -202,7 +202,7 @@ CASES = [
     Case(
         "train-finished-other-steps",
         ("stage3.safetensors is finished with another recipe", "train.stage3_steps: finished 3, asked 7", "--restart"),
-        argv=lambda p: ["train", "--run", str(p.copy()), "--stage", "3", "--steps", "7", "--batch-size", "8"],
+        argv=lambda p: ["train", "--run", str(p.copy()), "--stage", "3", "--train-steps", "7", "--batch-size", "8"],
     ),
     Case(
         "train-config-lacks-a-field-and-names-no-preset",
