@@ -1,0 +1,86 @@
+"""The study engine on fakes: dependencies when marking, restarts, the record after every unit, the executor choice."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import pytest
+
+from eva_lab.run import RunDir
+from probes import engine
+
+
+@dataclass(frozen=True)
+class Unit:
+    id: str
+    kind: str = "train"
+    after: tuple[str, ...] = ()
+    estimate_s: float = 1.0
+    done: bool = False
+    note: str = ""
+
+
+UNITS = [Unit("a"), Unit("b", after=("a",)), Unit("c"), Unit("d", "eval", after=("b", "c"))]
+
+
+class Log(engine.StudyLog):
+    def __init__(self, run: RunDir, units: list[Unit], written: list[list[str]]):
+        super().__init__(run, "study")
+        self.units = {u.id: {"status": "skipped" if u.done else "pending", "wall_s": 0.0} for u in units}
+        self.written = written
+
+    def content(self, complete: bool) -> dict:
+        self.written.append(sorted(uid for uid, r in self.units.items() if r["status"] == "ran"))
+        return {"units": self.units, "complete": complete}
+
+
+def test_a_unit_waits_for_a_pending_unit_it_reads_and_a_held_one_says_why():
+    on_disk = {"b", "c", "d"}
+    marked, found = engine.mark(UNITS, lambda u: engine.Status(u.id in on_disk, "", {"id": u.id}))
+    assert [(u.id, u.done, u.note) for u in marked] == [
+        ("a", False, ""), ("b", False, "after a"), ("c", True, ""), ("d", False, "after b")
+    ]  # fmt: skip
+    assert found == {"c": {"id": "c"}}
+    held, _ = engine.mark(UNITS, lambda u: engine.Status(False), lambda u: "not selected" if u.id == "d" else "")
+    assert [u.note for u in held] == ["", "after a", "", "not selected"]
+
+
+def test_in_process_units_run_in_order_restart_after_what_they_read_and_are_recorded_one_by_one(tmp_path):
+    run = RunDir(tmp_path / "run")
+    (run.root / "probes").mkdir(parents=True)
+    units = [UNITS[0], UNITS[1], UNITS[2], Unit("d", "eval", after=("x",))]  # x: done before this call
+    written: list[list[str]] = []
+    log, calls = Log(run, units, written), []
+
+    def call(unit: Unit, restart: bool) -> dict:
+        calls.append((unit.id, restart))
+        return {"by": unit.id}
+
+    with engine.Progress(units, ("train", "eval"), False) as bar:
+        order = engine.execute(units, call, log, bar)
+    assert order == ["a", "b", "c", "d"]
+    assert calls == [("a", False), ("b", True), ("c", False), ("d", False)]
+    assert written == [["a"], ["a", "b"], ["a", "b", "c"], ["a", "b", "c", "d"]]
+    record = json.loads(run.probe_result("study").read_text())
+    assert record["units"]["b"] == {"status": "ran", "wall_s": pytest.approx(record["units"]["b"]["wall_s"]),
+                                    "work_s": record["units"]["b"]["wall_s"], "result": {"by": "b"}}  # fmt: skip
+
+
+def test_the_executor_is_in_process_unless_a_ray_address_is_given():
+    assert isinstance(engine.executor(None), engine.InProcess)
+    on_ray = engine.executor("auto", alone=("timing",))
+    assert isinstance(on_ray, engine.OnRay) and on_ray.address == "auto" and on_ray.alone == ("timing",)
+    with pytest.raises(ValueError, match="ray address"):
+        engine.OnRay("")
+
+
+def test_on_ray_a_unit_starts_once_what_it_reads_finished_and_an_alone_kind_runs_by_itself():
+    on_ray = engine.OnRay(alone=("timing",))
+    units = [*UNITS, Unit("t", "timing")]
+    assert on_ray._ready(units[0], units, set(), [])
+    assert not on_ray._ready(units[1], units, set(), [units[0]])  # reads a, in flight
+    assert on_ray._ready(units[1], units, {"a"}, [units[2]])
+    assert not on_ray._ready(units[4], units, {"a", "b", "c", "d"}, [units[2]])  # a timing waits for quiet
+    assert not on_ray._ready(units[2], units, set(), [units[4]])  # nothing starts beside a timing
+    assert on_ray._ready(Unit("e", after=("elsewhere",)), units, set(), [])  # done before this call
