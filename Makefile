@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup system-deps lint format test test-slow test-all demo demo-quick study onpolicy replicate clean-venv setup-libero
+.PHONY: setup system-deps lint format test test-slow test-all demo demo-quick study onpolicy replicate clean-venv setup-libero setup-ray
 
 # Offscreen MuJoCo rendering needs EGL/Mesa; install it when missing and we may (root + apt).
 system-deps:
@@ -32,6 +32,16 @@ $(LIBERO_STAMP): $(STAMP) pyproject.toml
 	touch $(LIBERO_STAMP)
 
 setup-libero: $(LIBERO_STAMP)
+
+# Ray (optional): the `ray` extra, so the studies run their units on a Ray cluster (--ray) and the full tier
+# tests that on a local Ray instance.
+RAY_STAMP := $(VENV)/.ray-installed
+$(RAY_STAMP): $(STAMP) pyproject.toml
+	$(BIN)/pip install --quiet -e '.[dev,ray]'
+	$(BIN)/python -c "import ray"
+	touch $(RAY_STAMP)
+
+setup-ray: $(RAY_STAMP)
 
 # ruff lint and format check (configuration in pyproject.toml); `make format` rewrites in place.
 lint: $(STAMP)
