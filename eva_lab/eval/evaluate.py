@@ -46,8 +46,10 @@ import json
 import os
 import re
 import statistics
+import threading
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -790,30 +792,36 @@ def _references(plan: EvalPlan, agent_factory: functools.partial) -> Any:
 def _roll_out(plan: EvalPlan) -> tuple[list[EpisodeResult], Path | None]:
     """Run the episodes the plan still lacks (saving each to the partial file) and return all, in plan order.
 
-    The episodes to film (``eva_lab.eval.videos``) are played first, in this process; the second
-    value is their ``videos.json`` (None: no videos asked for).
+    The episodes to film (``eva_lab.eval.videos``) are played in this process, while the worker
+    processes (``workers > 1``) play the rest; the second value is their ``videos.json`` (None: no
+    videos asked for).
     """
-    request, finished = plan.request, plan.finished
+    request, finished, lock = plan.request, plan.finished, threading.Lock()
 
     def save_partial(result: EpisodeResult) -> None:
-        finished[(result.task, result.episode)] = result
-        atomic_write_json(
-            plan.partial, {"settings": plan.identity, "episodes": [e.to_dict() for e in finished.values()]}
-        )
+        with lock:
+            finished[(result.task, result.episode)] = result
+            episodes = [e.to_dict() for e in finished.values()]
+            atomic_write_json(plan.partial, {"settings": plan.identity, "episodes": episodes})
 
     factories = _factories(plan)
     to_film = unfilmed(plan) if request.videos else []
     missing = [key for key in plan.episodes if key not in finished and key not in to_film]
     references = _references(plan, factories[0]) if missing or to_film else None
-    videos = film_episodes(plan, to_film, dict(finished), factories, references, save_partial) if to_film else None
-    run_episodes(
-        missing,
-        plan.settings,
-        *factories,
-        workers=request.workers,
-        on_result=save_partial,
-        references=references,
-    )
+    stored = dict(finished)
+
+    def play_rest() -> None:
+        run_episodes(missing, plan.settings, *factories, request.workers, on_result=save_partial, references=references)
+
+    videos = None
+    with ThreadPoolExecutor(1) as background:
+        playing = background.submit(play_rest) if request.workers > 1 else None
+        if to_film:
+            videos = film_episodes(plan, to_film, stored, factories, references, save_partial)
+        if playing is None:
+            play_rest()
+        else:
+            playing.result()
     order = {task: i for i, task in enumerate(plan.tasks)}
     episodes = sorted(finished.values(), key=lambda e: (order.get(e.task, len(order)), e.episode))
     return episodes, videos or _index(plan)
