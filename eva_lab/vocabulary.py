@@ -8,6 +8,7 @@ Every command spells a concept the same way with the same default:
 - ``--chunk refined|proposal``: which chunk is executed (the Stage 3 refinement or the Stage 2 proposal);
 - ``--euler-steps S``: Euler steps of the flow policy's proposal (default: the checkpoint's own);
 - ``--train-steps N``: optimiser steps of a training (default: the config's);
+- ``--ig-steps``: integration steps of integrated gradients;
 - ``--start-seed``: the environment seed of the first episode; ``--seed``: the seed of a random draw (default 0);
 - ``--device``: the torch device, ``cpu`` unless given.
 
@@ -42,6 +43,7 @@ DEPRECATED: dict[str, tuple[Alias, ...]] = {
     "decoder train": (Alias("--steps", "--train-steps"),),
     "decoder curve": (Alias("--steps", "--train-steps"),),
     "probe ablate": (Alias("--steps", "--train-steps"),),
+    "probe gradients": (Alias("--steps", "--ig-steps"),),
     "dashboard": (Alias("--k", "--execute"), Alias("--seed", "--start-seed")),
     "record": (
         Alias("--k", "--execute"),

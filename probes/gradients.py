@@ -241,7 +241,7 @@ def gradient_reading(data: dict[str, Any]) -> str:
     return "; ".join(parts) + f". IG completeness holds to {100 * error:.2g}% of the change at worst."
 
 
-def command(run: Path, checkpoint: str = "stage3", frames: int = 64, steps: int = IG_STEPS, seed: int = 0) -> int:
+def command(run: Path, checkpoint: str = "stage3", frames: int = 64, ig_steps: int = IG_STEPS, seed: int = 0) -> int:
     """Gradient attributions of the refined chunk: integrated gradients and saliency per input group.
 
     Shares of the refined chunk's change from the baseline's chunk on the current state c_t, the
@@ -253,13 +253,13 @@ def command(run: Path, checkpoint: str = "stage3", frames: int = 64, steps: int 
         run: The run directory (runs/NAME).
         checkpoint: A Stage 3 checkpoint (with a refiner).
         frames: Held-out frames measured (>= 1).
-        steps: Integration steps of integrated gradients (>= 1).
+        ig_steps: Integration steps of integrated gradients (>= 1).
         seed: Seed of the flow noise and the bootstrap (>= 0).
     """
     from rich.console import Console
     from rich.table import Table
 
-    result, path = run_probe(run, checkpoint=checkpoint, max_frames=frames, steps=steps, seed=seed)
+    result, path = run_probe(run, checkpoint=checkpoint, max_frames=frames, steps=ig_steps, seed=seed)
     data = asdict(result)
     headers, rows = gradient_rows(data)
     table = Table(title=f"gradient attributions ({result.frames['frames']} held-out frames)")

@@ -134,7 +134,7 @@ def _time_decisions(
 
 def benchmark_decision(
     preset: str = "small",
-    steps: int = 5,
+    steps: int | None = None,
     batch: int = 1,
     repeats: int = 30,
     warmup: int = 5,
@@ -143,15 +143,18 @@ def benchmark_decision(
 ) -> BenchResult:
     """Time one decision of a random-initialised ``preset`` model, naive versus fast path; prints nothing.
 
-    ``NotEnoughMemory`` if the model would not fit on ``device``; ``ValueError`` for a bad argument.
+    ``steps`` is S (default: the preset's own). ``NotEnoughMemory`` if the model would not fit on
+    ``device``; ``ValueError`` for a bad argument.
     """
-    non_negative_int("steps", steps)
+    if steps is not None:
+        non_negative_int("steps", steps)
     positive_int("batch", batch)
     positive_int("repeats", repeats)
     non_negative_int("warmup", warmup)
     positive_int("threads", threads)
     target = torch.device(check_device("device", device))
     config = load_preset(preset)
+    steps = config.policy.euler_steps if steps is None else steps
     _check_memory(preset, config, target)
     model, naive_runs, fast_runs = _time_decisions(config, target, steps, batch, repeats, warmup, threads)
     naive_ms, fast_ms = _medians(naive_runs), _medians(fast_runs)
@@ -234,7 +237,7 @@ def _bench_training(preset: str, stage: int, repeats: int, warmup: int, threads:
 
 def bench(
     preset: Literal["tiny", "small", "paper"] = "small",
-    euler_steps: int = 5,
+    euler_steps: int | None = None,
     batch: int = 1,
     repeats: int = 30,
     warmup: int = 5,
@@ -260,7 +263,7 @@ def bench(
 
     Args:
         preset: model size (tiny, small or paper; paper is ~1.2B parameters and slow on a CPU).
-        euler_steps: S, Euler steps of the flow policy.
+        euler_steps: S, Euler steps of the flow policy (default: the preset's own).
         batch: decisions computed together.
         repeats: timed decisions per path.
         warmup: untimed decisions per path first.

@@ -77,7 +77,18 @@ def train(
         seed: Seed of initialisation, sampling and flow noise (default: the config's).
         device: torch device to train on (cpu, cuda, cuda:1); under torchrun, cuda trains rank r on cuda:r.
     """
-    result = train_checkpoint(run, stage, variant, preset, restart, train_steps, batch_size, bf16, seed, device)
+    result = train_checkpoint(
+        run,
+        stage,
+        variant=variant,
+        preset=preset,
+        restart=restart,
+        steps=train_steps,
+        batch_size=batch_size,
+        bf16=bf16,
+        seed=seed,
+        device=device,
+    )
     if result.rank == 0:
         tqdm.write(describe(result))
     return 0
