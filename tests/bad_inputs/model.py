@@ -188,7 +188,7 @@ CASES = [
         argv=lambda p: ["train", "--run", _new(p), "--stage", "4"],
     ),
     Case("train-steps-zero", ("steps must be an integer from 1 to", "got 0"), argv=_train_new("--train-steps", "0")),
-    Case("train-steps-negative", ("steps must be an integer from 1 to", "got -1"), argv=_train_new("--steps=-1")),
+    Case("train-steps-negative", ("steps must be an integer from 1 to", "got -1"), argv=_train_new("--train-steps=-1")),
     Case(
         "train-steps-huge",
         ("steps must be an integer from 1 to 10000000 (MAX_TRAIN_STEPS)", "got 99999999999"),
@@ -299,7 +299,7 @@ CASES = [
     Case(
         "model-bench-steps-negative",
         ("steps must be an integer >= 0, got -1",),
-        argv=lambda p: ["bench", "--preset", "tiny", "--steps=-1"],
+        argv=lambda p: ["bench", "--preset", "tiny", "--euler-steps=-1"],
     ),
     Case(
         "model-bench-batch-zero",
