@@ -18,8 +18,8 @@ FRAMES = 4
 def measured(tiny_run, tmp_path_factory):
     from probes.gradients import run_probe as gradients
     from probes.patching import run_probe as patching
-    from probes.steering import run_probe as steering
     from probes.sanity import run_probe as sanity
+    from probes.steering import run_probe as steering
 
     run = private_copy(tiny_run, tmp_path_factory.mktemp("causal") / "run")
     empty = to_markdown(build(run))
