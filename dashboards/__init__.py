@@ -2,7 +2,7 @@
 
     eva-lab dashboard --run runs/demo                  # http://127.0.0.1:8080
     eva-lab record --run runs/demo --episodes 3 --out rollouts.rrd
-    python -m dashboards.bench --preset small --k 8    # decisions/s with a browser watching
+    python -m dashboards.bench --preset small --execute 8  # decisions/s with a browser watching
 
 Modules: ``session`` (the rollout every tab watches, driving ``eva_lab.loop.DecisionLoop``),
 ``scene`` (MuJoCo geoms as viser nodes), ``app`` (panels and controls), ``recorder`` (the same

@@ -1,6 +1,6 @@
 """Dashboard frame rate: decisions per second while a browser watches (a benchmark, not a test).
 
-    .venv/bin/python -m dashboards.bench --preset small --k 8
+    .venv/bin/python -m dashboards.bench --preset small --execute 8
 
 serves the dashboard on a free loopback port, opens it in headless Debian chromium (Playwright),
 and times ``decisions`` single steps after ``warmup`` ones: each step is one full decision
@@ -209,12 +209,13 @@ def main(
     task: str = "reach-v3",
     decisions: int = 40,
     warmup: int = 5,
-    k: int = 8,
+    execute: int = 8,
     browser: bool = True,
     oracle: bool = False,
 ) -> int:
-    """Measure the dashboard's decisions per second and print them as JSON (``--oracle``: its plot switched on)."""
-    print(json.dumps(bench(run, preset, task, decisions, warmup, k, browser, oracle).to_dict(), indent=2))
+    """Measure the dashboard's decisions per second at K = ``execute`` and print them as JSON (``--oracle``: its
+    plot switched on)."""
+    print(json.dumps(bench(run, preset, task, decisions, warmup, execute, browser, oracle).to_dict(), indent=2))
     return 0
 
 
