@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -64,6 +65,9 @@ CATEGORIES: tuple[str, ...] = ("camera", "robot", "language", "light", "backgrou
 VISUAL: tuple[str, ...] = ("camera", "light", "background", "noise")
 PHYSICAL: tuple[str, ...] = ("robot", "layout")
 LEVELS: tuple[int, ...] = (1, 2, 3)
+
+_SPEC = re.compile(r"([^:@]*)(?::([0-9]+))?(?:@([0-9]+))?")
+"""``CATEGORY[:LEVEL][@SEED]`` with ASCII digits (the category is checked by :class:`Perturbation`)."""
 
 MAGNITUDES: dict[str, dict[str, tuple[float, ...]]] = {
     "camera": {"shift_cm": (2, 5, 10), "wrist_shift_cm": (0.5, 1, 2), "turn_deg": (3, 6, 12), "fovy_deg": (3, 6, 12)},
@@ -127,11 +131,11 @@ class Perturbation:
     @classmethod
     def parse(cls, text: str) -> Perturbation:
         """``"camera"`` (level 1), ``"camera:2"`` or ``"camera:2@7"`` (seed 7, as ``str()`` writes it)."""
-        body, at, seed = str(text).partition("@")
-        category, _, level = body.partition(":")
-        if (level and not level.isdigit()) or (at and not seed.isdigit()):
+        match = _SPEC.fullmatch(str(text))
+        if match is None:  # also 'noise:' (a colon without a level) and non-ASCII digits ('noise:²')
             raise ValueError(f"perturbation must look like CATEGORY[:LEVEL][@SEED], e.g. 'camera:2', got {text!r}")
-        return cls(category, int(level) if level else 1, int(seed) if at else 0)
+        category, level, seed = match.groups()
+        return cls(category, int(level) if level else 1, int(seed) if seed else 0)
 
     @property
     def kind(self) -> str:

@@ -35,6 +35,21 @@ CASES = [
     ),
     Case("perturb-level-0", names=("perturbation level", "got 0"), call=lambda p: Perturbation("camera", 0)),
     Case(
+        "perturb-colon-without-level",
+        names=("CATEGORY[:LEVEL][@SEED]", "'noise:'"),
+        call=lambda p: Perturbation.parse("noise:"),
+    ),
+    Case(
+        "perturb-non-ascii-level",
+        names=("CATEGORY[:LEVEL][@SEED]", "'noise:²'"),
+        call=lambda p: Perturbation.parse("noise:²"),
+    ),
+    Case(
+        "eval-perturb-colon-without-level",
+        names=("perturbation must look like CATEGORY[:LEVEL][@SEED]", "'noise:'"),
+        argv=lambda p: ["eval", "--run", str(p.run), "--episodes-per-task", "1", "--perturb", "noise:"],
+    ),
+    Case(
         "perturb-level-4",
         names=("perturbation level", "got 4", "(1, 2, 3)"),
         call=lambda p: Perturbation.parse("noise:4"),
