@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from eva_lab.envs.perturb import CATEGORIES
-from eva_lab.futures import FUTURES
+from eva_lab.futures import FUTURES, Future
 from eva_lab.run import RunDir
 from probes.verify import PARTS as VERIFY_PARTS
 
@@ -384,7 +384,7 @@ def drift(
 
 def verify(
     run: Path,
-    futures: tuple[str, ...] = FUTURES,
+    futures: tuple[Future, ...] = FUTURES,
     parts: tuple[str, ...] = VERIFY_PARTS,
     episodes_per_task: int | None = None,
     execute: int | None = None,

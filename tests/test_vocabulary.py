@@ -64,6 +64,8 @@ def test_each_concept_has_one_name_and_one_default(command):
         assert typing.get_args(parameters["execute"].annotation) in ((), (int, type(None))), command
     if "future" in parameters:
         assert parameters["future"].annotation == Future, f"{command} --future is not eva_lab.futures.Future"
+    if "futures" in parameters:
+        assert parameters["futures"].annotation == tuple[Future, ...], f"{command} --futures"
 
 
 @pytest.mark.parametrize("command", sorted(DEPRECATED))
