@@ -41,6 +41,9 @@ class EpisodeFilm:
         return {**video.to_dict(), "poster": write_poster(video.path.with_suffix(".png"), frames[-1]).name}
 
 
-def episode_film(run: Path, path_of, views: tuple[str, ...], horizon: int, size: int | None = None) -> EpisodeFilm:
-    """The ``eva_lab.films`` entry point: a film with the run's decoder (none: the imagination panel says so)."""
-    return EpisodeFilm(path_of, views, horizon, load_run_decoder(Path(run)), size)
+def episode_film(
+    run: Path, path_of, views: tuple[str, ...], horizon: int, size: int | None = None, decoder_cache: Path | None = None
+) -> EpisodeFilm:
+    """The ``eva_lab.films`` entry point: a film with the run's decoder (its own, else the one cached in
+    ``decoder_cache``, default the user cache; none: the imagination panel says so)."""
+    return EpisodeFilm(path_of, views, horizon, load_run_decoder(Path(run), decoder_cache), size)

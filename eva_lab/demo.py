@@ -53,6 +53,8 @@ class DemoScale:
     """The first training of the cached decoder (rendering its frames included); every later demo skips it."""
     probes: tuple[tuple[str, ...], ...] = (("invariance",), ("heatmap",), ("fidelity",))
     """Each probe as ``(name, *extra command-line arguments)``."""
+    eval_videos: int = 2
+    """Episodes per task of the Stage 3 evaluation filmed (``eva-lab eval --videos``) for the report's Watch section."""
 
 
 FULL = DemoScale(
@@ -83,6 +85,7 @@ QUICK = DemoScale(
     decoder_steps=30,
     decoder_cached=False,
     probes=(("invariance",),),
+    eval_videos=1,
 )
 """Smoke scale (under 5 minutes): the whole pipeline on a couple of short episodes; its tiny decoder is the run's
 own (a few steps on its demonstrations), so the smoke test never reads or writes the user's decoder cache."""
@@ -173,9 +176,12 @@ class Pipeline:
         ]
         if s.eval_max_steps:
             eval_args += ["--max-steps", str(s.eval_max_steps)]
+        self.step("decoder", "decoder", self.decoder_args())  # before the evaluations: it draws their videos
         self.step("eval stage 2 (proposal)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "proposal"])
-        self.step("eval stage 3 (refined)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "refined"])
-        self.step("decoder", "decoder", self.decoder_args())
+        videos = ["--videos", str(s.eval_videos), *self.cache_flag()]
+        self.step(
+            "eval stage 3 (refined)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "refined", *videos]
+        )
         for probe, *extra in s.probes:
             flag = self.cache_flag() if probe in DECODING_PROBES else []
             self.step(f"probe {probe}", "probe", [probe, "--run", r, *extra, *flag])

@@ -92,6 +92,7 @@ def evaluate(
     overwrite: bool = False,
     videos: int = 0,
     video_size: int | None = None,
+    decoder_cache: Path | None = None,
 ) -> int:
     """Closed-loop success of a checkpoint on held-out seeded starts, written to RUN/eval/.
 
@@ -139,6 +140,8 @@ def evaluate(
             future beside the real frame H steps later, and a text strip. Videos never change a result
             or its file name; asked for an up-to-date result, its episodes are played again to film them.
         video_size: Side in pixels of each video panel (16 .. 1024); default: the rendered resolution.
+        decoder_cache: Root of the decoder cache whose decoder draws the videos' imagined futures (overrides
+            $EVA_LAB_DECODER_CACHE; default ~/.cache/eva-lab/decoders); a run's own decoder comes first.
     """
     request = EvalRequest(
         checkpoint=checkpoint,
@@ -159,6 +162,7 @@ def evaluate(
         overwrite=overwrite,
         videos=videos,
         video_size=video_size,
+        decoder_cache=decoder_cache,
     )
     plan = plan_evaluation(run, request)
     console = Console()

@@ -182,7 +182,9 @@ class EvalRequest:
     on the same starts and flow noise, so the result pairs with the default one decision for decision.
     A task named twice is evaluated once (``tasks`` is a set; the order only orders the table).
     ``videos`` films the first that many episodes of every task (``eva_lab.eval.videos``), each
-    panel ``video_size`` pixels square (None: the rendered resolution); neither is part of the result's identity.
+    panel ``video_size`` pixels square (None: the rendered resolution), the imagination decoded by the run's
+    decoder (its own, else the one cached in ``decoder_cache``, default the user cache); none of these is part
+    of the result's identity.
     ``overwrite`` replaces a stored result of other settings under the same file name (a result
     written before names carried every setting); the old file is kept beside it.
     """
@@ -205,6 +207,7 @@ class EvalRequest:
     overwrite: bool = False
     videos: int = 0
     video_size: int | None = None
+    decoder_cache: Path | None = None
 
     def __post_init__(self) -> None:
         choice("mode", self.mode, MODES)
@@ -231,6 +234,8 @@ class EvalRequest:
         if self.imagine_with:
             checkpoint_name(self.imagine_with, "imagine_with")
         device("device", self.device)
+        if self.decoder_cache is not None and not isinstance(self.decoder_cache, (str, Path)):
+            raise ValueError(f"decoder_cache must be a folder path or None, got {self.decoder_cache!r}")
         object.__setattr__(self, "tasks", tuple(self.tasks))
         object.__setattr__(self, "perturbation", perturbation_spec(self.perturbation))
 

@@ -26,7 +26,8 @@ Key = tuple[str, int]
 
 
 def film_maker() -> Callable[..., Any]:
-    """The registered film maker ``(run, path_of, views, horizon, size) -> film`` (``observe``, ``finish``)."""
+    """The registered film maker ``(run, path_of, views, horizon, size, decoder_cache) -> film`` (``observe``,
+    ``finish``)."""
     found = {ep.name: ep for ep in entry_points(group=FILMS)}
     if "episodes" not in found:
         raise ValueError(
@@ -78,6 +79,7 @@ def film_episodes(
         plan.config.vision.views,
         plan.config.action.horizon,
         plan.request.video_size,
+        plan.request.decoder_cache,
     )
     entries = read_index(plan)
     order = {key: i for i, key in enumerate(plan.episodes)}
