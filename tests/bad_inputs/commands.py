@@ -208,6 +208,10 @@ CASES = [
         names=("not both",),
         argv=lambda p: _eval(p, "--suite", "mt10", "--tasks", "reach-v3"),
     ),
+    Case("eval-more-videos-than-episodes", names=("videos", "2"), argv=lambda p: _eval(p, "--videos", "2")),
+    Case(
+        "eval-video-size-tiny", names=("video_size", "4"), argv=lambda p: _eval(p, "--videos", "1", "--video-size", "4")
+    ),
     # -- eval: files that contradict or are broken --------------------------------------------
     Case(
         "eval-config-contradicts-checkpoint",
