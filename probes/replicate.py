@@ -71,15 +71,15 @@ class ReplicateSettings:
                 f"variants must be Stage 3 variant names besides the main model (e.g. no-future), got {self.variants!r}"
             )
         object.__setattr__(self, "variants", tuple(dict.fromkeys(self.variants)))
+        for name in ("episodes_per_task", "execute", "max_steps", "workers"):
+            optional_positive_int(name, getattr(self, name), "the run's demo evaluation's")
+        device("device", self.device)
+        positive_int("n_boot", self.n_boot)
 
     @property
     def compared(self) -> tuple[str, ...]:
         """The main model ``''`` and the compared variants."""
         return ("", *self.variants)
-        for name in ("episodes_per_task", "execute", "max_steps", "workers"):
-            optional_positive_int(name, getattr(self, name), "the run's demo evaluation's")
-        device("device", self.device)
-        positive_int("n_boot", self.n_boot)
 
 
 @dataclass(frozen=True)

@@ -339,3 +339,15 @@ def test_the_comparisons_pair_each_replicate_rows_and_holm_adjust_over_every_per
     assert [row["p_holm"] for row in rows] == holm([row["overall"]["mcnemar_p"] for row in rows])
     assert headline["family"] == no_future["family"] == 6
     assert [row["label"] for row in headline["seeds"]] == [r.label for r in replicates(3, 3)]
+
+
+@pytest.mark.parametrize(
+    "bad, named",
+    [({"workers": 0}, "workers"), ({"episodes_per_task": -1}, "episodes_per_task"), ({"n_boot": 0}, "n_boot"),
+     ({"device": "tpu"}, "device")],
+)  # fmt: skip
+def test_replicate_settings_refuse_a_bad_scale_naming_it(bad, named):
+    from probes.replicate import ReplicateSettings
+
+    with pytest.raises(ValueError, match=named):
+        ReplicateSettings(**bad)
