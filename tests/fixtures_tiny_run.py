@@ -41,7 +41,7 @@ def build_tiny_run(root: Path) -> Path:
         assert collect(root, tasks=("reach-v3",), episodes_per_task=HELDOUT_EPISODES, resolution=64, held_out=True) == 0
         encode(root)
         for stage in (1, 2, 3):
-            train(root, stage=stage, steps=STAGE_STEPS, batch_size=8, bf16=False)
+            train(root, stage=stage, train_steps=STAGE_STEPS, batch_size=8, bf16=False)
         train_decoder(root, steps=DECODER_STEPS, batch_size=8, width=16, bf16=False)
     finally:
         torch.set_num_threads(before)

@@ -46,7 +46,7 @@ def scalars(path, entity: str) -> list[float]:
 def test_record_writes_every_stream_per_frame_and_per_decision(tmp_path, capsys):
     run = random_run(tmp_path / "tiny", "tiny")
     out = tmp_path / "rollout.rrd"
-    assert record(run, episodes=2, out=out, task="reach-v3", k=4, max_steps=10) == 0
+    assert record(run, episodes=2, out=out, task="reach-v3", execute=4, max_steps=10) == 0
     assert "2 episode(s), 6 decisions" in capsys.readouterr().out
 
     rows = rows_per_entity(out)
@@ -76,7 +76,7 @@ def test_record_under_a_perturbation_records_what_the_perturbed_agent_saw(tmp_pa
     from eva_lab.loop import DecisionSettings
 
     run = random_run(tmp_path / "tiny", "tiny")
-    assert record(run, episodes=1, out=tmp_path / "p.rrd", task="reach-v3", k=4, max_steps=6, perturb="noise:2") == 0
+    assert record(run, episodes=1, out=tmp_path / "p.rrd", task="reach-v3", execute=4, max_steps=6, perturb="noise:2") == 0
     assert "1 episode(s) under noise:2, 2 decisions" in capsys.readouterr().out
     assert rows_per_entity(tmp_path / "p.rrd")["camera/agentview"] == 7
     settings = DecisionSettings(execute=4, refine=True)
@@ -93,7 +93,7 @@ def test_record_decodes_imagined_futures_when_the_run_has_a_decoder(tmp_path):
     config = run.config()
     save_checkpoint(run.checkpoint("decoder"), FeatureDecoder(config, width=8), config, metadata={"width": 8})
     out = tmp_path / "decoded.rrd"
-    assert record(run.root, episodes=1, out=out, task="reach-v3", k=4, max_steps=8) == 0
+    assert record(run.root, episodes=1, out=out, task="reach-v3", execute=4, max_steps=8) == 0
 
     rows = rows_per_entity(out)
     for name in ("proposal", "refined"):
@@ -227,7 +227,7 @@ def test_record_with_a_substituted_future_writes_it_and_the_oracle_errors(tmp_pa
 
     run = random_run(tmp_path / "tiny", "tiny")
     out = tmp_path / "current.rrd"
-    assert record(run, episodes=1, out=out, task="reach-v3", k=4, max_steps=8, future="current") == 0
+    assert record(run, episodes=1, out=out, task="reach-v3", execute=4, max_steps=8, future="current") == 0
     assert "2 decisions, 0 successful, refiner reading the current future" in capsys.readouterr().out
     assert texts(out, "future") == ["current", "current"]
     rows = rows_per_entity(out)
