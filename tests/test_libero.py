@@ -53,7 +53,6 @@ def test_adapter_resets_steps_renders_and_a_scripted_grasp_succeeds(soup):
     for view in VIEWS:
         assert obs.images[view].shape == (32, 32, 3) and obs.images[view].dtype == np.uint8
     assert obs.state.shape == (1 + soup.model.nq + soup.model.nv,) and not soup.check_success()
-    assert np.array_equal(soup.reset(0).state, obs.state)  # init state 0 again, exactly
     width, _ = soup.gripper_opening
     assert width > 0.07  # starts open
     success, steps = scripted_episode(soup, 0)
@@ -62,6 +61,7 @@ def test_adapter_resets_steps_renders_and_a_scripted_grasp_succeeds(soup):
     assert not np.array_equal(after.images["agentview"], obs.images["agentview"])
     restored = soup.set_state(after.state)
     assert all(np.array_equal(restored.images[v], after.images[v]) for v in VIEWS)
+    assert np.array_equal(soup.reset(0).state, obs.state)  # the same start, whatever the last episode did
 
 
 @pytest.mark.slow

@@ -30,11 +30,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from eva_lab.data.demos import Demo
-from eva_lab.envs.libero_env import LiberoEnv
+from eva_lab.envs.libero_env import EEF_SITE, LiberoEnv
 
 ARM_JOINTS = tuple(f"robot0_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("gripper0_finger_joint1", "gripper0_finger_joint2")
-EEF_SITE = "gripper0_grip_site"
 
 
 def proprioception(env: LiberoEnv, states: np.ndarray) -> dict[str, np.ndarray]:

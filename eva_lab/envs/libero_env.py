@@ -31,6 +31,8 @@ from eva_lab.envs.base import VIEWS, Env, Observation, Renderer, check_seed
 from eva_lab.validate import non_negative_int, optional_positive_int
 
 CAMERAS = {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"}
+EEF_SITE = "gripper0_grip_site"
+"""robosuite's end-effector site (between the fingertips)."""
 COLLISION_GROUP = 0
 """robosuite puts collision geoms in group 0 and visual geoms in group 1."""
 
@@ -157,7 +159,7 @@ class LiberoEnv(Env):
     def ee_pos(self) -> np.ndarray:
         if self._obs is None:
             raise RuntimeError("call reset(seed) first")
-        return np.array(self._obs["robot0_eef_pos"], dtype=np.float64)
+        return self.data.site_xpos[self.model.site(EEF_SITE).id].copy()
 
     @property
     def bddl_file(self) -> str:
@@ -196,6 +198,10 @@ class LiberoEnv(Env):
         seed = check_seed(seed)
         self._env.seed(seed)
         self._env.reset()
+        for robot in self._env.env.robots:
+            # robosuite keeps the gripper's last command across soft resets (it ramps from it), so
+            # without this a start would depend on how the previous episode ended.
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
         self._obs = self._env.set_init_state(self._init_states[seed % len(self._init_states)])
         for _ in range(self._wait_steps):
             self._obs, _, _, _ = self._env.step(STILL_ACTION)

@@ -30,6 +30,8 @@ ALIGN = 0.012
 """Horizontal distance within which the hand counts as over its target, in metres."""
 NEAR = 0.012
 """Distance within which the hand counts as at a position, in metres."""
+REACH = 0.035
+"""How far below an object's top the fingertips go before the palm would touch it: tall objects are grasped there."""
 HELD = 0.04
 """An object within this distance of a closed hand is held."""
 OPEN_WIDTH = 0.07
@@ -50,7 +52,7 @@ def _visual_box(model: mujoco.MjModel, data: mujoco.MjData, body: int) -> tuple[
     if not geoms:
         raise ValueError(f"body {model.body(body).name!r} has no visual geoms to locate it by")
     centres = [data.geom_xpos[g] + data.geom_xmat[g].reshape(3, 3) @ model.geom_aabb[g][:3] for g in geoms]
-    tops = [c[2] + abs(data.geom_xmat[g].reshape(3, 3) @ model.geom_aabb[g][3:])[2] for g, c in zip(geoms, centres)]
+    tops = [c[2] + np.abs(data.geom_xmat[g].reshape(3, 3))[2] @ model.geom_aabb[g][3:] for g, c in zip(geoms, centres)]
     return np.mean(centres, axis=0), float(max(tops))
 
 
@@ -63,7 +65,8 @@ class PickPlaceExpert:
     def __call__(self, env: LiberoEnv) -> np.ndarray:
         obj, receptacle = env.objects_of_interest
         model, data = env.model, env.data
-        centre, _ = _visual_box(model, data, model.body(obj).id)
+        centre, height = _visual_box(model, data, model.body(obj).id)
+        centre[2] = max(centre[2], height - REACH)
         target, top = _visual_box(model, data, model.body(receptacle).id)
         hand = env.ee_pos
         width, speed = env.gripper_opening
