@@ -818,14 +818,13 @@ def _roll_out(plan: EvalPlan) -> tuple[list[EpisodeResult], Path | None]:
     def play_rest() -> None:
         run_episodes(missing, plan.settings, *factories, request.workers, on_result=save_partial, references=references)
 
-    videos = None
-    with ThreadPoolExecutor(1) as background:
-        playing = background.submit(play_rest) if request.workers > 1 else None
-        if to_film:
+    if not (to_film and request.workers > 1):
+        videos = film_episodes(plan, to_film, stored, factories, references, save_partial) if to_film else None
+        play_rest()
+    else:  # the worker processes play the rest while this one films
+        with ThreadPoolExecutor(1) as background:
+            playing = background.submit(play_rest)
             videos = film_episodes(plan, to_film, stored, factories, references, save_partial)
-        if playing is None:
-            play_rest()
-        else:
             playing.result()
     order = {task: i for i, task in enumerate(plan.tasks)}
     episodes = sorted(finished.values(), key=lambda e: (order.get(e.task, len(order)), e.episode))
