@@ -115,8 +115,6 @@ def test_a_command_without_old_names_is_left_alone():
 
 def test_an_old_name_is_said_once():
     stderr = io.StringIO()
-    assert translate("decoder curve", ["--steps", "1", "--steps", "2"], stderr) == ["--train-steps", "1"] + [
-        "--train-steps",
-        "2",
-    ]
+    translated = translate("decoder curve", ["--steps", "1", "--steps", "2"], stderr)
+    assert translated == ["--train-steps", "1", "--train-steps", "2"]
     assert stderr.getvalue().count("deprecated") == 1
