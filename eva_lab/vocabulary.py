@@ -44,6 +44,7 @@ DEPRECATED: dict[str, tuple[Alias, ...]] = {
     "decoder curve": (Alias("--steps", "--train-steps"),),
     "probe ablate": (Alias("--steps", "--train-steps"),),
     "probe gradients": (Alias("--steps", "--ig-steps"),),
+    "probe sanity": (Alias("--steps", "--ig-steps"),),
     "dashboard": (Alias("--k", "--execute"), Alias("--seed", "--start-seed")),
     "record": (
         Alias("--k", "--execute"),
