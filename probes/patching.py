@@ -40,7 +40,7 @@ from eva_lab.model.eva import Eva
 from eva_lab.model.hooks import hook_point_names, run_with_cache, run_with_patches
 from eva_lab.run import RunDir
 from eva_lab.stats import cluster_bootstrap, interval_text
-from probes.common import write_result
+from probes.common import save_figure, write_result
 
 PAIRS = ("start", "future")
 TINY = 1e-9
@@ -119,6 +119,7 @@ class PatchingResult:
     frames: dict[str, Any]
     episodes: int
     pairs: dict[str, dict[str, dict[str, dict[str, float]]]]
+    figure: str = "patching.png"
     settings: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
 
@@ -164,7 +165,9 @@ def measure_patching(
 def run_probe(run_dir: str | Path, **settings: Any) -> tuple[PatchingResult, Path]:
     """:func:`measure_patching`, written to ``probes/patching.json``."""
     result = measure_patching(run_dir, **settings)
-    return result, write_result(RunDir(run_dir), "patching", result)
+    run = RunDir(run_dir)
+    save_figure(draw_patching(asdict(result)), run.probe_figure("patching"))
+    return result, write_result(run, "patching", result)
 
 
 # -- table and reading --------------------------------------------------------------------------
@@ -205,6 +208,43 @@ def patching_reading(data: dict[str, Any]) -> str:
             f"({name}) restores {interval_text(share, digits=2)} of the refined chunk's difference"
         )
     return ("; ".join(parts) or "No pair had outputs that differ") + "."
+
+
+def _grid(by_name: dict[str, Any], module: str) -> tuple[np.ndarray, list[str]]:
+    """``(layers, branches)`` mean restored fraction of the refined chunk (NaN: no hook point), and the branches."""
+    cells = {}
+    for name, outputs in by_name.items():
+        found, layer, branch = BLOCK_OUTPUT.match(name).groups()
+        if found == module and "refined" in outputs:
+            cells[(int(layer), branch or "action queries")] = outputs["refined"]["mean"]
+    branches = sorted({b for _, b in cells})
+    grid = np.full((max((lay for lay, _ in cells), default=-1) + 1, len(branches)), np.nan)
+    for (layer, branch), value in cells.items():
+        grid[layer, branches.index(branch)] = value
+    return grid, branches
+
+
+def draw_patching(data: dict[str, Any]) -> Any:
+    """Layer x branch heatmaps of the refined chunk's restored fraction, one panel per pair kind and module."""
+    from matplotlib.figure import Figure
+
+    panels = [
+        (k, m) for k in data["pairs"] for m in ("world_model", "policy", "refiner") if _grid(data["pairs"][k], m)[1]
+    ]
+    figure = Figure(figsize=(3.2 * max(1, len(panels)), 3.4), layout="constrained")
+    axes = np.atleast_1d(figure.subplots(1, max(1, len(panels))))
+    for ax, (kind, module) in zip(axes, panels):
+        grid, branches = _grid(data["pairs"][kind], module)
+        image = ax.imshow(grid, vmin=-0.2, vmax=1.0, cmap="viridis", aspect="auto")
+        ax.set_xticks(range(len(branches)), branches, rotation=30, fontsize="small")
+        ax.set_yticks(range(grid.shape[0]))
+        ax.set_ylabel("layer")
+        ax.set_title(f"{kind}: {module}", fontsize="medium")
+        for (layer, col), value in np.ndenumerate(grid):
+            if np.isfinite(value):
+                ax.text(col, layer, f"{value:.2f}", ha="center", va="center", color="white", fontsize="small")
+    figure.colorbar(image, ax=list(axes), label="refined chunk's difference restored")
+    return figure
 
 
 def command(run: Path, checkpoint: str = "stage3", frames: int = 32, seed: int = 0) -> int:

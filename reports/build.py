@@ -245,7 +245,7 @@ def reading(paths: Sequence[Path], what: str, command: str) -> Iterator[None]:
         ) from None
 
 
-FIGURE_PROBES = ("fidelity", "heatmap", "drift", "dream", "linear")
+FIGURE_PROBES = ("fidelity", "heatmap", "drift", "dream", "linear", "patching")
 """The probes whose result names a figure (``figure``: its PNG's file name in ``probes/``)."""
 
 

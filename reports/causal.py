@@ -19,7 +19,18 @@ from probes.gradients import gradient_reading, gradient_rows
 from probes.patching import patching_reading, patching_rows
 from probes.sanity import MAPS, SURVIVES, sanity_reading, sanity_rows
 from probes.steering import steering_reading, steering_rows
-from reports.build import Heading, Missing, Paragraph, Report, TableBlock, load_probe, made_by, reading
+from reports.build import (
+    Heading,
+    Missing,
+    Paragraph,
+    Report,
+    TableBlock,
+    figure,
+    load_probe,
+    made_by,
+    probe_figure,
+    reading,
+)
 
 
 def _frames(data: dict[str, Any]) -> str:
@@ -45,6 +56,13 @@ def patching_section(report: Report) -> None:
             + made_by(data["provenance"], _frames(data))
         )
         report.add(TableBlock(headers, rows, caption, patching_reading(data)))
+        figure(
+            report,
+            probe_figure(report.run, data, "patching"),
+            "The refined chunk's restored fraction per layer and branch (the table's means). "
+            + made_by(data["provenance"], _frames(data)),
+            command,
+        )
 
 
 def steering_section(report: Report) -> None:

@@ -61,6 +61,7 @@ def test_the_report_lists_missing_results_then_their_tables(measured):
         assert f"eva-lab probe {probe} --run" in empty
     markdown = to_markdown(build(run))
     headings = ("Activation patching", "Steering c_t", "Gradient attributions", "Cascading parameter randomisation")
+    assert (run / "probes" / "patching.png").is_file() and "patching.png" in markdown
     for heading in (*headings, "Maps that do not change"):
         assert heading in markdown
     flagged_part = markdown.split("Maps that do not change")[1]
