@@ -34,6 +34,8 @@ from eva_lab.stats import cluster_indices, interval_text, resampled_interval
 from eva_lab.validate import int_at_least
 from probes.common import write_result
 from probes.linear import DEFAULT_ALPHAS, episode_folds
+from probes.steering_loop import DOSE as CLOSED_LOOP_DOSE
+from probes.steering_loop import closed_loop_slopes
 
 DOSES = (-4.0, -2.0, 0.0, 2.0, 4.0)
 QUANTITIES = ("goal", "ee", "object1")
@@ -123,7 +125,13 @@ def _responses(model: Eva, batches, offsets: dict[str, np.ndarray], axis: int, s
 
 
 def measure_steering(
-    run_dir: str | Path, checkpoint: str = "stage3", max_frames: int = 16, max_train_frames: int = 512, seed: int = 0
+    run_dir: str | Path,
+    checkpoint: str = "stage3",
+    max_frames: int = 16,
+    max_train_frames: int = 512,
+    seed: int = 0,
+    starts: int = 2,
+    max_steps: int = 60,
 ) -> SteeringResult:
     """Dose-response slopes of the first actions for steering c_t along each probe's axes (module docstring)."""
     from probes.common import open_run
@@ -131,6 +139,7 @@ def measure_steering(
     from probes.linear import frame_set, representation_rows, simulator_targets, split_episodes
 
     int_at_least("max_train_frames", max_train_frames, 2, "an integer >= 2 (training frames of the probes)")
+    int_at_least("starts", starts, 0, "an integer >= 0 (closed-loop starts; 0 skips them)")
     held = held_out_decisions(run_dir, checkpoint, max_frames, seed)
     run, config = open_run(run_dir)
     train, _, _ = split_episodes(run, config)
@@ -152,12 +161,24 @@ def measure_steering(
             axes[axis] = _responses(held.model, held.batches, {"steered": steered, "random": random}, i, seed)
         norm = float(np.linalg.norm(steering_offset(weights, np.ones(len(AXES)) / np.sqrt(len(AXES)))))
         quantities[q] = {"alpha": float(alpha), "offset_norm_per_cm": norm, "axes": axes}
+        if q == "goal" and starts:
+            planar = {a: steering_offset(weights, np.eye(len(AXES))[i]) for i, a in enumerate(AXES[:2])}
+            task = train[0].task
+            quantities[q]["closed_loop"] = closed_loop_slopes(
+                run_dir, checkpoint, task, planar, starts, max_steps, seed
+            )
     return SteeringResult(
         frames=held.frames,
         episodes=len(set(held.episodes.tolist())),
         train_frames=int(len(frames.t)),
         quantities=quantities,
-        settings={"checkpoint": checkpoint, "max_frames": max_frames, "doses_cm": list(DOSES), "seed": seed},
+        settings={
+            "checkpoint": checkpoint,
+            "max_frames": max_frames,
+            "doses_cm": list(DOSES),
+            "seed": seed,
+            "closed_loop": {"starts": starts, "max_steps": max_steps, "dose_cm": CLOSED_LOOP_DOSE},
+        },
         provenance=held.provenance,
     )
 
@@ -186,7 +207,10 @@ def steering_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
 def steering_reading(data: dict[str, Any]) -> str:
     """Per probe, on which axes the refined chunk's first action follows the steering beyond the random control."""
     if data["episodes"] < 2:
-        return "One held-out episode: its slopes have no interval, so no steering effect is claimed (n = 1 episode)."
+        return (
+            "One held-out episode: its slopes have no interval, so no steering effect is claimed (n = 1 episode)."
+            + closed_loop_reading(data)
+        )
     parts = []
     for q, part in data["quantities"].items():
         moved = []
@@ -199,29 +223,57 @@ def steering_reading(data: dict[str, Any]) -> str:
         parts.append(f"steering the {LABELS[q]} probe moves the refined chunk's first action along {found}")
     if not parts:
         return "No probe could be fitted (fewer than 2 training episodes have the quantity)."
-    return "; ".join(parts).capitalize() + "."
+    return "; ".join(parts).capitalize() + "." + closed_loop_reading(data)
 
 
-def command(run: Path, checkpoint: str = "stage3", frames: int = 16, train_frames: int = 512, seed: int = 0) -> int:
+def closed_loop_reading(data: dict[str, Any]) -> str:
+    """In closed loop: how far the end effector ends up moved per cm of steered goal, per axis."""
+    loop = data["quantities"].get("goal", {}).get("closed_loop")
+    if not loop:
+        return ""
+    moved = ", ".join(f"{axis} {interval_text(s, digits=2, sign=True)} cm per cm" for axis, s in loop.items())
+    n = next(iter(loop.values()))["n"]
+    return f" In closed loop ({n} evaluation starts), steering the goal probe moves the final end effector: {moved}."
+
+
+def command(
+    run: Path,
+    checkpoint: str = "stage3",
+    frames: int = 16,
+    train_frames: int = 512,
+    starts: int = 2,
+    max_steps: int = 60,
+    seed: int = 0,
+) -> int:
     """Steering c_t along linear probe directions: dose-response of the first actions, against a random direction.
 
     Fits ridge probes of the goal, end-effector and object positions in c_t's own space on training
     frames, moves c_t of held-out decisions by calibrated amounts (cm of the probe's target) along
     each axis and measures how the proposal's and the refined chunk's first actions move (slope with
-    95% intervals over episodes; control: a random direction of the same norm). Writes
-    probes/steering.json.
+    95% intervals over episodes; control: a random direction of the same norm), and in closed loop
+    where the end effector ends up with the goal probe steered. Writes probes/steering.json.
 
     Args:
         run: The run directory (runs/NAME).
         checkpoint: A Stage 3 checkpoint (with a refiner).
         frames: Held-out frames steered (>= 1).
         train_frames: Training frames the probes are fitted on, evenly spaced (>= 2).
+        starts: Evaluation starts run in closed loop with the goal probe steered (0 skips them).
+        max_steps: Simulator steps of each closed-loop episode (>= 1).
         seed: Seed of the flow noise, the folds, the random direction and the bootstrap (>= 0).
     """
     from rich.console import Console
     from rich.table import Table
 
-    result, path = run_probe(run, checkpoint=checkpoint, max_frames=frames, max_train_frames=train_frames, seed=seed)
+    result, path = run_probe(
+        run,
+        checkpoint=checkpoint,
+        max_frames=frames,
+        max_train_frames=train_frames,
+        seed=seed,
+        starts=starts,
+        max_steps=max_steps,
+    )
     data = asdict(result)
     headers, rows = steering_rows(data)
     table = Table(title=f"steering c_t ({result.frames['frames']} held-out frames; slopes in action units per cm)")

@@ -81,8 +81,9 @@ def steering_section(report: Report) -> None:
             f"decision moved by the least-norm offset that shifts the probe's reading by {doses} cm along one axis "
             "(at world_model.current_out: the policy and the refiner read it). Slope: least squares through the origin "
             "of the first action's component along that axis (normalised action units) on the dose; random: a random "
-            "direction of the same norm. Intervals: 95% percentile bootstrap over episodes. "
-            + made_by(data["provenance"], _frames(data))
+            "direction of the same norm. Closed loop: the final end-effector shift in the simulator per cm of steered "
+            "goal (evaluation starts, each episode steered at every decision). "
+            "Intervals: 95% percentile bootstrap over episodes. " + made_by(data["provenance"], _frames(data))
         )
         report.add(TableBlock(headers, rows, caption, steering_reading(data)))
 

@@ -26,7 +26,7 @@ def measured(tiny_run, tmp_path_factory):
     _, gradients_path = gradients(run, max_frames=FRAMES, steps=8)
     _, sanity_path = sanity(run, max_frames=FRAMES, steps=4)
     _, patching_path = patching(run, max_frames=FRAMES)
-    _, steering_path = steering(run, max_frames=FRAMES, max_train_frames=64)
+    _, steering_path = steering(run, max_frames=FRAMES, max_train_frames=64, starts=1, max_steps=8)
     results = (gradients_path, sanity_path, patching_path, steering_path)
     return run, empty, *(json.loads(path.read_text()) for path in results)
 
@@ -90,3 +90,5 @@ def test_steering_has_every_axis_of_every_fitted_probe_with_its_control(measured
         for slopes in part["axes"].values():
             assert set(slopes) == {"proposal", "refined", "random_proposal", "random_refined"}
             assert slopes["refined"]["n"] == FRAMES * (len(steering["settings"]["doses_cm"]) - 1)
+    closed = steering["quantities"]["goal"]["closed_loop"]
+    assert set(closed) == {"x", "y"} and all(s["n"] == 1 and np.isfinite(s["mean"]) for s in closed.values())
