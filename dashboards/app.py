@@ -322,6 +322,16 @@ class Dashboard:
                 )
                 for dim in range(config.action.dim)
             ]
+        self._build_decision_tab(panel)
+        panel.dock_right()
+        panel.set_width(420)
+        gui.main_panel.dock_left()
+        for handle in (self.overlay, self.show_clean, self.gain):
+            handle.on_update(lambda _: self._call(self.render))
+
+    def _build_decision_tab(self, panel) -> None:
+        """The Per decision tab: the oracle switch, the per-decision plot and the decision's timings."""
+        gui = self.server.gui
         with panel.add_tab("Per decision", viser.Icon.TIMELINE):
             self.oracle = gui.add_checkbox(
                 "Oracle consequence",
@@ -351,11 +361,6 @@ class Dashboard:
                 aspect=1.4,
             )
             self.timings = gui.add_markdown("")
-        panel.dock_right()
-        panel.set_width(420)
-        gui.main_panel.dock_left()
-        for handle in (self.overlay, self.show_clean, self.gain):
-            handle.on_update(lambda _: self._call(self.render))
 
     def _build_dream_tab(self, panel, blank: np.ndarray) -> None:
         gui = self.server.gui
