@@ -37,6 +37,7 @@ SLOW_FIXTURES: dict[str, str] = {
 SLOW_CALLS: dict[str, str] = {
     "make_env": "renders MuJoCo episodes",
     "MetaWorldEnv": "renders MuJoCo episodes",
+    "LiberoEnv": "renders MuJoCo episodes",
     "collect": "collects expert episodes in MuJoCo",
     "collect_demos": "collects expert episodes in MuJoCo",
     "record": "records rolled-out episodes",
