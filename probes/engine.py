@@ -25,6 +25,7 @@ unit in flight.
 
 from __future__ import annotations
 
+import importlib.util
 import platform
 import sys
 import time
@@ -36,6 +37,7 @@ from typing import Any, Protocol
 from tqdm.auto import tqdm
 
 from eva_lab.run import RunDir
+from eva_lab.validate import is_number
 from probes.common import stored_record, write_result
 
 
@@ -203,6 +205,14 @@ def timed(call: Call, unit: Any, restart: bool) -> tuple[float, Any]:
     return time.perf_counter() - started, result
 
 
+def on_worker(call: Call, unit: Any, restart: bool, threads: int) -> tuple[float, Any]:
+    """:func:`timed` in a Ray worker with ``threads`` torch threads (the CPUs its task holds)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    return timed(call, unit, restart)
+
+
 class Executor(Protocol):
     def run(self, units: Sequence[Any], call: Call, started: Started, finished: Finished) -> None: ...
 
@@ -218,9 +228,10 @@ class InProcess:
 
 @dataclass(frozen=True)
 class OnRay:
-    """Every unit a Ray task of ``cpus`` CPUs on the cluster at ``address`` (``auto``: the running one; ``local``:
-    a new instance on this machine), started once the units it reads (``after``) have finished; a unit of a
-    kind in ``alone`` runs with nothing else in flight. An already initialised Ray is used as it is."""
+    """Every unit a Ray task of ``cpus`` CPUs (as many torch threads) on the cluster at ``address`` (``auto``: the
+    running one; ``local``: a new instance on this machine), started once the units it reads (``after``) have
+    finished; a unit of a kind in ``alone`` runs with nothing else in flight. An already initialised Ray is
+    used as it is."""
 
     address: str = "auto"
     cpus: float = 1.0
@@ -229,12 +240,14 @@ class OnRay:
     def __post_init__(self) -> None:
         if not isinstance(self.address, str) or not self.address:
             raise ValueError(f"ray address must be 'auto', 'local' or host:port, got {self.address!r}")
+        if not (is_number(self.cpus) and self.cpus >= 1):
+            raise ValueError(f"cpus per Ray task must be a number >= 1, got {self.cpus!r}")
+        if importlib.util.find_spec("ray") is None:
+            raise ValueError(f"--ray {self.address} needs the ray extra: pip install 'eva-lab[ray]' (make setup-ray)")
 
     def _ray(self) -> Any:
-        try:
-            import ray
-        except ImportError:
-            raise ValueError("--ray needs the ray extra: pip install 'eva-lab[ray]'") from None
+        import ray
+
         if not ray.is_initialized():
             ray.init(address=None if self.address == "local" else self.address, log_to_driver=False)
         return ray
@@ -247,14 +260,15 @@ class OnRay:
 
     def run(self, units: Sequence[Any], call: Call, started: Started, finished: Finished) -> None:
         ray = self._ray()
-        task = ray.remote(num_cpus=self.cpus, max_retries=0)(timed)
+        task = ray.remote(num_cpus=self.cpus, max_retries=0)(on_worker)
+        threads = max(1, int(self.cpus))
         waiting, flying, done = list(units), {}, set()
         try:
             while waiting or flying:
                 for unit in [u for u in waiting if self._ready(u, units, done, flying.values())]:
                     if not self._ready(unit, units, done, flying.values()):
                         break  # an alone unit just started, or one must wait for those in flight
-                    flying[task.remote(call, unit, started(unit))] = unit
+                    flying[task.remote(call, unit, started(unit), threads)] = unit
                     waiting.remove(unit)
                 (ref,), _ = ray.wait(list(flying), num_returns=1)
                 unit = flying.pop(ref)

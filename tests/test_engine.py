@@ -84,3 +84,10 @@ def test_on_ray_a_unit_starts_once_what_it_reads_finished_and_an_alone_kind_runs
     assert not on_ray._ready(units[4], units, {"a", "b", "c", "d"}, [units[2]])  # a timing waits for quiet
     assert not on_ray._ready(units[2], units, set(), [units[4]])  # nothing starts beside a timing
     assert on_ray._ready(Unit("e", after=("elsewhere",)), units, set(), [])  # done before this call
+
+
+def test_on_ray_without_the_ray_extra_is_refused_before_anything_runs(monkeypatch):
+    real = engine.importlib.util.find_spec
+    monkeypatch.setattr(engine.importlib.util, "find_spec", lambda name: None if name == "ray" else real(name))
+    with pytest.raises(ValueError, match=r"--ray auto needs the ray extra"):
+        engine.executor("auto")
