@@ -161,11 +161,13 @@ def blank(size: int, label: str) -> np.ndarray:
 
 
 def text_strip(lines: Sequence[str], width: int, line_height: int = 14) -> np.ndarray:
-    """White lines of text on black, ``width`` pixels wide."""
+    """White lines of text on black, ``width`` pixels wide (the font shrunk until the longest line fits)."""
     strip = np.zeros((line_height * len(lines) + 4, width, 3), np.uint8)
+    widest = max(cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, 1.0, 1)[0][0] for line in lines)
+    scale = min(0.38, (width - 8) / max(widest, 1))
     for i, line in enumerate(lines):
         y = line_height * (i + 1)
-        cv2.putText(strip, line, (4, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, _TEXT, 1, cv2.LINE_AA)
+        cv2.putText(strip, line, (4, y), cv2.FONT_HERSHEY_SIMPLEX, scale, _TEXT, 1, cv2.LINE_AA)
     return strip
 
 
