@@ -348,6 +348,7 @@ def _labels(config: EvaConfig) -> dict[str, str]:
 
 
 def _mask_overlay(image: np.ndarray, classes: np.ndarray) -> np.ndarray:
+    # numpy, not OpenCV: a per-class colour and a masked blend in float, as matplotlib's imshow takes it
     colours = np.zeros((*classes.shape, 3))
     colours[classes == ROBOT] = (1.0, 0.2, 0.2)
     colours[classes == OBJECT] = (0.2, 0.5, 1.0)

@@ -224,6 +224,7 @@ def resize_square(images: np.ndarray | torch.Tensor, resolution: int) -> torch.T
     pixels = to_unit_nchw(images)
     if pixels.shape[-2:] == (resolution, resolution):
         return pixels
+    # torch, not OpenCV: a batch of tensors on the model's device, resized as the feature cache was
     return F.interpolate(
         pixels, size=(resolution, resolution), mode="bilinear", antialias=True, align_corners=False
     ).clamp_(0.0, 1.0)
