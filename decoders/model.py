@@ -249,7 +249,7 @@ def images_to_tensor(images: dict[str, torch.Tensor] | list, views: tuple[str, .
     for view in views:
         x = torch.as_tensor(images[view]).permute(0, 3, 1, 2).float() / 255.0
         if x.shape[-1] != resolution or x.shape[-2] != resolution:
-            # torch, not OpenCV: the encoder's own resize (eva_lab.encoders.vision.resize_square) on tensor batches
+            # torch, not OpenCV: the resize of eva_lab.encoders.vision.resize_square, on tensor batches
             x = F.interpolate(x, size=(resolution, resolution), mode="bilinear", antialias=True, align_corners=False)
         stacked.append(x)
     return torch.stack(stacked, dim=1)
