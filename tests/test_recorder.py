@@ -76,7 +76,8 @@ def test_record_under_a_perturbation_records_what_the_perturbed_agent_saw(tmp_pa
     from eva_lab.loop import DecisionSettings
 
     run = random_run(tmp_path / "tiny", "tiny")
-    assert record(run, episodes=1, out=tmp_path / "p.rrd", task="reach-v3", execute=4, max_steps=6, perturb="noise:2") == 0
+    out = tmp_path / "p.rrd"
+    assert record(run, episodes=1, out=out, task="reach-v3", execute=4, max_steps=6, perturb="noise:2") == 0
     assert "1 episode(s) under noise:2, 2 decisions" in capsys.readouterr().out
     assert rows_per_entity(tmp_path / "p.rrd")["camera/agentview"] == 7
     settings = DecisionSettings(execute=4, refine=True)

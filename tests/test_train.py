@@ -468,7 +468,8 @@ def test_train_command_trains_each_stage_from_the_cache_and_skips_finished_check
     with pytest.raises(ValueError, match=refusal + r".*new variant name .*--restart to move"):
         train(run.root, stage=1, train_steps=6, bf16=False)  # another step count: the finished checkpoint survives
     assert _checkpoint_id(run, "stage1") == first and not run.resume_state("stage1").exists()
-    assert train(run.root, stage=1, train_steps=6, bf16=False, restart=True) == 0  # --restart: moved aside, trained again
+    # --restart: moved aside, trained again
+    assert train(run.root, stage=1, train_steps=6, bf16=False, restart=True) == 0
     (aside,) = run.checkpoints.glob("stage1.replaced-*")
     assert json.loads((aside / "stage1.json").read_text())["checkpoint_id"] == first
     assert _checkpoint_id(run, "stage1") != first and complete_checkpoint(run.root, "stage1", steps=6) is not None

@@ -122,7 +122,12 @@ RECORD = [
         marks=FAST,
     ),
     Case("record-out-suffix", names=("x.txt", ".rrd"), argv=record(out="x.txt"), marks=FAST),
-    Case("record-k-over-horizon", names=lambda p: ("K=99", f"H={_horizon(p)}"), argv=record("--execute", "99"), marks=FAST),
+    Case(
+        "record-k-over-horizon",
+        names=lambda p: ("K=99", f"H={_horizon(p)}"),
+        argv=record("--execute", "99"),
+        marks=FAST,
+    ),
     Case("record-episodes-zero", names=("episodes", "got 0"), argv=record("--episodes", "0"), marks=FAST),
     Case("record-seed-negative", names=("seed", "-1"), argv=record("--start-seed", "-1"), marks=FAST),
     Case("record-device-bogus", names=("'bogus'",), argv=record("--device", "bogus"), marks=FAST),
