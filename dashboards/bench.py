@@ -8,7 +8,8 @@ and times ``decisions`` single steps after ``warmup`` ones: each step is one ful
 consequence-error measurement, with ``--oracle`` (its plot switched on) the oracle's true consequence
 (the proposal's H steps in a branch of the simulator, rendered and encoded), and the redraw sent to
 the browser. The phases are the model's (``current`` .. ``total``), ``encode``, ``execute`` (the K
-steps, their renders and, when on, the oracle's branch), ``measure`` (the consequence errors),
+steps, the render and encoding of o_{t+K} -- the next decision's input, whose time is that
+decision's ``encode`` -- and, when on, the oracle's branch), ``measure`` (the consequence errors),
 ``step`` (the whole session step) and ``redraw`` (the rest of the dashboard step). Without
 ``--run`` it times a random-initialised model of ``--preset`` (random weights time the same
 arithmetic as trained ones; the decoder is absent, as on a run without one). Prints one JSON
