@@ -53,7 +53,6 @@ readings. The unit kinds' real work is :class:`Library`; a caller (a test) may p
 
 from __future__ import annotations
 
-import platform
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -75,14 +74,14 @@ from eva_lab.validate import (
     positive_int,
     probability,
 )
+from probes import engine
 from probes.ablate import MAIN_CHECKPOINTS, Cell, checkpoint_sidecar, scaled_steps
-from probes.common import open_run, provenance, stored_record, write_result
+from probes.common import open_run, provenance
+from probes.engine import Status, clock
 from probes.study import (
     Costs,
-    Progress,
     Scale,
     StudySettings,
-    clock,
     measure_costs,
     resolve_scale,
     seconds_per_step,
@@ -369,15 +368,6 @@ class OnPolicyPlan:
         }
 
 
-@dataclass(frozen=True)
-class Status:
-    """Whether a unit's work is on disk, what a reader should know, and (when done) its result."""
-
-    done: bool
-    note: str = ""
-    result: dict[str, Any] | None = None
-
-
 class Work(Protocol):
     """What each kind of unit does: whether it is done (``record``: its entry in an earlier ``onpolicy.json``)
     and doing it (``restart``: a training's data changed, start it over)."""
@@ -546,25 +536,17 @@ def _check_run(run: RunDir, config: EvaConfig, settings: OnPolicySettings, scale
 
 def _mark(plan: OnPolicyPlan, work: Work, before: dict[str, Any]) -> OnPolicyPlan:
     """Each unit marked done when its work is on disk and nothing it reads is about to run, with its result."""
-    pending: set[str] = set()
-    marked, found = [], {}
-    for unit in plan.units:
-        waiting = [dep for dep in unit.after if dep in pending]
-        status = Status(False, f"after {waiting[0]}") if waiting else work.status(plan, unit, before.get(unit.id, {}))
-        if not status.done and unit.part not in plan.settings.parts:
-            status = Status(False, f"part {unit.part} not selected")
-        if status.done:
-            found[unit.id] = status.result
-        else:
-            pending.add(unit.id)
-        marked.append(replace(unit, done=status.done, note=status.note))
+
+    def held(unit: Unit) -> str:
+        return "" if unit.part in plan.settings.parts else f"part {unit.part} not selected"
+
+    marked, found = engine.mark(plan.units, lambda unit: work.status(plan, unit, before.get(unit.id, {})), held)
     return replace(plan, units=tuple(marked), found=found)
 
 
 def stored_study(run: RunDir) -> dict[str, Any]:
     """``probes/onpolicy.json`` of an earlier call (empty if absent); a ``ValueError`` naming it if it is broken."""
-    rerun = f"`eva-lab probe onpolicy --run {run.root}` (trained variants and evaluations are reused)"
-    return stored_record(run, PROBE, "units", "an on-policy study record", rerun)
+    return engine.stored_study(run, PROBE, "an on-policy study record", "eva-lab probe onpolicy")
 
 
 def plan_onpolicy(
@@ -593,13 +575,13 @@ def plan_onpolicy(
 
 
 # -- execution --------------------------------------------------------------------------------------
-class StudyLog:
+class StudyLog(engine.StudyLog):
     """``probes/onpolicy.json`` while the study runs: the plan, each unit's record, the parts' totals, the tables."""
 
     def __init__(self, plan: OnPolicyPlan, before: dict[str, Any]):
-        self.plan, self.started = plan, time.perf_counter()
+        super().__init__(plan.run, PROBE)
+        self.plan = plan
         self.tables: dict[str, Any] = {}
-        self.units: dict[str, dict[str, Any]] = {}
         for unit in plan.units:
             earlier = before.get(unit.id, {}) if unit.done else {}
             status = "skipped" if unit.done else "pending" if unit.part in plan.settings.parts else "not selected"
@@ -609,14 +591,6 @@ class StudyLog:
             if unit.done:
                 record["result"] = plan.found[unit.id]
             self.units[unit.id] = record
-
-    def ran(self, unit: Unit, wall_s: float, result: dict[str, Any] | None) -> None:
-        self.units[unit.id].update(status="ran", wall_s=wall_s, work_s=wall_s, result=result)
-        self.write()
-
-    def results(self) -> dict[str, dict[str, Any] | None]:
-        """Each finished unit's result (skipped ones: as recorded or found on disk)."""
-        return {uid: r.get("result") for uid, r in self.units.items() if r["status"] in ("ran", "skipped")}
 
     def parts(self) -> dict[str, dict[str, Any]]:
         """Per part: seconds this call ran, seconds of the calls that did its units, and what is unknown or left."""
@@ -644,27 +618,23 @@ class StudyLog:
                          "work_unknown": sum(parts[p]["work_unknown"] for p in members)}  # fmt: skip
         return out
 
-    def write(self, complete: bool = False) -> Path:
+    def content(self, complete: bool) -> dict[str, Any]:
         plan = self.plan
         sidecars = {n: s for n in _checkpoints() if (s := valid_sidecar(plan.run.checkpoint(n))) is not None}
-        return write_result(
-            plan.run,
-            PROBE,
-            {
-                **plan.to_dict(),
-                "units": self.units,
-                "skipped": [unit.id for unit in plan.units if unit.done],
-                "parts": self.parts(),
-                "budgets": self.budgets(),
-                "wall_s": time.perf_counter() - self.started,
-                "tables": self.tables,
-                "complete": complete,
-                "provenance": {
-                    **provenance(plan.run, plan.config, sidecars, plan.settings.seed),
-                    "machine": f"{platform.node()} ({platform.platform()}, Python {platform.python_version()})",
-                },
+        return {
+            **plan.to_dict(),
+            "units": self.units,
+            "skipped": [unit.id for unit in plan.units if unit.done],
+            "parts": self.parts(),
+            "budgets": self.budgets(),
+            "wall_s": time.perf_counter() - self.started,
+            "tables": self.tables,
+            "complete": complete,
+            "provenance": {
+                **provenance(plan.run, plan.config, sidecars, plan.settings.seed),
+                "machine": engine.machine(),
             },
-        )
+        }
 
 
 def _checkpoints() -> tuple[str, ...]:
@@ -694,24 +664,23 @@ def run_onpolicy_study(
     settings: OnPolicySettings = OnPolicySettings(),
     progress: bool = True,
     work: Work | None = None,
+    runner: engine.Executor | None = None,
 ) -> OnPolicyStudyResult:
-    """Plan the study, run every pending unit in order and write ``probes/onpolicy.json`` after each (and the
-    tables after each part). ``work`` does the units (default :class:`Library`)."""
+    """Plan the study, run every pending unit part by part and write ``probes/onpolicy.json`` after each (and the
+    tables after each part). ``work`` does the units (default :class:`Library`); ``runner`` runs them
+    (:mod:`probes.engine`; default in-process, in plan order)."""
     work = work or Library()
     plan = plan_onpolicy(run_dir, settings, work)
     log = StudyLog(plan, stored_study(plan.run).get("units", {}))
     log.tables = build_tables(plan.run, log.results())
     log.write()
     ran: list[str] = []
-    with Progress(plan.pending, KINDS, progress, name=PROBE) as bar:
+    with engine.Progress(plan.pending, KINDS, progress, name=PROBE) as bar:
         for part in plan.settings.parts:
-            for unit in (u for u in plan.pending if u.part == part):
-                bar.start(unit)
-                started = time.perf_counter()
-                result = work.run(plan, unit, any(dep in ran for dep in unit.after), progress)
-                ran.append(unit.id)
-                log.ran(unit, time.perf_counter() - started, result)
-                bar.finish(unit, log.units[unit.id]["wall_s"])
+            units = [u for u in plan.pending if u.part == part]
+            ran += engine.execute(
+                units, lambda unit, restart: work.run(plan, unit, restart, progress), log, bar, runner
+            )
             log.tables = build_tables(plan.run, log.results())
             log.write()
     path = log.write(complete=True)
@@ -894,6 +863,7 @@ def command(
     frames: int = 200,
     visited: int = 200,
     seed: int = 0,
+    ray: str | None = None,
 ) -> int:
     """The on-policy study: on-policy correction data, grounded futures and the world model on visited states.
 
@@ -922,6 +892,8 @@ def command(
         frames: Held-out demonstration frames of each exposure measurement (>= 1).
         visited: Closed-loop states of each exposure measurement (>= 1).
         seed: Seed of the on-policy round, the exposure frames' noise and the bootstraps (>= 0).
+        ray: Run the units as tasks on this Ray cluster (auto: the running one; local: a new one on this
+            machine; or host:port) instead of one after the other in this process (needs the ray extra).
     """
     from rich.console import Console
 
@@ -942,7 +914,7 @@ def command(
         visited=visited,
         seed=seed,
     )
-    result = run_onpolicy_study(run, settings)
+    result = run_onpolicy_study(run, settings, runner=engine.executor(ray))
     console = Console()
     for row in result.tables.get("success", {}).get("rows", []):
         rate = row["test"]["success"]

@@ -1,8 +1,9 @@
 """``eva-lab replicate``: the headline comparisons across training seeds (docs/architecture.md, "Training seeds as
 replicates").
 
-:func:`run_replicates` trains the missing replicates of a stage (:func:`eva_lab.train.replicate.train_replicates`;
-resumable), evaluates every finished replicate on the disk -- Stage 3 seeds on the run's Stage 2 and
+:func:`run_replicates` trains the missing replicates of a stage (one unit of the study engine,
+:mod:`probes.engine`, per checkpoint: :func:`eva_lab.train.replicate.train_replicate_checkpoint`, resumable;
+in-process or on Ray), evaluates every finished replicate on the disk -- Stage 3 seeds on the run's Stage 2 and
 Stage 2 seeds with their own Stage 3, whichever calls trained them -- on the demo's test starts, K,
 time limit and workers (:func:`probes.study.resolve_scale`, so seed 0 reuses the demo's and the
 study's evaluations), and compares, per seed and pooled (:func:`eva_lab.eval.seeds.compare_seeds`):
@@ -26,8 +27,15 @@ from typing import Any
 
 from eva_lab.eval.seeds import compare_seeds
 from eva_lab.stats import holm
-from eva_lab.train.replicate import Replicate, check_main_checkpoints, found_replicates, train_replicates
+from eva_lab.train.replicate import (
+    Replicate,
+    check_main_checkpoints,
+    found_replicates,
+    replicate_checkpoints,
+    train_replicate_checkpoint,
+)
 from eva_lab.validate import choice, device, optional_positive_int, positive_int
+from probes import engine
 from probes.ablate import BRANCH_ROWS, Cell, checkpoint_sidecar, evaluate_cell
 from probes.common import open_run, provenance, write_result
 
@@ -102,14 +110,75 @@ def _scale(run: Any, settings: ReplicateSettings) -> Any:
     return resolve_scale(run, study, checkpoint_sidecar(run, "stage3"))
 
 
-def _evaluate(run: Any, replicate: Replicate, scale: Any) -> dict[str, str]:
-    """Every row of ``replicate`` evaluated (an up-to-date result is reused): row label -> result file."""
+@dataclass(frozen=True)
+class Unit:
+    """A unit of the study engine (:mod:`probes.engine`): train a replicate checkpoint, or evaluate one cell."""
+
+    id: str
+    kind: str
+    cell: Cell
+    after: tuple[str, ...] = ()
+    estimate_s: float = 1.0
+    done: bool = False
+    note: str = ""
+
+
+def _training_units(settings: ReplicateSettings) -> list[Unit]:
+    """One per checkpoint to train, in training order; a Stage 3 on a Stage 2 seed after that seed's training."""
+    names = replicate_checkpoints(settings.stage, settings.seeds, settings.compared)
+    units = []
+    for name in names:
+        upstream = [f"train {n}" for n in names if n.startswith("stage2-") and name.endswith(f"+{n}")]
+        units.append(Unit(f"train {name}", "train", Cell(name, name, "refined"), tuple(upstream)))
+    return units
+
+
+def _cells(replicate: Replicate) -> list[Cell]:
+    """The replicate's rows: its Stage 2 proposal and every compared Stage 3 variant."""
     cells = [Cell(STAGE2_LABEL, replicate.stage2, "proposal")]
-    cells += [Cell(variant_label(v), name, "refined") for v, name in replicate.stage3.items()]
-    return {
-        cell.label: str(evaluate_cell(run, cell, checkpoint_sidecar(run, cell.checkpoint), scale.settings).path)
-        for cell in cells
+    return cells + [Cell(variant_label(v), name, "refined") for v, name in replicate.stage3.items()]
+
+
+def _run_units(units: list[Unit], call: engine.Call, runner: engine.Executor, progress: bool) -> dict[str, Any]:
+    """Every unit through ``runner`` with a progress bar; each unit's result by id."""
+    results: dict[str, Any] = {}
+
+    def started(unit: Unit) -> bool:
+        bar.start(unit)
+        return False  # a replicate's training resumes, never restarts: its inputs are finished checkpoints
+
+    def finished(unit: Unit, wall_s: float, result: Any) -> None:
+        results[unit.id] = result
+        bar.finish(unit, wall_s)
+
+    with engine.Progress(units, ("train", "eval"), progress, name=PROBE) as bar:
+        runner.run(units, call, started, finished)
+    return results
+
+
+def _train(run: Any, settings: ReplicateSettings, runner: engine.Executor, progress: bool) -> list[str]:
+    """The missing replicate checkpoints trained (finished ones skipped); the names this call trained."""
+    units = _training_units(settings)
+    done = _run_units(units, lambda unit, _: train_replicate_checkpoint(run, unit.cell.checkpoint), runner, progress)
+    return [done[unit.id].name for unit in units if done[unit.id].trained]
+
+
+def _evaluate(
+    run: Any, replicates: list[Replicate], scale: Any, runner: engine.Executor, progress: bool
+) -> list[dict[str, str]]:
+    """Every row of every replicate evaluated (an up-to-date result is reused): per replicate, label -> file."""
+    units = {
+        f"eval {cell.checkpoint} {cell.mode}": Unit(f"eval {cell.checkpoint} {cell.mode}", "eval", cell)
+        for r in replicates
+        for cell in _cells(r)
     }
+
+    def call(unit: Unit, _: bool) -> str:
+        sidecar = checkpoint_sidecar(run, unit.cell.checkpoint)
+        return str(evaluate_cell(run, unit.cell, sidecar, scale.settings).path)
+
+    files = _run_units(list(units.values()), call, runner, progress)
+    return [{cell.label: files[f"eval {cell.checkpoint} {cell.mode}"] for cell in _cells(r)} for r in replicates]
 
 
 def replicate_comparisons(
@@ -133,17 +202,25 @@ def replicate_comparisons(
 
 
 def run_replicates(
-    run_dir: str | Path, settings: ReplicateSettings = ReplicateSettings(), progress: bool = True
+    run_dir: str | Path,
+    settings: ReplicateSettings = ReplicateSettings(),
+    progress: bool = True,
+    runner: engine.Executor | None = None,
 ) -> ReplicateResult:
-    """Train the missing replicates, evaluate every finished one and write ``probes/replicate.json``."""
+    """Train the missing replicates, evaluate every finished one and write ``probes/replicate.json``.
+
+    The trainings, then the evaluations, are units of the study engine run by ``runner`` (default
+    in-process, in order; :class:`probes.engine.OnRay`: as Ray tasks, a Stage 3 after its Stage 2 seed).
+    """
     run, config = open_run(run_dir)
+    runner = runner or engine.InProcess()
     check_main_checkpoints(run)
     scale = _scale(run, settings)  # checks the scale before any training
     start = time.perf_counter()
-    training = train_replicates(run.root, settings.stage, settings.seeds, settings.compared, progress=progress)
+    trained = _train(run, settings, runner, progress)
     trained_s = time.perf_counter() - start
     replicates = found_replicates(run.root, settings.compared)
-    files = [_evaluate(run, r, scale) for r in replicates]
+    files = _evaluate(run, replicates, scale, runner, progress)
     evaluated_s = time.perf_counter() - start - trained_s
     comparisons = replicate_comparisons(files, replicates, settings.variants, settings.n_boot)
     rows = [
@@ -154,14 +231,14 @@ def run_replicates(
     record = {
         "settings": {**vars(settings), "variants": list(settings.variants)},
         "scale": {**scale.settings.to_dict(), "source": scale.source},
-        "trained": training.trained,
+        "trained": trained,
         "replicates": rows,
         "comparisons": comparisons,
         "wall_s": {"train": trained_s, "evaluate": evaluated_s},
         "provenance": provenance(run, config, {n: checkpoint_sidecar(run, n) for n in names}, None),
     }
     path = write_result(run, PROBE, record)
-    return ReplicateResult(path, training.trained, rows, comparisons, record["wall_s"])
+    return ReplicateResult(path, trained, rows, comparisons, record["wall_s"])
 
 
 def _pooled_table(comparisons: dict[str, Any]) -> Any:
@@ -195,6 +272,7 @@ def replicate(
     max_steps: int | None = None,
     workers: int | None = None,
     device: str = "cpu",
+    ray: str | None = None,
 ) -> int:
     """Train training-seed replicates of a stage, evaluate every replicate and compare across seeds.
 
@@ -213,6 +291,8 @@ def replicate(
         max_steps: Episode time limit (>= 1); default: the demo evaluation's.
         workers: Rollout processes per evaluation; default: the demo evaluation's.
         device: Torch device of training and evaluation (one this machine has).
+        ray: Run the trainings and evaluations as tasks on this Ray cluster (auto: the running one; local: a
+            new one on this machine; or host:port) instead of one after the other here (needs the ray extra).
     """
     from rich.console import Console
 
@@ -226,7 +306,7 @@ def replicate(
         workers=workers,
         device=device,
     )
-    result = run_replicates(run, settings)
+    result = run_replicates(run, settings, runner=engine.executor(ray))
     console = Console()
     console.print(_pooled_table(result.comparisons))
     console.print(

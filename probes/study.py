@@ -13,13 +13,14 @@ that :mod:`probes.ablate` implements once:
 * ``timing`` -- the decision time of a row of the steps table (:func:`probes.ablate.decision_timing`),
   measured in this study, on this machine.
 
-:func:`run_study` executes the plan in order, table by table: a unit already done on disk is
+:func:`run_study` executes the plan table by table through the study engine (:mod:`probes.engine`;
+in this process in plan order, or on Ray with ``--ray``): a unit already done on disk is
 skipped (a finished checkpoint with the planned steps, an up-to-date evaluation, a timing of the
 same checkpoint save on the same hardware recorded in ``probes/study.json``); an interrupted one
 resumes (training from its saved state, an evaluation from its partial file). After every unit
 ``probes/study.json`` is rewritten atomically (settings, plan, per-unit wall seconds, skipped
 units, training steps per variant against the main checkpoints, provenance), so a kill loses at
-most the unit in progress; after every table ``probes/ablate.json`` (:func:`probes.ablate.write_tables`);
+most the units in progress; after every table ``probes/ablate.json`` (:func:`probes.ablate.write_tables`);
 at the end the report (``reports.build.write_report``).
 
 Budget. The study is meant to fit 75 minutes on a 2-core CPU after ``make demo``. Each unit's cost is
@@ -53,15 +54,11 @@ from __future__ import annotations
 
 import json
 import os
-import platform
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
-
-from tqdm.auto import tqdm
 
 from eva_lab.config import EvaConfig
 from eva_lab.eval.evaluate import EvalRequest, check_request, plan_evaluation, result_name, stored_results
@@ -71,6 +68,7 @@ from eva_lab.run import RunDir, json_text, read_json
 from eva_lab.train.load import stale_inputs
 from eva_lab.train.stages import parse_variant
 from eva_lab.validate import device, finite_number, is_number, optional_positive_int, positive_int
+from probes import engine
 from probes.ablate import (
     MAIN_CHECKPOINTS,
     TABLES,
@@ -87,7 +85,8 @@ from probes.ablate import (
     table_specs,
     write_tables,
 )
-from probes.common import open_run, provenance, stored_record, write_result
+from probes.common import open_run, provenance
+from probes.engine import Status, clock
 
 STUDY = "study"
 """The study's record: ``probes/study.json``."""
@@ -115,6 +114,9 @@ FRACTION_STEP = 0.01
 
 PROBES = ("robustness", "drift", "verify", "dream", "linear", "exposure")
 """The probes the study runs after the tables (module docstring, "Robustness")."""
+
+ALONE = ("timing",)
+"""Kinds that run with no other unit in flight on Ray (a decision time measured on a busy machine is not one)."""
 
 SKIPPED_WHEN_CURRENT = ("drift", "dream", "linear", "exposure")
 """Probes skipped when their result was made from the very checkpoint saves on disk (the others resume)."""
@@ -348,6 +350,11 @@ class Unit:
     done: bool = False
     note: str = ""
 
+    @property
+    def after(self) -> tuple[str, ...]:
+        """A variant's evaluation and timing read its training."""
+        return (f"train {self.cell.checkpoint}",) if self.kind != "train" and self.cell.variant else ()
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "id": self.id,
@@ -549,35 +556,22 @@ def _timing_done(run: RunDir, unit: Unit, settings: StudySettings, before: dict[
     )
 
 
-def _mark_done(
-    run: RunDir, units: Sequence[Unit], settings: StudySettings, scale: Scale, before: dict[str, Any]
-) -> list[Unit]:
-    """Each unit marked done when its work is on disk; a variant's evaluation and timing wait for its training."""
-    trained: dict[str, bool] = {}
-    marked = []
-    for unit in units:
-        name = unit.cell.checkpoint
-        if unit.kind == "train":
-            done, note = training_done(run, unit)
-            trained[name] = done
-        elif not trained.get(name, not unit.cell.variant):
-            done, note = False, f"after training {name}"
-        elif unit.kind == "eval":
-            evaluation = plan_evaluation(run, scale.settings.request(unit.cell, unit.steps))
-            done = evaluation.existing is not None
-            resumes = f"resumes {evaluation.resumed_episodes} finished episodes" if evaluation.finished else ""
-            note = "reused" if done else resumes
-        else:
-            done = _timing_done(run, unit, settings, before.get(unit.id))
-            note = "measured by an earlier study" if done else ""
-        marked.append(replace(unit, done=done, note=note))
-    return marked
+def _status(run: RunDir, unit: Unit, settings: StudySettings, scale: Scale, before: dict[str, Any]) -> Status:
+    """Whether the unit's work is on disk: a trained variant, an up-to-date evaluation, a timing of this save."""
+    if unit.kind == "train":
+        return Status(*training_done(run, unit))
+    if unit.kind == "eval":
+        evaluation = plan_evaluation(run, scale.settings.request(unit.cell, unit.steps))
+        done = evaluation.existing is not None
+        resumes = f"resumes {evaluation.resumed_episodes} finished episodes" if evaluation.finished else ""
+        return Status(done, "reused" if done else resumes)
+    done = _timing_done(run, unit, settings, before.get(unit.id))
+    return Status(done, "measured by an earlier study" if done else "")
 
 
 def stored_study(run: RunDir) -> dict[str, Any]:
     """``probes/study.json`` of an earlier call (empty if absent); a ``ValueError`` naming it if it is broken."""
-    rerun = f"`eva-lab study --run {run.root}` (trained variants and evaluations are reused)"
-    return stored_record(run, STUDY, "units", "a study record", rerun)
+    return engine.stored_study(run, STUDY, "a study record", "eva-lab study")
 
 
 def _kept_fraction(settings: StudySettings, before: dict[str, Any]) -> float | None:
@@ -610,7 +604,8 @@ def plan_study(run_dir: str | Path, settings: StudySettings = StudySettings()) -
         replace(unit, steps=training.variants[unit.cell.checkpoint]) if unit.kind == "train" else unit for unit in units
     ]
     sized = [replace(unit, estimate_s=price(unit)) for unit in sized]
-    marked = _mark_done(run, sized, settings, scale, before.get("units", {}))
+    recorded = before.get("units", {})
+    marked, _ = engine.mark(sized, lambda unit: _status(run, unit, settings, scale, recorded))
     return StudyPlan(run, config, settings, scale, costs, training, tuple(marked), sidecars)
 
 
@@ -627,81 +622,15 @@ def run_unit(plan: StudyPlan, unit: Unit) -> dict[str, Any] | None:
     return None
 
 
-def eta_s(remaining: dict[str, float], estimated: dict[str, float], observed: dict[str, float]) -> float:
-    """Seconds left: each kind's remaining estimate times that kind's observed / estimated seconds so far.
-
-    A kind with no finished unit yet takes the ratio of all finished units (1 before any finished).
-    """
-    total = sum(estimated.values())
-    overall = sum(observed.values()) / total if total > 0 else 1.0
-    return sum(
-        left * (observed.get(kind, 0.0) / estimated[kind] if estimated.get(kind, 0.0) > 0 else overall)
-        for kind, left in remaining.items()
-    )
-
-
-def clock(seconds: float) -> str:
-    minutes, secs = divmod(int(round(seconds)), 60)
-    return f"{minutes // 60}:{minutes % 60:02d}:{secs:02d}"
-
-
-class Progress:
-    """A bar on stderr over a plan's pending units, weighted by their estimated seconds, with an ETA (:func:`eta_s`).
-
-    ``name`` starts the bar; ``note`` ends every description (the study: its training fraction). The
-    on-policy study (:mod:`probes.onpolicy`) uses it too.
-    """
-
-    def __init__(
-        self, pending: Sequence[Any], kinds: Sequence[str], enabled: bool, name: str = "study", note: str = ""
-    ):
-        self.count, self.index, self.note = len(pending), 0, note
-        self.remaining = {kind: sum(u.estimate_s for u in pending if u.kind == kind) for kind in kinds}
-        self.estimated: dict[str, float] = {}
-        self.observed: dict[str, float] = {}
-        self.bar = tqdm(
-            total=max(sum(self.remaining.values()), 1e-9),
-            bar_format=name + " {percentage:3.0f}%|{bar:20}| {desc}",
-            file=sys.stderr,
-            disable=not enabled,
-            dynamic_ncols=True,
-        )
-        self._show("starting")
-
-    def _show(self, doing: str) -> None:
-        self.bar.set_description_str(f"[{self.index}/{self.count}] {doing}; ETA {clock(self.eta)}{self.note}")
-
-    def __enter__(self) -> Progress:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.bar.close()
-
-    @property
-    def eta(self) -> float:
-        return eta_s(self.remaining, self.estimated, self.observed)
-
-    def start(self, unit: Any) -> None:
-        self.index += 1
-        self._show(unit.id)
-
-    def finish(self, unit: Any, wall_s: float) -> None:
-        self.remaining[unit.kind] -= unit.estimate_s
-        self.estimated[unit.kind] = self.estimated.get(unit.kind, 0.0) + unit.estimate_s
-        self.observed[unit.kind] = self.observed.get(unit.kind, 0.0) + wall_s
-        self.bar.update(unit.estimate_s)
-        self._show("done" if self.index == self.count else unit.id + " done")
-
-
-class StudyLog:
+class StudyLog(engine.StudyLog):
     """``probes/study.json`` while the study runs: the plan and each unit's status and seconds, rewritten atomically."""
 
     def __init__(self, plan: StudyPlan, before: dict[str, Any]):
-        self.plan, self.started = plan, time.perf_counter()
+        super().__init__(plan.run, STUDY)
+        self.plan = plan
         self.tables: list[str] = []
         self.probes: dict[str, dict[str, Any]] = {}
         self.report: Path | None = None
-        self.units: dict[str, dict[str, Any]] = {}
         for unit in plan.units:
             earlier = before.get(unit.id, {}) if unit.done else {}
             record = {"status": "skipped" if unit.done else "pending", "wall_s": 0.0, "estimate_s": unit.estimate_s}
@@ -709,12 +638,6 @@ class StudyLog:
             if "result" in earlier:
                 record["result"] = earlier["result"]
             self.units[unit.id] = record
-
-    def ran(self, unit: Unit, wall_s: float, result: dict[str, Any] | None) -> None:
-        self.units[unit.id].update(status="ran", wall_s=wall_s, work_s=wall_s)
-        if result is not None:
-            self.units[unit.id]["result"] = result
-        self.write()
 
     def result(self, unit_id: str) -> dict[str, Any] | None:
         return self.units[unit_id].get("result")
@@ -728,26 +651,22 @@ class StudyLog:
             "work_units_unknown": len(self.units) - len(known),
         }
 
-    def write(self, complete: bool = False) -> Path:
+    def content(self, complete: bool) -> dict[str, Any]:
         plan = self.plan
-        return write_result(
-            plan.run,
-            STUDY,
-            {
-                **plan.to_dict(),
-                "units": self.units,
-                "skipped": [unit.id for unit in plan.units if unit.done],
-                "wall_s": self.wall_s(),
-                "tables_written": self.tables,
-                "probes": self.probes,
-                "complete": complete,
-                "report": str(self.report) if self.report else None,
-                "provenance": {
-                    **provenance(plan.run, plan.config, plan.sidecars, plan.config.train.seed),
-                    "machine": f"{platform.node()} ({platform.platform()}, Python {platform.python_version()})",
-                },
+        return {
+            **plan.to_dict(),
+            "units": self.units,
+            "skipped": [unit.id for unit in plan.units if unit.done],
+            "wall_s": self.wall_s(),
+            "tables_written": self.tables,
+            "probes": self.probes,
+            "complete": complete,
+            "report": str(self.report) if self.report else None,
+            "provenance": {
+                **provenance(plan.run, plan.config, plan.sidecars, plan.config.train.seed),
+                "machine": engine.machine(),
             },
-        )
+        }
 
 
 def assemble_table(plan: StudyPlan, name: str, log: StudyLog) -> dict[str, Any]:
@@ -832,11 +751,17 @@ def _write_report(run: RunDir) -> Path:
     return write_report(run.root).markdown
 
 
-def run_study(run_dir: str | Path, settings: StudySettings = StudySettings(), progress: bool = True) -> StudyResult:
-    """Plan the study, execute every pending unit in order, write each table and finally the report.
+def run_study(
+    run_dir: str | Path,
+    settings: StudySettings = StudySettings(),
+    progress: bool = True,
+    runner: engine.Executor | None = None,
+) -> StudyResult:
+    """Plan the study, execute every pending unit table by table, write each table and finally the report.
 
     ``probes/study.json`` is rewritten after every unit and ``probes/ablate.json`` after every
-    table, so a kill loses at most one unit. ``progress`` shows a bar with an ETA on stderr.
+    table, so a kill loses at most the units in flight. ``progress`` shows a bar with an ETA on stderr;
+    ``runner`` runs the units (:mod:`probes.engine`; default in-process, in plan order).
     """
     plan = plan_study(run_dir, settings)
     run, log = plan.run, StudyLog(plan, stored_study(plan.run).get("units", {}))
@@ -844,16 +769,10 @@ def run_study(run_dir: str | Path, settings: StudySettings = StudySettings(), pr
     tables: dict[str, Any] = {}
     ablate_settings = {**plan.scale.settings.to_dict(), **plan.training.table_settings()}
     note = f" (training x{plan.training.fraction:g})"
-    with Progress(plan.pending, KINDS, progress, note=note) as bar:
+    with engine.Progress(plan.pending, KINDS, progress, note=note) as bar:
         for table in plan.settings.tables:
-            for unit in plan.of_table(table):
-                if unit.done:
-                    continue
-                bar.start(unit)
-                started = time.perf_counter()
-                result = run_unit(plan, unit)
-                log.ran(unit, time.perf_counter() - started, result)
-                bar.finish(unit, log.units[unit.id]["wall_s"])
+            pending = [unit for unit in plan.of_table(table) if not unit.done]
+            engine.execute(pending, lambda unit, restart: run_unit(plan, unit), log, bar, runner)
             tables[table] = assemble_table(plan, table, log)
             _, ablate_path = write_tables(run, plan.config, {table: tables[table]}, ablate_settings)
             log.tables.append(table)
@@ -900,6 +819,7 @@ def study(
     budget_minutes: float | None = None,
     timing_repeats: int = 30,
     probes: tuple[str, ...] = PROBES,
+    ray: str | None = None,
 ) -> int:
     """Train and evaluate every variant of the paper's ablation tables, then rebuild the report.
 
@@ -922,6 +842,8 @@ def study(
         timing_repeats: Decisions timed per row of the steps table, after 5 warm-up decisions (>= 1).
         probes: Probes run after the tables (robustness, drift, verify, dream, linear, exposure; none with
             --probes).
+        ray: Run the units as tasks on this Ray cluster (auto: the running one; local: a new one on this
+            machine; or host:port) instead of one after the other in this process (needs the ray extra).
     """
     from rich.console import Console
 
@@ -937,7 +859,7 @@ def study(
         timing_repeats=timing_repeats,
         probes=probes,
     )
-    result = run_study(run, settings)
+    result = run_study(run, settings, runner=engine.executor(ray, alone=ALONE))
     console = Console()
     for name, table in result.tables.items():
         console.print(_summary_table(name, table))

@@ -13,7 +13,8 @@ import torch
 from eva_lab.cli import main
 from eva_lab.run import RunDir, json_text
 from probes.ablate import TABLES, table_specs
-from probes.study import PROBES, SKIPPED_WHEN_CURRENT, StudySettings, eta_s, plan_study, run_study
+from probes.engine import eta_s
+from probes.study import PROBES, SKIPPED_WHEN_CURRENT, StudySettings, plan_study, run_study
 from tests.fixtures_tiny_run import STAGE_STEPS, private_copy
 
 SCALE = dict(episodes_per_task=1, execute=8, max_steps=8, workers=1)
@@ -232,3 +233,26 @@ def test_the_eta_corrects_each_kinds_estimate_by_its_observed_ratio():
     assert eta_s({"train": 100.0}, {}, {}) == 100.0  # nothing finished: the estimate itself
     assert eta_s({"train": 100.0, "eval": 50.0}, {"train": 10.0}, {"train": 20.0}) == 300.0
     assert eta_s({"train": 100.0, "eval": 50.0}, {"train": 10.0, "eval": 10.0}, {"train": 20.0, "eval": 5.0}) == 225.0
+
+
+@pytest.mark.slow
+def test_the_study_on_a_local_ray_instance_ends_with_the_in_process_results_and_resumes(studied, tiny_run, tmp_path):
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'eva-lab[ray]')")
+    from probes.engine import OnRay
+
+    reference_run, _ = studied
+    run = _unevaluated_copy(tiny_run, tmp_path / "run")
+    settings = StudySettings(**TINY, tables=("steps", "representation"), training_fraction=FRACTION, probes=())
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        result = run_study(run, settings, progress=False, runner=OnRay(alone=("timing",)))
+        again = run_study(run, settings, progress=False, runner=OnRay(alone=("timing",)))
+    finally:
+        ray.shutdown()
+    assert set(result.ran) == set(result.units) and not again.ran and again.skipped == list(result.units)
+    expected = json.loads((reference_run / "probes" / "ablate.json").read_text())["tables"]
+    for name in settings.tables:  # the same successes, start by start, as the in-process study's
+        assert list(map(_outcomes, result.tables[name]["rows"])) == list(map(_outcomes, expected[name]["rows"]))
+    for name in result.plan.training.variants:  # and the same weights, bitwise
+        ours, theirs = (json.loads((r / "checkpoints" / f"{name}.json").read_text()) for r in (run, reference_run))
+        assert ours["tensors_sha256"] == theirs["tensors_sha256"]

@@ -10,9 +10,10 @@ another seed moves a success rate too. A *replicate* is one training of the comp
 * a Stage 2 seed j >= 1 retrains Stage 2 (``stage2-seed-j``) and, on it, every compared Stage 3
   variant with seed j (``stage3-seed-j+stage2-seed-j``), so the whole pipeline above Stage 1 is new.
 
-:func:`replicates` names them, :func:`train_replicates` trains the missing ones (each through
-:func:`eva_lab.train.pipeline.train_checkpoint`: a finished one is skipped, an interrupted one
-resumes from its saved state) and returns a :class:`ReplicateTraining`; :func:`found_replicates`
+:func:`replicates` names them, :func:`replicate_checkpoints` lists the checkpoints to train and
+:func:`train_replicate_checkpoint` trains one (through :func:`eva_lab.train.pipeline.train_checkpoint`: a
+finished one is skipped, an interrupted one resumes from its saved state; ``eva-lab replicate`` runs
+them as units of the study engine, in-process or on Ray); :func:`found_replicates`
 lists the replicates whose checkpoints are all finished, whatever call trained them.
 Every replicate repeats the recipe of its stage's main checkpoint (steps, batch size, bf16, base seed).
 """
@@ -24,8 +25,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-from tqdm.auto import tqdm
 
 from eva_lab.run import RunDir
 from eva_lab.train.load import complete_checkpoint, stale_inputs, train_command
@@ -97,19 +96,6 @@ class TrainedCheckpoint:
     wall_s: float
 
 
-@dataclass(frozen=True)
-class ReplicateTraining:
-    """What :func:`train_replicates` did: the replicates asked for and every checkpoint, in training order."""
-
-    run: Path
-    replicates: tuple[Replicate, ...]
-    checkpoints: tuple[TrainedCheckpoint, ...]
-
-    @property
-    def trained(self) -> list[str]:
-        return [c.name for c in self.checkpoints if c.trained]
-
-
 def replicate_recipe(run: RunDir, variant: Variant) -> dict[str, Any]:
     """The recipe (steps, batch size, bf16, base seed) seed 0 of ``variant`` was trained with, which its every seed
     repeats: seed 0's own checkpoint's when finished (e.g. ``stage3-no-future`` as the study trained it), else
@@ -133,36 +119,23 @@ def check_main_checkpoints(run: RunDir) -> None:
         replicate_recipe(run, Variant(stage=stage))
 
 
-def train_replicates(
-    run: str | Path,
-    stage: int = 3,
-    seeds: int = 5,
-    variants: Sequence[str] = ("",),
-    device: str | None = None,
-    progress: bool = True,
-) -> ReplicateTraining:
-    """Train every checkpoint of :func:`replicates` that is not finished.
+def replicate_checkpoints(stage: int, seeds: int, variants: Sequence[str] = ("",)) -> list[str]:
+    """Every checkpoint of :func:`replicates` besides ``stage2`` and ``stage3``, each once, in training order."""
+    wanted = replicates(stage, seeds, variants)
+    return [n for n in dict.fromkeys(n for r in wanted for n in r.checkpoints) if n not in ("stage2", "stage3")]
 
-    Every checkpoint repeats the recipe of its seed 0 (:func:`replicate_recipe`; the seed is the base that
-    ``seed-N`` hashes). Seed 0's own checkpoints are trained too when missing (a compared variant
-    such as ``stage3-no-future`` that the run has not trained yet); ``stage2`` and ``stage3`` must exist.
-    Resumable: a finished checkpoint is skipped, an interrupted one continues from its saved state.
-    """
+
+def train_replicate_checkpoint(run: RunDir, name: str, device: str | None = None) -> TrainedCheckpoint:
+    """Train replicate checkpoint ``name`` with its seed 0's recipe (:func:`replicate_recipe`); a finished one is
+    skipped, an interrupted one continues from its saved state."""
     from eva_lab.train.pipeline import train_checkpoint
 
-    wanted = replicates(stage, seeds, variants)
-    run_dir = RunDir(run)
-    check_main_checkpoints(run_dir)
-    names = [n for n in dict.fromkeys(n for r in wanted for n in r.checkpoints) if n not in ("stage2", "stage3")]
-    done = []
-    for name in tqdm(names, desc="replicates", unit="checkpoint", disable=not progress):
-        start = time.perf_counter()
-        stage_of = int(name[len("stage")])
-        variant = parse_variant(stage_of, name.split("-", 1)[1])
-        recipe = replicate_recipe(run_dir, variant)
-        result = train_checkpoint(run_dir.root, stage=stage_of, variant=variant.name, device=device, **recipe)
-        done.append(TrainedCheckpoint(name, not result.skipped, time.perf_counter() - start))
-    return ReplicateTraining(run_dir.root, tuple(wanted), tuple(done))
+    start = time.perf_counter()
+    stage = int(name[len("stage")])
+    variant = parse_variant(stage, name.split("-", 1)[1])
+    recipe = replicate_recipe(run, variant)
+    result = train_checkpoint(run.root, stage=stage, variant=variant.name, device=device, **recipe)
+    return TrainedCheckpoint(name, not result.skipped, time.perf_counter() - start)
 
 
 def found_replicates(run: str | Path, variants: Sequence[str] = ("",)) -> list[Replicate]:
