@@ -47,7 +47,7 @@ def int_in_range(name: str, value: Any, low: int, high: int, why: str = "") -> i
 
 
 MAX_EULER_STEPS = 1000
-"""Euler steps of one proposal (``--euler-steps``, ``steps-N`` variants, ``policy.euler_steps``): the paper uses 1-10."""
+"""Euler steps of one proposal (``--euler-steps``, ``steps-N`` variants, ``policy.euler_steps``); the paper: 1-10."""
 
 MAX_ROUNDS = 100
 """Imagine-refine rounds per decision (``--rounds``): each costs one world-model and one refiner pass."""
