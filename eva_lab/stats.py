@@ -598,6 +598,14 @@ def significant_text(stats: dict) -> str:
     return f"{mean} [{low}, {high}]"
 
 
+def error_bars(intervals: Sequence[dict]) -> np.ndarray:
+    """Matplotlib's ``yerr`` for interval dicts (``mean``, ``low``, ``high``): shape (2, n), the distances
+    below and above each mean, clipped at 0 (with one episode every resample equals the mean up to rounding)."""
+    below = [i["mean"] - i["low"] for i in intervals]
+    above = [i["high"] - i["mean"] for i in intervals]
+    return np.clip(np.array([below, above], dtype=np.float64).reshape(2, -1), 0.0, None)
+
+
 def interval_text(stats: dict | None, digits: int = 3, sign: bool = False, missing: str = "—") -> str:
     """``0.123 [0.100, 0.150]`` from a dict with ``mean``, ``low``, ``high``; ``missing`` for None or no mean."""
     if not stats or stats.get("mean") is None:

@@ -29,8 +29,8 @@ Per state:
 
 Means and the top-1 rate carry percentile bootstrap intervals that resample whole episodes
 (``StatePoint.key``; states of one episode are correlated), per source (``StatePoint.source``:
-held-out demonstrations, rollouts; :func:`eva_lab.stats.cluster_bootstrap`). States with an undefined Spearman (constant distances) are left
-out of that mean and its n says so.
+held-out demonstrations, rollouts; :func:`eva_lab.stats.cluster_bootstrap`). States with an undefined
+Spearman (constant distances) are left out of that mean and its n says so.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from eva_lab.data.demos import DemoFile
 from eva_lab.data.episodes import Episode
 from eva_lab.envs import Env
 from eva_lab.futures import feature_mse, true_consequence
-from eva_lab.stats import cluster_bootstrap, interval_text, paired_mean_difference
+from eva_lab.stats import cluster_bootstrap, error_bars, interval_text, paired_mean_difference
 from eva_lab.validate import flag, int_at_least, non_negative_int, path_component, positive_int
 from probes.common import evaluation_demos, evaluation_episodes, open_run, provenance
 from probes.interventions import DEMO_SOURCE, N_BOOT, text_batch
@@ -390,8 +390,8 @@ def draw_consequence(data: dict):
             stats = [group["errors"][kind][column] for kind in KINDS]
             offset = (2 * g + c - len(data["sources"]) + 0.5) * width
             means = np.array([s["mean"] for s in stats])
-            errors = np.array([[s["mean"] - s["low"], s["high"] - s["mean"]] for s in stats]).T
-            bars.bar(np.arange(len(KINDS)) + offset, means, width, yerr=errors, label=f"{column} ({group['source']})")
+            label = f"{column} ({group['source']})"
+            bars.bar(np.arange(len(KINDS)) + offset, means, width, yerr=error_bars(stats), label=label)
     bars.set(xticks=np.arange(len(KINDS)), xticklabels=KINDS, ylabel="error vs true o_t+H (feature MSE)")
     bars.legend(fontsize=7)
     figure.tight_layout()

@@ -54,7 +54,7 @@ from eva_lab.futures import feature_mse
 from eva_lab.loop import DecisionLoop, DecisionSettings, decision_noise
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.run import RunDir
-from eva_lab.stats import cluster_bootstrap, interval_text, paired_mean_difference
+from eva_lab.stats import cluster_bootstrap, error_bars, interval_text, paired_mean_difference
 from eva_lab.validate import (
     non_negative_int,
     optional_positive_int,
@@ -687,11 +687,10 @@ def _curve(ax: Any, rows: list[dict[str, Any]], metric: str, condition: str, sou
     stats = [row[metric][condition] for row in rows]
     rs = [row["r"] for row in rows]
     means = np.array([s["mean"] for s in stats])
-    errors = np.array([[s["mean"] - s["low"] for s in stats], [s["high"] - s["mean"] for s in stats]])
     ax.errorbar(
         rs,
         means,
-        yerr=errors,
+        yerr=error_bars(stats),
         linestyle=STYLES[condition],
         color=COLOURS[source],
         marker="o",

@@ -14,6 +14,7 @@ from eva_lab.stats import (
     cluster_indices,
     distinguishable,
     episode_means_interval,
+    error_bars,
     hierarchical_bootstrap,
     holm,
     mcnemar_exact,
@@ -270,3 +271,11 @@ def test_cluster_indices_draw_whole_episodes_of_any_key():
     basic = resampled_interval(2.0, [2.5, 3.0, 3.5], n=4, clusters=3, basic=True)
     assert (basic.low, basic.high) == pytest.approx((4.0 - 3.475, 4.0 - 2.525))
     assert resampled_interval(2.0, [2.5, 3.0, 3.5], n=4, clusters=3).low == pytest.approx(2.525)
+
+
+def test_error_bars_are_the_distances_to_the_bounds_and_never_negative():
+    intervals = [{"mean": 0.5, "low": 0.25, "high": 1.0}, {"mean": 0.1, "low": 0.1 + 1e-17, "high": 0.1}]
+    bars = error_bars(intervals)
+    assert bars.shape == (2, 2)
+    assert bars[:, 0].tolist() == [0.25, 0.5]
+    assert (bars[:, 1] >= 0).all()
