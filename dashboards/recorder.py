@@ -208,11 +208,10 @@ def record_rollouts(
         videos: list[Path] = []
 
         def film(episode: Episode) -> None:
-            if mp4 is not None:
-                path = Path(mp4) / f"{episode.task}_{episode.seed}.mp4"
-                videos.append(write_episode(episode, path, config.vision.views, agent.horizon, decoder).path)
+            path = Path(mp4) / f"{episode.task}_{episode.seed}.mp4"
+            videos.append(write_episode(episode, path, config.vision.views, agent.horizon, decoder).path)
 
-        successes = _roll_out(session, episodes, seed, film)
+        successes = _roll_out(session, episodes, seed) if mp4 is None else _roll_out(session, episodes, seed, film)
     except BaseException:
         if session is not None:
             session.close()
@@ -224,14 +223,15 @@ def record_rollouts(
     return Recording(out, episodes, session.decisions_made, successes, under, session.settings.future, tuple(videos))
 
 
-def _roll_out(session, episodes: int, seed: int, ended) -> int:
-    """Run ``episodes`` live episodes to their end, each handed to ``ended``; returns how many succeeded."""
+def _roll_out(session, episodes: int, seed: int, ended=None) -> int:
+    """Run ``episodes`` live episodes to their end, each handed to ``ended`` (if given); returns how many succeeded."""
     successes = 0
     for episode in range(episodes):
         if episode:
             session.reset(seed=seed + episode)
         while not session.ended:
             session.step()
-        ended(session.live)
+        if ended is not None:
+            ended(session.live)
         successes += any(frame.success for frame in session.live.frames)
     return successes
