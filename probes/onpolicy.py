@@ -43,8 +43,9 @@ to run is redone after it (a training then restarts, so no checkpoint outlives t
 trained on). ``probes/onpolicy.json`` is rewritten atomically after every unit (settings, plan,
 per-unit wall seconds and skipped flags, per-part totals against the study's budgets -- 20 min for
 ``onpolicy``, 30 min for ``grounded`` + ``world_model`` -- the tables, provenance), so a kill loses
-at most the unit in progress. A tqdm bar shows the units with an ETA (:func:`probes.study.eta_s`,
-from the run's own cost rates).
+at most the units in progress. The study engine (:mod:`probes.engine`) marks, records and runs the
+units -- in this process in plan order, or as Ray tasks with ``--ray`` -- and shows them on a bar with an
+ETA (:func:`probes.engine.eta_s`, from the run's own cost rates).
 
 The tables (:func:`build_tables`) hold numbers only; ``reports.onpolicy`` formats them with their
 readings. The unit kinds' real work is :class:`Library`; a caller (a test) may pass another
