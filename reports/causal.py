@@ -7,8 +7,9 @@ the gradient attributions of the refined chunk (``probes/gradients.json``: integ
 shares per input group next to the refiner's attention shares, :func:`probes.gradients.gradient_rows`)
 and the cascading randomisation checks of every map (``probes/sanity.json``,
 :func:`probes.sanity.sanity_rows`), with a section of its own for the maps that do not change
-when the model's weights are re-drawn. Each table carries its reading; a result that is not on
-disk is listed as missing with the command that makes it.
+when the model's weights are re-drawn. Each table carries its reading. These probes are not part of
+``eva-lab study`` yet, so a result that is not on disk gets one line naming the command that makes it
+(an optional section, not listed among the missing results).
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from probes.sanity import MAPS, SURVIVES, sanity_reading, sanity_rows
 from probes.steering import steering_reading, steering_rows
 from reports.build import (
     Heading,
-    Missing,
     Paragraph,
     Report,
     TableBlock,
@@ -31,6 +31,10 @@ from reports.build import (
     probe_figure,
     reading,
 )
+
+
+def _not_run(report: Report, what: str, command: str) -> None:
+    report.add(Paragraph(f"No {what} yet (optional, not part of `eva-lab study`): run `{command}`."))
 
 
 def _frames(data: dict[str, Any]) -> str:
@@ -43,7 +47,7 @@ def patching_section(report: Report) -> None:
     command = f"eva-lab probe patching --run {report.run.root}"
     data = load_probe(report.run, "patching")
     if data is None:
-        report.add(Missing("activation patching", command))
+        _not_run(report, "activation patching", command)
         return
     with reading([report.run.probe_result("patching")], "activation patching result", command):
         headers, rows = patching_rows(data)
@@ -71,7 +75,7 @@ def steering_section(report: Report) -> None:
     command = f"eva-lab probe steering --run {report.run.root}"
     data = load_probe(report.run, "steering")
     if data is None:
-        report.add(Missing("steering along probe directions", command))
+        _not_run(report, "steering along probe directions", command)
         return
     with reading([report.run.probe_result("steering")], "steering result", command):
         headers, rows = steering_rows(data)
@@ -94,7 +98,7 @@ def gradients_section(report: Report) -> None:
     command = f"eva-lab probe gradients --run {report.run.root}"
     data = load_probe(report.run, "gradients")
     if data is None:
-        report.add(Missing("gradient attributions", command))
+        _not_run(report, "gradient attributions", command)
         return
     with reading([report.run.probe_result("gradients")], "gradient attribution result", command):
         headers, rows = gradient_rows(data)
@@ -115,7 +119,7 @@ def sanity_section(report: Report) -> None:
     command = f"eva-lab probe sanity --run {report.run.root}"
     data = load_probe(report.run, "sanity")
     if data is None:
-        report.add(Missing("map sanity checks", command))
+        _not_run(report, "map sanity checks", command)
         return
     with reading([report.run.probe_result("sanity")], "sanity check result", command):
         headers, rows = sanity_rows(data)

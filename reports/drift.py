@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from eva_lab.stats import interval_text
 from probes.drift import LABELS, reading_line
 from reports.build import (
     Heading,
@@ -44,18 +45,12 @@ HEADERS = [
 LANGUAGE_HEADERS = ["task", "training instruction", "held-out phrasing", "text-token cosine"]
 
 
-def interval(stats: dict[str, float], digits: int = 4, sign: bool = False) -> str:
-    """``0.9812 [0.9790, 0.9833]``: a bootstrap mean and its interval."""
-    fmt = f"{{:{'+' if sign else ''}.{digits}f}}"
-    return f"{fmt.format(stats['mean'])} [{fmt.format(stats['low'])}, {fmt.format(stats['high'])}]"
-
-
 def _imagination_cells(row: dict[str, Any] | None, reason: str | None) -> list[str]:
     if row is None:
         return ["n/a" if reason else "-"] * 3
     return [
         f"{row['clean']['mean']:.4f} -> {row['perturbed']['mean']:.4f}",
-        interval(row["change"], sign=True),
+        interval_text(row["change"], 4, sign=True),
         f"{row['copy_current_clean']['mean']:.4f} / {row['copy_current_perturbed']['mean']:.4f}",
     ]
 
@@ -65,12 +60,12 @@ def _representation_row(category: dict[str, Any], key: str) -> list[str]:
     reason = category["not_applicable"].get("imagination")
     return [
         LABELS[key],
-        interval(drift["cosine"]),
+        interval_text(drift["cosine"], 4),
         f"{drift['l1']['mean']:.4g}",
         f"{drift['relative_l1']['mean']:.4f}",
         f"{100 * mass['clean']['mean']:.1f} -> {100 * mass['perturbed']['mean']:.1f} "
         f"(area {100 * mass['area_clean']:.1f} -> {100 * mass['area_perturbed']:.1f})",
-        interval({k: 100 * mass["change"][k] for k in ("mean", "low", "high")}, digits=2, sign=True),
+        interval_text({k: 100 * mass["change"][k] for k in ("mean", "low", "high")}, digits=2, sign=True),
         *_imagination_cells(category["imagination"].get(key), reason),
     ]
 
@@ -82,7 +77,7 @@ def _caption(category: dict[str, Any], data: dict[str, Any]) -> str:
         f"Measured on {category['measured_on']}. "
         + (f"Not applicable -- {na}. " if na else "")
         + "Mass and area in percent, change in points; imagination: mean |W(I, a_t:t+H) - E(clean o_t+H)| "
-        "from the clean and the perturbed I; intervals: paired percentile bootstrap over samples. "
+        "from the clean and the perturbed I; intervals: paired percentile bootstrap over episodes. "
         + made_by(data["provenance"], f"n = {category['samples']} samples")
     )
 
@@ -91,7 +86,8 @@ def _cosine_clause(category: dict[str, Any]) -> str:
     """Each representation's clean -> perturbed cosine, and each c_t against the raw features as far as the
     intervals allow (disjoint: it moves less / more; overlapping: not distinguishable at the category's n)."""
     reps = category["representations"]
-    line = "cosine clean vs perturbed: " + ", ".join(f"{LABELS[k]} {interval(v['cosine'])}" for k, v in reps.items())
+    cosines = [f"{LABELS[k]} {interval_text(v['cosine'], 4)}" for k, v in reps.items()]
+    line = "cosine clean vs perturbed: " + ", ".join(cosines)
     raw = reps.get("raw", {}).get("cosine")
     if raw is None:
         return line
@@ -113,7 +109,7 @@ def _cosine_clause(category: dict[str, Any]) -> str:
 def _change_clause(what: str, rows: dict[str, dict[str, Any]], scale: float, digits: int) -> str:
     """Which representations' ``change`` interval excludes 0 (with the values), and which do not."""
     changes = {key: {k: scale * row["change"][k] for k in ("mean", "low", "high")} for key, row in rows.items()}
-    clear = [f"{LABELS[k]} {interval(c, digits, sign=True)}" for k, c in changes.items() if excludes_zero(c)]
+    clear = [f"{LABELS[k]} {interval_text(c, digits, sign=True)}" for k, c in changes.items() if excludes_zero(c)]
     rest = [LABELS[k] for k, c in changes.items() if not excludes_zero(c)]
     if not clear:
         return f"no {what} change excludes 0"
@@ -124,9 +120,9 @@ def _language_reading(text: dict[str, Any]) -> str:
     lowest = min(text["variants"], key=lambda v: v["cosine"])
     level, every = text["cosine"], text["cosine_all"]
     return (
-        f"text-token cosine to the training instruction {interval(level)} over the {level['n']} phrasings of this "
-        f"level ({interval(every)} over all {every['n']}); lowest: {lowest['variant']!r} for {lowest['task']}, "
-        f"{lowest['cosine']:.4f}."
+        f"text-token cosine to the training instruction {interval_text(level, 4)} over the {level['n']} phrasings "
+        f"of this level ({interval_text(every, 4)} over all {every['n']}); lowest: {lowest['variant']!r} for "
+        f"{lowest['task']}, {lowest['cosine']:.4f}."
     )
 
 
@@ -151,8 +147,9 @@ def category_table(category: dict[str, Any], data: dict[str, Any]) -> TableBlock
             [v["task"], v["training"], v["variant"] + (" (this level)" if v["at_level"] else ""), f"{v['cosine']:.4f}"]
             for v in text["variants"]
         ]
-        rows.append(["mean", "", f"{text['cosine']['n']} phrasings of this level", interval(text["cosine"])])
-        rows.append(["mean", "", f"all {text['cosine_all']['n']} held-out phrasings", interval(text["cosine_all"])])
+        rows.append(["mean", "", f"{text['cosine']['n']} phrasings of this level", interval_text(text["cosine"], 4)])
+        every = interval_text(text["cosine_all"], 4)
+        rows.append(["mean", "", f"all {text['cosine_all']['n']} held-out phrasings", every])
         caption = f"Text encoder {text['encoder']}, tokens pooled by {text['pooling']}. " + _caption(category, data)
         return TableBlock(LANGUAGE_HEADERS, rows, caption, category_reading(category))
     rows = [_representation_row(category, key) for key in category["representations"]]
