@@ -41,7 +41,8 @@ import time
 import zlib
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -51,7 +52,7 @@ import numpy as np
 from tqdm import tqdm
 
 from eva_lab.data.demos import Demo, DemoFile, DemoWriter
-from eva_lab.data.workers import InlineExecutor, check_workers, one_rasteriser_thread
+from eva_lab.data.workers import InlineExecutor, check_workers, init_rollout_worker, process_pool
 from eva_lab.envs.base import (
     DEMO_SEED_OFFSET,
     EVAL_SEED_OFFSET,
@@ -282,10 +283,10 @@ class _Tally:
         self.cpu_seconds += attempt.cpu_seconds
 
 
-def _pool(workers: int) -> Executor:
+def _pool(workers: int) -> AbstractContextManager[Executor]:
     if workers == 1:
         return InlineExecutor()
-    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=one_rasteriser_thread)
+    return process_pool(workers, get_context("spawn"), init_rollout_worker)
 
 
 def _run_attempts(

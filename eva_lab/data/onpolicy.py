@@ -53,7 +53,7 @@ import hashlib
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
@@ -67,7 +67,7 @@ from tqdm.auto import tqdm
 from eva_lab.agent import EvaAgent, policy_sidecar
 from eva_lab.data.demos import Demo, DemoFile, DemoWriter
 from eva_lab.data.labels import DecisionLabels
-from eva_lab.data.workers import InlineExecutor, check_workers, one_rasteriser_thread
+from eva_lab.data.workers import InlineExecutor, check_workers, init_rollout_worker, process_pool
 from eva_lab.envs.base import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET, ONPOLICY_SEED_OFFSET, Observation, onpolicy_seed
 from eva_lab.envs.metaworld_env import TASKS, MetaWorldEnv, expert_chunk
 from eva_lab.eval.evaluate import checkpoint_name, demo_summary
@@ -351,7 +351,7 @@ _WORKER_ROLLER: list[_Roller] = []
 
 
 def _init_worker(spec: RolloutSpec) -> None:
-    one_rasteriser_thread()
+    init_rollout_worker()
     torch.set_num_threads(1)
     _WORKER_ROLLER.append(_Roller(spec))
 
@@ -372,7 +372,7 @@ def _rollers(spec: RolloutSpec, workers: int) -> Iterator[tuple[Executor, Callab
                 roller.close()
         return
     context = get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(spec,)) as pool:
+    with process_pool(workers, context, _init_worker, (spec,)) as pool:
         yield pool, _roll_in_worker
 
 

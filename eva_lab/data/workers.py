@@ -1,22 +1,59 @@
-"""Rollout processes: how many a machine allows, their initializer, and the in-process executor.
+"""Rollout processes: how many a machine allows, their initializer, their pool and the in-process executor.
 
-Shared by the expert's collection (:mod:`eva_lab.data.collect`) and the on-policy collection
-(:mod:`eva_lab.data.onpolicy`).
+Shared by the expert's collection (:mod:`eva_lab.data.collect`), the on-policy collection
+(:mod:`eva_lab.data.onpolicy`), evaluation roll-outs and grounding. A worker ignores Ctrl-C: the
+parent alone is interrupted, ends its workers (:func:`process_pool`) and prints the one line
+that says how to resume; the workers' GL contexts close at their exit
+(:class:`eva_lab.envs.base.Renderer`).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
-from concurrent.futures import Executor, Future
+import signal
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from contextlib import contextmanager
+from multiprocessing.context import BaseContext
 from typing import Any
 
 from eva_lab.validate import positive_int
 
 
-def one_rasteriser_thread() -> None:
-    """A worker process's initializer: one rasteriser thread, since the pool already keeps every core busy."""
+def init_rollout_worker() -> None:
+    """A worker process's first call: one rasteriser thread (the pool already keeps every core busy), no Ctrl-C.
+
+    The terminal sends Ctrl-C to every process of the command; the parent handles it
+    (:func:`process_pool`), so a worker's own ``KeyboardInterrupt`` would only print its traceback.
+    """
     os.environ.setdefault("LP_NUM_THREADS", "1")
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextmanager
+def process_pool(
+    workers: int, context: BaseContext, initializer: Callable[..., None], initargs: tuple[Any, ...] = ()
+) -> Iterator[ProcessPoolExecutor]:
+    """A process pool whose workers are ended at once when the body raises (Ctrl-C included).
+
+    ``initializer`` must call :func:`init_rollout_worker`. On success the pool shuts down as
+    ``with ProcessPoolExecutor(...)`` does; on an exception the running workers are terminated
+    and the queued calls cancelled, instead of waiting for every running episode to finish.
+    """
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=initializer, initargs=initargs)
+    try:
+        yield pool
+    except BaseException:
+        _end(pool)
+        raise
+    pool.shutdown()
+
+
+def _end(pool: ProcessPoolExecutor) -> None:
+    # The executor offers no public way to stop a running call; its process table is the only handle.
+    for process in list((pool._processes or {}).values()):
+        process.terminate()
+    pool.shutdown(cancel_futures=True)
 
 
 class InlineExecutor(Executor):

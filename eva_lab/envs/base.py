@@ -23,7 +23,9 @@ lengths and settings without looking at the test starts) ``VALIDATION_SEED_OFFSE
 from __future__ import annotations
 
 import abc
+import atexit
 import contextlib
+import weakref
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from types import TracebackType
@@ -151,6 +153,28 @@ class Step(NamedTuple):
     done: bool
 
 
+_LIVE_RENDERERS: weakref.WeakSet[Renderer] = weakref.WeakSet()
+"""Renderers holding a GL context, closed at exit by :func:`_close_live_renderers`."""
+
+
+def _close_live_renderers() -> None:
+    for renderer in list(_LIVE_RENDERERS):
+        renderer.close()
+
+
+def _close_at_exit(renderer: Renderer) -> None:
+    """Close ``renderer`` at interpreter exit if nothing closed it before.
+
+    The first GL context makes MuJoCo register the display's termination at exit; a context still
+    open then fails in its ``__del__`` ("Exception ignored ... EGL"). Registering the close after the
+    first context exists puts it ahead of that termination (exit handlers run last in, first out).
+    """
+    if not _LIVE_RENDERERS:
+        atexit.unregister(_close_live_renderers)
+        atexit.register(_close_live_renderers)
+    _LIVE_RENDERERS.add(renderer)
+
+
 class Renderer:
     """Offscreen MuJoCo rendering of named cameras at any square resolution, tuned for speed.
 
@@ -196,6 +220,7 @@ class Renderer:
                     f"MuJoCo cannot render {resolution} px images offscreen on this machine ({err}); "
                     "use a smaller resolution"
                 ) from None
+            _close_at_exit(self)
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
             if segmentation:
@@ -234,6 +259,7 @@ class Renderer:
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
+        _LIVE_RENDERERS.discard(self)
 
 
 class Env(abc.ABC):

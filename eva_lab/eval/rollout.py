@@ -27,7 +27,7 @@ import multiprocessing
 import statistics
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -35,6 +35,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from eva_lab.data.workers import init_rollout_worker, process_pool
 from eva_lab.envs import SPLITS, Env, eval_seed
 from eva_lab.futures import FutureReferences
 from eva_lab.loop import (
@@ -263,6 +264,7 @@ def _init_worker(
     settings: RolloutSettings,
     references: FutureReferences | None,
 ) -> None:
+    init_rollout_worker()
     torch.set_num_threads(1)
     _WORKER.update(agent=agent_factory(), env_factory=env_factory, settings=settings, references=references)
 
@@ -327,7 +329,7 @@ def _run_in_workers(
 ) -> None:
     context = multiprocessing.get_context("spawn")
     initargs = (agent_factory, env_factory, settings, references)
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=initargs) as pool:
+    with process_pool(workers, context, _init_worker, initargs) as pool:
         futures = {pool.submit(_worker_job, task, indices): position for position, (task, indices) in enumerate(chunks)}
         for future in as_completed(futures):
             record(futures[future], future.result())

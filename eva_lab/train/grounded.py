@@ -45,10 +45,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -65,6 +64,7 @@ from eva_lab.agent import EvaAgent, raw_actions
 from eva_lab.config import EvaConfig
 from eva_lab.data.demos import Demo, DemoFile
 from eva_lab.data.episodes import Episode, load_episodes
+from eva_lab.data.workers import init_rollout_worker, process_pool
 from eva_lab.encoders.cache import FeatureCache
 from eva_lab.envs import Env, make_env
 from eva_lab.futures import true_consequence
@@ -418,7 +418,7 @@ def _run(job: _Job, todo: dict[str, int], workers: int, bar: tqdm, finished: Cal
             grounder.close()
         return
     context = get_context("spawn")
-    with ProcessPoolExecutor(min(workers, len(todo)), context, initializer=_init_worker, initargs=(job,)) as pool:
+    with process_pool(min(workers, len(todo)), context, _init_worker, (job,)) as pool:
         pending = {pool.submit(_ground_in_worker, key): key for key in todo}
         for done in as_completed(pending):
             done.result()
@@ -431,8 +431,7 @@ _WORKER: list[_Grounder] = []
 
 
 def _init_worker(job: _Job) -> None:
-    # One thread per worker (torch and the rasteriser): the pool already keeps every core busy.
-    os.environ.setdefault("LP_NUM_THREADS", "1")
+    init_rollout_worker()
     torch.set_num_threads(1)
     _WORKER.append(_Grounder(job))
 
