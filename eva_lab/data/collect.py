@@ -23,6 +23,13 @@ On-policy correction data (``eva-lab collect --on-policy CHECKPOINT``): a checkp
 closed-loop episodes, mixed with the scripted expert and labelled by it at every decision, into
 ``RUN/onpolicy/`` from on-policy seeds; :mod:`eva_lab.data.onpolicy` does the work.
 
+One set per folder: a ``demos.h5`` holds the tasks and settings it was collected with (file
+attributes, ``tasks`` among them), and a collection with other tasks or settings into it is refused,
+naming both, before anything is written (collect them into a new run directory). Every stored
+episode is read before the first attempt, so a damaged file is refused before anything is added.
+``collect.json`` describes everything stored; its ``calls`` keep the work of every call (the earlier
+ones read back from the previous ``collect.json``), ``this_call`` the latest.
+
 Resume: every finished attempt is committed at once to ``demos.h5.parts/``; only a collection
 that runs to its end merges them into ``demos.h5`` (in (task, seed) order), so a killed or failed
 collection publishes nothing a later step would accept, and rerunning it ends with the same
@@ -63,7 +70,7 @@ from eva_lab.envs.base import (
     heldout_seed,
 )
 from eva_lab.envs.metaworld_env import Expert, MetaWorldEnv, canonical_task, expert, suite_tasks
-from eva_lab.run import RunDir, atomic_write_json
+from eva_lab.run import RunDir, atomic_write_json, read_json
 from eva_lab.validate import flag, is_number, non_negative_int, positive_int
 
 MAX_ATTEMPTS_FACTOR = 3
@@ -125,6 +132,8 @@ class CollectSummary:
     workers: int
     seeds: str
     this_call: CallStats
+    calls: list[dict[str, Any]]
+    """The ``this_call`` of every call into this set, oldest first (this one last)."""
     file_size_bytes: int
 
     def to_dict(self) -> dict[str, Any]:
@@ -363,8 +372,10 @@ def collect_demos(
     target = rundir.heldout if held_out else rundir
     settings = {"env": "metaworld", "resolution": resolution, "action_noise": float(action_noise)}
     settings.update(settle_steps=settle_steps, seed=seed, split="heldout" if held_out else "train")
+    settings["tasks"] = ",".join(sorted(names))
     writer = DemoWriter(target.demos, attrs=settings)  # reads (and checks) what is there, creates nothing
     _check_same_resolution(rundir, resolution, held_out)
+    _check_same_tasks(target.demos, names)
     plan = _SeedPlan(
         names, writer, seed, MAX_ATTEMPTS_FACTOR * episodes_per_task, heldout_seed if held_out else demo_seed
     )
@@ -388,7 +399,8 @@ def collect_demos(
         episodes_per_task=episodes_per_task,
         workers=workers,
         seeds=_seeds_text(seed, held_out),
-        this_call=_call_stats(tally, wall),
+        this_call=(this_call := _call_stats(tally, wall)),
+        calls=[*_earlier_calls(target.collect_summary), asdict(this_call)],
         file_size_bytes=path.stat().st_size,
     )
 
@@ -426,6 +438,40 @@ def _check_same_resolution(rundir: RunDir, resolution: int, held_out: bool) -> N
             f"resolution={resolution} but the {that} in {other} were collected at {stored} px; "
             f"collect the {this} at --resolution {stored}"
         )
+
+
+def _stored_tasks(path: Path) -> set[str]:
+    """The tasks of every episode stored in ``path`` (none if absent), every episode read, so a damaged
+    file is refused here (``ValueError`` naming it and how to rebuild it)."""
+    if not path.is_file():
+        return set()
+    with DemoFile(path) as demos:
+        return {demos.read(key, images=False).task for key in demos.keys()}
+
+
+def _check_same_tasks(path: Path, names: list[str]) -> None:
+    """``ValueError`` unless ``path`` is absent, empty or holds exactly the tasks ``names`` (read whole first)."""
+    stored = _stored_tasks(path)
+    if stored and stored != set(names):
+        raise ValueError(
+            f"{path} holds the tasks {sorted(stored)}, not {sorted(names)}; collect into it with --tasks "
+            f"{' '.join(sorted(stored))} (more --episodes-per-task adds episodes), or collect other tasks "
+            "into a new run directory"
+        )
+
+
+def _earlier_calls(path: Path) -> list[dict[str, Any]]:
+    """The ``calls`` of the previous ``collect.json`` (its ``this_call`` for one written before calls were kept).
+
+    A missing or unreadable file has none: ``collect.json`` is rewritten from ``demos.h5`` either way."""
+    try:
+        data = read_json(path, "collect summary")
+    except (OSError, ValueError):
+        return []
+    if not isinstance(data, dict):
+        return []
+    calls = data.get("calls", [data["this_call"]] if isinstance(data.get("this_call"), dict) else [])
+    return [call for call in calls if isinstance(call, dict)] if isinstance(calls, list) else []
 
 
 def _per_task(path: Path, names: list[str], failed: set[tuple[str, int]]) -> dict[str, TaskSummary]:
