@@ -19,14 +19,21 @@ renamed before parsing, with the new name said on stderr. An unknown command nam
 
 from __future__ import annotations
 
+import inspect
+import os
 import sys
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from importlib.metadata import EntryPoint, entry_points
+from pathlib import Path
 
+from eva_lab.lock import run_lock
 from eva_lab.usage import usage
 from eva_lab.vocabulary import translate
 
 GROUP = "eva_lab.commands"
+READERS = frozenset({"info", "bench", "plan", "report", "dashboard"})
+"""Commands that only read a run's results; every other command with ``--run`` holds the run's lock."""
 
 
 def commands() -> dict[str, EntryPoint]:
@@ -78,11 +85,38 @@ def run(name: str, args: Sequence[str]) -> object:
     prog = f"eva-lab {name}"
     if isinstance(target, dict) and args and args[0] in target:
         flags = translate(f"{name} {args[0]}", args[1:])
-        return tyro.cli(member(name, args[0], target[args[0]]), args=flags, prog=f"{prog} {args[0]}")
+        function = member(name, args[0], target[args[0]])
+        with _writer(name, function, flags, args):
+            return tyro.cli(function, args=flags, prog=f"{prog} {args[0]}")
     if isinstance(target, dict):
         functions = {sub: member(name, sub, value) for sub, value in target.items()}
         return tyro.extras.subcommand_cli_from_dict(functions, args=list(args), prog=prog)
-    return tyro.cli(target, args=translate(name, args), prog=prog)
+    flags = translate(name, args)
+    with _writer(name, target, flags, args):
+        return tyro.cli(target, args=flags, prog=prog)
+
+
+def _writer(name: str, function: Callable, flags: Sequence[str], args: Sequence[str]) -> AbstractContextManager:
+    """The run's lock (:mod:`eva_lab.lock`) for a writing command on an existing run; nothing otherwise.
+
+    A run that does not exist yet has nothing to protect; under torchrun rank 0 holds it for all.
+    """
+    root = None if name in READERS or os.environ.get("RANK", "0") != "0" else _run_flag(function, flags)
+    if root is None or not root.is_dir():
+        return nullcontext()
+    return run_lock(root, ["eva-lab", name, *args])
+
+
+def _run_flag(function: Callable, flags: Sequence[str]) -> Path | None:
+    """The ``--run`` a command line gives, else the command's default run (``None`` without either)."""
+    for i, flag in enumerate(flags):
+        if flag == "--run" and i + 1 < len(flags):
+            return Path(flags[i + 1])
+        if flag.startswith("--run="):
+            return Path(flag.removeprefix("--run="))
+    parameter = inspect.signature(function).parameters.get("run")
+    default = None if parameter is None else parameter.default
+    return default if isinstance(default, Path) else None
 
 
 def _one_line(err: BaseException) -> str:
