@@ -7,7 +7,6 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
@@ -270,40 +269,3 @@ def test_the_held_out_set_is_collected_at_the_training_resolution(tmp_path):
     with pytest.raises(ValueError, match=r"resolution=32 but the training demonstrations in .*demos.h5 .* at 16 px"):
         collect_demos(run.root, tasks=("reach",), episodes_per_task=1, resolution=32, held_out=True)
     assert not run.heldout.root.exists(), "refused before anything is created"
-
-
-def test_collecting_other_tasks_into_a_set_is_refused_and_more_episodes_extend_its_statistics(tmp_path):
-    run = RunDir(tmp_path / "run")
-    small = {"resolution": 16, "settle_steps": 0}
-    assert collect(run.root, tasks=("reach",), episodes_per_task=1, **small) == 0
-    before = run.demos.read_bytes()
-    for tasks, shown in [(("push",), "'push-v3'"), (("reach", "push"), "'push-v3,reach-v3'")]:
-        with pytest.raises(ValueError, match=rf"written with tasks='reach-v3', not {shown}; use a new run directory"):
-            collect(run.root, tasks=tasks, episodes_per_task=1, **small)
-    assert run.demos.read_bytes() == before and not (run.root / "demos.h5.parts").exists()
-    with h5py.File(run.demos, "a") as f:  # a set collected before the file recorded its tasks
-        del f["data"].attrs["tasks"]
-    refused = r"holds the tasks \['reach-v3'\], not \['push-v3', 'reach-v3'\]; .*--tasks reach-v3"
-    with pytest.raises(ValueError, match=refused):
-        collect(run.root, tasks=("reach", "push"), episodes_per_task=1, **small)
-    assert collect(run.root, tasks=("reach",), episodes_per_task=2, **small) == 0
-    summary = json.loads(run.collect_summary.read_text())
-    assert summary["per_task"]["reach-v3"]["episodes"] == 2 and len(summary["calls"]) == 2
-    assert summary["calls"][-1] == summary["this_call"] and summary["calls"][0]["steps"] > 0
-    assert sum(call["steps"] for call in summary["calls"]) == summary["steps"]
-
-
-def test_a_damaged_episode_is_refused_before_any_attempt_is_made(tmp_path, monkeypatch):
-    run = RunDir(tmp_path / "run")
-    collect_demos(run.root, tasks=("reach",), episodes_per_task=1, resolution=16, settle_steps=0)
-    with h5py.File(run.demos, "a") as f:
-        del f["data/demo_0/actions"]
-    before = run.demos.read_bytes()
-
-    def no_rollout(*args, **kwargs):
-        raise AssertionError("an attempt was made on a damaged file")
-
-    monkeypatch.setattr(collect_module, "rollout", no_rollout)
-    with pytest.raises(ValueError, match=r"demos.h5 is damaged: demo 'demo_0' cannot be read .*eva-lab collect"):
-        collect(run.root, tasks=("reach",), episodes_per_task=3, resolution=16, settle_steps=0)
-    assert run.demos.read_bytes() == before and not (run.root / "demos.h5.parts").exists()

@@ -4,12 +4,16 @@ place of Meta-World, whose episodes succeed or fail by their seed."""
 
 from __future__ import annotations
 
+import json
+
+import h5py
 import numpy as np
 import pytest
 
 import eva_lab.data.collect as collect_module
 from eva_lab.data.demos import DemoFile
 from eva_lab.envs import demo_seed
+from eva_lab.run import RunDir
 from tests.stand_ins import StandInEnv
 
 STEPS_TO_SUCCESS, MAX_STEPS, SETTLE = 3, 6, 1
@@ -36,6 +40,12 @@ def stand_in_collect(monkeypatch):
     return collect_module.collect_demos
 
 
+@pytest.fixture
+def stand_in_command(stand_in_collect):
+    """``eva-lab collect``'s function (it writes ``collect.json``) over the stand-in environment."""
+    return collect_module.collect
+
+
 def test_failed_starts_are_replaced_by_the_next_seed_and_successes_stored(stand_in_collect, tmp_path):
     summary = stand_in_collect(
         tmp_path / "run", tasks=("reach-v3",), episodes_per_task=3, resolution=8, settle_steps=SETTLE
@@ -55,3 +65,41 @@ def test_failed_starts_are_replaced_by_the_next_seed_and_successes_stored(stand_
     assert (task.episodes, task.failures, task.attempts) == (3, len(tried) - 3, len(tried))
     assert summary.complete and summary.episodes == 3
     assert summary.expert_success_rate == pytest.approx(3 / len(tried), abs=1e-4)
+
+
+def test_other_tasks_are_refused_and_more_episodes_extend_the_statistics(stand_in_command, tmp_path):
+    run = RunDir(tmp_path / "run")
+    small = {"resolution": 8, "settle_steps": SETTLE}
+    assert stand_in_command(run.root, tasks=("reach",), episodes_per_task=1, **small) == 0
+    before = run.demos.read_bytes()
+    for tasks, shown in [(("push",), "'push-v3'"), (("reach", "push"), "'push-v3,reach-v3'")]:
+        with pytest.raises(ValueError, match=rf"written with tasks='reach-v3', not {shown}; use a new run directory"):
+            stand_in_command(run.root, tasks=tasks, episodes_per_task=1, **small)
+    assert run.demos.read_bytes() == before and not (run.root / "demos.h5.parts").exists()
+    with h5py.File(run.demos, "a") as f:  # a set collected before the file recorded its tasks
+        del f["data"].attrs["tasks"]
+    refused = r"holds the tasks \['reach-v3'\], not \['push-v3', 'reach-v3'\]; .*--tasks reach-v3"
+    with pytest.raises(ValueError, match=refused):
+        stand_in_command(run.root, tasks=("reach", "push"), episodes_per_task=1, **small)
+    assert stand_in_command(run.root, tasks=("reach",), episodes_per_task=2, **small) == 0
+    summary = json.loads(run.collect_summary.read_text())
+    assert summary["per_task"]["reach-v3"]["episodes"] == 2 and len(summary["calls"]) == 2
+    assert summary["calls"][-1] == summary["this_call"] and summary["calls"][0]["steps"] > 0
+    failed_steps = summary["per_task"]["reach-v3"]["failures"] * MAX_STEPS  # a failed start runs to the limit
+    assert sum(call["steps"] for call in summary["calls"]) == summary["steps"] + failed_steps
+
+
+def test_a_damaged_episode_is_refused_before_any_attempt_is_made(stand_in_command, tmp_path, monkeypatch):
+    run = RunDir(tmp_path / "run")
+    stand_in_command(run.root, tasks=("reach",), episodes_per_task=1, resolution=8, settle_steps=SETTLE)
+    with h5py.File(run.demos, "a") as f:
+        del f["data/demo_0/actions"]
+    before = run.demos.read_bytes()
+
+    def no_rollout(*args, **kwargs):
+        raise AssertionError("an attempt was made on a damaged file")
+
+    monkeypatch.setattr(collect_module, "rollout", no_rollout)
+    with pytest.raises(ValueError, match=r"demos.h5 is damaged: demo 'demo_0' cannot be read .*eva-lab collect"):
+        stand_in_command(run.root, tasks=("reach",), episodes_per_task=3, resolution=8, settle_steps=SETTLE)
+    assert run.demos.read_bytes() == before and not (run.root / "demos.h5.parts").exists()
