@@ -26,6 +26,9 @@ API (no pyplot, no display).
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -39,7 +42,7 @@ from eva_lab.envs.base import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET
 from eva_lab.model.checkpoint import IncompleteCheckpoint
 from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
-from eva_lab.run import RunDir, atomic_path, atomic_write_json, read_json
+from eva_lab.run import RunDir, atomic_path, atomic_write_json, json_text, read_json
 from eva_lab.validate import path_component
 
 FORMAT = "eva-lab/probe/v1"
@@ -263,11 +266,45 @@ def stored_record(run: RunDir, probe: str, field: str, what: str, rerun: str) ->
 
 
 def write_result(run: RunDir, probe: str, result: Any) -> Path:
-    """Write a probe's result (a dataclass or a dict) atomically as ``probes/<probe>.json``."""
+    """Write a probe's result (a dataclass or a dict) atomically as ``probes/<probe>.json``; returns the path.
+
+    Nothing finished is replaced silently: a stored result of other ``settings`` (compared as an
+    evaluation's are, :func:`eva_lab.eval.evaluate.setting_differences`) is first kept beside it as
+    ``<probe>.json.replaced-<UTC time>``, the name an evaluation's replaced result takes, and the new
+    result names it and the differing settings under ``replaces``. A rerun of the same settings
+    replaces the file (it is the same request, measured again).
+    """
     data = dataclasses.asdict(result) if dataclasses.is_dataclass(result) else dict(result)
     path = run.probe_result(probe)
-    atomic_write_json(path, {"format": FORMAT, "probe": probe, **data})
+    record = {"format": FORMAT, "probe": probe, **json.loads(json_text(data))}
+    kept = _keep_other_settings(path, record.get("settings"))
+    if kept is not None:
+        record["replaces"] = kept
+    atomic_write_json(path, record)
     return path
+
+
+def _keep_other_settings(path: Path, settings: Any) -> dict[str, Any] | None:
+    """Move a stored result at ``path`` whose settings differ from ``settings`` aside; what was kept where.
+
+    A file that is not a readable probe result is left for the writer to replace (the readers refuse it
+    as damaged, so nothing finished is lost with it)."""
+    from eva_lab.eval.evaluate import setting_differences
+
+    try:
+        stored = read_json(path, "probe result")
+    except (OSError, ValueError):
+        return None
+    if not (isinstance(stored, dict) and stored.get("format") == FORMAT):
+        return None
+    old = stored.get("settings")
+    both = isinstance(old, dict) and isinstance(settings, dict)
+    differing = setting_differences(old, settings) if both else ([] if old == settings else ["settings"])
+    if not differing:
+        return None
+    aside = path.with_name(f"{path.name}.replaced-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}")
+    os.replace(path, aside)
+    return {"file": aside.name, "settings": differing}
 
 
 def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
