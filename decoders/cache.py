@@ -45,6 +45,12 @@ CACHE_ENV = "EVA_LAB_DECODER_CACHE"
 
 OFF_VALUES = ("", "off", "none", "0", "false", "no")
 
+TARGET_SSIM = 0.85
+"""The held-out SSIM (the decoder's own held-out frames, ``metadata["held_out"]["ssim"]``) a cached decoder
+must reach to count as finished: the demo's 15-minute budget reaches about 0.90 on an idle machine. One
+below it (a busy machine spent its budget rendering) is named by :func:`shortfall`, and ``eva-lab decoder
+train --if-missing`` (the demo's step) trains it on rather than reusing it."""
+
 
 @dataclass(frozen=True)
 class DecoderKey:
@@ -167,6 +173,21 @@ class DecoderChoice:
         record.update(path=str(self.path), key=self.key.to_dict())
         record["metadata"] = {k: v for k, v in self.metadata.items() if k != "sessions"}
         return record
+
+
+def shortfall(metadata: dict[str, Any]) -> str | None:
+    """One line when a cached decoder's held-out SSIM is below :data:`TARGET_SSIM` (or was never measured), else None.
+
+    It names the ceiling reached, the steps it took, and the seconds spent training and rendering."""
+    ssim = (metadata.get("held_out") or {}).get("ssim")
+    if isinstance(ssim, (int, float)) and ssim >= TARGET_SSIM:
+        return None
+    reached = "no held-out SSIM" if not isinstance(ssim, (int, float)) else f"held-out SSIM {ssim:.3f}"
+    spent = f"{metadata.get('seconds', 0.0):.0f} s training, {metadata.get('render_seconds', 0.0):.0f} s rendering"
+    return (
+        f"the cached decoder has {reached} after {metadata.get('steps')} steps ({spent}), below the target "
+        f"{TARGET_SSIM}; `eva-lab decoder train --if-missing --minutes M` trains it on"
+    )
 
 
 def cached_choice(entry: CacheEntry, run: Path | None = None) -> DecoderChoice | None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from decoders.cache import DecoderKey
+from decoders.cache import DecoderKey, shortfall
 from decoders.frames import FrameSettings
 from decoders.train import (
     DEFAULT_FRAMES,
@@ -44,6 +44,9 @@ def _summary(result: DecoderTraining, note: str = "") -> str:
         record["run_held_out"] = result.run_held_out
     if result.rendered:
         record["rendered"] = result.rendered
+    below = shortfall(result.metadata) if result.source == "cache" else None
+    if below is not None:
+        record["below_target"] = below
     if note:
         record["note"] = note
     return json.dumps(record)

@@ -46,6 +46,7 @@ from decoders.cache import (
     cached_choice,
     find_decoder,
     record_decoder,
+    shortfall,
     writable,
 )
 from decoders.frames import FrameSet, FrameSettings, RenderResult, ensure_frames, load_frame_set
@@ -559,8 +560,9 @@ def train_cached_decoder(
 ) -> DecoderTraining:
     """Train or extend the cached decoder of ``run``'s key (or of ``key``); prints nothing but tqdm bars.
 
-    Reused without training when it exists and ``if_missing`` is set, or it has at least ``steps``
-    steps. Otherwise renders the held-out frames and training frames up to ``frames`` (within
+    Reused without training when it exists and ``if_missing`` is set (and it reaches
+    :data:`decoders.cache.TARGET_SSIM`; one below it is trained on), or it has at least ``steps`` steps.
+    Otherwise renders the held-out frames and training frames up to ``frames`` (within
     :data:`FRAME_SHARE` of a ``minutes`` budget), trains one session up to ``steps`` total steps
     and/or for the rest of ``minutes``, measures it and saves it. ``width``/``depth`` shape a new
     decoder (None: the existing one's, else the defaults); ``restart`` drops the cached decoder and any
@@ -584,7 +586,7 @@ def train_cached_decoder(
         remove_checkpoint(entry.decoder)
         remove_checkpoint(entry.resume)
     existing = cached_choice(entry, run)
-    if existing is not None and (if_missing or (steps is not None and existing.metadata["steps"] >= steps)):
+    if existing is not None and _satisfies(existing, if_missing, steps):
         return _reused(existing, target)
     width = width if width is not None else existing.metadata["width"] if existing else DEFAULT_WIDTH
     depth = depth if depth is not None else existing.metadata["depth"] if existing else DEFAULT_DEPTH
@@ -597,6 +599,13 @@ def train_cached_decoder(
         )
     request = CachedRequest(steps, minutes, frames, batch_size, lr, width, depth, ssim_weight, bf16, seed)
     return _train_session(entry, target, request, existing, settings or FrameSettings(), start, progress)
+
+
+def _satisfies(existing: DecoderChoice, if_missing: bool, steps: int | None) -> bool:
+    """Whether the cached decoder answers the request as it is: ``if_missing`` and at the target, or at ``steps``."""
+    if if_missing and shortfall(existing.metadata) is None:
+        return True
+    return steps is not None and existing.metadata["steps"] >= steps
 
 
 def _check_shape(vision: VisionConfig, width: int | None, depth: int | None, batch_size: int, frames: int) -> None:
@@ -647,7 +656,9 @@ def _train_session(
 ) -> DecoderTraining:
     """Render what is missing, train (or resume) one session, measure and save the cached decoder."""
     deadline = _deadline(start, request.minutes, FRAME_SHARE)
+    rendering = time.monotonic()
     rendered = render_frames(entry, target, settings, request.frames, deadline, progress)
+    render_seconds = time.monotonic() - rendering
     train_set = load_frame_set(entry.frames, "train", limit=request.frames)
     _check_batch(request.batch_size, len(train_set), str(entry.frames))
     decoder = FeatureDecoder(target.vision, width=request.width, depth=request.depth)
@@ -678,7 +689,7 @@ def _train_session(
 
     state = fit(decoder, train_set, plan, state, optimizer_state, save, progress)
     eval_set = load_frame_set(entry.frames, "eval")
-    metadata = _cached_metadata(existing, request, done, state, len(train_set), settings, target.key)
+    metadata = _cached_metadata(existing, request, done, (state, render_seconds), len(train_set), settings, target.key)
     metadata["held_out"] = evaluate_decoder(decoder, eval_set, target.vision.views)
     save_checkpoint(entry.decoder, decoder, EvaConfig(name="decoder", vision=target.vision), metadata)
     remove_checkpoint(entry.resume)
@@ -700,16 +711,21 @@ def _cached_metadata(
     existing: DecoderChoice | None,
     request: CachedRequest,
     done: int,
-    state: FitState,
+    spent: tuple[FitState, float],
     train_frames: int,
     settings: FrameSettings,
     key: DecoderKey,
 ) -> dict[str, Any]:
-    """The sidecar metadata after a session: totals over every session, and each session's own record."""
+    """The sidecar metadata after a session: totals over every session, and each session's own record.
+
+    ``spent`` is the session's training state and its seconds of rendering frames: ``seconds`` counts
+    training only, ``render_seconds`` rendering (a busy machine's budget can go mostly to rendering)."""
+    state, render_seconds = spent
     before = existing.metadata if existing is not None else {}
     session = {
         "steps": state.step,
         "seconds": state.elapsed,
+        "render_seconds": render_seconds,
         "train_frames": train_frames,
         "final_loss": state.loss,
         "request": request.to_dict(),
@@ -719,6 +735,7 @@ def _cached_metadata(
         "key": key.to_dict(),
         "steps": done + state.step,
         "seconds": before.get("seconds", 0.0) + state.elapsed,
+        "render_seconds": before.get("render_seconds", 0.0) + render_seconds,
         "train_frames": train_frames,
         "batch_size": request.batch_size,
         "loss": LOSS,

@@ -22,7 +22,16 @@ import torch  # noqa: E402
 
 from decoders import DecoderKey, FeatureDecoder, find_decoder, open_decoder, train_cached_decoder  # noqa: E402
 from decoders import cli as decoder_cli  # noqa: E402
-from decoders.cache import CACHE_ENV, CacheEntry, cache_root, record_decoder  # noqa: E402
+from decoders import train as decoder_train  # noqa: E402
+from decoders.cache import (  # noqa: E402
+    CACHE_ENV,
+    TARGET_SSIM,
+    CacheEntry,
+    cache_root,
+    cached_choice,
+    record_decoder,
+    shortfall,
+)
 from decoders.frames import (  # noqa: E402
     DECODER_EVAL_SEED_OFFSET,
     DECODER_SEED_OFFSET,
@@ -64,12 +73,13 @@ def tiny_key() -> DecoderKey:
     return DecoderKey.of(preset("tiny"))
 
 
-def save_cached(root: Path, key: DecoderKey, recorded_key: dict | None = None) -> Path:
+def save_cached(root: Path, key: DecoderKey, recorded_key: dict | None = None, ssim: float = 0.1) -> Path:
     """A cached decoder for ``key`` written directly (no training): width 8, its key recorded in the sidecar."""
     config = preset("tiny")
     entry = CacheEntry(root, key)
     metadata = {"architecture": ARCHITECTURE, "width": 8, "depth": 1, "steps": 1, "key": recorded_key or key.to_dict()}
-    metadata["held_out"] = {"l1": 0.5, "ssim": 0.1, "ssim_per_view": dict.fromkeys(key.views, 0.1), "frames": 2}
+    metadata["held_out"] = {"l1": 0.5, "ssim": ssim, "ssim_per_view": dict.fromkeys(key.views, ssim), "frames": 2}
+    metadata.update(seconds=2.0, render_seconds=40.0)
     return save_checkpoint(entry.decoder, FeatureDecoder(config, width=8, depth=1), config, metadata)
 
 
@@ -110,6 +120,34 @@ def test_the_cache_root_comes_from_the_flag_the_variable_or_the_user_cache(tmp_p
 
 
 # -- refusals ---------------------------------------------------------------------------------------
+def test_a_cached_decoder_below_the_target_is_named_and_trained_on_when_missing_is_asked(
+    private_decoder_cache, monkeypatch
+):
+    root, key = private_decoder_cache, tiny_key()
+    save_cached(root, key)
+    metadata = read_sidecar(CacheEntry(root, key).decoder)["metadata"]
+    line = shortfall(metadata)
+    assert "held-out SSIM 0.100 after 1 steps (2 s training, 40 s rendering)" in line and "\n" not in line
+    assert f"below the target {TARGET_SSIM}" in line and "--if-missing" in line
+    trained_on = []
+
+    def train_session(entry, target, request, existing, *rest):
+        trained_on.append(existing.metadata["steps"])
+
+    monkeypatch.setattr(decoder_train, "_train_session", train_session)
+    small = {**TRAIN, "width": 8}
+    train_cached_decoder(key=key, cache_dir=root, minutes=1.0, if_missing=True, **small)
+    assert trained_on == [1], "--if-missing trains on a decoder below the target (from its weights)"
+    choice = cached_choice(CacheEntry(root, key))
+    found = decoder_train.DecoderTraining(choice.path, choice.metadata, trained=False, source="cache")
+    assert json.loads(decoder_cli._summary(found))["below_target"] == line  # the command's one line says so
+
+    save_cached(root, key, ssim=TARGET_SSIM)
+    assert shortfall(read_sidecar(CacheEntry(root, key).decoder)["metadata"]) is None
+    reused = train_cached_decoder(key=key, cache_dir=root, minutes=1.0, if_missing=True, **small)
+    assert not reused.trained and trained_on == [1] and "below_target" not in decoder_cli._summary(reused)
+
+
 def test_a_cached_decoder_with_a_wrong_hash_or_another_key_is_refused(tiny_run, tmp_path, private_decoder_cache):
     run = private_copy(tiny_run, tmp_path / "run")
     RunDir(run).decoder.unlink()  # the run has no decoder of its own: the cache's is the one it would use
@@ -245,7 +283,7 @@ def test_the_cached_decoder_is_reused_then_extended_with_more_steps_and_frames(t
     stamps = {p: p.stat().st_mtime_ns for p in [entry.decoder, *_shards(entry, "train"), *_shards(entry, "eval")]}
     again = train_cached_decoder(run, cache_dir=root, steps=3, frames=8, **TRAIN)
     assert not again.trained and {p: p.stat().st_mtime_ns for p in stamps} == stamps
-    assert not train_cached_decoder(run, cache_dir=root, steps=999, if_missing=True, **TRAIN).trained
+    assert not train_cached_decoder(run, cache_dir=root, steps=3, if_missing=True, **TRAIN).trained
 
     with pytest.raises(ValueError, match=r"has width 16 and depth 1, not 32 and 1; pass --restart"):
         train_cached_decoder(run, cache_dir=root, steps=5, frames=8, **{**TRAIN, "width": 32})
