@@ -98,7 +98,8 @@ def test_ablation_cells_are_evaluated_through_the_library_on_the_chosen_split(ti
     sidecar = read_sidecar(run.checkpoint("stage2"))
     settings = EvalSettings(episodes_per_task=1, max_steps=4, split="validation")
     result = evaluate_cell(run, cell, sidecar, settings)
-    assert isinstance(result, EvalResult) and result.path == run.eval_result("stage2_proposal_s3_k8_t4_e1_validation.json")
+    assert isinstance(result, EvalResult)
+    assert result.path == run.eval_result("stage2_proposal_s3_k8_t4_e1_validation.json")
     assert result.settings["split"] == "validation" and result.path.is_file()
     assert capsys.readouterr().out == ""  # the library prints nothing
     assert "split" not in EvalSettings().to_dict()  # test-split tables keep their recorded settings
