@@ -795,8 +795,7 @@ def check_request(
     horizon, execute = config.action.horizon, (settings or DecisionSettings()).execute
     if execute > horizon:
         raise ValueError(
-            f"--execute K={execute} exceeds the chunk horizon H={horizon} of run {run}; "
-            f"expected 1 <= K <= {horizon}"
+            f"--execute K={execute} exceeds the chunk horizon H={horizon} of run {run}; expected 1 <= K <= {horizon}"
         )
     name = checkpoint_name(run, checkpoint)
     check_future(run, name, (settings or DecisionSettings()).future)
