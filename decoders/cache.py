@@ -225,6 +225,12 @@ def find_decoder(run: Path, cache_dir: Path | None = None) -> DecoderChoice | No
     return cached_choice(CacheEntry(root, key), run)
 
 
+def run_shortfall(run: Path, cache_dir: Path | None = None) -> str | None:
+    """:func:`shortfall` of the cached decoder ``run`` uses; None when it uses its own, none, or one at the target."""
+    choice = find_decoder(run, cache_dir)
+    return shortfall(choice.metadata) if choice is not None and choice.source == "cache" else None
+
+
 def record_decoder(run: Path, choice: DecoderChoice) -> None:
     """Write ``RUN/decoder.json`` (the decoder the run uses) unless it already says exactly that."""
     path = RunDir(run).decoder_record

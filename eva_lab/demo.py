@@ -148,6 +148,17 @@ class Pipeline:
             return ["train", "--run", r, "--minutes", str(s.decoder_minutes), "--if-missing", *self.cache_flag()]
         return ["train", "--run", r, "--own", "--train-steps", str(s.decoder_steps)]
 
+    def note_decoder_quality(self) -> None:
+        """A cached decoder still below its target after the decoder step (``decoders.cache.shortfall``: the budget
+        ran out) is named, in one line, in that step's row; the next demo trains it on."""
+        try:
+            from decoders.cache import run_shortfall
+        except ImportError:  # no decoders package: the step was skipped
+            return
+        below = run_shortfall(self.run.root, self.decoder_cache) if self.results[-1].status == "ok" else None
+        if below is not None:
+            self.results[-1].detail = below
+
     def cache_flag(self) -> list[str]:
         """``--decoder-cache DIR`` when the demo was given one."""
         return [] if self.decoder_cache is None else ["--decoder-cache", str(self.decoder_cache)]
@@ -177,6 +188,7 @@ class Pipeline:
         if s.eval_max_steps:
             eval_args += ["--max-steps", str(s.eval_max_steps)]
         self.step("decoder", "decoder", self.decoder_args())  # before the evaluations: it draws their videos
+        self.note_decoder_quality()
         self.step("eval stage 2 (proposal)", "eval", [*eval_args, "--checkpoint", "stage3", "--mode", "proposal"])
         videos = ["--videos", str(s.eval_videos), *self.cache_flag()]
         self.step(

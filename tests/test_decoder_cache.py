@@ -425,3 +425,23 @@ def test_the_decoder_cache_flag_is_on_every_command_that_decodes(command, capsys
     with pytest.raises(SystemExit):
         run_command(command[0], [*command[1:], "--help"])
     assert "--decoder-cache" in capsys.readouterr().out
+
+
+def test_the_demo_names_a_cached_decoder_below_the_target_in_its_decoder_row(private_decoder_cache, tmp_path):
+    from eva_lab.demo import FULL, Pipeline, StepResult
+
+    rundir = RunDir(tmp_path / "run")
+    rundir.ensure_config("tiny")
+    pipeline = Pipeline(rundir, FULL, workers=1, decoder_cache=private_decoder_cache)
+    pipeline.results.append(StepResult("decoder", "ok", 1.0))
+    private_decoder_cache.mkdir()
+    pipeline.note_decoder_quality()
+    assert pipeline.results[-1].detail == "", "no decoder at all: nothing to say"
+    save_cached(private_decoder_cache, tiny_key())
+    pipeline.note_decoder_quality()
+    metadata = read_sidecar(CacheEntry(private_decoder_cache, tiny_key()).decoder)["metadata"]
+    assert pipeline.results[-1].detail == shortfall(metadata) and "below the target" in shortfall(metadata)
+    save_cached(private_decoder_cache, tiny_key(), ssim=TARGET_SSIM)
+    pipeline.results[-1] = StepResult("decoder", "ok", 1.0)
+    pipeline.note_decoder_quality()
+    assert pipeline.results[-1].detail == ""
