@@ -134,8 +134,10 @@ def record(
             --videos` (camera views, patch-norm map, decoded imagination beside the real frame H steps later).
     """
     from dashboards.recorder import record_rollouts
+    from eva_lab.futures import check_executed_future
     from eva_lab.loop import DecisionSettings
 
+    check_executed_future(future, chunk, rounds, mode_flag="chunk")  # as eval refuses it
     settings = DecisionSettings(
         mode=chunk, execute=execute, steps=euler_steps, rounds=rounds, refine=True, future=future
     )

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from eva_lab.envs import Env, Observation
-from eva_lab.validate import positive_int
+from eva_lab.validate import choice, positive_int
 
 if TYPE_CHECKING:
     from eva_lab.agent import EvaAgent
@@ -46,6 +46,21 @@ FUTURES: tuple[str, ...] = get_args(Future)
 
 NEEDS_REFERENCES = ("mean", "shuffled")
 """Futures that read :class:`FutureReferences` (built from the run's training demonstrations)."""
+
+
+def check_executed_future(future: str, mode: str, rounds: int, mode_flag: str = "mode") -> None:
+    """The rule of every command that executes chunks under ``future`` (``eval``, ``record``), checked up front.
+
+    Only the refiner reads the future, so a substituted one needs the refined chunk executed
+    (``mode_flag`` names the command's flag for it) after one round.
+    """
+    choice("future", future, FUTURES)
+    if future != "imagined" and (mode != "refined" or rounds != 1):
+        raise ValueError(
+            f"future={future!r} replaces the refiner's future input; it needs {mode_flag}='refined' and rounds=1, "
+            f"got {mode_flag}={mode!r}, rounds={rounds}"
+        )
+
 
 BANK_SIZE = 64
 """Training frames whose imagined futures the ``shuffled`` intervention draws from."""

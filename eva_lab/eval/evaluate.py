@@ -61,7 +61,7 @@ from eva_lab.envs import EVAL_SEED_OFFSET, SPLITS, VALIDATION_SEED_OFFSET, eval_
 from eva_lab.envs.perturb import Perturbation
 from eva_lab.eval.rollout import MODES, EpisodeResult, RolloutSettings, episode_plan, run_episodes
 from eva_lab.eval.videos import film_episodes, unfilmed
-from eva_lab.futures import FUTURES, NEEDS_REFERENCES
+from eva_lab.futures import NEEDS_REFERENCES, check_executed_future
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json, read_json
 from eva_lab.stats import SuccessRate
@@ -211,12 +211,7 @@ class EvalRequest:
 
     def __post_init__(self) -> None:
         choice("mode", self.mode, MODES)
-        choice("future", self.future, FUTURES)
-        if self.future != "imagined" and (self.mode != "refined" or self.rounds != 1):
-            raise ValueError(
-                f"future={self.future!r} replaces the refiner's future input; it needs mode='refined' and rounds=1, "
-                f"got mode={self.mode!r}, rounds={self.rounds}"
-            )
+        check_executed_future(self.future, self.mode, self.rounds)
         choice("split", self.split, SPLITS)
         positive_int("execute", self.execute)
         count("episodes_per_task", self.episodes_per_task, MAX_EPISODES_PER_TASK, "the seeded starts of a split")

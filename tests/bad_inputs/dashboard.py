@@ -135,6 +135,18 @@ RECORD = [
     Case("record-checkpoint-escapes", names=("'../x'",), argv=record("--checkpoint", "../x"), marks=FAST),
     Case("record-task-unknown", names=("'bogus'", "Meta-World task"), argv=record("--task", "bogus"), marks=FAST),
     Case("record-max-steps-zero", names=("max_steps", "got 0"), argv=record("--max-steps", "0"), marks=FAST),
+    Case(
+        "record-proposal-under-another-future",
+        names=("future='mean'", "chunk='refined'", "got chunk='proposal'"),
+        argv=record("--chunk", "proposal", "--future", "mean"),
+        marks=FAST,
+    ),
+    Case(
+        "record-rounds-under-another-future",
+        names=("future='oracle'", "rounds=1", "rounds=2"),
+        argv=record("--rounds", "2", "--future", "oracle"),
+        marks=FAST,
+    ),
 ]
 
 LOOP = [
