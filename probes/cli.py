@@ -73,8 +73,11 @@ def invariance(
     """
     from probes.invariance import run_probe
 
-    result, path = run_probe(run, checkpoints=checkpoints, seed=seed, require_all=assert_)
     console = Console()
+    console.print(
+        f"probe invariance: loading {', '.join(checkpoints)} and the evaluation frames of {run}", highlight=False
+    )
+    result, path = run_probe(run, checkpoints=checkpoints, seed=seed, require_all=assert_, progress=True)
     console.print(invariance_table(result))
     missing = result.missing_checkpoints
     console.print(

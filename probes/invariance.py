@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tqdm.auto import tqdm
 
 from eva_lab.config import EvaConfig
 from eva_lab.data.episodes import Episode
@@ -163,8 +164,12 @@ def measure(
     normalizer: ActionNormalizer,
     seed: int = 0,
     batch_size: int = 64,
+    progress: bool = False,
 ) -> list[CheckpointInvariance]:
-    """c_t of each world model under expert vs dummy / random / shuffled chunks (joint forward pass)."""
+    """c_t of each world model under expert vs dummy / random / shuffled chunks (joint forward pass).
+
+    ``progress`` shows a bar over every (world model, batch) pass on stderr.
+    """
     chunks = expert_chunks(episodes, config, normalizer, batch_size)
     generator = torch.Generator().manual_seed(seed)
     inputs = {
@@ -173,6 +178,8 @@ def measure(
         "shuffled": chunks[derangement(len(chunks), generator)],
     }
     results = []
+    batches = -(-len(chunks) // batch_size) * len(world_models)
+    bar = tqdm(total=batches, desc="invariance", unit="batch", disable=not progress)
     for name, model in world_models.items():
         model.eval()
         accumulators = {c: _Accumulator(c) for c in COMPARISONS}
@@ -186,7 +193,9 @@ def measure(
             for comparison in COMPARISONS:
                 accumulators[comparison].add(reference, model(features, inputs[comparison][rows])[1], keys, ts, start)
             start += features.shape[0]
+            bar.update()
         results.append(CheckpointInvariance(name, [accumulators[c].stats() for c in COMPARISONS]))
+    bar.close()
     return results
 
 
@@ -239,6 +248,7 @@ def run_probe(
     seed: int = 0,
     batch_size: int = 64,
     require_all: bool = False,
+    progress: bool = False,
 ) -> tuple[InvarianceResult, Path]:
     """Measure the invariance of every named checkpoint of ``run_dir`` and write ``probes/invariance.json``.
 
@@ -246,7 +256,7 @@ def run_probe(
     table and turns :attr:`InvarianceResult.first_offender` into its exit status under ``--assert``).
     A missing checkpoint is listed in ``missing_checkpoints``; with ``require_all`` (what
     ``--assert`` passes) it is a ``ValueError`` before anything is measured, since an assertion
-    about a checkpoint that is not there cannot pass.
+    about a checkpoint that is not there cannot pass. ``progress`` shows the measurement's bar.
     """
     checkpoints = checkpoint_names("checkpoints", checkpoints)
     non_negative_int("seed", seed)
@@ -256,7 +266,7 @@ def run_probe(
     models, sidecars, missing = _checked_models(run, checkpoints, require_all)
     episodes, source = evaluation_episodes(run, config)
     normalizer = ActionNormalizer.load(run.normalization)
-    measured = measure(models, episodes, config, normalizer, seed=seed, batch_size=batch_size)
+    measured = measure(models, episodes, config, normalizer, seed=seed, batch_size=batch_size, progress=progress)
     result = InvarianceResult(
         frames=FrameSource(
             source + f"; frames with H={config.action.horizon} expert actions ahead",

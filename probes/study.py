@@ -859,8 +859,14 @@ def study(
         timing_repeats=timing_repeats,
         probes=probes,
     )
-    result = run_study(run, settings, runner=engine.executor(ray, alone=ALONE))
     console = Console()
+    if training_fraction is not None and budget_minutes is not None:
+        console.print(
+            f"study: --budget-minutes {budget_minutes:g} is ignored: --training-fraction {training_fraction:g} sets "
+            "every variant's training (leave it out to fit the budget)",
+            highlight=False,
+        )
+    result = run_study(run, settings, runner=engine.executor(ray, alone=ALONE))
     for name, table in result.tables.items():
         console.print(_summary_table(name, table))
     training = result.plan.training

@@ -37,6 +37,8 @@ def test_c_t_is_bitwise_action_independent_on_the_trained_tiny_run(tiny_run, tmp
     assert main(["probe", "invariance", "--run", str(run), "--assert"]) == 0
     printed = capsys.readouterr()
     assert "action invariance of c_t" in printed.out and "probe invariance: wrote" in printed.out
+    assert printed.out.startswith("probe invariance: loading stage1, stage2 and the evaluation frames of")
+    assert "invariance:   0%" in printed.err and "invariance: 100%" in printed.err, "progress from the start"
     assert "invariance violated" not in printed.err
     result = json.loads((run / "probes" / "invariance.json").read_text())
     assert [c["checkpoint"] for c in result["checkpoints"]] == ["stage1", "stage2"]

@@ -256,3 +256,13 @@ def test_the_study_on_a_local_ray_instance_ends_with_the_in_process_results_and_
     for name in result.plan.training.variants:  # and the same weights, bitwise
         ours, theirs = (json.loads((r / "checkpoints" / f"{name}.json").read_text()) for r in (run, reference_run))
         assert ours["tensors_sha256"] == theirs["tensors_sha256"]
+
+
+def test_a_budget_beside_a_given_fraction_is_said_to_be_ignored_before_any_work(tmp_path, capsys):
+    missing = tmp_path / "missing"
+    assert main(["study", "--run", str(missing), "--training-fraction", "0.5", "--budget-minutes", "10"]) == 2
+    printed = capsys.readouterr()
+    assert printed.out.startswith("study: --budget-minutes 10 is ignored: --training-fraction 0.5 sets")
+    assert str(missing) in printed.err and not missing.exists()
+    assert main(["study", "--run", str(missing), "--budget-minutes", "10"]) == 2
+    assert "is ignored" not in capsys.readouterr().out
