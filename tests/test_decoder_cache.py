@@ -382,7 +382,7 @@ def test_the_demo_reuses_the_cached_decoder_and_its_quick_mode_keeps_its_own(tin
     assert not private_decoder_cache.exists(), "the quick demo never touches the decoder cache"
     RunDir(run).decoder.unlink()
 
-    path = save_cached(private_decoder_cache, tiny_key())
+    path = save_cached(private_decoder_cache, tiny_key(), ssim=TARGET_SSIM)
     stamp = path.stat().st_mtime_ns
     full.step("decoder", "decoder", full.decoder_args())
     assert full.results[-1].status == "ok" and full.results[-1].seconds < 30
