@@ -1,5 +1,6 @@
 """Bad inputs of the held-out set: its collection (``eva-lab collect --held-out``: seed range, resolution)
-and a probe on a held-out set that is not encoded."""
+and a probe on a held-out set that is not encoded; and collecting into a set that is already there (other
+tasks, a damaged episode)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,16 @@ CASES: list[Case] = [
         argv=lambda p: ["probe", "invariance", "--run", str(_without_heldout_features(p))],
     ),
     Case(
+        "collect-other-tasks-into-a-set",
+        names=lambda p: (str(p.tmp / "set" / "demos.h5"), "['reach-v3']", "['push-v3']", "--tasks reach-v3", "new run"),
+        argv=lambda p: ["collect", "--run", str(_one_episode_set(p)), "--tasks", "push-v3", "--episodes-per-task", "1"],
+    ),
+    Case(
+        "collect-into-a-set-with-a-damaged-episode",
+        names=lambda p: (str(p.tmp / "set" / "demos.h5"), "demo 'demo_0'", f"eva-lab collect --run {p.tmp / 'set'}"),
+        argv=lambda p: ["collect", "--run", str(_one_episode_set(p, damaged=True)), "--tasks", "reach-v3"],
+    ),
+    Case(
         "collect-held-out-flag-not-a-bool",
         names=("held_out", "got 'yes'"),
         call=lambda p: _collect_demos(p, held_out="yes"),
@@ -56,3 +67,20 @@ def _collect_demos(p: Paths, **kwargs):
     from eva_lab.data.collect import collect_demos
 
     return collect_demos(p.tmp / "new", tasks=("reach-v3",), episodes_per_task=1, **kwargs)
+
+
+def _one_episode_set(p: Paths, damaged: bool = False) -> Path:
+    """A run folder whose ``demos.h5`` holds one synthetic reach-v3 episode (its actions deleted if ``damaged``)."""
+    import h5py
+
+    from eva_lab.data.demos import DemoWriter
+    from tests.test_demos import make_demo
+
+    run = p.tmp / "set"
+    run.mkdir()
+    with DemoWriter(run / "demos.h5") as writer:
+        writer.add(make_demo(0))
+    if damaged:
+        with h5py.File(run / "demos.h5", "a") as f:
+            del f["data/demo_0/actions"]
+    return run
