@@ -375,7 +375,7 @@ def collect_demos(
     settings["tasks"] = ",".join(sorted(names))
     writer = DemoWriter(target.demos, attrs=settings)  # reads (and checks) what is there, creates nothing
     _check_same_resolution(rundir, resolution, held_out)
-    _check_same_tasks(target.demos, names)
+    _check_same_tasks(target.demos, names, writer.failed)
     plan = _SeedPlan(
         names, writer, seed, MAX_ATTEMPTS_FACTOR * episodes_per_task, heldout_seed if held_out else demo_seed
     )
@@ -449,9 +449,11 @@ def _stored_tasks(path: Path) -> set[str]:
         return {demos.read(key, images=False).task for key in demos.keys()}
 
 
-def _check_same_tasks(path: Path, names: list[str]) -> None:
-    """``ValueError`` unless ``path`` is absent, empty or holds exactly the tasks ``names`` (read whole first)."""
+def _check_same_tasks(path: Path, names: list[str], failed: set[tuple[str, int]]) -> None:
+    """``ValueError`` unless ``path`` is absent, empty or was collected for exactly the tasks ``names``: those of
+    its episodes and of its failed attempts (a task whose expert never succeeded has only those)."""
     stored = _stored_tasks(path)
+    stored |= {task for task, _ in failed} if stored else set()
     if stored and stored != set(names):
         raise ValueError(
             f"{path} holds the tasks {sorted(stored)}, not {sorted(names)}; collect into it with --tasks "
