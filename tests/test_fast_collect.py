@@ -103,3 +103,17 @@ def test_a_damaged_episode_is_refused_before_any_attempt_is_made(stand_in_comman
     with pytest.raises(ValueError, match=r"demos.h5 is damaged: demo 'demo_0' cannot be read .*eva-lab collect"):
         stand_in_command(run.root, tasks=("reach",), episodes_per_task=3, resolution=8, settle_steps=SETTLE)
     assert run.demos.read_bytes() == before and not (run.root / "demos.h5.parts").exists()
+
+
+def test_a_task_whose_expert_never_succeeds_still_belongs_to_its_set(stand_in_command, tmp_path, monkeypatch):
+    def never_push(task: str, resolution: int) -> StandInEnv:
+        solved = lambda seed, t, action: task != "push-v3" and t >= STEPS_TO_SUCCESS  # noqa: E731
+        return StandInEnv(task, solved, resolution, MAX_STEPS)
+
+    monkeypatch.setattr(collect_module, "MetaWorldEnv", never_push)
+    run = RunDir(tmp_path / "run")
+    flags = {"tasks": ("reach", "push"), "episodes_per_task": 1, "resolution": 8, "settle_steps": SETTLE}
+    assert stand_in_command(run.root, **flags) == 1  # push-v3 has no episode, only failed attempts
+    assert stand_in_command(run.root, **flags) == 1  # the same set again: accepted, nothing left to try
+    with DemoFile(run.demos) as demos:
+        assert {demos.read(key, images=False).task for key in demos.keys()} == {"reach-v3"}
