@@ -10,6 +10,7 @@ import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import textwrap  # noqa: E402
+import threading  # noqa: E402
 import time  # noqa: E402
 from multiprocessing import get_context  # noqa: E402
 
@@ -86,3 +87,34 @@ def test_a_collect_in_workers_and_its_interruption_print_no_traceback(tmp_path):
     assert child.returncode == 130
     lines = [line for line in err.splitlines() if line.strip() and not line.startswith("collect:")]
     assert lines == ["eva-lab collect: interrupted; run the same command again to resume"], err
+
+
+@pytest.mark.slow
+def test_a_study_interrupted_in_its_rollout_workers_prints_one_line(tiny_run, tmp_path):
+    from tests.fixtures_tiny_run import private_copy
+
+    run = private_copy(tiny_run, tmp_path / "run")
+    flags = ["--tables", "steps", "--episodes-per-task", "2", "--workers", "2", "--max-steps", "60", "--execute", "8"]
+    flags += ["--training-fraction", "0.34", "--timing-repeats", "2", "--probes"]
+    child = subprocess.Popen(
+        [sys.executable, "-m", "eva_lab.cli", "study", "--run", str(run), *flags],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    seen: list[str] = []
+    reader = threading.Thread(target=lambda: seen.extend(child.stderr), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 300
+    while not any("(2 workers)" in line for line in seen) and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.5)
+    time.sleep(3)  # the workers are rolling out
+    assert child.poll() is None, "".join(seen)
+    os.killpg(child.pid, signal.SIGINT)
+    assert child.wait(timeout=120) == 130
+    reader.join(timeout=30)
+    err = "".join(seen)
+    assert "(2 workers)" in err and "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert "Exception ignored" not in err
+    assert err.strip().splitlines()[-1] == "eva-lab study: interrupted; run the same command again to resume"
