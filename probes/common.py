@@ -312,3 +312,19 @@ def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
     with atomic_path(path) as tmp:
         figure.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
     return Path(path)
+
+
+def print_result(title: str, headers: Sequence[str], rows: Sequence[Sequence[str]], reading: str, line: str) -> None:
+    """A probe command's console output: its table under ``title``, its reading, then ``line`` (what it wrote)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    for header in headers:
+        table.add_column(header)
+    for row in rows:
+        table.add_row(*row)
+    console = Console()
+    console.print(table)
+    console.print(reading)
+    console.print(line)

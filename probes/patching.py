@@ -40,7 +40,7 @@ from eva_lab.model.eva import Eva
 from eva_lab.model.hooks import hook_point_names, run_with_cache, run_with_patches
 from eva_lab.run import RunDir
 from eva_lab.stats import cluster_bootstrap, interval_text
-from probes.common import save_figure, write_result
+from probes.common import print_result, save_figure, write_result
 
 PAIRS = ("start", "future")
 TINY = 1e-9
@@ -261,19 +261,14 @@ def command(run: Path, checkpoint: str = "stage3", frames: int = 32, seed: int =
         frames: Held-out frames measured (>= 1).
         seed: Seed of the flow noise and the bootstrap (>= 0).
     """
-    from rich.console import Console
-    from rich.table import Table
-
     result, path = run_probe(run, checkpoint=checkpoint, max_frames=frames, seed=seed)
     data = asdict(result)
     headers, rows = patching_rows(data)
-    table = Table(title=f"activation patching ({result.frames['frames']} held-out frames)")
-    for header in headers:
-        table.add_column(header)
-    for row in rows:
-        table.add_row(*row)
-    console = Console()
-    console.print(table)
-    console.print(patching_reading(data))
-    console.print(f"probe patching: wrote {path}")
+    print_result(
+        f"activation patching ({result.frames['frames']} held-out frames)",
+        headers,
+        rows,
+        patching_reading(data),
+        f"probe patching: wrote {path}",
+    )
     return 0

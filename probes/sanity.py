@@ -34,7 +34,7 @@ from torch import nn
 from eva_lab.run import RunDir
 from eva_lab.stats import cluster_indices, interval_text, resampled_interval
 from eva_lab.validate import non_negative_int, positive_int
-from probes.common import write_result
+from probes.common import print_result, write_result
 
 SURVIVES = 0.5
 """Rank correlation with the trained map above which a randomised model's map counts as unchanged."""
@@ -306,19 +306,14 @@ def command(run: Path, checkpoint: str = "stage3", frames: int = 16, ig_steps: i
         ig_steps: Integration steps of integrated gradients (>= 1).
         seed: Seed of the flow noise, the re-drawn parameters and the bootstrap (>= 0).
     """
-    from rich.console import Console
-    from rich.table import Table
-
     result, path = run_probe(run, checkpoint=checkpoint, max_frames=frames, steps=ig_steps, seed=seed)
     data = asdict(result)
     headers, rows = sanity_rows(data)
-    table = Table(title=f"map sanity checks ({result.frames['frames']} held-out frames)")
-    for header in headers:
-        table.add_column(header)
-    for row in rows:
-        table.add_row(*row)
-    console = Console()
-    console.print(table)
-    console.print(sanity_reading(data))
-    console.print(f"probe sanity: wrote {path}")
+    print_result(
+        f"map sanity checks ({result.frames['frames']} held-out frames)",
+        headers,
+        rows,
+        sanity_reading(data),
+        f"probe sanity: wrote {path}",
+    )
     return 0

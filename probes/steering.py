@@ -32,7 +32,7 @@ from eva_lab.model.hooks import run_with_patches
 from eva_lab.run import RunDir
 from eva_lab.stats import cluster_indices, interval_text, resampled_interval
 from eva_lab.validate import int_at_least
-from probes.common import write_result
+from probes.common import print_result, write_result
 from probes.linear import DEFAULT_ALPHAS, episode_folds
 from probes.steering_loop import DOSE as CLOSED_LOOP_DOSE
 from probes.steering_loop import closed_loop_slopes
@@ -262,9 +262,6 @@ def command(
         max_steps: Simulator steps of each closed-loop episode (>= 1).
         seed: Seed of the flow noise, the folds, the random direction and the bootstrap (>= 0).
     """
-    from rich.console import Console
-    from rich.table import Table
-
     result, path = run_probe(
         run,
         checkpoint=checkpoint,
@@ -276,13 +273,11 @@ def command(
     )
     data = asdict(result)
     headers, rows = steering_rows(data)
-    table = Table(title=f"steering c_t ({result.frames['frames']} held-out frames; slopes in action units per cm)")
-    for header in headers:
-        table.add_column(header)
-    for row in rows:
-        table.add_row(*row)
-    console = Console()
-    console.print(table)
-    console.print(steering_reading(data))
-    console.print(f"probe steering: wrote {path}")
+    print_result(
+        f"steering c_t ({result.frames['frames']} held-out frames; slopes in action units per cm)",
+        headers,
+        rows,
+        steering_reading(data),
+        f"probe steering: wrote {path}",
+    )
     return 0
