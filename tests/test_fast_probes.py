@@ -101,3 +101,12 @@ def test_the_interventions_frames_are_stage3s_index_set_evenly_subsampled():
     assert every == [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1)]  # t <= T - 2 in each episode
     assert interventions.pick_frames(episodes, 3) == [every[0], every[2], every[5]]
     assert interventions.pick_frames(episodes, 10) == every
+
+
+def test_a_probe_command_prints_its_table_then_its_reading_then_what_it_wrote(capsys):
+    from probes.common import print_result
+
+    print_result("a title", ["layer", "restored"], [["0", "0.25"], ["1", "0.75"]], "layer 1 carries it", "wrote x.json")
+    out = capsys.readouterr().out
+    assert out.index("a title") < out.index("0.75") < out.index("layer 1 carries it") < out.index("wrote x.json")
+    assert "restored" in out
