@@ -171,29 +171,46 @@ def _module_groups(model: Eva) -> dict[str, tuple[list[str], dict[str, int]]]:
     }
 
 
-def _load(run_dir: str | Path, checkpoint: str) -> tuple[Any, Any, Eva, dict[str, Any]]:
-    """The run, its config, the checkpoint's Eva (which must have a refiner and a world model) and its sidecar."""
+@dataclass(frozen=True)
+class MeasuredFrames:
+    """What a refiner probe measures on: the run, its config, the Stage 3 Eva and its sidecar, the evaluation
+    episodes (held-out demonstrations, or training ones named as such by ``source``) and the chosen frames."""
+
+    run: Any
+    config: Any
+    model: Eva
+    sidecar: dict[str, Any]
+    episodes: list[Episode]
+    source: str
+    chosen: list[tuple[int, int]]
+
+
+def measured_frames(run_dir: str | Path, checkpoint: str, max_frames: int, seed: int) -> MeasuredFrames:
+    """The checks of a refiner probe's request, its checkpoint (which must have a refiner and a world model)
+    and up to ``max_frames`` evaluation frames."""
     from eva_lab.train.load import load_eva
 
+    path_component("checkpoint", checkpoint, "a checkpoint name")
+    positive_int("max_frames", max_frames)
+    non_negative_int("seed", seed)
     run, config = open_run(run_dir)
     model, sidecar = load_eva(run.root, name=checkpoint)
     if model.refiner is None:
         raise ValueError(f"checkpoint {checkpoint!r} has no refiner (a Stage 2 policy); choose a Stage 3 checkpoint")
     if not isinstance(model.imaginer, WorldModel) or not isinstance(model.world_model, WorldModel):
         raise ValueError(f"checkpoint {checkpoint!r} has no world model to attribute (raw-features c_t)")
-    return run, config, model, sidecar
+    episodes, source = evaluation_episodes(run, config)
+    chosen = pick_frames([e.length for e in episodes], max_frames)
+    return MeasuredFrames(run, config, model, sidecar, episodes, source, chosen)
 
 
 def measure_attribution(
     run_dir: str | Path, checkpoint: str = "stage3", max_frames: int = 256, seed: int = 0, progress: bool = True
 ) -> AttributionResult:
     """Per-layer attention shares of the refiner's proposal queries and the world model's future queries."""
-    path_component("checkpoint", checkpoint, "a checkpoint name")
-    positive_int("max_frames", max_frames)
-    non_negative_int("seed", seed)
-    run, config, model, sidecar = _load(run_dir, checkpoint)
-    episodes, source = evaluation_episodes(run, config)
-    chosen = pick_frames([e.length for e in episodes], max_frames)
+    measured = measured_frames(run_dir, checkpoint, max_frames, seed)
+    run, config, model, sidecar = measured.run, measured.config, measured.model, measured.sidecar
+    episodes, source, chosen = measured.episodes, measured.source, measured.chosen
     shares, owners = frame_shares(model, episodes, chosen, seed, progress)
     modules, worst = {}, 0.0
     for module, (groups, tokens) in _module_groups(model).items():

@@ -20,9 +20,7 @@ import torch
 
 from eva_lab.data.episodes import Episode
 from eva_lab.model.eva import Eva
-from eva_lab.validate import non_negative_int, path_component, positive_int
-from probes.common import FrameSource, evaluation_episodes, provenance
-from probes.heatmap import pick_frames
+from probes.common import FrameSource, provenance
 
 BATCH = 16
 
@@ -78,14 +76,11 @@ def decide(model: Eva, episodes: Sequence[Episode], frames: list[tuple[int, int]
 
 def held_out_decisions(run_dir: str | Path, checkpoint: str, max_frames: int, seed: int) -> HeldOutDecisions:
     """The checkpoint's decisions at up to ``max_frames`` evaluation frames (module docstring)."""
-    from probes.attribution import _load
+    from probes.attribution import measured_frames
 
-    path_component("checkpoint", checkpoint, "a checkpoint name")
-    positive_int("max_frames", max_frames)
-    non_negative_int("seed", seed)
-    run, config, model, sidecar = _load(run_dir, checkpoint)
-    episodes, source = evaluation_episodes(run, config)
-    chosen = pick_frames([e.length for e in episodes], max_frames)
+    measured = measured_frames(run_dir, checkpoint, max_frames, seed)
+    run, config, model, sidecar = measured.run, measured.config, measured.model, measured.sidecar
+    episodes, source, chosen = measured.episodes, measured.source, measured.chosen
     generator = torch.Generator().manual_seed(seed)
     shape = (config.action.horizon, config.action.dim)
     batches = [decide(model, episodes, b, torch.randn((len(b), *shape), generator=generator)) for b in _batches(chosen)]
