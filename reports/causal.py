@@ -33,8 +33,16 @@ from reports.build import (
 )
 
 
-def _not_run(report: Report, what: str, command: str) -> None:
-    report.add(Paragraph(f"No {what} yet (optional, not part of `eva-lab study`): run `{command}`."))
+def _opened(report: Report, probe: str, heading: str, what: str) -> tuple[dict[str, Any], str] | None:
+    """The section's heading, then the probe's result and the command that makes it; None (with one line
+    naming the command) when the result is not on disk."""
+    report.add(Heading(heading))
+    command = f"eva-lab probe {probe} --run {report.run.root}"
+    data = load_probe(report.run, probe)
+    if data is None:
+        report.add(Paragraph(f"No {what} yet (optional, not part of `eva-lab study`): run `{command}`."))
+        return None
+    return data, command
 
 
 def _frames(data: dict[str, Any]) -> str:
@@ -42,13 +50,13 @@ def _frames(data: dict[str, Any]) -> str:
 
 
 def patching_section(report: Report) -> None:
-    """Activation patching of every block output between pairs of decisions (or a missing entry)."""
-    report.add(Heading("Which component carries the difference? Activation patching"))
-    command = f"eva-lab probe patching --run {report.run.root}"
-    data = load_probe(report.run, "patching")
-    if data is None:
-        _not_run(report, "activation patching", command)
+    """Activation patching of every block output between pairs of decisions (or a line naming its command)."""
+    opened = _opened(
+        report, "patching", "Which component carries the difference? Activation patching", "activation patching"
+    )
+    if opened is None:
         return
+    data, command = opened
     with reading([report.run.probe_result("patching")], "activation patching result", command):
         headers, rows = patching_rows(data)
         caption = (
@@ -70,13 +78,13 @@ def patching_section(report: Report) -> None:
 
 
 def steering_section(report: Report) -> None:
-    """Steering c_t along linear probe directions (or a missing entry)."""
-    report.add(Heading("Does the policy use what the probes find? Steering c_t"))
-    command = f"eva-lab probe steering --run {report.run.root}"
-    data = load_probe(report.run, "steering")
-    if data is None:
-        _not_run(report, "steering along probe directions", command)
+    """Steering c_t along linear probe directions (or a line naming its command)."""
+    opened = _opened(
+        report, "steering", "Does the policy use what the probes find? Steering c_t", "steering along probe directions"
+    )
+    if opened is None:
         return
+    data, command = opened
     with reading([report.run.probe_result("steering")], "steering result", command):
         headers, rows = steering_rows(data)
         doses = ", ".join(f"{d:+g}" for d in data["settings"]["doses_cm"])
@@ -93,13 +101,13 @@ def steering_section(report: Report) -> None:
 
 
 def gradients_section(report: Report) -> None:
-    """Integrated gradients and saliency of the refined chunk per input group (or a missing entry)."""
-    report.add(Heading("Which input moves the refined chunk? Gradient attributions"))
-    command = f"eva-lab probe gradients --run {report.run.root}"
-    data = load_probe(report.run, "gradients")
-    if data is None:
-        _not_run(report, "gradient attributions", command)
+    """Integrated gradients and saliency of the refined chunk per input group (or a line naming its command)."""
+    opened = _opened(
+        report, "gradients", "Which input moves the refined chunk? Gradient attributions", "gradient attributions"
+    )
+    if opened is None:
         return
+    data, command = opened
     with reading([report.run.probe_result("gradients")], "gradient attribution result", command):
         headers, rows = gradient_rows(data)
         caption = (
@@ -115,12 +123,12 @@ def gradients_section(report: Report) -> None:
 
 def sanity_section(report: Report) -> None:
     """The cascading randomisation check of every map, and the flagged maps in a section of their own."""
-    report.add(Heading("Are the maps about the model? Cascading parameter randomisation"))
-    command = f"eva-lab probe sanity --run {report.run.root}"
-    data = load_probe(report.run, "sanity")
-    if data is None:
-        _not_run(report, "map sanity checks", command)
+    opened = _opened(
+        report, "sanity", "Are the maps about the model? Cascading parameter randomisation", "map sanity checks"
+    )
+    if opened is None:
         return
+    data, command = opened
     with reading([report.run.probe_result("sanity")], "sanity check result", command):
         headers, rows = sanity_rows(data)
         caption = (
