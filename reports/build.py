@@ -36,258 +36,78 @@ from __future__ import annotations
 
 import base64
 import html
-import math
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 from eva_lab.eval.compare import compare
-from eva_lab.eval.evaluate import load_result, stored_results
+from eva_lab.eval.evaluate import load_result
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import git_commit
-from eva_lab.run import RunDir, atomic_write_text, read_json
-from eva_lab.stats import PAIRED, distinguishable, holm_family, p_text, paired_mde, verdict_text
-from eva_lab.validate import path_component
-from probes.common import FORMAT as PROBE_FORMAT
+from eva_lab.run import RunDir, atomic_write_text
+from eva_lab.stats import PAIRED, holm_family
 from probes.common import open_run, short_commit
+from reports.ablation import (
+    ABLATIONS,
+    ablation_reading,
+    ablation_sections,
+    ablation_table,
+    main_training_steps,
+)
+from reports.blocks import (
+    Block,
+    FigureBlock,
+    Heading,
+    Missing,
+    Paragraph,
+    Report,
+    TableBlock,
+    VideoBlock,
+    excludes_zero,
+    found,
+    made_by,
+    mde_text,
+    n_text,
+    number,
+    paired_cell,
+    pct,
+    points_text,
+    rate_cell,
+    versus_text,
+)
+from reports.inputs import (
+    FIGURE_PROBES,
+    PNG_SIGNATURE,
+    ReportInputError,
+    _eval_results,
+    _inside,
+    _probe_command,
+    figure,
+    load_probe,
+    probe_figure,
+    reading,
+)
 
 PROBE_SECTIONS = ("invariance", "fidelity", "heatmap")
-ABLATIONS = ("branches", "steps", "wm_source", "representation")
 
-
-# -- blocks --------------------------------------------------------------------------------
-@dataclass
-class Heading:
-    text: str
-    level: int = 2
-
-
-@dataclass
-class Paragraph:
-    text: str
-
-
-@dataclass
-class TableBlock:
-    """A table, its caption (what was measured, n, seeds, commit) and its one-line reading.
-
-    ``reading`` is computed from the table's own numbers (never hand-written prose) and rendered
-    right after the table as "Reading: ..."; every table of a report has one.
-    """
-
-    headers: list[str]
-    rows: list[list[str]]
-    caption: str
-    reading: str = ""
-
-
-@dataclass
-class FigureBlock:
-    path: Path
-    caption: str
-
-
-@dataclass
-class VideoBlock:
-    """An mp4 in the run, shown by its poster PNG; both stay files beside the report (``reports.watch``)."""
-
-    path: Path
-    poster: Path
-    caption: str
-
-    @property
-    def files(self) -> tuple[Path, Path]:
-        return self.path, self.poster
-
-
-@dataclass
-class Missing:
-    what: str
-    command: str
-
-
-Block = Heading | Paragraph | TableBlock | FigureBlock | VideoBlock | Missing
-
-
-@dataclass
-class Report:
-    run: RunDir
-    blocks: list[Block] = field(default_factory=list)
-    missing: list[Missing] = field(default_factory=list)
-
-    def add(self, *blocks: Block) -> None:
-        for block in blocks:
-            self.blocks.append(block)
-            if isinstance(block, Missing):
-                self.missing.append(block)
-
-
-# -- formatting ----------------------------------------------------------------------------
-def pct(x: float) -> str:
-    return f"{100 * x:.1f}"
-
-
-def rate_cell(rate: dict[str, Any]) -> str:
-    """``62.5 (5/8) [30.6, 86.3]``: percent, count and 95% Wilson interval."""
-    return f"{pct(rate['rate'])} ({rate['successes']}/{rate['n']}) [{pct(rate['low'])}, {pct(rate['high'])}]"
-
-
-def paired_cell(paired: dict[str, Any], p_holm: float | None = None) -> str:
-    """``+12.5 [-10.0, +35.0], p=0.625``: paired difference in points, its interval and the exact McNemar p;
-    with ``p_holm`` (one comparison of a family) the Holm-adjusted p beside it: ``p=0.012, Holm 0.048``."""
-    difference, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    holm_text = "" if p_holm is None else f", Holm {p_holm:.3g}"
-    return f"{difference:+.1f} [{low:+.1f}, {high:+.1f}], p={paired['mcnemar_p']:.3g}{holm_text}"
-
-
-def number(x: float | None, digits: int = 4) -> str:
-    return "-" if x is None else f"{x:.{digits}f}"
-
-
-# -- readings: one line per table, computed from its numbers -----------------------------------
-def excludes_zero(paired: dict[str, Any]) -> bool:
-    """Whether a bootstrap interval ``[low, high]`` of a continuous difference leaves out 0 (touching 0 does not)."""
-    return paired["low"] > 0 or paired["high"] < 0
-
-
-def mde_text(pairs: Sequence[dict[str, Any]]) -> str:
-    """The smallest difference the table's exact McNemar tests detect with 80% power at their n and the
-    discordance they observed (pooled over ``pairs``; :func:`eva_lab.stats.paired_mde`)."""
-    n = min(p["n"] for p in pairs)
-    discordance = sum(p["only_a"] + p["only_b"] for p in pairs) / sum(p["n"] for p in pairs)
-    where = f"n = {n}, discordance {discordance:.2f}"
-    if discordance == 0:
-        return f"Power: no discordant pair ({where}), so the difference detectable with 80% power is unknown."
-    mde = paired_mde(n, discordance)
-    if math.isinf(mde):
-        return f"Power: at {where} not even every discordant pair one way is detected with 80% power."
-    return f"Smallest difference detectable with 80% power (exact McNemar, {where}): {100 * mde:.1f} points."
-
-
-def found(paired: dict[str, Any], p_holm: float | None) -> bool:
-    """A paired success difference is a finding: its exact p, Holm-adjusted in a family, is below 0.05
-    (:func:`eva_lab.stats.distinguishable`)."""
-    return distinguishable(paired, p_holm)
-
-
-def n_text(counts: Sequence[int]) -> str:
-    """``n = 20``, ``n = 20 each`` or ``n = 19-20``: the sample size(s) a verdict was reached at."""
-    low, high = min(counts), max(counts)
-    return f"n = {low}-{high}" if low != high else f"n = {low}" + (" each" if len(counts) > 1 else "")
-
-
-def points_text(paired: dict[str, Any], p_label: str = "p", p_holm: float | None = None) -> str:
-    """``+12.5 points [-10.0, +35.0], p = 0.63``: a paired difference in points, its interval and McNemar p
-    (``, Holm p = 0.9`` beside it for one comparison of a family)."""
-    d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    holm_text = "" if p_holm is None else f", Holm p = {p_text(p_holm)}"
-    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}], {p_label} = {p_text(paired['mcnemar_p'])}{holm_text}"
-
-
-def versus_text(paired: dict[str, Any], against: str, p_holm: float | None = None, family: int = 1) -> str:
-    """``-5.0 points [-12.5, +2.5] against X, not distinguishable at n = 80 (p = 0.34, exact McNemar)``.
-
-    The verdict follows the exact test, Holm-adjusted over a ``family`` of comparisons
-    (:func:`eva_lab.stats.verdict_text`); the interval covers 0 exactly when the unadjusted test does not reject.
-    """
-    d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
-    return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}] against {against}, {verdict_text(paired, p_holm, family)}"
-
-
-def made_by(p: dict[str, Any], samples: str, seeds: str | None = None) -> str:
-    """The provenance line under every table and figure."""
-    seed = seeds if seeds is not None else ("none (deterministic)" if p.get("seed") is None else str(p["seed"]))
-    return (
-        f"run {p.get('run', '?')} | preset {p.get('config', '?')} | encoder {p.get('vision_encoder', '?')} | "
-        f"seeds {seed} | {samples} | commit {short_commit(p.get('commit'))}"
-    )
-
-
-# -- inputs ----------------------------------------------------------------------------------
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-class ReportInputError(ValueError):
-    """A file the report reads that is not what it should be; the message names it and how to remake it."""
-
-
-def _probe_command(run: RunDir, name: str) -> str:
-    return f"eva-lab probe {name} --run {run.root}"
-
-
-def _inside(run: RunDir, path: Path, folder: Path) -> Path:
-    """``path`` if it resolves (links followed) inside ``folder`` of the run; a ``ValueError`` otherwise."""
-    if not path.resolve().is_relative_to(folder.resolve()):
-        raise ReportInputError(
-            f"{path} resolves to {path.resolve()}, outside {folder}; the report reads only the run's own files "
-            "-- replace the link with the file itself"
-        )
-    return path
-
-
-@contextmanager
-def reading(paths: Sequence[Path], what: str, command: str) -> Iterator[None]:
-    """Turn a missing or malformed field of ``paths`` (a ``what``) into one ``ValueError`` naming the file(s).
-
-    Errors that already name a file (:class:`ReportInputError`, or one naming one of ``paths``) pass unchanged.
-    """
-    try:
-        yield
-    except (KeyError, TypeError, IndexError, AttributeError, ValueError) as err:
-        names = [str(p) for p in paths]
-        if isinstance(err, ReportInputError) or (isinstance(err, ValueError) and any(n in str(err) for n in names)):
-            raise
-        raise ValueError(
-            f"{' and '.join(names)} is not a complete {what} (missing or malformed field: {err!r}); rerun `{command}`"
-        ) from None
-
-
-FIGURE_PROBES = ("fidelity", "heatmap", "drift", "dream", "linear", "patching")
-"""The probes whose result names a figure (``figure``: its PNG's file name in ``probes/``)."""
-
-
-def load_probe(run: RunDir, name: str) -> dict[str, Any] | None:
-    """``probes/<name>.json``, checked to be that probe's result (and its figure name checked); ``None`` if absent."""
-    path = run.probe_result(name)
-    if not path.is_file():
-        return None
-    data = read_json(_inside(run, path, run.probes), f"result of `eva-lab probe {name}`")
-    if not (isinstance(data, dict) and data.get("format") == PROBE_FORMAT and data.get("probe") == name):
-        raise ReportInputError(
-            f"{path} is not a result of the {name} probe (expected a JSON object with format {PROBE_FORMAT!r} "
-            f"and probe {name!r}); rerun `{_probe_command(run, name)}`"
-        )
-    if name in FIGURE_PROBES:
-        probe_figure(run, data, name)
-    return data
-
-
-def probe_figure(run: RunDir, data: dict[str, Any], probe: str) -> Path:
-    """The figure a probe result names: ``figure`` must be a PNG's plain file name in the run's ``probes/``.
-
-    Anything else (a path, ``..``, an absolute name, a link that leaves ``probes/``) is refused
-    with a ``ValueError`` naming the probe's JSON, so no file from elsewhere is ever embedded.
-    """
-    name, source = data.get("figure"), run.probe_result(probe)
-    stem = name[: -len(".png")] if isinstance(name, str) and name.endswith(".png") else ""
-    try:
-        path = run.probe_figure(path_component("figure", stem))
-    except ValueError:
-        raise ReportInputError(
-            f"{source} names figure {name!r}; expected the file name of a PNG in {run.probes} "
-            f"-- rerun `{_probe_command(run, probe)}`"
-        ) from None
-    return _inside(run, path, run.probes) if path.exists() else path
-
-
-def _eval_results(run: RunDir) -> list[tuple[Path, dict[str, Any]]]:
-    """Every result in ``eval/``, each checked (:func:`eva_lab.eval.evaluate.stored_results`, strict)."""
-    return stored_results(run, strict=True)
-
-
+__all__ = [  # the report's names that other modules import from here, where they lived before
+    "ABLATIONS",
+    "FIGURE_PROBES",
+    "PNG_SIGNATURE",
+    "FigureBlock",
+    "ReportInputError",
+    "_inside",
+    "ablation_reading",
+    "ablation_table",
+    "excludes_zero",
+    "main_training_steps",
+    "number",
+    "versus_text",
+]
+
+
+# -- sections ----------------------------------------------------------------------------------
 def success_pair(run: RunDir) -> tuple[Path, Path] | None:
     """(Stage 2 proposal, Stage 3 refined) evaluations with the same settings, the largest first.
 
@@ -322,18 +142,6 @@ def success_pair(run: RunDir) -> tuple[Path, Path] | None:
 def _checkpoint_id(run: RunDir, name: str) -> str | None:
     sidecar = valid_sidecar(run.checkpoint(name))
     return None if sidecar is None else sidecar.get("checkpoint_id")
-
-
-# -- sections ----------------------------------------------------------------------------------
-def figure(report: Report, path: Path, caption: str, command: str) -> None:
-    """A figure block, or a missing entry when its PNG is not on disk; a file that is not a PNG is refused."""
-    if not path.is_file():
-        report.add(Missing(f"figure {path.name}", command))
-        return
-    with open(path, "rb") as handle:
-        if handle.read(len(PNG_SIGNATURE)) != PNG_SIGNATURE:
-            raise ReportInputError(f"{path} is not a PNG image; rerun `{command}` to draw it again")
-    report.add(FigureBlock(path, caption))
 
 
 SUCCESS_HEADERS = ["task", "Stage 2 proposal", "Stage 3 refined", "change (points)", "both/only 2/only 3/neither"]
@@ -583,145 +391,6 @@ def heatmap_section(report: Report) -> None:
             + made_by(data["provenance"], f"{data['frames']['frames']} frames measured"),
             command,
         )
-
-
-ABLATION_HEADINGS = {
-    "branches": "Stage 3 input-branch ablation",
-    "steps": "Proposal denoising steps and decision time",
-    "wm_source": "World-model source and proposal-budget mismatch",
-    "representation": "Current-representation variants (Stage 2)",
-}
-TIMED_PHASES = ("total", "proposal")
-"""The decision-time columns of a timed ablation table (``decision (ms)``, ``proposal (ms)``)."""
-
-
-def _ablation_family(table: dict[str, Any]) -> dict[str, float | None]:
-    """Each non-reference row's Holm-adjusted p over the table's comparisons against its reference, by label."""
-    rows = [row for row in table["rows"] if "vs_reference" in row]
-    return dict(zip((r["label"] for r in rows), holm_family([r["vs_reference"]["overall"] for r in rows])))
-
-
-def _ablation_rows(table: dict[str, Any], timing: bool) -> list[list[str]]:
-    rows, adjusted = [], _ablation_family(table)
-    for row in table["rows"]:
-        versus = (
-            "reference"
-            if "vs_reference" not in row
-            else paired_cell(row["vs_reference"]["overall"], adjusted[row["label"]])
-        )
-        time_ms = [f"{row['timing']['median_ms'][phase]:.1f}" for phase in TIMED_PHASES] if timing else []
-        rows.append(
-            [
-                row["label"],
-                *(row["columns"].get(c, "") for c in table["columns"]),
-                row["checkpoint"],
-                str(row["steps"]),
-                *time_ms,
-                rate_cell(row["success"]["overall"]),
-                versus,
-            ]
-        )
-    return rows
-
-
-def _ablation_caption(table: dict[str, Any], timing: bool, provenance: dict[str, Any]) -> str:
-    s, first = table["settings"], table["rows"][0]
-    trained = ", ".join(sorted({f"{r['checkpoint']}: {r['training_steps']}" for r in table["rows"]}))
-    time_note = ""
-    if timing:
-        t = first["timing"]
-        time_note = f"Time: median of {t['repeats']} decisions, {t['what']}, on {t['hardware']}. "
-    return (
-        f"{table['title']}. Success in percent (successes/n) [95% Wilson interval]; "
-        f"vs reference = paired difference to '{table['reference']}' "
-        f"[95% interval: {PAIRED}], exact McNemar p"
-        + (", Holm-adjusted p over the table's comparisons beside it" if len(_ablation_family(table)) > 1 else "")
-        + f". Episodes per task: {s['episodes_per_task']}, K={s['execute']}"
-        + (f", time limit {s['max_steps']}" if s["max_steps"] else "")
-        + f". Training steps: {trained}. "
-        + (mde_text([r["vs_reference"]["overall"] for r in table["rows"] if "vs_reference" in r]) + " ")
-        + (f"{table['note']}. " if table["note"] else "")
-        + time_note
-        + made_by(provenance, f"n = {first['success']['overall']['n']} episodes per cell", s["seeds"])
-    )
-
-
-def _stage_of(checkpoint: str) -> str:
-    """The main checkpoint of a row's stage: ``stage3-no-future`` -> ``stage3``."""
-    return checkpoint.split("-", 1)[0]
-
-
-def _shortened_clause(rows: list[dict[str, Any]], main_steps: dict[str, int]) -> str:
-    """Which variants trained for fewer steps than their stage's main checkpoint (empty if none did)."""
-    short: dict[tuple[str, int], list[str]] = {}
-    for row in rows:
-        stage = _stage_of(row["checkpoint"])
-        if row["checkpoint"] != stage and stage in main_steps and row["training_steps"] < main_steps[stage]:
-            short.setdefault((stage, row["training_steps"]), []).append(row["checkpoint"])
-    groups = [
-        f"{', '.join(dict.fromkeys(names))} trained {steps} steps against {main_steps[stage]} for the main {stage}"
-        for (stage, steps), names in short.items()
-    ]
-    unknown = sorted({_stage_of(r["checkpoint"]) for r in rows} - set(main_steps))
-    return (f"; shortened training: {'; '.join(groups)}" if groups else "") + (
-        f"; no {', '.join(unknown)} checkpoint to compare training steps with" if unknown else ""
-    )
-
-
-def ablation_reading(table: dict[str, Any], main_steps: dict[str, int]) -> str:
-    """Each row against the reference (points [interval], paired p, the verdict at its n), the decision time of
-    every row of a timed table, and whether variants trained for fewer steps than ``main_steps`` (per stage)."""
-    rows, reference = table["rows"], table["reference"]
-    timed = any("timing" in row for row in rows)
-
-    def decision(row: dict[str, Any]) -> str:
-        return f", decision {row['timing']['median_ms']['total']:.1f} ms" if timed else ""
-
-    ref = {row["label"]: row for row in rows}[reference]
-    success = ref["success"]["overall"]
-    head = f"{reference}: {pct(success['rate'])}% ({success['successes']}/{success['n']}){decision(ref)}"
-    adjusted = _ablation_family(table)
-    others = [
-        f"{row['label']}: "
-        f"{versus_text(row['vs_reference']['overall'], reference, adjusted[row['label']], len(adjusted))}"
-        f"{decision(row)}"
-        for row in rows
-        if row["label"] in adjusted
-    ]
-    return "; ".join([head, *others]) + _shortened_clause(rows, main_steps) + "."
-
-
-def main_training_steps(run: RunDir, table: dict[str, Any]) -> dict[str, int]:
-    """Training steps of each stage's main checkpoint: the table's own row for it, else its sidecar on disk."""
-    steps = {row["checkpoint"]: row["training_steps"] for row in table["rows"] if "-" not in row["checkpoint"]}
-    for stage in {_stage_of(row["checkpoint"]) for row in table["rows"]} - set(steps):
-        sidecar = valid_sidecar(run.checkpoint(stage))
-        if sidecar is not None:
-            steps[stage] = int(sidecar["metadata"]["steps"])
-    return steps
-
-
-def ablation_table(table: dict[str, Any], provenance: dict[str, Any], main_steps: dict[str, int]) -> TableBlock:
-    """One ablation table of ``probes/ablate.json``: a row per cell, each against the reference row."""
-    timing = any("timing" in row for row in table["rows"])
-    times = ["decision (ms)", "proposal (ms)"] if timing else []
-    headers = ["variant", *table["columns"], "checkpoint", "S", *times, "success (%)", "vs reference (points)"]
-    caption = _ablation_caption(table, timing, provenance)
-    return TableBlock(headers, _ablation_rows(table, timing), caption, ablation_reading(table, main_steps))
-
-
-def ablation_sections(report: Report) -> None:
-    data = load_probe(report.run, "ablate")
-    path = report.run.probe_result("ablate")
-    for name in ABLATIONS:
-        report.add(Heading(ABLATION_HEADINGS[name]))
-        command = f"{_probe_command(report.run, 'ablate')} --tables {name}"
-        with reading([path], "ablation result", command):
-            table = (data or {}).get("tables", {}).get(name)
-            if table is None:
-                report.add(Missing(f"ablation table {name!r}", command))
-                continue
-            report.add(ablation_table(table, data["provenance"], main_training_steps(report.run, table)))
 
 
 ROBUSTNESS_HEADERS = [
