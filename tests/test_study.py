@@ -220,7 +220,7 @@ def test_the_scale_defaults_to_the_demo_evaluation_then_demo_json(studied, tiny_
 
 
 def test_a_resumed_study_keeps_the_fraction_its_budget_chose():
-    from probes.study import _kept_fraction
+    from probes.study_plan import _kept_fraction
 
     settings = StudySettings()
     before = {"settings": json.loads(json_text(asdict(settings))), "training": {"fraction": 0.42}}
