@@ -2,7 +2,7 @@
 
 :func:`drift_section` appends to a :class:`reports.build.Report` the way the sections of
 :mod:`reports.build` do: a heading, a one-line reading computed from the numbers
-(:func:`probes.drift.reading_line`), one table per category (a row per representation: cosine,
+(:func:`probes.drift_table.reading_line`), one table per category (a row per representation: cosine,
 L1 and relative L1 of the clean -> perturbed change, the robot+objects activation mass clean and
 perturbed, the imagination error from clean and perturbed features with the copy-current
 baseline; for language a row per held-out phrasing), each with its own reading
@@ -16,7 +16,8 @@ from __future__ import annotations
 from typing import Any
 
 from eva_lab.stats import interval_text
-from probes.drift import LABELS, reading_line
+from probes.drift_plan import LABELS
+from probes.drift_table import reading_line
 from reports.build import (
     Heading,
     Missing,

@@ -13,7 +13,7 @@ import torch  # noqa: E402
 from rich.console import Console  # noqa: E402
 
 from eva_lab.envs.perturb import CATEGORIES, PHYSICAL, VISUAL  # noqa: E402
-from probes import drift  # noqa: E402
+from probes import drift, drift_measure, drift_plan, drift_render, drift_table  # noqa: E402
 from reports.build import FigureBlock, Heading, Missing, Paragraph, Report, TableBlock  # noqa: E402
 from reports.drift import category_reading, drift_section  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
@@ -41,15 +41,15 @@ def measured(tiny_run, tmp_path_factory):
 
 def test_token_drift_is_exact_for_identical_tokens_and_scale_free_in_cosine():
     a = torch.randn(3, 5, 7)
-    same = drift.token_drift(a, a.clone())
+    same = drift_measure.token_drift(a, a.clone())
     assert np.all(same["cosine"] == 1.0) and np.all(same["l1"] == 0.0) and np.all(same["relative_l1"] == 0.0)
-    scaled = drift.token_drift(a, 3.0 * a)
+    scaled = drift_measure.token_drift(a, 3.0 * a)
     np.testing.assert_allclose(scaled["cosine"], 1.0, atol=1e-12)
     np.testing.assert_allclose(scaled["relative_l1"], 2.0, rtol=1e-6)  # 3a is rounded to float32
-    np.testing.assert_allclose(drift.token_drift(a, -a)["cosine"], -1.0, atol=1e-12)
+    np.testing.assert_allclose(drift_measure.token_drift(a, -a)["cosine"], -1.0, atol=1e-12)
     b = torch.randn(3, 5, 7)
     expected = torch.nn.functional.cosine_similarity(a.double().flatten(1), b.double().flatten(1)).numpy()
-    np.testing.assert_allclose(drift.token_drift(a, b)["cosine"], expected, atol=1e-12)
+    np.testing.assert_allclose(drift_measure.token_drift(a, b)["cosine"], expected, atol=1e-12)
 
 
 def test_drift_writes_every_category_and_every_representation(measured):
@@ -67,13 +67,13 @@ def test_drift_writes_every_category_and_every_representation(measured):
             assert c["text"]["cosine"]["n"] == c["samples"] == sum(v["at_level"] for v in c["text"]["variants"]) > 0
             assert all(v["variant"] != v["training"] and v["cosine"] < 1.0 for v in c["text"]["variants"])
             continue
-        assert list(c["representations"]) == list(drift.REPRESENTATIONS) == list(c["localisation"])
+        assert list(c["representations"]) == list(drift_plan.REPRESENTATIONS) == list(c["localisation"])
         for stats in c["representations"].values():
             assert set(stats) == {"cosine", "l1", "relative_l1"}
             assert stats["cosine"]["low"] <= stats["cosine"]["mean"] <= stats["cosine"]["high"]
             assert stats["cosine"]["n"] == c["samples"] == FRAMES
         if c["category"] in VISUAL:
-            assert list(c["imagination"]) == list(drift.WORLD_MODELS)
+            assert list(c["imagination"]) == list(drift_plan.WORLD_MODELS)
             assert c["checks"]["clean_render_equals_plain_env"] is True
             assert c["representations"]["raw"]["cosine"]["mean"] < 1.0  # the perturbation changed the pixels
             row = c["imagination"]["stage2"]
@@ -84,7 +84,10 @@ def test_drift_writes_every_category_and_every_representation(measured):
 
 
 def test_clean_against_clean_gives_exactly_zero_drift(tiny_run, tmp_path, monkeypatch):
-    monkeypatch.setattr(drift, "perturbed_env", lambda task, res, p: Unperturbed(drift.make_env(task, res), p))
+    def unperturbed(task, resolution, perturbation):
+        return Unperturbed(drift_render.make_env(task, resolution), perturbation)
+
+    monkeypatch.setattr(drift_render, "perturbed_env", unperturbed)
     run = private_copy(tiny_run, tmp_path / "run")
     result, _ = drift.run_probe(run, categories=("light", "robot"), frames=3)
     for category in result.categories:
@@ -101,15 +104,15 @@ def test_clean_against_clean_gives_exactly_zero_drift(tiny_run, tmp_path, monkey
 def test_the_table_and_the_reading_come_from_the_numbers(measured):
     _, result, _ = measured
     console = Console(record=True, width=200)
-    console.print(drift.drift_table(result))
+    console.print(drift_table.drift_table(result))
     text = console.export_text()
     assert all(c.perturbation in text for c in result.categories)
     worst = min(
         (c for c in result.categories if c.representations), key=lambda c: c.representations["raw"]["cosine"]["mean"]
     )
-    line = drift.reading_line(result.categories)
+    line = drift_table.reading_line(result.categories)
     assert f"under {worst.perturbation} (cos {worst.representations['raw']['cosine']['mean']:.4f})" in line
-    assert line == drift.reading_line(json.loads(json.dumps([vars(c) for c in result.categories])))
+    assert line == drift_table.reading_line(json.loads(json.dumps([vars(c) for c in result.categories])))
 
 
 def test_the_report_section_has_a_table_per_category_the_figure_and_the_reading(measured):
@@ -122,7 +125,7 @@ def test_the_report_section_has_a_table_per_category_the_figure_and_the_reading(
     assert kinds[0] is Heading and kinds.count(TableBlock) == len(CATEGORIES) and kinds.count(FigureBlock) == 1
     assert report.missing == []
     paragraph = next(b for b in report.blocks if isinstance(b, Paragraph))
-    assert paragraph.text == f"Reading: {drift.reading_line(result.categories)}"
+    assert paragraph.text == f"Reading: {drift_table.reading_line(result.categories)}"
     tables = [b for b in report.blocks if isinstance(b, TableBlock)]
     assert [t.rows[0][0] for t in tables if t.headers[0] == "representation"] == ["raw features"] * (
         len(CATEGORIES) - 1
@@ -148,8 +151,8 @@ def test_the_stored_frames_are_the_held_out_set_s_states(tiny_run):
     from eva_lab.data.demos import DemoFile
     from eva_lab.run import RunDir
 
-    plan = drift.plan_probe(tiny_run, ("light",), 1, 2, "stage1", "stage2", 0)
-    frames, _ = drift.stored_frames(plan)
+    plan = drift_plan.plan_probe(tiny_run, ("light",), 1, 2, "stage1", "stage2", 0)
+    frames, _ = drift_render.stored_frames(plan)
     with DemoFile(RunDir(tiny_run).heldout.demos) as demos:
         for frame in frames:
             demo = demos.read(frame.ref.demo_key, images=False)
