@@ -13,9 +13,10 @@ import torch  # noqa: E402
 
 from eva_lab.agent import EvaAgent  # noqa: E402
 from eva_lab.run import RunDir  # noqa: E402
-from probes import dream  # noqa: E402
+from probes import dream, dream_chain, dream_measure  # noqa: E402
 from reports.build import FigureBlock, Missing, Report, TableBlock  # noqa: E402
 from reports.dream import dream_section  # noqa: E402
+from reports.dream_table import dream_reading  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
 
 CHAINS, MAX_STEPS = 2, 24
@@ -30,7 +31,7 @@ def agent(tiny_run):
 @pytest.fixture(scope="module")
 def trajectory(tiny_run):
     run = RunDir(tiny_run)
-    trajectories, _ = dream.demo_trajectories(run, run.config())
+    trajectories, _ = dream_chain.demo_trajectories(run, run.config())
     return trajectories[0]
 
 
@@ -45,14 +46,14 @@ def measured(tiny_run, tmp_path_factory):
 
 def test_chaining_one_chunk_equals_the_one_chunk_imagination(agent, trajectory):
     features, chunk = trajectory.features[0], trajectory.chunks[0]
-    (chained,) = dream.dream_chain(agent, features, [chunk])
+    (chained,) = dream_chain.dream_chain(agent, features, [chunk])
     assert torch.equal(chained, agent.imagine_prefix(features, [chunk], agent.horizon)[0])
     assert not torch.equal(chained, features)
 
 
 def test_a_chain_of_two_imagines_the_second_chunk_from_the_first_output(agent, trajectory):
     features, (first, second) = trajectory.features[0], trajectory.chunks[:2]
-    out = dream.dream_chain(agent, features, [first, second])
+    out = dream_chain.dream_chain(agent, features, [first, second])
     assert len(out) == 2 and out[1].shape == features.shape
     assert torch.equal(out[1], agent.imagine_prefix(out[0], [second], agent.horizon)[0])
     # the second link starts from the imagination, not from the frame that really followed
@@ -61,23 +62,23 @@ def test_a_chain_of_two_imagines_the_second_chunk_from_the_first_output(agent, t
 
 def test_dream_chain_refuses_bad_input(agent, trajectory):
     with pytest.raises(ValueError, match="non-empty list"):
-        dream.dream_chain(agent, trajectory.features[0], [])
+        dream_chain.dream_chain(agent, trajectory.features[0], [])
     with pytest.raises(ValueError, match="chunk must have shape"):
-        dream.dream_chain(agent, trajectory.features[0], [trajectory.chunks[0][:3]])
+        dream_chain.dream_chain(agent, trajectory.features[0], [trajectory.chunks[0][:3]])
     with pytest.raises(ValueError, match="features must be"):
-        dream.dream_chain(agent, trajectory.features[:2], [trajectory.chunks[0]])
+        dream_chain.dream_chain(agent, trajectory.features[:2], [trajectory.chunks[0]])
 
 
 def test_the_probe_scores_each_chain_link_against_the_frame_that_followed(tiny_run, trajectory):
     plan = dream.plan_probe(tiny_run, "stage3", CHAINS, None, 0, 8, None, 0)
-    samples = dream.Samples()
-    dream.measure_trajectory(plan, trajectory, 0, samples, strip=False)
+    samples = dream_measure.Samples()
+    dream_measure.measure_trajectory(plan, trajectory, 0, samples, strip=False)
     horizon, points = plan.config.action.horizon, trajectory.points
     assert trajectory.features.shape[0] == points >= CHAINS + 1 and trajectory.chunks.shape[1] == horizon
     expected = [(p, r) for r in range(1, CHAINS + 1) for p in range(points - 1) if p + r < points]
     assert list(zip(samples.start, samples.r)) == expected
     # the first start's r = 2 value is the two-chunk dream against the features two chunks on
-    chained = dream.dream_chain(plan.agent, trajectory.features[0], list(trajectory.chunks[:2]))
+    chained = dream_chain.dream_chain(plan.agent, trajectory.features[0], list(trajectory.chunks[:2]))
     at = expected.index((0, 2))
     target = trajectory.features[2]
     np.testing.assert_allclose(
@@ -95,19 +96,19 @@ def test_run_probe_writes_rows_for_demos_and_rollouts_and_both_figures(measured)
         assert (run / "probes" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert data["frames"]["source"].startswith("held-out demonstrations (heldout/")
     assert [e["points"] for e in data["rollouts"]["episodes"]] == [MAX_STEPS // data["horizon"] + 1]
-    for source in dream.SOURCES:
+    for source in dream_chain.SOURCES:
         rows = [row for row in data["rows"] if row["source"] == source]
         assert [row["r"] for row in rows] == list(range(1, CHAINS + 1))
         assert all(a["chains"] >= b["chains"] for a, b in zip(rows, rows[1:]))
         for row in rows:
             assert row["steps_ahead"] == row["r"] * data["horizon"]
-            for metric in dream.METRICS:
+            for metric in dream_measure.METRICS:
                 stats = row[metric] if metric != "ssim" else row["ssim"]
                 assert all(s["low"] <= s["mean"] <= s["high"] and s["n"] == row["episodes"] for s in stats.values())
                 change = row["dream_minus_copy"][metric]
                 gap = stats["dream"]["mean"] - stats["copy_current"]["mean"]
                 assert change["mean"] == pytest.approx(gap, abs=1e-9)
-            assert set(row["ssim"]) == set(dream.SSIM_CONDITIONS)
+            assert set(row["ssim"]) == set(dream_measure.SSIM_CONDITIONS)
     assert result.to_dict()["rows"] == data["rows"]
 
 
@@ -139,14 +140,14 @@ def _row(source: str, r: int, low: float, high: float, n: int = 5) -> dict:
 
 def test_reading_follows_the_paired_intervals():
     data = {"rows": [_row("demos", 1, -0.3, -0.1), _row("demos", 2, -0.2, -0.05), _row("demos", 3, -0.1, 0.1)]}
-    text = dream.dream_reading(data)
+    text = dream_reading(data)
     assert "up to r = 2" in text and "at r = 3 it is not distinguishable at n = 5" in text
     data["rows"].append(_row("rollouts", 1, 0.1, 0.2, n=3))
-    text = dream.dream_reading(data)
+    text = dream_reading(data)
     assert "closed-loop rollouts" in text and "already at r = 1 it is above copy-current" in text
-    everywhere = dream.dream_reading({"rows": [_row("demos", 1, -0.3, -0.1), _row("demos", 2, -0.3, -0.2)]})
+    everywhere = dream_reading({"rows": [_row("demos", 1, -0.3, -0.1), _row("demos", 2, -0.3, -0.2)]})
     assert "at every r = 1..2" in everywhere and "not distinguishable" not in everywhere
-    assert "no verdict" in dream.dream_reading({"rows": [_row("demos", 1, -0.3, -0.3, n=1)]})
+    assert "no verdict" in dream_reading({"rows": [_row("demos", 1, -0.3, -0.3, n=1)]})
 
 
 def test_bad_arguments_are_refused_before_any_work(tiny_run):
@@ -194,7 +195,7 @@ def test_a_dream_chains_the_policys_own_proposals_as_dream_chain_does(agent, dre
 
     rollout, _, _, observation, instruction = dreamed
     assert [d.r for d in rollout.rounds] == list(range(1, ROUNDS + 1))
-    chained = dream.dream_chain(agent, rollout.start, rollout.chunks)
+    chained = dream_chain.dream_chain(agent, rollout.start, rollout.chunks)
     assert all(torch.equal(ours, theirs) for ours, theirs in zip((d.dreamed for d in rollout.rounds), chained))
     torch.testing.assert_close(rollout.start, agent.encode_observation(observation).features)
     # round r's chunk is the proposal from the last dream (round 1: from I_t) under round r's noise
