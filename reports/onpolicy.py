@@ -32,7 +32,6 @@ from __future__ import annotations
 from typing import Any
 
 from eva_lab.stats import PAIRED, holm_family, interval_text
-from probes.exposure import MOTIONS, _stated
 from probes.onpolicy import BUDGETS_S, PART_OF_TABLE
 from reports.build import (
     Heading,
@@ -48,6 +47,7 @@ from reports.build import (
     reading,
     versus_text,
 )
+from reports.exposure_tables import MOTIONS, stated
 
 TITLE = "The refiner's training distribution: on-policy data, grounded futures, the world model on visited states"
 
@@ -170,10 +170,10 @@ def exposure_reading(table: dict[str, Any]) -> str:
     """The refined chunk's exposure gap and the visited gain of each refiner."""
     offline, onpolicy = table["rows"]
     return (
-        _stated(offline["gap"]["refined_l1"], "The offline refiner's exposure gap (visited - demonstration refined "
-                "masked L1)", 4, sign=True)
+        stated(offline["gap"]["refined_l1"], "The offline refiner's exposure gap (visited - demonstration refined "
+               "masked L1)", 4, sign=True)
         + "; "
-        + _stated(onpolicy["gap"]["refined_l1"], "with on-policy data it", 4, sign=True)
+        + stated(onpolicy["gap"]["refined_l1"], "with on-policy data it", 4, sign=True)
         + f". On visited states the refinement gain is {interval_text(offline['visited']['gain'], 4, sign=True)} "
         f"offline and {interval_text(onpolicy['visited']['gain'], 4, sign=True)} with on-policy data."
     )  # fmt: skip
@@ -292,15 +292,15 @@ def world_model_reading(table: dict[str, Any]) -> str:
         f"imagination error is {interval_text(new['imagination_error'], 4)} against "
         f"{interval_text(own['imagination_error'], 4)} with Stage 2's (copy-current "
         f"{interval_text(own['copy_error'], 4)}): "
-        + _stated(change["imagination_error"], "the paired change", 4, sign=True)
+        + stated(change["imagination_error"], "the paired change", 4, sign=True)
     )
     halves = [
-        f"on {m} states " + _stated(change["motion"][m]["imagination_error"], "the change", 4, sign=True)
+        f"on {m} states " + stated(change["motion"][m]["imagination_error"], "the change", 4, sign=True)
         + f" (copy-current {interval_text(own['motion'][m]['copy_error'], 4)})"
         for m in ("still", "moved")
         if change["motion"][m] is not None
     ]  # fmt: skip
-    gain = _stated(change["gain"], "the refinement gain's paired change", 4, sign=True)
+    gain = stated(change["gain"], "the refinement gain's paired change", 4, sign=True)
     closed = (
         f"In closed loop, imagining with it: {_points(difference['paired_success'], 'Stage 3')}; the refiner "
         f"fine-tuned with it: {_points(retrained['success']['vs'].get('control'), 'the control')} and "

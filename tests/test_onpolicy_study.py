@@ -18,7 +18,8 @@ import torch
 from eva_lab.eval.evaluate import FORMAT
 from eva_lab.run import RunDir, atomic_write_json
 from eva_lab.stats import SuccessRate
-from probes import exposure as X
+from probes import exposure_states as XS
+from probes import exposure_stats as XT
 from probes import onpolicy as O
 from reports.build import Heading, Missing, Paragraph, Report, TableBlock
 from reports.onpolicy import (
@@ -68,11 +69,11 @@ def write_eval(run: RunDir, name: str, solved: int, mode: str = "refined", refin
     return f"eval/{file}"
 
 
-def _states(source: str, gains: list[float], displacement: list[float]) -> X.SourceStates:
+def _states(source: str, gains: list[float], displacement: list[float]) -> XS.SourceStates:
     """States whose proposal L1 is 1 and whose refined L1 is 1 - gain; imagination error 1, copy-current 0."""
     n = len(gains)
     proposal = torch.ones(n, 2, 1)
-    return X.SourceStates(
+    return XS.SourceStates(
         source, ["reach-v3"] * n, [f"{source}{i % 2}" for i in range(n)], proposal,
         proposal - torch.tensor(gains, dtype=torch.float32)[:, None, None], torch.zeros(n, 2, 1),
         torch.ones(n, 2, dtype=torch.bool), torch.ones(n, 3, 1), torch.zeros(n, 3, 1), torch.zeros(n, 3, 1),
@@ -88,11 +89,11 @@ def exposure_result(visited_gain: float, imagine_with: str = "") -> dict:
     """
     demo = _states("demonstration", [0.3] * 4, [0.1] * 4)
     visited = _states("visited", [visited_gain] * 4, [0.0, 0.0, 0.1, 0.1])
-    scale = {"decisions": 9, "visited": 4, "frames": 4, "moved_threshold_m": X.MOVED_THRESHOLD_M}
-    result = {"rows": X.exposure_table(demo, visited, 0), "paired": None, "settings": scale}
+    scale = {"decisions": 9, "visited": 4, "frames": 4, "moved_threshold_m": XT.MOVED_THRESHOLD_M}
+    result = {"rows": XT.exposure_table(demo, visited, 0), "paired": None, "settings": scale}
     if imagine_with:
         imagined = torch.tensor([0.5, 0.5, 2.0, 2.0])[:, None, None].expand(4, 3, 1)
-        rows = X.paired_table((demo, visited), (demo, replace(visited, imagined=imagined)), 0)
+        rows = XT.paired_table((demo, visited), (demo, replace(visited, imagined=imagined)), 0)
         result["paired"] = {"imagine_with": imagine_with, "rows": rows}
     return result | {"settings": scale | {"imagine_with": imagine_with or None}}
 
