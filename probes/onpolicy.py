@@ -47,471 +47,49 @@ at most the units in progress. The study engine (:mod:`probes.engine`) marks, re
 units -- in this process in plan order, or as Ray tasks with ``--ray`` -- and shows them on a bar with an
 ETA (:func:`probes.engine.eta_s`, from the run's own cost rates).
 
-The tables (:func:`build_tables`) hold numbers only; ``reports.onpolicy`` formats them with their
-readings. The unit kinds' real work is :class:`Library`; a caller (a test) may pass another
-:class:`Work`.
+The plan -- settings, parts, checkpoints, :data:`FINETUNE_FRACTION`, units, estimates -- is
+:mod:`probes.onpolicy_plan`; the unit kinds' real work is :class:`probes.onpolicy_work.Library` (a
+caller, a test, may pass another :class:`probes.onpolicy_work.Work`); the tables
+(:mod:`probes.onpolicy_tables`) hold numbers only, and ``reports.onpolicy`` formats them with their
+readings.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from eva_lab.config import EvaConfig
-from eva_lab.eval.evaluate import EvalRequest, check_request, plan_evaluation, run_evaluation
+from eva_lab.eval.evaluate import check_request
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.run import RunDir
-from eva_lab.validate import (
-    choice,
-    device,
-    flag,
-    is_number,
-    non_negative_int,
-    optional_positive_int,
-    path_component,
-    positive_int,
-    probability,
-)
 from probes import engine
-from probes.ablate import MAIN_CHECKPOINTS, Cell, checkpoint_sidecar, scaled_steps
+from probes.ablate import MAIN_CHECKPOINTS, Cell, checkpoint_sidecar
 from probes.common import open_run, provenance
-from probes.engine import Status, clock
-from probes.study import (
-    Costs,
-    Scale,
-    StudySettings,
-    measure_costs,
-    resolve_scale,
-    seconds_per_step,
-    training_done,
+from probes.engine import clock
+from probes.onpolicy_plan import (
+    BUDGET_PARTS,
+    BUDGETS_S,
+    KINDS,
+    OFFLINE,
+    PARTS,
+    PROBE,
+    VARIANTS,
+    OnPolicyPlan,
+    OnPolicySettings,
+    Unit,
+    outline,
+    unit_seconds,
+    variant_steps,
 )
-
-PROBE = "onpolicy"
-"""The study's record: ``probes/onpolicy.json``."""
-
-PARTS = ("onpolicy", "grounded", "world_model")
-"""The study's parts, in the order they run (module docstring)."""
-
-KINDS = ("collect", "encode", "grounded", "train", "eval", "exposure")
-"""The kinds of unit."""
-
-RECORDED_KINDS = ("collect", "encode", "grounded", "exposure")
-"""Kinds whose done-ness is their record in ``probes/onpolicy.json`` (their libraries cache their own outputs)."""
-
-BUDGETS_S = {"onpolicy": 20 * 60.0, "grounded+world_model": 30 * 60.0}
-"""The study's time budgets on this CPU for the demo's tasks, by group of parts."""
-
-BUDGET_PARTS = {"onpolicy": ("onpolicy",), "grounded+world_model": ("grounded", "world_model")}
-"""The parts each budget covers."""
-
-OFFLINE, CONTROL, ONPOLICY = "stage3", "stage3-finetune", "stage3-onpolicy+finetune"
-FUTURE_TRUE, FUTURE_MIX = "stage3-future-true+finetune", "stage3-future-mix+finetune"
-WORLD_MODEL, WM_REFINER = "stage1-onpolicy", "stage3-wm-onpolicy+finetune"
-"""The checkpoints of the study: the paper's refiner, the control and the variants each part trains.
-
-Every Stage 3 variant fine-tunes the paper's refiner (``finetune``, :data:`FINETUNE_FRACTION`); the
-control ``stage3-finetune`` is the same fine-tune on the paper's own data and futures, so a variant's
-paired difference against it is what its data or future changed, not the extra steps."""
-
-GROUNDED_COST = ("frames", "samples", "futures", "seconds", "seconds_by_phase", "seconds_per_future", "machine")
-"""What the study keeps of the grounded futures' ``meta.json`` (their cost)."""
-
-TRAIN_START_S = 10.0
-"""Assumed seconds to start a training (episodes and earlier checkpoints loaded)."""
-
-COLLECT_FACTOR = 1.5
-"""Assumed cost of an on-policy episode against an evaluation episode (expert labels, frames stored)."""
-
-ENCODE_FRAME_S = 0.02
-"""Assumed seconds to encode one stored frame (both views)."""
-
-ORACLE_S = 0.1
-"""Assumed seconds per true future (H simulator steps, one render, one encoding)."""
-
-EXPERT_S = 0.02
-"""Assumed seconds per expert label (H scripted steps in a branch, no render)."""
-
-FINETUNE_FRACTION = 0.25
-"""Share of its stage's main steps (times ``training_fraction``) that every variant trains for.
-
-Every variant is a fine-tune: ``stage1-onpolicy`` of Stage 2's trained world model, the Stage 3
-variants and the control of the trained ``stage3`` refiner (``finetune``). Fine-tuning what the
-paper trained, rather than learning from scratch, lets the whole study fit its budgets
-(:data:`BUDGETS_S`; from scratch the grounded-future and world-model parts took 37.6 min of their 30 here)
-while the control keeps the comparison fair. Recorded in the study's ``settings``
-(``finetune_fraction``)."""
-
-
-@dataclass(frozen=True)
-class OnPolicySettings:
-    """What to run and at what scale.
-
-    ``checkpoint`` collects the on-policy round (``episodes_per_task`` per task, DAgger mixing
-    ``beta``: the probability that the expert's action is executed, from seed ``seed``);
-    ``samples`` proposal samples per frame get a grounded future; every variant (a fine-tune)
-    trains for :data:`FINETUNE_FRACTION` x ``training_fraction`` x its stage's main steps;
-    ``validation`` adds the validation starts to the on-policy part. ``eval_episodes_per_task``,
-    ``execute``, ``max_steps`` and ``workers`` default to the demo's evaluation
-    (:func:`probes.study.resolve_scale`); ``frames`` and ``visited`` are the exposure probe's
-    states per source.
-    """
-
-    checkpoint: str = "stage3"
-    episodes_per_task: int = 20
-    beta: float = 0.5
-    samples: int = 1
-    training_fraction: float = 1.0
-    validation: bool = True
-    parts: tuple[str, ...] = PARTS
-    eval_episodes_per_task: int | None = None
-    execute: int | None = None
-    max_steps: int | None = None
-    workers: int | None = None
-    device: str = "cpu"
-    frames: int = 200
-    visited: int = 200
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        path_component("checkpoint", self.checkpoint, "a checkpoint name")
-        positive_int("episodes_per_task", self.episodes_per_task)
-        probability("beta", self.beta)
-        positive_int("samples", self.samples)
-        fraction = self.training_fraction
-        if not (is_number(fraction) and 0.0 < fraction <= 1.0):
-            raise ValueError(f"training_fraction must be a number in (0, 1] (1 = the main steps), got {fraction!r}")
-        flag("validation", self.validation)
-        if isinstance(self.parts, str) or not self.parts:
-            raise ValueError(f"parts must name at least one of {list(PARTS)}, got {self.parts!r}")
-        for part in self.parts:
-            choice("part", part, PARTS)
-        object.__setattr__(self, "parts", tuple(p for p in PARTS if p in self.parts))
-        for name in ("eval_episodes_per_task", "execute", "max_steps", "workers"):
-            optional_positive_int(name, getattr(self, name), "the demo evaluation's")
-        device("device", self.device)
-        positive_int("frames", self.frames)
-        positive_int("visited", self.visited)
-        non_negative_int("seed", self.seed)
-
-
-# -- the plan ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Unit:
-    """One unit of work of ``part``: ``kind`` on ``checkpoint`` (train: for ``steps`` steps; eval: in ``mode`` on
-    ``split`` with the refiner reading ``future``; eval and exposure: imagining with ``imagine_with``).
-
-    ``after`` names the units whose output it reads; ``done`` whether its work was on disk when planned.
-    """
-
-    id: str
-    part: str
-    kind: str
-    checkpoint: str = ""
-    steps: int = 0
-    mode: str = "refined"
-    split: str = "test"
-    future: str = "imagined"
-    imagine_with: str = ""
-    after: tuple[str, ...] = ()
-    estimate_s: float = 0.0
-    done: bool = False
-    note: str = ""
-
-    @property
-    def cell(self) -> Cell:
-        """The unit as a :class:`probes.ablate.Cell` (its checkpoint's stage and variant)."""
-        return Cell(self.id, self.checkpoint, self.mode, None, {}, self.imagine_with)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()} | {
-            "done_when_planned": self.done
-        }
-
-
-def eval_id(checkpoint: str, mode: str, split: str, future: str = "imagined", imagine_with: str = "") -> str:
-    """``eval stage3 refined test`` (+ ``future-oracle``, ``wm-stage1-onpolicy``): an evaluation unit's id."""
-    extra = (f" future-{future}" if future != "imagined" else "") + (f" wm-{imagine_with}" if imagine_with else "")
-    return f"eval {checkpoint} {mode}{extra} {split}"
-
-
-def exposure_id(checkpoint: str, imagine_with: str = "") -> str:
-    return f"exposure {checkpoint}" + (f" wm-{imagine_with}" if imagine_with else "")
-
-
-COLLECT, ENCODE, GROUND = "collect onpolicy", "encode onpolicy", "grounded futures"
-
-
-def _train(part: str, checkpoint: str, after: Sequence[str], steps: dict[str, int]) -> Unit:
-    return Unit(f"train {checkpoint}", part, "train", checkpoint, steps[checkpoint], after=tuple(after))
-
-
-def _eval(part: str, checkpoint: str, mode: str = "refined", split: str = "test", **options: str) -> Unit:
-    after = [f"train {c}" for c in (checkpoint, options.get("imagine_with", "")) if "-" in c]
-    return Unit(eval_id(checkpoint, mode, split, **options), part, "eval", checkpoint, mode=mode, split=split,
-                after=tuple(after), **options)  # fmt: skip
-
-
-def _exposure(part: str, checkpoint: str, imagine_with: str = "") -> Unit:
-    """An exposure unit; with ``imagine_with`` the paired re-decision of the plain unit's (cached) states."""
-    after = tuple(f"train {c}" for c in (checkpoint, imagine_with) if "-" in c)
-    after += (exposure_id(checkpoint),) if imagine_with else ()
-    return Unit(exposure_id(checkpoint, imagine_with), part, "exposure", checkpoint, imagine_with=imagine_with,
-                after=after)  # fmt: skip
-
-
-def _data(part: str) -> list[Unit]:
-    return [Unit(COLLECT, part, "collect"), Unit(ENCODE, part, "encode", after=(COLLECT,))]
-
-
-def _references(part: str) -> list[Unit]:
-    """The Stage 2 proposal and the offline Stage 3 on the test starts: every table's references."""
-    return [_eval(part, OFFLINE, "proposal"), _eval(part, OFFLINE)]
-
-
-def part_units(part: str, settings: OnPolicySettings, steps: dict[str, int]) -> list[Unit]:
-    """The units of ``part`` in execution order (units shared with an earlier part included; deduplicated later)."""
-    control = _train(part, CONTROL, [], steps)
-    if part == "onpolicy":
-        splits = ("test", "validation") if settings.validation else ("test",)
-        rows = ((OFFLINE, "proposal"), (OFFLINE, "refined"), (CONTROL, "refined"), (ONPOLICY, "refined"))
-        evals = [_eval(part, c, m, s) for s in splits for c, m in rows]
-        return [*_data(part), control, _train(part, ONPOLICY, [ENCODE], steps), *evals,
-                _exposure(part, OFFLINE), _exposure(part, ONPOLICY)]  # fmt: skip
-    if part == "grounded":
-        trained = [_train(part, c, [GROUND], steps) for c in (FUTURE_TRUE, FUTURE_MIX)]
-        grid = [_eval(part, c, future=f) for c in (CONTROL, FUTURE_TRUE, FUTURE_MIX) for f in ("imagined", "oracle")]
-        return [Unit(GROUND, part, "grounded"), control, *trained, *_references(part), *grid]
-    return [
-        *_data(part),
-        _train(part, WORLD_MODEL, [ENCODE], steps),
-        *_references(part),
-        _exposure(part, OFFLINE),
-        _exposure(part, OFFLINE, WORLD_MODEL),
-        _eval(part, OFFLINE, imagine_with=WORLD_MODEL),
-        control,
-        _eval(part, CONTROL),
-        _train(part, WM_REFINER, [f"train {WORLD_MODEL}"], steps),
-        _eval(part, WM_REFINER),
-        _exposure(part, WM_REFINER),
-    ]
-
-
-def outline(settings: OnPolicySettings, steps: dict[str, int]) -> list[Unit]:
-    """Every unit of the whole study, in order, each once: in the first selected part that needs it, else the first
-    part (so a selected part runs everything it reads, and the record always describes the whole study)."""
-    units: dict[str, Unit] = {}
-    for part in PARTS:
-        for unit in part_units(part, settings, steps):
-            first = units.setdefault(unit.id, unit)
-            if part in settings.parts and first.part not in settings.parts:
-                units[unit.id] = replace(first, part=part)
-    return list(units.values())
-
-
-@dataclass(frozen=True)
-class OnPolicyPlan:
-    """Every unit of the study in execution order, with the scale, the cost rates and the main checkpoints."""
-
-    run: RunDir
-    config: EvaConfig
-    settings: OnPolicySettings
-    scale: Scale
-    costs: Costs
-    sidecars: dict[str, dict[str, Any]]
-    """The verified sidecars of the main checkpoints and of the collecting one."""
-    steps: dict[str, int]
-    """Training steps of every variant."""
-    tasks: int
-    """The run's tasks (those of its demonstrations)."""
-    units: tuple[Unit, ...]
-    found: dict[str, dict[str, Any] | None] = field(default_factory=dict)
-    """The result of every unit found done when planned (an evaluation's file, a record's result)."""
-
-    @property
-    def pending(self) -> list[Unit]:
-        """The units this call runs: not done, of a selected part, in order."""
-        return [unit for unit in self.units if not unit.done and unit.part in self.settings.parts]
-
-    def eval_request(self, unit: Unit) -> EvalRequest:
-        """The evaluation of an ``eval`` unit at the study's scale (the checkpoint's own Euler steps)."""
-        settings = replace(self.scale.settings, split=unit.split)
-        return replace(settings.request(unit.cell, None), future=unit.future)
-
-    def identity(self, unit: Unit) -> dict[str, Any]:
-        """What makes a recorded unit the same work: the settings it reads and the main checkpoints' saves."""
-        s, scale = self.settings, self.scale.settings
-        reads = {
-            "collect": {"checkpoint": s.checkpoint, "episodes_per_task": s.episodes_per_task, "beta": s.beta,
-                        "seed": s.seed, "execute": scale.execute, "max_steps": scale.max_steps},
-            "grounded": {"samples": s.samples},
-            "exposure": {"checkpoint": unit.checkpoint, "imagine_with": unit.imagine_with, "frames": s.frames,
-                         "visited": s.visited, "seed": s.seed, "episodes_per_task": scale.episodes_per_task,
-                         "max_steps": scale.max_steps},
-        }  # fmt: skip
-        kind = "collect" if unit.kind == "encode" else unit.kind
-        saves = {name: sidecar.get("checkpoint_id") for name, sidecar in sorted(self.sidecars.items())}
-        return {"kind": unit.kind, **reads.get(kind, {}), "saves": saves}
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "settings": asdict(self.settings) | {"finetune_fraction": FINETUNE_FRACTION},
-            "evaluation": {**self.scale.settings.to_dict(), "chosen": self.scale.source},
-            "costs": asdict(self.costs),
-            "training_steps": self.steps,
-            "plan": [unit.to_dict() for unit in self.units],
-            "estimate_s": {
-                "all": sum(u.estimate_s for u in self.units),
-                "pending": sum(u.estimate_s for u in self.pending),
-            },
-        }
-
-
-class Work(Protocol):
-    """What each kind of unit does: whether it is done (``record``: its entry in an earlier ``onpolicy.json``)
-    and doing it (``restart``: a training's data changed, start it over)."""
-
-    def status(self, plan: OnPolicyPlan, unit: Unit, record: dict[str, Any]) -> Status: ...
-
-    def run(self, plan: OnPolicyPlan, unit: Unit, restart: bool, progress: bool) -> dict[str, Any] | None: ...
-
-
-def _relative(run: RunDir, path: Path) -> str:
-    return str(Path(path).relative_to(run.root))
-
-
-def _measured_saves(run: RunDir, result: dict[str, Any]) -> bool:
-    """Whether an exposure result was measured with the checkpoint saves now on disk."""
-    recorded = result.get("provenance", {}).get("checkpoints", {})
-    return bool(recorded) and all(
-        entry.get("checkpoint_id") is not None
-        and entry.get("checkpoint_id") == (valid_sidecar(run.checkpoint(name)) or {}).get("checkpoint_id")
-        for name, entry in recorded.items()
-    )
-
-
-class Library:
-    """The real work: the on-policy, grounded-future, training, evaluation and exposure libraries."""
-
-    def status(self, plan: OnPolicyPlan, unit: Unit, record: dict[str, Any]) -> Status:
-        run = plan.run
-        if unit.kind == "train":
-            done, note = training_done(run, unit)
-            return Status(done, note, self._trained(run, unit) if done else None)
-        if unit.kind == "eval":
-            evaluation = plan_evaluation(run, plan.eval_request(unit))
-            if evaluation.existing is not None:
-                return Status(True, "reused", {"file": _relative(run, evaluation.path)})
-            resumes = f"resumes {evaluation.resumed_episodes} finished episodes" if evaluation.finished else ""
-            return Status(False, resumes)
-        same = record.get("status") in ("ran", "skipped") and record.get("identity") == plan.identity(unit)
-        result = record.get("result")
-        if same and unit.kind == "collect":
-            same = run.onpolicy.demos.is_file()
-        if same and unit.kind == "exposure":
-            same = isinstance(result, dict) and _measured_saves(run, result)
-        return Status(True, "recorded as done", result) if same else Status(False)
-
-    @staticmethod
-    def _trained(run: RunDir, unit: Unit) -> dict[str, Any]:
-        sidecar = checkpoint_sidecar(run, unit.checkpoint)
-        return {"steps": sidecar["metadata"]["steps"], "checkpoint_id": sidecar.get("checkpoint_id")}
-
-    def run(self, plan: OnPolicyPlan, unit: Unit, restart: bool, progress: bool) -> dict[str, Any] | None:
-        run, s, scale = plan.run, plan.settings, plan.scale.settings
-        if unit.kind == "collect":
-            from eva_lab.data.onpolicy import collect_onpolicy
-
-            summary = collect_onpolicy(
-                run.root,
-                checkpoint=s.checkpoint,
-                episodes_per_task=s.episodes_per_task,
-                beta=s.beta,
-                seed=s.seed,
-                max_steps=scale.max_steps,
-                execute=scale.execute,
-                workers=min(scale.workers, s.episodes_per_task * plan.tasks),
-                progress=progress,
-            )
-            return summary.to_dict()
-        if unit.kind == "encode":
-            from eva_lab.encoders.cache import encode_features
-
-            encode_features(run.root)
-            return None
-        if unit.kind == "grounded":
-            from eva_lab.train.grounded import ensure_grounded
-
-            meta = ensure_grounded(run.root, samples=s.samples, progress=progress, workers=scale.workers).meta
-            return {key: meta[key] for key in GROUNDED_COST}
-        if unit.kind == "train":
-            from eva_lab.train.pipeline import train_checkpoint
-
-            cell = unit.cell
-            train_checkpoint(
-                run.root,
-                stage=cell.stage,
-                variant=cell.variant,
-                steps=unit.steps,
-                restart=restart,
-                grounded_samples=s.samples,  # the future-* variants read the P proposals the grounded unit cached
-                replace=True,  # the plan announced a finished checkpoint of other steps as replaced
-            )
-            return self._trained(run, unit)
-        if unit.kind == "eval":
-            result = run_evaluation(run, plan.eval_request(unit))
-            return {"file": _relative(run, result.path)}
-        from probes.exposure import measure_exposure
-
-        measured = measure_exposure(
-            run.root,
-            checkpoint=unit.checkpoint,
-            frames=s.frames,
-            visited=s.visited,
-            episodes_per_task=scale.episodes_per_task,
-            max_steps=scale.max_steps,
-            seed=s.seed,
-            progress=progress,
-            imagine_with=unit.imagine_with,
-        )
-        return {key: value for key, value in measured.to_dict().items() if key != "episodes"} | {
-            "episodes": len(measured.episodes)
-        }
-
-
-def _estimate(
-    unit: Unit, plan_costs: Costs, settings: OnPolicySettings, scale: Scale, tasks: int, frames: int
-) -> float:
-    """Seconds the unit is expected to take, from the run's own cost rates (:func:`probes.study.measure_costs`)."""
-    s = scale.settings
-    episode = plan_costs.episode_s
-    if unit.kind == "collect":
-        return COLLECT_FACTOR * episode["refined"] * settings.episodes_per_task * tasks / s.workers
-    if unit.kind == "encode":
-        return ENCODE_FRAME_S * settings.episodes_per_task * tasks * (s.max_steps or 500)
-    if unit.kind == "grounded":
-        return ORACLE_S * frames * settings.samples
-    if unit.kind == "train":
-        return TRAIN_START_S + plan_costs.step_s[unit.cell.stage] * unit.steps
-    if unit.kind == "exposure" and unit.imagine_with:  # re-decides the cached states of the unit it comes after
-        return plan_costs.decision_s * (settings.frames + settings.visited)
-    rollouts = episode[unit.mode] * s.episodes_per_task * tasks
-    if unit.kind == "eval":
-        return rollouts * (2.0 if unit.future == "oracle" else 1.0) / s.workers
-    return rollouts + ORACLE_S * (settings.frames + settings.visited) + EXPERT_S * settings.visited
-
-
-VARIANTS = (CONTROL, ONPOLICY, FUTURE_TRUE, FUTURE_MIX, WORLD_MODEL, WM_REFINER)
-"""The checkpoints the study trains."""
-
-
-def variant_steps(main: dict[str, int], training_fraction: float) -> dict[str, int]:
-    """Training steps of every variant from the main checkpoints' (``stage1``, ``stage3``): a
-    :data:`FINETUNE_FRACTION` x ``training_fraction`` share of its stage's."""
-    share = FINETUNE_FRACTION * training_fraction
-    return {name: scaled_steps(main[name.split("-", 1)[0]], share) for name in VARIANTS}
+from probes.onpolicy_tables import build_tables
+from probes.onpolicy_work import Library, Work
+from probes.study import Scale, StudySettings, measure_costs, resolve_scale, seconds_per_step
+
+DEFAULTS = OnPolicySettings()
+"""The study's settings when a call names none."""
 
 
 def _demo_frames(run: RunDir) -> int:
@@ -550,9 +128,7 @@ def stored_study(run: RunDir) -> dict[str, Any]:
     return engine.stored_study(run, PROBE, "an on-policy study record", "eva-lab probe onpolicy")
 
 
-def plan_onpolicy(
-    run_dir: str | Path, settings: OnPolicySettings = OnPolicySettings(), work: Work | None = None
-) -> OnPolicyPlan:
+def plan_onpolicy(run_dir: str | Path, settings: OnPolicySettings = DEFAULTS, work: Work | None = None) -> OnPolicyPlan:
     """Every unit of the study and which are already done on disk; checks everything, runs nothing."""
     if not isinstance(settings, OnPolicySettings):
         raise ValueError(f"settings must be an OnPolicySettings, got {type(settings).__name__}")
@@ -569,7 +145,7 @@ def plan_onpolicy(
     steps = variant_steps(main, settings.training_fraction)
     frames = _demo_frames(run) if "grounded" in settings.parts else 0
     units = [
-        replace(u, estimate_s=_estimate(u, costs, settings, scale, tasks, frames)) for u in outline(settings, steps)
+        replace(u, estimate_s=unit_seconds(u, costs, settings, scale, tasks, frames)) for u in outline(settings, steps)
     ]
     plan = OnPolicyPlan(run, config, settings, scale, costs, sidecars, steps, tasks, tuple(units))
     return _mark(plan, work or Library(), stored_study(run).get("units", {}))
@@ -662,7 +238,7 @@ class OnPolicyStudyResult:
 
 def run_onpolicy_study(
     run_dir: str | Path,
-    settings: OnPolicySettings = OnPolicySettings(),
+    settings: OnPolicySettings = DEFAULTS,
     progress: bool = True,
     work: Work | None = None,
     runner: engine.Executor | None = None,
@@ -688,162 +264,6 @@ def run_onpolicy_study(
     return OnPolicyStudyResult(
         plan, log.units, log.parts(), log.budgets(), log.tables, path, time.perf_counter() - log.started, ran
     )
-
-
-# -- tables (numbers; reports.onpolicy formats them and reads them) ----------------------------------
-SUCCESS_ROWS = (("Stage 2 proposal", OFFLINE, "proposal"), ("Stage 3 (offline refiner)", OFFLINE, "refined"),
-                ("Stage 3 fine-tuned on its own data (control)", CONTROL, "refined"),
-                ("Stage 3 fine-tuned with on-policy data", ONPOLICY, "refined"))  # fmt: skip
-"""Table (a): label, checkpoint, mode."""
-
-EXPOSURE_ROWS = (("Stage 3 (offline refiner)", OFFLINE), ("Stage 3 fine-tuned with on-policy data", ONPOLICY))
-"""Table (b): label, checkpoint."""
-
-GRID_ROWS = (("imagined (the control)", CONTROL), ("true", FUTURE_TRUE), ("mix", FUTURE_MIX))
-"""Table (c): the future the fine-tune trained on and its checkpoint; the columns are the test-time futures."""
-
-TEST_FUTURES = ("imagined", "oracle")
-"""Table (c)'s columns: the future the refiner reads at test time."""
-
-WM_ROWS = (
-    ("before", "Stage 2 co-trained WM (Stage 3's own)", OFFLINE, ""),
-    ("after", "stage1-onpolicy WM swapped in, same states", OFFLINE, WORLD_MODEL),
-    ("difference", "paired difference (swapped - own)", OFFLINE, WORLD_MODEL),
-    ("retrained", "stage1-onpolicy WM, refiner fine-tuned with it (its own visited states)", WM_REFINER, ""),
-)
-"""Table (d): each row's kind, label, checkpoint and the world model it imagines with (empty: its own)."""
-
-
-def eval_cell(run: RunDir, file: str, against: dict[str, str]) -> dict[str, Any]:
-    """One evaluation as a table cell: its file, success (Wilson), mean refinement size with a bootstrap interval
-    over episodes, and the paired difference (McNemar, bootstrap; :func:`eva_lab.eval.compare.compare`) against
-    each of ``against`` (name -> file; the file itself is left out)."""
-    from eva_lab.eval.compare import compare
-    from eva_lab.eval.evaluate import load_result
-    from probes.verify import episode_bootstrap
-
-    data = load_result(run.root / file)
-    cell = {
-        "file": file,
-        "success": data["overall"]["success"],
-        "refinement": episode_bootstrap([e.get("refinement", []) for e in data["episodes"]]),
-        "vs": {},
-    }
-    for name, other in against.items():
-        if other != file:
-            cell["vs"][name] = compare(run.root / other, run.root / file).to_dict()["overall"]
-    return cell
-
-
-def _files(results: dict[str, dict[str, Any] | None], ids: Sequence[str]) -> list[str] | None:
-    """The eval files of ``ids``, or None while any of them has no result."""
-    files = [(results.get(uid) or {}).get("file") for uid in ids]
-    return None if any(f is None for f in files) else files
-
-
-def success_table(run: RunDir, results: dict[str, dict[str, Any] | None]) -> dict[str, Any] | None:
-    """Table (a): per row and split, success and refinement size, paired against Stage 3, the proposal and the
-    control."""
-    splits = {}
-    for split in ("test", "validation"):
-        files = _files(results, [eval_id(c, m, split) for _, c, m in SUCCESS_ROWS])
-        if files is not None:
-            against = {"stage3": files[1], "proposal": files[0], "control": files[2]}
-            splits[split] = [eval_cell(run, f, against) for f in files]
-    if "test" not in splits:
-        return None
-    rows = [{"label": label, "checkpoint": c, "mode": m} for label, c, m in SUCCESS_ROWS]
-    for split, cells in splits.items():
-        for row, cell in zip(rows, cells):
-            row[split] = cell
-    return {"rows": rows, "splits": list(splits)}
-
-
-def _exposure_all(result: dict[str, Any]) -> dict[str, Any]:
-    """The ``all`` row of an exposure result, with its settings' scale."""
-    row = result["rows"][-1]
-    settings = result["settings"]
-    scale = {k: settings.get(k) for k in ("decisions", "visited", "frames", "moved_threshold_m", "imagine_with")}
-    return {k: row[k] for k in ("demonstration", "visited", "gap")} | {"scale": scale}
-
-
-def exposure_table(results: dict[str, dict[str, Any] | None]) -> dict[str, Any] | None:
-    """Table (b): the exposure gap (``all`` row) of the offline and the on-policy refiner."""
-    found = [results.get(exposure_id(c)) for _, c in EXPOSURE_ROWS]
-    if any(r is None for r in found):
-        return None
-    return {
-        "rows": [{"label": label, "checkpoint": c} | _exposure_all(r) for (label, c), r in zip(EXPOSURE_ROWS, found)]
-    }
-
-
-def grid_table(
-    run: RunDir, results: dict[str, dict[str, Any] | None], grounded: dict[str, Any] | None
-) -> dict[str, Any] | None:
-    """Table (c): train future x test future, each cell paired with Stage 3 imagining (the paper), the control
-    imagining and the proposal, an oracle cell also with the same refiner imagining (``imagined``); ``cost`` is the
-    grounded futures' record."""
-    ids = [eval_id(c, "refined", "test", future=f) for _, c in GRID_ROWS for f in TEST_FUTURES]
-    files = _files(results, [eval_id(OFFLINE, "proposal", "test"), eval_id(OFFLINE, "refined", "test"), *ids])
-    if files is None:
-        return None
-    against = {"stage3": files[1], "proposal": files[0], "control": files[2]}
-    rows = []
-    for i, (label, checkpoint) in enumerate(GRID_ROWS):
-        imagined, oracle = files[2 + 2 * i : 4 + 2 * i]
-        cells = {
-            "imagined": eval_cell(run, imagined, against),
-            "oracle": eval_cell(run, oracle, against | {"imagined": imagined}),
-        }
-        rows.append({"label": label, "checkpoint": checkpoint, "cells": cells})
-    return {"rows": rows, "cost": grounded}
-
-
-def world_model_table(run: RunDir, results: dict[str, dict[str, Any] | None]) -> dict[str, Any] | None:
-    """Table (d): the world model on visited states, rows of :data:`WM_ROWS`.
-
-    ``before``, ``after`` and ``difference`` come from the paired exposure unit (the offline Stage 3's
-    visited states decided with its own world model, then again with ``stage1-onpolicy`` imagining;
-    :mod:`probes.exposure`): imagination error, copy-current and refinement gain, all / moved / still, on
-    exactly the same states; ``retrained`` is ``stage3-wm-onpolicy``'s exposure on the states it visits.
-    ``success``: the closed-loop evaluation of each configuration (the swap's is Stage 3 imagining with
-    the on-policy world model), paired with the proposal, Stage 3 and the control; the difference row's
-    ``paired_success`` is the swap against Stage 3.
-    """
-    paired, retrained = results.get(exposure_id(OFFLINE, WORLD_MODEL)), results.get(exposure_id(WM_REFINER))
-    ids = [eval_id(OFFLINE, "refined", "test", imagine_with=wm) for wm in ("", WORLD_MODEL)]
-    ids += [eval_id(c, "refined", "test") for c in (CONTROL, WM_REFINER)]
-    files = _files(results, [eval_id(OFFLINE, "proposal", "test"), *ids])
-    if files is None or retrained is None or (paired or {}).get("paired") is None:
-        return None
-    against = {"stage3": files[1], "proposal": files[0], "control": files[3]}
-    own, swapped, wm = (eval_cell(run, file, against) for file in (files[1], files[2], files[4]))
-    comparison = paired["paired"]["rows"][-1]["visited"]
-    visited = {"before": _exposure_all(paired)["visited"], "after": comparison["after"],
-               "difference": comparison["difference"], "retrained": _exposure_all(retrained)["visited"]}  # fmt: skip
-    success = {"before": own, "after": swapped, "difference": None, "retrained": wm}
-    rows = [
-        {"kind": kind, "label": label, "checkpoint": checkpoint, "imagine_with": imagine_with,
-         "visited": visited[kind], "success": success[kind]}
-        for kind, label, checkpoint, imagine_with in WM_ROWS
-    ]  # fmt: skip
-    rows[2]["paired_success"] = swapped["vs"]["stage3"]
-    return {"rows": rows, "scale": _exposure_all(paired)["scale"], "retrained_scale": _exposure_all(retrained)["scale"]}
-
-
-PART_OF_TABLE = {"success": "onpolicy", "exposure": "onpolicy", "grid": "grounded", "world_model": "world_model"}
-"""The part whose units each table needs (the last of them, for a table that reads several)."""
-
-
-def build_tables(run: RunDir, results: dict[str, dict[str, Any] | None]) -> dict[str, Any]:
-    """Every table whose units have all finished (``results``: unit id -> result), by name."""
-    tables = {
-        "success": success_table(run, results),
-        "exposure": exposure_table(results),
-        "grid": grid_table(run, results, results.get(GROUND)),
-        "world_model": world_model_table(run, results),
-    }
-    return {name: table for name, table in tables.items() if table is not None}
 
 
 # -- the command ------------------------------------------------------------------------------------

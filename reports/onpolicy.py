@@ -1,8 +1,8 @@
 """The report's on-policy section: ``probes/onpolicy.json`` as four tables with their readings.
 
 :func:`onpolicy_section` appends a heading, the study's work time against its budgets, and the tables
-:mod:`probes.onpolicy` stored (numbers only), each formatted here with a one-line reading computed
-from its numbers:
+:mod:`probes.onpolicy` stored (numbers only, :mod:`probes.onpolicy_tables`), each formatted here with
+a one-line reading computed from its numbers:
 
 (a) success and mean refinement size of the Stage 2 proposal, the offline Stage 3, the control (Stage 3
     fine-tuned on its own data) and Stage 3 fine-tuned with on-policy data, on the test starts (and the
@@ -18,7 +18,7 @@ from its numbers:
     states, and their paired difference; then the refiner fine-tuned with the
     on-policy world model; each with its closed-loop success.
 
-Every variant is a fine-tune of the paper's checkpoints (``probes.onpolicy.FINETUNE_FRACTION``); the
+Every variant is a fine-tune of the paper's checkpoints (``probes.onpolicy_plan.FINETUNE_FRACTION``); the
 control isolates what the variant's data or future did from what the extra steps did.
 
 Without the study the section says "not run: eva-lab probe onpolicy --run RUN" (an optional study
@@ -32,7 +32,8 @@ from __future__ import annotations
 from typing import Any
 
 from eva_lab.stats import PAIRED, holm_family, interval_text
-from probes.onpolicy import BUDGETS_S, PART_OF_TABLE
+from probes.onpolicy_plan import BUDGETS_S
+from probes.onpolicy_tables import PART_OF_TABLE
 from reports.build import (
     Heading,
     Missing,
@@ -328,7 +329,7 @@ def _samples(name: str, table: dict[str, Any], evaluation: dict[str, Any]) -> st
 
 
 def budget_text(data: dict[str, Any]) -> str:
-    """The study's work seconds per budget (:data:`probes.onpolicy.BUDGETS_S`), and whether each was met."""
+    """The study's work seconds per budget (:data:`probes.onpolicy_plan.BUDGETS_S`), and whether each was met."""
 
     def clock(seconds: float) -> str:
         return f"{seconds / 60:.1f} min"

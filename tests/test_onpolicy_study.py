@@ -1,6 +1,6 @@
 """The on-policy study: plan, skip, resume, budgets, tables, readings and the report section.
 
-The plan and its execution run on a private copy of the tiny run with a fake :class:`probes.onpolicy.Work`
+The plan and its execution run on a private copy of the tiny run with a fake :class:`probes.onpolicy_work.Work`
 (no collection, no training): each unit returns a synthetic result (an evaluation file, an exposure
 result), so the tables and the report section are built from known numbers.
 """
@@ -21,6 +21,10 @@ from eva_lab.stats import SuccessRate
 from probes import exposure_states as XS
 from probes import exposure_stats as XT
 from probes import onpolicy as O
+from probes import onpolicy_plan as OP
+from probes import onpolicy_tables as OT
+from probes import onpolicy_work as OW
+from probes.engine import Status
 from reports.build import Heading, Missing, Paragraph, Report, TableBlock
 from reports.onpolicy import (
     TITLES,
@@ -34,7 +38,7 @@ from reports.onpolicy import (
 from tests.fixtures_tiny_run import private_copy
 
 SCALE = dict(eval_episodes_per_task=1, execute=8, max_steps=24, workers=1)
-SETTINGS = O.OnPolicySettings(**SCALE, training_fraction=0.34)
+SETTINGS = OP.OnPolicySettings(**SCALE, training_fraction=0.34)
 N = 20
 
 PLAN = [
@@ -114,16 +118,16 @@ class FakeWork:
         self.run_dir, self.finished, self.calls, self.seen = run, set(), [], []
         self.onpolicy_gain = 0.2
 
-    def result(self, unit: O.Unit) -> dict | None:
+    def result(self, unit: OP.Unit) -> dict | None:
         if unit.kind == "eval":
             key = unit.id.rsplit(" ", 1)[0]
             return {"file": write_eval(self.run_dir, unit.id, SOLVED.get(key, 12), unit.mode)}
         if unit.kind == "exposure":
-            return exposure_result(self.onpolicy_gain if unit.checkpoint == O.ONPOLICY else 0.05, unit.imagine_with)
+            return exposure_result(self.onpolicy_gain if unit.checkpoint == OP.ONPOLICY else 0.05, unit.imagine_with)
         return GROUNDED if unit.kind == "grounded" else None
 
     def status(self, plan, unit, record):
-        return O.Status(unit.id in self.finished, "", self.result(unit) if unit.id in self.finished else None)
+        return Status(unit.id in self.finished, "", self.result(unit) if unit.id in self.finished else None)
 
     def run(self, plan, unit, restart, progress):
         record = json.loads(plan.run.probe_result("onpolicy").read_text())
@@ -150,9 +154,9 @@ def test_every_unit_runs_once_in_plan_order_and_the_record_is_rewritten_after_ea
     assert record["complete"] and record["probe"] == "onpolicy" and [u["id"] for u in record["plan"]] == PLAN
     assert sorted(record["units"]) == sorted(PLAN)
     assert all(r["status"] == "ran" and r["work_s"] == r["wall_s"] >= 0 for r in record["units"].values())
-    assert record["training_steps"] == dict.fromkeys(O.VARIANTS, 1)
-    assert set(O.VARIANTS) == {uid.split(" ", 1)[1] for uid in PLAN if uid.startswith("train ")}
-    assert record["settings"]["finetune_fraction"] == O.FINETUNE_FRACTION == 0.25
+    assert record["training_steps"] == dict.fromkeys(OP.VARIANTS, 1)
+    assert set(OP.VARIANTS) == {uid.split(" ", 1)[1] for uid in PLAN if uid.startswith("train ")}
+    assert record["settings"]["finetune_fraction"] == OP.FINETUNE_FRACTION == 0.25
     assert record["evaluation"]["episodes_per_task"] == 1 and record["evaluation"]["max_steps"] == 24
 
 
@@ -165,7 +169,7 @@ def test_budgets_are_the_studys_and_sum_the_parts_work(studied):
     assert budgets["grounded+world_model"]["work_s"] == pytest.approx(
         parts["grounded"]["work_s"] + parts["world_model"]["work_s"]
     )
-    assert [parts[p]["units"] for p in O.PARTS] == [14, 8, 6]
+    assert [parts[p]["units"] for p in OP.PARTS] == [14, 8, 6]
     assert all(b["complete"] and b["within"] for b in budgets.values())
 
 
@@ -191,7 +195,7 @@ def test_what_reads_a_unit_that_runs_is_redone_and_a_training_then_restarts(stud
     O.run_onpolicy_study(run.root, SETTINGS, progress=False, work=work)
     restarts = dict(work.calls[before:])
     assert list(restarts) == [unit.id for unit in plan.pending]
-    assert all(restarts[f"train {name}"] for name in (O.ONPOLICY, O.WORLD_MODEL, O.WM_REFINER))
+    assert all(restarts[f"train {name}"] for name in (OP.ONPOLICY, OP.WORLD_MODEL, OP.WM_REFINER))
     assert restarts["train stage3-future-true+finetune"] is False  # its grounded futures did not change: it resumes
 
 
@@ -199,13 +203,13 @@ def test_the_library_trusts_a_record_only_with_the_same_identity_and_its_outputs
     run, work, _ = studied
     plan = O.plan_onpolicy(run.root, SETTINGS, work)
     units = {unit.id: unit for unit in plan.units}
-    library, collect = O.Library(), units["collect onpolicy"]
+    library, collect = OW.Library(), units["collect onpolicy"]
     record = {"status": "ran", "identity": plan.identity(collect), "result": {"episodes": 4}}
     assert not library.status(plan, collect, record).done  # no RUN/onpolicy/demos.h5
     run.onpolicy.demos.parent.mkdir(parents=True, exist_ok=True)
     run.onpolicy.demos.write_bytes(b"")
-    assert library.status(plan, collect, record) == O.Status(True, "recorded as done", {"episodes": 4})
-    other = O.plan_onpolicy(run.root, O.OnPolicySettings(**SCALE, beta=0.25), work)
+    assert library.status(plan, collect, record) == Status(True, "recorded as done", {"episodes": 4})
+    other = O.plan_onpolicy(run.root, OP.OnPolicySettings(**SCALE, beta=0.25), work)
     assert not library.status(other, collect, record).done  # another mixing rule: collect again
     exposure = units["exposure stage3"]
     measured = {"provenance": {"checkpoints": {"stage3": {"checkpoint_id": plan.sidecars["stage3"]["checkpoint_id"]}}}}
@@ -218,9 +222,9 @@ def test_the_library_trusts_a_record_only_with_the_same_identity_and_its_outputs
 
 
 def test_the_world_models_fine_tune_trains_a_share_and_its_paired_exposure_reads_the_plain_ones(studied):
-    steps = O.variant_steps({"stage1": 1000, "stage3": 800}, 0.5)
-    assert steps == {O.WORLD_MODEL: 125} | dict.fromkeys(
-        (O.CONTROL, O.ONPOLICY, O.FUTURE_TRUE, O.FUTURE_MIX, O.WM_REFINER), 100
+    steps = OP.variant_steps({"stage1": 1000, "stage3": 800}, 0.5)
+    assert steps == {OP.WORLD_MODEL: 125} | dict.fromkeys(
+        (OP.CONTROL, OP.ONPOLICY, OP.FUTURE_TRUE, OP.FUTURE_MIX, OP.WM_REFINER), 100
     )
     run, _, _ = studied
     work = FakeWork(run)
@@ -242,7 +246,7 @@ def test_the_world_models_fine_tune_trains_a_share_and_its_paired_exposure_reads
 )  # fmt: skip
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ValueError):
-        O.OnPolicySettings(**bad)
+        OP.OnPolicySettings(**bad)
 
 
 def test_the_plan_refuses_what_the_run_cannot_evaluate(studied):
@@ -250,7 +254,7 @@ def test_the_plan_refuses_what_the_run_cannot_evaluate(studied):
     with pytest.raises(ValueError, match="OnPolicySettings"):
         O.plan_onpolicy(run.root, {"beta": 0.5}, work)
     with pytest.raises(ValueError, match="exceeds the chunk horizon"):
-        O.plan_onpolicy(run.root, O.OnPolicySettings(**{**SCALE, "execute": 99}), work)
+        O.plan_onpolicy(run.root, OP.OnPolicySettings(**{**SCALE, "execute": 99}), work)
 
 
 def test_the_tables_hold_the_paired_numbers_of_their_evaluations(studied):
@@ -265,15 +269,15 @@ def test_the_tables_hold_the_paired_numbers_of_their_evaluations(studied):
     assert offline["vs"]["proposal"]["difference"] == pytest.approx(2 / N) and "stage3" not in offline["vs"]
     assert onpolicy["refinement"]["mean"] == pytest.approx(0.5) and proposal["refinement"]["mean"] is None
     grid = result.tables["grid"]
-    assert [row["checkpoint"] for row in grid["rows"]] == [O.CONTROL, O.FUTURE_TRUE, O.FUTURE_MIX]
+    assert [row["checkpoint"] for row in grid["rows"]] == [OP.CONTROL, OP.FUTURE_TRUE, OP.FUTURE_MIX]
     assert grid["rows"][0]["cells"]["imagined"]["file"] == control["file"] and grid["cost"] == GROUNDED
     assert grid["rows"][1]["cells"]["imagined"]["vs"]["control"]["difference"] == pytest.approx(-1 / N)
     assert grid["rows"][1]["cells"]["oracle"]["vs"]["imagined"]["difference"] == 0.0
     assert grid["rows"][0]["cells"]["imagined"]["vs"]["stage3"]["difference"] == pytest.approx(1 / N)
     wm = result.tables["world_model"]
     assert [(r["kind"], r["checkpoint"], r["imagine_with"]) for r in wm["rows"]] == [
-        ("before", O.OFFLINE, ""), ("after", O.OFFLINE, O.WORLD_MODEL), ("difference", O.OFFLINE, O.WORLD_MODEL),
-        ("retrained", O.WM_REFINER, ""),
+        ("before", OP.OFFLINE, ""), ("after", OP.OFFLINE, OP.WORLD_MODEL), ("difference", OP.OFFLINE, OP.WORLD_MODEL),
+        ("retrained", OP.WM_REFINER, ""),
     ]  # fmt: skip
     before, after, difference, retrained = (row["visited"] for row in wm["rows"])
     assert before["motion"]["still"]["states"] == difference["motion"]["still"]["states"] == 2
@@ -289,7 +293,7 @@ def test_the_tables_hold_the_paired_numbers_of_their_evaluations(studied):
     assert swap["success"]["successes"] == 14 and wm["rows"][2]["paired_success"] == swap["vs"]["stage3"]
     assert swap["vs"]["stage3"]["difference"] == pytest.approx(2 / N) and wm["rows"][2]["success"] is None
     assert wm["rows"][3]["success"]["vs"]["control"]["difference"] == pytest.approx(-1 / N)
-    assert wm["scale"]["imagine_with"] == O.WORLD_MODEL
+    assert wm["scale"]["imagine_with"] == OP.WORLD_MODEL
     gaps = [row["gap"]["gain"]["mean"] for row in result.tables["exposure"]["rows"]]
     assert gaps == pytest.approx([0.05 - 0.3, 0.2 - 0.3])
 
@@ -307,7 +311,7 @@ def test_the_readings_follow_the_numbers(studied):
         and ", distinguishable (Holm-adjusted p = " in read.split("against the offline Stage 3")[1].split(" and ")[0]
     )
     against = {name: table["rows"][i]["test"]["file"] for i, name in enumerate(("proposal", "stage3", "control"))}
-    table["rows"][3]["test"] = O.eval_cell(run, write_eval(run, "worse", 11), against)
+    table["rows"][3]["test"] = OT.eval_cell(run, write_eval(run, "worse", 11), against)
     changed = success_reading(table)
     assert changed != read and "-10.0 points" in changed and "-5.0 points" in changed
     assert "not distinguishable at n = 20" in changed
@@ -339,7 +343,7 @@ def test_the_report_section_renders_the_stored_study(studied):
     assert "80% power" in tables[0].caption  # its power, from its n and discordance
     assert all(t.reading for t in tables) and not report.missing
     world_model = tables[3]
-    assert [row[0] for row in world_model.rows] == [label for _, label, _, _ in O.WM_ROWS]
+    assert [row[0] for row in world_model.rows] == [label for _, label, _, _ in OT.WM_ROWS]
     assert [row[1] for row in world_model.rows] == ["2 / 2"] * 4  # moved / still: the same states in the paired rows
     difference = world_model.rows[2]
     assert difference[world_model.headers.index("imagination error still")] == "-0.7500 [-0.7500, -0.7500]"
@@ -355,20 +359,20 @@ def test_the_report_says_not_run_without_the_study_and_missing_for_an_unfinished
     assert [type(b) for b in report.blocks] == [Heading, Paragraph] and not report.missing
     assert report.blocks[1].text == f"not run: eva-lab probe onpolicy --run {run.root}"
     work = FakeWork(run)
-    O.run_onpolicy_study(run.root, O.OnPolicySettings(**SCALE, parts=("onpolicy",)), progress=False, work=work)
+    O.run_onpolicy_study(run.root, OP.OnPolicySettings(**SCALE, parts=("onpolicy",)), progress=False, work=work)
     report = Report(run)
     onpolicy_section(report)
     assert [m.command.rsplit(" ", 1)[-1] for m in report.missing] == ["grounded", "world_model"]
     assert [type(b) for b in report.blocks] == [Heading, Paragraph, TableBlock, TableBlock, Missing, Missing]
     assert "grounded+world_model: 0.0 min of 30.0 min (within; not finished)" in report.blocks[1].text
-    later = O.run_onpolicy_study(run.root, O.OnPolicySettings(**SCALE, parts=("grounded",)), progress=False, work=work)
+    later = O.run_onpolicy_study(run.root, OP.OnPolicySettings(**SCALE, parts=("grounded",)), progress=False, work=work)
     assert set(later.tables) == {"success", "exposure", "grid"}  # the first call's tables are kept
     assert later.ran[0] == "grounded futures" and "collect onpolicy" in later.skipped
 
 
 def test_a_selected_part_runs_the_units_it_reads_and_nothing_of_the_others(studied):
     run, _, _ = studied
-    plan = O.plan_onpolicy(run.root, O.OnPolicySettings(**SCALE, parts=("world_model",)), FakeWork(run))
+    plan = O.plan_onpolicy(run.root, OP.OnPolicySettings(**SCALE, parts=("world_model",)), FakeWork(run))
     part = {unit.id: unit.part for unit in plan.units}
     assert [uid for uid in PLAN if part[uid] == "world_model"] == [
         "collect onpolicy", "encode onpolicy", "train stage3-finetune", "eval stage3 proposal test",
@@ -381,26 +385,26 @@ def test_a_selected_part_runs_the_units_it_reads_and_nothing_of_the_others(studi
 @pytest.mark.slow
 def test_the_whole_study_runs_on_the_tiny_run_and_a_second_call_skips_it(tiny_run, tmp_path):
     run = RunDir(private_copy(tiny_run, tmp_path / "run"))
-    settings = O.OnPolicySettings(
+    settings = OP.OnPolicySettings(
         **SCALE, episodes_per_task=1, training_fraction=0.34, frames=4, visited=2, validation=False
     )
     result = O.run_onpolicy_study(run.root, settings, progress=False)
     assert result.ran == [unit.id for unit in result.plan.units] and set(result.tables) == set(TITLES)
     assert json.loads((run.onpolicy.root / "collect.json").read_text())["episodes"] == 1
     stage3 = json.loads(run.checkpoint("stage3").with_suffix(".json").read_text())["checkpoint_id"]
-    for name in O.VARIANTS:
+    for name in OP.VARIANTS:
         meta = json.loads(run.checkpoint(name).with_suffix(".json").read_text())["metadata"]
         assert meta["steps"] == 1 and meta["init_from"]["checkpoint"] == (
-            "stage2" if name == O.WORLD_MODEL else "stage3"
+            "stage2" if name == OP.WORLD_MODEL else "stage3"
         )
-        assert name == O.WORLD_MODEL or meta["init_from"]["checkpoint_id"] == stage3
+        assert name == OP.WORLD_MODEL or meta["init_from"]["checkpoint_id"] == stage3
     success = result.tables["success"]["rows"]
     assert all(row["test"]["success"]["n"] == 1 for row in success)
     assert result.tables["grid"]["cost"]["futures"] > 0
     paired = result.units["exposure stage3 wm-stage1-onpolicy"]["result"]
     assert paired["settings"]["states"].startswith("reused") and paired["timing"]["rollout_s"] == 0.0
     assert paired["rows"] == result.units["exposure stage3"]["result"]["rows"]  # the same states, measured once
-    assert [row["kind"] for row in result.tables["world_model"]["rows"]] == [kind for kind, *_ in O.WM_ROWS]
+    assert [row["kind"] for row in result.tables["world_model"]["rows"]] == [kind for kind, *_ in OT.WM_ROWS]
     report = Report(run)
     onpolicy_section(report)
     assert not report.missing and sum(isinstance(b, TableBlock) for b in report.blocks) == 4
