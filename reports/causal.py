@@ -1,6 +1,6 @@
 """The report's causal sections: activation patching, steering, gradient attributions, sanity checks.
 
-:func:`causal_sections` appends four sections to a :class:`reports.build.Report`: activation
+:func:`causal_sections` appends four sections to a :class:`reports.blocks.Report`: activation
 patching between pairs of decisions (``probes/patching.json``, :func:`probes.patching.patching_rows`),
 steering c_t along linear probe directions (``probes/steering.json``, :func:`probes.steering.steering_rows`),
 the gradient attributions of the refined chunk (``probes/gradients.json``: integrated gradients and saliency
@@ -20,17 +20,8 @@ from probes.gradients import gradient_reading, gradient_rows
 from probes.patching import patching_reading, patching_rows
 from probes.sanity import MAPS, SURVIVES, sanity_reading, sanity_rows
 from probes.steering import steering_reading, steering_rows
-from reports.build import (
-    Heading,
-    Paragraph,
-    Report,
-    TableBlock,
-    figure,
-    load_probe,
-    made_by,
-    probe_figure,
-    reading,
-)
+from reports.blocks import Heading, Paragraph, Report, TableBlock, made_by
+from reports.inputs import figure, load_probe, probe_figure, reading
 
 
 def _opened(report: Report, probe: str, heading: str, what: str) -> tuple[dict[str, Any], str] | None:

@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from reports.build import Heading, Paragraph, Report, TableBlock, load_probe, made_by, paired_cell, pct, reading
+from reports.blocks import Heading, Paragraph, Report, TableBlock, made_by, paired_cell, pct
+from reports.inputs import load_probe, reading
 
 HEADERS = ["replicate", "A (%)", "B (%)", "B - A (points) [95% CI], exact p", "Holm p"]
 

@@ -15,7 +15,8 @@ from typing import Any
 
 from eva_lab.run import RunDir, atomic_write_text, read_json
 from probes.common import short_commit
-from reports.build import FigureBlock, Report, _md_block
+from reports.blocks import FigureBlock, Report
+from reports.render import markdown_block
 
 
 def check_results_path(path: Path) -> Path:
@@ -72,7 +73,7 @@ def _block_lines(block: Any, report: Report) -> list[str]:
     """A block as in the report, except a figure, which is named by its file in the run."""
     if isinstance(block, FigureBlock):
         return [f"*Figure `{block.path.relative_to(report.run.root)}` (in the run): {block.caption}*\n"]
-    return _md_block(block, report)
+    return markdown_block(block, report)
 
 
 def results_markdown(report: Report) -> str:

@@ -13,7 +13,8 @@ from typing import Any
 from eva_lab.validate import path_component
 from probes import verify_parts
 from probes.verify import PARTS
-from reports.build import Heading, Missing, Paragraph, Report, TableBlock, figure, load_probe, made_by, reading
+from reports.blocks import Heading, Missing, Paragraph, Report, TableBlock, made_by
+from reports.inputs import figure, load_probe, reading
 
 TITLES = {
     "closed_loop": "Closed loop: success with each future the refiner reads (paired test starts)",

@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from eva_lab.run import RunDir, read_json
-from reports.build import Heading, Paragraph, Report, ReportInputError, VideoBlock, _eval_results, _inside, reading
+from reports.blocks import Heading, Paragraph, Report, VideoBlock
+from reports.inputs import ReportInputError, _eval_results, _inside, reading
 
 CODEC_NOTE = {
     "avc1": "H.264",
