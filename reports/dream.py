@@ -1,6 +1,6 @@
 """The report's chained-imagination section: ``probes/dream.json`` and its two figures as blocks.
 
-:func:`dream_section` appends to a :class:`reports.build.Report` the way :mod:`reports.drift`
+:func:`dream_section` appends to a :class:`reports.blocks.Report` the way :mod:`reports.drift`
 does: a heading, the table of :func:`reports.dream_table.dream_rows` (one row per source and chain
 length r) with its reading (:func:`reports.dream_table.dream_reading`, computed from the rows), then
 the error-vs-r figure and the decoded filmstrip, the provenance under each. A result that is not
@@ -12,8 +12,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from reports.build import Heading, Missing, Report, TableBlock, figure, load_probe, made_by, probe_figure, reading
+from reports.blocks import Heading, Missing, Report, TableBlock, made_by
 from reports.dream_table import dream_reading, dream_rows
+from reports.inputs import figure, load_probe, probe_figure, reading
 
 
 def _caption(data: dict[str, Any]) -> str:

@@ -1,6 +1,6 @@
 """The report's representation-drift section: ``probes/drift.json`` and ``probes/drift.png`` as blocks.
 
-:func:`drift_section` appends to a :class:`reports.build.Report` the way the sections of
+:func:`drift_section` appends to a :class:`reports.blocks.Report` the way the sections of
 :mod:`reports.build` do: a heading, a one-line reading computed from the numbers
 (:func:`probes.drift_table.reading_line`), one table per category (a row per representation: cosine,
 L1 and relative L1 of the clean -> perturbed change, the robot+objects activation mass clean and
@@ -18,19 +18,8 @@ from typing import Any
 from eva_lab.stats import interval_text
 from probes.drift_plan import LABELS
 from probes.drift_table import reading_line
-from reports.build import (
-    Heading,
-    Missing,
-    Paragraph,
-    Report,
-    TableBlock,
-    excludes_zero,
-    figure,
-    load_probe,
-    made_by,
-    probe_figure,
-    reading,
-)
+from reports.blocks import Heading, Missing, Paragraph, Report, TableBlock, excludes_zero, made_by
+from reports.inputs import figure, load_probe, probe_figure, reading
 
 HEADERS = [
     "representation",

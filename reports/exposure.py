@@ -1,6 +1,6 @@
 """The report's exposure-gap section: ``probes/exposure.json`` as tables with their readings.
 
-:func:`exposure_section` appends to a :class:`reports.build.Report` the way :mod:`reports.drift`
+:func:`exposure_section` appends to a :class:`reports.blocks.Report` the way :mod:`reports.drift`
 does: a heading, then
 
 * the exposure table (per task and overall: demonstration frames, visited states and the gap
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from reports.build import Heading, Missing, Report, TableBlock, load_probe, made_by, reading
+from reports.blocks import Heading, Missing, Report, TableBlock, made_by
 from reports.exposure_tables import (
     exposure_reading,
     exposure_rows,
@@ -29,6 +29,7 @@ from reports.exposure_tables import (
     paired_reading,
     paired_rows,
 )
+from reports.inputs import load_probe, reading
 
 TITLE = "Exposure gap: demonstrations against the states the policy visits"
 

@@ -1,6 +1,6 @@
 """The report's linear-probe section: ``probes/linear.json`` and ``probes/linear.png`` as blocks.
 
-:func:`linear_section` appends to a :class:`reports.build.Report` the way :mod:`reports.drift`
+:func:`linear_section` appends to a :class:`reports.blocks.Report` the way :mod:`reports.drift`
 does: a heading, the table of :func:`probes.linear.linear_rows` (a row per simulator quantity x
 representation: R^2 and RMSE in the quantity's unit with bootstrap intervals over held-out
 episodes, the paired R^2 difference against the raw features, the cross-validated alpha, the
@@ -14,18 +14,8 @@ from __future__ import annotations
 from typing import Any
 
 from probes.linear import linear_reading, linear_rows
-from reports.build import (
-    Heading,
-    Missing,
-    Paragraph,
-    Report,
-    TableBlock,
-    figure,
-    load_probe,
-    made_by,
-    probe_figure,
-    reading,
-)
+from reports.blocks import Heading, Missing, Paragraph, Report, TableBlock, made_by
+from reports.inputs import figure, load_probe, probe_figure, reading
 
 
 def _caption(data: dict[str, Any]) -> str:

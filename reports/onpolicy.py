@@ -34,21 +34,20 @@ from typing import Any
 from eva_lab.stats import PAIRED, holm_family, interval_text
 from probes.onpolicy_plan import BUDGETS_S
 from probes.onpolicy_tables import PART_OF_TABLE
-from reports.build import (
+from reports.blocks import (
     Heading,
     Missing,
     Paragraph,
     Report,
     TableBlock,
-    load_probe,
     made_by,
     mde_text,
     paired_cell,
     rate_cell,
-    reading,
     versus_text,
 )
 from reports.exposure_tables import MOTIONS, stated
+from reports.inputs import load_probe, reading
 
 TITLE = "The refiner's training distribution: on-policy data, grounded futures, the world model on visited states"
 
@@ -92,7 +91,7 @@ def _versus(cell: dict[str, Any], name: str, p_holm: float | None = None) -> str
 
 def _points(paired: dict[str, Any] | None, against: str, p_holm: float | None = None, family: int = 1) -> str:
     """``+5.0 points [-2.5, +12.5] against X, not distinguishable at n = 80 (exact McNemar p = 0.34)``
-    (:func:`reports.build.versus_text`); the p Holm-adjusted over a ``family`` when given."""
+    (:func:`reports.blocks.versus_text`); the p Holm-adjusted over a ``family`` when given."""
     if paired is None:
         return f"the same evaluation as {against}"
     return versus_text(paired, against, p_holm, family)
@@ -365,7 +364,7 @@ NOTES = {
 
 
 def _power(name: str, table: dict[str, Any]) -> str:
-    """The success table's detectable difference (:func:`reports.build.mde_text`) over its paired comparisons."""
+    """The success table's detectable difference (:func:`reports.blocks.mde_text`) over its paired comparisons."""
     if name != "success":
         return ""
     cells = [row[split] for row in table["rows"] for split in table["splits"]]
