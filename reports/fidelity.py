@@ -16,7 +16,7 @@ from __future__ import annotations
 from typing import Any
 
 from eva_lab.stats import significant_text
-from probes.fidelity import CONDITIONS
+from probes.fidelity_plan import CONDITIONS
 from reports.build import (
     Heading,
     Missing,

@@ -9,19 +9,11 @@ import pytest
 import torch
 
 from eva_lab.data.episodes import Episode, load_episodes
+from eva_lab.futures import mean_future
 from probes.common import evaluation_episodes, open_run
-from probes.fidelity import (
-    CONDITIONS,
-    FidelityResult,
-    frechet_distance,
-    horizons,
-    inception_status,
-    kernel_distance,
-    mean_future,
-    pair_frames,
-    run_probe,
-    selected_rows,
-)
+from probes.fidelity import run_probe
+from probes.fidelity_metrics import frechet_distance, inception_status, kernel_distance
+from probes.fidelity_plan import CONDITIONS, FidelityResult, horizons, pair_frames, selected_rows
 
 PROBED_FRAMES = 12
 
