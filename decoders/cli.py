@@ -59,6 +59,7 @@ def train(
     views: tuple[str, ...] = VIEWS,
     train_steps: int | None = None,
     minutes: float | None = None,
+    render_minutes: float | None = None,
     frames: int = DEFAULT_FRAMES,
     batch_size: int = 16,
     lr: float = 1e-3,
@@ -79,9 +80,11 @@ def train(
     $EVA_LAB_DECODER_CACHE, else ~/.cache/eva-lab/decoders; EVA_LAB_DECODER_CACHE=off switches it
     off) and trained on frames rendered from many Meta-World tasks (seeds 300000-399999, apart from
     every run's held-out and evaluation seeds). A later call extends it: --train-steps is the total it
-    should have (reused when it has them), --minutes alone trains that much longer (rendering, at
-    most 40% of it, included). Prints the held-out L1 and SSIM (data_range=1.0, per view), and with
-    --run also on the run's held-out set, which is never decoder training data. Without cache
+    should have (reused when it has them), --minutes alone trains that much longer (training time only:
+    rendering its frames, bounded by --render-minutes, and measuring it come on top). With
+    --if-missing a decoder at its target held-out SSIM is reused and one below it trained on. Prints
+    the held-out L1 and SSIM (data_range=1.0, per view), and with --run also on the run's held-out
+    set, which is never decoder training data. Without cache
     access, or with --own, the run trains its own on its demonstrations
     (checkpoints/decoder.safetensors), reused when trained for the same steps.
 
@@ -92,7 +95,9 @@ def train(
         views: Views of the key when --encoder is given.
         train_steps: Total training steps (default: 4000 for the cached decoder, 1500 for a run's own, unless
             --minutes).
-        minutes: Wall-clock budget of this call.
+        minutes: Training minutes of this call (rendering and measuring not included).
+        render_minutes: At most this long rendering new training frames (at least 500 are rendered; the rest
+            of --frames in later calls); default: all of --frames.
         frames: Training frames to render (more are added when a later call asks for more).
         batch_size: Frames per step.
         lr: Peak learning rate of the session (warm-up, then cosine decay).
@@ -101,7 +106,8 @@ def train(
         ssim_weight: Weight of the (1 - SSIM) term of the loss (0: L1 and gradient L1 only).
         bf16: bfloat16 autocast (default: off; for --own the run's train.bf16).
         suite: Meta-World tasks the frames are rendered from (mt50, mt10, mt-easy); fixed at the first render.
-        if_missing: Train only when there is no decoder yet; reuse any existing one as it is.
+        if_missing: Reuse a cached decoder at its target held-out SSIM as it is; train one below it on (for
+            --minutes more), or a new one when there is none (a run's own: reuse any).
         restart: Drop the cached decoder and any unfinished training first (rendered frames are kept).
         own: Train the run's own decoder on its demonstrations instead of the cached one.
         force: With --own: retrain even when a checkpoint for the same steps exists.
@@ -131,6 +137,7 @@ def train(
             if_missing=if_missing,
             restart=restart,
             settings=FrameSettings(suite=suite),
+            render_minutes=render_minutes,
         )
     except CacheUnavailable as err:
         if run is None:

@@ -9,9 +9,11 @@ Two decoders can serve a run (:func:`decoders.cache.find_decoder` picks one):
   every run with that key. A later call extends it: more steps (``steps`` is the total the decoder
   should have; ``minutes`` alone trains that long more) and, when it trains, more frames. Each call
   that trains is one session: warm-up then cosine decay of the learning rate over the session's
-  steps or its time budget, whichever ends first, from the saved weights and optimizer state (a warm
-  restart). An interrupted session resumes from its last save (``decoder.resume.safetensors``,
-  written every minute).
+  steps or its training budget (``minutes``: training seconds only, rendering frames and measuring
+  the decoder come on top; ``render_minutes`` bounds the rendering), whichever ends first, from the
+  saved weights (a warm restart; the optimizer starts afresh). Steps, training and rendering seconds
+  add up over the sessions. An interrupted session resumes from its last save
+  (``decoder.resume.safetensors``, written every minute: weights and optimizer state).
 * **the run's own** (:func:`train_decoder`, ``eva-lab decoder train --own``, or any run without
   cache access): fitted on the run's demonstration frames, every tenth demonstration held out, into
   ``checkpoints/decoder.safetensors`` (:attr:`eva_lab.run.RunDir.decoder`). With fewer than ten
@@ -83,14 +85,8 @@ DEFAULT_FRAMES = 4500
 """Training frames of the cached decoder (with :class:`FrameSettings` defaults: three episodes of each of the
 50 Meta-World tasks)."""
 
-FRAME_SHARE = 0.4
-"""Most of a ``minutes`` budget that rendering new training frames may take; training gets the rest."""
-
 MIN_FRAMES = 500
-"""Training frames rendered even when a short ``minutes`` budget has run out (fewer when fewer are asked for)."""
-
-EVAL_SHARE = 0.1
-"""Part of a ``minutes`` budget kept for measuring the trained decoder (its held-out frames and the run's)."""
+"""Training frames rendered even when a ``render_minutes`` bound has run out (fewer when fewer are asked for)."""
 
 SAVE_EVERY_S = 60.0
 """Seconds between saves of an unfinished cached training (what an interrupted one resumes from)."""
@@ -437,6 +433,7 @@ class CachedRequest:
     ssim_weight: float
     bf16: bool
     seed: int
+    render_minutes: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -557,25 +554,27 @@ def train_cached_decoder(
     restart: bool = False,
     settings: FrameSettings | None = None,
     progress: bool = True,
+    render_minutes: float | None = None,
 ) -> DecoderTraining:
     """Train or extend the cached decoder of ``run``'s key (or of ``key``); prints nothing but tqdm bars.
 
     Reused without training when it exists and ``if_missing`` is set (and it reaches
     :data:`decoders.cache.TARGET_SSIM`; one below it is trained on), or it has at least ``steps`` steps.
-    Otherwise renders the held-out frames and training frames up to ``frames`` (within
-    :data:`FRAME_SHARE` of a ``minutes`` budget), trains one session up to ``steps`` total steps
-    and/or for the rest of ``minutes``, measures it and saves it. ``width``/``depth`` shape a new
+    Otherwise renders the held-out frames and training frames up to ``frames`` (training frames stop
+    after ``render_minutes`` of rendering, once :data:`MIN_FRAMES` are there), trains one session up to
+    ``steps`` total steps and/or for ``minutes`` of training (rendering and measuring not counted), then
+    measures it and saves it. ``width``/``depth`` shape a new
     decoder (None: the existing one's, else the defaults); ``restart`` drops the cached decoder and any
     unfinished session first (rendered frames are kept). Raises :class:`CacheUnavailable` when the
     cache is off or read-only. With a run, the run records the decoder (``RUN/decoder.json``).
     """
-    start = time.monotonic()
     steps = DEFAULT_STEPS if steps is None and minutes is None else steps
     if steps is not None:
         positive_int("steps", steps)
     positive_int("frames", frames)
-    if minutes is not None:
-        finite_number("minutes", minutes, low=0.0, strict=True)
+    for name, value in (("minutes", minutes), ("render_minutes", render_minutes)):
+        if value is not None:
+            finite_number(name, value, low=0.0, strict=True)
     _check_common(batch_size, lr, ssim_weight, bf16, seed)
     for name, value in (("if_missing", if_missing), ("restart", restart)):
         flag(name, value)
@@ -597,8 +596,10 @@ def train_cached_decoder(
             f"the cached decoder {entry.decoder} has width {existing.metadata['width']} and depth "
             f"{existing.metadata['depth']}, not {width} and {depth}; pass --restart to train a new one"
         )
-    request = CachedRequest(steps, minutes, frames, batch_size, lr, width, depth, ssim_weight, bf16, seed)
-    return _train_session(entry, target, request, existing, settings or FrameSettings(), start, progress)
+    request = CachedRequest(
+        steps, minutes, frames, batch_size, lr, width, depth, ssim_weight, bf16, seed, render_minutes
+    )
+    return _train_session(entry, target, request, existing, settings or FrameSettings(), progress)
 
 
 def _satisfies(existing: DecoderChoice, if_missing: bool, steps: int | None) -> bool:
@@ -626,10 +627,6 @@ def _reused(existing: DecoderChoice, target: DecoderTarget) -> DecoderTraining:
     return DecoderTraining(existing.path, existing.metadata, trained=False, source="cache")
 
 
-def _deadline(start: float, minutes: float | None, share: float) -> float | None:
-    return None if minutes is None else start + share * minutes * 60.0
-
-
 def render_frames(
     entry: CacheEntry,
     target: DecoderTarget,
@@ -651,12 +648,14 @@ def _train_session(
     request: CachedRequest,
     existing: DecoderChoice | None,
     settings: FrameSettings,
-    start: float,
     progress: bool,
 ) -> DecoderTraining:
-    """Render what is missing, train (or resume) one session, measure and save the cached decoder."""
-    deadline = _deadline(start, request.minutes, FRAME_SHARE)
+    """Render what is missing, train (or resume) one session, measure and save the cached decoder.
+
+    The session's time bound is ``request.minutes`` of training alone: the seconds spent rendering
+    before it (and measuring after it) are recorded apart (``render_seconds``) and never taken from it."""
     rendering = time.monotonic()
+    deadline = None if request.render_minutes is None else rendering + 60.0 * request.render_minutes
     rendered = render_frames(entry, target, settings, request.frames, deadline, progress)
     render_seconds = time.monotonic() - rendering
     train_set = load_frame_set(entry.frames, "train", limit=request.frames)
@@ -674,10 +673,7 @@ def _train_session(
         optimizer_state = (_split(tensors, "adam."), metadata["optimizer"])
         state = FitState(metadata["step"], metadata["elapsed"])
         done = metadata["base_steps"]
-    seconds = None
-    if request.minutes is not None:
-        seconds = max(1.0, (1 - EVAL_SHARE) * request.minutes * 60.0 - (time.monotonic() - start) + state.elapsed)
-    plan = _session_plan(request, done, seconds)
+    plan = _session_plan(request, done, None if request.minutes is None else 60.0 * request.minutes)
 
     def save(now: FitState, optimizer: torch.optim.Optimizer) -> None:
         tensors, meta = flatten_optimizer_state(optimizer)
@@ -719,7 +715,7 @@ def _cached_metadata(
     """The sidecar metadata after a session: totals over every session, and each session's own record.
 
     ``spent`` is the session's training state and its seconds of rendering frames: ``seconds`` counts
-    training only, ``render_seconds`` rendering (a busy machine's budget can go mostly to rendering)."""
+    training only, ``render_seconds`` rendering (counted apart from the training budget)."""
     state, render_seconds = spent
     before = existing.metadata if existing is not None else {}
     session = {

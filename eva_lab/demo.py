@@ -47,10 +47,13 @@ class DemoScale:
     decoder_steps: int = 600
     """Steps of the run's own decoder (``decoder_cached=False``)."""
     decoder_cached: bool = True
-    """Use the decoder cached for the run's encoder: reused when present, else trained into the cache
-    within ``decoder_minutes`` (or, without cache access, the run's own for that long)."""
-    decoder_minutes: float = 15.0
-    """The first training of the cached decoder (rendering its frames included); every later demo skips it."""
+    """Use the decoder cached for the run's encoder: reused when it reaches its target (``decoders.cache.TARGET_SSIM``),
+    else trained into the cache for ``decoder_minutes`` (or, without cache access, the run's own for that long)."""
+    decoder_minutes: float = 3.0
+    """Training minutes of the cached decoder in each demo until it reaches its target: the first demo's session, then
+    one more, continued from its weights, per later demo (rendering its frames not counted)."""
+    decoder_render_minutes: float = 4.0
+    """At most this long rendering the cached decoder's training frames in one demo (the rest in the next ones)."""
     probes: tuple[tuple[str, ...], ...] = (("invariance",), ("heatmap",), ("fidelity",))
     """Each probe as ``(name, *extra command-line arguments)``."""
     eval_videos: int = 2
@@ -141,11 +144,13 @@ class Pipeline:
         ]
 
     def decoder_args(self) -> list[str]:
-        """``eva-lab decoder train`` flags: the cached decoder of the run's encoder, trained only when missing
-        (a later demo reuses it at no cost), or the run's own for ``decoder_steps``."""
+        """``eva-lab decoder train`` flags: the cached decoder of the run's encoder, trained for ``decoder_minutes``
+        when missing or below its target (one at its target is reused at no cost), or the run's own for
+        ``decoder_steps``."""
         s, r = self.scale, str(self.run.root)
         if s.decoder_cached:
-            return ["train", "--run", r, "--minutes", str(s.decoder_minutes), "--if-missing", *self.cache_flag()]
+            budget = ["--minutes", str(s.decoder_minutes), "--render-minutes", str(s.decoder_render_minutes)]
+            return ["train", "--run", r, *budget, "--if-missing", *self.cache_flag()]
         return ["train", "--run", r, "--own", "--train-steps", str(s.decoder_steps)]
 
     def note_decoder_quality(self) -> None:

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 import shutil
+import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -323,6 +324,45 @@ def test_an_interrupted_cached_training_resumes_where_it_was_saved(trained_cache
     assert not entry.resume.exists()
 
 
+def test_a_below_target_decoder_is_continued_for_a_training_budget_that_excludes_rendering(
+    trained_cache, tmp_path, monkeypatch
+):
+    import decoders.train as train_module
+
+    root = Path(shutil.copytree(trained_cache[0], tmp_path / "cache"))
+    run = private_copy(trained_cache[1], tmp_path / "run")
+    entry = CacheEntry(root, tiny_key())
+    before = read_sidecar(entry.decoder)["metadata"]
+    assert shortfall(before) is not None and before["steps"] == 3, "3 steps leave the decoder below its target"
+    weights_before, _ = load_state_dict(entry.decoder)
+    real_render, real_fit, started_from = train_module.render_frames, train_module.fit, []
+
+    def slow_render(*args, **kwargs):
+        time.sleep(1.5)  # a render as long as the training budget: the budget must not shrink by it
+        return real_render(*args, **kwargs)
+
+    def fit(decoder, *args, **kwargs):
+        started_from.append({k: v.clone() for k, v in decoder.state_dict().items()})
+        return real_fit(decoder, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "render_frames", slow_render)
+    monkeypatch.setattr(train_module, "fit", fit)
+    budget = 1.5 / 60
+    continued = train_cached_decoder(run, cache_dir=root, minutes=budget, if_missing=True, frames=8, **TRAIN)
+    after = read_sidecar(entry.decoder)["metadata"]
+    session = after["sessions"][-1]
+    assert continued.trained and len(after["sessions"]) == 2 and after["steps"] == 3 + session["steps"]
+    assert all(torch.equal(started_from[0][k], v) for k, v in weights_before.items()), "continued, not restarted"
+    assert 1.5 <= session["seconds"] < 1.5 + 1.0 and session["render_seconds"] >= 1.5
+    assert after["seconds"] == pytest.approx(before["seconds"] + session["seconds"])
+    assert after["render_seconds"] == pytest.approx(before["render_seconds"] + session["render_seconds"])
+
+    monkeypatch.setattr(train_module, "shortfall", lambda metadata: None)  # as if it had reached the target
+    stamp = entry.decoder.stat().st_mtime_ns
+    reused = train_cached_decoder(run, cache_dir=root, minutes=budget, if_missing=True, frames=8, **TRAIN)
+    assert not reused.trained and entry.decoder.stat().st_mtime_ns == stamp and len(started_from) == 1
+
+
 def test_without_cache_access_the_command_trains_the_runs_own(tiny_run, tmp_path, monkeypatch, capsys):
     run = private_copy(tiny_run, tmp_path / "run")
     monkeypatch.setenv(CACHE_ENV, "off")
@@ -371,7 +411,8 @@ def test_the_demo_reuses_the_cached_decoder_and_its_quick_mode_keeps_its_own(tin
     run = private_copy(tiny_run, tmp_path / "run")
     RunDir(run).decoder.unlink()
     full, quick = Pipeline(RunDir(run), FULL, 1), Pipeline(RunDir(run), QUICK, 1)
-    assert full.decoder_args() == ["train", "--run", str(run), "--minutes", str(FULL.decoder_minutes), "--if-missing"]
+    budget = ["--minutes", str(FULL.decoder_minutes), "--render-minutes", str(FULL.decoder_render_minutes)]
+    assert full.decoder_args() == ["train", "--run", str(run), *budget, "--if-missing"]
     assert quick.decoder_args() == ["train", "--run", str(run), "--own", "--train-steps", str(QUICK.decoder_steps)]
     flagged = Pipeline(RunDir(run), FULL, 1, tmp_path / "flagged")
     assert flagged.decoder_args()[-2:] == ["--decoder-cache", str(tmp_path / "flagged")]
