@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,24 @@ from typing import Any
 from eva_lab.config import EvaConfig, preset
 from eva_lab.json_file import read_json  # noqa: F401  (re-exported: the readers of a run's files import it here)
 from eva_lab.validate import path_component
+
+PROBE_KEY_LENGTH = 10
+"""Hex digits of the key in a probe result's name ``<probe>-<key>.json`` (:meth:`RunDir.probe_results`)."""
+
+_PROBE_FILES: ContextVar[dict[str, str] | None] = ContextVar("probe_files", default=None)
+"""Probe -> the file name its result has in the command now running (:func:`probe_result_file`)."""
+
+
+@contextmanager
+def probe_result_file(probe: str, name: str) -> Iterator[None]:
+    """While in effect, :meth:`RunDir.probe_result` of ``probe`` is ``probes/<name>`` (the file a probe command's
+    request chose, :func:`probes.requests.plan_request`), so the probe's writer and its resume read that file."""
+    path_component("probe result", name)
+    token = _PROBE_FILES.set({**(_PROBE_FILES.get() or {}), probe: name})
+    try:
+        yield
+    finally:
+        _PROBE_FILES.reset(token)
 
 
 @contextmanager
@@ -220,8 +240,15 @@ class RunDir:
         return self.root / "probes"
 
     def probe_result(self, probe: str) -> Path:
-        """``probes/<probe>.json``."""
-        return self.probes / f"{path_component('probe', probe)}.json"
+        """``probes/<probe>.json``, or the file :func:`probe_result_file` names for ``probe`` while it is in effect."""
+        return self.probes / (_PROBE_FILES.get() or {}).get(probe, f"{path_component('probe', probe)}.json")
+
+    def probe_results(self, probe: str) -> list[Path]:
+        """Every stored result of ``probe``: ``probes/<probe>.json`` and ``probes/<probe>-<key>.json`` (one per
+        request of other settings, :func:`probes.requests.plan_request`), the first one first."""
+        found = [path for path in (self.probes.glob("*.json") if self.probes.is_dir() else []) if path.is_file()]
+        pattern = re.compile(rf"{re.escape(path_component('probe', probe))}(-[0-9a-f]{{{PROBE_KEY_LENGTH}}})?\.json")
+        return sorted((p for p in found if pattern.fullmatch(p.name)), key=lambda p: (len(p.name), p.name))
 
     def probe_figure(self, name: str) -> Path:
         """``probes/<name>.png``."""

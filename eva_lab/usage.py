@@ -77,11 +77,14 @@ def _line(module: str, name: str) -> str:
 
 
 def _member_line(module: str, value: ast.expr) -> str:
-    """A group member's line: a function of ``module`` by name, or one named ``"module:function"``."""
+    """A group member's line: a function of ``module`` by name, or one named ``"module:function"``, or the member a
+    call wraps (its last argument)."""
     if isinstance(value, ast.Name):
         return _line(module, value.id)
     if isinstance(value, ast.Constant) and isinstance(value.value, str) and ":" in value.value:
         return _line(*value.value.split(":", 1))
+    if isinstance(value, ast.Call) and value.args:  # a wrapped member, e.g. front_door("heatmap", heatmap)
+        return _member_line(module, value.args[-1])
     return ""
 
 

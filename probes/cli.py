@@ -1,10 +1,12 @@
 """``eva-lab probe NAME --run R``: the diagnostics of paper Sec. 4.3 and App. A as commands.
 
 ``COMMANDS`` is the entry point of the ``probe`` command group (``pyproject.toml``); each
-function's signature is its flags. A probe whose command lives in its own module is named by
-``"module:function"``, which the dispatcher imports only when that command runs. Each command is a
+function's signature is its flags, and each stands behind its front door (:mod:`probes.front_door`:
+``--overwrite``, a stored result of the same request reused). A probe whose command lives in its own
+module is named by ``"module:function"``, which the dispatcher imports only when that command runs. Each command is a
 thin wrapper (docs/architecture.md, "Commands and entry points"): the probe module's ``run_probe``
-measures, writes ``runs/NAME/probes/<probe>.json`` (and its figure) and returns its typed result without printing;
+measures, writes its result (``runs/NAME/probes/<probe>.json``, or the file its request chose) and its figure
+and returns its typed result without printing;
 the command prints that result as a table and returns the exit status. The probe modules are
 imported only when their command runs.
 """
@@ -22,6 +24,7 @@ from rich.table import Table
 from eva_lab.envs.perturb import CATEGORIES
 from eva_lab.futures import FUTURES, Future
 from eva_lab.run import RunDir
+from probes.front_door import front_door
 from probes.verify import PARTS as VERIFY_PARTS
 
 if TYPE_CHECKING:
@@ -462,19 +465,21 @@ def verify(
 
 
 COMMANDS = {
-    "invariance": invariance,
-    "heatmap": heatmap,
-    "fidelity": fidelity,
-    "ablate": ablate,
-    "robustness": robustness,
-    "drift": drift,
-    "verify": verify,
-    "dream": "probes.dream:command",
-    "linear": "probes.linear:command",
-    "exposure": "probes.exposure:command",
-    "onpolicy": "probes.onpolicy:command",
-    "gradients": "probes.gradients:command",
-    "sanity": "probes.sanity:command",
-    "patching": "probes.patching:command",
-    "steering": "probes.steering:command",
+    "invariance": front_door("invariance", invariance),
+    "heatmap": front_door("heatmap", heatmap),
+    "fidelity": front_door("fidelity", fidelity),
+    "ablate": front_door("ablate", ablate),
+    "robustness": front_door("robustness", robustness),
+    "drift": front_door("drift", drift),
+    "verify": front_door("verify", verify),
+    "dream": front_door("dream", "probes.dream:command"),
+    "linear": front_door("linear", "probes.linear:command"),
+    "exposure": front_door("exposure", "probes.exposure:command"),
+    "onpolicy": front_door("onpolicy", "probes.onpolicy:command"),
+    "gradients": front_door("gradients", "probes.gradients:command"),
+    "sanity": front_door("sanity", "probes.sanity:command"),
+    "patching": front_door("patching", "probes.patching:command"),
+    "steering": front_door("steering", "probes.steering:command"),
 }
+"""The ``probe`` group: every command behind its front door (:mod:`probes.front_door`). A command that lives in
+its probe's own module is named ``"module:function"`` and imported only when it runs."""

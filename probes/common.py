@@ -28,8 +28,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -44,8 +43,7 @@ from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
 from eva_lab.run import RunDir, atomic_path, atomic_write_json, json_text, read_json
 from eva_lab.validate import path_component
-
-FORMAT = "eva-lab/probe/v1"
+from probes.requests import FORMAT, ProbeRequest, active_plan, replaced_path
 
 
 @dataclass(frozen=True)
@@ -266,17 +264,26 @@ def stored_record(run: RunDir, probe: str, field: str, what: str, rerun: str) ->
 
 
 def write_result(run: RunDir, probe: str, result: Any) -> Path:
-    """Write a probe's result (a dataclass or a dict) atomically as ``probes/<probe>.json``; returns the path.
+    """Write a probe's result (a dataclass or a dict) atomically at ``run.probe_result(probe)``; returns the path.
 
-    Nothing finished is replaced silently: a stored result of other ``settings`` (compared as an
-    evaluation's are, :func:`eva_lab.eval.evaluate.setting_differences`) is first kept beside it as
+    Under a probe command (:func:`probes.requests.requested`) the file is the one its request chose and the record
+    holds the request under ``request``; whatever the plan moves out of the way is moved at the first
+    write, so a command that fails before measuring leaves the stored results where they were.
+    A library call (no request) writes ``probes/<probe>.json``, and nothing finished is replaced
+    silently: a stored result of other ``settings`` (compared as an evaluation's are,
+    :func:`eva_lab.eval.evaluate.setting_differences`) is first kept beside it as
     ``<probe>.json.replaced-<UTC time>``, the name an evaluation's replaced result takes, and the new
-    result names it and the differing settings under ``replaces``. A rerun of the same settings
+    result names it and the differing settings under ``replaces``; a rerun of the same settings
     replaces the file (it is the same request, measured again).
     """
     data = dataclasses.asdict(result) if dataclasses.is_dataclass(result) else dict(result)
     path = run.probe_result(probe)
     record = {"format": FORMAT, "probe": probe, **json.loads(json_text(data))}
+    plan = active_plan(probe)
+    if plan is not None:
+        plan.make_deferred_moves()
+        atomic_write_json(path, {**record, "request": plan.request.to_dict()})
+        return path
     kept = _keep_other_settings(path, record.get("settings"))
     if kept is not None:
         record["replaces"] = kept
@@ -302,9 +309,65 @@ def _keep_other_settings(path: Path, settings: Any) -> dict[str, Any] | None:
     differing = setting_differences(old, settings) if both else ([] if old == settings else ["settings"])
     if not differing:
         return None
-    aside = path.with_name(f"{path.name}.replaced-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}")
+    aside = replaced_path(path)
     os.replace(path, aside)
     return {"file": aside.name, "settings": differing}
+
+
+NOT_SETTINGS = frozenset({"run", "overwrite", "workers", "ray", "decoder_cache"})
+"""Flags of a probe command that are not part of its result's identity: where the run is, whether to recompute,
+how the work is spread (workers, a Ray cluster), and where the decoder cache is (a run's own decoder comes first)."""
+
+MAIN_CHECKPOINTS = ("stage1", "stage2", "stage3")
+"""The checkpoints of the main recipe: inputs of every probe request (each stage builds on the ones before)."""
+
+
+def probe_request(run: RunDir, probe: str, flags: dict[str, Any], defaults: dict[str, Any]) -> ProbeRequest:
+    """The request of probe command ``probe`` called with ``flags`` (``defaults``: the command's own), read before
+    any work: nothing but the checkpoints' sidecars and the small files of :func:`request_inputs`."""
+
+    def settings_of(values: dict[str, Any]) -> dict[str, Any]:
+        return json.loads(json_text({name: value for name, value in values.items() if name not in NOT_SETTINGS}))
+
+    settings = settings_of(flags)
+    return ProbeRequest(probe, settings, request_inputs(run, settings), settings == settings_of(defaults))
+
+
+def request_inputs(run: RunDir, settings: dict[str, Any]) -> dict[str, Any]:
+    """The identities of what a probe reads: every checkpoint of :data:`MAIN_CHECKPOINTS` and every one a setting
+    names (its ``checkpoint_id``, ``None`` while absent), ``config.json`` and ``normalization.json`` (content
+    ids, as a checkpoint's inputs are, :func:`eva_lab.train.load.inputs`) and the evaluation demonstrations
+    (:func:`evaluation_demos`: size and modification time, as collecting into it changes both)."""
+    from eva_lab.model.checkpoint import valid_sidecar
+    from eva_lab.train.load import file_id
+
+    named = [value for value in _strings(settings.values()) if _is_checkpoint(run, value)]
+    ids = {
+        f"checkpoint {name}": (valid_sidecar(run.checkpoint(name)) or {}).get("checkpoint_id")
+        for name in dict.fromkeys([*MAIN_CHECKPOINTS, *named])
+    }
+    demos = evaluation_demos(run)
+    stat = demos.stat() if demos.is_file() else None
+    return ids | {
+        "config.json": file_id(run.config_path),
+        "normalization.json": file_id(run.normalization),
+        "demos": None if stat is None else f"{demos.relative_to(run.root)} {stat.st_size} {stat.st_mtime_ns}",
+    }
+
+
+def _strings(values: Any) -> Iterator[str]:
+    for value in values:
+        if isinstance(value, str):
+            yield value
+        elif isinstance(value, list):
+            yield from _strings(value)
+
+
+def _is_checkpoint(run: RunDir, name: str) -> bool:
+    try:
+        return run.checkpoint(name).is_file()
+    except ValueError:
+        return False
 
 
 def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
