@@ -65,16 +65,22 @@ from eva_lab.envs.base import (
     EVAL_SEED_OFFSET,
     HELDOUT_SEED_OFFSET,
     ONPOLICY_SEED_OFFSET,
+    Env,
     check_resolution,
     demo_seed,
     heldout_seed,
 )
-from eva_lab.envs.metaworld_env import Expert, MetaWorldEnv, canonical_task, expert, suite_tasks
+from eva_lab.envs.make import check_perturbation, make_env
+from eva_lab.envs.metaworld_env import MetaWorldEnv, canonical_task, expert, suite_tasks
+from eva_lab.envs.perturb import as_perturbation, perturbed
 from eva_lab.run import RunDir, atomic_write_json, read_json
 from eva_lab.validate import flag, is_number, non_negative_int, positive_int
 
 MAX_ATTEMPTS_FACTOR = 3
 """Attempts per task are capped at this multiple of ``episodes_per_task``."""
+
+Policy = Callable[[Env], np.ndarray]
+"""A scripted expert: the next action for the environment's current state."""
 
 
 @dataclass
@@ -140,7 +146,7 @@ class CollectSummary:
         return asdict(self)
 
 
-def rollout(env: MetaWorldEnv, policy: Expert, seed: int, action_noise: float = 0.0, settle_steps: int = 5) -> Demo:
+def rollout(env: Env, policy: Policy, seed: int, action_noise: float = 0.0, settle_steps: int = 5) -> Demo:
     """Roll ``policy`` out from start ``seed`` until ``settle_steps`` after the first success.
 
     Noise is drawn from a generator seeded by (seed, task), so an attempt is reproducible.
@@ -182,21 +188,40 @@ def rollout(env: MetaWorldEnv, policy: Expert, seed: int, action_noise: float = 
     )
 
 
-_WORKER_ENV: list[tuple[MetaWorldEnv, Expert]] = []
-"""The worker process's current environment and expert (one task at a time)."""
+_WORKER_ENV: list[tuple[tuple[str, int, str], Env, Policy]] = []
+"""The worker process's current environment and expert (one task at a time), by (task, resolution, perturbation)."""
 
 
 def _release_env() -> None:
     while _WORKER_ENV:
-        _WORKER_ENV.pop()[0].close()
+        _WORKER_ENV.pop()[1].close()
 
 
-def _attempt(task: str, seed: int, resolution: int, action_noise: float, settle_steps: int) -> Attempt:
-    """One rollout in this process, reusing the environment while the task stays the same."""
-    if not _WORKER_ENV or _WORKER_ENV[0][0].task != task or _WORKER_ENV[0][0].resolution != resolution:
+def _expert_for(task: str) -> Policy:
+    """The task's scripted expert: Meta-World's own, or the pick-and-place expert of LIBERO-Object."""
+    if task.startswith("libero:"):
+        from eva_lab.envs.libero_expert import expert_for
+
+        return expert_for(task)
+    return expert(task)
+
+
+def _env_for(task: str, resolution: int, perturbation: str) -> Env:
+    """The task's environment under ``perturbation`` ('' for none): LIBERO's, or Meta-World's."""
+    if task.startswith("libero:"):
+        return make_env(task, resolution, perturbation or None)
+    return perturbed(MetaWorldEnv(task, resolution=resolution), as_perturbation(perturbation))
+
+
+def _attempt(
+    task: str, seed: int, resolution: int, action_noise: float, settle_steps: int, perturbation: str = ""
+) -> Attempt:
+    """One rollout in this process, reusing the environment while the task (and its perturbation) stays the same."""
+    key = (task, resolution, perturbation)
+    if not _WORKER_ENV or _WORKER_ENV[0][0] != key:
         _release_env()
-        _WORKER_ENV.append((MetaWorldEnv(task, resolution=resolution), expert(task)))
-    env, policy = _WORKER_ENV[0]
+        _WORKER_ENV.append((key, _env_for(task, resolution, perturbation), _expert_for(task)))
+    _, env, policy = _WORKER_ENV[0]
     start, cpu_start = time.perf_counter(), time.process_time()
     demo = rollout(env, policy, seed, action_noise, settle_steps)
     return Attempt(demo, time.perf_counter() - start, time.process_time() - cpu_start)
@@ -303,9 +328,9 @@ def _run_attempts(
     plan: _SeedPlan,
     writer: DemoWriter,
     workers: int,
-    options: tuple[int, float, int],
+    options: tuple[int, float, int, str],
 ) -> _Tally:
-    """Roll out every queued attempt (``options``: resolution, action noise, settle steps).
+    """Roll out every queued attempt (``options``: resolution, action noise, settle steps, perturbation).
 
     A successful episode is committed to ``writer`` at once; a failed one is recorded and
     replaced by the task's next fresh seed, ahead of the rest of the queue.
@@ -337,14 +362,55 @@ def _run_attempts(
 
 
 def _task_names(suite: str, tasks: tuple[str, ...]) -> list[str]:
-    """The canonical names of ``tasks`` (each once), or the tasks of ``suite`` when none is given."""
+    """The canonical names of ``tasks`` (each once), or the tasks of ``suite`` when none is given.
+
+    With a LIBERO suite (``libero-object``) a task is its id or name in the suite (``0``, or
+    ``libero:libero_object/0``); one set holds the tasks of one simulator (one action size)."""
+    libero = suite.startswith("libero")
     if not tasks:
-        return suite_tasks(suite)
-    names = [canonical_task(t) for t in tasks]
+        return _libero_env().suite_tasks(suite) if libero else suite_tasks(suite)
+    names = [_canonical(task, suite) for task in tasks]
     repeated = sorted({name for name in names if names.count(name) > 1})
     if repeated:
         raise ValueError(f"tasks names {repeated} more than once (given: {list(tasks)}); expected each task once")
+    if len({name.startswith("libero:") for name in names}) > 1:
+        raise ValueError(f"tasks {list(tasks)} mix LIBERO and Meta-World tasks; collect each into its own run")
     return names
+
+
+def _libero_env() -> Any:
+    """The LIBERO backend module (imported only for LIBERO tasks)."""
+    from eva_lab.envs import libero_env
+
+    return libero_env
+
+
+def _canonical(task: str, suite: str) -> str:
+    """A Meta-World task's ``-v3`` name, or a LIBERO task's ``libero:<suite>/<name>`` (ids resolved in ``suite``)."""
+    if task.startswith("libero:"):
+        return _libero_env().canonical_task(task)
+    if suite.startswith("libero"):
+        libero = _libero_env()
+        if suite not in libero.SUITES:
+            raise ValueError(f"unknown LIBERO suite {suite!r}; expected one of {sorted(libero.SUITES)}")
+        return libero.canonical_task(f"libero:{libero.SUITES[suite]}/{task}")
+    return canonical_task(task)
+
+
+def _seed_budget(names: list[str], seed: int, episodes_per_task: int, perturbation: str) -> int:
+    """Attempts per task: ``MAX_ATTEMPTS_FACTOR * episodes_per_task``, and on LIBERO's fixed starts (no
+    perturbation) no more than the init states from ``seed`` on, so no start is tried twice."""
+    budget = MAX_ATTEMPTS_FACTOR * episodes_per_task
+    if perturbation or not names[0].startswith("libero:"):
+        return budget
+    starts = _libero_env().INIT_STATES
+    if seed + episodes_per_task > starts:
+        raise ValueError(
+            f"seed={seed} with episodes_per_task={episodes_per_task} needs LIBERO init states up to "
+            f"{seed + episodes_per_task - 1}, but each task has {starts} (0 to {starts - 1}); use fewer episodes or "
+            "a smaller seed, or --perturb robot:1 for fresh perturbed starts"
+        )
+    return min(budget, starts - seed)
 
 
 def collect_demos(
@@ -358,6 +424,7 @@ def collect_demos(
     seed: int = 0,
     tasks: tuple[str, ...] = (),
     held_out: bool = False,
+    perturb: str = "",
 ) -> CollectSummary:
     """Collect scripted-expert demonstrations into the run's ``demos.h5`` (resumable); prints nothing.
 
@@ -368,21 +435,20 @@ def collect_demos(
     flag("held_out", held_out)
     _check_args(episodes_per_task, resolution, action_noise, settle_steps, workers, seed, held_out)
     names = _task_names(suite, tasks)
+    perturbation = _checked_perturbation(perturb, names)
+    budget = _seed_budget(names, seed, episodes_per_task, perturbation)
     rundir = RunDir(run)
     target = rundir.heldout if held_out else rundir
-    settings = {"env": "metaworld", "resolution": resolution, "action_noise": float(action_noise)}
-    settings.update(settle_steps=settle_steps, seed=seed, split="heldout" if held_out else "train")
-    settings["tasks"] = ",".join(sorted(names))
+    settings = _settings(names, resolution, action_noise, settle_steps, seed, held_out, perturbation)
     writer = DemoWriter(target.demos, attrs=settings)  # reads (and checks) what is there, creates nothing
     _check_same_resolution(rundir, resolution, held_out)
     _check_same_tasks(target.demos, names, writer.failed)
-    plan = _SeedPlan(
-        names, writer, seed, MAX_ATTEMPTS_FACTOR * episodes_per_task, heldout_seed if held_out else demo_seed
-    )
+    plan = _SeedPlan(names, writer, seed, budget, heldout_seed if held_out else demo_seed)
     queue = _first_attempts(plan, writer, names, episodes_per_task)
     started = time.perf_counter()
+    options = (resolution, float(action_noise), settle_steps, perturbation)
     try:
-        tally = _run_attempts(queue, plan, writer, workers, (resolution, float(action_noise), settle_steps))
+        tally = _run_attempts(queue, plan, writer, workers, options)
     finally:
         if workers == 1:
             _release_env()
@@ -398,10 +464,53 @@ def collect_demos(
         suite=suite if not tasks else None,
         episodes_per_task=episodes_per_task,
         workers=workers,
-        seeds=_seeds_text(seed, held_out),
+        seeds=_seeds_text(seed, held_out) + (_libero_starts(perturbation) if settings["env"] == "libero" else ""),
         this_call=(this_call := _call_stats(tally, wall)),
         calls=[*_earlier_calls(target.collect_summary), asdict(this_call)],
         file_size_bytes=path.stat().st_size,
+    )
+
+
+def _checked_perturbation(perturb: str, names: list[str]) -> str:
+    """``perturb`` as ``CATEGORY:LEVEL[@SEED]`` ('' for none), checked against every task's simulator."""
+    spec = as_perturbation(perturb)
+    if spec is None:
+        return ""
+    for name in names:
+        check_perturbation(name, spec)
+    return str(spec)
+
+
+def _settings(
+    names: list[str],
+    resolution: int,
+    action_noise: float,
+    settle_steps: int,
+    seed: int,
+    held_out: bool,
+    perturbation: str,
+) -> dict[str, Any]:
+    """The set's settings (``demos.h5`` attributes); a perturbation is named only when there is one."""
+    env = "libero" if names[0].startswith("libero:") else "metaworld"
+    settings: dict[str, Any] = {"env": env, "resolution": resolution, "action_noise": float(action_noise)}
+    settings.update(settle_steps=settle_steps, seed=seed, split="heldout" if held_out else "train")
+    settings["tasks"] = ",".join(sorted(names))
+    if perturbation:
+        settings["perturbation"] = perturbation
+    return settings
+
+
+def _libero_starts(perturbation: str) -> str:
+    """What a LIBERO seed starts from (appended to the summary's ``seeds``)."""
+    if perturbation:
+        return (
+            f"; LIBERO: seed s starts from the benchmark's init state s % {_libero_env().INIT_STATES} under "
+            f"{perturbation} drawn for s, so every seed is a fresh start, none an evaluation start"
+        )
+    return (
+        f"; LIBERO: seed s starts from the benchmark's init state s % {_libero_env().INIT_STATES}, as the evaluation "
+        "does (its k-th episode is init state k): evaluate with fewer episodes per task than --seed to keep "
+        "its starts out of this set"
     )
 
 
@@ -538,6 +647,7 @@ _DEMO_DEFAULTS = {
     "settle_steps": 5,
     "tasks": (),
     "held_out": False,
+    "perturb": "",
 }
 """The demonstration-only flags of ``collect`` and their defaults (an on-policy collection takes none of them)."""
 
@@ -575,6 +685,7 @@ def collect(
     seed: int = 0,
     tasks: tuple[str, ...] = (),
     held_out: bool = False,
+    perturb: str = "",
     on_policy: str = "",
     beta: float = 0.5,
     execute: int = 8,
@@ -594,6 +705,13 @@ def collect(
     held-out seeds (500000 and above, below the evaluation seeds): the set the probes measure on,
     which no training step reads; run `eva-lab encode` afterwards to encode it.
 
+    With --suite libero-object (LIBERO, `make setup-libero`) the scripted pick-and-place expert
+    collects from the benchmark's fixed init states (seed s is init state s % 50, as in evaluation,
+    whose k-th episode is init state k, so collect with --seed above the evaluation's episodes per
+    task); --tasks then takes task ids (0-9) or names. With --perturb CATEGORY[:LEVEL] every start
+    is perturbed (LIBERO: robot, the hand's start moved; Meta-World: robot or layout), a fresh start
+    per seed; as always only successful episodes are kept and collect.json gives the success rate.
+
     With --on-policy CHECKPOINT (e.g. stage3) the run's checkpoint acts instead, in
     closed loop on the run's own tasks from on-policy seeds (400000 and above, below the held-out
     seeds): at every decision the scripted expert labels the state with its chunk (computed on a
@@ -604,7 +722,7 @@ def collect(
     Args:
         run: Run directory; demonstrations go to RUN/demos.h5 (RUN/heldout/demos.h5 with --held-out,
             RUN/onpolicy/demos.h5 with --on-policy).
-        suite: Named task suite: mt10, mt-easy or mt50.
+        suite: Named task suite: mt10, mt-easy or mt50 (Meta-World), or libero-object (LIBERO).
         episodes_per_task: Successful episodes to keep per task (default 10); with --on-policy,
             episodes to roll out per task (default 20).
         resolution: Image side in pixels for both views (1 to 2048, MAX_RESOLUTION); the training and
@@ -613,8 +731,11 @@ def collect(
         settle_steps: Steps recorded after the first success.
         workers: Parallel rollout processes (1 = in this process; at most the machine's CPU cores).
         seed: First seed index; seeds stay inside their range (training, on-policy or held-out).
-        tasks: Explicit task names (overrides SUITE), e.g. reach-v3 drawer-close-v3.
+        tasks: Explicit task names (overrides SUITE), e.g. reach-v3 drawer-close-v3; with a LIBERO
+            suite, ids or names in it (0 3, or libero:libero_object/0).
         held_out: Collect the held-out demonstration set (RUN/heldout/) instead of the training one.
+        perturb: A physical perturbation of every start, CATEGORY[:LEVEL][@SEED] (e.g. robot:1), or ''
+            for the task's own starts.
         on_policy: Checkpoint of the run to roll out (stage3 executes its refined chunk, stage2 its
             proposal) for on-policy correction data in RUN/onpolicy/.
         beta: With --on-policy: the probability that a decision executes the expert's chunk (0: the
@@ -623,18 +744,21 @@ def collect(
         max_steps: With --on-policy: the episodes' time limit (default: the task's own).
     """
     given = {"suite": suite, "resolution": resolution, "action_noise": action_noise, "settle_steps": settle_steps}
-    given.update(tasks=tuple(tasks), held_out=held_out, beta=beta, execute=execute, max_steps=max_steps)
+    given.update(tasks=tuple(tasks), held_out=held_out, perturb=perturb, beta=beta, execute=execute)
+    given["max_steps"] = max_steps
     _check_flags(on_policy, given)
     if on_policy:
         return _collect_onpolicy(run, on_policy, episodes_per_task, beta, seed, max_steps, execute, workers)
     episodes = DEMO_EPISODES_PER_TASK if episodes_per_task is None else episodes_per_task
     summary = collect_demos(
-        run, suite, episodes, resolution, action_noise, settle_steps, workers, seed, tasks, held_out
+        run, suite, episodes, resolution, action_noise, settle_steps, workers, seed, tasks, held_out, perturb
     )
     target = RunDir(run).heldout if held_out else RunDir(run)
     atomic_write_json(target.collect_summary, summary.to_dict())
     state = "complete" if summary.complete else f"incomplete: some task has fewer than {episodes} episodes"
-    print(f"collect: {summary.episodes} episodes, {summary.steps} steps in {target.demos} ({state})")
+    rate = summary.expert_success_rate
+    expert_rate = f", expert succeeded in {rate:.0%} of attempts" if perturb and rate is not None else ""
+    print(f"collect: {summary.episodes} episodes, {summary.steps} steps in {target.demos} ({state}{expert_rate})")
     return 0 if summary.complete else 1
 
 

@@ -8,11 +8,12 @@ or ``"libero:libero_10/KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_
 is built from its BDDL file; ``reset(seed)`` restores benchmark init state ``seed % 50`` (the
 suite's fixed starts, so evaluation seed ``EVAL_SEED_OFFSET + k`` is start ``k``), then waits
 ``wait_steps`` steps with a still arm and an open gripper while objects settle, as LIBERO's
-evaluation protocol does. Actions are 7-d (OSC pose delta, gripper) in [-1, 1]; success is the
-task's BDDL goal (``check_success``). The ``agentview`` and ``robot0_eye_in_hand`` cameras are
-rendered upright with collision meshes hidden, like robosuite's own images but without its
-bottom-up (OpenGL) row order. The flattened state is LIBERO's own ``[time, qpos, qvel]``, the
-``states`` layout of LIBERO's demonstration files.
+evaluation protocol does; ``reset(seed, hand_offset=...)`` first carries the hand to an
+offset start (the ``robot`` perturbation, :mod:`eva_lab.envs.perturb`). Actions are 7-d (OSC
+pose delta, gripper) in [-1, 1]; success is the task's BDDL goal (``check_success``). The
+``agentview`` and ``robot0_eye_in_hand`` cameras are rendered upright with collision meshes
+hidden, like robosuite's own images but without its bottom-up (OpenGL) row order. The flattened
+state is LIBERO's own ``[time, qpos, qvel]``, the ``states`` layout of LIBERO's demonstration files.
 """
 
 from __future__ import annotations
@@ -41,6 +42,16 @@ MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "l
 DEFAULT_MAX_STEPS = 520
 STILL_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 """Zero arm motion, gripper open."""
+INIT_STATES = 50
+"""Fixed benchmark starts per task in every LIBERO suite (``reset(seed)`` restores ``seed % INIT_STATES``)."""
+SUITES = {"libero-object": "libero_object"}
+"""``eva-lab collect --suite`` names of the LIBERO suites with a scripted expert, and LIBERO's own suite names."""
+HAND_GAIN = 10.0
+"""Action per metre of error while the hand moves to an offset start (an action of 1 asks for 5 cm)."""
+HAND_REACHED = 0.005
+"""Distance (metres) within which the hand has reached its offset start."""
+HAND_MOVE_STEPS = 60
+"""Most settle steps spent moving the hand to an offset start."""
 
 
 def _libero() -> tuple[Any, Any, Any]:
@@ -80,8 +91,37 @@ def parse_task(task: str) -> tuple[str, str]:
     return suite, which
 
 
+def _task_index(suite_name: str, which: str, names: Sequence[str]) -> int:
+    """The index of task ``which`` (an id or a name) among the suite's task ``names``."""
+    if which.isdigit():
+        index = int(which)
+        if not 0 <= index < len(names):
+            raise ValueError(f"LIBERO task id {index} is out of range for {suite_name} ({len(names)} tasks)")
+        return index
+    if which in names:
+        return list(names).index(which)
+    raise ValueError(f"unknown task {which!r} in LIBERO suite {suite_name}; expected an id or one of {list(names)}")
+
+
+def canonical_task(task: str) -> str:
+    """``"libero:libero_object/0"`` (or the task's name) -> ``"libero:libero_object/<task name>"``."""
+    suite_name, which = parse_task(task)
+    names = _suite(suite_name).get_task_names()
+    return f"libero:{suite_name}/{names[_task_index(suite_name, which, names)]}"
+
+
+def suite_tasks(suite: str) -> list[str]:
+    """The canonical tasks of a LIBERO suite named as in :data:`SUITES` (``"libero-object"``)."""
+    if suite not in SUITES:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; expected one of {sorted(SUITES)}")
+    names = _suite(SUITES[suite]).get_task_names()
+    return [f"libero:{SUITES[suite]}/{name}" for name in names]
+
+
 class LiberoEnv(Env):
     """One LIBERO task (robosuite 1.4, Panda arm, OSC pose controller)."""
+
+    START_PERTURBATIONS = ("robot",)
 
     def __init__(
         self,
@@ -95,14 +135,7 @@ class LiberoEnv(Env):
         suite_name, which = parse_task(task)
         suite = _suite(suite_name)
         names = suite.get_task_names()
-        if which.isdigit():
-            index = int(which)
-            if not 0 <= index < len(names):
-                raise ValueError(f"LIBERO task id {index} is out of range for {suite_name} ({len(names)} tasks)")
-        elif which in names:
-            index = names.index(which)
-        else:
-            raise ValueError(f"unknown task {which!r} in LIBERO suite {suite_name}; expected an id or one of {names}")
+        index = _task_index(suite_name, which, names)
         wait_steps = non_negative_int("wait_steps", wait_steps)
         max_steps = optional_positive_int("max_steps", max_steps, "the suite's time limit")
         prefix = max((s for s in MAX_STEPS if suite_name.startswith(s)), key=len, default=None)
@@ -194,8 +227,18 @@ class LiberoEnv(Env):
         """The task's BDDL goal test on the current state."""
         return bool(self._env.check_success())
 
-    def reset(self, seed: int) -> Observation:
+    def reset(self, seed: int, hand_offset: Sequence[float] | None = None) -> Observation:
+        """Restore init state ``seed % INIT_STATES`` and let the objects settle (module docstring).
+
+        ``hand_offset`` (metres, x y z) moves the hand's start: during the settle the OSC controller
+        carries the hand, gripper open, to its init-state position plus the offset (at most
+        :data:`HAND_MOVE_STEPS` steps, until within :data:`HAND_REACHED`), then the arm holds still for
+        ``wait_steps`` steps. The objects start where the init state puts them.
+        """
         seed = check_seed(seed)
+        offset = None if hand_offset is None else np.asarray(hand_offset, dtype=np.float64)
+        if offset is not None and (offset.shape != (3,) or not np.all(np.isfinite(offset))):
+            raise ValueError(f"hand_offset must be 3 finite numbers (metres), got {hand_offset!r}")
         self._env.seed(seed)
         self._env.reset()
         for robot in self._env.env.robots:
@@ -203,11 +246,23 @@ class LiberoEnv(Env):
             # without this a start would depend on how the previous episode ended.
             robot.gripper.current_action = np.zeros(robot.gripper.dof)
         self._obs = self._env.set_init_state(self._init_states[seed % len(self._init_states)])
+        if offset is not None:
+            self._move_hand(self.ee_pos + offset)
         for _ in range(self._wait_steps):
             self._obs, _, _, _ = self._env.step(STILL_ACTION)
         mujoco.mj_forward(self.model, self.data)
         self._steps = 0
         return self.observe()
+
+    def _move_hand(self, target: np.ndarray) -> None:
+        """Carry the hand to ``target`` (world metres) with the gripper open, as the settle's first steps."""
+        for _ in range(HAND_MOVE_STEPS):
+            error = target - self.ee_pos
+            if np.linalg.norm(error) < HAND_REACHED:
+                return
+            action = STILL_ACTION.copy()
+            action[:3] = np.clip(HAND_GAIN * error, -1.0, 1.0)
+            self._obs, _, _, _ = self._env.step(action)
 
     def _advance(self, action: np.ndarray) -> tuple[bool, bool]:
         if self._obs is None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from eva_lab.envs.libero_env import LiberoEnv
+from eva_lab.envs.libero_env import LiberoEnv, parse_task
 
 VISUAL_GROUP = 1
 """robosuite's visual geoms; their bounding boxes give an object's centre and height."""
@@ -91,3 +91,17 @@ class PickPlaceExpert:
     def _act(hand: np.ndarray, goal: np.ndarray, gripper: float) -> np.ndarray:
         move = np.clip(GAIN * (goal - hand), -1.0, 1.0)
         return np.array([*move, 0.0, 0.0, 0.0, gripper], dtype=np.float64)
+
+
+EXPERT_SUITES = ("libero_object",)
+"""LIBERO suites whose every task :class:`PickPlaceExpert` solves (LIBERO-Object: 80/80 of the init states tried)."""
+
+
+def expert_for(task: str) -> PickPlaceExpert:
+    """The scripted expert of LIBERO ``task`` (``"libero:libero_object/..."``); ``ValueError`` for other suites."""
+    suite, _ = parse_task(task)
+    if suite not in EXPERT_SUITES:
+        raise ValueError(
+            f"no scripted expert for {task!r}: the pick-and-place expert covers the LIBERO suites {list(EXPERT_SUITES)}"
+        )
+    return PickPlaceExpert()

@@ -40,8 +40,9 @@ How (sizes by level in :data:`MAGNITUDES`; each draw is half to all of the level
   centre (heights unchanged, clipped to the hand's reach), and free 4 cm blocks, added to the model
   with MuJoCo's MjSpec when wrapped, are put at free spots of the table at every reset.
 
-LIBERO: camera, light, background and noise work through its MuJoCo model; robot, layout and
-language are refused with a clear error (its starts are the benchmark's fixed init states).
+LIBERO: camera, light, background and noise work through its MuJoCo model, and robot through its
+controller (the hand carried to its offset start while the objects settle, ``LiberoEnv.reset``);
+layout and language are refused with a clear error (its objects start at the benchmark's init states).
 """
 
 from __future__ import annotations

@@ -1,0 +1,98 @@
+"""The demo's LIBERO scale: ``eva-lab demo --suite libero-object`` (paper Sec. 4, LIBERO-Object).
+
+The same pipeline as the Meta-World demo (:mod:`eva_lab.demo`) on LIBERO-Object with the
+scripted pick-and-place expert (:mod:`eva_lab.envs.libero_expert`), smaller because a LIBERO
+step costs 5-10 times a Meta-World one: three of the suite's ten tasks (ids 0-2), 10
+demonstrations each, the ``small`` model, 10 evaluation episodes per task and mode; ``--quick``
+runs one task with 2 demonstrations and the ``tiny`` model.
+
+Starts: a LIBERO task has 50 fixed init states and evaluation episode k starts from init state
+k, so the demonstrations are collected from init states after the evaluation's (``--seed``,
+:data:`TRAIN_SEED`) and the held-out set after every init state the demonstrations may try
+(:data:`HELDOUT_SEED`): no collected episode starts where an evaluation episode does. The model's
+actions are LIBERO's 7-d OSC deltas (:func:`libero_config`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from eva_lab.config import EvaConfig, preset
+from eva_lab.data.collect import MAX_ATTEMPTS_FACTOR
+from eva_lab.envs.libero_env import INIT_STATES, SUITES
+
+ACTION_DIM = 7
+"""LIBERO's actions: OSC position and rotation deltas and the gripper."""
+
+EVAL_EPISODES = 10
+"""Evaluation episodes per task and mode at the full scale: init states 0-9."""
+EPISODES = 10
+"""Demonstrations per task at the full scale."""
+HELDOUT_EPISODES = 2
+"""Held-out episodes per task at the full scale."""
+TRAIN_SEED = EVAL_EPISODES
+"""The demonstrations' first init state: the one after the evaluation's."""
+HELDOUT_SEED = TRAIN_SEED + MAX_ATTEMPTS_FACTOR * EPISODES
+"""The held-out set's first init state: after every start the demonstrations' attempts may use."""
+
+FULL: dict[str, Any] = {
+    "preset": "small",
+    "suite": "libero-object",
+    "tasks": ("0", "1", "2"),
+    "episodes_per_task": EPISODES,
+    "eval_episodes_per_task": EVAL_EPISODES,
+    "execute": 8,
+    "stage_steps": (1000, 1500, 1000),
+    "heldout_episodes_per_task": HELDOUT_EPISODES,
+    "seed": TRAIN_SEED,
+    "heldout_seed": HELDOUT_SEED,
+    "decoder_steps": 600,
+    "decoder_cached": False,
+    "probes": (("invariance",), ("heatmap",), ("fidelity", "--max-frames", "128")),
+    "eval_videos": 1,
+}
+"""The ``DemoScale`` fields of ``eva-lab demo --suite libero-object``: about 60 min on an idle 8-core
+Intel machine (docs/architecture.md, "The demo on LIBERO"). The decoder is the run's own (the
+cached decoders learn Meta-World's scenes)."""
+
+QUICK: dict[str, Any] = {
+    **FULL,
+    "preset": "tiny",
+    "tasks": ("0",),
+    "episodes_per_task": 2,
+    "eval_episodes_per_task": 2,
+    "stage_steps": (40, 40, 20),
+    "eval_max_steps": 60,
+    "heldout_episodes_per_task": 1,
+    "seed": 2,
+    "heldout_seed": 2 + MAX_ATTEMPTS_FACTOR * 2,
+    "decoder_steps": 30,
+    "probes": (("invariance",),),
+}
+"""Smoke scale of ``--suite libero-object --quick``: one task, 2 demonstrations, 2 short evaluation episodes."""
+
+
+def _check_starts(scale: dict[str, Any]) -> None:
+    """The evaluation, demonstration and held-out init states of ``scale`` are disjoint and exist."""
+    demos_end = scale["seed"] + MAX_ATTEMPTS_FACTOR * scale["episodes_per_task"]
+    heldout_end = scale["heldout_seed"] + MAX_ATTEMPTS_FACTOR * scale["heldout_episodes_per_task"]
+    if scale["eval_episodes_per_task"] > scale["seed"] or demos_end > scale["heldout_seed"]:
+        raise ValueError(f"the LIBERO demo's starts overlap: {scale}")
+    if heldout_end > INIT_STATES:
+        raise ValueError(f"the LIBERO demo's held-out set needs init states up to {heldout_end - 1}")
+
+
+def libero_scale(suite: str, quick: bool) -> dict[str, Any]:
+    """The ``DemoScale`` fields of the demo on LIBERO ``suite`` (``libero-object``)."""
+    if suite not in SUITES:
+        raise ValueError(f"unknown demo suite {suite!r}; expected one of {sorted(SUITES)} (or none for Meta-World)")
+    scale = {**(QUICK if quick else FULL), "suite": suite}
+    _check_starts(scale)
+    return scale
+
+
+def libero_config(preset_name: str) -> EvaConfig:
+    """The named preset with LIBERO's 7-d actions (the run's ``config.json``)."""
+    base = preset(preset_name)
+    return base.replace(action=dataclasses.replace(base.action, dim=ACTION_DIM))
