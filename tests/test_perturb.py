@@ -230,13 +230,12 @@ def test_make_env_and_perturbed_build_what_they_say():
         assert isinstance(env, PerturbedEnv) and env.perturbation.seed == 3 and env.cameras == env.inner.cameras
 
 
-def test_libero_takes_the_visual_perturbations_and_refuses_the_others():
+def test_libero_takes_the_visual_perturbations_and_the_hand_start_and_refuses_the_others():
     task = "libero:libero_object/0"
-    for category in VISUAL:
+    for category in (*VISUAL, "robot"):
         check_supported(LiberoEnv, task, Perturbation(category))
-    for category in ("robot", "layout"):
-        with pytest.raises(ValueError, match=rf"'{category}' is not supported for '{task}' \(LiberoEnv"):
-            check_supported(LiberoEnv, task, Perturbation(category))
+    with pytest.raises(ValueError, match=rf"'layout' is not supported for '{task}' \(LiberoEnv"):
+        check_supported(LiberoEnv, task, Perturbation("layout"))
     with pytest.raises(ValueError, match="50 Meta-World v3 tasks only"):
         make_env(task, perturbation="language")  # refused before LIBERO is even imported
 
