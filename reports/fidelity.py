@@ -1,6 +1,6 @@
 """The report's latent-future-fidelity section: ``probes/fidelity.json`` and ``probes/fidelity.png`` as blocks.
 
-:func:`fidelity_section` appends to a :class:`reports.build.Report` the way the sections of
+:func:`fidelity_section` appends to a :class:`reports.blocks.Report` the way the sections of
 :mod:`reports.build` do: a heading, three tables -- every condition against the raw future (the
 decoder ceiling, the copy-current and mean-future references, the GT-action, Stage 2 and Stage 3
 imaginations), the paired Stage 2 -> Stage 3 change, and the latent error by horizon n against
@@ -17,20 +17,8 @@ from typing import Any
 
 from eva_lab.stats import significant_text
 from probes.fidelity_plan import CONDITIONS
-from reports.build import (
-    Heading,
-    Missing,
-    Report,
-    TableBlock,
-    _probe_command,
-    excludes_zero,
-    figure,
-    load_probe,
-    made_by,
-    number,
-    probe_figure,
-    reading,
-)
+from reports.blocks import Heading, Missing, Report, TableBlock, excludes_zero, made_by, number
+from reports.inputs import _probe_command, figure, load_probe, probe_figure, reading
 
 
 def verdict(paired: dict[str, Any], lower_is_closer: bool, closer: str, farther: str) -> str:
