@@ -1,10 +1,10 @@
 """The report's linear-probe section: ``probes/linear.json`` and ``probes/linear.png`` as blocks.
 
 :func:`linear_section` appends to a :class:`reports.blocks.Report` the way :mod:`reports.drift`
-does: a heading, the table of :func:`probes.linear.linear_rows` (a row per simulator quantity x
+does: a heading, the table of :func:`probes.linear_table.linear_rows` (a row per simulator quantity x
 representation: R^2 and RMSE in the quantity's unit with bootstrap intervals over held-out
 episodes, the paired R^2 difference against the raw features, the cross-validated alpha, the
-counts) with its reading (:func:`probes.linear.linear_reading`), the scatter figure and the
+counts) with its reading (:func:`probes.linear_table.linear_reading`), the scatter figure and the
 provenance under each. A result that is not on disk is listed as missing with the command that
 makes it; a malformed one stops the report with one line naming the file.
 """
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from probes.linear import linear_reading, linear_rows
+from probes.linear_table import linear_reading, linear_rows
 from reports.blocks import Heading, Missing, Paragraph, Report, TableBlock, made_by
 from reports.inputs import figure, load_probe, probe_figure, reading
 
