@@ -181,7 +181,7 @@ def bench(
     with tempfile.TemporaryDirectory(prefix="eva-dashboard-bench-") as scratch:
         run = Path(run) if run is not None else random_run(Path(scratch) / preset, preset)
         app = start(run, task=task, port=0, settings=DecisionSettings(execute=k))
-        app.oracle.value = app.session.query_oracle = oracle
+        app.decision.oracle.value = app.session.query_oracle = oracle
         try:
             with watching(app, browser):
                 timing = time_steps(app, decisions, warmup)

@@ -28,6 +28,14 @@ def remote_binding_error(host: str, allow_remote: bool) -> str | None:
     return f"--host {host} would serve the dashboard beyond this machine; pass --allow-remote as well to bind it anyway"
 
 
+def start_lines(app, run: Path) -> list[str]:
+    """What ``eva-lab dashboard`` prints once it serves: the URL, and the decoder's shortfall when it has one."""
+    lines = [f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)"]
+    if app.decoder_note is not None:
+        lines.append(f"eva-lab dashboard: {app.decoder_note}")
+    return lines
+
+
 def dashboard(
     run: Path,
     task: str = "",
@@ -79,7 +87,8 @@ def dashboard(
         run, task, start_seed, host, port, record, checkpoint, settings, max_steps, device, perturbation, decoder_cache
     )
     try:
-        print(f"eva-lab dashboard: {app.url}  (run {run}, Ctrl-C to stop)", flush=True)
+        for line in start_lines(app, run):
+            print(line, flush=True)
         threading.Event().wait()
     except KeyboardInterrupt:
         pass

@@ -34,6 +34,16 @@ def load_run_decoder(run: Path, decoder_cache: Path | None = None):
     return load_decoder(Path(run), decoder_cache)
 
 
+def decoder_shortfall(run: Path, decoder_cache: Path | None = None) -> str | None:
+    """One line naming the command that trains the run's decoder on when the cached decoder it uses is below its
+    target (:func:`decoders.cache.run_shortfall`), else None (its own decoder, one at the target, or none)."""
+    try:
+        from decoders.cache import run_shortfall
+    except ImportError:
+        return None
+    return run_shortfall(Path(run), decoder_cache)
+
+
 def decode(decoder, features: dict[str, torch.Tensor], views: tuple[str, ...]) -> dict[str, dict[str, np.ndarray]]:
     """``{name: (N, d_v) features}`` -> ``{name: {view: uint8 (R, R, 3)}}`` in one decoder batch."""
     from decoders import tensor_to_images

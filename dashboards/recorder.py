@@ -39,8 +39,10 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from dashboards.checks import check_request, load_agent
+from dashboards.episodes import COLORS, DecisionRecord, Episode, Frame, ee_path
 from dashboards.futures import decode, load_run_decoder
-from dashboards.session import COLORS, DecisionRecord, Episode, Frame, check_request, ee_path, load_agent, session_on
+from dashboards.session import session_on
 from dashboards.video import write_episode
 from eva_lab.envs.base import EVAL_SEED_OFFSET
 from eva_lab.envs.perturb import Perturbation

@@ -9,16 +9,23 @@ Boxes, spheres, ellipsoids, cylinders, capsules, planes and meshes are supported
 Colours follow MuJoCo's rule: a geom with a material and the default geom colour takes the
 material's colour, multiplied by the mean colour of the material's RGB texture if it has one
 (viser draws flat colours, so a texture is shown as its average).
+
+:class:`SceneView` is the dashboard's 3D scene: the MuJoCo nodes of the environment on screen, the
+end-effector path so far and the decision's chunks as end-effector paths; a path whose points did
+not change is not sent again, and one of the same length is updated in place, not rebuilt.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 import trimesh
 import viser
+
+from dashboards.episodes import COLORS, DecisionRecord, Episode, Frame, ee_path
+from dashboards.redraw import Sent
 
 VISIBLE_GROUPS = 3
 """MuJoCo's viewer shows geom groups 0, 1 and 2 by default."""
@@ -166,3 +173,64 @@ class MujocoScene:
         self.frames.clear()
         self.geoms.clear()
         self._sent.clear()
+
+
+CHUNK_NAMES = ("proposal", "refined", "expert")
+
+
+@dataclass
+class SceneView:
+    """The dashboard's 3D scene (module docstring) over ``scene``, sending only what changed (``sent``)."""
+
+    scene: viser.SceneApi
+    sent: Sent
+    mujoco_scene: MujocoScene | None = None
+    _model: mujoco.MjModel | None = None
+    nodes: dict[str, viser.SceneNodeHandle] = field(default_factory=dict)
+
+    def draw(self, env, episode: Episode, frame: Frame, record: DecisionRecord | None) -> None:
+        """The MuJoCo bodies at ``env``'s poses, the path up to ``frame`` and ``record``'s chunks."""
+        if self.mujoco_scene is None or self._model is not env.model:
+            if self.mujoco_scene is not None:
+                self.mujoco_scene.remove()
+            self.mujoco_scene, self._model = MujocoScene.build(self.scene, env.model, env.data), env.model
+        else:
+            self.mujoco_scene.update(env.data)
+        path = np.array([f.ee_pos for f in episode.frames[: frame.step + 1]])
+        segments = np.stack([path[:-1], path[1:]], axis=1) if len(path) > 1 else np.repeat(path[:, None], 2, axis=1)
+        self._segments("/paths/ee", segments, COLORS["path"], 0.005)
+        for name in CHUNK_NAMES:
+            chunk = record.chunks.get(name) if record is not None else None
+            if chunk is None:
+                self._remove(f"/paths/{name}")
+                self._remove(f"/paths/{name}_points")
+                continue
+            points = ee_path(record.ee_start, chunk, episode.action_scale)
+            self._segments(f"/paths/{name}", np.stack([points[:-1], points[1:]], axis=1), COLORS[name], 0.004)
+            self._points(f"/paths/{name}_points", points[1:], COLORS[name])
+
+    def _segments(self, name: str, segments: np.ndarray, color: tuple[int, int, int], thickness: float) -> None:
+        segments = segments.astype(np.float32)
+        if not self.sent.changed(self, name, segments):
+            return
+        node = self.nodes.get(name)
+        if node is not None and node.points.shape == segments.shape:
+            node.points = segments
+        else:
+            self.nodes[name] = self.scene.add_line_segments(name, segments, color, thickness=thickness)
+
+    def _points(self, name: str, points: np.ndarray, color: tuple[int, int, int]) -> None:
+        points = points.astype(np.float32)
+        if not self.sent.changed(self, name, points):
+            return
+        node = self.nodes.get(name)
+        if node is not None and node.points.shape == points.shape:
+            node.points = points
+        else:
+            self.nodes[name] = self.scene.add_point_cloud(name, points, color, point_size=0.01, point_shape="circle")
+
+    def _remove(self, name: str) -> None:
+        node = self.nodes.pop(name, None)
+        if node is not None:
+            node.remove()
+            self.sent.forget(self, name)

@@ -43,14 +43,9 @@ for R chunks under the policy's own proposals, each proposed from the last dream
 the imagination fed back as the current features; :func:`probes.dream.dream_rollout`), next to
 what a branch of the live simulator does with the same chunks; the episode is left as it was.
 
-Replay steps through a finished episode of this session or a demonstration of the run
-without re-simulating: the stored MuJoCo state is restored with ``env.set_state`` to pose the
-scene, and the stored images are shown. On a demonstration the agent's decision at each
-decision step is computed from the stored images (``eva_lab.loop.decide``, with the session's
-settings) and drawn next to the expert's chunk, and the consequence error is measured for the
-expert's prefix (the actions that were executed). A replay has no live simulator to branch, so a
-demonstration's decisions read the imagination (their ``settings.future`` says ``imagined``) and
-their oracle errors are None.
+Replay (:class:`dashboards.replay.Replaying`) steps through a finished episode or a
+demonstration without re-simulating. The frames and decisions are :mod:`dashboards.episodes`; a
+request is checked before anything loads by :func:`dashboards.checks.check_request`.
 
 The camera overlay is the patch-norm heatmap of ``probes.patch_norm``, the one the heatmap
 probe draws.
@@ -75,28 +70,34 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import torch
 
+from dashboards.checks import can_branch, check_request, default_task, load_agent, session_settings
+from dashboards.episodes import (
+    METAWORLD_ACTION_SCALE,
+    DecisionRecord,
+    Episode,
+    Frame,
+    Observer,
+    decision_chunks,
+    starts_alike,
+)
+from dashboards.replay import Replaying
 from eva_lab.data.demos import DemoFile
-from eva_lab.envs import Observation
 from eva_lab.envs.base import Env
 from eva_lab.envs.make import make_env
 from eva_lab.envs.perturb import Perturbation, as_perturbation
 from eva_lab.futures import NEEDS_REFERENCES, FutureReferences, feature_mse, reference_futures
-from eva_lab.loop import DecisionEvent, DecisionLoop, DecisionSettings, decide, decision_noise
+from eva_lab.loop import DecisionEvent, DecisionLoop, DecisionSettings, decision_noise
 from eva_lab.run import RunDir
-from eva_lab.validate import device as check_device
-from eva_lab.validate import flag, non_negative_int, optional_positive_int
+from eva_lab.validate import flag
 from probes.dream import DreamRollout, dream_rollout
 from probes.patch_norm import heatmap_images, patch_activation
 
-METAWORLD_ACTION_SCALE = 1.0 / 100.0
-"""Meta-World moves the end-effector mocap by ``action[:3] * action_scale`` per step."""
+__all__ = ["Session", "check_request", "open_session", "session_on", "session_settings"]  # check_request: as before
 
 DREAM_CHUNKS = 4
 """Chunks R a dream runs ahead by default (the dashboard's Dream slider starts here)."""
@@ -107,174 +108,8 @@ MAX_EPISODES = 5
 TOKEN_KINDS = ("features", "c_t")
 """Tokens a heatmap can show: the encoder features I or the world model's c_t."""
 
-COLORS: dict[str, tuple[int, int, int]] = {
-    "proposal": (59, 130, 246),
-    "refined": (234, 88, 12),
-    "expert": (22, 163, 74),
-    "path": (71, 85, 105),
-}
-"""Colours of the chunks' end-effector paths and of the path so far (dashboard and recording)."""
 
-
-def session_settings(
-    settings: DecisionSettings, can_refine: bool, *, reads_future: bool = True, **changes
-) -> DecisionSettings:
-    """``settings`` with ``changes`` as the dashboard decides with them: the refiner always runs when there is one.
-
-    Without a refiner the proposal is executed in one round, whatever the settings ask for. A
-    future other than ``imagined`` is refused (``ValueError``) without a refiner, or where the
-    refiner has no future branch (``reads_future=False``): there is no future input to replace.
-    """
-    values = {item.name: getattr(settings, item.name) for item in fields(DecisionSettings)} | changes
-    if values["future"] != "imagined" and not (can_refine and reads_future):
-        missing = "no refiner" if not can_refine else "a refiner without a future branch"
-        raise ValueError(
-            f"future={values['future']!r} replaces the refiner's future input, but this agent has {missing}; "
-            "expected future='imagined'"
-        )
-    overrides = {"refine": True} if can_refine else {"mode": "proposal", "rounds": 1, "refine": False}
-    return DecisionSettings(**(values | overrides))
-
-
-def can_branch(env: Env) -> bool:
-    """Whether ``env`` can branch its simulator (``Env.branch``), which the oracle's true consequence needs."""
-    try:
-        with env.branch():
-            pass
-    except NotImplementedError:
-        return False
-    return True
-
-
-@dataclass
-class Frame:
-    """One observed step of an episode."""
-
-    step: int
-    images: dict[str, np.ndarray] | None
-    """None for a step between decisions that has not been shown yet (rendered on replay)."""
-    ee_pos: np.ndarray
-    state: np.ndarray
-    success: bool = False
-
-    @property
-    def observation(self) -> Observation:
-        """The frame as an observation (its images must be there)."""
-        return Observation(images=self.images, ee_pos=self.ee_pos, state=self.state)
-
-
-@dataclass
-class DecisionRecord:
-    """One decision, its chunks in raw action units and what was measured after executing it.
-
-    ``chunks`` maps ``"proposal"``, ``"refined"`` (when a refiner ran) and ``"expert"`` (on
-    a demonstration) to ``(H, d_a)`` raw chunks; ``executed`` names the one whose first
-    ``executed_steps`` actions were executed. ``imagined`` holds the world model's features
-    ``(N, d_v)`` for each chunk truncated to that prefix, ``features`` and ``observed`` the
-    encoder features of the frame decided on and of the frame the prefix led to (None at the
-    end of a demonstration). The oracle fields compare the proposal's t+H imagination with its
-    true consequence (module docstring); they are None where no simulator branch was taken.
-    """
-
-    index: int
-    step: int
-    ee_start: np.ndarray
-    chunks: dict[str, np.ndarray]
-    executed: str
-    executed_steps: int
-    features: torch.Tensor
-    imagined: dict[str, torch.Tensor]
-    observed: torch.Tensor | None
-    refinement_size: float | None
-    consequence_error: float | None
-    persistence_error: float | None
-    timings_ms: dict[str, float]
-    settings: DecisionSettings
-    proposal_future: torch.Tensor | None = None
-    """The world model's t+H imagination of the proposal's whole chunk ``(N, d_v)`` (with a true future)."""
-    true_future: torch.Tensor | None = None
-    """Features ``(N, d_v)`` of the proposal's true consequence o_{t+H} (None on a demonstration)."""
-    oracle_error: float | None = None
-    """``feature_mse(proposal_future, true_future)``: how far the imagination the refiner reads is from the truth."""
-    oracle_persistence: float | None = None
-    """``feature_mse(features, true_future)``: the same for "nothing moves"."""
-    substitution_change: float | None = None
-    """||a_refined - a_default||_2 when the refiner read another future (None: it read the imagination)."""
-
-
-@dataclass
-class Episode:
-    """The frames of one episode and the decisions made along it (``expert``: a demo's actions).
-
-    ``action_scale`` converts the first three action components to end-effector metres;
-    ``perturbations`` maps the step from which each perturbation applied (None: none) to it.
-    """
-
-    name: str
-    task: str
-    instruction: str
-    seed: int | None
-    action_scale: float = METAWORLD_ACTION_SCALE
-    frames: list[Frame] = field(default_factory=list)
-    decisions: list[DecisionRecord] = field(default_factory=list)
-    expert: np.ndarray | None = None
-    perturbations: dict[int, Perturbation | None] = field(default_factory=dict)
-
-    def decision_at(self, step: int) -> DecisionRecord | None:
-        """The decision in force at ``step``: the last one made at or before it."""
-        made = [d for d in self.decisions if d.step <= step]
-        return made[-1] if made else None
-
-    def perturbation_at(self, step: int) -> Perturbation | None:
-        """The perturbation the frame at ``step`` was seen through."""
-        applied = [p for start, p in sorted(self.perturbations.items()) if start <= step]
-        return applied[-1] if applied else None
-
-
-def starts_alike(a: Perturbation | None, b: Perturbation | None) -> bool:
-    """Whether neither perturbation changes the start (so a scene can switch between them mid-episode)."""
-    return all(p is None or p.kind != "physical" for p in (a, b))
-
-
-class Observer(Protocol):
-    """Receives what a session does (the rerun recorder is one)."""
-
-    def on_episode(self, episode: Episode) -> None: ...
-
-    def on_frame(self, episode: Episode, frame: Frame) -> None: ...
-
-    def on_decision(self, episode: Episode, record: DecisionRecord) -> None: ...
-
-    def close(self) -> object: ...
-
-
-def ee_path(start: np.ndarray, actions: np.ndarray, scale: float = METAWORLD_ACTION_SCALE) -> np.ndarray:
-    """``(H + 1, 3)`` end-effector positions a raw delta chunk commands from ``start``.
-
-    Each action's first three components are clipped to [-1, 1] (as the environment does) and
-    move the end effector by ``scale`` times themselves.
-    """
-    deltas = np.clip(np.asarray(actions, dtype=np.float64)[:, :3], -1.0, 1.0) * scale
-    return np.concatenate([np.asarray(start, dtype=np.float64)[None], start + np.cumsum(deltas, axis=0)], axis=0)
-
-
-def decision_chunks(decision) -> dict[str, np.ndarray]:
-    """``{"proposal": ..., "refined": ...}`` raw ``(H, d_a)`` chunks of an agent decision (refined when it ran)."""
-    chunks = {"proposal": decision.proposal_actions}
-    if decision.refined_actions is not None:
-        chunks["refined"] = decision.refined_actions
-    return chunks
-
-
-def expert_chunk(actions: np.ndarray, step: int, horizon: int, kind: str) -> np.ndarray:
-    """The demonstration's ``(H, d_a)`` chunk from ``step``, padded past the episode's end with the raw
-    stationary action (the last action for ``absolute`` actions, zeros for ``delta``)."""
-    expert = actions[step : step + horizon]
-    stationary = expert[-1:] if kind == "absolute" else np.zeros_like(expert[-1:])
-    return np.concatenate([expert, np.repeat(stationary, horizon - len(expert), axis=0)])
-
-
-class Session:
+class Session(Replaying):
     """One live rollout (or replay) shared by every viewer; see the module docstring."""
 
     def __init__(
@@ -599,117 +434,18 @@ class Session:
             encoded=self.loop.current_encoding(),
         )
 
-    # -- replay -------------------------------------------------------------------------
-    def replay_sources(self) -> list[str]:
-        """Names :meth:`start_replay` accepts: finished and live episodes, then ``demo:<key>``."""
-        names = [episode.name for episode in [*self.episodes, self.live] if len(episode.frames) > 1]
-        return names + [f"demo:{key}" for key in self.demo_keys]
-
-    def start_replay(self, source: str) -> Episode:
-        """Replay a source from :meth:`replay_sources`, at its first step."""
-        if source.startswith("demo:"):
-            episode = self._load_demo(source.removeprefix("demo:"))
-        else:
-            matches = [e for e in [*self.episodes, self.live] if e.name == source]
-            if not matches:
-                raise ValueError(f"no episode named {source!r}; expected one of {self.replay_sources()}")
-            episode = matches[0]
-        self.replay = episode
-        self.seek(0)
-        return episode
-
-    def _replay_scene(self, episode: Episode, step: int) -> Env:
-        """The replay's environment for ``step``: the episode's task seen through the perturbation then in force."""
-        perturbation = episode.perturbation_at(step)
-        key = (episode.task, perturbation, episode.seed if perturbation is not None else None)
-        if self._replay_env is None or self._replay_key != key:
-            if self._replay_env is not None:
-                self._replay_env.close()
-            self._replay_env, self._replay_key = self._make_env(episode.task, perturbation), key
-            if perturbation is not None:
-                self._replay_env.reset(episode.seed or 0)  # draws the episode's perturbation parameters
-        return self._replay_env
-
-    def _load_demo(self, key: str) -> Episode:
-        if self.demos is None:
-            raise ValueError("this run has no demos.h5 to replay")
-        with DemoFile(self.demos) as demos:
-            demo = demos.read(key)
-        if demo.states is None or demo.ee_pos is None:
-            raise ValueError(
-                f"demo {key!r} in {self.demos} stores no MuJoCo states or end-effector positions, "
-                "so it cannot be replayed"
-            )
-        views = list(demo.images)
-        frames = [
-            Frame(
-                t,
-                {view: demo.images[view][t] for view in views},
-                np.asarray(demo.ee_pos[t]),
-                np.asarray(demo.states[t]),
-            )
-            for t in range(len(demo.actions))
-        ]
-        return Episode(
-            name=f"demo:{key}",
-            task=demo.task,
-            instruction=demo.instruction,
-            seed=demo.seed,
-            frames=frames,
-            expert=np.asarray(demo.actions, dtype=np.float32),
-        )
-
-    def seek(self, step: int) -> Frame:
-        """Show step ``step`` of the replayed episode: restore its state for the scene, keep its images."""
-        if self.replay is None:
-            raise RuntimeError("seek needs a replay; call start_replay(source) first")
-        episode = self.replay
-        self.cursor = int(np.clip(step, 0, len(episode.frames) - 1))
-        frame = episode.frames[self.cursor]
-        restored = self._replay_scene(episode, frame.step).set_state(frame.state)
-        if frame.images is None:
-            frame.images = restored.images
-        if episode.expert is not None:
-            anchor = self.cursor - self.cursor % self.settings.execute
-            if all(d.step != anchor for d in episode.decisions):
-                episode.decisions.append(self._demo_decision(episode, anchor))
-                episode.decisions.sort(key=lambda d: d.step)
-        return frame
-
-    def _demo_decision(self, episode: Episode, step: int) -> DecisionRecord:
-        """The agent's decision on a stored demonstration frame, next to the expert's chunk.
-
-        The decision's noise is the evaluation's for decision ``step`` of the demonstration's seed;
-        the refiner reads the imagination (there is no live simulator to branch; module docstring).
-        """
-        settings, frame = replace(self.settings, future="imagined"), episode.frames[step]
-        encoded = self.agent.encode_observation(frame.observation)
-        noise = self._noise(episode, step)
-        decision = decide(self.agent, frame.observation, episode.instruction, settings, noise, encoded)
-        action = self.agent.config.action
-        chunks = decision_chunks(decision)
-        chunks["expert"] = expert_chunk(episode.expert, step, action.horizon, action.kind)
-        taken = min(settings.execute, len(episode.expert[step : step + action.horizon]))
-        later = step + taken
-        observed = None
-        if later < len(episode.frames):
-            observed = self.agent.encode_observation(episode.frames[later].observation).features
-        return self._record(decision, chunks, "expert", taken, frame, observed, settings)
-
-    def render_all(self, episode: Episode) -> Episode:
-        """``episode`` with the images of every frame, those never shown rendered from their stored states."""
-        for frame in episode.frames:
-            if frame.images is None:
-                frame.images = self._replay_scene(episode, frame.step).set_state(frame.state).images
-        return episode
-
     # -- what the panels show -----------------------------------------------------------
     def frame_tokens(self, frame: Frame, kind: str) -> torch.Tensor:
-        """Encoder features I ``(N, d_v)`` (``kind="features"``) or c_t ``(N, d)`` (``"c_t"``) of a frame."""
+        """Encoder features I ``(N, d_v)`` (``kind="features"``) or c_t ``(N, d)`` (``"c_t"``) of a frame.
+
+        The live frame's features are the ones the next decision reads (encoded once, not again for display).
+        """
         if kind not in TOKEN_KINDS:
             raise ValueError(f"kind must be one of {TOKEN_KINDS}, got {kind!r}")
         if self._heat is None or self._heat[0] is not frame or self._heat[1] != kind:
-            features = self.agent.encode_observation(frame.observation).features
+            live = self.replay is None and frame is self.live.frames[-1]
+            encoded = self.loop.current_encoding() if live else self.agent.encode_observation(frame.observation)
+            features = encoded.features
             self._heat = (frame, kind, features if kind == "features" else self.agent.current_tokens(features))
         return self._heat[2]
 
@@ -734,105 +470,6 @@ class Session:
             self.replay.decisions.clear()
             self.seek(self.cursor)
         return self.settings
-
-
-def checkpoint_name(run: Path, checkpoint: str = "") -> str:
-    """``checkpoint`` if given, else ``stage3`` when the run has one, else ``stage2``: a Stage 2 or 3 checkpoint.
-
-    ``ValueError`` saying what to train when there is none, or when the one named is missing,
-    broken or not a policy (``eva_lab.agent.policy_sidecar``); only its sidecar is read.
-    """
-    from eva_lab.agent import policy_sidecar, train_policy_hint
-
-    rundir = RunDir(Path(run))
-    if not checkpoint:
-        present = [name for name in ("stage3", "stage2") if rundir.checkpoint(name).exists()]
-        if not present:
-            raise ValueError(
-                f"run {run} has no stage3 or stage2 checkpoint in {rundir.checkpoints}; {train_policy_hint(run)}"
-            )
-        checkpoint = present[0]
-    policy_sidecar(run, checkpoint)
-    return checkpoint
-
-
-def check_task(task: str) -> str:
-    """``task`` if it is empty (the run's default) or names a task (a LIBERO task is checked when it is built)."""
-    if task and not task.startswith("libero:"):
-        from eva_lab.envs.metaworld_env import canonical_task
-
-        canonical_task(task)
-    return task
-
-
-def check_request(
-    run: Path,
-    task: str = "",
-    seed: int = 0,
-    settings: DecisionSettings | None = None,
-    checkpoint: str = "",
-    max_steps: int | None = None,
-    device: str = "cpu",
-    perturbation: Perturbation | str | None = None,
-) -> str:
-    """Check what a session is asked for before anything is loaded, created or started; returns the checkpoint name.
-
-    The run's config (``--execute`` K must not exceed its chunk horizon H; a ``--future`` other than
-    ``imagined`` needs a refiner with a future branch), the checkpoint (see
-    :func:`checkpoint_name`), the task, the start seed, the time limit, the torch device and the
-    perturbation (:func:`eva_lab.envs.perturb.as_perturbation`).
-    """
-    config = RunDir(Path(run)).config()
-    non_negative_int("seed", seed)
-    check_device("device", device)
-    optional_positive_int("max_steps", max_steps, "the task's own limit")
-    check_task(task)
-    spec = as_perturbation(perturbation)
-    if spec is not None:
-        from eva_lab.envs.make import check_perturbation
-
-        check_perturbation(task or default_task(run), spec)
-    horizon, execute = config.action.horizon, (settings or DecisionSettings()).execute
-    if execute > horizon:
-        raise ValueError(
-            f"--execute K={execute} exceeds the chunk horizon H={horizon} of run {run}; expected 1 <= K <= {horizon}"
-        )
-    name = checkpoint_name(run, checkpoint)
-    check_future(run, name, (settings or DecisionSettings()).future)
-    return name
-
-
-def check_future(run: Path, checkpoint: str, future: str) -> None:
-    """``ValueError`` unless ``future`` is ``imagined`` or ``checkpoint``'s refiner reads the future (its sidecar)."""
-    from eva_lab.agent import policy_sidecar
-    from eva_lab.config import EvaConfig
-
-    if future == "imagined":
-        return
-    refiner = EvaConfig.from_dict(policy_sidecar(run, checkpoint)["config"]).refiner
-    if not refiner.use_future:
-        raise ValueError(
-            f"--future {future} replaces the refiner's future input, but checkpoint {checkpoint!r} of run {run} has a "
-            "refiner without a future branch (a 'no-future' variant); expected --future imagined"
-        )
-
-
-def load_agent(run: Path, checkpoint: str = "", device: str = "cpu"):
-    """``run``'s agent (an ``eva_lab.agent.EvaAgent``) from the checkpoint :func:`checkpoint_name` picks."""
-    from eva_lab.agent import EvaAgent
-
-    return EvaAgent.from_run(run, checkpoint=checkpoint_name(run, checkpoint), device=device)
-
-
-def default_task(run: Path) -> str:
-    """The task of the run's first demonstration, else ``reach-v3``."""
-    demos = RunDir(Path(run)).demos
-    if demos.is_file():
-        with DemoFile(demos) as file:
-            keys = file.keys()
-            if keys:
-                return file.read(keys[0], images=False).task
-    return "reach-v3"
 
 
 def open_session(

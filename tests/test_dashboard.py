@@ -21,9 +21,10 @@ import viser
 
 from dashboards.bench import random_run
 from dashboards.cli import dashboard, remote_binding_error
+from dashboards.episodes import ee_path
 from dashboards.ports import ensure_bindable
 from dashboards.scene import MujocoScene, drawable_geoms
-from dashboards.session import Session, ee_path
+from dashboards.session import Session
 from eva_lab.cli import main
 from eva_lab.data.demos import Demo, DemoWriter
 from eva_lab.envs import Observation, make_env
@@ -442,7 +443,7 @@ def test_bad_dashboard_inputs_are_refused_before_the_agent_loads(tmp_path, monke
 
 
 def test_a_run_without_a_policy_checkpoint_says_what_to_train(tmp_path):
-    from dashboards.session import checkpoint_name
+    from dashboards.checks import checkpoint_name
 
     run = random_run(tmp_path / "tiny", "tiny")
     (run / "checkpoints" / "stage3.safetensors").unlink()
@@ -461,24 +462,24 @@ def test_dashboard_controls_drive_the_shared_session(tmp_path):
 
     try:
         session = app.session
-        app.k.value = 4  # the slider's callback changes the next decision's K
+        app.controls.k.value = 4  # the slider's callback changes the next decision's K
         idle()
         assert session.settings.execute == 4 and app.advance().executed_steps == 4
-        assert app.oracle.value is False and session.decisions_made == 1
+        assert app.decision.oracle.value is False and session.decisions_made == 1
         record = session.live.decisions[-1]  # no branch of the simulator while the oracle plot is off
         assert record.true_future is None and record.oracle_error is None
-        app.oracle.value = True
+        app.decision.oracle.value = True
         idle()
         record = app.advance()
         assert record.true_future is not None and np.isfinite(record.oracle_error)
         assert record.timings_ms["step"] >= record.timings_ms["execute"] + record.timings_ms["measure"]
-        app.oracle.value = False
+        app.decision.oracle.value = False
         idle()
         assert app.advance().oracle_error is None
-        app.overlay.value = "encoder features"  # the camera panel shows the patch-norm probe's overlay
+        app.cameras.overlay.value = "encoder features"  # the camera panel shows the patch-norm probe's overlay
         idle()
         assert app.error is None
-        app.overlay.value = "none"
+        app.cameras.overlay.value = "none"
 
         app._set_playing(True)
         deadline = time.monotonic() + 120
@@ -488,30 +489,30 @@ def test_dashboard_controls_drive_the_shared_session(tmp_path):
         time.sleep(0.3)  # longer than the play loop's poll: a tick it had begun is now queued
         idle()
         made = session.decisions_made
-        assert made >= 3 and app.play_button.label == "Play"
+        assert made >= 3 and app.controls.play_button.label == "Play"
         time.sleep(0.5)
         idle()
         assert session.decisions_made == made  # paused
 
-        app.source.value = session.live.name
+        app.controls.source.value = session.live.name
         idle()
-        assert session.replay is session.live and app.timeline.disabled is False
-        app.timeline.value = 6
+        assert session.replay is session.live and app.controls.timeline.disabled is False
+        app.controls.timeline.value = 6
         idle()
         assert session.cursor == 6 and session.frame.step == 6
-        app.source.value = LIVE
+        app.controls.source.value = LIVE
         idle()
         assert session.replay is None and app.error is None
 
-        app.perturb_category.value = "noise"  # the perturbation control applies at once
+        app.controls.perturb_category.value = "noise"  # the perturbation control applies at once
         idle()
         assert str(session.perturbation) == "noise:1" and app.error is None
-        app.perturb_level.value = 3
+        app.controls.perturb_level.value = 3
         idle()
-        assert str(session.perturbation) == "noise:3" and "noise:3" in app.perturb_note.content
-        shown, alone = app.views[agent_view(session)].image, enlarge(session.frame.images[agent_view(session)])
+        assert str(session.perturbation) == "noise:3" and "noise:3" in app.controls.perturb_note.content
+        shown, alone = app.cameras.views[agent_view(session)].image, enlarge(session.frame.images[agent_view(session)])
         assert shown.shape[1] == 2 * alone.shape[1] + 2  # what the agent sees | the same state, clean
-        app.perturb_category.value = "none"
+        app.controls.perturb_category.value = "none"
         idle()
         assert session.perturbation is None and app.error is None
     finally:
@@ -676,13 +677,14 @@ def test_a_future_the_agent_cannot_use_is_refused_and_the_control_is_off(tmp_pat
 
     app = start(run, task="reach-v3", port=0, max_steps=12)
     try:
-        assert app.future.disabled and "without a future branch" in app.future_note.content
-        app.future.value = "oracle"  # what a tab could still send
+        assert app.controls.future.disabled and "without a future branch" in app.controls.future_note.content
+        app.controls.future.value = "oracle"  # what a tab could still send
         for _ in range(3):
             app.worker.submit(lambda: None).result()
-        assert app.error is None and app.session.settings.future == "imagined" and app.future.value == "imagined"
-        assert "**refused**" in app.future_note.content
-        app.oracle.value = True  # the oracle plot switched on: the oracle's error is measured all the same
+        assert app.error is None and app.session.settings.future == "imagined"
+        assert app.controls.future.value == "imagined"
+        assert "**refused**" in app.controls.future_note.content
+        app.decision.oracle.value = True  # the oracle plot switched on: the oracle's error is measured all the same
         app.worker.submit(lambda: None).result()
         assert app.advance().oracle_error is not None
     finally:
@@ -700,21 +702,22 @@ def test_the_future_control_and_the_difference_image_in_the_app(tiny_run):
 
     try:
         session = app.session
-        app.rounds.value = 3
-        app.future.value = "current"
+        app.controls.rounds.value = 3
+        app.controls.future.value = "current"
         idle()
-        assert (session.settings.future, session.settings.rounds) == ("current", 1) and app.rounds.disabled
+        assert (session.settings.future, session.settings.rounds) == ("current", 1) and app.controls.rounds.disabled
         record = app.advance()
         assert record.settings.future == "current" and record.substitution_change is not None
-        assert app.error is None and "max |Δ|" in app.difference_caption.content
+        assert app.error is None and "max |Δ|" in app.imagination.difference_caption.content
         view = agent_view(session)
-        assert app.differences[view].visible
-        app.gain.value = 0.0
+        assert app.imagination.differences[view].visible
+        app.imagination.gain.value = 0.0
         idle()
-        assert np.all(app.differences[view].image == 128)  # no gain: every pixel is mid-grey
-        app.future.value = "imagined"
+        assert np.all(app.imagination.differences[view].image == 128)  # no gain: every pixel is mid-grey
+        app.controls.future.value = "imagined"
         idle()
-        assert (session.settings.future, session.settings.rounds, app.rounds.disabled) == ("imagined", 3, False)
+        assert (session.settings.future, session.settings.rounds) == ("imagined", 3)
+        assert app.controls.rounds.disabled is False
         assert app.error is None
     finally:
         app.close()
@@ -727,7 +730,7 @@ def test_the_imagination_tab_shows_both_amplified_differences_of_the_decoded_fut
 
     app = start(tiny_run, task="reach-v3", port=0, max_steps=12)
     try:
-        app.gain.value = 8.0
+        app.imagination.gain.value = 8.0
         for _ in range(2):
             app.worker.submit(lambda: None).result()
         record = app.advance()
@@ -736,12 +739,13 @@ def test_the_imagination_tab_shows_both_amplified_differences_of_the_decoded_fut
         assert decoded.observed is not None and {"proposal", "refined"} <= set(decoded.imagined)
         refined = amplified_difference(decoded.imagined["proposal"][view], decoded.imagined["refined"][view], gain)
         observed = amplified_difference(decoded.imagined[record.executed][view], decoded.observed[view], gain)
-        assert app.error is None and app.differences[view].visible and app.observed_differences[view].visible
-        np.testing.assert_array_equal(app.differences[view].image, enlarge(refined.to_uint8(), DISPLAY_SIZE // 2))
+        tab = app.imagination
+        assert app.error is None and tab.differences[view].visible and tab.observed_differences[view].visible
+        np.testing.assert_array_equal(tab.differences[view].image, enlarge(refined.to_uint8(), DISPLAY_SIZE // 2))
         np.testing.assert_array_equal(
-            app.observed_differences[view].image, enlarge(observed.to_uint8(), DISPLAY_SIZE // 2)
+            app.imagination.observed_differences[view].image, enlarge(observed.to_uint8(), DISPLAY_SIZE // 2)
         )
-        caption = app.observed_caption.content
+        caption = app.imagination.observed_caption.content
         assert f"observed − imagined · {record.executed}" in caption and f"{view} {observed.max_abs:.4f}" in caption
         assert observed.max_abs > 0, "the world model's imagination differs from what was observed"
     finally:
@@ -781,27 +785,28 @@ def test_the_dream_button_fills_the_dream_tab(tiny_run):
         session = app.session
         app.advance()
         state = session.env.get_state().copy()
-        app.dream_chunks.value = 2
+        app.controls.dream_chunks.value = 2
         app.worker.submit(lambda: None).result()
         rollout = app.dream()
         assert len(rollout.rounds) == 2 and app.error is None
         np.testing.assert_array_equal(session.env.get_state(), state)
         cell = DISPLAY_SIZE // 2
         view = agent_view(session)
-        image = app.dream_images[view].image
-        assert app.dream_images[view].visible and image.shape[:2] == (2 * cell + 2, 2 * cell + 2)  # r rows, 2 columns
+        image = app.dream_tab.images[view].image
+        assert app.dream_tab.images[view].visible
+        assert image.shape[:2] == (2 * cell + 2, 2 * cell + 2)  # r rows, 2 columns
         last = rollout.rounds[-1].true_images[view]
         np.testing.assert_array_equal(
             image[-cell:, -cell:], last.repeat(cell // last.shape[0], 0).repeat(cell // last.shape[1], 1)
         )
-        assert "decoded dream | simulator" in app.dream_caption.content
-        assert all(f"{d.latent_error:.4f} | {d.copy_error:.4f}" in app.dream_errors.content for d in rollout.rounds)
-        np.testing.assert_array_equal(app.dream_plot.data[0], [1.0, 2.0])
-        np.testing.assert_array_equal(app.dream_plot.data[2], [d.copy_error for d in rollout.rounds])
+        assert "decoded dream | simulator" in app.dream_tab.caption.content
+        assert all(f"{d.latent_error:.4f} | {d.copy_error:.4f}" in app.dream_tab.errors.content for d in rollout.rounds)
+        np.testing.assert_array_equal(app.dream_tab.plot.data[0], [1.0, 2.0])
+        np.testing.assert_array_equal(app.dream_tab.plot.data[2], [d.copy_error for d in rollout.rounds])
         app.decoder = None  # without a decoder: the simulator's frames and the errors, and a note
         app.worker.submit(app.draw_dream).result()
-        assert app.dream_images[view].image.shape[:2] == (2 * cell + 2, cell)
-        assert "decoder not trained" in app.dream_caption.content
+        assert app.dream_tab.images[view].image.shape[:2] == (2 * cell + 2, cell)
+        assert "decoder not trained" in app.dream_tab.caption.content
         k = session.settings.execute
         assert app.advance().step == k and app.error is None  # the live episode goes on from where it was
     finally:

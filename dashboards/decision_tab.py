@@ -1,0 +1,83 @@
+"""The Per decision tab: the oracle switch, the per-decision plot and the decision's timings.
+
+Per decision: the refinement size, the consequence error of the executed prefix (with its
+no-change baseline) and the oracle error of the proposal's t+H imagination against its true
+consequence (with its no-change baseline). The oracle's true consequence costs H simulator steps,
+their renders and an encoding per decision, so the session computes it only while the *Oracle
+consequence* switch is on (off by default) or the refiner reads the oracle future.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import viser
+
+from dashboards.display import css_rgb
+from dashboards.redraw import Screen, Sent
+
+DECISION_SERIES = (
+    {"label": "decision"},
+    {"label": "||a_ref - a_prop||", "stroke": css_rgb("refined"), "width": 2, "scale": "size"},
+    {"label": "consequence error", "stroke": css_rgb("proposal"), "width": 2, "scale": "err"},
+    {"label": "no-change baseline", "stroke": css_rgb("path"), "width": 1, "dash": [4, 4], "scale": "err"},
+    {"label": "oracle error (t+H)", "stroke": css_rgb("expert"), "width": 2, "scale": "err"},
+    {"label": "oracle no-change", "stroke": css_rgb("expert"), "width": 1, "dash": [4, 4], "scale": "err"},
+)
+"""The per-decision plot's series: refinement size on its own scale, the feature errors on another."""
+
+
+def or_zero(value: float | None) -> float:
+    """A per-decision measurement for a plot (0 where it was not measured)."""
+    return 0.0 if value is None else float(value)
+
+
+class DecisionTab:
+    """The oracle switch (``oracle``, which sets ``session.query_oracle``), the plot and the timings line."""
+
+    def __init__(self, gui: viser.GuiApi, panel, session, sent: Sent, euler_default: int) -> None:
+        self.session, self.sent, self.euler_default = session, sent, euler_default
+        with panel.add_tab("Per decision", viser.Icon.TIMELINE):
+            self.oracle = gui.add_checkbox(
+                "Oracle consequence",
+                initial_value=False,
+                hint="each decision also runs its proposal in a branch of the simulator (H steps, rendered and "
+                "encoded) for the oracle error; off, only a refiner reading the oracle future pays for it",
+            )
+            session.query_oracle = self.oracle.value
+            self.oracle.on_update(lambda _: setattr(session, "query_oracle", bool(self.oracle.value)))
+            self.plot = gui.add_uplot(
+                tuple(np.zeros(1) for _ in range(6)),
+                DECISION_SERIES,
+                title="per decision",
+                scales={"x": {"time": False}, "size": {"auto": True}, "err": {"auto": True}},
+                axes=(
+                    {},
+                    {"scale": "size", "label": "refinement size"},
+                    {"scale": "err", "side": 1, "label": "feature MSE", "grid": {"show": False}},
+                ),
+                aspect=1.4,
+            )
+            self.timings = gui.add_markdown("")
+
+    def draw(self, screen: Screen) -> None:
+        record = screen.record
+        shown = [d for d in screen.episode.decisions if record is not None and d.step <= record.step]
+        if not shown:
+            return
+        data = (
+            np.arange(len(shown), dtype=np.float64),
+            np.array([or_zero(d.refinement_size) for d in shown]),
+            np.array([or_zero(d.consequence_error) for d in shown]),
+            np.array([or_zero(d.persistence_error) for d in shown]),
+            np.array([or_zero(d.oracle_error) for d in shown]),
+            np.array([or_zero(d.oracle_persistence) for d in shown]),
+        )
+        self.sent.set(self.plot, "data", data)
+        timings = " · ".join(f"{name} {ms:.1f}" for name, ms in record.timings_ms.items())
+        steps = self.euler_default if record.settings.steps is None else record.settings.steps
+        self.sent.set(
+            self.timings,
+            "content",
+            f"Decision {record.index} (K={record.executed_steps}, S={steps}, rounds {record.settings.rounds}, "
+            f"refiner read the {record.settings.future} future) timings (ms): {timings}",
+        )
