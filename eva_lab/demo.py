@@ -58,6 +58,10 @@ class DemoScale:
     """Each probe as ``(name, *extra command-line arguments)``."""
     eval_videos: int = 2
     """Episodes per task of the Stage 3 evaluation filmed (``eva-lab eval --videos``) for the report's Watch section."""
+    seed: int = 0
+    """First seed index of the training demonstrations (``collect --seed``)."""
+    heldout_seed: int = 0
+    """First seed index of the held-out set (``collect --held-out --seed``)."""
 
 
 FULL = DemoScale(
@@ -127,8 +131,8 @@ class Pipeline:
         if status not in ("ok", "skipped"):
             raise SystemExit(f"demo step {name!r} failed with {status}")
 
-    def collect_args(self, episodes_per_task: int) -> list[str]:
-        """``eva-lab collect`` flags for the scale's tasks with ``episodes_per_task`` episodes each."""
+    def collect_args(self, episodes_per_task: int, seed: int = 0) -> list[str]:
+        """``eva-lab collect`` flags: ``episodes_per_task`` episodes of each task from seed index ``seed``."""
         s = self.scale
         task_args = ["--tasks", *s.tasks] if s.tasks else []
         return [
@@ -140,6 +144,8 @@ class Pipeline:
             str(episodes_per_task),
             "--workers",
             str(self.workers),
+            "--seed",
+            str(seed),
             *task_args,
         ]
 
@@ -170,9 +176,10 @@ class Pipeline:
 
     def steps(self) -> None:
         s, r = self.scale, str(self.run.root)
-        self.step("collect", "collect", self.collect_args(s.episodes_per_task))
+        self.step("collect", "collect", self.collect_args(s.episodes_per_task, s.seed))
         # The held-out set (RUN/heldout/, its own seeds) is what the probes measure on; no training step reads it.
-        self.step("collect held-out", "collect", [*self.collect_args(s.heldout_episodes_per_task), "--held-out"])
+        heldout = self.collect_args(s.heldout_episodes_per_task, s.heldout_seed)
+        self.step("collect held-out", "collect", [*heldout, "--held-out"])
         self.step("encode", "encode", ["--run", r])
         for stage, steps in zip((1, 2, 3), s.stage_steps):
             self.step(
@@ -221,7 +228,11 @@ def _summary(pipeline: Pipeline, console: Console) -> None:
 
 
 def demo(
-    run: Path = Path("runs/demo"), quick: bool = False, workers: int | None = None, decoder_cache: Path | None = None
+    run: Path = Path("runs/demo"),
+    quick: bool = False,
+    workers: int | None = None,
+    decoder_cache: Path | None = None,
+    suite: str = "",
 ) -> int:
     """Collect demos and a held-out set, encode, train stages 1-3, evaluate Stage 2 vs Stage 3, and report.
 
@@ -231,11 +242,19 @@ def demo(
         workers: worker processes for collection and evaluation (default: 2, or 1 on a one-core machine).
         decoder_cache: root of the decoder cache (overrides $EVA_LAB_DECODER_CACHE; default
             ~/.cache/eva-lab/decoders): the full demo reuses the decoder cached there, or trains it there first.
+        suite: libero-object runs the pipeline on LIBERO-Object (`make setup-libero`) at the scale of
+            eva_lab/demo_libero.py: tasks 0-2, 10 demonstrations and 10 evaluation episodes per task, the small
+            model, about 60 min on an 8-core Intel machine (--quick: task 0, 2 demonstrations, the tiny model).
     """
-    scale = QUICK if quick else FULL
+    scale, config = QUICK if quick else FULL, None
+    if suite:
+        from eva_lab.demo_libero import libero_config, libero_scale
+
+        scale = DemoScale(**libero_scale(suite, quick))
+        config = libero_config(scale.preset)
     workers = min(2, os.cpu_count() or 1) if workers is None else positive_int("workers", workers)
     rundir = RunDir(run)
-    rundir.ensure_config(scale.preset)  # a damaged config.json is named before any step runs
+    rundir.ensure_config(scale.preset, config)  # a damaged config.json is named before any step runs
     console = Console()
     pipeline = Pipeline(rundir, scale, workers, decoder_cache)
     start = time.perf_counter()
