@@ -41,9 +41,6 @@ PARTS = ("onpolicy", "grounded", "world_model")
 KINDS = ("collect", "encode", "grounded", "train", "eval", "exposure")
 """The kinds of unit."""
 
-RECORDED_KINDS = ("collect", "encode", "grounded", "exposure")
-"""Kinds whose done-ness is their record in ``probes/onpolicy.json`` (their libraries cache their own outputs)."""
-
 BUDGETS_S = {"onpolicy": 20 * 60.0, "grounded+world_model": 30 * 60.0}
 """The study's time budgets on this CPU for the demo's tasks, by group of parts."""
 

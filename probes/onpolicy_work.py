@@ -46,6 +46,10 @@ class Library:
     """The real work: the on-policy, grounded-future, training, evaluation and exposure libraries."""
 
     def status(self, plan: OnPolicyPlan, unit: Unit, record: dict[str, Any]) -> Status:
+        """A training is done when finished with the planned steps, an evaluation when its up-to-date file is
+        on disk; a collection, an encoding, grounded futures and an exposure -- whose libraries cache their own
+        outputs -- when ``record`` says done with the same identity (a collection's file still there, an exposure
+        measured with the checkpoint saves now on disk)."""
         run = plan.run
         if unit.kind == "train":
             done, note = training_done(run, unit)
