@@ -73,7 +73,7 @@ def _z() -> float:
 
 def _from_replicates(run: Any) -> tuple[float, float, int, str] | None:
     """Discordance, seed variance and tasks of ``probes/replicate.json``'s headline comparison (None: absent)."""
-    from reports.build import load_probe
+    from reports.inputs import load_probe
 
     data = load_probe(run, "replicate")
     if data is None or HEADLINE not in data["comparisons"]:

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from probes.sanity import MAPS
-from reports.build import build, to_markdown
+from reports.build import build
+from reports.render import to_markdown
 from tests.fixtures_tiny_run import private_copy
 
 FRAMES = 4

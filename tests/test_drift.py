@@ -14,7 +14,7 @@ from rich.console import Console  # noqa: E402
 
 from eva_lab.envs.perturb import CATEGORIES, PHYSICAL, VISUAL  # noqa: E402
 from probes import drift, drift_measure, drift_plan, drift_render, drift_table  # noqa: E402
-from reports.build import FigureBlock, Heading, Missing, Paragraph, Report, TableBlock  # noqa: E402
+from reports.blocks import FigureBlock, Heading, Missing, Paragraph, Report, TableBlock  # noqa: E402
 from reports.drift import category_reading, drift_section  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
 

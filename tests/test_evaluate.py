@@ -269,11 +269,11 @@ def _plain_json(tmp_path):
 def test_paired_comparison_has_one_home_the_consumers_import():
     import eva_lab.demo
     import probes.ablate
-    import reports.build
+    import reports.success
     from eva_lab.eval import cli
     from eva_lab.eval.compare import compare
 
-    assert probes.ablate.compare is compare and reports.build.compare is compare
+    assert probes.ablate.compare is compare and reports.success.compare is compare
     assert "eva_lab.eval.compare import compare" in Path(eva_lab.demo.__file__).read_text()
     assert not hasattr(cli, "compare")  # the command module holds no library code
 
@@ -436,7 +436,7 @@ def test_eval_checks_the_runs_config_before_any_rollout(tiny_run, tmp_path, monk
 def test_a_failed_eval_leaves_no_result_file_and_keeps_its_finished_episodes(tiny_run, tmp_path, monkeypatch):
     import eva_lab.eval.evaluate as library
     from eva_lab.eval.evaluate import EvalRequest, run_evaluation
-    from reports.build import success_pair
+    from reports.success import success_pair
 
     run = _fresh_copy(tiny_run, tmp_path / "run")
     real = library.run_episodes

@@ -192,7 +192,7 @@ def test_mean_future_weights_every_future_frame_once_across_episodes_of_differen
 
 def test_the_report_section_renders_the_three_fidelity_tables_each_with_its_reading(probed):
     from eva_lab.run import RunDir
-    from reports.build import FigureBlock, Report, TableBlock
+    from reports.blocks import FigureBlock, Report, TableBlock
     from reports.fidelity import fidelity_reading, fidelity_section, horizon_reading
 
     run, _, data = probed
@@ -223,7 +223,7 @@ def test_a_fidelity_result_without_the_horizon_table_stops_the_report_naming_the
     import shutil
 
     from eva_lab.run import RunDir
-    from reports.build import Report
+    from reports.blocks import Report
     from reports.fidelity import fidelity_section
 
     run, _, data = probed

@@ -25,7 +25,7 @@ from probes import onpolicy_plan as OP
 from probes import onpolicy_tables as OT
 from probes import onpolicy_work as OW
 from probes.engine import Status
-from reports.build import Heading, Missing, Paragraph, Report, TableBlock
+from reports.blocks import Heading, Missing, Paragraph, Report, TableBlock
 from reports.onpolicy import (
     TITLES,
     cost_text,

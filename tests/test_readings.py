@@ -88,7 +88,7 @@ def branches(no_future=None, steps=(300, 300, 300)):
 
 # -- closed-loop success -----------------------------------------------------------------------
 def test_the_success_reading_follows_the_paired_numbers():
-    from reports.build import success_reading
+    from reports.success import success_reading
 
     data = {
         "overall": paired(-0.025, -0.1, 0.0375, p=0.727, only_a=5, only_b=3),
@@ -118,7 +118,7 @@ def test_the_success_reading_follows_the_paired_numbers():
 
 def test_each_closed_loop_table_states_its_detectable_difference():
     from eva_lab.stats import paired_mde, paired_power
-    from reports.build import mde_text
+    from reports.blocks import mde_text
 
     mde = paired_mde(80, 0.1)  # 3 + 5 discordant pairs of 80
     assert mde_text([paired(0.0, -0.1, 0.1)]).endswith(
@@ -132,7 +132,7 @@ def test_each_closed_loop_table_states_its_detectable_difference():
 
 
 def test_distinguishable_only_when_the_adjusted_exact_test_rejects():
-    from reports.build import excludes_zero, versus_text
+    from reports.blocks import excludes_zero, versus_text
 
     for low, high, contains in ((-0.1, 0.1, True), (0.0, 0.2, True), (-0.2, 0.0, True), (0.0, 0.0, True)):
         assert excludes_zero({"low": low, "high": high}) is not contains
@@ -148,7 +148,7 @@ def test_distinguishable_only_when_the_adjusted_exact_test_rejects():
 
 # -- ablation tables ---------------------------------------------------------------------------
 def test_each_ablation_row_is_read_against_the_reference():
-    from reports.build import ablation_reading
+    from reports.ablation import ablation_reading
 
     line = ablation_reading(branches(), {"stage3": 300})
     assert line.startswith("Stage 3: 50.0% (40/80); w/o imagined future: -5.0 points [-12.5, +2.5] against Stage 3")
@@ -166,7 +166,7 @@ def test_each_ablation_row_is_read_against_the_reference():
 
 
 def test_the_shortened_training_clause_appears_exactly_when_a_variant_trained_fewer_steps():
-    from reports.build import ablation_reading
+    from reports.ablation import ablation_reading
 
     assert "shortened" not in ablation_reading(branches(), {"stage3": 300})
     assert "shortened" not in ablation_reading(branches(steps=(300, 400, 300)), {"stage3": 300})
@@ -181,7 +181,7 @@ def test_the_shortened_training_clause_appears_exactly_when_a_variant_trained_fe
 
 
 def test_the_steps_reading_gives_every_rows_decision_time():
-    from reports.build import ablation_reading
+    from reports.ablation import ablation_reading
 
     rows = [
         ablation_row("S = 0", "stage3-steps-0+wm-stage1", 90, paired(-0.05, -0.1, 0.0), ms=9.25),
@@ -196,7 +196,7 @@ def test_the_steps_reading_gives_every_rows_decision_time():
 
 
 def test_main_training_steps_come_from_the_tables_main_row_else_the_sidecar(tiny_run, tmp_path):
-    from reports.build import main_training_steps
+    from reports.ablation import main_training_steps
 
     run = RunDir(private_copy(tiny_run, tmp_path / "run"))
     on_disk = int(valid_sidecar(run.checkpoint("stage3"))["metadata"]["steps"])
@@ -222,7 +222,7 @@ def invariance_data(differing: int = 0, max_abs: float = 0.0):
 
 
 def test_the_invariance_reading_names_the_invariant_checkpoints_and_the_largest_difference():
-    from reports.build import invariance_reading
+    from reports.invariance import invariance_reading
 
     assert invariance_reading(invariance_data()) == (
         "c_t is bitwise action-invariant in stage1, stage2: no frame of 10 changes under expert vs dummy, "
@@ -245,7 +245,7 @@ def heatmap_data(masses=(0.312, 0.305, 0.299), area=0.274):
 
 
 def test_the_heatmap_reading_ranks_the_lifts_and_claims_no_verdict_without_an_interval():
-    from reports.build import heatmap_reading
+    from reports.heatmap import heatmap_reading
 
     line = heatmap_reading(heatmap_data())
     assert line.startswith("highest robot+objects lift: raw features 1.14 (31.2% of the activation mass on 27.4%")
@@ -261,7 +261,7 @@ def robustness_condition(label, per_task):
 
 
 def test_the_per_task_robustness_reading_names_only_cells_whose_interval_excludes_zero():
-    from reports.build import robustness_tasks_reading
+    from reports.robustness import robustness_tasks_reading
 
     quiet = {"a": paired(0.1, -0.1, 0.3, n=20), "b": paired(-0.05, -0.2, 0.1, n=20)}
     data = {
@@ -394,7 +394,9 @@ def full_run(tiny_run, tmp_path_factory):
 
 
 def test_every_table_of_a_complete_report_ends_with_its_reading_in_both_renderings(full_run):
-    from reports.build import TableBlock, to_html, to_markdown, write_report
+    from reports.blocks import TableBlock
+    from reports.build import write_report
+    from reports.render import to_html, to_markdown
 
     written = write_report(full_run.root)
     report = written.report

@@ -64,7 +64,7 @@ def test_write_report_returns_the_files_it_wrote_and_prints_nothing(tiny_run, tm
 
 def test_success_pair_pairs_only_evaluations_of_the_same_split(tmp_path):
     from eva_lab.eval.evaluate import FORMAT
-    from reports.build import success_pair
+    from reports.success import success_pair
 
     run = RunDir(tmp_path / "run")
     shared = dict(steps=3, execute=8, rounds=1, max_steps=8, tasks=["reach-v3"], episodes_per_task=1, env_resolution=64)
@@ -153,7 +153,8 @@ def test_report_embeds_only_png_files_of_the_runs_own_probes_folder(tiny_run, tm
 
 
 def test_a_figure_that_is_not_on_disk_is_listed_as_missing_with_its_probe_command(tiny_run, tmp_path):
-    from reports.build import FigureBlock, Report, figure
+    from reports.blocks import FigureBlock, Report
+    from reports.inputs import figure
 
     run = RunDir(private_copy(tiny_run, tmp_path / "run"))
     report = Report(run)
@@ -168,7 +169,8 @@ def test_a_figure_that_is_not_on_disk_is_listed_as_missing_with_its_probe_comman
 
 
 def test_markdown_and_html_render_each_tables_reading_right_after_its_caption(tmp_path):
-    from reports.build import Heading, Paragraph, Report, TableBlock, to_html, to_markdown
+    from reports.blocks import Heading, Paragraph, Report, TableBlock
+    from reports.render import to_html, to_markdown
 
     report = Report(RunDir(tmp_path / "run"))
     read, unread = TableBlock(["a"], [["1"]], "first", "x < y | z"), TableBlock(["b"], [["2"]], "second")

@@ -6,7 +6,8 @@ import json
 
 from eva_lab.cli import main
 from eva_lab.run import RunDir, atomic_write_json
-from reports.build import FigureBlock, Heading, Missing, Paragraph, Report, TableBlock, build
+from reports.blocks import FigureBlock, Heading, Missing, Paragraph, Report, TableBlock
+from reports.build import build
 from reports.results import results_markdown
 
 

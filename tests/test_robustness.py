@@ -147,7 +147,7 @@ def _row(label, stage2, stage3, difference, drop2=0.0, drop3=0.0, p=0.5):
 
 
 def test_the_reading_line_is_computed_from_the_table():
-    from reports.build import robustness_reading
+    from reports.robustness import robustness_reading
 
     one = {"clean": _row("clean", 0, 0, 0.25), "perturbed": [_row("camera:1", 0, 0, 0.05, -0.1, -0.3)]}
     assert robustness_reading(one) == (

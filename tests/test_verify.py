@@ -73,7 +73,7 @@ def test_a_changed_setting_reruns_only_the_parts_that_read_it(probed):
 
 
 def test_the_report_has_a_table_with_a_reading_for_every_part(probed):
-    from reports.build import Report, TableBlock
+    from reports.blocks import Report, TableBlock
     from reports.verify import verify_section
 
     run, _, _ = probed

@@ -20,7 +20,8 @@ from eva_lab.eval.evaluate import EvalRequest, result_name
 from eva_lab.model.checkpoint import remove_checkpoint
 from eva_lab.run import RunDir
 from probes.common import FORMAT as PROBE_FORMAT
-from reports.build import Report, figure
+from reports.blocks import Report
+from reports.inputs import figure
 from tests.bad_inputs import Case, Paths
 
 GARBAGE = '{"settings": {"format": "eva-lab/eval/v1", "checkp'

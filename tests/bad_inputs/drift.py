@@ -28,7 +28,7 @@ def _probe(paths: Paths, run: Path | None = None, **options):
 
 def _section(paths: Paths, data: dict | str):
     """The report's drift section over a private copy whose ``probes/drift.json`` holds ``data``."""
-    from reports.build import Report
+    from reports.blocks import Report
     from reports.drift import drift_section
 
     run = paths.copy()
