@@ -178,6 +178,16 @@ class MujocoScene:
 CHUNK_NAMES = ("proposal", "refined", "expert")
 
 
+def path_segments(path: np.ndarray) -> np.ndarray:
+    """``(C, 2, 3)`` segments through the ``(T, 3)`` points of ``path``, C the next power of two >= T - 1 (at least
+    one): the segments past the path's end are its last point, drawn as nothing, so a growing path keeps its node's
+    shape for a while and is updated in place rather than rebuilt."""
+    segments = np.stack([path[:-1], path[1:]], axis=1) if len(path) > 1 else np.repeat(path[:1, None], 2, axis=1)
+    capacity = 1 << max(0, int(len(segments) - 1).bit_length())
+    padding = np.broadcast_to(path[-1], (capacity - len(segments), 2, 3))
+    return np.concatenate([segments, padding], axis=0)
+
+
 @dataclass
 class SceneView:
     """The dashboard's 3D scene (module docstring) over ``scene``, sending only what changed (``sent``)."""
@@ -197,8 +207,7 @@ class SceneView:
         else:
             self.mujoco_scene.update(env.data)
         path = np.array([f.ee_pos for f in episode.frames[: frame.step + 1]])
-        segments = np.stack([path[:-1], path[1:]], axis=1) if len(path) > 1 else np.repeat(path[:, None], 2, axis=1)
-        self._segments("/paths/ee", segments, COLORS["path"], 0.005)
+        self._segments("/paths/ee", path_segments(path), COLORS["path"], 0.005)
         for name in CHUNK_NAMES:
             chunk = record.chunks.get(name) if record is not None else None
             if chunk is None:

@@ -534,6 +534,19 @@ def test_bench_returns_its_measurements_and_main_prints_them(tmp_path, capsys, m
     monkeypatch.setattr(bench_module, "bench", lambda *args: result)
     assert bench_module.main(preset="tiny") == 0
     assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(result.to_dict()))
+    assert result.commit != "" and set(result.median_ms) <= set(bench_module.PHASES)
+
+    before = {**result.to_dict(), "decisions_per_s": 1.25, "commit": "0ld0ld0"}
+    (tmp_path / "before.json").write_text(json.dumps(before))
+    page_path = tmp_path / "speed.md"
+    assert bench_module.main(preset="tiny", baseline=tmp_path / "before.json", write=page_path) == 0
+    page = page_path.read_text()
+    assert f"| decisions/s | 1.25 | {result.decisions_per_s:.2f} |" in page and "(`0ld0ld0`)" in page
+    assert f"| redraw ms: {bench_module.PHASES['redraw']} | {result.median_ms['redraw']:.1f} |" in page
+    capsys.readouterr()
+    (tmp_path / "broken.json").write_text("{")
+    assert bench_module.main(baseline=tmp_path / "broken.json", write=tmp_path / "other.md") == 2
+    assert "--baseline" in capsys.readouterr().err and not (tmp_path / "other.md").exists()
 
 
 # -- the Verify step's future control ----------------------------------------------------

@@ -46,6 +46,21 @@ def test_a_handle_is_sent_a_value_only_when_it_differs_from_the_last_one_sent():
     assert not same(np.zeros(2), (0.0, 0.0)) and not same((1,), [1]) and same({"a": np.ones(2)}, {"a": np.ones(2)})
 
 
+def test_a_growing_path_keeps_its_node_shape_until_it_outgrows_a_power_of_two():
+    from dashboards.scene import path_segments
+
+    shapes = []
+    for length in range(1, 19):
+        path = np.arange(3.0 * length).reshape(length, 3)
+        segments = path_segments(path)
+        drawn = max(length - 1, 1)
+        expected = np.stack([path[:-1], path[1:]], axis=1) if length > 1 else np.repeat(path[:, None], 2, axis=1)
+        np.testing.assert_array_equal(segments[:drawn], expected)
+        assert np.all(segments[drawn:] == path[-1])  # the padding is the last point: nothing drawn
+        shapes.append(len(segments))
+    assert shapes == [1, 1, 2, 4, 4, 8, 8, 8, 8, 16, 16, 16, 16, 16, 16, 16, 16, 32]
+
+
 def test_an_unchanged_image_is_not_encoded_again(monkeypatch):
     from viser import _gui_handles
 
