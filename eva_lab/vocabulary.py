@@ -14,14 +14,21 @@ Every command spells a concept the same way with the same default:
 
 A flag renamed to this vocabulary keeps its old name as a deprecated alias: :func:`translate` rewrites
 it before the command's flags are parsed and says the new name on one line of stderr.
+
+A command whose library takes a settings dataclass is built from it (:func:`settings_command`): its flags
+are the dataclass's fields, with their defaults, under this vocabulary's names where the library's
+differ (``EvalRequest.steps`` is ``--euler-steps``), so a setting's default is written once.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import sys
-from collections.abc import Sequence
+import typing
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TextIO
+from typing import Any, TextIO
 
 
 @dataclass(frozen=True)
@@ -82,3 +89,74 @@ def translate(command: str, args: Sequence[str], stderr: TextIO | None = None) -
                 f"eva-lab {command}: {alias.old} is deprecated; use {alias.new}", file=stderr or sys.stderr, flush=True
             )
     return out
+
+
+def settings_flags(
+    settings: type, renamed: Mapping[str, str] | None = None, typed: Mapping[str, Any] | None = None
+) -> list[inspect.Parameter]:
+    """A command's flags from settings dataclass ``settings``: one per field, in field order, with its default.
+
+    ``renamed`` maps a field to its flag's name where the vocabulary names it otherwise; ``typed`` a field to
+    the annotation its flag has instead of the field's (a ``Literal`` of the choices a field checks itself).
+    """
+    renamed, typed = renamed or {}, typed or {}
+    hints = typing.get_type_hints(settings, include_extras=True)
+    flags = []
+    for field in dataclasses.fields(settings):
+        if field.default is not dataclasses.MISSING:
+            default = field.default
+        elif field.default_factory is not dataclasses.MISSING:
+            default = field.default_factory()
+        else:
+            default = inspect.Parameter.empty
+        name, annotation = renamed.get(field.name, field.name), typed.get(field.name, hints[field.name])
+        kind = inspect.Parameter.POSITIONAL_OR_KEYWORD
+        flags.append(inspect.Parameter(name, kind, default=default, annotation=annotation))
+    return flags
+
+
+def resolved_parameters(function: Callable[..., Any]) -> list[inspect.Parameter]:
+    """``function``'s parameters with their annotations resolved (tyro reads the objects, not the strings)."""
+    hints = typing.get_type_hints(function, include_extras=True)
+    return [
+        p.replace(annotation=hints.get(p.name, p.annotation)) for p in inspect.signature(function).parameters.values()
+    ]
+
+
+def signed_command(
+    parameters: Sequence[inspect.Parameter], body: Callable[[dict[str, Any]], int], like: Callable[..., Any]
+) -> Callable[..., int]:
+    """A command whose flags are ``parameters``: called, it passes ``body`` every flag's value by name (defaults
+    filled in); its docstring, name and module are ``like``'s (tyro reads the flags' help from the docstring)."""
+    signature = inspect.Signature(list(parameters), return_annotation=int)
+
+    def command(*args: Any, **kwargs: Any) -> int:
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        return body(dict(bound.arguments))
+
+    command.__signature__ = signature  # type: ignore[attr-defined]
+    command.__annotations__ = {p.name: p.annotation for p in parameters} | {"return": int}
+    for attribute in ("__doc__", "__name__", "__qualname__", "__module__"):
+        setattr(command, attribute, getattr(like, attribute))
+    return command
+
+
+def settings_command(
+    settings: type, renamed: Mapping[str, str] | None = None, typed: Mapping[str, Any] | None = None
+) -> Callable[[Callable[..., int]], Callable[..., int]]:
+    """Make ``command(leading..., request: settings) -> int`` a command whose flags are its leading parameters
+    then the fields of ``settings`` (:func:`settings_flags`); called with them, it builds the dataclass (which
+    checks them) and passes it on. The command's docstring documents every flag (tyro reads its ``Args:``)."""
+    back = {flag: field for field, flag in (renamed or {}).items()}
+
+    def decorate(command: Callable[..., int]) -> Callable[..., int]:
+        *leading, request = resolved_parameters(command)
+
+        def body(values: dict[str, Any]) -> int:
+            first = {p.name: values.pop(p.name) for p in leading}
+            return command(**first, **{request.name: settings(**{back.get(k, k): v for k, v in values.items()})})
+
+        return signed_command([*leading, *settings_flags(settings, renamed, typed)], body, command)
+
+    return decorate

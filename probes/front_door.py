@@ -26,6 +26,7 @@ from typing import Any
 from rich.console import Console
 
 from eva_lab.run import RunDir, atomic_write_json, read_json
+from eva_lab.vocabulary import resolved_parameters, signed_command
 from probes.common import probe_request
 from probes.requests import RequestPlan, plan_request, requested
 
@@ -51,23 +52,15 @@ def front_door(probe: str, command: Callable[..., int | None] | str) -> Callable
     if isinstance(command, str):
         _ELSEWHERE[probe] = command
         return f"{__name__}:{probe}"
-    signature = inspect.signature(command)
-    hints = typing.get_type_hints(command, include_extras=True)
-    parameters = [p.replace(annotation=hints.get(p.name, p.annotation)) for p in signature.parameters.values()]
-    overwrite = inspect.Parameter("overwrite", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=bool)
+    parameters = resolved_parameters(command)
     defaults = {p.name: p.default for p in parameters if p.default is not inspect.Parameter.empty}
-    door_signature = signature.replace(parameters=[*parameters, overwrite], return_annotation=int)
+    overwrite = inspect.Parameter("overwrite", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=bool)
 
-    def door(*args: Any, **kwargs: Any) -> int:
-        bound = door_signature.bind(*args, **kwargs)
-        bound.apply_defaults()
-        flags = dict(bound.arguments)
+    def body(flags: dict[str, Any]) -> int:
         return measure_or_reuse(probe, command, flags.pop("overwrite"), flags, defaults)
 
-    door.__signature__ = door_signature  # type: ignore[attr-defined]
-    door.__annotations__ = {p.name: p.annotation for p in door_signature.parameters.values()} | {"return": int}
+    door = signed_command([*parameters, overwrite], body, command)
     door.__doc__ = with_flag_help(command.__doc__ or "", "overwrite", OVERWRITE_HELP)
-    door.__name__, door.__qualname__, door.__module__ = command.__name__, command.__qualname__, command.__module__
     return door
 
 

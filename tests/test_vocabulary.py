@@ -5,6 +5,7 @@ from __future__ import annotations
 import inspect
 import io
 import typing
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -118,3 +119,45 @@ def test_an_old_name_is_said_once():
     translated = translate("decoder curve", ["--steps", "1", "--steps", "2"], stderr)
     assert translated == ["--train-steps", "1", "--train-steps", "2"]
     assert stderr.getvalue().count("deprecated") == 1
+
+
+def test_eval_flags_are_the_requests_fields_under_the_vocabularys_names():
+    import dataclasses
+
+    from eva_lab.eval.evaluate import EvalRequest
+
+    names = {"steps": "euler_steps", "perturbation": "perturb"}
+    parameters = _parameters("eval")
+    assert list(parameters) == ["run", *(names.get(f.name, f.name) for f in dataclasses.fields(EvalRequest))]
+    for field in dataclasses.fields(EvalRequest):
+        assert parameters[names.get(field.name, field.name)].default == field.default, field.name
+
+
+def test_eval_and_train_pass_their_settings_dataclass_built_from_the_flags(monkeypatch, tmp_path, capsys):
+    import eva_lab.eval.cli
+    import eva_lab.train.cli
+    from eva_lab.train.pipeline import train_checkpoint
+
+    seen = []
+
+    def stop(*args, **kwargs):
+        seen.append((args, kwargs))
+        raise ValueError("stopped before any work")
+
+    monkeypatch.setattr(eva_lab.eval.cli, "plan_evaluation", stop)
+    monkeypatch.setattr(eva_lab.train.cli, "train_checkpoint", stop)
+    run = str(tmp_path / "run")
+    assert main(["eval", "--run", run, "--steps", "3", "--perturb", "camera", "--tasks", "a", "b"]) == 2
+    assert main(["train", "--run", run, "--stage", "2", "--steps", "5", "--no-bf16"]) == 2
+    assert "stopped before any work" in capsys.readouterr().err
+    (_, request), _ = seen[0]
+    assert (request.steps, request.perturbation, request.tasks, request.execute) == (3, "camera:1", ("a", "b"), 8)
+    args, kwargs = seen[1]
+    assert args == (Path(run),) and set(kwargs) < set(inspect.signature(train_checkpoint).parameters)
+    assert (kwargs["stage"], kwargs["steps"], kwargs["bf16"], kwargs["device"]) == (2, 5, False, "cpu")
+
+
+def test_a_bad_setting_is_refused_by_the_settings_dataclass_itself(tmp_path, capsys):
+    assert main(["eval", "--run", str(tmp_path / "run"), "--execute", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("eva-lab eval: ") and "execute" in err and err.count("\n") == 1

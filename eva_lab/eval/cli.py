@@ -1,6 +1,7 @@
 """``eva-lab eval``: the command over the evaluation library (docs/architecture.md, "Commands and entry points").
 
-:func:`evaluate` turns its flags into an :class:`~eva_lab.eval.evaluate.EvalRequest`, runs
+:func:`evaluate` takes an :class:`~eva_lab.eval.evaluate.EvalRequest`, whose fields are its flags
+(:func:`eva_lab.vocabulary.settings_command`: each default written once, in the request), runs
 :func:`~eva_lab.eval.evaluate.plan_evaluation` and :func:`~eva_lab.eval.evaluate.execute_plan`
 (which write ``runs/NAME/eval/<result_name>.json``, skip an up-to-date result and resume an
 interrupted one) and prints what happened and the success table. Code that needs an evaluation
@@ -17,6 +18,7 @@ from rich.table import Table
 
 from eva_lab.eval.evaluate import EvalPlan, EvalRequest, execute_plan, plan_evaluation
 from eva_lab.futures import Future
+from eva_lab.vocabulary import settings_command
 
 
 def success_table(result: dict[str, Any]) -> Table:
@@ -72,28 +74,12 @@ def _announce(plan: EvalPlan, console: Console) -> None:
         )
 
 
-def evaluate(
-    run: Path,
-    checkpoint: str = "stage3",
-    mode: Literal["proposal", "refined"] = "refined",
-    episodes_per_task: int = 20,
-    execute: int = 8,
-    euler_steps: int | None = None,
-    rounds: int = 1,
-    suite: str = "",
-    tasks: tuple[str, ...] = (),
-    workers: int = 1,
-    max_steps: int | None = None,
-    device: str = "cpu",
-    imagine_with: str = "",
-    split: Literal["test", "validation"] = "test",
-    perturb: str = "",
-    future: Future = "imagined",
-    overwrite: bool = False,
-    videos: int = 0,
-    video_size: int | None = None,
-    decoder_cache: Path | None = None,
-) -> int:
+@settings_command(
+    EvalRequest,
+    renamed={"steps": "euler_steps", "perturbation": "perturb"},
+    typed={"mode": Literal["proposal", "refined"], "split": Literal["test", "validation"], "future": Future},
+)
+def evaluate(run: Path, request: EvalRequest) -> int:
     """Closed-loop success of a checkpoint on held-out seeded starts, written to RUN/eval/.
 
     Receding-horizon execution (paper Sec. 3.6): each decision's chunk is executed for its
@@ -143,27 +129,6 @@ def evaluate(
         decoder_cache: Root of the decoder cache whose decoder draws the videos' imagined futures (overrides
             $EVA_LAB_DECODER_CACHE; default ~/.cache/eva-lab/decoders); a run's own decoder comes first.
     """
-    request = EvalRequest(
-        checkpoint=checkpoint,
-        mode=mode,
-        episodes_per_task=episodes_per_task,
-        execute=execute,
-        steps=euler_steps,
-        rounds=rounds,
-        suite=suite,
-        tasks=tasks,
-        workers=workers,
-        max_steps=max_steps,
-        device=device,
-        imagine_with=imagine_with,
-        split=split,
-        perturbation=perturb,
-        future=future,
-        overwrite=overwrite,
-        videos=videos,
-        video_size=video_size,
-        decoder_cache=decoder_cache,
-    )
     plan = plan_evaluation(run, request)
     console = Console()
     _announce(plan, console)

@@ -1,7 +1,9 @@
 """``eva-lab train``: one stage of the three-stage recipe on a run directory (paper Alg. 1).
 
-A thin wrapper: :func:`eva_lab.train.pipeline.train_checkpoint` trains and returns a
-:class:`~eva_lab.train.pipeline.TrainResult`; this command prints it (rank 0 only). The run's
+A thin wrapper: its flags are the fields of :class:`TrainSettings`
+(:func:`eva_lab.vocabulary.settings_command`), which :func:`eva_lab.train.pipeline.train_checkpoint`
+takes as they are; it trains and returns a :class:`~eva_lab.train.pipeline.TrainResult`, which this
+command prints (rank 0 only). The run's
 ``config.json`` is authoritative (written from ``--preset`` on first use, once every flag is
 checked); command-line overrides (``--train-steps``, ``--batch-size``, ``--no-bf16``, ``--seed``) change
 only this invocation's training recipe and are recorded in the checkpoint sidecar. Rerunning an
@@ -12,6 +14,8 @@ starts the stage over. The same command runs under
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
@@ -19,6 +23,7 @@ import tyro
 from tqdm.auto import tqdm
 
 from eva_lab.train.pipeline import TrainResult, train_checkpoint
+from eva_lab.vocabulary import settings_command
 
 
 def describe(result: TrainResult) -> str:
@@ -32,18 +37,24 @@ def describe(result: TrainResult) -> str:
     )
 
 
-def train(
-    run: Path,
-    stage: int,
-    variant: str = "",
-    preset: str | None = None,
-    restart: bool = False,
-    train_steps: int | None = None,
-    batch_size: int | None = None,
-    bf16: Annotated[bool | None, tyro.conf.DisallowNone] = None,
-    seed: int | None = None,
-    device: str = "cpu",
-) -> int:
+@dataclass(frozen=True)
+class TrainSettings:
+    """What one ``eva-lab train`` trains and how: :func:`~eva_lab.train.pipeline.train_checkpoint`'s arguments
+    after the run, by the same names (``steps`` is spelled ``--train-steps`` on the command line)."""
+
+    stage: int
+    variant: str = ""
+    preset: str | None = None
+    restart: bool = False
+    steps: int | None = None
+    batch_size: int | None = None
+    bf16: Annotated[bool | None, tyro.conf.DisallowNone] = None
+    seed: int | None = None
+    device: str = "cpu"
+
+
+@settings_command(TrainSettings, renamed={"steps": "train_steps"})
+def train(run: Path, settings: TrainSettings) -> int:
     """Train one ω-EVA stage on a run's feature cache and write checkpoints/<stage[-variant]>.safetensors.
 
     Stage 1: world model, variable-horizon L1 (L_wm). Stage 2: flow policy on c_t and text, the
@@ -77,18 +88,7 @@ def train(
         seed: Seed of initialisation, sampling and flow noise (default: the config's).
         device: torch device to train on (cpu, cuda, cuda:1); under torchrun, cuda trains rank r on cuda:r.
     """
-    result = train_checkpoint(
-        run,
-        stage,
-        variant=variant,
-        preset=preset,
-        restart=restart,
-        steps=train_steps,
-        batch_size=batch_size,
-        bf16=bf16,
-        seed=seed,
-        device=device,
-    )
+    result = train_checkpoint(run, **dataclasses.asdict(settings))
     if result.rank == 0:
         tqdm.write(describe(result))
     return 0
