@@ -11,7 +11,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from probes import linear, linear_frames, linear_measure, linear_table, ridge  # noqa: E402
-from reports.build import FigureBlock, Heading, Missing, Report, TableBlock  # noqa: E402
+from reports.blocks import FigureBlock, Heading, Missing, Report, TableBlock  # noqa: E402
 from reports.linear import linear_section  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
 
