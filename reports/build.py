@@ -19,7 +19,7 @@ as their results record it (``frames.source``). A result that is not on disk is 
 with the command that makes it -- never filled in.
 
 Each section is a module ``reports.<name>`` that appends its blocks (``reports.blocks``) to the
-:class:`Report`; :func:`build` calls them in the report's order: success, invariance, fidelity,
+:class:`Report`; :data:`SECTIONS` lists them in the report's order: success, invariance, fidelity,
 dream, linear, ablation, heatmap, robustness, drift, verify, exposure, onpolicy, replicate, causal,
 watch. The report reads only the run's own files, each checked before it is read
 (``reports.inputs``): a file that is not what it should be -- not JSON, another kind of result, a
@@ -35,79 +35,53 @@ resource). :func:`build` returns the blocks and :func:`write_report` writes both
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-from eva_lab.eval.compare import compare
 from eva_lab.provenance import git_commit
 from eva_lab.run import RunDir, atomic_write_text
 from probes.common import open_run, short_commit
-from reports.ablation import ablation_reading, ablation_sections, main_training_steps
-from reports.blocks import (
-    FigureBlock,
-    Heading,
-    Missing,
-    Paragraph,
-    Report,
-    TableBlock,
-    excludes_zero,
-    made_by,
-    mde_text,
-    number,
-    paired_cell,
-    rate_cell,
-    versus_text,
-)
+from reports.ablation import ablation_sections
+from reports.blocks import Heading, Missing, Paragraph, Report
 from reports.causal import causal_sections
-from reports.heatmap import heatmap_reading, heatmap_section
-from reports.inputs import _probe_command, figure, load_probe, probe_figure, reading
-from reports.invariance import invariance_reading, invariance_section
+from reports.dream import dream_section
+from reports.drift import drift_section
+from reports.exposure import exposure_section
+from reports.fidelity import fidelity_section
+from reports.heatmap import heatmap_section
+from reports.inputs import _probe_command, load_probe, reading
+from reports.invariance import invariance_section
+from reports.linear import linear_section
+from reports.onpolicy import onpolicy_section
 from reports.render import to_html, to_markdown
 from reports.replicate import replicate_section
-from reports.robustness import robustness_reading, robustness_section, robustness_tasks_reading
-from reports.success import success_pair, success_reading, success_section
+from reports.robustness import robustness_section
+from reports.success import success_section
 from reports.verify import verify_section
 from reports.watch import watch_section
 
 PROBE_SECTIONS = ("invariance", "fidelity", "heatmap")
-
-__all__ = [  # build's own names, then those other modules import from here, where they lived before
-    "PROBE_SECTIONS",
-    "ReportFiles",
-    "build",
-    "measured_on",
-    "write_report",
-    "FigureBlock",
-    "Heading",
-    "Missing",
-    "Paragraph",
-    "Report",
-    "TableBlock",
-    "_probe_command",
-    "ablation_reading",
-    "compare",
-    "excludes_zero",
-    "figure",
-    "heatmap_reading",
-    "invariance_reading",
-    "load_probe",
-    "made_by",
-    "main_training_steps",
-    "mde_text",
-    "number",
-    "paired_cell",
-    "probe_figure",
-    "rate_cell",
-    "reading",
-    "robustness_reading",
-    "robustness_tasks_reading",
-    "success_pair",
-    "success_reading",
-    "to_html",
-    "to_markdown",
-    "versus_text",
-]
+"""The frame probes whose ``frames.source`` the header names (:func:`measured_on`)."""
+SECTIONS: tuple[Callable[[Report], None], ...] = (
+    success_section,
+    invariance_section,
+    fidelity_section,
+    dream_section,
+    linear_section,
+    ablation_sections,
+    heatmap_section,
+    robustness_section,
+    drift_section,
+    verify_section,
+    exposure_section,
+    onpolicy_section,
+    replicate_section,
+    causal_sections,
+    watch_section,
+)
+"""The report's sections in order, each appending its blocks to the report."""
 
 
 def measured_on(run: RunDir) -> str:
@@ -143,33 +117,8 @@ def build(run_dir: Path) -> Report:
             + measured_on(run)
         )
     )
-    success_section(report)
-    invariance_section(report)
-    from reports.fidelity import fidelity_section  # here: reports.fidelity builds on this module's blocks
-
-    fidelity_section(report)
-    from reports.dream import dream_section  # here, like reports.fidelity
-
-    dream_section(report)
-    from reports.linear import linear_section  # here, like reports.fidelity
-
-    linear_section(report)
-    ablation_sections(report)
-    heatmap_section(report)
-    robustness_section(report)
-    from reports.drift import drift_section  # here: reports.drift builds on this module's blocks
-
-    drift_section(report)
-    verify_section(report)
-    from reports.exposure import exposure_section  # here, like reports.drift
-
-    exposure_section(report)
-    from reports.onpolicy import onpolicy_section  # here, like reports.drift
-
-    onpolicy_section(report)
-    replicate_section(report)
-    causal_sections(report)
-    watch_section(report)
+    for section in SECTIONS:
+        section(report)
     return report
 
 

@@ -101,10 +101,6 @@ def test_mujoco_gl_is_set_in_one_place_before_any_module_imports_mujoco():
 
 # -- import cycles ---------------------------------------------------------------------------------
 SOURCE_PACKAGES = ("eva_lab", "decoders", "probes", "reports", "dashboards")
-REMAINING_CYCLES = {
-    "reports.build": "the report's sections import its blocks while build() imports the sections",
-}
-"""The cycle still held together by function-level imports, named by one of its modules."""
 
 
 def _module_files() -> dict[str, Path]:
@@ -203,11 +199,7 @@ def test_the_import_graph_sees_function_level_imports_but_not_typing_only_ones()
     assert names == {"TYPE_CHECKING", "probes.heatmap"}
 
 
-def test_no_import_cycle_outside_the_remaining_ones():
-    """No module of the model, the decoders or the dashboards is in a cycle; a cycle among the
-    probes and reports is one of :data:`REMAINING_CYCLES`, and no two of them merge."""
-    remaining = cycles(import_graph())
-    library = [sorted(c) for c in remaining if any(m.split(".")[0] in ("eva_lab", "decoders", "dashboards") for m in c)]
-    assert library == []
-    unexplained = [sorted(c) for c in remaining if len(c & set(REMAINING_CYCLES)) != 1]
-    assert unexplained == []
+def test_no_import_cycle():
+    """No module of the model, the decoders, the probes, the reports or the dashboards is in an import cycle,
+    function-level imports included."""
+    assert [sorted(c) for c in cycles(import_graph())] == []
