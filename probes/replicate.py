@@ -25,8 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eva_lab.eval.seeds import compare_seeds
-from eva_lab.stats import holm
+from eva_lab.eval.seeds import compare_seeds, holm_over_seeds
 from eva_lab.train.replicate import (
     Replicate,
     check_main_checkpoints,
@@ -193,11 +192,7 @@ def replicate_comparisons(
     for name, (a, b) in pairs.items():
         compared = compare_seeds([(f[a], f[b]) for f in files], labels, n_boot=n_boot).to_dict()
         out[name] = {"a": a, "b": b, **compared}
-    rows = [row for c in out.values() for row in c["seeds"]]
-    for row, adjusted in zip(rows, holm([row["overall"]["mcnemar_p"] for row in rows]), strict=True):
-        row["p_holm"] = adjusted
-    for c in out.values():
-        c["family"] = len(rows)
+    holm_over_seeds(out)
     return out
 
 

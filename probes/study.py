@@ -37,6 +37,15 @@ against the main checkpoint's and whether training was shortened. A resumed stud
 settings keeps the fraction recorded in ``study.json`` (its own evaluations would otherwise change
 the estimate).
 
+Training seeds. With ``seeds`` S > 1 every variant is also trained at seeds 1 ... S-1 (``seed-k``, the
+same steps as seed 0's) and every table gains its rows at every seed and, per row, the difference to
+the reference row of the same seed pooled over the seeds with a hierarchical interval, Holm-adjusted
+per-seed p-values over the table and a variance decomposition (:mod:`probes.study_seeds`). A main
+checkpoint of seed k is the replicate ``eva-lab replicate`` trained (``stage3-seed-k``,
+``stage2-seed-k``); without one, seed 0's stands in and the table says so. The extra units are
+units of the plan like any other: they count in the budget and the outline, and resume after a kill.
+One seed (the default) plans, trains and writes exactly what a study without seeds did.
+
 Robustness and diagnostics. After the tables the study runs the probes of ``probes`` (``probes``
 setting; default all of :data:`PROBES`): :mod:`probes.robustness` (paper Sec. 4.2's perturbation
 table, Stage 2 vs Stage 3 per category, on the same scale as the tables; it reuses every evaluation
@@ -299,6 +308,26 @@ def _summary_table(name: str, table: dict[str, Any]) -> Any:
     return out
 
 
+def _seeds_table(name: str, seeds: dict[str, Any]) -> Any:
+    """A table's comparisons across seeds: counted seeds, pooled difference [hierarchical 95% CI], seed share."""
+    from rich.table import Table
+
+    out = Table(title=f"{name} across {seeds['count']} training seeds (hierarchical bootstrap: seeds, then starts)")
+    for column in ("comparison", "seeds", "B - A [95% CI]", "seed share", "per-seed Holm p"):
+        out.add_column(column, justify="left" if column == "comparison" else "right")
+    for comparison, c in seeds["comparisons"].items():
+        pooled = c["pooled"]
+        share = "-" if c["variance"] is None else f"{c['variance']['seed_share']:.0%}"
+        out.add_row(
+            comparison,
+            str(len(c["counted_seeds"])),
+            f"{100 * pooled['mean']:+.1f} [{100 * pooled['low']:+.1f}, {100 * pooled['high']:+.1f}]",
+            share,
+            ", ".join(f"{row['p_holm']:.2g}" for row in c["seeds"]),
+        )
+    return out
+
+
 def study(
     run: Path,
     tables: tuple[str, ...] = TABLES,
@@ -311,6 +340,7 @@ def study(
     budget_minutes: float | None = None,
     timing_repeats: int = 30,
     probes: tuple[str, ...] = PROBES,
+    seeds: int = 1,
     ray: str | None = None,
 ) -> int:
     """Train and evaluate every variant of the paper's ablation tables, then rebuild the report.
@@ -334,6 +364,9 @@ def study(
         timing_repeats: Decisions timed per row of the steps table, after 5 warm-up decisions (>= 1).
         probes: Probes run after the tables (robustness, drift, verify, dream, linear, exposure; none with
             --probes).
+        seeds: Training seeds of every variant, seed 0 (the study's own checkpoints) included: seed k trains each
+            variant with seed-k and pairs it with the main checkpoint of seed k where `eva-lab replicate` trained
+            it (else seed 0's, said in the table); the tables add the pooled differences across seeds.
         ray: Run the units as tasks on this Ray cluster (auto: the running one; local: a new one on this
             machine; or host:port) instead of one after the other in this process (needs the ray extra).
     """
@@ -350,6 +383,7 @@ def study(
         budget_minutes=budget_minutes,
         timing_repeats=timing_repeats,
         probes=probes,
+        seeds=seeds,
     )
     console = Console()
     if training_fraction is not None and budget_minutes is not None:
@@ -361,6 +395,8 @@ def study(
     result = run_study(run, settings, runner=engine.executor(ray, alone=ALONE))
     for name, table in result.tables.items():
         console.print(_summary_table(name, table))
+        if "seeds" in table:
+            console.print(_seeds_table(name, table["seeds"]))
     training = result.plan.training
     console.print(
         f"study: {len(result.ran)} units ran, {len(result.skipped)} skipped (done before) in {clock(result.wall_s)}; "

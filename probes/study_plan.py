@@ -23,8 +23,9 @@ from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, json_text
 from eva_lab.train.load import stale_inputs
+from eva_lab.train.replicate import MAX_SEEDS, current_checkpoint
 from eva_lab.train.stages import parse_variant
-from eva_lab.validate import device, finite_number, is_number, optional_positive_int, positive_int
+from eva_lab.validate import device, finite_number, int_in_range, is_number, optional_positive_int, positive_int
 from probes import engine
 from probes.ablate import (
     MAIN_CHECKPOINTS,
@@ -39,6 +40,7 @@ from probes.ablate import (
 from probes.common import open_run
 from probes.engine import Status
 from probes.study_scale import Costs, Scale, demo_tasks, measure_costs, resolve_scale
+from probes.study_seeds import SeedCell, seed_cells
 
 STUDY = "study"
 """The study's record: ``probes/study.json``."""
@@ -71,6 +73,7 @@ class StudySettings:
     ``training_fraction`` in (0, 1] scales every variant's training steps (1: as many as the main
     checkpoint of its stage); ``None`` means 1, or, when ``budget_minutes`` is given, the largest
     fraction whose estimated study time fits it. ``timing_repeats`` decisions are timed per row of the steps table.
+    ``seeds`` training seeds of every variant (:mod:`probes.study_seeds`; 1: the study's own checkpoints only).
     """
 
     tables: tuple[str, ...] = TABLES
@@ -83,6 +86,7 @@ class StudySettings:
     budget_minutes: float | None = None
     timing_repeats: int = 30
     probes: tuple[str, ...] = PROBES
+    seeds: int = 1
 
     def __post_init__(self) -> None:
         if isinstance(self.tables, str) or not self.tables:
@@ -107,6 +111,14 @@ class StudySettings:
         if isinstance(self.probes, str) or any(p not in PROBES for p in self.probes):
             raise ValueError(f"probes must be some of {list(PROBES)} (or none), got {self.probes!r}")
         object.__setattr__(self, "probes", tuple(dict.fromkeys(self.probes)))
+        int_in_range("seeds", self.seeds, 1, MAX_SEEDS, "training seeds of every variant, seed 0 included")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as ``study.json`` records them; ``seeds`` only when more than one (one seed: as always)."""
+        data = json.loads(json_text(asdict(self)))
+        if self.seeds == 1:
+            del data["seeds"]
+        return data
 
 
 # -- the plan ---------------------------------------------------------------------------------------
@@ -115,7 +127,8 @@ class Unit:
     """One unit of work: ``kind`` on ``cell`` for ``table`` (the first table that needs it).
 
     ``steps`` is the training steps (``train``) or the Euler steps (``eval``, ``timing``);
-    ``done`` whether it was already done on disk when planned; ``note`` anything a reader should know.
+    ``done`` whether it was already done on disk when planned; ``note`` anything a reader should know;
+    ``seed`` the training seed of the cell's checkpoint (:mod:`probes.study_seeds`).
     """
 
     id: str
@@ -126,6 +139,7 @@ class Unit:
     estimate_s: float = 0.0
     done: bool = False
     note: str = ""
+    seed: int = 0
 
     @property
     def after(self) -> tuple[str, ...]:
@@ -145,7 +159,7 @@ class Unit:
             "estimate_s": self.estimate_s,
             "done_when_planned": self.done,
             "note": self.note,
-        }
+        } | ({"seed": self.seed} if self.seed else {})
 
 
 @dataclass(frozen=True)
@@ -184,6 +198,8 @@ class StudyPlan:
     units: tuple[Unit, ...]
     sidecars: dict[str, dict[str, Any]]
     """The main checkpoints' verified sidecars."""
+    cells: dict[str, tuple[SeedCell, ...]]
+    """Every table's cells at every training seed (:func:`probes.study_seeds.seed_cells`)."""
 
     @property
     def pending(self) -> list[Unit]:
@@ -194,7 +210,7 @@ class StudyPlan:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "settings": asdict(self.settings),
+            "settings": self.settings.to_dict(),
             "evaluation": {**self.scale.settings.to_dict(), "chosen": self.scale.source},
             "costs": asdict(self.costs),
             "training": asdict(self.training),
@@ -234,17 +250,27 @@ def unit_id(kind: str, cell: Cell, steps: int, settings: EvalSettings) -> str:
     return f"timing {cell.checkpoint} {cell.mode} S={steps}" + (f" wm-{cell.imagine_with}" if cell.imagine_with else "")
 
 
-def outline(config: EvaConfig, settings: StudySettings, scale: Scale, main_steps: dict[str, int]) -> list[Unit]:
-    """Every unit in order (per table: trainings, evaluations, timings), each once; trainings at the main steps."""
+def outline(
+    config: EvaConfig,
+    settings: StudySettings,
+    scale: Scale,
+    main_steps: dict[str, int],
+    cells: dict[str, tuple[SeedCell, ...]] | None = None,
+) -> list[Unit]:
+    """Every unit in order (per table and seed: trainings, evaluations, timings), each once; trainings at the main
+    steps. ``cells``: each table's cells at every seed (default: seed 0's, the table's own); only seed 0 is timed
+    (a decision's time does not depend on the training seed)."""
     specs, units, seen = table_specs(config), [], set()
     for table in settings.tables:
         spec = specs[table]
-        for kind in KINDS:
-            for cell in spec.cells:
-                if (kind == "train" and not cell.variant) or (kind == "timing" and not spec.timing):
+        seeded = cells[table] if cells is not None else tuple(SeedCell(0, c, bool(c.variant)) for c in spec.cells)
+        for seed in dict.fromkeys(s.seed for s in seeded):
+            kinds = [kind for kind in KINDS if kind != "timing" or (spec.timing and not seed)]
+            for kind, s in ((kind, s) for kind in kinds for s in seeded if s.seed == seed):
+                if kind == "train" and not s.trains:
                     continue
-                steps = main_steps[f"stage{cell.stage}"] if kind == "train" else euler_steps(cell, config)
-                unit = Unit(unit_id(kind, cell, steps, scale.settings), kind, table, cell, steps)
+                steps = main_steps[f"stage{s.cell.stage}"] if kind == "train" else euler_steps(s.cell, config)
+                unit = Unit(unit_id(kind, s.cell, steps, scale.settings), kind, table, s.cell, steps, seed=seed)
                 if unit.id not in seen:
                     seen.add(unit.id)
                     units.append(unit)
@@ -353,7 +379,7 @@ def stored_study(run: RunDir) -> dict[str, Any]:
 
 def _kept_fraction(settings: StudySettings, before: dict[str, Any]) -> float | None:
     """The fraction an earlier call with these very settings chose from the budget (a resumed study keeps it)."""
-    if settings.training_fraction is not None or before.get("settings") != json.loads(json_text(asdict(settings))):
+    if settings.training_fraction is not None or before.get("settings") != settings.to_dict():
         return None
     fraction = before.get("training", {}).get("fraction")
     return float(fraction) if is_number(fraction) and 0.0 < fraction <= 1.0 else None
@@ -370,7 +396,11 @@ def plan_study(run_dir: str | Path, settings: StudySettings = StudySettings()) -
     before = stored_study(run)
     costs = measure_costs(run, sidecars, scale)
     main_steps = {name: int(sidecars[name]["metadata"]["steps"]) for name in ("stage2", "stage3")}
-    units = outline(config, settings, scale, main_steps)
+    specs = table_specs(config)
+    cells = {
+        t: seed_cells(specs[t], settings.seeds, lambda name: current_checkpoint(run, name)) for t in settings.tables
+    }
+    units = outline(config, settings, scale, main_steps, cells)
     tasks = len(demo_tasks(run))
 
     def price(unit: Unit) -> float:
@@ -383,4 +413,4 @@ def plan_study(run_dir: str | Path, settings: StudySettings = StudySettings()) -
     sized = [replace(unit, estimate_s=price(unit)) for unit in sized]
     recorded = before.get("units", {})
     marked, _ = engine.mark(sized, lambda unit: _status(run, unit, settings, scale, recorded))
-    return StudyPlan(run, config, settings, scale, costs, training, tuple(marked), sidecars)
+    return StudyPlan(run, config, settings, scale, costs, training, tuple(marked), sidecars, cells)

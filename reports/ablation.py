@@ -3,7 +3,12 @@
 Each table has a row per variant with its success [95% Wilson interval] and its paired difference
 to the table's reference row (exact McNemar p, Holm-adjusted over the table's comparisons), the
 decision time of a timed table, and a reading that also says which variants trained for fewer
-steps than their stage's main checkpoint.
+steps than their stage's main checkpoint. A table of a study across training seeds (``eva-lab study
+--seeds S``, ``table["seeds"]``, :mod:`probes.study_seeds`) is followed by a second table: per row
+against the reference, the seeds counted, both mean success rates, the pooled difference with its
+hierarchical interval (seeds, then starts), the training seed's share of the spread and every seed's
+difference with its Holm-adjusted p; its reading says whether each difference holds across seeds
+(:func:`reports.replicate.replicate_reading`) and its caption which checkpoints stood in for a seed's own.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from reports.blocks import (
     versus_text,
 )
 from reports.inputs import _probe_command, load_probe, reading
+from reports.replicate import replicate_reading
 
 ABLATIONS = ("branches", "steps", "wm_source", "representation")
 
@@ -155,6 +161,53 @@ def ablation_table(table: dict[str, Any], provenance: dict[str, Any], main_steps
     return TableBlock(headers, _ablation_rows(table, timing), caption, ablation_reading(table, main_steps))
 
 
+SEEDS_HEADERS = [
+    "B vs A",
+    "seeds",
+    "A (%)",
+    "B (%)",
+    "B - A (points) [95% CI], hierarchical",
+    "seed share",
+    "per seed: B - A (Holm p)",
+]
+
+
+def _seeds_row(name: str, comparison: dict[str, Any]) -> list[str]:
+    pooled, variance = comparison["pooled"], comparison["variance"]
+    per_seed = "; ".join(
+        f"{row['label']}: {100 * row['overall']['difference']:+.1f} ({row['p_holm']:.3g})"
+        for row in comparison["seeds"]
+    )
+    return [
+        name,
+        str(len(comparison["seeds"])),
+        pct(comparison["rate_a"]["mean"]),
+        pct(comparison["rate_b"]["mean"]),
+        f"{100 * pooled['mean']:+.1f} [{100 * pooled['low']:+.1f}, {100 * pooled['high']:+.1f}]",
+        "-" if variance is None else f"{variance['seed_share']:.0%}",
+        per_seed,
+    ]
+
+
+def seeds_table(table: dict[str, Any], provenance: dict[str, Any]) -> TableBlock:
+    """A table's comparisons with its reference across training seeds (``table["seeds"]``), pooled."""
+    seeds = table["seeds"]
+    comparisons = seeds["comparisons"]
+    starts = next(iter(comparisons.values()))["starts"]
+    stood_in = "; ".join(seeds["stands_in"])
+    caption = (
+        f"{table['title']} across {seeds['count']} training seeds (seed k: every variant trained with seed-k). "
+        f"B = the row, A = '{table['reference']}' of the same seed, on the same {starts} seeded starts and flow noise. "
+        "Pooled: mean of the counted seeds' differences, 95% percentile bootstrap over seeds, then starts within each "
+        f"seed; per seed: exact McNemar p Holm-adjusted over the table's {seeds['family']} per-seed comparisons; "
+        "a seed whose two checkpoints are both seed 0's is not counted. "
+        + (f"Stand-ins: {stood_in}. " if stood_in else "")
+        + made_by(provenance, f"n = {starts} starts per seed", f"{seeds['count']} training (seed 0: the table above)")
+    )
+    rows = [_seeds_row(name, c) for name, c in comparisons.items()]
+    return TableBlock(SEEDS_HEADERS, rows, caption, " ".join(replicate_reading(n, c) for n, c in comparisons.items()))
+
+
 def ablation_sections(report: Report) -> None:
     data = load_probe(report.run, "ablate")
     path = report.run.probe_result("ablate")
@@ -167,3 +220,5 @@ def ablation_sections(report: Report) -> None:
                 report.add(Missing(f"ablation table {name!r}", command))
                 continue
             report.add(ablation_table(table, data["provenance"], main_training_steps(report.run, table)))
+            if "seeds" in table:
+                report.add(seeds_table(table, data["provenance"]))

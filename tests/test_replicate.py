@@ -179,6 +179,9 @@ def test_compare_seeds_pools_the_per_seed_differences_hierarchically(tmp_path):
         assert row.overall.difference == pytest.approx(d.mean())
     narrow = compare_seeds(pairs[:1], n_boot=2_000)  # one seed: no seed term, no decomposition
     assert narrow.variance is None and narrow.pooled.clusters == 1
+    single = [(_result(tmp_path / f"{i}a.json", [i], "x"), _result(tmp_path / f"{i}b.json", [1], "y")) for i in (0, 1)]
+    one_start = compare_seeds(single, n_boot=200)  # one start per seed: no episode term, no decomposition
+    assert one_start.variance is None and one_start.pooled.clusters == 2 and one_start.pooled.point == 0.5
 
 
 def test_compare_seeds_refuses_seeds_on_other_starts(tmp_path):

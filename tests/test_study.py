@@ -223,8 +223,11 @@ def test_a_resumed_study_keeps_the_fraction_its_budget_chose():
     from probes.study_plan import _kept_fraction
 
     settings = StudySettings()
-    before = {"settings": json.loads(json_text(asdict(settings))), "training": {"fraction": 0.42}}
+    recorded = json.loads(json_text(asdict(settings)))
+    del recorded["seeds"]  # as a study before training seeds recorded its settings
+    before = {"settings": recorded, "training": {"fraction": 0.42}}
     assert _kept_fraction(settings, before) == 0.42
+    assert _kept_fraction(StudySettings(seeds=2), before) is None  # more seeds: another study, chosen again
     assert _kept_fraction(StudySettings(budget_minutes=30), before) is None  # another budget: chosen again
     assert _kept_fraction(StudySettings(training_fraction=0.5), before) is None
 

@@ -10,6 +10,9 @@ of the per-seed differences with a hierarchical bootstrap interval (seeds, then 
 episode noise, and the variance decomposition of the per-start differences into a training-seed
 and an episode share (:func:`eva_lab.stats.variance_decomposition`).
 
+:func:`holm_over_seeds` adjusts the per-seed exact p-values of several such comparisons as one family
+(Holm), as ``eva-lab replicate`` and the study's tables across seeds report them.
+
 Every seed must be evaluated on the same starts: a seed whose starts differ from the first seed's
 is a ``ValueError`` (otherwise seeds would differ in their starts as well as their training).
 """
@@ -24,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from eva_lab.eval.compare import EvalComparison, compare, load_evaluation, paired_outcomes
-from eva_lab.stats import Interval, VarianceShare, hierarchical_bootstrap, variance_decomposition
+from eva_lab.stats import Interval, VarianceShare, hierarchical_bootstrap, holm, variance_decomposition
 
 
 @dataclass(frozen=True)
@@ -33,7 +36,8 @@ class SeedComparison:
 
     ``pooled``: the mean per-seed difference B - A with its hierarchical interval; ``rate_a`` /
     ``rate_b``: each side's mean success rate over seeds, with the same kind of interval;
-    ``variance``: the split of the per-start differences' spread (``None`` with one seed).
+    ``variance``: the split of the per-start differences' spread (``None`` with one seed or one start, where no
+    split exists).
     """
 
     labels: tuple[str, ...]
@@ -93,5 +97,19 @@ def compare_seeds(
         pooled=hierarchical_bootstrap(diffs, **bootstrap),
         rate_a=hierarchical_bootstrap([a.astype(float) for _, a, _ in outcomes], **bootstrap),
         rate_b=hierarchical_bootstrap([b.astype(float) for _, _, b in outcomes], **bootstrap),
-        variance=variance_decomposition(diffs) if len(diffs) > 1 else None,
+        variance=variance_decomposition(diffs) if len(diffs) > 1 and len(first) > 1 else None,
     )
+
+
+def holm_over_seeds(comparisons: dict[str, dict[str, Any]]) -> int:
+    """Give every per-seed row of ``comparisons`` (each a :meth:`SeedComparison.to_dict`) its ``p_holm``, the exact
+    McNemar p Holm-adjusted over every per-seed row of them all (one family), and each comparison the family's
+    size (``family``); returns that size (0 for no comparison)."""
+    rows = [row for c in comparisons.values() for row in c["seeds"]]
+    if not rows:
+        return 0
+    for row, adjusted in zip(rows, holm([row["overall"]["mcnemar_p"] for row in rows]), strict=True):
+        row["p_holm"] = adjusted
+    for c in comparisons.values():
+        c["family"] = len(rows)
+    return len(rows)

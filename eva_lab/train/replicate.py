@@ -155,10 +155,10 @@ def found_replicates(run: str | Path, variants: Sequence[str] = ("",)) -> list[R
         if chosen.seed is not None and chosen.stage2_seed in (None, chosen.seed):
             seeds.add((chosen.stage2_seed or 0, chosen.seed))
     found = [replicate(j, k, variants) for j, k in sorted(seeds)]
-    return [r for r in found if all(_current(run_dir, name) for name in r.checkpoints)]
+    return [r for r in found if all(current_checkpoint(run_dir, name) for name in r.checkpoints)]
 
 
-def _current(run: RunDir, name: str) -> bool:
+def current_checkpoint(run: RunDir, name: str) -> bool:
     """Whether checkpoint ``name`` is finished and was trained on the saves now on disk."""
     sidecar = complete_checkpoint(run.root, name)
     if sidecar is None:
