@@ -40,13 +40,22 @@ _PROBE_FILES: ContextVar[dict[str, str] | None] = ContextVar("probe_files", defa
 @contextmanager
 def probe_result_file(probe: str, name: str) -> Iterator[None]:
     """While in effect, :meth:`RunDir.probe_result` of ``probe`` is ``probes/<name>`` (the file a probe command's
-    request chose, :func:`probes.requests.plan_request`), so the probe's writer and its resume read that file."""
+    request chose, :func:`probes.requests.plan_request`), so the probe's writer and its resume read that file;
+    for a keyed name ``<probe>-<key>.json`` its figures are ``<figure>-<key>.png`` (:meth:`RunDir.probe_figure`)."""
     path_component("probe result", name)
     token = _PROBE_FILES.set({**(_PROBE_FILES.get() or {}), probe: name})
     try:
         yield
     finally:
         _PROBE_FILES.reset(token)
+
+
+def _probe_figure_key(probe: str, figure: str) -> str:
+    """``-<key>`` when ``figure`` (``<probe>`` or ``<probe>_<part>``) belongs to a keyed request in effect, else ''."""
+    name = (_PROBE_FILES.get() or {}).get(probe, "")
+    key = name.removeprefix(f"{probe}-").removesuffix(".json") if name != f"{probe}.json" else ""
+    belongs = figure == probe or figure.startswith(f"{probe}_")
+    return f"-{key}" if key and len(key) == PROBE_KEY_LENGTH and belongs else ""
 
 
 @contextmanager
@@ -251,8 +260,10 @@ class RunDir:
         return sorted((p for p in found if pattern.fullmatch(p.name)), key=lambda p: (len(p.name), p.name))
 
     def probe_figure(self, name: str) -> Path:
-        """``probes/<name>.png``."""
-        return self.probes / f"{path_component('figure', name)}.png"
+        """``probes/<name>.png``; ``probes/<name>-<key>.png`` for a figure of a keyed request
+        (:func:`probe_result_file`), so a request of other settings never draws over the report's figure."""
+        key = next(filter(None, (_probe_figure_key(probe, name) for probe in _PROBE_FILES.get() or {})), "")
+        return self.probes / f"{path_component('figure', name)}{key}.png"
 
     @property
     def report(self) -> Path:

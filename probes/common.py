@@ -43,7 +43,7 @@ from eva_lab.model.world_model import WorldModel
 from eva_lab.provenance import git_commit, hardware
 from eva_lab.run import RunDir, atomic_path, atomic_write_json, json_text, read_json
 from eva_lab.validate import path_component
-from probes.requests import FORMAT, ProbeRequest, active_plan, replaced_path
+from probes.requests import FORMAT, ProbeRequest, active_plan, keyed_figures, replaced_path
 
 
 @dataclass(frozen=True)
@@ -282,7 +282,7 @@ def write_result(run: RunDir, probe: str, result: Any) -> Path:
     plan = active_plan(probe)
     if plan is not None:
         plan.make_deferred_moves()
-        atomic_write_json(path, {**record, "request": plan.request.to_dict()})
+        atomic_write_json(path, {**keyed_figures(record, probe, plan.key), "request": plan.request.to_dict()})
         return path
     kept = _keep_other_settings(path, record.get("settings"))
     if kept is not None:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
+import shutil
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eva_lab.run import PROBE_KEY_LENGTH, RunDir, json_text, probe_result_file, read_json
+from eva_lab.run import PROBE_KEY_LENGTH, RunDir, atomic_write_json, json_text, probe_result_file, read_json
 
 FORMAT = "eva-lab/probe/v1"
 """``format`` of every probe result record."""
@@ -59,18 +61,33 @@ class ProbeRequest:
 class RequestPlan:
     """Where a request's result is (``path``), the stored record to reuse (``reused``; ``None``: measure), the
     files moved out of the way before the work (``moves``: ``(from, to, why)``) and at its first write
-    (``deferred``)."""
+    (``deferred``, then ``rewrite``: a moved result written again naming its figures, which ``copies`` copied
+    before the work, as the probe draws its own figures over the old ones before it writes its result)."""
 
     request: ProbeRequest
     path: Path
     reused: dict[str, Any] | None = None
     moves: list[tuple[Path, Path, str]] = field(default_factory=list)
     deferred: list[tuple[Path, Path, str]] = field(default_factory=list)
+    rewrite: tuple[Path, dict[str, Any]] | None = None
+    copies: list[tuple[Path, Path]] = field(default_factory=list)
+
+    @property
+    def key(self) -> str:
+        """The key in the name of the request's file (``''`` for ``probes/<probe>.json``)."""
+        return self.path.name.removeprefix(f"{self.request.probe}-").removesuffix(".json") if self.keyed else ""
+
+    @property
+    def keyed(self) -> bool:
+        return self.path.name != f"{self.request.probe}.json"
 
     def make_deferred_moves(self) -> None:
         """Move what the first write moves (once)."""
         _move(self.deferred)
         self.deferred.clear()
+        if self.rewrite is not None:
+            atomic_write_json(*self.rewrite)
+            self.rewrite = None
 
 
 def stored_requests(run: RunDir, probe: str) -> list[tuple[Path, dict[str, Any]]]:
@@ -124,8 +141,18 @@ def plan_request(run: RunDir, request: ProbeRequest, overwrite: bool) -> Request
         if target is None or target.exists():
             plan.deferred.append((primary, replaced_path(primary), "it holds a result of unrecorded settings"))
         else:
-            plan.deferred.append((primary, target, "it holds a result of other settings"))
+            _relocate(plan, record, target, settings_key(settings))
     return plan
+
+
+def _relocate(plan: RequestPlan, record: dict[str, Any], target: Path, key: str) -> None:
+    """Move the result at ``plan.path`` (of other settings) to its own ``target`` with its figures, at first write."""
+    moved = keyed_figures(record, plan.request.probe, key)
+    folder = plan.path.parent
+    figures = [(folder / old, folder / moved[name]) for name, old in record.items() if moved[name] != old]
+    plan.copies += [(old, new) for old, new in figures if old.is_file()]
+    plan.deferred.append((plan.path, target, "it holds a result of other settings"))
+    plan.rewrite = (target, moved)
 
 
 def _keyed_plan(request: ProbeRequest, path: Path) -> RequestPlan:
@@ -134,6 +161,18 @@ def _keyed_plan(request: ProbeRequest, path: Path) -> RequestPlan:
     if path.exists():
         plan.deferred.append((path, replaced_path(path), "it holds no result of these settings"))
     return plan
+
+
+def keyed_figures(record: dict[str, Any], probe: str, key: str) -> dict[str, Any]:
+    """``record`` with each figure it names by its plain name (a top-level ``"<probe>[_<part>].png"``) named as the
+    figure of the request keyed ``key`` is (``<probe>[_<part>]-<key>.png``, :meth:`eva_lab.run.RunDir.probe_figure`)."""
+    plain = re.compile(rf"{re.escape(probe)}(_[A-Za-z0-9_]+)?\.png")
+
+    def renamed(value: Any) -> Any:
+        keyed = key and isinstance(value, str) and plain.fullmatch(value)
+        return f"{value.removesuffix('.png')}-{key}.png" if keyed else value
+
+    return {name: renamed(value) for name, value in record.items()}
 
 
 def _move(moves: Sequence[tuple[Path, Path, str]]) -> None:
@@ -153,9 +192,11 @@ def active_plan(probe: str) -> RequestPlan | None:
 
 @contextmanager
 def requested(plan: RequestPlan) -> Iterator[None]:
-    """Measure under ``plan``: its moves made now, ``run.probe_result`` of the probe at ``plan.path``
-    (:func:`eva_lab.run.probe_result_file`) and :func:`write_result` recording the request."""
+    """Measure under ``plan``: its moves and copies made now, ``run.probe_result`` of the probe at ``plan.path``
+    (:func:`eva_lab.run.probe_result_file`) and :func:`probes.common.write_result` recording the request."""
     _move(plan.moves)
+    for source, copy in plan.copies:
+        shutil.copy2(source, copy)
     token = _ACTIVE.set(plan)
     try:
         with probe_result_file(plan.request.probe, plan.path.name):

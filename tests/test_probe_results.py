@@ -61,7 +61,10 @@ def _fake_probe(calls: list):
             workers: Processes.
         """
         calls.append(frames)
-        path = write_result(RunDir(run), "linear", {"settings": {"frames": frames}, "value": len(calls)})
+        RunDir(run).probes.mkdir(exist_ok=True)
+        RunDir(run).probe_figure("linear").write_text(f"figure of {frames} frames")
+        result = {"settings": {"frames": frames}, "value": len(calls), "figure": "linear.png"}
+        path = write_result(RunDir(run), "linear", result)
         print(f"| frames {frames} | value {len(calls)} |")
         print(f"probe linear: wrote {path}")
         return 1 if seed else 0
@@ -102,6 +105,10 @@ def test_a_differing_request_writes_its_own_file_and_keeps_the_first(tmp_path, c
     assert calls == [2, 5] and len(stored) == 2 and stored["linear.json"]["settings"] == {"frames": 2}
     (other,) = (name for name in stored if name != "linear.json")
     assert re.fullmatch(r"linear-[0-9a-f]{10}\.json", other) and stored[other]["settings"] == {"frames": 5}
+    figure = stored[other]["figure"]  # its figure is its own: the report's is not drawn over
+    assert figure == other.replace(".json", ".png") and stored["linear.json"]["figure"] == "linear.png"
+    assert (run.probes / figure).read_text() == "figure of 5 frames"
+    assert run.probe_figure("linear").read_text() == "figure of 2 frames"
     assert run.probe_results("linear") == [run.probe_result("linear"), run.probes / other]
     probe(run=run.root)
     probe(run=run.root, frames=5)
@@ -116,6 +123,9 @@ def test_the_default_request_takes_the_reports_file_and_moves_another_to_its_own
     probe(run=run.root)
     stored = _stored(run)
     assert stored["linear.json"]["settings"] == {"frames": 2} and len(stored) == 2
+    (moved,) = (record for name, record in stored.items() if name != "linear.json")
+    assert (run.probes / moved["figure"]).read_text() == "figure of 5 frames"  # its figure moved with it
+    assert run.probe_figure("linear").read_text() == "figure of 2 frames"
     probe(run=run.root, frames=5)
     assert calls == [5, 2] and not list(run.probes.glob("*.replaced-*"))
 
