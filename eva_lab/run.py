@@ -241,8 +241,10 @@ class RunDir:
         return self.eval_videos(file_name) / "videos.json"
 
     def eval_video(self, file_name: str, task: str, episode: int) -> Path:
-        """``eval/videos/<result stem>/<task>_<episode>.mp4``: one filmed episode."""
-        return self.eval_videos(file_name) / f"{path_component('task', task)}_{int(episode)}.mp4"
+        """``eval/videos/<result stem>/<task>_<episode>.mp4``: one filmed episode (a LIBERO task
+        ``libero:<suite>/<name>`` as ``libero-<suite>-<name>``)."""
+        name = task.replace(":", "-").replace("/", "-") if task.startswith("libero:") else task
+        return self.eval_videos(file_name) / f"{path_component('task', name)}_{int(episode)}.mp4"
 
     @property
     def probes(self) -> Path:
