@@ -33,7 +33,8 @@ correlated), and the differences are paired by episode (:func:`eva_lab.stats.pai
 simulator execute them. :func:`measure_dream` returns the :class:`probes.dream_measure.DreamResult`;
 :func:`run_probe` also writes ``probes/dream.json``, ``probes/dream.png`` and
 ``probes/dream_filmstrip.png`` (decoded imagination above, reality below; both drawn by
-:mod:`reports.dream_figures`). The command prints the table of :mod:`reports.dream_table`.
+:mod:`probes.dream_figures`). The command prints the table of :mod:`probes.dream_table`, which the
+report's section (:mod:`reports.dream`) shows too.
 """
 
 from __future__ import annotations
@@ -57,9 +58,9 @@ from eva_lab.validate import (
     positive_int,
 )
 from probes.common import open_run, save_figure, short_commit, write_result
+from probes.dream_figures import draw_dream, draw_filmstrip
 from probes.dream_measure import FIGURE, FILMSTRIP, DreamPlan, DreamResult, measure
-from reports.dream_figures import draw_dream, draw_filmstrip
-from reports.dream_table import dream_reading, dream_rows
+from probes.dream_table import dream_reading, dream_rows
 
 CHAINS = 4
 MAX_STEPS = 200

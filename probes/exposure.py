@@ -45,8 +45,8 @@ swap is an evaluation (``eva-lab eval --imagine-with``), not this probe.
 
 The states are measured once per identity and cached (:mod:`probes.exposure_cache`); the
 states themselves (:mod:`probes.exposure_states`) and their summaries (:mod:`probes.exposure_stats`)
-have modules of their own, and the tables with their readings live with the report
-(:mod:`reports.exposure_tables`), which the command prints.
+have modules of their own, and so do the tables with their readings (:mod:`probes.exposure_tables`),
+which the command prints and the report's section (:mod:`reports.exposure`) shows.
 """
 
 from __future__ import annotations
@@ -72,8 +72,7 @@ from probes.common import open_run, provenance, write_result
 from probes.exposure_cache import measure_states, states_path
 from probes.exposure_states import redecide
 from probes.exposure_stats import MOVED_THRESHOLD_M, exposure_table, paired_table
-from probes.interventions import load_refining_agent
-from reports.exposure_tables import (
+from probes.exposure_tables import (
     exposure_reading,
     exposure_rows,
     motion_reading,
@@ -81,6 +80,7 @@ from reports.exposure_tables import (
     paired_reading,
     paired_rows,
 )
+from probes.interventions import load_refining_agent
 
 
 @dataclass(frozen=True)

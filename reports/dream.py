@@ -1,8 +1,8 @@
 """The report's chained-imagination section: ``probes/dream.json`` and its two figures as blocks.
 
 :func:`dream_section` appends to a :class:`reports.blocks.Report` the way :mod:`reports.drift`
-does: a heading, the table of :func:`reports.dream_table.dream_rows` (one row per source and chain
-length r) with its reading (:func:`reports.dream_table.dream_reading`, computed from the rows), then
+does: a heading, the table of :func:`probes.dream_table.dream_rows` (one row per source and chain
+length r) with its reading (:func:`probes.dream_table.dream_reading`, computed from the rows), then
 the error-vs-r figure and the decoded filmstrip, the provenance under each. A result that is not
 on disk is listed as missing with the command that makes it; a malformed one stops the report
 with one line naming the file.
@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from probes.dream_table import dream_reading, dream_rows
 from reports.blocks import Heading, Missing, Report, TableBlock, made_by
-from reports.dream_table import dream_reading, dream_rows
 from reports.inputs import figure, load_probe, probe_figure, reading
 
 

@@ -5,12 +5,12 @@ does: a heading, then
 
 * the exposure table (per task and overall: demonstration frames, visited states and the gap
   visited - demonstration of the proposal's and the refined chunk's masked L1 to the expert, the
-  refinement gain, the imagination error and copy-current's; :func:`reports.exposure_tables.exposure_rows`)
-  with its reading (:func:`reports.exposure_tables.exposure_reading`);
+  refinement gain, the imagination error and copy-current's; :func:`probes.exposure_tables.exposure_rows`)
+  with its reading (:func:`probes.exposure_tables.exposure_reading`);
 * the same quantities split by whether the hand moved over the chunk
-  (:func:`reports.exposure_tables.motion_rows`, :func:`reports.exposure_tables.motion_reading`);
+  (:func:`probes.exposure_tables.motion_rows`, :func:`probes.exposure_tables.motion_reading`);
 * when the probe ran with ``--imagine-with``, the paired world-model comparison on the same states
-  (:func:`reports.exposure_tables.paired_rows`, :func:`reports.exposure_tables.paired_reading`),
+  (:func:`probes.exposure_tables.paired_rows`, :func:`probes.exposure_tables.paired_reading`),
 
 each with the provenance under it. A result that is not on disk is listed as missing with the
 command that makes it; a malformed one stops the report with one line naming the file.
@@ -20,8 +20,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from reports.blocks import Heading, Missing, Report, TableBlock, made_by
-from reports.exposure_tables import (
+from probes.exposure_tables import (
     exposure_reading,
     exposure_rows,
     motion_reading,
@@ -29,6 +28,7 @@ from reports.exposure_tables import (
     paired_reading,
     paired_rows,
 )
+from reports.blocks import Heading, Missing, Report, TableBlock, made_by
 from reports.inputs import load_probe, reading
 
 TITLE = "Exposure gap: demonstrations against the states the policy visits"

@@ -32,6 +32,7 @@ from __future__ import annotations
 from typing import Any
 
 from eva_lab.stats import PAIRED, holm_family, interval_text
+from probes.exposure_tables import MOTIONS, stated
 from probes.onpolicy_plan import BUDGETS_S
 from probes.onpolicy_tables import PART_OF_TABLE
 from reports.blocks import (
@@ -46,7 +47,6 @@ from reports.blocks import (
     rate_cell,
     versus_text,
 )
-from reports.exposure_tables import MOTIONS, stated
 from reports.inputs import load_probe, reading
 
 TITLE = "The refiner's training distribution: on-policy data, grounded futures, the world model on visited states"

@@ -14,9 +14,9 @@ import torch  # noqa: E402
 from eva_lab.agent import EvaAgent  # noqa: E402
 from eva_lab.run import RunDir  # noqa: E402
 from probes import dream, dream_chain, dream_measure  # noqa: E402
+from probes.dream_table import dream_reading  # noqa: E402
 from reports.blocks import FigureBlock, Missing, Report, TableBlock  # noqa: E402
 from reports.dream import dream_section  # noqa: E402
-from reports.dream_table import dream_reading  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
 
 CHAINS, MAX_STEPS = 2, 24

@@ -21,10 +21,10 @@ from probes import exposure_cache as XC
 from probes import exposure_states as XS
 from probes import exposure_stats as XT
 from probes.common import write_result
+from probes.exposure_tables import exposure_reading, motion_reading, motion_rows, paired_reading, paired_rows
 from probes.interventions import BATCH, decide_frames, load_refining_agent, masked_l1, true_outcomes
 from reports.blocks import Heading, Missing, Report, TableBlock
 from reports.exposure import exposure_section
-from reports.exposure_tables import exposure_reading, motion_reading, motion_rows, paired_reading, paired_rows
 from tests.fixtures_tiny_run import private_copy
 
 MAX_STEPS = 24
