@@ -5,10 +5,10 @@ the ``probe`` group runs: the same flags, help and defaults, and ``--overwrite``
 the request (:func:`probes.common.probe_request`: the resolved flags and the identities of the run's
 files the probe reads) and plans it (:func:`probes.requests.plan_request`) before the probe reads
 anything else. A stored result of the same settings and unchanged inputs is reused: the command
-prints the output it printed when it made the result (stored in the result as ``console``, with its
-exit status) and says it was reused, without measuring. Anything else is measured under the plan
-(:func:`probes.requests.requested`), so the result lands in its own file and nothing stored is
-replaced silently (docs/architecture.md, "Probe results").
+prints the output it printed when it made the result (stored in the result as ``console`` and
+``console_errors``, with its exit status) and says it was reused, without measuring. Anything else
+is measured under the plan (:func:`probes.requests.requested`), so the result lands in its own file
+and nothing stored is replaced silently (docs/architecture.md, "Probe results").
 """
 
 from __future__ import annotations
@@ -102,9 +102,9 @@ def measure_or_reuse(
             "when this one is written",
             highlight=False,
         )
-    with requested(plan), copied_stdout() as output:
+    with requested(plan), copied_streams() as (output, errors):
         status = _status(command(**flags))
-    remember_output(plan, output.getvalue(), status)
+    remember_output(plan, output.getvalue(), errors.getvalue(), status)
     return status
 
 
@@ -113,6 +113,8 @@ def replay(probe: str, plan: RequestPlan, console: Console) -> int:
     record = plan.reused or {}
     sys.stdout.write(str(record.get("console", "")))
     sys.stdout.flush()
+    sys.stderr.write(str(record.get("console_errors", "")))
+    sys.stderr.flush()
     created = record.get("provenance", {}).get("created", "earlier")
     console.print(
         f"probe {probe}: reused {plan.path} (made {created} with the same settings and inputs; the output above "
@@ -123,14 +125,18 @@ def replay(probe: str, plan: RequestPlan, console: Console) -> int:
     return status if isinstance(status, int) else 0
 
 
-def remember_output(plan: RequestPlan, text: str, status: int) -> None:
-    """Store what the command printed and its exit status in the result it wrote (for :func:`replay`)."""
+def remember_output(plan: RequestPlan, output: str, errors: str, status: int) -> None:
+    """Store what the command printed (its standard error without progress bars, the lines redrawn with a
+    carriage return) and its exit status in the result it wrote (for :func:`replay`)."""
     try:
         record = read_json(plan.path, "probe result")
     except (OSError, ValueError):
         return
-    if isinstance(record, dict) and record.get("request") == plan.request.to_dict():
-        atomic_write_json(plan.path, {**record, "console": _ANSI.sub("", text), "exit_status": status})
+    if not (isinstance(record, dict) and record.get("request") == plan.request.to_dict()):
+        return
+    lines = [line for line in _ANSI.sub("", errors).split("\n") if "\r" not in line]
+    printed = {"console": _ANSI.sub("", output), "console_errors": "\n".join(lines), "exit_status": status}
+    atomic_write_json(plan.path, {**record, **printed})
 
 
 def _status(returned: int | None) -> int:
@@ -163,12 +169,12 @@ class _Copy(io.TextIOBase):
 
 
 @contextmanager
-def copied_stdout() -> Iterator[io.StringIO]:
-    """Standard output written through as usual, its copy in the yielded buffer."""
-    original = sys.stdout
-    copy = _Copy(original)
-    sys.stdout = copy
+def copied_streams() -> Iterator[tuple[io.StringIO, io.StringIO]]:
+    """Standard output and error written through as usual, their copies in the yielded buffers."""
+    originals = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = _Copy(originals[0]), _Copy(originals[1])
+    copies = sys.stdout.copy, sys.stderr.copy
     try:
-        yield copy.copy
+        yield copies
     finally:
-        sys.stdout = original
+        sys.stdout, sys.stderr = originals

@@ -5,6 +5,7 @@ from __future__ import annotations
 import inspect
 import json
 import re
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -67,6 +68,9 @@ def _fake_probe(calls: list):
         path = write_result(RunDir(run), "linear", result)
         print(f"| frames {frames} | value {len(calls)} |")
         print(f"probe linear: wrote {path}")
+        print("\rlinear:   0%|\rlinear: 100%|", file=sys.stderr)  # a progress bar: not kept
+        if seed:
+            print(f"violated at seed {seed}", file=sys.stderr)
         return 1 if seed else 0
 
     return front_door("linear", command)
@@ -89,8 +93,8 @@ def test_a_matching_request_is_reused_without_measuring(tmp_path, capsys):
     assert probe(run=run.root, seed=1) == 1
     first = capsys.readouterr().out
     assert probe(run=run.root, seed=1, workers=2) == 1  # workers do not change a result; the exit status is kept
-    again = capsys.readouterr().out
-    assert calls == [2]
+    again, errors = capsys.readouterr()
+    assert calls == [2] and errors == "violated at seed 1\n"
     assert again.startswith(first) and "probe linear: reused" in again and "--overwrite" in again
     (record,) = _stored(run).values()
     assert record["request"]["settings"] == {"frames": 2, "seed": 1} and record["exit_status"] == 1
