@@ -16,9 +16,12 @@ made them, and one thread also keeps the clicks of several tabs in order); after
   (:mod:`dashboards.decision_tab`, with the oracle switch).
 
 A redraw sends only what changed (:class:`dashboards.redraw.Sent`: an image, plot or scene node
-equal to the one on screen is not encoded or sent again), decodes a decision's imaginations once,
-and renders nothing for display alone that is not shown; what the agent observes, and so every
-decision, is the same whatever is shown.
+equal to the one on screen is not encoded or sent again) and decodes a decision's imaginations once.
+For display alone it renders or encodes only what a control asks for: the heatmap of the live frame
+reads the encoding the next decision reads anyway, the clean view is rendered once per frame while
+its checkbox is on, the oracle's branch is taken only while its switch is on (viser does not tell
+the server which tab a browser shows, so the tabs are drawn whichever is open). What the agent
+observes, and so every decision, is the same whatever is shown (tests/test_dashboard_redraw.py).
 """
 
 from __future__ import annotations

@@ -10,7 +10,9 @@ consequence-error measurement, with ``--oracle`` (its plot switched on) the orac
 the browser. The phases are the model's (``current`` .. ``total``), ``encode``, ``execute`` (the K
 steps, the render and encoding of o_{t+K} -- the next decision's input, whose time is that
 decision's ``encode`` -- and, when on, the oracle's branch), ``measure`` (the consequence errors),
-``step`` (the whole session step) and ``redraw`` (the rest of the dashboard step). Without
+``step`` (the whole session step) and ``redraw`` (the rest of the dashboard step), all wall times,
+and the CPU milliseconds of the dashboard's worker thread for the whole step (``worker_cpu``) and
+for the redraw alone (``redraw_cpu``), which a loaded machine changes much less. Without
 ``--run`` it times a random-initialised model of ``--preset`` (random weights time the same
 arithmetic as trained ones; the decoder is absent, as on a run without one). Prints one JSON
 object: decisions/s, the median milliseconds per phase, the CPU seconds this process spent
@@ -34,6 +36,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -42,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eva_lab.run import atomic_write_text
 from eva_lab.validate import positive_int
 
 CHROMIUM = "/usr/bin/chromium"
@@ -162,21 +166,47 @@ class _Timing:
     load_before: float = 0.0
 
 
+@contextmanager
+def redraw_cpu(app) -> Iterator[list[float]]:
+    """Inside the block each redraw of ``app`` appends the CPU milliseconds its thread spent drawing."""
+    spent: list[float] = []
+    render = app.render
+
+    def timed() -> None:
+        start = time.thread_time()
+        render()
+        spent.append((time.thread_time() - start) * 1e3)
+
+    app.render = timed
+    try:
+        yield spent
+    finally:
+        del app.render  # the class's method again
+
+
 def time_steps(app, decisions: int, warmup: int) -> _Timing:
-    """Time ``decisions`` single steps of ``app`` after ``warmup`` untimed ones."""
+    """Time ``decisions`` single steps of ``app`` after ``warmup`` untimed ones (wall and the worker's CPU)."""
     timing = _Timing()
-    for i in range(warmup + decisions):
-        if i == warmup:
-            start, start_cpu, timing.load_before = time.perf_counter(), time.process_time(), os.getloadavg()[0]
-        tick = time.perf_counter()
-        record = app.advance()
-        if record is None:  # the episode had ended and this tick started the next one
+    worker_clock = app.worker.submit(lambda: time.pthread_getcpuclockid(threading.get_ident())).result()
+    with redraw_cpu(app) as redraws:
+        for i in range(warmup + decisions):
+            if i == warmup:
+                start, start_cpu, timing.load_before = time.perf_counter(), time.process_time(), os.getloadavg()[0]
+            tick, tick_cpu, drawn = time.perf_counter(), time.clock_gettime(worker_clock), len(redraws)
             record = app.advance()
-        if i >= warmup:
-            ms = (time.perf_counter() - tick) * 1e3
-            timing.steps_ms.append(ms)
-            for name, phase_ms in {**record.timings_ms, "redraw": ms - record.timings_ms["step"]}.items():
-                timing.phases.setdefault(name, []).append(phase_ms)
+            if record is None:  # the episode had ended and this tick started the next one
+                record = app.advance()
+            if i >= warmup:
+                ms = (time.perf_counter() - tick) * 1e3
+                timing.steps_ms.append(ms)
+                phases = {
+                    **record.timings_ms,
+                    "redraw": ms - record.timings_ms["step"],
+                    "worker_cpu": (time.clock_gettime(worker_clock) - tick_cpu) * 1e3,
+                    "redraw_cpu": sum(redraws[drawn:]),
+                }
+                for name, phase_ms in phases.items():
+                    timing.phases.setdefault(name, []).append(phase_ms)
     timing.elapsed_s, timing.cpu_s = time.perf_counter() - start, time.process_time() - start_cpu
     return timing
 
@@ -241,6 +271,8 @@ PHASES = {
     "execute": "K environment steps, rendering and encoding o_{t+K}, the oracle's branch when on",
     "measure": "the consequence errors of the executed prefix",
     "redraw": "the dashboard's redraw (what is sent to the browser)",
+    "worker_cpu": "CPU of the dashboard's worker thread for the whole step (decision and redraw)",
+    "redraw_cpu": "CPU of the worker thread drawing (the redraw alone)",
 }
 """The phases of :func:`bench`'s medians, in the order the speed page lists them."""
 
@@ -259,6 +291,13 @@ def speed_page(after: dict, before: dict | None, command: str) -> str:
         + " | ".join("{:.2f} -> {:.2f}".format(*run["load_average_1min"]) for _, run in runs)
         + " |",
     ]
+    rows.append(
+        "| redraw share of the dashboard step | "
+        + " | ".join(
+            f"{100 * run['median_ms']['redraw'] / run['median_ms']['dashboard_step']:.1f} %" for _, run in runs
+        )
+        + " |"
+    )
     for phase, meaning in PHASES.items():
         cells = [f"{run['median_ms'][phase]:.1f}" if phase in run["median_ms"] else "–" for _, run in runs]
         rows.append(f"| {phase} ms: {meaning} | " + " | ".join(cells) + " |")
@@ -269,7 +308,8 @@ def speed_page(after: dict, before: dict | None, command: str) -> str:
             f"Generated by `{command}`; do not edit by hand. Model: {after['model']}, K = {after['k']}, "
             f"oracle {'on' if after['oracle'] else 'off'}, {after['browser_clients']} headless chromium tab(s). "
             f"Machine: {machine['cpu']}, {machine['cpus']} CPUs, {machine['torch_threads']} torch thread(s), shared "
-            "with other work (its load average is in the table: wall times grow with it; the CPU seconds less so). "
+            "with other work (its load average is in the table): wall times of unchanged code differ with the load, "
+            "so compare a phase's share of the step and the CPU seconds across columns. "
             f"Target: {TARGET_DECISIONS_PER_S:g} decisions/s.",
             "",
             "| median per decision | " + head + " |",
@@ -319,7 +359,7 @@ def main(
     if write is not None:
         command = f"python -m dashboards.bench --preset {preset} --execute {execute}" + (" --oracle" if oracle else "")
         command += (f" --baseline {Path(baseline).name}" if baseline is not None else "") + f" --write {write}"
-        Path(write).write_text(speed_page(result, before, command))
+        atomic_write_text(Path(write), speed_page(result, before, command))
     return 0
 
 

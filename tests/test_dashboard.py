@@ -530,6 +530,7 @@ def test_bench_returns_its_measurements_and_main_prints_them(tmp_path, capsys, m
     assert isinstance(result, bench_module.DashboardBench) and capsys.readouterr().out == ""
     assert result.k == 4 and result.decisions_per_s > 0 and result.browser_clients == 0
     assert {"dashboard_step", "encode", "total", "execute", "measure", "step", "redraw"} <= set(result.median_ms)
+    assert 0 < result.median_ms["redraw_cpu"] < result.median_ms["worker_cpu"]  # the worker also decided
     assert result.oracle is False and result.median_ms["step"] < result.median_ms["dashboard_step"]
     monkeypatch.setattr(bench_module, "bench", lambda *args: result)
     assert bench_module.main(preset="tiny") == 0
