@@ -673,6 +673,7 @@ def _train_session(
         optimizer_state = (_split(tensors, "adam."), metadata["optimizer"])
         state = FitState(metadata["step"], metadata["elapsed"])
         done = metadata["base_steps"]
+        render_seconds += metadata.get("render_seconds", 0.0)  # what the interrupted call spent rendering
     plan = _session_plan(request, done, None if request.minutes is None else 60.0 * request.minutes)
 
     def save(now: FitState, optimizer: torch.optim.Optimizer) -> None:
@@ -680,7 +681,7 @@ def _train_session(
         model = {f"model.{k}": v for k, v in decoder.state_dict().items()}
         adam = {f"adam.{k}": v for k, v in tensors.items()}
         info = {"request": request.to_dict(), "base_decoder": base, "base_steps": done}
-        info.update(step=now.step, elapsed=now.elapsed)
+        info.update(step=now.step, elapsed=now.elapsed, render_seconds=render_seconds)
         save_state_dict(entry.resume, {**model, **adam}, {**info, "optimizer": meta})
 
     state = fit(decoder, train_set, plan, state, optimizer_state, save, progress)

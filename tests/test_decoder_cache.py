@@ -311,6 +311,13 @@ def test_an_interrupted_cached_training_resumes_where_it_was_saved(trained_cache
         return real_loss(*args, **kwargs)
 
     monkeypatch.setattr(train_module, "reconstruction_loss", interrupted)
+    real_render = train_module.render_frames
+
+    def slow_render(*args, **kwargs):
+        time.sleep(0.5)
+        return real_render(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "render_frames", slow_render)
     with pytest.raises(KeyboardInterrupt):
         train_cached_decoder(run, steps=6, frames=4, **TRAIN)
     entry = CacheEntry(cache_root(), tiny_key())
@@ -321,6 +328,7 @@ def test_an_interrupted_cached_training_resumes_where_it_was_saved(trained_cache
     monkeypatch.setattr(train_module, "reconstruction_loss", real_loss)
     resumed = train_cached_decoder(run, steps=6, frames=4, **TRAIN)
     assert resumed.trained and resumed.metadata["steps"] == 6 and resumed.metadata["sessions"][0]["steps"] == 6
+    assert resumed.metadata["render_seconds"] >= 1.0, "both calls' rendering counted"
     assert not entry.resume.exists()
 
 
