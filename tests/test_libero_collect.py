@@ -136,3 +136,12 @@ def test_libero_collect_encode_train_and_evaluate(tmp_path, capsys):
     (result,) = run.eval.glob("stage3_refined_*.json")
     episodes = json.loads(result.read_text())["episodes"]
     assert [(e["task"], e["seed"]) for e in episodes] == [(SOUP, 1_000_000)]
+
+
+def test_a_libero_episode_video_is_one_file_in_its_evaluation_folder(tmp_path):
+    from eva_lab.run import RunDir
+
+    run = RunDir(tmp_path / "run")
+    video = run.eval_video("stage3_refined_s3_k8_e2.json", SOUP, 1)
+    assert video.parent == run.eval_videos("stage3_refined_s3_k8_e2.json")
+    assert video.name == "libero-libero_object-pick_up_the_alphabet_soup_and_place_it_in_the_basket_1.mp4"
