@@ -82,8 +82,8 @@ def train(
     every run's held-out and evaluation seeds). A later call extends it: --train-steps is the total it
     should have (reused when it has them), --minutes alone trains that much longer (training time only:
     rendering its frames, bounded by --render-minutes, and measuring it come on top). With
-    --if-missing a decoder at its target held-out SSIM is reused and one below it trained on. Prints
-    the held-out L1 and SSIM (data_range=1.0, per view), and with --run also on the run's held-out
+    the flag --if-missing, a decoder at its target held-out SSIM is reused and one below it trained on.
+    Prints the held-out L1 and SSIM (data_range=1.0, per view), and with --run also on the run's held-out
     set, which is never decoder training data. Without cache
     access, or with --own, the run trains its own on its demonstrations
     (checkpoints/decoder.safetensors), reused when trained for the same steps.
