@@ -2,7 +2,7 @@
 
 The same pipeline as the Meta-World demo (:mod:`eva_lab.demo`) on LIBERO-Object with the
 scripted pick-and-place expert (:mod:`eva_lab.envs.libero_expert`), smaller because a LIBERO
-step costs 5-10 times a Meta-World one: three of the suite's ten tasks (ids 0-2), 10
+step costs 4.3 times a Meta-World one: three of the suite's ten tasks (ids 0-2), 10
 demonstrations each, the ``small`` model, 10 evaluation episodes per task and mode; ``--quick``
 runs one task with 2 demonstrations and the ``tiny`` model.
 
@@ -10,7 +10,8 @@ Starts: a LIBERO task has 50 fixed init states and evaluation episode k starts f
 k, so the demonstrations are collected from init states after the evaluation's (``--seed``,
 :data:`TRAIN_SEED`) and the held-out set after every init state the demonstrations may try
 (:data:`HELDOUT_SEED`): no collected episode starts where an evaluation episode does. The model's
-actions are LIBERO's 7-d OSC deltas (:func:`libero_config`).
+actions are LIBERO's 7-d OSC deltas (:func:`libero_config`). docs/architecture.md, "Data splits",
+says the same for LIBERO's starts.
 """
 
 from __future__ import annotations
@@ -52,9 +53,12 @@ FULL: dict[str, Any] = {
     "probes": (("invariance",), ("heatmap",), ("fidelity", "--max-frames", "128")),
     "eval_videos": 1,
 }
-"""The ``DemoScale`` fields of ``eva-lab demo --suite libero-object``: about 60 min on an idle 8-core
-Intel machine (docs/architecture.md, "The demo on LIBERO"). The decoder is the run's own (the
-cached decoders learn Meta-World's scenes)."""
+"""The ``DemoScale`` fields of ``eva-lab demo --suite libero-object``, estimated at 40-50 min on a 2-core
+Intel Xeon (the Meta-World demo's 26 min there, with the same training, plus what LIBERO adds): a LIBERO
+step costs 4.3 times a Meta-World one (0.156 against 0.036 CPU-s with both 128 px views, measured by
+``collect.json`` on a loaded 2-core AMD EPYC), building a task about 18 s; the demo steps 4800 collected
+and at most 16800 evaluated LIBERO steps, and trains its own decoder (the cached decoders learn
+Meta-World's scenes)."""
 
 QUICK: dict[str, Any] = {
     **FULL,
