@@ -45,12 +45,13 @@ CACHE_ENV = "EVA_LAB_DECODER_CACHE"
 
 OFF_VALUES = ("", "off", "none", "0", "false", "no")
 
-TARGET_SSIM = 0.85
+TARGET_SSIM = 0.80
 """The held-out SSIM (the decoder's own held-out frames, both views, ``metadata["held_out"]["ssim"]``) a cached
-decoder must reach to count as finished (15 minutes of one session on the project's Intel Xeon reached 0.80:
-agentview 0.91, eye-in-hand 0.70). One below it is named by :func:`shortfall`, and ``eva-lab decoder train
---if-missing`` (the demo's step) trains it on for its budget rather than reusing it, so the demos of a machine
-take it to the target a few minutes at a time."""
+decoder must reach to count as finished: what 15 minutes of one session on the project's Intel Xeon reached
+(agentview 0.91, eye-in-hand 0.70), so a machine's demos reach it in about four 3-minute sessions (the curve gains
+about 0.06 per tripling of steps; 0.85 would take about ten). One below it is named by :func:`shortfall`, and
+``eva-lab decoder train --if-missing`` (the demo's step) trains it on for its budget rather than reusing it, so the
+demos of a machine take it to the target a few minutes at a time."""
 
 
 @dataclass(frozen=True)
