@@ -11,7 +11,7 @@ I_f_hat = W(I_c, a^0) by the world model that imagines (the joint pass) and the 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,12 +41,14 @@ class DecisionBatch:
 
 @dataclass
 class HeldOutDecisions:
-    """The model, its batches, where the frames came from and the result's provenance."""
+    """The model, its batches, where the frames came from and the result's provenance; ``sources`` are the
+    evaluation episodes a batch's ``episodes`` index (task, instruction, text tokens)."""
 
     model: Eva
     batches: list[DecisionBatch]
     frames: dict[str, Any]
     provenance: dict[str, Any]
+    sources: list[Episode] = field(default_factory=list)
 
     @property
     def episodes(self) -> np.ndarray:
@@ -86,4 +88,6 @@ def held_out_decisions(run_dir: str | Path, checkpoint: str, max_frames: int, se
     batches = [decide(model, episodes, b, torch.randn((len(b), *shape), generator=generator)) for b in _batches(chosen)]
     used = sorted({e for e, _ in chosen})
     frames = FrameSource(source, tuple(episodes[i].key for i in used), len(chosen)).to_dict()
-    return HeldOutDecisions(model, batches, frames, provenance(run, config, {checkpoint: sidecar}, seed))
+    return HeldOutDecisions(
+        model, batches, frames, provenance(run, config, {checkpoint: sidecar}, seed), list(episodes)
+    )

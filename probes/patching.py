@@ -19,6 +19,17 @@ imagined future I_f_hat (Sec. 3.3). Pairs (:data:`PAIRS`), all on held-out frame
   future instead of the imagination (eva_lab/futures.py's ``current`` future). Only the refiner
   differs, so only its hook points are swept: how much of the refinement flows through each layer
   of the future branch.
+* ``object``: the same start with the task object moved (the first frame of each held-out episode,
+  re-rendered with the object 5 cm away; probes/patching_pairs.py). Every module is swept: which
+  branch and layer carries the object's position into the action.
+* ``task``: the same frame with the instruction of a held-out episode of another task (the model
+  reads the instruction; probes/patching_pairs.py says why the scene is held fixed). Every module is
+  swept: which layer carries the task into the action.
+
+``pairs`` picks the kinds; by default every kind that applies is measured and the others are named
+with the reason in the result's ``skipped`` (``future`` needs a refiner that reads the future,
+``object`` stored MuJoCo states and a free task object, ``task`` held-out episodes of two tasks);
+a kind asked for by name that does not apply is refused with that reason.
 
 Per pair kind, hook point and output the mean fraction carries a 95% interval that resamples the
 episodes of A (``eva_lab.stats.cluster_bootstrap``). Pairs whose outputs A and B coincide (a
@@ -28,7 +39,7 @@ difference below :data:`TINY`) are left out of that output's mean.
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,8 +52,10 @@ from eva_lab.model.hooks import hook_point_names, run_with_cache, run_with_patch
 from eva_lab.run import RunDir
 from eva_lab.stats import cluster_bootstrap, interval_text
 from probes.common import print_result, save_figure, write_result
+from probes.patching_pairs import PairNotApplicable, object_pairs, task_partner
 
-PAIRS = ("start", "future")
+PAIRS = ("start", "future", "object", "task")
+MODULES = ("world_model", "policy", "refiner")
 TINY = 1e-9
 N_BOOT = 10_000
 BLOCK_OUTPUT = re.compile(r"^(world_model|policy|refiner)\.blocks\.(\d+)\.out(?:\.(\w+))?$")
@@ -114,11 +127,13 @@ def partner(batches: list, index: int):
 
 @dataclass
 class PatchingResult:
-    """``pairs[kind][name][output]`` = {mean, low, high, n, clusters} of the restored fraction."""
+    """``pairs[kind][name][output]`` = {mean, low, high, n, clusters} of the restored fraction; ``skipped[kind]``:
+    why a kind that was not asked for by name does not apply."""
 
     frames: dict[str, Any]
     episodes: int
     pairs: dict[str, dict[str, dict[str, dict[str, float]]]]
+    skipped: dict[str, str] = field(default_factory=dict)
     figure: str = "patching.png"
     settings: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
@@ -136,28 +151,67 @@ def _summarise(parts: list[dict[str, dict[str, np.ndarray]]], owners: np.ndarray
     return summary
 
 
+def check_pairs(pairs: str | Sequence[str]) -> tuple[str, ...]:
+    """``"start,object"`` (or a sequence of kinds) -> those kinds in :data:`PAIRS` order; empty: none named."""
+    names = [n.strip() for n in pairs.split(",")] if isinstance(pairs, str) else [str(n) for n in pairs]
+    for name in (n for n in names if n):
+        if name not in PAIRS:
+            raise ValueError(f"pair kind {name!r} is not one of {', '.join(PAIRS)} (pairs: a comma-separated list)")
+    return tuple(p for p in PAIRS if p in names)
+
+
+def _sweep_kind(kind: str, held: Any, run_dir: Path, seed: int) -> tuple[list[dict], np.ndarray]:
+    """The sweeps of every pair of ``kind`` (module docstring) and each decision's episode, in order."""
+    model, batches = held.model, held.batches
+    everything = block_outputs(model, MODULES)
+    if kind == "future":
+        if not model.refiner.use_future:
+            raise PairNotApplicable("the checkpoint's refiner reads no future")
+        refiner = block_outputs(model, ("refiner",))
+        return [sweep(model, *_future_runs(model, a), refiner) for a in batches], held.episodes
+    if kind == "object":
+        pairs = object_pairs(run_dir, model.config, held.sources, sorted(set(held.episodes.tolist())), seed)
+        owners = np.concatenate([a.episodes for a, _ in pairs])
+        return [sweep(model, *_start_runs(model, a, b), everything) for a, b in pairs], owners
+    if kind == "task":
+        tasks = [held.sources[b.episodes[0]].task for b in batches]
+        partners = [task_partner(batches, tasks, i) for i in range(len(batches))]
+    else:
+        partners = [partner(batches, i) for i in range(len(batches))]
+    return [sweep(model, *_start_runs(model, a, b), everything) for a, b in zip(batches, partners)], held.episodes
+
+
 def measure_patching(
-    run_dir: str | Path, checkpoint: str = "stage3", max_frames: int = 32, seed: int = 0
+    run_dir: str | Path, checkpoint: str = "stage3", max_frames: int = 32, seed: int = 0, pairs: str = ""
 ) -> PatchingResult:
-    """The restored fractions of every block output for ``start`` and ``future`` pairs (module docstring)."""
+    """The restored fractions of every swept block output for each pair kind of ``pairs`` (module docstring)."""
     from probes.decisions import held_out_decisions
 
+    asked = check_pairs(pairs)
     held = held_out_decisions(run_dir, checkpoint, max_frames, seed)
-    model, batches = held.model, held.batches
-    pairs = {}
+    measured, skipped = {}, {}
     with torch.no_grad():
-        everything = block_outputs(model, ("world_model", "policy", "refiner"))
-        starts = [sweep(model, *_start_runs(model, a, partner(batches, i)), everything) for i, a in enumerate(batches)]
-        pairs["start"] = _summarise(starts, held.episodes, seed)
-        if model.refiner.use_future:
-            refiner = block_outputs(model, ("refiner",))
-            futures = [sweep(model, *_future_runs(model, a), refiner) for a in batches]
-            pairs["future"] = _summarise(futures, held.episodes, seed)
+        for kind in asked or PAIRS:
+            try:
+                parts, owners = _sweep_kind(kind, held, Path(run_dir), seed)
+            except PairNotApplicable as why:
+                if asked:
+                    raise ValueError(f"pair kind {kind!r} does not apply: {why}") from None
+                skipped[kind] = str(why)
+                continue
+            measured[kind] = _summarise(parts, owners, seed)
     return PatchingResult(
         frames=held.frames,
         episodes=len(set(held.episodes.tolist())),
-        pairs=pairs,
-        settings={"checkpoint": checkpoint, "max_frames": max_frames, "seed": seed, "n_boot": N_BOOT},
+        pairs=measured,
+        skipped=skipped,
+        settings={
+            "checkpoint": checkpoint,
+            "max_frames": max_frames,
+            "seed": seed,
+            "n_boot": N_BOOT,
+            "pairs": ",".join(asked),
+        },
         provenance=held.provenance,
     )
 
@@ -189,16 +243,30 @@ def _best(by_name: dict[str, Any], output: str, prefix: str = "") -> tuple[str, 
     return max(scored, key=lambda item: item[1]["mean"]) if scored else None
 
 
+WHAT_DIFFERS = {
+    "start": "for another start",
+    "object": "with the task object moved",
+    "task": "with another task's instruction",
+}
+"""How the reading names the difference of each pair kind that sweeps every module."""
+
+
+def _carriers(kind: str, by_name: dict[str, Any]) -> str | None:
+    """Which world-model and which policy output restore most of the refined chunk's difference for ``kind``."""
+    found = [best for module in ("world_model", "policy") if (best := _best(by_name, "refined", module))]
+    if not found:
+        return None
+    named = " and ".join(f"{name} ({interval_text(share, digits=2)})" for name, share in found)
+    return (
+        f"{WHAT_DIFFERS[kind]}, the outputs upstream of the refiner that restore most of the refined chunk's "
+        f"difference are {named}"
+    )
+
+
 def patching_reading(data: dict[str, Any]) -> str:
-    """The world-model output restoring most of the refined chunk for another start; the future branch's share."""
-    parts = []
-    start = data["pairs"].get("start", {})
-    best = _best(start, "refined", "world_model")
-    if best:
-        parts.append(
-            f"For another start, the world-model output that restores most of the refined chunk's difference is "
-            f"{best[0]} ({interval_text(best[1], digits=2)})"
-        )
+    """Per pair kind, the world-model and policy outputs that restore most of the refined chunk (the branch and
+    layer carrying the difference); the future branch's share; the kinds left out and why."""
+    parts = [c for kind in WHAT_DIFFERS if (c := _carriers(kind, data["pairs"].get(kind, {})))]
     future = data["pairs"].get("future", {})
     branch = [(n, o["refined"]) for n, o in future.items() if n.endswith(".out.future") and "refined" in o]
     if branch:
@@ -207,7 +275,9 @@ def patching_reading(data: dict[str, Any]) -> str:
             f"with the current features read as the future, patching the first refiner layer's future branch "
             f"({name}) restores {interval_text(share, digits=2)} of the refined chunk's difference"
         )
-    return ("; ".join(parts) or "No pair had outputs that differ") + "."
+    parts += [f"no {kind} pairs ({why})" for kind, why in data.get("skipped", {}).items()]
+    text = "; ".join(parts) or "no pair had outputs that differ"
+    return text[0].upper() + text[1:] + "."
 
 
 def _grid(by_name: dict[str, Any], module: str) -> tuple[np.ndarray, list[str]]:
@@ -225,43 +295,49 @@ def _grid(by_name: dict[str, Any], module: str) -> tuple[np.ndarray, list[str]]:
 
 
 def draw_patching(data: dict[str, Any]) -> Any:
-    """Layer x branch heatmaps of the refined chunk's restored fraction, one panel per pair kind and module."""
+    """Layer x branch heatmaps of the refined chunk's restored fraction: a row per pair kind, a panel per module."""
     from matplotlib.figure import Figure
 
-    panels = [
-        (k, m) for k in data["pairs"] for m in ("world_model", "policy", "refiner") if _grid(data["pairs"][k], m)[1]
-    ]
-    figure = Figure(figsize=(3.2 * max(1, len(panels)), 3.4), layout="constrained")
-    axes = np.atleast_1d(figure.subplots(1, max(1, len(panels))))
-    for ax, (kind, module) in zip(axes, panels):
-        grid, branches = _grid(data["pairs"][kind], module)
-        image = ax.imshow(grid, vmin=-0.2, vmax=1.0, cmap="viridis", aspect="auto")
-        ax.set_xticks(range(len(branches)), branches, rotation=30, fontsize="small")
-        ax.set_yticks(range(grid.shape[0]))
-        ax.set_ylabel("layer")
-        ax.set_title(f"{kind}: {module}", fontsize="medium")
-        for (layer, col), value in np.ndenumerate(grid):
-            if np.isfinite(value):
-                ax.text(col, layer, f"{value:.2f}", ha="center", va="center", color="white", fontsize="small")
-    figure.colorbar(image, ax=list(axes), label="refined chunk's difference restored")
+    kinds = [k for k in data["pairs"] if any(_grid(data["pairs"][k], m)[1] for m in MODULES)] or [None]
+    figure = Figure(figsize=(3.2 * len(MODULES), 3.0 * len(kinds)), layout="constrained")
+    axes = np.atleast_2d(figure.subplots(len(kinds), len(MODULES), squeeze=False))
+    image = None
+    for row, kind in zip(axes, kinds):
+        for ax, module in zip(row, MODULES):
+            grid, branches = _grid(data["pairs"][kind], module) if kind else (np.empty((0, 0)), [])
+            if not branches:
+                ax.set_axis_off()
+                continue
+            image = ax.imshow(grid, vmin=-0.2, vmax=1.0, cmap="viridis", aspect="auto")
+            ax.set_xticks(range(len(branches)), branches, rotation=30, fontsize="small")
+            ax.set_yticks(range(grid.shape[0]))
+            ax.set_ylabel("layer")
+            ax.set_title(f"{kind}: {module}", fontsize="medium")
+            for (layer, col), value in np.ndenumerate(grid):
+                if np.isfinite(value):
+                    ax.text(col, layer, f"{value:.2f}", ha="center", va="center", color="white", fontsize="small")
+    if image is not None:
+        figure.colorbar(image, ax=axes.ravel().tolist(), label="refined chunk's difference restored")
     return figure
 
 
-def command(run: Path, checkpoint: str = "stage3", frames: int = 32, seed: int = 0) -> int:
+def command(run: Path, checkpoint: str = "stage3", frames: int = 32, seed: int = 0, pairs: str = "") -> int:
     """Activation patching: the share of an output's difference each (module, layer, branch) restores.
 
     Pairs of held-out decisions (another start; the current features read as the refiner's future
-    instead of the imagination); each block output is copied from the clean decision into the
-    corrupted one and the restored fraction of the refined chunk's (and the imagined future's)
-    difference is measured, with 95% intervals over episodes. Writes probes/patching.json.
+    instead of the imagination; the same start with the task object moved; another task's
+    instruction); each block output is copied from the clean decision into the corrupted one and the
+    restored fraction of the refined chunk's (and the imagined future's) difference is measured,
+    with 95% intervals over episodes. Writes probes/patching.json.
 
     Args:
         run: The run directory (runs/NAME).
         checkpoint: A Stage 3 checkpoint (with a refiner).
         frames: Held-out frames measured (>= 1).
         seed: Seed of the flow noise and the bootstrap (>= 0).
+        pairs: Pair kinds, comma-separated, of start, future, object and task (default: every kind that applies).
     """
-    result, path = run_probe(run, checkpoint=checkpoint, max_frames=frames, seed=seed)
+    result, path = run_probe(run, checkpoint=checkpoint, max_frames=frames, seed=seed, pairs=pairs)
     data = asdict(result)
     headers, rows = patching_rows(data)
     print_result(

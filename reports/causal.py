@@ -55,7 +55,9 @@ def patching_section(report: Report) -> None:
             "into the corrupted decision B of the same flow noise; restored = <y_patched - y_B, y_A - y_B> / "
             "||y_A - y_B||^2 (1: A's output, 0: B's). Pairs: start = a held-out frame against the same frame of the "
             "next held-out episode; future = the same state with the current features read as the refiner's future "
-            "instead of the imagination. Intervals: 95% percentile bootstrap over A's episodes. "
+            "instead of the imagination; object = the first frame of a held-out episode against the same start with "
+            "the task object moved 5 cm (re-rendered and encoded alike); task = the same frame with the instruction "
+            "of a held-out episode of another task. Intervals: 95% percentile bootstrap over A's episodes. "
             + made_by(data["provenance"], _frames(data))
         )
         report.add(TableBlock(headers, rows, caption, patching_reading(data)))
