@@ -76,6 +76,23 @@ def test_no_function_of_the_packages_has_more_than_80_lines_of_code():
     assert long == []
 
 
+LAYERED_PACKAGES = ("probes", "reports")
+"""Packages whose modules hold one job each: a probe's computation, its table, a report section."""
+
+MODULE_LINES = 500
+
+
+def test_no_probe_or_report_module_is_over_500_lines():
+    """docs/architecture.md, "Code style": a probe or report module over 500 lines does more than one job."""
+    long = [
+        f"{path.relative_to(ROOT)} ({lines} lines)"
+        for package in LAYERED_PACKAGES
+        for path in sorted((ROOT / package).rglob("*.py"))
+        if (lines := len(path.read_text(encoding="utf-8").splitlines())) > MODULE_LINES
+    ]
+    assert long == []
+
+
 def test_mujoco_gl_is_set_in_one_place_before_any_module_imports_mujoco():
     setters = [
         str(path.relative_to(ROOT))
