@@ -53,6 +53,8 @@ def test_perturbations_are_checked_against_the_simulator_and_named_in_the_settin
     assert collect_module._checked_perturbation("", [SOUP]) == ""
     with pytest.raises(ValueError, match="'layout' is not supported"):
         collect_module._checked_perturbation("layout:1", [SOUP])
+    with pytest.raises(ValueError, match="perturb='camera:2' changes the visual input, not the start"):
+        collect_module._checked_perturbation("camera:2", [SOUP])
     libero = collect_module._settings([SOUP], 64, 0.0, 5, 10, False, "robot:1")
     assert libero["env"] == "libero" and libero["perturbation"] == "robot:1"
     metaworld = collect_module._settings(["reach-v3"], 128, 0.0, 5, 0, True, "")

@@ -72,7 +72,7 @@ from eva_lab.envs.base import (
 )
 from eva_lab.envs.make import check_perturbation, make_env
 from eva_lab.envs.metaworld_env import MetaWorldEnv, canonical_task, expert, suite_tasks
-from eva_lab.envs.perturb import as_perturbation, perturbed
+from eva_lab.envs.perturb import PHYSICAL, as_perturbation, perturbed
 from eva_lab.run import RunDir, atomic_write_json, read_json
 from eva_lab.validate import flag, is_number, non_negative_int, positive_int
 
@@ -472,10 +472,15 @@ def collect_demos(
 
 
 def _checked_perturbation(perturb: str, names: list[str]) -> str:
-    """``perturb`` as ``CATEGORY:LEVEL[@SEED]`` ('' for none), checked against every task's simulator."""
+    """``perturb`` as ``CATEGORY:LEVEL[@SEED]`` ('' for none): a start perturbation every task's simulator supports."""
     spec = as_perturbation(perturb)
     if spec is None:
         return ""
+    if spec.kind != "physical":
+        raise ValueError(
+            f"perturb={perturb!r} changes the {spec.kind} input, not the start; collect --perturb takes a start "
+            f"perturbation ({', '.join(PHYSICAL)}); the others are for eval --perturb"
+        )
     for name in names:
         check_perturbation(name, spec)
     return str(spec)
