@@ -1,6 +1,6 @@
 """Bad inputs of ``eva-lab study``: every case fails before anything is trained or evaluated.
 
-The settings (tables, training fraction, budget, repeats, scale flags), the limits that follow from
+The settings (tables, training fraction, budget, repeats, training seeds, scale flags), the limits that follow from
 the run (K against the horizon H = 8 of the tiny run, workers against a cell's episodes), a run
 that is missing, lacks a main checkpoint or has no demo evaluation to take the scale from, and a
 broken ``probes/study.json``.
@@ -93,6 +93,7 @@ CASES = [
         names=("workers must be at most the 1 episode", "got 3"),
         argv=lambda p: _study(p, "--workers", "3"),
     ),
+    Case("study-seeds-zero", names=("seeds", "from 1 to 100", "got 0"), argv=lambda p: _study(p, "--seeds", "0")),
     Case("study-device-bogus", names=("'bogus'", "torch device"), argv=lambda p: _study(p, "--device", "bogus")),
     Case(
         "study-run-missing",
