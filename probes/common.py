@@ -316,7 +316,8 @@ def _keep_other_settings(path: Path, settings: Any) -> dict[str, Any] | None:
 
 NOT_SETTINGS = frozenset({"run", "overwrite", "workers", "ray", "decoder_cache"})
 """Flags of a probe command that are not part of its result's identity: where the run is, whether to recompute,
-how the work is spread (workers, a Ray cluster), and where the decoder cache is (a run's own decoder comes first)."""
+how the work is spread (workers, a Ray cluster), and where the decoder cache is (the decoder read is an input,
+:func:`decoder_identity`)."""
 
 MAIN_CHECKPOINTS = ("stage1", "stage2", "stage3")
 """The checkpoints of the main recipe: inputs of every probe request (each stage builds on the ones before)."""
@@ -324,20 +325,25 @@ MAIN_CHECKPOINTS = ("stage1", "stage2", "stage3")
 
 def probe_request(run: RunDir, probe: str, flags: dict[str, Any], defaults: dict[str, Any]) -> ProbeRequest:
     """The request of probe command ``probe`` called with ``flags`` (``defaults``: the command's own), read before
-    any work: nothing but the checkpoints' sidecars and the small files of :func:`request_inputs`."""
+    any work: nothing but the checkpoints' sidecars and the small files of :func:`request_inputs`. A command with a
+    ``decoder_cache`` flag decodes, so the decoder it reads is one of its inputs."""
 
     def settings_of(values: dict[str, Any]) -> dict[str, Any]:
         return json.loads(json_text({name: value for name, value in values.items() if name not in NOT_SETTINGS}))
 
     settings = settings_of(flags)
-    return ProbeRequest(probe, settings, request_inputs(run, settings), settings == settings_of(defaults))
+    inputs = request_inputs(run, settings)
+    if "decoder_cache" in flags:
+        inputs["decoder"] = decoder_identity(run, flags["decoder_cache"])
+    return ProbeRequest(probe, settings, inputs, settings == settings_of(defaults))
 
 
 def request_inputs(run: RunDir, settings: dict[str, Any]) -> dict[str, Any]:
     """The identities of what a probe reads: every checkpoint of :data:`MAIN_CHECKPOINTS` and every one a setting
     names (its ``checkpoint_id``, ``None`` while absent), ``config.json`` and ``normalization.json`` (content
-    ids, as a checkpoint's inputs are, :func:`eva_lab.train.load.inputs`) and the evaluation demonstrations
-    (:func:`evaluation_demos`: size and modification time, as collecting into it changes both)."""
+    ids, as a checkpoint's inputs are, :func:`eva_lab.train.load.inputs`), the evaluation demonstrations
+    (:func:`evaluation_demos`) and the feature caches of the run's encoders (:func:`feature_identity`); a file
+    by its size and modification time, as collecting or encoding into it changes both."""
     from eva_lab.model.checkpoint import valid_sidecar
     from eva_lab.train.load import file_id
 
@@ -346,13 +352,52 @@ def request_inputs(run: RunDir, settings: dict[str, Any]) -> dict[str, Any]:
         f"checkpoint {name}": (valid_sidecar(run.checkpoint(name)) or {}).get("checkpoint_id")
         for name in dict.fromkeys([*MAIN_CHECKPOINTS, *named])
     }
-    demos = evaluation_demos(run)
-    stat = demos.stat() if demos.is_file() else None
     return ids | {
         "config.json": file_id(run.config_path),
         "normalization.json": file_id(run.normalization),
-        "demos": None if stat is None else f"{demos.relative_to(run.root)} {stat.st_size} {stat.st_mtime_ns}",
+        "demos": _file_stamp(run, evaluation_demos(run)),
+        "features": feature_identity(run),
     }
+
+
+def _file_stamp(run: RunDir, path: Path) -> str | None:
+    """``<path in the run> <size> <modification time in ns>``, ``None`` while ``path`` is not a file."""
+    stat = path.stat() if path.is_file() else None
+    return None if stat is None else f"{path.relative_to(run.root)} {stat.st_size} {stat.st_mtime_ns}"
+
+
+def feature_identity(run: RunDir) -> str | None:
+    """The feature caches a probe reads (``features/`` and ``heldout/features/`` of the run's vision and text
+    encoders, :class:`eva_lab.encoders.cache.FeatureCache`), each by :func:`_file_stamp` -- an encode writes a
+    new file, so no feature is rehashed; ``None`` while ``config.json`` cannot name the encoders."""
+    try:
+        vision, text = (config := run.config()).vision, config.text
+    except (OSError, ValueError):
+        return None
+    files = [
+        (folder.vision_features(vision.encoder, vision.resolution), folder.text_features(text.encoder))
+        for folder in (run, run.heldout)
+    ]
+    stamps = [_file_stamp(run, path) for pair in files for path in pair]
+    return "; ".join(stamp for stamp in stamps if stamp) or None
+
+
+def decoder_identity(run: RunDir, cache_dir: Path | str | None) -> str | None:
+    """The decoder a decoding probe reads (:func:`decoders.cache.find_decoder`'s choice: the run's own, else the
+    cached one of its encoder in ``cache_dir``) by the tensor hash its sidecar records (read, not recomputed);
+    ``None`` while there is neither (the probe then says so itself)."""
+    from decoders.cache import CacheEntry, DecoderKey, cache_root
+    from eva_lab.model.checkpoint import HASH_KEY, valid_sidecar
+
+    own = valid_sidecar(run.decoder)
+    if own is not None:
+        return f"run {str(own.get(HASH_KEY))[:16]}"
+    try:
+        root, key = cache_root(None if cache_dir is None else Path(cache_dir)), DecoderKey.of(run.config())
+    except (OSError, ValueError):
+        return None
+    cached = None if root is None else valid_sidecar(CacheEntry(root, key).decoder)
+    return None if cached is None else f"cache {str(cached.get(HASH_KEY))[:16]}"
 
 
 def _strings(values: Any) -> Iterator[str]:

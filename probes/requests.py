@@ -104,9 +104,11 @@ def stored_requests(run: RunDir, probe: str) -> list[tuple[Path, dict[str, Any]]
 
 
 def stale_request(record: dict[str, Any], request: ProbeRequest) -> str:
-    """Which of a stored result's inputs changed since it was made ('' when none did)."""
+    """Which of a stored result's inputs changed since it was made ('' when none did). An input the result does
+    not record (it was made before that input was counted) is not compared, so no finished result is measured
+    again for it alone."""
     recorded = record.get("request", {}).get("inputs", {})
-    changed = [name for name in request.inputs if recorded.get(name) != request.inputs[name]]
+    changed = [name for name in request.inputs if name in recorded and recorded[name] != request.inputs[name]]
     return "; ".join(f"{name} was {recorded.get(name)}, is now {request.inputs[name]}" for name in changed)
 
 
@@ -149,7 +151,7 @@ def _relocate(plan: RequestPlan, record: dict[str, Any], target: Path, key: str)
     """Move the result at ``plan.path`` (of other settings) to its own ``target`` with its figures, at first write."""
     moved = keyed_figures(record, plan.request.probe, key)
     folder = plan.path.parent
-    figures = [(folder / old, folder / moved[name]) for name, old in record.items() if moved[name] != old]
+    figures = [(folder / old, folder / new) for old, new in _renamed(record, moved)]
     plan.copies += [(old, new) for old, new in figures if old.is_file()]
     plan.deferred.append((plan.path, target, "it holds a result of other settings"))
     plan.rewrite = (target, moved)
@@ -164,15 +166,32 @@ def _keyed_plan(request: ProbeRequest, path: Path) -> RequestPlan:
 
 
 def keyed_figures(record: dict[str, Any], probe: str, key: str) -> dict[str, Any]:
-    """``record`` with each figure it names by its plain name (a top-level ``"<probe>[_<part>].png"``) named as the
-    figure of the request keyed ``key`` is (``<probe>[_<part>]-<key>.png``, :meth:`eva_lab.run.RunDir.probe_figure`)."""
+    """``record`` with each figure it names by its plain name (a ``"<probe>[_<part>].png"`` at any depth of its
+    objects and lists, e.g. verify's ``figures``) named as the figure of the request keyed ``key`` is
+    (``<probe>[_<part>]-<key>.png``, :meth:`eva_lab.run.RunDir.probe_figure`)."""
     plain = re.compile(rf"{re.escape(probe)}(_[A-Za-z0-9_]+)?\.png")
 
     def renamed(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {name: renamed(item) for name, item in value.items()}
+        if isinstance(value, list):
+            return [renamed(item) for item in value]
         keyed = key and isinstance(value, str) and plain.fullmatch(value)
         return f"{value.removesuffix('.png')}-{key}.png" if keyed else value
 
-    return {name: renamed(value) for name, value in record.items()}
+    return renamed(record)
+
+
+def _renamed(old: Any, new: Any) -> Iterator[tuple[str, str]]:
+    """Every ``(old name, new name)`` pair where :func:`keyed_figures` renamed a figure of ``old`` to ``new``."""
+    if isinstance(old, dict):
+        for name, value in old.items():
+            yield from _renamed(value, new[name])
+    elif isinstance(old, list):
+        for value, moved in zip(old, new, strict=True):
+            yield from _renamed(value, moved)
+    elif old != new:
+        yield old, new
 
 
 def _move(moves: Sequence[tuple[Path, Path, str]]) -> None:

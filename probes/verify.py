@@ -2,7 +2,9 @@
 
 The paper's branch ablation retrains models; this probe intervenes at test time instead, on the
 same decisions and the same flow noise (``eva_lab.futures``), and asks the simulator what really
-happens. Its parts, each a module of its own, all written into ``probes/verify.json``:
+happens. Its parts, each a module of its own, all written into ``probes/verify.json`` (a request of
+other settings into its own ``probes/verify-<key>.json``, its figures ``verify_<name>-<key>.png``,
+:mod:`probes.requests`):
 
 * ``closed_loop`` (here): closed-loop success of ``stage3`` with each future the refiner can read
   (``eva-lab eval --future F``: imagined, oracle, current, mean, shuffled) and of its proposal, on
@@ -290,11 +292,12 @@ def _write(run: RunDir, result: VerifyResult, settings: VerifySettings) -> Path:
 
 
 def _figures(run: RunDir, result: VerifyResult) -> dict[str, str]:
-    """Draw every part's figure into ``probes/verify_<name>.png``; returns name -> file name."""
+    """Draw every part's figure into ``probes/verify_<name>.png`` (``verify_<name>-<key>.png`` for a request of
+    other settings, :meth:`eva_lab.run.RunDir.probe_figure`); returns name -> file name."""
     from probes import verify_parts
 
     figures = verify_parts.stored_figures(result.parts)
     for name, figure in verify_parts.figures(run, result.parts).items():
-        path = save_figure(figure, run.probes / f"verify_{name}.png")
+        path = save_figure(figure, run.probe_figure(f"verify_{name}"))
         figures[name] = path.name
     return figures

@@ -27,8 +27,9 @@ from probes.verify_table import closed_loop_reading, closed_loop_rows
 if TYPE_CHECKING:
     from probes.verify import VerifySettings
 
-WORST_FIGURE = "verify_worst.png"
-"""The worst decisions of the failed episodes, decoded (drawn while the traces are in memory)."""
+WORST_FIGURE = "verify_worst"
+"""The figure of the worst decisions of the failed episodes, decoded (drawn while the traces are in memory), by
+its name for :meth:`eva_lab.run.RunDir.probe_figure`."""
 
 INTRODUCTION = (
     "Test-time interventions on the refiner's future input, on the same decisions and the same flow noise "
@@ -84,7 +85,7 @@ def _draw_worst(run: RunDir, traces: Any, decoder_cache: Path | None) -> str | N
     figure = None if decoder is None else anatomy_module.draw_worst(traces, decoder)
     if figure is None:
         return None
-    return save_figure(figure, run.probes / WORST_FIGURE).name
+    return save_figure(figure, run.probe_figure(WORST_FIGURE)).name
 
 
 def consequence(run: RunDir, settings: VerifySettings, done: dict[str, Any], progress: bool) -> dict[str, Any]:

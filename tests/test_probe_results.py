@@ -10,7 +10,9 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+import torch
 
+from eva_lab.model.checkpoint import save_state_dict
 from eva_lab.run import RunDir
 from probes.common import FORMAT, write_result
 from probes.front_door import front_door
@@ -196,3 +198,143 @@ def test_the_probe_command_reuses_through_the_dispatcher_and_recomputes_with_ove
     assert out.count("activation mass on robot + objects (3 images)") == 2  # the table, and again when reused
     assert main([*argv, "--overwrite"]) == 0 and len(calls) == 2
     assert len(list(run.probes.glob("heatmap.json.replaced-*"))) == 1
+
+
+# -- what a request counts as its inputs: the decoder a decoding probe reads, the feature cache ----------------------
+
+
+def _probe_of(name: str, calls: list, decodes: bool):
+    """A probe command that counts its measurements; with ``decodes`` it has the decoding probes' flag."""
+
+    def measure(run: Path) -> int:
+        calls.append(name)
+        write_result(RunDir(run), name, {"settings": {}, "value": len(calls)})
+        return 0
+
+    def decoding(run: Path, decoder_cache: Path | None = None) -> int:
+        """A decoding probe."""
+        return measure(run)
+
+    def plain(run: Path) -> int:
+        """A probe that decodes nothing."""
+        return measure(run)
+
+    return front_door(name, decoding if decodes else plain)
+
+
+def _request_inputs(run: RunDir, probe: str) -> dict:
+    return json.loads(run.probe_result(probe).read_text())["request"]["inputs"]
+
+
+def _recorded_decoder(run: RunDir, probe: str) -> str:
+    return _request_inputs(run, probe)["decoder"]
+
+
+def _save_decoder(run: RunDir, value: float) -> None:
+    save_state_dict(run.decoder, {"weight": torch.full((2,), value)})
+
+
+def test_another_decoder_makes_a_decoding_probe_measure_again_and_a_plain_one_reuse(tmp_path, capsys):
+    run, calls = _run(tmp_path), []
+    decoding, plain = _probe_of("fidelity", calls, decodes=True), _probe_of("invariance", calls, decodes=False)
+    _save_decoder(run, 0.0)
+    decoding(run=run.root)
+    plain(run=run.root)
+    recorded, plain_inputs = _recorded_decoder(run, "fidelity"), _request_inputs(run, "invariance")
+    assert recorded.startswith("run ") and "decoder" not in plain_inputs and "features" in plain_inputs
+    _save_decoder(run, 0.0)  # saved again, the same tensors: the same decoder
+    decoding(run=run.root)
+    assert calls == ["fidelity", "invariance"]
+    _save_decoder(run, 1.0)
+    decoding(run=run.root)
+    plain(run=run.root)
+    (kept,) = run.probes.glob("fidelity.json.replaced-*")
+    assert calls == ["fidelity", "invariance", "fidelity"] and "decoder was run" in " ".join(
+        capsys.readouterr().out.split()
+    )
+    assert (
+        json.loads(kept.read_text())["request"]["inputs"]["decoder"] == recorded != _recorded_decoder(run, "fidelity")
+    )
+
+
+def test_the_cached_decoder_of_the_runs_encoder_is_a_decoding_probes_input(tmp_path):
+    from decoders.cache import CacheEntry, DecoderKey
+    from eva_lab.config import preset
+    from probes.common import decoder_identity
+
+    run = _run(tmp_path)
+    config = preset("tiny")
+    run.config_path.write_text(config.to_json())
+    cache = tmp_path / "cache"
+    assert decoder_identity(run, cache) is None
+    decoder = CacheEntry(cache, DecoderKey.of(config)).decoder
+    decoder.parent.mkdir(parents=True)
+    save_state_dict(decoder, {"weight": torch.zeros(2)})
+    cached = decoder_identity(run, cache)
+    assert cached is not None and cached.startswith("cache ") and decoder_identity(run, tmp_path / "other") is None
+    _save_decoder(run, 0.0)  # the run's own comes first, as decoders.cache.find_decoder chooses
+    assert decoder_identity(run, cache).startswith("run ")
+
+
+def test_re_encoded_features_make_a_probe_measure_again(tmp_path, capsys):
+    from eva_lab.config import preset
+
+    run, calls = _run(tmp_path), []
+    config = preset("tiny")
+    run.config_path.write_text(config.to_json())
+    probe = _probe_of("invariance", calls, decodes=False)
+    vision = run.heldout.vision_features(config.vision.encoder, config.vision.resolution)
+    vision.parent.mkdir(parents=True)
+    vision.write_bytes(b"features")
+    probe(run=run.root)
+    recorded = _request_inputs(run, "invariance")["features"]
+    assert recorded.startswith(f"heldout/features/{config.vision.encoder}-")
+    probe(run=run.root)
+    assert calls == ["invariance"]
+    vision.write_bytes(b"features of another encode")
+    probe(run=run.root)
+    (kept,) = run.probes.glob("invariance.json.replaced-*")
+    assert calls == ["invariance", "invariance"] and "features was" in " ".join(capsys.readouterr().out.split())
+    assert json.loads(kept.read_text())["request"]["inputs"]["features"] == recorded
+
+
+def test_an_input_a_stored_result_does_not_record_is_not_compared(tmp_path):
+    run, calls = _run(tmp_path), []
+    probe = _probe_of("fidelity", calls, decodes=True)
+    probe(run=run.root)
+    path = run.probe_result("fidelity")
+    record = json.loads(path.read_text())
+    del record["request"]["inputs"]["decoder"]  # a result made before the decoder was counted
+    path.write_text(json.dumps(record))
+    _save_decoder(run, 1.0)
+    probe(run=run.root)
+    assert calls == ["fidelity"]
+
+
+def test_a_moved_result_takes_the_figures_it_names_at_any_depth(tmp_path):
+    run, calls = _run(tmp_path), []
+
+    def command(run: Path, frames: int = 2) -> int:
+        """A probe naming its figures inside objects, as verify does."""
+        calls.append(frames)
+        RunDir(run).probes.mkdir(exist_ok=True)
+        for name in ("verify_consequence", "verify_worst"):
+            RunDir(run).probe_figure(name).write_text(f"{name} of {frames} frames")
+        parts = {"anatomy": {"worst_figure": "verify_worst.png"}, "frames": [frames]}
+        write_result(RunDir(run), "verify", {"parts": parts, "figures": {"consequence": "verify_consequence.png"}})
+        return 0
+
+    probe = front_door("verify", command)
+    probe(run=run.root, frames=5)  # while there is none, the report's file
+    probe(run=run.root)  # the default request: the first result moves to its own file, with its figures
+    (moved,) = (path for path in run.probe_results("verify") if path != run.probe_result("verify"))
+    key = moved.stem.removeprefix("verify-")
+    record = json.loads(moved.read_text())
+    assert record["figures"] == {"consequence": f"verify_consequence-{key}.png"}
+    assert record["parts"] == {"anatomy": {"worst_figure": f"verify_worst-{key}.png"}, "frames": [5]}
+    for name in ("verify_consequence", "verify_worst"):
+        assert (run.probes / f"{name}-{key}.png").read_text() == f"{name} of 5 frames"
+        assert run.probe_figure(name).read_text() == f"{name} of 2 frames"
+    assert calls == [5, 2] and json.loads(run.probe_result("verify").read_text())["figures"] == {
+        "consequence": "verify_consequence.png"
+    }

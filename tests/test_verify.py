@@ -104,3 +104,29 @@ def test_the_closed_loop_reading_follows_the_holm_adjusted_exact_test():
     assert "oracle +20.0 [+10.0, +30.0] points" in reading and "current not distinguishable at n = 10" in reading
     rows[1]["vs_imagined"] = {**paired, "mcnemar_p": 0.03}  # 0.06 after Holm over the two futures
     assert "oracle not distinguishable at n = 10" in closed_loop_reading({"rows": rows})
+
+
+def test_a_request_of_other_settings_draws_its_own_verify_figures(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from matplotlib.figure import Figure
+
+    from eva_lab.run import probe_result_file
+    from probes import anatomy, verify, verify_parts
+
+    run = RunDir(tmp_path / "run")
+    run.probes.mkdir(parents=True)
+    report_figures = {name: run.probes / f"verify_{name}.png" for name in ("consequence", "worst")}
+    for path in report_figures.values():
+        path.write_bytes(b"the report's figure")
+    monkeypatch.setattr(verify_parts, "figures", lambda run, parts: {"consequence": Figure()})
+    monkeypatch.setattr(anatomy, "draw_worst", lambda traces, decoder: Figure())
+    monkeypatch.setattr("decoders.train.load_decoder", lambda run, cache: object())
+    key = "0123456789"
+    with probe_result_file("verify", f"verify-{key}.json"):
+        worst = verify_parts._draw_worst(run, SimpleNamespace(decoder=True), None)
+        result = verify.VerifyResult(settings={}, parts={"anatomy": {"worst_figure": worst}})
+        figures = verify._figures(run, result)
+    assert figures == {"worst": f"verify_worst-{key}.png", "consequence": f"verify_consequence-{key}.png"}
+    assert all((run.probes / name).read_bytes()[:4] == b"\x89PNG" for name in figures.values())
+    assert all(path.read_bytes() == b"the report's figure" for path in report_figures.values())
