@@ -29,7 +29,8 @@ imagined future I_f_hat (Sec. 3.3). Pairs (:data:`PAIRS`), all on held-out frame
 ``pairs`` picks the kinds; by default every kind that applies is measured and the others are named
 with the reason in the result's ``skipped`` (``future`` needs a refiner that reads the future,
 ``object`` stored MuJoCo states and a free task object, ``task`` held-out episodes of two tasks);
-a kind asked for by name that does not apply is refused with that reason.
+a kind asked for by name that does not apply is refused with that reason. The ``object`` pair leaves
+out the episodes of a task without a free object (named in the result's ``left_out``).
 
 Per pair kind, hook point and output the mean fraction carries a 95% interval that resamples the
 episodes of A (``eva_lab.stats.cluster_bootstrap``). Pairs whose outputs A and B coincide (a
@@ -128,12 +129,14 @@ def partner(batches: list, index: int):
 @dataclass
 class PatchingResult:
     """``pairs[kind][name][output]`` = {mean, low, high, n, clusters} of the restored fraction; ``skipped[kind]``:
-    why a kind that was not asked for by name does not apply."""
+    why a kind that was not asked for by name does not apply; ``left_out[kind][task]``: why a measured kind left
+    out that task's episodes (an ``object`` pair needs a free task object)."""
 
     frames: dict[str, Any]
     episodes: int
     pairs: dict[str, dict[str, dict[str, dict[str, float]]]]
     skipped: dict[str, str] = field(default_factory=dict)
+    left_out: dict[str, dict[str, str]] = field(default_factory=dict)
     figure: str = "patching.png"
     settings: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
@@ -160,8 +163,11 @@ def check_pairs(pairs: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(p for p in PAIRS if p in names)
 
 
-def _sweep_kind(kind: str, held: Any, run_dir: Path, seed: int) -> tuple[list[dict], np.ndarray]:
-    """The sweeps of every pair of ``kind`` (module docstring) and each decision's episode, in order."""
+def _sweep_kind(
+    kind: str, held: Any, run_dir: Path, seed: int, left_out: dict[str, dict[str, str]]
+) -> tuple[list[dict], np.ndarray]:
+    """The sweeps of every pair of ``kind`` (module docstring) and each decision's episode, in order; the tasks
+    that ``kind`` leaves out go to ``left_out[kind]`` (task -> why)."""
     model, batches = held.model, held.batches
     everything = block_outputs(model, MODULES)
     if kind == "future":
@@ -170,7 +176,8 @@ def _sweep_kind(kind: str, held: Any, run_dir: Path, seed: int) -> tuple[list[di
         refiner = block_outputs(model, ("refiner",))
         return [sweep(model, *_future_runs(model, a), refiner) for a in batches], held.episodes
     if kind == "object":
-        pairs = object_pairs(run_dir, model.config, held.sources, sorted(set(held.episodes.tolist())), seed)
+        used = sorted(set(held.episodes.tolist()))
+        pairs, left_out[kind] = object_pairs(run_dir, model.config, held.sources, used, seed)
         owners = np.concatenate([a.episodes for a, _ in pairs])
         return [sweep(model, *_start_runs(model, a, b), everything) for a, b in pairs], owners
     if kind == "task":
@@ -189,11 +196,11 @@ def measure_patching(
 
     asked = check_pairs(pairs)
     held = held_out_decisions(run_dir, checkpoint, max_frames, seed)
-    measured, skipped = {}, {}
+    measured, skipped, left_out = {}, {}, {}
     with torch.no_grad():
         for kind in asked or PAIRS:
             try:
-                parts, owners = _sweep_kind(kind, held, Path(run_dir), seed)
+                parts, owners = _sweep_kind(kind, held, Path(run_dir), seed, left_out)
             except PairNotApplicable as why:
                 if asked:
                     raise ValueError(f"pair kind {kind!r} does not apply: {why}") from None
@@ -205,6 +212,7 @@ def measure_patching(
         episodes=len(set(held.episodes.tolist())),
         pairs=measured,
         skipped=skipped,
+        left_out={kind: tasks for kind, tasks in left_out.items() if tasks},
         settings={
             "checkpoint": checkpoint,
             "max_frames": max_frames,
@@ -225,12 +233,24 @@ def run_probe(run_dir: str | Path, **settings: Any) -> tuple[PatchingResult, Pat
 
 
 # -- table and reading --------------------------------------------------------------------------
+def _kinds(data: dict[str, Any]) -> list[str]:
+    """The measured pair kinds in :data:`PAIRS` order (a stored result's keys are sorted)."""
+    return sorted(data["pairs"], key=lambda kind: PAIRS.index(kind) if kind in PAIRS else len(PAIRS))
+
+
+def _position(name: str) -> tuple[int, int, str]:
+    """Where hook point ``name`` comes in a decision: its module, its layer, then its branch."""
+    module, layer, branch = BLOCK_OUTPUT.match(name).groups()
+    return MODULES.index(module), int(layer), branch or ""
+
+
 def patching_rows(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Table: one row per pair kind and hook point, the restored fraction of each output."""
+    """Table: one row per pair kind and hook point (in :data:`PAIRS` and module, layer order), the restored
+    fraction of each output."""
     headers = ["pair", "module", "layer", "branch", "refined chunk restored", "imagined future restored", "n"]
     rows = []
-    for kind, by_name in data["pairs"].items():
-        for name, outputs in by_name.items():
+    for kind in _kinds(data):
+        for name, outputs in sorted(data["pairs"][kind].items(), key=lambda item: _position(item[0])):
             module, layer, branch = BLOCK_OUTPUT.match(name).groups()
             cells = [interval_text(outputs.get(o), digits=2) for o in ("refined", "imagined")]
             n = next(iter(outputs.values()), {}).get("n", 0)
@@ -276,6 +296,11 @@ def patching_reading(data: dict[str, Any]) -> str:
             f"({name}) restores {interval_text(share, digits=2)} of the refined chunk's difference"
         )
     parts += [f"no {kind} pairs ({why})" for kind, why in data.get("skipped", {}).items()]
+    parts += [
+        f"the {kind} pairs leave out {task} ({why})"
+        for kind, tasks in data.get("left_out", {}).items()
+        for task, why in tasks.items()
+    ]
     text = "; ".join(parts) or "no pair had outputs that differ"
     return text[0].upper() + text[1:] + "."
 
@@ -298,7 +323,7 @@ def draw_patching(data: dict[str, Any]) -> Any:
     """Layer x branch heatmaps of the refined chunk's restored fraction: a row per pair kind, a panel per module."""
     from matplotlib.figure import Figure
 
-    kinds = [k for k in data["pairs"] if any(_grid(data["pairs"][k], m)[1] for m in MODULES)] or [None]
+    kinds = [k for k in _kinds(data) if any(_grid(data["pairs"][k], m)[1] for m in MODULES)] or [None]
     figure = Figure(figsize=(3.2 * len(MODULES), 3.0 * len(kinds)), layout="constrained")
     axes = np.atleast_2d(figure.subplots(len(kinds), len(MODULES), squeeze=False))
     image = None

@@ -90,49 +90,60 @@ def _start_states(
     return starts, resolution
 
 
-def _rendered(starts: Sequence[tuple[str, str, np.ndarray]], resolution: int, views: Sequence[str]):
-    """Per view, the stacked images of every start as stored (A) and with its object moved (B)."""
+Images = dict[str, np.ndarray]
+"""Per view, a stack of images."""
+
+
+def _rendered(
+    starts: Sequence[tuple[str, str, np.ndarray]], resolution: int, views: Sequence[str]
+) -> tuple[dict[str, tuple[Images, Images]], dict[str, str]]:
+    """Per task, the images of its starts as stored (A) and with the object moved (B); the tasks that have no
+    free object, with why."""
     from eva_lab.envs import make_env
 
-    clean: dict[str, list[np.ndarray]] = {v: [] for v in views}
-    moved: dict[str, list[np.ndarray]] = {v: [] for v in views}
+    drawn, left_out = {}, {}
     for task in dict.fromkeys(task for _, task, _ in starts):
         with make_env(task, resolution=resolution) as env:
+            try:
+                task_object_joint(env)
+            except PairNotApplicable as why:
+                left_out[task] = str(why)
+                continue
+            images: tuple[dict[str, list], dict[str, list]] = ({v: [] for v in views}, {v: [] for v in views})
             for _, _, state in (s for s in starts if s[1] == task):
-                shifted = moved_object_state(env, state)
-                for images, source in ((clean, state), (moved, shifted)):
-                    drawn = env.set_state(source).images
+                for stack, source in zip(images, (state, moved_object_state(env, state))):
+                    frame = env.set_state(source).images
                     for view in views:
-                        images[view].append(drawn[view])
-    return {v: np.stack(i) for v, i in clean.items()}, {v: np.stack(i) for v, i in moved.items()}
+                        stack[view].append(frame[view])
+        drawn[task] = tuple({v: np.stack(frames) for v, frames in views_of.items()} for views_of in images)
+    return drawn, left_out
 
 
 def object_pairs(
     run_dir: Path, config: Any, sources: Sequence[Episode], used: Sequence[int], seed: int
-) -> list[tuple[Inputs, Inputs]]:
+) -> tuple[list[tuple[Inputs, Inputs]], dict[str, str]]:
     """(A, B) inputs of the ``object`` pair at the first frame of each held-out episode ``used`` (module
-    docstring), one batch per task (its episodes share the instruction's length)."""
+    docstring), one batch per task (its episodes share the instruction's length), and the tasks left out (no
+    free object) with why; :class:`PairNotApplicable` when no task is left."""
     from eva_lab.encoders import encode_views
     from eva_lab.encoders.registry import vision_encoder
 
     views = config.vision.views
     starts, resolution = _start_states(run_dir, [sources[e].key for e in used], views)
-    clean, moved = _rendered(starts, resolution, views)
+    drawn, left_out = _rendered(starts, resolution, views)
+    if not drawn:
+        raise PairNotApplicable("; ".join(left_out.values()))
     encoder = vision_encoder(config.vision.encoder)
-    features = [
-        encode_views(encoder, images, views, resolution=config.vision.resolution).float() for images in (clean, moved)
-    ]
     generator = torch.Generator().manual_seed(seed)
-    noise = torch.randn((len(used), config.action.horizon, config.action.dim), generator=generator)
     pairs = []
-    for task in dict.fromkeys(t for _, t, _ in starts):
-        rows = [i for i, (_, t, _) in enumerate(starts) if t == task]
-        text = torch.stack([sources[used[i]].text_tokens.float() for i in rows])
-        mask = torch.stack([sources[used[i]].text_mask for i in rows])
-        owners = np.array([used[i] for i in rows])
-        a, b = (Inputs(f[rows], text, mask, noise[rows], owners) for f in features)
-        pairs.append((a, b))
-    return pairs
+    for task, images in drawn.items():
+        owners = np.array([e for e, (_, t, _) in zip(used, starts) if t == task])
+        text = torch.stack([sources[e].text_tokens.float() for e in owners])
+        mask = torch.stack([sources[e].text_mask for e in owners])
+        noise = torch.randn((len(owners), config.action.horizon, config.action.dim), generator=generator)
+        a, b = (encode_views(encoder, i, views, resolution=config.vision.resolution).float() for i in images)
+        pairs.append((Inputs(a, text, mask, noise, owners), Inputs(b, text, mask, noise, owners)))
+    return pairs, left_out
 
 
 def task_partner(batches: Sequence[Any], tasks: Sequence[str], index: int) -> Any:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import mujoco
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ import torch
 
 from eva_lab.config import preset
 from eva_lab.data.episodes import Episode
+from eva_lab.envs import make_env
 from eva_lab.model.eva import Eva
 from eva_lab.model.hooks import run_with_cache, run_with_patches
 from probes.decisions import HeldOutDecisions, decide
@@ -183,18 +186,17 @@ def test_pairs_are_checked_and_put_in_order():
 
 @pytest.fixture
 def faked(eva, monkeypatch):
-    """measure_patching on held-out decisions of the tiny model: two tasks, and object pairs from moved tokens."""
+    """measure_patching on held-out decisions of the tiny model of ``tasks``, and object pairs from moved tokens
+    that leave out the tasks of ``left_out``."""
     import probes.decisions
     import probes.patching
 
-    def held_out(tasks):
-        monkeypatch.setattr(probes.decisions, "held_out_decisions", lambda *_: _held(eva, tasks))
+    def held_out(tasks, left_out=None):
+        held = _held(eva, tasks)
+        monkeypatch.setattr(probes.decisions, "held_out_decisions", lambda *_: held)
+        pairs = [_object_like(b) for b in held.batches]
+        monkeypatch.setattr(probes.patching, "object_pairs", lambda *_: (pairs, dict(left_out or {})))
 
-    monkeypatch.setattr(
-        probes.patching,
-        "object_pairs",
-        lambda run, config, sources, used, seed: [_object_like(b) for b in _held(eva, ("a", "b")).batches],
-    )
     return held_out
 
 
@@ -211,7 +213,9 @@ def test_every_kind_that_applies_is_measured_and_the_others_named(faked, tmp_pat
     reading = patching_reading(data)
     assert reading.startswith("For another start") and "; with the task object moved, " in reading
     assert "; with another task's instruction, " in reading
-    assert {row[0] for row in patching_rows(data)[1]} == set(PAIRS)
+    rows = patching_rows(data)[1]
+    assert list(dict.fromkeys(row[0] for row in rows)) == list(PAIRS)
+    assert patching_rows(json.loads(json.dumps(data, sort_keys=True)))[1] == rows  # as read back from disk
     assert len([ax for ax in draw_patching(data).axes if ax.images]) == 3 * 3 + 1
 
     faked(("reach-v3", "reach-v3"))
@@ -221,3 +225,30 @@ def test_every_kind_that_applies_is_measured_and_the_others_named(faked, tmp_pat
     with pytest.raises(ValueError, match="pair kind 'task' does not apply: .*needs two tasks"):
         measure_patching(tmp_path, max_frames=6, pairs="start,task")
     assert list(measure_patching(tmp_path, max_frames=6, pairs="object").pairs) == ["object"]
+
+    faked(("reach-v3", "push-v3"), {"door-open-v3": "task 'door-open-v3' has no free object to move"})
+    partial = measure_patching(tmp_path, max_frames=6, pairs="object")
+    assert partial.left_out == {"object": {"door-open-v3": "task 'door-open-v3' has no free object to move"}}
+    assert "the object pairs leave out door-open-v3 (task 'door-open-v3' has no free" in patching_reading(
+        partial.__dict__
+    )
+
+
+def test_the_object_pair_renders_the_start_and_the_moved_object_in_meta_world():
+    from probes.patching_pairs import _rendered
+
+    views = ("agentview", "eye_in_hand")
+    with make_env("pick-place-v3", resolution=32) as env:
+        start = env.reset(3)
+        moved = moved_object_state(env, start.state)
+        hand = env.set_state(moved).ee_pos
+        assert np.array_equal(hand, start.ee_pos) and np.flatnonzero(moved != start.state).size == 1
+    with make_env("drawer-open-v3", resolution=32) as env:
+        drawer = env.reset(3).state
+    starts = [("a", "pick-place-v3", start.state), ("b", "drawer-open-v3", drawer)]
+    drawn, left_out = _rendered(starts, 32, views)
+    assert list(drawn) == ["pick-place-v3"] and "drawer-open-v3" in left_out["drawer-open-v3"]
+    clean, shifted = drawn["pick-place-v3"]
+    for view in views:
+        assert np.array_equal(clean[view][0], start.images[view])
+        assert not np.array_equal(shifted[view][0], clean[view][0])
