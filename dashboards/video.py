@@ -10,8 +10,10 @@ task, t, the chunk index, the refinement size ||a_refined - a_proposal||_2 and t
 Whatever films an episode first describes it as a :class:`Tape` (eval from its decision events,
 :func:`tape_of_events`; the dashboard and the recorder from a session's episode,
 :func:`tape_of_episode`), and :func:`film` turns a tape into frames, so every video is drawn by
-one composer. :func:`write_video` writes them with OpenCV's ``VideoWriter``: H.264 (``avc1``)
-where the installed OpenCV can encode it, else MPEG-4 Part 2 (``mp4v``); the file says which.
+one composer. :func:`write_video` writes them as H.264 (``avc1``: yuv420p, ``+faststart``, what
+browsers play in a ``<video>`` tag) through PyAV's FFmpeg where it has an H.264 encoder, else with
+OpenCV's ``VideoWriter`` (H.264 where that OpenCV can encode it, else MPEG-4 Part 2, ``mp4v``); the
+result says which codec, and the MIME type a ``<video>``'s ``<source>`` announces it with.
 """
 
 from __future__ import annotations
@@ -33,7 +35,13 @@ from eva_lab.validate import positive_int
 from probes.patch_norm import heatmap_images
 
 CODECS = ("avc1", "mp4v")
-"""FourCC codes tried in order: H.264, then MPEG-4 Part 2 (which every opencv-python-headless build has)."""
+"""FourCC codes OpenCV tries in order: H.264, then MPEG-4 Part 2 (which every opencv-python-headless build has)."""
+
+H264_ENCODERS = ("libx264", "libopenh264")
+"""PyAV's FFmpeg encoders of H.264, tried in order (the PyPI wheels bundle libx264)."""
+
+MP4V_MIME = 'video/mp4; codecs="mp4v.20.8"'
+"""The MIME type of OpenCV's ``mp4v`` (FFmpeg's MPEG-4 Part 2 encoder: Simple Profile, level 0)."""
 
 FPS = 20
 """Frames per second of a written video (one frame per observed step)."""
@@ -87,6 +95,7 @@ class VideoFile:
     height: int
     codec: str
     fps: int = FPS
+    mime: str = "video/mp4"
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -95,6 +104,7 @@ class VideoFile:
             "width": self.width,
             "height": self.height,
             "codec": self.codec,
+            "mime": self.mime,
             "fps": self.fps,
         }
 
@@ -242,32 +252,98 @@ def film(tape: Tape, decoder=None, size: int | None = None) -> list[np.ndarray]:
 
 
 # -- writing -------------------------------------------------------------------------------------
-def _open(path: Path, codec: str, width: int, height: int, fps: int) -> cv2.VideoWriter | None:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), fps, (width, height))
-    return writer if writer.isOpened() else None
+def even(frame: np.ndarray) -> np.ndarray:
+    """``frame`` with its last row and column repeated where its height or width is odd (yuv420p needs even)."""
+    rows, cols = frame.shape[0] % 2, frame.shape[1] % 2
+    return np.pad(frame, ((0, rows), (0, cols), (0, 0)), mode="edge") if rows or cols else frame
 
 
 def write_video(path: Path, frames: Sequence[np.ndarray], fps: int = FPS) -> VideoFile:
-    """Write RGB ``frames`` (uint8, one shape) to the mp4 ``path`` atomically, encoded with the first usable codec."""
+    """Write RGB ``frames`` (uint8, one shape; an odd side padded to even) to the mp4 ``path`` atomically, as
+    H.264 where an encoder of it is installed, else as the first codec OpenCV can write."""
     path = Path(path)
     if path.suffix != ".mp4":
         raise ValueError(f"a video must be written to a .mp4 file, got {str(path)!r}")
     if not frames:
         raise ValueError(f"no frames to write to {path}")
+    for frame in frames:
+        if frame.shape != frames[0].shape:
+            raise ValueError(f"video frames must share one shape, got {frame.shape} and {frames[0].shape}")
+    frames = [even(frame) for frame in frames]
     height, width = frames[0].shape[:2]
+    encoder = _h264_encoder()
     with atomic_path(path) as tmp:
-        encoded = tmp.with_name(tmp.name + ".mp4")  # the container follows the file name's extension
-        try:
-            codec, writer = _writer(encoded, width, height, fps)
-            for frame in frames:
-                if frame.shape != frames[0].shape:
-                    raise ValueError(f"video frames must share one shape, got {frame.shape} and {frames[0].shape}")
-                writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-            writer.release()
-            os.replace(encoded, tmp)
-        finally:
-            encoded.unlink(missing_ok=True)
-    return VideoFile(path, len(frames), width, height, codec, fps)
+        if encoder is not None:
+            codec, mime = "avc1", _write_h264(tmp, frames, fps, encoder)
+        else:
+            codec, mime = _write_opencv(tmp, frames, fps)
+    return VideoFile(path, len(frames), width, height, codec, fps, mime)
+
+
+def _write_h264(path: Path, frames: Sequence[np.ndarray], fps: int, encoder: str) -> str:
+    """Encode ``frames`` as H.264 yuv420p into the mp4 ``path`` (moov first); returns the stream's MIME type."""
+    import av
+
+    with av.open(str(path), "w", format="mp4", options={"movflags": "+faststart"}) as container:
+        stream = container.add_stream(encoder, rate=fps)
+        stream.height, stream.width = frames[0].shape[:2]
+        stream.pix_fmt = "yuv420p"
+        for frame in frames:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+        container.mux(stream.encode(None))
+        header = bytes(stream.codec_context.extradata or b"")
+    return h264_mime(header)
+
+
+def h264_mime(header: bytes) -> str:
+    """The RFC 6381 MIME type ``video/mp4; codecs="avc1.PPCCLL"`` of an H.264 stream from its header (an
+    ``avcC`` record or Annex B NAL units): profile, constraint flags and level of its sequence parameter set."""
+    if header[:1] == b"\x01" and len(header) >= 4:  # avcC: version 1, then profile, constraints, level
+        return f'video/mp4; codecs="avc1.{header[1:4].hex().upper()}"'
+    at = header.find(b"\x00\x00\x01")
+    while at >= 0:
+        nal = header[at + 3 : at + 7]
+        if len(nal) == 4 and nal[0] & 0x1F == 7:  # a sequence parameter set
+            return f'video/mp4; codecs="avc1.{nal[1:4].hex().upper()}"'
+        at = header.find(b"\x00\x00\x01", at + 3)
+    return "video/mp4"
+
+
+def _write_opencv(path: Path, frames: Sequence[np.ndarray], fps: int) -> tuple[str, str]:
+    """Encode ``frames`` into ``path`` with OpenCV's first usable codec; returns it and its MIME type."""
+    height, width = frames[0].shape[:2]
+    encoded = path.with_name(path.name + ".mp4")  # OpenCV's container follows the file name's extension
+    try:
+        codec, writer = _writer(encoded, width, height, fps)
+        for frame in frames:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        writer.release()
+        os.replace(encoded, path)
+    finally:
+        encoded.unlink(missing_ok=True)
+    return codec, MP4V_MIME if codec == "mp4v" else "video/mp4"
+
+
+@cache
+def _h264_encoder() -> str | None:
+    """The first of :data:`H264_ENCODERS` that PyAV can open (None: PyAV is not installed or has none)."""
+    try:
+        import av
+    except ImportError:
+        return None
+    for name in H264_ENCODERS:
+        if name in av.codecs_available:
+            try:
+                av.CodecContext.create(name, "w")
+            except (av.FFmpegError, ValueError):
+                continue
+            return name
+    return None
+
+
+def _open(path: Path, codec: str, width: int, height: int, fps: int) -> cv2.VideoWriter | None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), fps, (width, height))
+    return writer if writer.isOpened() else None
 
 
 def _writer(path: Path, width: int, height: int, fps: int) -> tuple[str, cv2.VideoWriter]:

@@ -53,11 +53,14 @@ class FigureBlock:
 
 @dataclass
 class VideoBlock:
-    """An mp4 in the run, shown by its poster PNG; both stay files beside the report (``reports.watch``)."""
+    """An mp4 in the run, shown by its poster PNG; both stay files beside the report (``reports.watch``).
+
+    ``mime`` is the MIME type (with its codecs) the page announces, so a browser that cannot play it says so."""
 
     path: Path
     poster: Path
     caption: str
+    mime: str = "video/mp4"
 
     @property
     def files(self) -> tuple[Path, Path]:

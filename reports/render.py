@@ -85,7 +85,8 @@ def to_html(report: Report) -> str:
 def _html_block(block: Block, report: Report) -> str:
     if isinstance(block, VideoBlock):
         src, poster = (html.escape(str(Path("..") / p.relative_to(report.run.root))) for p in block.files)
-        video = f"<video controls preload='none' poster='{poster}' src='{src}'></video>"
+        source = f"<source src='{src}' type='{html.escape(block.mime)}'>"
+        video = f"<video controls preload='none' poster='{poster}'>{source}<a href='{src}'>{src}</a></video>"
         return f"<figure>{video}<figcaption class='caption'>{html.escape(block.caption)}</figcaption></figure>"
     if isinstance(block, Heading):
         return f"<h{block.level}>{html.escape(block.text)}</h{block.level}>"

@@ -19,9 +19,17 @@ from reports.inputs import ReportInputError, _eval_results, _inside, reading
 
 CODEC_NOTE = {
     "avc1": "H.264",
-    "mp4v": "MPEG-4 Part 2 (the installed OpenCV has no H.264 encoder; browsers may not play it, VLC or mpv do)",
+    "mp4v": "MPEG-4 Part 2 (neither PyAV nor OpenCV had an H.264 encoder; browsers do not play it, VLC or mpv do)",
 }
-"""How each codec of ``dashboards.video.CODECS`` is named in the section."""
+"""How each codec a video can be written with (``dashboards.video.write_video``) is named in the section."""
+
+MIME = {"avc1": "video/mp4", "mp4v": 'video/mp4; codecs="mp4v.20.8"'}
+"""The MIME type of a listed video that does not record its own (written before videos recorded it)."""
+
+
+def mime(entry: dict[str, Any]) -> str:
+    """The MIME type a listed video's ``<source>`` announces: its recorded one, else its codec's."""
+    return str(entry.get("mime") or MIME.get(entry.get("codec", ""), "video/mp4"))
 
 
 def _command(run: RunDir, result: dict[str, Any]) -> str:
@@ -66,7 +74,7 @@ def watch_blocks(result_path: Path, entries: list[dict[str, Any]]) -> list[Headi
             outcome = "success" if e["success"] else "failure"
             matched = "" if e.get("matches_result", True) else " (replayed with another outcome than the result's)"
             caption = f"{task} episode {e['episode']} (seed {e['seed']}): {outcome} after {e['steps']} steps{matched}"
-            blocks.append(VideoBlock(e["video"], e["poster"], caption))
+            blocks.append(VideoBlock(e["video"], e["poster"], caption, mime(e)))
     return blocks
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+import dashboards.video as video_module
 from dashboards.video import COLUMNS, Shot, Tape, film, read_video, tape_of_events, write_video
 from eva_lab.eval.rollout import RolloutSettings, run_episodes
 from tests.stand_ins import VIEWS, SignAgent, StandInEnv
@@ -64,6 +65,44 @@ def test_a_written_video_decodes_to_its_frame_count_size_and_first_frame(tmp_pat
     error = np.abs(back[0].astype(int) - frames[0].astype(int))
     assert error.mean() < 6, error.mean()  # codec tolerance: lossy, but the same picture
     assert not list(tmp_path.glob(".*"))  # nothing but the video is left in the folder
+
+
+def test_a_video_is_h264_yuv420p_with_its_index_first_where_an_encoder_is_installed(tmp_path):
+    av = pytest.importorskip("av", reason="PyAV (the H.264 encoder) is not installed")
+    if video_module._h264_encoder() is None:
+        pytest.skip(f"PyAV {av.__version__}'s FFmpeg has none of {video_module.H264_ENCODERS}")
+    frames = [frame[:-1, :-3] for frame in film(tape(), fake_decoder, size=32)]  # odd height and width
+    video = write_video(tmp_path / "episode.mp4", frames)
+    assert video.codec == "avc1" and (video.height, video.width) == (frames[0].shape[0] + 1, frames[0].shape[1] + 1)
+    with av.open(str(video.path)) as container:
+        stream = container.streams.video[0]
+        assert (stream.codec_context.name, stream.codec_context.pix_fmt) == ("h264", "yuv420p")
+        decoded = [frame.to_ndarray(format="rgb24") for frame in container.decode(stream)]
+        profile = bytes(stream.codec_context.extradata)[1:4].hex().upper()
+    assert len(decoded) == len(frames) and decoded[0].shape == (video.height, video.width, 3)
+    error = np.abs(decoded[0][:-1, :-1].astype(int) - frames[0].astype(int))
+    assert error.mean() < 6, error.mean()
+    assert video.mime == f'video/mp4; codecs="avc1.{profile}"'
+    data = video.path.read_bytes()
+    assert data.index(b"moov") < data.index(b"mdat")  # +faststart: a browser starts playing before the end
+
+
+def test_without_an_h264_encoder_the_video_falls_back_to_opencv(tmp_path, monkeypatch):
+    monkeypatch.setattr(video_module, "_h264_encoder", lambda: None)
+    frames = film(tape(), fake_decoder, size=32)
+    video = write_video(tmp_path / "episode.mp4", frames)
+    back = read_video(video.path)
+    assert len(back) == len(frames) and video.codec in video_module.CODECS
+    assert video.mime == (video_module.MP4V_MIME if video.codec == "mp4v" else "video/mp4")
+    assert np.abs(back[0].astype(int) - frames[0].astype(int)).mean() < 6
+    assert not list(tmp_path.glob(".*"))
+
+
+def test_the_h264_mime_type_reads_profile_and_level_from_either_header_form():
+    sps = bytes.fromhex("6764001FACD9")
+    assert video_module.h264_mime(b"\x00\x00\x00\x01" + sps) == 'video/mp4; codecs="avc1.64001F"'
+    assert video_module.h264_mime(bytes.fromhex("0142C01EFFE1")) == 'video/mp4; codecs="avc1.42C01E"'
+    assert video_module.h264_mime(b"") == "video/mp4"
 
 
 def test_each_frame_shows_the_real_frame_h_steps_after_its_decision_once_the_episode_reached_it():
@@ -226,9 +265,11 @@ def test_a_stand_in_decision_films_without_features_or_imagination():
 
 # -- the report's Watch section -------------------------------------------------------------------
 def test_the_report_watches_failures_first_with_links_that_resolve_inside_the_run(stand_in_eval):
+    import html
     import re
 
     from reports.build import write_report
+    from reports.watch import mime
 
     run, evaluate_with = stand_in_eval
     filmed = evaluate_with(videos=3)
@@ -238,7 +279,12 @@ def test_the_report_watches_failures_first_with_links_that_resolve_inside_the_ru
     markdown, page = written.markdown.read_text(), written.html.read_text()
     watch = markdown[markdown.index("## Watch") :]
     links = re.findall(r"\[!\[[^\]]*\]\(([^)]+\.png)\)\]\(([^)]+\.mp4)\)", watch)
-    videos = re.findall(r"<video [^>]*poster='([^']+)' src='([^']+)'", page)
+    videos = re.findall(r"<video [^>]*poster='([^']+)'><source src='([^']+)' type='([^']+)'>", page)
+    types = {html.unescape(kind) for _, _, kind in videos}
+    assert types == {mime(e) for e in listed(filmed.videos)} and all(t.startswith("video/mp4") for t in types)
+    if video_module._h264_encoder() is not None:
+        assert all(t.startswith('video/mp4; codecs="avc1.') for t in types)
+    videos = [(poster, video) for poster, video, _ in videos]
     assert len(links) == len(videos) == 3
     for poster, video in [*links, *videos]:
         for link in (poster, video):
