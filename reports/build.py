@@ -21,10 +21,12 @@ with the command that makes it -- never filled in.
 Each section is a module ``reports.<name>`` that appends its blocks (``reports.blocks``) to the
 :class:`Report`; :data:`SECTIONS` lists them in the report's order: success, invariance, fidelity,
 dream, linear, ablation, heatmap, robustness, drift, verify, exposure, onpolicy, replicate, causal,
-watch. The report reads only the run's own files, each checked before it is read
-(``reports.inputs``): a file that is not what it should be -- not JSON, another kind of result, a
-field missing, a figure named outside ``probes/`` or not a PNG -- stops the report with one line
-naming the file and the command that remakes it, instead of a traceback or a silently wrong table.
+watch, and last the run's other stored probe results (``reports.stored``: each result of other
+settings, with the settings that differ from the one shown). The report reads only the run's own
+files, each checked before it is read (``reports.inputs``): a file that is not what it should be --
+not JSON, another kind of result, a field missing, a figure named outside ``probes/`` or not a PNG
+-- stops the report with one line naming the file and the command that remakes it, instead of a
+traceback or a silently wrong table.
 
 The blocks are rendered twice (``reports.render``): as Markdown (figures linked relative to
 ``report/``) and as a self-contained HTML page (figures embedded as base64 PNG, no external
@@ -58,6 +60,7 @@ from reports.onpolicy import onpolicy_section
 from reports.render import to_html, to_markdown
 from reports.replicate import replicate_section
 from reports.robustness import robustness_section
+from reports.stored import stored_section
 from reports.success import success_section
 from reports.verify import verify_section
 from reports.watch import watch_section
@@ -80,6 +83,7 @@ SECTIONS: tuple[Callable[[Report], None], ...] = (
     replicate_section,
     causal_sections,
     watch_section,
+    stored_section,
 )
 """The report's sections in order, each appending its blocks to the report."""
 

@@ -338,3 +338,45 @@ def test_a_moved_result_takes_the_figures_it_names_at_any_depth(tmp_path):
     assert calls == [5, 2] and json.loads(run.probe_result("verify").read_text())["figures"] == {
         "consequence": "verify_consequence.png"
     }
+
+
+# -- the report lists the run's other stored results ----------------------------------------------------------------
+
+
+def _stored_result(run: RunDir, name: str, probe: str, settings: dict, **fields) -> None:
+    record = {"format": FORMAT, "probe": probe, "request": {"settings": settings, "inputs": {}}, **fields}
+    (run.probes / name).write_text(json.dumps(record))
+
+
+def test_the_report_lists_every_other_stored_result_with_the_settings_that_differ(tmp_path):
+    from reports.blocks import Report, TableBlock
+    from reports.build import SECTIONS
+    from reports.stored import stored_section
+
+    run = _run(tmp_path)
+    report = Report(run)
+    stored_section(report)
+    assert report.blocks == []  # nothing stored: no section
+    run.probes.mkdir()
+    _stored_result(run, "linear.json", "linear", {"frames": 2, "seed": 0})
+    made = {"created": "2026-01-01T00:00:00+00:00", "commit": "0123456789abcdef"}
+    _stored_result(run, "linear-0123456789.json", "linear", {"frames": 5, "seed": 0}, provenance=made)
+    _stored_result(run, "dream-abcdef0123.json", "dream", {"chains": 3}, complete=False)
+    (run.probes / "fidelity-0000000000.json").write_text("not json")
+    (run.probes / "linear.json.replaced-20260101T000000Z").write_text("{}")  # superseded: not listed
+    (run.probes / "linear-notakey.json").write_text("{}")  # no request's file
+    stored_section(report)
+    (table,) = (block for block in report.blocks if isinstance(block, TableBlock))
+    assert table.rows == [
+        ["dream", "probes/dream-abcdef0123.json", "partial", "unknown at unknown", "chains=3 (the report shows none)"],
+        ["fidelity", "probes/fidelity-0000000000.json", "not a probe result", "", ""],
+        [
+            "linear",
+            "probes/linear-0123456789.json",
+            "complete",
+            f"{made['created']} at 0123456789ab",
+            "frames=5 (report: 2)",
+        ],
+    ]
+    assert table.reading.startswith("3 stored result(s) of 3 probe(s) (dream, fidelity, linear)")
+    assert "1 file(s) named like a result hold none" in table.reading and stored_section in SECTIONS
