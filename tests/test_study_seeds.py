@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from eva_lab.config import preset
-from eva_lab.eval.evaluate import FORMAT
+from eva_lab.eval.results import FORMAT
 from eva_lab.stats import holm
 from probes.ablate import EvalSettings, table_specs
 from probes.study_plan import StudySettings, choose_training, outline
@@ -192,6 +192,9 @@ def test_a_study_of_two_seeds_trains_each_variant_again_and_pools_it_with_its_se
     headline = branches["comparisons"]["Stage 2 (no refiner) vs Stage 3"]["seeds"]
     assert headline[0]["a"]["file"].endswith("stage3_refined_s3_k8_t8_e2.json")  # seed 0's Stage 3, then seed 1's
     assert "stage3-seed-1" in headline[1]["a"]["file"] and headline[0]["b"]["file"] == headline[1]["b"]["file"]
+    report = result.report.read_text()
+    assert "Stage 3 input-branch ablation across 2 training seeds" in report
+    assert "stands in for stage2-seed-1" in report and "w/o imagined future vs Stage 3: " in report
     record = json.loads((run / "probes" / "study.json").read_text())
     assert record["settings"]["seeds"] == 2 and len(record["training"]["variants"]) == 8
     assert {u["seed"] for u in record["plan"] if "seed" in u} == {1} and len(result.units) == 19
