@@ -175,6 +175,9 @@ def test_patching_every_hook_of_the_sweep_restores_all_of_each_difference(eva):
                 assert not torch.equal(clean_a[output], clean_b[output]), (kind, output)
                 np.testing.assert_allclose(restored_fraction(patched[output], clean_a[output], clean_b[output]), 1.0)
                 assert torch.equal(patched[output], clean_a[output]), (kind, output)
+            refiner = {n: v for n, v in cache_a.items() if n.startswith("refiner.")}
+            only_refiner = run_with_patches(eva, run_b, refiner)["refined"]  # the refined chunk is the refiner's
+            np.testing.assert_allclose(restored_fraction(only_refiner, clean_a["refined"], clean_b["refined"]), 1.0)
 
 
 def test_pairs_are_checked_and_put_in_order():
