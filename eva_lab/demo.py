@@ -285,7 +285,7 @@ def _rate_cell(rate: SuccessRate) -> str:
 
 def _largest_pair(rundir: RunDir) -> tuple[Path, Path] | None:
     """(proposal, refined) results of ``stage3`` with the same settings but the mode, the most episodes first."""
-    from eva_lab.eval.evaluate import stored_results
+    from eva_lab.eval.results import stored_results
 
     results = stored_results(rundir)
     pairs = [

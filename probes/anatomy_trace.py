@@ -179,7 +179,7 @@ def _stored_default(run: RunDir, name: str, steps: int, split: str, max_steps: i
     Among the clean, one-round, own-world-model results of ``split`` (and ``max_steps`` when given),
     the one with the most episodes (then by name).
     """
-    from eva_lab.eval.evaluate import stored_results
+    from eva_lab.eval.results import stored_results
 
     found = []
     for path, data in stored_results(run):

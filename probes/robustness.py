@@ -35,15 +35,9 @@ from tqdm.auto import tqdm
 from eva_lab.config import EvaConfig
 from eva_lab.envs.perturb import CATEGORIES, LEVELS, Perturbation, describe
 from eva_lab.eval.compare import compare
-from eva_lab.eval.evaluate import (
-    EvalPlan,
-    EvalRequest,
-    EvalResult,
-    check_request,
-    execute_plan,
-    plan_evaluation,
-    stored_results,
-)
+from eva_lab.eval.evaluate import EvalPlan, check_request, execute_plan, plan_evaluation
+from eva_lab.eval.request import EvalRequest
+from eva_lab.eval.results import EvalResult, stored_results
 from eva_lab.model.checkpoint import require_checkpoint
 from eva_lab.run import RunDir
 from eva_lab.validate import choice, device, optional_positive_int

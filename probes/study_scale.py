@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from eva_lab.config import EvaConfig
-from eva_lab.eval.evaluate import EvalRequest, check_request, result_name, stored_results
+from eva_lab.eval.evaluate import check_request
+from eva_lab.eval.request import EvalRequest
+from eva_lab.eval.results import result_name, stored_results
 from eva_lab.run import RunDir, read_json
 from probes.ablate import EvalSettings
 

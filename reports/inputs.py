@@ -13,7 +13,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from eva_lab.eval.evaluate import stored_results
+from eva_lab.eval.results import stored_results
 from eva_lab.run import RunDir, read_json
 from eva_lab.validate import path_component
 from probes.common import FORMAT as PROBE_FORMAT
@@ -96,7 +96,7 @@ def probe_figure(run: RunDir, data: dict[str, Any], probe: str) -> Path:
 
 
 def _eval_results(run: RunDir) -> list[tuple[Path, dict[str, Any]]]:
-    """Every result in ``eval/``, each checked (:func:`eva_lab.eval.evaluate.stored_results`, strict)."""
+    """Every result in ``eval/``, each checked (:func:`eva_lab.eval.results.stored_results`, strict)."""
     return stored_results(run, strict=True)
 
 

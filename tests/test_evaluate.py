@@ -216,7 +216,7 @@ def test_evaluate_refuses_bad_requests(tiny_run, tmp_path):
 
 
 def write_eval(path, outcomes):
-    from eva_lab.eval.evaluate import FORMAT
+    from eva_lab.eval.results import FORMAT
 
     episodes = [{"task": task, "seed": seed, "success": bool(ok)} for task, seed, ok in outcomes]
     settings = {"format": FORMAT, "checkpoint": "stage3", "mode": path.stem, "steps": 5, "execute": 8, "rounds": 1}
@@ -453,7 +453,7 @@ def test_a_failed_eval_leaves_no_result_file_and_keeps_its_finished_episodes(tin
 
 
 def test_eval_request_checks_device_names_and_limits_before_any_work():
-    from eva_lab.eval.evaluate import MAX_EPISODES_PER_TASK, EvalRequest, checkpoint_name
+    from eva_lab.eval.request import MAX_EPISODES_PER_TASK, EvalRequest, checkpoint_name
 
     with pytest.raises(ValueError, match="device must be a torch device .*, got 'bogus'"):
         EvalRequest(device="bogus")

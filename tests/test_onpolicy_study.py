@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from eva_lab.eval.evaluate import FORMAT
+from eva_lab.eval.results import FORMAT
 from eva_lab.run import RunDir, atomic_write_json
 from eva_lab.stats import SuccessRate
 from probes import exposure_states as XS

@@ -14,7 +14,7 @@ from safetensors.torch import load_file
 from test_resume import _assert_same_checkpoint, _config, _kill_at, _train
 from test_train import dynamics_episodes, make_run
 
-from eva_lab.eval.evaluate import FORMAT
+from eva_lab.eval.results import FORMAT
 from eva_lab.eval.seeds import compare_seeds
 from eva_lab.run import RunDir
 from eva_lab.stats import hierarchical_bootstrap, required_starts, variance_decomposition

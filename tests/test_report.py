@@ -63,7 +63,7 @@ def test_write_report_returns_the_files_it_wrote_and_prints_nothing(tiny_run, tm
 
 
 def test_success_pair_pairs_only_evaluations_of_the_same_split(tmp_path):
-    from eva_lab.eval.evaluate import FORMAT
+    from eva_lab.eval.results import FORMAT
     from reports.success import success_pair
 
     run = RunDir(tmp_path / "run")

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from eva_lab.eval.evaluate import RESULT_SETTINGS, load_result
+from eva_lab.eval.results import RESULT_SETTINGS, load_result
 from eva_lab.stats import PairedComparison, paired_comparison
 
 SIDE_SETTINGS = RESULT_SETTINGS

@@ -15,8 +15,9 @@ import shutil
 from pathlib import Path
 
 from eva_lab.eval.compare import compare
-from eva_lab.eval.evaluate import FORMAT as EVAL_FORMAT
-from eva_lab.eval.evaluate import EvalRequest, result_name
+from eva_lab.eval.request import EvalRequest
+from eva_lab.eval.results import FORMAT as EVAL_FORMAT
+from eva_lab.eval.results import result_name
 from eva_lab.model.checkpoint import remove_checkpoint
 from eva_lab.run import RunDir
 from probes.common import FORMAT as PROBE_FORMAT
