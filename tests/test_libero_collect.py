@@ -147,3 +147,26 @@ def test_a_libero_episode_video_is_one_file_in_its_evaluation_folder(tmp_path):
     video = run.eval_video("stage3_refined_s3_k8_e2.json", SOUP, 1)
     assert video.parent == run.eval_videos("stage3_refined_s3_k8_e2.json")
     assert video.name == "libero-libero_object-pick_up_the_alphabet_soup_and_place_it_in_the_basket_1.mp4"
+
+
+@pytest.mark.parametrize("quick", [False, True])
+def test_the_libero_demo_collects_from_its_own_starts_with_seven_d_actions(quick, tmp_path, monkeypatch):
+    import eva_lab.demo as demo_module
+    from eva_lab.demo_libero import libero_scale
+    from eva_lab.run import RunDir
+
+    calls: list[tuple[str, list[str]]] = []
+    monkeypatch.setattr(demo_module, "run_command", lambda command, args: calls.append((command, list(args))) or 0)
+    monkeypatch.setattr(demo_module, "_success_table", lambda run, console: None)
+    run = RunDir(tmp_path / "run")
+    assert demo_module.demo(run=run.root, quick=quick, workers=1, suite="libero-object") == 0
+    scale = libero_scale("libero-object", quick)
+    (_, train), (_, heldout) = calls[:2]
+    sets = ((train, "seed", "episodes_per_task"), (heldout, "heldout_seed", "heldout_episodes_per_task"))
+    for args, seed, episodes in sets:
+        assert args[args.index("--suite") + 1] == "libero-object" and args[args.index("--seed") + 1] == str(scale[seed])
+        assert args[args.index("--episodes-per-task") + 1] == str(scale[episodes])
+        assert args[args.index("--tasks") + 1 :][: len(scale["tasks"])] == list(scale["tasks"])
+    evaluated = [args[args.index("--episodes-per-task") + 1] for command, args in calls if command == "eval"]
+    assert evaluated == [str(scale["eval_episodes_per_task"])] * 2
+    assert run.config().action.dim == 7 and run.config().name == scale["preset"]
