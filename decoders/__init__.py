@@ -5,17 +5,10 @@ One decoder per vision encoder, resolution and views, cached and shared by every
 """
 
 from decoders.cache import DecoderChoice, DecoderKey, find_decoder
+from decoders.measure import HOLDOUT_EVERY
 from decoders.model import FeatureDecoder, images_to_tensor, reconstruction_loss, ssim, tensor_to_images
-from decoders.train import (
-    HOLDOUT_EVERY,
-    CacheUnavailable,
-    DecoderTraining,
-    LoadedDecoder,
-    load_decoder,
-    open_decoder,
-    train_cached_decoder,
-    train_decoder,
-)
+from decoders.sessions import CacheUnavailable, train_cached_decoder
+from decoders.train import DecoderTraining, LoadedDecoder, load_decoder, open_decoder, train_decoder
 
 __all__ = [
     "HOLDOUT_EVERY",

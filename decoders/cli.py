@@ -7,13 +7,8 @@ from pathlib import Path
 
 from decoders.cache import DecoderKey, shortfall
 from decoders.frames import FrameSettings
-from decoders.train import (
-    DEFAULT_FRAMES,
-    CacheUnavailable,
-    DecoderTraining,
-    train_cached_decoder,
-    train_decoder,
-)
+from decoders.sessions import DEFAULT_FRAMES, CacheUnavailable, train_cached_decoder
+from decoders.train import DecoderTraining, train_decoder
 from eva_lab.envs.base import VIEWS
 
 OWN_STEPS = 1500

@@ -22,9 +22,11 @@ from typing import Any
 import torch
 
 from decoders.cache import CacheEntry, DecoderKey
+from decoders.fit import FitPlan, fit
 from decoders.frames import FrameSettings, load_frame_set
+from decoders.measure import evaluate_decoder
 from decoders.model import DEFAULT_DEPTH, FeatureDecoder, check_depth
-from decoders.train import FitPlan, evaluate_decoder, fit, render_frames, resolve_target, usable_cache
+from decoders.sessions import render_frames, resolve_target, usable_cache
 from eva_lab.model.checkpoint import count_parameters
 from eva_lab.provenance import git_commit, hardware
 from eva_lab.run import atomic_path, atomic_write_json, read_json

@@ -16,7 +16,8 @@ import torch
 from decoders import DecoderTraining, FeatureDecoder, load_decoder, reconstruction_loss, ssim, train_decoder
 from decoders import cli as decoder_cli
 from decoders.cache import CACHE_ENV
-from decoders.train import load_frames, lr_factor
+from decoders.fit import lr_factor
+from decoders.measure import load_frames
 from eva_lab.model.checkpoint import read_sidecar, sidecar_path
 from eva_lab.run import RunDir
 from tests.fixtures_tiny_run import DECODER_STEPS, private_copy

@@ -23,6 +23,7 @@ import torch  # noqa: E402
 
 from decoders import DecoderKey, FeatureDecoder, find_decoder, open_decoder, train_cached_decoder  # noqa: E402
 from decoders import cli as decoder_cli  # noqa: E402
+from decoders import sessions as decoder_sessions  # noqa: E402
 from decoders import train as decoder_train  # noqa: E402
 from decoders.cache import (  # noqa: E402
     CACHE_ENV,
@@ -33,6 +34,7 @@ from decoders.cache import (  # noqa: E402
     record_decoder,
     shortfall,
 )
+from decoders.fit import FitPlan, fit  # noqa: E402
 from decoders.frames import (  # noqa: E402
     DECODER_EVAL_SEED_OFFSET,
     DECODER_SEED_OFFSET,
@@ -40,8 +42,8 @@ from decoders.frames import (  # noqa: E402
     FrameSettings,
     decoder_seed,
 )
+from decoders.measure import evaluate_decoder  # noqa: E402
 from decoders.model import ARCHITECTURE  # noqa: E402
-from decoders.train import FitPlan, evaluate_decoder, fit  # noqa: E402
 from eva_lab.config import VisionConfig, preset  # noqa: E402
 from eva_lab.envs.base import HELDOUT_SEED_OFFSET, ONPOLICY_SEED_OFFSET  # noqa: E402
 from eva_lab.model.checkpoint import (  # noqa: E402
@@ -135,7 +137,7 @@ def test_a_cached_decoder_below_the_target_is_named_and_trained_on_when_missing_
     def train_session(entry, target, request, existing, *rest):
         trained_on.append(existing.metadata["steps"])
 
-    monkeypatch.setattr(decoder_train, "_train_session", train_session)
+    monkeypatch.setattr(decoder_sessions, "_train_session", train_session)
     small = {**TRAIN, "width": 8}
     train_cached_decoder(key=key, cache_dir=root, minutes=1.0, if_missing=True, **small)
     assert trained_on == [1], "--if-missing trains on a decoder below the target (from its weights)"
@@ -297,12 +299,13 @@ def test_the_cached_decoder_is_reused_then_extended_with_more_steps_and_frames(t
 
 
 def test_an_interrupted_cached_training_resumes_where_it_was_saved(trained_cache, tiny_run, tmp_path, monkeypatch):
-    import decoders.train as train_module
+    import decoders.fit as fit_module
+    import decoders.sessions as sessions_module
 
     run = private_copy(tiny_run, tmp_path / "run")
     monkeypatch.setenv(CACHE_ENV, str(frames_only(trained_cache, tmp_path / "cache")))
-    monkeypatch.setattr(train_module, "SAVE_EVERY_S", 0.0)  # save after every step
-    real_loss, calls = train_module.reconstruction_loss, []
+    monkeypatch.setattr(fit_module, "SAVE_EVERY_S", 0.0)  # save after every step
+    real_loss, calls = fit_module.reconstruction_loss, []
 
     def interrupted(*args, **kwargs):
         calls.append(1)
@@ -310,14 +313,14 @@ def test_an_interrupted_cached_training_resumes_where_it_was_saved(trained_cache
             raise KeyboardInterrupt
         return real_loss(*args, **kwargs)
 
-    monkeypatch.setattr(train_module, "reconstruction_loss", interrupted)
-    real_render = train_module.render_frames
+    monkeypatch.setattr(fit_module, "reconstruction_loss", interrupted)
+    real_render = sessions_module.render_frames
 
     def slow_render(*args, **kwargs):
         time.sleep(0.5)
         return real_render(*args, **kwargs)
 
-    monkeypatch.setattr(train_module, "render_frames", slow_render)
+    monkeypatch.setattr(sessions_module, "render_frames", slow_render)
     with pytest.raises(KeyboardInterrupt):
         train_cached_decoder(run, steps=6, frames=4, **TRAIN)
     entry = CacheEntry(cache_root(), tiny_key())
@@ -325,7 +328,7 @@ def test_an_interrupted_cached_training_resumes_where_it_was_saved(trained_cache
     with pytest.raises(ValueError, match=r"holds an unfinished training asked with .*; rerun it with the same flags"):
         train_cached_decoder(run, steps=7, frames=4, **TRAIN)
 
-    monkeypatch.setattr(train_module, "reconstruction_loss", real_loss)
+    monkeypatch.setattr(fit_module, "reconstruction_loss", real_loss)
     resumed = train_cached_decoder(run, steps=6, frames=4, **TRAIN)
     assert resumed.trained and resumed.metadata["steps"] == 6 and resumed.metadata["sessions"][0]["steps"] == 6
     assert resumed.metadata["render_seconds"] >= 1.0, "both calls' rendering counted"
@@ -335,7 +338,7 @@ def test_an_interrupted_cached_training_resumes_where_it_was_saved(trained_cache
 def test_a_below_target_decoder_is_continued_for_a_training_budget_that_excludes_rendering(
     trained_cache, tmp_path, monkeypatch
 ):
-    import decoders.train as train_module
+    import decoders.sessions as sessions_module
 
     root = Path(shutil.copytree(trained_cache[0], tmp_path / "cache"))
     run = private_copy(trained_cache[1], tmp_path / "run")
@@ -343,7 +346,7 @@ def test_a_below_target_decoder_is_continued_for_a_training_budget_that_excludes
     before = read_sidecar(entry.decoder)["metadata"]
     assert shortfall(before) is not None and before["steps"] == 3, "3 steps leave the decoder below its target"
     weights_before, _ = load_state_dict(entry.decoder)
-    real_render, real_fit, started_from = train_module.render_frames, train_module.fit, []
+    real_render, real_fit, started_from = sessions_module.render_frames, sessions_module.fit, []
 
     def slow_render(*args, **kwargs):
         time.sleep(1.5)  # a render as long as the training budget: the budget must not shrink by it
@@ -353,8 +356,8 @@ def test_a_below_target_decoder_is_continued_for_a_training_budget_that_excludes
         started_from.append({k: v.clone() for k, v in decoder.state_dict().items()})
         return real_fit(decoder, *args, **kwargs)
 
-    monkeypatch.setattr(train_module, "render_frames", slow_render)
-    monkeypatch.setattr(train_module, "fit", fit)
+    monkeypatch.setattr(sessions_module, "render_frames", slow_render)
+    monkeypatch.setattr(sessions_module, "fit", fit)
     budget = 1.5 / 60
     continued = train_cached_decoder(run, cache_dir=root, minutes=budget, if_missing=True, frames=8, **TRAIN)
     after = read_sidecar(entry.decoder)["metadata"]
@@ -365,7 +368,7 @@ def test_a_below_target_decoder_is_continued_for_a_training_budget_that_excludes
     assert after["seconds"] == pytest.approx(before["seconds"] + session["seconds"])
     assert after["render_seconds"] == pytest.approx(before["render_seconds"] + session["render_seconds"])
 
-    monkeypatch.setattr(train_module, "shortfall", lambda metadata: None)  # as if it had reached the target
+    monkeypatch.setattr(sessions_module, "shortfall", lambda metadata: None)  # as if it had reached the target
     stamp = entry.decoder.stat().st_mtime_ns
     reused = train_cached_decoder(run, cache_dir=root, minutes=budget, if_missing=True, frames=8, **TRAIN)
     assert not reused.trained and entry.decoder.stat().st_mtime_ns == stamp and len(started_from) == 1
