@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import io
+import logging
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -34,6 +35,8 @@ from eva_lab.validate import non_negative_int, optional_positive_int
 CAMERAS = {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"}
 EEF_SITE = "gripper0_grip_site"
 """robosuite's end-effector site (between the fingertips)."""
+ROBOSUITE_LOGGER = "robosuite_logs"
+"""The logger robosuite writes its console messages to."""
 COLLISION_GROUP = 0
 """robosuite puts collision geoms in group 0 and visual geoms in group 1."""
 
@@ -54,8 +57,18 @@ HAND_MOVE_STEPS = 60
 """Most settle steps spent moving the hand to an offset start."""
 
 
+def _without_macro_notices(record: logging.LogRecord) -> bool:
+    """False for robosuite's import-time advice to write a private macro file (it has no bearing here)."""
+    return "macro file" not in str(record.msg) and "setup_macros" not in str(record.msg)
+
+
 def _libero() -> tuple[Any, Any, Any]:
-    """LIBERO's ``benchmark``, ``get_libero_path`` and ``ControlEnv``, or a clear ImportError."""
+    """LIBERO's ``benchmark``, ``get_libero_path`` and ``ControlEnv``, or a clear ImportError.
+
+    robosuite's three lines about a private macro file are dropped, so a command's error stays one line."""
+    robosuite_log = logging.getLogger(ROBOSUITE_LOGGER)
+    if _without_macro_notices not in robosuite_log.filters:
+        robosuite_log.addFilter(_without_macro_notices)
     try:
         with contextlib.redirect_stdout(io.StringIO()):
             from libero.libero import benchmark, get_libero_path

@@ -77,9 +77,9 @@ CASES = [
         call=lambda p: make_env("libero:libero_object/0", perturbation="language:2"),
     ),
     Case(
-        "perturb-robot-for-libero",
-        names=("'robot'", "LiberoEnv", "camera"),
-        call=lambda p: make_env("libero:libero_object/0", perturbation="robot"),
+        "perturb-layout-for-libero",
+        names=("'layout'", "LiberoEnv", "robot"),
+        call=lambda p: make_env("libero:libero_object/0", perturbation="layout"),
     ),
     Case(
         "perturb-wraps-a-non-env",
