@@ -244,7 +244,7 @@ def demo(
             ~/.cache/eva-lab/decoders): the full demo reuses the decoder cached there, or trains it there first.
         suite: libero-object runs the pipeline on LIBERO-Object (`make setup-libero`) at the scale of
             eva_lab/demo_libero.py: tasks 0-2, 10 demonstrations and 10 evaluation episodes per task, the small
-            model, estimated at 40-50 min on a 2-core Intel Xeon (--quick: task 0, 2 demonstrations, the tiny model).
+            model, estimated at 40-60 min on a 2-core Intel Xeon (--quick: task 0, 2 demonstrations, the tiny model).
     """
     scale, config = QUICK if quick else FULL, None
     if suite:

@@ -53,12 +53,12 @@ FULL: dict[str, Any] = {
     "probes": (("invariance",), ("heatmap",), ("fidelity", "--max-frames", "128")),
     "eval_videos": 1,
 }
-"""The ``DemoScale`` fields of ``eva-lab demo --suite libero-object``, estimated at 40-50 min on a 2-core
-Intel Xeon (the Meta-World demo's 26 min there, with the same training, plus what LIBERO adds): a LIBERO
-step costs 4.3 times a Meta-World one (0.156 against 0.036 CPU-s with both 128 px views, measured by
-``collect.json`` on a loaded 2-core AMD EPYC), building a task about 18 s; the demo steps 4800 collected
-and at most 16800 evaluated LIBERO steps, and trains its own decoder (the cached decoders learn
-Meta-World's scenes)."""
+"""The ``DemoScale`` fields of ``eva-lab demo --suite libero-object``, estimated (not measured) at 40-60 min
+on a 2-core Intel Xeon: the Meta-World demo's training (the same steps; 26 min there for that whole demo)
+plus LIBERO's simulation. A LIBERO step costs 4.3 times a Meta-World one (0.156 against 0.036 CPU-s
+with both 128 px views, ``collect.json`` on a loaded 2-core AMD EPYC) and building a task about 18 s;
+the demo steps 4800 collected and at most 16800 evaluated LIBERO steps, and trains its own decoder
+(the cached decoders learn Meta-World's scenes). Its ``--quick`` run took 15 min on that loaded EPYC."""
 
 QUICK: dict[str, Any] = {
     **FULL,
