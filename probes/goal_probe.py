@@ -9,10 +9,11 @@ scored by episode-level cross-validation: every episode's frames are predicted b
 principal components, ridge penalty and weights saw none of that episode, and R^2 and RMSE get
 percentile intervals over resampled episodes. A random-feature floor marks R^2 ~ 0.
 
-Conditions re-render the run's stored MuJoCo states (the same scenes, frame for frame) at another
-resolution, optionally with the goal's site drawn larger (``model.site_size``: a site has no
-physics, so only the picture changes), and encode them with the same frozen encoder;
-``cache`` reads the run's own feature cache. ``python -m probes.goal_probe --help``.
+Conditions re-render the run's stored MuJoCo states (the same scenes, frame for frame) at a
+resolution, optionally with the goal's site hidden or drawn larger (``model.site_size``: a site has
+no physics, so only the picture changes), and encode them with the same frozen encoder; at the
+collected resolution the frames equal the stored ones (the result says by how much they differ),
+so their features are the feature cache's. ``python -m probes.goal_probe --help``.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ import numpy as np
 import torch
 
 from eva_lab.data.demos import DemoFile
-from eva_lab.encoders.cache import FeatureCache
 from eva_lab.encoders.registry import vision_encoder
 from eva_lab.encoders.vision import encode_views
 from eva_lab.envs import make_env
@@ -53,24 +53,21 @@ ENCODER = "efficientnet-lite0"
 
 @dataclass(frozen=True)
 class Condition:
-    """How the frames are made: the run's feature cache, or the stored states re-rendered at ``resolution``
-    with the goal site's radius times ``goal_scale``."""
+    """How the frames are made: the stored states re-rendered at ``resolution`` with the goal site's radius
+    times ``goal_scale`` (0: hidden)."""
 
     name: str
     resolution: int
     goal_scale: float = 1.0
-    cached: bool = False
 
 
 def parse_condition(text: str) -> Condition:
-    """``cache``, ``R`` (re-rendered at R px) or ``RxS`` (R px, goal site radius times S; S = 0 hides it)."""
-    if text == "cache":
-        return Condition("cache", 0, 1.0, True)
+    """``R`` (re-rendered at R px) or ``RxS`` (R px, goal site radius times S; S = 0 hides it)."""
     size, times, scale = text.partition("x")
     try:
         resolution, goal_scale = int(size), float(scale) if times else 1.0
     except ValueError:
-        raise ValueError(f"condition {text!r} is not 'cache', R or RxS (e.g. 224 or 128x3)") from None
+        raise ValueError(f"condition {text!r} is not R or RxS (e.g. 224 or 128x3)") from None
     if not (16 <= resolution <= 1024 and 0 <= goal_scale <= 20):
         raise ValueError(f"condition {text!r}: expected 16 <= R <= 1024 px and 0 <= S <= 20 (0 hides the goal)")
     return Condition(text, resolution, goal_scale)
@@ -130,8 +127,7 @@ def task_frames(run: RunDir, task: str, condition: Condition, stride: int, encod
     pixels: dict[str, list[int]] = {view: [] for view in VIEWS}
     difference = None
     as_stored = condition.goal_scale == 1.0 and condition.resolution == _stored_resolution(run)
-    cache = FeatureCache.open(run.root, ENCODER, _stored_resolution(run), "minilm") if condition.cached else None
-    env = make_env(task, resolution=condition.resolution or 128)
+    env = make_env(task, resolution=condition.resolution)
     size = env.model.site_size[env.model.site(GOAL_SITE).id].copy() if task in GOAL_TASKS else None
     try:
         with DemoFile(run.demos) as demos:
@@ -144,19 +140,15 @@ def task_frames(run: RunDir, task: str, condition: Condition, stride: int, encod
                 env.reset(demo.seed)
                 if condition.goal_scale != 1.0:
                     _draw_goal(env, size, condition.goal_scale)
-                if cache is not None:
-                    features = torch.from_numpy(np.asarray(cache.vision(key))[steps]).float()
-                    observations.append(_states_only(env, demo.states[steps]))
-                else:
-                    images, obs = _rendered_episode(env, demo.states[steps], condition.resolution)
-                    features = encode_views(encoder, images, VIEWS)
-                    observations.append(obs)
-                    picture = images["agentview"][0] if picture is None else picture
-                    if as_stored:
-                        difference = max(difference or 0, _difference(demos, key, images, stride))
-                    if task in GOAL_TASKS:
-                        for view, count in goal_pixels(env, demo.states[0], condition.resolution).items():
-                            pixels[view].append(count)
+                images, obs = _rendered_episode(env, demo.states[steps], condition.resolution)
+                features = encode_views(encoder, images, VIEWS)
+                observations.append(obs)
+                picture = images["agentview"][0] if picture is None else picture
+                if as_stored:
+                    difference = max(difference or 0, _difference(demos, key, images, stride))
+                if task in GOAL_TASKS:
+                    for view, count in goal_pixels(env, demo.states[0], condition.resolution).items():
+                        pixels[view].append(count)
                 rows.append(features.flatten(1))
                 episode.append(np.full(len(steps), i))
     finally:
@@ -164,14 +156,6 @@ def task_frames(run: RunDir, task: str, condition: Condition, stride: int, encod
     return TaskFrames(
         torch.cat(rows), np.concatenate(observations), np.concatenate(episode), picture, pixels, difference
     )
-
-
-def _states_only(env: Any, states: np.ndarray) -> np.ndarray:
-    observations = []
-    for state in states:
-        env._restore_state(state)
-        observations.append(np.array(env.policy_observation, dtype=np.float64))
-    return np.stack(observations)
 
 
 def _difference(demos: DemoFile, key: str, images: dict[str, np.ndarray], stride: int) -> int:
@@ -307,10 +291,10 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
         description="Within-task linear decodability of each task's target (reach: goal; button-press: button) "
         "and of the end-effector from the frozen encoder's raw features, with episode-level cross-validation.",
     )
-    parser.add_argument("--run", type=Path, required=True, help="run directory with demos.h5 (and its feature cache)")
+    parser.add_argument("--run", type=Path, required=True, help="run directory with demos.h5 (MuJoCo states)")
     parser.add_argument("--out", type=Path, required=True, help="folder for goal-probe.json and the two PNGs")
     parser.add_argument(
-        "--conditions", nargs="+", default=["cache"], help="cache (the run's feature cache), R or RxS (goal scale)"
+        "--conditions", nargs="+", default=["128"], help="R (px) or RxS (goal site radius times S, 0 hides it)"
     )
     parser.add_argument("--stride", type=int, default=4, help="probe every STRIDE-th stored state")
     parser.add_argument("--folds", type=int, default=5)

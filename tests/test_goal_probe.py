@@ -47,11 +47,10 @@ def test_each_held_out_episode_is_predicted_without_its_own_frames():
 
 
 def test_conditions_parse_and_bad_ones_are_named():
-    assert parse_condition("cache").cached
     assert parse_condition("224").resolution == 224 and parse_condition("224").goal_scale == 1.0
     assert parse_condition("128x3").goal_scale == 3.0
     assert parse_condition("128x0").goal_scale == 0.0
-    for bad in ("big", "128x", "8", "128x-1"):
+    for bad in ("big", "cache", "128x", "8", "128x-1"):
         with pytest.raises(ValueError, match=repr(bad)):
             parse_condition(bad)
 
