@@ -13,7 +13,8 @@ Conditions re-render the run's stored MuJoCo states (the same scenes, frame for 
 resolution, optionally with the goal's site hidden or drawn larger (``model.site_size``: a site has
 no physics, so only the picture changes), and encode them with the same frozen encoder; at the
 collected resolution the frames equal the stored ones (the result says by how much they differ),
-so their features are the feature cache's. ``python -m probes.goal_probe --help``.
+so their features are the feature cache's (before its float16 rounding).
+``python -m probes.goal_probe --help``.
 """
 
 from __future__ import annotations
