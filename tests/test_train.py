@@ -667,3 +667,31 @@ def test_a_checkpoint_built_on_a_retrained_one_is_stale_and_retrained_with_the_o
     assert reason.startswith("it was trained with normalization.json ")
     legacy = {**sidecar, "metadata": {k: v for k, v in sidecar["metadata"].items() if k != "inputs"}}
     assert stale_inputs(run, variant, legacy) == ""  # trained before inputs were recorded: its start point only
+
+
+@pytest.mark.parametrize("width", [4, 7])
+def test_a_new_runs_configuration_takes_the_action_dimension_of_its_demonstrations(tmp_path, width):
+    """A preset names the model's shape; LIBERO's 7-d (or Meta-World's 4-d) actions come from the run's data."""
+    from eva_lab.data.demos import Demo, DemoWriter
+
+    run = RunDir(tmp_path / "run")
+    run.root.mkdir()
+    rng = np.random.default_rng(0)
+    demo = Demo(
+        key="",
+        actions=rng.uniform(-1, 1, (3, width)).astype(np.float32),
+        images={v: np.zeros((3, 8, 8, 3), np.uint8) for v in ("agentview", "eye_in_hand")},
+        ee_pos=None,
+        states=None,
+        dones=np.array([False, False, True]),
+        task="t",
+        instruction="do t",
+        seed=0,
+        success=True,
+    )
+    with DemoWriter(run.demos, attrs={"resolution": 8}) as writer:
+        writer.add(demo)
+    config = pipeline_module._planned_config(run, "tiny")
+    assert config.action.dim == width
+    assert config.replace(action=preset("tiny").action) == preset("tiny")  # nothing else differs from the preset
+    assert pipeline_module._planned_config(RunDir(tmp_path / "empty"), "tiny") == preset("tiny")

@@ -38,6 +38,7 @@ import torch
 
 from eva_lab.config import MAX_SEED, EvaConfig, TrainConfig, differences
 from eva_lab.config import preset as load_preset
+from eva_lab.data.demos import DemoFile
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.normalize import ActionNormalizer, load_or_fit
 from eva_lab.data.samplers import GroundedSource, Sampler, make_sampler
@@ -166,13 +167,28 @@ def _planned_config(run_dir: RunDir, preset_name: str | None) -> EvaConfig:
     chosen = load_preset(preset_name) if preset_name is not None else None  # checks the name first
     existing = run_config(run_dir)
     if existing is None:
-        return chosen if chosen is not None else load_preset("small")
+        return _with_demonstrated_actions(run_dir, chosen if chosen is not None else load_preset("small"))
     if chosen is not None and chosen.name != existing.name:
         raise ValueError(
             f"run {run_dir.root} was created with preset {existing.name!r}, not {chosen.name!r}; "
             f"use another --run or delete {run_dir.config_path}"
         )
     return existing
+
+
+def _with_demonstrated_actions(run_dir: RunDir, config: EvaConfig) -> EvaConfig:
+    """A new run's configuration with the action dimension d_a of its demonstrations (LIBERO's 7, Meta-World's 4):
+    a preset names a model's shape, the data names what it acts in. Without a readable demonstration the preset's
+    d_a stays, and loading the demonstrations names what is wrong."""
+    try:
+        with DemoFile(run_dir.demos) as demos:
+            keys = demos.keys()
+            width = demos.read(keys[0], images=False).actions.shape[1] if keys else config.action.dim
+    except (OSError, ValueError):
+        return config
+    if width == config.action.dim:
+        return config
+    return config.replace(action=dataclasses.replace(config.action, dim=width))
 
 
 @dataclass(frozen=True)
