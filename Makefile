@@ -70,7 +70,8 @@ demo: $(STAMP) system-deps
 demo-quick: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab demo --run runs/demo-quick --quick
 
-# Every ablation table of the paper on the demo's run (after `make demo`; fits a 75-minute budget, resumable).
+# Every ablation table of the paper and the causal probes on the demo's run (after `make demo`; fits a 75-minute
+# budget, resumable; `--no-causal` leaves the causal probes out).
 study: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab study --run runs/demo
 

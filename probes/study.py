@@ -52,8 +52,14 @@ table, Stage 2 vs Stage 3 per category, on the same scale as the tables; it reus
 it finds, so a rerun costs seconds), :mod:`probes.verify` (the Verify step's interventions on the
 same scale; it resumes part by part), and :mod:`probes.drift`, :mod:`probes.dream`,
 :mod:`probes.linear` and :mod:`probes.exposure` (each skipped when its result was made from the very
-checkpoint saves on disk). So ``make demo && make study`` leaves no section of the report missing. Each probe's wall
-time is recorded in ``study.json`` (``probes``).
+checkpoint saves on disk). Each probe's wall time is recorded in ``study.json`` (``probes``).
+
+Causal probes. After the tables' units the study runs activation patching, steering, the sanity check
+and gradient attribution (:mod:`probes.study_causal`), each a unit of the plan of kind ``causal``, with
+settings sized so the four fit 10 minutes on the demo run and an estimate from the run's own rates:
+skipped when their result of the same settings was made from the checkpoint saves on disk, redone
+when killed in flight, counted in the budget; ``causal=False`` (``--no-causal``) leaves them out. So
+``make demo && make study`` leaves no section of the report missing.
 
 This module also holds the ``eva-lab study`` command (:func:`study`, a thin wrapper that prints a
 summary per table), and is the one place in ``probes`` that calls up into ``reports``.
@@ -70,12 +76,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from eva_lab.model.checkpoint import valid_sidecar
-from eva_lab.run import RunDir, read_json
+from eva_lab.run import RunDir
 from probes import engine
 from probes.ablate import TABLES, checkpoint_sidecar, decision_timing, ensure_trained, evaluate_cell, write_tables
 from probes.common import provenance
 from probes.engine import clock
+from probes.study_causal import CausalUnit, made_from_these_checkpoints, run_causal
 from probes.study_plan import (
     KINDS,
     PROBES,
@@ -124,8 +130,11 @@ SKIPPED_WHEN_CURRENT = ("drift", "dream", "linear", "exposure")
 
 
 # -- execution --------------------------------------------------------------------------------------
-def run_unit(plan: StudyPlan, unit: Unit) -> dict[str, Any] | None:
-    """Do one unit through the ablation library; a timing returns its measurement, the others nothing."""
+def run_unit(plan: StudyPlan, unit: Unit | CausalUnit) -> dict[str, Any] | None:
+    """Do one unit through the ablation library (a causal probe: through its own); a timing returns its
+    measurement, a causal probe where it wrote, the others nothing."""
+    if isinstance(unit, CausalUnit):
+        return run_causal(plan.run, unit)
     run, cell = plan.run, unit.cell
     if unit.kind == "train":
         ensure_trained(run, cell, unit.steps)
@@ -205,24 +214,9 @@ class StudyResult:
         return [uid for uid, record in self.units.items() if record["status"] == "skipped"]
 
 
-def _made_from_these_checkpoints(plan: StudyPlan, name: str) -> bool:
-    """Whether ``probes/<name>.json`` records exactly the checkpoint saves now on disk (by ``checkpoint_id``)."""
-    path = plan.run.probe_result(name)
-    try:
-        recorded = read_json(path, f"result of `eva-lab probe {name}`")["provenance"]["checkpoints"]
-    except (ValueError, OSError, KeyError, TypeError):
-        return False
-    return bool(recorded) and all(
-        isinstance(entry, dict)
-        and entry.get("checkpoint_id") is not None
-        and entry.get("checkpoint_id") == (valid_sidecar(plan.run.checkpoint(checkpoint)) or {}).get("checkpoint_id")
-        for checkpoint, entry in recorded.items()
-    )
-
-
 def run_robustness_probe(plan: StudyPlan, name: str) -> dict[str, Any]:
     """Run probe ``name`` (one of :data:`PROBES`) through its library on the study's scale; its record."""
-    if name in SKIPPED_WHEN_CURRENT and _made_from_these_checkpoints(plan, name):
+    if name in SKIPPED_WHEN_CURRENT and made_from_these_checkpoints(plan.run, name):
         return {"status": "skipped", "wall_s": 0.0, "result": str(plan.run.probe_result(name))}
     started = time.perf_counter()
     s = plan.scale.settings
@@ -270,7 +264,7 @@ def run_study(
     tables: dict[str, Any] = {}
     ablate_settings = {**plan.scale.settings.to_dict(), **plan.training.table_settings()}
     note = f" (training x{plan.training.fraction:g})"
-    with engine.Progress(plan.pending, KINDS, progress, note=note) as bar:
+    with engine.Progress(plan.pending, (*KINDS, "causal"), progress, note=note) as bar:
         for table in plan.settings.tables:
             pending = [unit for unit in plan.of_table(table) if not unit.done]
             engine.execute(pending, lambda unit, restart: run_unit(plan, unit), log, bar, runner)
@@ -278,6 +272,8 @@ def run_study(
             _, ablate_path = write_tables(run, plan.config, {table: tables[table]}, ablate_settings)
             log.tables.append(table)
             log.write()
+        causal = [unit for unit in plan.causal if not unit.done]
+        engine.execute(causal, lambda unit, restart: run_unit(plan, unit), log, bar, runner)
     for name in plan.settings.probes:
         log.probes[name] = run_robustness_probe(plan, name)
         log.write()
@@ -341,6 +337,7 @@ def study(
     timing_repeats: int = 30,
     probes: tuple[str, ...] = PROBES,
     seeds: int = 1,
+    causal: bool = True,
     ray: str | None = None,
 ) -> int:
     """Train and evaluate every variant of the paper's ablation tables, then rebuild the report.
@@ -367,6 +364,8 @@ def study(
         seeds: Training seeds of every variant, seed 0 (the study's own checkpoints) included: seed k trains each
             variant with seed-k and pairs it with the main checkpoint of seed k where `eva-lab replicate` trained
             it (else seed 0's, said in the table); the tables add the pooled differences across seeds.
+        causal: Run the causal probes after the tables (patching, steering, sanity, gradients; about 10 minutes on
+            the demo run); --no-causal leaves them out.
         ray: Run the units as tasks on this Ray cluster (auto: the running one; local: a new one on this
             machine; or host:port) instead of one after the other in this process (needs the ray extra).
     """
@@ -384,6 +383,7 @@ def study(
         timing_repeats=timing_repeats,
         probes=probes,
         seeds=seeds,
+        causal=causal,
     )
     console = Console()
     if training_fraction is not None and budget_minutes is not None:
@@ -404,6 +404,10 @@ def study(
         + ("" if training.fits_budget else " (the estimate exceeds the budget even so)")
         + "".join(
             f"; probe {name} {entry['status']} ({clock(entry['wall_s'])})" for name, entry in result.probes.items()
+        )
+        + "".join(
+            f"; probe {unit.probe} {result.units[unit.id]['status']} ({clock(result.units[unit.id]['wall_s'])})"
+            for unit in result.plan.causal
         )
         + f"; wrote {result.ablate} and {result.study}; report: {result.report}"
     )

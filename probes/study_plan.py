@@ -2,11 +2,13 @@
 
 :func:`plan_study` checks everything and runs nothing: the scale of the evaluations
 (:func:`probes.study_scale.resolve_scale`), the cost rates (:func:`probes.study_scale.measure_costs`),
-every unit in order (:func:`outline`: per table the trainings, evaluations and timings), the
+every unit in order (:func:`outline`: per table the trainings, evaluations and timings; then the
+causal probes, :mod:`probes.study_causal`), the
 training fraction (:func:`choose_training`: given, kept from an earlier call of the same settings, or
 the largest that fits ``budget_minutes``) and which units are already done on disk (a finished
 checkpoint with the planned steps, an up-to-date evaluation, a timing of the same checkpoint save on
-the same hardware recorded in ``probes/study.json``). :mod:`probes.study` executes the plan.
+the same hardware recorded in ``probes/study.json``, a causal probe's result of the same settings and
+checkpoint saves). :mod:`probes.study` executes the plan.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from probes.ablate import (
 )
 from probes.common import open_run
 from probes.engine import Status
+from probes.study_causal import CausalUnit, causal_estimate, causal_status, causal_units
 from probes.study_scale import Costs, Scale, demo_tasks, measure_costs, resolve_scale
 from probes.study_seeds import SeedCell, seed_cells
 
@@ -74,6 +77,7 @@ class StudySettings:
     checkpoint of its stage); ``None`` means 1, or, when ``budget_minutes`` is given, the largest
     fraction whose estimated study time fits it. ``timing_repeats`` decisions are timed per row of the steps table.
     ``seeds`` training seeds of every variant (:mod:`probes.study_seeds`; 1: the study's own checkpoints only).
+    ``causal``: run the causal probes after the tables (:mod:`probes.study_causal`).
     """
 
     tables: tuple[str, ...] = TABLES
@@ -87,6 +91,7 @@ class StudySettings:
     timing_repeats: int = 30
     probes: tuple[str, ...] = PROBES
     seeds: int = 1
+    causal: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.tables, str) or not self.tables:
@@ -112,12 +117,17 @@ class StudySettings:
             raise ValueError(f"probes must be some of {list(PROBES)} (or none), got {self.probes!r}")
         object.__setattr__(self, "probes", tuple(dict.fromkeys(self.probes)))
         int_in_range("seeds", self.seeds, 1, MAX_SEEDS, "training seeds of every variant, seed 0 included")
+        if not isinstance(self.causal, bool):
+            raise ValueError(f"causal must be True or False (run the causal probes), got {self.causal!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        """The settings as ``study.json`` records them; ``seeds`` only when more than one (one seed: as always)."""
+        """The settings as ``study.json`` records them; ``seeds`` only when more than one (one seed: as always),
+        ``causal`` only when the causal probes are left out."""
         data = json.loads(json_text(asdict(self)))
         if self.seeds == 1:
             del data["seeds"]
+        if self.causal:
+            del data["causal"]
         return data
 
 
@@ -195,17 +205,21 @@ class StudyPlan:
     scale: Scale
     costs: Costs
     training: Training
-    units: tuple[Unit, ...]
+    units: tuple[Unit | CausalUnit, ...]
     sidecars: dict[str, dict[str, Any]]
     """The main checkpoints' verified sidecars."""
     cells: dict[str, tuple[SeedCell, ...]]
     """Every table's cells at every training seed (:func:`probes.study_seeds.seed_cells`)."""
 
     @property
-    def pending(self) -> list[Unit]:
+    def causal(self) -> list[CausalUnit]:
+        return [unit for unit in self.units if isinstance(unit, CausalUnit)]
+
+    @property
+    def pending(self) -> list[Unit | CausalUnit]:
         return [unit for unit in self.units if not unit.done]
 
-    def of_table(self, table: str) -> list[Unit]:
+    def of_table(self, table: str) -> list[Unit | CausalUnit]:
         return [unit for unit in self.units if unit.table == table]
 
     def to_dict(self) -> dict[str, Any]:
@@ -278,6 +292,8 @@ def outline(
 
 
 def _estimate(unit: Unit, costs: Costs, settings: StudySettings, scale: Scale, tasks: int) -> float:
+    if unit.kind == "causal":
+        return unit.estimate_s
     if unit.kind == "train":
         return TRAIN_START_S + costs.step_s[unit.cell.stage] * unit.steps
     if unit.kind == "eval":
@@ -360,7 +376,10 @@ def _timing_done(run: RunDir, unit: Unit, settings: StudySettings, before: dict[
 
 
 def _status(run: RunDir, unit: Unit, settings: StudySettings, scale: Scale, before: dict[str, Any]) -> Status:
-    """Whether the unit's work is on disk: a trained variant, an up-to-date evaluation, a timing of this save."""
+    """Whether the unit's work is on disk: a trained variant, an up-to-date evaluation, a timing of this save,
+    a causal probe's result of these settings and checkpoint saves."""
+    if isinstance(unit, CausalUnit):
+        return causal_status(run, unit)
     if unit.kind == "train":
         return Status(*training_done(run, unit))
     if unit.kind == "eval":
@@ -401,6 +420,8 @@ def plan_study(run_dir: str | Path, settings: StudySettings = StudySettings()) -
         t: seed_cells(specs[t], settings.seeds, lambda name: current_checkpoint(run, name)) for t in settings.tables
     }
     units = outline(config, settings, scale, main_steps, cells)
+    if settings.causal:
+        units += [replace(u, estimate_s=causal_estimate(u, costs, sidecars["stage3"])) for u in causal_units()]
     tasks = len(demo_tasks(run))
 
     def price(unit: Unit) -> float:

@@ -15,6 +15,7 @@ from eva_lab.run import RunDir, json_text
 from probes.ablate import TABLES, table_specs
 from probes.engine import eta_s
 from probes.study import PROBES, SKIPPED_WHEN_CURRENT, StudySettings, plan_study, run_study
+from probes.study_causal import CAUSAL
 from tests.fixtures_tiny_run import STAGE_STEPS, private_copy
 
 SCALE = dict(episodes_per_task=1, execute=8, max_steps=8, workers=1)
@@ -24,10 +25,10 @@ FRACTION = 0.34
 
 
 def _unevaluated_copy(tiny_run: Path, destination: Path) -> Path:
-    """A private copy of the shared tiny run without the evaluations and studies other tests left in it."""
+    """A private copy of the shared tiny run without the evaluations, studies and causal results other tests left."""
     run = private_copy(tiny_run, destination)
     shutil.rmtree(run / "eval", ignore_errors=True)
-    for name in ("ablate", "study"):
+    for name in ("ablate", "study", *CAUSAL):
         (run / "probes" / f"{name}.json").unlink(missing_ok=True)
     return run
 
@@ -85,11 +86,19 @@ def test_the_whole_study_fills_every_table_with_rows_paired_with_their_reference
     report = (run / "report" / "report.md").read_text()
     assert all(spec.title in report for spec in specs.values())
     assert "**Missing:**" not in report  # demo + study: every section of the report has its results
+    assert " yet (optional" not in report  # the causal sections too: patching, steering, sanity, gradients
     record = json.loads((run / "probes" / "study.json").read_text())
     assert record["complete"] and [unit["id"] for unit in record["plan"]] == list(result.units)
     assert result.ran == list(result.units) and not result.skipped
     assert all(unit["wall_s"] > 0 and unit["work_s"] == unit["wall_s"] for unit in result.units.values())
-    assert {unit["kind"] for unit in record["plan"]} == {"train", "eval", "timing"}
+    assert {unit["kind"] for unit in record["plan"]} == {"train", "eval", "timing", "causal"}
+    causal = [f"causal {probe}" for probe in CAUSAL]
+    assert [unit["id"] for unit in record["plan"]][-len(CAUSAL) :] == causal  # after every table's units
+    for unit in record["plan"][-len(CAUSAL) :]:
+        stored = json.loads((run / "probes" / f"{unit['probe']}.json").read_text())
+        assert record["units"][unit["id"]]["result"]["result"] == str(run / "probes" / f"{unit['probe']}.json")
+        assert stored["settings"]["max_frames"] == unit["settings"]["max_frames"] and unit["estimate_s"] > 0
+    assert not plan_study(run, StudySettings(**TINY, training_fraction=FRACTION, causal=False)).causal
     assert record["provenance"]["commit"] and record["provenance"]["machine"]
     assert {name: entry["status"] for name, entry in record["probes"].items()} == dict.fromkeys(PROBES, "ran")
     robustness = json.loads((run / "probes" / "robustness.json").read_text())
@@ -125,6 +134,7 @@ def test_a_second_study_skips_every_unit_and_prints_the_summary(studied, monkeyp
     assert json.loads((run / "probes" / "ablate.json").read_text())["tables"] == tables  # timings reused too
     record = json.loads((run / "probes" / "study.json").read_text())
     assert record["skipped"] == list(first.units) and record["wall_s"]["units"] == 0
+    assert {f"causal {probe}" for probe in CAUSAL} <= set(record["skipped"])  # the causal probes' results reused
     for name in SKIPPED_WHEN_CURRENT:  # made from these very checkpoint saves
         assert record["probes"][name]["status"] == "skipped"
     assert all(unit["status"] == "skipped" and unit["wall_s"] == 0 for unit in record["units"].values())
@@ -136,7 +146,9 @@ def test_a_killed_study_resumes_and_ends_with_the_uninterrupted_results(studied,
 
     reference_run, _ = studied
     run = _unevaluated_copy(tiny_run, tmp_path / "run")
-    settings = StudySettings(**TINY, tables=("steps", "representation"), training_fraction=FRACTION, probes=())
+    settings = StudySettings(
+        **TINY, tables=("steps", "representation"), training_fraction=FRACTION, probes=(), causal=False
+    )
     done, real = [], study.run_unit
 
     def killed_after_seven(plan, unit):
@@ -224,9 +236,10 @@ def test_a_resumed_study_keeps_the_fraction_its_budget_chose():
 
     settings = StudySettings()
     recorded = json.loads(json_text(asdict(settings)))
-    del recorded["seeds"]  # as a study before training seeds recorded its settings
+    del recorded["seeds"], recorded["causal"]  # as a study before training seeds and causal probes recorded them
     before = {"settings": recorded, "training": {"fraction": 0.42}}
     assert _kept_fraction(settings, before) == 0.42
+    assert _kept_fraction(StudySettings(causal=False), before) is None  # without the causal probes: chosen again
     assert _kept_fraction(StudySettings(seeds=2), before) is None  # more seeds: another study, chosen again
     assert _kept_fraction(StudySettings(budget_minutes=30), before) is None  # another budget: chosen again
     assert _kept_fraction(StudySettings(training_fraction=0.5), before) is None
@@ -245,7 +258,9 @@ def test_the_study_on_a_local_ray_instance_ends_with_the_in_process_results_and_
 
     reference_run, _ = studied
     run = _unevaluated_copy(tiny_run, tmp_path / "run")
-    settings = StudySettings(**TINY, tables=("steps", "representation"), training_fraction=FRACTION, probes=())
+    settings = StudySettings(
+        **TINY, tables=("steps", "representation"), training_fraction=FRACTION, probes=(), causal=False
+    )
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         result = run_study(run, settings, progress=False, runner=OnRay(alone=("timing",)))

@@ -146,7 +146,7 @@ def _seeds_study(tiny_run: Path, root: Path, run_unit=None):
     run = _unevaluated_copy(tiny_run, root)
     train_replicate_checkpoint(RunDir(run), "stage3-seed-1")
     settings = StudySettings(**SEEDS_SCALE, tables=("branches", "representation"), training_fraction=FRACTION)
-    return run, study.run_study(run, replace(settings, probes=(), seeds=2), progress=False)
+    return run, study.run_study(run, replace(settings, probes=(), seeds=2, causal=False), progress=False)
 
 
 @pytest.fixture(scope="module")
