@@ -303,6 +303,7 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-boot", type=int, default=2000)
     parser.add_argument("--document", type=Path, help="Markdown file whose generated block gets the table")
+    parser.add_argument("--block", default="perception", help="name of the document's generated block to fill")
     parser.add_argument("--started", type=float, help="the calling script's start (epoch seconds), for its wall time")
     return parser.parse_args(argv)
 
@@ -342,7 +343,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     (args.out / "goal-probe.json").write_text(json.dumps({**result.to_dict(), "provenance": provenance}, indent=1))
     if args.document is not None:
         relative = [str(f.resolve().relative_to(args.document.resolve().parent)) for f in figures]
-        splice(args.document, settings_text(result.to_dict(), provenance, relative))
+        splice(args.document, settings_text(result.to_dict(), provenance, relative), args.block)
     return 0
 
 

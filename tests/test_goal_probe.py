@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from probes.goal_probe import crossvalidated_predictions, parse_condition, scored
-from probes.goal_probe_table import BEGIN, END, markdown_table, splice
+from probes.goal_probe_table import markdown_table, markers, splice
 
 
 def _episodes(seed: int, episodes: int = 12, frames: int = 15, width: int = 40):
@@ -57,9 +57,10 @@ def test_conditions_parse_and_bad_ones_are_named():
 
 def test_the_splice_replaces_only_the_generated_block(tmp_path):
     document = tmp_path / "doc.md"
-    document.write_text(f"intro\n{BEGIN}\nold\n{END}\noutro\n")
-    splice(document, "new table")
-    assert document.read_text() == f"intro\n{BEGIN}\nnew table\n{END}\noutro\n"
+    (begin, end), (other, other_end) = markers("a"), markers("b")
+    document.write_text(f"intro\n{begin}\nold\n{end}\n{other}\nkept\n{other_end}\n")
+    splice(document, "new table", "a")
+    assert document.read_text() == f"intro\n{begin}\nnew table\n{end}\n{other}\nkept\n{other_end}\n"
     document.write_text("no markers\n")
     with pytest.raises(ValueError, match="markers"):
         splice(document, "x")
