@@ -12,8 +12,8 @@ made them, and one thread also keeps the clicks of several tabs in order); after
 * the 3D scene (:class:`dashboards.scene.SceneView`): the environment's own MuJoCo model, the
   end-effector path so far and the current decision's chunks as end-effector paths;
 * the tabs: Cameras (:mod:`dashboards.cameras_tab`), Imagination (:mod:`dashboards.imagination_tab`),
-  Dream (:mod:`dashboards.dream_tab`), Actions (:mod:`dashboards.actions_tab`) and Per decision
-  (:mod:`dashboards.decision_tab`, with the oracle switch).
+  Dream (:mod:`dashboards.dream_tab`), Actions (:mod:`dashboards.actions_tab`), Per decision
+  (:mod:`dashboards.decision_tab`, with the oracle switch) and Patch/Steer (:mod:`dashboards.steer_tab`).
 
 A redraw sends only what changed (:class:`dashboards.redraw.Sent`: an image, plot or scene node
 equal to the one on screen is not encoded or sent again) and decodes a decision's imaginations once.
@@ -55,6 +55,8 @@ from dashboards.recorder import Recorder, check_recording_path
 from dashboards.redraw import Screen, Sent
 from dashboards.scene import SceneView
 from dashboards.session import Session, open_session
+from dashboards.steer_tab import SteerTab
+from dashboards.steering_view import fit_directions
 from dashboards.video import write_episode
 from eva_lab.envs.base import EVAL_SEED_OFFSET
 from eva_lab.envs.perturb import Perturbation
@@ -113,6 +115,7 @@ class Dashboard:
         self.actions = ActionsTab(gui, panel, config, session.can_refine, self.sent)
         euler_default = session.agent.model.config.policy.euler_steps
         self.decision = DecisionTab(gui, panel, session, self.sent, euler_default)
+        self.steer = SteerTab(gui, panel, session, self.server.scene, self.sent, self._steering_directions)
         panel.dock_right()
         panel.set_width(420)
         gui.main_panel.dock_left()
@@ -131,8 +134,14 @@ class Dashboard:
             handle.on_update(lambda _: self._call(self._apply_perturbation))
         controls.source.on_update(lambda _: self._call(self._choose_source))
         controls.timeline.on_update(lambda _: self._call(self._seek))
-        for handle in (self.cameras.overlay, self.cameras.show_clean, self.imagination.gain):
+        for handle in (self.cameras.overlay, self.cameras.show_clean, self.imagination.gain, *self.steer.controls):
             handle.on_update(lambda _: self._call(self.render))
+
+    def _steering_directions(self) -> dict[str, np.ndarray]:
+        """The Patch/Steer tab's probe directions, fitted on the run's training frames (none without a run)."""
+        if self.run is None:
+            raise ValueError("this dashboard has no run whose training frames the probes could be fitted on")
+        return fit_directions(self.run, self.session.agent.model.world_model)
 
     # -- controls (run on the worker thread) ---------------------------------------------
     def _call(self, fn: Callable[[], object]) -> Future:
@@ -295,6 +304,7 @@ class Dashboard:
             self.imagination.draw(screen, decoder_missing=self.decoder is None)
             self.actions.draw(screen.record)
             self.decision.draw(screen)
+            self.steer.draw(screen)
             self.controls.draw(screen, self.run.name if self.run else "", self.decoder_note)
         self.rendered += 1
 
