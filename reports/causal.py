@@ -7,9 +7,9 @@ the gradient attributions of the refined chunk (``probes/gradients.json``: integ
 shares per input group next to the refiner's attention shares, :func:`probes.gradients.gradient_rows`)
 and the cascading randomisation checks of every map (``probes/sanity.json``,
 :func:`probes.sanity.sanity_rows`), with a section of its own for the maps that do not change
-when the model's weights are re-drawn. Each table carries its reading. These probes are not part of
-``eva-lab study`` yet, so a result that is not on disk gets one line naming the command that makes it
-(an optional section, not listed among the missing results).
+when the model's weights are re-drawn. Each table carries its reading. ``eva-lab study`` measures
+all four (unless ``--no-causal``); a result that is not on disk gets one line naming the study and
+the probe's own command (a section the demo does not make, so not listed among the missing results).
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ def _opened(report: Report, probe: str, heading: str, what: str) -> tuple[dict[s
     command = f"eva-lab probe {probe} --run {report.run.root}"
     data = load_probe(report.run, probe)
     if data is None:
-        report.add(Paragraph(f"No {what} yet (optional, not part of `eva-lab study`): run `{command}`."))
+        study = f"eva-lab study --run {report.run.root}"
+        report.add(Paragraph(f"No {what} yet: `{study}` measures it with the other diagnostics, or run `{command}`."))
         return None
     return data, command
 

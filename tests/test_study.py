@@ -86,7 +86,7 @@ def test_the_whole_study_fills_every_table_with_rows_paired_with_their_reference
     report = (run / "report" / "report.md").read_text()
     assert all(spec.title in report for spec in specs.values())
     assert "**Missing:**" not in report  # demo + study: every section of the report has its results
-    assert " yet (optional" not in report  # the causal sections too: patching, steering, sanity, gradients
+    assert " yet: `eva-lab study" not in report  # the causal sections too: patching, steering, sanity, gradients
     record = json.loads((run / "probes" / "study.json").read_text())
     assert record["complete"] and [unit["id"] for unit in record["plan"]] == list(result.units)
     assert result.ran == list(result.units) and not result.skipped
