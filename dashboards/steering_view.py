@@ -48,8 +48,11 @@ class ReDecision:
 
 
 def decision_inputs(episode: Episode, record: DecisionRecord, horizon: int, action_dim: int) -> DecisionInputs:
-    """The inputs of ``record``, a decision of ``episode``: its features and the evaluation's noise for its index."""
+    """The inputs of ``record``, a decision of ``episode``: its features and the evaluation's noise for its index
+    (on a demonstration, for its step, as :meth:`dashboards.replay.Replaying._demo_decision` draws it)."""
     index = decision_index(episode, record)
+    if episode.expert is not None:
+        index = record.step
     noise = decision_noise(episode.task, episode.seed or 0, index, horizon, action_dim)
     return DecisionInputs(record.features, episode.instruction, noise, record.settings)
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from dashboards.bench import random_run
+from dashboards.episodes import Episode
 from dashboards.session import Session
 from dashboards.steering_view import (
     axis_of,
@@ -92,6 +93,22 @@ def test_a_donor_whose_hook_fired_fewer_times_is_refused(decided):
     donor = dataclasses.replace(inputs, settings=dataclasses.replace(inputs.settings, steps=euler - 1))
     with pytest.raises(ValueError, match="fired"):
         patched_decision(agent, inputs, donor, "policy.blocks.0.out")
+
+
+def test_steering_a_demonstrations_decision_by_zero_reproduces_it(decided):
+    """A demonstration's decision draws its noise for its step, not its index (dashboards.replay)."""
+    agent, session = decided
+    live = session.live
+    demo = Episode("demo", live.task, live.instruction, live.seed, frames=live.frames)
+    demo.expert = np.zeros((len(live.frames), agent.config.action.dim), np.float32)
+    record = session._demo_decision(demo, 4)
+    demo.decisions.append(record)
+    config = agent.config.action
+    again = steered_decision(
+        agent, decision_inputs(demo, record, config.horizon, config.dim), np.zeros(c_t_size(agent))
+    )
+    for name in ("proposal", "refined"):
+        assert again.chunks[name].tobytes() == record.chunks[name].tobytes()
 
 
 def test_a_decision_of_another_episode_has_no_inputs_here(decided):
