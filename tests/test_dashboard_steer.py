@@ -161,7 +161,7 @@ def test_the_panel_draws_the_steered_and_patched_chunks_only_when_its_controls_c
         app.close()
 
 
-def test_the_fitted_directions_move_their_probes_reading_by_one_cm(tiny_run):
+def test_the_fitted_directions_are_offsets_of_c_t_one_per_axis(tiny_run):
     from dashboards.steering_view import fit_directions
     from eva_lab.agent import EvaAgent
 
@@ -171,5 +171,5 @@ def test_the_fitted_directions_move_their_probes_reading_by_one_cm(tiny_run):
     size = c_t_size(agent)
     assert all(offset.shape == (size,) and np.isfinite(offset).all() for offset in directions.values())
     for quantity in {name.rsplit(" ", 1)[0] for name in directions}:
-        x, y = (directions[f"{quantity} {axis}"] for axis in "xy")
-        assert abs(float(x @ y)) < float(x @ x)  # two axes of one probe are distinct directions
+        axes = np.stack([directions[f"{quantity} {axis}"] for axis in "xyz"])
+        assert np.linalg.matrix_rank(axes) == 3  # one probe's three axes are three independent directions of c_t
