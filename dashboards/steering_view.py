@@ -25,7 +25,7 @@ from eva_lab.agent import Encoded
 from eva_lab.envs import Observation
 from eva_lab.loop import DecisionSettings, decide, decision_noise
 from eva_lab.model.hooks import hook_point_names, run_with_cache, run_with_patches
-from probes.steering import AXES, HOOK, LABELS, QUANTITIES, fit_direction, steering_offset
+from probes.steering import AXES, HOOK, LABELS, QUANTITIES, fit_probes, steering_offset
 
 
 @dataclass(frozen=True)
@@ -114,26 +114,14 @@ def direction_names() -> list[str]:
 
 def fit_directions(run_dir: str | Path, world_model, max_train_frames: int = 256, seed: int = 0) -> dict:
     """Offsets ``(N * d,)`` of c_t per cm along each of :func:`direction_names`, from probes fitted on the
-    run's training frames as :func:`probes.steering.measure_steering` fits them (a quantity fewer than two
+    run's training frames (:func:`probes.steering.fit_probes`, the steering probe's; a quantity fewer than two
     training episodes have is left out)."""
-    from probes.common import open_run
-    from probes.linear import frame_set, representation_rows, simulator_targets, split_episodes
-
-    run, config = open_run(run_dir)
-    train, _, _ = split_episodes(run, config)
-    truth = simulator_targets(run.demos, [e.key for e in train], config.action.horizon, config.vision.resolution)
-    frames = frame_set(train, truth, max_train_frames)
-    x = representation_rows(frames, world_model).double().numpy()
-    directions = {}
-    for q in QUANTITIES:
-        y = frames.targets[q]
-        rows = ~np.isnan(y).any(axis=1)
-        if np.unique(frames.episode[rows]).size < 2:
-            continue
-        weights, _ = fit_direction(x[rows], y[rows], frames.episode[rows], seed=seed)
-        for i, axis in enumerate(AXES):
-            directions[f"{LABELS[q]} {axis}"] = steering_offset(weights, np.eye(len(AXES))[i])
-    return directions
+    fit = fit_probes(run_dir, world_model, max_train_frames, seed)
+    return {
+        f"{LABELS[q]} {axis}": steering_offset(weights, np.eye(len(AXES))[i])
+        for q, (weights, _) in fit.weights.items()
+        for i, axis in enumerate(AXES)
+    }
 
 
 def axis_of(direction: str) -> int:

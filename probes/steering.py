@@ -124,6 +124,38 @@ def _responses(model: Eva, batches, offsets: dict[str, np.ndarray], axis: int, s
     return {k: dose_slope(dose, np.concatenate(v), owner, seed) for k, v in found.items()}
 
 
+@dataclass(frozen=True)
+class ProbeFit:
+    """The linear probes a steering direction comes from, fitted on a run's training frames."""
+
+    weights: dict[str, tuple[np.ndarray, float]]
+    """Per quantity of :data:`QUANTITIES` that at least two training episodes have: its ridge weights and alpha."""
+    train_frames: int
+    task: str
+    """The task of the first training episode (the closed-loop check's)."""
+
+
+def fit_probes(run_dir: str | Path, world_model, max_train_frames: int, seed: int) -> ProbeFit:
+    """Ridge probes of each quantity on c_t (``world_model``'s current tokens) over up to ``max_train_frames``
+    training frames, with episode cross-validation (:func:`fit_direction`); the steering probe and the
+    dashboard's Patch/Steer tab read their directions from here."""
+    from probes.common import open_run
+    from probes.linear import frame_set, representation_rows, simulator_targets, split_episodes
+
+    run, config = open_run(run_dir)
+    train, _, _ = split_episodes(run, config)
+    truth = simulator_targets(run.demos, [e.key for e in train], config.action.horizon, config.vision.resolution)
+    frames = frame_set(train, truth, max_train_frames)
+    x = representation_rows(frames, world_model).double().numpy()
+    weights = {}
+    for q in QUANTITIES:
+        y = frames.targets[q]
+        rows = ~np.isnan(y).any(axis=1)
+        if np.unique(frames.episode[rows]).size >= 2:
+            weights[q] = fit_direction(x[rows], y[rows], frames.episode[rows], seed=seed)
+    return ProbeFit(weights=weights, train_frames=int(len(frames.t)), task=train[0].task)
+
+
 def measure_steering(
     run_dir: str | Path,
     checkpoint: str = "stage3",
@@ -134,25 +166,14 @@ def measure_steering(
     max_steps: int = 60,
 ) -> SteeringResult:
     """Dose-response slopes of the first actions for steering c_t along each probe's axes (module docstring)."""
-    from probes.common import open_run
     from probes.decisions import held_out_decisions
-    from probes.linear import frame_set, representation_rows, simulator_targets, split_episodes
 
     int_at_least("max_train_frames", max_train_frames, 2, "an integer >= 2 (training frames of the probes)")
     int_at_least("starts", starts, 0, "an integer >= 0 (closed-loop starts; 0 skips them)")
     held = held_out_decisions(run_dir, checkpoint, max_frames, seed)
-    run, config = open_run(run_dir)
-    train, _, _ = split_episodes(run, config)
-    truth = simulator_targets(run.demos, [e.key for e in train], config.action.horizon, config.vision.resolution)
-    frames = frame_set(train, truth, max_train_frames)
-    x = representation_rows(frames, held.model.world_model).double().numpy()
+    fit = fit_probes(run_dir, held.model.world_model, max_train_frames, seed)
     rng, quantities = np.random.default_rng(seed), {}
-    for q in QUANTITIES:
-        y = frames.targets[q]
-        rows = ~np.isnan(y).any(axis=1)
-        if np.unique(frames.episode[rows]).size < 2:
-            continue
-        weights, alpha = fit_direction(x[rows], y[rows], frames.episode[rows], seed=seed)
+    for q, (weights, alpha) in fit.weights.items():
         axes = {}
         for i, axis in enumerate(AXES):
             steered = steering_offset(weights, np.eye(len(AXES))[i])
@@ -163,14 +184,13 @@ def measure_steering(
         quantities[q] = {"alpha": float(alpha), "offset_norm_per_cm": norm, "axes": axes}
         if q == "goal" and starts:
             planar = {a: steering_offset(weights, np.eye(len(AXES))[i]) for i, a in enumerate(AXES[:2])}
-            task = train[0].task
             quantities[q]["closed_loop"] = closed_loop_slopes(
-                run_dir, checkpoint, task, planar, starts, max_steps, seed
+                run_dir, checkpoint, fit.task, planar, starts, max_steps, seed
             )
     return SteeringResult(
         frames=held.frames,
         episodes=len(set(held.episodes.tolist())),
-        train_frames=int(len(frames.t)),
+        train_frames=fit.train_frames,
         quantities=quantities,
         settings={
             "checkpoint": checkpoint,
