@@ -44,7 +44,6 @@ from probes.anatomy_table import distributions_rows as distributions_rows
 from probes.anatomy_table import draw_traces as draw_traces
 from probes.anatomy_table import draw_worst as draw_worst
 from probes.anatomy_trace import BOOT_SEED, MOVED_M, DecisionTrace, Traces, worst_decisions
-from probes.anatomy_trace import _request as _request  # probes.exposure reads it from here
 from probes.anatomy_trace import trace_rollouts as trace_rollouts
 
 N_BOOT = 2000

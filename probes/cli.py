@@ -377,7 +377,8 @@ def drift(
         stage2: Checkpoint of the Stage 2 co-trained world model.
         seed: Seed of the perturbations' draw and of the bootstrap (>= 0).
     """
-    from probes.drift import drift_table, run_probe
+    from probes.drift import run_probe
+    from probes.drift_table import drift_table
 
     result, path = run_probe(
         run, categories=categories, level=level, frames=frames, stage1=stage1, stage2=stage2, seed=seed

@@ -61,7 +61,6 @@ from probes.common import FrameSource, provenance, save_figure, short_commit, wr
 from probes.drift_measure import measure
 from probes.drift_plan import LABELS, MEASURED_ON, N_BOOT, CategoryDrift, DriftPlan, DriftResult, plan_probe
 from probes.drift_table import draw_figure
-from probes.drift_table import drift_table as drift_table  # the `probe drift` command's table (probes.cli)
 from probes.heatmap import FrameRef
 
 SETTINGS_TEXT = {

@@ -10,7 +10,7 @@ quantities are measured on both sources:
   (:func:`probes.interventions.decide_frames`); the target is Stage 3's own (the demonstration's
   next H actions, masked where the episode ends, :func:`probes.interventions.expert_targets`);
 * ``visited`` -- the decisions of closed-loop rollouts of the checkpoint in refined mode on the test
-  starts, at the scale of the run's stored default evaluation (``probes.anatomy._request``), evenly
+  starts, at the scale of the run's stored default evaluation (``probes.anatomy_trace._request``), evenly
   subsampled to ``visited``; the target is the scripted expert's chunk from the decision's state,
   stepped in a branch (:func:`probes.consequence.expert_chunk`), every step valid.
 

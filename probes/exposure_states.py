@@ -192,7 +192,7 @@ def rollout_plan(run: RunDir, checkpoint: str, episodes_per_task: int | None, ma
     """The evaluation plan of the rollouts (refined, test starts, the stored default evaluation's scale) and its
     request; nothing runs."""
     from eva_lab.eval.evaluate import plan_evaluation
-    from probes.anatomy import _request
+    from probes.anatomy_trace import _request
 
     request, _ = _request(run, checkpoint, episodes_per_task, max_steps, "test")
     return plan_evaluation(run, request), request

@@ -57,14 +57,9 @@ from pathlib import Path
 
 from eva_lab.run import RunDir
 from probes.common import save_figure, write_result
-from probes.linear_frames import frame_set as frame_set  # also read by probes.steering
-from probes.linear_frames import representation_rows as representation_rows
-from probes.linear_frames import simulator_targets as simulator_targets
-from probes.linear_frames import split_episodes as split_episodes
 from probes.linear_measure import LinearResult, linear_measurement
 from probes.linear_table import draw_linear, linear_table
 from probes.ridge import DEFAULT_ALPHAS
-from probes.ridge import episode_folds as episode_folds  # also read by probes.steering
 
 
 def run_probe(

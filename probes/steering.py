@@ -3,7 +3,7 @@
 The linear probes (probes/linear.py) read the end-effector, object and goal positions from c_t.
 Here a probe is fitted in c_t's own space -- ridge regression from the flattened N x d tokens
 (centred on the training frames) to the quantity in cm, alpha by cross-validation over training
-episodes (:func:`probes.linear.episode_folds`) -- so that its weights W (D x 3) name directions of
+episodes (:func:`probes.ridge.episode_folds`) -- so that its weights W (D x 3) name directions of
 c_t. Moving c_t by the least-norm offset with W^T offset = delta (:func:`steering_offset`) tells
 the probe the quantity moved by delta cm along one axis; the offset is added at the hook point
 ``world_model.current_out`` (``eva_lab.model.hooks.run_with_patches``), so the flow policy and the
@@ -33,7 +33,7 @@ from eva_lab.run import RunDir
 from eva_lab.stats import cluster_indices, interval_text, resampled_interval
 from eva_lab.validate import int_at_least
 from probes.common import print_result, write_result
-from probes.linear import DEFAULT_ALPHAS, episode_folds
+from probes.ridge import DEFAULT_ALPHAS, episode_folds
 from probes.steering_loop import DOSE as CLOSED_LOOP_DOSE
 from probes.steering_loop import closed_loop_slopes
 
@@ -140,7 +140,7 @@ def fit_probes(run_dir: str | Path, world_model, max_train_frames: int, seed: in
     training frames, with episode cross-validation (:func:`fit_direction`); the steering probe and the
     dashboard's Patch/Steer tab read their directions from here."""
     from probes.common import open_run
-    from probes.linear import frame_set, representation_rows, simulator_targets, split_episodes
+    from probes.linear_frames import frame_set, representation_rows, simulator_targets, split_episodes
 
     run, config = open_run(run_dir)
     train, _, _ = split_episodes(run, config)
