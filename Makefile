@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup system-deps lint format test test-slow test-all demo demo-quick study onpolicy replicate clean-venv setup-libero setup-ray
+.PHONY: setup system-deps lint format test test-slow test-all demo demo-quick demo-libero study onpolicy replicate clean-venv setup-libero setup-ray
 
 # Offscreen MuJoCo rendering needs EGL/Mesa; install it when missing and we may (root + apt).
 system-deps:
@@ -69,6 +69,10 @@ demo: $(STAMP) system-deps
 
 demo-quick: $(STAMP) system-deps
 	MUJOCO_GL=egl $(BIN)/eva-lab demo --run runs/demo-quick --quick
+
+# The pipeline on LIBERO-Object (three tasks, scripted pick-and-place demonstrations; eva_lab/demo_libero.py).
+demo-libero: $(LIBERO_STAMP) system-deps
+	MUJOCO_GL=egl $(BIN)/eva-lab demo --run runs/libero --suite libero-object
 
 # Every ablation table of the paper and the causal probes on the demo's run (after `make demo`; fits a 75-minute
 # budget, resumable; `--no-causal` leaves the causal probes out).
