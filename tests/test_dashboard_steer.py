@@ -7,6 +7,7 @@ import functools
 
 import numpy as np
 import pytest
+import torch
 
 from dashboards.bench import random_run
 from dashboards.episodes import Episode
@@ -26,8 +27,13 @@ from eva_lab.loop import DecisionSettings
 
 @pytest.fixture(scope="module")
 def decided(tmp_path_factory):
-    """An agent and a session that made three decisions (refined mode, so both chunks exist)."""
+    """An agent and a session that made three decisions (refined mode, so both chunks exist), on the one torch
+    thread the tests re-run them on (conftest's ``one_thread`` is per test and starts after a module fixture):
+    a reduction split over two threads rounds differently, and the identities below are bitwise."""
     from eva_lab.agent import EvaAgent
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
 
     agent = EvaAgent.from_run(random_run(tmp_path_factory.mktemp("run") / "tiny", "tiny"))
     session = Session(
@@ -41,6 +47,7 @@ def decided(tmp_path_factory):
         session.step()
     yield agent, session
     session.close()
+    torch.set_num_threads(threads)
 
 
 def inputs_of(agent, session, index):
