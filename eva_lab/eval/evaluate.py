@@ -70,7 +70,7 @@ from eva_lab.eval.results import (
     tasks_key,
 )
 from eva_lab.eval.rollout import EpisodeResult, RolloutSettings, episode_plan, run_episodes
-from eva_lab.eval.videos import film_episodes, unfilmed
+from eva_lab.eval.videos import film_episodes, film_maker, unfilmed
 from eva_lab.futures import NEEDS_REFERENCES
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json
@@ -279,6 +279,7 @@ def _roll_out(plan: EvalPlan) -> tuple[list[EpisodeResult], Path | None]:
         videos = film_episodes(plan, to_film, stored, factories, references, save_partial) if to_film else None
         play_rest()
     else:  # the worker processes play the rest while this one films
+        film_maker()  # imported first: OpenCV's import edits sys.path for a moment, and a worker spawned then fails
         with ThreadPoolExecutor(1) as background:
             playing = background.submit(play_rest)
             videos = film_episodes(plan, to_film, stored, factories, references, save_partial)
