@@ -4,8 +4,8 @@
 
 serves the run's dashboard on a free loopback port, makes ``decisions`` decisions of test episode
 ``seed`` of ``task``, opens the page in headless Debian chromium (:func:`dashboards.bench.launch_chromium`,
-never a downloaded browser) and saves the page once it shows them. Without ``--run`` it shows a
-random-initialised tiny model: the layout, not a policy.
+never a downloaded browser) and saves the page once it shows them, as a PNG of :data:`PALETTE_COLOURS`
+colours. Without ``--run`` it shows a random-initialised tiny model: the layout, not a policy.
 """
 
 from __future__ import annotations
@@ -82,6 +82,20 @@ def _capture(app, browser, out: Path, decisions: int, width: int, height: int) -
     for notice in page.get_by_role("alert").get_by_role("button").all():  # the software-WebGL notice
         notice.click()
     page.screenshot(path=str(out))
+    _palette(out)
+
+
+PALETTE_COLOURS = 128
+"""Colours of the saved PNG's palette: a page of flat panels and one shaded scene stays legible in 128, at about a
+quarter of the full-colour file's size (the picture is committed beside the README)."""
+
+
+def _palette(path: Path) -> None:
+    from PIL import Image
+
+    with Image.open(path) as page:
+        image = page.convert("RGB")
+    image.quantize(colors=PALETTE_COLOURS, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
 
 
 def main() -> None:

@@ -36,6 +36,10 @@ def test_bad_flags_exit_2_with_one_line_before_anything_starts(tmp_path, monkeyp
 def test_the_screenshot_is_the_page_after_its_decisions(tmp_path):
     pytest.importorskip("playwright.sync_api")
     out = module.screenshot(tmp_path / "dashboard.png", decisions=1, width=800, height=600)
+    from PIL import Image
+
+    with Image.open(out) as saved:
+        assert saved.mode == "P" and len(saved.getcolors()) <= module.PALETTE_COLOURS
     image = cv2.imread(str(out))
     assert image is not None and image.shape == (600, 800, 3)
     assert image.std() > 10  # a drawn page, not a blank one
