@@ -28,6 +28,20 @@ def init_rollout_worker() -> None:
     """
     os.environ.setdefault("LP_NUM_THREADS", "1")
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked since its spawn (:class:`_Pool`)
+
+
+class _Pool(ProcessPoolExecutor):
+    """A pool whose workers are born with Ctrl-C blocked: the executor spawns them inside ``submit``, and a
+    process starts with its parent's signal mask, so a Ctrl-C that arrives while a worker is still importing
+    stays pending until :func:`init_rollout_worker` ignores it (instead of a ``KeyboardInterrupt`` traceback)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            return super().submit(fn, *args, **kwargs)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
 @contextmanager
@@ -40,7 +54,7 @@ def process_pool(
     ``with ProcessPoolExecutor(...)`` does; on an exception the running workers are terminated
     and the queued calls cancelled, instead of waiting for every running episode to finish.
     """
-    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=initializer, initargs=initargs)
+    pool = _Pool(workers, mp_context=context, initializer=initializer, initargs=initargs)
     try:
         yield pool
     except BaseException:
