@@ -181,8 +181,9 @@ def test_the_training_fraction_sets_every_variants_steps_and_the_budget_chooses_
     trainings = [unit for unit in plan.units if unit.kind == "train"]
     assert all(not u.done and u.note == "replaces the finished checkpoint trained for 1 steps" for u in trainings)
     variants = set(plan.training.variants)
-    assert all(not u.done for u in plan.units if u.cell.checkpoint in variants)
-    assert all(u.done for u in plan.units if u.cell.checkpoint not in variants)  # main checkpoints' cells: reused
+    cells = [u for u in plan.units if u.kind != "causal"]  # the causal probes read the main checkpoints only
+    assert all(not u.done for u in cells if u.cell.checkpoint in variants)
+    assert all(u.done for u in cells if u.cell.checkpoint not in variants)  # main checkpoints' cells: reused
     full = plan_study(run, StudySettings(**TINY, training_fraction=1.0)).training
     assert set(full.variants.values()) == {STAGE_STEPS} and not full.shortened
     default = plan_study(run, StudySettings(**TINY)).training  # no fraction, no budget: full training

@@ -209,12 +209,14 @@ def test_the_command_prints_the_pooled_rows_and_one_seed_on_the_same_run_writes_
 
     run, result = seeds_studied
     flags = [f"--{k.replace('_', '-')}={v}" for k, v in SEEDS_SCALE.items()]
-    tables = ["--tables", "branches", "representation", "--training-fraction", str(FRACTION), "--probes"]
+    tables = ["--tables", "branches", "representation", "--training-fraction", str(FRACTION), "--probes", "--no-causal"]
     assert main(["study", "--run", str(run), *flags, *tables, "--seeds", "2"]) == 0
     out = capsys.readouterr().out
     assert f"0 units ran, {len(result.units)} skipped" in out and "branches across 2 training seeds" in out
-    settings = StudySettings(**SEEDS_SCALE, tables=("branches", "representation"), training_fraction=FRACTION)
-    one = run_study(run, replace(settings, probes=()), progress=False)  # all reused, each table as before seeds
+    settings = StudySettings(
+        **SEEDS_SCALE, tables=("branches", "representation"), training_fraction=FRACTION, probes=(), causal=False
+    )
+    one = run_study(run, settings, progress=False)  # all reused, each table as before seeds
     assert not one.ran and one.tables == {
         name: {k: v for k, v in table.items() if k != "seeds"} for name, table in result.tables.items()
     }
