@@ -20,7 +20,7 @@ import dataclasses
 from typing import Any
 
 from eva_lab.config import EvaConfig, preset
-from eva_lab.data.collect import MAX_ATTEMPTS_FACTOR
+from eva_lab.data.collect_request import MAX_ATTEMPTS_FACTOR
 from eva_lab.envs.libero_env import INIT_STATES, SUITES
 
 ACTION_DIM = 7

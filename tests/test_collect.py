@@ -10,9 +10,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from eva_lab.data import collect as collect_module  # noqa: E402
-from eva_lab.data.collect import CollectSummary, TaskSummary, collect, collect_demos, rollout  # noqa: E402
+from eva_lab.data import expert_rollout  # noqa: E402
+from eva_lab.data.collect import collect, collect_demos  # noqa: E402
+from eva_lab.data.collect_summary import CollectSummary, TaskSummary  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
+from eva_lab.data.expert_rollout import rollout  # noqa: E402
 from eva_lab.data.workers import cpu_cores  # noqa: E402
 from eva_lab.envs import EVAL_SEED_OFFSET, HELDOUT_SEED_OFFSET, ONPOLICY_SEED_OFFSET  # noqa: E402
 from eva_lab.envs.instructions import INSTRUCTIONS  # noqa: E402
@@ -71,14 +73,14 @@ def test_library_returns_the_summary_and_the_command_writes_and_prints_it(tmp_pa
 
 
 def test_failed_attempts_are_dropped_and_replaced_by_the_next_seed(tmp_path, monkeypatch):
-    real = collect_module.rollout
+    real = expert_rollout.rollout
 
     def seed_zero_fails(env, policy, seed, action_noise, settle_steps):
         demo = real(env, policy, seed, action_noise, settle_steps)
         demo.success = demo.success and seed != 0
         return demo
 
-    monkeypatch.setattr(collect_module, "rollout", seed_zero_fails)
+    monkeypatch.setattr(expert_rollout, "rollout", seed_zero_fails)
     run = tmp_path / "run"
     assert collect(run, tasks=("reach-v3",), episodes_per_task=2, resolution=32) == 0
     with DemoFile(run / "demos.h5") as f:
@@ -151,8 +153,8 @@ def first_reach_seed_fails(real):
 
 
 def test_killed_collection_resumes_to_exactly_the_file_of_an_uninterrupted_one(tmp_path, monkeypatch):
-    real = collect_module.rollout
-    monkeypatch.setattr(collect_module, "rollout", first_reach_seed_fails(real))
+    real = expert_rollout.rollout
+    monkeypatch.setattr(expert_rollout, "rollout", first_reach_seed_fails(real))
     whole = RunDir(tmp_path / "whole")
     assert collect_demos(whole.root, **TWO_TASKS).complete
 
@@ -164,14 +166,14 @@ def test_killed_collection_resumes_to_exactly_the_file_of_an_uninterrupted_one(t
             raise KeyboardInterrupt
         return first_reach_seed_fails(real)(env, policy, seed, action_noise, settle_steps)
 
-    monkeypatch.setattr(collect_module, "rollout", killed_on_the_fourth_rollout)
+    monkeypatch.setattr(expert_rollout, "rollout", killed_on_the_fourth_rollout)
     resumed = RunDir(tmp_path / "resumed")
     with pytest.raises(KeyboardInterrupt):
         collect_demos(resumed.root, **TWO_TASKS)
     assert not resumed.demos.exists(), "a killed collection publishes no demos.h5 for later steps to accept"
     assert len(list((resumed.root / "demos.h5.parts").glob("*.h5"))) == 2
 
-    monkeypatch.setattr(collect_module, "rollout", first_reach_seed_fails(real))
+    monkeypatch.setattr(expert_rollout, "rollout", first_reach_seed_fails(real))
     with pytest.raises(
         ValueError, match=r"demos.h5.parts holds unmerged episodes collected with resolution=16, not 32"
     ):
@@ -186,7 +188,7 @@ def test_a_failed_collection_leaves_nothing_behind(tmp_path, monkeypatch):
     def renderer_fails(*args, **kwargs):
         raise ValueError("MuJoCo cannot render 16 px images offscreen on this machine")
 
-    monkeypatch.setattr(collect_module, "rollout", renderer_fails)
+    monkeypatch.setattr(expert_rollout, "rollout", renderer_fails)
     run = tmp_path / "run"
     with pytest.raises(ValueError, match="cannot render"):
         collect(run, tasks=("reach",), episodes_per_task=1, resolution=16)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import eva_lab.data.collect as collect_module
+import eva_lab.data.expert_rollout as expert_rollout
 from eva_lab.data.demos import DemoFile
 from eva_lab.envs import demo_seed
 from eva_lab.run import RunDir
@@ -35,8 +36,8 @@ def stand_in_collect(monkeypatch):
     def stand_in_env(task: str, resolution: int) -> StandInEnv:
         return StandInEnv(task, solved, resolution, MAX_STEPS)
 
-    monkeypatch.setattr(collect_module, "MetaWorldEnv", stand_in_env)
-    monkeypatch.setattr(collect_module, "expert", lambda task: lambda env: np.full(4, 0.5, np.float32))
+    monkeypatch.setattr(expert_rollout, "MetaWorldEnv", stand_in_env)
+    monkeypatch.setattr(expert_rollout, "expert", lambda task: lambda env: np.full(4, 0.5, np.float32))
     return collect_module.collect_demos
 
 
@@ -99,7 +100,7 @@ def test_a_damaged_episode_is_refused_before_any_attempt_is_made(stand_in_comman
     def no_rollout(*args, **kwargs):
         raise AssertionError("an attempt was made on a damaged file")
 
-    monkeypatch.setattr(collect_module, "rollout", no_rollout)
+    monkeypatch.setattr(expert_rollout, "rollout", no_rollout)
     with pytest.raises(ValueError, match=r"demos.h5 is damaged: demo 'demo_0' cannot be read .*eva-lab collect"):
         stand_in_command(run.root, tasks=("reach",), episodes_per_task=3, resolution=8, settle_steps=SETTLE)
     assert run.demos.read_bytes() == before and not (run.root / "demos.h5.parts").exists()
@@ -110,7 +111,7 @@ def test_a_task_whose_expert_never_succeeds_still_belongs_to_its_set(stand_in_co
         solved = lambda seed, t, action: task != "push-v3" and t >= STEPS_TO_SUCCESS  # noqa: E731
         return StandInEnv(task, solved, resolution, MAX_STEPS)
 
-    monkeypatch.setattr(collect_module, "MetaWorldEnv", never_push)
+    monkeypatch.setattr(expert_rollout, "MetaWorldEnv", never_push)
     run = RunDir(tmp_path / "run")
     flags = {"tasks": ("reach", "push"), "episodes_per_task": 1, "resolution": 8, "settle_steps": SETTLE}
     assert stand_in_command(run.root, **flags) == 1  # push-v3 has no episode, only failed attempts

@@ -11,8 +11,8 @@ import h5py
 import numpy as np
 import pytest
 
-from eva_lab.data.collect import rollout
 from eva_lab.data.demos import DemoFile
+from eva_lab.data.expert_rollout import rollout
 from eva_lab.envs import libero_env
 from eva_lab.envs.base import VIEWS
 

@@ -14,6 +14,7 @@ import pytest
 
 from eva_lab.config import preset
 from eva_lab.data import collect as collect_module
+from eva_lab.data import collect_request
 from eva_lab.envs import libero_env
 
 pytestmark = pytest.mark.skipif(
@@ -25,39 +26,39 @@ KETCHUP = "libero:libero_object/pick_up_the_ketchup_and_place_it_in_the_basket"
 
 
 def test_libero_tasks_are_named_by_id_or_name_within_the_suite():
-    names = collect_module._task_names("libero-object", ("0", "libero:libero_object/3"))
+    names = collect_request.task_names("libero-object", ("0", "libero:libero_object/3"))
     assert names[0] == SOUP and names[1] == libero_env.canonical_task("libero:libero_object/3")
-    assert collect_module._task_names("libero-object", ())[0] == SOUP
-    assert len(collect_module._task_names("libero-object", ())) == 10
+    assert collect_request.task_names("libero-object", ())[0] == SOUP
+    assert len(collect_request.task_names("libero-object", ())) == 10
     with pytest.raises(ValueError, match="more than once"):
-        collect_module._task_names("libero-object", ("0", SOUP))
+        collect_request.task_names("libero-object", ("0", SOUP))
     with pytest.raises(ValueError, match="out of range"):
-        collect_module._task_names("libero-object", ("10",))
+        collect_request.task_names("libero-object", ("10",))
     with pytest.raises(ValueError, match="mix LIBERO and Meta-World"):
-        collect_module._task_names("mt10", ("reach-v3", SOUP))
+        collect_request.task_names("mt10", ("reach-v3", SOUP))
     with pytest.raises(ValueError, match="unknown LIBERO suite 'libero-nowhere'"):
-        collect_module._task_names("libero-nowhere", ("0",))
+        collect_request.task_names("libero-nowhere", ("0",))
 
 
 def test_fixed_starts_cap_the_attempts_and_a_perturbation_lifts_the_cap():
-    assert collect_module._seed_budget([SOUP], 10, 10, "") == 30
-    assert collect_module._seed_budget([SOUP], 40, 5, "") == 10  # init states 40-49, none twice
+    assert collect_request.seed_budget([SOUP], 10, 10, "") == 30
+    assert collect_request.seed_budget([SOUP], 40, 5, "") == 10  # init states 40-49, none twice
     with pytest.raises(ValueError, match="init states up to 50, but each task has 50"):
-        collect_module._seed_budget([SOUP], 48, 3, "")
-    assert collect_module._seed_budget([SOUP], 48, 3, "robot:1") == 9
-    assert collect_module._seed_budget(["reach-v3"], 48, 3, "") == 9
+        collect_request.seed_budget([SOUP], 48, 3, "")
+    assert collect_request.seed_budget([SOUP], 48, 3, "robot:1") == 9
+    assert collect_request.seed_budget(["reach-v3"], 48, 3, "") == 9
 
 
 def test_perturbations_are_checked_against_the_simulator_and_named_in_the_settings():
-    assert collect_module._checked_perturbation("robot", [SOUP]) == "robot:1"
-    assert collect_module._checked_perturbation("", [SOUP]) == ""
+    assert collect_request.checked_perturbation("robot", [SOUP]) == "robot:1"
+    assert collect_request.checked_perturbation("", [SOUP]) == ""
     with pytest.raises(ValueError, match="'layout' is not supported"):
-        collect_module._checked_perturbation("layout:1", [SOUP])
+        collect_request.checked_perturbation("layout:1", [SOUP])
     with pytest.raises(ValueError, match="perturb='camera:2' changes the visual input, not the start"):
-        collect_module._checked_perturbation("camera:2", [SOUP])
-    libero = collect_module._settings([SOUP], 64, 0.0, 5, 10, False, "robot:1")
+        collect_request.checked_perturbation("camera:2", [SOUP])
+    libero = collect_request.collection_settings([SOUP], 64, 0.0, 5, 10, False, "robot:1")
     assert libero["env"] == "libero" and libero["perturbation"] == "robot:1"
-    metaworld = collect_module._settings(["reach-v3"], 128, 0.0, 5, 0, True, "")
+    metaworld = collect_request.collection_settings(["reach-v3"], 128, 0.0, 5, 0, True, "")
     assert metaworld == {  # a Meta-World set's attributes, as before perturbed starts existed
         "env": "metaworld",
         "resolution": 128,
@@ -84,7 +85,7 @@ def test_the_demo_never_collects_where_it_evaluates(quick):
     from eva_lab.demo_libero import libero_config, libero_scale
 
     scale = libero_scale("libero-object", quick)
-    factor = collect_module.MAX_ATTEMPTS_FACTOR
+    factor = collect_request.MAX_ATTEMPTS_FACTOR
     evaluated = set(range(scale["eval_episodes_per_task"]))
     demos = set(range(scale["seed"], scale["seed"] + factor * scale["episodes_per_task"]))
     heldout = set(range(scale["heldout_seed"], scale["heldout_seed"] + factor * scale["heldout_episodes_per_task"]))

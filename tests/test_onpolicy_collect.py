@@ -13,9 +13,10 @@ import pytest  # noqa: E402
 from eva_lab.agent import EvaAgent  # noqa: E402
 from eva_lab.config import EvaConfig  # noqa: E402
 from eva_lab.data import onpolicy  # noqa: E402
-from eva_lab.data.collect import collect, collect_demos, rollout  # noqa: E402
+from eva_lab.data.collect import collect, collect_demos  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
 from eva_lab.data.episodes import load_episodes  # noqa: E402
+from eva_lab.data.expert_rollout import rollout  # noqa: E402
 from eva_lab.data.onpolicy import collect_onpolicy, mixing_draw  # noqa: E402
 from eva_lab.encoders.cache import encode_features, onpolicy_features  # noqa: E402
 from eva_lab.envs import (  # noqa: E402
