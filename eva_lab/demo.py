@@ -26,7 +26,7 @@ from rich.table import Table
 from eva_lab.cli import CommandUnavailable
 from eva_lab.cli import run as run_command
 from eva_lab.run import RunDir, atomic_write_json
-from eva_lab.stats import SuccessRate
+from eva_lab.stats.rates import SuccessRate
 from eva_lab.validate import positive_int
 
 

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from eva_lab.stats import cluster_bootstrap, cluster_indices, resampled_interval, two_sample_bootstrap
+from eva_lab.stats.resampling import cluster_bootstrap, cluster_indices, resampled_interval, two_sample_bootstrap
 from eva_lab.validate import positive_int
 from probes.anatomy_table import anatomy_reading as anatomy_reading  # probes.verify_parts reads these from here
 from probes.anatomy_table import anatomy_rows as anatomy_rows

@@ -41,7 +41,7 @@ from eva_lab.model.attention import WORLD_MODEL_BRANCHES
 from eva_lab.model.eva import Eva
 from eva_lab.model.hooks import capture
 from eva_lab.model.world_model import WorldModel
-from eva_lab.stats import cluster_bootstrap
+from eva_lab.stats.resampling import cluster_bootstrap
 from eva_lab.validate import non_negative_int, path_component, positive_int
 from probes.common import FrameSource, evaluation_episodes, open_run, provenance
 from probes.heatmap import pick_frames

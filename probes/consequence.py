@@ -50,7 +50,8 @@ from eva_lab.data.demos import DemoFile
 from eva_lab.data.episodes import Episode
 from eva_lab.envs import Env
 from eva_lab.futures import feature_mse, true_consequence
-from eva_lab.stats import cluster_bootstrap, error_bars, interval_text, paired_mean_difference
+from eva_lab.stats.formatting import error_bars, interval_text
+from eva_lab.stats.resampling import cluster_bootstrap, paired_mean_difference
 from eva_lab.validate import flag, int_at_least, non_negative_int, path_component, positive_int
 from probes.common import evaluation_demos, evaluation_episodes, open_run, provenance
 from probes.interventions import DEMO_SOURCE, N_BOOT, text_batch

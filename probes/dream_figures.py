@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from eva_lab.stats import error_bars
+from eva_lab.stats.formatting import error_bars
 from probes.common import short_commit
 from probes.dream_chain import SOURCE_LABELS, SOURCES
 from probes.dream_measure import LABELS, PREDICTIONS, SSIM_CONDITIONS, Strip

@@ -25,7 +25,7 @@ from eva_lab.config import EvaConfig
 from eva_lab.envs import eval_seed
 from eva_lab.loop import DecisionSettings
 from eva_lab.run import RunDir
-from eva_lab.stats import cluster_bootstrap, paired_mean_difference
+from eva_lab.stats.resampling import cluster_bootstrap, paired_mean_difference
 from probes.common import FrameSource, evaluation_demos, provenance
 from probes.dream_chain import (
     SOURCE_LABELS,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import interval_text
+from eva_lab.stats.formatting import interval_text
 from probes.dream_chain import SOURCE_LABELS, SOURCES
 
 HEADERS = [

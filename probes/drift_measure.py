@@ -18,7 +18,7 @@ import torch
 
 from eva_lab.encoders import encode_views
 from eva_lab.envs.perturb import CATEGORIES, Perturbation
-from eva_lab.stats import cluster_bootstrap, paired_mean_difference
+from eva_lab.stats.resampling import cluster_bootstrap, paired_mean_difference
 from probes.drift_plan import MEASURED_ON, N_BOOT, NOT_APPLICABLE, CategoryDrift, DriftPlan
 from probes.drift_render import (
     Rendered,

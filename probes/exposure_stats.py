@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from eva_lab.stats import cluster_bootstrap, two_sample_bootstrap
+from eva_lab.stats.resampling import cluster_bootstrap, two_sample_bootstrap
 from probes.exposure_states import QUANTITIES, SourceStates
 
 N_BOOT = 2000

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import interval_text
+from eva_lab.stats.formatting import interval_text
 from probes.exposure_states import QUANTITIES, SOURCES
 from probes.exposure_stats import MOTIONS
 

@@ -54,7 +54,7 @@ import numpy as np
 import torch
 
 from eva_lab.config import EvaConfig
-from eva_lab.stats import paired_mean_difference
+from eva_lab.stats.resampling import paired_mean_difference
 from eva_lab.validate import positive_int
 from probes.common import FrameSource, provenance, save_figure, short_commit, write_result
 from probes.fidelity_collect import Collected, collect, per_frame_values

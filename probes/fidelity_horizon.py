@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from eva_lab.data.samplers import future_pairs
-from eva_lab.stats import paired_mean_difference
+from eva_lab.stats.resampling import paired_mean_difference
 from probes.fidelity_metrics import latent_scores
 from probes.fidelity_plan import (
     HORIZON_CONDITIONS,

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from eva_lab.run import atomic_path
-from eva_lab.stats import error_bars, interval_text
+from eva_lab.stats.formatting import error_bars, interval_text
 
 
 def markers(name: str) -> tuple[str, str]:

@@ -35,7 +35,8 @@ from captum.attr import IntegratedGradients, Saliency
 
 from eva_lab.model.refiner import Refiner
 from eva_lab.run import RunDir
-from eva_lab.stats import cluster_bootstrap, interval_text
+from eva_lab.stats.formatting import interval_text
+from eva_lab.stats.resampling import cluster_bootstrap
 from eva_lab.validate import choice, positive_int
 from probes.common import write_result
 

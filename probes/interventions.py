@@ -48,7 +48,8 @@ from eva_lab.data.episodes import Episode
 from eva_lab.data.samplers import _FlatEpisodes
 from eva_lab.futures import FUTURES, reference_futures, refinement_size, true_consequence
 from eva_lab.loop import noise_seed
-from eva_lab.stats import cluster_bootstrap, interval_text, paired_mean_difference
+from eva_lab.stats.formatting import interval_text
+from eva_lab.stats.resampling import cluster_bootstrap, paired_mean_difference
 from eva_lab.validate import flag, non_negative_int, optional_positive_int, path_component
 from probes.common import evaluation_demos, evaluation_episodes, open_run, provenance
 from probes.simulate import Simulators, StatePoint

@@ -51,7 +51,8 @@ import torch
 from eva_lab.model.eva import Eva
 from eva_lab.model.hooks import hook_point_names, run_with_cache, run_with_patches
 from eva_lab.run import RunDir
-from eva_lab.stats import cluster_bootstrap, interval_text
+from eva_lab.stats.formatting import interval_text
+from eva_lab.stats.resampling import cluster_bootstrap
 from probes.common import print_result, save_figure, write_result
 from probes.patching_pairs import PairNotApplicable, object_pairs, task_partner
 

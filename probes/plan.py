@@ -28,7 +28,8 @@ from typing import Any
 
 from eva_lab.eval.compare import paired_outcomes
 from eva_lab.eval.evaluate import EvalRequest, check_request
-from eva_lab.stats import ALPHA, required_starts
+from eva_lab.stats.interval import ALPHA
+from eva_lab.stats.power import required_starts
 from eva_lab.validate import finite_number, int_in_range
 from probes.ablate import checkpoint_sidecar
 from probes.common import open_run

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eva_lab.stats import cluster_counts, resampled_interval
+from eva_lab.stats.resampling import cluster_counts, resampled_interval
 
 DEFAULT_ALPHAS: tuple[float, ...] = tuple(float(a) for a in np.logspace(-2, 6, 17))
 

@@ -32,7 +32,8 @@ from scipy.stats import spearmanr
 from torch import nn
 
 from eva_lab.run import RunDir
-from eva_lab.stats import cluster_indices, interval_text, resampled_interval
+from eva_lab.stats.formatting import interval_text
+from eva_lab.stats.resampling import cluster_indices, resampled_interval
 from eva_lab.validate import non_negative_int, positive_int
 from probes.common import print_result, write_result
 

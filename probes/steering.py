@@ -30,7 +30,8 @@ import torch
 from eva_lab.model.eva import Eva
 from eva_lab.model.hooks import run_with_patches
 from eva_lab.run import RunDir
-from eva_lab.stats import cluster_indices, interval_text, resampled_interval
+from eva_lab.stats.formatting import interval_text
+from eva_lab.stats.resampling import cluster_indices, resampled_interval
 from eva_lab.validate import int_at_least
 from probes.common import print_result, write_result
 from probes.ridge import DEFAULT_ALPHAS, episode_folds

@@ -16,7 +16,7 @@ import torch
 
 from eva_lab.envs.base import eval_seed
 from eva_lab.model.hooks import patching
-from eva_lab.stats import cluster_bootstrap
+from eva_lab.stats.resampling import cluster_bootstrap
 from eva_lab.validate import positive_int
 
 DOSE = 4.0

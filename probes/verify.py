@@ -41,7 +41,7 @@ from eva_lab.eval.evaluate import EvalPlan, EvalRequest, EvalResult, check_reque
 from eva_lab.futures import FUTURES
 from eva_lab.model.checkpoint import require_checkpoint
 from eva_lab.run import RunDir
-from eva_lab.stats import episode_means_interval
+from eva_lab.stats.resampling import episode_means_interval
 from eva_lab.validate import choice, device, non_negative_int, optional_positive_int, positive_int
 from probes.common import FORMAT, open_run, provenance, save_figure, write_result
 from probes.consequence import check_candidates

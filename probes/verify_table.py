@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import distinguishable, holm_family, interval_text
+from eva_lab.stats.formatting import interval_text
+from eva_lab.stats.multiplicity import holm_family
+from eva_lab.stats.paired import distinguishable
 
 PROPOSAL = "proposal"
 """The closed-loop row of the executed proposal (Stage 2), the reference of every future."""

@@ -17,7 +17,8 @@ from typing import Any
 
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.run import RunDir
-from eva_lab.stats import PAIRED, holm_family
+from eva_lab.stats.multiplicity import holm_family
+from eva_lab.stats.paired import PAIRED
 from reports.blocks import (
     Heading,
     Missing,

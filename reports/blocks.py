@@ -16,7 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from eva_lab.run import RunDir
-from eva_lab.stats import distinguishable, p_text, paired_mde, verdict_text
+from eva_lab.stats.formatting import p_text
+from eva_lab.stats.paired import distinguishable, verdict_text
+from eva_lab.stats.power import paired_mde
 from probes.common import short_commit
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import interval_text
+from eva_lab.stats.formatting import interval_text
 from probes.drift_plan import LABELS
 from probes.drift_table import reading_line
 from reports.blocks import Heading, Missing, Paragraph, Report, TableBlock, excludes_zero, made_by

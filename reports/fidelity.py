@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import significant_text
+from eva_lab.stats.formatting import significant_text
 from probes.fidelity_plan import CONDITIONS
 from reports.blocks import Heading, Missing, Report, TableBlock, excludes_zero, made_by, number
 from reports.inputs import _probe_command, figure, load_probe, probe_figure, reading

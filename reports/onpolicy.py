@@ -31,7 +31,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import PAIRED, holm_family, interval_text
+from eva_lab.stats.formatting import interval_text
+from eva_lab.stats.multiplicity import holm_family
+from eva_lab.stats.paired import PAIRED
 from probes.exposure_tables import MOTIONS, stated
 from probes.onpolicy_plan import BUDGETS_S
 from probes.onpolicy_tables import PART_OF_TABLE

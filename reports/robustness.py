@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from eva_lab.stats import PAIRED, holm_family
+from eva_lab.stats.multiplicity import holm_family
+from eva_lab.stats.paired import PAIRED
 from reports.blocks import (
     Heading,
     Missing,

@@ -16,7 +16,8 @@ from eva_lab.eval.compare import compare
 from eva_lab.eval.evaluate import load_result
 from eva_lab.model.checkpoint import valid_sidecar
 from eva_lab.run import RunDir
-from eva_lab.stats import PAIRED, holm_family
+from eva_lab.stats.multiplicity import holm_family
+from eva_lab.stats.paired import PAIRED
 from reports.blocks import (
     Heading,
     Missing,

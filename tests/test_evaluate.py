@@ -93,7 +93,7 @@ def test_evaluate_writes_paired_results_and_skips_when_up_to_date(tiny_run, monk
     import eva_lab.eval.evaluate as library
     from eva_lab.eval.cli import evaluate
     from eva_lab.eval.compare import compare
-    from eva_lab.stats import wilson_interval
+    from eva_lab.stats.rates import wilson_interval
 
     common = dict(episodes_per_task=2, execute=8, max_steps=16)
     assert evaluate(tiny_run.root, mode="refined", **common) == 0

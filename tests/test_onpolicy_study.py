@@ -17,7 +17,7 @@ import torch
 
 from eva_lab.eval.results import FORMAT
 from eva_lab.run import RunDir, atomic_write_json
-from eva_lab.stats import SuccessRate
+from eva_lab.stats.rates import SuccessRate
 from probes import exposure_states as XS
 from probes import exposure_stats as XT
 from probes import onpolicy as O

@@ -21,7 +21,7 @@ import torch  # noqa: E402
 
 from eva_lab.model.checkpoint import valid_sidecar  # noqa: E402
 from eva_lab.run import RunDir, read_json  # noqa: E402
-from eva_lab.stats import SuccessRate  # noqa: E402
+from eva_lab.stats.rates import SuccessRate  # noqa: E402
 from tests.fixtures_tiny_run import private_copy  # noqa: E402
 
 
@@ -117,7 +117,7 @@ def test_the_success_reading_follows_the_paired_numbers():
 
 
 def test_each_closed_loop_table_states_its_detectable_difference():
-    from eva_lab.stats import paired_mde, paired_power
+    from eva_lab.stats.power import paired_mde, paired_power
     from reports.blocks import mde_text
 
     mde = paired_mde(80, 0.1)  # 3 + 5 discordant pairs of 80

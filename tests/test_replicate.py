@@ -17,7 +17,8 @@ from test_train import dynamics_episodes, make_run
 from eva_lab.eval.results import FORMAT
 from eva_lab.eval.seeds import compare_seeds
 from eva_lab.run import RunDir
-from eva_lab.stats import hierarchical_bootstrap, required_starts, variance_decomposition
+from eva_lab.stats.power import required_starts
+from eva_lab.stats.resampling import hierarchical_bootstrap, variance_decomposition
 from eva_lab.train.replicate import found_replicates, replicates
 from eva_lab.train.stages import parse_variant
 from probes.common import write_result
@@ -321,7 +322,7 @@ def test_the_reading_calls_a_pooled_difference_only_when_its_hierarchical_interv
 
 
 def test_the_comparisons_pair_each_replicate_rows_and_holm_adjust_over_every_per_seed_comparison(tmp_path):
-    from eva_lab.stats import holm
+    from eva_lab.stats.multiplicity import holm
     from probes.replicate import replicate_comparisons
 
     rng = np.random.default_rng(1)

@@ -12,7 +12,7 @@ import copy
 
 import pytest
 
-from eva_lab.stats import significant_text
+from eva_lab.stats.formatting import significant_text
 from reports.fidelity import change_reading, fidelity_reading, horizon_reading
 
 

@@ -44,7 +44,7 @@ def _clean_evaluations(run: RunDir) -> None:
 def test_a_robustness_study_reuses_the_clean_cells_resumes_and_is_reported(tiny_run, tmp_path, monkeypatch, capsys):
     from eva_lab.cli import main
     from eva_lab.envs.perturb import Perturbation, describe
-    from eva_lab.stats import wilson_interval
+    from eva_lab.stats.rates import wilson_interval
     from probes.robustness import RobustnessSettings, run_probe
     from reports.build import write_report
 

@@ -8,28 +8,27 @@ import numpy as np
 import pytest
 from scipy.stats import binom, binomtest
 
-from eva_lab.stats import (
-    SuccessRate,
-    cluster_bootstrap,
-    cluster_indices,
+from eva_lab.stats.formatting import error_bars
+from eva_lab.stats.multiplicity import holm
+from eva_lab.stats.paired import (
     distinguishable,
-    episode_means_interval,
-    error_bars,
-    hierarchical_bootstrap,
-    holm,
     mcnemar_exact,
     mcnemar_pvalues,
     paired_comparison,
     paired_difference_bounds,
-    paired_mde,
+    verdict_text,
+)
+from eva_lab.stats.power import paired_mde, paired_power, required_starts
+from eva_lab.stats.rates import SuccessRate, wilson_interval
+from eva_lab.stats.resampling import (
+    cluster_bootstrap,
+    cluster_indices,
+    episode_means_interval,
+    hierarchical_bootstrap,
     paired_mean_difference,
-    paired_power,
-    required_starts,
     resampled_interval,
     two_sample_bootstrap,
     variance_decomposition,
-    verdict_text,
-    wilson_interval,
 )
 
 

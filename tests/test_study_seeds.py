@@ -16,7 +16,7 @@ import pytest
 
 from eva_lab.config import preset
 from eva_lab.eval.results import FORMAT
-from eva_lab.stats import holm
+from eva_lab.stats.multiplicity import holm
 from probes.ablate import EvalSettings, table_specs
 from probes.study_plan import StudySettings, choose_training, outline
 from probes.study_scale import Scale

@@ -74,7 +74,7 @@ from eva_lab.eval.evaluate import checkpoint_name, demo_summary
 from eva_lab.eval.rollout import single_thread
 from eva_lab.loop import Agent, DecisionEvent, DecisionLoop, DecisionSettings
 from eva_lab.run import RunDir, atomic_write_json
-from eva_lab.stats import SuccessRate
+from eva_lab.stats.rates import SuccessRate
 from eva_lab.train.load import check_against_run
 from eva_lab.validate import non_negative_int, optional_positive_int, positive_int, probability
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from eva_lab.eval.results import RESULT_SETTINGS, load_result
-from eva_lab.stats import PairedComparison, paired_comparison
+from eva_lab.stats.paired import PairedComparison, paired_comparison
 
 SIDE_SETTINGS = RESULT_SETTINGS
 """The settings of each side that a comparison records next to its file."""

@@ -27,7 +27,7 @@ from eva_lab.envs.perturb import Perturbation
 from eva_lab.eval.request import DEFAULT_EPISODES, EvalRequest
 from eva_lab.eval.rollout import EpisodeResult
 from eva_lab.run import RunDir, read_json
-from eva_lab.stats import SuccessRate
+from eva_lab.stats.rates import SuccessRate
 from eva_lab.validate import is_int
 
 FORMAT = "eva-lab/eval/v1"

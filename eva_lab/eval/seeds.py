@@ -27,7 +27,9 @@ from typing import Any
 import numpy as np
 
 from eva_lab.eval.compare import EvalComparison, compare, load_evaluation, paired_outcomes
-from eva_lab.stats import Interval, VarianceShare, hierarchical_bootstrap, holm, variance_decomposition
+from eva_lab.stats.interval import Interval
+from eva_lab.stats.multiplicity import holm
+from eva_lab.stats.resampling import VarianceShare, hierarchical_bootstrap, variance_decomposition
 
 
 @dataclass(frozen=True)
