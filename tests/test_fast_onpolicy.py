@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import eva_lab.data.onpolicy as onpolicy
+import eva_lab.data.onpolicy_mixing as mixing
 from eva_lab.loop import DecisionSettings
 from tests.stand_ins import SignAgent, StandInEnv
 
@@ -18,11 +18,11 @@ LABEL = 0.25
 @pytest.fixture
 def roll(monkeypatch):
     """``roll_episode`` of a never-solved stand-in episode, the expert labelling every state with +LABEL."""
-    monkeypatch.setattr(onpolicy, "expert_chunk", lambda env, horizon: np.full((horizon, 4), LABEL, np.float32))
+    monkeypatch.setattr(mixing, "expert_chunk", lambda env, horizon: np.full((horizon, 4), LABEL, np.float32))
 
     def rolled(beta: float):
         env = StandInEnv("reach-v3", lambda seed, t, action: False, max_steps=STEPS)
-        return onpolicy.roll_episode(SignAgent(0.5), env, SEED, DecisionSettings(mode="proposal", execute=K), beta)
+        return mixing.roll_episode(SignAgent(0.5), env, SEED, DecisionSettings(mode="proposal", execute=K), beta)
 
     return rolled
 
@@ -31,7 +31,7 @@ def roll(monkeypatch):
 def test_each_decision_executes_the_expert_exactly_when_its_draw_is_below_beta(roll, beta):
     demo = roll(beta)
     decisions = STEPS // K
-    expert = [onpolicy.mixing_draw("reach-v3", SEED, i) < beta for i in range(decisions)]
+    expert = [mixing.mixing_draw("reach-v3", SEED, i) < beta for i in range(decisions)]
     assert demo.labels.executed_expert.tolist() == expert
     assert demo.labels.steps.tolist() == list(range(0, STEPS, K))
     np.testing.assert_array_equal(demo.labels.expert_actions, np.full((decisions, 8, 4), LABEL, np.float32))

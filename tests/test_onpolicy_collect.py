@@ -12,12 +12,13 @@ import pytest  # noqa: E402
 
 from eva_lab.agent import EvaAgent  # noqa: E402
 from eva_lab.config import EvaConfig  # noqa: E402
-from eva_lab.data import onpolicy  # noqa: E402
+from eva_lab.data import onpolicy_pool  # noqa: E402
 from eva_lab.data.collect import collect, collect_demos  # noqa: E402
 from eva_lab.data.demos import DemoFile  # noqa: E402
 from eva_lab.data.episodes import load_episodes  # noqa: E402
 from eva_lab.data.expert_rollout import rollout  # noqa: E402
-from eva_lab.data.onpolicy import collect_onpolicy, mixing_draw  # noqa: E402
+from eva_lab.data.onpolicy import collect_onpolicy  # noqa: E402
+from eva_lab.data.onpolicy_mixing import mixing_draw  # noqa: E402
 from eva_lab.encoders.cache import encode_features, onpolicy_features  # noqa: E402
 from eva_lab.envs import (  # noqa: E402
     EVAL_SEED_OFFSET,
@@ -163,7 +164,7 @@ def test_an_interrupted_collection_resumes_to_the_uninterrupted_episodes_which_e
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(onpolicy, "roll_episode", interrupted)
+    monkeypatch.setattr(onpolicy_pool, "roll_episode", interrupted)
     with pytest.raises(KeyboardInterrupt):
         collect_onpolicy(run.root, "stage3", episodes_per_task=2, **SETTINGS)
     monkeypatch.undo()
