@@ -28,7 +28,7 @@ def load_frames(
 ) -> tuple[FrameSet, FrameSet]:
     """Training and held-out frames of the run (features from the cache, images from demos.h5)."""
     from eva_lab.data.demos import DemoFile
-    from eva_lab.encoders.cache import FeatureCache
+    from eva_lab.encoders.feature_cache import FeatureCache
 
     cache = FeatureCache.open(run.root, config.vision.encoder, config.vision.resolution, config.text.encoder)
     parts: dict[bool, list[FrameSet]] = {False: [], True: []}

@@ -18,7 +18,7 @@ import torch
 from eva_lab.agent import EvaAgent
 from eva_lab.data.demos import DemoFile
 from eva_lab.data.normalize import ActionNormalizer
-from eva_lab.encoders.cache import FeatureCache
+from eva_lab.encoders.feature_cache import FeatureCache
 from eva_lab.envs import make_env
 from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint
 from eva_lab.run import RunDir

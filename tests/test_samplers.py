@@ -294,7 +294,7 @@ def run_dir(tmp_path):
 
 def test_load_episodes_joins_demos_h5_with_the_feature_cache(run_dir, monkeypatch):
     from eva_lab.data.episodes import load_episodes
-    from eva_lab.encoders import cache
+    from eva_lab.encoders import feature_cache as cache
 
     opened = []
     monkeypatch.setattr(
@@ -314,7 +314,7 @@ def test_load_episodes_joins_demos_h5_with_the_feature_cache(run_dir, monkeypatc
 
 def test_load_episodes_reports_frame_mismatch_and_missing_features(run_dir, monkeypatch):
     from eva_lab.data.episodes import load_episodes
-    from eva_lab.encoders import cache
+    from eva_lab.encoders import feature_cache as cache
 
     monkeypatch.setattr(
         cache.FeatureCache, "open", classmethod(lambda cls, *args: FakeCache({"demo_0": 4, "demo_1": 3}))

@@ -23,7 +23,7 @@ import torch
 from eva_lab.config import EvaConfig
 from eva_lab.data.demos import DemoFile
 from eva_lab.data.labels import DecisionLabels
-from eva_lab.encoders.cache import FeatureCache
+from eva_lab.encoders.feature_cache import FeatureCache
 from eva_lab.run import RunDir
 
 

@@ -10,7 +10,8 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from eva_lab.encoders.cache import FeatureCache, encode, encode_features, encode_run  # noqa: E402
+from eva_lab.encoders.cache import encode, encode_features, encode_run  # noqa: E402
+from eva_lab.encoders.feature_cache import FeatureCache  # noqa: E402
 from eva_lab.encoders.registry import available_encoders, text_encoder, vision_encoder  # noqa: E402
 from eva_lab.encoders.text import TextEncoder  # noqa: E402
 from eva_lab.encoders.vision import VisionEncoder, encode_views  # noqa: E402

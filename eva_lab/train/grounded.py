@@ -65,7 +65,7 @@ from eva_lab.config import EvaConfig
 from eva_lab.data.demos import Demo, DemoFile
 from eva_lab.data.episodes import Episode, load_episodes
 from eva_lab.data.workers import init_rollout_worker, process_pool
-from eva_lab.encoders.cache import FeatureCache
+from eva_lab.encoders.feature_cache import FeatureCache
 from eva_lab.envs import Env, make_env
 from eva_lab.futures import true_consequence
 from eva_lab.loop import decision_noise
