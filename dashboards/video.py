@@ -194,24 +194,31 @@ def _grid(tokens: torch.Tensor, views: int) -> int:
 
 
 @dataclass
-class _Decoded:
+class Decoded:
     """Per shot: the patch-norm overlays and the decoded imagination (``{view: image}`` or None)."""
 
     overlay: dict[int, dict[str, np.ndarray] | None]
     imagined: dict[int, dict[str, np.ndarray] | None]
 
 
-def _decode_shots(tape: Tape, decoder) -> _Decoded:
-    views, overlay = tape.views, {}
+def overlays(tape: Tape) -> dict[int, dict[str, np.ndarray] | None]:
+    """Per shot index: its patch-norm map over the frame it was decided on (``{view: image}``; None: no features)."""
+    views, maps = tape.views, {}
     for shot in tape.shots:
         tokens = shot.features
         if tokens is None or shot.t >= len(tape.frames):
-            overlay[shot.index] = None
+            maps[shot.index] = None
             continue
-        overlay[shot.index] = heatmap_images(tape.frames[shot.t], tokens, views, _grid(tokens, len(views)))
+        maps[shot.index] = heatmap_images(tape.frames[shot.t], tokens, views, _grid(tokens, len(views)))
+    return maps
+
+
+def imaginations(tape: Tape, decoder) -> dict[int, dict[str, np.ndarray] | None]:
+    """Per shot index: its decoded imagination (``{view: image}``; None: not imagined or no decoder), every
+    imagination of the episode in one decoder batch."""
     futures = {s.index: s.imagined for s in tape.shots if s.imagined is not None}
-    decoded = decode(decoder, futures, views) if decoder is not None else {}
-    return _Decoded(overlay, {shot.index: decoded.get(shot.index) for shot in tape.shots})
+    decoded = decode(decoder, futures, tape.views) if decoder is not None else {}
+    return {shot.index: decoded.get(shot.index) for shot in tape.shots}
 
 
 def _caption(tape: Tape, t: int, shot: Shot | None) -> list[str]:
@@ -224,7 +231,7 @@ def _caption(tape: Tape, t: int, shot: Shot | None) -> list[str]:
     ]
 
 
-def compose(tape: Tape, t: int, decoded: _Decoded, size: int, decoder_missing: str) -> np.ndarray:
+def compose(tape: Tape, t: int, decoded: Decoded, size: int, decoder_missing: str) -> np.ndarray:
     """The video frame of step ``t``: a row of :data:`COLUMNS` per view, then the text strip (uint8 RGB)."""
     shot = tape.shot_at(t)
     later_t = None if shot is None else shot.t + tape.horizon
@@ -250,9 +257,17 @@ def film(tape: Tape, decoder=None, size: int | None = None) -> list[np.ndarray]:
     if not tape.frames:
         raise ValueError(f"the episode of {tape.task} has no frames to film")
     side = tape.frames[0][tape.views[0]].shape[0] if size is None else positive_int("size", size)
-    decoded = _decode_shots(tape, decoder)
-    missing = "no decoder" if decoder is None else "not imagined"
-    return [compose(tape, t, decoded, side, missing) for t in range(len(tape.frames))]
+    return compose_all(tape, Decoded(overlays(tape), imaginations(tape, decoder)), side, missing_label(decoder))
+
+
+def missing_label(decoder) -> str:
+    """What an imagination panel without an image says: no decoder, or a decision that imagined nothing."""
+    return "no decoder" if decoder is None else "not imagined"
+
+
+def compose_all(tape: Tape, decoded: Decoded, size: int, decoder_missing: str) -> list[np.ndarray]:
+    """Every frame of ``tape`` (:func:`compose`), from its shots' overlays and imaginations ``decoded``."""
+    return [compose(tape, t, decoded, size, decoder_missing) for t in range(len(tape.frames))]
 
 
 # -- writing -------------------------------------------------------------------------------------
