@@ -218,7 +218,7 @@ def load_world_models(
     is an error naming the file, never quietly counted as missing.
     """
     from eva_lab.train.load import load_eva
-    from eva_lab.train.stages import RawFeatureEncoder
+    from eva_lab.train.raw_features import RawFeatureEncoder
 
     models, sidecars, missing = {}, {}, []
     for name in names:

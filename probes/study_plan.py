@@ -26,7 +26,7 @@ from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, json_text
 from eva_lab.train.load import stale_inputs
 from eva_lab.train.replicate import MAX_SEEDS, current_checkpoint
-from eva_lab.train.stages import parse_variant
+from eva_lab.train.variants import parse_variant
 from eva_lab.validate import device, finite_number, int_in_range, is_number, optional_positive_int, positive_int
 from probes import engine
 from probes.ablate import (

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from eva_lab.eval.seeds import compare_seeds, holm_over_seeds
-from eva_lab.train.stages import Variant, parse_variant
+from eva_lab.train.variants import Variant, parse_variant
 from probes.ablate import Cell, TableSpec
 
 N_BOOT = 10_000

@@ -58,7 +58,7 @@ def test_ablate_builds_one_table_with_n_and_interval_per_cell_and_resumes(tiny_r
 
 
 def test_every_ablation_cell_names_a_trainable_checkpoint_and_its_reference_row():
-    from eva_lab.train.stages import parse_variant
+    from eva_lab.train.variants import parse_variant
 
     specs = table_specs(preset("tiny"))
     assert tuple(specs) == TABLES

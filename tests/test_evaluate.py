@@ -638,7 +638,7 @@ def test_results_are_keyed_by_the_normalisation_statistics_they_were_computed_wi
     from eva_lab.model.checkpoint import load_checkpoint, save_checkpoint
     from eva_lab.model.eva import Eva
     from eva_lab.train.load import inputs
-    from eva_lab.train.stages import parse_variant
+    from eva_lab.train.variants import parse_variant
 
     run = _fresh_copy(tiny_run, tmp_path / "run")
     sidecar = json.loads(run.checkpoint("stage3").with_suffix(".json").read_text())

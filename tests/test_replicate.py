@@ -20,7 +20,7 @@ from eva_lab.run import RunDir
 from eva_lab.stats.power import required_starts
 from eva_lab.stats.resampling import hierarchical_bootstrap, variance_decomposition
 from eva_lab.train.replicate import found_replicates, replicates
-from eva_lab.train.stages import parse_variant
+from eva_lab.train.variants import parse_variant
 from probes.common import write_result
 from probes.plan import HEADLINE, plan_comparison
 from tests.fixtures_tiny_run import STAGE_STEPS, private_copy

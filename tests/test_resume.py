@@ -22,7 +22,7 @@ import eva_lab.train.loop as loop
 import eva_lab.train.pipeline as pipeline
 from eva_lab.cli import main
 from eva_lab.train.distributed import DistContext
-from eva_lab.train.stages import parse_variant
+from eva_lab.train.variants import parse_variant
 
 KILL_AT = 7  # the step whose update is interrupted; the last training state is from step 4
 

@@ -165,7 +165,7 @@ def _pooled(seeds: dict) -> dict:
 
 def test_a_study_of_two_seeds_trains_each_variant_again_and_pools_it_with_its_seeds_main_checkpoint(seeds_studied):
     from eva_lab.run import RunDir
-    from eva_lab.train.stages import parse_variant
+    from eva_lab.train.variants import parse_variant
 
     run, result = seeds_studied
     base_seed = RunDir(run).config().train.seed

@@ -34,7 +34,8 @@ from eva_lab.train.distributed import DistContext
 from eva_lab.train.load import complete_checkpoint, load_eva
 from eva_lab.train.loop import learning_rate, parameter_groups
 from eva_lab.train.pipeline import TrainResult, recipe_for, train_checkpoint, train_stage
-from eva_lab.train.stages import RawFeatureEncoder, parse_variant
+from eva_lab.train.raw_features import RawFeatureEncoder
+from eva_lab.train.variants import parse_variant
 
 SUBSPACE = 6
 SINGLE = DistContext()
@@ -648,7 +649,7 @@ def test_a_config_json_missing_a_field_takes_it_from_the_runs_preset_never_a_def
 def test_a_checkpoint_built_on_a_retrained_one_is_stale_and_retrained_with_the_old_kept(tmp_path, monkeypatch):
     """Stage 2 records the Stage 1 save and normalization.json it read; a change of either retrains it."""
     from eva_lab.train.load import stale_inputs
-    from eva_lab.train.stages import parse_variant
+    from eva_lab.train.variants import parse_variant
 
     run, _ = _tiny_trained_run(tmp_path, monkeypatch, stages=(1, 2))
     variant = parse_variant(2, "")

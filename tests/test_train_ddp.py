@@ -27,7 +27,7 @@ def _worker(out: Path) -> None:
     import eva_lab.train.pipeline as pipeline
     from eva_lab.run import RunDir
     from eva_lab.train.distributed import distributed
-    from eva_lab.train.stages import parse_variant
+    from eva_lab.train.variants import parse_variant
 
     torch.set_num_threads(1)
     config = tiny_config(

@@ -34,7 +34,8 @@ from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext
 from eva_lab.train.load import load_eva, stale_inputs, stale_start
 from eva_lab.train.pipeline import TrainingData, train_checkpoint, train_stage
-from eva_lab.train.stages import RefinerObjective, parse_variant
+from eva_lab.train.stages import RefinerObjective
+from eva_lab.train.variants import parse_variant
 from probes.onpolicy import Unit
 from probes.study import training_done
 from tests.test_train import _FakeText, _FakeVision, make_run, tiny_config, weights

@@ -104,7 +104,7 @@ def stale_checkpoint(run: RunDir, sidecar: dict[str, Any]) -> str:
     See :func:`eva_lab.train.load.stale_inputs`; a checkpoint not written by training has no recorded inputs.
     """
     from eva_lab.train.load import stale_inputs
-    from eva_lab.train.stages import parse_variant
+    from eva_lab.train.variants import parse_variant
 
     meta = sidecar.get("metadata", {})
     if "stage" not in meta or "variant" not in meta:

@@ -47,7 +47,7 @@ def checkpoint_name(spec: str, field: str = "checkpoint") -> str:
     The name becomes a file name under ``checkpoints/``, so anything with a path separator
     (``../../x/stage3``) is refused here, before a path is built. ``field`` names the flag.
     """
-    from eva_lab.train.stages import parse_variant
+    from eva_lab.train.variants import parse_variant
 
     what = "a checkpoint name like 'stage3' or 'stage3:no-future'"
     if not isinstance(spec, str) or not spec:

@@ -45,7 +45,8 @@ from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
-from eva_lab.train.stages import RawFeatureEncoder, Variant, parse_variant
+from eva_lab.train.raw_features import RawFeatureEncoder
+from eva_lab.train.variants import Variant, parse_variant
 
 _TRAINING_KEYS = frozenset({"stage", "variant", "step", "steps"})
 """Metadata every training checkpoint's sidecar carries (written by ``eva-lab train``)."""

@@ -58,15 +58,9 @@ from eva_lab.train.load import (
     train_command,
 )
 from eva_lab.train.loop import Summary, fit
-from eva_lab.train.stages import (
-    Objective,
-    PolicyObjective,
-    RawFeatureEncoder,
-    RefinerObjective,
-    Variant,
-    WorldModelObjective,
-    parse_variant,
-)
+from eva_lab.train.raw_features import RawFeatureEncoder
+from eva_lab.train.stages import Objective, PolicyObjective, RefinerObjective, WorldModelObjective
+from eva_lab.train.variants import Variant, parse_variant
 from eva_lab.validate import MAX_TRAIN_STEPS, count, flag, int_in_range, positive_int
 from eva_lab.validate import device as check_device
 
@@ -306,8 +300,8 @@ def build_objective(
     rank (and every resumed process) starts from the same weights. Stage 1 fits the world
     model's feature statistics on the training episodes; later stages inherit them. Stage 1
     ``onpolicy`` fine-tunes the Stage 2 checkpoint's world model, its feature statistics kept.
-    Stage 3 ``finetune`` starts the refiner from :data:`~eva_lab.train.stages.FINETUNE_FROM`'s; Stage 3
-    trains on :attr:`~eva_lab.train.stages.Variant.upstream_checkpoint` (``stage2``, or a Stage 2 seed's).
+    Stage 3 ``finetune`` starts the refiner from :data:`~eva_lab.train.variants.FINETUNE_FROM`'s; Stage 3
+    trains on :attr:`~eva_lab.train.variants.Variant.upstream_checkpoint` (``stage2``, or a Stage 2 seed's).
     """
     name = variant.checkpoint_name
     if variant.stage == 1 and variant.onpolicy:

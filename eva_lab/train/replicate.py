@@ -28,7 +28,7 @@ from typing import Any
 
 from eva_lab.run import RunDir
 from eva_lab.train.load import complete_checkpoint, stale_inputs, train_command
-from eva_lab.train.stages import Variant, parse_variant
+from eva_lab.train.variants import Variant, parse_variant
 from eva_lab.validate import choice, int_in_range
 
 MAX_SEEDS = 100
