@@ -89,9 +89,11 @@ def status_lines(session, screen: Screen, decoder_note: str | None) -> list[str]
         + (" · ended" if session.replay is None and session.ended else ""),
     ]
     if record is not None:
+        measured = session.measure_consequence  # else the consequence is not measured for the status alone
+        consequence, persistence = (record.consequence_error, record.persistence_error) if measured else (None, None)
         lines.append(
-            f"‖Δa‖ {or_dash(record.refinement_size)} · consequence error {or_dash(record.consequence_error)} "
-            f"(no-change {or_dash(record.persistence_error)}) · oracle error {or_dash(record.oracle_error)} "
+            f"‖Δa‖ {or_dash(record.refinement_size)} · consequence error {or_dash(consequence)} "
+            f"(no-change {or_dash(persistence)}) · oracle error {or_dash(record.oracle_error)} "
             f"(no-change {or_dash(record.oracle_persistence)})"
         )
         if record.substitution_change is not None:

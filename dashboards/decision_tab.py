@@ -1,10 +1,14 @@
-"""The Per decision tab: the oracle switch, the per-decision plot and the decision's timings.
+"""The Per decision tab: the consequence and oracle switches, the per-decision plot and the decision's timings.
 
 Per decision: the refinement size, the consequence error of the executed prefix (with its
 no-change baseline) and the oracle error of the proposal's t+H imagination against its true
-consequence (with its no-change baseline). The oracle's true consequence costs H simulator steps,
-their renders and an encoding per decision, so the session computes it only while the *Oracle
-consequence* switch is on (off by default) or the refiner reads the oracle future.
+consequence (with its no-change baseline). Both errors cost work no decision needs, and viser does
+not tell the server which tab a browser shows, so each has a switch, off by default: the
+*Consequence error* switch has the session measure each decision's executed prefix (one world-model
+pass, :class:`dashboards.consequence.Consequence`; switched on later, the decisions already made
+are measured then, to the same values), the *Oracle consequence* switch has it take the proposal's
+true consequence (H simulator steps, their renders and an encoding per decision; a refiner reading
+the oracle future pays for it anyway). A switched-off series is drawn as zeros.
 """
 
 from __future__ import annotations
@@ -32,11 +36,20 @@ def or_zero(value: float | None) -> float:
 
 
 class DecisionTab:
-    """The oracle switch (``oracle``, which sets ``session.query_oracle``), the plot and the timings line."""
+    """The switches ``consequence`` and ``oracle`` (they set ``session.measure_consequence`` and
+    ``session.query_oracle``), the plot and the timings line."""
 
     def __init__(self, gui: viser.GuiApi, panel, session, sent: Sent, euler_default: int) -> None:
         self.session, self.sent, self.euler_default = session, sent, euler_default
         with panel.add_tab("Per decision", viser.Icon.TIMELINE):
+            self.consequence = gui.add_checkbox(
+                "Consequence error",
+                initial_value=False,
+                hint="each decision's executed prefix imagined by the world model and compared with the frame it "
+                "led to (one world-model pass per decision)",
+            )
+            session.measure_consequence = self.consequence.value
+            self.consequence.on_update(lambda _: setattr(session, "measure_consequence", bool(self.consequence.value)))
             self.oracle = gui.add_checkbox(
                 "Oracle consequence",
                 initial_value=False,
@@ -64,11 +77,12 @@ class DecisionTab:
         shown = [d for d in screen.episode.decisions if record is not None and d.step <= record.step]
         if not shown:
             return
+        measured = self.session.measure_consequence
         data = (
             np.arange(len(shown), dtype=np.float64),
             np.array([or_zero(d.refinement_size) for d in shown]),
-            np.array([or_zero(d.consequence_error) for d in shown]),
-            np.array([or_zero(d.persistence_error) for d in shown]),
+            np.array([or_zero(d.consequence_error if measured else None) for d in shown]),
+            np.array([or_zero(d.persistence_error if measured else None) for d in shown]),
             np.array([or_zero(d.oracle_error) for d in shown]),
             np.array([or_zero(d.oracle_persistence) for d in shown]),
         )

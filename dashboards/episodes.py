@@ -9,7 +9,7 @@ end-effector positions it commands (how the dashboard and the recording draw a c
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import torch
@@ -17,6 +17,9 @@ import torch
 from eva_lab.envs import Observation
 from eva_lab.envs.perturb import Perturbation
 from eva_lab.loop import DecisionSettings
+
+if TYPE_CHECKING:
+    from dashboards.consequence import Consequence
 
 METAWORLD_ACTION_SCALE = 1.0 / 100.0
 """Meta-World moves the end-effector mocap by ``action[:3] * action_scale`` per step."""
@@ -53,11 +56,12 @@ class DecisionRecord:
 
     ``chunks`` maps ``"proposal"``, ``"refined"`` (when a refiner ran) and ``"expert"`` (on
     a demonstration) to ``(H, d_a)`` raw chunks; ``executed`` names the one whose first
-    ``executed_steps`` actions were executed. ``imagined`` holds the world model's features
-    ``(N, d_v)`` for each chunk truncated to that prefix, ``features`` and ``observed`` the
-    encoder features of the frame decided on and of the frame the prefix led to (None at the
-    end of a demonstration). The oracle fields compare the proposal's t+H imagination with its
-    true consequence (module docstring); they are None where no simulator branch was taken.
+    ``executed_steps`` actions were executed. ``features`` and ``observed`` are the encoder
+    features of the frame decided on and of the frame the prefix led to (None at the end of a
+    demonstration); ``consequence`` measures, on first request, the world model's features for
+    each chunk truncated to that prefix (:attr:`imagined`) and their errors
+    (:class:`dashboards.consequence.Consequence`). The oracle fields compare the proposal's t+H
+    imagination with its true consequence; they are None where no simulator branch was taken.
     """
 
     index: int
@@ -67,11 +71,9 @@ class DecisionRecord:
     executed: str
     executed_steps: int
     features: torch.Tensor
-    imagined: dict[str, torch.Tensor]
     observed: torch.Tensor | None
     refinement_size: float | None
-    consequence_error: float | None
-    persistence_error: float | None
+    consequence: Consequence
     timings_ms: dict[str, float]
     settings: DecisionSettings
     proposal_future: torch.Tensor | None = None
@@ -84,6 +86,21 @@ class DecisionRecord:
     """``feature_mse(features, true_future)``: the same for "nothing moves"."""
     substitution_change: float | None = None
     """||a_refined - a_default||_2 when the refiner read another future (None: it read the imagination)."""
+
+    @property
+    def imagined(self) -> dict[str, torch.Tensor]:
+        """The world model's features ``(N, d_v)`` of each chunk truncated to the executed prefix (measured once)."""
+        return self.consequence.imagined
+
+    @property
+    def consequence_error(self) -> float | None:
+        """The executed chunk's imagination against the observed features (``feature_mse``; None: unobserved)."""
+        return self.consequence.error
+
+    @property
+    def persistence_error(self) -> float | None:
+        """I_t against the observed features: the "nothing moves" baseline of :attr:`consequence_error`."""
+        return self.consequence.persistence
 
 
 @dataclass

@@ -1,35 +1,16 @@
 """The rollout every browser tab watches: one environment, one agent, the decisions and the history.
 
 A :class:`Session` steps a MuJoCo task by whole decisions through the decision loop
-(:class:`eva_lab.loop.DecisionLoop`, docs/architecture.md "The decision loop"; paper Sec. 3.6):
-the agent proposes, imagines and refines a chunk of H actions at o_t, the first K actions of the
-chosen chunk (proposal or refined) are executed, and o_{t+K} is observed; the episode ends at
-success or at the time limit. Evaluation drives the same loop, so the episode started from
-``eval_seed(i)`` replays evaluation episode i (up to floating-point differences between torch
-thread counts). A refiner, when the agent has one, always runs, so the refined chunk is shown
-while the proposal is executed. Each frame is encoded once: the features of o_{t+K} measure the
-decision's consequence and are the next decision's input. After each decision the session
-measures what the dashboard plots (paper Sec. 5, "compare its imagined consequence with the
-observed outcome"):
-
-* ``refinement_size`` -- ||a_refined - a_proposal||_2 over the whole chunk, in the normalised
-  action space the model works in;
-* ``consequence_error`` -- the mean squared difference between the world model's imagination
-  of the *executed prefix* (``EvaAgent.imagine_prefix``: the chunk's first K actions, the rest
-  padded with the stationary action exactly as in Stage 1) and the encoder features actually
-  observed K steps later. A t+H imagination is never compared with a t+K observation
-  (docs/architecture.md, "Horizon of an imagination"); ``persistence_error`` is the same
-  distance for "nothing moves" (I_t itself), the baseline an imagination has to beat;
-* ``oracle_error`` -- the mean squared difference between the world model's t+H imagination of
-  the proposal (``Decision.proposal_future``, what the refiner reads by default) and the features
-  of the proposal's true consequence o_{t+H}: the proposal's whole chunk executed in a branch of
-  the simulator (``DecisionLoop(query_oracle=True)``, ``eva_lab.futures.true_consequence``), which
-  leaves the episode exactly as it was; ``oracle_persistence`` is the same distance for I_t.
-  It costs H simulator steps, their renders and an encoding per decision, so it is computed
-  only while ``Session.query_oracle`` is set (the dashboard sets it while its oracle plot is
-  switched on) or when the refiner reads the oracle future; otherwise both fields are None;
-* ``substitution_change`` -- ||a_refined - a_default||_2 when the refiner read another future than
-  its imagination (``AgentDecision.substitution_change``).
+(:class:`eva_lab.loop.DecisionLoop`, docs/architecture.md "The decision loop"; paper Sec. 3.6;
+the step itself is :mod:`dashboards.deciding`, what each decision is measured by
+:mod:`dashboards.consequence`); the episode ends at success or at the time limit. Evaluation drives
+the same loop, so the episode started from ``eval_seed(i)`` replays evaluation episode i (up to
+floating-point differences between torch thread counts). A refiner, when the agent has one, always
+runs, so the refined chunk is shown while the proposal is executed. The oracle's true consequence
+is computed only while ``Session.query_oracle`` is set (the dashboard sets it while its oracle plot
+is switched on) or when the refiner reads the oracle future; the executed prefix's consequence is
+measured at once only while ``Session.measure_consequence`` is set (likewise, its plot), else when
+first read.
 
 Which future the refiner reads is ``DecisionSettings.future`` (``eva_lab.futures.FUTURES``,
 paper Sec. 3.5 and 3.6: the Verify step's test-time interventions). A future other than
@@ -68,7 +49,6 @@ that created them: the dashboard makes every call on one worker thread.
 from __future__ import annotations
 
 import functools
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -76,13 +56,12 @@ import numpy as np
 import torch
 
 from dashboards.checks import can_branch, check_request, default_task, load_agent, session_settings
+from dashboards.deciding import Deciding
 from dashboards.episodes import (
     METAWORLD_ACTION_SCALE,
-    DecisionRecord,
     Episode,
     Frame,
     Observer,
-    decision_chunks,
     starts_alike,
 )
 from dashboards.replay import Replaying
@@ -90,8 +69,8 @@ from eva_lab.data.demos import DemoFile
 from eva_lab.envs.base import Env
 from eva_lab.envs.make import make_env
 from eva_lab.envs.perturb import Perturbation, as_perturbation
-from eva_lab.futures import NEEDS_REFERENCES, FutureReferences, feature_mse, reference_futures
-from eva_lab.loop import DecisionEvent, DecisionLoop, DecisionSettings, decision_noise
+from eva_lab.futures import NEEDS_REFERENCES, FutureReferences, reference_futures
+from eva_lab.loop import DecisionLoop, DecisionSettings
 from eva_lab.run import RunDir
 from eva_lab.validate import flag
 from probes.dream import DreamRollout, dream_rollout
@@ -109,7 +88,7 @@ TOKEN_KINDS = ("features", "c_t")
 """Tokens a heatmap can show: the encoder features I or the world model's c_t."""
 
 
-class Session(Replaying):
+class Session(Deciding, Replaying):
     """One live rollout (or replay) shared by every viewer; see the module docstring."""
 
     def __init__(
@@ -124,11 +103,13 @@ class Session(Replaying):
         perturbation: Perturbation | str | None = None,
         run: Path | None = None,
         query_oracle: bool = True,
+        measure_consequence: bool = True,
     ) -> None:
         self.agent = agent
         self.perturbation = as_perturbation(perturbation)
         self.run = None if run is None else Path(run)
         self.query_oracle = flag("query_oracle", query_oracle)
+        self.measure_consequence = flag("measure_consequence", measure_consequence)
         self.references: FutureReferences | None = None
         self.loop: DecisionLoop | None = None
         self.settings = self._checked(session_settings(settings or DecisionSettings(), **self._abilities))
@@ -203,9 +184,13 @@ class Session(Replaying):
         return self._replay_env if self.replay is not None else self.env
 
     def _make_env(self, task: str, perturbation: Perturbation | None = None) -> Env:
-        """An environment of ``task`` from the factory, as ``eva-lab eval`` builds it (perturbed, if asked)."""
+        """An environment of ``task`` from the factory, as ``eva-lab eval`` builds it (perturbed, if asked).
+
+        It renders the views the agent reads, and only those (the Cameras tab shows the same ones).
+        """
+        vision = self.agent.config.vision
         options = {} if perturbation is None else {"perturbation": perturbation}
-        return self._env_factory(task, resolution=self.agent.config.vision.resolution, **options)
+        return self._env_factory(task, resolution=vision.resolution, views=vision.views, **options)
 
     def _use_task(self, task: str) -> None:
         same_task = self.env is not None and task in (self.env.task, self.env.task.removesuffix("-v3"))
@@ -290,118 +275,6 @@ class Session(Replaying):
         if self.replay is not None or self.perturbation is None or self.perturbation.kind != "visual":
             return None
         return self.env.inner.render()
-
-    # -- one decision -------------------------------------------------------------------
-    def step(self) -> DecisionRecord | None:
-        """One decision on the live episode: decide at o_t, execute K actions, observe o_{t+K}.
-
-        Returns None (and does nothing) once the episode has ended; leaves replay first. Every
-        frame is rendered while an observer records them; otherwise only the frames decisions
-        read (the others keep their state and are rendered when replayed).
-        """
-        self.replay = None
-        if self.ended:
-            return None
-        start, tick = self.live.frames[-1], time.perf_counter()
-        self.loop.settings, self.loop.render_every_step = self.settings, bool(self.observers)
-        self.loop.query_oracle = self.query_oracle and can_branch(self.env)
-        event = self.loop.step()
-        for frame in self._frames(event, start.step):
-            self._append(frame)
-        observed = self.loop.current_encoding().features  # also the next decision's input
-        stepped = time.perf_counter()
-        chunks = decision_chunks(event.decision)
-        record = self._record(
-            event.decision, chunks, self.settings.mode, len(event.executed), start, observed, self.settings
-        )
-        if event.true_future is not None:
-            self._measure_oracle(record, event.decision, event.true_future)
-        done = time.perf_counter()
-        record.timings_ms.update(
-            execute=(stepped - tick) * 1e3 - event.latency_ms, measure=(done - stepped) * 1e3, step=(done - tick) * 1e3
-        )
-        self.live.decisions.append(record)
-        self._notify("on_decision", self.live, record)
-        return record
-
-    def _frames(self, event: DecisionEvent, first: int) -> list[Frame]:
-        """The frames after each executed action; the last one always with its images."""
-        frames = []
-        for i, step in enumerate(event.frames):
-            observation = self.loop.current_observation() if i == len(event.frames) - 1 else step.observation
-            if observation is None:
-                frames.append(Frame(first + i + 1, None, step.ee_pos, step.state, step.success))
-            else:
-                frames.append(
-                    Frame(first + i + 1, observation.images, observation.ee_pos, observation.state, step.success)
-                )
-        return frames
-
-    def _noise(self, episode: Episode, decision: int) -> torch.Tensor:
-        """The evaluation's flow noise for this decision (``eva_lab.loop.decision_noise``)."""
-        config = self.agent.config.action
-        return decision_noise(episode.task, episode.seed or 0, decision, config.horizon, config.dim)
-
-    def _record(
-        self,
-        decision,
-        chunks: dict[str, np.ndarray],
-        executed: str,
-        executed_steps: int,
-        start: Frame,
-        observed: torch.Tensor | None,
-        settings: DecisionSettings,
-    ) -> DecisionRecord:
-        """A decision with its chunks and what was measured of its executed prefix."""
-        features = decision.features
-        names = list(chunks)
-        futures = self.agent.imagine_prefix(features, [chunks[name] for name in names], executed_steps)
-        imagined = dict(zip(names, futures))
-        model = decision.decision
-        refinement = None
-        if model.refined is not None:
-            refinement = float(torch.linalg.vector_norm((model.refined - model.proposal).float()))
-        consequence = persistence = None
-        if observed is not None and executed in imagined:
-            consequence = float(feature_mse(imagined[executed], observed))
-            persistence = float(feature_mse(features, observed))
-        record = DecisionRecord(
-            index=self.decisions_made,
-            step=start.step,
-            ee_start=np.asarray(start.ee_pos, dtype=np.float64),
-            chunks=chunks,
-            executed=executed,
-            executed_steps=executed_steps,
-            features=features,
-            imagined=imagined,
-            observed=observed,
-            refinement_size=refinement,
-            consequence_error=consequence,
-            persistence_error=persistence,
-            timings_ms={**model.timings_ms, "encode": decision.encode_ms},
-            settings=settings,
-            substitution_change=decision.substitution_change,
-        )
-        self.decisions_made += 1
-        return record
-
-    def _measure_oracle(self, record: DecisionRecord, decision, true_future: torch.Tensor) -> None:
-        """Fill ``record``'s oracle fields: the proposal's t+H imagination and I_t against its true consequence.
-
-        The imagination is the decision's own (``Decision.proposal_future``); a decision that did
-        not imagine the proposal (a refiner without a future branch) has it imagined here for the
-        whole chunk, the same world-model call without padding.
-        """
-        imagined = decision.decision.proposal_future
-        if imagined is None:
-            horizon = self.agent.config.action.horizon
-            imagined = self.agent.imagine_prefix(record.features, [record.chunks["proposal"]], horizon)[0]
-        else:
-            imagined = imagined[0].detach().cpu()
-        true_future = true_future.detach().cpu()
-        record.proposal_future, record.true_future = imagined, true_future
-        record.oracle_error = float(feature_mse(imagined, true_future))
-        record.oracle_persistence = float(feature_mse(record.features, true_future))
 
     # -- dream ---------------------------------------------------------------------------
     @property
