@@ -87,7 +87,7 @@ class TaskFrames:
     """The largest pixel difference from the stored images (conditions that re-render them as collected)."""
 
 
-def _draw_goal(env: Any, size: np.ndarray, scale: float) -> None:
+def draw_goal(env: Any, size: np.ndarray, scale: float) -> None:
     """The goal site drawn ``scale`` times its original ``size`` (radius), or hidden at 0 (after each reset);
     sites take no part in the physics."""
     site = env.model.site(GOAL_SITE).id
@@ -110,7 +110,7 @@ def goal_pixels(env: Any, state: np.ndarray, resolution: int) -> dict[str, int]:
     return {view: int(np.any(shown[view] != hidden[view], axis=-1).sum()) for view in VIEWS}
 
 
-def _rendered_episode(env: Any, states: np.ndarray, resolution: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def rendered_states(env: Any, states: np.ndarray, resolution: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Both views of every state in ``states`` and the state vectors, the env restored to each in turn."""
     images: dict[str, list[np.ndarray]] = {view: [] for view in VIEWS}
     observations = []
@@ -140,8 +140,8 @@ def task_frames(run: RunDir, task: str, condition: Condition, stride: int, encod
                 steps = np.arange(0, len(demo.states), stride)
                 env.reset(demo.seed)
                 if condition.goal_scale != 1.0:
-                    _draw_goal(env, size, condition.goal_scale)
-                images, obs = _rendered_episode(env, demo.states[steps], condition.resolution)
+                    draw_goal(env, size, condition.goal_scale)
+                images, obs = rendered_states(env, demo.states[steps], condition.resolution)
                 features = encode_views(encoder, images, VIEWS)
                 observations.append(obs)
                 picture = images["agentview"][0] if picture is None else picture
@@ -227,10 +227,14 @@ class GoalProbeResult:
         return asdict(self)
 
 
+def random_floor(frames: int, components: int, seed: int) -> torch.Tensor:
+    """Gaussian features independent of every frame, ``(frames, components)``: the probe's R^2 ~ 0 reference."""
+    return torch.from_numpy(np.random.default_rng(seed + 1).standard_normal((frames, components)))
+
+
 def probe_task(frames: TaskFrames, task: str, settings: dict[str, Any]) -> tuple[dict[str, Any], dict[str, float]]:
     """The task's target and the end-effector control from raw features and from the random floor."""
-    rng = np.random.default_rng(settings["seed"] + 1)
-    floor = torch.from_numpy(rng.standard_normal((len(frames.episode), settings["components"])))
+    floor = random_floor(len(frames.episode), settings["components"], settings["seed"])
     quantities = dict((TARGETS[task], CONTROL))
     ys = [frames.observations[:, low:high] * 100.0 for low, high in quantities.values()]
     spread = {label: float(np.sqrt(((y - y.mean(axis=0)) ** 2).sum(axis=1).mean())) for label, y in zip(quantities, ys)}
@@ -337,9 +341,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "commit": git_commit(),
         "machine": hardware(),
         "probe_minutes": (now - start) / 60,
-        "script_minutes": (now - (args.started or start)) / 60,
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(now)),
     }
+    if args.started is not None:
+        provenance["script_minutes"] = (now - args.started) / 60
     (args.out / "goal-probe.json").write_text(json.dumps({**result.to_dict(), "provenance": provenance}, indent=1))
     if args.document is not None:
         relative = [str(f.resolve().relative_to(args.document.resolve().parent)) for f in figures]

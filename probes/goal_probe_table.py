@@ -125,6 +125,7 @@ def splice(document: Path, block: str, name: str = "perception") -> None:
 def settings_text(result: dict[str, Any], provenance: dict[str, Any], figures: Sequence[str]) -> str:
     """The generated block: the table, then how it was measured (settings, seeds, commit, machine, time)."""
     s = result["settings"]
+    script = f", whole script {provenance['script_minutes']:.1f} min" if "script_minutes" in provenance else ""
     drawn = [
         f"`{name}`: {views['agentview']:.0f} px in agentview, {views['eye_in_hand']:.0f} px in eye-in-hand"
         for name, views in result["goal_pixels"].items()
@@ -146,7 +147,7 @@ def settings_text(result: dict[str, Any], provenance: dict[str, Any], figures: S
         f"seed {s['seed']}. Spread: RMS distance of the target from its mean (the RMSE of R² = 0).",
         "",
         f"Commit `{provenance['commit']}`, {provenance['machine']}; probe wall time {provenance['probe_minutes']:.1f} "
-        f"min, whole script {provenance['script_minutes']:.1f} min; generated {provenance['date']}.",
+        f"min{script}; generated {provenance['date']}.",
         "",
         *[f"![{Path(f).stem}]({f})" for f in figures],
     ]
