@@ -19,9 +19,11 @@ A redraw sends only what changed (:class:`dashboards.redraw.Sent`: an image, plo
 equal to the one on screen is not encoded or sent again) and decodes a decision's imaginations once.
 For display alone it renders or encodes only what a control asks for: the heatmap of the live frame
 reads the encoding the next decision reads anyway, the clean view is rendered once per frame while
-its checkbox is on, the oracle's branch is taken only while its switch is on (viser does not tell
-the server which tab a browser shows, so the tabs are drawn whichever is open). What the agent
-observes, and so every decision, is the same whatever is shown (tests/test_dashboard_redraw.py).
+its checkbox is on, the oracle's branch is taken and each decision's executed prefix is imagined
+for its consequence error only while their switches are on (viser does not tell the server which
+tab a browser shows, so the tabs are drawn whichever is open). What the agent observes, and so
+every decision, is the same whatever is shown (tests/test_dashboard_redraw.py,
+tests/test_dashboard_speed.py).
 """
 
 from __future__ import annotations
