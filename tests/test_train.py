@@ -33,8 +33,9 @@ from eva_lab.train.cli import describe, train
 from eva_lab.train.distributed import DistContext
 from eva_lab.train.load import complete_checkpoint, load_eva
 from eva_lab.train.loop import learning_rate, parameter_groups
-from eva_lab.train.pipeline import TrainResult, recipe_for, train_checkpoint, train_stage
+from eva_lab.train.pipeline import TrainResult, train_checkpoint, train_stage
 from eva_lab.train.raw_features import RawFeatureEncoder
+from eva_lab.train.recipe import recipe_for
 from eva_lab.train.variants import parse_variant
 
 SUBSPACE = 6

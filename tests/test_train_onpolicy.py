@@ -33,8 +33,9 @@ from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext
 from eva_lab.train.load import load_eva, stale_inputs, stale_start
-from eva_lab.train.pipeline import TrainingData, train_checkpoint, train_stage
+from eva_lab.train.pipeline import train_checkpoint, train_stage
 from eva_lab.train.stages import RefinerObjective
+from eva_lab.train.training_data import TrainingData, onpolicy_episodes
 from eva_lab.train.variants import parse_variant
 from probes.onpolicy import Unit
 from probes.study import training_done
@@ -401,7 +402,7 @@ def _labelled_error(run: RunDir, name: str) -> float:
     """Masked L1 (all positions valid) of checkpoint ``name``'s refined chunks against the on-policy labels."""
     eva, _ = load_eva(run.root, name)
     normalizer = ActionNormalizer.load(run.normalization)
-    episodes = pipeline.onpolicy_episodes(run, run.config())
+    episodes = onpolicy_episodes(run, run.config())
     errors = []
     for episode in episodes:
         steps = torch.from_numpy(episode.labels.steps)

@@ -7,5 +7,7 @@
 * :mod:`eva_lab.train.distributed` -- ``torchrun`` environment and rank-offset seeds.
 * :mod:`eva_lab.train.load` -- ``load_eva(run_dir, name)`` for evaluation, probes and dashboards.
 * :mod:`eva_lab.train.pipeline` -- ``train_checkpoint(run, stage, ...)``: one stage of a run, as a library call.
+* :mod:`eva_lab.train.recipe` -- a call's recipe, and the finished checkpoints it keeps or builds on.
+* :mod:`eva_lab.train.training_data` -- what a stage trains on: sampler, normaliser, a variant's extra data.
 * :mod:`eva_lab.train.cli` -- the ``eva-lab train`` command (prints what ``train_checkpoint`` returns).
 """

@@ -17,8 +17,8 @@ one; ``restart=True`` discards that state and also retrains a finished checkpoin
 checkpoint training accepts -- a finished one it skips, a previous stage's it builds on -- is
 verified (tensor hash) and checked against ``config.json``; so is the saved state it resumes.
 
-Variants beyond the paper train on more than the demonstrations (:class:`TrainingData`):
-``onpolicy`` on the expert-labelled episodes of ``RUN/onpolicy`` (:func:`onpolicy_episodes`; Stage 1
+Variants beyond the paper train on more than the demonstrations (:class:`TrainingData`, in
+:mod:`eva_lab.train.training_data`): ``onpolicy`` on the expert-labelled episodes of ``RUN/onpolicy`` (Stage 1
 on their real transitions, starting from the Stage 2 world model; Stage 3 on their labelled
 decisions), ``future-true`` / ``future-mix`` on the grounded futures of
 :func:`eva_lab.train.grounded.ensure_grounded`. The action normaliser stays the run's, fitted on
@@ -32,39 +32,36 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import torch
 
-from eva_lab.config import MAX_SEED, EvaConfig, TrainConfig, differences
+from eva_lab.config import EvaConfig, TrainConfig
 from eva_lab.config import preset as load_preset
 from eva_lab.data.demos import DemoFile
 from eva_lab.data.episodes import Episode, load_episodes
-from eva_lab.data.normalize import ActionNormalizer, load_or_fit
-from eva_lab.data.samplers import GroundedSource, Sampler, make_sampler
 from eva_lab.model.checkpoint import remove_checkpoint, save_checkpoint, set_aside
 from eva_lab.model.policy import FlowPolicy
 from eva_lab.model.refiner import Refiner
 from eva_lab.model.world_model import WorldModel
 from eva_lab.run import RunDir
 from eva_lab.train.distributed import DistContext, derive_seed, distributed
-from eva_lab.train.load import (
-    complete_checkpoint,
-    inputs,
-    load_eva,
-    run_config,
-    stale_inputs,
-    start_point,
-    train_command,
-)
+from eva_lab.train.load import inputs, load_eva, run_config, stale_inputs, start_point
 from eva_lab.train.loop import Summary, fit
 from eva_lab.train.raw_features import RawFeatureEncoder
+from eva_lab.train.recipe import (
+    check_overrides,
+    finished_sidecar,
+    recipe_differences,
+    recipe_for,
+    recipe_refusal,
+    require_finished,
+)
 from eva_lab.train.stages import Objective, PolicyObjective, RefinerObjective, WorldModelObjective
+from eva_lab.train.training_data import TrainingData, check_batch, shared_normalizer, stage_sampler, training_data
 from eva_lab.train.variants import Variant, parse_variant
-from eva_lab.validate import MAX_TRAIN_STEPS, count, flag, int_in_range, positive_int
 from eva_lab.validate import device as check_device
-
-T = TypeVar("T")
+from eva_lab.validate import flag, positive_int
 
 
 @dataclass(frozen=True)
@@ -82,78 +79,6 @@ class TrainResult:
     @property
     def skipped(self) -> bool:
         return self.summary is None
-
-
-def check_overrides(steps: int | None, batch_size: int | None, bf16: bool | None, seed: int | None) -> None:
-    """``ValueError`` naming the first override that is out of range (``None`` = the config's value)."""
-    if steps is not None:
-        count("steps", steps, MAX_TRAIN_STEPS, "MAX_TRAIN_STEPS")
-    if batch_size is not None:
-        positive_int("batch_size", batch_size)
-    if bf16 is not None:
-        flag("bf16", bf16)
-    if seed is not None:
-        int_in_range("seed", seed, 0, MAX_SEED, "a 63-bit torch generator seed")
-
-
-def recipe_for(
-    config: EvaConfig, stage: int, steps: int | None, batch_size: int | None, bf16: bool | None, seed: int | None
-) -> TrainConfig:
-    """The run's TrainConfig with this invocation's overrides (each checked under its own name first)."""
-    check_overrides(steps, batch_size, bf16, seed)
-    changes: dict[str, object] = {}
-    if steps is not None:
-        changes[f"stage{stage}_steps"] = steps
-    for name, value in (("batch_size", batch_size), ("bf16", bf16), ("seed", seed)):
-        if value is not None:
-            changes[name] = value
-    return dataclasses.replace(config.train, **changes)
-
-
-_RECIPE_FIELDS_OF_NO_STAGE = ("checkpoint_every", "log_every")
-"""Recipe fields that change how a training is saved and logged, never its weights."""
-
-
-def recipe_differences(sidecar: dict[str, Any], recipe: TrainConfig, variant: Variant) -> list[tuple[str, Any, Any]]:
-    """``(field, finished, requested)`` where a finished checkpoint's recipe differs from ``recipe`` for ``variant``.
-
-    The seed compared is the variant's training seed (as :func:`train_stage` records it); the other
-    stages' step counts and the saving/logging cadence do not make this checkpoint.
-    """
-    others = tuple(f"stage{s}_steps" for s in (1, 2, 3) if s != variant.stage) + _RECIPE_FIELDS_OF_NO_STAGE
-    saved = dict(sidecar.get("config", {}).get("train", {}))
-    wanted = dataclasses.asdict(dataclasses.replace(recipe, seed=variant.training_seed(recipe.seed)))
-    saved["betas"], wanted["betas"] = list(saved.get("betas", ())), list(wanted["betas"])
-    return differences(saved, wanted, skip=others)
-
-
-def _refusal(run_dir: RunDir, name: str, differing: list[tuple[str, Any, Any]]) -> ValueError:
-    shown = "; ".join(f"train.{k}: finished {a!r}, asked {b!r}" for k, a, b in differing)
-    return ValueError(
-        f"checkpoint {run_dir.checkpoint(name)} is finished with another recipe ({shown}); it is kept. "
-        f"Train the new recipe under a new variant name (e.g. --variant seed-N), or pass --restart to move "
-        f"the finished one to checkpoints/{name}.replaced-<time>/ and train it again"
-    )
-
-
-def _finished(run_dir: RunDir, name: str, restart: bool) -> dict[str, Any] | None:
-    """The finished checkpoint's sidecar (:func:`complete_checkpoint`); with ``restart`` a damaged or contradicting
-    one is no error (it is moved aside and trained again)."""
-    try:
-        return complete_checkpoint(run_dir.root, name)
-    except ValueError:
-        if not restart:
-            raise
-        return None
-
-
-def _require_finished(run_dir: RunDir, name: str, needed_by: str) -> None:
-    """``ValueError`` unless checkpoint ``name`` is finished, intact and fits ``config.json`` (the error says which)."""
-    if complete_checkpoint(run_dir.root, name) is None:
-        raise ValueError(
-            f"{needed_by} starts from checkpoint {name!r}, but {run_dir.checkpoint(name)} is missing or unfinished; "
-            f"train it first with {train_command(run_dir.root, name)} (rerun it to continue an interrupted one)"
-        )
 
 
 def _planned_config(run_dir: RunDir, preset_name: str | None) -> EvaConfig:
@@ -185,112 +110,6 @@ def _with_demonstrated_actions(run_dir: RunDir, config: EvaConfig) -> EvaConfig:
     return config.replace(action=dataclasses.replace(config.action, dim=width))
 
 
-@dataclass(frozen=True)
-class TrainingData:
-    """What a variant trains on besides the run's demonstrations (empty for the paper's variants).
-
-    ``onpolicy``: the episodes of ``RUN/onpolicy`` -- Stage 1 ``onpolicy`` learns from their real
-    transitions (frames and executed actions), Stage 3 ``onpolicy`` from their labelled decisions.
-    ``grounded``: the cached proposals and true futures of Stage 3 ``future-true`` / ``future-mix``.
-    """
-
-    onpolicy: tuple[Episode, ...] = ()
-    grounded: GroundedSource | None = None
-
-    def check(self, variant: Variant) -> None:
-        """``ValueError`` unless this is exactly the data ``variant`` trains on."""
-        for what, given, needed in (
-            ("on-policy episodes", bool(self.onpolicy), variant.onpolicy),
-            ("grounded futures", self.grounded is not None, variant.grounded),
-        ):
-            if given != needed:
-                raise ValueError(
-                    f"checkpoint {variant.checkpoint_name!r} {'needs' if needed else 'trains on no'} {what}, "
-                    f"but they were {'given' if given else 'not given'}"
-                )
-
-    def metadata(self, variant: Variant) -> dict[str, Any]:
-        """What the checkpoint sidecar records about this data (nothing for the paper's variants)."""
-        meta: dict[str, Any] = {}
-        if self.onpolicy:
-            meta["onpolicy_episodes"] = len(self.onpolicy)
-            if variant.stage == 1:
-                meta["onpolicy_frames"] = sum(e.length for e in self.onpolicy)
-            else:
-                meta["onpolicy_decisions"] = sum(len(e.labels) for e in self.onpolicy if e.labels is not None)
-        if self.grounded is not None:
-            meta["future_source"] = variant.future_source
-            meta["grounded_samples"] = self.grounded.samples
-            meta["grounded_identity"] = self.grounded.identity
-        return meta
-
-
-def onpolicy_episodes(run_dir: RunDir, config: EvaConfig) -> list[Episode]:
-    """The expert-labelled episodes of ``RUN/onpolicy`` with their features; ``ValueError`` says how to make them."""
-    onpolicy = run_dir.onpolicy
-    collect = f"`eva-lab collect --run {run_dir.root} --on-policy stage3`"
-    encode = f"`eva-lab encode --run {run_dir.root}`"
-    if not onpolicy.demos.is_file():
-        raise ValueError(
-            f"the onpolicy variants train on the on-policy episodes {onpolicy.demos}, which do not exist; "
-            f"collect them with {collect}, then encode them with {encode}"
-        )
-    try:
-        episodes = load_episodes(onpolicy.root, config)
-    except FileNotFoundError:
-        raise ValueError(
-            f"the on-policy episodes {onpolicy.demos} have no {config.vision.encoder} features at "
-            f"{config.vision.resolution} px; encode them with {encode}"
-        ) from None
-    unlabelled = [e.key for e in episodes if e.labels is None]
-    if not episodes or unlabelled:
-        raise ValueError(
-            f"{onpolicy.demos} holds {len(episodes)} episode(s), {len(unlabelled)} without expert labels "
-            f"({unlabelled[:5]}); on-policy data must come from {collect}"
-        )
-    return episodes
-
-
-def _main_first(ctx: DistContext, make: Callable[[bool], T]) -> T:
-    """``make(is_main)`` on rank 0, then (after a barrier) on every other rank: rank 0 writes, the others read."""
-    if ctx.is_main:
-        made = make(True)
-    ctx.barrier()
-    if not ctx.is_main:
-        made = make(False)
-    return made
-
-
-def _grounded(run_dir: RunDir, needed_by: str, ctx: DistContext, samples: int) -> GroundedSource:
-    """The run's grounded futures with ``samples`` proposals per frame: rank 0 computes what is missing."""
-    _require_finished(run_dir, "stage2", needed_by)
-    from eva_lab.train.grounded import ensure_grounded  # simulator and encoder imports, only when needed
-
-    return _main_first(ctx, lambda main: ensure_grounded(run_dir.root, samples=samples, progress=main))
-
-
-def training_data(
-    run_dir: RunDir, variant: Variant, config: EvaConfig, ctx: DistContext, grounded_samples: int = 1
-) -> TrainingData:
-    """The :class:`TrainingData` of ``variant``: on-policy episodes and grounded futures as it needs them.
-
-    ``grounded_samples`` is P, the proposals per frame of the grounded futures (computed once and cached).
-    """
-    onpolicy = tuple(onpolicy_episodes(run_dir, config)) if variant.onpolicy else ()
-    grounded = _grounded(run_dir, variant.checkpoint_name, ctx, grounded_samples) if variant.grounded else None
-    return TrainingData(onpolicy=onpolicy, grounded=grounded)
-
-
-def _check_batch(recipe: TrainConfig, episodes: Sequence[Episode]) -> None:
-    """The batch must not exceed the frames the episodes hold (every batch would repeat frames)."""
-    frames = sum(e.length for e in episodes)
-    if recipe.batch_size > frames:
-        raise ValueError(
-            f"batch size {recipe.batch_size} is larger than the {frames} frames of the run's {len(episodes)} "
-            f"episode(s); pass --batch-size {frames} or less, or collect more episodes"
-        )
-
-
 def build_objective(
     run_dir: RunDir, config: EvaConfig, variant: Variant, recipe: TrainConfig, episodes: Sequence[Episode]
 ) -> Objective:
@@ -305,7 +124,7 @@ def build_objective(
     """
     name = variant.checkpoint_name
     if variant.stage == 1 and variant.onpolicy:
-        _require_finished(run_dir, variant.init_checkpoint, name)
+        require_finished(run_dir, variant.init_checkpoint, name)
         return WorldModelObjective(load_eva(run_dir.root, variant.init_checkpoint)[0].world_model)
     if variant.stage == 1:
         torch.manual_seed(recipe.seed)
@@ -313,7 +132,7 @@ def build_objective(
         world_model.feature_norm.fit(e.features for e in episodes)
         return WorldModelObjective(world_model)
     if variant.stage == 2:
-        _require_finished(run_dir, "stage1", name)
+        require_finished(run_dir, "stage1", name)
         world_model = load_eva(run_dir.root, "stage1")[0].world_model
         torch.manual_seed(recipe.seed)
         policy = FlowPolicy(config)
@@ -322,12 +141,12 @@ def build_objective(
             raw.feature_norm.load_state_dict(world_model.feature_norm.state_dict())
             return PolicyObjective(config, raw, policy, recipe.lambda_wm, imagine_world_model=world_model)
         return PolicyObjective(config, world_model, policy, recipe.lambda_wm, freeze_world_model=variant.wm_frozen)
-    _require_finished(run_dir, variant.upstream_checkpoint, name)
+    require_finished(run_dir, variant.upstream_checkpoint, name)
     stage2 = load_eva(run_dir.root, variant.upstream_checkpoint)[0]
     imagine = None
     source = variant.imagination_checkpoint
     if source is not None:
-        _require_finished(run_dir, source, name)
+        require_finished(run_dir, source, name)
         imagine = load_eva(run_dir.root, source)[0].world_model
     effective = variant.apply(config)
     torch.manual_seed(recipe.seed)
@@ -335,32 +154,12 @@ def build_objective(
     if effective.refiner.use_future:
         refiner.feature_norm.load_state_dict(stage2.world_model.feature_norm.state_dict())
     if variant.init_checkpoint is not None:
-        _require_finished(run_dir, variant.init_checkpoint, name)
+        require_finished(run_dir, variant.init_checkpoint, name)
         refiner.load_state_dict(load_eva(run_dir.root, variant.init_checkpoint)[0].refiner.state_dict())
     steps = variant.proposal_budget(config)
     return RefinerObjective(
         effective, stage2.world_model, stage2.policy, refiner, steps, imagine, future_source=variant.future_source
     )
-
-
-def _shared_normalizer(run_dir: RunDir, episodes: Sequence[Episode], ctx: DistContext) -> ActionNormalizer:
-    """The run's action normaliser: rank 0 fits and writes it if absent, then every other rank reads it."""
-    return _main_first(ctx, lambda main: load_or_fit(run_dir.root, [e.actions for e in episodes]))
-
-
-def _sampler(
-    variant: Variant,
-    episodes: Sequence[Episode],
-    data: TrainingData,
-    config: EvaConfig,
-    normalizer: ActionNormalizer,
-    seed: int,
-) -> Sampler:
-    """The stage sampler over the demonstrations and ``data``: Stage 1 takes the on-policy episodes'
-    frames as more transitions, Stage 3 their labelled decisions (or the grounded futures)."""
-    frames = [*episodes, *data.onpolicy] if variant.stage == 1 else list(episodes)
-    labelled = data.onpolicy if variant.stage == 3 else ()
-    return make_sampler(variant.stage, frames, config, normalizer, seed, labelled=labelled, grounded=data.grounded)
 
 
 def _run_metadata(
@@ -434,12 +233,14 @@ def train_stage(
     if config is None:
         raise ValueError(f"{run_dir.config_path} does not exist; create the run with a preset first")
     recipe = dataclasses.replace(recipe, seed=variant.training_seed(recipe.seed))
-    _check_batch(recipe, episodes)
-    normalizer = _shared_normalizer(run_dir, episodes, ctx)
+    check_batch(recipe, episodes)
+    normalizer = shared_normalizer(run_dir, episodes, ctx)
     stage, name = variant.stage, variant.checkpoint_name
     data = training_data(run_dir, variant, config, ctx) if data is None else data
     data.check(variant)
-    sampler = _sampler(variant, episodes, data, config, normalizer, seed=derive_seed(recipe.seed, "sampler", ctx.rank))
+    sampler = stage_sampler(
+        variant, episodes, data, config, normalizer, seed=derive_seed(recipe.seed, "sampler", ctx.rank)
+    )
     objective = build_objective(run_dir, config, variant, recipe, episodes)
     effective = variant.apply(config).replace(train=recipe)  # what this checkpoint was trained with
     metadata = {**_run_metadata(variant, config, recipe, ctx, episodes), **data.metadata(variant)}
@@ -503,7 +304,7 @@ def train_checkpoint(
     total = recipe.steps_for(stage)
     path = run_dir.checkpoint(chosen.checkpoint_name)
     with distributed(device) as ctx:
-        finished = _finished(run_dir, chosen.checkpoint_name, restart)
+        finished = finished_sidecar(run_dir, chosen.checkpoint_name, restart)
         if finished is not None and not (restart or stale_inputs(run_dir, chosen, finished)):
             differing = recipe_differences(finished, recipe, chosen)
             if not differing:
@@ -511,10 +312,10 @@ def train_checkpoint(
                     remove_checkpoint(run_dir.resume_state(chosen.checkpoint_name))
                 return TrainResult(checkpoint=path, steps=total, summary=None, rank=ctx.rank)
             if not replace:
-                raise _refusal(run_dir, chosen.checkpoint_name, differing)
+                raise recipe_refusal(run_dir, chosen.checkpoint_name, differing)
         restart = restart or finished is not None
         episodes = load_episodes(run_dir.root, config)
-        _check_batch(recipe, episodes)
+        check_batch(recipe, episodes)
         data = training_data(run_dir, chosen, config, ctx, grounded_samples)
         if ctx.is_main:
             run_dir.ensure_config(config=config)
