@@ -298,6 +298,9 @@ def speed_page(after: dict, before: dict | None, command: str) -> str:
         "| process CPU s per decision | "
         + " | ".join(f"{run['process_cpu_s_per_decision']:.3f}" for _, run in runs)
         + " |",
+        "| CPU-bound decisions/s: 1 / process CPU s per decision (one unshared core) | "
+        + " | ".join(f"{1 / run['process_cpu_s_per_decision']:.1f}" for _, run in runs)
+        + " |",
         "| load average (1 min), before -> after | "
         + " | ".join("{:.2f} -> {:.2f}".format(*run["load_average_1min"]) for _, run in runs)
         + " |",

@@ -66,7 +66,7 @@ class DecodedDecision:
 
 
 def decode_decision(decoder, record, views: tuple[str, ...]) -> DecodedDecision:
-    """The imagined futures of ``record`` (a :class:`dashboards.session.DecisionRecord`) and its observed frame,
+    """The imagined futures of ``record`` (a :class:`dashboards.episodes.DecisionRecord`) and its observed frame,
     decoded in one batch."""
     features = dict(record.imagined)
     observed_key = "\0observed"  # no chunk is named so

@@ -22,7 +22,7 @@ oracle_persistence|substitution_change>``,     not logged)
 =============================================  ===============================================
 
 The oracle scalars compare the proposal's t+H imagination and I_t with the proposal's true
-consequence o_{t+H} from a branch of the simulator (``dashboards.session``, module docstring).
+consequence o_{t+H} from a branch of the simulator (``dashboards.consequence``, module docstring).
 
 Decision entities are logged at the frame on which the decision was made. The file is written
 atomically (``eva_lab.run.atomic_path``): it appears under its name when the recorder closes.

@@ -159,3 +159,28 @@ def test_the_consequence_switch_decides_what_the_dashboards_step_measures(tmp_pa
         assert second.timings_ms["measure"] > 0 and f"{second.consequence_error:.4f}" in app.controls.status.content
     finally:
         app.close()
+
+
+def test_the_speed_page_puts_the_cpu_bound_rate_and_the_switches_beside_the_wall_rate():
+    from dashboards.bench import PHASES, speed_page
+
+    def measured(rate: float, cpu_s: float, commit: str, **switches) -> dict:
+        machine = {"cpu": "AMD EPYC", "cpus": 2, "torch_threads": 1}
+        return {
+            "decisions_per_s": rate,
+            "k": 8,
+            "oracle": False,
+            "model": "random-init small",
+            "browser_clients": 1,
+            "process_cpu_s_per_decision": cpu_s,
+            "load_average_1min": [3.5, 4.0],
+            "median_ms": {**dict.fromkeys(PHASES, 1.0), "dashboard_step": 100.0, "redraw": 10.0},
+            "machine": machine,
+            "commit": commit,
+            **switches,
+        }
+
+    page = speed_page(measured(8.0, 0.1, "new", consequence=True), measured(5.0, 0.125, "old"), "python -m bench")
+    assert "| CPU-bound decisions/s: 1 / process CPU s per decision (one unshared core) | 8.0 | 10.0 |" in page
+    assert "consequence plot on, oracle off" in page and "| before (`old`) | after (`new`) |" in page
+    assert "consequence plot off" in speed_page(measured(8.0, 0.1, "new"), None, "python -m bench")
