@@ -57,13 +57,7 @@ import torch
 
 from dashboards.checks import can_branch, check_request, default_task, load_agent, session_settings
 from dashboards.deciding import Deciding
-from dashboards.episodes import (
-    METAWORLD_ACTION_SCALE,
-    Episode,
-    Frame,
-    Observer,
-    starts_alike,
-)
+from dashboards.episodes import METAWORLD_ACTION_SCALE, Episode, Frame, Observer, starts_alike
 from dashboards.replay import Replaying
 from eva_lab.data.demos import DemoFile
 from eva_lab.envs.base import Env
