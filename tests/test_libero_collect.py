@@ -52,8 +52,9 @@ def test_fixed_starts_cap_the_attempts_and_a_perturbation_lifts_the_cap():
 def test_perturbations_are_checked_against_the_simulator_and_named_in_the_settings():
     assert collect_request.checked_perturbation("robot", [SOUP]) == "robot:1"
     assert collect_request.checked_perturbation("", [SOUP]) == ""
-    with pytest.raises(ValueError, match="'layout' is not supported"):
-        collect_request.checked_perturbation("layout:1", [SOUP])
+    assert collect_request.checked_perturbation("layout:2", [SOUP]) == "layout:2"  # LIBERO-PRO's moved objects
+    with pytest.raises(ValueError, match="'layout' is not supported for 'libero:libero_goal/0'"):
+        collect_request.checked_perturbation("layout:1", ["libero:libero_goal/0"])
     with pytest.raises(ValueError, match="perturb='camera:2' changes the visual input, not the start"):
         collect_request.checked_perturbation("camera:2", [SOUP])
     libero = collect_request.collection_settings([SOUP], 64, 0.0, 5, 10, False, "robot:1")

@@ -230,14 +230,13 @@ def test_make_env_and_perturbed_build_what_they_say():
         assert isinstance(env, PerturbedEnv) and env.perturbation.seed == 3 and env.cameras == env.inner.cameras
 
 
-def test_libero_takes_the_visual_perturbations_and_the_hand_start_and_refuses_the_others():
+def test_libero_takes_every_category_where_libero_pro_ships_its_data():
     task = "libero:libero_object/0"
-    for category in (*VISUAL, "robot"):
-        check_supported(LiberoEnv, task, Perturbation(category))
-    with pytest.raises(ValueError, match=rf"'layout' is not supported for '{task}' \(LiberoEnv"):
-        check_supported(LiberoEnv, task, Perturbation("layout"))
-    with pytest.raises(ValueError, match="50 Meta-World v3 tasks only"):
-        make_env(task, perturbation="language")  # refused before LIBERO is even imported
+    for category in CATEGORIES:
+        if category != "language":  # the language check reads LIBERO-PRO's file (tests/test_perturb_libero.py)
+            check_supported(LiberoEnv, task, Perturbation(category))
+    with pytest.raises(ValueError, match=r"'layout' is not supported for 'libero:libero_goal/0'.*libero_object"):
+        check_supported(LiberoEnv, "libero:libero_goal/0", Perturbation("layout"))
 
 
 def test_a_perturbed_env_is_not_wrapped_again():

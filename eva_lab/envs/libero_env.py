@@ -9,7 +9,9 @@ is built from its BDDL file; ``reset(seed)`` restores benchmark init state ``see
 suite's fixed starts, so evaluation seed ``EVAL_SEED_OFFSET + k`` is start ``k``), then waits
 ``wait_steps`` steps with a still arm and an open gripper while objects settle, as LIBERO's
 evaluation protocol does; ``reset(seed, hand_offset=...)`` first carries the hand to an
-offset start (the ``robot`` perturbation, :mod:`eva_lab.envs.perturb`). Actions are 7-d (OSC
+offset start (the ``robot`` perturbation, :mod:`eva_lab.envs.perturb`) and ``reset(seed, start=...)``
+restores another init state of the task's scene (the ``layout`` perturbation: LIBERO-PRO's moved
+objects, :mod:`eva_lab.envs.libero_pro`). Actions are 7-d (OSC
 pose delta, gripper) in [-1, 1]; success is the task's BDDL goal (``check_success``). The
 ``agentview`` and ``robot0_eye_in_hand`` cameras are rendered upright with collision meshes
 hidden, like robosuite's own images but without its bottom-up (OpenGL) row order. The flattened
@@ -134,7 +136,7 @@ def suite_tasks(suite: str) -> list[str]:
 class LiberoEnv(Env):
     """One LIBERO task (robosuite 1.4, Panda arm, OSC pose controller)."""
 
-    START_PERTURBATIONS = ("robot",)
+    START_PERTURBATIONS = ("robot", "layout")
 
     def __init__(
         self,
@@ -240,8 +242,13 @@ class LiberoEnv(Env):
         """The task's BDDL goal test on the current state."""
         return bool(self._env.check_success())
 
-    def reset(self, seed: int, hand_offset: Sequence[float] | None = None) -> Observation:
+    def reset(
+        self, seed: int, hand_offset: Sequence[float] | None = None, start: np.ndarray | None = None
+    ) -> Observation:
         """Restore init state ``seed % INIT_STATES`` and let the objects settle (module docstring).
+
+        ``start`` (a ``[time, qpos, qvel]`` state of this task's scene, e.g. one of LIBERO-PRO's
+        init states with the objects moved) is restored instead of the benchmark's init state.
 
         ``hand_offset`` (metres, x y z) moves the hand's start: during the settle the OSC controller
         carries the hand, gripper open, to its init-state position plus the offset (at most
@@ -252,13 +259,14 @@ class LiberoEnv(Env):
         offset = None if hand_offset is None else np.asarray(hand_offset, dtype=np.float64)
         if offset is not None and (offset.shape != (3,) or not np.all(np.isfinite(offset))):
             raise ValueError(f"hand_offset must be 3 finite numbers (metres), got {hand_offset!r}")
+        initial = self._init_states[seed % len(self._init_states)] if start is None else self._checked_start(start)
         self._env.seed(seed)
         self._env.reset()
         for robot in self._env.env.robots:
             # robosuite keeps the gripper's last command across soft resets (it ramps from it), so
             # without this a start would depend on how the previous episode ended.
             robot.gripper.current_action = np.zeros(robot.gripper.dof)
-        self._obs = self._env.set_init_state(self._init_states[seed % len(self._init_states)])
+        self._obs = self._env.set_init_state(initial)
         if offset is not None:
             self._move_hand(self.ee_pos + offset)
         for _ in range(self._wait_steps):
@@ -266,6 +274,16 @@ class LiberoEnv(Env):
         mujoco.mj_forward(self.model, self.data)
         self._steps = 0
         return self.observe()
+
+    def _checked_start(self, start: np.ndarray) -> np.ndarray:
+        """``start`` as a state of this scene, or a ValueError naming the length it needs."""
+        state = np.asarray(start, dtype=np.float64)
+        if state.shape != self._init_states.shape[1:] or not np.all(np.isfinite(state)):
+            raise ValueError(
+                f"start must be {self._init_states.shape[1]} finite numbers ([time, qpos, qvel] of {self._task}), "
+                f"got shape {state.shape}"
+            )
+        return state
 
     def _move_hand(self, target: np.ndarray) -> None:
         """Carry the hand to ``target`` (world metres) with the gripper open, as the settle's first steps."""

@@ -13,7 +13,7 @@ language   language   the instruction: a held-out phrasing, never trained on
 light      visual     light direction, intensity, colour, headlight
 background visual     table, floor and wall colours or textures from a palette
 noise      visual     sensor noise on the rendered images: Gaussian noise, blur, JPEG
-layout     physical   object start ranges widened beyond training, a distractor object
+layout     physical   objects start beyond training: wider ranges and a distractor, moved
 ========== ========== =============================================================
 
 A visual perturbation changes pixels only (the simulator state and the success check are
@@ -41,24 +41,30 @@ How (sizes by level in :data:`MAGNITUDES`; each draw is half to all of the level
   with MuJoCo's MjSpec when wrapped, are put at free spots of the table at every reset.
 
 LIBERO: camera, light, background and noise work through its MuJoCo model, and robot through its
-controller (the hand carried to its offset start while the objects settle, ``LiberoEnv.reset``);
-layout and language are refused with a clear error (its objects start at the benchmark's init states).
+controller (the hand carried to its offset start while the objects settle, ``LiberoEnv.reset``).
+layout and language are LIBERO-PRO's own (:mod:`eva_lab.envs.libero_pro`): layout restores one of the
+init states LIBERO-PRO ships with the target object moved 7 to 35 cm (LIBERO-Object), language uses
+LIBERO-PRO's paraphrases of the instruction; eva-lab adds their levels and the seeded draw.
+
+Where each part lives: this module holds the categories, their levels and sizes, the spec and the
+wrapper; :mod:`eva_lab.envs.perturb_visual` the visual effects, :mod:`eva_lab.envs.perturb_start`
+the start changes, :mod:`eva_lab.envs.libero_pro` what LIBERO-PRO ships.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import re
-import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from PIL import Image, ImageFilter
 
 from eva_lab.envs.base import VIEWS, Env, Observation, check_seed
+from eva_lab.envs.libero_pro import LANGUAGE_LEVELS as LIBERO_LANGUAGE_LEVELS
+from eva_lab.envs.libero_pro import LAYOUT_VARIANTS, check_layout, is_libero, language_phrasings, shift_cm
+from eva_lab.envs.perturb_start import START_MAGNITUDES, prepare, reset_perturbed
+from eva_lab.envs.perturb_visual import EFFECTS, SURFACES, VISUAL_MAGNITUDES, Effect, edited, surfaces
 from eva_lab.envs.phrasings import PHRASINGS
 from eva_lab.validate import choice, int_at_least, non_negative_int
 
@@ -70,14 +76,7 @@ LEVELS: tuple[int, ...] = (1, 2, 3)
 _SPEC = re.compile(r"([^:@]*)(?::([0-9]+))?(?:@([0-9]+))?")
 """``CATEGORY[:LEVEL][@SEED]`` with ASCII digits (the category is checked by :class:`Perturbation`)."""
 
-MAGNITUDES: dict[str, dict[str, tuple[float, ...]]] = {
-    "camera": {"shift_cm": (2, 5, 10), "wrist_shift_cm": (0.5, 1, 2), "turn_deg": (3, 6, 12), "fovy_deg": (3, 6, 12)},
-    "robot": {"hand_cm": (3, 6, 10)},
-    "light": {"turn_deg": (15, 30, 60), "intensity_x": (1.5, 2, 3), "tint": (0.2, 0.4, 0.6)},
-    "background": {"mix": (0.5, 0.75, 1.0)},
-    "noise": {"blur_px": (0.4, 0.8, 1.2), "sigma": (4, 8, 16), "jpeg_quality": (60, 35, 15)},
-    "layout": {"spread": (1.5, 2.0, 3.0), "distractors": (1, 1, 2)},
-}
+MAGNITUDES: dict[str, dict[str, tuple[float, ...]]] = {**VISUAL_MAGNITUDES, **START_MAGNITUDES}
 """The largest change at levels 1, 2 and 3. A drawn change is half to all of it (random sign or
 direction), so every episode is perturbed; the background mix, the JPEG quality and the layout
 values are used as they are. Blur is in pixels of a 128 px image (scaled with the resolution),
@@ -86,30 +85,8 @@ shifted by ``wrist_shift_cm`` instead of ``shift_cm``."""
 
 LANGUAGE_LEVELS: dict[int, tuple[int, ...]] = {1: (3, 0), 2: (1, 2), 3: (2, 4)}
 """Which :data:`~eva_lab.envs.phrasings.PHRASINGS` an episode draws from at each level: the polite
-request and the paraphrase (1), the reordered and synonym phrasings (2), synonyms and the terse command (3)."""
-
-PALETTE: tuple[tuple[float, float, float], ...] = (
-    (0.80, 0.25, 0.20),
-    (0.20, 0.45, 0.80),
-    (0.25, 0.65, 0.30),
-    (0.90, 0.80, 0.30),
-    (0.55, 0.35, 0.70),
-    (0.15, 0.15, 0.15),
-    (0.20, 0.70, 0.70),
-    (0.60, 0.40, 0.25),
-)
-"""Background colours (RGB in [0, 1], none near white: Meta-World's textures are tinted white); table, floor
-and walls each get a different one."""
-
-SURFACES: dict[str, tuple[str, ...]] = {
-    "table": ("table",),
-    "floor": ("floor",),
-    "wall": ("retainingwall", "wall_metal", "wall_left", "wall_right", "wall_rear", "wall_front"),
-}
-"""Background geoms: a geom belongs to a surface when its name, its body's or its material's name
-contains one of the words (Meta-World: ``tablelink``, ``floor``, ``RetainingWall``; LIBERO/robosuite:
-``table_visual``, ``floor``, ``wall_*_visual``). Task objects such as Meta-World's ``wall`` obstacle are not
-background."""
+request and the paraphrase (1), the reordered and synonym phrasings (2), synonyms and the terse command (3)
+(Meta-World; a LIBERO task's are :data:`eva_lab.envs.libero_pro.LANGUAGE_LEVELS`, :func:`language_levels`)."""
 
 
 @dataclass(frozen=True)
@@ -159,14 +136,23 @@ def as_perturbation(value: Any) -> Perturbation | None:
 
 
 def language_variants(task: str) -> tuple[str, ...]:
-    """The held-out phrasings of a Meta-World task's instruction (``"reach-v3"`` or ``"reach"``), five or more."""
+    """The held-out phrasings of a task's instruction: five or more of a Meta-World task's (``"reach-v3"``
+    or ``"reach"``, :mod:`eva_lab.envs.phrasings`), LIBERO-PRO's three of a LIBERO task's
+    (:mod:`eva_lab.envs.libero_pro`)."""
+    if is_libero(task):
+        return language_phrasings(task)
     name = task if isinstance(task, str) and task.endswith("-v3") else f"{task}-v3"
     if name not in PHRASINGS:
         raise ValueError(
             f"no held-out phrasings for task {task!r}: language perturbations exist for the 50 Meta-World v3 "
-            "tasks only, e.g. 'reach-v3'"
+            "tasks and the LIBERO tasks LIBERO-PRO paraphrases, e.g. 'reach-v3' or 'libero:libero_object/0'"
         )
     return PHRASINGS[name]
+
+
+def language_levels(task: str) -> dict[int, tuple[int, ...]]:
+    """Which of :func:`language_variants` ``(task)`` an episode draws from at each level."""
+    return LIBERO_LANGUAGE_LEVELS if is_libero(task) else LANGUAGE_LEVELS
 
 
 _WHAT: dict[str, str] = {
@@ -186,14 +172,26 @@ _LANGUAGE_WHAT = {
 }
 
 
+def _libero_layout(level: int) -> str:
+    """What ``layout`` at ``level`` does on LIBERO (LIBERO-PRO's position variants)."""
+    moves = sorted({shift_cm(variant) for variant in LAYOUT_VARIANTS[level]})
+    span = f"{moves[0]:g}" if len(moves) == 1 else f"{moves[0]:g} to {moves[-1]:g}"
+    return f"(Meta-World); the target object starts {span} cm away along x or y (LIBERO: LIBERO-PRO's init states)"
+
+
 def describe(perturbation: Perturbation) -> str:
-    """One line saying what ``perturbation`` does at its level."""
+    """One line saying what ``perturbation`` does at its level (on each backend where they differ)."""
     if not isinstance(perturbation, Perturbation):
         raise ValueError(f"describe needs a Perturbation, got {perturbation!r}")
     level, category = perturbation.level, perturbation.category
     if category == "language":
-        return f"{perturbation}: the instruction is a held-out phrasing, {_LANGUAGE_WHAT[level]}"
+        return (
+            f"{perturbation}: the instruction is a held-out phrasing, {_LANGUAGE_WHAT[level]} (Meta-World); "
+            f"LIBERO-PRO's paraphrase {LIBERO_LANGUAGE_LEVELS[level][0] + 1} of 3 (LIBERO)"
+        )
     what = _WHAT[category].format(**{key: values[level - 1] for key, values in MAGNITUDES[category].items()})
+    if category == "layout":
+        what = f"{what} {_libero_layout(level)}"
     return f"{perturbation}: {what}" + (", textures swapped" if category == "background" and level == 3 else "")
 
 
@@ -205,6 +203,8 @@ def check_supported(backend: type[Env], task: str, perturbation: Perturbation) -
             f"perturbation {perturbation.category!r} is not supported for {task!r} ({backend.__name__} cannot "
             f"change its start that way); supported: {supported}"
         )
+    if perturbation.category == "layout" and is_libero(task):
+        check_layout(task)
     if perturbation.kind == "language":
         language_variants(task)
 
@@ -212,160 +212,6 @@ def check_supported(backend: type[Env], task: str, perturbation: Perturbation) -
 def perturbed(env: Env, perturbation: Perturbation | None) -> Env:
     """``env`` under ``perturbation`` (a :class:`PerturbedEnv`), or ``env`` itself for ``None``."""
     return env if perturbation is None else PerturbedEnv(env, perturbation)
-
-
-Edit = tuple[np.ndarray, Any, np.ndarray]
-"""An array, an index into it and the value it holds while rendering."""
-
-
-@contextlib.contextmanager
-def _edited(edits: Sequence[Edit]) -> Iterator[None]:
-    """Hold every edit while inside, then put each old value back bit for bit."""
-    saved = [(array, index, np.copy(array[index])) for array, index, _ in edits]
-    try:
-        for array, index, value in edits:
-            array[index] = value
-        yield
-    finally:
-        for array, index, old in reversed(saved):
-            array[index] = old
-
-
-def _rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
-    """A rotation matrix about a random axis by half to all of ``max_deg`` degrees (Rodrigues)."""
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    angle = np.deg2rad(max_deg) * rng.uniform(0.5, 1.0)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
-def _signed(rng: np.random.Generator, largest: float) -> float:
-    """Half to all of ``largest``, with a random sign."""
-    return float(rng.choice((-1.0, 1.0)) * largest * rng.uniform(0.5, 1.0))
-
-
-def _surfaces(model: Any) -> dict[str, list[int]]:
-    """The background geoms of ``model`` by surface (see :data:`SURFACES`); surfaces without geoms are left out."""
-    found: dict[str, list[int]] = {}
-    for geom in range(model.ngeom):
-        mat = model.geom_matid[geom]
-        material = model.material(mat).name if mat >= 0 else ""
-        names = f"{model.geom(geom).name} {model.body(model.geom_bodyid[geom]).name} {material}".lower()
-        surface = next((s for s, words in SURFACES.items() if any(w in names for w in words)), None)
-        if surface is not None:
-            found.setdefault(surface, []).append(geom)
-    return found
-
-
-class _Effect:
-    """What a perturbation does to the images of one episode: model and data edits held while
-    rendering, and a change of each rendered image. The default changes nothing (physical and
-    language perturbations leave the images alone)."""
-
-    def edits(self, model: Any, data: Any) -> list[Edit]:
-        return []
-
-    def image(self, image: np.ndarray, view: int) -> np.ndarray:
-        return image
-
-
-class _Camera(_Effect):
-    """Each view's camera moved and turned in its own frame, and its field of view changed."""
-
-    def __init__(self, rng: np.random.Generator, level: int, env: Env) -> None:
-        m = {key: values[level - 1] for key, values in MAGNITUDES["camera"].items()}
-        self._cameras = []
-        for view in env.views:
-            direction = rng.normal(size=3)
-            largest = m["wrist_shift_cm" if view == "eye_in_hand" else "shift_cm"] / 100
-            shift = direction / np.linalg.norm(direction) * largest * rng.uniform(0.5, 1.0)
-            camera = env.model.camera(env.cameras[view]).id
-            self._cameras.append((camera, shift, _rotation(rng, m["turn_deg"]), _signed(rng, m["fovy_deg"])))
-
-    def edits(self, model: Any, data: Any) -> list[Edit]:
-        edits: list[Edit] = []
-        for camera, shift, turn, fovy in self._cameras:
-            frame = data.cam_xmat[camera].reshape(3, 3)
-            edits.append((data.cam_xpos, camera, data.cam_xpos[camera] + frame @ shift))
-            edits.append((data.cam_xmat, camera, (frame @ turn).ravel()))
-            edits.append((model.cam_fovy, camera, np.clip(model.cam_fovy[camera] + fovy, 10.0, 150.0)))
-        return edits
-
-
-class _Light(_Effect):
-    """Light directions turned, their intensity and colour changed, the headlight dimmed or brightened."""
-
-    def __init__(self, rng: np.random.Generator, level: int, env: Env) -> None:
-        m = {key: values[level - 1] for key, values in MAGNITUDES["light"].items()}
-        self._turns = [_rotation(rng, m["turn_deg"]) for _ in range(env.model.nlight)]
-        self._gain = m["intensity_x"] ** _signed(rng, 1.0)
-        self._tint = 1.0 - m["tint"] * rng.uniform(0.0, 1.0, size=3)
-        self._headlight = m["intensity_x"] ** _signed(rng, 1.0)
-
-    def edits(self, model: Any, data: Any) -> list[Edit]:
-        every = slice(None)
-        head = model.vis.headlight
-        edits: list[Edit] = [
-            (model.light_diffuse, every, np.clip(model.light_diffuse * self._gain * self._tint, 0, 1)),
-            (model.light_ambient, every, np.clip(model.light_ambient * self._gain * self._tint, 0, 1)),
-            (model.light_specular, every, np.clip(model.light_specular * self._gain, 0, 1)),
-            (head.ambient, every, np.clip(head.ambient * self._headlight, 0, 1)),
-            (head.diffuse, every, np.clip(head.diffuse * self._headlight * self._tint, 0, 1)),
-        ]
-        for light, turn in enumerate(self._turns):
-            edits.append((data.light_xdir, light, turn @ data.light_xdir[light]))
-        return edits
-
-
-class _Background(_Effect):
-    """Table, floor and walls tinted towards palette colours; at level 3 their textures are swapped too."""
-
-    def __init__(self, rng: np.random.Generator, level: int, env: Env) -> None:
-        model = env.model
-        self._surfaces = _surfaces(model)
-        mix = MAGNITUDES["background"]["mix"][level - 1]
-        colours = rng.choice(len(PALETTE), size=len(self._surfaces), replace=False)
-        names = list(self._surfaces)
-        materials = {s: model.geom_matid[self._surfaces[s][0]] for s in names}
-        self._edits: list[tuple[int, np.ndarray, int]] = []
-        for i, surface in enumerate(names):
-            swapped = materials[names[(i + 1) % len(names)]] if level == 3 else None
-            for geom in self._surfaces[surface]:
-                mat = model.geom_matid[geom]
-                base = model.mat_rgba[mat] if mat >= 0 else model.geom_rgba[geom]
-                rgba = np.append((1 - mix) * base[:3] + mix * np.array(PALETTE[colours[i]]), base[3])
-                self._edits.append((geom, rgba.astype(np.float32), mat if swapped is None else swapped))
-
-    def edits(self, model: Any, data: Any) -> list[Edit]:
-        edits: list[Edit] = []
-        for geom, rgba, material in self._edits:
-            edits += [(model.geom_rgba, geom, rgba), (model.geom_matid, geom, np.int32(material))]
-        return edits
-
-
-class _Noise(_Effect):
-    """Blur, Gaussian sensor noise and JPEG compression of every rendered image."""
-
-    def __init__(self, rng: np.random.Generator, level: int, env: Env) -> None:
-        m = {key: values[level - 1] for key, values in MAGNITUDES["noise"].items()}
-        self._blur = m["blur_px"] * rng.uniform(0.5, 1.0)
-        self._sigma = m["sigma"] * rng.uniform(0.5, 1.0)
-        self._quality = int(m["jpeg_quality"])
-        self._key = [int(v) for v in rng.integers(0, 2**32, size=2)]
-
-    def image(self, image: np.ndarray, view: int) -> np.ndarray:
-        """``image`` as the sensor sees it; the noise is drawn from the image itself, so a state gives one image."""
-        scale = image.shape[0] / 128
-        blurred = Image.fromarray(image).filter(ImageFilter.GaussianBlur(self._blur * scale))
-        rng = np.random.default_rng([*self._key, view, zlib.crc32(image.tobytes())])
-        noisy = np.asarray(blurred, dtype=np.float64) + rng.normal(0.0, self._sigma, size=image.shape)
-        buffer = io.BytesIO()
-        Image.fromarray(np.clip(np.rint(noisy), 0, 255).astype(np.uint8)).save(buffer, "JPEG", quality=self._quality)
-        return np.asarray(Image.open(buffer).convert("RGB"))
-
-
-_VISUAL_EFFECTS = {"camera": _Camera, "light": _Light, "background": _Background, "noise": _Noise}
 
 
 class PerturbedEnv(Env):
@@ -377,8 +223,9 @@ class PerturbedEnv(Env):
     edits the MuJoCo model and data only while drawing (and puts every value back bit for bit) or
     changes the drawn images, so states, steps and the success test are the clean env's, and
     :attr:`inner` ``.render()`` draws the same state clean. A physical one changes only the start
-    (the backend's ``reset`` keywords; ``layout`` rebuilds ``env``'s scene with distractor blocks
-    once, when wrapped). ``language`` replaces :attr:`instruction` by a held-out phrasing.
+    (:mod:`eva_lab.envs.perturb_start`: the backend's ``reset`` keywords; Meta-World's ``layout`` rebuilds
+    ``env``'s scene with distractor blocks once, when wrapped). ``language`` replaces :attr:`instruction`
+    by a held-out phrasing.
     Backend extras (``policy_observation``, ``check_success``, ...) are the wrapped env's.
     """
 
@@ -390,12 +237,11 @@ class PerturbedEnv(Env):
                 f"perturbation must be a Perturbation (e.g. Perturbation.parse('camera:2')), got {perturbation!r}"
             )
         check_supported(type(env), env.task, perturbation)
-        if perturbation.category == "background" and not _surfaces(env.model):
+        if perturbation.category == "background" and not surfaces(env.model):
             raise ValueError(f"{env.task!r} has no table, floor or wall geoms to recolour (looked for {SURFACES})")
         super().__init__(env.resolution, env.views)
         self._inner, self._perturbation = env, perturbation
-        if perturbation.category == "layout":
-            env.add_distractors(int(MAGNITUDES["layout"]["distractors"][perturbation.level - 1]))  # type: ignore[attr-defined]
+        prepare(env, perturbation.category, perturbation.level)
         self._instruction = env.instruction
         self._draw(0)
 
@@ -412,35 +258,27 @@ class PerturbedEnv(Env):
         """This episode's parameters; the generator they came from (physical draws continue from it)."""
         p = self._perturbation
         rng = np.random.default_rng([CATEGORIES.index(p.category), p.level, p.seed, seed])
-        effect = _VISUAL_EFFECTS.get(p.category)
-        self._effect = effect(rng, p.level, self._inner) if effect else _Effect()
+        effect = EFFECTS.get(p.category)
+        self._effect = effect(rng, p.level, self._inner) if effect else Effect()
         if p.category == "language":
-            window = LANGUAGE_LEVELS[p.level]
+            window = language_levels(self._inner.task)[p.level]
             self._instruction = language_variants(self._inner.task)[window[rng.integers(len(window))]]
         return rng
 
     def reset(self, seed: int) -> Observation:
         seed = check_seed(seed)
-        rng, p, inner = self._draw(seed), self._perturbation, self._inner
-        if p.category == "robot":
-            direction = rng.normal(size=3)
-            reach = MAGNITUDES["robot"]["hand_cm"][p.level - 1] / 100 * rng.uniform(0.5, 1.0)
-            inner.reset(seed, hand_offset=direction / np.linalg.norm(direction) * reach)  # type: ignore[call-arg]
-        elif p.category == "layout":
-            inner.reset(seed, spread=MAGNITUDES["layout"]["spread"][p.level - 1])  # type: ignore[call-arg]
-            inner.place_distractors(rng)  # type: ignore[attr-defined]
-        else:
-            inner.reset(seed)
+        rng, p = self._draw(seed), self._perturbation
+        reset_perturbed(self._inner, p.category, p.level, seed, rng)
         return self.observe()
 
     def render(self, views: Sequence[str] | None = None, resolution: int | None = None) -> dict[str, np.ndarray]:
-        with _edited(self._effect.edits(self.model, self.data)):
+        with edited(self._effect.edits(self.model, self.data)):
             frames = self._inner.render(views, resolution)
         return {view: self._effect.image(image, VIEWS.index(view)) for view, image in frames.items()}
 
     def segment(self, views: Sequence[str] | None = None, resolution: int | None = None) -> dict[str, np.ndarray]:
         """Segmentation maps aligned with :meth:`render` (a moved camera sees the scene moved)."""
-        with _edited(self._effect.edits(self.model, self.data)):
+        with edited(self._effect.edits(self.model, self.data)):
             return self._inner.segment(views, resolution)
 
     def set_state(self, state: np.ndarray) -> Observation:

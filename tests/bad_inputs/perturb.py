@@ -7,9 +7,14 @@ and the Meta-World start keywords that carry a physical perturbation.
 
 from __future__ import annotations
 
-from eva_lab.envs import make_env
+import pytest
+
+from eva_lab.envs import libero_env, make_env
 from eva_lab.envs.perturb import Perturbation, PerturbedEnv, describe, language_variants
 from tests.bad_inputs import Case, Paths
+
+UNPHRASED = "libero:libero_90/KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet"
+"""A LIBERO task of a suite LIBERO-PRO ships no paraphrases for."""
 
 
 def _reset(p: Paths, **start: object) -> None:
@@ -72,14 +77,15 @@ CASES = [
         call=lambda p: language_variants("fly-v3"),
     ),
     Case(
-        "perturb-language-for-libero",
-        names=("'libero:libero_object/0'", "50 Meta-World v3 tasks"),
-        call=lambda p: make_env("libero:libero_object/0", perturbation="language:2"),
+        "perturb-language-for-a-libero-suite-without-paraphrases",
+        names=(f"'{UNPHRASED}'", "ood_language.yaml", "libero_object"),
+        call=lambda p: make_env(UNPHRASED, perturbation="language:2"),
+        marks=(pytest.mark.skipif(not libero_env.available(), reason="LIBERO is not installed"),),
     ),
     Case(
-        "perturb-layout-for-libero",
-        names=("'layout'", "LiberoEnv", "robot"),
-        call=lambda p: make_env("libero:libero_object/0", perturbation="layout"),
+        "perturb-layout-for-a-libero-suite-without-moved-objects",
+        names=("'layout'", "'libero:libero_goal/0'", "libero_object"),
+        call=lambda p: make_env("libero:libero_goal/0", perturbation="layout"),
     ),
     Case(
         "perturb-wraps-a-non-env",
