@@ -56,7 +56,7 @@ N_BOOT_FRECHET = 200
 # -- statistics over episodes --------------------------------------------------------------------
 def episode_interval(values: Sequence[float], keys: Sequence[Any], n_boot: int = N_BOOT) -> dict[str, Any]:
     """Mean of per-decision ``values`` and its 95% bootstrap interval over episodes (``keys``: each one's episode;
-    :func:`eva_lab.stats.cluster_bootstrap`)."""
+    :func:`eva_lab.stats.resampling.cluster_bootstrap`)."""
     return cluster_bootstrap(values, keys, n_boot, BOOT_SEED).to_dict()
 
 

@@ -29,7 +29,7 @@ Per state:
 
 Means and the top-1 rate carry percentile bootstrap intervals that resample whole episodes
 (``StatePoint.key``; states of one episode are correlated), per source (``StatePoint.source``:
-held-out demonstrations, rollouts; :func:`eva_lab.stats.cluster_bootstrap`). States with an undefined
+held-out demonstrations, rollouts; :func:`eva_lab.stats.resampling.cluster_bootstrap`). States with an undefined
 Spearman (constant distances) are left out of that mean and its n says so.
 """
 

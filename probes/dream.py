@@ -26,7 +26,7 @@ its n (episodes and chains), and each imagination-minus-copy difference is paire
 
 Intervals. Per source and r, every metric is averaged per episode first; the mean over episodes
 and its 95% percentile bootstrap interval resample episodes (chains of one episode are
-correlated), and the differences are paired by episode (:func:`eva_lab.stats.paired_mean_difference`).
+correlated), and the differences are paired by episode (:func:`eva_lab.stats.resampling.paired_mean_difference`).
 
 :func:`probes.dream_chain.dream_chain` is the same chaining for one frame and a list of raw chunks;
 :func:`dream_rollout` (the dashboard's "dream" mode) chains the policy's own proposals and has the

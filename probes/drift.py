@@ -43,8 +43,8 @@ the cosine of their mean-pooled tokens (``cosine``: the phrasings the level draw
 ``cosine_all``: every held-out phrasing).
 
 Every mean carries a percentile bootstrap interval that resamples episodes: the stored frames of one
-demonstration together, each fresh start or phrasing on its own (:func:`eva_lab.stats.cluster_bootstrap`);
-every clean -> perturbed change is paired (:func:`eva_lab.stats.paired_mean_difference`).
+demonstration together, each fresh start or phrasing on its own (:func:`eva_lab.stats.resampling.cluster_bootstrap`);
+every clean -> perturbed change is paired (:func:`eva_lab.stats.resampling.paired_mean_difference`).
 The probe runs in three steps: plan (:func:`probes.drift_plan.plan_probe`), compute
 (:func:`probes.drift_measure.measure`, on the frames and renders of :mod:`probes.drift_render`)
 and write (:func:`write_probe`: ``probes/drift.json`` and ``probes/drift.png``, drawn by

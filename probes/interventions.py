@@ -27,7 +27,7 @@ The oracle future of a frame is computed by setting a simulator to the frame's s
 agent's encoder (:func:`true_outcomes`, which the exposure probe shares); this is the slow part and
 is timed (``timing``). Every mean carries a percentile bootstrap interval over episodes (per-episode
 means resampled), and each future's masked L1 is compared with the imagined row's as a paired
-difference over episodes (:func:`eva_lab.stats.paired_mean_difference`).
+difference over episodes (:func:`eva_lab.stats.resampling.paired_mean_difference`).
 """
 
 from __future__ import annotations

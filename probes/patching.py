@@ -33,7 +33,7 @@ a kind asked for by name that does not apply is refused with that reason. The ``
 out the episodes of a task without a free object (named in the result's ``left_out``).
 
 Per pair kind, hook point and output the mean fraction carries a 95% interval that resamples the
-episodes of A (``eva_lab.stats.cluster_bootstrap``). Pairs whose outputs A and B coincide (a
+episodes of A (``eva_lab.stats.resampling.cluster_bootstrap``). Pairs whose outputs A and B coincide (a
 difference below :data:`TINY`) are left out of that output's mean.
 """
 

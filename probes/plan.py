@@ -11,7 +11,7 @@ run measured:
   decomposition of ``probes/replicate.json``; without replicates it is unknown, and the plan says so
   and which command measures it.
 
-With one seed (or s^2 = 0) the starts are exactly :func:`eva_lab.stats.required_starts` (the exact
+With one seed (or s^2 = 0) the starts are exactly :func:`eva_lab.stats.power.required_starts` (the exact
 McNemar test's power). With S seeds pooled, the seed term takes z^2 s^2 / S of the budget mde^2
 (z = z_{1-alpha/2} + z_power, the normal approximation of the pooled mean), so the starts of all
 seeds together are ``required_starts`` of the rest, sqrt(mde^2 - z^2 s^2 / S), shared over the S

@@ -129,7 +129,8 @@ def episode_scores(
 
 def interval(values: np.ndarray, frames: int, episodes: int) -> dict[str, float] | None:
     """Row 0 as the estimate with the percentile interval of the other rows (resamples of the ``episodes``
-    episodes of ``frames`` frames, :func:`eva_lab.stats.resampled_interval`); None when row 0 is undefined."""
+    episodes of ``frames`` frames, :func:`eva_lab.stats.resampling.resampled_interval`); None when row 0 is
+    undefined."""
     if not np.isfinite(values[0]):
         return None
     rest = values[1:][np.isfinite(values[1:])]

@@ -7,7 +7,7 @@ module are re-drawn at each stage, from the top block down (the refiner's last b
 then the world model's, down to their input projections), so stage k has the top k modules
 randomised (:func:`cascade`). At every stage each frame's map is compared with the trained
 model's map of the same frame by Spearman rank correlation; the mean over frames carries an
-interval that resamples whole episodes (``eva_lab.stats.cluster_indices``).
+interval that resamples whole episodes (``eva_lab.stats.resampling.cluster_indices``).
 
 A re-drawn parameter keeps its tensor's mean and standard deviation (a Gaussian with the
 trained tensor's moments; constant tensors such as LayerNorm gains stay constant), so the

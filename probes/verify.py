@@ -162,7 +162,7 @@ def plan_closed_loop(run: RunDir, settings: VerifySettings) -> tuple[Scale, dict
 
 def episode_bootstrap(per_episode: Sequence[Sequence[float]], seed: int = 0) -> dict[str, Any]:
     """The pooled mean of per-decision values with its 95% interval over episodes
-    (:func:`eva_lab.stats.episode_means_interval`); ``mean`` None with no recorded decision."""
+    (:func:`eva_lab.stats.resampling.episode_means_interval`); ``mean`` None with no recorded decision."""
     interval = episode_means_interval(per_episode, seed=seed)
     return {"mean": None, "n": 0, "clusters": 0} if interval is None else interval.to_dict()
 

@@ -121,7 +121,7 @@ def excludes_zero(paired: dict[str, Any]) -> bool:
 
 def mde_text(pairs: Sequence[dict[str, Any]]) -> str:
     """The smallest difference the table's exact McNemar tests detect with 80% power at their n and the
-    discordance they observed (pooled over ``pairs``; :func:`eva_lab.stats.paired_mde`)."""
+    discordance they observed (pooled over ``pairs``; :func:`eva_lab.stats.power.paired_mde`)."""
     n = min(p["n"] for p in pairs)
     discordance = sum(p["only_a"] + p["only_b"] for p in pairs) / sum(p["n"] for p in pairs)
     where = f"n = {n}, discordance {discordance:.2f}"
@@ -135,7 +135,7 @@ def mde_text(pairs: Sequence[dict[str, Any]]) -> str:
 
 def found(paired: dict[str, Any], p_holm: float | None) -> bool:
     """A paired success difference is a finding: its exact p, Holm-adjusted in a family, is below 0.05
-    (:func:`eva_lab.stats.distinguishable`)."""
+    (:func:`eva_lab.stats.paired.distinguishable`)."""
     return distinguishable(paired, p_holm)
 
 
@@ -157,7 +157,7 @@ def versus_text(paired: dict[str, Any], against: str, p_holm: float | None = Non
     """``-5.0 points [-12.5, +2.5] against X, not distinguishable at n = 80 (p = 0.34, exact McNemar)``.
 
     The verdict follows the exact test, Holm-adjusted over a ``family`` of comparisons
-    (:func:`eva_lab.stats.verdict_text`); the interval covers 0 exactly when the unadjusted test does not reject.
+    (:func:`eva_lab.stats.paired.verdict_text`); the interval covers 0 exactly when the unadjusted test does not reject.
     """
     d, low, high = (100 * paired[key] for key in ("difference", "low", "high"))
     return f"{d:+.1f} points [{low:+.1f}, {high:+.1f}] against {against}, {verdict_text(paired, p_holm, family)}"

@@ -7,7 +7,7 @@ a one-line reading computed from its numbers:
 (a) success and mean refinement size of the Stage 2 proposal, the offline Stage 3, the control (Stage 3
     fine-tuned on its own data) and Stage 3 fine-tuned with on-policy data, on the test starts (and the
     validation starts), each paired with Stage 3, the proposal and the control (exact McNemar p and its
-    Holm adjustment over the column, interval of :func:`eva_lab.stats.paired_difference_bounds`;
+    Holm adjustment over the column, interval of :func:`eva_lab.stats.paired.paired_difference_bounds`;
     ``eva_lab.eval.compare``);
 (b) the exposure gap (visited - demonstration, :mod:`probes.exposure`) of the offline and the
     on-policy refiner;

@@ -17,7 +17,7 @@ from reports.fidelity import change_reading, fidelity_reading, horizon_reading
 
 
 def paired(mean: float, low: float, high: float, n: int = 40) -> dict:
-    """A paired mean difference as ``eva_lab.stats.paired_mean_difference`` stores it."""
+    """A paired mean difference as ``eva_lab.stats.resampling.paired_mean_difference`` stores it."""
     return {"mean": mean, "low": low, "high": high, "n": n, "n_boot": 1000, "confidence": 0.95}
 
 

@@ -3,7 +3,7 @@
 Two evaluations of the same tasks on the same seeded starts (e.g. the Stage 2 proposal and the
 Stage 3 refinement) are matched episode by episode on ``(task, seed)``; :func:`compare` returns
 the paired counts, both Wilson rates, the interval of the paired difference and the
-exact McNemar p-value per task and overall (``eva_lab.stats.paired_comparison``).
+exact McNemar p-value per task and overall (``eva_lab.stats.paired.paired_comparison``).
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def compare(a_json: str | Path, b_json: str | Path) -> EvalComparison:
 
     Episodes are matched by (task, seed); per task and overall the result holds both-solved,
     only-A, only-B and neither counts, both Wilson rates, the paired difference B - A with a
-    interval (:func:`eva_lab.stats.paired_difference_bounds`), and the exact McNemar p-value.
+    interval (:func:`eva_lab.stats.paired.paired_difference_bounds`), and the exact McNemar p-value.
     """
     a, b = load_evaluation(a_json), load_evaluation(b_json)
     outcomes_a, outcomes_b, shared = paired_outcomes(a, b, a_json, b_json)

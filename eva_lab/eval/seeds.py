@@ -6,9 +6,9 @@ seeded test starts and flow noise as every other seed. :func:`compare_seeds` ret
 seed (the paired comparison of :func:`eva_lab.eval.compare.compare`: counts, both rates, the
 Newcombe interval and the exact McNemar p) and the pooled difference B - A: the mean over seeds
 of the per-seed differences with a hierarchical bootstrap interval (seeds, then starts;
-:func:`eva_lab.stats.hierarchical_bootstrap`), so the interval holds training noise as well as
+:func:`eva_lab.stats.resampling.hierarchical_bootstrap`), so the interval holds training noise as well as
 episode noise, and the variance decomposition of the per-start differences into a training-seed
-and an episode share (:func:`eva_lab.stats.variance_decomposition`).
+and an episode share (:func:`eva_lab.stats.resampling.variance_decomposition`).
 
 :func:`holm_over_seeds` adjusts the per-seed exact p-values of several such comparisons as one family
 (Holm), as ``eva-lab replicate`` and the study's tables across seeds report them.
