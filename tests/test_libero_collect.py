@@ -6,6 +6,7 @@ Skipped when the optional extra is missing (``make setup-libero`` installs it; C
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -16,6 +17,8 @@ from eva_lab.config import preset
 from eva_lab.data import collect as collect_module
 from eva_lab.data import collect_request
 from eva_lab.envs import libero_env
+from eva_lab.envs.make import check_perturbation
+from eva_lab.envs.perturb import CATEGORIES
 
 pytestmark = pytest.mark.skipif(
     not libero_env.available(), reason="LIBERO is not installed (optional extra: make setup-libero)"
@@ -172,3 +175,8 @@ def test_the_libero_demo_collects_from_its_own_starts_with_seven_d_actions(quick
     evaluated = [args[args.index("--episodes-per-task") + 1] for command, args in calls if command == "eval"]
     assert evaluated == [str(scale["eval_episodes_per_task"])] * 2
     assert run.config().action.dim == 7 and run.config().name == scale["preset"]
+    (robustness,) = [args for command, args in calls if command == "probe" and args[0] == "robustness"]
+    categories = robustness[robustness.index("--categories") + 1 : robustness.index("--episodes-per-task")]
+    assert categories == list(CATEGORIES)  # the LIBERO-PRO ones and the visual ones, every one LIBERO takes
+    for task, category in itertools.product(scale["tasks"], categories):
+        check_perturbation(f"libero:libero_object/{task}", category)
