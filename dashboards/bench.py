@@ -17,7 +17,10 @@ for the redraw alone (``redraw_cpu``), which a loaded machine changes much less.
 ``--run`` it times a random-initialised model of ``--preset`` (random weights time the same
 arithmetic as trained ones; the decoder is absent, as on a run without one). Prints one JSON
 object: decisions/s, the median milliseconds per phase, the CPU seconds this process spent
-per decision (torch, MuJoCo's software renderer and the server together), the load average
+per decision (torch, MuJoCo's software renderer and the server together), the CPU cores the
+browser (chromium and its Playwright driver, a process of their own) used while stepping and for
+``IDLE_S`` seconds before with no decision (software WebGL draws the page in a loop of its own, so
+on a machine of few cores it takes CPU from the decisions whatever they send), the load average
 before and after (the machine may be shared), the machine and the commit measured.
 
 ``--baseline FILE`` reads an earlier run's printed JSON and ``--write PATH`` writes both side by side,
@@ -59,6 +62,9 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 """Headless chromium with software WebGL and no network chatter."""
+
+IDLE_S = 5.0
+"""Seconds the browser's CPU is measured with no decision, before the timed steps (its own drawing loop)."""
 
 
 def launch_chromium(playwright):
@@ -138,6 +144,8 @@ class DashboardBench:
     machine: dict[str, object]
     commit: str = "unknown"
     consequence: bool = False
+    browser_cores: float | None = None
+    browser_idle_cores: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -171,7 +179,35 @@ class _Timing:
     phases: dict[str, list[float]] = field(default_factory=dict)
     elapsed_s: float = 0.0
     cpu_s: float = 0.0
+    browser_cpu_s: float | None = None
     load_before: float = 0.0
+
+
+def descendants_cpu_s() -> float | None:
+    """CPU seconds (user + system) spent so far by this process's living descendants: the browser and its driver.
+
+    Read from Linux's ``/proc``; None where there is none.
+    """
+    proc = Path("/proc")
+    if not (proc / str(os.getpid()) / "stat").is_file():
+        return None
+    parents: dict[int, int] = {}
+    spent: dict[int, float] = {}
+    for entry in proc.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # it exited meanwhile
+            continue
+        pid = int(entry.name)
+        parents[pid], spent[pid] = int(fields[1]), (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    total, frontier = 0.0, [os.getpid()]
+    while frontier:
+        children = [pid for pid, parent in parents.items() if parent in frontier]
+        total += sum(spent[pid] for pid in children)
+        frontier = children
+    return total
 
 
 @contextmanager
@@ -200,6 +236,7 @@ def time_steps(app, decisions: int, warmup: int) -> _Timing:
         for i in range(warmup + decisions):
             if i == warmup:
                 start, start_cpu, timing.load_before = time.perf_counter(), time.process_time(), os.getloadavg()[0]
+                start_browser = descendants_cpu_s()
             tick, tick_cpu, drawn = time.perf_counter(), time.clock_gettime(worker_clock), len(redraws)
             record = app.advance()
             if record is None:  # the episode had ended and this tick started the next one
@@ -216,7 +253,18 @@ def time_steps(app, decisions: int, warmup: int) -> _Timing:
                 for name, phase_ms in phases.items():
                     timing.phases.setdefault(name, []).append(phase_ms)
     timing.elapsed_s, timing.cpu_s = time.perf_counter() - start, time.process_time() - start_cpu
+    browser = descendants_cpu_s()
+    if browser is not None and start_browser is not None:
+        timing.browser_cpu_s = browser - start_browser
     return timing
+
+
+def idle_cores(seconds: float = IDLE_S) -> float | None:
+    """The CPU cores this process's descendants (the browser) use over ``seconds`` of no decision (None: unknown)."""
+    before, start = descendants_cpu_s(), time.perf_counter()
+    time.sleep(seconds)
+    after = descendants_cpu_s()
+    return None if before is None or after is None else (after - before) / (time.perf_counter() - start)
 
 
 def bench(
@@ -245,6 +293,7 @@ def bench(
         app.decision.consequence.value = app.session.measure_consequence = consequence
         try:
             with watching(app, browser):
+                idle = idle_cores() if browser else None
                 timing = time_steps(app, decisions, warmup)
                 clients = len(app.server.get_clients())
         finally:
@@ -264,6 +313,8 @@ def bench(
         machine={"cpu": cpu_name(), "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count()},
         commit=commit_measured(),
         consequence=consequence,
+        browser_cores=None if timing.browser_cpu_s is None or not browser else timing.browser_cpu_s / timing.elapsed_s,
+        browser_idle_cores=idle,
     )
 
 
@@ -288,6 +339,11 @@ PHASES = {
 """The phases of :func:`bench`'s medians, in the order the speed page lists them."""
 
 
+def or_dash(value: float | None) -> str:
+    """A measured value for the speed page, two decimals (a dash where it was not measured)."""
+    return "–" if value is None else f"{value:.2f}"
+
+
 def speed_page(after: dict, before: dict | None, command: str) -> str:
     """A Markdown page of ``after`` (a :meth:`DashboardBench.to_dict`) next to ``before``, phase by phase."""
     runs = ([("before", before)] if before is not None else []) + [("after", after)]
@@ -300,6 +356,12 @@ def speed_page(after: dict, before: dict | None, command: str) -> str:
         + " |",
         "| CPU-bound decisions/s: 1 / process CPU s per decision (one unshared core) | "
         + " | ".join(f"{1 / run['process_cpu_s_per_decision']:.1f}" for _, run in runs)
+        + " |",
+        "| browser CPU while stepping, in cores: the chromium tab and its driver (CPU s / wall s) | "
+        + " | ".join(or_dash(run.get("browser_cores")) for _, run in runs)
+        + " |",
+        f"| browser CPU with no decision ({IDLE_S:g} s before stepping), in cores | "
+        + " | ".join(or_dash(run.get("browser_idle_cores")) for _, run in runs)
         + " |",
         "| load average (1 min), before -> after | "
         + " | ".join("{:.2f} -> {:.2f}".format(*run["load_average_1min"]) for _, run in runs)

@@ -13,6 +13,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import contextlib
+import time
 
 import numpy as np
 import pytest
@@ -180,7 +181,41 @@ def test_the_speed_page_puts_the_cpu_bound_rate_and_the_switches_beside_the_wall
             **switches,
         }
 
-    page = speed_page(measured(8.0, 0.1, "new", consequence=True), measured(5.0, 0.125, "old"), "python -m bench")
+    after = measured(8.0, 0.1, "new", consequence=True, browser_cores=0.3, browser_idle_cores=0.25)
+    page = speed_page(after, measured(5.0, 0.125, "old"), "python -m bench")
     assert "| CPU-bound decisions/s: 1 / process CPU s per decision (one unshared core) | 8.0 | 10.0 |" in page
+    assert (
+        "(CPU s / wall s) | – | 0.30 |" in page
+        and "with no decision (5 s before stepping), in cores | – | 0.25 |" in page
+    )
     assert "consequence plot on, oracle off" in page and "| before (`old`) | after (`new`) |" in page
     assert "consequence plot off" in speed_page(measured(8.0, 0.1, "new"), None, "python -m bench")
+
+
+def _spin_then_wait(go, spun, release) -> None:
+    go.wait(30)
+    end = time.process_time() + 0.5
+    while time.process_time() < end:
+        pass
+    spun.set()
+    release.wait(30)
+
+
+def test_the_browsers_cpu_is_read_from_this_processs_living_descendants():
+    import multiprocessing
+
+    from dashboards.bench import descendants_cpu_s
+
+    context = multiprocessing.get_context("spawn")
+    go, spun, release = context.Event(), context.Event(), context.Event()
+    child = context.Process(target=_spin_then_wait, args=(go, spun, release))
+    child.start()
+    try:
+        before = descendants_cpu_s()
+        go.set()
+        assert spun.wait(60)
+        assert descendants_cpu_s() - before >= 0.4  # the child's half second of CPU, while it lives
+    finally:
+        go.set()
+        release.set()
+        child.join(30)
