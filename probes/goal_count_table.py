@@ -11,6 +11,11 @@ from eva_lab.stats.formatting import error_bars, interval_text
 SPLIT_WORDS = {"episodes": "held-out episodes", "goals": "held-out goals"}
 
 
+def _by_count(counts: dict[str, Any]) -> list[tuple[str, Any]]:
+    """A result's cells by their count (JSON keys), smallest first (a JSON file may hold them sorted as text)."""
+    return sorted(counts.items(), key=lambda item: int(item[0]))
+
+
 def _r2(cell: dict[str, Any]) -> str:
     return interval_text(cell["r2"], 2) if cell["r2"] else "—"
 
@@ -26,7 +31,7 @@ def count_table(result: dict[str, Any]) -> str:
         "|" + "---|" * 10,
     ]
     for condition, counts in result["scores"].items():
-        for count, splits in counts.items():
+        for count, splits in _by_count(counts):
             goals, ee = splits["goals"]["goal"], splits["goals"]["end-effector"]
             held = splits["episodes"]["goal"]["raw"]
             cells = [
@@ -53,7 +58,7 @@ def starts_table(result: dict[str, Any]) -> str:
         "|" + "---|" * 6,
     ]
     for condition, counts in result["scores"].items():
-        for count, cell in counts.items():
+        for count, cell in _by_count(counts):
             cells = [
                 f"`{condition}`",
                 count,
@@ -77,19 +82,23 @@ def _curve(axis: Any, xs: list[int], cells: list[dict[str, Any]], label: str, st
 
 def draw_curves(result: dict[str, Any], splits: Sequence[str]) -> Any:
     """The goal's R^2 against the number of distinct goals (or of starts), a colour per condition and a line style
-    per split (``""``: the result's cells are the goal's own), with 95% interval bars; the random floor once."""
+    per split (``""``: the result's cells are the goal's own), with 95% interval bars; the random floor once; with
+    one frame per start, a dotted line where a fit holds as many frames as the probe has principal components."""
     from matplotlib.figure import Figure
 
     figure = Figure(figsize=(5.0, 3.0))
     axis = figure.subplots()
     for i, (condition, counts) in enumerate(result["scores"].items()):
-        xs = [int(c) for c in counts]
+        xs = [int(c) for c, _ in _by_count(counts)]
         for split, style in zip(splits, ("-o", "--s")):
-            cells = [cell[split]["goal"] if split else cell for cell in counts.values()]
+            cells = [cell[split]["goal"] if split else cell for _, cell in _by_count(counts)]
             label = f"{condition}, {SPLIT_WORDS[split]}" if split else condition
             _curve(axis, xs, [c["raw"] for c in cells], label, style, f"C{i}")
             if i == 0 and split == splits[-1]:
                 _curve(axis, xs, [c["random"] for c in cells], "random floor", "_", "grey")
+    if not splits[0]:  # one frame per start: below this many starts a fit holds fewer frames than components
+        s = result["settings"]
+        axis.axvline(s["components"] * s["folds"] / (s["folds"] - 1), color="grey", linestyle=":", linewidth=0.8)
     axis.set_xscale("log", base=2)
     axis.set_xticks(xs, [str(x) for x in xs])
     axis.set_xlabel("distinct goals" if splits[0] else "starts (one first frame each)")

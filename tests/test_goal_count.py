@@ -20,7 +20,7 @@ from probes.goal_count import (
     split_scores,
     starts_study,
 )
-from probes.goal_count_table import count_table
+from probes.goal_count_table import count_table, starts_table
 
 SETTINGS = {"folds": 4, "components": 12, "seed": 0, "n_boot": 200}
 
@@ -175,3 +175,12 @@ def test_the_table_has_a_row_per_condition_and_count_with_the_episodes_not_the_g
     lines = count_table(result).splitlines()
     assert len(lines) == 4
     assert lines[2].startswith("| `128` | 10 | 8 | 0.50 [0.40, 0.60]") and lines[2].endswith("| 9.0 | 100 / 80 |")
+
+
+def test_the_starts_rows_go_by_count_even_from_a_file_that_sorted_the_counts_as_text():
+    cell = {"r2": {"mean": 0.5, "low": 0.4, "high": 0.6}, "rmse": {"mean": 2.0, "low": 1.5, "high": 2.5}}
+    rep = {**cell, "frames": 10, "episodes": 10}
+    result = {"scores": {"128": {"100": {"raw": rep, "random": rep}, "50": {"raw": rep, "random": rep}}}}
+    result["spread"] = {"100": 1.0, "50": 2.0}
+    rows = starts_table(result).splitlines()[2:]
+    assert [row.split(" | ")[1] for row in rows] == ["50", "100"]
