@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
 import statistics
 import sys
@@ -67,10 +68,12 @@ FILMING = ("render", "patch_norm", "decode", "compose", "encode")
 
 @dataclass(frozen=True)
 class Trial:
-    """One timed evaluation: ``videos`` filmed per task, ``wall_s`` seconds, the 1-minute load before and after."""
+    """One timed evaluation: ``videos`` filmed per task, ``wall_s`` seconds, ``cpu_s`` CPU seconds of this process
+    and its workers together, the 1-minute load before and after, the episodes and their success rate."""
 
     videos: int
     wall_s: float
+    cpu_s: float
     load_before: float
     load_after: float
     episodes: int
@@ -118,14 +121,19 @@ def time_trial(source: Path, request, folder: Path) -> Trial:
     from eva_lab.eval.evaluate import run_evaluation
 
     run = trial_run(source, folder)
-    before = os.getloadavg()[0]
+    before, cpu = os.getloadavg()[0], cpu_seconds()
     started = time.perf_counter()
     result = run_evaluation(run, request)
-    wall = time.perf_counter() - started
+    wall, cpu = time.perf_counter() - started, cpu_seconds() - cpu
     after, episodes = os.getloadavg()[0], result.data["episodes"]
-    return Trial(
-        request.videos, wall, before, after, len(episodes), sum(e["success"] for e in episodes) / len(episodes)
-    )
+    success = sum(e["success"] for e in episodes) / len(episodes)
+    return Trial(request.videos, wall, cpu, before, after, len(episodes), success)
+
+
+def cpu_seconds() -> float:
+    """CPU seconds (user and system) of this process and of its children that have ended (the worker processes)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def interleaved(source: Path, request, pairs: int, work: Path) -> list[Trial]:
@@ -220,10 +228,10 @@ def measure(source: Path, scale: str, workers: int, pairs: int, repeats: int) ->
 
 
 # -- the page ------------------------------------------------------------------------------------
-def pair_ratios(trials: list[dict[str, Any]]) -> list[float]:
-    """Per interleaved pair: (wall with videos) / (wall without) - 1, in trial order."""
-    without = [t["wall_s"] for t in trials if t["videos"] == 0]
-    filmed = [t["wall_s"] for t in trials if t["videos"] > 0]
+def pair_ratios(trials: list[dict[str, Any]], field: str = "wall_s") -> list[float]:
+    """Per interleaved pair: ``field`` (wall or CPU seconds) with videos over without, minus 1, in trial order."""
+    without = [t[field] for t in trials if t["videos"] == 0]
+    filmed = [t[field] for t in trials if t["videos"] > 0]
     if not without or len(without) != len(filmed):
         raise ValueError(f"expected pairs of trials without and with videos, got {len(without)} and {len(filmed)}")
     return [with_ / plain - 1.0 for plain, with_ in zip(without, filmed)]
@@ -232,14 +240,19 @@ def pair_ratios(trials: list[dict[str, Any]]) -> list[float]:
 def trial_table(measured: dict[str, Any]) -> list[str]:
     """One row per interleaved pair: both wall times, their ratio and the load around each."""
     trials, rows = measured["trials"], []
-    pairs = zip(trials[0::2], trials[1::2])
-    for i, ((plain, filmed), ratio) in enumerate(zip(pairs, pair_ratios(trials))):
-        loads = f"{plain['load_before']:.2f} -> {plain['load_after']:.2f} / {filmed['load_before']:.2f} -> " + (
-            f"{filmed['load_after']:.2f}"
+    pairs = zip(trials[0::2], trials[1::2], pair_ratios(trials), pair_ratios(trials, "cpu_s"))
+    for i, (plain, filmed, wall, cpu) in enumerate(pairs):
+        loads = f"{plain['load_before']:.1f} -> {plain['load_after']:.1f} / {filmed['load_before']:.1f} -> " + (
+            f"{filmed['load_after']:.1f}"
         )
-        rows.append(f"| {i + 1} | {plain['wall_s']:.1f} | {filmed['wall_s']:.1f} | {100 * ratio:+.1f} % | {loads} |")
-    head = "| pair | without videos, s | with videos, s | added | 1-min load before -> after (without / with) |"
-    return [head, "|---|---|---|---|---|", *rows]
+        walls = f"{plain['wall_s']:.1f} | {filmed['wall_s']:.1f} | {100 * wall:+.1f} %"
+        cpus = f"{plain['cpu_s']:.1f} | {filmed['cpu_s']:.1f} | {100 * cpu:+.1f} %"
+        rows.append(f"| {i + 1} | {walls} | {cpus} | {loads} |")
+    head = (
+        "| pair | wall without videos, s | wall with, s | added | CPU without, s | CPU with, s | added "
+        "| 1-min load before -> after (without / with) |"
+    )
+    return [head, "|---|---|---|---|---|---|---|---|", *rows]
 
 
 def phase_table(phases: dict[str, float]) -> list[str]:
@@ -255,7 +268,7 @@ def phase_table(phases: dict[str, float]) -> list[str]:
 
 def scale_section(measured: dict[str, Any]) -> list[str]:
     """The page's section of one scale: settings, the interleaved trials, the verdict and the phases."""
-    m, ratios = measured, pair_ratios(measured["trials"])
+    m, ratios, cpu = measured, pair_ratios(measured["trials"]), pair_ratios(measured["trials"], "cpu_s")
     episodes = m["trials"][0]["episodes"]
     tasks = episodes // m["episodes_per_task"]
     median = statistics.median(ratios)
@@ -273,7 +286,11 @@ def scale_section(measured: dict[str, Any]) -> list[str]:
         *trial_table(m),
         "",
         f"Videos add {100 * median:+.1f} % (median of {len(ratios)} interleaved pairs; "
-        f"{100 * min(ratios):+.1f} % to {100 * max(ratios):+.1f} %): {verdict} the {100 * BUDGET:.0f} % budget.",
+        f"{100 * min(ratios):+.1f} % to {100 * max(ratios):+.1f} %): {verdict} the {100 * BUDGET:.0f} % budget. "
+        f"In CPU seconds (the evaluating process and its workers, which the wall time of a machine with "
+        f"{m['workers']} free cores follows while the processes keep them busy, and which the shared machine's load "
+        f"changes much less) they add {100 * statistics.median(cpu):+.1f} % "
+        f"({100 * min(cpu):+.1f} % to {100 * max(cpu):+.1f} %).",
         "",
         f"One filmed episode ({m['max_steps']}-step limit, the run's first task, episode 0) against the same episode "
         "unfilmed, one process:",

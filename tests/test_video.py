@@ -308,3 +308,30 @@ def test_the_report_refuses_a_video_list_that_points_outside_the_run(stand_in_ev
     filmed.videos.write_text(json.dumps(data))
     with pytest.raises(ValueError, match="videos.json"):
         write_report(run.root)
+
+
+def test_a_filmed_episode_renders_each_of_its_steps_once():
+    """Filming renders every step, the decision frames included, exactly once (no frame is drawn twice)."""
+    renders: list[int] = []
+
+    def counting_env(task, **kwargs):
+        env = stand_in_env(task, **kwargs)
+        observe = env.observe
+
+        def counted():
+            renders.append(env.t)
+            return observe()
+
+        env.observe = counted
+        return env
+
+    settings = RolloutSettings(mode="refined", execute=4, max_steps=8)
+    plan = [("reach-v3", i) for i in range(4)]
+    filmed = run_episodes(
+        plan, settings, SignAgent, counting_env, observer=lambda e: None, render_frames=True, progress=False
+    )
+    assert renders == [t for e in filmed for t in range(e.steps + 1)]
+    assert any(e.steps > settings.execute for e in filmed)  # some episode has steps no decision reads
+    renders.clear()
+    plain = run_episodes(plan, settings, SignAgent, counting_env, progress=False)
+    assert len(renders) <= sum(e.decisions + 1 for e in plain) < sum(e.steps + 1 for e in plain)

@@ -30,6 +30,7 @@ def trial(videos: int, wall_s: float) -> dict:
     return {
         "videos": videos,
         "wall_s": wall_s,
+        "cpu_s": 2 * wall_s,
         "load_before": 1.0,
         "load_after": 2.0,
         "episodes": 20,
@@ -60,6 +61,8 @@ def measurement(scale: str, walls: list[tuple[float, float]], preset: str = "tin
 def test_the_pairs_ratio_is_each_filmed_wall_over_the_plain_wall_before_it():
     trials = [trial(0, 10.0), trial(2, 12.5), trial(0, 20.0), trial(2, 21.0)]
     assert pair_ratios(trials) == pytest.approx([0.25, 0.05])
+    trials[1]["cpu_s"] = 30.0
+    assert pair_ratios(trials, "cpu_s") == pytest.approx([0.5, 0.05])
     with pytest.raises(ValueError, match="pairs of trials without and with videos, got 2 and 1"):
         pair_ratios(trials[:3])
 
@@ -71,8 +74,9 @@ def test_the_page_reports_every_pair_the_median_and_the_verdict_per_scale():
     )
     assert page.index("## demo scale") < page.index("## quick scale")
     demo, quick = page.split("## quick scale")
-    assert "| 1 | 10.0 | 11.0 | +10.0 % |" in demo and "| 2 | 10.0 | 13.0 | +30.0 % |" in demo
+    assert "| 1 | 10.0 | 11.0 | +10.0 % | 20.0 | 22.0 | +10.0 % |" in demo and "| 2 | 10.0 | 13.0 | +30.0 % |" in demo
     assert "+20.0 % (median of 2 interleaved pairs; +10.0 % to +30.0 %): above in some pairs" in demo
+    assert "they add +20.0 % (+10.0 % to +30.0 %)" in demo
     assert "+50.0 % (median of 1 interleaved pairs; +50.0 % to +50.0 %): above the" in quick
     assert "conservative" in page and "do not edit by hand" in page
     within = budget_page({"demo": measurement("demo", [(10.0, 10.0 * (1 + BUDGET) - 0.1)], "small")}, "cmd")
