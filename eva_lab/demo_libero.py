@@ -100,7 +100,8 @@ with both 128 px views, ``collect.json`` on a loaded 2-core AMD EPYC) and buildi
 the demo steps 4800 collected and at most 16800 evaluated LIBERO steps, and trains its own decoder
 (the cached decoders learn Meta-World's scenes). Its ``--quick`` run took 15 min on that loaded EPYC before
 the robustness step; that step adds at most 48 episodes of 200 steps (9600 steps, about 25 CPU-min at
-that cost per step; most successful episodes end sooner)."""
+that cost per step; most successful episodes end sooner) and builds a task for each of its 48 evaluations
+(about 15 min at 18 s a build)."""
 
 QUICK: dict[str, Any] = {
     **FULL,

@@ -60,15 +60,14 @@ def test_language_uses_libero_pros_three_paraphrases_and_never_a_training_instru
 
 def test_each_layout_level_draws_only_its_own_variants_and_reaches_all_of_them():
     for level, variants in libero_pro.LAYOUT_VARIANTS.items():
-        drawn = {libero_pro.layout_variant(SOUP, level, np.random.default_rng([level, seed])) for seed in range(64)}
+        drawn = {libero_pro.layout_variant(level, np.random.default_rng([level, seed])) for seed in range(64)}
         assert drawn == set(variants)
-    cheese = f"libero:{SUITE}/{TASKS[4]}"  # LIBERO-PRO ships no init state of its temp_y0.5
-    drawn = {libero_pro.layout_variant(cheese, 3, np.random.default_rng(seed)) for seed in range(64)}
-    assert drawn == set(libero_pro.LAYOUT_VARIANTS[3]) - {"temp_y0.5"}
     sizes = [sorted({libero_pro.shift_cm(v) for v in libero_pro.LAYOUT_VARIANTS[lv]}) for lv in (1, 2, 3)]
-    assert sizes == [[7.0], [14.0], [21.0, 28.0, 35.0]]
+    assert sizes == [[7.0], [14.0], [21.0]]
     with pytest.raises(ValueError, match="'temp_z0.1'"):
         libero_pro.shift_cm("temp_z0.1")
+    with pytest.raises(ValueError, match="no init states of temp_y0.5 for pick_up_the_cream_cheese"):
+        libero_pro._variant_states(SUITE, TASKS[4], "temp_y0.5")  # LIBERO-PRO's one empty file
 
 
 class _Recorder:
@@ -93,7 +92,7 @@ def test_a_layout_start_is_one_of_libero_pros_init_states_and_the_same_draw_give
     for level, seed in ((1, 7), (2, 57), (3, 7)):
         start = _start(level, seed)
         assert np.array_equal(start, _start(level, seed))
-        variant = libero_pro.layout_variant(SOUP, level, np.random.default_rng([6, level, 0, seed]))
+        variant = libero_pro.layout_variant(level, np.random.default_rng([6, level, 0, seed]))
         assert np.array_equal(start, libero_pro._variant_states(SUITE, TASKS[0], variant)[seed % 50])
     assert not np.array_equal(_start(2, 3), _start(2, 4))
 
@@ -128,7 +127,7 @@ def test_a_layout_reset_moves_the_object_settles_it_and_is_deterministic(soup, l
     wrapped = PerturbedEnv(soup, Perturbation("layout", level))
     wrapped.reset(5)
     moved, state = _object_xy(soup), wrapped.get_state()
-    variant = libero_pro.layout_variant(SOUP, level, np.random.default_rng([6, level, 0, 5]))
+    variant = libero_pro.layout_variant(level, np.random.default_rng([6, level, 0, 5]))
     shift = libero_pro.shift_cm(variant) / 100
     assert abs(np.linalg.norm(moved - clean) - shift) < 0.06  # the variant's move, give or take the region's 5 cm
     assert _deepest_contact(soup) < 0.002 and not wrapped.check_success()

@@ -9,8 +9,8 @@ What LIBERO-PRO ships (offline, inside the installed package), for its suites:
 * ``libero_object_temp_x0.1`` ... ``_temp_x0.5`` and ``_temp_y0.1`` ... ``_temp_y0.5`` (LIBERO-Object only):
   the target object's start region moved 7, 14, 21, 28 or 35 cm along the table's x or y axis (and, from
   14 cm on, an object standing in the new spot moved off the table, 10 m away), each with 50 init
-  states from LIBERO's placement sampler (``<name>.pruned_init.npz``, no object touching another; one file,
-  the cream cheese's ``temp_y0.5``, holds none).
+  states from LIBERO's placement sampler (``<name>.pruned_init.npz``; the cream cheese's ``temp_y0.5``
+  holds none).
 
 eva-lab uses two of them. ``layout``: an episode restores one of the position variants' init states
 in the task's own scene (the variants keep every body, so their states fit the task's model); the
@@ -36,11 +36,13 @@ LAYOUT_SUITES = ("libero_object",)
 LAYOUT_VARIANTS: dict[int, tuple[str, ...]] = {
     1: ("temp_x0.1", "temp_y0.1"),
     2: ("temp_x0.2", "temp_y0.2"),
-    3: ("temp_x0.3", "temp_y0.3", "temp_y0.4", "temp_y0.5"),
+    3: ("temp_x0.3", "temp_y0.3"),
 }
-"""The position variants an episode draws from at each level: the target object moved 7 cm (1), 14 cm (2),
-21 to 35 cm (3). The 28 and 35 cm moves along x are left out: the object then stands where the scripted
-expert cannot pick it (none of its tries there succeeded), so no demonstration could show the task."""
+"""The position variants an episode draws from at each level: the target object moved 7 cm (1), 14 cm (2)
+or 21 cm (3) along x or y. The 28 and 35 cm variants are left out: from them the scripted expert fails
+most starts (``python -m eva_lab.envs.libero_layout_rate``: none of its x tries on the soup, four of six y
+tries on tasks 1 and 2), and one of LIBERO-PRO's ``temp_y0.4`` starts settles with two objects 2 cm
+inside each other."""
 SHIFT_CM = 70.0
 """Centimetres the target object's start region moves per unit of a variant's shift (0.1 -> 7 cm)."""
 LANGUAGE_LEVELS: dict[int, tuple[int, ...]] = {1: (0,), 2: (1,), 3: (2,)}
@@ -109,25 +111,23 @@ def _variant_states(suite: str, name: str, variant: str) -> np.ndarray:
     _, get_libero_path, _ = _libero()
     path = os.path.join(get_libero_path("init_states"), f"{suite}_{variant}", f"{name}.pruned_init")
     states = np.asarray(load_initial_states(path), dtype=np.float64)
+    if not len(states):
+        raise ValueError(f"LIBERO-PRO ships no init states of {variant} for {name} ({path}.npz is empty)")
     states.flags.writeable = False
     return states
 
 
-def layout_variant(task: str, level: int, rng: np.random.Generator) -> str:
-    """The position variant (``temp_y0.2``) of one ``task`` episode at ``level``, drawn from ``rng`` among the
-    level's variants LIBERO-PRO has init states of for the task (its ``temp_y0.5`` of the cream cheese has none)."""
-    check_layout(task)
-    suite, name = _task_name(task)
-    variants = [variant for variant in LAYOUT_VARIANTS[level] if len(_variant_states(suite, name, variant))]
-    if not variants:
-        raise ValueError(f"LIBERO-PRO ships no init states of {list(LAYOUT_VARIANTS[level])} for {task!r}")
+def layout_variant(level: int, rng: np.random.Generator) -> str:
+    """The position variant (``temp_y0.2``) of one episode at ``level``, drawn from ``rng``."""
+    variants = LAYOUT_VARIANTS[level]
     return variants[rng.integers(len(variants))]
 
 
 def layout_start(task: str, level: int, seed: int, rng: np.random.Generator) -> np.ndarray:
     """The init state of one ``layout`` episode: variant :func:`layout_variant`, its init state ``seed % 50``."""
+    check_layout(task)
     suite, name = _task_name(task)
-    states = _variant_states(suite, name, layout_variant(task, level, rng))
+    states = _variant_states(suite, name, layout_variant(level, rng))
     return states[seed % len(states)].copy()
 
 

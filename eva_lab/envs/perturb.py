@@ -43,7 +43,7 @@ How (sizes by level in :data:`MAGNITUDES`; each draw is half to all of the level
 LIBERO: camera, light, background and noise work through its MuJoCo model, and robot through its
 controller (the hand carried to its offset start while the objects settle, ``LiberoEnv.reset``).
 layout and language are LIBERO-PRO's own (:mod:`eva_lab.envs.libero_pro`): layout restores one of the
-init states LIBERO-PRO ships with the target object moved 7 to 35 cm (LIBERO-Object), language uses
+init states LIBERO-PRO ships with the target object moved 7 to 21 cm (LIBERO-Object), language uses
 LIBERO-PRO's paraphrases of the instruction; eva-lab adds their levels and the seeded draw.
 
 Where each part lives: this module holds the categories, their levels and sizes, the spec and the
