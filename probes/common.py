@@ -368,7 +368,7 @@ def _file_stamp(run: RunDir, path: Path) -> str | None:
 
 def feature_identity(run: RunDir) -> str | None:
     """The feature caches a probe reads (``features/`` and ``heldout/features/`` of the run's vision and text
-    encoders, :class:`eva_lab.encoders.cache.FeatureCache`), each by :func:`_file_stamp` -- an encode writes a
+    encoders, :class:`eva_lab.encoders.feature_cache.FeatureCache`), each by :func:`_file_stamp` -- an encode writes a
     new file, so no feature is rehashed; ``None`` while ``config.json`` cannot name the encoders."""
     try:
         vision, text = (config := run.config()).vision, config.text
