@@ -76,17 +76,15 @@ def test_no_function_of_the_packages_has_more_than_80_lines_of_code():
     assert long == []
 
 
-LAYERED_PACKAGES = ("probes", "reports")
-"""Packages whose modules hold one job each: a probe's computation, its table, a report section."""
-
 MODULE_LINES = 500
 
 
-def test_no_probe_or_report_module_is_over_500_lines():
-    """docs/architecture.md, "Code style": a probe or report module over 500 lines does more than one job."""
+def test_no_module_of_the_packages_is_over_500_lines():
+    """docs/architecture.md, "Code style": a module over 500 lines does more than one job."""
     long = [
         f"{path.relative_to(ROOT)} ({lines} lines)"
-        for package in LAYERED_PACKAGES
+        for package in PACKAGES
+        if package not in ("tests", "docs")
         for path in sorted((ROOT / package).rglob("*.py"))
         if (lines := len(path.read_text(encoding="utf-8").splitlines())) > MODULE_LINES
     ]
