@@ -39,10 +39,10 @@ LAYOUT_VARIANTS: dict[int, tuple[str, ...]] = {
     3: ("temp_x0.3", "temp_y0.3"),
 }
 """The position variants an episode draws from at each level: the target object moved 7 cm (1), 14 cm (2)
-or 21 cm (3) along x or y. The 28 and 35 cm variants are left out: from them the scripted expert fails
-most starts (``python -m eva_lab.envs.libero_layout_rate``: none of its x tries on the soup, four of six y
-tries on tasks 1 and 2), and one of LIBERO-PRO's ``temp_y0.4`` starts settles with two objects 2 cm
-inside each other."""
+or 21 cm (3) along x or y. The 28 and 35 cm variants are left out: from them the scripted expert solved
+6 of 18 tries on LIBERO-Object tasks 0-2 (only task 0's moves along y), and one of LIBERO-PRO's
+``temp_y0.4`` starts settles with two objects 2 cm inside each other. On the levels kept it solves
+most starts (``python -m eva_lab.envs.libero_layout_rate`` writes docs/libero-layout-expert.json)."""
 SHIFT_CM = 70.0
 """Centimetres the target object's start region moves per unit of a variant's shift (0.1 -> 7 cm)."""
 LANGUAGE_LEVELS: dict[int, tuple[int, ...]] = {1: (0,), 2: (1,), 3: (2,)}
