@@ -156,3 +156,11 @@ def test_the_expert_places_the_object_from_a_moved_start(soup):
         if success or done:
             break
     assert success
+
+
+def test_the_expert_rate_command_refuses_no_starts_before_building_anything(tmp_path):
+    from eva_lab.envs.libero_layout_rate import main
+
+    with pytest.raises(ValueError, match="starts"):
+        main(tasks=("0",), starts=0, out=tmp_path / "rate.json")
+    assert not (tmp_path / "rate.json").exists()
