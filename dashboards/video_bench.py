@@ -266,15 +266,26 @@ def phase_table(phases: dict[str, float]) -> list[str]:
     return [head, "|---|---|---|---|", *rows, f"| filming | everything filming adds to the episode | {added:.3f} | |"]
 
 
+def spread(ratios: list[float]) -> str:
+    """The pairs' median added fraction and their range, in per cent."""
+    low, high = 100 * min(ratios), 100 * max(ratios)
+    return f"{100 * statistics.median(ratios):+.1f} % (median of {len(ratios)} pairs; {low:+.1f} % to {high:+.1f} %)"
+
+
+def verdict(ratios: list[float]) -> str:
+    """Whether the pairs' added fractions keep to :data:`BUDGET`: in every pair, in none, or in how many."""
+    above = sum(ratio > BUDGET for ratio in ratios)
+    budget = f"the {100 * BUDGET:.0f} % budget"
+    if above == 0:
+        return f"within {budget} in every pair"
+    return f"above {budget} in " + ("every pair" if above == len(ratios) else f"{above} of {len(ratios)} pairs")
+
+
 def scale_section(measured: dict[str, Any]) -> list[str]:
     """The page's section of one scale: settings, the interleaved trials, the verdict and the phases."""
     m, ratios, cpu = measured, pair_ratios(measured["trials"]), pair_ratios(measured["trials"], "cpu_s")
     episodes = m["trials"][0]["episodes"]
     tasks = episodes // m["episodes_per_task"]
-    median = statistics.median(ratios)
-    verdict = (
-        "within" if max(ratios) <= BUDGET else ("above in some pairs, not in all" if min(ratios) <= BUDGET else "above")
-    )
     return [
         f"## {m['scale']} scale",
         "",
@@ -285,12 +296,10 @@ def scale_section(measured: dict[str, Any]) -> list[str]:
         "",
         *trial_table(m),
         "",
-        f"Videos add {100 * median:+.1f} % (median of {len(ratios)} interleaved pairs; "
-        f"{100 * min(ratios):+.1f} % to {100 * max(ratios):+.1f} %): {verdict} the {100 * BUDGET:.0f} % budget. "
-        f"In CPU seconds (the evaluating process and its workers, which the wall time of a machine with "
-        f"{m['workers']} free cores follows while the processes keep them busy, and which the shared machine's load "
-        f"changes much less) they add {100 * statistics.median(cpu):+.1f} % "
-        f"({100 * min(cpu):+.1f} % to {100 * max(cpu):+.1f} %).",
+        f"Videos add {spread(ratios)} to the wall time: {verdict(ratios)}. In CPU seconds (the evaluating process "
+        f"and its workers, which the wall time of a machine with {m['workers']} free cores follows while the "
+        f"processes keep them busy, and which the shared machine's load changes much less) they add {spread(cpu)}: "
+        f"{verdict(cpu)}.",
         "",
         f"One filmed episode ({m['max_steps']}-step limit, the run's first task, episode 0) against the same episode "
         "unfilmed, one process:",

@@ -75,12 +75,14 @@ def test_the_page_reports_every_pair_the_median_and_the_verdict_per_scale():
     assert page.index("## demo scale") < page.index("## quick scale")
     demo, quick = page.split("## quick scale")
     assert "| 1 | 10.0 | 11.0 | +10.0 % | 20.0 | 22.0 | +10.0 % |" in demo and "| 2 | 10.0 | 13.0 | +30.0 % |" in demo
-    assert "+20.0 % (median of 2 interleaved pairs; +10.0 % to +30.0 %): above in some pairs" in demo
-    assert "they add +20.0 % (+10.0 % to +30.0 %)" in demo
-    assert "+50.0 % (median of 1 interleaved pairs; +50.0 % to +50.0 %): above the" in quick
+    assert (
+        "add +20.0 % (median of 2 pairs; +10.0 % to +30.0 %) to the wall time: above the 20 % budget in 1 of 2" in demo
+    )
+    assert "they add +20.0 % (median of 2 pairs; +10.0 % to +30.0 %): above the 20 % budget in 1 of 2 pairs." in demo
+    assert "+50.0 % (median of 1 pairs; +50.0 % to +50.0 %) to the wall time: above the 20 % budget in every" in quick
     assert "conservative" in page and "do not edit by hand" in page
     within = budget_page({"demo": measurement("demo", [(10.0, 10.0 * (1 + BUDGET) - 0.1)], "small")}, "cmd")
-    assert ": within the 20 % budget" in within and "conservative" not in within
+    assert ": within the 20 % budget in every pair" in within and "conservative" not in within
 
 
 def test_the_phase_table_gives_each_filming_phase_its_share_of_what_filming_adds():
