@@ -7,8 +7,8 @@ What LIBERO-PRO ships (offline, inside the installed package), for its suites:
 * ``<suite>_swap``, ``<suite>_object``, ``<suite>_task``: objects' start regions swapped, objects replaced,
   new goals (new tasks, not a perturbation of the trained one; not used here);
 * ``libero_object_temp_x0.1`` ... ``_temp_x0.5`` and ``_temp_y0.1`` ... ``_temp_y0.5`` (LIBERO-Object only):
-  the target object's start region moved 7, 14, 21, 28 or 35 cm along the table's x or y axis (and, from
-  14 cm on, an object standing in the new spot moved off the table, 10 m away), each with 50 init
+  the target object's start region moved 7, 14, 21, 28 or 35 cm along the table's x or y axis (in some,
+  an object standing in the new spot is moved off the table, 10 m away, out of view), each with 50 init
   states from LIBERO's placement sampler (``<name>.pruned_init.npz``; the cream cheese's ``temp_y0.5``
   holds none).
 
