@@ -211,11 +211,11 @@ def measure_physical(plan: DriftPlan, vision: Any, perturbation: Perturbation, r
 def measure_language(plan: DriftPlan, text: Any, perturbation: Perturbation) -> CategoryDrift:
     """The text tokens of each held-out phrasing against the training instruction's (mean-pooled cosine).
 
-    ``cosine`` is over the phrasings the probe's level draws from (``LANGUAGE_LEVELS``), ``cosine_all``
+    ``cosine`` is over the phrasings the probe's level draws from (``language_levels(task)``), ``cosine_all``
     over every held-out phrasing; each row says whether it is one of the level's (``at_level``).
     """
     from eva_lab.agent import text_tokens
-    from eva_lab.envs.perturb import LANGUAGE_LEVELS, language_variants
+    from eva_lab.envs.perturb import language_levels, language_variants
 
     max_tokens, rows = plan.config.text.max_tokens, []
     for task, training in dict.fromkeys((e.task, e.instruction) for e in plan.episodes):
@@ -223,7 +223,7 @@ def measure_language(plan: DriftPlan, text: Any, perturbation: Perturbation) -> 
         for i, variant in enumerate(language_variants(task)):
             pooled = text_tokens(text, variant, max_tokens).double().mean(dim=0, keepdim=True)
             cosine = float(token_drift(reference[None], pooled[None])["cosine"][0])
-            at_level = i in LANGUAGE_LEVELS[plan.level]
+            at_level = i in language_levels(task)[plan.level]
             rows.append(
                 {"task": task, "training": training, "variant": variant, "at_level": at_level, "cosine": cosine}
             )

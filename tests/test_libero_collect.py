@@ -180,3 +180,12 @@ def test_the_libero_demo_collects_from_its_own_starts_with_seven_d_actions(quick
     assert categories == list(CATEGORIES)  # the LIBERO-PRO ones and the visual ones, every one LIBERO takes
     for task, category in itertools.product(scale["tasks"], categories):
         check_perturbation(f"libero:libero_object/{task}", category)
+
+
+def test_the_summary_says_which_libero_starts_can_repeat():
+    from eva_lab.data.collect_summary import libero_starts
+
+    assert "every seed is a fresh start" in libero_starts("robot:1")
+    layout = libero_starts("layout:2")
+    assert "fresh start" not in layout and "share a start" in layout and "s % 50" in layout
+    assert "as the evaluation does" in libero_starts("")

@@ -164,3 +164,24 @@ def test_the_expert_rate_command_refuses_no_starts_before_building_anything(tmp_
     with pytest.raises(ValueError, match="starts"):
         main(tasks=("0",), starts=0, out=tmp_path / "rate.json")
     assert not (tmp_path / "rate.json").exists()
+
+
+@pytest.mark.parametrize("level", [1, 2, 3])
+def test_the_drift_probe_measures_a_libero_task_at_its_levels_paraphrase(level, monkeypatch):
+    from types import SimpleNamespace
+
+    import torch
+
+    from eva_lab import agent
+    from probes import drift_measure
+
+    monkeypatch.setattr(agent, "text_tokens", lambda text, phrase, max_tokens: torch.full((2, 3), float(len(phrase))))
+    plan = SimpleNamespace(
+        config=SimpleNamespace(text=SimpleNamespace(max_tokens=8, encoder="fake")),
+        episodes=[SimpleNamespace(task=SOUP, instruction="pick up the alphabet soup and place it in the basket")],
+        level=level,
+        seed=0,
+    )
+    result = drift_measure.measure_language(plan, None, Perturbation("language", level))
+    at_level = [row["variant"] for row in result.text["variants"] if row["at_level"]]
+    assert at_level == [language_variants(SOUP)[libero_pro.LANGUAGE_LEVELS[level][0]]] and result.samples == 1

@@ -211,8 +211,10 @@ def collect(
     collects from the benchmark's fixed init states (seed s is init state s % 50, as in evaluation,
     whose k-th episode is init state k, so collect with --seed above the evaluation's episodes per
     task); --tasks then takes task ids (0-9) or names. With --perturb CATEGORY[:LEVEL] every start
-    is perturbed (LIBERO: robot, the hand's start moved; Meta-World: robot or layout), a fresh start
-    per seed; as always only successful episodes are kept and collect.json gives the success rate.
+    is perturbed (LIBERO: robot, the hand's start moved, a fresh start per seed, or layout, LIBERO-PRO's
+    moved-object init states, seed s the init state s % 50 of a variant drawn for s; Meta-World: robot
+    or layout, a fresh start per seed); as always only successful episodes are kept and collect.json
+    gives the success rate.
 
     With --on-policy CHECKPOINT (e.g. stage3) the run's checkpoint acts instead, in
     closed loop on the run's own tasks from on-policy seeds (400000 and above, below the held-out

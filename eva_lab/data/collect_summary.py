@@ -73,6 +73,14 @@ class CollectSummary:
 
 def libero_starts(perturbation: str) -> str:
     """What a LIBERO seed starts from (appended to the summary's ``seeds``)."""
+    if perturbation.startswith("layout"):
+        return (
+            f"; LIBERO: seed s starts from init state s % {libero_backend().INIT_STATES} of a LIBERO-PRO position "
+            f"variant drawn for s under {perturbation}, so two seeds {libero_backend().INIT_STATES} apart that draw "
+            "the same variant share a start, as can a seed and an evaluation episode of the same init state: "
+            f"keep s % {libero_backend().INIT_STATES} at or above the evaluation's episodes per task to keep its "
+            "starts out of this set"
+        )
     if perturbation:
         return (
             f"; LIBERO: seed s starts from the benchmark's init state s % {libero_backend().INIT_STATES} under "
