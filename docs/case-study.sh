@@ -3,17 +3,19 @@
 # (goal-probe.json, goal-probe.png, reach-frames.png; reach-episodes/ and reach-first-frames/ the same; goal-count/
 # and the steps' times in steps.json) and the chapter's generated blocks. No trained policy needed.
 #   RUN=/tmp/eva-case-study EPISODES=30 REACH_EPISODES=80 STRIDE=10 bash docs/case-study.sh
-#   STEPS="goal-count starts" bash docs/case-study.sh     # only the named steps (each well under 10 minutes)
-# Budget: the "times" block of docs/case-study.md, the sum of every step's latest wall time (about 30 minutes
-# from nothing on a shared 2-core AMD EPYC). Resumable: collect skips what RUN already holds. One process at a
-# time, one thread (OMP_NUM_THREADS=1).
+#   STEPS="goal-count starts" bash docs/case-study.sh     # only the named steps (each under 10 minutes)
+# Budget: about 35 minutes from nothing, every step under 10 (measured step by step on a shared 2-core AMD EPYC
+# under load, so an upper bound: the "times" block of docs/case-study.md); run it in parts with STEPS to keep a
+# run under 20 minutes. Resumable: collect skips what RUN already holds. One process at a time, one thread
+# (OMP_NUM_THREADS=1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${RUN:-/tmp/eva-case-study}
 EPISODES=${EPISODES:-30}
 REACH_EPISODES=${REACH_EPISODES:-80}
 STRIDE=${STRIDE:-10}
-STEPS=${STEPS:-collect probe collect-reach probe-reach first-frames goal-count starts}
+ALL_STEPS="collect probe collect-reach probe-reach first-frames goal-count starts"
+STEPS=${STEPS:-$ALL_STEPS}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} MUJOCO_GL=${MUJOCO_GL:-egl}
 TIMES=$(mktemp)
 trap 'rm -f "$TIMES"' EXIT
@@ -30,8 +32,9 @@ step() {
   "$@"
   printf '%s\t%s\t%s\t%s\t%s\t%s\n' "$name" "$start" "$(date +%s.%N)" "$load" "$(cut -d' ' -f1 /proc/loadavg)" \
     "$began" >"$TIMES"
+  # shellcheck disable=SC2086 # the step names, one word each
   .venv/bin/python -m probes.case_study_times --steps "$TIMES" --record docs/case-study/steps.json \
-    --document docs/case-study.md
+    --document docs/case-study.md --order $ALL_STEPS
 }
 probe() { .venv/bin/python -m probes.goal_probe --folds 5 --components 128 --seed 0 --n-boot 2000 "$@"; }
 
@@ -53,7 +56,7 @@ step first-frames "" probe --run "$RUN-reach" --out docs/case-study/reach-first-
 # The same number of episodes with 10, 20, 40 or 80 distinct goals (the expert's actions noisy, so an episode
 # that repeats a goal is a new trajectory), probed on held-out episodes and on held-out goals.
 step goal-count "" .venv/bin/python -m probes.goal_count episodes --out docs/case-study/goal-count \
-  --episodes 80 --distinct 10 20 40 80 --conditions 128 --stride "$STRIDE" --document docs/case-study.md
+  --episodes 80 --distinct 10 20 40 80 --conditions 128 128x0 --stride "$STRIDE" --document docs/case-study.md
 # First frames of many seeded starts (no rollout needed): the goal where the hand has not moved, 50 to 400 goals.
 step starts "" .venv/bin/python -m probes.goal_count starts --out docs/case-study/goal-count \
   --goals 50 100 200 400 --conditions 128 128x0 128x3 --document docs/case-study.md

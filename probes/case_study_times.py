@@ -55,13 +55,16 @@ def read_steps(path: Path) -> list[dict[str, Any]]:
     return steps
 
 
-def merged(record: dict[str, Any], steps: Sequence[dict[str, Any]], machine: dict[str, Any]) -> dict[str, Any]:
+def merged(
+    record: dict[str, Any], steps: Sequence[dict[str, Any]], machine: dict[str, Any], order: Sequence[str] = ()
+) -> dict[str, Any]:
     """``record`` with each of ``steps`` (and the ``machine`` it ran on) replacing that step's earlier measurement;
-    steps keep the order they first appeared in."""
+    the steps in ``order`` (the script's), any others after them in the order they first appeared in."""
     kept = {step["name"]: step for step in record.get("steps", [])}
     for step in steps:
         kept[step["name"]] = {**step, **machine}
-    return {"steps": list(kept.values())}
+    rank = {name: i for i, name in enumerate(order)}
+    return {"steps": sorted(kept.values(), key=lambda step: rank.get(step["name"], len(rank)))}
 
 
 def _short(commit: str) -> str:
@@ -108,6 +111,7 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--record", type=Path, required=True, help="JSON record of each step's latest measurement")
     parser.add_argument("--document", type=Path, required=True, help="Markdown file whose generated block to fill")
     parser.add_argument("--block", default="times", help="name of the document's generated block")
+    parser.add_argument("--order", nargs="+", default=[], help="the script's steps in order (the rows' order)")
     return parser.parse_args(argv)
 
 
@@ -126,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         record = read_json(args.record, "step record") if args.record.is_file() else {}
         processor = device_name(torch.device("cpu")).removeprefix("cpu: ")
         machine = {"processor": processor, "cores": os.cpu_count(), "commit": git_commit()}
-        record = merged(record, steps, machine)
+        record = merged(record, steps, machine, args.order)
         splice(args.document, times_text(record), args.block)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -41,6 +41,8 @@ def test_a_rerun_step_replaces_only_its_own_measurement_and_keeps_the_order():
     assert [s["name"] for s in record["steps"]] == ["a", "b", "c"]
     assert record["steps"][0]["minutes"] == 5.0 and record["steps"][0]["commit"] == "new"
     assert record["steps"][1]["commit"] == MACHINE["commit"]
+    reordered = merged(record, [], MACHINE, order=["c", "a"])
+    assert [s["name"] for s in reordered["steps"]] == ["c", "a", "b"]  # the script's order, others after
 
 
 def test_the_block_sums_the_steps_and_says_which_found_stored_demonstrations():
