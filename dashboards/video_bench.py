@@ -281,6 +281,12 @@ def verdict(ratios: list[float]) -> str:
     return f"above {budget} in " + ("every pair" if above == len(ratios) else f"{above} of {len(ratios)} pairs")
 
 
+def workers_busy(tasks: int, episodes: int, workers: int) -> int:
+    """Worker processes an evaluation of ``episodes`` per task keeps busy (each task's run split into up to
+    ``workers`` chunks, ``eva_lab.eval.rollout``; every worker started loads the model)."""
+    return min(workers, tasks * min(workers, episodes))
+
+
 def scale_section(measured: dict[str, Any]) -> list[str]:
     """The page's section of one scale: settings, the interleaved trials, the verdict and the phases."""
     m, ratios, cpu = measured, pair_ratios(measured["trials"]), pair_ratios(measured["trials"], "cpu_s")
@@ -300,12 +306,27 @@ def scale_section(measured: dict[str, Any]) -> list[str]:
         f"and its workers, which the wall time of a machine with {m['workers']} free cores follows while the "
         f"processes keep them busy, and which the shared machine's load changes much less) they add {spread(cpu)}: "
         f"{verdict(cpu)}.",
+        *_fewer_workers(m, tasks),
         "",
         f"One filmed episode ({m['max_steps']}-step limit, the run's first task, episode 0) against the same episode "
         "unfilmed, one process:",
         "",
         *phase_table(m["phases"]),
         "",
+    ]
+
+
+def _fewer_workers(m: dict[str, Any], tasks: int) -> list[str]:
+    """A note when the filmed episodes leave the workers fewer chunks than workers (one start fewer with videos)."""
+    plain = workers_busy(tasks, m["episodes_per_task"], m["workers"])
+    filmed = workers_busy(tasks, m["episodes_per_task"] - m["videos"], m["workers"])
+    if filmed >= plain:
+        return []
+    return [
+        "",
+        f"Here the episodes left to the workers keep {filmed} of the {m['workers']} workers busy (without videos: "
+        f"{plain}), so the evaluation with videos starts fewer worker processes, each of which loads the model: the "
+        "comparison favours filming at this scale.",
     ]
 
 

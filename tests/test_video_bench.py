@@ -151,3 +151,14 @@ def test_the_imaginations_decoded_in_one_batch_equal_each_decoded_alone():
         assert all(np.array_equal(batched[shot.index][view], alone[view]) for view in VIEWS)
     assert set(video.imaginations(tape(with_future=False), fake_decoder).values()) == {None}
     assert set(video.imaginations(recorded, None).values()) == {None}
+
+
+def test_a_scale_that_leaves_the_workers_fewer_chunks_says_the_comparison_favours_filming():
+    from dashboards.video_bench import workers_busy
+
+    assert [workers_busy(1, n, 2) for n in (0, 1, 2, 18)] == [0, 1, 2, 2] and workers_busy(2, 1, 2) == 2
+    one_task = measurement("quick", [(10.0, 8.0)]) | {"episodes_per_task": 2, "videos": 1}
+    for t in one_task["trials"]:
+        t["episodes"] = 2
+    assert "keep 1 of the 2 workers busy (without videos: 2)" in budget_page({"quick": one_task}, "cmd")
+    assert "favours filming" not in budget_page({"demo": measurement("demo", [(10.0, 11.0)])}, "cmd")
