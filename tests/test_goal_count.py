@@ -184,3 +184,59 @@ def test_the_starts_rows_go_by_count_even_from_a_file_that_sorted_the_counts_as_
     result["spread"] = {"100": 1.0, "50": 2.0}
     rows = starts_table(result).splitlines()[2:]
     assert [row.split(" | ")[1] for row in rows] == ["50", "100"]
+
+
+class _FakeRenderEnv(_FakeEnv):
+    """:class:`_FakeEnv` that renders its state (each view's image is the state, so features show what was drawn)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.reset(0)
+
+    def _restore_state(self, state: np.ndarray) -> None:
+        self.position, self.goal = state[:3].copy(), state[3:].copy()
+
+    def render(self, views, resolution):
+        return {view: self.get_state()[None, :].copy() for view in views}
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.fixture
+def fake_scene(monkeypatch):
+    """probes.goal_count on the fake environment and expert, with the views' images as their features."""
+    import probes.goal_count as goal_count
+
+    monkeypatch.setattr(goal_count, "make_env", _FakeRenderEnv)
+    monkeypatch.setattr(goal_count, "expert", lambda task: _towards)
+    monkeypatch.setattr(goal_count, "vision_encoder", lambda name: None)
+    monkeypatch.setattr(goal_count, "encode_views", lambda _, images, views: torch.from_numpy(images[views[0]]))
+    return goal_count
+
+
+def test_the_starts_are_each_seeds_first_frame_before_any_step(fake_scene):
+    from probes.goal_probe import Condition
+
+    frames = fake_scene.start_frames(5, [Condition("128", 128)])
+    env = _FakeEnv()
+    np.testing.assert_array_equal(frames.goal, np.arange(5))
+    np.testing.assert_array_equal(frames.episode, np.arange(5))
+    for goal in range(5):
+        env.reset(demo_seed(goal))
+        np.testing.assert_array_equal(frames.features["128"][goal].numpy(), env.get_state())
+        np.testing.assert_allclose(frames.goal_cm[goal], env.goal * 100.0)
+    np.testing.assert_array_equal(frames.ee_cm, np.zeros((5, 3)))  # the hand where every start puts it
+
+
+def test_the_episodes_frames_are_every_strideth_state_from_the_first(fake_scene):
+    from probes.goal_probe import Condition
+
+    plan = [(0, 0), (0, 1), (1, 0)]
+    frames = fake_scene.episode_frames(plan, [Condition("128", 128)], stride=3, noise=0.3)
+    env = _FakeEnv()
+    for i, (goal, repeat) in enumerate(plan):
+        states, _, _ = noisy_rollout(env, _towards, goal, repeat, 0.3)
+        mine = frames.episode == i
+        np.testing.assert_array_equal(frames.features["128"][torch.from_numpy(mine)].numpy(), states[::3])
+        assert set(frames.goal[mine]) == {goal}
+    assert frames.succeeded == 3
