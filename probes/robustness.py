@@ -139,15 +139,17 @@ def choose_scale(run: RunDir, settings: RobustnessSettings, sidecar: dict[str, A
     defaults = (FULL.eval_episodes_per_task, min(FULL.execute, horizon), FULL.eval_max_steps)
     episodes, execute, max_steps = (d if v is None else v for v, d in zip(given, defaults, strict=True))
     named = [f"{flag}={value}" for flag, value in zip(SCALE_FLAGS, given, strict=True) if value is not None]
-    return Scale(
-        episodes,
-        execute,
-        max_steps,
-        (),
-        ("; ".join(named) + " as given, the rest from " if named else "")
-        + f"the demo's evaluation scale ({FULL.eval_episodes_per_task} per task, K={FULL.execute}, "
-        f"T={FULL.eval_max_steps}): no clean evaluation of {CHECKPOINT} in eval/ fits",
+    demo = (
+        f"the demo's evaluation scale ({FULL.eval_episodes_per_task} per task, K={FULL.execute}, "
+        f"T={FULL.eval_max_steps})"
     )
+    if not named:
+        source = demo
+    elif len(named) == len(SCALE_FLAGS):
+        source = "; ".join(named) + " as given"
+    else:
+        source = "; ".join(named) + " as given, the rest from " + demo
+    return Scale(episodes, execute, max_steps, (), f"{source}: no clean evaluation of {CHECKPOINT} in eval/ fits")
 
 
 def _request(scale: Scale, settings: RobustnessSettings, mode: str, perturbation: str, workers: int) -> EvalRequest:

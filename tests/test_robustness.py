@@ -131,6 +131,10 @@ def test_without_a_clean_evaluation_the_scale_is_the_demos(tiny_run, tmp_path):
     assert (found.episodes_per_task, found.execute, found.max_steps, found.tasks) == (1, 4, 8, ("reach-v3",))
     given = choose_scale(run, RobustnessSettings(execute=2), plan.sidecar, steps)  # no clean result with K=2
     assert (given.episodes_per_task, given.execute, given.max_steps) == (FULL.eval_episodes_per_task, 2, 200)
+    assert given.chosen.startswith("execute=2 as given, the rest from the demo's evaluation scale")
+    every = choose_scale(run, RobustnessSettings(episodes_per_task=3, execute=2, max_steps=9), plan.sidecar, steps)
+    assert (every.episodes_per_task, every.execute, every.max_steps) == (3, 2, 9)
+    assert every.chosen.startswith("episodes_per_task=3; execute=2; max_steps=9 as given: no clean evaluation")
 
 
 def _row(label, stage2, stage3, difference, drop2=0.0, drop3=0.0, p=0.5):
