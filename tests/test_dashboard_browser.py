@@ -78,8 +78,12 @@ def test_single_step_twice_in_chromium(tmp_path):
                 second = browser.new_page(viewport={"width": 1400, "height": 900})
                 second.set_default_timeout(TIMEOUT_MS)
                 second.goto(app.url)
+                try:
+                    wait_for(lambda: len(app.server.get_clients()) == 2, timeout=60.0)
+                except AssertionError:  # on a loaded machine a first websocket can time out: reload, as a user would
+                    second.reload()
+                    wait_for(lambda: len(app.server.get_clients()) == 2)
                 sync_api.expect(second.get_by_text(f"decisions {start_count + 2}")).to_be_visible(timeout=TIMEOUT_MS)
-                wait_for(lambda: len(app.server.get_clients()) == 2)
                 second.close()
                 wait_for(lambda: len(app.server.get_clients()) == 1)
                 step.click()

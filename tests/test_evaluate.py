@@ -21,6 +21,13 @@ ACTION_DIM = 4
 VIEWS = ("agentview", "eye_in_hand")
 
 
+@pytest.fixture(autouse=True)
+def _wide_console(monkeypatch):
+    """The commands' consoles print a line unwrapped: at 80 columns rich breaks a long message at a space
+    (a path as long as pytest's temporary folders moves the break), and a test joins the lines again."""
+    monkeypatch.setenv("COLUMNS", "1000")
+
+
 # -- the eval command -------------------------------------------------------------------------
 def make_run(root, demo_seeds=(0, 1), stage=3):
     """A run of the tiny preset: random-init checkpoint, normaliser, two 64 px reach demos."""
