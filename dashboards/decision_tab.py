@@ -35,6 +35,14 @@ def or_zero(value: float | None) -> float:
     return 0.0 if value is None else float(value)
 
 
+def session_switch(gui: viser.GuiApi, session, attribute: str, label: str, hint: str) -> viser.GuiCheckboxHandle:
+    """A checkbox, off at start, that sets the session's boolean ``attribute`` whenever it changes."""
+    box = gui.add_checkbox(label, initial_value=False, hint=hint)
+    setattr(session, attribute, box.value)
+    box.on_update(lambda _: setattr(session, attribute, bool(box.value)))
+    return box
+
+
 class DecisionTab:
     """The switches ``consequence`` and ``oracle`` (they set ``session.measure_consequence`` and
     ``session.query_oracle``), the plot and the timings line."""
@@ -42,22 +50,22 @@ class DecisionTab:
     def __init__(self, gui: viser.GuiApi, panel, session, sent: Sent, euler_default: int) -> None:
         self.session, self.sent, self.euler_default = session, sent, euler_default
         with panel.add_tab("Per decision", viser.Icon.TIMELINE):
-            self.consequence = gui.add_checkbox(
+            self.consequence = session_switch(
+                gui,
+                session,
+                "measure_consequence",
                 "Consequence error",
-                initial_value=False,
-                hint="each decision's executed prefix imagined by the world model and compared with the frame it "
+                "each decision's executed prefix imagined by the world model and compared with the frame it "
                 "led to (one world-model pass per decision)",
             )
-            session.measure_consequence = self.consequence.value
-            self.consequence.on_update(lambda _: setattr(session, "measure_consequence", bool(self.consequence.value)))
-            self.oracle = gui.add_checkbox(
+            self.oracle = session_switch(
+                gui,
+                session,
+                "query_oracle",
                 "Oracle consequence",
-                initial_value=False,
-                hint="each decision also runs its proposal in a branch of the simulator (H steps, rendered and "
+                "each decision also runs its proposal in a branch of the simulator (H steps, rendered and "
                 "encoded) for the oracle error; off, only a refiner reading the oracle future pays for it",
             )
-            session.query_oracle = self.oracle.value
-            self.oracle.on_update(lambda _: setattr(session, "query_oracle", bool(self.oracle.value)))
             self.plot = gui.add_uplot(
                 tuple(np.zeros(1) for _ in range(6)),
                 DECISION_SERIES,
