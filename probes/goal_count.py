@@ -313,13 +313,28 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
         command.add_argument("--seed", type=int, default=0)
         command.add_argument("--n-boot", type=int, default=2000)
         command.add_argument("--document", type=Path, help="Markdown file whose generated block gets the table")
+        command.add_argument(
+            "--block", help="name of the document's generated block to fill (default: goal-count or starts)"
+        )
     return parser.parse_args(argv)
 
 
-def _measured(args: argparse.Namespace) -> dict[str, Any]:
+def _check_document(document: Path, block: str) -> None:
+    """``document`` exists and holds the generated block ``block``'s markers once each (checked before any work)."""
+    from probes.goal_probe_table import markers
+
+    if not document.is_file():
+        raise ValueError(f"--document {document} does not exist; expected the Markdown file to fill")
+    text = document.read_text()
+    for marker in markers(block):
+        if text.count(marker) != 1:
+            raise ValueError(f"--block {block}: {document} must hold {marker!r} once, found {text.count(marker)}")
+
+
+def _measured(args: argparse.Namespace, block: str) -> dict[str, Any]:
     conditions = [parse_condition(c) for c in args.conditions]
-    if args.document is not None and not args.document.is_file():
-        raise ValueError(f"--document {args.document} does not exist; expected the Markdown file to fill")
+    if args.document is not None:
+        _check_document(args.document, block)
     probe = {"folds": args.folds, "components": args.components, "seed": args.seed, "n_boot": args.n_boot}
     if args.test == "episodes":
         return count_study(args.episodes, args.distinct, conditions, args.stride, args.noise, **probe)
@@ -328,20 +343,21 @@ def _measured(args: argparse.Namespace) -> dict[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one test; write ``OUT/goal-count.json`` or ``OUT/first-frames.json``, its PNG and (``--document``) its
-    generated block (``goal-count`` or ``starts``)."""
+    generated block (``--block``, by default ``goal-count`` or ``starts``)."""
     from eva_lab.provenance import git_commit, hardware
     from probes.common import save_figure
     from probes.goal_count_table import count_text, draw_curves, starts_text
     from probes.goal_probe_table import splice
 
     args = _arguments(argv)
+    name, block = ("goal-count", "goal-count") if args.test == "episodes" else ("first-frames", "starts")
+    block = args.block or block
     start = time.time()
     try:
-        result = _measured(args)
+        result = _measured(args, block)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    name, block = ("goal-count", "goal-count") if args.test == "episodes" else ("first-frames", "starts")
     args.out.mkdir(parents=True, exist_ok=True)
     splits = SPLITS if args.test == "episodes" else ("",)
     figure = save_figure(draw_curves(result, splits), args.out / f"{name}.png")

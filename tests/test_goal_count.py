@@ -1,5 +1,6 @@
 """The distinct-goal tests of the goal probe on tiny synthetic data and a fake environment: the goal sampler, the
-shared episode plan, the noisy rollout, the held-out-goal split and what it tells apart from held-out episodes."""
+shared episode plan, the noisy rollout, the held-out-goal split and what it tells apart from held-out episodes, and
+the generated block the command fills."""
 
 from __future__ import annotations
 
@@ -240,3 +241,35 @@ def test_the_episodes_frames_are_every_strideth_state_from_the_first(fake_scene)
         np.testing.assert_array_equal(frames.features["128"][torch.from_numpy(mine)].numpy(), states[::3])
         assert set(frames.goal[mine]) == {goal}
     assert frames.succeeded == 3
+
+
+def _document(tmp_path, *blocks: str):
+    from probes.goal_probe_table import markers
+
+    document = tmp_path / "doc.md"
+    document.write_text("".join(f"{begin}\nold {name}\n{end}\n" for name in blocks for begin, end in [markers(name)]))
+    return document
+
+
+@pytest.mark.parametrize("block", [None, "goal-count-160"])
+def test_the_episodes_table_fills_the_named_block_and_leaves_the_others_as_they_were(fake_scene, tmp_path, block):
+    document = _document(tmp_path, "goal-count", "goal-count-160")
+    args = ["episodes", "--episodes", "8", "--distinct", "4", "8", "--conditions", "128", "--stride", "5"]
+    args += ["--folds", "2", "--components", "3", "--n-boot", "20", "--out", str(tmp_path / "out")]
+    args += ["--document", str(document)] + (["--block", block] if block else [])
+    assert fake_scene.main(args) == 0
+    filled, kept = (block, "goal-count") if block else ("goal-count", "goal-count-160")
+    text = document.read_text()
+    assert f"old {kept}\n" in text and f"old {filled}\n" not in text
+    assert "| `128` | 8 | 1 |" in text and "8 reach episodes per row" in text
+    assert (tmp_path / "out" / "goal-count.json").is_file()
+
+
+def test_a_block_the_document_lacks_is_refused_before_any_rollout(fake_scene, tmp_path, capsys, monkeypatch):
+    document = _document(tmp_path, "goal-count")
+    before = document.read_text()
+    monkeypatch.setattr(fake_scene, "episode_frames", lambda *a: pytest.fail("rolled out before checking --block"))
+    args = ["episodes", "--episodes", "8", "--distinct", "4", "8", "--out", str(tmp_path / "out")]
+    assert fake_scene.main(args + ["--document", str(document), "--block", "goal-count-160"]) == 2
+    assert "--block goal-count-160" in capsys.readouterr().err
+    assert document.read_text() == before and not (tmp_path / "out").exists()
