@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Regenerates every number and figure of docs/case-study.md, chapter "Is it perception?", into docs/case-study/
 # (goal-probe.json, goal-probe.png, reach-frames.png; reach-episodes/ and reach-first-frames/ the same; goal-count/
-# and the steps' times in steps.json) and the chapter's generated blocks. No trained policy needed.
+# and goal-count-160/; the steps' times in steps.json) and the chapter's generated blocks. No trained policy needed.
 #   RUN=/tmp/eva-case-study EPISODES=30 REACH_EPISODES=80 STRIDE=10 bash docs/case-study.sh
 #   STEPS="goal-count starts" bash docs/case-study.sh     # only the named steps (each under 10 minutes)
-# Budget: about 35 minutes from nothing, every step under 10 (measured step by step on a shared 2-core AMD EPYC
+# Budget: about 36 minutes from nothing, every step under 10 (measured step by step on a shared 2-core AMD EPYC
 # under load, so an upper bound: the "times" block of docs/case-study.md); run it in parts with STEPS to keep a
 # run under 20 minutes. Resumable: collect skips what RUN already holds. One process at a time, one thread
 # (OMP_NUM_THREADS=1).
@@ -14,7 +14,7 @@ RUN=${RUN:-/tmp/eva-case-study}
 EPISODES=${EPISODES:-30}
 REACH_EPISODES=${REACH_EPISODES:-80}
 STRIDE=${STRIDE:-10}
-ALL_STEPS="collect probe collect-reach probe-reach first-frames goal-count starts"
+ALL_STEPS="collect probe collect-reach probe-reach first-frames goal-count goal-count-160 starts"
 STEPS=${STEPS:-$ALL_STEPS}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} MUJOCO_GL=${MUJOCO_GL:-egl}
 TIMES=$(mktemp)
@@ -57,6 +57,10 @@ step first-frames "" probe --run "$RUN-reach" --out docs/case-study/reach-first-
 # that repeats a goal is a new trajectory), probed on held-out episodes and on held-out goals.
 step goal-count "" .venv/bin/python -m probes.goal_count episodes --out docs/case-study/goal-count \
   --episodes 80 --distinct 10 20 40 80 --conditions 128 128x0 --stride "$STRIDE" --document docs/case-study.md
+# The same at twice the episodes, 20 to 160 distinct goals: does the read-out on held-out goals still rise past 80?
+step goal-count-160 "" .venv/bin/python -m probes.goal_count episodes --out docs/case-study/goal-count-160 \
+  --episodes 160 --distinct 20 40 80 160 --conditions 128 128x0 --stride "$STRIDE" --document docs/case-study.md \
+  --block goal-count-160
 # First frames of many seeded starts (no rollout needed): the goal where the hand has not moved, 50 to 400 goals.
 step starts "" .venv/bin/python -m probes.goal_count starts --out docs/case-study/goal-count \
   --goals 50 100 200 400 --conditions 128 128x0 128x3 --document docs/case-study.md
