@@ -320,15 +320,13 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def _check_document(document: Path, block: str) -> None:
-    """``document`` exists and holds the generated block ``block``'s markers once each (checked before any work)."""
-    from probes.goal_probe_table import markers
+    """``document`` holds the generated block ``block``'s markers (checked before any work)."""
+    from probes.goal_probe_table import checked_document
 
-    if not document.is_file():
-        raise ValueError(f"--document {document} does not exist; expected the Markdown file to fill")
-    text = document.read_text()
-    for marker in markers(block):
-        if text.count(marker) != 1:
-            raise ValueError(f"--block {block}: {document} must hold {marker!r} once, found {text.count(marker)}")
+    try:
+        checked_document(document, block)
+    except ValueError as err:
+        raise ValueError(f"--block {block}: {err}") from None
 
 
 def _measured(args: argparse.Namespace, block: str) -> dict[str, Any]:

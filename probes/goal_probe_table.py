@@ -110,13 +110,21 @@ def draw_pictures(pictures: dict[str, np.ndarray]) -> Any:
     return figure
 
 
-def splice(document: Path, block: str, name: str = "perception") -> None:
-    """Replace what lies between the :func:`markers` of ``name`` in ``document`` with ``block`` (atomically)."""
+def checked_document(document: Path, name: str) -> str:
+    """The text of ``document``, which must exist and hold the :func:`markers` of ``name`` once each, in order."""
+    if not document.is_file():
+        raise ValueError(f"{document} does not exist; expected the Markdown file to fill")
     begin, end = markers(name)
     text = document.read_text()
     if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
         raise ValueError(f"{document} must hold the markers {begin!r} and {end!r} once each, in that order")
-    head, rest = text.split(begin)
+    return text
+
+
+def splice(document: Path, block: str, name: str = "perception") -> None:
+    """Replace what lies between the :func:`markers` of ``name`` in ``document`` with ``block`` (atomically)."""
+    begin, end = markers(name)
+    head, rest = checked_document(document, name).split(begin)
     tail = rest.split(end)[1]
     with atomic_path(document) as tmp:
         Path(tmp).write_text(f"{head}{begin}\n{block.strip()}\n{end}{tail}")
