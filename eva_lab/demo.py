@@ -8,7 +8,8 @@ output in the run directory is already valid and resumes an interrupted run of i
 demo killed at any point and rerun finishes with the same checkpoints and evaluation episodes
 as an uninterrupted one (training resumes bit for bit; ``tests/test_demo.py`` checks it).
 A step whose package is not installed (or not built yet) is reported as skipped, not failed.
-The demo writes ``demo.json`` (``RunDir.demo_summary``: each step's status and wall time) and
+The demo writes ``demo.json`` (``RunDir.demo_summary``: each step's status and wall time, the machine and
+commit, and the summaries of the run's earlier demos) and
 prints the paired Stage 2 vs Stage 3 success table (``eva_lab.eval.compare``).
 """
 
@@ -18,13 +19,17 @@ import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
 from eva_lab.cli import CommandUnavailable
 from eva_lab.cli import run as run_command
+from eva_lab.json_file import read_json
+from eva_lab.provenance import git_commit, hardware
 from eva_lab.run import RunDir, atomic_write_json
 from eva_lab.stats.rates import SuccessRate
 from eva_lab.validate import positive_int
@@ -257,26 +262,47 @@ def demo(
     rundir.ensure_config(scale.preset, config)  # a damaged config.json is named before any step runs
     console = Console()
     pipeline = Pipeline(rundir, scale, workers, decoder_cache)
-    start = time.perf_counter()
+    started, start = datetime.now(timezone.utc).isoformat(timespec="seconds"), time.perf_counter()
     try:
         pipeline.steps()
     finally:
         _summary(pipeline, console)
-        _write_summary(pipeline, time.perf_counter() - start)
+        _write_summary(pipeline, started, time.perf_counter() - start)
     _success_table(rundir, console)
     return 0
 
 
-def _write_summary(pipeline: Pipeline, total_seconds: float) -> None:
-    """``demo.json``: the scale, each step's status and wall time, and the total."""
-    atomic_write_json(
-        pipeline.run.demo_summary,
-        {
-            "scale": dataclasses.asdict(pipeline.scale),
-            "total_seconds": total_seconds,
-            "steps": [dataclasses.asdict(result) for result in pipeline.results],
-        },
-    )
+def _write_summary(pipeline: Pipeline, started: str, total_seconds: float) -> None:
+    """``demo.json``: the scale, when and where it ran (machine, commit), each step's status and wall time, the
+    total, and under ``earlier`` the summaries of the run's earlier demos, oldest first, so a rerun whose steps
+    all skip keeps the times of the demo that did the work."""
+    path = pipeline.run.demo_summary
+    summary = {
+        "scale": dataclasses.asdict(pipeline.scale),
+        "started": started,
+        "machine": hardware(),
+        "commit": git_commit(),
+        "total_seconds": total_seconds,
+        "steps": [dataclasses.asdict(result) for result in pipeline.results],
+        "earlier": _earlier_summaries(path),
+    }
+    atomic_write_json(path, summary)
+
+
+def _earlier_summaries(path: Path) -> list[dict[str, Any]]:
+    """The summaries a new ``demo.json`` keeps: the file's own earlier ones, then itself. A damaged file is kept
+    beside as ``demo.json.damaged`` instead of being read."""
+    if not path.is_file():
+        return []
+    try:
+        previous = read_json(path, "demo summary (demo.json)")
+    except ValueError:
+        os.replace(path, path.with_name(path.name + ".damaged"))
+        return []
+    if not isinstance(previous, dict):
+        return []
+    earlier = previous.pop("earlier", [])
+    return [*(earlier if isinstance(earlier, list) else []), previous]
 
 
 def _rate_cell(rate: SuccessRate) -> str:

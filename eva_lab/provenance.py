@@ -30,9 +30,21 @@ def git_commit() -> str:
     return (head + ("+dirty" if status.strip() else "")) if head else "unknown"
 
 
+def cpu_model() -> str:
+    """The processor's model name (``model name`` of /proc/cpuinfo, e.g. "AMD EPYC"), else its architecture.
+
+    Two machines of one architecture train about 3x apart, so a timing names the model, not ``x86_64``."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+    except OSError:
+        names = []
+    return names[0] if names else platform.processor() or platform.machine()
+
+
 def hardware() -> str:
-    """The machine in words: processor, CPU count, and the CUDA device when one is visible."""
-    text = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
+    """The machine in words: the processor's model, CPU count, and the CUDA device when one is visible."""
+    text = f"{cpu_model()}, {os.cpu_count()} CPUs"
     return text + (f", {torch.cuda.get_device_name()}" if torch.cuda.is_available() else "")
 
 
@@ -40,9 +52,4 @@ def device_name(device: torch.device) -> str:
     """Named hardware of one device for a timing (docs/architecture.md, "Measurement rules")."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-    except OSError:
-        names = []
-    return f"cpu: {names[0] if names else platform.processor() or platform.machine()}"
+    return f"cpu: {cpu_model()}"

@@ -19,10 +19,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from eva_lab.json_file import read_json
-from eva_lab.provenance import device_name, git_commit
+from eva_lab.provenance import cpu_model, git_commit
 from eva_lab.run import atomic_write_json
 
 STARTS = ("fresh", "stored")
@@ -128,8 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not steps:
             raise ValueError(f"{args.steps} holds no step; expected one line per finished step")
         record = read_json(args.record, "step record") if args.record.is_file() else {}
-        processor = device_name(torch.device("cpu")).removeprefix("cpu: ")
-        machine = {"processor": processor, "cores": os.cpu_count(), "commit": git_commit()}
+        machine = {"processor": cpu_model(), "cores": os.cpu_count(), "commit": git_commit()}
         record = merged(record, steps, machine, args.order)
         splice(args.document, times_text(record), args.block)
     except ValueError as err:

@@ -3,8 +3,8 @@
 ``eva-lab report --run R --results PATH`` writes it next to the report: the report's own sections
 (:func:`reports.build.build`), in the same order and with the same tables and readings, preceded
 by what produced them -- the run's scale and every step's wall time (``demo.json``), the machines
-and commits its results record. Figures stay in the run (each is named by its path there), so the
-document is one self-contained Markdown file; no number in it is typed by hand.
+and commits its results record. Figures and videos stay in the run (each is named by its path there), so
+the document is one self-contained Markdown file; no number in it is typed by hand.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import Any
 
 from eva_lab.run import RunDir, atomic_write_text, read_json
 from probes.common import short_commit
-from reports.blocks import FigureBlock, Report
+from reports.blocks import FigureBlock, Report, VideoBlock
 from reports.render import markdown_block
 
 
@@ -55,24 +55,42 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
 
 
+def _origin(summary: dict[str, Any]) -> str:
+    """When, on which machine and at which commit a demo ran, as far as its summary records it."""
+    return (
+        f"started {summary.get('started', 'at a time not recorded')}, "
+        f"on {summary.get('machine', 'a machine not recorded')}, "
+        f"commit {short_commit(str(summary['commit'])) if summary.get('commit') else 'not recorded'}"
+    )
+
+
 def demo_lines(run: RunDir) -> list[str]:
-    """The demo's scale and each step's status and wall time (``demo.json``), as Markdown lines."""
+    """The demo's scale, origin and each step's status and wall time (``demo.json``), then its earlier demos."""
     if not run.demo_summary.is_file():
         return [f"No `demo.json`: the run was not made by `eva-lab demo --run {run.root}`, so no step times.\n"]
     summary = read_json(run.demo_summary, "demo summary (demo.json)")
     scale = ", ".join(f"{key} {value}" for key, value in summary.get("scale", {}).items())
-    lines = [f"Scale: {scale}.\n", "| step | status | wall time | detail |", "|---|---|---|---|"]
+    lines = [f"Scale: {scale}.\n", f"The last demo: {_origin(summary)}.\n"]
+    lines += ["| step | status | wall time | detail |", "|---|---|---|---|"]
     for step in summary.get("steps", []):
         detail = str(step.get("detail", "")).replace("|", "\\|")
         lines.append(f"| {step['name']} | {step['status']} | {_duration(float(step['seconds']))} | {detail} |")
     lines.append(f"\n*Total: {_duration(float(summary.get('total_seconds', 0.0)))} of wall time.*\n")
-    return lines
+    earlier = [e for e in summary.get("earlier", []) if isinstance(e, dict)]
+    for number, demo in enumerate(earlier, 1):
+        steps = ", ".join(f"{s['name']} {_duration(float(s['seconds']))}" for s in demo.get("steps", []))
+        total = _duration(float(demo.get("total_seconds", 0.0)))
+        lines.append(f"- Earlier demo {number} of {len(earlier)}: {_origin(demo)}; {total} in all ({steps}).")
+    return lines + ([""] if earlier else [])
 
 
 def _block_lines(block: Any, report: Report) -> list[str]:
-    """A block as in the report, except a figure, which is named by its file in the run."""
+    """A block as in the report, except a figure or a video, which is named by its file in the run."""
     if isinstance(block, FigureBlock):
         return [f"*Figure `{block.path.relative_to(report.run.root)}` (in the run): {block.caption}*\n"]
+    if isinstance(block, VideoBlock):
+        video, poster = (p.relative_to(report.run.root) for p in block.files)
+        return [f"*Video `{video}` (in the run; poster `{poster}`): {block.caption}*\n"]
     return markdown_block(block, report)
 
 

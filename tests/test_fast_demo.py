@@ -9,6 +9,7 @@ import json
 import pytest
 
 import eva_lab.demo as demo_module
+from eva_lab.provenance import hardware
 from eva_lab.run import RunDir
 
 
@@ -60,3 +61,16 @@ def test_a_failed_step_stops_the_demo_and_the_summary_keeps_what_ran(tmp_path, m
     steps = json.loads(run.demo_summary.read_text())["steps"]
     assert [step["status"] for step in steps] == ["ok"] * (len(calls) - 1) + ["exit 1"]
     assert steps[-1]["name"] == "train stage 2"
+
+
+def test_the_summary_names_its_machine_and_a_rerun_keeps_the_earlier_demos_times(tmp_path, monkeypatch):
+    run, _ = run_demo(tmp_path, monkeypatch)
+    first = json.loads(run.demo_summary.read_text())
+    assert first["machine"] == hardware() and first["commit"] and first["started"] and first["earlier"] == []
+    run_demo(tmp_path, monkeypatch)
+    second = json.loads(run.demo_summary.read_text())
+    assert second["earlier"] == [{k: v for k, v in first.items() if k != "earlier"}]
+    run.demo_summary.write_text("{not json")
+    run_demo(tmp_path, monkeypatch)
+    assert json.loads(run.demo_summary.read_text())["earlier"] == []
+    assert (run.root / "demo.json.damaged").read_text() == "{not json"  # kept, not overwritten

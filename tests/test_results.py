@@ -6,7 +6,7 @@ import json
 
 from eva_lab.cli import main
 from eva_lab.run import RunDir, atomic_write_json
-from reports.blocks import FigureBlock, Heading, Missing, Paragraph, Report, TableBlock
+from reports.blocks import FigureBlock, Heading, Missing, Paragraph, Report, TableBlock, VideoBlock
 from reports.build import build
 from reports.results import results_markdown
 
@@ -35,11 +35,14 @@ def test_every_kind_of_block_is_rendered_and_a_figure_is_named_by_its_file_in_th
     report.add(Heading("eva-lab report: run", 1), Paragraph("Run header."), Heading("A section"))
     report.add(TableBlock(["a", "b"], [["1", "x|y"]], "what was measured", "the reading"), Paragraph("prose"))
     report.add(FigureBlock(run.probes / "fig.png", "the figure"), Missing("a probe", "eva-lab probe x"))
+    report.add(VideoBlock(run.eval / "videos" / "e_0.mp4", run.eval / "videos" / "e_0.png", "episode 0"))
     text = results_markdown(report)
     for part in ("## A section\n", "| a | b |", "| 1 | x\\|y |", "*what was measured*", "Reading: the reading"):
         assert part in text
     assert "prose\n" in text and "Run header." in text
     assert "*Figure `probes/fig.png` (in the run): the figure*" in text and "![" not in text
+    assert "*Video `eval/videos/e_0.mp4` (in the run; poster `eval/videos/e_0.png`): episode 0*" in text
+    assert "](" not in text  # no link that would resolve only beside the run's report
     assert "**Missing:** a probe. Run `eva-lab probe x`." in text and "- a probe: run `eva-lab probe x`" in text
 
 
@@ -47,7 +50,10 @@ def test_the_demos_step_times_and_the_recorded_machines_and_commits_come_from_th
     run = _empty_run(tmp_path)
     steps = [{"name": "collect", "status": "ok", "seconds": 72.4, "detail": ""}]
     steps.append({"name": "train 2", "status": "ok", "seconds": 338.0, "detail": "1500 steps"})
-    atomic_write_json(run.demo_summary, {"scale": {"preset": "small"}, "total_seconds": 1206.0, "steps": steps})
+    first = {"started": "2026-12-22T08:54:29+00:00", "machine": "AMD EPYC, 2 CPUs", "commit": "fedcba9876543210fedc"}
+    first |= {"total_seconds": 1873.0, "steps": [{"name": "collect", "status": "ok", "seconds": 88.0, "detail": ""}]}
+    summary = {"scale": {"preset": "small"}, "total_seconds": 1206.0, "steps": steps, "earlier": [first]}
+    atomic_write_json(run.demo_summary, summary | {"machine": "AMD EPYC, 2 CPUs"})
     run.probes.mkdir()
     provenance = {"hardware": "x86_64, 2 CPUs", "commit": "0123456789abcdef0123"}
     (run.probes / "mine.json").write_text(json.dumps({"provenance": provenance}))  # a probe no section reads
@@ -55,6 +61,9 @@ def test_the_demos_step_times_and_the_recorded_machines_and_commits_come_from_th
     assert "Scale: preset small.\n" in text
     assert "| collect | ok | 72 s |  |" in text and "| train 2 | ok | 5.6 min | 1500 steps |" in text
     assert "*Total: 20.1 min of wall time.*" in text
+    assert "The last demo: started at a time not recorded, on AMD EPYC, 2 CPUs, commit not recorded.\n" in text
+    earlier = "- Earlier demo 1 of 1: started 2026-12-22T08:54:29+00:00, on AMD EPYC, 2 CPUs, commit fedcba987654"
+    assert earlier + "; 31.2 min in all (collect 88 s)." in text
     assert "Machines the results record: x86_64, 2 CPUs. Commits they record: 0123456789ab." in text
 
 
