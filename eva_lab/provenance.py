@@ -9,16 +9,20 @@ from pathlib import Path
 
 import torch
 
+PROSE = (":(top,exclude)docs", ":(top,exclude,glob)**/*.md")
+"""Paths whose edits cannot change a result (the documentation), left out of the ``+dirty`` check."""
 
-def git_commit() -> str:
-    """``git rev-parse HEAD`` of the eva-lab source tree (``+dirty`` with uncommitted changes), else ``"unknown"``."""
-    here = Path(__file__).resolve().parent
+
+def git_commit(source: Path | None = None) -> str:
+    """``git rev-parse HEAD`` of the eva-lab source tree (or of ``source``'s repository), ``+dirty`` when a tracked
+    file other than the documentation (:data:`PROSE`) has uncommitted changes; ``"unknown"`` outside git."""
+    here = Path(__file__).resolve().parent if source is None else Path(source)
     try:
         head = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=True
         ).stdout.strip()
         status = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ":(top)", *PROSE],
             cwd=here,
             capture_output=True,
             text=True,

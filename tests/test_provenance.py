@@ -5,6 +5,7 @@ from __future__ import annotations
 import builtins
 import io
 import os
+import subprocess
 
 import torch
 
@@ -24,3 +25,23 @@ def test_the_machine_is_named_by_the_processors_model_and_falls_back_to_its_arch
     assert provenance.device_name(torch.device("cpu")) == "cpu: AMD EPYC 7B13"
     cpuinfo = "processor\t: 0\n"  # no model name (some ARM machines)
     assert provenance.cpu_model() == (provenance.platform.processor() or provenance.platform.machine())
+
+
+def test_a_result_is_marked_dirty_for_a_changed_source_file_but_not_for_edited_documentation(tmp_path):
+    def git(*args: str) -> None:
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "docs").mkdir()
+    for name in ("code.py", "README.md", "docs/guide.txt"):
+        (tmp_path / name).write_text("one\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "first")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout.strip()
+    (tmp_path / "README.md").write_text("two\n")
+    (tmp_path / "docs" / "guide.txt").write_text("two\n")
+    (tmp_path / "new.py").write_text("untracked\n")
+    assert provenance.git_commit(tmp_path / "docs") == head
+    (tmp_path / "code.py").write_text("two\n")
+    assert provenance.git_commit(tmp_path / "docs") == head + "+dirty"
+    assert provenance.git_commit(tmp_path / "missing") == "unknown"
