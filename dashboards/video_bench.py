@@ -332,7 +332,7 @@ def _fewer_workers(m: dict[str, Any], tasks: int) -> list[str]:
 
 def budget_page(measurements: dict[str, dict[str, Any]], command: str) -> str:
     """The generated page of every scale measured (demo first)."""
-    tiny = any(m["preset"] == "tiny" for m in measurements.values())
+    tiny = [name for name, m in measurements.items() if m["preset"] == "tiny"]
     lines = [
         "# Episode videos' cost",
         "",
@@ -345,8 +345,9 @@ def budget_page(measurements: dict[str, dict[str, Any]], command: str) -> str:
     ]
     if tiny:
         lines += [
-            "The run is the `tiny` preset's: its decisions cost less than the `small` model's the demo trains, while "
-            "filming costs the same per step, so filming's share here is larger than in the demo (conservative).",
+            f"The {' and '.join(tiny)} scale's run is the `tiny` preset's: its decisions cost less than the `small` "
+            "model's the demo trains, while filming costs the same per step, so filming's share there is larger than "
+            "in the demo (conservative).",
             "",
         ]
     for scale in SCALES:

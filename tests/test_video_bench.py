@@ -80,7 +80,9 @@ def test_the_page_reports_every_pair_the_median_and_the_verdict_per_scale():
     )
     assert "they add +20.0 % (median of 2 pairs; +10.0 % to +30.0 %): above the 20 % budget in 1 of 2 pairs." in demo
     assert "+50.0 % (median of 1 pairs; +50.0 % to +50.0 %) to the wall time: above the 20 % budget in every" in quick
-    assert "conservative" in page and "do not edit by hand" in page
+    assert "The quick and demo scale's run is the `tiny` preset's" in page and "do not edit by hand" in page
+    mixed = {"quick": measurement("quick", [(10.0, 15.0)]), "demo": measurement("demo", [(10.0, 11.0)], "small")}
+    assert "The quick scale's run is the `tiny` preset's" in budget_page(mixed, "cmd")
     within = budget_page({"demo": measurement("demo", [(10.0, 10.0 * (1 + BUDGET) - 0.1)], "small")}, "cmd")
     assert ": within the 20 % budget in every pair" in within and "conservative" not in within
 
