@@ -85,9 +85,11 @@ onpolicy: $(STAMP) system-deps
 
 # The headline across training seeds (after `make demo`; resumable): 4 more Stage 3 seeds on the demo's Stage 2,
 # 2 more Stage 2 seeds each with its own Stage 3 (Stage 3 and w/o imagined future), evaluated and pooled; the report.
+# RAY=local runs the trainings as one-thread Ray tasks side by side (make setup-ray); RAY=host:port on a cluster.
+REPLICATE_ON := $(if $(RAY),--ray $(RAY))
 replicate: $(STAMP) system-deps
-	MUJOCO_GL=egl $(BIN)/eva-lab replicate --run runs/demo --stage 3 --seeds 5
-	MUJOCO_GL=egl $(BIN)/eva-lab replicate --run runs/demo --stage 2 --seeds 3
+	MUJOCO_GL=egl $(BIN)/eva-lab replicate --run runs/demo --stage 3 --seeds 5 $(REPLICATE_ON)
+	MUJOCO_GL=egl $(BIN)/eva-lab replicate --run runs/demo --stage 2 --seeds 3 $(REPLICATE_ON)
 	$(BIN)/eva-lab report --run runs/demo
 
 clean-venv:
