@@ -19,9 +19,11 @@ from dashboards.video import film, tape_of_events, write_poster, write_video
 class EpisodeFilm:
     """Films the episodes it observes into ``path_of(task, episode) -> .mp4 path``."""
 
-    def __init__(self, path_of, views: tuple[str, ...], horizon: int, decoder=None, size: int | None = None):
+    def __init__(
+        self, path_of, views: tuple[str, ...], horizon: int, decoder=None, size: int | None = None, every: int = 1
+    ):
         self.path_of, self.views, self.horizon = path_of, tuple(views), horizon
-        self.decoder, self.size = decoder, size
+        self.decoder, self.size, self.every = decoder, size, every
         self.events: list[Any] = []
 
     def observe(self, event: Any) -> None:
@@ -36,14 +38,21 @@ class EpisodeFilm:
         if not events:
             raise ValueError(f"no decisions of {task} episode {episode} (seed {seed}) were observed")
         self.events = []
-        frames = film(tape_of_events(task, self.views, self.horizon, events), self.decoder, self.size)
+        tape = tape_of_events(task, self.views, self.horizon, events, self.every)
+        frames = film(tape, self.decoder, self.size)
         video = write_video(self.path_of(task, episode), frames)
         return {**video.to_dict(), "poster": write_poster(video.path.with_suffix(".png"), frames[-1]).name}
 
 
 def episode_film(
-    run: Path, path_of, views: tuple[str, ...], horizon: int, size: int | None = None, decoder_cache: Path | None = None
+    run: Path,
+    path_of,
+    views: tuple[str, ...],
+    horizon: int,
+    size: int | None = None,
+    decoder_cache: Path | None = None,
+    every: int = 1,
 ) -> EpisodeFilm:
-    """The ``eva_lab.films`` entry point: a film with the run's decoder (its own, else the one cached in
-    ``decoder_cache``, default the user cache; none: the imagination panel says so)."""
-    return EpisodeFilm(path_of, views, horizon, load_run_decoder(Path(run), decoder_cache), size)
+    """The ``eva_lab.films`` entry point: a film of one frame every ``every`` steps with the run's decoder (its own,
+    else the one cached in ``decoder_cache``, default the user cache; none: the imagination panel says so)."""
+    return EpisodeFilm(path_of, views, horizon, load_run_decoder(Path(run), decoder_cache), size, every)

@@ -1,11 +1,12 @@
 """Episode videos: the one frame composer and mp4 writer of eval, the recorder and the dashboard.
 
-An episode is filmed as one frame per observed step t. Each view is a row of four panels: the
-camera image o_t; the patch-norm map (``probes.patch_norm``, paper Sec. 4.3) of the features of
-the frame the chunk in force was decided on, over that frame; the decoded imagination of that
-chunk's t+H consequence (``decoders``, the diagnostic decoder; paper Sec. 3.4); and the real frame
-H steps after the decision, once the episode reached it. A text strip under the rows names the
-task, t, the chunk index, the refinement size ||a_refined - a_proposal||_2 and the success so far.
+An episode is filmed as one frame per filmed step t (every step, or every N-th and the last: ``eva-
+lab eval --video-every``). Each view is a row of four panels: the camera image o_t; the patch-norm
+map (``probes.patch_norm``, paper Sec. 4.3) of the features of the frame the chunk in force was
+decided on, over that frame; the decoded imagination of that chunk's t+H consequence (``decoders``,
+the diagnostic decoder; paper Sec. 3.4); and the real frame H steps after the decision, once the
+episode reached it. A text strip under the rows names the task, t, the chunk index, the refinement
+size ||a_refined - a_proposal||_2 and the success so far.
 
 Whatever films an episode first describes it as a :class:`Tape` (eval from its decision events,
 :func:`tape_of_events`; the dashboard and the recorder from a session's episode,
@@ -74,14 +75,20 @@ class Shot:
 
 @dataclass
 class Tape:
-    """An episode to film: ``frames[t]`` the images ``{view: uint8 (R, R, 3)}`` of step t, ``success[t]`` after it."""
+    """An episode to film: ``frames[t]`` the images ``{view: uint8 (R, R, 3)}`` of each filmed step t, in order, and
+    ``success[t]`` whether the task was solved at or before it."""
 
     task: str
     views: tuple[str, ...]
     horizon: int
-    frames: list[dict[str, np.ndarray]] = field(default_factory=list)
-    success: list[bool] = field(default_factory=list)
+    frames: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    success: dict[int, bool] = field(default_factory=dict)
     shots: list[Shot] = field(default_factory=list)
+
+    def add(self, t: int, images: dict[str, np.ndarray], success: bool) -> None:
+        """Step ``t``'s frame (after the last one added), ``success`` the step's own."""
+        self.success[t] = bool(success) or any(self.success.values())
+        self.frames[t] = images
 
     def shot_at(self, t: int) -> Shot | None:
         """The decision in force at step ``t`` (the last one made at or before it)."""
@@ -127,19 +134,22 @@ def _shot(index: int, t: int, decision: Any) -> Shot:
     )
 
 
-def tape_of_events(task: str, views: tuple[str, ...], horizon: int, events: Sequence[Any]) -> Tape:
-    """The tape of one episode from its decision events (``eva_lab.loop.DecisionEvent``, every step rendered)."""
+def tape_of_events(task: str, views: tuple[str, ...], horizon: int, events: Sequence[Any], every: int = 1) -> Tape:
+    """The tape of one episode from its decision events (``eva_lab.loop.DecisionEvent``), one frame every ``every``
+    steps (the loop rendered step t where t % every == 0, ``render_frames=every``) and the last."""
+    every = positive_int("every", every)
     tape = Tape(task, tuple(views), horizon)
     for event in events:
         if not tape.frames:
-            tape.frames.append(event.observation.images)
-            tape.success.append(False)
+            tape.add(event.t, event.observation.images, False)
         tape.shots.append(_shot(event.index, event.t, event.decision))
-        for frame in event.frames:
+        for t, frame in enumerate(event.frames, start=event.t + 1):
+            last = event is events[-1] and t == event.t + len(event.frames)
+            if t % every and not last:
+                continue
             if frame.observation is None:
-                raise ValueError("a filmed episode needs every step rendered (run it with render_frames=True)")
-            tape.frames.append(frame.observation.images)
-            tape.success.append(bool(frame.success))
+                raise ValueError(f"a filmed episode needs step {t} rendered (run it with render_frames={every})")
+            tape.add(t, frame.observation.images, frame.success)
     return tape
 
 
@@ -149,8 +159,7 @@ def tape_of_episode(episode: Any, views: tuple[str, ...], horizon: int) -> Tape:
     for frame in episode.frames:
         if frame.images is None:
             raise ValueError(f"step {frame.step} of {episode.name} has no images; seek to it to render it first")
-        tape.frames.append(frame.images)
-        tape.success.append(bool(frame.success))
+        tape.add(frame.step, frame.images, frame.success)
     for record in episode.decisions:
         tape.shots.append(
             Shot(record.step, record.index, record.features, record.proposal_future, record.refinement_size)
@@ -206,7 +215,7 @@ def overlays(tape: Tape) -> dict[int, dict[str, np.ndarray] | None]:
     views, maps = tape.views, {}
     for shot in tape.shots:
         tokens = shot.features
-        if tokens is None or shot.t >= len(tape.frames):
+        if tokens is None or shot.t not in tape.frames:
             maps[shot.index] = None
             continue
         maps[shot.index] = heatmap_images(tape.frames[shot.t], tokens, views, _grid(tokens, len(views)))
@@ -224,7 +233,7 @@ def imaginations(tape: Tape, decoder) -> dict[int, dict[str, np.ndarray] | None]
 def _caption(tape: Tape, t: int, shot: Shot | None) -> list[str]:
     chunk = "-" if shot is None else str(shot.index)
     size = "-" if shot is None or shot.refinement is None else f"{shot.refinement:.3f}"
-    solved = "yes" if any(tape.success[: t + 1]) else "no"
+    solved = "yes" if tape.success[t] else "no"
     return [
         f"{tape.task}   t={t}   chunk {chunk}   refinement {size}   success so far: {solved}",
         " | ".join(COLUMNS) + f"  (H={tape.horizon})",
@@ -243,9 +252,7 @@ def compose(tape: Tape, t: int, decoded: Decoded, size: int, decoder_missing: st
             fit(tape.frames[t][view], size),
             fit(overlay[view], size) if overlay else blank(size, "no features"),
             fit(imagined[view], size) if imagined else blank(size, decoder_missing if shot else "no decision"),
-            fit(tape.frames[later_t][view], size)
-            if later_t is not None and later_t < len(tape.frames)
-            else blank(size, "not reached"),
+            fit(tape.frames[later_t][view], size) if later_t in tape.frames else blank(size, "not reached"),
         ]
         rows.append(np.concatenate(cells, axis=1))
     body = np.concatenate(rows, axis=0)
@@ -256,8 +263,13 @@ def film(tape: Tape, decoder=None, size: int | None = None) -> list[np.ndarray]:
     """Every frame of ``tape`` composed (:func:`compose`); ``size`` is a panel's side (None: the frames' own)."""
     if not tape.frames:
         raise ValueError(f"the episode of {tape.task} has no frames to film")
-    side = tape.frames[0][tape.views[0]].shape[0] if size is None else positive_int("size", size)
+    side = first_side(tape) if size is None else positive_int("size", size)
     return compose_all(tape, Decoded(overlays(tape), imaginations(tape, decoder)), side, missing_label(decoder))
+
+
+def first_side(tape: Tape) -> int:
+    """The side in pixels of the tape's first frame."""
+    return next(iter(tape.frames.values()))[tape.views[0]].shape[0]
 
 
 def missing_label(decoder) -> str:
@@ -267,7 +279,7 @@ def missing_label(decoder) -> str:
 
 def compose_all(tape: Tape, decoded: Decoded, size: int, decoder_missing: str) -> list[np.ndarray]:
     """Every frame of ``tape`` (:func:`compose`), from its shots' overlays and imaginations ``decoded``."""
-    return [compose(tape, t, decoded, size, decoder_missing) for t in range(len(tape.frames))]
+    return [compose(tape, t, decoded, size, decoder_missing) for t in tape.frames]
 
 
 # -- writing -------------------------------------------------------------------------------------

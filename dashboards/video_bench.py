@@ -15,7 +15,7 @@ machine's load shows as a drift between pairs rather than as a difference betwee
 trial's wall time and load average is kept.
 
 Then one filmed episode is taken apart against the same episode unfilmed (same start, same noise,
-one process): ``play`` is the unfilmed episode, ``render`` what rendering every step adds to it
+one process): ``play`` is the unfilmed episode, ``render`` what rendering its filmed steps adds to it
 (MuJoCo's renderer; the film's observer only keeps the events), ``patch_norm``, ``decode``
 (every imagination of the episode in one decoder batch), ``compose`` and ``encode`` the film's
 phases (``dashboards.video``), ``setup`` the filming process's own agent, environment and decoder.
@@ -53,7 +53,7 @@ BUDGET = 0.20
 
 PHASES = {
     "play": "the episode unfilmed (decisions, physics, the decision frames' renders)",
-    "render": "rendering every other step (MuJoCo's renderer, both views)",
+    "render": "rendering the filmed steps (MuJoCo's renderer, both views)",
     "patch_norm": "the patch-norm maps (one per decision)",
     "decode": "decoding the imagined futures (one decoder batch per episode)",
     "compose": "composing the frames (OpenCV resizing and text)",
@@ -164,19 +164,27 @@ def _film_once(times: dict[str, list[float]], agent, env, plan, decoder, path: P
     with clock(times, "play"):
         run_episode(agent, env, 0, plan.settings)
     events: list[Any] = []
+    every = filmed_every(plan)
     with clock(times, "render"):
-        run_episode(agent, env, 0, plan.settings, events.append, render_frames=True)
+        run_episode(agent, env, 0, plan.settings, events.append, render_frames=every)
     views = plan.config.vision.views
-    tape = video.tape_of_events(env.task, views, plan.config.action.horizon, events)
+    tape = video.tape_of_events(env.task, views, plan.config.action.horizon, events, every)
     with clock(times, "patch_norm"):
         maps = video.overlays(tape)
     with clock(times, "decode"):
         futures = video.imaginations(tape, decoder)
-    side = plan.request.video_size or tape.frames[0][views[0]].shape[0]
+    side = plan.request.video_size or video.first_side(tape)
     with clock(times, "compose"):
         frames = video.compose_all(tape, video.Decoded(maps, futures), side, video.missing_label(decoder))
     with clock(times, "encode"):
         video.write_poster(video.write_video(path, frames).path.with_suffix(".png"), frames[-1])
+
+
+def filmed_every(plan) -> int:
+    """Steps per video frame of the plan's evaluation (``eva_lab.eval.videos.frame_every``)."""
+    from eva_lab.eval.videos import frame_every
+
+    return frame_every(plan.request.video_every, plan.request.execute, plan.config.action.horizon)
 
 
 def profile_filming(source: Path, request, repeats: int, work: Path) -> dict[str, float]:
@@ -204,6 +212,8 @@ def profile_filming(source: Path, request, repeats: int, work: Path) -> dict[str
 
 def measure(source: Path, scale: str, workers: int, pairs: int, repeats: int) -> dict[str, Any]:
     """The scale's interleaved trials and its filmed episode's phases, with the settings, machine and commit."""
+    from eva_lab.eval.videos import frame_every
+
     request = scale_request(scale, workers)
     with tempfile.TemporaryDirectory(prefix="video-bench-") as folder:
         trials = interleaved(Path(source), request, pairs, Path(folder))
@@ -218,6 +228,7 @@ def measure(source: Path, scale: str, workers: int, pairs: int, repeats: int) ->
         "workers": workers,
         "execute": request.execute,
         "max_steps": request.max_steps,
+        "every": frame_every(request.video_every, request.execute, config["action"]["horizon"]),
         "trials": [asdict(trial) for trial in trials],
         "phases": phases,
         "commit": commit_measured(),
@@ -296,7 +307,8 @@ def scale_section(measured: dict[str, Any]) -> list[str]:
         f"## {m['scale']} scale",
         "",
         f"{episodes} episodes ({tasks} task(s) x {m['episodes_per_task']}), {tasks * m['videos']} of them filmed "
-        f"({m['videos']} per task), {m['workers']} workers, K = {m['execute']}, at most {m['max_steps']} steps; "
+        f"({m['videos']} per task, {filmed_steps(m)}), {m['workers']} workers, K = {m['execute']}, at most "
+        f"{m['max_steps']} steps; "
         f"run `{m['run']}` (`{m['preset']}` preset); commit `{m['commit']}`; {m['cpu']}, {m['torch_threads']} torch "
         f"thread per process; measured {m['measured']}.",
         "",
@@ -314,6 +326,12 @@ def scale_section(measured: dict[str, Any]) -> list[str]:
         *phase_table(m["phases"]),
         "",
     ]
+
+
+def filmed_steps(m: dict[str, Any]) -> str:
+    """Which steps the scale's videos film (a page written before the stride existed filmed every step)."""
+    every = m.get("every", 1)
+    return "every step filmed" if every == 1 else f"one frame every {every} steps"
 
 
 def _fewer_workers(m: dict[str, Any], tasks: int) -> list[str]:

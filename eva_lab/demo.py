@@ -267,12 +267,12 @@ def demo(
         pipeline.steps()
     finally:
         _summary(pipeline, console)
-        _write_summary(pipeline, started, time.perf_counter() - start)
+        _write_summary(pipeline, started, time.perf_counter() - start, console)
     _success_table(rundir, console)
     return 0
 
 
-def _write_summary(pipeline: Pipeline, started: str, total_seconds: float) -> None:
+def _write_summary(pipeline: Pipeline, started: str, total_seconds: float, console: Console) -> None:
     """``demo.json``: the scale, when and where it ran (machine, commit), each step's status and wall time, the
     total, and under ``earlier`` the summaries of the run's earlier demos, oldest first, so a rerun whose steps
     all skip keeps the times of the demo that did the work."""
@@ -284,20 +284,22 @@ def _write_summary(pipeline: Pipeline, started: str, total_seconds: float) -> No
         "commit": git_commit(),
         "total_seconds": total_seconds,
         "steps": [dataclasses.asdict(result) for result in pipeline.results],
-        "earlier": _earlier_summaries(path),
+        "earlier": _earlier_summaries(path, console),
     }
     atomic_write_json(path, summary)
 
 
-def _earlier_summaries(path: Path) -> list[dict[str, Any]]:
+def _earlier_summaries(path: Path, console: Console) -> list[dict[str, Any]]:
     """The summaries a new ``demo.json`` keeps: the file's own earlier ones, then itself. A damaged file is kept
-    beside as ``demo.json.damaged`` instead of being read."""
+    beside as ``demo.json.damaged`` instead of being read, and ``console`` says so."""
     if not path.is_file():
         return []
     try:
         previous = read_json(path, "demo summary (demo.json)")
     except ValueError:
-        os.replace(path, path.with_name(path.name + ".damaged"))
+        kept = path.with_name(path.name + ".damaged")
+        os.replace(path, kept)
+        console.print(f"demo: {path} could not be read (its earlier demos' times are lost); kept it as {kept}")
         return []
     if not isinstance(previous, dict):
         return []

@@ -216,7 +216,8 @@ class DecisionLoop:
     ``loop.reset(seed)`` starts an episode; each ``loop.step()`` makes one decision, executes its
     prefix and returns the :class:`DecisionEvent`; ``loop.finished`` says when the episode is
     over (success, done, or ``t`` at the time limit). ``render_every_step`` renders every frame
-    (for an observer that records them); ``keep_states`` records the state of unrendered frames.
+    (for an observer that records them), or with ``render_stride`` N every N-th (step t with t % N == 0,
+    besides the frames the decisions read); ``keep_states`` records the state of unrendered frames.
     :attr:`settings` may change between decisions. ``references`` are the futures the ``mean`` and
     ``shuffled`` interventions read (``eva_lab.futures.reference_futures``); ``query_oracle`` computes
     every decision's true consequence (:attr:`DecisionEvent.true_future`) even when the refiner does
@@ -230,12 +231,14 @@ class DecisionLoop:
         settings: DecisionSettings,
         *,
         render_every_step: bool = False,
+        render_stride: int = 1,
         keep_states: bool = False,
         references: FutureReferences | None = None,
         query_oracle: bool = False,
     ) -> None:
         self.agent, self.env = agent, env
         self.render_every_step, self.keep_states = render_every_step, keep_states
+        self.render_stride = positive_int("render_stride", render_stride)
         if references is not None and not isinstance(references, FutureReferences):
             raise ValueError(f"references must be eva_lab.futures.FutureReferences or None, got {references!r}")
         self.references, self.query_oracle = references, flag("query_oracle", query_oracle)
@@ -368,11 +371,15 @@ class DecisionLoop:
         frames = []
         for i, action in enumerate(chunk):
             last = i == len(chunk) - 1 or self.t + 1 >= self.limit  # the next decision reads these images
-            step = self.env.step(action, observe=self.render_every_step or last)
+            filmed = self.render_every_step and (self.t + 1) % self.render_stride == 0
+            step = self.env.step(action, observe=filmed or last)
             self.t += 1
             self.success, self.done = bool(step.success), bool(step.done)
-            self._observation, self._encoding = step.observation, None
-            frames.append(self._frame(step.observation))
+            observation = step.observation
+            if observation is None and self.render_every_step and self.finished:
+                observation = self.env.observe()  # an observer sees the episode's last frame, filmed or not
+            self._observation, self._encoding = observation, None
+            frames.append(self._frame(observation))
             if self.finished:
                 break
         return frames

@@ -230,8 +230,8 @@ class InProcess:
 class OnRay:
     """Every unit a Ray task of ``cpus`` CPUs (as many torch threads) on the cluster at ``address`` (``auto``: the
     running one; ``local``: a new instance on this machine), started once the units it reads (``after``) have
-    finished; a unit of a kind in ``alone`` runs with nothing else in flight. An already initialised Ray is
-    used as it is."""
+    finished, and no more at once than the cluster's CPUs hold (:meth:`slots`); a unit of a kind in ``alone`` runs
+    with nothing else in flight. An already initialised Ray is used as it is."""
 
     address: str = "auto"
     cpus: float = 1.0
@@ -262,12 +262,13 @@ class OnRay:
         ray = self._ray()
         task = ray.remote(num_cpus=self.cpus, max_retries=0)(on_worker)
         threads = max(1, int(self.cpus))
+        slots = self.slots(ray)
         waiting, flying, done = list(units), {}, set()
         try:
             while waiting or flying:
                 for unit in [u for u in waiting if self._ready(u, units, done, flying.values())]:
-                    if not self._ready(unit, units, done, flying.values()):
-                        break  # an alone unit just started, or one must wait for those in flight
+                    if len(flying) >= slots or not self._ready(unit, units, done, flying.values()):
+                        break  # the cluster is full, an alone unit just started, or one must wait for those in flight
                     flying[task.remote(call, unit, started(unit), threads)] = unit
                     waiting.remove(unit)
                 (ref,), _ = ray.wait(list(flying), num_returns=1)
@@ -278,6 +279,11 @@ class OnRay:
         finally:
             for ref in flying:
                 ray.cancel(ref)
+
+    def slots(self, ray: Any) -> int:
+        """Units in flight at once: as many as the cluster's CPUs hold (at least one), so that a unit is started,
+        and shown started, when a CPU is free for it rather than queued inside Ray."""
+        return max(1, int(ray.cluster_resources().get("CPU", 1) // self.cpus))
 
     @staticmethod
     def _get(ray: Any, ref: Any) -> Any:

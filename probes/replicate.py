@@ -14,8 +14,10 @@ study's evaluations), and compares, per seed and pooled (:func:`eva_lab.eval.see
 
 Each comparison's per-seed exact p-values are Holm-adjusted over every per-seed comparison of the
 result (one family). The pooled difference is distinguishable across seeds when its hierarchical
-interval (seeds, then starts) excludes 0. ``probes/replicate.json`` holds the settings, the
-replicates, the comparisons and the wall times; the report's section is :mod:`reports.replicate`.
+interval (seeds, then starts) excludes 0. ``findings`` restates every reading of the run's own seed
+(overall, and per task Holm-adjusted over the tasks) beside the same reading across seeds, with a
+verdict (:func:`eva_lab.eval.findings.seed_findings`). ``probes/replicate.json`` holds the settings, the
+replicates, the comparisons, the findings and the wall times; the report's section is :mod:`reports.replicate`.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from eva_lab.eval.findings import seed_findings
 from eva_lab.eval.seeds import compare_seeds, holm_over_seeds
 from eva_lab.train.replicate import (
     Replicate,
@@ -218,6 +221,7 @@ def run_replicates(
     files = _evaluate(run, replicates, scale, runner, progress)
     evaluated_s = time.perf_counter() - start - trained_s
     comparisons = replicate_comparisons(files, replicates, settings.variants, settings.n_boot)
+    findings = seed_findings(comparisons)
     rows = [
         {"label": r.label, "stage2_seed": r.stage2_seed, "stage3_seed": r.stage3_seed, "files": f}
         for r, f in zip(replicates, files, strict=True)
@@ -229,6 +233,7 @@ def run_replicates(
         "trained": trained,
         "replicates": rows,
         "comparisons": comparisons,
+        "findings": findings,
         "wall_s": {"train": trained_s, "evaluate": evaluated_s},
         "provenance": provenance(run, config, {n: checkpoint_sidecar(run, n) for n in names}, None),
     }

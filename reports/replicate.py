@@ -1,20 +1,21 @@
 """The report's section across training seeds: ``probes/replicate.json`` (:mod:`probes.replicate`) as blocks.
 
-:func:`replicate_section` appends, per comparison (Stage 3 vs Stage 2, each compared variant vs
-Stage 3), a table with one row per replicate (its Stage 2 and Stage 3 seeds, both success rates,
-the paired difference with its Newcombe interval, the exact McNemar p and the Holm-adjusted p
-over every per-seed comparison of the result) and a pooled row (the mean over seeds with its
-hierarchical bootstrap interval), and a reading (:func:`replicate_reading`) that says whether the
-difference holds across seeds and how much of the spread is the training seed and how much the
-episodes. A run without replicates gets a line naming the command (the section is optional:
-``make replicate`` after ``make demo``); a malformed result stops the report with one line naming
-the file.
+:func:`replicate_section` appends, per comparison (Stage 3 vs Stage 2, each compared variant vs Stage 3), a
+table with one row per replicate (its Stage 2 and Stage 3 seeds, both success rates, the paired difference
+with its paired interval, the exact McNemar p and the Holm-adjusted p over every per-seed comparison of the
+result) and a pooled row (the mean over seeds with its hierarchical bootstrap interval), and a reading
+(:func:`replicate_reading`) that says whether the difference holds across seeds and how much of the spread is
+the training seed and how much the episodes; then every reading of the run's own seed restated across seeds,
+with its verdict (:func:`findings_block`, from :mod:`eva_lab.eval.findings`). A run without replicates gets a
+line naming the command (the section is optional: ``make replicate`` after ``make demo``); a malformed result
+stops the report with one line naming the file.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from eva_lab.eval.findings import VERDICTS
 from reports.blocks import Heading, Paragraph, Report, TableBlock, made_by, paired_cell, pct
 from reports.inputs import load_probe, reading
 
@@ -81,6 +82,65 @@ def _caption(comparison: dict[str, Any], data: dict[str, Any]) -> str:
     )
 
 
+FINDING_HEADERS = [
+    "comparison",
+    "task",
+    "run's seed: B - A [95% CI], p (Holm)",
+    "across seeds: mean [95% CI], p (Holm)",
+    "seeds in the same direction",
+    "verdict",
+]
+
+
+def _side_cell(side: dict[str, Any], family: int) -> str:
+    holm_text = f" (Holm {side['p_holm']:.3g})" if family > 1 else ""
+    low, high = 100 * side["low"], 100 * side["high"]
+    return f"{100 * side['difference']:+.1f} [{low:+.1f}, {high:+.1f}], p={side['p']:.3g}{holm_text}"
+
+
+def _finding_row(row: dict[str, Any]) -> list[str]:
+    across = row["across"]
+    return [
+        row["comparison"],
+        row["task"] or "overall",
+        _side_cell(row["one_seed"], row["family"]),
+        _side_cell(across, row["family"]),
+        f"{across['same_sign']} of {across['seeds']}" if row["one_seed"]["difference"] else "-",
+        row["verdict"],
+    ]
+
+
+def _named(rows: list[dict[str, Any]]) -> str:
+    return ", ".join(f"{f['comparison']} {f['task'] or 'overall'}" for f in rows) or "none"
+
+
+def findings_reading(findings: list[dict[str, Any]]) -> str:
+    """How many of the run's own readings hold across seeds, and which findings changed."""
+    by = {v: [f for f in findings if f["verdict"] == v] for v in VERDICTS}
+    found = len(by["holds"]) + len(by["does not hold"])
+    seeds = findings[0]["across"]["seeds"] if findings else 0
+    held, lost = by["holds"], by["does not hold"]
+    return (
+        f"of {found} difference(s) distinguishable on the run's own seed, {len(held)} hold across {seeds} "
+        f"training seeds ({_named(held)}) and {len(lost)} do not ({_named(lost)}); "
+        f"distinguishable only across seeds: {_named(by['only across seeds'])}; {len(by['neither'])} of "
+        f"{len(findings)} readings are distinguishable on neither."
+    )
+
+
+def findings_block(data: dict[str, Any]) -> TableBlock:
+    """The run's own readings restated across seeds (``findings`` of ``probes/replicate.json``)."""
+    findings = data["findings"]
+    caption = (
+        "Every reading the run's report makes on its own training seed (seed 0), beside the same comparison pooled "
+        "over the training seeds: overall alone, and the tasks of a comparison as one family, Holm-adjusted on both "
+        "sides (run's seed: exact McNemar p; across seeds: the hierarchical bootstrap's p, seeds then starts). "
+        "Verdicts at the adjusted 0.05 level: holds (both, same direction), does not hold (the run's seed only), "
+        "only across seeds, neither. " + made_by(data["provenance"], f"n = {findings[0]['across']['seeds']} seeds")
+    )
+    return TableBlock(FINDING_HEADERS, [_finding_row(f) for f in findings], caption, findings_reading(findings))
+
+
 def replicate_section(report: Report) -> None:
     """Append the across-seeds section to ``report`` (a line naming the command when the run has no replicates)."""
     report.add(Heading("Across training seeds"))
@@ -93,3 +153,6 @@ def replicate_section(report: Report) -> None:
         for name, comparison in data["comparisons"].items():
             rows = [_seed_row(row) for row in comparison["seeds"]] + [_pooled_row(comparison)]
             report.add(TableBlock(HEADERS, rows, _caption(comparison, data), replicate_reading(name, comparison)))
+        if data.get("findings"):
+            report.add(Heading("Which findings of one seed hold across seeds", level=3))
+            report.add(findings_block(data))

@@ -91,3 +91,62 @@ def test_on_ray_without_the_ray_extra_is_refused_before_anything_runs(monkeypatc
     monkeypatch.setattr(engine.importlib.util, "find_spec", lambda name: None if name == "ray" else real(name))
     with pytest.raises(ValueError, match=r"--ray auto needs the ray extra"):
         engine.executor("auto")
+
+
+class FakeRay:
+    """A Ray of ``cpus`` CPUs that runs each task when it is waited for, the oldest first, and records how many
+    were in flight at each submission."""
+
+    class exceptions:  # noqa: N801 (ray.exceptions)
+        class RayTaskError(Exception):
+            pass
+
+    def __init__(self, cpus: float):
+        self.cpus, self.queue, self.in_flight = cpus, [], []
+
+    def is_initialized(self) -> bool:
+        return True
+
+    def cluster_resources(self) -> dict:
+        return {"CPU": self.cpus}
+
+    def remote(self, **options):
+        fake = self
+
+        class Task:
+            @staticmethod
+            def remote(call, unit, restart, threads):
+                fake.queue.append((call, unit, restart, threads))
+                fake.in_flight.append(len(fake.queue))
+                return fake.queue[-1]
+
+        return lambda function: Task
+
+    def wait(self, refs, num_returns):
+        return (refs[0],), refs[1:]
+
+    def get(self, ref):
+        self.queue.remove(ref)
+        call, unit, restart, _ = ref
+        return 0.0, call(unit, restart)
+
+    def cancel(self, ref):
+        pass
+
+
+def test_on_ray_starts_no_more_units_than_the_cluster_has_cpus_and_each_when_it_starts(monkeypatch):
+    import sys
+
+    fake, on_ray, on_two = FakeRay(cpus=2), engine.OnRay("local"), engine.OnRay("local", cpus=2)
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    units = [Unit(f"u{i}") for i in range(5)]
+    started, finished = [], []
+
+    def on_start(unit):
+        started.append((unit.id, len(fake.queue)))
+        return False
+
+    on_ray.run(units, lambda unit, restart: unit.id, on_start, lambda u, s, r: finished.append(r))
+    assert finished == [u.id for u in units] and max(fake.in_flight) == 2
+    assert [queued for _, queued in started] == [0, 1, 1, 1, 1]  # started only beside at most one other
+    assert on_two.slots(fake) == 1 and on_ray.slots(FakeRay(0.5)) == 1

@@ -63,7 +63,7 @@ def test_a_failed_step_stops_the_demo_and_the_summary_keeps_what_ran(tmp_path, m
     assert steps[-1]["name"] == "train stage 2"
 
 
-def test_the_summary_names_its_machine_and_a_rerun_keeps_the_earlier_demos_times(tmp_path, monkeypatch):
+def test_the_summary_names_its_machine_and_a_rerun_keeps_the_earlier_demos_times(tmp_path, monkeypatch, capsys):
     run, _ = run_demo(tmp_path, monkeypatch)
     first = json.loads(run.demo_summary.read_text())
     assert first["machine"] == hardware() and first["commit"] and first["started"] and first["earlier"] == []
@@ -71,6 +71,9 @@ def test_the_summary_names_its_machine_and_a_rerun_keeps_the_earlier_demos_times
     second = json.loads(run.demo_summary.read_text())
     assert second["earlier"] == [{k: v for k, v in first.items() if k != "earlier"}]
     run.demo_summary.write_text("{not json")
+    capsys.readouterr()
     run_demo(tmp_path, monkeypatch)
     assert json.loads(run.demo_summary.read_text())["earlier"] == []
+    said = "".join(capsys.readouterr().out.split())  # the console wraps long paths anywhere
+    assert "couldnotberead" in said and "keptitas" in said and "demo.json.damaged" in said
     assert (run.root / "demo.json.damaged").read_text() == "{not json"  # kept, not overwritten

@@ -18,7 +18,7 @@ from eva_lab.eval.results import FORMAT
 from eva_lab.eval.seeds import compare_seeds
 from eva_lab.run import RunDir
 from eva_lab.stats.power import required_starts
-from eva_lab.stats.resampling import hierarchical_bootstrap, variance_decomposition
+from eva_lab.stats.resampling import hierarchical_bootstrap, hierarchical_p, variance_decomposition
 from eva_lab.train.replicate import found_replicates, replicates
 from eva_lab.train.variants import parse_variant
 from probes.common import write_result
@@ -185,6 +185,31 @@ def test_compare_seeds_pools_the_per_seed_differences_hierarchically(tmp_path):
     assert one_start.variance is None and one_start.pooled.clusters == 2 and one_start.pooled.point == 0.5
 
 
+def test_compare_seeds_pools_each_task_over_its_own_starts(tmp_path):
+    def result(path: Path, outcomes: dict[str, list[int]], checkpoint: str) -> Path:
+        episodes = [
+            {"task": task, "seed": 1_000_000 + i, "success": bool(o)}
+            for task, values in outcomes.items()
+            for i, o in enumerate(values)
+        ]
+        settings = {"format": FORMAT, "checkpoint": checkpoint, "mode": "refined", "steps": 1, "execute": 8}
+        path.write_text(json.dumps({"settings": {**settings, "rounds": 1}, "episodes": episodes}))
+        return path
+
+    a = {"door": [1, 1, 1, 1, 1, 1], "reach": [0, 1, 0, 1, 0, 0]}
+    lower = {"door": [0, 0, 0, 1, 0, 0], "reach": [0, 1, 0, 1, 0, 0]}  # worse on door, the same on reach
+    pairs = [(result(tmp_path / f"a{k}.json", a, "x"), result(tmp_path / f"b{k}.json", lower, "y")) for k in (0, 1)]
+    pooled = compare_seeds(pairs, n_boot=2_000)
+    door, reach = pooled.per_task["door"], pooled.per_task["reach"]
+    assert door[0].point == pytest.approx(-5 / 6) and door[0].n == 12 and door[1] < 0.05
+    assert reach[0].point == 0.0 and reach[1] == 1.0
+    assert pooled.pooled.point == pytest.approx(-5 / 12) and pooled.p == hierarchical_p(
+        [np.array([-1, -1, -1, 0, -1, -1, 0, 0, 0, 0, 0, 0])] * 2, n_boot=2_000
+    )
+    stored = pooled.to_dict()
+    assert stored["per_task"]["door"]["pooled"]["mean"] == door[0].point and stored["p"] == pooled.p
+
+
 def test_compare_seeds_refuses_seeds_on_other_starts(tmp_path):
     pairs = [(_result(tmp_path / "a0.json", [1, 0, 1], "x"), _result(tmp_path / "b0.json", [1, 1, 1], "y"))]
     pairs.append((_result(tmp_path / "a1.json", [1, 0], "x"), _result(tmp_path / "b1.json", [1, 1], "y")))
@@ -257,6 +282,10 @@ def test_a_second_replicate_call_trains_and_evaluates_nothing_and_the_report_has
         "pooled over 3 seeds" in section
         and "of the spread of the per-start differences is the training seed" in section
     )
+    findings = section[section.index("### Which findings of one seed hold across seeds") :]
+    rows = [line for line in findings.splitlines() if line.startswith("| Stage 3 vs ") or line.startswith("| w/o ")]
+    assert len(rows) == len(second.comparisons) * 2  # overall and the tiny run's one task, per comparison
+    assert "Reading: of " in findings and "training seeds" in findings
     assert found_replicates(run, ("", "no-future"))[2].stage3["no-future"] == "stage3-no-future+seed-1+stage2-seed-1"
 
 

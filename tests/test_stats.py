@@ -25,6 +25,7 @@ from eva_lab.stats.resampling import (
     cluster_indices,
     episode_means_interval,
     hierarchical_bootstrap,
+    hierarchical_p,
     paired_mean_difference,
     resampled_interval,
     two_sample_bootstrap,
@@ -222,6 +223,19 @@ def test_hierarchical_bootstrap_holds_seed_noise():
     assert hierarchical_bootstrap(same, n_boot=100).to_dict()["mean"] == 0.5
     with pytest.raises(ValueError, match="at least one training seed"):
         hierarchical_bootstrap([])
+
+
+def test_the_hierarchical_p_value_agrees_with_its_interval_and_is_one_without_any_difference():
+    rng = np.random.default_rng(2)
+    for shift in (0.0, 0.05, 0.1, 0.2, 0.4):
+        by_seed = [np.clip(np.round(shift + rng.normal(0.0, 0.6, size=60)), -1, 1) for _ in range(4)]
+        interval, p = hierarchical_bootstrap(by_seed, n_boot=4000, seed=3), hierarchical_p(by_seed, 4000, seed=3)
+        excludes = interval.low > 0 or interval.high < 0
+        assert 0.0 <= p <= 1.0 and (p < 0.05) == excludes, (shift, p, interval)
+    assert hierarchical_p([np.zeros(20)] * 3, n_boot=500) == 1.0
+    assert hierarchical_p([np.ones(20)] * 3, n_boot=500) == 0.0
+    with pytest.raises(ValueError, match="at least one training seed"):
+        hierarchical_p([])
 
 
 def test_variance_decomposition_matches_hand_computation():

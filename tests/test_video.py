@@ -41,7 +41,7 @@ def fake_decoder(features: torch.Tensor) -> torch.Tensor:
 def tape(steps: int = 7, with_future: bool = True) -> Tape:
     """An episode of ``steps`` steps with a decision every 2 steps, features and (optionally) imaginations."""
     generator = torch.Generator().manual_seed(0)
-    frames = [{view: image for view in VIEWS} for image in smooth_frames(steps + 1, 16)]
+    frames = {t: {view: image for view in VIEWS} for t, image in enumerate(smooth_frames(steps + 1, 16))}
     shots = [
         Shot(
             t,
@@ -52,7 +52,12 @@ def tape(steps: int = 7, with_future: bool = True) -> Tape:
         )
         for i, t in enumerate(range(0, steps, 2))
     ]
-    return Tape("reach-v3", VIEWS, HORIZON, frames, [t == steps for t in range(steps + 1)], shots)
+    return Tape("reach-v3", VIEWS, HORIZON, frames, {t: t == steps for t in range(steps + 1)}, shots)
+
+
+def filmed_frames(steps: int, every: int) -> int:
+    """Frames of a video of ``steps`` steps, one every ``every`` steps from step 0, and the last step's."""
+    return steps // every + 1 + (steps % every > 0)
 
 
 def test_a_written_video_decodes_to_its_frame_count_size_and_first_frame(tmp_path):
@@ -113,10 +118,10 @@ def test_each_frame_shows_the_real_frame_h_steps_after_its_decision_once_the_epi
     for t, frame in enumerate(frames):
         decided = recorded.shot_at(t).t
         target = decided + HORIZON
-        if target < len(recorded.frames):
+        if target in recorded.frames:
             assert np.array_equal(frame[:side, later], recorded.frames[target][VIEWS[0]])
         else:
-            assert not np.array_equal(frame[:side, later], recorded.frames[-1][VIEWS[0]])
+            assert not np.array_equal(frame[:side, later], recorded.frames[len(frames) - 1][VIEWS[0]])
     assert len(COLUMNS) == 4 and frames[0].shape[1] == 4 * side
 
 
@@ -169,14 +174,66 @@ def test_filming_an_episode_never_changes_its_outcome(tmp_path):
     assert [len(read_video(tmp_path / w["file"])) for w in written] == [e.steps + 1 for e in plain]
 
 
-def test_a_tape_of_events_needs_every_step_rendered():
+def test_a_tape_of_events_needs_its_filmed_steps_rendered():
     from eva_lab.loop import DecisionLoop, DecisionSettings
 
     env = StandInEnv("reach-v3", lambda seed, t, action: False)
     loop = DecisionLoop(SignAgent(), env, DecisionSettings(execute=4))
     loop.reset(1)
-    with pytest.raises(ValueError, match="every step rendered"):
-        tape_of_events("reach-v3", VIEWS, 8, [loop.step()])
+    events = [loop.step()]
+    with pytest.raises(ValueError, match="needs step 1 rendered"):
+        tape_of_events("reach-v3", VIEWS, 8, events)
+    with pytest.raises(ValueError, match="needs step 2 rendered .*render_frames=2"):
+        tape_of_events("reach-v3", VIEWS, 8, events, every=2)
+    assert list(tape_of_events("reach-v3", VIEWS, 8, events, every=4).frames) == [0, 4]
+
+
+def test_filming_every_other_step_renders_those_steps_and_the_last_once():
+    """``render_frames=2`` renders the even steps and the episode's last (an odd step where it was solved) once;
+    the outcomes are the unfilmed ones and the tape films exactly those steps."""
+    renders: list[int] = []
+
+    def counting_env(task, **kwargs):
+        env = stand_in_env(task, **kwargs)
+        observe = env.observe
+
+        def counted():
+            renders.append(env.t)
+            return observe()
+
+        env.observe = counted
+        return env
+
+    settings = RolloutSettings(mode="refined", execute=4, max_steps=8)
+    plan = [("reach-v3", i) for i in range(4)]
+    plain = run_episodes(plan, settings, SignAgent, stand_in_env, progress=False)
+    events: list = []
+    filmed = run_episodes(
+        plan, settings, SignAgent, counting_env, observer=events.append, render_frames=2, progress=False
+    )
+    keep = ("success", "steps", "decisions", "refinement", "change")
+    assert [[getattr(e, k) for k in keep] for e in filmed] == [[getattr(e, k) for k in keep] for e in plain]
+    wanted = [t for e in filmed for t in sorted({*range(0, e.steps + 1, 2), e.steps})]
+    assert renders == wanted and {e.steps for e in filmed} == {1, 8}  # solved at the first step, or timed out
+    for episode in filmed:
+        own = [e for e in events if e.seed == episode.seed]
+        reel = tape_of_events(episode.task, VIEWS, 8, own, every=2)
+        assert list(reel.frames) == sorted({*range(0, episode.steps + 1, 2), episode.steps})
+        assert len(film(reel)) == filmed_frames(episode.steps, 2) and reel.success[episode.steps] == episode.success
+
+
+def test_the_frame_stride_divides_k_and_h_or_is_refused():
+    from eva_lab.eval.request import EvalRequest
+    from eva_lab.eval.videos import FRAME_EVERY, frame_every
+
+    assert frame_every(None, 8, 16) == FRAME_EVERY == 2 and frame_every(None, 5, 16) == frame_every(None, 8, 5) == 1
+    assert frame_every(4, 8, 16) == 4 and frame_every(1, 5, 7) == 1
+    with pytest.raises(ValueError, match="video_every 3 must divide K = 6 and H = 16"):
+        frame_every(3, 6, 16)
+    with pytest.raises(ValueError, match="video_every 3 must divide execute"):
+        EvalRequest(videos=1, execute=8, video_every=3)
+    with pytest.raises(ValueError, match="video_every"):
+        EvalRequest(videos=1, video_every=0)
 
 
 # -- eva-lab eval --videos -------------------------------------------------------------------------
@@ -220,7 +277,7 @@ def test_eval_videos_film_the_first_episodes_without_changing_the_result(stand_i
         assert run.inside(video) and video.is_file()
         assert (e["success"], e["steps"]) == (stored[e["episode"]]["success"], stored[e["episode"]]["steps"])
         assert e["success"] == solved(e["seed"], refined=True)
-        assert len(read_video(video)) == e["frames"] == e["steps"] + 1
+        assert len(read_video(video)) == e["frames"] == filmed_frames(e["steps"], 2)
         assert (e["width"], e["height"]) == (4 * 24, read_video(video)[0].shape[0])
     before = filmed.path.read_bytes()
     again = evaluate_with(videos=2)

@@ -126,6 +126,8 @@ def evaluate(run: Path, request: EvalRequest) -> int:
             future beside the real frame H steps later, and a text strip. Videos never change a result
             or its file name; asked for an up-to-date result, its episodes are played again to film them.
         video_size: Side in pixels of each video panel (16 .. 1024); default: the rendered resolution.
+        video_every: Steps per video frame, dividing K and H (1: every step); default: every other step where
+            2 divides both, else every step. Fewer rendered steps film faster; videos play at 20 frames a second.
         decoder_cache: Root of the decoder cache whose decoder draws the videos' imagined futures (overrides
             $EVA_LAB_DECODER_CACHE; default ~/.cache/eva-lab/decoders); a run's own decoder comes first.
     """

@@ -70,7 +70,7 @@ from eva_lab.eval.results import (
     tasks_key,
 )
 from eva_lab.eval.rollout import EpisodeResult, RolloutSettings, episode_plan, run_episodes
-from eva_lab.eval.videos import film_episodes, film_maker, unfilmed
+from eva_lab.eval.videos import film_episodes, film_maker, frame_every, unfilmed
 from eva_lab.futures import NEEDS_REFERENCES
 from eva_lab.provenance import hardware
 from eva_lab.run import RunDir, atomic_write_json
@@ -199,6 +199,8 @@ def plan_evaluation(run: Path | RunDir, request: EvalRequest) -> EvalPlan:
     )
     if request.imagine_with:
         checkpoint_sidecar(rundir, checkpoint_name(request.imagine_with, "imagine_with"))
+    if request.videos:
+        frame_every(request.video_every, request.execute, config.action.horizon)
     if request.future != "imagined" and not config.refiner.use_future:
         raise ValueError(
             f"future={request.future!r} replaces the refiner's future input, but {name!r} has no future branch "

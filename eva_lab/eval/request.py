@@ -74,7 +74,8 @@ class EvalRequest:
     on the same starts and flow noise, so the result pairs with the default one decision for decision.
     A task named twice is evaluated once (``tasks`` is a set; the order only orders the table).
     ``videos`` films the first that many episodes of every task (``eva_lab.eval.videos``), each
-    panel ``video_size`` pixels square (None: the rendered resolution), the imagination decoded by the run's
+    panel ``video_size`` pixels square (None: the rendered resolution), one frame every ``video_every`` steps
+    (None: ``eva_lab.eval.videos.FRAME_EVERY`` where it divides K and H, else 1), the imagination decoded by the run's
     decoder (its own, else the one cached in ``decoder_cache``, default the user cache); none of these is part
     of the result's identity.
     ``overwrite`` replaces a stored result of other settings under the same file name (a result
@@ -99,6 +100,7 @@ class EvalRequest:
     overwrite: bool = False
     videos: int = 0
     video_size: int | None = None
+    video_every: int | None = None
     decoder_cache: Path | None = None
 
     def __post_init__(self) -> None:
@@ -117,6 +119,11 @@ class EvalRequest:
         int_in_range("videos", self.videos, 0, self.episodes_per_task, "episodes_per_task (episodes filmed per task)")
         if self.video_size is not None:
             int_in_range("video_size", self.video_size, 16, MAX_VIDEO_SIZE, "MAX_VIDEO_SIZE; None: the rendered size")
+        if self.video_every is not None and self.execute % positive_int("video_every", self.video_every):
+            raise ValueError(
+                f"video_every {self.video_every} must divide execute (K = {self.execute}) so that every decision's "
+                "frame is filmed"
+            )
         checkpoint_name(self.checkpoint)
         if self.imagine_with:
             checkpoint_name(self.imagine_with, "imagine_with")

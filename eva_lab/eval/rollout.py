@@ -32,6 +32,7 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from tqdm.auto import tqdm
 
@@ -47,7 +48,7 @@ from eva_lab.loop import (
     decision_noise,
     noise_seed,
 )
-from eva_lab.validate import choice, flag, positive_int
+from eva_lab.validate import choice, flag, non_negative_int, positive_int
 
 __all__ = [
     "MODES",
@@ -183,6 +184,18 @@ class _EpisodeLog:
             )
 
 
+def frames_every(render_frames: bool | int | None, observer: Observer | None) -> int:
+    """Steps between the frames an episode renders besides those its decisions read (0: none of them).
+
+    ``render_frames``: True (every step, 1), False (0), an integer N >= 0 (step t with t % N == 0), or
+    None (every step for an ``observer``, else none)."""
+    if render_frames is None:
+        return int(observer is not None)
+    if isinstance(render_frames, (bool, np.bool_)):
+        return int(render_frames)
+    return non_negative_int("render_frames", render_frames)
+
+
 def run_episode(
     agent: Agent,
     env: Env,
@@ -191,13 +204,14 @@ def run_episode(
     observer: Observer | None = None,
     references: FutureReferences | None = None,
     query_oracle: bool = False,
-    render_frames: bool | None = None,
+    render_frames: bool | int | None = None,
 ) -> EpisodeResult:
     """Episode ``index`` of ``env.task``: the decision loop from ``eval_seed(index, split)`` until it finishes.
 
     Images are rendered only where the next decision reads them, or on every step for an
     ``observer`` (which sees every :class:`DecisionEvent`) unless ``render_frames`` says otherwise
-    (an observer that reads only the decision frames). ``references`` and ``query_oracle`` go
+    (:func:`frames_every`: False for an observer that reads only the decision frames, N for every
+    N-th step). ``references`` and ``query_oracle`` go
     to the :class:`~eva_lab.loop.DecisionLoop` (the ``mean``/``shuffled`` futures; every decision's
     true consequence for the observer).
     """
@@ -206,7 +220,8 @@ def run_episode(
         agent,
         env,
         settings,
-        render_every_step=observer is not None if render_frames is None else flag("render_frames", render_frames),
+        render_every_step=(every := frames_every(render_frames, observer)) > 0,
+        render_stride=max(every, 1),
         references=references,
         query_oracle=query_oracle,
     )
@@ -244,7 +259,7 @@ def task_episodes(
     observer: Observer | None = None,
     references: FutureReferences | None = None,
     query_oracle: bool = False,
-    render_frames: bool | None = None,
+    render_frames: bool | int | None = None,
 ) -> Iterator[EpisodeResult]:
     """Episodes ``indices`` of ``task``, yielded one by one from one environment closed afterwards."""
     env = env_factory(task)
@@ -308,7 +323,7 @@ def _run_in_process(
     observer: Observer | None,
     record: Record,
     references: FutureReferences | None,
-    watch: tuple[bool, bool | None],
+    watch: tuple[bool, bool | int | None],
 ) -> None:
     with single_thread():
         agent = agent_factory()
@@ -346,7 +361,7 @@ def run_episodes(
     progress: bool = True,
     references: FutureReferences | None = None,
     query_oracle: bool = False,
-    render_frames: bool | None = None,
+    render_frames: bool | int | None = None,
 ) -> list[EpisodeResult]:
     """Run the ``(task, episode index)`` pairs of ``plan`` (see :func:`episode_plan`), in plan order.
 
@@ -356,7 +371,8 @@ def run_episodes(
     (to save partial work); ``observer`` sees every decision and needs ``workers == 1``, as does
     ``query_oracle`` (every decision's true consequence for the observer, :class:`~eva_lab.loop.DecisionLoop`);
     ``references`` are the ``mean``/``shuffled`` futures (``eva_lab.futures.reference_futures``);
-    ``render_frames=False`` spares an observer that reads only decision frames the rendering of every step.
+    ``render_frames=False`` spares an observer that reads only decision frames the rendering of every step,
+    ``render_frames=N`` renders every N-th (:func:`frames_every`).
     """
     check_settings(settings)
     positive_int("workers", workers)

@@ -1,14 +1,14 @@
 """A paired comparison across training seeds (docs/architecture.md, "Training seeds as replicates").
 
-Each training seed (a replicate, :mod:`eva_lab.train.replicate`) gives one pair of evaluations,
-A and B (e.g. Stage 2's proposal and Stage 3's refinement of the same replicate), on the same
-seeded test starts and flow noise as every other seed. :func:`compare_seeds` returns one row per
-seed (the paired comparison of :func:`eva_lab.eval.compare.compare`: counts, both rates, the
-Newcombe interval and the exact McNemar p) and the pooled difference B - A: the mean over seeds
-of the per-seed differences with a hierarchical bootstrap interval (seeds, then starts;
-:func:`eva_lab.stats.resampling.hierarchical_bootstrap`), so the interval holds training noise as well as
-episode noise, and the variance decomposition of the per-start differences into a training-seed
-and an episode share (:func:`eva_lab.stats.resampling.variance_decomposition`).
+Each training seed (a replicate, :mod:`eva_lab.train.replicate`) gives one pair of evaluations, A and B (e.g.
+Stage 2's proposal and Stage 3's refinement of the same replicate), on the same seeded test starts and flow
+noise as every other seed. :func:`compare_seeds` returns one row per seed (the paired comparison of
+:func:`eva_lab.eval.compare.compare`: counts, both rates, the Newcombe interval and the exact McNemar p) and
+the pooled difference B - A: the mean over seeds of the per-seed differences with a hierarchical bootstrap
+interval (seeds, then starts; :func:`eva_lab.stats.resampling.hierarchical_bootstrap`) and its p-value
+(:func:`~eva_lab.stats.resampling.hierarchical_p`), so the interval holds training noise as well as episode
+noise, the same per task, and the variance decomposition of the per-start differences into a training-seed and
+an episode share (:func:`eva_lab.stats.resampling.variance_decomposition`).
 
 :func:`holm_over_seeds` adjusts the per-seed exact p-values of several such comparisons as one family
 (Holm), as ``eva-lab replicate`` and the study's tables across seeds report them.
@@ -29,14 +29,15 @@ import numpy as np
 from eva_lab.eval.compare import EvalComparison, compare, load_evaluation, paired_outcomes
 from eva_lab.stats.interval import Interval
 from eva_lab.stats.multiplicity import holm
-from eva_lab.stats.resampling import VarianceShare, hierarchical_bootstrap, variance_decomposition
+from eva_lab.stats.resampling import VarianceShare, hierarchical_bootstrap, hierarchical_p, variance_decomposition
 
 
 @dataclass(frozen=True)
 class SeedComparison:
     """A against B for every training seed (``labels``, ``seeds`` in the same order) and pooled over them.
 
-    ``pooled``: the mean per-seed difference B - A with its hierarchical interval; ``rate_a`` /
+    ``pooled``: the mean per-seed difference B - A with its hierarchical interval, ``p`` its bootstrap p-value;
+    ``per_task``: the same per task (its starts only), ``(interval, p)``; ``rate_a`` /
     ``rate_b``: each side's mean success rate over seeds, with the same kind of interval;
     ``variance``: the split of the per-start differences' spread (``None`` with one seed or one start, where no
     split exists).
@@ -46,6 +47,8 @@ class SeedComparison:
     seeds: tuple[EvalComparison, ...]
     starts: int
     pooled: Interval
+    p: float
+    per_task: dict[str, tuple[Interval, float]]
     rate_a: Interval
     rate_b: Interval
     variance: VarianceShare | None
@@ -55,6 +58,8 @@ class SeedComparison:
             "starts": self.starts,
             "seeds": [{"label": label, **c.to_dict()} for label, c in zip(self.labels, self.seeds, strict=True)],
             "pooled": self.pooled.to_dict(),
+            "p": self.p,
+            "per_task": {task: {"pooled": i.to_dict(), "p": p} for task, (i, p) in self.per_task.items()},
             "rate_a": self.rate_a.to_dict(),
             "rate_b": self.rate_b.to_dict(),
             "variance": None if self.variance is None else self.variance.to_dict(),
@@ -92,11 +97,18 @@ def compare_seeds(
             )
     diffs = [b - a for _, a, b in outcomes]
     bootstrap = {"n_boot": n_boot, "seed": seed}
+    tasks = sorted({task for task, _ in first})
+    per_task = {}
+    for task in tasks:
+        own = [d[np.array([t == task for t, _ in shared])] for (shared, _, _), d in zip(outcomes, diffs, strict=True)]
+        per_task[task] = (hierarchical_bootstrap(own, **bootstrap), hierarchical_p(own, **bootstrap))
     return SeedComparison(
         labels=names,
         seeds=tuple(compare(a, b) for a, b in pairs),
         starts=len(first),
         pooled=hierarchical_bootstrap(diffs, **bootstrap),
+        p=hierarchical_p(diffs, **bootstrap),
+        per_task=per_task,
         rate_a=hierarchical_bootstrap([a.astype(float) for _, a, _ in outcomes], **bootstrap),
         rate_b=hierarchical_bootstrap([b.astype(float) for _, _, b in outcomes], **bootstrap),
         variance=variance_decomposition(diffs) if len(diffs) > 1 and len(first) > 1 else None,

@@ -1,7 +1,8 @@
 """Episode videos of an evaluation (``eva-lab eval --videos N``; docs/architecture.md, "Episode videos").
 
-The first N episodes of every task are filmed: played in this process with every step rendered
-while a film observes each decision (``eva_lab.films`` entry point, ``dashboards.films``, which
+The first N episodes of every task are filmed: played in this process with one step in
+:func:`frame_every` rendered (every other step by default: rendering is most of what filming costs,
+docs/video-budget.md) while a film observes each decision (``eva_lab.films`` entry point, ``dashboards.films``, which
 draws and writes the mp4s; ``eva_lab`` never imports it). Rendering and observing never change
 the simulation, so a filmed episode is the episode the result records. An episode the result
 already holds (an up-to-date result, or one resumed from its partial file) is played again for
@@ -24,9 +25,25 @@ FILMS = "eva_lab.films"
 
 Key = tuple[str, int]
 
+FRAME_EVERY = 2
+"""Steps per video frame by default, where it divides K and H (else 1): every other step is filmed."""
+
+
+def frame_every(every: int | None, execute: int, horizon: int) -> int:
+    """Steps per video frame: ``every`` (it must divide K = ``execute`` and H = ``horizon``, so that every decision's
+    frame and the real frame H steps after it are filmed), None: :data:`FRAME_EVERY` where it divides both, else 1."""
+    if every is None:
+        return FRAME_EVERY if execute % FRAME_EVERY == 0 and horizon % FRAME_EVERY == 0 else 1
+    if execute % every or horizon % every:
+        raise ValueError(
+            f"video_every {every} must divide K = {execute} and H = {horizon} (so that every decision's frame and the "
+            "real frame H steps after it are filmed)"
+        )
+    return every
+
 
 def film_maker() -> Callable[..., Any]:
-    """The registered film maker ``(run, path_of, views, horizon, size, decoder_cache) -> film`` (``observe``,
+    """The registered film maker ``(run, path_of, views, horizon, size, decoder_cache, every) -> film`` (``observe``,
     ``finish``)."""
     found = {ep.name: ep for ep in entry_points(group=FILMS)}
     if "episodes" not in found:
@@ -49,7 +66,8 @@ def read_index(plan) -> dict[Key, dict[str, Any]]:
     if not path.is_file():
         return {}
     data = read_json(path, "episode videos of `eva-lab eval --videos`")
-    if not isinstance(data, dict) or data.get("settings") != plan.identity:
+    every = frame_every(plan.request.video_every, plan.request.execute, plan.config.action.horizon)
+    if not isinstance(data, dict) or data.get("settings") != plan.identity or data.get("every", 1) != every:
         return {}
     entries = {(e["task"], e["episode"]): e for e in data.get("episodes", [])}
     return {key: e for key, e in entries.items() if plan.run.eval_video(plan.path.name, *key).is_file()}
@@ -73,6 +91,7 @@ def film_episodes(
     run, name = plan.run, plan.path.name
     index_path = run.eval_video_index(name)
     index_path.parent.mkdir(parents=True, exist_ok=True)
+    every = frame_every(plan.request.video_every, plan.request.execute, plan.config.action.horizon)
     film = film_maker()(
         run.root,
         lambda task, i: run.eval_video(name, task, i),
@@ -80,6 +99,7 @@ def film_episodes(
         plan.config.action.horizon,
         plan.request.video_size,
         plan.request.decoder_cache,
+        every,
     )
     entries = read_index(plan)
     order = {key: i for i, key in enumerate(plan.episodes)}
@@ -98,7 +118,7 @@ def film_episodes(
             **video,
         }
         rows = [entries[k] for k in sorted(entries, key=lambda k: order.get(k, len(order)))]
-        atomic_write_json(index_path, {"result": name, "settings": plan.identity, "episodes": rows})
+        atomic_write_json(index_path, {"result": name, "settings": plan.identity, "every": every, "episodes": rows})
         if before is None and on_result is not None:
             on_result(result)
 
@@ -112,6 +132,6 @@ def film_episodes(
         on_result=finished,
         progress=False,
         references=references,
-        render_frames=True,
+        render_frames=every,
     )
     return index_path

@@ -4,7 +4,8 @@ Resampling (:func:`cluster_bootstrap`, :func:`paired_mean_difference`, :func:`tw
 the unit is the episode, never the frame or decision inside it; frames of one episode are
 correlated, so resampling frames gives intervals that are too narrow. A cluster bootstrap resamples
 whole episodes with replacement and pools their values (percentile interval). Training seeds are a
-level above (:func:`hierarchical_bootstrap`: seeds, then starts within each chosen seed), and
+level above (:func:`hierarchical_bootstrap`: seeds, then starts within each chosen seed; its p-value
+:func:`hierarchical_p`), and
 :func:`variance_decomposition` splits the spread into seed and episode parts (one-way random
 effects, method of moments). ``scipy.stats.bootstrap`` resamples observations, not clusters, and
 has no nested form, so these are written here in NumPy.
@@ -165,16 +166,9 @@ def resampled_interval(
     return Interval(float(point), low, high, int(n), method, int(clusters), confidence)
 
 
-def hierarchical_bootstrap(
-    diffs_by_seed: Sequence[np.ndarray], n_boot: int = 10_000, seed: int = 0, confidence: float = 0.95
-) -> Interval:
-    """The mean of per-seed means, with a two-level percentile interval.
-
-    ``diffs_by_seed[i]`` holds one value per start for training seed i (e.g. paired success
-    differences in {-1, 0, 1}). A resample draws as many seeds as there are, with replacement, then
-    for each drawn seed as many of its starts, with replacement; its statistic is the mean of the
-    drawn seeds' means. So the interval holds training noise as well as episode noise.
-    """
+def _hierarchical_means(diffs_by_seed: Sequence[np.ndarray], n_boot: int, seed: int) -> tuple[list, np.ndarray]:
+    """The seeds' values and ``n_boot`` resampled statistics: seeds drawn with replacement, then each drawn seed's
+    starts, the statistic the mean of the drawn seeds' means."""
     groups = [_values(f"diffs_by_seed[{i}]", v) for i, v in enumerate(diffs_by_seed)]
     if not groups:
         raise ValueError("hierarchical_bootstrap needs at least one training seed, got none")
@@ -186,9 +180,32 @@ def hierarchical_bootstrap(
         chosen = picks == i
         draws = g[rng.integers(0, g.size, size=(int(chosen.sum()), g.size))]
         means[chosen] = draws.mean(axis=1)
+    return groups, means.mean(axis=1)
+
+
+def hierarchical_bootstrap(
+    diffs_by_seed: Sequence[np.ndarray], n_boot: int = 10_000, seed: int = 0, confidence: float = 0.95
+) -> Interval:
+    """The mean of per-seed means, with a two-level percentile interval.
+
+    ``diffs_by_seed[i]`` holds one value per start for training seed i (e.g. paired success
+    differences in {-1, 0, 1}). A resample draws as many seeds as there are, with replacement, then
+    for each drawn seed as many of its starts, with replacement; its statistic is the mean of the
+    drawn seeds' means. So the interval holds training noise as well as episode noise.
+    """
+    groups, boot = _hierarchical_means(diffs_by_seed, n_boot, seed)
     point = float(np.mean([g.mean() for g in groups]))
-    low, high = _percentile(point, means.mean(axis=1), confidence)
+    low, high = _percentile(point, boot, confidence)
     return Interval(point, low, high, int(sum(g.size for g in groups)), HIERARCHICAL, len(groups), confidence)
+
+
+def hierarchical_p(diffs_by_seed: Sequence[np.ndarray], n_boot: int = 10_000, seed: int = 0) -> float:
+    """Two-sided bootstrap p-value of a zero mean difference across seeds: twice the smaller share of the resampled
+    statistics of :func:`hierarchical_bootstrap` (the same draws for the same ``seed``) at or beyond 0 on either
+    side, at most 1. It is below 0.05 where that 95% interval excludes 0 (up to the quantile's interpolation), and
+    is what a family of such comparisons is Holm-adjusted by. Written here: SciPy has no nested bootstrap."""
+    _, boot = _hierarchical_means(diffs_by_seed, n_boot, seed)
+    return float(min(1.0, 2.0 * min(np.mean(boot <= 0.0), np.mean(boot >= 0.0))))
 
 
 @dataclass(frozen=True)
