@@ -12,23 +12,28 @@ study's evaluations), and compares, per seed and pooled (:func:`eva_lab.eval.see
 * every other compared Stage 3 variant against the replicate's Stage 3 (the branch ablation's
   "w/o imagined future" row, paper Sec. 4.3, by default).
 
-Each comparison's per-seed exact p-values are Holm-adjusted over every per-seed comparison of the
-result (one family). The pooled difference is distinguishable across seeds when its hierarchical
-interval (seeds, then starts) excludes 0. ``findings`` restates every reading of the run's own seed
-(overall, and per task Holm-adjusted over the tasks) beside the same reading across seeds, with a
-verdict (:func:`eva_lab.eval.findings.seed_findings`). ``probes/replicate.json`` holds the settings, the
-replicates, the comparisons, the findings and the wall times; the report's section is :mod:`reports.replicate`.
+Each comparison's per-seed exact p-values are Holm-adjusted over every per-seed comparison of the result (one
+family). The pooled difference is distinguishable across seeds when its hierarchical interval (seeds, then
+starts) excludes 0. ``findings`` restates every reading of the run's own seed (overall, and per task Holm-
+adjusted over the tasks) beside the same reading across seeds, with a verdict
+(:func:`eva_lab.eval.findings.seed_findings`). ``probes/replicate.json`` holds the settings, the replicates, the
+comparisons, the findings, this call's wall times and under ``calls`` every call's (when, what it trained, its
+seconds, executor, machine and commit; a call that trains nothing keeps the earlier ones); the report's section
+is :mod:`reports.replicate`.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 from eva_lab.eval.findings import seed_findings
 from eva_lab.eval.seeds import compare_seeds, holm_over_seeds
+from eva_lab.provenance import git_commit, hardware
+from eva_lab.run import read_json
 from eva_lab.train.replicate import (
     Replicate,
     check_main_checkpoints,
@@ -214,6 +219,7 @@ def run_replicates(
     runner = runner or engine.InProcess()
     check_main_checkpoints(run)
     scale = _scale(run, settings)  # checks the scale before any training
+    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     start = time.perf_counter()
     trained = _train(run, settings, runner, progress)
     trained_s = time.perf_counter() - start
@@ -227,6 +233,16 @@ def run_replicates(
         for r, f in zip(replicates, files, strict=True)
     ]
     names = sorted({name for r in replicates for name in r.checkpoints})
+    call = {
+        "started": started,
+        "stage": settings.stage,
+        "seeds": settings.seeds,
+        "trained": trained,
+        "wall_s": {"train": trained_s, "evaluate": evaluated_s},
+        "executor": type(runner).__name__ + (f" {runner.address}" if isinstance(runner, engine.OnRay) else ""),
+        "machine": hardware(),
+        "commit": git_commit(),
+    }
     record = {
         "settings": {**vars(settings), "variants": list(settings.variants)},
         "scale": {**scale.settings.to_dict(), "source": scale.source},
@@ -235,10 +251,32 @@ def run_replicates(
         "comparisons": comparisons,
         "findings": findings,
         "wall_s": {"train": trained_s, "evaluate": evaluated_s},
+        "calls": [*earlier_calls(run), call],
         "provenance": provenance(run, config, {n: checkpoint_sidecar(run, n) for n in names}, None),
     }
     path = write_result(run, PROBE, record)
     return ReplicateResult(path, trained, rows, comparisons, record["wall_s"])
+
+
+def earlier_calls(run: Any) -> list[dict[str, Any]]:
+    """The calls an earlier ``probes/replicate.json`` records (oldest first), so a call that trains nothing keeps the
+    times of those that trained; none when there is no readable earlier result. A result written before calls were
+    recorded counts as its one call (its ``trained`` and ``wall_s``, its provenance's machine, commit and time)."""
+    path = run.probe_result(PROBE)
+    try:
+        data = read_json(path, "replicate result") if path.is_file() else {}
+    except ValueError:
+        return []
+    if not isinstance(data, dict):
+        return []
+    if "calls" not in data and isinstance(data.get("wall_s"), dict):
+        made = data.get("provenance") or {}
+        settings = data.get("settings") or {}
+        legacy = {"finished": made.get("created"), "stage": settings.get("stage"), "seeds": settings.get("seeds")}
+        trained = {"trained": data.get("trained", []), "wall_s": data["wall_s"], "executor": "not recorded"}
+        return [{**legacy, **trained, "machine": made.get("hardware"), "commit": made.get("commit")}]
+    calls = data.get("calls", [])
+    return [c for c in calls if isinstance(c, dict)] if isinstance(calls, list) else []
 
 
 def _pooled_table(comparisons: dict[str, Any]) -> Any:

@@ -82,6 +82,19 @@ def _caption(comparison: dict[str, Any], data: dict[str, Any]) -> str:
     )
 
 
+def calls_text(calls: list[dict[str, Any]]) -> str:
+    """``The replicates were trained and evaluated by 2 call(s): 61.2 min, 9 trained (AMD EPYC, 2 CPUs; OnRay
+    local); ...`` (empty: none recorded)."""
+    if not calls:
+        return ""
+    parts = []
+    for call in calls:
+        minutes = sum(call.get("wall_s", {}).values()) / 60
+        trained = len(call.get("trained", []))
+        parts.append(f"{minutes:.1f} min, {trained} trained ({call.get('machine')}; {call.get('executor')})")
+    return f"The replicates were trained and evaluated by {len(calls)} call(s): " + "; ".join(parts) + "."
+
+
 FINDING_HEADERS = [
     "comparison",
     "task",
@@ -150,6 +163,8 @@ def replicate_section(report: Report) -> None:
         report.add(Paragraph(f"Not replicated across training seeds (optional): run `{command}`."))
         return
     with reading([report.run.probe_result("replicate")], "replicate result", command):
+        if data.get("calls"):
+            report.add(Paragraph(calls_text(data["calls"])))
         for name, comparison in data["comparisons"].items():
             rows = [_seed_row(row) for row in comparison["seeds"]] + [_pooled_row(comparison)]
             report.add(TableBlock(HEADERS, rows, _caption(comparison, data), replicate_reading(name, comparison)))

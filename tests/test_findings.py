@@ -71,3 +71,31 @@ def test_a_comparison_written_without_pooled_tasks_is_refused_naming_the_command
     del old["per_task"]
     with pytest.raises(ValueError, match="run `eva-lab replicate` again"):
         seed_findings({"Stage 3 vs Stage 2 proposal": old})
+
+
+def test_a_call_that_trains_nothing_keeps_the_earlier_calls_times(tmp_path):
+    import json
+
+    from eva_lab.run import RunDir
+    from probes.replicate import earlier_calls
+    from reports.replicate import calls_text
+
+    run = RunDir(tmp_path / "run")
+    run.probes.mkdir(parents=True)
+    assert earlier_calls(run) == []
+    path = run.probe_result("replicate")
+    made = {"created": "2026-12-22T13:00:00+00:00", "hardware": "AMD EPYC, 2 CPUs", "commit": "abc"}
+    legacy = {
+        "settings": {"stage": 2, "seeds": 3},
+        "trained": ["stage2-seed-1"],
+        "wall_s": {"train": 600.0, "evaluate": 60.0},
+        "provenance": made,
+    }
+    path.write_text(json.dumps(legacy))
+    (call,) = earlier_calls(run)  # written before calls were recorded: its one call
+    assert call["trained"] == ["stage2-seed-1"] and call["machine"] == "AMD EPYC, 2 CPUs" and call["stage"] == 2
+    path.write_text(json.dumps({**legacy, "calls": [call, {**call, "trained": []}]}))
+    assert [len(c["trained"]) for c in earlier_calls(run)] == [1, 0]
+    assert calls_text(earlier_calls(run)).startswith("The replicates were trained and evaluated by 2 call(s): 11.0 min")
+    path.write_text("{not json")
+    assert earlier_calls(run) == [] and calls_text([]) == ""
