@@ -188,12 +188,10 @@ def test_a_tape_of_events_needs_its_filmed_steps_rendered():
     assert list(tape_of_events("reach-v3", VIEWS, 8, events, every=4).frames) == [0, 4]
 
 
-def test_filming_every_other_step_renders_those_steps_and_the_last_once():
-    """``render_frames=2`` renders the even steps and the episode's last (an odd step where it was solved) once;
-    the outcomes are the unfilmed ones and the tape films exactly those steps."""
-    renders: list[int] = []
+def counting(renders: list[int]):
+    """An environment factory of stand-ins that append the step of every render (``observe``) to ``renders``."""
 
-    def counting_env(task, **kwargs):
+    def make(task, **kwargs):
         env = stand_in_env(task, **kwargs)
         observe = env.observe
 
@@ -204,6 +202,14 @@ def test_filming_every_other_step_renders_those_steps_and_the_last_once():
         env.observe = counted
         return env
 
+    return make
+
+
+def test_filming_every_other_step_renders_those_steps_and_the_last_once():
+    """``render_frames=2`` renders the even steps and the episode's last (an odd step where it was solved) once;
+    the outcomes are the unfilmed ones and the tape films exactly those steps."""
+    renders: list[int] = []
+    counting_env = counting(renders)
     settings = RolloutSettings(mode="refined", execute=4, max_steps=8)
     plan = [("reach-v3", i) for i in range(4)]
     plain = run_episodes(plan, settings, SignAgent, stand_in_env, progress=False)
@@ -370,18 +376,7 @@ def test_the_report_refuses_a_video_list_that_points_outside_the_run(stand_in_ev
 def test_a_filmed_episode_renders_each_of_its_steps_once():
     """Filming renders every step, the decision frames included, exactly once (no frame is drawn twice)."""
     renders: list[int] = []
-
-    def counting_env(task, **kwargs):
-        env = stand_in_env(task, **kwargs)
-        observe = env.observe
-
-        def counted():
-            renders.append(env.t)
-            return observe()
-
-        env.observe = counted
-        return env
-
+    counting_env = counting(renders)
     settings = RolloutSettings(mode="refined", execute=4, max_steps=8)
     plan = [("reach-v3", i) for i in range(4)]
     filmed = run_episodes(
