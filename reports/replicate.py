@@ -83,8 +83,8 @@ def _caption(comparison: dict[str, Any], data: dict[str, Any]) -> str:
 
 
 def calls_text(calls: list[dict[str, Any]]) -> str:
-    """``The replicates were trained and evaluated by 2 call(s): 61.2 min, 9 trained (AMD EPYC, 2 CPUs; OnRay
-    local); ...`` (empty: none recorded)."""
+    """``probes/replicate.json records 2 call(s): 61.2 min, 9 trained (AMD EPYC, 2 CPUs; OnRay local); ...``
+    (empty: none recorded)."""
     if not calls:
         return ""
     parts = []
@@ -92,7 +92,7 @@ def calls_text(calls: list[dict[str, Any]]) -> str:
         minutes = sum(call.get("wall_s", {}).values()) / 60
         trained = len(call.get("trained", []))
         parts.append(f"{minutes:.1f} min, {trained} trained ({call.get('machine')}; {call.get('executor')})")
-    return f"The replicates were trained and evaluated by {len(calls)} call(s): " + "; ".join(parts) + "."
+    return f"probes/replicate.json records {len(calls)} call(s) that trained and evaluated: " + "; ".join(parts) + "."
 
 
 FINDING_HEADERS = [
@@ -130,26 +130,32 @@ def _named(rows: list[dict[str, Any]]) -> str:
 def findings_reading(findings: list[dict[str, Any]]) -> str:
     """How many of the run's own readings hold across seeds, and which findings changed."""
     by = {v: [f for f in findings if f["verdict"] == v] for v in VERDICTS}
-    found = len(by["holds"]) + len(by["does not hold"])
-    seeds = findings[0]["across"]["seeds"] if findings else 0
     held, lost = by["holds"], by["does not hold"]
+    seeds = findings[0]["across"]["seeds"] if findings else 0
+    if held or lost:
+        first = (
+            f"of {len(held) + len(lost)} difference(s) distinguishable on the run's own seed, {len(held)} hold "
+            f"across {seeds} training seeds ({_named(held)}) and {len(lost)} do not ({_named(lost)})"
+        )
+    else:
+        first = f"no difference is distinguishable on the run's own seed, and so none to hold across {seeds} seeds"
     return (
-        f"of {found} difference(s) distinguishable on the run's own seed, {len(held)} hold across {seeds} "
-        f"training seeds ({_named(held)}) and {len(lost)} do not ({_named(lost)}); "
-        f"distinguishable only across seeds: {_named(by['only across seeds'])}; {len(by['neither'])} of "
-        f"{len(findings)} readings are distinguishable on neither."
+        f"{first}; distinguishable only across seeds: {_named(by['only across seeds'])}; {len(by['neither'])} of "
+        f"{len(findings)} readings are distinguishable on neither (every verdict at the Holm-adjusted 0.05 level)."
     )
 
 
 def findings_block(data: dict[str, Any]) -> TableBlock:
     """The run's own readings restated across seeds (``findings`` of ``probes/replicate.json``)."""
     findings = data["findings"]
+    seeds, starts = findings[0]["across"]["seeds"], next(iter(data["comparisons"].values()))["starts"]
     caption = (
         "Every reading the run's report makes on its own training seed (seed 0), beside the same comparison pooled "
         "over the training seeds: overall alone, and the tasks of a comparison as one family, Holm-adjusted on both "
         "sides (run's seed: exact McNemar p; across seeds: the hierarchical bootstrap's p, seeds then starts). "
         "Verdicts at the adjusted 0.05 level: holds (both, same direction), does not hold (the run's seed only), "
-        "only across seeds, neither. " + made_by(data["provenance"], f"n = {findings[0]['across']['seeds']} seeds")
+        "only across seeds, neither. "
+        + made_by(data["provenance"], f"n = {starts} starts x {seeds} seeds", f"{seeds} training (the rows above)")
     )
     return TableBlock(FINDING_HEADERS, [_finding_row(f) for f in findings], caption, findings_reading(findings))
 

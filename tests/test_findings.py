@@ -58,12 +58,16 @@ def test_the_report_restates_every_finding_and_counts_them():
     one = {"overall": (-0.09, 0.065), "door": (-0.25, 0.01), "reach": (-0.05, 1.0)}
     across = {"overall": (-0.06, 0.2), "door": (-0.2, 0.001), "reach": (0.0, 1.0)}
     findings = seed_findings({"Stage 3 vs Stage 2 proposal": _comparison(one, across, [-0.1])})
-    block = findings_block({"findings": findings, "provenance": {}})
+    block = findings_block({"findings": findings, "provenance": {}, "comparisons": {"x": {"starts": 80}}})
+    assert "n = 80 starts x 2 seeds" in block.caption
     assert [row[1] for row in block.rows] == ["overall", "door", "reach"]
     assert block.rows[1][-1] == "holds" and "Holm" in block.rows[1][2] and "Holm" not in block.rows[0][2]
     reading = findings_reading(findings)
     assert reading.startswith("of 1 difference(s) distinguishable on the run's own seed, 1 hold across 2")
     assert "Stage 3 vs Stage 2 proposal door" in reading and "2 of 3 readings" in reading
+    none = seed_findings({"x": _comparison({"overall": (0.1, 0.5)}, {"overall": (0.1, 0.001)}, [0.1])})
+    assert findings_reading(none).startswith("no difference is distinguishable on the run's own seed")
+    assert "only across seeds: x overall" in findings_reading(none)
 
 
 def test_a_comparison_written_without_pooled_tasks_is_refused_naming_the_command():
@@ -96,6 +100,7 @@ def test_a_call_that_trains_nothing_keeps_the_earlier_calls_times(tmp_path):
     assert call["trained"] == ["stage2-seed-1"] and call["machine"] == "AMD EPYC, 2 CPUs" and call["stage"] == 2
     path.write_text(json.dumps({**legacy, "calls": [call, {**call, "trained": []}]}))
     assert [len(c["trained"]) for c in earlier_calls(run)] == [1, 0]
-    assert calls_text(earlier_calls(run)).startswith("The replicates were trained and evaluated by 2 call(s): 11.0 min")
+    said = calls_text(earlier_calls(run))
+    assert said.startswith("probes/replicate.json records 2 call(s) that trained and evaluated: 11.0 min, 1 trained")
     path.write_text("{not json")
     assert earlier_calls(run) == [] and calls_text([]) == ""

@@ -282,6 +282,7 @@ def _roll_out(plan: EvalPlan) -> tuple[list[EpisodeResult], Path | None]:
         play_rest()
     else:  # the worker processes play the rest while this one films
         film_maker()  # imported first: OpenCV's import edits sys.path for a moment, and a worker spawned then fails
+        os.environ.setdefault("LP_NUM_THREADS", "1")  # one rasteriser thread, as the workers': they keep the cores busy
         with ThreadPoolExecutor(1) as background:
             playing = background.submit(play_rest)
             videos = film_episodes(plan, to_film, stored, factories, references, save_partial)
