@@ -285,7 +285,7 @@ def test_a_second_replicate_call_trains_and_evaluates_nothing_and_the_report_has
     findings = section[section.index("### Which findings of one seed hold across seeds") :]
     rows = [line for line in findings.splitlines() if line.startswith("| Stage 3 vs ") or line.startswith("| w/o ")]
     assert len(rows) == len(second.comparisons) * 2  # overall and the tiny run's one task, per comparison
-    assert "Reading: of " in findings and "training seeds" in findings
+    assert "Reading: " in findings and "readings are distinguishable on neither" in findings
     assert found_replicates(run, ("", "no-future"))[2].stage3["no-future"] == "stage3-no-future+seed-1+stage2-seed-1"
 
 

@@ -80,8 +80,10 @@ def test_a_collect_in_workers_and_its_interruption_print_no_traceback(tmp_path):
     done = subprocess.run(_collect(tmp_path / "run", 2), capture_output=True, text=True, timeout=600)
     assert done.returncode == 0 and "Exception ignored" not in done.stderr and "Traceback" not in done.stderr
 
-    child = subprocess.Popen(_collect(tmp_path / "run", 40), stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # far more episodes than 15 s collect on an idle machine (40 could all finish before the interrupt)
+    child = subprocess.Popen(_collect(tmp_path / "run", 400), stderr=subprocess.PIPE, text=True, start_new_session=True)
     time.sleep(15)
+    assert child.poll() is None, "the collection ended before it was interrupted"
     os.killpg(child.pid, signal.SIGINT)  # what Ctrl-C does: the whole process group
     err = child.communicate(timeout=120)[1]
     assert child.returncode == 130
