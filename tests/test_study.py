@@ -189,7 +189,8 @@ def test_the_training_fraction_sets_every_variants_steps_and_the_budget_chooses_
     default = plan_study(run, StudySettings(**TINY)).training  # no fraction, no budget: full training
     assert default.fraction == 1.0 and not default.shortened and default.budget_s is None
     least = plan_study(run, StudySettings(**TINY, training_fraction=0.01)).training
-    budget_s = (least.estimate_s + full.estimate_s) / 2
+    # between two of the estimates the training's steps allow (the midpoint can equal one up to rounding)
+    budget_s = least.estimate_s + 0.6 * (full.estimate_s - least.estimate_s)
     chosen = plan_study(run, StudySettings(**TINY, budget_minutes=budget_s / 60)).training
     assert 0.01 <= chosen.fraction < 1 and chosen.shortened and chosen.fits_budget and "fits" in chosen.chosen
     assert (
