@@ -118,3 +118,47 @@ def test_a_task_whose_expert_never_succeeds_still_belongs_to_its_set(stand_in_co
     assert stand_in_command(run.root, **flags) == 1  # the same set again: accepted, nothing left to try
     with DemoFile(run.demos) as demos:
         assert {demos.read(key, images=False).task for key in demos.keys()} == {"reach-v3"}
+
+
+def test_a_task_named_with_its_own_count_collects_that_many_and_the_others_theirs(stand_in_command, tmp_path, capsys):
+    run = RunDir(tmp_path / "run")
+    small = {"resolution": 8, "settle_steps": SETTLE, "tasks": ("reach", "push")}
+    assert stand_in_command(run.root, episodes_per_task=2, task_episodes=("reach=4",), **small) == 0
+    with DemoFile(run.demos) as demos:
+        seeds = {task: sorted(d.seed for d in demos if d.task == task) for task in ("reach-v3", "push-v3")}
+    fresh = [demo_seed(i) for i in range(12) if not fails(demo_seed(i))]
+    assert seeds == {"reach-v3": fresh[:4], "push-v3": fresh[:2]}  # the same seeds a task collects alone
+    summary = json.loads(run.collect_summary.read_text())
+    assert summary["complete"] and summary["episodes_per_task"] == 2 and summary["task_episodes"] == {"reach-v3": 4}
+    # More of the named task later adds only its episodes; a count the set already holds collects nothing.
+    assert stand_in_command(run.root, episodes_per_task=2, task_episodes=("reach-v3=5",), **small) == 0
+    with DemoFile(run.demos) as demos:
+        assert sorted(d.seed for d in demos if d.task == "reach-v3") == fresh[:5]
+        assert len(list(demos)) == 7
+    capsys.readouterr()
+    assert stand_in_command(run.root, episodes_per_task=3, task_episodes=("reach=5",), **small) == 0
+    assert "8 episodes" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("entry", "refused"),
+    [
+        ("reach", r"'reach' is not TASK=N with N a positive count, e.g. reach-v3=100"),
+        ("reach=0", r"'reach=0' is not TASK=N"),
+        ("reach=many", r"'reach=many' is not TASK=N"),
+        ("drawer-close=3", r"names drawer-close-v3, which is not collected here \(\['reach-v3', 'push-v3'\]\)"),
+        ("reach=3,reach-v3=4", r"names reach-v3 more than once"),
+    ],
+)
+def test_a_bad_own_count_is_refused_before_anything_is_created(stand_in_command, tmp_path, entry, refused):
+    run = RunDir(tmp_path / "run")
+    with pytest.raises(ValueError, match=refused):
+        stand_in_command(
+            run.root, tasks=("reach", "push"), episodes_per_task=2, task_episodes=tuple(entry.split(",")), resolution=8
+        )
+    assert not run.root.exists() or not any(run.root.iterdir())
+
+
+def test_an_own_count_beyond_the_seed_range_is_refused(stand_in_command, tmp_path):
+    with pytest.raises(ValueError, match=r"seed=0 with episodes_per_task=200000 needs demonstration seeds"):
+        stand_in_command(tmp_path / "run", tasks=("reach",), episodes_per_task=2, task_episodes=("reach=200000",))

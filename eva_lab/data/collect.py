@@ -57,9 +57,11 @@ from eva_lab.data.collect_request import (
     check_args,
     check_same_resolution,
     check_same_tasks,
+    check_seed_room,
     checked_perturbation,
     collection_settings,
-    seed_budget,
+    episodes_wanted,
+    seed_budgets,
     task_names,
 )
 from eva_lab.data.collect_summary import (
@@ -90,6 +92,7 @@ def collect_demos(
     tasks: tuple[str, ...] = (),
     held_out: bool = False,
     perturb: str = "",
+    task_episodes: tuple[str, ...] = (),
 ) -> CollectSummary:
     """Collect scripted-expert demonstrations into the run's ``demos.h5`` (resumable); prints nothing.
 
@@ -100,8 +103,10 @@ def collect_demos(
     flag("held_out", held_out)
     check_args(episodes_per_task, resolution, action_noise, settle_steps, workers, seed, held_out)
     names = task_names(suite, tasks)
+    wanted = episodes_wanted(names, suite, episodes_per_task, task_episodes)
+    check_seed_room(seed, max(wanted.values()), held_out)
     perturbation = checked_perturbation(perturb, names)
-    budget = seed_budget(names, seed, episodes_per_task, perturbation)
+    budget = seed_budgets(names, seed, wanted, perturbation)
     rundir = RunDir(run)
     target = rundir.heldout if held_out else rundir
     settings = collection_settings(names, resolution, action_noise, settle_steps, seed, held_out, perturbation)
@@ -109,7 +114,7 @@ def collect_demos(
     check_same_resolution(rundir, resolution, held_out)
     check_same_tasks(target.demos, names, writer.failed)
     plan = SeedPlan(names, writer, seed, budget, heldout_seed if held_out else demo_seed)
-    queue = first_attempts(plan, writer, names, episodes_per_task)
+    queue = first_attempts(plan, writer, wanted)
     started = time.perf_counter()
     options = (resolution, float(action_noise), settle_steps, perturbation)
     try:
@@ -124,10 +129,11 @@ def collect_demos(
     wall = time.perf_counter() - started
     return CollectSummary(
         per_task=per_task,
-        **totals(per_task, episodes_per_task),
+        **totals(per_task, wanted),
         settings=settings,
         suite=suite if not tasks else None,
         episodes_per_task=episodes_per_task,
+        task_episodes={task: count for task, count in wanted.items() if count != episodes_per_task},
         workers=workers,
         seeds=seeds_text(seed, held_out) + (libero_starts(perturbation) if settings["env"] == "libero" else ""),
         this_call=(this_call := call_stats(tally, wall)),
@@ -150,6 +156,7 @@ _DEMO_DEFAULTS = {
     "tasks": (),
     "held_out": False,
     "perturb": "",
+    "task_episodes": (),
 }
 """The demonstration-only flags of ``collect`` and their defaults (an on-policy collection takes none of them)."""
 
@@ -192,6 +199,7 @@ def collect(
     beta: float = 0.5,
     execute: int = 8,
     max_steps: int | None = None,
+    task_episodes: tuple[str, ...] = (),
 ) -> int:
     """Collect scripted-expert demonstrations into RUN/demos.h5, or on-policy correction data (resumable).
 
@@ -246,24 +254,44 @@ def collect(
             pure policy; 1: the expert alone).
         execute: With --on-policy: K, the actions executed of each chunk before the next decision.
         max_steps: With --on-policy: the episodes' time limit (default: the task's own).
+        task_episodes: TASK=N: keep N episodes of TASK instead of EPISODES_PER_TASK (e.g. reach-v3=100), one
+            entry per task collected to its own count.
     """
     given = {"suite": suite, "resolution": resolution, "action_noise": action_noise, "settle_steps": settle_steps}
     given.update(tasks=tuple(tasks), held_out=held_out, perturb=perturb, beta=beta, execute=execute)
+    given["task_episodes"] = tuple(task_episodes)
     given["max_steps"] = max_steps
     _check_flags(on_policy, given)
     if on_policy:
         return _collect_onpolicy(run, on_policy, episodes_per_task, beta, seed, max_steps, execute, workers)
     episodes = DEMO_EPISODES_PER_TASK if episodes_per_task is None else episodes_per_task
     summary = collect_demos(
-        run, suite, episodes, resolution, action_noise, settle_steps, workers, seed, tasks, held_out, perturb
+        run,
+        suite,
+        episodes,
+        resolution,
+        action_noise,
+        settle_steps,
+        workers,
+        seed,
+        tasks,
+        held_out,
+        perturb,
+        tuple(task_episodes),
     )
     target = RunDir(run).heldout if held_out else RunDir(run)
     atomic_write_json(target.collect_summary, summary.to_dict())
-    state = "complete" if summary.complete else f"incomplete: some task has fewer than {episodes} episodes"
+    state = "complete" if summary.complete else f"incomplete: some task has fewer than {_wanted_text(summary)}"
     rate = summary.expert_success_rate
     expert_rate = f", expert succeeded in {rate:.0%} of attempts" if perturb and rate is not None else ""
     print(f"collect: {summary.episodes} episodes, {summary.steps} steps in {target.demos} ({state}{expert_rate})")
     return 0 if summary.complete else 1
+
+
+def _wanted_text(summary: CollectSummary) -> str:
+    """The episodes each task should have, for the console: "25 episodes" or "25 episodes (reach-v3: 100)"."""
+    own = ", ".join(f"{task}: {count}" for task, count in summary.task_episodes.items())
+    return f"{summary.episodes_per_task} episodes" + (f" ({own})" if own else "")
 
 
 def _collect_onpolicy(

@@ -10,7 +10,7 @@ failed one by the task's next fresh seed.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -27,15 +27,20 @@ class SeedPlan:
     """The seeds each task tries, in order: ``seed_of(seed + k)`` for k = 0, 1, ... (see the module docstring)."""
 
     def __init__(
-        self, names: list[str], writer: DemoWriter, seed: int, budget: int, seed_of: Callable[[int], int]
+        self,
+        names: list[str],
+        writer: DemoWriter,
+        seed: int,
+        budget: Mapping[str, int],
+        seed_of: Callable[[int], int],
     ) -> None:
-        self.seed, self.budget, self.seed_of = seed, budget, seed_of
+        self.seed, self.budget, self.seed_of = seed, dict(budget), seed_of
         self.tried = {task: {s for t, s in writer.done | writer.failed if t == task} for task in names}
         self.next_index = {task: 0 for task in names}
 
     def fresh(self, task: str) -> int | None:
         """The smallest untried seed of ``task``, or None once its attempt budget is spent."""
-        if len(self.tried[task]) >= self.budget:
+        if len(self.tried[task]) >= self.budget[task]:
             return None
         while self.seed_of(self.seed + self.next_index[task]) in self.tried[task]:
             self.next_index[task] += 1
@@ -44,14 +49,12 @@ class SeedPlan:
         return chosen
 
 
-def first_attempts(
-    plan: SeedPlan, writer: DemoWriter, names: list[str], episodes_per_task: int
-) -> deque[tuple[str, int]]:
-    """(task, seed) of the attempts still missing, task by task."""
-    kept = {task: sum(1 for t, _ in writer.done if t == task) for task in names}
+def first_attempts(plan: SeedPlan, writer: DemoWriter, wanted: Mapping[str, int]) -> deque[tuple[str, int]]:
+    """(task, seed) of the attempts still missing for ``wanted`` episodes of each task, task by task."""
+    kept = {task: sum(1 for t, _ in writer.done if t == task) for task in wanted}
     queue: deque[tuple[str, int]] = deque()
-    for task in names:
-        for _ in range(max(0, episodes_per_task - kept[task])):
+    for task, count in wanted.items():
+        for _ in range(max(0, count - kept[task])):
             chosen = plan.fresh(task)
             if chosen is not None:
                 queue.append((task, chosen))

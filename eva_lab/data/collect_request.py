@@ -46,10 +46,10 @@ def check_args(
     non_negative_int("seed", seed)
     if not (is_number(action_noise) and 0 <= action_noise < 1):
         raise ValueError(f"action_noise must be a standard deviation in [0, 1), got {action_noise!r}")
-    _check_seed_room(seed, episodes_per_task, held_out)
+    check_seed_room(seed, episodes_per_task, held_out)
 
 
-def _check_seed_room(seed: int, episodes_per_task: int, held_out: bool) -> None:
+def check_seed_room(seed: int, episodes_per_task: int, held_out: bool) -> None:
     """The attempt budget's seed indices must stay inside the set's own seed range."""
     budget = MAX_ATTEMPTS_FACTOR * episodes_per_task
     if held_out:
@@ -87,6 +87,29 @@ def task_names(suite: str, tasks: tuple[str, ...]) -> list[str]:
     return names
 
 
+def episodes_wanted(
+    names: list[str], suite: str, episodes_per_task: int, task_episodes: tuple[str, ...]
+) -> dict[str, int]:
+    """Episodes to keep of each task: ``episodes_per_task``, or N where ``task_episodes`` has ``TASK=N``.
+
+    A task named there must be one of ``names`` (in any spelling :func:`task_names` accepts for ``suite``) and be named
+    once; N is a positive count. ``ValueError`` naming the entry otherwise."""
+    wanted = dict.fromkeys(names, episodes_per_task)
+    named: set[str] = set()
+    for entry in task_episodes:
+        task, sep, count = entry.rpartition("=")
+        if not sep or not task or not count.isdigit() or int(count) < 1:
+            raise ValueError(f"task_episodes entry {entry!r} is not TASK=N with N a positive count, e.g. reach-v3=100")
+        name = _canonical(task, suite)
+        if name not in wanted:
+            raise ValueError(f"task_episodes entry {entry!r} names {name}, which is not collected here ({names})")
+        if name in named:
+            raise ValueError(f"task_episodes names {name} more than once ({list(task_episodes)}); name it once")
+        named.add(name)
+        wanted[name] = int(count)
+    return wanted
+
+
 def libero_backend() -> Any:
     """The LIBERO backend module (imported only for LIBERO tasks)."""
     from eva_lab.envs import libero_env
@@ -104,6 +127,11 @@ def _canonical(task: str, suite: str) -> str:
             raise ValueError(f"unknown LIBERO suite {suite!r}; expected one of {sorted(libero.SUITES)}")
         return libero.canonical_task(f"libero:{libero.SUITES[suite]}/{task}")
     return canonical_task(task)
+
+
+def seed_budgets(names: list[str], seed: int, wanted: dict[str, int], perturbation: str) -> dict[str, int]:
+    """:func:`seed_budget` of each task for its ``wanted`` episodes."""
+    return {task: seed_budget(names, seed, count, perturbation) for task, count in wanted.items()}
 
 
 def seed_budget(names: list[str], seed: int, episodes_per_task: int, perturbation: str) -> int:

@@ -56,10 +56,12 @@ class CollectSummary:
     steps: int
     expert_success_rate: float | None
     complete: bool
-    """Every task has ``episodes_per_task`` episodes."""
+    """Every task has its wanted episodes: ``episodes_per_task``, or its own count in ``task_episodes``."""
     settings: dict[str, Any]
     suite: str | None
     episodes_per_task: int
+    task_episodes: dict[str, int]
+    """The tasks collected to another count than ``episodes_per_task`` (``collect --task-episodes``), and it."""
     workers: int
     seeds: str
     this_call: CallStats
@@ -146,15 +148,15 @@ def per_task_summary(path: Path, names: list[str], failed: set[tuple[str, int]])
     return per_task
 
 
-def totals(per_task: dict[str, TaskSummary], episodes_per_task: int) -> dict[str, Any]:
-    """Episodes, steps, expert success rate and completeness over all tasks."""
+def totals(per_task: dict[str, TaskSummary], wanted: dict[str, int]) -> dict[str, Any]:
+    """Episodes, steps, expert success rate and completeness (every task has its ``wanted`` episodes)."""
     attempts = sum(p.attempts for p in per_task.values())
     episodes = sum(p.episodes for p in per_task.values())
     return {
         "episodes": episodes,
         "steps": sum(p.steps for p in per_task.values()),
         "expert_success_rate": round(episodes / attempts, 4) if attempts else None,
-        "complete": all(p.episodes >= episodes_per_task for p in per_task.values()),
+        "complete": all(per_task[task].episodes >= count for task, count in wanted.items()),
     }
 
 
