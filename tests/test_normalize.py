@@ -86,13 +86,29 @@ def test_save_load_round_trip_and_atomic_write(tmp_path, actions):
         ActionNormalizer.load(path)
 
 
-def test_load_or_fit_fits_once_then_reuses(tmp_path, actions):
+def test_load_or_fit_fits_then_reuses_the_file_while_the_actions_are_the_same(tmp_path, actions):
+    path = RunDir(tmp_path).normalization
     first = load_or_fit(tmp_path, actions)
-    assert RunDir(tmp_path).normalization.is_file()
-    second = load_or_fit(tmp_path, [a + 100 for a in actions])  # stored statistics win
-    np.testing.assert_array_equal(second.mean, first.mean)
+    stored, stamp = path.read_bytes(), path.stat().st_mtime_ns
+    again = load_or_fit(tmp_path, [a.copy() for a in actions])
+    assert path.read_bytes() == stored and path.stat().st_mtime_ns == stamp  # not rewritten: its id stays
+    np.testing.assert_array_equal(again.mean, first.mean)
     with pytest.raises(ValueError, match="d_a=4, but the actions have d_a=\\[2\\]"):
         load_or_fit(tmp_path, [np.zeros((3, 2))])
+    assert path.read_bytes() == stored
+
+
+def test_load_or_fit_refits_when_the_demonstrations_changed(tmp_path, actions):
+    path = RunDir(tmp_path).normalization
+    load_or_fit(tmp_path, actions)
+    before = path.read_bytes()
+    grown = [*actions, actions[0] + 3.0]  # more episodes collected into the run
+    refitted = load_or_fit(tmp_path, grown)
+    fresh = ActionNormalizer.fit(grown)
+    np.testing.assert_array_equal(refitted.mean, fresh.mean)
+    assert refitted.frames == fresh.frames and path.read_bytes() != before
+    np.testing.assert_array_equal(ActionNormalizer.load(path).std, fresh.std)
+    assert load_or_fit(tmp_path, [a + 100 for a in grown]).mean[0] == pytest.approx(fresh.mean[0] + 100)
 
 
 def test_invalid_inputs_name_the_problem():

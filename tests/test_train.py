@@ -388,8 +388,11 @@ class _FakeText:
         return tokens[None].expand(len(texts), -1, -1), mask[None].expand(len(texts), -1)
 
 
-def encode_two_mode_run(run: RunDir, config: EvaConfig, monkeypatch, count: int = 4, length: int = 12) -> None:
-    """demos.h5 through DemoWriter, encoded by ``encode_run`` with stand-in encoders.
+def encode_two_mode_run(
+    run: RunDir, config: EvaConfig, monkeypatch, count: int = 4, length: int = 12, first: int = 0
+) -> None:
+    """demos.h5 through DemoWriter (the episodes of seeds ``first`` to ``count - 1``, added to those it holds),
+    encoded by ``encode_run`` with stand-in encoders.
 
     A frame's pixels hold its episode's sign (255 for +1, 0 for -1); the stand-in vision encoder
     turns that into features sign * p, and the actions are (sign, 0, 0, 0) as in ``two_mode_episodes``.
@@ -410,7 +413,7 @@ def encode_two_mode_run(run: RunDir, config: EvaConfig, monkeypatch, count: int 
     monkeypatch.setattr(registry, "text_encoder", lambda name, **kw: _FakeText(config))
     monkeypatch.setattr(vision, "encode_views", encode_views)
     with DemoWriter(run.demos) as writer:
-        for seed in range(count):
+        for seed in range(first, count):
             sign = 1 if seed % 2 == 0 else -1
             actions = np.zeros((length, config.action.dim), np.float32)
             actions[:, 0] = sign
@@ -669,6 +672,27 @@ def test_a_checkpoint_built_on_a_retrained_one_is_stale_and_retrained_with_the_o
     assert reason.startswith("it was trained with normalization.json ")
     legacy = {**sidecar, "metadata": {k: v for k, v in sidecar["metadata"].items() if k != "inputs"}}
     assert stale_inputs(run, variant, legacy) == ""  # trained before inputs were recorded: its start point only
+
+
+def test_more_demonstrations_make_the_checkpoints_trained_on_fewer_stale_and_refit_the_statistics(
+    tmp_path, monkeypatch
+):
+    """``eva-lab collect`` adding episodes to a trained run: Stage 1 and Stage 2 retrain on all of them, with
+    action statistics fitted on all of them, as a run collected with all of them from the start would."""
+    from eva_lab.train.load import stale_inputs
+    from eva_lab.train.variants import parse_variant
+
+    run, config = _tiny_trained_run(tmp_path, monkeypatch, stages=(1, 2))
+    stats = run.normalization.read_text()
+    encode_two_mode_run(run, config, monkeypatch, count=6, first=4)
+    grown = f"it was trained on 4 demonstrations, and {run.demos} now holds 6"
+    assert stale_inputs(run, parse_variant(1, ""), complete_checkpoint(run.root, "stage1")) == grown
+    assert not train_checkpoint(run.root, stage=1).skipped
+    assert run.normalization.read_text() != stats and ActionNormalizer.load(run.normalization).frames == 6 * 12
+    reason = stale_inputs(run, parse_variant(2, ""), complete_checkpoint(run.root, "stage2"))
+    assert reason.startswith(grown + "; it read save ") and "it was trained with normalization.json " in reason
+    assert not train_checkpoint(run.root, stage=2).skipped and train_checkpoint(run.root, stage=2).skipped
+    assert complete_checkpoint(run.root, "stage2")["metadata"]["episodes"] == 6
 
 
 @pytest.mark.parametrize("width", [4, 7])

@@ -2,9 +2,12 @@
 
 The policy's flow matching (paper Sec. 3.4) draws noise eps ~ N(0, I) "with the same shape as
 the normalized expert chunk", so every learned module sees normalised actions and the robot
-executes their inverse. The statistics are fitted once on a run's demonstrations and written to
+executes their inverse. The statistics are fitted on a run's demonstrations and written to
 ``runs/NAME/normalization.json``; every later stage and the evaluator load that file, so the
-transform is the same everywhere.
+transform is the same everywhere. When the demonstrations change (``eva-lab collect`` added
+episodes), the first training after it refits the file: a run grown to N episodes then trains as one
+collected with N from the start, and every checkpoint fitted with the old statistics is stale
+(``eva_lab.train.load.stale_inputs``: its recorded ``normalization.json`` id no longer matches).
 
 Choice: mean / standard deviation per action dimension, ``x_n = (x - mean) / scale`` with
 ``scale = std``. A dimension whose standard deviation is below ``min_std`` (a constant gripper
@@ -169,6 +172,11 @@ class ActionNormalizer:
         atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
         return path
 
+    def save_to(self, path: str | Path) -> ActionNormalizer:
+        """:meth:`save` at ``path``, returning this normaliser."""
+        self.save(path)
+        return self
+
     @classmethod
     def load(cls, path: str | Path) -> ActionNormalizer:
         """The statistics saved at ``path``; a ``ValueError`` naming the file if it is missing or damaged."""
@@ -191,21 +199,25 @@ class ActionNormalizer:
 
 
 def load_or_fit(run_dir: str | Path, actions_list: Sequence[np.ndarray | torch.Tensor]) -> ActionNormalizer:
-    """The run's normaliser: :attr:`RunDir.normalization` if present, else fitted and saved there.
+    """The run's normaliser for these actions: :attr:`RunDir.normalization` when it holds their statistics, else
+    fitted on them and saved there (the file untouched when it holds them already, so its id stays).
 
-    Fitting happens once per run, so every stage and the evaluator share one transform. A stored
-    file whose action dimension differs from the given actions is an error, not a silent refit.
+    Every stage and the evaluator share the one transform. Other statistics than the actions give (the run's
+    demonstrations changed since the file was fitted) are replaced by theirs, which makes every checkpoint
+    trained with the old ones stale (the module docstring). A stored file whose action dimension differs from
+    the given actions is an error, not a silent refit.
     """
     path = RunDir(run_dir).normalization
-    if path.is_file():
-        normalizer = ActionNormalizer.load(path)
-        dims = {int(a.shape[-1]) for a in actions_list}
-        if dims and dims != {normalizer.dim}:
-            raise ValueError(
-                f"{path} holds statistics for d_a={normalizer.dim}, but the actions have d_a={sorted(dims)}; "
-                "delete it to refit"
-            )
-        return normalizer
-    normalizer = ActionNormalizer.fit(actions_list)
-    normalizer.save(path)
-    return normalizer
+    if not path.is_file():
+        return ActionNormalizer.fit(actions_list).save_to(path)
+    stored = ActionNormalizer.load(path)
+    dims = {int(a.shape[-1]) for a in actions_list}
+    if dims and dims != {stored.dim}:
+        raise ValueError(
+            f"{path} holds statistics for d_a={stored.dim}, but the actions have d_a={sorted(dims)}; delete it to refit"
+        )
+    fitted = ActionNormalizer.fit(actions_list)
+    same = (fitted.frames, fitted.min_std) == (stored.frames, stored.min_std)
+    if same and np.array_equal(fitted.mean, stored.mean) and np.array_equal(fitted.std, stored.std):
+        return stored
+    return fitted.save_to(path)

@@ -99,7 +99,8 @@ def checkpoint_sidecar(run: RunDir, name: str) -> dict[str, Any]:
 
 
 def stale_checkpoint(run: RunDir, sidecar: dict[str, Any]) -> str:
-    """Which checkpoint or ``normalization.json`` a training checkpoint read has changed since it trained ('' none).
+    """Which checkpoint, ``normalization.json`` or set of demonstrations a training checkpoint read has changed since
+    it trained ('' none).
 
     See :func:`eva_lab.train.load.stale_inputs`; a checkpoint not written by training has no recorded inputs.
     """

@@ -108,16 +108,38 @@ def inputs(run_dir: RunDir, variant: Variant) -> dict[str, str | None]:
     return ids | {NORMALIZATION: file_id(run_dir.normalization)}
 
 
+def stored_demonstrations(run_dir: RunDir) -> int | None:
+    """The episodes of the run's ``demos.h5`` (``None`` while it has none). A collection only ever adds
+    episodes to a set, so the count tells whether it changed."""
+    from eva_lab.data.demos import DemoFile
+
+    if not run_dir.demos.is_file():
+        return None
+    with DemoFile(run_dir.demos) as demos:
+        return len(demos)
+
+
+def grown_demonstrations(run_dir: RunDir, sidecar: dict[str, Any]) -> str:
+    """Why the run's demonstrations are no longer those checkpoint ``sidecar`` trained on ('' while they are):
+    ``eva-lab collect`` added episodes since (its recorded ``metadata.episodes`` against ``demos.h5``)."""
+    trained, now = sidecar.get("metadata", {}).get("episodes"), stored_demonstrations(run_dir)
+    if trained is None or now is None or trained == now:
+        return ""
+    return f"it was trained on {trained} demonstrations, and {run_dir.demos} now holds {now}"
+
+
 def stale_inputs(run_dir: RunDir, variant: Variant, sidecar: dict[str, Any]) -> str:
     """Why finished checkpoint ``sidecar`` of ``variant`` no longer fits what it was trained on ('' when it does).
 
-    Every input :func:`inputs` names is compared with the one the sidecar recorded (``metadata.inputs``).
-    Old runs: a sidecar written before inputs were recorded is checked on its start point only
+    The run's demonstrations are compared with those it trained on (:func:`grown_demonstrations`), and every
+    input :func:`inputs` names with the one the sidecar recorded (``metadata.inputs``). Old runs: a sidecar
+    written before inputs were recorded is checked on its demonstrations and its start point only
     (:func:`stale_start`), so a run trained before is not retrained wholesale.
     """
+    grown = grown_demonstrations(run_dir, sidecar)
     recorded = sidecar.get("metadata", {}).get("inputs")
     if recorded is None:
-        return stale_start(run_dir, variant, sidecar)
+        return "; ".join(reason for reason in (grown, stale_start(run_dir, variant, sidecar)) if reason)
     current = inputs(run_dir, variant)
     changed = [
         f"it was trained with {name} {recorded.get(name)}, which is now {now}"
@@ -126,7 +148,7 @@ def stale_inputs(run_dir: RunDir, variant: Variant, sidecar: dict[str, Any]) -> 
         for name, now in current.items()
         if recorded.get(name) != now
     ]
-    return "; ".join(changed)
+    return "; ".join([grown, *changed] if grown else changed)
 
 
 def _hints(run_dir: str | Path, name: str) -> tuple[str, str]:
