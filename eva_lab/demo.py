@@ -65,6 +65,9 @@ class DemoScale:
     """Episodes per task of the Stage 3 evaluation filmed (``eva-lab eval --videos``) for the report's Watch section."""
     seed: int = 0
     """First seed index of the training demonstrations (``collect --seed``)."""
+    task_episodes: tuple[str, ...] = ()
+    """Tasks whose training demonstrations number other than ``episodes_per_task``, as ``TASK=N``
+    (``collect --task-episodes``); the held-out set keeps ``heldout_episodes_per_task`` of every task."""
     heldout_seed: int = 0
     """First seed index of the held-out set (``collect --held-out --seed``)."""
 
@@ -136,10 +139,12 @@ class Pipeline:
         if status not in ("ok", "skipped"):
             raise SystemExit(f"demo step {name!r} failed with {status}")
 
-    def collect_args(self, episodes_per_task: int, seed: int = 0) -> list[str]:
-        """``eva-lab collect`` flags: ``episodes_per_task`` episodes of each task from seed index ``seed``."""
+    def collect_args(self, episodes_per_task: int, seed: int = 0, task_episodes: tuple[str, ...] = ()) -> list[str]:
+        """``eva-lab collect`` flags: ``episodes_per_task`` episodes of each task (``task_episodes``: ``TASK=N``
+        for a task with its own count) from seed index ``seed``."""
         s = self.scale
         task_args = ["--tasks", *s.tasks] if s.tasks else []
+        task_args += ["--task-episodes", *task_episodes] if task_episodes else []
         return [
             "--run",
             str(self.run.root),
@@ -181,7 +186,7 @@ class Pipeline:
 
     def steps(self) -> None:
         s, r = self.scale, str(self.run.root)
-        self.step("collect", "collect", self.collect_args(s.episodes_per_task, s.seed))
+        self.step("collect", "collect", self.collect_args(s.episodes_per_task, s.seed, s.task_episodes))
         # The held-out set (RUN/heldout/, its own seeds) is what the probes measure on; no training step reads it.
         heldout = self.collect_args(s.heldout_episodes_per_task, s.heldout_seed)
         self.step("collect held-out", "collect", [*heldout, "--held-out"])

@@ -61,31 +61,42 @@ def demonstrations(run: Path) -> dict[str, int]:
     return {task: stats["episodes"] for task, stats in read_json(summary)["per_task"].items()}
 
 
-def parse_runs(entries: Sequence[str]) -> dict[str, Path]:
-    """``LABEL=RUN`` entries as {label: run}; ``ValueError`` naming a malformed or repeated entry."""
-    runs: dict[str, Path] = {}
+def parse_runs(entries: Sequence[str]) -> dict[str, tuple[Path, str | None]]:
+    """``LABEL=RUN`` or ``LABEL=RUN@CHECKPOINT`` entries as {label: (run, checkpoint or None)}; ``ValueError``
+    naming a malformed or repeated entry."""
+    runs: dict[str, tuple[Path, str | None]] = {}
     for entry in entries:
-        label, sep, run = entry.partition("=")
-        if not sep or not label.strip() or not run:
-            raise ValueError(f"--run {entry!r} is not LABEL=RUN, e.g. 'reach x4=runs/fix-reach100'")
+        label, sep, target = entry.partition("=")
+        run, at, checkpoint = target.partition("@")
+        if not sep or not label.strip() or not run or (at and not checkpoint):
+            raise ValueError(
+                f"--run {entry!r} is not LABEL=RUN or LABEL=RUN@CHECKPOINT, e.g. 'all x4=runs/more' or "
+                "'raw features=runs/demo@stage2-raw-features'"
+            )
         if label in runs:
             raise ValueError(f"--run names the label {label!r} twice; give each run its own label")
-        runs[label] = Path(run)
+        runs[label] = (Path(run), checkpoint or None)
     return runs
 
 
 def compare_runs(
-    baseline: Path, runs: dict[str, Path], checkpoint: str, seeds: Sequence[int], split: str, n_boot: int = 10_000
+    baseline: Path,
+    runs: dict[str, tuple[Path, str | None]],
+    checkpoint: str,
+    seeds: Sequence[int],
+    split: str,
+    n_boot: int = 10_000,
 ) -> dict[str, Any]:
-    """Every run's ``checkpoint`` against the baseline's on ``split``, seed by seed and pooled (the module
-    docstring); every file checked before any statistic is computed."""
+    """Every run's checkpoint (its own, else ``checkpoint``) against the baseline's ``checkpoint`` on ``split``,
+    seed by seed and pooled (the module docstring); every file checked before any statistic is computed."""
     if not runs:
         raise ValueError("compare_runs needs at least one run to set against the baseline, got none")
     files = {
         label: [
-            (evaluation_file(baseline, checkpoint, s, split), evaluation_file(run, checkpoint, s, split)) for s in seeds
+            (evaluation_file(baseline, checkpoint, s, split), evaluation_file(run, own or checkpoint, s, split))
+            for s in seeds
         ]
-        for label, run in runs.items()
+        for label, (run, own) in runs.items()
     }
     labels = [f"seed {s}" for s in seeds]
     result: dict[str, Any] = {
@@ -95,7 +106,9 @@ def compare_runs(
     }
     for label, pairs in files.items():
         comparison = compare_seeds(pairs, labels, n_boot=n_boot).to_dict()
-        result["runs"][label] = {"run": str(runs[label]), "demonstrations": demonstrations(runs[label]), **comparison}
+        run, own = runs[label]
+        entry = {"run": str(run), "checkpoint": own or checkpoint, "demonstrations": demonstrations(run)}
+        result["runs"][label] = {**entry, **comparison}
     return result
 
 
@@ -108,12 +121,13 @@ def _demos_text(own: dict[str, int], baseline: dict[str, int]) -> str:
 def markdown_table(result: dict[str, Any]) -> str:
     """One row per run: its data, seeds, starts, both rates, the pooled difference, its p and each task's."""
     tasks = sorted(result["baseline"]["demonstrations"])
-    headers = ["run", "demonstrations", "seeds", "starts", "baseline", "run's", "difference [95%]", "p"]
+    headers = ["run", "checkpoint", "demonstrations", "seeds", "starts", "baseline", "run's", "difference [95%]", "p"]
     headers += [f"{task.removesuffix('-v3')}" for task in tasks]
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     for label, row in result["runs"].items():
         cells = [
             label,
+            f"`{row['checkpoint']}`",
             _demos_text(row["demonstrations"], result["baseline"]["demonstrations"]),
             str(len(row["seeds"])),
             str(row["starts"]),

@@ -55,6 +55,17 @@ def test_the_quick_demo_runs_every_step_once_in_order_on_its_run(tmp_path, monke
     assert run.config().name == demo_module.QUICK.preset
 
 
+def test_a_task_with_its_own_demonstration_count_is_collected_to_it_and_the_held_out_set_is_not(tmp_path, monkeypatch):
+    import dataclasses
+
+    more = dataclasses.replace(demo_module.QUICK, task_episodes=("reach-v3=5",))
+    monkeypatch.setattr(demo_module, "QUICK", more)
+    _, calls = run_demo(tmp_path, monkeypatch)
+    (training, _), (held_out, _) = [(args, i) for i, (command, args) in enumerate(calls) if command == "collect"]
+    assert training[training.index("--task-episodes") + 1 :][:1] == ["reach-v3=5"]
+    assert "--task-episodes" not in held_out and "--held-out" in held_out
+
+
 def test_a_failed_step_stops_the_demo_and_the_summary_keeps_what_ran(tmp_path, monkeypatch):
     run, calls = run_demo(tmp_path, monkeypatch, failing=("train", "2"))
     assert calls[-1][0] == "train" and stage(calls[-1][1]) == "2"  # nothing after the failed step

@@ -51,7 +51,7 @@ def runs(tmp_path):
 
 def test_each_run_is_paired_with_the_baseline_seed_by_seed_as_compare_seeds_pools_them(runs):
     base, better = runs
-    result = run_compare.compare_runs(base, {"reach x4": better}, "stage2", [0, 1], "validation", n_boot=2_000)
+    result = run_compare.compare_runs(base, {"reach x4": (better, None)}, "stage2", [0, 1], "validation", n_boot=2_000)
     row = result["runs"]["reach x4"]
     files = [
         (
@@ -66,19 +66,34 @@ def test_each_run_is_paired_with_the_baseline_seed_by_seed_as_compare_seeds_pool
     assert row["per_task"]["reach-v3"]["pooled"]["low"] > 0  # reach gained, beyond the interval
     assert row["demonstrations"]["reach-v3"] == 100 and result["baseline"]["demonstrations"]["reach-v3"] == 25
     table = run_compare.markdown_table(result)
-    assert "| reach x4 | reach 100 | 2 | 60 |" in table
+    assert "| reach x4 | `stage2` | reach 100 | 2 | 60 |" in table
 
 
 def test_a_missing_evaluation_names_the_command_that_writes_it(runs, tmp_path):
     base, better = runs
     with pytest.raises(ValueError, match=r"stage2-seed-2_proposal.*eva-lab eval --run .* --checkpoint stage2-seed-2"):
-        run_compare.compare_runs(base, {"more": better}, "stage2", [0, 2], "validation")
+        run_compare.compare_runs(base, {"more": (better, None)}, "stage2", [0, 2], "validation")
     with pytest.raises(ValueError, match=r"_t200\.json does not exist"):  # the test split: none evaluated
-        run_compare.compare_runs(base, {"more": better}, "stage2", [0], "test")
-    with pytest.raises(ValueError, match=r"is not LABEL=RUN"):
+        run_compare.compare_runs(base, {"more": (better, None)}, "stage2", [0], "test")
+    with pytest.raises(ValueError, match=r"is not LABEL=RUN or LABEL=RUN@CHECKPOINT"):
         run_compare.parse_runs(["runs/more"])
     with pytest.raises(ValueError, match=r"names the label 'a' twice"):
         run_compare.parse_runs(["a=x", "a=y"])
+    with pytest.raises(ValueError, match=r"'a=x@' is not LABEL=RUN or LABEL=RUN@CHECKPOINT"):
+        run_compare.parse_runs(["a=x@"])
+    assert run_compare.parse_runs(["raw=runs/demo@stage2-raw-features", "more=runs/m"]) == {
+        "raw": (Path("runs/demo"), "stage2-raw-features"),
+        "more": (Path("runs/m"), None),
+    }
+
+
+def test_a_run_named_with_its_own_checkpoint_is_read_from_that_checkpoints_evaluations(runs):
+    base, _ = runs
+    (base / "eval" / "stage2_proposal_s5_k8_t200_validation.json").replace(
+        base / "eval" / "stage2-raw-features_proposal_s5_k8_t200_validation.json"
+    )
+    with pytest.raises(ValueError, match=r"stage2_proposal_s5_k8_t200_validation\.json does not exist"):
+        run_compare.compare_runs(base, {"raw": (base, "stage2-raw-features")}, "stage2", [0], "validation")
 
 
 def test_the_command_writes_the_result_figure_and_block_and_refuses_without_touching_the_document(runs, tmp_path):
@@ -91,7 +106,7 @@ def test_the_command_writes_the_result_figure_and_block_and_refuses_without_touc
     stored = json.loads((out / "run-compare.json").read_text())
     assert stored["runs"]["more"]["starts"] == 60 and stored["provenance"]["commit"]
     text = document.read_text()
-    assert "old" not in text and "| more | reach 100 | 2 | 60 |" in text and "](out/run-compare.png)" in text
+    assert "old" not in text and "| more | `stage2` | reach 100 | 2 | 60 |" in text and "](out/run-compare.png)" in text
     assert (out / "run-compare.png").stat().st_size > 0
     before = document.read_text()
     assert run_compare.main([*args[:4], "--run", f"other={tmp_path / 'none'}", "--out", str(out)]) == 2
