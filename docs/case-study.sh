@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
-# Regenerates every number and figure of docs/case-study.md, chapter "Is it perception?", into docs/case-study/
-# (goal-probe.json, goal-probe.png, reach-frames.png; reach-episodes/ and reach-first-frames/ the same; goal-count/
-# and goal-count-160/; the steps' times in steps.json) and the chapter's generated blocks. No trained policy needed.
+# Regenerates every number and figure of docs/case-study.md into docs/case-study/ and the document's generated
+# blocks. Chapter "Is it perception?" (goal-probe.json, goal-probe.png, reach-frames.png; reach-episodes/ and
+# reach-first-frames/ the same; goal-count/ and goal-count-160/) needs no trained policy; chapters "Does the policy
+# read the goal?" and "What would make it read the goal?" (goal-reach/, data-validation/) look at where the demo's
+# trained policy (DEMO, from `make demo`) ends its reach episodes and set options trained otherwise against it.
+# The steps' times go to steps.json.
 #   RUN=/tmp/eva-case-study EPISODES=30 REACH_EPISODES=80 STRIDE=10 bash docs/case-study.sh
 #   STEPS="goal-count starts" bash docs/case-study.sh     # only the named steps (each under 10 minutes)
+#   STEPS="$(grep -o '^DATA_STEPS="[^"]*' docs/case-study.sh | cut -d'"' -f2)" bash docs/case-study.sh  # chapter 2
 # Budget: about 36 minutes from nothing, every step under 10 (measured step by step on a shared 2-core AMD EPYC
 # under load, so an upper bound: the "times" block of docs/case-study.md); run it in parts with STEPS to keep a
 # run under 20 minutes. Resumable: collect skips what RUN already holds. One process at a time, one thread
@@ -15,7 +19,10 @@ EPISODES=${EPISODES:-30}
 REACH_EPISODES=${REACH_EPISODES:-80}
 STRIDE=${STRIDE:-10}
 ALL_STEPS="collect probe collect-reach probe-reach first-frames goal-count goal-count-160 starts"
+DATA_STEPS="demo-validation all-x4 raw-features data-validation goal-reach"
 STEPS=${STEPS:-$ALL_STEPS}
+DEMO=${DEMO:-runs/demo}                # the trained demo run (make demo) the data chapter compares against
+DATA=${DATA:-runs/case-study-data}     # the data chapter's runs: $DATA-all-x4
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} MUJOCO_GL=${MUJOCO_GL:-egl}
 TIMES=$(mktemp)
 trap 'rm -f "$TIMES"' EXIT
@@ -34,7 +41,7 @@ step() {
     "$began" >"$TIMES"
   # shellcheck disable=SC2086 # the step names, one word each
   .venv/bin/python -m probes.case_study_times --steps "$TIMES" --record docs/case-study/steps.json \
-    --document docs/case-study.md --order $ALL_STEPS
+    --document docs/case-study.md --order $ALL_STEPS $DATA_STEPS
 }
 probe() { .venv/bin/python -m probes.goal_probe --folds 5 --components 128 --seed 0 --n-boot 2000 "$@"; }
 
@@ -64,3 +71,39 @@ step goal-count-160 "" .venv/bin/python -m probes.goal_count episodes --out docs
 # First frames of many seeded starts (no rollout needed): the goal where the hand has not moved, 50 to 400 goals.
 step starts "" .venv/bin/python -m probes.goal_count starts --out docs/case-study/goal-count \
   --goals 50 100 200 400 --conditions 128 128x0 128x3 --document docs/case-study.md
+
+# -- chapters 2 and 3: does the policy read the goal, and what would make it? (needs DEMO, a finished `make demo`) --
+# Everything as the demo does it (eva_lab/demo.py FULL: 25 demonstrations per task from seed 0, Stages 1 and 2 of
+# 1000 and 1500 steps, the Stage 2 proposal evaluated with K = 8 and T = 200 by two workers), two threads for
+# training, the demonstrations alone changed.
+eva() { OMP_NUM_THREADS=2 .venv/bin/eva-lab "$@"; }
+evaluate() {  # RUN CHECKPOINT SPLIT
+  eva eval --run "$1" --checkpoint "$2" --mode proposal --split "$3" --episodes-per-task 20 --execute 8 \
+    --workers 2 --max-steps 200
+}
+data_run() {  # NAME COLLECT-FLAGS...: collected, encoded, Stages 1-2 trained, Stage 2 on the validation starts
+  local run=$DATA-$1
+  shift
+  eva collect --run "$run" --suite mt-easy --workers 2 --seed 0 "$@"
+  eva encode --run "$run"
+  eva train --run "$run" --stage 1 --preset small --train-steps 1000
+  eva train --run "$run" --stage 2 --preset small --train-steps 1500
+  evaluate "$run" stage2 validation
+}
+train_and_evaluate() {  # RUN VARIANT: a Stage 2 variant of RUN trained as the demo trains Stage 2, on validation
+  eva train --run "$1" --stage 2 --preset small --train-steps 1500 --variant "$2"
+  evaluate "$1" "stage2-$2" validation
+}
+compare() { .venv/bin/python -m probes.run_compare --baseline "$DEMO" --document docs/case-study.md "$@"; }
+
+step demo-validation "$DEMO/eval/stage2_proposal_s5_k8_t200_validation.json" evaluate "$DEMO" stage2 validation
+# Every task with four times the demonstrations (100 reach goals instead of 25).
+step all-x4 "$DATA-all-x4/demos.h5" data_run all-x4 --episodes-per-task 100
+# The policy reading the frozen encoder's features instead of the world model's c_t (the paper's ablation).
+step raw-features "$DEMO/eval/stage2-raw-features_proposal_s5_k8_t200_validation.json" train_and_evaluate "$DEMO" raw-features
+step data-validation "" compare --run "all x4=$DATA-all-x4" --run "raw features=$DEMO@stage2-raw-features" \
+  --split validation --out docs/case-study/data-validation --block data-validation
+# Where the demo's Stage 2 (and each option's) ends its reach episodes against where the goal is.
+step goal-reach "" .venv/bin/python -m probes.goal_reach --run "$DEMO" --checkpoint stage2 \
+  --checkpoint stage2-raw-features --checkpoint "$DATA-all-x4@stage2" --starts 40 --out docs/case-study/goal-reach \
+  --document docs/case-study.md

@@ -75,7 +75,7 @@ def times_text(record: dict[str, Any]) -> str:
     rows = ["| step | wall time min | did | load (1 min) at start / end | processor | commit | finished |"]
     rows.append("|---|---|---|---|---|---|---|")
     for step in record["steps"]:
-        began = "all its work" if step["began"] == "fresh" else "found its demonstrations stored"
+        began = "all its work" if step["began"] == "fresh" else "found its output stored"
         load = f"{step['load'][0]:.1f} / {step['load'][1]:.1f}"
         rows.append(
             f"| {step['name']} | {step['minutes']:.1f} | {began} | {load} | {step['processor']}, {step['cores']} "
@@ -86,7 +86,7 @@ def times_text(record: dict[str, Any]) -> str:
     basis = (
         "every step measured doing all its work"
         if not stored
-        else "the steps that found their demonstrations stored (" + ", ".join(stored) + ") count only what was left"
+        else "the steps that found their output stored (" + ", ".join(stored) + ") count only what was left"
     )
     loads = [value for step in record["steps"] for value in step["load"]]
     return "\n".join(

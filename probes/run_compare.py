@@ -181,6 +181,13 @@ def draw(result: dict[str, Any]) -> Any:
     return figure
 
 
+def seeds_text(seeds: Sequence[int]) -> str:
+    """``seed 0`` or ``seeds 0, 1 and 2, paired seed by seed``."""
+    if len(seeds) == 1:
+        return f"seed {seeds[0]}"
+    return f"seeds {', '.join(map(str, seeds[:-1]))} and {seeds[-1]}, paired seed by seed"
+
+
 def block_text(result: dict[str, Any], provenance: dict[str, Any], figure: str) -> str:
     """The document's generated block: both tables, how they were measured, the provenance and the figure."""
     s = result["settings"]
@@ -190,11 +197,12 @@ def block_text(result: dict[str, Any], provenance: dict[str, Any], figure: str) 
             "",
             seed_rows(result),
             "",
-            f"`{s['checkpoint']}` of each run against `{result['baseline']['run']}`'s ({s['mode']}, S = {s['steps']}, "
-            f"K = {s['execute']}, T = {s['max_steps']}) on the same {s['split']} starts with the same flow noise, "
-            f"training seeds {', '.join(map(str, s['seeds']))} paired seed by seed. Difference: the run's success "
+            f"Each run's checkpoint (its column) against `{result['baseline']['run']}`'s `{s['checkpoint']}` "
+            f"({s['mode']}, S = {s['steps']}, K = {s['execute']}, T = {s['max_steps']}) on the same {s['split']} "
+            f"starts with the same flow noise; training {seeds_text(s['seeds'])}. Difference: the run's success "
             "minus the baseline's, pooled by a hierarchical bootstrap over seeds, then starts "
-            f"({s['n_boot']} resamples), per task over that task's starts; p: the bootstrap's two-sided p. "
+            f"({s['n_boot']} resamples), per task over that task's starts; p: the bootstrap's two-sided p, and per "
+            "seed the exact McNemar p of the discordant starts (the test a verdict rests on). "
             "Demonstrations: the run's where they differ from the baseline's "
             f"({_demos_text(result['baseline']['demonstrations'], {})} there).",
             "",

@@ -51,7 +51,7 @@ def test_the_block_sums_the_steps_and_says_which_found_stored_demonstrations():
         {"name": "probe", "minutes": 2.4, "load": [4.0, 1.5], "began": "fresh", "date": "d"},
     ]
     text = times_text(merged({}, steps, MACHINE))
-    assert "| collect | 5.0 | found its demonstrations stored | 2.0 / 3.0 | AMD EPYC, 2 cores |" in text
+    assert "| collect | 5.0 | found its output stored | 2.0 / 3.0 | AMD EPYC, 2 cores |" in text
     assert "`0123456789ab+dirty`" in text
     assert "budget: 7 min" in text and "(collect)" in text and "from 1.5 to 4.0" in text
 
