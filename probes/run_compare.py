@@ -171,11 +171,20 @@ def draw(result: dict[str, Any]) -> Any:
         xs = [i - 0.4 + width * (k + 0.5) for i in range(len(cells))]
         points = [100 * c["mean"] for c in cells]
         bars = [[100 * (c["mean"] - c["low"]) for c in cells], [100 * (c["high"] - c["mean"]) for c in cells]]
-        axis.errorbar(xs, points, yerr=bars, fmt="o", capsize=3, label=f"{label} ({len(row['seeds'])} seeds)")
+        axis.errorbar(
+            xs,
+            points,
+            yerr=bars,
+            fmt="o",
+            capsize=3,
+            label=f"{label} ({len(row['seeds'])} seed{'s' * (len(row['seeds']) > 1)})",
+        )
     axis.axhline(0.0, color="black", linewidth=0.6)
     axis.set_xticks(range(len(names)), names, fontsize=8)
     axis.set_ylabel("success difference, points")
-    axis.set_title(f"{result['settings']['checkpoint']} against the baseline, {result['settings']['split']} starts")
+    axis.set_title(
+        f"each run against the baseline's {result['settings']['checkpoint']}, {result['settings']['split']} starts"
+    )
     axis.legend(fontsize=7)
     figure.tight_layout()
     return figure
