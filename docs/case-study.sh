@@ -19,7 +19,7 @@ EPISODES=${EPISODES:-30}
 REACH_EPISODES=${REACH_EPISODES:-80}
 STRIDE=${STRIDE:-10}
 ALL_STEPS="collect probe collect-reach probe-reach first-frames goal-count goal-count-160 starts"
-DATA_STEPS="demo-validation all-x4 raw-features data-validation goal-reach"
+DATA_STEPS="demo-validation all-x4 raw-features data-validation goal-reach goal-reach-button"
 STEPS=${STEPS:-$ALL_STEPS}
 DEMO=${DEMO:-runs/demo}                # the trained demo run (make demo) the data chapter compares against
 DATA=${DATA:-runs/case-study-data}     # the data chapter's runs: $DATA-all-x4
@@ -107,3 +107,7 @@ step data-validation "" compare --run "all x4=$DATA-all-x4" --run "raw features=
 step goal-reach "" .venv/bin/python -m probes.goal_reach --run "$DEMO" --checkpoint stage2 \
   --checkpoint stage2-raw-features --checkpoint "$DATA-all-x4@stage2" --starts 40 --out docs/case-study/goal-reach \
   --document docs/case-study.md
+# The same for button-press-topdown: does the hand end over the button (its position the target)?
+step goal-reach-button "" .venv/bin/python -m probes.goal_reach --run "$DEMO" --task button-press-topdown-v3 \
+  --checkpoint stage2 --starts 40 --out docs/case-study/goal-reach-button --document docs/case-study.md \
+  --block goal-reach-button

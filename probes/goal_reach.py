@@ -8,7 +8,9 @@ distance from the goal near the goals' own spread. In between, a slope below 1 m
 offset from the mean goal the policy follows. The starts are those of ``eva-lab eval`` on the split (validation
 by default, never a training start) with the evaluation's flow noise, run by the one decision loop
 (``eva_lab.loop``, paper Sec. 3.6: decide, execute K, re-plan); an episode ends at success or at the time
-limit, as in the evaluation. Every interval is a 95% percentile bootstrap over episodes.
+limit, as in the evaluation. Every interval is a 95% percentile bootstrap over episodes. ``--task
+button-press-topdown-v3`` asks the same of the button (its position is the target, as in
+:mod:`probes.goal_probe`): does the hand end over the button, whether or not it pressed it?
 
     python -m probes.goal_reach --run runs/demo --checkpoint stage2 --starts 40 --out docs/case-study/goal-reach
 """
@@ -28,10 +30,12 @@ from eva_lab.envs.base import eval_seed
 from eva_lab.validate import positive_int
 
 TASK = "reach-v3"
-GOAL = slice(36, 39)
-"""The goal's position in Meta-World's goal-observable state vector (``policy_observation``); the hand is [0:3]."""
+"""The task by default; any task of :data:`probes.goal_probe.TARGETS` (button-press-topdown's button too)."""
 AXES = ("x", "y", "z")
 N_BOOT = 2_000
+FIXED_M2 = 1e-8
+"""Mean squared spread (m^2, i.e. 0.1 mm RMS) below which the target does not move along an axis (button-press-
+topdown's button is always at one height): that axis's slope is undefined, shown as a dash."""
 
 
 def _endpoint(env: Any, seed: int, goal: np.ndarray, success: bool) -> dict[str, Any]:
@@ -41,11 +45,16 @@ def _endpoint(env: Any, seed: int, goal: np.ndarray, success: bool) -> dict[str,
 
 
 def _goal(env: Any) -> np.ndarray:
-    return np.asarray(env.policy_observation[GOAL], dtype=np.float64).copy()
+    """The task's target (reach's goal, button-press-topdown's button) at the episode's start, from Meta-World's
+    goal-observable state vector (``policy_observation``; the hand is its first three numbers)."""
+    from probes.goal_probe import TARGETS
+
+    low, high = TARGETS[env.task][1]
+    return np.asarray(env.policy_observation[low:high], dtype=np.float64).copy()
 
 
 def policy_endpoints(
-    run: Path, checkpoint: str, mode: str, starts: int, split: str, execute: int, max_steps: int
+    run: Path, checkpoint: str, mode: str, starts: int, split: str, execute: int, max_steps: int, task: str = TASK
 ) -> list[dict[str, Any]]:
     """Per start of ``split``: the goal, the hand's final position and the success of ``checkpoint`` (``mode``)."""
     from eva_lab.agent import EvaAgent
@@ -53,7 +62,7 @@ def policy_endpoints(
     from eva_lab.loop import DecisionLoop, DecisionSettings
 
     agent = EvaAgent.from_run(run, checkpoint)
-    env = make_env(TASK, resolution=agent.config.vision.resolution)
+    env = make_env(task, resolution=agent.config.vision.resolution)
     loop = DecisionLoop(agent, env, DecisionSettings(mode=mode, execute=execute, max_steps=max_steps))
     try:
         episodes = []
@@ -68,11 +77,11 @@ def policy_endpoints(
         env.close()
 
 
-def expert_endpoints(starts: int, split: str, max_steps: int) -> list[dict[str, Any]]:
+def expert_endpoints(starts: int, split: str, max_steps: int, task: str = TASK) -> list[dict[str, Any]]:
     """The same for Meta-World's scripted reach expert (the reference: it reads the goal from the state)."""
     from eva_lab.envs.metaworld_env import MetaWorldEnv, expert
 
-    env, policy = MetaWorldEnv(TASK, resolution=16, max_steps=max_steps), expert(TASK)
+    env, policy = MetaWorldEnv(task, resolution=16, max_steps=max_steps), expert(task)
     try:
         episodes = []
         for seed in (eval_seed(i, split) for i in range(starts)):
@@ -101,7 +110,8 @@ def tracking(episodes: Sequence[dict[str, Any]], n_boot: int = N_BOOT, seed: int
         g, f = goals[idx], finals[idx]
         centred = g - g.mean(axis=0)
         spread = (centred**2).sum(axis=0)
-        slopes = (centred * (f - f.mean(axis=0))).sum(axis=0) / np.where(spread > 0, spread, np.nan)
+        moves = spread > FIXED_M2 * len(idx)  # an axis the target never moves along has no slope
+        slopes = (centred * (f - f.mean(axis=0))).sum(axis=0) / np.where(moves, spread, np.nan)
         to_goal = 100 * np.linalg.norm(f - g, axis=1).mean()
         to_mean = 100 * np.linalg.norm(f - g.mean(axis=0), axis=1).mean()
         success = np.mean([episodes[i]["success"] for i in idx])
@@ -109,10 +119,13 @@ def tracking(episodes: Sequence[dict[str, Any]], n_boot: int = N_BOOT, seed: int
 
     values = np.array([statistics(idx) for idx in draws])
     point, boot = values[0], values[1:]
-    low, high = np.nanpercentile(boot, 2.5, axis=0), np.nanpercentile(boot, 97.5, axis=0)
+    defined = np.isfinite(point)
+    low, high = np.full_like(point, np.nan), np.full_like(point, np.nan)
+    low[defined], high[defined] = np.nanpercentile(boot[:, defined], [2.5, 97.5], axis=0)
     names = [f"slope {axis}" for axis in AXES] + ["final distance to goal cm", "final distance to mean goal cm"]
-    result = {
-        name: {"mean": float(point[k]), "low": float(low[k]), "high": float(high[k])} for k, name in enumerate(names)
+    result: dict[str, Any] = {
+        name: {"mean": float(point[k]), "low": float(low[k]), "high": float(high[k])} if defined[k] else None
+        for k, name in enumerate(names)
     }
     result["success"] = {"mean": float(point[-1]), "low": float(low[-1]), "high": float(high[-1])}
     result["goal spread cm"] = float(100 * np.linalg.norm(goals - goals.mean(axis=0), axis=1).mean())
@@ -138,6 +151,7 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--checkpoint", action="append", default=[], help="[RUN@]CHECKPOINT[:MODE], once per policy (default stage2)"
     )
+    parser.add_argument("--task", default=TASK, choices=("reach-v3", "button-press-topdown-v3"))
     parser.add_argument("--starts", type=int, default=40)
     parser.add_argument("--split", choices=("validation", "test"), default="validation")
     parser.add_argument("--execute", type=int, default=8)
@@ -152,7 +166,7 @@ def table(results: dict[str, dict[str, Any]]) -> str:
     from eva_lab.stats.formatting import interval_text
 
     headers = ["policy", "episodes", "success", *(f"slope {a} [95%]" for a in AXES)]
-    headers += ["final distance to goal cm", "to the goals' mean cm", "goals' spread cm"]
+    headers += ["final distance to target cm", "to the targets' mean cm", "targets' spread cm"]
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     for name, r in results.items():
         cells = [f"`{name}`", str(r["episodes"]), interval_text(r["success"], 2)]
@@ -178,9 +192,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.document is not None:
             checked_document(args.document, args.block)
         policies = {entry: policy_entry(entry, args.run) for entry in args.checkpoint or ["stage2"]}
-        results = {"expert": tracking(expert_endpoints(args.starts, args.split, args.max_steps))}
+        results = {"expert": tracking(expert_endpoints(args.starts, args.split, args.max_steps, args.task))}
         for entry, (run, checkpoint, mode) in policies.items():
-            episodes = policy_endpoints(run, checkpoint, mode, args.starts, args.split, args.execute, args.max_steps)
+            episodes = policy_endpoints(
+                run, checkpoint, mode, args.starts, args.split, args.execute, args.max_steps, args.task
+            )
             results[entry] = {**tracking(episodes), "endpoints": episodes}
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -188,7 +204,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     now = time.time()
     provenance = {"commit": git_commit(), "machine": hardware(), "minutes": (now - start) / 60}
     provenance["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(now))
-    settings = {"run": str(args.run), "split": args.split, "starts": args.starts, "execute": args.execute}
+    settings = {"run": str(args.run), "task": args.task, "split": args.split, "starts": args.starts}
+    settings["execute"] = args.execute
     settings |= {"max_steps": args.max_steps, "n_boot": N_BOOT}
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(
@@ -199,10 +216,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.document is not None:
         first = eval_seed(0, args.split)
         how = (
-            f"Reach, the first {args.starts} {args.split} starts (seeds {first} to {first + args.starts - 1}) with "
-            f"the evaluation's flow noise, K = {args.execute}, T = {args.max_steps}, of `{args.run}`; slope: the final "
-            "hand position regressed on the goal across episodes, per axis (1: the hand ends where the goal is, 0: "
-            f"it ignores the goal); distances: mean over episodes; 95% intervals from {N_BOOT} resamples of episodes."
+            f"{args.task}, the first {args.starts} {args.split} starts (seeds {first} to {first + args.starts - 1}), "
+            f"the evaluation's flow noise, K = {args.execute}, T = {args.max_steps}, of `{args.run}`; slope: the "
+            "final hand position regressed on the target (reach's goal, button-press-topdown's button) across "
+            "episodes, per axis (1: the hand ends where the target is, 0: it ignores the target); distances: "
+            f"mean over episodes; 95% intervals from {N_BOOT} resamples of episodes."
         )
         foot = f"Commit `{provenance['commit']}`, {provenance['machine']}; wall time {provenance['minutes']:.1f} min; "
         splice(args.document, "\n\n".join([text, how, foot + f"generated {provenance['date']}."]), args.block)

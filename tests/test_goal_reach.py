@@ -38,6 +38,14 @@ def test_a_hand_that_ends_at_the_goal_has_slope_one_and_one_that_ignores_it_slop
     assert half["slope x"]["mean"] == pytest.approx(0.5) and half["slope x"]["low"] < 0.5 < half["slope x"]["high"]
 
 
+def test_an_axis_the_target_never_moves_along_has_no_slope(goals):
+    level = goals.copy()
+    level[:, 2] = 0.115  # a button always at one height
+    result = goal_reach.tracking(_episodes(level, level), n_boot=200)
+    assert result["slope z"] is None and result["slope x"]["mean"] == pytest.approx(1.0)
+    assert "| — |" in goal_reach.table({"button": result})
+
+
 def test_tracking_refuses_too_few_episodes(goals):
     with pytest.raises(ValueError, match="at least 3 episodes to fit a slope, got 2"):
         goal_reach.tracking(_episodes(goals[:2], goals[:2]))
@@ -69,3 +77,10 @@ def test_the_scripted_expert_ends_each_episode_at_its_goal():
     assert len({tuple(e["goal"]) for e in episodes}) == 4  # four starts, four goals
     for e in episodes:
         assert e["success"] and np.linalg.norm(np.subtract(e["final"], e["goal"])) < 0.05
+
+
+@pytest.mark.slow(reason="rolls out Meta-World's button-press expert")
+def test_the_button_is_the_target_of_button_press():
+    (episode,) = goal_reach.expert_endpoints(1, "validation", 200, task="button-press-topdown-v3")
+    assert episode["success"]
+    assert np.linalg.norm(np.subtract(episode["final"][:2], episode["goal"][:2])) < 0.03  # over the button
