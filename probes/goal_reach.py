@@ -27,7 +27,9 @@ from typing import Any
 import numpy as np
 
 from eva_lab.envs.base import eval_seed
+from eva_lab.stats.resampling import cluster_indices, resampled_interval
 from eva_lab.validate import positive_int
+from probes.goal_probe import TARGETS
 
 TASK = "reach-v3"
 """The task by default; any task of :data:`probes.goal_probe.TARGETS` (button-press-topdown's button too)."""
@@ -47,8 +49,6 @@ def _endpoint(env: Any, seed: int, goal: np.ndarray, success: bool) -> dict[str,
 def _goal(env: Any) -> np.ndarray:
     """The task's target (reach's goal, button-press-topdown's button) at the episode's start, from Meta-World's
     goal-observable state vector (``policy_observation``; the hand is its first three numbers)."""
-    from probes.goal_probe import TARGETS
-
     low, high = TARGETS[env.task][1]
     return np.asarray(env.policy_observation[low:high], dtype=np.float64).copy()
 
@@ -78,7 +78,7 @@ def policy_endpoints(
 
 
 def expert_endpoints(starts: int, split: str, max_steps: int, task: str = TASK) -> list[dict[str, Any]]:
-    """The same for Meta-World's scripted reach expert (the reference: it reads the goal from the state)."""
+    """The same for Meta-World's scripted expert of ``task`` (the reference: it reads the target from the state)."""
     from eva_lab.envs.metaworld_env import MetaWorldEnv, expert
 
     env, policy = MetaWorldEnv(task, resolution=16, max_steps=max_steps), expert(task)
@@ -103,8 +103,7 @@ def tracking(episodes: Sequence[dict[str, Any]], n_boot: int = N_BOOT, seed: int
     n = len(episodes)
     if n < 3:
         raise ValueError(f"tracking needs at least 3 episodes to fit a slope, got {n}")
-    rng = np.random.default_rng(seed)
-    draws = [np.arange(n)] + [rng.integers(0, n, n) for _ in range(n_boot)]
+    successes = np.asarray([e["success"] for e in episodes], dtype=np.float64)
 
     def statistics(idx: np.ndarray) -> np.ndarray:
         g, f = goals[idx], finals[idx]
@@ -114,20 +113,16 @@ def tracking(episodes: Sequence[dict[str, Any]], n_boot: int = N_BOOT, seed: int
         slopes = (centred * (f - f.mean(axis=0))).sum(axis=0) / np.where(moves, spread, np.nan)
         to_goal = 100 * np.linalg.norm(f - g, axis=1).mean()
         to_mean = 100 * np.linalg.norm(f - g.mean(axis=0), axis=1).mean()
-        success = np.mean([episodes[i]["success"] for i in idx])
-        return np.array([*slopes, to_goal, to_mean, success])
+        return np.array([*slopes, to_goal, to_mean, successes[idx].mean()])
 
-    values = np.array([statistics(idx) for idx in draws])
-    point, boot = values[0], values[1:]
-    defined = np.isfinite(point)
-    low, high = np.full_like(point, np.nan), np.full_like(point, np.nan)
-    low[defined], high[defined] = np.nanpercentile(boot[:, defined], [2.5, 97.5], axis=0)
+    point = statistics(np.arange(n))
+    boot = np.array([statistics(idx) for idx in cluster_indices(np.arange(n), n_boot, seed)])
     names = [f"slope {axis}" for axis in AXES] + ["final distance to goal cm", "final distance to mean goal cm"]
-    result: dict[str, Any] = {
-        name: {"mean": float(point[k]), "low": float(low[k]), "high": float(high[k])} if defined[k] else None
-        for k, name in enumerate(names)
-    }
-    result["success"] = {"mean": float(point[-1]), "low": float(low[-1]), "high": float(high[-1])}
+    result: dict[str, Any] = {}
+    for k, name in enumerate([*names, "success"]):
+        drawn = boot[:, k][np.isfinite(boot[:, k])]
+        defined = np.isfinite(point[k]) and drawn.size > 0
+        result[name] = resampled_interval(point[k], drawn, n, n).to_dict() if defined else None
     result["goal spread cm"] = float(100 * np.linalg.norm(goals - goals.mean(axis=0), axis=1).mean())
     result["episodes"] = n
     return result
@@ -151,7 +146,7 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--checkpoint", action="append", default=[], help="[RUN@]CHECKPOINT[:MODE], once per policy (default stage2)"
     )
-    parser.add_argument("--task", default=TASK, choices=("reach-v3", "button-press-topdown-v3"))
+    parser.add_argument("--task", default=TASK, choices=sorted(TARGETS))
     parser.add_argument("--starts", type=int, default=40)
     parser.add_argument("--split", choices=("validation", "test"), default="validation")
     parser.add_argument("--execute", type=int, default=8)
